@@ -1,0 +1,171 @@
+"""Plant models of the PZT stage: the ten identified second-order models and the nominal G0.
+
+A plant is ``G(s) = (b1 s + b0) / (s^2 + a1 s + a0)`` with input v in V and output y in um.
+The same model written as poles, zero and gain is ``G(s) = k (s - z) / ((s - p1)(s - p2))``
+with ``k = b1``, ``z = -b0 / b1`` and p1 <= p2 the (real, negative) roots of the denominator.
+
+The data lives in ``models/plants.toml``; :func:`load_plant_set` reads and validates it.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import UserError
+from cosim.paths import PLANTS_FILE
+
+
+@dataclass(frozen=True)
+class PlantModel:
+    """A second-order plant ``(b1 s + b0) / (s^2 + a1 s + a0)`` (v in V -> y in um)."""
+
+    name: str
+    b1: float
+    b0: float
+    a1: float
+    a0: float
+
+    @property
+    def num(self) -> list[float]:
+        """Numerator coefficients, highest power of s first."""
+        return [self.b1, self.b0]
+
+    @property
+    def den(self) -> list[float]:
+        """Monic denominator coefficients, highest power of s first."""
+        return [1.0, self.a1, self.a0]
+
+    @property
+    def dc_gain_um_per_v(self) -> float:
+        """Static gain G(0) = b0 / a0 in um/V."""
+        return self.b0 / self.a0
+
+    def tf(self):
+        """The model as a ``control.TransferFunction``."""
+        import control
+
+        return control.tf(self.num, self.den)
+
+    def poles_zero_gain(self) -> tuple[float, float, float, float]:
+        """``(p1, p2, z, k)`` with p1 <= p2; raises ``ValueError`` for complex poles."""
+        disc = self.a1 * self.a1 - 4.0 * self.a0
+        if disc < 0:
+            raise ValueError(f"{self.name}: complex poles (a1^2 - 4 a0 = {disc:g} < 0)")
+        root = math.sqrt(disc)
+        p1 = (-self.a1 - root) / 2.0
+        p2 = (-self.a1 + root) / 2.0
+        return p1, p2, -self.b0 / self.b1, self.b1
+
+    @classmethod
+    def from_poles_zero_gain(cls, p1: float, p2: float, z: float, k: float, name: str = "G_est"):
+        """Build ``k (s - z) / ((s - p1)(s - p2))`` as a :class:`PlantModel`."""
+        return cls(name=name, b1=float(k), b0=float(-k * z), a1=float(-(p1 + p2)), a0=float(p1 * p2))
+
+    def is_stable(self) -> bool:
+        """True when both poles are in the open left half plane."""
+        return self.a1 > 0 and self.a0 > 0
+
+
+@dataclass(frozen=True)
+class PlantSet:
+    """The identified plants G1..G10 and the published nominal G0, as read from a plant file."""
+
+    identified: tuple[PlantModel, ...]
+    nominal: PlantModel
+    source: Path
+
+    def by_index(self, index_1based: int) -> PlantModel:
+        """Identified plant by its 1-based index (G1 is index 1)."""
+        if not 1 <= index_1based <= len(self.identified):
+            raise UserError(
+                f"plant index {index_1based} is out of range: expected 1..{len(self.identified)}"
+            )
+        return self.identified[index_1based - 1]
+
+
+def _coefficients(entry: dict, key: str, where: str, expected_len: int) -> list[float]:
+    if key not in entry:
+        raise UserError(f"{where}: missing key '{key}' (expected a list of {expected_len} numbers)")
+    values = entry[key]
+    if not isinstance(values, list):
+        raise UserError(f"{where}: '{key}' must be a list of numbers, got {type(values).__name__}")
+    out = []
+    for i, value in enumerate(values):
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise UserError(f"{where}: '{key}[{i}]' = {value!r} is not a number")
+        if not math.isfinite(value):
+            raise UserError(f"{where}: '{key}[{i}]' = {value!r} is not finite")
+        out.append(float(value))
+    if len(out) != expected_len:
+        what = "numerator [b1, b0]" if key == "num" else "denominator [1, a1, a0]"
+        raise UserError(
+            f"{where}: '{key}' has {len(out)} coefficients, expected {expected_len} ({what} of a "
+            "strictly proper second-order model)"
+        )
+    return out
+
+
+def plant_from_entry(entry: object, where: str) -> PlantModel:
+    """Validate one plant table (``name``, ``num``, ``den``) and return the model.
+
+    ``where`` names the file and entry in error messages.  Refused: missing or non-numeric
+    coefficients, an improper model (numerator degree above one), a non-monic or non-second-order
+    denominator, a zero gain, and an unstable model.
+    """
+    if not isinstance(entry, dict):
+        raise UserError(f"{where}: expected a table with keys name, num, den")
+    name = entry.get("name", where)
+    if not isinstance(name, str):
+        raise UserError(f"{where}: 'name' must be a string")
+    unknown = set(entry) - {"name", "num", "den"}
+    if unknown:
+        raise UserError(
+            f"{where} ({name}): unknown key(s) {sorted(unknown)}; allowed: name, num, den"
+        )
+    if "num" in entry and isinstance(entry["num"], list) and len(entry["num"]) > 2:
+        raise UserError(
+            f"{where} ({name}): improper model: numerator has {len(entry['num'])} coefficients; "
+            "a plant must be strictly proper with numerator [b1, b0]"
+        )
+    b1, b0 = _coefficients(entry, "num", f"{where} ({name})", 2)
+    lead, a1, a0 = _coefficients(entry, "den", f"{where} ({name})", 3)
+    if lead != 1.0:
+        raise UserError(f"{where} ({name}): 'den[0]' = {lead:g}; the denominator must be monic (1)")
+    if b1 == 0.0 and b0 == 0.0:
+        raise UserError(f"{where} ({name}): zero numerator (the plant has no gain)")
+    model = PlantModel(name=name, b1=b1, b0=b0, a1=a1, a0=a0)
+    if not model.is_stable():
+        poles = np.roots([1.0, a1, a0])
+        raise UserError(
+            f"{where} ({name}): unstable model, poles {np.array2string(poles, precision=4)} "
+            "(expected a1 > 0 and a0 > 0)"
+        )
+    return model
+
+
+def load_plant_set(path: Path | str | None = None) -> PlantSet:
+    """Read and validate a plant file (default ``models/plants.toml``)."""
+    path = Path(path) if path is not None else PLANTS_FILE
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read plant file ({exc.strerror or exc})") from None
+    try:
+        doc = tomllib.loads(text)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid TOML ({exc})") from None
+    if "nominal" not in doc:
+        raise UserError(f"{path}: missing table [nominal]")
+    if "identified" not in doc or not isinstance(doc["identified"], list) or not doc["identified"]:
+        raise UserError(f"{path}: missing [[identified]] plant tables (expected at least one)")
+    nominal = plant_from_entry(doc["nominal"], f"{path}: [nominal]")
+    identified = tuple(
+        plant_from_entry(entry, f"{path}: [[identified]] #{i + 1}")
+        for i, entry in enumerate(doc["identified"])
+    )
+    return PlantSet(identified=identified, nominal=nominal, source=path)

@@ -1,0 +1,70 @@
+"""The plant file loader: the shipped data, and every kind of bad entry it must refuse."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim.errors import UserError
+from cosim.plants import PlantModel, load_plant_set
+
+GOOD_HEADER = """
+[nominal]
+name = "G0"
+num = [148.9, 3.2e5]
+den = [1.0, 521.3, 4.5e4]
+"""
+
+
+def test_shipped_plants_match_the_study_table():
+    plants = load_plant_set()
+    assert len(plants.identified) == 10
+    g4 = plants.by_index(4)
+    assert (g4.b1, g4.b0, g4.a1, g4.a0) == (148.9, 3.2e5, 519.3, 4.5e4)
+    assert plants.identified[0].a0 == 4.4e4
+    assert plants.nominal.a1 == 521.3
+
+
+def test_poles_zero_gain_round_trip_and_roots():
+    g = load_plant_set().nominal
+    p1, p2, z, k = g.poles_zero_gain()
+    assert p1 <= p2 < 0
+    np.testing.assert_allclose(sorted(np.roots(g.den).real), [p1, p2], rtol=1e-12)
+    assert z == pytest.approx(-3.2e5 / 148.9) and k == 148.9
+    back = PlantModel.from_poles_zero_gain(p1, p2, z, k)
+    for a, b in zip((back.b1, back.b0, back.a1, back.a0), (g.b1, g.b0, g.a1, g.a0)):
+        assert math.isclose(a, b, rel_tol=1e-12)
+
+
+@pytest.mark.parametrize(
+    "entry, fragment",
+    [
+        ('num = [148.0]\nden = [1.0, 519.3, 4.4e4]', "'num' has 1 coefficients"),
+        ('den = [1.0, 519.3, 4.4e4]', "missing key 'num'"),
+        ('num = [148.0, "x"]\nden = [1.0, 519.3, 4.4e4]', "'num[1]' = 'x' is not a number"),
+        ('num = [1.0, 148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]', "improper model"),
+        ('num = [148.0, 3.2e5]\nden = [1.0, -519.3, 4.4e4]', "unstable model"),
+        ('num = [148.0, 3.2e5]\nden = [2.0, 519.3, 4.4e4]', "must be monic"),
+        ('num = [148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]\ngain = 3', "unknown key"),
+    ],
+)
+def test_bad_plant_entries_name_file_entry_and_problem(tmp_path, entry, fragment):
+    path = tmp_path / "plants.toml"
+    path.write_text(GOOD_HEADER + '\n[[identified]]\nname = "G1"\n' + entry + "\n")
+    with pytest.raises(UserError) as info:
+        load_plant_set(path)
+    message = str(info.value)
+    assert str(path) in message and "#1" in message and "G1" in message
+    assert fragment in message
+
+
+def test_unreadable_and_invalid_files(tmp_path):
+    with pytest.raises(UserError, match="cannot read plant file"):
+        load_plant_set(tmp_path / "missing.toml")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[nominal\n")
+    with pytest.raises(UserError, match="not valid TOML"):
+        load_plant_set(bad)
+    bad.write_text(GOOD_HEADER)
+    with pytest.raises(UserError, match=r"missing \[\[identified\]\]"):
+        load_plant_set(bad)
