@@ -1,0 +1,112 @@
+"""The nu-gap against closed forms, a brute-force grid, and the winding-number condition."""
+
+import math
+
+import control
+import numpy as np
+import pytest
+
+from cosim.gap import nugap, nugap_second_order, select_nominal, winding_condition_holds
+from cosim.plants import PlantModel, load_plant_set
+
+
+def _brute_force_kappa_max(g1: PlantModel, g2: PlantModel) -> float:
+    omega = np.logspace(-2, 7, 400_001)
+    s = 1j * omega
+    p1 = np.polyval(g1.num, s) / np.polyval(g1.den, s)
+    p2 = np.polyval(g2.num, s) / np.polyval(g2.den, s)
+    return float(np.max(np.abs(p1 - p2) / np.sqrt((1 + abs(p1) ** 2) * (1 + abs(p2) ** 2))))
+
+
+def _first_order_closed_form(k1: float, k2: float) -> float:
+    """max over w of kappa(k1/(jw+1), k2/(jw+1)): with x = 1 + w^2 >= 1,
+    kappa^2 = (k1-k2)^2 x / ((x+k1^2)(x+k2^2)), maximal at x = k1 k2 if k1 k2 >= 1."""
+    if k1 * k2 >= 1:
+        return abs(k1 - k2) / (k1 + k2)
+    return abs(k1 - k2) / math.sqrt((1 + k1**2) * (1 + k2**2))
+
+
+@pytest.mark.parametrize("k1, k2", [(2.0, 3.0), (0.2, 0.5), (1.0, 10.0), (148.9, 150.0)])
+def test_first_order_gain_change_matches_closed_form(k1, k2):
+    g1, g2 = control.tf([k1], [1, 1]), control.tf([k2], [1, 1])
+    assert nugap(g1, g2) == pytest.approx(_first_order_closed_form(k1, k2), abs=1e-9)
+
+
+def test_identified_plants_match_brute_force_grid_to_1e6():
+    plants = load_plant_set()
+    for g in plants.identified:
+        exact = nugap(g, plants.nominal)
+        brute = _brute_force_kappa_max(g, plants.nominal)
+        assert brute - 1e-12 <= exact <= brute + 1e-6, g.name
+
+
+def test_winding_condition_sign_convention():
+    # 2/(s-1) and 2/(s+1): both stabilised by u = -y; the condition holds and the gap is the
+    # chordal distance at w = 0, 4/(5 + w^2) -> 0.8.  Symmetric in its arguments.
+    unstable, stable = control.tf([2], [1, -1]), control.tf([2], [1, 1])
+    assert nugap(unstable, stable) == pytest.approx(0.8, abs=1e-9)
+    assert nugap(stable, unstable) == pytest.approx(0.8, abs=1e-9)
+    # 0.5/(s-1) and 0.5/(s+1): chordal distance at most 0.8 as well, but the winding condition
+    # fails (no controller of small gain can stabilise both): the gap is 1.
+    weak_unstable, weak_stable = control.tf([0.5], [1, -1]), control.tf([0.5], [1, 1])
+    assert not winding_condition_holds([0.5], [1, -1], [0.5], [1, 1])
+    assert nugap(weak_unstable, weak_stable) == 1.0
+    assert nugap(weak_stable, weak_unstable) == 1.0
+    # 1/(s-1) vs 1/(s+1): 1 + P2(-s)P1(s) vanishes at s = 0.
+    assert nugap(control.tf([1], [1, -1]), control.tf([1], [1, 1])) == 1.0
+
+
+def test_accepts_plant_model_transfer_function_and_state_space():
+    plants = load_plant_set()
+    g0, g4 = plants.nominal, plants.by_index(4)
+    reference = nugap(g0, g4)
+    assert nugap(g0.tf(), g4.tf()) == pytest.approx(reference, abs=1e-12)
+    assert nugap(control.ss(g0.tf()), g4) == pytest.approx(reference, abs=1e-9)
+    assert nugap(g0, g0) == 0.0
+
+
+def test_nominal_selection_picks_g4_on_the_shipped_table():
+    selection = select_nominal(load_plant_set().identified)
+    assert selection.index_1based == 4
+    np.testing.assert_array_equal(selection.table, selection.table.T)
+    assert np.all(np.diag(selection.table) == 0)
+    np.testing.assert_array_equal(selection.row_max, selection.table.max(axis=1))
+
+
+def _columns(models):
+    return [np.array([getattr(g, key) for g in models]) for key in ("b1", "b0", "a1", "a0")]
+
+
+def test_fast_variant_agrees_with_exact_on_identified_plants():
+    plants = load_plant_set()
+    fast = nugap_second_order(*_columns(plants.identified), plants.nominal)
+    exact = np.array([nugap(g, plants.nominal) for g in plants.identified])
+    np.testing.assert_allclose(fast, exact, atol=1e-6, rtol=0)
+    one = nugap_second_order(*_columns(plants.identified[:1]), plants.nominal)
+    assert one.shape == (1,) and one[0] == pytest.approx(exact[0], abs=1e-6)
+    scalar = nugap_second_order(148.9, 3.2e5, 519.3, 4.5e4, plants.nominal)
+    assert scalar.shape == () and float(scalar) == pytest.approx(exact[3], abs=1e-6)
+
+
+def test_fast_variant_agrees_with_exact_on_wide_perturbations_and_failures():
+    g0 = load_plant_set().nominal
+    rng = np.random.default_rng(20250101)
+    n = 60
+    factors = 1 + 0.3 * rng.standard_normal((4, n))
+    models = [
+        PlantModel("x", g0.b1 * f1, g0.b0 * f0, g0.a1 * f3, g0.a0 * f2)
+        for f1, f0, f3, f2 in factors.T
+    ]
+    models += [
+        PlantModel("neg_gain", -148.9, -3.2e5, 521.3, 4.5e4),  # winding fails
+        PlantModel("unstable", 148.9, 3.2e5, 521.3, -1.0e3),  # one RHP pole
+        PlantModel("same", g0.b1, g0.b0, g0.a1, g0.a0),  # irregular Routh array
+    ]
+    fast = nugap_second_order(*_columns(models), g0)
+    exact = np.array([nugap(g, g0) for g in models])
+    np.testing.assert_allclose(fast, exact, atol=5e-5, rtol=0)
+    assert exact[-3] == 1.0 and fast[-3] == 1.0
+    assert fast[-1] == pytest.approx(0.0, abs=1e-12)
+    for g, expected in zip(models[-3:], exact[-3:]):
+        single = float(nugap_second_order(g.b1, g.b0, g.a1, g.a0, g0))
+        assert single == pytest.approx(expected, abs=5e-5)
