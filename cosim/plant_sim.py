@@ -1,0 +1,306 @@
+"""The in-process PZT stage: the same semantics as the plant FMU, stepped from Python.
+
+:class:`LtiPlant` implements :class:`cosim.components.Plant` and matches the FMU built from
+``fmus/pzt_stage`` (see :mod:`cosim.fmu_build`) to rounding, so the master can use either.
+
+Semantics (shared with the FMU, ``fmus/pzt_stage/model.c``)
+-----------------------------------------------------------
+State realisation
+    Each model ``(b1 s + b0) / (s^2 + a1 s + a0)`` is run in observer canonical form::
+
+        dx1/dt = -a1 x1 + x2 + b1 u,   dx2/dt = -a0 x1 + b0 u,   y_true = x1
+
+    so x1 is the true displacement (um).  At a plant redraw the state (x1, x2) is kept: y_true is
+    continuous, its slope jumps.  The initial state is zero.
+One communication step ``step(v, h)`` over ``[t, t + h]``
+    1. ``v`` must be finite and ``h > 0`` (else ``ValueError``; the FMU returns ``fmi2Error``).
+    2. Amplifier saturation: ``v_sat = min(max(v, v_min), v_max)``.
+    3. Hysteresis (Bouc-Wen, off unless alpha, beta or gamma is non-zero): the input is held
+       over the step, so dv/dt is zero inside a step and the whole change of v happens at the
+       step's start.  Bouc-Wen is rate independent, ``dh/dv = alpha - beta sign(dv) h -
+       gamma |h|``, and h is carried from the previous ``v_sat`` to the new one by classical RK4
+       in v with :data:`HYSTERESIS_SUBSTEPS` equal sub-steps (accurate to ~1e-8 V for the sub-volt
+       jumps of a 1 ms step; ~1e-4 V over a 15 V jump in which h changes sign, because of the
+       |h| kink).  The plant is driven by
+       ``u = v_sat - h``, held over the step.
+    4. Gain drift: ``u`` is multiplied by ``1 + gain_drift_per_s * t`` (t = the step's start),
+       held over the step.
+    5. The linear part is integrated exactly: ``x <- Phi x + Gamma u`` with
+       ``[Phi Gamma; 0 1] = expm([A B; 0 0] h)`` (zero-order hold), cached per (plant, h).
+       A step that crosses a redraw time is split there, each piece exact for its own plant.
+    6. If the new state is not finite (a huge v with no saturation) the step is refused and the
+       state left as it was.
+Random plant redraw (``switch_period_s = P > 0``)
+    The active plant during ``[j P, (j + 1) P)`` is drawn from ``switch_seed`` by
+    :func:`cosim.plant_random.redraw_index`; the index changes only at multiples of P (times
+    within ``1e-9 P`` of a multiple count as on it).  With ``P = 0``, ``active_index`` is used.
+Sensor noise
+    ``y = y_true + noise_std_um * n_k``, where ``n_k`` is the k-th standard normal of
+    ``noise_seed`` (:func:`cosim.plant_random.standard_normal`) and k is the number of completed
+    communication steps (k = 0 before the first step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import scipy.linalg
+
+from cosim.components import BoucWen, PlantConfig, PlantSample
+from cosim.plant_random import (
+    STREAM_NOISE,
+    STREAM_REDRAW,
+    check_seed,
+    redraw_index,
+    standard_normal,
+    stream_key,
+)
+from cosim.plants import PlantModel
+
+HYSTERESIS_SUBSTEPS = 16
+"""RK4 sub-steps (in voltage) over one change of the held input, FMU parameter ``bw_substeps``."""
+
+SWITCH_TIME_TOL = 1e-9
+"""Times within this fraction of the switch period of a multiple of it count as on it."""
+
+
+def zoh_matrices(model: PlantModel, h_s: float) -> tuple[tuple[float, float, float, float],
+                                                         tuple[float, float]]:
+    """Exact zero-order-hold discretisation of one model in observer canonical form.
+
+    Parameters
+    ----------
+    model : PlantModel
+        ``(b1 s + b0) / (s^2 + a1 s + a0)``, v in V to y in um.
+    h_s : float
+        Step size in s (> 0).
+
+    Returns
+    -------
+    phi : tuple of 4 floats
+        ``(Phi11, Phi12, Phi21, Phi22)`` of ``Phi = expm(A h)``.
+    gamma : tuple of 2 floats
+        ``Gamma = int_0^h expm(A s) ds B`` (um/V and um/(V s) for x1 and x2).
+    """
+    aug = np.array(
+        [[-model.a1, 1.0, model.b1], [-model.a0, 0.0, model.b0], [0.0, 0.0, 0.0]], dtype=float
+    )
+    e = scipy.linalg.expm(aug * h_s)
+    return (
+        (float(e[0, 0]), float(e[0, 1]), float(e[1, 0]), float(e[1, 1])),
+        (float(e[0, 2]), float(e[1, 2])),
+    )
+
+
+def switch_interval(t_s: float, period_s: float) -> int:
+    """Index j of the redraw interval ``[j P, (j + 1) P)`` that contains ``t_s`` (P > 0)."""
+    return int(math.floor(t_s / period_s + SWITCH_TIME_TOL))
+
+
+def bouc_wen_jump(h_volt: float, v_from_volt: float, v_to_volt: float, bw: BoucWen,
+                  substeps: int = HYSTERESIS_SUBSTEPS) -> float:
+    """Carry the Bouc-Wen state h (V) along a change of voltage by RK4 in v.
+
+    Parameters
+    ----------
+    h_volt : float
+        Hysteresis state before the change, V.
+    v_from_volt, v_to_volt : float
+        Voltage before and after the change, V.
+    bw : BoucWen
+        ``dh/dv = alpha - beta sign(dv) h - gamma |h|``.
+    substeps : int
+        Number of equal RK4 sub-steps in v.
+
+    Returns
+    -------
+    float
+        h after the change, V.
+    """
+    dv = (v_to_volt - v_from_volt) / substeps
+    sign = 1.0 if dv > 0.0 else -1.0
+    alpha, beta_s, gamma = bw.alpha, bw.beta * sign, bw.gamma
+    h = h_volt
+    for _ in range(substeps):
+        k1 = alpha - beta_s * h - gamma * abs(h)
+        h2 = h + 0.5 * dv * k1
+        k2 = alpha - beta_s * h2 - gamma * abs(h2)
+        h3 = h + 0.5 * dv * k2
+        k3 = alpha - beta_s * h3 - gamma * abs(h3)
+        h4 = h + dv * k3
+        k4 = alpha - beta_s * h4 - gamma * abs(h4)
+        h = h + dv * (k1 + 2.0 * k2 + 2.0 * k3 + k4) / 6.0
+    return h
+
+
+def validate_config(config: PlantConfig) -> None:
+    """Raise ``ValueError`` naming the field when a :class:`PlantConfig` cannot be simulated."""
+    n = len(config.plants)
+    if n == 0:
+        raise ValueError("PlantConfig.plants is empty: expected at least one model")
+    if isinstance(config.active_index, bool) or not isinstance(config.active_index, int) \
+            or not 1 <= config.active_index <= n:
+        raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")
+    _finite_nonneg(config.switch_period_s, "switch_period_s")
+    _finite_nonneg(config.noise_std_um, "noise_std_um")
+    check_seed(config.switch_seed, "PlantConfig.switch_seed")
+    check_seed(config.noise_seed, "PlantConfig.noise_seed")
+    if math.isnan(config.v_min_volt) or math.isnan(config.v_max_volt):
+        raise ValueError("PlantConfig.v_min_volt/v_max_volt: NaN is not a saturation limit")
+    if config.v_min_volt > config.v_max_volt:
+        raise ValueError(
+            f"PlantConfig saturation: v_min_volt = {config.v_min_volt} > v_max_volt = "
+            f"{config.v_max_volt}: expected v_min_volt <= v_max_volt"
+        )
+    if not math.isfinite(config.gain_drift_per_s):
+        raise ValueError(f"PlantConfig.gain_drift_per_s = {config.gain_drift_per_s}: not finite")
+    for name in ("alpha", "beta", "gamma"):
+        value = getattr(config.hysteresis, name)
+        if not math.isfinite(value):
+            raise ValueError(f"PlantConfig.hysteresis.{name} = {value}: not finite")
+
+
+def _finite_nonneg(value: float, name: str) -> None:
+    if not (math.isfinite(value) and value >= 0.0):
+        raise ValueError(f"PlantConfig.{name} = {value!r}: expected a finite number >= 0")
+
+
+class LtiPlant:
+    """The PZT stage simulated in process, with the plant FMU's semantics (module docstring).
+
+    Parameters
+    ----------
+    config : PlantConfig
+        The models, redraw schedule, noise, saturation, hysteresis and drift.
+
+    Raises
+    ------
+    ValueError
+        For a configuration the FMU would refuse (see :func:`validate_config`), a non-finite
+        input, a step size that is not positive, or a call after :meth:`close`.
+    """
+
+    def __init__(self, config: PlantConfig):
+        validate_config(config)
+        self._config = config
+        self._plants = config.plants
+        self._n_plants = len(config.plants)
+        self._period_s = float(config.switch_period_s)
+        self._redraw_key = stream_key(config.switch_seed, STREAM_REDRAW)
+        self._noise_key = stream_key(config.noise_seed, STREAM_NOISE)
+        self._noise_std_um = float(config.noise_std_um)
+        self._v_min_volt = float(config.v_min_volt)
+        self._v_max_volt = float(config.v_max_volt)
+        self._bw = config.hysteresis
+        self._bw_on = config.hysteresis.enabled
+        self._drift_per_s = float(config.gain_drift_per_s)
+        self._zoh_cache: dict[tuple[int, float], tuple] = {}
+        self._closed = False
+        self._t_s = 0.0
+        self._x1_um = 0.0
+        self._x2 = 0.0
+        self._h_volt = 0.0
+        self._v_applied_volt = 0.0
+        self._k = 0
+        self._index = self._index_at(0.0)
+        self._y_um = self._measure()
+
+    # -- public API -------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """Current time, s (the sum of the step sizes taken)."""
+        return self._t_s
+
+    def read(self) -> PlantSample:
+        """Measured and true displacement (um) and the active plant (1-based) at the current time."""
+        if self._closed:
+            raise ValueError("LtiPlant.read() after close()")
+        return PlantSample(y_um=self._y_um, y_true_um=self._x1_um, active_index=self._index)
+
+    def step(self, v_volt: float, dt_s: float) -> None:
+        """Hold ``v_volt`` (V) over ``[t, t + dt_s]`` (s) and advance; see the module docstring."""
+        if self._closed:
+            raise ValueError("LtiPlant.step() after close()")
+        v = float(v_volt)
+        dt = float(dt_s)
+        if not math.isfinite(v):
+            raise ValueError(f"LtiPlant.step: v_volt = {v_volt!r} is not finite")
+        if not (math.isfinite(dt) and dt > 0.0):
+            raise ValueError(f"LtiPlant.step: dt_s = {dt_s!r}: expected a finite step > 0")
+        v_sat = min(max(v, self._v_min_volt), self._v_max_volt)
+        h = self._h_volt
+        if self._bw_on and v_sat != self._v_applied_volt:
+            h = bouc_wen_jump(h, self._v_applied_volt, v_sat, self._bw)
+        u = v_sat - h
+        if self._drift_per_s != 0.0:
+            u *= 1.0 + self._drift_per_s * self._t_s
+        x1, x2, t_end = self._advance(u, dt)
+        if not (math.isfinite(x1) and math.isfinite(x2) and math.isfinite(h)):
+            raise ValueError(
+                f"LtiPlant.step: v_volt = {v!r} drives the state to a non-finite value; refused "
+                "(set saturation limits)"
+            )
+        self._x1_um, self._x2, self._h_volt, self._v_applied_volt = x1, x2, h, v_sat
+        self._t_s = t_end
+        self._k += 1
+        self._index = self._index_at(t_end)
+        self._y_um = self._measure()
+
+    def close(self) -> None:
+        """Mark the plant closed; later calls raise ``ValueError``."""
+        self._closed = True
+
+    def __enter__(self) -> "LtiPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- internals --------------------------------------------------------------------------
+    def _index_at(self, t_s: float) -> int:
+        if self._period_s > 0.0:
+            return redraw_index(self._redraw_key, switch_interval(t_s, self._period_s),
+                                self._n_plants)
+        return self._config.active_index
+
+    def _measure(self) -> float:
+        if self._noise_std_um == 0.0:
+            return self._x1_um
+        return self._x1_um + self._noise_std_um * standard_normal(self._noise_key, self._k)
+
+    def _zoh(self, index: int, h_s: float, cache: bool):
+        key = (index, h_s)
+        found = self._zoh_cache.get(key)
+        if found is None:
+            found = zoh_matrices(self._plants[index - 1], h_s)
+            if cache:
+                self._zoh_cache[key] = found
+        return found
+
+    def _advance(self, u: float, dt: float) -> tuple[float, float, float]:
+        """Exact ZOH over ``[t, t + dt]``, split at redraw times; returns (x1, x2, t_end)."""
+        x1, x2 = self._x1_um, self._x2
+        t0 = self._t_s
+        t_end = t0 + dt
+        period = self._period_s
+        piece = dt
+        cache = True
+        if period > 0.0:
+            while True:
+                j = switch_interval(t0, period)
+                boundary = (j + 1) * period
+                if t_end <= boundary + SWITCH_TIME_TOL * period:
+                    break
+                index = redraw_index(self._redraw_key, j, self._n_plants)
+                (p11, p12, p21, p22), (g1, g2) = self._zoh(index, boundary - t0, cache=False)
+                x1, x2 = p11 * x1 + p12 * x2 + g1 * u, p21 * x1 + p22 * x2 + g2 * u
+                t0 = boundary
+                piece = t_end - t0
+                cache = False
+            index = redraw_index(self._redraw_key, j, self._n_plants)
+        else:
+            index = self._config.active_index
+        (p11, p12, p21, p22), (g1, g2) = self._zoh(index, piece, cache=cache)
+        x1, x2 = p11 * x1 + p12 * x2 + g1 * u, p21 * x1 + p22 * x2 + g2 * u
+        return x1, x2, t_end

@@ -1,0 +1,218 @@
+"""The in-process plant against independent references: python-control's exact discrete
+response, a piecewise re-simulation of the redraw rule, scipy's ODE solver for Bouc-Wen, and the
+published splitmix64 sequence."""
+
+import math
+
+import control
+import numpy as np
+import pytest
+import scipy.integrate
+
+from cosim.components import BoucWen, PlantConfig
+from cosim.plant_random import STREAM_REDRAW, random_u64, stream_key
+from cosim.plant_sim import LtiPlant, bouc_wen_jump
+from cosim.plants import load_plant_set
+
+H_S = 1e-3
+PLANTS = load_plant_set().identified
+
+
+def _run(plant, v_volt, h_s=H_S):
+    """y_true, y and index read before each step (so sample k is at t = k h)."""
+    out = []
+    for v in v_volt:
+        s = plant.read()
+        out.append((s.y_true_um, s.y_um, s.active_index))
+        plant.step(v, h_s)
+    return np.array(out)
+
+
+def _swept_sine(n, h_s=H_S):
+    t = np.arange(n) * h_s
+    return 2.0 * np.sin(2 * np.pi * (1.0 + 100.0 * t) * t) + 1.0
+
+
+def _rel_err(a, b):
+    return np.max(np.abs(a - b)) / np.max(np.abs(b))
+
+
+@pytest.mark.parametrize("index", range(1, 11))
+def test_step_and_swept_sine_equal_exact_zoh_response(index):
+    g_d = control.c2d(PLANTS[index - 1].tf(), H_S, "zoh")
+    n = 600
+    t = np.arange(n) * H_S
+    for v in (np.ones(n), _swept_sine(n)):
+        _, y_ref = control.forced_response(g_d, T=t, U=v)
+        got = _run(LtiPlant(PlantConfig(plants=PLANTS, active_index=index)), v)
+        assert _rel_err(got[:, 0], y_ref) < 1e-9
+        assert np.array_equal(got[:, 0], got[:, 1])  # no noise: y == y_true
+        assert set(got[:, 2]) == {index}
+
+
+def _observer_ss(model):
+    a = [[-model.a1, 1.0], [-model.a0, 0.0]]
+    return control.ss(a, [[model.b1], [model.b0]], [[1.0, 0.0]], [[0.0]])
+
+
+def test_random_redraw_changes_only_at_period_multiples_and_keeps_state():
+    period_s, n = 0.05, 1000
+    cfg = PlantConfig(plants=PLANTS, switch_period_s=period_s, switch_seed=7)
+    v = _swept_sine(n)
+    got = _run(LtiPlant(cfg), v)
+    index = got[:, 2].astype(int)
+    changes = np.nonzero(np.diff(index))[0] + 1
+    assert len(changes) > 5
+    steps_per_period = round(period_s / H_S)
+    assert all(k % steps_per_period == 0 for k in changes)
+    # Independent re-simulation: per interval, the drawn plant's exact discrete model in observer
+    # canonical form, started from the state the previous interval ended in.
+    x = np.zeros(2)
+    y_ref = []
+    for j in range(n // steps_per_period):
+        drawn = 1 + random_u64(stream_key(7, STREAM_REDRAW), j) % 10
+        assert index[j * steps_per_period] == drawn
+        sys_d = control.c2d(_observer_ss(PLANTS[drawn - 1]), H_S, "zoh")
+        seg = v[j * steps_per_period:(j + 1) * steps_per_period]
+        t = np.arange(len(seg) + 1) * H_S
+        _, y_seg, x_seg = control.forced_response(
+            sys_d, T=t, U=np.append(seg, 0.0), X0=x, return_x=True
+        )
+        y_ref.extend(y_seg[:-1])
+        x = x_seg[:, -1]
+    assert _rel_err(got[:, 0], np.array(y_ref)) < 1e-9
+
+
+def test_redraw_same_seed_same_sequence_other_seed_differs():
+    def indices(seed):
+        cfg = PlantConfig(plants=PLANTS, switch_period_s=0.01, switch_seed=seed)
+        return _run(LtiPlant(cfg), np.zeros(500))[:, 2]
+
+    a, b, c = indices(1), indices(1), indices(2)
+    assert np.array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert set(a) <= set(range(1, 11))
+
+
+def test_step_crossing_a_redraw_time_is_split_there():
+    # 3 ms steps against a 10 ms period: with v held constant the exact answer does not depend
+    # on the step grid, so it must equal 1 ms steps at the common times.
+    cfg = PlantConfig(plants=PLANTS, switch_period_s=0.01, switch_seed=3)
+    coarse = _run(LtiPlant(cfg), np.full(100, 0.7), h_s=3e-3)
+    fine = _run(LtiPlant(cfg), np.full(300, 0.7), h_s=1e-3)
+    assert _rel_err(coarse[:, 0], fine[::3, 0]) < 1e-9
+
+
+def test_splitmix64_matches_the_published_sequence():
+    # splitmix64 seeded with 0 (Vigna's reference code): first three outputs.
+    expected = [0xE220A8397B1DCDAF, 0x6E789E6AA1B965F4, 0x06C45D188009454F]
+    assert [random_u64(0, c) for c in range(3)] == expected
+
+
+def test_noise_is_gaussian_reproducible_and_seeded():
+    def noise(seed):
+        cfg = PlantConfig(plants=PLANTS, noise_std_um=0.02, noise_seed=seed)
+        got = _run(LtiPlant(cfg), np.ones(20000))
+        return got[:, 1] - got[:, 0]
+
+    a, b, c = noise(5), noise(5), noise(6)
+    assert np.array_equal(a, b)
+    assert not np.allclose(a, c)
+    assert abs(np.mean(a)) < 4 * 0.02 / math.sqrt(len(a))
+    assert abs(np.std(a) / 0.02 - 1.0) < 0.03
+    assert abs(np.mean(np.abs(a) < 0.02) - 0.6827) < 0.01  # Gaussian, not uniform
+
+
+def test_saturation_clamps_the_input():
+    cfg = PlantConfig(plants=PLANTS, v_min_volt=-1.0, v_max_volt=1.0)
+    clamped = _run(LtiPlant(cfg), np.array([5.0, -7.0, 0.5] * 50))
+    limited = _run(LtiPlant(PlantConfig(plants=PLANTS)), np.array([1.0, -1.0, 0.5] * 50))
+    assert np.array_equal(clamped, limited)
+
+
+def test_gain_drift_scales_the_held_input():
+    drift = 0.5
+    n = 400
+    t = np.arange(n) * H_S
+    v = _swept_sine(n)
+    got = _run(LtiPlant(PlantConfig(plants=PLANTS, gain_drift_per_s=drift)), v)
+    g_d = control.c2d(PLANTS[3].tf(), H_S, "zoh")
+    _, y_ref = control.forced_response(g_d, T=t, U=v * (1.0 + drift * t))
+    assert _rel_err(got[:, 0], y_ref) < 1e-9
+
+
+def test_bouc_wen_jump_matches_an_ode_solver_and_drives_the_plant():
+    bw = BoucWen(alpha=0.3, beta=0.02, gamma=0.01)
+    # (h0, v0, v1, tolerance in V): RK4 is accurate while h keeps its sign; a sign change of h
+    # inside one jump (the |h| kink) costs accuracy: ~1e-4 V over a 15 V jump, ~1e-8 V over the
+    # sub-volt jumps of a 1 ms step.
+    cases = [(0.0, 0.0, 10.0, 1e-8), (0.5, 1.0, 0.2, 1e-8), (0.01, 1.0, 0.5, 1e-6),
+             (2.5, 10.0, -5.0, 2e-4), (-1.0, -5.0, 3.0, 2e-4)]
+    for h0, v0, v1, tol in cases:
+        s = math.copysign(1.0, v1 - v0)
+        sol = scipy.integrate.solve_ivp(
+            lambda v, h: bw.alpha - bw.beta * s * h - bw.gamma * abs(h),
+            (v0, v1), [h0], rtol=1e-12, atol=1e-12,
+        )
+        assert bouc_wen_jump(h0, v0, v1, bw) == pytest.approx(sol.y[0, -1], abs=tol)
+    # The plant with hysteresis equals the linear plant driven by v - h.
+    v = 10.0 * np.sin(2 * np.pi * 5.0 * np.arange(400) * H_S)
+    got = _run(LtiPlant(PlantConfig(plants=PLANTS, hysteresis=bw)), v)
+    h, v_prev, u = 0.0, 0.0, []
+    for vk in v:
+        h = bouc_wen_jump(h, v_prev, vk, bw) if vk != v_prev else h
+        v_prev = vk
+        u.append(vk - h)
+    g_d = control.c2d(PLANTS[3].tf(), H_S, "zoh")
+    _, y_ref = control.forced_response(g_d, T=np.arange(400) * H_S, U=np.array(u))
+    assert _rel_err(got[:, 0], y_ref) < 1e-9
+    linear = _run(LtiPlant(PlantConfig(plants=PLANTS)), v)
+    assert _rel_err(got[:, 0], linear[:, 0]) > 0.05  # hysteresis really acts
+
+
+@pytest.mark.parametrize(
+    "changes, fragment",
+    [
+        ({"active_index": 0}, "active_index"),
+        ({"active_index": 11}, "active_index"),
+        ({"v_min_volt": 2.0, "v_max_volt": 1.0}, "v_min_volt <= v_max_volt"),
+        ({"v_min_volt": math.nan}, "NaN"),
+        ({"switch_period_s": -0.5}, "switch_period_s"),
+        ({"noise_std_um": math.inf}, "noise_std_um"),
+        ({"noise_seed": -1}, "noise_seed"),
+        ({"plants": ()}, "empty"),
+    ],
+)
+def test_bad_configuration_is_refused(changes, fragment):
+    kwargs = {"plants": PLANTS, **changes}
+    with pytest.raises(ValueError, match=fragment):
+        LtiPlant(PlantConfig(**kwargs))
+
+
+@pytest.mark.parametrize("v, dt", [(math.nan, H_S), (math.inf, H_S), (-math.inf, H_S),
+                                   (1.0, 0.0), (1.0, -1e-3), (1.0, math.nan)])
+def test_bad_step_is_refused_and_leaves_the_state(v, dt):
+    plant = LtiPlant(PlantConfig(plants=PLANTS))
+    plant.step(1.0, H_S)
+    before = plant.read()
+    with pytest.raises(ValueError):
+        plant.step(v, dt)
+    assert plant.read() == before
+    plant.step(1.0, H_S)
+    assert math.isfinite(plant.read().y_um)
+
+
+def test_a_huge_input_never_passes_a_non_finite_output():
+    plant = LtiPlant(PlantConfig(plants=PLANTS))
+    with pytest.raises(ValueError, match="non-finite"):
+        plant.step(1e308, H_S)
+    assert plant.read().y_um == 0.0
+
+
+def test_calls_after_close_are_refused():
+    with LtiPlant(PlantConfig(plants=PLANTS)) as plant:
+        plant.step(1.0, H_S)
+    with pytest.raises(ValueError, match="close"):
+        plant.step(1.0, H_S)
+    with pytest.raises(ValueError, match="close"):
+        plant.read()
