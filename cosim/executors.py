@@ -125,9 +125,12 @@ class DaskExecutor:
         Instead of ``address``: start ``LocalCluster(n_workers=local_workers,
         threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)`` and
         stop it on :meth:`close`.
+    connect_timeout_s : float
+        Seconds to wait for a running scheduler at ``address``.
     """
 
-    def __init__(self, address: str | None = None, local_workers: int | None = None):
+    def __init__(self, address: str | None = None, local_workers: int | None = None,
+                 connect_timeout_s: float = DASK_CONNECT_TIMEOUT_S):
         from distributed import Client, LocalCluster
 
         if (address is None) == (local_workers is None):
@@ -152,7 +155,7 @@ class DaskExecutor:
             self.description = f"Dask LocalCluster of {local_workers} processes"
         else:
             try:
-                self._client = Client(address, timeout=DASK_CONNECT_TIMEOUT_S)
+                self._client = Client(address, timeout=connect_timeout_s)
             except (OSError, TimeoutError) as exc:
                 raise UserError(
                     f"--dask {address}: cannot reach a Dask scheduler there "
@@ -225,7 +228,8 @@ def parse_dask_option(value: str) -> tuple[str | None, int | None]:
     )
 
 
-def make_executor(workers: int | None = None, dask: str | None = None) -> CaseExecutor:
+def make_executor(workers: int | None = None, dask: str | None = None,
+                  connect_timeout_s: float = DASK_CONNECT_TIMEOUT_S) -> CaseExecutor:
     """The executor the command-line options ask for.
 
     Parameters
@@ -234,6 +238,8 @@ def make_executor(workers: int | None = None, dask: str | None = None) -> CaseEx
         Local worker processes (default: the usable CPUs).  Not allowed with ``dask``.
     dask : str, optional
         ``tcp://host:port`` of a running scheduler, or ``local:N``.
+    connect_timeout_s : float
+        Seconds to wait for a running scheduler.
 
     Returns
     -------
@@ -247,7 +253,8 @@ def make_executor(workers: int | None = None, dask: str | None = None) -> CaseEx
                 "use --dask local:N for N local Dask workers)"
             )
         address, n_local = parse_dask_option(dask)
-        return DaskExecutor(address=address, local_workers=n_local)
+        return DaskExecutor(address=address, local_workers=n_local,
+                            connect_timeout_s=connect_timeout_s)
     if workers is not None and workers < 1:
         raise UserError(f"--workers {workers}: expected a number of processes >= 1")
     return LocalProcessExecutor(workers if workers is not None else default_worker_count())

@@ -1,0 +1,344 @@
+"""The sweep file, case expansion, hashing, the case store, the tables and the executors.
+
+These tests need no simulation; ``test_sweep_run.py`` runs real sweeps.
+"""
+
+import csv
+import io
+import itertools
+import json
+import math
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import sweep
+from cosim.cli import main
+from cosim.errors import UserError
+from cosim.executors import LocalProcessExecutor, make_executor, parse_dask_option
+
+BASE_SCENARIO = """
+duration_s = 0.5
+[reference]
+kind = "step"
+final_um = 5.0
+[plant]
+switch_period_s = 0.0
+"""
+
+
+def write_sweep(folder: Path, body: str, base: str = BASE_SCENARIO) -> Path:
+    (folder / "base.toml").write_text(base, encoding="utf-8")
+    path = folder / "study.toml"
+    path.write_text('base = "base.toml"\n' + body, encoding="utf-8")
+    return path
+
+
+# ---------------------------------------------------------------------------------- schema
+
+
+def test_nested_and_quoted_dotted_keys_mean_the_same(tmp_path):
+    quoted = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    nested = sweep.load_sweep(write_sweep(tmp_path, "[grid]\ncontrol.slots = [1, 2]\n"))
+    assert quoted.grid == nested.grid == {"control.slots": [1, 2]}
+
+
+def test_random_table_keeps_distributions_as_leaves(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, """
+seed = 3
+count = 4
+[random]
+plant.noise_std_um = {uniform = [0.0, 0.005]}
+"plant.switch_seed" = {integers = [0, 9]}
+"""))
+    assert [(d.key, d.distribution, d.parameters) for d in spec.random] == [
+        ("plant.noise_std_um", "uniform", (0.0, 0.005)),
+        ("plant.switch_seed", "integers", (0, 9)),
+    ]
+    assert spec.varied_keys == ("plant.noise_std_um", "plant.switch_seed")
+
+
+@pytest.mark.parametrize(
+    "body, fragment",
+    [
+        ("colour = 3\n", "unknown key(s) ['colour']"),
+        ('plant = "spice"\n', "'plant' = 'spice'"),
+        ("[grid]\n\"control.slots\" = []\n", "[grid] 'control.slots' must be a non-empty list"),
+        ("[grid]\n\"control.slots\" = 2\n", "[grid] 'control.slots' must be a non-empty list"),
+        ('[random]\n"plant.noise_std_um" = {uniform = [0, 1]}\n', "needs 'seed'"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {gauss = [0, 1]}\n", "must be one distribution"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = [2, 1]}\n", "low <= high"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {normal = [0, -1]}\n", "std >= 0"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {integers = [0.5, 3]}\n", "integers low <= high"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {relative_uniform = [-1.5, 0.2]}\n", "low > -1"),
+        ("seed = 1\ncount = 0\n[random]\n\"a.b\" = {uniform = [0, 1]}\n", "'count' = 0"),
+        ("count = 3\n", "no [random] table"),
+        ("seed = 1\ncount = 2\n[grid]\n\"a.b\" = [1]\n[random]\n\"a.b\" = {uniform = [0, 1]}\n",
+         "both in [grid] and [random]"),
+        ("[configurations]\nfast = 3\n", "[configurations] 'fast' must be a table"),
+    ],
+)
+def test_bad_sweep_files_are_refused_naming_file_and_key(tmp_path, body, fragment):
+    path = write_sweep(tmp_path, body)
+    with pytest.raises(UserError) as info:
+        sweep.load_sweep(path)
+    assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_missing_base_scenario_is_named(tmp_path):
+    path = tmp_path / "study.toml"
+    path.write_text('base = "nowhere.toml"\n', encoding="utf-8")
+    with pytest.raises(UserError, match="'base' = 'nowhere.toml': no such scenario file"):
+        sweep.load_sweep(path)
+
+
+def test_bad_sweep_file_exits_2_with_one_message_and_writes_nothing(tmp_path, capsys):
+    path = write_sweep(tmp_path, "[grid]\n\"control.slots\" = [1, 2]\n\"control.colour\" = [1]\n")
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("cosim: error:") and "Traceback" not in err
+    assert str(path) in err and "[grid]" in err and "colour" in err
+    assert not out.exists()
+
+
+def test_invalid_toml_exits_2(tmp_path, capsys):
+    path = tmp_path / "broken.toml"
+    path.write_text("base = \n", encoding="utf-8")
+    assert main(["sweep", str(path), "--no-progress"]) == 2
+    assert "not valid TOML" in capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------- expansion
+
+
+def test_draws_are_seeded_per_key_and_follow_their_distribution(tmp_path):
+    draws = (
+        sweep.RandomDraw("x.u", "uniform", (2.0, 3.0)),
+        sweep.RandomDraw("x.i", "integers", (0, 2)),
+        sweep.RandomDraw("x.r", "relative_uniform", (-0.2, 0.2)),
+        sweep.RandomDraw("x.c", "choice", ("a", "b")),
+    )
+    values = sweep.draw_values(draws, seed=11, count=400)
+    assert len(values) == 400
+    # Independent computation of one key's stream.
+    rng = np.random.default_rng([11, zlib.crc32(b"x.u")])
+    np.testing.assert_array_equal([v["x.u"] for v in values], rng.uniform(2.0, 3.0, size=400))
+    assert {v["x.i"] for v in values} == {0, 1, 2}  # both ends included
+    factors = np.array([v["x.r"] for v in values])
+    assert factors.min() >= 0.8 and factors.max() <= 1.2 and abs(factors.mean() - 1.0) < 0.02
+    assert {v["x.c"] for v in values} == {"a", "b"}
+    # Adding a key leaves the other keys' draws unchanged.
+    fewer = sweep.draw_values(draws[:1], seed=11, count=400)
+    assert [v["x.u"] for v in fewer] == [v["x.u"] for v in values]
+
+
+def test_plan_order_is_base_configuration_grid_draw(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, """
+seed = 5
+count = 2
+[grid]
+"control.slots" = [1, 3]
+"control.horizon_samples" = [10, 20, 30]
+[random]
+"plant.noise_std_um" = {uniform = [0.0, 0.005]}
+[configurations.fast]
+"control.mode" = "fixed"
+[configurations.switching]
+"control.mode" = "switching"
+"""))
+    plans = sweep.plan_cases(spec)
+    assert len(plans) == 2 * 2 * 3 * 2
+    assert [p.index for p in plans] == list(range(24))
+    expected = itertools.product(["fast", "switching"], [1, 3], [10, 20, 30], [0, 1])
+    for plan, (conf, slots, horizon, j) in zip(plans, expected):
+        assert (plan.configuration, plan.grid_values, plan.draw_index) == (
+            conf, {"control.slots": slots, "control.horizon_samples": horizon}, j)
+    # Common random numbers: draw j is the same in every configuration and grid point.
+    by_draw = {}
+    for plan in plans:
+        by_draw.setdefault(plan.draw_index, set()).add(plan.draw_values["plant.noise_std_um"])
+    assert all(len(v) == 1 for v in by_draw.values())
+
+
+def test_resolved_cases_apply_overrides_and_hash_the_canonical_scenario(tmp_path):
+    from cosim.scenario import load_scenario, scenario_to_dict, with_overrides
+
+    spec = sweep.load_sweep(write_sweep(tmp_path, """
+seed = 5
+count = 3
+[set]
+duration_s = 0.25
+[grid]
+"control.slots" = [1, 3]
+[random]
+"plant.noise_std_um" = {uniform = [0.0, 0.005]}
+"plant.hysteresis_alpha" = {uniform = [0.1, 0.2]}
+"""))
+    cases = sweep.resolve_cases(spec)
+    assert len(cases) == 6 and len({c.case_hash for c in cases}) == 6
+    base = load_scenario(tmp_path / "base.toml")
+    for case in cases:
+        expected = with_overrides(base, {"plant.kind": "lti", "duration_s": 0.25,
+                                         **case.parameters})
+        assert case.scenario_doc == scenario_to_dict(expected)
+        assert case.case_hash == sweep.scenario_hash(scenario_to_dict(expected))
+        assert case.scenario_doc["plant"]["kind"] == "lti"
+
+
+def test_relative_draws_scale_the_base_value(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, """
+seed = 2
+count = 5
+[set]
+"plant.hysteresis_alpha" = 0.25
+[random]
+"plant.hysteresis_alpha" = {relative_uniform = [-0.2, 0.2]}
+"""))
+    factors = [d["plant.hysteresis_alpha"] for d in sweep.draw_values(spec.random, 2, 5)]
+    cases = sweep.resolve_cases(spec)
+    for case, factor in zip(cases, factors):
+        assert case.scenario_doc["plant"]["hysteresis_alpha"] == pytest.approx(0.25 * factor)
+        assert case.parameters["plant.hysteresis_alpha"] == pytest.approx(0.25 * factor)
+
+
+def test_an_override_the_scenario_refuses_names_the_sweep_table(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [2, 9]\n'))
+    with pytest.raises(UserError) as info:
+        sweep.resolve_cases(spec)
+    message = str(info.value)
+    assert str(spec.source) in message and "[grid]" in message and "control.slots" in message
+
+
+def test_plant_choice_defaults_to_lti_and_fmu_on_request(tmp_path):
+    lti = sweep.resolve_cases(sweep.load_sweep(write_sweep(tmp_path, "")))
+    fmu = sweep.resolve_cases(sweep.load_sweep(write_sweep(tmp_path, 'plant = "fmu"\n')))
+    assert lti[0].scenario_doc["plant"]["kind"] == "lti"
+    assert fmu[0].scenario_doc["plant"]["kind"] == "fmu"
+    assert lti[0].case_hash != fmu[0].case_hash
+
+
+def test_scenario_hash_ignores_key_order_and_sees_every_value():
+    doc = {"a": 1, "b": {"c": 2.5, "d": "x"}}
+    reordered = {"b": {"d": "x", "c": 2.5}, "a": 1}
+    assert sweep.scenario_hash(doc) == sweep.scenario_hash(reordered)
+    assert sweep.scenario_hash(doc) != sweep.scenario_hash({"a": 1, "b": {"c": 2.5000001, "d": "x"}})
+    assert len(sweep.scenario_hash(doc)) == 16
+
+
+# ------------------------------------------------------------------------- store and tables
+
+
+def _record(case_hash, status, metrics, error=""):
+    task = {"case_hash": case_hash, "scenario": {"k": case_hash}}
+    return sweep.make_record(task, status, error, metrics, 0.0, 0.0)
+
+
+def test_store_round_trip_and_unreadable_records_count_as_missing(tmp_path):
+    store = sweep.CaseStore(tmp_path)
+    record = _record("abc", sweep.STATUS_OK, {"rmse_um": 0.5})
+    store.save(record)
+    assert store.load("abc") == record
+    assert [p.name for p in store.folder.iterdir()] == ["abc.json"]  # no temporary left over
+    store.path("bad").write_text("{half", encoding="utf-8")
+    assert store.load("bad") is None and store.load("absent") is None
+
+
+def _cases(spec_like_rows):
+    return [sweep.Case(i, h, "base", conf, params, {}) for i, (h, conf, params) in
+            enumerate(spec_like_rows)]
+
+
+def test_cases_table_is_ordered_by_index_with_status_and_metrics():
+    cases = _cases([("h0", "A", {"p": 1.0}), ("h1", "A", {"p": 2.0}), ("h2", "B", {"p": 3.0})])
+    records = {
+        "h2": _record("h2", sweep.STATUS_ERROR, {}, "ValueError: bad\nthing"),
+        "h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.25, "max_abs_error_um": 1.5,
+                                               "phase_lag_deg": None, "extra": 3}),
+    }
+    rows = list(csv.DictReader(io.StringIO(sweep.cases_table(cases, records, ["p"]))))
+    assert [r["case_index"] for r in rows] == ["0", "1", "2"]
+    assert list(rows[0])[:7] == ["case_index", "case_hash", "scenario", "configuration", "p",
+                                 "status", "error"]
+    assert list(rows[0])[7:] == ["rmse_um", "max_abs_error_um", "phase_lag_deg", "extra"]
+    assert rows[0]["rmse_um"] == "0.25" and rows[0]["phase_lag_deg"] == ""
+    assert rows[1]["status"] == "missing"
+    assert rows[2]["status"] == "error" and rows[2]["error"] == "ValueError: bad thing"
+
+
+def test_summary_statistics_against_hand_computed_values(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, ""))
+    rmse = [1.0, 2.0, 3.0, 4.0, 10.0]
+    rows = [(f"h{i}", "A", {}) for i in range(5)] + [("h5", "A", {}), ("h6", "B", {})]
+    cases = _cases(rows)
+    records = {f"h{i}": _record(f"h{i}", sweep.STATUS_OK, {"rmse_um": v, "overshoot_pct": None})
+               for i, v in enumerate(rmse)}
+    records["h5"] = _record("h5", sweep.STATUS_DIVERGED, {"rmse_um": 1e9}, "diverged")
+    summary = sweep.summarise(spec, cases, records)
+    group = summary["configurations"]["A"]
+    assert (group["n_cases"], group["n_ok"], group["n_failed"], group["n_missing"]) == (6, 5, 1, 0)
+    stats = group["metrics"]["rmse_um"]
+    # p50 of [1, 2, 3, 4, 10] is 3; p95 by linear interpolation: 4 + 0.8 * (10 - 4) = 8.8.
+    assert stats == {"n": 5, "mean": 4.0, "p50": 3.0, "p95": pytest.approx(8.8), "worst": 10.0}
+    assert group["metrics"]["overshoot_pct"]["n"] == 0
+    assert summary["configurations"]["B"]["n_missing"] == 1
+    assert (summary["n_ok"], summary["n_failed"], summary["n_missing"]) == (5, 1, 1)
+    table = sweep.summary_markdown(summary)
+    assert "| A | rmse_um | 5 | 4 | 3 | 8.8 | 10 |" in table
+
+
+def test_write_results_writes_tables_and_plots(tmp_path):
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
+             sweep.Case(1, "h1", "base", "base", {"control.slots": 2}, {})]
+    records = {h: _record(h, sweep.STATUS_OK, {"rmse_um": r, "max_abs_error_um": 2 * r})
+               for h, r in (("h0", 0.1), ("h1", 0.2))}
+    summary = sweep.write_results(spec, cases, records, tmp_path / "out")
+    names = sorted(p.name for p in (tmp_path / "out").iterdir())
+    assert names == ["cases.csv", "distributions.png", "summary.json", "vs_control.slots.png"]
+    assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
+    assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
+
+
+# ------------------------------------------------------------------------------- executors
+
+
+def test_dask_option_parsing():
+    assert parse_dask_option("local:2") == (None, 2)
+    assert parse_dask_option("tcp://127.0.0.1:8786") == ("tcp://127.0.0.1:8786", None)
+    for bad in ("local:0", "local:x", "127.0.0.1:8786", ""):
+        with pytest.raises(UserError, match="--dask"):
+            parse_dask_option(bad)
+    with pytest.raises(UserError, match="exclude each other"):
+        make_executor(workers=2, dask="local:2")
+    with pytest.raises(UserError, match="--workers 0"):
+        make_executor(workers=0)
+
+
+def test_local_executor_yields_every_outcome_and_keeps_exceptions():
+    values = [4.0, -1.0, 9.0, 16.0]
+    with LocalProcessExecutor(2) as executor:
+        outcomes = dict(executor.run(math.sqrt, values))
+    assert sorted(outcomes) == [0, 1, 2, 3]
+    assert outcomes[0] == 2.0 and outcomes[2] == 3.0 and outcomes[3] == 4.0
+    assert isinstance(outcomes[1], ValueError)
+
+
+def test_dask_local_cluster_executor_yields_every_outcome_and_keeps_exceptions():
+    with make_executor(dask="local:2") as executor:
+        assert executor.n_workers == 2
+        outcomes = dict(executor.run(math.sqrt, [4.0, -1.0, 9.0]))
+    assert outcomes[0] == 2.0 and outcomes[2] == 3.0
+    assert isinstance(outcomes[1], ValueError)
+
+
+def test_unreachable_dask_scheduler_is_a_user_error():
+    import socket
+
+    with socket.socket() as probe:  # a loopback port with nothing listening
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    with pytest.raises(UserError, match="cannot reach a Dask scheduler"):
+        make_executor(dask=f"tcp://127.0.0.1:{port}", connect_timeout_s=2.0)
