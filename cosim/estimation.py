@@ -1,0 +1,717 @@
+"""Runtime model estimators behind :class:`cosim.components.Estimator`, and the estimate guard.
+
+Feeding convention: the master calls ``update(y_um, v_volt)`` every sample with the measurement
+y(t_k) and the amplifier voltage most recently *applied*, i.e. v(t_k-1), the value held over
+``[t_k-1, t_k]`` (the master asks the controller for v(t_k) only after feeding the estimator).
+With ``v_lag_samples=0`` the estimators instead take v(t_k) as the simultaneous sample (recorded
+data).  Internally every estimator keeps rows ``(y(t_j), v(t_j))`` and estimates from complete
+rows only.
+
+Estimators:
+
+- :class:`OnnxEstimator` — any file of the ONNX contract (``models/estimator.onnx``, the in-graph
+  bias-compensated least squares; ``estimator_xgb.onnx``, the XGBoost hybrid;
+  ``estimator_paper.onnx``, the study's recipe), run every ``update_period_samples``.
+- :class:`XgbEstimator` — the same models through native XGBoost (a reference and a benchmark).
+- :class:`RlsEstimator` — recursive least squares with forgetting on the ARX(2,2) form.
+- :class:`IvEstimator` — recursive instrumental variables (delayed inputs as instruments),
+  unbiased under white sensor noise where RLS is not.
+- :class:`NominalEstimator` — always G0.
+
+:func:`make_estimator` builds any of them by name.  :class:`EstimateGuard` rejects implausible
+estimates before they reach the controllers.
+
+The module also holds the float64 *reference pipeline* the ONNX graphs are checked against:
+:func:`ls_fit_windows`, :func:`arx_to_params`, :func:`hybrid_features`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import UserError
+from cosim.paths import MODELS_DIR
+from cosim.plants import PlantModel
+
+DEFAULT_ONNX = MODELS_DIR / "estimator.onnx"
+XGB_ONNX = MODELS_DIR / "estimator_xgb.onnx"
+PAPER_ONNX = MODELS_DIR / "estimator_paper.onnx"
+HYBRID_JSON = MODELS_DIR / "estimator_hybrid_xgb.json"
+PAPER_JSON = MODELS_DIR / "estimator_paper_xgb.json"
+DESIGN_JSON = MODELS_DIR / "design.json"
+
+LAMBDA_MIN = 1e-6
+LAMBDA_MAX = 1.0 - 1e-9
+RIDGE_PER_ROW = 1e-9
+
+
+# ----------------------------------------------------------------------------------------------
+# Reference pipeline (float64, vectorised over windows)
+
+
+def arx_to_params(theta: np.ndarray, sample_time_s: float) -> np.ndarray:
+    """Exact inverse ZOH map of ARX(2,2) coefficients to ``(p1, p2, z, k)``.
+
+    Parameters
+    ----------
+    theta : ndarray, shape (N, 4)
+        ``(th0, th1, th2, th3)`` of ``y(k) = th0 y(k-1) + th1 y(k-2) + th2 v(k-1) + th3 v(k-2)``,
+        i.e. ``Gd(q) = (th2 q + th3) / (q^2 - th0 q - th1)``.
+    sample_time_s : float
+        T, s.
+
+    Returns
+    -------
+    ndarray, shape (N, 4)
+        p1 <= p2 < 0 (rad/s), z (rad/s), k (um/(V s)); discrete poles are clipped to
+        ``[1e-6, 1 - 1e-9]`` so that the result stays finite on poorly excited windows.
+    """
+    th0, th1, th2, th3 = np.atleast_2d(np.asarray(theta, float)).T
+    root = np.sqrt(np.maximum(th0 * th0 + 4.0 * th1, 0.0))
+    l1 = np.clip((th0 - root) * 0.5, LAMBDA_MIN, LAMBDA_MAX)
+    l2 = np.clip((th0 + root) * 0.5, LAMBDA_MIN, LAMBDA_MAX)
+    p1, p2 = np.log(l1) / sample_time_s, np.log(l2) / sample_time_s
+    c1 = -(th3 + th2 * l1) / np.maximum(l2 - l1, 1e-9)
+    c2 = th2 - c1
+    r1, r2 = c1 * p1 / (l1 - 1.0), c2 * p2 / (l2 - 1.0)
+    k = r1 + r2
+    k_safe = np.where(np.abs(k) < 1e-12, 1e-12, k)
+    z = np.clip((r1 * p2 + r2 * p1) / k_safe, -1e7, 1e7)
+    return np.stack([p1, p2, z, k], axis=1)
+
+
+def _regression(history: np.ndarray):
+    h = np.asarray(history, float)
+    y, v = h[:, :, 0], h[:, :, 1]
+    phi = np.stack([y[:, 1:-1], y[:, :-2], v[:, 1:-1], v[:, :-2]], axis=2)
+    return phi, y[:, 2:]
+
+
+def ls_fit_windows(history: np.ndarray, sample_time_s: float, noise_std_um: float):
+    """Bias-compensated LS ARX(2,2) fit of each window, float64 reference.
+
+    Parameters
+    ----------
+    history : ndarray, shape (N, L, 2)
+        Windows of (y um, v V), newest last (rows ``(y(t_k), v(t_k))``).
+    sample_time_s : float
+        T, s.
+    noise_std_um : float
+        Known sensor-noise standard deviation, um (its variance times the row count is
+        subtracted from the y-lag diagonal of the normal equations).
+
+    Returns
+    -------
+    params : ndarray, shape (N, 4)
+        ``(p1, p2, z, k)``.
+    theta : ndarray, shape (N, 4)
+        The ARX coefficients.
+    """
+    phi, target = _regression(history)
+    n_rows = phi.shape[1]
+    gram = np.einsum("nri,nrj->nij", phi, phi)
+    rhs = np.einsum("nri,nr->ni", phi, target)
+    gram[:, 0, 0] -= n_rows * noise_std_um**2
+    gram[:, 1, 1] -= n_rows * noise_std_um**2
+    gram += RIDGE_PER_ROW * n_rows * np.eye(4)
+    theta = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0]
+    return arx_to_params(theta, sample_time_s), theta
+
+
+def hybrid_features(history: np.ndarray, sample_time_s: float, noise_std_um: float):
+    """Features of the hybrid's trees (``estimator_graph.HYBRID_FEATURES``) and the LS fit.
+
+    Returns
+    -------
+    features : ndarray, shape (N, 7), float64
+    params_ls : ndarray, shape (N, 4)
+    """
+    params, theta = ls_fit_windows(history, sample_time_s, noise_std_um)
+    phi, target = _regression(history)
+    residual = target - np.einsum("nri,ni->nr", phi, theta)
+    h = np.asarray(history, float)
+    log_std = [0.5 * np.log10(np.var(h[:, :, c], axis=1) + 1e-30) for c in (0, 1)]
+    log_rms = 0.5 * np.log10(np.mean(residual**2, axis=1) + 1e-30)
+    return np.column_stack([params, *log_std, log_rms]), params
+
+
+# ----------------------------------------------------------------------------------------------
+# History buffer
+
+
+class _History:
+    """Preallocated double buffer of the last L complete rows (y um, v V), contiguous view.
+
+    Row j is written at ``j % L`` and ``j % L + L`` of a ``[2L, 2]`` array so that
+    ``buf[i + 1 : i + 1 + L]`` is always the window, newest last, without copying.
+    """
+
+    def __init__(self, window_length: int, v_lag_samples: int, dtype=np.float64) -> None:
+        if v_lag_samples not in (0, 1):
+            raise ValueError("v_lag_samples must be 0 (simultaneous) or 1 (last applied)")
+        self.window_length = window_length
+        self.v_lag_samples = v_lag_samples
+        self.buffer = np.zeros((2 * window_length, 2), dtype)
+        self.reset()
+
+    def reset(self) -> None:
+        self.buffer[:] = 0.0
+        self.complete_rows = 0
+        self._pending_y = math.nan
+        self._have_pending = False
+
+    def push(self, y_um: float, v_volt: float) -> None:
+        """Take one sample in the feeding convention; completes at most one row."""
+        if not (math.isfinite(y_um) and math.isfinite(v_volt)):
+            raise ValueError(
+                f"estimator: non-finite sample (y_um={y_um!r}, v_volt={v_volt!r}); expected finite "
+                "y in um and v in V"
+            )
+        if self.v_lag_samples == 0:
+            self._write(y_um, v_volt)
+            return
+        if self._have_pending:
+            self._write(self._pending_y, v_volt)
+        self._pending_y = y_um
+        self._have_pending = True
+
+    def _write(self, y_um: float, v_volt: float) -> None:
+        L = self.window_length
+        i = self.complete_rows % L
+        self.buffer[i, 0] = self.buffer[i + L, 0] = y_um
+        self.buffer[i, 1] = self.buffer[i + L, 1] = v_volt
+        self.complete_rows += 1
+
+    @property
+    def full(self) -> bool:
+        return self.complete_rows >= self.window_length
+
+    def window(self) -> np.ndarray:
+        """The last L complete rows, oldest first, as a view ``[L, 2]``."""
+        start = self.complete_rows % self.window_length
+        return self.buffer[start : start + self.window_length]
+
+
+# ----------------------------------------------------------------------------------------------
+# ONNX estimator
+
+
+class OnnxEstimatorFile:
+    """A validated estimator ONNX file: its session and the contract values read from it.
+
+    Attributes
+    ----------
+    path : Path
+    session : onnxruntime.InferenceSession
+        Single-threaded (``intra_op_num_threads=1``).
+    window_length : int
+        L, samples.
+    sample_time_s : float
+        T, s.
+    noise_std_um_default : float or None
+        Default of the optional ``noise_std_um`` input (None: the graph has none).
+    metadata : dict
+        All metadata_props.
+    """
+
+    def __init__(self, path, session, window_length, sample_time_s, noise_default, metadata):
+        self.path = path
+        self.session = session
+        self.window_length = window_length
+        self.sample_time_s = sample_time_s
+        self.noise_std_um_default = noise_default
+        self.metadata = metadata
+
+    def predict(self, history: np.ndarray, noise_std_um: float | None = None) -> np.ndarray:
+        """``params`` float32 ``[N, 4]`` of float32 windows ``[N, L, 2]`` (NaN refused)."""
+        history = np.ascontiguousarray(history, dtype=np.float32)
+        if history.ndim != 3 or history.shape[1:] != (self.window_length, 2):
+            raise UserError(
+                f"{self.path}: history of shape {history.shape}; expected [N, {self.window_length}, 2]"
+            )
+        if not np.all(np.isfinite(history)):
+            raise UserError(f"{self.path}: history contains NaN or inf; expected finite (y um, v V)")
+        feeds = {"history": history}
+        if noise_std_um is not None and self.noise_std_um_default is not None:
+            feeds["noise_std_um"] = np.array([noise_std_um], np.float32)
+        return self.session.run(["params"], feeds)[0]
+
+
+def _contract_error(path, what: str) -> UserError:
+    return UserError(f"{path}: not an estimator of the cosim ONNX contract: {what}")
+
+
+def load_onnx_estimator(path) -> OnnxEstimatorFile:
+    """Open an estimator ONNX file and check its contract.
+
+    Expected: one required input ``history`` float32 ``[N, L, 2]`` (L an integer >= 3), at most
+    the optional input ``noise_std_um`` float32 ``[1]`` (an overridable initializer), one output
+    ``params`` float32 ``[N, 4]``, metadata ``window_length`` = L, ``sample_time_s`` > 0 and
+    ``targets`` = ``p1,p2,z,k``.
+
+    Raises
+    ------
+    UserError
+        Naming the file and what was expected (missing, unreadable, corrupt, contract broken).
+    """
+    import onnx
+    import onnxruntime as ort
+
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read estimator file ({exc.strerror or exc})") from None
+    try:
+        model = onnx.load_from_string(data)
+        onnx.checker.check_model(model)
+    except Exception as exc:  # noqa: BLE001 - protobuf and checker raise several types
+        raise UserError(f"{path}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
+    metadata = {p.key: p.value for p in model.metadata_props}
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.log_severity_level = 3
+    try:
+        session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    except Exception as exc:  # noqa: BLE001
+        raise UserError(f"{path}: onnxruntime cannot load the model ({exc})") from None
+    inputs = session.get_inputs()
+    if len(inputs) != 1 or inputs[0].name != "history":
+        names = [i.name for i in inputs]
+        raise _contract_error(path, f"required inputs {names}; expected exactly ['history']")
+    hist = inputs[0]
+    if hist.type != "tensor(float)":
+        raise _contract_error(path, f"input 'history' has type {hist.type}; expected tensor(float)")
+    shape = hist.shape
+    if len(shape) != 3 or not isinstance(shape[1], int) or shape[1] < 3 or shape[2] != 2:
+        raise _contract_error(path, f"input 'history' has shape {shape}; expected [N, L, 2], L >= 3")
+    window_length = shape[1]
+    optional = {i.name: i for i in session.get_overridable_initializers()}
+    noise_default = None
+    for name, info in optional.items():
+        if name != "noise_std_um":
+            raise _contract_error(path, f"unexpected optional input '{name}'; allowed: noise_std_um")
+        if info.type != "tensor(float)":
+            raise _contract_error(path, f"input 'noise_std_um' has type {info.type}; expected tensor(float)")
+        init = [t for t in model.graph.initializer if t.name == name][0]
+        noise_default = float(onnx.numpy_helper.to_array(init).reshape(-1)[0])
+    outputs = session.get_outputs()
+    if len(outputs) != 1 or outputs[0].name != "params":
+        raise _contract_error(path, f"outputs {[o.name for o in outputs]}; expected ['params']")
+    if outputs[0].type != "tensor(float)":
+        raise _contract_error(path, f"output 'params' has type {outputs[0].type}; expected tensor(float)")
+    out_shape = outputs[0].shape
+    if len(out_shape) != 2 or out_shape[1] != 4:
+        raise _contract_error(path, f"output 'params' has shape {out_shape}; expected [N, 4]")
+    if metadata.get("window_length") != str(window_length):
+        raise _contract_error(
+            path, f"metadata window_length = {metadata.get('window_length')!r}; expected '{window_length}'"
+        )
+    try:
+        sample_time_s = float(metadata.get("sample_time_s", "nan"))
+    except ValueError:
+        sample_time_s = math.nan
+    if not (math.isfinite(sample_time_s) and sample_time_s > 0):
+        raise _contract_error(
+            path, f"metadata sample_time_s = {metadata.get('sample_time_s')!r}; expected a positive number"
+        )
+    if metadata.get("targets") != "p1,p2,z,k":
+        raise _contract_error(path, f"metadata targets = {metadata.get('targets')!r}; expected 'p1,p2,z,k'")
+    return OnnxEstimatorFile(path, session, window_length, sample_time_s, noise_default, metadata)
+
+
+def _model_from_params(params, name: str) -> PlantModel:
+    p1, p2, z, k = (float(x) for x in params)
+    return PlantModel.from_poles_zero_gain(p1, p2, z, k, name=name)
+
+
+class OnnxEstimator:
+    """Estimator running an ONNX file of the contract every ``update_period_samples``.
+
+    Parameters
+    ----------
+    path : path-like
+        The estimator file (validated by :func:`load_onnx_estimator`).
+    noise_std_um : float, optional
+        Sensor noise std, um, fed to graphs with a ``noise_std_um`` input (default: the file's).
+    update_period_samples : int
+        Run the graph once every this many samples once L rows are in (between runs the last
+        estimate is returned).
+    v_lag_samples : {1, 0}
+        1: ``update`` gets v(t_k-1), the last applied voltage (master convention); 0: v(t_k).
+    """
+
+    def __init__(self, path=DEFAULT_ONNX, noise_std_um: float | None = None,
+                 update_period_samples: int = 10, v_lag_samples: int = 1) -> None:
+        if int(update_period_samples) < 1:
+            raise UserError(f"update_period_samples = {update_period_samples}; expected an integer >= 1")
+        self.file = load_onnx_estimator(path)
+        self.noise_std_um = noise_std_um
+        self.update_period_samples = int(update_period_samples)
+        self._history = _History(self.file.window_length, v_lag_samples, np.float32)
+        self._feeds = {}
+        if self.file.noise_std_um_default is not None:
+            noise = self.file.noise_std_um_default if noise_std_um is None else noise_std_um
+            self._feeds["noise_std_um"] = np.array([noise], np.float32)
+        self._run = self.file.session.run
+        self.reset()
+
+    def reset(self) -> None:
+        self._history.reset()
+        self._estimate = None
+        self._rows_at_last_run = -self.update_period_samples
+
+    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
+        hist = self._history
+        hist.push(y_um, v_volt)
+        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
+            return self._estimate
+        self._rows_at_last_run = hist.complete_rows
+        self._feeds["history"] = hist.window()[None]  # contiguous view of the double buffer
+        params = self._run(["params"], self._feeds)[0][0]
+        self._estimate = _model_from_params(params, "G_est")
+        return self._estimate
+
+
+# ----------------------------------------------------------------------------------------------
+# Native XGBoost
+
+
+def load_xgb_bundle(path):
+    """Read a bundle written by ``cosim train``: ``(kind, boosters, meta)``.
+
+    The bundle is JSON ``{"format": "cosim-xgb-bundle", "kind": "paper"|"hybrid", "targets":
+    [...], "features": [...], "window_length": L, "sample_time_s": T, "noise_std_um": sigma,
+    "models": [<XGBoost JSON model per target>]}``.
+    """
+    import xgboost as xgb
+
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise UserError(f"{path}: cannot read XGBoost bundle ({exc.strerror or exc})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise UserError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != "cosim-xgb-bundle":
+        raise UserError(f"{path}: key 'format' must be 'cosim-xgb-bundle' (a file of cosim train)")
+    models = doc.get("models")
+    if not isinstance(models, list) or len(models) != 4:
+        raise UserError(f"{path}: key 'models' must list 4 XGBoost models (p1, p2, z, k)")
+    regressors = []
+    for i, m in enumerate(models):
+        reg = xgb.XGBRegressor(nthread=1)
+        try:
+            reg.load_model(bytearray(json.dumps(m).encode()))
+        except Exception as exc:  # noqa: BLE001 - xgboost raises XGBoostError / ValueError
+            raise UserError(f"{path}: 'models[{i}]' is not an XGBoost model ({exc})") from None
+        regressors.append(reg)
+    return doc.get("kind"), regressors, doc
+
+
+def predict_bundle(regressors, features: np.ndarray) -> np.ndarray:
+    """Stack the per-target predictions of float32 features, shape (rows, 4)."""
+    x = np.ascontiguousarray(features, dtype=np.float32)
+    return np.column_stack([r.get_booster().inplace_predict(x) for r in regressors])
+
+
+class XgbEstimator:
+    """The hybrid or paper estimator through native XGBoost (same features as the ONNX graph)."""
+
+    def __init__(self, path=HYBRID_JSON, noise_std_um: float | None = None,
+                 update_period_samples: int = 10, v_lag_samples: int = 1) -> None:
+        self.kind, self.regressors, meta = load_xgb_bundle(path)
+        if self.kind not in ("hybrid", "paper"):
+            raise UserError(f"{path}: key 'kind' = {self.kind!r}; expected 'hybrid' or 'paper'")
+        self.window_length = int(meta["window_length"])
+        self.sample_time_s = float(meta["sample_time_s"])
+        self.noise_std_um = float(meta.get("noise_std_um", 1e-3) if noise_std_um is None else noise_std_um)
+        self.update_period_samples = int(update_period_samples)
+        self._history = _History(self.window_length, v_lag_samples)
+        self.reset()
+
+    def reset(self) -> None:
+        self._history.reset()
+        self._estimate = None
+        self._rows_at_last_run = -self.update_period_samples
+
+    def predict(self, history: np.ndarray) -> np.ndarray:
+        """Estimates of windows ``[N, L, 2]``, shape (N, 4)."""
+        return predict_windows(self.kind, self.regressors, history, self.sample_time_s, self.noise_std_um)
+
+    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
+        hist = self._history
+        hist.push(y_um, v_volt)
+        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
+            return self._estimate
+        self._rows_at_last_run = hist.complete_rows
+        self._estimate = _model_from_params(self.predict(hist.window()[None])[0], "G_est")
+        return self._estimate
+
+
+def predict_windows(kind: str, regressors, history, sample_time_s: float, noise_std_um: float):
+    """Reference prediction of the hybrid (LS + trees) or paper (mean of row predictions)."""
+    history = np.asarray(history)
+    if kind == "hybrid":
+        features, params_ls = hybrid_features(history, sample_time_s, noise_std_um)
+        return params_ls + predict_bundle(regressors, features.astype(np.float32)).astype(np.float64)
+    from cosim.estimator_data import paper_features
+
+    h32 = np.asarray(history, np.float32)
+    rows = paper_features(h32[:, :, 0], h32[:, :, 1])
+    pred = predict_bundle(regressors, rows.reshape(-1, 5)).reshape(rows.shape[0], rows.shape[1], 4)
+    return pred.astype(np.float64).mean(axis=1)
+
+
+# ----------------------------------------------------------------------------------------------
+# Recursive estimators
+
+
+def recursive_arx(history: np.ndarray, forgetting: float, instrumental: bool,
+                  initial_covariance: float = 1e3) -> np.ndarray:
+    """RLS (or recursive IV) on the ARX(2,2) form over whole runs, vectorised over runs.
+
+    Parameters
+    ----------
+    history : ndarray, shape (R, n, 2)
+        Runs of rows (y um, v V).
+    forgetting : float
+        Forgetting factor lambda in (0, 1] (memory about 1 / (1 - lambda) samples).
+    instrumental : bool
+        Use instruments ``[v(k-3), v(k-4), v(k-1), v(k-2)]`` (IV) instead of the regressors.
+    initial_covariance : float
+        P(0) = this times the identity.
+
+    Returns
+    -------
+    ndarray, shape (R, n, 4)
+        theta after each row (rows before the first regression row hold the initial zeros).
+    """
+    h = np.asarray(history, float)
+    n_runs, n, _ = h.shape
+    theta = np.zeros((n_runs, 4))
+    cov = np.tile(np.eye(4) * initial_covariance, (n_runs, 1, 1))
+    out = np.zeros((n_runs, n, 4))
+    first = 4 if instrumental else 2
+    for k in range(first, n):
+        phi = np.stack([h[:, k - 1, 0], h[:, k - 2, 0], h[:, k - 1, 1], h[:, k - 2, 1]], axis=1)
+        zeta = (np.stack([h[:, k - 3, 1], h[:, k - 4, 1], h[:, k - 1, 1], h[:, k - 2, 1]], axis=1)
+                if instrumental else phi)
+        p_zeta = np.einsum("rij,rj->ri", cov, zeta)
+        phi_p = np.einsum("ri,rij->rj", phi, cov)
+        denom = forgetting + np.einsum("ri,ri->r", phi, p_zeta)
+        gain = p_zeta / denom[:, None]
+        error = h[:, k, 0] - np.einsum("ri,ri->r", phi, theta)
+        theta = theta + gain * error[:, None]
+        cov = (cov - gain[:, :, None] * phi_p[:, None, :]) / forgetting
+        out[:, k] = theta
+    return out
+
+
+class RlsEstimator:
+    """Recursive least squares with forgetting on the ARX(2,2) form (one sample at a time).
+
+    Parameters
+    ----------
+    forgetting : float
+        Forgetting factor (default 0.999: memory about 1 s at 1 kHz).
+    sample_time_s : float
+        T, s.
+    update_period_samples : int
+        Map theta to a plant model every this many samples (theta itself is updated every
+        sample).
+    min_rows : int
+        No estimate before this many rows.
+    v_lag_samples : {1, 0}
+        As for :class:`OnnxEstimator`.
+    """
+
+    instrumental = False
+
+    def __init__(self, forgetting: float = 0.999, sample_time_s: float = 1e-3,
+                 update_period_samples: int = 10, min_rows: int = 50,
+                 initial_covariance: float = 1e3, v_lag_samples: int = 1) -> None:
+        if not 0.0 < forgetting <= 1.0:
+            raise UserError(f"forgetting = {forgetting}; expected a number in (0, 1]")
+        self.forgetting = float(forgetting)
+        self.sample_time_s = float(sample_time_s)
+        self.update_period_samples = int(update_period_samples)
+        self.min_rows = int(min_rows)
+        self.initial_covariance = float(initial_covariance)
+        self._history = _History(8, v_lag_samples)
+        self.reset()
+
+    def reset(self) -> None:
+        self._history.reset()
+        self.theta = np.zeros(4)
+        self.covariance = np.eye(4) * self.initial_covariance
+        self._estimate = None
+
+    def _row(self, back: int) -> np.ndarray:
+        h = self._history
+        return h.buffer[(h.complete_rows - 1 - back) % h.window_length]
+
+    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
+        h = self._history
+        before = h.complete_rows
+        h.push(y_um, v_volt)
+        rows = h.complete_rows
+        first = 5 if self.instrumental else 3
+        if rows == before or rows < first:
+            return self._estimate
+        r0, r1, r2 = self._row(0), self._row(1), self._row(2)
+        phi = np.array([r1[0], r2[0], r1[1], r2[1]])
+        zeta = np.array([self._row(3)[1], self._row(4)[1], r1[1], r2[1]]) if self.instrumental else phi
+        p_zeta = self.covariance @ zeta
+        gain = p_zeta / (self.forgetting + phi @ p_zeta)
+        self.theta = self.theta + gain * (r0[0] - phi @ self.theta)
+        self.covariance = (self.covariance - np.outer(gain, phi @ self.covariance)) / self.forgetting
+        if rows >= self.min_rows and (rows - self.min_rows) % self.update_period_samples == 0:
+            params = arx_to_params(self.theta[None], self.sample_time_s)[0]
+            self._estimate = _model_from_params(params, "G_est")
+        return self._estimate
+
+
+class IvEstimator(RlsEstimator):
+    """Recursive instrumental variables: instruments ``[v(k-3), v(k-4), v(k-1), v(k-2)]``."""
+
+    instrumental = True
+
+
+class NominalEstimator:
+    """Always the nominal model (the C.S. configuration)."""
+
+    def __init__(self, nominal: PlantModel | None = None) -> None:
+        if nominal is None:
+            from cosim.plants import load_plant_set
+
+            nominal = load_plant_set().nominal
+        self.nominal = nominal
+
+    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
+        return self.nominal
+
+    def reset(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------------------------
+# Guard
+
+
+def pi_stability_margin(plant: PlantModel, kp: float, ki: float) -> float:
+    """``b(G, C)`` of a PI ``C = kp + ki/s`` on a plant (negative feedback), by frequency sweep.
+
+    For SISO, ``b = min_w |1 + G C| / (sqrt(1 + |G|^2) sqrt(1 + |C|^2))`` (the closed loop must
+    be stable; that is checked from the characteristic polynomial, 0 is returned otherwise).
+    """
+    char = np.polyadd(np.polymul([1.0, 0.0], plant.den), np.polymul([kp, ki], plant.num))
+    if np.any(np.roots(char).real >= 0):
+        return 0.0
+    w = np.logspace(-2, 7, 20001)
+    s = 1j * w
+    g = (plant.b1 * s + plant.b0) / (s * s + plant.a1 * s + plant.a0)
+    c = kp + ki / s
+    return float(np.min(np.abs(1 + g * c) / np.sqrt((1 + np.abs(g) ** 2) * (1 + np.abs(c) ** 2))))
+
+
+def guard_threshold(design_json=DESIGN_JSON, nominal: PlantModel | None = None) -> float:
+    """The smallest stability margin of the published PIs on G0 (the guard's nu-gap limit).
+
+    Read from ``models/design.json`` key ``pi_margin`` (written by ``cosim design``) when the
+    file is there; otherwise computed from the published PIs of ``models/design.toml`` with
+    :func:`pi_stability_margin`.
+    """
+    path = Path(design_json)
+    if path.exists():
+        try:
+            doc = json.loads(path.read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{path}: cannot read design summary ({exc})") from None
+        margins = doc.get("pi_margin") if isinstance(doc, dict) else None
+        if isinstance(margins, dict) and margins:
+            values = [float(v) for v in margins.values() if isinstance(v, (int, float))]
+            if values:
+                return min(values)
+    from cosim.design_inputs import load_design_inputs
+    from cosim.plants import load_plant_set
+
+    nominal = nominal or load_plant_set().nominal
+    inputs = load_design_inputs()
+    return min(pi_stability_margin(nominal, pi.kp, pi.ki) for pi in inputs.published_pi.values())
+
+
+class EstimateGuard:
+    """Lets through only plausible plants; keeps the last good one and counts rejections.
+
+    Parameters
+    ----------
+    nominal : PlantModel
+        G0 (also the ``last_good`` model until an estimate passes).
+    max_nugap : float
+        Largest admitted nu-gap to G0 (e.g. :func:`guard_threshold`).
+    """
+
+    def __init__(self, nominal: PlantModel, max_nugap: float) -> None:
+        self.nominal = nominal
+        self.max_nugap = float(max_nugap)
+        self.last_good = nominal
+        self.rejected_count = 0
+        self.accepted_count = 0
+
+    def plausible(self, model: PlantModel) -> bool:
+        """Real, strictly negative poles, positive gain, finite, nu-gap to G0 within the limit."""
+        from cosim.gap import nugap_second_order
+
+        values = (model.b1, model.b0, model.a1, model.a0)
+        if not all(math.isfinite(x) for x in values):
+            return False
+        if model.b1 <= 0 or model.a1 <= 0 or model.a0 <= 0 or model.a1 * model.a1 < 4 * model.a0:
+            return False  # gain k = b1 <= 0, or a pole >= 0, or complex poles
+        gap = float(nugap_second_order(model.b1, model.b0, model.a1, model.a0, self.nominal))
+        return gap <= self.max_nugap
+
+    def accept(self, model: PlantModel | None) -> PlantModel | None:
+        """``model`` if plausible (it becomes ``last_good``), else None (counted as rejected)."""
+        if model is None:
+            return None
+        if self.plausible(model):
+            self.last_good = model
+            self.accepted_count += 1
+            return model
+        self.rejected_count += 1
+        return None
+
+
+# ----------------------------------------------------------------------------------------------
+# Factory
+
+ESTIMATOR_NAMES = ("onnx", "onnx-xgb", "onnx-paper", "xgb", "rls", "iv", "nominal")
+
+
+def make_estimator(name: str, **options):
+    """Build an estimator by name.
+
+    Names: ``onnx`` (default file ``models/estimator.onnx``; option ``path``), ``onnx-xgb``
+    (``estimator_xgb.onnx``), ``onnx-paper`` (``estimator_paper.onnx``), ``xgb`` (native XGBoost
+    hybrid, ``path`` of a bundle, default ``models/estimator_hybrid_xgb.json``), ``rls``, ``iv``,
+    ``nominal`` (option ``nominal``).  Other options go to the class.
+    """
+    defaults = {"onnx": DEFAULT_ONNX, "onnx-xgb": XGB_ONNX, "onnx-paper": PAPER_ONNX}
+    if name in defaults:
+        path = options.pop("path", defaults[name])
+        return OnnxEstimator(path, **options)
+    if name == "xgb":
+        return XgbEstimator(options.pop("path", HYBRID_JSON), **options)
+    if name == "rls":
+        return RlsEstimator(**options)
+    if name == "iv":
+        return IvEstimator(**options)
+    if name == "nominal":
+        return NominalEstimator(**options)
+    raise UserError(f"unknown estimator {name!r}; expected one of {', '.join(ESTIMATOR_NAMES)}")
