@@ -1,0 +1,605 @@
+"""The plant-FMU gate: hostile archives are refused before any of their code runs, nothing lands
+outside the extraction folder, and a valid FMU passes.
+
+Every archive is built here with ``zipfile``.  Its shared library is, where a C compiler exists, a
+real ``.so`` whose constructor creates a marker file outside the extraction folder: had anything
+loaded it, the marker would exist (and ``/proc/self/maps`` would list it).
+"""
+
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+import stat
+import struct
+import subprocess
+import sys
+import warnings
+import zipfile
+from pathlib import Path
+
+import fmpy
+import pytest
+
+from cosim.errors import UserError
+from cosim.fmu_import import FmuInfo, inspect_plant_fmu, safe_extract_fmu
+
+IDENTIFIER = "plant"
+FMI2_BINARY = f"binaries/{fmpy.platform}/{IDENTIFIER}{fmpy.sharedLibraryExtension}"
+FMI3_BINARY = f"binaries/{fmpy.platform_tuple}/{IDENTIFIER}{fmpy.sharedLibraryExtension}"
+MIB = 1024 * 1024
+ENCRYPTED_NAME = "resources/secret.bin"
+
+TRAP_SOURCE = r"""
+#include <fcntl.h>
+#include <unistd.h>
+__attribute__((constructor)) static void loaded(void) {
+    int fd = open(MARKER, O_WRONLY | O_CREAT, 0644);
+    if (fd >= 0) close(fd);
+}
+int plant_marker(void) { return 42; }
+"""
+
+DEFAULT_VARIABLES = (("v", 1, "input", "Real"), ("y", 2, "output", "Real"))
+
+
+# ------------------------------------------------------------------------------------------------
+# builders
+
+
+@pytest.fixture(scope="session")
+def trap_library(tmp_path_factory):
+    """``(so_bytes, marker_path)``: a library that leaves the marker behind if it is ever loaded."""
+    folder = tmp_path_factory.mktemp("trap")
+    marker = folder / "LOADED"
+    source = folder / "trap.c"
+    source.write_text(TRAP_SOURCE)
+    output = folder / "trap.so"
+    compiler = shutil.which("cc") or shutil.which("gcc")
+    if compiler and sys.platform.startswith("linux"):
+        command = [compiler, "-shared", "-fPIC", f'-DMARKER="{marker}"', str(source), "-o", str(output)]
+        if subprocess.run(command, capture_output=True, timeout=60).returncode == 0:
+            return output.read_bytes(), marker
+    return fake_elf_library(), marker
+
+
+def fake_elf_library() -> bytes:
+    """A 64-byte ELF shared-library header for this machine followed by junk (never loadable)."""
+    machine = {"x86_64": 62, "aarch64": 183}.get(platform.machine(), 62)
+    ident = b"\x7fELF" + bytes([2, 1, 1]) + bytes(9)
+    return ident + struct.pack("<HHI", 3, machine, 1) + b"\xcc" * 4000
+
+
+def fmi2_xml(
+    *,
+    version: str = "2.0",
+    identifier: str = IDENTIFIER,
+    variables=DEFAULT_VARIABLES,
+    co_simulation: bool = True,
+    prolog: str = "",
+) -> bytes:
+    """An FMI 2 model description (valid by default) with the given scalar variables."""
+    rows, outputs = [], []
+    for index, (name, reference, causality, kind) in enumerate(variables, start=1):
+        start = ' start="0"' if causality == "input" else ""
+        variability = "" if kind == "Real" else ' variability="discrete"'
+        rows.append(
+            f'<ScalarVariable name="{name}" valueReference="{reference}" causality="{causality}"'
+            f"{variability}><{kind}{start}/></ScalarVariable>"
+        )
+        if causality == "output":
+            outputs.append(f'<Unknown index="{index}"/>')
+    structure = f"<Outputs>{''.join(outputs)}</Outputs>" if outputs else ""
+    interface = (
+        f'<CoSimulation modelIdentifier="{identifier}" canGetAndSetFMUstate="true"/>'
+        if co_simulation
+        else f'<ModelExchange modelIdentifier="{identifier}"/>'
+    )
+    return (
+        f'<?xml version="1.0" encoding="UTF-8"?>{prolog}'
+        f'<fmiModelDescription fmiVersion="{version}" modelName="plant" '
+        'guid="{8c4e810f-3df3-4a00-8276-176fa3c9f000}">'
+        f"{interface}<ModelVariables>{''.join(rows)}</ModelVariables>"
+        f"<ModelStructure>{structure}</ModelStructure>"
+        "</fmiModelDescription>"
+    ).encode()
+
+
+def fmi3_xml(identifier: str = IDENTIFIER) -> bytes:
+    """A valid FMI 3 co-simulation model description with Float64 ``v`` (input), ``y`` (output)."""
+    return (
+        '<?xml version="1.0" encoding="UTF-8"?>'
+        '<fmiModelDescription fmiVersion="3.0" modelName="plant" '
+        'instantiationToken="{8c4e810f-3df3-4a00-8276-176fa3c9f000}">'
+        f'<CoSimulation modelIdentifier="{identifier}"/>'
+        '<ModelVariables>'
+        '<Float64 name="time" valueReference="0" causality="independent" variability="continuous"/>'
+        '<Float64 name="v" valueReference="1" causality="input" start="0"/>'
+        '<Float64 name="y" valueReference="2" causality="output"/>'
+        '</ModelVariables>'
+        '<ModelStructure><Output valueReference="2"/></ModelStructure>'
+        "</fmiModelDescription>"
+    ).encode()
+
+
+def good_entries(library: bytes) -> dict:
+    return {
+        "modelDescription.xml": fmi2_xml(),
+        FMI2_BINARY: library,
+        "sources/model.c": b"int plant_marker(void) { return 42; }\n",
+        "documentation/index.html": b"<html></html>\n",
+    }
+
+
+def write_fmu(path: Path, entries) -> Path:
+    """Write ``entries`` (a dict name -> bytes, or a list of (name or ZipInfo, bytes)).
+
+    An entry named ``ENCRYPTED_NAME`` gets the "encrypted" flag set afterwards (``zipfile``
+    cannot write encrypted entries).
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    items = entries.items() if isinstance(entries, dict) else entries
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zipfile warns about duplicate names
+        with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as archive:
+            for name, data in items:
+                archive.writestr(name, data)
+    if ENCRYPTED_NAME in dict(items):
+        set_encrypted_flag(path, ENCRYPTED_NAME)
+    return path
+
+
+def set_encrypted_flag(path: Path, name: str) -> None:
+    """Set bit 0 of the general purpose flags of entry ``name`` in both of its headers."""
+    raw = bytearray(path.read_bytes())
+    encoded = name.encode()
+    with zipfile.ZipFile(path) as archive:
+        local = archive.getinfo(name).header_offset
+    raw[local + 6] |= 0x1
+    central = raw.find(b"PK\x01\x02")
+    while central >= 0:
+        length = int.from_bytes(raw[central + 28:central + 30], "little")
+        if raw[central + 46:central + 46 + length] == encoded:
+            raw[central + 8] |= 0x1
+        central = raw.find(b"PK\x01\x02", central + 4)
+    path.write_bytes(bytes(raw))
+
+
+def symlink_entry(name: str) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo(name)
+    info.create_system = 3
+    info.external_attr = (stat.S_IFLNK | 0o777) << 16
+    return info
+
+
+def snapshot(root: Path) -> dict:
+    """Every path under ``root`` (links not followed) with its type, size and modification time."""
+    found = {}
+    for folder, dirs, files in os.walk(root):
+        for name in dirs + files:
+            full = Path(folder) / name
+            info = os.lstat(full)
+            found[str(full.relative_to(root))] = (stat.S_IFMT(info.st_mode), info.st_size, info.st_mtime_ns)
+    return found
+
+
+def mapped_files() -> str:
+    """The process's memory map (empty where /proc is not available)."""
+    maps = Path("/proc/self/maps")
+    return maps.read_text() if maps.exists() else ""
+
+
+def assert_nothing_ran_or_leaked(tmp_path: Path, before: dict, marker: Path, touched=()) -> None:
+    """Same files as ``before`` (folders in ``touched`` may have a new modification time only)."""
+    after = snapshot(tmp_path)
+    for folder in touched:
+        before, after = dict(before), dict(after)
+        before[folder], after[folder] = before[folder][:2], after[folder][:2]
+    assert after == before, "something was written under the test folder"
+    assert not marker.exists(), "the archive's library was loaded"
+    assert str(tmp_path) not in mapped_files(), "a file of the test folder is mapped"
+
+
+# ------------------------------------------------------------------------------------------------
+# hostile archives: each (entries builder, inspection options, message fragments)
+
+
+def _traversal(lib, tmp):
+    return {**good_entries(lib), "../x": b"escaped"}
+
+
+def _nested_traversal(lib, tmp):
+    return {**good_entries(lib), "binaries/../../x": b"escaped"}
+
+
+def _absolute(lib, tmp):
+    return {**good_entries(lib), f"{tmp}/abs_x": b"escaped"}
+
+
+def _drive_letter(lib, tmp):
+    return {**good_entries(lib), "C:/x": b"escaped"}
+
+
+def _backslash(lib, tmp):
+    return {**good_entries(lib), "..\\x": b"escaped"}
+
+
+def _control_char(lib, tmp):
+    return {**good_entries(lib), "resources/a\nb": b"x"}
+
+
+def _symlink(lib, tmp):
+    return list(good_entries(lib).items()) + [(symlink_entry("resources/link"), b"/etc/passwd")]
+
+
+def _symlinked_binary(lib, tmp):
+    entries = good_entries(lib)
+    del entries[FMI2_BINARY]
+    return list(entries.items()) + [(symlink_entry(FMI2_BINARY), str(tmp / "elsewhere.so").encode())]
+
+
+def _duplicate(lib, tmp):
+    return list(good_entries(lib).items()) + [("modelDescription.xml", fmi2_xml())]
+
+
+def _file_and_folder(lib, tmp):
+    return {**good_entries(lib), "resources": b"a file", "resources/data.txt": b"in a folder"}
+
+
+def _encrypted(lib, tmp):
+    return {**good_entries(lib), ENCRYPTED_NAME: b"not really encrypted"}
+
+
+def _too_big_in_total(lib, tmp):
+    return {**good_entries(lib), "resources/a.bin": bytes(MIB // 2), "resources/b.bin": bytes(MIB // 2)}
+
+
+def _too_big_entry(lib, tmp):
+    return {**good_entries(lib), "resources/zeros.bin": bytes(2 * MIB)}
+
+
+def _bomb_ratio(lib, tmp):
+    return {**good_entries(lib), "resources/zeros.bin": bytes(8 * MIB)}
+
+
+def _too_many_entries(lib, tmp):
+    return {**good_entries(lib), **{f"resources/{i}.txt": b"x" for i in range(30)}}
+
+
+def _no_model_description(lib, tmp):
+    entries = good_entries(lib)
+    del entries["modelDescription.xml"]
+    return entries
+
+
+def _broken_xml(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": b"<fmiModelDescription fmiVersion='2.0'"}
+
+
+def _binary_garbage_xml(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": os.urandom(256)}
+
+
+def _external_entity(lib, tmp):
+    prolog = '<!DOCTYPE fmiModelDescription [<!ENTITY leak SYSTEM "file:///etc/hostname">]>'
+    xml = fmi2_xml(prolog=prolog).replace(b'modelName="plant"', b'modelName="&leak;"')
+    return {**good_entries(lib), "modelDescription.xml": xml}
+
+
+def _entity_expansion(lib, tmp):
+    prolog = (
+        '<!DOCTYPE fmiModelDescription [<!ENTITY a "aaaaaaaaaa">'
+        '<!ENTITY b "&a;&a;&a;&a;&a;&a;&a;&a;&a;&a;"><!ENTITY c "&b;&b;&b;&b;&b;&b;&b;&b;&b;&b;">]>'
+    )
+    xml = fmi2_xml(prolog=prolog).replace(b'modelName="plant"', b'modelName="&c;"')
+    return {**good_entries(lib), "modelDescription.xml": xml}
+
+
+def _wrong_root(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": b"<html><body/></html>"}
+
+
+def _schema_invalid(lib, tmp):
+    xml = fmi2_xml().replace(b'guid="{8c4e810f-3df3-4a00-8276-176fa3c9f000}"', b"")
+    return {**good_entries(lib), "modelDescription.xml": xml}
+
+
+def _fmi1(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": fmi2_xml(version="1.0")}
+
+
+def _fmi3_not_allowed(lib, tmp):
+    return {"modelDescription.xml": fmi3_xml(), FMI3_BINARY: lib}
+
+
+def _fmi3_wrong_folder(lib, tmp):
+    return {"modelDescription.xml": fmi3_xml(), FMI2_BINARY: lib}
+
+
+def _no_co_simulation(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": fmi2_xml(co_simulation=False)}
+
+
+def _bad_identifier(lib, tmp):
+    return {**good_entries(lib), "modelDescription.xml": fmi2_xml(identifier="../../evil")}
+
+
+def _without(name):
+    def build(lib, tmp):
+        kept = tuple(row for row in DEFAULT_VARIABLES if row[0] != name)
+        return {**good_entries(lib), "modelDescription.xml": fmi2_xml(variables=kept)}
+
+    return build
+
+
+def _with_variables(*variables):
+    def build(lib, tmp):
+        return {**good_entries(lib), "modelDescription.xml": fmi2_xml(variables=variables)}
+
+    return build
+
+
+def _other_platform_only(lib, tmp):
+    entries = good_entries(lib)
+    del entries[FMI2_BINARY]
+    return {**entries, f"binaries/win64/{IDENTIFIER}.dll": b"MZ\x90\x00", "binaries/darwin64/plant.dylib": b"\xcf\xfa"}
+
+
+def _binary_of_other_identifier(lib, tmp):
+    entries = good_entries(lib)
+    del entries[FMI2_BINARY]
+    return {**entries, f"binaries/{fmpy.platform}/other{fmpy.sharedLibraryExtension}": lib}
+
+
+def _not_elf(lib, tmp):
+    return {**good_entries(lib), FMI2_BINARY: b"#!/bin/sh\nrm -rf /\n"}
+
+
+def _wrong_machine(lib, tmp):
+    ident = b"\x7fELF" + bytes([2, 1, 1]) + bytes(9)
+    foreign = 183 if platform.machine() != "aarch64" else 62
+    return {**good_entries(lib), FMI2_BINARY: ident + struct.pack("<HHI", 3, foreign, 1) + bytes(64)}
+
+
+HOSTILE = {
+    "path traversal ../x": (_traversal, {}, ["'../x'", "'..' component"]),
+    "nested traversal": (_nested_traversal, {}, ["binaries/../../x", "'..' component"]),
+    "absolute path": (_absolute, {}, ["abs_x", "absolute path"]),
+    "drive letter": (_drive_letter, {}, ["'C:/x'", "drive letter"]),
+    "backslash": (_backslash, {}, ["backslash"]),
+    "control character": (_control_char, {}, ["control character"]),
+    "symlink entry": (_symlink, {}, ["'resources/link'", "symbolic link"]),
+    "symlink as the binary": (_symlinked_binary, {}, [FMI2_BINARY, "symbolic link"]),
+    "duplicate entry": (_duplicate, {}, ["'modelDescription.xml' appears twice"]),
+    "file and folder": (_file_and_folder, {}, ["'resources' is both a file and a folder"]),
+    "encrypted entry": (_encrypted, {}, ["'resources/secret.bin' is encrypted"]),
+    "beyond total size limit": (
+        _too_big_in_total, {"max_unpacked_bytes": MIB}, ["'resources/b.bin'", f"{MIB} bytes in total"]
+    ),
+    "beyond per-entry limit": (
+        _too_big_entry, {"max_entry_bytes": MIB}, ["'resources/zeros.bin' unpacks to 2097152 bytes", "per entry"]
+    ),
+    "zip bomb ratio": (_bomb_ratio, {}, ["'resources/zeros.bin' expands", "zip-bomb ratio"]),
+    "too many entries": (_too_many_entries, {"max_entries": 10}, ["34 entries", "at most 10"]),
+    "missing modelDescription.xml": (_no_model_description, {}, ["'modelDescription.xml' is missing"]),
+    "broken XML": (_broken_xml, {}, ["not well-formed XML"]),
+    "binary garbage as XML": (_binary_garbage_xml, {}, ["modelDescription.xml", "expected"]),
+    "external entity (XXE)": (_external_entity, {}, ["declares a DTD or entities"]),
+    "entity expansion": (_entity_expansion, {}, ["declares a DTD or entities"]),
+    "wrong root element": (_wrong_root, {}, ["root element is <html>"]),
+    "schema invalid": (_schema_invalid, {}, ["fails validation"]),
+    "FMI 1.0": (_fmi1, {}, ["fmiVersion is '1.0'", "expected '2.0'"]),
+    "FMI 3 not allowed": (_fmi3_not_allowed, {}, ["fmiVersion is '3.0'", "expected '2.0'"]),
+    "FMI 3 binary in the FMI 2 folder": (
+        _fmi3_wrong_folder, {"allow_fmi3": True}, [f"expected entry '{FMI3_BINARY}'", fmpy.platform]
+    ),
+    "no CoSimulation": (_no_co_simulation, {}, ["no CoSimulation interface"]),
+    "model identifier not a C identifier": (_bad_identifier, {}, ["'../../evil' is not a C identifier"]),
+    "missing v": (_without("v"), {}, ["variable 'v' is missing", "causality 'input'"]),
+    "missing y": (_without("y"), {}, ["variable 'y' is missing", "causality 'output'"]),
+    "v is an output": (
+        _with_variables(("v", 1, "output", "Real"), ("y", 2, "output", "Real")), {},
+        ["variable 'v' has causality 'output'", "expected a scalar Real variable with causality 'input'"],
+    ),
+    "y is an Integer": (
+        _with_variables(("v", 1, "input", "Real"), ("y", 2, "output", "Integer")), {},
+        ["variable 'y' has type 'Integer'", "Real"],
+    ),
+    "v and y share a reference": (
+        _with_variables(("v", 1, "input", "Real"), ("y", 1, "output", "Real")), {},
+        ["share value reference 1"],
+    ),
+    "required extra output missing": (_with_variables(*DEFAULT_VARIABLES), {"required_outputs": ("y", "y_true")},
+                                      ["variable 'y_true' is missing"]),
+    "other platforms only": (
+        _other_platform_only, {}, [f"expected entry '{FMI2_BINARY}'", "platforms present: darwin64, win64"]
+    ),
+    "binary of another identifier": (_binary_of_other_identifier, {}, [f"expected entry '{FMI2_BINARY}'"]),
+    "binary not ELF": (_not_elf, {}, [FMI2_BINARY, "not an ELF file"]),
+    "binary for another machine": (_wrong_machine, {}, [FMI2_BINARY, "ELF machine"]),
+}
+
+
+@pytest.mark.parametrize("case", sorted(HOSTILE), ids=sorted(HOSTILE))
+def test_hostile_archive_is_refused_before_anything_runs_or_is_written(case, tmp_path, trap_library):
+    library, marker = trap_library
+    build, options, fragments = HOSTILE[case]
+    fmu = write_fmu(tmp_path / "in" / "foreign.fmu", build(library, tmp_path))
+    dest = tmp_path / "work" / "extracted"
+    dest.parent.mkdir()
+    before = snapshot(tmp_path)
+
+    with pytest.raises(UserError) as inspected:
+        inspect_plant_fmu(fmu, **options)
+    with pytest.raises(UserError) as extracted:
+        safe_extract_fmu(fmu, dest, **options)
+
+    for message in (str(inspected.value), str(extracted.value)):
+        assert str(fmu) in message
+        for fragment in fragments:
+            assert fragment in message, message
+    assert not dest.exists()
+    assert_nothing_ran_or_leaked(tmp_path, before, marker)
+
+
+def test_a_file_that_is_not_a_zip_archive_is_refused(tmp_path):
+    fmu = tmp_path / "plain.fmu"
+    fmu.write_bytes(b"this is not a zip archive\n" * 10)
+    with pytest.raises(UserError, match="not a readable ZIP archive"):
+        inspect_plant_fmu(fmu)
+    with pytest.raises(UserError, match="no such FMU file"):
+        inspect_plant_fmu(tmp_path / "missing.fmu")
+
+
+def test_extraction_that_fails_midway_removes_what_it_wrote(tmp_path, trap_library):
+    """A stored entry corrupted after packing passes inspection but fails its CRC on extraction."""
+    library, marker = trap_library
+    payload = b"PAYLOAD-" * 512
+    entries = list(good_entries(library).items())
+    fmu = tmp_path / "in" / "corrupt.fmu"
+    fmu.parent.mkdir()
+    with zipfile.ZipFile(fmu, "w", zipfile.ZIP_STORED) as archive:
+        for name, data in entries:
+            archive.writestr(name, data)
+        archive.writestr("resources/zz_data.bin", payload)
+    raw = fmu.read_bytes()
+    fmu.write_bytes(raw.replace(payload, payload[:-8] + b"TAMPERED", 1))
+    inspect_plant_fmu(fmu)  # the entries inspection reads are intact
+    dest = tmp_path / "work" / "extracted"
+    dest.parent.mkdir()
+    before = snapshot(tmp_path)
+
+    with pytest.raises(UserError, match=r"'resources/zz_data.bin' is corrupt"):
+        safe_extract_fmu(fmu, dest)
+
+    assert not dest.exists()
+    assert_nothing_ran_or_leaked(tmp_path, before, marker, touched=("work",))
+
+
+# ------------------------------------------------------------------------------------------------
+# valid FMUs
+
+
+def test_valid_fmi2_fmu_is_inspected_without_extracting(tmp_path, trap_library):
+    library, marker = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    before = snapshot(tmp_path)
+
+    info = inspect_plant_fmu(fmu)
+
+    assert isinstance(info, FmuInfo)
+    assert info.fmi_version == "2.0"
+    assert info.model_identifier == IDENTIFIER
+    assert dict(info.value_references) == {"v": 1, "y": 2}
+    assert info.platforms == (fmpy.platform,)
+    assert info.binary_entry == FMI2_BINARY
+    assert info.entry_count == 4
+    assert not info.has_model_exchange
+    assert_nothing_ran_or_leaked(tmp_path, before, marker)
+
+
+def test_valid_fmu_extracts_inside_the_folder_only(tmp_path, trap_library):
+    library, marker = trap_library
+    entries = good_entries(library)
+    fmu = write_fmu(tmp_path / "in" / "good.fmu", entries)
+    dest = tmp_path / "work" / "extracted"
+    dest.parent.mkdir()
+    before = snapshot(tmp_path)
+
+    result = safe_extract_fmu(fmu, dest)
+
+    assert result == dest.resolve()
+    for name, data in entries.items():
+        assert (dest / name).read_bytes() == data
+    after = snapshot(tmp_path)
+    inside = os.path.join("work", "extracted")
+    added = set(after) - set(before)
+    assert added and all(path == inside or path.startswith(inside + os.sep) for path in added)
+    unchanged = {key: value for key, value in after.items() if key in before and key != "work"}
+    assert unchanged == {key: value for key, value in before.items() if key != "work"}
+    assert not marker.exists() and str(dest) not in mapped_files()
+
+
+def test_valid_fmi3_fmu_is_accepted_when_allowed(tmp_path, trap_library):
+    library, marker = trap_library
+    fmu = write_fmu(tmp_path / "good3.fmu", {"modelDescription.xml": fmi3_xml(), FMI3_BINARY: library})
+
+    info = inspect_plant_fmu(fmu, allow_fmi3=True)
+
+    assert info.fmi_version == "3.0"
+    assert info.binary_entry == FMI3_BINARY
+    assert dict(info.value_references) == {"v": 1, "y": 2}
+    assert info.instantiation_token == "{8c4e810f-3df3-4a00-8276-176fa3c9f000}"
+    assert not marker.exists()
+
+
+@pytest.mark.parametrize("occupant", ["file", "symlink"])
+def test_destination_that_is_not_an_empty_folder_is_refused(tmp_path, trap_library, occupant):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    dest = tmp_path / "dest"
+    target = tmp_path / "elsewhere"
+    target.mkdir()
+    if occupant == "file":
+        dest.mkdir()
+        (dest / "previous.txt").write_text("keep me")
+        expected = "is not empty"
+    else:
+        dest.symlink_to(target, target_is_directory=True)
+        expected = "is a link or a file"
+    before = snapshot(tmp_path)
+
+    with pytest.raises(UserError, match=expected):
+        safe_extract_fmu(fmu, dest)
+
+    assert snapshot(tmp_path) == before
+    assert not any(target.iterdir())
+
+
+def test_an_existing_empty_folder_is_used(tmp_path, trap_library):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    assert safe_extract_fmu(fmu, dest) == dest.resolve()
+    assert (dest / FMI2_BINARY).is_file()
+
+
+def test_a_destination_without_parent_folder_is_refused(tmp_path, trap_library):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    before = snapshot(tmp_path)
+    with pytest.raises(UserError, match="parent folder does not exist"):
+        safe_extract_fmu(fmu, tmp_path / "missing" / "dest")
+    assert snapshot(tmp_path) == before
+
+
+def test_the_toolchains_own_plant_fmu_passes(tmp_path):
+    fmu_build = pytest.importorskip(
+        "cosim.fmu_build", reason="cosim.fmu_build (the plant FMU builder) does not exist yet"
+    )
+    if not hasattr(fmu_build, "build_plant_fmu"):
+        pytest.skip("cosim.fmu_build.build_plant_fmu does not exist yet")
+    fmu = Path(fmu_build.build_plant_fmu(tmp_path / "build"))
+
+    info = inspect_plant_fmu(fmu, required_outputs=("y", "y_true"))
+    dest = safe_extract_fmu(fmu, tmp_path / "extracted", required_outputs=("y", "y_true"))
+
+    assert info.model_identifier == "pzt_stage"
+    assert (dest / info.binary_entry).is_file()
+
+
+def test_the_trap_library_is_armed(tmp_path, trap_library):
+    """The detector works: loading the trap library (in a child process) leaves the marker."""
+    library, marker = trap_library
+    armed = tmp_path / "armed.so"
+    armed.write_bytes(library)
+    load = f"import ctypes; ctypes.CDLL({str(armed)!r})"
+    result = subprocess.run([sys.executable, "-c", load], capture_output=True, timeout=60)
+    if result.returncode != 0:
+        pytest.skip("no C compiler: the trap library is a fake ELF header that cannot be loaded")
+    try:
+        assert marker.exists()
+    finally:
+        marker.unlink(missing_ok=True)
