@@ -1,0 +1,327 @@
+"""The discrete PI bank (ZOH at T), one fixed PI, and the discrete phase pre-compensator.
+
+PI discretisation
+-----------------
+Each controller is ``C_i(s) = kp_i + ki_i / s``.  Its zero-order-hold equivalent at sample time T
+is ``C_i(z) = kp_i + ki_i T / (z - 1)`` (the ZOH equivalent of ``1/s`` is ``T / (z - 1)``):
+the integrator is a forward-Euler sum.  Two integrator forms (SPEC section 4):
+
+shared (default)
+    one integrator state I common to the three PIs:
+    ``v(k) = kp_i e(k) + I(k)``, ``I(k+1) = I(k) + ki_i T e(k)``.
+    A switch from i to j makes v jump by ``(kp_j - kp_i) e(k)``.
+velocity (bumpless)
+    the incremental form with state ``(v(k-1), e(k-1))``:
+    ``v(k) = v(k-1) + kp_i (e(k) - e(k-1)) + ki_i T e(k-1)``.
+    For a fixed i both forms give the same v; at a switch the velocity form continues from
+    the previous voltage (no proportional jump).
+
+Both are written as one linear state space per controller (used by the supervisor's
+predictor): ``x(k+1) = Ac_i x(k) + Bc_i e(k)``, ``v(k) = Cc_i x(k) + Dc_i e(k)``.
+
+Phase pre-compensator
+---------------------
+``Cpre(s) = k (s + b) / (s + a)`` is discretised by the bilinear (Tustin) transform prewarped at
+the design frequency w0, ``s = c (1 - z^-1) / (1 + z^-1)`` with ``c = w0 / tan(w0 T / 2)``, so
+the discrete filter's response at w0 equals the continuous design's exactly (the design
+condition ``Cpre(j w0) T(j w0) = 1`` is a condition at w0).  ZOH would shift the phase at w0
+by about w0 T / 2 and is not used.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+from cosim.plants import PlantModel
+
+AdaptFunction = Callable[[float, float, PlantModel, PlantModel], tuple[float, float]]
+"""``adapt(kp, ki, nominal, estimate) -> (kp_est, ki_est)`` (SPEC section 6)."""
+
+INTEGRATOR_FORMS = ("shared", "velocity")
+
+
+class BankController(Protocol):
+    """What the master needs from a controller beyond :class:`cosim.components.Controller`."""
+
+    lookahead_samples: int
+    """How many future reference samples ``command`` wants after r(k)."""
+
+    @property
+    def active_controller(self) -> int:
+        """0-based index of the PI applied at the last ``command`` (0 = f, 1 = m, 2 = s)."""
+
+    @property
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(kp, ki)`` of the bank as used now (adapted to the current model)."""
+
+    def command(self, r_future_um: np.ndarray, y_um: float) -> float: ...
+
+    def set_model(self, model: PlantModel) -> None: ...
+
+
+def pi_state_space(kp: np.ndarray, ki: np.ndarray, sample_time_s: float,
+                   integrator: str = "shared") -> tuple[np.ndarray, np.ndarray, np.ndarray,
+                                                        np.ndarray]:
+    """State-space matrices of the discrete PI bank in either integrator form.
+
+    Parameters
+    ----------
+    kp, ki : array of shape (M,)
+        Proportional gain (V/um) and integral gain (V/(um s)) of each controller.
+    sample_time_s : float
+        T, s.
+    integrator : {"shared", "velocity"}
+
+    Returns
+    -------
+    Ac : (M, nc, nc), Bc : (M, nc), Cc : (M, nc), Dc : (M,)
+        ``x(k+1) = Ac[i] x + Bc[i] e``, ``v = Cc[i] . x + Dc[i] e`` (nc = 1 shared, 2 velocity).
+    """
+    kp = np.asarray(kp, dtype=float)
+    ki_t = np.asarray(ki, dtype=float) * sample_time_s
+    m = kp.size
+    if integrator == "shared":
+        ac = np.ones((m, 1, 1))
+        bc = ki_t.reshape(m, 1)
+        cc = np.ones((m, 1))
+    elif integrator == "velocity":
+        ac = np.zeros((m, 2, 2))
+        ac[:, 0, 0] = 1.0
+        ac[:, 0, 1] = ki_t - kp
+        bc = np.stack([kp, np.ones(m)], axis=1)
+        cc = np.stack([np.ones(m), ki_t - kp], axis=1)
+    else:
+        raise ValueError(f"integrator must be one of {INTEGRATOR_FORMS}, got {integrator!r}")
+    return ac, bc, cc, kp.copy()
+
+
+class PIBank:
+    """M discrete PIs sharing one controller state (either integrator form).
+
+    Parameters
+    ----------
+    kp, ki : sequence of float
+        Gains of each controller (V/um, V/(um s)).
+    sample_time_s : float
+        T, s.
+    integrator : {"shared", "velocity"}
+    """
+
+    def __init__(self, kp, ki, sample_time_s: float, integrator: str = "shared"):
+        if integrator not in INTEGRATOR_FORMS:
+            raise ValueError(f"integrator must be one of {INTEGRATOR_FORMS}, got {integrator!r}")
+        self.sample_time_s = float(sample_time_s)
+        self.integrator = integrator
+        self._kp = [float(x) for x in kp]
+        self._ki_t = [float(x) * self.sample_time_s for x in ki]
+        self._integral_volt = 0.0
+        self._v_prev_volt = 0.0
+        self._e_prev_um = 0.0
+
+    @property
+    def size(self) -> int:
+        return len(self._kp)
+
+    @property
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(kp, ki)`` arrays (V/um, V/(um s))."""
+        return np.array(self._kp), np.array(self._ki_t) / self.sample_time_s
+
+    def set_gains(self, kp, ki) -> None:
+        """Replace the gains; the controller state is kept."""
+        self._kp = [float(x) for x in kp]
+        self._ki_t = [float(x) * self.sample_time_s for x in ki]
+
+    def state(self) -> np.ndarray:
+        """The state vector of :func:`pi_state_space`: ``[I]`` or ``[v(k-1), e(k-1)]``."""
+        if self.integrator == "shared":
+            return np.array([self._integral_volt])
+        return np.array([self._v_prev_volt, self._e_prev_um])
+
+    def write_state(self, out: np.ndarray) -> None:
+        """Write :meth:`state` into ``out`` (no allocation)."""
+        if self.integrator == "shared":
+            out[0] = self._integral_volt
+        else:
+            out[0] = self._v_prev_volt
+            out[1] = self._e_prev_um
+
+    def step(self, index: int, e_um: float) -> float:
+        """Apply controller ``index`` to the error ``e_um``: return v (V) and advance the state."""
+        kp = self._kp[index]
+        if self.integrator == "shared":
+            v_volt = kp * e_um + self._integral_volt
+            self._integral_volt += self._ki_t[index] * e_um
+        else:
+            v_volt = (self._v_prev_volt + kp * (e_um - self._e_prev_um)
+                      + self._ki_t[index] * self._e_prev_um)
+            self._v_prev_volt = v_volt
+            self._e_prev_um = e_um
+        return v_volt
+
+
+class FixedPI:
+    """One PI of the bank, always applied: the fixed-controller mode (a ``BankController``).
+
+    With ``adapt`` given, :meth:`set_model` adapts the gains to the new model (SPEC section 6);
+    without it the gains stay the published ones.
+    """
+
+    lookahead_samples = 0
+
+    def __init__(self, kp, ki, index: int, sample_time_s: float, integrator: str = "shared",
+                 nominal: PlantModel | None = None, adapt: AdaptFunction | None = None):
+        self._kp0 = [float(x) for x in kp]
+        self._ki0 = [float(x) for x in ki]
+        self._bank = PIBank(kp, ki, sample_time_s, integrator)
+        self._index = int(index)
+        self._nominal = nominal
+        self._adapt = adapt
+
+    @property
+    def active_controller(self) -> int:
+        return self._index
+
+    @property
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        return self._bank.gains
+
+    def command(self, r_future_um: np.ndarray, y_um: float) -> float:
+        return self._bank.step(self._index, float(r_future_um[0]) - y_um)
+
+    def set_model(self, model: PlantModel) -> None:
+        if self._adapt is None or self._nominal is None:
+            return
+        kp, ki = adapt_bank(self._kp0, self._ki0, self._nominal, model, self._adapt)
+        self._bank.set_gains(kp, ki)
+
+
+def adapt_bank(kp0, ki0, nominal: PlantModel, model: PlantModel,
+               adapt: AdaptFunction) -> tuple[list[float], list[float]]:
+    """Adapt every PI of the bank to ``model``: ``C_est ~ C G0 / G_est`` (SPEC section 6)."""
+    kp, ki = [], []
+    for kp_i, ki_i in zip(kp0, ki0):
+        kp_est, ki_est = adapt(kp_i, ki_i, nominal, model)
+        kp.append(float(kp_est))
+        ki.append(float(ki_est))
+    return kp, ki
+
+
+# --------------------------------------------------------------------------------------------
+# Phase pre-compensator on the reference path
+
+
+def tustin_prewarped(k: float, b_rad_s: float, a_rad_s: float, w0_rad_s: float,
+                     sample_time_s: float) -> tuple[float, float, float]:
+    """Discretise ``k (s + b) / (s + a)`` by Tustin prewarped at ``w0_rad_s``.
+
+    Returns
+    -------
+    (n0, n1, d1) : floats
+        ``Cpre(z) = (n0 + n1 z^-1) / (1 + d1 z^-1)``.
+    """
+    c = w0_rad_s / math.tan(w0_rad_s * sample_time_s / 2.0)
+    den0 = c + a_rad_s
+    return k * (c + b_rad_s) / den0, k * (b_rad_s - c) / den0, (a_rad_s - c) / den0
+
+
+@dataclass(frozen=True)
+class PrecompensatorDesign:
+    """``Cpre(s) = k (s + b) / (s + a)`` for one controller (a, b in rad/s)."""
+
+    k: float
+    b_rad_s: float
+    a_rad_s: float
+
+
+class PrecompensatorBank:
+    """One discrete Cpre per controller on the reference path, following the active controller.
+
+    ``design(model, kp, ki) -> list[PrecompensatorDesign]`` gives the continuous designs for a
+    plant model and the bank's gains (it wraps ``cosim.precompensator.design_precompensator``).
+    r(k) is filtered with the Cpre of the controller active at the previous sample (the
+    supervisor decides after the filter).  :meth:`filter_ahead` also returns the filtered
+    future reference the supervisor predicts with: the current filter continued over the
+    known future samples (one precomputed matrix product).
+    """
+
+    def __init__(self, design: Callable[[PlantModel, np.ndarray, np.ndarray],
+                                        list[PrecompensatorDesign]],
+                 frequency_hz: float, sample_time_s: float, lookahead_samples: int):
+        self._design = design
+        self._w0_rad_s = 2.0 * math.pi * frequency_hz
+        self._sample_time_s = sample_time_s
+        self._length = lookahead_samples + 1
+        self._r_prev_um = 0.0
+        self._out_prev_um = 0.0
+        self._active = 0
+        self._state = np.zeros(2)
+        self._out = np.zeros(self._length)
+        self._tmp = np.zeros(self._length)
+        self._input_maps: list[np.ndarray] = []
+        self._state_maps: list[np.ndarray] = []
+        self._coefficients: list[tuple[float, float, float]] = []
+        self.designs: list[PrecompensatorDesign] = []
+
+    def set_model(self, model: PlantModel, kp: np.ndarray, ki: np.ndarray) -> None:
+        """Redesign the Cpre of every controller for ``model`` and gains ``kp``, ``ki``."""
+        self.designs = list(self._design(model, kp, ki))
+        self._coefficients = [
+            tustin_prewarped(d.k, d.b_rad_s, d.a_rad_s, self._w0_rad_s, self._sample_time_s)
+            for d in self.designs
+        ]
+        self._input_maps, self._state_maps = [], []
+        for n0, n1, d1 in self._coefficients:
+            input_map, state_map = _first_order_maps(n0, n1, d1, self._length)
+            self._input_maps.append(input_map)
+            self._state_maps.append(state_map)
+
+    def select(self, index: int) -> None:
+        """Use the Cpre of controller ``index`` from the next sample on."""
+        self._active = index
+
+    def filter_ahead(self, r_future_um: np.ndarray) -> np.ndarray:
+        """Filter r(k) (advancing the state) and predict the filtered r(k+1..k+L).
+
+        Returns a view of an internal buffer, valid until the next call.
+        """
+        self._state[0] = self._r_prev_um
+        self._state[1] = self._out_prev_um
+        np.dot(self._input_maps[self._active], r_future_um, out=self._out)
+        np.dot(self._state_maps[self._active], self._state, out=self._tmp)
+        self._out += self._tmp
+        self._r_prev_um = float(r_future_um[0])
+        self._out_prev_um = float(self._out[0])
+        return self._out
+
+    def filter(self, r_um: float) -> float:
+        """One sample (the :class:`cosim.components.ReferenceFilter` interface)."""
+        n0, n1, d1 = self._coefficients[self._active]
+        out = n0 * r_um + n1 * self._r_prev_um - d1 * self._out_prev_um
+        self._r_prev_um, self._out_prev_um = r_um, out
+        return out
+
+
+def _first_order_maps(n0: float, n1: float, d1: float, length: int) -> tuple[np.ndarray,
+                                                                          np.ndarray]:
+    """Matrices of ``y(j) = n0 r(j) + n1 r(j-1) - d1 y(j-1)``, j = 0..length-1.
+
+    ``y = input_map @ r + state_map @ [r(-1), y(-1)]``.
+    """
+    input_map = np.zeros((length, length))
+    state_map = np.zeros((length, 2))
+    # impulse response h(0) = n0, h(j) = (n1 - d1 n0) (-d1)^(j-1)
+    h = np.zeros(length)
+    h[0] = n0
+    if length > 1:
+        h[1:] = (n1 - d1 * n0) * (-d1) ** np.arange(length - 1)
+    for j in range(length):
+        input_map[j, : j + 1] = h[j::-1]
+    powers = (-d1) ** np.arange(length)
+    state_map[:, 0] = n1 * powers
+    state_map[:, 1] = -d1 * powers
+    return input_map, state_map

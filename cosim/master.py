@@ -1,0 +1,214 @@
+"""The fixed-step master: steps plant, reference filter, controller and estimator at T.
+
+The master composes components through their interfaces only (:mod:`cosim.components`,
+:class:`cosim.controllers.BankController`) and records every signal into arrays allocated
+before the first step.
+
+One step k (t = k T), coupling ``"direct"`` (default)
+    1. read the plant: y(k), y_true(k), the active true plant;
+    2. stop if y or y_true is not finite or beyond ``divergence_limit_um``;
+    3. filter the reference (Cpre, if any) over r(k) .. r(k + lookahead);
+    4. the controller computes v(k) from the (filtered) reference and y(k);
+    5. the plant is stepped over [t, t + T] with v(k) held (ZOH);
+    6. the estimator takes (y(k), v(k)); every ``update_period_samples`` samples its newest
+       estimate goes through the guard and, when accepted, to the controller (which adapts
+       its PIs) and to the pre-compensator (redesigned for the new model and gains).  An
+       estimator that raises is counted and skipped: the loop goes on with the last good model.
+Coupling ``"delayed"``
+    The plant gets the controller's output one step late, v_applied(k) = v(k - 1) (v(-1) = 0):
+    what a master such as libcosim does, which transfers values between FMUs only after all of
+    them have stepped.  The recorded ``v_volt`` is always the voltage applied to the plant.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from cosim.components import Estimator, Plant
+from cosim.controllers import BankController, PrecompensatorBank
+from cosim.plants import PlantModel
+
+COUPLINGS = ("direct", "delayed")
+PROGRESS_CHUNK = 1000
+
+
+@dataclass
+class MasterRecord:
+    """Everything the master recorded; arrays hold ``steps_done`` samples (t = k T)."""
+
+    t_s: np.ndarray
+    r_um: np.ndarray
+    r_filtered_um: np.ndarray
+    y_um: np.ndarray
+    y_true_um: np.ndarray
+    v_volt: np.ndarray
+    controller: np.ndarray
+    plant_index: np.ndarray
+    model_pzk: np.ndarray
+    """Predictor model in use at each sample as columns p1, p2 (rad/s), z (rad/s), k."""
+    complete: bool = True
+    message: str = ""
+    steps_done: int = 0
+    model_updates: int = 0
+    rejected_estimates: int = 0
+    estimator_failures: int = 0
+    first_estimator_error: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def switch_count(self) -> int:
+        """Number of changes of the applied controller."""
+        return int(np.count_nonzero(np.diff(self.controller))) if self.controller.size else 0
+
+
+def model_pzk(model: PlantModel) -> tuple[float, float, float, float]:
+    """``(p1, p2, z, k)`` of a model, NaN poles when they are complex."""
+    try:
+        return model.poles_zero_gain()
+    except ValueError:
+        return math.nan, math.nan, -model.b0 / model.b1, model.b1
+
+
+def _allocate(steps: int, sample_time_s: float) -> MasterRecord:
+    empty = np.full(steps, np.nan)
+    return MasterRecord(
+        t_s=np.arange(steps) * sample_time_s,
+        r_um=empty.copy(), r_filtered_um=empty.copy(), y_um=empty.copy(),
+        y_true_um=empty.copy(), v_volt=empty.copy(),
+        controller=np.zeros(steps, dtype=np.int64), plant_index=np.zeros(steps, dtype=np.int64),
+        model_pzk=np.full((steps, 4), np.nan),
+    )
+
+
+def _truncate(record: MasterRecord, steps_done: int) -> MasterRecord:
+    for name in ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt", "controller",
+                 "plant_index", "model_pzk"):
+        setattr(record, name, getattr(record, name)[:steps_done])
+    record.steps_done = steps_done
+    return record
+
+
+def run_master(plant: Plant, controller: BankController, reference_um: np.ndarray, *,
+               sample_time_s: float, steps: int, model: PlantModel,
+               estimator: Estimator | None = None, guard=None,
+               prefilter: PrecompensatorBank | None = None, update_period_samples: int = 10,
+               coupling: str = "direct", divergence_limit_um: float = 200.0,
+               progress=None) -> MasterRecord:
+    """Run the closed loop for ``steps`` samples and return the record.
+
+    Parameters
+    ----------
+    plant : Plant
+        Stepped with the held voltage (V); read for y and y_true (um).
+    controller : BankController
+        The supervisor or a fixed PI.
+    reference_um : ndarray
+        r at t = k T for k = 0 .. steps - 1 + ``controller.lookahead_samples`` (um).
+    sample_time_s : float
+        T, s.
+    steps : int
+        Number of master steps.
+    model : PlantModel
+        The controller's model at the start (G0), recorded until an estimate replaces it.
+    estimator : Estimator, optional
+        Fed (y(k), v(k)) every sample (M.E.).
+    guard : optional
+        ``guard.accept(model) -> PlantModel | None`` and ``guard.rejected_count``; without a
+        guard, estimates with a pole in the closed right half plane are rejected.
+    prefilter : PrecompensatorBank, optional
+        Cpre on the reference path.
+    update_period_samples : int
+        Estimates reach the controllers every this many samples.
+    coupling : {"direct", "delayed"}
+    divergence_limit_um : float
+        Stop (record marked incomplete) when |y| exceeds this or y is not finite.
+    progress : optional
+        A tqdm-like object; ``update(n)`` is called every :data:`PROGRESS_CHUNK` steps.
+    """
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
+    lookahead = int(controller.lookahead_samples)
+    if reference_um.shape[0] < steps + lookahead:
+        raise ValueError(f"reference has {reference_um.shape[0]} samples, need "
+                         f"{steps + lookahead}")
+    record = _allocate(steps, sample_time_s)
+    r_rec, rf_rec, y_rec = record.r_um, record.r_filtered_um, record.y_um
+    yt_rec, v_rec = record.y_true_um, record.v_volt
+    c_rec, p_rec = record.controller, record.plant_index
+    model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
+    rejected_unguarded = 0
+    delayed = coupling == "delayed"
+    v_held_volt = 0.0
+    limit = float(divergence_limit_um)
+    steps_done = steps
+    for k in range(steps):
+        sample = plant.read()
+        y_um = sample.y_um
+        y_rec[k] = y_um
+        yt_rec[k] = sample.y_true_um
+        p_rec[k] = sample.active_index
+        r_ahead = reference_um[k: k + lookahead + 1]
+        r_rec[k] = r_ahead[0]
+        if not (abs(y_um) <= limit and abs(sample.y_true_um) <= limit):
+            record.complete = False
+            record.message = (f"run diverged at t = {k * sample_time_s:.6g} s: y = {y_um:.6g} um"
+                              f" (limit |y| <= {limit:g} um); data kept up to this sample")
+            steps_done = k + 1
+            break
+        if prefilter is not None:
+            r_ahead = prefilter.filter_ahead(r_ahead)
+        rf_rec[k] = r_ahead[0]
+        v_cmd_volt = controller.command(r_ahead, y_um)
+        active = controller.active_controller
+        c_rec[k] = active
+        if prefilter is not None:
+            prefilter.select(active)
+        v_volt = v_held_volt if delayed else v_cmd_volt
+        v_held_volt = v_cmd_volt
+        v_rec[k] = v_volt
+        try:
+            plant.step(v_volt, sample_time_s)
+        except ValueError as exc:
+            record.complete = False
+            record.message = f"run stopped at t = {k * sample_time_s:.6g} s: plant refused a step ({exc})"
+            steps_done = k + 1
+            break
+        if estimator is not None:
+            estimate = None
+            try:
+                estimate = estimator.update(y_um, v_volt)
+            except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last model
+                record.estimator_failures += 1
+                if not record.first_estimator_error:
+                    record.first_estimator_error = (f"t = {k * sample_time_s:.6g} s: "
+                                                    f"{type(exc).__name__}: {exc}")
+            if estimate is not None and (k + 1) % update_period_samples == 0:
+                if guard is not None:
+                    accepted = guard.accept(estimate)
+                elif estimate.is_stable():
+                    accepted = estimate
+                else:
+                    accepted, rejected_unguarded = None, rejected_unguarded + 1
+                if accepted is not None:
+                    controller.set_model(accepted)
+                    if prefilter is not None:
+                        prefilter.set_model(accepted, *controller.gains)
+                    record.model_updates += 1
+                    model_changes.append((k + 1, model_pzk(accepted)))
+        if progress is not None and (k + 1) % PROGRESS_CHUNK == 0:
+            progress.update(PROGRESS_CHUNK)
+    record.rejected_estimates = rejected_unguarded + (
+        int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
+    _fill_models(record.model_pzk, model_changes)
+    return _truncate(record, steps_done)
+
+
+def _fill_models(out: np.ndarray, changes: list[tuple[int, tuple[float, float, float, float]]]
+                 ) -> None:
+    """Forward-fill the model parameters from the list of (first sample, parameters)."""
+    for (start, params), (stop, _) in zip(changes, changes[1:] + [(out.shape[0], None)]):
+        out[start:stop] = params

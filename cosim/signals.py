@@ -1,0 +1,220 @@
+"""Reference signals r(t) in um: square, ramp, sine, step, chirp and a CSV table.
+
+Each reference is a small frozen dataclass with ``samples(t_s) -> ndarray`` evaluating r at an
+array of times (s).  The master evaluates the whole run (plus the supervisor's horizon) once,
+before the first step, so the per-step path only slices a precomputed array.
+
+Conventions: amplitudes and offsets in um, frequencies in Hz, times in s.  Every signal is
+defined for all t >= 0 (beyond the run's duration too: the supervisor looks ahead).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import UserError
+
+
+@dataclass(frozen=True)
+class Square:
+    """Square wave between ``low_um`` and ``high_um``.
+
+    Low on ``[0, first_rise_s)``, then high for half a period, low for half a period, and so on:
+    r(t) = high for ``((t - first_rise_s) mod period_s) < period_s / 2`` and t >= first_rise_s.
+    The study's square: 0 <-> 10 um, period 3 s, first rising edge at 1.5 s.
+    """
+
+    low_um: float = 0.0
+    high_um: float = 10.0
+    period_s: float = 3.0
+    first_rise_s: float = 1.5
+
+    kind = "square"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s, dtype=float)
+        # Half a sample of tolerance so an edge at k T falls on sample k despite rounding.
+        phase_s = np.mod(t_s - self.first_rise_s + 1e-9, self.period_s)
+        high = (t_s + 1e-9 >= self.first_rise_s) & (phase_s < self.period_s / 2.0)
+        return np.where(high, self.high_um, self.low_um)
+
+    def rising_edges_s(self, duration_s: float) -> np.ndarray:
+        """Times of the rising edges in ``[0, duration_s)``, s."""
+        count = max(0, math.ceil((duration_s - self.first_rise_s) / self.period_s))
+        return self.first_rise_s + self.period_s * np.arange(count)
+
+
+@dataclass(frozen=True)
+class Step:
+    """Step from ``initial_um`` to ``final_um`` at ``time_s``."""
+
+    initial_um: float = 0.0
+    final_um: float = 10.0
+    time_s: float = 0.0
+
+    kind = "step"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s, dtype=float)
+        return np.where(t_s + 1e-9 >= self.time_s, self.final_um, self.initial_um)
+
+
+@dataclass(frozen=True)
+class Ramp:
+    """Ramp ``r = initial_um + slope_um_per_s (t - start_s)`` for t >= start_s, initial before.
+
+    With ``final_um`` set the ramp holds that value once it reaches it (a ramp that stops).
+    """
+
+    slope_um_per_s: float = 20.0
+    start_s: float = 0.0
+    initial_um: float = 0.0
+    final_um: float | None = None
+
+    kind = "ramp"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s, dtype=float)
+        r = self.initial_um + self.slope_um_per_s * np.maximum(t_s - self.start_s, 0.0)
+        if self.final_um is not None:
+            r = np.minimum(r, self.final_um) if self.slope_um_per_s >= 0 else np.maximum(
+                r, self.final_um
+            )
+        return r
+
+
+@dataclass(frozen=True)
+class Sine:
+    """Sinusoid ``r = offset_um + amplitude_um sin(2 pi frequency_hz t + phase_deg)``."""
+
+    amplitude_um: float = 10.0
+    frequency_hz: float = 2.0
+    offset_um: float = 0.0
+    phase_deg: float = 0.0
+
+    kind = "sine"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s, dtype=float)
+        angle = 2.0 * math.pi * self.frequency_hz * t_s + math.radians(self.phase_deg)
+        return self.offset_um + self.amplitude_um * np.sin(angle)
+
+
+@dataclass(frozen=True)
+class Chirp:
+    """Linear chirp ``offset + amplitude sin(2 pi (f0 t + (f1 - f0) t^2 / (2 sweep_s)))``.
+
+    The instantaneous frequency goes linearly from ``f0_hz`` at t = 0 to ``f1_hz`` at
+    ``sweep_s`` and stays at ``f1_hz`` afterwards (phase continuous).
+    """
+
+    amplitude_um: float = 5.0
+    f0_hz: float = 0.5
+    f1_hz: float = 8.0
+    sweep_s: float = 5.0
+    offset_um: float = 0.0
+
+    kind = "chirp"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        t_s = np.asarray(t_s, dtype=float)
+        rate = (self.f1_hz - self.f0_hz) / self.sweep_s
+        t_in = np.minimum(t_s, self.sweep_s)
+        cycles = self.f0_hz * t_in + 0.5 * rate * t_in**2 + self.f1_hz * (t_s - t_in)
+        return self.offset_um + self.amplitude_um * np.sin(2.0 * math.pi * cycles)
+
+
+@dataclass(frozen=True)
+class CsvTable:
+    """A reference read from a CSV file of ``t_s, r_um`` rows, linearly interpolated.
+
+    The table holds after its last row.  :func:`read_reference_csv` validates the file.
+    ``path`` is kept as written in the scenario (relative paths are resolved against the
+    scenario's folder by the loader into ``resolved``).
+    """
+
+    path: str
+    resolved: Path
+    t_s: tuple[float, ...]
+    r_um: tuple[float, ...]
+
+    kind = "csv"
+
+    def samples(self, t_s: np.ndarray) -> np.ndarray:
+        return np.interp(np.asarray(t_s, dtype=float), self.t_s, self.r_um)
+
+
+Reference = Square | Step | Ramp | Sine | Chirp | CsvTable
+
+
+def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """Read and validate a reference table: two numeric columns ``t_s, r_um``.
+
+    An optional first header row (non-numeric) is skipped.  Refused, with a message naming the
+    file and the row: fewer than two rows, a row without exactly two values, an empty or
+    non-numeric or non-finite value, times that do not increase strictly, a first time other
+    than 0, and a *gap*: an interval longer than twice the median interval of the table.
+
+    Returns
+    -------
+    (t_s, r_um) : tuple of tuples of float
+    """
+    try:
+        text = path.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise UserError(f"{where}: cannot read reference CSV {path} ({exc})") from None
+    rows = [row for row in csv.reader(text.splitlines()) if row and any(c.strip() for c in row)]
+    times: list[float] = []
+    values: list[float] = []
+    for number, row in enumerate(rows, start=1):
+        if number == 1 and not _is_number(row[0]):
+            continue
+        if len(row) != 2:
+            raise UserError(
+                f"{path}: row {number} has {len(row)} values, expected 2 (t_s, r_um) ({where})"
+            )
+        for cell in row:
+            if not _is_number(cell) or not math.isfinite(float(cell)):
+                raise UserError(
+                    f"{path}: row {number}: {cell.strip()!r} is not a finite number "
+                    f"(gap or bad value; expected t_s, r_um) ({where})"
+                )
+        times.append(float(row[0]))
+        values.append(float(row[1]))
+    if len(times) < 2:
+        raise UserError(f"{path}: expected at least 2 rows of t_s, r_um ({where})")
+    t = np.asarray(times)
+    if t[0] != 0.0:
+        raise UserError(f"{path}: the first time is {t[0]:g} s, expected 0 ({where})")
+    dt = np.diff(t)
+    if np.any(dt <= 0):
+        row = int(np.argmax(dt <= 0)) + 2
+        raise UserError(f"{path}: times must increase strictly; row {row} does not ({where})")
+    median_dt = float(np.median(dt))
+    if np.any(dt > 2.0 * median_dt):
+        i = int(np.argmax(dt > 2.0 * median_dt))
+        raise UserError(
+            f"{path}: gap between t = {t[i]:g} s and t = {t[i + 1]:g} s (longer than twice the "
+            f"median interval {median_dt:g} s) ({where})"
+        )
+    return tuple(times), tuple(values)
+
+
+def _is_number(cell: str) -> bool:
+    try:
+        float(cell)
+    except ValueError:
+        return False
+    return True
+
+
+def reference_frequency_hz(reference: Reference) -> float | None:
+    """The frequency a pre-compensator is designed at: a sine's frequency, else None."""
+    if isinstance(reference, Sine):
+        return reference.frequency_hz
+    return None

@@ -1,0 +1,262 @@
+"""The switching supervisor of SPEC section 4: an M^SP-sequence receding-horizon predictor.
+
+At every decision time kT the supervisor predicts the closed loop (plant model + PI bank) over
+the horizon ``k+1 .. k+HP`` for each of the M^SP candidate sequences (slot lengths as equal as
+possible, the first ones longer: 20 = 7 + 7 + 6) and applies the sequence with the smallest
+predicted tracking cost ``J = sqrt(mean_j (r(k+j) - y(k+j))^2)``, j = 1..HP (the sampled form
+of SPEC's integral; y(k) is measured and common to all sequences).
+
+Prediction state (ours)
+    The plant model, discretised by ZOH at T, is written as the difference equation
+    ``y(k+1) = -a1d y(k) - a2d y(k-1) + b1d v(k) + b2d v(k-1)``; its state at k is the measured
+    ``[y(k), y(k-1), v(k-1)]`` (a dead-beat observer: the prediction restarts from the
+    measurements each sample, so a model change needs no state transfer).  The controller
+    state is the bank's own (shared integrator or velocity form, :mod:`cosim.controllers`).
+Vectorised
+    The predicted errors of all sequences are linear in ``w = [state; r(k..k+HP)]``:
+    ``E = P w`` with P of shape (M^SP HP, n_state + HP + 1), built once per model (batched
+    over sequences) and applied with one matrix-vector product per decision into
+    preallocated buffers.
+Decision period
+    ``"every_sample"`` (default): re-decide every sample and apply the first sample of the best
+    sequence; ``"slot_boundary"``: decide, then apply the first slot's controller for the
+    whole first slot.
+Switching hysteresis (off by default) and ties
+    With ``switch_hysteresis = h > 0`` the active controller changes only when the best cost
+    is below ``(1 - h)`` times the best cost among sequences that start with the active one.
+    Always (h = 0 too): a change needs the best squared cost to be lower than the best one
+    that keeps the active controller by more than a relative 1e-9 plus (1e-9 um)^2 per sample,
+    so round-off never decides; otherwise the lowest-index sequence of least cost wins.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import scipy.linalg
+
+from cosim.controllers import AdaptFunction, PIBank, adapt_bank, pi_state_space
+from cosim.plants import PlantModel
+
+PLANT_STATES = 3  # [y(k), y(k-1), v(k-1)]
+TIE_REL = 1e-9
+"""Relative cost difference below which two sequences tie (the active controller is kept)."""
+TIE_ABS_UM2 = 1e-18
+"""Per-sample squared error (um^2) below which costs tie: (1e-9 um)^2, far below resolution."""
+
+
+def slot_lengths(horizon_samples: int, slots: int) -> tuple[int, ...]:
+    """Split HP samples into SP near-equal consecutive slots, longer ones first (20, 3 -> 7, 7, 6)."""
+    if slots < 1 or horizon_samples < slots:
+        raise ValueError(f"need 1 <= slots <= horizon_samples, got {slots}, {horizon_samples}")
+    base, extra = divmod(horizon_samples, slots)
+    return tuple(base + 1 if i < extra else base for i in range(slots))
+
+
+def candidate_sequences(controller_count: int, slots: int) -> np.ndarray:
+    """All M^SP sequences, lexicographic (0 = first controller), shape (M^SP, SP)."""
+    return np.array(list(itertools.product(range(controller_count), repeat=slots)), dtype=int)
+
+
+def discrete_arx(model: PlantModel, sample_time_s: float) -> tuple[float, float, float, float]:
+    """ZOH discretisation of ``model`` as ``(a1d, a2d, b1d, b2d)``.
+
+    ``y(k+1) + a1d y(k) + a2d y(k-1) = b1d v(k) + b2d v(k-1)`` (y in um, v in V).
+    """
+    # Observer canonical form x1' = -a1 x1 + x2 + b1 v, x2' = -a0 x1 + b0 v, y = x1, and
+    # [Phi Gamma; 0 1] = expm([A B; 0 0] T).  Then y(z)/v(z) = C (zI - Phi)^-1 Gamma, i.e.
+    # a1d = -trace Phi, a2d = det Phi, b1d = Gamma1, b2d = Phi12 Gamma2 - Phi22 Gamma1.
+    augmented = np.array([[-model.a1, 1.0, model.b1], [-model.a0, 0.0, model.b0],
+                          [0.0, 0.0, 0.0]]) * sample_time_s
+    exp = scipy.linalg.expm(augmented)
+    phi, gamma = exp[:2, :2], exp[:2, 2]
+    a1d = -(phi[0, 0] + phi[1, 1])
+    a2d = phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
+    return float(a1d), float(a2d), float(gamma[0]), float(phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0])
+
+
+def closed_loop_matrices(arx: tuple[float, float, float, float], ac: np.ndarray,
+                         bc: np.ndarray, cc: np.ndarray, dc: np.ndarray) -> tuple[np.ndarray,
+                                                                                 np.ndarray]:
+    """One-step closed-loop maps of each controller: ``z' = F[i] z + G[i] r``.
+
+    ``z = [y(k), y(k-1), v(k-1), x_c]``, ``e = r - y(k)``, ``v = Cc x_c + Dc e``.
+    """
+    a1d, a2d, b1d, b2d = arx
+    a_plant = np.array([[-a1d, -a2d, b2d], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    b_plant = np.array([b1d, 0.0, 1.0])
+    m, nc = bc.shape
+    nz = PLANT_STATES + nc
+    f = np.zeros((m, nz, nz))
+    g = np.zeros((m, nz))
+    for i in range(m):
+        f[i, :PLANT_STATES, :PLANT_STATES] = a_plant
+        f[i, :PLANT_STATES, 0] -= b_plant * dc[i]
+        f[i, :PLANT_STATES, PLANT_STATES:] = np.outer(b_plant, cc[i])
+        f[i, PLANT_STATES:, 0] = -bc[i]
+        f[i, PLANT_STATES:, PLANT_STATES:] = ac[i]
+        g[i, :PLANT_STATES] = b_plant * dc[i]
+        g[i, PLANT_STATES:] = bc[i]
+    return f, g
+
+
+def prediction_matrix(f: np.ndarray, g: np.ndarray, lengths: tuple[int, ...]) -> np.ndarray:
+    """Matrix P with ``errors = P @ [z0; r(k..k+HP)]``, shape (M^SP, HP, nz + HP + 1).
+
+    Sequences are in the order of :func:`candidate_sequences` (lexicographic), slot ``l``
+    lasting ``lengths[l]`` samples; ``errors[s, j-1] = r(k+j) - y(k+j)`` for j = 1..HP.
+    The closed loop is propagated once per distinct prefix (M, M^2, ... prefixes per slot),
+    batched over prefixes.
+    """
+    m, nz = f.shape[0], f.shape[1]
+    slots = len(lengths)
+    horizon = sum(lengths)
+    nw = nz + horizon + 1
+    sequences = m**slots
+    errors = np.zeros((sequences, horizon, nw))
+    z_map = np.zeros((1, nz, nw))
+    z_map[0, :, :nz] = np.eye(nz)
+    j = 0
+    for level, length in enumerate(lengths):
+        prefixes = z_map.shape[0]
+        z_map = np.repeat(z_map, m, axis=0)  # prefix q continues with controller q % m
+        f_sel = np.tile(f, (prefixes, 1, 1))
+        g_sel = np.tile(g, (prefixes, 1))
+        slot_errors = np.zeros((prefixes * m, length, nw))
+        for i in range(length):
+            z_map = np.matmul(f_sel, z_map)
+            z_map[:, :, nz + j] += g_sel
+            slot_errors[:, i, nz + j + 1] = 1.0
+            slot_errors[:, i, :] -= z_map[:, 0, :]
+            j += 1
+        errors[:, j - length: j, :] = np.repeat(slot_errors, m ** (slots - 1 - level), axis=0)
+    return errors
+
+
+class Supervisor:
+    """The switching controller: the PI bank plus the receding-horizon selector.
+
+    Parameters
+    ----------
+    kp, ki : sequence of float
+        Published gains of the bank (f, m, s), V/um and V/(um s).
+    sample_time_s : float
+        T, s.
+    nominal : PlantModel
+        G0, the first predictor model and the reference model of the adaptation.
+    horizon_samples, slots : int
+        HP and SP.
+    decision : {"every_sample", "slot_boundary"}
+    integrator : {"shared", "velocity"}
+    switch_hysteresis : float
+        Relative cost advantage needed to change controller (0 = off).
+    adapt : callable, optional
+        ``adapt(kp, ki, nominal, estimate) -> (kp, ki)``; used by :meth:`set_model`.
+    """
+
+    def __init__(self, kp, ki, sample_time_s: float, nominal: PlantModel, *,
+                 horizon_samples: int = 20, slots: int = 3, decision: str = "every_sample",
+                 integrator: str = "shared", switch_hysteresis: float = 0.0,
+                 adapt: AdaptFunction | None = None):
+        if decision not in ("every_sample", "slot_boundary"):
+            raise ValueError(f"decision must be every_sample or slot_boundary, got {decision!r}")
+        self.sample_time_s = float(sample_time_s)
+        self.horizon_samples = int(horizon_samples)
+        self.lookahead_samples = self.horizon_samples
+        self.slot_lengths = slot_lengths(self.horizon_samples, slots)
+        self.decision = decision
+        self.integrator = integrator
+        self.switch_hysteresis = float(switch_hysteresis)
+        self._keep_factor = (1.0 - self.switch_hysteresis) ** 2 * (1.0 - TIE_REL)
+        self._kp0 = [float(x) for x in kp]
+        self._ki0 = [float(x) for x in ki]
+        self._nominal = nominal
+        self._adapt = adapt
+        self._bank = PIBank(kp, ki, sample_time_s, integrator)
+        self.sequences = candidate_sequences(self._bank.size, slots)
+        self._first = self.sequences[:, 0].copy()
+        self._first_list = [int(i) for i in self._first]
+        self._stay_masks = [self._first == i for i in range(self._bank.size)]
+        nc = 1 if integrator == "shared" else 2
+        self._nz = PLANT_STATES + nc
+        count = len(self.sequences)
+        self._w = np.zeros(self._nz + self.horizon_samples + 1)
+        self._errors = np.zeros(count * self.horizon_samples)
+        self._errors_2d = self._errors.reshape(count, self.horizon_samples)
+        self._cost_sum = np.zeros(count)
+        self._ones = np.ones(self.horizon_samples)
+        self._y_prev_um = 0.0
+        self._v_prev_volt = 0.0
+        self._active = 0
+        self._hold_left = 0
+        self.model = nominal
+        self._rebuild(nominal)
+
+    # -- the Controller interface ------------------------------------------------------------
+
+    @property
+    def active_controller(self) -> int:
+        """0-based index of the PI applied at the last :meth:`command`."""
+        return self._active
+
+    @property
+    def gains(self) -> tuple[np.ndarray, np.ndarray]:
+        """The bank's current (possibly adapted) ``(kp, ki)``."""
+        return self._bank.gains
+
+    @property
+    def costs_um(self) -> np.ndarray:
+        """Predicted RMSE (um) of every sequence at the last decision."""
+        return np.sqrt(self._cost_sum / self.horizon_samples)
+
+    def command(self, r_future_um: np.ndarray, y_um: float) -> float:
+        """Decide (when due) and return v(k) in V.
+
+        ``r_future_um`` holds r(k) .. r(k+HP) (HP + 1 samples).
+        """
+        if self._hold_left <= 0:
+            self._decide(r_future_um, y_um)
+        self._hold_left -= 1
+        v_volt = self._bank.step(self._active, float(r_future_um[0]) - y_um)
+        self._y_prev_um = y_um
+        self._v_prev_volt = v_volt
+        return v_volt
+
+    def set_model(self, model: PlantModel) -> None:
+        """Predict with ``model`` from now on and adapt the bank's gains to it."""
+        if self._adapt is not None:
+            kp, ki = adapt_bank(self._kp0, self._ki0, self._nominal, model, self._adapt)
+            self._bank.set_gains(kp, ki)
+        self.model = model
+        self._rebuild(model)
+
+    # -- internals ---------------------------------------------------------------------------
+
+    def _rebuild(self, model: PlantModel) -> None:
+        kp, ki = self._bank.gains
+        ac, bc, cc, dc = pi_state_space(kp, ki, self.sample_time_s, self.integrator)
+        f, g = closed_loop_matrices(discrete_arx(model, self.sample_time_s), ac, bc, cc, dc)
+        errors = prediction_matrix(f, g, self.slot_lengths)
+        self._prediction = np.ascontiguousarray(errors.reshape(-1, errors.shape[2]))
+
+    def _decide(self, r_future_um: np.ndarray, y_um: float) -> None:
+        w = self._w
+        w[0] = y_um
+        w[1] = self._y_prev_um
+        w[2] = self._v_prev_volt
+        self._bank.write_state(w[PLANT_STATES:self._nz])
+        w[self._nz:] = r_future_um[: self.horizon_samples + 1]
+        np.dot(self._prediction, w, out=self._errors)
+        np.multiply(self._errors, self._errors, out=self._errors)
+        np.dot(self._errors_2d, self._ones, out=self._cost_sum)
+        best = self._cost_sum.argmin()
+        choice = self._first_list[best]
+        if choice != self._active:
+            best_sum = float(self._cost_sum[best])
+            stay = float(np.min(self._cost_sum[self._stay_masks[self._active]]))
+            # Ties (round-off, or a settled loop where every cost is ~0) keep the controller.
+            if best_sum >= self._keep_factor * stay - TIE_ABS_UM2 * self.horizon_samples:
+                choice = self._active
+        self._active = choice
+        self._hold_left = 1 if self.decision == "every_sample" else self.slot_lengths[0]
