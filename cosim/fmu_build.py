@@ -1,0 +1,338 @@
+"""Build the PZT stage plant FMU from the C template in ``fmus/`` (``cosim export fmu``).
+
+:func:`build_plant_fmu` renders ``fmus/pzt_stage`` with the plant data (``config.h`` and
+``modelDescription.xml``), compiles it with the machine's C compiler ``cc`` into
+``binaries/linux64/pzt_stage.so``, packages ``pzt_stage.fmu`` with ``sources/`` and
+``sources/buildDescription.xml`` (so ``fmpy compile`` can rebuild it), and validates it with
+``fmpy.validation``.  :func:`ensure_plant_fmu` keeps one build per content hash under the
+project's git-ignored ``build/fmu/``.
+
+The FMU (FMI 2.0, co-simulation and model exchange, model identifier ``pzt_stage``) has the
+semantics documented in :mod:`cosim.plant_sim`; its variables are listed in :data:`VARIABLES`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import string
+import subprocess
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from cosim.errors import UserError
+from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT
+from cosim.plants import PlantModel
+
+COMMAND_HELP = "render, compile, package and validate the plant FMU (pzt_stage.fmu)"
+
+MODEL_IDENTIFIER = "pzt_stage"
+FMU_NAME = f"{MODEL_IDENTIFIER}.fmu"
+BUILD_DIR = PROJECT_ROOT / "build" / "fmu"
+_MODEL_DIR = FMU_SOURCES_DIR / "pzt_stage"
+_COMMON_DIR = FMU_SOURCES_DIR / "common"
+_INCLUDE_DIR = FMU_SOURCES_DIR / "include"
+_C_SOURCES = ("model.c", "fmi2Functions.c")
+_SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-g")
+
+
+@dataclass(frozen=True)
+class Variable:
+    """One scalar variable of the model description."""
+
+    name: str
+    vr: int
+    causality: str
+    variability: str
+    type: str = "Real"
+    start: str | None = None
+    initial: str | None = None
+    unit: str | None = None
+    description: str = ""
+    derivative_of: str | None = None
+
+
+VARIABLES: tuple[Variable, ...] = (
+    Variable("v", 1, "input", "continuous", start="0", unit="V",
+             description="amplifier input voltage (held over a step)"),
+    Variable("y", 2, "output", "continuous", initial="calculated", unit="um",
+             description="measured displacement (y_true plus sensor noise)"),
+    Variable("y_true", 3, "output", "continuous", initial="exact", start="0", unit="um",
+             description="true displacement, state x1"),
+    Variable("plant_index", 4, "output", "discrete", type="Integer", initial="calculated",
+             description="1-based index of the active plant"),
+    Variable("x2", 5, "local", "continuous", initial="exact", start="0", unit="um/s",
+             description="second state of the observer canonical form"),
+    Variable("der(y_true)", 6, "local", "continuous", initial="calculated", unit="um/s",
+             derivative_of="y_true"),
+    Variable("der(x2)", 7, "local", "continuous", initial="calculated", unit="um/s2",
+             derivative_of="x2"),
+    Variable("hysteresis", 8, "local", "discrete", initial="calculated", unit="V",
+             description="Bouc-Wen state h; the plant is driven by v_sat - h"),
+    Variable("active_index", 10, "parameter", "fixed", type="Integer", initial="exact",
+             start="4", description="active plant when switch_period = 0"),
+    Variable("switch_period", 11, "parameter", "fixed", initial="exact", start="0", unit="s",
+             description="random plant redraw period (0 = off)"),
+    Variable("switch_seed", 12, "parameter", "fixed", type="Integer", initial="exact",
+             start="0", description="seed of the plant redraw"),
+    Variable("noise_std", 13, "parameter", "fixed", initial="exact", start="0", unit="um",
+             description="sensor noise standard deviation"),
+    Variable("noise_seed", 14, "parameter", "fixed", type="Integer", initial="exact", start="0",
+             description="seed of the sensor noise"),
+    Variable("v_min", 15, "parameter", "fixed", initial="exact", start="-INF", unit="V",
+             description="amplifier saturation, lower limit"),
+    Variable("v_max", 16, "parameter", "fixed", initial="exact", start="INF", unit="V",
+             description="amplifier saturation, upper limit"),
+    Variable("bw_alpha", 17, "parameter", "fixed", initial="exact", start="0",
+             description="Bouc-Wen alpha (0 with beta = gamma = 0: off)"),
+    Variable("bw_beta", 18, "parameter", "fixed", initial="exact", start="0", unit="1/V",
+             description="Bouc-Wen beta"),
+    Variable("bw_gamma", 19, "parameter", "fixed", initial="exact", start="0", unit="1/V",
+             description="Bouc-Wen gamma"),
+    Variable("bw_substeps", 20, "parameter", "fixed", type="Integer", initial="exact",
+             start="16", description="RK4 sub-steps over one change of the held input"),
+    Variable("gain_drift", 21, "parameter", "fixed", initial="exact", start="0", unit="1/s",
+             description="the plant gain is scaled by 1 + gain_drift t"),
+    Variable("n_plants", 22, "parameter", "fixed", type="Integer", initial="exact",
+             start="{N_PLANTS}", description="plants 1..n_plants take part"),
+)
+"""The fixed variables; the plant coefficients ``G<i>.b1 .b0 .a1 .a0`` follow (vr 100 + 4(i-1) + c)."""
+
+PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
+PLANT_VR_BASE = 100
+
+_UNITS = {
+    "V": 'kg="1" m="2" s="-3" A="-1"',
+    "um": 'm="1" factor="1e-6"',
+    "um/s": 'm="1" s="-1" factor="1e-6"',
+    "um/s2": 'm="1" s="-2" factor="1e-6"',
+    "s": 's="1"',
+    "1/s": 's="-1"',
+    "1/V": 'kg="-1" m="-2" s="3" A="1"',
+}
+
+
+def plant_variables(plants: Sequence[PlantModel]) -> list[Variable]:
+    """The parameters ``G<i>.<coefficient>`` of the candidate plants (defaults from ``plants``)."""
+    out = []
+    for i, model in enumerate(plants):
+        for c, name in enumerate(PLANT_COEFFICIENTS):
+            out.append(Variable(
+                f"G{i + 1}.{name}", PLANT_VR_BASE + 4 * i + c, "parameter", "fixed",
+                initial="exact", start=repr(float(getattr(model, name))),
+                description=f"{model.name}: {name} of (b1 s + b0) / (s^2 + a1 s + a0)",
+            ))
+    return out
+
+
+def _xml_escape(text: str) -> str:
+    return text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;").replace('"', "&quot;")
+
+
+def _variable_xml(var: Variable, index_of: dict[str, int], n_plants: int) -> str:
+    attrs = [f'name="{_xml_escape(var.name)}"', f'valueReference="{var.vr}"']
+    if var.description:
+        attrs.append(f'description="{_xml_escape(var.description)}"')
+    attrs += [f'causality="{var.causality}"', f'variability="{var.variability}"']
+    if var.initial:
+        attrs.append(f'initial="{var.initial}"')
+    inner = []
+    if var.start is not None:
+        inner.append(f'start="{var.start.replace("{N_PLANTS}", str(n_plants))}"')
+    if var.unit:
+        inner.append(f'unit="{var.unit}"')
+    if var.derivative_of:
+        inner.append(f'derivative="{index_of[var.derivative_of]}"')
+    return (f'    <ScalarVariable {" ".join(attrs)}>\n'
+            f'      <{var.type} {" ".join(inner)}/>\n    </ScalarVariable>')
+
+
+def render_model_description(plants: Sequence[PlantModel], token: str) -> str:
+    """The FMI 2.0 ``modelDescription.xml`` text for ``plants``."""
+    variables = list(VARIABLES) + plant_variables(plants)
+    index_of = {v.name: i + 1 for i, v in enumerate(variables)}
+    body = "\n".join(_variable_xml(v, index_of, len(plants)) for v in variables)
+    units = "\n".join(f'    <Unit name="{name}"><BaseUnit {base}/></Unit>'
+                      for name, base in _UNITS.items())
+    outputs = [v.name for v in variables if v.causality == "output"]
+    derivatives = [v.name for v in variables if v.derivative_of]
+    initial = sorted(index_of[v.name] for v in variables
+                     if (v.causality == "output" and v.initial == "calculated") or v.derivative_of)
+    template = string.Template((_MODEL_DIR / "modelDescription.xml.in").read_text())
+    return template.substitute(
+        INSTANTIATION_TOKEN=token,
+        MODEL_IDENTIFIER=MODEL_IDENTIFIER,
+        UNITS=units,
+        VARIABLES=body,
+        OUTPUTS="\n".join(f'      <Unknown index="{index_of[n]}"/>' for n in outputs),
+        DERIVATIVES="\n".join(f'      <Unknown index="{index_of[n]}"/>' for n in derivatives),
+        INITIAL_UNKNOWNS="\n".join(f'      <Unknown index="{i}"/>' for i in initial),
+    )
+
+
+def render_config_h(plants: Sequence[PlantModel], token: str) -> str:
+    """``config.h`` with the number of plants and their default coefficients."""
+    rows = ", ".join(
+        "{" + ", ".join(repr(float(getattr(m, c))) for c in PLANT_COEFFICIENTS) + "}"
+        for m in plants
+    )
+    template = string.Template((_MODEL_DIR / "config.h.in").read_text())
+    return template.substitute(INSTANTIATION_TOKEN=token, N_PLANTS=len(plants),
+                               DEFAULT_PLANTS=rows)
+
+
+def _template_files() -> list[Path]:
+    return sorted([*_MODEL_DIR.iterdir(), *_COMMON_DIR.iterdir(), *_INCLUDE_DIR.iterdir()])
+
+
+def content_hash(plants: Sequence[PlantModel], fmi_version: int, sanitize: bool) -> str:
+    """SHA-256 of the template sources, the plant data and the build options."""
+    digest = hashlib.sha256()
+    for path in _template_files():
+        digest.update(path.name.encode())
+        digest.update(path.read_bytes())
+    for m in plants:
+        digest.update(repr((m.name, m.b1, m.b0, m.a1, m.a0)).encode())
+    digest.update(repr((fmi_version, sanitize)).encode())
+    return digest.hexdigest()
+
+
+def _default_plants() -> tuple[PlantModel, ...]:
+    from cosim.plants import load_plant_set
+
+    return load_plant_set().identified
+
+
+def render_sources(src_dir: Path, plants: Sequence[PlantModel], token: str) -> None:
+    """Write the complete ``sources/`` folder (rendered templates, shared code, FMI headers)."""
+    src_dir.mkdir(parents=True, exist_ok=True)
+    (src_dir / "config.h").write_text(render_config_h(plants, token))
+    for name in ("model.c", "buildDescription.xml"):
+        shutil.copy2(_MODEL_DIR / name, src_dir / name)
+    for path in (*_COMMON_DIR.iterdir(), *_INCLUDE_DIR.iterdir()):
+        shutil.copy2(path, src_dir / path.name)
+
+
+def compile_binary(src_dir: Path, out_so: Path, sanitize: bool) -> None:
+    """Compile ``sources/`` into a shared object with ``cc``; a failure raises UserError."""
+    compiler = shutil.which("cc")
+    if compiler is None:
+        raise UserError("cosim export fmu: no C compiler 'cc' on PATH (expected gcc or clang)")
+    out_so.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-I", str(src_dir),
+           "-o", str(out_so), *(str(src_dir / s) for s in _C_SOURCES), "-lm"]
+    if sanitize:
+        cmd[1:1] = list(_SANITIZE_FLAGS)
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise UserError(
+            f"{_MODEL_DIR.relative_to(PROJECT_ROOT)}: the C compiler failed "
+            f"(exit {result.returncode}):\n{result.stderr.strip()}"
+        )
+
+
+def _package(stage: Path, fmu_path: Path) -> None:
+    with zipfile.ZipFile(fmu_path, "w", zipfile.ZIP_DEFLATED) as zf:
+        for path in sorted(stage.rglob("*")):
+            if path.is_file():
+                zf.write(path, path.relative_to(stage).as_posix())
+
+
+def validate_fmu(fmu_path: Path) -> None:
+    """Run ``fmpy.validation.validate_fmu``; any problem raises UserError listing them."""
+    from fmpy.validation import validate_fmu as fmpy_validate
+
+    problems = fmpy_validate(str(fmu_path))
+    if problems:
+        raise UserError(f"{fmu_path}: fmpy validation failed:\n" + "\n".join(problems))
+
+
+def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = False,
+                    plants: Sequence[PlantModel] | None = None) -> Path:
+    """Render, compile, package and validate ``out_dir/pzt_stage.fmu``.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Folder to write ``pzt_stage.fmu`` into (created if missing).  The FMU is built in a
+        temporary folder and moved into place, so a failure leaves nothing half-written.
+    fmi_version : int
+        2 (FMI 2.0).  FMI 3.0 is not implemented yet and raises UserError.
+    sanitize : bool
+        Compile with ``-fsanitize=address,undefined`` (a test build: load it with the ASan
+        runtime preloaded).
+    plants : sequence of PlantModel, optional
+        The candidate plants (default: the ten of ``models/plants.toml``).
+
+    Returns
+    -------
+    Path
+        The FMU.
+    """
+    if fmi_version != 2:
+        raise UserError(f"--fmi-version {fmi_version}: only FMI 2 is implemented (expected 2)")
+    plants = tuple(plants) if plants is not None else _default_plants()
+    if not plants:
+        raise UserError("build_plant_fmu: no plants given (expected at least one)")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    digest = content_hash(plants, fmi_version, sanitize)
+    token = "{" + str(uuid.UUID(bytes=bytes.fromhex(digest[:32]))) + "}"
+    with tempfile.TemporaryDirectory(prefix=".pzt_stage-", dir=out_dir) as tmp:
+        stage = Path(tmp) / "stage"
+        src = stage / "sources"
+        render_sources(src, plants, token)
+        (stage / "modelDescription.xml").write_text(render_model_description(plants, token))
+        compile_binary(src, stage / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so", sanitize)
+        tmp_fmu = Path(tmp) / FMU_NAME
+        _package(stage, tmp_fmu)
+        validate_fmu(tmp_fmu)
+        final = out_dir / FMU_NAME
+        os.replace(tmp_fmu, final)
+    return final
+
+
+def ensure_plant_fmu(sanitize: bool = False, plants: Sequence[PlantModel] | None = None) -> Path:
+    """The default plant FMU under ``build/fmu/<hash>/``, built when absent or stale.
+
+    The key is the hash of the template sources, the plant data and the options; two processes
+    calling this at once each build in a temporary folder and the first rename wins.
+    """
+    plants = tuple(plants) if plants is not None else _default_plants()
+    key = content_hash(plants, 2, sanitize)[:16]
+    final_dir = BUILD_DIR / key
+    fmu = final_dir / FMU_NAME
+    if fmu.is_file():
+        return fmu
+    BUILD_DIR.mkdir(parents=True, exist_ok=True)
+    tmp_dir = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=BUILD_DIR))
+    try:
+        build_plant_fmu(tmp_dir, sanitize=sanitize, plants=plants)
+        try:
+            os.rename(tmp_dir, final_dir)
+        except OSError:
+            if not fmu.is_file():
+                raise
+    finally:
+        shutil.rmtree(tmp_dir, ignore_errors=True)
+    return fmu
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("--out", default="build/fmu", metavar="DIR",
+                        help="folder for pzt_stage.fmu (default: build/fmu)")
+    parser.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
+                        help="FMI version (2; 3 is not implemented yet)")
+    parser.add_argument("--sanitize", action="store_true",
+                        help="test build with -fsanitize=address,undefined")
+
+
+def run_command(args) -> int:
+    fmu = build_plant_fmu(Path(args.out), fmi_version=args.fmi_version, sanitize=args.sanitize)
+    print(f"wrote {fmu} (FMI 2.0 co-simulation + model exchange, validated by fmpy)")
+    return 0

@@ -1,0 +1,84 @@
+/* The FMI-neutral model interface, in the style of the Modelica Reference FMUs.
+ *
+ * A model (config.h + model.c) knows nothing of FMI calling conventions: it provides start
+ * values, parameter checks, get/set by value reference, continuous states and derivatives,
+ * a time-event update and a co-simulation step.  fmi2Functions.c (and later fmi3Functions.c)
+ * map the FMI entry points onto these, check the calling sequence and log illegal calls.
+ *
+ * The copyable part of an instance is SimState (time, mode, model data, counters), so an FMU
+ * state is one struct copy and its serialisation is its bytes behind a small header.
+ */
+#ifndef COSIM_MODEL_H
+#define COSIM_MODEL_H
+
+#include <stdbool.h>
+#include <stddef.h>
+#include <stdint.h>
+
+#include "config.h"
+
+typedef enum { OK, Warning, Discard, Error, Fatal } Status;
+
+typedef enum { ModelExchange, CoSimulation } InterfaceType;
+
+typedef enum {
+    StartAndEnd        = 1 << 0,
+    Instantiated       = 1 << 1,
+    InitializationMode = 1 << 2,
+    EventMode          = 1 << 3,
+    ContinuousTimeMode = 1 << 4,
+    StepComplete       = 1 << 5,
+    StepInProgress     = 1 << 6,
+    StepFailed         = 1 << 7,
+    StepCanceled       = 1 << 8,
+    Terminated         = 1 << 9,
+    ErrorState         = 1 << 10,
+    FatalState         = 1 << 11
+} ModelState;
+
+typedef void (*LogFunction)(void *environment, const char *instanceName, Status status,
+                            const char *category, const char *message);
+
+/* Everything that an FMU state saves: a plain struct without pointers. */
+typedef struct {
+    double time;
+    ModelState state;
+    bool newDiscreteStatesNeeded;
+    bool terminateSimulation;
+    bool valuesChanged;
+    bool nextEventTimeDefined;
+    double nextEventTime;
+    ModelData data;
+} SimState;
+
+typedef struct {
+    const char *instanceName;
+    InterfaceType type;
+    void *environment;
+    LogFunction log;
+    bool loggingOn;
+    SimState s;
+} ModelInstance;
+
+/* model.c */
+void setStartValues(ModelInstance *comp);
+Status validateParameters(ModelInstance *comp); /* at the end of initialization mode */
+Status initializeModel(ModelInstance *comp);    /* after validateParameters */
+Status getFloat64(ModelInstance *comp, ValueReference vr, double *value);
+Status setFloat64(ModelInstance *comp, ValueReference vr, double value);
+Status getInt32(ModelInstance *comp, ValueReference vr, int32_t *value);
+Status setInt32(ModelInstance *comp, ValueReference vr, int32_t value);
+bool isInput(ValueReference vr);
+void getContinuousStates(ModelInstance *comp, double x[], size_t nx);
+Status setContinuousStates(ModelInstance *comp, const double x[], size_t nx);
+void getDerivatives(ModelInstance *comp, double dx[], size_t nx);
+void getNominals(ModelInstance *comp, double nominals[], size_t nx);
+void eventUpdate(ModelInstance *comp);         /* ME: time events (plant redraw) */
+void completedIntegratorStep(ModelInstance *comp);
+Status doStep(ModelInstance *comp, double h);  /* CS: one communication step of size h */
+
+/* fmi*Functions.c */
+void logError(ModelInstance *comp, const char *format, ...);
+void logEvent(ModelInstance *comp, const char *format, ...);
+
+#endif
