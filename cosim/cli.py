@@ -22,6 +22,7 @@ from cosim.errors import UserError
 # (command words, module).  Keep the order: it is the order of `cosim --help`.
 COMMANDS: list[tuple[tuple[str, ...], str]] = [
     (("sweep",), "cosim.sweep"),
+    (("export", "fmu"), "cosim.fmu_build"),
 ]
 
 
