@@ -672,14 +672,15 @@ def _prepare_destination(dest: Path) -> tuple[Path, bool]:
 
 def _extract_entries(path, archive, dest: Path, limits: FmuLimits) -> None:
     """Write every entry under ``dest``, counting the bytes actually unpacked."""
-    total = [0]
+    remaining_bytes = limits.max_unpacked_bytes
     for info in archive.infolist():
         parts = info.filename.rstrip("/").split("/")
         if info.is_dir():
             _make_folders(path, dest, parts, info)
             continue
         folder = _make_folders(path, dest, parts[:-1], info)
-        _write_entry(path, archive, info, folder / parts[-1], limits, total)
+        allowed_bytes = min(info.file_size, limits.entry_bytes, remaining_bytes)
+        remaining_bytes -= _write_entry(path, archive, info, folder / parts[-1], allowed_bytes)
 
 
 def _make_folders(path, dest: Path, parts, info) -> Path:
@@ -712,9 +713,8 @@ def _check_inside(path, dest: Path, target: Path, info) -> None:
         )
 
 
-def _write_entry(path, archive, info, target: Path, limits: FmuLimits, total: list[int]) -> None:
-    """Copy one entry to a new file, refusing more bytes than declared or than the limits."""
-    allowed = min(info.file_size, limits.entry_bytes)
+def _write_entry(path, archive, info, target: Path, allowed_bytes: int) -> int:
+    """Copy one entry to a new file, refusing more than ``allowed_bytes``; the bytes written."""
     flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
     written = 0
     try:
@@ -722,12 +722,10 @@ def _write_entry(path, archive, info, target: Path, limits: FmuLimits, total: li
         with os.fdopen(descriptor, "wb") as out, archive.open(info) as stream:
             while chunk := stream.read(_CHUNK_BYTES):
                 written += len(chunk)
-                total[0] += len(chunk)
-                if written > allowed or total[0] > limits.max_unpacked_bytes:
+                if written > allowed_bytes:
                     raise UserError(
                         f"{path}: entry '{info.filename}' unpacks to more than it declared or "
-                        f"the limits allow ({min(allowed, limits.max_unpacked_bytes)} bytes); "
-                        "expected an honest archive"
+                        f"the limits allow ({allowed_bytes} bytes); expected an honest archive"
                     )
                 out.write(chunk)
     except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError) as exc:
@@ -736,6 +734,7 @@ def _write_entry(path, archive, info, target: Path, limits: FmuLimits, total: li
         raise UserError(
             f"{path}: entry '{info.filename}': cannot write '{target}' ({exc})"
         ) from None
+    return written
 
 
 def _remove_written(dest: Path, created: bool) -> None:

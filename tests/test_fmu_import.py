@@ -150,19 +150,33 @@ def write_fmu(path: Path, entries) -> Path:
     return path
 
 
-def set_encrypted_flag(path: Path, name: str) -> None:
-    """Set bit 0 of the general purpose flags of entry ``name`` in both of its headers."""
-    raw = bytearray(path.read_bytes())
+def central_header_offset(raw: bytes, name: str) -> int:
+    """Offset of the central-directory header of entry ``name`` in the archive bytes."""
     encoded = name.encode()
-    with zipfile.ZipFile(path) as archive:
-        local = archive.getinfo(name).header_offset
-    raw[local + 6] |= 0x1
     central = raw.find(b"PK\x01\x02")
     while central >= 0:
         length = int.from_bytes(raw[central + 28:central + 30], "little")
         if raw[central + 46:central + 46 + length] == encoded:
-            raw[central + 8] |= 0x1
+            return central
         central = raw.find(b"PK\x01\x02", central + 4)
+    raise AssertionError(f"no central header for {name}")
+
+
+def set_encrypted_flag(path: Path, name: str) -> None:
+    """Set bit 0 of the general purpose flags of entry ``name`` in both of its headers."""
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        local = archive.getinfo(name).header_offset
+    raw[local + 6] |= 0x1
+    raw[central_header_offset(raw, name) + 8] |= 0x1
+    path.write_bytes(bytes(raw))
+
+
+def set_declared_size(path: Path, name: str, size: int) -> None:
+    """Make the central directory lie about the unpacked size of entry ``name``."""
+    raw = bytearray(path.read_bytes())
+    central = central_header_offset(raw, name)
+    raw[central + 24:central + 28] = size.to_bytes(4, "little")
     path.write_bytes(bytes(raw))
 
 
@@ -472,6 +486,23 @@ def test_extraction_that_fails_midway_removes_what_it_wrote(tmp_path, trap_libra
 
     with pytest.raises(UserError, match=r"'resources/zz_data.bin' is corrupt"):
         safe_extract_fmu(fmu, dest)
+
+    assert not dest.exists()
+    assert_nothing_ran_or_leaked(tmp_path, before, marker, touched=("work",))
+
+
+def test_an_entry_that_unpacks_beyond_its_declared_size_is_cut_off_and_removed(tmp_path, trap_library):
+    """The central directory says 1000 bytes, the data is 4 MiB of zeros: extraction stops."""
+    library, marker = trap_library
+    fmu = write_fmu(tmp_path / "in" / "liar.fmu", {**good_entries(library), "resources/zeros.bin": bytes(4 * MIB)})
+    set_declared_size(fmu, "resources/zeros.bin", 1000)
+    assert inspect_plant_fmu(fmu, max_unpacked_bytes=MIB).unpacked_bytes < MIB
+    dest = tmp_path / "work" / "extracted"
+    dest.parent.mkdir()
+    before = snapshot(tmp_path)
+
+    with pytest.raises(UserError, match=r"'resources/zeros.bin' (is corrupt|unpacks to more)"):
+        safe_extract_fmu(fmu, dest, max_unpacked_bytes=MIB)
 
     assert not dest.exists()
     assert_nothing_ran_or_leaked(tmp_path, before, marker, touched=("work",))
