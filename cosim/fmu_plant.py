@@ -1,0 +1,178 @@
+"""The plant FMU as a :class:`cosim.components.Plant`, stepped through fmpy's ``FMU2Slave``.
+
+:class:`FmuPlant` extracts the FMU once, looks its value references up once, sets the
+parameters from a :class:`cosim.components.PlantConfig` and then only sets ``v``, calls
+``fmi2DoStep`` and gets ``y``, ``y_true`` and ``plant_index`` per step.  Its semantics are
+those of :class:`cosim.plant_sim.LtiPlant` (see that module), to rounding (~1e-12 relative).
+A call the FMU refuses (``fmi2Error``) raises ``ValueError`` with the FMU's log message.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+from pathlib import Path
+
+from cosim.components import PlantConfig, PlantSample
+from cosim.plant_sim import validate_config
+
+_PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
+
+
+class FmuPlant:
+    """The PZT stage FMU (``pzt_stage.fmu``) driven by fmpy, as a Plant.
+
+    Parameters
+    ----------
+    config : PlantConfig
+        Models, redraw schedule, noise, saturation, hysteresis and drift; the FMU must have been
+        built with at least ``len(config.plants)`` plant slots.
+    fmu_path : Path, optional
+        The FMU; default: :func:`cosim.fmu_build.ensure_plant_fmu` (built on first use).
+    """
+
+    def __init__(self, config: PlantConfig, fmu_path: Path | str | None = None):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        validate_config(config)
+        if fmu_path is None:
+            from cosim.fmu_build import ensure_plant_fmu
+
+            fmu_path = ensure_plant_fmu()
+        fmu_path = Path(fmu_path)
+        if not fmu_path.is_file():
+            raise ValueError(f"{fmu_path}: no such FMU file")
+        self._messages: list[str] = []
+        self._slave = None
+        self._unzip_dir = tempfile.mkdtemp(prefix="pzt_stage-")
+        try:
+            md = read_model_description(str(fmu_path))
+            self._vr = {v.name: v.valueReference for v in md.modelVariables}
+            n_slots = sum(1 for name in self._vr if name.endswith(".b1"))
+            if len(config.plants) > n_slots:
+                raise ValueError(
+                    f"{fmu_path}: the FMU has {n_slots} plant slots, the configuration "
+                    f"{len(config.plants)} plants (build it with plants=...)"
+                )
+            extract(str(fmu_path), self._unzip_dir)
+            self._slave = FMU2Slave(
+                guid=md.guid, unzipDirectory=self._unzip_dir,
+                modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant",
+            )
+            self._slave.instantiate(callbacks=self._callbacks())
+            self._slave.setupExperiment(startTime=0.0)
+            self._slave.enterInitializationMode()
+            self._set_parameters(config)
+            self._call(self._slave.exitInitializationMode)
+        except BaseException:
+            self.close()
+            raise
+        self._vr_in = [self._vr["v"]]
+        self._vr_real_out = [self._vr["y"], self._vr["y_true"]]
+        self._vr_int_out = [self._vr["plant_index"]]
+        self._t_s = 0.0
+        self._closed = False
+
+    # -- public API -------------------------------------------------------------------------
+    @property
+    def time_s(self) -> float:
+        """Current time, s."""
+        return self._t_s
+
+    @property
+    def slave(self):
+        """The underlying ``fmpy.fmi2.FMU2Slave`` (for FMU state get/set and serialisation)."""
+        return self._slave
+
+    def read(self) -> PlantSample:
+        """Measured and true displacement (um) and the active plant (1-based)."""
+        if self._closed:
+            raise ValueError("FmuPlant.read() after close()")
+        y_um, y_true_um = self._slave.getReal(self._vr_real_out)
+        (index,) = self._slave.getInteger(self._vr_int_out)
+        return PlantSample(y_um=y_um, y_true_um=y_true_um, active_index=index)
+
+    def step(self, v_volt: float, dt_s: float) -> None:
+        """Hold ``v_volt`` (V) over ``[t, t + dt_s]`` and advance (``fmi2DoStep``)."""
+        if self._closed:
+            raise ValueError("FmuPlant.step() after close()")
+        self._call(self._slave.setReal, self._vr_in, [float(v_volt)])
+        self._call(self._slave.doStep, self._t_s, float(dt_s))
+        self._t_s += float(dt_s)
+
+    def close(self) -> None:
+        """Terminate and free the FMU instance and delete the extracted files."""
+        slave, self._slave = getattr(self, "_slave", None), None
+        self._closed = True
+        if slave is not None:
+            try:
+                slave.terminate()
+            except Exception:  # noqa: BLE001 - terminate is refused after an error; free anyway
+                pass
+            slave.freeInstance()
+        shutil.rmtree(self._unzip_dir, ignore_errors=True)
+
+    def __enter__(self) -> "FmuPlant":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- internals --------------------------------------------------------------------------
+    def _callbacks(self):
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy import calloc, free
+        from fmpy.logging import addLoggerProxy
+        from ctypes import byref
+
+        def logger(env, instance_name, status, category, message):
+            self._messages.append(message.decode("utf-8", "replace"))
+            del self._messages[:-20]
+
+        callbacks = fmi2CallbackFunctions()
+        callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+        callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(byref(callbacks))
+        self._callbacks_ref = callbacks  # keep the ctypes objects alive
+        return callbacks
+
+    def _call(self, function, *args):
+        from fmpy.fmi1 import FMICallException
+
+        self._messages.clear()
+        try:
+            return function(*args)
+        except FMICallException as exc:
+            detail = self._messages[-1] if self._messages else str(exc)
+            raise ValueError(f"pzt_stage FMU refused the call: {detail}") from None
+
+    def _set_parameters(self, config: PlantConfig) -> None:
+        reals = {
+            "switch_period": config.switch_period_s,
+            "noise_std": config.noise_std_um,
+            "v_min": config.v_min_volt,
+            "v_max": config.v_max_volt,
+            "bw_alpha": config.hysteresis.alpha,
+            "bw_beta": config.hysteresis.beta,
+            "bw_gamma": config.hysteresis.gamma,
+            "gain_drift": config.gain_drift_per_s,
+        }
+        for i, model in enumerate(config.plants):
+            for c in _PLANT_COEFFICIENTS:
+                reals[f"G{i + 1}.{c}"] = getattr(model, c)
+        ints = {
+            "n_plants": len(config.plants),
+            "active_index": config.active_index,
+            "switch_seed": config.switch_seed,
+            "noise_seed": config.noise_seed,
+        }
+        self._call(self._slave.setReal, [self._vr[k] for k in reals],
+                   [float(v) for v in reals.values()])
+        self._call(self._slave.setInteger, [self._vr[k] for k in ints], list(ints.values()))
