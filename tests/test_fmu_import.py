@@ -58,7 +58,8 @@ def trap_library(tmp_path_factory):
     output = folder / "trap.so"
     compiler = shutil.which("cc") or shutil.which("gcc")
     if compiler and sys.platform.startswith("linux"):
-        command = [compiler, "-shared", "-fPIC", f'-DMARKER="{marker}"', str(source), "-o", str(output)]
+        define = f'-DMARKER="{marker}"'
+        command = [compiler, "-shared", "-fPIC", define, str(source), "-o", str(output)]
         if subprocess.run(command, capture_output=True, timeout=60).returncode == 0:
             return output.read_bytes(), marker
     return fake_elf_library(), marker
@@ -180,11 +181,16 @@ def set_declared_size(path: Path, name: str, size: int) -> None:
     path.write_bytes(bytes(raw))
 
 
-def symlink_entry(name: str) -> zipfile.ZipInfo:
+def unix_entry(name: str, file_type: int) -> zipfile.ZipInfo:
+    """An entry carrying a Unix file type (a link, a FIFO, ...) in its external attributes."""
     info = zipfile.ZipInfo(name)
     info.create_system = 3
-    info.external_attr = (stat.S_IFLNK | 0o777) << 16
+    info.external_attr = (file_type | 0o777) << 16
     return info
+
+
+def symlink_entry(name: str) -> zipfile.ZipInfo:
+    return unix_entry(name, stat.S_IFLNK)
 
 
 def snapshot(root: Path) -> dict:
@@ -194,7 +200,8 @@ def snapshot(root: Path) -> dict:
         for name in dirs + files:
             full = Path(folder) / name
             info = os.lstat(full)
-            found[str(full.relative_to(root))] = (stat.S_IFMT(info.st_mode), info.st_size, info.st_mtime_ns)
+            key = str(full.relative_to(root))
+            found[key] = (stat.S_IFMT(info.st_mode), info.st_size, info.st_mtime_ns)
     return found
 
 
@@ -250,7 +257,12 @@ def _symlink(lib, tmp):
 def _symlinked_binary(lib, tmp):
     entries = good_entries(lib)
     del entries[FMI2_BINARY]
-    return list(entries.items()) + [(symlink_entry(FMI2_BINARY), str(tmp / "elsewhere.so").encode())]
+    link = (symlink_entry(FMI2_BINARY), str(tmp / "elsewhere.so").encode())
+    return list(entries.items()) + [link]
+
+
+def _fifo(lib, tmp):
+    return list(good_entries(lib).items()) + [(unix_entry("resources/pipe", stat.S_IFIFO), b"")]
 
 
 def _duplicate(lib, tmp):
@@ -266,7 +278,8 @@ def _encrypted(lib, tmp):
 
 
 def _too_big_in_total(lib, tmp):
-    return {**good_entries(lib), "resources/a.bin": bytes(MIB // 2), "resources/b.bin": bytes(MIB // 2)}
+    half = bytes(MIB // 2)
+    return {**good_entries(lib), "resources/a.bin": half, "resources/b.bin": half}
 
 
 def _too_big_entry(lib, tmp):
@@ -357,7 +370,8 @@ def _with_variables(*variables):
 def _other_platform_only(lib, tmp):
     entries = good_entries(lib)
     del entries[FMI2_BINARY]
-    return {**entries, f"binaries/win64/{IDENTIFIER}.dll": b"MZ\x90\x00", "binaries/darwin64/plant.dylib": b"\xcf\xfa"}
+    others = {"binaries/win64/plant.dll": b"MZ\x90", "binaries/darwin64/plant.dylib": b"\xcf"}
+    return {**entries, **others}
 
 
 def _binary_of_other_identifier(lib, tmp):
@@ -373,7 +387,8 @@ def _not_elf(lib, tmp):
 def _wrong_machine(lib, tmp):
     ident = b"\x7fELF" + bytes([2, 1, 1]) + bytes(9)
     foreign = 183 if platform.machine() != "aarch64" else 62
-    return {**good_entries(lib), FMI2_BINARY: ident + struct.pack("<HHI", 3, foreign, 1) + bytes(64)}
+    header = ident + struct.pack("<HHI", 3, foreign, 1)
+    return {**good_entries(lib), FMI2_BINARY: header + bytes(64)}
 
 
 HOSTILE = {
@@ -385,18 +400,25 @@ HOSTILE = {
     "control character": (_control_char, {}, ["control character"]),
     "symlink entry": (_symlink, {}, ["'resources/link'", "symbolic link"]),
     "symlink as the binary": (_symlinked_binary, {}, [FMI2_BINARY, "symbolic link"]),
+    "FIFO entry": (_fifo, {}, ["'resources/pipe' is a special file"]),
     "duplicate entry": (_duplicate, {}, ["'modelDescription.xml' appears twice"]),
     "file and folder": (_file_and_folder, {}, ["'resources' is both a file and a folder"]),
     "encrypted entry": (_encrypted, {}, ["'resources/secret.bin' is encrypted"]),
     "beyond total size limit": (
-        _too_big_in_total, {"max_unpacked_bytes": MIB}, ["'resources/b.bin'", f"{MIB} bytes in total"]
+        _too_big_in_total,
+        {"max_unpacked_bytes": MIB},
+        ["'resources/b.bin'", f"{MIB} bytes in total"],
     ),
     "beyond per-entry limit": (
-        _too_big_entry, {"max_entry_bytes": MIB}, ["'resources/zeros.bin' unpacks to 2097152 bytes", "per entry"]
+        _too_big_entry,
+        {"max_entry_bytes": MIB},
+        ["'resources/zeros.bin' unpacks to 2097152 bytes", "per entry"],
     ),
     "zip bomb ratio": (_bomb_ratio, {}, ["'resources/zeros.bin' expands", "zip-bomb ratio"]),
     "too many entries": (_too_many_entries, {"max_entries": 10}, ["34 entries", "at most 10"]),
-    "missing modelDescription.xml": (_no_model_description, {}, ["'modelDescription.xml' is missing"]),
+    "missing modelDescription.xml": (
+        _no_model_description, {}, ["'modelDescription.xml' is missing"]
+    ),
     "broken XML": (_broken_xml, {}, ["not well-formed XML"]),
     "binary garbage as XML": (_binary_garbage_xml, {}, ["modelDescription.xml", "expected"]),
     "external entity (XXE)": (_external_entity, {}, ["declares a DTD or entities"]),
@@ -409,12 +431,17 @@ HOSTILE = {
         _fmi3_wrong_folder, {"allow_fmi3": True}, [f"expected entry '{FMI3_BINARY}'", fmpy.platform]
     ),
     "no CoSimulation": (_no_co_simulation, {}, ["no CoSimulation interface"]),
-    "model identifier not a C identifier": (_bad_identifier, {}, ["'../../evil' is not a C identifier"]),
+    "model identifier not a C identifier": (
+        _bad_identifier, {}, ["'../../evil' is not a C identifier"]
+    ),
     "missing v": (_without("v"), {}, ["variable 'v' is missing", "causality 'input'"]),
     "missing y": (_without("y"), {}, ["variable 'y' is missing", "causality 'output'"]),
     "v is an output": (
         _with_variables(("v", 1, "output", "Real"), ("y", 2, "output", "Real")), {},
-        ["variable 'v' has causality 'output'", "expected a scalar Real variable with causality 'input'"],
+        [
+            "variable 'v' has causality 'output'",
+            "expected a scalar Real variable with causality 'input'",
+        ],
     ),
     "y is an Integer": (
         _with_variables(("v", 1, "input", "Real"), ("y", 2, "output", "Integer")), {},
@@ -424,19 +451,28 @@ HOSTILE = {
         _with_variables(("v", 1, "input", "Real"), ("y", 1, "output", "Real")), {},
         ["share value reference 1"],
     ),
-    "required extra output missing": (_with_variables(*DEFAULT_VARIABLES), {"required_outputs": ("y", "y_true")},
-                                      ["variable 'y_true' is missing"]),
-    "other platforms only": (
-        _other_platform_only, {}, [f"expected entry '{FMI2_BINARY}'", "platforms present: darwin64, win64"]
+    "required extra output missing": (
+        _with_variables(*DEFAULT_VARIABLES),
+        {"required_outputs": ("y", "y_true")},
+        ["variable 'y_true' is missing"],
     ),
-    "binary of another identifier": (_binary_of_other_identifier, {}, [f"expected entry '{FMI2_BINARY}'"]),
+    "other platforms only": (
+        _other_platform_only,
+        {},
+        [f"expected entry '{FMI2_BINARY}'", "platforms present: darwin64, win64"],
+    ),
+    "binary of another identifier": (
+        _binary_of_other_identifier, {}, [f"expected entry '{FMI2_BINARY}'"]
+    ),
     "binary not ELF": (_not_elf, {}, [FMI2_BINARY, "not an ELF file"]),
     "binary for another machine": (_wrong_machine, {}, [FMI2_BINARY, "ELF machine"]),
 }
 
 
 @pytest.mark.parametrize("case", sorted(HOSTILE), ids=sorted(HOSTILE))
-def test_hostile_archive_is_refused_before_anything_runs_or_is_written(case, tmp_path, trap_library):
+def test_hostile_archive_is_refused_before_anything_runs_or_is_written(
+    case, tmp_path, trap_library
+):
     library, marker = trap_library
     build, options, fragments = HOSTILE[case]
     fmu = write_fmu(tmp_path / "in" / "foreign.fmu", build(library, tmp_path))
@@ -491,10 +527,11 @@ def test_extraction_that_fails_midway_removes_what_it_wrote(tmp_path, trap_libra
     assert_nothing_ran_or_leaked(tmp_path, before, marker, touched=("work",))
 
 
-def test_an_entry_that_unpacks_beyond_its_declared_size_is_cut_off_and_removed(tmp_path, trap_library):
+def test_an_entry_that_unpacks_beyond_its_declared_size_is_cut_off(tmp_path, trap_library):
     """The central directory says 1000 bytes, the data is 4 MiB of zeros: extraction stops."""
     library, marker = trap_library
-    fmu = write_fmu(tmp_path / "in" / "liar.fmu", {**good_entries(library), "resources/zeros.bin": bytes(4 * MIB)})
+    entries = {**good_entries(library), "resources/zeros.bin": bytes(4 * MIB)}
+    fmu = write_fmu(tmp_path / "in" / "liar.fmu", entries)
     set_declared_size(fmu, "resources/zeros.bin", 1000)
     assert inspect_plant_fmu(fmu, max_unpacked_bytes=MIB).unpacked_bytes < MIB
     dest = tmp_path / "work" / "extracted"
@@ -554,7 +591,8 @@ def test_valid_fmu_extracts_inside_the_folder_only(tmp_path, trap_library):
 
 def test_valid_fmi3_fmu_is_accepted_when_allowed(tmp_path, trap_library):
     library, marker = trap_library
-    fmu = write_fmu(tmp_path / "good3.fmu", {"modelDescription.xml": fmi3_xml(), FMI3_BINARY: library})
+    entries = {"modelDescription.xml": fmi3_xml(), FMI3_BINARY: library}
+    fmu = write_fmu(tmp_path / "good3.fmu", entries)
 
     info = inspect_plant_fmu(fmu, allow_fmi3=True)
 
