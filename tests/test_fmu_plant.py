@@ -1,0 +1,263 @@
+"""Co-simulation tests of the plant FMU: fmpy validation, fmpy CS and ME against the exact
+discrete response, libcosim as a second master, parity with the in-process LtiPlant, FMU state
+get/set/serialise, seeded noise and refused input.  The FMU is built once per session."""
+
+import math
+import os
+
+import control
+import numpy as np
+import pytest
+
+from cosim.components import PlantConfig
+from cosim.fmu_build import build_plant_fmu, validate_fmu
+from cosim.fmu_plant import FmuPlant
+from cosim.plant_sim import LtiPlant
+from cosim.plants import load_plant_set
+
+H_S = 1e-3
+PLANTS = load_plant_set().identified
+NOISY_REDRAW = PlantConfig(plants=PLANTS, switch_period_s=0.05, switch_seed=11,
+                           noise_std_um=0.01, noise_seed=4)
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="session")
+def fmu(tmp_path_factory):
+    return build_plant_fmu(tmp_path_factory.mktemp("fmu"))
+
+
+def _swept_sine(n):
+    t = np.arange(n) * H_S
+    return 2.0 * np.sin(2 * np.pi * (1.0 + 100.0 * t) * t) + 1.0
+
+
+def _run(plant, v_volt):
+    out = []
+    for v in v_volt:
+        s = plant.read()
+        out.append((s.y_um, s.y_true_um, s.active_index))
+        plant.step(v, H_S)
+    return np.array(out)
+
+
+def _rel_err(a, b):
+    return np.max(np.abs(np.asarray(a) - b)) / np.max(np.abs(b))
+
+
+def test_fmpy_validation_finds_nothing(fmu):
+    validate_fmu(fmu)  # raises on any problem
+    import zipfile
+
+    names = zipfile.ZipFile(fmu).namelist()
+    for required in ("modelDescription.xml", "binaries/linux64/pzt_stage.so",
+                     "sources/buildDescription.xml", "sources/model.c",
+                     "sources/fmi2Functions.c", "sources/config.h"):
+        assert required in names
+
+
+@pytest.mark.parametrize("index", range(1, 11))
+def test_cs_step_and_swept_sine_equal_exact_zoh_response(fmu, index):
+    g_d = control.c2d(PLANTS[index - 1].tf(), H_S, "zoh")
+    n = 500
+    t = np.arange(n) * H_S
+    with FmuPlant(PlantConfig(plants=PLANTS, active_index=index), fmu) as plant:
+        got = _run(plant, np.concatenate([np.ones(n), _swept_sine(n)]))
+    _, y_step = control.forced_response(g_d, T=t, U=np.ones(n))
+    assert _rel_err(got[:n, 1], y_step) < 1e-9
+    # the sine starts from the step's final state: simulate the whole input as the reference
+    _, y_all = control.forced_response(g_d, T=np.arange(2 * n) * H_S,
+                                       U=np.concatenate([np.ones(n), _swept_sine(n)]))
+    assert _rel_err(got[:, 1], y_all) < 1e-9
+    assert set(got[:, 2]) == {index}
+
+
+def test_fmpy_simulate_fmu_cs_with_output_interval(fmu):
+    import fmpy
+
+    result = fmpy.simulate_fmu(str(fmu), stop_time=0.3, step_size=H_S, output_interval=H_S,
+                               start_values={"v": 1.0, "active_index": 2}, output=["y_true"])
+    g_d = control.c2d(PLANTS[1].tf(), H_S, "zoh")
+    _, y_ref = control.forced_response(g_d, T=result["time"], U=np.ones(len(result)))
+    assert _rel_err(result["y_true"], y_ref) < 1e-9
+
+
+def test_model_exchange_cvode_matches_exact_response(fmu):
+    import fmpy
+
+    period = 0.1
+    result = fmpy.simulate_fmu(
+        str(fmu), fmi_type="ModelExchange", solver="CVode", relative_tolerance=1e-10,
+        stop_time=0.5, output_interval=H_S,
+        start_values={"v": 1.0, "switch_period": period, "switch_seed": 3},
+        output=["y_true", "plant_index"],
+    )
+    # fmpy records event times twice; keep the last row of each time
+    times, last = np.unique(result["time"][::-1], return_index=True)
+    rows = result[::-1][last]
+    with LtiPlant(PlantConfig(plants=PLANTS, switch_period_s=period, switch_seed=3)) as ref:
+        ref_rows = _run(ref, np.ones(len(times)))
+    assert np.allclose(times, np.arange(len(times)) * H_S, atol=1e-12)
+    assert np.array_equal(rows["plant_index"], ref_rows[:, 2])
+    assert len(set(ref_rows[:, 2])) > 1
+    assert _rel_err(rows["y_true"], ref_rows[:, 1]) < 1e-6
+
+
+def test_fmu_plant_equals_lti_plant_over_a_noisy_random_redraw_run(fmu):
+    v = np.random.default_rng(1).normal(0.0, 1.0, 2000)
+    with FmuPlant(NOISY_REDRAW, fmu) as fmu_plant, LtiPlant(NOISY_REDRAW) as lti:
+        a, b = _run(fmu_plant, v), _run(lti, v)
+    assert np.array_equal(a[:, 2], b[:, 2])
+    assert len(set(a[:, 2])) > 3
+    assert _rel_err(a[:, 1], b[:, 1]) < 1e-9
+    assert np.max(np.abs(a[:, 0] - b[:, 0])) < 1e-9 * np.max(np.abs(b[:, 1]))
+    assert np.std(a[:, 0] - a[:, 1]) == pytest.approx(0.01, rel=0.1)
+
+
+def test_noise_reproducible_from_seed_and_seeds_differ(fmu):
+    def noise(seed):
+        cfg = PlantConfig(plants=PLANTS, noise_std_um=0.01, noise_seed=seed)
+        with FmuPlant(cfg, fmu) as plant:
+            got = _run(plant, np.ones(300))
+        return got[:, 0] - got[:, 1]
+
+    a, b, c = noise(7), noise(7), noise(8)
+    assert np.array_equal(a, b)
+    assert not np.allclose(a, c)
+
+
+def test_fmu_state_get_set_and_serialize_reproduce_the_continuation(fmu):
+    v = np.random.default_rng(2).normal(0.0, 1.0, 400)
+    with FmuPlant(NOISY_REDRAW, fmu) as plant:
+        _run(plant, v[:200])
+        slave = plant.slave
+        state = slave.getFMUstate()
+        blob = slave.serializeFMUstate(state)
+        t_saved = plant.time_s
+        first = _run(plant, v[200:])
+        slave.setFMUstate(state)
+        plant._t_s = t_saved
+        again = _run(plant, v[200:])
+        restored = slave.deSerializeFMUstate(blob)
+        slave.setFMUstate(restored)
+        plant._t_s = t_saved
+        third = _run(plant, v[200:])
+        slave.freeFMUstate(state)
+        slave.freeFMUstate(restored)
+    assert np.array_equal(first, again)
+    assert np.array_equal(first, third)
+
+
+@pytest.mark.parametrize("v, dt, fragment", [
+    (math.nan, H_S, "input v = nan"),
+    (math.inf, H_S, "input v = inf"),
+    (1.0, 0.0, "step size 0"),
+    (1.0, -H_S, "step size -0.001"),
+])
+def test_bad_input_is_refused_with_a_log_message(fmu, v, dt, fragment):
+    with FmuPlant(PlantConfig(plants=PLANTS), fmu) as plant:
+        plant.step(1.0, H_S)
+        before = plant.read()
+        with pytest.raises(ValueError, match=fragment):
+            plant.step(v, dt)
+        assert plant.read() == before
+        assert math.isfinite(plant.read().y_um)
+
+
+def _raw_slave(fmu, tmp_path):
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    md = read_model_description(str(fmu))
+    unzip = extract(str(fmu), str(tmp_path / "x"))
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier="pzt_stage")
+    return slave, {v.name: v.valueReference for v in md.modelVariables}
+
+
+@pytest.mark.parametrize("ints, reals, fragment", [
+    ({"active_index": 11}, {}, "active_index = 11 is out of range"),
+    ({"active_index": 0}, {}, "active_index = 0 is out of range"),
+    ({}, {"v_min": 2.0, "v_max": 1.0}, "expected v_min <= v_max"),
+])
+def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, reals, fragment):
+    from fmpy.fmi1 import FMICallException
+
+    cfg_messages = []
+    slave, vr = _raw_slave(fmu, tmp_path)
+    plant = FmuPlant.__new__(FmuPlant)
+    plant._messages = cfg_messages
+    slave.instantiate(callbacks=plant._callbacks())
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    if ints:
+        slave.setInteger([vr[k] for k in ints], list(ints.values()))
+    if reals:
+        slave.setReal([vr[k] for k in reals], list(reals.values()))
+    with pytest.raises(FMICallException):
+        slave.exitInitializationMode()
+    assert any(fragment in m for m in cfg_messages)
+    slave.freeInstance()
+
+
+def test_call_out_of_sequence_is_refused_and_logged(fmu, tmp_path):
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    slave, vr = _raw_slave(fmu, tmp_path)
+    plant = FmuPlant.__new__(FmuPlant)
+    plant._messages = messages
+    slave.instantiate(callbacks=plant._callbacks())
+    with pytest.raises(FMICallException):
+        slave.doStep(0.0, H_S)  # before initialisation
+    assert any("fmi2DoStep: illegal call sequence" in m for m in messages)
+    slave.setupExperiment(startTime=0.0)
+    slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    with pytest.raises(FMICallException):
+        slave.setInteger([vr["active_index"]], [2])  # fixed parameter after initialisation
+    assert any("fixed parameter" in m for m in messages)
+    slave.doStep(0.0, H_S)
+    slave.terminate()
+    with pytest.raises(FMICallException):
+        slave.doStep(H_S, H_S)  # after terminate
+    slave.freeInstance()
+
+
+def test_libcosim_steps_the_same_fmu_to_the_same_y_as_fmpy(fmu):
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimManipulator import CosimManipulator
+    from libcosimpy.CosimObserver import CosimObserver
+    from libcosimpy.CosimSlave import CosimLocalSlave
+
+    assert os.path.isfile(fmu)  # a bad path makes add_local_slave segfault
+    log_output_level(CosimLogLevel.WARNING)
+    step_ns = 1_000_000
+    execution = CosimExecution.from_step_size(step_size=step_ns)
+    slave = CosimLocalSlave(fmu_path=str(fmu), instance_name="plant")
+    index = execution.add_local_slave(local_slave=slave)
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer=observer)
+    manipulator = CosimManipulator.create_override()
+    execution.add_manipulator(manipulator=manipulator)
+    from cosim.fmu_build import VARIABLES
+
+    vr = {v.name: v.vr for v in VARIABLES}
+    execution.real_initial_value(index, vr["switch_period"], 0.05)
+    execution.integer_initial_value(index, vr["switch_seed"], 11)
+    execution.real_initial_value(index, vr["noise_std"], 0.01)
+    execution.integer_initial_value(index, vr["noise_seed"], 4)
+    v = _swept_sine(600)
+    y_cosim = []
+    for k, vk in enumerate(v):
+        manipulator.slave_real_values(index, [vr["v"]], [float(vk)])
+        assert execution.step()
+        y_cosim.append(observer.last_real_values(index, [vr["y"]])[0])
+    with FmuPlant(NOISY_REDRAW, fmu) as plant:
+        y_fmpy = []
+        for vk in v:
+            plant.step(vk, H_S)
+            y_fmpy.append(plant.read().y_um)
+    assert _rel_err(y_cosim, np.array(y_fmpy)) < 1e-12
+    del execution, slave, observer, manipulator
