@@ -21,6 +21,7 @@ from cosim.errors import UserError
 
 # (command words, module).  Keep the order: it is the order of `cosim --help`.
 COMMANDS: list[tuple[tuple[str, ...], str]] = [
+    (("run",), "cosim.runner"),
     (("sweep",), "cosim.sweep"),
     (("export", "fmu"), "cosim.fmu_build"),
 ]

@@ -7,13 +7,14 @@ before the first step.
 One step k (t = k T), coupling ``"direct"`` (default)
     1. read the plant: y(k), y_true(k), the active true plant;
     2. stop if y or y_true is not finite or beyond ``divergence_limit_um``;
-    3. filter the reference (Cpre, if any) over r(k) .. r(k + lookahead);
-    4. the controller computes v(k) from the (filtered) reference and y(k);
-    5. the plant is stepped over [t, t + T] with v(k) held (ZOH);
-    6. the estimator takes (y(k), v(k)); every ``update_period_samples`` samples its newest
-       estimate goes through the guard and, when accepted, to the controller (which adapts
-       its PIs) and to the pre-compensator (redesigned for the new model and gains).  An
-       estimator that raises is counted and skipped: the loop goes on with the last good model.
+    3. the estimator takes (y(k), v(k-1)) (the voltage applied over the last step; 0 at k = 0);
+       every ``update_period_samples`` samples (k > 0) its newest estimate goes through the
+       guard and, when accepted, to the controller (which adapts its PIs) and to the
+       pre-compensator (redesigned for the new model and gains).  An estimator that raises is
+       counted and skipped: the loop goes on with the last good model;
+    4. filter the reference (Cpre, if any) over r(k) .. r(k + lookahead);
+    5. the controller computes v(k) from the (filtered) reference and y(k);
+    6. the plant is stepped over [t, t + T] with v(k) held (ZOH).
 Coupling ``"delayed"``
     The plant gets the controller's output one step late, v_applied(k) = v(k - 1) (v(-1) = 0):
     what a master such as libcosim does, which transfers values between FMUs only after all of
@@ -140,9 +141,9 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
     model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
-    rejected_unguarded = 0
     delayed = coupling == "delayed"
     v_held_volt = 0.0
+    v_applied_volt = 0.0
     limit = float(divergence_limit_um)
     steps_done = steps
     for k in range(steps):
@@ -159,6 +160,10 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
                               f" (limit |y| <= {limit:g} um); data kept up to this sample")
             steps_done = k + 1
             break
+        if estimator is not None:
+            _feed_estimator(estimator, guard, controller, prefilter, record, model_changes,
+                            k, y_um, v_applied_volt,
+                            sample_time_s, update_period_samples)
         if prefilter is not None:
             r_ahead = prefilter.filter_ahead(r_ahead)
         rf_rec[k] = r_ahead[0]
@@ -169,7 +174,14 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
             prefilter.select(active)
         v_volt = v_held_volt if delayed else v_cmd_volt
         v_held_volt = v_cmd_volt
+        v_applied_volt = v_volt
         v_rec[k] = v_volt
+        if not math.isfinite(v_volt):
+            record.complete = False
+            record.message = (f"run diverged at t = {k * sample_time_s:.6g} s: the controller "
+                              f"gave v = {v_volt!r} V; data kept up to this sample")
+            steps_done = k + 1
+            break
         try:
             plant.step(v_volt, sample_time_s)
         except ValueError as exc:
@@ -177,34 +189,42 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
             record.message = f"run stopped at t = {k * sample_time_s:.6g} s: plant refused a step ({exc})"
             steps_done = k + 1
             break
-        if estimator is not None:
-            estimate = None
-            try:
-                estimate = estimator.update(y_um, v_volt)
-            except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last model
-                record.estimator_failures += 1
-                if not record.first_estimator_error:
-                    record.first_estimator_error = (f"t = {k * sample_time_s:.6g} s: "
-                                                    f"{type(exc).__name__}: {exc}")
-            if estimate is not None and (k + 1) % update_period_samples == 0:
-                if guard is not None:
-                    accepted = guard.accept(estimate)
-                elif estimate.is_stable():
-                    accepted = estimate
-                else:
-                    accepted, rejected_unguarded = None, rejected_unguarded + 1
-                if accepted is not None:
-                    controller.set_model(accepted)
-                    if prefilter is not None:
-                        prefilter.set_model(accepted, *controller.gains)
-                    record.model_updates += 1
-                    model_changes.append((k + 1, model_pzk(accepted)))
         if progress is not None and (k + 1) % PROGRESS_CHUNK == 0:
             progress.update(PROGRESS_CHUNK)
-    record.rejected_estimates = rejected_unguarded + (
+    record.rejected_estimates += (
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
     _fill_models(record.model_pzk, model_changes)
     return _truncate(record, steps_done)
+
+
+def _feed_estimator(estimator, guard, controller, prefilter, record: MasterRecord,
+                    model_changes: list, k: int, y_um: float, v_last_volt: float,
+                    sample_time_s: float, update_period_samples: int) -> None:
+    """Give the estimator (y(k), v(k-1)); every period hand an accepted estimate on."""
+    estimate = None
+    try:
+        estimate = estimator.update(y_um, v_last_volt)
+    except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last good model
+        record.estimator_failures += 1
+        if not record.first_estimator_error:
+            record.first_estimator_error = (f"t = {k * sample_time_s:.6g} s: "
+                                            f"{type(exc).__name__}: {exc}")
+    if estimate is None or k == 0 or k % update_period_samples != 0:
+        return
+    if guard is not None:
+        accepted = guard.accept(estimate)
+    elif estimate.is_stable():
+        accepted = estimate
+    else:
+        accepted = None
+        record.rejected_estimates += 1
+    if accepted is None:
+        return
+    controller.set_model(accepted)
+    if prefilter is not None:
+        prefilter.set_model(accepted, *controller.gains)
+    record.model_updates += 1
+    model_changes.append((k, model_pzk(accepted)))
 
 
 def _fill_models(out: np.ndarray, changes: list[tuple[int, tuple[float, float, float, float]]]

@@ -54,7 +54,8 @@ Schema (units in the key names; defaults in brackets)::
     enabled = false               # [false] M.E.: the estimator updates the predictor's model
     estimator = "onnx"            # ["onnx"] onnx | onnx-xgb | onnx-paper | xgb | rls | iv | nominal
     update_period_samples = 10    # [10] hand a new model to the controllers this often
-    max_nugap = 0.3               # [0.3] the guard: estimates farther from G0 are rejected
+    max_nugap = 0.3               # [smallest PI stability margin b(G0, C_i)] the guard:
+                                  # estimates farther from G0 (nu-gap) are rejected
 
     [precompensator]
     enabled = false               # [false] Cpre on the reference path
@@ -127,7 +128,7 @@ class EstimationSpec:
     enabled: bool = False
     estimator: str = "onnx"
     update_period_samples: int = 10
-    max_nugap: float = 0.3
+    max_nugap: float | None = None
 
 
 @dataclass(frozen=True)
@@ -437,7 +438,7 @@ def _parse_estimation(doc: dict, where: str) -> EstimationSpec:
         estimator=_choice(table, "estimator", "onnx", ESTIMATORS, where, t),
         update_period_samples=_integer(table, "update_period_samples", 10, where, t, low=1,
                                        high=100000),
-        max_nugap=_number(table, "max_nugap", 0.3, where, t, low=0.0, low_open=True, high=1.0),
+        max_nugap=_number(table, "max_nugap", None, where, t, low=0.0, low_open=True, high=1.0),
     )
 
 

@@ -1,0 +1,380 @@
+"""``cosim run``: scenario -> components -> master -> results folder.
+
+:func:`simulate` builds the components a scenario names (plant FMU or in-process plant, fixed
+PI or switching supervisor, estimator and guard, pre-compensator), runs the master and returns
+a :class:`RunResult` in memory.  :func:`write_results` writes ``timeseries.csv``,
+``metrics.json`` and ``plot.png`` into a temporary folder beside the target and renames it into
+place only when everything is written, so a folder ``DIR/<name>/`` is always complete (or is
+the previous run's, untouched).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import signal
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.components import BoucWen, PlantConfig
+from cosim.errors import UserError
+from cosim.scenario import CONTROLLER_NAMES, Scenario, load_scenario, scenario_to_dict, \
+    with_overrides
+
+COMMAND_HELP = "run scenario files: timeseries.csv, metrics.json and plot.png per scenario"
+
+TIMESERIES_COLUMNS = ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
+                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k")
+ONNX_ESTIMATORS = ("onnx", "onnx-xgb", "onnx-paper", "xgb")
+
+
+@dataclass
+class RunResult:
+    """One simulated scenario, in memory.
+
+    ``timeseries`` maps the :data:`TIMESERIES_COLUMNS` to arrays (``controller`` holds 0, 1, 2
+    for f, m, s); ``metrics`` is the content of metrics.json; ``complete`` is False when the run
+    stopped early (``message`` says why).
+    """
+
+    scenario: Scenario
+    timeseries: dict[str, np.ndarray]
+    metrics: dict
+    complete: bool
+    message: str
+
+
+# --------------------------------------------------------------------------------------------
+# Building the components
+
+
+def plant_config(scenario: Scenario, plants) -> PlantConfig:
+    """The :class:`PlantConfig` of a scenario's ``[plant]`` table."""
+    spec = scenario.plant
+    return PlantConfig(
+        plants=tuple(plants),
+        active_index=spec.active_index,
+        switch_period_s=spec.switch_period_s,
+        switch_seed=scenario.switch_seed,
+        noise_std_um=spec.noise_std_um,
+        noise_seed=scenario.noise_seed,
+        v_min_volt=-math.inf if spec.v_min_volt is None else spec.v_min_volt,
+        v_max_volt=math.inf if spec.v_max_volt is None else spec.v_max_volt,
+        hysteresis=BoucWen(spec.hysteresis_alpha, spec.hysteresis_beta, spec.hysteresis_gamma),
+        gain_drift_per_s=spec.gain_drift_per_s,
+    )
+
+
+def make_plant(scenario: Scenario, config: PlantConfig):
+    """The in-process :class:`~cosim.plant_sim.LtiPlant` or the plant FMU (built on demand)."""
+    if scenario.plant.kind == "lti":
+        from cosim.plant_sim import LtiPlant
+
+        return LtiPlant(config)
+    from cosim.fmu_plant import FmuPlant
+
+    fmu_path = scenario.plant.fmu_path
+    if fmu_path is not None and scenario.base_dir is not None and not Path(fmu_path).is_absolute():
+        fmu_path = str(scenario.base_dir / fmu_path)
+    return FmuPlant(config, fmu_path=fmu_path)
+
+
+def make_controller(scenario: Scenario, nominal, kp, ki):
+    """The switching :class:`~cosim.supervisor.Supervisor` or one :class:`~cosim.controllers.FixedPI`."""
+    from cosim.controllers import FixedPI
+    from cosim.supervisor import Supervisor
+
+    adapt = None
+    if scenario.estimation.enabled:
+        from cosim.adaptation import adapt_pi
+
+        adapt = adapt_pi
+    control = scenario.control
+    if control.mode == "fixed":
+        return FixedPI(kp, ki, CONTROLLER_NAMES.index(control.fixed_controller),
+                       scenario.sample_time_s, control.integrator, nominal=nominal, adapt=adapt)
+    return Supervisor(kp, ki, scenario.sample_time_s, nominal,
+                      horizon_samples=control.horizon_samples, slots=control.slots,
+                      decision=control.decision, integrator=control.integrator,
+                      switch_hysteresis=control.switch_hysteresis, adapt=adapt)
+
+
+def make_estimator_and_guard(scenario: Scenario, nominal):
+    """The estimator named by ``[estimation]`` and its :class:`EstimateGuard` (or None, None)."""
+    if not scenario.estimation.enabled:
+        return None, None
+    from cosim.estimation import EstimateGuard, guard_threshold, make_estimator
+
+    spec = scenario.estimation
+    options = {}
+    if spec.estimator in ONNX_ESTIMATORS:
+        options["update_period_samples"] = spec.update_period_samples
+    if spec.estimator == "nominal":
+        options["nominal"] = nominal
+    estimator = make_estimator(spec.estimator, **options)
+    max_nugap = spec.max_nugap if spec.max_nugap is not None else guard_threshold()
+    return estimator, EstimateGuard(nominal, max_nugap)
+
+
+def make_prefilter(scenario: Scenario, controller, nominal):
+    """The discrete Cpre bank for the reference path (None when off)."""
+    spec = scenario.precompensator
+    if not spec.enabled:
+        return None
+    from cosim.controllers import PrecompensatorBank, PrecompensatorDesign
+    from cosim.precompensator import design_precompensator
+
+    def design(model, kp, ki):
+        out = []
+        for kp_i, ki_i in zip(kp, ki):
+            k, b = design_precompensator(model, float(kp_i), float(ki_i), spec.frequency_hz,
+                                         spec.pole_rad_s)
+            out.append(PrecompensatorDesign(k=k, b_rad_s=b, a_rad_s=spec.pole_rad_s))
+        return out
+
+    bank = PrecompensatorBank(design, spec.frequency_hz, scenario.sample_time_s,
+                              controller.lookahead_samples)
+    bank.set_model(nominal, *controller.gains)
+    bank.select(controller.active_controller)
+    return bank
+
+
+# --------------------------------------------------------------------------------------------
+# Running
+
+
+def simulate(scenario: Scenario, progress: bool = False) -> RunResult:
+    """Run one scenario and return the result in memory (nothing is written).
+
+    Parameters
+    ----------
+    scenario : Scenario
+        A validated scenario.
+    progress : bool
+        Show a tqdm bar on stderr (only for runs longer than 1 s of simulated time).
+    """
+    from cosim.design_inputs import load_design_inputs
+    from cosim.master import run_master
+    from cosim.plants import load_plant_set
+
+    plant_set = load_plant_set()
+    nominal = plant_set.nominal
+    published = load_design_inputs().published_pi
+    kp = [published[c].kp for c in CONTROLLER_NAMES]
+    ki = [published[c].ki for c in CONTROLLER_NAMES]
+    controller = make_controller(scenario, nominal, kp, ki)
+    estimator, guard = make_estimator_and_guard(scenario, nominal)
+    prefilter = make_prefilter(scenario, controller, nominal)
+    steps = scenario.step_count
+    t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
+    reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)
+    bar = _progress_bar(scenario, steps) if progress else None
+    plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
+    try:
+        record = run_master(
+            plant, controller, reference_um, sample_time_s=scenario.sample_time_s,
+            steps=steps, model=nominal, estimator=estimator, guard=guard, prefilter=prefilter,
+            update_period_samples=scenario.estimation.update_period_samples,
+            coupling=scenario.coupling, divergence_limit_um=scenario.divergence_limit_um,
+            progress=bar)
+    finally:
+        plant.close()
+        if bar is not None:
+            bar.close()
+    return _result(scenario, record)
+
+
+def _progress_bar(scenario: Scenario, steps: int):
+    from tqdm import tqdm
+
+    return tqdm(total=steps, desc=scenario.name, unit="step", file=sys.stderr, delay=1.0,
+                leave=False, disable=scenario.duration_s <= 1.0)
+
+
+def _result(scenario: Scenario, record) -> RunResult:
+    from cosim.metrics import compute_metrics
+
+    timeseries = {
+        "t_s": record.t_s, "r_um": record.r_um, "r_filtered_um": record.r_filtered_um,
+        "y_um": record.y_um, "y_true_um": record.y_true_um, "v_volt": record.v_volt,
+        "controller": record.controller, "plant_index": record.plant_index,
+        "p1_rad_s": record.model_pzk[:, 0], "p2_rad_s": record.model_pzk[:, 1],
+        "z_rad_s": record.model_pzk[:, 2], "k": record.model_pzk[:, 3],
+    }
+    metrics = compute_metrics(scenario.reference, record.t_s, record.r_um, record.y_true_um,
+                              scenario.sample_time_s)
+    shares = np.bincount(record.controller, minlength=3)[:3] / max(1, record.steps_done)
+    metrics.update({
+        "switch_count": record.switch_count,
+        "controller_share": {c: float(s) for c, s in zip(CONTROLLER_NAMES, shares)},
+        "rejected_estimates": record.rejected_estimates,
+        "estimator_failures": record.estimator_failures,
+        "first_estimator_error": record.first_estimator_error or None,
+        "model_updates": record.model_updates,
+        "complete": record.complete,
+        "message": record.message or None,
+        "steps": record.steps_done,
+        "scenario_name": scenario.name,
+        "configuration": scenario.configuration,
+        "seed": scenario.seed,
+        "switch_seed": scenario.switch_seed,
+        "noise_seed": scenario.noise_seed,
+        "scenario": scenario_to_dict(scenario),
+    })
+    return RunResult(scenario=scenario, timeseries=timeseries, metrics=_json_safe(metrics),
+                     complete=record.complete, message=record.message)
+
+
+def _json_safe(value):
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, (float, np.floating)):
+        return None if not math.isfinite(value) else float(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
+
+
+# --------------------------------------------------------------------------------------------
+# Writing
+
+
+def timeseries_csv_text(timeseries: dict[str, np.ndarray]) -> str:
+    """The CSV text: a header of :data:`TIMESERIES_COLUMNS`, numbers in ``%.12g``.
+
+    ``controller`` is written as its name (f, m, s); NaN as ``nan``.
+    """
+    names = np.array(CONTROLLER_NAMES)
+    columns = []
+    for name in TIMESERIES_COLUMNS:
+        values = timeseries[name]
+        if name == "controller":
+            columns.append(names[values])
+        elif name == "plant_index":
+            columns.append(np.char.mod("%d", values))
+        else:
+            columns.append(np.char.mod("%.12g", values))
+    lines = [",".join(TIMESERIES_COLUMNS)]
+    if columns and columns[0].size:
+        rows = columns[0].astype(object)
+        for col in columns[1:]:
+            rows = rows + "," + col.astype(object)
+        lines.extend(rows.tolist())
+    return "\n".join(lines) + "\n"
+
+
+def metrics_json_text(metrics: dict) -> str:
+    """metrics.json text: sorted keys, two-space indent, no NaN."""
+    return json.dumps(metrics, indent=2, sort_keys=True, allow_nan=False) + "\n"
+
+
+def write_results(result: RunResult, out_dir: Path | str) -> Path:
+    """Write ``out_dir/<name>/`` atomically: a temporary folder renamed into place.
+
+    An existing folder of the same name is replaced only once the new one is complete; on any
+    error or interruption the temporary folder is removed and the old results stay untouched.
+    """
+    out_dir = Path(out_dir)
+    name = result.scenario.name
+    target = out_dir / name
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
+            from None
+    temp = out_dir / f".{name}.partial-{os.getpid()}"
+    old = out_dir / f".{name}.old-{os.getpid()}"
+    try:
+        if temp.exists():
+            shutil.rmtree(temp)
+        temp.mkdir()
+        (temp / "timeseries.csv").write_text(timeseries_csv_text(result.timeseries),
+                                             encoding="utf-8")
+        (temp / "metrics.json").write_text(metrics_json_text(result.metrics), encoding="utf-8")
+        if result.scenario.outputs.plot:
+            from cosim.plotting import plot_run
+
+            plot_run(result, temp / "plot.png")
+        if target.exists():
+            os.replace(target, old)
+        os.replace(temp, target)
+    except BaseException:
+        shutil.rmtree(temp, ignore_errors=True)
+        if old.exists() and not target.exists():
+            os.replace(old, target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    return target
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s)")
+    parser.add_argument("--out", default="results", metavar="DIR",
+                        help="output folder (default: results); one sub-folder per scenario")
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
+                        help="override duration_s of every scenario (s)")
+    parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
+                        help="override plant.kind (default: the scenario's, fmu unless set)")
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, handled like Ctrl-C: stop, remove temporary output, keep old results."""
+
+
+def _raise_terminated(signum, frame):  # noqa: ARG001 - signal handler signature
+    raise _Terminated()
+
+
+def run_command(args) -> int:
+    scenarios = []
+    for path in args.scenarios:
+        scenario = load_scenario(path)
+        overrides = {}
+        if args.duration is not None:
+            overrides["duration_s"] = args.duration
+        if args.plant is not None:
+            overrides["plant.kind"] = args.plant
+        if overrides:
+            scenario = with_overrides(scenario, overrides)
+        scenarios.append(scenario)
+    names = [s.name for s in scenarios]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise UserError(f"scenario name(s) {duplicates} given twice: each writes DIR/<name>/")
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    status = 0
+    try:
+        for scenario in scenarios:
+            result = simulate(scenario, progress=True)
+            folder = write_results(result, args.out)
+            if result.complete:
+                print(f"{scenario.name}: {_summary(result.metrics)} -> {folder}")
+            else:
+                print(f"cosim: {scenario.name}: {result.message}; incomplete results in "
+                      f"{folder}", file=sys.stderr)
+                status = 1
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    return status
+
+
+def _summary(metrics: dict) -> str:
+    parts = []
+    for key, label, unit in (("rmse_um", "RMSE", "um"), ("max_abs_error_um", "max|e|", "um"),
+                             ("overshoot_pct", "overshoot", "%"),
+                             ("phase_lag_deg", "lag", "deg")):
+        if metrics.get(key) is not None:
+            parts.append(f"{label} {metrics[key]:.4g} {unit}")
+    parts.append(f"switches {metrics['switch_count']}")
+    return ", ".join(parts)
