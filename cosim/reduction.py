@@ -1,0 +1,205 @@
+"""PI reduction of a loop-shaping controller (SPEC section 3).
+
+The study reduces each sixth-order K to ``C(s) = kp + ki/s`` by particle-swarm optimisation
+without publishing the objective.  **(ours)** The objective is the RMS difference, over a fixed
+horizon, between the unit-step responses of the two closed loops on G0 (unity negative
+feedback), relative to the step height.
+
+**(ours)** Optimiser: ``scipy.optimize.differential_evolution`` (seeded, population evaluated in
+one vectorised call, then an L-BFGS-B polish).  It is a population-based global optimiser like
+PSO, ships with scipy (no extra dependency), and is deterministic for a given seed.
+
+Step responses are exact samples of the continuous responses: K's closed loop is discretised by
+the matrix exponential at ``dt_s`` and iterated (exact for a step input); the population's PI
+loops (3 states each) are evaluated in closed form from their eigen-decompositions, all at
+once (time-stepping is the fallback for nearly defective rows and the cross-check in tests).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from scipy.optimize import differential_evolution
+
+from cosim.plants import PlantModel
+
+DEFAULT_HORIZON_S = 0.5
+DEFAULT_DT_S = 2.5e-4
+DEFAULT_KP_BOUNDS = (0.0, 1.0)
+DEFAULT_KI_BOUNDS = (0.0, 200.0)
+
+
+def _plant_matrices(plant: PlantModel):
+    """Controllable canonical ``(Ap, Bp, Cp)`` of ``(b1 s + b0)/(s^2 + a1 s + a0)``."""
+    ap = np.array([[0.0, 1.0], [-plant.a0, -plant.a1]])
+    bp = np.array([0.0, 1.0])
+    cp = np.array([plant.b0, plant.b1])
+    return ap, bp, cp
+
+
+def pi_closed_loop_matrices(plant: PlantModel, kp, ki):
+    """Closed loop ``r -> y`` of ``C = kp + ki/s`` on ``plant``, vectorised over gains.
+
+    States ``(x_plant (2), integral of e)``, ``e = r - y``, ``u = kp e + ki * integral``.
+
+    Returns
+    -------
+    (a, b, c) : arrays of shapes (P, 3, 3), (P, 3), (3,) for P gain pairs.
+    """
+    kp, ki = np.broadcast_arrays(np.atleast_1d(np.asarray(kp, float)), np.atleast_1d(np.asarray(ki, float)))
+    ap, bp, cp = _plant_matrices(plant)
+    p = kp.size
+    a = np.zeros((p, 3, 3))
+    a[:, :2, :2] = ap - kp[:, None, None] * np.outer(bp, cp)
+    a[:, :2, 2] = ki[:, None] * bp
+    a[:, 2, :2] = -cp
+    b = np.zeros((p, 3))
+    b[:, :2] = kp[:, None] * bp
+    b[:, 2] = 1.0
+    c = np.concatenate([cp, [0.0]])
+    return a, b, c
+
+
+def step_responses(a, b, c, d, dt_s: float, n_steps: int) -> np.ndarray:
+    """Exact unit-step responses of ``x' = A x + B r``, ``y = C x + D r`` sampled every dt_s.
+
+    Parameters
+    ----------
+    a : ndarray (P, n, n)
+    b : ndarray (P, n)
+    c : ndarray (n,) or (P, n)
+    d : float
+    dt_s : float
+        Sampling step, s (the step input is constant, so the discretisation is exact).
+    n_steps : int
+
+    Returns
+    -------
+    ndarray (P, n_steps + 1)
+        y at t = 0, dt, ..., n_steps dt (stable or not; unstable rows grow without bound).
+    """
+    p, n, _ = a.shape
+    augmented = np.zeros((p, n + 1, n + 1))
+    augmented[:, :n, :n] = a * dt_s
+    augmented[:, :n, n] = b * dt_s
+    transition = scipy.linalg.expm(augmented)
+    phi, gamma = transition[:, :n, :n], transition[:, :n, n]
+    x = np.zeros((p, n))
+    out = np.empty((p, n_steps + 1))
+    c = np.broadcast_to(c, (p, n))
+    with np.errstate(over="ignore", invalid="ignore"):
+        out[:, 0] = d
+        for k in range(1, n_steps + 1):
+            x = np.einsum("pij,pj->pi", phi, x) + gamma
+            out[:, k] = np.einsum("pi,pi->p", c, x) + d
+    return out
+
+
+def controller_step_response(plant: PlantModel, controller, dt_s: float, n_steps: int) -> np.ndarray:
+    """Unit-step response of ``feedback(G K, 1)`` (any LTI controller K), shape (n_steps + 1,)."""
+    import control
+
+    loop = control.feedback(plant.tf() * control.ss(controller), 1)
+    loop = control.ss(loop)
+    a = np.asarray(loop.A)[None]
+    b = np.asarray(loop.B)[:, 0][None]
+    c = np.asarray(loop.C)[0]
+    return step_responses(a, b, c, float(np.asarray(loop.D)[0, 0]), dt_s, n_steps)[0]
+
+
+def modal_step_responses(a, b, c, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-step responses of stable ``(A, B, C, 0)`` by eigen-decomposition, vectorised.
+
+    ``y(t) = sum_i (C V)_i (V^-1 B)_i (exp(l_i t) - 1) / l_i``.  Returns ``(y, ok)`` with
+    ``y`` of shape (P, len(t_s)); rows that are unstable or nearly defective (condition number
+    of V above 1e8) are marked ``ok = False`` and must be computed another way.
+    """
+    eigenvalues, vectors = np.linalg.eig(a)
+    with np.errstate(all="ignore"):
+        right = np.linalg.solve(vectors, b[..., None].astype(complex))[..., 0]
+        left = np.einsum("i,pij->pj", c, vectors) if c.ndim == 1 else np.einsum("pi,pij->pj", c, vectors)
+        weights = left * right / eigenvalues
+        y = np.einsum("pm,pmt->pt", weights, np.expm1(eigenvalues[:, :, None] * t_s)).real
+    ok = (np.max(eigenvalues.real, axis=1) < 0) & (np.linalg.cond(vectors) < 1e8)
+    return y, ok
+
+
+def step_fit_error(plant: PlantModel, kp, ki, target: np.ndarray, dt_s: float) -> np.ndarray:
+    """RMS of ``y_PI - target`` over the horizon, per gain pair (unit step, so relative).
+
+    Unstable closed loops cost 1e6.
+    """
+    a, b, c = pi_closed_loop_matrices(plant, kp, ki)
+    t_s = dt_s * np.arange(target.size)
+    y, ok = modal_step_responses(a, b, c, t_s)
+    unstable = np.max(np.linalg.eigvals(a).real, axis=1) >= 0
+    redo = np.flatnonzero(~ok & ~unstable)
+    if redo.size:
+        y[redo] = step_responses(a[redo], b[redo], c, 0.0, dt_s, target.size - 1)
+    error = np.sqrt(np.mean((y - target) ** 2, axis=1))
+    return np.where(np.isfinite(error) & ~unstable, error, 1e6)
+
+
+@dataclass(frozen=True)
+class PIReduction:
+    """A reduced PI and its fit: ``fit_rms_rel`` is the RMS step difference / step height."""
+
+    kp: float
+    ki: float
+    fit_rms_rel: float
+    horizon_s: float
+    dt_s: float
+    seed: int
+
+
+def reduce_to_pi(
+    plant: PlantModel,
+    controller,
+    *,
+    seed: int = 0,
+    horizon_s: float = DEFAULT_HORIZON_S,
+    dt_s: float = DEFAULT_DT_S,
+    kp_bounds: tuple[float, float] = DEFAULT_KP_BOUNDS,
+    ki_bounds: tuple[float, float] = DEFAULT_KI_BOUNDS,
+    maxiter: int = 60,
+) -> PIReduction:
+    """Fit ``kp, ki`` so the PI's closed-loop step on ``plant`` matches the controller's.
+
+    Parameters
+    ----------
+    plant : PlantModel
+        G0.
+    controller : LTI model
+        K (negative feedback), e.g. ``design_loop_shaping(...).controller``.
+    seed : int
+        Seed of the differential-evolution population.
+    horizon_s, dt_s : float
+        Horizon and sampling of the compared step responses, s.
+    kp_bounds, ki_bounds : (float, float)
+        Search box (V/um, V/(um s)).
+    maxiter : int
+        Generations of differential evolution.
+    """
+    n_steps = int(round(horizon_s / dt_s))
+    target = controller_step_response(plant, controller, dt_s, n_steps)
+
+    def cost(params):
+        params = np.atleast_2d(np.asarray(params, float).T).T
+        return step_fit_error(plant, params[0], params[1], target, dt_s)
+
+    result = differential_evolution(
+        cost,
+        bounds=[kp_bounds, ki_bounds],
+        seed=np.random.default_rng(seed),
+        vectorized=True,
+        updating="deferred",
+        popsize=12,
+        maxiter=maxiter,
+        tol=1e-8,
+        polish=True,
+    )
+    kp, ki = (float(v) for v in result.x)
+    fit = float(step_fit_error(plant, kp, ki, target, dt_s)[0])
+    return PIReduction(kp=kp, ki=ki, fit_rms_rel=fit, horizon_s=horizon_s, dt_s=dt_s, seed=seed)
