@@ -5,6 +5,10 @@ parameters from a :class:`cosim.components.PlantConfig` and then only sets ``v``
 ``fmi2DoStep`` and gets ``y``, ``y_true`` and ``plant_index`` per step.  Its semantics are
 those of :class:`cosim.plant_sim.LtiPlant` (see that module), to rounding (~1e-12 relative).
 A call the FMU refuses (``fmi2Error``) raises ``ValueError`` with the FMU's log message.
+The FMU file passes :func:`cosim.fmu_import.safe_extract_fmu` (the foreign-FMU gate) before any
+of its code is loaded; a missing, malformed or hostile archive raises ``UserError`` from there.
+FMU state: :meth:`FmuPlant.get_fmu_state`, :meth:`FmuPlant.set_fmu_state` (restores the time as
+well), ``free_``, ``serialize_`` and ``deserialize_fmu_state``.
 """
 
 from __future__ import annotations
@@ -32,8 +36,10 @@ class FmuPlant:
     """
 
     def __init__(self, config: PlantConfig, fmu_path: Path | str | None = None):
-        from fmpy import extract, read_model_description
+        from fmpy import read_model_description
         from fmpy.fmi2 import FMU2Slave
+
+        from cosim.fmu_import import safe_extract_fmu
 
         validate_config(config)
         if fmu_path is None:
@@ -41,13 +47,13 @@ class FmuPlant:
 
             fmu_path = ensure_plant_fmu()
         fmu_path = Path(fmu_path)
-        if not fmu_path.is_file():
-            raise ValueError(f"{fmu_path}: no such FMU file")
         self._messages: list[str] = []
         self._slave = None
         self._unzip_dir = tempfile.mkdtemp(prefix="pzt_stage-")
         try:
-            md = read_model_description(str(fmu_path))
+            # the foreign-FMU gate: inspected before anything is extracted or loaded
+            safe_extract_fmu(fmu_path, self._unzip_dir, required_outputs=("y", "y_true"))
+            md = read_model_description(self._unzip_dir)
             self._vr = {v.name: v.valueReference for v in md.modelVariables}
             n_slots = sum(1 for name in self._vr if name.endswith(".b1"))
             if len(config.plants) > n_slots:
@@ -55,7 +61,6 @@ class FmuPlant:
                     f"{fmu_path}: the FMU has {n_slots} plant slots, the configuration "
                     f"{len(config.plants)} plants (build it with plants=...)"
                 )
-            extract(str(fmu_path), self._unzip_dir)
             self._slave = FMU2Slave(
                 guid=md.guid, unzipDirectory=self._unzip_dir,
                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant",
@@ -82,8 +87,43 @@ class FmuPlant:
 
     @property
     def slave(self):
-        """The underlying ``fmpy.fmi2.FMU2Slave`` (for FMU state get/set and serialisation)."""
+        """The underlying ``fmpy.fmi2.FMU2Slave`` (prefer :meth:`get_fmu_state` and friends)."""
         return self._slave
+
+    def get_fmu_state(self):
+        """Save the FMU state (``fmi2GetFMUstate``); it holds the time, so it restores it too.
+
+        Free the returned handle with :meth:`free_fmu_state` when it is no longer needed.
+        """
+        self._require_open("get_fmu_state")
+        return self._call(self._slave.getFMUstate)
+
+    def set_fmu_state(self, fmu_state) -> None:
+        """Restore a state from :meth:`get_fmu_state` or :meth:`deserialize_fmu_state`.
+
+        The plant's time becomes the state's time, read back from the FMU
+        (``fmi2GetRealStatus(fmi2LastSuccessfulTime)``), so stepping goes on from there.
+        """
+        from fmpy.fmi2 import fmi2LastSuccessfulTime
+
+        self._require_open("set_fmu_state")
+        self._call(self._slave.setFMUstate, fmu_state)
+        self._t_s = float(self._call(self._slave.getRealStatus, fmi2LastSuccessfulTime))
+
+    def free_fmu_state(self, fmu_state) -> None:
+        """Release a state handle from :meth:`get_fmu_state` or :meth:`deserialize_fmu_state`."""
+        self._require_open("free_fmu_state")
+        self._call(self._slave.freeFMUstate, fmu_state)
+
+    def serialize_fmu_state(self, fmu_state) -> bytes:
+        """The bytes of a state (``fmi2SerializeFMUstate``), for this FMU build only."""
+        self._require_open("serialize_fmu_state")
+        return bytes(self._call(self._slave.serializeFMUstate, fmu_state))
+
+    def deserialize_fmu_state(self, blob: bytes):
+        """A state handle from :meth:`serialize_fmu_state` bytes; refused if not this build's."""
+        self._require_open("deserialize_fmu_state")
+        return self._call(self._slave.deSerializeFMUstate, bytes(blob))
 
     def read(self) -> PlantSample:
         """Measured and true displacement (um) and the active plant (1-based)."""
@@ -120,6 +160,10 @@ class FmuPlant:
         self.close()
 
     # -- internals --------------------------------------------------------------------------
+    def _require_open(self, method: str) -> None:
+        if self._closed:
+            raise ValueError(f"FmuPlant.{method}() after close()")
+
     def _callbacks(self):
         from fmpy.fmi2 import (
             fmi2CallbackAllocateMemoryTYPE,

@@ -131,22 +131,36 @@ def test_fmu_state_get_set_and_serialize_reproduce_the_continuation(fmu):
     v = np.random.default_rng(2).normal(0.0, 1.0, 400)
     with FmuPlant(NOISY_REDRAW, fmu) as plant:
         _run(plant, v[:200])
-        slave = plant.slave
-        state = slave.getFMUstate()
-        blob = slave.serializeFMUstate(state)
+        state = plant.get_fmu_state()
+        blob = plant.serialize_fmu_state(state)
         t_saved = plant.time_s
         first = _run(plant, v[200:])
-        slave.setFMUstate(state)
-        plant._t_s = t_saved
+        assert plant.time_s > t_saved
+        plant.set_fmu_state(state)
+        assert plant.time_s == t_saved
         again = _run(plant, v[200:])
-        restored = slave.deSerializeFMUstate(blob)
-        slave.setFMUstate(restored)
-        plant._t_s = t_saved
+        restored = plant.deserialize_fmu_state(blob)
+        plant.set_fmu_state(restored)
+        assert plant.time_s == t_saved
         third = _run(plant, v[200:])
-        slave.freeFMUstate(state)
-        slave.freeFMUstate(restored)
+        plant.free_fmu_state(state)
+        plant.free_fmu_state(restored)
+        with pytest.raises(ValueError, match="not a state of this FMU build"):
+            plant.deserialize_fmu_state(b"\0" * len(blob))
     assert np.array_equal(first, again)
     assert np.array_equal(first, third)
+    with pytest.raises(ValueError, match="after close"):
+        plant.get_fmu_state()
+
+
+def test_fmu_plant_refuses_a_missing_or_foreign_file_through_the_gate(fmu, tmp_path):
+    from cosim.errors import UserError
+
+    with pytest.raises(UserError, match="no such FMU file"):
+        FmuPlant(PlantConfig(plants=PLANTS), tmp_path / "missing.fmu")
+    (tmp_path / "plain.fmu").write_bytes(b"not a zip\n" * 8)
+    with pytest.raises(UserError, match="not a readable ZIP archive"):
+        FmuPlant(PlantConfig(plants=PLANTS), tmp_path / "plain.fmu")
 
 
 @pytest.mark.parametrize("v, dt, fragment", [
