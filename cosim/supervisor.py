@@ -32,6 +32,7 @@ Switching hysteresis (off by default) and ties
 from __future__ import annotations
 
 import itertools
+import math
 
 import numpy as np
 import scipy.linalg
@@ -63,17 +64,28 @@ def discrete_arx(model: PlantModel, sample_time_s: float) -> tuple[float, float,
     """ZOH discretisation of ``model`` as ``(a1d, a2d, b1d, b2d)``.
 
     ``y(k+1) + a1d y(k) + a2d y(k-1) = b1d v(k) + b2d v(k-1)`` (y in um, v in V).
+
+    Distinct real poles (every plausible PZT model) in closed form: with residues
+    ``r_i = (b1 p_i + b0) / (p_i - p_j)`` and ``l_i = exp(p_i T)``, the ZOH of ``r_i / (s - p_i)``
+    is ``c_i / (z - l_i)``, ``c_i = r_i (l_i - 1) / p_i``.  Otherwise by the matrix
+    exponential of the augmented observer-canonical system.
     """
-    # Observer canonical form x1' = -a1 x1 + x2 + b1 v, x2' = -a0 x1 + b0 v, y = x1, and
-    # [Phi Gamma; 0 1] = expm([A B; 0 0] T).  Then y(z)/v(z) = C (zI - Phi)^-1 Gamma, i.e.
-    # a1d = -trace Phi, a2d = det Phi, b1d = Gamma1, b2d = Phi12 Gamma2 - Phi22 Gamma1.
+    disc = model.a1 * model.a1 - 4.0 * model.a0
+    root = math.sqrt(disc) if disc > 0.0 else 0.0
+    p1, p2 = (-model.a1 - root) / 2.0, (-model.a1 + root) / 2.0
+    if disc > 0.0 and root > 1e-6 * abs(model.a1) and p1 != 0.0 and p2 != 0.0:
+        l1, l2 = math.exp(p1 * sample_time_s), math.exp(p2 * sample_time_s)
+        c1 = (model.b1 * p1 + model.b0) / (p1 - p2) * (l1 - 1.0) / p1
+        c2 = (model.b1 * p2 + model.b0) / (p2 - p1) * (l2 - 1.0) / p2
+        return -(l1 + l2), l1 * l2, c1 + c2, -(c1 * l2 + c2 * l1)
     augmented = np.array([[-model.a1, 1.0, model.b1], [-model.a0, 0.0, model.b0],
                           [0.0, 0.0, 0.0]]) * sample_time_s
     exp = scipy.linalg.expm(augmented)
     phi, gamma = exp[:2, :2], exp[:2, 2]
     a1d = -(phi[0, 0] + phi[1, 1])
     a2d = phi[0, 0] * phi[1, 1] - phi[0, 1] * phi[1, 0]
-    return float(a1d), float(a2d), float(gamma[0]), float(phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0])
+    return (float(a1d), float(a2d), float(gamma[0]),
+            float(phi[0, 1] * gamma[1] - phi[1, 1] * gamma[0]))
 
 
 def closed_loop_matrices(arx: tuple[float, float, float, float], ac: np.ndarray,

@@ -1,0 +1,57 @@
+"""Reference signals: values at hand-checked instants, and the CSV reader's refusals."""
+
+import math
+
+import numpy as np
+import pytest
+
+from cosim import signals
+from cosim.errors import UserError
+
+
+def test_square_is_low_then_high_from_the_first_rising_edge():
+    sq = signals.Square(low_um=0.0, high_um=10.0, period_s=3.0, first_rise_s=1.5)
+    t = np.arange(6001) * 1e-3
+    r = sq.samples(t)
+    assert r[1499] == 0.0 and r[1500] == 10.0 and r[2999] == 10.0 and r[3000] == 0.0
+    assert r[4500] == 10.0 and np.count_nonzero(np.diff(r)) == 4  # up 1.5, down 3, up 4.5, down 6
+    np.testing.assert_allclose(sq.rising_edges_s(6.0), [1.5, 4.5])
+
+
+def test_ramp_sine_step_and_chirp():
+    t = np.array([0.0, 0.5, 1.0, 2.0])
+    np.testing.assert_allclose(signals.Ramp(20.0).samples(t), [0, 10, 20, 40])
+    np.testing.assert_allclose(signals.Ramp(20.0, final_um=15.0).samples(t), [0, 10, 15, 15])
+    np.testing.assert_allclose(signals.Step(0.0, 5.0, 1.0).samples(t), [0, 0, 5, 5])
+    sine = signals.Sine(10.0, 2.0).samples(np.array([0.125, 0.375]))
+    np.testing.assert_allclose(sine, [10.0, -10.0], atol=1e-12)
+    # chirp: phase 2 pi (f0 t + (f1 - f0) t^2 / (2 sweep)) inside the sweep, f1 after it
+    chirp = signals.Chirp(amplitude_um=1.0, f0_hz=1.0, f1_hz=5.0, sweep_s=4.0)
+    values = chirp.samples(np.array([0.3, 2.0, 6.0]))
+    cycles = [0.3 + 0.5 * 0.09, 2.0 + 0.5 * 4.0, 1.0 * 4.0 + 0.5 * 16.0 + 5.0 * 2.0]
+    np.testing.assert_allclose(values, np.sin(2 * math.pi * np.array(cycles)), atol=1e-9)
+
+
+def test_csv_reference_interpolates_and_holds(tmp_path):
+    path = tmp_path / "ref.csv"
+    path.write_text("t_s,r_um\n0,0\n1,10\n2,10\n")
+    t, r = signals.read_reference_csv(path, "test")
+    table = signals.CsvTable(path="ref.csv", resolved=path, t_s=t, r_um=r)
+    np.testing.assert_allclose(table.samples(np.array([0.5, 1.5, 5.0])), [5.0, 10.0, 10.0])
+
+
+@pytest.mark.parametrize("text, fragment", [
+    ("t_s,r_um\n0,0\n1,\n2,1\n", "row 3"),
+    ("0,0\n1,1\n5,1\n6,2\n", "gap between t = 1 s and t = 5 s"),
+    ("0,0\n2,1\n1,1\n", "increase strictly"),
+    ("0.5,0\n1,1\n", "first time"),
+    ("0,0\n", "at least 2 rows"),
+    ("0,0,1\n1,1,1\n", "expected 2"),
+    ("0,0\n1,nan\n", "not a finite number"),
+])
+def test_bad_csv_is_refused_naming_the_file(tmp_path, text, fragment):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "scenario.toml: reference.path")
+    assert str(path) in str(info.value) and fragment in str(info.value)

@@ -1,0 +1,133 @@
+"""The switching supervisor against a brute-force loop over every sequence."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+import scipy.signal
+
+from cosim.controllers import PIBank
+from cosim.plants import PlantModel, load_plant_set
+from cosim.supervisor import Supervisor, candidate_sequences, discrete_arx, slot_lengths
+
+KP = [0.0715, 0.0407, 0.0232]
+KI = [24.2909, 7.2924, 2.9655]
+T = 1e-3
+
+
+def test_slots_and_sequences():
+    assert slot_lengths(20, 3) == (7, 7, 6)
+    assert slot_lengths(10, 4) == (3, 3, 2, 2)
+    seqs = candidate_sequences(3, 3)
+    assert seqs.shape == (27, 3) and len({tuple(s) for s in seqs}) == 27
+
+
+@pytest.mark.parametrize("model", [load_plant_set().nominal,
+                                   PlantModel("G", 150.0, 3.3e5, 530.0, 4.6e4)])
+def test_discrete_arx_matches_scipy_zoh(model):
+    num, den, _ = scipy.signal.cont2discrete((model.num, model.den), T, "zoh")
+    a1d, a2d, b1d, b2d = discrete_arx(model, T)
+    np.testing.assert_allclose([a1d, a2d], den[1:], rtol=1e-10)
+    np.testing.assert_allclose([b1d, b2d], num[0][1:], rtol=1e-9)
+
+
+def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths):
+    """Simulate every sequence sample by sample (independent of the matrix form)."""
+    a1d, a2d, b1d, b2d = discrete_arx(model, T)
+    horizon = sum(lengths)
+    costs = []
+    for seq in itertools.product(range(3), repeat=len(lengths)):
+        per_sample = np.repeat(seq, lengths)
+        bank = PIBank(KP, KI, T, integrator)
+        if integrator == "shared":
+            bank._integral_volt = bank_state[0]
+        else:
+            bank._v_prev_volt, bank._e_prev_um = bank_state
+        y, y_prev, v_last = y_hist[0], y_hist[1], v_prev
+        total = 0.0
+        for j in range(horizon):
+            v = bank.step(int(per_sample[j]), r_future[j] - y)
+            y_next = -a1d * y - a2d * y_prev + b1d * v + b2d * v_last
+            y_prev, y, v_last = y, y_next, v
+            total += (r_future[j + 1] - y) ** 2
+        costs.append(math.sqrt(total / horizon))
+    return np.array(costs)
+
+
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_supervisor_costs_and_choice_equal_brute_force(integrator):
+    rng = np.random.default_rng(11)
+    nominal = load_plant_set().nominal
+    sup = Supervisor(KP, KI, T, nominal, integrator=integrator)
+    r = np.concatenate([np.zeros(30), 10 * np.ones(300)]) + 0.3 * rng.normal(size=330)
+    y_meas, y_prev, v_prev = 0.0, 0.0, 0.0
+    y_sim = [0.0, 0.0]
+    a1d, a2d, b1d, b2d = discrete_arx(PlantModel("G", 149.4, 3.3e5, 524.5, 4.5e4), T)
+    checked = 0
+    for k in range(120):
+        state = sup._bank.state().copy()
+        r_future = r[k:k + 21]
+        v = sup.command(r_future, y_meas)
+        expected = brute_force_costs(nominal, integrator, (y_meas, y_prev), v_prev, state,
+                                     r_future, (7, 7, 6))
+        np.testing.assert_allclose(sup.costs_um, expected, rtol=1e-7, atol=1e-9)
+        order = np.sort(expected)
+        if order[1] - order[0] > 1e-6 * order[0]:  # a unique best sequence
+            assert sup.active_controller == candidate_sequences(3, 3)[np.argmin(expected)][0]
+            checked += 1
+        # a mismatched true plant (G2) closes the loop, so states are generic
+        y_next = -a1d * y_sim[0] - a2d * y_sim[1] + b1d * v + b2d * v_prev
+        y_sim = [y_next, y_sim[0]]
+        y_prev, y_meas, v_prev = y_meas, y_next, v
+    assert checked > 50
+
+
+def test_slot_boundary_decisions_hold_the_first_slot():
+    nominal = load_plant_set().nominal
+    sup = Supervisor(KP, KI, T, nominal, decision="slot_boundary")
+    r = np.concatenate([np.zeros(5), 10 * np.ones(200)])
+    active = []
+    for k in range(140):
+        sup.command(r[k:k + 21], 0.0 if k < 5 else 9.0)
+        active.append(sup.active_controller)
+    changes = np.nonzero(np.diff(active))[0] + 1
+    assert all(c % 7 == 0 for c in changes)
+
+
+def test_hysteresis_reduces_switching():
+    nominal = load_plant_set().nominal
+    rng = np.random.default_rng(2)
+    r = 10 + 0.05 * rng.normal(size=3021)
+    counts = {}
+    for h in (0.0, 0.3):
+        sup = Supervisor(KP, KI, T, nominal, switch_hysteresis=h)
+        a1d, a2d, b1d, b2d = discrete_arx(nominal, T)
+        y, y_prev, v_prev, active = 0.0, 0.0, 0.0, []
+        for k in range(3000):
+            v = sup.command(r[k:k + 21], y)
+            y, y_prev = -a1d * y - a2d * y_prev + b1d * v + b2d * v_prev, y
+            v_prev = v
+            active.append(sup.active_controller)
+        counts[h] = int(np.count_nonzero(np.diff(active)))
+    assert counts[0.3] < counts[0.0]
+
+
+def test_set_model_adapts_the_gains_and_rebuilds_the_predictor():
+    nominal = load_plant_set().nominal
+    other = PlantModel("G", 2 * 148.9, 2 * 3.2e5, 521.3, 4.5e4)  # twice the gain
+
+    def adapt(kp, ki, g0, g):
+        ratio = g0.dc_gain_um_per_v / g.dc_gain_um_per_v
+        return kp * ratio, ki * ratio
+
+    sup = Supervisor(KP, KI, T, nominal, adapt=adapt)
+    before = sup._prediction.copy()
+    sup.set_model(other)
+    kp, ki = sup.gains
+    np.testing.assert_allclose(kp, np.array(KP) / 2)
+    np.testing.assert_allclose(ki, np.array(KI) / 2)
+    # loop gain G C unchanged -> identical predicted errors w.r.t. the reference columns,
+    # but the state columns of v(k-1) scale with the plant gain
+    np.testing.assert_allclose(sup._prediction[:, 4:], before[:, 4:], rtol=1e-9, atol=1e-12)
+    assert sup.model is other
