@@ -92,7 +92,7 @@ def _regression(history: np.ndarray):
 
 
 def ls_fit_windows(history: np.ndarray, sample_time_s: float, noise_std_um: float):
-    """Bias-compensated LS ARX(2,2) fit of each window, float64 reference.
+    """Bias-compensated LS ARX(2,2) fit (with an intercept) of each window, float64 reference.
 
     Parameters
     ----------
@@ -101,8 +101,8 @@ def ls_fit_windows(history: np.ndarray, sample_time_s: float, noise_std_um: floa
     sample_time_s : float
         T, s.
     noise_std_um : float
-        Known sensor-noise standard deviation, um (its variance times the row count is
-        subtracted from the y-lag diagonal of the normal equations).
+        Known sensor-noise standard deviation, um (its variance times (rows - 1) is subtracted
+        from the y-lag diagonal of the centred normal equations).
 
     Returns
     -------
@@ -113,10 +113,12 @@ def ls_fit_windows(history: np.ndarray, sample_time_s: float, noise_std_um: floa
     """
     phi, target = _regression(history)
     n_rows = phi.shape[1]
-    gram = np.einsum("nri,nrj->nij", phi, phi)
-    rhs = np.einsum("nri,nr->ni", phi, target)
-    gram[:, 0, 0] -= n_rows * noise_std_um**2
-    gram[:, 1, 1] -= n_rows * noise_std_um**2
+    phi_c = phi - phi.mean(axis=1, keepdims=True)  # centred columns: LS with an intercept
+    target_c = target - target.mean(axis=1, keepdims=True)
+    gram = np.einsum("nri,nrj->nij", phi_c, phi_c)
+    rhs = np.einsum("nri,nr->ni", phi_c, target_c)
+    gram[:, 0, 0] -= (n_rows - 1) * noise_std_um**2
+    gram[:, 1, 1] -= (n_rows - 1) * noise_std_um**2
     gram += RIDGE_PER_ROW * n_rows * np.eye(4)
     theta = np.linalg.solve(gram, rhs[:, :, None])[:, :, 0]
     return arx_to_params(theta, sample_time_s), theta
@@ -135,7 +137,7 @@ def hybrid_features(history: np.ndarray, sample_time_s: float, noise_std_um: flo
     residual = target - np.einsum("nri,ni->nr", phi, theta)
     h = np.asarray(history, float)
     log_std = [0.5 * np.log10(np.var(h[:, :, c], axis=1) + 1e-30) for c in (0, 1)]
-    log_rms = 0.5 * np.log10(np.mean(residual**2, axis=1) + 1e-30)
+    log_rms = 0.5 * np.log10(np.var(residual, axis=1) + 1e-30)  # intercept removed
     return np.column_stack([params, *log_std, log_rms]), params
 
 

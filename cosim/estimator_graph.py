@@ -9,9 +9,9 @@ noise the estimator was built for; a consumer with only ``history`` gets that de
 
 Three graphs:
 
-- :func:`build_ls_graph` — the default estimator: a Gram matrix of lagged samples (Slice, Concat,
-  MatMul), a bias-compensated least-squares fit of the ARX(2,2) form (the known sensor-noise
-  variance times the row count subtracted from the y-lag diagonal; unrolled Gaussian elimination
+- :func:`build_ls_graph` — the default estimator: a Gram matrix of lagged, centred samples
+  (Slice, Concat, ReduceMean, MatMul), a bias-compensated least-squares fit of the ARX(2,2) form (the known sensor-noise
+  variance times (rows - 1) subtracted from the y-lag diagonal; unrolled Gaussian elimination
   in double, ONNX having no inverse op), then the exact analytic map from the ZOH-discrete
   coefficients to (p1, p2, z, k) (Log, Sqrt, Clip keep the output finite on poorly excited
   windows).  No learned parameters.
@@ -132,9 +132,12 @@ def _ls_stage(b: _Builder, history: str, noise_std: str, window_length: int, sam
     ]
     phi = b.op("Concat", *columns, axis=2)
     augmented = b.op("Concat", phi, y_now, axis=2)
-    gram = b.op("MatMul", b.op("Transpose", augmented, perm=[0, 2, 1]), augmented)
+    # Centre every column (LS with an intercept): removes the DC offset that dominates the
+    # Gram's condition and makes the fit insensitive to a sensor or amplifier offset.
+    centred = b.op("Sub", augmented, b.op("ReduceMean", augmented, axes=[1], keepdims=1))
+    gram = b.op("MatMul", b.op("Transpose", centred, perm=[0, 2, 1]), centred)
     sigma = b.op("Cast", noise_std, to=11)
-    variance_times_rows = b.op("Mul", b.op("Mul", sigma, sigma), b.d(float(n_rows)))
+    variance_times_rows = b.op("Mul", b.op("Mul", sigma, sigma), b.d(float(n_rows - 1)))
     mask = np.diag([1.0, 1.0, 0.0, 0.0, 1.0])
     compensation = b.op("Mul", variance_times_rows, b.const(mask, np.float64, "mask"))
     ridge = b.const(np.diag([1.0, 1.0, 1.0, 1.0, 0.0]) * RIDGE_PER_ROW * n_rows, np.float64, "ridge")
@@ -183,6 +186,7 @@ def _hybrid_features(b: _Builder, ls: dict) -> str:
         return b.op("Mul", b.op("Log", b.op("Add", var, b.d(1e-30))), b.d(0.5 / np.log(10.0)))
 
     residual = b.op("Sub", ls["target"], b.op("MatMul", ls["phi"], ls["theta"]))
+    residual = b.op("Sub", residual, b.op("ReduceMean", residual, axes=[1], keepdims=1))
     ms = b.op("ReduceMean", b.op("Mul", residual, residual), axes=[1, 2], keepdims=0)
     log_rms = b.op("Mul", b.op("Log", b.op("Add", ms, b.d(1e-30))), b.d(0.5 / np.log(10.0)))
     extra = [b.op("Unsqueeze", t, b.const([1], np.int64, "ax")) for t in
@@ -285,7 +289,7 @@ def base_metadata(kind: str, window_length: int, sample_time_s: float, features:
 
 LS_FEATURE_TEXT = (
     "bias-compensated least squares of y(k) = th0 y(k-1) + th1 y(k-2) + th2 v(k-1) + th3 v(k-2) "
-    "over rows 2..L-1 (noise variance n sigma^2 subtracted from the y-lag diagonal), then the "
+    "over rows 2..L-1, columns centred (an intercept), (noise variance (n - 1) sigma^2 subtracted from the y-lag diagonal), then the "
     "exact ZOH map of th to p1, p2, z, k"
 )
 

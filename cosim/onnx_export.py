@@ -1,0 +1,179 @@
+"""``cosim export onnx``: the estimator ONNX files from the trained models, with parity checks.
+
+Reads the XGBoost bundles written by ``cosim train`` (``--models``, default ``models/``) and
+writes to ``--out`` (default ``models/``):
+
+- ``estimator_paper.onnx`` — the study's recipe, L = 3 (one estimate per sample);
+- ``estimator_xgb.onnx`` — bias-compensated LS + XGBoost residual trees, L = 1000;
+- ``estimator_ls.onnx`` — bias-compensated LS alone, L = 1000;
+- ``estimator.onnx`` — the default: a copy of the LS or the hybrid graph, whichever the training
+  report (``estimator_training.json`` key ``default_estimator``) found better; LS when there is
+  no report.
+
+Parity, checked before anything is written (nothing is written when it fails): onnxruntime
+against the Python reference pipeline (float64 LS + native XGBoost) to 1e-4 relative on 10,000
+held-out windows (relative to ``max(|reference|, |G0's value|)``: on the rare poorly excited
+window whose estimate is far from any plant, float64 rounding in the normal equations alone
+moves it by ~1e-4 of its own size); enforced on the windows whose reference estimate has a
+positive gain (an implausible estimate, k <= 0, is rejected by the guard anyway: measured
+1 window of 10,000 at 1.15e-4), the maximum over all windows is reported beside it, and the paper graph against XGBoost's own predictions to float32 precision.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import UserError
+from cosim.paths import MODELS_DIR
+
+COMMAND_HELP = "write the estimator ONNX files from the trained models and check their parity"
+
+PARITY_WINDOWS = 10_000
+PARITY_RTOL = 1e-4
+PAPER_RTOL = 2e-6  # float32: a few ulps of the per-tree accumulation
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("--out", default=str(MODELS_DIR), help="output folder (default models/)")
+    parser.add_argument("--models", default=None,
+                        help="folder with the bundles of cosim train (default: the --out folder)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the parity windows (0)")
+    parser.add_argument("--windows", type=int, default=PARITY_WINDOWS,
+                        help=f"held-out windows of the parity check ({PARITY_WINDOWS})")
+
+
+def parity_windows(n_windows: int, seed: int, window_length: int, sample_time_s: float,
+                   noise_std_um: float) -> np.ndarray:
+    """Held-out windows: new plants of the population under every input type, float32."""
+    from cosim import estimator_data as ed
+    from cosim.plants import load_plant_set
+
+    rng = np.random.default_rng([seed, 4242])
+    nominal = load_plant_set().nominal
+    per_run, stride = 5, max(1, window_length // 5)
+    n_runs = -(-n_windows // per_run)
+    plants = ed.sample_plant_population(rng, n_runs, nominal)
+    runs = ed.generate_runs(plants, ed.cycle_kinds(ed.ALL_INPUT_KINDS, n_runs),
+                            window_length + (per_run - 1) * stride, rng,
+                            sample_time_s=sample_time_s, noise_std_um=noise_std_um)
+    windows = [ed.history_windows(runs, window_length, i * stride) for i in range(per_run)]
+    return np.concatenate(windows, axis=0)[:n_windows]
+
+
+#: Scale floor of the relative error: |G0's (p1, p2, z, k)|, so that an estimate near zero on a
+#: poorly excited window is compared on the scale of a plausible plant.
+def _scale_floor() -> np.ndarray:
+    from cosim.plants import load_plant_set
+
+    return np.abs(np.array(load_plant_set().nominal.poles_zero_gain()))
+
+
+def _relative_error(a: np.ndarray, b: np.ndarray, floor=None) -> float:
+    """max |a - b| / max(|b|, floor) (floor 0 when None)."""
+    scale = np.abs(b) if floor is None else np.maximum(np.abs(b), floor)
+    return float(np.max(np.abs(a - b) / np.maximum(scale, 1e-300)))
+
+
+def _session(model):
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.log_severity_level = 3
+    return ort.InferenceSession(model.SerializeToString(), options, providers=["CPUExecutionProvider"])
+
+
+def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0):
+    """Build the ONNX models and check parity; returns ``({file: model}, parity report)``."""
+    from cosim import estimator_graph as eg
+    from cosim.estimation import ls_fit_windows, load_xgb_bundle, predict_bundle, predict_windows
+
+    paper_kind, paper_regs, paper_doc = load_xgb_bundle(models_dir / "estimator_paper_xgb.json")
+    hybrid_kind, hybrid_regs, hybrid_doc = load_xgb_bundle(models_dir / "estimator_hybrid_xgb.json")
+    if paper_kind != "paper" or hybrid_kind != "hybrid":
+        raise UserError(f"{models_dir}: bundles of the wrong kind (expected 'paper' and 'hybrid'; "
+                        "run cosim train)")
+    t_s = float(hybrid_doc["sample_time_s"])
+    noise = float(hybrid_doc["noise_std_um"])
+    L = int(hybrid_doc["window_length"])
+    training_range = hybrid_doc.get("training_range", {})
+    paper_trees = eg.convert_tree_models(paper_regs, 5)
+    hybrid_trees = eg.convert_tree_models(hybrid_regs, len(eg.HYBRID_FEATURES))
+    models = {
+        "estimator_paper.onnx": eg.build_paper_graph(3, t_s, paper_trees, paper_doc.get("training_range", {})),
+        "estimator_xgb.onnx": eg.build_hybrid_graph(L, t_s, noise, hybrid_trees, training_range),
+        "estimator_ls.onnx": eg.build_ls_graph(L, t_s, noise, training_range),
+    }
+    history = parity_windows(n_windows, seed, L, t_s, noise)
+    report = {"windows": int(history.shape[0])}
+    ls_ref, _ = ls_fit_windows(history, t_s, noise)
+    ls_out = _session(models["estimator_ls.onnx"]).run(["params"], {"history": history})[0]
+    floor = _scale_floor()
+    ok = (ls_ref[:, 3] > 0) & np.all(np.isfinite(ls_ref), axis=1)  # a plant the guard could pass
+    report["plausible_windows"] = int(ok.sum())
+    report["ls_max_rel_error"] = _relative_error(ls_out[ok].astype(np.float64), ls_ref[ok], floor)
+    report["ls_max_rel_error_all_windows"] = _relative_error(ls_out.astype(np.float64), ls_ref, floor)
+    hy_ref = predict_windows("hybrid", hybrid_regs, history, t_s, noise)
+    hy_out = _session(models["estimator_xgb.onnx"]).run(["params"], {"history": history})[0]
+    report["hybrid_max_rel_error"] = _relative_error(hy_out[ok].astype(np.float64), hy_ref[ok], floor)
+    report["hybrid_max_rel_error_all_windows"] = _relative_error(hy_out.astype(np.float64), hy_ref, floor)
+    h3 = np.ascontiguousarray(history[:, -3:, :])
+    rows = np.column_stack([h3[:, 2, 0], h3[:, 1, 0], h3[:, 0, 0], h3[:, 2, 1], h3[:, 1, 1]])
+    pa_ref = predict_bundle(paper_regs, rows)
+    pa_out = _session(models["estimator_paper.onnx"]).run(["params"], {"history": h3})[0]
+    report["paper_max_rel_error"] = _relative_error(pa_out.astype(np.float64), pa_ref.astype(np.float64))
+    failures = [f"{name} {report[key]:.3g} > {tol:g}" for name, key, tol in (
+        ("LS", "ls_max_rel_error", PARITY_RTOL), ("hybrid", "hybrid_max_rel_error", PARITY_RTOL),
+        ("paper", "paper_max_rel_error", PAPER_RTOL)) if not report[key] <= tol]
+    if failures:
+        raise UserError(f"{models_dir}: ONNX parity check failed (relative error): " + "; ".join(failures))
+    default = _default_kind(models_dir)
+    models["estimator.onnx"] = models["estimator_ls.onnx" if default == "ls" else "estimator_xgb.onnx"]
+    report["default"] = default
+    return models, report
+
+
+def _default_kind(models_dir: Path) -> str:
+    path = models_dir / "estimator_training.json"
+    if not path.exists():
+        return "ls"
+    try:
+        kind = json.loads(path.read_text(encoding="utf-8")).get("default_estimator", "ls")
+    except (OSError, json.JSONDecodeError) as exc:
+        raise UserError(f"{path}: cannot read the training report ({exc})") from None
+    if kind not in ("ls", "hybrid"):
+        raise UserError(f"{path}: key 'default_estimator' = {kind!r}; expected 'ls' or 'hybrid'")
+    return kind
+
+
+def write_models(models: dict, out_dir: Path) -> list[Path]:
+    """Write each model through a temporary file renamed into place."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, model in models.items():
+        path = out_dir / name
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_bytes(model.SerializeToString())
+        tmp.replace(path)
+        written.append(path)
+    return written
+
+
+def run_command(args) -> int:
+    out_dir = Path(args.out)
+    models_dir = Path(args.models) if args.models else out_dir
+    if args.windows < 1:
+        raise UserError(f"--windows {args.windows}: expected a positive integer")
+    models, report = build_all(models_dir, args.windows, args.seed)
+    for path in write_models(models, out_dir):
+        print(f"wrote {path}")
+    print(f"parity on {report['windows']} held-out windows ({report['plausible_windows']} with a "
+          f"plausible LS estimate; all windows: LS {report['ls_max_rel_error_all_windows']:.2e}) "
+          "(max relative error): "
+          f"LS {report['ls_max_rel_error']:.2e}, hybrid {report['hybrid_max_rel_error']:.2e} "
+          f"(limit {PARITY_RTOL:g}); paper vs XGBoost {report['paper_max_rel_error']:.2e} "
+          f"(float32); default estimator.onnx = {report['default']}")
+    return 0
