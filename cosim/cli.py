@@ -24,6 +24,9 @@ COMMANDS: list[tuple[tuple[str, ...], str]] = [
     (("run",), "cosim.runner"),
     (("sweep",), "cosim.sweep"),
     (("export", "fmu"), "cosim.fmu_build"),
+    (("design",), "cosim.design_summary"),
+    (("train",), "cosim.training"),
+    (("export", "onnx"), "cosim.onnx_export"),
 ]
 
 
