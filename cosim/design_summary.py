@@ -1,0 +1,311 @@
+"""``cosim design``: everything the study computes before any simulation runs.
+
+Nominal selection by nu-gap (the whole table), Glover-McFarlane margins for the three weights,
+PI reduction beside the published gains, the adapted-controller error for a sample estimate,
+and the nine pre-compensators of the published PIs.  ``--json PATH`` writes the summary
+(``models/design.json`` is exactly that file for the shipped inputs).
+
+JSON keys (DESIGN.md, plus ``pi_published`` and ``pi_margin``): ``nominal_index`` (1-based),
+``nugap_max`` (per candidate), ``margins`` ``{f,m,s: {eps_max, b_shaped, b}}``, ``pi`` (as
+reduced here), ``precompensators`` ``{f,m,s: {"2","5","8": {k, b, a}}}`` (for the published PIs
+on G0), ``pi_published``, ``pi_margin`` ``{f,m,s: b(G0, C)}`` of the published PIs (negative
+feedback; an estimate guard rejects estimates whose nu-gap to G0 exceeds their minimum).
+Floats are rounded to 10 significant digits (reduced PI gains to 6: an optimiser's result is
+not meaningful beyond that), so the file is the same bytes on every run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from cosim.errors import UserError
+
+COMMAND_HELP = "nominal selection, loop-shaping margins, PI reduction and pre-compensators"
+FLOAT_DIGITS = 10
+PI_DIGITS = 6
+
+
+@dataclass(frozen=True)
+class DesignSummary:
+    """All results of ``cosim design`` (see :func:`compute_design_summary`)."""
+
+    plants: object
+    inputs: object
+    selection: object
+    nugap_to_nominal: tuple[float, ...]
+    designs: dict
+    reductions: dict
+    pi_margin: dict
+    estimate_index: int
+    adapted: dict
+    precompensators: dict
+    gamma_factor: float
+    seed: int
+
+
+def _shaping_error(plants, inputs, character, exc) -> UserError:
+    return UserError(
+        f"{inputs.source}: [weights.{character}] with the nominal plant of {plants.source}: "
+        f"[nominal] ({plants.nominal.name}): {exc}"
+    )
+
+
+def compute_design_summary(
+    plants, inputs, *, gamma_factor: float = 1.1, seed: int = 0, estimate_index: int | None = None
+) -> DesignSummary:
+    """Run the whole design.
+
+    Parameters
+    ----------
+    plants : cosim.plants.PlantSet
+    inputs : cosim.design_inputs.DesignInputs
+    gamma_factor : float
+        Loop-shaping level ``gamma / gamma_min``.
+    seed : int
+        Seed of the PI reduction.
+    estimate_index : int, optional
+        1-based identified plant used as the sample estimate of the adaptation; default the
+        identified plant farthest (in nu-gap) from G0.
+
+    Raises
+    ------
+    UserError
+        A weight that makes the shaped plant unstabilisable or ill-posed (names both files).
+    """
+    import control
+
+    from cosim.adaptation import adapt_controller
+    from cosim.gap import nugap, select_nominal
+    from cosim.hinf import stability_margin
+    from cosim.loopshaping import ShapingError, design_loop_shaping
+    from cosim.precompensator import design_precompensator
+    from cosim.reduction import reduce_to_pi
+
+    g0 = plants.nominal
+    selection = select_nominal(plants.identified)
+    to_nominal = tuple(nugap(g, g0) for g in plants.identified)
+    if estimate_index is None:
+        estimate_index = max(range(len(to_nominal)), key=lambda i: to_nominal[i]) + 1
+    estimate = plants.by_index(estimate_index)
+    designs, reductions, margins, adapted, pre = {}, {}, {}, {}, {}
+    for character, weight in inputs.weights.items():
+        try:
+            designs[character] = design_loop_shaping(g0, weight, gamma_factor)
+        except ShapingError as exc:
+            raise _shaping_error(plants, inputs, character, exc) from None
+        reductions[character] = reduce_to_pi(g0, designs[character].controller, seed=seed)
+    for character, pi in inputs.published_pi.items():
+        margins[character] = stability_margin(g0, control.tf([pi.kp, pi.ki], [1.0, 0.0]))
+        adapted[character] = adapt_controller(pi.kp, pi.ki, g0, estimate, inputs.sample_time_s)
+        pre[character] = {
+            f_hz: design_precompensator(g0, pi.kp, pi.ki, f_hz, inputs.precompensator_pole_rad_s)
+            for f_hz in inputs.design_frequencies_hz
+        }
+    return DesignSummary(
+        plants=plants,
+        inputs=inputs,
+        selection=selection,
+        nugap_to_nominal=to_nominal,
+        designs=designs,
+        reductions=reductions,
+        pi_margin=margins,
+        estimate_index=estimate_index,
+        adapted=adapted,
+        precompensators=pre,
+        gamma_factor=gamma_factor,
+        seed=seed,
+    )
+
+
+def _r(value: float, digits: int = FLOAT_DIGITS) -> float:
+    """Round to ``digits`` significant digits."""
+    return float(f"{float(value):.{digits}g}")
+
+
+def _int_if_integral(value: float):
+    """``10000.0`` -> ``10000`` (as DESIGN.md writes the pre-compensator pole)."""
+    value = _r(value)
+    return int(value) if value.is_integer() and abs(value) < 1e15 else value
+
+
+def _hz_key(f_hz: float) -> str:
+    return f"{f_hz:g}"
+
+
+def summary_document(summary: DesignSummary) -> dict:
+    """The JSON document of ``cosim design --json`` (keys as in DESIGN.md, plus two)."""
+    pole = summary.inputs.precompensator_pole_rad_s
+    return {
+        "nominal_index": summary.selection.index_1based,
+        "nugap_max": [_r(v) for v in summary.selection.row_max],
+        "margins": {
+            c: {"eps_max": _r(d.eps_max), "b_shaped": _r(d.b_shaped), "b": _r(d.b)}
+            for c, d in summary.designs.items()
+        },
+        "pi": {
+            c: {"kp": _r(r.kp, PI_DIGITS), "ki": _r(r.ki, PI_DIGITS)}
+            for c, r in summary.reductions.items()
+        },
+        "precompensators": {
+            c: {_hz_key(f): {"k": _r(k), "b": _r(b), "a": _int_if_integral(pole)} for f, (k, b) in by_f.items()}
+            for c, by_f in summary.precompensators.items()
+        },
+        "pi_published": {
+            c: {"kp": _r(p.kp), "ki": _r(p.ki)} for c, p in summary.inputs.published_pi.items()
+        },
+        "pi_margin": {c: _r(b) for c, b in summary.pi_margin.items()},
+    }
+
+
+def summary_json(summary: DesignSummary) -> str:
+    """The document as text: two-space indent, key order as built, trailing newline."""
+    return json.dumps(summary_document(summary), indent=2) + "\n"
+
+
+def write_json_atomically(text: str, path: Path) -> None:
+    """Write ``text`` to ``path`` through a temporary file in the same folder (all or nothing)."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        raise UserError(f"{path}: folder {path.parent} does not exist")
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            handle.write(text)
+        os.replace(tmp, path)
+    except OSError as exc:
+        Path(tmp).unlink(missing_ok=True)
+        raise UserError(f"{path}: cannot write ({exc.strerror or exc})") from None
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    widths = [max(len(h), *(len(r[i]) for r in rows)) for i, h in enumerate(header)]
+    line = "  ".join(h.rjust(w) for h, w in zip(header, widths))
+    rule = "  ".join("-" * w for w in widths)
+    body = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
+    return "\n".join([line, rule, *body])
+
+
+def format_tables(summary: DesignSummary) -> str:
+    """Readable tables of the whole design (the text ``cosim design`` prints)."""
+    from cosim.design_inputs import CHARACTER_NAMES
+
+    plants, inputs = summary.plants, summary.inputs
+    names = [g.name for g in plants.identified]
+    sel = summary.selection
+    out = [f"Nominal selection (Vinnicombe nu-gap, {plants.source.name})", ""]
+    rows = [
+        [names[i], *(f"{v:.5f}" for v in sel.table[i]), f"{sel.row_max[i]:.6f}", f"{summary.nugap_to_nominal[i]:.6f}"]
+        for i in range(len(names))
+    ]
+    out.append(_table(["", *names, "max", f"to {plants.nominal.name}"], rows))
+    best = names[sel.index_1based - 1]
+    out += [
+        "",
+        f"Selected nominal: {best} (smallest largest gap, {sel.row_max[sel.index_1based - 1]:.6f}); "
+        f"designs use the published {plants.nominal.name}.",
+        "",
+        f"Loop shaping (Glover-McFarlane, gamma = {summary.gamma_factor:g} gamma_min; "
+        "b = b(G0, K), negative feedback)",
+        "",
+    ]
+    rows = [
+        [
+            f"{c} ({CHARACTER_NAMES[c]})",
+            f"{d.eps_max:.6f}",
+            f"{1 / d.gamma:.6f}",
+            f"{d.b_shaped:.6f}",
+            f"{d.b:.6f}",
+            str(d.controller_order),
+        ]
+        for c, d in summary.designs.items()
+    ]
+    out.append(_table(["weight", "eps_max", "1/gamma", "b(Gs,Kbar)", "b(G0,K)", "order K"], rows))
+    out += ["", f"PI reduction (differential evolution, seed {summary.seed}; fit = RMS step difference / step)", ""]
+    rows = []
+    for c, r in summary.reductions.items():
+        p = inputs.published_pi[c]
+        rows.append(
+            [c, f"{r.kp:.5g}", f"{r.ki:.5g}", f"{100 * r.fit_rms_rel:.2f} %", f"{p.kp:.4g}",
+             f"{p.ki:.6g}", f"{summary.pi_margin[c]:.6f}"]
+        )
+    out.append(_table(["", "kp", "ki", "fit", "kp published", "ki published", "b(G0,C published)"], rows))
+    est = plants.by_index(summary.estimate_index)
+    out += [
+        "",
+        f"Controller adaptation to G_est = {est.name} (farthest from {plants.nominal.name} unless "
+        f"chosen): C_est = C G0/G_est, Hankel reduction to PI, ZOH at T = {inputs.sample_time_s:g} s",
+        "",
+    ]
+    rows = []
+    for c, a in summary.adapted.items():
+        hsv = ", ".join(f"{v:.3g}" for v in a.hankel_singular_values)
+        rows.append(
+            [c, f"{a.kp:.6g}", f"{a.ki:.6g}", f"{100 * a.error_max_rel:.3f} %",
+             f"{100 * a.error_rms_rel:.3f} %", hsv]
+        )
+    out.append(_table(["", "kp_est", "ki_est", "max err 0.1-1000 rad/s", "rms err", "Hankel s.v."], rows))
+    pole = inputs.precompensator_pole_rad_s
+    out += ["", f"Pre-compensators k (s + b)/(s + {pole:g}) for the published PIs on G0", ""]
+    rows = [
+        [c, f"{f:g} Hz", f"{k:.6g}", f"{b:.6g}"]
+        for c, by_f in summary.precompensators.items()
+        for f, (k, b) in by_f.items()
+    ]
+    out.append(_table(["", "f", "k", "b (rad/s)"], rows))
+    return "\n".join(out) + "\n"
+
+
+def configure_parser(parser) -> None:
+    """Options of ``cosim design``."""
+    parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
+    parser.add_argument(
+        "--plants", metavar="PATH", type=Path, help="plant file (default models/plants.toml)"
+    )
+    parser.add_argument(
+        "--design-inputs",
+        metavar="PATH",
+        type=Path,
+        help="weights, published PIs, pre-compensator settings (default models/design.toml)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the PI reduction (default 0)")
+    parser.add_argument(
+        "--gamma-factor",
+        type=float,
+        default=1.1,
+        help="loop-shaping level gamma / gamma_min, > 1 (default 1.1)",
+    )
+    parser.add_argument(
+        "--estimate",
+        type=int,
+        metavar="N",
+        help="identified plant (1-based) used as the sample estimate of the adaptation "
+        "(default: the one farthest from G0)",
+    )
+
+
+def run_command(args) -> int:
+    """Compute, print the tables, and write ``--json`` if asked."""
+    from cosim.design_inputs import load_design_inputs
+    from cosim.plants import load_plant_set
+
+    if not args.gamma_factor > 1.0:
+        raise UserError(f"--gamma-factor {args.gamma_factor!r}: expected a number > 1")
+    if args.json is not None and not Path(args.json).parent.is_dir():
+        raise UserError(f"--json {args.json}: folder {Path(args.json).parent} does not exist")
+    plants = load_plant_set(args.plants)
+    inputs = load_design_inputs(args.design_inputs)
+    if args.estimate is not None:
+        plants.by_index(args.estimate)
+    summary = compute_design_summary(
+        plants, inputs, gamma_factor=args.gamma_factor, seed=args.seed, estimate_index=args.estimate
+    )
+    text = summary_json(summary) if args.json is not None else None
+    print(format_tables(summary), end="")
+    if text is not None:
+        write_json_atomically(text, args.json)
+        print(f"\nwrote {args.json}")
+    return 0

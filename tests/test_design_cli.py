@@ -1,0 +1,114 @@
+"""`cosim design`: the shipped summary is what the command writes; bad input exits 2."""
+
+import json
+import math
+
+import pytest
+
+from cosim.cli import main
+from cosim.paths import MODELS_DIR, PLANTS_FILE
+
+DESIGN_JSON = MODELS_DIR / "design.json"
+DESIGN_TOML = MODELS_DIR / "design.toml"
+
+
+@pytest.fixture(scope="module")
+def regenerated(tmp_path_factory):
+    out = tmp_path_factory.mktemp("design") / "design.json"
+    assert main(["design", "--json", str(out)]) == 0
+    return out
+
+
+def test_shipped_design_json_is_exactly_what_the_command_writes(regenerated):
+    assert regenerated.read_bytes() == DESIGN_JSON.read_bytes()
+
+
+def test_summary_keys_and_values(regenerated):
+    doc = json.loads(regenerated.read_text())
+    assert list(doc) == [
+        "nominal_index", "nugap_max", "margins", "pi", "precompensators", "pi_published", "pi_margin",
+    ]
+    assert doc["nominal_index"] == 4 and len(doc["nugap_max"]) == 10
+    assert doc["nugap_max"].index(min(doc["nugap_max"])) == 3
+    for c in "fms":
+        m = doc["margins"][c]
+        assert 0 < m["b"] < m["b_shaped"] <= m["eps_max"] < 1
+        assert set(doc["precompensators"][c]) == {"2", "5", "8"}
+        assert all(p["a"] == 10000 for p in doc["precompensators"][c].values())
+        assert 0 < doc["pi_margin"][c] < 1
+    assert doc["pi_published"]["f"] == {"kp": 0.0715, "ki": 24.2909}
+    # the guard threshold exceeds every identified plant's gap to G0
+    assert min(doc["pi_margin"].values()) > max(doc["nugap_max"])
+
+
+def test_tables_are_printed(capsys):
+    assert main(["design"]) == 0
+    out = capsys.readouterr().out
+    assert "Selected nominal: G4" in out
+    for fragment in ("eps_max", "b(G0,K)", "kp published", "Hankel s.v.", "8 Hz", "24.2909"):
+        assert fragment in out
+
+
+def _run_bad(args, tmp_path, capsys):
+    out = tmp_path / "never.json"
+    code = main(["design", "--json", str(out), *args])
+    err = capsys.readouterr().err
+    assert code == 2 and not out.exists() and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+    return err
+
+
+PLANT_BAD = {
+    "missing": ('den = [1.0, 519.3, 4.4e4]', "missing key 'num'"),
+    "non-numeric": ('num = [148.0, "x"]\nden = [1.0, 519.3, 4.4e4]', "is not a number"),
+    "unstable": ('num = [148.0, 3.2e5]\nden = [1.0, -519.3, 4.4e4]', "unstable model"),
+    "improper": ('num = [1.0, 148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]', "improper model"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(PLANT_BAD))
+def test_bad_plant_file_exits_2_naming_file_and_entry(case, tmp_path, capsys):
+    entry, fragment = PLANT_BAD[case]
+    text = PLANTS_FILE.read_text().replace(
+        'name = "G3"\nnum = [148.5, 3.2e5]\nden = [1.0, 521.2, 4.5e4]', f'name = "G3"\n{entry}'
+    )
+    path = tmp_path / "plants.toml"
+    path.write_text(text)
+    err = _run_bad(["--plants", str(path)], tmp_path, capsys)
+    assert str(path) in err and "#3" in err and "G3" in err and fragment in err
+
+
+def test_zero_weight_gain_exits_2(tmp_path, capsys):
+    path = tmp_path / "design.toml"
+    path.write_text(DESIGN_TOML.read_text().replace("gain = 15.0", "gain = 0.0"))
+    err = _run_bad(["--design-inputs", str(path)], tmp_path, capsys)
+    assert str(path) in err and "[weights.m]" in err and "'gain'" in err and "> 0" in err
+
+
+def test_weight_zero_cancelling_a_plant_pole_exits_2(tmp_path, capsys):
+    # nominal with poles at -40 pi (the fast weight's zero) and -300 rad/s
+    zero = 40 * math.pi
+    text = PLANTS_FILE.read_text().replace(
+        "den = [1.0, 521.3, 4.5e4]", f"den = [1.0, {zero + 300.0!r}, {zero * 300.0!r}]", 1
+    )
+    path = tmp_path / "plants.toml"
+    path.write_text(text)
+    err = _run_bad(["--plants", str(path)], tmp_path, capsys)
+    assert str(path) in err and "[nominal]" in err and "[weights.f]" in err
+    assert "cancels the plant pole" in err
+
+
+def test_plant_zero_at_origin_makes_shaped_plant_ill_posed(tmp_path, capsys):
+    text = PLANTS_FILE.read_text().replace("num = [148.9, 3.2e5]\nden = [1.0, 521.3", "num = [148.9, 0.0]\nden = [1.0, 521.3", 1)
+    path = tmp_path / "plants.toml"
+    path.write_text(text)
+    err = _run_bad(["--plants", str(path)], tmp_path, capsys)
+    assert "[nominal]" in err and "cancels the weight pole" in err
+
+
+def test_bad_options_exit_2(tmp_path, capsys):
+    _run_bad(["--gamma-factor", "1.0"], tmp_path, capsys)
+    _run_bad(["--estimate", "11"], tmp_path, capsys)
+    missing = tmp_path / "nope" / "d.json"
+    assert main(["design", "--json", str(missing)]) == 2
+    assert "does not exist" in capsys.readouterr().err
