@@ -112,3 +112,38 @@ def test_bad_options_exit_2(tmp_path, capsys):
     missing = tmp_path / "nope" / "d.json"
     assert main(["design", "--json", str(missing)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "old, new, fragment",
+    [
+        ("sample_time_s = 1e-3", "", "missing key 'sample_time_s'"),
+        ("zero_over_pi = 40.0", 'zero_over_pi = "x"', "'zero_over_pi' = 'x' is not a number"),
+        ("[published_pi.s]", "[published_pi.q]", "unknown key(s) ['q']"),
+        ("ki = 2.9655", "ki = 2.9655\nkd = 1.0", "unknown key(s) ['kd']"),
+        ("[2.0, 5.0, 8.0]", "[2.0, -5.0]", "'design_frequencies_hz[1]' = -5.0"),
+        ("pole_rad_s = 10000.0", "", "missing key 'pole_rad_s'"),
+    ],
+)
+def test_bad_design_inputs_name_file_and_key(old, new, fragment, tmp_path):
+    from cosim.design_inputs import load_design_inputs
+    from cosim.errors import UserError
+
+    text = DESIGN_TOML.read_text()
+    assert old in text
+    path = tmp_path / "design.toml"
+    path.write_text(text.replace(old, new, 1))
+    with pytest.raises(UserError) as info:
+        load_design_inputs(path)
+    assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_shipped_design_inputs():
+    from cosim.design_inputs import load_design_inputs
+
+    inputs = load_design_inputs()
+    assert inputs.sample_time_s == 1e-3
+    assert inputs.weights["f"].zero_rad_s == pytest.approx(40 * math.pi)
+    assert inputs.weights["s"].pole_rad_s == pytest.approx(50 * math.pi)
+    assert inputs.published_pi["m"].kp == 0.0407
+    assert inputs.design_frequencies_hz == (2.0, 5.0, 8.0)
