@@ -312,7 +312,7 @@ def nugap_second_order(b1, b0, a1, a0, ref: PlantModel, omega_rad_s=None) -> np.
         condition fails.  On the default grid (281 points, 0.1 to 1e6 rad/s) the error against
         :func:`nugap` is below 1e-6 on the identified plants (measured 3.3e-7) and below 5e-5
         for +-30 % coefficient perturbations of G0 (measured 2.1e-5); one plant takes about
-        40 us (see ``tests/test_gap.py``).
+        40 us, 10,000 plants about 0.2 s (see ``tests/test_gap.py``).
     """
     if not ref.is_stable():
         raise ValueError("nugap_second_order: the reference plant must be stable")
