@@ -210,7 +210,7 @@ def _number(table: dict, key: str, default: Any, where: str, tname: str, *, low=
     value = table.get(key, default)
     if value is _MISSING:
         raise UserError(f"{_where(where, tname, key)}: missing (expected a number)")
-    if value is None:
+    if value is None and default is None:
         return None
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(
@@ -271,7 +271,7 @@ def _string(table: dict, key: str, default: Any, where: str, tname: str) -> str 
     value = table.get(key, default)
     if value is _MISSING:
         raise UserError(f"{_where(where, tname, key)}: missing (expected a string)")
-    if value is not None and not isinstance(value, str):
+    if (value is not None or default is not None) and not isinstance(value, str):
         raise UserError(f"{_where(where, tname, key)} = {value!r}: expected a string")
     return value
 

@@ -1,0 +1,153 @@
+"""`cosim run`: shipped scenarios, outputs, bad input, interruption, determinism."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim.cli import main
+from cosim.paths import MODELS_DIR, PROJECT_ROOT, SCENARIOS_DIR
+from cosim.runner import simulate
+from cosim.scenario import load_scenario, with_overrides
+
+SHORT_S = {"square": 2.2, "ramp20": 1.0, "ramp50": 1.0, "sine2": 1.0, "sine5": 1.0,
+           "robust": 2.2}
+
+
+def _short(name, **extra):
+    s = load_scenario(SCENARIOS_DIR / f"{name}.toml")
+    duration = SHORT_S[name.split("_")[0]]
+    return with_overrides(s, {"duration_s": duration, "plant.kind": "lti", **extra})
+
+
+def _needs_estimator(s):
+    if s.estimation.enabled and s.estimation.estimator.startswith("onnx") and not (
+            MODELS_DIR / "estimator.onnx").exists():
+        pytest.skip("models/estimator.onnx is not shipped yet")
+
+
+@pytest.mark.parametrize("path", sorted(SCENARIOS_DIR.glob("*.toml")), ids=lambda p: p.stem)
+def test_each_shipped_scenario_runs_short_within_sanity_bounds(path):
+    s = _short(path.stem)
+    _needs_estimator(s)
+    result = simulate(s)
+    m = result.metrics
+    assert result.complete, result.message
+    assert m["rmse_um"] < 3.0 and m["max_abs_error_um"] <= 10.0 + 1e-9
+    if s.reference.kind == "square":
+        assert 0.005 < m["rise_time_s"] < 0.2 and m["overshoot_pct"] < 30.0
+    if s.reference.kind == "sine":
+        assert -5.0 < m["phase_lag_deg"] < 30.0
+    assert m["configuration"] == s.configuration and m["seed"] == s.seed
+
+
+def test_switching_overshoot_is_below_the_fast_pi_alone():
+    cs = simulate(_short("square_cs")).metrics
+    fast = simulate(_short("square_pi_f")).metrics
+    assert cs["overshoot_pct"] < 0.5 * fast["overshoot_pct"]
+    assert cs["rise_time_s"] < simulate(_short("square_pi_m")).metrics["rise_time_s"]
+
+
+@pytest.mark.parametrize("name", ["sine2_cs", "sine5_cs"])
+def test_precompensator_cuts_sinusoidal_rmse(name):
+    plain = simulate(_short(name)).metrics
+    cpre = simulate(_short(name, **{"precompensator.enabled": True})).metrics
+    assert cpre["rmse_um"] < 0.5 * plain["rmse_um"]
+    assert abs(cpre["phase_lag_deg"]) < abs(plain["phase_lag_deg"])
+
+
+def _write(tmp_path, name, text):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(text)
+    return path
+
+
+GOOD = 'duration_s = {d}\nseed = 2\n[reference]\nkind = "square"\n[plant]\nkind = "lti"\n'
+
+
+def test_outputs_columns_and_metrics(tmp_path):
+    path = _write(tmp_path, "ok", GOOD.format(d=2.0))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
+    folder = tmp_path / "out" / "ok"
+    assert sorted(p.name for p in folder.iterdir()) == ["metrics.json", "plot.png",
+                                                      "timeseries.csv"]
+    header = (folder / "timeseries.csv").read_text().splitlines()[0].split(",")
+    assert header == ["t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
+                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k"]
+    metrics = json.loads((folder / "metrics.json").read_text())
+    for key in ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
+                "max_abs_error_um", "phase_lag_deg", "switch_count", "rejected_estimates",
+                "settling_time_from_zero_s", "phase_lag_peak_delay_deg", "seed", "scenario"):
+        assert key in metrics
+    assert metrics["phase_lag_deg"] is None and metrics["complete"] is True
+    assert metrics["steps"] == 2000 and len((folder / "timeseries.csv").read_text().splitlines()) == 2001
+
+
+def test_bad_input_exits_2_with_one_message_and_writes_nothing(tmp_path, capsys):
+    good = _write(tmp_path, "good", GOOD.format(d=1.0))
+    bad = _write(tmp_path, "bad", GOOD.format(d=1.0) + "[control]\nhorizon_samples = 2\n")
+    out = tmp_path / "out"
+    assert main(["run", str(good), str(bad), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "control.horizon_samples" in err[0]
+    assert not out.exists()
+    assert main(["run", str(tmp_path / "missing.toml"), "--out", str(out)]) == 2
+    assert main(["run", str(good), "--duration", "-1", "--out", str(out)]) == 2
+    assert not out.exists()
+
+
+def test_diverging_run_is_written_marked_incomplete(tmp_path, capsys):
+    path = _write(tmp_path, "div", "divergence_limit_um = 10.2\n" + GOOD.format(d=3.0))
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 1
+    assert "diverged" in capsys.readouterr().err
+    metrics = json.loads((tmp_path / "out" / "div" / "metrics.json").read_text())
+    assert metrics["complete"] is False and "diverged" in metrics["message"]
+    assert metrics["steps"] < 3000
+
+
+def _run_subprocess(args, cwd):
+    return subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", *args], cwd=cwd,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def test_same_scenario_and_seed_give_identical_files_across_processes(tmp_path):
+    path = _write(tmp_path, "det", GOOD.format(d=1.5).replace('kind = "lti"',
+                  'kind = "lti"\nnoise_std_um = 0.002'))
+    assert main(["run", str(path), "--out", str(tmp_path / "a")]) == 0
+    proc = _run_subprocess([str(path), "--out", str(tmp_path / "b")], PROJECT_ROOT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 0
+    for name in ("timeseries.csv", "metrics.json"):
+        assert (tmp_path / "a" / "det" / name).read_bytes() == \
+            (tmp_path / "b" / "det" / name).read_bytes()
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_interrupted_run_leaves_previous_results_and_no_partial_folder(tmp_path, signum):
+    path = _write(tmp_path, "long", GOOD.format(d=1.0))
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 0
+    before = {p.name: p.read_bytes() for p in (out / "long").iterdir()}
+    path.write_text(GOOD.format(d=600.0))
+    proc = _run_subprocess([str(path), "--out", str(out)], PROJECT_ROOT)
+    deadline = time.time() + 60
+    while time.time() < deadline:  # wait until the run is stepping (the bar shows after 1 s)
+        time.sleep(0.5)
+        if proc.poll() is not None:
+            break
+        if any(p.name.startswith(".") for p in out.iterdir()) or time.time() > deadline - 55:
+            break
+    time.sleep(1.0)
+    assert proc.poll() is None, "the run ended before it could be interrupted"
+    proc.send_signal(signum)
+    proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert sorted(p.name for p in out.iterdir()) == ["long"]
+    after = {p.name: p.read_bytes() for p in (out / "long").iterdir()}
+    assert after == before

@@ -1,0 +1,127 @@
+"""The scenario schema: shipped files load, documents round-trip, bad input is refused."""
+
+import math
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from cosim.errors import UserError
+from cosim.paths import SCENARIOS_DIR
+from cosim.scenario import load_scenario, parse_scenario, scenario_to_dict, with_overrides
+
+SHIPPED = sorted(SCENARIOS_DIR.glob("*.toml"))
+BASE = {"duration_s": 2.0, "reference": {"kind": "square"}}
+
+
+def test_every_shipped_scenario_loads_and_round_trips():
+    assert len(SHIPPED) >= 17
+    for path in SHIPPED:
+        s = load_scenario(path)
+        again = parse_scenario(scenario_to_dict(s), "again", base_dir=s.base_dir)
+        assert scenario_to_dict(again) == scenario_to_dict(s)
+        assert s.name == path.stem
+
+
+def test_defaults_and_seed_resolution():
+    s = parse_scenario(dict(BASE, seed=7), "doc", default_name="x")
+    assert s.sample_time_s == 1e-3 and s.control.horizon_samples == 20
+    assert s.control.slots == 3 and s.plant.kind == "fmu" and s.plant.switch_period_s == 0.5
+    assert s.switch_seed == 7 and s.noise_seed == 7 and s.step_count == 2000
+    s2 = with_overrides(s, {"seed": 9})
+    assert s2.switch_seed == 9  # derived seeds follow the scenario seed
+
+
+def test_overrides_are_validated():
+    s = parse_scenario(BASE, "doc", default_name="x")
+    s2 = with_overrides(s, {"plant.noise_std_um": 2e-3, "duration_s": 1.0})
+    assert s2.plant.noise_std_um == 2e-3 and s2.duration_s == 1.0
+    with pytest.raises(UserError, match="plant.*unknown key"):
+        with_overrides(s, {"plant.noise": 1.0})
+    with pytest.raises(UserError, match="duration_s"):
+        with_overrides(s, {"duration_s": -1.0})
+    with pytest.raises(UserError, match="no section"):
+        with_overrides(s, {"nosuch.key": 1})
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"sample_time_s": 0.0}, "sample_time_s = 0: expected > 0"),
+    ({"sample_time_s": -1e-3}, "sample_time_s"),
+    ({"duration_s": float("nan")}, "duration_s = nan: expected a finite number"),
+    ({"duration_s": "6"}, "duration_s = '6': expected a number"),
+    ({"bogus": 1}, "unknown key(s) ['bogus']"),
+    ({"control": {"horizon_samples": 2, "slots": 3}}, "HP >= SP"),
+    ({"control": {"mode": "mpc"}}, "control.mode = 'mpc': expected one of switching, fixed"),
+    ({"reference": {"kind": "sine", "amplitude_um": 150.0}}, "beyond the stage's travel"),
+    ({"reference": {"kind": "ramp", "slope_um_per_s": 60.0}}, "reference.slope_um_per_s"),
+    ({"reference": {"kind": "square", "freq": 2}}, "[reference] unknown key(s) ['freq']"),
+    ({"reference": {"kind": "tri"}}, "reference.kind = 'tri'"),
+    ({"plant": {"active_index": 11}}, "plant.active_index = 11"),
+    ({"plant": {"v_min_volt": -10.0}}, "give both or neither"),
+    ({"plant": "fmu"}, "[plant] must be a table"),
+    ({"estimation": {"enabled": 1}}, "estimation.enabled = 1: expected true or false"),
+    ({"precompensator": {"enabled": True}}, "precompensator.frequency_hz: missing"),
+    ({"name": "../x"}, "name = '../x'"),
+    ({"coupling": "late"}, "coupling = 'late'"),
+])
+def test_bad_documents_name_the_key(change, fragment):
+    doc = dict(BASE)
+    doc.update(change)
+    with pytest.raises(UserError) as info:
+        parse_scenario(doc, "my.toml", default_name="x")
+    assert "my.toml" in str(info.value) and fragment in str(info.value)
+
+
+def test_bad_files(tmp_path):
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    binary = tmp_path / "bin.toml"
+    binary.write_bytes(b"\xff\xfe\x00garbage")
+    broken = tmp_path / "broken.toml"
+    broken.write_text("duration_s = = 3")
+    for path, fragment in ((empty, "empty scenario"), (binary, "not a text file"),
+                           (broken, "not valid TOML"), (tmp_path / "none.toml", "cannot read")):
+        with pytest.raises(UserError) as info:
+            load_scenario(path)
+        assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_csv_reference_resolved_against_the_scenario_folder(tmp_path):
+    (tmp_path / "r.csv").write_text("0,0\n1,5\n2,5\n")
+    (tmp_path / "s.toml").write_text('duration_s = 2.0\n[reference]\nkind = "csv"\npath = "r.csv"\n')
+    s = load_scenario(tmp_path / "s.toml")
+    assert s.reference.resolved == tmp_path / "r.csv"
+    (tmp_path / "g.csv").write_text("0,0\n1,5\n9,5\n10,5\n")
+    (tmp_path / "g.toml").write_text('duration_s = 2.0\n[reference]\nkind = "csv"\npath = "g.csv"\n')
+    with pytest.raises(UserError, match="gap"):
+        load_scenario(tmp_path / "g.toml")
+
+
+_values = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12),
+                    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=5),
+                    st.lists(st.integers(), max_size=2))
+_keys = st.sampled_from(["duration_s", "sample_time_s", "seed", "coupling", "name",
+                         "plant.noise_std_um", "plant.active_index", "control.slots",
+                         "control.horizon_samples", "control.decision", "estimation.enabled",
+                         "reference.period_s", "reference.kind", "precompensator.pole_rad_s",
+                         "plant.bogus", "bogus"])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.dictionaries(_keys, _values, min_size=1, max_size=3))
+def test_random_broken_values_give_one_user_error_or_a_valid_scenario(changes):
+    doc = {"duration_s": 2.0, "reference": {"kind": "square"}, "plant": {}, "control": {},
+           "estimation": {}, "precompensator": {}}
+    for dotted, value in changes.items():
+        if "." in dotted:
+            section, key = dotted.split(".")
+            doc[section][key] = value
+        else:
+            doc[dotted] = value
+    try:
+        s = parse_scenario(doc, "fuzz.toml", default_name="x")
+    except UserError as exc:
+        assert str(exc).startswith("fuzz.toml") and "\n" not in str(exc)
+        return
+    assert math.isfinite(s.duration_s) and s.sample_time_s > 0
+    assert scenario_to_dict(parse_scenario(scenario_to_dict(s), "again")) == scenario_to_dict(s)
