@@ -89,6 +89,8 @@ STATUS_OK, STATUS_DIVERGED, STATUS_ERROR = "ok", "diverged", "error"
 #: Metrics shown first in the tables (the metrics.json contract), then any others, sorted.
 PREFERRED_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
                      "max_abs_error_um", "phase_lag_deg")
+#: Numbers of a run's metrics.json that are identifiers or sizes, not figures of merit.
+NON_METRIC_KEYS = frozenset({"seed", "switch_seed", "noise_seed", "steps"})
 #: Metrics plotted.
 PLOTTED_METRICS = ("rmse_um", "max_abs_error_um")
 RECORD_VERSION = 1
@@ -507,7 +509,7 @@ def run_case(task: dict) -> dict:
                                   f"sweep case {task['case_hash']}",
                                   base_dir=None if base_dir is None else Path(base_dir))
         result = simulate(scenario, progress=False)
-        metrics = _json_safe(dict(result.metrics))
+        metrics = _json_safe({k: v for k, v in result.metrics.items() if k != "scenario"})
         if result.complete:
             status, error = STATUS_OK, ""
         else:
@@ -681,11 +683,16 @@ def group_label(case: Case, several_bases: bool) -> str:
 
 
 def metric_names(records: Sequence[dict]) -> list[str]:
-    """Numeric metric keys found in any record: the contract's first, then the others sorted."""
+    """Metric keys: the contract's (always, when any record has metrics), then every other key
+    that is a number in some record, sorted.  Identifiers (:data:`NON_METRIC_KEYS`) are left
+    out."""
     found = set()
     for record in records:
-        for key, value in record.get("metrics", {}).items():
-            if value is None or (_finite_number(value) or isinstance(value, float)):
+        metrics = record.get("metrics", {})
+        if metrics:
+            found.update(PREFERRED_METRICS)
+        for key, value in metrics.items():
+            if key not in NON_METRIC_KEYS and (_finite_number(value) or isinstance(value, float)):
                 found.add(key)
     preferred = [m for m in PREFERRED_METRICS if m in found]
     return preferred + sorted(found - set(preferred))

@@ -262,7 +262,7 @@ def test_cases_table_is_ordered_by_index_with_status_and_metrics():
     assert [r["case_index"] for r in rows] == ["0", "1", "2"]
     assert list(rows[0])[:7] == ["case_index", "case_hash", "scenario", "configuration", "p",
                                  "status", "error"]
-    assert list(rows[0])[7:] == ["rmse_um", "max_abs_error_um", "phase_lag_deg", "extra"]
+    assert list(rows[0])[7:] == [*sweep.PREFERRED_METRICS, "extra"]
     assert rows[0]["rmse_um"] == "0.25" and rows[0]["phase_lag_deg"] == ""
     assert rows[1]["status"] == "missing"
     assert rows[2]["status"] == "error" and rows[2]["error"] == "ValueError: bad thing"

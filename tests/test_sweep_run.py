@@ -1,0 +1,157 @@
+"""Real sweeps through the runner: local vs Dask, interruption and resume, failing cases."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cosim import sweep
+from cosim.cli import main
+
+BASE = """
+duration_s = {duration}
+[reference]
+kind = "square"
+period_s = {duration}
+first_rise_s = {rise}
+[plant]
+switch_period_s = 0.1
+[outputs]
+plot = false
+"""
+
+SMALL_SWEEP = """
+base = "base.toml"
+seed = 17
+count = 3
+[random]
+"plant.switch_seed" = {integers = [0, 1000]}
+"plant.noise_std_um" = {uniform = [0.0, 0.005]}
+[configurations.fixed_m]
+"control.mode" = "fixed"
+"control.fixed_controller" = "m"
+[configurations."C.S."]
+"control.mode" = "switching"
+"""
+
+
+def write(folder: Path, sweep_text: str, duration: float = 0.3) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "base.toml").write_text(BASE.format(duration=duration, rise=duration / 4))
+    path = folder / "study.toml"
+    path.write_text(sweep_text)
+    return path
+
+
+def records(out: Path) -> dict:
+    return {p.stem: json.loads(p.read_text()) for p in (out / "cases").glob("*.json")}
+
+
+def test_local_and_dask_give_identical_tables_equal_to_direct_runs(tmp_path, capsys):
+    from cosim.runner import simulate
+    from cosim.scenario import parse_scenario
+
+    path = write(tmp_path, SMALL_SWEEP)
+    local, dask = tmp_path / "local", tmp_path / "dask"
+    assert main(["sweep", str(path), "--out", str(local), "--workers", "2", "--no-progress"]) == 0
+    assert main(["sweep", str(path), "--out", str(dask), "--dask", "local:2", "--no-progress"]) == 0
+    capsys.readouterr()
+    assert (local / "cases.csv").read_bytes() == (dask / "cases.csv").read_bytes()
+    assert (local / "summary.json").read_bytes() == (dask / "summary.json").read_bytes()
+    summary = json.loads((local / "summary.json").read_text())
+    assert summary["n_cases"] == 6 and summary["n_ok"] == 6
+    assert set(summary["configurations"]) == {"fixed_m", "C.S."}
+    # Each stored result equals a direct, in-process run of the same resolved scenario.
+    cases = sweep.resolve_cases(sweep.load_sweep(path))
+    stored = records(local)
+    for case in cases[::2]:
+        direct = simulate(parse_scenario(case.scenario_doc, "direct"), progress=False)
+        assert stored[case.case_hash]["metrics"]["rmse_um"] == direct.metrics["rmse_um"]
+        assert stored[case.case_hash]["metrics"]["max_abs_error_um"] == \
+            direct.metrics["max_abs_error_um"]
+    # Common random numbers: the two configurations see the same draws, in the same order.
+    draws = [c.parameters for c in cases]
+    assert draws[:3] == draws[3:]
+
+
+@pytest.mark.slow
+def test_resume_after_interrupt_runs_only_the_missing_cases(tmp_path, capsys):
+    count = 14
+    path = write(tmp_path, SMALL_SWEEP.replace("count = 3", f"count = {count}")
+                 .split("[configurations")[0], duration=1.0)
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "cosim.cli", "sweep", str(path), "--out", str(out),
+               "--workers", "1", "--no-progress"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               start_new_session=True, cwd=tmp_path)
+    try:
+        deadline = time.monotonic() + 240
+        while len(list((out / "cases").glob("*.json"))) < 2 and time.monotonic() < deadline:
+            assert process.poll() is None, process.communicate()
+            time.sleep(0.05)
+        os.killpg(process.pid, signal.SIGINT)
+        _, err = process.communicate(timeout=120)
+    finally:
+        if process.poll() is None:
+            os.killpg(process.pid, signal.SIGKILL)
+            process.wait()
+    assert process.returncode == 130, err
+    assert b"sweep interrupted" in err
+    before = records(out)
+    assert 2 <= len(before) < count, "the interruption came too late to test resuming"
+    assert not (out / "cases.csv").exists()  # no table from a half-done sweep
+
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "2", "--no-progress"]) == 0
+    assert f"{len(before)} already done, {count - len(before)} run" in capsys.readouterr().err
+    after = records(out)
+    assert len(after) == count
+    for key, record in before.items():  # finished cases were not run again
+        assert after[key]["execution"] == record["execution"]
+    new_runs = {r["execution"]["id"] for k, r in after.items() if k not in before}
+    assert len(new_runs) == count - len(before)
+    assert all(r["status"] == "ok" for r in after.values())
+
+
+def test_failing_cases_are_recorded_and_redone_on_resume(tmp_path, capsys):
+    text = """
+base = "base.toml"
+[grid]
+"divergence_limit_um" = [200.0, 1.0]
+"""
+    path = write(tmp_path, text)
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    rows = (out / "cases.csv").read_text().splitlines()
+    assert len(rows) == 3
+    first = records(out)
+    statuses = sorted(r["status"] for r in first.values())
+    assert statuses == ["diverged", "ok"]
+    diverged = next(r for r in first.values() if r["status"] == "diverged")
+    assert diverged["error"] and diverged["error"] in rows[2]
+    # Raising inside the runner: a plant FMU that does not exist.
+    fmu_path = write(tmp_path / "fmu", f"""
+base = "base.toml"
+plant = "fmu"
+[grid]
+"plant.fmu_path" = ["{tmp_path / 'nowhere.fmu'}"]
+""")
+    fmu_out = tmp_path / "fmu_out"
+    assert main(["sweep", str(fmu_path), "--out", str(fmu_out), "--workers", "1",
+                 "--no-progress"]) == 0
+    (failed,) = records(fmu_out).values()
+    assert failed["status"] == "error" and "nowhere.fmu" in failed["error"]
+    summary = json.loads((fmu_out / "summary.json").read_text())
+    assert summary["n_failed"] == 1 and summary["n_ok"] == 0
+    # Resume redoes the failed case only.
+    capsys.readouterr()
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert "1 already done, 1 run" in capsys.readouterr().err
+    second = records(out)
+    for key, record in first.items():
+        same = second[key]["execution"] == record["execution"]
+        assert same == (record["status"] == "ok")
