@@ -1,0 +1,442 @@
+"""Loop speed: microseconds per master step, against the bare FMU stepped by fmpy, in one run.
+
+Measures, as medians over ``--repeats`` runs of ``--steps`` steps each (T = 1 ms, the study's
+2 Hz sine, the true plant redrawn every 0.5 s):
+
+1. µs per step of
+   - ``fmu``: the bare plant FMU through fmpy's ``FMU2Slave`` alone (setReal, doStep, getReal,
+     getInteger) -- the floor;
+   - ``fixed PI``: the master with one fixed PI on the FMU;
+   - ``C.S.``: the master with the switching supervisor (M = 3, SP = 3, HP = 20);
+   - ``M.E. + C.S.``: the same plus the ONNX estimator (``models/estimator.onnx``; when that file
+     is missing, the in-graph least-squares estimator is built into a temporary file and the
+     table says so), the estimate guard and the controller adaptation;
+   each as a ratio to the floor, and the real-time factor ``T / step``;
+2. a breakdown of one M.E. + C.S. step: each component replayed alone on the signals recorded
+   in a M.E. + C.S. run (FMU through the adapter, estimator, supervisor decision + PI, guard,
+   adaptation + predictor rebuild, amortised per step), the master's own overhead being the
+   remainder;
+3. single-row latency of the study's XGBoost estimator: onnxruntime against native XGBoost
+   (``inplace_predict``); the models are the shipped ``models/estimator_paper*`` when present,
+   otherwise a seeded stand-in of the study's size (100 trees, 16 leaves, 5 features, 4 targets);
+4. the supervisor's cost per decision against M^SP (SP = 1..5) and HP (10..80).
+
+Targets (issue 6): M.E. + C.S. at least 40x faster than real time at T = 1 ms and at most 4x the
+floor.  The machine has 2 shared cores: figures move by 10-30 % between runs; ratios are
+measured in the same run and are steadier than absolute times.
+
+    python benchmarks/bench_loop.py [--steps 10000] [--repeats 5] [--profile]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+SAMPLE_TIME_S = 1e-3
+TARGET_REALTIME = 40.0
+TARGET_RATIO = 4.0
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+
+
+def bench_scenario(steps: int, estimation: bool, mode: str = "switching"):
+    """The 2 Hz sine scenario of the study on the FMU, ``steps`` long."""
+    from cosim.scenario import parse_scenario
+
+    doc = {
+        "name": "bench", "duration_s": (steps + 1) * SAMPLE_TIME_S, "seed": 1,
+        "reference": {"kind": "sine", "frequency_hz": 2.0, "amplitude_um": 10.0},
+        "plant": {"kind": "fmu", "switch_period_s": 0.5},
+        "control": {"mode": mode},
+        "estimation": {"enabled": estimation, "estimator": "rls"},
+        "outputs": {"plot": False},
+    }
+    return parse_scenario(doc, "bench_loop")
+
+
+def estimator_file(tmp: Path) -> tuple[Path, str]:
+    """``models/estimator.onnx`` if shipped, else the LS graph written to ``tmp``."""
+    from cosim.estimation import DEFAULT_ONNX
+
+    if DEFAULT_ONNX.is_file():
+        return DEFAULT_ONNX, "models/estimator.onnx"
+    from cosim import estimator_graph as eg
+
+    path = tmp / "estimator_ls.onnx"
+    path.write_bytes(eg.build_ls_graph(1000, SAMPLE_TIME_S, 1e-3, {}).SerializeToString())
+    return path, "LS graph built on the fly (models/estimator.onnx missing)"
+
+
+class Loop:
+    """Fresh components for one master run (construction is not timed)."""
+
+    def __init__(self, steps: int, config: str, onnx_path: Path | None):
+        from cosim.design_inputs import load_design_inputs
+        from cosim.plants import load_plant_set
+        from cosim.runner import make_controller, make_plant, plant_config
+        from cosim.scenario import CONTROLLER_NAMES
+
+        plant_set = load_plant_set()
+        self.nominal = plant_set.nominal
+        published = load_design_inputs().published_pi
+        kp = [published[c].kp for c in CONTROLLER_NAMES]
+        ki = [published[c].ki for c in CONTROLLER_NAMES]
+        estimation = config == "me_cs"
+        scenario = bench_scenario(steps, estimation, "fixed" if config == "fixed" else "switching")
+        self.scenario = scenario
+        self.controller = make_controller(scenario, self.nominal, kp, ki)
+        self.estimator = self.guard = None
+        if estimation:
+            from cosim.estimation import EstimateGuard, OnnxEstimator, guard_threshold
+
+            self.estimator = OnnxEstimator(onnx_path, update_period_samples=10)
+            self.guard = EstimateGuard(self.nominal, guard_threshold())
+        lookahead = self.controller.lookahead_samples
+        t_s = np.arange(steps + lookahead) * SAMPLE_TIME_S
+        self.reference_um = np.ascontiguousarray(scenario.reference.samples(t_s), dtype=float)
+        self.plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
+        self.steps = steps
+
+    def run(self):
+        from cosim.master import run_master
+
+        try:
+            return run_master(self.plant, self.controller, self.reference_um,
+                              sample_time_s=SAMPLE_TIME_S, steps=self.steps, model=self.nominal,
+                              estimator=self.estimator, guard=self.guard,
+                              update_period_samples=10)
+        finally:
+            self.plant.close()
+
+
+def time_master(steps: int, config: str, onnx_path: Path | None) -> float:
+    """µs per step of one master run (components built beforehand)."""
+    loop = Loop(steps, config, onnx_path)
+    start = time.perf_counter()
+    record = loop.run()
+    elapsed = time.perf_counter() - start
+    if not record.complete:
+        raise RuntimeError(f"{config}: {record.message}")
+    return elapsed / steps * 1e6
+
+
+def time_bare_fmu(steps: int) -> float:
+    """µs per step of the FMU alone through fmpy FMU2Slave: setReal, doStep, getReal, getInteger."""
+    from cosim.components import PlantConfig
+    from cosim.fmu_plant import FmuPlant
+    from cosim.plants import load_plant_set
+
+    config = PlantConfig(plants=tuple(load_plant_set().identified), switch_period_s=0.5,
+                         switch_seed=1)
+    plant = FmuPlant(config)
+    try:
+        slave = plant.slave
+        vr = plant._vr  # noqa: SLF001 - the value references FmuPlant looked up once
+        vr_in, vr_out, vr_int = [vr["v"]], [vr["y"], vr["y_true"]], [vr["plant_index"]]
+        set_real, do_step = slave.setReal, slave.doStep
+        get_real, get_int = slave.getReal, slave.getInteger
+        v_volt = np.sin(np.arange(steps) * 0.01).tolist()
+        t_s = 0.0
+        start = time.perf_counter()
+        for k in range(steps):
+            set_real(vr_in, [v_volt[k]])
+            do_step(t_s, SAMPLE_TIME_S)
+            t_s += SAMPLE_TIME_S
+            get_real(vr_out)
+            get_int(vr_int)
+        elapsed = time.perf_counter() - start
+    finally:
+        plant.close()
+    return elapsed / steps * 1e6
+
+
+def median_over(repeats: int, fn, *args) -> float:
+    return statistics.median(fn(*args) for _ in range(repeats))
+
+
+# --------------------------------------------------------------------------------------------
+# Breakdown of one M.E. + C.S. step
+
+
+def breakdown(steps: int, onnx_path: Path, repeats: int) -> dict:
+    """µs per step of each part, replayed alone on the signals of a recorded M.E. + C.S. run.
+
+    Returns ``{"parts": {name: µs per step}, "per_call": {name: µs per call}, "counts": {...}}``.
+    The guard and the adaptation run once per update period (10 samples) and only on an
+    estimate; their per-call cost is also measured on a plausible model (G1), whose nu-gap
+    check and adaptation take the full path, so the cost of a run in which every estimate is
+    accepted can be stated even when the recorded run accepted none.
+    """
+    from cosim.plants import load_plant_set
+
+    loop = Loop(steps, "me_cs", onnx_path)
+    record = loop.run()
+    y_um = record.y_um.tolist()
+    v_volt = record.v_volt.tolist()
+    v_prev = [0.0] + v_volt[:-1]
+    names = ("FMU (adapter read + step)", "estimator (ONNX, 1 call / 10 samples)",
+             "supervisor decision + PI", "guard on the recorded estimates",
+             "adaptation + predictor rebuild of the accepted ones")
+    parts: dict[str, list[float]] = {k: [] for k in names}
+    plausible = load_plant_set().identified[0]
+    per_call: dict[str, list[float]] = {"guard.accept(G1)": [], "controller.set_model(G1)": [],
+                                        "estimator ONNX run": []}
+    counts = {}
+    for _ in range(repeats):
+        fresh = Loop(steps, "me_cs", onnx_path)
+        plant, est, guard, ctrl = fresh.plant, fresh.estimator, fresh.guard, fresh.controller
+        try:
+            start = time.perf_counter()
+            for k in range(steps):
+                plant.read()
+                plant.step(v_volt[k], SAMPLE_TIME_S)
+            parts[names[0]].append(time.perf_counter() - start)
+        finally:
+            plant.close()
+        estimates = []
+        start = time.perf_counter()
+        for k in range(steps):
+            e = est.update(y_um[k], v_prev[k])
+            if k and k % 10 == 0 and e is not None:
+                estimates.append(e)
+        parts[names[1]].append(time.perf_counter() - start)
+        lookahead = ctrl.lookahead_samples
+        ref = fresh.reference_um
+        start = time.perf_counter()
+        for k in range(steps):
+            ctrl.command(ref[k: k + lookahead + 1], y_um[k])
+        parts[names[2]].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        accepted = [m for m in (guard.accept(e) for e in estimates) if m is not None]
+        parts[names[3]].append(time.perf_counter() - start)
+        start = time.perf_counter()
+        for m in accepted:
+            ctrl.set_model(m)
+        parts[names[4]].append(time.perf_counter() - start)
+        counts = {"estimates": len(estimates), "accepted": len(accepted)}
+        for name, fn in (("guard.accept(G1)", lambda: guard.accept(plausible)),
+                         ("controller.set_model(G1)", lambda: ctrl.set_model(plausible))):
+            start = time.perf_counter()
+            for _ in range(50):
+                fn()
+            per_call[name].append((time.perf_counter() - start) / 50)
+        history = np.asarray(est._history.window()[None])  # noqa: SLF001 - the window fed to ONNX
+        feeds = dict(est._feeds, history=history)  # noqa: SLF001
+        start = time.perf_counter()
+        for _ in range(50):
+            est.file.session.run(["params"], feeds)
+        per_call["estimator ONNX run"].append((time.perf_counter() - start) / 50)
+    return {"parts": {k: statistics.median(v) / steps * 1e6 for k, v in parts.items()},
+            "per_call": {k: statistics.median(v) * 1e6 for k, v in per_call.items()},
+            "counts": counts, "window_length": loop.estimator.file.window_length}
+
+
+# --------------------------------------------------------------------------------------------
+# ONNX vs XGBoost, supervisor scaling
+
+
+def xgb_models(tmp: Path, seed: int):
+    """(regressors, paper ONNX session, label): the shipped study estimator or a stand-in."""
+    from cosim import estimator_graph as eg
+    from cosim.estimation import PAPER_JSON, PAPER_ONNX, load_onnx_estimator, load_xgb_bundle
+
+    if PAPER_JSON.is_file() and PAPER_ONNX.is_file():
+        _, regs, _ = load_xgb_bundle(PAPER_JSON)
+        return regs, load_onnx_estimator(PAPER_ONNX).session, "models/estimator_paper*"
+    import xgboost as xgb
+
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(5000, 5)).astype(np.float32)
+    regs = []
+    for target in range(4):
+        y = np.sin(x[:, target]) + 0.1 * x @ rng.normal(size=5)
+        reg = xgb.XGBRegressor(n_estimators=100, learning_rate=0.4, max_leaves=16,
+                               tree_method="hist", grow_policy="lossguide", nthread=1,
+                               random_state=seed)
+        regs.append(reg.fit(x, y))
+    model = eg.build_paper_graph(3, SAMPLE_TIME_S, eg.convert_tree_models(regs, 5), {})
+    path = tmp / "paper_standin.onnx"
+    path.write_bytes(model.SerializeToString())
+    return regs, load_onnx_estimator(path).session, "seeded stand-in (100 trees, 16 leaves)"
+
+
+def single_row_latency(tmp: Path, repeats: int, seed: int) -> dict[str, float]:
+    """Median µs of one single-row prediction of all four targets."""
+    regs, session, label = xgb_models(tmp, seed)
+    history = np.random.default_rng(seed).normal(size=(1, 3, 2)).astype(np.float32)
+    row = np.column_stack([history[:, 2, 0], history[:, 1, 0], history[:, 0, 0],
+                           history[:, 2, 1], history[:, 1, 1]]).astype(np.float32)
+    boosters = [r.get_booster() for r in regs]
+    for booster in boosters:
+        booster.set_param({"nthread": 1})  # onnxruntime runs single-threaded too
+    feeds = {"history": history}
+
+    def onnx_call():
+        return session.run(["params"], feeds)
+
+    def xgb_call():
+        return [b.inplace_predict(row) for b in boosters]
+
+    out = {}
+    for name, fn in (("onnxruntime (one call, 4 targets)", onnx_call),
+                     ("XGBoost inplace_predict (4 boosters)", xgb_call)):
+        fn()
+        samples = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            for _ in range(200):
+                fn()
+            samples.append((time.perf_counter() - start) / 200 * 1e6)
+        out[name] = statistics.median(samples)
+    out["_label"] = label
+    return out
+
+
+def supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int):
+    """µs per decision (``command``) for each (SP, HP): {(sp, hp): µs}."""
+    from cosim.design_inputs import load_design_inputs
+    from cosim.plants import load_plant_set
+    from cosim.scenario import CONTROLLER_NAMES
+    from cosim.supervisor import Supervisor
+
+    nominal = load_plant_set().nominal
+    published = load_design_inputs().published_pi
+    kp = [published[c].kp for c in CONTROLLER_NAMES]
+    ki = [published[c].ki for c in CONTROLLER_NAMES]
+    rng = np.random.default_rng(seed)
+    out = {}
+    for sp in slot_counts:
+        for hp in horizons:
+            if hp < sp:
+                continue
+            sup = Supervisor(kp, ki, SAMPLE_TIME_S, nominal, horizon_samples=hp, slots=sp)
+            ref = 10.0 * np.sin(np.arange(decisions + hp + 1) * 2 * math.pi * 2e-3)
+            y = (ref[:decisions] + rng.normal(scale=0.1, size=decisions)).tolist()
+            samples = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                for k in range(decisions):
+                    sup.command(ref[k: k + hp + 1], y[k])
+                samples.append((time.perf_counter() - start) / decisions * 1e6)
+            out[(sp, hp)] = statistics.median(samples)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Printing
+
+
+def print_table(title: str, header: list[str], rows: list[list[str]]) -> None:
+    widths = [max(len(str(r[i])) for r in [header] + rows) for i in range(len(header))]
+    print(f"\n{title}")
+    print("  ".join(h.ljust(w) for h, w in zip(header, widths)))
+    print("  ".join("-" * w for w in widths))
+    for row in rows:
+        print("  ".join(str(c).ljust(w) for c, w in zip(row, widths)))
+
+
+def profile_me_cs(steps: int, onnx_path: Path, top: int = 25) -> None:
+    import cProfile
+    import pstats
+
+    loop = Loop(steps, "me_cs", onnx_path)
+    profiler = cProfile.Profile()
+    profiler.enable()
+    loop.run()
+    profiler.disable()
+    print(f"\ncProfile of one M.E. + C.S. run of {steps} steps (tottime, top {top}):")
+    pstats.Stats(profiler, stream=sys.stdout).sort_stats("tottime").print_stats(top)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=10000,
+                        help="master steps a run (10000; the estimator starts after its window)")
+    parser.add_argument("--repeats", type=int, default=5, help="runs per figure (median; 5)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", action="store_true", help="cProfile a M.E. + C.S. run")
+    parser.add_argument("--skip-scaling", action="store_true", help="skip the M^SP x HP table")
+    args = parser.parse_args(argv)
+    from cosim.fmu_build import ensure_plant_fmu
+
+    ensure_plant_fmu()
+    print(f"bench_loop: {args.steps} steps a run, median of {args.repeats}, T = 1 ms, "
+          f"{len(os.sched_getaffinity(0))} usable CPUs (shared: figures are noisy)")
+    with tempfile.TemporaryDirectory(prefix="bench_loop_") as tmp_name:
+        tmp = Path(tmp_name)
+        onnx_path, onnx_label = estimator_file(tmp)
+        print(f"estimator: {onnx_label}")
+        time_bare_fmu(500)  # warm-up: extraction, page cache
+        time_master(500, "me_cs", onnx_path)
+        # Interleave the configurations repeat by repeat so that machine noise hits all alike.
+        samples: dict[str, list[float]] = {k: [] for k in ("fmu", "fixed", "cs", "me_cs")}
+        for _ in range(args.repeats):
+            samples["fmu"].append(time_bare_fmu(args.steps))
+            for config in ("fixed", "cs", "me_cs"):
+                samples[config].append(time_master(args.steps, config, onnx_path))
+        med = {k: statistics.median(v) for k, v in samples.items()}
+        labels = {"fmu": "bare FMU by fmpy (floor)", "fixed": "fixed PI", "cs": "C.S.",
+                  "me_cs": "M.E. + C.S. (ONNX)"}
+        rows = [[labels[k], f"{med[k]:.1f}", f"{med[k] / med['fmu']:.2f}",
+                 f"{SAMPLE_TIME_S * 1e6 / med[k]:.0f}x",
+                 f"{min(samples[k]):.1f}-{max(samples[k]):.1f}"] for k in labels]
+        print_table("µs per master step (median; ratio to the floor measured in this run)",
+                    ["configuration", "us/step", "x floor", "real time (T=1 ms)", "range"], rows)
+        rt, ratio = SAMPLE_TIME_S * 1e6 / med["me_cs"], med["me_cs"] / med["fmu"]
+        print(f"targets: real time >= {TARGET_REALTIME:g}x: {rt:.0f}x "
+              f"({'met' if rt >= TARGET_REALTIME else 'MISSED'}); step <= {TARGET_RATIO:g}x floor:"
+              f" {ratio:.2f}x ({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
+
+        result = breakdown(args.steps, onnx_path, args.repeats)
+        parts, per_call, counts = result["parts"], result["per_call"], result["counts"]
+        total = med["me_cs"]
+        rows = [[name, f"{us:.2f}", f"{100 * us / total:.0f} %"] for name, us in parts.items()]
+        rest = total - sum(parts.values())
+        rows.append(["master overhead (remainder)", f"{rest:.2f}", f"{100 * rest / total:.0f} %"])
+        rows.append(["M.E. + C.S. step (measured above)", f"{total:.2f}", "100 %"])
+        print_table("breakdown of one M.E. + C.S. step (each part replayed alone, µs per step)",
+                    ["part", "us/step", "share"], rows)
+        print(f"recorded run: {counts['estimates']} estimates handed to the guard, "
+              f"{counts['accepted']} accepted; the estimator runs only once its window of "
+              f"L = {result['window_length']} samples is full")
+        rows = [[name, f"{us:.1f}", f"{us / 10:.2f}"] for name, us in per_call.items()]
+        print_table("per-call costs (µs) and amortised at one call per 10 samples",
+                    ["call", "us/call", "us/step"], rows)
+        every = total + (per_call["guard.accept(G1)"] + per_call["controller.set_model(G1)"]) / 10 \
+            - parts["guard on the recorded estimates"] \
+            - parts["adaptation + predictor rebuild of the accepted ones"]
+        print(f"M.E. + C.S. step if every estimate passed the guard (estimated from the parts): "
+              f"{every:.1f} us = {SAMPLE_TIME_S * 1e6 / every:.0f}x real time, "
+              f"{every / med['fmu']:.2f}x floor")
+
+        lat = single_row_latency(tmp, args.repeats, args.seed)
+        label = lat.pop("_label")
+        print_table(f"single-row latency of the study's estimator ({label}), median µs",
+                    ["runtime", "us/call"], [[k, f"{v:.1f}"] for k, v in lat.items()])
+
+        if not args.skip_scaling:
+            horizons, slot_counts = (10, 20, 40, 80), (1, 2, 3, 4, 5)
+            table = supervisor_scaling(horizons, slot_counts, 2000, args.repeats, args.seed)
+            rows = [[str(sp), str(3 ** sp)] + [f"{table[(sp, hp)]:.1f}" if (sp, hp) in table
+                                                else "-" for hp in horizons]
+                    for sp in slot_counts]
+            print_table("supervisor µs per decision (M = 3 controllers) vs SP and HP",
+                        ["SP", "M^SP"] + [f"HP={hp}" for hp in horizons], rows)
+        if args.profile:
+            profile_me_cs(args.steps, onnx_path)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

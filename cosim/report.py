@@ -1,0 +1,570 @@
+"""``cosim report``: the study's five inputs in every configuration, one Markdown + PNG report.
+
+Runs ``scenarios/<input>_<configuration>.toml`` for the inputs ``square``, ``ramp20``,
+``ramp50``, ``sine2``, ``sine5`` and the configurations ``cs`` (C.S.), ``me_cs`` (M.E. + C.S.)
+and, for the sines, ``me_cs_cpre`` (M.E. + C.S. + Cpre), each seeded by its file, through
+:func:`cosim.runner.simulate`, and writes into ``--out`` (default ``report/``):
+
+- ``report.md``: the metrics table in the study's layout (a "study" column only where SPEC.md
+  quotes the study's figure), the response plots, the 2 Hz sine's estimation figures, the design
+  summary (``models/design.json``), and how the report was made;
+- ``response_<input>.png``: r and y of every configuration overlaid, and the errors;
+- ``estimation_sine2.png``: the predictor's model against the true plant (p1, p2, z, k), the
+  nu-gaps delta(G_est, G_i) and delta(G0, G_i) with their means, and the adapted PI gains;
+- ``table2.json``: ``{input: {configuration: metrics}}`` with the keys of ``metrics.json``
+  (its ``scenario`` document left out).
+
+``--quick`` (CI) shortens every run and uses the in-process LTI plant.  The folder is written
+to a temporary sibling and renamed into place: it is either complete or the previous one.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cosim.errors import UserError
+
+COMMAND_HELP = "run the study's inputs in every configuration; write report.md, plots, table2.json"
+
+INPUTS = ("square", "ramp20", "ramp50", "sine2", "sine5")
+CONFIGURATIONS = ("cs", "me_cs", "me_cs_cpre")
+CONFIGURATION_LABELS = {"cs": "C.S.", "me_cs": "M.E. + C.S.", "me_cs_cpre": "M.E. + C.S. + Cpre"}
+INPUT_LABELS = {"square": "square wave", "ramp20": "ramp 20 µm/s", "ramp50": "ramp 50 µm/s",
+                "sine2": "sine 2 Hz", "sine5": "sine 5 Hz"}
+SINES = ("sine2", "sine5")
+
+#: Rows of the study's table: (metric key, label, unit, format).
+TABLE_ROWS = {
+    "square": (("rise_time_s", "rise time", "s", "{:.4f}"),
+               ("settling_time_s", "settling time (from the edge)", "s", "{:.4f}"),
+               ("settling_time_from_zero_s", "settling time (from t = 0, the study's)", "s",
+                "{:.4f}"),
+               ("overshoot_pct", "overshoot", "%", "{:.2f}"),
+               ("rmse_um", "RMSE", "µm", "{:.4f}")),
+    "ramp": (("max_abs_error_um", "max abs error (the study's MAE)", "µm", "{:.4f}"),
+             ("rmse_um", "RMSE", "µm", "{:.4f}")),
+    "sine": (("phase_lag_deg", "phase lag (fundamental, sine fit)", "°", "{:.2f}"),
+             ("phase_lag_peak_delay_deg", "phase lag (peak delay, the study's reading)", "°",
+              "{:.2f}"),
+             ("max_abs_error_um", "max abs error (the study's MAE)", "µm", "{:.4f}"),
+             ("rmse_um", "RMSE", "µm", "{:.4f}")),
+}
+
+#: The only published figures SPEC.md quotes: (input, metric key) -> (value, note).
+STUDY_VALUES = {
+    ("square", "overshoot_pct"): (6.46, "SPEC §4"),
+    ("sine2", "phase_lag_peak_delay_deg"): (360.0 * 2.0 * 1e-3 * 9, "9 samples, SPEC §8"),
+    ("sine5", "phase_lag_peak_delay_deg"): (360.0 * 5.0 * 1e-3 * 9, "9 samples, SPEC §8"),
+}
+
+#: Durations (s) of ``--quick``: the square keeps its first edge and settling window.
+QUICK_DURATION_S = {"square": 3.0, "ramp20": 1.0, "ramp50": 1.0, "sine2": 1.5, "sine5": 1.5}
+#: Every this many samples the estimation figures evaluate the nu-gaps.
+GAP_STRIDE = 10
+
+
+@dataclass
+class ReportRun:
+    """One simulated (input, configuration): the runner's result and its wall time (s)."""
+
+    input_name: str
+    configuration: str
+    path: Path
+    result: object
+    wall_s: float
+
+
+def configurations_of(input_name: str) -> tuple[str, ...]:
+    """``cs``, ``me_cs`` and, for a sine, ``me_cs_cpre``."""
+    return CONFIGURATIONS if input_name in SINES else CONFIGURATIONS[:2]
+
+
+def scenario_path(scenarios_dir: Path, input_name: str, configuration: str) -> Path:
+    return Path(scenarios_dir) / f"{input_name}_{configuration}.toml"
+
+
+def load_report_scenario(path: Path, input_name: str, quick: bool, estimator: str | None):
+    """The shipped scenario with the report's overrides (quick: shorter, LTI; no plot)."""
+    from cosim.scenario import load_scenario, with_overrides
+
+    if not path.is_file():
+        raise UserError(f"{path}: missing scenario file (expected one per input and "
+                        f"configuration: {', '.join(INPUTS)} x {', '.join(CONFIGURATIONS)})")
+    scenario = load_scenario(path)
+    overrides = {"outputs.plot": False}
+    if quick:
+        overrides.update({"duration_s": min(scenario.duration_s, QUICK_DURATION_S[input_name]),
+                          "plant.kind": "lti"})
+        if scenario.plant.fmu_path is not None:
+            raise UserError(f"{path}: plant.fmu_path is set; --quick uses the LTI plant "
+                            "(run without --quick)")
+    if estimator is not None and scenario.estimation.enabled:
+        overrides["estimation.estimator"] = estimator
+    return with_overrides(scenario, overrides)
+
+
+def run_all(scenarios_dir: Path, quick: bool, estimator: str | None, log=print) -> list[ReportRun]:
+    """Simulate every (input, configuration) of the report, in the table's order."""
+    from cosim.runner import simulate
+
+    scenarios = [(i, c, scenario_path(scenarios_dir, i, c)) for i in INPUTS
+                 for c in configurations_of(i)]
+    loaded = [(i, c, p, load_report_scenario(p, i, quick, estimator)) for i, c, p in scenarios]
+    runs = []
+    for input_name, configuration, path, scenario in loaded:
+        start = time.perf_counter()
+        result = simulate(scenario)
+        wall_s = time.perf_counter() - start
+        if not result.complete:
+            log(f"cosim report: {scenario.name}: {result.message}")
+        runs.append(ReportRun(input_name, configuration, path, result, wall_s))
+        log(f"{scenario.name}: {scenario.duration_s:g} s simulated in {wall_s:.2f} s")
+    return runs
+
+
+# --------------------------------------------------------------------------------------------
+# Tables
+
+
+def table2(runs: list[ReportRun]) -> dict:
+    """``{input: {configuration: metrics}}`` (metrics.json without its ``scenario`` document)."""
+    out: dict[str, dict] = {}
+    for run in runs:
+        metrics = {k: v for k, v in run.result.metrics.items() if k != "scenario"}
+        out.setdefault(run.input_name, {})[run.configuration] = metrics
+    return out
+
+
+def _row_group(input_name: str) -> str:
+    return "square" if input_name == "square" else input_name[:4]
+
+
+def _cell(value, fmt: str) -> str:
+    return "—" if value is None else fmt.format(value)
+
+
+def metrics_table_markdown(table: dict) -> str:
+    """The study's layout: one row per (input, figure), columns C.S., M.E. + C.S., + Cpre."""
+    header = ["input", "figure", "unit"] + [CONFIGURATION_LABELS[c] for c in CONFIGURATIONS]
+    header.append("study (SPEC.md)")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for input_name in INPUTS:
+        if input_name not in table:
+            continue
+        for key, label, unit, fmt in TABLE_ROWS[_row_group(input_name)]:
+            cells = [_cell(table[input_name].get(c, {}).get(key), fmt) if c in table[input_name]
+                     else "n/a" for c in CONFIGURATIONS]
+            study = STUDY_VALUES.get((input_name, key))
+            study_cell = "" if study is None else f"{fmt.format(study[0])} ({study[1]})"
+            lines.append(f"| {INPUT_LABELS[input_name]} | {label} | {unit} | "
+                         + " | ".join(cells) + f" | {study_cell} |")
+    return "\n".join(lines) + "\n"
+
+
+def switching_table_markdown(table: dict) -> str:
+    """Switch counts, controller shares and estimator counts of every run."""
+    header = ["run", "switches", "share f / m / s", "model updates", "rejected estimates",
+              "estimator failures", "complete"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for input_name, by_config in table.items():
+        for configuration, m in by_config.items():
+            share = m.get("controller_share") or {}
+            shares = " / ".join(f"{share.get(c, 0.0):.2f}" for c in ("f", "m", "s"))
+            lines.append(f"| {input_name}_{configuration} | {m.get('switch_count')} | {shares} | "
+                         f"{m.get('model_updates')} | {m.get('rejected_estimates')} | "
+                         f"{m.get('estimator_failures')} | {m.get('complete')} |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# Estimation figures of the 2 Hz sine
+
+
+def params_to_coefficients(pzk: np.ndarray) -> np.ndarray:
+    """``(b1, b0, a1, a0)`` columns of ``(p1, p2, z, k)`` rows: ``k (s - z) / ((s-p1)(s-p2))``."""
+    p1, p2, z, k = np.asarray(pzk, float).T
+    return np.stack([k, -k * z, -(p1 + p2), p1 * p2], axis=1)
+
+
+def nugaps_over_time(model_pzk: np.ndarray, plant_index: np.ndarray, plants,
+                     nominal) -> tuple[np.ndarray, np.ndarray]:
+    """delta(G_model(t), G_i(t)) and delta(G0, G_i(t)) at every given sample.
+
+    Parameters
+    ----------
+    model_pzk : ndarray, shape (N, 4)
+        The predictor's model (p1, p2, z, k) at each sample.
+    plant_index : ndarray, shape (N,)
+        The active true plant, 1-based.
+    plants : sequence of PlantModel
+        G1..Gn.
+    nominal : PlantModel
+        G0.
+    """
+    from cosim.gap import nugap, nugap_second_order
+
+    coeffs = params_to_coefficients(model_pzk)
+    est = np.full(plant_index.shape, np.nan)
+    nominal_gap = np.full(plant_index.shape, np.nan)
+    for index in np.unique(plant_index):
+        rows = plant_index == index
+        true = plants[int(index) - 1]
+        finite = rows & np.all(np.isfinite(coeffs), axis=1)
+        if np.any(finite):
+            b1, b0, a1, a0 = coeffs[finite].T
+            est[finite] = nugap_second_order(b1, b0, a1, a0, true)
+        nominal_gap[rows] = nugap(nominal, true)
+    return est, nominal_gap
+
+
+def adapted_gains_over_time(model_pzk: np.ndarray, nominal, kp0, ki0) -> tuple[np.ndarray,
+                                                                               np.ndarray]:
+    """The bank's (kp, ki) at each sample, as :meth:`Supervisor.set_model` adapts them.
+
+    Recomputed from the recorded model with the same function (``adapt_bank`` with
+    ``adapt_pi``); the first segment (the nominal model, before any update) keeps the
+    published gains.
+    """
+    from cosim.adaptation import adapt_pi
+    from cosim.controllers import adapt_bank
+    from cosim.plants import PlantModel
+
+    n = model_pzk.shape[0]
+    kp = np.tile(np.asarray(kp0, float), (n, 1))
+    ki = np.tile(np.asarray(ki0, float), (n, 1))
+    if n == 0:
+        return kp, ki
+    changes = np.nonzero(np.any(np.diff(model_pzk, axis=0) != 0, axis=1))[0] + 1
+    bounds = list(changes) + [n]
+    for start, stop in zip(bounds[:-1], bounds[1:]):
+        model = PlantModel.from_poles_zero_gain(*model_pzk[start])
+        kp_s, ki_s = adapt_bank(kp0, ki0, nominal, model, adapt_pi)
+        kp[start:stop], ki[start:stop] = kp_s, ki_s
+    return kp, ki
+
+
+def estimation_summary(result, plants, nominal, kp0, ki0) -> dict:
+    """Arrays and means of the estimation figures of one M.E. run (every GAP_STRIDE samples)."""
+    ts = result.timeseries
+    model = np.column_stack([ts["p1_rad_s"], ts["p2_rad_s"], ts["z_rad_s"], ts["k"]])
+    picks = np.arange(0, model.shape[0], GAP_STRIDE)
+    gap_est, gap_nominal = nugaps_over_time(model[picks], ts["plant_index"][picks], plants,
+                                            nominal)
+    kp, ki = adapted_gains_over_time(model, nominal, kp0, ki0)
+    first_update = np.nonzero(np.any(model != model[0], axis=1))[0]
+    start = int(first_update[0]) if first_update.size else None
+    after = picks >= start if start is not None else np.zeros(picks.shape, bool)
+    return {
+        "t_s": ts["t_s"], "model": model, "t_gap_s": ts["t_s"][picks],
+        "gap_est": gap_est, "gap_nominal": gap_nominal, "kp": kp, "ki": ki,
+        "mean_gap_est": float(np.nanmean(gap_est)), "mean_gap_nominal": float(np.nanmean(gap_nominal)),
+        "first_update_s": None if start is None else float(ts["t_s"][start]),
+        "mean_gap_est_after": float(np.nanmean(gap_est[after])) if np.any(after) else None,
+        "mean_gap_nominal_after": float(np.nanmean(gap_nominal[after])) if np.any(after) else None,
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# Plots
+
+
+def _figure(rows: int, height_in: float):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(10, height_in), constrained_layout=True)
+    return fig, fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0]
+
+
+def plot_responses(input_name: str, runs: list[ReportRun], path: Path) -> None:
+    """r and y_true of every configuration overlaid, and r - y_true."""
+    fig, axes = _figure(2, 6.5)
+    colours = {"cs": "tab:blue", "me_cs": "tab:orange", "me_cs_cpre": "tab:green"}
+    first = runs[0].result.timeseries
+    axes[0].plot(first["t_s"], first["r_um"], "k--", lw=1, label="r")
+    for run in runs:
+        ts = run.result.timeseries
+        label = CONFIGURATION_LABELS[run.configuration]
+        axes[0].plot(ts["t_s"], ts["y_true_um"], color=colours[run.configuration], lw=1,
+                     label=label)
+        axes[1].plot(ts["t_s"], ts["r_um"] - ts["y_true_um"], color=colours[run.configuration],
+                     lw=1, label=label)
+    axes[0].set_title(f"{INPUT_LABELS[input_name]}: response of every configuration")
+    axes[0].set_ylabel("y true (µm)")
+    axes[0].legend(loc="best", fontsize=8)
+    axes[1].set_ylabel("error r - y (µm)")
+    axes[1].set_xlabel("t (s)")
+    fig.savefig(path, dpi=90)
+
+
+def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path) -> None:
+    """Model vs true (p1, p2, z, k), nu-gaps with means, adapted gains: a six-panel PNG."""
+    from cosim.plotting import true_model_pzk
+
+    true = true_model_pzk(plant_index)
+    t = summary["t_s"]
+    fig, axes = _figure(6, 15.0)
+    for ax, column, name, unit in ((axes[0], 0, "p1", "rad/s"), (axes[0], 1, "p2", "rad/s"),
+                                   (axes[1], 2, "z", "rad/s"), (axes[2], 3, "k", "µm/(V s)")):
+        ax.plot(t, true[:, column], lw=1, label=f"{name} true")
+        ax.plot(t, summary["model"][:, column], lw=1, ls="--", label=f"{name} in the predictor")
+        ax.set_ylabel(unit)
+        ax.legend(loc="upper right", fontsize=8, ncol=2)
+    axes[0].set_title("sine 2 Hz, M.E. + C.S.: the predictor's model (accepted estimates) vs the "
+                      "true plant")
+    tg = summary["t_gap_s"]
+    axes[3].plot(tg, summary["gap_est"], lw=1,
+                 label=f"δ(G_est, G_i), mean {summary['mean_gap_est']:.4f}")
+    axes[3].plot(tg, summary["gap_nominal"], lw=1,
+                 label=f"δ(G0, G_i), mean {summary['mean_gap_nominal']:.4f}")
+    axes[3].set_ylabel("nu-gap")
+    axes[3].legend(loc="upper right", fontsize=8)
+    for i, (name, colour) in enumerate(zip(("f", "m", "s"), ("tab:red", "tab:blue", "tab:green"))):
+        axes[4].plot(t, summary["kp"][:, i], color=colour, lw=1, label=f"kp {name}")
+        axes[5].plot(t, summary["ki"][:, i], color=colour, lw=1, label=f"ki {name}")
+    axes[4].set_ylabel("kp (V/µm)")
+    axes[5].set_ylabel("ki (V/(µm s))")
+    axes[4].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[5].legend(loc="upper right", fontsize=8, ncol=3)
+    axes[5].set_xlabel("t (s)")
+    fig.savefig(path, dpi=90)
+
+
+# --------------------------------------------------------------------------------------------
+# Design summary
+
+
+def design_document(design_json: Path) -> tuple[dict, str]:
+    """The design summary document and where it came from (file, else computed now)."""
+    if design_json.is_file():
+        try:
+            return json.loads(design_json.read_text(encoding="utf-8")), design_json.name
+        except (OSError, json.JSONDecodeError) as exc:
+            raise UserError(f"{design_json}: cannot read the design summary ({exc})") from None
+    from cosim.design_inputs import load_design_inputs
+    from cosim.design_summary import compute_design_summary, summary_document
+    from cosim.plants import load_plant_set
+
+    summary = compute_design_summary(load_plant_set(), load_design_inputs())
+    return summary_document(summary), "computed by cosim.design_summary (no models/design.json)"
+
+
+def _get(doc: dict, *keys):
+    for key in keys:
+        if not isinstance(doc, dict) or key not in doc:
+            return None
+        doc = doc[key]
+    return doc
+
+
+def _num(value, fmt: str = "{:.4g}") -> str:
+    return "—" if not isinstance(value, (int, float)) else fmt.format(value)
+
+
+def design_markdown(doc: dict, source: str) -> str:
+    """Nominal selection, margins, PIs (reduced and published) and pre-compensators."""
+    lines = [f"Source: `{source}`.", ""]
+    nugap_max = doc.get("nugap_max") or []
+    index = doc.get("nominal_index")
+    lines.append(f"Nominal selection (min over candidates of the max nu-gap to the ten plants): "
+                 f"G{index}.")
+    lines.append("")
+    lines.append("| candidate | " + " | ".join(f"G{i + 1}" for i in range(len(nugap_max))) + " |")
+    lines.append("|---|" + "---|" * len(nugap_max))
+    lines.append("| max nu-gap | " + " | ".join(_num(v) for v in nugap_max) + " |")
+    lines.append("")
+    lines.append("| controller | eps_max (shaped) | b(Gs, Kbar) | b(G0, K) | kp reduced | "
+                 "ki reduced | kp published | ki published | b(G0, C published) |")
+    lines.append("|---|---|---|---|---|---|---|---|---|")
+    for c in ("f", "m", "s"):
+        lines.append(
+            f"| {c} | {_num(_get(doc, 'margins', c, 'eps_max'))} | "
+            f"{_num(_get(doc, 'margins', c, 'b_shaped'))} | {_num(_get(doc, 'margins', c, 'b'))} | "
+            f"{_num(_get(doc, 'pi', c, 'kp'))} | {_num(_get(doc, 'pi', c, 'ki'))} | "
+            f"{_num(_get(doc, 'pi_published', c, 'kp'))} | "
+            f"{_num(_get(doc, 'pi_published', c, 'ki'))} | {_num(_get(doc, 'pi_margin', c))} |")
+    pre = doc.get("precompensators") or {}
+    freqs = sorted({f for by_f in pre.values() for f in by_f}, key=float)
+    if freqs:
+        lines.append("")
+        lines.append("Pre-compensators `Cpre(s) = k (s + b) / (s + a)` (published PIs on G0):")
+        lines.append("")
+        lines.append("| controller | " + " | ".join(f"{f} Hz: k, b, a" for f in freqs) + " |")
+        lines.append("|---|" + "---|" * len(freqs))
+        for c in ("f", "m", "s"):
+            cells = []
+            for f in freqs:
+                entry = _get(pre, c, f) or {}
+                cells.append(f"{_num(entry.get('k'))}, {_num(entry.get('b'))}, "
+                             f"{_num(entry.get('a'), '{:g}')}")
+            lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --------------------------------------------------------------------------------------------
+# The report
+
+
+def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
+                    design_md: str, quick: bool, estimator: str | None, total_wall_s: float) -> str:
+    """The whole ``report.md`` text."""
+    sections = ["# cosim: reproduction of the study", ""]
+    mode = ("**quick** (shortened runs on the in-process LTI plant; not the study's figures)"
+            if quick else "full (the shipped scenario files as they are)")
+    sections += [f"Mode: {mode}. {len(runs)} runs, {total_wall_s:.1f} s of wall time.", ""]
+    sections += ["## Metrics (the study's table)", "",
+                 "All figures on the true displacement y_true against the raw reference r "
+                 "(definitions: `cosim/metrics.py` and the README). The \"study\" column holds "
+                 "only the published figures SPEC.md quotes; SPEC.md does not say in which "
+                 "configuration they were measured. The study's phase lags are 9 whole samples "
+                 "at both frequencies, which fits the peak-delay reading better than the "
+                 "fundamental's lag.", "",
+                 metrics_table_markdown(table), "",
+                 "Switching and estimation counts:", "", switching_table_markdown(table), ""]
+    sections += ["## Responses", ""]
+    for input_name in INPUTS:
+        sections += [f"### {INPUT_LABELS[input_name]}", "",
+                     f"![{input_name}](response_{input_name}.png)", ""]
+    sections += ["## Estimation on the 2 Hz sine (M.E. + C.S.)", ""]
+    if estimation is None:
+        sections += ["No sine2 M.E. + C.S. run.", ""]
+    else:
+        first = estimation["first_update_s"]
+        sections += [
+            "The curves are the model in the predictor, i.e. the last estimate the guard "
+            "accepted (the master records that, not every raw estimate); the gains are the "
+            "bank's adapted PIs, recomputed from that model with the function the supervisor "
+            "uses (`adapt_bank` with `adapt_pi`).", "",
+            f"- mean δ(G_est, G_i) over the run: {estimation['mean_gap_est']:.4f}; "
+            f"mean δ(G0, G_i): {estimation['mean_gap_nominal']:.4f} "
+            f"(every {GAP_STRIDE} samples);",
+            (f"- first model update at t = {first:.3f} s; means from then on: δ(G_est, G_i) "
+             f"{estimation['mean_gap_est_after']:.4f}, δ(G0, G_i) "
+             f"{estimation['mean_gap_nominal_after']:.4f};") if first is not None else
+            "- no estimate passed the guard in this run: the predictor kept G0 throughout, so "
+            "δ(G_est, G_i) equals δ(G0, G_i);",
+            "", "![estimation](estimation_sine2.png)", ""]
+    sections += ["## Design summary", "", design_md, ""]
+    sections += ["## How this report was made", "",
+                 "| run | scenario file | plant | estimator | duration (s) | seed | wall (s) |",
+                 "|---|---|---|---|---|---|---|"]
+    for run in runs:
+        s = run.result.scenario
+        est = s.estimation.estimator if s.estimation.enabled else "—"
+        sections.append(f"| {s.name} | `scenarios/{run.path.name}` | {s.plant.kind} | {est} | "
+                        f"{s.duration_s:g} | {s.seed} | {run.wall_s:.2f} |")
+    command = "cosim report" + (" --quick" if quick else "")
+    if estimator is not None:
+        command += f" --estimator {estimator}"
+    sections += ["", f"Command: `{command}`.", ""]
+    return "\n".join(sections)
+
+
+def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick: bool,
+                 estimator: str | None, total_wall_s: float) -> Path:
+    """Write the report folder atomically (temporary sibling, renamed into place)."""
+    from cosim.design_inputs import load_design_inputs
+    from cosim.plants import load_plant_set
+    from cosim.scenario import CONTROLLER_NAMES
+
+    out_dir = Path(out_dir)
+    parent = out_dir.parent
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{parent}: cannot create the output folder ({exc.strerror or exc})") \
+            from None
+    temp = parent / f".{out_dir.name}.partial-{os.getpid()}"
+    old = parent / f".{out_dir.name}.old-{os.getpid()}"
+    plant_set = load_plant_set()
+    published = load_design_inputs().published_pi
+    kp0 = [published[c].kp for c in CONTROLLER_NAMES]
+    ki0 = [published[c].ki for c in CONTROLLER_NAMES]
+    table = table2(runs)
+    doc, source = design_document(design_json)
+    try:
+        shutil.rmtree(temp, ignore_errors=True)
+        temp.mkdir()
+        for input_name in INPUTS:
+            mine = [r for r in runs if r.input_name == input_name]
+            if mine:
+                plot_responses(input_name, mine, temp / f"response_{input_name}.png")
+        estimation = None
+        sine2 = [r for r in runs if r.input_name == "sine2" and r.configuration == "me_cs"]
+        if sine2:
+            estimation = estimation_summary(sine2[0].result, plant_set.identified,
+                                            plant_set.nominal, kp0, ki0)
+            plot_estimation(estimation, sine2[0].result.timeseries["plant_index"],
+                            temp / "estimation_sine2.png")
+        (temp / "table2.json").write_text(
+            json.dumps(table, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
+        text = report_markdown(runs, table, estimation, design_markdown(doc, source), quick,
+                               estimator, total_wall_s)
+        (temp / "report.md").write_text(text, encoding="utf-8")
+        if out_dir.exists():
+            os.replace(out_dir, old)
+        os.replace(temp, out_dir)
+    except BaseException:
+        shutil.rmtree(temp, ignore_errors=True)
+        if old.exists() and not out_dir.exists():
+            os.replace(old, out_dir)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+    return out_dir
+
+
+# --------------------------------------------------------------------------------------------
+# The command
+
+
+def configure_parser(parser) -> None:
+    from cosim.paths import MODELS_DIR, SCENARIOS_DIR
+
+    parser.add_argument("--out", default="report", metavar="DIR",
+                        help="report folder (default: report); replaced only when complete")
+    parser.add_argument("--quick", action="store_true",
+                        help="CI: shortened runs on the in-process LTI plant")
+    parser.add_argument("--scenarios", default=str(SCENARIOS_DIR), metavar="DIR",
+                        help="folder of <input>_<configuration>.toml (default: the shipped ones)")
+    parser.add_argument("--estimator", default=None, metavar="NAME",
+                        help="override estimation.estimator of the M.E. runs (e.g. rls)")
+    parser.add_argument("--design-json", default=str(MODELS_DIR / "design.json"), metavar="PATH",
+                        help="design summary to quote (default: models/design.json)")
+
+
+def run_command(args) -> int:
+    import signal
+
+    from cosim.scenario import ESTIMATORS
+
+    if args.estimator is not None and args.estimator not in ESTIMATORS:
+        raise UserError(f"--estimator {args.estimator!r}: expected one of {', '.join(ESTIMATORS)}")
+    scenarios_dir = Path(args.scenarios)
+    if not scenarios_dir.is_dir():
+        raise UserError(f"{scenarios_dir}: no such scenario folder")
+
+    def _terminate(signum, frame):  # noqa: ARG001 - signal handler signature
+        raise KeyboardInterrupt()
+
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    try:
+        start = time.perf_counter()
+        runs = run_all(scenarios_dir, args.quick, args.estimator)
+        folder = write_report(runs, Path(args.out), Path(args.design_json), args.quick,
+                              args.estimator, time.perf_counter() - start)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    incomplete = [r.result.scenario.name for r in runs if not r.result.complete]
+    print(f"report: {folder / 'report.md'} and {folder / 'table2.json'} "
+          f"({len(runs)} runs{', INCOMPLETE: ' + ', '.join(incomplete) if incomplete else ''})")
+    return 1 if incomplete else 0
+
