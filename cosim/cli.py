@@ -23,6 +23,7 @@ from cosim.errors import UserError
 COMMANDS: list[tuple[tuple[str, ...], str]] = [
     (("run",), "cosim.runner"),
     (("sweep",), "cosim.sweep"),
+    (("report",), "cosim.report"),
     (("export", "fmu"), "cosim.fmu_build"),
     (("design",), "cosim.design_summary"),
     (("train",), "cosim.training"),
