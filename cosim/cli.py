@@ -28,6 +28,7 @@ COMMANDS: list[tuple[tuple[str, ...], str]] = [
     (("design",), "cosim.design_summary"),
     (("train",), "cosim.training"),
     (("export", "onnx"), "cosim.onnx_export"),
+    (("export", "controller-fmu"), "cosim.controller_fmu"),
 ]
 
 

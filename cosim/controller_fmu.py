@@ -1,0 +1,423 @@
+"""Build the switching-controller FMU from the C template in ``fmus/controller/``.
+
+``cosim export controller-fmu [--out DIR] [--scenario PATH]`` renders ``fmus/controller`` with
+the design data (the published PI bank, T, HP, SP; with ``--scenario`` also the scenario's
+decision mode, integrator form, hysteresis and reference as start values), compiles it with the
+machine's C compiler ``cc`` into ``binaries/linux64/pzt_controller.so``, packages
+``pzt_controller.fmu`` with ``sources/`` (and ``sources/buildDescription.xml``, so ``fmpy
+compile`` can rebuild it) and validates it with fmpy.
+
+The FMU (FMI 2.0 co-simulation, model identifier ``pzt_controller``) is the supervisor of
+:mod:`cosim.supervisor` in plain C: the same ZOH prediction model, the same cost, the same
+tie-breaking.  One communication step of length T computes sample k from the inputs at t_k and
+publishes v(k) at t_k + T; a master that exchanges values after all FMUs have stepped
+(libcosim) applies it over the next step, which is the toolchain's ``coupling = "delayed"``.
+The reference r(k .. k + HP) is generated inside from the ``ref_*`` parameters (square, step,
+ramp, sine, as :mod:`cosim.signals`); with ``ref_kind = 0`` it is the input ``r``, held over the
+horizon (the supervisor then does not know the future).
+
+Not in the C model yet: the estimator and the controller adaptation (M.E.), the phase
+pre-compensator and the fixed-PI mode; scenarios that need them are refused.
+
+The C glue is the shared ``fmus/common/fmi2Functions.c`` (call-sequence masks, FMU state
+copy and serialisation) with the FMI headers of ``fmus/include/``, copied into ``sources/``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import shutil
+import string
+import subprocess
+import tempfile
+import uuid
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from cosim.errors import UserError
+from cosim.fmu_build import Variable, validate_fmu
+from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT
+from cosim.plants import PlantModel
+
+COMMAND_HELP = "render, compile, package and validate the switching-controller FMU"
+
+MODEL_IDENTIFIER = "pzt_controller"
+FMU_NAME = f"{MODEL_IDENTIFIER}.fmu"
+BUILD_DIR = PROJECT_ROOT / "build" / "controller_fmu"
+_MODEL_DIR = FMU_SOURCES_DIR / "controller"
+_COMMON_DIR = FMU_SOURCES_DIR / "common"
+_INCLUDE_DIR = FMU_SOURCES_DIR / "include"
+_C_SOURCES = ("model.c", "fmi2Functions.c")
+CONTROLLER_NAMES = ("f", "m", "s")
+
+REF_KINDS = {"input": 0, "square": 1, "step": 2, "ramp": 3, "sine": 4}
+DECISIONS = {"every_sample": 0, "slot_boundary": 1}
+INTEGRATORS = {"shared": 0, "velocity": 1}
+
+# (name, value reference, unit, reference field of cosim.signals, default)
+_REFERENCE_PARAMETERS = (
+    ("square_low", 41, "um", "square", "low_um", 0.0),
+    ("square_high", 42, "um", "square", "high_um", 10.0),
+    ("square_period", 43, "s", "square", "period_s", 3.0),
+    ("square_first_rise", 44, "s", "square", "first_rise_s", 1.5),
+    ("step_initial", 45, "um", "step", "initial_um", 0.0),
+    ("step_final", 46, "um", "step", "final_um", 10.0),
+    ("step_time", 47, "s", "step", "time_s", 0.0),
+    ("ramp_slope", 48, "um/s", "ramp", "slope_um_per_s", 20.0),
+    ("ramp_start", 49, "s", "ramp", "start_s", 0.0),
+    ("ramp_initial", 50, "um", "ramp", "initial_um", 0.0),
+    ("ramp_final", 51, "um", "ramp", "final_um", math.inf),
+    ("sine_amplitude", 52, "um", "sine", "amplitude_um", 10.0),
+    ("sine_frequency", 53, "Hz", "sine", "frequency_hz", 2.0),
+    ("sine_offset", 54, "um", "sine", "offset_um", 0.0),
+    ("sine_phase_deg", 55, "deg", "sine", "phase_deg", 0.0),
+)
+
+_UNITS = {
+    "V": 'kg="1" m="2" s="-3" A="-1"',
+    "um": 'm="1" factor="1e-6"',
+    "um/s": 'm="1" s="-1" factor="1e-6"',
+    "s": 's="1"',
+    "Hz": 's="-1"',
+    "deg": 'rad="1" factor="0.017453292519943295"',
+    "rad/s": 'rad="1" s="-1"',
+    "V/um": 'kg="1" m="1" s="-3" A="-1" factor="1e6"',
+    "V/(um.s)": 'kg="1" m="1" s="-4" A="-1" factor="1e6"',
+}
+
+
+@dataclass(frozen=True)
+class ControllerDesign:
+    """Everything the controller FMU is parameterised with (SPEC section 4).
+
+    Attributes
+    ----------
+    kp, ki : tuple of float
+        Gains of the bank f, m, s (V/um, V/(um s)).
+    sample_time_s : float
+        T, s.
+    nominal : PlantModel
+        G0, the predictor's model.
+    horizon_samples, slots : int
+        HP and SP.
+    decision, integrator : str
+        ``every_sample`` | ``slot_boundary``; ``shared`` | ``velocity``.
+    switch_hysteresis : float
+        Relative cost advantage needed to change controller.
+    reference_kind : str
+        ``input`` (the FMU input r) or one of square, step, ramp, sine.
+    reference : dict
+        FMU parameter name -> value for the reference (the ``square_*``, ... parameters).
+    stop_time_s : float
+        The default experiment's stop time, s.
+    """
+
+    kp: tuple[float, ...]
+    ki: tuple[float, ...]
+    sample_time_s: float
+    nominal: PlantModel
+    horizon_samples: int = 20
+    slots: int = 3
+    decision: str = "every_sample"
+    integrator: str = "shared"
+    switch_hysteresis: float = 0.0
+    reference_kind: str = "input"
+    reference: dict = field(default_factory=dict)
+    stop_time_s: float = 1.0
+
+
+def default_design() -> ControllerDesign:
+    """The published bank on G0 with the study's settings, reference from the input r."""
+    from cosim.design_inputs import load_design_inputs
+    from cosim.plants import load_plant_set
+
+    inputs = load_design_inputs()
+    published = inputs.published_pi
+    return ControllerDesign(
+        kp=tuple(float(published[c].kp) for c in CONTROLLER_NAMES),
+        ki=tuple(float(published[c].ki) for c in CONTROLLER_NAMES),
+        sample_time_s=float(inputs.sample_time_s),
+        nominal=load_plant_set().nominal,
+    )
+
+
+def design_from_scenario(scenario) -> ControllerDesign:
+    """The controller design of a C.S. scenario (published bank, the scenario's settings).
+
+    Raises
+    ------
+    UserError
+        For what the C model does not do yet: fixed-PI mode, M.E., Cpre, a chirp or CSV
+        reference.
+    """
+    where = scenario.source
+    if scenario.control.mode != "switching":
+        raise UserError(f"{where}: control.mode = {scenario.control.mode!r}: the controller FMU "
+                        "implements the switching supervisor only (expected \"switching\")")
+    if scenario.estimation.enabled:
+        raise UserError(f"{where}: estimation.enabled = true: the controller FMU has no "
+                        "estimator yet (expected a C.S. scenario, estimation.enabled = false)")
+    if scenario.precompensator.enabled:
+        raise UserError(f"{where}: precompensator.enabled = true: the controller FMU has no "
+                        "pre-compensator yet (expected precompensator.enabled = false)")
+    ref = scenario.reference
+    if ref.kind not in REF_KINDS or ref.kind == "input":
+        raise UserError(f"{where}: reference.kind = {ref.kind!r}: the controller FMU generates "
+                        f"square, step, ramp and sine references (expected one of those)")
+    values = {}
+    for name, _vr, _unit, kind, attribute, _default in _REFERENCE_PARAMETERS:
+        if kind == ref.kind:
+            value = getattr(ref, attribute)
+            if value is None:  # a ramp without final_um
+                value = math.inf if ref.slope_um_per_s >= 0 else -math.inf
+            values[name] = float(value)
+    base = default_design()
+    control = scenario.control
+    return ControllerDesign(
+        kp=base.kp, ki=base.ki, sample_time_s=scenario.sample_time_s, nominal=base.nominal,
+        horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
+        integrator=control.integrator, switch_hysteresis=control.switch_hysteresis,
+        reference_kind=ref.kind, reference=values, stop_time_s=scenario.duration_s,
+    )
+
+
+def _real(value: float) -> str:
+    if math.isinf(value):
+        return "INF" if value > 0 else "-INF"
+    return repr(float(value))
+
+
+def controller_variables(design: ControllerDesign) -> list[Variable]:
+    """The model variables, start values from ``design``."""
+    n = design.nominal
+    out = [
+        Variable("r", 1, "input", "continuous", start="0", unit="um",
+                 description="reference (used when ref_kind = 0, held over the horizon)"),
+        Variable("y", 2, "input", "continuous", start="0", unit="um",
+                 description="measured displacement"),
+        Variable("v", 3, "output", "discrete", initial="exact", start="0", unit="V",
+                 description="amplifier voltage v(k), published at t_k + T"),
+        Variable("controller", 4, "output", "discrete", type="Integer", initial="exact",
+                 start="0", description="active PI of the last sample: 0 = f, 1 = m, 2 = s"),
+        Variable("r_used", 5, "output", "discrete", initial="exact", start="0", unit="um",
+                 description="r(k) the last v was computed from"),
+        Variable("p1", 6, "output", "discrete", initial="calculated", unit="rad/s",
+                 description="predictor model: first pole"),
+        Variable("p2", 7, "output", "discrete", initial="calculated", unit="rad/s",
+                 description="predictor model: second pole"),
+        Variable("z", 8, "output", "discrete", initial="calculated", unit="rad/s",
+                 description="predictor model: zero"),
+        Variable("k", 9, "output", "discrete", initial="calculated",
+                 description="predictor model: gain k of k (s - z) / ((s - p1)(s - p2))"),
+    ]
+    for i, c in enumerate(CONTROLLER_NAMES):
+        out.append(Variable(f"kp_{c}", 10 + i, "parameter", "fixed", initial="exact",
+                            start=_real(design.kp[i]), unit="V/um",
+                            description=f"proportional gain of PI {c}"))
+    for i, c in enumerate(CONTROLLER_NAMES):
+        out.append(Variable(f"ki_{c}", 13 + i, "parameter", "fixed", initial="exact",
+                            start=_real(design.ki[i]), unit="V/(um.s)",
+                            description=f"integral gain of PI {c}"))
+    out += [
+        Variable("sample_time", 20, "parameter", "fixed", initial="exact",
+                 start=_real(design.sample_time_s), unit="s",
+                 description="T; every communication step must be T"),
+        Variable("horizon_samples", 21, "parameter", "fixed", type="Integer", initial="exact",
+                 start=str(design.horizon_samples), description="HP, 1..200"),
+        Variable("slots", 22, "parameter", "fixed", type="Integer", initial="exact",
+                 start=str(design.slots), description="SP, 1..6 (3^SP sequences)"),
+        Variable("decision", 23, "parameter", "fixed", type="Integer", initial="exact",
+                 start=str(DECISIONS[design.decision]),
+                 description="0 = re-decide every sample, 1 = at slot boundaries"),
+        Variable("integrator", 24, "parameter", "fixed", type="Integer", initial="exact",
+                 start=str(INTEGRATORS[design.integrator]),
+                 description="0 = shared integrator, 1 = velocity form (bumpless)"),
+        Variable("switch_hysteresis", 25, "parameter", "fixed", initial="exact",
+                 start=_real(design.switch_hysteresis),
+                 description="relative cost advantage needed to switch, 0 <= h < 1"),
+    ]
+    for c, name in enumerate(("b1", "b0", "a1", "a0")):
+        out.append(Variable(f"G0.{name}", 30 + c, "parameter", "fixed", initial="exact",
+                            start=_real(getattr(n, name)),
+                            description=f"predictor model: {name} of (b1 s + b0) / "
+                                        "(s^2 + a1 s + a0)"))
+    out.append(Variable("ref_kind", 40, "parameter", "fixed", type="Integer", initial="exact",
+                        start=str(REF_KINDS[design.reference_kind]),
+                        description="0 = input r, 1 = square, 2 = step, 3 = ramp, 4 = sine"))
+    for name, vr, unit, kind, attribute, default in _REFERENCE_PARAMETERS:
+        value = design.reference.get(name, default)
+        out.append(Variable(name, vr, "parameter", "fixed", initial="exact", start=_real(value),
+                            unit=unit, description=f"{kind} reference: {attribute}"))
+    return out
+
+
+def parameter_values(design: ControllerDesign) -> list[tuple[str, str, float | int]]:
+    """``(name, "Real" | "Integer", value)`` of every parameter (for SSP parameter sets)."""
+    out = []
+    for var in controller_variables(design):
+        if var.causality != "parameter":
+            continue
+        text = var.start or "0"
+        if var.type == "Integer":
+            out.append((var.name, "Integer", int(text)))
+        else:
+            value = math.inf if text == "INF" else -math.inf if text == "-INF" else float(text)
+            out.append((var.name, "Real", value))
+    return out
+
+
+def _xml_escape(text: str) -> str:
+    return (text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+            .replace('"', "&quot;"))
+
+
+def _variable_xml(var: Variable) -> str:
+    attrs = [f'name="{_xml_escape(var.name)}"', f'valueReference="{var.vr}"',
+             f'description="{_xml_escape(var.description)}"', f'causality="{var.causality}"',
+             f'variability="{var.variability}"']
+    if var.initial:
+        attrs.append(f'initial="{var.initial}"')
+    inner = []
+    if var.start is not None:
+        inner.append(f'start="{var.start}"')
+    if var.unit:
+        inner.append(f'unit="{_xml_escape(var.unit)}"')
+    return (f'    <ScalarVariable {" ".join(attrs)}>\n'
+            f'      <{var.type} {" ".join(inner)}/>\n    </ScalarVariable>')
+
+
+def render_model_description(design: ControllerDesign, token: str) -> str:
+    """The FMI 2.0 ``modelDescription.xml`` text."""
+    variables = controller_variables(design)
+    index_of = {v.name: i + 1 for i, v in enumerate(variables)}
+    outputs = [v for v in variables if v.causality == "output"]
+    calculated = [v for v in outputs if v.initial == "calculated"]
+    template = string.Template((_MODEL_DIR / "modelDescription.xml.in").read_text())
+    return template.substitute(
+        INSTANTIATION_TOKEN=token,
+        MODEL_IDENTIFIER=MODEL_IDENTIFIER,
+        UNITS="\n".join(f'    <Unit name="{_xml_escape(u)}"><BaseUnit {b}/></Unit>'
+                        for u, b in _UNITS.items()),
+        STOP_TIME=repr(float(design.stop_time_s)),
+        STEP_SIZE=repr(float(design.sample_time_s)),
+        VARIABLES="\n".join(_variable_xml(v) for v in variables),
+        OUTPUTS="\n".join(f'      <Unknown index="{index_of[v.name]}"/>' for v in outputs),
+        INITIAL_UNKNOWNS="\n".join(f'      <Unknown index="{index_of[v.name]}" '
+                                   'dependencies=""/>' for v in calculated),
+    )
+
+
+def render_config_h(design: ControllerDesign, token: str) -> str:
+    """``config.h`` with the default bank, predictor model, T, HP and SP."""
+    n = design.nominal
+    template = string.Template((_MODEL_DIR / "config.h.in").read_text())
+    return template.substitute(
+        INSTANTIATION_TOKEN=token,
+        DEFAULT_KP=", ".join(repr(float(x)) for x in design.kp),
+        DEFAULT_KI=", ".join(repr(float(x)) for x in design.ki),
+        DEFAULT_NOMINAL=", ".join(repr(float(x)) for x in (n.b1, n.b0, n.a1, n.a0)),
+        DEFAULT_SAMPLE_TIME=repr(float(design.sample_time_s)),
+        DEFAULT_HORIZON=int(design.horizon_samples),
+        DEFAULT_SLOTS=int(design.slots),
+    )
+
+
+def render_sources(src_dir: Path, design: ControllerDesign, token: str) -> None:
+    """Write ``sources/``: rendered config.h, model.c, the shared FMI 2 glue and headers."""
+    src_dir.mkdir(parents=True, exist_ok=True)
+    (src_dir / "config.h").write_text(render_config_h(design, token))
+    for name in ("model.c", "buildDescription.xml"):
+        shutil.copy2(_MODEL_DIR / name, src_dir / name)
+    shutil.copy2(_COMMON_DIR / "fmi2Functions.c", src_dir / "fmi2Functions.c")
+    shutil.copy2(_COMMON_DIR / "model.h", src_dir / "model.h")
+    for path in _INCLUDE_DIR.iterdir():
+        if path.name.startswith("fmi2"):
+            shutil.copy2(path, src_dir / path.name)
+
+
+def compile_binary(src_dir: Path, out_so: Path) -> None:
+    """Compile ``sources/`` into a shared object with ``cc``; a failure raises UserError."""
+    compiler = shutil.which("cc")
+    if compiler is None:
+        raise UserError("cosim export controller-fmu: no C compiler 'cc' on PATH "
+                        "(expected gcc or clang)")
+    out_so.parent.mkdir(parents=True, exist_ok=True)
+    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-I", str(src_dir),
+           "-o", str(out_so), *(str(src_dir / s) for s in _C_SOURCES), "-lm"]
+    result = subprocess.run(cmd, capture_output=True, text=True)
+    if result.returncode != 0:
+        raise UserError(f"{_MODEL_DIR.relative_to(PROJECT_ROOT)}: the C compiler failed "
+                        f"(exit {result.returncode}):\n{result.stderr.strip()}")
+
+
+def _token(design: ControllerDesign) -> str:
+    digest = hashlib.sha256(repr(design).encode())
+    for path in sorted(_MODEL_DIR.iterdir()):
+        digest.update(path.name.encode() + path.read_bytes())
+    for path in (_COMMON_DIR / "fmi2Functions.c", _COMMON_DIR / "model.h"):
+        digest.update(path.read_bytes())
+    return "{" + str(uuid.UUID(bytes=digest.digest()[:16])) + "}"
+
+
+def build_controller_fmu(out_dir: Path | str, design: ControllerDesign | None = None) -> Path:
+    """Render, compile, package and validate ``out_dir/pzt_controller.fmu``.
+
+    Parameters
+    ----------
+    out_dir : Path
+        Folder to write the FMU into (created if missing); built in a temporary folder and
+        moved into place.
+    design : ControllerDesign, optional
+        Start values of the parameters (default: :func:`default_design`).
+
+    Returns
+    -------
+    Path
+        The FMU.
+    """
+    design = design if design is not None else default_design()
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
+            from None
+    token = _token(design)
+    with tempfile.TemporaryDirectory(prefix=".pzt_controller-", dir=out_dir) as tmp:
+        stage = Path(tmp) / "stage"
+        src = stage / "sources"
+        render_sources(src, design, token)
+        (stage / "modelDescription.xml").write_text(render_model_description(design, token))
+        compile_binary(src, stage / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so")
+        tmp_fmu = Path(tmp) / FMU_NAME
+        with zipfile.ZipFile(tmp_fmu, "w", zipfile.ZIP_DEFLATED) as zf:
+            for path in sorted(stage.rglob("*")):
+                if path.is_file():
+                    zf.write(path, path.relative_to(stage).as_posix())
+        validate_fmu(tmp_fmu)
+        final = out_dir / FMU_NAME
+        os.replace(tmp_fmu, final)
+    return final
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("--out", default="build/fmu", metavar="DIR",
+                        help="folder for pzt_controller.fmu (default: build/fmu)")
+    parser.add_argument("--scenario", default=None, metavar="PATH",
+                        help="take the control settings and the reference of this C.S. "
+                             "scenario as start values (default: the study's settings, "
+                             "reference from the input r)")
+
+
+def run_command(args) -> int:
+    design = None
+    if args.scenario is not None:
+        from cosim.scenario import load_scenario
+
+        design = design_from_scenario(load_scenario(args.scenario))
+    fmu = build_controller_fmu(Path(args.out), design)
+    print(f"wrote {fmu} (FMI 2.0 co-simulation, validated by fmpy)")
+    return 0
