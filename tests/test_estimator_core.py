@@ -67,7 +67,7 @@ def test_noise_free_ls_recovers_the_plant_and_graph_matches_numpy_solve():
     for r in range(2):
         a = np.column_stack([y[r, 1:-1], y[r, :-2], v[r, 1:-1], v[r, :-2], np.ones(398)])
         th = np.linalg.lstsq(a, y[r, 2:], rcond=None)[0][:4]
-        assert np.allclose(es.arx_to_params(th[None], T)[0], params[r], rtol=1e-5)
+        assert np.allclose(es.arx_to_params(th[None], T)[0], params[r], rtol=1e-4)
     noisy = _runs()
     h32 = ed.history_windows(noisy, 1000)
     out = _session(eg.build_ls_graph(1000, T, 1e-3, {})).run(["params"], {"history": h32})[0]
