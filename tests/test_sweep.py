@@ -342,3 +342,14 @@ def test_unreachable_dask_scheduler_is_a_user_error():
         port = probe.getsockname()[1]
     with pytest.raises(UserError, match="cannot reach a Dask scheduler"):
         make_executor(dask=f"tcp://127.0.0.1:{port}", connect_timeout_s=2.0)
+
+
+@pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "scenarios" / "sweeps")
+                                        .glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_sweep_files_load_and_resolve_to_distinct_lti_cases(path):
+    spec = sweep.load_sweep(path)
+    cases = sweep.resolve_cases(spec)
+    assert len(cases) == len(spec.bases) * max(1, len(spec.configurations)) * spec.count * \
+        math.prod(len(v) for v in spec.grid.values())
+    assert len({c.case_hash for c in cases}) == len(cases)
+    assert all(c.scenario_doc["plant"]["kind"] == "lti" for c in cases)
