@@ -1,0 +1,62 @@
+"""`cosim train` and `cosim export onnx`: reproducible artifacts, parity, clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from cosim import estimation as es
+from cosim.cli import main
+
+
+def test_export_without_trained_models_is_a_user_error(tmp_path, capsys):
+    assert main(["export", "onnx", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "estimator_paper_xgb.json" in err and "Traceback" not in err
+    assert not list(tmp_path.glob("*.onnx"))
+
+
+def test_corrupt_bundle_is_refused(tmp_path, capsys):
+    (tmp_path / "estimator_paper_xgb.json").write_text("{not json")
+    assert main(["export", "onnx", "--out", str(tmp_path)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_quick_train_is_reproducible_and_exports_with_parity(tmp_path, capsys):
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert main(["train", "--quick", "--seed", "3", "--out", str(a)]) == 0
+    assert main(["train", "--quick", "--seed", "3", "--out", str(b)]) == 0
+    out = capsys.readouterr().out
+    assert "mean nu-gap to the true plant" in out and "paper grid picks" in out
+    for name in ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json"):
+        assert json.loads((a / name).read_text())["models"] == json.loads((b / name).read_text())["models"]
+    report = json.loads((a / "estimator_training.json").read_text())
+    assert set(report["tables"]) == {"heldout_plants", "heldout_inputs", "identified_sweep"}
+    assert main(["export", "onnx", "--out", str(a), "--windows", "400"]) == 0
+    assert "parity on 400 held-out windows" in capsys.readouterr().out
+    history = np.random.default_rng(0).normal(5, 1, (3, 1000, 2)).astype(np.float32)
+    for name in ("estimator.onnx", "estimator_xgb.onnx"):
+        f = es.load_onnx_estimator(a / name)
+        assert f.predict(history).shape == (3, 4)
+    hybrid = es.make_estimator("xgb", path=a / "estimator_hybrid_xgb.json")
+    onnx_xgb = es.load_onnx_estimator(a / "estimator_xgb.onnx")
+    assert np.allclose(onnx_xgb.predict(history[:1]), hybrid.predict(history[:1]), rtol=1e-4)
+    paper = es.load_onnx_estimator(a / "estimator_paper.onnx")
+    assert paper.window_length == 3 and paper.metadata["cosim.estimator"] == "paper"
+
+
+def test_shipped_artifacts_are_the_exports_of_the_shipped_bundles():
+    """The shipped ONNX files equal a fresh export of the shipped XGBoost bundles (1e-6)."""
+    import onnxruntime as ort
+
+    from cosim.onnx_export import build_all
+    from cosim.paths import MODELS_DIR
+
+    models, report = build_all(MODELS_DIR, n_windows=200, seed=1)
+    history = np.ascontiguousarray(
+        np.random.default_rng(2).normal(5, 1, (4, 1000, 2)).astype(np.float32))
+    for name in ("estimator.onnx", "estimator_xgb.onnx"):
+        shipped = es.load_onnx_estimator(MODELS_DIR / name).predict(history)
+        sess = ort.InferenceSession(models[name].SerializeToString())
+        assert np.allclose(sess.run(["params"], {"history": history})[0], shipped, rtol=1e-6)
