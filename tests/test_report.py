@@ -1,0 +1,178 @@
+"""cosim report: the study's table layout, the estimation figures' arithmetic, the quick run."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from cosim import report
+from cosim.cli import main
+from cosim.estimation import DEFAULT_ONNX
+from cosim.gap import nugap
+from cosim.paths import SCENARIOS_DIR
+from cosim.plants import load_plant_set
+
+METRIC_KEYS = ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um", "max_abs_error_um",
+               "phase_lag_deg")
+
+
+def _quick_args(out) -> list[str]:
+    args = ["report", "--quick", "--out", str(out)]
+    if not DEFAULT_ONNX.is_file():  # the estimator file is build output of cosim export onnx
+        args += ["--estimator", "rls"]
+    return args
+
+
+@pytest.fixture(scope="module")
+def quick_report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("report") / "report"
+    status = main(_quick_args(out))
+    return status, out
+
+
+def test_quick_report_writes_every_file(quick_report):
+    status, out = quick_report
+    assert status == 0
+    names = {p.name for p in out.iterdir()}
+    expected = {"report.md", "table2.json", "estimation_sine2.png"}
+    expected |= {f"response_{i}.png" for i in report.INPUTS}
+    assert expected <= names
+    assert not any(n.startswith(".") for n in names)
+    assert not list(out.parent.glob(".report.*")), "temporary folder left behind"
+
+
+def test_table2_has_the_study_layout(quick_report):
+    _, out = quick_report
+    table = json.loads((out / "table2.json").read_text())
+    assert sorted(table) == sorted(report.INPUTS)
+    for input_name, by_config in table.items():
+        expected = ["cs", "me_cs", "me_cs_cpre"] if input_name.startswith("sine") else ["cs", "me_cs"]
+        assert sorted(by_config) == sorted(expected), input_name
+        for configuration, metrics in by_config.items():
+            assert set(METRIC_KEYS) <= set(metrics)
+            assert "scenario" not in metrics
+            assert metrics["rmse_um"] is not None and metrics["rmse_um"] > 0
+    assert table["square"]["cs"]["overshoot_pct"] is not None
+    assert table["ramp20"]["cs"]["overshoot_pct"] is None
+    assert table["sine2"]["me_cs_cpre"]["phase_lag_deg"] is not None
+    # Cpre is there to remove the lag: the pre-compensated loop lags less than the plain one.
+    assert abs(table["sine2"]["me_cs_cpre"]["phase_lag_deg"]) < table["sine2"]["me_cs"]["phase_lag_deg"]
+
+
+def test_report_markdown_links_its_images_and_quotes_only_spec_values(quick_report):
+    _, out = quick_report
+    text = (out / "report.md").read_text()
+    for input_name in report.INPUTS:
+        assert f"(response_{input_name}.png)" in text
+    assert "(estimation_sine2.png)" in text
+    assert "| input | figure | unit | C.S. | M.E. + C.S. | M.E. + C.S. + Cpre | study (SPEC.md) |" in text
+    assert "6.46 (SPEC §4)" in text
+    assert "quick" in text
+    assert "Nominal selection" in text and "G4" in text
+    # every number of the study column is one of the three SPEC.md quotes
+    metrics_section = text.split("## Metrics", 1)[1].split("Switching and estimation", 1)[0]
+    study_cells = [line.rsplit("|", 2)[1].strip() for line in metrics_section.splitlines()
+                   if line.startswith("| ")]
+    quoted = [c for c in study_cells[1:] if c]
+    assert len(quoted) == 3, quoted
+
+
+def test_metrics_table_rows_and_missing_columns():
+    table = {"square": {"cs": {"rise_time_s": 0.01, "settling_time_s": None,
+                               "settling_time_from_zero_s": None, "overshoot_pct": 6.4,
+                               "rmse_um": 0.5}},
+             "sine5": {"me_cs_cpre": {"phase_lag_deg": -0.3, "phase_lag_peak_delay_deg": 1.0,
+                                      "max_abs_error_um": 1.2, "rmse_um": 0.2}}}
+    lines = report.metrics_table_markdown(table).splitlines()
+    rows = lines[2:]
+    assert len(rows) == 5 + 4
+    overshoot = next(r for r in rows if "overshoot" in r)
+    assert "| 6.40 | n/a | n/a | 6.46 (SPEC §4) |" in overshoot
+    settling = next(r for r in rows if "from the edge" in r)
+    assert "| — |" in settling
+    lag = next(r for r in rows if "peak delay" in r)
+    assert "| n/a | n/a | 1.00 | 16.20 (9 samples, SPEC §8) |" in lag
+
+
+def test_params_to_coefficients_round_trip():
+    plants = load_plant_set().identified
+    pzk = np.array([g.poles_zero_gain() for g in plants])
+    coeffs = report.params_to_coefficients(pzk)
+    expected = np.array([[g.b1, g.b0, g.a1, g.a0] for g in plants])
+    np.testing.assert_allclose(coeffs, expected, rtol=1e-12)
+
+
+def test_nugaps_over_time_zero_for_the_true_plant_and_nominal_otherwise():
+    plant_set = load_plant_set()
+    plants, nominal = plant_set.identified, plant_set.nominal
+    index = np.array([1, 1, 7, 7, 3])
+    true_pzk = np.array([plants[i - 1].poles_zero_gain() for i in index])
+    gap_est, gap_nominal = report.nugaps_over_time(true_pzk, index, plants, nominal)
+    np.testing.assert_allclose(gap_est, 0.0, atol=1e-6)
+    for i, g in zip(index, gap_nominal):
+        assert g == pytest.approx(nugap(nominal, plants[i - 1]), rel=1e-9)
+    nominal_pzk = np.tile(nominal.poles_zero_gain(), (index.size, 1))
+    gap_est, gap_nominal = report.nugaps_over_time(nominal_pzk, index, plants, nominal)
+    np.testing.assert_allclose(gap_est, gap_nominal, rtol=1e-3, atol=1e-5)
+    assert np.all(gap_nominal > 0)
+
+
+def test_adapted_gains_follow_the_model_segments():
+    from cosim.adaptation import adapt_pi
+
+    plant_set = load_plant_set()
+    nominal, g7 = plant_set.nominal, plant_set.identified[6]
+    model = np.array([nominal.poles_zero_gain()] * 3 + [g7.poles_zero_gain()] * 2)
+    kp0, ki0 = [0.0715, 0.0407, 0.0232], [24.2909, 7.2924, 2.9655]
+    kp, ki = report.adapted_gains_over_time(model, nominal, kp0, ki0)
+    np.testing.assert_allclose(kp[:3], np.tile(kp0, (3, 1)), rtol=1e-12)
+    np.testing.assert_allclose(ki[:3], np.tile(ki0, (3, 1)), rtol=1e-12)
+    for i in range(3):
+        kp_i, ki_i = adapt_pi(kp0[i], ki0[i], nominal, g7)
+        assert kp[4, i] == pytest.approx(kp_i) and ki[4, i] == pytest.approx(ki_i)
+    assert not np.allclose(ki[4], ki0)  # G7 differs from G0: the gains must move
+
+
+def test_missing_scenario_file_is_a_user_error_and_keeps_the_old_report(tmp_path, capsys):
+    scenarios = tmp_path / "scenarios"
+    scenarios.mkdir()
+    for path in SCENARIOS_DIR.glob("*.toml"):
+        shutil.copy(path, scenarios / path.name)
+    (scenarios / "ramp50_me_cs.toml").unlink()
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "report.md").write_text("previous report\n")
+    status = main(["report", "--quick", "--scenarios", str(scenarios), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert status == 2
+    assert "ramp50_me_cs.toml" in err and "missing scenario file" in err
+    assert "Traceback" not in err
+    assert (out / "report.md").read_text() == "previous report\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["report", "scenarios"]
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--scenarios", "no/such/folder"], "no such scenario folder"),
+    (["--estimator", "magic"], "--estimator 'magic'"),
+])
+def test_bad_options_exit_2(tmp_path, capsys, argv, needle):
+    status = main(["report", "--quick", "--out", str(tmp_path / "r")] + argv)
+    assert status == 2
+    assert needle in capsys.readouterr().err
+    assert not (tmp_path / "r").exists()
+
+
+def test_quick_shortens_and_uses_the_lti_plant():
+    path = report.scenario_path(SCENARIOS_DIR, "square", "cs")
+    scenario = report.load_report_scenario(path, "square", quick=True, estimator=None)
+    assert scenario.plant.kind == "lti"
+    assert scenario.duration_s == report.QUICK_DURATION_S["square"]
+    assert scenario.outputs.plot is False
+    full = report.load_report_scenario(path, "square", quick=False, estimator=None)
+    assert full.plant.kind == "fmu" and full.duration_s == 6.0
+    me = report.load_report_scenario(report.scenario_path(SCENARIOS_DIR, "sine2", "me_cs"),
+                                     "sine2", quick=True, estimator="rls")
+    assert me.estimation.estimator == "rls"
