@@ -29,6 +29,7 @@ COMMANDS: list[tuple[tuple[str, ...], str]] = [
     (("train",), "cosim.training"),
     (("export", "onnx"), "cosim.onnx_export"),
     (("export", "controller-fmu"), "cosim.controller_fmu"),
+    (("export", "ssp"), "cosim.ssp"),
 ]
 
 

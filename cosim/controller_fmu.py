@@ -171,8 +171,8 @@ def design_from_scenario(scenario) -> ControllerDesign:
     for name, _vr, _unit, kind, attribute, _default in _REFERENCE_PARAMETERS:
         if kind == ref.kind:
             value = getattr(ref, attribute)
-            if value is None:  # a ramp without final_um
-                value = math.inf if ref.slope_um_per_s >= 0 else -math.inf
+            if value is None:  # a ramp without final_um: ramp_final = INF (none)
+                value = math.inf
             values[name] = float(value)
     base = default_design()
     control = scenario.control

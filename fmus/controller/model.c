@@ -106,6 +106,7 @@ static double referenceAt(const ModelData *d, int64_t sample) {
         case REF_RAMP: {
             double dt = t - p[REF_RAMP_START];
             double r = p[REF_RAMP_INITIAL] + p[REF_RAMP_SLOPE] * (dt > 0.0 ? dt : 0.0);
+            if (isinf(p[REF_RAMP_FINAL])) return r; /* a ramp that does not stop */
             if (p[REF_RAMP_SLOPE] >= 0.0) return r < p[REF_RAMP_FINAL] ? r : p[REF_RAMP_FINAL];
             return r > p[REF_RAMP_FINAL] ? r : p[REF_RAMP_FINAL];
         }

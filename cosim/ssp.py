@@ -1,0 +1,254 @@
+"""The closed loop as an SSP 1.0 archive for other masters (``cosim export ssp``).
+
+``cosim export ssp SCENARIO [--out DIR]`` writes ``DIR/<scenario-name>.ssp``, a zip with
+
+``SystemStructure.ssd``
+    the system ``pzt_loop`` with two components, ``plant`` (``resources/pzt_stage.fmu``, built by
+    :func:`cosim.fmu_build.build_plant_fmu`) and ``controller`` (``resources/pzt_controller.fmu``,
+    :mod:`cosim.controller_fmu`), their ``ssd:Connector`` lists, the connections
+    ``controller.v -> plant.v`` and ``plant.y -> controller.y``, one parameter set per component
+    (the scenario's plant schedule and the controller's bank, T, HP, SP, decision mode,
+    integrator form, hysteresis and reference), a ``DefaultExperiment`` from 0 to the
+    scenario's duration and the OSP annotation ``osp:FixedStepAlgorithm`` with
+    ``baseStepSize = T`` and ``numWorkerThreads = "1"``;
+``resources/``
+    the two FMUs (FMI 2.0 co-simulation, binaries for this platform and their C sources).
+
+The reference r is generated inside the controller FMU from the scenario's parameters: libcosim
+has no signal source, and the supervisor needs r over its horizon anyway.
+
+libcosim exchanges values only after every FMU has stepped, so the plant receives each v one
+step late; the toolchain's master reproduces that with ``coupling = "delayed"``.
+:func:`run_with_libcosim` runs an archive with libcosimpy and returns the signals on the master's
+time grid, for comparison with :func:`cosim.runner.simulate`.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+from cosim.errors import UserError
+
+COMMAND_HELP = "write the closed loop (plant FMU + controller FMU) as an SSP archive"
+
+SSD_NAMESPACES = {
+    "ssd": "http://ssp-standard.org/SSP1/SystemStructureDescription",
+    "ssc": "http://ssp-standard.org/SSP1/SystemStructureCommon",
+    "ssv": "http://ssp-standard.org/SSP1/SystemStructureParameterValues",
+    "osp": "http://opensimulationplatform.com/SSP/OSPAnnotations",
+}
+PLANT = "plant"
+CONTROLLER = "controller"
+CONNECTIONS = ((CONTROLLER, "v", PLANT, "v"), (PLANT, "y", CONTROLLER, "y"))
+PLANT_CONNECTORS = (("v", "input", "Real"), ("y", "output", "Real"),
+                    ("y_true", "output", "Real"), ("plant_index", "output", "Integer"))
+CONTROLLER_CONNECTORS = (("y", "input", "Real"), ("v", "output", "Real"),
+                         ("controller", "output", "Integer"), ("r_used", "output", "Real"))
+
+
+def plant_parameters(scenario) -> list[tuple[str, str, float | int]]:
+    """``(name, type, value)`` of the plant FMU parameters a scenario sets."""
+    spec = scenario.plant
+    out: list[tuple[str, str, float | int]] = [
+        ("active_index", "Integer", int(spec.active_index)),
+        ("switch_period", "Real", float(spec.switch_period_s)),
+        ("switch_seed", "Integer", int(scenario.switch_seed)),
+        ("noise_std", "Real", float(spec.noise_std_um)),
+        ("noise_seed", "Integer", int(scenario.noise_seed)),
+        ("bw_alpha", "Real", float(spec.hysteresis_alpha)),
+        ("bw_beta", "Real", float(spec.hysteresis_beta)),
+        ("bw_gamma", "Real", float(spec.hysteresis_gamma)),
+        ("gain_drift", "Real", float(spec.gain_drift_per_s)),
+    ]
+    if spec.v_min_volt is not None:
+        out += [("v_min", "Real", float(spec.v_min_volt)), ("v_max", "Real", float(spec.v_max_volt))]
+    return out
+
+
+def _parameter_set_xml(name: str, parameters, indent: str) -> str:
+    rows = []
+    for pname, ptype, value in parameters:
+        if ptype == "Real" and not math.isfinite(value):
+            continue  # the FMU's start value (INF) already; libcosim cannot parse "INF"
+        text = str(int(value)) if ptype == "Integer" else repr(float(value))
+        rows.append(f'{indent}      <ssv:Parameter name={quoteattr(pname)}>'
+                    f'<ssv:{ptype} value="{text}"/></ssv:Parameter>')
+    body = "\n".join(rows)
+    return (f'{indent}<ssd:ParameterBindings>\n{indent}  <ssd:ParameterBinding>\n'
+            f'{indent}    <ssd:ParameterValues>\n'
+            f'{indent}    <ssv:ParameterSet version="1.0" name={quoteattr(name)}>\n'
+            f'{indent}     <ssv:Parameters>\n{body}\n{indent}     </ssv:Parameters>\n'
+            f'{indent}    </ssv:ParameterSet>\n{indent}    </ssd:ParameterValues>\n'
+            f'{indent}  </ssd:ParameterBinding>\n{indent}</ssd:ParameterBindings>')
+
+
+def _component_xml(name: str, source: str, connectors, parameters) -> str:
+    ind = "        "
+    conn = "\n".join(f'{ind}  <ssd:Connector name="{c}" kind="{kind}"><ssc:{t}/></ssd:Connector>'
+                     for c, kind, t in connectors)
+    return (f'      <ssd:Component name="{name}" type="application/x-fmu-sharedlibrary" '
+            f'source="{source}">\n{ind}<ssd:Connectors>\n{conn}\n{ind}</ssd:Connectors>\n'
+            f'{_parameter_set_xml(name + "_parameters", parameters, ind)}\n'
+            f'      </ssd:Component>')
+
+
+def render_ssd(scenario, controller_parameters) -> str:
+    """The ``SystemStructure.ssd`` text of a scenario's closed loop."""
+    ns = " ".join(f'xmlns:{k}="{v}"' for k, v in SSD_NAMESPACES.items())
+    components = "\n".join([
+        _component_xml(PLANT, "resources/pzt_stage.fmu", PLANT_CONNECTORS,
+                       plant_parameters(scenario)),
+        _component_xml(CONTROLLER, "resources/pzt_controller.fmu", CONTROLLER_CONNECTORS,
+                       controller_parameters),
+    ])
+    connections = "\n".join(
+        f'      <ssd:Connection startElement="{a}" startConnector="{ac}" endElement="{b}" '
+        f'endConnector="{bc}"/>' for a, ac, b, bc in CONNECTIONS)
+    step = repr(float(scenario.sample_time_s))
+    return f"""<?xml version="1.0" encoding="UTF-8"?>
+<ssd:SystemStructureDescription {ns} version="1.0" name={quoteattr(scenario.name)} generationTool="cosim">
+  <ssd:System name="pzt_loop" description={quoteattr(scenario.description or scenario.name)}>
+    <ssd:Elements>
+{components}
+    </ssd:Elements>
+    <ssd:Connections>
+{connections}
+    </ssd:Connections>
+  </ssd:System>
+  <ssd:DefaultExperiment startTime="0" stopTime="{float(scenario.duration_s)!r}">
+    <ssd:Annotations>
+      <ssc:Annotation type="com.opensimulationplatform">
+        <osp:Algorithm>
+          <osp:FixedStepAlgorithm baseStepSize="{step}" numWorkerThreads="1"/>
+        </osp:Algorithm>
+      </ssc:Annotation>
+    </ssd:Annotations>
+  </ssd:DefaultExperiment>
+</ssd:SystemStructureDescription>
+"""
+
+
+def export_ssp(scenario, out_dir: Path | str) -> Path:
+    """Build both FMUs and write ``out_dir/<scenario name>.ssp``.
+
+    Raises
+    ------
+    UserError
+        For a scenario the controller FMU cannot run (see
+        :func:`cosim.controller_fmu.design_from_scenario`), or a plant that is not the
+        toolchain's FMU (``plant.fmu_path``).
+    """
+    from cosim.controller_fmu import build_controller_fmu, design_from_scenario, \
+        parameter_values
+    from cosim.fmu_build import build_plant_fmu
+
+    if scenario.plant.fmu_path is not None:
+        raise UserError(f"{scenario.source}: plant.fmu_path: the SSP export packages the "
+                        "toolchain's own plant FMU (expected no plant.fmu_path)")
+    design = design_from_scenario(scenario)
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
+            from None
+    with tempfile.TemporaryDirectory(prefix=".ssp-", dir=out_dir) as tmp:
+        tmp = Path(tmp)
+        plant_fmu = build_plant_fmu(tmp / "plant")
+        controller_fmu = build_controller_fmu(tmp / "controller", design)
+        ssd = render_ssd(scenario, parameter_values(design))
+        archive = tmp / "loop.ssp"
+        with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
+            zf.writestr("SystemStructure.ssd", ssd)
+            zf.write(plant_fmu, "resources/pzt_stage.fmu")
+            zf.write(controller_fmu, "resources/pzt_controller.fmu")
+        final = out_dir / f"{scenario.name}.ssp"
+        os.replace(archive, final)
+    return final
+
+
+@dataclass
+class LibcosimRecord:
+    """Signals of a libcosim run on the master's grid t = k T, k = 0 .. steps - 1.
+
+    ``y_um[k]``, ``y_true_um[k]``, ``plant_index[k]``: the plant at t_k; ``v_volt[k]``: the
+    voltage applied over [t_k, t_k+1] (v(k-1) of the controller, 0 at k = 0);
+    ``controller[k]``: the PI the controller applied at sample k.
+    """
+
+    t_s: np.ndarray
+    y_um: np.ndarray
+    y_true_um: np.ndarray
+    v_volt: np.ndarray
+    controller: np.ndarray
+    plant_index: np.ndarray
+
+
+def _variable_references(execution, index: int) -> dict[str, int]:
+    return {v.name.decode(): int(v.reference) for v in execution.slave_variables(index)}
+
+
+def run_with_libcosim(ssp_path: Path | str, steps: int, sample_time_s: float) -> LibcosimRecord:
+    """Load an SSP archive with libcosimpy, run ``steps`` steps and return the signals.
+
+    The execution is created from the archive itself (``CosimExecution.from_ssp_file``, which
+    takes the algorithm, step size and worker threads from the OSP annotation); values are read
+    with a last-value observer after every step.
+    """
+    from libcosimpy.CosimExecution import CosimExecution
+    from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
+    from libcosimpy.CosimObserver import CosimObserver
+
+    ssp_path = Path(ssp_path)
+    if not ssp_path.is_file():  # a bad path makes libcosim crash, not fail
+        raise UserError(f"{ssp_path}: no such SSP archive")
+    log_output_level(CosimLogLevel.WARNING)
+    execution = CosimExecution.from_ssp_file(str(ssp_path))
+    observer = CosimObserver.create_last_value()
+    execution.add_observer(observer=observer)
+    plant = execution.slave_index_from_instance_name(PLANT)
+    controller = execution.slave_index_from_instance_name(CONTROLLER)
+    pvr = _variable_references(execution, plant)
+    cvr = _variable_references(execution, controller)
+    y = np.zeros(steps + 1)
+    y_true = np.zeros(steps + 1)
+    plant_index = np.zeros(steps + 1, dtype=np.int64)
+    v_cmd = np.zeros(steps + 1)
+    active = np.zeros(steps + 1, dtype=np.int64)
+    plant_real = [pvr["y"], pvr["y_true"]]
+    for k in range(steps):
+        if not execution.step():
+            raise RuntimeError(f"libcosim failed at step {k} of {ssp_path}")
+        y[k + 1], y_true[k + 1] = observer.last_real_values(plant, plant_real)
+        plant_index[k + 1] = observer.last_integer_values(plant, [pvr["plant_index"]])[0]
+        v_cmd[k] = observer.last_real_values(controller, [cvr["v"]])[0]
+        active[k] = observer.last_integer_values(controller, [cvr["controller"]])[0]
+    plant_index[0] = plant_index[1] if steps else 0
+    v_applied = np.concatenate([[0.0], v_cmd[: steps - 1]])
+    del observer, execution
+    return LibcosimRecord(t_s=np.arange(steps) * sample_time_s, y_um=y[:steps],
+                          y_true_um=y_true[:steps], v_volt=v_applied,
+                          controller=active[:steps], plant_index=plant_index[:steps])
+
+
+def configure_parser(parser) -> None:
+    parser.add_argument("scenario", metavar="SCENARIO", help="a C.S. scenario TOML file")
+    parser.add_argument("--out", default="build/ssp", metavar="DIR",
+                        help="folder for <scenario-name>.ssp (default: build/ssp)")
+
+
+def run_command(args) -> int:
+    from cosim.scenario import load_scenario
+
+    archive = export_ssp(load_scenario(args.scenario), Path(args.out))
+    print(f"wrote {archive} (SSP 1.0: SystemStructure.ssd, resources/pzt_stage.fmu, "
+          "resources/pzt_controller.fmu)")
+    return 0
