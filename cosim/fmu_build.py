@@ -1,14 +1,19 @@
 """Build the PZT stage plant FMU from the C template in ``fmus/`` (``cosim export fmu``).
 
-:func:`build_plant_fmu` renders ``fmus/pzt_stage`` with the plant data (``config.h`` and
-``modelDescription.xml``), compiles it with the machine's C compiler ``cc`` into
-``binaries/linux64/pzt_stage.so``, packages ``pzt_stage.fmu`` with ``sources/`` and
-``sources/buildDescription.xml`` (so ``fmpy compile`` can rebuild it), and validates it with
+:func:`build_plant_fmu` renders ``fmus/pzt_stage`` with the plant data (``config.h``,
+``modelDescription.xml`` and ``buildDescription.xml``), compiles it with the machine's C compiler
+``cc`` into ``binaries/<platform>/pzt_stage.so``, packages ``pzt_stage.fmu`` with ``sources/``
+and ``sources/buildDescription.xml`` (so ``fmpy compile`` can rebuild it), and validates it with
 ``fmpy.validation``.  :func:`ensure_plant_fmu` keeps one build per content hash under the
 project's git-ignored ``build/fmu/``.
 
-The FMU (FMI 2.0, co-simulation and model exchange, model identifier ``pzt_stage``) has the
-semantics documented in :mod:`cosim.plant_sim`; its variables are listed in :data:`VARIABLES`.
+One model (``model.c`` over ``fmus/common/model.h``) and two FMI layers: ``fmi_version=2``
+compiles ``fmi2Functions.c`` (FMI 2.0, ``binaries/linux64``), ``fmi_version=3`` compiles
+``fmi3Functions.c`` with ``DISABLE_PREFIX`` (FMI 3.0, ``binaries/x86_64-linux``).  Both FMUs
+offer co-simulation and model exchange, model identifier ``pzt_stage``, the semantics documented
+in :mod:`cosim.plant_sim` and the variables of :data:`VARIABLES` with the same value references;
+FMI 2 ``Real``/``Integer`` are FMI 3 ``Float64``/``Int32`` (seeds and indices stay 32-bit), and
+FMI 3 adds the independent variable ``time`` (value reference 0).
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import subprocess
 import tempfile
 import uuid
 import zipfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Sequence
 
@@ -37,7 +42,12 @@ BUILD_DIR = PROJECT_ROOT / "build" / "fmu"
 _MODEL_DIR = FMU_SOURCES_DIR / "pzt_stage"
 _COMMON_DIR = FMU_SOURCES_DIR / "common"
 _INCLUDE_DIR = FMU_SOURCES_DIR / "include"
-_C_SOURCES = ("model.c", "fmi2Functions.c")
+_FMI_FUNCTIONS = {2: "fmi2Functions.c", 3: "fmi3Functions.c"}
+# fmi3Functions.c prefixes its names with MODEL_IDENTIFIER_ (source-code FMU) unless told not to;
+# fmpy's CMake build removes the prefix only on Windows, so the build description must say it.
+_PREPROCESSOR_DEFINITIONS = {2: (), 3: ("DISABLE_PREFIX",)}
+_FMI3_TYPES = {"Real": "Float64", "Integer": "Int32"}
+FMI_VERSIONS = (2, 3)
 _SANITIZE_FLAGS = ("-fsanitize=address,undefined", "-fno-omit-frame-pointer", "-g")
 
 
@@ -152,13 +162,62 @@ def _variable_xml(var: Variable, index_of: dict[str, int], n_plants: int) -> str
             f'      <{var.type} {" ".join(inner)}/>\n    </ScalarVariable>')
 
 
-def render_model_description(plants: Sequence[PlantModel], token: str) -> str:
-    """The FMI 2.0 ``modelDescription.xml`` text for ``plants``."""
+def _variable_xml3(var: Variable) -> str:
+    attrs = [f'name="{_xml_escape(var.name)}"', f'valueReference="{var.vr}"']
+    if var.description:
+        attrs.append(f'description="{_xml_escape(var.description)}"')
+    attrs += [f'causality="{var.causality}"', f'variability="{var.variability}"']
+    if var.initial:
+        attrs.append(f'initial="{var.initial}"')
+    if var.start is not None:
+        attrs.append(f'start="{var.start}"')
+    if var.unit:
+        attrs.append(f'unit="{var.unit}"')
+    if var.derivative_of:
+        attrs.append(f'derivative="{_VR_OF[var.derivative_of]}"')
+    return f'    <{_FMI3_TYPES[var.type]} {" ".join(attrs)}/>'
+
+
+_VR_OF = {v.name: v.vr for v in VARIABLES}
+_TIME_VARIABLE_XML = ('    <Float64 name="time" valueReference="0" causality="independent" '
+                      'variability="continuous" unit="s" description="simulation time"/>')
+
+
+def _render_model_description3(plants: Sequence[PlantModel], token: str) -> str:
+    variables = [replace(v, start=v.start.replace("{N_PLANTS}", str(len(plants))))
+                 if v.start else v for v in list(VARIABLES) + plant_variables(plants)]
+    body = "\n".join([_TIME_VARIABLE_XML] + [_variable_xml3(v) for v in variables])
+    structure = (
+        [f'    <Output valueReference="{v.vr}"/>' for v in variables if v.causality == "output"]
+        + [f'    <ContinuousStateDerivative valueReference="{v.vr}"/>'
+           for v in variables if v.derivative_of]
+        + [f'    <InitialUnknown valueReference="{v.vr}"/>' for v in variables
+           if (v.causality == "output" and v.initial == "calculated") or v.derivative_of]
+    )
+    template = string.Template((_MODEL_DIR / "modelDescription3.xml.in").read_text())
+    return template.substitute(
+        INSTANTIATION_TOKEN=token,
+        MODEL_IDENTIFIER=MODEL_IDENTIFIER,
+        UNITS=_units_xml(),
+        VARIABLES=body,
+        STRUCTURE="\n".join(structure),
+    )
+
+
+def _units_xml() -> str:
+    return "\n".join(f'    <Unit name="{name}"><BaseUnit {base}/></Unit>'
+                     for name, base in _UNITS.items())
+
+
+def render_model_description(plants: Sequence[PlantModel], token: str,
+                             fmi_version: int = 2) -> str:
+    """The FMI 2.0 or 3.0 ``modelDescription.xml`` text for ``plants``."""
+    if fmi_version == 3:
+        return _render_model_description3(plants, token)
     variables = list(VARIABLES) + plant_variables(plants)
     index_of = {v.name: i + 1 for i, v in enumerate(variables)}
     body = "\n".join(_variable_xml(v, index_of, len(plants)) for v in variables)
-    units = "\n".join(f'    <Unit name="{name}"><BaseUnit {base}/></Unit>'
-                      for name, base in _UNITS.items())
+    units = _units_xml()
     outputs = [v.name for v in variables if v.causality == "output"]
     derivatives = [v.name for v in variables if v.derivative_of]
     initial = sorted(index_of[v.name] for v in variables
@@ -186,6 +245,16 @@ def render_config_h(plants: Sequence[PlantModel], token: str) -> str:
                                DEFAULT_PLANTS=rows)
 
 
+def render_build_description(fmi_version: int) -> str:
+    """``sources/buildDescription.xml``: model.c, the FMI layer and its preprocessor definitions."""
+    definitions = "\n".join(f'      <PreprocessorDefinition name="{name}"/>'
+                            for name in _PREPROCESSOR_DEFINITIONS[fmi_version])
+    template = string.Template((_MODEL_DIR / "buildDescription.xml.in").read_text())
+    return template.substitute(MODEL_IDENTIFIER=MODEL_IDENTIFIER,
+                               FMI_FUNCTIONS=_FMI_FUNCTIONS[fmi_version],
+                               PREPROCESSOR_DEFINITIONS=definitions)
+
+
 def _template_files() -> list[Path]:
     return sorted([*_MODEL_DIR.iterdir(), *_COMMON_DIR.iterdir(), *_INCLUDE_DIR.iterdir()])
 
@@ -208,24 +277,37 @@ def _default_plants() -> tuple[PlantModel, ...]:
     return load_plant_set().identified
 
 
-def render_sources(src_dir: Path, plants: Sequence[PlantModel], token: str) -> None:
+def _belongs_to_version(name: str, fmi_version: int) -> bool:
+    """Shared files of the other FMI version's layer (``fmiNFunctions.c``, ``fmiN*.h``) stay out."""
+    other = {2: "fmi3", 3: "fmi2"}[fmi_version]
+    return not name.startswith(other)
+
+
+def render_sources(src_dir: Path, plants: Sequence[PlantModel], token: str,
+                   fmi_version: int = 2) -> None:
     """Write the complete ``sources/`` folder (rendered templates, shared code, FMI headers)."""
     src_dir.mkdir(parents=True, exist_ok=True)
     (src_dir / "config.h").write_text(render_config_h(plants, token))
-    for name in ("model.c", "buildDescription.xml"):
-        shutil.copy2(_MODEL_DIR / name, src_dir / name)
+    (src_dir / "buildDescription.xml").write_text(render_build_description(fmi_version))
+    shutil.copy2(_MODEL_DIR / "model.c", src_dir / "model.c")
     for path in (*_COMMON_DIR.iterdir(), *_INCLUDE_DIR.iterdir()):
-        shutil.copy2(path, src_dir / path.name)
+        if _belongs_to_version(path.name, fmi_version):
+            shutil.copy2(path, src_dir / path.name)
 
 
-def compile_binary(src_dir: Path, out_so: Path, sanitize: bool) -> None:
-    """Compile ``sources/`` into a shared object with ``cc``; a failure raises UserError."""
+def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int = 2) -> None:
+    """Compile ``sources/`` into a shared object with ``cc``; a failure raises UserError.
+
+    The sources and preprocessor definitions are those of ``sources/buildDescription.xml``.
+    """
     compiler = shutil.which("cc")
     if compiler is None:
         raise UserError("cosim export fmu: no C compiler 'cc' on PATH (expected gcc or clang)")
     out_so.parent.mkdir(parents=True, exist_ok=True)
     cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-I", str(src_dir),
-           "-o", str(out_so), *(str(src_dir / s) for s in _C_SOURCES), "-lm"]
+           *(f"-D{name}" for name in _PREPROCESSOR_DEFINITIONS[fmi_version]),
+           "-o", str(out_so), str(src_dir / "model.c"),
+           str(src_dir / _FMI_FUNCTIONS[fmi_version]), "-lm"]
     if sanitize:
         cmd[1:1] = list(_SANITIZE_FLAGS)
     result = subprocess.run(cmd, capture_output=True, text=True)
@@ -262,7 +344,7 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
         Folder to write ``pzt_stage.fmu`` into (created if missing).  The FMU is built in a
         temporary folder and moved into place, so a failure leaves nothing half-written.
     fmi_version : int
-        2 (FMI 2.0).  FMI 3.0 is not implemented yet and raises UserError.
+        2 (FMI 2.0) or 3 (FMI 3.0); both with co-simulation and model exchange.
     sanitize : bool
         Compile with ``-fsanitize=address,undefined`` (a test build: load it with the ASan
         runtime preloaded).
@@ -274,8 +356,8 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
     Path
         The FMU.
     """
-    if fmi_version != 2:
-        raise UserError(f"--fmi-version {fmi_version}: only FMI 2 is implemented (expected 2)")
+    if fmi_version not in FMI_VERSIONS:
+        raise UserError(f"--fmi-version {fmi_version}: expected 2 or 3")
     plants = tuple(plants) if plants is not None else _default_plants()
     if not plants:
         raise UserError("build_plant_fmu: no plants given (expected at least one)")
@@ -286,9 +368,11 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
     with tempfile.TemporaryDirectory(prefix=".pzt_stage-", dir=out_dir) as tmp:
         stage = Path(tmp) / "stage"
         src = stage / "sources"
-        render_sources(src, plants, token)
-        (stage / "modelDescription.xml").write_text(render_model_description(plants, token))
-        compile_binary(src, stage / "binaries" / "linux64" / f"{MODEL_IDENTIFIER}.so", sanitize)
+        render_sources(src, plants, token, fmi_version)
+        (stage / "modelDescription.xml").write_text(
+            render_model_description(plants, token, fmi_version))
+        binary = stage / "binaries" / binary_folder(fmi_version) / f"{MODEL_IDENTIFIER}.so"
+        compile_binary(src, binary, sanitize, fmi_version)
         tmp_fmu = Path(tmp) / FMU_NAME
         _package(stage, tmp_fmu)
         validate_fmu(tmp_fmu)
@@ -297,14 +381,22 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
     return final
 
 
-def ensure_plant_fmu(sanitize: bool = False, plants: Sequence[PlantModel] | None = None) -> Path:
+def binary_folder(fmi_version: int) -> str:
+    """``binaries/`` sub-folder for this machine: FMI 2 platform name or FMI 3 platform tuple."""
+    import fmpy
+
+    return fmpy.platform if fmi_version == 2 else fmpy.platform_tuple
+
+
+def ensure_plant_fmu(sanitize: bool = False, plants: Sequence[PlantModel] | None = None,
+                     fmi_version: int = 2) -> Path:
     """The default plant FMU under ``build/fmu/<hash>/``, built when absent or stale.
 
     The key is the hash of the template sources, the plant data and the options; two processes
     calling this at once each build in a temporary folder and the first rename wins.
     """
     plants = tuple(plants) if plants is not None else _default_plants()
-    key = content_hash(plants, 2, sanitize)[:16]
+    key = content_hash(plants, fmi_version, sanitize)[:16]
     final_dir = BUILD_DIR / key
     fmu = final_dir / FMU_NAME
     if fmu.is_file():
@@ -312,7 +404,7 @@ def ensure_plant_fmu(sanitize: bool = False, plants: Sequence[PlantModel] | None
     BUILD_DIR.mkdir(parents=True, exist_ok=True)
     tmp_dir = Path(tempfile.mkdtemp(prefix=f".{key}-", dir=BUILD_DIR))
     try:
-        build_plant_fmu(tmp_dir, sanitize=sanitize, plants=plants)
+        build_plant_fmu(tmp_dir, fmi_version=fmi_version, sanitize=sanitize, plants=plants)
         try:
             os.rename(tmp_dir, final_dir)
         except OSError:
@@ -327,12 +419,15 @@ def configure_parser(parser) -> None:
     parser.add_argument("--out", default="build/fmu", metavar="DIR",
                         help="folder for pzt_stage.fmu (default: build/fmu)")
     parser.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
-                        help="FMI version (2; 3 is not implemented yet)")
+                        help="FMI version: 2 (FMI 2.0, binaries/linux64) or 3 (FMI 3.0, "
+                        "binaries/x86_64-linux); both co-simulation + model exchange "
+                        "(default: 2)")
     parser.add_argument("--sanitize", action="store_true",
                         help="test build with -fsanitize=address,undefined")
 
 
 def run_command(args) -> int:
     fmu = build_plant_fmu(Path(args.out), fmi_version=args.fmi_version, sanitize=args.sanitize)
-    print(f"wrote {fmu} (FMI 2.0 co-simulation + model exchange, validated by fmpy)")
+    print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation + model exchange, "
+          "validated by fmpy)")
     return 0

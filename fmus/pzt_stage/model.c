@@ -261,6 +261,7 @@ Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
     ModelData *d = &comp->s.data;
     double dx[NX];
     switch (vr) {
+        case vr_time: *value = comp->s.time; return OK;
         case vr_v: *value = d->v; return OK;
         case vr_y: updateOutputs(comp); *value = d->y; return OK;
         case vr_y_true: *value = d->x1; return OK;
