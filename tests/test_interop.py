@@ -1,0 +1,205 @@
+"""The loop outside the toolchain: the controller FMU against the Python supervisor, the SSP
+archive, and libcosim running the closed loop against the toolchain's own master."""
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from cosim.cli import main
+from cosim.controller_fmu import (DECISIONS, INTEGRATORS, REF_KINDS, build_controller_fmu,
+                                  default_design, design_from_scenario)
+from cosim.errors import UserError
+from cosim.paths import SCENARIOS_DIR
+from cosim.scenario import load_scenario, with_overrides
+from cosim.signals import Ramp, Sine, Square, Step
+from cosim.supervisor import Supervisor, discrete_arx
+
+pytestmark = pytest.mark.slow
+
+T_S = 1e-3
+DESIGN = default_design()
+
+
+@pytest.fixture(scope="module")
+def controller_fmu(tmp_path_factory):
+    return build_controller_fmu(tmp_path_factory.mktemp("controller"))
+
+
+class ControllerSlave:
+    """The controller FMU through fmpy's FMU2Slave, stepped one sample at a time."""
+
+    def __init__(self, fmu, integers=None, reals=None):
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        md = read_model_description(str(fmu))
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self._dir = extract(str(fmu))
+        self.slave = FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
+                               modelIdentifier=md.coSimulation.modelIdentifier,
+                               instanceName="controller")
+        self.slave.instantiate()
+        self.slave.setupExperiment(startTime=0.0)
+        self.slave.enterInitializationMode()
+        for name, value in (integers or {}).items():
+            self.slave.setInteger([self.vr[name]], [int(value)])
+        for name, value in (reals or {}).items():
+            self.slave.setReal([self.vr[name]], [float(value)])
+        self.slave.exitInitializationMode()
+        self.time_s = 0.0
+
+    def step(self, y_um, r_um=0.0, step_s=T_S):
+        self.slave.setReal([self.vr["y"], self.vr["r"]], [y_um, r_um])
+        self.slave.doStep(self.time_s, step_s)
+        self.time_s += step_s
+        return (self.slave.getReal([self.vr["v"]])[0],
+                self.slave.getInteger([self.vr["controller"]])[0])
+
+    def close(self):
+        import shutil
+
+        self.slave.terminate()
+        self.slave.freeInstance()
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+
+def _python_loop(reference, steps, integrator, decision, hysteresis, held_reference=False):
+    """The Python supervisor in a loop with an exact ARX plant that is not the nominal."""
+    sup = Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal, integrator=integrator,
+                     decision=decision, switch_hysteresis=hysteresis)
+    r = reference.samples(np.arange(steps + sup.lookahead_samples) * T_S)
+    a1d, a2d, b1d, b2d = discrete_arx(DESIGN.nominal, T_S)
+    y = y1 = v1 = 0.0
+    out_r, out_y, out_v, out_c = [], [], [], []
+    for k in range(steps):
+        ahead = np.full(sup.lookahead_samples + 1, r[k]) if held_reference else \
+            r[k: k + sup.lookahead_samples + 1]
+        v = sup.command(ahead, y)
+        out_r.append(r[k])
+        out_y.append(y)
+        out_v.append(v)
+        out_c.append(sup.active_controller)
+        y, y1, v1 = -1.02 * a1d * y - a2d * y1 + 0.95 * b1d * v + b2d * v1, y, v
+    return np.array(out_r), np.array(out_y), np.array(out_v), np.array(out_c)
+
+
+CASES = [
+    ("square", Square(), {"square_low": 0, "square_high": 10, "square_period": 3,
+                          "square_first_rise": 1.5}, "shared", "every_sample", 0.0),
+    ("sine", Sine(10.0, 2.0, 1.0, 30.0), {"sine_amplitude": 10, "sine_frequency": 2,
+                                          "sine_offset": 1, "sine_phase_deg": 30},
+     "shared", "every_sample", 0.0),
+    ("square", Square(), {}, "velocity", "every_sample", 0.0),
+    ("square", Square(), {}, "shared", "slot_boundary", 0.05),
+    ("step", Step(0.0, 5.0, 0.2), {"step_initial": 0, "step_final": 5, "step_time": 0.2},
+     "velocity", "slot_boundary", 0.0),
+    ("ramp", Ramp(20.0, 0.5, 1.0, 30.0), {"ramp_slope": 20, "ramp_start": 0.5,
+                                          "ramp_initial": 1, "ramp_final": 30},
+     "shared", "every_sample", 0.1),
+]
+
+
+@pytest.mark.parametrize("kind, reference, params, integrator, decision, hysteresis", CASES)
+def test_controller_fmu_reproduces_the_python_supervisor(controller_fmu, kind, reference,
+                                                          params, integrator, decision,
+                                                          hysteresis):
+    steps = 4000
+    _, y, v_py, c_py = _python_loop(reference, steps, integrator, decision, hysteresis)
+    assert np.count_nonzero(np.diff(c_py)) > 3  # the supervisor does switch in this case
+    slave = ControllerSlave(controller_fmu, integers={
+        "ref_kind": REF_KINDS[kind], "integrator": INTEGRATORS[integrator],
+        "decision": DECISIONS[decision]}, reals={"switch_hysteresis": hysteresis, **params})
+    try:
+        out = np.array([slave.step(yk) for yk in y])
+    finally:
+        slave.close()
+    assert np.max(np.abs(out[:, 0] - v_py)) <= 1e-9
+    np.testing.assert_array_equal(out[:, 1].astype(int), c_py)
+
+
+def test_controller_fmu_with_the_reference_as_input_holds_it_over_the_horizon(controller_fmu):
+    r, y, v_py, c_py = _python_loop(Sine(), 1500, "shared", "every_sample", 0.0,
+                                    held_reference=True)
+    slave = ControllerSlave(controller_fmu)  # ref_kind = 0 (input) by default
+    try:
+        out = np.array([slave.step(yk, rk) for yk, rk in zip(y, r)])
+    finally:
+        slave.close()
+    assert np.max(np.abs(out[:, 0] - v_py)) <= 1e-9
+    np.testing.assert_array_equal(out[:, 1].astype(int), c_py)
+
+
+def test_controller_fmu_refuses_a_step_other_than_T_and_a_bad_parameter(controller_fmu):
+    from fmpy.fmi1 import FMICallException
+
+    slave = ControllerSlave(controller_fmu)
+    try:
+        with pytest.raises(FMICallException):
+            slave.step(0.0, 0.0, step_s=2e-3)
+    finally:
+        slave.close()
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, integers={"slots": 7})
+
+
+def test_controller_fmu_archive_has_sources_and_validates(controller_fmu):
+    from cosim.fmu_build import validate_fmu
+
+    validate_fmu(controller_fmu)
+    names = zipfile.ZipFile(controller_fmu).namelist()
+    for required in ("modelDescription.xml", "binaries/linux64/pzt_controller.so",
+                     "sources/buildDescription.xml", "sources/model.c",
+                     "sources/fmi2Functions.c", "sources/config.h", "sources/model.h"):
+        assert required in names
+
+
+def test_scenarios_the_c_model_cannot_run_are_refused():
+    with pytest.raises(UserError, match="estimation.enabled"):
+        design_from_scenario(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"))
+    with pytest.raises(UserError, match="control.mode"):
+        design_from_scenario(load_scenario(SCENARIOS_DIR / "square_pi_f.toml"))
+
+
+def test_export_ssp_of_an_me_scenario_exits_2(tmp_path, capsys):
+    assert main(["export", "ssp", str(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                 "--out", str(tmp_path)]) == 2
+    assert "estimation.enabled" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------
+# SSP and libcosim
+
+
+@pytest.fixture(scope="module")
+def ssp_dir(tmp_path_factory):
+    return tmp_path_factory.mktemp("ssp")
+
+
+def _ssd_text(archive):
+    return zipfile.ZipFile(archive).read("SystemStructure.ssd").decode()
+
+
+@pytest.mark.parametrize("name", ["square_cs", "sine2_cs"])
+@pytest.mark.parametrize("redraw", [False, True], ids=["fixed_plant", "random_redraw"])
+def test_libcosim_runs_the_ssp_to_the_masters_y(ssp_dir, name, redraw):
+    from cosim.runner import simulate
+    from cosim.ssp import export_ssp, run_with_libcosim
+
+    scenario = load_scenario(SCENARIOS_DIR / f"{name}.toml")
+    if not redraw:
+        scenario = with_overrides(scenario, {"plant.switch_period_s": 0.0})
+    archive = export_ssp(scenario, ssp_dir / f"{name}-{redraw}")
+    ssd = _ssd_text(archive)
+    assert 'numWorkerThreads="1"' in ssd and ssd.count("<ssd:Connector ") == 8
+    record = run_with_libcosim(archive, scenario.step_count, scenario.sample_time_s)
+    master = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
+    assert np.max(np.abs(master["y_um"])) > 9.0  # the loop tracks the 10 um reference
+    assert np.max(np.abs(record.y_um - master["y_um"])) <= 1e-6
+    np.testing.assert_array_equal(record.controller, master["controller"])
+    np.testing.assert_array_equal(record.plant_index, master["plant_index"])
+    if redraw:
+        assert len(set(record.plant_index.tolist())) > 1
+    # and the coupling matters: the direct master differs by far more than the tolerance
+    direct = simulate(scenario).timeseries
+    assert np.max(np.abs(record.y_um - direct["y_um"])) > 1e-3
