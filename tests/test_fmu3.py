@@ -1,0 +1,351 @@
+"""The FMI 3.0 plant FMU: fmpy validation, the foreign-FMU gate, the same variables as FMI 2.0,
+co-simulation equal to the FMI 2.0 FMU, fmpy CS and ME (CVode) against the exact response, FMU
+state get/set/serialise, refused call sequences, and a rebuild from sources/ with fmpy's CMake
+build.  Both FMUs are built once per session."""
+
+import math
+import os
+import zipfile
+
+import control
+import numpy as np
+import pytest
+
+from cosim.components import BoucWen, PlantConfig
+from cosim.errors import UserError
+from cosim.fmu_build import VARIABLES, build_plant_fmu, validate_fmu
+from cosim.fmu_import import inspect_plant_fmu
+from cosim.fmu_plant import FmuPlant
+from cosim.plant_sim import LtiPlant
+from cosim.plants import load_plant_set
+
+H_S = 1e-3
+PLANTS = load_plant_set().identified
+# every effect on: random redraw, noise, saturation, hysteresis, gain drift
+REALS = {"switch_period": 0.05, "noise_std": 0.01, "v_min": -2.5, "v_max": 2.5,
+         "bw_alpha": 0.2, "bw_beta": 0.05, "bw_gamma": 0.03, "gain_drift": 0.1}
+INTS = {"switch_seed": 11, "noise_seed": 4}
+FULL_CONFIG = PlantConfig(plants=PLANTS, switch_period_s=0.05, switch_seed=11, noise_std_um=0.01,
+                          noise_seed=4, v_min_volt=-2.5, v_max_volt=2.5,
+                          hysteresis=BoucWen(0.2, 0.05, 0.03), gain_drift_per_s=0.1)
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="session")
+def fmu3(tmp_path_factory):
+    return build_plant_fmu(tmp_path_factory.mktemp("fmu3"), fmi_version=3)
+
+
+@pytest.fixture(scope="session")
+def fmu2(tmp_path_factory):
+    return build_plant_fmu(tmp_path_factory.mktemp("fmu2"), fmi_version=2)
+
+
+class RawSlave:
+    """An fmpy FMU2Slave or FMU3Slave with its log, value references and typed get/set."""
+
+    def __init__(self, fmu, unzip_dir, event_mode_used=False):
+        from fmpy import extract, read_model_description
+
+        self.md = read_model_description(str(fmu))
+        self.fmi3 = self.md.fmiVersion.startswith("3")
+        unzip = extract(str(fmu), str(unzip_dir))
+        self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
+        self.messages = []
+        kwargs = dict(guid=self.md.guid, unzipDirectory=unzip, modelIdentifier="pzt_stage",
+                      instanceName="plant")
+        if self.fmi3:
+            from fmpy.fmi3 import FMU3Slave
+
+            self.slave = FMU3Slave(**kwargs)
+            self.slave.instantiate(eventModeUsed=event_mode_used, logMessage=self._log3)
+        else:
+            from fmpy.fmi2 import FMU2Slave
+
+            self.slave = FMU2Slave(**kwargs)
+            self.slave.instantiate(callbacks=FmuPlant.__new__(FmuPlant)._callbacks())
+        self.t = 0.0
+
+    def _log3(self, env, status, category, message):
+        self.messages.append(message.decode("utf-8", "replace"))
+
+    def initialize(self, reals=None, ints=None):
+        if self.fmi3:
+            self.slave.enterInitializationMode(startTime=0.0)
+        else:
+            self.slave.setupExperiment(startTime=0.0)
+            self.slave.enterInitializationMode()
+        if reals:
+            self.set_real(list(reals), list(reals.values()))
+        if ints:
+            self.set_int(list(ints), list(ints.values()))
+        self.slave.exitInitializationMode()
+
+    def set_real(self, names, values):
+        vrs = [self.vr[n] for n in names]
+        (self.slave.setFloat64 if self.fmi3 else self.slave.setReal)(vrs, values)
+
+    def set_int(self, names, values):
+        vrs = [self.vr[n] for n in names]
+        (self.slave.setInt32 if self.fmi3 else self.slave.setInteger)(vrs, values)
+
+    def read(self):
+        get_real = self.slave.getFloat64 if self.fmi3 else self.slave.getReal
+        get_int = self.slave.getInt32 if self.fmi3 else self.slave.getInteger
+        y, y_true = get_real([self.vr["y"], self.vr["y_true"]])
+        (index,) = get_int([self.vr["plant_index"]])
+        return y, y_true, index
+
+    def step(self, v):
+        self.set_real(["v"], [float(v)])
+        self.slave.doStep(self.t, H_S)
+        self.t += H_S
+
+    def run(self, v_volt):
+        out = []
+        for v in v_volt:
+            out.append(self.read())
+            self.step(v)
+        return np.array(out)
+
+    def free(self):
+        self.slave.freeInstance()
+
+
+def _rel_err(a, b):
+    return np.max(np.abs(np.asarray(a) - b)) / np.max(np.abs(b))
+
+
+def _swept_sine(n):
+    t = np.arange(n) * H_S
+    return 2.0 * np.sin(2 * np.pi * (1.0 + 100.0 * t) * t) + 1.0
+
+
+def test_fmpy_validation_finds_nothing_and_the_archive_is_fmi3(fmu3):
+    validate_fmu(fmu3)  # raises on any problem
+    names = zipfile.ZipFile(fmu3).namelist()
+    for required in ("modelDescription.xml", "binaries/x86_64-linux/pzt_stage.so",
+                     "sources/buildDescription.xml", "sources/model.c",
+                     "sources/fmi3Functions.c", "sources/fmi3Functions.h", "sources/config.h"):
+        assert required in names
+    assert not [n for n in names if "fmi2" in n or n.startswith("binaries/linux64")]
+    build = zipfile.ZipFile(fmu3).read("sources/buildDescription.xml").decode()
+    assert '<PreprocessorDefinition name="DISABLE_PREFIX"/>' in build
+    assert '<SourceFile name="fmi3Functions.c"/>' in build
+
+
+def test_the_gate_accepts_it_only_with_allow_fmi3(fmu2, fmu3):
+    info = inspect_plant_fmu(fmu3, allow_fmi3=True, required_outputs=("y", "y_true"))
+    assert info.fmi_version == "3.0"
+    assert info.model_identifier == "pzt_stage"
+    assert info.has_model_exchange
+    assert info.binary_entry == "binaries/x86_64-linux/pzt_stage.so"
+    info2 = inspect_plant_fmu(fmu2, required_outputs=("y", "y_true"))
+    assert dict(info.value_references) == dict(info2.value_references) == {"v": 1, "y": 2,
+                                                                            "y_true": 3}
+    with pytest.raises(UserError, match="expected '2.0'"):
+        inspect_plant_fmu(fmu3)
+
+
+def test_same_variables_as_fmi2_with_fmi3_types(fmu2, fmu3):
+    from fmpy import read_model_description
+
+    md2, md3 = read_model_description(str(fmu2)), read_model_description(str(fmu3))
+    types = {"Real": "Float64", "Integer": "Int32"}
+
+    def table(md, mapping):
+        return {v.name: (v.valueReference, v.causality, v.variability,
+                         mapping.get(v.type, v.type), v.start, v.unit)
+                for v in md.modelVariables if v.name != "time"}
+
+    assert table(md3, {}) == table(md2, types)
+    assert len(table(md3, {})) == len(VARIABLES) + 4 * len(PLANTS)
+    (time,) = [v for v in md3.modelVariables if v.name == "time"]
+    assert (time.valueReference, time.causality, time.type) == (0, "independent", "Float64")
+    assert [u.variable.name for u in md3.outputs] == [u.variable.name for u in md2.outputs] == \
+        ["y", "y_true", "plant_index"]
+    assert [d.variable.name for d in md3.derivatives] == ["der(y_true)", "der(x2)"]
+    assert [d.variable.derivative.name for d in md3.derivatives] == ["y_true", "x2"]
+    assert md3.coSimulation.canGetAndSetFMUstate and md3.modelExchange.canSerializeFMUstate
+
+
+def test_cs_equals_the_fmi2_fmu_with_every_effect_on(fmu2, fmu3, tmp_path):
+    v = 3.0 * np.random.default_rng(5).normal(0.0, 1.0, 2000)  # saturates often
+    results = []
+    for fmu, sub in ((fmu2, "two"), (fmu3, "three")):
+        raw = RawSlave(fmu, tmp_path / sub)
+        raw.initialize(REALS, INTS)
+        results.append(raw.run(v))
+        raw.free()
+    a2, a3 = results
+    assert np.array_equal(a3[:, 2], a2[:, 2])
+    assert len(set(a2[:, 2])) > 3
+    scale = np.max(np.abs(a2[:, 1]))
+    assert np.max(np.abs(a3[:, :2] - a2[:, :2])) <= 1e-12 * scale
+    assert np.std(a3[:, 0] - a3[:, 1]) == pytest.approx(0.01, rel=0.1)
+    # and both are the in-process plant (the FMI 2 FMU's reference semantics)
+    with LtiPlant(FULL_CONFIG) as lti:
+        ref = []
+        for vk in v:
+            s = lti.read()
+            ref.append((s.y_um, s.y_true_um, s.active_index))
+            lti.step(vk, H_S)
+    assert _rel_err(a3[:, 1], np.array(ref)[:, 1]) < 1e-9
+
+
+def test_fmpy_simulate_fmu_cs_with_output_interval(fmu3):
+    import fmpy
+
+    result = fmpy.simulate_fmu(str(fmu3), stop_time=0.3, step_size=H_S, output_interval=H_S,
+                               start_values={"v": 1.0, "active_index": 2}, output=["y_true"])
+    g_d = control.c2d(PLANTS[1].tf(), H_S, "zoh")
+    _, y_ref = control.forced_response(g_d, T=result["time"], U=np.ones(len(result)))
+    assert len(result) == 301
+    assert _rel_err(result["y_true"], y_ref) < 1e-9
+
+
+def test_model_exchange_cvode_matches_the_exact_response_with_redraws(fmu3):
+    import fmpy
+
+    period = 0.1
+    result = fmpy.simulate_fmu(
+        str(fmu3), fmi_type="ModelExchange", solver="CVode", relative_tolerance=1e-10,
+        stop_time=0.5, output_interval=H_S,
+        start_values={"v": 1.0, "switch_period": period, "switch_seed": 3},
+        output=["y_true", "plant_index"],
+    )
+    times, last = np.unique(result["time"][::-1], return_index=True)  # events recorded twice
+    rows = result[::-1][last]
+    with LtiPlant(PlantConfig(plants=PLANTS, switch_period_s=period, switch_seed=3)) as ref:
+        ref_rows = []
+        for _ in times:
+            s = ref.read()
+            ref_rows.append((s.y_true_um, s.active_index))
+            ref.step(1.0, H_S)
+    ref_rows = np.array(ref_rows)
+    assert np.allclose(times, np.arange(len(times)) * H_S, atol=1e-12)
+    assert np.array_equal(rows["plant_index"], ref_rows[:, 1])
+    assert len(set(ref_rows[:, 1])) > 1
+    assert _rel_err(rows["y_true"], ref_rows[:, 0]) < 1e-6
+
+
+def test_fmu_state_get_set_and_serialize_reproduce_the_continuation(fmu3, tmp_path):
+    from fmpy.fmi1 import FMICallException
+
+    v = np.random.default_rng(2).normal(0.0, 1.0, 400)
+    raw = RawSlave(fmu3, tmp_path / "x")
+    raw.initialize(REALS, INTS)
+    raw.run(v[:200])
+    slave = raw.slave
+    state = slave.getFMUState()
+    blob = slave.serializeFMUState(state)
+    t_saved = raw.t
+    first = raw.run(v[200:])
+    slave.setFMUState(state)
+    raw.t = t_saved
+    again = raw.run(v[200:])
+    restored = slave.deserializeFMUState(blob)
+    slave.setFMUState(restored)
+    raw.t = t_saved
+    third = raw.run(v[200:])
+    with pytest.raises(FMICallException):
+        slave.deserializeFMUState(b"\0" * len(blob))
+    assert any("not a state of this FMU build" in m for m in raw.messages)
+    slave.freeFMUState(state)
+    slave.freeFMUState(restored)
+    raw.free()
+    assert np.array_equal(first, again)
+    assert np.array_equal(first, third)
+
+
+@pytest.mark.parametrize("v, fragment", [(math.nan, "input v = nan"), (math.inf, "input v = inf")])
+def test_bad_input_is_refused_with_a_log_message(fmu3, tmp_path, v, fragment):
+    from fmpy.fmi1 import FMICallException
+
+    raw = RawSlave(fmu3, tmp_path / "x")
+    raw.initialize()
+    raw.step(1.0)
+    before = raw.read()
+    with pytest.raises(FMICallException):
+        raw.set_real(["v"], [v])
+    assert any(fragment in m for m in raw.messages)
+    assert raw.read() == before
+    raw.free()
+
+
+def test_call_sequence_and_unsupported_functions_are_refused_and_logged(fmu3, tmp_path):
+    from fmpy.fmi1 import FMICallException
+
+    raw = RawSlave(fmu3, tmp_path / "x")
+    with pytest.raises(FMICallException):
+        raw.slave.doStep(0.0, H_S)  # before initialisation
+    assert any("fmi3DoStep: illegal call sequence" in m for m in raw.messages)
+    raw.slave.enterInitializationMode(startTime=0.0)
+    raw.set_int(["active_index"], [11])
+    with pytest.raises(FMICallException):
+        raw.slave.exitInitializationMode()
+    assert any("active_index = 11 is out of range" in m for m in raw.messages)
+    raw.set_int(["active_index"], [2])
+    raw.slave.exitInitializationMode()
+    with pytest.raises(FMICallException):
+        raw.set_int(["active_index"], [3])  # fixed parameter after initialisation
+    assert any("fixed parameter" in m for m in raw.messages)
+    with pytest.raises(FMICallException):
+        raw.slave.getDirectionalDerivative([2], [1], [1.0])
+    assert any("fmi3GetDirectionalDerivative: not provided" in m for m in raw.messages)
+    with pytest.raises(FMICallException):
+        raw.slave.fmi3EnterContinuousTimeMode(raw.slave.component)  # CS instance
+    raw.step(1.0)
+    raw.slave.terminate()
+    with pytest.raises(FMICallException):
+        raw.step(1.0)  # after terminate
+    raw.free()
+    with pytest.raises(Exception, match="Failed to instantiate"):
+        RawSlave(fmu3, tmp_path / "y", event_mode_used=True)
+
+
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_fmpy_cmake_build_of_the_shipped_sources_steps_like_the_shipped_binary(
+        fmi_version, fmu2, fmu3, tmp_path):
+    """``fmpy compile``'s build (CMake, sources and definitions from buildDescription.xml)."""
+    import shutil
+
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake is not installed")
+    from fmpy import extract
+    from fmpy.build import build_platform_binary
+    from fmpy.util import create_zip_archive
+
+    fmu = fmu3 if fmi_version == 3 else fmu2
+    unzip = tmp_path / "unzipped"
+    extract(str(fmu), str(unzip))
+    shutil.rmtree(unzip / "binaries")
+    build_platform_binary(unzipdir=str(unzip), build_dir=None)
+    rebuilt = tmp_path / "rebuilt.fmu"
+    create_zip_archive(str(rebuilt), str(unzip))
+    validate_fmu(rebuilt)
+    v = _swept_sine(300)
+    runs = []
+    for which, sub in ((fmu, "shipped"), (rebuilt, "rebuilt")):
+        raw = RawSlave(which, tmp_path / sub)
+        raw.initialize(REALS, INTS)
+        runs.append(raw.run(v))
+        raw.free()
+    assert os.path.getsize(rebuilt) > 0
+    assert np.max(np.abs(runs[1] - runs[0])) <= 1e-12 * np.max(np.abs(runs[0][:, 1]))
+    assert len(set(runs[0][:, 2])) > 1
+
+
+def test_cli_exports_the_fmi3_fmu(tmp_path, capsys):
+    from cosim.cli import main
+
+    assert main(["export", "fmu", "--fmi-version", "3", "--out", str(tmp_path)]) == 0
+    assert "FMI 3.0" in capsys.readouterr().out
+    info = inspect_plant_fmu(tmp_path / "pzt_stage.fmu", allow_fmi3=True)
+    assert info.fmi_version == "3.0"
+
+
+def test_unknown_fmi_version_is_a_user_error(tmp_path):
+    with pytest.raises(UserError, match="expected 2 or 3"):
+        build_plant_fmu(tmp_path, fmi_version=1)
