@@ -311,7 +311,7 @@ def render_model_description(design: ControllerDesign, token: str) -> str:
 
 
 def render_config_h(design: ControllerDesign, token: str) -> str:
-    """``config.h`` with the default bank, predictor model, T, HP and SP."""
+    """``config.h`` with the start values of every parameter (the same as the model description's)."""
     n = design.nominal
     template = string.Template((_MODEL_DIR / "config.h.in").read_text())
     return template.substitute(
@@ -322,7 +322,19 @@ def render_config_h(design: ControllerDesign, token: str) -> str:
         DEFAULT_SAMPLE_TIME=repr(float(design.sample_time_s)),
         DEFAULT_HORIZON=int(design.horizon_samples),
         DEFAULT_SLOTS=int(design.slots),
+        DEFAULT_DECISION=DECISIONS[design.decision],
+        DEFAULT_INTEGRATOR=INTEGRATORS[design.integrator],
+        DEFAULT_HYSTERESIS=repr(float(design.switch_hysteresis)),
+        DEFAULT_REF_KIND=REF_KINDS[design.reference_kind],
+        DEFAULT_REF=", ".join(_c_real(design.reference.get(name, default))
+                              for name, _vr, _u, _k, _a, default in _REFERENCE_PARAMETERS),
     )
+
+
+def _c_real(value: float) -> str:
+    if math.isinf(value):
+        return "INFINITY" if value > 0 else "-INFINITY"
+    return repr(float(value))
 
 
 def render_sources(src_dir: Path, design: ControllerDesign, token: str) -> None:

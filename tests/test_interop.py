@@ -203,3 +203,33 @@ def test_libcosim_runs_the_ssp_to_the_masters_y(ssp_dir, name, redraw):
     # and the coupling matters: the direct master differs by far more than the tolerance
     direct = simulate(scenario).timeseries
     assert np.max(np.abs(record.y_um - direct["y_um"])) > 1e-3
+
+
+def test_compiled_defaults_equal_the_model_description_start_values(tmp_path):
+    """An importer that sets no parameter gets the scenario's settings (built with --scenario)."""
+    import math
+
+    from fmpy import read_model_description
+
+    design = design_from_scenario(load_scenario(SCENARIOS_DIR / "sine2_cs.toml"))
+    fmu = build_controller_fmu(tmp_path, design)
+    md = read_model_description(str(fmu))
+    slave = ControllerSlave(fmu)
+    try:
+        for var in md.modelVariables:
+            if var.causality != "parameter":
+                continue
+            if var.type == "Integer":
+                got = slave.slave.getInteger([var.valueReference])[0]
+                assert got == int(var.start), var.name
+            else:
+                got = slave.slave.getReal([var.valueReference])[0]
+                start = float(var.start.replace("INF", "inf"))
+                assert got == start or (math.isinf(got) and got == start), var.name
+        assert slave.slave.getInteger([slave.vr["ref_kind"]])[0] == REF_KINDS["sine"]
+        r_used = [slave.step(0.0) and slave.slave.getReal([slave.vr["r_used"]])[0]
+                  for _ in range(200)]
+    finally:
+        slave.close()
+    expected = Sine().samples(np.arange(200) * T_S)
+    assert np.max(np.abs(np.array(r_used) - expected)) <= 1e-12

@@ -212,17 +212,12 @@ void setStartValues(ModelInstance *comp) {
     d->sample_time = DEFAULT_SAMPLE_TIME;
     d->horizon = DEFAULT_HORIZON;
     d->slots = DEFAULT_SLOTS;
-    d->decision = DECIDE_EVERY_SAMPLE;
-    d->integrator = INTEGRATOR_SHARED;
-    d->ref_kind = REF_INPUT;
-    d->ref[REF_SQUARE_HIGH] = 10.0;
-    d->ref[REF_SQUARE_PERIOD] = 3.0;
-    d->ref[REF_SQUARE_FIRST_RISE] = 1.5;
-    d->ref[REF_STEP_FINAL] = 10.0;
-    d->ref[REF_RAMP_SLOPE] = 20.0;
-    d->ref[REF_RAMP_FINAL] = INFINITY;
-    d->ref[REF_SINE_AMPLITUDE] = 10.0;
-    d->ref[REF_SINE_FREQUENCY] = 2.0;
+    static const double ref[N_REF_PARAMETERS] = DEFAULT_REF;
+    d->decision = DEFAULT_DECISION;
+    d->integrator = DEFAULT_INTEGRATOR;
+    d->hysteresis = DEFAULT_HYSTERESIS;
+    d->ref_kind = DEFAULT_REF_KIND;
+    memcpy(d->ref, ref, sizeof ref);
     polesZeroGain(d);
 }
 
