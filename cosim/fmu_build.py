@@ -318,6 +318,27 @@ def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int
         )
 
 
+def check_binary_exports(binary: Path, fmi_version: int) -> None:
+    """Load the fresh binary and call ``fmiNGetVersion`` by its standard (unprefixed) name.
+
+    fmpy's validation reads only the XML; this catches a binary whose FMI functions carry a
+    source-code prefix or are missing.  Not for sanitizer builds (they need the ASan runtime
+    preloaded).
+    """
+    import ctypes
+
+    name = f"fmi{fmi_version}GetVersion"
+    try:
+        function = getattr(ctypes.CDLL(str(binary)), name)
+    except (OSError, AttributeError) as exc:
+        raise UserError(f"{binary.name}: cannot load '{name}' from the built binary ({exc}); "
+                        "expected the standard FMI function names") from None
+    function.restype = ctypes.c_char_p
+    version = function().decode()
+    if version != f"{fmi_version}.0":
+        raise UserError(f"{binary.name}: {name}() returned {version!r}; expected '{fmi_version}.0'")
+
+
 def _package(stage: Path, fmu_path: Path) -> None:
     with zipfile.ZipFile(fmu_path, "w", zipfile.ZIP_DEFLATED) as zf:
         for path in sorted(stage.rglob("*")):
@@ -373,6 +394,8 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
             render_model_description(plants, token, fmi_version))
         binary = stage / "binaries" / binary_folder(fmi_version) / f"{MODEL_IDENTIFIER}.so"
         compile_binary(src, binary, sanitize, fmi_version)
+        if not sanitize:
+            check_binary_exports(binary, fmi_version)
         tmp_fmu = Path(tmp) / FMU_NAME
         _package(stage, tmp_fmu)
         validate_fmu(tmp_fmu)

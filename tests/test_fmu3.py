@@ -349,3 +349,13 @@ def test_cli_exports_the_fmi3_fmu(tmp_path, capsys):
 def test_unknown_fmi_version_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="expected 2 or 3"):
         build_plant_fmu(tmp_path, fmi_version=1)
+
+
+def test_a_binary_with_prefixed_names_is_refused_at_build(tmp_path, monkeypatch):
+    """Without DISABLE_PREFIX the names are pzt_stage_fmi3...: no importer could load it."""
+    import cosim.fmu_build as fmu_build
+
+    monkeypatch.setitem(fmu_build._PREPROCESSOR_DEFINITIONS, 3, ())
+    with pytest.raises(UserError, match="cannot load 'fmi3GetVersion'.*standard FMI function"):
+        build_plant_fmu(tmp_path, fmi_version=3)
+    assert not (tmp_path / "pzt_stage.fmu").exists()
