@@ -7,7 +7,7 @@ Prints, for each, the wall time including the executor's start-up and the cases 
 the scaling ratio (2 workers / 1 worker) of each executor; the target on a 2-core machine is
 >= 1.6.  It also checks that the four ``cases.csv`` are identical.
 
-    python benchmarks/bench_sweep.py [--cases 200] [--duration 1.0]
+    python benchmarks/bench_sweep.py [--cases 200] [--duration 2.0]
 """
 
 from __future__ import annotations
@@ -66,7 +66,7 @@ def run_once(spec, cases, out_dir: Path, workers: int | None, dask: str | None) 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cases", type=int, default=200)
-    parser.add_argument("--duration", type=float, default=1.0, help="seconds simulated a case")
+    parser.add_argument("--duration", type=float, default=2.0, help="seconds simulated a case")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_sweep_") as tmp:
         folder = Path(tmp)

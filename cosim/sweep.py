@@ -94,6 +94,9 @@ NON_METRIC_KEYS = frozenset({"seed", "switch_seed", "noise_seed", "steps"})
 #: Metrics plotted.
 PLOTTED_METRICS = ("rmse_um", "max_abs_error_um")
 RECORD_VERSION = 1
+#: BLAS threads a case may use: one worker process a core, so each case runs single-threaded
+#: (measured: threaded BLAS on small matrices halves a 2-core machine's throughput).
+BLAS_THREADS_PER_CASE = 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,6 +485,8 @@ def _json_safe(value):
 def run_case(task: dict) -> dict:
     """Run one case (a worker's job); never raises for a failing scenario.
 
+    The run uses at most :data:`BLAS_THREADS_PER_CASE` BLAS threads.
+
     Parameters
     ----------
     task : dict
@@ -501,6 +506,9 @@ def run_case(task: dict) -> dict:
     clock = time.perf_counter()
     metrics: dict = {}
     try:
+        import scipy.linalg  # noqa: F401 - loads scipy's BLAS, so that the limit below covers it
+        from threadpoolctl import threadpool_limits
+
         from cosim.runner import simulate
         from cosim.scenario import parse_scenario
 
@@ -508,7 +516,8 @@ def run_case(task: dict) -> dict:
         scenario = parse_scenario(copy.deepcopy(task["scenario"]),
                                   f"sweep case {task['case_hash']}",
                                   base_dir=None if base_dir is None else Path(base_dir))
-        result = simulate(scenario, progress=False)
+        with threadpool_limits(limits=BLAS_THREADS_PER_CASE):
+            result = simulate(scenario, progress=False)
         metrics = _json_safe({k: v for k, v in result.metrics.items() if k != "scenario"})
         if result.complete:
             status, error = STATUS_OK, ""
