@@ -16,8 +16,25 @@ The reference r(k .. k + HP) is generated inside from the ``ref_*`` parameters (
 ramp, sine, as :mod:`cosim.signals`); with ``ref_kind = 0`` it is the input ``r``, held over the
 horizon (the supervisor then does not know the future).
 
-Not in the C model yet: the estimator and the controller adaptation (M.E.), the phase
-pre-compensator and the fixed-PI mode; scenarios that need them are refused.
+M.E. (parameter ``estimation = 1``): the default estimator ``models/estimator.onnx`` in C — a
+float32 history ring buffer of L rows (y, v) (L, T and the noise default read from the ONNX
+file's metadata and initializer at build time and rendered into ``config.h``), the
+bias-compensated least-squares ARX(2,2) fit and analytic map of
+:func:`cosim.estimator_graph.build_ls_graph` in double (same centring, Gram, noise subtraction,
+elimination order and clipping; the result rounded to float32 as the file's output is), run every
+``update_period_samples`` rows; every ``update_period_samples`` samples the newest estimate goes
+through the guard of :class:`cosim.estimation.EstimateGuard` (real negative poles, positive gain,
+finite, nu-gap to G0 on the grid of :func:`cosim.gap.nugap_second_order` at most ``max_nugap``,
+default :func:`cosim.estimation.guard_threshold`) and, accepted, adapts the PIs with
+:func:`cosim.adaptation.adapt_pi` and replaces the predictor's model, as
+:meth:`cosim.supervisor.Supervisor.set_model`.  The estimator pairs y(k) with the voltage applied
+over the last step: ``estimator_v_source`` 1 (default) takes the FMU's own v(k-2) (a master with
+delayed coupling, libcosim), 0 its v(k-1) (direct coupling), 2 the input ``v_applied``.
+An estimate whose zero is not in the left half plane is counted as rejected (``adapt_pi`` would
+raise in Python).
+
+Not in the C model yet: the other estimators, the phase pre-compensator and the fixed-PI mode;
+scenarios that need them are refused.
 
 The C glue is the shared ``fmus/common/fmi2Functions.c`` (call-sequence masks, FMU state
 copy and serialisation) with the FMI headers of ``fmus/include/``, copied into ``sources/``.
@@ -113,6 +130,14 @@ class ControllerDesign:
         FMU parameter name -> value for the reference (the ``square_*``, ... parameters).
     stop_time_s : float
         The default experiment's stop time, s.
+    estimation : bool
+        M.E.: the default estimator adapts the bank and the predictor (off by default).
+    update_period_samples : int
+        Estimates reach the controllers every this many samples.
+    estimator_v_source : int
+        0 own v(k-1) (direct coupling), 1 own v(k-2) (delayed coupling), 2 the input v_applied.
+    max_nugap : float, optional
+        The guard's limit (default :func:`cosim.estimation.guard_threshold`).
     """
 
     kp: tuple[float, ...]
@@ -127,6 +152,10 @@ class ControllerDesign:
     reference_kind: str = "input"
     reference: dict = field(default_factory=dict)
     stop_time_s: float = 1.0
+    estimation: bool = False
+    update_period_samples: int = 10
+    estimator_v_source: int = 1
+    max_nugap: float | None = None
 
 
 def default_design() -> ControllerDesign:
@@ -157,9 +186,15 @@ def design_from_scenario(scenario) -> ControllerDesign:
     if scenario.control.mode != "switching":
         raise UserError(f"{where}: control.mode = {scenario.control.mode!r}: the controller FMU "
                         "implements the switching supervisor only (expected \"switching\")")
-    if scenario.estimation.enabled:
-        raise UserError(f"{where}: estimation.enabled = true: the controller FMU has no "
-                        "estimator yet (expected a C.S. scenario, estimation.enabled = false)")
+    spec = scenario.estimation
+    if spec.enabled and spec.estimator != "onnx":
+        raise UserError(f"{where}: estimation.estimator = {spec.estimator!r}: the controller FMU "
+                        "implements the default estimator only (expected \"onnx\", "
+                        "models/estimator.onnx)")
+    if spec.enabled and scenario.sample_time_s != default_estimator().sample_time_s:
+        raise UserError(f"{where}: sample_time_s = {scenario.sample_time_s:g}: the default "
+                        f"estimator was built for T = {default_estimator().sample_time_s:g} s "
+                        "(expected that sample time with estimation.enabled = true)")
     if scenario.precompensator.enabled:
         raise UserError(f"{where}: precompensator.enabled = true: the controller FMU has no "
                         "pre-compensator yet (expected precompensator.enabled = false)")
@@ -181,6 +216,46 @@ def design_from_scenario(scenario) -> ControllerDesign:
         horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
         integrator=control.integrator, switch_hysteresis=control.switch_hysteresis,
         reference_kind=ref.kind, reference=values, stop_time_s=scenario.duration_s,
+        estimation=bool(spec.enabled), update_period_samples=int(spec.update_period_samples),
+        max_nugap=getattr(spec, "max_nugap", None),
+    )
+
+
+@dataclass(frozen=True)
+class EstimatorConstants:
+    """What the C estimator is rendered with, read from the default ONNX file."""
+
+    window_length: int
+    sample_time_s: float
+    noise_std_um: float
+    """The float32 default of the file's ``noise_std_um`` input, as a double."""
+
+
+def default_estimator(path=None) -> EstimatorConstants:
+    """L, T and the noise default of ``models/estimator.onnx`` (an ``ls`` file)."""
+    import numpy as np
+    import onnx
+    from onnx import numpy_helper
+
+    from cosim.estimation import DEFAULT_ONNX
+
+    path = Path(path) if path is not None else DEFAULT_ONNX
+    try:
+        model = onnx.load(str(path))
+    except Exception as exc:  # noqa: BLE001
+        raise UserError(f"{path}: cannot read the default estimator ({exc})") from None
+    meta = {p.key: p.value for p in model.metadata_props}
+    if meta.get("cosim.estimator") != "ls":
+        raise UserError(f"{path}: metadata cosim.estimator = {meta.get('cosim.estimator')!r}: "
+                        "the controller FMU implements the least-squares estimator (expected "
+                        "\"ls\", built by cosim.estimator_graph.build_ls_graph)")
+    noise = [numpy_helper.to_array(i) for i in model.graph.initializer if i.name == "noise_std_um"]
+    if not noise:
+        raise UserError(f"{path}: no noise_std_um initializer (expected the LS graph's default)")
+    return EstimatorConstants(
+        window_length=int(meta["window_length"]),
+        sample_time_s=float(meta["sample_time_s"]),
+        noise_std_um=float(np.asarray(noise[0], np.float32).reshape(-1)[0]),
     )
 
 
@@ -212,7 +287,19 @@ def controller_variables(design: ControllerDesign) -> list[Variable]:
                  description="predictor model: zero"),
         Variable("k", 9, "output", "discrete", initial="calculated",
                  description="predictor model: gain k of k (s - z) / ((s - p1)(s - p2))"),
+        Variable("rejected_estimates", 60, "output", "discrete", type="Integer",
+                 initial="exact", start="0", description="estimates the guard refused"),
+        Variable("model_updates", 61, "output", "discrete", type="Integer", initial="exact",
+                 start="0", description="estimates accepted (predictor and PIs adapted)"),
     ]
+    for i, name in enumerate(("p1", "p2", "z", "k")):
+        out.append(Variable(f"estimate.{name}", 62 + i, "output", "discrete", initial="exact",
+                            start="0",
+                            description=f"last raw estimate of the estimator: {name} "
+                                        "(0 before the first, a float32 value)"))
+    out.append(Variable("v_applied", 66, "input", "continuous", start="0", unit="V",
+                        description="voltage applied over the last step (used by the "
+                                    "estimator when estimator_v_source = 2)"))
     for i, c in enumerate(CONTROLLER_NAMES):
         out.append(Variable(f"kp_{c}", 10 + i, "parameter", "fixed", initial="exact",
                             start=_real(design.kp[i]), unit="V/um",
@@ -238,6 +325,19 @@ def controller_variables(design: ControllerDesign) -> list[Variable]:
         Variable("switch_hysteresis", 25, "parameter", "fixed", initial="exact",
                  start=_real(design.switch_hysteresis),
                  description="relative cost advantage needed to switch, 0 <= h < 1"),
+        Variable("estimation", 26, "parameter", "fixed", type="Integer", initial="exact",
+                 start=str(int(design.estimation)),
+                 description="M.E.: 0 = off, 1 = the default estimator adapts PIs and predictor"),
+        Variable("update_period_samples", 27, "parameter", "fixed", type="Integer",
+                 initial="exact", start=str(int(design.update_period_samples)),
+                 description="estimates reach the controllers every this many samples (>= 1)"),
+        Variable("estimator_v_source", 28, "parameter", "fixed", type="Integer",
+                 initial="exact", start=str(int(design.estimator_v_source)),
+                 description="voltage paired with y(k): 0 = own v(k-1) (direct coupling), "
+                             "1 = own v(k-2) (delayed coupling), 2 = the input v_applied"),
+        Variable("max_nugap", 29, "parameter", "fixed", initial="exact",
+                 start=_real(_max_nugap(design)),
+                 description="the guard's largest admitted nu-gap of an estimate to G0"),
     ]
     for c, name in enumerate(("b1", "b0", "a1", "a0")):
         out.append(Variable(f"G0.{name}", 30 + c, "parameter", "fixed", initial="exact",
@@ -252,6 +352,14 @@ def controller_variables(design: ControllerDesign) -> list[Variable]:
         out.append(Variable(name, vr, "parameter", "fixed", initial="exact", start=_real(value),
                             unit=unit, description=f"{kind} reference: {attribute}"))
     return out
+
+
+def _max_nugap(design: ControllerDesign) -> float:
+    if design.max_nugap is not None:
+        return float(design.max_nugap)
+    from cosim.estimation import guard_threshold
+
+    return float(guard_threshold())
 
 
 def parameter_values(design: ControllerDesign) -> list[tuple[str, str, float | int]]:
@@ -312,7 +420,11 @@ def render_model_description(design: ControllerDesign, token: str) -> str:
 
 def render_config_h(design: ControllerDesign, token: str) -> str:
     """``config.h`` with the start values of every parameter (the same as the model description's)."""
+    from cosim.gap import default_fast_grid_rad_s
+
     n = design.nominal
+    est = default_estimator()
+    grid = default_fast_grid_rad_s()
     template = string.Template((_MODEL_DIR / "config.h.in").read_text())
     return template.substitute(
         INSTANTIATION_TOKEN=token,
@@ -326,6 +438,15 @@ def render_config_h(design: ControllerDesign, token: str) -> str:
         DEFAULT_INTEGRATOR=INTEGRATORS[design.integrator],
         DEFAULT_HYSTERESIS=repr(float(design.switch_hysteresis)),
         DEFAULT_REF_KIND=REF_KINDS[design.reference_kind],
+        DEFAULT_ESTIMATION=int(design.estimation),
+        DEFAULT_UPDATE_PERIOD=int(design.update_period_samples),
+        DEFAULT_EST_V_SOURCE=int(design.estimator_v_source),
+        DEFAULT_MAX_NUGAP=repr(_max_nugap(design)),
+        EST_WINDOW=est.window_length,
+        EST_SAMPLE_TIME=repr(est.sample_time_s),
+        EST_NOISE_STD_UM=repr(est.noise_std_um),
+        NUGAP_GRID_POINTS=len(grid),
+        NUGAP_GRID=", ".join(repr(float(w)) for w in grid),
         DEFAULT_REF=", ".join(_c_real(design.reference.get(name, default))
                               for name, _vr, _u, _k, _a, default in _REFERENCE_PARAMETERS),
     )
@@ -366,7 +487,12 @@ def compile_binary(src_dir: Path, out_so: Path) -> None:
 
 
 def _token(design: ControllerDesign) -> str:
+    from cosim.estimation import DEFAULT_ONNX
+
     digest = hashlib.sha256(repr(design).encode())
+    digest.update(repr((default_estimator(), _max_nugap(design))).encode())
+    if DEFAULT_ONNX.exists():
+        digest.update(DEFAULT_ONNX.read_bytes())
     for path in sorted(_MODEL_DIR.iterdir()):
         digest.update(path.name.encode() + path.read_bytes())
     for path in (_COMMON_DIR / "fmi2Functions.c", _COMMON_DIR / "model.h"):

@@ -15,6 +15,7 @@
  * change of controller needs the best cost to beat the best one that keeps the active controller
  * by (1 - h)^2 (1 - TIE_REL) less TIE_ABS_UM2 per sample.
  */
+#include <complex.h>
 #include <math.h>
 #include <string.h>
 
@@ -61,8 +62,22 @@ static void expm3(const double m[9], double out[9]) {
     memcpy(out, sum, sizeof sum);
 }
 
-/* (a1d, a2d, b1d, b2d) of b1 s + b0 over s^2 + a1 s + a0, as cosim.supervisor.discrete_arx */
+/* (a1d, a2d, b1d, b2d) of b1 s + b0 over s^2 + a1 s + a0, as cosim.supervisor.discrete_arx:
+ * the closed form for distinct real nonzero poles, else the matrix exponential */
 static void discreteArx(const double g[4], double h, double arx[4]) {
+    double disc = g[2] * g[2] - 4.0 * g[3];
+    double root = disc > 0.0 ? sqrt(disc) : 0.0;
+    double q1 = (-g[2] - root) / 2.0, q2 = (-g[2] + root) / 2.0;
+    if (disc > 0.0 && root > 1e-6 * fabs(g[2]) && q1 != 0.0 && q2 != 0.0) {
+        double l1 = exp(q1 * h), l2 = exp(q2 * h);
+        double c1 = (g[0] * q1 + g[1]) / (q1 - q2) * (l1 - 1.0) / q1;
+        double c2 = (g[0] * q2 + g[1]) / (q2 - q1) * (l2 - 1.0) / q2;
+        arx[0] = -(l1 + l2);
+        arx[1] = l1 * l2;
+        arx[2] = c1 + c2;
+        arx[3] = -(c1 * l2 + c2 * l1);
+        return;
+    }
     double m[9] = {-g[2] * h, h, g[0] * h, -g[3] * h, 0.0, g[1] * h, 0.0, 0.0, 0.0};
     double e[9];
     expm3(m, e);
@@ -74,7 +89,7 @@ static void discreteArx(const double g[4], double h, double arx[4]) {
 }
 
 static void polesZeroGain(ModelData *d) {
-    const double *g = d->nominal;
+    const double *g = d->model;
     double disc = g[2] * g[2] - 4.0 * g[3];
     double root = disc >= 0.0 ? sqrt(disc) : NAN;
     d->p1 = (-g[2] - root) / 2.0;
@@ -123,7 +138,7 @@ static double referenceAt(const ModelData *d, int64_t sample) {
 /* ---- the PI bank, as cosim.controllers.PIBank ---- */
 
 static double bankStep(ModelData *d, int index, double e) {
-    double kp = d->kp[index], ki_t = d->ki[index] * d->sample_time;
+    double kp = d->kp_act[index], ki_t = d->ki_act[index] * d->sample_time;
     if (d->integrator == INTEGRATOR_SHARED) {
         double v = kp * e + d->integral;
         d->integral += ki_t * e;
@@ -157,7 +172,7 @@ static double sequenceCost(const ModelData *d, int32_t s, const double r[]) {
     int j = 0;
     for (int l = 0; l < d->slots; l++) {
         int i = digits[l];
-        double kp = d->kp[i], ki_t = d->ki[i] * d->sample_time;
+        double kp = d->kp_act[i], ki_t = d->ki_act[i] * d->sample_time;
         for (int n = 0; n < d->slot_length[l]; n++, j++) {
             double e = r[j] - y, v;
             if (d->integrator == INTEGRATOR_SHARED) {
@@ -199,6 +214,228 @@ static void decide(ModelData *d, const double r[]) {
     d->hold_left = d->decision == DECIDE_EVERY_SAMPLE ? 1 : d->slot_length[0];
 }
 
+/* ---- the default estimator, as cosim.estimator_graph.build_ls_graph ---- */
+
+/* Gaussian elimination without pivoting, in the order of estimator_graph._solve_unrolled */
+static void solveUnrolled(double m[4][4], double rhs[4], double x[4]) {
+    for (int k = 0; k < 4; k++)
+        for (int i = k + 1; i < 4; i++) {
+            double factor = m[i][k] / m[k][k];
+            for (int j = k + 1; j < 4; j++) m[i][j] = m[i][j] - factor * m[k][j];
+            rhs[i] = rhs[i] - factor * rhs[k];
+        }
+    for (int i = 3; i >= 0; i--) {
+        double acc = rhs[i];
+        for (int j = i + 1; j < 4; j++) acc = acc - m[i][j] * x[j];
+        x[i] = acc / m[i][i];
+    }
+}
+
+static double clip(double x, double lo, double hi) { return x < lo ? lo : (x > hi ? hi : x); }
+
+/* estimator_graph._analytic_map: th of (th2 q + th3)/(q^2 - th0 q - th1) -> p1, p2, z, k */
+static void analyticMap(const double th[4], double T, double out[4]) {
+    double disc = th[0] * th[0] + 4.0 * th[1];
+    double root = sqrt(disc > 0.0 ? disc : 0.0);
+    double l1 = clip((th[0] - root) * 0.5, EST_LAMBDA_MIN, EST_LAMBDA_MAX);
+    double l2 = clip((th[0] + root) * 0.5, EST_LAMBDA_MIN, EST_LAMBDA_MAX);
+    double inv_t = 1.0 / T;
+    double p1 = log(l1) * inv_t, p2 = log(l2) * inv_t;
+    double gap = l2 - l1 > 1e-9 ? l2 - l1 : 1e-9;
+    double c1 = -((th[3] + th[2] * l1) / gap);
+    double c2 = th[2] - c1;
+    double r1 = c1 * p1 / (l1 - 1.0), r2 = c2 * p2 / (l2 - 1.0);
+    double k = r1 + r2;
+    double k_safe = fabs(k) < 1e-12 ? 1e-12 : k;
+    double z = clip((r1 * p2 + r2 * p1) / k_safe, -1e7, 1e7);
+    out[0] = p1;
+    out[1] = p2;
+    out[2] = z;
+    out[3] = k;
+}
+
+/* the bias-compensated LS ARX(2,2) fit of the last L rows; the result rounded to float32 as the
+ * ONNX file's params output is */
+static void lsFit(ModelData *d) {
+    enum { L = EST_WINDOW, N = EST_WINDOW - 2 };
+    static double col[5][N]; /* y(k-1), y(k-2), v(k-1), v(k-2), y(k) over the rows */
+    int64_t start = d->rows % L;
+    for (int i = 0; i < N; i++) {
+        const float *a = d->hist[(start + i) % L], *b = d->hist[(start + i + 1) % L],
+                    *c = d->hist[(start + i + 2) % L];
+        col[0][i] = b[0];
+        col[1][i] = a[0];
+        col[2][i] = b[1];
+        col[3][i] = a[1];
+        col[4][i] = c[0];
+    }
+    for (int j = 0; j < 5; j++) {
+        double sum = 0.0;
+        for (int i = 0; i < N; i++) sum += col[j][i];
+        double mean = sum / N;
+        for (int i = 0; i < N; i++) col[j][i] -= mean;
+    }
+    double gram[5][5];
+    for (int a = 0; a < 5; a++)
+        for (int b = a; b < 5; b++) {
+            double sum = 0.0;
+            for (int i = 0; i < N; i++) sum += col[a][i] * col[b][i];
+            gram[a][b] = gram[b][a] = sum;
+        }
+    double sigma = EST_NOISE_STD_UM;
+    double compensation = sigma * sigma * (double)(N - 1);
+    double ridge = 1.0 * EST_RIDGE_PER_ROW * N;
+    double m[4][4], rhs[4], th[4], params[4];
+    for (int i = 0; i < 4; i++) {
+        for (int j = 0; j < 4; j++) {
+            double mask = (i == j && i < 2) ? 1.0 : 0.0;
+            m[i][j] = (gram[i][j] - compensation * mask) + (i == j ? ridge : 0.0);
+        }
+        rhs[i] = gram[i][4];
+    }
+    solveUnrolled(m, rhs, th);
+    analyticMap(th, EST_SAMPLE_TIME, params);
+    for (int i = 0; i < 4; i++) d->est[i] = (double)(float)params[i];
+    d->have_estimate = 1;
+}
+
+/* feed (y(k), v over [t_k-1, t_k]) as OnnxEstimator.update with v_lag_samples = 1 */
+static void estimatorUpdate(ModelData *d, double y, double v_last) {
+    if (d->have_pending) {
+        float *row = d->hist[d->rows % EST_WINDOW];
+        row[0] = (float)d->pending_y;
+        row[1] = (float)v_last;
+        d->rows += 1;
+    }
+    d->pending_y = y;
+    d->have_pending = 1;
+    if (d->rows < EST_WINDOW || d->rows - d->rows_at_last_run < d->update_period) return;
+    d->rows_at_last_run = d->rows;
+    lsFit(d);
+}
+
+/* ---- the guard, as cosim.estimation.EstimateGuard with cosim.gap.nugap_second_order ---- */
+
+/* exactly two open-RHP roots and none on the axis of s^4 + c3 s^3 + c2 s^2 + c1 s + c0
+ * (Durand-Kerner iteration; the Python code takes companion-matrix eigenvalues) */
+static int quarticHasTwoRhpRoots(double c3, double c2, double c1, double c0) {
+    double complex z[4], seed = 0.4 + 0.9 * I;
+    double scale0 = 1.0 + fabs(c3) + fabs(c2) + fabs(c1) + fabs(c0);
+    for (int i = 0; i < 4; i++) z[i] = scale0 * cpow(seed, i);
+    for (int it = 0; it < 2000; it++) {
+        double change = 0.0;
+        for (int i = 0; i < 4; i++) {
+            double complex p = (((z[i] + c3) * z[i] + c2) * z[i] + c1) * z[i] + c0;
+            double complex q = 1.0;
+            for (int j = 0; j < 4; j++)
+                if (j != i) q *= z[i] - z[j];
+            double complex step = p / q;
+            z[i] -= step;
+            change = fmax(change, cabs(step));
+        }
+        if (change < 1e-15 * scale0) break;
+    }
+    double scale = 1.0;
+    for (int i = 0; i < 4; i++) scale = fmax(scale, cabs(z[i]));
+    int rhp = 0;
+    for (int i = 0; i < 4; i++) {
+        if (fabs(creal(z[i])) <= NUGAP_AXIS_TOL * scale) return 0;
+        if (creal(z[i]) > NUGAP_AXIS_TOL * scale) rhp++;
+    }
+    return rhp == 2;
+}
+
+/* gap._second_order_winding_ok_scalar against the reference (b1, b0, a1, a0) = ref */
+static int windingOk(const double g[4], const double ref[4]) {
+    double b1 = g[0], b0 = g[1], a1 = g[2], a0 = g[3];
+    double big_a = ref[2], big_b = ref[3];
+    double c3 = a1 - big_a;
+    double c2 = a0 - big_a * a1 + big_b - ref[0] * b1;
+    double c1 = big_b * a1 - big_a * a0 + ref[1] * b1 - ref[0] * b0;
+    double c0 = big_b * a0 + ref[1] * b0;
+    double scale = fmax(pow(fabs(c0), 0.25), 1.0);
+    if (fabs(c3) > 1e-9 * scale) {
+        double r3 = c2 - c1 / c3;
+        if (fabs(r3) > 1e-9 * scale * scale) {
+            double r4 = c1 - c3 * c0 / r3;
+            if (fabs(r4) > 1e-9 * scale * scale * scale &&
+                fabs(c0) > 1e-9 * scale * scale * scale * scale && isfinite(r4)) {
+                double column[5] = {1.0, c3, r3, r4, c0};
+                int changes = 0;
+                for (int k = 0; k < 4; k++) changes += (column[k] < 0) != (column[k + 1] < 0);
+                return changes == 2;
+            }
+        }
+    }
+    return quarticHasTwoRhpRoots(c3, c2, c1, c0);
+}
+
+/* nu-gap of g to ref on the fixed grid, the maximum refined by a parabola */
+static double nugapSecondOrder(const double g[4], const double ref[4]) {
+    static const double omega[NUGAP_GRID_POINTS] = NUGAP_GRID;
+    double kappa[NUGAP_GRID_POINTS];
+    int top = 0;
+    for (int i = 0; i < NUGAP_GRID_POINTS; i++) {
+        double w = omega[i], w2 = w * w;
+        double complex gr = (ref[1] + I * (ref[0] * w)) / ((ref[3] - w2) + I * (ref[2] * w));
+        double complex gg = (g[1] + I * (w * g[0])) / ((g[3] - w2) + I * (w * g[2]));
+        double complex diff = gg - gr;
+        double dr = creal(diff), di = cimag(diff);
+        kappa[i] = (dr * dr + di * di) /
+                   ((1.0 + creal(gg) * creal(gg) + cimag(gg) * cimag(gg)) *
+                    (1.0 + creal(gr) * creal(gr) + cimag(gr) * cimag(gr)));
+        if (kappa[i] > kappa[top]) top = i;
+    }
+    double peak = kappa[top];
+    if (top > 0 && top < NUGAP_GRID_POINTS - 1) {
+        double left = kappa[top - 1], mid = kappa[top], right = kappa[top + 1];
+        double curvature = fmin(left - 2.0 * mid + right, -1e-300);
+        peak = fmax(mid - 0.125 * (left - right) * (left - right) / curvature, mid);
+    }
+    if (!windingOk(g, ref)) return 1.0;
+    return sqrt(fmin(peak, 1.0));
+}
+
+/* EstimateGuard.plausible, then adapt_pi's precondition (a left-half-plane zero) */
+static int plausible(const ModelData *d, const double g[4]) {
+    for (int i = 0; i < 4; i++)
+        if (!isfinite(g[i])) return 0;
+    if (g[0] <= 0 || g[2] <= 0 || g[3] <= 0 || g[2] * g[2] < 4 * g[3]) return 0;
+    if (!(nugapSecondOrder(g, d->nominal) <= d->max_nugap)) return 0;
+    if (g[0] == 0 || g[1] == 0 || -g[1] / g[0] >= 0) return 0;
+    return 1;
+}
+
+/* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor */
+static void setModel(ModelData *d, const double g[4]) {
+    const double *n = d->nominal;
+    for (int i = 0; i < N_CONTROLLERS; i++) {
+        double dc_ratio = (n[1] / n[3]) / (g[1] / g[3]);
+        d->ki_act[i] = d->ki[i] * dc_ratio;
+        d->kp_act[i] = d->kp[i] * n[0] / g[0];
+    }
+    memcpy(d->model, g, sizeof d->model);
+    discreteArx(d->model, d->sample_time, d->arx);
+    polesZeroGain(d);
+}
+
+/* the master's step 3 (cosim.master._feed_estimator) for sample k */
+static void estimationStep(ModelData *d) {
+    double v_last = d->est_v_source == EST_V_OWN_DIRECT ? d->v_cmd1
+                  : d->est_v_source == EST_V_OWN_DELAYED ? d->v_cmd2 : d->v_applied;
+    estimatorUpdate(d, d->y, v_last);
+    int64_t k = d->sample;
+    if (!d->have_estimate || k == 0 || k % d->update_period != 0) return;
+    double p1 = d->est[0], p2 = d->est[1], z = d->est[2], gain = d->est[3];
+    double g[4] = {gain, -gain * z, -(p1 + p2), p1 * p2}; /* PlantModel.from_poles_zero_gain */
+    if (!plausible(d, g)) {
+        d->rejected += 1;
+        return;
+    }
+    d->updates += 1;
+    setModel(d, g);
+}
+
 /* ---- model interface ---- */
 
 void setStartValues(ModelInstance *comp) {
@@ -218,7 +455,13 @@ void setStartValues(ModelInstance *comp) {
     d->hysteresis = DEFAULT_HYSTERESIS;
     d->ref_kind = DEFAULT_REF_KIND;
     memcpy(d->ref, ref, sizeof ref);
+    d->estimation = DEFAULT_ESTIMATION;
+    d->update_period = DEFAULT_UPDATE_PERIOD;
+    d->est_v_source = DEFAULT_EST_V_SOURCE;
+    d->max_nugap = DEFAULT_MAX_NUGAP;
+    memcpy(d->model, nominal, sizeof nominal);
     polesZeroGain(d);
+    for (int i = 0; i < 4; i++) d->est[i] = 0.0;
 }
 
 static Status refuse(ModelInstance *comp, const char *what) {
@@ -251,6 +494,20 @@ Status validateParameters(ModelInstance *comp) {
         return refuse(comp, "G0.*: expected finite b1 != 0, b0 and a1 > 0, a0 > 0 (stable)");
     if (d->ref_kind < REF_INPUT || d->ref_kind > REF_SINE)
         return refuse(comp, "ref_kind: expected 0 input, 1 square, 2 step, 3 ramp or 4 sine");
+    if (d->estimation != 0 && d->estimation != 1)
+        return refuse(comp, "estimation: expected 0 (off) or 1 (on)");
+    if (d->update_period < 1)
+        return refuse(comp, "update_period_samples: expected an integer >= 1");
+    if (d->est_v_source < EST_V_OWN_DIRECT || d->est_v_source > EST_V_INPUT)
+        return refuse(comp, "estimator_v_source: expected 0 (own v(k-1)), 1 (own v(k-2)) or "
+                      "2 (the input v_applied)");
+    if (!(d->max_nugap >= 0.0 && d->max_nugap <= 1.0))
+        return refuse(comp, "max_nugap: expected 0 <= limit <= 1");
+    if (d->estimation && fabs(d->sample_time - EST_SAMPLE_TIME) > STEP_TOL * EST_SAMPLE_TIME) {
+        logError(comp, "sample_time = %g s with estimation = 1 refused: the estimator was built "
+                 "for T = %g s", d->sample_time, EST_SAMPLE_TIME);
+        return Error;
+    }
     if (d->ref_kind == REF_SQUARE && !(d->ref[REF_SQUARE_PERIOD] > 0.0))
         return refuse(comp, "square_period: expected a period > 0 (s)");
     return OK;
@@ -258,7 +515,10 @@ Status validateParameters(ModelInstance *comp) {
 
 Status initializeModel(ModelInstance *comp) {
     ModelData *d = &comp->s.data;
-    discreteArx(d->nominal, d->sample_time, d->arx);
+    memcpy(d->model, d->nominal, sizeof d->model);
+    memcpy(d->kp_act, d->kp, sizeof d->kp);
+    memcpy(d->ki_act, d->ki, sizeof d->ki);
+    discreteArx(d->model, d->sample_time, d->arx);
     polesZeroGain(d);
     double keep = 1.0 - d->hysteresis;
     d->keep_factor = keep * keep * (1.0 - TIE_REL);
@@ -274,10 +534,18 @@ Status initializeModel(ModelInstance *comp) {
     d->v = 0.0;
     d->controller = 0;
     d->r_used = 0.0;
+    d->v_cmd1 = d->v_cmd2 = 0.0;
+    d->rejected = d->updates = 0;
+    for (int i = 0; i < 4; i++) d->est[i] = 0.0;
+    memset(d->hist, 0, sizeof d->hist);
+    d->rows = 0;
+    d->rows_at_last_run = -(int64_t)d->update_period;
+    d->pending_y = 0.0;
+    d->have_pending = d->have_estimate = 0;
     return OK;
 }
 
-bool isInput(ValueReference vr) { return vr == vr_r || vr == vr_y; }
+bool isInput(ValueReference vr) { return vr == vr_r || vr == vr_y || vr == vr_v_applied; }
 
 static double *float64Variable(ModelData *d, ValueReference vr) {
     if (vr >= vr_kp_base && vr < vr_kp_base + N_CONTROLLERS) return &d->kp[vr - vr_kp_base];
@@ -287,6 +555,8 @@ static double *float64Variable(ModelData *d, ValueReference vr) {
     switch (vr) {
         case vr_r: return &d->r;
         case vr_y: return &d->y;
+        case vr_v_applied: return &d->v_applied;
+        case vr_max_nugap: return &d->max_nugap;
         case vr_sample_time: return &d->sample_time;
         case vr_hysteresis: return &d->hysteresis;
         default: return NULL;
@@ -302,6 +572,9 @@ Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
         case vr_p2: *value = d->p2; return OK;
         case vr_z: *value = d->z; return OK;
         case vr_k: *value = d->k; return OK;
+        case vr_est_base: case vr_est_base + 1: case vr_est_base + 2: case vr_est_base + 3:
+            *value = d->est[vr - vr_est_base];
+            return OK;
         default: break;
     }
     double *p = float64Variable(d, vr);
@@ -336,14 +609,17 @@ static int32_t *int32Variable(ModelData *d, ValueReference vr) {
         case vr_decision: return &d->decision;
         case vr_integrator: return &d->integrator;
         case vr_ref_kind: return &d->ref_kind;
+        case vr_estimation: return &d->estimation;
+        case vr_update_period: return &d->update_period;
+        case vr_est_v_source: return &d->est_v_source;
         default: return NULL;
     }
 }
 
 Status getInt32(ModelInstance *comp, ValueReference vr, int32_t *value) {
     ModelData *d = &comp->s.data;
-    if (vr == vr_controller) {
-        *value = d->controller;
+    if (vr == vr_controller || vr == vr_rejected || vr == vr_updates) {
+        *value = vr == vr_controller ? d->controller : vr == vr_rejected ? d->rejected : d->updates;
         return OK;
     }
     int32_t *p = int32Variable(d, vr);
@@ -394,10 +670,12 @@ Status doStep(ModelInstance *comp, double dt) {
                  dt, d->sample_time);
         return Error;
     }
-    if (!isfinite(d->y) || !isfinite(d->r)) {
-        logError(comp, "inputs y = %g, r = %g refused: expected finite values", d->y, d->r);
+    if (!isfinite(d->y) || !isfinite(d->r) || !isfinite(d->v_applied)) {
+        logError(comp, "inputs y = %g, r = %g, v_applied = %g refused: expected finite values",
+                 d->y, d->r, d->v_applied);
         return Error;
     }
+    if (d->estimation) estimationStep(d);
     double r[MAX_HORIZON + 1];
     for (int j = 0; j <= d->horizon; j++) r[j] = referenceAt(d, d->sample + j);
     if (d->hold_left <= 0) decide(d, r);
@@ -405,6 +683,8 @@ Status doStep(ModelInstance *comp, double dt) {
     double v = bankStep(d, d->active, r[0] - d->y);
     d->y_prev = d->y;
     d->v_prev = v;
+    d->v_cmd2 = d->v_cmd1;
+    d->v_cmd1 = v;
     d->v = v;
     d->controller = d->active;
     d->r_used = r[0];
