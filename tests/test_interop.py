@@ -155,16 +155,110 @@ def test_controller_fmu_archive_has_sources_and_validates(controller_fmu):
 
 
 def test_scenarios_the_c_model_cannot_run_are_refused():
-    with pytest.raises(UserError, match="estimation.enabled"):
-        design_from_scenario(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"))
+    me = load_scenario(SCENARIOS_DIR / "square_me_cs.toml")
+    design = design_from_scenario(me)  # the default estimator: accepted
+    assert design.estimation and design.update_period_samples == 10
+    with pytest.raises(UserError, match="estimation.estimator"):
+        design_from_scenario(with_overrides(me, {"estimation.estimator": "rls"}))
     with pytest.raises(UserError, match="control.mode"):
         design_from_scenario(load_scenario(SCENARIOS_DIR / "square_pi_f.toml"))
 
 
-def test_export_ssp_of_an_me_scenario_exits_2(tmp_path, capsys):
-    assert main(["export", "ssp", str(SCENARIOS_DIR / "sine2_me_cs.toml"),
-                 "--out", str(tmp_path)]) == 2
-    assert "estimation.enabled" in capsys.readouterr().err
+def test_export_ssp_of_an_me_scenario_with_another_estimator_exits_2(tmp_path, capsys):
+    text = (SCENARIOS_DIR / "sine2_me_cs.toml").read_text()
+    assert 'estimator = "onnx"' in text
+    path = tmp_path / "sine2_me_rls.toml"
+    path.write_text(text.replace('estimator = "onnx"', 'estimator = "rls"'))
+    assert main(["export", "ssp", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "estimation.estimator" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "pzt_controller.fmu").exists()
+
+
+# --------------------------------------------------------------------------------------------
+# The default estimator in C
+
+
+@pytest.fixture(scope="module")
+def estimating_fmu(tmp_path_factory):
+    """Estimation on, an estimate every row, the estimator fed from the input v_applied."""
+    import dataclasses
+
+    design = dataclasses.replace(DESIGN, estimation=True, update_period_samples=1,
+                                 estimator_v_source=2)
+    return build_controller_fmu(tmp_path_factory.mktemp("estimating"), design)
+
+
+def test_c_estimator_matches_the_onnx_file_on_held_out_windows(estimating_fmu):
+    """1,000 windows (20 held-out plants and inputs, 50 consecutive windows each) through doStep
+    against models/estimator.onnx in onnxruntime: p1, p2, z, k to 1e-4 relative."""
+    from cosim import estimator_data as ed
+    from cosim.estimation import DEFAULT_ONNX, load_onnx_estimator
+
+    onnx_file = load_onnx_estimator(DEFAULT_ONNX)
+    L, per_run, n_runs = onnx_file.window_length, 50, 20
+    rng = np.random.default_rng(20240901)  # not a training or validation seed
+    plants = ed.sample_plant_population(rng, n_runs, DESIGN.nominal)
+    kinds = ed.cycle_kinds(("sweep", "steps", "noise", "prbs", "multisine"), n_runs)
+    runs = ed.generate_runs(plants, kinds, L + per_run, rng, noise_std_um=1e-3)
+    got, ref = [], []
+    for r in range(n_runs):
+        slave = ControllerSlave(estimating_fmu)
+        vr = slave.vr
+        est = [vr[f"estimate.{n}"] for n in ("p1", "p2", "z", "k")]
+        try:
+            for j in range(L + per_run):
+                # y(t_j) and the voltage held over [t_j-1, t_j]: completes row j - 1
+                slave.slave.setReal([vr["y"], vr["v_applied"]],
+                                    [float(runs.y_um[r, j]), float(runs.v_volt[r, j - 1]) if j else 0.0])
+                slave.slave.doStep(slave.time_s, T_S)
+                slave.time_s += T_S
+                if j >= L:  # rows 0 .. j - 1 complete: the window [j - L, j)
+                    got.append(slave.slave.getReal(est))
+        finally:
+            slave.close()
+        windows = np.stack([ed.history_windows(runs, L, start)[r] for start in range(per_run)])
+        ref.append(onnx_file.predict(windows))
+    got, ref = np.array(got), np.concatenate(ref)
+    assert got.shape == ref.shape == (1000, 4)
+    assert np.all(np.isfinite(ref)) and np.all(ref[:, 1] < 0)
+    np.testing.assert_allclose(got, ref, rtol=1e-4)
+    # measured: identical floats for >= 99.7 % of the windows, 1 float32 ulp otherwise
+    assert np.max(np.abs(got - ref) / np.abs(ref)) < 1e-6
+
+
+def _me_master():
+    from cosim.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"),
+                              {"plant.kind": "lti", "coupling": "delayed"})
+    return scenario, simulate(scenario)
+
+
+def test_controller_fmu_with_estimation_reproduces_the_master(tmp_path):
+    """square_me_cs, LTI plant, delayed coupling: the FMU fed the master's y(k) commands the v the
+    master applies at k + 1, picks the same controllers and accepts the same estimates."""
+    scenario, result = _me_master()
+    ts = result.timeseries
+    assert result.metrics["model_updates"] > 100 and result.metrics["rejected_estimates"] > 0
+    fmu = build_controller_fmu(tmp_path, design_from_scenario(scenario))
+    slave = ControllerSlave(fmu)
+    n = len(ts["y_um"])
+    v, c, models = np.zeros(n), np.zeros(n, int), np.zeros((n, 4))
+    vr = slave.vr
+    try:
+        for k in range(n):
+            v[k], c[k] = slave.step(float(ts["y_um"][k]))
+            models[k] = slave.slave.getReal([vr["p1"], vr["p2"], vr["z"], vr["k"]])
+        rejected, updates = slave.slave.getInteger([vr["rejected_estimates"], vr["model_updates"]])
+    finally:
+        slave.close()
+    assert np.max(np.abs(v[:-1] - ts["v_volt"][1:])) <= 1e-6  # measured 2.2e-11 V
+    np.testing.assert_array_equal(c, ts["controller"])
+    assert (rejected, updates) == (result.metrics["rejected_estimates"],
+                                   result.metrics["model_updates"])
+    master_models = np.stack([ts["p1_rad_s"], ts["p2_rad_s"], ts["z_rad_s"], ts["k"]], axis=1)
+    np.testing.assert_allclose(models, master_models, rtol=1e-6)
+    assert np.ptp(models[:, 0]) > 0  # the model did change
 
 
 # --------------------------------------------------------------------------------------------
@@ -203,6 +297,22 @@ def test_libcosim_runs_the_ssp_to_the_masters_y(ssp_dir, name, redraw):
     # and the coupling matters: the direct master differs by far more than the tolerance
     direct = simulate(scenario).timeseries
     assert np.max(np.abs(record.y_um - direct["y_um"])) > 1e-3
+
+
+def test_libcosim_runs_the_me_scenario_to_the_masters_y(ssp_dir):
+    """M.E. + C.S. in libcosim: estimator, guard and adaptation in the controller FMU."""
+    from cosim.runner import simulate
+    from cosim.ssp import export_ssp, run_with_libcosim
+
+    scenario = load_scenario(SCENARIOS_DIR / "square_me_cs.toml")
+    archive = export_ssp(scenario, ssp_dir / "square_me_cs")
+    assert 'name="estimation"' in _ssd_text(archive)
+    record = run_with_libcosim(archive, scenario.step_count, scenario.sample_time_s)
+    master = simulate(with_overrides(scenario, {"coupling": "delayed"}))
+    assert master.metrics["model_updates"] > 100
+    assert np.max(np.abs(record.y_um - master.timeseries["y_um"])) <= 1e-6  # measured 9.2e-11
+    np.testing.assert_array_equal(record.controller, master.timeseries["controller"])
+    np.testing.assert_array_equal(record.plant_index, master.timeseries["plant_index"])
 
 
 def test_compiled_defaults_equal_the_model_description_start_values(tmp_path):
