@@ -3,9 +3,11 @@
 Runs the same sweep of ``--cases`` cases (default 200: the study's square wave on the in-process
 LTI plant with C.S., a random redraw seed and sensor noise per case) four times, each into a
 fresh folder: local processes with 1 and 2 workers, Dask LocalCluster with 1 and 2 workers.
-Prints, for each, the wall time including the executor's start-up and the cases per second, then
-the scaling ratio (2 workers / 1 worker) of each executor; the target on a 2-core machine is
->= 1.6.  It also checks that the four ``cases.csv`` are identical.
+Prints, for each, the wall time including the executor's start-up and the cases per second, the
+mean number of cases in flight, and the CPU share a case got (its worker's CPU time over its wall
+time: well below 1 means other jobs compete for the cores), then the scaling ratio (2 workers /
+1 worker) of each executor; the target on a 2-core machine is >= 1.6.  It also checks that the
+four ``cases.csv`` are identical.
 
     python benchmarks/bench_sweep.py [--cases 200] [--duration 2.0]
 """
@@ -59,8 +61,15 @@ def run_once(spec, cases, out_dir: Path, workers: int | None, dask: str | None) 
         done = time.perf_counter()
     stopped = time.perf_counter()
     sweep.write_results(spec, cases, outcome.records, out_dir)
+    runs = [r["execution"] for r in outcome.records.values()]
+    span_s = (max(r["started_unix_s"] + r["elapsed_s"] for r in runs)
+              - min(r["started_unix_s"] for r in runs))
     return {"total_s": stopped - start, "cases_s": done - ready, "failed": outcome.n_failed,
-            "executed": outcome.n_executed}
+            "executed": outcome.n_executed,
+            # cases in flight at once: sum of case wall times over the span they cover
+            "concurrency": sum(r["elapsed_s"] for r in runs) / span_s,
+            # CPU share a case got: its worker's CPU time over its wall time (1 = a free core)
+            "cpu_share": sum(r["cpu_s"] for r in runs) / sum(r["elapsed_s"] for r in runs)}
 
 
 def main(argv=None) -> int:
@@ -86,7 +95,8 @@ def main(argv=None) -> int:
             r = runs[label]
             print(f"{label:8s} total {r['total_s']:7.2f} s  {len(cases) / r['total_s']:6.2f} cases/s"
                   f"   (cases only {r['cases_s']:7.2f} s, {len(cases) / r['cases_s']:6.2f} cases/s)"
-                  f"   failed {r['failed']}")
+                  f"   failed {r['failed']}   in flight {r['concurrency']:.2f}"
+                  f"   CPU share a case {r['cpu_share']:.2f}")
             sys.stdout.flush()
         for kind in ("local", "dask"):
             one, two = runs[f"{kind} 1"], runs[f"{kind} 2"]

@@ -499,11 +499,12 @@ def run_case(task: dict) -> dict:
         The case record: ``case_hash``, ``status`` (``ok``, ``diverged`` when the run stopped
         incomplete, ``error`` when it raised), ``error`` (message, empty when ok), ``metrics``
         (the run's metrics.json dict; also kept for a diverged run, for inspection), the
-        ``scenario`` and ``execution`` (a unique id, host, pid, start time in s since the epoch
-        and elapsed wall time in s).
+        ``scenario`` and ``execution`` (a unique id, host, pid, start time in s since the epoch,
+        elapsed wall time and CPU time of the worker process, in s).
     """
     started_unix_s = time.time()
     clock = time.perf_counter()
+    cpu_clock = time.process_time()
     metrics: dict = {}
     try:
         import scipy.linalg  # noqa: F401 - loads scipy's BLAS, so that the limit below covers it
@@ -526,11 +527,11 @@ def run_case(task: dict) -> dict:
     except Exception as exc:  # a failing case is recorded, never fatal to the sweep
         status, error = STATUS_ERROR, f"{type(exc).__name__}: {exc}"
     return make_record(task, status, error, metrics, started_unix_s,
-                       time.perf_counter() - clock)
+                       time.perf_counter() - clock, time.process_time() - cpu_clock)
 
 
 def make_record(task: dict, status: str, error: str, metrics: dict, started_unix_s: float,
-                elapsed_s: float) -> dict:
+                elapsed_s: float, cpu_s: float = 0.0) -> dict:
     """The stored record of one execution of a case (see :func:`run_case`)."""
     return {
         "record_version": RECORD_VERSION,
@@ -545,6 +546,7 @@ def make_record(task: dict, status: str, error: str, metrics: dict, started_unix
             "pid": os.getpid(),
             "started_unix_s": started_unix_s,
             "elapsed_s": elapsed_s,
+            "cpu_s": cpu_s,
         },
     }
 
