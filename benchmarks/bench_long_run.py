@@ -18,10 +18,12 @@ Figures:
   growth from the warm-up checkpoint (``--warmup`` steps, default 10,000: the estimator's window
   is full) to the end is split by the file that allocated it: ``cosim/master.py`` (recording) and
   everything else (the components: plant adapter, estimator, guard, supervisor, adaptation),
-  whose bound is stated by ``--bound-kib`` (default 256 KiB).
+  whose bound is stated by ``--bound-kib`` (default 256 KiB).  Both snapshots follow a
+  ``gc.collect()``; this script's own probe lists are left out.
 
   Without tracemalloc (``--no-tracemalloc``) the RSS growth after warm-up is held to
-``--rss-bound-kib`` (default 16 MiB: the allocator's and the page cache's noise).
+``--rss-bound-kib`` (default 4 MiB: the allocator's noise) once the record's zero-initialised
+pages, which become resident only as the master writes them, are subtracted.
 
     python benchmarks/bench_long_run.py [--steps 600000] [--warmup 10000] [--no-tracemalloc]
 """
@@ -29,6 +31,7 @@ Figures:
 from __future__ import annotations
 
 import argparse
+import gc
 import math
 import os
 import resource
@@ -42,7 +45,7 @@ import numpy as np
 
 SCENARIO_NAME = "sine2_me_cs.toml"
 DEFAULT_BOUND_KIB = 256.0
-DEFAULT_RSS_BOUND_KIB = 16 * 1024.0
+DEFAULT_RSS_BOUND_KIB = 4 * 1024.0
 DRIFT_BOUND_REL = 1e-9
 
 
@@ -133,6 +136,7 @@ class MemoryProbe:
             self.traced_kib.append((self.steps, tracemalloc.get_traced_memory()[0] / 1024.0))
         self.rss.append((self.steps, rss_kib()))
         if self.steps == self.warmup_steps and self.trace:
+            gc.collect()  # garbage in reference cycles awaiting collection is not growth
             self.baseline = tracemalloc.take_snapshot()
 
 
@@ -206,6 +210,7 @@ def long_run(steps: int, warmup_steps: int = 10_000, trace: bool = True,
                             coupling=scenario.coupling,
                             divergence_limit_um=scenario.divergence_limit_um, progress=probe)
         wall_s = time.perf_counter() - start
+        gc.collect()
         growth = _growth_by_file(probe.baseline, tracemalloc.take_snapshot()) if trace else None
     finally:
         if trace:
@@ -214,7 +219,7 @@ def long_run(steps: int, warmup_steps: int = 10_000, trace: bool = True,
     rss_at_warmup = dict(probe.rss).get(warmup_steps, rss_start)
     return {
         "steps": record.steps_done, "complete": record.complete, "message": record.message,
-        "wall_s": wall_s, "model_updates": record.model_updates,
+        "wall_s": wall_s, "model_updates": record.model_updates, "warmup_steps": warmup_steps,
         "rejected_estimates": record.rejected_estimates,
         "estimator_failures": record.estimator_failures,
         "drift": drift, "growth": growth,
@@ -238,7 +243,7 @@ def _growth_by_file(baseline, final) -> dict[str, float]:
         kib = stat.size_diff / 1024.0
         if Path(name).name == "master.py" and Path(name).parent.name == "cosim":
             master_kib += kib
-        elif not name.endswith("tracemalloc.py"):
+        elif not name.endswith(("tracemalloc.py", Path(__file__).name)):
             other_kib += kib
             top_other.append((kib, name))
     top_other.sort(reverse=True)
@@ -280,9 +285,15 @@ def print_report(figures: dict, bound_kib: float, rss_bound_kib: float) -> bool:
     memory_ok = True
     growth = figures["growth"]
     rss_growth = figures["rss_end_kib"] - figures["rss_warmup_kib"]
+    # np.zeros arrays of the record (controller, plant_index: 2 x int64 a step) are calloc'ed:
+    # their pages become resident only as the master writes them, after the warm-up too.
+    lazy_kib = 16.0 * (steps - figures["warmup_steps"]) / 1024.0
+    print(f"  of which the record's zero-initialised pages written after warm-up: "
+          f"{lazy_kib:.0f} KiB; remainder {rss_growth - lazy_kib:+.0f} KiB")
     if growth is None:
-        print(f"  RSS bound after warm-up: {rss_bound_kib:g} KiB (allocator and page noise)")
-        memory_ok = rss_growth <= rss_bound_kib
+        print(f"  RSS bound after warm-up, remainder: {rss_bound_kib:g} KiB (allocator and page "
+              "noise)")
+        memory_ok = rss_growth - lazy_kib <= rss_bound_kib
     else:
         print("  (RSS includes tracemalloc's own tables; run with --no-tracemalloc for the RSS "
               "figure)")
@@ -312,7 +323,7 @@ def main(argv=None) -> int:
     parser.add_argument("--bound-kib", type=float, default=DEFAULT_BOUND_KIB,
                         help=f"growth bound of the components, KiB ({DEFAULT_BOUND_KIB:g})")
     parser.add_argument("--rss-bound-kib", type=float, default=DEFAULT_RSS_BOUND_KIB,
-                        help="RSS growth bound with --no-tracemalloc, KiB (16384)")
+                        help="RSS growth bound with --no-tracemalloc, KiB (4096)")
     parser.add_argument("--no-tracemalloc", action="store_true", help="RSS only (faster)")
     parser.add_argument("--estimator", default=None, help="override estimation.estimator")
     args = parser.parse_args(argv)
