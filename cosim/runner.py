@@ -16,13 +16,14 @@ import os
 import shutil
 import signal
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from cosim.components import BoucWen, PlantConfig
 from cosim.errors import UserError
+from cosim.plants import PlantModel
 from cosim.scenario import CONTROLLER_NAMES, Scenario, load_scenario, scenario_to_dict, \
     with_overrides
 
@@ -53,11 +54,22 @@ class RunResult:
 # Building the components
 
 
+def scaled_plants(spec, plants) -> tuple[PlantModel, ...]:
+    """The candidate true plants with the ``[plant]`` coefficient scales applied."""
+    scales = (spec.b1_scale, spec.b0_scale, spec.a1_scale, spec.a0_scale)
+    if scales == (1.0, 1.0, 1.0, 1.0):
+        return tuple(plants)
+    return tuple(
+        replace(m, b1=m.b1 * scales[0], b0=m.b0 * scales[1], a1=m.a1 * scales[2], a0=m.a0 * scales[3])
+        for m in plants
+    )
+
+
 def plant_config(scenario: Scenario, plants) -> PlantConfig:
     """The :class:`PlantConfig` of a scenario's ``[plant]`` table."""
     spec = scenario.plant
     return PlantConfig(
-        plants=tuple(plants),
+        plants=scaled_plants(spec, plants),
         active_index=spec.active_index,
         switch_period_s=spec.switch_period_s,
         switch_seed=scenario.switch_seed,

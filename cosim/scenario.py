@@ -39,6 +39,10 @@ Schema (units in the key names; defaults in brackets)::
     hysteresis_beta = 0.0
     hysteresis_gamma = 0.0
     gain_drift_per_s = 0.0        # [0]
+    b1_scale = 1.0                # [1] scale every candidate true plant's b1 (0.5..2);
+    b0_scale = 1.0                #     likewise b0, a1, a0: plant variation beyond G1..G10
+    a1_scale = 1.0                #     (the predictor's nominal G0 is not scaled)
+    a0_scale = 1.0
 
     [control]
     mode = "switching"            # ["switching"] | "fixed"
@@ -106,6 +110,10 @@ class PlantSpec:
     hysteresis_beta: float = 0.0
     hysteresis_gamma: float = 0.0
     gain_drift_per_s: float = 0.0
+    b1_scale: float = 1.0
+    b0_scale: float = 1.0
+    a1_scale: float = 1.0
+    a0_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -398,6 +406,10 @@ def _parse_plant(doc: dict, where: str) -> PlantSpec:
         hysteresis_gamma=_number(table, "hysteresis_gamma", 0.0, where, t, low=-10.0,
                                  high=10.0),
         gain_drift_per_s=_number(table, "gain_drift_per_s", 0.0, where, t, low=-0.1, high=0.1),
+        **{
+            key: _number(table, key, 1.0, where, t, low=0.5, high=2.0)
+            for key in ("b1_scale", "b0_scale", "a1_scale", "a0_scale")
+        },
     )
     if (spec.v_min_volt is None) != (spec.v_max_volt is None):
         raise UserError(f"{where}: plant.v_min_volt and plant.v_max_volt: give both or neither")

@@ -125,3 +125,21 @@ def test_random_broken_values_give_one_user_error_or_a_valid_scenario(changes):
         return
     assert math.isfinite(s.duration_s) and s.sample_time_s > 0
     assert scenario_to_dict(parse_scenario(scenario_to_dict(s), "again")) == scenario_to_dict(s)
+
+
+def test_plant_coefficient_scales_apply_to_every_candidate_and_are_bounded():
+    from cosim.plants import load_plant_set
+    from cosim.runner import plant_config
+
+    base = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    scaled = with_overrides(base, {"plant.b0_scale": 1.2, "plant.a1_scale": 0.8})
+    identified = load_plant_set().identified
+    config = plant_config(scaled, identified)
+    for original, model in zip(identified, config.plants):
+        assert model.b0 == pytest.approx(1.2 * original.b0)
+        assert model.a1 == pytest.approx(0.8 * original.a1)
+        assert (model.b1, model.a0) == (original.b1, original.a0)
+    assert plant_config(base, identified).plants == tuple(identified)
+    assert parse_scenario(scenario_to_dict(scaled), "round trip").plant == scaled.plant
+    with pytest.raises(UserError, match=r"plant.a0_scale = 3: expected <= 2"):
+        with_overrides(base, {"plant.a0_scale": 3.0})
