@@ -274,3 +274,28 @@ def test_same_scenario_and_seed_give_byte_identical_results_across_processes(tmp
     assert with_other_seed.returncode == 0, with_other_seed.stderr
     assert (tmp_path / "o" / "other" / "timeseries.csv").read_bytes() != \
         first["timeseries.csv"]
+
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+
+@pytest.mark.parametrize("name", ["square_me_cs", "robust_sine2_me_cs_cpre"])
+def test_shipped_me_scenarios_are_byte_identical_across_processes(tmp_path, name):
+    """The study's M.E. + C.S. (ONNX estimator, plant FMU), and the robust case with noise,
+    hysteresis and Cpre: the same bytes from two processes."""
+    outputs = []
+    for hash_seed in ("3", "4"):
+        out = tmp_path / f"out{hash_seed}"
+        result = subprocess.run(
+            COSIM + ["run", str(SCENARIO_DIR / f"{name}.toml"), "--out", str(out),
+                     "--duration", "2.0"],
+            capture_output=True, text=True, timeout=300,
+            env=dict(os.environ, PYTHONHASHSEED=hash_seed))
+        assert result.returncode == 0, result.stderr
+        outputs.append(snapshot(out / name))
+    first, second = outputs
+    assert first["timeseries.csv"] == second["timeseries.csv"]
+    assert first["metrics.json"] == second["metrics.json"]
+    metrics = json.loads(first["metrics.json"])
+    # the estimator was at work: its estimates were used or rejected by the guard
+    assert metrics["model_updates"] + metrics["rejected_estimates"] > 50
