@@ -193,9 +193,9 @@ def test_short_abuse_run(tmp_path, plant_fmu):
     "periods, or one beyond a maximum step size"))
 def test_a_huge_step_size_returns_instead_of_hanging(tmp_path, plant_fmu):
     try:
-        result = run_harness(tmp_path, plant_fmu, "huge_step", "1e308", timeout=20)
+        result = run_harness(tmp_path, plant_fmu, "huge_step", "1e308", timeout=10)
     except subprocess.TimeoutExpired:
-        pytest.fail("fmi2DoStep(0, 1e308) did not return within 20 s")
+        pytest.fail("fmi2DoStep(0, 1e308) did not return within 10 s")
     assert result.returncode == 0 and "finished" in result.stdout, result.stderr[-2000:]
     assert json.loads(result.stdout.splitlines()[0])["status"] in ("ok", "refused")
 
