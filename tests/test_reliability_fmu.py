@@ -258,8 +258,8 @@ def test_sanitized_fmu_with_leak_detection_has_no_sanitizer_report(tmp_path):
     subprocess.run(["cc", "-shared", "-fPIC", "-fsanitize=address", "-fno-omit-frame-pointer",
                     "-g", str(probe_c), "-o", str(probe_so)], check=True)
     control = subprocess.run(
-        [sys.executable, "-c", f"import ctypes; p = ctypes.CDLL({str(probe_so)!r}).fmi2LeakProbe(); "
-                               "p = None; print('finished')"],
+        [sys.executable, "-c", f"import ctypes; lib = ctypes.CDLL({str(probe_so)!r}); "
+                               "p = lib.fmi2LeakProbe(); p = None; print('finished')"],
         capture_output=True, text=True, timeout=120, env=dict(os.environ, **env))
     assert "finished" in control.stdout, control.stderr[-2000:]
     assert len(fmu_leaks(control.stderr)) == 1, control.stderr[-3000:]
