@@ -446,3 +446,31 @@ def test_bad_fmu_path_is_refused_naming_file_and_key_before_anything_is_written(
     message = stderr.getvalue().strip()
     assert str(bad) in message and "plant.fmu_path" in message, message
     assert not out.exists() or not any(out.iterdir())  # nothing written
+
+
+@pytest.mark.parametrize("duration", ["nan", "inf", "-1", "0", "1e9"])
+def test_bad_duration_override_is_refused_naming_the_file_and_key(duration):
+    path = str(SCENARIO_DIR / "square_cs.toml")
+    with tempfile.TemporaryDirectory() as tmp:
+        stderr = io.StringIO()
+        with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+            status = cli.main(["run", path, "--out", tmp + "/out", f"--duration={duration}"])
+        assert status == 2
+        lines = stderr.getvalue().strip().splitlines()
+        assert len(lines) == 1 and path in lines[0] and "duration_s" in lines[0], lines
+        assert not Path(tmp, "out").exists()
+
+
+def test_one_bad_scenario_among_several_means_nothing_is_run_or_written(tmp_path):
+    """Every file is validated before the first run starts."""
+    good = tmp_path / "good.toml"
+    good.write_text('duration_s = 0.05\n[reference]\nkind = "step"\n[plant]\nkind = "lti"\n')
+    bad = tmp_path / "bad.toml"
+    bad.write_text(to_toml(_set(SHIPPED_DOCS["square_cs.toml"], "control", "slots", 0)))
+    out = tmp_path / "out"
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr), contextlib.redirect_stdout(io.StringIO()):
+        status = cli.main(["run", str(good), str(bad), "--out", str(out)])
+    assert status == 2
+    assert str(bad) in stderr.getvalue() and "control.slots" in stderr.getvalue()
+    assert not out.exists()
