@@ -158,6 +158,7 @@ class _History:
         self.window_length = window_length
         self.v_lag_samples = v_lag_samples
         self.buffer = np.zeros((2 * window_length, 2), dtype)
+        self._flat = self.buffer.reshape(-1)  # a view: one-index writes are cheaper
         self.reset()
 
     def reset(self) -> None:
@@ -183,9 +184,10 @@ class _History:
 
     def _write(self, y_um: float, v_volt: float) -> None:
         L = self.window_length
-        i = self.complete_rows % L
-        self.buffer[i, 0] = self.buffer[i + L, 0] = y_um
-        self.buffer[i, 1] = self.buffer[i + L, 1] = v_volt
+        i = 2 * (self.complete_rows % L)
+        flat = self._flat
+        flat[i] = flat[i + 2 * L] = y_um
+        flat[i + 1] = flat[i + 1 + 2 * L] = v_volt
         self.complete_rows += 1
 
     @property
@@ -275,8 +277,12 @@ def load_onnx_estimator(path) -> OnnxEstimatorFile:
         raise UserError(f"{path}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
     metadata = {p.key: p.value for p in model.metadata_props}
     options = ort.SessionOptions()
+    # One small graph run per update on the control loop's thread: no thread pools, nodes in
+    # order, all graph optimisations (measured: the fastest of the levels for these graphs).
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     options.log_severity_level = 3
     try:
         session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])

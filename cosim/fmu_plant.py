@@ -9,18 +9,31 @@ The FMU file passes :func:`cosim.fmu_import.safe_extract_fmu` (the foreign-FMU g
 of its code is loaded; a missing, malformed or hostile archive raises ``UserError`` from there.
 FMU state: :meth:`FmuPlant.get_fmu_state`, :meth:`FmuPlant.set_fmu_state` (restores the time as
 well), ``free_``, ``serialize_`` and ``deserialize_fmu_state``.
+
+Hot path (:meth:`FmuPlant.read_values`, :meth:`FmuPlant.step`): the raw ctypes functions of
+fmpy's slave are called directly on value-reference and value arrays allocated once, and the
+returned status is checked inline (an error status raises ``ValueError`` with the FMU's log
+message, as every other call).  ``plant_index`` is read from the FMU only when it can have
+changed: at the first read, after :meth:`FmuPlant.set_fmu_state`, and once the time comes within
+1e-6 of a switch period of the next redraw boundary (the schedule of
+:func:`cosim.plant_sim.switch_interval`, which the FMU shares); with ``switch_period_s = 0`` the
+index is fixed after initialisation.
 """
 
 from __future__ import annotations
 
+import math
 import shutil
 import tempfile
 from pathlib import Path
 
 from cosim.components import PlantConfig, PlantSample
-from cosim.plant_sim import validate_config
+from cosim.plant_sim import switch_interval, validate_config
 
 _PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
+_FMI2_WARNING = 1
+INDEX_RECHECK_FRACTION = 1e-6
+"""``plant_index`` is read again once t >= (j + 1 - this) P, j the interval of the last read."""
 
 
 class FmuPlant:
@@ -48,6 +61,7 @@ class FmuPlant:
             fmu_path = ensure_plant_fmu()
         fmu_path = Path(fmu_path)
         self._messages: list[str] = []
+        self._log_count = 0
         self._slave = None
         self._unzip_dir = tempfile.mkdtemp(prefix="pzt_stage-")
         try:
@@ -76,6 +90,7 @@ class FmuPlant:
         self._vr_in = [self._vr["v"]]
         self._vr_real_out = [self._vr["y"], self._vr["y_true"]]
         self._vr_int_out = [self._vr["plant_index"]]
+        self._prepare_hot_path(config)
         self._t_s = 0.0
         self._closed = False
 
@@ -107,6 +122,7 @@ class FmuPlant:
         from fmpy.fmi2 import fmi2LastSuccessfulTime
 
         self._require_open("set_fmu_state")
+        self._index_recheck_s = -math.inf  # the restored state may have another active plant
         self._call(self._slave.setFMUstate, fmu_state)
         self._t_s = float(self._call(self._slave.getRealStatus, fmi2LastSuccessfulTime))
 
@@ -127,19 +143,37 @@ class FmuPlant:
 
     def read(self) -> PlantSample:
         """Measured and true displacement (um) and the active plant (1-based)."""
+        y_um, y_true_um, index = self.read_values()
+        return PlantSample(y_um=y_um, y_true_um=y_true_um, active_index=index)
+
+    def read_values(self) -> tuple[float, float, int]:
+        """``(y_um, y_true_um, active_index)`` as :meth:`read`, without building a PlantSample."""
         if self._closed:
             raise ValueError("FmuPlant.read() after close()")
-        y_um, y_true_um = self._slave.getReal(self._vr_real_out)
-        (index,) = self._slave.getInteger(self._vr_int_out)
-        return PlantSample(y_um=y_um, y_true_um=y_true_um, active_index=index)
+        mark = self._log_count
+        status = self._get_real(self._component, self._vr_real_arr, 2, self._real_out)
+        if status > _FMI2_WARNING:
+            self._raise_refused("fmi2GetReal", status, mark)
+        if self._t_s >= self._index_recheck_s:
+            self._read_index()
+        out = self._real_out
+        return out[0], out[1], self._index
 
     def step(self, v_volt: float, dt_s: float) -> None:
         """Hold ``v_volt`` (V) over ``[t, t + dt_s]`` and advance (``fmi2DoStep``)."""
         if self._closed:
             raise ValueError("FmuPlant.step() after close()")
-        self._call(self._slave.setReal, self._vr_in, [float(v_volt)])
-        self._call(self._slave.doStep, self._t_s, float(dt_s))
-        self._t_s += float(dt_s)
+        self._v_arr[0] = v_volt
+        mark = self._log_count
+        status = self._set_real(self._component, self._vr_in_arr, 1, self._v_arr)
+        if status > _FMI2_WARNING:
+            self._raise_refused("fmi2SetReal", status, mark)
+        t_s = self._t_s
+        dt_s = float(dt_s)
+        status = self._do_step(self._component, t_s, dt_s, 1)
+        if status > _FMI2_WARNING:
+            self._raise_refused("fmi2DoStep", status, mark)
+        self._t_s = t_s + dt_s
 
     def close(self) -> None:
         """Terminate and free the FMU instance and delete the extracted files."""
@@ -160,6 +194,47 @@ class FmuPlant:
         self.close()
 
     # -- internals --------------------------------------------------------------------------
+    def _prepare_hot_path(self, config: PlantConfig) -> None:
+        """The raw ctypes functions and the arrays of :meth:`read_values` and :meth:`step`."""
+        from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
+
+        functions = self._slave._functions  # noqa: SLF001 - fmpy's loaded ctypes functions
+        self._component = self._slave.component
+        self._get_real = functions["fmi2GetReal"]
+        self._get_integer = functions["fmi2GetInteger"]
+        self._set_real = functions["fmi2SetReal"]
+        self._do_step = functions["fmi2DoStep"]
+        self._vr_in_arr = (fmi2ValueReference * 1)(*self._vr_in)
+        self._vr_real_arr = (fmi2ValueReference * 2)(*self._vr_real_out)
+        self._vr_int_arr = (fmi2ValueReference * 1)(*self._vr_int_out)
+        self._v_arr = (fmi2Real * 1)()
+        self._real_out = (fmi2Real * 2)()
+        self._int_out = (fmi2Integer * 1)()
+        self._switch_period_s = float(config.switch_period_s)
+        self._index = 0
+        self._index_recheck_s = -math.inf
+
+    def _read_index(self) -> None:
+        """Read ``plant_index``; schedule the next read just before the next redraw boundary."""
+        mark = self._log_count
+        status = self._get_integer(self._component, self._vr_int_arr, 1, self._int_out)
+        if status > _FMI2_WARNING:
+            self._raise_refused("fmi2GetInteger", status, mark)
+        self._index = int(self._int_out[0])
+        period = self._switch_period_s
+        if period > 0.0:
+            interval = switch_interval(self._t_s, period)
+            self._index_recheck_s = (interval + 1 - INDEX_RECHECK_FRACTION) * period
+        else:
+            self._index_recheck_s = math.inf
+
+    def _raise_refused(self, function: str, status: int, mark: int) -> None:
+        """Raise as :meth:`_call` does for a refused hot-path call: the message it logged."""
+        fresh = self._log_count > mark
+        detail = self._messages[-1] if (fresh and self._messages) else \
+            f"{function} failed with status {status}"
+        raise ValueError(f"pzt_stage FMU refused the call: {detail}")
+
     def _require_open(self, method: str) -> None:
         if self._closed:
             raise ValueError(f"FmuPlant.{method}() after close()")
@@ -175,9 +250,12 @@ class FmuPlant:
         from fmpy.logging import addLoggerProxy
         from ctypes import byref
 
+        self.__dict__.setdefault("_log_count", 0)  # also for instances made by __new__ (tests)
+
         def logger(env, instance_name, status, category, message):
             self._messages.append(message.decode("utf-8", "replace"))
             del self._messages[:-20]
+            self._log_count += 1
 
         callbacks = fmi2CallbackFunctions()
         callbacks.logger = fmi2CallbackLoggerTYPE(logger)

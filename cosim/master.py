@@ -137,7 +137,7 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
         raise ValueError(f"reference has {reference_um.shape[0]} samples, need "
                          f"{steps + lookahead}")
     record = _allocate(steps, sample_time_s)
-    r_rec, rf_rec, y_rec = record.r_um, record.r_filtered_um, record.y_um
+    rf_rec, y_rec = record.r_filtered_um, record.y_um
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
     model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
@@ -146,71 +146,89 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
     v_applied_volt = 0.0
     limit = float(divergence_limit_um)
     steps_done = steps
+    r_filled = steps  # samples whose r_filtered is set (not the one a divergent read stops at)
+    # Hot loop: bound methods and locals looked up once; r (and r_filtered without Cpre) is
+    # copied from the reference after the loop instead of sample by sample.
+    read_values = getattr(plant, "read_values", None)
+    if read_values is None:
+        def read_values(read=plant.read):
+            sample = read()
+            return sample.y_um, sample.y_true_um, sample.active_index
+    plant_step = plant.step
+    command = controller.command
+    est_update = estimator.update if estimator is not None else None
+    filter_ahead = prefilter.filter_ahead if prefilter is not None else None
+    select = prefilter.select if prefilter is not None else None
+    isfinite = math.isfinite
+    span = lookahead + 1
     for k in range(steps):
-        sample = plant.read()
-        y_um = sample.y_um
+        y_um, y_true_um, active_index = read_values()
         y_rec[k] = y_um
-        yt_rec[k] = sample.y_true_um
-        p_rec[k] = sample.active_index
-        r_ahead = reference_um[k: k + lookahead + 1]
-        r_rec[k] = r_ahead[0]
-        if not (abs(y_um) <= limit and abs(sample.y_true_um) <= limit):
+        yt_rec[k] = y_true_um
+        p_rec[k] = active_index
+        if not (abs(y_um) <= limit and abs(y_true_um) <= limit):
             record.complete = False
             record.message = (f"run diverged at t = {k * sample_time_s:.6g} s: y = {y_um:.6g} um"
                               f" (limit |y| <= {limit:g} um); data kept up to this sample")
             steps_done = k + 1
+            r_filled = k
             break
-        if estimator is not None:
-            _feed_estimator(estimator, guard, controller, prefilter, record, model_changes,
-                            k, y_um, v_applied_volt,
-                            sample_time_s, update_period_samples)
-        if prefilter is not None:
-            r_ahead = prefilter.filter_ahead(r_ahead)
-        rf_rec[k] = r_ahead[0]
-        v_cmd_volt = controller.command(r_ahead, y_um)
+        if est_update is not None:
+            try:
+                estimate = est_update(y_um, v_applied_volt)
+            except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last good model
+                _estimator_failed(record, exc, k, sample_time_s)
+                estimate = None
+            if estimate is not None and k != 0 and k % update_period_samples == 0:
+                _hand_on(estimate, guard, controller, prefilter, record, model_changes, k)
+        r_ahead = reference_um[k: k + span]
+        if filter_ahead is not None:
+            r_ahead = filter_ahead(r_ahead)
+            rf_rec[k] = r_ahead[0]
+        v_cmd_volt = command(r_ahead, y_um)
         active = controller.active_controller
         c_rec[k] = active
-        if prefilter is not None:
-            prefilter.select(active)
+        if select is not None:
+            select(active)
         v_volt = v_held_volt if delayed else v_cmd_volt
         v_held_volt = v_cmd_volt
         v_applied_volt = v_volt
         v_rec[k] = v_volt
-        if not math.isfinite(v_volt):
+        if not isfinite(v_volt):
             record.complete = False
             record.message = (f"run diverged at t = {k * sample_time_s:.6g} s: the controller "
                               f"gave v = {v_volt!r} V; data kept up to this sample")
-            steps_done = k + 1
+            steps_done = r_filled = k + 1
             break
         try:
-            plant.step(v_volt, sample_time_s)
+            plant_step(v_volt, sample_time_s)
         except ValueError as exc:
             record.complete = False
             record.message = f"run stopped at t = {k * sample_time_s:.6g} s: plant refused a step ({exc})"
-            steps_done = k + 1
+            steps_done = r_filled = k + 1
             break
         if progress is not None and (k + 1) % PROGRESS_CHUNK == 0:
             progress.update(PROGRESS_CHUNK)
+    record.r_um[:steps_done] = reference_um[:steps_done]
+    if prefilter is None:
+        rf_rec[:r_filled] = reference_um[:r_filled]
     record.rejected_estimates += (
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
     _fill_models(record.model_pzk, model_changes)
     return _truncate(record, steps_done)
 
 
-def _feed_estimator(estimator, guard, controller, prefilter, record: MasterRecord,
-                    model_changes: list, k: int, y_um: float, v_last_volt: float,
-                    sample_time_s: float, update_period_samples: int) -> None:
-    """Give the estimator (y(k), v(k-1)); every period hand an accepted estimate on."""
-    estimate = None
-    try:
-        estimate = estimator.update(y_um, v_last_volt)
-    except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last good model
-        record.estimator_failures += 1
-        if not record.first_estimator_error:
-            record.first_estimator_error = (f"t = {k * sample_time_s:.6g} s: "
-                                            f"{type(exc).__name__}: {exc}")
-    if estimate is None or k == 0 or k % update_period_samples != 0:
-        return
+def _estimator_failed(record: MasterRecord, exc: Exception, k: int, sample_time_s: float) -> None:
+    """Count an estimator fault; keep the first one's description."""
+    record.estimator_failures += 1
+    if not record.first_estimator_error:
+        record.first_estimator_error = (f"t = {k * sample_time_s:.6g} s: "
+                                        f"{type(exc).__name__}: {exc}")
+
+
+def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model_changes: list,
+             k: int) -> None:
+    """Every update period: the estimate through the guard, and when accepted to the controller."""
     if guard is not None:
         accepted = guard.accept(estimate)
     elif estimate.is_stable():
