@@ -11,8 +11,8 @@ Three graphs:
 
 - :func:`build_ls_graph` — the default estimator: a Gram matrix of lagged, centred samples
   (Slice, Concat, ReduceMean, MatMul), a bias-compensated least-squares fit of the ARX(2,2) form (the known sensor-noise
-  variance times (rows - 1) subtracted from the y-lag diagonal; unrolled Gaussian elimination
-  in double, ONNX having no inverse op), then the exact analytic map from the ZOH-discrete
+  variance times (rows - 1) subtracted from the y-lag diagonal; Gaussian elimination in double,
+  ONNX having no inverse op, row-vectorised: a few tensor ops per pivot), then the exact analytic map from the ZOH-discrete
   coefficients to (p1, p2, z, k) (Log, Sqrt, Clip keep the output finite on poorly excited
   windows).  No learned parameters.
 - :func:`build_hybrid_graph` — the same LS stage, then XGBoost trees (one converted model per
@@ -80,6 +80,15 @@ class _Builder:
     def d(self, value: float) -> str:
         return self.const(np.array(value, np.float64), np.float64, "d")
 
+    def split(self, data: str, sizes, axis: int) -> list[str]:
+        """``Split`` of ``data`` along ``axis`` into pieces of ``sizes``; one node, many outputs."""
+        from onnx import helper
+
+        outs = [self.name("split") for _ in sizes]
+        self.nodes.append(helper.make_node(
+            "Split", [data, self.const(list(sizes), np.int64, "sizes")], outs, axis=axis))
+        return outs
+
     def slice(self, data: str, starts, ends, axes) -> str:
         return self.op(
             "Slice", data, self.const(starts, np.int64, "s"), self.const(ends, np.int64, "e"),
@@ -87,28 +96,35 @@ class _Builder:
         )
 
 
-def _entry(b: _Builder, matrix: str, i: int, j: int) -> str:
-    """``matrix[:, i, j]`` kept as ``[N, 1, 1]``."""
-    return b.slice(matrix, [i, j], [i + 1, j + 1], [1, 2])
+def _solve_rows(b: _Builder, augmented: str, n: int) -> list[str]:
+    """Gaussian elimination without pivoting of ``[A | rhs]`` (``[N, n, n + 1]``, SPD ``A``).
 
-
-def _solve_unrolled(b: _Builder, mat: list[list[str]], rhs: list[str]) -> list[str]:
-    """Gaussian elimination without pivoting on named ``[N, 1, 1]`` tensors (SPD systems)."""
-    n = len(rhs)
-    mat = [row[:] for row in mat]
-    rhs = rhs[:]
-    for k in range(n):
-        for i in range(k + 1, n):
-            factor = b.op("Div", mat[i][k], mat[k][k])
-            for j in range(k + 1, n):
-                mat[i][j] = b.op("Sub", mat[i][j], b.op("Mul", factor, mat[k][j]))
-            rhs[i] = b.op("Sub", rhs[i], b.op("Mul", factor, rhs[k]))
+    Row-vectorised: per pivot k one Div, Mul and Sub over the whole block of rows below it
+    (``m[i][j] - (m[i][k] / m[k][k]) m[k][j]`` for every i > k and j > k, the right-hand side
+    being column n), then back substitution in scalars,
+    ``x[i] = (((rhs[i] - m[i][i+1] x[i+1]) - m[i][i+2] x[i+2]) - ...) / m[i][i]``.  Every element
+    sees the same operations in the same order as the scalar elimination (and as
+    ``solveUnrolled`` in ``fmus/controller/model.c``), so the result is the same to the bit.
+    Returns the ``n`` unknowns as ``[N, 1, 1]`` tensors.
+    """
+    rows = []  # per pivot row k: [m[k][k], m[k][k+1], ..., m[k][n-1], rhs[k]] as [N, 1, 1]
+    work = augmented
+    for k in range(n - 1):
+        width = n - k  # columns k+1 .. n of the block
+        top, rest = b.split(work, [1, n - k - 1], axis=1)
+        pivot, pivot_row = b.split(top, [1, width], axis=2)
+        column, rest_right = b.split(rest, [1, width], axis=2)
+        factor = b.op("Div", column, pivot)
+        work = b.op("Sub", rest_right, b.op("Mul", factor, pivot_row))
+        rows.append([pivot] + b.split(pivot_row, [1] * width, axis=2))
+    rows.append(b.split(work, [1, 1], axis=2))
     x = [None] * n
     for i in reversed(range(n)):
-        acc = rhs[i]
+        row = rows[i]  # row[0] = m[i][i], row[1 + j - i - 1] = m[i][j] (j > i), row[-1] = rhs
+        acc = row[-1]
         for j in range(i + 1, n):
-            acc = b.op("Sub", acc, b.op("Mul", mat[i][j], x[j]))
-        x[i] = b.op("Div", acc, mat[i][i])
+            acc = b.op("Sub", acc, b.op("Mul", row[j - i], x[j]))
+        x[i] = b.op("Div", acc, row[0])
     return x
 
 
@@ -142,9 +158,7 @@ def _ls_stage(b: _Builder, history: str, noise_std: str, window_length: int, sam
     compensation = b.op("Mul", variance_times_rows, b.const(mask, np.float64, "mask"))
     ridge = b.const(np.diag([1.0, 1.0, 1.0, 1.0, 0.0]) * RIDGE_PER_ROW * n_rows, np.float64, "ridge")
     gram = b.op("Add", b.op("Sub", gram, compensation), ridge)
-    mat = [[_entry(b, gram, i, j) for j in range(4)] for i in range(4)]
-    rhs = [_entry(b, gram, i, 4) for i in range(4)]
-    th = _solve_unrolled(b, mat, rhs)
+    th = _solve_rows(b, b.slice(gram, [0], [4], [1]), 4)  # rows 0..3: [A | rhs = column 4]
     params = _analytic_map(b, th, sample_time_s)
     theta = b.op("Reshape", b.op("Concat", *th, axis=1), b.const([-1, 4, 1], np.int64, "shape"))
     return {"params": params, "y": y, "v": v, "phi": phi, "target": y_now, "theta": theta}
