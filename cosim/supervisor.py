@@ -31,6 +31,7 @@ Switching hysteresis (off by default) and ties
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 
@@ -113,36 +114,88 @@ def closed_loop_matrices(arx: tuple[float, float, float, float], ac: np.ndarray,
     return f, g
 
 
+def _matrix_powers(f: np.ndarray, highest: int) -> np.ndarray:
+    """``F_c^p`` for p = 0..highest, shape (m, highest + 1, nz, nz), by doubling (few products)."""
+    m, nz = f.shape[0], f.shape[1]
+    powers = np.empty((m, highest + 1, nz, nz))
+    powers[:, 0] = np.eye(nz)
+    if highest >= 1:
+        powers[:, 1] = f
+    known = 1  # powers[:, :known + 1] are filled
+    while known < highest:
+        count = min(known, highest - known)  # F^(known + i) = F^i F^known, i = 1..count
+        np.matmul(powers[:, 1:count + 1], powers[:, known: known + 1],
+                  out=powers[:, known + 1: known + count + 1])
+        known += count
+    return powers
+
+
+@functools.lru_cache(maxsize=32)
+def _slot_patterns(lengths: tuple[int, ...], nz: int) -> tuple[tuple[np.ndarray, np.ndarray], ...]:
+    """Per slot: the Toeplitz lag index (``p - q``, or the zero row where q > p) and the
+    ``+r(k+j)`` unit block of the errors, (length, nw)."""
+    horizon = sum(lengths)
+    longest = max(lengths)
+    nw = nz + horizon + 1
+    out, j0 = [], 0
+    for length in lengths:
+        lag = np.subtract.outer(np.arange(length), np.arange(length))
+        lag_index = np.where(lag >= 0, lag, longest)  # row ``longest`` of the impulses is zero
+        unit = np.zeros((length, nw))
+        unit[np.arange(length), nz + j0 + 1 + np.arange(length)] = 1.0
+        lag_index.setflags(write=False)
+        unit.setflags(write=False)
+        out.append((lag_index, unit))
+        j0 += length
+    return tuple(out)
+
+
 def prediction_matrix(f: np.ndarray, g: np.ndarray, lengths: tuple[int, ...]) -> np.ndarray:
     """Matrix P with ``errors = P @ [z0; r(k..k+HP)]``, shape (M^SP, HP, nz + HP + 1).
 
     Sequences are in the order of :func:`candidate_sequences` (lexicographic), slot ``l``
     lasting ``lengths[l]`` samples; ``errors[s, j-1] = r(k+j) - y(k+j)`` for j = 1..HP.
-    The closed loop is propagated once per distinct prefix (M, M^2, ... prefixes per slot),
-    batched over prefixes.
+
+    Vectorised over the horizon: within a slot of controller c starting at step j0 with the
+    prefix's map ``Z`` (``z(j0) = Z w``), ``z(j0 + p) = F_c^p Z + sum_{q=1..p} F_c^(p-q) G_c
+    r(k + j0 + q - 1)``, so each slot is one batched product with the powers ``F_c^p``
+    (computed once, up to the longest slot) plus a Toeplitz block of ``F_c^d G_c``, for all
+    prefixes (M, M^2, ... per slot) at once.  Equal to the step-by-step recursion to round-off
+    (``tests/test_supervisor.py`` holds it to a reference recursion).
     """
+    lengths = tuple(int(x) for x in lengths)
     m, nz = f.shape[0], f.shape[1]
     slots = len(lengths)
     horizon = sum(lengths)
     nw = nz + horizon + 1
-    sequences = m**slots
-    errors = np.zeros((sequences, horizon, nw))
-    z_map = np.zeros((1, nz, nw))
-    z_map[0, :, :nz] = np.eye(nz)
-    j = 0
-    for level, length in enumerate(lengths):
-        prefixes = z_map.shape[0]
-        z_map = np.repeat(z_map, m, axis=0)  # prefix q continues with controller q % m
-        f_sel = np.tile(f, (prefixes, 1, 1))
-        g_sel = np.tile(g, (prefixes, 1))
-        slot_errors = np.zeros((prefixes * m, length, nw))
-        for i in range(length):
-            z_map = np.matmul(f_sel, z_map)
-            z_map[:, :, nz + j] += g_sel
-            slot_errors[:, i, nz + j + 1] = 1.0
-            slot_errors[:, i, :] -= z_map[:, 0, :]
-            j += 1
-        errors[:, j - length: j, :] = np.repeat(slot_errors, m ** (slots - 1 - level), axis=0)
+    longest = max(lengths)
+    powers = _matrix_powers(f, longest)
+    impulse = np.zeros((m, longest + 1, nz, 1))  # F_c^d G_c for d < longest; a zero row last
+    np.matmul(powers[:, :longest], g[:, None, :, None], out=impulse[:, :longest])
+    impulse = impulse[..., 0]
+    errors = np.empty((m**slots, horizon, nw))
+    # z_flat[:, q * nw: (q + 1) * nw] is prefix q's map (z(j0) = map @ w), all prefixes side by side
+    z_flat = np.zeros((nz, nw))
+    z_flat[:, :nz] = np.eye(nz)
+    prefixes = 1
+    j0 = 0
+    for level, (length, (lag_index, unit)) in enumerate(zip(lengths, _slot_patterns(lengths, nz))):
+        cols = slice(nz + j0, nz + j0 + length)
+        # y(j0 + p), p = 1..len, of every prefix continued by every controller: (m, len, P, nw)
+        y_map = (powers[:, 1:length + 1, 0, :].reshape(m * length, nz) @ z_flat).reshape(
+            m, length, prefixes, nw)
+        y_map[..., cols] += impulse[:, lag_index, 0][:, :, None, :]
+        repeats = m ** (slots - 1 - level)  # sequences sharing each prefix of this slot
+        block = errors.reshape(prefixes, m, repeats, horizon, nw)[:, :, :, j0: j0 + length]
+        np.subtract(unit, y_map.transpose(2, 0, 1, 3)[:, :, None], out=block)
+        j0 += length
+        if level + 1 == slots:
+            break
+        # the maps at the end of the slot, the next slot's prefixes (q * m + c): (m, nz, P, nw)
+        z_end = (powers[:, length].reshape(m * nz, nz) @ z_flat).reshape(m, nz, prefixes, nw)
+        z_end[..., cols] += impulse[:, length - 1::-1].transpose(0, 2, 1)[:, :, None, :]
+        prefixes *= m
+        z_flat = z_end.transpose(1, 2, 0, 3).reshape(nz, prefixes * nw)
     return errors
 
 

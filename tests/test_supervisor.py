@@ -131,3 +131,62 @@ def test_set_model_adapts_the_gains_and_rebuilds_the_predictor():
     # but the state columns of v(k-1) scale with the plant gain
     np.testing.assert_allclose(sup._prediction[:, 4:], before[:, 4:], rtol=1e-9, atol=1e-12)
     assert sup.model is other
+
+
+def _prediction_matrix_reference(f, g, lengths):
+    """The step-by-step recursion (the former implementation), one sample at a time."""
+    m, nz = f.shape[0], f.shape[1]
+    slots, horizon = len(lengths), sum(lengths)
+    nw = nz + horizon + 1
+    errors = np.zeros((m**slots, horizon, nw))
+    z_map = np.zeros((1, nz, nw))
+    z_map[0, :, :nz] = np.eye(nz)
+    j = 0
+    for level, length in enumerate(lengths):
+        prefixes = z_map.shape[0]
+        z_map = np.repeat(z_map, m, axis=0)  # prefix q continues with controller q % m
+        f_sel, g_sel = np.tile(f, (prefixes, 1, 1)), np.tile(g, (prefixes, 1))
+        slot_errors = np.zeros((prefixes * m, length, nw))
+        for i in range(length):
+            z_map = np.matmul(f_sel, z_map)
+            z_map[:, :, nz + j] += g_sel
+            slot_errors[:, i, nz + j + 1] = 1.0
+            slot_errors[:, i, :] -= z_map[:, 0, :]
+            j += 1
+        errors[:, j - length: j, :] = np.repeat(slot_errors, m ** (slots - 1 - level), axis=0)
+    return errors
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_vectorised_prediction_matrix_equals_the_recursion(seed):
+    """Random closed loops (M = 1..3, nz = 3..5, SP = 1..5, HP up to 40): equal to 1e-12."""
+    from cosim.supervisor import prediction_matrix, slot_lengths
+
+    rng = np.random.default_rng(seed)
+    for _ in range(20):
+        m, nz = int(rng.integers(1, 4)), int(rng.integers(3, 6))
+        slots = int(rng.integers(1, 6))
+        horizon = int(rng.integers(slots, 41))
+        f = rng.normal(size=(m, nz, nz)) * 0.4
+        g = rng.normal(size=(m, nz))
+        lengths = slot_lengths(horizon, slots)
+        ref = _prediction_matrix_reference(f, g, lengths)
+        new = prediction_matrix(f, g, lengths)
+        assert new.shape == ref.shape
+        assert np.max(np.abs(new - ref)) <= 1e-12 * max(1.0, np.max(np.abs(ref)))
+
+
+def test_prediction_matrix_of_the_supervisor_equals_the_recursion():
+    """The study's loop (G0 and G1, the published PIs, HP = 20, SP = 3) in both integrators."""
+    from cosim.controllers import pi_state_space
+    from cosim.plants import load_plant_set
+    from cosim.supervisor import closed_loop_matrices, discrete_arx, prediction_matrix
+
+    plants = load_plant_set()
+    for integrator in ("shared", "velocity"):
+        for model in (plants.nominal, plants.identified[0]):
+            ac, bc, cc, dc = pi_state_space(np.array(KP), np.array(KI), T, integrator)
+            f, g = closed_loop_matrices(discrete_arx(model, T), ac, bc, cc, dc)
+            ref = _prediction_matrix_reference(f, g, (7, 7, 6))
+            assert np.max(np.abs(prediction_matrix(f, g, (7, 7, 6)) - ref)) <= \
+                1e-12 * np.max(np.abs(ref))
