@@ -64,6 +64,9 @@ HYSTERESIS_SUBSTEPS = 16
 SWITCH_TIME_TOL = 1e-9
 """Times within this fraction of the switch period of a multiple of it count as on it."""
 
+MAX_REDRAWS_PER_STEP = 100_000.0
+"""A step may span at most this many redraw periods (each one is a ZOH piece); the FMU alike."""
+
 
 def zoh_matrices(model: PlantModel, h_s: float) -> tuple[tuple[float, float, float, float],
                                                          tuple[float, float]]:
@@ -226,8 +229,13 @@ class LtiPlant:
         dt = float(dt_s)
         if not math.isfinite(v):
             raise ValueError(f"LtiPlant.step: v_volt = {v_volt!r} is not finite")
-        if not (math.isfinite(dt) and dt > 0.0):
+        if not (math.isfinite(dt) and dt > 0.0 and math.isfinite(self._t_s + dt)):
             raise ValueError(f"LtiPlant.step: dt_s = {dt_s!r}: expected a finite step > 0")
+        if self._period_s > 0.0 and dt > MAX_REDRAWS_PER_STEP * self._period_s:
+            raise ValueError(
+                f"LtiPlant.step: dt_s = {dt_s!r} spans more than {MAX_REDRAWS_PER_STEP:g} plant "
+                f"redraw periods of {self._period_s:g} s; use shorter steps"
+            )
         v_sat = min(max(v, self._v_min_volt), self._v_max_volt)
         h = self._h_volt
         if self._bw_on and v_sat != self._v_applied_volt:

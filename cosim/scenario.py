@@ -388,7 +388,7 @@ def _check_travel(ref: signals.Reference, duration_s: float, sample_time_s: floa
         )
 
 
-def _parse_plant(doc: dict, where: str) -> PlantSpec:
+def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSpec:
     table = _table(doc, "plant", where, {f.name for f in fields(PlantSpec)})
     t = "plant"
     spec = PlantSpec(
@@ -417,7 +417,26 @@ def _parse_plant(doc: dict, where: str) -> PlantSpec:
         raise UserError(f"{where}: plant.v_min_volt must be below plant.v_max_volt")
     if spec.kind == "lti" and spec.fmu_path is not None:
         raise UserError(f"{where}: plant.fmu_path is only allowed with plant.kind = \"fmu\"")
+    if spec.fmu_path is not None:
+        _check_plant_fmu(spec.fmu_path, where, base_dir)
     return spec
+
+
+def _check_plant_fmu(fmu_path: str, where: str, base_dir: Path | None) -> None:
+    """Refuse a missing or unusable ``plant.fmu_path`` when the scenario is loaded.
+
+    The FMU archive is inspected (not extracted, no code loaded) by the foreign-FMU gate, so a
+    batch of scenarios is refused before the first one runs.
+    """
+    from cosim.fmu_import import inspect_plant_fmu
+
+    resolved = Path(fmu_path)
+    if not resolved.is_absolute() and base_dir is not None:
+        resolved = base_dir / resolved
+    try:
+        inspect_plant_fmu(resolved, required_outputs=("y", "y_true"))
+    except UserError as exc:
+        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}") from None
 
 
 def _parse_control(doc: dict, where: str) -> ControlSpec:
@@ -539,7 +558,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         divergence_limit_um=_number(doc, "divergence_limit_um", 200.0, where, "", low=0.0,
                                     low_open=True, high=1e6),
         reference=reference,
-        plant=_parse_plant(doc, where),
+        plant=_parse_plant(doc, where, base_dir),
         control=_parse_control(doc, where),
         estimation=_parse_estimation(doc, where),
         precompensator=_parse_precompensator(doc, where, reference),

@@ -216,3 +216,16 @@ def test_calls_after_close_are_refused():
         plant.step(1.0, H_S)
     with pytest.raises(ValueError, match="close"):
         plant.read()
+
+
+def test_a_step_spanning_too_many_redraw_periods_is_refused():
+    from cosim.plant_sim import MAX_REDRAWS_PER_STEP
+
+    config = PlantConfig(plants=load_plant_set().identified, switch_period_s=0.05, switch_seed=3)
+    with LtiPlant(config) as plant:
+        with pytest.raises(ValueError, match="redraw periods"):
+            plant.step(1.0, 0.05 * MAX_REDRAWS_PER_STEP * 1.01)
+        with pytest.raises(ValueError, match="finite step"):
+            plant.step(1.0, 1e308 * 10)
+        plant.step(1.0, 1e-3)  # refused steps leave the plant usable
+        assert plant.read().y_true_um != 0.0

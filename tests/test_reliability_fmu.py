@@ -185,12 +185,6 @@ def test_short_abuse_run(tmp_path, plant_fmu):
     assert stats["errors"] > 2000 and stats["ok"] > 10_000
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "fmus/pzt_stage/model.c (and cosim/plant_sim.py LtiPlant.step alike): a step is split at "
-    "every redraw time, with no bound on their number, so fmi2DoStep(t, 1e308) with "
-    "switch_period 0.05 s never returns (about 2e309 segments; 1e10 s takes hours); expected: "
-    "refuse (fmi2Error + log message) a step that spans more than a maximum number of redraw "
-    "periods, or one beyond a maximum step size"))
 def test_a_huge_step_size_returns_instead_of_hanging(tmp_path, plant_fmu):
     try:
         result = run_harness(tmp_path, plant_fmu, "huge_step", "1e308", timeout=10)

@@ -420,14 +420,6 @@ def test_valid_documents_round_trip(doc):
     assert parse_scenario(tomllib.loads(to_toml(canonical)), "<generated>") == scenario
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "plant.fmu_path is not checked when the scenario is loaded: a missing or non-FMU file is "
-    "refused only when cosim/runner.py make_plant opens it (cosim/fmu_import.py's message "
-    "names the FMU file but neither the scenario file nor the key plant.fmu_path), and by then "
-    "the earlier scenarios of the same `cosim run` have been run and written; fix: resolve "
-    "and check the path in cosim/scenario.py _parse_plant (as reference.path is), or wrap the "
-    "UserError in make_plant with the scenario's source and key and load every FMU before "
-    "running any scenario"))
 @pytest.mark.parametrize("fmu_path", ["nowhere.fmu", "junk.bin"])
 def test_bad_fmu_path_is_refused_naming_file_and_key_before_anything_is_written(tmp_path,
                                                                                fmu_path):

@@ -427,6 +427,15 @@ Status doStep(ModelInstance *comp, double dt) {
     double t0 = comp->s.time;
     if (d->gain_drift != 0.0) u *= 1.0 + d->gain_drift * t0;
     double t_end = t0 + dt;
+    if (!isfinite(t_end)) {
+        logError(comp, "communication step size %g refused: the end time is not finite", dt);
+        return Error;
+    }
+    if (d->switch_period > 0.0 && dt > MAX_REDRAWS_PER_STEP * d->switch_period) {
+        logError(comp, "communication step size %g refused: it spans more than %g plant redraw "
+                 "periods of %g s; use shorter steps", dt, MAX_REDRAWS_PER_STEP, d->switch_period);
+        return Error;
+    }
     double x1 = d->x1, x2 = d->x2;
     double piece = dt;
     bool cache = true;
