@@ -303,8 +303,19 @@ def single_row_latency(tmp: Path, repeats: int, seed: int) -> dict[str, float]:
     return out
 
 
-def supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int):
-    """µs per decision (``command``) for each (SP, HP): {(sp, hp): µs}."""
+def supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int,
+                       blas_threads: int | None = 1):
+    """µs per decision (``command``) for each (SP, HP): {(sp, hp): µs}.
+
+    ``blas_threads = 1`` as in ``run_master`` (threadpoolctl); None: the BLAS default.
+    """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=blas_threads, user_api="blas"):
+        return _supervisor_scaling(horizons, slot_counts, decisions, repeats, seed)
+
+
+def _supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int):
     from cosim.design_inputs import load_design_inputs
     from cosim.plants import load_plant_set
     from cosim.scenario import CONTROLLER_NAMES
@@ -431,8 +442,13 @@ def main(argv=None) -> int:
             rows = [[str(sp), str(3 ** sp)] + [f"{table[(sp, hp)]:.1f}" if (sp, hp) in table
                                                 else "-" for hp in horizons]
                     for sp in slot_counts]
-            print_table("supervisor µs per decision (M = 3 controllers) vs SP and HP",
+            print_table("supervisor µs per decision (M = 3 controllers) vs SP and HP, BLAS 1 thread"
+                        " (as in run_master)",
                         ["SP", "M^SP"] + [f"HP={hp}" for hp in horizons], rows)
+            big = supervisor_scaling((80,), (4, 5), 2000, args.repeats, args.seed,
+                                     blas_threads=None)
+            print("same, BLAS default threads: " + ", ".join(
+                f"SP={sp} HP={hp}: {us:.1f}" for (sp, hp), us in big.items()))
         if args.profile:
             profile_me_cs(args.steps, onnx_path)
     return 0

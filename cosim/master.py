@@ -129,7 +129,28 @@ def run_master(plant: Plant, controller: BankController, reference_um: np.ndarra
         Stop (record marked incomplete) when |y| exceeds this or y is not finite.
     progress : optional
         A tqdm-like object; ``update(n)`` is called every :data:`PROGRESS_CHUNK` steps.
+
+    BLAS is limited to one thread for the run (threadpoolctl): the supervisor's matrix-vector
+    product is too small to gain from threads, and on a shared machine a second BLAS thread
+    made it slower (measured in ``benchmarks/bench_loop.py``).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run_master(plant, controller, reference_um, sample_time_s=sample_time_s,
+                           steps=steps, model=model, estimator=estimator, guard=guard,
+                           prefilter=prefilter, update_period_samples=update_period_samples,
+                           coupling=coupling, divergence_limit_um=divergence_limit_um,
+                           progress=progress)
+
+
+def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarray, *,
+               sample_time_s: float, steps: int, model: PlantModel,
+               estimator: Estimator | None = None, guard=None,
+               prefilter: PrecompensatorBank | None = None, update_period_samples: int = 10,
+               coupling: str = "direct", divergence_limit_um: float = 200.0,
+               progress=None) -> MasterRecord:
+    """:func:`run_master` without the thread limit."""
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
     lookahead = int(controller.lookahead_samples)
