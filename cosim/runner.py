@@ -287,6 +287,35 @@ def metrics_json_text(metrics: dict) -> str:
     return json.dumps(metrics, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
 
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _clean_stale_folders(out_dir: Path, name: str) -> None:
+    """Remove what a killed run (SIGKILL, power loss) of ``name`` left behind.
+
+    ``.<name>.partial-PID`` of a dead process is deleted; ``.<name>.old-PID`` of a dead process
+    is put back in place when the results folder is missing (the kill fell between the two
+    renames), else deleted.
+    """
+    for kind in ("partial", "old"):
+        for leftover in out_dir.glob(f".{name}.{kind}-*"):
+            pid_text = leftover.name.rsplit("-", 1)[-1]
+            if not pid_text.isdigit() or _process_alive(int(pid_text)):
+                continue
+            target = out_dir / name
+            if kind == "old" and not target.exists():
+                os.replace(leftover, target)
+            else:
+                shutil.rmtree(leftover, ignore_errors=True)
+
+
 def write_results(result: RunResult, out_dir: Path | str) -> Path:
     """Write ``out_dir/<name>/`` atomically: a temporary folder renamed into place.
 
@@ -301,6 +330,7 @@ def write_results(result: RunResult, out_dir: Path | str) -> Path:
     except OSError as exc:
         raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
             from None
+    _clean_stale_folders(out_dir, name)
     temp = out_dir / f".{name}.partial-{os.getpid()}"
     old = out_dir / f".{name}.old-{os.getpid()}"
     try:

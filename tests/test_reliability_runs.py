@@ -299,3 +299,41 @@ def test_shipped_me_scenarios_are_byte_identical_across_processes(tmp_path, name
     metrics = json.loads(first["metrics.json"])
     # the estimator was at work: its estimates were used or rejected by the guard
     assert metrics["model_updates"] + metrics["rejected_estimates"] > 50
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid
+
+
+def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
+    """SIGKILL cannot be handled: the next run removes a dead run's partial folder and puts back
+    a results folder that a kill between the two renames left aside."""
+    scenario = load_scenario(switching_scenario(tmp_path, duration=0.2))
+    result = runner.simulate(scenario)
+    out = tmp_path / "out"
+    out.mkdir()
+    dead = _dead_pid()
+    (out / f".loop.partial-{dead}").mkdir()
+    (out / f".loop.partial-{dead}" / "timeseries.csv").write_text("half")
+    aside = out / f".loop.old-{dead}"
+    aside.mkdir()
+    (aside / "metrics.json").write_text("{}")
+    runner._clean_stale_folders(out, "loop")
+    assert not (out / f".loop.partial-{dead}").exists()
+    assert (out / "loop" / "metrics.json").read_text() == "{}"  # restored, not lost
+    assert not aside.exists()
+    (out / f".loop.old-{dead}").mkdir()
+    runner.write_results(result, out)
+    assert sorted(p.name for p in out.iterdir()) == ["loop"]
+    assert json.loads((out / "loop" / "metrics.json").read_text())["steps"] == 200
+
+
+def test_a_live_runs_temporary_folder_is_left_alone(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    live = out / f".loop.partial-{os.getppid()}"
+    live.mkdir()
+    runner._clean_stale_folders(out, "loop")
+    assert live.exists()
