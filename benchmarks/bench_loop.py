@@ -304,10 +304,10 @@ def single_row_latency(tmp: Path, repeats: int, seed: int) -> dict[str, float]:
 
 
 def supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int,
-                       blas_threads: int | None = 1):
+                       blas_threads: int | None = None):
     """µs per decision (``command``) for each (SP, HP): {(sp, hp): µs}.
 
-    ``blas_threads = 1`` as in ``run_master`` (threadpoolctl); None: the BLAS default.
+    ``blas_threads``: None, the BLAS default (as in ``run_master``); 1: limited by threadpoolctl.
     """
     from threadpoolctl import threadpool_limits
 
@@ -442,12 +442,12 @@ def main(argv=None) -> int:
             rows = [[str(sp), str(3 ** sp)] + [f"{table[(sp, hp)]:.1f}" if (sp, hp) in table
                                                 else "-" for hp in horizons]
                     for sp in slot_counts]
-            print_table("supervisor µs per decision (M = 3 controllers) vs SP and HP, BLAS 1 thread"
-                        " (as in run_master)",
+            print_table("supervisor µs per decision (M = 3 controllers) vs SP and HP, BLAS default"
+                        " threads (as in run_master)",
                         ["SP", "M^SP"] + [f"HP={hp}" for hp in horizons], rows)
             big = supervisor_scaling((80,), (4, 5), 2000, args.repeats, args.seed,
-                                     blas_threads=None)
-            print("same, BLAS default threads: " + ", ".join(
+                                     blas_threads=1)
+            print("same, BLAS limited to 1 thread (threadpoolctl): " + ", ".join(
                 f"SP={sp} HP={hp}: {us:.1f}" for (sp, hp), us in big.items()))
         if args.profile:
             profile_me_cs(args.steps, onnx_path)
