@@ -116,11 +116,19 @@ def make_controller(scenario: Scenario, nominal, kp, ki):
                       switch_hysteresis=control.switch_hysteresis, adapt=adapt)
 
 
+def make_guard(scenario: Scenario, nominal):
+    """The :class:`EstimateGuard` of ``[estimation]``: ``max_nugap``, else the PI margin bound."""
+    from cosim.estimation import EstimateGuard, guard_threshold
+
+    max_nugap = scenario.estimation.max_nugap
+    return EstimateGuard(nominal, guard_threshold() if max_nugap is None else max_nugap)
+
+
 def make_estimator_and_guard(scenario: Scenario, nominal):
     """The estimator named by ``[estimation]`` and its :class:`EstimateGuard` (or None, None)."""
     if not scenario.estimation.enabled:
         return None, None
-    from cosim.estimation import EstimateGuard, guard_threshold, make_estimator
+    from cosim.estimation import make_estimator
 
     spec = scenario.estimation
     options = {}
@@ -128,9 +136,7 @@ def make_estimator_and_guard(scenario: Scenario, nominal):
         options["update_period_samples"] = spec.update_period_samples
     if spec.estimator == "nominal":
         options["nominal"] = nominal
-    estimator = make_estimator(spec.estimator, **options)
-    max_nugap = spec.max_nugap if spec.max_nugap is not None else guard_threshold()
-    return estimator, EstimateGuard(nominal, max_nugap)
+    return make_estimator(spec.estimator, **options), make_guard(scenario, nominal)
 
 
 def make_prefilter(scenario: Scenario, controller, nominal):
@@ -160,7 +166,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
 # Running
 
 
-def simulate(scenario: Scenario, progress: bool = False) -> RunResult:
+def simulate(scenario: Scenario, progress: bool = False, estimator=None) -> RunResult:
     """Run one scenario and return the result in memory (nothing is written).
 
     Parameters
@@ -169,6 +175,9 @@ def simulate(scenario: Scenario, progress: bool = False) -> RunResult:
         A validated scenario.
     progress : bool
         Show a tqdm bar on stderr (only for runs longer than 1 s of simulated time).
+    estimator : cosim.components.Estimator, optional
+        Any implementation of the estimator interface, used instead of the one the scenario's
+        ``[estimation]`` names (which must be enabled); the scenario's guard still applies.
     """
     from cosim.design_inputs import load_design_inputs
     from cosim.master import run_master
@@ -180,7 +189,13 @@ def simulate(scenario: Scenario, progress: bool = False) -> RunResult:
     kp = [published[c].kp for c in CONTROLLER_NAMES]
     ki = [published[c].ki for c in CONTROLLER_NAMES]
     controller = make_controller(scenario, nominal, kp, ki)
-    estimator, guard = make_estimator_and_guard(scenario, nominal)
+    if estimator is not None and not scenario.estimation.enabled:
+        raise UserError(
+            f"{scenario.name}: an estimator was given but estimation.enabled is false")
+    if estimator is None:
+        estimator, guard = make_estimator_and_guard(scenario, nominal)
+    else:
+        guard = make_guard(scenario, nominal)
     prefilter = make_prefilter(scenario, controller, nominal)
     steps = scenario.step_count
     t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s

@@ -7,10 +7,11 @@
   implausible plants, or raises mid-run: the run goes on with the last good model (or the
   nominal), and the count of rejected estimates is in the run's metrics.json.
 
-The master takes an estimator object (``cosim.master.run_master(estimator=...)``);
-``cosim.runner.simulate`` builds its estimator from the scenario only, so the runs through
-``simulate`` and ``write_results`` swap ``cosim.runner.make_estimator_and_guard`` for one that
-returns the test's estimator and the real :class:`~cosim.estimation.EstimateGuard`.
+The master takes an estimator object (``cosim.master.run_master(estimator=...)``), and so does
+``cosim.runner.simulate(..., estimator=...)`` (tested below); the runs through ``simulate`` and
+``write_results`` swap ``cosim.runner.make_estimator_and_guard`` for one that returns the test's
+estimator and a real :class:`~cosim.estimation.EstimateGuard` the test keeps, to check its counts
+against metrics.json.
 """
 
 from __future__ import annotations
@@ -375,3 +376,14 @@ def test_estimator_raising_from_the_first_sample_runs_on_the_nominal(tmp_path, m
     assert metrics["model_updates"] == 0
     np.testing.assert_array_equal(result.timeseries["v_volt"],
                                   nominal_run(tmp_path).timeseries["v_volt"])
+
+
+def test_simulate_takes_any_estimator_object_and_guards_it(tmp_path):
+    """The public way in: ``simulate(scenario, estimator=...)`` with the scenario's own guard."""
+    result = runner.simulate(scenario(tmp_path), estimator=CyclingEstimator(IMPLAUSIBLE))
+    assert result.complete
+    assert result.metrics["rejected_estimates"] == UPDATES
+    assert result.metrics["model_updates"] == 0
+    with pytest.raises(UserError, match="estimation.enabled is false"):
+        runner.simulate(scenario(tmp_path, enabled=False, name="off"),
+                        estimator=CyclingEstimator(IMPLAUSIBLE))
