@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import UserError
-from cosim.fmu_build import Variable, validate_fmu
+from cosim.fmu_build import LINK_PRIVATE_FLAGS, Variable, validate_fmu
 from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT
 from cosim.plants import PlantModel
 
@@ -478,7 +478,8 @@ def compile_binary(src_dir: Path, out_so: Path) -> None:
         raise UserError("cosim export controller-fmu: no C compiler 'cc' on PATH "
                         "(expected gcc or clang)")
     out_so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-I", str(src_dir),
+    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", *LINK_PRIVATE_FLAGS,
+           "-I", str(src_dir),
            "-o", str(out_so), *(str(src_dir / s) for s in _C_SOURCES), "-lm"]
     result = subprocess.run(cmd, capture_output=True, text=True)
     if result.returncode != 0:

@@ -38,6 +38,9 @@ COMMAND_HELP = "render, compile, package and validate the plant FMU (pzt_stage.f
 
 MODEL_IDENTIFIER = "pzt_stage"
 FMU_NAME = f"{MODEL_IDENTIFIER}.fmu"
+# Only the fmi* entry points leave the library, and its own calls bind to its own code, so
+# two FMUs of these sources never call into each other (see fmus/common/model.h).
+LINK_PRIVATE_FLAGS = ("-fvisibility=hidden", "-Wl,-Bsymbolic")
 BUILD_DIR = PROJECT_ROOT / "build" / "fmu"
 _MODEL_DIR = FMU_SOURCES_DIR / "pzt_stage"
 _COMMON_DIR = FMU_SOURCES_DIR / "common"
@@ -304,7 +307,8 @@ def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int
     if compiler is None:
         raise UserError("cosim export fmu: no C compiler 'cc' on PATH (expected gcc or clang)")
     out_so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", "-I", str(src_dir),
+    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", *LINK_PRIVATE_FLAGS,
+           "-I", str(src_dir),
            *(f"-D{name}" for name in _PREPROCESSOR_DEFINITIONS[fmi_version]),
            "-o", str(out_so), str(src_dir / "model.c"),
            str(src_dir / _FMI_FUNCTIONS[fmi_version]), "-lm"]

@@ -343,3 +343,48 @@ def test_compiled_defaults_equal_the_model_description_start_values(tmp_path):
         slave.close()
     expected = Sine().samples(np.arange(200) * T_S)
     assert np.max(np.abs(np.array(r_used) - expected)) <= 1e-12
+
+
+GLOBAL_LOAD_SCRIPT = r"""
+import ctypes, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+plant_dir, controller_fmu = sys.argv[1], sys.argv[2]
+# a master that loads one FMU's library with RTLD_GLOBAL (as C++ masters may) ...
+ctypes.CDLL(plant_dir + "/binaries/linux64/pzt_stage.so", mode=ctypes.RTLD_GLOBAL)
+md = read_model_description(controller_fmu)
+s = FMU2Slave(guid=md.guid, unzipDirectory=extract(controller_fmu),
+              modelIdentifier="pzt_controller", instanceName="c")
+s.instantiate(); s.setupExperiment(startTime=0.0)
+s.enterInitializationMode(); s.exitInitializationMode()
+s.doStep(0.0, 1e-3)
+try:
+    s.doStep(1e-3, 2e-3)  # ... must still reach the controller's own doStep, which refuses it
+except Exception:
+    print("refused")
+else:
+    print("accepted")
+"""
+
+
+@pytest.mark.slow
+def test_fmus_do_not_call_into_each_other_when_one_is_loaded_globally(tmp_path, controller_fmu):
+    """Both FMUs define doStep, logError, ...; only the fmi2* entry points may be exported, and
+    the library's own calls must bind to its own code (-fvisibility=hidden, -Bsymbolic)."""
+    import subprocess
+    import sys
+
+    from fmpy import extract
+
+    from cosim.fmu_build import build_plant_fmu
+
+    plant_dir = extract(str(build_plant_fmu(tmp_path / "plant")), str(tmp_path / "plant_x"))
+    for so in (tmp_path / "plant_x" / "binaries" / "linux64" / "pzt_stage.so",):
+        exported = subprocess.run(["nm", "-D", "--defined-only", str(so)], capture_output=True,
+                                  text=True, check=True).stdout.split()
+        names = [word for word in exported[2::3]]
+        assert names and all(name.startswith("fmi2") for name in names), names
+    done = subprocess.run([sys.executable, "-c", GLOBAL_LOAD_SCRIPT, plant_dir,
+                           str(controller_fmu)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.strip().splitlines()[-1] == "refused", done.stdout

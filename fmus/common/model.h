@@ -17,6 +17,15 @@
 
 #include "config.h"
 
+/* Every model-level function is internal to the FMU's shared library.  Two FMUs built from
+ * these sources define the same names (doStep, logError, ...); if one library is loaded with
+ * RTLD_GLOBAL (as some C++ masters do), the other's calls would otherwise bind to the first
+ * one's functions and corrupt memory.  Only the fmi2* / fmi3* entry points, declared with
+ * FMI2_Export / FMI3_Export in the FMI headers, are exported. */
+#if defined(__GNUC__) && __GNUC__ >= 4
+#pragma GCC visibility push(hidden)
+#endif
+
 typedef enum { OK, Warning, Discard, Error, Fatal } Status;
 
 typedef enum { ModelExchange, CoSimulation } InterfaceType;
@@ -80,5 +89,9 @@ Status doStep(ModelInstance *comp, double h);  /* CS: one communication step of 
 /* fmi*Functions.c */
 void logError(ModelInstance *comp, const char *format, ...);
 void logEvent(ModelInstance *comp, const char *format, ...);
+
+#if defined(__GNUC__) && __GNUC__ >= 4
+#pragma GCC visibility pop
+#endif
 
 #endif
