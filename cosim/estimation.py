@@ -422,6 +422,14 @@ def load_xgb_bundle(path):
     return doc.get("kind"), regressors, doc
 
 
+def hybrid_correction(doc: dict) -> dict:
+    """``{"blend": .., "relative": ..}`` of a hybrid bundle (old bundles: absolute, blend 1)."""
+    residual = doc.get("residual", "absolute")
+    if residual not in ("absolute", "relative"):
+        raise UserError(f"hybrid bundle: key 'residual' = {residual!r}; expected 'absolute' or 'relative'")
+    return {"blend": float(doc.get("blend", 1.0)), "relative": residual == "relative"}
+
+
 def predict_bundle(regressors, features: np.ndarray) -> np.ndarray:
     """Stack the per-target predictions of float32 features, shape (rows, 4)."""
     x = np.ascontiguousarray(features, dtype=np.float32)
@@ -436,6 +444,7 @@ class XgbEstimator:
         self.kind, self.regressors, meta = load_xgb_bundle(path)
         if self.kind not in ("hybrid", "paper"):
             raise UserError(f"{path}: key 'kind' = {self.kind!r}; expected 'hybrid' or 'paper'")
+        self._correction = hybrid_correction(meta) if self.kind == "hybrid" else {}
         self.window_length = int(meta["window_length"])
         self.sample_time_s = float(meta["sample_time_s"])
         self.noise_std_um = float(meta.get("noise_std_um", 1e-3) if noise_std_um is None else noise_std_um)
@@ -450,7 +459,8 @@ class XgbEstimator:
 
     def predict(self, history: np.ndarray) -> np.ndarray:
         """Estimates of windows ``[N, L, 2]``, shape (N, 4)."""
-        return predict_windows(self.kind, self.regressors, history, self.sample_time_s, self.noise_std_um)
+        return predict_windows(self.kind, self.regressors, history, self.sample_time_s, self.noise_std_um,
+                               **self._correction)
 
     def update(self, y_um: float, v_volt: float) -> PlantModel | None:
         hist = self._history
@@ -462,12 +472,20 @@ class XgbEstimator:
         return self._estimate
 
 
-def predict_windows(kind: str, regressors, history, sample_time_s: float, noise_std_um: float):
-    """Reference prediction of the hybrid (LS + trees) or paper (mean of row predictions)."""
+def predict_windows(kind: str, regressors, history, sample_time_s: float, noise_std_um: float,
+                    blend: float = 1.0, relative: bool = False):
+    """Reference prediction of the hybrid (LS + trees) or paper (mean of row predictions).
+
+    Hybrid: ``ls + blend * trees`` or, ``relative``, ``ls + blend * |ls| * trees`` (the bundle's
+    keys ``blend`` and ``residual``; see :func:`hybrid_correction`).
+    """
     history = np.asarray(history)
     if kind == "hybrid":
         features, params_ls = hybrid_features(history, sample_time_s, noise_std_um)
-        return params_ls + predict_bundle(regressors, features.astype(np.float32)).astype(np.float64)
+        trees = predict_bundle(regressors, features.astype(np.float32)).astype(np.float64)
+        if relative:
+            trees = trees * np.abs(params_ls)
+        return params_ls + trees * float(blend)
     from cosim.estimator_data import paper_features
 
     h32 = np.asarray(history, np.float32)

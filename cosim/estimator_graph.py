@@ -333,17 +333,27 @@ def build_ls_graph(window_length: int, sample_time_s: float, noise_std_um: float
 
 
 def build_hybrid_graph(window_length: int, sample_time_s: float, noise_std_um: float,
-                       tree_models, training_range: dict):
-    """LS stage, then per-target converted trees predicting the residual, added to the LS fit."""
+                       tree_models, training_range: dict, blend: float = 1.0, relative: bool = False):
+    """LS stage, then per-target converted trees predicting the residual, added to the LS fit.
+
+    ``relative=False``: ``params = ls + blend * trees`` (trees predict ``true - ls``);
+    ``relative=True``: ``params = ls + blend * |ls| * trees`` (trees predict the clipped relative
+    error ``(true - ls) / |ls|``).  ``blend`` is the shrinkage fitted on the validation runs.
+    """
     b = _Builder()
     ls = _ls_stage(b, "history", "noise_std_um", window_length, sample_time_s)
     features = _hybrid_features(b, ls)
-    residual = b.op("Concat", *_tree_outputs(b, tree_models, features), axis=1)
-    params = b.op("Add", ls["params"], b.op("Cast", residual, to=11))
-    text = LS_FEATURE_TEXT + "; plus XGBoost residual (one model per target) on features " + \
-        ", ".join(HYBRID_FEATURES)
+    residual = b.op("Cast", b.op("Concat", *_tree_outputs(b, tree_models, features), axis=1), to=11)
+    if relative:
+        residual = b.op("Mul", residual, b.op("Abs", ls["params"]))
+    residual = b.op("Mul", residual, b.d(float(blend)))
+    params = b.op("Add", ls["params"], residual)
+    form = "blend * |LS| * relative" if relative else "blend * absolute"
+    text = LS_FEATURE_TEXT + f"; plus {form} XGBoost residual (one model per target, blend {float(blend):g}) " \
+        "on features " + ", ".join(HYBRID_FEATURES)
     meta = base_metadata("xgb-hybrid", window_length, sample_time_s, text, training_range,
-                         {"noise_std_um_default": noise_std_um})
+                         {"noise_std_um_default": noise_std_um, "hybrid_blend": repr(float(blend)),
+                          "hybrid_residual": "relative" if relative else "absolute"})
     return _finish(b, window_length, params, True, meta, noise_std_um)
 
 

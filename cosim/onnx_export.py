@@ -89,7 +89,8 @@ def _session(model):
 def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0):
     """Build the ONNX models and check parity; returns ``({file: model}, parity report)``."""
     from cosim import estimator_graph as eg
-    from cosim.estimation import ls_fit_windows, load_xgb_bundle, predict_bundle, predict_windows
+    from cosim.estimation import (hybrid_correction, load_xgb_bundle, ls_fit_windows, predict_bundle,
+                                  predict_windows)
 
     paper_kind, paper_regs, paper_doc = load_xgb_bundle(models_dir / "estimator_paper_xgb.json")
     hybrid_kind, hybrid_regs, hybrid_doc = load_xgb_bundle(models_dir / "estimator_hybrid_xgb.json")
@@ -104,7 +105,8 @@ def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0):
     hybrid_trees = eg.convert_tree_models(hybrid_regs, len(eg.HYBRID_FEATURES))
     models = {
         "estimator_paper.onnx": eg.build_paper_graph(3, t_s, paper_trees, paper_doc.get("training_range", {})),
-        "estimator_xgb.onnx": eg.build_hybrid_graph(L, t_s, noise, hybrid_trees, training_range),
+        "estimator_xgb.onnx": eg.build_hybrid_graph(L, t_s, noise, hybrid_trees, training_range,
+                                                    **hybrid_correction(hybrid_doc)),
         "estimator_ls.onnx": eg.build_ls_graph(L, t_s, noise, training_range),
     }
     history = parity_windows(n_windows, seed, L, t_s, noise)
@@ -116,7 +118,7 @@ def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0):
     report["plausible_windows"] = int(ok.sum())
     report["ls_max_rel_error"] = _relative_error(ls_out[ok].astype(np.float64), ls_ref[ok], floor)
     report["ls_max_rel_error_all_windows"] = _relative_error(ls_out.astype(np.float64), ls_ref, floor)
-    hy_ref = predict_windows("hybrid", hybrid_regs, history, t_s, noise)
+    hy_ref = predict_windows("hybrid", hybrid_regs, history, t_s, noise, **hybrid_correction(hybrid_doc))
     hy_out = _session(models["estimator_xgb.onnx"]).run(["params"], {"history": history})[0]
     report["hybrid_max_rel_error"] = _relative_error(hy_out[ok].astype(np.float64), hy_ref[ok], floor)
     report["hybrid_max_rel_error_all_windows"] = _relative_error(hy_out.astype(np.float64), hy_ref, floor)

@@ -32,7 +32,20 @@ from cosim.paths import MODELS_DIR
 COMMAND_HELP = "generate estimator data, grid-search and train the XGBoost estimators, report"
 
 PAPER_GRID = {"learning_rate": (0.1, 0.2, 0.4), "n_estimators": (50, 100), "max_leaves": (8, 16)}
-HYBRID_PARAMS = {"learning_rate": 0.1, "n_estimators": 200, "max_leaves": 8}
+#: Hybrid trees: shallow, strongly regularised, subsampled; rounds by early stopping on the
+#: validation runs; the grid below is searched on those runs (never on the held-out sets).
+HYBRID_PARAMS = {"learning_rate": 0.05, "max_depth": 3, "reg_lambda": 10.0, "subsample": 0.8}
+HYBRID_GRID = {"min_child_weight": (20.0, 200.0), "max_depth": (2, 3)}
+HYBRID_MAX_ROUNDS = 2000
+HYBRID_EARLY_STOPPING = 50
+#: Residual target: relative error (true - LS) / |LS| clipped to +-RELATIVE_CLIP (the raw
+#: residual is heavy-tailed: a poorly excited window's LS estimate is off by orders of magnitude,
+#: and squared loss on those rows put large leaf values on well-estimated windows).
+RELATIVE_CLIP = 0.05
+#: Shrinkage of the correction, fitted on the validation runs (mean nu-gap), smallest on ties.
+BLEND_GRID = tuple(np.round(np.linspace(0.0, 1.0, 11), 2))
+#: Fraction of the training runs (whole runs) kept aside for validation.
+HYBRID_VALID_FRACTION = 0.2
 WINDOW_LENGTH = 1000
 NOISE_LEVELS_UM = (1e-4, 1e-3, 1e-2)
 WINDOW_LENGTHS = (50, 100, 200, 500, 1000)
@@ -113,29 +126,109 @@ def train_paper(data, seed: int, grid: dict, progress: bool = True):
 
 
 def hybrid_training_set(runs, window_length: int, starts, noise_std_um: float):
-    """Features and residual targets ``true - LS`` of windows at the given starts of each run."""
+    """Windows at the given starts of each run: features, LS estimates, true params, coeffs."""
     from cosim.estimation import hybrid_features
 
     from cosim.estimator_data import history_windows
 
-    feats, resid = [], []
+    feats, ls, true, coeffs = [], [], [], []
     for start in starts:
         history = history_windows(runs, window_length, start)
         f, params_ls = hybrid_features(history, runs.sample_time_s, noise_std_um)
         feats.append(f)
-        resid.append(runs.params - params_ls)
-    return np.vstack(feats).astype(np.float32), np.vstack(resid)
+        ls.append(params_ls)
+        true.append(runs.params)
+        coeffs.append(runs.coeffs)
+    return (np.vstack(feats).astype(np.float32), np.vstack(ls), np.vstack(true), np.vstack(coeffs))
 
 
-def train_hybrid(runs, window_length, starts, noise_std_um, seed, params):
-    """One XGBoost residual model per target on windows of the training runs."""
-    x, r = hybrid_training_set(runs, window_length, starts, noise_std_um)
+def relative_target(true: np.ndarray, ls: np.ndarray) -> np.ndarray:
+    """The trees' target: ``(true - ls) / |ls|`` clipped to +-:data:`RELATIVE_CLIP`."""
+    scale = np.maximum(np.abs(ls), 1e-300)
+    return np.clip((true - ls) / scale, -RELATIVE_CLIP, RELATIVE_CLIP)
+
+
+def _hybrid_regressor(seed: int, n_estimators: int, early_stopping: int | None, **params):
+    xgb = _xgb()
+    return xgb.XGBRegressor(
+        tree_method="hist", grow_policy="depthwise", nthread=1, random_state=seed,
+        objective="reg:squarederror", n_estimators=n_estimators, early_stopping_rounds=early_stopping,
+        **params,
+    )
+
+
+def _split_runs(runs, fraction: float, seed: int):
+    """(train, validation) by whole runs, a seeded permutation."""
+    from cosim.estimator_data import RunSet
+
+    order = np.random.default_rng([seed, 31]).permutation(runs.n_runs)
+    n_va = max(1, int(round(fraction * runs.n_runs)))
+
+    def take(idx):
+        idx = np.sort(idx)
+        return RunSet(runs.y_um[idx], runs.v_volt[idx], runs.coeffs[idx], runs.kinds[idx],
+                      runs.noise_std_um, runs.sample_time_s)
+
+    return take(order[n_va:]), take(order[:n_va])
+
+
+def train_hybrid(runs, window_length, starts, noise_std_um, seed, params, grid=None,
+                 max_rounds=HYBRID_MAX_ROUNDS, valid_starts=None):
+    """One XGBoost model per target on the clipped relative residual of the LS fit.
+
+    The training runs are split by whole runs into train and validation (
+    :data:`HYBRID_VALID_FRACTION`).  On the validation runs: the rounds of each target (early
+    stopping), the grid point (mean nu-gap of ``ls + |ls| * trees``) and the blend factor
+    (:data:`BLEND_GRID`, smallest on ties).  The final models are refitted on the train part with
+    the chosen rounds (no early-stopping state in the shipped models).
+
+    Returns
+    -------
+    regressors : list of 4 XGBRegressor
+    n_rows : int
+        Training windows.
+    info : dict
+        ``blend``, ``params``, ``rounds``, ``grid_scores``, ``validation`` (mean nu-gaps of LS,
+        full correction and blended correction on the validation windows), ``validation_windows``.
+    """
+    grid = HYBRID_GRID if grid is None else grid
+    tr, va = _split_runs(runs, HYBRID_VALID_FRACTION, seed)
+    x, ls, true, _ = hybrid_training_set(tr, window_length, starts, noise_std_um)
+    xv, lsv, truev, cv = hybrid_training_set(va, window_length, valid_starts or starts, noise_std_um)
+    r, rv = relative_target(true, ls), relative_target(truev, lsv)
+
+    def corrected(pred, blend):
+        return lsv + blend * np.abs(lsv) * pred
+
+    combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
+    best, grid_scores = None, []
+    for combo in combos:
+        p = {**params, **combo}
+        rounds, pred = [], []
+        for t in range(4):
+            reg = _hybrid_regressor(seed, max_rounds, HYBRID_EARLY_STOPPING, **p)
+            reg.fit(x, r[:, t], eval_set=[(xv, rv[:, t])], verbose=False)
+            rounds.append(int(reg.best_iteration) + 1)
+            pred.append(reg.predict(xv, iteration_range=(0, rounds[-1])))
+        pred = np.column_stack(pred).astype(np.float64)
+        score = mean_nugap(corrected(pred, 1.0), cv)
+        grid_scores.append({"params": combo, "rounds": rounds, "validation_nugap_full": score})
+        if best is None or score < best[0]:
+            best = (score, p, rounds, pred)
+    score, p, rounds, pred = best
+    blend_scores = {float(a): mean_nugap(corrected(pred, a), cv) for a in BLEND_GRID}
+    blend = min(blend_scores, key=lambda a: (blend_scores[a], a))
     regs = []
     for t in range(4):
-        reg = _regressor(seed, **params)
+        reg = _hybrid_regressor(seed, rounds[t], None, **p)
         reg.fit(x, r[:, t])
         regs.append(reg)
-    return regs, x.shape[0]
+    info = {"blend": blend, "params": p, "rounds": rounds, "grid_scores": grid_scores,
+            "blend_scores": {f"{a:g}": g for a, g in blend_scores.items()},
+            "validation": {"ls": blend_scores[0.0], "full": blend_scores[1.0], "blended": blend_scores[blend]},
+            "train_windows": int(x.shape[0]), "validation_windows": int(xv.shape[0]),
+            "validation_runs": int(va.n_runs), "relative_clip": RELATIVE_CLIP}
+    return regs, x.shape[0], info
 
 
 # ----------------------------------------------------------------------------------------------
@@ -187,8 +280,10 @@ def _run_graph(session, history, noise_std_um=None):
 class _Graphs:
     """ONNX graphs of every estimator at any window length (built on demand, cached)."""
 
-    def __init__(self, paper_regs, hybrid_regs, sample_time_s, noise_std_um, training_range):
+    def __init__(self, paper_regs, hybrid_regs, sample_time_s, noise_std_um, training_range, correction=None):
         from cosim import estimator_graph as eg
+
+        self.correction = dict(correction or {})
 
         self.eg = eg
         self.paper_trees = eg.convert_tree_models(paper_regs, 5)
@@ -205,7 +300,7 @@ class _Graphs:
                 m = eg.build_ls_graph(window_length, self.sample_time_s, self.noise_std_um, self.training_range)
             elif kind == "hybrid":
                 m = eg.build_hybrid_graph(window_length, self.sample_time_s, self.noise_std_um,
-                                          self.hybrid_trees, self.training_range)
+                                          self.hybrid_trees, self.training_range, **self.correction)
             else:
                 m = eg.build_paper_graph(window_length, self.sample_time_s, self.paper_trees,
                                          self.training_range)
@@ -319,7 +414,8 @@ def latencies(graphs, paper_regs, hybrid_regs, runs, window_length, repeats=300)
         session.run(["params"], feeds)
         out[label] = _median_us(lambda: session.run(["params"], feeds), repeats)
     out["native xgb hybrid (numpy features + 4 boosters)"] = _median_us(
-        lambda: predict_windows("hybrid", hybrid_regs, h, runs.sample_time_s, runs.noise_std_um), repeats)
+        lambda: predict_windows("hybrid", hybrid_regs, h, runs.sample_time_s, runs.noise_std_um,
+                                **graphs.correction), repeats)
     row = np.ascontiguousarray(h3[0, :, 0][::-1].tolist() + h3[0, 1:, 1][::-1].tolist(), np.float32)[None]
     out["native xgb paper (one row, 4 boosters)"] = _median_us(lambda: predict_bundle(paper_regs, row), repeats)
     return out
@@ -332,10 +428,12 @@ def latencies(graphs, paper_regs, hybrid_regs, runs, window_length, repeats=300)
 def _config(quick: bool) -> dict:
     if quick:
         return dict(paper_rows=6000, grid={"learning_rate": (0.4,), "n_estimators": (20,), "max_leaves": (16,)},
-                    n_train_runs=90, n_eval_runs=30, hybrid_starts=(0, 500), train_samples=1500,
-                    hybrid_params={"learning_rate": 0.1, "n_estimators": 30, "max_leaves": 8})
-    return dict(paper_rows=100_000, grid=PAPER_GRID, n_train_runs=600, n_eval_runs=150,
-                hybrid_starts=(0, 500, 1000), train_samples=2000, hybrid_params=HYBRID_PARAMS)
+                    n_train_runs=120, n_eval_runs=30, hybrid_starts=(0, 500), train_samples=1500,
+                    hybrid_params=HYBRID_PARAMS, hybrid_grid={"min_child_weight": (20.0,), "max_depth": (3,)},
+                    hybrid_max_rounds=100)
+    return dict(paper_rows=100_000, grid=PAPER_GRID, n_train_runs=1500, n_eval_runs=150,
+                hybrid_starts=(0, 250, 500, 750, 1000), train_samples=2000, hybrid_params=HYBRID_PARAMS,
+                hybrid_grid=HYBRID_GRID, hybrid_max_rounds=HYBRID_MAX_ROUNDS)
 
 
 def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = True,
@@ -364,8 +462,10 @@ def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = Tr
     train_plants = ed.sample_plant_population(rng_h, cfg["n_train_runs"], nominal)
     train_runs = ed.generate_runs(train_plants, ed.cycle_kinds(ed.TRAIN_INPUT_KINDS, cfg["n_train_runs"]),
                                   cfg["train_samples"], rng_h, sample_time_s=sample_time_s, noise_std_um=noise)
-    hybrid_regs, hybrid_rows = train_hybrid(train_runs, WINDOW_LENGTH, cfg["hybrid_starts"], noise, seed,
-                                            cfg["hybrid_params"])
+    hybrid_regs, hybrid_rows, hybrid_info = train_hybrid(
+        train_runs, WINDOW_LENGTH, cfg["hybrid_starts"], noise, seed, cfg["hybrid_params"],
+        cfg["hybrid_grid"], cfg["hybrid_max_rounds"])
+    correction = {"blend": hybrid_info["blend"], "relative": True}
     hybrid_time_s = time.perf_counter() - t0
 
     spread = ed.DEFAULT_SPREAD
@@ -385,14 +485,17 @@ def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = Tr
     from cosim.estimator_graph import HYBRID_FEATURES
 
     hybrid_doc = _bundle("hybrid", hybrid_regs, HYBRID_FEATURES, WINDOW_LENGTH, sample_time_s, noise,
-                         {"params": cfg["hybrid_params"], "seed": seed, "training_range": training_range})
+                         {"params": hybrid_info["params"], "rounds": hybrid_info["rounds"], "seed": seed,
+                          "training_range": training_range, "residual": "relative",
+                          "relative_clip": RELATIVE_CLIP, "blend": hybrid_info["blend"]})
     summary = {"seed": seed, "quick": quick, "paper_best": best,
                "paper_grid_scores": [{"params": p, "score": s} for p, s in scores],
                "training_time_s": {"paper_grid_search": paper_time_s, "hybrid": hybrid_time_s},
-               "hybrid_training_windows": hybrid_rows, "training_range": training_range}
+               "hybrid_training_windows": hybrid_rows, "hybrid_selection": hybrid_info,
+               "training_range": training_range}
     if report:
         summary.update(evaluate(seed, cfg, nominal, identified, paper_regs, hybrid_regs, paper_data,
-                                sample_time_s, noise, training_range))
+                                sample_time_s, noise, training_range, correction))
     _write_json(out_dir / "estimator_paper_xgb.json", paper_doc)
     _write_json(out_dir / "estimator_hybrid_xgb.json", hybrid_doc)
     if report:
@@ -402,13 +505,13 @@ def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = Tr
 
 
 def evaluate(seed, cfg, nominal, identified, paper_regs, hybrid_regs, paper_data, sample_time_s, noise,
-             training_range) -> dict:
+             training_range, correction=None) -> dict:
     """Every estimator on the held-out sets; noise and window sweeps; latencies."""
     from cosim import estimator_data as ed
 
     splits = ed.make_splits(seed + 1, nominal, identified, n_train_runs=1, n_eval_runs=cfg["n_eval_runs"],
                             n_samples=1000, sample_time_s=sample_time_s, noise_std_um=noise)
-    graphs = _Graphs(paper_regs, hybrid_regs, sample_time_s, noise, training_range)
+    graphs = _Graphs(paper_regs, hybrid_regs, sample_time_s, noise, training_range, correction)
     nominal_params = np.array(nominal.poles_zero_gain())
     average_params = paper_data.y_train.mean(axis=0)
     tables = {
@@ -416,10 +519,10 @@ def evaluate(seed, cfg, nominal, identified, paper_regs, hybrid_regs, paper_data
         "heldout_inputs": evaluate_set(splits.heldout_inputs, graphs, nominal_params, average_params),
         "identified_sweep": evaluate_set(splits.identified, graphs, nominal_params, average_params),
     }
-    default = _pick_default(tables)
     return {
         "tables": tables,
-        "default_estimator": default,
+        "default_estimator": "ls",
+        "hybrid_better_on_both_heldout_sets": _hybrid_better_on_both(tables),
         "noise_sweep": {"heldout_plants": noise_sweep(splits.heldout_plants, graphs, nominal_params, seed),
                         "heldout_inputs": noise_sweep(splits.heldout_inputs, graphs, nominal_params, seed)},
         "window_sweep": {"heldout_plants": window_sweep(splits.heldout_plants, graphs),
@@ -444,13 +547,14 @@ def _per_kind(splits, graphs) -> dict:
     return out
 
 
-def _pick_default(tables) -> str:
-    """'ls' or 'hybrid': the smaller mean over both held-out sets after 1 s."""
-    score = {
-        kind: np.mean([tables[s][label]["1 s"] for s in ("heldout_plants", "heldout_inputs")])
-        for kind, label in (("ls", "default (LS)"), ("hybrid", "xgb hybrid"))
-    }
-    return min(score, key=score.get)
+def _hybrid_better_on_both(tables) -> bool:
+    """Whether the hybrid beats the LS after 1 s on both held-out sets.
+
+    Recorded only: the default stays the LS graph (the C controller FMU mirrors it); switching
+    it is a separate decision.
+    """
+    return bool(all(tables[s]["xgb hybrid"]["1 s"] < tables[s]["default (LS)"]["1 s"]
+                    for s in ("heldout_plants", "heldout_inputs")))
 
 
 def _write_json(path: Path, doc) -> None:
@@ -480,7 +584,14 @@ def format_table(summary: dict) -> str:
     lines.append(f"paper grid picks {summary['paper_best']}")
     lines.append("single-window latency (median, us): " +
                  ", ".join(f"{k} {v:.1f}" for k, v in summary["latency_us"].items()))
-    lines.append(f"default estimator by the table: {summary['default_estimator']}")
+    sel = summary.get("hybrid_selection", {})
+    if sel:
+        v = sel["validation"]
+        lines.append(f"hybrid (chosen on {sel['validation_runs']} validation runs): {sel['params']}, rounds "
+                     f"{sel['rounds']}, blend {sel['blend']:g}; validation nu-gap LS {v['ls']:.6f}, "
+                     f"full correction {v['full']:.6f}, blended {v['blended']:.6f}")
+    lines.append(f"default estimator: {summary['default_estimator']} (hybrid better on both held-out sets: "
+                 f"{summary.get('hybrid_better_on_both_heldout_sets')})")
     return "\n".join(lines)
 
 
