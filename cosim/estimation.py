@@ -691,16 +691,28 @@ class EstimateGuard:
         self.accepted_count = 0
 
     def plausible(self, model: PlantModel) -> bool:
-        """Real, strictly negative poles, positive gain, finite, nu-gap to G0 within the limit."""
+        """Real, strictly negative poles, positive gain, a zero in the open left half plane,
+        finite coefficients, nu-gap to G0 within the limit.
+
+        The zero is checked because the controllers are adapted through ``C G0 / G_est``: a
+        zero at or right of the origin would become an unstable (or integrating) controller
+        pole.  Coefficients so large that their products overflow are refused, not computed.
+        """
         from cosim.gap import nugap_second_order
 
         values = (model.b1, model.b0, model.a1, model.a0)
         if not all(math.isfinite(x) for x in values):
             return False
-        if model.b1 <= 0 or model.a1 <= 0 or model.a0 <= 0 or model.a1 * model.a1 < 4 * model.a0:
-            return False  # gain k = b1 <= 0, or a pole >= 0, or complex poles
-        gap = float(nugap_second_order(model.b1, model.b0, model.a1, model.a0, self.nominal))
-        return gap <= self.max_nugap
+        discriminant = model.a1 * model.a1 - 4 * model.a0
+        if not math.isfinite(discriminant) or discriminant < 0:
+            return False  # complex poles, or coefficients beyond float range
+        if model.b1 <= 0 or model.b0 <= 0 or model.a1 <= 0 or model.a0 <= 0:
+            return False  # gain k = b1 <= 0, a zero z = -b0/b1 >= 0, or a pole >= 0
+        try:
+            gap = float(nugap_second_order(model.b1, model.b0, model.a1, model.a0, self.nominal))
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+            return False
+        return math.isfinite(gap) and gap <= self.max_nugap
 
     def accept(self, model: PlantModel | None) -> PlantModel | None:
         """``model`` if plausible (it becomes ``last_good``), else None (counted as rejected)."""

@@ -259,9 +259,16 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
         record.rejected_estimates += 1
     if accepted is None:
         return
-    controller.set_model(accepted)
-    if prefilter is not None:
-        prefilter.set_model(accepted, *controller.gains)
+    try:
+        controller.set_model(accepted)
+        if prefilter is not None:
+            prefilter.set_model(accepted, *controller.gains)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        # an estimate the guard let through but the adaptation cannot use: keep the last model
+        record.rejected_estimates += 1
+        if not record.first_estimator_error:
+            record.first_estimator_error = f"adaptation to {accepted}: {exc}"
+        return
     record.model_updates += 1
     model_changes.append((k, model_pzk(accepted)))
 

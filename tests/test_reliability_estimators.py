@@ -300,12 +300,6 @@ def test_nan_and_implausible_estimates_are_rejected_counted_and_never_used(tmp_p
                                       nominal_run(tmp_path).timeseries["v_volt"])
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "cosim/estimation.py EstimateGuard.plausible: a finite model with huge coefficients "
-    "(1e308) passes the a1*a1 < 4*a0 check (inf < inf is False) and nugap_second_order raises "
-    "numpy.linalg.LinAlgError (eigvals of a non-finite companion matrix); cosim/master.py "
-    "_feed_estimator calls guard.accept outside its try, so the whole run crashes with a "
-    "traceback instead of rejecting the estimate"))
 def test_estimate_with_overflowing_coefficients_is_rejected_not_a_crash(tmp_path, monkeypatch):
     assert EstimateGuard(G0, guard_threshold()).plausible(HUGE) is False
     result, metrics, _ = run_with(tmp_path, monkeypatch, CyclingEstimator([HUGE]))
@@ -387,3 +381,14 @@ def test_simulate_takes_any_estimator_object_and_guards_it(tmp_path):
     with pytest.raises(UserError, match="estimation.enabled is false"):
         runner.simulate(scenario(tmp_path, enabled=False, name="off"),
                         estimator=CyclingEstimator(IMPLAUSIBLE))
+
+
+def test_estimate_with_a_right_half_plane_zero_is_rejected_before_adaptation(tmp_path,
+                                                                             monkeypatch):
+    """C_est = C G0 / G_est would put G_est's zero among the controller's poles."""
+    rhp_zero = PlantModel(name="rhp zero", b1=148.9, b0=-3.2e5, a1=521.3, a0=4.5e4)
+    assert rhp_zero.is_stable()
+    assert EstimateGuard(G0, 10.0).plausible(rhp_zero) is False  # even with no gap limit
+    result, metrics, _ = run_with(tmp_path, monkeypatch, CyclingEstimator([rhp_zero]))
+    assert result.complete and metrics["rejected_estimates"] == UPDATES
+    assert metrics["model_updates"] == 0
