@@ -240,6 +240,14 @@ class FmuPlant:
             raise ValueError(f"FmuPlant.{method}() after close()")
 
     def _callbacks(self):
+        """FMI callbacks with this plant's own logger, kept alive with the plant.
+
+        fmpy's ``addLoggerProxy`` is not used: it keeps ONE logger for the whole process, so a
+        plant's logger installed there would receive every other FMU's messages and, once the
+        plant is gone, leave fmpy calling freed memory.  Our FMU passes its message as the
+        format with '%' doubled (fmus/common/fmi2Functions.c), so a plain callback gets the text;
+        a foreign FMU's arguments are not expanded (its format string is what is kept).
+        """
         from fmpy.fmi2 import (
             fmi2CallbackAllocateMemoryTYPE,
             fmi2CallbackFreeMemoryTYPE,
@@ -247,13 +255,11 @@ class FmuPlant:
             fmi2CallbackLoggerTYPE,
         )
         from fmpy import calloc, free
-        from fmpy.logging import addLoggerProxy
-        from ctypes import byref
 
         self.__dict__.setdefault("_log_count", 0)  # also for instances made by __new__ (tests)
 
         def logger(env, instance_name, status, category, message):
-            self._messages.append(message.decode("utf-8", "replace"))
+            self._messages.append(message.decode("utf-8", "replace").replace("%%", "%"))
             del self._messages[:-20]
             self._log_count += 1
 
@@ -261,7 +267,6 @@ class FmuPlant:
         callbacks.logger = fmi2CallbackLoggerTYPE(logger)
         callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
         callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
-        addLoggerProxy(byref(callbacks))
         self._callbacks_ref = callbacks  # keep the ctypes objects alive
         return callbacks
 

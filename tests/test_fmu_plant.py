@@ -275,3 +275,51 @@ def test_libcosim_steps_the_same_fmu_to_the_same_y_as_fmpy(fmu):
             y_fmpy.append(plant.read().y_um)
     assert _rel_err(y_cosim, np.array(y_fmpy)) < 1e-12
     del execution, slave, observer, manipulator
+
+
+LOGGER_LIFETIME_SCRIPT = r"""
+import gc, math, sys
+from fmpy import extract, read_model_description
+from fmpy.fmi2 import FMU2Slave
+from cosim.components import PlantConfig
+from cosim.fmu_plant import FmuPlant
+from cosim.plants import load_plant_set
+
+fmu = sys.argv[1]
+plant = FmuPlant(PlantConfig(plants=load_plant_set().identified), fmu_path=fmu)
+try:
+    plant.step(math.nan, 1e-3)
+except ValueError as exc:
+    print("plant message:", exc)
+plant.close()
+del plant
+gc.collect()
+# another FMU instance with fmpy's default callbacks logs after the plant is gone
+md = read_model_description(fmu)
+s = FMU2Slave(guid=md.guid, unzipDirectory=extract(fmu), modelIdentifier="pzt_stage",
+              instanceName="other")
+s.instantiate(); s.setupExperiment(startTime=0.0)
+s.enterInitializationMode(); s.exitInitializationMode()
+v_ref = next(v.valueReference for v in md.modelVariables if v.name == "v")
+try:
+    s.setReal([v_ref], [math.inf])  # refused, logged through fmpy's default (proxy) logger
+except Exception:
+    print("other refused")
+"""
+
+
+@pytest.mark.slow
+def test_a_closed_plant_leaves_fmpy_logging_intact(fmu):
+    """FmuPlant keeps its logger to itself: no process-wide logger that dangles once it is gone
+    (fmpy's addLoggerProxy holds one logger for the whole process)."""
+    import subprocess
+    import sys
+
+    done = subprocess.run([sys.executable, "-c", LOGGER_LIFETIME_SCRIPT, str(fmu)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, (done.returncode, done.stderr[-2000:])
+    lines = done.stdout.splitlines()
+    assert any(line.startswith("plant message:") and "input v = nan refused" in line
+               for line in lines), lines
+    assert any(line.startswith("[ERROR]") and "inf" in line for line in lines), lines
+    assert lines[-1] == "other refused", lines

@@ -46,6 +46,7 @@
 #define MASK_fmi2GetStatus (StepComplete | StepInProgress | StepFailed | Terminated)
 
 #define SERIAL_MAGIC 0x707a7453u /* "Stzp" */
+#define LOG_MESSAGE_SIZE 512
 
 typedef struct {
     uint32_t magic;
@@ -59,17 +60,28 @@ typedef struct {
 
 /* ---- logging ---- */
 
+/* The FMI 2 logger takes a printf format and arguments.  The message is passed as the format
+ * with every '%' doubled and no arguments, so a logger that formats (a C master, fmpy's
+ * proxy) and a plain callback that cannot read variadic arguments (a Python ctypes function)
+ * both receive the text; the latter sees "%%" for "%". */
 static void fmi2Log(void *environment, const char *instanceName, Status status,
                     const char *category, const char *message) {
     Fmi2Instance *w = (Fmi2Instance *)environment;
-    if (w && w->callbacks.logger)
-        w->callbacks.logger(w->callbacks.componentEnvironment, instanceName,
-                            (fmi2Status)status, category, "%s", message);
+    if (!w || !w->callbacks.logger) return;
+    char format[2 * LOG_MESSAGE_SIZE + 1];
+    size_t j = 0;
+    for (size_t i = 0; message[i] != '\0' && j + 2 < sizeof format; i++) {
+        if (message[i] == '%') format[j++] = '%';
+        format[j++] = message[i];
+    }
+    format[j] = '\0';
+    w->callbacks.logger(w->callbacks.componentEnvironment, instanceName, (fmi2Status)status,
+                        category, format);
 }
 
 static void logV(ModelInstance *comp, Status status, const char *category, const char *format,
                  va_list args) {
-    char message[512];
+    char message[LOG_MESSAGE_SIZE];
     vsnprintf(message, sizeof message, format, args);
     if (comp->log) comp->log(comp->environment, comp->instanceName, status, category, message);
 }
