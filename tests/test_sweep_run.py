@@ -117,6 +117,23 @@ def test_resume_after_interrupt_runs_only_the_missing_cases(tmp_path, capsys):
     assert all(r["status"] == "ok" for r in after.values())
 
 
+def truncated_binary_fmu(tmp_path):
+    """The plant FMU with its shared library cut to its first 4 KiB (ELF header intact)."""
+    import zipfile
+
+    from cosim.fmu_build import build_plant_fmu
+
+    good = build_plant_fmu(tmp_path / "good_fmu")
+    broken = tmp_path / "truncated.fmu"
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(broken, "w") as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename.endswith(".so"):
+                data = data[:4096]
+            dst.writestr(item, data)
+    return broken
+
+
 def test_failing_cases_are_recorded_and_redone_on_resume(tmp_path, capsys):
     text = """
 base = "base.toml"
@@ -133,18 +150,20 @@ base = "base.toml"
     assert statuses == ["diverged", "ok"]
     diverged = next(r for r in first.values() if r["status"] == "diverged")
     assert diverged["error"] and diverged["error"] in rows[2]
-    # Raising inside the runner: a plant FMU that does not exist.
+    # Raising inside the runner: a plant FMU that passes the gate (a well-formed archive whose
+    # binary starts with a valid ELF header) but whose library is truncated, so loading fails.
+    broken = truncated_binary_fmu(tmp_path)
     fmu_path = write(tmp_path / "fmu", f"""
 base = "base.toml"
 plant = "fmu"
 [grid]
-"plant.fmu_path" = ["{tmp_path / 'nowhere.fmu'}"]
+"plant.fmu_path" = ["{broken}"]
 """)
     fmu_out = tmp_path / "fmu_out"
     assert main(["sweep", str(fmu_path), "--out", str(fmu_out), "--workers", "1",
                  "--no-progress"]) == 0
     (failed,) = records(fmu_out).values()
-    assert failed["status"] == "error" and "nowhere.fmu" in failed["error"]
+    assert failed["status"] == "error" and failed["error"]
     summary = json.loads((fmu_out / "summary.json").read_text())
     assert summary["n_failed"] == 1 and summary["n_ok"] == 0
     # Resume redoes the failed case only.
