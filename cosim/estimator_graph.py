@@ -10,11 +10,13 @@ noise the estimator was built for; a consumer with only ``history`` gets that de
 Three graphs:
 
 - :func:`build_ls_graph` — the default estimator: a Gram matrix of lagged, centred samples
-  (Slice, Concat, ReduceMean, MatMul), a bias-compensated least-squares fit of the ARX(2,2) form (the known sensor-noise
-  variance times (rows - 1) subtracted from the y-lag diagonal; Gaussian elimination in double,
-  ONNX having no inverse op, row-vectorised: a few tensor ops per pivot), then the exact analytic map from the ZOH-discrete
-  coefficients to (p1, p2, z, k) (Log, Sqrt, Clip keep the output finite on poorly excited
-  windows).  No learned parameters.
+  (Slice, one Concat, ReduceMean, MatMul), a bias-compensated
+  least-squares fit of the ARX(2,2) form (the known sensor-noise variance times (rows - 1)
+  subtracted from the y-lag diagonal; Gaussian elimination in double, ONNX having no inverse op,
+  on whole rows: five tensor ops per pivot), then the exact analytic map from the ZOH-discrete
+  coefficients to (p1, p2, z, k), the two poles and residues as one lane pair (Log, Sqrt, Clip
+  keep the output finite on poorly excited windows).  No learned parameters.  88 nodes (was
+  102); outputs bit-identical to the previous graph (``tests/test_estimator_graph_lean.py``).
 - :func:`build_hybrid_graph` — the same LS stage, then XGBoost trees (one converted model per
   target) predicting the residual ``true - LS`` from :data:`HYBRID_FEATURES`, added on.
 - :func:`build_paper_graph` — the study's recipe: trees on ``[y(t), y(t-1), y(t-2), v(t),
@@ -97,97 +99,103 @@ class _Builder:
 
 
 def _solve_rows(b: _Builder, augmented: str, n: int) -> list[str]:
-    """Gaussian elimination without pivoting of ``[A | rhs]`` (``[N, n, n + 1]``, SPD ``A``).
+    """Gaussian elimination without pivoting of ``[A | rhs]`` (``[N, >= n, n + 1]``, SPD ``A``).
 
-    Row-vectorised: per pivot k one Div, Mul and Sub over the whole block of rows below it
-    (``m[i][j] - (m[i][k] / m[k][k]) m[k][j]`` for every i > k and j > k, the right-hand side
-    being column n), then back substitution in scalars,
-    ``x[i] = (((rhs[i] - m[i][i+1] x[i+1]) - m[i][i+2] x[i+2]) - ...) / m[i][i]``.  Every element
-    sees the same operations in the same order as the scalar elimination (and as
-    ``solveUnrolled`` in ``fmus/controller/model.c``), so the result is the same to the bit.
-    Returns the ``n`` unknowns as ``[N, 1, 1]`` tensors.
+    Only rows 0 .. n-1 of ``augmented`` are used.  Per pivot k, four tensor ops on the whole
+    width of the rows below it: ``q = rest / top`` (elementwise, the pivot row broadcast), the
+    factor column ``q[:, :, k]``, then ``rest - factor * top`` — so every element
+    ``m[i][j]`` with i > k and j > k becomes ``m[i][j] - (m[i][k] / m[k][k]) m[k][j]``, exactly as
+    in the scalar elimination; the columns j <= k of the new rows are never read again (they hold
+    whatever the same formula gives there, possibly inf or NaN, and are ignored).  Back
+    substitution in scalars, ``x[i] = (((rhs[i] - m[i][i+1] x[i+1]) - m[i][i+2] x[i+2]) - ...) /
+    m[i][i]``, on the entries of the final rows taken by one Concat and one Split.  Every element
+    sees the same operations in the same order as ``solveUnrolled`` in
+    ``fmus/controller/model.c``, so the result is the same to the bit.  Returns the ``n``
+    unknowns as ``[N, 1, 1]`` tensors.
     """
-    rows = []  # per pivot row k: [m[k][k], m[k][k+1], ..., m[k][n-1], rhs[k]] as [N, 1, 1]
-    work = augmented
+    width = n + 1
+    rows = []
+    top, rest, _ = b.split(augmented, [1, n - 1, 1], axis=1)  # the rows beyond n are dropped
     for k in range(n - 1):
-        width = n - k  # columns k+1 .. n of the block
-        top, rest = b.split(work, [1, n - k - 1], axis=1)
-        pivot, pivot_row = b.split(top, [1, width], axis=2)
-        column, rest_right = b.split(rest, [1, width], axis=2)
-        factor = b.op("Div", column, pivot)
-        work = b.op("Sub", rest_right, b.op("Mul", factor, pivot_row))
-        rows.append([pivot] + b.split(pivot_row, [1] * width, axis=2))
-    rows.append(b.split(work, [1, 1], axis=2))
+        if k > 0:
+            top, rest = b.split(rest, [1, n - 1 - k], axis=1)
+        rows.append(top)
+        factor = b.slice(b.op("Div", rest, top), [k], [k + 1], [2])
+        rest = b.op("Sub", rest, b.op("Mul", factor, top))
+    rows.append(rest)
+    m = b.split(b.op("Concat", *rows, axis=2), [1] * (n * width), axis=2)
     x = [None] * n
     for i in reversed(range(n)):
-        row = rows[i]  # row[0] = m[i][i], row[1 + j - i - 1] = m[i][j] (j > i), row[-1] = rhs
-        acc = row[-1]
+        row = m[i * width:(i + 1) * width]  # row[j] = m[i][j], row[n] = rhs[i]
+        acc = row[n]
         for j in range(i + 1, n):
-            acc = b.op("Sub", acc, b.op("Mul", row[j - i], x[j]))
-        x[i] = b.op("Div", acc, row[0])
+            acc = b.op("Sub", acc, b.op("Mul", row[j], x[j]))
+        x[i] = b.op("Div", acc, row[i])
     return x
 
 
 def _ls_stage(b: _Builder, history: str, noise_std: str, window_length: int, sample_time_s: float):
     """Bias-compensated LS ARX(2,2) fit and analytic map; returns named double tensors.
 
-    Returns a dict with ``params`` ([N, 4] double), ``y``/``v`` ([N, L, 1] double), ``phi``
-    ([N, n, 4]), ``target`` ([N, n, 1]) and ``theta`` ([N, 4, 1]).
+    Returns a dict with ``params`` ([N, 4] double), ``h`` (the window as double), ``augmented``
+    ([N, n, 5]: the regressor columns y(k-1), y(k-2), v(k-1), v(k-2), then y(k)) and ``theta``
+    (a callable building the [N, 4, 1] coefficients, for the hybrid's features only).
     """
     L = window_length
     n_rows = L - 2
     h = b.op("Cast", history, to=11)  # DOUBLE
     y = b.slice(h, [0], [1], [2])
     v = b.slice(h, [1], [2], [2])
-    y_now = b.slice(y, [2], [L], [1])
-    columns = [
-        b.slice(y, [1], [L - 1], [1]),
-        b.slice(y, [0], [L - 2], [1]),
-        b.slice(v, [1], [L - 1], [1]),
-        b.slice(v, [0], [L - 2], [1]),
-    ]
-    phi = b.op("Concat", *columns, axis=2)
-    augmented = b.op("Concat", phi, y_now, axis=2)
+    columns = [b.slice(y, [1], [L - 1], [1]), b.slice(y, [0], [L - 2], [1]),
+               b.slice(v, [1], [L - 1], [1]), b.slice(v, [0], [L - 2], [1]), b.slice(y, [2], [L], [1])]
+    augmented = b.op("Concat", *columns, axis=2)
     # Centre every column (LS with an intercept): removes the DC offset that dominates the
     # Gram's condition and makes the fit insensitive to a sensor or amplifier offset.
     centred = b.op("Sub", augmented, b.op("ReduceMean", augmented, axes=[1], keepdims=1))
     gram = b.op("MatMul", b.op("Transpose", centred, perm=[0, 2, 1]), centred)
     sigma = b.op("Cast", noise_std, to=11)
-    variance_times_rows = b.op("Mul", b.op("Mul", sigma, sigma), b.d(float(n_rows - 1)))
-    mask = np.diag([1.0, 1.0, 0.0, 0.0, 1.0])
-    compensation = b.op("Mul", variance_times_rows, b.const(mask, np.float64, "mask"))
+    # (sigma^2 (n - 1)) * mask == sigma^2 * ((n - 1) mask) exactly: the mask is 0 or 1.
+    mask = np.diag([1.0, 1.0, 0.0, 0.0, 1.0]) * float(n_rows - 1)
+    compensation = b.op("Mul", b.op("Mul", sigma, sigma), b.const(mask, np.float64, "mask"))
     ridge = b.const(np.diag([1.0, 1.0, 1.0, 1.0, 0.0]) * RIDGE_PER_ROW * n_rows, np.float64, "ridge")
     gram = b.op("Add", b.op("Sub", gram, compensation), ridge)
-    th = _solve_rows(b, b.slice(gram, [0], [4], [1]), 4)  # rows 0..3: [A | rhs = column 4]
+    th = _solve_rows(b, gram, 4)  # rows 0..3: [A | rhs = column 4]
     params = _analytic_map(b, th, sample_time_s)
-    theta = b.op("Reshape", b.op("Concat", *th, axis=1), b.const([-1, 4, 1], np.int64, "shape"))
-    return {"params": params, "y": y, "v": v, "phi": phi, "target": y_now, "theta": theta}
+
+    def theta():
+        return b.op("Reshape", b.op("Concat", *th, axis=1), b.const([-1, 4, 1], np.int64, "shape"))
+
+    return {"params": params, "h": h, "augmented": augmented, "theta": theta}
 
 
 def _analytic_map(b: _Builder, th: list[str], sample_time_s: float) -> str:
-    """ARX ``(th0, th1, th2, th3)`` of ``(th2 q + th3)/(q^2 - th0 q - th1)`` -> (p1, p2, z, k)."""
+    """ARX ``(th0, th1, th2, th3)`` of ``(th2 q + th3)/(q^2 - th0 q - th1)`` -> (p1, p2, z, k).
+
+    The two poles are computed as one ``[N, 1, 2]`` lane pair: ``th0 + (-1, +1) root`` is
+    ``(th0 - root, th0 + root)`` exactly (IEEE subtraction is addition of the negation), then
+    Clip, Log and the residues ``r = c p / (l - 1)`` per lane; ``z`` and ``k`` as before.
+    """
     th0, th1, th2, th3 = th
     disc = b.op("Add", b.op("Mul", th0, th0), b.op("Mul", b.d(4.0), th1))
     root = b.op("Sqrt", b.op("Max", disc, b.d(0.0)))
-    half = b.d(0.5)
+    signs = b.const(np.array([[[-1.0, 1.0]]]), np.float64, "signs")
     lam_lo, lam_hi = b.d(LAMBDA_MIN), b.d(LAMBDA_MAX)
-    l1 = b.op("Clip", b.op("Mul", b.op("Sub", th0, root), half), lam_lo, lam_hi)
-    l2 = b.op("Clip", b.op("Mul", b.op("Add", th0, root), half), lam_lo, lam_hi)
-    inv_t = b.d(1.0 / sample_time_s)
-    p1 = b.op("Mul", b.op("Log", l1), inv_t, hint="p1")
-    p2 = b.op("Mul", b.op("Log", l2), inv_t, hint="p2")
+    lam = b.op("Clip", b.op("Mul", b.op("Add", th0, b.op("Mul", root, signs)), b.d(0.5)), lam_lo, lam_hi)
+    poles = b.op("Mul", b.op("Log", lam), b.d(1.0 / sample_time_s), hint="poles")  # (p1, p2)
+    l1, l2 = b.split(lam, [1, 1], axis=2)
     gap = b.op("Max", b.op("Sub", l2, l1), b.d(1e-9))
     c1 = b.op("Neg", b.op("Div", b.op("Add", th3, b.op("Mul", th2, l1)), gap))
-    c2 = b.op("Sub", th2, c1)
-    one = b.d(1.0)
-    r1 = b.op("Div", b.op("Mul", c1, p1), b.op("Sub", l1, one))
-    r2 = b.op("Div", b.op("Mul", c2, p2), b.op("Sub", l2, one))
-    k = b.op("Add", r1, r2, hint="k")
+    c = b.op("Concat", c1, b.op("Sub", th2, c1), axis=2)
+    r = b.op("Div", b.op("Mul", c, poles), b.op("Sub", lam, b.d(1.0)))  # (r1, r2)
+    swapped = b.op("Gather", poles, b.const([1, 0], np.int64, "swap"), axis=2)  # (p2, p1)
+    # [[r1, r2], [r1 p2, r2 p1]] summed across lanes: (k, r1 p2 + r2 p1)
+    pairs = b.op("Concat", r, b.op("Mul", r, swapped), axis=1)
+    first, second = b.split(pairs, [1, 1], axis=2)
+    k, numerator = b.split(b.op("Add", first, second), [1, 1], axis=1)
     tiny = b.d(1e-12)
     k_safe = b.op("Where", b.op("Less", b.op("Abs", k), tiny), tiny, k)
-    z = b.op("Div", b.op("Add", b.op("Mul", r1, p2), b.op("Mul", r2, p1)), k_safe, hint="z")
-    z = b.op("Clip", z, b.d(-1e7), b.d(1e7))
-    stacked = b.op("Concat", p1, p2, z, k, axis=2)
+    z = b.op("Clip", b.op("Div", numerator, k_safe), b.d(-1e7), b.d(1e7), hint="z")
+    stacked = b.op("Concat", poles, z, k, axis=2)
     return b.op("Reshape", stacked, b.const([-1, 4], np.int64, "shape"), hint="params_ls")
 
 
@@ -199,12 +207,15 @@ def _hybrid_features(b: _Builder, ls: dict) -> str:
         var = b.op("ReduceMean", b.op("Mul", centred, centred), axes=[1, 2], keepdims=0)
         return b.op("Mul", b.op("Log", b.op("Add", var, b.d(1e-30))), b.d(0.5 / np.log(10.0)))
 
-    residual = b.op("Sub", ls["target"], b.op("MatMul", ls["phi"], ls["theta"]))
+    y = b.slice(ls["h"], [0], [1], [2])
+    v = b.slice(ls["h"], [1], [2], [2])
+    phi, target = b.split(ls["augmented"], [4, 1], axis=2)
+    residual = b.op("Sub", target, b.op("MatMul", phi, ls["theta"]()))
     residual = b.op("Sub", residual, b.op("ReduceMean", residual, axes=[1], keepdims=1))
     ms = b.op("ReduceMean", b.op("Mul", residual, residual), axes=[1, 2], keepdims=0)
     log_rms = b.op("Mul", b.op("Log", b.op("Add", ms, b.d(1e-30))), b.d(0.5 / np.log(10.0)))
     extra = [b.op("Unsqueeze", t, b.const([1], np.int64, "ax")) for t in
-             (log10_std(ls["y"]), log10_std(ls["v"]), log_rms)]
+             (log10_std(y), log10_std(v), log_rms)]
     features = b.op("Concat", ls["params"], *extra, axis=1)
     return b.op("Cast", features, to=1, hint="features")  # FLOAT
 
@@ -259,10 +270,10 @@ def _finish(b: _Builder, window_length: int, params_double_or_float: str, is_dou
             metadata: dict, noise_default_um: float | None):
     from onnx import TensorProto, checker, helper, numpy_helper
 
-    out = params_double_or_float
-    if is_double:
-        out = b.op("Cast", out, to=1)
-    b.nodes.append(helper.make_node("Identity", [out], ["params"]))
+    if is_double:  # the Cast writes the output itself (no Identity node)
+        b.nodes.append(helper.make_node("Cast", [params_double_or_float], ["params"], to=1))
+    else:
+        b.nodes.append(helper.make_node("Identity", [params_double_or_float], ["params"]))
     inputs = [helper.make_tensor_value_info("history", TensorProto.FLOAT, ["N", window_length, 2])]
     if noise_default_um is not None:
         inputs.append(helper.make_tensor_value_info("noise_std_um", TensorProto.FLOAT, [1]))
