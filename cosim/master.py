@@ -51,6 +51,9 @@ class MasterRecord:
     plant_index: np.ndarray
     model_pzk: np.ndarray
     """Predictor model in use at each sample as columns p1, p2 (rad/s), z (rad/s), k."""
+    estimate_pzk: np.ndarray
+    """The estimator's latest estimate handed to the guard (accepted or not), same columns,
+    held until the next one; NaN before the first (and without an estimator)."""
     complete: bool = True
     message: str = ""
     steps_done: int = 0
@@ -67,11 +70,18 @@ class MasterRecord:
 
 
 def model_pzk(model: PlantModel) -> tuple[float, float, float, float]:
-    """``(p1, p2, z, k)`` of a model, NaN poles when they are complex."""
-    try:
-        return model.poles_zero_gain()
-    except ValueError:
-        return math.nan, math.nan, -model.b0 / model.b1, model.b1
+    """``(p1, p2, z, k)`` of a model: NaN poles when they are complex, NaN zero when b1 = 0.
+
+    Also used on raw estimates, which may be anything a faulty estimator returns.
+    """
+    with np.errstate(all="ignore"):
+        b1, b0, a1, a0 = (float(x) for x in (model.b1, model.b0, model.a1, model.a0))
+        z = -b0 / b1 if b1 != 0.0 else math.nan
+        disc = a1 * a1 - 4.0 * a0
+        if not disc >= 0.0:  # complex poles, or NaN
+            return math.nan, math.nan, z, b1
+        root = math.sqrt(disc)
+        return (-a1 - root) / 2.0, (-a1 + root) / 2.0, z, b1
 
 
 def _allocate(steps: int, sample_time_s: float) -> MasterRecord:
@@ -81,13 +91,13 @@ def _allocate(steps: int, sample_time_s: float) -> MasterRecord:
         r_um=empty.copy(), r_filtered_um=empty.copy(), y_um=empty.copy(),
         y_true_um=empty.copy(), v_volt=empty.copy(),
         controller=np.zeros(steps, dtype=np.int64), plant_index=np.zeros(steps, dtype=np.int64),
-        model_pzk=np.full((steps, 4), np.nan),
+        model_pzk=np.full((steps, 4), np.nan), estimate_pzk=np.full((steps, 4), np.nan),
     )
 
 
 def _truncate(record: MasterRecord, steps_done: int) -> MasterRecord:
     for name in ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt", "controller",
-                 "plant_index", "model_pzk"):
+                 "plant_index", "model_pzk", "estimate_pzk"):
         setattr(record, name, getattr(record, name)[:steps_done])
     record.steps_done = steps_done
     return record
@@ -162,6 +172,7 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
     model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
+    estimates: list[tuple[int, tuple[float, float, float, float]]] = [(0, (math.nan,) * 4)]
     delayed = coupling == "delayed"
     v_held_volt = 0.0
     v_applied_volt = 0.0
@@ -201,6 +212,7 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
                 _estimator_failed(record, exc, k, sample_time_s)
                 estimate = None
             if estimate is not None and k != 0 and k % update_period_samples == 0:
+                estimates.append((k, model_pzk(estimate)))
                 _hand_on(estimate, guard, controller, prefilter, record, model_changes, k)
         r_ahead = reference_um[k: k + span]
         if filter_ahead is not None:
@@ -236,6 +248,7 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
     record.rejected_estimates += (
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
     _fill_models(record.model_pzk, model_changes)
+    _fill_models(record.estimate_pzk, estimates)
     return _truncate(record, steps_done)
 
 

@@ -261,8 +261,10 @@ def estimation_summary(result, plants, nominal, kp0, ki0) -> dict:
     first_update = np.nonzero(np.any(model != model[0], axis=1))[0]
     start = int(first_update[0]) if first_update.size else None
     after = picks >= start if start is not None else np.zeros(picks.shape, bool)
+    estimate = np.column_stack([ts["est_p1_rad_s"], ts["est_p2_rad_s"], ts["est_z_rad_s"],
+                                ts["est_k"]])
     return {
-        "t_s": ts["t_s"], "model": model, "t_gap_s": ts["t_s"][picks],
+        "t_s": ts["t_s"], "model": model, "estimate": estimate, "t_gap_s": ts["t_s"][picks],
         "gap_est": gap_est, "gap_nominal": gap_nominal, "kp": kp, "ki": ki,
         "mean_gap_est": float(np.nanmean(gap_est)), "mean_gap_nominal": float(np.nanmean(gap_nominal)),
         "first_update_s": None if start is None else float(ts["t_s"][start]),
@@ -317,10 +319,16 @@ def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path) -> None:
                                    (axes[1], 2, "z", "rad/s"), (axes[2], 3, "k", "µm/(V s)")):
         ax.plot(t, true[:, column], lw=1, label=f"{name} true")
         ax.plot(t, summary["model"][:, column], lw=1, ls="--", label=f"{name} in the predictor")
+        raw = summary["estimate"][:, column]
+        shown = np.isfinite(raw) & (np.abs(raw) < 10 * np.nanmax(np.abs(true[:, column])))
+        ax.plot(t[shown], raw[shown], ".", ms=1.5, alpha=0.5,
+                label=f"{name} estimated (raw; off scale at "
+                      f"{int(np.count_nonzero(np.isfinite(raw) & ~shown))} of "
+                      f"{int(np.count_nonzero(np.isfinite(raw)))} samples)")
         ax.set_ylabel(unit)
         ax.legend(loc="upper right", fontsize=8, ncol=2)
-    axes[0].set_title("sine 2 Hz, M.E. + C.S.: the predictor's model (accepted estimates) vs the "
-                      "true plant")
+    axes[0].set_title("sine 2 Hz, M.E. + C.S.: the predictor's model (dashed: accepted estimates), "
+                      "raw estimates (dots) and the true plant")
     tg = summary["t_gap_s"]
     axes[3].plot(tg, summary["gap_est"], lw=1,
                  label=f"δ(G_est, G_i), mean {summary['mean_gap_est']:.4f}")
@@ -440,10 +448,12 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
     else:
         first = estimation["first_update_s"]
         sections += [
-            "The curves are the model in the predictor, i.e. the last estimate the guard "
-            "accepted (the master records that, not every raw estimate); the gains are the "
-            "bank's adapted PIs, recomputed from that model with the function the supervisor "
-            "uses (`adapt_bank` with `adapt_pi`).", "",
+            "The dashed curves are the model in the predictor, i.e. the last estimate the "
+            "guard accepted (G0 until one is); the dots are the estimator's raw estimates, "
+            "accepted or not (those beyond ten times the true value's scale are counted in the "
+            "legend, not drawn); the gains are the bank's adapted PIs, recomputed from the "
+            "predictor's model with the function the supervisor uses (`adapt_bank` with "
+            "`adapt_pi`).", "",
             f"- mean δ(G_est, G_i) over the run: {estimation['mean_gap_est']:.4f}; "
             f"mean δ(G0, G_i): {estimation['mean_gap_nominal']:.4f} "
             f"(every {GAP_STRIDE} samples);",

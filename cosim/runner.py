@@ -30,7 +30,10 @@ from cosim.scenario import CONTROLLER_NAMES, Scenario, load_scenario, scenario_t
 COMMAND_HELP = "run scenario files: timeseries.csv, metrics.json and plot.png per scenario"
 
 TIMESERIES_COLUMNS = ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
-                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k")
+                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k",
+                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
+"""timeseries.csv columns: p1 .. k are the predictor's model (the last accepted estimate, G0
+before), est_p1 .. est_k the estimator's latest raw estimate, accepted or not (nan before)."""
 ONNX_ESTIMATORS = ("onnx", "onnx-xgb", "onnx-paper", "xgb")
 
 
@@ -232,6 +235,8 @@ def _result(scenario: Scenario, record) -> RunResult:
         "controller": record.controller, "plant_index": record.plant_index,
         "p1_rad_s": record.model_pzk[:, 0], "p2_rad_s": record.model_pzk[:, 1],
         "z_rad_s": record.model_pzk[:, 2], "k": record.model_pzk[:, 3],
+        "est_p1_rad_s": record.estimate_pzk[:, 0], "est_p2_rad_s": record.estimate_pzk[:, 1],
+        "est_z_rad_s": record.estimate_pzk[:, 2], "est_k": record.estimate_pzk[:, 3],
     }
     metrics = compute_metrics(scenario.reference, record.t_s, record.r_um, record.y_true_um,
                               scenario.sample_time_s)

@@ -79,7 +79,8 @@ def test_outputs_columns_and_metrics(tmp_path):
                                                       "timeseries.csv"]
     header = (folder / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert header == ["t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
-                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k"]
+                      "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k",
+                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k"]
     metrics = json.loads((folder / "metrics.json").read_text())
     for key in ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
                 "max_abs_error_um", "phase_lag_deg", "switch_count", "rejected_estimates",
@@ -151,3 +152,24 @@ def test_interrupted_run_leaves_previous_results_and_no_partial_folder(tmp_path,
     assert sorted(p.name for p in out.iterdir()) == ["long"]
     after = {p.name: p.read_bytes() for p in (out / "long").iterdir()}
     assert after == before
+
+
+def test_raw_estimates_are_recorded_beside_the_predictors_model(tmp_path):
+    """est_* hold every estimate handed to the guard, accepted or not; p1 .. k the accepted."""
+    from cosim.runner import simulate
+    from cosim.scenario import load_scenario, with_overrides
+
+    sine = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                          {"duration_s": 1.5, "plant.kind": "lti"})
+    ts = simulate(sine).timeseries
+    raw = np.column_stack([ts["est_p1_rad_s"], ts["est_p2_rad_s"], ts["est_z_rad_s"],
+                           ts["est_k"]])
+    model = np.column_stack([ts["p1_rad_s"], ts["p2_rad_s"], ts["z_rad_s"], ts["k"]])
+    first = int(np.argmax(np.isfinite(raw[:, 3])))
+    assert first > 0 and np.all(np.isnan(raw[:first]))
+    assert np.isfinite(raw[first:, 3]).all()
+    # on a pure sine every estimate is rejected: the predictor keeps G0 while raw ones vary
+    assert np.all(model == model[0])
+    assert np.unique(raw[first:, 3]).size > 1
+    nominal_run = simulate(with_overrides(sine, {"estimation.enabled": False})).timeseries
+    assert np.isnan(nominal_run["est_k"]).all()
