@@ -55,6 +55,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from cosim.errors import UserError
+from cosim.outputs import make_output_folder
 from cosim.fmu_build import LINK_PRIVATE_FLAGS, Variable, validate_fmu
 from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT
 from cosim.plants import PlantModel
@@ -518,12 +519,7 @@ def build_controller_fmu(out_dir: Path | str, design: ControllerDesign | None = 
         The FMU.
     """
     design = design if design is not None else default_design()
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
-            from None
+    out_dir = make_output_folder(out_dir)
     token = _token(design)
     with tempfile.TemporaryDirectory(prefix=".pzt_controller-", dir=out_dir) as tmp:
         stage = Path(tmp) / "stage"

@@ -21,8 +21,6 @@ to a temporary sibling and renamed into place: it is either complete or the prev
 from __future__ import annotations
 
 import json
-import os
-import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -483,27 +481,18 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
                  estimator: str | None, total_wall_s: float) -> Path:
     """Write the report folder atomically (temporary sibling, renamed into place)."""
     from cosim.design_inputs import load_design_inputs
+    from cosim.outputs import atomic_folder
     from cosim.plants import load_plant_set
     from cosim.scenario import CONTROLLER_NAMES
 
     out_dir = Path(out_dir)
-    parent = out_dir.parent
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{parent}: cannot create the output folder ({exc.strerror or exc})") \
-            from None
-    temp = parent / f".{out_dir.name}.partial-{os.getpid()}"
-    old = parent / f".{out_dir.name}.old-{os.getpid()}"
     plant_set = load_plant_set()
     published = load_design_inputs().published_pi
     kp0 = [published[c].kp for c in CONTROLLER_NAMES]
     ki0 = [published[c].ki for c in CONTROLLER_NAMES]
     table = table2(runs)
     doc, source = design_document(design_json)
-    try:
-        shutil.rmtree(temp, ignore_errors=True)
-        temp.mkdir()
+    with atomic_folder(out_dir) as temp:
         for input_name in INPUTS:
             mine = [r for r in runs if r.input_name == input_name]
             if mine:
@@ -520,15 +509,6 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
         text = report_markdown(runs, table, estimation, design_markdown(doc, source), quick,
                                estimator, total_wall_s)
         (temp / "report.md").write_text(text, encoding="utf-8")
-        if out_dir.exists():
-            os.replace(out_dir, old)
-        os.replace(temp, out_dir)
-    except BaseException:
-        shutil.rmtree(temp, ignore_errors=True)
-        if old.exists() and not out_dir.exists():
-            os.replace(old, out_dir)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
     return out_dir
 
 

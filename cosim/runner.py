@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import signal
 import sys
 from dataclasses import dataclass, replace
@@ -307,56 +305,16 @@ def metrics_json_text(metrics: dict) -> str:
     return json.dumps(metrics, indent=2, sort_keys=True, allow_nan=False) + "\n"
 
 
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _clean_stale_folders(out_dir: Path, name: str) -> None:
-    """Remove what a killed run (SIGKILL, power loss) of ``name`` left behind.
-
-    ``.<name>.partial-PID`` of a dead process is deleted; ``.<name>.old-PID`` of a dead process
-    is put back in place when the results folder is missing (the kill fell between the two
-    renames), else deleted.
-    """
-    for kind in ("partial", "old"):
-        for leftover in out_dir.glob(f".{name}.{kind}-*"):
-            pid_text = leftover.name.rsplit("-", 1)[-1]
-            if not pid_text.isdigit() or _process_alive(int(pid_text)):
-                continue
-            target = out_dir / name
-            if kind == "old" and not target.exists():
-                os.replace(leftover, target)
-            else:
-                shutil.rmtree(leftover, ignore_errors=True)
-
-
 def write_results(result: RunResult, out_dir: Path | str) -> Path:
-    """Write ``out_dir/<name>/`` atomically: a temporary folder renamed into place.
+    """Write ``out_dir/<name>/`` atomically (:func:`cosim.outputs.atomic_folder`).
 
     An existing folder of the same name is replaced only once the new one is complete; on any
     error or interruption the temporary folder is removed and the old results stay untouched.
     """
-    out_dir = Path(out_dir)
-    name = result.scenario.name
-    target = out_dir / name
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
-            from None
-    _clean_stale_folders(out_dir, name)
-    temp = out_dir / f".{name}.partial-{os.getpid()}"
-    old = out_dir / f".{name}.old-{os.getpid()}"
-    try:
-        if temp.exists():
-            shutil.rmtree(temp)
-        temp.mkdir()
+    from cosim.outputs import atomic_folder
+
+    target = Path(out_dir) / result.scenario.name
+    with atomic_folder(target) as temp:
         (temp / "timeseries.csv").write_text(timeseries_csv_text(result.timeseries),
                                              encoding="utf-8")
         (temp / "metrics.json").write_text(metrics_json_text(result.metrics), encoding="utf-8")
@@ -364,15 +322,6 @@ def write_results(result: RunResult, out_dir: Path | str) -> Path:
             from cosim.plotting import plot_run
 
             plot_run(result, temp / "plot.png")
-        if target.exists():
-            os.replace(target, old)
-        os.replace(temp, target)
-    except BaseException:
-        shutil.rmtree(temp, ignore_errors=True)
-        if old.exists() and not target.exists():
-            os.replace(old, target)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
     return target
 
 

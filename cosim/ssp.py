@@ -36,6 +36,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from cosim.errors import UserError
+from cosim.outputs import make_output_folder
 
 COMMAND_HELP = "write the closed loop (plant FMU + controller FMU) as an SSP archive"
 
@@ -154,12 +155,7 @@ def export_ssp(scenario, out_dir: Path | str) -> Path:
         raise UserError(f"{scenario.source}: plant.fmu_path: the SSP export packages the "
                         "toolchain's own plant FMU (expected no plant.fmu_path)")
     design = design_from_scenario(scenario)
-    out_dir = Path(out_dir)
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise UserError(f"{out_dir}: cannot create the output folder ({exc.strerror or exc})") \
-            from None
+    out_dir = make_output_folder(out_dir)
     with tempfile.TemporaryDirectory(prefix=".ssp-", dir=out_dir) as tmp:
         tmp = Path(tmp)
         plant_fmu = build_plant_fmu(tmp / "plant")

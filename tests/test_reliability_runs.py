@@ -24,6 +24,7 @@ from pathlib import Path
 import pytest
 
 from cosim import runner
+from cosim.outputs import clean_stale_folders
 from cosim.scenario import load_scenario
 
 COSIM = [sys.executable, "-m", "cosim.cli"]
@@ -320,7 +321,7 @@ def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
     aside = out / f".loop.old-{dead}"
     aside.mkdir()
     (aside / "metrics.json").write_text("{}")
-    runner._clean_stale_folders(out, "loop")
+    clean_stale_folders(out, "loop")
     assert not (out / f".loop.partial-{dead}").exists()
     assert (out / "loop" / "metrics.json").read_text() == "{}"  # restored, not lost
     assert not aside.exists()
@@ -335,5 +336,5 @@ def test_a_live_runs_temporary_folder_is_left_alone(tmp_path):
     out.mkdir()
     live = out / f".loop.partial-{os.getppid()}"
     live.mkdir()
-    runner._clean_stale_folders(out, "loop")
+    clean_stale_folders(out, "loop")
     assert live.exists()

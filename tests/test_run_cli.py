@@ -1,12 +1,10 @@
 """`cosim run`: shipped scenarios, outputs, bad input, interruption, determinism."""
 
 import json
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest

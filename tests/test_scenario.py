@@ -1,7 +1,6 @@
 """The scenario schema: shipped files load, documents round-trip, bad input is refused."""
 
 import math
-from pathlib import Path
 
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
