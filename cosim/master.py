@@ -172,7 +172,8 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
     model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
-    estimates: list[tuple[int, tuple[float, float, float, float]]] = [(0, (math.nan,) * 4)]
+    estimate_rec = record.estimate_pzk  # raw estimates at their samples, forward-filled at the end
+    estimated_at = np.zeros(steps, dtype=bool)
     delayed = coupling == "delayed"
     v_held_volt = 0.0
     v_applied_volt = 0.0
@@ -212,7 +213,8 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
                 _estimator_failed(record, exc, k, sample_time_s)
                 estimate = None
             if estimate is not None and k != 0 and k % update_period_samples == 0:
-                estimates.append((k, model_pzk(estimate)))
+                estimate_rec[k] = model_pzk(estimate)
+                estimated_at[k] = True
                 _hand_on(estimate, guard, controller, prefilter, record, model_changes, k)
         r_ahead = reference_um[k: k + span]
         if filter_ahead is not None:
@@ -248,7 +250,7 @@ def _run_master(plant: Plant, controller: BankController, reference_um: np.ndarr
     record.rejected_estimates += (
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
     _fill_models(record.model_pzk, model_changes)
-    _fill_models(record.estimate_pzk, estimates)
+    _hold_rows(record.estimate_pzk, estimated_at)
     return _truncate(record, steps_done)
 
 
@@ -284,6 +286,14 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
         return
     record.model_updates += 1
     model_changes.append((k, model_pzk(accepted)))
+
+
+def _hold_rows(rows: np.ndarray, written: np.ndarray) -> None:
+    """Forward-fill ``rows`` in place from the rows flagged in ``written`` (NaN before the first)."""
+    last = np.where(written, np.arange(written.size), -1)
+    np.maximum.accumulate(last, out=last)
+    held = last >= 0
+    rows[held] = rows[last[held]]
 
 
 def _fill_models(out: np.ndarray, changes: list[tuple[int, tuple[float, float, float, float]]]

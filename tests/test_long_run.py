@@ -73,3 +73,14 @@ def test_drift_stats_catch_a_difference_and_nan():
     stats.add(PlantSample(float("nan"), float("nan"), 3), same)
     assert stats.max_rel_true != stats.max_rel_true  # NaN is kept, not hidden by max()
     assert len(stats.chunk_max_rel) == 2
+
+
+TOTAL_BOUND_KIB = 128.0  # measured: about 12 KiB over the 15,000 steps after the warm-up
+
+
+def test_bounded_growth_of_the_whole_traced_heap(figures):
+    """Everything the master records is preallocated, so the whole heap, record included, must
+    stay flat after the warm-up (a per-sample Python list would grow it by ~0.2 KiB a sample)."""
+    after_warmup = [kib for step, kib in figures["traced_kib"] if step >= WARMUP_STEPS]
+    assert len(after_warmup) == (STEPS - WARMUP_STEPS) // 1000 + 1
+    assert max(after_warmup) - after_warmup[0] <= TOTAL_BOUND_KIB, figures["traced_kib"]
