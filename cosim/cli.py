@@ -21,12 +21,12 @@ from cosim.errors import UserError
 
 # (command words, module).  Keep the order: it is the order of `cosim --help`.
 COMMANDS: list[tuple[tuple[str, ...], str]] = [
-    (("run",), "cosim.runner"),
-    (("sweep",), "cosim.sweep"),
-    (("report",), "cosim.report"),
-    (("export", "fmu"), "cosim.fmu_build"),
     (("design",), "cosim.design_summary"),
     (("train",), "cosim.training"),
+    (("run",), "cosim.runner"),
+    (("report",), "cosim.report"),
+    (("sweep",), "cosim.sweep"),
+    (("export", "fmu"), "cosim.fmu_build"),
     (("export", "onnx"), "cosim.onnx_export"),
     (("export", "controller-fmu"), "cosim.controller_fmu"),
     (("export", "ssp"), "cosim.ssp"),
