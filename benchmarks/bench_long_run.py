@@ -150,7 +150,7 @@ def build_loop(steps: int, scenarios_dir: Path, estimator: str | None):
     from cosim.plants import load_plant_set
     from cosim.runner import (make_controller, make_estimator_and_guard, make_plant,
                               plant_config)
-    from cosim.scenario import CONTROLLER_NAMES, load_scenario, with_overrides
+    from cosim.scenario import load_scenario, with_overrides
 
     base = load_scenario(Path(scenarios_dir) / SCENARIO_NAME)
     overrides = {"duration_s": steps * base.sample_time_s, "outputs.plot": False}
@@ -159,9 +159,7 @@ def build_loop(steps: int, scenarios_dir: Path, estimator: str | None):
     scenario = with_overrides(base, overrides)
     plant_set = load_plant_set()
     nominal = plant_set.nominal
-    published = load_design_inputs().published_pi
-    kp = [published[c].kp for c in CONTROLLER_NAMES]
-    ki = [published[c].ki for c in CONTROLLER_NAMES]
+    kp, ki = load_design_inputs().published_bank()
     controller = make_controller(scenario, nominal, kp, ki)
     est, guard = make_estimator_and_guard(scenario, nominal)
     t_s = np.arange(scenario.step_count + controller.lookahead_samples) * scenario.sample_time_s

@@ -85,13 +85,10 @@ class Loop:
         from cosim.design_inputs import load_design_inputs
         from cosim.plants import load_plant_set
         from cosim.runner import make_controller, make_plant, plant_config
-        from cosim.scenario import CONTROLLER_NAMES
 
         plant_set = load_plant_set()
         self.nominal = plant_set.nominal
-        published = load_design_inputs().published_pi
-        kp = [published[c].kp for c in CONTROLLER_NAMES]
-        ki = [published[c].ki for c in CONTROLLER_NAMES]
+        kp, ki = load_design_inputs().published_bank()
         estimation = config == "me_cs"
         scenario = bench_scenario(steps, estimation, "fixed" if config == "fixed" else "switching")
         self.scenario = scenario
@@ -318,13 +315,10 @@ def supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed
 def _supervisor_scaling(horizons, slot_counts, decisions: int, repeats: int, seed: int):
     from cosim.design_inputs import load_design_inputs
     from cosim.plants import load_plant_set
-    from cosim.scenario import CONTROLLER_NAMES
     from cosim.supervisor import Supervisor
 
     nominal = load_plant_set().nominal
-    published = load_design_inputs().published_pi
-    kp = [published[c].kp for c in CONTROLLER_NAMES]
-    ki = [published[c].ki for c in CONTROLLER_NAMES]
+    kp, ki = load_design_inputs().published_bank()
     rng = np.random.default_rng(seed)
     out = {}
     for sp in slot_counts:

@@ -54,6 +54,7 @@ import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cosim.design_inputs import CHARACTERS
 from cosim.errors import UserError
 from cosim.outputs import make_output_folder
 from cosim.fmu_build import LINK_PRIVATE_FLAGS, Variable, validate_fmu
@@ -69,7 +70,7 @@ _MODEL_DIR = FMU_SOURCES_DIR / "controller"
 _COMMON_DIR = FMU_SOURCES_DIR / "common"
 _INCLUDE_DIR = FMU_SOURCES_DIR / "include"
 _C_SOURCES = ("model.c", "fmi2Functions.c")
-CONTROLLER_NAMES = ("f", "m", "s")
+CONTROLLER_NAMES = CHARACTERS
 
 REF_KINDS = {"input": 0, "square": 1, "step": 2, "ramp": 3, "sine": 4}
 DECISIONS = {"every_sample": 0, "slot_boundary": 1}
@@ -165,10 +166,10 @@ def default_design() -> ControllerDesign:
     from cosim.plants import load_plant_set
 
     inputs = load_design_inputs()
-    published = inputs.published_pi
+    kp, ki = inputs.published_bank()
     return ControllerDesign(
-        kp=tuple(float(published[c].kp) for c in CONTROLLER_NAMES),
-        ki=tuple(float(published[c].ki) for c in CONTROLLER_NAMES),
+        kp=tuple(kp),
+        ki=tuple(ki),
         sample_time_s=float(inputs.sample_time_s),
         nominal=load_plant_set().nominal,
     )

@@ -74,6 +74,11 @@ class DesignInputs:
     design_frequencies_hz: tuple[float, ...]
     source: Path
 
+    def published_bank(self) -> tuple[list[float], list[float]]:
+        """The published bank as ``(kp, ki)`` lists in :data:`CHARACTERS` order (f, m, s)."""
+        return ([self.published_pi[c].kp for c in CHARACTERS],
+                [self.published_pi[c].ki for c in CHARACTERS])
+
 
 def _number(table: dict, key: str, where: str, *, positive: bool = True) -> float:
     """Read one finite (and, by default, strictly positive) number ``table[key]``."""

@@ -74,14 +74,12 @@ def model_pzk(model: PlantModel) -> tuple[float, float, float, float]:
 
     Also used on raw estimates, which may be anything a faulty estimator returns.
     """
-    with np.errstate(all="ignore"):
-        b1, b0, a1, a0 = (float(x) for x in (model.b1, model.b0, model.a1, model.a0))
-        z = -b0 / b1 if b1 != 0.0 else math.nan
-        disc = a1 * a1 - 4.0 * a0
-        if not disc >= 0.0:  # complex poles, or NaN
-            return math.nan, math.nan, z, b1
-        root = math.sqrt(disc)
-        return (-a1 - root) / 2.0, (-a1 + root) / 2.0, z, b1
+    z = -model.b0 / model.b1 if model.b1 != 0.0 else math.nan
+    try:
+        p1, p2 = model.poles()
+    except (ValueError, OverflowError):
+        return math.nan, math.nan, z, model.b1
+    return p1, p2, z, model.b1
 
 
 def _allocate(steps: int, sample_time_s: float) -> MasterRecord:

@@ -51,14 +51,17 @@ class PlantModel:
 
         return control.tf(self.num, self.den)
 
-    def poles_zero_gain(self) -> tuple[float, float, float, float]:
-        """``(p1, p2, z, k)`` with p1 <= p2; raises ``ValueError`` for complex poles."""
+    def poles(self) -> tuple[float, float]:
+        """``(p1, p2)`` with p1 <= p2; raises ``ValueError`` for complex (or NaN) poles."""
         disc = self.a1 * self.a1 - 4.0 * self.a0
-        if disc < 0:
+        if not disc >= 0:
             raise ValueError(f"{self.name}: complex poles (a1^2 - 4 a0 = {disc:g} < 0)")
         root = math.sqrt(disc)
-        p1 = (-self.a1 - root) / 2.0
-        p2 = (-self.a1 + root) / 2.0
+        return (-self.a1 - root) / 2.0, (-self.a1 + root) / 2.0
+
+    def poles_zero_gain(self) -> tuple[float, float, float, float]:
+        """``(p1, p2, z, k)`` with p1 <= p2; raises ``ValueError`` for complex poles."""
+        p1, p2 = self.poles()
         return p1, p2, -self.b0 / self.b1, self.b1
 
     @classmethod

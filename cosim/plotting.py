@@ -9,7 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-CONTROLLER_LABELS = ("f", "m", "s")
+from cosim.design_inputs import CHARACTERS
+
+CONTROLLER_LABELS = CHARACTERS
 
 
 def true_model_pzk(plant_index: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim.design_inputs import CHARACTERS
 from cosim.errors import UserError
 
 COMMAND_HELP = "run the study's inputs in every configuration; write report.md, plots, table2.json"
@@ -174,7 +175,7 @@ def switching_table_markdown(table: dict) -> str:
     for input_name, by_config in table.items():
         for configuration, m in by_config.items():
             share = m.get("controller_share") or {}
-            shares = " / ".join(f"{share.get(c, 0.0):.2f}" for c in ("f", "m", "s"))
+            shares = " / ".join(f"{share.get(c, 0.0):.2f}" for c in CHARACTERS)
             lines.append(f"| {input_name}_{configuration} | {m.get('switch_count')} | {shares} | "
                          f"{m.get('model_updates')} | {m.get('rejected_estimates')} | "
                          f"{m.get('estimator_failures')} | {m.get('complete')} |")
@@ -334,7 +335,7 @@ def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path) -> None:
                  label=f"δ(G0, G_i), mean {summary['mean_gap_nominal']:.4f}")
     axes[3].set_ylabel("nu-gap")
     axes[3].legend(loc="upper right", fontsize=8)
-    for i, (name, colour) in enumerate(zip(("f", "m", "s"), ("tab:red", "tab:blue", "tab:green"))):
+    for i, (name, colour) in enumerate(zip(CHARACTERS, ("tab:red", "tab:blue", "tab:green"))):
         axes[4].plot(t, summary["kp"][:, i], color=colour, lw=1, label=f"kp {name}")
         axes[5].plot(t, summary["ki"][:, i], color=colour, lw=1, label=f"ki {name}")
     axes[4].set_ylabel("kp (V/µm)")
@@ -391,7 +392,7 @@ def design_markdown(doc: dict, source: str) -> str:
     lines.append("| controller | eps_max (shaped) | b(Gs, Kbar) | b(G0, K) | kp reduced | "
                  "ki reduced | kp published | ki published | b(G0, C published) |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
-    for c in ("f", "m", "s"):
+    for c in CHARACTERS:
         lines.append(
             f"| {c} | {_num(_get(doc, 'margins', c, 'eps_max'))} | "
             f"{_num(_get(doc, 'margins', c, 'b_shaped'))} | {_num(_get(doc, 'margins', c, 'b'))} | "
@@ -406,7 +407,7 @@ def design_markdown(doc: dict, source: str) -> str:
         lines.append("")
         lines.append("| controller | " + " | ".join(f"{f} Hz: k, b, a" for f in freqs) + " |")
         lines.append("|---|" + "---|" * len(freqs))
-        for c in ("f", "m", "s"):
+        for c in CHARACTERS:
             cells = []
             for f in freqs:
                 entry = _get(pre, c, f) or {}
@@ -483,13 +484,10 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
     from cosim.design_inputs import load_design_inputs
     from cosim.outputs import atomic_folder
     from cosim.plants import load_plant_set
-    from cosim.scenario import CONTROLLER_NAMES
 
     out_dir = Path(out_dir)
     plant_set = load_plant_set()
-    published = load_design_inputs().published_pi
-    kp0 = [published[c].kp for c in CONTROLLER_NAMES]
-    ki0 = [published[c].ki for c in CONTROLLER_NAMES]
+    kp0, ki0 = load_design_inputs().published_bank()
     table = table2(runs)
     doc, source = design_document(design_json)
     with atomic_folder(out_dir) as temp:

@@ -186,9 +186,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None) -> RunR
 
     plant_set = load_plant_set()
     nominal = plant_set.nominal
-    published = load_design_inputs().published_pi
-    kp = [published[c].kp for c in CONTROLLER_NAMES]
-    ki = [published[c].ki for c in CONTROLLER_NAMES]
+    kp, ki = load_design_inputs().published_bank()
     controller = make_controller(scenario, nominal, kp, ki)
     if estimator is not None and not scenario.estimation.enabled:
         raise UserError(

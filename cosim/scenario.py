@@ -82,13 +82,14 @@ from typing import Any
 import numpy as np
 
 from cosim import signals
+from cosim.design_inputs import CHARACTERS
 from cosim.errors import UserError
 
 TRAVEL_UM = 100.0
 """Travel of the stage, um: a reference must stay within |r| <= TRAVEL_UM."""
 
 MAX_DURATION_S = 3600.0
-CONTROLLER_NAMES = ("f", "m", "s")
+CONTROLLER_NAMES = CHARACTERS  # the bank, in models/design.toml order
 ESTIMATORS = ("onnx", "onnx-xgb", "onnx-paper", "xgb", "rls", "iv", "nominal")
 _NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}$")
 

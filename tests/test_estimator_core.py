@@ -205,10 +205,11 @@ def test_per_target_conversion_matches_xgboost_and_multi_output_does_not():
     multi = xgb.XGBRegressor(n_estimators=10, max_leaves=8, grow_policy="lossguide", nthread=1).fit(x, y)
     try:
         converted = eg.convert_tree_models([multi], 5)[0]
-        wrong = _session(converted).run(None, {"input": x})[0]
-        assert wrong.shape != (600, 4) or not np.allclose(wrong, multi.predict(x), rtol=1e-4, atol=1e-4)
-    except Exception:  # noqa: BLE001 - a refusing converter is also acceptable
-        pass
+    except Exception:  # noqa: BLE001 - a converter that refuses a multi-output model is fine too
+        return
+    wrong = _session(converted).run(None, {"input": x})[0]
+    # the known onnxmltools defect: a multi-output model converts without error into a wrong graph
+    assert wrong.shape != (600, 4) or not np.allclose(wrong, multi.predict(x), rtol=1e-4, atol=1e-4)
 
 
 def test_shipped_default_estimator_contract_and_accuracy():
