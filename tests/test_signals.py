@@ -55,3 +55,14 @@ def test_bad_csv_is_refused_naming_the_file(tmp_path, text, fragment):
     with pytest.raises(UserError) as info:
         signals.read_reference_csv(path, "scenario.toml: reference.path")
     assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_binary_dither_is_plus_minus_its_level_balanced_white_and_seeded():
+    dither = signals.binary_dither_um(20000, 0.005, seed=3)
+    assert set(np.unique(dither)) == {-0.005, 0.005}
+    assert abs(dither.mean()) < 4 * 0.005 / math.sqrt(dither.size)  # zero mean within 4 sigma
+    lag_one = np.corrcoef(dither[:-1], dither[1:])[0, 1]
+    assert abs(lag_one) < 4 / math.sqrt(dither.size)  # a new level every sample: white
+    assert np.array_equal(dither, signals.binary_dither_um(20000, 0.005, seed=3))
+    assert not np.array_equal(dither, signals.binary_dither_um(20000, 0.005, seed=4))
+    assert not signals.binary_dither_um(10, 0.0, seed=3).any()

@@ -212,7 +212,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, Cpre, a chirp or CSV reference.
+        ``kalman`` and ``onnx``, a dither, Cpre, a chirp or CSV reference.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -231,6 +231,9 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         if spec.guard not in GUARD_CODES:
             raise UserError(f"{where}: estimation.guard = {spec.guard!r}: the controller FMU "
                             f"implements the guards {', '.join(map(repr, GUARD_CODES))}")
+    if spec.enabled and spec.dither_um > 0.0:
+        raise UserError(f"{where}: estimation.dither_um = {spec.dither_um:g}: the controller FMU "
+                        "adds no dither (expected estimation.dither_um = 0)")
     if spec.enabled:
         from cosim.estimators.registry import entry
 

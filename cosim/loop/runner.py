@@ -268,6 +268,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     steps = scenario.step_count
     t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
     reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)
+    drive_um = _with_dither(scenario, reference_um)
     plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
     try:
         if estimator is None:
@@ -282,7 +283,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     bar = _progress_bar(scenario, steps) if progress else None
     try:
         record = run_master(
-            plant, controller, reference_um, sample_time_s=scenario.sample_time_s,
+            plant, controller, drive_um, sample_time_s=scenario.sample_time_s,
             steps=steps, model=nominal, estimator=estimator, guard=guard, prefilter=prefilter,
             update_period_samples=scenario.estimation.update_period_samples,
             coupling=scenario.coupling, divergence_limit_um=scenario.divergence_limit_um,
@@ -293,7 +294,21 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             controller.close()
         if bar is not None:
             bar.close()
+    if drive_um is not reference_um:  # the figures are scored against r without the dither
+        record.r_um[:] = reference_um[:record.r_um.shape[0]]
     return _result(scenario, record)
+
+
+def _with_dither(scenario: Scenario, reference_um: np.ndarray) -> np.ndarray:
+    """The reference the loop follows: r plus ``estimation.dither_um`` of binary dither when
+    estimation is on and the dither is set (else ``reference_um`` itself)."""
+    from cosim.loop.signals import binary_dither_um
+
+    spec = scenario.estimation
+    if not (spec.enabled and spec.dither_um > 0.0):
+        return reference_um
+    dither_um = binary_dither_um(reference_um.shape[0], spec.dither_um, scenario.dither_seed)
+    return reference_um + dither_um
 
 
 def _progress_bar(scenario: Scenario, steps: int):

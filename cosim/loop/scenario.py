@@ -98,6 +98,8 @@ class EstimationSpec:
     max_nugap: float | None = None
     noise_std_um: float | None = None
     onnx_path: str | None = None
+    dither_um: float = 0.0
+    dither_seed: int | None = None
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,12 @@ class Scenario:
     def noise_seed(self) -> int:
         """Seed of the sensor noise: plant.noise_seed, else seed."""
         return self.seed if self.plant.noise_seed is None else self.plant.noise_seed
+
+    @property
+    def dither_seed(self) -> int:
+        """Seed of the estimation dither: estimation.dither_seed, else seed."""
+        spec = self.estimation
+        return self.seed if spec.dither_seed is None else spec.dither_seed
 
     @property
     def configuration(self) -> str:
@@ -343,6 +351,12 @@ ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): 
     K("noise_std_um", "number", "sensor noise the estimator and the guard assume, um (a real "
       "stage's datasheet figure)", None, low=0.0, high=10.0, default_doc="plant.noise_std_um",
       example=0.001),
+    K("dither_um", "number", "amplitude of a random binary dither (+/- this, a new level every "
+      "sample) added, with estimation on, to the reference the loop follows, to excite what "
+      "the reference alone does not; the figures are still scored against the reference without it; 0 = off, um",
+      0.0, low=0.0, high=1.0),
+    K("dither_seed", "integer", "seed of the dither sequence", None, low=0,
+      default_doc="seed", example=7),
 ))
 
 PRECOMPENSATOR = schema.Section("precompensator", "The phase pre-compensator Cpre on the "

@@ -21,7 +21,7 @@ from cosim.errors import UserError
 
 __all__ = [
     "Chirp", "CsvTable", "MAX_REFERENCE_CSV_BYTES", "Ramp", "Reference", "Sine", "Square",
-    "Step", "read_reference_csv", "reference_frequency_hz",
+    "Step", "binary_dither_um", "read_reference_csv", "reference_frequency_hz",
 ]
 
 
@@ -234,3 +234,23 @@ def reference_frequency_hz(reference: Reference) -> float | None:
     if isinstance(reference, Sine):
         return reference.frequency_hz
     return None
+
+
+def binary_dither_um(samples: int, amplitude_um: float, seed: int) -> np.ndarray:
+    """A random binary dither: +/- ``amplitude_um`` with a new level at every sample.
+
+    Its spectrum is flat up to the Nyquist frequency, so under a single tone or a ramp it
+    excites the directions of the plant model the reference leaves unseen (the
+    high-frequency gain among them) at the least amplitude for its power.
+
+    Parameters
+    ----------
+    samples : int
+        Length of the sequence.
+    amplitude_um : float
+        Level, um (>= 0; 0 gives zeros).
+    seed : int
+        Seed of the sequence (numpy's PCG64): the same seed, the same dither.
+    """
+    signs = np.random.default_rng(seed).integers(0, 2, size=samples) * 2 - 1
+    return float(amplitude_um) * signs.astype(float)
