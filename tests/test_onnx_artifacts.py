@@ -19,6 +19,47 @@ ROOT = Path(__file__).resolve().parent.parent
 SHIPPED = [ROOT / "models" / name for name in ("estimator.onnx", "estimator_ls.onnx",
                                                "estimator_xgb.onnx", "estimator_paper.onnx")]
 EXAMPLE = ROOT / "docs" / "examples" / "onnx_estimate.py"
+KALMAN = ROOT / "models" / "estimator_kalman.onnx"
+KALMAN_EXAMPLE = ROOT / "docs" / "examples" / "kalman_estimate.py"
+EVERY_SHIPPED = sorted((ROOT / "models").glob("*.onnx"))
+
+#: A plain session in a child process, onnxruntime's C++ log at "info" (severity 1), so that a
+#: warning or an error would be written to the child's file descriptor 2, which the parent reads.
+_PLAIN_SESSION = ("import sys, onnxruntime as ort; ort.set_default_logger_severity(1); "
+                  "ort.InferenceSession(sys.argv[1]); print('loaded')")
+
+
+def onnxruntime_complaints(path) -> list[str]:
+    """The warning and error lines onnxruntime logs while a plain session loads ``path``."""
+    proc = subprocess.run([sys.executable, "-c", _PLAIN_SESSION, str(path)], capture_output=True,
+                          text=True, check=True)
+    assert proc.stdout.strip() == "loaded"
+    assert "[I:onnxruntime" in proc.stderr  # the log does reach the captured descriptor
+    return [line for line in proc.stderr.splitlines()
+            if "[W:onnxruntime" in line or "[E:onnxruntime" in line]
+
+
+@pytest.mark.parametrize("path", EVERY_SHIPPED, ids=[p.name for p in EVERY_SHIPPED])
+def test_onnxruntime_logs_no_warning_for_any_shipped_file(path):
+    assert onnxruntime_complaints(path) == []
+
+
+def _earlier_form(model):
+    """The model with its constant noise_std_um listed among the graph inputs too (the form
+    that made every plain session warn)."""
+    from onnx import TensorProto, helper
+
+    earlier = onnx.ModelProto()
+    earlier.CopyFrom(model)
+    earlier.graph.input.append(helper.make_tensor_value_info("noise_std_um", TensorProto.FLOAT, [1]))
+    return earlier
+
+
+def test_the_warning_check_sees_an_initializer_listed_among_the_inputs(tmp_path):
+    path = tmp_path / "earlier.onnx"
+    onnx.save(_earlier_form(onnx.load(str(KALMAN))), str(path))
+    complaints = onnxruntime_complaints(path)
+    assert len(complaints) == 1 and "Initializer noise_std_um appears in graph inputs" in complaints[0]
 
 
 @pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
@@ -44,6 +85,29 @@ def test_every_input_output_and_constant_is_documented(path):
     assert has_noise == ("noise_std_um_default" in meta)
 
 
+def test_the_kalman_file_documents_every_input_output_and_constant():
+    from cosim.estimators.kalman import STATE_SIZE
+
+    model = onnx.load(str(KALMAN))
+    meta = {p.key: p.value for p in model.metadata_props}
+    assert [i.name for i in model.graph.input] == ["history", "state"]
+    assert [o.name for o in model.graph.output] == ["params", "state_out"]
+    assert "noise_std_um" in [t.name for t in model.graph.initializer]
+    assert model.doc_string and model.doc_string == model.graph.doc_string == meta["doc.summary"]
+    shapes = {"history": "float32 [1, 10, 2]", "state": f"float64 [{STATE_SIZE}]",
+              "params": "float32 [1, 4]", "state_out": f"float64 [{STATE_SIZE}]"}
+    for kind, values in (("input", model.graph.input), ("output", model.graph.output)):
+        for value in values:
+            assert value.doc_string.startswith(shapes[value.name]), value.name
+            assert meta[f"doc.{kind}.{value.name}"] == value.doc_string
+    assert "um" in meta["doc.input.history"] and " V" in meta["doc.input.history"]
+    assert "um/(V s)" in meta["doc.output.params"] and "1/s^2" in meta["doc.output.params"]
+    assert meta["doc.constant.noise_std_um"].startswith("float32 [1], a constant")
+    noise = [t for t in model.graph.initializer if t.name == "noise_std_um"][0]
+    assert float(meta["noise_std_um_default"]) == pytest.approx(
+        float(onnx.numpy_helper.to_array(noise)[0]), rel=1e-7)
+
+
 @pytest.mark.parametrize("name", ["estimator.onnx", "estimator_xgb.onnx", "estimator_paper.onnx"])
 def test_the_documented_onnxruntime_example_runs_from_the_file_alone(name, tmp_path):
     shutil.copy(ROOT / "models" / name, tmp_path / "estimator.onnx")
@@ -57,10 +121,31 @@ def test_the_documented_onnxruntime_example_runs_from_the_file_alone(name, tmp_p
     assert z == pytest.approx(-3.2e5 / 148.9, rel=0.01) and k == pytest.approx(148.9, rel=0.01)
 
 
-def test_the_example_is_about_ten_lines_of_code():
-    code = [line for line in EXAMPLE.read_text().splitlines()
+@pytest.mark.parametrize("example", [EXAMPLE, KALMAN_EXAMPLE], ids=["onnx", "kalman"])
+def test_the_example_is_about_ten_lines_of_code(example):
+    code = [line for line in example.read_text().splitlines()
             if line.strip() and not line.startswith(("#", '"""', "import", "from"))]
     assert len(code) <= 12, code
+
+
+@pytest.mark.parametrize("example", [EXAMPLE, KALMAN_EXAMPLE], ids=["onnx", "kalman"])
+def test_the_docs_show_the_example_as_it_is(example):
+    doc = (ROOT / "docs" / "artifacts.md").read_text(encoding="utf-8")
+    start = example.read_text().index("session = ")
+    assert example.read_text()[start:].strip() in doc
+
+
+def test_the_kalman_example_runs_from_the_file_alone(tmp_path):
+    """The example feeds G0 with its gain x 1.5 under random steps: the file alone, in an
+    empty folder, finds the gain (b1 and b0 x 1.5) and keeps the poles."""
+    shutil.copy(KALMAN, tmp_path / "estimator_kalman.onnx")
+    proc = subprocess.run([sys.executable, str(KALMAN_EXAMPLE), "estimator_kalman.onnx"],
+                          cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert proc.stderr == ""
+    words = proc.stdout.replace(",", " ").split()
+    b1, b0, a1, a0 = (float(words[words.index(name) + 1]) for name in ("b1", "b0", "a1", "a0"))
+    assert b1 == pytest.approx(1.5 * 148.9, rel=0.01) and b0 == pytest.approx(1.5 * 3.2e5, rel=0.01)
+    assert a1 == pytest.approx(521.3, rel=0.01) and a0 == pytest.approx(4.5e4, rel=0.01)
 
 
 def _noisy_windows(length):
@@ -79,6 +164,33 @@ def test_the_noise_constant_is_overridden_by_rewriting_it():
     assert not np.array_equal(other.predict(history), default.predict(history))
     np.testing.assert_array_equal(default.predict(history, noise_std_um=0.01),
                                   other.predict(history))
+
+
+def _kalman_run(estimator, rows):
+    v_prev = 0.0
+    for y_um, v_volt in rows:
+        estimate = estimator.update(float(y_um), v_prev)
+        v_prev = float(v_volt)
+    return estimator.state.copy(), estimate
+
+
+def test_the_kalman_noise_constant_is_overridden_by_rewriting_it(tmp_path):
+    from cosim.estimators import kalman as kf
+
+    rows = _noisy_windows(400)[0].astype(np.float64)
+    session, meta, noise_is_input = kf.load_kalman_file(KALMAN)
+    assert not noise_is_input and float(meta["noise_std_um_default"]) == pytest.approx(0.002)
+    shipped, _ = _kalman_run(kf.KalmanEstimator(KALMAN), rows)
+    default, _ = _kalman_run(kf.KalmanEstimator(KALMAN, noise_std_um=0.002), rows)
+    other, _ = _kalman_run(kf.KalmanEstimator(KALMAN, noise_std_um=0.01), rows)
+    np.testing.assert_array_equal(default, shipped)  # the file's value, rewritten to itself
+    assert not np.array_equal(other, shipped)
+    # a file of the earlier form (noise_std_um also an input) still loads: the noise is fed
+    earlier = tmp_path / "earlier.onnx"
+    onnx.save(_earlier_form(onnx.load(str(KALMAN))), str(earlier))
+    assert kf.load_kalman_file(earlier)[2] is True
+    fed, _ = _kalman_run(kf.KalmanEstimator(earlier, noise_std_um=0.01), rows)
+    np.testing.assert_array_equal(fed, other)
 
 
 def _scenario(tmp_path, estimation, sample_time_s=1e-3):

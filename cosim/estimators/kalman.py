@@ -53,7 +53,7 @@ __all__ = [
     "KalmanSettings", "LOWPASS_RAD_S", "POLE_STD_LOG", "PRIOR_STD_LOG", "ROBUST_KAPPA",
     "STATE_SIZE", "STEP_MAX_LOG", "WALK_STD_LOG_PER_SQRT_S", "block_update",
     "build_kalman_graph", "equation_error_coefficients", "equation_error_coefficients_one",
-    "filter_block", "graph_metadata", "load_kalman_file", "log_coefficients", "model_from_log",
+    "filter_block", "graph_metadata", "kalman_io_docs", "load_kalman_file", "log_coefficients", "model_from_log",
     "noise_gram_per_row", "robust_weight",
 ]
 
@@ -383,8 +383,12 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     """The block update of :func:`block_update` as an ONNX model.
 
     Inputs: ``history`` float32 ``[1, B, 2]`` (the block's raw rows (y um, v V), oldest first),
-    ``state`` float64 ``[24]`` (:data:`STATE_SIZE`), optional ``noise_std_um`` float32 ``[1]``.
-    Outputs: ``params`` float32 ``[1, 4]`` = ``b1, b0, a1, a0``; ``state_out`` float64 ``[24]``.
+    ``state`` float64 ``[24]`` (:data:`STATE_SIZE`).  Outputs: ``params`` float32 ``[1, 4]`` =
+    ``b1, b0, a1, a0``; ``state_out`` float64 ``[24]``.  The sensor noise the filter compensates
+    is the constant ``noise_std_um`` (float32 ``[1]``, um; an initializer, not an input, so that
+    a plain onnxruntime session loads the file without a warning); :func:`load_kalman_file`
+    rewrites it to run the file for another noise.  Every input and output carries its doc
+    string (:data:`KALMAN_IO_DOCS`), and the metadata its ``doc.*`` copy.
     """
     from onnx import TensorProto, checker, helper, numpy_helper
 
@@ -459,18 +463,58 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     b.nodes.append(helper.make_node("Cast", [b.op("Exp", x_new)], ["params"], to=1))
     b.initializers.append(numpy_helper.from_array(np.array([settings.noise_std_um], np.float32),
                                                   "noise_std_um"))
-    inputs = [helper.make_tensor_value_info("history", TensorProto.FLOAT, [1, n, 2]),
-              helper.make_tensor_value_info("state", TensorProto.DOUBLE, [STATE_SIZE]),
-              helper.make_tensor_value_info("noise_std_um", TensorProto.FLOAT, [1])]
-    outputs = [helper.make_tensor_value_info("params", TensorProto.FLOAT, [1, 4]),
-               helper.make_tensor_value_info("state_out", TensorProto.DOUBLE, [STATE_SIZE])]
-    graph = helper.make_graph(b.nodes, "cosim_kalman_estimator", inputs, outputs, b.initializers)
+    # a constant of the graph, not an input: an initializer listed among the inputs makes every
+    # plain onnxruntime session warn; load_kalman_file rewrites it to run for another noise
+    docs = kalman_io_docs(n)
+    inputs = [helper.make_tensor_value_info("history", TensorProto.FLOAT, [1, n, 2],
+                                            doc_string=docs["history"]),
+              helper.make_tensor_value_info("state", TensorProto.DOUBLE, [STATE_SIZE],
+                                            doc_string=docs["state"])]
+    outputs = [helper.make_tensor_value_info("params", TensorProto.FLOAT, [1, 4],
+                                             doc_string=docs["params"]),
+               helper.make_tensor_value_info("state_out", TensorProto.DOUBLE, [STATE_SIZE],
+                                             doc_string=docs["state_out"])]
+    summary = _graph_summary(settings)
+    graph = helper.make_graph(b.nodes, "cosim_kalman_estimator", inputs, outputs, b.initializers,
+                              doc_string=summary)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", DEFAULT_OPSET)],
-                              producer_name="cosim")
+                              producer_name="cosim", doc_string=summary)
     model.ir_version = 8
     helper.set_model_props(model, {k: str(v) for k, v in graph_metadata(settings, training_range).items()})
     checker.check_model(model)
     return model
+
+
+def kalman_io_docs(block_rows: int) -> dict[str, str]:
+    """Doc strings of the Kalman file's inputs, outputs and its constant ``noise_std_um``."""
+    return {
+        "history": f"float32 [1, {block_rows}, 2]: the block's {block_rows} raw samples, oldest "
+                   "first; column 0 the measured displacement y in um, column 1 the amplifier "
+                   "voltage v in V; row k is (y(t_k), v(t_k)) with v(t_k) held over [t_k, t_k "
+                   "+ T] (T: metadata sample_time_s; consecutive calls take consecutive blocks)",
+        "state": f"float64 [{STATE_SIZE}]: the filter state before the block, the previous "
+                 "call's state_out (first call: metadata initial_state); [0:4] x = log(b1, b0, "
+                 "a1, a0), [4:20] the covariance P of x row-major (log units squared), [20:24] "
+                 "the low-pass tail yf(j-1), yf(j-2) in um and vf(j-1), vf(j-2) in V",
+        "params": "float32 [1, 4]: the estimate after the block, (b1, b0, a1, a0) of G(s) = (b1 "
+                  "s + b0) / (s^2 + a1 s + a0), all positive (complex poles allowed); b1 in "
+                  "um/(V s), b0 in um/(V s^2), a1 in 1/s, a0 in 1/s^2",
+        "state_out": f"float64 [{STATE_SIZE}]: the filter state after the block (same layout "
+                     "as state); feed it as state with the next block",
+        "noise_std_um": "float32 [1], a constant of the graph (not an input): the sensor noise "
+                        "std in um that the filter compensates (the low-passed noise's "
+                        "autocovariance is subtracted from the y-lag block of the Gram and added "
+                        "to the equation-error variance); metadata noise_std_um_default holds "
+                        "the same value",
+    }
+
+
+def _graph_summary(settings: KalmanSettings) -> str:
+    return ("cosim model estimator (kalman): one block update of a Kalman filter on log(b1, b0, "
+            f"a1, a0) of G(s) = (b1 s + b0) / (s^2 + a1 s + a0). B = {settings.block_rows} raw "
+            f"(y um, v V) samples at T = {settings.sample_time_s!r} s and the state in; the "
+            "estimate (b1, b0, a1, a0) and the new state out. Feature computation is inside the "
+            "graph: raw samples and the previous state are all a consumer needs.")
 
 
 def graph_metadata(settings: KalmanSettings, training_range: dict | None = None) -> dict:
@@ -484,7 +528,7 @@ def graph_metadata(settings: KalmanSettings, training_range: dict | None = None)
         "sample_time_s": repr(settings.sample_time_s),
         "input": "history float32 [1, B, 2]: the block's B rows of (y um, v V), oldest first; row k "
                  "= (y(t_k), v(t_k)), v(t_k) held over [t_k, t_k+1]; state float64 [24] (the "
-                 "previous call's state_out, or the initial state below); noise_std_um float32 [1]",
+                 "previous call's state_out, or the initial state below)",
         "output": GRAPH_METADATA_OUTPUT,
         "targets": "b1,b0,a1,a0",
         "units": "y um; v V; b1 um/(V s); b0 um/(V s^2); a1 1/s; a0 1/s^2; time s",
@@ -503,6 +547,12 @@ def graph_metadata(settings: KalmanSettings, training_range: dict | None = None)
         "nominal": json.dumps([settings.nominal.b1, settings.nominal.b0, settings.nominal.a1,
                                settings.nominal.a0]),
         "training_range": json.dumps(training_range or {}, sort_keys=True),
+        "noise_std_um_default": repr(settings.noise_std_um),
+        "doc.summary": _graph_summary(settings),
+        **{f"doc.{kind}.{name}": text for (kind, name), text in zip(
+            (("input", "history"), ("input", "state"), ("output", "params"),
+             ("output", "state_out"), ("constant", "noise_std_um")),
+            kalman_io_docs(settings.block_rows).values())},
     }
 
 
@@ -510,16 +560,25 @@ def graph_metadata(settings: KalmanSettings, training_range: dict | None = None)
 # The estimator in the loop
 
 
-def load_kalman_file(path):
-    """Open a Kalman estimator ONNX file; returns ``(session, metadata)``.
+def load_kalman_file(path, noise_std_um: float | None = None):
+    """Open a Kalman estimator ONNX file; returns ``(session, metadata, noise_is_input)``.
+
+    Parameters
+    ----------
+    path : path-like
+    noise_std_um : float, optional
+        Run with this sensor noise std, um, instead of the file's: the constant ``noise_std_um``
+        is rewritten before the session is made.  (Files of an earlier form list it among the
+        graph inputs, ``noise_is_input`` True: the caller feeds it per call instead.)
 
     Raises
     ------
     UserError
-        Missing, unreadable or not a Kalman estimator (inputs ``history``, ``state``,
-        ``noise_std_um``; outputs ``params``, ``state_out``; metadata ``cosim.estimator`` =
-        ``kalman``).
+        Missing, unreadable or not a Kalman estimator (inputs ``history``, ``state``; the
+        float32 ``[1]`` constant ``noise_std_um``; outputs ``params``, ``state_out``; metadata
+        ``cosim.estimator`` = ``kalman``).
     """
+    import onnx
     import onnxruntime as ort
 
     from pathlib import Path
@@ -529,6 +588,17 @@ def load_kalman_file(path):
         data = path.read_bytes()
     except OSError as exc:
         raise UserError(f"{path}: cannot read estimator file ({exc.strerror or exc})") from None
+    try:
+        model = onnx.load_from_string(data)
+    except Exception as exc:  # noqa: BLE001 - protobuf raises several types
+        raise UserError(f"{path}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
+    noise_init = [t for t in model.graph.initializer if t.name == "noise_std_um"]
+    noise_is_input = any(i.name == "noise_std_um" for i in model.graph.input)
+    if noise_std_um is not None and noise_init and not noise_is_input:
+        noise_init[0].CopyFrom(onnx.numpy_helper.from_array(
+            np.array([noise_std_um], np.float32).reshape(
+                onnx.numpy_helper.to_array(noise_init[0]).shape), "noise_std_um"))
+        data = model.SerializeToString()
     options = ort.SessionOptions()
     options.intra_op_num_threads = 1
     options.inter_op_num_threads = 1
@@ -542,13 +612,14 @@ def load_kalman_file(path):
     names_in = sorted([i.name for i in session.get_inputs()]
                       + [i.name for i in session.get_overridable_initializers()])
     names_out = sorted(o.name for o in session.get_outputs())
-    if (metadata.get("cosim.estimator") != "kalman" or names_in != ["history", "noise_std_um", "state"]
+    expected_in = ["history", "noise_std_um", "state"] if noise_is_input else ["history", "state"]
+    if (metadata.get("cosim.estimator") != "kalman" or names_in != expected_in or not noise_init
             or names_out != ["params", "state_out"]):
         raise UserError(f"{path}: not a cosim Kalman estimator (expected inputs history, state, "
-                        "noise_std_um, outputs params, state_out, metadata cosim.estimator = "
-                        f"'kalman'; found {names_in} -> {names_out}, "
+                        "the constant noise_std_um, outputs params, state_out, metadata "
+                        f"cosim.estimator = 'kalman'; found {names_in} -> {names_out}, "
                         f"{metadata.get('cosim.estimator')!r})")
-    return session, metadata
+    return session, metadata, noise_is_input
 
 
 class KalmanEstimator(KalmanReference):
@@ -559,7 +630,8 @@ class KalmanEstimator(KalmanReference):
     path : path-like
         The ONNX file (built by ``cosim export onnx``).
     noise_std_um : float, optional
-        Sensor noise std fed to the graph (default: the file's).
+        Sensor noise std the graph compensates, um (default: the file's constant; another
+        value is written into the graph's constant when the session is made).
     v_lag_samples : {1, 0}
         As every estimator.
     """
@@ -568,14 +640,14 @@ class KalmanEstimator(KalmanReference):
         import json
 
         self.path = path
-        self.session, self.metadata = load_kalman_file(path)
+        self.session, self.metadata, noise_is_input = load_kalman_file(path, noise_std_um)
         nominal = PlantModel("G0", *json.loads(self.metadata["nominal"]))
         self.sample_time_s = float(self.metadata["sample_time_s"])
         self._initial = np.array(json.loads(self.metadata["initial_state"]), np.float64)
         rows = int(self.metadata["block_rows"])
         super().__init__(nominal, self.sample_time_s, v_lag_samples, block_rows=rows)
         self._feeds = {"history": np.zeros((1, rows, 2), np.float32), "state": self._initial.copy()}
-        if noise_std_um is not None:
+        if noise_std_um is not None and noise_is_input:  # a file of the earlier form
             self._feeds["noise_std_um"] = np.array([noise_std_um], np.float32)
         self.reset()
 

@@ -316,7 +316,7 @@ def default_estimator(path=None) -> EstimatorConstants:
 def kalman_tuning(design: ControllerDesign) -> dict[str, float | int]:
     """The ``kalman.*`` parameters: the tuning :class:`cosim.estimators.kalman.KalmanEstimator`
     runs ``models/estimator_kalman.onnx`` with (the file's block length, the module's tuning, the
-    sensor noise as the float32 the graph is fed).
+    sensor noise as the float32 the graph's constant ``noise_std_um`` is rewritten to).
 
     Raises
     ------
@@ -332,7 +332,7 @@ def kalman_tuning(design: ControllerDesign) -> dict[str, float | int]:
     from cosim.estimators.registry import KALMAN_ONNX
     from cosim.plant.data import PlantModel
 
-    _session, meta = kalman.load_kalman_file(KALMAN_ONNX)
+    _session, meta, _noise_is_input = kalman.load_kalman_file(KALMAN_ONNX)
     rows = int(meta["block_rows"])
     tuning = dict(lowpass_rad_s=kalman.LOWPASS_RAD_S, prior_std_log=kalman.PRIOR_STD_LOG,
                   gain_std_log=kalman.GAIN_STD_LOG, pole_std_log=kalman.POLE_STD_LOG,
@@ -382,7 +382,7 @@ _KALMAN_PARAMETERS = (
      "std of one row's equation error without sensor noise"),
     ("kalman.envelope_factor", 89, "Real", None, "each coefficient within G0 / f .. G0 f"),
     ("kalman.noise_std_um", 90, "Real", "um",
-     "sensor noise the filter compensates (the float32 value the ONNX graph is fed)"),
+     "sensor noise the filter compensates (the float32 value of the ONNX graph's constant)"),
 )
 _GUARD_PARAMETERS = (
     ("guard.envelope_factor", 94, "Real", None, "each coefficient within G0 / f .. G0 f"),
