@@ -118,11 +118,14 @@ class RecentData:
     def ready(self) -> bool:
         return self.rows >= self._size
 
-    def gram(self) -> np.ndarray:
-        """Gram (5, 5) of the rows ``[yf(j), yf(j-1), yf(j-2), vf(j-1), vf(j-2)]`` of the window
-        (before ``window_rows`` rows have come, the missing ones are zeros: no evidence)."""
+    def gram(self, rows: int | None = None) -> np.ndarray:
+        """Gram (5, 5) of the rows ``[yf(j), yf(j-1), yf(j-2), vf(j-1), vf(j-2)]`` of the window,
+        or of its newest ``rows`` rows (before they have come, the missing ones are zeros: no
+        evidence)."""
         start = self.rows % self._size
         w = self._buffer[start: start + self._size]
+        if rows is not None and rows < self.window_rows:
+            w = w[self.window_rows - int(rows):]
         y, v = w[:, 0], w[:, 1]
         regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
         return regression.T @ regression
@@ -207,6 +210,8 @@ class GuardSettings:
     noise_std_um: float = 0.0
     equation_error_std_um: float = 1e-4
     lowpass_rad_s: float = 200.0
+    recent_halvings: int = 2
+    change_ratio: float = 30.0
 
 
 _FD = 1e-6
@@ -259,8 +264,9 @@ class ModelGuard:
         self._steps = np.array([s.step_max_log_b1, s.step_max_log, s.step_max_log, s.step_max_log])
         self._step_min = float(np.min(self._steps))
         noise_gram, noise_var = noise_gram_per_row(s.noise_std_um, s.lowpass_rad_s, sample_time_s)
-        self._noise_gram = noise_gram * s.window_rows
-        self._floor = s.window_rows * (s.equation_error_std_um**2 + 4.0 * noise_var)
+        self._noise_gram_row = noise_gram
+        self._floor_row = s.equation_error_std_um**2 + 4.0 * noise_var
+        self._floor = s.window_rows * self._floor_row
         self.recent = RecentData(s.window_rows, s.lowpass_rad_s, sample_time_s)
         self.observe = self.recent.observe
         self.last_good = nominal
@@ -311,17 +317,27 @@ class ModelGuard:
                 and bank_within_radius(self.last_good, kp, ki, self.sample_time_s, radius_max,
                                        self._model_in_use()[3]))
 
-    def _window_gram(self) -> np.ndarray:
-        gram = self.recent.gram()
-        gram[:3, :3] -= self._noise_gram
+    def _window_gram(self, rows: int | None = None) -> np.ndarray:
+        """The Gram of the window (or of its newest ``rows`` rows) less the noise's share."""
+        rows = self.settings.window_rows if rows is None else int(rows)
+        gram = self.recent.gram(rows)
+        gram[:3, :3] -= self._noise_gram_row * rows
         return gram
+
+    def _recent_rows(self) -> list[int]:
+        """The evidence windows tried, longest first: the whole window, then its newest half,
+        quarter, ... (``recent_halvings`` of them)."""
+        n = self.settings.window_rows
+        if not self.recent.ready:
+            return [n]  # the older rows are not there yet: nothing to compare the newest with
+        return [n] + [n >> h for h in range(1, self.settings.recent_halvings + 1) if n >> h >= 10]
 
     def _error(self, gram: np.ndarray, x: np.ndarray) -> float:
         c = self._coefficients_one(x, self.sample_time_s)
         return float(c @ gram @ c)
 
     def informed_change(self, gram: np.ndarray, x_used: np.ndarray, change: np.ndarray,
-                        jac=None):
+                        jac=None, floor: float | None = None, count: bool = False):
         """``change`` (log units) projected onto the directions the window informs.
 
         The window's information about x at the model in use is ``J' G J`` (J = dc/dx); a
@@ -335,10 +351,50 @@ class ModelGuard:
         info = jac.T @ gram @ jac
         values, vectors = np.linalg.eigh(0.5 * (info + info.T))
         step = self._step_min
-        informed = values * step * step > max(self._floor, 1e-6 * max(float(values[-1]), 0.0)
-                                               * step * step)
+        floor = self._floor if floor is None else floor
+        informed = values * step * step > max(floor, 1e-6 * max(float(values[-1]), 0.0)
+                                              * step * step)
         kept = vectors[:, informed]
+        if count:
+            return kept @ (kept.T @ change), int(np.count_nonzero(informed))
         return kept @ (kept.T @ change)
+
+    def _supported(self, x, x_used, jac, c_used):
+        """The candidate the data support (log units), ``x_used`` when nothing the window
+        informs changes, or None (no evidence; module docstring, test 4).
+
+        First on the whole window; refused there, on its newest half, then quarter
+        (:meth:`_recent_rows`), each with its own informed directions and its own floor, but
+        only while the newest rows inform every direction the window does and the model in
+        use fits them ``change_ratio`` times worse (per unit of y energy) than the older rows:
+        the trace of a plant that has just changed, which the whole window, half old data,
+        cannot confirm yet.
+        """
+        full = self.settings.window_rows
+        error_full = gram_full = informed_full = None
+        for rows in self._recent_rows():
+            gram = self._window_gram(rows)
+            floor = self._floor if rows == full else rows * self._floor_row
+            error_used = float(c_used @ gram @ c_used)
+            change, informed = self.informed_change(gram, x_used, x - x_used, jac, floor,
+                                                    count=True)
+            if rows == full:
+                error_full, gram_full, informed_full = error_used, gram, informed
+            elif informed < informed_full:
+                return None  # the newest rows inform less than the window (e.g. at rest)
+            elif not (error_used * (gram_full[0, 0] - gram[0, 0]) > self.settings.change_ratio
+                      * gram[0, 0] * max(error_full - error_used, 0.0)):
+                return None  # the model in use fits the newest rows as it fits the older
+            x_new = x_used + np.clip(change, -self._steps, self._steps)
+            if np.max(np.abs(x_new - x_used)) < self.settings.min_change_log:
+                if rows == full:
+                    return x_used
+                continue
+            # evidence: the candidate must explain the rows better than the model in use by
+            # more than the equation error the data carry anyway
+            if self._error(gram, x_new) + floor <= error_used:
+                return x_new
+        return None
 
     def check(self, model: PlantModel) -> tuple[PlantModel | None, str]:
         """The model that would reach the controllers (or None) and the refusal reason ("")."""
@@ -350,15 +406,12 @@ class ModelGuard:
         x_used, jac, c_used, _ = self._model_in_use()
         if np.max(np.abs(x - x_used)) < self.settings.min_change_log:
             return self.last_good, ""  # no change worth an update
-        gram = self._window_gram()
-        change = self.informed_change(gram, x_used, x - x_used, jac)
-        x = x_used + np.clip(change, -self._steps, self._steps)
-        if np.max(np.abs(x - x_used)) < self.settings.min_change_log:
-            return self.last_good, ""  # nothing the window informs changes
-        # evidence: the candidate must explain the window better than the model in use by more
-        # than the equation error the data carry anyway
-        if not self._error(gram, x) + self._floor <= float(c_used @ gram @ c_used):
+        x_new = self._supported(x, x_used, jac, c_used)
+        if x_new is None:
             return None, "data"
+        if x_new is x_used:
+            return self.last_good, ""  # nothing the window informs changes
+        x = x_new
         candidate = _from_log(x, model.name)
         if not self._bank_ok(candidate):
             return None, "bank"
