@@ -459,3 +459,85 @@ def test_the_scalar_coefficients_equal_the_vectorised_ones():
         x = kf.log_coefficients(model)
         np.testing.assert_allclose(kf.equation_error_coefficients_one(x, T),
                                    kf.equation_error_coefficients(x, T), rtol=1e-13, atol=1e-16)
+
+
+# ----------------------------------------------------------------------------------------------
+# Evidence on the newest rows after a plant change
+
+
+def switched_plant_samples(before, after, switch_at, steps, seed=0):
+    """(y, v) of a ZOH plant that changes from ``before`` to ``after`` at ``switch_at`` (the
+    ARX recursion carries on with the new coefficients), driven by a sine plus noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(steps) * T
+    v = 1.0 + 0.8 * np.sin(2 * math.pi * 3 * t) + 0.1 * rng.standard_normal(steps)
+    y = np.zeros(steps)
+    for k in range(2, steps):
+        a1d, a2d, b1d, b2d = discrete_arx(before if k < switch_at else after, T)
+        y[k] = -a1d * y[k - 1] - a2d * y[k - 2] + b1d * v[k - 1] + b2d * v[k - 2]
+    return y, v
+
+
+def samples_to_adopt(settings, before, after, switch_at=600, steps=900):
+    """Samples after the change until the guard (model in use: ``before``, exact) first accepts
+    ``after`` offered every 10 samples, or None."""
+    guard = ModelGuard(G0, KP, KI, T, settings)
+    guard.last_good = before
+    y, v = switched_plant_samples(before, after, switch_at, steps)
+    for k in range(1, steps):
+        guard.observe(float(y[k]), float(v[k - 1]))
+        if k > switch_at and k % 10 == 0 and guard.accept(after) is not None:
+            return k - switch_at
+    return None
+
+
+def test_a_plant_change_is_adopted_on_the_newest_rows_not_after_half_the_window():
+    """Two identified plants 3 % apart: the whole 200-row window, old and new data, confirms
+    the new plant only once half of it is new; its newest quarter confirms it within ~50."""
+    before, after = PLANTS.identified[1], PLANTS.identified[5]
+    fast = samples_to_adopt(GuardSettings(), before, after)
+    whole_window_only = samples_to_adopt(GuardSettings(recent_halvings=0), before, after)
+    assert fast is not None and fast <= 60
+    assert whole_window_only is not None and whole_window_only >= 90
+
+
+def test_the_newest_rows_are_no_back_door_on_a_plant_that_has_not_changed():
+    """Constant plant, models in use and candidates up to 10 % off: the newest rows fit a model
+    in use as the older rows do, so the shorter windows never change a verdict (every check
+    equals the whole-window-only one), refusals included."""
+    rng = np.random.default_rng(21)
+    truth = PLANTS.identified[3]
+    y, v = switched_plant_samples(truth, truth, 0, 600)
+    guards = [ModelGuard(G0, KP, KI, T, GuardSettings(recent_halvings=h)) for h in (2, 0)]
+    for guard in guards:
+        for k in range(1, 600):
+            guard.observe(float(y[k]), float(v[k - 1]))
+    reasons = []
+    for _ in range(40):
+        in_use, candidate = (PlantModel("m", *(np.array([truth.b1, truth.b0, truth.a1, truth.a0])
+                                               * np.exp(rng.uniform(-0.1, 0.1, 4))))
+                             for _ in range(2))
+        verdicts = []
+        for guard in guards:
+            guard.last_good = in_use
+            verdicts.append(guard.check(candidate))
+        (model, reason), (model0, reason0) = verdicts
+        assert reason == reason0 and (model is None) == (model0 is None)
+        if model is not None:
+            assert kf.log_coefficients(model) == pytest.approx(kf.log_coefficients(model0), abs=0)
+        reasons.append(reason)
+    assert "data" in reasons and "" in reasons  # both outcomes occur
+
+
+def test_the_precompensated_sine_keeps_within_one_percent_of_cs_on_a_redraw_seed():
+    """Issue 14's target on the seed that missed it most (7, 2 Hz; 3.3 % when the whole window
+    had to confirm each redraw): M.E. + C.S. + Cpre steady RMSE <= 1 % of C.S.'s."""
+    from cosim.loop.scenario import load_scenario
+    from cosim.paths import SCENARIOS_DIR
+
+    base = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_cs.toml"),
+                          {"plant.kind": "lti", "plant.switch_seed": 7, "outputs.plot": False})
+    cs = runner.simulate(base).metrics["rmse_steady_um"]
+    me = runner.simulate(with_overrides(base, {"precompensator.enabled": True,
+                                               "estimation.enabled": True}))
+    assert me.metrics["rmse_steady_um"] <= 0.01 * cs

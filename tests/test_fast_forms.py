@@ -95,15 +95,33 @@ def reference_check(guard: ModelGuard, model: PlantModel):
     x_used = log_coefficients(guard.last_good)
     if np.max(np.abs(x - x_used)) < s.min_change_log:
         return guard.last_good, ""
-    gram = guard._window_gram()  # noqa: SLF001
     c = guard._coefficients(x_used + _OFFSETS_AND_ZERO, T)  # noqa: SLF001
     jac = ((c[:4] - c[4:8]) / (2 * _FD)).T
-    change = guard.informed_change(gram, x_used, x - x_used, jac)
-    x = x_used + np.clip(change, -guard._steps, guard._steps)  # noqa: SLF001
-    if np.max(np.abs(x - x_used)) < s.min_change_log:
-        return guard.last_good, ""
-    if not guard._error(gram, x) + guard._floor <= float(c[8] @ gram @ c[8]):  # noqa: SLF001
+    full = s.window_rows
+    windows = [full] + ([full // 2, full // 4] if guard.recent.rows >= full + 2 else [])
+    supported = None
+    for rows in windows:
+        gram = guard._window_gram(rows)  # noqa: SLF001
+        floor = guard._floor * rows / full  # noqa: SLF001
+        error_used = float(c[8] @ gram @ c[8])
+        change, informed = guard.informed_change(gram, x_used, x - x_used, jac, floor, count=True)
+        if rows == full:
+            first = (error_used, gram, informed)
+        elif informed < first[2] or not (error_used * (first[1][0, 0] - gram[0, 0])
+                                         > s.change_ratio * gram[0, 0]
+                                         * max(first[0] - error_used, 0.0)):
+            break
+        x_new = x_used + np.clip(change, -guard._steps, guard._steps)  # noqa: SLF001
+        if np.max(np.abs(x_new - x_used)) < s.min_change_log:
+            if rows == full:
+                return guard.last_good, ""
+            continue
+        if guard._error(gram, x_new) + floor <= error_used:  # noqa: SLF001
+            supported = x_new
+            break
+    if supported is None:
         return None, "data"
+    x = supported
     candidate = _from_log(x, model.name)
     gains = [guard._adapt(p, i, guard.nominal, candidate)  # noqa: SLF001
              for p, i in zip(guard._kp0, guard._ki0)]  # noqa: SLF001

@@ -668,7 +668,9 @@ def _estimation_config(design: ControllerDesign) -> dict[str, object]:
            for macro, name in names.items()}
     out.update(KF_ROBUST_KAPPA=repr(float(kalman.ROBUST_KAPPA)),
                KF_STEP_MAX_LOG=repr(float(kalman.STEP_MAX_LOG)),
-               KF_FD_STEP=repr(float(kalman.FD_STEP)), GD_FD_STEP=repr(float(guard._FD)))
+               KF_FD_STEP=repr(float(kalman.FD_STEP)), GD_FD_STEP=repr(float(guard._FD)),
+               GD_RECENT_HALVINGS=int(guard.GuardSettings().recent_halvings),
+               GD_CHANGE_RATIO=repr(float(guard.GuardSettings().change_ratio)))
     return out
 
 

@@ -633,7 +633,8 @@ static void guardInitialize(ModelData *d) {
     d->gd_alpha = exp(-p[GD_LOWPASS] * t);
     double a = d->gd_alpha;
     d->gd_noise_var = p[GD_NOISE_STD] * p[GD_NOISE_STD] * (1.0 - a) / (1.0 + a);
-    d->gd_floor = (double)d->gd_window * (p[GD_EQ_STD] * p[GD_EQ_STD] + 4.0 * d->gd_noise_var);
+    d->gd_floor_row = p[GD_EQ_STD] * p[GD_EQ_STD] + 4.0 * d->gd_noise_var;
+    d->gd_floor = (double)d->gd_window * d->gd_floor_row;
     d->gd_envelope = log(p[GD_ENVELOPE]);
     d->gd_steps[0] = p[GD_STEP_MAX_B1];
     d->gd_steps[1] = d->gd_steps[2] = d->gd_steps[3] = p[GD_STEP_MAX];
@@ -655,13 +656,14 @@ static void guardAddRow(ModelData *d, double y, double v) {
 }
 
 /* RecentData.gram minus the window's noise autocovariance: rows [yf(j), yf(j-1), yf(j-2),
- * vf(j-1), vf(j-2)] of the last window_rows + 2 filtered rows (zeros before they exist) */
-static void guardWindowGram(const ModelData *d, double gram[5][5]) {
-    int64_t size = d->gd_window + 2;
+ * vf(j-1), vf(j-2)] of the newest `rows` (<= window_rows) of the filtered rows (zeros before
+ * they exist) */
+static void guardWindowGram(const ModelData *d, int64_t rows, double gram[5][5]) {
+    int64_t size = d->gd_window + 2, count = rows + 2;
     memset(gram, 0, 25 * sizeof(double));
     double y[3] = {0, 0, 0}, v[3] = {0, 0, 0}; /* y[0] newest */
-    for (int64_t m = 0; m < size; m++) {
-        int64_t j = d->gd_rows - size + m;
+    for (int64_t m = 0; m < count; m++) {
+        int64_t j = d->gd_rows - count + m;
         double yj = 0.0, vj = 0.0;
         if (j >= 0) {
             yj = d->gd_ring[j % size][0];
@@ -681,7 +683,7 @@ static void guardWindowGram(const ModelData *d, double gram[5][5]) {
     double a = d->gd_alpha;
     for (int r = 0; r < 3; r++)
         for (int c = 0; c < 3; c++)
-            gram[r][c] -= d->gd_noise_var * pow(a, abs(r - c)) * (double)d->gd_window;
+            gram[r][c] -= d->gd_noise_var * pow(a, abs(r - c)) * (double)rows;
 }
 
 /* eigen-decomposition of a symmetric 4 x 4 (cyclic Jacobi), eigenvalues ascending, vectors as
@@ -736,8 +738,8 @@ static void symmetricEigen4(const double a_in[4][4], double values[4], double ve
 }
 
 /* ModelGuard.informed_change: the change projected onto the directions the window informs */
-static void informedChange(const ModelData *d, const double gram[5][5], const double jac[5][4],
-                           const double change[4], double out[4]) {
+static int informedChange(const ModelData *d, const double gram[5][5], const double jac[5][4],
+                          const double change[4], double floor_um2, double out[4]) {
     double jg[4][5], info[4][4], values[4], vectors[4][4];
     for (int i = 0; i < 4; i++)
         for (int c = 0; c < 5; c++) {
@@ -757,14 +759,17 @@ static void informedChange(const ModelData *d, const double gram[5][5], const do
     symmetricEigen4(sym, values, vectors);
     double step = fmin(fmin(d->gd_steps[0], d->gd_steps[1]), fmin(d->gd_steps[2], d->gd_steps[3]));
     double top = values[3] > 0.0 ? values[3] : 0.0;
-    double bar = fmax(d->gd_floor, 1e-6 * top * step * step);
+    double bar = fmax(floor_um2, 1e-6 * top * step * step);
+    int informed = 0;
     for (int i = 0; i < 4; i++) out[i] = 0.0;
     for (int e = 0; e < 4; e++) {
         if (!(values[e] * step * step > bar)) continue;
+        informed += 1;
         double along = 0.0;
         for (int i = 0; i < 4; i++) along += vectors[i][e] * change[i];
         for (int i = 0; i < 4; i++) out[i] += vectors[i][e] * along;
     }
+    return informed;
 }
 
 /* guard.cubic_roots_within: Jury's test of the cubic's roots within |z| < radius */
@@ -807,10 +812,54 @@ static int bankOk(const ModelData *d, const double g[4]) {
     return bankWithinRadius(d, g, kp, ki, radius) && bankWithinRadius(d, d->model, kp, ki, radius);
 }
 
+/* ModelGuard._supported: 1 and the candidate's log-coefficients in x_new, 0 (nothing the window
+ * informs changes) or -1 (no evidence): the whole window, then, once it is full, its newest
+ * half and quarter while they inform as much and the model in use fits them change_ratio
+ * times worse per unit of y energy than the older rows */
+static int guardSupported(const ModelData *d, const double g[4], const double x_used[4],
+                          const double jac[5][4], const double c_used[5], double x_new[4]) {
+    int64_t full = d->gd_window;
+    int halvings = d->gd_rows >= full + 2 ? GD_RECENT_HALVINGS : 0;
+    double change[4], projected[4], c_new[5], gram[5][5];
+    double error_full = 0.0, yy_full = 0.0;
+    int informed_full = 0;
+    for (int i = 0; i < 4; i++) change[i] = log(g[i]) - x_used[i];
+    for (int h = 0; h <= halvings; h++) {
+        int64_t rows = full >> h;
+        if (h > 0 && rows < 10) break;
+        guardWindowGram(d, rows, gram);
+        double floor_um2 = h == 0 ? d->gd_floor : (double)rows * d->gd_floor_row;
+        double error_used = quadraticForm5(gram, c_used);
+        int informed = informedChange(d, gram, jac, change, floor_um2, projected);
+        if (h == 0) {
+            error_full = error_used;
+            yy_full = gram[0][0];
+            informed_full = informed;
+        } else if (informed < informed_full) {
+            return -1;
+        } else if (!(error_used * (yy_full - gram[0][0]) >
+                     GD_CHANGE_RATIO * gram[0][0] * fmax(error_full - error_used, 0.0))) {
+            return -1;
+        }
+        double largest = 0.0;
+        for (int i = 0; i < 4; i++) {
+            x_new[i] = x_used[i] + clip(projected[i], -d->gd_steps[i], d->gd_steps[i]);
+            largest = fmax(largest, fabs(x_new[i] - x_used[i]));
+        }
+        if (largest < d->gd_par[GD_MIN_CHANGE]) {
+            if (h == 0) return 0;
+            continue;
+        }
+        equationErrorCoefficients(x_new, d->sample_time, c_new);
+        if (quadraticForm5(gram, c_new) + floor_um2 <= error_used) return 1;
+    }
+    return -1;
+}
+
 /* ModelGuard.check: 1 and the candidate in out (accepted), 0 (no change worth an update), or
  * -1 (refused) */
 static int physicalGuardCheck(const ModelData *d, const double g[4], double out[4]) {
-    double x[4], x_used[4], change[4], projected[4];
+    double x[4], x_used[4];
     for (int i = 0; i < 4; i++)
         if (!(isfinite(g[i]) && g[i] > 0.0)) return -1;
     for (int i = 0; i < 4; i++) {
@@ -823,20 +872,11 @@ static int physicalGuardCheck(const ModelData *d, const double g[4], double out[
         largest = fmax(largest, fabs(x[i] - x_used[i]));
     }
     if (largest < d->gd_par[GD_MIN_CHANGE]) return 0;
-    double gram[5][5], jac[5][4], c_used[5], c_new[5];
-    guardWindowGram(d, gram);
+    double jac[5][4], c_used[5];
     coefficientJacobian(x_used, d->sample_time, GD_FD_STEP, jac);
-    for (int i = 0; i < 4; i++) change[i] = x[i] - x_used[i];
-    informedChange(d, gram, jac, change, projected);
-    largest = 0.0;
-    for (int i = 0; i < 4; i++) {
-        x[i] = x_used[i] + clip(projected[i], -d->gd_steps[i], d->gd_steps[i]);
-        largest = fmax(largest, fabs(x[i] - x_used[i]));
-    }
-    if (largest < d->gd_par[GD_MIN_CHANGE]) return 0;
     equationErrorCoefficients(x_used, d->sample_time, c_used);
-    equationErrorCoefficients(x, d->sample_time, c_new);
-    if (!(quadraticForm5(gram, c_new) + d->gd_floor <= quadraticForm5(gram, c_used))) return -1;
+    int verdict = guardSupported(d, g, x_used, jac, c_used, x);
+    if (verdict <= 0) return verdict;
     for (int i = 0; i < 4; i++) out[i] = exp(x[i]);
     if (!bankOk(d, out)) return -1;
     if (d->max_nugap < 1.0 && !(nugapSecondOrder(out, d->nominal) <= d->max_nugap)) return -1;
