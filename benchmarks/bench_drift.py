@@ -7,9 +7,16 @@ and the oracle, each figure measured here (no timing: this is about tracking).
    default estimator, M.E. against the worse of C.S. and the oracle; the targets:
    - where the oracle gains >= 10 %, M.E. recovers >= 80 % of it;
    - on no case is M.E. more than 2 % worse than the worse of C.S. and the oracle;
-2. the study's scenarios as shipped (``scenarios/<input>_cs.toml`` against ``_me_cs`` and, for
+2. on every case missed, what an exact model gives: the true plant handed to the adapted bank
+   at every change, no guard in between (for the hysteresis plant also its effective linear
+   part, ``(1 - alpha)`` times the linear plant: Bouc-Wen's incremental gain away from the
+   saturation of h), to tell a miss the estimator could close from one no correct model
+   closes;
+3. the study's scenarios as shipped (``scenarios/<input>_cs.toml`` against ``_me_cs`` and, for
    the sines, C.S. + Cpre against ``_me_cs_cpre``), whole-run figures as the study reports
-   them and the oracle beside them; target: M.E. + C.S. within 1 % of C.S.
+   them and the oracle beside them; target: M.E. + C.S. within 1 % of C.S.; for each one
+   missed, the true model handed to the adapted bank D samples after every change (no guard):
+   how soon an estimate would have to be adopted.
 
     python benchmarks/bench_drift.py [--plant fmu|lti] [--estimator NAME] [--json PATH]
 """
@@ -51,6 +58,108 @@ def study_rows(plant: str | None, estimator: str | None):
     return rows
 
 
+class _Unguarded:
+    """Passes every changed model through (the exact-model rows only: no guard at all)."""
+
+    rejected_count = 0
+
+    def __init__(self):
+        self._last = None
+
+    def accept(self, model):
+        values = (model.b1, model.b0, model.a1, model.a0)
+        if values == self._last:
+            return None
+        self._last = values
+        return model
+
+
+class _EffectiveModel:
+    """The true linear plant with its gain scaled by ``gain`` (Bouc-Wen's 1 - alpha)."""
+
+    def __init__(self, plant, gain: float):
+        self.plant, self.gain = plant, gain
+
+    def reset(self):
+        pass
+
+    def update(self, y_um, v_volt):  # noqa: ARG002 - an exact model ignores the data
+        from cosim.plant.data import PlantModel
+
+        m = self.plant.true_model()
+        return PlantModel("effective", m.b1 * self.gain, m.b0 * self.gain, m.a1, m.a0)
+
+
+def exact_model_rows(doc: dict, plant_kind: str | None):
+    """(case, M.E., oracle, exact model unguarded, effective model or None, C.S.) for every
+    missed case of ``doc``."""
+    import cosim.loop.runner as runner
+    from cosim.drift import case_scores, load_suite, suite_scenario
+
+    suite = load_suite()
+    rows = []
+    original = runner.make_estimator_and_guard
+    for name in doc["summary"]["failures"]:
+        plant, ref = name.split("/")
+        case = doc["cases"][name]
+        scenario = suite_scenario(suite, plant, ref, "oracle", plant_kind=plant_kind)
+        figures = []
+        alpha = float(suite.plants[plant].get("hysteresis_alpha", 0.0))
+        for gain in (1.0, 1.0 - alpha) if alpha else (1.0,):
+            def make(s, nominal, plant=None, gain=gain):
+                estimator, _guard = original(s, nominal, plant)
+                return (estimator if gain == 1.0 else _EffectiveModel(plant, gain)), _Unguarded()
+            runner.make_estimator_and_guard = make
+            try:
+                result = runner.simulate(scenario)
+            finally:
+                runner.make_estimator_and_guard = original
+            figures.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
+        rows.append((name, case["me"]["figure"], case["oracle"]["figure"], figures[0],
+                     figures[1] if len(figures) > 1 else None, case["cs"]["figure"]))
+    return rows
+
+
+class _DelayedTruth:
+    """The true plant as it was ``delay_samples`` samples ago (the delayed-truth rows only)."""
+
+    def __init__(self, plant, delay_samples: int):
+        self.plant, self.delay_samples, self._history = plant, int(delay_samples), []
+
+    def reset(self):
+        self._history = []
+
+    def update(self, y_um, v_volt):  # noqa: ARG002 - an exact model ignores the data
+        self._history.append(self.plant.true_model())
+        return self._history[max(0, len(self._history) - 1 - self.delay_samples)]
+
+
+DELAYS_SAMPLES = (0, 10, 20, 50)
+
+
+def delayed_truth_rows(me_file: str, plant_kind: str | None):
+    """Whole-run RMSE of ``me_file`` with the true model adopted D samples late, no guard."""
+    import cosim.loop.runner as runner
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    over = {"estimation.estimator": "oracle"}
+    if plant_kind is not None:
+        over["plant.kind"] = plant_kind
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
+    original = runner.make_estimator_and_guard
+    figures = []
+    for delay in DELAYS_SAMPLES:
+        def make(s, nominal, plant=None, delay=delay):
+            return _DelayedTruth(plant, delay), _Unguarded()
+        runner.make_estimator_and_guard = make
+        try:
+            figures.append(runner.simulate(scenario).metrics["rmse_um"])
+        finally:
+            runner.make_estimator_and_guard = original
+    return figures
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
@@ -72,6 +181,16 @@ def main(argv=None) -> int:
           f"{s['worse_met']} of {s['cases']} cases; missed: {', '.join(s['failures']) or 'none'}")
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
+    if s["failures"]:
+        print("\nthe missed cases with an exact model (the true plant handed to the adapted bank "
+              "at every change, no guard):\n")
+        print("| case | C.S. | M.E. + C.S. | oracle (guarded) | exact model, unguarded | "
+              "effective model (1 - alpha) G, unguarded | limit (worse of C.S. and oracle + 2 %) |")
+        print("|---|---|---|---|---|---|---|")
+        for name, me, oracle, exact, effective, cs in exact_model_rows(doc, args.plant):
+            eff = "—" if effective is None else f"{effective:.4g}"
+            print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {eff} | "
+                  f"{max(cs, oracle) * 1.02:.4g} |")
     if not args.skip_study:
         print("\nthe study's scenarios as shipped (whole-run figures; square: overshoot % of the "
               "first edge, others RMSE um):\n")
@@ -87,6 +206,17 @@ def main(argv=None) -> int:
                   f" | {100 * (oracle / cs - 1):+.2f} % | {updates} | {'yes' if ok else 'NO'} |")
         print(f"\ntarget: M.E. + C.S. at most 1 % worse than C.S. on the study's scenarios: {met} of "
               f"{len(rows)}")
+        missed = [(name, cs) for name, key, cs, me, _o, _u in rows
+                  if key == "rmse_um" and me / cs - 1 > STUDY_TOLERANCE]
+        if missed:
+            print("\nthe missed ones with the true model adopted D samples after every redraw "
+                  "(no guard), RMSE um and against C.S.:\n")
+            print("| scenario | " + " | ".join(f"D = {d}" for d in DELAYS_SAMPLES) + " |")
+            print("|---|" + "---|" * len(DELAYS_SAMPLES))
+            for name, cs in missed:
+                cells = [f"{f:.4g} ({100 * (f / cs - 1):+.1f} %)"
+                         for f in delayed_truth_rows(name, args.plant)]
+                print(f"| {name} | " + " | ".join(cells) + " |")
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0
 

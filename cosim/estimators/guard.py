@@ -27,7 +27,17 @@ Two guards behind one small interface (``accept(model) -> model | None``, ``reje
        energy the data carry anyway (``window_rows`` times the per-row variance of the noise
        and of ``equation_error_std_um``).  Where the data cannot tell the candidate from the
        model in use (a reference at rest, a direction the reference does not excite), the model
-       in use stays: a change needs evidence;
+       in use stays: a change needs evidence.  Refused on the whole window, the same test
+       (with the newest rows' own informed directions, trust region and floor) is tried on the
+       window's newest half, then quarter (``recent_halvings``), once the window is full and
+       only while (a) the newest rows inform as many directions as the whole window (not at
+       rest after a motion) and (b) the model in use fits the newest rows ``change_ratio`` (30)
+       times worse per unit of y energy than the older rows: the trace of a plant that has
+       just changed.  After a redraw the whole window is half old data for ``window_rows / 2``
+       samples, during which no model, the true one included, explains it better than the one
+       in use (``benchmarks/bench_fidelity.py``: the 2 Hz sine with Cpre on redraw seed 7
+       at 3.3 % of C.S.'s steady RMSE with the whole window only, 0.9 % with the newest
+       rows); on a plant that has not changed (b) leaves the verdict to the whole window;
     5. *stable adapted bank with a margin*: each PI adapted to the candidate must give closed-loop
        poles within ``|z| <= closed_loop_radius_max`` (0.99) on the candidate *and* on the model
        in use (so that a wrong candidate cannot destabilise the loop around the plant the data
