@@ -37,7 +37,9 @@ Two guards behind one small interface (``accept(model) -> model | None``, ``reje
        samples, during which no model, the true one included, explains it better than the one
        in use (``benchmarks/bench_fidelity.py``: the 2 Hz sine with Cpre on redraw seed 7
        at 3.3 % of C.S.'s steady RMSE with the whole window only, 0.9 % with the newest
-       rows); on a plant that has not changed (b) leaves the verdict to the whole window;
+       rows).  On a plant that has not changed, under a steady excitation, (b) leaves the
+       verdict to the whole window; a change of excitation (the fall after a rest at the high
+       level of a square) or of a hysteresis branch can pass it too;
     5. *stable adapted bank with a margin*: each PI adapted to the candidate must give closed-loop
        poles within ``|z| <= closed_loop_radius_max`` (0.99) on the candidate *and* on the model
        in use (so that a wrong candidate cannot destabilise the loop around the plant the data
