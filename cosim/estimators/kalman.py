@@ -330,24 +330,22 @@ GRAPH_METADATA_OUTPUT = (
 
 def _gauss_jordan(b, matrix: str, n: int, width: int) -> str:
     """Gauss-Jordan elimination without pivoting of ``[A | R]`` (``[n, width]``, A SPD): the
-    result's columns n.. hold ``A^-1 R``.  Per pivot: normalise row k, subtract its multiples
-    from the other rows (one-hot masks keep row k)."""
+    result's columns n.. hold ``A^-1 R``.  Per pivot k: the pivot row ``m[k] / m[k, k]``, every
+    row less its multiple ``m[i, k] * pivot`` (the outer product of column k and the pivot row,
+    one rounding per element), then row k replaced by the pivot row (Where): seven nodes."""
     m = matrix
     for k in range(n):
-        one_hot = np.zeros((n, 1))
-        one_hot[k, 0] = 1.0
         pivot_row = b.slice(m, [k], [k + 1], [0])
         pivot = b.op("Div", pivot_row, b.slice(pivot_row, [k], [k + 1], [1]))
         column = b.slice(m, [k], [k + 1], [1])  # (n, 1)
-        others = b.op("Mul", column, b.const(1.0 - one_hot, np.float64, "others"))
-        m = b.op("Sub", m, b.op("MatMul", others, pivot))
-        keep = b.op("Mul", m, b.const(1.0 - one_hot, np.float64, "keep"))
-        m = b.op("Add", keep, b.op("MatMul", b.const(one_hot, np.float64, "row"), pivot))
+        reduced = b.op("Sub", m, b.op("Mul", column, pivot))
+        m = b.op("Where", b.const(np.arange(n).reshape(n, 1) == k, np.bool_, "is_pivot_row"),
+                 pivot, reduced)
     return b.slice(m, [n], [width], [1])
 
 
-def _coefficients_graph(b, x: str, sample_time_s: float) -> str:
-    """:func:`equation_error_coefficients` of ``x`` ([R, 4] double) -> [R, 5]."""
+def _coefficients_graph(b, x: str, sample_time_s: float, rows: int) -> str:
+    """:func:`equation_error_coefficients` of ``x`` ([rows, 4] double) -> [rows, 5]."""
     t = sample_time_s
     b1, b0, a1, a0 = b.split(b.op("Exp", x), [1, 1, 1, 1], axis=1)
     half_a1 = b.op("Mul", a1, b.d(0.5))
@@ -360,8 +358,8 @@ def _coefficients_graph(b, x: str, sample_time_s: float) -> str:
     sinh = b.op("Mul", b.op("Sub", grow, shrink), b.d(0.5))
     cosine = b.op("Where", real, cosh, b.op("Cos", wt))
     sine = b.op("Where", real, sinh, b.op("Sin", wt))
-    w_safe = b.op("Where", b.op("Greater", w, b.d(0.0)), w, b.d(1.0))
-    s_over_w = b.op("Where", b.op("Greater", wt, b.d(1e-8)), b.op("Div", sine, w_safe), b.d(t))
+    # where wt <= 1e-8 (w may be 0: sine / w is then NaN, never selected) S / w is T
+    s_over_w = b.op("Where", b.op("Greater", wt, b.d(1e-8)), b.op("Div", sine, w), b.d(t))
     decay = b.op("Exp", b.op("Mul", a1, b.d(-t / 2.0)))
     p11 = b.op("Mul", decay, b.op("Sub", cosine, b.op("Mul", half_a1, s_over_w)))
     p12 = b.op("Mul", decay, s_over_w)
@@ -375,7 +373,7 @@ def _coefficients_graph(b, x: str, sample_time_s: float) -> str:
     a1d = b.op("Neg", b.op("Add", p11, p22))
     a2d = b.op("Sub", b.op("Mul", p11, p22), b.op("Mul", p12, p21))
     b2d = b.op("Sub", b.op("Mul", p12, g2), b.op("Mul", p22, g1))
-    ones = b.op("Add", b.op("Mul", a1d, b.d(0.0)), one)
+    ones = b.const(np.ones((rows, 1)), np.float64, "ones")
     return b.op("Concat", ones, a1d, a2d, b.op("Neg", g1), b.op("Neg", b2d), axis=1)
 
 
@@ -399,22 +397,21 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     t = settings.sample_time_s
     b = _Builder("kf_")
     h = b.op("Reshape", b.op("Cast", "history", to=11), b.const([n, 2], np.int64, "shape"))
-    y, v = b.split(h, [1, 1], axis=1)  # (n, 1) each
     x, p_flat, tail = b.split("state", [4, 16, 4], axis=0)
-    yf1, yf2, vf1, vf2 = b.split(b.op("Reshape", tail, b.const([4, 1], np.int64, "shape")),
-                                 [1, 1, 1, 1], axis=0)
+    # tail = [yf(-1), yf(-2), vf(-1), vf(-2)] as (y, v) pairs: [[yf(-2), vf(-2)], [yf(-1), vf(-1)]]
+    before = b.op("Gather", tail, b.const([[1, 3], [0, 2]], np.int64, "pairs"), axis=0)
+    last = b.op("Gather", tail, b.const([[0, 2]], np.int64, "last"), axis=0)  # (1, 2)
     lag = np.subtract.outer(np.arange(n), np.arange(n))
     smoother = np.where(lag >= 0, (1.0 - a) * a ** np.maximum(lag, 0), 0.0)
     carry = (a ** (np.arange(n) + 1.0)).reshape(n, 1)
-    smoother_c = b.const(smoother, np.float64, "lowpass")
-    carry_c = b.const(carry, np.float64, "carry")
-    yf = b.op("Add", b.op("MatMul", smoother_c, y), b.op("Mul", carry_c, yf1))
-    vf = b.op("Add", b.op("MatMul", smoother_c, v), b.op("Mul", carry_c, vf1))
-    y_ext = b.op("Concat", yf2, yf1, yf, axis=0)  # (n + 2, 1)
-    v_ext = b.op("Concat", vf2, vf1, vf, axis=0)
-    regression = b.op("Concat", b.slice(y_ext, [2], [n + 2], [0]), b.slice(y_ext, [1], [n + 1], [0]),
-                      b.slice(y_ext, [0], [n], [0]), b.slice(v_ext, [1], [n + 1], [0]),
-                      b.slice(v_ext, [0], [n], [0]), axis=1)  # (n, 5)
+    filtered = b.op("Add", b.op("MatMul", b.const(smoother, np.float64, "lowpass"), h),
+                    b.op("Mul", b.const(carry, np.float64, "carry"), last))  # (n, 2): yf, vf
+    # ext = (yf, vf) of samples -2 .. n-1, flattened: ext[2 (j + 2) + c]; the rows [yf(j),
+    # yf(j-1), yf(j-2), vf(j-1), vf(j-2)] and the new tail are gathers of it
+    ext = b.op("Reshape", b.op("Concat", before, filtered, axis=0), b.const([-1], np.int64, "flat"))
+    j = np.arange(n)
+    rows_index = np.stack([2 * (j + 2), 2 * (j + 1), 2 * j, 2 * (j + 1) + 1, 2 * j + 1], axis=1)
+    regression = b.op("Gather", ext, b.const(rows_index, np.int64, "rows"), axis=0)  # (n, 5)
     gram = b.op("MatMul", b.op("Transpose", regression, perm=[1, 0]), regression)
     sigma = b.op("Cast", "noise_std_um", to=11)
     variance = b.op("Mul", b.op("Mul", sigma, sigma), b.d((1.0 - a) / (1.0 + a)))
@@ -426,10 +423,9 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
               b.op("Mul", variance, b.d(4.0)))
     x_row = b.op("Reshape", x, b.const([1, 4], np.int64, "shape"))
     offsets = np.vstack([np.zeros((1, 4)), np.eye(4), -np.eye(4)]) * FD_STEP
-    c9 = _coefficients_graph(b, b.op("Add", x_row, b.const(offsets, np.float64, "offsets")), t)
-    c0 = b.slice(c9, [0], [1], [0])  # (1, 5)
-    jac_t = b.op("Div", b.op("Sub", b.slice(c9, [1], [5], [0]), b.slice(c9, [5], [9], [0])),
-                 b.d(2.0 * FD_STEP))  # (4, 5) = dc/dx transposed
+    c9 = _coefficients_graph(b, b.op("Add", x_row, b.const(offsets, np.float64, "offsets")), t, 9)
+    c0, c_plus, c_minus = b.split(c9, [1, 4, 4], axis=0)  # (1, 5), (4, 5), (4, 5)
+    jac_t = b.op("Div", b.op("Sub", c_plus, c_minus), b.d(2.0 * FD_STEP))  # (4, 5) = dc/dx transposed
     c0_t = b.op("Transpose", c0, perm=[1, 0])
     block_error = b.op("Max", b.op("MatMul", b.op("MatMul", c0, gram), c0_t), b.d(0.0))  # (1, 1)
     z = b.op("Sqrt", b.op("Div", block_error, b.op("Mul", s2, b.d(float(n)))))
@@ -454,12 +450,12 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
-    new_tail = b.op("Concat", b.slice(yf, [n - 1], [n], [0]), b.slice(yf, [n - 2], [n - 1], [0]),
-                    b.slice(vf, [n - 1], [n], [0]), b.slice(vf, [n - 2], [n - 1], [0]), axis=0)
+    new_tail = b.op("Gather", ext, b.const([2 * (n + 1), 2 * n, 2 * (n + 1) + 1, 2 * n + 1],
+                                           np.int64, "tail"), axis=0)  # yf(n-1), yf(n-2), vf(n-1), vf(n-2)
     flat = b.const([-1], np.int64, "flat")
     b.nodes.append(helper.make_node(
         "Concat", [b.op("Reshape", x_new, flat), b.op("Reshape", p_new, flat),
-                   b.op("Reshape", new_tail, flat)], ["state_out"], axis=0))
+                   new_tail], ["state_out"], axis=0))
     b.nodes.append(helper.make_node("Cast", [b.op("Exp", x_new)], ["params"], to=1))
     b.initializers.append(numpy_helper.from_array(np.array([settings.noise_std_um], np.float32),
                                                   "noise_std_um"))
@@ -646,10 +642,30 @@ class KalmanEstimator(KalmanReference):
         self._initial = np.array(json.loads(self.metadata["initial_state"]), np.float64)
         rows = int(self.metadata["block_rows"])
         super().__init__(nominal, self.sample_time_s, v_lag_samples, block_rows=rows)
-        self._feeds = {"history": np.zeros((1, rows, 2), np.float32), "state": self._initial.copy()}
-        if noise_std_um is not None and noise_is_input:  # a file of the earlier form
-            self._feeds["noise_std_um"] = np.array([noise_std_um], np.float32)
+        self._bind(rows, noise_std_um if noise_is_input else None)
         self.reset()
+
+    def _bind(self, rows: int, fed_noise_std_um: float | None) -> None:
+        """Bind the inputs and outputs once to buffers of this object (onnxruntime reads and
+        writes them in place: no feed dictionary, no output arrays allocated per call)."""
+        import onnxruntime as ort
+
+        self._history = np.zeros((1, rows, 2), np.float32)
+        self._state_in = self._initial.copy()
+        self._params_out = np.zeros((1, 4), np.float32)
+        self._state_out = np.zeros_like(self._initial)
+        self._values = [ort.OrtValue.ortvalue_from_numpy(a) for a in
+                        (self._history, self._state_in, self._params_out, self._state_out)]
+        binding = self.session.io_binding()
+        binding.bind_ortvalue_input("history", self._values[0])
+        binding.bind_ortvalue_input("state", self._values[1])
+        if fed_noise_std_um is not None:  # a file of the earlier form: the noise is an input
+            self._noise = np.array([fed_noise_std_um], np.float32)
+            self._values.append(ort.OrtValue.ortvalue_from_numpy(self._noise))
+            binding.bind_ortvalue_input("noise_std_um", self._values[-1])
+        binding.bind_ortvalue_output("params", self._values[2])
+        binding.bind_ortvalue_output("state_out", self._values[3])
+        self._binding = binding
 
     def reset(self) -> None:
         super().reset()
@@ -657,8 +673,7 @@ class KalmanEstimator(KalmanReference):
             self.state = self._initial.copy()
 
     def _run_block(self, rows: np.ndarray) -> np.ndarray:
-        feeds = self._feeds
-        feeds["history"][0] = rows
-        feeds["state"] = self.state
-        params, state = self.session.run(None, feeds)
-        return state
+        self._history[0] = rows
+        self._state_in[:] = self.state
+        self.session.run_with_iobinding(self._binding)
+        return self._state_out.copy()
