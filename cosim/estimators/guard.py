@@ -102,6 +102,7 @@ class RecentData:
         self._size = self.window_rows + 2
         self._buffer = np.zeros((2 * self._size, 2))
         self._flat = self._buffer.reshape(-1)
+        self._regressions: dict[int, np.ndarray] = {}  # per row count, filled by gram(), reused
         self.reset()
 
     def reset(self) -> None:
@@ -139,7 +140,15 @@ class RecentData:
         if rows is not None and rows < self.window_rows:
             w = w[self.window_rows - int(rows):]
         y, v = w[:, 0], w[:, 1]
-        regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
+        n = w.shape[0] - 2
+        regression = self._regressions.get(n)  # the column_stack of the five lags, reused
+        if regression is None:
+            regression = self._regressions[n] = np.empty((n, 5))
+        regression[:, 0] = y[2:]
+        regression[:, 1] = y[1:-1]
+        regression[:, 2] = y[:-2]
+        regression[:, 3] = v[1:-1]
+        regression[:, 4] = v[:-2]
         return regression.T @ regression
 
 
@@ -299,6 +308,13 @@ class ModelGuard:
             return None
         return np.log(values)
 
+    @staticmethod
+    def _largest_change(x: np.ndarray, reference: np.ndarray) -> float:
+        """``np.max(np.abs(x - reference))`` (log units) in scalar arithmetic: the same IEEE
+        differences, without three array calls (this runs at every check); NaN if any is."""
+        changes = [abs(a - b) for a, b in zip(x.tolist(), reference.tolist())]
+        return math.nan if math.isnan(sum(changes)) else max(changes)
+
     def _model_in_use(self):
         """``(x_used, jac, c_used, arx_used)`` of ``last_good``: its log-coefficients, the
         Jacobian dc/dx there (central differences), its equation-error coefficients and its ZOH
@@ -398,7 +414,7 @@ class ModelGuard:
                       * gram[0, 0] * max(error_full - error_used, 0.0)):
                 return None  # the model in use fits the newest rows as it fits the older
             x_new = x_used + np.clip(change, -self._steps, self._steps)
-            if np.max(np.abs(x_new - x_used)) < self.settings.min_change_log:
+            if self._largest_change(x_new, x_used) < self.settings.min_change_log:
                 if rows == full:
                     return x_used
                 continue
@@ -413,10 +429,10 @@ class ModelGuard:
         x = self._physical(model)
         if x is None:
             return None, "physical"
-        if np.any(np.abs(x - self._x0) > self._envelope):
+        if self._largest_change(x, self._x0) > self._envelope:
             return None, "envelope"
         x_used, jac, c_used, _ = self._model_in_use()
-        if np.max(np.abs(x - x_used)) < self.settings.min_change_log:
+        if self._largest_change(x, x_used) < self.settings.min_change_log:
             return self.last_good, ""  # no change worth an update
         x_new = self._supported(x, x_used, jac, c_used)
         if x_new is None:
