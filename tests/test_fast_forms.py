@@ -209,3 +209,24 @@ def test_equation_error_coefficients_equal_the_elementwise_form():
                                           equation_error_coefficients_reference(x, T))
             np.testing.assert_array_equal(equation_error_coefficients(x[0], T),
                                           equation_error_coefficients_reference(x[0], T))
+
+
+def test_the_window_gram_equals_the_column_stack_form():
+    """RecentData.gram fills a reused buffer; the Gram of the column_stack of the same lags
+    (the earlier form) must be equal to the bit: before the window fills, and as it wraps."""
+    from cosim.estimators.guard import RecentData
+
+    rng = np.random.default_rng(21)
+    recent = RecentData(window_rows=50)
+    checked = 0
+    for k in range(400):
+        recent.observe(float(rng.normal(scale=5.0)), float(rng.uniform(-1.0, 2.0)))
+        if k % 7:
+            continue
+        start = recent.rows % recent._size  # noqa: SLF001
+        w = recent._buffer[start: start + recent._size]  # noqa: SLF001
+        y, v = w[:, 0], w[:, 1]
+        regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
+        np.testing.assert_array_equal(recent.gram(), regression.T @ regression)
+        checked += 1
+    assert checked > 50 and recent.rows > 3 * recent.window_rows
