@@ -22,9 +22,10 @@ Measures, as medians over ``--repeats`` runs of ``--steps`` steps each (T = 1 ms
 4. the supervisor's cost per decision against M^SP (SP = 1..5) and HP (10..80);
 5. the drift case of the estimation issue (gain x1.5, 2 Hz sine + Cpre, the shipped default
    estimator: Kalman, ONNX, and guard), in which the estimates the data support are accepted:
-   its µs per step beside the bare FMU's, and the µs per call of each part of the
+   its µs per step beside the bare FMU's, the µs per call of each part of the
    accepted-estimate path (:func:`accepted_path_costs`: the guard's check with the model in
-   use just changed and unchanged, the adaptation, the predictor rebuild, the Cpre redesign).
+   use just changed and unchanged, the adaptation, the predictor rebuild, the Cpre redesign),
+   and where its step goes (:func:`drift_breakdown`: every part timed inside a run).
 
 Targets: M.E. + C.S. at least 40x faster than real time at T = 1 ms and at most 4x the
 floor, on the study's case and on the drift case; guard + adaptation + predictor rebuild
@@ -152,13 +153,16 @@ class Loop:
             self.plant.close()
 
 
-def time_master(steps: int, config: str, onnx_path: Path | None, counts: dict | None = None
-                ) -> float:
-    """µs per step of one master run (components built beforehand)."""
+def time_master(steps: int, config: str, onnx_path: Path | None, counts: dict | None = None,
+                cpu_us: list | None = None) -> float:
+    """µs per step of one master run (components built beforehand); the thread's CPU time per
+    step is appended to ``cpu_us`` when given."""
     loop = Loop(steps, config, onnx_path)
-    start = time.perf_counter()
+    start, start_cpu = time.perf_counter(), time.thread_time()
     record = loop.run()
     elapsed = time.perf_counter() - start
+    if cpu_us is not None:
+        cpu_us.append((time.thread_time() - start_cpu) / steps * 1e6)
     if not record.complete:
         raise RuntimeError(f"{config}: {record.message}")
     if counts is not None:
@@ -253,8 +257,60 @@ def accepted_path_costs(steps: int, repeats: int, calls: int = 50) -> dict:
     return costs
 
 
-def time_bare_fmu(steps: int) -> float:
-    """µs per step of the FMU alone through fmpy FMU2Slave: setReal, doStep, getReal, getInteger."""
+DRIFT_PARTS = (
+    ("FMU (adapter read + step)", "plant", ("read_values", "step")),
+    ("Kalman ONNX block update (one call per 10 samples)", "estimator", ("_run_block",)),
+    ("estimator, the rest (rows, estimate)", "estimator", ("update",)),
+    ("guard: recent data (every sample)", "recent", ("observe",)),
+    ("guard: check (every 10 samples)", "guard", ("accept",)),
+    ("supervisor decision + PI", "controller", ("command",)),
+    ("adaptation + predictor rebuild (accepted updates)", "controller", ("set_model",)),
+    ("Cpre: filter ahead", "prefilter", ("filter_ahead",)),
+    ("Cpre: redesign (accepted updates)", "prefilter", ("set_model",)),
+)
+"""The parts of a drift-case step :func:`drift_breakdown` times: (label, component, methods)."""
+
+
+def drift_breakdown(steps: int, repeats: int) -> dict[str, float]:
+    """Where a drift-case step goes: µs per step of each part, timed inside one run.
+
+    Each method of :data:`DRIFT_PARTS` is wrapped by a timer of the thread's CPU time
+    (``time.thread_time_ns``: the loop is single-threaded, and on a shared machine CPU time is
+    steadier than wall time); the master's own work is the run's total less the parts.  The
+    estimator's "rest" is its ``update`` less the block updates it calls.  The timers add ~0.2
+    µs per wrapped call to the total.  Medians over ``repeats`` runs.
+    """
+    tick = time.thread_time_ns
+    out: dict[str, list[float]] = {}
+    for _ in range(repeats):
+        loop = Loop(steps, "me_drift", None)
+        spent: dict[str, int] = {label: 0 for label, _, _ in DRIFT_PARTS}
+        for label, owner, methods in DRIFT_PARTS:
+            target = loop.guard.recent if owner == "recent" else getattr(loop, owner)
+            for method in methods:
+                def timed(*args, _f=getattr(target, method), _label=label, **kwargs):
+                    start = tick()
+                    try:
+                        return _f(*args, **kwargs)
+                    finally:
+                        spent[_label] += tick() - start
+                setattr(target, method, timed)
+        loop.guard.observe = loop.guard.recent.observe  # the master reads guard.observe
+        start = tick()
+        loop.run()
+        total = tick() - start
+        block = spent["Kalman ONNX block update (one call per 10 samples)"]
+        spent["estimator, the rest (rows, estimate)"] -= block
+        spent["master loop (the remainder)"] = total - sum(spent.values())
+        spent["drift-case step (CPU time of this instrumented run)"] = total
+        for label, ns in spent.items():
+            out.setdefault(label, []).append(ns / steps / 1e3)
+    return {label: statistics.median(v) for label, v in out.items()}
+
+
+def time_bare_fmu(steps: int, cpu_us: list | None = None) -> float:
+    """µs per step of the FMU alone through fmpy FMU2Slave: setReal, doStep, getReal, getInteger
+    (the thread's CPU time per step appended to ``cpu_us`` when given)."""
     from cosim.plant.interface import PlantConfig
     from cosim.fmu.plant import FmuPlant
     from cosim.plant.data import load_plant_set
@@ -270,7 +326,7 @@ def time_bare_fmu(steps: int) -> float:
         get_real, get_int = slave.getReal, slave.getInteger
         v_volt = np.sin(np.arange(steps) * 0.01).tolist()
         t_s = 0.0
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.thread_time()
         for k in range(steps):
             set_real(vr_in, [v_volt[k]])
             do_step(t_s, SAMPLE_TIME_S)
@@ -278,6 +334,8 @@ def time_bare_fmu(steps: int) -> float:
             get_real(vr_out)
             get_int(vr_int)
         elapsed = time.perf_counter() - start
+        if cpu_us is not None:
+            cpu_us.append((time.thread_time() - start_cpu) / steps * 1e6)
     finally:
         plant.close()
     return elapsed / steps * 1e6
@@ -512,21 +570,28 @@ def main(argv=None) -> int:
         # Interleave the configurations repeat by repeat so that machine noise hits all alike.
         samples: dict[str, list[float]] = {k: [] for k in ("fmu", "fixed", "cs", "me_cs",
                                                            "me_drift")}
+        cpu: dict[str, list[float]] = {k: [] for k in samples}
         drift_counts: dict = {}
         for _ in range(args.repeats):
-            samples["fmu"].append(time_bare_fmu(args.steps))
+            samples["fmu"].append(time_bare_fmu(args.steps, cpu["fmu"]))
             for config in ("fixed", "cs", "me_cs", "me_drift"):
                 samples[config].append(time_master(args.steps, config, onnx_path,
-                                                   drift_counts if config == "me_drift" else None))
+                                                   drift_counts if config == "me_drift" else None,
+                                                   cpu[config]))
         med = {k: statistics.median(v) for k, v in samples.items()}
+        med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
         labels = {"fmu": "bare FMU by fmpy (floor)", "fixed": "fixed PI", "cs": "C.S.",
                   "me_cs": "M.E. + C.S. (ONNX LS, nu-gap guard)",
                   "me_drift": "drift gain x1.5, sine 2 Hz + Cpre, M.E. + C.S. (Kalman, guard)"}
         rows = [[labels[k], f"{med[k]:.1f}", f"{med[k] / med['fmu']:.2f}",
                  f"{SAMPLE_TIME_S * 1e6 / med[k]:.0f}x",
-                 f"{min(samples[k]):.1f}-{max(samples[k]):.1f}"] for k in labels]
-        print_table("µs per master step (median; ratio to the floor measured in this run)",
-                    ["configuration", "us/step", "x floor", "real time (T=1 ms)", "range"], rows)
+                 f"{min(samples[k]):.1f}-{max(samples[k]):.1f}", f"{med_cpu[k]:.1f}",
+                 f"{med_cpu[k] / med_cpu['fmu']:.2f}", f"{SAMPLE_TIME_S * 1e6 / med_cpu[k]:.0f}x"]
+                for k in labels]
+        print_table("µs per master step (median; ratio to the floor measured in this run; cpu: "
+                    "the thread's CPU time, steadier than wall time on a shared machine)",
+                    ["configuration", "us/step", "x floor", "real time (T=1 ms)", "range",
+                     "cpu us/step", "cpu x floor", "cpu real time"], rows)
         rt, ratio = SAMPLE_TIME_S * 1e6 / med["me_cs"], med["me_cs"] / med["fmu"]
         print(f"targets: real time >= {TARGET_REALTIME:g}x: {rt:.0f}x "
               f"({'met' if rt >= TARGET_REALTIME else 'MISSED'}); step <= {TARGET_RATIO:g}x floor:"
@@ -538,6 +603,10 @@ def main(argv=None) -> int:
               f">= {TARGET_REALTIME:g}x: {rt:.0f}x ({'met' if rt >= TARGET_REALTIME else 'MISSED'});"
               f" step <= {TARGET_RATIO:g}x floor: {ratio:.2f}x "
               f"({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
+        rt, ratio = SAMPLE_TIME_S * 1e6 / med_cpu["me_drift"], med_cpu["me_drift"] / med_cpu["fmu"]
+        print(f"drift case in CPU time: {med_cpu['me_drift']:.1f} us/step = {rt:.0f}x real time "
+              f"({'met' if rt >= TARGET_REALTIME else 'MISSED'}), {ratio:.2f}x the bare fmpy "
+              f"step's {med_cpu['fmu']:.1f} us ({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
         costs = accepted_path_costs(min(args.steps, 3000), args.repeats)
         costs.pop("_updates")
         path_us = sum(costs[k] for k in ACCEPTED_PATH_PARTS)
@@ -550,6 +619,12 @@ def main(argv=None) -> int:
               f"Cpre redesign {path_us + costs['Cpre redesign (prefilter.set_model)']:.1f} us; "
               f"bare fmpy step {med['fmu']:.1f} us, drift loop step {med['me_drift']:.1f} us "
               f"(same run)")
+
+        parts = drift_breakdown(args.steps, args.repeats)
+        total = parts["drift-case step (CPU time of this instrumented run)"]
+        print_table("where a drift-case step goes (each part timed inside one run, CPU time of "
+                    "the thread, µs per step)", ["part", "us/step", "share"],
+                    [[k, f"{v:.2f}", f"{100 * v / total:.0f} %"] for k, v in parts.items()])
 
         result = breakdown(args.steps, onnx_path, args.repeats)
         parts, per_call, counts = result["parts"], result["per_call"], result["counts"]
