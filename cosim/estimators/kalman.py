@@ -386,7 +386,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     is the constant ``noise_std_um`` (float32 ``[1]``, um; an initializer, not an input, so that
     a plain onnxruntime session loads the file without a warning); :func:`load_kalman_file`
     rewrites it to run the file for another noise.  Every input and output carries its doc
-    string (:data:`KALMAN_IO_DOCS`), and the metadata its ``doc.*`` copy.
+    string (:func:`kalman_io_docs`), and the metadata its ``doc.*`` copy.
     """
     from onnx import TensorProto, checker, helper, numpy_helper
 
