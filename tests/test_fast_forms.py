@@ -224,9 +224,12 @@ def test_the_window_gram_equals_the_column_stack_form():
         if k % 7:
             continue
         start = recent.rows % recent._size  # noqa: SLF001
-        w = recent._buffer[start: start + recent._size]  # noqa: SLF001
-        y, v = w[:, 0], w[:, 1]
-        regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
-        np.testing.assert_array_equal(recent.gram(), regression.T @ regression)
+        for rows in (None, 25, 12):  # the whole window, its newest half and quarter
+            w = recent._buffer[start: start + recent._size]  # noqa: SLF001
+            if rows is not None:
+                w = w[recent.window_rows - rows:]
+            y, v = w[:, 0], w[:, 1]
+            regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
+            np.testing.assert_array_equal(recent.gram(rows), regression.T @ regression)
         checked += 1
     assert checked > 50 and recent.rows > 3 * recent.window_rows
