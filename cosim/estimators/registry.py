@@ -18,12 +18,14 @@ from cosim.errors import UserError
 from cosim.paths import MODELS_DIR
 
 __all__ = [
-    "DEFAULT_ESTIMATOR", "ESTIMATOR_NAMES", "EstimatorEntry", "KALMAN_ONNX", "REGISTRY",
+    "DEFAULT_ESTIMATOR", "ESTIMATOR_NAMES", "EstimatorEntry", "KALMAN_ONNX", "KALMAN_XGB_ONNX",
+    "REGISTRY",
     "entry", "make_estimator",
 ]
 
 DEFAULT_ESTIMATOR = "kalman"
 KALMAN_ONNX = MODELS_DIR / "estimator_kalman.onnx"
+KALMAN_XGB_ONNX = MODELS_DIR / "estimator_kalman_xgb.onnx"
 
 
 @dataclass(frozen=True)
@@ -60,6 +62,13 @@ def _kalman(path=None, noise_std_um=None, **_):
     from cosim.estimators.kalman import KalmanEstimator
 
     return KalmanEstimator(KALMAN_ONNX if path is None else path, noise_std_um=noise_std_um)
+
+
+def _kalman_xgb(path=None, noise_std_um=None, **_):
+    from cosim.estimators.kalman_xgb import KalmanXgbEstimator
+
+    return KalmanXgbEstimator(KALMAN_ONNX, KALMAN_XGB_ONNX if path is None else path,
+                              noise_std_um=noise_std_um)
 
 
 def _kalman_reference(nominal=None, noise_std_um=None, **_):
@@ -111,6 +120,9 @@ _ENTRIES = (
     EstimatorEntry("kalman", _kalman, KALMAN_ONNX, 1e-3,
                    "default: Kalman filter on log(b1, b0, a1, a0), one ONNX block update per "
                    "10 samples", controller_fmu=True),
+    EstimatorEntry("kalman_xgb", _kalman_xgb, KALMAN_XGB_ONNX, 1e-3,
+                   "the Kalman filter plus an XGBoost correction of its estimate after every "
+                   "block, trained on closed-loop windows (ONNX; cosim train --kalman-xgb)"),
     EstimatorEntry("kalman-numpy", _kalman_reference, None, None,
                    "the same filter in float64 numpy (the graph's reference)"),
     EstimatorEntry("oracle", _oracle, None, None,
