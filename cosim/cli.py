@@ -81,6 +81,24 @@ def _design(args) -> int:
     return 0
 
 
+def _train_kalman_xgb(out_dir: Path, seed: int, quick: bool) -> int:
+    from cosim.estimators.kalman_xgb_training import (CORRECTION_FILE, CORRECTION_REPORT,
+                                                      train_kalman_xgb)
+
+    report = train_kalman_xgb(out_dir, seed, quick=quick, progress=True)
+    names = ("b1", "b0", "a1", "a0")
+    print(f"{report['runs_train']} training runs ({report['rows_train']} blocks), "
+          f"{report['runs_valid']} validation runs ({report['rows_valid']} blocks); rounds "
+          f"{report['rounds']}, blend {report['blend']:g}")
+    for label, key in (("filter alone", "valid_rms_log_error_filter"),
+                       ("filter + trees", "valid_rms_log_error_corrected")):
+        print(f"validation RMS log error, {label}: " + ", ".join(
+            f"{n} {v:.4f}" for n, v in zip(names, report[key])))
+    print(f"ONNX vs native: {report['parity_max_abs_log']:.2g} (log units)")
+    print(f"\nwrote {out_dir / CORRECTION_FILE}, {out_dir / CORRECTION_REPORT}")
+    return 0
+
+
 #: Where ``cosim train`` and ``cosim export onnx`` write unless told otherwise (working directory).
 BUILD_MODELS_DIR = Path("build") / "models"
 
@@ -116,6 +134,9 @@ def _train_options(parser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of all data and training (0)")
     parser.add_argument("--quick", action="store_true",
                         help="reduced data and grid (for tests; not the shipped artifacts)")
+    parser.add_argument("--kalman-xgb", action="store_true",
+                        help="train only the XGBoost correction of the Kalman filter on "
+                             "closed-loop runs (estimator_kalman_xgb.onnx, kalman_xgb_training.json)")
 
 
 def _train(args) -> int:
@@ -127,6 +148,8 @@ def _train(args) -> int:
     require_extra("train")
     out_dir = _models_out_dir(args)
     check_writable_folder(out_dir)  # refused now, not after the training
+    if args.kalman_xgb:
+        return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick))
     summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True)
     print(format_table(summary))
     print(f"\nwrote {out_dir / 'estimator_paper_xgb.json'}, {out_dir / 'estimator_hybrid_xgb.json'}, "

@@ -3,7 +3,7 @@
 Data (:func:`draw_cases`, :func:`record_case`)
     Closed-loop runs of M.E. + C.S. with the Kalman filter alone in the loop (the in-process
     plant), over drawn plants of the drift families: coefficient scales (a common gain
-    0.55..1.6 with each of b1, b0 within +-5 % of it; a1 0.55..1.5, a0 0.45..1.6, so real and
+    0.55..1.6 with each of b1, b0 within +-5 % of it; a1 0.55..1.5, a0 0.5..1.6, so real and
     complex poles), the study's redraw (every 0.3..0.8 s) or a fixed plant, a gain drift
     (-4..+8 %/s), Bouc-Wen hysteresis (alpha 0.05..0.3), sensor noise (0.5..3 nm); under drawn
     references: squares (5..15 um, period 2..4 s), ramps (10..60 um/s), sines (5..12 um,
@@ -70,7 +70,7 @@ def _draw_plant(rng) -> dict:
     plant = {"kind": "lti",
              "b1_scale": gain * _log_uniform(rng, 0.95, 1.05),
              "b0_scale": gain * _log_uniform(rng, 0.95, 1.05),
-             "a1_scale": _log_uniform(rng, 0.55, 1.5), "a0_scale": _log_uniform(rng, 0.45, 1.6),
+             "a1_scale": _log_uniform(rng, 0.55, 1.5), "a0_scale": _log_uniform(rng, 0.5, 1.6),
              "switch_period_s": float(rng.uniform(0.3, 0.8)) if rng.random() < 0.5 else 0.0}
     if rng.random() < 0.25:
         plant["gain_drift_per_s"] = float(rng.uniform(-0.04, 0.08))

@@ -1,0 +1,89 @@
+"""The XGBoost-corrected Kalman filter (``kalman_xgb``) against the filter alone (``kalman``) and
+the oracle, on the drift suite and the study's scenarios, each figure measured here.
+
+Per drift case: the figure after the reference's first period (square: overshoot at the second
+rising edge; others: RMSE) with C.S., M.E. + C.S. with each estimator, and the oracle; the
+targets of ``benchmarks/bench_drift.py`` for each estimator; and where ``kalman_xgb`` is better
+or worse than ``kalman`` by more than ``--margin`` (default 1 %).  Then the study's scenarios as
+shipped (whole-run figures), target M.E. + C.S. within 1 % of C.S.
+
+    python benchmarks/bench_kalman_xgb.py [--plant lti|fmu] [--margin 0.01] [--json PATH]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # this checkout's cosim
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+ESTIMATORS = ("kalman", "kalman_xgb")
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plant", choices=("fmu", "lti"), default="lti")
+    parser.add_argument("--margin", type=float, default=0.01,
+                        help="relative difference that counts as better / worse (0.01)")
+    parser.add_argument("--json", default=None, help="also write both drift documents here")
+    parser.add_argument("--skip-study", action="store_true")
+    args = parser.parse_args(argv)
+    from bench_drift import STUDY_TOLERANCE, study_rows
+    from cosim.drift import load_suite, run_suite
+
+    start = time.perf_counter()
+    suite = load_suite()
+    docs = {name: run_suite(suite, name, args.plant) for name in ESTIMATORS}
+    base, new = (docs[name]["cases"] for name in ESTIMATORS)
+    print(f"drift suite ({args.plant} plant), figures after the first period; kalman_xgb against "
+          f"kalman: better / worse = more than {100 * args.margin:g} % apart\n")
+    print("| case | figure | C.S. | kalman | kalman_xgb | oracle | xgb vs kalman | "
+          "updates kalman / xgb |")
+    print("|---|---|---|---|---|---|---|---|")
+    better, worse = [], []
+    for case, c in base.items():
+        x = new[case]
+        k_fig, x_fig = c["me"]["figure"], x["me"]["figure"]
+        change = x_fig / k_fig - 1.0 if k_fig > 0 else 0.0
+        if change < -args.margin:
+            better.append(case)
+        elif change > args.margin:
+            worse.append(case)
+        unit = "overshoot %" if c["figure_name"] == "overshoot_steady_pct" else "RMSE um"
+        print(f"| {case} | {unit} | {c['cs']['figure']:.4g} | {k_fig:.4g} | {x_fig:.4g} | "
+              f"{c['oracle']['figure']:.4g} | {100 * change:+.1f} % | "
+              f"{c['me']['model_updates']} / {x['me']['model_updates']} |")
+    print()
+    for name in ESTIMATORS:
+        s = docs[name]["summary"]
+        print(f"{name}: recovery >= 80 % where the oracle gains >= 10 %: {s['recovery_met']} of "
+              f"{s['recovery_cases']}; within 2 % of the worse of C.S. and the oracle: "
+              f"{s['worse_met']} of {s['cases']}; missed: {', '.join(s['failures']) or 'none'}")
+    print(f"kalman_xgb better than kalman on {len(better)} cases: {', '.join(better) or 'none'}")
+    print(f"kalman_xgb worse than kalman on {len(worse)} cases: {', '.join(worse) or 'none'}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(docs, indent=2, sort_keys=True) + "\n")
+    if not args.skip_study:
+        print("\nthe study's scenarios as shipped (whole-run figures; square: overshoot % of the "
+              "first edge, others RMSE um):\n")
+        print("| scenario | C.S. | kalman | kalman_xgb | oracle | kalman_xgb vs C.S. | within 1 % |")
+        print("|---|---|---|---|---|---|---|")
+        plant = None if args.plant == "fmu" else args.plant
+        rows = {name: study_rows(plant, name) for name in ESTIMATORS}
+        met = 0
+        for (name, _, cs, me_k, oracle, _), (_, _, _, me_x, _, _) in zip(*rows.values()):
+            ok = me_x / cs - 1 <= STUDY_TOLERANCE
+            met += ok
+            print(f"| {name} | {cs:.4g} | {me_k:.4g} | {me_x:.4g} | {oracle:.4g} | "
+                  f"{100 * (me_x / cs - 1):+.2f} % | {'yes' if ok else 'NO'} |")
+        print(f"\nkalman_xgb within 1 % of C.S. on the study's scenarios: {met} of {len(rows['kalman'])}")
+    print(f"\n({time.perf_counter() - start:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
