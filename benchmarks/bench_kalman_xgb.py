@@ -7,7 +7,10 @@ targets of ``benchmarks/bench_drift.py`` for each estimator; and where ``kalman_
 or worse than ``kalman`` by more than ``--margin`` (default 1 %).  Then the study's scenarios as
 shipped (whole-run figures), target M.E. + C.S. within 1 % of C.S.
 
+Last, the cost of ``update`` per sample of each estimator (min of 3 passes over 20,000 samples).
+
     python benchmarks/bench_kalman_xgb.py [--plant lti|fmu] [--margin 0.01] [--json PATH]
+                                          [--skip-study] [--latency-only]
 """
 
 from __future__ import annotations
@@ -31,7 +34,11 @@ def main(argv=None) -> int:
                         help="relative difference that counts as better / worse (0.01)")
     parser.add_argument("--json", default=None, help="also write both drift documents here")
     parser.add_argument("--skip-study", action="store_true")
+    parser.add_argument("--latency-only", action="store_true")
     args = parser.parse_args(argv)
+    if args.latency_only:
+        latency()
+        return 0
     from bench_drift import STUDY_TOLERANCE, study_rows
     from cosim.drift import load_suite, run_suite
 
@@ -81,8 +88,31 @@ def main(argv=None) -> int:
             print(f"| {name} | {cs:.4g} | {me_k:.4g} | {me_x:.4g} | {oracle:.4g} | "
                   f"{100 * (me_x / cs - 1):+.2f} % | {'yes' if ok else 'NO'} |")
         print(f"\nkalman_xgb within 1 % of C.S. on the study's scenarios: {met} of {len(rows['kalman'])}")
+    latency()
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0
+
+
+def latency(samples: int = 20_000, passes: int = 3) -> None:
+    """Per-sample cost of ``update`` (the filter runs once a block of 10, the trees too)."""
+    import numpy as np
+
+    from cosim.estimators.registry import make_estimator
+
+    rng = np.random.default_rng(0)
+    y_um = np.cumsum(rng.normal(0.0, 0.01, samples))
+    v_volt = rng.normal(0.0, 1.0, samples)
+    print()
+    for name in ESTIMATORS:
+        best = []
+        for _ in range(passes):
+            estimator = make_estimator(name)
+            update = estimator.update
+            started = time.perf_counter()
+            for k in range(samples):
+                update(float(y_um[k]), float(v_volt[k]))
+            best.append((time.perf_counter() - started) / samples * 1e6)
+        print(f"{name}: update {min(best):.1f} us per sample (min of {passes} x {samples})")
 
 
 if __name__ == "__main__":

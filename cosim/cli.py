@@ -91,7 +91,8 @@ def _train_kalman_xgb(out_dir: Path, seed: int, quick: bool) -> int:
           f"{report['runs_valid']} validation runs ({report['rows_valid']} blocks); rounds "
           f"{report['rounds']}, blend {report['blend']:g}")
     for label, key in (("filter alone", "valid_rms_log_error_filter"),
-                       ("filter + trees", "valid_rms_log_error_corrected")):
+                       ("trees added in full", "valid_rms_log_error_trees_unfused"),
+                       ("trees fused with the filter's P (shipped)", "valid_rms_log_error_corrected")):
         print(f"validation RMS log error, {label}: " + ", ".join(
             f"{n} {v:.4f}" for n, v in zip(names, report[key])))
     print(f"ONNX vs native: {report['parity_max_abs_log']:.2g} (log units)")

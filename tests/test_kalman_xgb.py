@@ -76,6 +76,9 @@ def test_files_that_break_the_contract_are_refused_with_their_name(tiny, tmp_pat
     slow = kx.build_correction_graph(trees, 1.0, 0.3, 2e-3, 10, {})
     with pytest.raises(UserError, match="slow.onnx.*sample_time_s = 0.002"):
         kx.load_correction_file(_write(slow, tmp_path / "slow.onnx"), 1e-3, 10)
+    singular = kx.build_correction_graph(trees, 1.0, 0.3, 1e-3, 10, {}, np.zeros((4, 4)))
+    with pytest.raises(UserError, match="singular.onnx.*residual_covariance"):
+        kx.load_correction_file(_write(singular, tmp_path / "singular.onnx"), 1e-3, 10)
     with pytest.raises(UserError, match="missing.onnx: cannot read"):
         kx.load_correction_file(tmp_path / "missing.onnx", 1e-3, 10)
 
@@ -106,10 +109,14 @@ def test_the_estimator_hands_on_the_filter_plus_the_correction(tiny, tmp_path):
     rows = open_loop_rows(G0, np.repeat(rng.uniform(0.5, 2.0, 8), 50), noise_std_um=1e-3)
     last = feed(estimator, rows)
     assert feed(plain, rows) == model_from_log(plain.state[:4])
-    _, features, x = recorded[-1]
+    _, features, state = recorded[-1]
     native = np.clip([r.predict(features[None])[0] for r in regressors], -kt.CLIP_LOG, kt.CLIP_LOG)
+    p = state[4:20].reshape(4, 4)
+    residual = np.eye(4) * kt.CLIP_LOG**2  # the graph's default
+    fused = p @ np.linalg.solve(p + residual, native)
+    assert np.all(np.abs(fused) < np.abs(native) + 1e-12)  # the filter's confidence weighs in
     s = estimator.settings
-    expected = np.exp(np.clip(x + native, s.x_low, s.x_high))
+    expected = np.exp(np.clip(state[:4] + fused, s.x_low, s.x_high))
     assert np.allclose([last.b1, last.b0, last.a1, last.a0], expected, rtol=1e-5)
     assert np.allclose(plain.state, estimator.state)  # the correction never feeds the filter
     assert len(recorded) == len(plain_recorded) == rows.shape[0] // 10 - 1 + (rows.shape[0] % 10 > 0)
@@ -133,14 +140,15 @@ def _run_with(correction_path, monkeypatch, guarded=True):
 
 def test_a_faulty_correction_never_gets_a_wrong_model_to_the_controllers(tiny, tmp_path,
                                                                           monkeypatch):
-    """A correction that doubles the gain (log +0.7 on every coefficient, clip widened to let
-    it out): without the guard it reaches the controllers, with the guard no update gets the
-    model beyond the bank's margin from the true plant."""
+    """A correction that doubles the gain (log +0.7 on every coefficient, clip widened and a
+    residual covariance of 1e-6 claimed so that the fusion lets it out in full): without the
+    guard it reaches the controllers, with the guard no update gets the model beyond the bank's
+    margin from the true plant."""
     runs, _, _, _ = tiny
     rows = np.concatenate([r["features"] for r in runs])
     trees = convert_tree_models(_constant_trees(0.7, rows), len(kx.FEATURES))
-    path = _write(kx.build_correction_graph(trees, 1.0, 1.0, 1e-3, 10, {"faulty": True}),
-                  tmp_path / "faulty.onnx")
+    path = _write(kx.build_correction_graph(trees, 1.0, 1.0, 1e-3, 10, {"faulty": True},
+                                            np.eye(4) * 1e-6), tmp_path / "faulty.onnx")
     session, _ = kx.load_correction_file(path, 1e-3, 10)
     (out,) = session.run(None, {"features": rows[:1]})
     assert np.allclose(out, 0.7, atol=1e-3)

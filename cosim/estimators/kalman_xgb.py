@@ -34,7 +34,7 @@ from cosim.estimators.kalman import KalmanEstimator, model_from_log
 
 __all__ = [
     "CORRECTION_INPUT", "CORRECTION_OUTPUT", "EXCITATION_DECAY", "FEATURES", "KalmanXgbEstimator",
-    "WindowFeatures", "build_correction_graph", "load_correction_file",
+    "WindowFeatures", "build_correction_graph", "fused_correction", "load_correction_file",
 ]
 
 CORRECTION_INPUT = "features"
@@ -111,12 +111,32 @@ class WindowFeatures:
         return self.vector
 
 
+def fused_correction(p: np.ndarray, correction: np.ndarray, residual: np.ndarray) -> np.ndarray:
+    """The trees' correction weighed against the filter's own confidence, log units.
+
+    The trees' output is taken as a measurement of ``log(true) - x`` with the covariance of
+    their validation residuals ``R``; fused with the filter's ``N(0, P)``:
+    ``P (P + R)^-1 correction``.  Where the filter is sure (``P`` << ``R``: the directions the
+    data inform) the correction vanishes; where it holds only its prior it passes in part.
+
+    Parameters
+    ----------
+    p : ndarray, shape (4, 4)
+        The filter's covariance of x after the block.
+    correction : ndarray, shape (4,)
+        The trees' (clipped, blended) output.
+    residual : ndarray, shape (4, 4)
+        ``R``.
+    """
+    return p @ np.linalg.solve(p + residual, correction)
+
+
 # ----------------------------------------------------------------------------------------------
 # The correction file
 
 
 def build_correction_graph(tree_models, blend: float, clip_log: float, sample_time_s: float,
-                           block_rows: int, training: dict):
+                           block_rows: int, training: dict, residual_covariance=None):
     """One ONNX graph of the four converted tree models: ``features`` -> ``correction``.
 
     ``correction = blend * clip(trees(features), -clip_log, clip_log)``, float32 ``[1, 4]``.
@@ -157,6 +177,12 @@ def build_correction_graph(tree_models, blend: float, clip_log: float, sample_ti
         "clip_log": repr(float(clip_log)),
         "sample_time_s": repr(float(sample_time_s)),
         "block_rows": str(int(block_rows)),
+        "residual_covariance": json.dumps(np.asarray(
+            np.eye(4) * clip_log**2 if residual_covariance is None else residual_covariance,
+            float).tolist()),
+        "fusion": "the runtime adds P (P + R)^-1 correction to the filter's x, P the filter's "
+                  "covariance after the block (state[4:20]), R = residual_covariance (the "
+                  "trees' validation residuals, log units squared)",
         "training": json.dumps(training, sort_keys=True),
     }
     helper.set_model_props(model, metadata)
@@ -216,6 +242,14 @@ def load_correction_file(path, sample_time_s: float, block_rows: int):
         t_file, rows_file = float(meta["sample_time_s"]), int(meta["block_rows"])
     except (KeyError, ValueError):
         raise UserError(f"{path}: metadata 'sample_time_s' and 'block_rows' expected") from None
+    try:
+        residual = np.array(json.loads(meta["residual_covariance"]), float)
+    except (KeyError, ValueError, TypeError):
+        residual = None
+    if residual is None or residual.shape != (4, 4) or not np.all(np.isfinite(residual)) or \
+            np.any(np.linalg.eigvalsh(0.5 * (residual + residual.T)) <= 0.0):
+        raise UserError(f"{path}: metadata 'residual_covariance' must be a positive definite "
+                        "4 x 4 matrix (the trees' residual covariance, log units squared)")
     if abs(t_file - sample_time_s) > 1e-15 or rows_file != block_rows:
         raise UserError(f"{path}: built for sample_time_s = {t_file:g}, block_rows = {rows_file};"
                         f" the filter has {sample_time_s:g}, {block_rows}")
@@ -256,6 +290,7 @@ class KalmanXgbEstimator(KalmanEstimator):
         else:
             self.correction_session, self.correction_metadata = load_correction_file(
                 correction_path, self.sample_time_s, self.settings.block_rows)
+            self._residual = np.array(json.loads(self.correction_metadata["residual_covariance"]))
         self.correction = np.zeros(4)
         self._updates = 0
 
@@ -278,11 +313,12 @@ class KalmanXgbEstimator(KalmanEstimator):
         x = self.state[:4]
         features = self._features.update(self.state, self._rows)
         if self.recorder is not None:
-            self.recorder.append((self._updates, features[0].copy(), x.copy()))
+            self.recorder.append((self._updates, features[0].copy(), self.state[:20].copy()))
         if self.correction_session is None:
             return
         (correction,) = self.correction_session.run(None, {CORRECTION_INPUT: features})
-        self.correction = correction[0].astype(np.float64)
+        self.correction = fused_correction(self.state[4:20].reshape(4, 4),
+                                           correction[0].astype(np.float64), self._residual)
         settings = self.settings
         self._estimate = model_from_log(np.clip(x + self.correction, settings.x_low,
                                                 settings.x_high))

@@ -177,11 +177,12 @@ def record_case(doc: dict, kalman_path=None) -> dict:
     result = simulate(scenario, estimator=estimator)
     ts = result.timeseries
     n = len(ts["t_s"])
-    kept = [(u - 1, f, x) for u, f, x in recorded if u - 1 < n]
+    kept = [(u - 1, f, st) for u, f, st in recorded if u - 1 < n]
     k_index = np.array([k for k, _, _ in kept], int)
     features = np.array([f for _, f, _ in kept], np.float32)
-    x = np.array([x for _, _, x in kept], float)
-    return {"features": features, "x": x, "truth": _truth_log(scenario, ts, k_index),
+    states = np.array([st for _, _, st in kept], float)
+    return {"features": features, "x": states[:, :4], "p": states[:, 4:20].reshape(-1, 4, 4),
+            "truth": _truth_log(scenario, ts, k_index),
             "complete": bool(result.complete)}
 
 
@@ -241,15 +242,20 @@ def train_correction(runs, seed: int, max_rounds: int = MAX_ROUNDS):
         regressors.append(final)
         rounds.append(best)
     raw = np.clip(np.column_stack([r.predict(f_valid) for r in regressors]), -CLIP_LOG, CLIP_LOG)
-    scores = {b: float(np.mean(_msle(truth_valid, b * raw))) for b in BLEND_GRID}
+    residual = np.cov((truth_valid - raw).T) + np.eye(4) * 1e-6
+    p_valid = np.concatenate([r["p"] for r in valid])
+    gain = p_valid @ np.linalg.inv(p_valid + residual)  # (rows, 4, 4): the fusion of each row
+    fused = np.einsum("rij,rj->ri", gain, raw)
+    scores = {b: float(np.mean(_msle(truth_valid, b * fused))) for b in BLEND_GRID}
     blend = min(BLEND_GRID, key=lambda b: (round(scores[b], 12), b))
     report = {
         "runs_train": len(train), "runs_valid": len(valid),
         "rows_train": int(f_train.shape[0]), "rows_valid": int(f_valid.shape[0]),
-        "rounds": rounds, "blend": blend,
+        "rounds": rounds, "blend": blend, "residual_covariance": residual.tolist(),
         "valid_msle_by_blend": {str(b): s for b, s in scores.items()},
         "valid_rms_log_error_filter": np.sqrt(_msle(truth_valid, 0.0 * raw)).tolist(),
-        "valid_rms_log_error_corrected": np.sqrt(_msle(truth_valid, blend * raw)).tolist(),
+        "valid_rms_log_error_trees_unfused": np.sqrt(_msle(truth_valid, raw)).tolist(),
+        "valid_rms_log_error_corrected": np.sqrt(_msle(truth_valid, blend * fused)).tolist(),
     }
     return regressors, blend, report
 
@@ -271,9 +277,10 @@ def _config(quick: bool) -> dict:
 
 
 def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress: bool = True,
-                     cases: int | None = None) -> dict:
+                     cases: int | None = None, runs_cache: Path | None = None) -> dict:
     """Draw, record, train, export; writes :data:`CORRECTION_FILE` and :data:`CORRECTION_REPORT`
-    into ``out_dir`` and returns the report."""
+    into ``out_dir`` and returns the report.  ``runs_cache``: a pickle of the recorded runs,
+    read when it exists (written otherwise), so that a retraining need not rerun the loops."""
     from cosim.estimators.graphs import convert_tree_models
     from cosim.estimators.kalman_xgb import FEATURES, build_correction_graph
 
@@ -284,7 +291,16 @@ def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress
     phases.start(f"drawing {n_cases} closed-loop cases (seed {seed})")
     docs = draw_cases(n_cases, seed)
     phases.start("recording the filter's closed loop")
-    runs = record_cases(docs, progress=progress)
+    if runs_cache is not None and Path(runs_cache).exists():
+        import pickle
+
+        runs = pickle.loads(Path(runs_cache).read_bytes())
+    else:
+        runs = record_cases(docs, progress=progress)
+        if runs_cache is not None:
+            import pickle
+
+            atomic_write_bytes(Path(runs_cache), pickle.dumps(runs))
     phases.start("training the trees (early stopping on the validation runs)")
     regressors, blend, report = train_correction(runs, seed, cfg["max_rounds"])
     phases.start("converting to ONNX and checking parity")
@@ -292,7 +308,8 @@ def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress
                 "clip_log": CLIP_LOG, "params": PARAMS, **{k: report[k] for k in (
                     "runs_train", "runs_valid", "rows_train", "rows_valid", "rounds", "blend")}}
     trees = convert_tree_models(regressors, len(FEATURES))
-    model = build_correction_graph(trees, blend, CLIP_LOG, 1e-3, 10, training)
+    model = build_correction_graph(trees, blend, CLIP_LOG, 1e-3, 10, training,
+                                   report["residual_covariance"])
     valid_features = np.concatenate([r["features"] for r in runs])[-2000:]
     report["parity_max_abs_log"] = _parity(model, regressors, blend, valid_features)
     report.update({"seed": seed, "cases": n_cases, "quick": quick,

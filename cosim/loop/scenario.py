@@ -331,7 +331,9 @@ ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): 
                             "updates the predictor's model and the adapted PIs.", (
     K("enabled", "boolean", "estimation on", False),
     K("estimator", "choice", "a name of `cosim.estimators.registry`: `kalman` (the Kalman "
-      "filter on log-coefficients, as ONNX), `kalman-numpy`, `oracle`, `onnx` (the in-graph "
+      "filter on log-coefficients, as ONNX), `kalman_xgb` (the same filter plus an XGBoost "
+      "correction of its estimate, an option: docs/estimators.md), `kalman-numpy`, `oracle`, "
+      "`onnx` (the in-graph "
       "least squares), `onnx-xgb`, `onnx-paper` (the XGBoost files), `xgb` (native XGBoost, "
       "needs the [train] extra), `rls`, `iv`, `nominal` (always G0)", DEFAULT_ESTIMATOR,
       choices=ESTIMATOR_NAMES),
