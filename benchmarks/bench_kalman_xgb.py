@@ -7,10 +7,15 @@ targets of ``benchmarks/bench_drift.py`` for each estimator; and where ``kalman_
 or worse than ``kalman`` by more than ``--margin`` (default 1 %).  Then the study's scenarios as
 shipped (whole-run figures), target M.E. + C.S. within 1 % of C.S.
 
+With ``--held-out N``: N closed-loop cases drawn as the training cases are but with seed 1 (the
+shipped trees were trained on seed 0's; none is close to a drift-suite case), each run with the
+filter alone and with the correction at each ``--fusion-scale`` (R multiplied by it; 1 = as
+shipped), scored after the reference's first period; mean and median log ratio to the filter.
 Last, the cost of ``update`` per sample of each estimator (min of 3 passes over 20,000 samples).
 
     python benchmarks/bench_kalman_xgb.py [--plant lti|fmu] [--margin 0.01] [--json PATH]
-                                          [--skip-study] [--latency-only]
+                                          [--skip-study] [--latency-only] [--held-out N]
+                                          [--fusion-scale 1 [2 ...]] [--skip-suite]
 """
 
 from __future__ import annotations
@@ -35,9 +40,18 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="also write both drift documents here")
     parser.add_argument("--skip-study", action="store_true")
     parser.add_argument("--latency-only", action="store_true")
+    parser.add_argument("--held-out", type=int, default=0, metavar="N",
+                        help="also run N held-out drawn closed-loop cases (seed 1)")
+    parser.add_argument("--fusion-scale", type=float, nargs="+", default=[1.0],
+                        help="scales of R for the held-out cases (1 = as shipped)")
+    parser.add_argument("--skip-suite", action="store_true", help="only the held-out cases")
     args = parser.parse_args(argv)
     if args.latency_only:
         latency()
+        return 0
+    if args.held_out:
+        held_out(args.held_out, args.fusion_scale, args.margin)
+    if args.skip_suite:
         return 0
     from bench_drift import STUDY_TOLERANCE, study_rows
     from cosim.drift import load_suite, run_suite
@@ -91,6 +105,44 @@ def main(argv=None) -> int:
     latency()
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0
+
+
+def held_out(n_cases: int, scales, margin: float) -> None:
+    """The filter against the correction on drawn cases that neither the training nor the
+    suite holds."""
+    import numpy as np
+
+    from cosim.drift import case_scores
+    from cosim.estimators.kalman_xgb import KalmanXgbEstimator
+    from cosim.estimators.kalman_xgb_training import draw_cases
+    from cosim.estimators.registry import KALMAN_ONNX, KALMAN_XGB_ONNX
+    from cosim.loop.runner import estimation_noise_std_um, simulate
+    from cosim.loop.scenario import parse_scenario
+
+    figures = []
+    for doc in draw_cases(n_cases, seed=1):
+        scenario = parse_scenario(doc, doc["name"], Path("."))
+        ref = doc["reference"]
+        score_from_s = {"square": ref.get("first_rise_s", 0.0) + ref.get("period_s", 0.0),
+                        "ramp": 1.0}.get(ref["kind"], 1.0 / ref.get("frequency_hz", 1.0))
+        row = []
+        for scale in (None, *scales):
+            estimator = KalmanXgbEstimator(KALMAN_ONNX, None if scale is None else KALMAN_XGB_ONNX,
+                                           noise_std_um=estimation_noise_std_um(scenario))
+            if scale is not None:
+                estimator._residual = estimator._residual * scale
+            row.append(case_scores(simulate(scenario, estimator=estimator), score_from_s)["figure"])
+        figures.append(row)
+    ratio = np.log(np.maximum(np.array(figures)[:, 1:], 1e-9)
+                   / np.maximum(np.array(figures)[:, :1], 1e-9))
+    print(f"held-out drawn cases (seed 1, {n_cases} cases), kalman_xgb against kalman after the "
+          "first period:")
+    for j, scale in enumerate(scales):
+        r = ratio[:, j]
+        print(f"  R x {scale:g}: mean log ratio {r.mean():+.4f}, median {np.median(r):+.4f}; "
+              f"better by > {100 * margin:g} % on {int(np.sum(r < np.log1p(-margin)))}, worse on "
+              f"{int(np.sum(r > np.log1p(margin)))}")
+    print()
 
 
 def latency(samples: int = 20_000, passes: int = 3) -> None:

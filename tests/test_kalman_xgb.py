@@ -119,7 +119,7 @@ def test_the_estimator_hands_on_the_filter_plus_the_correction(tiny, tmp_path):
     expected = np.exp(np.clip(state[:4] + fused, s.x_low, s.x_high))
     assert np.allclose([last.b1, last.b0, last.a1, last.a0], expected, rtol=1e-5)
     assert np.allclose(plain.state, estimator.state)  # the correction never feeds the filter
-    assert len(recorded) == len(plain_recorded) == rows.shape[0] // 10 - 1 + (rows.shape[0] % 10 > 0)
+    assert len(recorded) == len(plain_recorded) == (rows.shape[0] - 1) // 10  # one per block
 
 
 # ----------------------------------------------------------------------------------------------
