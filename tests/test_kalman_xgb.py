@@ -2,6 +2,8 @@
 the ONNX correction with the in-process trees, the guard with a faulty correction, and training
 determinism for a seed.  Training here is tiny (a few closed-loop runs, a few rounds)."""
 
+import json
+
 import numpy as np
 import onnx
 import pytest
@@ -188,3 +190,18 @@ def test_no_training_case_is_a_drift_suite_case():
     sine2 = suite.references["sine2"].reference
     assert kt.too_close_to_suite(gain, sine2, suite)  # the check can fail
     assert kt.too_close_to_suite(dict(gain, b1_scale=1.51), dict(sine2, frequency_hz=2.02), suite)
+
+
+def test_the_project_command_trains_with_progress_and_writes_a_loadable_file(tmp_path, capsys):
+    from cosim.cli import main
+
+    assert main(["train", "--kalman-xgb", "--quick", "--seed", "2", "--out", str(tmp_path)]) == 0
+    captured = capsys.readouterr()
+    assert "validation RMS log error, filter alone" in captured.out
+    for phase in ("drawing 8 closed-loop cases", "recording the filter's closed loop",
+                  "training the trees", "converting to ONNX and checking parity"):
+        assert f"cosim train --kalman-xgb: {phase}" in captured.err  # no silent phase
+    session, meta = kx.load_correction_file(tmp_path / kt.CORRECTION_FILE, 1e-3, 10)
+    assert json.loads(meta["training"])["seed"] == 2
+    report = json.loads((tmp_path / kt.CORRECTION_REPORT).read_text())
+    assert report["parity_max_abs_log"] < 1e-5 and report["incomplete_runs"] == 0
