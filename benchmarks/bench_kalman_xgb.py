@@ -54,6 +54,7 @@ def main(argv=None) -> int:
     if args.skip_suite:
         return 0
     from bench_drift import STUDY_TOLERANCE, study_rows
+
     from cosim.drift import load_suite, run_suite
 
     start = time.perf_counter()

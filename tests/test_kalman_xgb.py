@@ -7,6 +7,7 @@ import json
 import numpy as np
 import onnx
 import pytest
+from test_estimation_drift import G0, AcceptAll, feed, open_loop_rows, worst_update
 
 from cosim.drift import load_suite, suite_scenario
 from cosim.errors import UserError
@@ -14,10 +15,13 @@ from cosim.estimators import kalman_xgb as kx
 from cosim.estimators import kalman_xgb_training as kt
 from cosim.estimators.graphs import convert_tree_models
 from cosim.estimators.kalman import model_from_log
-from cosim.estimators.registry import KALMAN_ONNX, KALMAN_XGB_ONNX, REGISTRY, make_estimator
+from cosim.estimators.registry import (
+    KALMAN_ONNX,
+    KALMAN_XGB_ONNX,
+    REGISTRY,
+    make_estimator,
+)
 from cosim.loop import runner
-
-from test_estimation_drift import AcceptAll, feed, open_loop_rows, worst_update, G0
 
 
 @pytest.fixture(scope="module")
@@ -90,7 +94,7 @@ def test_files_that_break_the_contract_are_refused_with_their_name(tiny, tmp_pat
 
 
 def test_the_onnx_correction_equals_the_native_trees(tiny):
-    runs, regressors, blend, _ = tiny
+    runs, regressors, _, _ = tiny
     trees = convert_tree_models(regressors, len(kx.FEATURES))
     model = kx.build_correction_graph(trees, 1.0, kt.CLIP_LOG, 1e-3, 10, {})
     features = np.concatenate([r["features"] for r in runs])[::7]
@@ -201,7 +205,7 @@ def test_the_project_command_trains_with_progress_and_writes_a_loadable_file(tmp
     for phase in ("drawing 8 closed-loop cases", "recording the filter's closed loop",
                   "training the trees", "converting to ONNX and checking parity"):
         assert f"cosim train --kalman-xgb: {phase}" in captured.err  # no silent phase
-    session, meta = kx.load_correction_file(tmp_path / kt.CORRECTION_FILE, 1e-3, 10)
+    _, meta = kx.load_correction_file(tmp_path / kt.CORRECTION_FILE, 1e-3, 10)
     assert json.loads(meta["training"])["seed"] == 2
     report = json.loads((tmp_path / kt.CORRECTION_REPORT).read_text())
     assert report["parity_max_abs_log"] < 1e-5 and report["incomplete_runs"] == 0

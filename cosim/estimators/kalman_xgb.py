@@ -274,9 +274,10 @@ class KalmanXgbEstimator(KalmanEstimator):
         As :class:`~cosim.estimators.kalman.KalmanEstimator`.
     v_lag_samples : {1, 0}
     recorder : list, optional
-        When given, ``(update_index, features, x)`` is appended after every block (training):
-        ``update_index`` is the number of ``update`` calls so far, the master's sample k at
-        which this block's estimate is handed on.
+        When given, ``(update_index, features, state[:20])`` is appended after every block
+        (training): ``update_index`` is the number of ``update`` calls so far (the master's
+        sample k at which this block's estimate is handed on is ``update_index - 1``),
+        ``state[:20]`` the filter's x and P after the block.
     """
 
     def __init__(self, path, correction_path=None, noise_std_um: float | None = None,

@@ -226,7 +226,7 @@ def train_correction(runs, seed: int, max_rounds: int = MAX_ROUNDS):
     """
     rng = np.random.default_rng([seed, 7272])
     order = rng.permutation(len(runs))
-    n_valid = max(1, int(round(VALID_FRACTION * len(runs))))
+    n_valid = max(1, round(VALID_FRACTION * len(runs)))
     valid = [runs[i] for i in sorted(order[:n_valid])]
     train = [runs[i] for i in sorted(order[n_valid:])]
     f_train, _, t_train = _stack(train)
