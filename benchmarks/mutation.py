@@ -78,6 +78,10 @@ GROUPS = {
         "cosim/estimators/export.py",
         ("x_build_all*", "x__relative_error*", "x__default_kind*", "x_write_models*"),
         ("tests/test_negative_controls.py", "tests/test_estimator_cli.py"),
+        # the quick train-then-export round trip (45 s a run) reaches build_all as the shipped
+        # bundles' export tests do, which stay: without it a mutant costs ~40 s, not ~90 s
+        ("--deselect",
+         "tests/test_estimator_cli.py::test_quick_train_is_reproducible_and_exports_with_parity"),
     ),
 }
 

@@ -249,3 +249,170 @@ def test_an_integrator_and_a_zero_model():
     zero = control.tf([0.0], [1.0, 1.0])
     assert nugap(zero, control.tf([2.0], [1.0, 1.0])) == pytest.approx(
         _first_order_closed_form(1e-300, 2.0), abs=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# The exact routine against independent computations: a closed form for any plant under a gain
+# change, the winding number read off the phase of f(jw) on a dense grid, symmetry
+
+
+@pytest.mark.parametrize("k", [0.5, 2.0, 3.7, 20.0])
+def test_a_gain_change_of_any_plant_has_the_textbook_gap(k):
+    """kappa(P, kP) = |1 - k| |P| / sqrt((1 + |P|^2)(1 + k^2 |P|^2)) is largest where
+    |P(jw)| = 1 / sqrt(k), where it equals |1 - k| / (1 + k): the gap of a stable plant whose
+    magnitude passes through that level (G0's runs from 7.1 at w = 0 to 0)."""
+    g0 = load_plant_set().nominal
+    scaled = PlantModel("k G0", k * g0.b1, k * g0.b0, g0.a1, g0.a0)
+    assert nugap(g0, scaled) == pytest.approx(abs(1 - k) / (1 + k), abs=1e-13)
+    assert nugap(scaled, g0) == pytest.approx(abs(1 - k) / (1 + k), abs=1e-13)
+
+
+@pytest.mark.parametrize("k1, k2", [(2.0, 3.0), (1.5, 1.6), (0.9, 40.0), (148.9, 150.0)])
+def test_the_refined_maximum_is_the_closed_form_to_rounding(k1, k2):
+    """The bounded search puts the maximum of the first-order pair's kappa (at w^2 = k1 k2 - 1,
+    between grid points) to rounding: 1e-13, far tighter than the 1e-9 the grid alone gives."""
+    g1, g2 = control.tf([k1], [1, 1]), control.tf([k2], [1, 1])
+    assert nugap(g1, g2) == pytest.approx(_first_order_closed_form(k1, k2), abs=1e-13)
+    assert nugap(g1, g2, grid_points=41) == pytest.approx(_first_order_closed_form(k1, k2),
+                                                          abs=1e-13)
+
+
+def _poly(gain: float, roots) -> np.ndarray:
+    return np.real(gain * np.poly(roots)) if len(roots) else np.array([float(gain)])
+
+
+def _winding_by_phase(num1, den1, num2, den2, rhp_poles1: int, rhp_poles2: int) -> bool | None:
+    """The winding-number condition read off the phase of f(jw) = 1 + P2(-jw) P1(jw) on a dense
+    grid (no root of f is computed): the D-contour runs up the axis and closes clockwise
+    through the right half plane, so wno f = -(change of arg f over the whole axis) / 2 pi,
+    twice the change over w >= 0 (f has real coefficients).  None where f comes near zero on
+    the axis or at infinity (then the condition fails; the exact routine is held to that
+    separately)."""
+    w = np.concatenate([[0.0], np.logspace(-6, 8, 70_001)])
+    s = 1j * w
+    f = 1.0 + np.polyval(num2, -s) / np.polyval(den2, -s) * np.polyval(num1, s) / np.polyval(den1, s)
+    d1 = num1[0] / den1[0] if num1.size == den1.size else 0.0
+    d2 = num2[0] / den2[0] if num2.size == den2.size else 0.0
+    if np.min(np.abs(f)) < 1e-3 or abs(1.0 + d1 * d2) < 1e-3:
+        return None
+    phase = np.unwrap(np.angle(f))
+    wno = -2.0 * (phase[-1] - phase[0]) / (2.0 * math.pi)
+    assert abs(wno - round(wno)) < 1e-3
+    return round(wno) + rhp_poles1 - rhp_poles2 == 0
+
+
+def _kappa_dense_max(num1, den1, num2, den2) -> float:
+    """Largest chordal distance on w = 0, a dense log grid and w = infinity (the feedthroughs)."""
+    w = np.concatenate([[0.0], np.logspace(-6, 8, 70_001)])
+    s = 1j * w
+    p1 = np.polyval(num1, s) / np.polyval(den1, s)
+    p2 = np.polyval(num2, s) / np.polyval(den2, s)
+    p1 = np.append(p1, num1[0] / den1[0] if num1.size == den1.size else 0.0)
+    p2 = np.append(p2, num2[0] / den2[0] if num2.size == den2.size else 0.0)
+    return float(np.max(np.abs(p1 - p2) / np.sqrt((1 + abs(p1) ** 2) * (1 + abs(p2) ** 2))))
+
+
+def _random_plant(rng):
+    """(num, den, open-RHP poles) of a random plant: 1 to 3 poles (real or a complex pair), as
+    many zeros or fewer, either half plane, either sign of gain."""
+    n_poles = int(rng.integers(1, 4))
+    poles = list(rng.choice([-1.0, 1.0], n_poles, p=[0.7, 0.3]) * np.exp(rng.uniform(-1, 2, n_poles)))
+    if n_poles >= 2 and rng.random() < 0.4:
+        re, im = poles[0], abs(poles[1])
+        poles[:2] = [complex(re, im), complex(re, -im)]
+    n_zeros = int(rng.integers(0, n_poles + 1))
+    zeros = list(rng.choice([-1.0, 1.0], n_zeros, p=[0.7, 0.3]) * np.exp(rng.uniform(-1, 2, n_zeros)))
+    gain = float(rng.choice([-1.0, 1.0], p=[0.2, 0.8]) * np.exp(rng.uniform(-1.5, 2.5)))
+    rhp = int(np.sum(np.real(poles) > 0))
+    return _poly(gain, zeros), _poly(1.0, poles), rhp
+
+
+def test_the_winding_condition_and_the_gap_agree_with_the_phase_and_a_dense_grid():
+    """Random plant pairs of every kind (strictly proper and biproper, poles and zeros in either
+    half plane, either sign of gain): the exact routine's winding test equals the phase-read
+    one, the gap is the dense grid's largest chordal distance where the condition holds and 1
+    where it fails, and it is symmetric."""
+    rng = np.random.default_rng(18)
+    verdicts = []
+    for _ in range(60):
+        num1, den1, rhp1 = _random_plant(rng)
+        num2, den2, rhp2 = _random_plant(rng)
+        by_phase = _winding_by_phase(num1, den1, num2, den2, rhp1, rhp2)
+        if by_phase is None:
+            continue
+        holds = winding_condition_holds(num1, den1, num2, den2)
+        assert holds == by_phase, (num1, den1, num2, den2)
+        assert winding_condition_holds(num2, den2, num1, den1) == holds
+        g1, g2 = control.tf(num1, den1), control.tf(num2, den2)
+        gap = nugap(g1, g2)
+        assert nugap(g2, g1) == pytest.approx(gap, abs=1e-9)
+        if holds:
+            brute = _kappa_dense_max(num1, den1, num2, den2)
+            assert brute - 1e-12 <= gap <= brute + 1e-6, (num1, den1, num2, den2)
+        else:
+            assert gap == 1.0
+        verdicts.append(holds)
+    assert len(verdicts) >= 40 and 10 <= sum(verdicts) <= len(verdicts) - 10
+
+
+def test_the_winding_condition_on_plants_with_known_answers():
+    # f = 1 + P2(-s) P1(s) vanishes at infinity when the feedthroughs multiply to -1:
+    # P1 = (s + 1)/(s + 2) -> 1, P2 = -(s + 3)/(s + 4) -> -1
+    assert not winding_condition_holds([1, 1], [1, 2], [-1, -3], [1, 4])
+    assert winding_condition_holds([1, 1], [1, 2], [1, 3], [1, 4])  # feedthroughs 1 and 1
+    # f has a zero at s = 0 that no pole of f cancels (P1(0) P2(0) = -1), f's nearest pole at
+    # -0.5; f = -s (s - 1.5) / ((2 - s)(s + 0.5)) would otherwise count 1 - 1 = 0
+    assert not winding_condition_holds([0.5], [1, 0.5], [-2], [1, 2])
+    # ... while a zero at s = 0 of f cancelled by a pole of f at s = 0 (the plant s/(s(s + 1))
+    # with its common factor kept) is harmless: the gap is the one of 1/(s + 1) and 2/(s + 1)
+    assert winding_condition_holds([1, 0], [1, 1, 0], [2], [1, 1])
+    assert nugap(control.tf([1, 0], [1, 1, 0]), control.tf([2], [1, 1])) == pytest.approx(
+        _first_order_closed_form(1.0, 2.0), abs=1e-12)
+    # an integrator as the second plant: its pole on the axis counts in eta0(P2)
+    assert winding_condition_holds([1], [1, 1], [1], [1, 0])
+    assert winding_condition_holds([1], [1, 0], [1], [1, 1])
+    # non-minimum-phase against minimum-phase: (1 - s)/(s + 1)^2 and (1 + s)/(s + 1)^2
+    assert winding_condition_holds([-1, 1], [1, 2, 1], [1, 1], [1, 2, 1])
+
+
+def test_an_integrator_gives_the_same_gap_in_either_order():
+    integrator, lag = control.tf([1.0], [1.0, 0.0]), control.tf([1.0], [1.0, 1.0])
+    assert nugap(lag, integrator) == pytest.approx(nugap(integrator, lag), abs=1e-12)
+    assert 0.0 < nugap(lag, integrator) < 1.0
+
+
+def test_root_counts_use_a_tolerance_relative_to_the_largest_root():
+    from cosim.design.gap import _root_counts
+
+    assert _root_counts(np.poly([1.0, -2.0, 3.0])) == (2, 0)
+    assert _root_counts(np.real(np.poly([1j, -1j, -1.0]))) == (0, 2)
+    assert _root_counts(np.array([0.0, 0.0, 1.0, 2.0])) == (0, 0)  # leading zeros: s + 2
+    assert _root_counts(np.array([5.0])) == (0, 0)
+    assert _root_counts(np.array([0.0])) == (0, 0)
+    assert _root_counts(np.poly([0.0, -1.0])) == (0, 1)
+    # 1e-9 relative to max(1, largest root): 3e-9 is off the axis among unit roots, 1e-10 on it
+    assert _root_counts(np.poly([3e-9, -1.0])) == (1, 0)
+    assert _root_counts(np.poly([-3e-9, -1.0])) == (0, 0)
+    assert _root_counts(np.poly([1e-10, -1.0])) == (0, 1)
+    # ... and 1e-4 is on the axis beside a root at 1e6, 1e-2 is not
+    assert _root_counts(np.poly([1e-4, -1e6])) == (0, 1)
+    assert _root_counts(np.poly([1e-2, -1e6])) == (1, 0)
+    assert _root_counts(np.poly([-1e-2, -1e6])) == (0, 0)
+
+
+def test_the_frequency_grid_spans_three_decades_beyond_every_pole_and_zero():
+    from cosim.design.gap import _frequency_grid
+
+    grid = _frequency_grid(np.array([1.0, 0.1]), np.poly([-2.0, -500.0]),
+                           np.array([3.0]), np.array([1.0, 40.0]), 71)
+    assert grid.size == 71
+    assert grid[0] == pytest.approx(1e-4, rel=1e-12)  # 0.1 / 1e3
+    assert grid[-1] == pytest.approx(5e5, rel=1e-12)  # 500 * 1e3
+    np.testing.assert_allclose(np.diff(np.log10(grid)), (math.log10(5e5) - -4.0) / 70, rtol=1e-9)
+    # poles at the origin carry no magnitude; leading zero coefficients are no roots
+    grid = _frequency_grid(np.array([0.0, 2.0]), np.array([1.0, 0.0]),
+                           np.array([1.0]), np.array([1.0, 7.0]), 5)
+    assert grid[0] == pytest.approx(7e-3, rel=1e-12) and grid[-1] == pytest.approx(7e3, rel=1e-12)
+    # constant models: three decades either side of 1 rad/s
+    grid = _frequency_grid(np.array([2.0]), np.array([1.0]), np.array([3.0]), np.array([1.0]), 3)
+    np.testing.assert_allclose(grid, [1e-3, 1.0, 1e3], rtol=1e-12)

@@ -32,6 +32,23 @@ def test_discrete_arx_matches_scipy_zoh(model):
     np.testing.assert_allclose([b1d, b2d], num[0][1:], rtol=1e-9)
 
 
+@pytest.mark.parametrize("b1, b0, a1, a0", [
+    (148.9, 3.2e5, 60.0, 4.5e4),  # complex poles (the matrix exponential)
+    (0.0, 2.0e4, 400.0, 4.0e4),  # a double pole at -200, no b1
+    (10.0, 5.0e3, 400.0, 4.0e4 * (1 - 1e-14)),  # poles 2e-5 % apart: as a double pole
+    (50.0, 1.0e4, 300.0, 0.0),  # an integrator (a pole at 0)
+    (-20.0, 3.0e3, 700.0, 1.0e4),  # distinct real poles, a zero in the right half plane
+    (5.0, -4.0e3, -100.0, -2.0e4),  # an unstable pole
+])
+def test_discrete_arx_matches_scipy_zoh_for_every_kind_of_pole(b1, b0, a1, a0):
+    model = PlantModel("G", b1, b0, a1, a0)
+    num, den, _ = scipy.signal.cont2discrete(([b1, b0] if b1 else [b0], [1.0, a1, a0]), T, "zoh")
+    arx = discrete_arx(model, T)
+    assert all(isinstance(value, float) for value in arx)
+    np.testing.assert_allclose(arx[:2], den[1:], rtol=1e-10, atol=1e-13)
+    np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-8, atol=1e-12 * abs(b0 + b1))
+
+
 def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths,
                       r_score=None):
     """Simulate every sequence sample by sample (independent of the matrix form), driven by
