@@ -232,3 +232,158 @@ def test_prediction_matrix_of_the_supervisor_equals_the_recursion():
             ref = _prediction_matrix_reference(f, g, (7, 7, 6))
             assert np.max(np.abs(prediction_matrix(f, g, (7, 7, 6)) - ref)) <= \
                 1e-12 * np.max(np.abs(ref))
+
+
+# --------------------------------------------------------------------------------------------
+# The decision rule as documented: the voltage applied, ties, the hysteresis, held slots
+
+
+def test_bad_arguments_are_refused_with_what_was_expected():
+    with pytest.raises(ValueError, match=r"^need 1 <= slots <= horizon_samples, got 0, 20$"):
+        slot_lengths(20, 0)
+    with pytest.raises(ValueError, match=r"^need 1 <= slots <= horizon_samples, got 4, 3$"):
+        slot_lengths(3, 4)
+    with pytest.raises(ValueError, match="^decision must be every_sample or slot_boundary, "
+                                         "got 'sometimes'$"):
+        Supervisor(KP, KI, T, load_plant_set().nominal, decision="sometimes")
+
+
+def test_a_new_supervisor_predicts_with_the_nominal_over_its_horizon():
+    nominal = load_plant_set().nominal
+    sup = Supervisor(KP, KI, T, nominal, horizon_samples=12, slots=2)
+    assert sup.model is nominal
+    assert sup.lookahead_samples == 12 and sup.slot_lengths == (6, 6)
+    # at rest every sequence costs 0: the tie keeps the first controller
+    sup.command(np.zeros(13), 0.0)
+    assert sup.active_controller == 0 and np.all(sup.costs_um == 0.0)
+
+
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_the_voltage_is_the_active_pi_acting_on_r_k_minus_y_k(integrator):
+    rng = np.random.default_rng(3)
+    sup = Supervisor(KP, KI, T, load_plant_set().nominal, integrator=integrator)
+    bank = PIBank(KP, KI, T, integrator)
+    r = np.concatenate([np.zeros(5), 10.0 * np.ones(100)]) + 0.2 * rng.normal(size=105)
+    y_um = 0.0
+    for k in range(80):
+        v = sup.command(r[k:k + 21], y_um)
+        assert v == bank.step(sup.active_controller, r[k] - y_um)
+        y_um = 0.9 * y_um + 0.05 * v + 0.01 * rng.normal()
+
+
+def _supervisor_in_state(active: int, **kwargs):
+    """A supervisor at rest with controller ``active`` applied (its state restored)."""
+    sup = Supervisor(KP, KI, T, load_plant_set().nominal, **kwargs)
+    bank_state, y_prev, v_prev, _, hold = sup.control_state()
+    sup.restore_control_state((bank_state, y_prev, v_prev, active, hold))
+    return sup
+
+
+def _best_and_stay(sup, active: int) -> tuple[float, float, int]:
+    """The least squared cost sum, the least of the sequences starting with ``active``, and the
+    first controller of the best sequence (from the reported RMS costs)."""
+    sums = sup.costs_um ** 2 * sup.horizon_samples
+    best = int(np.argmin(sums))
+    stay = float(np.min(sums[sup.sequences[:, 0] == active]))
+    return float(sums[best]), stay, int(sup.sequences[best, 0])
+
+
+def test_restored_state_sets_the_active_controller_and_at_rest_it_is_kept():
+    sup = _supervisor_in_state(2)
+    assert sup.active_controller == 2
+    sup.command(np.zeros(21), 0.0)  # every cost 0: a tie, the active controller stays
+    assert sup.active_controller == 2
+
+
+def test_identical_controllers_tie_and_the_active_one_stays():
+    """Controllers 0 and 1 identical: their sequences cost exactly the same, so from controller 1
+    the best sequence (lowest index: controller 0's) does not beat staying."""
+    kp, ki = [KP[0], KP[0], KP[2]], [KI[0], KI[0], KI[2]]
+    r = 10.0 * np.ones(21)
+    for active in (0, 1):
+        sup = Supervisor(kp, ki, T, load_plant_set().nominal)
+        state = sup.control_state()
+        sup.restore_control_state((state[0], 0.0, 0.0, active, 0))
+        sup.command(r, 0.0)
+        best, stay, first = _best_and_stay(sup, active)
+        assert best == stay and first in (0, 1)
+        assert sup.active_controller == active
+
+
+def test_a_change_needs_more_than_a_femtometre_of_advantage():
+    """From the worst first controller, a step of size A changes the controller only when the
+    cost advantage (linear in A^2 from rest) exceeds (1e-9 um)^2 per sample: not at
+    A ~ 1e-9.6 um (advantage ~ 1e-19 um^2 a sample), yes at A = 1e-6 um."""
+    probe = _supervisor_in_state(0)
+    probe.command(np.ones(21), 0.0)
+    sums = probe.costs_um ** 2 * probe.horizon_samples
+    firsts = probe.sequences[:, 0]
+    worst = int(max(range(3), key=lambda c: np.min(sums[firsts == c])))
+    _, stay, first = _best_and_stay(probe, worst)
+    assert first != worst
+    advantage = stay - float(np.min(sums))  # at A = 1 um
+    for amplitude, switches in ((math.sqrt(2e-18 / advantage), False), (1e-6, True)):
+        sup = _supervisor_in_state(worst)
+        sup.command(amplitude * np.ones(21), 0.0)
+        assert (sup.active_controller != worst) == switches, amplitude
+
+
+def test_hysteresis_changes_controller_only_below_the_stated_fraction():
+    """With h = 0.1 a change happens exactly when the best RMS cost is below 0.9 times the best
+    of the sequences that keep the active controller (decisions within 1e-6 of the boundary
+    are not judged)."""
+    h = 0.1
+    nominal = load_plant_set().nominal
+    rng = np.random.default_rng(7)
+    sup = Supervisor(KP, KI, T, nominal, switch_hysteresis=h)
+    a1d, a2d, b1d, b2d = discrete_arx(PlantModel("G", 160.0, 3.5e5, 500.0, 4.3e4), T)
+    t = np.arange(700) * T
+    r = 10 * np.sign(np.sin(2 * np.pi * 8 * t)) + 0.3 * rng.normal(size=t.size)
+    y, y_prev, v_prev = 0.0, 0.0, 0.0
+    outcomes = set()
+    for k in range(650):
+        before = sup.active_controller
+        v = sup.command(r[k:k + 21], y)
+        best, stay, first = _best_and_stay(sup, before)
+        ratio = math.sqrt(best / stay) if stay > 0 else 1.0
+        if abs(ratio - (1 - h)) > 1e-6 and first != before:
+            expected = first if ratio < 1 - h else before
+            assert sup.active_controller == expected, (k, ratio)
+            outcomes.add(expected == before)
+        y, y_prev = -a1d * y - a2d * y_prev + b1d * v + b2d * v_prev, y
+        v_prev = v
+    assert outcomes == {True, False}  # both kept and changed decisions were judged
+
+
+def test_slot_boundary_holds_the_first_slot_when_it_is_the_longest():
+    nominal = load_plant_set().nominal
+    sup = Supervisor(KP, KI, T, nominal, horizon_samples=10, slots=3, decision="slot_boundary")
+    assert sup.slot_lengths == (4, 3, 3)
+    rng = np.random.default_rng(4)
+    r = np.concatenate([np.zeros(3), 10 * np.ones(200)]) + rng.normal(size=203)
+    active = []
+    for k in range(160):
+        sup.command(r[k:k + 11], 0.0 if k < 3 else 9.0 + rng.normal())
+        active.append(sup.active_controller)
+    changes = np.nonzero(np.diff(active))[0] + 1
+    assert changes.size > 3 and all(c % 4 == 0 for c in changes)
+
+
+def test_restoring_a_state_repeats_the_same_commands_and_the_applied_voltage_is_predicted_from():
+    nominal = load_plant_set().nominal
+    sup = Supervisor(KP, KI, T, nominal)
+    r = np.concatenate([np.zeros(5), 10 * np.ones(100)])
+    for k in range(12):
+        sup.command(r[k:k + 21], 0.5 * k)
+    saved = sup.control_state()
+    first = [sup.command(r[k:k + 21], 3.0) for k in range(12, 20)]
+    sup.restore_control_state(saved)
+    assert [sup.command(r[k:k + 21], 3.0) for k in range(12, 20)] == first
+    # the predictor starts from the voltage the plant got, as the brute force loop does
+    sup.restore_control_state(saved)
+    sup.set_applied_voltage(-2.5)
+    state = sup._bank.state().copy()
+    sup.command(r[12:33], 3.0)
+    expected = brute_force_costs(nominal, "shared", (3.0, saved[1]), -2.5, state, r[12:33],
+                                 (7, 7, 6))
+    np.testing.assert_allclose(sup.costs_um, expected, rtol=1e-7, atol=1e-9)
