@@ -59,10 +59,23 @@ GROUPS = {
         ("tests/test_guard_boundary.py", "tests/test_estimator_core.py",
          "tests/test_reliability_estimators.py"),
     ),
+    "model_guard": Group(
+        "cosim/estimators/guard.py",
+        ("x_discrete_char_poly*", "x__char_coefficients*", "x_cubic_roots_within*",
+         "x_bank_within_radius*", "x_bank_pole_radius*", "x_log_coefficients*", "x__from_log*",
+         "xǁModelGuardǁ*", "xǁRecentDataǁ*"),
+        ("tests/test_estimation_drift.py", "tests/test_fast_forms.py"),
+        # the suite report's end-to-end run (18 s) reaches the guard only through the loop the
+        # guard's own tests in the same file drive directly
+        ("--deselect",
+         "tests/test_estimation_drift.py::test_report_suite_drift_writes_estimation_json"),
+    ),
     "supervisor": Group(
         "cosim/loop/supervisor.py",
+        # not closed_loop_matrices_reference: the one-controller-at-a-time form the tests
+        # compare the vectorised one to (a test oracle, not part of the decision)
         ("x_slot_lengths*", "x_candidate_sequences*", "x_discrete_arx*",
-         "x_closed_loop_matrices*", "x__matrix_powers*", "x__slot_patterns*",
+         "x_closed_loop_matrices__mutmut_*", "x__matrix_powers*", "x__slot_patterns*",
          "x_prediction_matrix*", "xǁSupervisorǁ*"),
         ("tests/test_supervisor.py",),
     ),
