@@ -359,6 +359,7 @@ def test_the_winding_condition_on_plants_with_known_answers():
     # f = 1 + P2(-s) P1(s) vanishes at infinity when the feedthroughs multiply to -1:
     # P1 = (s + 1)/(s + 2) -> 1, P2 = -(s + 3)/(s + 4) -> -1
     assert not winding_condition_holds([1, 1], [1, 2], [-1, -3], [1, 4])
+    assert not winding_condition_holds([1, 1], [1, 0], [-1, -3], [1, 4])  # P1 = (s + 1)/s
     assert winding_condition_holds([1, 1], [1, 2], [1, 3], [1, 4])  # feedthroughs 1 and 1
     # f has a zero at s = 0 that no pole of f cancels (P1(0) P2(0) = -1), f's nearest pole at
     # -0.5; f = -s (s - 1.5) / ((2 - s)(s + 0.5)) would otherwise count 1 - 1 = 0
@@ -390,10 +391,10 @@ def test_root_counts_use_a_tolerance_relative_to_the_largest_root():
     assert _root_counts(np.array([5.0])) == (0, 0)
     assert _root_counts(np.array([0.0])) == (0, 0)
     assert _root_counts(np.poly([0.0, -1.0])) == (0, 1)
-    # 1e-9 relative to max(1, largest root): 3e-9 is off the axis among unit roots, 1e-10 on it
-    assert _root_counts(np.poly([3e-9, -1.0])) == (1, 0)
-    assert _root_counts(np.poly([-3e-9, -1.0])) == (0, 0)
-    assert _root_counts(np.poly([1e-10, -1.0])) == (0, 1)
+    # 1e-9 relative to max(1, largest root): 1.5e-9 is off the axis among unit roots, 5e-10 on it
+    assert _root_counts(np.poly([1.5e-9, -1.0])) == (1, 0)
+    assert _root_counts(np.poly([-1.5e-9, -1.0])) == (0, 0)
+    assert _root_counts(np.poly([5e-10, -1.0])) == (0, 1)
     # ... and 1e-4 is on the axis beside a root at 1e6, 1e-2 is not
     assert _root_counts(np.poly([1e-4, -1e6])) == (0, 1)
     assert _root_counts(np.poly([1e-2, -1e6])) == (1, 0)
@@ -416,3 +417,119 @@ def test_the_frequency_grid_spans_three_decades_beyond_every_pole_and_zero():
     # constant models: three decades either side of 1 rad/s
     grid = _frequency_grid(np.array([2.0]), np.array([1.0]), np.array([3.0]), np.array([1.0]), 3)
     np.testing.assert_allclose(grid, [1e-3, 1.0, 1e3], rtol=1e-12)
+
+
+# --------------------------------------------------------------------------------------------
+# The fast variant's corners: irregular Routh rows, a root at the origin, grid edges, two plants
+
+
+def _rhp_and_axis_of_quartics(b1, b0, a1, a0, ref):
+    """(open-RHP roots, any root on the axis) of each plant's quartic, by numpy's roots."""
+    rhp, axis = [], []
+    for c in zip(b1, b0, a1, a0):
+        g = PlantModel("p", *c)
+        flip = np.array([1.0, -1.0, 1.0])
+        quartic = np.polyadd(np.polymul(np.array([1.0, ref.a1, ref.a0]) * flip, [1.0, g.a1, g.a0]),
+                             np.polymul(np.array([-ref.b1, ref.b0]), [g.b1, g.b0]))
+        roots = np.roots(quartic)
+        scale = max(1.0, float(np.max(np.abs(roots))))
+        rhp.append(int(np.sum(roots.real > 1e-9 * scale)))
+        axis.append(bool(np.any(np.abs(roots.real) <= 1e-9 * scale)))
+    return np.array(rhp), np.array(axis)
+
+
+def test_the_winding_test_on_irregular_routh_rows_counts_by_the_roots():
+    """a1 = G0's a1 makes the Routh column's second entry 0 (an irregular row): such plants,
+    with random other coefficients and signs, are counted by the eigenvalues in both paths."""
+    from cosim.design.gap import _second_order_winding_ok, _second_order_winding_ok_scalar
+
+    g0 = load_plant_set().nominal
+    rng = np.random.default_rng(31)
+    n = 300
+    signs = rng.choice([-1.0, 1.0], size=(3, n))
+    scales = np.exp(rng.uniform(-1.0, 1.0, size=(3, n)))
+    b1, b0, a0 = (sg * sc * c for sg, sc, c in zip(signs, scales, (g0.b1, g0.b0, g0.a0)))
+    a1 = np.full(n, g0.a1)
+    rhp, axis = _rhp_and_axis_of_quartics(b1, b0, a1, a0, g0)
+    expected = (rhp == 2) & ~axis
+    assert 50 < expected.sum() < n - 50
+    np.testing.assert_array_equal(_second_order_winding_ok(b1, b0, a1, a0, g0), expected)
+    scalar = [_second_order_winding_ok_scalar(*c, g0) for c in zip(b1, b0, a1, a0)]
+    np.testing.assert_array_equal(scalar, expected)
+
+
+def test_a_quartic_root_at_the_origin_fails_the_winding_test_in_every_path():
+    """b0 = -G0.a0 a0 / G0.b0 puts a root of the quartic at s = 0 (its c0 vanishes): f has a
+    zero on the axis, the gap is 1 (exact routine, vector and one-plant paths)."""
+    g0 = load_plant_set().nominal
+    for a1, a0, b1 in ((400.0, 3.0e4, 120.0), (600.0, 6.0e4, 180.0), (521.3, 4.5e4, 148.9)):
+        b0 = -g0.a0 * a0 / g0.b0
+        plant = PlantModel("origin", b1, b0, a1, a0)
+        assert nugap(plant, g0) == 1.0
+        assert float(nugap_second_order(b1, b0, a1, a0, g0)) == 1.0
+        pair = nugap_second_order([b1, g0.b1], [b0, g0.b0], [a1, g0.a1], [a0, g0.a0], g0)
+        assert pair[0] == 1.0 and pair[1] == pytest.approx(0.0, abs=1e-12)
+
+
+def test_the_eigenvalue_count_holds_a_near_axis_root_to_its_rows_scale():
+    from cosim.design.gap import _quartic_has_two_rhp_roots
+
+    # two large RHP roots and one at 1e-4 (within 1e-9 of the row's scale 3e6: on the axis)
+    got = _quartic_has_two_rhp_roots(*_monic_quartic_rows((1e-4, 2e6, 1e6, -3e6),
+                                                          (1e2, 2e6, 1e6, -3e6)))
+    assert got.tolist() == [False, False]
+
+
+def test_two_plants_get_each_their_own_gap():
+    g0 = load_plant_set().nominal
+    gains = np.array([1.3, 0.6])
+    pair = nugap_second_order(gains * g0.b1, gains * g0.b0, g0.a1, g0.a0, g0)
+    np.testing.assert_allclose(pair, np.abs(1 - gains) / (1 + gains), atol=5e-5)  # as stated
+    assert abs(pair[0] - pair[1]) > 0.1
+    for k, value in zip(gains, pair):
+        assert float(nugap_second_order(k * g0.b1, k * g0.b0, g0.a1, g0.a0, g0)) == \
+            pytest.approx(value, abs=1e-12)
+
+
+def _gain_change_peak_rad_s(g0: PlantModel, k: float) -> float:
+    """Where kappa(G0, k G0) peaks: |G0(jw)| = 1/sqrt(k) (a dense grid, to ~1e-5 relative)."""
+    w = np.logspace(-1, 6, 1_400_001)
+    s = 1j * w
+    magnitude = np.abs((g0.b1 * s + g0.b0) / (s * s + g0.a1 * s + g0.a0))
+    return float(w[np.argmin(np.abs(magnitude - 1 / math.sqrt(k)))])
+
+
+@pytest.mark.parametrize("paths", ["one plant", "vector"])
+def test_the_fast_peak_at_and_next_to_the_grid_edges(paths):
+    """On short custom grids (0.05 decade apart) around the peak of kappa(G0, 1.3 G0): beyond
+    either end the grid's end value is returned as it is; with the peak next to an end
+    (grid index 1 or n-2) the parabola refines it (above the grid value, within 1e-6 of the
+    textbook 0.3 / 2.3)."""
+    from cosim.design.gap import chordal_distance
+
+    g0 = load_plant_set().nominal
+    k = 1.3
+    peak = _gain_change_peak_rad_s(g0, k)
+    exact = (k - 1) / (k + 1)
+    n, step = 9, 0.05
+
+    def fast(grid):
+        if paths == "one plant":
+            return float(nugap_second_order(k * g0.b1, k * g0.b0, g0.a1, g0.a0, g0, grid))
+        pair = nugap_second_order([k * g0.b1, g0.b1], [k * g0.b0, g0.b0], g0.a1, g0.a0, g0, grid)
+        assert pair[1] == 0.0
+        return float(pair[0])
+
+    def kappa(omega):
+        s = 1j * omega
+        g = (g0.b1 * s + g0.b0) / (s * s + g0.a1 * s + g0.a0)
+        return float(chordal_distance(g, k * g))
+
+    for top, expect_refined in ((n - 1, False), (0, False), (n - 2, True), (1, True)):
+        offset = {n - 1: n - 1 + 3.0, 0: -3.0, n - 2: n - 2 + 0.3, 1: 1 + 0.3}[top]
+        grid = peak * 10.0 ** ((np.arange(n) - offset) * step)
+        value = fast(list(grid))
+        if expect_refined:
+            assert kappa(grid[top]) + 1e-7 < value <= exact + 1e-6, top
+        else:
+            assert value == pytest.approx(kappa(grid[top]), rel=1e-12), top
