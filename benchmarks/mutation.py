@@ -106,6 +106,13 @@ _BOUND_1E9 = ("differs only for a sample exactly 1e-9 s from the bound; samples 
 _ROUTING = ("the regularity threshold only decides which exact count a row gets (Routh's or the "
             "eigenvalues'); both agree except on rows within ~1e-9 relative of a degenerate "
             "Routh array, where neither count is well conditioned")
+_INT_COEFFICIENTS = ("without the float cast an integer input stays an integer array until its "
+                     "first product with a float: every value is the same (no coefficient of a "
+                     "model here is near 2^63)")
+_EXACT_LOOKAHEAD = ("callers pass exactly HP + 1 reference samples (the documented contract: the "
+                    "master and the Smith predictor cut them so); a slice one longer is the same")
+_ARX_ROUTE = ("sends a model to the matrix exponential instead of the closed form (or the other "
+              "way where both apply): both are the exact ZOH, equal to ~1e-13 relative")
 EQUIVALENT: list[tuple[str, str, str, str]] = [
     # metrics
     ("metrics", "x__fundamental_phase_rad*", "np.linalg.lstsq(basis, x, )",
@@ -152,6 +159,92 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("nugap", "x_select_nominal*", "for j in range(",
      "the gap table is symmetric with a zero diagonal: filling more of it (or its diagonal) "
      "writes the same values"),
+    ("nugap", "x__mirror*", "return poly / signs", "the signs are +1 and -1: x / s == x * s"),
+    ("nugap", "x__mirror*", "degree = poly.size + 1",
+     "(-1)^(d + 2 - i) has the parity of (-1)^(d - i)"),
+    ("nugap", "x__mirror*", "(-1.0) ** (degree + i)", "(-1)^(d + i) has the parity of (-1)^(d - i)"),
+    ("nugap", "x__mirror*", "degree = poly.size - 2",
+     "negates every mirrored polynomial: both the numerator and the denominator of f change "
+     "sign (f_den = den2(-s) den1, f_num = f_den + num2(-s) num1), f and its roots do not"),
+    ("nugap", "x__parabolic_peak*", "if values.shape[1] == 1:",
+     "a one-row table then goes the vectorised way: the same float64 operations as the row "
+     "way (which only saves time)"),
+    ("nugap", "x__parabolic_peak*", "+1e-300)",
+     "at a grid maximum left - 2 mid + right <= 0, and it is 0 only where left = mid = right, "
+     "where the correction (left - right)^2 / curvature is 0 with either floor"),
+    ("nugap", "x__second_order_winding_ok_scalar*", "column = (2.0,",
+     "only the signs of the Routh column are read"),
+    ("nugap", "x__second_order_winding_ok_scalar*", "(column[k] <= 0)",
+     "a regular row's column has no zero entry (the thresholds above exclude them), so "
+     "<= 0 and < 0 agree"),
+    ("nugap", "x__second_order_winding_ok_scalar*", "(column[k + 1] <= 0)",
+     "a regular row's column has no zero entry (the thresholds above exclude them), so "
+     "<= 0 and < 0 agree"),
+    ("nugap", "x__second_order_winding_ok_scalar*", "== (column[k + 1] < 0)",
+     "counts the 4 - n sign keepings instead of the n changes: 4 - n == 2 exactly when n == 2"),
+    ("nugap", "x__second_order_winding_ok_scalar*", "1e-9 * scale**", _ROUTING),
+    ("nugap", "x__quartic_has_two_rhp_roots*", "roots.real > _AXIS_TOL / scale",
+     "a real part between tol / scale and tol * scale is already on the axis by the line "
+     "above (the row fails either way); above both, both count it"),
+    ("nugap", "x__root_counts*", "if (roots.size) or True",
+     "a polynomial of degree >= 1 (after the trim) has roots: the branch for none is unused"),
+    ("nugap", "x__root_counts*", "if roots.size else 2.0",
+     "a polynomial of degree >= 1 (after the trim) has roots: the branch for none is unused"),
+    ("nugap", "x__root_counts*", "if poly.size < 1:",
+     "a constant then reaches np.roots, which gives no roots: the counts are (0, 0) either way"),
+    ("nugap", "x__root_counts*", "np.abs(roots.real) < tol",
+     "a real part exactly equal to the tolerance (measure zero)"),
+    ("nugap", "x__root_counts*", "roots.real >= tol",
+     "a real part exactly equal to the tolerance (measure zero)"),
+    ("nugap", "*", 'trim_zeros(poly, "F")', "numpy reads the trim mode case-insensitively"),
+    ("nugap", "*", 'np.trim_zeros(f_num, "F")', "numpy reads the trim mode case-insensitively"),
+    ("nugap", "*", 'np.trim_zeros(f_den, "F")', "numpy reads the trim mode case-insensitively"),
+    ("nugap", "*", "reshape(-2, 1)", "numpy infers a negative reshape size whatever its value"),
+    ("nugap", "x_winding_condition_holds*", "np.asarray(p, None)", _INT_COEFFICIENTS),
+    ("nugap", "x_winding_condition_holds*", "np.asarray(p, )", _INT_COEFFICIENTS),
+    ("nugap", "x_nugap_second_order*", "np.asarray(x, None)", _INT_COEFFICIENTS),
+    ("nugap", "x_nugap_second_order*", "np.asarray(x, )", _INT_COEFFICIENTS),
+    ("nugap", "x_nugap_second_order*", "np.asarray(omega_rad_s, None)", _INT_COEFFICIENTS),
+    ("nugap", "x_nugap_second_order*", "np.asarray(omega_rad_s, )", _INT_COEFFICIENTS),
+    # supervisor
+    ("supervisor", "x_candidate_sequences*", "dtype=None)",
+     "an array of Python ints is an int64 array already"),
+    ("supervisor", "x_candidate_sequences*", "repeat=slots)), )",
+     "an array of Python ints is an int64 array already"),
+    ("supervisor", "x_discrete_arx*", "if (disc > 0.0) and False else 0.0", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "if disc >= 0.0 else 0.0", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "if disc > 1.0 else 0.0", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "if disc > 0.0 else 1.0",
+     "the poles computed from it are used only when disc > 0"),
+    ("supervisor", "x_discrete_arx*", "if disc >= 0.0 and root", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "if disc > 1.0 and root", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "root >= 1e-6 * abs(model.a1)", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "root > 1.000001 * abs(model.a1)", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "p1 == 0.0 and p2 != 0.0", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "p1 != 1.0 and p2 != 0.0", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "p2 != 1.0:", _ARX_ROUTE),
+    ("supervisor", "x_discrete_arx*", "exp[:3, :2]", "only phi's top-left 2 x 2 entries are read"),
+    ("supervisor", "x_discrete_arx*", "exp[:2, :3]", "only phi's top-left 2 x 2 entries are read"),
+    ("supervisor", "x_discrete_arx*", "exp[:3, 2]", "only gamma's first two entries are read"),
+    ("supervisor", "x__matrix_powers*", "f.shape[2]", "F is square: shape[2] == shape[1]"),
+    ("supervisor", "x_prediction_matrix*", "f.shape[2]", "F is square: shape[2] == shape[1]"),
+    ("supervisor", "x__matrix_powers*", "highest + 2, nz, nz",
+     "one more power slot, never filled nor read"),
+    ("supervisor", "x_prediction_matrix*", "longest + 2, nz, 1",
+     "one more zero row of impulses, never read (row `longest` is the zero row used)"),
+    ("supervisor", "x_prediction_matrix*", "if level - 1 == slots:",
+     "never breaks: the last slot's end maps are then computed and not used"),
+    ("supervisor", "x_prediction_matrix*", "y_map[..., cols] = impulse",
+     "the prefix maps are still zero in the slot's own reference columns: += is ="),
+    ("supervisor", "x_prediction_matrix*", "z_end[..., cols] = impulse",
+     "the prefix maps are still zero in the slot's own reference columns: += is ="),
+    ("supervisor", "xǁSupervisorǁ_rebuild*", "reshape(-2,",
+     "numpy infers a negative reshape size whatever its value"),
+    ("supervisor", "xǁSupervisorǁ_decide*", "[: horizon + 2]", _EXACT_LOOKAHEAD),
+    ("supervisor", "xǁSupervisorǁ_decide*", "r_score_um[1: horizon + 2]", _EXACT_LOOKAHEAD),
+    ("supervisor", "xǁSupervisorǁ_decide*", "r_future_um[1: horizon + 2]", _EXACT_LOOKAHEAD),
+    ("supervisor", "xǁSupervisorǁ_decide*", "if best_sum > self._keep_factor",
+     "the best cost exactly equal to the keep bound (measure zero)"),
     # writers
     ("writers", "x_clean_stale_folders*", 'rsplit("-", )[-1]',
      "the last part after a split at every dash is the part after the last dash"),

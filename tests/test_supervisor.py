@@ -35,7 +35,7 @@ def test_discrete_arx_matches_scipy_zoh(model):
 @pytest.mark.parametrize("b1, b0, a1, a0", [
     (148.9, 3.2e5, 60.0, 4.5e4),  # complex poles (the matrix exponential)
     (0.0, 2.0e4, 400.0, 4.0e4),  # a double pole at -200, no b1
-    (10.0, 5.0e3, 400.0, 4.0e4 * (1 - 1e-14)),  # poles 2e-5 % apart: as a double pole
+    (10.0, 5.0e3, 400.0, 4.0e4 * (1 - 1e-14)),  # poles 1e-5 % apart (the closed form: 7e-10)
     (50.0, 1.0e4, 300.0, 0.0),  # an integrator (a pole at 0)
     (-20.0, 3.0e3, 700.0, 1.0e4),  # distinct real poles, a zero in the right half plane
     (5.0, -4.0e3, -100.0, -2.0e4),  # an unstable pole
@@ -46,7 +46,7 @@ def test_discrete_arx_matches_scipy_zoh_for_every_kind_of_pole(b1, b0, a1, a0):
     arx = discrete_arx(model, T)
     assert all(isinstance(value, float) for value in arx)
     np.testing.assert_allclose(arx[:2], den[1:], rtol=1e-10, atol=1e-13)
-    np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-8, atol=1e-12 * abs(b0 + b1))
+    np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-11, atol=1e-14 * abs(b0 + b1))
 
 
 def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths,
