@@ -20,6 +20,7 @@ import zipfile
 from pathlib import Path
 
 import fmpy
+import numpy as np
 import pytest
 
 from cosim.errors import UserError
@@ -670,3 +671,284 @@ def test_the_trap_library_is_armed(tmp_path, trap_library):
         assert marker.exists()
     finally:
         marker.unlink(missing_ok=True)
+
+
+# ------------------------------------------------------------------------------------------------
+# extraction in detail: folder entries, names, modes, what appears in the destination meanwhile,
+# the byte accounting, the memory bound, the undo into an existing folder
+
+
+def _folder_entry(name: str) -> zipfile.ZipInfo:
+    info = zipfile.ZipInfo(name)
+    info.external_attr = (stat.S_IFDIR | 0o755) << 16
+    return info
+
+
+def test_folder_entries_and_every_name_are_extracted_as_they_are(tmp_path, trap_library):
+    """Folder entries first (as many zip tools write them), an empty folder, names ending in
+    'X' and in a space: each lands under its own name; files get mode 0644, folders 0755."""
+    library, marker = trap_library
+    files = {**good_entries(library), "resources/MATRIX": b"x" * 10, "resources/notes ": b"n",
+             "sources/BOX": b"b"}
+    entries = [(_folder_entry("resources/"), b""), (_folder_entry("empty/"), b""),
+               (_folder_entry("binaries/"), b""), *files.items()]
+    fmu = write_fmu(tmp_path / "in" / "folders.fmu", entries)
+    dest = tmp_path / "out"
+    previous = os.umask(0)
+    try:
+        safe_extract_fmu(fmu, dest)
+    finally:
+        os.umask(previous)
+    for name, data in files.items():
+        assert (dest / name).read_bytes() == data, name
+        assert stat.S_IMODE(os.lstat(dest / name).st_mode) == 0o644, name
+    for folder in ("resources", "empty", "binaries", f"binaries/{fmpy.platform}", "sources"):
+        assert stat.S_IMODE(os.lstat(dest / folder).st_mode) == 0o755, folder
+    assert not any((dest / "empty").iterdir())
+    assert sorted(p.name for p in (dest / "resources").iterdir()) == ["MATRIX", "notes "]
+    assert not marker.exists()
+
+
+def _corrupt_last_entry_fmu(path: Path, library: bytes) -> Path:
+    """A valid FMU with folder entries and a stored last entry whose data is damaged."""
+    payload = b"PAYLOAD-" * 512
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_STORED) as archive:
+        archive.writestr(_folder_entry("resources/"), b"")
+        for name, data in good_entries(library).items():
+            archive.writestr(name, data)
+        archive.writestr("zz_data.bin", payload)
+    path.write_bytes(path.read_bytes().replace(payload, payload[:-8] + b"TAMPERED", 1))
+    return path
+
+
+def test_a_failed_extraction_into_an_existing_folder_empties_it_and_keeps_it(tmp_path,
+                                                                              trap_library):
+    library, marker = trap_library
+    fmu = _corrupt_last_entry_fmu(tmp_path / "in" / "corrupt.fmu", library)
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    with pytest.raises(UserError, match=r"'zz_data.bin' is corrupt"):
+        safe_extract_fmu(fmu, dest)
+    assert dest.is_dir() and not any(dest.iterdir())
+    assert not marker.exists()
+
+
+def _open_fmu(tmp_path: Path, library: bytes, extra=None):
+    fmu = write_fmu(tmp_path / "in" / "good.fmu", {**good_entries(library), **(extra or {})})
+    return fmu, zipfile.ZipFile(fmu)
+
+
+def test_a_link_or_file_that_appears_in_the_destination_is_not_followed(tmp_path, trap_library):
+    """Another process may put a link or a file into the destination after it was found
+    empty: the extraction (here given such a destination directly) refuses to go through a
+    linked folder or to write through a linked or existing file, naming the FMU and entry."""
+    from cosim.fmu.gate import FmuLimits, _extract_entries
+
+    library, _ = trap_library
+    fmu, archive = _open_fmu(tmp_path, library)
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    (outside / "model.c").write_bytes(b"keep")
+    cases = {
+        "linked folder": (lambda d: (d / "sources").symlink_to(outside, target_is_directory=True),
+                          r"'sources/model.c': '.*sources' is not a real folder"),
+        "linked file": (lambda d: ((d / "sources").mkdir(),
+                                   (d / "sources" / "model.c").symlink_to(outside / "model.c")),
+                        r"'sources/model.c': cannot write '.*model.c'"),
+        "existing file": (lambda d: ((d / "sources").mkdir(),
+                                     (d / "sources" / "model.c").write_bytes(b"mine")),
+                          r"'sources/model.c': cannot write '.*model.c'"),
+    }
+    with archive:
+        for case, (prepare, message) in cases.items():
+            dest = tmp_path / case.replace(" ", "_")
+            dest.mkdir()
+            prepare(dest)
+            with pytest.raises(UserError, match=message) as refused:
+                _extract_entries(fmu, archive, dest.resolve(), FmuLimits())
+            assert str(refused.value).startswith(f"{fmu}: entry "), case
+            assert (outside / "model.c").read_bytes() == b"keep" and \
+                sorted(p.name for p in outside.iterdir()) == ["model.c"], case
+    assert (tmp_path / "existing_file" / "sources" / "model.c").read_bytes() == b"mine"
+
+
+def test_a_path_outside_the_destination_is_refused_by_the_last_check(tmp_path):
+    from cosim.fmu.gate import _check_inside
+
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    info = zipfile.ZipInfo("resources/x")
+    _check_inside("a.fmu", dest, dest / "resources", info)  # inside: no error
+    _check_inside("a.fmu", dest, dest, info)
+    with pytest.raises(UserError) as refused:
+        _check_inside("a.fmu", dest, tmp_path / "dest-sibling", info)
+    assert str(refused.value) == (f"a.fmu: entry 'resources/x' resolves outside the extraction "
+                                  f"folder {dest}; expected a path inside it")
+
+
+def test_names_too_long_for_the_file_system_are_user_errors_and_nothing_stays(tmp_path,
+                                                                             trap_library):
+    library, _ = trap_library
+    long = "a" * 300
+    for extra, message in (({f"resources/{long}/x.txt": b"x"}, "cannot create"),
+                           ({f"resources/{long}": b"x"}, "cannot write")):
+        fmu = write_fmu(tmp_path / "in" / f"{message[-5:]}.fmu", {**good_entries(library), **extra})
+        dest = tmp_path / f"dest-{message[-5:]}"
+        with pytest.raises(UserError, match=f"^{fmu}: entry 'resources/{long}.*': {message} ") \
+                as refused:
+            safe_extract_fmu(fmu, dest)
+        assert "File name too long" in str(refused.value)
+        assert not dest.exists()
+
+
+def test_the_byte_accounting_refuses_more_than_allowed_whatever_the_chunks(tmp_path,
+                                                                          trap_library):
+    """200 KiB written in 64 KiB chunks against an allowance of 100,000 bytes: refused at the
+    second chunk (the count is of all chunks together), the message names the allowance."""
+    from cosim.fmu.gate import _write_entry
+
+    library, _ = trap_library
+    data = np.random.default_rng(0).bytes(200 * 1024)
+    fmu, archive = _open_fmu(tmp_path, library, {"resources/big.bin": data})
+    with archive:
+        info = archive.getinfo("resources/big.bin")
+        with pytest.raises(UserError) as refused:
+            _write_entry(fmu, archive, info, tmp_path / "big.bin", 100_000)
+        assert str(refused.value) == (
+            f"{fmu}: entry 'resources/big.bin' unpacks to more than it declared or the limits "
+            "allow (100000 bytes); expected an honest archive")
+        assert _write_entry(fmu, archive, info, tmp_path / "whole.bin", len(data)) == len(data)
+    assert (tmp_path / "whole.bin").read_bytes() == data
+
+
+def test_extraction_holds_one_chunk_of_an_entry_in_memory_not_the_entry(tmp_path, trap_library):
+    """A 6 MiB entry (incompressible, so no bomb) is copied in 64 KiB chunks: the traced peak
+    stays below 1 MiB."""
+    import tracemalloc
+
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "in" / "big.fmu",
+                    {**good_entries(library),
+                     "resources/big.bin": np.random.default_rng(1).bytes(6 * MIB)})
+    inspect_plant_fmu(fmu)
+    tracemalloc.start()
+    try:
+        safe_extract_fmu(fmu, tmp_path / "out")
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert (tmp_path / "out" / "resources" / "big.bin").stat().st_size == 6 * MIB
+    assert peak < MIB, peak
+
+
+def test_a_destination_that_is_a_file_or_lies_under_one_is_refused(tmp_path, trap_library):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    a_file = tmp_path / "a_file"
+    a_file.write_text("keep")
+    with pytest.raises(UserError, match=f"^{a_file}: is a link or a file; expected an empty or "
+                                        "new extraction folder$"):
+        safe_extract_fmu(fmu, a_file)
+    with pytest.raises(UserError, match=f"^{a_file / 'dest'}: cannot use as extraction folder "
+                                        r"\(.*Not a directory"):
+        safe_extract_fmu(fmu, a_file / "dest")
+    assert a_file.read_text() == "keep"
+
+
+# ------------------------------------------------------------------------------------------------
+# the ELF symbol reader on hand-made images of every word size and byte order
+
+
+def _elf_image(bits: int, order: str, symbols) -> bytes:
+    """An ELF shared object with only a .dynstr and a .dynsym section: ``symbols`` are
+    ``(name, bind, type, shndx)``."""
+    end = "<" if order == "little" else ">"
+    strings = b"\0" + b"".join(name.encode() + b"\0" for name, *_ in symbols)
+    offsets, at = [], 1
+    for name, *_ in symbols:
+        offsets.append(at)
+        at += len(name) + 1
+    header_size = 64
+    if bits == 64:
+        sym = [struct.pack(end + "IBBHQQ", 0, 0, 0, 0, 0, 0)]
+        sym += [struct.pack(end + "IBBHQQ", off, (bind << 4) | kind, 0, shndx, 0x1000, 8)
+                for off, (_, bind, kind, shndx) in zip(offsets, symbols)]
+        sym_size, sec_fmt = 24, "IIQQQQIIQQ"
+    else:
+        sym = [struct.pack(end + "IIIBBH", 0, 0, 0, 0, 0, 0)]
+        sym += [struct.pack(end + "IIIBBH", off, 0x1000, 8, (bind << 4) | kind, 0, shndx)
+                for off, (_, bind, kind, shndx) in zip(offsets, symbols)]
+        sym_size, sec_fmt = 16, "IIIIIIIIII"
+    symtab = b"".join(sym)
+    str_at = header_size
+    sym_at = str_at + len(strings)
+    sh_at = sym_at + len(symtab)
+    sections = [
+        struct.pack(end + sec_fmt, *([0] * 10)),
+        struct.pack(end + sec_fmt, 1, 3, 0, 0, str_at, len(strings), 0, 0, 1, 0),
+        struct.pack(end + sec_fmt, 9, 11, 0, 0, sym_at, len(symtab), 1, 1, 8, sym_size),
+    ]
+    sh_size = len(sections[0])
+    ident = b"\x7fELF" + bytes([2 if bits == 64 else 1, 1 if order == "little" else 2, 1]) \
+        + bytes(9)
+    if bits == 64:
+        rest = struct.pack(end + "HHIQQQIHHHHHH", 3, 62, 1, 0, 0, sh_at, 0, 64, 0, 0, sh_size,
+                           len(sections), 0)
+    else:
+        rest = struct.pack(end + "HHIIIIIHHHHHH", 3, 3, 1, 0, 0, sh_at, 0, 52, 0, 0, sh_size,
+                           len(sections), 0)
+    header = (ident + rest).ljust(header_size, b"\0")
+    return header + strings + symtab + b"".join(sections)
+
+
+ELF_SYMBOLS = [("fmi2DoStep", 1, 2, 7), ("weak_function", 2, 2, 7), ("undefined_call", 1, 2, 0),
+               ("a_variable", 1, 1, 7), ("local_helper", 0, 2, 7), ("absolute_fn", 1, 2, 0xFFF1)]
+
+
+@pytest.mark.parametrize("bits, order", [(64, "little"), (64, "big"), (32, "little"),
+                                         (32, "big")])
+def test_the_elf_reader_finds_the_defined_global_and_weak_functions(bits, order):
+    from cosim.fmu.gate import elf_defined_functions
+
+    image = _elf_image(bits, order, ELF_SYMBOLS)
+    assert elf_defined_functions(image) == {"fmi2DoStep", "weak_function", "absolute_fn"}
+
+
+def test_the_elf_reader_on_the_compiled_trap_library(trap_library):
+    from cosim.fmu.gate import elf_defined_functions
+
+    library, _ = trap_library
+    names = elf_defined_functions(library)
+    assert "plant_marker" in names and set(REQUIRED_FUNCTIONS["2.0"]) <= names
+    assert "loaded" not in names  # static: a local symbol
+    assert "open" not in names and "close" not in names  # imported: undefined here
+
+
+def test_the_elf_reader_refuses_truncated_and_inconsistent_images():
+    from cosim.fmu.gate import elf_defined_functions
+
+    good = _elf_image(64, "little", ELF_SYMBOLS)
+    cases = {
+        b"\x7fELF" + bytes(40): "not an ELF file",  # an ELF header cut short
+        b"MZ" + bytes(200): "not an ELF file",
+        good[:64].replace(good[0x28:0x30], bytes(8)): "no section headers",  # exactly 64 bytes
+        good[:-10]: "no section headers",  # the section headers cut
+    }
+    for image, message in cases.items():
+        with pytest.raises(ValueError, match=f"^{message}$"):
+            elf_defined_functions(image)
+    # the symbol table's link or extent outside the file
+    sym_header_at = len(good) - 64
+    bad_link = bytearray(good)
+    bad_link[sym_header_at + 40: sym_header_at + 44] = struct.pack("<I", 9)
+    bad_extent = bytearray(good)
+    bad_extent[sym_header_at + 32: sym_header_at + 40] = struct.pack("<Q", 10_000)
+    bad_strings = bytearray(good)
+    strings_header_at = len(good) - 128
+    bad_strings[strings_header_at + 32: strings_header_at + 40] = struct.pack("<Q", 10_000)
+    for image, message in ((bad_link, "dynamic symbol table outside the file"),
+                           (bad_extent, "dynamic symbol table outside the file"),
+                           (bad_strings, "symbol names outside the file")):
+        with pytest.raises(ValueError, match=f"^{message}$"):
+            elf_defined_functions(bytes(image))
