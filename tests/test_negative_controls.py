@@ -134,9 +134,54 @@ def test_build_root_defaults_to_the_projects_build_folder(monkeypatch):
 
 @pytest.fixture(scope="module")
 def shipped_export():
+    """``(models, report, phase lines on stderr)`` of the shipped bundles' export."""
+    import contextlib
+    import io
+
     from cosim.estimators.export import build_all
 
-    return build_all(MODELS_DIR, n_windows=200, seed=1)
+    stderr = io.StringIO()
+    with contextlib.redirect_stderr(stderr):
+        models, report = build_all(MODELS_DIR, n_windows=200, seed=1, progress=True)
+    return models, report, stderr.getvalue().splitlines()
+
+
+def test_the_export_announces_each_phase(shipped_export):
+    _, _, lines = shipped_export
+    started = [line[:-4] for line in lines if line.endswith(" ...")]
+    prefix = "cosim export onnx: "
+    assert started == [prefix + phase for phase in (
+        f"reading the XGBoost bundles in {MODELS_DIR}",
+        "converting the trees to ONNX (onnxmltools) and building the graphs",
+        "parity of the LS graph on 200 held-out windows",
+        "parity of the hybrid graph against native XGBoost",
+        "parity of the study's graph against native XGBoost")]
+    assert len(lines) == 2 * len(started) and all(line.startswith(prefix) for line in lines)
+
+
+def test_the_kalman_graph_is_exported_within_its_parity(shipped_export):
+    from cosim.estimators.export import KALMAN_RTOL
+
+    models, report, _ = shipped_export
+    assert 0.0 < report["kalman_max_rel_error"] <= KALMAN_RTOL
+    assert models["estimator_kalman.onnx"].graph.input[1].name == "state"
+
+
+def test_a_kalman_parity_failure_is_refused_and_nothing_is_written(tmp_path, monkeypatch,
+                                                                   capsys):
+    from cosim.estimators import export
+
+    real = export.kalman_model
+    monkeypatch.setattr(export, "kalman_model", lambda seed=0: (real(seed, runs=1, blocks=5)[0],
+                                                                2e-5))
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
+                 "--windows", "200"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert f"{MODELS_DIR}: ONNX parity check failed (relative error): Kalman 2e-05 > 1e-05" in err
+    assert "Traceback" not in err and list(out.iterdir()) == []
 
 
 def test_the_parity_report_holds_every_figure_within_its_limit(shipped_export):
@@ -144,7 +189,7 @@ def test_the_parity_report_holds_every_figure_within_its_limit(shipped_export):
 
     from cosim.estimators.export import PAPER_RTOL, PARITY_RTOL
 
-    models, report = shipped_export
+    models, report, _ = shipped_export
     assert set(report) >= {"windows", "plausible_windows", "ls_max_rel_error",
                            "ls_max_rel_error_all_windows", "hybrid_max_rel_error",
                            "hybrid_max_rel_error_all_windows", "paper_max_rel_error", "default"}
@@ -194,7 +239,7 @@ def test_write_models_writes_each_graph_whole_and_leaves_no_temporary_file(tmp_p
                                                                           shipped_export):
     from cosim.estimators.export import write_models
 
-    models, _ = shipped_export
+    models, _, _ = shipped_export
     out = tmp_path / "a" / "b"
     written = write_models(models, out)
     assert written == [out / name for name in models]
