@@ -113,6 +113,19 @@ _EXACT_LOOKAHEAD = ("callers pass exactly HP + 1 reference samples (the document
                     "master and the Smith predictor cut them so); a slice one longer is the same")
 _ARX_ROUTE = ("sends a model to the matrix exponential instead of the closed form (or the other "
               "way where both apply): both are the exact ZOH, equal to ~1e-13 relative")
+_SIGNED_FIELD = ("reads an ELF field as signed: every value read (offsets, sizes, counts, section "
+                 "indices up to 0xfff1, info bytes below 0x80) keeps its meaning, 0 stays 0")
+_CLOEXEC = ("close-on-exec of the file being written: the extraction starts no process, so it is "
+            "unobservable (and with O_CREAT | O_EXCL open never follows a final link, POSIX, so "
+            "O_NOFOLLOW adds nothing there)")
+_DECLARED = ("inspection has held every declared size to the limits, and zipfile stops reading an "
+             "entry at its declared size (then fails its CRC): the allowance is the declared size "
+             "whichever terms are kept")
+_LAST_CHECK = ("each component was just made or found a real folder inside dest, so this check "
+               "cannot fail here; path and info only feed its message (tested directly)")
+_EXISTS = "the folder exists at that point (found or just made): strict or not resolves alike"
+_OWN_FOLDER = ("removing what this extraction wrote fails only on a permission problem, which a "
+               "test run as its owner cannot produce")
 EQUIVALENT: list[tuple[str, str, str, str]] = [
     # metrics
     ("metrics", "x__fundamental_phase_rad*", "np.linalg.lstsq(basis, x, )",
@@ -245,6 +258,43 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("supervisor", "xǁSupervisorǁ_decide*", "r_future_um[1: horizon + 2]", _EXACT_LOOKAHEAD),
     ("supervisor", "xǁSupervisorǁ_decide*", "if best_sum > self._keep_factor",
      "the best cost exactly equal to the keep bound (measure zero)"),
+    # FMU gate
+    ("fmu_gate", "x_elf_defined_functions*", '"q", image', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"hh", image', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"i", image', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"iiqqqqiiqq"', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"iiiiiiiiii"', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"ibbhqq"', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", '"iiibbh"', _SIGNED_FIELD),
+    ("fmu_gate", "x_elf_defined_functions*", "fields[1], fields[3], fields[3]",
+     "the field read into _ is not used"),
+    ("fmu_gate", "x_elf_defined_functions*", "offset + size - symbol_size + 2",
+     "the starts are offset + k * entry size: a bound one higher adds no start"),
+    ("fmu_gate", "x_elf_defined_functions*", "name_at <= len(strings)",
+     "at name_at == len(strings) find gives -1, so stop > name_at refuses it anyway"),
+    ("fmu_gate", "x__write_entry*", 'getattr(os, "O_CLOEXEC", )', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", '"XXO_CLOEXECXX"', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", '"o_cloexec"', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", 'getattr(os, "O_CLOEXEC", 1)', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", 'getattr(os, "O_CLOEXEC", None)', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", 'getattr(None, "O_CLOEXEC", 0)', _CLOEXEC),
+    ("fmu_gate", "x__write_entry*", "os.O_NOFOLLOW & getattr(", _CLOEXEC),
+    ("fmu_gate", "x__extract_entries*", "allowed_bytes = min(", _DECLARED),
+    ("fmu_gate", "x__extract_entries*", "remaining_bytes += _write_entry", _DECLARED),
+    ("fmu_gate", "x__extract_entries*", 'info.filename.lstrip("/")',
+     "names never start with '/' (refused before); a folder name's trailing '/' then leaves an "
+     "empty last part, and folder / '' is the folder"),
+    ("fmu_gate", "x__make_folders*", "_check_inside(None, dest, folder, info)", _LAST_CHECK),
+    ("fmu_gate", "x__make_folders*", "_check_inside(path, dest, folder, None)", _LAST_CHECK),
+    ("fmu_gate", "x__make_folders*", "_check_inside(dest, folder, info)", _LAST_CHECK),
+    ("fmu_gate", "x__prepare_destination*", "resolve(strict=None)", _EXISTS),
+    ("fmu_gate", "x__prepare_destination*", "resolve(strict=False)", _EXISTS),
+    ("fmu_gate", "x__remove_written*", "ignore_errors=None", _OWN_FOLDER),
+    ("fmu_gate", "x__remove_written*", "ignore_errors=False", _OWN_FOLDER),
+    ("fmu_gate", "x__remove_written*", "shutil.rmtree(dest, )", _OWN_FOLDER),
+    ("fmu_gate", "x__remove_written*", "shutil.rmtree(child, )", _OWN_FOLDER),
+    ("fmu_gate", "x__remove_written*", "missing_ok=None", "the child was just listed: it exists"),
+    ("fmu_gate", "x__remove_written*", "missing_ok=False", "the child was just listed: it exists"),
     # writers
     ("writers", "x_clean_stale_folders*", 'rsplit("-", )[-1]',
      "the last part after a split at every dash is the part after the last dash"),

@@ -860,16 +860,16 @@ def test_a_destination_that_is_a_file_or_lies_under_one_is_refused(tmp_path, tra
 # the ELF symbol reader on hand-made images of every word size and byte order
 
 
-def _elf_image(bits: int, order: str, symbols) -> bytes:
+def _elf_image(bits: int, order: str, symbols, last: str = "headers") -> bytes:
     """An ELF shared object with only a .dynstr and a .dynsym section: ``symbols`` are
-    ``(name, bind, type, shndx)``."""
+    ``(name, bind, type, shndx)``; ``last`` is the part that ends the file ("headers" (the
+    section headers), "symbols" or "strings")."""
     end = "<" if order == "little" else ">"
     strings = b"\0" + b"".join(name.encode() + b"\0" for name, *_ in symbols)
     offsets, at = [], 1
     for name, *_ in symbols:
         offsets.append(at)
         at += len(name) + 1
-    header_size = 64
     if bits == 64:
         sym = [struct.pack(end + "IBBHQQ", 0, 0, 0, 0, 0, 0)]
         sym += [struct.pack(end + "IBBHQQ", off, (bind << 4) | kind, 0, shndx, 0x1000, 8)
@@ -881,37 +881,45 @@ def _elf_image(bits: int, order: str, symbols) -> bytes:
                 for off, (_, bind, kind, shndx) in zip(offsets, symbols)]
         sym_size, sec_fmt = 16, "IIIIIIIIII"
     symtab = b"".join(sym)
-    str_at = header_size
-    sym_at = str_at + len(strings)
-    sh_at = sym_at + len(symtab)
+    sh_size, n_sections = struct.calcsize(end + sec_fmt), 3
+    order_of_parts = {"headers": ("strings", "symbols", "headers"),
+                      "symbols": ("strings", "headers", "symbols"),
+                      "strings": ("symbols", "headers", "strings")}[last]
+    sizes = {"strings": len(strings), "symbols": len(symtab), "headers": n_sections * sh_size}
+    where, at = {}, 64
+    for part in order_of_parts:
+        where[part] = at
+        at += sizes[part]
     sections = [
         struct.pack(end + sec_fmt, *([0] * 10)),
-        struct.pack(end + sec_fmt, 1, 3, 0, 0, str_at, len(strings), 0, 0, 1, 0),
-        struct.pack(end + sec_fmt, 9, 11, 0, 0, sym_at, len(symtab), 1, 1, 8, sym_size),
+        struct.pack(end + sec_fmt, 1, 3, 0, 0, where["strings"], len(strings), 0, 0, 1, 0),
+        struct.pack(end + sec_fmt, 9, 11, 0, 0, where["symbols"], len(symtab), 1, 1, 8,
+                    sym_size),
     ]
-    sh_size = len(sections[0])
     ident = b"\x7fELF" + bytes([2 if bits == 64 else 1, 1 if order == "little" else 2, 1]) \
         + bytes(9)
     if bits == 64:
-        rest = struct.pack(end + "HHIQQQIHHHHHH", 3, 62, 1, 0, 0, sh_at, 0, 64, 0, 0, sh_size,
-                           len(sections), 0)
+        rest = struct.pack(end + "HHIQQQIHHHHHH", 3, 62, 1, 0, 0, where["headers"], 0, 64, 0, 0,
+                           sh_size, n_sections, 0)
     else:
-        rest = struct.pack(end + "HHIIIIIHHHHHH", 3, 3, 1, 0, 0, sh_at, 0, 52, 0, 0, sh_size,
-                           len(sections), 0)
-    header = (ident + rest).ljust(header_size, b"\0")
-    return header + strings + symtab + b"".join(sections)
+        rest = struct.pack(end + "HHIIIIIHHHHHH", 3, 3, 1, 0, 0, where["headers"], 0, 52, 0, 0,
+                           sh_size, n_sections, 0)
+    blobs = {"strings": strings, "symbols": symtab, "headers": b"".join(sections)}
+    return (ident + rest).ljust(64, b"\0") + b"".join(blobs[part] for part in order_of_parts)
 
 
 ELF_SYMBOLS = [("fmi2DoStep", 1, 2, 7), ("weak_function", 2, 2, 7), ("undefined_call", 1, 2, 0),
-               ("a_variable", 1, 1, 7), ("local_helper", 0, 2, 7), ("absolute_fn", 1, 2, 0xFFF1)]
+               ("a_variable", 1, 1, 7), ("local_helper", 0, 2, 7), ("absolute_fn", 1, 2, 0xFFF1),
+               ("", 1, 2, 7)]  # the last: a defined function without a name
 
 
 @pytest.mark.parametrize("bits, order", [(64, "little"), (64, "big"), (32, "little"),
                                          (32, "big")])
-def test_the_elf_reader_finds_the_defined_global_and_weak_functions(bits, order):
+@pytest.mark.parametrize("last", ["headers", "symbols", "strings"])
+def test_the_elf_reader_finds_the_defined_global_and_weak_functions(bits, order, last):
     from cosim.fmu.gate import elf_defined_functions
 
-    image = _elf_image(bits, order, ELF_SYMBOLS)
+    image = _elf_image(bits, order, ELF_SYMBOLS, last)
     assert elf_defined_functions(image) == {"fmi2DoStep", "weak_function", "absolute_fn"}
 
 
@@ -938,17 +946,34 @@ def test_the_elf_reader_refuses_truncated_and_inconsistent_images():
     for image, message in cases.items():
         with pytest.raises(ValueError, match=f"^{message}$"):
             elf_defined_functions(image)
-    # the symbol table's link or extent outside the file
+    # the symbol table's link or extent outside the file, its names beyond the end
     sym_header_at = len(good) - 64
-    bad_link = bytearray(good)
-    bad_link[sym_header_at + 40: sym_header_at + 44] = struct.pack("<I", 9)
-    bad_extent = bytearray(good)
-    bad_extent[sym_header_at + 32: sym_header_at + 40] = struct.pack("<Q", 10_000)
-    bad_strings = bytearray(good)
     strings_header_at = len(good) - 128
-    bad_strings[strings_header_at + 32: strings_header_at + 40] = struct.pack("<Q", 10_000)
-    for image, message in ((bad_link, "dynamic symbol table outside the file"),
-                           (bad_extent, "dynamic symbol table outside the file"),
-                           (bad_strings, "symbol names outside the file")):
+
+    def patched(at: int, fmt: str, value: int) -> bytes:
+        image = bytearray(good)
+        image[at: at + struct.calcsize(fmt)] = struct.pack(fmt, value)
+        return bytes(image)
+
+    sym_offset = struct.unpack_from("<Q", good, sym_header_at + 24)[0]
+    strings_offset = struct.unpack_from("<Q", good, strings_header_at + 24)[0]
+    for image, message in (
+            (patched(sym_header_at + 40, "<I", 3), "dynamic symbol table outside the file"),
+            (patched(sym_header_at + 32, "<Q", len(good) - sym_offset + 1),
+             "dynamic symbol table outside the file"),
+            (patched(strings_header_at + 32, "<Q", len(good) - strings_offset + 1),
+             "symbol names outside the file")):
         with pytest.raises(ValueError, match=f"^{message}$"):
-            elf_defined_functions(bytes(image))
+            elf_defined_functions(image)
+
+
+def test_a_destination_that_cannot_be_created_is_a_user_error(tmp_path, trap_library):
+    """sysfs refuses new folders to everyone (root included): mkdir fails other than for a
+    missing parent."""
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    dest = Path("/sys/cosim-test-extraction")
+    assert Path("/sys").is_dir() and not dest.exists()
+    with pytest.raises(UserError, match=f"^{dest}: cannot create the extraction folder "
+                                        r"\(.*Operation not permitted"):
+        safe_extract_fmu(fmu, dest)
