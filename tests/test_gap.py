@@ -533,3 +533,102 @@ def test_the_fast_peak_at_and_next_to_the_grid_edges(paths):
             assert kappa(grid[top]) + 1e-7 < value <= exact + 1e-6, top
         else:
             assert value == pytest.approx(kappa(grid[top]), rel=1e-12), top
+
+
+# --------------------------------------------------------------------------------------------
+# The refinement of the maximum, on functions whose maximum a fine grid finds independently
+
+
+def _bumps(peaks):
+    """kappa-like function of omega: the largest of Gaussian bumps in log10(omega), each
+    ``(centre, height, width)``, on a floor of 0.05."""
+    def kappa(omega):
+        x = np.log10(np.asarray(omega, float))
+        values = [h * np.exp(-(((x - c) / w) ** 2)) for c, h, w in peaks]
+        return np.maximum(np.max(values, axis=0), 0.05)
+    return kappa
+
+
+def _fine_maximum(kappa, peaks) -> float:
+    """The largest value on a 1e-7-decade grid around every centre (independent of Brent)."""
+    best = 0.0
+    for centre, _, width in peaks:
+        x = np.linspace(centre - 0.2 * width, centre + 0.2 * width, 400_001)
+        best = max(best, float(np.max(kappa(10.0 ** x))))
+    return best
+
+
+@pytest.mark.parametrize("offset", [0.3, -0.3])
+def test_a_sharp_maximum_between_grid_points_beats_a_higher_grid_value(offset):
+    """A broad bump whose grid values are the highest (0.8) and a sharp one (width 0.03
+    decade, true height 0.95) whose grid point holds only ~0.5, its centre 0.3 of a step to
+    either side of that point: the refinement around each local maximum finds 0.95."""
+    from cosim.design.gap import _refine_maximum
+
+    grid = np.logspace(0.0, 6.0, 61)  # 0.1 decade apart
+    sharp_at = 3.5 + offset * 0.1
+    peaks = [(1.0, 0.8, 0.6), (sharp_at, 0.95, 0.03), (5.0, 0.3, 0.2)]
+    kappa = _bumps(peaks)
+    values = kappa(grid)
+    assert np.argmax(values) != 35 and values[35] < 0.8
+    best = _refine_maximum(grid, values, kappa, 1e-10)
+    assert best == pytest.approx(_fine_maximum(kappa, peaks), abs=1e-9)
+    assert best == pytest.approx(0.95, abs=1e-9)
+
+
+def test_the_five_highest_local_maxima_are_refined_whatever_their_frequency():
+    """Seven local maxima; the highest on the grid is the last in frequency and its true value
+    lies between grid points: it is refined (ranked by value, not by frequency)."""
+    from cosim.design.gap import _refine_maximum
+
+    grid = np.logspace(0.0, 7.0, 71)
+    peaks = [(0.5 + 0.8 * k, 0.3 + 0.02 * k, 0.15) for k in range(6)] + [(6.53, 0.9, 0.05)]
+    kappa = _bumps(peaks)
+    values = kappa(grid)
+    assert int(np.argmax(values)) == 65 and values[65] < 0.9 - 1e-3
+    best = _refine_maximum(grid, values, kappa, 1e-10)
+    assert best == pytest.approx(_fine_maximum(kappa, peaks), abs=1e-9)
+
+
+def test_models_with_a_zero_at_the_origin_or_a_double_integrator_are_kept_whole():
+    """s/(s^2 + s + 4) (a zero at s = 0) and 2/(s (s + 3)) (a pole at s = 0): their trailing
+    zero coefficients are roots, not padding; the gaps agree with a dense grid."""
+    w = np.logspace(-5, 7, 400_001)
+    s = 1j * w
+
+    def brute(p1, p2):
+        return float(np.max(np.abs(p1 - p2) / np.sqrt((1 + abs(p1) ** 2) * (1 + abs(p2) ** 2))))
+
+    derivative = control.tf([1.0, 0.0], [1.0, 1.0, 4.0])
+    lag = control.tf([1.0], [1.0, 1.0, 4.0])
+    assert nugap(derivative, lag) == pytest.approx(
+        brute(s / (s * s + s + 4), 1 / (s * s + s + 4)), abs=1e-6)
+    integrating = control.tf([2.0], [1.0, 3.0, 0.0])
+    stable = control.tf([2.0], [1.0, 3.0, 1.0])
+    assert nugap(integrating, stable) == pytest.approx(
+        brute(2 / (s * (s + 3)), 2 / (s * s + 3 * s + 1)), abs=1e-5)
+
+
+def test_biproper_models_with_non_monic_denominators_use_their_true_feedthrough():
+    """(4s + 1)/(2s + 1) -> 2 and (s + 4)/(2s + 1) -> 0.5 at infinity: kappa there is
+    1.5 / sqrt(5 * 1.25) = 0.6, the largest value (a dense grid agrees)."""
+    g1, g2 = control.tf([4.0, 1.0], [2.0, 1.0]), control.tf([1.0, 4.0], [2.0, 1.0])
+    w = np.logspace(-5, 8, 200_001)
+    s = 1j * w
+    p1, p2 = (4 * s + 1) / (2 * s + 1), (s + 4) / (2 * s + 1)
+    brute = float(np.max(np.abs(p1 - p2) / np.sqrt((1 + abs(p1) ** 2) * (1 + abs(p2) ** 2))))
+    assert 0.59 < brute <= 0.6 + 1e-12  # approached as w grows
+    assert nugap(g1, g2) == pytest.approx(0.6, abs=1e-12)
+    assert nugap(g2, g1) == pytest.approx(0.6, abs=1e-12)
+
+
+def test_the_winding_condition_near_the_origin_and_with_static_gains():
+    # f_num = -(s - 1e-8)(s - 100): a zero 1e-8 from the origin is on the axis at the scale of
+    # its companion root 100 (1e-9 * 100), and no pole of f is near it: the condition fails
+    b = 101.0 + 1e-8
+    assert not winding_condition_holds([1.0], [1.0, 1.0], [-(b + 1e-6)], [1.0, b])
+    # s/s (the common factor kept) against the static gain 2: f's zero at the origin is
+    # cancelled by its pole there; the gap is the one of 1 and 2, 1 / sqrt(10)
+    assert winding_condition_holds([1.0, 0.0], [1.0, 0.0], [2.0], [1.0])
+    assert nugap(control.tf([1.0, 0.0], [1.0, 0.0]), control.tf([2.0], [1.0])) == \
+        pytest.approx(1 / math.sqrt(10), abs=1e-12)
