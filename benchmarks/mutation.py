@@ -126,6 +126,18 @@ _LAST_CHECK = ("each component was just made or found a real folder inside dest,
 _EXISTS = "the folder exists at that point (found or just made): strict or not resolves alike"
 _OWN_FOLDER = ("removing what this extraction wrote fails only on a permission problem, which a "
                "test run as its owner cannot produce")
+_CONSTANT_F_DEN = ("f's denominator is a constant only for two static gains, whose f is a "
+                   "constant too (no zeros, so this branch is not reached)")
+_CANCEL_TOL = ("the tolerance for a pole of f cancelling an axis zero of f: exact common factors "
+               "are at ~1e-15, distinct roots far beyond 1e-7; only a pole within ~1e-7 of an "
+               "axis zero (an ill-conditioned verdict either way) is judged differently")
+_FLAT = ("differs only on exactly flat stretches of the grid's values, where every point of the "
+         "stretch holds the same value (and argmax one of them)")
+_GRID_ENDS = ("changes the bracket only at the grid's ends, which lie three decades beyond every "
+              "pole and zero, where kappa is monotone towards its limits at w = 0 and at "
+              "infinity, both taken exactly")
+_NAN_AT_ZERO = ("with a pole at s = 0 the value at w = 0 is inf / inf = nan, which max() passes "
+                "over (it comes last): the same result as not computing it")
 EQUIVALENT: list[tuple[str, str, str, str]] = [
     # metrics
     ("metrics", "x__fundamental_phase_rad*", "np.linalg.lstsq(basis, x, )",
@@ -219,6 +231,58 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("nugap", "x_nugap_second_order*", "np.asarray(x, )", _INT_COEFFICIENTS),
     ("nugap", "x_nugap_second_order*", "np.asarray(omega_rad_s, None)", _INT_COEFFICIENTS),
     ("nugap", "x_nugap_second_order*", "np.asarray(omega_rad_s, )", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "np.asarray(system.num, None)", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "np.asarray(system.num, )", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "np.asarray(system.den, None)", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "np.asarray(system.den, )", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "[0][0], None)", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", "[0][0], ))", _INT_COEFFICIENTS),
+    ("nugap", "x__num_den*", '), "F")', "numpy reads the trim mode case-insensitively"),
+    ("nugap", "x__kappa_at*", "s = 2j * np.asarray",
+     "kappa at 2w at every point: the maximum over w is the same, the grid reaching three "
+     "decades past every pole and zero either way"),
+    ("nugap", "x__kappa_at*", "np.asarray(omega_rad_s, None)", _INT_COEFFICIENTS),
+    ("nugap", "x__kappa_at*", "np.asarray(omega_rad_s, )", _INT_COEFFICIENTS),
+    ("nugap", "x__frequency_grid*", 'poly = np.trim_zeros(poly, )',
+     "trailing zeros are roots at s = 0, whose magnitude is left out just below anyway"),
+    ("nugap", "x__frequency_grid*", "if poly.size >= 1:",
+     "np.roots of a constant gives no roots: nothing is added either way"),
+    ("nugap", "x_winding_condition_holds*", "if (f_den.size > 1) or True", _CONSTANT_F_DEN),
+    ("nugap", "x_winding_condition_holds*", "if f_den.size >= 1 else", _CONSTANT_F_DEN),
+    ("nugap", "x_winding_condition_holds*", "else np.zeros(None)", _CONSTANT_F_DEN),
+    ("nugap", "x_winding_condition_holds*", "else np.zeros(1)", _CONSTANT_F_DEN),
+    ("nugap", "x_winding_condition_holds*", "np.abs(f_num_roots.real) < _AXIS_TOL",
+     "a real part exactly equal to the tolerance (measure zero)"),
+    ("nugap", "x_winding_condition_holds*", "_AXIS_TOL * max(2.0, np.max(",
+     "the axis tolerance's floor (1 vs 2 times 1e-9) matters only for a root within 2e-9 of "
+     "the axis in a row of roots below 1, beside another root on the axis"),
+    ("nugap", "x_winding_condition_holds*", "np.abs(f_den_roots + root)",
+     "f_den is real, so its roots come in conjugate pairs; an axis root's conjugate is its "
+     "negative: -r is a pole of f exactly when r is"),
+    ("nugap", "x_winding_condition_holds*", ">= 1e-7 * max(1.0, abs(root))",
+     "a distance exactly equal to the tolerance (measure zero)"),
+    ("nugap", "x_winding_condition_holds*", "> 1e-7 / max(1.0, abs(root))", _CANCEL_TOL),
+    ("nugap", "x_winding_condition_holds*", "> 1e-7 * max(2.0, abs(root))", _CANCEL_TOL),
+    ("nugap", "x__refine_maximum*", "(values[1:-1] > values[:-2])", _FLAT),
+    ("nugap", "x__refine_maximum*", "(values[1:-1] > values[2:])", _FLAT),
+    ("nugap", "x__refine_maximum*", "{int(np.argmax(None))}",
+     "adds index 0 instead of the grid's largest value, which is an interior local maximum "
+     "(then a candidate anyway) or lies at an end, beyond which the limits at w = 0 and at "
+     "infinity are taken exactly"),
+    ("nugap", "x__refine_maximum*", "grid[max(i - 1, 1)]", _GRID_ENDS),
+    ("nugap", "x__refine_maximum*", "grid[min(i + 1, n - 2)]", _GRID_ENDS),
+    ("nugap", "x__refine_maximum*", "            break",
+     "lo == hi only on a one-point grid, which has one candidate"),
+    ("nugap", "x__refine_maximum*", "method=None,",
+     "scipy's minimize_scalar uses the bounded method when bounds are given"),
+    ("nugap", "x__refine_maximum*", 'method="BOUNDED",', "scipy reads the method name case-insensitively"),
+    ("nugap", "x_nugap*", "grid_points: int = 2002",
+     "one more point of the initial grid: the refined maximum is the same to rounding"),
+    ("nugap", "x_nugap*", "abs(np.polyval(den1, 0.0)) > 0 or abs(", _NAN_AT_ZERO),
+    ("nugap", "x_nugap*", "abs(np.polyval(den1, 0.0)) >= 0", _NAN_AT_ZERO),
+    ("nugap", "x_nugap*", "abs(np.polyval(den2, 0.0)) >= 0", _NAN_AT_ZERO),
+    ("nugap", "x_nugap*", "min(2.0, max([best", "chordal distances are at most 1: the cap of "
+     "1 is never reached, nor is one of 2"),
     # supervisor
     ("supervisor", "x_candidate_sequences*", "dtype=None)",
      "an array of Python ints is an int64 array already"),
