@@ -115,6 +115,7 @@ _ARX_ROUTE = ("sends a model to the matrix exponential instead of the closed for
               "way where both apply): both are the exact ZOH, equal to ~1e-13 relative")
 _SIGNED_FIELD = ("reads an ELF field as signed: every value read (offsets, sizes, counts, section "
                  "indices up to 0xfff1, info bytes below 0x80) keeps its meaning, 0 stays 0")
+_LITTLE_HOST = "this machine is little-endian: the big-endian branch is not taken"
 _CLOEXEC = ("close-on-exec of the file being written: the extraction starts no process, so it is "
             "unobservable (and with O_CREAT | O_EXCL open never follows a final link, POSIX, so "
             "O_NOFOLLOW adds nothing there)")
@@ -336,6 +337,26 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "the starts are offset + k * entry size: a bound one higher adds no start"),
     ("fmu_gate", "x_elf_defined_functions*", "name_at <= len(strings)",
      "at name_at == len(strings) find gives -1, so stop > name_at refuses it anyway"),
+    ("fmu_gate", "x__check_shared_library_header*", '"<HH" if (little) or True', _LITTLE_HOST),
+    ("fmu_gate", "x__check_shared_library_header*", '"XX>HHXX"', _LITTLE_HOST),
+    ("fmu_gate", "x__check_shared_library_header*", '">hh"', _LITTLE_HOST),
+    ("fmu_gate", "x__check_shared_library_header*", '"<hh"', _SIGNED_FIELD),
+    ("fmu_gate", "x__check_shared_library_header*", "header[16:21]",
+     "the header read is 20 bytes long: [16:21] is [16:20]"),
+    ("fmu_gate", "x__check_shared_library_header*", "archive.getinfo(entry), 21)",
+     "one byte more of the header: only bytes 0..19 are read"),
+    ("fmu_gate", "x__check_shared_library_header*", "archive.getinfo(entry), None)",
+     "the whole entry instead of its first 20 bytes: only bytes 0..19 are read (the entry is "
+     "read whole, bounded, just after anyway)"),
+    ("fmu_gate", "x__check_total_ratio*", "max(packed, 2)",
+     "an archive of at least 1 MiB unpacked has at least 2 bytes packed"),
+    ("fmu_gate", "x__check_total_ratio*", "if unpacked <= RATIO_CHECK_MIN_BYTES",
+     "exactly 1 MiB unpacked in total (measure zero)"),
+    ("fmu_gate", "x__check_total_ratio*", "if ratio >= limits",
+     "a ratio exactly equal to the limit (measure zero)"),
+    ("fmu_gate", "x__mentions_doctype*", '"UTF-16-LE"', "Python's codec names are case-insensitive"),
+    ("fmu_gate", "x__mentions_doctype*", '"UTF-16-BE"', "Python's codec names are case-insensitive"),
+    ("fmu_gate", "x__mentions_doctype*", '"ASCII"', "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__write_entry*", 'getattr(os, "O_CLOEXEC", )', _CLOEXEC),
     ("fmu_gate", "x__write_entry*", '"XXO_CLOEXECXX"', _CLOEXEC),
     ("fmu_gate", "x__write_entry*", '"o_cloexec"', _CLOEXEC),

@@ -977,3 +977,81 @@ def test_a_destination_that_cannot_be_created_is_a_user_error(tmp_path, trap_lib
     with pytest.raises(UserError, match=f"^{dest}: cannot create the extraction folder "
                                         r"\(.*Operation not permitted"):
         safe_extract_fmu(fmu, dest)
+
+
+# ------------------------------------------------------------------------------------------------
+# the library's header and exports, the archive's total ratio: the messages in full
+
+
+def _refusal(tmp_path: Path, entries, name: str = "x.fmu", **options) -> str:
+    fmu = write_fmu(tmp_path / name, entries)
+    with pytest.raises(UserError) as refused:
+        inspect_plant_fmu(fmu, **options)
+    return str(refused.value).removeprefix(f"{fmu}: ")
+
+
+def test_a_library_missing_fmi_functions_is_refused_naming_them(tmp_path, trap_library):
+    library, _ = trap_library
+    required = REQUIRED_FUNCTIONS["2.0"]
+    symbols = [(name, 1, 2, 7) for name in required]
+    cases = {
+        "one function": ([("fmi2DoStep", 1, 2, 7)], required[:5], len(required) - 1, True),
+        "five missing": (symbols[5:], required[:5], 5, False),
+        "six missing": (symbols[6:], required[:5], 6, True),
+    }
+    for case, (present, shown, count, more) in cases.items():
+        image = _elf_image(64, "little", present)
+        message = _refusal(tmp_path, {**good_entries(library), FMI2_BINARY: image},
+                           f"{count}.fmu")
+        assert message == (
+            f"entry '{FMI2_BINARY}' does not export {count} FMI 2.0 function(s) "
+            f"({', '.join(shown)}{', ...' if more else ''}); expected every one of the "
+            "standard's co-simulation functions"), case
+    fmi3 = _refusal(tmp_path, {"modelDescription.xml": fmi3_xml(),
+                               FMI3_BINARY: _elf_image(64, "little", [("fmi3DoStep", 1, 2, 7)])},
+                    "fmi3.fmu", allow_fmi3=True)
+    assert fmi3.startswith(f"entry '{FMI3_BINARY}' does not export 8 FMI 3.0 function(s) "
+                           "(fmi3GetVersion, fmi3InstantiateCoSimulation, ")
+    broken = _elf_image(64, "little", symbols)[:200]  # the section headers cut off
+    assert _refusal(tmp_path, {**good_entries(library), FMI2_BINARY: broken}, "cut.fmu") == (
+        f"entry '{FMI2_BINARY}': cannot read its symbol table (no section headers); expected "
+        "an intact ELF shared library")
+
+
+def test_a_library_of_another_kind_is_refused_by_its_header(tmp_path, trap_library):
+    library, _ = trap_library
+    header = bytearray(library[:64])
+    where = f"entry '{FMI2_BINARY}'"
+    expected_kind = f"expected a 64-bit {sys.byteorder}-endian shared library"
+    for position, value in ((4, 1), (5, 2)):  # 32-bit; big-endian
+        image = bytearray(library)
+        image[position] = value
+        assert _refusal(tmp_path, {**good_entries(library), FMI2_BINARY: bytes(image)},
+                        f"kind{position}.fmu") == (
+            f"{where} is built for another word size or byte order; {expected_kind}")
+    executable = bytearray(library)
+    executable[16:18] = struct.pack("<H", 2)
+    assert _refusal(tmp_path, {**good_entries(library), FMI2_BINARY: bytes(executable)},
+                    "exe.fmu") == f"{where} has ELF type 2; expected a shared library (3)"
+    short = bytes(header[:12])
+    assert _refusal(tmp_path, {**good_entries(library), FMI2_BINARY: short}, "short.fmu") == (
+        f"{where} is not an ELF file; expected a Linux shared library")
+
+
+def test_many_small_entries_that_expand_like_a_bomb_together_are_refused(tmp_path,
+                                                                         trap_library):
+    """40 entries of 512 KiB of zeros: each below the per-entry ratio check's 1 MiB, together
+    20 MiB from a few kB."""
+    library, _ = trap_library
+    zeros = {f"resources/z{i:02d}.bin": bytes(MIB // 2) for i in range(40)}
+    fmu = write_fmu(tmp_path / "bombs.fmu", {**good_entries(library), **zeros})
+    with zipfile.ZipFile(fmu) as archive:
+        infos = archive.infolist()
+    unpacked = sum(i.file_size for i in infos)
+    packed = sum(i.compress_size for i in infos)
+    with pytest.raises(UserError) as refused:
+        inspect_plant_fmu(fmu)
+    assert str(refused.value) == (
+        f"{fmu}: the archive's 44 entries expand {unpacked / packed:.0f}-fold together "
+        f"({packed} -> {unpacked} bytes), a zip-bomb ratio; expected at most 200-fold")
+    inspect_plant_fmu(fmu, max_compression_ratio=unpacked / packed * 1.01)  # within the limit
