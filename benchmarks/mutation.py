@@ -276,6 +276,8 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "lo == hi only on a one-point grid, which has one candidate"),
     ("nugap", "x__refine_maximum*", "method=None,",
      "scipy's minimize_scalar uses the bounded method when bounds are given"),
+    ("nugap", "x__refine_maximum*", '-:method="bounded",',
+     "scipy's minimize_scalar uses the bounded method when bounds are given"),
     ("nugap", "x__refine_maximum*", 'method="BOUNDED",', "scipy reads the method name case-insensitively"),
     ("nugap", "x_nugap*", "grid_points: int = 2002",
      "one more point of the initial grid: the refined maximum is the same to rounding"),
@@ -477,10 +479,18 @@ def _diff(folder: Path, name: str) -> str:
 
 
 def _equivalence(group_name: str, name: str, diff: str) -> str | None:
+    """The reason from ``EQUIVALENT`` that matches the mutant, or None.  The text is sought in
+    the mutant's added lines, or, written ``"-:text"``, in its removed lines (for a mutant that
+    only deletes an argument line)."""
     function = name.rsplit(".", 1)[-1]
     added = "\n".join(line[1:] for line in diff.splitlines() if line.startswith("+"))
+    removed = "\n".join(line[1:] for line in diff.splitlines() if line.startswith("-"))
     for group, pattern, text, reason in EQUIVALENT:
-        if group == group_name and fnmatch.fnmatch(function, pattern) and text in added:
+        if group != group_name or not fnmatch.fnmatch(function, pattern):
+            continue
+        if text.startswith("-:") and not added.strip() and text[2:] in removed:
+            return reason
+        if not text.startswith("-:") and text in added:
             return reason
     return None
 

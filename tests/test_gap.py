@@ -439,8 +439,9 @@ def _rhp_and_axis_of_quartics(b1, b0, a1, a0, ref):
 
 
 def test_the_winding_test_on_irregular_routh_rows_counts_by_the_roots():
-    """a1 = G0's a1 makes the Routh column's second entry 0 (an irregular row): such plants,
-    with random other coefficients and signs, are counted by the eigenvalues in both paths."""
+    """a1 = G0's a1 makes the Routh column's second entry 0, a b0 chosen for the a1 the third
+    (irregular rows): such plants, with random other coefficients and signs, are counted by the
+    eigenvalues in both paths."""
     from cosim.design.gap import _second_order_winding_ok, _second_order_winding_ok_scalar
 
     g0 = load_plant_set().nominal
@@ -450,9 +451,16 @@ def test_the_winding_test_on_irregular_routh_rows_counts_by_the_roots():
     scales = np.exp(rng.uniform(-1.0, 1.0, size=(3, n)))
     b1, b0, a0 = (sg * sc * c for sg, sc, c in zip(signs, scales, (g0.b1, g0.b0, g0.a0)))
     a1 = np.full(n, g0.a1)
+    # the second half: a1 anywhere, b0 chosen so that the column's third entry
+    # r3 = c2 - c1 / c3 vanishes (c2 c3 = c1 is linear in b0)
+    half = n // 2
+    a1[half:] = g0.a1 * np.exp(rng.uniform(-1.0, 1.0, n - half))
+    c3 = a1[half:] - g0.a1
+    c2 = a0[half:] - g0.a1 * a1[half:] + g0.a0 - g0.b1 * b1[half:]
+    b0[half:] = (g0.a0 * a1[half:] - g0.a1 * a0[half:] + g0.b0 * b1[half:] - c2 * c3) / g0.b1
     rhp, axis = _rhp_and_axis_of_quartics(b1, b0, a1, a0, g0)
     expected = (rhp == 2) & ~axis
-    assert 50 < expected.sum() < n - 50
+    assert 50 < expected.sum() < n - 50 and 20 < expected[half:].sum() < n - half - 20
     np.testing.assert_array_equal(_second_order_winding_ok(b1, b0, a1, a0, g0), expected)
     scalar = [_second_order_winding_ok_scalar(*c, g0) for c in zip(b1, b0, a1, a0)]
     np.testing.assert_array_equal(scalar, expected)
@@ -541,11 +549,12 @@ def test_the_fast_peak_at_and_next_to_the_grid_edges(paths):
 
 def _bumps(peaks):
     """kappa-like function of omega: the largest of Gaussian bumps in log10(omega), each
-    ``(centre, height, width)``, on a floor of 0.05."""
+    ``(centre, height, width)``, on a gentle slope (no flat stretch, so the local maxima of a
+    grid are the bumps' only)."""
     def kappa(omega):
         x = np.log10(np.asarray(omega, float))
         values = [h * np.exp(-(((x - c) / w) ** 2)) for c, h, w in peaks]
-        return np.maximum(np.max(values, axis=0), 0.05)
+        return 0.02 + 0.002 * x + np.max(values, axis=0)
     return kappa
 
 
@@ -573,7 +582,7 @@ def test_a_sharp_maximum_between_grid_points_beats_a_higher_grid_value(offset):
     assert np.argmax(values) != 35 and values[35] < 0.8
     best = _refine_maximum(grid, values, kappa, 1e-10)
     assert best == pytest.approx(_fine_maximum(kappa, peaks), abs=1e-9)
-    assert best == pytest.approx(0.95, abs=1e-9)
+    assert best > 0.95
 
 
 def test_the_five_highest_local_maxima_are_refined_whatever_their_frequency():
