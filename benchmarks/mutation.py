@@ -48,6 +48,9 @@ class Group:
     functions: tuple[str, ...]
     tests: tuple[str, ...]
     pytest_args: tuple[str, ...] = ()
+    #: seconds added to each mutant's estimated test time before mutmut calls it a timeout
+    #: (mutmut's default 1 s; a module fixture's setup is not in the per-test estimate)
+    timeout_constant_s: float = 1.0
 
 
 GROUPS = {
@@ -95,6 +98,7 @@ GROUPS = {
         # bundles' export tests do, which stay: without it a mutant costs ~40 s, not ~90 s
         ("--deselect",
          "tests/test_estimator_cli.py::test_quick_train_is_reproducible_and_exports_with_parity"),
+        timeout_constant_s=120.0,  # the shipped export fixture (~15-20 s) is set up per mutant
     ),
 }
 
@@ -441,6 +445,7 @@ def _mutmut_config(group: Group) -> str:
         'also_copy = ["models/", "scenarios/", "fmus/", "docs/", "README.md"]\n'
         f"pytest_add_cli_args_test_selection = {toml_list(group.tests)}\n"
         f"pytest_add_cli_args = {toml_list(['-p', 'no:cacheprovider', '-q', *group.pytest_args])}\n"
+        f"timeout_constant = {group.timeout_constant_s}\n"
     )
 
 
