@@ -363,6 +363,18 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("fmu_gate", "x__mentions_doctype*", '"UTF-16-LE"', "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__mentions_doctype*", '"UTF-16-BE"', "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__mentions_doctype*", '"ASCII"', "Python's codec names are case-insensitive"),
+    ("fmu_gate", "x__read_model_description*", "is a folder; expected an XML file",
+     "getinfo finds only an entry named exactly modelDescription.xml, which is_dir() (a name "
+     "ending in '/') never is: the branch cannot be reached"),
+    ("fmu_gate", "x__read_model_description*", "        raise UserError(None)",
+     "getinfo finds only an entry named exactly modelDescription.xml, which is_dir() (a name "
+     "ending in '/') never is: the branch cannot be reached"),
+    ("fmu_gate", "x__check_no_collisions*", "for i in range(len(parts)))",
+     "adds the empty name as a folder, which no file entry can have (refused before)"),
+    ("fmu_gate", "x__check_entry_size*", "max(info.compress_size, 2)",
+     "an entry of at least 1 MiB compresses to at least 2 bytes"),
+    ("fmu_gate", "x__check_entry_size*", "if ratio >= limits",
+     "a ratio exactly equal to the limit (measure zero)"),
     ("fmu_gate", "x__write_entry*", 'getattr(os, "O_CLOEXEC", )', _CLOEXEC),
     ("fmu_gate", "x__write_entry*", '"XXO_CLOEXECXX"', _CLOEXEC),
     ("fmu_gate", "x__write_entry*", '"o_cloexec"', _CLOEXEC),

@@ -689,7 +689,7 @@ def test_folder_entries_and_every_name_are_extracted_as_they_are(tmp_path, trap_
     'X' and in a space: each lands under its own name; files get mode 0644, folders 0755."""
     library, marker = trap_library
     files = {**good_entries(library), "resources/MATRIX": b"x" * 10, "resources/notes ": b"n",
-             "sources/BOX": b"b"}
+             "sources/BOX": b"b", "sources/BO": b"o"}
     entries = [(_folder_entry("resources/"), b""), (_folder_entry("empty/"), b""),
                (_folder_entry("binaries/"), b""), *files.items()]
     fmu = write_fmu(tmp_path / "in" / "folders.fmu", entries)
@@ -1055,3 +1055,164 @@ def test_many_small_entries_that_expand_like_a_bomb_together_are_refused(tmp_pat
         f"{fmu}: the archive's 44 entries expand {unpacked / packed:.0f}-fold together "
         f"({packed} -> {unpacked} bytes), a zip-bomb ratio; expected at most 200-fold")
     inspect_plant_fmu(fmu, max_compression_ratio=unpacked / packed * 1.01)  # within the limit
+
+
+
+# ------------------------------------------------------------------------------------------------
+# each check's verdict at its boundary and its message in full
+
+
+@pytest.mark.parametrize("name, problem", [
+    ("", "has an empty name"), ("a\x1fb", "contains a control character"),
+    ("a\x7fb", "contains a control character"), ("a b/c d.txt", None), ("caf\x80", None),
+    ("a\\b", "contains a backslash"), ("/etc/x", "is an absolute path"),
+    ("C:x", "has a drive letter or a colon"), ("a/b:c", "has a drive letter or a colon"),
+    ("dir/", None), ("a/b", None), ("../x/", "has a '..' component"),
+    ("a/../", "has a '..' component"), ("x/../", "has a '..' component"),
+    ("a/./b", "has a '.' component"), ("a//b", "has an empty path component"),
+    ("a/", None), ("a/b/c/", None),
+])
+def test_each_entry_name_problem_is_named(name, problem):
+    from cosim.fmu.gate import _entry_name_problem
+
+    assert _entry_name_problem(name) == problem
+
+
+def test_an_entry_name_refusal_says_what_was_expected(tmp_path, trap_library):
+    library, _ = trap_library
+    message = _refusal(tmp_path, {**good_entries(library), "../x": b"escaped"})
+    assert message == ("entry '../x' has a '..' component; expected a relative path inside the "
+                       "FMU (forward slashes, no '..', no drive, no leading '/')")
+
+
+def test_the_limits_refuse_nonsense_and_take_the_smaller_entry_limit():
+    from cosim.fmu.gate import FmuLimits
+
+    for name in ("max_unpacked_bytes", "max_entries", "max_model_description_bytes"):
+        with pytest.raises(ValueError, match=f"^FmuLimits.{name} must be > 0$"):
+            FmuLimits(**{name: 0})
+        FmuLimits(**{name: 1})
+    with pytest.raises(ValueError, match="^FmuLimits.max_entry_bytes must be > 0 or None$"):
+        FmuLimits(max_entry_bytes=0)
+    with pytest.raises(ValueError, match="^FmuLimits.max_compression_ratio must be > 1$"):
+        FmuLimits(max_compression_ratio=1.0)
+    FmuLimits(max_compression_ratio=1.001)
+    assert FmuLimits(max_unpacked_bytes=10, max_entry_bytes=1).entry_bytes == 1
+    assert FmuLimits(max_unpacked_bytes=10, max_entry_bytes=20).entry_bytes == 10
+    assert FmuLimits(max_unpacked_bytes=10).entry_bytes == 10
+
+
+def test_the_inspection_reports_the_whole_interface(tmp_path, trap_library):
+    library, _ = trap_library
+    both = fmi2_xml().replace(b"<ModelVariables>",
+                              f'<ModelExchange modelIdentifier="{IDENTIFIER}"/><ModelVariables>'
+                              .encode())
+    fmu = write_fmu(tmp_path / "both.fmu", {**good_entries(library), "modelDescription.xml": both})
+    info = inspect_plant_fmu(fmu)
+    assert info.path == fmu and info.has_model_exchange
+    assert dict(info.variables) == {"v": ("input", "Real"), "y": ("output", "Real")}
+    plain = inspect_plant_fmu(write_fmu(tmp_path / "plain.fmu", good_entries(library)))
+    assert not plain.has_model_exchange
+    assert plain.unpacked_bytes == sum(len(d) for d in good_entries(library).values())
+
+
+def test_entry_kinds_and_sizes_at_their_limits(tmp_path, trap_library):
+    library, _ = trap_library
+    entries = good_entries(library)
+    largest = max(len(d) for d in entries.values())
+    total = sum(len(d) for d in entries.values())
+    fmu = write_fmu(tmp_path / "good.fmu", entries)
+    inspect_plant_fmu(fmu, max_entry_bytes=largest, max_unpacked_bytes=total,
+                      max_entries=len(entries))
+    # one more entry than allowed, one byte more than allowed
+    assert "5 entries; expected at most 4" in _refusal(
+        tmp_path, {**entries, "resources/e.txt": b""}, "five.fmu", max_entries=4)
+    with pytest.raises(UserError):
+        inspect_plant_fmu(fmu, max_unpacked_bytes=total - 1)
+    assert _refusal(tmp_path, {**entries, "resources/a.bin": bytes(MIB // 2),
+                               "resources/b.bin": bytes(MIB // 2)}, "total.fmu",
+                    max_unpacked_bytes=MIB) == (
+        f"entry 'resources/b.bin': the archive unpacks to more than {MIB} bytes in total; "
+        "expected at most that (raise max_unpacked_bytes if the FMU is genuine)")
+    # exactly 1 MiB of zeros is held to the ratio, entry by entry
+    assert "entry 'resources/zeros.bin' expands" in _refusal(
+        tmp_path, {**entries, "resources/zeros.bin": bytes(MIB)}, "mib.fmu")
+    inspect_plant_fmu(write_fmu(tmp_path / "noise.fmu", {
+        **entries, "resources/noise.bin": np.random.default_rng(2).bytes(MIB)}))
+    # a special file, another compression method, a folder with content
+    fifo = list(entries.items()) + [(unix_entry("resources/pipe", stat.S_IFIFO), b"")]
+    assert _refusal(tmp_path, fifo, "fifo.fmu") == (
+        f"entry 'resources/pipe' is a special file (file type {oct(stat.S_IFIFO)}); expected "
+        "regular files and folders only")
+    link = list(entries.items()) + [(symlink_entry("resources/link"), b"/etc/passwd")]
+    assert _refusal(tmp_path, link, "link.fmu") == (
+        "entry 'resources/link' is a symbolic link; expected regular files and folders only")
+    bz = tmp_path / "bz.fmu"
+    with zipfile.ZipFile(bz, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, data in entries.items():
+            archive.writestr(name, data)
+        archive.writestr("resources/b.txt", b"x" * 100, compress_type=zipfile.ZIP_BZIP2)
+    with pytest.raises(UserError) as refused:
+        inspect_plant_fmu(bz)
+    assert str(refused.value) == (f"{bz}: entry 'resources/b.txt' uses compression method 12; "
+                                  "expected stored or deflated")
+    folder = _folder_entry("resources/")
+    assert _refusal(tmp_path, list(entries.items()) + [(folder, b"content")], "dir.fmu") == (
+        "folder entry 'resources/' has content; expected none")
+
+
+def test_collisions_of_names_and_folders(tmp_path, trap_library):
+    library, _ = trap_library
+    entries = good_entries(library)
+    nested = {**entries, "resources/a/b": b"file", "resources/a/b/c": b"under it"}
+    assert _refusal(tmp_path, nested, "nested.fmu") == (
+        "entry 'resources/a/b' is both a file and a folder; expected one or the other")
+    twice = list(entries.items()) + [("resources", b"a file"), (_folder_entry("resources/"), b"")]
+    assert _refusal(tmp_path, twice, "twice.fmu") == (
+        "entry 'resources' appears twice; expected unique entries")
+
+
+def test_unknown_extraction_options_and_the_inspection_options_pass_through(tmp_path,
+                                                                            trap_library):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "good.fmu", good_entries(library))
+    with pytest.raises(TypeError, match=r"^safe_extract_fmu: unknown option\(s\) \['bogus'\]$"):
+        safe_extract_fmu(fmu, tmp_path / "out", bogus=1)
+    with pytest.raises(UserError, match="variable 'w' is missing"):
+        safe_extract_fmu(fmu, tmp_path / "out", required_inputs=("w",))
+    with pytest.raises(UserError, match="variable 'z' is missing"):
+        safe_extract_fmu(fmu, tmp_path / "out", required_outputs=("y", "z"))
+    fmi3 = write_fmu(tmp_path / "three.fmu", {"modelDescription.xml": fmi3_xml(),
+                                              FMI3_BINARY: library})
+    with pytest.raises(UserError, match="fmiVersion is '3.0'; expected '2.0'$"):
+        safe_extract_fmu(fmi3, tmp_path / "out")
+    assert (safe_extract_fmu(fmi3, tmp_path / "out3", allow_fmi3=True) / FMI3_BINARY).is_file()
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_model_description_is_read_whole_and_bounded(tmp_path, trap_library):
+    library, _ = trap_library
+    entries = good_entries(library)
+    xml = entries["modelDescription.xml"]
+    info = inspect_plant_fmu(write_fmu(tmp_path / "good.fmu", entries),
+                             max_model_description_bytes=len(xml))
+    assert info.model_identifier == IDENTIFIER
+    assert _refusal(tmp_path, entries, "md.fmu", max_model_description_bytes=len(xml) - 1) == (
+        f"entry 'modelDescription.xml' unpacks to more than {len(xml) - 1} bytes; expected at "
+        "most that")
+    # a long description (comment padding: read in several chunks, joined as it was)
+    padded = xml.replace(b"<ModelVariables>", b"<!--" + b"p" * 200_000 + b"-->" + b"<ModelVariables>")
+    assert inspect_plant_fmu(write_fmu(tmp_path / "long.fmu", {
+        **entries, "modelDescription.xml": padded})).model_identifier == IDENTIFIER
+    fmi3 = {"modelDescription.xml": fmi3_xml().replace(b'fmiVersion="3.0"', b'fmiVersion="4.0"'),
+            FMI3_BINARY: library}
+    assert _refusal(tmp_path, fmi3, "four.fmu", allow_fmi3=True) == (
+        "entry 'modelDescription.xml': fmiVersion is '4.0'; expected '2.0' or '3.x'")
+    bad_id = {**entries, "modelDescription.xml": fmi2_xml(identifier="a-b")}
+    assert _refusal(tmp_path, bad_id, "id.fmu") == (
+        "entry 'modelDescription.xml': CoSimulation modelIdentifier 'a-b' is not a C "
+        "identifier; expected letters, digits and '_' only")
+    nowhere = {n: d for n, d in entries.items() if not n.startswith("binaries/")}
+    assert _refusal(tmp_path, nowhere, "nobin.fmu") == (
+        f"no binary for this platform; expected entry '{FMI2_BINARY}' (FMI 2.0); platforms "
+        "present: none")
