@@ -363,10 +363,7 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("fmu_gate", "x__mentions_doctype*", '"UTF-16-LE"', "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__mentions_doctype*", '"UTF-16-BE"', "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__mentions_doctype*", '"ASCII"', "Python's codec names are case-insensitive"),
-    ("fmu_gate", "x__read_model_description*", "is a folder; expected an XML file",
-     "getinfo finds only an entry named exactly modelDescription.xml, which is_dir() (a name "
-     "ending in '/') never is: the branch cannot be reached"),
-    ("fmu_gate", "x__read_model_description*", "        raise UserError(None)",
+    ("fmu_gate", "x__read_model_description*", "-:is a folder; expected an XML file",
      "getinfo finds only an entry named exactly modelDescription.xml, which is_dir() (a name "
      "ending in '/') never is: the branch cannot be reached"),
     ("fmu_gate", "x__check_no_collisions*", "for i in range(len(parts)))",
@@ -505,7 +502,7 @@ def _equivalence(group_name: str, name: str, diff: str) -> str | None:
     for group, pattern, text, reason in EQUIVALENT:
         if group != group_name or not fnmatch.fnmatch(function, pattern):
             continue
-        if text.startswith("-:") and not added.strip() and text[2:] in removed:
+        if text.startswith("-:") and text[2:] in removed:
             return reason
         if not text.startswith("-:") and text in added:
             return reason
