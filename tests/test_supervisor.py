@@ -46,7 +46,7 @@ def test_discrete_arx_matches_scipy_zoh_for_every_kind_of_pole(b1, b0, a1, a0):
     arx = discrete_arx(model, T)
     assert all(isinstance(value, float) for value in arx)
     np.testing.assert_allclose(arx[:2], den[1:], rtol=1e-10, atol=1e-13)
-    np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-11, atol=1e-14 * abs(b0 + b1))
+    np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-11, atol=0)
 
 
 def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths,
