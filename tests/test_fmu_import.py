@@ -1216,3 +1216,31 @@ def test_the_model_description_is_read_whole_and_bounded(tmp_path, trap_library)
     assert _refusal(tmp_path, nowhere, "nobin.fmu") == (
         f"no binary for this platform; expected entry '{FMI2_BINARY}' (FMI 2.0); platforms "
         "present: none")
+
+
+def _damage_deflate_stream(path: Path, name: str) -> None:
+    """Overwrite the first bytes of entry ``name``'s compressed data (a broken deflate
+    stream: zlib fails on the first read, before any CRC check)."""
+    raw = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as archive:
+        info = archive.getinfo(name)
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    raw[start:start + 16] = b"\xff" * 16
+    path.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("name", ["modelDescription.xml", FMI2_BINARY, "sources/model.c"])
+def test_a_broken_deflate_stream_is_a_user_error_naming_the_entry(tmp_path, trap_library, name):
+    """zipfile lets zlib's error through for a damaged deflate stream: the gate still answers
+    with a UserError naming the FMU and the entry (the model description and the library are
+    read by the inspection, the sources only by the extraction)."""
+    library, marker = trap_library
+    entries = {**good_entries(library), "sources/model.c": bytes(range(256)) * 64}
+    fmu = write_fmu(tmp_path / "in" / "damaged.fmu", entries)
+    _damage_deflate_stream(fmu, name)
+    dest = tmp_path / "out"
+    with pytest.raises(UserError) as refused:
+        safe_extract_fmu(fmu, dest)
+    assert str(refused.value).startswith(f"{fmu}: entry '{name}' is corrupt (Error -3 while "
+                                         "decompressing data")
+    assert not dest.exists() and not marker.exists()

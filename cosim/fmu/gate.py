@@ -37,6 +37,7 @@ import stat
 import struct
 import sys
 import zipfile
+import zlib
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +66,10 @@ RATIO_CHECK_MIN_BYTES = 1024 * 1024
 """Entries smaller than this are not held to the compression-ratio limit (they are harmless)."""
 
 _CHUNK_BYTES = 1 << 16
+#: What reading a damaged entry raises: zipfile's own errors, and zlib's for a broken deflate
+#: stream (which zipfile lets through unwrapped).
+_CORRUPT_ENTRY_ERRORS = (zipfile.BadZipFile, zlib.error, OSError, EOFError, ValueError,
+                         NotImplementedError)
 _ALLOWED_COMPRESSION = {zipfile.ZIP_STORED: "stored", zipfile.ZIP_DEFLATED: "deflated"}
 _C_IDENTIFIER = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
 _DRIVE_LETTER = re.compile(r"[A-Za-z]:")
@@ -444,7 +449,7 @@ def _read_entry_bounded(path, archive, info: zipfile.ZipInfo, max_bytes: int) ->
                         "bytes; expected at most that"
                     )
                 chunks.append(chunk)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+    except _CORRUPT_ENTRY_ERRORS as exc:
         raise UserError(
             f"{path}: entry '{info.filename}' is corrupt ({exc}); expected an intact ZIP entry"
         ) from None
@@ -735,7 +740,7 @@ def _read_entry_head(path, archive, info: zipfile.ZipInfo, count: int) -> bytes:
     try:
         with archive.open(info) as stream:
             return stream.read(count)
-    except (zipfile.BadZipFile, OSError, EOFError, ValueError, NotImplementedError) as exc:
+    except _CORRUPT_ENTRY_ERRORS as exc:
         raise UserError(
             f"{path}: entry '{info.filename}' is corrupt ({exc}); expected an intact ZIP entry"
         ) from None
@@ -851,7 +856,7 @@ def _write_entry(path, archive, info, target: Path, allowed_bytes: int) -> int:
                         f"the limits allow ({allowed_bytes} bytes); expected an honest archive"
                     )
                 out.write(chunk)
-    except (zipfile.BadZipFile, EOFError, ValueError, NotImplementedError) as exc:
+    except (zipfile.BadZipFile, zlib.error, EOFError, ValueError, NotImplementedError) as exc:
         raise UserError(f"{path}: entry '{info.filename}' is corrupt ({exc})") from None
     except OSError as exc:
         raise UserError(
