@@ -119,6 +119,7 @@ _ARX_ROUTE = ("sends a model to the matrix exponential instead of the closed for
               "way where both apply): both are the exact ZOH, equal to ~1e-13 relative")
 _SIGNED_FIELD = ("reads an ELF field as signed: every value read (offsets, sizes, counts, section "
                  "indices up to 0xfff1, info bytes below 0x80) keeps its meaning, 0 stays 0")
+_HOST = "this machine is 64-bit little-endian: the 32-bit and big-endian branches are not taken"
 _LITTLE_HOST = "this machine is little-endian: the big-endian branch is not taken"
 _CLOEXEC = ("close-on-exec of the file being written: the extraction starts no process, so it is "
             "unobservable (and with O_CREAT | O_EXCL open never follows a final link, POSIX, so "
@@ -343,6 +344,17 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "the starts are offset + k * entry size: a bound one higher adds no start"),
     ("fmu_gate", "x_elf_defined_functions*", "name_at <= len(strings)",
      "at name_at == len(strings) find gives -1, so stop > name_at refuses it anyway"),
+    ("fmu_gate", "x__check_shared_library_header*", "(2 if (is_64bit) or True else 1)", _HOST),
+    ("fmu_gate", "x__check_shared_library_header*", "(2 if is_64bit else 2)", _HOST),
+    ("fmu_gate", "x__check_shared_library_header*", "(1 if (little) or True else 2)", _HOST),
+    ("fmu_gate", "x__check_shared_library_header*", "(1 if little else 3)", _HOST),
+    ("fmu_gate", "x__check_shared_library_header*", "{64 if (is_64bit) or True else 32}", _HOST),
+    ("fmu_gate", "x__check_shared_library_header*", "{64 if is_64bit else 33}", _HOST),
+    ("fmu_gate", "x__read_entry_head*", "return stream.read(None)",
+     "the whole library instead of its first 20 bytes: only bytes 0..19 are used, and the "
+     "library is read whole (bounded) just after anyway"),
+    ("fmu_gate", "x_elf_defined_functions*", 'decode("ASCII", "replace")',
+     "Python's codec names are case-insensitive"),
     ("fmu_gate", "x__check_shared_library_header*", '"<HH" if (little) or True', _LITTLE_HOST),
     ("fmu_gate", "x__check_shared_library_header*", '"XX>HHXX"', _LITTLE_HOST),
     ("fmu_gate", "x__check_shared_library_header*", '">hh"', _LITTLE_HOST),

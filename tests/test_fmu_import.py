@@ -752,7 +752,8 @@ def test_a_link_or_file_that_appears_in_the_destination_is_not_followed(tmp_path
     (outside / "model.c").write_bytes(b"keep")
     cases = {
         "linked folder": (lambda d: (d / "sources").symlink_to(outside, target_is_directory=True),
-                          r"'sources/model.c': '.*sources' is not a real folder"),
+                          r"'sources/model.c': '.*sources' is not a real folder; expected to "
+                          "extract into folders this extraction created$"),
         "linked file": (lambda d: ((d / "sources").mkdir(),
                                    (d / "sources" / "model.c").symlink_to(outside / "model.c")),
                         r"'sources/model.c': cannot write '.*model.c'"),
@@ -923,7 +924,7 @@ def test_the_elf_reader_finds_the_defined_global_and_weak_functions(bits, order,
     assert elf_defined_functions(image) == {"fmi2DoStep", "weak_function", "absolute_fn"}
 
 
-def test_the_elf_reader_on_the_compiled_trap_library(trap_library):
+def test_the_elf_reader_on_the_compiled_trap_library(tmp_path, trap_library):
     from cosim.fmu.gate import elf_defined_functions
 
     library, _ = trap_library
@@ -931,6 +932,22 @@ def test_the_elf_reader_on_the_compiled_trap_library(trap_library):
     assert "plant_marker" in names and set(REQUIRED_FUNCTIONS["2.0"]) <= names
     assert "loaded" not in names  # static: a local symbol
     assert "open" not in names and "close" not in names  # imported: undefined here
+    nm = shutil.which("nm")
+    if nm is not None:  # binutils' own reading of the dynamic symbols agrees exactly
+        armed = tmp_path / "trap.so"
+        armed.write_bytes(library)
+        listing = subprocess.run([nm, "-D", "--defined-only", str(armed)],
+                                 capture_output=True, text=True, check=True).stdout
+        functions = {line.split()[-1] for line in listing.splitlines()
+                     if len(line.split()) == 3 and line.split()[1] in ("T", "W")}
+        assert names == functions
+
+
+def test_the_elf_reader_keeps_a_non_ascii_name_readable():
+    from cosim.fmu.gate import elf_defined_functions
+
+    image = _elf_image(64, "little", [("caf\u00e9", 1, 2, 7)])
+    assert elf_defined_functions(image) == {"caf\ufffd\ufffd"}
 
 
 def test_the_elf_reader_refuses_truncated_and_inconsistent_images():
@@ -1244,3 +1261,27 @@ def test_a_broken_deflate_stream_is_a_user_error_naming_the_entry(tmp_path, trap
     assert str(refused.value).startswith(f"{fmu}: entry '{name}' is corrupt (Error -3 while "
                                          "decompressing data")
     assert not dest.exists() and not marker.exists()
+
+
+def test_a_linked_folder_met_by_a_folder_entry_is_refused(tmp_path, trap_library):
+    from cosim.fmu.gate import FmuLimits, _extract_entries
+
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "in" / "folders.fmu",
+                    [(_folder_entry("sources/"), b""), *good_entries(library).items()])
+    outside = tmp_path / "outside"
+    outside.mkdir()
+    dest = tmp_path / "dest"
+    dest.mkdir()
+    (dest / "sources").symlink_to(outside, target_is_directory=True)
+    with zipfile.ZipFile(fmu) as archive, pytest.raises(UserError) as refused:
+        _extract_entries(fmu, archive, dest.resolve(), FmuLimits())
+    assert str(refused.value).startswith(f"{fmu}: entry 'sources/': ")
+    assert not any(outside.iterdir())
+
+
+def test_only_binaries_folders_count_as_platforms(tmp_path, trap_library):
+    library, _ = trap_library
+    fmu = write_fmu(tmp_path / "p.fmu", {**good_entries(library), "resources/x/y.txt": b"y",
+                                         "sources/a/b.c": b"b"})
+    assert inspect_plant_fmu(fmu).platforms == (fmpy.platform,)
