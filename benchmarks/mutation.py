@@ -51,6 +51,9 @@ class Group:
     #: seconds added to each mutant's estimated test time before mutmut calls it a timeout
     #: (mutmut's default 1 s; a module fixture's setup is not in the per-test estimate)
     timeout_constant_s: float = 1.0
+    #: extra environment of the run (mutmut forks its workers from a process that has run the
+    #: tests: thread pools made there, OpenMP's for XGBoost, hang in the forked children)
+    env: tuple[tuple[str, str], ...] = ()
 
 
 GROUPS = {
@@ -99,6 +102,7 @@ GROUPS = {
         ("--deselect",
          "tests/test_estimator_cli.py::test_quick_train_is_reproducible_and_exports_with_parity"),
         timeout_constant_s=120.0,  # the shipped export fixture (~15-20 s) is set up per mutant
+        env=(("OMP_NUM_THREADS", "1"),),
     ),
 }
 
@@ -474,9 +478,9 @@ def _module_name(source: str) -> str:
     return source[:-3].replace("/", ".")
 
 
-def _mutmut(folder: Path, *args: str, timeout_s: float = 7200.0) -> str:
+def _mutmut(folder: Path, *args: str, timeout_s: float = 7200.0, extra_env=()) -> str:
     command = [shutil.which("mutmut") or "mutmut", *args]
-    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1", **dict(extra_env))
     result = subprocess.run(command, cwd=folder, capture_output=True, text=True,
                             timeout=timeout_s, env=env)
     if result.returncode not in (0, 1):
@@ -547,7 +551,8 @@ def run_group(name: str, group: Group, workers: int, keep: bool,
         patterns = [f"{_module_name(group.source)}.{f}" for f in group.functions]
         if only:  # a re-check of some mutants (e.g. the survivors of a previous run)
             patterns = [p for p in only if any(fnmatch.fnmatch(p, q) for q in patterns)]
-        log = _mutmut(folder, "run", "--max-children", str(workers), *patterns)
+        log = _mutmut(folder, "run", "--max-children", str(workers), *patterns,
+                      extra_env=group.env)
         statuses = _statuses(folder, patterns)
         if statuses and all(status == "not checked" for status in statuses.values()):
             tail = log.replace("\r", "\n")[-3000:]
