@@ -14,7 +14,7 @@ reason, in ``EQUIVALENT`` below), and the score = killed / (mutants - equivalent
 surviving mutant that is not listed as equivalent is printed with its diff.  Exit status 1 when
 a group's score is below ``TARGET_PCT``.
 
-Not part of the test suite (it takes minutes: see the README's "Mutation testing" for the
+Not part of the test suite (it takes hours: see docs/testing.md, "Mutation testing", for the
 measured times and scores).  The worktree is never touched.
 """
 
