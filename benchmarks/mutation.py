@@ -411,6 +411,10 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("fmu_gate", "x__remove_written*", "shutil.rmtree(child, )", _OWN_FOLDER),
     ("fmu_gate", "x__remove_written*", "missing_ok=None", "the child was just listed: it exists"),
     ("fmu_gate", "x__remove_written*", "missing_ok=False", "the child was just listed: it exists"),
+    # ONNX export
+    ("onnx_export", "x__default_kind*", 'read_text(encoding="UTF-8")', "the same codec"),
+    ("onnx_export", "x__default_kind*", "read_text(encoding=None)",
+     "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
     # writers
     ("writers", "x_clean_stale_folders*", 'rsplit("-", )[-1]',
      "the last part after a split at every dash is the part after the last dash"),
