@@ -85,7 +85,8 @@ GROUPS = {
          "x_prediction_matrix*", "xǁSupervisorǁ*"),
         ("tests/test_supervisor.py",),
     ),
-    "writers": Group("cosim/files.py", ("*",), ("tests/test_atomic_write_faults.py",
+    "writers": Group("cosim/files.py", ("*",), ("tests/test_files.py",
+                                                "tests/test_atomic_write_faults.py",
                                                 "tests/test_sweep_store.py")),
     "sweep_store": Group(
         "cosim/sweep/run.py",

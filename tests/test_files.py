@@ -1,0 +1,243 @@
+"""cosim.files directly: bounded reads, JSON, output folders, file installs, temp folders,
+ownership manifests (each refusal with its message)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cosim import files
+from cosim.errors import UserError
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has exited (and been reaped)."""
+    child = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                           capture_output=True, text=True, check=True)
+    return int(child.stdout)
+
+
+# --------------------------------------------------------------------------------------------
+# reading
+
+
+def test_bounded_reads_return_the_bytes_up_to_the_limit(tmp_path):
+    data = np.random.default_rng(0).bytes(200_000)  # several chunks
+    path = tmp_path / "data.bin"
+    path.write_bytes(data)
+    assert files.read_bytes_bounded(path, len(data)) == data
+    link = tmp_path / "link.bin"
+    link.symlink_to(path)
+    assert files.read_bytes_bounded(link, len(data)) == data
+    with pytest.raises(UserError) as refused:
+        files.read_bytes_bounded(path, len(data) - 1, "reference CSV")
+    assert str(refused.value) == (f"{path}: reference CSV has {len(data)} bytes; expected at "
+                                  f"most {len(data) - 1}")
+
+
+def test_bounded_reads_refuse_what_is_not_a_readable_regular_file(tmp_path):
+    with pytest.raises(UserError) as missing:
+        files.read_bytes_bounded(tmp_path / "none.toml", 10, "scenario")
+    assert str(missing.value) == (f"{tmp_path / 'none.toml'}: cannot read scenario (No such file "
+                                  "or directory)")
+    with pytest.raises(UserError) as folder:
+        files.read_bytes_bounded(tmp_path, 10, "scenario")
+    assert str(folder.value) == (f"{tmp_path}: scenario is not a regular file (a folder, device, "
+                                 "FIFO or socket); expected a file")
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(UserError, match="is not a regular file"):  # and never waits
+        files.read_bytes_bounded(fifo, 10)
+
+
+def test_text_and_toml_reads_refuse_what_is_not_text_or_not_toml(tmp_path):
+    text = tmp_path / "t.toml"
+    text.write_text('a = 1\n[b]\nc = "é"\n', encoding="utf-8")
+    assert files.read_text_bounded(text, 100) == 'a = 1\n[b]\nc = "é"\n'
+    assert files.read_toml(text) == {"a": 1, "b": {"c": "é"}}
+    binary = tmp_path / "b.toml"
+    binary.write_bytes(b"\xff\xfe\x00a")
+    with pytest.raises(UserError) as not_text:
+        files.read_toml(binary, "scenario file")
+    assert str(not_text.value) == f"{binary}: scenario file is not a text file (expected UTF-8)"
+    broken = tmp_path / "broken.toml"
+    broken.write_text("a = = 1\n")
+    with pytest.raises(UserError, match=rf"^{broken}: not valid TOML \("):
+        files.read_toml(broken)
+    deep = tmp_path / "deep.toml"
+    deep.write_text("a = " + "[" * 100_000 + "]" * 100_000 + "\n")
+    with pytest.raises(UserError) as nested:
+        files.read_toml(deep, "sweep file", max_bytes=1_000_000)
+    assert str(nested.value) == (f"{deep}: sweep file is nested too deeply (expected plain "
+                                 "tables of values)")
+    big = tmp_path / "big.toml"
+    big.write_text("a = 1\n" * 200_000)
+    with pytest.raises(UserError, match="expected at most 1048576$"):
+        files.read_toml(big)
+
+
+# --------------------------------------------------------------------------------------------
+# JSON
+
+
+def test_json_safe_gives_plain_json_types():
+    value = {1: np.float32(0.5), "nan": math.nan, "inf": np.inf, "ints": np.arange(3),
+             "flag": np.bool_(True), "nested": (np.int64(4), [np.float64(-1.5), None, "s"]),
+             "bool": False, "int": 7}
+    safe = files.json_safe(value)
+    assert safe == {"1": 0.5, "nan": None, "inf": None, "ints": [0, 1, 2], "flag": True,
+                    "nested": [4, [-1.5, None, "s"]], "bool": False, "int": 7}
+    assert type(safe["flag"]) is bool and type(safe["nested"][0]) is int
+    assert type(safe["1"]) is float and type(safe["ints"][0]) is int
+    json.dumps(safe, allow_nan=False)
+
+
+# --------------------------------------------------------------------------------------------
+# output folders and files
+
+
+def test_output_folders_are_made_and_proven_writable(tmp_path):
+    deep = tmp_path / "a" / "b"
+    assert files.check_writable_folder(deep) == deep and deep.is_dir()
+    assert list(deep.iterdir()) == []  # the probe is gone
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    with pytest.raises(UserError) as refused:
+        files.make_output_folder(a_file)
+    assert str(refused.value) == f"{a_file}: exists and is not a folder; expected an output folder"
+    with pytest.raises(UserError, match=rf"^{a_file / 'sub'}: cannot create the output folder "):
+        files.make_output_folder(a_file / "sub")
+    with pytest.raises(UserError, match=r"^/sys: output folder is not writable \("):
+        files.check_writable_folder("/sys")
+
+
+def test_text_is_written_whole_in_utf8_and_files_are_installed_by_rename(tmp_path):
+    target = tmp_path / "out" / "report.md"
+    assert files.atomic_write_text(target, "µm ✓\n") == target
+    assert target.read_bytes() == "µm ✓\n".encode("utf-8")
+    assert sorted(p.name for p in target.parent.iterdir()) == ["report.md"]
+    source = tmp_path / "done.bin"
+    source.write_bytes(b"new")
+    assert files.install_file(source, target) == target
+    assert target.read_bytes() == b"new" and not source.exists()
+    for occupied in (tmp_path / "folder", tmp_path / "link"):
+        if occupied.name == "folder":
+            occupied.mkdir()
+        else:
+            occupied.symlink_to(target)
+        source.write_bytes(b"x")
+        with pytest.raises(UserError) as refused:
+            files.install_file(source, occupied)
+        assert str(refused.value) == (f"{occupied}: exists and is not a regular file; not "
+                                      "replaced (remove it or choose another path)")
+    with pytest.raises(UserError, match=rf"^{tmp_path / 'missing' / 'x'}: cannot write \("):
+        files.install_file(source, tmp_path / "missing" / "x")
+
+
+def test_scratch_paths_are_fresh_and_dead_writers_leftovers_go(tmp_path):
+    dead = _dead_pid()
+    stale = tmp_path / f".result.partial-{dead}-abcd1234"
+    stale.mkdir()
+    alive = tmp_path / f".result.partial-{os.getpid()}-abcd1234"
+    alive.mkdir()
+    other = tmp_path / f".other.partial-{dead}-abcd1234"
+    other.mkdir()
+    path = files.scratch_path(tmp_path, "result")
+    assert path.parent == tmp_path and path.name.startswith(f".result.partial-{os.getpid()}-")
+    assert not path.exists() and not stale.exists() and alive.exists() and other.exists()
+    assert files.scratch_path(tmp_path, "result") != path
+
+
+def test_dead_processes_temp_folders_are_removed_and_fresh_ones_made(tmp_path):
+    dead = _dead_pid()
+    stale = tmp_path / f"cosim-x-{dead}-abc"
+    stale.mkdir()
+    live = tmp_path / f"cosim-x-{os.getpid()}-abc"
+    live.mkdir()
+    not_pid = tmp_path / "cosim-x-abc-def"
+    not_pid.mkdir()
+    a_file = tmp_path / f"cosim-x-{dead}-file"
+    a_file.write_text("x")
+    assert files.clean_stale_temp_folders("cosim-x-", tmp_path) == [stale]
+    assert not stale.exists() and live.exists() and not_pid.exists() and a_file.exists()
+    made = Path(files.temp_work_folder("cosim-test-files-"))
+    try:
+        assert made.is_dir() and made.name.startswith(f"cosim-test-files-{os.getpid()}-")
+    finally:
+        made.rmdir()
+
+
+# --------------------------------------------------------------------------------------------
+# ownership: what the toolchain may replace
+
+
+def _owned_folder(root: Path) -> Path:
+    folder = root / "result"
+    (folder / "sub").mkdir(parents=True)
+    (folder / "a.json").write_text("{}")
+    (folder / "sub" / "b.csv").write_text("1,2\n")
+    files.write_manifest(folder)
+    return folder
+
+
+def test_the_manifest_lists_every_file_with_its_digest(tmp_path):
+    folder = _owned_folder(tmp_path)
+    doc = json.loads((folder / files.MANIFEST_NAME).read_text())
+    assert doc == {"written_by": "cosim", "files": {
+        "a.json": hashlib.sha256(b"{}").hexdigest(),
+        "sub/b.csv": hashlib.sha256(b"1,2\n").hexdigest()}}
+    assert files.ownership_problem(folder) is None
+
+
+def test_ownership_problems_are_named(tmp_path):
+    assert files.ownership_problem(tmp_path / "absent") is None
+    link = tmp_path / "link"
+    link.symlink_to(tmp_path)
+    assert files.ownership_problem(link) == "is a symbolic link"
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    assert files.ownership_problem(a_file) == "is a file, not a folder the toolchain wrote"
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    assert files.ownership_problem(bare) == (f"has no {files.MANIFEST_NAME} (it was not written "
+                                             "by cosim)")
+    for bad in ('{"written_by": "other", "files": {}}', "[1]", "{", '{"written_by": "cosim"}'):
+        (bare / files.MANIFEST_NAME).write_text(bad)
+        assert files.ownership_problem(bare).startswith("has no "), bad
+    folder = _owned_folder(tmp_path / "one")
+    for name in ("x1", "x2", "x3", "x4"):
+        (folder / name).write_text("foreign")
+    assert files.ownership_problem(folder) == ("holds file(s) cosim did not write (x1, x2, x3, "
+                                               "...)")
+    folder = _owned_folder(tmp_path / "two")
+    (folder / "sub" / "b.csv").write_text("changed\n")
+    assert files.ownership_problem(folder) == "holds sub/b.csv, changed since cosim wrote it"
+    folder = _owned_folder(tmp_path / "three")
+    (folder / "sub" / "link").symlink_to(tmp_path)
+    assert files.ownership_problem(folder) == "holds sub/link, which cosim did not write"
+
+
+def test_replacing_is_refused_early_for_special_or_foreign_targets(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    for special in (".", "..", "/"):
+        with pytest.raises(UserError, match="expected a sub-folder to write into"):
+            files.check_replaceable(special)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    with pytest.raises(UserError) as refused:
+        files.check_replaceable(foreign)
+    assert str(refused.value) == (f"{foreign}: has no {files.MANIFEST_NAME} (it was not written "
+                                  "by cosim); not replaced (move it away or choose another --out)")
+    owned = _owned_folder(tmp_path / "mine")
+    assert files.check_replaceable(owned) == owned
+    assert files.check_replaceable(tmp_path / "new" / "out") == tmp_path / "new" / "out"
+    with pytest.raises(UserError, match=r"^/sys/cosim-out: cannot be written \("):
+        files.check_replaceable("/sys/cosim-out")
