@@ -122,6 +122,8 @@ _EXACT_LOOKAHEAD = ("callers pass exactly HP + 1 reference samples (the document
                     "master and the Smith predictor cut them so); a slice one longer is the same")
 _ARX_ROUTE = ("sends a model to the matrix exponential instead of the closed form (or the other "
               "way where both apply): both are the exact ZOH, equal to ~1e-13 relative")
+_MANIFEST_LAYOUT = ("the manifest's JSON layout (indentation, key order): it is read back as JSON, "
+                    "by this module only")
 _SIGNED_FIELD = ("reads an ELF field as signed: every value read (offsets, sizes, counts, section "
                  "indices up to 0xfff1, info bytes below 0x80) keeps its meaning, 0 stays 0")
 _HOST = "this machine is 64-bit little-endian: the 32-bit and big-endian branches are not taken"
@@ -417,6 +419,25 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("onnx_export", "x__default_kind*", "read_text(encoding=None)",
      "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
     # writers
+    ("writers", "*", 'encoding="UTF-8"', "the same codec"),
+    ("writers", "*", 'encode("UTF-8")', "the same codec"),
+    ("writers", "*", 'decode("UTF-8")', "the same codec"),
+    ("writers", "*", "read_text(encoding=None)",
+     "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
+    ("writers", "x_write_manifest*", "encoding=None)",
+     "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
+    ("writers", "x_write_manifest*", "-:encoding=\"utf-8\")",
+     "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
+    ("writers", "x_write_manifest*", "json.dumps(doc, indent=", _MANIFEST_LAYOUT),
+    ("writers", "x_write_manifest*", "json.dumps(doc, sort_keys=True)", _MANIFEST_LAYOUT),
+    ("writers", "x_read_bytes_bounded*", '"O_CLOEXEC", None)', _CLOEXEC),
+    ("writers", "x_read_bytes_bounded*", '"O_CLOEXEC", 1)', _CLOEXEC),
+    ("writers", "x_read_bytes_bounded*", '"O_CLOEXEC", )', _CLOEXEC),
+    ("writers", "x_read_bytes_bounded*", '"XXO_CLOEXECXX"', _CLOEXEC),
+    ("writers", "x_read_bytes_bounded*", '"o_cloexec"', _CLOEXEC),
+    ("writers", "x_read_bytes_bounded*", 'getattr(None, "O_CLOEXEC"', _CLOEXEC),
+    ("writers", "*", "secrets.token_hex(None)", "the length of the random suffix"),
+    ("writers", "*", "secrets.token_hex(5)", "the length of the random suffix"),
     ("writers", "x_clean_stale_folders*", 'rsplit("-", )[-1]',
      "the last part after a split at every dash is the part after the last dash"),
     ("writers", "x_clean_stale_folders*", 'rsplit("-", 2)[-1]',

@@ -241,3 +241,34 @@ def test_replacing_is_refused_early_for_special_or_foreign_targets(tmp_path, mon
     assert files.check_replaceable(tmp_path / "new" / "out") == tmp_path / "new" / "out"
     with pytest.raises(UserError, match=r"^/sys/cosim-out: cannot be written \("):
         files.check_replaceable("/sys/cosim-out")
+
+
+def test_the_default_names_in_read_messages_and_the_growth_check(tmp_path):
+    big = tmp_path / "big.bin"
+    big.write_bytes(b"x" * 10)
+    with pytest.raises(UserError, match=f"^{big}: file has 10 bytes; expected at most 5$"):
+        files.read_bytes_bounded(big, 5)
+    with pytest.raises(UserError, match=f"^{big}: file has 10 bytes; expected at most 5$"):
+        files.read_text_bounded(big, 5)
+    with pytest.raises(UserError, match=f"^{big}: TOML file has 10 bytes; expected at most 5$"):
+        files.read_toml(big, max_bytes=5)
+    with pytest.raises(UserError, match=f"^{tmp_path / 'no.csv'}: cannot read reference "
+                                        r"\(No such file or directory\)$"):
+        files.read_text_bounded(tmp_path / "no.csv", 5, "reference")
+
+
+def test_a_file_that_grows_while_read_is_refused(tmp_path, monkeypatch):
+    """fstat says 100 bytes; the file then yields 200 000 (as a growing log would): the read
+    stops at the limit, whatever the chunks."""
+    path = tmp_path / "growing.bin"
+    path.write_bytes(b"y" * 200_000)
+    real_fstat = os.fstat
+
+    class Small:
+        def __init__(self, info):
+            self.st_mode, self.st_size = info.st_mode, 100
+
+    monkeypatch.setattr(files.os, "fstat", lambda fd: Small(real_fstat(fd)))
+    with pytest.raises(UserError) as refused:
+        files.read_bytes_bounded(path, 100_000, "log")
+    assert str(refused.value) == f"{path}: log grew beyond 100000 bytes while read"
