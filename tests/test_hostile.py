@@ -513,3 +513,25 @@ def test_a_sweep_name_that_is_not_a_folder_name_is_refused(tmp_path, capsys, nam
     path.write_text(f'name = "{name}"\nbase = "loop.toml"\n')
     assert main(["sweep", str(path)]) == 2
     assert "name = " in _one_error_line(capsys.readouterr().err)
+
+
+@pytest.mark.parametrize("loader", ["cosim.estimators.kalman:load_kalman_file(PATH)",
+                                    "cosim.estimators.kalman_xgb:load_correction_file(PATH, "
+                                    "1e-3, 10)"])
+def test_the_kalman_files_are_read_bounded_a_fifo_refused_without_waiting(tmp_path, loader):
+    """Like every other estimator file: no wait on a FIFO, a message naming it (in a child
+    process, so that a blocking open would end in the timeout, not hang the suite)."""
+    fifo = tmp_path / "pipe.onnx"
+    os.mkfifo(fifo)
+    module, call = loader.split(":")
+    done = subprocess.run(
+        [sys.executable, "-c", (
+            f"from {module} import {call.split('(')[0]}\n"
+            "from cosim.errors import UserError\n"
+            "try:\n"
+            f"    {call.replace('PATH', repr(str(fifo)))}\n"
+            "except UserError as exc:\n"
+            "    print(exc)\n")],
+        capture_output=True, text=True, timeout=60, cwd=PROJECT_ROOT)
+    assert "not a regular file" in done.stdout and str(fifo) in done.stdout, (done.stdout,
+                                                                              done.stderr)

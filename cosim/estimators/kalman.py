@@ -579,11 +579,11 @@ def load_kalman_file(path, noise_std_um: float | None = None):
 
     from pathlib import Path
 
+    from cosim.estimators.runtime import MAX_ONNX_BYTES
+    from cosim.files import read_bytes_bounded
+
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read estimator file ({exc.strerror or exc})") from None
+    data = read_bytes_bounded(path, MAX_ONNX_BYTES, "estimator file")
     try:
         model = onnx.load_from_string(data)
     except Exception as exc:  # noqa: BLE001 - protobuf raises several types

@@ -213,11 +213,11 @@ def load_correction_file(path, sample_time_s: float, block_rows: int):
     """
     from pathlib import Path
 
+    from cosim.estimators.runtime import MAX_ONNX_BYTES
+    from cosim.files import read_bytes_bounded
+
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise UserError(f"{path}: cannot read estimator file ({exc.strerror or exc})") from None
+    data = read_bytes_bounded(path, MAX_ONNX_BYTES, "estimator file")
     try:
         session = _session(data)
     except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
