@@ -151,6 +151,9 @@ _GRID_ENDS = ("changes the bracket only at the grid's ends, which lie three deca
               "infinity, both taken exactly")
 _NAN_AT_ZERO = ("with a pole at s = 0 the value at w = 0 is inf / inf = nan, which max() passes "
                 "over (it comes last): the same result as not computing it")
+_SWALLOWED_MESSAGE = ("the word naming the file in a UserError that load catches (an unreadable "
+                      "record is re-run): no caller sees the message")
+
 EQUIVALENT: list[tuple[str, str, str, str]] = [
     # metrics
     ("metrics", "x__fundamental_phase_rad*", "np.linalg.lstsq(basis, x, )",
@@ -452,6 +455,10 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "the length of the temporary file's random suffix"),
     ("sweep_store", "xǁCaseStoreǁload*", 'read_text(encoding="UTF-8")', "the same codec"),
     ("sweep_store", "xǁCaseStoreǁsave*", '.encode("UTF-8")', "the same codec"),
+    ("sweep_store", "xǁCaseStoreǁload*", 'MAX_RECORD_BYTES, None)', _SWALLOWED_MESSAGE),
+    ("sweep_store", "xǁCaseStoreǁload*", 'MAX_RECORD_BYTES, )', _SWALLOWED_MESSAGE),
+    ("sweep_store", "xǁCaseStoreǁload*", 'XXcase recordXX', _SWALLOWED_MESSAGE),
+    ("sweep_store", "xǁCaseStoreǁload*", 'CASE RECORD', _SWALLOWED_MESSAGE),
     ("sweep_store", "xǁCaseStoreǁload*", "read_text(encoding=None)",
      "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
     ("guard", "x_guard_threshold*", 'read_text(encoding="UTF-8")', "the same codec"),

@@ -134,3 +134,38 @@ def test_run_sweep_interrupted_keeps_what_finished(tmp_path):
     again = sweep_run.run_sweep(cases, tmp_path, InProcessExecutor(), progress=False,
                                 case_function=record_of)
     assert (again.n_skipped, again.n_executed, again.interrupted) == (2, 3, False)
+
+
+def _sound_record(case_hash: str = "h1") -> dict:
+    return {"record_version": sweep_run.RECORD_VERSION, "case_hash": case_hash,
+            "status": sweep_run.STATUS_OK, "error": "", "scenario": {"name": "s"},
+            "metrics": {"rmse_um": 0.5, "overshoot_pct": None}}
+
+
+@pytest.mark.parametrize("change, reason", [
+    ({"record_version": sweep_run.RECORD_VERSION + 1}, "another record version or case"),
+    ({"case_hash": "h2"}, "another record version or case"),
+    ({"status": "done"}, "status 'done'"),
+    ({"status": None}, "status None"),
+    ({"error": None}, "error or scenario of the wrong type"),
+    ({"scenario": []}, "error or scenario of the wrong type"),
+    ({"metrics": [0.5]}, "metrics is not a table"),
+    ({"metrics": {"rmse_um": float("nan")}}, "metrics.rmse_um = nan is not a finite number"),
+    ({"metrics": {"rmse_um": 0.5, "overshoot_pct": "6.4"}},
+     "metrics.overshoot_pct = '6.4' is not a finite number"),
+    ({"metrics": {"rmse_um": 0.5, "phase_lag_deg": float("inf")}},
+     "metrics.phase_lag_deg = inf is not a finite number"),
+    ({"metrics": {"overshoot_pct": 6.4}}, "metrics.rmse_um missing from an ok record"),
+])
+def test_record_problem_names_each_defect_of_a_stored_record(change, reason):
+    """One defect at a time on an otherwise sound record: the reason says which."""
+    record = {**_sound_record(), **change}
+    assert sweep_run.record_problem(record, "h1") == reason
+    assert sweep_run.record_problem(_sound_record(), "h1") is None
+    assert sweep_run.record_problem([record], "h1") == "not a JSON object"
+
+
+def test_a_diverged_or_failed_record_needs_no_rmse():
+    for status in (sweep_run.STATUS_DIVERGED, sweep_run.STATUS_ERROR):
+        record = {**_sound_record(), "status": status, "error": "stopped", "metrics": {}}
+        assert sweep_run.record_problem(record, "h1") is None
