@@ -163,3 +163,130 @@ def test_the_limit_is_read_from_the_design_summary_or_computed_without_it(tmp_pa
     other.write_text("{not json")
     with pytest.raises(UserError, match="design.json: cannot read design summary"):
         guard_threshold(other)
+
+
+# ----------------------------------------------------------------------------------------------
+# The default guard's closed-loop pieces, each against an independent computation
+
+
+def _default_guard(**settings):
+    from cosim.estimators.guard import GuardSettings, ModelGuard
+    from cosim.plant.data import load_plant_set
+
+    return ModelGuard(load_plant_set().nominal, [0.0715, 0.0407, 0.0232],
+                      [24.2909, 7.2924, 2.9655], 1e-3, GuardSettings(**settings))
+
+
+def test_jury_agrees_with_numpy_roots_on_random_cubics():
+    """Roots drawn anywhere in |z| < 1.6 (real ones near +-1 included, complex pairs), leading
+    coefficient of either sign: inside the radius exactly when every root is."""
+    from cosim.estimators.guard import cubic_roots_within
+
+    rng = np.random.default_rng(7)
+    checked = 0
+    for _ in range(3000):
+        if rng.random() < 0.5:
+            roots = rng.uniform(-1.6, 1.6, 3)
+        else:
+            modulus, angle = rng.uniform(0.0, 1.6), rng.uniform(0.0, np.pi)
+            roots = np.array([rng.uniform(-1.6, 1.6), modulus * np.exp(1j * angle),
+                              modulus * np.exp(-1j * angle)])
+        lead = rng.choice([2.5, -1.0])
+        char = lead * np.real(np.poly(roots))
+        for radius in (0.5, 0.99, 1.0, 1.3):
+            largest = float(np.max(np.abs(roots)))
+            if abs(largest - radius) < 1e-6:
+                continue
+            expected = lead > 0 and largest < radius
+            assert cubic_roots_within(char, radius) == expected, (roots, lead, radius)
+            checked += 1
+    assert checked > 11000
+    assert not cubic_roots_within([0.0, 1.0, 0.2, 0.01], 1.0)  # not a cubic: refused
+
+
+def test_the_characteristic_cubic_has_the_closed_loop_poles_of_python_control():
+    """ZOH plant with the discrete PI kp + ki T / (z - 1), unity feedback: python-control's
+    closed-loop poles are the roots of the guard's cubic."""
+    import control
+
+    from cosim.estimators.guard import discrete_char_poly
+    from cosim.plant.data import PlantModel
+
+    for b1, b0, a1, a0 in ((148.9, 3.2e5, 521.3, 4.5e4), (223.0, 4.8e5, 312.8, 6.75e4),
+                           (90.0, 1.9e5, 730.0, 2.7e4)):
+        model = PlantModel("m", b1, b0, a1, a0)
+        plant_d = control.c2d(control.tf([b1, b0], [1.0, a1, a0]), 1e-3, "zoh")
+        for kp, ki in ((0.0715, 24.29), (0.0232, 2.97), (0.2, 80.0)):
+            pi_d = control.tf([kp, ki * 1e-3 - kp], [1.0, -1.0], 1e-3)
+            expected = np.sort_complex(control.feedback(plant_d * pi_d, 1).poles())
+            got = np.sort_complex(np.roots(discrete_char_poly(model, kp, ki, 1e-3)))
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-9)
+
+
+def test_the_bank_check_needs_a_stable_bank_on_the_candidate_and_on_the_model_in_use():
+    """a0 x 0.3: the bank adapted to it is stable on it (largest pole 0.979) but not within
+    0.99 on G0, the model in use (0.994): refused; a0 x 0.7 passes both."""
+    from cosim.plant.data import PlantModel
+
+    guard = _default_guard()
+    g0 = guard.nominal
+    slow = PlantModel("slow", g0.b1, g0.b0, g0.a1, g0.a0 * 0.3)
+    assert not guard._bank_ok(slow)
+    assert guard._bank_ok(PlantModel("near", g0.b1, g0.b0, g0.a1, g0.a0 * 0.7))
+
+
+@pytest.mark.parametrize("adapt", [
+    lambda kp, ki, nominal, model: (kp, 0.0),            # a PI without integral action
+    lambda kp, ki, nominal, model: (-kp, ki),            # a negative gain
+    lambda kp, ki, nominal, model: (float("nan"), ki),   # not a number
+], ids=["zero_ki", "negative_kp", "nan"])
+def test_an_adaptation_that_gives_no_proper_pi_is_refused(adapt):
+    from cosim.estimators.guard import GuardSettings, ModelGuard
+
+    guard = _default_guard()
+    faulty = ModelGuard(guard.nominal, guard._kp0, guard._ki0, 1e-3, GuardSettings(),
+                        adapt=adapt)
+    assert guard._bank_ok(guard.nominal) and not faulty._bank_ok(guard.nominal)
+
+
+def test_an_adaptation_that_raises_is_a_refusal_not_a_crash():
+    from cosim.estimators.guard import GuardSettings, ModelGuard
+
+    def raising(kp, ki, nominal, model):
+        raise ZeroDivisionError("b1 = 0")
+
+    guard = _default_guard()
+    faulty = ModelGuard(guard.nominal, guard._kp0, guard._ki0, 1e-3, GuardSettings(),
+                        adapt=raising)
+    assert not faulty._bank_ok(guard.nominal)
+
+
+def test_pure_sensor_noise_leaves_next_to_no_evidence_in_the_window():
+    """The noise's share of the Gram is taken out: on noise alone (v = 0) what remains of the
+    y block is a small fraction of the raw Gram's (doubled, or left in, it would not be)."""
+    guard = _default_guard(noise_std_um=2e-3)
+    rng = np.random.default_rng(3)
+    for y_um in rng.normal(0.0, 2e-3, guard.settings.window_rows + 50):
+        guard.observe(float(y_um), 0.0)
+    raw = guard.recent.gram()[:3, :3]
+    left = guard._window_gram()[:3, :3]
+    assert np.trace(raw) > 0 and abs(np.trace(left)) < 0.3 * np.trace(raw)
+
+
+def test_the_newest_rows_tried_are_the_halves_down_to_ten_rows():
+    guard = _default_guard(window_rows=40, recent_halvings=3)
+    assert guard._recent_rows() == [40]  # not full yet: nothing to compare the newest with
+    for k in range(60):
+        guard.observe(math.sin(0.1 * k), math.cos(0.1 * k))
+    assert guard._recent_rows() == [40, 20, 10]  # 5 rows would be fewer than ten
+    assert _default_guard(window_rows=200)._recent_rows() == [200]
+
+
+def test_a_model_from_log_coefficients_keeps_its_name_and_values():
+    from cosim.estimators.guard import _from_log, log_coefficients
+
+    g0 = _default_guard().nominal
+    model = _from_log(log_coefficients(g0), "estimate")
+    assert model.name == "estimate"
+    np.testing.assert_allclose([model.b1, model.b0, model.a1, model.a0],
+                               [g0.b1, g0.b0, g0.a1, g0.a0], rtol=1e-12)

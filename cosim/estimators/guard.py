@@ -172,11 +172,11 @@ def _char_coefficients(arx, kp: float, ki: float, sample_time_s: float
     """The coefficients of :func:`discrete_char_poly` as a tuple of floats (no array)."""
     a1d, a2d, b1d, b2d = arx
     ki_t = ki * sample_time_s
-    # (z^2 + a1d z + a2d)(z - 1) + (b1d z + b2d)(kp z + ki T - kp)
-    return (1.0 + b1d * kp,
-            a1d - 1.0 + b1d * (ki_t - kp) + b2d * kp,
-            a2d - a1d + b2d * (ki_t - kp),
-            -a2d)
+    # (z^2 + a1d z + a2d)(z - 1) + (b1d z + b2d)(kp z + ki T - kp), expanded
+    return (1.0,
+            a1d - 1.0 + b1d * kp,
+            a2d - a1d + b1d * (ki_t - kp) + b2d * kp,
+            -a2d + b2d * (ki_t - kp))
 
 
 def cubic_roots_within(char, radius: float) -> bool:

@@ -790,8 +790,9 @@ static int bankWithinRadius(const ModelData *d, const double g[4], const double 
     double a1d = arx[0], a2d = arx[1], b1d = arx[2], b2d = arx[3];
     for (int i = 0; i < N_CONTROLLERS; i++) {
         double ki_t = ki[i] * d->sample_time;
-        double ch[4] = {1.0 + b1d * kp[i], a1d - 1.0 + b1d * (ki_t - kp[i]) + b2d * kp[i],
-                        a2d - a1d + b2d * (ki_t - kp[i]), -a2d};
+        double ch[4] = {1.0, a1d - 1.0 + b1d * kp[i],
+                        a2d - a1d + b1d * (ki_t - kp[i]) + b2d * kp[i],
+                        -a2d + b2d * (ki_t - kp[i])};
         if (!cubicRootsWithin(ch, radius)) return 0;
     }
     return 1;
