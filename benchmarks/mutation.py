@@ -70,7 +70,8 @@ GROUPS = {
         ("x_discrete_char_poly*", "x__char_coefficients*", "x_cubic_roots_within*",
          "x_bank_within_radius*", "x_bank_pole_radius*", "x_log_coefficients*", "x__from_log*",
          "xǁModelGuardǁ*", "xǁRecentDataǁ*"),
-        ("tests/test_estimation_drift.py", "tests/test_fast_forms.py"),
+        ("tests/test_estimation_drift.py", "tests/test_fast_forms.py",
+         "tests/test_guard_boundary.py"),
         # the suite report's end-to-end run (18 s) reaches the guard only through the loop the
         # guard's own tests in the same file drive directly
         ("--deselect",
@@ -151,6 +152,13 @@ _GRID_ENDS = ("changes the bracket only at the grid's ends, which lie three deca
               "infinity, both taken exactly")
 _NAN_AT_ZERO = ("with a pole at s = 0 the value at w = 0 is inf / inf = nan, which max() passes "
                 "over (it comes last): the same result as not computing it")
+_CACHE = "a cache miss computes the same values afresh (equal to the bit, tests/test_fast_forms.py)"
+_JAC_SIGN = ("the offsets' sign swapped negates the Jacobian; the informed projection V V' of "
+             "J' G J is the same for -J (and the zero-offset row is unchanged)")
+_JAC_AGAIN = ("handed no Jacobian, informed_change computes the same central differences "
+              "itself")
+_MIRROR = ("the ring buffer is written twice, at j and j + size (half its length): a negative "
+           "index -size from j is j + size")
 _SWALLOWED_MESSAGE = ("the word naming the file in a UserError that load catches (an unreadable "
                       "record is re-run): no caller sees the message")
 
@@ -450,6 +458,36 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("writers", "x_clean_stale_folders*", "shutil.rmtree(leftover, ",
      "the leftover is a folder this module made; removing it fails only on a permission "
      "problem, which a test run as its owner cannot produce"),
+    # the default guard (ModelGuard, RecentData, the closed-loop check)
+    ("model_guard", "xǁModelGuardǁ__init__*", 'self._used = ""',
+     "no model is the empty string either: the first _model_in_use fills the cache as with None"),
+    ("model_guard", "xǁModelGuardǁ_model_in_use*", "self._used = None", _CACHE),
+    ("model_guard", "xǁRecentDataǁgram*", "regression = None  #", _CACHE),
+    ("model_guard", "xǁRecentDataǁgram*", "self._regressions.get(None)", _CACHE),
+    ("model_guard", "xǁModelGuardǁ_model_in_use*", "x_used - _OFFSETS_AND_ZERO", _JAC_SIGN),
+    ("model_guard", "xǁModelGuardǁinformed_change*", "x_used - _OFFSETS,", _JAC_SIGN),
+    ("model_guard", "xǁModelGuardǁ_model_in_use*", "jac = None", _JAC_AGAIN),
+    ("model_guard", "xǁModelGuardǁcheck*", "self._supported(x, x_used, None, c_used)", _JAC_AGAIN),
+    ("model_guard", "xǁModelGuardǁ_supported*", "x - x_used, None, floor", _JAC_AGAIN),
+    ("model_guard", "xǁModelGuardǁ_bank_ok*", "bank_within_radius(None, kp, ki",
+     "handed the ZOH ARX, bank_within_radius never reads the model"),
+    ("model_guard", "xǁModelGuardǁ_bank_ok*", "None))",
+     "without the ARX, bank_within_radius computes the same one from the model in use"),
+    ("model_guard", "x_discrete_char_poly*", "if (arx is None) or True",
+     "recomputing the ARX of the model gives the one the caller passed, to the bit"),
+    ("model_guard", "xǁRecentDataǁ__init__*", "sample_time_s: float = 1.001",
+     "a default no caller uses: ModelGuard passes its sample time"),
+    ("model_guard", "xǁRecentDataǁgram*", "start: start - self._size", _MIRROR),
+    ("model_guard", "xǁRecentDataǁobserve*", "flat[i - off]", _MIRROR),
+    ("model_guard", "xǁRecentDataǁobserve*", "flat[i + 1 - off]", _MIRROR),
+    ("model_guard", "xǁRecentDataǁ__init__*", "np.zeros((3 * self._size, 2))",
+     "a larger buffer: rows are written at j and j + size and read from [start, start + size),"
+     " all within the first 2 x size rows"),
+    ("model_guard", "xǁRecentDataǁgram*", "rows <= self.window_rows",
+     "at rows == window_rows the slice w[0:] is the whole window: the same rows"),
+    ("model_guard", "xǁModelGuardǁ_largest_change*", "math.isnan(sum(changes))) and False",
+     "the log-coefficients compared are finite (the physical test refuses anything else "
+     "first), so no change is NaN"),
     # sweep store
     ("sweep_store", "x_write_atomically*", "uuid.uuid4().hex[:9]",
      "the length of the temporary file's random suffix"),
