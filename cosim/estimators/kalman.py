@@ -579,7 +579,7 @@ def load_kalman_file(path, noise_std_um: float | None = None):
 
     from pathlib import Path
 
-    from cosim.estimators.runtime import MAX_ONNX_BYTES
+    from cosim.estimators.runtime import MAX_ONNX_BYTES, loop_session_options, with_noise_constant
     from cosim.files import read_bytes_bounded
 
     path = Path(path)
@@ -590,18 +590,10 @@ def load_kalman_file(path, noise_std_um: float | None = None):
         raise UserError(f"{path}: not a valid ONNX model ({type(exc).__name__}: {exc})") from None
     noise_init = [t for t in model.graph.initializer if t.name == "noise_std_um"]
     noise_is_input = any(i.name == "noise_std_um" for i in model.graph.input)
-    if noise_std_um is not None and noise_init and not noise_is_input:
-        noise_init[0].CopyFrom(onnx.numpy_helper.from_array(
-            np.array([noise_std_um], np.float32).reshape(
-                onnx.numpy_helper.to_array(noise_init[0]).shape), "noise_std_um"))
-        data = model.SerializeToString()
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3
+    data = with_noise_constant(model, noise_std_um) or data
     try:
-        session = ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(data, loop_session_options(),
+                                       providers=["CPUExecutionProvider"])
     except Exception as exc:  # noqa: BLE001 - onnxruntime raises several types
         raise UserError(f"{path}: onnxruntime cannot load the model ({exc})") from None
     metadata = session.get_modelmeta().custom_metadata_map

@@ -193,12 +193,9 @@ def build_correction_graph(tree_models, blend: float, clip_log: float, sample_ti
 def _session(data: bytes):
     import onnxruntime as ort
 
-    options = ort.SessionOptions()
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.log_severity_level = 3
-    return ort.InferenceSession(data, options, providers=["CPUExecutionProvider"])
+    from cosim.estimators.runtime import loop_session_options
+
+    return ort.InferenceSession(data, loop_session_options(), providers=["CPUExecutionProvider"])
 
 
 def load_correction_file(path, sample_time_s: float, block_rows: int):

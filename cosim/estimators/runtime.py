@@ -44,7 +44,7 @@ __all__ = [
     "MAX_WINDOW_LENGTH", "NominalEstimator", "OnnxEstimator", "OnnxEstimatorFile",
     "PAPER_JSON", "PAPER_ONNX", "RIDGE_PER_ROW", "RlsEstimator", "XGB_ONNX", "XgbEstimator",
     "arx_to_params", "estimator_file_facts", "hybrid_correction", "hybrid_features",
-    "load_onnx_estimator", "load_xgb_bundle", "ls_fit_windows", "make_estimator",
+    "load_onnx_estimator", "load_xgb_bundle", "loop_session_options", "with_noise_constant", "ls_fit_windows", "make_estimator",
     "predict_bundle", "predict_windows", "recursive_arx",
 ]
 
@@ -427,6 +427,38 @@ def _contract_error(path, what: str) -> UserError:
     return UserError(f"{path}: not an estimator of the cosim ONNX contract: {what}")
 
 
+def loop_session_options():
+    """onnxruntime options of an estimator graph run in the control loop: one small graph run
+    per update on the loop's thread, so no thread pools, nodes in order, all graph
+    optimisations (measured: the fastest of the levels for these graphs), warnings not logged
+    (the file's contract is checked by the loader instead)."""
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.intra_op_num_threads = 1
+    options.inter_op_num_threads = 1
+    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    options.log_severity_level = 3
+    return options
+
+
+def with_noise_constant(model, noise_std_um: float | None) -> bytes | None:
+    """The serialised ``model`` with its ``noise_std_um`` graph constant set to
+    ``noise_std_um`` (um), or None when there is nothing to rewrite (no value asked, no such
+    constant, or a file of the earlier form that takes the noise as an input)."""
+    import onnx
+
+    noise_init = [t for t in model.graph.initializer if t.name == "noise_std_um"]
+    noise_is_input = any(i.name == "noise_std_um" for i in model.graph.input)
+    if noise_std_um is None or not noise_init or noise_is_input:
+        return None
+    shape = onnx.numpy_helper.to_array(noise_init[0]).shape
+    noise_init[0].CopyFrom(onnx.numpy_helper.from_array(
+        np.array([noise_std_um], np.float32).reshape(shape), "noise_std_um"))
+    return model.SerializeToString()
+
+
 def load_onnx_estimator(path, noise_std_um: float | None = None) -> OnnxEstimatorFile:
     """Open an estimator ONNX file and check its contract.
 
@@ -468,19 +500,8 @@ def load_onnx_estimator(path, noise_std_um: float | None = None) -> OnnxEstimato
     noise_is_input = any(i.name == "noise_std_um" for i in model.graph.input)
     noise_default = (float(onnx.numpy_helper.to_array(noise_init[0]).reshape(-1)[0])
                      if noise_init else None)
-    if noise_std_um is not None and noise_init and not noise_is_input:
-        noise_init[0].CopyFrom(onnx.numpy_helper.from_array(
-            np.array([noise_std_um], np.float32).reshape(onnx.numpy_helper.to_array(
-                noise_init[0]).shape), "noise_std_um"))
-        data = model.SerializeToString()
-    options = ort.SessionOptions()
-    # One small graph run per update on the control loop's thread: no thread pools, nodes in
-    # order, all graph optimisations (measured: the fastest of the levels for these graphs).
-    options.intra_op_num_threads = 1
-    options.inter_op_num_threads = 1
-    options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-    options.log_severity_level = 3
+    data = with_noise_constant(model, noise_std_um) or data
+    options = loop_session_options()
     try:
         session = _off_the_main_thread(
             lambda: ort.InferenceSession(data, options, providers=["CPUExecutionProvider"]))
