@@ -15,7 +15,11 @@ signal is reset to its default across ``exec``, so every child starts with Pytho
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
+import io
 import signal
+from pathlib import Path
 
 import pytest
 from hypothesis import settings
@@ -36,3 +40,44 @@ def isolated_build_cache(tmp_path_factory):
     with pytest.MonkeyPatch.context() as patch:
         patch.setenv(BUILD_DIR_ENV, str(folder))
         yield folder
+
+
+@dataclasses.dataclass(frozen=True)
+class ExportRun:
+    """One ``cosim export onnx`` of the shipped bundles: what it returned, wrote and printed,
+    and what ``build_all`` handed it (the models and the parity report)."""
+
+    code: int
+    out_dir: Path
+    stdout: str
+    stderr: str
+    models: dict
+    report: dict
+
+
+@pytest.fixture(scope="session")
+def shipped_export(tmp_path_factory):
+    """``cosim export onnx --models models --windows 200 --seed 1`` run once for the session.
+
+    The export tests share it: building the graphs and the Kalman parity take ~7 s, and every
+    mutant of the export's mutation group (benchmarks/mutation.py) pays for each build."""
+    from cosim.cli import main
+    from cosim.estimators import export
+    from cosim.paths import MODELS_DIR
+
+    out_dir = tmp_path_factory.mktemp("shipped_export")
+    handed = {}
+    real_build_all = export.build_all
+
+    def recording_build_all(*args, **kwargs):
+        handed["models"], handed["report"] = real_build_all(*args, **kwargs)
+        return handed["models"], handed["report"]
+
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with pytest.MonkeyPatch.context() as patch, contextlib.redirect_stdout(stdout), \
+            contextlib.redirect_stderr(stderr):
+        patch.setattr(export, "build_all", recording_build_all)
+        code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out_dir),
+                     "--windows", "200", "--seed", "1"])
+    return ExportRun(code, out_dir, stdout.getvalue(), stderr.getvalue(),
+                     handed.get("models", {}), handed.get("report", {}))

@@ -52,20 +52,16 @@ def test_quick_train_is_reproducible_and_exports_with_parity(tmp_path, capsys):
     assert paper.window_length == 3 and paper.metadata["cosim.estimator"] == "paper"
 
 
-def test_shipped_artifacts_are_the_exports_of_the_shipped_bundles():
-    """The shipped ONNX files equal a fresh export of the shipped XGBoost bundles (1e-6)."""
-    import onnxruntime as ort
-
-    from cosim.estimators.export import build_all
+def test_shipped_artifacts_are_the_exports_of_the_shipped_bundles(shipped_export):
+    """A fresh export of the shipped bundles is every shipped ONNX file, byte for byte."""
     from cosim.paths import MODELS_DIR
 
-    models, report = build_all(MODELS_DIR, n_windows=200, seed=1)
-    history = np.ascontiguousarray(
-        np.random.default_rng(2).normal(5, 1, (4, 1000, 2)).astype(np.float32))
-    for name in ("estimator.onnx", "estimator_xgb.onnx"):
-        shipped = es.load_onnx_estimator(MODELS_DIR / name).predict(history)
-        sess = ort.InferenceSession(models[name].SerializeToString())
-        assert np.allclose(sess.run(["params"], {"history": history})[0], shipped, rtol=1e-6)
+    assert shipped_export.code == 0, shipped_export.stderr
+    assert set(shipped_export.models) == {"estimator.onnx", "estimator_ls.onnx",
+                                          "estimator_paper.onnx", "estimator_xgb.onnx",
+                                          "estimator_kalman.onnx"}
+    for name, model in shipped_export.models.items():
+        assert model.SerializeToString() == (MODELS_DIR / name).read_bytes(), name
 
 
 def test_phase_log_announces_each_phase_and_its_duration():

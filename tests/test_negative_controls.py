@@ -102,12 +102,18 @@ def test_a_wrong_onnx_graph_fails_parity_and_nothing_is_written(tmp_path, monkey
     assert list(out.iterdir()) == []
 
 
-def test_the_intact_graphs_pass_the_same_parity_check(tmp_path, capsys):
-    out = tmp_path / "out"
-    assert main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
-                 "--windows", "200"]) == 0
-    assert {p.name for p in out.glob("*.onnx")} >= {
-        "estimator.onnx", "estimator_ls.onnx", "estimator_paper.onnx", "estimator_xgb.onnx"}
+def test_the_intact_graphs_pass_the_same_parity_check(shipped_export):
+    """The same command on the intact builders: exit 0, every graph written, byte for byte the
+    shipped file (the export is reproducible), each ``wrote`` line naming its file."""
+    code, out, stdout = shipped_export.code, shipped_export.out_dir, shipped_export.stdout
+    assert code == 0, shipped_export.stderr
+    names = {"estimator.onnx", "estimator_ls.onnx", "estimator_paper.onnx", "estimator_xgb.onnx",
+             "estimator_kalman.onnx"}
+    assert {p.name for p in out.iterdir()} == names
+    for name in names:
+        assert (out / name).read_bytes() == (MODELS_DIR / name).read_bytes(), name
+        assert f"wrote {out / name}" in stdout
+    assert "parity on 200 held-out windows" in stdout
 
 
 # --------------------------------------------------------------------------------------------
@@ -132,22 +138,8 @@ def test_build_root_defaults_to_the_projects_build_folder(monkeypatch):
 # The export's pieces: the report, the default's choice, the writer, the error measure
 
 
-@pytest.fixture(scope="module")
-def shipped_export():
-    """``(models, report, phase lines on stderr)`` of the shipped bundles' export."""
-    import contextlib
-    import io
-
-    from cosim.estimators.export import build_all
-
-    stderr = io.StringIO()
-    with contextlib.redirect_stderr(stderr):
-        models, report = build_all(MODELS_DIR, n_windows=200, seed=1, progress=True)
-    return models, report, stderr.getvalue().splitlines()
-
-
 def test_the_export_announces_each_phase(shipped_export):
-    _, _, lines = shipped_export
+    lines = shipped_export.stderr.splitlines()
     started = [line[:-4] for line in lines if line.endswith(" ...")]
     prefix = "cosim export onnx: "
     assert started == [prefix + phase for phase in (
@@ -162,7 +154,7 @@ def test_the_export_announces_each_phase(shipped_export):
 def test_the_kalman_graph_is_exported_within_its_parity(shipped_export):
     from cosim.estimators.export import KALMAN_RTOL
 
-    models, report, _ = shipped_export
+    models, report = shipped_export.models, shipped_export.report
     assert 0.0 < report["kalman_max_rel_error"] <= KALMAN_RTOL
     assert models["estimator_kalman.onnx"].graph.input[1].name == "state"
 
@@ -189,7 +181,7 @@ def test_the_parity_report_holds_every_figure_within_its_limit(shipped_export):
 
     from cosim.estimators.export import PAPER_RTOL, PARITY_RTOL
 
-    models, report, _ = shipped_export
+    models, report = shipped_export.models, shipped_export.report
     assert set(report) >= {"windows", "plausible_windows", "ls_max_rel_error",
                            "ls_max_rel_error_all_windows", "hybrid_max_rel_error",
                            "hybrid_max_rel_error_all_windows", "paper_max_rel_error", "default"}
@@ -239,7 +231,7 @@ def test_write_models_writes_each_graph_whole_and_leaves_no_temporary_file(tmp_p
                                                                           shipped_export):
     from cosim.estimators.export import write_models
 
-    models, _, _ = shipped_export
+    models = shipped_export.models
     out = tmp_path / "a" / "b"
     written = write_models(models, out)
     assert written == [out / name for name in models]
