@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import re
 import zipfile
 from pathlib import Path
 
@@ -98,7 +99,32 @@ def test_a_wrong_onnx_graph_fails_parity_and_nothing_is_written(tmp_path, monkey
                  "--windows", "200"])
     err = capsys.readouterr().err
     assert code == 2, err
-    assert "ONNX parity check failed" in err and f"{failing} " in err and "Traceback" not in err
+    limit = {"LS": "0.0001", "hybrid": "0.0001", "paper": "2e-06"}[failing]
+    # only the wrong graph is named, with its error and its limit
+    assert re.search(rf"{re.escape(str(MODELS_DIR))}: ONNX parity check failed \(relative "
+                     rf"error\): {failing} [0-9.]+(e[-+]\d+)? > {limit}$",
+                     err, re.MULTILINE), err
+    assert "Traceback" not in err
+    assert list(out.iterdir()) == []
+
+
+def test_bundles_of_the_wrong_kind_are_refused_before_any_graph_is_built(tmp_path, capsys):
+    """The study's bundle where the hybrid one belongs (and the other way round): refused by
+    name, nothing written."""
+    import shutil
+
+    models = tmp_path / "models"
+    models.mkdir()
+    shutil.copy(MODELS_DIR / "estimator_paper_xgb.json", models / "estimator_hybrid_xgb.json")
+    shutil.copy(MODELS_DIR / "estimator_hybrid_xgb.json", models / "estimator_paper_xgb.json")
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["export", "onnx", "--models", str(models), "--out", str(out), "--windows", "20"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert (f"{models}: bundles of the wrong kind (expected 'paper' and 'hybrid'; run cosim "
+            "train)") in err
+    assert "converting the trees" not in err and "Traceback" not in err
     assert list(out.iterdir()) == []
 
 
