@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
+import os
 import signal
 from pathlib import Path
 
@@ -55,17 +56,12 @@ class ExportRun:
     report: dict
 
 
-@pytest.fixture(scope="session")
-def shipped_export(tmp_path_factory):
-    """``cosim export onnx --models models --windows 200 --seed 1`` run once for the session.
-
-    The export tests share it: building the graphs and the Kalman parity take ~7 s, and every
-    mutant of the export's mutation group (benchmarks/mutation.py) pays for each build."""
+def _export_shipped_bundles(out_dir: Path) -> ExportRun:
+    """``cosim export onnx --models models --windows 200 --seed 1`` into ``out_dir``."""
     from cosim.cli import main
     from cosim.estimators import export
     from cosim.paths import MODELS_DIR
 
-    out_dir = tmp_path_factory.mktemp("shipped_export")
     handed = {}
     real_build_all = export.build_all
 
@@ -81,3 +77,22 @@ def shipped_export(tmp_path_factory):
                      "--windows", "200", "--seed", "1"])
     return ExportRun(code, out_dir, stdout.getvalue(), stderr.getvalue(),
                      handed.get("models", {}), handed.get("report", {}))
+
+
+@pytest.fixture(scope="session")
+def _shipped_export_once(tmp_path_factory) -> ExportRun:
+    return _export_shipped_bundles(tmp_path_factory.mktemp("shipped_export"))
+
+
+@pytest.fixture
+def shipped_export(request, tmp_path_factory) -> ExportRun:
+    """The shipped bundles' export, run once for the session and shared by the export tests
+    (building the graphs and the Kalman parity take ~7 s).
+
+    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): mutmut
+    selects, for each mutant, the tests that called the mutated function, and a shared export
+    is called by the first test only; rebuilt there for every test, each test that reads the
+    export is selected for the export's mutants (which then share one export again)."""
+    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+        return _export_shipped_bundles(tmp_path_factory.mktemp("shipped_export"))
+    return request.getfixturevalue("_shipped_export_once")

@@ -276,3 +276,44 @@ def test_the_relative_error_measure():
     floor = np.array([1.0, 1.0, 0.5])
     assert _relative_error(a, b, floor) == pytest.approx(0.1)  # 0.2 / 2.0 beats 1e-9 / 0.5
     assert _relative_error(np.zeros(2), np.zeros(2)) == 0.0
+
+
+class _Stopped(Exception):
+    """Raised by a stand-in to end an export once what a test looks at has happened."""
+
+
+def test_build_all_defaults_to_the_documented_windows_and_seed_and_is_silent(monkeypatch,
+                                                                             capsys):
+    from cosim.estimators import export
+
+    asked = {}
+
+    def parity_windows(n_windows, seed, *args):
+        asked.update(n_windows=n_windows, seed=seed)
+        raise _Stopped
+
+    monkeypatch.setattr(export, "parity_windows", parity_windows)
+    with pytest.raises(_Stopped):
+        export.build_all(MODELS_DIR)
+    assert asked == {"n_windows": export.PARITY_WINDOWS, "seed": 0}
+    assert capsys.readouterr().err == ""  # progress is off unless asked for
+
+
+def test_bundles_without_a_training_range_export_graphs_with_an_empty_one(tmp_path,
+                                                                        monkeypatch):
+    """``training_range`` is optional in a bundle: the graphs then record ``{}`` (not null)."""
+    import json
+
+    from cosim.estimators import export
+
+    for name in ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json"):
+        doc = json.loads((MODELS_DIR / name).read_text())
+        del doc["training_range"]
+        (tmp_path / name).write_text(json.dumps(doc))
+    real = export.kalman_model
+    monkeypatch.setattr(export, "kalman_model", lambda seed=0: (real(seed, runs=1, blocks=5)[0],
+                                                                0.0))
+    models, _ = export.build_all(tmp_path, n_windows=20, seed=0)
+    for name in ("estimator_paper.onnx", "estimator_xgb.onnx", "estimator_ls.onnx"):
+        metadata = {p.key: p.value for p in models[name].metadata_props}
+        assert metadata["training_range"] == "{}", name
