@@ -317,3 +317,20 @@ def test_bundles_without_a_training_range_export_graphs_with_an_empty_one(tmp_pa
     for name in ("estimator_paper.onnx", "estimator_xgb.onnx", "estimator_ls.onnx"):
         metadata = {p.key: p.value for p in models[name].metadata_props}
         assert metadata["training_range"] == "{}", name
+
+
+def test_two_wrong_graphs_are_both_named_in_one_refusal(tmp_path, monkeypatch, capsys):
+    from cosim.estimators import graphs
+
+    for builder in ("build_ls_graph", "build_hybrid_graph"):
+        monkeypatch.setattr(graphs, builder, _wrong_sample_time(getattr(graphs, builder)))
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
+                 "--windows", "200"])
+    err = capsys.readouterr().err
+    assert code == 2
+    number = r"[0-9.]+(e[-+]\d+)?"
+    assert re.search(rf"ONNX parity check failed \(relative error\): LS {number} > 0\.0001; "
+                     rf"hybrid {number} > 0\.0001$", err, re.MULTILINE), err
+    assert list(out.iterdir()) == []
