@@ -334,3 +334,78 @@ def test_two_wrong_graphs_are_both_named_in_one_refusal(tmp_path, monkeypatch, c
     assert re.search(rf"ONNX parity check failed \(relative error\): LS {number} > 0\.0001; "
                      rf"hybrid {number} > 0\.0001$", err, re.MULTILINE), err
     assert list(out.iterdir()) == []
+
+
+def test_the_parity_report_is_the_errors_it_names_on_the_windows_it_names(shipped_export):
+    """Each figure of the report recomputed here from the exported graphs, the native models
+    and the same held-out windows: the plausible windows (positive, finite LS gain), the LS
+    and hybrid errors on them (scale floor |G0|) and on all windows, the study's graph's error
+    on the last three rows (no floor)."""
+    import json
+
+    import numpy as np
+
+    from cosim.estimators import export
+    from cosim.estimators.runtime import (hybrid_correction, load_xgb_bundle, ls_fit_windows,
+                                          predict_bundle, predict_windows)
+
+    models, report = shipped_export.models, shipped_export.report
+    doc = json.loads((MODELS_DIR / "estimator_hybrid_xgb.json").read_text())
+    t_s, noise, length = doc["sample_time_s"], doc["noise_std_um"], doc["window_length"]
+    history = export.parity_windows(200, 1, length, t_s, noise)
+
+    def run(name, h):
+        return export._session(models[name]).run(["params"], {"history": h})[0].astype(
+            np.float64)
+
+    ls_ref, _ = ls_fit_windows(history, t_s, noise)
+    plausible = (ls_ref[:, 3] > 0) & np.all(np.isfinite(ls_ref), axis=1)
+    floor = export._scale_floor()
+    assert report["windows"] == 200
+    assert report["plausible_windows"] == int(plausible.sum())
+    ls_out = run("estimator_ls.onnx", history)
+    assert report["ls_max_rel_error"] == export._relative_error(ls_out[plausible],
+                                                                ls_ref[plausible], floor)
+    assert report["ls_max_rel_error_all_windows"] == export._relative_error(ls_out, ls_ref,
+                                                                            floor)
+    _, hybrid_regs, hybrid_doc = load_xgb_bundle(MODELS_DIR / "estimator_hybrid_xgb.json")
+    hy_ref = predict_windows("hybrid", hybrid_regs, history, t_s, noise,
+                             **hybrid_correction(hybrid_doc))
+    hy_out = run("estimator_xgb.onnx", history)
+    assert report["hybrid_max_rel_error"] == export._relative_error(hy_out[plausible],
+                                                                    hy_ref[plausible], floor)
+    assert report["hybrid_max_rel_error_all_windows"] == export._relative_error(hy_out, hy_ref,
+                                                                                floor)
+    _, paper_regs, _ = load_xgb_bundle(MODELS_DIR / "estimator_paper_xgb.json")
+    h3 = np.ascontiguousarray(history[:, -3:, :])
+    rows = np.column_stack([h3[:, 2, 0], h3[:, 1, 0], h3[:, 0, 0], h3[:, 2, 1], h3[:, 1, 1]])
+    pa_ref = predict_bundle(paper_regs, rows).astype(np.float64)
+    assert report["paper_max_rel_error"] == export._relative_error(
+        run("estimator_paper.onnx", h3), pa_ref)
+
+
+def test_a_window_without_a_plausible_ls_fit_is_left_out_of_the_ls_figures(monkeypatch):
+    """A held-out window that is not finite (a diverged run's) counts among the windows, not
+    among the plausible ones: the check still runs on the others, and the all-windows figure
+    says that one was not finite."""
+    import numpy as np
+
+    from cosim.estimators import export
+
+    real_windows, real_kalman = export.parity_windows, export.kalman_model
+
+    def with_a_dead_window(*args):
+        history = real_windows(*args)
+        history[0, -5:, 0] = np.nan
+        return history
+
+    monkeypatch.setattr(export, "kalman_model",
+                        lambda seed=0: (real_kalman(seed, runs=1, blocks=5)[0], 0.0))
+    monkeypatch.setattr(export, "parity_windows", real_windows)
+    _, clean = export.build_all(MODELS_DIR, n_windows=20, seed=1)
+    monkeypatch.setattr(export, "parity_windows", with_a_dead_window)
+    _, report = export.build_all(MODELS_DIR, n_windows=20, seed=1)
+    assert report["windows"] == 20
+    assert clean["plausible_windows"] == 20 and report["plausible_windows"] == 19
+    assert np.isfinite(report["ls_max_rel_error"]) and report["ls_max_rel_error"] <= 1e-4
+    assert not np.isfinite(report["ls_max_rel_error_all_windows"])
