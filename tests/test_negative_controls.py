@@ -401,7 +401,6 @@ def test_a_window_without_a_plausible_ls_fit_is_left_out_of_the_ls_figures(monke
 
     monkeypatch.setattr(export, "kalman_model",
                         lambda seed=0: (real_kalman(seed, runs=1, blocks=5)[0], 0.0))
-    monkeypatch.setattr(export, "parity_windows", real_windows)
     _, clean = export.build_all(MODELS_DIR, n_windows=20, seed=1)
     monkeypatch.setattr(export, "parity_windows", with_a_dead_window)
     _, report = export.build_all(MODELS_DIR, n_windows=20, seed=1)
