@@ -108,15 +108,22 @@ def test_a_wrong_onnx_graph_fails_parity_and_nothing_is_written(tmp_path, monkey
     assert list(out.iterdir()) == []
 
 
-def test_bundles_of_the_wrong_kind_are_refused_before_any_graph_is_built(tmp_path, capsys):
-    """The study's bundle where the hybrid one belongs (and the other way round): refused by
-    name, nothing written."""
+@pytest.mark.parametrize("paper_from, hybrid_from", [
+    ("estimator_hybrid_xgb.json", "estimator_paper_xgb.json"),  # the two swapped
+    ("estimator_paper_xgb.json", "estimator_paper_xgb.json"),  # the study's in both places
+    ("estimator_hybrid_xgb.json", "estimator_hybrid_xgb.json"),  # the hybrid in both places
+])
+def test_bundles_of_the_wrong_kind_are_refused_before_any_graph_is_built(tmp_path, capsys,
+                                                                         paper_from,
+                                                                         hybrid_from):
+    """A bundle of the other kind in either place (or both): refused by name, nothing
+    written."""
     import shutil
 
     models = tmp_path / "models"
     models.mkdir()
-    shutil.copy(MODELS_DIR / "estimator_paper_xgb.json", models / "estimator_hybrid_xgb.json")
-    shutil.copy(MODELS_DIR / "estimator_hybrid_xgb.json", models / "estimator_paper_xgb.json")
+    shutil.copy(MODELS_DIR / paper_from, models / "estimator_paper_xgb.json")
+    shutil.copy(MODELS_DIR / hybrid_from, models / "estimator_hybrid_xgb.json")
     out = tmp_path / "out"
     out.mkdir()
     code = main(["export", "onnx", "--models", str(models), "--out", str(out), "--windows", "20"])
@@ -408,3 +415,21 @@ def test_a_window_without_a_plausible_ls_fit_is_left_out_of_the_ls_figures(monke
     assert clean["plausible_windows"] == 20 and report["plausible_windows"] == 19
     assert np.isfinite(report["ls_max_rel_error"]) and report["ls_max_rel_error"] <= 1e-4
     assert not np.isfinite(report["ls_max_rel_error_all_windows"])
+
+
+def test_a_training_report_that_chose_the_hybrid_makes_it_the_default_file(tmp_path,
+                                                                          monkeypatch):
+    import json
+    import shutil
+
+    from cosim.estimators import export
+
+    for name in ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json"):
+        shutil.copy(MODELS_DIR / name, tmp_path / name)
+    (tmp_path / "estimator_training.json").write_text(json.dumps({"default_estimator": "hybrid"}))
+    real = export.kalman_model
+    monkeypatch.setattr(export, "kalman_model", lambda seed=0: (real(seed, runs=1, blocks=5)[0],
+                                                                0.0))
+    models, report = export.build_all(tmp_path, n_windows=20, seed=0)
+    assert report["default"] == "hybrid"
+    assert models["estimator.onnx"] is models["estimator_xgb.onnx"]
