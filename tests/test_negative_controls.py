@@ -433,3 +433,21 @@ def test_a_training_report_that_chose_the_hybrid_makes_it_the_default_file(tmp_p
     models, report = export.build_all(tmp_path, n_windows=20, seed=0)
     assert report["default"] == "hybrid"
     assert models["estimator.onnx"] is models["estimator_xgb.onnx"]
+
+
+def test_an_error_exactly_at_its_limit_passes(shipped_export, monkeypatch):
+    """The limits are inclusive: with each limit set to the figure the export measures (LS and
+    hybrid share theirs: the larger of the two), the same export passes."""
+    from cosim.estimators import export
+
+    measured = shipped_export.report
+    real = export.kalman_model
+    monkeypatch.setattr(export, "PARITY_RTOL", max(measured["ls_max_rel_error"],
+                                                   measured["hybrid_max_rel_error"]))
+    monkeypatch.setattr(export, "PAPER_RTOL", measured["paper_max_rel_error"])
+    monkeypatch.setattr(export, "kalman_model",
+                        lambda seed=0: (real(seed, runs=1, blocks=5)[0], export.KALMAN_RTOL))
+    _, report = export.build_all(MODELS_DIR, n_windows=200, seed=1)
+    for key in ("ls_max_rel_error", "hybrid_max_rel_error", "paper_max_rel_error"):
+        assert report[key] == measured[key], key
+    assert report["kalman_max_rel_error"] == export.KALMAN_RTOL
