@@ -343,11 +343,11 @@ def test_two_wrong_graphs_are_both_named_in_one_refusal(tmp_path, monkeypatch, c
     assert list(out.iterdir()) == []
 
 
-def test_the_parity_report_is_the_errors_it_names_on_the_windows_it_names(shipped_export):
-    """Each figure of the report recomputed here from the exported graphs, the native models
-    and the same held-out windows: the plausible windows (positive, finite LS gain), the LS
-    and hybrid errors on them (scale floor |G0|) and on all windows, the study's graph's error
-    on the last three rows (no floor)."""
+def _recomputed_report(models, history) -> dict:
+    """The parity report's figures recomputed from the exported graphs and the native models
+    on ``history``: the plausible windows (positive, finite LS gain), the LS and hybrid errors
+    on them (scale floor |G0|) and on all windows, the study's graph's error on the last three
+    rows (no floor)."""
     import json
 
     import numpy as np
@@ -356,10 +356,8 @@ def test_the_parity_report_is_the_errors_it_names_on_the_windows_it_names(shippe
     from cosim.estimators.runtime import (hybrid_correction, load_xgb_bundle, ls_fit_windows,
                                           predict_bundle, predict_windows)
 
-    models, report = shipped_export.models, shipped_export.report
     doc = json.loads((MODELS_DIR / "estimator_hybrid_xgb.json").read_text())
-    t_s, noise, length = doc["sample_time_s"], doc["noise_std_um"], doc["window_length"]
-    history = export.parity_windows(200, 1, length, t_s, noise)
+    t_s, noise = doc["sample_time_s"], doc["noise_std_um"]
 
     def run(name, h):
         return export._session(models[name]).run(["params"], {"history": h})[0].astype(
@@ -368,27 +366,64 @@ def test_the_parity_report_is_the_errors_it_names_on_the_windows_it_names(shippe
     ls_ref, _ = ls_fit_windows(history, t_s, noise)
     plausible = (ls_ref[:, 3] > 0) & np.all(np.isfinite(ls_ref), axis=1)
     floor = export._scale_floor()
-    assert report["windows"] == 200
-    assert report["plausible_windows"] == int(plausible.sum())
-    ls_out = run("estimator_ls.onnx", history)
-    assert report["ls_max_rel_error"] == export._relative_error(ls_out[plausible],
-                                                                ls_ref[plausible], floor)
-    assert report["ls_max_rel_error_all_windows"] == export._relative_error(ls_out, ls_ref,
-                                                                            floor)
     _, hybrid_regs, hybrid_doc = load_xgb_bundle(MODELS_DIR / "estimator_hybrid_xgb.json")
     hy_ref = predict_windows("hybrid", hybrid_regs, history, t_s, noise,
                              **hybrid_correction(hybrid_doc))
-    hy_out = run("estimator_xgb.onnx", history)
-    assert report["hybrid_max_rel_error"] == export._relative_error(hy_out[plausible],
-                                                                    hy_ref[plausible], floor)
-    assert report["hybrid_max_rel_error_all_windows"] == export._relative_error(hy_out, hy_ref,
-                                                                                floor)
     _, paper_regs, _ = load_xgb_bundle(MODELS_DIR / "estimator_paper_xgb.json")
     h3 = np.ascontiguousarray(history[:, -3:, :])
     rows = np.column_stack([h3[:, 2, 0], h3[:, 1, 0], h3[:, 0, 0], h3[:, 2, 1], h3[:, 1, 1]])
-    pa_ref = predict_bundle(paper_regs, rows).astype(np.float64)
-    assert report["paper_max_rel_error"] == export._relative_error(
-        run("estimator_paper.onnx", h3), pa_ref)
+    figures = {"windows": history.shape[0], "plausible_windows": int(plausible.sum()),
+               "paper_max_rel_error": export._relative_error(
+                   run("estimator_paper.onnx", h3), predict_bundle(paper_regs, rows).astype(
+                       np.float64))}
+    for key, graph, ref in (("ls", "estimator_ls.onnx", ls_ref),
+                            ("hybrid", "estimator_xgb.onnx", hy_ref)):
+        out = run(graph, history)
+        figures[f"{key}_max_rel_error"] = export._relative_error(out[plausible], ref[plausible],
+                                                                 floor)
+        figures[f"{key}_max_rel_error_all_windows"] = export._relative_error(out, ref, floor)
+    return figures
+
+
+def _held_out_args(n_windows: int, seed: int) -> tuple:
+    import json
+
+    doc = json.loads((MODELS_DIR / "estimator_hybrid_xgb.json").read_text())
+    return n_windows, seed, doc["window_length"], doc["sample_time_s"], doc["noise_std_um"]
+
+
+def test_the_parity_report_is_the_errors_it_names_on_the_windows_it_names(shipped_export):
+    from cosim.estimators import export
+
+    report = shipped_export.report
+    expected = _recomputed_report(shipped_export.models, export.parity_windows(
+        *_held_out_args(200, 1)))
+    assert {key: report[key] for key in expected} == expected
+
+
+def test_implausible_and_weakly_scaled_windows_count_as_the_report_says(monkeypatch):
+    """Held-out windows the population never gives, each where a rule of the report decides:
+    y negated (LS gain < 0: not plausible), y = 0 (gain exactly 0: not plausible), v x 1000
+    (gain 0.18 > 0: plausible, and an estimate far below |G0|, where the scale floor sets the
+    relative error)."""
+    from cosim.estimators import export
+
+    real_windows, real_kalman = export.parity_windows, export.kalman_model
+
+    def with_odd_windows(*args):
+        history = real_windows(*args)
+        history[1, :, 0] *= -1.0
+        history[2, :, 1] *= 1e3
+        history[3, :, 0] = 0.0
+        return history
+
+    monkeypatch.setattr(export, "parity_windows", with_odd_windows)
+    monkeypatch.setattr(export, "kalman_model",
+                        lambda seed=0: (real_kalman(seed, runs=1, blocks=5)[0], 0.0))
+    models, report = export.build_all(MODELS_DIR, n_windows=20, seed=1)
+    expected = _recomputed_report(models, with_odd_windows(*_held_out_args(20, 1)))
+    assert expected["plausible_windows"] == 18
+    assert {key: report[key] for key in expected} == expected
 
 
 def test_a_window_without_a_plausible_ls_fit_is_left_out_of_the_ls_figures(monkeypatch):
