@@ -427,6 +427,14 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("fmu_gate", "x__remove_written*", "missing_ok=False", "the child was just listed: it exists"),
     # ONNX export
     ("onnx_export", "x__default_kind*", 'read_text(encoding="UTF-8")', "the same codec"),
+    ("onnx_export", "x_build_all*", ".astype(None)",
+     "numpy's default dtype: astype(None) is astype(float64)"),
+    ("onnx_export", "x_build_all*", ".run(None, {",
+     "the LS, hybrid and study graphs have one output, params: the first of all outputs is it"),
+    ("onnx_export", "x_build_all*", "convert_tree_models(",
+     "the declared input width of a converted tree model is not carried into the combined "
+     "graph (only its tree nodes are): the exported files are the same, byte for byte (held "
+     "by the shipped-artifacts test)"),
     ("onnx_export", "x__default_kind*", "read_text(encoding=None)",
      "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
     # writers
