@@ -70,6 +70,19 @@ def test_fmpy_validation_refuses_a_schema_invalid_fmu_and_passes_the_intact_one(
 # ONNX parity
 
 
+def _refused_export(tmp_path, capsys, models_dir=MODELS_DIR, windows="200") -> str:
+    """Run ``cosim export onnx`` into an empty folder; it must exit 2 with no traceback and
+    write nothing.  Returns what it printed on stderr."""
+    out = tmp_path / "out"
+    out.mkdir()
+    code = main(["export", "onnx", "--models", str(models_dir), "--out", str(out),
+                 "--windows", windows])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert "Traceback" not in err and list(out.iterdir()) == []
+    return err
+
+
 def _wrong_sample_time(builder):
     def build(window_length, sample_time_s, *args, **kwargs):
         return builder(window_length, sample_time_s * 1.01, *args, **kwargs)
@@ -93,19 +106,12 @@ def test_a_wrong_onnx_graph_fails_parity_and_nothing_is_written(tmp_path, monkey
     from cosim.estimators import graphs
 
     monkeypatch.setattr(graphs, builder, wrong(getattr(graphs, builder)))
-    out = tmp_path / "out"
-    out.mkdir()
-    code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
-                 "--windows", "200"])
-    err = capsys.readouterr().err
-    assert code == 2, err
+    err = _refused_export(tmp_path, capsys)
     limit = {"LS": "0.0001", "hybrid": "0.0001", "paper": "2e-06"}[failing]
     # only the wrong graph is named, with its error and its limit
     assert re.search(rf"{re.escape(str(MODELS_DIR))}: ONNX parity check failed \(relative "
                      rf"error\): {failing} [0-9.]+(e[-+]\d+)? > {limit}$",
                      err, re.MULTILINE), err
-    assert "Traceback" not in err
-    assert list(out.iterdir()) == []
 
 
 @pytest.mark.parametrize("paper_from, hybrid_from", [
@@ -124,15 +130,10 @@ def test_bundles_of_the_wrong_kind_are_refused_before_any_graph_is_built(tmp_pat
     models.mkdir()
     shutil.copy(MODELS_DIR / paper_from, models / "estimator_paper_xgb.json")
     shutil.copy(MODELS_DIR / hybrid_from, models / "estimator_hybrid_xgb.json")
-    out = tmp_path / "out"
-    out.mkdir()
-    code = main(["export", "onnx", "--models", str(models), "--out", str(out), "--windows", "20"])
-    err = capsys.readouterr().err
-    assert code == 2
+    err = _refused_export(tmp_path, capsys, models, windows="20")
     assert (f"{models}: bundles of the wrong kind (expected 'paper' and 'hybrid'; run cosim "
             "train)") in err
-    assert "converting the trees" not in err and "Traceback" not in err
-    assert list(out.iterdir()) == []
+    assert "converting the trees" not in err
 
 
 def test_the_intact_graphs_pass_the_same_parity_check(shipped_export):
@@ -199,14 +200,8 @@ def test_a_kalman_parity_failure_is_refused_and_nothing_is_written(tmp_path, mon
     real = export.kalman_model
     monkeypatch.setattr(export, "kalman_model", lambda seed=0: (real(seed, runs=1, blocks=5)[0],
                                                                 2e-5))
-    out = tmp_path / "out"
-    out.mkdir()
-    code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
-                 "--windows", "200"])
-    err = capsys.readouterr().err
-    assert code == 2
+    err = _refused_export(tmp_path, capsys)
     assert f"{MODELS_DIR}: ONNX parity check failed (relative error): Kalman 2e-05 > 1e-05" in err
-    assert "Traceback" not in err and list(out.iterdir()) == []
 
 
 def test_the_parity_report_holds_every_figure_within_its_limit(shipped_export):
@@ -331,16 +326,10 @@ def test_two_wrong_graphs_are_both_named_in_one_refusal(tmp_path, monkeypatch, c
 
     for builder in ("build_ls_graph", "build_hybrid_graph"):
         monkeypatch.setattr(graphs, builder, _wrong_sample_time(getattr(graphs, builder)))
-    out = tmp_path / "out"
-    out.mkdir()
-    code = main(["export", "onnx", "--models", str(MODELS_DIR), "--out", str(out),
-                 "--windows", "200"])
-    err = capsys.readouterr().err
-    assert code == 2
+    err = _refused_export(tmp_path, capsys)
     number = r"[0-9.]+(e[-+]\d+)?"
     assert re.search(rf"ONNX parity check failed \(relative error\): LS {number} > 0\.0001; "
                      rf"hybrid {number} > 0\.0001$", err, re.MULTILINE), err
-    assert list(out.iterdir()) == []
 
 
 def _recomputed_report(models, history) -> dict:
