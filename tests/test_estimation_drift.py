@@ -200,8 +200,9 @@ def test_an_estimator_built_for_another_sample_time_is_refused():
 # The guard
 
 
-def guard_with_data(truth, steps=600, seed=0):
-    guard = ModelGuard(G0, KP, KI, T)
+def guard_with_data(truth, settings=None, steps=600, seed=0):
+    """A guard (default settings unless given) fed 600 open-loop rows of ``truth``."""
+    guard = ModelGuard(G0, KP, KI, T, settings)
     rng = np.random.default_rng(seed)
     v = np.repeat(rng.uniform(0.5, 2.0, steps // 50 + 1), 50)[:steps]
     for y_um, v_volt in zip(*open_loop_rows(truth, v).T):
@@ -543,39 +544,30 @@ def test_the_precompensated_sine_keeps_within_one_percent_of_cs_on_a_redraw_seed
     assert me.metrics["rmse_steady_um"] <= 0.01 * cs
 
 
-def _guard_fed(truth, settings, steps=600, seed=0):
-    guard = ModelGuard(G0, KP, KI, T, settings)
-    rng = np.random.default_rng(seed)
-    v = np.repeat(rng.uniform(0.5, 2.0, steps // 50 + 1), 50)[:steps]
-    for y_um, v_volt in zip(*open_loop_rows(truth, v).T):
-        guard.observe(float(y_um), float(v_volt))
-    return guard
-
-
 def test_the_physical_guards_optional_nugap_bound_holds_at_the_candidates_own_gap():
     """``max_nugap`` on the physical guard: the candidate it would accept passes a bound just
     above its nu-gap to G0 (computed here by the exact routine) and is refused, as "nugap",
     just below; the accepted model is the one the guard without the bound accepts."""
     truth = scaled(G0, b=1.05)
-    free = _guard_fed(truth, GuardSettings())
+    free = guard_with_data(truth, GuardSettings())
     candidate = free.accept(truth)
     assert candidate is not None and free.accepted_count == 1
     gap = float(nugap(candidate.tf(), G0.tf()))
     assert gap > 0.01
-    above = _guard_fed(truth, GuardSettings(max_nugap=gap * 1.001))
+    above = guard_with_data(truth, GuardSettings(max_nugap=gap * 1.001))
     bounded = above.accept(truth)
     assert bounded is not None
     np.testing.assert_allclose([bounded.b1, bounded.b0, bounded.a1, bounded.a0],
                                [candidate.b1, candidate.b0, candidate.a1, candidate.a0],
                                rtol=1e-12)
-    below = _guard_fed(truth, GuardSettings(max_nugap=gap * 0.999))
+    below = guard_with_data(truth, GuardSettings(max_nugap=gap * 0.999))
     assert below.accept(truth) is None
     assert below.refusals["nugap"] == 1 and below.rejected_count == 1
 
 
 def test_the_guard_counts_what_it_accepts_and_what_it_passes_on():
     truth = scaled(G0, b=1.05)
-    guard = _guard_fed(truth, GuardSettings())
+    guard = guard_with_data(truth, GuardSettings())
     accepted = guard.accept(truth)
     assert accepted is not None and accepted.name == truth.name
     assert guard.accepted_count == 1 and guard.rejected_count == 0
@@ -588,5 +580,5 @@ def test_the_guard_counts_what_it_accepts_and_what_it_passes_on():
 
 def test_a_candidate_whose_bank_is_unstable_on_the_model_in_use_is_refused_as_bank():
     slow = PlantModel("slow", G0.b1, G0.b0, G0.a1, G0.a0 * 0.3)
-    guard = _guard_fed(slow, GuardSettings(envelope_factor=4.0, step_max_log=2.0))
+    guard = guard_with_data(slow, GuardSettings(envelope_factor=4.0, step_max_log=2.0))
     assert guard.check(slow) == (None, "bank")

@@ -44,8 +44,8 @@ __all__ = [
     "MAX_WINDOW_LENGTH", "NominalEstimator", "OnnxEstimator", "OnnxEstimatorFile",
     "PAPER_JSON", "PAPER_ONNX", "RIDGE_PER_ROW", "RlsEstimator", "XGB_ONNX", "XgbEstimator",
     "arx_to_params", "estimator_file_facts", "hybrid_correction", "hybrid_features",
-    "load_onnx_estimator", "load_xgb_bundle", "loop_session_options", "with_noise_constant", "ls_fit_windows", "make_estimator",
-    "predict_bundle", "predict_windows", "recursive_arx",
+    "load_onnx_estimator", "load_xgb_bundle", "loop_session_options", "ls_fit_windows",
+    "make_estimator", "predict_bundle", "predict_windows", "recursive_arx", "with_noise_constant",
 ]
 
 DEFAULT_ONNX = MODELS_DIR / "estimator.onnx"
