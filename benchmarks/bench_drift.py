@@ -12,11 +12,11 @@ and the oracle, each figure measured here (no timing: this is about tracking).
    part, ``(1 - alpha)`` times the linear plant: Bouc-Wen's incremental gain away from the
    saturation of h), to tell a miss the estimator could close from one no correct model
    closes;
-   and where the M.E. run loses: 0.2 s into the scored span, the estimator's latest estimate
-   and the guard's model in use against the true linear plant, coefficient by coefficient, and
-   how many times better the estimate explains the guard's window (an estimate near the truth
-   that explains the window far better, with a model in use far from it, is a miss of the
-   guard, not of the estimator);
+   and where the M.E. run loses: just before the scored span and 0.2 s into it, the estimator's
+   latest estimate and the guard's model in use against the true linear plant, coefficient by
+   coefficient, and how many times better the estimate explains the guard's window (an
+   estimate near the truth that explains the window far better, with a model in use far from
+   it, is a miss of the guard, not of the estimator);
 3. the study's scenarios as shipped (``scenarios/<input>_cs.toml`` against ``_me_cs`` and, for
    the sines, C.S. + Cpre against ``_me_cs_cpre``), whole-run figures as the study reports
    them and the oracle beside them; target: M.E. + C.S. within 1 % of C.S.; for each one
@@ -126,17 +126,20 @@ def exact_model_rows(doc: dict, plant_kind: str | None):
 
 
 COEFFICIENTS = ("b1", "b0", "a1", "a0")
-SNAPSHOT_AFTER_SCORE_S = 0.2
-"""When the missed cases' estimate is compared with the truth: this long into the scored span
-(the guard's 200-sample window then holds the scored edge, or the ramp's first 0.2 s)."""
+SNAPSHOTS_AFTER_SCORE_S = (-0.005, 0.2)
+"""When the missed cases' estimate is compared with the truth: at the last update before the
+scored span starts (the model the loop enters it with: for the square, before the scored edge
+has moved anything) and 0.2 s into it (the guard's 200-sample window then holds the
+scored edge, or the ramp's first 0.2 s)."""
 
 
 def estimate_error_rows(doc: dict, plant_kind: str | None):
-    """Where each missed case of ``doc`` loses, in its M.E. run, ``SNAPSHOT_AFTER_SCORE_S`` into
-    the scored span: ``(case, estimate errors %, model-in-use errors %, window ratio)``, the
-    errors ``100 (value / true - 1)`` per coefficient against the true linear plant then, the
-    ratio the guard's window equation error of the model in use over that of the estimate (how
-    much better the estimate explains the recent data)."""
+    """Where each missed case of ``doc`` loses, in its M.E. run: for every moment of
+    :data:`SNAPSHOTS_AFTER_SCORE_S`, ``(case, time s, estimate errors %, model-in-use errors %,
+    window ratio)``.  The errors are ``100 (value / true - 1)`` per coefficient against the true
+    linear plant then; the ratio is the guard's window equation error of the model in use over
+    that of the estimate (how much better the estimate explains the recent data), None while
+    the model in use explains the window to within the guard's floor (no evidence either way)."""
     import cosim.loop.runner as runner
     from cosim.drift import load_suite, suite_scenario
     from cosim.estimators.guard import log_coefficients
@@ -146,20 +149,22 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
     rows = []
     for name in doc["summary"]["failures"]:
         plant_name, ref = name.split("/")
-        snapshot_s = suite.references[ref].score_from_s + SNAPSHOT_AFTER_SCORE_S
-        seen = {}
+        moments_s = [suite.references[ref].score_from_s + t for t in SNAPSHOTS_AFTER_SCORE_S]
+        seen = []
 
-        def make(s, nominal, plant=None, seen=seen, snapshot_s=snapshot_s):
+        def make(s, nominal, plant=None, seen=seen, moments_s=moments_s):
             estimator, guard = original(s, nominal, plant)
             accept = guard.accept
 
             def recording_accept(model):
-                if not seen and plant.time_s >= snapshot_s:
+                if len(seen) < len(moments_s) and plant.time_s >= moments_s[len(seen)]:
                     gram = guard._window_gram()  # noqa: SLF001 - the guard's own evidence
                     c_used = guard._model_in_use()[2]  # noqa: SLF001
-                    seen.update(estimate=model, in_use=guard.last_good, truth=plant.true_model(),
-                                ratio=float(c_used @ gram @ c_used)
-                                / guard._error(gram, log_coefficients(model)))  # noqa: SLF001
+                    error_in_use = float(c_used @ gram @ c_used)
+                    error_estimate = guard._error(gram, log_coefficients(model))  # noqa: SLF001
+                    ratio = (error_in_use / error_estimate if error_in_use > guard._floor  # noqa: SLF001
+                             else None)
+                    seen.append((plant.time_s, model, guard.last_good, plant.true_model(), ratio))
                 return accept(model)
             guard.accept = recording_accept
             return estimator, guard
@@ -169,9 +174,10 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
         finally:
             runner.make_estimator_and_guard = original
 
-        def errors(model, truth=seen["truth"]):
-            return [100.0 * (getattr(model, c) / getattr(truth, c) - 1.0) for c in COEFFICIENTS]
-        rows.append((name, errors(seen["estimate"]), errors(seen["in_use"]), seen["ratio"]))
+        for time_s, estimate, in_use, truth, ratio in seen:
+            def errors(model, truth=truth):
+                return [100.0 * (getattr(model, c) / getattr(truth, c) - 1.0) for c in COEFFICIENTS]
+            rows.append((name, time_s, errors(estimate), errors(in_use), ratio))
     return rows
 
 
@@ -246,16 +252,17 @@ def main(argv=None) -> int:
             eff = "—" if effective is None else f"{effective:.4g}"
             print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {eff} | "
                   f"{max(cs, oracle) * 1.02:.4g} |")
-        print(f"\nwhere each missed case loses: its M.E. run {SNAPSHOT_AFTER_SCORE_S:g} s into the "
-              "scored span, the estimator's latest estimate and the guard's model in use "
-              "against the true linear plant (% per coefficient), and how many times better "
-              "the estimate explains the guard's window than the model in use does:\n")
-        print("| case | " + " | ".join(f"estimate {c}" for c in COEFFICIENTS) + " | "
+        print("\nwhere each missed case loses, in its M.E. run just before the scored span and "
+              f"{SNAPSHOTS_AFTER_SCORE_S[1]:g} s into it: the estimator's latest estimate and the "
+              "guard's model in use against the true linear plant (% per coefficient), and how "
+              "many times better the estimate explains the guard's window than the model in use "
+              "does (— while the model in use explains it within the guard's floor):\n")
+        print("| case | t (s) | " + " | ".join(f"estimate {c}" for c in COEFFICIENTS) + " | "
               + " | ".join(f"in use {c}" for c in COEFFICIENTS) + " | window error, in use / estimate |")
-        print("|---|" + "---|" * (2 * len(COEFFICIENTS) + 1))
-        for name, estimate, in_use, ratio in estimate_error_rows(doc, args.plant):
-            print(f"| {name} | " + " | ".join(f"{e:+.1f} %" for e in estimate + in_use)
-                  + f" | {ratio:.3g} |")
+        print("|---|---|" + "---|" * (2 * len(COEFFICIENTS) + 1))
+        for name, time_s, estimate, in_use, ratio in estimate_error_rows(doc, args.plant):
+            print(f"| {name} | {time_s:.2f} | " + " | ".join(f"{e:+.1f} %" for e in estimate + in_use)
+                  + f" | {'—' if ratio is None else f'{ratio:.3g}'} |")
     if not args.skip_study:
         print("\nthe study's scenarios as shipped (whole-run figures; square: overshoot % of the "
               "first edge, others RMSE um):\n")
