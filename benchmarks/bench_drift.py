@@ -133,16 +133,30 @@ has moved anything) and 0.2 s into it (the guard's 200-sample window then holds 
 scored edge, or the ramp's first 0.2 s)."""
 
 
+def _window_ratio(guard, model) -> float | None:
+    """The guard's window equation error of its model in use over that of ``model``; None for
+    a guard without a data window, an unphysical ``model``, or a model in use that explains
+    the window within the guard's floor (no evidence either way)."""
+    x = guard._physical(model) if hasattr(guard, "_window_gram") else None  # noqa: SLF001
+    if x is None:
+        return None
+    gram = guard._window_gram()  # noqa: SLF001 - the guard's own evidence
+    c_used = guard._model_in_use()[2]  # noqa: SLF001
+    error_in_use = float(c_used @ gram @ c_used)
+    if not error_in_use > guard._floor:  # noqa: SLF001
+        return None
+    return error_in_use / guard._error(gram, x)  # noqa: SLF001
+
+
 def estimate_error_rows(doc: dict, plant_kind: str | None):
     """Where each missed case of ``doc`` loses, in its M.E. run: for every moment of
     :data:`SNAPSHOTS_AFTER_SCORE_S`, ``(case, time s, estimate errors %, model-in-use errors %,
     window ratio)``.  The errors are ``100 (value / true - 1)`` per coefficient against the true
     linear plant then; the ratio is the guard's window equation error of the model in use over
-    that of the estimate (how much better the estimate explains the recent data), None while
-    the model in use explains the window to within the guard's floor (no evidence either way)."""
+    that of the estimate (how much better the estimate explains the recent data; see
+    :func:`_window_ratio`)."""
     import cosim.loop.runner as runner
     from cosim.drift import load_suite, suite_scenario
-    from cosim.estimators.guard import log_coefficients
 
     suite = load_suite()
     original = runner.make_estimator_and_guard
@@ -158,13 +172,8 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
 
             def recording_accept(model):
                 if len(seen) < len(moments_s) and plant.time_s >= moments_s[len(seen)]:
-                    gram = guard._window_gram()  # noqa: SLF001 - the guard's own evidence
-                    c_used = guard._model_in_use()[2]  # noqa: SLF001
-                    error_in_use = float(c_used @ gram @ c_used)
-                    error_estimate = guard._error(gram, log_coefficients(model))  # noqa: SLF001
-                    ratio = (error_in_use / error_estimate if error_in_use > guard._floor  # noqa: SLF001
-                             else None)
-                    seen.append((plant.time_s, model, guard.last_good, plant.true_model(), ratio))
+                    seen.append((plant.time_s, model, guard.last_good, plant.true_model(),
+                                 _window_ratio(guard, model)))
                 return accept(model)
             guard.accept = recording_accept
             return estimator, guard
