@@ -10,8 +10,8 @@ and the oracle, each figure measured here (no timing: this is about tracking).
 2. on every case missed, what an exact model gives: the true plant handed to the adapted bank
    at every change, no guard in between (for the hysteresis plant also its effective linear
    part, ``(1 - alpha)`` times the linear plant: Bouc-Wen's incremental gain away from the
-   saturation of h), to tell a miss the estimator could close from one no correct model
-   closes;
+   saturation of h), and M.E.'s own estimates with no guard, to tell a miss the estimator
+   could close from one no correct model closes;
    and where the M.E. run loses: just before the scored span and 0.2 s into it, the estimator's
    latest estimate and the guard's model in use against the true linear plant, coefficient by
    coefficient, and how many times better the estimate explains the guard's window (an
@@ -96,8 +96,8 @@ class _EffectiveModel:
 
 
 def exact_model_rows(doc: dict, plant_kind: str | None):
-    """(case, M.E., oracle, exact model unguarded, effective model or None, C.S.) for every
-    missed case of ``doc``."""
+    """(case, M.E., oracle, exact model unguarded, effective model or None, C.S., M.E.'s own
+    estimates unguarded) for every missed case of ``doc``."""
     import cosim.loop.runner as runner
     from cosim.drift import case_scores, load_suite, suite_scenario
 
@@ -110,18 +110,20 @@ def exact_model_rows(doc: dict, plant_kind: str | None):
         scenario = suite_scenario(suite, plant, ref, "oracle", plant_kind=plant_kind)
         figures = []
         alpha = float(suite.plants[plant].get("hysteresis_alpha", 0.0))
-        for gain in (1.0, 1.0 - alpha) if alpha else (1.0,):
+        me_scenario = suite_scenario(suite, plant, ref, "me", plant_kind=plant_kind)
+        runs = [(scenario, 1.0)] + ([(scenario, 1.0 - alpha)] if alpha else []) + [(me_scenario, 1.0)]
+        for run_scenario, gain in runs:
             def make(s, nominal, plant=None, gain=gain):
                 estimator, _guard = original(s, nominal, plant)
                 return (estimator if gain == 1.0 else _EffectiveModel(plant, gain)), _Unguarded()
             runner.make_estimator_and_guard = make
             try:
-                result = runner.simulate(scenario)
+                result = runner.simulate(run_scenario)
             finally:
                 runner.make_estimator_and_guard = original
             figures.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
         rows.append((name, case["me"]["figure"], case["oracle"]["figure"], figures[0],
-                     figures[1] if len(figures) > 1 else None, case["cs"]["figure"]))
+                     figures[1] if alpha else None, case["cs"]["figure"], figures[-1]))
     return rows
 
 
@@ -255,12 +257,13 @@ def main(argv=None) -> int:
         print("\nthe missed cases with an exact model (the true plant handed to the adapted bank "
               "at every change, no guard):\n")
         print("| case | C.S. | M.E. + C.S. | oracle (guarded) | exact model, unguarded | "
-              "effective model (1 - alpha) G, unguarded | limit (worse of C.S. and oracle + 2 %) |")
-        print("|---|---|---|---|---|---|---|")
-        for name, me, oracle, exact, effective, cs in exact_model_rows(doc, args.plant):
+              "effective model (1 - alpha) G, unguarded | M.E.'s own estimates, unguarded | "
+              "limit (worse of C.S. and oracle + 2 %) |")
+        print("|---|---|---|---|---|---|---|---|")
+        for name, me, oracle, exact, effective, cs, me_unguarded in exact_model_rows(doc, args.plant):
             eff = "—" if effective is None else f"{effective:.4g}"
             print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {eff} | "
-                  f"{max(cs, oracle) * 1.02:.4g} |")
+                  f"{me_unguarded:.4g} | {max(cs, oracle) * 1.02:.4g} |")
         print("\nwhere each missed case loses, in its M.E. run just before the scored span and "
               f"{SNAPSHOTS_AFTER_SCORE_S[1]:g} s into it: the estimator's latest estimate and the "
               "guard's model in use against the true linear plant (% per coefficient), and how "
