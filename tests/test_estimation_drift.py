@@ -396,6 +396,25 @@ def worst_update(scenario, result):
     return worst
 
 
+@pytest.mark.xfail(strict=True, raises=AssertionError,
+                   reason="known gap, docs/estimators.md: on a ramp the default "
+                   "estimator walks the model in use along what the ramp does not inform, and "
+                   "the guard's projected steps follow it beyond the bank's margin")
+def test_the_default_estimator_gets_no_model_beyond_the_margin_on_the_studys_ramp():
+    """The faulty-estimator measure applied to the default estimator itself on the study's
+    ramp 20 um/s: measured, at 3.53 s the model in use is at nu-gap 0.178 from the true plant
+    (b0 and a0 x0.58, a1 x0.67, b1 x0.94: the DC gain kept), beyond the bank's margin 0.157.
+    Strict: the day the guard holds this, the test fails until the marker and the docs go."""
+    from cosim.loop.scenario import load_scenario
+    from cosim.paths import SCENARIOS_DIR
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "ramp20_me_cs.toml"),
+                              {"plant.kind": "lti"})
+    result = runner.simulate(scenario)
+    assert result.complete
+    assert worst_update(scenario, result) <= 1e-3, "an update got a model beyond the margin"
+
+
 @pytest.mark.parametrize("fault", ["bias", "pole_bias", "garbage"])
 def test_a_faulty_estimator_on_the_nominal_plant_changes_nothing_that_matters(fault, monkeypatch):
     """On the study's plants the truth is G0 within 3 %: a biased estimator must leave the loop
