@@ -346,6 +346,12 @@ def run_faulty(plant_case, ref, fault_name, monkeypatch, guarded=True):
     return scenario, result
 
 
+def _model_columns_and_updates(ts):
+    """The model in use's (p1, p2, z, k) columns and the samples where it changed."""
+    cols = np.column_stack([ts[c] for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")])
+    return cols, np.flatnonzero(np.any(np.diff(cols, axis=0) != 0, axis=1)) + 1
+
+
 def _model_at(ts, i):
     return PlantModel.from_poles_zero_gain(ts["p1_rad_s"][i], ts["p2_rad_s"][i], ts["z_rad_s"][i],
                                            ts["k"][i])
@@ -383,8 +389,7 @@ def worst_update(scenario, result):
 
     b_min = guard_threshold()
     ts = result.timeseries
-    cols = np.column_stack([ts[c] for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")])
-    changes = np.flatnonzero(np.any(np.diff(cols, axis=0) != 0, axis=1)) + 1
+    cols, changes = _model_columns_and_updates(ts)
     worst = -1.0
     for i in changes:
         if not (np.all(np.isfinite(cols[i])) and np.all(np.isfinite(cols[i - 1]))):
@@ -394,6 +399,31 @@ def worst_update(scenario, result):
         after = nugap(_model_at(ts, i).tf(), truth.tf())
         worst = max(worst, after - max(b_min, before))
     return worst
+
+
+def _largest_b1_error_over_updates(scenario, result) -> float:
+    """Largest ``|log(b1 / true b1)|`` of the model in use at the updates of ``result``."""
+    ts = result.timeseries
+    cols, changes = _model_columns_and_updates(ts)
+    finite = [i for i in changes if np.all(np.isfinite(cols[i]))]
+    assert finite, "no update to measure"
+    return max(abs(math.log(_model_at(ts, i).b1 / _truth_at(scenario, ts, i).b1)) for i in finite)
+
+
+@pytest.mark.parametrize("name", ["ramp20_me_cs", "ramp50_me_cs"])
+def test_on_the_studys_ramps_the_guard_keeps_b1_which_alone_sets_kp(name):
+    """A ramp leaves b1 (the high-frequency gain, which alone sets kp in the adaptation) almost
+    unseen, and the estimate wanders in it.  The guard keeps the model in use's b1 within 15 %
+    of the true plant's at every update (measured 6.1 % and 3.4 %).  A guard that adopts whole
+    estimates fitting the window took it to +74 % and +60 % (docs/estimators.md, the variants
+    table)."""
+    from cosim.loop.scenario import load_scenario
+    from cosim.paths import SCENARIOS_DIR
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{name}.toml"), {"plant.kind": "lti"})
+    result = runner.simulate(scenario)
+    assert result.complete and result.metrics["model_updates"] > 0
+    assert _largest_b1_error_over_updates(scenario, result) <= math.log(1.15)
 
 
 @pytest.mark.xfail(strict=True, raises=AssertionError,
