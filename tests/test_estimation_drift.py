@@ -6,7 +6,9 @@ away from the true plant (nu-gap) by more than a small tolerance, and the loop s
 C.S. within a bound.
 """
 
+import functools
 import math
+import os
 from dataclasses import replace
 
 import numpy as np
@@ -19,8 +21,9 @@ from cosim.estimators import kalman as kf
 from cosim.estimators.guard import GuardSettings, ModelGuard, RecentData, bank_pole_radius
 from cosim.estimators.registry import ESTIMATOR_NAMES, KALMAN_ONNX, REGISTRY, make_estimator
 from cosim.loop import runner
-from cosim.loop.scenario import with_overrides
+from cosim.loop.scenario import load_scenario, with_overrides
 from cosim.loop.supervisor import discrete_arx
+from cosim.paths import SCENARIOS_DIR
 from cosim.plant.data import PlantModel, load_plant_set
 from cosim.plant.interface import PlantConfig
 from cosim.plant.lti import LtiPlant
@@ -401,6 +404,24 @@ def worst_update(scenario, result):
     return worst
 
 
+def _run_study_lti(name: str):
+    """``(scenario, result)`` of the shipped scenario ``name`` on the in-process plant."""
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{name}.toml"), {"plant.kind": "lti"})
+    return scenario, runner.simulate(scenario)
+
+
+@pytest.fixture(scope="session")
+def study_run_lti():
+    """:func:`_run_study_lti`, each scenario run once per test session for the tests that read
+    it (they only read it).  The cache lives in the session, not the module, so that a forked
+    mutant run never sees a result of the unmutated code; in mutmut's stats run every test runs
+    its own, so that each is selected for the mutants it reaches (see ``shipped_export`` in
+    conftest.py)."""
+    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+        return _run_study_lti
+    return functools.lru_cache(maxsize=None)(_run_study_lti)
+
+
 def _largest_b1_error_over_updates(scenario, result) -> float:
     """Largest ``|log(b1 / true b1)|`` of the model in use at the updates of ``result``."""
     ts = result.timeseries
@@ -411,17 +432,13 @@ def _largest_b1_error_over_updates(scenario, result) -> float:
 
 
 @pytest.mark.parametrize("name", ["ramp20_me_cs", "ramp50_me_cs"])
-def test_on_the_studys_ramps_the_guard_keeps_b1_which_alone_sets_kp(name):
+def test_on_the_studys_ramps_the_guard_keeps_b1_which_alone_sets_kp(name, study_run_lti):
     """A ramp leaves b1 (the high-frequency gain, which alone sets kp in the adaptation) almost
     unseen, and the estimate wanders in it.  The guard keeps the model in use's b1 within 15 %
     of the true plant's at every update (measured 6.1 % and 3.4 %).  A guard that adopts whole
     estimates fitting the window took it to +74 % and +60 % (docs/estimators.md, the variants
     table)."""
-    from cosim.loop.scenario import load_scenario
-    from cosim.paths import SCENARIOS_DIR
-
-    scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{name}.toml"), {"plant.kind": "lti"})
-    result = runner.simulate(scenario)
+    scenario, result = study_run_lti(name)
     assert result.complete and result.metrics["model_updates"] > 0
     assert _largest_b1_error_over_updates(scenario, result) <= math.log(1.15)
 
@@ -430,17 +447,12 @@ def test_on_the_studys_ramps_the_guard_keeps_b1_which_alone_sets_kp(name):
                    reason="known gap, docs/estimators.md: on a ramp the default "
                    "estimator walks the model in use along what the ramp does not inform, and "
                    "the guard's projected steps follow it beyond the bank's margin")
-def test_the_default_estimator_gets_no_model_beyond_the_margin_on_the_studys_ramp():
+def test_the_default_estimator_gets_no_model_beyond_the_margin_on_the_studys_ramp(study_run_lti):
     """The faulty-estimator measure applied to the default estimator itself on the study's
     ramp 20 um/s: measured, at 3.53 s the model in use is at nu-gap 0.178 from the true plant
     (b0 and a0 x0.58, a1 x0.67, b1 x0.94: the DC gain kept), beyond the bank's margin 0.157.
     Strict: the day the guard holds this, the test fails until the marker and the docs go."""
-    from cosim.loop.scenario import load_scenario
-    from cosim.paths import SCENARIOS_DIR
-
-    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "ramp20_me_cs.toml"),
-                              {"plant.kind": "lti"})
-    result = runner.simulate(scenario)
+    scenario, result = study_run_lti("ramp20_me_cs")
     assert result.complete
     assert worst_update(scenario, result) <= 1e-3, "an update got a model beyond the margin"
 
@@ -582,9 +594,6 @@ def test_the_newest_rows_are_no_back_door_on_a_plant_that_has_not_changed():
 def test_the_precompensated_sine_keeps_within_one_percent_of_cs_on_a_redraw_seed():
     """Issue 14's target on the seed that missed it most (7, 2 Hz; 3.3 % when the whole window
     had to confirm each redraw): M.E. + C.S. + Cpre steady RMSE <= 1 % of C.S.'s."""
-    from cosim.loop.scenario import load_scenario
-    from cosim.paths import SCENARIOS_DIR
-
     base = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_cs.toml"),
                           {"plant.kind": "lti", "plant.switch_seed": 7, "outputs.plot": False})
     cs = runner.simulate(base).metrics["rmse_steady_um"]
