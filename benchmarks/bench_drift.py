@@ -95,15 +95,27 @@ class _EffectiveModel:
         return PlantModel("effective", m.b1 * self.gain, m.b0 * self.gain, m.a1, m.a0)
 
 
+def simulate_with(scenario, make):
+    """``simulate(scenario)`` with its estimator and guard built by ``make(scenario, nominal,
+    plant, build)`` instead (``build`` is the runner's own builder, to wrap or to ignore); the
+    runner is restored afterwards."""
+    import cosim.loop.runner as runner
+
+    build = runner.make_estimator_and_guard
+    runner.make_estimator_and_guard = lambda s, nominal, plant=None: make(s, nominal, plant, build)
+    try:
+        return runner.simulate(scenario)
+    finally:
+        runner.make_estimator_and_guard = build
+
+
 def exact_model_rows(doc: dict, plant_kind: str | None):
     """(case, M.E., oracle, exact model unguarded, effective model or None, C.S., M.E.'s own
     estimates unguarded) for every missed case of ``doc``."""
-    import cosim.loop.runner as runner
     from cosim.drift import case_scores, load_suite, suite_scenario
 
     suite = load_suite()
     rows = []
-    original = runner.make_estimator_and_guard
     for name in doc["summary"]["failures"]:
         plant, ref = name.split("/")
         case = doc["cases"][name]
@@ -113,14 +125,10 @@ def exact_model_rows(doc: dict, plant_kind: str | None):
         me_scenario = suite_scenario(suite, plant, ref, "me", plant_kind=plant_kind)
         runs = [(scenario, 1.0)] + ([(scenario, 1.0 - alpha)] if alpha else []) + [(me_scenario, 1.0)]
         for run_scenario, gain in runs:
-            def make(s, nominal, plant=None, gain=gain):
-                estimator, _guard = original(s, nominal, plant)
+            def make(s, nominal, plant, build, gain=gain):
+                estimator, _guard = build(s, nominal, plant)
                 return (estimator if gain == 1.0 else _EffectiveModel(plant, gain)), _Unguarded()
-            runner.make_estimator_and_guard = make
-            try:
-                result = runner.simulate(run_scenario)
-            finally:
-                runner.make_estimator_and_guard = original
+            result = simulate_with(run_scenario, make)
             figures.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
         rows.append((name, case["me"]["figure"], case["oracle"]["figure"], figures[0],
                      figures[1] if alpha else None, case["cs"]["figure"], figures[-1]))
@@ -157,19 +165,17 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
     linear plant then; the ratio is the guard's window equation error of the model in use over
     that of the estimate (how much better the estimate explains the recent data; see
     :func:`_window_ratio`)."""
-    import cosim.loop.runner as runner
     from cosim.drift import load_suite, suite_scenario
 
     suite = load_suite()
-    original = runner.make_estimator_and_guard
     rows = []
     for name in doc["summary"]["failures"]:
         plant_name, ref = name.split("/")
         moments_s = [suite.references[ref].score_from_s + t for t in SNAPSHOTS_AFTER_SCORE_S]
         seen = []
 
-        def make(s, nominal, plant=None, seen=seen, moments_s=moments_s):
-            estimator, guard = original(s, nominal, plant)
+        def make(s, nominal, plant, build, seen=seen, moments_s=moments_s):
+            estimator, guard = build(s, nominal, plant)
             accept = guard.accept
 
             def recording_accept(model):
@@ -179,11 +185,7 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
                 return accept(model)
             guard.accept = recording_accept
             return estimator, guard
-        runner.make_estimator_and_guard = make
-        try:
-            runner.simulate(suite_scenario(suite, plant_name, ref, "me", plant_kind=plant_kind))
-        finally:
-            runner.make_estimator_and_guard = original
+        simulate_with(suite_scenario(suite, plant_name, ref, "me", plant_kind=plant_kind), make)
 
         for time_s, estimate, in_use, truth, ratio in seen:
             def errors(model, truth=truth):
@@ -211,7 +213,6 @@ DELAYS_SAMPLES = (0, 10, 20, 50)
 
 def delayed_truth_rows(me_file: str, plant_kind: str | None):
     """Whole-run RMSE of ``me_file`` with the true model adopted D samples late, no guard."""
-    import cosim.loop.runner as runner
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 
@@ -219,16 +220,11 @@ def delayed_truth_rows(me_file: str, plant_kind: str | None):
     if plant_kind is not None:
         over["plant.kind"] = plant_kind
     scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
-    original = runner.make_estimator_and_guard
     figures = []
     for delay in DELAYS_SAMPLES:
-        def make(s, nominal, plant=None, delay=delay):
+        def make(s, nominal, plant, build, delay=delay):  # noqa: ARG001 - the truth, no build
             return _DelayedTruth(plant, delay), _Unguarded()
-        runner.make_estimator_and_guard = make
-        try:
-            figures.append(runner.simulate(scenario).metrics["rmse_um"])
-        finally:
-            runner.make_estimator_and_guard = original
+        figures.append(simulate_with(scenario, make).metrics["rmse_um"])
     return figures
 
 
