@@ -21,7 +21,10 @@ Measures, as medians over ``--repeats`` runs of ``--steps`` steps each (T = 1 ms
    otherwise a seeded stand-in of the study's size (100 trees, 16 leaves, 5 features, 4 targets);
 4. the supervisor's cost per decision against M^SP (SP = 1..5) and HP (10..80);
 5. the drift case of the estimation issue (gain x1.5, 2 Hz sine + Cpre, the shipped default
-   estimator: Kalman, ONNX, and guard), in which the estimates the data support are accepted:
+   estimator: Kalman, ONNX, and guard), in which the estimates the data support are accepted,
+   and the same case without Cpre twice: in the Python loop and with the controller FMU (the
+   Kalman filter, guard, adaptation and supervisor in C, ``cosim run --controller fmu``) in the
+   master, with what an update costs inside the FMU (:func:`fmu_update_costs`):
    its µs per step beside the bare FMU's, the µs per call of each part of the
    accepted-estimate path (:func:`accepted_path_costs`: the guard's check with the model in
    use just changed and unchanged, the adaptation, the predictor rebuild, the Cpre redesign),
@@ -101,8 +104,8 @@ class Loop:
         self.nominal = plant_set.nominal
         kp, ki = load_design_inputs().published_bank()
         self.prefilter = None
-        if config == "me_drift":
-            self._drift(steps, plant_set, kp, ki)
+        if config in ("me_drift", "me_drift_no_cpre", "me_drift_fmu"):
+            self._drift(steps, plant_set, kp, ki, config)
             return
         estimation = config == "me_cs"
         scenario = bench_scenario(steps, estimation, "fixed" if config == "fixed" else "switching")
@@ -121,36 +124,52 @@ class Loop:
         self.plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
         self.steps = steps
 
-    def _drift(self, steps, plant_set, kp, ki):
+    def _drift(self, steps, plant_set, kp, ki, config):
         """The drift case of the estimation issue: gain x1.5, 2 Hz sine + Cpre, the shipped
-        default estimator (Kalman, ONNX) and guard; every estimate the data support is accepted."""
+        default estimator (Kalman, ONNX) and guard; every estimate the data support is accepted.
+        ``me_drift_no_cpre``: the same without Cpre; ``me_drift_fmu``: that one with the
+        controller FMU (estimator, guard, adaptation and supervisor in C) in the master."""
         from cosim.drift import load_suite, suite_scenario
         from cosim.loop.runner import (make_controller, make_estimator_and_guard, make_plant,
                                        make_prefilter, plant_config)
         from cosim.loop.scenario import with_overrides
 
-        scenario = with_overrides(suite_scenario(load_suite(), "gain_x1.5", "sine2", "me"),
-                                  {"duration_s": (steps + 1) * SAMPLE_TIME_S})
+        over = {"duration_s": (steps + 1) * SAMPLE_TIME_S}
+        if config != "me_drift":
+            over["precompensator.enabled"] = False
+        scenario = with_overrides(suite_scenario(load_suite(), "gain_x1.5", "sine2", "me"), over)
         self.scenario = scenario
-        self.controller = make_controller(scenario, self.nominal, kp, ki)
-        self.prefilter = make_prefilter(scenario, self.controller, self.nominal)
+        self.plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
+        self.steps = steps
+        if config == "me_drift_fmu":
+            from cosim.interop.fmu_controller import make_fmu_controller
+
+            self.controller = make_fmu_controller(scenario, 2, kp, ki)
+            self.estimator = self.guard = None
+        else:
+            self.controller = make_controller(scenario, self.nominal, kp, ki)
+            self.prefilter = make_prefilter(scenario, self.controller, self.nominal)
+            self.estimator, self.guard = make_estimator_and_guard(scenario, self.nominal,
+                                                                  self.plant)
         lookahead = self.controller.lookahead_samples
         t_s = np.arange(steps + lookahead) * SAMPLE_TIME_S
         self.reference_um = np.ascontiguousarray(scenario.reference.samples(t_s), dtype=float)
-        self.plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
-        self.estimator, self.guard = make_estimator_and_guard(scenario, self.nominal, self.plant)
-        self.steps = steps
 
     def run(self):
         from cosim.loop.master import run_master
 
         try:
-            return run_master(self.plant, self.controller, self.reference_um,
-                              sample_time_s=SAMPLE_TIME_S, steps=self.steps, model=self.nominal,
-                              estimator=self.estimator, guard=self.guard,
-                              prefilter=self.prefilter, update_period_samples=10)
+            record = run_master(self.plant, self.controller, self.reference_um,
+                                sample_time_s=SAMPLE_TIME_S, steps=self.steps, model=self.nominal,
+                                estimator=self.estimator, guard=self.guard,
+                                prefilter=self.prefilter, update_period_samples=10)
+            if hasattr(self.controller, "write_estimation"):  # M.E. inside the controller FMU
+                self.controller.write_estimation(record, self.nominal)
+            return record
         finally:
             self.plant.close()
+            if hasattr(self.controller, "close"):
+                self.controller.close()
 
 
 def time_master(steps: int, config: str, onnx_path: Path | None, counts: dict | None = None,
@@ -306,6 +325,40 @@ def drift_breakdown(steps: int, repeats: int) -> dict[str, float]:
         for label, ns in spent.items():
             out.setdefault(label, []).append(ns / steps / 1e3)
     return {label: statistics.median(v) for label, v in out.items()}
+
+
+def fmu_update_costs(steps: int, repeats: int) -> dict[str, float]:
+    """What an update costs inside the controller FMU (``me_drift_fmu``): each controller step
+    (set y, ``doStep``, get the outputs) timed in the run (``perf_counter_ns``), its median over
+    the samples of each kind: plain samples (k not a multiple of the update period), update
+    samples whose estimate was not adopted (the Kalman block update and the guard's check), and
+    accepted updates (block, guard, adaptation of the bank, predictor rebuild).  The accepted
+    update less a plain sample bounds guard + adaptation + rebuild from above (it includes the
+    block update).  Medians over the samples of ``repeats`` runs."""
+    tick = time.perf_counter_ns
+    kinds: dict[str, list[float]] = {"plain": [], "update, not adopted": [], "accepted": []}
+    for _ in range(repeats):
+        loop = Loop(steps, "me_drift_fmu", None)
+        command, spent = loop.controller.command, []
+
+        def timed(*args, **kwargs):
+            start = tick()
+            value = command(*args, **kwargs)
+            spent.append(tick() - start)
+            return value
+        loop.controller.command = timed
+        period = loop.controller.update_period_samples
+        record = loop.run()
+        accepted = {k for k, _ in loop.controller.model_changes}
+        if record.model_updates == 0:
+            raise RuntimeError("me_drift_fmu: no model update accepted: nothing to time")
+        for k, ns in enumerate(spent):
+            kind = ("accepted" if k in accepted else
+                    "update, not adopted" if k and k % period == 0 else "plain")
+            kinds[kind].append(ns / 1e3)
+    out = {f"controller FMU step, {kind} (median of {len(v)})": statistics.median(v)
+           for kind, v in kinds.items()}
+    return out
 
 
 def time_bare_fmu(steps: int, cpu_us: list | None = None) -> float:
@@ -568,21 +621,24 @@ def main(argv=None) -> int:
         time_bare_fmu(500)  # warm-up: extraction, page cache
         time_master(500, "me_cs", onnx_path)
         # Interleave the configurations repeat by repeat so that machine noise hits all alike.
-        samples: dict[str, list[float]] = {k: [] for k in ("fmu", "fixed", "cs", "me_cs",
-                                                           "me_drift")}
+        configs = ("fixed", "cs", "me_cs", "me_drift", "me_drift_no_cpre", "me_drift_fmu")
+        samples: dict[str, list[float]] = {k: [] for k in ("fmu",) + configs}
         cpu: dict[str, list[float]] = {k: [] for k in samples}
-        drift_counts: dict = {}
+        counts: dict[str, dict] = {k: {} for k in configs}
+        time_master(500, "me_drift_fmu", onnx_path)  # builds the controller FMU if needed
         for _ in range(args.repeats):
             samples["fmu"].append(time_bare_fmu(args.steps, cpu["fmu"]))
-            for config in ("fixed", "cs", "me_cs", "me_drift"):
+            for config in configs:
                 samples[config].append(time_master(args.steps, config, onnx_path,
-                                                   drift_counts if config == "me_drift" else None,
-                                                   cpu[config]))
+                                                   counts[config], cpu[config]))
+        drift_counts = counts["me_drift"]
         med = {k: statistics.median(v) for k, v in samples.items()}
         med_cpu = {k: statistics.median(v) for k, v in cpu.items()}
         labels = {"fmu": "bare FMU by fmpy (floor)", "fixed": "fixed PI", "cs": "C.S.",
                   "me_cs": "M.E. + C.S. (ONNX LS, nu-gap guard)",
-                  "me_drift": "drift gain x1.5, sine 2 Hz + Cpre, M.E. + C.S. (Kalman, guard)"}
+                  "me_drift": "drift gain x1.5, sine 2 Hz + Cpre, M.E. + C.S. (Kalman, guard)",
+                  "me_drift_no_cpre": "drift gain x1.5, sine 2 Hz, M.E. + C.S. (Kalman, guard)",
+                  "me_drift_fmu": "the same, controller FMU: Kalman, guard, adaptation in C"}
         rows = [[labels[k], f"{med[k]:.1f}", f"{med[k] / med['fmu']:.2f}",
                  f"{SAMPLE_TIME_S * 1e6 / med[k]:.0f}x",
                  f"{min(samples[k]):.1f}-{max(samples[k]):.1f}", f"{med_cpu[k]:.1f}",
@@ -603,6 +659,13 @@ def main(argv=None) -> int:
               f">= {TARGET_REALTIME:g}x: {rt:.0f}x ({'met' if rt >= TARGET_REALTIME else 'MISSED'});"
               f" step <= {TARGET_RATIO:g}x floor: {ratio:.2f}x "
               f"({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
+        for config in ("me_drift_no_cpre", "me_drift_fmu"):
+            rt, ratio = SAMPLE_TIME_S * 1e6 / med[config], med[config] / med["fmu"]
+            print(f"{labels[config]} ({counts[config].get('updates')} model updates accepted, "
+                  f"{counts[config].get('refused')} refused): real time >= {TARGET_REALTIME:g}x:"
+                  f" {rt:.0f}x ({'met' if rt >= TARGET_REALTIME else 'MISSED'}); step <= "
+                  f"{TARGET_RATIO:g}x floor: {ratio:.2f}x "
+                  f"({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
         rt, ratio = SAMPLE_TIME_S * 1e6 / med_cpu["me_drift"], med_cpu["me_drift"] / med_cpu["fmu"]
         print(f"drift case in CPU time: {med_cpu['me_drift']:.1f} us/step = {rt:.0f}x real time "
               f"({'met' if rt >= TARGET_REALTIME else 'MISSED'}), {ratio:.2f}x the bare fmpy "
@@ -619,6 +682,23 @@ def main(argv=None) -> int:
               f"Cpre redesign {path_us + costs['Cpre redesign (prefilter.set_model)']:.1f} us; "
               f"bare fmpy step {med['fmu']:.1f} us, drift loop step {med['me_drift']:.1f} us "
               f"(same run)")
+
+        fmu_costs = fmu_update_costs(args.steps, args.repeats)
+        plain = next(v for k, v in fmu_costs.items() if ", plain" in k)
+        accepted = next(v for k, v in fmu_costs.items() if ", accepted" in k)
+        print_table("an update inside the controller FMU (the drift case without Cpre), µs per "
+                    "controller step (set y, doStep, get outputs), timed in the run",
+                    ["step", "us"], [[k, f"{v:.1f}"] for k, v in fmu_costs.items()])
+        not_adopted = next(v for k, v in fmu_costs.items() if ", update, not adopted" in k)
+        bound = accepted - plain
+        print(f"in C: adaptation + predictor rebuild ~{accepted - not_adopted:.1f} us (an accepted "
+              f"update's step less a refused one's); Kalman block + guard check ~"
+              f"{not_adopted - plain:.1f} us (a refused update's step less a plain one's)")
+        print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an update, "
+              f"in C: at most {bound:.1f} us (an accepted update's step less a plain step, the "
+              f"Kalman block update included) "
+              f"({'met' if bound <= TARGET_PATH_US else 'MISSED'}; bare fmpy step "
+              f"{med['fmu']:.1f} us in this run)")
 
         parts = drift_breakdown(args.steps, args.repeats)
         total = parts["drift-case step (CPU time of this instrumented run)"]

@@ -454,13 +454,60 @@ def test_controller_fmu_in_the_master_equals_the_python_supervisor():
     assert np.max(np.abs(fmu_comp["y_um"] - python["y_um"])) <= 0.01
 
 
-def test_controller_fmu_in_the_master_refuses_estimation():
+MODEL_COLUMNS = ("p1_rad_s", "p2_rad_s", "z_rad_s", "k",
+                 "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
+
+
+@pytest.mark.parametrize("plant_case,ref", [("gain_x1.5", "sine2"), ("poles_complex", "square")])
+def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref):
+    """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
+    cases where estimates are accepted (one with complex poles): the same updates and refusals,
+    the same output, the same model in use and estimates in the record as the Python loop
+    (measured: y within 5e-8 um, model columns within 7e-5 relative)."""
+    from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
-    from cosim.loop.scenario import load_scenario
+    from cosim.loop.scenario import with_overrides
+
+    scenario = with_overrides(suite_scenario(load_suite(), plant_case, ref, "me", plant_kind="lti"),
+                              {"precompensator.enabled": False, "duration_s": 2.5})
+    python, fmu = simulate(scenario), simulate(scenario, controller_kind="fmu")
+    assert python.metrics["model_updates"] >= 3
+    for key in ("model_updates", "rejected_estimates"):
+        assert fmu.metrics[key] == python.metrics[key], key
+    a, b = python.timeseries, fmu.timeseries
+    assert np.max(np.abs(a["y_um"] - b["y_um"])) <= 1e-6
+    np.testing.assert_array_equal(a["controller"], b["controller"])
+    for column in MODEL_COLUMNS:
+        np.testing.assert_array_equal(np.isnan(a[column]), np.isnan(b[column]), err_msg=column)
+        np.testing.assert_allclose(b[column], a[column], rtol=1e-4, err_msg=column)
+    # the model in use did move: the record is not G0 throughout
+    assert np.nanmax(np.abs(np.diff(b["k"]))) > 0.01 * abs(b["k"][0])
+
+
+@pytest.mark.parametrize("override,key", [({"precompensator.enabled": True}, "precompensator"),
+                                          ({"estimation.estimator": "oracle"}, "estimator")])
+def test_controller_fmu_in_the_master_refuses_what_the_c_model_lacks(override, key):
+    from cosim.drift import load_suite, suite_scenario
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import with_overrides
+
+    scenario = with_overrides(suite_scenario(load_suite(), "gain_x1.5", "sine2", "me",
+                                             plant_kind="lti"),
+                              {"precompensator.enabled": False, **override})
+    with pytest.raises(UserError, match=key):
+        simulate(scenario, controller_kind="fmu")
+
+
+def test_controller_fmu_in_the_master_takes_no_estimator_from_outside():
+    from cosim.estimators.runtime import NominalEstimator
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 
-    with pytest.raises(UserError, match="--controller fmu"):
-        simulate(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"), controller_kind="fmu")
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"),
+                              {"plant.kind": "lti", "duration_s": 0.1})
+    with pytest.raises(UserError, match="estimator was given with the controller FMU"):
+        simulate(scenario, controller_kind="fmu", estimator=NominalEstimator())
 
 
 def test_the_controller_fmu_is_a_controller(tmp_path):

@@ -9,8 +9,15 @@ the reference from its parameters, so ``r_future_um`` is not used (the master re
 Under the default coupling the FMU runs without delay compensation (its v(k) is applied over
 [t_k, t_k+1]); with ``coupling = "delayed"`` the scenario's ``delay_compensation`` is the FMU's
 parameter of that name, so the toolchain's master runs the FMU's own compensation.
-The C model has no M.E. here (its estimator needs the master to pass nothing, but the record's
-model columns come from the master's estimator): scenarios with estimation are refused.
+
+M.E. + C.S. runs inside the FMU (the Kalman filter or the windowed least squares, the guard, the
+adaptation and the predictor rebuild, all in C): the master then runs no estimator of its own,
+and the controller keeps what the record needs from the FMU's outputs: the model in use
+(``model.*``, read when ``model_updates`` moves), the estimate handed to the guard every
+``update_period_samples`` samples (``estimate.*``) and the refusal count
+(:meth:`FmuController.write_estimation`).  What the C model does not do (other estimators, the
+pre-compensator, dither; :func:`cosim.interop.controller_fmu.design_from_scenario`) is refused
+naming the key.
 """
 
 from __future__ import annotations
@@ -22,6 +29,9 @@ import numpy as np
 
 from cosim.errors import UserError
 from cosim.files import temp_work_folder
+from cosim.plant.data import PlantModel
+
+COEFFICIENTS = ("b1", "b0", "a1", "a0")
 
 __all__ = [
     "FmuController", "make_fmu_controller",
@@ -41,7 +51,8 @@ class FmuController:
 
     lookahead_samples = 0
 
-    def __init__(self, fmu_path, sample_time_s: float, kp, ki):
+    def __init__(self, fmu_path, sample_time_s: float, kp, ki,
+                 update_period_samples: int | None = None):
         from fmpy import extract, read_model_description
 
         md = read_model_description(str(fmu_path))
@@ -77,6 +88,16 @@ class FmuController:
         self._vr_y = [self._vr["y"]]
         self._vr_v = [self._vr["v"]]
         self._vr_controller = [self._vr["controller"]]
+        # M.E. inside the FMU: the model updates are read with the active PI (one call a step)
+        self.update_period_samples = update_period_samples
+        self._k = 0
+        self._updates = 0
+        self.model_changes: list[tuple[int, PlantModel]] = []
+        self.estimates: list[tuple[int, PlantModel]] = []
+        if update_period_samples is not None:
+            self._vr_controller = [self._vr["controller"], self._vr["model_updates"]]
+            self._vr_model = [self._vr[f"model.{c}"] for c in COEFFICIENTS]
+            self._vr_estimate = [self._vr[f"estimate.{c}"] for c in COEFFICIENTS]
 
     @property
     def active_controller(self) -> int:
@@ -91,8 +112,34 @@ class FmuController:
         self._set_real(self._vr_y, [float(y_um)])
         self._slave.doStep(self._t_s, self.sample_time_s)
         self._t_s += self.sample_time_s
-        self._active = int(self._get_integer(self._vr_controller)[0])
+        if self.update_period_samples is None:
+            self._active = int(self._get_integer(self._vr_controller)[0])
+        else:
+            self._active, updates = (int(i) for i in self._get_integer(self._vr_controller))
+            self._track_estimation(updates)
+        self._k += 1
         return float(self._get_real(self._vr_v)[0])
+
+    def _track_estimation(self, updates: int) -> None:
+        """Note the sample's model update and, every update period, the estimate the FMU's
+        guard was handed (as the master does: k > 0, k a multiple of the period; an estimator
+        without an estimate yet reports zeros)."""
+        k = self._k
+        if updates != self._updates:
+            self._updates = updates
+            self.model_changes.append((k, PlantModel("G_fmu", *self._get_real(self._vr_model))))
+        if k and k % self.update_period_samples == 0:
+            values = self._get_real(self._vr_estimate)
+            if any(v != 0.0 for v in values):
+                self.estimates.append((k, PlantModel("estimate", *values)))
+
+    def write_estimation(self, record, nominal: PlantModel) -> None:
+        """Fill the record's M.E. columns and counts from what the FMU reported (the model in
+        use from G0 on, the estimates held until the next, the updates and refusals)."""
+        from cosim.loop.master import record_estimation
+
+        refused = int(self._get_integer([self._vr["rejected_estimates"]])[0])
+        record_estimation(record, nominal, self.model_changes, self.estimates, refused)
 
     def set_model(self, model) -> None:
         raise UserError("the controller FMU estimates and adapts inside; the master has no "
@@ -113,11 +160,8 @@ def make_fmu_controller(scenario, fmi_version: int, kp, ki) -> FmuController:
     from cosim.interop.controller_fmu import controller_model, design_from_scenario
     from cosim.paths import build_root
 
-    if scenario.estimation.enabled:
-        raise UserError(f"{scenario.source}: estimation.enabled = true with --controller fmu: "
-                        "the toolchain's master runs the controller FMU for C.S. scenarios only "
-                        "(expected estimation.enabled = false; M.E. runs in `cosim export ssp`)")
     design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
     design = dataclasses.replace(design, estimator_v_source=0)
     fmu = ensure_fmu(controller_model(design), build_root() / "controller_fmu", fmi_version)
-    return FmuController(fmu, scenario.sample_time_s, kp, ki)
+    period = scenario.estimation.update_period_samples if scenario.estimation.enabled else None
+    return FmuController(fmu, scenario.sample_time_s, kp, ki, update_period_samples=period)

@@ -40,7 +40,7 @@ from cosim.loop.interfaces import Controller, Guard, ReferenceFilter
 from cosim.plant.data import PlantModel, model_pzk
 
 __all__ = [
-    "COUPLINGS", "MasterRecord", "PROGRESS_CHUNK", "run_master",
+    "COUPLINGS", "MasterRecord", "PROGRESS_CHUNK", "record_estimation", "run_master",
 ]
 
 COUPLINGS = ("direct", "delayed")
@@ -286,6 +286,28 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
         return
     record.model_updates += 1
     model_changes.append((k, model_pzk(accepted)))
+
+
+def record_estimation(record: MasterRecord, model: PlantModel,
+                      changes: list[tuple[int, PlantModel]],
+                      estimates: list[tuple[int, PlantModel]], rejected_estimates: int) -> None:
+    """Fill the M.E. columns and counts of ``record`` from a controller that estimates inside
+    (the controller FMU): ``model`` in use from sample 0, each accepted one of ``changes`` from
+    its sample on, each of ``estimates`` held until the next (NaN before the first), as
+    :func:`run_master` records its own estimator's.  Entries beyond ``record.steps_done`` (a run
+    stopped early) are left out."""
+    steps = record.steps_done
+    kept = [(k, accepted) for k, accepted in changes if k < steps]
+    _fill_models(record.model_pzk, [(0, model_pzk(model))]
+                 + [(k, model_pzk(accepted)) for k, accepted in kept])
+    written = np.zeros(steps, dtype=bool)
+    for k, estimate in estimates:
+        if k < steps:
+            record.estimate_pzk[k] = model_pzk(estimate)
+            written[k] = True
+    _hold_rows(record.estimate_pzk, written)
+    record.model_updates = len(kept)
+    record.rejected_estimates = int(rejected_estimates)
 
 
 def _hold_rows(rows: np.ndarray, written: np.ndarray) -> None:

@@ -240,7 +240,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         without ``fmu_path``) and, with ``controller_kind = "fmu"``, the controller FMU.
     controller_kind : {"python", "fmu"}
         The Python supervisor (default) or the controller FMU
-        (:mod:`cosim.interop.fmu_controller`, C.S. scenarios).
+        (:mod:`cosim.interop.fmu_controller`; with M.E. the FMU runs the scenario's estimator,
+        guard and adaptation inside, and ``estimator`` must not be given).
     """
     from cosim.design.inputs import load_design_inputs
     from cosim.loop.master import run_master
@@ -271,7 +272,13 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     drive_um = _with_dither(scenario, reference_um)
     plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
     try:
-        if estimator is None:
+        if controller_kind == "fmu" and estimator is not None:
+            raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, "
+                            "which runs the scenario's own estimator inside (expected "
+                            "controller_kind = 'python' to run another)")
+        if controller_kind == "fmu":
+            estimator = guard = None  # M.E., when on, runs inside the FMU
+        elif estimator is None:
             estimator, guard = make_estimator_and_guard(scenario, nominal, plant)
         else:
             guard = make_guard(scenario, nominal)
@@ -288,6 +295,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             update_period_samples=scenario.estimation.update_period_samples,
             coupling=scenario.coupling, divergence_limit_um=scenario.divergence_limit_um,
             progress=bar)
+        if controller_kind == "fmu" and scenario.estimation.enabled:
+            controller.write_estimation(record, nominal)
     finally:
         plant.close()
         if controller_kind == "fmu":
