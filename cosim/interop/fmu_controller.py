@@ -29,9 +29,8 @@ import numpy as np
 
 from cosim.errors import UserError
 from cosim.files import temp_work_folder
+from cosim.fmu.build import PLANT_COEFFICIENTS
 from cosim.plant.data import PlantModel
-
-COEFFICIENTS = ("b1", "b0", "a1", "a0")
 
 __all__ = [
     "FmuController", "make_fmu_controller",
@@ -96,8 +95,8 @@ class FmuController:
         self.estimates: list[tuple[int, PlantModel]] = []
         if update_period_samples is not None:
             self._vr_controller = [self._vr["controller"], self._vr["model_updates"]]
-            self._vr_model = [self._vr[f"model.{c}"] for c in COEFFICIENTS]
-            self._vr_estimate = [self._vr[f"estimate.{c}"] for c in COEFFICIENTS]
+            self._vr_model = [self._vr[f"model.{c}"] for c in PLANT_COEFFICIENTS]
+            self._vr_estimate = [self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS]
 
     @property
     def active_controller(self) -> int:
@@ -112,26 +111,28 @@ class FmuController:
         self._set_real(self._vr_y, [float(y_um)])
         self._slave.doStep(self._t_s, self.sample_time_s)
         self._t_s += self.sample_time_s
-        if self.update_period_samples is None:
-            self._active = int(self._get_integer(self._vr_controller)[0])
-        else:
-            self._active, updates = (int(i) for i in self._get_integer(self._vr_controller))
-            self._track_estimation(updates)
+        integers = self._get_integer(self._vr_controller)
+        self._active = int(integers[0])
+        if self.update_period_samples is not None:
+            k = self._k
+            if integers[1] != self._updates:
+                self._model_changed(k, int(integers[1]))
+            if k and k % self.update_period_samples == 0:
+                self._estimate_handed(k)
         self._k += 1
         return float(self._get_real(self._vr_v)[0])
 
-    def _track_estimation(self, updates: int) -> None:
-        """Note the sample's model update and, every update period, the estimate the FMU's
-        guard was handed (as the master does: k > 0, k a multiple of the period; an estimator
-        without an estimate yet reports zeros)."""
-        k = self._k
-        if updates != self._updates:
-            self._updates = updates
-            self.model_changes.append((k, PlantModel("G_fmu", *self._get_real(self._vr_model))))
-        if k and k % self.update_period_samples == 0:
-            values = self._get_real(self._vr_estimate)
-            if any(v != 0.0 for v in values):
-                self.estimates.append((k, PlantModel("estimate", *values)))
+    def _model_changed(self, k: int, updates: int) -> None:
+        """The FMU accepted an estimate at sample k: note the model it now uses."""
+        self._updates = updates
+        self.model_changes.append((k, PlantModel("G_fmu", *self._get_real(self._vr_model))))
+
+    def _estimate_handed(self, k: int) -> None:
+        """Every update period (k > 0, as the master does): the estimate the FMU's guard was
+        handed (an estimator without an estimate yet reports zeros: none is noted)."""
+        values = self._get_real(self._vr_estimate)
+        if any(v != 0.0 for v in values):
+            self.estimates.append((k, PlantModel("estimate", *values)))
 
     def write_estimation(self, record, nominal: PlantModel) -> None:
         """Fill the record's M.E. columns and counts from what the FMU reported (the model in

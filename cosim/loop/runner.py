@@ -252,6 +252,10 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     kp, ki = load_design_inputs().published_bank()
     if controller_kind not in CONTROLLER_KINDS:
         raise UserError(f"controller {controller_kind!r}: expected one of {CONTROLLER_KINDS}")
+    if controller_kind == "fmu" and estimator is not None:
+        raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, which "
+                        "runs the scenario's own estimator inside (expected controller_kind = "
+                        "'python' to run another)")
     if controller_kind == "fmu":
         from cosim.interop.fmu_controller import make_fmu_controller
 
@@ -272,10 +276,6 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     drive_um = _with_dither(scenario, reference_um)
     plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
     try:
-        if controller_kind == "fmu" and estimator is not None:
-            raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, "
-                            "which runs the scenario's own estimator inside (expected "
-                            "controller_kind = 'python' to run another)")
         if controller_kind == "fmu":
             estimator = guard = None  # M.E., when on, runs inside the FMU
         elif estimator is None:
