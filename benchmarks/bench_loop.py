@@ -356,9 +356,8 @@ def fmu_update_costs(steps: int, repeats: int) -> dict[str, float]:
             kind = ("accepted" if k in accepted else
                     "update, not adopted" if k and k % period == 0 else "plain")
             kinds[kind].append(ns / 1e3)
-    out = {f"controller FMU step, {kind} (median of {len(v)})": statistics.median(v)
-           for kind, v in kinds.items()}
-    return out
+    return {f"controller FMU step, {kind} (median of {len(v)})": statistics.median(v)
+            for kind, v in kinds.items()}
 
 
 def time_bare_fmu(steps: int, cpu_us: list | None = None) -> float:
