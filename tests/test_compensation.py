@@ -79,3 +79,100 @@ def test_the_compensator_is_a_controller_one_sample_further_ahead():
     compensator = DelayCompensator(inner, T_S)
     assert isinstance(compensator, interfaces.Controller)
     assert compensator.lookahead_samples == inner.lookahead_samples + 1
+
+
+# --- M.E. under the compensation: the estimation one sample ahead --------------------------
+
+def _drift_case(plant_case, ref, configuration="me", **overrides):
+    from cosim.drift import load_suite, suite_scenario
+
+    return with_overrides(suite_scenario(load_suite(), plant_case, ref, configuration,
+                                         plant_kind="lti"),
+                          {"precompensator.enabled": False, "duration_s": 2.5, **overrides})
+
+
+def test_compensated_me_loop_is_the_direct_me_loop():
+    """The master feeds the estimator and the guard a sample ahead, and hands an accepted estimate
+    on between the compensator's sample k and sample k + 1: the same updates as the direct loop,
+    and y within 0.1 um on a drift case far from G0 (measured 0.038 um; 0.19 um when the
+    estimator took its rows at the usual sample, a step behind the direct loop)."""
+    from cosim.loop.runner import simulate
+
+    scenario = _drift_case("poles_complex", "square")
+    direct = simulate(scenario)
+    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
+                                                     "delay_compensation": True}))
+    assert direct.metrics["model_updates"] >= 3
+    for key in ("model_updates", "rejected_estimates"):
+        assert compensated.metrics[key] == direct.metrics[key], key
+    a, b = direct.timeseries, compensated.timeseries
+    # the model in use changes at the same samples
+    np.testing.assert_array_equal(np.flatnonzero(np.diff(a["k"])), np.flatnonzero(np.diff(b["k"])))
+    assert np.max(np.abs(a["y_um"] - b["y_um"])) <= 0.1
+    uncompensated = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
+    assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 0.5
+
+
+def test_an_estimator_given_under_the_compensation_must_take_complete_rows():
+    from cosim.estimators.runtime import NominalEstimator
+    from cosim.loop.runner import simulate
+
+    scenario = _drift_case("gain_x1.5", "sine2", coupling="delayed", delay_compensation=True,
+                           duration_s=0.1)
+    with pytest.raises(UserError, match="v_lag_samples = 0, NominalEstimator has 1"):
+        simulate(scenario, estimator=NominalEstimator())
+    assert simulate(scenario, estimator=NominalEstimator(v_lag_samples=0)).metrics[
+        "model_updates"] == 0  # G0 itself: no change worth an update
+
+
+def test_the_master_refuses_estimation_ahead_it_cannot_run():
+    from cosim.estimators.runtime import NominalEstimator
+    from cosim.loop.master import run_master
+
+    supervisor = Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal)
+    compensator = DelayCompensator(Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal), T_S)
+    rows = NominalEstimator(DESIGN.nominal, v_lag_samples=0)
+    lagged = NominalEstimator(DESIGN.nominal)
+    reference = np.zeros(20)
+    cases = [(compensator, rows, "direct", "coupling 'delayed'"),
+             (supervisor, rows, "delayed", "with measure"),
+             (compensator, lagged, "delayed", "v_lag_samples = 0")]
+    for controller, estimator, coupling, message in cases:
+        with pytest.raises(ValueError, match=message):
+            run_master(None, controller, reference, sample_time_s=T_S, steps=10,
+                       model=DESIGN.nominal, estimator=estimator, coupling=coupling,
+                       estimation_ahead=True)
+
+
+def test_the_oracle_ahead_reads_the_plant_for_the_next_hand_on():
+    from cosim.estimators.oracle import OracleEstimator
+
+    class Plant:
+        reads = 0
+
+        def true_model(self):
+            Plant.reads += 1
+            return DESIGN.nominal
+
+    for lag, read_at in ((1, [0, 5, 10]), (0, [4, 9])):
+        oracle, seen = OracleEstimator(Plant(), 5, v_lag_samples=lag), []
+        for k in range(12):
+            before = Plant.reads
+            oracle.update(0.0, 0.0)
+            if Plant.reads > before:
+                seen.append(k)
+        assert seen == read_at, lag
+
+
+def test_a_complete_row_is_the_row_the_lagged_feed_completes_a_sample_later():
+    from cosim.estimators.guard import RecentData
+
+    rng = np.random.default_rng(3)
+    y, v = rng.normal(size=60), rng.normal(size=60)
+    lagged, rows = RecentData(window_rows=20), RecentData(window_rows=20)
+    for k in range(60):
+        lagged.observe(y[k], v[k - 1] if k else 0.0)
+        rows.observe_row(y[k], v[k])
+    lagged.observe(0.0, v[59])  # the lagged feed's row 59 completes at the next sample
+    assert lagged.rows == rows.rows == 60
+    np.testing.assert_array_equal(lagged.gram(), rows.gram())

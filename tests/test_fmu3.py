@@ -458,18 +458,26 @@ MODEL_COLUMNS = ("p1_rad_s", "p2_rad_s", "z_rad_s", "k",
                  "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
 
 
-@pytest.mark.parametrize("plant_case,ref", [("gain_x1.5", "sine2"), ("poles_complex", "square")])
-def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref):
+DELAYED = {"coupling": "delayed"}
+COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
+
+
+@pytest.mark.parametrize("plant_case,ref,coupling", [
+    ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
+    ("poles_complex", "square", DELAYED), ("redraw_down30", "ramp20", COMPENSATED)],
+    ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated"])
+def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref, coupling):
     """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
-    cases where estimates are accepted (one with complex poles): the same updates and refusals,
-    the same output, the same model in use and estimates in the record as the Python loop
-    (measured: y within 5e-8 um, model columns within 7e-5 relative)."""
+    cases where estimates are accepted (one with complex poles), under each coupling (delayed:
+    the FMU pairs y(k) with its own v(k-2); with the compensation too): the same updates and
+    refusals, the same output, the same model in use and estimates in the record as the Python
+    loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides
 
     scenario = with_overrides(suite_scenario(load_suite(), plant_case, ref, "me", plant_kind="lti"),
-                              {"precompensator.enabled": False, "duration_s": 2.5})
+                              {"precompensator.enabled": False, "duration_s": 2.5, **coupling})
     python, fmu = simulate(scenario), simulate(scenario, controller_kind="fmu")
     assert python.metrics["model_updates"] >= 3
     for key in ("model_updates", "rejected_estimates"):

@@ -432,9 +432,10 @@ def compensated_archives(ssp_dir):
 @pytest.mark.parametrize("name", list(SSP_CASES))
 def test_compensated_ssp_reproduces_cosim_run(compensated_archives, name, master):
     """The exported SSP (delay compensation on) under a Jacobi master against the direct loop:
-    within 0.01 um and 0.1 percentage point of overshoot (measured: 3.4e-4, 5.2e-5 um on the
-    C.S. files, 5.8e-4 um on square_me_cs as shipped, 1.7e-3 um with the least squares;
-    overshoot within 6e-4 point)."""
+    within 0.01 um and 0.1 percentage point of overshoot (measured: 5.8e-4, 3.4e-5 um on the
+    C.S. files, 5.8e-4 um on square_me_cs as shipped, 1.5e-3 um with the least squares;
+    overshoot within 6e-4 point); and the toolchain's own compensated master within 1e-6 um, M.E.
+    included (measured 1.4e-12 .. 2.2e-12 um, 1.1e-8 with the least squares' float32)."""
     from cosim.interop.ssp import run_with_fmpy, run_with_libcosim
     from cosim.loop.runner import simulate
 
@@ -460,14 +461,14 @@ def test_compensated_ssp_reproduces_cosim_run(compensated_archives, name, master
     # without the compensation the same master is far off (0.69 um on the squares)
     delayed = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
     assert np.max(np.abs(delayed["y_um"] - ts["y_um"])) > 0.05
-    if not scenario.estimation.enabled:
-        # the C compensation is the toolchain's: the delayed master with delay_compensation
-        compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
-                                                         "delay_compensation": True}))
-        cts = compensated.timeseries
-        assert np.max(np.abs(record.y_um - cts["y_um"])) <= 1e-6
-        # the master records sample k + 1's PI at step k; the record sample k's
-        np.testing.assert_array_equal(record.controller[1:], cts["controller"][:-1])
+    # the C compensation is the toolchain's: the delayed master with delay_compensation, with
+    # M.E. too (the FMU's estimator takes sample k at step k, as the master feeds its own)
+    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
+                                                     "delay_compensation": True}))
+    cts = compensated.timeseries
+    assert np.max(np.abs(record.y_um - cts["y_um"])) <= 1e-6
+    # the master records sample k + 1's PI at step k; the record sample k's
+    np.testing.assert_array_equal(record.controller[1:], cts["controller"][:-1])
 
 
 @pytest.mark.parametrize("case, least_updates", [("square_me_cs", 1), ("square_me_cs-onnx", 100)])

@@ -90,7 +90,9 @@ REFUSAL_REASONS = ("physical", "envelope", "data", "bank", "nugap", "adaptation"
 class RecentData:
     """The last ``window_rows`` rows of low-passed (y um, v V), for the consistency test.
 
-    Fed in the master's convention, ``observe(y(t_k), v(t_k-1))``; both signals go through the
+    Fed in the master's convention, ``observe(y(t_k), v(t_k-1))``, or a complete row at once,
+    ``observe_row(y(t_k), v(t_k))`` (the voltage applied over [t_k, t_k+1]: the master's
+    estimation one sample ahead under delay compensation); both signals go through the
     same first-order low-pass (``lowpass_rad_s``) as the default estimator's.  Preallocated
     double buffer (``buf[i : i + n]`` is always the window, oldest first).
     """
@@ -116,10 +118,13 @@ class RecentData:
         """Take (y(t_k), v(t_k-1)); completes the row (y(t_k-1), v(t_k-1))."""
         pending = self._pending
         self._pending = y_um
-        if pending is None:
-            return
+        if pending is not None:
+            self.observe_row(pending, v_volt)
+
+    def observe_row(self, y_um: float, v_volt: float) -> None:
+        """Take the complete row (y(t_j), the voltage applied over [t_j, t_j+1])."""
         a = self.alpha
-        self._yf = yf = a * self._yf + (1.0 - a) * pending
+        self._yf = yf = a * self._yf + (1.0 - a) * y_um
         self._vf = vf = a * self._vf + (1.0 - a) * v_volt
         i = 2 * (self.rows % self._size)
         flat, off = self._flat, 2 * self._size
@@ -290,6 +295,7 @@ class ModelGuard:
         self._floor = s.window_rows * self._floor_row
         self.recent = RecentData(s.window_rows, s.lowpass_rad_s, sample_time_s)
         self.observe = self.recent.observe
+        self.observe_row = self.recent.observe_row
         self.last_good = nominal
         self._used = None  # the model whose quantities below are cached (see _model_in_use)
         self.accepted_count = 0

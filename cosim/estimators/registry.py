@@ -5,7 +5,9 @@ the controller-FMU export all read this table; nothing else lists estimator name
 
 Each factory takes keyword options (those it does not use are ignored):
 ``nominal`` (G0), ``plant`` (the plant being run, for the oracle), ``update_period_samples``,
-``noise_std_um`` (the sensor noise the scenario declares), ``path`` (another file).
+``noise_std_um`` (the sensor noise the scenario declares), ``path`` (another file),
+``v_lag_samples`` (the feeding convention: 1, the default, ``update(y(t_k), v(t_k-1))``; 0, a
+complete row ``update(y(t_k), v(t_k))``, as the master feeds under delay compensation).
 """
 
 from __future__ import annotations
@@ -58,62 +60,66 @@ class EstimatorEntry:
     needs_plant: bool = False
 
 
-def _kalman(path=None, noise_std_um=None, **_):
+def _kalman(path=None, noise_std_um=None, v_lag_samples=1, **_):
     from cosim.estimators.kalman import KalmanEstimator
 
-    return KalmanEstimator(KALMAN_ONNX if path is None else path, noise_std_um=noise_std_um)
+    return KalmanEstimator(KALMAN_ONNX if path is None else path, noise_std_um=noise_std_um,
+                           v_lag_samples=v_lag_samples)
 
 
-def _kalman_xgb(path=None, noise_std_um=None, **_):
+def _kalman_xgb(path=None, noise_std_um=None, v_lag_samples=1, **_):
     from cosim.estimators.kalman_xgb import KalmanXgbEstimator
 
     return KalmanXgbEstimator(KALMAN_ONNX, KALMAN_XGB_ONNX if path is None else path,
-                              noise_std_um=noise_std_um)
+                              noise_std_um=noise_std_um, v_lag_samples=v_lag_samples)
 
 
-def _kalman_reference(nominal=None, noise_std_um=None, **_):
+def _kalman_reference(nominal=None, noise_std_um=None, v_lag_samples=1, **_):
     from cosim.estimators.kalman import KalmanReference
     from cosim.plant.data import load_plant_set
 
-    return KalmanReference(nominal or load_plant_set().nominal, noise_std_um=noise_std_um or 0.0)
+    return KalmanReference(nominal or load_plant_set().nominal, noise_std_um=noise_std_um or 0.0,
+                           v_lag_samples=v_lag_samples)
 
 
-def _oracle(plant=None, update_period_samples=10, **_):
+def _oracle(plant=None, update_period_samples=10, v_lag_samples=1, **_):
     from cosim.estimators.oracle import OracleEstimator
 
     if plant is None:
         raise UserError("estimator 'oracle' reads the plant: it runs only inside a simulation")
-    return OracleEstimator(plant, update_period_samples)
+    return OracleEstimator(plant, update_period_samples, v_lag_samples=v_lag_samples)
 
 
 def _onnx_file(default: Path):
-    def factory(path=None, update_period_samples=10, **_):
+    def factory(path=None, update_period_samples=10, v_lag_samples=1, **_):
         from cosim.estimators.runtime import OnnxEstimator
 
         return OnnxEstimator(default if path is None else path,
-                             update_period_samples=update_period_samples)
+                             update_period_samples=update_period_samples,
+                             v_lag_samples=v_lag_samples)
     return factory
 
 
-def _xgb(path=None, update_period_samples=10, **_):
+def _xgb(path=None, update_period_samples=10, v_lag_samples=1, **_):
     from cosim.estimators.runtime import HYBRID_JSON, XgbEstimator
 
     return XgbEstimator(HYBRID_JSON if path is None else path,
-                        update_period_samples=update_period_samples)
+                        update_period_samples=update_period_samples, v_lag_samples=v_lag_samples)
 
 
 def _recursive(instrumental: bool):
-    def factory(**_):
+    def factory(v_lag_samples=1, **_):
         from cosim.estimators.runtime import IvEstimator, RlsEstimator
 
-        return IvEstimator() if instrumental else RlsEstimator()
+        kind = IvEstimator if instrumental else RlsEstimator
+        return kind(v_lag_samples=v_lag_samples)
     return factory
 
 
-def _nominal(nominal=None, **_):
+def _nominal(nominal=None, v_lag_samples=1, **_):
     from cosim.estimators.runtime import NominalEstimator
 
-    return NominalEstimator(nominal)
+    return NominalEstimator(nominal, v_lag_samples=v_lag_samples)
 
 
 _ENTRIES = (

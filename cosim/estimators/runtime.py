@@ -613,6 +613,7 @@ class OnnxEstimator:
         self.noise_std_um = noise_std_um
         self.update_period_samples = int(update_period_samples)
         self._history = _History(self.file.window_length, v_lag_samples, np.float32)
+        self.v_lag_samples = self._history.v_lag_samples
         self._feeds = {}
         if self.file.noise_is_input:  # a file of the earlier form: the noise is fed per run
             noise = self.file.noise_std_um_default if noise_std_um is None else noise_std_um
@@ -702,6 +703,7 @@ class XgbEstimator:
         self.noise_std_um = float(meta.get("noise_std_um", 1e-3) if noise_std_um is None else noise_std_um)
         self.update_period_samples = int(update_period_samples)
         self._history = _History(self.window_length, v_lag_samples)
+        self.v_lag_samples = self._history.v_lag_samples
         self.reset()
 
     def reset(self) -> None:
@@ -822,6 +824,7 @@ class RlsEstimator:
         self.min_rows = int(min_rows)
         self.initial_covariance = float(initial_covariance)
         self._history = _History(8, v_lag_samples)
+        self.v_lag_samples = self._history.v_lag_samples
         self.reset()
 
     def reset(self) -> None:
@@ -862,9 +865,11 @@ class IvEstimator(RlsEstimator):
 
 
 class NominalEstimator:
-    """Always the nominal model (the C.S. configuration)."""
+    """Always the nominal model (the C.S. configuration); ``v_lag_samples`` is the feeding
+    convention it declares (its samples are not used)."""
 
-    def __init__(self, nominal: PlantModel | None = None) -> None:
+    def __init__(self, nominal: PlantModel | None = None, v_lag_samples: int = 1) -> None:
+        self.v_lag_samples = int(v_lag_samples)
         if nominal is None:
             from cosim.plant.data import load_plant_set
 

@@ -54,7 +54,8 @@ as :meth:`cosim.loop.supervisor.Supervisor.set_model`.  The estimator pairs y(k)
 voltage applied over the last step: ``estimator_v_source`` 1 (default) takes the FMU's own
 v(k-2) (a master with delayed coupling, libcosim), 0 its v(k-1) (direct coupling), 2 the input
 ``v_applied``; with delay compensation it takes the output it published at t_k, the voltage a
-Jacobi master applies over [t_k, t_k+1], one step early (so the estimate of sample k + 1, made
+Jacobi master applies over [t_k, t_k+1], one step early, as the toolchain's master does with its
+own estimator (:mod:`cosim.loop.master`; so the estimate of sample k + 1, made
 from rows up to k, adapts v(k+1) as in the direct loop).  An estimate whose zero is not in the
 left half plane is counted as rejected (``adapt_pi`` would raise in Python).
 

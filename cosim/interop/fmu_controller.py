@@ -8,7 +8,10 @@ the reference from its parameters, so ``r_future_um`` is not used (the master re
 
 Under the default coupling the FMU runs without delay compensation (its v(k) is applied over
 [t_k, t_k+1]); with ``coupling = "delayed"`` the scenario's ``delay_compensation`` is the FMU's
-parameter of that name, so the toolchain's master runs the FMU's own compensation.
+parameter of that name, so the toolchain's master runs the FMU's own compensation.  With M.E.
+the FMU's estimator then pairs y(k) with its own v(k-2) (the voltage the delayed master applied
+over the last step; v(k-1) under the direct coupling), and with the compensation it estimates a
+sample ahead, as the toolchain's master does its own.
 
 M.E. + C.S. runs inside the FMU (the Kalman filter or the windowed least squares, the guard, the
 adaptation and the predictor rebuild, all in C): the master then runs no estimator of its own,
@@ -33,7 +36,7 @@ from cosim.fmu.build import PLANT_COEFFICIENTS
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "FmuController", "make_fmu_controller",
+    "FmuController", "controller_fmu_model", "make_fmu_controller",
 ]
 
 
@@ -46,12 +49,20 @@ class FmuController:
         A controller FMU (:func:`cosim.interop.controller_fmu.build_controller_fmu`).
     sample_time_s : float
         T, s (the FMU refuses any other step).
+    kp, ki : array_like
+        The bank's gains (``gains``).
+    update_period_samples : int, optional
+        With M.E. inside: the FMU's update period (the record's model and estimate columns).
+    estimation_ahead : bool
+        The FMU runs its delay compensation: its step k estimates for sample k + 1 (the
+        toolchain's master does the same, :mod:`cosim.loop.master`), so what it reports at step
+        k is noted at sample k + 1.
     """
 
     lookahead_samples = 0
 
     def __init__(self, fmu_path, sample_time_s: float, kp, ki,
-                 update_period_samples: int | None = None):
+                 update_period_samples: int | None = None, estimation_ahead: bool = False):
         from fmpy import extract, read_model_description
 
         md = read_model_description(str(fmu_path))
@@ -89,7 +100,8 @@ class FmuController:
         self._vr_controller = [self._vr["controller"]]
         # M.E. inside the FMU: the model updates are read with the active PI (one call a step)
         self.update_period_samples = update_period_samples
-        self._k = 0
+        # with its delay compensation the FMU's step k does the estimation of sample k + 1
+        self._k = 1 if estimation_ahead else 0
         self._updates = 0
         self.model_changes: list[tuple[int, PlantModel]] = []
         self.estimates: list[tuple[int, PlantModel]] = []
@@ -154,15 +166,25 @@ class FmuController:
         shutil.rmtree(self._dir, ignore_errors=True)
 
 
+def controller_fmu_model(scenario):
+    """The controller FMU's model (:class:`cosim.fmu.build.FmuModel`) for ``scenario`` in the
+    toolchain's master: its design, its coupling's compensation and estimator voltage."""
+    from cosim.interop.controller_fmu import controller_model, design_from_scenario
+
+    design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
+    # the voltage applied over the last step: the FMU's v(k-1) in the direct loop, its v(k-2)
+    # when the master applies each output a step late (with or without the compensation)
+    v_source = 1 if scenario.coupling == "delayed" else 0
+    return controller_model(dataclasses.replace(design, estimator_v_source=v_source))
+
+
 def make_fmu_controller(scenario, fmi_version: int, kp, ki) -> FmuController:
     """The controller FMU of ``scenario`` (built under ``build/controller_fmu/<hash>/``, ``build/``
     being :func:`cosim.paths.build_root`)."""
     from cosim.fmu.build import ensure_fmu
-    from cosim.interop.controller_fmu import controller_model, design_from_scenario
     from cosim.paths import build_root
 
-    design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
-    design = dataclasses.replace(design, estimator_v_source=0)
-    fmu = ensure_fmu(controller_model(design), build_root() / "controller_fmu", fmi_version)
+    fmu = ensure_fmu(controller_fmu_model(scenario), build_root() / "controller_fmu", fmi_version)
     period = scenario.estimation.update_period_samples if scenario.estimation.enabled else None
-    return FmuController(fmu, scenario.sample_time_s, kp, ki, update_period_samples=period)
+    return FmuController(fmu, scenario.sample_time_s, kp, ki, update_period_samples=period,
+                         estimation_ahead=scenario.delay_compensation)

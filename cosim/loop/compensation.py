@@ -18,6 +18,11 @@ have.  :class:`DelayCompensator` removes it.  At step k, with the measurement y(
 3. it computes sample k+1 from r(k+1 ..) and that prediction and returns its voltage, which
    the master applies over [t_k+1, t_k+2], when the direct loop applies its v(k+1).
 
+With M.E. the master hands an accepted estimate on between steps 1 and 2 (it calls
+:meth:`DelayCompensator.measure` for step 1 first, then feeds its estimator the row the direct
+loop's next step would, :mod:`cosim.loop.master`): sample k is computed again with the model
+the direct loop computed it with, and sample k + 1 with the new one, as in the direct loop.
+
 With a model equal to the plant and no sensor noise the prediction is exact and the loop is the
 direct-coupling loop to round-off; otherwise the difference is the change of the one-step
 prediction error from one sample to the next, times the proportional gain, corrected at the
@@ -62,6 +67,7 @@ class DelayCompensator:
         self._y_pred_um: float | None = None  # the prediction of y(k) made at step k - 1
         self._model: PlantModel | None = None
         self._arx = (0.0, 0.0, 0.0, 0.0)
+        self._measured = False  # measure() has run for this step
 
     @property
     def active_controller(self) -> int:
@@ -93,13 +99,22 @@ class DelayCompensator:
         self._y_prev_um = y_um
         return y_model_um + error_um
 
-    def command(self, r_future_um: np.ndarray, y_um: float) -> float:
-        """The voltage of sample k+1 (V) from ``r_future_um`` = r(k) .. r(k+1+HP) and y(k)."""
+    def measure(self, r_future_um: np.ndarray, y_um: float) -> None:
+        """Step 1 for step k: sample k again from the measured y(k), for the controller's state
+        only (:meth:`command` does it itself when the master has not called this first)."""
         inner = self.inner
         inner.restore_control_state(self._saved)
         inner.command(r_future_um[:-1], y_um)
         inner.set_applied_voltage(self._v_now_volt)
         self._saved = inner.control_state()
+        self._measured = True
+
+    def command(self, r_future_um: np.ndarray, y_um: float) -> float:
+        """The voltage of sample k+1 (V) from ``r_future_um`` = r(k) .. r(k+1+HP) and y(k)."""
+        if not self._measured:
+            self.measure(r_future_um, y_um)
+        self._measured = False
+        inner = self.inner
         y_next_um = self.predict_um(y_um)
         v_volt = inner.command(r_future_um[1:], y_next_um)
         self._v_before_volt = self._v_now_volt

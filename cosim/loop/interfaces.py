@@ -23,7 +23,12 @@ __all__ = ["Plant", "PlantSample", "Estimator", "Guard", "Controller", "Referenc
 
 @runtime_checkable
 class Estimator(Protocol):
-    """An on-line plant estimator fed one sample at a time; it keeps its own history."""
+    """An on-line plant estimator fed one sample at a time; it keeps its own history.
+
+    The master calls ``update(y(t_k), v(t_k-1))`` (the voltage applied over the last step); under
+    delay compensation it feeds complete rows ``update(y(t_k), v(t_k))`` one sample ahead and
+    needs ``v_lag_samples = 0`` on the estimator (the registry's all take it).
+    """
 
     def update(self, y_um: float, v_volt: float) -> PlantModel | None:
         """Take the newest sample; return the current estimate, or None while it has none."""
@@ -38,7 +43,8 @@ class Guard(Protocol):
 
     A guard that judges estimates against the recent data may also offer
     ``observe(y_um, v_volt)``: the master then feeds it every sample, as it feeds the estimator
-    (looked up once per run; the nu-gap guard has none).
+    (looked up once per run; the nu-gap guard has none), and ``observe_row(y_um, v_volt)`` for
+    the complete rows of M.E. one sample ahead under delay compensation (:mod:`cosim.loop.master`).
     """
 
     rejected_count: int

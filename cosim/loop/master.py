@@ -24,6 +24,13 @@ Coupling ``"delayed"``
     With the scenario's ``delay_compensation`` the runner hands the master a
     :class:`cosim.loop.compensation.DelayCompensator`, which answers at step k with the voltage
     of sample k + 1 (and records that sample's controller): the loop is the direct one again.
+    M.E. then runs one sample ahead too (``estimation_ahead``): at step k the compensator first
+    computes sample k again from y(k) (``measure``); the guard and the estimator take the
+    complete row (y(k), v over [t_k, t_k+1]) (known at step k: the plant got it from the last
+    step; ``observe_row``, an estimator with ``v_lag_samples = 0``), the direct loop's step
+    k + 1 work; and every ``update_period_samples`` samples (k + 1 > 0) the estimate goes through
+    the guard and, accepted, to the controller before it computes sample k + 1 (recorded from
+    sample k + 1 on, as the direct loop records it).  The controller FMU does the same inside.
 """
 
 from __future__ import annotations
@@ -117,7 +124,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
                estimator: Estimator | None = None, guard: Guard | None = None,
                prefilter: ReferenceFilter | None = None, update_period_samples: int = 10,
                coupling: str = "direct", divergence_limit_um: float = 200.0,
-               progress=None) -> MasterRecord:
+               progress=None, estimation_ahead: bool = False) -> MasterRecord:
     """Run the closed loop for ``steps`` samples and return the record.
 
     Parameters
@@ -148,6 +155,10 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
         Stop (record marked incomplete) when |y| exceeds this or y is not finite.
     progress : optional
         A tqdm-like object; ``update(n)`` is called every :data:`PROGRESS_CHUNK` steps.
+    estimation_ahead : bool
+        With ``coupling = "delayed"`` and a controller that answers a sample ahead (it has
+        ``measure``, :class:`cosim.loop.compensation.DelayCompensator`): M.E. one sample ahead
+        (the module's docstring); the estimator must take complete rows (``v_lag_samples`` 0).
 
     BLAS is limited to one thread for the run (threadpoolctl): the supervisor's matrix-vector
     product is too small to gain from threads, and on a shared machine a second BLAS thread
@@ -155,10 +166,14 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     """
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
+    if estimation_ahead and estimator is not None:
+        _check_ahead(controller, estimator, guard, coupling)
     lookahead = int(controller.lookahead_samples)
     if reference_um.shape[0] < steps + lookahead:
         raise ValueError(f"reference has {reference_um.shape[0]} samples, need "
                          f"{steps + lookahead}")
+    ahead = bool(estimation_ahead) and estimator is not None
+    measure = controller.measure if ahead else None
     record = _allocate(steps, sample_time_s)
     rf_rec, y_rec = record.r_filtered_um, record.y_um
     yt_rec, v_rec = record.y_true_um, record.v_volt
@@ -183,7 +198,9 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     command = controller.command
     est_update = estimator.update if estimator is not None else None
     # a guard that tests estimates against the recent data sees every sample
-    guard_observe = getattr(guard, "observe", None) if estimator is not None else None
+    guard_observe = (getattr(guard, "observe_row" if ahead else "observe", None)
+                     if estimator is not None else None)
+    hand_shift = 1 if ahead else 0  # the sample whose hand-on a step's estimation serves, less k
     filter_ahead = prefilter.filter_ahead if prefilter is not None else None
     select = prefilter.select if prefilter is not None else None
     isfinite = math.isfinite
@@ -200,19 +217,25 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             steps_done = k + 1
             r_filled = k
             break
+        r_ahead = reference_um[k: k + span]
+        if measure is not None:
+            measure(r_ahead, y_um)
+        # the voltage the estimator pairs with y(k): over [t_k-1, t_k], or ahead over [t_k, t_k+1]
+        v_row_volt = v_held_volt if ahead else v_applied_volt
         if guard_observe is not None:
-            guard_observe(y_um, v_applied_volt)
+            guard_observe(y_um, v_row_volt)
         if est_update is not None:
             try:
-                estimate = est_update(y_um, v_applied_volt)
+                estimate = est_update(y_um, v_row_volt)
             except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last good model
                 _estimator_failed(record, exc, k, sample_time_s)
                 estimate = None
-            if estimate is not None and k != 0 and k % update_period_samples == 0:
-                estimate_rec[k] = model_pzk(estimate)
-                estimated_at[k] = True
-                _hand_on(estimate, guard, controller, prefilter, record, model_changes, k)
-        r_ahead = reference_um[k: k + span]
+            k_hand = k + hand_shift  # ahead, the last step serves sample `steps` (not recorded)
+            if estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0:
+                if k_hand < steps:
+                    estimate_rec[k_hand] = model_pzk(estimate)
+                    estimated_at[k_hand] = True
+                _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand)
         if filter_ahead is not None:
             r_drive = filter_ahead(r_ahead)
             rf_rec[k] = r_drive[0]
@@ -252,6 +275,23 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     _fill_models(record.model_pzk, model_changes)
     _hold_rows(record.estimate_pzk, estimated_at)
     return _truncate(record, steps_done)
+
+
+def _check_ahead(controller, estimator, guard, coupling: str) -> None:
+    """What M.E. one sample ahead needs (ValueError naming what is missing)."""
+    if coupling != "delayed":
+        raise ValueError(f"estimation_ahead needs coupling 'delayed', got {coupling!r}")
+    if not callable(getattr(controller, "measure", None)):
+        raise ValueError(f"estimation_ahead needs a controller that answers a sample ahead "
+                         f"(with measure()); {type(controller).__name__} has none")
+    if getattr(estimator, "v_lag_samples", None) != 0:
+        raise ValueError(f"estimation_ahead feeds complete rows (y(t_k), v over [t_k, t_k+1]): "
+                         f"expected an estimator with v_lag_samples = 0, "
+                         f"{type(estimator).__name__} has "
+                         f"{getattr(estimator, 'v_lag_samples', 'none')}")
+    if hasattr(guard, "observe") and not callable(getattr(guard, "observe_row", None)):
+        raise ValueError(f"estimation_ahead feeds the guard complete rows: "
+                         f"{type(guard).__name__} has observe() but no observe_row()")
 
 
 def _estimator_failed(record: MasterRecord, exc: Exception, k: int, sample_time_s: float) -> None:
@@ -295,9 +335,10 @@ def record_estimation(record: MasterRecord, model: PlantModel,
     (the controller FMU): ``model`` in use from sample 0, each accepted one of ``changes`` from
     its sample on, each of ``estimates`` held until the next (NaN before the first), as
     :func:`run_master` records its own estimator's.  Entries beyond ``record.steps_done`` (a run
-    stopped early) are left out."""
+    stopped early) are left out; a change at ``steps_done`` itself (made at the last step by a
+    controller estimating a sample ahead) is counted, as :func:`run_master` counts its own."""
     steps = record.steps_done
-    kept = [(k, accepted) for k, accepted in changes if k < steps]
+    kept = [(k, accepted) for k, accepted in changes if k <= steps]
     _fill_models(record.model_pzk, [(0, model_pzk(model))]
                  + [(k, model_pzk(accepted)) for k, accepted in kept])
     written = np.zeros(steps, dtype=bool)

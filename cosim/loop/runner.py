@@ -152,18 +152,21 @@ def make_guard(scenario: Scenario, nominal):
 
 def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
     """The estimator named by ``[estimation]`` (through :mod:`cosim.estimators.registry`) and
-    its guard (or None, None).  ``plant`` is the plant being run (the oracle reads it)."""
+    its guard (or None, None).  ``plant`` is the plant being run (the oracle reads it).  With
+    ``delay_compensation`` the estimator takes complete rows (``v_lag_samples = 0``): the master
+    feeds it one sample ahead (:mod:`cosim.loop.master`)."""
     if not scenario.estimation.enabled:
         return None, None
     from cosim.estimators.registry import entry
 
     spec = scenario.estimation
+    v_lag_samples = 0 if scenario.delay_compensation else 1
     if spec.onnx_path is not None:  # the scenario's own file (contract and T checked at load),
         from cosim.loop.scenario import estimator_file  # run as the registry runs the shipped one
 
         estimator = entry(spec.estimator).factory(
             path=estimator_file(spec, scenario.base_dir),
-            update_period_samples=spec.update_period_samples)
+            update_period_samples=spec.update_period_samples, v_lag_samples=v_lag_samples)
         return estimator, make_guard(scenario, nominal)
     found = entry(spec.estimator)
     if found.sample_time_s is not None and abs(found.sample_time_s - scenario.sample_time_s) > 1e-15:
@@ -172,8 +175,20 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
                         f"{scenario.sample_time_s:g}")
     estimator = found.factory(nominal=nominal, plant=plant,
                               update_period_samples=spec.update_period_samples,
-                              noise_std_um=estimation_noise_std_um(scenario))
+                              noise_std_um=estimation_noise_std_um(scenario),
+                              v_lag_samples=v_lag_samples)
     return estimator, make_guard(scenario, nominal)
+
+
+def _check_given_estimator(scenario: Scenario, estimator) -> None:
+    """An estimator given to :func:`simulate` under delay compensation must take complete rows
+    (the master feeds it one sample ahead)."""
+    if scenario.delay_compensation and getattr(estimator, "v_lag_samples", None) != 0:
+        raise UserError(
+            f"{scenario.name}: with delay_compensation the master feeds the estimator complete "
+            f"rows (y(t_k), the voltage over [t_k, t_k+1]) one sample ahead: expected an "
+            f"estimator with v_lag_samples = 0, {type(estimator).__name__} has "
+            f"{getattr(estimator, 'v_lag_samples', 'none')}")
 
 
 def make_prefilter(scenario: Scenario, controller, nominal):
@@ -281,6 +296,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         elif estimator is None:
             estimator, guard = make_estimator_and_guard(scenario, nominal, plant)
         else:
+            _check_given_estimator(scenario, estimator)
             guard = make_guard(scenario, nominal)
     except BaseException:
         plant.close()
@@ -294,7 +310,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             steps=steps, model=nominal, estimator=estimator, guard=guard, prefilter=prefilter,
             update_period_samples=scenario.estimation.update_period_samples,
             coupling=scenario.coupling, divergence_limit_um=scenario.divergence_limit_um,
-            progress=bar)
+            progress=bar,
+            estimation_ahead=scenario.delay_compensation and controller_kind == "python")
         if controller_kind == "fmu" and scenario.estimation.enabled:
             controller.write_estimation(record, nominal)
     finally:

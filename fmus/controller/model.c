@@ -929,7 +929,9 @@ static void estimationStep(ModelData *d) {
 }
 
 /* with delay compensation, the estimator's work of sample k + 1 at step k: its row is y(k) with
- * the voltage over [t_k, t_k+1] (the one published at t_k), both known at step k */
+ * the voltage over [t_k, t_k+1] (the one published at t_k), both known at step k; after
+ * sample k is computed again, before sample k + 1 (as the toolchain's master with
+ * estimation_ahead, cosim.loop.master) */
 static void estimationAheadStep(ModelData *d, double v_now) {
     estimatorAddRow(d, d->y, v_now);
     guardStep(d, d->sample + 1);
