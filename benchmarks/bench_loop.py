@@ -24,7 +24,8 @@ Measures, as medians over ``--repeats`` runs of ``--steps`` steps each (T = 1 ms
    estimator: Kalman, ONNX, and guard), in which the estimates the data support are accepted,
    and the same case without Cpre twice: in the Python loop and with the controller FMU (the
    Kalman filter, guard, adaptation and supervisor in C, ``cosim run --controller fmu``) in the
-   master, with what an update costs inside the FMU (:func:`fmu_update_costs`):
+   master, with what an update costs inside the FMU (:func:`fmu_update_costs`, from outside;
+   :func:`c_update_costs`, the FMU's C code timed inside on a replay of the run):
    its µs per step beside the bare FMU's, the µs per call of each part of the
    accepted-estimate path (:func:`accepted_path_costs`: the guard's check with the model in
    use just changed and unchanged, the adaptation, the predictor rebuild, the Cpre redesign),
@@ -358,6 +359,70 @@ def fmu_update_costs(steps: int, repeats: int) -> dict[str, float]:
             kinds[kind].append(ns / 1e3)
     return {f"controller FMU step, {kind} (median of {len(v)})": statistics.median(v)
             for kind, v in kinds.items()}
+
+
+C_TIMING_DRIVER = Path(__file__).resolve().parent / "c_update_timing.c"
+
+
+def check_c_replay(rows: np.ndarray, record) -> float:
+    """The C replay's columns (repeats, steps, 7) against the run's record: every repeat's v(k)
+    within 1e-12 V, the updates and refusals the run's; returns max |dv|, else RuntimeError."""
+    v_error = float(np.max(np.abs(rows[:, :, 3] - record.v_volt[None, :])))
+    updates, refused = rows[:, -1, 4], rows[:, -1, 5]
+    if not (v_error <= 1e-12 and np.all(updates == record.model_updates)
+            and np.all(refused == record.rejected_estimates)):
+        raise RuntimeError(f"the C replay is not the run: max |dv| {v_error:.3g} V, updates "
+                           f"{updates.tolist()} against {record.model_updates}, refusals "
+                           f"{refused.tolist()} against {record.rejected_estimates}")
+    return v_error
+
+
+def c_update_costs(steps: int, repeats: int, work: Path) -> dict[str, float]:
+    """What an update costs in C, timed inside: the controller FMU's own ``model.c`` (rendered
+    for ``me_drift_fmu``'s design, compiled -O2 as the FMU is) run by ``c_update_timing.c`` on
+    the y(k) of a ``me_drift_fmu`` run, each part of every sample timed with
+    ``clock_gettime``.  The replay must give the run's v(k) (to 1e-12 V) and its model updates
+    and refusals, else RuntimeError.  Medians over the samples of ``repeats`` replays:
+    the guard step (check, adaptation of the bank, predictor rebuild) of accepted, refused and
+    unchanged updates, the estimator's sample with and without a Kalman block, the control
+    sample."""
+    import subprocess
+
+    from cosim.fmu.build import render_sources
+    from cosim.interop.fmu_controller import controller_fmu_model
+
+    loop = Loop(steps, "me_drift_fmu", None)
+    record = loop.run()
+    y_file, out_file, exe = work / "y.f64", work / "timing.f64", work / "c_update_timing"
+    np.ascontiguousarray(record.y_um, dtype=np.float64).tofile(y_file)
+    src = work / "controller_sources"
+    render_sources(src, controller_fmu_model(loop.scenario), "bench-c-update-timing", 2)
+    subprocess.run(["cc", "-O2", "-std=c99", "-I", str(src), "-o", str(exe),
+                    str(C_TIMING_DRIVER), "-lm"], check=True)
+    subprocess.run([str(exe), str(y_file), str(steps), str(repeats), str(out_file)], check=True)
+    rows = np.fromfile(out_file).reshape(repeats, steps, 7)
+    v_error = check_c_replay(rows, record)
+    updates, refused = rows[0, -1, 4], rows[0, -1, 5]
+    period = loop.scenario.estimation.update_period_samples
+    k = np.arange(steps)
+    due = (k > 0) & (k % period == 0)
+    accepted = np.diff(rows[0, :, 4], prepend=0.0) > 0
+    rejected = np.diff(rows[0, :, 5], prepend=0.0) > 0
+    block = rows[0, :, 6] > 0
+    us = rows[:, :, :3] / 1e3
+
+    def median(part: int, mask) -> float:
+        return float(np.median(us[:, mask, part])) if mask.any() else math.nan
+
+    return {
+        "guard step, accepted update (check, adaptation, rebuild)": median(1, accepted),
+        "guard step, refused update (check)": median(1, rejected),
+        "guard step, no change worth an update": median(1, due & ~accepted & ~rejected),
+        "estimator, sample completing a Kalman block": median(0, block),
+        "estimator, other samples": median(0, ~block),
+        "control sample (decision, PI)": median(2, k >= 0),
+        "_updates": float(updates), "_refused": float(refused), "_v_error": v_error,
+    }
 
 
 def time_bare_fmu(steps: int, cpu_us: list | None = None) -> float:
@@ -698,6 +763,18 @@ def main(argv=None) -> int:
               f"Kalman block update included) "
               f"({'met' if bound <= TARGET_PATH_US else 'MISSED'}; bare fmpy step "
               f"{med['fmu']:.1f} us in this run)")
+
+        c_costs = c_update_costs(args.steps, args.repeats, tmp)
+        c_updates, c_refused = c_costs.pop("_updates"), c_costs.pop("_refused")
+        c_costs.pop("_v_error")
+        print_table(f"the same update in C, timed inside (the FMU's model.c replaying the run's "
+                    f"y(k): the run's v to 1e-12 V, its {c_updates:.0f} updates and "
+                    f"{c_refused:.0f} refusals), µs", ["part", "us"],
+                    [[k, f"{v:.2f}"] for k, v in c_costs.items()])
+        path_c = c_costs["guard step, accepted update (check, adaptation, rebuild)"]
+        print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an update, "
+              f"in C timed inside: {path_c:.1f} us "
+              f"({'met' if path_c <= TARGET_PATH_US else 'MISSED'})")
 
         parts = drift_breakdown(args.steps, args.repeats)
         total = parts["drift-case step (CPU time of this instrumented run)"]

@@ -533,6 +533,28 @@ def test_the_controller_fmu_is_a_controller(tmp_path):
         controller.close()
 
 
+@pytest.mark.parametrize("fmi_version", [2, 3])
+def test_the_controller_fmu_steps_through_raw_calls_and_says_what_it_refused(fmi_version):
+    """The hot path calls fmpy's ctypes functions directly: the same v as fmpy's own calls, and a
+    refused call (a non-finite y) raises naming the call and the time."""
+    from cosim.interop.fmu_controller import make_fmu_controller
+    from cosim.loop.scenario import load_scenario
+    from cosim.paths import SCENARIOS_DIR
+
+    design = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    controller = make_fmu_controller(design, fmi_version, [1.0, 2.0, 3.0], [4.0, 5.0, 6.0])
+    try:
+        v = [controller.command(np.zeros(1), y) for y in (0.0, 0.5, 1.0)]
+        get_real = controller._slave.getFloat64 if fmi_version == 3 else controller._slave.getReal
+        assert v[-1] == get_real([controller._vr["v"]])[0]
+        assert v[-1] != 0.0 and controller.active_controller in (0, 1, 2)
+        with pytest.raises(ValueError, match=r"refused the call: setReal y returned status 3 at "
+                                             r"t = 0\.003 s"):
+            controller.command(np.zeros(1), float("nan"))
+    finally:
+        controller.close()
+
+
 def test_controller_fmu_as_fmi3_validates_and_has_boolean_switches(tmp_path):
     from fmpy import read_model_description
 

@@ -37,9 +37,10 @@ from cosim.plant.lti import switch_interval, validate_config
 from dataclasses import dataclass
 
 __all__ = [
-    "EXTRACTION_PREFIX", "FMI_CALLS", "FmiCalls", "FmuPlant", "INDEX_RECHECK_FRACTION",
+    "EXTRACTION_PREFIX", "FMI_CALLS", "FmiCalls", "FmuPlant", "HotPathCalls",
+    "INDEX_RECHECK_FRACTION",
     "INTEGER_PARAMETERS", "REAL_PARAMETERS", "clean_stale_extractions", "extraction_folder",
-    "interface_problem",
+    "hot_path_calls", "interface_problem",
 ]
 
 _PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
@@ -72,6 +73,50 @@ FMI_CALLS = {
                 "serializeFMUState", "deserializeFMUState"),
 }
 """fmpy's raw function names (hot path) and slave method names (FMU state) per FMI version."""
+
+
+@dataclass(frozen=True)
+class HotPathCalls:
+    """fmpy's loaded ctypes functions of one FMU instance in the FMI 2 call shapes, each
+    returning the FMI status (``> 1``: error): ``get_real(component, vrs, n, out)``,
+    ``get_integer(component, vrs, n, out)``, ``set_real(component, vrs, n, values)``,
+    ``do_step(component, t, h, no_set_prior)``; FMI 3's counts and result pointers are added."""
+
+    component: object
+    get_real: object
+    get_integer: object
+    set_real: object
+    do_step: object
+
+
+def hot_path_calls(slave, fmi_version: int) -> HotPathCalls:
+    """The raw calls of ``slave`` (fmpy's ``FMU2Slave`` or ``FMU3Slave``, instantiated): called
+    directly on arrays allocated once, they skip fmpy's per-call conversions and wrappers."""
+    calls = FMI_CALLS[fmi_version]
+    functions = slave._functions  # noqa: SLF001 - fmpy's loaded ctypes functions
+    get_real, get_integer = functions[calls.get_real], functions[calls.get_integer]
+    set_real, do_step = functions[calls.set_real], functions[calls.do_step]
+    if fmi_version == 3:
+        from ctypes import byref
+
+        from fmpy.fmi3 import fmi3Boolean, fmi3Float64
+
+        get_3, get_int_3, set_3, step_3 = get_real, get_integer, set_real, do_step
+        event, terminate, early, last = fmi3Boolean(), fmi3Boolean(), fmi3Boolean(), fmi3Float64()
+        results = (byref(event), byref(terminate), byref(early), byref(last))
+
+        def get_real(c, vr, n, out):
+            return get_3(c, vr, n, out, n)
+
+        def get_integer(c, vr, n, out):
+            return get_int_3(c, vr, n, out, n)
+
+        def set_real(c, vr, n, values):
+            return set_3(c, vr, n, values, n)
+
+        def do_step(c, t, h, no_set):
+            return step_3(c, t, h, bool(no_set), *results)
+    return HotPathCalls(slave.component, get_real, get_integer, set_real, do_step)
 _TIME_VR_FMI3 = 0  # the FMI 3 plant's independent variable
 INDEX_RECHECK_FRACTION = 1e-6
 """``plant_index`` is read again once t >= (j + 1 - this) P, j the interval of the last read."""
@@ -338,15 +383,10 @@ class FmuPlant:
         """
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
 
-        functions = self._slave._functions  # noqa: SLF001 - fmpy's loaded ctypes functions
-        calls = self._calls
-        self._component = self._slave.component
-        self._get_real = functions[calls.get_real]
-        self._get_integer = functions[calls.get_integer]
-        self._set_real = functions[calls.set_real]
-        self._do_step = functions[calls.do_step]
-        if calls.version == 3:
-            self._wrap_fmi3_hot_path()
+        raw = hot_path_calls(self._slave, self._calls.version)
+        self._component = raw.component
+        self._get_real, self._get_integer = raw.get_real, raw.get_integer
+        self._set_real, self._do_step = raw.set_real, raw.do_step
         self._vr_in_arr = (fmi2ValueReference * 1)(*self._vr_in)
         self._vr_real_arr = (fmi2ValueReference * 2)(*self._vr_real_out)
         self._vr_int_arr = (fmi2ValueReference * 1)(*self._vr_int_out)
@@ -356,20 +396,6 @@ class FmuPlant:
         self._switch_period_s = float(config.switch_period_s)
         self._index = 0
         self._index_recheck_s = -math.inf
-
-    def _wrap_fmi3_hot_path(self) -> None:
-        from ctypes import byref
-
-        from fmpy.fmi3 import fmi3Boolean, fmi3Float64
-
-        get_real, get_integer, set_real, do_step = (self._get_real, self._get_integer,
-                                                    self._set_real, self._do_step)
-        event, terminate, early, last = fmi3Boolean(), fmi3Boolean(), fmi3Boolean(), fmi3Float64()
-        results = (byref(event), byref(terminate), byref(early), byref(last))
-        self._get_real = lambda c, vr, n, out: get_real(c, vr, n, out, n)
-        self._get_integer = lambda c, vr, n, out: get_integer(c, vr, n, out, n)
-        self._set_real = lambda c, vr, n, values: set_real(c, vr, n, values, n)
-        self._do_step = lambda c, t, h, no_set: do_step(c, t, h, bool(no_set), *results)
 
     def _read_index(self) -> None:
         """Read ``plant_index``; schedule the next read just before the next redraw boundary."""

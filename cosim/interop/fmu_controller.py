@@ -81,7 +81,7 @@ class FmuController:
                                     instanceName="controller")
             self._slave.instantiate()
             self._slave.enterInitializationMode(startTime=0.0)
-            self._set_real, self._get_real = self._slave.setFloat64, self._slave.getFloat64
+            self._get_real = self._slave.getFloat64
             self._get_integer = self._slave.getInt32
         else:
             from fmpy.fmi2 import FMU2Slave
@@ -92,13 +92,13 @@ class FmuController:
             self._slave.instantiate()
             self._slave.setupExperiment(startTime=0.0)
             self._slave.enterInitializationMode()
-            self._set_real, self._get_real = self._slave.setReal, self._slave.getReal
+            self._get_real = self._slave.getReal
             self._get_integer = self._slave.getInteger
         self._slave.exitInitializationMode()
-        self._vr_y = [self._vr["y"]]
-        self._vr_v = [self._vr["v"]]
-        self._vr_controller = [self._vr["controller"]]
         # M.E. inside the FMU: the model updates are read with the active PI (one call a step)
+        integers = ["controller"] if update_period_samples is None else ["controller",
+                                                                         "model_updates"]
+        self._prepare_hot_path(integers)
         self.update_period_samples = update_period_samples
         # with its delay compensation the FMU's step k does the estimation of sample k + 1
         self._k = 1 if estimation_ahead else 0
@@ -106,7 +106,6 @@ class FmuController:
         self.model_changes: list[tuple[int, PlantModel]] = []
         self.estimates: list[tuple[int, PlantModel]] = []
         if update_period_samples is not None:
-            self._vr_controller = [self._vr["controller"], self._vr["model_updates"]]
             self._vr_model = [self._vr[f"model.{c}"] for c in PLANT_COEFFICIENTS]
             self._vr_estimate = [self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS]
 
@@ -118,13 +117,43 @@ class FmuController:
     def gains(self):
         return self._kp.copy(), self._ki.copy()
 
+    def _prepare_hot_path(self, integer_outputs: list[str]) -> None:
+        """fmpy's raw calls and the arrays of :meth:`command`, allocated once (as the plant
+        FMU's adapter, :func:`cosim.fmu.plant.hot_path_calls`)."""
+        from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
+
+        from cosim.fmu.plant import hot_path_calls
+
+        raw = hot_path_calls(self._slave, self.fmi_version)
+        self._raw = raw
+        self._vr_y_arr = (fmi2ValueReference * 1)(self._vr["y"])
+        self._vr_v_arr = (fmi2ValueReference * 1)(self._vr["v"])
+        self._vr_int_arr = (fmi2ValueReference * len(integer_outputs))(
+            *(self._vr[name] for name in integer_outputs))
+        self._n_int = len(integer_outputs)
+        self._y_arr, self._v_out = (fmi2Real * 1)(), (fmi2Real * 1)()
+        self._int_out = (fmi2Integer * len(integer_outputs))()
+
+    def _refused(self, function: str, status: int):
+        raise ValueError(f"pzt_controller FMU refused the call: {function} returned status "
+                         f"{status} at t = {self._t_s:.6g} s")
+
     def command(self, r_future_um: np.ndarray, y_um: float) -> float:
         """Set y(k), step the FMU over [t_k, t_k + T] and return its output v (V)."""
-        self._set_real(self._vr_y, [float(y_um)])
-        self._slave.doStep(self._t_s, self.sample_time_s)
+        raw, component = self._raw, self._raw.component
+        self._y_arr[0] = y_um
+        status = raw.set_real(component, self._vr_y_arr, 1, self._y_arr)
+        if status > 1:
+            self._refused("setReal y", status)
+        status = raw.do_step(component, self._t_s, self.sample_time_s, 1)
+        if status > 1:
+            self._refused("doStep", status)
         self._t_s += self.sample_time_s
-        integers = self._get_integer(self._vr_controller)
-        self._active = int(integers[0])
+        status = raw.get_integer(component, self._vr_int_arr, self._n_int, self._int_out)
+        if status > 1:
+            self._refused("getInteger", status)
+        integers = self._int_out
+        self._active = integers[0]
         if self.update_period_samples is not None:
             k = self._k
             if integers[1] != self._updates:
@@ -132,7 +161,10 @@ class FmuController:
             if k and k % self.update_period_samples == 0:
                 self._estimate_handed(k)
         self._k += 1
-        return float(self._get_real(self._vr_v)[0])
+        status = raw.get_real(component, self._vr_v_arr, 1, self._v_out)
+        if status > 1:
+            self._refused("getReal v", status)
+        return self._v_out[0]
 
     def _model_changed(self, k: int, updates: int) -> None:
         """The FMU accepted an estimate at sample k: note the model it now uses."""
