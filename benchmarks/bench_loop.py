@@ -165,7 +165,7 @@ class Loop:
                                 estimator=self.estimator, guard=self.guard,
                                 prefilter=self.prefilter, update_period_samples=10)
             if hasattr(self.controller, "write_estimation"):  # M.E. inside the controller FMU
-                self.controller.write_estimation(record, self.nominal)
+                self.controller.write_estimation(record, self.nominal, self.steps)
             return record
         finally:
             self.plant.close()

@@ -91,14 +91,17 @@ def _drift_case(plant_case, ref, configuration="me", **overrides):
                           {"precompensator.enabled": False, "duration_s": 2.5, **overrides})
 
 
-def test_compensated_me_loop_is_the_direct_me_loop():
+@pytest.mark.parametrize("plant_case,ref,tolerance_um", [("poles_complex", "square", 0.1),
+                                                        ("gain_x1.5", "sine2", 0.01)])
+def test_compensated_me_loop_is_the_direct_me_loop(plant_case, ref, tolerance_um):
     """The master feeds the estimator and the guard a sample ahead, and hands an accepted estimate
-    on between the compensator's sample k and sample k + 1: the same updates as the direct loop,
-    and y within 0.1 um on a drift case far from G0 (measured 0.038 um; 0.19 um when the
-    estimator took its rows at the usual sample, a step behind the direct loop)."""
+    on between the compensator's sample k and sample k + 1: the same updates and refusals as the
+    direct loop (none for the sample after the run), and y within 0.1 um on a drift case far
+    from G0 (measured 0.038 um; 0.19 um when the estimator took its rows at the usual sample, a
+    step behind the direct loop), 0.01 um on one with 207 refusals (measured 0.001 um)."""
     from cosim.loop.runner import simulate
 
-    scenario = _drift_case("poles_complex", "square")
+    scenario = _drift_case(plant_case, ref)
     direct = simulate(scenario)
     compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
                                                      "delay_compensation": True}))
@@ -108,9 +111,9 @@ def test_compensated_me_loop_is_the_direct_me_loop():
     a, b = direct.timeseries, compensated.timeseries
     # the model in use changes at the same samples
     np.testing.assert_array_equal(np.flatnonzero(np.diff(a["k"])), np.flatnonzero(np.diff(b["k"])))
-    assert np.max(np.abs(a["y_um"] - b["y_um"])) <= 0.1
+    assert np.max(np.abs(a["y_um"] - b["y_um"])) <= tolerance_um
     uncompensated = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
-    assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 0.5
+    assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 5 * tolerance_um
 
 
 def test_an_estimator_given_under_the_compensation_must_take_complete_rows():
@@ -123,6 +126,11 @@ def test_an_estimator_given_under_the_compensation_must_take_complete_rows():
         simulate(scenario, estimator=NominalEstimator())
     assert simulate(scenario, estimator=NominalEstimator(v_lag_samples=0)).metrics[
         "model_updates"] == 0  # G0 itself: no change worth an update
+    # and without the compensation, the usual feed only
+    direct = with_overrides(scenario, {"delay_compensation": False, "coupling": "direct"})
+    with pytest.raises(UserError, match="complete rows .v_lag_samples = 0., which the master "
+                                        "feeds only with delay_compensation"):
+        simulate(direct, estimator=NominalEstimator(v_lag_samples=0))
 
 
 def test_the_master_refuses_estimation_ahead_it_cannot_run():
@@ -142,6 +150,9 @@ def test_the_master_refuses_estimation_ahead_it_cannot_run():
             run_master(None, controller, reference, sample_time_s=T_S, steps=10,
                        model=DESIGN.nominal, estimator=estimator, coupling=coupling,
                        estimation_ahead=True)
+    with pytest.raises(ValueError, match="only with estimation_ahead"):
+        run_master(None, supervisor, reference, sample_time_s=T_S, steps=10,
+                   model=DESIGN.nominal, estimator=rows)
 
 
 def test_the_oracle_ahead_reads_the_plant_for_the_next_hand_on():

@@ -464,14 +464,16 @@ COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
 
 @pytest.mark.parametrize("plant_case,ref,coupling", [
     ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
-    ("poles_complex", "square", DELAYED), ("redraw_down30", "ramp20", COMPENSATED)],
+    ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED)],
     ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated"])
 def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref, coupling):
     """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
     cases where estimates are accepted (one with complex poles), under each coupling (delayed:
-    the FMU pairs y(k) with its own v(k-2); with the compensation too): the same updates and
-    refusals, the same output, the same model in use and estimates in the record as the Python
-    loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative)."""
+    the FMU pairs y(k) with its own v(k-2); with the compensation both estimate a sample ahead,
+    and the FMU's hand-on made at the last step for the sample after the run, a refusal here,
+    is left out as the master leaves it out): the same updates and refusals, the same output,
+    the same model in use and estimates in the record as the Python loop (measured: y within
+    3.6e-8 um, model columns within 1e-6 relative)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides

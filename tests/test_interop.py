@@ -462,7 +462,7 @@ def test_compensated_ssp_reproduces_cosim_run(compensated_archives, name, master
     delayed = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
     assert np.max(np.abs(delayed["y_um"] - ts["y_um"])) > 0.05
     # the C compensation is the toolchain's: the delayed master with delay_compensation, with
-    # M.E. too (the FMU's estimator takes sample k at step k, as the master feeds its own)
+    # M.E. too (both estimate a sample ahead: at step k the row of sample k for sample k + 1)
     compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
                                                      "delay_compensation": True}))
     cts = compensated.timeseries

@@ -31,6 +31,8 @@ class OracleEstimator:
         The feeding convention, as every estimator's: 1 (``update(y(t_k), v(t_k-1))``, read at
         the calls k = 0, P, 2P ..) or 0 (the master one sample ahead, under delay compensation:
         the call of step k serves the hand-on of sample k + 1, so it reads at k + 1 = P, 2P ..).
+        Ahead it reads the plant of [t_k, t_k+1], not the one of sample k + 1: after a redraw
+        at sample k + 1 its model is one update period late.
     """
 
     def __init__(self, plant, update_period_samples: int = 10, v_lag_samples: int = 1) -> None:

@@ -105,6 +105,7 @@ class FmuController:
         self._updates = 0
         self.model_changes: list[tuple[int, PlantModel]] = []
         self.estimates: list[tuple[int, PlantModel]] = []
+        self.refusals_by_sample: list[tuple[int, int]] = []  # the FMU's count after each hand-on
         if update_period_samples is not None:
             self._vr_model = [self._vr[f"model.{c}"] for c in PLANT_COEFFICIENTS]
             self._vr_estimate = [self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS]
@@ -173,18 +174,24 @@ class FmuController:
 
     def _estimate_handed(self, k: int) -> None:
         """Every update period (k > 0, as the master does): the estimate the FMU's guard was
-        handed (an estimator without an estimate yet reports zeros: none is noted)."""
+        handed (an estimator without an estimate yet reports zeros: none is noted) and the
+        refusals so far."""
+        refused = int(self._get_integer([self._vr["rejected_estimates"]])[0])
+        self.refusals_by_sample.append((k, refused))
         values = self._get_real(self._vr_estimate)
         if any(v != 0.0 for v in values):
             self.estimates.append((k, PlantModel("estimate", *values)))
 
-    def write_estimation(self, record, nominal: PlantModel) -> None:
+    def write_estimation(self, record, nominal: PlantModel, planned_steps: int) -> None:
         """Fill the record's M.E. columns and counts from what the FMU reported (the model in
-        use from G0 on, the estimates held until the next, the updates and refusals)."""
+        use from G0 on, the estimates held until the next, the updates and refusals), leaving
+        out a hand-on for a sample beyond the ``planned_steps`` of the run (estimating ahead,
+        the FMU's last step makes one; the toolchain's master does not)."""
         from cosim.loop.master import record_estimation
 
-        refused = int(self._get_integer([self._vr["rejected_estimates"]])[0])
-        record_estimation(record, nominal, self.model_changes, self.estimates, refused)
+        changes = [(k, model) for k, model in self.model_changes if k < planned_steps]
+        counts = [refused for k, refused in self.refusals_by_sample if k < planned_steps]
+        record_estimation(record, nominal, changes, self.estimates, counts[-1] if counts else 0)
 
     def set_model(self, model) -> None:
         raise UserError("the controller FMU estimates and adapts inside; the master has no "

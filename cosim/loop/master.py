@@ -168,6 +168,10 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
     if estimation_ahead and estimator is not None:
         _check_ahead(controller, estimator, guard, coupling)
+    elif getattr(estimator, "v_lag_samples", 1) == 0:
+        raise ValueError(f"{type(estimator).__name__} takes complete rows (v_lag_samples = 0), "
+                         f"which the master feeds only with estimation_ahead: expected "
+                         f"v_lag_samples = 1, the voltage applied over the last step")
     lookahead = int(controller.lookahead_samples)
     if reference_um.shape[0] < steps + lookahead:
         raise ValueError(f"reference has {reference_um.shape[0]} samples, need "
@@ -230,11 +234,11 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             except Exception as exc:  # noqa: BLE001 - any estimator fault: keep the last good model
                 _estimator_failed(record, exc, k, sample_time_s)
                 estimate = None
-            k_hand = k + hand_shift  # ahead, the last step serves sample `steps` (not recorded)
-            if estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0:
-                if k_hand < steps:
-                    estimate_rec[k_hand] = model_pzk(estimate)
-                    estimated_at[k_hand] = True
+            k_hand = k + hand_shift  # ahead, the last step would serve sample `steps`: none
+            if (estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0
+                    and k_hand < steps):
+                estimate_rec[k_hand] = model_pzk(estimate)
+                estimated_at[k_hand] = True
                 _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand)
         if filter_ahead is not None:
             r_drive = filter_ahead(r_ahead)
@@ -335,8 +339,9 @@ def record_estimation(record: MasterRecord, model: PlantModel,
     (the controller FMU): ``model`` in use from sample 0, each accepted one of ``changes`` from
     its sample on, each of ``estimates`` held until the next (NaN before the first), as
     :func:`run_master` records its own estimator's.  Entries beyond ``record.steps_done`` (a run
-    stopped early) are left out; a change at ``steps_done`` itself (made at the last step by a
-    controller estimating a sample ahead) is counted, as :func:`run_master` counts its own."""
+    stopped early) are left out; a change at ``steps_done`` itself (made at the last step of a
+    run stopped early by a controller estimating a sample ahead) is counted, as
+    :func:`run_master` counts its own (the caller leaves out what is beyond the planned run)."""
     steps = record.steps_done
     kept = [(k, accepted) for k, accepted in changes if k <= steps]
     _fill_models(record.model_pzk, [(0, model_pzk(model))]

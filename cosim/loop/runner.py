@@ -182,7 +182,12 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
 
 def _check_given_estimator(scenario: Scenario, estimator) -> None:
     """An estimator given to :func:`simulate` under delay compensation must take complete rows
-    (the master feeds it one sample ahead)."""
+    (the master feeds it one sample ahead), and otherwise the usual feed (y(t_k), v(t_k-1))."""
+    if not scenario.delay_compensation and getattr(estimator, "v_lag_samples", 1) == 0:
+        raise UserError(
+            f"{scenario.name}: the estimator takes complete rows (v_lag_samples = 0), which the "
+            f"master feeds only with delay_compensation: expected v_lag_samples = 1 (the "
+            f"voltage applied over the last step)")
     if scenario.delay_compensation and getattr(estimator, "v_lag_samples", None) != 0:
         raise UserError(
             f"{scenario.name}: with delay_compensation the master feeds the estimator complete "
@@ -313,7 +318,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             progress=bar,
             estimation_ahead=scenario.delay_compensation and controller_kind == "python")
         if controller_kind == "fmu" and scenario.estimation.enabled:
-            controller.write_estimation(record, nominal)
+            controller.write_estimation(record, nominal, steps)
     finally:
         plant.close()
         if controller_kind == "fmu":
