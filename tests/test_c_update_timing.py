@@ -1,24 +1,16 @@
 """The benchmark's C timing (benchmarks/c_update_timing.c) runs the controller FMU's own code on
 the measurements of a run and gives that run back: its timings are the FMU's."""
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_loop.py"
+from benchmark_modules import load_benchmark
 
 pytestmark = pytest.mark.slow
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_loop", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("bench_loop", module)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_loop")
 
 
 def test_the_c_replay_is_the_run_and_times_its_updates(tmp_path):

@@ -8,26 +8,18 @@ record) after the warm-up.
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import pytest
 
+from benchmark_modules import load_benchmark
 from cosim.estimators.runtime import DEFAULT_ONNX
 
-BENCH = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_long_run.py"
 STEPS = 20_000
 WARMUP_STEPS = 5_000
 COMPONENT_BOUND_KIB = 128.0
 
 
 def _bench():
-    spec = importlib.util.spec_from_file_location("bench_long_run", BENCH)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules.setdefault("bench_long_run", module)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("bench_long_run")
 
 
 @pytest.fixture(scope="module")

@@ -82,7 +82,6 @@ class FmuController:
             self._slave.instantiate()
             self._slave.enterInitializationMode(startTime=0.0)
             self._get_real = self._slave.getFloat64
-            self._get_integer = self._slave.getInt32
         else:
             from fmpy.fmi2 import FMU2Slave
 
@@ -93,12 +92,12 @@ class FmuController:
             self._slave.setupExperiment(startTime=0.0)
             self._slave.enterInitializationMode()
             self._get_real = self._slave.getReal
-            self._get_integer = self._slave.getInteger
         self._slave.exitInitializationMode()
-        # M.E. inside the FMU: the model updates are read with the active PI (one call a step)
-        integers = ["controller"] if update_period_samples is None else ["controller",
-                                                                         "model_updates"]
-        self._prepare_hot_path(integers)
+        # M.E. inside the FMU: the model updates and refusals are read with the active PI (one
+        # call a step), the estimate every update period
+        integers = (["controller"] if update_period_samples is None
+                    else ["controller", "model_updates", "rejected_estimates"])
+        self._prepare_hot_path(integers, update_period_samples is not None)
         self.update_period_samples = update_period_samples
         # with its delay compensation the FMU's step k does the estimation of sample k + 1
         self._k = 1 if estimation_ahead else 0
@@ -108,7 +107,6 @@ class FmuController:
         self.refusals_by_sample: list[tuple[int, int]] = []  # the FMU's count after each hand-on
         if update_period_samples is not None:
             self._vr_model = [self._vr[f"model.{c}"] for c in PLANT_COEFFICIENTS]
-            self._vr_estimate = [self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS]
 
     @property
     def active_controller(self) -> int:
@@ -118,9 +116,10 @@ class FmuController:
     def gains(self):
         return self._kp.copy(), self._ki.copy()
 
-    def _prepare_hot_path(self, integer_outputs: list[str]) -> None:
-        """fmpy's raw calls and the arrays of :meth:`command`, allocated once (as the plant
-        FMU's adapter, :func:`cosim.fmu.plant.hot_path_calls`)."""
+    def _prepare_hot_path(self, integer_outputs: list[str], estimation: bool) -> None:
+        """fmpy's raw calls and the arrays of :meth:`command` (and, with ``estimation``, of the
+        estimate read every update period), allocated once (as the plant FMU's adapter,
+        :func:`cosim.fmu.plant.hot_path_calls`)."""
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
 
         from cosim.fmu.plant import hot_path_calls
@@ -134,6 +133,10 @@ class FmuController:
         self._n_int = len(integer_outputs)
         self._y_arr, self._v_out = (fmi2Real * 1)(), (fmi2Real * 1)()
         self._int_out = (fmi2Integer * len(integer_outputs))()
+        if estimation:
+            self._vr_estimate_arr = (fmi2ValueReference * 4)(
+                *(self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS))
+            self._estimate_out = (fmi2Real * 4)()
 
     def _refused(self, function: str, status: int):
         raise ValueError(f"pzt_controller FMU refused the call: {function} returned status "
@@ -160,7 +163,7 @@ class FmuController:
             if integers[1] != self._updates:
                 self._model_changed(k, int(integers[1]))
             if k and k % self.update_period_samples == 0:
-                self._estimate_handed(k)
+                self._estimate_handed(k, integers[2])
         self._k += 1
         status = raw.get_real(component, self._vr_v_arr, 1, self._v_out)
         if status > 1:
@@ -172,13 +175,16 @@ class FmuController:
         self._updates = updates
         self.model_changes.append((k, PlantModel("G_fmu", *self._get_real(self._vr_model))))
 
-    def _estimate_handed(self, k: int) -> None:
+    def _estimate_handed(self, k: int, refused: int) -> None:
         """Every update period (k > 0, as the master does): the estimate the FMU's guard was
         handed (an estimator without an estimate yet reports zeros: none is noted) and the
         refusals so far."""
-        refused = int(self._get_integer([self._vr["rejected_estimates"]])[0])
         self.refusals_by_sample.append((k, refused))
-        values = self._get_real(self._vr_estimate)
+        raw = self._raw
+        status = raw.get_real(raw.component, self._vr_estimate_arr, 4, self._estimate_out)
+        if status > 1:
+            self._refused("getReal estimate", status)
+        values = list(self._estimate_out)
         if any(v != 0.0 for v in values):
             self.estimates.append((k, PlantModel("estimate", *values)))
 
