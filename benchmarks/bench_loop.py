@@ -758,11 +758,9 @@ def main(argv=None) -> int:
         print(f"in C: adaptation + predictor rebuild ~{accepted - not_adopted:.1f} us (an accepted "
               f"update's step less a refused one's); Kalman block + guard check ~"
               f"{not_adopted - plain:.1f} us (a refused update's step less a plain one's)")
-        print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an update, "
-              f"in C: at most {bound:.1f} us (an accepted update's step less a plain step, the "
-              f"Kalman block update included) "
-              f"({'met' if bound <= TARGET_PATH_US else 'MISSED'}; bare fmpy step "
-              f"{med['fmu']:.1f} us in this run)")
+        print(f"from outside: an accepted update's step less a plain step {bound:.1f} us (the "
+              f"Kalman block update and the FMI calls included; bare fmpy step "
+              f"{med['fmu']:.1f} us in this run); the target is judged on the C timing below")
 
         c_costs = c_update_costs(args.steps, args.repeats, tmp)
         c_updates, c_refused = c_costs.pop("_updates"), c_costs.pop("_refused")
