@@ -369,11 +369,13 @@ def check_c_replay(rows: np.ndarray, record) -> float:
     within 1e-12 V, the updates and refusals the run's; returns max |dv|, else RuntimeError."""
     v_error = float(np.max(np.abs(rows[:, :, 3] - record.v_volt[None, :])))
     updates, refused = rows[:, -1, 4], rows[:, -1, 5]
-    if not (v_error <= 1e-12 and np.all(updates == record.model_updates)
+    same_path = np.array_equal(rows[:, :, 4:], np.broadcast_to(rows[:1, :, 4:], rows[:, :, 4:].shape))
+    if not (v_error <= 1e-12 and same_path and np.all(updates == record.model_updates)
             and np.all(refused == record.rejected_estimates)):
         raise RuntimeError(f"the C replay is not the run: max |dv| {v_error:.3g} V, updates "
                            f"{updates.tolist()} against {record.model_updates}, refusals "
-                           f"{refused.tolist()} against {record.rejected_estimates}")
+                           f"{refused.tolist()} against {record.rejected_estimates}, the same "
+                           f"updates, refusals and blocks in every repeat: {same_path}")
     return v_error
 
 
@@ -397,8 +399,10 @@ def c_update_costs(steps: int, repeats: int, work: Path) -> dict[str, float]:
     np.ascontiguousarray(record.y_um, dtype=np.float64).tofile(y_file)
     src = work / "controller_sources"
     render_sources(src, controller_fmu_model(loop.scenario), "bench-c-update-timing", 2)
-    subprocess.run(["cc", "-O2", "-std=c99", "-I", str(src), "-o", str(exe),
-                    str(C_TIMING_DRIVER), "-lm"], check=True)
+    from cosim.fmu.build import COMPILE_FLAGS
+
+    subprocess.run(["cc", *COMPILE_FLAGS, "-I", str(src), "-o", str(exe), str(C_TIMING_DRIVER),
+                    "-lm"], check=True)
     subprocess.run([str(exe), str(y_file), str(steps), str(repeats), str(out_file)], check=True)
     rows = np.fromfile(out_file).reshape(repeats, steps, 7)
     v_error = check_c_replay(rows, record)
@@ -764,10 +768,10 @@ def main(argv=None) -> int:
 
         c_costs = c_update_costs(args.steps, args.repeats, tmp)
         c_updates, c_refused = c_costs.pop("_updates"), c_costs.pop("_refused")
-        c_costs.pop("_v_error")
+        c_v_error = c_costs.pop("_v_error")
         print_table(f"the same update in C, timed inside (the FMU's model.c replaying the run's "
-                    f"y(k): the run's v to 1e-12 V, its {c_updates:.0f} updates and "
-                    f"{c_refused:.0f} refusals), µs", ["part", "us"],
+                    f"y(k): the run's v, max |dv| {c_v_error:.3g} V, its {c_updates:.0f} updates "
+                    f"and {c_refused:.0f} refusals), µs", ["part", "us"],
                     [[k, f"{v:.2f}"] for k, v in c_costs.items()])
         path_c = c_costs["guard step, accepted update (check, adaptation, rebuild)"]
         print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an update, "

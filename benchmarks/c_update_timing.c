@@ -84,16 +84,21 @@ int main(int argc, char **argv) {
         fprintf(stderr, "usage: %s <y.f64> <steps> <repeats> <out.f64>\n", argv[0]);
         return 2;
     }
-    long steps = atol(argv[2]), repeats = atol(argv[3]);
-    if (steps < 1 || repeats < 1) {
-        fprintf(stderr, "steps and repeats: expected integers >= 1\n");
+    char *end_steps, *end_repeats;
+    long steps = strtol(argv[2], &end_steps, 10), repeats = strtol(argv[3], &end_repeats, 10);
+    if (*end_steps != '\0' || *end_repeats != '\0' || steps < 1 || repeats < 1) {
+        fprintf(stderr, "steps %s, repeats %s: expected integers >= 1\n", argv[2], argv[3]);
         return 2;
     }
     double *y = malloc(sizeof(double) * (size_t)steps);
     double *out = malloc(sizeof(double) * COLUMNS * (size_t)steps * (size_t)repeats);
     ModelInstance *comp = calloc(1, sizeof(ModelInstance));
+    if (!y || !out || !comp) {
+        fprintf(stderr, "cannot allocate the buffers of %ld steps x %ld repeats\n", steps, repeats);
+        return 1;
+    }
     FILE *f = fopen(argv[1], "rb");
-    if (!y || !out || !comp || !f || fread(y, sizeof(double), (size_t)steps, f) != (size_t)steps) {
+    if (!f || fread(y, sizeof(double), (size_t)steps, f) != (size_t)steps) {
         fprintf(stderr, "%s: cannot read %ld float64 values\n", argv[1], steps);
         return 1;
     }
@@ -107,7 +112,10 @@ int main(int argc, char **argv) {
         fprintf(stderr, "%s: cannot write the timings\n", argv[4]);
         return 1;
     }
-    fclose(f);
+    if (fclose(f) != 0) {
+        fprintf(stderr, "%s: cannot write the timings\n", argv[4]);
+        return 1;
+    }
     free(y);
     free(out);
     free(comp);

@@ -464,16 +464,18 @@ COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
 
 @pytest.mark.parametrize("plant_case,ref,coupling", [
     ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
-    ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED)],
-    ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated"])
+    ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED),
+    ("redraw_down30", "ramp20", COMPENSATED)],
+    ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated",
+         "compensated-redraw"])
 def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref, coupling):
     """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
     cases where estimates are accepted (one with complex poles), under each coupling (delayed:
     the FMU pairs y(k) with its own v(k-2); with the compensation both estimate a sample ahead,
     and the FMU's hand-on made at the last step for the sample after the run, a refusal here,
-    is left out as the master leaves it out): the same updates and refusals, the same output,
-    the same model in use and estimates in the record as the Python loop (measured: y within
-    3.6e-8 um, model columns within 1e-6 relative)."""
+    is left out as the master leaves it out; and across a redraw): the same updates and
+    refusals, the same output, the same model in use and estimates in the record as the Python
+    loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides
@@ -555,6 +557,8 @@ def test_the_controller_fmu_steps_through_raw_calls_and_says_what_it_refused(fmi
             controller.command(np.zeros(1), float("nan"))
     finally:
         controller.close()
+    with pytest.raises(ValueError, match="after close"):
+        controller.command(np.zeros(1), 0.0)
 
 
 def test_controller_fmu_as_fmi3_validates_and_has_boolean_switches(tmp_path):

@@ -46,7 +46,7 @@ from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "FMI_VERSIONS", "FMU_NAME", "FmiWriter", "FmuModel", "LINK_PRIVATE_FLAGS",
+    "COMPILE_FLAGS", "FMI_VERSIONS", "FMU_NAME", "FmiWriter", "FmuModel", "LINK_PRIVATE_FLAGS",
     "MODEL_IDENTIFIER", "PLANT_COEFFICIENTS", "PLANT_VR_BASE", "UNITS", "VARIABLES",
     "Variable", "WRITERS", "binary_folder", "build_fmu", "build_plant_fmu",
     "check_binary_exports", "compile_binary", "content_hash", "ensure_fmu", "ensure_plant_fmu",
@@ -60,6 +60,8 @@ __all__ = [
 # Only the fmi* entry points leave the library, and its own calls bind to its own code, so
 # two FMUs of these sources never call into each other (see fmus/common/model.h).
 LINK_PRIVATE_FLAGS = ("-fvisibility=hidden", "-Wl,-Bsymbolic")
+COMPILE_FLAGS = ("-O2", "-std=c99", "-Wall")
+"""Optimisation, language and warnings of every FMU binary (and of the benchmark's C timing)."""
 _COMMON_DIR = FMU_SOURCES_DIR / "common"
 _INCLUDE_DIR = FMU_SOURCES_DIR / "include"
 FMI_VERSIONS = (2, 3)
@@ -377,7 +379,7 @@ def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int
     if compiler is None:
         raise UserError("no C compiler 'cc' on PATH (expected gcc or clang) to build the FMU")
     out_so.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [compiler, "-shared", "-fPIC", "-O2", "-std=c99", "-Wall", *LINK_PRIVATE_FLAGS,
+    cmd = [compiler, "-shared", "-fPIC", *COMPILE_FLAGS, *LINK_PRIVATE_FLAGS,
            "-I", str(src_dir), *(f"-D{name}" for name in writer.preprocessor_definitions),
            "-o", str(out_so), str(src_dir / "model.c"), str(src_dir / writer.functions_c), "-lm"]
     if sanitize:

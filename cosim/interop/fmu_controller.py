@@ -25,6 +25,7 @@ naming the key.
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import shutil
 
@@ -104,7 +105,8 @@ class FmuController:
         self._updates = 0
         self.model_changes: list[tuple[int, PlantModel]] = []
         self.estimates: list[tuple[int, PlantModel]] = []
-        self.refusals_by_sample: list[tuple[int, int]] = []  # the FMU's count after each hand-on
+        # the FMU's count after each of the last two hand-ons (the last may be beyond the run)
+        self.refusals_by_sample: collections.deque[tuple[int, int]] = collections.deque(maxlen=2)
         if update_period_samples is not None:
             self._vr_model = [self._vr[f"model.{c}"] for c in PLANT_COEFFICIENTS]
 
@@ -144,7 +146,10 @@ class FmuController:
 
     def command(self, r_future_um: np.ndarray, y_um: float) -> float:
         """Set y(k), step the FMU over [t_k, t_k + T] and return its output v (V)."""
-        raw, component = self._raw, self._raw.component
+        raw = self._raw
+        if raw is None:
+            raise ValueError("FmuController.command() after close()")
+        component = raw.component
         self._y_arr[0] = y_um
         status = raw.set_real(component, self._vr_y_arr, 1, self._y_arr)
         if status > 1:
@@ -205,6 +210,7 @@ class FmuController:
 
     def close(self) -> None:
         slave, self._slave = self._slave, None
+        self._raw = None  # its function pointers go with the instance and the library
         if slave is not None:
             slave.terminate()
             slave.freeInstance()
