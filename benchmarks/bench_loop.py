@@ -759,9 +759,10 @@ def main(argv=None) -> int:
                     ["step", "us"], [[k, f"{v:.1f}"] for k, v in fmu_costs.items()])
         not_adopted = next(v for k, v in fmu_costs.items() if ", update, not adopted" in k)
         bound = accepted - plain
-        print(f"in C: adaptation + predictor rebuild ~{accepted - not_adopted:.1f} us (an accepted "
-              f"update's step less a refused one's); Kalman block + guard check ~"
-              f"{not_adopted - plain:.1f} us (a refused update's step less a plain one's)")
+        print(f"from outside: adaptation + predictor rebuild ~{accepted - not_adopted:.1f} us (an "
+              f"accepted update's step less one not adopted); Kalman block + guard check ~"
+              f"{not_adopted - plain:.1f} us (a step with an update not adopted, refused or "
+              f"unchanged, less a plain one)")
         print(f"from outside: an accepted update's step less a plain step {bound:.1f} us (the "
               f"Kalman block update and the FMI calls included; bare fmpy step "
               f"{med['fmu']:.1f} us in this run); the target is judged on the C timing below")
