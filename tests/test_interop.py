@@ -435,7 +435,7 @@ def test_compensated_ssp_reproduces_cosim_run(compensated_archives, name, master
     within 0.01 um and 0.1 percentage point of overshoot (measured: 5.8e-4, 3.4e-5 um on the
     C.S. files, 5.8e-4 um on square_me_cs as shipped, 1.5e-3 um with the least squares;
     overshoot within 6e-4 point); and the toolchain's own compensated master within 1e-6 um, M.E.
-    included (measured 1.4e-12 .. 2.2e-12 um, 1.1e-8 with the least squares' float32)."""
+    included (measured 7.5e-13 .. 2.2e-12 um, 1.1e-8 with the least squares' float32)."""
     from cosim.interop.ssp import run_with_fmpy, run_with_libcosim
     from cosim.loop.runner import simulate
 
