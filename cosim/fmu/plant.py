@@ -117,6 +117,8 @@ def hot_path_calls(slave, fmi_version: int) -> HotPathCalls:
         def do_step(c, t, h, no_set):
             return step_3(c, t, h, bool(no_set), *results)
     return HotPathCalls(slave.component, get_real, get_integer, set_real, do_step)
+
+
 _TIME_VR_FMI3 = 0  # the FMI 3 plant's independent variable
 INDEX_RECHECK_FRACTION = 1e-6
 """``plant_index`` is read again once t >= (j + 1 - this) P, j the interval of the last read."""

@@ -47,7 +47,8 @@ from cosim.loop.interfaces import Controller, Guard, ReferenceFilter
 from cosim.plant.data import PlantModel, model_pzk
 
 __all__ = [
-    "COUPLINGS", "MasterRecord", "PROGRESS_CHUNK", "record_estimation", "run_master",
+    "COUPLINGS", "MasterRecord", "PROGRESS_CHUNK", "estimator_feed_problem", "record_estimation",
+    "run_master",
 ]
 
 COUPLINGS = ("direct", "delayed")
@@ -167,11 +168,10 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
     if estimation_ahead and estimator is not None:
-        _check_ahead(controller, estimator, guard, coupling)
-    elif getattr(estimator, "v_lag_samples", 1) == 0:
-        raise ValueError(f"{type(estimator).__name__} takes complete rows (v_lag_samples = 0), "
-                         f"which the master feeds only with estimation_ahead: expected "
-                         f"v_lag_samples = 1, the voltage applied over the last step")
+        _check_ahead(controller, guard, coupling)
+    problem = estimator_feed_problem(estimator, bool(estimation_ahead))
+    if problem:
+        raise ValueError(problem)
     lookahead = int(controller.lookahead_samples)
     if reference_um.shape[0] < steps + lookahead:
         raise ValueError(f"reference has {reference_um.shape[0]} samples, need "
@@ -281,18 +281,33 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     return _truncate(record, steps_done)
 
 
-def _check_ahead(controller, estimator, guard, coupling: str) -> None:
-    """What M.E. one sample ahead needs (ValueError naming what is missing)."""
+def estimator_feed_problem(estimator, ahead: bool, ahead_name: str = "estimation_ahead"
+                           ) -> str | None:
+    """What is wrong with feeding ``estimator`` (None: nothing): one sample ahead (``ahead``,
+    which ``ahead_name`` turns on) it must take complete rows (``v_lag_samples = 0``), otherwise
+    the usual feed (y(t_k), v(t_k-1)) (``v_lag_samples = 1``, the default of one without it)."""
+    if estimator is None:
+        return None
+    lag = getattr(estimator, "v_lag_samples", None if ahead else 1)
+    name = type(estimator).__name__
+    if ahead and lag != 0:
+        return (f"with {ahead_name} the master feeds the estimator complete rows (y(t_k), the "
+                f"voltage over [t_k, t_k+1]) one sample ahead: expected an estimator with "
+                f"v_lag_samples = 0, {name} has {'none' if lag is None else lag}")
+    if not ahead and lag == 0:
+        return (f"{name} takes complete rows (v_lag_samples = 0), which the master feeds only "
+                f"with {ahead_name}: expected v_lag_samples = 1 (the voltage applied over the "
+                f"last step)")
+    return None
+
+
+def _check_ahead(controller, guard, coupling: str) -> None:
+    """What M.E. one sample ahead needs of the loop (ValueError naming what is missing)."""
     if coupling != "delayed":
         raise ValueError(f"estimation_ahead needs coupling 'delayed', got {coupling!r}")
     if not callable(getattr(controller, "measure", None)):
         raise ValueError(f"estimation_ahead needs a controller that answers a sample ahead "
                          f"(with measure()); {type(controller).__name__} has none")
-    if getattr(estimator, "v_lag_samples", None) != 0:
-        raise ValueError(f"estimation_ahead feeds complete rows (y(t_k), v over [t_k, t_k+1]): "
-                         f"expected an estimator with v_lag_samples = 0, "
-                         f"{type(estimator).__name__} has "
-                         f"{getattr(estimator, 'v_lag_samples', 'none')}")
     if hasattr(guard, "observe") and not callable(getattr(guard, "observe_row", None)):
         raise ValueError(f"estimation_ahead feeds the guard complete rows: "
                          f"{type(guard).__name__} has observe() but no observe_row()")

@@ -181,19 +181,13 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
 
 
 def _check_given_estimator(scenario: Scenario, estimator) -> None:
-    """An estimator given to :func:`simulate` under delay compensation must take complete rows
-    (the master feeds it one sample ahead), and otherwise the usual feed (y(t_k), v(t_k-1))."""
-    if not scenario.delay_compensation and getattr(estimator, "v_lag_samples", 1) == 0:
-        raise UserError(
-            f"{scenario.name}: the estimator takes complete rows (v_lag_samples = 0), which the "
-            f"master feeds only with delay_compensation: expected v_lag_samples = 1 (the "
-            f"voltage applied over the last step)")
-    if scenario.delay_compensation and getattr(estimator, "v_lag_samples", None) != 0:
-        raise UserError(
-            f"{scenario.name}: with delay_compensation the master feeds the estimator complete "
-            f"rows (y(t_k), the voltage over [t_k, t_k+1]) one sample ahead: expected an "
-            f"estimator with v_lag_samples = 0, {type(estimator).__name__} has "
-            f"{getattr(estimator, 'v_lag_samples', 'none')}")
+    """An estimator given to :func:`simulate` takes the feed the master gives it: complete rows
+    under delay compensation, otherwise (y(t_k), v(t_k-1)) (UserError before the run)."""
+    from cosim.loop.master import estimator_feed_problem
+
+    problem = estimator_feed_problem(estimator, scenario.delay_compensation, "delay_compensation")
+    if problem:
+        raise UserError(f"{scenario.name}: {problem}")
 
 
 def make_prefilter(scenario: Scenario, controller, nominal):
