@@ -24,7 +24,8 @@ Measures, as medians over ``--repeats`` runs of ``--steps`` steps each (T = 1 ms
    estimator: Kalman, ONNX, and guard), in which the estimates the data support are accepted,
    and the same case without Cpre twice: in the Python loop and with the controller FMU (the
    Kalman filter, guard, adaptation and supervisor in C, ``cosim run --controller fmu``) in the
-   master, with what an update costs inside the FMU (:func:`fmu_update_costs`, from outside;
+   master, and the case with Cpre on the controller FMU (Cpre in C too), with what an update
+   costs inside the FMU (:func:`fmu_update_costs`, from outside;
    :func:`c_update_costs`, the FMU's C code timed inside on a replay of the run):
    its µs per step beside the bare FMU's, the µs per call of each part of the
    accepted-estimate path (:func:`accepted_path_costs`: the guard's check with the model in
@@ -93,6 +94,11 @@ def estimator_file(tmp: Path) -> tuple[Path, str]:
     return path, "LS graph built on the fly (models/estimator.onnx missing)"
 
 
+DRIFT_CONFIGS = ("me_drift", "me_drift_no_cpre", "me_drift_fmu", "me_drift_fmu_cpre")
+"""The drift case's configurations: the Python loop with and without Cpre, the controller FMU
+without and with Cpre."""
+
+
 class Loop:
     """Fresh components for one master run (construction is not timed)."""
 
@@ -105,7 +111,7 @@ class Loop:
         self.nominal = plant_set.nominal
         kp, ki = load_design_inputs().published_bank()
         self.prefilter = None
-        if config in ("me_drift", "me_drift_no_cpre", "me_drift_fmu"):
+        if config in DRIFT_CONFIGS:
             self._drift(steps, plant_set, kp, ki, config)
             return
         estimation = config == "me_cs"
@@ -129,20 +135,21 @@ class Loop:
         """The drift case of the estimation issue: gain x1.5, 2 Hz sine + Cpre, the shipped
         default estimator (Kalman, ONNX) and guard; every estimate the data support is accepted.
         ``me_drift_no_cpre``: the same without Cpre; ``me_drift_fmu``: that one with the
-        controller FMU (estimator, guard, adaptation and supervisor in C) in the master."""
+        controller FMU (estimator, guard, adaptation and supervisor in C) in the master;
+        ``me_drift_fmu_cpre``: the controller FMU with Cpre (in C too)."""
         from cosim.drift import load_suite, suite_scenario
         from cosim.loop.runner import (make_controller, make_estimator_and_guard, make_plant,
                                        make_prefilter, plant_config)
         from cosim.loop.scenario import with_overrides
 
         over = {"duration_s": (steps + 1) * SAMPLE_TIME_S}
-        if config != "me_drift":
+        if config not in ("me_drift", "me_drift_fmu_cpre"):
             over["precompensator.enabled"] = False
         scenario = with_overrides(suite_scenario(load_suite(), "gain_x1.5", "sine2", "me"), over)
         self.scenario = scenario
         self.plant = make_plant(scenario, plant_config(scenario, plant_set.identified))
         self.steps = steps
-        if config == "me_drift_fmu":
+        if config in ("me_drift_fmu", "me_drift_fmu_cpre"):
             from cosim.interop.fmu_controller import make_fmu_controller
 
             self.controller = make_fmu_controller(scenario, 2, kp, ki)
@@ -689,11 +696,12 @@ def main(argv=None) -> int:
         time_bare_fmu(500)  # warm-up: extraction, page cache
         time_master(500, "me_cs", onnx_path)
         # Interleave the configurations repeat by repeat so that machine noise hits all alike.
-        configs = ("fixed", "cs", "me_cs", "me_drift", "me_drift_no_cpre", "me_drift_fmu")
+        configs = ("fixed", "cs", "me_cs") + DRIFT_CONFIGS
         samples: dict[str, list[float]] = {k: [] for k in ("fmu",) + configs}
         cpu: dict[str, list[float]] = {k: [] for k in samples}
         counts: dict[str, dict] = {k: {} for k in configs}
-        time_master(500, "me_drift_fmu", onnx_path)  # builds the controller FMU if needed
+        for config in ("me_drift_fmu", "me_drift_fmu_cpre"):  # build the controller FMUs
+            time_master(500, config, onnx_path)
         for _ in range(args.repeats):
             samples["fmu"].append(time_bare_fmu(args.steps, cpu["fmu"]))
             for config in configs:
@@ -706,7 +714,8 @@ def main(argv=None) -> int:
                   "me_cs": "M.E. + C.S. (ONNX LS, nu-gap guard)",
                   "me_drift": "drift gain x1.5, sine 2 Hz + Cpre, M.E. + C.S. (Kalman, guard)",
                   "me_drift_no_cpre": "drift gain x1.5, sine 2 Hz, M.E. + C.S. (Kalman, guard)",
-                  "me_drift_fmu": "the same, controller FMU: Kalman, guard, adaptation in C"}
+                  "me_drift_fmu": "the same, controller FMU: Kalman, guard, adaptation in C",
+                  "me_drift_fmu_cpre": "the same + Cpre, controller FMU (Cpre in C too)"}
         rows = [[labels[k], f"{med[k]:.1f}", f"{med[k] / med['fmu']:.2f}",
                  f"{SAMPLE_TIME_S * 1e6 / med[k]:.0f}x",
                  f"{min(samples[k]):.1f}-{max(samples[k]):.1f}", f"{med_cpu[k]:.1f}",
@@ -727,7 +736,7 @@ def main(argv=None) -> int:
               f">= {TARGET_REALTIME:g}x: {rt:.0f}x ({'met' if rt >= TARGET_REALTIME else 'MISSED'});"
               f" step <= {TARGET_RATIO:g}x floor: {ratio:.2f}x "
               f"({'met' if ratio <= TARGET_RATIO else 'MISSED'})")
-        for config in ("me_drift_no_cpre", "me_drift_fmu"):
+        for config in ("me_drift_no_cpre", "me_drift_fmu", "me_drift_fmu_cpre"):
             rt, ratio = SAMPLE_TIME_S * 1e6 / med[config], med[config] / med["fmu"]
             print(f"{labels[config]} ({counts[config].get('updates')} model updates accepted, "
                   f"{counts[config].get('refused')} refused): real time >= {TARGET_REALTIME:g}x:"

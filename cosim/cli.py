@@ -482,10 +482,11 @@ def _export_controller_fmu(args) -> int:
 
         from cosim.paths import SCENARIOS_DIR, resolve_shipped
 
-        design = design_from_scenario(load_scenario(resolve_shipped(args.scenario, SCENARIOS_DIR)))
+        design = design_from_scenario(load_scenario(resolve_shipped(args.scenario, SCENARIOS_DIR)),
+                                      delay_compensation=args.delay_compensation)
     else:
-        design = default_design()
-    design = dataclasses.replace(design, delay_compensation=args.delay_compensation)
+        design = dataclasses.replace(default_design(),
+                                     delay_compensation=args.delay_compensation)
     fmu = build_controller_fmu(Path(args.out), design, fmi_version=args.fmi_version)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation, validated by fmpy)")
     print(f"coupling: {coupling_reproduced(design.delay_compensation)}")

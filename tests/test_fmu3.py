@@ -515,8 +515,69 @@ def test_controller_fmu3_runs_me_as_fmu2_bit_for_bit():
         np.testing.assert_array_equal(fmi3.timeseries[column], fmi2.timeseries[column], column)
 
 
-@pytest.mark.parametrize("override,key", [({"precompensator.enabled": True}, "precompensator"),
-                                          ({"estimation.estimator": "oracle"}, "estimator")])
+CPRE_CASES = {
+    "drift-sampled-shared": ("gain_x1.5", "sine2", {}),
+    "drift-complex-sine5": ("poles_complex", "sine5", {}),
+    "continuous-per-controller": ("gain_x0.6", "sine2", {"precompensator.design": "continuous",
+                                                          "precompensator.bank": "per_controller"}),
+    "sampled-per-controller-delayed": ("poles_apart", "sine2",
+                                       {"precompensator.bank": "per_controller", **DELAYED}),
+}
+
+
+@pytest.mark.parametrize("case", list(CPRE_CASES))
+def test_controller_fmu_runs_the_precompensator_as_the_python_loop(case):
+    """Cpre inside the controller FMU (designed in C on the model in use, redesigned at every
+    accepted estimate, following the active PI; the candidates scored against the raw r) gives
+    the Python loop's Cpre r, output, switching and M.E. record, with both designs, both banks
+    and under the delayed coupling (measured: y within 6e-9 um, Cpre r within 3.4e-9 um)."""
+    from cosim.drift import load_suite, suite_scenario
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import with_overrides
+
+    plant_case, ref, overrides = CPRE_CASES[case]
+    scenario = with_overrides(suite_scenario(load_suite(), plant_case, ref, "me", plant_kind="lti"),
+                              {"duration_s": 1.5, **overrides})
+    assert scenario.precompensator.enabled
+    python, fmu = simulate(scenario), simulate(scenario, controller_kind="fmu")
+    assert python.metrics["model_updates"] >= 1
+    for key in ("model_updates", "rejected_estimates"):
+        assert fmu.metrics[key] == python.metrics[key], key
+    a, b = python.timeseries, fmu.timeseries
+    # Cpre did act: the filtered reference is not the reference
+    assert np.max(np.abs(a["r_filtered_um"] - a["r_um"])) > 0.1
+    for column in ("y_um", "r_filtered_um"):
+        assert np.max(np.abs(a[column] - b[column])) <= 1e-6, column
+    np.testing.assert_array_equal(a["controller"], b["controller"])
+    for column in MODEL_COLUMNS:
+        np.testing.assert_allclose(b[column], a[column], rtol=1e-4, err_msg=column)
+    assert fmu.metrics["rmse_um"] == pytest.approx(python.metrics["rmse_um"], rel=1e-6)
+
+
+def test_controller_fmu_design_refuses_cpre_with_its_delay_compensation(capsys, tmp_path):
+    """The SSP export's compensated FMU has no Cpre: refused naming the key, before a build."""
+    from cosim.cli import main
+    from cosim.interop.controller_fmu import design_from_scenario
+    from cosim.loop.scenario import load_scenario
+    from cosim.paths import SCENARIOS_DIR
+
+    path = SCENARIOS_DIR / "sine2_me_cs_cpre.toml"
+    design = design_from_scenario(load_scenario(path))
+    assert (design.precompensator, design.precompensator_design) == ("shared", "sampled")
+    assert design.precompensator_frequency_hz == 2.0
+    # designed for the master an exported FMU meets (it applies v a step late), as the estimator
+    assert design.precompensator_delay_samples == 1 and design.estimator_v_source == 1
+    with pytest.raises(UserError, match="precompensator.enabled"):
+        design_from_scenario(load_scenario(path), delay_compensation=True)
+    out = tmp_path / "fmu"
+    assert main(["export", "controller-fmu", "--out", str(out), "--delay-compensation",
+                 "--scenario", str(path)]) == 2
+    assert "precompensator.enabled" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("override,key", [({"estimation.estimator": "oracle"}, "estimator"),
+                                          ({"estimation.dither_um": 0.01}, "dither")])
 def test_controller_fmu_in_the_master_refuses_what_the_c_model_lacks(override, key):
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate

@@ -32,7 +32,7 @@ def controller_fmu(tmp_path_factory):
 class ControllerSlave:
     """The controller FMU through fmpy's FMU2Slave, stepped one sample at a time."""
 
-    def __init__(self, fmu, integers=None, reals=None):
+    def __init__(self, fmu, integers=None, reals=None, booleans=None, log=None):
         from fmpy import extract, read_model_description
         from fmpy.fmi2 import FMU2Slave
 
@@ -42,14 +42,34 @@ class ControllerSlave:
         self.slave = FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
                                modelIdentifier=md.coSimulation.modelIdentifier,
                                instanceName="controller")
-        self.slave.instantiate()
-        self.slave.setupExperiment(startTime=0.0)
-        self.slave.enterInitializationMode()
-        for name, value in (integers or {}).items():
-            self.slave.setInteger([self.vr[name]], [int(value)])
-        for name, value in (reals or {}).items():
-            self.slave.setReal([self.vr[name]], [float(value)])
-        self.slave.exitInitializationMode()
+        if log is None:
+            self.slave.instantiate()
+        else:  # the FMU's messages, decoded, to ``log``
+            from fmpy import calloc, free
+            from fmpy.fmi2 import (fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
+                                   fmi2CallbackFunctions, fmi2CallbackLoggerTYPE)
+
+            def logger(env, instance, status, category, message):
+                log(message.decode("utf-8", "replace"))
+
+            self._callbacks = fmi2CallbackFunctions()  # kept alive with the instance
+            self._callbacks.logger = fmi2CallbackLoggerTYPE(logger)
+            self._callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+            self._callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+            self.slave.instantiate(callbacks=self._callbacks)
+        try:
+            self.slave.setupExperiment(startTime=0.0)
+            self.slave.enterInitializationMode()
+            for name, value in (integers or {}).items():
+                self.slave.setInteger([self.vr[name]], [int(value)])
+            for name, value in (reals or {}).items():
+                self.slave.setReal([self.vr[name]], [float(value)])
+            for name, value in (booleans or {}).items():
+                self.slave.setBoolean([self.vr[name]], [bool(value)])
+            self.slave.exitInitializationMode()
+        except Exception:
+            self.close(terminate=False)
+            raise
         self.time_s = 0.0
 
     def step(self, y_um, r_um=0.0, step_s=T_S):
@@ -59,10 +79,11 @@ class ControllerSlave:
         return (self.slave.getReal([self.vr["v"]])[0],
                 self.slave.getInteger([self.vr["controller"]])[0])
 
-    def close(self):
+    def close(self, terminate=True):
         import shutil
 
-        self.slave.terminate()
+        if terminate:
+            self.slave.terminate()
         self.slave.freeInstance()
         shutil.rmtree(self._dir, ignore_errors=True)
 
@@ -494,6 +515,35 @@ def test_uncompensated_me_ssp_in_libcosim_is_the_delayed_master(ssp_dir, case, l
     np.testing.assert_array_equal(record.plant_index, master.timeseries["plant_index"])
 
 
+def test_uncompensated_cpre_ssp_in_libcosim_is_the_delayed_master(ssp_dir):
+    """The study's 2 Hz sine with M.E. and Cpre in libcosim: Cpre in the controller FMU, designed
+    for the step of delay such a master adds, as the toolchain's delayed master designs it; the
+    compensated export, which would need Cpre in the compensation, is refused naming the key."""
+    from cosim.interop.ssp import export_ssp, run_with_libcosim
+    from cosim.loop.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"),
+                              {"duration_s": 1.5})
+    with pytest.raises(UserError, match="precompensator.enabled"):
+        export_ssp(scenario, ssp_dir / "cpre-compensated")
+    assert not (ssp_dir / "cpre-compensated").exists()
+    archive = export_ssp(scenario, ssp_dir / "cpre", delay_compensation=False)
+    ssd = _ssd_text(archive)
+    assert '<ssv:Parameter name="precompensator"><ssv:Integer value="1"/>' in ssd
+    assert '<ssv:Parameter name="precompensator_delay_samples"><ssv:Integer value="1"/>' in ssd
+    record = run_with_libcosim(archive, scenario.step_count, scenario.sample_time_s)
+    master = simulate(with_overrides(scenario, {"coupling": "delayed"}))
+    assert master.metrics["model_updates"] >= 1
+    ts = master.timeseries
+    assert np.max(np.abs(ts["r_filtered_um"] - ts["r_um"])) > 0.1  # Cpre acts
+    assert np.max(np.abs(record.y_um - ts["y_um"])) <= 1e-6
+    np.testing.assert_array_equal(record.controller, ts["controller"])
+    # and Cpre matters: the same master without it is far off
+    without = simulate(with_overrides(scenario, {"coupling": "delayed",
+                                                 "precompensator.enabled": False})).timeseries
+    assert np.max(np.abs(record.y_um - without["y_um"])) > 0.01
+
+
 def test_export_ssp_prints_the_expected_master_behaviour(tmp_path, capsys):
     out = tmp_path / "ssp"
     assert main(["export", "ssp", str(SCENARIOS_DIR / "sine2_cs.toml"), "--out", str(out)]) == 0
@@ -624,6 +674,50 @@ def test_the_boolean_switches_go_through_the_fmi2_boolean_calls(controller_fmu):
     assert list(s.getBoolean([vr["estimation"], vr["delay_compensation"]])) == [True, True]
     s.terminate()
     s.freeInstance()
+
+
+@pytest.mark.parametrize("integers,reals,message", [
+    ({"precompensator": 3}, {}, "precompensator: expected 0"),
+    ({"precompensator": 1}, {"precompensator_frequency": 600.0}, "Nyquist"),
+    ({"precompensator": 1, "precompensator_delay_samples": 2}, {}, "delay_samples"),
+    ({"precompensator": 1}, {"precompensator_pole": 0.0}, "precompensator_pole")])
+def test_the_controller_fmu_refuses_a_wrong_precompensator(controller_fmu, integers, reals,
+                                                           message):
+    """Cpre's parameters are checked when initialization ends, naming the parameter."""
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, integers=integers, reals=reals, log=messages.append)
+    assert any(message in m for m in messages), messages
+
+
+def test_the_controller_fmu_refuses_cpre_with_its_delay_compensation(controller_fmu):
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, integers={"precompensator": 1},
+                        booleans={"delay_compensation": True}, log=messages.append)
+    assert any("delay_compensation" in m for m in messages), messages
+
+
+def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controller_fmu):
+    """On the default FMU (reference from the input r), precompensator = 1 filters r: a step of r
+    gives Cpre's first sample n0 r, not r, then settles (a first-order filter) while r_used
+    stays the raw r."""
+    slave = ControllerSlave(controller_fmu, integers={"precompensator": 1})
+    try:
+        filtered = []
+        for _ in range(400):
+            slave.step(0.0, r_um=1.0)
+            filtered.append(slave.slave.getReal([slave.vr["r_filtered"]])[0])
+        used = slave.slave.getReal([slave.vr["r_used"]])[0]
+    finally:
+        slave.close()
+    assert used == 1.0
+    assert abs(filtered[0] - 1.0) > 1e-3 and np.all(np.isfinite(filtered))
+    assert abs(filtered[-1] - filtered[-2]) < 1e-9
 
 
 def test_export_controller_fmu_cli_builds_fmi3_with_compensation_and_says_so(tmp_path, capsys):

@@ -59,9 +59,18 @@ own estimator (:mod:`cosim.loop.master`; so the estimate of sample k + 1, made
 from rows up to k, adapts v(k+1) as in the direct loop).  An estimate whose zero is not in the
 left half plane is counted as rejected (``adapt_pi`` would raise in Python).
 
+The phase pre-compensator (Integer parameter ``precompensator``: 0 off, 1 one Cpre shared by the
+bank, designed for the fast PI, 2 one per PI): :mod:`cosim.design.precompensator` in C, the
+sampled design (``precompensator_design`` 0: on the ZOH loop the master runs, with
+``precompensator_delay_samples`` more samples of delay) or the study's continuous one (1),
+Tustin-prewarped at ``precompensator_frequency``, redesigned whenever the model in use changes,
+and run as :class:`cosim.loop.controllers.PrecompensatorBank`: r(k) filtered by the Cpre of the PI
+active at the last sample, the filter continued over r(k+1 .. k+HP) for the prediction, the
+candidates scored against the raw r.  The output ``r_filtered`` is Cpre r(k).  Not with the delay
+compensation (neither the toolchain's compensator nor the FMU's has a pre-compensator).
+
 Not in the C model yet: the other estimators (``kalman-numpy``, the oracle, XGBoost, RLS, IV,
-nominal), the phase pre-compensator and the fixed-PI mode;
-scenarios that need them are refused.
+nominal) and the fixed-PI mode; scenarios that need them are refused.
 """
 
 from __future__ import annotations
@@ -79,7 +88,8 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "CONTROLLER_NAMES", "ControllerDesign", "DECISIONS", "ESTIMATOR_CODES", "EstimatorConstants",
-    "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "MODEL_IDENTIFIER", "REF_KINDS",
+    "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "MODEL_IDENTIFIER", "PRECOMPENSATOR_DESIGNS",
+    "PRECOMPENSATOR_MODES", "REF_KINDS",
     "build_controller_fmu", "controller_model", "controller_variables", "coupling_reproduced",
     "default_design", "default_estimator", "design_from_scenario", "guard_limits",
     "kalman_tuning", "parameter_values",
@@ -93,6 +103,10 @@ CONTROLLER_NAMES = CHARACTERS
 REF_KINDS = {"input": 0, "square": 1, "step": 2, "ramp": 3, "sine": 4}
 DECISIONS = {"every_sample": 0, "slot_boundary": 1}
 INTEGRATORS = {"shared": 0, "velocity": 1}
+PRECOMPENSATOR_MODES = {"off": 0, "shared": 1, "per_controller": 2}
+"""The ``precompensator`` parameter: off, or ``precompensator.bank`` of a scenario."""
+PRECOMPENSATOR_DESIGNS = {"sampled": 0, "continuous": 1}
+"""The ``precompensator_design`` parameter, by ``precompensator.design``."""
 
 # (name, value reference, unit, reference field of cosim.loop.signals, default)
 _REFERENCE_PARAMETERS = (
@@ -157,6 +171,14 @@ class ControllerDesign:
     estimation_noise_std_um : float
         The sensor noise the Kalman filter and the physical guard compensate, um (the
         scenario's ``estimation.noise_std_um``, else its plant's).
+    precompensator : str
+        ``off`` or the scenario's ``precompensator.bank`` (``shared`` | ``per_controller``).
+    precompensator_design : str
+        ``sampled`` | ``continuous`` (``precompensator.design``).
+    precompensator_frequency_hz, precompensator_pole_rad_s : float
+        Cpre's design frequency, Hz, and its fixed pole a, rad/s.
+    precompensator_delay_samples : int
+        Extra samples of loop delay of the sampled design (1 for ``coupling = "delayed"``).
     """
 
     kp: tuple[float, ...]
@@ -179,6 +201,11 @@ class ControllerDesign:
     estimator: str = "onnx"
     guard: str = "nugap"
     estimation_noise_std_um: float = 0.0
+    precompensator: str = "off"
+    precompensator_design: str = "sampled"
+    precompensator_frequency_hz: float = 2.0
+    precompensator_pole_rad_s: float = 1e4
+    precompensator_delay_samples: int = 0
 
 
 ESTIMATOR_CODES = {"onnx": 0, "kalman": 1}
@@ -213,7 +240,8 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, a dither, Cpre, a chirp or CSV reference.
+        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference, Cpre with the delay
+        compensation.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -243,9 +271,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
             raise UserError(f"{where}: sample_time_s = {scenario.sample_time_s:g}: the estimator "
                             f"{spec.estimator!r} was built for T = {built_for:g} s (expected that "
                             "sample time with estimation.enabled = true)")
-    if scenario.precompensator.enabled:
-        raise UserError(f"{where}: precompensator.enabled = true: the controller FMU has no "
-                        "pre-compensator yet (expected precompensator.enabled = false)")
+    precompensator_fields = _precompensator_fields(scenario, delay_compensation)
     ref = scenario.reference
     if ref.kind not in REF_KINDS or ref.kind == "input":
         raise UserError(f"{where}: reference.kind = {ref.kind!r}: the controller FMU generates "
@@ -273,7 +299,31 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         estimation=bool(spec.enabled), update_period_samples=int(spec.update_period_samples),
         max_nugap=getattr(spec, "max_nugap", None),
         delay_compensation=bool(delay_compensation), **estimation_fields,
+        **precompensator_fields,
     )
+
+
+def _precompensator_fields(scenario, delay_compensation: bool) -> dict:
+    """The ``ControllerDesign`` fields of the scenario's Cpre (none when it is off).
+
+    Designed, as ``estimator_v_source`` defaults, for the master an exported FMU without delay
+    compensation meets: one that exchanges values after all FMUs have stepped and so applies v
+    a step late (``precompensator_delay_samples = 1``, the toolchain's ``coupling =
+    "delayed"``); ``cosim run --controller fmu`` sets the scenario's own coupling
+    (:func:`cosim.interop.fmu_controller.controller_fmu_model`).
+    """
+    spec = scenario.precompensator
+    if not spec.enabled:
+        return {}
+    if delay_compensation:
+        raise UserError(f"{scenario.source}: precompensator.enabled = true: the controller FMU's "
+                        "delay compensation (the SSP export's setting) has no pre-compensator "
+                        "(expected precompensator.enabled = false, or an FMU without the "
+                        "compensation: cosim export controller-fmu)")
+    return dict(precompensator=spec.bank, precompensator_design=spec.design,
+                precompensator_frequency_hz=float(scenario.precompensator_frequency_hz),
+                precompensator_pole_rad_s=float(spec.pole_rad_s),
+                precompensator_delay_samples=1)
 
 
 @dataclass(frozen=True)
@@ -440,6 +490,8 @@ _SIGNALS = (
     ("controller", 4, "output", "Integer", "0", None,
      "active PI of the published v: 0 = f, 1 = m, 2 = s"),
     ("r_used", 5, "output", "Real", "0", "um", "the reference sample the published v used"),
+    ("r_filtered", 115, "output", "Real", "0", "um",
+     "Cpre r(k): the pre-compensated reference the published v used (r_used without Cpre)"),
     ("p1", 6, "output", "Real", "", "rad/s", "predictor model: first pole"),
     ("p2", 7, "output", "Real", "", "rad/s", "predictor model: second pole"),
     ("z", 8, "output", "Real", "", "rad/s", "predictor model: zero"),
@@ -504,6 +556,20 @@ _SETTINGS = (
       for c, name in enumerate(("b1", "b0", "a1", "a0"))),
     ("ref_kind", 40, "Integer", None, "0 = input r, 1 = square, 2 = step, 3 = ramp, 4 = sine",
      lambda d: str(REF_KINDS[d.reference_kind])),
+    ("precompensator", 110, "Integer", None,
+     "phase pre-compensator on the reference path: 0 = off, 1 = one Cpre shared by the bank "
+     "(designed for the fast PI), 2 = one per PI", lambda d: str(PRECOMPENSATOR_MODES[d.precompensator])),
+    ("precompensator_design", 111, "Integer", None,
+     "0 = sampled (Cpre_d T_d = 1 on the ZOH loop), 1 = continuous (Cpre T = 1, the study's)",
+     lambda d: str(PRECOMPENSATOR_DESIGNS[d.precompensator_design])),
+    ("precompensator_frequency", 112, "Real", "Hz",
+     "the reference frequency Cpre is designed at (below the Nyquist frequency)",
+     lambda d: _real(d.precompensator_frequency_hz)),
+    ("precompensator_pole", 113, "Real", "rad/s", "the fixed pole a of Cpre = k (s + b) / (s + a)",
+     lambda d: _real(d.precompensator_pole_rad_s)),
+    ("precompensator_delay_samples", 114, "Integer", None,
+     "extra samples of loop delay the sampled design has (1 under a master that applies v a "
+     "step late)", lambda d: str(int(d.precompensator_delay_samples))),
 )
 
 
@@ -643,6 +709,11 @@ def _config_values(design: ControllerDesign) -> dict[str, object]:
         EST_NOISE_STD_UM=repr(est.noise_std_um),
         DEFAULT_ESTIMATOR=ESTIMATOR_CODES[design.estimator],
         DEFAULT_GUARD=GUARD_CODES[design.guard],
+        DEFAULT_CPRE_MODE=PRECOMPENSATOR_MODES[design.precompensator],
+        DEFAULT_CPRE_DESIGN=PRECOMPENSATOR_DESIGNS[design.precompensator_design],
+        DEFAULT_CPRE_FREQUENCY=repr(float(design.precompensator_frequency_hz)),
+        DEFAULT_CPRE_POLE=repr(float(design.precompensator_pole_rad_s)),
+        DEFAULT_CPRE_DELAY=int(design.precompensator_delay_samples),
         **_estimation_config(design),
         NUGAP_GRID_POINTS=len(grid),
         NUGAP_GRID=", ".join(repr(float(w)) for w in grid),

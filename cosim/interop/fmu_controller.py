@@ -18,9 +18,11 @@ adaptation and the predictor rebuild, all in C): the master then runs no estimat
 and the controller keeps what the record needs from the FMU's outputs: the model in use
 (``model.*``, read when ``model_updates`` moves), the estimate handed to the guard every
 ``update_period_samples`` samples (``estimate.*``) and the refusal count
-(:meth:`FmuController.write_estimation`).  What the C model does not do (other estimators, the
-pre-compensator, dither; :func:`cosim.interop.controller_fmu.design_from_scenario`) is refused
-naming the key.
+(:meth:`FmuController.write_estimation`).  With the pre-compensator the FMU filters the
+reference inside (the master then runs no Cpre of its own) and the controller keeps the FMU's
+``r_filtered`` of every sample for the record (:meth:`FmuController.write_filtered_reference`).
+What the C model does not do (other estimators, dither, Cpre with the delay compensation;
+:func:`cosim.interop.controller_fmu.design_from_scenario`) is refused naming the key.
 """
 
 from __future__ import annotations
@@ -58,12 +60,15 @@ class FmuController:
         The FMU runs its delay compensation: its step k estimates for sample k + 1 (the
         toolchain's master does the same, :mod:`cosim.loop.master`), so what it reports at step
         k is noted at sample k + 1.
+    precompensator : bool
+        The FMU's pre-compensator is on: its ``r_filtered`` is read with v at every step.
     """
 
     lookahead_samples = 0
 
     def __init__(self, fmu_path, sample_time_s: float, kp, ki,
-                 update_period_samples: int | None = None, estimation_ahead: bool = False):
+                 update_period_samples: int | None = None, estimation_ahead: bool = False,
+                 precompensator: bool = False):
         from fmpy import extract, read_model_description
 
         md = read_model_description(str(fmu_path))
@@ -98,7 +103,8 @@ class FmuController:
         # call a step), the estimate every update period
         integers = (["controller"] if update_period_samples is None
                     else ["controller", "model_updates", "rejected_estimates"])
-        self._prepare_hot_path(integers, update_period_samples is not None)
+        self._prepare_hot_path(integers, update_period_samples is not None, precompensator)
+        self.r_filtered_um: list[float] = []  # the FMU's Cpre r(k), k = 0, 1, ... (with Cpre)
         self.update_period_samples = update_period_samples
         # with its delay compensation the FMU's step k does the estimation of sample k + 1
         self._k = 1 if estimation_ahead else 0
@@ -118,10 +124,11 @@ class FmuController:
     def gains(self):
         return self._kp.copy(), self._ki.copy()
 
-    def _prepare_hot_path(self, integer_outputs: list[str], estimation: bool) -> None:
-        """fmpy's raw calls and the arrays of :meth:`command` (and, with ``estimation``, of the
-        estimate read every update period), allocated once (as the plant FMU's adapter,
-        :func:`cosim.fmu.plant.hot_path_calls`)."""
+    def _prepare_hot_path(self, integer_outputs: list[str], estimation: bool,
+                          precompensator: bool = False) -> None:
+        """fmpy's raw calls and the arrays of :meth:`command` (v, with ``precompensator`` also
+        r_filtered; with ``estimation`` the estimate read every update period), allocated once
+        (as the plant FMU's adapter, :func:`cosim.fmu.plant.hot_path_calls`)."""
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
 
         from cosim.fmu.plant import hot_path_calls
@@ -129,11 +136,13 @@ class FmuController:
         raw = hot_path_calls(self._slave, self.fmi_version)
         self._raw = raw
         self._vr_y_arr = (fmi2ValueReference * 1)(self._vr["y"])
-        self._vr_v_arr = (fmi2ValueReference * 1)(self._vr["v"])
+        reals = ["v", "r_filtered"] if precompensator else ["v"]
+        self._n_real = len(reals)
+        self._vr_v_arr = (fmi2ValueReference * len(reals))(*(self._vr[name] for name in reals))
         self._vr_int_arr = (fmi2ValueReference * len(integer_outputs))(
             *(self._vr[name] for name in integer_outputs))
         self._n_int = len(integer_outputs)
-        self._y_arr, self._v_out = (fmi2Real * 1)(), (fmi2Real * 1)()
+        self._y_arr, self._v_out = (fmi2Real * 1)(), (fmi2Real * len(reals))()
         self._int_out = (fmi2Integer * len(integer_outputs))()
         if estimation:
             self._vr_estimate_arr = (fmi2ValueReference * 4)(
@@ -170,9 +179,11 @@ class FmuController:
             if k and k % self.update_period_samples == 0:
                 self._estimate_handed(k, integers[2])
         self._k += 1
-        status = raw.get_real(component, self._vr_v_arr, 1, self._v_out)
+        status = raw.get_real(component, self._vr_v_arr, self._n_real, self._v_out)
         if status > 1:
             self._refused("getReal v", status)
+        if self._n_real > 1:
+            self.r_filtered_um.append(self._v_out[1])
         return self._v_out[0]
 
     def _model_changed(self, k: int, updates: int) -> None:
@@ -204,6 +215,11 @@ class FmuController:
         counts = [refused for k, refused in self.refusals_by_sample if k < planned_steps]
         record_estimation(record, nominal, changes, self.estimates, counts[-1] if counts else 0)
 
+    def write_filtered_reference(self, record) -> None:
+        """The record's ``r_filtered_um``: the FMU's Cpre r(k) of every sample it computed."""
+        n = min(len(self.r_filtered_um), record.r_filtered_um.shape[0])
+        record.r_filtered_um[:n] = self.r_filtered_um[:n]
+
     def set_model(self, model) -> None:
         raise UserError("the controller FMU estimates and adapts inside; the master has no "
                         "estimator to hand it a model")
@@ -224,9 +240,12 @@ def controller_fmu_model(scenario):
 
     design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
     # the voltage applied over the last step: the FMU's v(k-1) in the direct loop, its v(k-2)
-    # when the master applies each output a step late (with or without the compensation)
-    v_source = 1 if scenario.coupling == "delayed" else 0
-    return controller_model(dataclasses.replace(design, estimator_v_source=v_source))
+    # when the master applies each output a step late (with or without the compensation); Cpre
+    # designed on the loop of the scenario's coupling
+    delayed = scenario.coupling == "delayed"
+    return controller_model(dataclasses.replace(
+        design, estimator_v_source=1 if delayed else 0,
+        precompensator_delay_samples=1 if delayed else 0))
 
 
 def make_fmu_controller(scenario, fmi_version: int, kp, ki) -> FmuController:
@@ -238,4 +257,5 @@ def make_fmu_controller(scenario, fmi_version: int, kp, ki) -> FmuController:
     fmu = ensure_fmu(controller_fmu_model(scenario), build_root() / "controller_fmu", fmi_version)
     period = scenario.estimation.update_period_samples if scenario.estimation.enabled else None
     return FmuController(fmu, scenario.sample_time_s, kp, ki, update_period_samples=period,
-                         estimation_ahead=scenario.delay_compensation)
+                         estimation_ahead=scenario.delay_compensation,
+                         precompensator=scenario.precompensator.enabled)

@@ -283,7 +283,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     if estimator is not None and not scenario.estimation.enabled:
         raise UserError(
             f"{scenario.name}: an estimator was given but estimation.enabled is false")
-    prefilter = make_prefilter(scenario, controller, nominal)
+    # the controller FMU filters the reference inside
+    prefilter = make_prefilter(scenario, controller, nominal) if controller_kind == "python" else None
     steps = scenario.step_count
     t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
     reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)
@@ -313,6 +314,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             estimation_ahead=scenario.delay_compensation and controller_kind == "python")
         if controller_kind == "fmu" and scenario.estimation.enabled:
             controller.write_estimation(record, nominal, steps)
+        if controller_kind == "fmu" and scenario.precompensator.enabled:
+            controller.write_filtered_reference(record)
     finally:
         plant.close()
         if controller_kind == "fmu":

@@ -19,6 +19,7 @@
  */
 #include <complex.h>
 #include <math.h>
+#include <stdlib.h>
 #include <string.h>
 
 #include "model.h"
@@ -154,8 +155,10 @@ static double bankStep(ModelData *d, int index, double e) {
 
 /* ---- the selector, as cosim.supervisor.Supervisor ---- */
 
-/* predicted cost (sum of squared errors, um^2) of the sequence with lexicographic index s */
-static double sequenceCost(const ModelData *d, int32_t s, const double r[], double y_now) {
+/* predicted cost (sum of squared errors, um^2) of the sequence with lexicographic index s,
+ * driven by r_drive (Cpre r with the pre-compensator, else r) and scored against r */
+static double sequenceCost(const ModelData *d, int32_t s, const double r_drive[], const double r[],
+                           double y_now) {
     int32_t digits[MAX_SLOTS];
     for (int l = d->slots - 1; l >= 0; l--) {
         digits[l] = s % N_CONTROLLERS;
@@ -176,7 +179,7 @@ static double sequenceCost(const ModelData *d, int32_t s, const double r[], doub
         int i = digits[l];
         double kp = d->kp_act[i], ki_t = d->ki_act[i] * d->sample_time;
         for (int n = 0; n < d->slot_length[l]; n++, j++) {
-            double e = r[j] - y, v;
+            double e = r_drive[j] - y, v;
             if (d->integrator == INTEGRATOR_SHARED) {
                 v = x0 + kp * e;
                 x0 = x0 + ki_t * e;
@@ -196,12 +199,12 @@ static double sequenceCost(const ModelData *d, int32_t s, const double r[], doub
     return cost;
 }
 
-static void decide(ModelData *d, const double r[], double y_now) {
+static void decide(ModelData *d, const double r_drive[], const double r[], double y_now) {
     double best_cost = INFINITY, stay_cost = INFINITY;
     int32_t best = 0;
     int32_t per_first = d->sequences / N_CONTROLLERS;
     for (int32_t s = 0; s < d->sequences; s++) {
-        double cost = sequenceCost(d, s, r, y_now);
+        double cost = sequenceCost(d, s, r_drive, r, y_now);
         if (cost < best_cost) {
             best_cost = cost;
             best = s;
@@ -214,6 +217,73 @@ static void decide(ModelData *d, const double r[], double y_now) {
         choice = d->ctl.active;
     d->ctl.active = choice;
     d->ctl.hold_left = d->decision == DECIDE_EVERY_SAMPLE ? 1 : d->slot_length[0];
+}
+
+/* ---- the phase pre-compensator, as cosim.design.precompensator and PrecompensatorBank ---- */
+
+/* the closed loop T at w0 of the PI kp + ki/s (continuous design: T(j w0) on G(s)) or
+ * kp + ki T/(z - 1) (sampled: T_d(e^{j w0 T}) on the ZOH G_d(z) = (b1d z + b2d) /
+ * (z^2 + a1d z + a2d), times z^-delay) on the predictor's model */
+static double complex cpreClosedLoop(const ModelData *d, double kp, double ki, double w0) {
+    double complex loop;
+    if (d->cpre_design == CPRE_CONTINUOUS) {
+        const double *g = d->model;
+        double complex s = I * w0;
+        loop = (g[0] * s + g[1]) / (s * s + g[2] * s + g[3]) * (kp + ki / s);
+    } else {
+        const double *a = d->arx;
+        double h = d->sample_time;
+        double complex z = cexp(I * (w0 * h));
+        double complex g_d = (a[2] * z + a[3]) / (z * z + a[0] * z + a[1]);
+        for (int i = 0; i < d->cpre_delay; i++) g_d /= z;
+        loop = g_d * (kp + ki * h / (z - 1.0));
+    }
+    return loop / (1.0 + loop);
+}
+
+/* n0, n1, d1 of Cpre(z) = (n0 + n1 z^-1) / (1 + d1 z^-1): k (s + b)/(s + a) with Cpre T = 1 at
+ * w0, discretised by Tustin prewarped at w0; 0 when no real k, b exist */
+static int cpreDesignOne(const ModelData *d, double kp, double ki, double out[3]) {
+    double w0 = 2.0 * M_PI * d->cpre_frequency, a = d->cpre_pole;
+    double complex q = (a + I * w0) / cpreClosedLoop(d, kp, ki, w0);
+    double q_re = creal(q), q_im = cimag(q);
+    if (!(q_im != 0.0) || !isfinite(q_re) || !isfinite(q_im)) return 0;
+    double k = q_im / w0, b = q_re / k;
+    double c = w0 / tan(w0 * d->sample_time / 2.0), den0 = c + a;
+    out[0] = k * (c + b) / den0;
+    out[1] = k * (b - c) / den0;
+    out[2] = (a - c) / den0;
+    return isfinite(out[0]) && isfinite(out[1]) && isfinite(out[2]);
+}
+
+/* every PI's Cpre for the model in use and the bank's gains (the shared one: the fast PI's);
+ * kept unchanged when a design fails (returns 0) */
+static int cpreDesign(ModelData *d) {
+    double coef[N_CONTROLLERS][3];
+    for (int i = 0; i < N_CONTROLLERS; i++) {
+        int from = d->cpre_mode == CPRE_SHARED ? 0 : i;
+        if (i > 0 && from == 0) {
+            memcpy(coef[i], coef[0], sizeof coef[0]);
+            continue;
+        }
+        if (!cpreDesignOne(d, d->kp_act[from], d->ki_act[from], coef[i])) return 0;
+    }
+    memcpy(d->cpre_coef, coef, sizeof coef);
+    return 1;
+}
+
+/* Cpre r(k .. k + HP) with the Cpre of the PI active at the last sample: r(k) filtered (the
+ * state advances), the later samples the same filter continued over the known reference */
+static void cpreFilterAhead(ModelData *d, const double r[], double out[]) {
+    const double *c = d->cpre_coef[d->ctl.active];
+    double r_prev = d->cpre_r_prev, out_prev = d->cpre_out_prev;
+    for (int j = 0; j <= d->horizon; j++) {
+        out[j] = c[0] * r[j] + c[1] * r_prev - c[2] * out_prev;
+        r_prev = r[j];
+        out_prev = out[j];
+    }
+    d->cpre_r_prev = r[0];
+    d->cpre_out_prev = out[0];
 }
 
 /* ---- the least-squares estimator ('onnx'), as cosim.estimators.graphs.build_ls_graph ---- */
@@ -884,8 +954,10 @@ static int physicalGuardCheck(const ModelData *d, const double g[4], double out[
     return 1;
 }
 
-/* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor */
-static void setModel(ModelData *d, const double g[4]) {
+/* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor; with
+ * the pre-compensator, redesign it (0 when that fails: the master's _hand_on then counts the
+ * estimate as refused, the bank and the predictor keep the new model, Cpre its last design) */
+static int setModel(ModelData *d, const double g[4]) {
     const double *n = d->nominal;
     for (int i = 0; i < N_CONTROLLERS; i++) {
         double dc_ratio = (n[1] / n[3]) / (g[1] / g[3]);
@@ -895,6 +967,14 @@ static void setModel(ModelData *d, const double g[4]) {
     memcpy(d->model, g, sizeof d->model);
     discreteArx(d->model, d->sample_time, d->arx);
     polesZeroGain(d);
+    return d->cpre_mode == CPRE_OFF || cpreDesign(d);
+}
+
+/* an accepted estimate to the bank, the predictor and Cpre: counted as an update, or as a
+ * refusal when the pre-compensator cannot follow it */
+static void adoptModel(ModelData *d, const double g[4]) {
+    if (setModel(d, g)) d->updates += 1;
+    else d->rejected += 1;
 }
 
 /* every update_period samples (k > 0): the newest estimate through the guard, and accepted, to
@@ -908,16 +988,14 @@ static void guardStep(ModelData *d, int64_t k) {
         int verdict = physicalGuardCheck(d, g, candidate);
         if (verdict < 0) d->rejected += 1;
         if (verdict <= 0) return; /* refused, or no change worth an update */
-        d->updates += 1;
-        setModel(d, candidate);
+        adoptModel(d, candidate);
         return;
     }
     if (!plausible(d, g)) {
         d->rejected += 1;
         return;
     }
-    d->updates += 1;
-    setModel(d, g);
+    adoptModel(d, g);
 }
 
 /* the master's step 3 for sample k (the estimator is fed before the controller decides) */
@@ -941,11 +1019,18 @@ static void estimationAheadStep(ModelData *d, double v_now) {
 
 /* sample k from y_now (um): decide when due, apply the active PI; returns v(k), r(k) in *r0 */
 static double controlSample(ModelData *d, int64_t k, double y_now, double *r0) {
-    double r[MAX_HORIZON + 1];
-    for (int j = 0; j <= d->horizon; j++) r[j] = referenceAt(d, k + j);
-    if (d->ctl.hold_left <= 0) decide(d, r, y_now);
+    double r[MAX_HORIZON + 1], r_filtered[MAX_HORIZON + 1];
+    r[0] = referenceAt(d, k);
+    for (int j = 1; j <= d->horizon; j++) r[j] = referenceAt(d, k + j);
+    const double *drive = r;
+    if (d->cpre_mode != CPRE_OFF) {
+        cpreFilterAhead(d, r, r_filtered);
+        drive = r_filtered;
+    }
+    if (d->ctl.hold_left <= 0) decide(d, drive, r, y_now);
     d->ctl.hold_left -= 1;
-    double v = bankStep(d, d->ctl.active, r[0] - y_now);
+    double v = bankStep(d, d->ctl.active, drive[0] - y_now);
+    d->r_filtered = drive[0];
     d->ctl.y_prev = y_now;
     d->ctl.v_prev = v;
     *r0 = r[0];
@@ -1013,6 +1098,11 @@ void setStartValues(ModelInstance *comp) {
     d->max_nugap = DEFAULT_MAX_NUGAP;
     d->estimator = DEFAULT_ESTIMATOR;
     d->guard = DEFAULT_GUARD;
+    d->cpre_mode = DEFAULT_CPRE_MODE;
+    d->cpre_design = DEFAULT_CPRE_DESIGN;
+    d->cpre_frequency = DEFAULT_CPRE_FREQUENCY;
+    d->cpre_pole = DEFAULT_CPRE_POLE;
+    d->cpre_delay = DEFAULT_CPRE_DELAY;
     d->kf_block_rows = DEFAULT_KF_BLOCK_ROWS;
     static const double kf[N_KF_PARAMETERS] = {
         DEFAULT_KF_LOWPASS, DEFAULT_KF_PRIOR_STD, DEFAULT_KF_GAIN_STD, DEFAULT_KF_POLE_STD,
@@ -1093,6 +1183,24 @@ Status validateParameters(ModelInstance *comp) {
     }
     if (d->ref_kind == REF_SQUARE && !(d->ref[REF_SQUARE_PERIOD] > 0.0))
         return refuse(comp, "square_period: expected a period > 0 (s)");
+    if (d->cpre_mode < CPRE_OFF || d->cpre_mode > CPRE_PER_CONTROLLER)
+        return refuse(comp, "precompensator: expected 0 (off), 1 (shared) or 2 (per_controller)");
+    if (d->cpre_mode != CPRE_OFF) {
+        if (d->cpre_design != CPRE_SAMPLED && d->cpre_design != CPRE_CONTINUOUS)
+            return refuse(comp, "precompensator_design: expected 0 (sampled) or 1 (continuous)");
+        if (!(d->cpre_frequency > 0.0 && d->cpre_frequency * d->sample_time < 0.5)) {
+            logError(comp, "precompensator_frequency = %g Hz: expected 0 < f below the Nyquist "
+                     "frequency %g Hz", d->cpre_frequency, 0.5 / d->sample_time);
+            return Error;
+        }
+        if (!(d->cpre_pole > 0.0))
+            return refuse(comp, "precompensator_pole: expected a pole > 0 (rad/s)");
+        if (d->cpre_delay != 0 && d->cpre_delay != 1)
+            return refuse(comp, "precompensator_delay_samples: expected 0 or 1");
+        if (d->delay_compensation)
+            return refuse(comp, "precompensator with delay_compensation = true: the compensation "
+                          "has no pre-compensator (expected one of them off)");
+    }
     return OK;
 }
 
@@ -1128,6 +1236,12 @@ Status initializeModel(ModelInstance *comp) {
     for (int i = 0; i < 4; i++) d->est_model[i] = 0.0;
     kalmanInitialize(d);
     guardInitialize(d);
+    d->cpre_r_prev = d->cpre_out_prev = d->r_filtered = 0.0;
+    if (d->cpre_mode != CPRE_OFF && !cpreDesign(d)) {
+        logError(comp, "precompensator: no Cpre with a real zero exists at %g Hz on G0 with the "
+                 "bank's gains (k = 0)", d->cpre_frequency);
+        return Error;
+    }
     if (d->estimator == ESTIMATOR_KALMAN) kalmanEstimate(d); /* the prior: G0 */
     d->ctl_saved = d->ctl;
     d->y_meas_prev = d->y_pred = 0.0;
@@ -1152,6 +1266,8 @@ static double *float64Variable(ModelData *d, ValueReference vr) {
         case vr_max_nugap: return &d->max_nugap;
         case vr_sample_time: return &d->sample_time;
         case vr_hysteresis: return &d->hysteresis;
+        case vr_cpre_frequency: return &d->cpre_frequency;
+        case vr_cpre_pole: return &d->cpre_pole;
         default: return NULL;
     }
 }
@@ -1161,6 +1277,7 @@ Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
     switch (vr) {
         case vr_v: *value = d->v; return OK;
         case vr_r_used: *value = d->r_used; return OK;
+        case vr_r_filtered: *value = d->r_filtered; return OK;
         case vr_p1: *value = d->p1; return OK;
         case vr_p2: *value = d->p2; return OK;
         case vr_z: *value = d->z; return OK;
@@ -1216,6 +1333,9 @@ static int32_t *int32Variable(ModelData *d, ValueReference vr) {
         case vr_guard: return &d->guard;
         case vr_kf_block_rows: return &d->kf_block_rows;
         case vr_gd_window: return &d->gd_window;
+        case vr_cpre_mode: return &d->cpre_mode;
+        case vr_cpre_design: return &d->cpre_design;
+        case vr_cpre_delay: return &d->cpre_delay;
         default: return NULL;
     }
 }
