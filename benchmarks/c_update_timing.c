@@ -64,7 +64,7 @@ static int replay(ModelInstance *comp, const double *y, long steps, double *out)
         double t1 = nowNs();
         guardStep(d, d->sample);
         double t2 = nowNs();
-        double v = controlSample(d, d->sample, d->y, &r0);
+        double v = controlSample(d, d->sample, d->y, &r0, &d->r_filtered);
         publish(d, v, r0);
         double t3 = nowNs();
         d->sample += 1;

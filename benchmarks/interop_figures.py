@@ -3,8 +3,9 @@
     python benchmarks/interop_figures.py
 
 Two tables, for the study's square and 2 Hz sine C.S. scenarios (fixed G4 and the random
-redraw), the square M.E. + C.S. scenario and a drift case (square_cs with the plant gain
-drifting by 5 %/s, so that the true plant moves off every model the controller holds):
+redraw), the square M.E. + C.S. scenario, the 2 Hz sine M.E. + C.S. + Cpre scenario (Cpre in
+the controller FMU) and a drift case (square_cs with the plant gain drifting by 5 %/s, so that
+the true plant moves off every model the controller holds):
 
 1. *uncompensated* archives (``cosim export ssp --no-delay-compensation``) in libcosim against
    the master with ``coupling = "delayed"`` (what such a master does): max |dy|, max |dv| and
@@ -29,8 +30,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 DELAYED_CASES = (("square_cs", False), ("square_cs", True), ("sine2_cs", False),
-                 ("sine2_cs", True), ("square_me_cs", True))
-DIRECT_CASES = ("square_cs", "sine2_cs", "square_me_cs", "drift")
+                 ("sine2_cs", True), ("square_me_cs", True), ("sine2_me_cs_cpre", True))
+DIRECT_CASES = ("square_cs", "sine2_cs", "square_me_cs", "sine2_me_cs_cpre", "drift")
 DRIFT = {"plant.gain_drift_per_s": 0.05}
 
 
@@ -94,12 +95,12 @@ def compare_direct(name: str, out_dir: Path) -> list[tuple]:
 def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         print("uncompensated SSP in libcosim vs the master with coupling = \"delayed\"")
-        print(f"{'scenario':<14} {'plant':<22} {'max|dy| um':>11} {'max|dv| V':>11}  "
+        print(f"{'scenario':<16} {'plant':<22} {'max|dy| um':>11} {'max|dv| V':>11}  "
               "controller  plant")
         for name, redraw in DELAYED_CASES:
             dy, dv, same_c, same_p = compare_delayed(name, redraw, Path(tmp))
             plant = "redrawn every 0.5 s" if redraw else "fixed G4"
-            print(f"{name:<14} {plant:<22} {dy:11.2e} {dv:11.2e}  {'same' if same_c else 'DIFF':<10}  "
+            print(f"{name:<16} {plant:<22} {dy:11.2e} {dv:11.2e}  {'same' if same_c else 'DIFF':<10}  "
                   f"{'same' if same_p else 'DIFF'}")
         print()
         print("compensated SSP (the default export) vs cosim run, coupling = \"direct\"")

@@ -178,8 +178,8 @@ def _run_options(parser) -> None:
                              "with --controller fmu, the controller FMU (default: 2)")
     parser.add_argument("--controller", choices=("python", "fmu"), default="python",
                         help="the Python supervisor (default) or the controller FMU in the "
-                             "loop (C.S., and M.E. + C.S. with the estimator and guard in C; "
-                             "no pre-compensator)")
+                             "loop (C.S., and M.E. + C.S. with the estimator and guard in C, "
+                             "Cpre too)")
 
 
 class _Terminated(KeyboardInterrupt):

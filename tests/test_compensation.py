@@ -65,9 +65,6 @@ def test_scenario_delay_compensation_needs_the_delayed_coupling():
                                      "delay_compensation": True}).delay_compensation
     with pytest.raises(UserError, match="delay_compensation = true with coupling = 'direct'"):
         with_overrides(scenario, {"delay_compensation": True})
-    cpre = load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml")
-    with pytest.raises(UserError, match="pre-compensator"):
-        with_overrides(cpre, {"coupling": "delayed", "delay_compensation": True})
     with pytest.raises(UserError, match="expected true or false"):
         with_overrides(scenario, {"coupling": "delayed", "delay_compensation": 1})
 
@@ -114,6 +111,41 @@ def test_compensated_me_loop_is_the_direct_me_loop(plant_case, ref, tolerance_um
     assert np.max(np.abs(a["y_um"] - b["y_um"])) <= tolerance_um
     uncompensated = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
     assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 5 * tolerance_um
+
+
+CPRE_CASES = {"study-sine2": ("study", "sine2", {}, 0.002),
+              "gain_x1.5-sine2": ("gain_x1.5", "sine2", {}, 0.005),
+              "per-controller": ("poles_apart", "sine2", {"precompensator.bank": "per_controller"},
+                                 0.01)}
+
+
+@pytest.mark.parametrize("case", list(CPRE_CASES))
+def test_compensated_cpre_loop_is_the_direct_cpre_loop(case):
+    """With Cpre the compensator runs the pre-compensator as part of the state it computes again
+    (sample k filters r(k) from Cpre's state after sample k-1, with the Cpre of the PI active
+    then; sample k + 1 from the state after k, with the design of an estimate just handed on):
+    the direct loop's updates and refusals, Cpre r within 1e-4 um and y within the case's
+    tolerance (measured 1.9e-4, 1.3e-3 and 6.0e-4 um; the uncompensated delayed loop is 0.11 to
+    0.39 um off); the record's Cpre r is the compensator's, not r; the sampled design is made
+    for the direct loop, not the delayed one."""
+    from cosim.loop.runner import simulate
+
+    plant_case, ref, overrides, tolerance_um = CPRE_CASES[case]
+    scenario = _drift_case(plant_case, ref, **{"precompensator.enabled": True, "duration_s": 1.5,
+                                               **overrides})
+    direct = simulate(scenario)
+    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
+                                                     "delay_compensation": True}))
+    assert direct.metrics["model_updates"] >= 2
+    for key in ("model_updates", "rejected_estimates"):
+        assert compensated.metrics[key] == direct.metrics[key], key
+    a, b = direct.timeseries, compensated.timeseries
+    assert np.max(np.abs(a["r_filtered_um"] - a["r_um"])) > 0.1  # Cpre acts
+    assert np.max(np.abs(a["r_filtered_um"] - b["r_filtered_um"])) <= 1e-4
+    assert np.max(np.abs(a["y_um"] - b["y_um"])) <= tolerance_um
+    assert compensated.metrics["rmse_um"] == pytest.approx(direct.metrics["rmse_um"], rel=0.02)
+    uncompensated = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
+    assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 20 * tolerance_um
 
 
 def test_an_estimator_given_under_the_compensation_must_take_complete_rows():

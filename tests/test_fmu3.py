@@ -522,6 +522,9 @@ CPRE_CASES = {
                                                           "precompensator.bank": "per_controller"}),
     "sampled-per-controller-delayed": ("poles_apart", "sine2",
                                        {"precompensator.bank": "per_controller", **DELAYED}),
+    "compensated": ("gain_x1.5", "sine2", COMPENSATED),
+    "compensated-per-controller": ("poles_apart", "sine2",
+                                   {"precompensator.bank": "per_controller", **COMPENSATED}),
 }
 
 
@@ -530,7 +533,8 @@ def test_controller_fmu_runs_the_precompensator_as_the_python_loop(case):
     """Cpre inside the controller FMU (designed in C on the model in use, redesigned at every
     accepted estimate, following the active PI; the candidates scored against the raw r) gives
     the Python loop's Cpre r, output, switching and M.E. record, with both designs, both banks
-    and under the delayed coupling (measured: y within 6e-9 um, Cpre r within 3.4e-9 um)."""
+    under the delayed coupling and with the delay compensation, in which Cpre's state is part of
+    what the FMU computes again (measured: y within 2e-8 um, Cpre r within 1.2e-8 um)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides
@@ -554,9 +558,9 @@ def test_controller_fmu_runs_the_precompensator_as_the_python_loop(case):
     assert fmu.metrics["rmse_um"] == pytest.approx(python.metrics["rmse_um"], rel=1e-6)
 
 
-def test_controller_fmu_design_refuses_cpre_with_its_delay_compensation(capsys, tmp_path):
-    """The SSP export's compensated FMU has no Cpre: refused naming the key, before a build."""
-    from cosim.cli import main
+def test_controller_fmu_design_of_cpre_follows_the_loop_an_exported_fmu_meets():
+    """An exported FMU meets a master that applies v a step late: Cpre is designed for that
+    delay (as the estimator pairs y with v(k-2)), unless the FMU's compensation removes it."""
     from cosim.interop.controller_fmu import design_from_scenario
     from cosim.loop.scenario import load_scenario
     from cosim.paths import SCENARIOS_DIR
@@ -565,15 +569,9 @@ def test_controller_fmu_design_refuses_cpre_with_its_delay_compensation(capsys, 
     design = design_from_scenario(load_scenario(path))
     assert (design.precompensator, design.precompensator_design) == ("shared", "sampled")
     assert design.precompensator_frequency_hz == 2.0
-    # designed for the master an exported FMU meets (it applies v a step late), as the estimator
     assert design.precompensator_delay_samples == 1 and design.estimator_v_source == 1
-    with pytest.raises(UserError, match="precompensator.enabled"):
-        design_from_scenario(load_scenario(path), delay_compensation=True)
-    out = tmp_path / "fmu"
-    assert main(["export", "controller-fmu", "--out", str(out), "--delay-compensation",
-                 "--scenario", str(path)]) == 2
-    assert "precompensator.enabled" in capsys.readouterr().err
-    assert not out.exists()
+    compensated = design_from_scenario(load_scenario(path), delay_compensation=True)
+    assert compensated.precompensator_delay_samples == 0 and compensated.delay_compensation
 
 
 @pytest.mark.parametrize("override,key", [({"estimation.estimator": "oracle"}, "estimator"),

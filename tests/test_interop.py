@@ -515,33 +515,40 @@ def test_uncompensated_me_ssp_in_libcosim_is_the_delayed_master(ssp_dir, case, l
     np.testing.assert_array_equal(record.plant_index, master.timeseries["plant_index"])
 
 
-def test_uncompensated_cpre_ssp_in_libcosim_is_the_delayed_master(ssp_dir):
-    """The study's 2 Hz sine with M.E. and Cpre in libcosim: Cpre in the controller FMU, designed
-    for the step of delay such a master adds, as the toolchain's delayed master designs it; the
-    compensated export, which would need Cpre in the compensation, is refused naming the key."""
+@pytest.mark.parametrize("compensated", [False, True], ids=["uncompensated", "compensated"])
+def test_cpre_ssp_in_libcosim_is_the_toolchains_master(ssp_dir, compensated):
+    """The study's 2 Hz sine with M.E. and Cpre in libcosim, Cpre in the controller FMU.
+    Uncompensated: designed for the step of delay such a master adds, as the toolchain's delayed
+    master designs it, and equal to that master.  Compensated (the export's default): Cpre's
+    state computed again with the rest, designed for the direct loop, equal to the toolchain's
+    compensated master and close to the direct loop (measured: 2.6e-4 um)."""
     from cosim.interop.ssp import export_ssp, run_with_libcosim
     from cosim.loop.runner import simulate
 
     scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"),
                               {"duration_s": 1.5})
-    with pytest.raises(UserError, match="precompensator.enabled"):
-        export_ssp(scenario, ssp_dir / "cpre-compensated")
-    assert not (ssp_dir / "cpre-compensated").exists()
-    archive = export_ssp(scenario, ssp_dir / "cpre", delay_compensation=False)
+    archive = export_ssp(scenario, ssp_dir / f"cpre-{compensated}", delay_compensation=compensated)
     ssd = _ssd_text(archive)
     assert '<ssv:Parameter name="precompensator"><ssv:Integer value="1"/>' in ssd
-    assert '<ssv:Parameter name="precompensator_delay_samples"><ssv:Integer value="1"/>' in ssd
+    delay = 0 if compensated else 1
+    assert (f'<ssv:Parameter name="precompensator_delay_samples"><ssv:Integer value="{delay}"/>'
+            in ssd)
     record = run_with_libcosim(archive, scenario.step_count, scenario.sample_time_s)
-    master = simulate(with_overrides(scenario, {"coupling": "delayed"}))
+    loop = {"coupling": "delayed", "delay_compensation": compensated}
+    master = simulate(with_overrides(scenario, loop))
     assert master.metrics["model_updates"] >= 1
     ts = master.timeseries
     assert np.max(np.abs(ts["r_filtered_um"] - ts["r_um"])) > 0.1  # Cpre acts
     assert np.max(np.abs(record.y_um - ts["y_um"])) <= 1e-6
-    np.testing.assert_array_equal(record.controller, ts["controller"])
+    if compensated:  # the master records sample k + 1's PI at step k; the record sample k's
+        np.testing.assert_array_equal(record.controller[1:], ts["controller"][:-1])
+        direct = simulate(scenario).timeseries
+        assert np.max(np.abs(record.y_um - direct["y_um"])) <= 0.01
+    else:
+        np.testing.assert_array_equal(record.controller, ts["controller"])
     # and Cpre matters: the same master without it is far off
-    without = simulate(with_overrides(scenario, {"coupling": "delayed",
-                                                 "precompensator.enabled": False})).timeseries
-    assert np.max(np.abs(record.y_um - without["y_um"])) > 0.01
+    without = simulate(with_overrides(scenario, {**loop, "precompensator.enabled": False}))
+    assert np.max(np.abs(record.y_um - without.timeseries["y_um"])) > 0.01
 
 
 def test_export_ssp_prints_the_expected_master_behaviour(tmp_path, capsys):
@@ -690,16 +697,6 @@ def test_the_controller_fmu_refuses_a_wrong_precompensator(controller_fmu, integ
     with pytest.raises(FMICallException):
         ControllerSlave(controller_fmu, integers=integers, reals=reals, log=messages.append)
     assert any(message in m for m in messages), messages
-
-
-def test_the_controller_fmu_refuses_cpre_with_its_delay_compensation(controller_fmu):
-    from fmpy.fmi1 import FMICallException
-
-    messages = []
-    with pytest.raises(FMICallException):
-        ControllerSlave(controller_fmu, integers={"precompensator": 1},
-                        booleans={"delay_compensation": True}, log=messages.append)
-    assert any("delay_compensation" in m for m in messages), messages
 
 
 def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controller_fmu):

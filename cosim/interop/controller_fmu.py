@@ -66,8 +66,10 @@ sampled design (``precompensator_design`` 0: on the ZOH loop the master runs, wi
 Tustin-prewarped at ``precompensator_frequency``, redesigned whenever the model in use changes,
 and run as :class:`cosim.loop.controllers.PrecompensatorBank`: r(k) filtered by the Cpre of the PI
 active at the last sample, the filter continued over r(k+1 .. k+HP) for the prediction, the
-candidates scored against the raw r.  The output ``r_filtered`` is Cpre r(k).  Not with the delay
-compensation (neither the toolchain's compensator nor the FMU's has a pre-compensator).
+candidates scored against the raw r.  The output ``r_filtered`` is Cpre r(k) of the sample of
+the y the step read.  With the delay compensation Cpre's state is part of what the FMU saves
+and computes again (as :class:`cosim.loop.compensation.DelayCompensator`'s): sample k filters
+r(k) from Cpre's state after sample k-1, sample k+1 from the state after sample k.
 
 Not in the C model yet: the other estimators (``kalman-numpy``, the oracle, XGBoost, RLS, IV,
 nominal) and the fixed-PI mode; scenarios that need them are refused.
@@ -240,8 +242,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference, Cpre with the delay
-        compensation.
+        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -306,24 +307,20 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
 def _precompensator_fields(scenario, delay_compensation: bool) -> dict:
     """The ``ControllerDesign`` fields of the scenario's Cpre (none when it is off).
 
-    Designed, as ``estimator_v_source`` defaults, for the master an exported FMU without delay
-    compensation meets: one that exchanges values after all FMUs have stepped and so applies v
-    a step late (``precompensator_delay_samples = 1``, the toolchain's ``coupling =
-    "delayed"``); ``cosim run --controller fmu`` sets the scenario's own coupling
+    Designed, as ``estimator_v_source`` defaults, for the master an exported FMU meets: one
+    that exchanges values after all FMUs have stepped and so applies v a step late
+    (``precompensator_delay_samples = 1``, the toolchain's ``coupling = "delayed"``), unless
+    the FMU's delay compensation removes that step (0: the direct loop); ``cosim run
+    --controller fmu`` sets the scenario's own loop
     (:func:`cosim.interop.fmu_controller.controller_fmu_model`).
     """
     spec = scenario.precompensator
     if not spec.enabled:
         return {}
-    if delay_compensation:
-        raise UserError(f"{scenario.source}: precompensator.enabled = true: the controller FMU's "
-                        "delay compensation (the SSP export's setting) has no pre-compensator "
-                        "(expected precompensator.enabled = false, or an FMU without the "
-                        "compensation: cosim export controller-fmu)")
     return dict(precompensator=spec.bank, precompensator_design=spec.design,
                 precompensator_frequency_hz=float(scenario.precompensator_frequency_hz),
                 precompensator_pole_rad_s=float(spec.pole_rad_s),
-                precompensator_delay_samples=1)
+                precompensator_delay_samples=0 if delay_compensation else 1)
 
 
 @dataclass(frozen=True)

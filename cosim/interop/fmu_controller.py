@@ -21,7 +21,7 @@ and the controller keeps what the record needs from the FMU's outputs: the model
 (:meth:`FmuController.write_estimation`).  With the pre-compensator the FMU filters the
 reference inside (the master then runs no Cpre of its own) and the controller keeps the FMU's
 ``r_filtered`` of every sample for the record (:meth:`FmuController.write_filtered_reference`).
-What the C model does not do (other estimators, dither, Cpre with the delay compensation;
+What the C model does not do (other estimators, dither;
 :func:`cosim.interop.controller_fmu.design_from_scenario`) is refused naming the key.
 """
 
@@ -241,11 +241,12 @@ def controller_fmu_model(scenario):
     design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
     # the voltage applied over the last step: the FMU's v(k-1) in the direct loop, its v(k-2)
     # when the master applies each output a step late (with or without the compensation); Cpre
-    # designed on the loop of the scenario's coupling
+    # designed on the loop the scenario runs (the compensated one is the direct loop)
     delayed = scenario.coupling == "delayed"
+    uncompensated = delayed and not scenario.delay_compensation
     return controller_model(dataclasses.replace(
         design, estimator_v_source=1 if delayed else 0,
-        precompensator_delay_samples=1 if delayed else 0))
+        precompensator_delay_samples=1 if uncompensated else 0))
 
 
 def make_fmu_controller(scenario, fmi_version: int, kp, ki) -> FmuController:

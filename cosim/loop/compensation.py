@@ -18,6 +18,14 @@ have.  :class:`DelayCompensator` removes it.  At step k, with the measurement y(
 3. it computes sample k+1 from r(k+1 ..) and that prediction and returns its voltage, which
    the master applies over [t_k+1, t_k+2], when the direct loop applies its v(k+1).
 
+With a pre-compensator (``prefilter``, a :class:`cosim.loop.controllers.PrecompensatorBank`
+of the inner controller's look-ahead) the compensator runs Cpre itself, as part of the state it
+saves and restores: step 1 filters r(k) from Cpre's state after sample k-1 with the Cpre of the
+PI active then, as the direct loop does, and saves that state; step 3 filters r(k+1) from it
+(with the design of an estimate just handed on, as the direct loop's next sample would).  Cpre
+r(k) of step 1 is :attr:`DelayCompensator.r_filtered_um`, the record's; :meth:`set_model`
+redesigns Cpre for the new model and gains.
+
 With M.E. the master hands an accepted estimate on between steps 1 and 2 (it calls
 :meth:`DelayCompensator.measure` for step 1 first, then feeds its estimator the row the direct
 loop's next step would, :mod:`cosim.loop.master`): sample k is computed again with the model
@@ -54,13 +62,19 @@ class DelayCompensator:
         (:class:`cosim.loop.supervisor.Supervisor`, :class:`cosim.loop.controllers.FixedPI`).
     sample_time_s : float
         T, s.
+    prefilter : PrecompensatorBank, optional
+        Cpre on the reference path, run by the compensator (module docstring); its length is
+        the inner controller's look-ahead plus one sample.
     """
 
-    def __init__(self, controller: Controller, sample_time_s: float):
+    def __init__(self, controller: Controller, sample_time_s: float, prefilter=None):
         self.inner = controller
         self.sample_time_s = float(sample_time_s)
         self.lookahead_samples = int(controller.lookahead_samples) + 1
+        self.prefilter = prefilter
+        self.r_filtered_um = 0.0  # Cpre r(k) of the last measure() (with a prefilter)
         self._saved = controller.control_state()
+        self._saved_filter = prefilter.filter_state() if prefilter is not None else None
         self._y_prev_um = 0.0
         self._v_now_volt = 0.0     # applied over [t_k, t_k+1]: returned at step k - 1
         self._v_before_volt = 0.0  # applied over [t_k-1, t_k]
@@ -83,6 +97,8 @@ class DelayCompensator:
 
     def set_model(self, model: PlantModel) -> None:
         self.inner.set_model(model)
+        if self.prefilter is not None:
+            self.prefilter.set_model(model, *self.inner.gains)
 
     def predict_um(self, y_um: float) -> float:
         """y(k+1) (um) from y(k), y(k-1), the voltages applied over the last two steps and the
@@ -104,7 +120,16 @@ class DelayCompensator:
         only (:meth:`command` does it itself when the master has not called this first)."""
         inner = self.inner
         inner.restore_control_state(self._saved)
-        inner.command(r_future_um[:-1], y_um)
+        prefilter = self.prefilter
+        if prefilter is None:
+            inner.command(r_future_um[:-1], y_um)
+        else:
+            prefilter.restore_filter_state(self._saved_filter)
+            r_drive_um = prefilter.filter_ahead(r_future_um[:-1])
+            self.r_filtered_um = float(r_drive_um[0])
+            inner.command(r_drive_um, y_um, r_future_um[:-1])
+            prefilter.select(inner.active_controller)
+            self._saved_filter = prefilter.filter_state()
         inner.set_applied_voltage(self._v_now_volt)
         self._saved = inner.control_state()
         self._measured = True
@@ -116,7 +141,13 @@ class DelayCompensator:
         self._measured = False
         inner = self.inner
         y_next_um = self.predict_um(y_um)
-        v_volt = inner.command(r_future_um[1:], y_next_um)
+        prefilter = self.prefilter
+        if prefilter is None:
+            v_volt = inner.command(r_future_um[1:], y_next_um)
+        else:  # from Cpre's state after sample k (restored at the next measure)
+            r_next_um = r_future_um[1:]
+            v_volt = inner.command(prefilter.filter_ahead(r_next_um), y_next_um, r_next_um)
+            prefilter.select(inner.active_controller)
         self._v_before_volt = self._v_now_volt
         self._v_now_volt = v_volt
         return v_volt

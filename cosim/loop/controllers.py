@@ -295,6 +295,15 @@ class PrecompensatorBank:
         """Use the Cpre of controller ``index`` from the next sample on."""
         self._active = index
 
+    def filter_state(self) -> tuple[float, float, int]:
+        """What :meth:`filter_ahead` and :meth:`select` advance: r(k-1), Cpre r(k-1) and the
+        controller whose Cpre filters next (for :meth:`restore_filter_state`; the designs are
+        not part of it)."""
+        return self._r_prev_um, self._out_prev_um, self._active
+
+    def restore_filter_state(self, state: tuple[float, float, int]) -> None:
+        self._r_prev_um, self._out_prev_um, self._active = state
+
     def filter_ahead(self, r_future_um: np.ndarray) -> np.ndarray:
         """Filter r(k) (advancing the state) and predict the filtered r(k+1..k+L).
 

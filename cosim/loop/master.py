@@ -30,7 +30,10 @@ Coupling ``"delayed"``
     step; ``observe_row``, an estimator with ``v_lag_samples = 0``), the direct loop's step
     k + 1 work; and every ``update_period_samples`` samples (k + 1 > 0) the estimate goes through
     the guard and, accepted, to the controller before it computes sample k + 1 (recorded from
-    sample k + 1 on, as the direct loop records it).  The controller FMU does the same inside.
+    sample k + 1 on, as the direct loop records it).  With Cpre the compensator runs it itself
+    (the master's ``prefilter`` is then None) as part of the state it computes again, and the
+    record's ``r_filtered_um`` is its ``r_filtered_um``, Cpre r(k) of sample k.  The controller
+    FMU does the same inside.
 """
 
 from __future__ import annotations
@@ -206,6 +209,8 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
                      if estimator is not None else None)
     hand_shift = 1 if ahead else 0  # the sample whose hand-on a step's estimation serves, less k
     filter_ahead = prefilter.filter_ahead if prefilter is not None else None
+    # a delay compensator running Cpre itself: its Cpre r(k), computed again from y(k)
+    measured_filter = getattr(controller, "prefilter", None) is not None
     select = prefilter.select if prefilter is not None else None
     isfinite = math.isfinite
     span = lookahead + 1
@@ -246,6 +251,8 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             v_cmd_volt = command(r_drive, y_um, r_ahead)  # driven by Cpre r, scored against r
         else:
             v_cmd_volt = command(r_ahead, y_um)
+            if measured_filter:
+                rf_rec[k] = controller.r_filtered_um
         active = controller.active_controller
         c_rec[k] = active
         if select is not None:
@@ -270,7 +277,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
         if progress is not None and (k + 1) % PROGRESS_CHUNK == 0:
             progress.update(PROGRESS_CHUNK)
     record.r_um[:steps_done] = reference_um[:steps_done]
-    if prefilter is None:
+    if prefilter is None and not measured_filter:
         rf_rec[:r_filled] = reference_um[:r_filled]
     record.rejected_estimates += (
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)

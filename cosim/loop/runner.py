@@ -194,7 +194,8 @@ def make_prefilter(scenario: Scenario, controller, nominal):
     """The discrete Cpre bank for the reference path (None when off).
 
     ``precompensator.design`` picks the sampled design (on the discrete loop as the master runs
-    it, with ``coupling = "delayed"``'s extra sample) or the study's continuous one;
+    it, with ``coupling = "delayed"``'s extra sample unless ``delay_compensation`` removes it)
+    or the study's continuous one;
     ``precompensator.bank = "shared"`` gives every controller one Cpre (one filter, no
     switching transients), designed for the fast PI (the first of the bank) under switching and
     for the applied PI in fixed mode; ``"per_controller"`` gives each PI its own.  The master
@@ -207,7 +208,8 @@ def make_prefilter(scenario: Scenario, controller, nominal):
     from cosim.design.precompensator import design_precompensator
 
     frequency_hz = scenario.precompensator_frequency_hz
-    delay_samples = 1 if scenario.coupling == "delayed" else 0
+    # the compensated loop is the direct one
+    delay_samples = 1 if scenario.coupling == "delayed" and not scenario.delay_compensation else 0
     shared_index = controller.active_controller if scenario.control.mode == "fixed" else 0
 
     def design_one(model, kp_i, ki_i):
@@ -276,15 +278,16 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         controller = make_fmu_controller(scenario, fmi_version, kp, ki)
     else:
         controller = make_controller(scenario, nominal, kp, ki)
+    # the controller FMU filters the reference inside; the delay compensator runs Cpre itself
+    prefilter = make_prefilter(scenario, controller, nominal) if controller_kind == "python" else None
     if scenario.delay_compensation and controller_kind == "python":
         from cosim.loop.compensation import DelayCompensator
 
-        controller = DelayCompensator(controller, scenario.sample_time_s)
+        controller = DelayCompensator(controller, scenario.sample_time_s, prefilter)
+        prefilter = None
     if estimator is not None and not scenario.estimation.enabled:
         raise UserError(
             f"{scenario.name}: an estimator was given but estimation.enabled is false")
-    # the controller FMU filters the reference inside
-    prefilter = make_prefilter(scenario, controller, nominal) if controller_kind == "python" else None
     steps = scenario.step_count
     t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
     reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)

@@ -218,7 +218,7 @@ TOP = schema.Section("", "The run: its name, length, sample time and seeds.", (
     K("coupling", "choice", "`delayed`: the plant gets v one step late", "direct",
       choices=("direct", "delayed")),
     K("delay_compensation", "boolean", "with `coupling = \"delayed\"`: the controller predicts y "
-      "one sample ahead and so reproduces the direct loop (not with a pre-compensator)", False),
+      "one sample ahead and so reproduces the direct loop (its Cpre, when on, included)", False),
     K("divergence_limit_um", "number", "stop (results marked incomplete) when abs(y) exceeds "
       "this, um, or y is not finite", 200.0, low=0.0, low_open=True, high=_BIG),
 ))
@@ -654,10 +654,6 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         raise UserError(f"{where}: delay_compensation = true with coupling = {coupling!r}: the "
                         "compensation removes the delay of coupling = \"delayed\" (expected "
                         "that coupling, or delay_compensation = false)")
-    if delay_compensation and precompensator.enabled:
-        raise UserError(f"{where}: delay_compensation = true with precompensator.enabled = true:"
-                        " the compensation is not implemented with a pre-compensator (expected "
-                        "precompensator.enabled = false)")
     _check_precompensator_nyquist(precompensator, reference, sample_time_s, where)
     return Scenario(
         name=name,

@@ -276,14 +276,14 @@ static int cpreDesign(ModelData *d) {
  * state advances), the later samples the same filter continued over the known reference */
 static void cpreFilterAhead(ModelData *d, const double r[], double out[]) {
     const double *c = d->cpre_coef[d->ctl.active];
-    double r_prev = d->cpre_r_prev, out_prev = d->cpre_out_prev;
+    double r_prev = d->ctl.cpre_r_prev, out_prev = d->ctl.cpre_out_prev;
     for (int j = 0; j <= d->horizon; j++) {
         out[j] = c[0] * r[j] + c[1] * r_prev - c[2] * out_prev;
         r_prev = r[j];
         out_prev = out[j];
     }
-    d->cpre_r_prev = r[0];
-    d->cpre_out_prev = out[0];
+    d->ctl.cpre_r_prev = r[0];
+    d->ctl.cpre_out_prev = out[0];
 }
 
 /* ---- the least-squares estimator ('onnx'), as cosim.estimators.graphs.build_ls_graph ---- */
@@ -1017,8 +1017,9 @@ static void estimationAheadStep(ModelData *d, double v_now) {
 
 /* ---- one sample, and the delay compensation ---- */
 
-/* sample k from y_now (um): decide when due, apply the active PI; returns v(k), r(k) in *r0 */
-static double controlSample(ModelData *d, int64_t k, double y_now, double *r0) {
+/* sample k from y_now (um): decide when due, apply the active PI; returns v(k), r(k) in *r0
+ * and Cpre r(k) (r(k) without the pre-compensator) in *rf0 */
+static double controlSample(ModelData *d, int64_t k, double y_now, double *r0, double *rf0) {
     double r[MAX_HORIZON + 1], r_filtered[MAX_HORIZON + 1];
     r[0] = referenceAt(d, k);
     for (int j = 1; j <= d->horizon; j++) r[j] = referenceAt(d, k + j);
@@ -1030,7 +1031,7 @@ static double controlSample(ModelData *d, int64_t k, double y_now, double *r0) {
     if (d->ctl.hold_left <= 0) decide(d, drive, r, y_now);
     d->ctl.hold_left -= 1;
     double v = bankStep(d, d->ctl.active, drive[0] - y_now);
-    d->r_filtered = drive[0];
+    *rf0 = drive[0];
     d->ctl.y_prev = y_now;
     d->ctl.v_prev = v;
     *r0 = r[0];
@@ -1061,14 +1062,14 @@ static double predictNext(ModelData *d, double v_now, double v_before) {
  * from the measured y(k) for the state (the plant has the voltage computed from the prediction),
  * the estimator's sample k + 1, then sample k + 1 from the predicted y(k+1), published */
 static void compensatedStep(ModelData *d) {
-    double v_now = d->v_cmd1, v_before = d->v_cmd2, r0;
-    d->ctl = d->ctl_saved;
-    (void)controlSample(d, d->sample, d->y, &r0);
+    double v_now = d->v_cmd1, v_before = d->v_cmd2, r0, rf0;
+    d->ctl = d->ctl_saved; /* the PIs, the selector and Cpre as after sample k - 1 */
+    (void)controlSample(d, d->sample, d->y, &r0, &d->r_filtered);
     d->ctl.v_prev = v_now;
     d->ctl_saved = d->ctl;
     if (d->estimation) estimationAheadStep(d, v_now);
     double y_next = predictNext(d, v_now, v_before);
-    double v = controlSample(d, d->sample + 1, y_next, &r0);
+    double v = controlSample(d, d->sample + 1, y_next, &r0, &rf0);
     publish(d, v, r0);
 }
 
@@ -1197,9 +1198,6 @@ Status validateParameters(ModelInstance *comp) {
             return refuse(comp, "precompensator_pole: expected a pole > 0 (rad/s)");
         if (d->cpre_delay != 0 && d->cpre_delay != 1)
             return refuse(comp, "precompensator_delay_samples: expected 0 or 1");
-        if (d->delay_compensation)
-            return refuse(comp, "precompensator with delay_compensation = true: the compensation "
-                          "has no pre-compensator (expected one of them off)");
     }
     return OK;
 }
@@ -1236,7 +1234,7 @@ Status initializeModel(ModelInstance *comp) {
     for (int i = 0; i < 4; i++) d->est_model[i] = 0.0;
     kalmanInitialize(d);
     guardInitialize(d);
-    d->cpre_r_prev = d->cpre_out_prev = d->r_filtered = 0.0;
+    d->ctl.cpre_r_prev = d->ctl.cpre_out_prev = d->r_filtered = 0.0;
     if (d->cpre_mode != CPRE_OFF && !cpreDesign(d)) {
         logError(comp, "precompensator: no Cpre with a real zero exists at %g Hz on G0 with the "
                  "bank's gains (k = 0)", d->cpre_frequency);
@@ -1439,7 +1437,7 @@ Status doStep(ModelInstance *comp, double dt) {
             compensatedStep(d);
         } else {
             if (d->estimation) estimationStep(d);
-            double r0, v = controlSample(d, d->sample, d->y, &r0);
+            double r0, v = controlSample(d, d->sample, d->y, &r0, &d->r_filtered);
             publish(d, v, r0);
         }
         d->sample += 1;
