@@ -522,6 +522,7 @@ CPRE_CASES = {
                                                           "precompensator.bank": "per_controller"}),
     "sampled-per-controller-delayed": ("poles_apart", "sine2",
                                        {"precompensator.bank": "per_controller", **DELAYED}),
+    "sampled-shared-delayed": ("gain_x1.5", "sine2", DELAYED),
     "compensated": ("gain_x1.5", "sine2", COMPENSATED),
     "compensated-per-controller": ("poles_apart", "sine2",
                                    {"precompensator.bank": "per_controller", **COMPENSATED}),
@@ -532,9 +533,10 @@ CPRE_CASES = {
 def test_controller_fmu_runs_the_precompensator_as_the_python_loop(case):
     """Cpre inside the controller FMU (designed in C on the model in use, redesigned at every
     accepted estimate, following the active PI; the candidates scored against the raw r) gives
-    the Python loop's Cpre r, output, switching and M.E. record, with both designs, both banks
-    under the delayed coupling and with the delay compensation, in which Cpre's state is part of
-    what the FMU computes again (measured: y within 2e-8 um, Cpre r within 1.2e-8 um)."""
+    the Python loop's Cpre r, output, switching and M.E. record: the sampled design with a shared
+    bank and one Cpre per PI, the continuous one per PI, under the direct and the delayed
+    coupling and with the delay compensation, in which Cpre's state is part of what the FMU
+    computes again (measured over these cases: y within 2.0e-8 um, Cpre r within 2.3e-8 um)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides

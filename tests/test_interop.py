@@ -699,11 +699,24 @@ def test_the_controller_fmu_refuses_a_wrong_precompensator(controller_fmu, integ
     assert any(message in m for m in messages), messages
 
 
-def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controller_fmu):
-    """On the default FMU (reference from the input r), precompensator = 1 filters r: a step of r
-    gives Cpre's first sample n0 r, not r, then settles (a first-order filter) while r_used
-    stays the raw r."""
-    slave = ControllerSlave(controller_fmu, integers={"precompensator": 1})
+@pytest.mark.parametrize("delay_samples", [1, 0])
+def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controller_fmu,
+                                                                        delay_samples):
+    """On the default FMU (reference from the input r), precompensator = 1 filters r with the
+    fast PI's Cpre designed on G0 (2 Hz, a = 1e4 rad/s, sampled; for a master that applies v a
+    step late by default, as the estimator's voltage): a unit step of r gives n0 at the first
+    sample and Cpre's DC gain k b / a once settled (Tustin keeps it), while r_used stays r."""
+    from cosim.design.precompensator import design_precompensator
+    from cosim.loop.controllers import tustin_prewarped
+
+    design = default_design()
+    assert design.precompensator_delay_samples == 1
+    k, b = design_precompensator(design.nominal, design.kp[0], design.ki[0], 2.0, 1e4,
+                                 design="sampled", sample_time_s=T_S,
+                                 delay_samples=delay_samples)
+    n0, _, _ = tustin_prewarped(k, b, 1e4, 2 * np.pi * 2.0, T_S)
+    slave = ControllerSlave(controller_fmu, integers={
+        "precompensator": 1, "precompensator_delay_samples": delay_samples})
     try:
         filtered = []
         for _ in range(400):
@@ -713,8 +726,8 @@ def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controll
     finally:
         slave.close()
     assert used == 1.0
-    assert abs(filtered[0] - 1.0) > 1e-3 and np.all(np.isfinite(filtered))
-    assert abs(filtered[-1] - filtered[-2]) < 1e-9
+    assert filtered[0] == pytest.approx(n0, rel=1e-9) and abs(n0 - 1.0) > 0.1
+    assert filtered[-1] == pytest.approx(k * b / 1e4, rel=1e-9)
 
 
 def test_export_controller_fmu_cli_builds_fmi3_with_compensation_and_says_so(tmp_path, capsys):

@@ -10,9 +10,9 @@ sampled (the default of the loop)
     ``Cpre_d(e^{j w0 T}) T_d(e^{j w0 T}) = 1`` on the discrete closed loop exactly as the
     master runs it: the plant's ZOH equivalent ``G_d(z)`` (y(k) is read before v(k) is
     computed, so G_d carries the ZOH's one-sample delay), the discrete PI
-    ``C_d(z) = kp + ki T / (z - 1)``, and for ``coupling = "delayed"`` one more sample of delay
-    ``z^-1`` on the plant input: ``T_d = z^-d G_d C_d / (1 + z^-d G_d C_d)``.  Cpre runs
-    discretised by Tustin prewarped at w0 (:func:`cosim.loop.controllers.tustin_prewarped`), whose
+    ``C_d(z) = kp + ki T / (z - 1)``, and for ``coupling = "delayed"`` without
+    ``delay_compensation`` one more sample of delay ``z^-1`` on the plant input:
+    ``T_d = z^-d G_d C_d / (1 + z^-d G_d C_d)``.  Cpre runs discretised by Tustin prewarped at w0 (:func:`cosim.loop.controllers.tustin_prewarped`), whose
     response at ``z0 = e^{j w0 T}`` equals ``Cpre(j w0)`` exactly, so the sampled design is the
     same closed form with ``T_d(z0)`` in place of ``T(j w0)``.  On the plant it is designed for,
     a fixed PI then tracks the sine with no steady-state error (to round-off).
@@ -85,7 +85,8 @@ def sampled_closed_loop_at(plant: PlantModel, kp: float, ki: float, omega_rad_s:
     sample_time_s : float
         T, s.
     delay_samples : int
-        Extra samples of delay on the plant input (1 for ``coupling = "delayed"``).
+        Extra samples of delay on the plant input (1 for ``coupling = "delayed"`` without
+        ``delay_compensation``).
     """
     z = cmath.exp(1j * omega_rad_s * sample_time_s)
     g_d = zoh_response_at(plant, z, sample_time_s) * z ** (-int(delay_samples))
@@ -115,7 +116,8 @@ def design_precompensator(
     sample_time_s : float, optional
         T, s (sampled design only).
     delay_samples : int
-        Extra input delay of the sampled loop, samples (1 for ``coupling = "delayed"``).
+        Extra input delay of the sampled loop, samples (1 for ``coupling = "delayed"`` without
+        ``delay_compensation``).
 
     Returns
     -------

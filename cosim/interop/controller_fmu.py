@@ -180,7 +180,9 @@ class ControllerDesign:
     precompensator_frequency_hz, precompensator_pole_rad_s : float
         Cpre's design frequency, Hz, and its fixed pole a, rad/s.
     precompensator_delay_samples : int
-        Extra samples of loop delay of the sampled design (1 for ``coupling = "delayed"``).
+        Extra samples of loop delay of the sampled design: 1 (default, as ``estimator_v_source``'s)
+        for a master that applies v a step late without the FMU's delay compensation, 0 for the
+        direct loop (direct coupling, or with the compensation).
     """
 
     kp: tuple[float, ...]
@@ -207,7 +209,7 @@ class ControllerDesign:
     precompensator_design: str = "sampled"
     precompensator_frequency_hz: float = 2.0
     precompensator_pole_rad_s: float = 1e4
-    precompensator_delay_samples: int = 0
+    precompensator_delay_samples: int = 1
 
 
 ESTIMATOR_CODES = {"onnx": 0, "kalman": 1}
@@ -488,7 +490,8 @@ _SIGNALS = (
      "active PI of the published v: 0 = f, 1 = m, 2 = s"),
     ("r_used", 5, "output", "Real", "0", "um", "the reference sample the published v used"),
     ("r_filtered", 115, "output", "Real", "0", "um",
-     "Cpre r(k): the pre-compensated reference the published v used (r_used without Cpre)"),
+     "Cpre r(k) of the sample whose y this step read (r(k) without Cpre; one sample behind "
+     "r_used with delay_compensation)"),
     ("p1", 6, "output", "Real", "", "rad/s", "predictor model: first pole"),
     ("p2", 7, "output", "Real", "", "rad/s", "predictor model: second pole"),
     ("z", 8, "output", "Real", "", "rad/s", "predictor model: zero"),
@@ -565,8 +568,9 @@ _SETTINGS = (
     ("precompensator_pole", 113, "Real", "rad/s", "the fixed pole a of Cpre = k (s + b) / (s + a)",
      lambda d: _real(d.precompensator_pole_rad_s)),
     ("precompensator_delay_samples", 114, "Integer", None,
-     "extra samples of loop delay the sampled design has (1 under a master that applies v a "
-     "step late)", lambda d: str(int(d.precompensator_delay_samples))),
+     "extra samples of loop delay the sampled design has: 1 under a master that applies v a "
+     "step late, 0 for the direct loop or with delay_compensation (set it with that one)",
+     lambda d: str(int(d.precompensator_delay_samples))),
 )
 
 
