@@ -386,22 +386,25 @@ def check_c_replay(rows: np.ndarray, record) -> float:
     return v_error
 
 
-def c_update_costs(steps: int, repeats: int, work: Path) -> dict[str, float]:
+def c_update_costs(steps: int, repeats: int, work: Path,
+                   config: str = "me_drift_fmu") -> dict[str, float]:
     """What an update costs in C, timed inside: the controller FMU's own ``model.c`` (rendered
-    for ``me_drift_fmu``'s design, compiled -O2 as the FMU is) run by ``c_update_timing.c`` on
-    the y(k) of a ``me_drift_fmu`` run, each part of every sample timed with
-    ``clock_gettime``.  The replay must give the run's v(k) (to 1e-12 V) and its model updates
-    and refusals, else RuntimeError.  Medians over the samples of ``repeats`` replays:
-    the guard step (check, adaptation of the bank, predictor rebuild) of accepted, refused and
-    unchanged updates, the estimator's sample with and without a Kalman block, the control
-    sample."""
+    for the design of ``config``, ``me_drift_fmu`` or ``me_drift_fmu_cpre``, compiled -O2 as
+    the FMU is) run by ``c_update_timing.c`` on the y(k) of a run of it, each part of every
+    sample timed with ``clock_gettime``.  The replay must give the run's v(k) (to 1e-12 V) and
+    its model updates and refusals, else RuntimeError.  Medians over the samples of ``repeats``
+    replays: the guard step (check, adaptation of the bank, predictor rebuild, and with Cpre
+    its redesign) of accepted, refused and unchanged updates, the estimator's sample with and
+    without a Kalman block, the control sample (with Cpre, its filter too)."""
     import subprocess
 
     from cosim.fmu.build import render_sources
     from cosim.interop.fmu_controller import controller_fmu_model
 
-    loop = Loop(steps, "me_drift_fmu", None)
+    loop = Loop(steps, config, None)
     record = loop.run()
+    work = work / config
+    work.mkdir(parents=True, exist_ok=True)
     y_file, out_file, exe = work / "y.f64", work / "timing.f64", work / "c_update_timing"
     np.ascontiguousarray(record.y_um, dtype=np.float64).tofile(y_file)
     src = work / "controller_sources"
@@ -776,17 +779,20 @@ def main(argv=None) -> int:
               f"Kalman block update and the FMI calls included; bare fmpy step "
               f"{med['fmu']:.1f} us in this run); the target is judged on the C timing below")
 
-        c_costs = c_update_costs(args.steps, args.repeats, tmp)
-        c_updates, c_refused = c_costs.pop("_updates"), c_costs.pop("_refused")
-        c_v_error = c_costs.pop("_v_error")
-        print_table(f"the same update in C, timed inside (the FMU's model.c replaying the run's "
-                    f"y(k): the run's v, max |dv| {c_v_error:.3g} V, its {c_updates:.0f} updates "
-                    f"and {c_refused:.0f} refusals), µs", ["part", "us"],
-                    [[k, f"{v:.2f}"] for k, v in c_costs.items()])
-        path_c = c_costs["guard step, accepted update (check, adaptation, rebuild)"]
-        print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an update, "
-              f"in C timed inside: {path_c:.1f} us "
-              f"({'met' if path_c <= TARGET_PATH_US else 'MISSED'})")
+        for config, what in (("me_drift_fmu", "the same update"),
+                             ("me_drift_fmu_cpre", "the drift case with Cpre (redesigned at "
+                                                   "each accepted update)")):
+            c_costs = c_update_costs(args.steps, args.repeats, tmp, config)
+            c_updates, c_refused = c_costs.pop("_updates"), c_costs.pop("_refused")
+            c_v_error = c_costs.pop("_v_error")
+            print_table(f"{what} in C, timed inside (the FMU's model.c replaying the run's "
+                        f"y(k): the run's v, max |dv| {c_v_error:.3g} V, its {c_updates:.0f} "
+                        f"updates and {c_refused:.0f} refusals), µs", ["part", "us"],
+                        [[k, f"{v:.2f}"] for k, v in c_costs.items()])
+            path_c = c_costs["guard step, accepted update (check, adaptation, rebuild)"]
+            print(f"target: guard + adaptation + predictor rebuild <= {TARGET_PATH_US:g} us an "
+                  f"update, in C timed inside: {path_c:.1f} us "
+                  f"({'met' if path_c <= TARGET_PATH_US else 'MISSED'})")
 
         parts = drift_breakdown(args.steps, args.repeats)
         total = parts["drift-case step (CPU time of this instrumented run)"]

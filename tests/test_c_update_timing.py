@@ -13,10 +13,11 @@ def _bench():
     return load_benchmark("bench_loop")
 
 
-def test_the_c_replay_is_the_run_and_times_its_updates(tmp_path):
-    costs = _bench().c_update_costs(3000, 2, tmp_path)
+@pytest.mark.parametrize("config,least_refused", [("me_drift_fmu", 1), ("me_drift_fmu_cpre", 0)])
+def test_the_c_replay_is_the_run_and_times_its_updates(tmp_path, config, least_refused):
+    costs = _bench().c_update_costs(3000, 2, tmp_path, config)
     assert costs["_v_error"] == 0.0
-    assert costs["_updates"] >= 1 and costs["_refused"] >= 1
+    assert costs["_updates"] >= 1 and costs["_refused"] >= least_refused
     for part, us in costs.items():
         if not part.startswith("_"):
             assert np.isfinite(us) and us > 0.0, part
