@@ -88,6 +88,20 @@ def _drift_case(plant_case, ref, configuration="me", **overrides):
                           {"precompensator.enabled": False, "duration_s": 2.5, **overrides})
 
 
+def _direct_and_compensated(scenario, least_updates: int):
+    """The direct run and the compensated delayed run of ``scenario``: the direct one makes at
+    least ``least_updates`` model updates, and both make the same updates and refusals."""
+    from cosim.loop.runner import simulate
+
+    direct = simulate(scenario)
+    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
+                                                     "delay_compensation": True}))
+    assert direct.metrics["model_updates"] >= least_updates
+    for key in ("model_updates", "rejected_estimates"):
+        assert compensated.metrics[key] == direct.metrics[key], key
+    return direct, compensated
+
+
 @pytest.mark.parametrize("plant_case,ref,tolerance_um", [("poles_complex", "square", 0.1),
                                                         ("gain_x1.5", "sine2", 0.01)])
 def test_compensated_me_loop_is_the_direct_me_loop(plant_case, ref, tolerance_um):
@@ -99,12 +113,7 @@ def test_compensated_me_loop_is_the_direct_me_loop(plant_case, ref, tolerance_um
     from cosim.loop.runner import simulate
 
     scenario = _drift_case(plant_case, ref)
-    direct = simulate(scenario)
-    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
-                                                     "delay_compensation": True}))
-    assert direct.metrics["model_updates"] >= 3
-    for key in ("model_updates", "rejected_estimates"):
-        assert compensated.metrics[key] == direct.metrics[key], key
+    direct, compensated = _direct_and_compensated(scenario, least_updates=3)
     a, b = direct.timeseries, compensated.timeseries
     # the model in use changes at the same samples
     np.testing.assert_array_equal(np.flatnonzero(np.diff(a["k"])), np.flatnonzero(np.diff(b["k"])))
@@ -133,12 +142,7 @@ def test_compensated_cpre_loop_is_the_direct_cpre_loop(case):
     plant_case, ref, overrides, tolerance_um = CPRE_CASES[case]
     scenario = _drift_case(plant_case, ref, **{"precompensator.enabled": True, "duration_s": 1.5,
                                                **overrides})
-    direct = simulate(scenario)
-    compensated = simulate(with_overrides(scenario, {"coupling": "delayed",
-                                                     "delay_compensation": True}))
-    assert direct.metrics["model_updates"] >= 2
-    for key in ("model_updates", "rejected_estimates"):
-        assert compensated.metrics[key] == direct.metrics[key], key
+    direct, compensated = _direct_and_compensated(scenario, least_updates=2)
     a, b = direct.timeseries, compensated.timeseries
     assert np.max(np.abs(a["r_filtered_um"] - a["r_um"])) > 0.1  # Cpre acts
     assert np.max(np.abs(a["r_filtered_um"] - b["r_filtered_um"])) <= 1e-4
@@ -146,6 +150,22 @@ def test_compensated_cpre_loop_is_the_direct_cpre_loop(case):
     assert compensated.metrics["rmse_um"] == pytest.approx(direct.metrics["rmse_um"], rel=0.02)
     uncompensated = simulate(with_overrides(scenario, {"coupling": "delayed"})).timeseries
     assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 20 * tolerance_um
+
+
+def test_the_master_refuses_a_second_prefilter_beside_the_compensators():
+    from cosim.loop.controllers import PrecompensatorBank
+    from cosim.loop.master import run_master
+    from cosim.plant.lti import LtiPlant
+
+    def bank(lookahead):
+        return PrecompensatorBank(lambda model, kp, ki: [], 2.0, T_S, lookahead)
+
+    inner = Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal)
+    compensator = DelayCompensator(inner, T_S, bank(inner.lookahead_samples))
+    with pytest.raises(ValueError, match="filtered twice"):
+        run_master(LtiPlant.__new__(LtiPlant), compensator, np.zeros(50), sample_time_s=T_S,
+                   steps=10, model=DESIGN.nominal, prefilter=bank(compensator.lookahead_samples),
+                   coupling="delayed")
 
 
 def test_an_estimator_given_under_the_compensation_must_take_complete_rows():

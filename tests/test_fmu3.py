@@ -496,22 +496,24 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
     assert np.nanmax(np.abs(np.diff(b["k"]))) > 0.01 * abs(b["k"][0])
 
 
-def test_controller_fmu3_runs_me_as_fmu2_bit_for_bit():
+@pytest.mark.parametrize("cpre", [False, True], ids=["no_cpre", "cpre"])
+def test_controller_fmu3_runs_me_as_fmu2_bit_for_bit(cpre):
     """M.E. inside the FMI 3.0 controller FMU, with its delay compensation in the delayed master,
-    equals the FMI 2.0 one bit for bit: output, model in use, estimates, updates, refusals."""
+    with and without Cpre, equals the FMI 2.0 one bit for bit: output, Cpre r, model in use,
+    estimates, updates, refusals."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides
 
     scenario = with_overrides(suite_scenario(load_suite(), "gain_x1.5", "sine2", "me",
                                              plant_kind="lti"),
-                              {"precompensator.enabled": False, "duration_s": 1.5, **COMPENSATED})
+                              {"precompensator.enabled": cpre, "duration_s": 1.5, **COMPENSATED})
     fmi2 = simulate(scenario, controller_kind="fmu", fmi_version=2)
     fmi3 = simulate(scenario, controller_kind="fmu", fmi_version=3)
     assert fmi2.metrics["model_updates"] >= 1
     for key in ("model_updates", "rejected_estimates"):
         assert fmi3.metrics[key] == fmi2.metrics[key], key
-    for column in ("y_um", "v_volt", "controller") + MODEL_COLUMNS:
+    for column in ("y_um", "v_volt", "controller", "r_filtered_um") + MODEL_COLUMNS:
         np.testing.assert_array_equal(fmi3.timeseries[column], fmi2.timeseries[column], column)
 
 

@@ -211,6 +211,9 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     filter_ahead = prefilter.filter_ahead if prefilter is not None else None
     # a delay compensator running Cpre itself: its Cpre r(k), computed again from y(k)
     measured_filter = getattr(controller, "prefilter", None) is not None
+    if measured_filter and prefilter is not None:
+        raise ValueError("the controller runs its own pre-compensator (its prefilter): the "
+                         "master's prefilter must be None, or r would be filtered twice")
     select = prefilter.select if prefilter is not None else None
     isfinite = math.isfinite
     span = lookahead + 1
