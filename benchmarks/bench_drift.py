@@ -228,6 +228,33 @@ def delayed_truth_rows(me_file: str, plant_kind: str | None):
     return figures
 
 
+def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1):
+    """Where a study scenario's M.E. run loses against C.S.: per ``span_s`` of the run, the RMSE
+    (um) of C.S., M.E. + C.S. and the oracle, and the samples at which M.E. runs another PI than
+    C.S.; only the spans where M.E. is more than 2 % off C.S. (rows of
+    ``(start s, cs, me, oracle, samples with another PI)``)."""
+    import numpy as np
+
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    over = {} if plant_kind is None else {"plant.kind": plant_kind}
+    me_scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
+    runs = [simulate(with_overrides(me_scenario, extra)).timeseries for extra in (
+        {"estimation.enabled": False}, {}, {"estimation.estimator": "oracle"})]
+    t_s = runs[0]["t_s"]
+    errors = [run["y_true_um"] - run["r_um"] for run in runs]
+    rows = []
+    for start in np.arange(0.0, t_s[-1], span_s):
+        span = (t_s >= start - 1e-9) & (t_s < start + span_s - 1e-9)
+        cs, me, oracle = (float(np.sqrt(np.mean(e[span] ** 2))) for e in errors)
+        if abs(me / cs - 1.0) > 0.02:
+            other_pi = int(np.count_nonzero(runs[1]["controller"][span] != runs[0]["controller"][span]))
+            rows.append((float(start), cs, me, oracle, other_pi))
+    return rows
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
@@ -297,6 +324,15 @@ def main(argv=None) -> int:
                 cells = [f"{f:.4g} ({100 * (f / cs - 1):+.1f} %)"
                          for f in delayed_truth_rows(name, args.plant)]
                 print(f"| {name} | " + " | ".join(cells) + " |")
+            print("\nwhere they lose: the spans of 0.1 s where M.E. + C.S. is more than 2 % off "
+                  "C.S. (RMSE um), and the samples in each at which M.E. runs another PI than "
+                  "C.S.:\n")
+            print("| scenario | span (s) | C.S. | M.E. + C.S. | oracle | samples with another PI |")
+            print("|---|---|---|---|---|---|")
+            for name, _cs in missed:
+                for from_s, cs, me, oracle, other_pi in loss_by_span(name, args.plant):
+                    print(f"| {name} | {from_s:.1f}-{from_s + 0.1:.1f} | {cs:.4f} | {me:.4f} | "
+                          f"{oracle:.4f} | {other_pi} |")
     print(f"\n({time.perf_counter() - start:.0f} s)")
     return 0
 
