@@ -1,0 +1,50 @@
+"""The benchmarks' own code on short cases, so that a change that breaks a benchmark fails here
+rather than when somebody next runs it by hand: every configuration ``bench_loop.py`` times,
+and ``bench_drift.py``'s table of where a study scenario loses."""
+
+from __future__ import annotations
+
+import pytest
+
+from benchmark_modules import load_benchmark
+
+pytestmark = pytest.mark.slow
+
+# the study's M.E. + C.S. case needs the estimator file (build output of cosim export onnx)
+CONFIGS = ("fixed", "cs", "me_drift", "me_drift_no_cpre", "me_drift_fmu", "me_drift_fmu_cpre")
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_every_loop_benchmark_configuration_runs(config):
+    bench = load_benchmark("bench_loop")
+    counts: dict = {}
+    us_per_step = bench.time_master(1500, config, None, counts)
+    assert us_per_step > 0.0
+    if config.startswith("me_drift"):
+        # the drift case accepts estimates once the Kalman filter has seen the sine: the path
+        # the benchmark exists to time
+        assert counts["updates"] >= 1, counts
+
+
+def test_the_fmu_configurations_are_the_drift_case_with_and_without_cpre():
+    bench = load_benchmark("bench_loop")
+    with_cpre = bench.Loop(10, "me_drift_fmu_cpre", None)
+    without = bench.Loop(10, "me_drift_fmu", None)
+    try:
+        assert with_cpre.scenario.precompensator.enabled
+        assert not without.scenario.precompensator.enabled
+        assert with_cpre.prefilter is None  # the FMU filters inside
+    finally:
+        for loop in (with_cpre, without):
+            loop.plant.close()
+            loop.controller.close()
+
+
+def test_where_a_study_scenario_loses_is_found_span_by_span():
+    """ramp50_me_cs (LTI plant) loses most right after its 1.0 s redraw, with the other PI."""
+    bench = load_benchmark("bench_drift")
+    rows = bench.loss_by_span("ramp50_me_cs", "lti")
+    assert rows, "no span where M.E. is more than 2 % off C.S."
+    worst = max(rows, key=lambda row: row[2] / row[1])
+    from_s, cs, me, _oracle, other_pi = worst
+    assert from_s == pytest.approx(1.0) and me > 1.2 * cs and other_pi > 0
