@@ -955,8 +955,9 @@ static int physicalGuardCheck(const ModelData *d, const double g[4], double out[
 }
 
 /* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor; with
- * the pre-compensator, redesign it (0 when that fails: the master's _hand_on then counts the
- * estimate as refused, the bank and the predictor keep the new model, Cpre its last design) */
+ * the pre-compensator, redesign it.  Returns 0 when that fails; then, as cosim.loop.master's
+ * _hand_on does, the estimate counts as refused, the bank and the predictor keep the new model
+ * and Cpre its last design */
 static int setModel(ModelData *d, const double g[4]) {
     const double *n = d->nominal;
     for (int i = 0; i < N_CONTROLLERS; i++) {
