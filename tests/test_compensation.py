@@ -65,6 +65,11 @@ def test_scenario_delay_compensation_needs_the_delayed_coupling():
                                      "delay_compensation": True}).delay_compensation
     with pytest.raises(UserError, match="delay_compensation = true with coupling = 'direct'"):
         with_overrides(scenario, {"delay_compensation": True})
+    # the loop delay Cpre's sampled design is made for: the compensated loop is the direct one
+    assert scenario.loop_delay_samples == 0
+    assert with_overrides(scenario, {"coupling": "delayed"}).loop_delay_samples == 1
+    assert with_overrides(scenario, {"coupling": "delayed",
+                                     "delay_compensation": True}).loop_delay_samples == 0
     with pytest.raises(UserError, match="expected true or false"):
         with_overrides(scenario, {"coupling": "delayed", "delay_compensation": 1})
 

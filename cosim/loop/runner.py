@@ -208,8 +208,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
     from cosim.design.precompensator import design_precompensator
 
     frequency_hz = scenario.precompensator_frequency_hz
-    # the compensated loop is the direct one
-    delay_samples = 1 if scenario.coupling == "delayed" and not scenario.delay_compensation else 0
+    delay_samples = scenario.loop_delay_samples  # the compensated loop is the direct one
     shared_index = controller.active_controller if scenario.control.mode == "fixed" else 0
 
     def design_one(model, kp_i, ki_i):

@@ -157,6 +157,13 @@ class Scenario:
         return int(round(self.duration_s / self.sample_time_s))
 
     @property
+    def loop_delay_samples(self) -> int:
+        """Samples of loop delay beyond the design's direct loop: 1 with ``coupling =
+        "delayed"`` unless ``delay_compensation`` removes it, else 0 (what Cpre's sampled design
+        is made for)."""
+        return 1 if self.coupling == "delayed" and not self.delay_compensation else 0
+
+    @property
     def precompensator_frequency_hz(self) -> float | None:
         """Cpre's design frequency: ``precompensator.frequency_hz``, else the sine's (derived
         from the reference as it is now, so an override of the reference frequency moves it)."""
