@@ -39,8 +39,8 @@ from cosim.paths import SCENARIOS_DIR
 __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "IMPROVEMENT_MIN", "RECOVERY_MIN", "SUITE_FILE",
     "Suite", "SuiteReference", "WORSE_MAX", "case_scores", "case_verdict", "load_suite",
-    "plot_suite", "rising_edges_s", "run_suite", "suite_scenario", "suite_table",
-    "write_suite_report",
+    "model_in_use_at", "plot_suite", "rising_edges_s", "run_suite", "suite_scenario",
+    "suite_table", "true_model_at", "update_margin_excess", "update_margins", "write_suite_report",
 ]
 
 SUITE_FILE = SCENARIOS_DIR / "drift" / "suite.toml"
@@ -189,6 +189,74 @@ def case_verdict(cs: float, me: float, oracle: float) -> dict:
         "recovery_met": (recovered is not None and recovered >= RECOVERY_MIN) if needs_recovery else None,
         "worse_met": versus_worse <= WORSE_MAX,
     }
+
+
+# --------------------------------------------------------------------------------------------
+# The guard's promise, measured on a run
+
+
+def true_model_at(scenario, timeseries: dict, i: int):
+    """The true plant's linear part at sample ``i`` of a run of ``scenario`` on the identified
+    plants: the slot ``plant_index`` names, its ``[plant]`` scales and gain drift applied."""
+    from cosim.loop.runner import plant_config
+    from cosim.plant.data import PlantModel, load_plant_set
+
+    config = plant_config(scenario, load_plant_set().identified)
+    model = config.plants[int(timeseries["plant_index"][i]) - 1]
+    gain = 1.0 + config.gain_drift_per_s * float(timeseries["t_s"][i])
+    return PlantModel(model.name, model.b1 * gain, model.b0 * gain, model.a1, model.a0)
+
+
+def model_in_use_at(timeseries: dict, i: int):
+    """The predictor's model at sample ``i`` (None where its poles are complex: the
+    ``p1, p2, z, k`` columns cannot carry them)."""
+    from cosim.plant.data import PlantModel
+
+    columns = [float(timeseries[c][i]) for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")]
+    if not all(math.isfinite(v) for v in columns):
+        return None
+    return PlantModel.from_poles_zero_gain(*columns)
+
+
+def update_margins(scenario, result, margin: float | None = None) -> dict:
+    """How far each model update of ``result`` took the model in use from the true plant.
+
+    For each update (sample i, from the run's ``models_in_use``): ``excess = nugap(after,
+    truth) - max(margin, nugap(before, truth))``, ``margin`` the bank's smallest stability
+    margin b_min (:func:`cosim.estimators.guard.guard_threshold`; a controller with margin b on
+    its model stabilises every plant within nu-gap b of it).  An excess above 0 is an update
+    that made the model wrong (beyond b_min), or a model already wrong more wrong.  Complex
+    poles are measured as real ones are.  Returns ``worst`` (the largest excess, -1 with no
+    update), ``worst_t_s``, ``updates``, and the two kinds apart: ``worst_made_wrong`` over
+    the updates from a model within b_min, ``worst_more_wrong`` over those from a model
+    already beyond it (each -1 with no such update).
+    """
+    from cosim.design.gap import nugap
+    from cosim.estimators.guard import guard_threshold
+
+    b_min = guard_threshold() if margin is None else float(margin)
+    ts = result.timeseries
+    steps = ts["t_s"].shape[0]
+    models = list(result.models_in_use)
+    worst, worst_t, measured = -1.0, None, 0
+    by_kind = {"worst_made_wrong": -1.0, "worst_more_wrong": -1.0}
+    for (_, before), (i, after) in zip(models, models[1:]):
+        if i >= steps:
+            continue  # adopted at the last step of a run stopped early: no sample of its own
+        truth = true_model_at(scenario, ts, i).tf()
+        gap_before = nugap(before.tf(), truth)
+        excess = float(nugap(after.tf(), truth) - max(b_min, gap_before))
+        kind = "worst_made_wrong" if gap_before <= b_min else "worst_more_wrong"
+        by_kind[kind] = max(by_kind[kind], excess)
+        measured += 1
+        if excess > worst:
+            worst, worst_t = excess, float(ts["t_s"][i])
+    return {"worst": worst, "worst_t_s": worst_t, "updates": measured, **by_kind}
+
+
+def update_margin_excess(scenario, result, margin: float | None = None) -> float:
+    """The largest excess of :func:`update_margins` (-1 with no update measured)."""
+    return update_margins(scenario, result, margin)["worst"]
 
 
 # --------------------------------------------------------------------------------------------

@@ -48,3 +48,23 @@ def test_where_a_study_scenario_loses_is_found_span_by_span():
     worst = max(rows, key=lambda row: row[2] / row[1])
     from_s, cs, me, _oracle, other_pi = worst
     assert from_s == pytest.approx(1.0) and me > 1.2 * cs and other_pi > 0
+
+
+def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
+    """``bench_guard.py`` on one case, one seed, in this process's pool of one: a row per
+    estimator (the default, the oracle and each fault), and the known gap it exists to show
+    (the jumps fault on gain x1.5 / sine 2 Hz, docs/estimators.md) counted as a failure."""
+    from cosim.estimators.faults import FAULT_NAMES
+
+    bench = load_benchmark("bench_guard")
+    rows = [bench.run_cell("gain_x1.5", "sine2", name, 3)
+            for name in ("cs", "default", "oracle", *FAULT_NAMES)]
+    table = {row["estimator"]: row for row in bench.summary(bench.with_tracking_ratio(rows))}
+    assert set(table) == {"default", "oracle", *FAULT_NAMES}
+    assert table["jumps"]["held"] == 0 and table["jumps"]["worst"] > 1e-3
+    assert table["gross_bias"]["held"] == 1 and table["oracle"]["updates"] >= 1
+    # C.S. is the worse of the two here, and the oracle takes 99.98 % off its RMSE; the stale
+    # model (G0 for 0.4 s, then the truth) takes most of it off too
+    assert table["oracle"]["worst_vs_worse"] < -0.99 and table["stale"]["worst_vs_worse"] < -0.5
+    bench.print_summary(list(table.values()))
+    assert "jumps: fails on 1" in capsys.readouterr().out

@@ -1,9 +1,11 @@
 """Estimation that pays off: the Kalman estimator, the oracle, the guard, the registry, the suite.
 
 The faulty-estimator tests hold the guard to its promise on drift-suite cases: whatever an
-estimator returns (noise, a bias, stale models, garbage), no update moves the controllers' model
-away from the true plant (nu-gap) by more than a small tolerance, and the loop stays as good as
-C.S. within a bound.
+estimator returns (noise, a bias, stale models, the redraw's jumps, garbage;
+:mod:`cosim.estimators.faults`), no update moves the controllers' model away from the true plant
+(nu-gap) by more than a small tolerance, and the loop stays as good as C.S. within a bound.
+Where the guard does not keep it, the case is a strict expected failure named in
+docs/estimators.md; ``benchmarks/bench_guard.py`` measures the same over the whole suite.
 """
 
 import functools
@@ -15,9 +17,11 @@ import numpy as np
 import pytest
 
 from cosim.design.gap import nugap
-from cosim.drift import case_verdict, load_suite, suite_scenario
+from cosim.drift import (case_verdict, load_suite, model_in_use_at, suite_scenario,
+                         true_model_at, update_margin_excess, update_margins)
 from cosim.errors import UserError
 from cosim.estimators import kalman as kf
+from cosim.estimators.faults import FAULT_NAMES, FaultyEstimator, make_fault
 from cosim.estimators.guard import GuardSettings, ModelGuard, RecentData, bank_pole_radius
 from cosim.estimators.registry import ESTIMATOR_NAMES, KALMAN_ONNX, REGISTRY, make_estimator
 from cosim.loop import runner
@@ -286,45 +290,6 @@ def test_recent_data_keeps_the_last_window_only():
 # Faulty estimators on drift-suite cases
 
 
-class TruthBased:
-    """A faulty estimator built on the oracle: ``fault(truth, k) -> model``."""
-
-    def __init__(self, plant, fault):
-        self.plant, self.fault, self.k = plant, fault, 0
-
-    def reset(self):
-        self.k = 0
-
-    def update(self, y_um, v_volt):
-        self.k += 1
-        return self.fault(self.plant.true_model(), self.k)
-
-
-def _noisy(seed):
-    rng = np.random.default_rng(seed)
-    return lambda m, k: PlantModel("noisy", *(np.array([m.b1, m.b0, m.a1, m.a0])
-                                             * np.exp(0.2 * rng.standard_normal(4))))
-
-
-def _stale():
-    kept = {}
-
-    def fault(m, k):  # the model as it was 400 samples ago
-        kept[k] = m
-        return kept.get(k - 400, G0)
-    return fault
-
-
-FAULTS = {
-    "noise": lambda: _noisy(3),
-    "bias": lambda: (lambda m, k: scaled(m, b=1.3, name="biased")),
-    "gross_bias": lambda: (lambda m, k: scaled(m, b=2.0, name="biased")),
-    "pole_bias": lambda: (lambda m, k: scaled(m, a1=0.6, a0=1.6, name="biased poles")),
-    "stale": _stale,
-    "garbage": lambda: (lambda m, k: PlantModel("garbage", *(np.array([1, -1, 1, 1]) * k))),
-}
-
-
 class AcceptAll:
     """No guard at all (to show the faulty-estimator test can fail)."""
 
@@ -335,41 +300,35 @@ class AcceptAll:
 
 
 def run_faulty(plant_case, ref, fault_name, monkeypatch, guarded=True):
-    suite = load_suite()
-    scenario = suite_scenario(suite, plant_case, ref, "me", plant_kind="lti")
-    built = {}
-
-    def make(s, nominal, plant=None):
-        estimator = TruthBased(plant, FAULTS[fault_name]())
-        built["plant"] = plant
-        return estimator, (runner.make_guard(s, nominal) if guarded else AcceptAll())
-
-    monkeypatch.setattr(runner, "make_estimator_and_guard", make)
-    result = runner.simulate(scenario)
-    return scenario, result
+    """The drift case's M.E. run with the faulty estimator ``fault_name`` (bound to the plant
+    by the runner), judged by the scenario's guard, or by none (``guarded=False``)."""
+    scenario = suite_scenario(load_suite(), plant_case, ref, "me", plant_kind="lti")
+    estimator = FaultyEstimator(make_fault(fault_name, G0))
+    if not guarded:
+        monkeypatch.setattr(runner, "make_guard", lambda s, nominal: AcceptAll())
+    return scenario, runner.simulate(scenario, estimator=estimator)
 
 
-def _model_columns_and_updates(ts):
-    """The model in use's (p1, p2, z, k) columns and the samples where it changed."""
-    cols = np.column_stack([ts[c] for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")])
-    return cols, np.flatnonzero(np.any(np.diff(cols, axis=0) != 0, axis=1)) + 1
+FAULT_CASES = (("gain_x1.5", "sine2"), ("study", "square"), ("redraw_up30", "ramp20"),
+               ("poles_slow", "sine5"))
+KNOWN_FAULT_GAPS = {
+    ("jumps", "gain_x1.5", "sine2"): (
+        "known gap, docs/estimators.md: in the run's first 30 ms, with G0 beyond the margin "
+        "(nu-gap 0.20) and a jumped estimate of G0's gain, the guard moves a0 by 5 % towards it "
+        "(a better fit of the window with the wrong gain): nu-gap 0.169 -> 0.178"),
+}
 
 
-def _model_at(ts, i):
-    return PlantModel.from_poles_zero_gain(ts["p1_rad_s"][i], ts["p2_rad_s"][i], ts["z_rad_s"][i],
-                                           ts["k"][i])
+def _fault_params():
+    for fault in FAULT_NAMES:
+        for plant_case, ref in FAULT_CASES:
+            gap = KNOWN_FAULT_GAPS.get((fault, plant_case, ref))
+            marks = [pytest.mark.xfail(strict=True, raises=AssertionError, reason=gap)] if gap else []
+            yield pytest.param(plant_case, ref, fault, marks=marks,
+                               id=f"{fault}-{plant_case}-{ref}")
 
 
-def _truth_at(scenario, ts, i):
-    config = runner.plant_config(scenario, PLANTS.identified)
-    m = config.plants[int(ts["plant_index"][i]) - 1]
-    gain = 1 + config.gain_drift_per_s * ts["t_s"][i]
-    return scaled(m, b=gain)
-
-
-@pytest.mark.parametrize("plant_case,ref", [("gain_x1.5", "sine2"), ("study", "square"),
-                                            ("redraw_up30", "ramp20"), ("poles_slow", "sine5")])
-@pytest.mark.parametrize("fault", sorted(FAULTS))
+@pytest.mark.parametrize("plant_case,ref,fault", list(_fault_params()))
 def test_a_faulty_estimator_never_gets_a_wrong_model_to_the_controllers(plant_case, ref, fault,
                                                                        monkeypatch):
     """Wrong = farther from the true plant (nu-gap) than the bank's smallest stability margin
@@ -386,22 +345,51 @@ def test_without_the_guard_the_faulty_estimators_do_get_wrong_models_through(mon
     assert worst_update(scenario, result) > 0.02
 
 
+def test_without_the_guard_the_redraws_jumps_get_wrong_models_through(monkeypatch):
+    """The jumps fault is one the measure sees: unguarded, one of its +-30 % jumps takes the
+    model in use beyond the margin (measured +0.020; most jumps stay within it)."""
+    scenario, result = run_faulty("study", "square", "jumps", monkeypatch, guarded=False)
+    assert result.metrics["model_updates"] >= 500
+    assert worst_update(scenario, result) > 0.01
+
+
+def test_the_faults_are_what_they_say():
+    truth = scaled(G0, b=1.2)
+    jumps = make_fault("jumps", G0, seed=5)
+    held = [jumps(truth, k) for k in range(1, 1002)]
+    factors = np.array([[m.b1 / truth.b1, m.b0 / truth.b0, m.a1 / truth.a1, m.a0 / truth.a0]
+                        for m in held])
+    assert np.all((factors >= 0.7) & (factors <= 1.3))
+    assert np.all(factors[:500] == factors[0]) and np.all(factors[500:1000] == factors[500])
+    assert not np.allclose(factors[0], factors[500]) and not np.allclose(factors[500], factors[1000])
+    stale = make_fault("stale", G0)
+    seen = [stale(scaled(G0, b=1.0 + k / 1e4), k) for k in range(1, 402)]
+    assert seen[399] is G0 and seen[400].b1 == pytest.approx(G0.b1 * 1.0001)
+    assert make_fault("gross_bias", G0)(truth, 1).b0 == pytest.approx(2.0 * truth.b0)
+    with pytest.raises(ValueError, match="expected one of"):
+        make_fault("drift", G0)
+
+
+def test_the_run_keeps_the_models_in_use_complex_poles_too():
+    """``models_in_use`` carries every adopted model as coefficients (the measure reads it),
+    where the p1, p2 columns cannot: on the complex-pole plant the oracle's models go complex
+    and the columns are NaN there, while k and z still agree with the coefficients."""
+    scenario = suite_scenario(load_suite(), "poles_complex", "sine2", "oracle", plant_kind="lti")
+    result = runner.simulate(scenario)
+    models = result.models_in_use
+    assert models[0] == (0, G0) and len(models) == result.metrics["model_updates"] + 1
+    ts = result.timeseries
+    complex_ones = [(k, m) for k, m in models if m.a1**2 < 4 * m.a0]
+    assert complex_ones, "no complex model adopted: the test shows nothing"
+    for k, m in models:
+        assert ts["k"][k] == m.b1 and ts["z_rad_s"][k] == pytest.approx(-m.b0 / m.b1)
+        assert math.isnan(ts["p1_rad_s"][k]) == ((k, m) in complex_ones)
+    assert update_margins(scenario, result)["updates"] == len(models) - 1
+
+
 def worst_update(scenario, result):
     """Largest ``nugap(after, truth) - max(b_min, nugap(before, truth))`` over the updates."""
-    from cosim.estimators.guard import guard_threshold
-
-    b_min = guard_threshold()
-    ts = result.timeseries
-    cols, changes = _model_columns_and_updates(ts)
-    worst = -1.0
-    for i in changes:
-        if not (np.all(np.isfinite(cols[i])) and np.all(np.isfinite(cols[i - 1]))):
-            continue  # complex poles: not expressible in these columns (none in these cases)
-        truth = _truth_at(scenario, ts, i)
-        before = nugap(_model_at(ts, i - 1).tf(), truth.tf())
-        after = nugap(_model_at(ts, i).tf(), truth.tf())
-        worst = max(worst, after - max(b_min, before))
-    return worst
+    return update_margin_excess(scenario, result)
 
 
 def _run_study_lti(name: str):
@@ -425,10 +413,12 @@ def study_run_lti():
 def _largest_b1_error_over_updates(scenario, result) -> float:
     """Largest ``|log(b1 / true b1)|`` of the model in use at the updates of ``result``."""
     ts = result.timeseries
-    cols, changes = _model_columns_and_updates(ts)
-    finite = [i for i in changes if np.all(np.isfinite(cols[i]))]
+    cols = np.column_stack([ts[c] for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")])
+    changes = np.flatnonzero(np.any(np.diff(cols, axis=0) != 0, axis=1)) + 1
+    finite = [i for i in changes if model_in_use_at(ts, i) is not None]
     assert finite, "no update to measure"
-    return max(abs(math.log(_model_at(ts, i).b1 / _truth_at(scenario, ts, i).b1)) for i in finite)
+    return max(abs(math.log(model_in_use_at(ts, i).b1 / true_model_at(scenario, ts, i).b1))
+               for i in finite)
 
 
 @pytest.mark.parametrize("name", ["ramp20_me_cs", "ramp50_me_cs"])

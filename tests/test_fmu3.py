@@ -494,6 +494,11 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
         np.testing.assert_allclose(b[column], a[column], rtol=1e-4, err_msg=column)
     # the model in use did move: the record is not G0 throughout
     assert np.nanmax(np.abs(np.diff(b["k"]))) > 0.01 * abs(b["k"][0])
+    # and the run keeps the same models in use as coefficients (complex poles included)
+    assert [k for k, _ in fmu.models_in_use] == [k for k, _ in python.models_in_use]
+    np.testing.assert_allclose([[m.b1, m.b0, m.a1, m.a0] for _, m in fmu.models_in_use],
+                               [[m.b1, m.b0, m.a1, m.a0] for _, m in python.models_in_use],
+                               rtol=1e-4)
 
 
 @pytest.mark.parametrize("cpre", [False, True], ids=["no_cpre", "cpre"])

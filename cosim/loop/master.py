@@ -75,6 +75,9 @@ class MasterRecord:
     estimate_pzk: np.ndarray
     """The estimator's latest estimate handed to the guard (accepted or not), same columns,
     held until the next one; NaN before the first (and without an estimator)."""
+    models_in_use: list[tuple[int, PlantModel]] = field(default_factory=list)
+    """The predictor's model from sample 0 and each one adopted, as (first sample, model): the
+    coefficients, which ``model_pzk`` cannot carry when the poles are complex."""
     complete: bool = True
     message: str = ""
     steps_done: int = 0
@@ -185,7 +188,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     rf_rec, y_rec = record.r_filtered_um, record.y_um
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
-    model_changes: list[tuple[int, tuple[float, float, float, float]]] = [(0, model_pzk(model))]
+    model_changes: list[tuple[int, PlantModel]] = [(0, model)]
     estimate_rec = record.estimate_pzk  # raw estimates at their samples, forward-filled at the end
     estimated_at = np.zeros(steps, dtype=bool)
     delayed = coupling == "delayed"
@@ -286,6 +289,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
         int(guard.rejected_count) if (guard is not None and estimator is not None) else 0)
     if guard is not None and estimator is not None and hasattr(guard, "refusals"):
         record.extra["refusals"] = dict(guard.refusals)
+    record.models_in_use = model_changes
     _fill_models(record.model_pzk, model_changes)
     _hold_rows(record.estimate_pzk, estimated_at)
     return _truncate(record, steps_done)
@@ -354,7 +358,7 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
             record.first_estimator_error = f"adaptation to {accepted}: {exc}"
         return
     record.model_updates += 1
-    model_changes.append((k, model_pzk(accepted)))
+    model_changes.append((k, accepted))
 
 
 def record_estimation(record: MasterRecord, model: PlantModel,
@@ -369,8 +373,8 @@ def record_estimation(record: MasterRecord, model: PlantModel,
     :func:`run_master` counts its own (the caller leaves out what is beyond the planned run)."""
     steps = record.steps_done
     kept = [(k, accepted) for k, accepted in changes if k <= steps]
-    _fill_models(record.model_pzk, [(0, model_pzk(model))]
-                 + [(k, model_pzk(accepted)) for k, accepted in kept])
+    record.models_in_use = [(0, model)] + kept
+    _fill_models(record.model_pzk, record.models_in_use)
     written = np.zeros(steps, dtype=bool)
     for k, estimate in estimates:
         if k < steps:
@@ -389,8 +393,7 @@ def _hold_rows(rows: np.ndarray, written: np.ndarray) -> None:
     rows[held] = rows[last[held]]
 
 
-def _fill_models(out: np.ndarray, changes: list[tuple[int, tuple[float, float, float, float]]]
-                 ) -> None:
-    """Forward-fill the model parameters from the list of (first sample, parameters)."""
-    for (start, params), (stop, _) in zip(changes, changes[1:] + [(out.shape[0], None)]):
-        out[start:stop] = params
+def _fill_models(out: np.ndarray, changes: list[tuple[int, PlantModel]]) -> None:
+    """Forward-fill the (p1, p2, z, k) columns from the list of (first sample, model)."""
+    for (start, model), (stop, _) in zip(changes, changes[1:] + [(out.shape[0], None)]):
+        out[start:stop] = model_pzk(model)

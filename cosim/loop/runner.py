@@ -53,6 +53,9 @@ class RunResult:
     metrics: dict
     complete: bool
     message: str
+    models_in_use: tuple = ()
+    """The predictor's model from sample 0 and each one adopted, as (first sample, PlantModel)
+    (the coefficients: the timeseries' p1, p2 columns are NaN where the poles are complex)."""
 
 
 # --------------------------------------------------------------------------------------------
@@ -249,7 +252,10 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         Show a tqdm bar on stderr (only for runs longer than 1 s of simulated time).
     estimator : cosim.loop.interfaces.Estimator, optional
         Any implementation of the estimator interface, used instead of the one the scenario's
-        ``[estimation]`` names (which must be enabled); the scenario's guard still applies.
+        ``[estimation]`` names (which must be enabled); the scenario's guard still applies.  One
+        that reads the plant, as the oracle does, gets the plant being run through its
+        ``bind_plant(plant)`` method (when it has one) before the run
+        (:class:`cosim.estimators.faults.FaultyEstimator`).
     fmi_version : int
         FMI version (2 or 3) of the FMUs built on demand: the plant FMU (``plant.kind = "fmu"``
         without ``fmu_path``) and, with ``controller_kind = "fmu"``, the controller FMU.
@@ -299,6 +305,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             estimator, guard = make_estimator_and_guard(scenario, nominal, plant)
         else:
             _check_given_estimator(scenario, estimator)
+            if callable(getattr(estimator, "bind_plant", None)):
+                estimator.bind_plant(plant)
             guard = make_guard(scenario, nominal)
     except BaseException:
         plant.close()
@@ -385,7 +393,8 @@ def _result(scenario: Scenario, record) -> RunResult:
         "scenario": scenario_to_dict(scenario),
     })
     return RunResult(scenario=scenario, timeseries=timeseries, metrics=json_safe(metrics),
-                     complete=record.complete, message=record.message)
+                     complete=record.complete, message=record.message,
+                     models_in_use=tuple(record.models_in_use))
 
 
 # --------------------------------------------------------------------------------------------
