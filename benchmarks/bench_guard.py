@@ -90,6 +90,14 @@ def cells(only: set[str] | None, seeds: int) -> list[tuple[str, str, str, int]]:
     return out
 
 
+def _failure(row: dict) -> str:
+    """One failing run in words: its case, seed, largest excess and when, or that it stopped."""
+    where = f"{row['case']} (seed {row['seed']}"
+    if row["worst_t_s"] is not None and row["worst"] > TOLERANCE:
+        where += f", {row['worst']:+.3f} at {row['worst_t_s']:.2f} s"
+    return where + (")" if row["complete"] else ", stopped early)")
+
+
 def summary(rows: list[dict]) -> list[dict]:
     by_estimator: dict[str, list[dict]] = {}
     for row in rows:
@@ -109,8 +117,7 @@ def summary(rows: list[dict]) -> list[dict]:
                     "worse_tracking": sum(1 for r in group if r["vs_worse"] > WORSE_TRACKING),
                     "worst_vs_worse": worst_tracking["vs_worse"],
                     "worst_vs_worse_case": worst_tracking["case"],
-                    "failed": sorted(f"{r['case']} (seed {r['seed']}, +{r['worst']:.3f} at "
-                                     f"{r['worst_t_s']:.2f} s)" for r in failed)})
+                    "failed": sorted(_failure(r) for r in failed)})
     return out
 
 

@@ -51,7 +51,7 @@ def test_where_a_study_scenario_loses_is_found_span_by_span():
 
 
 def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
-    """``bench_guard.py`` on one case, one seed, in this process's pool of one: a row per
+    """``bench_guard.py``'s runs on one case, one seed, called in this process: a row per
     estimator (the default, the oracle and each fault), and the known gap it exists to show
     (the jumps fault on gain x1.5 / sine 2 Hz, docs/estimators.md) counted as a failure."""
     from cosim.estimators.faults import FAULT_NAMES
@@ -68,3 +68,6 @@ def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
     assert table["oracle"]["worst_vs_worse"] < -0.99 and table["stale"]["worst_vs_worse"] < -0.5
     bench.print_summary(list(table.values()))
     assert "jumps: fails on 1" in capsys.readouterr().out
+    # a run that stopped with no update measured is a failure the summary can still name
+    stopped = {"case": "c/r", "seed": 3, "worst": -1.0, "worst_t_s": None, "complete": False}
+    assert bench._failure(stopped) == "c/r (seed 3, stopped early)"

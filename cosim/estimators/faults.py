@@ -15,7 +15,7 @@ The faults (:data:`FAULT_NAMES`):
 ``bias``, ``gross_bias``
     the gain (b1 and b0) 30 % and 100 % high;
 ``pole_bias``
-    a1 x0.6 and a0 x1.6 (poles moved, the gain kept);
+    a1 x0.6 and a0 x1.6 (poles moved; b1 and b0 kept, so the DC gain b0 / a0 x0.62);
 ``stale``
     the true plant as it was 400 samples (0.4 s at 1 kHz) ago, G0 before that;
 ``jumps``
@@ -97,7 +97,8 @@ class FaultyEstimator:
     fault : callable
         ``fault(truth, k) -> PlantModel`` (:func:`make_fault`).
     plant : Plant, optional
-        With ``true_model()``; the runner binds the plant it runs when none is given.
+        With ``true_model()``; :func:`cosim.loop.runner.simulate` binds the plant it runs
+        (:meth:`bind_plant`), in place of one given here.
     """
 
     v_lag_samples = 1
