@@ -167,12 +167,14 @@ def main(argv=None) -> int:
             rows.append(row)
             print(f"[{n}/{len(todo)}] {row['case']} {row['estimator']} (seed {row['seed']}): "
                   f"{row['worst']:+.4f}", file=sys.stderr, flush=True)
+    cs_rows = sorted((r for r in rows if r["estimator"] == "cs"), key=lambda r: r["case"])
     rows = sorted(with_tracking_ratio(rows), key=lambda r: (r["estimator"], r["case"], r["seed"]))
     table = summary(rows)
     print(f"bench_guard: {len(rows)} runs in {time.perf_counter() - started:.0f} s")
     print_summary(table)
     if args.json:
-        Path(args.json).write_text(json.dumps({"summary": table, "runs": rows}, indent=1))
+        Path(args.json).write_text(json.dumps({"summary": table, "runs": rows, "cs": cs_rows},
+                                              indent=1))
     return 0
 
 
