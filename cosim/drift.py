@@ -39,8 +39,8 @@ from cosim.paths import SCENARIOS_DIR
 __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "IMPROVEMENT_MIN", "RECOVERY_MIN", "SUITE_FILE",
     "Suite", "SuiteReference", "WORSE_MAX", "case_scores", "case_verdict", "load_suite",
-    "model_in_use_at", "plot_suite", "rising_edges_s", "run_suite", "suite_scenario",
-    "suite_table", "true_model_at", "update_margin_excess", "update_margins", "write_suite_report",
+    "plot_suite", "rising_edges_s", "run_suite", "suite_scenario", "suite_table",
+    "true_model_at", "update_margins", "write_suite_report",
 ]
 
 SUITE_FILE = SCENARIOS_DIR / "drift" / "suite.toml"
@@ -195,27 +195,19 @@ def case_verdict(cs: float, me: float, oracle: float) -> dict:
 # The guard's promise, measured on a run
 
 
-def true_model_at(scenario, timeseries: dict, i: int):
+def true_model_at(scenario, timeseries: dict, i: int, config=None):
     """The true plant's linear part at sample ``i`` of a run of ``scenario`` on the identified
-    plants: the slot ``plant_index`` names, its ``[plant]`` scales and gain drift applied."""
+    plants: the slot ``plant_index`` names, its ``[plant]`` scales and gain drift applied
+    (``config``: the scenario's :class:`~cosim.plant.interface.PlantConfig`, built when not
+    given)."""
     from cosim.loop.runner import plant_config
     from cosim.plant.data import PlantModel, load_plant_set
 
-    config = plant_config(scenario, load_plant_set().identified)
+    if config is None:
+        config = plant_config(scenario, load_plant_set().identified)
     model = config.plants[int(timeseries["plant_index"][i]) - 1]
     gain = 1.0 + config.gain_drift_per_s * float(timeseries["t_s"][i])
     return PlantModel(model.name, model.b1 * gain, model.b0 * gain, model.a1, model.a0)
-
-
-def model_in_use_at(timeseries: dict, i: int):
-    """The predictor's model at sample ``i`` (None where its poles are complex: the
-    ``p1, p2, z, k`` columns cannot carry them)."""
-    from cosim.plant.data import PlantModel
-
-    columns = [float(timeseries[c][i]) for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")]
-    if not all(math.isfinite(v) for v in columns):
-        return None
-    return PlantModel.from_poles_zero_gain(*columns)
 
 
 def update_margins(scenario, result, margin: float | None = None) -> dict:
@@ -233,8 +225,11 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
     """
     from cosim.design.gap import nugap
     from cosim.estimators.guard import guard_threshold
+    from cosim.loop.runner import plant_config
+    from cosim.plant.data import load_plant_set
 
     b_min = guard_threshold() if margin is None else float(margin)
+    config = plant_config(scenario, load_plant_set().identified)
     ts = result.timeseries
     steps = ts["t_s"].shape[0]
     models = list(result.models_in_use)
@@ -243,7 +238,7 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
     for (_, before), (i, after) in zip(models, models[1:]):
         if i >= steps:
             continue  # adopted at the last step of a run stopped early: no sample of its own
-        truth = true_model_at(scenario, ts, i).tf()
+        truth = true_model_at(scenario, ts, i, config).tf()
         gap_before = nugap(before.tf(), truth)
         excess = float(nugap(after.tf(), truth) - max(b_min, gap_before))
         kind = "worst_made_wrong" if gap_before <= b_min else "worst_more_wrong"
@@ -252,11 +247,6 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
         if excess > worst:
             worst, worst_t = excess, float(ts["t_s"][i])
     return {"worst": worst, "worst_t_s": worst_t, "updates": measured, **by_kind}
-
-
-def update_margin_excess(scenario, result, margin: float | None = None) -> float:
-    """The largest excess of :func:`update_margins` (-1 with no update measured)."""
-    return update_margins(scenario, result, margin)["worst"]
 
 
 # --------------------------------------------------------------------------------------------

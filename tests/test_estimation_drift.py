@@ -17,8 +17,7 @@ import numpy as np
 import pytest
 
 from cosim.design.gap import nugap
-from cosim.drift import (case_verdict, load_suite, model_in_use_at, suite_scenario,
-                         true_model_at, update_margin_excess, update_margins)
+from cosim.drift import case_verdict, load_suite, suite_scenario, true_model_at, update_margins
 from cosim.errors import UserError
 from cosim.estimators import kalman as kf
 from cosim.estimators.faults import FAULT_NAMES, FaultyEstimator, make_fault
@@ -389,7 +388,7 @@ def test_the_run_keeps_the_models_in_use_complex_poles_too():
 
 def worst_update(scenario, result):
     """Largest ``nugap(after, truth) - max(b_min, nugap(before, truth))`` over the updates."""
-    return update_margin_excess(scenario, result)
+    return update_margins(scenario, result)["worst"]
 
 
 def _run_study_lti(name: str):
@@ -413,12 +412,9 @@ def study_run_lti():
 def _largest_b1_error_over_updates(scenario, result) -> float:
     """Largest ``|log(b1 / true b1)|`` of the model in use at the updates of ``result``."""
     ts = result.timeseries
-    cols = np.column_stack([ts[c] for c in ("p1_rad_s", "p2_rad_s", "z_rad_s", "k")])
-    changes = np.flatnonzero(np.any(np.diff(cols, axis=0) != 0, axis=1)) + 1
-    finite = [i for i in changes if model_in_use_at(ts, i) is not None]
-    assert finite, "no update to measure"
-    return max(abs(math.log(model_in_use_at(ts, i).b1 / true_model_at(scenario, ts, i).b1))
-               for i in finite)
+    updates = [(k, m) for k, m in result.models_in_use[1:] if k < ts["t_s"].shape[0]]
+    assert updates, "no update to measure"
+    return max(abs(math.log(m.b1 / true_model_at(scenario, ts, k).b1)) for k, m in updates)
 
 
 @pytest.mark.parametrize("name", ["ramp20_me_cs", "ramp50_me_cs"])

@@ -1,7 +1,7 @@
 """Faulty estimators: the oracle with a fault, to hold a guard to its promise.
 
 A guard promises that no update moves the controllers' model away from the true plant by more
-than the bank's stability margin (:func:`cosim.drift.update_margin_excess`).  These estimators
+than the bank's stability margin (:func:`cosim.drift.update_margins`).  These estimators
 return what a broken estimator would: each reads the true plant as the oracle does
 (``plant.true_model()``) and hands on ``fault(truth, k)``, k the number of samples fed so far.
 Run one with ``simulate(scenario, estimator=FaultyEstimator(make_fault(name, G0)))``: the
