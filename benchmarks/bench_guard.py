@@ -14,7 +14,11 @@ a model within the margin wrong ("made wrong", the rest made a model already bey
 a drifted plant, more wrong) and that kind's largest excess; what it costs in tracking, judged
 as the drift targets judge M.E.: the runs whose figure (square: overshoot at the scored edge,
 else RMSE, after the first period) is more than 10 % worse than the worse of the case's C.S.
-and oracle runs, the worst and where; the failing runs.  No timing.
+and oracle runs, the worst and where; what the updates left the true stage with
+(:func:`cosim.drift.true_loop_margins`: the bank adapted to each model in use closed on the
+true plant; the runs where a loop was unstable, the runs where its stability margin b fell
+short of both C.S.'s and the exact model's, the largest shortfall, the smallest b, the largest
+pole radius); the failing runs.  No timing.
 
     python benchmarks/bench_guard.py [--workers 2] [--seeds 3] [--only gain_x1.5/sine2,...]
                                      [--json PATH]
@@ -39,7 +43,8 @@ RANDOM_FAULTS = ("noise", "jumps")
 def run_cell(plant: str, reference: str, estimator: str, seed: int) -> dict:
     """One M.E. run of a drift case with ``estimator`` (default, oracle or a fault name), or
     its C.S. run (``cs``: no estimation, the tracking figure the others are compared with)."""
-    from cosim.drift import case_scores, load_suite, suite_scenario, update_margins
+    from cosim.drift import (case_scores, load_suite, suite_scenario, true_loop_margins,
+                             update_margins)
     from cosim.estimators.faults import FaultyEstimator, make_fault
     from cosim.loop.runner import simulate
     from cosim.plant.data import load_plant_set
@@ -56,7 +61,8 @@ def run_cell(plant: str, reference: str, estimator: str, seed: int) -> dict:
     margins = update_margins(scenario, result)
     figure = case_scores(result, suite.references[reference].score_from_s)["figure"]
     return {"case": f"{plant}/{reference}", "estimator": estimator, "seed": seed,
-            "complete": result.complete, "figure": figure, **margins}
+            "complete": result.complete, "figure": figure, **margins,
+            "true_loop": true_loop_margins(scenario, result)}
 
 
 def with_tracking_ratio(rows: list[dict]) -> list[dict]:
@@ -98,6 +104,27 @@ def _failure(row: dict) -> str:
     return where + (")" if row["complete"] else ", stopped early)")
 
 
+def true_loop_summary(loops: list[dict], weakest: dict | None) -> dict:
+    """What the updates left the true stage with (:func:`cosim.drift.true_loop_margins`), over
+    the runs with an update: the runs where an adapted loop on the true plant was unstable, the
+    runs where the adapted bank's b on it fell short, by more than the tolerance, of the smaller
+    of the published bank's (C.S.) and the exact model's adapted bank's, the largest shortfall
+    and where, the smallest b and where, and the largest pole radius."""
+    if weakest is None:
+        return {"loops_unstable": 0, "loops_short": 0, "weakest_b": None, "weakest_b_case": None,
+                "largest_shortfall": None, "largest_shortfall_case": None,
+                "largest_radius": None}
+    short = max(loops, key=lambda r: r["true_loop"]["worst_shortfall"])
+    return {"loops_unstable": sum(1 for r in loops if r["true_loop"]["worst_b"] <= 0.0
+                                  or r["true_loop"]["worst_radius"] >= 1.0),
+            "loops_short": sum(1 for r in loops
+                               if r["true_loop"]["worst_shortfall"] > TOLERANCE),
+            "weakest_b": weakest["true_loop"]["worst_b"], "weakest_b_case": weakest["case"],
+            "largest_shortfall": short["true_loop"]["worst_shortfall"],
+            "largest_shortfall_case": short["case"],
+            "largest_radius": max(r["true_loop"]["worst_radius"] for r in loops)}
+
+
 def summary(rows: list[dict]) -> list[dict]:
     by_estimator: dict[str, list[dict]] = {}
     for row in rows:
@@ -108,6 +135,8 @@ def summary(rows: list[dict]) -> list[dict]:
         worst = max(group, key=lambda r: r["worst"])
         made_wrong = [r for r in group if r["worst_made_wrong"] > TOLERANCE]
         worst_tracking = max(group, key=lambda r: r["vs_worse"])
+        loops = [r for r in group if r["true_loop"] is not None]
+        weakest = min(loops, key=lambda r: r["true_loop"]["worst_b"], default=None)
         out.append({"estimator": estimator, "runs": len(group), "held": len(group) - len(failed),
                     "made_wrong": len(made_wrong),
                     "worst_made_wrong": max(r["worst_made_wrong"] for r in group),
@@ -117,6 +146,7 @@ def summary(rows: list[dict]) -> list[dict]:
                     "worse_tracking": sum(1 for r in group if r["vs_worse"] > WORSE_TRACKING),
                     "worst_vs_worse": worst_tracking["vs_worse"],
                     "worst_vs_worse_case": worst_tracking["case"],
+                    **true_loop_summary(loops, weakest),
                     "failed": sorted(_failure(r) for r in failed)})
     return out
 
@@ -138,6 +168,23 @@ def print_summary(table: list[dict]) -> None:
               f"{row['updates']:>8} {row['made_wrong']:>10} {row['worst_made_wrong']:>+11.4f} "
               f"{row['worse_tracking']:>8} {100 * row['worst_vs_worse']:>+8.1f}% "
               f"{row['worst_vs_worse_case']:<22}")
+    print("\nwhat the updates left the true stage with: the bank adapted to the model in use, on "
+          "the true plant at each update (b: smallest generalized stability margin of the "
+          "bank, continuous time; short: b below the smaller of the published bank's (C.S.) "
+          f"and the exact model's bank's b on that plant by > {TOLERANCE:g}; radius: largest "
+          "closed-loop pole magnitude at T)")
+    header = (f"{'estimator':<12} {'unstable':>9} {'short':>6} {'largest shortfall':>18} "
+              f"{'where':<24} {'smallest b':>11} {'where':<24} {'largest radius':>15}")
+    print(header)
+    print("-" * len(header))
+    for row in table:
+        if row["weakest_b"] is None:
+            print(f"{row['estimator']:<12} (no update)")
+            continue
+        print(f"{row['estimator']:<12} {row['loops_unstable']:>9} {row['loops_short']:>6} "
+              f"{row['largest_shortfall']:>+18.4f} {row['largest_shortfall_case']:<24} "
+              f"{row['weakest_b']:>11.4f} {row['weakest_b_case']:<24} "
+              f"{row['largest_radius']:>15.4f}")
     for row in table:
         if row["failed"]:
             print(f"\n{row['estimator']}: fails on {len(row['failed'])}:")

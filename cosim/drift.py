@@ -40,7 +40,7 @@ __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "IMPROVEMENT_MIN", "RECOVERY_MIN", "SUITE_FILE",
     "Suite", "SuiteReference", "WORSE_MAX", "case_scores", "case_verdict", "load_suite",
     "plot_suite", "rising_edges_s", "run_suite", "suite_scenario", "suite_table",
-    "true_model_at", "update_margins", "write_suite_report",
+    "true_loop_margins", "true_model_at", "update_margins", "write_suite_report",
 ]
 
 SUITE_FILE = SCENARIOS_DIR / "drift" / "suite.toml"
@@ -248,6 +248,74 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
             worst, worst_t = excess, float(ts["t_s"][i])
     return {"worst": worst, "worst_t_s": worst_t, "updates": measured, **by_kind}
 
+
+
+def true_loop_margins(scenario, result) -> dict | None:
+    """What each model update of ``result`` left the true stage with: the bank adapted to the
+    model in use (as the controllers adapt it, :func:`cosim.design.adaptation.adapt_pi` from
+    the published bank on G0), closed on the true plant at the update's sample.
+
+    The consequence beside :func:`update_margins`' measure: a model beyond the bank's nu-gap
+    margin *may* leave a loop unstable; this says whether the adapted loops on the true plant
+    were, and how robust.  b is the smallest generalized stability margin b(truth, C) over the
+    bank's PIs (:func:`cosim.estimators.guard.pi_stability_margin`, continuous time, as the
+    design states its margins; 0 for a loop unstable in continuous time: a PI on this plant of
+    relative degree one is not at any gain, so the sampled loop's pole radius below is what
+    shows an instability from too high a gain).  Each update's b is compared with the
+    smaller of two references on the same true plant: the published bank (what C.S. has
+    there) and the bank adapted to the true plant itself (what an exact model gives); the
+    shortfall is that reference less b.  Returns None with no update, else ``worst_b`` (the
+    smallest b over the updates) and ``worst_b_t_s``, ``worst_shortfall`` (the largest) and
+    ``worst_shortfall_t_s``, ``published_b`` and ``exact_b`` at the update of the largest
+    shortfall, ``worst_radius`` (the largest closed-loop pole magnitude of the sampled loops at
+    T over the updates, >= 1 unstable) and ``updates``.
+    """
+    from cosim.design.adaptation import adapt_pi
+    from cosim.design.inputs import load_design_inputs
+    from cosim.estimators.guard import bank_pole_radius, pi_stability_margin
+    from cosim.loop.runner import plant_config
+    from cosim.plant.data import load_plant_set
+
+    plants = load_plant_set()
+    config = plant_config(scenario, plants.identified)
+    published = list(zip(*load_design_inputs().published_bank()))
+    ts = result.timeseries
+    steps = ts["t_s"].shape[0]
+
+    def adapted(model):
+        return [adapt_pi(p, q, plants.nominal, model) for p, q in published]
+
+    def bank_b(truth, bank):
+        return min(pi_stability_margin(truth, p, q) for p, q in bank)
+
+    references: dict[tuple, tuple[float, float]] = {}  # per true plant: (published b, exact b)
+    worst_b = worst_short = None
+    radius_max, measured = 0.0, 0
+    for i, model in list(result.models_in_use)[1:]:
+        if i >= steps:
+            continue  # adopted at the last step of a run stopped early (as update_margins)
+        truth = true_model_at(scenario, ts, i, config)
+        key = (truth.b1, truth.b0, truth.a1, truth.a0)
+        if key not in references:
+            references[key] = (bank_b(truth, published), bank_b(truth, adapted(truth)))
+        bank = adapted(model)
+        b = bank_b(truth, bank)
+        radius_max = max(radius_max, bank_pole_radius(truth, [g[0] for g in bank],
+                                                      [g[1] for g in bank],
+                                                      scenario.sample_time_s))
+        measured += 1
+        t_s = float(ts["t_s"][i])
+        if worst_b is None or b < worst_b[0]:
+            worst_b = (b, t_s)
+        shortfall = min(references[key]) - b
+        if worst_short is None or shortfall > worst_short[0]:
+            worst_short = (shortfall, t_s, *references[key])
+    if worst_b is None:
+        return None
+    return {"worst_b": worst_b[0], "worst_b_t_s": worst_b[1],
+            "worst_shortfall": worst_short[0], "worst_shortfall_t_s": worst_short[1],
+            "published_b": worst_short[2], "exact_b": worst_short[3],
+            "worst_radius": radius_max, "updates": measured}
 
 # --------------------------------------------------------------------------------------------
 # Running

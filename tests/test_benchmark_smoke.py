@@ -66,8 +66,14 @@ def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
     # C.S. is the worse of the two here, and the oracle takes 99.98 % off its RMSE; the stale
     # model (G0 for 0.4 s, then the truth) takes most of it off too
     assert table["oracle"]["worst_vs_worse"] < -0.99 and table["stale"]["worst_vs_worse"] < -0.5
+    # what the updates left the true stage with: every adapted loop stable on this case; no
+    # update with the garbage fault (nothing adopted), so no figure
+    assert all(table[name]["loops_unstable"] == 0 for name in table)
+    assert table["oracle"]["largest_radius"] < 1.0 and table["oracle"]["weakest_b"] > 0.05
+    assert table["garbage"]["weakest_b"] is None
     bench.print_summary(list(table.values()))
-    assert "jumps: fails on 1" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "jumps: fails on 1" in out and "garbage      (no update)" in out
     # a run that stopped with no update measured is a failure the summary can still name
     stopped = {"case": "c/r", "seed": 3, "worst": -1.0, "worst_t_s": None, "complete": False}
     assert bench._failure(stopped) == "c/r (seed 3, stopped early)"

@@ -17,11 +17,14 @@ import numpy as np
 import pytest
 
 from cosim.design.gap import nugap
-from cosim.drift import case_verdict, load_suite, suite_scenario, true_model_at, update_margins
+from cosim.design.adaptation import adapt_pi
+from cosim.drift import (case_verdict, load_suite, suite_scenario, true_loop_margins, true_model_at,
+                         update_margins)
 from cosim.errors import UserError
 from cosim.estimators import kalman as kf
 from cosim.estimators.faults import FAULT_NAMES, FaultyEstimator, make_fault
-from cosim.estimators.guard import GuardSettings, ModelGuard, RecentData, bank_pole_radius
+from cosim.estimators.guard import (GuardSettings, ModelGuard, RecentData, bank_pole_radius,
+                                   pi_stability_margin)
 from cosim.estimators.registry import ESTIMATOR_NAMES, KALMAN_ONNX, REGISTRY, make_estimator
 from cosim.loop import runner
 from cosim.loop.scenario import load_scenario, with_overrides
@@ -333,10 +336,24 @@ def test_a_faulty_estimator_never_gets_a_wrong_model_to_the_controllers(plant_ca
     """Wrong = farther from the true plant (nu-gap) than the bank's smallest stability margin
     b_min (a controller with margin b on its model stabilises every plant within nu-gap b of
     it): no update may make the model wrong, nor a model already wrong (G0 on a drifted
-    plant) more wrong."""
+    plant) more wrong.  First, what it matters for: every bank adapted to a model in use is
+    stable on the true plant (on the known gaps, the next test)."""
     scenario, result = run_faulty(plant_case, ref, fault, monkeypatch)
     assert result.complete
+    loops = true_loop_margins(scenario, result)
+    assert loops is None or loops["worst_radius"] < 1.0, "an adapted loop unstable on the plant"
     assert worst_update(scenario, result) <= 1e-3, "an update got a model beyond the margin"
+
+
+@pytest.mark.parametrize("fault,plant_case,ref", sorted(KNOWN_FAULT_GAPS))
+def test_on_the_known_gaps_every_adapted_loop_stays_stable_on_the_true_plant(fault, plant_case,
+                                                                             ref, monkeypatch):
+    """Where an update does get a model beyond the margin (the strict expected failures
+    above, which would hide a failing stability check), the banks adapted to the models in
+    use are still stable on the true plant."""
+    scenario, result = run_faulty(plant_case, ref, fault, monkeypatch)
+    loops = true_loop_margins(scenario, result)
+    assert result.complete and loops["updates"] > 0 and loops["worst_radius"] < 1.0
 
 
 def test_without_the_guard_the_faulty_estimators_do_get_wrong_models_through(monkeypatch):
@@ -385,6 +402,38 @@ def test_the_run_keeps_the_models_in_use_complex_poles_too():
         assert math.isnan(ts["p1_rad_s"][k]) == ((k, m) in complex_ones)
     assert update_margins(scenario, result)["updates"] == len(models) - 1
 
+
+
+def test_true_loop_margins_close_the_adapted_bank_on_the_true_plant():
+    """``true_loop_margins`` closes the bank adapted to each model in use on the true plant at
+    the update.  The oracle's run on gain x1.5 / sine 2 Hz: every adapted loop stable.  One
+    update to the true plant itself: its b is the exact model's (computed here from
+    ``adapt_pi`` and ``pi_stability_margin``), and the shortfall is the smaller reference less
+    it.  One update to a model with b1 / 200 (kp x 200): the sampled loop on the true plant is
+    unstable (radius > 1.5), while the continuous-time b, a PI on a plant of relative degree
+    one, stays above 0: the radius is what says it."""
+    scenario = suite_scenario(load_suite(), "gain_x1.5", "sine2", "oracle", plant_kind="lti")
+    result = runner.simulate(scenario)
+    loops = true_loop_margins(scenario, result)
+    assert loops["updates"] == len(result.models_in_use) - 1 > 0
+    assert loops["worst_b"] > 0.05 and loops["worst_radius"] < 1.0
+    k = result.models_in_use[1][0]
+    truth = true_model_at(scenario, result.timeseries, k)
+    exact_b = min(pi_stability_margin(truth, *adapt_pi(p, q, G0, truth)) for p, q in zip(KP, KI))
+    published_b = min(pi_stability_margin(truth, p, q) for p, q in zip(KP, KI))
+    assert exact_b != pytest.approx(published_b, abs=1e-3), "the two references agree here"
+    exact = true_loop_margins(scenario, replace(result, models_in_use=((0, G0), (k, truth))))
+    assert exact["worst_b"] == pytest.approx(exact_b, rel=1e-6)
+    assert exact["exact_b"] == pytest.approx(exact_b, rel=1e-6)
+    assert exact["published_b"] == pytest.approx(published_b, rel=1e-6)
+    assert exact["worst_shortfall"] == pytest.approx(min(exact_b, published_b) - exact_b, abs=1e-9)
+    low_b1 = PlantModel("low b1", truth.b1 * 0.005, truth.b0, truth.a1, truth.a0)
+    wrong = true_loop_margins(scenario, replace(result, models_in_use=((0, G0), (k, low_b1))))
+    assert wrong["worst_radius"] > 1.5  # kp x200: the sampled loop is unstable
+    assert 0.0 < wrong["worst_b"] < exact_b  # the continuous-time loop is not: b misses it
+    assert wrong["worst_shortfall"] == pytest.approx(min(exact_b, published_b)
+                                                     - wrong["worst_b"], rel=1e-6)
+    assert true_loop_margins(scenario, replace(result, models_in_use=((0, G0),))) is None
 
 def worst_update(scenario, result):
     """Largest ``nugap(after, truth) - max(b_min, nugap(before, truth))`` over the updates."""
