@@ -23,7 +23,11 @@ and the oracle, each figure measured here (no timing: this is about tracking).
    missed, the true model handed to the adapted bank D samples after every change (no guard):
    how soon an estimate would have to be adopted.
 
-    python benchmarks/bench_drift.py [--plant fmu|lti] [--estimator NAME] [--json PATH]
+    python benchmarks/bench_drift.py [--plant fmu|lti] [--estimator NAME]
+                                     [--predictor level|incremental] [--json PATH]
+
+``--predictor`` sets ``[control] predictor`` in every run (C.S., M.E., the oracle and the
+exact-model rows alike; default: the files', ``level``).
 """
 
 from __future__ import annotations
@@ -43,7 +47,12 @@ STUDY = (("square", "square_cs", "square_me_cs", False), ("ramp20", "ramp20_cs",
 STUDY_TOLERANCE = 0.01
 
 
-def study_rows(plant: str | None, estimator: str | None):
+def _control_overrides(control: dict | None) -> dict:
+    """``control`` as dotted scenario overrides (``{"control.predictor": ...}``)."""
+    return {f"control.{key}": value for key, value in (control or {}).items()}
+
+
+def study_rows(plant: str | None, estimator: str | None, control: dict | None = None):
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
@@ -51,6 +60,7 @@ def study_rows(plant: str | None, estimator: str | None):
     rows = []
     for name, cs_file, me_file, cpre in STUDY:
         over = {} if plant is None else {"plant.kind": plant}
+        over.update(_control_overrides(control))
         me = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
         if estimator is not None:
             me = with_overrides(me, {"estimation.estimator": estimator})
@@ -109,7 +119,7 @@ def simulate_with(scenario, make):
         runner.make_estimator_and_guard = build
 
 
-def exact_model_rows(doc: dict, plant_kind: str | None):
+def exact_model_rows(doc: dict, plant_kind: str | None, control: dict | None = None):
     """(case, M.E., oracle, exact model unguarded, effective model or None, C.S., M.E.'s own
     estimates unguarded) for every missed case of ``doc``."""
     from cosim.drift import case_scores, load_suite, suite_scenario
@@ -119,10 +129,12 @@ def exact_model_rows(doc: dict, plant_kind: str | None):
     for name in doc["summary"]["failures"]:
         plant, ref = name.split("/")
         case = doc["cases"][name]
-        scenario = suite_scenario(suite, plant, ref, "oracle", plant_kind=plant_kind)
+        scenario = suite_scenario(suite, plant, ref, "oracle", plant_kind=plant_kind,
+                                  control=control)
         figures = []
         alpha = float(suite.plants[plant].get("hysteresis_alpha", 0.0))
-        me_scenario = suite_scenario(suite, plant, ref, "me", plant_kind=plant_kind)
+        me_scenario = suite_scenario(suite, plant, ref, "me", plant_kind=plant_kind,
+                                     control=control)
         runs = [(scenario, 1.0)] + ([(scenario, 1.0 - alpha)] if alpha else []) + [(me_scenario, 1.0)]
         for run_scenario, gain in runs:
             def make(s, nominal, plant, build, gain=gain):
@@ -158,7 +170,7 @@ def _window_ratio(guard, model) -> float | None:
     return error_in_use / guard._error(gram, x)  # noqa: SLF001
 
 
-def estimate_error_rows(doc: dict, plant_kind: str | None):
+def estimate_error_rows(doc: dict, plant_kind: str | None, control: dict | None = None):
     """Where each missed case of ``doc`` loses, in its M.E. run: for every moment of
     :data:`SNAPSHOTS_AFTER_SCORE_S`, ``(case, time s, estimate errors %, model-in-use errors %,
     window ratio)``.  The errors are ``100 (value / true - 1)`` per coefficient against the true
@@ -185,7 +197,8 @@ def estimate_error_rows(doc: dict, plant_kind: str | None):
                 return accept(model)
             guard.accept = recording_accept
             return estimator, guard
-        simulate_with(suite_scenario(suite, plant_name, ref, "me", plant_kind=plant_kind), make)
+        simulate_with(suite_scenario(suite, plant_name, ref, "me", plant_kind=plant_kind,
+                                     control=control), make)
 
         for time_s, estimate, in_use, truth, ratio in seen:
             def errors(model, truth=truth):
@@ -211,12 +224,12 @@ class _DelayedTruth:
 DELAYS_SAMPLES = (0, 10, 20, 50)
 
 
-def delayed_truth_rows(me_file: str, plant_kind: str | None):
+def delayed_truth_rows(me_file: str, plant_kind: str | None, control: dict | None = None):
     """Whole-run RMSE of ``me_file`` with the true model adopted D samples late, no guard."""
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 
-    over = {"estimation.estimator": "oracle"}
+    over = {"estimation.estimator": "oracle", **_control_overrides(control)}
     if plant_kind is not None:
         over["plant.kind"] = plant_kind
     scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
@@ -228,7 +241,8 @@ def delayed_truth_rows(me_file: str, plant_kind: str | None):
     return figures
 
 
-def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1):
+def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1,
+                 control: dict | None = None):
     """Where a study scenario's M.E. run loses against C.S.: per ``span_s`` of the run, the RMSE
     (um) of C.S., M.E. + C.S. and the oracle, and the samples at which M.E. runs another PI than
     C.S.; only the spans where M.E. is more than 2 % off C.S. (rows of
@@ -240,6 +254,7 @@ def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1):
     from cosim.paths import SCENARIOS_DIR
 
     over = {} if plant_kind is None else {"plant.kind": plant_kind}
+    over.update(_control_overrides(control))
     me_scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
     runs = [simulate(with_overrides(me_scenario, extra)).timeseries for extra in (
         {"estimation.enabled": False}, {}, {"estimation.estimator": "oracle"})]
@@ -260,15 +275,19 @@ def main(argv=None) -> int:
     parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
                         help="override plant.kind (default: the files', the FMU)")
     parser.add_argument("--estimator", default=None, help="the M.E. estimator (default: shipped)")
+    parser.add_argument("--predictor", choices=("level", "incremental"), default=None,
+                        help="[control] predictor of every run (default: the files', level)")
     parser.add_argument("--json", default=None, help="also write the drift document here")
     parser.add_argument("--skip-study", action="store_true")
     args = parser.parse_args(argv)
     from cosim.drift import load_suite, run_suite, suite_table
 
+    control = None if args.predictor is None else {"predictor": args.predictor}
     start = time.perf_counter()
-    doc = run_suite(load_suite(), args.estimator, args.plant)
-    print(f"drift suite ({doc['estimator']} estimator, {doc['plant_kind']} plant), figures after "
-          "the first period:\n")
+    doc = run_suite(load_suite(), args.estimator, args.plant, control=control)
+    predictor = f", {args.predictor} predictor" if args.predictor else ""
+    print(f"drift suite ({doc['estimator']} estimator, {doc['plant_kind']} plant{predictor}), "
+          "figures after the first period:\n")
     print(suite_table(doc))
     s = doc["summary"]
     print(f"targets: recovery >= 80 % where the oracle gains >= 10 %: {s['recovery_met']} of "
@@ -283,7 +302,8 @@ def main(argv=None) -> int:
               "effective model (1 - alpha) G, unguarded | M.E.'s own estimates, unguarded | "
               "limit (worse of C.S. and oracle + 2 %) |")
         print("|---|---|---|---|---|---|---|---|")
-        for name, me, oracle, exact, effective, cs, me_unguarded in exact_model_rows(doc, args.plant):
+        for name, me, oracle, exact, effective, cs, me_unguarded in exact_model_rows(
+                doc, args.plant, control):
             eff = "—" if effective is None else f"{effective:.4g}"
             print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {eff} | "
                   f"{me_unguarded:.4g} | {max(cs, oracle) * 1.02:.4g} |")
@@ -295,7 +315,7 @@ def main(argv=None) -> int:
         print("| case | t (s) | " + " | ".join(f"estimate {c}" for c in COEFFICIENTS) + " | "
               + " | ".join(f"in use {c}" for c in COEFFICIENTS) + " | window error, in use / estimate |")
         print("|---|---|" + "---|" * (2 * len(COEFFICIENTS) + 1))
-        for name, time_s, estimate, in_use, ratio in estimate_error_rows(doc, args.plant):
+        for name, time_s, estimate, in_use, ratio in estimate_error_rows(doc, args.plant, control):
             print(f"| {name} | {time_s:.2f} | " + " | ".join(f"{e:+.1f} %" for e in estimate + in_use)
                   + f" | {'—' if ratio is None else f'{ratio:.3g}'} |")
     if not args.skip_study:
@@ -305,7 +325,7 @@ def main(argv=None) -> int:
               "updates | within 1 % |")
         print("|---|---|---|---|---|---|---|---|---|")
         met = 0
-        rows = study_rows(args.plant, args.estimator)
+        rows = study_rows(args.plant, args.estimator, control)
         for name, key, cs, me, oracle, updates in rows:
             ok = me / cs - 1 <= STUDY_TOLERANCE  # better than C.S. is no miss
             met += ok
@@ -322,7 +342,7 @@ def main(argv=None) -> int:
             print("|---|" + "---|" * len(DELAYS_SAMPLES))
             for name, cs in missed:
                 cells = [f"{f:.4g} ({100 * (f / cs - 1):+.1f} %)"
-                         for f in delayed_truth_rows(name, args.plant)]
+                         for f in delayed_truth_rows(name, args.plant, control)]
                 print(f"| {name} | " + " | ".join(cells) + " |")
             print("\nwhere they lose: the spans of 0.1 s where M.E. + C.S. is more than 2 % off "
                   "C.S. (RMSE um), and the samples in each at which M.E. runs another PI than "
@@ -330,7 +350,8 @@ def main(argv=None) -> int:
             print("| scenario | span (s) | C.S. | M.E. + C.S. | oracle | samples with another PI |")
             print("|---|---|---|---|---|---|")
             for name, _cs in missed:
-                for from_s, cs, me, oracle, other_pi in loss_by_span(name, args.plant):
+                for from_s, cs, me, oracle, other_pi in loss_by_span(name, args.plant,
+                                                                     control=control):
                     print(f"| {name} | {from_s:.1f}-{from_s + 0.1:.1f} | {cs:.4f} | {me:.4f} | "
                           f"{oracle:.4f} | {other_pi} |")
     print(f"\n({time.perf_counter() - start:.0f} s)")

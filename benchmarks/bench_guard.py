@@ -21,7 +21,7 @@ short of both C.S.'s and the exact model's, the largest shortfall, the smallest 
 pole radius); the failing runs.  No timing.
 
     python benchmarks/bench_guard.py [--workers 2] [--seeds 3] [--only gain_x1.5/sine2,...]
-                                     [--json PATH]
+                                     [--predictor level|incremental] [--json PATH]
 """
 
 from __future__ import annotations
@@ -40,9 +40,11 @@ WORSE_TRACKING = 0.10
 RANDOM_FAULTS = ("noise", "jumps")
 
 
-def run_cell(plant: str, reference: str, estimator: str, seed: int) -> dict:
+def run_cell(plant: str, reference: str, estimator: str, seed: int,
+             predictor: str | None = None) -> dict:
     """One M.E. run of a drift case with ``estimator`` (default, oracle or a fault name), or
-    its C.S. run (``cs``: no estimation, the tracking figure the others are compared with)."""
+    its C.S. run (``cs``: no estimation, the tracking figure the others are compared with);
+    ``predictor``: the runs' ``[control] predictor`` (default: the suite's, level)."""
     from cosim.drift import (case_scores, load_suite, suite_scenario, true_loop_margins,
                              update_margins)
     from cosim.estimators.faults import FaultyEstimator, make_fault
@@ -50,12 +52,15 @@ def run_cell(plant: str, reference: str, estimator: str, seed: int) -> dict:
     from cosim.plant.data import load_plant_set
 
     suite = load_suite()
+    control = None if predictor is None else {"predictor": predictor}
     if estimator in ("cs", "default", "oracle"):
         configuration = {"cs": "cs", "default": "me", "oracle": "oracle"}[estimator]
-        scenario = suite_scenario(suite, plant, reference, configuration, plant_kind="lti")
+        scenario = suite_scenario(suite, plant, reference, configuration, plant_kind="lti",
+                                  control=control)
         result = simulate(scenario)
     else:
-        scenario = suite_scenario(suite, plant, reference, "me", plant_kind="lti")
+        scenario = suite_scenario(suite, plant, reference, "me", plant_kind="lti",
+                                  control=control)
         fault = make_fault(estimator, load_plant_set().nominal, seed)
         result = simulate(scenario, estimator=FaultyEstimator(fault))
     margins = update_margins(scenario, result)
@@ -198,6 +203,8 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=3,
                         help="seeds of each random fault (noise, jumps), from 3 (default 3)")
     parser.add_argument("--only", default=None, help="comma-separated cases plant/reference")
+    parser.add_argument("--predictor", choices=("level", "incremental"), default=None,
+                        help="[control] predictor of every run (default: the suite's, level)")
     parser.add_argument("--json", default=None, help="also write every run's figures here")
     args = parser.parse_args(argv)
     only = set(args.only.split(",")) if args.only else None
@@ -208,7 +215,7 @@ def main(argv=None) -> int:
     started = time.perf_counter()
     rows = []
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_cell, *cell) for cell in todo]
+        futures = [pool.submit(run_cell, *cell, args.predictor) for cell in todo]
         for n, future in enumerate(as_completed(futures), 1):
             row = future.result()
             rows.append(row)
@@ -217,7 +224,8 @@ def main(argv=None) -> int:
     cs_rows = sorted((r for r in rows if r["estimator"] == "cs"), key=lambda r: r["case"])
     rows = sorted(with_tracking_ratio(rows), key=lambda r: (r["estimator"], r["case"], r["seed"]))
     table = summary(rows)
-    print(f"bench_guard: {len(rows)} runs in {time.perf_counter() - started:.0f} s")
+    predictor = f", {args.predictor} predictor" if args.predictor else ""
+    print(f"bench_guard: {len(rows)} runs in {time.perf_counter() - started:.0f} s{predictor}")
     print_summary(table)
     if args.json:
         Path(args.json).write_text(json.dumps({"summary": table, "runs": rows, "cs": cs_rows},

@@ -97,8 +97,10 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
 
 
 def suite_scenario(suite: Suite, plant: str, reference: str, configuration: str,
-                   estimator: str | None = None, plant_kind: str | None = None):
-    """The scenario of one cell of the matrix (validated by the scenario loader)."""
+                   estimator: str | None = None, plant_kind: str | None = None,
+                   control: dict | None = None):
+    """The scenario of one cell of the matrix (validated by the scenario loader); ``control``:
+    ``[control]`` keys over the suite's (e.g. ``{"predictor": "incremental"}``)."""
     from cosim.loop.scenario import parse_scenario
 
     ref = suite.references[reference]
@@ -120,6 +122,8 @@ def suite_scenario(suite: Suite, plant: str, reference: str, configuration: str,
         "estimation": estimation, "precompensator": {"enabled": ref.precompensator},
         "outputs": {"plot": False},
     })
+    if control:
+        doc["control"] = {**suite.base.get("control", {}), **control}
     return parse_scenario(doc, f"{suite.path}: plants.{plant} x references.{reference}",
                           suite.path.parent)
 
@@ -322,8 +326,9 @@ def true_loop_margins(scenario, result) -> dict | None:
 
 
 def run_suite(suite: Suite, estimator: str | None = None, plant_kind: str | None = None,
-              plants=None, references=None, progress=None) -> dict:
-    """Run the matrix; returns the ``estimation.json`` document."""
+              plants=None, references=None, progress=None, control: dict | None = None) -> dict:
+    """Run the matrix; returns the ``estimation.json`` document (``control``: as
+    :func:`suite_scenario`'s)."""
     from cosim.loop.runner import simulate
 
     cases = {}
@@ -331,7 +336,8 @@ def run_suite(suite: Suite, estimator: str | None = None, plant_kind: str | None
         for ref in references or suite.references:
             scores = {}
             for configuration in CONFIGURATIONS:
-                scenario = suite_scenario(suite, plant, ref, configuration, estimator, plant_kind)
+                scenario = suite_scenario(suite, plant, ref, configuration, estimator, plant_kind,
+                                          control)
                 result = simulate(scenario)
                 scores[configuration] = case_scores(result, suite.references[ref].score_from_s)
                 if progress is not None:
@@ -349,11 +355,14 @@ def run_suite(suite: Suite, estimator: str | None = None, plant_kind: str | None
         "failures": [name for name, c in cases.items()
                      if c["recovery_met"] is False or not c["worse_met"]],
     }
-    return {"suite": str(suite.path.name), "estimator": estimator or "default",
-            "plant_kind": plant_kind or suite.base.get("plant", {}).get("kind", "fmu"),
-            "targets": {"improvement_min": IMPROVEMENT_MIN, "recovery_min": RECOVERY_MIN,
-                        "worse_max": WORSE_MAX},
-            "summary": summary, "cases": cases}
+    doc = {"suite": str(suite.path.name), "estimator": estimator or "default",
+           "plant_kind": plant_kind or suite.base.get("plant", {}).get("kind", "fmu"),
+           "targets": {"improvement_min": IMPROVEMENT_MIN, "recovery_min": RECOVERY_MIN,
+                       "worse_max": WORSE_MAX},
+           "summary": summary, "cases": cases}
+    if control:
+        doc["control"] = dict(control)
+    return doc
 
 
 def suite_table(doc: dict) -> str:

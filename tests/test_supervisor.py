@@ -75,6 +75,73 @@ def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, l
     return np.array(costs)
 
 
+def brute_force_costs_incremental(model, y_hist, v_hist, bank_state, r_future, lengths):
+    """:func:`brute_force_costs` (shared integrator) for the incremental predictor, sample by
+    sample: ``y(k+1) = y(k) - a1d (y(k) - y(k-1)) - a2d (y(k-1) - y(k-2)) + b1d (v(k) -
+    v(k-1)) + b2d (v(k-1) - v(k-2))`` from the measured y(k), y(k-1), y(k-2), v(k-1), v(k-2)."""
+    a1d, a2d, b1d, b2d = discrete_arx(model, T)
+    horizon = sum(lengths)
+    costs = []
+    for seq in itertools.product(range(3), repeat=len(lengths)):
+        per_sample = np.repeat(seq, lengths)
+        bank = PIBank(KP, KI, T, "shared")
+        bank._integral_volt = bank_state[0]
+        y0, y1, y2 = y_hist
+        v1, v2 = v_hist
+        total = 0.0
+        for j in range(horizon):
+            v = bank.step(int(per_sample[j]), r_future[j] - y0)
+            y_next = y0 - a1d * (y0 - y1) - a2d * (y1 - y2) + b1d * (v - v1) + b2d * (v1 - v2)
+            y0, y1, y2, v1, v2 = y_next, y0, y1, v, v1
+            total += (r_future[j + 1] - y0) ** 2
+        costs.append(math.sqrt(total / horizon))
+    return np.array(costs)
+
+
+def test_incremental_predictor_costs_equal_brute_force_and_ignore_a_static_gain_error():
+    """``predictor = "incremental"``: every sequence's cost equals the sample-by-sample
+    recursion of the incremental model on a closed loop driven by a ramp through a plant 30 %
+    stronger than the model.  And what it is for: once the loop tracks the ramp, the level
+    predictor, from the same measurements, predicts the output falling away towards the
+    model's weaker static gain, the incremental one does not (the active sequence's cost
+    within 0.05 um of the true plant's own prediction; the level one's over 1 um off)."""
+    nominal = load_plant_set().nominal
+    truth = PlantModel("stronger", nominal.b1 * 1.3, nominal.b0 * 1.3, nominal.a1, nominal.a0)
+    sup = Supervisor(KP, KI, T, nominal, predictor="incremental")
+    level = Supervisor(KP, KI, T, nominal)
+    exact = Supervisor(KP, KI, T, truth, predictor="incremental")
+    assert sup.predictor == "incremental" and level.predictor == "level"
+    r = 20.0 * np.arange(1400) * T  # 20 um/s
+    a1d, a2d, b1d, b2d = discrete_arx(truth, T)
+    y = [0.0, 0.0, 0.0]
+    v_hist = [0.0, 0.0]
+    for k in range(1300):
+        state = sup._bank.state().copy()
+        saved = [s.control_state() for s in (level, exact)]
+        v = sup.command(r[k:k + 21], y[0])
+        if k % 97 == 0 or k == 1299:
+            expected = brute_force_costs_incremental(nominal, tuple(y), tuple(v_hist), state,
+                                                     r[k:k + 21], (7, 7, 6))
+            np.testing.assert_allclose(sup.costs_um, expected, rtol=1e-7, atol=1e-9)
+        for other, before in zip((level, exact), saved):  # the same measurements, decided on
+            other.restore_control_state(before)
+            other.command(r[k:k + 21], y[0])
+            other.restore_control_state(sup.control_state())
+        y_next = -a1d * y[0] - a2d * y[1] + b1d * v + b2d * v_hist[0]
+        y = [y_next, y[0], y[1]]
+        v_hist = [v, v_hist[0]]
+    assert y[0] > 20.0  # the ramp is at 26 um
+    active = sup.active_controller * 9 + sup.active_controller * 3 + sup.active_controller
+    incremental_off = abs(sup.costs_um[active] - exact.costs_um[active])  # measured 0.015 um
+    level_off = level.costs_um[active] - exact.costs_um[active]  # measured 2.1 um
+    assert incremental_off < 0.05 and level_off > 1.0 and level_off > 20 * incremental_off
+
+
+def test_a_bad_predictor_is_refused():
+    with pytest.raises(ValueError, match="^predictor must be level or incremental, got 'x'$"):
+        Supervisor(KP, KI, T, load_plant_set().nominal, predictor="x")
+
+
 @pytest.mark.parametrize("integrator", ["shared", "velocity"])
 def test_supervisor_costs_and_choice_equal_brute_force(integrator):
     rng = np.random.default_rng(11)
@@ -274,8 +341,9 @@ def test_the_voltage_is_the_active_pi_acting_on_r_k_minus_y_k(integrator):
 def _supervisor_in_state(active: int, **kwargs):
     """A supervisor at rest with controller ``active`` applied (its state restored)."""
     sup = Supervisor(KP, KI, T, load_plant_set().nominal, **kwargs)
-    bank_state, y_prev, v_prev, _, hold = sup.control_state()
-    sup.restore_control_state((bank_state, y_prev, v_prev, active, hold))
+    state = list(sup.control_state())
+    state[3] = active
+    sup.restore_control_state(tuple(state))
     return sup
 
 
@@ -303,7 +371,7 @@ def test_identical_controllers_tie_and_the_active_one_stays():
     for active in (0, 1):
         sup = Supervisor(kp, ki, T, load_plant_set().nominal)
         state = sup.control_state()
-        sup.restore_control_state((state[0], 0.0, 0.0, active, 0))
+        sup.restore_control_state((state[0], 0.0, 0.0, active, 0, 0.0, 0.0))
         sup.command(r, 0.0)
         best, stay, first = _best_and_stay(sup, active)
         assert best == stay and first in (0, 1)

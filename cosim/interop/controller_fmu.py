@@ -244,7 +244,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference.
+        ``kalman`` and ``onnx``, a dither, the incremental predictor, a chirp or CSV reference.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -263,6 +263,10 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         if spec.guard not in GUARD_CODES:
             raise UserError(f"{where}: estimation.guard = {spec.guard!r}: the controller FMU "
                             f"implements the guards {', '.join(map(repr, GUARD_CODES))}")
+    if scenario.control.predictor != "level":
+        raise UserError(f"{where}: control.predictor = {scenario.control.predictor!r}: the "
+                        "controller FMU predicts from the level state only (expected "
+                        "control.predictor = \"level\")")
     if spec.enabled and spec.dither_um > 0.0:
         raise UserError(f"{where}: estimation.dither_um = {spec.dither_um:g}: the controller FMU "
                         "adds no dither (expected estimation.dither_um = 0)")

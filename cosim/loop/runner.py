@@ -128,7 +128,8 @@ def make_controller(scenario: Scenario, nominal, kp, ki):
     return Supervisor(kp, ki, scenario.sample_time_s, nominal,
                       horizon_samples=control.horizon_samples, slots=control.slots,
                       decision=control.decision, integrator=control.integrator,
-                      switch_hysteresis=control.switch_hysteresis, adapt=adapt)
+                      switch_hysteresis=control.switch_hysteresis, adapt=adapt,
+                      predictor=control.predictor)
 
 
 def estimation_noise_std_um(scenario: Scenario) -> float:

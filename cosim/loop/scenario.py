@@ -85,6 +85,7 @@ class ControlSpec:
     slots: int = 3
     decision: str = "every_sample"
     switch_hysteresis: float = 0.0
+    predictor: str = "level"
 
 
 @dataclass(frozen=True)
@@ -332,6 +333,10 @@ CONTROL = schema.Section("control", "One fixed PI, or the switching supervisor o
       choices=("every_sample", "slot_boundary")),
     K("switch_hysteresis", "number", "switch only when the best cost is below (1 - h) x the "
       "best cost that keeps the current controller", 0.0, low=0.0, high=0.99),
+    K("predictor", "choice", "the prediction's plant state: `level` (the model from the "
+      "measured y(k), y(k-1), v(k-1)) or `incremental` (its increments from the measured "
+      "level: a model off in static gain no longer predicts a drift; Python loop only, "
+      "docs/method.md §4)", "level", choices=("level", "incremental")),
 ))
 
 ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): the estimator "

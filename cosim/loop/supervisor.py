@@ -14,6 +14,14 @@ Prediction state (ours)
     ``[y(k), y(k-1), v(k-1)]`` (a dead-beat observer: the prediction restarts from the
     measurements each sample, so a model change needs no state transfer).  The controller
     state is the bank's own (shared integrator or velocity form, :mod:`cosim.loop.controllers`).
+Incremental prediction (``predictor = "incremental"``, an option; ours)
+    The same model in its incremental form, ``A(q)(1 - q^-1) y = B(q)(1 - q^-1) v``, from the
+    measured ``[y(k), y(k-1), y(k-2), v(k-1), v(k-2)]``: the prediction follows the model's
+    increments from the measured level, so a model whose static gain is off (by a drift, or an
+    estimate's bias) no longer predicts the output drifting away from where it is.  From the
+    level state, a model off by a fraction x in DC gain predicts the output moving towards
+    (1 + x) times the level it holds: at 50 um a 7 % error points the prediction at a level
+    3.5 um away, which swamps the candidates' differences (docs/method.md §4).
 Vectorised
     The predicted errors of all sequences are linear in ``w = [state; r(k..k+HP)]``:
     ``E = P w`` with P of shape (M^SP HP, n_state + HP + 1), built once per model (batched
@@ -44,12 +52,17 @@ from cosim.loop.controllers import AdaptFunction, PIBank, adapt_bank, pi_state_s
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "PLANT_STATES", "Supervisor", "TIE_ABS_UM2", "TIE_REL", "candidate_sequences",
+    "PLANT_STATES", "PLANT_STATES_BY_PREDICTOR", "PREDICTORS", "Supervisor", "TIE_ABS_UM2",
+    "TIE_REL", "candidate_sequences", "closed_loop_matrices_incremental", "incremental_plant",
     "closed_loop_matrices", "closed_loop_matrices_reference", "discrete_arx",
     "prediction_matrix", "slot_lengths",
 ]
 
 PLANT_STATES = 3  # [y(k), y(k-1), v(k-1)]
+PREDICTORS = ("level", "incremental")
+PLANT_STATES_BY_PREDICTOR = {"level": 3, "incremental": 5}
+"""Plant states of each predictor: level [y(k), y(k-1), v(k-1)]; incremental [y(k), y(k-1),
+y(k-2), v(k-1), v(k-2)]."""
 TIE_REL = 1e-9
 """Relative cost difference below which two sequences tie (the active controller is kept)."""
 TIE_ABS_UM2 = 1e-18
@@ -126,24 +139,49 @@ def closed_loop_matrices(arx: tuple[float, float, float, float], ac: np.ndarray,
     return f, g
 
 
+def incremental_plant(arx: tuple[float, float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """The ZOH ARX ``arx`` in incremental form, ``(A_p, b_p)`` with ``x' = A_p x + b_p v(k)``
+    on ``x = [y(k), y(k-1), y(k-2), v(k-1), v(k-2)]``: ``(1 - q^-1)`` times both sides of
+    ``y(k+1) + a1d y(k) + a2d y(k-1) = b1d v(k) + b2d v(k-1)``."""
+    a1d, a2d, b1d, b2d = arx
+    a_plant = np.zeros((5, 5))
+    a_plant[0] = [1.0 - a1d, a1d - a2d, a2d, b2d - b1d, -b2d]
+    a_plant[1, 0] = 1.0
+    a_plant[2, 1] = 1.0
+    a_plant[4, 3] = 1.0
+    return a_plant, np.array([b1d, 0.0, 0.0, 1.0, 0.0])
+
+
+def _closed_loop_from_plant(a_plant, b_plant, ac, bc, cc, dc):
+    """``z' = F[i] z + G[i] r`` of each controller on a plant ``x' = A_p x + b_p v`` whose
+    first state is y(k): ``e = r - y(k)``, ``v = Cc x_c + Dc e`` (one controller at a time)."""
+    n = a_plant.shape[0]
+    m, nc = bc.shape
+    f = np.zeros((m, n + nc, n + nc))
+    g = np.zeros((m, n + nc))
+    for i in range(m):
+        f[i, :n, :n] = a_plant
+        f[i, :n, 0] -= b_plant * dc[i]
+        f[i, :n, n:] = np.outer(b_plant, cc[i])
+        f[i, n:, 0] = -bc[i]
+        f[i, n:, n:] = ac[i]
+        g[i, :n] = b_plant * dc[i]
+        g[i, n:] = bc[i]
+    return f, g
+
+
+def closed_loop_matrices_incremental(arx, ac, bc, cc, dc):
+    """:func:`closed_loop_matrices` for the incremental predictor: ``z = [y(k), y(k-1),
+    y(k-2), v(k-1), v(k-2), x_c]`` (:func:`incremental_plant`)."""
+    return _closed_loop_from_plant(*incremental_plant(arx), ac, bc, cc, dc)
+
+
 def closed_loop_matrices_reference(arx, ac, bc, cc, dc):
     """:func:`closed_loop_matrices` one controller at a time (the reference form, for tests)."""
     a1d, a2d, b1d, b2d = arx
     a_plant = np.array([[-a1d, -a2d, b2d], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
     b_plant = np.array([b1d, 0.0, 1.0])
-    m, nc = bc.shape
-    nz = PLANT_STATES + nc
-    f = np.zeros((m, nz, nz))
-    g = np.zeros((m, nz))
-    for i in range(m):
-        f[i, :PLANT_STATES, :PLANT_STATES] = a_plant
-        f[i, :PLANT_STATES, 0] -= b_plant * dc[i]
-        f[i, :PLANT_STATES, PLANT_STATES:] = np.outer(b_plant, cc[i])
-        f[i, PLANT_STATES:, 0] = -bc[i]
-        f[i, PLANT_STATES:, PLANT_STATES:] = ac[i]
-        g[i, :PLANT_STATES] = b_plant * dc[i]
-        g[i, PLANT_STATES:] = bc[i]
-    return f, g
+    return _closed_loop_from_plant(a_plant, b_plant, ac, bc, cc, dc)
 
 
 def _matrix_powers(f: np.ndarray, highest: int) -> np.ndarray:
@@ -250,14 +288,21 @@ class Supervisor:
         Relative cost advantage needed to change controller (0 = off).
     adapt : callable, optional
         ``adapt(kp, ki, nominal, estimate) -> (kp, ki)``; used by :meth:`set_model`.
+    predictor : {"level", "incremental"}
+        The prediction's plant state (module docstring): the level form (default) or the
+        incremental one.
     """
 
     def __init__(self, kp, ki, sample_time_s: float, nominal: PlantModel, *,
                  horizon_samples: int = 20, slots: int = 3, decision: str = "every_sample",
                  integrator: str = "shared", switch_hysteresis: float = 0.0,
-                 adapt: AdaptFunction | None = None):
+                 adapt: AdaptFunction | None = None, predictor: str = "level"):
         if decision not in ("every_sample", "slot_boundary"):
             raise ValueError(f"decision must be every_sample or slot_boundary, got {decision!r}")
+        if predictor not in PREDICTORS:
+            raise ValueError(f"predictor must be level or incremental, got {predictor!r}")
+        self.predictor = predictor
+        self._plant_states = PLANT_STATES_BY_PREDICTOR[predictor]
         self.sample_time_s = float(sample_time_s)
         self.horizon_samples = int(horizon_samples)
         self.lookahead_samples = self.horizon_samples
@@ -276,7 +321,7 @@ class Supervisor:
         self._first_list = [int(i) for i in self._first]
         self._stay_masks = [self._first == i for i in range(self._bank.size)]
         nc = 1 if integrator == "shared" else 2
-        self._nz = PLANT_STATES + nc
+        self._nz = self._plant_states + nc
         count = len(self.sequences)
         self._w = np.zeros(self._nz + self.horizon_samples + 1)
         self._errors = np.zeros(count * self.horizon_samples)
@@ -286,6 +331,8 @@ class Supervisor:
         self._score_shift = np.zeros(self.horizon_samples)
         self._y_prev_um = 0.0
         self._v_prev_volt = 0.0
+        self._y_prev2_um = 0.0  # y(k-2), v(k-2): the incremental predictor's
+        self._v_prev2_volt = 0.0
         self._active = 0
         self._hold_left = 0
         self.model = nominal
@@ -322,19 +369,23 @@ class Supervisor:
             self._decide(r_future_um, y_um, r_score_um)
         self._hold_left -= 1
         v_volt = self._bank.step(self._active, float(r_future_um[0]) - y_um)
+        self._y_prev2_um = self._y_prev_um
+        self._v_prev2_volt = self._v_prev_volt
         self._y_prev_um = y_um
         self._v_prev_volt = v_volt
         return v_volt
 
     def control_state(self) -> tuple:
         """What :meth:`command` advances: the bank's state, the predictor's y(k-1), v(k-1), the
-        active controller and the samples it is still held (for :meth:`restore_control_state`)."""
+        active controller, the samples it is still held and y(k-2), v(k-2) (for
+        :meth:`restore_control_state`)."""
         return (self._bank.control_state(), self._y_prev_um, self._v_prev_volt, self._active,
-                self._hold_left)
+                self._hold_left, self._y_prev2_um, self._v_prev2_volt)
 
     def restore_control_state(self, state: tuple) -> None:
         """Return to a :meth:`control_state` (the model and the gains are not part of it)."""
-        bank, self._y_prev_um, self._v_prev_volt, self._active, self._hold_left = state
+        (bank, self._y_prev_um, self._v_prev_volt, self._active, self._hold_left,
+         self._y_prev2_um, self._v_prev2_volt) = state
         self._bank.restore_control_state(bank)
 
     def set_applied_voltage(self, v_volt: float) -> None:
@@ -354,7 +405,9 @@ class Supervisor:
     def _rebuild(self, model: PlantModel) -> None:
         kp, ki = self._bank.gains
         ac, bc, cc, dc = pi_state_space(kp, ki, self.sample_time_s, self.integrator)
-        f, g = closed_loop_matrices(discrete_arx(model, self.sample_time_s), ac, bc, cc, dc)
+        matrices = (closed_loop_matrices if self.predictor == "level"
+                    else closed_loop_matrices_incremental)
+        f, g = matrices(discrete_arx(model, self.sample_time_s), ac, bc, cc, dc)
         errors = prediction_matrix(f, g, self.slot_lengths)
         self._prediction = np.ascontiguousarray(errors.reshape(-1, errors.shape[2]))
 
@@ -363,8 +416,13 @@ class Supervisor:
         w = self._w
         w[0] = y_um
         w[1] = self._y_prev_um
-        w[2] = self._v_prev_volt
-        self._bank.write_state(w[PLANT_STATES:self._nz])
+        if self._plant_states == PLANT_STATES:
+            w[2] = self._v_prev_volt
+        else:
+            w[2] = self._y_prev2_um
+            w[3] = self._v_prev_volt
+            w[4] = self._v_prev2_volt
+        self._bank.write_state(w[self._plant_states:self._nz])
         horizon = self.horizon_samples
         w[self._nz:] = r_future_um[: horizon + 1]
         np.dot(self._prediction, w, out=self._errors)

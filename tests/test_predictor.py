@@ -1,0 +1,60 @@
+"""``[control] predictor``: the supervisor's prediction from the level state (default) or from
+the incremental one (cosim.loop.supervisor).  The cost recursion is held against a brute
+force in tests/test_supervisor.py; here the scenario key, the controller FMU's refusal and
+what the option does in the closed loop."""
+
+import pytest
+
+from cosim.drift import case_scores, load_suite, suite_scenario
+from cosim.errors import UserError
+from cosim.estimators.faults import FaultyEstimator, make_fault
+from cosim.interop.controller_fmu import design_from_scenario
+from cosim.loop.runner import simulate
+from cosim.loop.scenario import load_scenario, with_overrides
+from cosim.paths import SCENARIOS_DIR
+from cosim.plant.data import load_plant_set
+
+INCREMENTAL = {"control.predictor": "incremental"}
+
+
+def test_the_key_defaults_to_level_and_takes_incremental():
+    shipped = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    assert shipped.control.predictor == "level"
+    assert with_overrides(shipped, INCREMENTAL).control.predictor == "incremental"
+    with pytest.raises(UserError, match=r"control\.predictor"):
+        with_overrides(shipped, {"control.predictor": "offset-free"})
+
+
+def test_the_controller_fmu_refuses_the_incremental_predictor():
+    shipped = load_scenario(SCENARIOS_DIR / "square_me_cs.toml")
+    design_from_scenario(shipped)  # the level predictor: accepted
+    with pytest.raises(UserError, match=r"control\.predictor = 'incremental'"):
+        design_from_scenario(with_overrides(shipped, INCREMENTAL))
+
+
+def _figure(plant, reference, configuration, fault=None, control=None):
+    suite = load_suite()
+    scenario = suite_scenario(suite, plant, reference, configuration, plant_kind="lti",
+                              control=control)
+    estimator = None if fault is None else FaultyEstimator(make_fault(fault, load_plant_set().nominal))
+    result = simulate(scenario, estimator=estimator)
+    assert result.complete
+    return case_scores(result, suite.references[reference].score_from_s)["figure"]
+
+
+def test_with_a_biased_model_the_incremental_predictor_keeps_the_loop_tracking():
+    """A 30 % gain bias on poles_apart / ramp 20 um/s: the guard's model in use ends 7 % high in
+    static gain.  Predicting from the level state, the supervisor sees the output drifting up
+    towards the model's gain and settles on the smooth PI (measured RMSE 0.976 um); from the
+    incremental state it keeps tracking (measured 0.1245 um; the oracle 0.1158)."""
+    level = _figure("poles_apart", "ramp20", "me", fault="bias")
+    incremental = _figure("poles_apart", "ramp20", "me", fault="bias",
+                          control={"predictor": "incremental"})
+    assert level > 0.8 and incremental < 0.15
+
+
+def test_the_incremental_predictor_makes_cs_robust_to_a_gain_error():
+    """C.S. (predicting with G0) on the plant 50 % stronger, square: the overshoot at the scored
+    edge is 28.8 % from the level state, 5.9 % from the incremental one."""
+    assert _figure("gain_x1.5", "square", "cs") > 25.0
+    assert _figure("gain_x1.5", "square", "cs", control={"predictor": "incremental"}) < 7.0
