@@ -460,14 +460,16 @@ MODEL_COLUMNS = ("p1_rad_s", "p2_rad_s", "z_rad_s", "k",
 
 DELAYED = {"coupling": "delayed"}
 COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
+INCREMENTAL = {"control.predictor": "incremental"}
 
 
 @pytest.mark.parametrize("plant_case,ref,coupling", [
     ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
     ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED),
-    ("redraw_down30", "ramp20", COMPENSATED)],
+    ("redraw_down30", "ramp20", COMPENSATED), ("gain_x1.5", "square", INCREMENTAL),
+    ("redraw_down30", "ramp20", {**COMPENSATED, **INCREMENTAL})],
     ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated",
-         "compensated-redraw"])
+         "compensated-redraw", "incremental", "incremental-compensated-redraw"])
 def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref, coupling):
     """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
     cases where estimates are accepted (one with complex poles), under each coupling (delayed:
@@ -475,7 +477,8 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
     and the FMU's hand-on made at the last step for the sample after the run, a refusal here,
     is left out as the master leaves it out; and across a redraw): the same updates and
     refusals, the same output, the same model in use and estimates in the record as the Python
-    loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative)."""
+    loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative); with the
+    incremental predictor too."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides

@@ -1,14 +1,15 @@
 """``[control] predictor``: the supervisor's prediction from the level state (default) or from
 the incremental one (cosim.loop.supervisor).  The cost recursion is held against a brute
-force in tests/test_supervisor.py; here the scenario key, the controller FMU's refusal and
-what the option does in the closed loop."""
+force in tests/test_supervisor.py, the controller FMU's C against the Python loop in
+tests/test_fmu3.py; here the scenario key, the FMU's parameter and what the option does in the
+closed loop."""
 
 import pytest
 
 from cosim.drift import case_scores, load_suite, suite_scenario
 from cosim.errors import UserError
 from cosim.estimators.faults import FaultyEstimator, make_fault
-from cosim.interop.controller_fmu import design_from_scenario
+from cosim.interop.controller_fmu import controller_variables, design_from_scenario
 from cosim.loop.runner import simulate
 from cosim.loop.scenario import load_scenario, with_overrides
 from cosim.paths import SCENARIOS_DIR
@@ -25,11 +26,15 @@ def test_the_key_defaults_to_level_and_takes_incremental():
         with_overrides(shipped, {"control.predictor": "offset-free"})
 
 
-def test_the_controller_fmu_refuses_the_incremental_predictor():
+def test_the_controller_fmu_takes_the_predictor_as_a_parameter():
+    """The controller FMU's ``predictor`` parameter (0 level, 1 incremental) starts at the
+    scenario's; tests/test_fmu3.py runs it against the Python loop."""
     shipped = load_scenario(SCENARIOS_DIR / "square_me_cs.toml")
-    design_from_scenario(shipped)  # the level predictor: accepted
-    with pytest.raises(UserError, match=r"control\.predictor = 'incremental'"):
-        design_from_scenario(with_overrides(shipped, INCREMENTAL))
+    for scenario, code in ((shipped, "0"), (with_overrides(shipped, INCREMENTAL), "1")):
+        design = design_from_scenario(scenario)
+        assert design.predictor == scenario.control.predictor
+        variable = {v.name: v for v in controller_variables(design)}["predictor"]
+        assert variable.start == code and variable.vr == 116
 
 
 def _figure(plant, reference, configuration, fault=None, control=None):

@@ -91,6 +91,7 @@ from cosim.plant.data import PlantModel
 __all__ = [
     "CONTROLLER_NAMES", "ControllerDesign", "DECISIONS", "ESTIMATOR_CODES", "EstimatorConstants",
     "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "MODEL_IDENTIFIER", "PRECOMPENSATOR_DESIGNS",
+    "PREDICTORS",
     "PRECOMPENSATOR_MODES", "REF_KINDS",
     "build_controller_fmu", "controller_model", "controller_variables", "coupling_reproduced",
     "default_design", "default_estimator", "design_from_scenario", "guard_limits",
@@ -105,6 +106,8 @@ CONTROLLER_NAMES = CHARACTERS
 REF_KINDS = {"input": 0, "square": 1, "step": 2, "ramp": 3, "sine": 4}
 DECISIONS = {"every_sample": 0, "slot_boundary": 1}
 INTEGRATORS = {"shared": 0, "velocity": 1}
+PREDICTORS = {"level": 0, "incremental": 1}
+"""The ``predictor`` parameter, by ``[control] predictor``."""
 PRECOMPENSATOR_MODES = {"off": 0, "shared": 1, "per_controller": 2}
 """The ``precompensator`` parameter: off, or ``precompensator.bank`` of a scenario."""
 PRECOMPENSATOR_DESIGNS = {"sampled": 0, "continuous": 1}
@@ -147,6 +150,8 @@ class ControllerDesign:
         ``every_sample`` | ``slot_boundary``; ``shared`` | ``velocity``.
     switch_hysteresis : float
         Relative cost advantage needed to change controller.
+    predictor : str
+        ``level`` | ``incremental`` (``[control] predictor``, :mod:`cosim.loop.supervisor`).
     reference_kind : str
         ``input`` (the FMU input r) or one of square, step, ramp, sine.
     reference : dict
@@ -194,6 +199,7 @@ class ControllerDesign:
     decision: str = "every_sample"
     integrator: str = "shared"
     switch_hysteresis: float = 0.0
+    predictor: str = "level"
     reference_kind: str = "input"
     reference: dict = field(default_factory=dict)
     stop_time_s: float = 1.0
@@ -244,7 +250,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, a dither, the incremental predictor, a chirp or CSV reference.
+        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -263,10 +269,6 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         if spec.guard not in GUARD_CODES:
             raise UserError(f"{where}: estimation.guard = {spec.guard!r}: the controller FMU "
                             f"implements the guards {', '.join(map(repr, GUARD_CODES))}")
-    if scenario.control.predictor != "level":
-        raise UserError(f"{where}: control.predictor = {scenario.control.predictor!r}: the "
-                        "controller FMU predicts from the level state only (expected "
-                        "control.predictor = \"level\")")
     if spec.enabled and spec.dither_um > 0.0:
         raise UserError(f"{where}: estimation.dither_um = {spec.dither_um:g}: the controller FMU "
                         "adds no dither (expected estimation.dither_um = 0)")
@@ -302,7 +304,8 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         kp=base.kp, ki=base.ki, sample_time_s=scenario.sample_time_s, nominal=base.nominal,
         horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
         integrator=control.integrator, switch_hysteresis=control.switch_hysteresis,
-        reference_kind=ref.kind, reference=values, stop_time_s=scenario.duration_s,
+        predictor=control.predictor, reference_kind=ref.kind, reference=values,
+        stop_time_s=scenario.duration_s,
         estimation=bool(spec.enabled), update_period_samples=int(spec.update_period_samples),
         max_nugap=getattr(spec, "max_nugap", None),
         delay_compensation=bool(delay_compensation), **estimation_fields,
@@ -531,6 +534,10 @@ _SETTINGS = (
     ("switch_hysteresis", 25, "Real", None,
      "relative cost advantage needed to switch, 0 <= h < 1",
      lambda d: _real(d.switch_hysteresis)),
+    ("predictor", 116, "Integer", None,
+     "the prediction's plant state: 0 = level (the model from the measured y(k), y(k-1), "
+     "v(k-1)), 1 = incremental (its increments from the measured level)",
+     lambda d: str(PREDICTORS[d.predictor])),
     ("estimation", 26, "Boolean", None, "M.E.: the estimator (parameter estimator) adapts PIs and predictor",
      lambda d: _boolean(d.estimation)),
     ("update_period_samples", 27, "Integer", None,
@@ -703,6 +710,7 @@ def _config_values(design: ControllerDesign) -> dict[str, object]:
         DEFAULT_DECISION=DECISIONS[design.decision],
         DEFAULT_INTEGRATOR=INTEGRATORS[design.integrator],
         DEFAULT_HYSTERESIS=repr(float(design.switch_hysteresis)),
+        DEFAULT_PREDICTOR=PREDICTORS[design.predictor],
         DEFAULT_REF_KIND=REF_KINDS[design.reference_kind],
         DEFAULT_ESTIMATION=int(design.estimation),
         DEFAULT_DELAY_COMPENSATION=int(design.delay_compensation),

@@ -335,8 +335,7 @@ CONTROL = schema.Section("control", "One fixed PI, or the switching supervisor o
       "best cost that keeps the current controller", 0.0, low=0.0, high=0.99),
     K("predictor", "choice", "the prediction's plant state: `level` (the model from the "
       "measured y(k), y(k-1), v(k-1)) or `incremental` (its increments from the measured "
-      "level: a model off in static gain no longer predicts a drift; Python loop only, "
-      "docs/method.md §4)", "level", choices=("level", "incremental")),
+      "level: a model off in static gain no longer predicts a drift; docs/method.md §4)", "level", choices=("level", "incremental")),
 ))
 
 ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): the estimator "

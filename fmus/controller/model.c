@@ -165,7 +165,9 @@ static double sequenceCost(const ModelData *d, int32_t s, const double r_drive[]
         s /= N_CONTROLLERS;
     }
     const double a1d = d->arx[0], a2d = d->arx[1], b1d = d->arx[2], b2d = d->arx[3];
+    const int incremental = d->predictor == PREDICTOR_INCREMENTAL;
     double y = y_now, y1 = d->ctl.y_prev, v1 = d->ctl.v_prev;
+    double y2 = d->ctl.y_prev2, v2 = d->ctl.v_prev2;
     double x0, x1 = 0.0; /* controller state: [I] or [v(k-1), e(k-1)] */
     if (d->integrator == INTEGRATOR_SHARED) {
         x0 = d->ctl.integral;
@@ -188,7 +190,16 @@ static double sequenceCost(const ModelData *d, int32_t s, const double r_drive[]
                 x0 = v;
                 x1 = e;
             }
-            double y_next = -a1d * y - a2d * y1 + b1d * v + b2d * v1;
+            double y_next;
+            if (incremental) {
+                /* (1 - q^-1) times the ARX: y's and v's increments from the measured level */
+                y_next = (1.0 - a1d) * y + (a1d - a2d) * y1 + a2d * y2 + b1d * v
+                         + (b2d - b1d) * v1 - b2d * v2;
+                y2 = y1;
+                v2 = v1;
+            } else {
+                y_next = -a1d * y - a2d * y1 + b1d * v + b2d * v1;
+            }
             y1 = y;
             y = y_next;
             v1 = v;
@@ -1033,6 +1044,8 @@ static double controlSample(ModelData *d, int64_t k, double y_now, double *r0, d
     d->ctl.hold_left -= 1;
     double v = bankStep(d, d->ctl.active, drive[0] - y_now);
     *rf0 = drive[0];
+    d->ctl.y_prev2 = d->ctl.y_prev;
+    d->ctl.v_prev2 = d->ctl.v_prev;
     d->ctl.y_prev = y_now;
     d->ctl.v_prev = v;
     *r0 = r[0];
@@ -1090,6 +1103,7 @@ void setStartValues(ModelInstance *comp) {
     static const double ref[N_REF_PARAMETERS] = DEFAULT_REF;
     d->decision = DEFAULT_DECISION;
     d->integrator = DEFAULT_INTEGRATOR;
+    d->predictor = DEFAULT_PREDICTOR;
     d->hysteresis = DEFAULT_HYSTERESIS;
     d->ref_kind = DEFAULT_REF_KIND;
     memcpy(d->ref, ref, sizeof ref);
@@ -1143,6 +1157,8 @@ Status validateParameters(ModelInstance *comp) {
         return refuse(comp, "decision: expected 0 (every_sample) or 1 (slot_boundary)");
     if (d->integrator != INTEGRATOR_SHARED && d->integrator != INTEGRATOR_VELOCITY)
         return refuse(comp, "integrator: expected 0 (shared) or 1 (velocity)");
+    if (d->predictor != PREDICTOR_LEVEL && d->predictor != PREDICTOR_INCREMENTAL)
+        return refuse(comp, "predictor: expected 0 (level) or 1 (incremental)");
     if (!(d->hysteresis >= 0.0 && d->hysteresis < 1.0))
         return refuse(comp, "switch_hysteresis: expected 0 <= h < 1");
     const double *g = d->nominal;
@@ -1218,7 +1234,7 @@ Status initializeModel(ModelInstance *comp) {
     for (int l = 0; l < d->slots; l++) d->sequences *= N_CONTROLLERS;
     d->sample = 0;
     d->ctl.integral = d->ctl.bank_v_prev = d->ctl.bank_e_prev = 0.0;
-    d->ctl.y_prev = d->ctl.v_prev = 0.0;
+    d->ctl.y_prev = d->ctl.v_prev = d->ctl.y_prev2 = d->ctl.v_prev2 = 0.0;
     d->ctl.active = 0;
     d->ctl.hold_left = 0;
     d->v = 0.0;
@@ -1325,6 +1341,7 @@ static int32_t *int32Variable(ModelData *d, ValueReference vr) {
         case vr_slots: return &d->slots;
         case vr_decision: return &d->decision;
         case vr_integrator: return &d->integrator;
+        case vr_predictor: return &d->predictor;
         case vr_ref_kind: return &d->ref_kind;
         case vr_update_period: return &d->update_period;
         case vr_est_v_source: return &d->est_v_source;
