@@ -302,6 +302,7 @@ class Supervisor:
         if predictor not in PREDICTORS:
             raise ValueError(f"predictor must be level or incremental, got {predictor!r}")
         self.predictor = predictor
+        self._incremental = predictor == "incremental"
         self._plant_states = PLANT_STATES_BY_PREDICTOR[predictor]
         self.sample_time_s = float(sample_time_s)
         self.horizon_samples = int(horizon_samples)
@@ -369,8 +370,9 @@ class Supervisor:
             self._decide(r_future_um, y_um, r_score_um)
         self._hold_left -= 1
         v_volt = self._bank.step(self._active, float(r_future_um[0]) - y_um)
-        self._y_prev2_um = self._y_prev_um
-        self._v_prev2_volt = self._v_prev_volt
+        if self._incremental:
+            self._y_prev2_um = self._y_prev_um
+            self._v_prev2_volt = self._v_prev_volt
         self._y_prev_um = y_um
         self._v_prev_volt = v_volt
         return v_volt
@@ -405,8 +407,7 @@ class Supervisor:
     def _rebuild(self, model: PlantModel) -> None:
         kp, ki = self._bank.gains
         ac, bc, cc, dc = pi_state_space(kp, ki, self.sample_time_s, self.integrator)
-        matrices = (closed_loop_matrices if self.predictor == "level"
-                    else closed_loop_matrices_incremental)
+        matrices = closed_loop_matrices_incremental if self._incremental else closed_loop_matrices
         f, g = matrices(discrete_arx(model, self.sample_time_s), ac, bc, cc, dc)
         errors = prediction_matrix(f, g, self.slot_lengths)
         self._prediction = np.ascontiguousarray(errors.reshape(-1, errors.shape[2]))
@@ -416,12 +417,12 @@ class Supervisor:
         w = self._w
         w[0] = y_um
         w[1] = self._y_prev_um
-        if self._plant_states == PLANT_STATES:
-            w[2] = self._v_prev_volt
-        else:
+        if self._incremental:
             w[2] = self._y_prev2_um
             w[3] = self._v_prev_volt
             w[4] = self._v_prev2_volt
+        else:
+            w[2] = self._v_prev_volt
         self._bank.write_state(w[self._plant_states:self._nz])
         horizon = self.horizon_samples
         w[self._nz:] = r_future_um[: horizon + 1]
