@@ -111,16 +111,17 @@ def _failure(row: dict) -> str:
 
 def true_loop_summary(loops: list[dict], weakest: dict | None) -> dict:
     """What the updates left the true stage with (:func:`cosim.drift.true_loop_margins`), over
-    the runs with an update: the runs where an adapted loop on the true plant was unstable, the
-    runs where the adapted bank's b on it fell short, by more than the tolerance, of the smaller
-    of the published bank's (C.S.) and the exact model's adapted bank's, the largest shortfall
-    and where, the smallest b and where, and the largest pole radius."""
+    the runs with an update (counted): the runs where an adapted loop on the true plant was
+    unstable, the runs where the adapted bank's b on it fell short, by more than the tolerance,
+    of the smaller of the published bank's (C.S.) and the exact model's adapted bank's, the
+    largest shortfall and where, the smallest b and where, and the largest pole radius."""
     if weakest is None:
-        return {"loops_unstable": 0, "loops_short": 0, "weakest_b": None, "weakest_b_case": None,
-                "largest_shortfall": None, "largest_shortfall_case": None,
-                "largest_radius": None}
+        return {"loops": 0, "loops_unstable": 0, "loops_short": 0, "weakest_b": None,
+                "weakest_b_case": None, "largest_shortfall": None,
+                "largest_shortfall_case": None, "largest_radius": None}
     short = max(loops, key=lambda r: r["true_loop"]["worst_shortfall"])
-    return {"loops_unstable": sum(1 for r in loops if r["true_loop"]["worst_b"] <= 0.0
+    return {"loops": len(loops),
+            "loops_unstable": sum(1 for r in loops if r["true_loop"]["worst_b"] <= 0.0
                                   or r["true_loop"]["worst_radius"] >= 1.0),
             "loops_short": sum(1 for r in loops
                                if r["true_loop"]["worst_shortfall"] > TOLERANCE),
@@ -174,11 +175,13 @@ def print_summary(table: list[dict]) -> None:
               f"{row['worse_tracking']:>8} {100 * row['worst_vs_worse']:>+8.1f}% "
               f"{row['worst_vs_worse_case']:<22}")
     print("\nwhat the updates left the true stage with: the bank adapted to the model in use, on "
-          "the true plant at each update (b: smallest generalized stability margin of the "
+          "the true plant at each update's sample, each PI on the plant frozen there (updated: "
+          "runs with an update; b: smallest generalized stability margin of the "
           "bank, continuous time; short: b below the smaller of the published bank's (C.S.) "
           f"and the exact model's bank's b on that plant by > {TOLERANCE:g}; radius: largest "
           "closed-loop pole magnitude at T)")
-    header = (f"{'estimator':<12} {'unstable':>9} {'short':>6} {'largest shortfall':>18} "
+    header = (f"{'estimator':<12} {'updated':>8} {'unstable':>9} {'short':>6} "
+              f"{'largest shortfall':>18} "
               f"{'where':<24} {'smallest b':>11} {'where':<24} {'largest radius':>15}")
     print(header)
     print("-" * len(header))
@@ -186,7 +189,8 @@ def print_summary(table: list[dict]) -> None:
         if row["weakest_b"] is None:
             print(f"{row['estimator']:<12} (no update)")
             continue
-        print(f"{row['estimator']:<12} {row['loops_unstable']:>9} {row['loops_short']:>6} "
+        print(f"{row['estimator']:<12} {row['loops']:>8} {row['loops_unstable']:>9} "
+              f"{row['loops_short']:>6} "
               f"{row['largest_shortfall']:>+18.4f} {row['largest_shortfall_case']:<24} "
               f"{row['weakest_b']:>11.4f} {row['weakest_b_case']:<24} "
               f"{row['largest_radius']:>15.4f}")

@@ -253,7 +253,6 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
     return {"worst": worst, "worst_t_s": worst_t, "updates": measured, **by_kind}
 
 
-
 def true_loop_margins(scenario, result) -> dict | None:
     """What each model update of ``result`` left the true stage with: the bank adapted to the
     model in use (as the controllers adapt it, :func:`cosim.design.adaptation.adapt_pi` from
@@ -320,6 +319,7 @@ def true_loop_margins(scenario, result) -> dict | None:
             "worst_shortfall": worst_short[0], "worst_shortfall_t_s": worst_short[1],
             "published_b": worst_short[2], "exact_b": worst_short[3],
             "worst_radius": radius_max, "updates": measured}
+
 
 # --------------------------------------------------------------------------------------------
 # Running

@@ -16,8 +16,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from cosim.design.gap import nugap
 from cosim.design.adaptation import adapt_pi
+from cosim.design.gap import nugap
 from cosim.drift import (case_verdict, load_suite, suite_scenario, true_loop_margins, true_model_at,
                          update_margins)
 from cosim.errors import UserError
@@ -403,7 +403,6 @@ def test_the_run_keeps_the_models_in_use_complex_poles_too():
     assert update_margins(scenario, result)["updates"] == len(models) - 1
 
 
-
 def test_true_loop_margins_close_the_adapted_bank_on_the_true_plant():
     """``true_loop_margins`` closes the bank adapted to each model in use on the true plant at
     the update.  The oracle's run on gain x1.5 / sine 2 Hz: every adapted loop stable.  One
@@ -434,6 +433,7 @@ def test_true_loop_margins_close_the_adapted_bank_on_the_true_plant():
     assert wrong["worst_shortfall"] == pytest.approx(min(exact_b, published_b)
                                                      - wrong["worst_b"], rel=1e-6)
     assert true_loop_margins(scenario, replace(result, models_in_use=((0, G0),))) is None
+
 
 def worst_update(scenario, result):
     """Largest ``nugap(after, truth) - max(b_min, nugap(before, truth))`` over the updates."""

@@ -467,9 +467,11 @@ INCREMENTAL = {"control.predictor": "incremental"}
     ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
     ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED),
     ("redraw_down30", "ramp20", COMPENSATED), ("gain_x1.5", "square", INCREMENTAL),
-    ("redraw_down30", "ramp20", {**COMPENSATED, **INCREMENTAL})],
+    ("redraw_down30", "ramp20", {**COMPENSATED, **INCREMENTAL}),
+    ("poles_complex", "square", {**INCREMENTAL, "control.integrator": "velocity"})],
     ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated",
-         "compensated-redraw", "incremental", "incremental-compensated-redraw"])
+         "compensated-redraw", "incremental", "incremental-compensated-redraw",
+         "incremental-velocity"])
 def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref, coupling):
     """M.E. + C.S. with the estimator, guard and adaptation inside the controller FMU, on drift
     cases where estimates are accepted (one with complex poles), under each coupling (delayed:
@@ -478,7 +480,8 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
     is left out as the master leaves it out; and across a redraw): the same updates and
     refusals, the same output, the same model in use and estimates in the record as the Python
     loop (measured: y within 3.6e-8 um, model columns within 2.6e-5 relative); with the
-    incremental predictor too."""
+    incremental predictor too (across the redraw under the compensation: y within 2.2e-7 um,
+    model columns within 6.5e-5 relative)."""
     from cosim.drift import load_suite, suite_scenario
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import with_overrides
@@ -649,6 +652,35 @@ def test_the_controller_fmu_steps_through_raw_calls_and_says_what_it_refused(fmi
         controller.close()
     with pytest.raises(ValueError, match="after close"):
         controller.command(np.zeros(1), 0.0)
+
+
+def test_the_controller_fmu_refuses_an_unknown_predictor_and_says_so(tmp_path):
+    """``predictor`` takes 0 (level) or 1 (incremental): 2 is refused when initialisation
+    ends, with a log message naming the parameter; then 1 is taken."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi1 import FMICallException
+    from fmpy.fmi3 import FMU3Slave
+
+    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+
+    fmu = build_controller_fmu(tmp_path, fmi_version=3)
+    md = read_model_description(str(fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}["predictor"]
+    messages = []
+    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp_path / "x")),
+                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
+    slave.instantiate(logMessage=lambda env, status, category, message:
+                      messages.append(message.decode("utf-8", "replace")))
+    slave.enterInitializationMode(startTime=0.0)
+    slave.setInt32([vr], [2])
+    with pytest.raises(FMICallException):
+        slave.exitInitializationMode()
+    assert any("predictor: expected 0 (level) or 1 (incremental)" in m for m in messages)
+    slave.setInt32([vr], [1])
+    slave.exitInitializationMode()
+    assert slave.getInt32([vr]) == [1]
+    slave.terminate()
+    slave.freeInstance()
 
 
 def test_controller_fmu_as_fmi3_validates_and_has_boolean_switches(tmp_path):

@@ -11,7 +11,7 @@ from cosim.errors import UserError
 from cosim.estimators.faults import FaultyEstimator, make_fault
 from cosim.interop.controller_fmu import controller_variables, design_from_scenario
 from cosim.loop.runner import simulate
-from cosim.loop.scenario import load_scenario, with_overrides
+from cosim.loop.scenario import load_scenario, parse_scenario, scenario_to_dict, with_overrides
 from cosim.paths import SCENARIOS_DIR
 from cosim.plant.data import load_plant_set
 
@@ -24,6 +24,16 @@ def test_the_key_defaults_to_level_and_takes_incremental():
     assert with_overrides(shipped, INCREMENTAL).control.predictor == "incremental"
     with pytest.raises(UserError, match=r"control\.predictor"):
         with_overrides(shipped, {"control.predictor": "offset-free"})
+
+
+def test_the_level_default_is_left_out_of_the_written_scenario():
+    """metrics.json's scenario and the sweep's case hashes stay as they were before the key
+    existed: ``predictor`` is written only when incremental, and reads back."""
+    shipped = load_scenario(SCENARIOS_DIR / "ramp20_cs.toml")
+    assert "predictor" not in scenario_to_dict(shipped)["control"]
+    doc = scenario_to_dict(with_overrides(shipped, INCREMENTAL))
+    assert doc["control"]["predictor"] == "incremental"
+    assert parse_scenario(doc, "round trip").control.predictor == "incremental"
 
 
 def test_the_controller_fmu_takes_the_predictor_as_a_parameter():
@@ -41,7 +51,8 @@ def _figure(plant, reference, configuration, fault=None, control=None):
     suite = load_suite()
     scenario = suite_scenario(suite, plant, reference, configuration, plant_kind="lti",
                               control=control)
-    estimator = None if fault is None else FaultyEstimator(make_fault(fault, load_plant_set().nominal))
+    nominal = load_plant_set().nominal
+    estimator = None if fault is None else FaultyEstimator(make_fault(fault, nominal))
     result = simulate(scenario, estimator=estimator)
     assert result.complete
     return case_scores(result, suite.references[reference].score_from_s)["figure"]

@@ -75,17 +75,21 @@ def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, l
     return np.array(costs)
 
 
-def brute_force_costs_incremental(model, y_hist, v_hist, bank_state, r_future, lengths):
-    """:func:`brute_force_costs` (shared integrator) for the incremental predictor, sample by
-    sample: ``y(k+1) = y(k) - a1d (y(k) - y(k-1)) - a2d (y(k-1) - y(k-2)) + b1d (v(k) -
-    v(k-1)) + b2d (v(k-1) - v(k-2))`` from the measured y(k), y(k-1), y(k-2), v(k-1), v(k-2)."""
+def brute_force_costs_incremental(model, integrator, y_hist, v_hist, bank_state, r_future,
+                                  lengths):
+    """:func:`brute_force_costs` for the incremental predictor, sample by sample: ``y(k+1) =
+    y(k) - a1d (y(k) - y(k-1)) - a2d (y(k-1) - y(k-2)) + b1d (v(k) - v(k-1)) + b2d (v(k-1) -
+    v(k-2))`` from the measured y(k), y(k-1), y(k-2), v(k-1), v(k-2)."""
     a1d, a2d, b1d, b2d = discrete_arx(model, T)
     horizon = sum(lengths)
     costs = []
     for seq in itertools.product(range(3), repeat=len(lengths)):
         per_sample = np.repeat(seq, lengths)
-        bank = PIBank(KP, KI, T, "shared")
-        bank._integral_volt = bank_state[0]
+        bank = PIBank(KP, KI, T, integrator)
+        if integrator == "shared":
+            bank._integral_volt = bank_state[0]
+        else:
+            bank._v_prev_volt, bank._e_prev_um = bank_state
         y0, y1, y2 = y_hist
         v1, v2 = v_hist
         total = 0.0
@@ -98,7 +102,8 @@ def brute_force_costs_incremental(model, y_hist, v_hist, bank_state, r_future, l
     return np.array(costs)
 
 
-def test_incremental_predictor_costs_equal_brute_force_and_ignore_a_static_gain_error():
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_incremental_predictor_costs_equal_brute_force_and_ignore_a_static_gain_error(integrator):
     """``predictor = "incremental"``: every sequence's cost equals the sample-by-sample
     recursion of the incremental model on a closed loop driven by a ramp through a plant 30 %
     stronger than the model.  And what it is for: once the loop tracks the ramp, the level
@@ -107,9 +112,9 @@ def test_incremental_predictor_costs_equal_brute_force_and_ignore_a_static_gain_
     within 0.05 um of the true plant's own prediction; the level one's over 1 um off)."""
     nominal = load_plant_set().nominal
     truth = PlantModel("stronger", nominal.b1 * 1.3, nominal.b0 * 1.3, nominal.a1, nominal.a0)
-    sup = Supervisor(KP, KI, T, nominal, predictor="incremental")
-    level = Supervisor(KP, KI, T, nominal)
-    exact = Supervisor(KP, KI, T, truth, predictor="incremental")
+    sup = Supervisor(KP, KI, T, nominal, predictor="incremental", integrator=integrator)
+    level = Supervisor(KP, KI, T, nominal, integrator=integrator)
+    exact = Supervisor(KP, KI, T, truth, predictor="incremental", integrator=integrator)
     assert sup.predictor == "incremental" and level.predictor == "level"
     r = 20.0 * np.arange(1400) * T  # 20 um/s
     a1d, a2d, b1d, b2d = discrete_arx(truth, T)
@@ -120,8 +125,8 @@ def test_incremental_predictor_costs_equal_brute_force_and_ignore_a_static_gain_
         saved = [s.control_state() for s in (level, exact)]
         v = sup.command(r[k:k + 21], y[0])
         if k % 97 == 0 or k == 1299:
-            expected = brute_force_costs_incremental(nominal, tuple(y), tuple(v_hist), state,
-                                                     r[k:k + 21], (7, 7, 6))
+            expected = brute_force_costs_incremental(nominal, integrator, tuple(y),
+                                                     tuple(v_hist), state, r[k:k + 21], (7, 7, 6))
             np.testing.assert_allclose(sup.costs_um, expected, rtol=1e-7, atol=1e-9)
         for other, before in zip((level, exact), saved):  # the same measurements, decided on
             other.restore_control_state(before)

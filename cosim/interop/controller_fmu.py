@@ -2,9 +2,10 @@
 
 ``cosim export controller-fmu [--out DIR] [--scenario PATH] [--fmi-version 2|3]
 [--delay-compensation]`` renders ``fmus/controller`` with the design data (the published PI bank,
-T, HP, SP; with ``--scenario`` also the scenario's decision mode, integrator form, hysteresis
-and reference as start values) through the one FMU builder :func:`cosim.fmu.build.build_fmu`
-(:func:`controller_model` is this model's :class:`cosim.fmu.build.FmuModel`): FMI 2.0 or 3.0
+T, HP, SP; with ``--scenario`` also the scenario's decision mode, integrator form, hysteresis,
+predictor and reference as start values) through the one FMU builder
+:func:`cosim.fmu.build.build_fmu` (:func:`controller_model` is this model's
+:class:`cosim.fmu.build.FmuModel`): FMI 2.0 or 3.0
 co-simulation, model identifier ``pzt_controller``, sources included, validated by fmpy.
 
 The FMU is the supervisor of :mod:`cosim.loop.supervisor` in plain C: the same ZOH prediction
@@ -91,8 +92,7 @@ from cosim.plant.data import PlantModel
 __all__ = [
     "CONTROLLER_NAMES", "ControllerDesign", "DECISIONS", "ESTIMATOR_CODES", "EstimatorConstants",
     "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "MODEL_IDENTIFIER", "PRECOMPENSATOR_DESIGNS",
-    "PREDICTORS",
-    "PRECOMPENSATOR_MODES", "REF_KINDS",
+    "PRECOMPENSATOR_MODES", "PREDICTORS", "REF_KINDS",
     "build_controller_fmu", "controller_model", "controller_variables", "coupling_reproduced",
     "default_design", "default_estimator", "design_from_scenario", "guard_limits",
     "kalman_tuning", "parameter_values",

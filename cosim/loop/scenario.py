@@ -335,7 +335,8 @@ CONTROL = schema.Section("control", "One fixed PI, or the switching supervisor o
       "best cost that keeps the current controller", 0.0, low=0.0, high=0.99),
     K("predictor", "choice", "the prediction's plant state: `level` (the model from the "
       "measured y(k), y(k-1), v(k-1)) or `incremental` (its increments from the measured "
-      "level: a model off in static gain no longer predicts a drift; docs/method.md §4)", "level", choices=("level", "incremental")),
+      "level: a model off in static gain no longer predicts a drift; docs/method.md §4)",
+      "level", choices=("level", "incremental")),
 ))
 
 ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): the estimator "
@@ -731,7 +732,7 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "divergence_limit_um": scenario.divergence_limit_um,
         "reference": _reference_dict(scenario.reference),
         "plant": _section_dict(scenario.plant),
-        "control": _section_dict(scenario.control),
+        "control": _control_dict(scenario.control),
         "estimation": _section_dict(scenario.estimation),
         "precompensator": _section_dict(scenario.precompensator),
         "metrics": _section_dict(scenario.metrics),
@@ -739,6 +740,15 @@ def scenario_to_dict(scenario: Scenario) -> dict:
     }
     if scenario.delay_compensation:  # written only when on: older outputs stay byte-identical
         doc["delay_compensation"] = True
+    return doc
+
+
+def _control_dict(control: ControlSpec) -> dict:
+    """``[control]`` as written: ``predictor`` only when not the default level form, so that
+    older outputs (metrics.json's scenario, sweep case hashes) stay byte-identical."""
+    doc = _section_dict(control)
+    if doc["predictor"] == "level":
+        del doc["predictor"]
     return doc
 
 

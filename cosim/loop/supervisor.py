@@ -53,9 +53,9 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "PLANT_STATES", "PLANT_STATES_BY_PREDICTOR", "PREDICTORS", "Supervisor", "TIE_ABS_UM2",
-    "TIE_REL", "candidate_sequences", "closed_loop_matrices_incremental", "incremental_plant",
-    "closed_loop_matrices", "closed_loop_matrices_reference", "discrete_arx",
-    "prediction_matrix", "slot_lengths",
+    "TIE_REL", "candidate_sequences", "closed_loop_matrices", "closed_loop_matrices_incremental",
+    "closed_loop_matrices_reference", "discrete_arx", "incremental_plant", "prediction_matrix",
+    "slot_lengths",
 ]
 
 PLANT_STATES = 3  # [y(k), y(k-1), v(k-1)]
@@ -380,7 +380,8 @@ class Supervisor:
     def control_state(self) -> tuple:
         """What :meth:`command` advances: the bank's state, the predictor's y(k-1), v(k-1), the
         active controller, the samples it is still held and y(k-2), v(k-2) (for
-        :meth:`restore_control_state`)."""
+        :meth:`restore_control_state`; the last two kept by the incremental predictor only,
+        0 with the level one)."""
         return (self._bank.control_state(), self._y_prev_um, self._v_prev_volt, self._active,
                 self._hold_left, self._y_prev2_um, self._v_prev2_volt)
 

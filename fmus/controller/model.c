@@ -11,7 +11,9 @@
  *
  * Prediction (as in cosim.supervisor): the plant model is the ZOH difference equation
  * y(k+1) = -a1d y(k) - a2d y(k-1) + b1d v(k) + b2d v(k-1) started from the measured
- * [y(k), y(k-1), v(k-1)], the controller from the bank's own state; every one of the M^SP
+ * [y(k), y(k-1), v(k-1)] (predictor = 0, level), or its incremental form, (1 - q^-1) times both
+ * sides, from [y(k), y(k-1), y(k-2), v(k-1), v(k-2)] (predictor = 1); the controller from the
+ * bank's own state; every one of the M^SP
  * sequences (lexicographic, slot 0 most significant) is simulated over HP samples and costs the
  * sum of (r(k+j) - y(k+j))^2, j = 1..HP.  The least cost wins, the lowest index on a tie, and a
  * change of controller needs the best cost to beat the best one that keeps the active controller
