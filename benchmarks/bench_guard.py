@@ -157,6 +157,11 @@ def summary(rows: list[dict]) -> list[dict]:
     return out
 
 
+def print_header(header: str) -> None:
+    print(header)
+    print("-" * len(header))
+
+
 def print_summary(table: list[dict]) -> None:
     print("the guard's promise over the drift suite (LTI plant): largest nu-gap excess of an "
           f"update over max(b_min, before); held = excess <= {TOLERANCE:g}; tracking: runs more "
@@ -164,8 +169,7 @@ def print_summary(table: list[dict]) -> None:
     header = (f"{'estimator':<12} {'held':>9} {'largest excess':>15} {'where':<26} "
               f"{'updates':>8} {'made wrong':>10} {'its largest':>11} "
               f"{'> +10 %':>8} {'worst':>9} {'where':<22}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for row in table:
         held = f"{row['held']}/{row['runs']}"
         where = f"{row['worst_case']}" + (f" s{row['worst_seed']}" if row["estimator"] in
@@ -183,8 +187,7 @@ def print_summary(table: list[dict]) -> None:
     header = (f"{'estimator':<12} {'updated':>8} {'unstable':>9} {'short':>6} "
               f"{'largest shortfall':>18} "
               f"{'where':<24} {'smallest b':>11} {'where':<24} {'largest radius':>15}")
-    print(header)
-    print("-" * len(header))
+    print_header(header)
     for row in table:
         if row["weakest_b"] is None:
             print(f"{row['estimator']:<12} (no update)")

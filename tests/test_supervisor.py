@@ -49,6 +49,16 @@ def test_discrete_arx_matches_scipy_zoh_for_every_kind_of_pole(b1, b0, a1, a0):
     np.testing.assert_allclose(arx[2:], num[0][1:], rtol=1e-11, atol=0)
 
 
+def _bank_in_state(integrator, bank_state):
+    """The published bank with its state set: [I] (shared) or [v(k-1), e(k-1)] (velocity)."""
+    bank = PIBank(KP, KI, T, integrator)
+    if integrator == "shared":
+        bank._integral_volt = bank_state[0]
+    else:
+        bank._v_prev_volt, bank._e_prev_um = bank_state
+    return bank
+
+
 def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths,
                       r_score=None):
     """Simulate every sequence sample by sample (independent of the matrix form), driven by
@@ -59,11 +69,7 @@ def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, l
     costs = []
     for seq in itertools.product(range(3), repeat=len(lengths)):
         per_sample = np.repeat(seq, lengths)
-        bank = PIBank(KP, KI, T, integrator)
-        if integrator == "shared":
-            bank._integral_volt = bank_state[0]
-        else:
-            bank._v_prev_volt, bank._e_prev_um = bank_state
+        bank = _bank_in_state(integrator, bank_state)
         y, y_prev, v_last = y_hist[0], y_hist[1], v_prev
         total = 0.0
         for j in range(horizon):
@@ -85,11 +91,7 @@ def brute_force_costs_incremental(model, integrator, y_hist, v_hist, bank_state,
     costs = []
     for seq in itertools.product(range(3), repeat=len(lengths)):
         per_sample = np.repeat(seq, lengths)
-        bank = PIBank(KP, KI, T, integrator)
-        if integrator == "shared":
-            bank._integral_volt = bank_state[0]
-        else:
-            bank._v_prev_volt, bank._e_prev_um = bank_state
+        bank = _bank_in_state(integrator, bank_state)
         y0, y1, y2 = y_hist
         v1, v2 = v_hist
         total = 0.0
