@@ -59,26 +59,37 @@ def _bank_in_state(integrator, bank_state):
     return bank
 
 
+def _sequence_costs(integrator, bank_state, r_future, r_score, lengths, start, advance):
+    """Every sequence simulated sample by sample: the bank from ``bank_state``, the plant
+    from ``start`` (its first entry y(k)) advanced by ``advance(state, v)``; RMSE against
+    ``r_score``."""
+    horizon = sum(lengths)
+    costs = []
+    for seq in itertools.product(range(3), repeat=len(lengths)):
+        per_sample = np.repeat(seq, lengths)
+        bank = _bank_in_state(integrator, bank_state)
+        state = start
+        total = 0.0
+        for j in range(horizon):
+            v = bank.step(int(per_sample[j]), r_future[j] - state[0])
+            state = advance(state, v)
+            total += (r_score[j + 1] - state[0]) ** 2
+        costs.append(math.sqrt(total / horizon))
+    return np.array(costs)
+
+
 def brute_force_costs(model, integrator, y_hist, v_prev, bank_state, r_future, lengths,
                       r_score=None):
     """Simulate every sequence sample by sample (independent of the matrix form), driven by
     ``r_future`` and scored against ``r_score`` (default the same)."""
     r_score = r_future if r_score is None else r_score
     a1d, a2d, b1d, b2d = discrete_arx(model, T)
-    horizon = sum(lengths)
-    costs = []
-    for seq in itertools.product(range(3), repeat=len(lengths)):
-        per_sample = np.repeat(seq, lengths)
-        bank = _bank_in_state(integrator, bank_state)
-        y, y_prev, v_last = y_hist[0], y_hist[1], v_prev
-        total = 0.0
-        for j in range(horizon):
-            v = bank.step(int(per_sample[j]), r_future[j] - y)
-            y_next = -a1d * y - a2d * y_prev + b1d * v + b2d * v_last
-            y_prev, y, v_last = y, y_next, v
-            total += (r_score[j + 1] - y) ** 2
-        costs.append(math.sqrt(total / horizon))
-    return np.array(costs)
+
+    def advance(state, v):  # [y(k), y(k-1), v(k-1)]
+        y, y_prev, v_last = state
+        return (-a1d * y - a2d * y_prev + b1d * v + b2d * v_last, y, v)
+    return _sequence_costs(integrator, bank_state, r_future, r_score, lengths,
+                           (y_hist[0], y_hist[1], v_prev), advance)
 
 
 def brute_force_costs_incremental(model, integrator, y_hist, v_hist, bank_state, r_future,
@@ -87,21 +98,13 @@ def brute_force_costs_incremental(model, integrator, y_hist, v_hist, bank_state,
     y(k) - a1d (y(k) - y(k-1)) - a2d (y(k-1) - y(k-2)) + b1d (v(k) - v(k-1)) + b2d (v(k-1) -
     v(k-2))`` from the measured y(k), y(k-1), y(k-2), v(k-1), v(k-2)."""
     a1d, a2d, b1d, b2d = discrete_arx(model, T)
-    horizon = sum(lengths)
-    costs = []
-    for seq in itertools.product(range(3), repeat=len(lengths)):
-        per_sample = np.repeat(seq, lengths)
-        bank = _bank_in_state(integrator, bank_state)
-        y0, y1, y2 = y_hist
-        v1, v2 = v_hist
-        total = 0.0
-        for j in range(horizon):
-            v = bank.step(int(per_sample[j]), r_future[j] - y0)
-            y_next = y0 - a1d * (y0 - y1) - a2d * (y1 - y2) + b1d * (v - v1) + b2d * (v1 - v2)
-            y0, y1, y2, v1, v2 = y_next, y0, y1, v, v1
-            total += (r_future[j + 1] - y0) ** 2
-        costs.append(math.sqrt(total / horizon))
-    return np.array(costs)
+
+    def advance(state, v):  # [y(k), y(k-1), y(k-2), v(k-1), v(k-2)]
+        y0, y1, y2, v1, v2 = state
+        y_next = y0 - a1d * (y0 - y1) - a2d * (y1 - y2) + b1d * (v - v1) + b2d * (v1 - v2)
+        return (y_next, y0, y1, v, v1)
+    return _sequence_costs(integrator, bank_state, r_future, r_future, lengths,
+                           (*y_hist, *v_hist), advance)
 
 
 @pytest.mark.parametrize("integrator", ["shared", "velocity"])
