@@ -276,20 +276,21 @@ def true_loop_margins(scenario, result) -> dict | None:
     from cosim.design.adaptation import adapt_pi
     from cosim.design.inputs import load_design_inputs
     from cosim.estimators.guard import bank_pole_radius, pi_stability_margin
+    from cosim.loop.controllers import adapt_bank
     from cosim.loop.runner import plant_config
     from cosim.plant.data import load_plant_set
 
     plants = load_plant_set()
     config = plant_config(scenario, plants.identified)
-    published = list(zip(*load_design_inputs().published_bank()))
+    published = load_design_inputs().published_bank()
     ts = result.timeseries
     steps = ts["t_s"].shape[0]
 
-    def adapted(model):
-        return [adapt_pi(p, q, plants.nominal, model) for p, q in published]
+    def adapted(model):  # (kp, ki), as the controllers adapt the bank
+        return adapt_bank(*published, plants.nominal, model, adapt_pi)
 
     def bank_b(truth, bank):
-        return min(pi_stability_margin(truth, p, q) for p, q in bank)
+        return min(pi_stability_margin(truth, p, q) for p, q in zip(*bank))
 
     references: dict[tuple, tuple[float, float]] = {}  # per true plant: (published b, exact b)
     worst_b = worst_short = None
@@ -303,9 +304,7 @@ def true_loop_margins(scenario, result) -> dict | None:
             references[key] = (bank_b(truth, published), bank_b(truth, adapted(truth)))
         bank = adapted(model)
         b = bank_b(truth, bank)
-        radius_max = max(radius_max, bank_pole_radius(truth, [g[0] for g in bank],
-                                                      [g[1] for g in bank],
-                                                      scenario.sample_time_s))
+        radius_max = max(radius_max, bank_pole_radius(truth, *bank, scenario.sample_time_s))
         measured += 1
         t_s = float(ts["t_s"][i])
         if worst_b is None or b < worst_b[0]:

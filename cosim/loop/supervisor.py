@@ -60,7 +60,7 @@ __all__ = [
 
 PLANT_STATES = 3  # [y(k), y(k-1), v(k-1)]
 PREDICTORS = ("level", "incremental")
-PLANT_STATES_BY_PREDICTOR = {"level": 3, "incremental": 5}
+PLANT_STATES_BY_PREDICTOR = {"level": PLANT_STATES, "incremental": 5}
 """Plant states of each predictor: level [y(k), y(k-1), v(k-1)]; incremental [y(k), y(k-1),
 y(k-2), v(k-1), v(k-2)]."""
 TIE_REL = 1e-9
