@@ -18,9 +18,14 @@ the README together.
 
 from __future__ import annotations
 
+import re
+from pathlib import Path
+
 import pytest
 
 from cosim.paths import SCENARIOS_DIR
+
+STUDY_DOC = Path(__file__).resolve().parent.parent / "docs" / "study.md"
 
 TIME_TOL_S = 1e-5
 OVERSHOOT_TOL_PCT = 0.005
@@ -135,3 +140,72 @@ def test_the_fixed_pi_square_runs_give_the_readme_figures(name):
                                                      abs=0.05 if overshoot_pct > 10 else 0.005)
     assert metrics["rmse_um"] == pytest.approx(rmse_um, abs=5e-4)
     assert metrics["switch_count"] == 0 and metrics["model_updates"] == 0
+
+
+#: docs/study.md's table of ``cosim report`` figures: its input labels and, for each figure
+#: label, the metrics keys of its cell ("a / b" holds two).
+DOC_INPUTS = {"square": "square", "ramp 20 µm/s": "ramp20", "ramp 50 µm/s": "ramp50",
+              "sine 2 Hz": "sine2", "sine 5 Hz": "sine5"}
+DOC_FIGURES = {
+    "rise time (s)": ("rise_time_s",),
+    "settling time from the edge / from t = 0 (s)": ("settling_time_s",
+                                                     "settling_time_from_zero_s"),
+    "overshoot (%)": ("overshoot_pct",),
+    "max abs error / RMSE (µm)": ("max_abs_error_um", "rmse_um"),
+    "RMSE t ≥ 1 s / without the 50 ms after redraws (µm)": ("rmse_steady_um",
+                                                            "rmse_steady_no_redraw_um"),
+    "max abs error t ≥ 1 s / without redraws (µm)": ("max_abs_error_steady_um",
+                                                     "max_abs_error_steady_no_redraw_um"),
+    "RMSE t ≥ 1 s / without redraws (µm)": ("rmse_steady_um", "rmse_steady_no_redraw_um"),
+    "phase lag, fundamental / peak delay (°)": ("phase_lag_fundamental_deg",
+                                                "phase_lag_peak_delay_deg"),
+    "max abs error / RMSE, t ≥ 1 s (µm)": ("max_abs_error_steady_um", "rmse_steady_um"),
+}
+DOC_CONFIGURATIONS = ("cs", "me_cs", "me_cs_cpre")
+
+
+def study_doc_cells() -> list[tuple[str, str, str, str]]:
+    """(input, figure label, configuration, cell text) of every figure cell of docs/study.md's
+    table of ``cosim report`` figures (the one headed "| input | figure | C.S. |")."""
+    lines = STUDY_DOC.read_text(encoding="utf-8").splitlines()
+    start = lines.index("| input | figure | C.S. | M.E. + C.S. | M.E. + C.S. + Cpre | study |")
+    cells = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        label, figure, *values = (part.strip() for part in line.strip("|").split("|"))
+        for configuration, text in zip(DOC_CONFIGURATIONS, values):
+            if text:
+                cells.append((DOC_INPUTS[label], figure, configuration, text))
+    return cells
+
+
+def _doc_number_matches(value: float, text: str) -> bool:
+    """``text`` is ``value`` rounded to the decimals it shows (a minus sign may be U+2212)."""
+    decimals = len(text.split(".")[1]) if "." in text else 0
+    return abs(value - float(text.replace("\u2212", "-"))) <= 0.5 * 10 ** -decimals + 1e-12
+
+
+def test_the_study_doc_table_names_known_rows_only():
+    cells = study_doc_cells()
+    assert len(cells) >= 30
+    assert all(figure in DOC_FIGURES for _, figure, _, _ in cells)
+    assert all(re.fullmatch(r"[\u2212-]?[0-9.]+( / [\u2212-]?[0-9.]+)?", text)
+               for *_, text in cells)
+
+
+@pytest.mark.slow
+def test_the_study_doc_table_is_what_cosim_report_gives(study_table):
+    """Every figure cell of docs/study.md's report table, held to a full run at the precision
+    the table shows: the table moves with the code or this fails."""
+    wrong = []
+    for input_name, figure, configuration, text in study_doc_cells():
+        metrics = study_table[input_name][configuration]
+        keys = DOC_FIGURES[figure]
+        parts = text.split(" / ")
+        assert len(parts) == len(keys), (input_name, figure, text)
+        for key, part in zip(keys, parts):
+            if not _doc_number_matches(metrics[key], part):
+                wrong.append(f"{input_name} / {figure} / {configuration}: the doc says {part}, "
+                             f"the run gives {key} = {metrics[key]:.6g}")
+    assert not wrong, "\n".join(wrong)
