@@ -11,7 +11,8 @@ and the oracle, each figure measured here (no timing: this is about tracking).
    at every change, no guard in between (for the hysteresis plant also its effective linear
    part, ``(1 - alpha)`` times the linear plant: Bouc-Wen's incremental gain away from the
    saturation of h), and M.E.'s own estimates with no guard, to tell a miss the estimator
-   could close from one no correct model closes;
+   could close from one no correct model closes; and the exact model with its b1 alone 1 %
+   off either way, to show how finely the case's figure resolves a model error;
    and where the M.E. run loses: just before the scored span and 0.2 s into it, the estimator's
    latest estimate and the guard's model in use against the true linear plant, coefficient by
    coefficient, and how many times better the estimate explains the guard's window (an
@@ -21,7 +22,10 @@ and the oracle, each figure measured here (no timing: this is about tracking).
    the sines, C.S. + Cpre against ``_me_cs_cpre``), whole-run figures as the study reports
    them and the oracle beside them; target: M.E. + C.S. within 1 % of C.S.; for each one
    missed, the true model handed to the adapted bank D samples after every change (no guard):
-   how soon an estimate would have to be adopted.
+   how soon an estimate would have to be adopted; the same scenario with the published bank
+   kept (the predictor takes the models, the PIs are not adapted: the true model at once, the
+   guarded oracle and M.E.), to split the loss into adaptation and adoption latency; and the
+   spans of 0.1 s where M.E. loses.
 
     python benchmarks/bench_drift.py [--plant fmu|lti] [--estimator NAME]
                                      [--predictor level|incremental] [--json PATH]
@@ -105,6 +109,46 @@ class _EffectiveModel:
         return PlantModel("effective", m.b1 * self.gain, m.b0 * self.gain, m.a1, m.a0)
 
 
+class _B1Scaled:
+    """The true plant with its b1 alone scaled by ``factor`` (the figure-resolution columns)."""
+
+    def __init__(self, plant, factor: float):
+        self.plant, self.factor = plant, factor
+
+    def reset(self):
+        pass
+
+    def update(self, y_um, v_volt):  # noqa: ARG002 - an exact model ignores the data
+        from cosim.plant.data import PlantModel
+
+        m = self.plant.true_model()
+        return PlantModel("b1 scaled", m.b1 * self.factor, m.b0, m.a1, m.a0)
+
+
+B1_FACTORS = (0.99, 1.01)
+"""The exact model's b1 off by 1 % either way: how finely a missed case's figure resolves."""
+
+
+def simulate_unadapted(scenario, make=None):
+    """``simulate(scenario)`` (through :func:`simulate_with` when ``make`` is given) with the
+    published bank kept: the predictor takes every model the guard passes, the PIs are not
+    adapted to it."""
+    import cosim.loop.runner as runner
+
+    build = runner.make_controller
+
+    def unadapted(*args, **kwargs):
+        controller = build(*args, **kwargs)
+        controller._adapt = None  # noqa: SLF001 - this ablation only
+        return controller
+
+    runner.make_controller = unadapted
+    try:
+        return runner.simulate(scenario) if make is None else simulate_with(scenario, make)
+    finally:
+        runner.make_controller = build
+
+
 def simulate_with(scenario, make):
     """``simulate(scenario)`` with its estimator and guard built by ``make(scenario, nominal,
     plant, build)`` instead (``build`` is the runner's own builder, to wrap or to ignore); the
@@ -121,7 +165,8 @@ def simulate_with(scenario, make):
 
 def exact_model_rows(doc: dict, plant_kind: str | None, control: dict | None = None):
     """(case, M.E., oracle, exact model unguarded, effective model or None, C.S., M.E.'s own
-    estimates unguarded) for every missed case of ``doc``."""
+    estimates unguarded, (the exact model with b1 x each of B1_FACTORS, unguarded)) for every
+    missed case of ``doc``."""
     from cosim.drift import case_scores, load_suite, suite_scenario
 
     suite = load_suite()
@@ -142,8 +187,15 @@ def exact_model_rows(doc: dict, plant_kind: str | None, control: dict | None = N
                 return (estimator if gain == 1.0 else _EffectiveModel(plant, gain)), _Unguarded()
             result = simulate_with(run_scenario, make)
             figures.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
+        resolution = []
+        for factor in B1_FACTORS:
+            def make(s, nominal, plant, build, factor=factor):  # noqa: ARG001 - no build
+                return _B1Scaled(plant, factor), _Unguarded()
+            result = simulate_with(scenario, make)
+            resolution.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
         rows.append((name, case["me"]["figure"], case["oracle"]["figure"], figures[0],
-                     figures[1] if alpha else None, case["cs"]["figure"], figures[-1]))
+                     figures[1] if alpha else None, case["cs"]["figure"], figures[-1],
+                     tuple(resolution)))
     return rows
 
 
@@ -241,6 +293,24 @@ def delayed_truth_rows(me_file: str, plant_kind: str | None, control: dict | Non
     return figures
 
 
+def unadapted_rows(me_file: str, plant_kind: str | None, control: dict | None = None):
+    """Whole-run RMSE of ``me_file`` with the published bank kept (the predictor alone takes
+    the models): (the true model at once, no guard; the oracle, guarded; M.E.)."""
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    over = dict(_control_overrides(control))
+    if plant_kind is not None:
+        over["plant.kind"] = plant_kind
+    me = with_overrides(load_scenario(SCENARIOS_DIR / f"{me_file}.toml"), over)
+    oracle = with_overrides(me, {"estimation.estimator": "oracle"})
+
+    def exact(s, nominal, plant, build):  # noqa: ARG001 - the truth, no build
+        return _DelayedTruth(plant, 0), _Unguarded()
+    return (simulate_unadapted(oracle, exact).metrics["rmse_um"],
+            simulate_unadapted(oracle).metrics["rmse_um"], simulate_unadapted(me).metrics["rmse_um"])
+
+
 def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1,
                  control: dict | None = None):
     """Where a study scenario's M.E. run loses against C.S.: per ``span_s`` of the run, the RMSE
@@ -299,13 +369,15 @@ def main(argv=None) -> int:
         print("\nthe missed cases with an exact model (the true plant handed to the adapted bank "
               "at every change, no guard):\n")
         print("| case | C.S. | M.E. + C.S. | oracle (guarded) | exact model, unguarded | "
+              "exact model with b1 " + " / ".join(f"x{f:g}" for f in B1_FACTORS) + ", unguarded | "
               "effective model (1 - alpha) G, unguarded | M.E.'s own estimates, unguarded | "
               "limit (worse of C.S. and oracle + 2 %) |")
-        print("|---|---|---|---|---|---|---|---|")
-        for name, me, oracle, exact, effective, cs, me_unguarded in exact_model_rows(
+        print("|---|---|---|---|---|---|---|---|---|")
+        for name, me, oracle, exact, effective, cs, me_unguarded, resolution in exact_model_rows(
                 doc, args.plant, control):
             eff = "—" if effective is None else f"{effective:.4g}"
-            print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {eff} | "
+            res = " / ".join(f"{f:.4g}" for f in resolution)
+            print(f"| {name} | {cs:.4g} | {me:.4g} | {oracle:.4g} | {exact:.4g} | {res} | {eff} | "
                   f"{me_unguarded:.4g} | {max(cs, oracle) * 1.02:.4g} |")
         print("\nwhere each missed case loses, in its M.E. run just before the scored span and "
               f"{SNAPSHOTS_AFTER_SCORE_S[1]:g} s into it: the estimator's latest estimate and the "
@@ -343,6 +415,14 @@ def main(argv=None) -> int:
             for name, cs in missed:
                 cells = [f"{f:.4g} ({100 * (f / cs - 1):+.1f} %)"
                          for f in delayed_truth_rows(name, args.plant, control)]
+                print(f"| {name} | " + " | ".join(cells) + " |")
+            print("\nthe same with the published bank kept (the predictor takes the models, the "
+                  "PIs are not adapted), RMSE um and against C.S.:\n")
+            print("| scenario | true model at once, no guard | oracle (guarded) | M.E. + C.S. |")
+            print("|---|---|---|---|")
+            for name, cs in missed:
+                cells = [f"{f:.4g} ({100 * (f / cs - 1):+.2f} %)"
+                         for f in unadapted_rows(name, args.plant, control)]
                 print(f"| {name} | " + " | ".join(cells) + " |")
             print("\nwhere they lose: the spans of 0.1 s where M.E. + C.S. is more than 2 % off "
                   "C.S. (RMSE um), and the samples in each at which M.E. runs another PI than "

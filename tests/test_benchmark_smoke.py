@@ -77,3 +77,42 @@ def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
     # a run that stopped with no update measured is a failure the summary can still name
     stopped = {"case": "c/r", "seed": 3, "worst": -1.0, "worst_t_s": None, "complete": False}
     assert bench._failure(stopped) == "c/r (seed 3, stopped early)"
+
+
+def test_the_study_ramps_loss_splits_into_adoption_latency_and_adaptation():
+    """ramp50_me_cs (LTI plant), with the published bank kept: the true model at once, with no
+    guard, tracks as C.S. does (the adapted bank with the same models is 0.8 % worse), while
+    the guarded oracle, adopting each redraw late, is still over 5 % worse; the ablation
+    leaves the runner as it found it."""
+    import cosim.loop.runner as runner
+
+    bench = load_benchmark("bench_drift")
+    build = runner.make_controller
+    exact, oracle, me = bench.unadapted_rows("ramp50_me_cs", "lti")
+    assert runner.make_controller is build
+    cs = 0.298757  # tests/test_study_figures.py pins C.S. on the FMU plant; the LTI plant agrees
+    assert exact == pytest.approx(cs, rel=1e-3)
+    adapted_exact = bench.delayed_truth_rows("ramp50_me_cs", "lti")[0]
+    assert adapted_exact > 1.005 * exact
+    assert oracle > 1.05 * cs and me > 1.05 * cs
+
+
+def test_a_one_percent_b1_error_brackets_the_exact_models_square_overshoot():
+    """The resolution columns of the missed cases: on redraw_down30 / square the overshoot
+    grows with the model's b1 (measured: 7.604 / 7.660 / 7.716 % at b1 x0.99 / x1 / x1.01), so
+    the exact model's figure lies between the two."""
+    from cosim.drift import case_scores, load_suite, suite_scenario
+
+    bench = load_benchmark("bench_drift")
+    suite = load_suite()
+    scenario = suite_scenario(suite, "redraw_down30", "square", "oracle", plant_kind="lti")
+    score_from_s = suite.references["square"].score_from_s
+
+    def figure(factor):
+        result = bench.simulate_with(scenario, lambda s, nominal, plant, build:
+                                     (bench._B1Scaled(plant, factor), bench._Unguarded()))
+        return case_scores(result, score_from_s)["figure"]
+
+    low, exact, high = (figure(f) for f in (0.99, 1.0, 1.01))
+    assert low < exact < high
+    assert exact == pytest.approx(7.660, abs=0.005)
