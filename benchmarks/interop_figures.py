@@ -12,8 +12,10 @@ the true plant moves off every model the controller holds):
    whether the controller and the plant index agree at every sample;
 2. *compensated* archives (the default export) in libcosim and in fmpy's ``simulate_ssp``
    against ``cosim run``'s default direct coupling: max |dy| and the overshoot of both (the
-   targets are 0.01 um and 0.1 percentage point); and, for comparison, the same master's
-   uncompensated loop.
+   targets are 0.01 um and 0.1 percentage point), and the first sample (in s) at which the
+   two run another PI (a switching decision that flips is where two such loops part); and,
+   for comparison, the same master's uncompensated loop. The shipped sine 2 Hz and ramp
+   20 um/s M.E. + C.S. scenarios are in this table too.
 
 ``tests/test_interop.py`` holds the same comparisons to their tolerances.
 """
@@ -31,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 DELAYED_CASES = (("square_cs", False), ("square_cs", True), ("sine2_cs", False),
                  ("sine2_cs", True), ("square_me_cs", True), ("sine2_me_cs_cpre", True))
-DIRECT_CASES = ("square_cs", "sine2_cs", "square_me_cs", "sine2_me_cs_cpre", "drift")
+DIRECT_CASES = ("square_cs", "sine2_cs", "square_me_cs", "sine2_me_cs", "ramp20_me_cs",
+                "sine2_me_cs_cpre", "drift")
 DRIFT = {"plant.gain_drift_per_s": 0.05}
 
 
@@ -73,7 +76,8 @@ def _figures(scenario, y_true_um, r_um) -> tuple[float, float]:
 
 
 def compare_direct(name: str, out_dir: Path) -> list[tuple]:
-    """``(master, max |dy| um, (overshoot %, RMSE um), the direct run's)`` rows of a scenario."""
+    """``(master, max |dy| um, (overshoot %, RMSE um), the direct run's, first time s at which
+    the two run another PI or None)`` rows of a scenario."""
     from cosim.interop.ssp import export_ssp, run_with_fmpy, run_with_libcosim
     from cosim.loop.runner import simulate
 
@@ -87,8 +91,10 @@ def compare_direct(name: str, out_dir: Path) -> list[tuple]:
         for master, run in (("libcosim", run_with_libcosim), ("fmpy simulate_ssp", run_with_fmpy)):
             record = run(archive, scenario.step_count, scenario.sample_time_s)
             label = f"{master}{'' if compensated else ', uncompensated'}"
+            other_pi = np.flatnonzero(record.controller != direct["controller"])
             rows.append((label, float(np.max(np.abs(record.y_um - direct["y_um"]))),
-                         _figures(scenario, record.y_true_um, direct["r_um"]), figures_direct))
+                         _figures(scenario, record.y_true_um, direct["r_um"]), figures_direct,
+                         None if other_pi.size == 0 else float(direct["t_s"][other_pi[0]])))
     return rows
 
 
@@ -105,13 +111,14 @@ def main() -> int:
         print()
         print("compensated SSP (the default export) vs cosim run, coupling = \"direct\"")
         print(f"{'scenario':<16} {'master':<34} {'max|dy| um':>11} {'overshoot %':>12} "
-              f"{'direct %':>9} {'RMSE um':>8} {'direct':>8}")
+              f"{'direct %':>9} {'RMSE um':>8} {'direct':>8} {'other PI from s':>16}")
         for name in DIRECT_CASES:
             label = "square_cs+drift" if name == "drift" else name
-            for master, dy, (overshoot, rmse), (os_direct, rmse_direct) in compare_direct(
-                    name, Path(tmp)):
+            for master, dy, (overshoot, rmse), (os_direct, rmse_direct), other_pi_s in \
+                    compare_direct(name, Path(tmp)):
+                parted = "never" if other_pi_s is None else f"{other_pi_s:.3f}"
                 print(f"{label:<16} {master:<34} {dy:11.2e} {overshoot:12.4f} {os_direct:9.4f} "
-                      f"{rmse:8.4f} {rmse_direct:8.4f}")
+                      f"{rmse:8.4f} {rmse_direct:8.4f} {parted:>16}")
     print(f"(drift case: square_cs with {DRIFT}; plants redrawn every 0.5 s, seed 1)")
     return 0
 

@@ -127,6 +127,32 @@ def test_compensated_me_loop_is_the_direct_me_loop(plant_case, ref, tolerance_um
     assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 5 * tolerance_um
 
 
+def test_on_the_studys_ramp_the_compensated_loop_parts_only_at_a_flipped_decision():
+    """ramp20_me_cs as shipped (LTI plant): the compensated loop follows the direct one to
+    1e-3 um (measured 6.9e-4 um) until the two first run another PI: at 1.021 s, 21 samples
+    after the redraw at 1.0 s and one after the second model update since, with the model in
+    use still off the new plant (the compensator predicts y(k + 1) with it). From there they
+    part, by up to 0.2 um (docs/artifacts.md; measured 0.205 um), with whole-run RMSEs within
+    2 % of each other (measured 0.1550 / 0.1567 um)."""
+    from cosim.loop.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "ramp20_me_cs.toml"),
+                              {"plant.kind": "lti"})
+    direct, compensated = _direct_and_compensated(scenario, least_updates=3)
+    a, b = direct.timeseries, compensated.timeseries
+    # the compensated master records sample k + 1's PI at step k
+    other_pi = np.flatnonzero(b["controller"][:-1] != a["controller"][1:]) + 1
+    assert other_pi.size, "the loops never run another PI"
+    parted = int(other_pi[0])
+    redraws = np.flatnonzero(np.diff(a["plant_index"])) + 1
+    since_redraw = parted - redraws[redraws <= parted].max()
+    assert 0 <= since_redraw <= 50, since_redraw
+    dy = np.abs(a["y_um"] - b["y_um"])
+    assert dy[:parted].max() <= 1e-3
+    assert dy.max() > 0.1  # the figure docs/artifacts.md gives: the day it shrinks, re-measure
+    assert compensated.metrics["rmse_um"] == pytest.approx(direct.metrics["rmse_um"], rel=0.02)
+
+
 CPRE_CASES = {"study-sine2": ("study", "sine2", {}, 0.002),
               "gain_x1.5-sine2": ("gain_x1.5", "sine2", {}, 0.005),
               "per-controller": ("poles_apart", "sine2", {"precompensator.bank": "per_controller"},
