@@ -13,7 +13,9 @@ to 1e-4 relative, lags to 0.005 deg, counts (switches, accepted / rejected estim
 
 These move on purpose when the controllers, the pre-compensator, the supervisor's scoring or
 the estimator change: then re-measure (``python -m cosim.cli report``) and re-pin here and in
-the README together.
+the README together. Two tables of the docs are held to the runs cell by cell, at the
+precision each cell shows: docs/study.md's ``cosim report`` table and docs/usage.md's
+"Measured" table; a change that moves a figure fails here until the doc moves with it.
 """
 
 from __future__ import annotations
@@ -208,4 +210,72 @@ def test_the_study_doc_table_is_what_cosim_report_gives(study_table):
             if not _doc_number_matches(metrics[key], part):
                 wrong.append(f"{input_name} / {figure} / {configuration}: the doc says {part}, "
                              f"the run gives {key} = {metrics[key]:.6g}")
+    assert not wrong, "\n".join(wrong)
+
+
+USAGE_DOC = STUDY_DOC.parent / "usage.md"
+USAGE_HEADER = ("| scenario | config | rise s | settle s | settle from 0 s | OS % | RMSE µm | max err µm "
+                "| RMSE t ≥ 1 s | max err t ≥ 1 s | lag fund. ° | lag peak ° | switches |")
+USAGE_KEYS = ("rise_time_s", "settling_time_s", "settling_time_from_zero_s", "overshoot_pct",
+              "rmse_um", "max_abs_error_um", "rmse_steady_um", "max_abs_error_steady_um",
+              "phase_lag_fundamental_deg", "phase_lag_peak_delay_deg", "switch_count")
+"""docs/usage.md's "Measured" table: its figure columns, in order, as metrics keys."""
+
+
+def _usage_scenarios(label: str) -> list[str]:
+    """``"ramp20_cs / _me_cs"`` -> ``["ramp20_cs", "ramp20_me_cs"]``; ``"square_pi_f / _m /
+    _s"`` -> the three fixed-PI files."""
+    first, *suffixes = (part.strip() for part in label.split(" / "))
+    stem = first[: first.rindex("_")]  # each suffix replaces the first name's last "_..." part
+    return [first] + [stem + suffix for suffix in suffixes]
+
+
+def usage_doc_cells() -> list[tuple[str, str, str]]:
+    """(scenario, metrics key, cell text) of every figure of docs/usage.md's "Measured" table;
+    a cell of "a / b" gives each of the row's scenarios its own, a single figure all of them."""
+    lines = USAGE_DOC.read_text(encoding="utf-8").splitlines()
+    start = lines.index(USAGE_HEADER)
+    cells = []
+    for line in lines[start + 2:]:
+        if not line.startswith("|"):
+            break
+        label, _config, *values = (part.strip() for part in line.strip("|").split("|"))
+        names = _usage_scenarios(label)
+        for key, text in zip(USAGE_KEYS, values, strict=True):
+            if text in ("", "–"):
+                continue
+            parts = text.split(" / ")
+            assert len(parts) in (1, len(names)), (label, key, text)
+            for name, part in zip(names, parts * len(names) if len(parts) == 1 else parts):
+                cells.append((name, key, part))
+    return cells
+
+
+def test_the_usage_doc_table_parses_into_shipped_scenarios():
+    cells = usage_doc_cells()
+    names = {name for name, _, _ in cells}
+    assert {"square_pi_m", "ramp20_me_cs", "sine5_me_cs", "robust_sine2_me_cs_cpre"} <= names
+    assert all((SCENARIOS_DIR / f"{name}.toml").is_file() for name in names)
+    assert len(cells) >= 100
+
+
+@pytest.mark.slow
+def test_the_usage_doc_table_is_what_the_runs_give(study_table):
+    """docs/usage.md's "Measured" table (``cosim run scenarios/*.toml --plant lti``), every
+    figure held to a run at the precision it shows: the report's runs for the study's files
+    (the FMU plant, equal to the LTI plant to 1e-9), LTI runs for the others."""
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+
+    by_name = {metrics["scenario_name"]: metrics
+               for configurations in study_table.values() for metrics in configurations.values()}
+    wrong = []
+    for name, key, text in usage_doc_cells():
+        if name not in by_name:
+            scenario = with_overrides(load_scenario(SCENARIOS_DIR / f"{name}.toml"),
+                                      {"plant.kind": "lti"})
+            by_name[name] = simulate(scenario).metrics
+        value = by_name[name][key]
+        if value is None or not _doc_number_matches(float(value), text):
+            wrong.append(f"{name} / {key}: the doc says {text}, the run gives {value}")
     assert not wrong, "\n".join(wrong)
