@@ -93,27 +93,13 @@ class _Unguarded:
         return model
 
 
-class _EffectiveModel:
-    """The true linear plant with its gain scaled by ``gain`` (Bouc-Wen's 1 - alpha)."""
+class _ScaledTruth:
+    """The true linear plant with its numerator coefficients scaled: ``b1`` and ``b0`` both by
+    1 - alpha for the hysteresis plant's effective model (Bouc-Wen's incremental gain), b1
+    alone for the figure-resolution columns."""
 
-    def __init__(self, plant, gain: float):
-        self.plant, self.gain = plant, gain
-
-    def reset(self):
-        pass
-
-    def update(self, y_um, v_volt):  # noqa: ARG002 - an exact model ignores the data
-        from cosim.plant.data import PlantModel
-
-        m = self.plant.true_model()
-        return PlantModel("effective", m.b1 * self.gain, m.b0 * self.gain, m.a1, m.a0)
-
-
-class _B1Scaled:
-    """The true plant with its b1 alone scaled by ``factor`` (the figure-resolution columns)."""
-
-    def __init__(self, plant, factor: float):
-        self.plant, self.factor = plant, factor
+    def __init__(self, plant, b1: float = 1.0, b0: float = 1.0):
+        self.plant, self.b1, self.b0 = plant, b1, b0
 
     def reset(self):
         pass
@@ -122,7 +108,7 @@ class _B1Scaled:
         from cosim.plant.data import PlantModel
 
         m = self.plant.true_model()
-        return PlantModel("b1 scaled", m.b1 * self.factor, m.b0, m.a1, m.a0)
+        return PlantModel("scaled truth", m.b1 * self.b1, m.b0 * self.b0, m.a1, m.a0)
 
 
 B1_FACTORS = (0.99, 1.01)
@@ -184,13 +170,14 @@ def exact_model_rows(doc: dict, plant_kind: str | None, control: dict | None = N
         for run_scenario, gain in runs:
             def make(s, nominal, plant, build, gain=gain):
                 estimator, _guard = build(s, nominal, plant)
-                return (estimator if gain == 1.0 else _EffectiveModel(plant, gain)), _Unguarded()
+                truth = _ScaledTruth(plant, b1=gain, b0=gain)
+                return (estimator if gain == 1.0 else truth), _Unguarded()
             result = simulate_with(run_scenario, make)
             figures.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
         resolution = []
         for factor in B1_FACTORS:
             def make(s, nominal, plant, build, factor=factor):  # noqa: ARG001 - no build
-                return _B1Scaled(plant, factor), _Unguarded()
+                return _ScaledTruth(plant, b1=factor), _Unguarded()
             result = simulate_with(scenario, make)
             resolution.append(case_scores(result, suite.references[ref].score_from_s)["figure"])
         rows.append((name, case["me"]["figure"], case["oracle"]["figure"], figures[0],
@@ -307,8 +294,8 @@ def unadapted_rows(me_file: str, plant_kind: str | None, control: dict | None = 
 
     def exact(s, nominal, plant, build):  # noqa: ARG001 - the truth, no build
         return _DelayedTruth(plant, 0), _Unguarded()
-    return (simulate_unadapted(oracle, exact).metrics["rmse_um"],
-            simulate_unadapted(oracle).metrics["rmse_um"], simulate_unadapted(me).metrics["rmse_um"])
+    return tuple(simulate_unadapted(*run).metrics["rmse_um"]
+                 for run in ((oracle, exact), (oracle,), (me,)))
 
 
 def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1,

@@ -110,7 +110,7 @@ def test_a_one_percent_b1_error_brackets_the_exact_models_square_overshoot():
 
     def figure(factor):
         result = bench.simulate_with(scenario, lambda s, nominal, plant, build:
-                                     (bench._B1Scaled(plant, factor), bench._Unguarded()))
+                                     (bench._ScaledTruth(plant, b1=factor), bench._Unguarded()))
         return case_scores(result, score_from_s)["figure"]
 
     low, exact, high = (figure(f) for f in (0.99, 1.0, 1.01))

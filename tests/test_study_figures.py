@@ -214,8 +214,9 @@ def test_the_study_doc_table_is_what_cosim_report_gives(study_table):
 
 
 USAGE_DOC = STUDY_DOC.parent / "usage.md"
-USAGE_HEADER = ("| scenario | config | rise s | settle s | settle from 0 s | OS % | RMSE µm | max err µm "
-                "| RMSE t ≥ 1 s | max err t ≥ 1 s | lag fund. ° | lag peak ° | switches |")
+USAGE_HEADER = ("| scenario | config | rise s | settle s | settle from 0 s | OS % | RMSE µm "
+                "| max err µm | RMSE t ≥ 1 s | max err t ≥ 1 s | lag fund. ° | lag peak ° "
+                "| switches |")
 USAGE_KEYS = ("rise_time_s", "settling_time_s", "settling_time_from_zero_s", "overshoot_pct",
               "rmse_um", "max_abs_error_um", "rmse_steady_um", "max_abs_error_steady_um",
               "phase_lag_fundamental_deg", "phase_lag_peak_delay_deg", "switch_count")
