@@ -1,7 +1,7 @@
 """Long run: a 10-minute simulated M.E. + C.S. run (600,000 steps) -- memory growth and drift.
 
-The shipped ``scenarios/sine2_me_cs.toml`` (the 2 Hz sine, M.E. + C.S. with the ONNX estimator,
-the true plant redrawn every 0.5 s) is run for ``--steps`` master steps (default 600,000 =
+The shipped ``scenarios/sine2_me_cs.toml`` (the 2 Hz sine, M.E. + C.S. with the file's estimator,
+the default Kalman filter, and the true plant redrawn every 0.5 s) is run for ``--steps`` master steps (default 600,000 =
 10 minutes at T = 1 ms) on the plant FMU, through :func:`cosim.loop.master.run_master`.  The plant
 handed to the master is a :class:`ShadowedPlant`: the FMU, plus the in-process
 :class:`cosim.plant.lti.LtiPlant` of the same configuration stepped with the same voltage, so
@@ -14,12 +14,14 @@ Figures:
   plant differs; the bound is 1e-9 relative and no growth from the first tenth to the last;
 - **memory**: Python heap traced by ``tracemalloc`` (every 1000 steps) and the process RSS.  The
   master allocates its record (every signal, every sample) before the first step, so it is not
-  growth; its list of model changes grows by one entry per accepted estimate (recording).  The
-  growth from the warm-up checkpoint (``--warmup`` steps, default 10,000: the estimator's window
-  is full) to the end is split by the file that allocated it: ``cosim/master.py`` (recording) and
-  everything else (the components: plant adapter, estimator, guard, supervisor, adaptation),
-  whose bound is stated by ``--bound-kib`` (default 256 KiB).  Both snapshots follow a
-  ``gc.collect()``; this script's own probe lists are left out.
+  growth; its list of the models in use grows by one entry per accepted estimate (recording).
+  The growth from the warm-up checkpoint (``--warmup`` steps, default 10,000: the estimator's
+  window is full) to the end is split into the recording and everything else (the components:
+  plant adapter, estimator, guard, supervisor, adaptation), whose bound is stated by
+  ``--bound-kib`` (default 256 KiB). The recording is what ``cosim/loop/master.py`` allocated
+  plus the models the record keeps, which the guard allocated when it built them (the growth
+  at the lines of ``_from_log``, where it builds the models it passes).  Both snapshots
+  follow a ``gc.collect()``; this script's own probe lists are left out.
 
   Without tracemalloc (``--no-tracemalloc``) the RSS growth after warm-up is held to
 ``--rss-bound-kib`` (default 4 MiB: the allocator's noise) once the record's zero-initialised
@@ -219,6 +221,7 @@ def long_run(steps: int, warmup_steps: int = 10_000, trace: bool = True,
         "steps": record.steps_done, "complete": record.complete, "message": record.message,
         "wall_s": wall_s, "model_updates": record.model_updates, "warmup_steps": warmup_steps,
         "rejected_estimates": record.rejected_estimates,
+        "models_in_use_at": [k for k, _model in record.models_in_use],
         "estimator_failures": record.estimator_failures,
         "drift": drift, "growth": growth,
         "traced_kib": probe.traced_kib, "rss_kib": probe.rss,
@@ -230,23 +233,42 @@ def long_run(steps: int, warmup_steps: int = 10_000, trace: bool = True,
     }
 
 
-def _growth_by_file(baseline, final) -> dict[str, float]:
-    """Traced growth (KiB) from ``baseline`` to ``final``: master.py (recording) and the rest."""
+RECORDING = "recording (cosim/loop/master.py and the models in use it keeps)"
+COMPONENTS = "components (everything else)"
+
+
+def _model_lines() -> tuple[str, range]:
+    """``(file, lines)`` where the guard builds the models it passes (``_from_log``): what of
+    them the heap keeps after the run is the record's models in use."""
+    import inspect
+
+    from cosim.estimators import guard
+
+    lines, first = inspect.getsourcelines(guard._from_log)  # noqa: SLF001 - attribution only
+    return inspect.getsourcefile(guard._from_log), range(first, first + len(lines))
+
+
+def _growth_by_file(baseline, final) -> dict:
+    """Traced growth (KiB) from ``baseline`` to ``final``, by the line that allocated it: the
+    recording (the master's file, and the guard's lines that built the models the record keeps)
+    and the rest, with the five files of the rest that grew most."""
     if baseline is None:
-        return {"recording (cosim/master.py)": math.nan, "components (everything else)": math.nan}
-    master_kib = other_kib = 0.0
-    top_other: list[tuple[float, str]] = []
-    for stat in final.compare_to(baseline, "filename"):
-        name = stat.traceback[0].filename
+        return {RECORDING: math.nan, COMPONENTS: math.nan, "models_kib": math.nan}
+    model_file, model_lines = _model_lines()
+    master_kib = models_kib = 0.0
+    other: dict[str, float] = {}
+    for stat in final.compare_to(baseline, "lineno"):
+        frame = stat.traceback[0]
         kib = stat.size_diff / 1024.0
-        if Path(name).name == "master.py" and Path(name).parent.name == "cosim":
+        if Path(frame.filename).parts[-3:] == ("cosim", "loop", "master.py"):
             master_kib += kib
-        elif not name.endswith(("tracemalloc.py", Path(__file__).name)):
-            other_kib += kib
-            top_other.append((kib, name))
-    top_other.sort(reverse=True)
-    return {"recording (cosim/master.py)": master_kib, "components (everything else)": other_kib,
-            "top": [(kib, _short(name)) for kib, name in top_other[:5]]}
+        elif frame.filename == model_file and frame.lineno in model_lines:
+            models_kib += kib
+        elif not frame.filename.endswith(("tracemalloc.py", Path(__file__).name)):
+            other[frame.filename] = other.get(frame.filename, 0.0) + kib
+    top = sorted(((kib, name) for name, kib in other.items()), reverse=True)[:5]
+    return {RECORDING: master_kib + models_kib, COMPONENTS: sum(other.values()),
+            "models_kib": models_kib, "top": [(kib, _short(name)) for kib, name in top]}
 
 
 def _short(filename: str) -> str:
@@ -300,10 +322,12 @@ def print_report(figures: dict, bound_kib: float, rss_bound_kib: float) -> bool:
         tenth = max(1, len(traced) // 10)
         print("  traced heap (KiB) every tenth: "
               + " ".join(f"{kib:.0f}" for _, kib in traced[::tenth]))
-        comp = growth["components (everything else)"]
-        print(f"  traced growth after warm-up: recording (cosim/master.py) "
-              f"{growth['recording (cosim/master.py)']:+.1f} KiB, components {comp:+.1f} KiB "
-              f"(bound {bound_kib:g} KiB)")
+        comp = growth[COMPONENTS]
+        adopted = sum(k >= figures["warmup_steps"] for k in figures["models_in_use_at"])
+        print(f"  traced growth after warm-up: recording {growth[RECORDING]:+.1f} KiB (of which "
+              f"{growth['models_kib']:+.1f} KiB the {adopted} models adopted since, built by the "
+              f"guard), components {comp:+.1f} KiB (bound {bound_kib:g} KiB)")
+        print("  components by file:")
         for kib, name in growth.get("top", []):
             print(f"    {kib:+8.1f} KiB  {name}")
         memory_ok = comp <= bound_kib

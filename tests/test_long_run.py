@@ -47,7 +47,7 @@ def test_no_drift_between_fmu_and_lti_plant(figures):
 def test_bounded_memory_growth_of_the_recording_free_parts(figures):
     growth = figures["growth"]
     assert growth is not None
-    assert growth["components (everything else)"] <= COMPONENT_BOUND_KIB, growth
+    assert growth[_bench().COMPONENTS] <= COMPONENT_BOUND_KIB, growth
     # the heap is sampled every 1000 steps from step 1000 on
     assert len(figures["traced_kib"]) == STEPS // 1000
 
