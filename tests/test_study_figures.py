@@ -21,13 +21,13 @@ precision each cell shows: docs/study.md's ``cosim report`` table and docs/usage
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 
 from cosim.paths import SCENARIOS_DIR
+from doc_tables import DOCS_DIR, number_matches, table_rows
 
-STUDY_DOC = Path(__file__).resolve().parent.parent / "docs" / "study.md"
+STUDY_DOC = DOCS_DIR / "study.md"
 
 TIME_TOL_S = 1e-5
 OVERSHOOT_TOL_PCT = 0.005
@@ -169,23 +169,13 @@ DOC_CONFIGURATIONS = ("cs", "me_cs", "me_cs_cpre")
 def study_doc_cells() -> list[tuple[str, str, str, str]]:
     """(input, figure label, configuration, cell text) of every figure cell of docs/study.md's
     table of ``cosim report`` figures (the one headed "| input | figure | C.S. |")."""
-    lines = STUDY_DOC.read_text(encoding="utf-8").splitlines()
-    start = lines.index("| input | figure | C.S. | M.E. + C.S. | M.E. + C.S. + Cpre | study |")
     cells = []
-    for line in lines[start + 2:]:
-        if not line.startswith("|"):
-            break
-        label, figure, *values = (part.strip() for part in line.strip("|").split("|"))
+    header = "| input | figure | C.S. | M.E. + C.S. | M.E. + C.S. + Cpre | study |"
+    for label, figure, *values in table_rows(STUDY_DOC, header):
         for configuration, text in zip(DOC_CONFIGURATIONS, values):
             if text:
                 cells.append((DOC_INPUTS[label], figure, configuration, text))
     return cells
-
-
-def _doc_number_matches(value: float, text: str) -> bool:
-    """``text`` is ``value`` rounded to the decimals it shows (a minus sign may be U+2212)."""
-    decimals = len(text.split(".")[1]) if "." in text else 0
-    return abs(value - float(text.replace("\u2212", "-"))) <= 0.5 * 10 ** -decimals + 1e-12
 
 
 def test_the_study_doc_table_names_known_rows_only():
@@ -207,13 +197,13 @@ def test_the_study_doc_table_is_what_cosim_report_gives(study_table):
         parts = text.split(" / ")
         assert len(parts) == len(keys), (input_name, figure, text)
         for key, part in zip(keys, parts):
-            if not _doc_number_matches(metrics[key], part):
+            if not number_matches(metrics[key], part):
                 wrong.append(f"{input_name} / {figure} / {configuration}: the doc says {part}, "
                              f"the run gives {key} = {metrics[key]:.6g}")
     assert not wrong, "\n".join(wrong)
 
 
-USAGE_DOC = STUDY_DOC.parent / "usage.md"
+USAGE_DOC = DOCS_DIR / "usage.md"
 USAGE_HEADER = ("| scenario | config | rise s | settle s | settle from 0 s | OS % | RMSE µm "
                 "| max err µm | RMSE t ≥ 1 s | max err t ≥ 1 s | lag fund. ° | lag peak ° "
                 "| switches |")
@@ -234,13 +224,8 @@ def _usage_scenarios(label: str) -> list[str]:
 def usage_doc_cells() -> list[tuple[str, str, str]]:
     """(scenario, metrics key, cell text) of every figure of docs/usage.md's "Measured" table;
     a cell of "a / b" gives each of the row's scenarios its own, a single figure all of them."""
-    lines = USAGE_DOC.read_text(encoding="utf-8").splitlines()
-    start = lines.index(USAGE_HEADER)
     cells = []
-    for line in lines[start + 2:]:
-        if not line.startswith("|"):
-            break
-        label, _config, *values = (part.strip() for part in line.strip("|").split("|"))
+    for label, _config, *values in table_rows(USAGE_DOC, USAGE_HEADER):
         names = _usage_scenarios(label)
         for key, text in zip(USAGE_KEYS, values, strict=True):
             if text in ("", "–"):
@@ -277,6 +262,6 @@ def test_the_usage_doc_table_is_what_the_runs_give(study_table):
                                       {"plant.kind": "lti"})
             by_name[name] = simulate(scenario).metrics
         value = by_name[name][key]
-        if value is None or not _doc_number_matches(float(value), text):
+        if value is None or not number_matches(float(value), text):
             wrong.append(f"{name} / {key}: the doc says {text}, the run gives {value}")
     assert not wrong, "\n".join(wrong)

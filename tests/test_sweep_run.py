@@ -185,3 +185,35 @@ plant = "fmu"
     for key, record in first.items():
         same = second[key]["execution"] == record["execution"]
         assert same == (record["status"] == "ok")
+
+
+SWEEPS_DOC_HEADER = "| configuration | n ok | RMSE µm | overshoot % | settling s | rise s |"
+SWEEPS_DOC_METRICS = ("rmse_um", "overshoot_pct", "settling_time_s", "rise_time_s")
+SWEEPS_DOC_CONFIGURATIONS = {"PI m (fixed)": "PI m", "C.S.": "C.S.", "M.E. + C.S.": "M.E. + C.S."}
+
+
+@pytest.mark.slow
+def test_the_robustness_table_of_the_docs_is_what_the_shipped_sweep_gives(tmp_path, capsys):
+    """docs/sweeps.md's robustness table (``cosim sweep scenarios/sweeps/robustness.toml``):
+    every cell, mean / p95 / worst, held to the sweep's summary.json at the precision shown."""
+    from cosim.paths import SCENARIOS_DIR
+    from doc_tables import DOCS_DIR, number_matches, table_rows
+
+    out = tmp_path / "robustness"
+    assert main(["sweep", str(SCENARIOS_DIR / "sweeps" / "robustness.toml"), "--out", str(out),
+                 "--workers", "2"]) == 0
+    capsys.readouterr()
+    summary = json.loads((out / "summary.json").read_text())["configurations"]
+    rows = table_rows(DOCS_DIR / "sweeps.md", SWEEPS_DOC_HEADER)
+    assert [row[0] for row in rows] == list(SWEEPS_DOC_CONFIGURATIONS)
+    wrong = []
+    for label, n_ok, *cells in rows:
+        configuration = summary[SWEEPS_DOC_CONFIGURATIONS[label]]
+        assert int(n_ok) == configuration["n_ok"] == 30
+        for key, cell in zip(SWEEPS_DOC_METRICS, cells, strict=True):
+            figures = configuration["metrics"][key]
+            for statistic, text in zip(("mean", "p95", "worst"), cell.split(" / "), strict=True):
+                if not number_matches(figures[statistic], text):
+                    wrong.append(f"{label} {key} {statistic}: the doc says {text}, the sweep "
+                                 f"gives {figures[statistic]:.6g}")
+    assert not wrong, "\n".join(wrong)
