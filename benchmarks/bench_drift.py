@@ -282,7 +282,8 @@ def delayed_truth_rows(me_file: str, plant_kind: str | None, control: dict | Non
 
 def unadapted_rows(me_file: str, plant_kind: str | None, control: dict | None = None):
     """Whole-run RMSE of ``me_file`` with the published bank kept (the predictor alone takes
-    the models): (the true model at once, no guard; the oracle, guarded; M.E.)."""
+    the models): (the true model at once, no guard; the oracle, guarded; M.E.). The guard is
+    unchanged: its bank check still tests the bank it would adapt to a candidate."""
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 

@@ -20,7 +20,9 @@ Figures:
   plant adapter, estimator, guard, supervisor, adaptation), whose bound is stated by
   ``--bound-kib`` (default 256 KiB). The recording is what ``cosim/loop/master.py`` allocated
   plus the models the record keeps, which the guard allocated when it built them (the growth
-  at the lines of ``_from_log``, where it builds the models it passes).  Both snapshots
+  at the lines of ``_from_log``, where the physical guard builds the models it passes; under
+  the ``nugap`` guard the record keeps the estimator's own models, and they count as
+  components).  Both snapshots
   follow a ``gc.collect()``; this script's own probe lists are left out.
 
   Without tracemalloc (``--no-tracemalloc``) the RSS growth after warm-up is held to

@@ -91,7 +91,8 @@ def compare_direct(name: str, out_dir: Path) -> list[tuple]:
         for master, run in (("libcosim", run_with_libcosim), ("fmpy simulate_ssp", run_with_fmpy)):
             record = run(archive, scenario.step_count, scenario.sample_time_s)
             label = f"{master}{'' if compensated else ', uncompensated'}"
-            other_pi = np.flatnonzero(record.controller != direct["controller"])
+            # from sample 1: a record's sample 0 holds the controller's start value
+            other_pi = np.flatnonzero(record.controller[1:] != direct["controller"][1:]) + 1
             rows.append((label, float(np.max(np.abs(record.y_um - direct["y_um"]))),
                          _figures(scenario, record.y_true_um, direct["r_um"]), figures_direct,
                          None if other_pi.size == 0 else float(direct["t_s"][other_pi[0]])))

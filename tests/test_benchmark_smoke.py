@@ -87,9 +87,9 @@ def test_the_study_ramps_loss_splits_into_adoption_latency_and_adaptation():
     import cosim.loop.runner as runner
 
     bench = load_benchmark("bench_drift")
-    build = runner.make_controller
+    build, make = runner.make_controller, runner.make_estimator_and_guard
     exact, oracle, me = bench.unadapted_rows("ramp50_me_cs", "lti")
-    assert runner.make_controller is build
+    assert runner.make_controller is build and runner.make_estimator_and_guard is make
     cs = 0.298757  # tests/test_study_figures.py pins C.S. on the FMU plant; the LTI plant agrees
     assert exact == pytest.approx(cs, rel=1e-3)
     adapted_exact = bench.delayed_truth_rows("ramp50_me_cs", "lti")[0]

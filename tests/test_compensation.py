@@ -144,9 +144,9 @@ def test_on_the_studys_ramp_the_compensated_loop_parts_only_at_a_flipped_decisio
     other_pi = np.flatnonzero(b["controller"][:-1] != a["controller"][1:]) + 1
     assert other_pi.size, "the loops never run another PI"
     parted = int(other_pi[0])
+    assert parted == 1021, parted  # the sample docs/artifacts.md names
     redraws = np.flatnonzero(np.diff(a["plant_index"])) + 1
-    since_redraw = parted - redraws[redraws <= parted].max()
-    assert 0 <= since_redraw <= 50, since_redraw
+    assert 1000 in redraws and not np.any((redraws > 1000) & (redraws <= parted))
     dy = np.abs(a["y_um"] - b["y_um"])
     assert dy[:parted].max() <= 1e-3
     assert dy.max() > 0.1  # the figure docs/artifacts.md gives: the day it shrinks, re-measure

@@ -179,8 +179,15 @@ def study_doc_cells() -> list[tuple[str, str, str, str]]:
 
 
 def test_the_study_doc_table_names_known_rows_only():
+    """Every row of the table is read (a stray line would cut it short) and every cell that
+    applies holds a figure: C.S. and M.E. on every input, Cpre on the sines."""
     cells = study_doc_cells()
-    assert len(cells) >= 30
+    rows = {(input_name, figure) for input_name, figure, _, _ in cells}
+    assert len(rows) == 17 and len(cells) == 40
+    for input_name, figure in rows:
+        configurations = {c for i, f, c, _ in cells if (i, f) == (input_name, figure)}
+        expected = {"cs", "me_cs"} | ({"me_cs_cpre"} if input_name.startswith("sine") else set())
+        assert configurations == expected, (input_name, figure, configurations)
     assert all(figure in DOC_FIGURES for _, figure, _, _ in cells)
     assert all(re.fullmatch(r"[\u2212-]?[0-9.]+( / [\u2212-]?[0-9.]+)?", text)
                for *_, text in cells)
@@ -242,7 +249,7 @@ def test_the_usage_doc_table_parses_into_shipped_scenarios():
     names = {name for name, _, _ in cells}
     assert {"square_pi_m", "ramp20_me_cs", "sine5_me_cs", "robust_sine2_me_cs_cpre"} <= names
     assert all((SCENARIOS_DIR / f"{name}.toml").is_file() for name in names)
-    assert len(cells) >= 100
+    assert len(names) == 16 and len(cells) == 108
 
 
 @pytest.mark.slow
@@ -262,6 +269,10 @@ def test_the_usage_doc_table_is_what_the_runs_give(study_table):
                                       {"plant.kind": "lti"})
             by_name[name] = simulate(scenario).metrics
         value = by_name[name][key]
-        if value is None or not number_matches(float(value), text):
+        if key == "switch_count":
+            matches = value == int(text)
+        else:
+            matches = value is not None and number_matches(float(value), text)
+        if not matches:
             wrong.append(f"{name} / {key}: the doc says {text}, the run gives {value}")
     assert not wrong, "\n".join(wrong)
