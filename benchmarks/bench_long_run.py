@@ -1,8 +1,8 @@
 """Long run: a 10-minute simulated M.E. + C.S. run (600,000 steps) -- memory growth and drift.
 
-The shipped ``scenarios/sine2_me_cs.toml`` (the 2 Hz sine, M.E. + C.S. with the file's estimator,
-the default Kalman filter, and the true plant redrawn every 0.5 s) is run for ``--steps`` master steps (default 600,000 =
-10 minutes at T = 1 ms) on the plant FMU, through :func:`cosim.loop.master.run_master`.  The plant
+The shipped ``scenarios/sine2_me_cs.toml`` (the 2 Hz sine, M.E. + C.S. with the file's
+estimator, the default Kalman filter, and the true plant redrawn every 0.5 s) is run for
+``--steps`` master steps (default 600,000 = 10 minutes at T = 1 ms) on the plant FMU, through :func:`cosim.loop.master.run_master`.  The plant
 handed to the master is a :class:`ShadowedPlant`: the FMU, plus the in-process
 :class:`cosim.plant.lti.LtiPlant` of the same configuration stepped with the same voltage, so
 that every sample compares the two.
@@ -22,8 +22,8 @@ Figures:
   plus the models the record keeps, which the guard allocated when it built them (the growth
   at the lines of ``_from_log``, where the physical guard builds the models it passes; under
   the ``nugap`` guard the record keeps the estimator's own models, and they count as
-  components).  Both snapshots
-  follow a ``gc.collect()``; this script's own probe lists are left out.
+  components).  Both snapshots follow a ``gc.collect()``; this script's own probe lists are
+  left out.
 
   Without tracemalloc (``--no-tracemalloc``) the RSS growth after warm-up is held to
 ``--rss-bound-kib`` (default 4 MiB: the allocator's noise) once the record's zero-initialised
