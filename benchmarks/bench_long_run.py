@@ -3,9 +3,9 @@
 The shipped ``scenarios/sine2_me_cs.toml`` (the 2 Hz sine, M.E. + C.S. with the file's
 estimator, the default Kalman filter, and the true plant redrawn every 0.5 s) is run for
 ``--steps`` master steps (default 600,000 = 10 minutes at T = 1 ms) on the plant FMU, through
-:func:`cosim.loop.master.run_master`.  The plant handed to the master is a :class:`ShadowedPlant`: the FMU, plus the in-process
-:class:`cosim.plant.lti.LtiPlant` of the same configuration stepped with the same voltage, so
-that every sample compares the two.
+:func:`cosim.loop.master.run_master`. The plant handed to the master is a
+:class:`ShadowedPlant`: the FMU, plus the in-process :class:`cosim.plant.lti.LtiPlant` of the
+same configuration stepped with the same voltage, so that every sample compares the two.
 
 Figures:
 
