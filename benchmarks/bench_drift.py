@@ -121,12 +121,12 @@ def simulate_unadapted(scenario, make=None):
     adapted to it."""
     import cosim.loop.runner as runner
 
+    from cosim.loop.scenario import with_overrides
+
     build = runner.make_controller
 
-    def unadapted(*args, **kwargs):
-        controller = build(*args, **kwargs)
-        controller._adapt = None  # noqa: SLF001 - this ablation only
-        return controller
+    def unadapted(scenario, *args):  # the runner's controller as it builds it without M.E.
+        return build(with_overrides(scenario, {"estimation.enabled": False}), *args)
 
     runner.make_controller = unadapted
     try:
