@@ -25,6 +25,17 @@ from cosim.errors import UserError
 #: The plant implementations a run can use (the scenario schema checks the same names).
 PLANT_KINDS = ("fmu", "lti")
 
+
+def _seed(text: str) -> int:
+    """argparse type of ``--seed``: an integer >= 0 (numpy's seeds are non-negative)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
+    return value
+
 def _design_options(parser) -> None:
     """Options of ``cosim design``."""
 
@@ -38,7 +49,7 @@ def _design_options(parser) -> None:
         type=Path,
         help="weights, published PIs, pre-compensator settings (default models/design.toml)",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the PI reduction (default 0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the PI reduction (default 0)")
     parser.add_argument(
         "--gamma-factor",
         type=float,
@@ -57,7 +68,7 @@ def _design_options(parser) -> None:
 def _design(args) -> int:
     """Compute, print the tables, and write ``--json`` if asked."""
     from cosim.design.summary import compute_design_summary, format_tables, summary_json
-    from cosim.files import atomic_write_text
+    from cosim.files import check_file_replaceable, write_owned_bytes
 
     from cosim.design.inputs import load_design_inputs
     from cosim.plant.data import load_plant_set
@@ -66,6 +77,8 @@ def _design(args) -> int:
         raise UserError(f"--gamma-factor {args.gamma_factor!r}: expected a number > 1")
     if args.json is not None and not Path(args.json).parent.is_dir():
         raise UserError(f"--json {args.json}: folder {Path(args.json).parent} does not exist")
+    if args.json is not None:
+        check_file_replaceable(args.json, "--json")  # refused now, not after the design
     plants = load_plant_set(args.plants)
     inputs = load_design_inputs(args.design_inputs)
     if args.estimate is not None:
@@ -76,7 +89,7 @@ def _design(args) -> int:
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
     if text is not None:
-        atomic_write_text(args.json, text)
+        write_owned_bytes(args.json, text.encode("utf-8"), "--json")
         print(f"\nwrote {args.json}")
     return 0
 
@@ -132,7 +145,7 @@ def _models_out_dir(args) -> Path:
 
 def _train_options(parser) -> None:
     _models_out_options(parser, "the XGBoost bundles and the training report")
-    parser.add_argument("--seed", type=int, default=0, help="seed of all data and training (0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of all data and training (0)")
     parser.add_argument("--quick", action="store_true",
                         help="reduced data and grid (for tests; not the shipped artifacts)")
     parser.add_argument("--kalman-xgb", action="store_true",
@@ -140,14 +153,26 @@ def _train_options(parser) -> None:
                              "closed-loop runs (estimator_kalman_xgb.onnx, kalman_xgb_training.json)")
 
 
+def _check_outputs(out_dir: Path, names) -> None:
+    """Refuse now, not after the work, a file of these names in ``out_dir`` that the toolchain
+    did not write (:func:`cosim.files.check_file_replaceable`)."""
+    from cosim.files import check_file_replaceable
+
+    for name in names:
+        check_file_replaceable(out_dir / name)
+
+
 def _train(args) -> int:
-    from cosim.estimators.training import REPORT_JSON, REPORT_PNG, format_table, train_all
+    from cosim.estimators import kalman_xgb_training
+    from cosim.estimators.training import (OUTPUT_FILES, REPORT_JSON, REPORT_PNG, format_table,
+                                           train_all)
 
     from cosim.errors import require_extra
     from cosim.files import check_writable_folder
 
     require_extra("train")
     out_dir = _models_out_dir(args)
+    _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES)
     check_writable_folder(out_dir)  # refused now, not after the training
     if args.kalman_xgb:
         return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick))
@@ -249,9 +274,10 @@ def _report_options(parser) -> None:
     parser.add_argument("--out", default="report", metavar="DIR",
                         help="report folder (default: report); replaced only when complete")
     parser.add_argument("--quick", action="store_true",
-                        help="CI: shortened runs on the in-process LTI plant")
-    parser.add_argument("--scenarios", default=str(SCENARIOS_DIR), metavar="DIR",
-                        help="folder of <input>_<configuration>.toml (default: the shipped ones)")
+                        help="CI: shortened runs on the in-process LTI plant (--suite study)")
+    parser.add_argument("--scenarios", default=None, metavar="DIR",
+                        help=f"folder of <input>_<configuration>.toml (default: the shipped "
+                             f"ones, {SCENARIOS_DIR.name}/)")
     parser.add_argument("--estimator", default=None, metavar="NAME",
                         help="override estimation.estimator of the M.E. runs (e.g. rls)")
     parser.add_argument("--design-json", default=None, metavar="PATH",
@@ -270,14 +296,25 @@ def _report_options(parser) -> None:
 def _report(args) -> int:
     from cosim.estimators.registry import ESTIMATOR_NAMES
     from cosim.files import check_replaceable
+    from cosim.paths import SCENARIOS_DIR
     from cosim.report import design_document, run_all, write_report
 
     if args.estimator is not None and args.estimator not in ESTIMATOR_NAMES:
         raise UserError(f"--estimator {args.estimator!r}: expected one of "
                         f"{', '.join(ESTIMATOR_NAMES)}")
+    # an option of the other suite is a mistake, not something to ignore
+    other = (("--scenarios", args.scenarios), ("--design-json", args.design_json),
+             ("--quick", args.quick or None)) if args.suite == "drift" else (
+        ("--suite-file", args.suite_file), ("--plant", args.plant))
+    given = [name for name, value in other if value is not None]
+    if given:
+        applies = "--suite study" if args.suite == "drift" else "--suite drift"
+        verb = "applies" if len(given) == 1 else "apply"
+        raise UserError(f"{', '.join(given)}: {verb} only with {applies} (this is --suite "
+                        f"{args.suite})")
     if args.suite == "drift":
         return _report_drift(args)
-    scenarios_dir = Path(args.scenarios)
+    scenarios_dir = Path(args.scenarios) if args.scenarios is not None else SCENARIOS_DIR
     if not scenarios_dir.is_dir():
         raise UserError(f"{scenarios_dir}: no such scenario folder")
     design_json = None if args.design_json is None else Path(args.design_json)
@@ -351,6 +388,9 @@ def _sweep(args) -> int:
     from cosim.files import check_writable_folder
 
     out_dir = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
+    from cosim.sweep.summary import result_files
+
+    _check_outputs(out_dir, result_files(spec, cases))  # refused now, not after the cases
     check_writable_folder(out_dir)
     with make_executor(workers=args.workers, dask=args.dask) as executor:
         n_unique = len({c.case_hash for c in cases})
@@ -407,8 +447,10 @@ def _export_fmu(args) -> int:
 
     from cosim.files import check_writable_folder
 
+    _check_outputs(Path(args.out), ["pzt_stage.fmu"])
     out_dir = check_writable_folder(Path(args.out))  # refused now, not after the compile
-    fmu = build_plant_fmu(out_dir, fmi_version=args.fmi_version, sanitize=args.sanitize)
+    fmu = build_plant_fmu(out_dir, fmi_version=args.fmi_version, sanitize=args.sanitize,
+                          owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation + model exchange, "
           "validated by fmpy)")
     return 0
@@ -419,20 +461,21 @@ def _export_onnx_options(parser) -> None:
     parser.add_argument("--models", default=None, metavar="DIR",
                         help="folder with the bundles of cosim train (default: the output folder "
                              "when it holds them, else the shipped models/)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the parity windows (0)")
+    parser.add_argument("--seed", type=_seed, default=0, help="seed of the parity windows (0)")
     parser.add_argument("--windows", type=int, default=None,
                         help="held-out windows of the parity check (default 10000)")
 
 
 def _export_onnx(args) -> int:
-    from cosim.estimators.export import (KALMAN_RTOL, PARITY_RTOL, PARITY_WINDOWS, build_all,
-                                         write_models)
+    from cosim.estimators.export import (KALMAN_RTOL, OUTPUT_FILES, PARITY_RTOL, PARITY_WINDOWS,
+                                         build_all, write_models)
 
     from cosim.errors import require_extra
     from cosim.files import check_writable_folder
     from cosim.paths import MODELS_DIR
 
     require_extra("train")
+    _check_outputs(_models_out_dir(args), OUTPUT_FILES)
     out_dir = check_writable_folder(_models_out_dir(args))  # refused now, not after the parity check
     if args.models is not None:
         models_dir = Path(args.models)
@@ -487,7 +530,8 @@ def _export_controller_fmu(args) -> int:
     else:
         design = dataclasses.replace(default_design(),
                                      delay_compensation=args.delay_compensation)
-    fmu = build_controller_fmu(Path(args.out), design, fmi_version=args.fmi_version)
+    _check_outputs(Path(args.out), ["pzt_controller.fmu"])
+    fmu = build_controller_fmu(Path(args.out), design, fmi_version=args.fmi_version, owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation, validated by fmpy)")
     print(f"coupling: {coupling_reproduced(design.delay_compensation)}")
     return 0
@@ -579,10 +623,12 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             group_name, leaf = words
             if group_name not in groups:
-                group_parser = top.add_parser(group_name, help=_GROUP_HELP[group_name])
+                group_parser = top.add_parser(group_name, help=_GROUP_HELP[group_name],
+                                              description=_GROUP_HELP[group_name])
                 groups[group_name] = group_parser.add_subparsers(
                     dest=f"{group_name}_what", metavar="WHAT", parser_class=_Parser
                 )
+                group_parser.set_defaults(_group_parser=group_parser)  # a bare `cosim export`
             sub = groups[group_name].add_parser(
                 leaf, help=command.help, description=command.help
             )
@@ -658,7 +704,14 @@ def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     if not hasattr(args, "_run"):
-        parser.print_help(sys.stderr)
+        group_parser = getattr(args, "_group_parser", None)
+        if group_parser is None:
+            parser.print_help(sys.stderr)
+            return 2
+        group_parser.print_help(sys.stderr)
+        words = [c.words[1] for c in COMMANDS if c.words[0] == args.command and len(c.words) > 1]
+        print(f"cosim: error: cosim {args.command}: expected one of {', '.join(words)}",
+              file=sys.stderr)
         return 2
     try:
         return int(args._run(args) or 0)

@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import json
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,11 +69,10 @@ class Suite:
 
 def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     """Read and check a suite file (UserError naming the file and key otherwise)."""
+    from cosim.files import read_toml
+
     path = Path(path)
-    try:
-        doc = tomllib.loads(path.read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise UserError(f"{path}: cannot read the suite file ({exc})") from None
+    doc = read_toml(path, "suite file")
     for key in ("base", "references", "plants"):
         if not isinstance(doc.get(key), dict) or not doc[key]:
             raise UserError(f"{path}: key '{key}' must be a non-empty table")
@@ -92,8 +90,30 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     for plant in plants:  # every scenario of the matrix validates before anything runs
         for ref in references:
             for configuration in CONFIGURATIONS:
-                suite_scenario(suite, plant, ref, configuration)
+                scenario = suite_scenario(suite, plant, ref, configuration)
+            problem = _score_problem(references[ref], scenario)
+            if problem is not None:
+                raise UserError(f"{path}: references.{ref}.score_from_s = "
+                                f"{references[ref].score_from_s!r}: {problem}")
     return suite
+
+
+def _score_problem(ref: SuiteReference, scenario) -> str | None:
+    """Why the scored span of ``ref`` holds nothing to score (None when it does): it must start
+    at or after 0 s and at or before the run's last sample and, on a square, at or before a
+    rising edge."""
+    from cosim.loop import signals
+
+    last_sample_s = (scenario.step_count - 1) * scenario.sample_time_s
+    if not (math.isfinite(ref.score_from_s) and 0.0 <= ref.score_from_s <= last_sample_s + 1e-9):
+        return (f"expected a time from 0 s to the run's last sample, {last_sample_s:g} s "
+                f"(duration_s = {ref.duration_s:g} s)")
+    if isinstance(scenario.reference, signals.Square) and not any(
+            edge >= ref.score_from_s - 1e-9
+            for edge in rising_edges_s(scenario.reference, scenario.duration_s)):
+        return (f"the square has no rising edge from then to duration_s = {ref.duration_s:g} s "
+                "(the square's figure is the overshoot of the first edge scored)")
+    return None
 
 
 def suite_scenario(suite: Suite, plant: str, reference: str, configuration: str,

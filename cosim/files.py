@@ -23,6 +23,15 @@ Writing a folder (:func:`atomic_folder`)
     leaves behind -- the hidden partial folder of a process that no longer exists -- is removed
     by the next write in the same parent folder.
 
+Writing a file into a user's folder (:func:`write_owned_bytes`, :func:`install_owned_file`)
+    The exports and the other single-file outputs (an FMU, an SSP, estimator files, a sweep's
+    tables) go into folders that may hold the user's own files.  An existing file there is
+    replaced only when the folder's :data:`MANIFEST_NAME` lists it with the digest it has now
+    (the toolchain wrote it and nobody changed it since); each file written is added to that
+    manifest.  :func:`check_file_replaceable` refuses the same before work starts.  The shipped
+    ``models/`` folder of a source checkout (``--update-shipped``) is the toolchain's own and
+    gets no manifest.
+
 Every ``OSError`` of a write (read-only folder or mount, full disk, a path that is a file) is a
 :class:`~cosim.errors.UserError` naming the path.
 
@@ -57,10 +66,10 @@ from cosim.errors import UserError
 
 __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
-    "check_replaceable", "check_writable_folder", "clean_stale_folders",
-    "clean_stale_temp_folders", "install_file", "json_safe", "make_output_folder",
-    "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
-    "scratch_folder", "scratch_path", "temp_work_folder", "write_manifest",
+    "check_file_replaceable", "check_replaceable", "check_writable_folder", "clean_stale_folders",
+    "clean_stale_temp_folders", "file_ownership_problem", "install_file", "install_owned_file",
+    "json_safe", "make_output_folder", "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
+    "scratch_folder", "scratch_path", "temp_work_folder", "write_manifest", "write_owned_bytes",
 ]
 
 #: The file that marks a folder as written by the toolchain (and lists what it wrote there).
@@ -436,6 +445,100 @@ def ownership_problem(target: Path) -> str | None:
         if digest != listed[relative]:
             return f"holds {relative}, changed since cosim wrote it"
     return None
+
+
+# --------------------------------------------------------------------------------------------
+# Writing: single files into a user's folder
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _listed_files(folder: Path) -> dict[str, str] | None:
+    """The files ``folder``'s manifest lists (name -> sha256); {} without a manifest; None when
+    a file of that name is there but is not the toolchain's."""
+    manifest = folder / MANIFEST_NAME
+    if not manifest.exists() and not manifest.is_symlink():
+        return {}
+    try:
+        if manifest.is_symlink() or not manifest.is_file():
+            return None
+        doc = json.loads(manifest.read_text(encoding="utf-8"))
+        return dict(doc["files"]) if doc.get("written_by") == "cosim" else None
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return None
+
+
+def _shipped_models_folder(folder: Path) -> bool:
+    from cosim.paths import MODELS_DIR
+
+    try:
+        return folder.resolve() == MODELS_DIR.resolve()
+    except OSError:
+        return False
+
+
+def file_ownership_problem(path: Path | str) -> str | None:
+    """Why the file ``path`` may not be replaced (None: it is absent, or the toolchain wrote it
+    and it is unchanged since, or it is in the shipped ``models/`` folder)."""
+    path = Path(path)
+    if path.is_symlink() or (path.exists() and not path.is_file()):
+        return "exists and is not a regular file"
+    listed = _listed_files(path.parent) if path.parent.is_dir() else {}
+    if listed is None:
+        return f"its folder holds a {MANIFEST_NAME} that cosim did not write"
+    if not path.exists() or _shipped_models_folder(path.parent):
+        return None
+    if path.name not in listed:
+        return "exists and was not written by cosim"
+    if _sha256(path) != listed[path.name]:
+        return "changed since cosim wrote it"
+    return None
+
+
+def check_file_replaceable(path: Path | str, option: str = "--out") -> Path:
+    """Refuse now (a UserError naming the file) what :func:`write_owned_bytes` would refuse."""
+    path = Path(path)
+    problem = file_ownership_problem(path)
+    if problem is not None:
+        raise UserError(f"{path}: {problem}; not replaced (move it away or choose another "
+                        f"{option})")
+    return path
+
+
+def _claim(path: Path) -> None:
+    """Add ``path`` (just written) to its folder's manifest."""
+    folder = path.parent
+    if _shipped_models_folder(folder):
+        return
+    listed = _listed_files(folder) or {}
+    listed[path.name] = _sha256(path)
+    doc = {"written_by": "cosim", "files": dict(sorted(listed.items()))}
+    atomic_write_text(folder / MANIFEST_NAME, json.dumps(doc, indent=1, sort_keys=True) + "\n")
+
+
+def write_owned_bytes(path: Path | str, data: bytes, option: str = "--out") -> Path:
+    """:func:`atomic_write_bytes` of an output into a folder that may hold the user's files:
+    an existing file is replaced only when the toolchain wrote it (module docstring)."""
+    path = Path(path)
+    parent = make_output_folder(path.parent)
+    with _locked(parent):
+        check_file_replaceable(path, option)
+        atomic_write_bytes(path, data)
+        _claim(path)
+    return path
+
+
+def install_owned_file(source: Path | str, path: Path | str, option: str = "--out") -> Path:
+    """:func:`install_file` with the ownership rule of :func:`write_owned_bytes`."""
+    path = Path(path)
+    parent = make_output_folder(path.parent)
+    with _locked(parent):
+        check_file_replaceable(path, option)
+        install_file(source, path)
+        _claim(path)
+    return path
 
 
 def _refuse_special_target(target: Path) -> None:

@@ -82,7 +82,8 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
     Raises
     ------
     UserError
-        When none of these is a file; the message lists the shipped names.
+        When none of these is a file; the message says what ``argument`` is instead (a
+        folder, a device, a broken link) or lists the shipped names.
     """
     given = Path(argument)
     candidates = [given]
@@ -93,6 +94,14 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
     for candidate in candidates:
         if candidate.is_file():
             return candidate
+    if given.is_symlink() and not given.exists():
+        raise UserError(f"{argument}: a symbolic link to a missing file; expected a {what} "
+                        "TOML file")
+    if given.is_dir():
+        raise UserError(f"{argument}: is a folder; expected a {what} TOML file")
+    if given.exists():
+        raise UserError(f"{argument}: is not a regular file (a device, pipe or socket); "
+                        f"expected a {what} TOML file")
     shipped = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
     raise UserError(f"{argument}: no such {what} file (neither a path nor a shipped {what}; "
                     f"shipped: {shipped})")

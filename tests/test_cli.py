@@ -66,3 +66,54 @@ def test_the_cli_plant_kinds_are_the_schema_s():
     from cosim.sweep import PLANT_KINDS as SWEEP_PLANT_KINDS
 
     assert sorted(PLANT_KINDS) == sorted(SWEEP_PLANT_KINDS)
+
+
+@pytest.mark.parametrize("group", sorted({c.words[0] for c in COMMANDS if len(c.words) > 1}))
+def test_a_group_without_its_sub_command_lists_them_and_exits_2(group, capsys):
+    assert main([group]) == 2
+    err = capsys.readouterr().err
+    leaves = [c.words[1] for c in COMMANDS if c.words[0] == group and len(c.words) > 1]
+    assert f"usage: cosim {group}" in err
+    assert f"cosim: error: cosim {group}: expected one of {', '.join(leaves)}" in err
+
+
+@pytest.mark.parametrize("words", [["design"], ["train", "--quick"], ["export", "onnx"]])
+@pytest.mark.parametrize("seed", ["-1", "1.5", "x"])
+def test_a_seed_that_is_not_a_non_negative_integer_is_a_usage_error(words, seed, tmp_path,
+                                                                    capsys):
+    out = [] if words == ["design"] else ["--out", str(tmp_path / "out")]
+    with pytest.raises(SystemExit) as info:
+        main([*words, *out, "--seed", seed])
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"argument --seed: '{seed}': expected an integer >= 0" in err
+    assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("options, named, suite", [
+    (["--suite-file", "missing.toml"], "--suite-file", "drift"),
+    (["--quick", "--plant", "fmu"], "--plant", "drift"),
+    (["--suite", "drift", "--scenarios", "x", "--design-json", "y"], "--scenarios, --design-json",
+     "study"),
+    (["--suite", "drift", "--quick"], "--quick", "study"),
+])
+def test_report_refuses_an_option_of_the_other_suite(options, named, suite, tmp_path, capsys):
+    """Not ignored: `--plant fmu` without `--suite drift` would run on the LTI plant anyway."""
+    assert main(["report", *options, "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert f"cosim: error: {named}: " in err and f"only with --suite {suite}" in err
+    assert not (tmp_path / "r").exists()
+
+
+def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
+    folder = tmp_path / "sc"
+    folder.mkdir()
+    broken = tmp_path / "link.toml"
+    broken.symlink_to(tmp_path / "missing.toml")
+    for path, says in ((folder, "is a folder; expected a scenario TOML file"),
+                       (Path("/dev/null"), "is not a regular file"),
+                       (broken, "a symbolic link to a missing file")):
+        assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+        assert f"cosim: error: {path}: {says}" in capsys.readouterr().err
+    assert main(["sweep", str(folder)]) == 2
+    assert "is a folder; expected a sweep TOML file" in capsys.readouterr().err

@@ -151,3 +151,17 @@ def test_shipped_design_inputs():
     assert inputs.weights["s"].pole_rad_s == pytest.approx(50 * math.pi)
     assert inputs.published_pi["m"].kp == 0.0407
     assert inputs.design_frequencies_hz == (2.0, 5.0, 8.0)
+
+
+def test_json_never_replaces_a_users_file(tmp_path, capsys):
+    """Refused before the design is computed; the toolchain's own file is replaced."""
+    mine = tmp_path / "design.json"
+    mine.write_text("my notes")
+    assert main(["design", "--json", str(mine)]) == 2
+    err = capsys.readouterr().err
+    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert "--json" in err and mine.read_text() == "my notes"
+    own = tmp_path / "own.json"
+    assert main(["design", "--json", str(own)]) == 0
+    assert main(["design", "--json", str(own)]) == 0
+    assert own.read_bytes() == DESIGN_JSON.read_bytes()

@@ -517,6 +517,33 @@ def test_the_suite_builds_every_cell_and_judges_cases():
     assert case_verdict(cs=1.0, me=1.05, oracle=0.99)["worse_met"] is False
 
 
+@pytest.mark.parametrize("score_from_s, says", [
+    ("6.0", "expected a time from 0 s to the run's last sample, 5.999 s (duration_s = 6 s)"),
+    ("5.9999", "expected a time from 0 s to the run's last sample"),
+    ("nan", "expected a time from 0 s"),
+    ("-1.0", "expected a time from 0 s"),
+    ("5.0", "the square has no rising edge from then to duration_s = 6 s"),
+])
+def test_a_scored_span_with_nothing_to_score_is_refused_naming_the_key(score_from_s, says,
+                                                                       tmp_path, capsys):
+    """Refused when the suite file is read (it used to end in a traceback after the runs)."""
+    from cosim.cli import main
+
+    text = load_suite().path.read_text()
+    head = text[: text.index("# The plants.")]
+    square = head.index("[references.square]")
+    changed = (head[:square] + head[square:].replace("score_from_s = 4.5",
+                                                     f"score_from_s = {score_from_s}", 1))
+    assert changed != head
+    suite = tmp_path / "suite.toml"
+    suite.write_text(changed + '[plants.study]\n')
+    assert main(["report", "--suite", "drift", "--suite-file", str(suite),
+                 "--out", str(tmp_path / "drift")]) == 2
+    err = capsys.readouterr().err
+    assert f"references.square.score_from_s = {float(score_from_s)!r}: {says}" in err
+    assert "Traceback" not in err and not (tmp_path / "drift").exists()
+
+
 def test_report_suite_drift_writes_estimation_json(tmp_path):
     from cosim.cli import main
 

@@ -82,3 +82,19 @@ def test_phase_log_announces_each_phase_and_its_duration():
     silent = io.StringIO()
     PhaseLog("cosim x", enabled=False, stream=silent).start("one")
     assert silent.getvalue() == ""
+
+
+@pytest.mark.parametrize("words, name", [
+    (["export", "onnx"], "estimator.onnx"),
+    (["train", "--quick"], "estimator_training.json"),
+    (["train", "--quick", "--kalman-xgb"], "estimator_kalman_xgb.onnx"),
+])
+def test_a_users_file_of_an_output_name_is_refused_before_any_work(words, name, tmp_path,
+                                                                   capsys):
+    mine = tmp_path / name
+    mine.write_text("mine")
+    assert main([*words, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert mine.read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == [name]

@@ -272,3 +272,74 @@ def test_a_file_that_grows_while_read_is_refused(tmp_path, monkeypatch):
     with pytest.raises(UserError) as refused:
         files.read_bytes_bounded(path, 100_000, "log")
     assert str(refused.value) == f"{path}: log grew beyond 100000 bytes while read"
+
+
+# --------------------------------------------------------------------------------------------
+# single files into a user's folder (exports, a sweep's tables)
+
+
+def test_an_owned_write_never_replaces_a_users_file(tmp_path):
+    mine = tmp_path / "pzt_stage.fmu"
+    mine.write_text("mine")
+    with pytest.raises(UserError, match="pzt_stage.fmu: exists and was not written by cosim; "
+                                        "not replaced"):
+        files.write_owned_bytes(mine, b"new")
+    assert mine.read_text() == "mine"
+    assert not (tmp_path / files.MANIFEST_NAME).exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pzt_stage.fmu"]  # no temp file left
+
+
+def test_an_owned_write_replaces_what_it_wrote_and_lists_it(tmp_path):
+    (tmp_path / "notes.txt").write_text("the user's")
+    path = files.write_owned_bytes(tmp_path / "a.onnx", b"one")
+    files.write_owned_bytes(path, b"two")  # its own, unchanged since: replaced
+    assert path.read_bytes() == b"two"
+    doc = json.loads((tmp_path / files.MANIFEST_NAME).read_text())
+    assert doc == {"written_by": "cosim",
+                   "files": {"a.onnx": hashlib.sha256(b"two").hexdigest()}}
+    assert (tmp_path / "notes.txt").read_text() == "the user's"
+    # the folder holds a file cosim did not write: it is not cosim's to replace as a whole
+    assert "notes.txt" in files.ownership_problem(tmp_path)
+
+
+def test_an_owned_write_refuses_its_own_file_once_changed(tmp_path):
+    path = files.write_owned_bytes(tmp_path / "summary.json", b"{}")
+    path.write_bytes(b'{"edited": true}')
+    with pytest.raises(UserError, match="changed since cosim wrote it"):
+        files.write_owned_bytes(path, b"{}")
+    assert path.read_bytes() == b'{"edited": true}'
+
+
+def test_an_owned_write_refuses_a_folder_with_someone_elses_manifest(tmp_path):
+    (tmp_path / files.MANIFEST_NAME).write_text('{"written_by": "someone"}')
+    with pytest.raises(UserError, match=f"holds a {files.MANIFEST_NAME} that cosim did not "
+                                        "write"):
+        files.write_owned_bytes(tmp_path / "new.csv", b"x")
+    assert not (tmp_path / "new.csv").exists()
+    assert (tmp_path / files.MANIFEST_NAME).read_text() == '{"written_by": "someone"}'
+
+
+def test_an_owned_install_follows_the_same_rule(tmp_path):
+    mine = tmp_path / "square_cs.ssp"
+    mine.write_text("mine")
+    source = tmp_path / "built.ssp"
+    source.write_bytes(b"archive")
+    with pytest.raises(UserError, match="square_cs.ssp: exists and was not written by cosim"):
+        files.install_owned_file(source, mine)
+    assert mine.read_text() == "mine" and source.exists()
+    target = files.install_owned_file(source, tmp_path / "other.ssp")
+    assert target.read_bytes() == b"archive"
+    assert files.file_ownership_problem(target) is None
+
+
+def test_the_shipped_models_folder_is_replaced_without_a_manifest(tmp_path, monkeypatch):
+    """``--update-shipped``: the files there are the toolchain's own (tracked by git)."""
+    import cosim.paths
+
+    shipped = tmp_path / "models"
+    shipped.mkdir()
+    (shipped / "estimator.onnx").write_bytes(b"old")
+    monkeypatch.setattr(cosim.paths, "MODELS_DIR", shipped)
+    files.write_owned_bytes(shipped / "estimator.onnx", b"new")
+    assert (shipped / "estimator.onnx").read_bytes() == b"new"
+    assert not (shipped / files.MANIFEST_NAME).exists()

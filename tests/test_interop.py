@@ -740,3 +740,33 @@ def test_export_controller_fmu_cli_builds_fmi3_with_compensation_and_says_so(tmp
     md = read_model_description(str(tmp_path / "pzt_controller.fmu"))
     starts = {v.name: v.start for v in md.modelVariables}
     assert md.fmiVersion == "3.0" and starts["delay_compensation"] in ("true", True)
+
+
+@pytest.mark.parametrize("words, name", [
+    (["export", "fmu"], "pzt_stage.fmu"),
+    (["export", "controller-fmu"], "pzt_controller.fmu"),
+    (["export", "ssp", str(SCENARIOS_DIR / "square_cs.toml")], "square_cs.ssp"),
+])
+def test_an_export_never_replaces_a_users_file(words, name, tmp_path, capsys):
+    """Refused before anything is compiled: the user's file and the folder stay as they were."""
+    mine = tmp_path / name
+    mine.write_text("mine")
+    (tmp_path / "notes.txt").write_text("the user's")
+    assert main([*words, "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert mine.read_text() == "mine"
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "notes.txt"])
+
+
+def test_an_export_replaces_its_own_file_but_not_once_it_was_changed(tmp_path, capsys):
+    from cosim.files import MANIFEST_NAME
+
+    assert main(["export", "fmu", "--out", str(tmp_path)]) == 0
+    assert main(["export", "fmu", "--out", str(tmp_path)]) == 0  # its own: replaced
+    assert sorted(p.name for p in tmp_path.iterdir()) == [MANIFEST_NAME, "pzt_stage.fmu"]
+    with open(tmp_path / "pzt_stage.fmu", "ab") as handle:
+        handle.write(b"edited")
+    capsys.readouterr()
+    assert main(["export", "fmu", "--out", str(tmp_path)]) == 2
+    assert "pzt_stage.fmu: changed since cosim wrote it" in capsys.readouterr().err

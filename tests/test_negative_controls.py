@@ -11,6 +11,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import zipfile
 from pathlib import Path
@@ -19,6 +20,7 @@ import pytest
 
 from cosim.cli import main
 from cosim.errors import UserError
+from cosim.files import MANIFEST_NAME
 from cosim.paths import BUILD_DIR_ENV, MODELS_DIR, PROJECT_ROOT, build_root
 
 
@@ -143,7 +145,8 @@ def test_the_intact_graphs_pass_the_same_parity_check(shipped_export):
     assert code == 0, shipped_export.stderr
     names = {"estimator.onnx", "estimator_ls.onnx", "estimator_paper.onnx", "estimator_xgb.onnx",
              "estimator_kalman.onnx"}
-    assert {p.name for p in out.iterdir()} == names
+    assert {p.name for p in out.iterdir()} == names | {MANIFEST_NAME}
+    assert set(json.loads((out / MANIFEST_NAME).read_text())["files"]) == names  # what it wrote
     for name in names:
         assert (out / name).read_bytes() == (MODELS_DIR / name).read_bytes(), name
         assert f"wrote {out / name}" in stdout
@@ -265,7 +268,7 @@ def test_write_models_writes_each_graph_whole_and_leaves_no_temporary_file(tmp_p
     assert written == [out / name for name in models]
     for name, model in models.items():
         assert (out / name).read_bytes() == model.SerializeToString()
-    assert sorted(p.name for p in out.iterdir()) == sorted(models)
+    assert sorted(p.name for p in out.iterdir()) == sorted([*models, MANIFEST_NAME])
 
 
 def test_the_relative_error_measure():

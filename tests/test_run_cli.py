@@ -189,3 +189,18 @@ def test_raw_estimates_are_recorded_beside_the_predictors_model(tmp_path):
     assert np.unique(raw[first:, 3]).size > 1
     nominal_run = simulate(with_overrides(sine, {"estimation.enabled": False})).timeseries
     assert np.isnan(nominal_run["est_k"]).all()
+
+
+def test_a_one_sample_run_writes_its_plot_without_a_warning(tmp_path, capsys):
+    """The zoom on the edge spans one sample time when the run has only one (matplotlib warned
+    on identical x limits)."""
+    import warnings
+
+    path = tmp_path / "one.toml"
+    path.write_text('name = "one"\nduration_s = 0.001\n[reference]\nkind = "sine"\n'
+                    'frequency_hz = 2.0\namplitude_um = 10.0\n[plant]\nkind = "lti"\n')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
+    assert (tmp_path / "out" / "one" / "plot.png").stat().st_size > 0
+    assert "Warning" not in capsys.readouterr().err

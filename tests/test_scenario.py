@@ -61,6 +61,13 @@ def test_overrides_are_validated():
     ({"estimation": {"estimator": "onnx", "onnx_path": "nosuch.onnx"}},
      "estimation.onnx_path = 'nosuch.onnx'"),
     ({"reference": {"kind": "ramp", "slope_um_per_s": 60.0}}, "reference.slope_um_per_s"),
+    ({"reference": {"kind": "ramp", "slope_um_per_s": 20.0, "initial_um": 10.0, "final_um": 5.0}},
+     "reference.final_um = 5 is never reached by a ramp from initial_um = 10 at "
+     "slope_um_per_s = 20 (expected final_um above initial_um)"),
+    ({"reference": {"kind": "ramp", "slope_um_per_s": -20.0, "initial_um": 10.0,
+                    "final_um": 15.0}}, "(expected final_um below initial_um)"),
+    ({"reference": {"kind": "ramp", "slope_um_per_s": 0.0, "final_um": 5.0}},
+     "a ramp of slope 0 stays at initial_um"),
     ({"reference": {"kind": "square", "freq": 2}}, "[reference] unknown key(s) ['freq']"),
     ({"reference": {"kind": "tri"}}, "reference.kind = 'tri'"),
     ({"plant": {"active_index": 11}}, "plant.active_index = 11"),

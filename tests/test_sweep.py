@@ -17,6 +17,7 @@ import pytest
 from cosim import sweep
 from cosim.cli import main
 from cosim.errors import UserError
+from cosim.files import MANIFEST_NAME
 from cosim.sweep.executors import LocalProcessExecutor, make_executor, parse_dask_option
 
 BASE_SCENARIO = """
@@ -297,7 +298,10 @@ def test_write_results_writes_tables_and_plots(tmp_path):
                for h, r in (("h0", 0.1), ("h1", 0.2))}
     summary = sweep.write_results(spec, cases, records, tmp_path / "out")
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
-    assert names == ["cases.csv", "distributions.png", "summary.json", "vs_control.slots.png"]
+    written = ["cases.csv", "distributions.png", "summary.json", "vs_control.slots.png"]
+    assert names == sorted([*written, MANIFEST_NAME])
+    assert sorted(json.loads((tmp_path / "out" / MANIFEST_NAME).read_text())["files"]) == written
+    assert written == sorted(sweep.summary.result_files(spec, cases))  # what the CLI checks first
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
     assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
 
@@ -377,3 +381,31 @@ def test_summary_has_a_row_per_grid_cell_and_no_plot_against_a_seed(tmp_path):
     assert first["metrics"]["rmse_um"]["mean"] == pytest.approx(0.15)
     table = sweep.summary_markdown(summary)
     assert "Per grid cell" in table and "| base at control.slots=2 | overshoot_pct | 2 | 7.5" in table
+
+
+def test_the_sweep_file_example_of_the_package_docs_is_a_valid_sweep(tmp_path):
+    """docs/sweeps.md sends the reader to this docstring for the schema: it must load."""
+    import shutil
+    import textwrap
+
+    from cosim.paths import SCENARIOS_DIR
+
+    block = sweep.__doc__.split("what varies::\n", 1)[1].split("\nKeys are", 1)[0]
+    (tmp_path / "sweeps").mkdir()
+    shutil.copy(SCENARIOS_DIR / "square_cs.toml", tmp_path / "square_cs.toml")
+    path = tmp_path / "sweeps" / "example.toml"
+    path.write_text(textwrap.dedent(block), encoding="utf-8")
+    spec = sweep.load_sweep(path)
+    assert spec.name == "robustness" and len(sweep.resolve_cases(spec)) == 3 * 100
+
+
+def test_a_users_file_of_a_table_name_is_refused_before_any_case_runs(tmp_path, capsys):
+    path = write_sweep(tmp_path, "[grid]\n\"control.horizon_samples\" = [10, 20]\n")
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("my summary")
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert f"{out / 'summary.json'}: exists and was not written by cosim; not replaced" in err
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # no case ran
+    assert (out / "summary.json").read_text() == "my summary"

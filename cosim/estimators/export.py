@@ -30,12 +30,16 @@ from pathlib import Path
 import numpy as np
 
 from cosim.errors import UserError
-from cosim.files import atomic_write_bytes, make_output_folder
+from cosim.files import check_file_replaceable, make_output_folder, write_owned_bytes
 
 __all__ = [
-    "KALMAN_RTOL", "PAPER_RTOL", "PARITY_RTOL", "PARITY_WINDOWS", "build_all", "kalman_model",
-    "parity_windows", "write_models",
+    "KALMAN_RTOL", "OUTPUT_FILES", "PAPER_RTOL", "PARITY_RTOL", "PARITY_WINDOWS", "build_all",
+    "kalman_model", "parity_windows", "write_models",
 ]
+
+#: The files :func:`build_all` makes and :func:`write_models` writes.
+OUTPUT_FILES = ("estimator_paper.onnx", "estimator_xgb.onnx", "estimator_ls.onnx",
+                "estimator_kalman.onnx", "estimator.onnx")
 
 
 PARITY_WINDOWS = 10_000
@@ -198,7 +202,10 @@ def _default_kind(models_dir: Path) -> str:
 
 
 def write_models(models: dict, out_dir: Path) -> list[Path]:
-    """Write each model through a temporary file renamed into place."""
+    """Write each model through a temporary file renamed into place (a file of that name
+    already there is replaced only when the toolchain wrote it: a user's file is refused)."""
     out_dir = make_output_folder(out_dir)
-    return [atomic_write_bytes(out_dir / name, model.SerializeToString())
+    for name in models:  # refused before any is written
+        check_file_replaceable(out_dir / name)
+    return [write_owned_bytes(out_dir / name, model.SerializeToString())
             for name, model in models.items()]

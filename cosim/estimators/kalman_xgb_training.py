@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_bytes, atomic_write_text
+from cosim.files import atomic_write_bytes, write_owned_bytes
 from cosim.progress import PhaseLog
 
 __all__ = [
@@ -44,6 +44,8 @@ __all__ = [
 
 CORRECTION_FILE = "estimator_kalman_xgb.onnx"
 CORRECTION_REPORT = "kalman_xgb_training.json"
+#: What :func:`train_kalman_xgb` writes into its folder.
+OUTPUT_FILES = (CORRECTION_FILE, CORRECTION_REPORT)
 CLIP_LOG = 0.3
 """Targets and corrections are clipped to +-0.3 in log units (+-35 %)."""
 BLEND_GRID = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -318,8 +320,8 @@ def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress
     phases.start(f"writing {out_dir}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / CORRECTION_FILE, model.SerializeToString())
-    atomic_write_text(out_dir / CORRECTION_REPORT,
-                      json.dumps(report, indent=2, sort_keys=True) + "\n")
+    write_owned_bytes(out_dir / CORRECTION_FILE, model.SerializeToString())
+    write_owned_bytes(out_dir / CORRECTION_REPORT,
+                      (json.dumps(report, indent=2, sort_keys=True) + "\n").encode("utf-8"))
     phases.done()
     return report

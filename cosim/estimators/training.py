@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_bytes, atomic_write_text
+from cosim.files import write_owned_bytes
 from cosim.progress import PhaseLog
 
 __all__ = [
@@ -60,6 +60,8 @@ NOISE_LEVELS_UM = (1e-4, 1e-3, 1e-2)
 WINDOW_LENGTHS = (50, 100, 200, 500, 1000)
 REPORT_JSON = "estimator_training.json"
 REPORT_PNG = "estimator_training.png"
+#: What :func:`train_all` writes into its folder.
+OUTPUT_FILES = ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json", REPORT_JSON, REPORT_PNG)
 
 
 def _xgb():
@@ -570,7 +572,8 @@ def _hybrid_better_on_both(tables) -> bool:
 
 
 def _write_json(path: Path, doc) -> None:
-    atomic_write_text(path, json.dumps(doc, indent=1, sort_keys=True, default=float) + "\n")
+    text = json.dumps(doc, indent=1, sort_keys=True, default=float) + "\n"
+    write_owned_bytes(path, text.encode("utf-8"))
 
 
 def format_table(summary: dict) -> str:
@@ -638,4 +641,4 @@ def plot_report(summary: dict, path: Path) -> None:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    write_owned_bytes(path, buffer.getvalue())

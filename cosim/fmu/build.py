@@ -41,7 +41,8 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from cosim.errors import UserError
-from cosim.files import install_file, make_output_folder, scratch_folder, scratch_path
+from cosim.files import (install_file, install_owned_file, make_output_folder, scratch_folder,
+                         scratch_path)
 from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
@@ -429,7 +430,7 @@ def validate_fmu(fmu_path: Path) -> None:
 
 
 def build_fmu(model: FmuModel, out_dir: Path | str, fmi_version: int = 2,
-              sanitize: bool = False) -> Path:
+              sanitize: bool = False, owned: bool = False) -> Path:
     """Render, compile, package and validate ``out_dir/<model identifier>.fmu``.
 
     Parameters
@@ -444,6 +445,9 @@ def build_fmu(model: FmuModel, out_dir: Path | str, fmi_version: int = 2,
     sanitize : bool
         Compile with ``-fsanitize=address,undefined`` (a test build: load it with the ASan
         runtime preloaded).
+    owned : bool
+        ``out_dir`` may hold the user's files (an export): an FMU already there is replaced
+        only when the toolchain wrote it (:func:`cosim.files.install_owned_file`).
 
     Returns
     -------
@@ -466,7 +470,8 @@ def build_fmu(model: FmuModel, out_dir: Path | str, fmi_version: int = 2,
         tmp_fmu = Path(tmp) / model.fmu_name
         package_folder(stage, tmp_fmu)
         validate_fmu(tmp_fmu)
-        final = install_file(tmp_fmu, out_dir / model.fmu_name)
+        install = install_owned_file if owned else install_file
+        final = install(tmp_fmu, out_dir / model.fmu_name)
     return final
 
 
@@ -598,7 +603,7 @@ def content_hash(plants: Sequence[PlantModel], fmi_version: int, sanitize: bool)
 
 
 def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = False,
-                    plants: Sequence[PlantModel] | None = None) -> Path:
+                    plants: Sequence[PlantModel] | None = None, owned: bool = False) -> Path:
     """Render, compile, package and validate ``out_dir/pzt_stage.fmu``.
 
     Parameters
@@ -613,6 +618,8 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
         runtime preloaded).
     plants : sequence of PlantModel, optional
         The candidate plants (default: the ten of ``models/plants.toml``).
+    owned : bool
+        An export into a folder that may hold the user's files (:func:`build_fmu`).
 
     Returns
     -------
@@ -620,7 +627,7 @@ def build_plant_fmu(out_dir: Path | str, fmi_version: int = 2, sanitize: bool = 
         The FMU.
     """
     writer_for(fmi_version)
-    return build_fmu(plant_model(plants), out_dir, fmi_version, sanitize)
+    return build_fmu(plant_model(plants), out_dir, fmi_version, sanitize, owned)
 
 
 def ensure_plant_fmu(sanitize: bool = False, plants: Sequence[PlantModel] | None = None,

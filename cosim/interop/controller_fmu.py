@@ -766,7 +766,7 @@ def _c_real(value: float) -> str:
 
 
 def build_controller_fmu(out_dir: Path | str, design: ControllerDesign | None = None,
-                         fmi_version: int = 2) -> Path:
+                         fmi_version: int = 2, owned: bool = False) -> Path:
     """Render, compile, package and validate ``out_dir/pzt_controller.fmu``.
 
     Parameters
@@ -778,6 +778,9 @@ def build_controller_fmu(out_dir: Path | str, design: ControllerDesign | None = 
         Start values of the parameters (default: :func:`default_design`).
     fmi_version : int
         2 (FMI 2.0) or 3 (FMI 3.0), co-simulation.
+    owned : bool
+        An export into a folder that may hold the user's files: an FMU already there is
+        replaced only when the toolchain wrote it (:func:`cosim.fmu.build.build_fmu`).
 
     Returns
     -------
@@ -786,4 +789,5 @@ def build_controller_fmu(out_dir: Path | str, design: ControllerDesign | None = 
     """
     writer_for(fmi_version)
     design = design if design is not None else default_design()
-    return build_fmu(controller_model(design), make_output_folder(out_dir), fmi_version)
+    return build_fmu(controller_model(design), make_output_folder(out_dir), fmi_version,
+                     owned=owned)

@@ -44,7 +44,8 @@ import numpy as np
 
 from cosim.plant.interface import REDRAW_STATE_CODES
 from cosim.errors import UserError
-from cosim.files import install_file, make_output_folder, scratch_folder
+from cosim.files import (check_file_replaceable, install_owned_file, make_output_folder,
+                         scratch_folder)
 
 __all__ = [
     "CONNECTIONS", "CONTROLLER", "CONTROLLER_CONNECTORS", "COUPLING_ANNOTATION",
@@ -209,8 +210,9 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
     ------
     UserError
         For a scenario the controller FMU cannot run (see
-        :func:`cosim.interop.controller_fmu.design_from_scenario`), or a plant that is not the
-        toolchain's FMU (``plant.fmu_path``).
+        :func:`cosim.interop.controller_fmu.design_from_scenario`), a plant that is not the
+        toolchain's FMU (``plant.fmu_path``), or an ``out_dir/<name>.ssp`` the toolchain did
+        not write (:func:`cosim.files.install_owned_file`: a user's file is never replaced).
     """
     from cosim.interop.controller_fmu import build_controller_fmu, design_from_scenario, \
         parameter_values
@@ -221,6 +223,7 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
                         "toolchain's own plant FMU (expected no plant.fmu_path)")
     design = design_from_scenario(scenario, delay_compensation=delay_compensation)
     out_dir = make_output_folder(out_dir)
+    check_file_replaceable(out_dir / f"{scenario.name}.ssp")  # refused now, not after the builds
     with scratch_folder(out_dir, f"{scenario.name}.ssp") as tmp:
         tmp = Path(tmp)
         plant_fmu = build_plant_fmu(tmp / "plant")
@@ -231,7 +234,7 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
             zf.writestr("SystemStructure.ssd", ssd)
             zf.write(plant_fmu, "resources/pzt_stage.fmu")
             zf.write(controller_fmu, "resources/pzt_controller.fmu")
-        final = install_file(archive, out_dir / f"{scenario.name}.ssp")
+        final = install_owned_file(archive, out_dir / f"{scenario.name}.ssp")
     return final
 
 

@@ -95,6 +95,8 @@ def plot_run(result, path: Path) -> None:
         ax.set_ylabel("displacement (µm)")
     ax_y.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, fontsize=8, frameon=False)
     lo, hi, label = edge_window(t, ts["r_um"], scenario.sample_time_s)
+    if hi <= lo:  # a one-sample run: widen the zoom to one sample time
+        hi = lo + scenario.sample_time_s
     ax_zoom.set_xlim(lo, hi)
     inside = (t >= lo) & (t <= hi)
     limits = _robust_limits(ts["y_true_um"][inside], ts["r_um"][inside])

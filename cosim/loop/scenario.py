@@ -257,7 +257,8 @@ REFERENCE = {
         K("slope_um_per_s", "number", "slope, um/s", R, low=-_BIG, high=_BIG, example=10.0),
         K("start_s", "number", "start of the ramp, s", 0.0, low=0.0, high=_BIG),
         K("initial_um", "number", "level before the start, um", 0.0, low=-_BIG, high=_BIG),
-        K("final_um", "number", "level where the ramp stops, um", None, low=-_BIG, high=_BIG,
+        K("final_um", "number", "level where the ramp stops, um (beyond initial_um in the "
+          "slope's direction)", None, low=-_BIG, high=_BIG,
           default_doc="none (no stop)", example=50.0),
     )),
     "sine": schema.Section("reference", "`kind = \"sine\"`: offset + amplitude sin(2 pi f t + "
@@ -442,6 +443,14 @@ def _parse_reference(doc: dict, where: str, base_dir: Path | None) -> signals.Re
         ref = signals.Step(**values)
     elif kind == "ramp":
         ref = signals.Ramp(**values)
+        if ref.final_um is not None and not (ref.final_um - ref.initial_um) * ref.slope_um_per_s > 0:
+            expected = ("no final_um: a ramp of slope 0 stays at initial_um"
+                        if ref.slope_um_per_s == 0 else
+                        f"final_um {'above' if ref.slope_um_per_s > 0 else 'below'} initial_um")
+            raise UserError(
+                f"{where}: reference.final_um = {ref.final_um:g} is never reached by a ramp "
+                f"from initial_um = {ref.initial_um:g} at slope_um_per_s = "
+                f"{ref.slope_um_per_s:g} (expected {expected})")
     elif kind == "sine":
         ref = signals.Sine(**values)
     elif kind == "chirp":

@@ -15,16 +15,18 @@ A sweep file (TOML) names one or more base scenarios and what varies::
 
     [set]                               # overrides applied to every case
     "duration_s" = 4.5
+    "outputs.plot" = false
 
     [grid]                              # cartesian product of these lists
-    "supervisor.horizon_samples" = [10, 20, 30]
+    "control.horizon_samples" = [10, 20, 30]
 
     [random]                            # one distribution a key
     "plant.noise_std_um" = {uniform = [0.0, 0.005]}
     "plant.switch_seed" = {integers = [0, 2147483647]}
 
     [configurations."C.S."]             # configurations to compare: name -> overrides
-    "configuration.mode" = "cs"
+    "control.mode" = "switching"
+    "estimation.enabled" = false
 
 Keys are the dotted scenario keys of :func:`cosim.loop.scenario.with_overrides`.  Distributions:
 ``uniform = [low, high]``, ``normal = [mean, std]``, ``integers = [low, high]`` (both ends

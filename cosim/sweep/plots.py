@@ -8,7 +8,7 @@ import re
 from collections.abc import Sequence
 from pathlib import Path
 from cosim.sweep.plan import Case
-from cosim.files import atomic_write_bytes
+from cosim.files import write_owned_bytes
 from cosim.sweep.run import STATUS_OK
 from cosim.sweep.spec import SweepSpec, is_finite_number
 from cosim.sweep.summary import group_label
@@ -40,7 +40,7 @@ def is_numeric_parameter(cases: Sequence[Case], key: str) -> bool:
 def _save_figure(figure, path: Path) -> None:
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110)
-    atomic_write_bytes(path, buffer.getvalue())
+    write_owned_bytes(path, buffer.getvalue())
 
 
 def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict, path: Path) -> None:

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from cosim.sweep.plan import Case
-from cosim.files import atomic_write_bytes
+from cosim.files import write_owned_bytes
 from cosim.sweep.run import STATUS_OK
 from cosim.sweep.spec import SweepSpec, is_finite_number
 
@@ -175,6 +175,16 @@ def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) 
     return "\n".join(lines) + "\n"
 
 
+def result_files(spec: SweepSpec, cases: Sequence[Case]) -> list[str]:
+    """The files :func:`write_results` writes into the sweep's folder (checked before the
+    cases run: a user's file of one of these names is never replaced)."""
+    from cosim.sweep.plots import is_numeric_parameter, is_seed_key, plot_file_name
+
+    return ["cases.csv", "summary.json", "distributions.png"] + [
+        plot_file_name(key) for key in spec.varied_keys
+        if is_numeric_parameter(cases, key) and not is_seed_key(key)]
+
+
 def write_results(spec: SweepSpec, cases: Sequence[Case], records: dict, out_dir: Path) -> dict:
     """Write ``cases.csv``, ``summary.json`` and the plots (each atomically); return the summary."""
     from cosim.sweep.plots import (is_numeric_parameter, is_seed_key, plot_distributions,
@@ -182,11 +192,11 @@ def write_results(spec: SweepSpec, cases: Sequence[Case], records: dict, out_dir
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_bytes(out_dir / "cases.csv",
-                     cases_table(cases, records, spec.varied_keys).encode("utf-8"))
+    write_owned_bytes(out_dir / "cases.csv",
+                      cases_table(cases, records, spec.varied_keys).encode("utf-8"))
     summary = summarise(spec, cases, records)
-    atomic_write_bytes(out_dir / "summary.json",
-                     (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
+    write_owned_bytes(out_dir / "summary.json",
+                      (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
     plot_distributions(spec, cases, records, out_dir / "distributions.png")
     for key in spec.varied_keys:
         if is_numeric_parameter(cases, key) and not is_seed_key(key):
