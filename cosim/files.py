@@ -518,27 +518,26 @@ def _claim(path: Path) -> None:
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(doc, indent=1, sort_keys=True) + "\n")
 
 
+def _put_owned(path: Path | str, option: str, put) -> Path:
+    """Under the parent folder's lock: refuse a file the toolchain did not write, ``put(path)``
+    the new one, list it in the manifest."""
+    path = Path(path)
+    with _locked(make_output_folder(path.parent)):
+        check_file_replaceable(path, option)
+        put(path)
+        _claim(path)
+    return path
+
+
 def write_owned_bytes(path: Path | str, data: bytes, option: str = "--out") -> Path:
     """:func:`atomic_write_bytes` of an output into a folder that may hold the user's files:
     an existing file is replaced only when the toolchain wrote it (module docstring)."""
-    path = Path(path)
-    parent = make_output_folder(path.parent)
-    with _locked(parent):
-        check_file_replaceable(path, option)
-        atomic_write_bytes(path, data)
-        _claim(path)
-    return path
+    return _put_owned(path, option, lambda target: atomic_write_bytes(target, data))
 
 
 def install_owned_file(source: Path | str, path: Path | str, option: str = "--out") -> Path:
     """:func:`install_file` with the ownership rule of :func:`write_owned_bytes`."""
-    path = Path(path)
-    parent = make_output_folder(path.parent)
-    with _locked(parent):
-        check_file_replaceable(path, option)
-        install_file(source, path)
-        _claim(path)
-    return path
+    return _put_owned(path, option, lambda target: install_file(source, target))
 
 
 def _refuse_special_target(target: Path) -> None:
