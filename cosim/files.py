@@ -28,9 +28,11 @@ Writing a file into a user's folder (:func:`write_owned_bytes`, :func:`install_o
     tables) go into folders that may hold the user's own files.  An existing file there is
     replaced only when the folder's :data:`MANIFEST_NAME` lists it with the digest it has now
     (the toolchain wrote it and nobody changed it since); each file written is added to that
-    manifest.  :func:`check_file_replaceable` refuses the same before work starts.  The shipped
-    ``models/`` folder of a source checkout (``--update-shipped``) is the toolchain's own and
-    gets no manifest.
+    manifest among its ``exports``, and a folder holding an export is not replaced as a whole
+    (a new run there would delete it).  The write and a whole-folder write of the same folder
+    hold the same lock (the folder's parent's).  :func:`check_file_replaceable` refuses the
+    same before work starts.  The shipped ``models/`` folder of a source checkout
+    (``--update-shipped``) is the toolchain's own and gets no manifest.
 
 Every ``OSError`` of a write (read-only folder or mount, full disk, a path that is a file) is a
 :class:`~cosim.errors.UserError` naming the path.
@@ -46,6 +48,7 @@ JSON (:func:`json_safe`)
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import fcntl
 import hashlib
@@ -436,10 +439,15 @@ def ownership_problem(target: Path) -> str | None:
             return f"holds {relative}, which cosim did not write"
         if path.is_file() and relative != MANIFEST_NAME:
             present.add(relative)
-    foreign = sorted(present - set(listed))
+    unlisted = sorted(present - set(listed))
+    foreign = [relative for relative in unlisted if not _exported(target, relative)]
     if foreign:
         shown = ", ".join(foreign[:3]) + (", ..." if len(foreign) > 3 else "")
         return f"holds file(s) cosim did not write ({shown})"
+    if unlisted:
+        shown = ", ".join(unlisted[:3]) + (", ..." if len(unlisted) > 3 else "")
+        return (f"holds file(s) exported into it ({shown}), which replacing the folder would "
+                "delete")
     for relative in sorted(present):
         digest = hashlib.sha256((target / relative).read_bytes()).hexdigest()
         if digest != listed[relative]:
@@ -455,19 +463,32 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
-def _listed_files(folder: Path) -> dict[str, str] | None:
-    """The files ``folder``'s manifest lists (name -> sha256); {} without a manifest; None when
+def _manifest_lists(folder: Path) -> tuple[dict[str, str], dict[str, str]] | None:
+    """``(files, exports)`` of ``folder``'s manifest (name -> sha256): what a whole-folder write
+    put there and what single-file writes added; two empty dicts without a manifest; None when
     a file of that name is there but is not the toolchain's."""
     manifest = folder / MANIFEST_NAME
     if not manifest.exists() and not manifest.is_symlink():
-        return {}
+        return {}, {}
     try:
         if manifest.is_symlink() or not manifest.is_file():
             return None
         doc = json.loads(manifest.read_text(encoding="utf-8"))
-        return dict(doc["files"]) if doc.get("written_by") == "cosim" else None
+        if doc.get("written_by") != "cosim":
+            return None
+        return dict(doc["files"]), dict(doc.get("exports", {}))
     except (OSError, ValueError, KeyError, TypeError, AttributeError):
         return None
+
+
+def _exported(target: Path, relative: str) -> bool:
+    """Whether ``target/relative`` is a file a single-file write added (or the manifest of a
+    sub-folder that received one)."""
+    path = target / relative
+    lists = _manifest_lists(path.parent)
+    if lists is None:
+        return False
+    return (path.name == MANIFEST_NAME and path.parent != target) or path.name in lists[1]
 
 
 def _shipped_models_folder(folder: Path) -> bool:
@@ -485,13 +506,19 @@ def file_ownership_problem(path: Path | str) -> str | None:
     path = Path(path)
     if path.is_symlink() or (path.exists() and not path.is_file()):
         return "exists and is not a regular file"
-    listed = _listed_files(path.parent) if path.parent.is_dir() else {}
-    if listed is None:
+    lists = _manifest_lists(path.parent) if path.parent.is_dir() else ({}, {})
+    if lists is None:
         return f"its folder holds a {MANIFEST_NAME} that cosim did not write"
+    if path.parent.is_dir():
+        try:
+            os.close(os.open(path.parent, os.O_RDONLY | getattr(os, "O_DIRECTORY", 0)))
+        except OSError as exc:
+            return f"its folder cannot be opened to lock it ({_reason(exc)})"
     if not path.exists() or _shipped_models_folder(path.parent):
         return None
+    listed = {**lists[0], **lists[1]}
     if path.name not in listed:
-        return "exists and was not written by cosim"
+        return f"exists and is not listed in its folder's {MANIFEST_NAME} as written by cosim"
     if _sha256(path) != listed[path.name]:
         return "changed since cosim wrote it"
     return None
@@ -508,24 +535,35 @@ def check_file_replaceable(path: Path | str, option: str = "--out") -> Path:
 
 
 def _claim(path: Path) -> None:
-    """Add ``path`` (just written) to its folder's manifest."""
+    """Add ``path`` (just written) to its folder's manifest, among the single-file writes: a
+    folder holding one is not replaced as a whole (:func:`ownership_problem`), so a later run
+    into it cannot delete an export."""
     folder = path.parent
     if _shipped_models_folder(folder):
         return
-    listed = _listed_files(folder) or {}
-    listed[path.name] = _sha256(path)
-    doc = {"written_by": "cosim", "files": dict(sorted(listed.items()))}
+    files, exports = _manifest_lists(folder) or ({}, {})
+    files.pop(path.name, None)
+    exports[path.name] = _sha256(path)
+    doc = {"written_by": "cosim", "files": files, "exports": exports}
     atomic_write_text(folder / MANIFEST_NAME, json.dumps(doc, indent=1, sort_keys=True) + "\n")
 
 
 def _put_owned(path: Path | str, option: str, put) -> Path:
-    """Under the parent folder's lock: refuse a file the toolchain did not write, ``put(path)``
-    the new one, list it in the manifest."""
+    """Refuse a file the toolchain did not write, ``put(path)`` the new one, list it in the
+    manifest; under the locks of the folder and of its parent, which a whole-folder write of
+    that folder takes (:func:`atomic_folder`), so the two never interleave."""
     path = Path(path)
-    with _locked(make_output_folder(path.parent)):
-        check_file_replaceable(path, option)
-        put(path)
-        _claim(path)
+    folder = make_output_folder(path.parent)
+    try:
+        with contextlib.ExitStack() as locks:
+            if folder.resolve().parent != folder.resolve():
+                locks.enter_context(_locked(folder.resolve().parent))
+            locks.enter_context(_locked(folder))
+            check_file_replaceable(path, option)
+            put(path)
+            _claim(path)
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be written ({_reason(exc)})") from None
     return path
 
 

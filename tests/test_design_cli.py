@@ -153,13 +153,20 @@ def test_shipped_design_inputs():
     assert inputs.design_frequencies_hz == (2.0, 5.0, 8.0)
 
 
-def test_json_never_replaces_a_users_file(tmp_path, capsys):
+def test_json_never_replaces_a_users_file(tmp_path, capsys, monkeypatch):
     """Refused before the design is computed; the toolchain's own file is replaced."""
+    import cosim.design.summary
+
+    def no_design(*args, **kwargs):
+        raise AssertionError("the design started before the user's file was refused")
+
     mine = tmp_path / "design.json"
     mine.write_text("my notes")
-    assert main(["design", "--json", str(mine)]) == 2
+    with monkeypatch.context() as patch:
+        patch.setattr(cosim.design.summary, "compute_design_summary", no_design)
+        assert main(["design", "--json", str(mine)]) == 2
     err = capsys.readouterr().err
-    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert f"{mine}: exists and is not listed in its folder's cosim-manifest.json" in err
     assert "--json" in err and mine.read_text() == "my notes"
     own = tmp_path / "own.json"
     assert main(["design", "--json", str(own)]) == 0

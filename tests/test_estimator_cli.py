@@ -90,11 +90,19 @@ def test_phase_log_announces_each_phase_and_its_duration():
     (["train", "--quick", "--kalman-xgb"], "estimator_kalman_xgb.onnx"),
 ])
 def test_a_users_file_of_an_output_name_is_refused_before_any_work(words, name, tmp_path,
-                                                                   capsys):
+                                                                   capsys, monkeypatch):
+    from cosim.estimators import export, kalman_xgb_training, training
+
+    def no_work(*args, **kwargs):
+        raise AssertionError("the work started before the user's file was refused")
+
+    for module, function in ((export, "build_all"), (training, "train_all"),
+                             (kalman_xgb_training, "train_kalman_xgb")):
+        monkeypatch.setattr(module, function, no_work)
     mine = tmp_path / name
     mine.write_text("mine")
     assert main([*words, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert f"{mine}: exists and is not listed in its folder's cosim-manifest.json" in err
     assert mine.read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == [name]

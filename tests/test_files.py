@@ -281,7 +281,8 @@ def test_a_file_that_grows_while_read_is_refused(tmp_path, monkeypatch):
 def test_an_owned_write_never_replaces_a_users_file(tmp_path):
     mine = tmp_path / "pzt_stage.fmu"
     mine.write_text("mine")
-    with pytest.raises(UserError, match="pzt_stage.fmu: exists and was not written by cosim; "
+    with pytest.raises(UserError, match="pzt_stage.fmu: exists and is not listed in its "
+                                        "folder's cosim-manifest.json as written by cosim; "
                                         "not replaced"):
         files.write_owned_bytes(mine, b"new")
     assert mine.read_text() == "mine"
@@ -295,11 +296,51 @@ def test_an_owned_write_replaces_what_it_wrote_and_lists_it(tmp_path):
     files.write_owned_bytes(path, b"two")  # its own, unchanged since: replaced
     assert path.read_bytes() == b"two"
     doc = json.loads((tmp_path / files.MANIFEST_NAME).read_text())
-    assert doc == {"written_by": "cosim",
-                   "files": {"a.onnx": hashlib.sha256(b"two").hexdigest()}}
+    assert doc == {"written_by": "cosim", "files": {},
+                   "exports": {"a.onnx": hashlib.sha256(b"two").hexdigest()}}
     assert (tmp_path / "notes.txt").read_text() == "the user's"
     # the folder holds a file cosim did not write: it is not cosim's to replace as a whole
     assert "notes.txt" in files.ownership_problem(tmp_path)
+
+
+def test_a_result_folder_that_received_an_export_is_not_replaced_as_a_whole(tmp_path):
+    """Replacing it would delete the export: refused, naming the exported files."""
+    target = tmp_path / "square_cs"
+    with files.atomic_folder(target) as temp:
+        (temp / "metrics.json").write_text("{}")
+    assert files.ownership_problem(target) is None
+    files.write_owned_bytes(target / "pzt_stage.fmu", b"fmu")
+    files.write_owned_bytes(target / "sub" / "d.json", b"{}")
+    assert files.ownership_problem(target) == (
+        "holds file(s) exported into it (pzt_stage.fmu, sub/cosim-manifest.json, sub/d.json), "
+        "which replacing the folder would delete")
+    with pytest.raises(UserError, match="exported into it"):
+        with files.atomic_folder(target) as temp:
+            (temp / "metrics.json").write_text("{}")
+    assert (target / "pzt_stage.fmu").read_bytes() == b"fmu"
+    # its own result file is still the folder's: a single-file write may replace it, and it
+    # then counts as an export
+    files.write_owned_bytes(target / "metrics.json", b"{}")
+    doc = json.loads((target / files.MANIFEST_NAME).read_text())
+    assert set(doc["files"]) == set() and set(doc["exports"]) == {"metrics.json", "pzt_stage.fmu"}
+
+
+def test_an_owned_write_locks_the_folder_and_its_parent(tmp_path, monkeypatch):
+    """The parent's lock is the one a whole-folder write of the folder takes (atomic_folder):
+    an export into a result folder and a run replacing that folder never interleave."""
+    locked = []
+    real = files._locked
+
+    @files.contextmanager
+    def recording(folder):
+        locked.append(Path(folder))
+        with real(folder):
+            yield
+
+    monkeypatch.setattr(files, "_locked", recording)
+    folder = tmp_path / "results" / "square_cs"
+    files.write_owned_bytes(folder / "pzt_stage.fmu", b"fmu")
+    assert locked == [folder.resolve().parent, folder]
 
 
 def test_an_owned_write_refuses_its_own_file_once_changed(tmp_path):
@@ -324,7 +365,8 @@ def test_an_owned_install_follows_the_same_rule(tmp_path):
     mine.write_text("mine")
     source = tmp_path / "built.ssp"
     source.write_bytes(b"archive")
-    with pytest.raises(UserError, match="square_cs.ssp: exists and was not written by cosim"):
+    with pytest.raises(UserError, match="square_cs.ssp: exists and is not listed in its "
+                                        "folder's cosim-manifest.json"):
         files.install_owned_file(source, mine)
     assert mine.read_text() == "mine" and source.exists()
     target = files.install_owned_file(source, tmp_path / "other.ssp")

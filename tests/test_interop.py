@@ -747,14 +747,20 @@ def test_export_controller_fmu_cli_builds_fmi3_with_compensation_and_says_so(tmp
     (["export", "controller-fmu"], "pzt_controller.fmu"),
     (["export", "ssp", str(SCENARIOS_DIR / "square_cs.toml")], "square_cs.ssp"),
 ])
-def test_an_export_never_replaces_a_users_file(words, name, tmp_path, capsys):
+def test_an_export_never_replaces_a_users_file(words, name, tmp_path, capsys, monkeypatch):
     """Refused before anything is compiled: the user's file and the folder stay as they were."""
+    import cosim.fmu.build
+
+    def no_compile(*args, **kwargs):
+        raise AssertionError("a compile started before the user's file was refused")
+
+    monkeypatch.setattr(cosim.fmu.build, "compile_binary", no_compile)
     mine = tmp_path / name
     mine.write_text("mine")
     (tmp_path / "notes.txt").write_text("the user's")
     assert main([*words, "--out", str(tmp_path)]) == 2
     err = capsys.readouterr().err
-    assert f"{mine}: exists and was not written by cosim; not replaced" in err
+    assert f"{mine}: exists and is not listed in its folder's cosim-manifest.json" in err
     assert mine.read_text() == "mine"
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "notes.txt"])
 

@@ -146,7 +146,7 @@ def test_the_intact_graphs_pass_the_same_parity_check(shipped_export):
     names = {"estimator.onnx", "estimator_ls.onnx", "estimator_paper.onnx", "estimator_xgb.onnx",
              "estimator_kalman.onnx"}
     assert {p.name for p in out.iterdir()} == names | {MANIFEST_NAME}
-    assert set(json.loads((out / MANIFEST_NAME).read_text())["files"]) == names  # what it wrote
+    assert set(json.loads((out / MANIFEST_NAME).read_text())["exports"]) == names  # what it wrote
     for name in names:
         assert (out / name).read_bytes() == (MODELS_DIR / name).read_bytes(), name
         assert f"wrote {out / name}" in stdout

@@ -300,7 +300,7 @@ def test_write_results_writes_tables_and_plots(tmp_path):
     names = sorted(p.name for p in (tmp_path / "out").iterdir())
     written = ["cases.csv", "distributions.png", "summary.json", "vs_control.slots.png"]
     assert names == sorted([*written, MANIFEST_NAME])
-    assert sorted(json.loads((tmp_path / "out" / MANIFEST_NAME).read_text())["files"]) == written
+    assert sorted(json.loads((tmp_path / "out" / MANIFEST_NAME).read_text())["exports"]) == written
     assert written == sorted(sweep.summary.result_files(spec, cases))  # what the CLI checks first
     assert json.loads((tmp_path / "out" / "summary.json").read_text()) == summary
     assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
@@ -406,6 +406,7 @@ def test_a_users_file_of_a_table_name_is_refused_before_any_case_runs(tmp_path, 
     (out / "summary.json").write_text("my summary")
     assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert f"{out / 'summary.json'}: exists and was not written by cosim; not replaced" in err
+    mine = out / "summary.json"
+    assert f"{mine}: exists and is not listed in its folder's {MANIFEST_NAME}" in err
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # no case ran
     assert (out / "summary.json").read_text() == "my summary"
