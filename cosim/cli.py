@@ -370,27 +370,35 @@ def _sweep_options(parser) -> None:
 
 
 def _sweep(args) -> int:
-    from cosim.sweep import load_sweep, resolve_cases, run_sweep, summary_markdown, write_results
-
     from dataclasses import replace
 
-    from cosim.sweep.executors import make_executor
-
     from cosim.errors import require_extra
+    from cosim.files import removed_if_left_empty
     from cosim.paths import SWEEPS_DIR, resolve_shipped
+    from cosim.sweep import load_sweep, resolve_cases
+    from cosim.sweep.executors import check_executor_options
+    from cosim.sweep.summary import result_files
 
+    check_executor_options(args.workers, args.dask)  # before any folder is made
     if args.dask is not None:
-        require_extra("dask")  # before any folder is made
+        require_extra("dask")
     spec = load_sweep(resolve_shipped(args.sweep, SWEEPS_DIR, "sweep"))
     if args.plant is not None:
         spec = replace(spec, plant_kind=args.plant)
     cases = resolve_cases(spec)
+    out_dir = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
+    _check_outputs(out_dir, result_files(spec, cases))  # refused now, not after the cases
+    with removed_if_left_empty(out_dir):  # the default folder (--out: see _main)
+        return _run_sweep(args, spec, cases, out_dir)
+
+
+def _run_sweep(args, spec, cases, out_dir: Path) -> int:
+    """The cases of ``_sweep``, then its tables."""
+    from cosim.sweep import run_sweep, summary_markdown, write_results
+    from cosim.sweep.executors import make_executor
+
     from cosim.files import check_writable_folder
 
-    out_dir = Path(args.out) if args.out else Path("results") / "sweeps" / spec.name
-    from cosim.sweep.summary import result_files
-
-    _check_outputs(out_dir, result_files(spec, cases))  # refused now, not after the cases
     check_writable_folder(out_dir)
     with make_executor(workers=args.workers, dask=args.dask) as executor:
         n_unique = len({c.case_hash for c in cases})
@@ -427,7 +435,14 @@ def _new_scenario(args) -> int:
     from cosim.loop.scenario_docs import write_template
 
     path = write_template(args.name, args.reference, Path(args.out))
-    print(f"wrote {path}; run it with: cosim run {path}")
+    if args.reference == "csv":  # the template names a table it does not write
+        from cosim.loop.scenario import REFERENCE
+
+        table = path.parent / next(k.example for k in REFERENCE["csv"].keys if k.name == "path")
+        print(f"wrote {path}; write the reference table it names, {table} (rows t_s, r_um from "
+              f"t = 0), then run it with: cosim run {path}")
+    else:
+        print(f"wrote {path}; run it with: cosim run {path}")
     return 0
 
 
@@ -700,6 +715,17 @@ def main(argv: list[str] | None = None) -> int:
     return stdout.finish(status)
 
 
+def _output_folder(args) -> Path | None:
+    """The folder a command may create for its output (``--out``, or where ``cosim train`` and
+    ``cosim export onnx`` write by default): removed again when the command fails and leaves it
+    empty (a sweep's default folder, known only from its file, is handled by ``_sweep``)."""
+    if getattr(args, "out", None) is not None:
+        return Path(args.out)
+    if getattr(args, "update_shipped", None) is False:
+        return BUILD_MODELS_DIR
+    return None
+
+
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -713,8 +739,14 @@ def _main(argv: list[str] | None) -> int:
         print(f"cosim: error: cosim {args.command}: expected one of {', '.join(words)}",
               file=sys.stderr)
         return 2
+    from contextlib import nullcontext
+
+    from cosim.files import removed_if_left_empty
+
+    folder = _output_folder(args)
     try:
-        return int(args._run(args) or 0)
+        with removed_if_left_empty(folder) if folder is not None else nullcontext():
+            return int(args._run(args) or 0)
     except UserError as exc:
         print(f"cosim: error: {exc}", file=sys.stderr)
         return exc.exit_code

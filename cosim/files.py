@@ -71,8 +71,9 @@ __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
     "check_file_replaceable", "check_replaceable", "check_writable_folder", "clean_stale_folders",
     "clean_stale_temp_folders", "file_ownership_problem", "install_file", "install_owned_file",
-    "json_safe", "make_output_folder", "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
-    "scratch_folder", "scratch_path", "temp_work_folder", "write_manifest", "write_owned_bytes",
+    "json_safe", "make_output_folder", "ownership_problem", "read_bytes_bounded",
+    "read_text_bounded", "read_toml", "removed_if_left_empty", "scratch_folder", "scratch_path",
+    "temp_work_folder", "write_manifest", "write_owned_bytes",
 ]
 
 #: The file that marks a folder as written by the toolchain (and lists what it wrote there).
@@ -194,6 +195,26 @@ def make_output_folder(path: Path | str) -> Path:
     except OSError as exc:
         raise UserError(f"{path}: cannot create the output folder ({_reason(exc)})") from None
     return path
+
+
+@contextmanager
+def removed_if_left_empty(path: Path | str) -> Iterator[None]:
+    """Remove ``path``, and the parents made with it, when the block fails and leaves them
+    empty: a refused command writes nothing, not even its output folder."""
+    missing = []
+    folder = Path(path)
+    while not folder.exists() and not folder.is_symlink() and folder != folder.parent:
+        missing.append(folder)
+        folder = folder.parent
+    try:
+        yield
+    except BaseException:
+        for made in missing:  # the deepest first
+            try:
+                made.rmdir()
+            except OSError:
+                break
+        raise
 
 
 def check_writable_folder(path: Path | str) -> Path:

@@ -262,7 +262,8 @@ class Section:
 
     def template(self, values: dict[str, Any] | None = None, *, header: bool = True) -> str:
         """TOML text: the required keys and the given ``values`` set, every other key commented
-        out at its default, each under a comment with its meaning."""
+        out at its default (or at an example value, marked as one, where the default is none or
+        derived), each under a comment with its meaning."""
         values = values or {}
         lines = [f"[{self.name}]"] if self.name and header else []
         for k in self.keys:
@@ -275,7 +276,7 @@ class Section:
                 lines.append(f"{k.name} = {toml_value(example)}")
             elif k.default is None:
                 example = k.example if k.example is not None else _placeholder(k)
-                lines.append(f"# {k.name} = {toml_value(example)}")
+                lines.append(f"# {k.name} = {toml_value(example)}  # an example, not the default")
             else:
                 lines.append(f"# {k.name} = {toml_value(k.default)}")
         return "\n".join(lines) + "\n"

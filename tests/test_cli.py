@@ -117,3 +117,19 @@ def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
         assert f"cosim: error: {path}: {says}" in capsys.readouterr().err
     assert main(["sweep", str(folder)]) == 2
     assert "is a folder; expected a sweep TOML file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("words", [
+    ["sweep", "monte_carlo", "--workers", "0"],
+    ["sweep", "monte_carlo", "--dask", "local:0"],
+    ["export", "onnx", "--models", "no/such/folder"],
+])
+def test_a_refused_command_leaves_no_output_folder(words, tmp_path, monkeypatch, capsys):
+    """Not even an empty one: the sweep's default results/sweeps/<name>/, export onnx's
+    build/models/ (or its --out) are made only once the command gets that far."""
+    monkeypatch.chdir(tmp_path)
+    assert main(words) == 2
+    assert "cosim: error:" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+    assert main([*words, "--out", "a/b"]) == 2
+    assert list(tmp_path.iterdir()) == []

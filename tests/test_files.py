@@ -385,3 +385,22 @@ def test_the_shipped_models_folder_is_replaced_without_a_manifest(tmp_path, monk
     files.write_owned_bytes(shipped / "estimator.onnx", b"new")
     assert (shipped / "estimator.onnx").read_bytes() == b"new"
     assert not (shipped / files.MANIFEST_NAME).exists()
+
+
+def test_a_failed_block_removes_the_folders_it_made_only_when_left_empty(tmp_path):
+    made = tmp_path / "a" / "b" / "c"
+    with pytest.raises(UserError):
+        with files.removed_if_left_empty(made):
+            made.mkdir(parents=True)
+            raise UserError("refused")
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # a, b and c: all made here
+    kept = tmp_path / "kept"
+    with pytest.raises(KeyboardInterrupt):
+        with files.removed_if_left_empty(kept / "x"):
+            (kept / "x").mkdir(parents=True)
+            (kept / "x" / "record.json").write_text("{}")  # what finished is kept
+            raise KeyboardInterrupt
+    assert (kept / "x" / "record.json").exists()
+    with files.removed_if_left_empty(tmp_path / "ok"):
+        (tmp_path / "ok").mkdir()
+    assert (tmp_path / "ok").is_dir()  # success: kept, even empty

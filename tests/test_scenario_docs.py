@@ -62,3 +62,32 @@ def test_run_help_points_to_the_reference(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])
     assert "docs/scenarios.md" in capsys.readouterr().out
+
+
+def test_a_commented_value_that_is_not_the_default_is_marked_as_an_example():
+    """`# switch_seed = 1` is an example (the default is the scenario's seed): marked, so that
+    a reader does not take it for the default; every other commented value is the default."""
+    checked = 0
+    for name, section in sc.SECTIONS.items():
+        if not name:
+            continue  # the top-level keys: the template sets name and duration_s
+        lines = section.template().splitlines()
+        for key in section.keys:
+            commented = [l for l in lines if l.startswith(f"# {key.name} = ")]
+            if key.required:
+                assert not commented
+                continue
+            (line,) = commented
+            assert line.endswith("# an example, not the default") == (key.default is None), line
+            checked += 1
+    assert checked > 30
+    assert "# switch_seed = 1  # an example, not the default" in template("t", "sine")
+
+
+def test_a_csv_template_says_which_table_to_write_before_it_runs(tmp_path, capsys):
+    assert main(["new", "scenario", "mine", "--reference", "csv", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"write the reference table it names, {tmp_path / 'reference.csv'}" in out
+    (tmp_path / "reference.csv").write_text("t_s,r_um\n0,0\n0.1,1\n0.2,2\n")
+    scenario = sc.load_scenario(tmp_path / "mine.toml")
+    assert scenario.reference.kind == "csv"

@@ -68,7 +68,8 @@ def template(name: str, kind: str = "square") -> str:
     if kind not in sc.REFERENCE:
         raise UserError(f"--reference {kind!r}: expected one of {', '.join(sc.REFERENCE)}")
     lines = [f"# {name}: a cosim scenario (every key: docs/scenarios.md).",
-             "# Lines starting with '# key =' show a default; uncomment one to change it.", ""]
+             "# Lines starting with '# key =' show the default (or an example, marked, where the",
+             "# default is none or derived from another key); uncomment one to change it.", ""]
     lines.append(sc.TOP.template({"name": name, "duration_s": 6.0}))
     lines.append(sc.REFERENCE[kind].template({"kind": kind}))
     for section_name, section in sc.SECTIONS.items():

@@ -46,8 +46,8 @@ Output folder (``--out DIR``)::
     DIR/cases/<hash>.json   one record a resolved scenario: status, error, metrics, execution
     DIR/cases.csv           one row a case, by case index: parameters, status, error, metrics
     DIR/summary.json        per configuration: mean / p50 / p95 / worst of each metric
-    DIR/distributions.png   RMSE and maximum absolute error, per configuration
-    DIR/vs_<key>.png        RMSE and maximum absolute error against each varied parameter
+    DIR/distributions.png   RMSE, overshoot and settling time, per configuration
+    DIR/vs_<key>.png        the same against each varied numeric parameter (not the seeds)
 
 Each record is written atomically (temporary file, then rename) as its case finishes; re-running
 the sweep skips the cases whose record says ``ok`` and runs only missing or failed ones.  The

@@ -360,6 +360,20 @@ def parse_dask_option(value: str) -> tuple[str | None, int | None]:
     )
 
 
+def check_executor_options(workers: int | None = None, dask: str | None = None) -> None:
+    """Refuse bad ``--workers`` / ``--dask`` values before anything is made or started (the
+    errors :func:`make_executor` would raise)."""
+    if dask is not None:
+        if workers is not None:
+            raise UserError(
+                "--workers and --dask exclude each other (the Dask cluster has its own workers; "
+                "use --dask local:N for N local Dask workers)"
+            )
+        parse_dask_option(dask)
+    elif workers is not None and workers < 1:
+        raise UserError(f"--workers {workers}: expected a number of processes >= 1")
+
+
 def make_executor(workers: int | None = None, dask: str | None = None,
                   connect_timeout_s: float = DASK_CONNECT_TIMEOUT_S) -> CaseExecutor:
     """The executor the command-line options ask for.
@@ -378,15 +392,9 @@ def make_executor(workers: int | None = None, dask: str | None = None,
     CaseExecutor
         To be used as a context manager (it owns processes or a cluster connection).
     """
+    check_executor_options(workers, dask)
     if dask is not None:
-        if workers is not None:
-            raise UserError(
-                "--workers and --dask exclude each other (the Dask cluster has its own workers; "
-                "use --dask local:N for N local Dask workers)"
-            )
         address, n_local = parse_dask_option(dask)
         return DaskExecutor(address=address, local_workers=n_local,
                             connect_timeout_s=connect_timeout_s)
-    if workers is not None and workers < 1:
-        raise UserError(f"--workers {workers}: expected a number of processes >= 1")
     return LocalProcessExecutor(workers if workers is not None else default_worker_count())
