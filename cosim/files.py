@@ -445,14 +445,10 @@ def ownership_problem(target: Path) -> str | None:
         return None
     if not target.is_dir():
         return "is a file, not a folder the toolchain wrote"
-    manifest = target / MANIFEST_NAME
-    try:
-        doc = json.loads(manifest.read_text(encoding="utf-8"))
-        listed = dict(doc["files"]) if doc.get("written_by") == "cosim" else None
-    except (OSError, ValueError, KeyError, TypeError, AttributeError):
-        listed = None
-    if listed is None:
+    lists = _manifest_lists(target) if (target / MANIFEST_NAME).exists() else None
+    if lists is None:
         return f"has no {MANIFEST_NAME} (it was not written by cosim)"
+    listed = lists[0]
     present = set()
     for path in target.rglob("*"):
         relative = path.relative_to(target).as_posix()
