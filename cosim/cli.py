@@ -164,8 +164,7 @@ def _check_outputs(out_dir: Path, names) -> None:
 
 def _train(args) -> int:
     from cosim.estimators import kalman_xgb_training
-    from cosim.estimators.training import (OUTPUT_FILES, REPORT_JSON, REPORT_PNG, format_table,
-                                           train_all)
+    from cosim.estimators.training import OUTPUT_FILES, format_table, train_all
 
     from cosim.errors import require_extra
     from cosim.files import check_writable_folder
@@ -178,8 +177,7 @@ def _train(args) -> int:
         return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick))
     summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True)
     print(format_table(summary))
-    print(f"\nwrote {out_dir / 'estimator_paper_xgb.json'}, {out_dir / 'estimator_hybrid_xgb.json'}, "
-          f"{out_dir / REPORT_JSON}, {out_dir / REPORT_PNG}")
+    print("\nwrote " + ", ".join(str(out_dir / name) for name in OUTPUT_FILES))
     return 0
 
 
@@ -462,7 +460,9 @@ def _export_fmu(args) -> int:
 
     from cosim.files import check_writable_folder
 
-    _check_outputs(Path(args.out), ["pzt_stage.fmu"])
+    from cosim.fmu.build import FMU_NAME
+
+    _check_outputs(Path(args.out), [FMU_NAME])
     out_dir = check_writable_folder(Path(args.out))  # refused now, not after the compile
     fmu = build_plant_fmu(out_dir, fmi_version=args.fmi_version, sanitize=args.sanitize,
                           owned=True)
@@ -532,8 +532,9 @@ def _export_controller_fmu_options(parser) -> None:
 def _export_controller_fmu(args) -> int:
     import dataclasses
 
-    from cosim.interop.controller_fmu import (build_controller_fmu, coupling_reproduced,
-                                              default_design, design_from_scenario)
+    from cosim.interop.controller_fmu import (FMU_NAME, build_controller_fmu,
+                                              coupling_reproduced, default_design,
+                                              design_from_scenario)
 
     if args.scenario is not None:
         from cosim.loop.scenario import load_scenario
@@ -545,7 +546,7 @@ def _export_controller_fmu(args) -> int:
     else:
         design = dataclasses.replace(default_design(),
                                      delay_compensation=args.delay_compensation)
-    _check_outputs(Path(args.out), ["pzt_controller.fmu"])
+    _check_outputs(Path(args.out), [FMU_NAME])
     fmu = build_controller_fmu(Path(args.out), design, fmi_version=args.fmi_version, owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation, validated by fmpy)")
     print(f"coupling: {coupling_reproduced(design.delay_compensation)}")

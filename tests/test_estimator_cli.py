@@ -35,6 +35,9 @@ def test_quick_train_is_reproducible_and_exports_with_parity(tmp_path, capsys):
         assert f"cosim train: {phase}" in captured.err
     for name in ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json"):
         assert json.loads((a / name).read_text())["models"] == json.loads((b / name).read_text())["models"]
+    from cosim.estimators.training import OUTPUT_FILES
+
+    assert sorted(p.name for p in a.iterdir()) == sorted([*OUTPUT_FILES, "cosim-manifest.json"])
     report = json.loads((a / "estimator_training.json").read_text())
     assert set(report["tables"]) == {"heldout_plants", "heldout_inputs", "identified_sweep"}
     assert main(["export", "onnx", "--out", str(a), "--windows", "400"]) == 0

@@ -146,6 +146,9 @@ def test_the_intact_graphs_pass_the_same_parity_check(shipped_export):
     names = {"estimator.onnx", "estimator_ls.onnx", "estimator_paper.onnx", "estimator_xgb.onnx",
              "estimator_kalman.onnx"}
     assert {p.name for p in out.iterdir()} == names | {MANIFEST_NAME}
+    from cosim.estimators.export import OUTPUT_FILES
+
+    assert set(OUTPUT_FILES) == names  # what the command checks before building
     assert set(json.loads((out / MANIFEST_NAME).read_text())["exports"]) == names  # what it wrote
     for name in names:
         assert (out / name).read_bytes() == (MODELS_DIR / name).read_bytes(), name

@@ -60,8 +60,10 @@ NOISE_LEVELS_UM = (1e-4, 1e-3, 1e-2)
 WINDOW_LENGTHS = (50, 100, 200, 500, 1000)
 REPORT_JSON = "estimator_training.json"
 REPORT_PNG = "estimator_training.png"
+PAPER_BUNDLE = "estimator_paper_xgb.json"
+HYBRID_BUNDLE = "estimator_hybrid_xgb.json"
 #: What :func:`train_all` writes into its folder.
-OUTPUT_FILES = ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json", REPORT_JSON, REPORT_PNG)
+OUTPUT_FILES = (PAPER_BUNDLE, HYBRID_BUNDLE, REPORT_JSON, REPORT_PNG)
 
 
 def _xgb():
@@ -508,8 +510,8 @@ def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = Tr
         phases.start("evaluating every estimator on the held-out sets")
         summary.update(evaluate(seed, cfg, nominal, identified, paper_regs, hybrid_regs, paper_data,
                                 sample_time_s, noise, training_range, correction))
-    _write_json(out_dir / "estimator_paper_xgb.json", paper_doc)
-    _write_json(out_dir / "estimator_hybrid_xgb.json", hybrid_doc)
+    _write_json(out_dir / PAPER_BUNDLE, paper_doc)
+    _write_json(out_dir / HYBRID_BUNDLE, hybrid_doc)
     if report:
         phases.start("writing the report and its figure")
         _write_json(out_dir / REPORT_JSON, summary)

@@ -175,20 +175,26 @@ def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) 
     return "\n".join(lines) + "\n"
 
 
+def _plotted_keys(spec: SweepSpec, cases: Sequence[Case]) -> list[str]:
+    """The varied parameters that get a ``vs_<key>.png``: numeric ones, not the seeds."""
+    from cosim.sweep.plots import is_numeric_parameter, is_seed_key
+
+    return [key for key in spec.varied_keys
+            if is_numeric_parameter(cases, key) and not is_seed_key(key)]
+
+
 def result_files(spec: SweepSpec, cases: Sequence[Case]) -> list[str]:
     """The files :func:`write_results` writes into the sweep's folder (checked before the
     cases run: a user's file of one of these names is never replaced)."""
-    from cosim.sweep.plots import is_numeric_parameter, is_seed_key, plot_file_name
+    from cosim.sweep.plots import plot_file_name
 
     return ["cases.csv", "summary.json", "distributions.png"] + [
-        plot_file_name(key) for key in spec.varied_keys
-        if is_numeric_parameter(cases, key) and not is_seed_key(key)]
+        plot_file_name(key) for key in _plotted_keys(spec, cases)]
 
 
 def write_results(spec: SweepSpec, cases: Sequence[Case], records: dict, out_dir: Path) -> dict:
     """Write ``cases.csv``, ``summary.json`` and the plots (each atomically); return the summary."""
-    from cosim.sweep.plots import (is_numeric_parameter, is_seed_key, plot_distributions,
-                                   plot_file_name, plot_metrics_vs_parameter)
+    from cosim.sweep.plots import plot_distributions, plot_file_name, plot_metrics_vs_parameter
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -198,7 +204,6 @@ def write_results(spec: SweepSpec, cases: Sequence[Case], records: dict, out_dir
     write_owned_bytes(out_dir / "summary.json",
                       (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
     plot_distributions(spec, cases, records, out_dir / "distributions.png")
-    for key in spec.varied_keys:
-        if is_numeric_parameter(cases, key) and not is_seed_key(key):
-            plot_metrics_vs_parameter(spec, cases, records, key, out_dir / plot_file_name(key))
+    for key in _plotted_keys(spec, cases):
+        plot_metrics_vs_parameter(spec, cases, records, key, out_dir / plot_file_name(key))
     return summary
