@@ -454,6 +454,31 @@ def test_controller_fmu_in_the_master_equals_the_python_supervisor():
     assert np.max(np.abs(fmu_comp["y_um"] - python["y_um"])) <= 0.01
 
 
+@pytest.mark.parametrize("control", [
+    {"control.slots": 1, "control.horizon_samples": 10},
+    {"control.slots": 2, "control.horizon_samples": 15, "control.decision": "slot_boundary"},
+    {"control.slots": 4, "control.horizon_samples": 21, "control.integrator": "velocity"},
+    {"control.slots": 5, "control.horizon_samples": 7, "control.predictor": "incremental"},
+    {"control.slots": 6, "control.horizon_samples": 12},
+], ids=["sp1", "sp2_slot_boundary", "sp4_velocity", "sp5_uneven_incremental", "sp6"])
+def test_controller_fmu_selects_as_the_python_supervisor_for_every_slot_layout(control):
+    """The C selector (sequences sharing their first slots' prediction, the PIs advanced
+    together) against the Python supervisor, over slot counts 1-6, uneven slot lengths, both
+    decision modes, both integrators and both predictors: the same PI at every sample."""
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_cs.toml"),
+                              {"duration_s": 2.0, "plant.kind": "lti", **control})
+    python = simulate(scenario).timeseries
+    fmu = simulate(scenario, controller_kind="fmu").timeseries
+    switches = int(np.count_nonzero(np.diff(python["controller"].astype(int))))
+    assert switches >= 2, f"the case must switch to test the selection: {switches} switches"
+    np.testing.assert_array_equal(fmu["controller"], python["controller"])
+    assert np.max(np.abs(fmu["v_volt"] - python["v_volt"])) <= 1e-6
+
+
 MODEL_COLUMNS = ("p1_rad_s", "p2_rad_s", "z_rad_s", "k",
                  "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
 

@@ -157,67 +157,97 @@ static double bankStep(ModelData *d, int index, double e) {
 
 /* ---- the selector, as cosim.supervisor.Supervisor ---- */
 
-/* predicted cost (sum of squared errors, um^2) of the sequence with lexicographic index s,
- * driven by r_drive (Cpre r with the pre-compensator, else r) and scored against r */
-static double sequenceCost(const ModelData *d, int32_t s, const double r_drive[], const double r[],
-                           double y_now) {
-    int32_t digits[MAX_SLOTS];
-    for (int l = d->slots - 1; l >= 0; l--) {
-        digits[l] = s % N_CONTROLLERS;
-        s /= N_CONTROLLERS;
-    }
+/* the state of one predicted trajectory: the plant model's (y, y(k-1), y(k-2), v(k-1), v(k-2)),
+ * the controller's ([I] or [v(k-1), e(k-1)]) and the cost so far (um^2) */
+typedef struct {
+    double y, y1, y2, v1, v2, x0, x1, cost;
+} Prediction;
+
+/* the prediction `from` advanced over one slot of `length` samples from horizon sample j under
+ * each PI of the bank, into next[0 .. N_CONTROLLERS - 1], driven by r_drive (Cpre r with the
+ * pre-compensator, else r) and scored against r.  The PIs' trajectories are independent, so they
+ * advance together, sample by sample: each is the same arithmetic, in the same order, as alone */
+static void predictSlot(const ModelData *d, const Prediction *from, int j, int length,
+                        const double r_drive[], const double r[], Prediction next[]) {
     const double a1d = d->arx[0], a2d = d->arx[1], b1d = d->arx[2], b2d = d->arx[3];
     const int incremental = d->predictor == PREDICTOR_INCREMENTAL;
-    double y = y_now, y1 = d->ctl.y_prev, v1 = d->ctl.v_prev;
-    double y2 = d->ctl.y_prev2, v2 = d->ctl.v_prev2;
-    double x0, x1 = 0.0; /* controller state: [I] or [v(k-1), e(k-1)] */
-    if (d->integrator == INTEGRATOR_SHARED) {
-        x0 = d->ctl.integral;
-    } else {
-        x0 = d->ctl.bank_v_prev;
-        x1 = d->ctl.bank_e_prev;
+    const int shared = d->integrator == INTEGRATOR_SHARED;
+    double kp[N_CONTROLLERS], ki_t[N_CONTROLLERS];
+    double y[N_CONTROLLERS], y1[N_CONTROLLERS], y2[N_CONTROLLERS], v1[N_CONTROLLERS],
+        v2[N_CONTROLLERS], x0[N_CONTROLLERS], x1[N_CONTROLLERS], cost[N_CONTROLLERS];
+    for (int i = 0; i < N_CONTROLLERS; i++) {
+        kp[i] = d->kp_act[i], ki_t[i] = d->ki_act[i] * d->sample_time;
+        y[i] = from->y, y1[i] = from->y1, y2[i] = from->y2, v1[i] = from->v1, v2[i] = from->v2;
+        x0[i] = from->x0, x1[i] = from->x1, cost[i] = from->cost;
     }
-    double cost = 0.0;
-    int j = 0;
-    for (int l = 0; l < d->slots; l++) {
-        int i = digits[l];
-        double kp = d->kp_act[i], ki_t = d->ki_act[i] * d->sample_time;
-        for (int n = 0; n < d->slot_length[l]; n++, j++) {
-            double e = r_drive[j] - y, v;
-            if (d->integrator == INTEGRATOR_SHARED) {
-                v = x0 + kp * e;
-                x0 = x0 + ki_t * e;
+    for (int n = 0; n < length; n++, j++) {
+        for (int i = 0; i < N_CONTROLLERS; i++) {
+            double e = r_drive[j] - y[i], v;
+            if (shared) {
+                v = x0[i] + kp[i] * e;
+                x0[i] = x0[i] + ki_t[i] * e;
             } else {
-                v = x0 + (ki_t - kp) * x1 + kp * e;
-                x0 = v;
-                x1 = e;
+                v = x0[i] + (ki_t[i] - kp[i]) * x1[i] + kp[i] * e;
+                x0[i] = v;
+                x1[i] = e;
             }
             double y_next;
             if (incremental) {
                 /* (1 - q^-1) times the ARX: y's and v's increments from the measured level */
-                y_next = (1.0 - a1d) * y + (a1d - a2d) * y1 + a2d * y2 + b1d * v
-                         + (b2d - b1d) * v1 - b2d * v2;
-                y2 = y1;
-                v2 = v1;
+                y_next = (1.0 - a1d) * y[i] + (a1d - a2d) * y1[i] + a2d * y2[i] + b1d * v
+                         + (b2d - b1d) * v1[i] - b2d * v2[i];
+                y2[i] = y1[i];
+                v2[i] = v1[i];
             } else {
-                y_next = -a1d * y - a2d * y1 + b1d * v + b2d * v1;
+                y_next = -a1d * y[i] - a2d * y1[i] + b1d * v + b2d * v1[i];
             }
-            y1 = y;
-            y = y_next;
-            v1 = v;
-            double err = r[j + 1] - y;
-            cost += err * err;
+            y1[i] = y[i];
+            y[i] = y_next;
+            v1[i] = v;
+            double err = r[j + 1] - y_next;
+            cost[i] += err * err;
         }
     }
-    return cost;
+    for (int i = 0; i < N_CONTROLLERS; i++) {
+        Prediction *p = &next[i];
+        p->y = y[i], p->y1 = y1[i], p->y2 = y2[i], p->v1 = v1[i], p->v2 = v2[i];
+        p->x0 = x0[i], p->x1 = x1[i], p->cost = cost[i];
+    }
+}
+
+/* the predicted costs (sum of squared errors, um^2) of every sequence that continues `from` at
+ * slot l (horizon sample j), written at costs[prefix * M^(SP - l) ...] in lexicographic order;
+ * sequences share the prediction of their common first slots, which is computed once (the same
+ * arithmetic, in the same order, as simulating each sequence from the start) */
+static void sequenceCosts(const ModelData *d, const Prediction *from, int l, int j, int32_t prefix,
+                          const double r_drive[], const double r[], double costs[]) {
+    if (l == d->slots) {
+        costs[prefix] = from->cost;
+        return;
+    }
+    Prediction next[N_CONTROLLERS];
+    predictSlot(d, from, j, d->slot_length[l], r_drive, r, next);
+    for (int i = 0; i < N_CONTROLLERS; i++)
+        sequenceCosts(d, &next[i], l + 1, j + d->slot_length[l], prefix * N_CONTROLLERS + i,
+                      r_drive, r, costs);
 }
 
 static void decide(ModelData *d, const double r_drive[], const double r[], double y_now) {
+    double costs[MAX_SEQUENCES];
+    Prediction start = {y_now, d->ctl.y_prev, d->ctl.y_prev2, d->ctl.v_prev, d->ctl.v_prev2,
+                        0.0, 0.0, 0.0};
+    if (d->integrator == INTEGRATOR_SHARED) {
+        start.x0 = d->ctl.integral;
+    } else {
+        start.x0 = d->ctl.bank_v_prev;
+        start.x1 = d->ctl.bank_e_prev;
+    }
+    sequenceCosts(d, &start, 0, 0, 0, r_drive, r, costs);
     double best_cost = INFINITY, stay_cost = INFINITY;
     int32_t best = 0;
     int32_t per_first = d->sequences / N_CONTROLLERS;
     for (int32_t s = 0; s < d->sequences; s++) {
-        double cost = sequenceCost(d, s, r_drive, r, y_now);
+        double cost = costs[s];
         if (cost < best_cost) {
             best_cost = cost;
             best = s;
