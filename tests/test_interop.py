@@ -225,6 +225,31 @@ def test_export_ssp_of_an_me_scenario_with_another_estimator_exits_2(tmp_path, c
     assert not (tmp_path / "out" / "pzt_controller.fmu").exists()
 
 
+@pytest.mark.parametrize("words", [["run", "--controller", "fmu"],
+                                   ["export", "controller-fmu", "--scenario"], ["export", "ssp"]],
+                         ids=["run", "controller-fmu", "ssp"])
+def test_a_scenario_with_its_own_estimator_file_is_refused_by_the_controller_fmu(
+        tmp_path, capsys, words):
+    """The C estimator is compiled from the shipped file: a scenario naming its own file
+    (estimation.onnx_path) would silently run the shipped one in C, so it is refused."""
+    import shutil
+
+    from cosim.paths import MODELS_DIR
+
+    shutil.copy(MODELS_DIR / "estimator.onnx", tmp_path / "own.onnx")
+    text = (SCENARIOS_DIR / "sine2_me_cs.toml").read_text()
+    path = tmp_path / "sine2_own.toml"
+    path.write_text(text.replace('estimator = "kalman"',
+                                 'estimator = "onnx"\nonnx_path = "own.onnx"'))
+    load_scenario(path)  # a valid scenario: the Python loop runs it
+    out = tmp_path / "out"
+    assert main([*words, str(path), "--out", str(out), *(["--duration", "0.05"]
+                                                         if words[0] == "run" else [])]) == 2
+    err = capsys.readouterr().err
+    assert "estimation.onnx_path" in err and "Traceback" not in err
+    assert not out.exists() or not any(out.rglob("*.fmu"))
+
+
 # --------------------------------------------------------------------------------------------
 # The default estimator in C
 
@@ -428,6 +453,26 @@ def test_uncompensated_ssp_in_libcosim_is_the_delayed_master(ssp_dir, name, redr
     # and the coupling matters: the direct master differs by far more than the tolerance
     direct = simulate(scenario).timeseries
     assert np.max(np.abs(record.y_um - direct["y_um"])) > 1e-3
+
+
+def test_an_ssp_of_a_scaled_plant_runs_that_plant_in_libcosim(ssp_dir):
+    """[plant] coefficient scales (here gain x1.5, the drift suite's) reach the archive's plant
+    FMU as its slots' coefficients: libcosim runs the plant `cosim run` runs, not the nominal
+    one."""
+    from cosim.interop.ssp import export_ssp, run_with_libcosim
+    from cosim.loop.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_cs.toml"),
+                              {"plant.b1_scale": 1.5, "plant.b0_scale": 1.5, "duration_s": 2.0})
+    archive = export_ssp(scenario, ssp_dir / "scaled", delay_compensation=False)
+    assert 'name="G10.b0"' in _ssd_text(archive)
+    record = run_with_libcosim(archive, scenario.step_count, scenario.sample_time_s)
+    delayed = {"coupling": "delayed"}
+    master = simulate(with_overrides(scenario, delayed)).timeseries
+    assert np.max(np.abs(record.y_um - master["y_um"])) <= 1e-10
+    unscaled = simulate(with_overrides(scenario, {**delayed, "plant.b1_scale": 1.0,
+                                                  "plant.b0_scale": 1.0})).timeseries
+    assert np.max(np.abs(record.y_um - unscaled["y_um"])) > 0.1  # the scales matter here
 
 
 def _overshoot_pct(scenario, record_or_series, direct_r_um):
@@ -776,3 +821,57 @@ def test_an_export_replaces_its_own_file_but_not_once_it_was_changed(tmp_path, c
     capsys.readouterr()
     assert main(["export", "fmu", "--out", str(tmp_path)]) == 2
     assert "pzt_stage.fmu: changed since cosim wrote it" in capsys.readouterr().err
+
+
+def _controller_folders() -> set[str]:
+    """This process's controller FMU extraction folders in the system temp folder."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    pattern = f"pzt_controller-{os.getpid()}-*"
+    return {p.name for p in Path(tempfile.gettempdir()).glob(pattern)}
+
+
+def test_a_run_whose_plant_cannot_start_frees_the_controller_fmu(monkeypatch):
+    """The controller FMU is made before the plant: a plant that fails to start (a bad FMU,
+    say) must not leave the controller's instance and extracted files behind."""
+    from cosim.loop import runner
+
+    def failing_plant(*args, **kwargs):
+        raise UserError("plant: this FMU does not start")
+
+    monkeypatch.setattr(runner, "make_plant", failing_plant)
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"),
+                              {"duration_s": 0.1})
+    before = _controller_folders()
+    with pytest.raises(UserError, match="does not start"):
+        runner.simulate(scenario, controller_kind="fmu")
+    assert _controller_folders() == before
+
+
+def test_a_controller_fmu_failing_at_initialization_is_freed(monkeypatch):
+    """An instance made and then refused (here at exitInitializationMode) is freed and its
+    extracted files removed; close() is safe to call again."""
+    from fmpy.fmi2 import FMU2Slave
+
+    from cosim.interop.fmu_controller import make_fmu_controller
+
+    freed = []
+    real_free = FMU2Slave.freeInstance
+
+    def refuse(self):
+        raise RuntimeError("fmi2ExitInitializationMode failed with status 3 (error)")
+
+    def free(self):
+        freed.append(self)
+        real_free(self)
+
+    monkeypatch.setattr(FMU2Slave, "exitInitializationMode", refuse)
+    monkeypatch.setattr(FMU2Slave, "freeInstance", free)
+    scenario = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    before = _controller_folders()
+    with pytest.raises(RuntimeError, match="ExitInitializationMode"):
+        make_fmu_controller(scenario, 2, [1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+    assert len(freed) == 1
+    assert _controller_folders() == before

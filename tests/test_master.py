@@ -96,6 +96,17 @@ def test_estimator_faults_keep_the_last_good_model_and_are_counted():
     np.testing.assert_allclose(rec.model_pzk[-1], sup.model.poles_zero_gain())
 
 
+def test_a_diverged_runs_last_row_names_the_pi_in_use():
+    """The row a divergence stops at (its y read, no command computed) carries the PI in use,
+    not controller 0: a fixed medium PI that diverges makes no switch."""
+    steps = 3000
+    unstable = FixedPI([0, -0.5, 0], [0, -50.0, 0], 1, T)  # the medium one, positive feedback
+    rec = run_master(LtiPlant(_config()), unstable, _reference(steps, 0), sample_time_s=T,
+                     steps=steps, model=PLANTS.nominal, divergence_limit_um=200.0)
+    assert not rec.complete and rec.steps_done < steps
+    assert np.all(rec.controller == 1)
+
+
 def test_diverging_run_stops_and_keeps_its_data():
     steps = 3000
     unstable = FixedPI([-0.5, 0, 0], [-50.0, 0, 0], 0, T)  # positive feedback

@@ -392,3 +392,34 @@ def test_estimate_with_a_right_half_plane_zero_is_rejected_before_adaptation(tmp
     result, metrics, _ = run_with(tmp_path, monkeypatch, CyclingEstimator([rhp_zero]))
     assert result.complete and metrics["rejected_estimates"] == UPDATES
     assert metrics["model_updates"] == 0
+
+
+def test_a_dropped_interruptible_session_ends_its_helper_thread():
+    """The helper thread of a slow estimator's session holds the session, not its wrapper: a
+    run's estimator, once dropped, leaves no thread behind (sweep workers run thousands)."""
+    import gc
+    import threading
+    import time
+
+    import onnxruntime as ort
+
+    from cosim.estimators.runtime import InterruptibleSession
+    from cosim.paths import MODELS_DIR
+
+    def helpers() -> int:
+        return sum(thread.name == "onnx-estimator" for thread in threading.enumerate())
+
+    before = helpers()
+    session = ort.InferenceSession(str(MODELS_DIR / "estimator.onnx"),
+                                   providers=["CPUExecutionProvider"])
+    for _ in range(3):
+        wrapper = InterruptibleSession(session)
+        wrapper.run(["params"], {"history": np.zeros((1, 1000, 2), np.float32)})
+        assert helpers() == before + 1
+        del wrapper
+        gc.collect()
+        for _ in range(100):  # the thread ends once it takes the stop request
+            if helpers() == before:
+                break
+            time.sleep(0.01)
+        assert helpers() == before

@@ -305,6 +305,21 @@ def _graph_problem(model) -> str | None:
     return None
 
 
+def _serve_session(session, requests) -> None:
+    """The helper thread of :class:`InterruptibleSession`: run each request on ``session``
+    until a None arrives."""
+    while True:
+        request = requests.get()
+        if request is None:
+            return
+        outputs, feeds, options, box, done = request
+        try:
+            box.append(("ok", session.run(outputs, feeds, options)))
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            box.append(("error", exc))
+        done.set()
+
+
 class InterruptibleSession:
     """An ``onnxruntime.InferenceSession`` whose ``run`` lets Ctrl-C and SIGTERM through.
 
@@ -322,23 +337,14 @@ class InterruptibleSession:
 
         self._session = session
         self._requests: "queue.SimpleQueue" = queue.SimpleQueue()
-        self._thread = threading.Thread(target=self._serve, name="onnx-estimator", daemon=True)
+        # the thread holds the session and the queue, not this wrapper: once the wrapper is
+        # dropped, __del__ (stop) ends the thread
+        self._thread = threading.Thread(target=_serve_session, args=(session, self._requests),
+                                        name="onnx-estimator", daemon=True)
         self._thread.start()
 
     def __getattr__(self, name):
         return getattr(self._session, name)
-
-    def _serve(self) -> None:
-        while True:
-            request = self._requests.get()
-            if request is None:
-                return
-            outputs, feeds, options, box, done = request
-            try:
-                box.append(("ok", self._session.run(outputs, feeds, options)))
-            except BaseException as exc:  # noqa: BLE001 - handed to the caller
-                box.append(("error", exc))
-            done.set()
 
     def run(self, outputs, feeds, run_options=None):
         import threading

@@ -366,6 +366,7 @@ class FmuPlant:
                               modelIdentifier=md.coSimulation.modelIdentifier,
                               instanceName="plant")
             slave.instantiate(logMessage=self._log_message3())
+            self._slave = slave  # held from here on: close() frees it whatever fails next
             slave.enterInitializationMode(startTime=0.0)
             return slave
         from fmpy.fmi2 import FMU2Slave
@@ -373,6 +374,7 @@ class FmuPlant:
         slave = FMU2Slave(guid=md.guid, unzipDirectory=self._unzip_dir,
                           modelIdentifier=md.coSimulation.modelIdentifier, instanceName="plant")
         slave.instantiate(callbacks=self._callbacks())
+        self._slave = slave
         slave.setupExperiment(startTime=0.0)
         slave.enterInitializationMode()
         return slave

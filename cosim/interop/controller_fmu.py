@@ -250,7 +250,8 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     ------
     UserError
         For what the C model does not do yet: fixed-PI mode, an estimator other than
-        ``kalman`` and ``onnx``, a dither, a chirp or CSV reference.
+        ``kalman`` and ``onnx``, an estimator file of the scenario's own (``onnx_path``), a
+        dither, a chirp or CSV reference.
     """
     where = scenario.source
     if scenario.control.mode != "switching":
@@ -272,6 +273,11 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
     if spec.enabled and spec.dither_um > 0.0:
         raise UserError(f"{where}: estimation.dither_um = {spec.dither_um:g}: the controller FMU "
                         "adds no dither (expected estimation.dither_um = 0)")
+    if spec.enabled and spec.onnx_path is not None:
+        raise UserError(f"{where}: estimation.onnx_path = {str(spec.onnx_path)!r}: the controller "
+                        "FMU's estimator is compiled in from the shipped file of "
+                        f"{spec.estimator!r}, not read from another (expected no onnx_path, or "
+                        "--controller python to run that file)")
     if spec.enabled:
         from cosim.estimators.registry import entry
 

@@ -74,36 +74,23 @@ class FmuController:
         md = read_model_description(str(fmu_path))
         self.fmi_version = 3 if md.fmiVersion.startswith("3") else 2
         self._vr = {v.name: v.valueReference for v in md.modelVariables}
+        self._slave = self._raw = None
         self._dir = extract(str(fmu_path), temp_work_folder("pzt_controller-"))
         self._kp, self._ki = np.asarray(kp, float), np.asarray(ki, float)
         self.sample_time_s = float(sample_time_s)
         self._t_s = 0.0
         self._active = 0
-        if self.fmi_version == 3:
-            from fmpy.fmi3 import FMU3Slave
-
-            self._slave = FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
-                                    modelIdentifier=md.coSimulation.modelIdentifier,
-                                    instanceName="controller")
-            self._slave.instantiate()
-            self._slave.enterInitializationMode(startTime=0.0)
-            self._get_real = self._slave.getFloat64
-        else:
-            from fmpy.fmi2 import FMU2Slave
-
-            self._slave = FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
-                                    modelIdentifier=md.coSimulation.modelIdentifier,
-                                    instanceName="controller")
-            self._slave.instantiate()
-            self._slave.setupExperiment(startTime=0.0)
-            self._slave.enterInitializationMode()
-            self._get_real = self._slave.getReal
-        self._slave.exitInitializationMode()
-        # M.E. inside the FMU: the model updates and refusals are read with the active PI (one
-        # call a step), the estimate every update period
-        integers = (["controller"] if update_period_samples is None
-                    else ["controller", "model_updates", "rejected_estimates"])
-        self._prepare_hot_path(integers, update_period_samples is not None, precompensator)
+        try:
+            self._instantiate(md)
+            self._slave.exitInitializationMode()
+            # M.E. inside the FMU: the model updates and refusals are read with the active PI
+            # (one call a step), the estimate every update period
+            integers = (["controller"] if update_period_samples is None
+                        else ["controller", "model_updates", "rejected_estimates"])
+            self._prepare_hot_path(integers, update_period_samples is not None, precompensator)
+        except BaseException:
+            self.close()  # the instance, if made, and the extracted files go
+            raise
         self.r_filtered_um: list[float] = []  # the FMU's Cpre r(k), k = 0, 1, ... (with Cpre)
         self.update_period_samples = update_period_samples
         # with its delay compensation the FMU's step k does the estimation of sample k + 1
@@ -224,11 +211,41 @@ class FmuController:
         raise UserError("the controller FMU estimates and adapts inside; the master has no "
                         "estimator to hand it a model")
 
+    def _instantiate(self, md) -> None:
+        """The slave of the FMU's version, instantiated (held from then on, so that
+        :meth:`close` frees it whatever fails next) and in initialization mode."""
+        if self.fmi_version == 3:
+            from fmpy.fmi3 import FMU3Slave
+
+            slave = FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
+                              modelIdentifier=md.coSimulation.modelIdentifier,
+                              instanceName="controller")
+            slave.instantiate()
+            self._slave = slave
+            slave.enterInitializationMode(startTime=0.0)
+            self._get_real = slave.getFloat64
+        else:
+            from fmpy.fmi2 import FMU2Slave
+
+            slave = FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
+                              modelIdentifier=md.coSimulation.modelIdentifier,
+                              instanceName="controller")
+            slave.instantiate()
+            self._slave = slave
+            slave.setupExperiment(startTime=0.0)
+            slave.enterInitializationMode()
+            self._get_real = slave.getReal
+
     def close(self) -> None:
+        """Terminate and free the FMU instance (terminate may be refused after an error: it is
+        freed anyway) and delete the extracted files; a second call does nothing."""
         slave, self._slave = self._slave, None
         self._raw = None  # its function pointers go with the instance and the library
         if slave is not None:
-            slave.terminate()
+            try:
+                slave.terminate()
+            except Exception:  # noqa: BLE001 - refused after an error; free the instance anyway
+                pass
             slave.freeInstance()
         shutil.rmtree(self._dir, ignore_errors=True)
 

@@ -90,7 +90,23 @@ def plant_parameters(scenario) -> list[tuple[str, str, float | int]]:
     ]
     if spec.v_min_volt is not None:
         out += [("v_min", "Real", float(spec.v_min_volt)), ("v_max", "Real", float(spec.v_max_volt))]
-    return out
+    return out + _scaled_plant_parameters(spec)
+
+
+def _scaled_plant_parameters(spec) -> list[tuple[str, str, float]]:
+    """``G<i>.b1 .. G<i>.a0`` of every plant slot when ``[plant]`` scales the coefficients (the
+    FMU's start values are the unscaled identified plants, which the archive then leaves as
+    they are)."""
+    from cosim.fmu.build import PLANT_COEFFICIENTS
+    from cosim.loop.runner import scaled_plants
+    from cosim.plant.data import load_plant_set
+
+    identified = tuple(load_plant_set().identified)
+    plants = scaled_plants(spec, identified)
+    if plants == identified:
+        return []
+    return [(f"G{i}.{c}", "Real", float(getattr(model, c)))
+            for i, model in enumerate(plants, start=1) for c in PLANT_COEFFICIENTS]
 
 
 def _parameter_set_xml(name: str, parameters, indent: str) -> str:

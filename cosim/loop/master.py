@@ -226,6 +226,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
         yt_rec[k] = y_true_um
         p_rec[k] = active_index
         if not (abs(y_um) <= limit and abs(y_true_um) <= limit):
+            c_rec[k] = controller.active_controller  # the PI in use when it diverged
             record.complete = False
             record.message = (f"run diverged at t = {k * sample_time_s:.6g} s: y = {y_um:.6g} um"
                               f" (limit |y| <= {limit:g} um); data kept up to this sample")

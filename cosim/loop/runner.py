@@ -278,28 +278,30 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, which "
                         "runs the scenario's own estimator inside (expected controller_kind = "
                         "'python' to run another)")
+    if estimator is not None and not scenario.estimation.enabled:
+        raise UserError(
+            f"{scenario.name}: an estimator was given but estimation.enabled is false")
     if controller_kind == "fmu":
         from cosim.interop.fmu_controller import make_fmu_controller
 
         controller = make_fmu_controller(scenario, fmi_version, kp, ki)
     else:
         controller = make_controller(scenario, nominal, kp, ki)
-    # the controller FMU filters the reference inside; the delay compensator runs Cpre itself
-    prefilter = make_prefilter(scenario, controller, nominal) if controller_kind == "python" else None
-    if scenario.delay_compensation and controller_kind == "python":
-        from cosim.loop.compensation import DelayCompensator
-
-        controller = DelayCompensator(controller, scenario.sample_time_s, prefilter)
-        prefilter = None
-    if estimator is not None and not scenario.estimation.enabled:
-        raise UserError(
-            f"{scenario.name}: an estimator was given but estimation.enabled is false")
-    steps = scenario.step_count
-    t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
-    reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)
-    drive_um = _with_dither(scenario, reference_um)
-    plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
+    plant = None
     try:
+        # the controller FMU filters the reference inside; the delay compensator runs Cpre itself
+        prefilter = (make_prefilter(scenario, controller, nominal) if controller_kind == "python"
+                     else None)
+        if scenario.delay_compensation and controller_kind == "python":
+            from cosim.loop.compensation import DelayCompensator
+
+            controller = DelayCompensator(controller, scenario.sample_time_s, prefilter)
+            prefilter = None
+        steps = scenario.step_count
+        t_ref_s = np.arange(steps + controller.lookahead_samples) * scenario.sample_time_s
+        reference_um = np.ascontiguousarray(scenario.reference.samples(t_ref_s), dtype=float)
+        drive_um = _with_dither(scenario, reference_um)
+        plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
         if controller_kind == "fmu":
             estimator = guard = None  # M.E., when on, runs inside the FMU
         elif estimator is None:
@@ -310,7 +312,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
                 estimator.bind_plant(plant)
             guard = make_guard(scenario, nominal)
     except BaseException:
-        plant.close()
+        if plant is not None:
+            plant.close()
         if controller_kind == "fmu":
             controller.close()
         raise
