@@ -35,7 +35,7 @@ __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "GAP_STRIDE", "INPUTS", "INPUT_LABELS",
     "MAX_DESIGN_JSON_BYTES", "QUICK_DURATION_S", "ReportRun", "SINES", "STEADY_ROWS",
     "STUDY_CITATION", "STUDY_VALUES", "TABLE_ROWS", "adapted_gains_over_time",
-    "configurations_of", "design_document", "design_markdown", "estimation_summary",
+    "coefficients_over_time", "configurations_of", "design_document", "design_markdown", "estimation_summary",
     "load_report_scenario", "metrics_table_markdown", "nugaps_over_time",
     "params_to_coefficients", "plot_estimation", "plot_responses", "report_markdown",
     "run_all", "scenario_path", "switching_table_markdown", "table2", "write_report",
@@ -213,14 +213,25 @@ def params_to_coefficients(pzk: np.ndarray) -> np.ndarray:
     return np.stack([k, -k * z, -(p1 + p2), p1 * p2], axis=1)
 
 
-def nugaps_over_time(model_pzk: np.ndarray, plant_index: np.ndarray, plants,
+def coefficients_over_time(models_in_use, n_samples: int) -> np.ndarray:
+    """(b1, b0, a1, a0) of the model in use at each of ``n_samples`` samples, from the run's
+    ``models_in_use`` ((first sample, PlantModel) pairs, G0 at 0): coefficients, so that a
+    model with complex poles is carried as it is (its (p1, p2, z, k) columns are NaN)."""
+    coefficients = np.full((n_samples, 4), np.nan)
+    for start, model in models_in_use:
+        if start < n_samples:
+            coefficients[start:] = (model.b1, model.b0, model.a1, model.a0)
+    return coefficients
+
+
+def nugaps_over_time(model_coefficients: np.ndarray, plant_index: np.ndarray, plants,
                      nominal) -> tuple[np.ndarray, np.ndarray]:
     """delta(G_model(t), G_i(t)) and delta(G0, G_i(t)) at every given sample.
 
     Parameters
     ----------
-    model_pzk : ndarray, shape (N, 4)
-        The predictor's model (p1, p2, z, k) at each sample.
+    model_coefficients : ndarray, shape (N, 4)
+        The predictor's model (b1, b0, a1, a0) at each sample (:func:`coefficients_over_time`).
     plant_index : ndarray, shape (N,)
         The active true plant, 1-based.
     plants : sequence of PlantModel
@@ -230,7 +241,7 @@ def nugaps_over_time(model_pzk: np.ndarray, plant_index: np.ndarray, plants,
     """
     from cosim.design.gap import nugap, nugap_second_order
 
-    coeffs = params_to_coefficients(model_pzk)
+    coeffs = np.asarray(model_coefficients, float)
     est = np.full(plant_index.shape, np.nan)
     nominal_gap = np.full(plant_index.shape, np.nan)
     for index in np.unique(plant_index):
@@ -244,29 +255,19 @@ def nugaps_over_time(model_pzk: np.ndarray, plant_index: np.ndarray, plants,
     return est, nominal_gap
 
 
-def adapted_gains_over_time(model_pzk: np.ndarray, nominal, kp0, ki0) -> tuple[np.ndarray,
-                                                                               np.ndarray]:
-    """The bank's (kp, ki) at each sample, as :meth:`Supervisor.set_model` adapts them.
-
-    Recomputed from the recorded model with the same function (``adapt_bank`` with
-    ``adapt_pi``); the first segment (the nominal model, before any update) keeps the
-    published gains.
-    """
+def adapted_gains_over_time(models_in_use, n_samples: int, nominal, kp0, ki0
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """The bank's (kp, ki) at each of ``n_samples`` samples, as :meth:`Supervisor.set_model`
+    adapts them to each model of the run's ``models_in_use`` ((first sample, PlantModel)
+    pairs; ``adapt_bank`` with ``adapt_pi``); before the first, the published gains."""
     from cosim.design.adaptation import adapt_pi
     from cosim.loop.controllers import adapt_bank
-    from cosim.plant.data import PlantModel
 
-    n = model_pzk.shape[0]
-    kp = np.tile(np.asarray(kp0, float), (n, 1))
-    ki = np.tile(np.asarray(ki0, float), (n, 1))
-    if n == 0:
-        return kp, ki
-    changes = np.nonzero(np.any(np.diff(model_pzk, axis=0) != 0, axis=1))[0] + 1
-    bounds = list(changes) + [n]
-    for start, stop in zip(bounds[:-1], bounds[1:]):
-        model = PlantModel.from_poles_zero_gain(*model_pzk[start])
-        kp_s, ki_s = adapt_bank(kp0, ki0, nominal, model, adapt_pi)
-        kp[start:stop], ki[start:stop] = kp_s, ki_s
+    kp = np.tile(np.asarray(kp0, float), (n_samples, 1))
+    ki = np.tile(np.asarray(ki0, float), (n_samples, 1))
+    for start, model in models_in_use:
+        if start < n_samples:
+            kp[start:], ki[start:] = adapt_bank(kp0, ki0, nominal, model, adapt_pi)
     return kp, ki
 
 
@@ -274,12 +275,15 @@ def estimation_summary(result, plants, nominal, kp0, ki0) -> dict:
     """Arrays and means of the estimation figures of one M.E. run (every GAP_STRIDE samples)."""
     ts = result.timeseries
     model = np.column_stack([ts["p1_rad_s"], ts["p2_rad_s"], ts["z_rad_s"], ts["k"]])
-    picks = np.arange(0, model.shape[0], GAP_STRIDE)
-    gap_est, gap_nominal = nugaps_over_time(model[picks], ts["plant_index"][picks], plants,
+    n = model.shape[0]
+    models_in_use = tuple(result.models_in_use) or ((0, nominal),)
+    coefficients = coefficients_over_time(models_in_use, n)
+    picks = np.arange(0, n, GAP_STRIDE)
+    gap_est, gap_nominal = nugaps_over_time(coefficients[picks], ts["plant_index"][picks], plants,
                                             nominal)
-    kp, ki = adapted_gains_over_time(model, nominal, kp0, ki0)
-    first_update = np.nonzero(np.any(model != model[0], axis=1))[0]
-    start = int(first_update[0]) if first_update.size else None
+    kp, ki = adapted_gains_over_time(models_in_use, n, nominal, kp0, ki0)
+    updates = [k for k, _model in models_in_use if 0 < k < n]
+    start = int(updates[0]) if updates else None
     after = picks >= start if start is not None else np.zeros(picks.shape, bool)
     estimate = np.column_stack([ts["est_p1_rad_s"], ts["est_p2_rad_s"], ts["est_z_rad_s"],
                                 ts["est_k"]])

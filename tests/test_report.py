@@ -113,13 +113,14 @@ def test_nugaps_over_time_zero_for_the_true_plant_and_nominal_otherwise():
     plant_set = load_plant_set()
     plants, nominal = plant_set.identified, plant_set.nominal
     index = np.array([1, 1, 7, 7, 3])
-    true_pzk = np.array([plants[i - 1].poles_zero_gain() for i in index])
-    gap_est, gap_nominal = report.nugaps_over_time(true_pzk, index, plants, nominal)
+    true = np.array([[plants[i - 1].b1, plants[i - 1].b0, plants[i - 1].a1, plants[i - 1].a0]
+                     for i in index])
+    gap_est, gap_nominal = report.nugaps_over_time(true, index, plants, nominal)
     np.testing.assert_allclose(gap_est, 0.0, atol=1e-6)
     for i, g in zip(index, gap_nominal):
         assert g == pytest.approx(nugap(nominal, plants[i - 1]), rel=1e-9)
-    nominal_pzk = np.tile(nominal.poles_zero_gain(), (index.size, 1))
-    gap_est, gap_nominal = report.nugaps_over_time(nominal_pzk, index, plants, nominal)
+    nominal_rows = np.tile([nominal.b1, nominal.b0, nominal.a1, nominal.a0], (index.size, 1))
+    gap_est, gap_nominal = report.nugaps_over_time(nominal_rows, index, plants, nominal)
     np.testing.assert_allclose(gap_est, gap_nominal, rtol=1e-3, atol=1e-5)
     assert np.all(gap_nominal > 0)
 
@@ -129,15 +130,41 @@ def test_adapted_gains_follow_the_model_segments():
 
     plant_set = load_plant_set()
     nominal, g7 = plant_set.nominal, plant_set.identified[6]
-    model = np.array([nominal.poles_zero_gain()] * 3 + [g7.poles_zero_gain()] * 2)
     kp0, ki0 = [0.0715, 0.0407, 0.0232], [24.2909, 7.2924, 2.9655]
-    kp, ki = report.adapted_gains_over_time(model, nominal, kp0, ki0)
+    kp, ki = report.adapted_gains_over_time(((0, nominal), (3, g7)), 5, nominal, kp0, ki0)
     np.testing.assert_allclose(kp[:3], np.tile(kp0, (3, 1)), rtol=1e-12)
     np.testing.assert_allclose(ki[:3], np.tile(ki0, (3, 1)), rtol=1e-12)
     for i in range(3):
         kp_i, ki_i = adapt_pi(kp0[i], ki0[i], nominal, g7)
         assert kp[4, i] == pytest.approx(kp_i) and ki[4, i] == pytest.approx(ki_i)
     assert not np.allclose(ki[4], ki0)  # G7 differs from G0: the gains must move
+
+
+def test_the_estimation_figures_carry_a_model_in_use_with_complex_poles():
+    """A drifted plant's model may have complex poles, whose (p1, p2, z, k) columns are NaN:
+    the report's gains and nu-gaps come from the run's models in use (coefficients), finite."""
+    from types import SimpleNamespace
+
+    from cosim.plant.data import PlantModel
+
+    plant_set = load_plant_set()
+    plants, nominal = plant_set.identified, plant_set.nominal
+    complex_poles = PlantModel("G_c", b1=1.5 * nominal.b1, b0=1.5 * nominal.b0, a1=60.0,
+                               a0=nominal.a0)
+    assert complex_poles.a1 ** 2 < 4 * complex_poles.a0  # complex poles indeed
+    n = 40
+    nan = np.full(n, np.nan)
+    timeseries = {"t_s": np.arange(n) * 1e-3, "plant_index": np.ones(n, int),
+                  "p1_rad_s": nan, "p2_rad_s": nan, "z_rad_s": nan, "k": nan,
+                  "est_p1_rad_s": nan, "est_p2_rad_s": nan, "est_z_rad_s": nan, "est_k": nan}
+    result = SimpleNamespace(timeseries=timeseries,
+                             models_in_use=((0, nominal), (20, complex_poles)))
+    kp0, ki0 = [0.0715, 0.0407, 0.0232], [24.2909, 7.2924, 2.9655]
+    summary = report.estimation_summary(result, plants, nominal, kp0, ki0)
+    assert np.all(np.isfinite(summary["kp"])) and np.all(np.isfinite(summary["ki"]))
+    assert not np.allclose(summary["ki"][-1], summary["ki"][0])
+    assert np.all(np.isfinite(summary["gap_est"]))
+    assert summary["first_update_s"] == pytest.approx(0.020)
 
 
 def test_missing_scenario_file_is_a_user_error_and_keeps_the_old_report(tmp_path, capsys):
