@@ -532,6 +532,28 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
                                rtol=1e-4)
 
 
+def test_controller_fmu_compensates_the_declared_noise_in_its_least_squares_as_python():
+    """A declared estimation.noise_std_um reaches the C least squares as it reaches the file in
+    the Python loop (2 nm on a 2 nm stage): the same estimates and outputs, and not those of
+    the file's own 1 nm."""
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    base = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"),
+                          {"estimation.estimator": "onnx", "estimation.guard": "nugap",
+                           "plant.kind": "lti", "plant.noise_std_um": 0.002,
+                           "duration_s": 3.0})
+    declared = with_overrides(base, {"estimation.noise_std_um": 0.002})
+    python, fmu = simulate(declared), simulate(declared, controller_kind="fmu")
+    assert python.metrics["model_updates"] == fmu.metrics["model_updates"] > 50
+    assert np.max(np.abs(python.timeseries["y_um"] - fmu.timeseries["y_um"])) <= 1e-6
+    np.testing.assert_allclose(fmu.timeseries["est_k"], python.timeseries["est_k"], rtol=1e-4)
+    undeclared = simulate(base).timeseries
+    assert np.nanmax(np.abs(undeclared["est_k"] - python.timeseries["est_k"])
+                     / np.abs(python.timeseries["est_k"])) > 1e-3
+
+
 @pytest.mark.parametrize("cpre", [False, True], ids=["no_cpre", "cpre"])
 def test_controller_fmu3_runs_me_as_fmu2_bit_for_bit(cpre):
     """M.E. inside the FMI 3.0 controller FMU, with its delay compensation in the delayed master,

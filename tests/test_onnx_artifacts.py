@@ -215,6 +215,32 @@ def test_a_scenario_runs_its_own_estimator_file(tmp_path):
     np.testing.assert_array_equal(a.timeseries["est_p1_rad_s"], b.timeseries["est_p1_rad_s"])
 
 
+@pytest.mark.parametrize("own_file", [False, True], ids=["shipped_file", "onnx_path"])
+@pytest.mark.parametrize("keys,expected_um", [
+    ({}, 1e-3),                                                 # the file's own constant
+    ({"plant.noise_std_um": 0.002}, 1e-3),                      # a plant's noise: still the file's
+    ({"plant.noise_std_um": 0.002, "estimation.noise_std_um": 0.005}, 0.005),  # the key's
+    ({"estimation.noise_std_um": 0.0}, 0.0),                    # declared noise-free
+], ids=["plant_none", "plant_2nm", "estimation_key", "estimation_key_zero"])
+def test_the_least_squares_file_compensates_the_scenarios_declared_noise(tmp_path, own_file, keys,
+                                                                          expected_um):
+    """A declared estimation.noise_std_um is the noise the least-squares files compensate: their
+    float32 constant is rewritten to it; undeclared, they keep the file's own (1 nm), as every
+    figure of them was measured (the Kalman filter and the guard take the plant's then)."""
+    from cosim.loop.runner import make_estimator_and_guard
+    from cosim.loop.scenario import with_overrides
+    from cosim.plant.data import load_plant_set
+
+    shutil.copy(ROOT / "models" / "estimator.onnx", tmp_path / "mine.onnx")
+    estimation = 'enabled = true\nestimator = "onnx"\nguard = "nugap"'
+    if own_file:
+        estimation += '\nonnx_path = "mine.onnx"'
+    scenario = with_overrides(load_scenario(_scenario(tmp_path, estimation)), keys)
+    estimator, _guard = make_estimator_and_guard(scenario, load_plant_set().nominal)
+    assert estimator.file.noise_std_um_default == pytest.approx(1e-3, rel=1e-6)
+    assert estimator.file.noise_std_um == pytest.approx(float(np.float32(expected_um)), rel=1e-6)
+
+
 def test_a_scenario_estimator_file_goes_through_the_contract_checks(tmp_path):
     (tmp_path / "junk.onnx").write_bytes(b"not onnx")
     with pytest.raises(UserError, match=r"estimation\.onnx_path = 'junk.onnx'.*not a valid ONNX"):

@@ -5,7 +5,10 @@ the controller-FMU export all read this table; nothing else lists estimator name
 
 Each factory takes keyword options (those it does not use are ignored):
 ``nominal`` (G0), ``plant`` (the plant being run, for the oracle), ``update_period_samples``,
-``noise_std_um`` (the sensor noise the scenario declares), ``path`` (another file),
+``noise_std_um`` (the sensor noise the estimator assumes: the scenario's
+``estimation.noise_std_um``, else its plant's), ``declared_noise_std_um`` (the scenario's
+``estimation.noise_std_um`` itself, None when unset: the least-squares files compensate their
+own constant unless a scenario declares a noise), ``path`` (another file),
 ``v_lag_samples`` (the feeding convention: 1, the default, ``update(y(t_k), v(t_k-1))``; 0, a
 complete row ``update(y(t_k), v(t_k))``, as the master feeds under delay compensation).
 """
@@ -91,10 +94,12 @@ def _oracle(plant=None, update_period_samples=10, v_lag_samples=1, **_):
 
 
 def _onnx_file(default: Path):
-    def factory(path=None, update_period_samples=10, v_lag_samples=1, **_):
+    def factory(path=None, declared_noise_std_um=None, update_period_samples=10,
+                v_lag_samples=1, **_):
         from cosim.estimators.runtime import OnnxEstimator
 
         return OnnxEstimator(default if path is None else path,
+                             noise_std_um=declared_noise_std_um,
                              update_period_samples=update_period_samples,
                              v_lag_samples=v_lag_samples)
     return factory

@@ -41,8 +41,10 @@ with the ``guard.*`` parameters (:func:`guard_limits`), its recent data fed the 
 :meth:`cosim.loop.supervisor.Supervisor.set_model`.
 
 ``onnx`` (the earlier estimator): ``models/estimator.onnx`` in C — a
-float32 history ring buffer of L rows (y, v) (L, T and the noise default read from the ONNX
-file's metadata and initializer at build time and rendered into ``config.h``), the
+float32 history ring buffer of L rows (y, v) (L and T read from the ONNX file's metadata at
+build time, the compensated noise the file's constant or, when the scenario declares one, its
+``estimation.noise_std_um`` as a float32, as the loop rewrites the constant; both rendered into
+``config.h``), the
 bias-compensated least-squares ARX(2,2) fit and analytic map of
 :func:`cosim.estimators.graphs.build_ls_graph` in double (same centring, Gram, noise subtraction,
 elimination order and clipping; the result rounded to float32 as the file's output is), run every
@@ -178,6 +180,10 @@ class ControllerDesign:
     estimation_noise_std_um : float
         The sensor noise the Kalman filter and the physical guard compensate, um (the
         scenario's ``estimation.noise_std_um``, else its plant's).
+    least_squares_noise_std_um : float or None
+        The sensor noise the least-squares estimator compensates, um: the scenario's
+        ``estimation.noise_std_um`` when it sets one, else None (the file's own constant, as
+        the loop runs the file).
     precompensator : str
         ``off`` or the scenario's ``precompensator.bank`` (``shared`` | ``per_controller``).
     precompensator_design : str
@@ -211,6 +217,7 @@ class ControllerDesign:
     estimator: str = "onnx"
     guard: str = "nugap"
     estimation_noise_std_um: float = 0.0
+    least_squares_noise_std_um: float | None = None
     precompensator: str = "off"
     precompensator_design: str = "sampled"
     precompensator_frequency_hz: float = 2.0
@@ -305,7 +312,8 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         from cosim.loop.runner import estimation_noise_std_um
 
         estimation_fields = dict(estimator=spec.estimator, guard=spec.guard,
-                                 estimation_noise_std_um=float(estimation_noise_std_um(scenario)))
+                                 estimation_noise_std_um=float(estimation_noise_std_um(scenario)),
+                                 least_squares_noise_std_um=spec.noise_std_um)
     return ControllerDesign(
         kp=base.kp, ki=base.ki, sample_time_s=scenario.sample_time_s, nominal=base.nominal,
         horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
@@ -701,6 +709,8 @@ def controller_model(design: ControllerDesign) -> FmuModel:
 
 def _config_values(design: ControllerDesign) -> dict[str, object]:
     """The ``config.h.in`` values: every parameter's start value, the estimator's constants."""
+    import numpy as np
+
     from cosim.design.gap import default_fast_grid_rad_s
 
     n = design.nominal
@@ -725,7 +735,10 @@ def _config_values(design: ControllerDesign) -> dict[str, object]:
         DEFAULT_MAX_NUGAP=repr(_max_nugap(design)),
         EST_WINDOW=est.window_length,
         EST_SAMPLE_TIME=repr(est.sample_time_s),
-        EST_NOISE_STD_UM=repr(est.noise_std_um),
+        # the sensor noise the LS fit compensates: the file's constant, or the scenario's
+        # declared noise as the float32 the loop rewrites that constant to
+        EST_NOISE_STD_UM=repr(est.noise_std_um if design.least_squares_noise_std_um is None
+                              else float(np.float32(design.least_squares_noise_std_um))),
         DEFAULT_ESTIMATOR=ESTIMATOR_CODES[design.estimator],
         DEFAULT_GUARD=GUARD_CODES[design.guard],
         DEFAULT_CPRE_MODE=PRECOMPENSATOR_MODES[design.precompensator],

@@ -170,6 +170,7 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
 
         estimator = entry(spec.estimator).factory(
             path=estimator_file(spec, scenario.base_dir),
+            noise_std_um=estimation_noise_std_um(scenario), declared_noise_std_um=spec.noise_std_um,
             update_period_samples=spec.update_period_samples, v_lag_samples=v_lag_samples)
         return estimator, make_guard(scenario, nominal)
     found = entry(spec.estimator)
@@ -180,6 +181,7 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
     estimator = found.factory(nominal=nominal, plant=plant,
                               update_period_samples=spec.update_period_samples,
                               noise_std_um=estimation_noise_std_um(scenario),
+                              declared_noise_std_um=spec.noise_std_um,
                               v_lag_samples=v_lag_samples)
     return estimator, make_guard(scenario, nominal)
 
