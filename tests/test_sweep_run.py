@@ -217,3 +217,37 @@ def test_the_robustness_table_of_the_docs_is_what_the_shipped_sweep_gives(tmp_pa
                     wrong.append(f"{label} {key} {statistic}: the doc says {text}, the sweep "
                                  f"gives {figures[statistic]:.6g}")
     assert not wrong, "\n".join(wrong)
+
+
+CSV_BASE = """
+duration_s = 0.2
+[reference]
+kind = "csv"
+path = "r.csv"
+[plant]
+kind = "lti"
+[outputs]
+plot = false
+"""
+
+
+def test_a_resumed_sweep_runs_again_the_cases_whose_reference_file_changed(tmp_path, capsys):
+    """A case is keyed by its scenario and by the contents of the files it names: after the
+    CSV reference is edited, a re-run into the same folder runs the cases again instead of
+    reusing their records; an unchanged file is reused."""
+    (tmp_path / "base.toml").write_text(CSV_BASE)
+    (tmp_path / "r.csv").write_text("t_s,r_um\n0.0,0.0\n0.05,5.0\n0.2,5.0\n")
+    path = tmp_path / "study.toml"
+    path.write_text('base = "base.toml"\n[grid]\n"plant.switch_seed" = [1, 2]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    first = records(out)
+    assert len(first) == 2
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert "2 already done, 0 run" in capsys.readouterr().err
+    (tmp_path / "r.csv").write_text("t_s,r_um\n0.0,0.0\n0.05,8.0\n0.2,8.0\n")
+    assert main(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"]) == 0
+    assert "0 already done, 2 run" in capsys.readouterr().err
+    second = {key: record for key, record in records(out).items() if key not in first}
+    assert len(second) == 2
+    assert all(record["status"] == "ok" for record in second.values())

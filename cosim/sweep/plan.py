@@ -16,8 +16,8 @@ from cosim.errors import UserError
 from cosim.sweep.spec import PLANT_KIND_KEY, RandomDraw, SweepSpec, is_finite_number
 
 __all__ = [
-    "Case", "CasePlan", "draw_values", "get_dotted", "plan_cases", "resolve_cases",
-    "scenario_hash",
+    "Case", "CasePlan", "REFERENCED_FILE_KEYS", "draw_values", "get_dotted", "plan_cases",
+    "referenced_file_digests", "resolve_cases", "scenario_hash",
 ]
 
 
@@ -87,10 +87,43 @@ def get_dotted(doc: dict, key: str):
     return value
 
 
-def scenario_hash(scenario_doc: dict) -> str:
-    """SHA-256 (hex, first 16 digits) of the canonical JSON of a resolved scenario's dict."""
-    text = json.dumps(scenario_doc, sort_keys=True, separators=(",", ":"), allow_nan=True)
+def scenario_hash(scenario_doc: dict, file_digests: dict | None = None) -> str:
+    """SHA-256 (hex, first 16 digits) of the canonical JSON of a resolved scenario's dict, and,
+    when given, of the contents of the files it names (:func:`referenced_file_digests`)."""
+    keyed = scenario_doc if not file_digests else {"scenario": scenario_doc,
+                                                   "files": file_digests}
+    text = json.dumps(keyed, sort_keys=True, separators=(",", ":"), allow_nan=True)
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
+
+
+REFERENCED_FILE_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"))
+"""Where a scenario names a file whose contents shape the run: a CSV reference, a plant FMU,
+an estimator ONNX file."""
+
+
+def referenced_file_digests(scenario_doc: dict, base_dir, cache: dict | None = None) -> dict:
+    """``{"section.key": SHA-256 of the file}`` for every file the scenario names (relative
+    paths against ``base_dir``), so that a case is run again when such a file changes, and two
+    bases naming different files by the same relative path are two cases; ``{}`` for none."""
+    from pathlib import Path
+
+    cache = {} if cache is None else cache
+    digests = {}
+    for section, key in REFERENCED_FILE_KEYS:
+        text = (scenario_doc.get(section) or {}).get(key)
+        if not isinstance(text, str):
+            continue
+        path = Path(text)
+        if not path.is_absolute() and base_dir is not None:
+            path = Path(base_dir) / path
+        if path not in cache:
+            try:
+                cache[path] = hashlib.sha256(path.read_bytes()).hexdigest()
+            except OSError as exc:
+                raise UserError(f"{section}.{key} = {text!r}: cannot read {path} ({exc.strerror})"
+                                ) from None
+        digests[f"{section}.{key}"] = cache[path]
+    return digests
 
 
 @dataclass(frozen=True)
@@ -98,7 +131,8 @@ class Case:
     """A resolved case: its scenario (as the canonical dict), key, and varied parameters.
 
     ``base_dir`` is the folder the scenario's relative paths (a CSV reference) resolve against;
-    it is not part of the key.
+    it is not part of the key, the contents of the files those paths name are
+    (:func:`referenced_file_digests`).
     """
 
     index: int
@@ -145,6 +179,7 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None) -> l
         }
         prepared.append((base_path.stem, by_configuration))
     cases = []
+    file_cache: dict = {}
     for plan in plans:
         scenario_name, by_configuration = prepared[plan.base_index]
         scenario = by_configuration[plan.configuration]
@@ -166,6 +201,7 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None) -> l
         doc = scenario_to_dict(scenario)
         parameters = {**plan.grid_values, **values}
         base_dir = None if scenario.base_dir is None else str(scenario.base_dir)
-        cases.append(Case(plan.index, scenario_hash(doc), scenario_name, plan.configuration,
-                          parameters, doc, base_dir))
+        digests = referenced_file_digests(doc, base_dir, file_cache)
+        cases.append(Case(plan.index, scenario_hash(doc, digests), scenario_name,
+                          plan.configuration, parameters, doc, base_dir))
     return cases
