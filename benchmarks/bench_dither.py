@@ -149,4 +149,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from cosim.errors import exit_status_of
+
+    sys.exit(exit_status_of(main, "bench_dither.py"))

@@ -226,4 +226,6 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from cosim.errors import exit_status_of
+
+    sys.exit(exit_status_of(main, "bench_fidelity.py"))

@@ -241,4 +241,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    from cosim.errors import exit_status_of
+
+    sys.exit(exit_status_of(main, "bench_guard.py"))

@@ -169,4 +169,6 @@ def latency(samples: int = 20_000, passes: int = 3) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from cosim.errors import exit_status_of
+
+    sys.exit(exit_status_of(main, "bench_kalman_xgb.py"))

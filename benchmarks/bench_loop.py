@@ -847,4 +847,6 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from cosim.errors import exit_status_of
+
+    sys.exit(exit_status_of(main, "bench_loop.py"))

@@ -12,6 +12,7 @@ one clear message on stderr and never a traceback for a user's mistake.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import signal
 import sys
@@ -35,6 +36,18 @@ def _seed(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
     return value
+
+def _duration_s(text: str) -> float:
+    """argparse type of ``--duration``: a finite number of seconds > 0 (the schema's upper bound,
+    3600 s, is checked with the scenario)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number of seconds > 0") from None
+    if not (math.isfinite(value) and value > 0.0):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a number of seconds > 0")
+    return value
+
 
 def _design_options(parser) -> None:
     """Options of ``cosim design``."""
@@ -192,7 +205,7 @@ def _run_options(parser) -> None:
     parser.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s), or the name of a shipped scenario (square_cs)")
     parser.add_argument("--out", default="results", metavar="DIR",
                         help="output folder (default: results); one sub-folder per scenario")
-    parser.add_argument("--duration", type=float, default=None, metavar="S",
+    parser.add_argument("--duration", type=_duration_s, default=None, metavar="S",
                         help="override duration_s of every scenario (s)")
     parser.add_argument("--plant", choices=PLANT_KINDS, default=None,
                         help="override plant.kind (default: the scenario's, fmu unless set)")
@@ -354,7 +367,8 @@ def _report_drift(args) -> int:
 
 
 def _sweep_options(parser) -> None:
-    parser.add_argument("sweep", metavar="SWEEP.toml", help="the sweep file")
+    parser.add_argument("sweep", metavar="SWEEP.toml",
+                        help="the sweep file, or the name of a shipped sweep (monte_carlo)")
     parser.add_argument("--out", metavar="DIR", default=None,
                         help="output folder (default results/sweeps/<sweep name>)")
     parser.add_argument("--workers", type=int, default=None, metavar="N",
@@ -510,7 +524,8 @@ def _export_onnx(args) -> int:
           f"LS {report['ls_max_rel_error']:.2e}, hybrid {report['hybrid_max_rel_error']:.2e} "
           f"(limit {PARITY_RTOL:g}); paper vs XGBoost {report['paper_max_rel_error']:.2e} "
           f"(float32); Kalman vs float64 reference {report['kalman_max_rel_error']:.2e} "
-          f"(limit {KALMAN_RTOL:g}); default estimator.onnx = {report['default']}")
+          f"(limit {KALMAN_RTOL:g}); estimator.onnx (the windowed estimator; the loop's default "
+          f"is estimator_kalman.onnx) = {report['default']}")
     return 0
 
 
@@ -554,7 +569,9 @@ def _export_controller_fmu(args) -> int:
 
 
 def _export_ssp_options(parser) -> None:
-    parser.add_argument("scenario", metavar="SCENARIO", help="a C.S. scenario TOML file")
+    parser.add_argument("scenario", metavar="SCENARIO",
+                        help="a C.S. or M.E. + C.S. scenario TOML file (Cpre included), or the name "
+                             "of a shipped scenario (square_cs)")
     parser.add_argument("--out", default="build/ssp", metavar="DIR",
                         help="folder for <scenario-name>.ssp (default: build/ssp)")
     parser.add_argument("--no-delay-compensation", action="store_true",

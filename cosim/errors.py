@@ -6,7 +6,7 @@ message on stderr and exits with status 2; it never shows a traceback for a ``Us
 """
 
 __all__ = [
-    "EXTRAS", "UserError", "import_optional", "require_extra",
+    "EXTRAS", "UserError", "exit_status_of", "import_optional", "require_extra",
 ]
 
 
@@ -64,3 +64,16 @@ _MODULES_OF_EXTRA = {
     "dask": ("distributed",),
     "libcosim": ("libcosimpy",),
 }
+
+
+def exit_status_of(main, program: str) -> int:
+    """``main()``'s exit status, a :class:`UserError` printed as ``program: error: message`` on
+    stderr with status 2 (no traceback), as the CLI does: for the benchmark and example scripts.
+    """
+    import sys
+
+    try:
+        return main()
+    except UserError as exc:
+        print(f"{program}: error: {exc}", file=sys.stderr)
+        return exc.exit_code

@@ -116,3 +116,23 @@ def test_a_one_percent_b1_error_brackets_the_exact_models_square_overshoot():
     low, exact, high = (figure(f) for f in (0.99, 1.0, 1.01))
     assert low < exact < high
     assert exact == pytest.approx(7.660, abs=0.005)
+
+
+def test_a_benchmark_scripts_user_error_is_one_message_and_status_2(capsys):
+    """A missing optional package or a bad option in a benchmark script ends as the CLI ends:
+    `script: error: message` and status 2, no traceback; every script's entry point does so."""
+    from pathlib import Path
+
+    from cosim.errors import UserError, exit_status_of
+
+    def main():
+        raise UserError("running SSP archives with libcosim needs the optional package")
+
+    assert exit_status_of(main, "interop_figures.py") == 2
+    err = capsys.readouterr().err
+    assert err.startswith("interop_figures.py: error: running SSP") and "Traceback" not in err
+    assert exit_status_of(lambda: 0, "x") == 0
+    scripts = sorted((Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py"))
+    assert len(scripts) >= 10
+    for script in scripts:
+        assert f'exit_status_of(main, "{script.name}")' in script.read_text(), script.name

@@ -131,7 +131,7 @@ def test_the_example_is_about_ten_lines_of_code(example):
 @pytest.mark.parametrize("example", [EXAMPLE, KALMAN_EXAMPLE], ids=["onnx", "kalman"])
 def test_the_docs_show_the_example_as_it_is(example):
     doc = (ROOT / "docs" / "artifacts.md").read_text(encoding="utf-8")
-    start = example.read_text().index("session = ")
+    start = example.read_text().index("MODEL = ")
     assert example.read_text()[start:].strip() in doc
 
 

@@ -52,10 +52,18 @@ def test_cosim_new_scenario_writes_a_runnable_file_and_refuses_to_overwrite(tmp_
     assert main(["new", "scenario", "mine", "--reference", "ramp", "--out", str(tmp_path)]) == 0
     path = tmp_path / "mine.toml"
     assert sc.load_scenario(path).reference.kind == "ramp"
+    # the name is the file's stem (left commented): a copy runs into its own results folder
+    assert sc.load_scenario(path).name == "mine"
+    copy = tmp_path / "mine2.toml"
+    copy.write_text(path.read_text())
+    assert sc.load_scenario(copy).name == "mine2"
     assert main(["new", "scenario", "mine", "--out", str(tmp_path)]) == 2
     assert "not overwritten" in capsys.readouterr().err
     assert main(["new", "scenario", "x", "--reference", "triangle", "--out", str(tmp_path)]) == 2
     assert "expected one of" in capsys.readouterr().err
+    (tmp_path / "afile").write_text("")
+    assert main(["new", "scenario", "x", "--out", str(tmp_path / "afile")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
 
 
 def test_run_help_points_to_the_reference(capsys):

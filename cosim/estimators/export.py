@@ -1,7 +1,8 @@
 """``cosim export onnx``: the estimator ONNX files from the trained models, with parity checks.
 
-Reads the XGBoost bundles written by ``cosim train`` (``--models``, default ``models/``) and
-writes to ``--out`` (default ``models/``):
+Reads the XGBoost bundles written by ``cosim train`` (``--models``, default the output folder
+when it holds them, else the shipped ``models/``) and writes to ``--out`` (default
+``build/models/``; ``--update-shipped`` writes into ``models/``):
 
 - ``estimator_paper.onnx`` — the study's recipe, L = 3 (one estimate per sample);
 - ``estimator_xgb.onnx`` — bias-compensated LS + XGBoost residual trees, L = 1000;

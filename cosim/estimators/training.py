@@ -605,7 +605,8 @@ def format_table(summary: dict) -> str:
         lines.append(f"hybrid (chosen on {sel['validation_runs']} validation runs): {sel['params']}, rounds "
                      f"{sel['rounds']}, blend {sel['blend']:g}; validation nu-gap LS {v['ls']:.6f}, "
                      f"full correction {v['full']:.6f}, blended {v['blended']:.6f}")
-    lines.append(f"default estimator: {summary['default_estimator']} (hybrid better on both held-out sets: "
+    lines.append(f"estimator.onnx, the windowed estimator of the history -> params contract: "
+                 f"{summary['default_estimator']} (hybrid better on both held-out sets: "
                  f"{summary.get('hybrid_better_on_both_heldout_sets')})")
     return "\n".join(lines)
 

@@ -70,7 +70,9 @@ def template(name: str, kind: str = "square") -> str:
     lines = [f"# {name}: a cosim scenario (every key: docs/scenarios.md).",
              "# Lines starting with '# key =' show the default (or an example, marked, where the",
              "# default is none or derived from another key); uncomment one to change it.", ""]
-    lines.append(sc.TOP.template({"name": name, "duration_s": 6.0}))
+    # name stays commented: the results folder is then the file's stem, so a copied and renamed
+    # template does not write over the original's results
+    lines.append(sc.TOP.template({"duration_s": 6.0}))
     lines.append(sc.REFERENCE[kind].template({"kind": kind}))
     for section_name, section in sc.SECTIONS.items():
         if section_name:
@@ -84,13 +86,14 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
         raise UserError(f"scenario name {name!r}: expected letters, digits, '_', '-' or '.' "
                         "(a folder name, not starting with '.' or '-')")
     if not out_dir.is_dir():
-        raise UserError(f"--out {out_dir}: no such folder")
+        what = "is not a folder" if out_dir.exists() else "no such folder"
+        raise UserError(f"--out {out_dir}: {what}")
     path = out_dir / f"{name}.toml"
     if path.exists():
         raise UserError(f"{path}: exists; not overwritten (choose another name or --out)")
     text = template(name, kind)
     if kind != "csv":  # a csv template names a table the user has yet to write
-        sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir)
+        sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
     path.write_text(text, encoding="utf-8")
     return path
 

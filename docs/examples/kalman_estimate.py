@@ -1,12 +1,14 @@
 """Track the stage's model block by block with the Kalman estimator file and onnxruntime alone."""
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 from scipy import signal
 
-session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else "models/estimator_kalman.onnx")
+MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator_kalman.onnx"  # from any folder
+session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else str(MODEL))
 meta = session.get_modelmeta().custom_metadata_map       # B, T, units, initial_state, doc.* texts
 B, T, state = int(meta["block_rows"]), float(meta["sample_time_s"]), np.array(json.loads(meta["initial_state"]))
 v = np.repeat(np.random.default_rng(0).uniform(-1.0, 2.0, 60), 5 * B)   # random steps, V

@@ -1,11 +1,13 @@
 """Estimate the stage's model from raw samples with onnxruntime alone (no cosim needed)."""
 import sys
+from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 from scipy import signal
 
-session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else "models/estimator.onnx")
+MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator.onnx"  # from any folder
+session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else str(MODEL))
 meta = session.get_modelmeta().custom_metadata_map       # L, T, units, targets, doc.* texts
 L, T = int(meta["window_length"]), float(meta["sample_time_s"])
 t = np.arange(L) * T
