@@ -12,7 +12,6 @@ one clear message on stderr and never a traceback for a user's mistake.
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import signal
 import sys
@@ -36,18 +35,6 @@ def _seed(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
     return value
-
-def _duration_s(text: str) -> float:
-    """argparse type of ``--duration``: a finite number of seconds > 0 (the schema's upper bound,
-    3600 s, is checked with the scenario)."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number of seconds > 0") from None
-    if not (math.isfinite(value) and value > 0.0):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected a number of seconds > 0")
-    return value
-
 
 def _design_options(parser) -> None:
     """Options of ``cosim design``."""
@@ -205,7 +192,7 @@ def _run_options(parser) -> None:
     parser.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s), or the name of a shipped scenario (square_cs)")
     parser.add_argument("--out", default="results", metavar="DIR",
                         help="output folder (default: results); one sub-folder per scenario")
-    parser.add_argument("--duration", type=_duration_s, default=None, metavar="S",
+    parser.add_argument("--duration", type=float, default=None, metavar="S",
                         help="override duration_s of every scenario (s)")
     parser.add_argument("--plant", choices=PLANT_KINDS, default=None,
                         help="override plant.kind (default: the scenario's, fmu unless set)")

@@ -28,6 +28,7 @@ The module also holds the float64 *reference pipeline* the ONNX graphs are check
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -566,14 +567,19 @@ def _model_from_params(params, name: str) -> PlantModel:
     return PlantModel.from_poles_zero_gain(p1, p2, z, k, name=name)
 
 
-_FACTS_CACHE: dict = {}
+@functools.lru_cache(maxsize=64)
+def _checked_file_facts(resolved: str, size: int, mtime_ns: int) -> tuple[int, float]:
+    """:func:`estimator_file_facts` of one version of a file (its size and modification time
+    are part of the key: an edited file is checked again)."""
+    file = load_onnx_estimator(resolved)
+    return file.window_length, file.sample_time_s
 
 
 def estimator_file_facts(path) -> tuple[int, float]:
     """``(window_length, sample_time_s)`` of an estimator file, after its contract check.
 
-    Cached by the file's path, size and modification time (sweeps check the same file for every
-    case).
+    Memoised by the file's path, size and modification time (sweeps check the same file for
+    every case).
 
     Raises
     ------
@@ -583,16 +589,10 @@ def estimator_file_facts(path) -> tuple[int, float]:
     path = Path(path)
     try:
         stat = path.stat()
-        key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
     except OSError:
-        key = None
-    if key is None or key not in _FACTS_CACHE:
-        file = load_onnx_estimator(path)
-        facts = (file.window_length, file.sample_time_s)
-        if key is None:
-            return facts
-        _FACTS_CACHE[key] = facts
-    return _FACTS_CACHE[key]
+        file = load_onnx_estimator(path)  # the contract check names what is wrong
+        return file.window_length, file.sample_time_s
+    return _checked_file_facts(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
 
 
 class OnnxEstimator:

@@ -1,6 +1,6 @@
 """``cosim train``: data, the study's grid-searched XGBoost estimator, the hybrid, and the report.
 
-Writes to ``--out`` (default ``models/``):
+Writes to ``--out`` (default ``build/models/``; ``--update-shipped``: ``models/``):
 
 - ``estimator_paper_xgb.json`` — the study's recipe (docs/method.md §5): one XGBoost model per
   target on ``[y(t), y(t-1), y(t-2), v(t), v(t-1)]``, 100,000 rows of the ten identified plants
