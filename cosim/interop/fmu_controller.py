@@ -215,23 +215,17 @@ class FmuController:
         """The slave of the FMU's version, instantiated (held from then on, so that
         :meth:`close` frees it whatever fails next) and in initialization mode."""
         if self.fmi_version == 3:
-            from fmpy.fmi3 import FMU3Slave
-
-            slave = FMU3Slave(guid=md.guid, unzipDirectory=self._dir,
-                              modelIdentifier=md.coSimulation.modelIdentifier,
-                              instanceName="controller")
-            slave.instantiate()
-            self._slave = slave
+            from fmpy.fmi3 import FMU3Slave as Slave
+        else:
+            from fmpy.fmi2 import FMU2Slave as Slave
+        slave = Slave(guid=md.guid, unzipDirectory=self._dir,
+                      modelIdentifier=md.coSimulation.modelIdentifier, instanceName="controller")
+        slave.instantiate()
+        self._slave = slave
+        if self.fmi_version == 3:
             slave.enterInitializationMode(startTime=0.0)
             self._get_real = slave.getFloat64
         else:
-            from fmpy.fmi2 import FMU2Slave
-
-            slave = FMU2Slave(guid=md.guid, unzipDirectory=self._dir,
-                              modelIdentifier=md.coSimulation.modelIdentifier,
-                              instanceName="controller")
-            slave.instantiate()
-            self._slave = slave
             slave.setupExperiment(startTime=0.0)
             slave.enterInitializationMode()
             self._get_real = slave.getReal
