@@ -30,7 +30,11 @@ def test_version(capsys):
     assert __version__ in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("words", [command.words for command in COMMANDS] or [()])
+def test_the_command_table_is_not_empty():
+    assert len(COMMANDS) >= 8  # run, design, train, report, sweep, export x3, new ...
+
+
+@pytest.mark.parametrize("words", [command.words for command in COMMANDS])
 def test_every_command_has_help(words, capsys):
     build_parser()  # every command configures its parser
     with pytest.raises(SystemExit) as info:

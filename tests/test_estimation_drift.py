@@ -264,13 +264,16 @@ def test_a_tone_informs_two_directions_and_the_guard_moves_only_those():
         guard.observe(float(y_um), float(v_volt))
     gram = guard._window_gram()
     x0 = kf.log_coefficients(G0)
-    change = guard.informed_change(gram, x0, np.array([0.05, -0.05, 0.05, -0.05]))
-    jac_rank = np.linalg.matrix_rank(np.outer(change, change))
-    assert jac_rank == 1 and 0 < np.linalg.norm(change) < 0.1
-    # a change the tone cannot see is removed entirely
+    change, informed = guard.informed_change(gram, x0, np.array([0.05, -0.05, 0.05, -0.05]),
+                                             count=True)
+    assert informed == 2 and 0 < np.linalg.norm(change) < 0.1
+    # the change kept lies in the span of the two best-informed directions
     c = kf.equation_error_coefficients(x0[None] + np.vstack([np.eye(4), -np.eye(4)]) * 1e-6, T)
     jac = ((c[:4] - c[4:]) / 2e-6).T
     values, vectors = np.linalg.eigh(jac.T @ gram @ jac)
+    top = vectors[:, -2:]
+    assert np.linalg.norm(change - top @ (top.T @ change)) < 1e-6 * np.linalg.norm(change)
+    # a change the tone cannot see is removed entirely
     assert np.linalg.norm(guard.informed_change(gram, x0, 0.05 * vectors[:, 0])) < 1e-9
 
 
@@ -280,12 +283,26 @@ def test_the_adapted_bank_on_the_nominal_is_within_the_stated_margin():
 
 
 def test_recent_data_keeps_the_last_window_only():
+    """The Gram is that of the last 20 regression rows of the low-passed signals, built here
+    from the inputs with scipy's filter, not that of every row seen."""
+    from scipy import signal
+
     data = RecentData(window_rows=20)
-    for k in range(100):
-        data.observe(float(k), 1.0)
+    k = np.arange(100)
+    y_um, v_volt = np.sin(0.3 * k) + 0.01 * k, np.cos(0.2 * k)
+    for y, v in zip(y_um, v_volt):
+        data.observe_row(float(y), float(v))
     assert data.ready
-    gram = data.gram()
-    assert gram.shape == (5, 5) and np.allclose(gram, gram.T)
+    a = data.alpha
+    yf, vf = (signal.lfilter([1.0 - a], [1.0, -a], x) for x in (y_um, v_volt))
+
+    def gram_of(yf, vf):
+        rows = np.column_stack([yf[2:], yf[1:-1], yf[:-2], vf[1:-1], vf[:-2]])
+        return rows.T @ rows
+
+    np.testing.assert_allclose(data.gram(), gram_of(yf[-22:], vf[-22:]), rtol=1e-10)
+    assert not np.allclose(data.gram(), gram_of(yf, vf), rtol=1e-3)
+    np.testing.assert_allclose(data.gram(10), gram_of(yf[-12:], vf[-12:]), rtol=1e-10)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -341,7 +358,10 @@ def test_a_faulty_estimator_never_gets_a_wrong_model_to_the_controllers(plant_ca
     scenario, result = run_faulty(plant_case, ref, fault, monkeypatch)
     assert result.complete
     loops = true_loop_margins(scenario, result)
-    assert loops is None or loops["worst_radius"] < 1.0, "an adapted loop unstable on the plant"
+    if loops is None:  # nothing adopted: then the guard refused what the faulty estimator gave
+        assert result.metrics["model_updates"] == 0 and result.metrics["rejected_estimates"] > 0
+    else:
+        assert loops["worst_radius"] < 1.0, "an adapted loop unstable on the plant"
     assert worst_update(scenario, result) <= 1e-3, "an update got a model beyond the margin"
 
 

@@ -350,11 +350,11 @@ def test_a_slow_estimator_call_ends_on_sigint_and_sigterm(tmp_path, signum):
 
 
 @pytest.mark.parametrize("overrides, bound", [
-    ('duration_s = 50.0\nsample_time_s = 1e-6\n', "3600000"),
-    ('duration_s = 1.0\n', "period_s"),
+    ('duration_s = 50.0\nsample_time_s = 1e-6\n', "expected at most 3600000"),
+    ('duration_s = 1.0\n', r"period_s = .*: expected at least two samples a period"),
 ])
 def test_schema_values_without_a_resource_bound_are_refused(tmp_path, overrides, bound):
-    period = "5e-324" if bound == "period_s" else "1.0"
+    period = "5e-324" if "period_s" in bound else "1.0"
     path = hostile.scenario_file(tmp_path, body=overrides + f'[reference]\nkind = "square"\n'
                                                             f'period_s = {period}\n')
     with pytest.raises(UserError, match=bound):
@@ -367,7 +367,7 @@ def test_a_sweep_of_a_billion_draws_is_refused_with_its_bound(tmp_path, capsys):
     path.write_text('base = "loop.toml"\nseed = 1\ncount = 1000000000\n'
                     '[random]\n"plant.noise_std_um" = {uniform = [0.0, 0.001]}\n')
     assert main(["sweep", str(path)]) == 2
-    assert "100000" in _one_error_line(capsys.readouterr().err)
+    assert _one_error_line(capsys.readouterr().err).endswith("expected at most 100000")
 
 
 def test_many_small_entries_that_expand_900_fold_together_are_refused(tmp_path):

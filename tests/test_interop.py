@@ -852,7 +852,7 @@ def test_a_run_whose_plant_cannot_start_frees_the_controller_fmu(monkeypatch):
 
 def test_a_controller_fmu_failing_at_initialization_is_freed(monkeypatch):
     """An instance made and then refused (here at exitInitializationMode) is freed and its
-    extracted files removed; close() is safe to call again."""
+    extracted files removed; a working controller's close() may be called twice."""
     from fmpy.fmi2 import FMU2Slave
 
     from cosim.interop.fmu_controller import make_fmu_controller
@@ -874,4 +874,10 @@ def test_a_controller_fmu_failing_at_initialization_is_freed(monkeypatch):
     with pytest.raises(RuntimeError, match="ExitInitializationMode"):
         make_fmu_controller(scenario, 2, [1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
     assert len(freed) == 1
+    assert _controller_folders() == before
+    monkeypatch.undo()
+    controller = make_fmu_controller(scenario, 2, [1.0, 1.0, 1.0], [1.0, 1.0, 1.0])
+    assert _controller_folders() != before
+    controller.close()
+    controller.close()  # nothing left to free: no error
     assert _controller_folders() == before

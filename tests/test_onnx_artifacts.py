@@ -201,24 +201,44 @@ def _scenario(tmp_path, estimation, sample_time_s=1e-3):
     return path
 
 
+OWN_FILE_NOISE_UM = 0.003
+"""The noise constant of the tests' own estimator file: the shipped graph otherwise, so that a
+run of it differs from a run of the shipped file (1 nm) and shows which one was loaded."""
+
+
+def _own_estimator_file(path):
+    """The shipped LS file with its noise constant rewritten to :data:`OWN_FILE_NOISE_UM`."""
+    from cosim.estimators.runtime import with_noise_constant
+
+    model = onnx.load(str(ROOT / "models" / "estimator.onnx"))
+    path.write_bytes(with_noise_constant(model, OWN_FILE_NOISE_UM))
+    return path
+
+
 def test_a_scenario_runs_its_own_estimator_file(tmp_path):
+    """estimation.onnx_path runs that file: the run equals one with that file handed to the
+    loop directly, and differs from the shipped file's."""
+    from cosim.estimators.runtime import OnnxEstimator
     from cosim.loop.runner import simulate
 
-    shutil.copy(ROOT / "models" / "estimator.onnx", tmp_path / "mine.onnx")
+    _own_estimator_file(tmp_path / "mine.onnx")
     own = load_scenario(_scenario(tmp_path, 'enabled = true\nestimator = "onnx"\nguard = "nugap"\n'
                                             'onnx_path = "mine.onnx"'))
     assert own.estimation.onnx_path == "mine.onnx"
     shipped = load_scenario(_scenario(tmp_path, 'enabled = true\nestimator = "onnx"\n'
                                                 'guard = "nugap"'))
     a, b = simulate(own), simulate(shipped)
-    assert a.metrics["model_updates"] == b.metrics["model_updates"] > 0
-    np.testing.assert_array_equal(a.timeseries["est_p1_rad_s"], b.timeseries["est_p1_rad_s"])
+    direct = simulate(shipped, estimator=OnnxEstimator(tmp_path / "mine.onnx"))
+    assert a.metrics["model_updates"] > 0 and b.metrics["model_updates"] > 0
+    np.testing.assert_array_equal(a.timeseries["est_p1_rad_s"], direct.timeseries["est_p1_rad_s"])
+    assert not np.array_equal(a.timeseries["est_p1_rad_s"], b.timeseries["est_p1_rad_s"],
+                              equal_nan=True)
 
 
 @pytest.mark.parametrize("own_file", [False, True], ids=["shipped_file", "onnx_path"])
 @pytest.mark.parametrize("keys,expected_um", [
-    ({}, 1e-3),                                                 # the file's own constant
-    ({"plant.noise_std_um": 0.002}, 1e-3),                      # a plant's noise: still the file's
+    ({}, None),                                                 # the file's own constant
+    ({"plant.noise_std_um": 0.002}, None),                      # a plant's noise: still the file's
     ({"plant.noise_std_um": 0.002, "estimation.noise_std_um": 0.005}, 0.005),  # the key's
     ({"estimation.noise_std_um": 0.0}, 0.0),                    # declared noise-free
 ], ids=["plant_none", "plant_2nm", "estimation_key", "estimation_key_zero"])
@@ -231,14 +251,16 @@ def test_the_least_squares_file_compensates_the_scenarios_declared_noise(tmp_pat
     from cosim.loop.scenario import with_overrides
     from cosim.plant.data import load_plant_set
 
-    shutil.copy(ROOT / "models" / "estimator.onnx", tmp_path / "mine.onnx")
+    _own_estimator_file(tmp_path / "mine.onnx")
     estimation = 'enabled = true\nestimator = "onnx"\nguard = "nugap"'
     if own_file:
         estimation += '\nonnx_path = "mine.onnx"'
     scenario = with_overrides(load_scenario(_scenario(tmp_path, estimation)), keys)
     estimator, _guard = make_estimator_and_guard(scenario, load_plant_set().nominal)
-    assert estimator.file.noise_std_um_default == pytest.approx(1e-3, rel=1e-6)
-    assert estimator.file.noise_std_um == pytest.approx(float(np.float32(expected_um)), rel=1e-6)
+    file_default = OWN_FILE_NOISE_UM if own_file else 1e-3  # which file was loaded
+    assert estimator.file.noise_std_um_default == pytest.approx(file_default, rel=1e-6)
+    expected = file_default if expected_um is None else expected_um
+    assert estimator.file.noise_std_um == pytest.approx(float(np.float32(expected)), rel=1e-6)
 
 
 def test_a_scenario_estimator_file_goes_through_the_contract_checks(tmp_path):

@@ -145,7 +145,7 @@ def test_a_file_that_is_not_onnx_is_refused_at_load(tmp_path, content):
     if content == "truncated":
         content = contract_model().SerializeToString()[:-40]
     path.write_bytes(content)
-    with pytest.raises(UserError) as info:
+    with pytest.raises(UserError, match="not a valid ONNX model") as info:
         OnnxEstimator(path)
     assert str(path) in str(info.value)
 

@@ -15,6 +15,7 @@ import copy
 import io
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -138,7 +139,12 @@ def assert_refused(content, key: str | None, section: str | None = None):
     assert message.startswith("cosim: error: "), message
     assert path in message, message  # names the file
     if key is not None:
-        assert key in message, message  # names the key
+        # names the key as a key: quoted ('key', as "unknown key(s) ['key']" or "missing key
+        # 'key'"), a table ("[key]"), or the subject of its value ("key = ...", "section.key =
+        # ...", "key / ..."), not as letters of another word (hypothesis draws one-letter keys)
+        named = re.escape(key)
+        assert re.search(rf"'([\w.]+\.)?{named}'|\[{named}\]|(^|[\s.]){named} [=/]", message), (
+            key, message)
     if section is not None:
         assert section in message, message
     assert stdout == ""

@@ -97,7 +97,11 @@ def test_bad_input_exits_2_with_one_message_and_writes_nothing(tmp_path, capsys)
     assert len(err) == 1 and str(bad) in err[0] and "control.horizon_samples" in err[0]
     assert not out.exists()
     assert main(["run", str(tmp_path / "missing.toml"), "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "missing.toml" in line and "no such scenario file" in line
     assert main(["run", str(good), "--duration", "-1", "--out", str(out)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert str(good) in line and "duration_s" in line
     assert not out.exists()
 
 

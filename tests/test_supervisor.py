@@ -211,6 +211,7 @@ def test_slot_boundary_decisions_hold_the_first_slot():
         sup.command(r[k:k + 21], 0.0 if k < 5 else 9.0)
         active.append(sup.active_controller)
     changes = np.nonzero(np.diff(active))[0] + 1
+    assert changes.size >= 2  # the case switches, so the boundaries are tested
     assert all(c % 7 == 0 for c in changes)
 
 
@@ -247,8 +248,10 @@ def test_set_model_adapts_the_gains_and_rebuilds_the_predictor():
     np.testing.assert_allclose(kp, np.array(KP) / 2)
     np.testing.assert_allclose(ki, np.array(KI) / 2)
     # loop gain G C unchanged -> identical predicted errors w.r.t. the reference columns,
-    # but the state columns of v(k-1) scale with the plant gain
+    # but the state column of v(k-1) (w[2]) scales with the plant gain
     np.testing.assert_allclose(sup._prediction[:, 4:], before[:, 4:], rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sup._prediction[:, 2], 2 * before[:, 2], rtol=1e-9, atol=1e-12)
+    assert np.max(np.abs(before[:, 2])) > 1e-3
     assert sup.model is other
 
 
