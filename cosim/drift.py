@@ -85,7 +85,17 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
         except (KeyError, TypeError, ValueError) as exc:
             raise UserError(f"{path}: references.{name}: expected duration_s, reference and "
                             f"score_from_s ({exc})") from None
-    plants = {name: dict(table) for name, table in doc["plants"].items()}
+    plants = {}
+    for name, table in doc["plants"].items():
+        if not isinstance(table, dict):
+            raise UserError(f"{path}: plants.{name} = {table!r}: expected a table of [plant] keys "
+                            "(e.g. b1_scale = 1.5)")
+        plants[name] = dict(table)
+    from cosim.loop.scenario import SECTIONS
+
+    for key, value in doc["base"].items():
+        if key in SECTIONS and key and not isinstance(value, dict):
+            raise UserError(f"{path}: base.{key} = {value!r}: expected a table of [{key}] keys")
     suite = Suite(path, doc["base"], references, plants)
     for plant in plants:  # every scenario of the matrix validates before anything runs
         for ref in references:
@@ -110,7 +120,8 @@ def _score_problem(ref: SuiteReference, scenario) -> str | None:
                 f"(duration_s = {ref.duration_s:g} s)")
     if isinstance(scenario.reference, signals.Square) and not any(
             edge >= ref.score_from_s - 1e-9
-            for edge in rising_edges_s(scenario.reference, scenario.duration_s)):
+            for edge in rising_edges_s(scenario.reference,
+                                       last_sample_s + 0.5 * scenario.sample_time_s)):
         return (f"the square has no rising edge from then to duration_s = {ref.duration_s:g} s "
                 "(the square's figure is the overshoot of the first edge scored)")
     return None
@@ -182,13 +193,16 @@ def case_scores(result, score_from_s: float) -> dict:
     ref = scenario.reference
     if isinstance(ref, signals.Square):
         span = ref.high_um - ref.low_um
+        # the edges the run's samples reach (the last sample is at (N - 1) T, and a run that
+        # stopped early ends sooner)
+        end_s = float(t[-1]) + 0.5 * scenario.sample_time_s if t.size else 0.0
+        edges = rising_edges_s(ref, end_s)
         per_edge = []
-        for edge in rising_edges_s(ref, scenario.duration_s):
+        for edge in edges:
             window = (t >= edge - 1e-9) & (t < edge + ref.period_s / 2 - 1e-9)
             per_edge.append(100.0 * max(0.0, float(np.max(y[window])) - ref.high_um) / span)
         out["overshoot_per_edge_pct"] = per_edge
-        scored = [o for e, o in zip(rising_edges_s(ref, scenario.duration_s), per_edge)
-                  if e >= score_from_s - 1e-9]
+        scored = [o for e, o in zip(edges, per_edge) if e >= score_from_s - 1e-9]
         out["overshoot_steady_pct"] = scored[0] if scored else None
         out["figure"] = out["overshoot_steady_pct"]
         out["figure_name"] = "overshoot_steady_pct"

@@ -67,6 +67,8 @@ PLANT_BAD = {
     "non-numeric": ('num = [148.0, "x"]\nden = [1.0, 519.3, 4.4e4]', "expected a number"),
     "unstable": ('num = [148.0, 3.2e5]\nden = [1.0, -519.3, 4.4e4]', "unstable model"),
     "improper": ('num = [1.0, 148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]', "improper model"),
+    "rhp_zero": ('num = [148.0, -3.2e5]\nden = [1.0, 519.3, 4.4e4]', "expected b1 > 0 and b0 > 0"),
+    "no_zero": ('num = [0.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]', "expected b1 > 0 and b0 > 0"),
 }
 
 
@@ -102,16 +104,21 @@ def test_weight_zero_cancelling_a_plant_pole_exits_2(tmp_path, capsys):
     assert "cancels the plant pole" in err
 
 
-def test_plant_zero_at_origin_makes_shaped_plant_ill_posed(tmp_path, capsys):
+def test_plant_zero_at_origin_is_refused_at_load(tmp_path, capsys):
+    """A zero at the origin (no DC gain; it would cancel the weights' integrator) is refused
+    with the plant file, before any design."""
     text = PLANTS_FILE.read_text().replace("num = [148.9, 3.2e5]\nden = [1.0, 521.3", "num = [148.9, 0.0]\nden = [1.0, 521.3", 1)
     path = tmp_path / "plants.toml"
     path.write_text(text)
     err = _run_bad(["--plants", str(path)], tmp_path, capsys)
-    assert "[nominal]" in err and "cancels the weight pole" in err
+    assert "[nominal]" in err and "expected b1 > 0 and b0 > 0" in err
 
 
 def test_bad_options_exit_2(tmp_path, capsys):
     _run_bad(["--gamma-factor", "1.0"], tmp_path, capsys)
+    # above 1, yet too close for gamma to clear gamma_min: one message, no traceback
+    assert "--gamma-factor 1.0000000001" in _run_bad(["--gamma-factor", "1.0000000001"],
+                                                     tmp_path, capsys)
     _run_bad(["--estimate", "11"], tmp_path, capsys)
     missing = tmp_path / "nope" / "d.json"
     assert main(["design", "--json", str(missing)]) == 2
@@ -127,6 +134,8 @@ def test_bad_options_exit_2(tmp_path, capsys):
         ("ki = 2.9655", "ki = 2.9655\nkd = 1.0", "unknown key(s) ['kd']"),
         ("[2.0, 5.0, 8.0]", "[2.0, -5.0]", "precompensator.design_frequencies_hz[1] = -5: expected > 0"),
         ("pole_rad_s = 10000.0", "", "missing key 'precompensator.pole_rad_s'"),
+        ("sample_time_s = 1e-3", "sample_time_s = 0.1",
+         "= 5 Hz is not below the Nyquist frequency 5 Hz"),
     ],
 )
 def test_bad_design_inputs_name_file_and_key(old, new, fragment, tmp_path):

@@ -564,6 +564,26 @@ def test_a_scored_span_with_nothing_to_score_is_refused_naming_the_key(score_fro
     assert "Traceback" not in err and not (tmp_path / "drift").exists()
 
 
+@pytest.mark.parametrize("edit, says", [
+    (lambda head: head + "[plants]\nstudy = 0.5\n",
+     "plants.study = 0.5: expected a table of [plant] keys"),
+    (lambda head: head.replace('plant = { kind = "fmu", switch_period_s = 0.0 }',
+                               'plant = "fmu"', 1) + "[plants.study]\n",
+     "base.plant = 'fmu': expected a table of [plant] keys"),
+], ids=["plant_not_a_table", "base_section_not_a_table"])
+def test_a_malformed_suite_file_is_refused_naming_the_key(edit, says, tmp_path, capsys):
+    from cosim.cli import main
+
+    text = load_suite().path.read_text()
+    head = text[: text.index("# The plants.")]
+    suite = tmp_path / "suite.toml"
+    suite.write_text(edit(head))
+    assert main(["report", "--suite", "drift", "--suite-file", str(suite),
+                 "--out", str(tmp_path / "drift")]) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err and not (tmp_path / "drift").exists()
+
+
 def test_report_suite_drift_writes_estimation_json(tmp_path):
     from cosim.cli import main
 
@@ -722,3 +742,20 @@ def test_a_candidate_whose_bank_is_unstable_on_the_model_in_use_is_refused_as_ba
     slow = PlantModel("slow", G0.b1, G0.b0, G0.a1, G0.a0 * 0.3)
     guard = guard_with_data(slow, GuardSettings(envelope_factor=4.0, step_max_log=2.0))
     assert guard.check(slow) == (None, "bank")
+
+
+def test_a_rising_edge_past_the_last_sample_is_not_scored():
+    """duration_s = 0.2504 s at T = 1 ms holds samples to 0.249 s: the edge at 0.25 s has none,
+    so the figures list only the edge the run reaches (it used to raise on an empty window)."""
+    from cosim.drift import case_scores
+    from cosim.loop.scenario import parse_scenario
+
+    scenario = parse_scenario({
+        "name": "late_edge", "duration_s": 0.2504,
+        "reference": {"kind": "square", "period_s": 0.2, "first_rise_s": 0.05},
+        "plant": {"kind": "lti", "switch_period_s": 0.0}}, "late_edge.toml")
+    result = runner.simulate(scenario)
+    assert result.timeseries["t_s"][-1] == pytest.approx(0.249)
+    scores = case_scores(result, 0.0)
+    assert len(scores["overshoot_per_edge_pct"]) == 1
+    assert scores["overshoot_steady_pct"] == scores["overshoot_per_edge_pct"][0] > 0.0

@@ -177,6 +177,12 @@ def load_design_inputs(path: Path | str | None = None) -> DesignInputs:
     schema.check_keys(pre, {"pole_rad_s", "design_frequencies_hz"}, str(path), "precompensator")
     pole_rad_s = _PRECOMPENSATOR.key("pole_rad_s").read(pre, str(path), "precompensator")
     frequencies_hz = _frequencies(pre, str(path))
+    nyquist_hz = 0.5 / sample_time_s
+    above = [f for f in frequencies_hz if not f < nyquist_hz]
+    if above:
+        raise UserError(f"{path}: 'precompensator.design_frequencies_hz' = {above[0]:g} Hz is not "
+                        f"below the Nyquist frequency {nyquist_hz:g} Hz of sample_time_s = "
+                        f"{sample_time_s:g} s (expected every frequency below it)")
     return DesignInputs(
         sample_time_s=sample_time_s,
         weights=weights,

@@ -109,6 +109,9 @@ def compute_design_summary(
             designs[character] = design_loop_shaping(g0, weight, gamma_factor)
         except ShapingError as exc:
             raise _shaping_error(plants, inputs, character, exc) from None
+        except ValueError as exc:  # gamma_factor so close to 1 that gamma rounds to gamma_min
+            raise UserError(f"--gamma-factor {gamma_factor!r}: {exc} (expected a factor that "
+                            "takes gamma clear of gamma_min, e.g. 1.001)") from None
         reductions[character] = reduce_to_pi(g0, designs[character].controller, seed=seed)
         published = inputs.published_pi[character]
         published_fit[character] = pi_step_fit(g0, designs[character].controller, published.kp,

@@ -110,7 +110,8 @@ def plant_from_entry(entry: object, where: str) -> PlantModel:
 
     ``where`` names the file and entry in error messages.  Refused: missing or non-numeric
     coefficients, an improper model (numerator degree above one), a non-monic or non-second-order
-    denominator, a zero gain, and an unstable model.
+    denominator, a zero gain, a non-positive b1 or b0 (a negative gain or a zero outside the left
+    half plane), and an unstable model.
     """
     if not isinstance(entry, dict):
         raise UserError(f"{where}: expected a table with keys name, num, den")
@@ -127,6 +128,11 @@ def plant_from_entry(entry: object, where: str) -> PlantModel:
         raise UserError(f"{where} ({name}): 'den[0]' = {lead:g}; the denominator must be monic (1)")
     if b1 == 0.0 and b0 == 0.0:
         raise UserError(f"{where} ({name}): zero numerator (the plant has no gain)")
+    if not (b1 > 0.0 and b0 > 0.0):
+        raise UserError(
+            f"{where} ({name}): num = [{b1:g}, {b0:g}]: expected b1 > 0 and b0 > 0 (a positive "
+            "gain and a zero in the left half plane: the controllers are adapted through "
+            "C G0 / G, which needs a minimum-phase plant)")
     model = PlantModel(name=name, b1=b1, b0=b0, a1=a1, a0=a0)
     if not model.is_stable():
         poles = np.roots([1.0, a1, a0])
