@@ -337,12 +337,13 @@ def plot_responses(input_name: str, runs: list[ReportRun], path: Path) -> None:
     fig.savefig(path, dpi=90)
 
 
-def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path) -> None:
+def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path, plants=None) -> None:
     """Model vs true (p1, p2, z, k, one panel each on its own scale), nu-gaps with means,
-    adapted gains: a seven-panel PNG, legends beside the panels."""
+    adapted gains: a seven-panel PNG, legends beside the panels (``plants``: the run's true
+    plants, default the shipped table)."""
     from cosim.loop.plots import _robust_limits, true_model_pzk
 
-    true = true_model_pzk(plant_index)
+    true = true_model_pzk(plant_index, plants)
     t = summary["t_s"]
     fig, axes = _figure(7, 16.0)
     for ax, column, name, unit in ((axes[0], 0, "p1", "rad/s"), (axes[1], 1, "p2", "rad/s"),
@@ -584,10 +585,12 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
         estimation = None
         sine2 = [r for r in runs if r.input_name == "sine2" and r.configuration == "me_cs"]
         if sine2:
-            estimation = estimation_summary(sine2[0].result, plant_set.identified,
-                                            plant_set.nominal, kp0, ki0)
+            from cosim.loop.plots import true_plants
+
+            plants = true_plants(sine2[0].result.scenario) or plant_set.identified
+            estimation = estimation_summary(sine2[0].result, plants, plant_set.nominal, kp0, ki0)
             plot_estimation(estimation, sine2[0].result.timeseries["plant_index"],
-                            temp / "estimation_sine2.png")
+                            temp / "estimation_sine2.png", plants)
         (temp / "table2.json").write_text(
             json.dumps(table, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
         text = report_markdown(runs, table, estimation, design_markdown(doc, source), quick,

@@ -535,3 +535,12 @@ def test_the_kalman_files_are_read_bounded_a_fifo_refused_without_waiting(tmp_pa
         capture_output=True, text=True, timeout=60, cwd=PROJECT_ROOT)
     assert "not a regular file" in done.stdout and str(fifo) in done.stdout, (done.stdout,
                                                                               done.stderr)
+
+
+def test_a_crash_by_a_signal_without_a_name_is_still_reported():
+    """A foreign FMU killed by a real-time signal (no name in Python's table) is reported as
+    the others are, not with a ValueError from the report itself."""
+    from cosim.fmu.isolated import _signal_text
+
+    assert _signal_text(11) == "signal 11 (SIGSEGV)"
+    assert _signal_text(40) == "signal 40"

@@ -1,5 +1,6 @@
 """Metric functions against signals whose figures are known by hand."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -395,3 +396,49 @@ def test_peak_delay_uses_an_extremum_whose_window_just_fits_at_either_end():
     # minimum of the first segment at index 0: lo = -50, skipped; the maximum at 250 has its
     # window [200, 300) ending exactly at the end: used
     assert metrics.peak_delay_samples(r, y, period) == pytest.approx((7 * 3 - 3 * 2) / 5)
+
+
+def test_the_samples_after_redraws_are_those_of_every_changes_span():
+    """The spans after the true plant's changes, found by one search, against the union of
+    every change's span built one by one (random schedules, spans that overlap and that do
+    not, changes on the first and last samples)."""
+    from cosim.loop.metrics import _after_redraws
+
+    rng = np.random.default_rng(5)
+    t_s = np.arange(3000) * 1e-3
+    for trial in range(200):
+        index = np.cumsum(rng.random(t_s.size) < rng.choice([0.002, 0.02, 0.2])) % 10
+        exclusion_s = float(rng.choice([0.0, 1e-3, 0.004, 0.05, 0.3]))
+        expected = np.zeros(t_s.size, dtype=bool)
+        if exclusion_s > 0.0:
+            for change in np.nonzero(np.diff(index))[0] + 1:
+                t_c = t_s[change]
+                expected |= (t_s >= t_c - 1e-12) & (t_s < t_c + exclusion_s - 1e-9)
+        np.testing.assert_array_equal(_after_redraws(t_s, index, exclusion_s), expected)
+    assert not _after_redraws(t_s, np.zeros(t_s.size, int), 0.1).any()
+
+
+def test_the_run_plot_shows_the_true_plants_the_run_drew(tmp_path):
+    """The plot's "true plant" poles are those of the plants the run drew, `[plant]` scales
+    applied (a drift case's moved poles, complex ones as gaps), not the shipped table's; a
+    foreign plant FMU's are unknown and not drawn."""
+    from cosim.loop.plots import plot_run, true_model_pzk, true_plants
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+    from cosim.plant.data import load_plant_set
+
+    base = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    moved = with_overrides(base, {"plant.a0_scale": 0.6, "plant.a1_scale": 1.4,
+                                  "plant.kind": "lti", "duration_s": 0.3})
+    plants = true_plants(moved)
+    shipped = load_plant_set().identified
+    assert [g.a0 for g in plants] == pytest.approx([0.6 * g.a0 for g in shipped])
+    index = np.array([1, 2, 3])
+    assert not np.allclose(true_model_pzk(index, plants)[:, :2], true_model_pzk(index)[:, :2])
+    complex_poles = with_overrides(base, {"plant.a1_scale": 0.5, "plant.a0_scale": 1.5})
+    assert np.isnan(true_model_pzk(index, true_plants(complex_poles))[:, 0]).all()
+    foreign = dataclasses.replace(base, plant=dataclasses.replace(base.plant, fmu_path="x.fmu"))
+    assert true_plants(foreign) is None
+    plot_run(simulate(moved), tmp_path / "plot.png")
+    assert (tmp_path / "plot.png").stat().st_size > 10_000

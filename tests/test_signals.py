@@ -43,7 +43,8 @@ def test_csv_reference_interpolates_and_holds(tmp_path):
 @pytest.mark.parametrize("text, fragment", [
     ("t_s,r_um\n0,0\n1,\n2,1\n", "row 3"),
     ("0,0\n1,1\n5,1\n6,2\n", "gap between t = 1 s and t = 5 s"),
-    ("0,0\n2,1\n1,1\n", "increase strictly"),
+    ("0,0\n2,1\n1,1\n", "increase strictly; row 3 does not"),
+    ("t_s,r_um\n0,0\n1,1\n1,2\n", "increase strictly; row 4 does not"),  # the header is row 1
     ("0.5,0\n1,1\n", "first time"),
     ("0,0\n", "at least 2 rows"),
     ("0,0,1\n1,1,1\n", "expected 2"),

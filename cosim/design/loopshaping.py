@@ -154,7 +154,8 @@ def central_controller(gs, gamma: float, x=None, z=None):
     gs : control.StateSpace
         The shaped plant ``(A, B, C, 0)``.
     gamma : float
-        Level, strictly above gamma_min; the controller achieves ``b(gs, K) = 1/gamma``.
+        Level, strictly above gamma_min; the controller achieves ``b(gs, K) >= 1/gamma``
+        (equality only as gamma approaches gamma_min).
     x, z : ndarray, optional
         Riccati solutions, if already computed.
     """
@@ -199,7 +200,7 @@ def design_loop_shaping(plant, weight, gamma_factor: float = DEFAULT_GAMMA_FACTO
     weight : LoopShapingWeight or control.TransferFunction
         W.
     gamma_factor : float
-        ``gamma / gamma_min`` (> 1); default 1.1.
+        ``gamma / gamma_min`` (> 1); default :data:`DEFAULT_GAMMA_FACTOR`.
 
     Returns
     -------

@@ -171,8 +171,7 @@ class IsolatedFmuPlant:
 
     def _crashed(self, call: str):
         code = self._kill()
-        how = f"signal {-code} ({signal.Signals(-code).name})" if code and code < 0 \
-            else f"exit status {code}"
+        how = _signal_text(-code) if code and code < 0 else f"exit status {code}"
         raise ForeignFmuError(
             f"{self.fmu_path}: the foreign plant FMU crashed during {call} at t = "
             f"{self._t_s:g} s ({how}); the run was stopped") from None
@@ -261,3 +260,11 @@ def main(argv: list[str]) -> int:
 
 if __name__ == "__main__":
     sys.exit(main(sys.argv[1:]))
+
+
+def _signal_text(number: int) -> str:
+    """``signal 11 (SIGSEGV)``, or ``signal 40`` for a number without a name (real-time ones)."""
+    try:
+        return f"signal {number} ({signal.Signals(number).name})"
+    except ValueError:
+        return f"signal {number}"

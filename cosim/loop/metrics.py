@@ -157,9 +157,14 @@ def _after_redraws(t_s: np.ndarray, plant_index: np.ndarray | None,
     near = np.zeros(t_s.shape, dtype=bool)
     if plant_index is None or plant_index.size < 2 or exclusion_s <= 0.0:
         return near
-    for change in np.nonzero(np.diff(plant_index))[0] + 1:
-        t_c = t_s[change]
-        near |= (t_s >= t_c - 1e-12) & (t_s < t_c + exclusion_s - 1e-9)
+    change_t_s = t_s[np.nonzero(np.diff(plant_index))[0] + 1]
+    if change_t_s.size == 0:
+        return near
+    # every span is exclusion_s long, so a sample lies in one when it lies in the span of the
+    # latest change at or before it: one search, not one pass per change
+    latest = np.searchsorted(change_t_s, t_s + 1e-12, side="right") - 1
+    after = latest >= 0
+    near[after] = t_s[after] < change_t_s[latest[after]] + exclusion_s - 1e-9
     return near
 
 

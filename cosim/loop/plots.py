@@ -12,17 +12,31 @@ import numpy as np
 from cosim.design.inputs import CHARACTER_NAMES, CHARACTERS
 
 __all__ = [
-    "CONTROLLER_LABELS", "edge_window", "plot_run", "true_model_pzk",
+    "CONTROLLER_LABELS", "edge_window", "plot_run", "true_model_pzk", "true_plants",
 ]
 
 CONTROLLER_LABELS = CHARACTERS
 
 
-def true_model_pzk(plant_index: np.ndarray) -> np.ndarray:
-    """(p1, p2, z, k) of the true plant G_i at each sample (from the shipped plant table)."""
+def true_plants(scenario):
+    """The plants a run of ``scenario`` draws from, ``[plant]`` scales applied (as the runner
+    builds them), or None for a foreign ``plant.fmu_path``, whose plants the toolchain does
+    not know."""
+    from cosim.loop.runner import scaled_plants
     from cosim.plant.data import load_plant_set
 
-    table = np.array([g.poles_zero_gain() for g in load_plant_set().identified])
+    if scenario.plant.fmu_path is not None:
+        return None
+    return scaled_plants(scenario.plant, load_plant_set().identified)
+
+
+def true_model_pzk(plant_index: np.ndarray, plants=None) -> np.ndarray:
+    """(p1, p2, z, k) of the true plant G_i at each sample (``plants``: :func:`true_plants` of
+    the run, default the shipped table; NaN poles where a plant's poles are complex)."""
+    from cosim.plant.data import load_plant_set, model_pzk
+
+    plants = load_plant_set().identified if plants is None else plants
+    table = np.array([model_pzk(g) for g in plants])
     index = np.clip(plant_index - 1, 0, len(table) - 1)
     return table[index]
 
@@ -122,11 +136,14 @@ def plot_run(result, path: Path) -> None:
     ax_c.set_ylim(-0.4, len(CONTROLLER_LABELS) - 0.6)
     ax_c.set_ylabel("controller in use")
 
-    true = true_model_pzk(ts["plant_index"])
+    plants = true_plants(scenario)
+    true = None if plants is None else true_model_pzk(ts["plant_index"], plants)
     for ax, column, name, colour in ((ax_p1, 0, "p1", "tab:purple"), (ax_p2, 1, "p2", "tab:brown")):
-        ax.plot(t, true[:, column], color=colour, lw=1, label=f"{name} of the true plant")
+        if true is not None:
+            ax.plot(t, true[:, column], color=colour, lw=1, label=f"{name} of the true plant")
         ax.plot(t, ts[f"{name}_rad_s"], color="k", lw=1, ls="--", label=f"{name} in the predictor")
-        limits = _robust_limits(true[:, column], ts[f"{name}_rad_s"])
+        limits = _robust_limits(ts[f"{name}_rad_s"] if true is None else true[:, column],
+                                ts[f"{name}_rad_s"])
         if limits is not None:
             ax.set_ylim(*limits)
         ax.set_ylabel(f"pole {name} (rad/s)")

@@ -187,6 +187,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
                         f"({where})") from None
     times: list[float] = []
     values: list[float] = []
+    numbers: list[int] = []  # each kept row's number, as the other messages count (header = 1)
     for number, row in enumerate(rows, start=1):
         if number == 1 and not _is_number(row[0]):
             continue
@@ -202,6 +203,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
                 )
         times.append(float(row[0]))
         values.append(float(row[1]))
+        numbers.append(number)
     if len(times) < 2:
         raise UserError(f"{path}: expected at least 2 rows of t_s, r_um ({where})")
     t = np.asarray(times)
@@ -209,7 +211,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
         raise UserError(f"{path}: the first time is {t[0]:g} s, expected 0 ({where})")
     dt = np.diff(t)
     if np.any(dt <= 0):
-        row = int(np.argmax(dt <= 0)) + 2
+        row = numbers[int(np.argmax(dt <= 0)) + 1]
         raise UserError(f"{path}: times must increase strictly; row {row} does not ({where})")
     median_dt = float(np.median(dt))
     if np.any(dt > 2.0 * median_dt):
