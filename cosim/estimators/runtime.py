@@ -595,7 +595,28 @@ def estimator_file_facts(path) -> tuple[int, float]:
     return _checked_file_facts(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
 
 
-class OnnxEstimator:
+class _WindowedEstimator:
+    """The update rule of the ``history -> params`` estimators: the window of the last L
+    complete rows (y, v), an estimate of it every ``update_period_samples`` rows once it is
+    full, the last estimate returned in between.  A subclass sets ``_history`` and
+    ``update_period_samples`` and gives ``_params_of(window)`` (``[1, L, 2]`` -> 4 params)."""
+
+    def reset(self) -> None:
+        self._history.reset()
+        self._estimate = None
+        self._rows_at_last_run = -self.update_period_samples
+
+    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
+        hist = self._history
+        hist.push(y_um, v_volt)
+        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
+            return self._estimate
+        self._rows_at_last_run = hist.complete_rows
+        self._estimate = _model_from_params(self._params_of(hist.window()[None]), "G_est")
+        return self._estimate
+
+
+class OnnxEstimator(_WindowedEstimator):
     """Estimator running an ONNX file of the contract every ``update_period_samples``.
 
     Parameters
@@ -627,21 +648,9 @@ class OnnxEstimator:
         self._run = self.file.session.run
         self.reset()
 
-    def reset(self) -> None:
-        self._history.reset()
-        self._estimate = None
-        self._rows_at_last_run = -self.update_period_samples
-
-    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
-        hist = self._history
-        hist.push(y_um, v_volt)
-        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
-            return self._estimate
-        self._rows_at_last_run = hist.complete_rows
-        self._feeds["history"] = hist.window()[None]  # contiguous view of the double buffer
-        params = self._run(["params"], self._feeds)[0][0]
-        self._estimate = _model_from_params(params, "G_est")
-        return self._estimate
+    def _params_of(self, window: np.ndarray) -> np.ndarray:
+        self._feeds["history"] = window  # contiguous view of the double buffer
+        return self._run(["params"], self._feeds)[0][0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -695,7 +704,7 @@ def predict_bundle(regressors, features: np.ndarray) -> np.ndarray:
     return np.column_stack([r.get_booster().inplace_predict(x) for r in regressors])
 
 
-class XgbEstimator:
+class XgbEstimator(_WindowedEstimator):
     """The hybrid or paper estimator through native XGBoost (same features as the ONNX graph)."""
 
     def __init__(self, path=HYBRID_JSON, noise_std_um: float | None = None,
@@ -712,24 +721,13 @@ class XgbEstimator:
         self.v_lag_samples = self._history.v_lag_samples
         self.reset()
 
-    def reset(self) -> None:
-        self._history.reset()
-        self._estimate = None
-        self._rows_at_last_run = -self.update_period_samples
-
     def predict(self, history: np.ndarray) -> np.ndarray:
         """Estimates of windows ``[N, L, 2]``, shape (N, 4)."""
         return predict_windows(self.kind, self.regressors, history, self.sample_time_s, self.noise_std_um,
                                **self._correction)
 
-    def update(self, y_um: float, v_volt: float) -> PlantModel | None:
-        hist = self._history
-        hist.push(y_um, v_volt)
-        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
-            return self._estimate
-        self._rows_at_last_run = hist.complete_rows
-        self._estimate = _model_from_params(self.predict(hist.window()[None])[0], "G_est")
-        return self._estimate
+    def _params_of(self, window: np.ndarray) -> np.ndarray:
+        return self.predict(window)[0]
 
 
 def predict_windows(kind: str, regressors, history, sample_time_s: float, noise_std_um: float,

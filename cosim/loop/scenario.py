@@ -50,6 +50,11 @@ ESTIMATORS = ESTIMATOR_NAMES  # the registry's names (cosim.estimators.registry)
 _NAME_PATTERN = re.compile(r"^[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}$")
 
 
+def _steps_of(duration_s: float, sample_time_s: float) -> int:
+    """The master steps of a run: round(duration_s / sample_time_s)."""
+    return int(round(duration_s / sample_time_s))
+
+
 @dataclass(frozen=True)
 class PlantSpec:
     """The simulated stage (see the module docstring for every key)."""
@@ -155,7 +160,7 @@ class Scenario:
     @property
     def step_count(self) -> int:
         """Number of master steps, round(duration_s / sample_time_s)."""
-        return int(round(self.duration_s / self.sample_time_s))
+        return _steps_of(self.duration_s, self.sample_time_s)
 
     @property
     def loop_delay_samples(self) -> int:
@@ -493,7 +498,7 @@ def _check_sampling(ref: signals.Reference, sample_time_s: float, where: str) ->
 
 def _check_travel(ref: signals.Reference, duration_s: float, sample_time_s: float,
                   where: str) -> None:
-    count = int(round(duration_s / sample_time_s)) + 1
+    count = _steps_of(duration_s, sample_time_s) + 1  # the samples, and the end of the run
     t_s = np.arange(count) * sample_time_s
     r_um = ref.samples(t_s)
     worst = int(np.argmax(np.abs(r_um)))
