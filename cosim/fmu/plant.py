@@ -40,7 +40,7 @@ __all__ = [
     "EXTRACTION_PREFIX", "FMI_CALLS", "FmiCalls", "FmuPlant", "HotPathCalls",
     "INDEX_RECHECK_FRACTION",
     "INTEGER_PARAMETERS", "REAL_PARAMETERS", "clean_stale_extractions", "extraction_folder",
-    "hot_path_calls", "interface_problem",
+    "fmu_parameters", "hot_path_calls", "interface_problem",
 ]
 
 _PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
@@ -176,6 +176,32 @@ def interface_problem(variables, n_plants: int) -> str | None:
             return (f"variable '{name}' is {variables[name][0]} {variables[name][1]}; "
                     f"expected {causality} {kind}")
     return None
+
+
+def fmu_parameters(config: PlantConfig) -> tuple[dict[str, float], dict[str, int]]:
+    """The plant FMU's parameters that carry ``config``, ``(reals, integers)`` by variable
+    name: what :class:`FmuPlant` sets, and what an SSP archive binds."""
+    reals = {
+        "switch_period": float(config.switch_period_s),
+        "noise_std": float(config.noise_std_um),
+        "v_min": float(config.v_min_volt),
+        "v_max": float(config.v_max_volt),
+        "bw_alpha": float(config.hysteresis.alpha),
+        "bw_beta": float(config.hysteresis.beta),
+        "bw_gamma": float(config.hysteresis.gamma),
+        "gain_drift": float(config.gain_drift_per_s),
+    }
+    for i, model in enumerate(config.plants):
+        for c in _PLANT_COEFFICIENTS:
+            reals[f"G{i + 1}.{c}"] = float(getattr(model, c))
+    ints = {
+        "n_plants": len(config.plants),
+        "active_index": int(config.active_index),
+        "switch_seed": int(config.switch_seed),
+        "noise_seed": int(config.noise_seed),
+        "redraw_state": REDRAW_STATE_CODES[config.redraw_state],
+    }
+    return reals, ints
 
 
 class FmuPlant:
@@ -479,26 +505,7 @@ class FmuPlant:
             raise ValueError(f"pzt_stage FMU refused the call: {detail}") from None
 
     def _set_parameters(self, config: PlantConfig) -> None:
-        reals = {
-            "switch_period": config.switch_period_s,
-            "noise_std": config.noise_std_um,
-            "v_min": config.v_min_volt,
-            "v_max": config.v_max_volt,
-            "bw_alpha": config.hysteresis.alpha,
-            "bw_beta": config.hysteresis.beta,
-            "bw_gamma": config.hysteresis.gamma,
-            "gain_drift": config.gain_drift_per_s,
-        }
-        for i, model in enumerate(config.plants):
-            for c in _PLANT_COEFFICIENTS:
-                reals[f"G{i + 1}.{c}"] = getattr(model, c)
-        ints = {
-            "n_plants": len(config.plants),
-            "active_index": config.active_index,
-            "switch_seed": config.switch_seed,
-            "noise_seed": config.noise_seed,
-            "redraw_state": REDRAW_STATE_CODES[config.redraw_state],
-        }
+        reals, ints = fmu_parameters(config)
         set_real, set_integer = ((self._slave.setFloat64, self._slave.setInt32)
                                  if self._calls.version == 3 else
                                  (self._slave.setReal, self._slave.setInteger))

@@ -42,7 +42,6 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from cosim.plant.interface import REDRAW_STATE_CODES
 from cosim.errors import UserError
 from cosim.files import (check_file_replaceable, install_owned_file, make_output_folder,
                          scratch_folder)
@@ -74,39 +73,16 @@ CONTROLLER_CONNECTORS = (("y", "input", "Real"), ("v", "output", "Real"),
 
 
 def plant_parameters(scenario) -> list[tuple[str, str, float | int]]:
-    """``(name, type, value)`` of the plant FMU parameters a scenario sets."""
-    spec = scenario.plant
-    out: list[tuple[str, str, float | int]] = [
-        ("active_index", "Integer", int(spec.active_index)),
-        ("switch_period", "Real", float(spec.switch_period_s)),
-        ("switch_seed", "Integer", int(scenario.switch_seed)),
-        ("noise_std", "Real", float(spec.noise_std_um)),
-        ("noise_seed", "Integer", int(scenario.noise_seed)),
-        ("redraw_state", "Integer", REDRAW_STATE_CODES[spec.redraw_state]),
-        ("bw_alpha", "Real", float(spec.hysteresis_alpha)),
-        ("bw_beta", "Real", float(spec.hysteresis_beta)),
-        ("bw_gamma", "Real", float(spec.hysteresis_gamma)),
-        ("gain_drift", "Real", float(spec.gain_drift_per_s)),
-    ]
-    if spec.v_min_volt is not None:
-        out += [("v_min", "Real", float(spec.v_min_volt)), ("v_max", "Real", float(spec.v_max_volt))]
-    return out + _scaled_plant_parameters(spec)
-
-
-def _scaled_plant_parameters(spec) -> list[tuple[str, str, float]]:
-    """``G<i>.b1 .. G<i>.a0`` of every plant slot when ``[plant]`` scales the coefficients (the
-    FMU's start values are the unscaled identified plants, which the archive then leaves as
-    they are)."""
-    from cosim.fmu.build import PLANT_COEFFICIENTS
-    from cosim.loop.runner import scaled_plants
+    """``(name, type, value)`` of the plant FMU parameters a scenario sets: those
+    :class:`~cosim.fmu.plant.FmuPlant` sets for ``cosim run`` (the schedule, noise, hysteresis,
+    drift, saturation, and every slot's coefficients with ``[plant]``'s scales applied)."""
+    from cosim.fmu.plant import fmu_parameters
+    from cosim.loop.runner import plant_config
     from cosim.plant.data import load_plant_set
 
-    identified = tuple(load_plant_set().identified)
-    plants = scaled_plants(spec, identified)
-    if plants == identified:
-        return []
-    return [(f"G{i}.{c}", "Real", float(getattr(model, c)))
-            for i, model in enumerate(plants, start=1) for c in PLANT_COEFFICIENTS]
+    reals, ints = fmu_parameters(plant_config(scenario, load_plant_set().identified))
+    return ([(name, "Integer", value) for name, value in ints.items()]
+            + [(name, "Real", value) for name, value in reals.items()])
 
 
 def _parameter_set_xml(name: str, parameters, indent: str) -> str:
