@@ -333,8 +333,9 @@ FAULT_CASES = (("gain_x1.5", "sine2"), ("study", "square"), ("redraw_up30", "ram
 KNOWN_FAULT_GAPS = {
     ("jumps", "gain_x1.5", "sine2"): (
         "known gap, docs/estimators.md: in the run's first 30 ms, with G0 beyond the margin "
-        "(nu-gap 0.20) and a jumped estimate with a low gain, the guard moves a0 by 5.5 % towards "
-        "it (a better fit of the window with the wrong gain): nu-gap 0.169 -> 0.178"),
+        "(nu-gap 0.20) and a jumped estimate with a low gain, the guard moves a0 down 4.9 %, away "
+        "from the estimate's (a better fit of the window with the wrong gain): nu-gap 0.169 -> "
+        "0.178"),
 }
 
 
