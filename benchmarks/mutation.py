@@ -95,6 +95,7 @@ GROUPS = {
         ("tests/test_sweep_store.py", "tests/test_atomic_write_faults.py", "tests/test_sweep.py"),
     ),
     "fmu_gate": Group("cosim/fmu/gate.py", ("*",), ("tests/test_fmu_import.py",)),
+    "adaptation": Group("cosim/design/adaptation.py", ("*",), ("tests/test_adaptation.py",)),
     "onnx_export": Group(
         "cosim/estimators/export.py",
         ("x_build_all*", "x__relative_error*", "x__default_kind*", "x_write_models*"),

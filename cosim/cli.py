@@ -65,33 +65,62 @@ def _design_options(parser) -> None:
     )
 
 
+#: The largest ``--gamma-factor`` taken: far above any useful level (the synthesis tends to its
+#: limit long before), and far below where gamma squared overflows.
+MAX_GAMMA_FACTOR = 1e6
+
+
 def _design(args) -> int:
     """Compute, print the tables, and write ``--json`` if asked."""
-    from cosim.design.summary import compute_design_summary, format_tables, summary_json
-    from cosim.files import check_file_replaceable, write_owned_bytes
+    from cosim.design.summary import format_tables, summary_json
+    from cosim.files import check_file_replaceable, check_writable_folder, write_owned_bytes
 
     from cosim.design.inputs import load_design_inputs
     from cosim.plant.data import load_plant_set
 
-    if args.gamma_factor is not None and not args.gamma_factor > 1.0:
-        raise UserError(f"--gamma-factor {args.gamma_factor!r}: expected a number > 1")
+    if args.gamma_factor is not None and not 1.0 < args.gamma_factor <= MAX_GAMMA_FACTOR:
+        raise UserError(f"--gamma-factor {args.gamma_factor!r}: expected a number > 1 and at most "
+                        f"{MAX_GAMMA_FACTOR:g} (gamma / gamma_min; 1.001 to 1.2 is usual)")
     if args.json is not None and not Path(args.json).parent.is_dir():
         raise UserError(f"--json {args.json}: folder {Path(args.json).parent} does not exist")
     if args.json is not None:
         check_file_replaceable(args.json, "--json")  # refused now, not after the design
+        try:
+            check_writable_folder(Path(args.json).parent)
+        except UserError as exc:
+            raise UserError(f"--json {args.json}: {exc}") from None
     plants = load_plant_set(args.plants)
     inputs = load_design_inputs(args.design_inputs)
     if args.estimate is not None:
         plants.by_index(args.estimate)
-    summary = compute_design_summary(
-        plants, inputs, gamma_factor=args.gamma_factor, seed=args.seed, estimate_index=args.estimate
-    )
+    summary = _computed_design(plants, inputs, args)
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
     if text is not None:
         write_owned_bytes(args.json, text.encode("utf-8"), "--json")
         print(f"\nwrote {args.json}")
     return 0
+
+
+def _computed_design(plants, inputs, args):
+    """The design summary, with numpy's floating-point faults raised, not warned: a plant or a
+    weight the synthesis cannot handle numerically (coefficients of 1e300, say) is one message
+    naming both files, not warnings and a traceback."""
+    import numpy as np
+
+    from cosim.design.summary import compute_design_summary
+
+    try:
+        with np.errstate(over="raise", invalid="raise", divide="raise"):
+            return compute_design_summary(plants, inputs, gamma_factor=args.gamma_factor,
+                                          seed=args.seed, estimate_index=args.estimate)
+    except UserError:
+        raise
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        raise UserError(f"the design failed numerically on the nominal plant of {plants.source} "
+                        f"([nominal] {plants.nominal.name}) with the weights of {inputs.source}: "
+                        f"{type(exc).__name__}: {exc} (expected coefficients of a physical "
+                        "stage, as in the shipped models/plants.toml)") from None
 
 
 def _train_kalman_xgb(out_dir: Path, seed: int, quick: bool) -> int:
@@ -399,6 +428,11 @@ def _run_sweep(args, spec, cases, out_dir: Path) -> int:
     from cosim.files import check_writable_folder
 
     check_writable_folder(out_dir)
+    cases_dir = out_dir / "cases"
+    if cases_dir.is_symlink() or (cases_dir.exists() and not cases_dir.is_dir()):
+        raise UserError(f"{cases_dir}: expected the sweep's folder of case records, found "
+                        f"{'a link' if cases_dir.is_symlink() else 'a file'}; not replaced (move "
+                        "it away or choose another --out)")
     with make_executor(workers=args.workers, dask=args.dask) as executor:
         n_unique = len({c.case_hash for c in cases})
         print(f"sweep {spec.name}: {len(cases)} cases ({n_unique} distinct scenarios) on "
@@ -548,8 +582,11 @@ def _export_controller_fmu(args) -> int:
     else:
         design = dataclasses.replace(default_design(),
                                      delay_compensation=args.delay_compensation)
+    from cosim.files import check_writable_folder
+
     _check_outputs(Path(args.out), [FMU_NAME])
-    fmu = build_controller_fmu(Path(args.out), design, fmi_version=args.fmi_version, owned=True)
+    out_dir = check_writable_folder(Path(args.out))  # refused now, not after the compile
+    fmu = build_controller_fmu(out_dir, design, fmi_version=args.fmi_version, owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation, validated by fmpy)")
     print(f"coupling: {coupling_reproduced(design.delay_compensation)}")
     return 0

@@ -45,6 +45,8 @@ __all__ = [
 SUITE_FILE = SCENARIOS_DIR / "drift" / "suite.toml"
 CONFIGURATIONS = ("cs", "me", "oracle")
 CONFIGURATION_LABELS = {"cs": "C.S.", "me": "M.E. + C.S.", "oracle": "oracle M.E. + C.S."}
+SUITE_TABLES = ("base", "references", "plants")
+REFERENCE_KEYS = ("duration_s", "reference", "precompensator", "score_from_s")
 IMPROVEMENT_MIN = 0.10
 RECOVERY_MIN = 0.80
 WORSE_MAX = 0.02
@@ -73,18 +75,15 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
 
     path = Path(path)
     doc = read_toml(path, "suite file")
-    for key in ("base", "references", "plants"):
+    unknown = sorted(set(doc) - set(SUITE_TABLES))
+    if unknown:
+        raise UserError(f"{path}: unknown key '{unknown[0]}' (expected the tables "
+                        f"{', '.join(SUITE_TABLES)})")
+    for key in SUITE_TABLES:
         if not isinstance(doc.get(key), dict) or not doc[key]:
             raise UserError(f"{path}: key '{key}' must be a non-empty table")
-    references = {}
-    for name, table in doc["references"].items():
-        try:
-            references[name] = SuiteReference(
-                name, float(table["duration_s"]), dict(table["reference"]),
-                bool(table.get("precompensator", False)), float(table["score_from_s"]))
-        except (KeyError, TypeError, ValueError) as exc:
-            raise UserError(f"{path}: references.{name}: expected duration_s, reference and "
-                            f"score_from_s ({exc})") from None
+    references = {name: _suite_reference(path, name, table)
+                  for name, table in doc["references"].items()}
     plants = {}
     for name, table in doc["plants"].items():
         if not isinstance(table, dict):
@@ -106,6 +105,35 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
                 raise UserError(f"{path}: references.{ref}.score_from_s = "
                                 f"{references[ref].score_from_s!r}: {problem}")
     return suite
+
+
+def _suite_reference(path: Path, name: str, table) -> SuiteReference:
+    """``[references.<name>]`` of a suite file, its keys and their types checked (UserError
+    naming the key otherwise)."""
+    where = f"{path}: references.{name}"
+    if not isinstance(table, dict):
+        raise UserError(f"{where} = {table!r}: expected a table of {', '.join(REFERENCE_KEYS)}")
+    unknown = sorted(set(table) - set(REFERENCE_KEYS))
+    if unknown:
+        raise UserError(f"{where}: unknown key '{unknown[0]}' (expected "
+                        f"{', '.join(REFERENCE_KEYS)})")
+    missing = [key for key in ("duration_s", "reference", "score_from_s") if key not in table]
+    if missing:
+        raise UserError(f"{where}: no '{missing[0]}' (expected duration_s, reference and "
+                        "score_from_s; precompensator optional)")
+    for key in ("duration_s", "score_from_s"):
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) \
+                or not math.isfinite(value):
+            raise UserError(f"{where}.{key} = {value!r}: expected a finite number of seconds")
+    if not isinstance(table["reference"], dict):
+        raise UserError(f"{where}.reference = {table['reference']!r}: expected a table of "
+                        "[reference] keys (e.g. { kind = \"sine\", ... })")
+    precompensator = table.get("precompensator", False)
+    if not isinstance(precompensator, bool):
+        raise UserError(f"{where}.precompensator = {precompensator!r}: expected true or false")
+    return SuiteReference(name, float(table["duration_s"]), dict(table["reference"]),
+                          precompensator, float(table["score_from_s"]))
 
 
 def _score_problem(ref: SuiteReference, scenario) -> str | None:

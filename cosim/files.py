@@ -445,8 +445,12 @@ def ownership_problem(target: Path) -> str | None:
         return None
     if not target.is_dir():
         return "is a file, not a folder the toolchain wrote"
-    lists = _manifest_lists(target) if (target / MANIFEST_NAME).exists() else None
+    has_manifest = (target / MANIFEST_NAME).exists()
+    lists = _manifest_lists(target) if has_manifest else None
     if lists is None:
+        if has_manifest:
+            return (f"has a {MANIFEST_NAME} that is not one cosim wrote (unreadable, or not its "
+                    "form)")
         return f"has no {MANIFEST_NAME} (it was not written by cosim)"
     listed = lists[0]
     present = set()

@@ -390,10 +390,18 @@ def plot_estimation(summary: dict, plant_index: np.ndarray, path: Path, plants=N
 MAX_DESIGN_JSON_BYTES = 16 * 1024 * 1024
 
 
+#: The keys of a design summary (``cosim design --json``) that the report reads; its
+#: ``precompensators`` table is shown when present.
+DESIGN_KEYS_READ = ("nominal_index", "nugap_max", "margins", "pi", "pi_published", "pi_margin")
+
+
 def _design_shape_problem(doc) -> str | None:
     """What is wrong with the shape of a design summary (None when it has the expected one)."""
     if not isinstance(doc, dict):
         return "expected a JSON object"
+    missing = [key for key in DESIGN_KEYS_READ if key not in doc]
+    if missing:
+        return f"no key {', '.join(repr(k) for k in missing)}"
     if "nominal_index" in doc and (isinstance(doc["nominal_index"], bool)
                                    or not isinstance(doc["nominal_index"], int)):
         return "'nominal_index' must be an integer"

@@ -541,7 +541,7 @@ def test_the_suite_builds_every_cell_and_judges_cases():
 @pytest.mark.parametrize("score_from_s, says", [
     ("6.0", "expected a time from 0 s to the run's last sample, 5.999 s (duration_s = 6 s)"),
     ("5.9999", "expected a time from 0 s to the run's last sample"),
-    ("nan", "expected a time from 0 s"),
+    ("nan", "expected a finite number of seconds"),
     ("-1.0", "expected a time from 0 s"),
     ("5.0", "the square has no rising edge from then to duration_s = 6 s"),
 ])

@@ -211,7 +211,9 @@ def test_ownership_problems_are_named(tmp_path):
                                              "by cosim)")
     for bad in ('{"written_by": "other", "files": {}}', "[1]", "{", '{"written_by": "cosim"}'):
         (bare / files.MANIFEST_NAME).write_text(bad)
-        assert files.ownership_problem(bare).startswith("has no "), bad
+        assert files.ownership_problem(bare) == (
+            f"has a {files.MANIFEST_NAME} that is not one cosim wrote (unreadable, or not its "
+            "form)"), bad
     folder = _owned_folder(tmp_path / "one")
     for name in ("x1", "x2", "x3", "x4"):
         (folder / name).write_text("foreign")

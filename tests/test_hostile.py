@@ -544,3 +544,166 @@ def test_a_crash_by_a_signal_without_a_name_is_still_reported():
 
     assert _signal_text(11) == "signal 11 (SIGSEGV)"
     assert _signal_text(40) == "signal 40"
+
+
+# ------------------------------------------------------------------------------------------------
+# bad input: one message naming what was wrong, before any work, nothing written
+
+
+@pytest.mark.parametrize("factor", ["1e300", "inf", "1", "-2", "nan", "2e6"])
+def test_design_refuses_a_gamma_factor_out_of_range_before_designing(factor, capsys, monkeypatch):
+    import cosim.design.summary
+
+    def no_design(*args, **kwargs):
+        raise AssertionError("the design started before --gamma-factor was checked")
+
+    monkeypatch.setattr(cosim.design.summary, "compute_design_summary", no_design)
+    assert main(["design", "--gamma-factor", factor]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"cosim: error: --gamma-factor {float(factor)!r}: expected a number > 1 "
+                           "and at most 1e+06")
+
+
+def test_design_takes_the_largest_gamma_factor_it_allows(capsys):
+    assert main(["design", "--gamma-factor", "1e6"]) == 0
+    assert "gamma = 1e+06 gamma_min" in capsys.readouterr().out
+
+
+def test_design_blames_a_plants_file_the_synthesis_cannot_handle_on_that_file(tmp_path, capsys):
+    """A nominal plant of 1e300 overflows the synthesis: one line naming the plants file and
+    its [nominal] (it named --gamma-factor, after two lines of numpy warnings)."""
+    from cosim.paths import MODELS_DIR
+
+    text = (MODELS_DIR / "plants.toml").read_text()
+    nominal = text.index("[nominal]")
+    num = text.index("num = [", nominal)
+    end = text.index("]", num)
+    plants = tmp_path / "plants.toml"
+    plants.write_text(text[:num] + "num = [1e300, 1e300" + text[end:])
+    assert main(["design", "--plants", str(plants)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert f"the design failed numerically on the nominal plant of {plants}" in line
+    assert "--gamma-factor" not in line
+
+
+def test_design_refuses_a_json_path_in_an_unwritable_folder_before_designing(capsys, monkeypatch):
+    import cosim.design.summary
+
+    def no_design(*args, **kwargs):
+        raise AssertionError("the design ran before the --json folder was checked")
+
+    monkeypatch.setattr(cosim.design.summary, "compute_design_summary", no_design)
+    assert main(["design", "--json", "/sys/design.json"]) == 2
+    assert _one_error_line(capsys.readouterr().err).startswith(
+        "cosim: error: --json /sys/design.json: /sys: output folder is not writable")
+
+
+@pytest.mark.parametrize("design", ["{}", '{"a": 1}'])
+def test_report_refuses_a_design_json_without_the_keys_it_reads(tmp_path, capsys, design):
+    path = tmp_path / "design.json"
+    path.write_text(design)
+    assert main(["report", "--quick", "--out", str(tmp_path / "rep"),
+                 "--design-json", str(path)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "no key 'nominal_index', 'nugap_max', 'margins', 'pi', 'pi_published', 'pi_margin'" in line
+    assert not (tmp_path / "rep").exists()
+
+
+_SUITE = """[base]
+sample_time_s = 1e-3
+plant = { kind = "fmu", switch_period_s = 0.0 }
+
+[references.sq]
+duration_s = 0.3
+reference = { kind = "sine", amplitude_um = 10.0, frequency_hz = 2.0 }
+score_from_s = 0.05
+
+[plants.gx]
+b1_scale = 1.5
+"""
+
+
+@pytest.mark.parametrize("change,message", [
+    (("score_from_s = 0.05", 'score_from_s = 0.05\nprecompensator = "no"'),
+     "references.sq.precompensator = 'no': expected true or false"),
+    (("score_from_s = 0.05", "score_from_s = 0.05\nprecompensator = 0"),
+     "references.sq.precompensator = 0: expected true or false"),
+    (("duration_s = 0.3", 'duration_s = "0.3"'),
+     "references.sq.duration_s = '0.3': expected a finite number of seconds"),
+    (("duration_s = 0.3", "duration_s = true"),
+     "references.sq.duration_s = True: expected a finite number of seconds"),
+    (("score_from_s = 0.05", "score_from_s = 0.05\nscore_until_s = 0.2"),
+     "references.sq: unknown key 'score_until_s'"),
+    (("[base]", "colour = 1\n[base]"), "unknown key 'colour'"),
+    (('reference = { kind = "sine", amplitude_um = 10.0, frequency_hz = 2.0 }', "reference = 5"),
+     "references.sq.reference = 5: expected a table of [reference] keys"),
+    (("score_from_s = 0.05\n", ""), "references.sq: no 'score_from_s'"),
+])
+def test_a_drift_suite_file_is_checked_key_by_key(tmp_path, change, message):
+    from cosim.drift import load_suite
+
+    path = tmp_path / "suite.toml"
+    path.write_text(_SUITE.replace(*change, 1))
+    with pytest.raises(UserError) as caught:
+        load_suite(path)
+    assert str(caught.value).startswith(f"{path}: ") and message in str(caught.value)
+
+
+def test_a_drift_suite_reference_takes_a_boolean_precompensator(tmp_path):
+    from cosim.drift import load_suite
+
+    path = tmp_path / "suite.toml"
+    path.write_text(_SUITE.replace("score_from_s = 0.05", "score_from_s = 0.05\nprecompensator = true"))
+    assert load_suite(path).references["sq"].precompensator is True
+    path.write_text(_SUITE)
+    assert load_suite(path).references["sq"].precompensator is False
+
+
+def test_new_scenario_does_not_write_through_a_dangling_link(tmp_path, capsys):
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "mine.toml").symlink_to(elsewhere / "victim.txt")
+    assert main(["new", "scenario", "mine", "--out", str(work)]) == 2
+    assert "mine.toml: exists; not overwritten" in _one_error_line(capsys.readouterr().err)
+    assert list(elsewhere.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", [["export", "controller-fmu"], ["export", "ssp", "square_cs"]])
+def test_exports_refuse_an_unwritable_folder_before_building(command, capsys, monkeypatch):
+    """/proc: a folder that exists and that no one, root included, can write a file into."""
+    import cosim.fmu.build
+    import cosim.interop.controller_fmu
+
+    def no_build(*args, **kwargs):
+        raise AssertionError("the build started before the output folder was checked")
+
+    monkeypatch.setattr(cosim.interop.controller_fmu, "build_controller_fmu", no_build)
+    monkeypatch.setattr(cosim.fmu.build, "build_plant_fmu", no_build)
+    assert main(command + ["--out", "/proc"]) == 2
+    assert _one_error_line(capsys.readouterr().err).startswith(
+        "cosim: error: /proc: output folder is not writable")
+
+
+def test_sweep_refuses_a_file_where_its_case_records_go_before_any_case(tmp_path, capsys):
+    (tmp_path / "base.toml").write_text('duration_s = 0.2\n[reference]\nkind = "step"\n'
+                                        'final_um = 5.0\n')
+    sweep = tmp_path / "w.toml"
+    sweep.write_text('base = "base.toml"\n[grid]\n"plant.noise_std_um" = [0.0]\n')
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "cases").write_text("mine\n")
+    assert main(["sweep", str(sweep), "--out", str(out), "--workers", "1"]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert "out/cases: expected the sweep's folder of case records, found a file" in line
+    assert (out / "cases").read_text() == "mine\n"
+
+
+def test_an_fmu_path_that_is_a_folder_is_named_so(tmp_path):
+    from cosim.fmu.gate import inspect_plant_fmu
+
+    folder = tmp_path / "x.fmu"
+    folder.mkdir()
+    with pytest.raises(UserError, match=r"x\.fmu: is a folder \(expected a \.fmu ZIP archive\)"):
+        inspect_plant_fmu(folder)

@@ -49,7 +49,7 @@ import scipy.linalg
 from cosim.design.hinf import stability_margin
 
 __all__ = [
-    "DEFAULT_GAMMA_FACTOR", "LoopShapingDesign", "ShapingError", "central_controller",
+    "DEFAULT_GAMMA_FACTOR", "GammaError", "LoopShapingDesign", "ShapingError", "central_controller",
     "design_loop_shaping", "ncf_riccati", "optimal_gamma", "shaped_plant",
 ]
 
@@ -59,6 +59,11 @@ DEFAULT_GAMMA_FACTOR = 1.001
 
 class ShapingError(ValueError):
     """The shaped plant is unstabilisable/undetectable or has a pole-zero cancellation."""
+
+
+class GammaError(ValueError):
+    """The synthesis level is not above the optimum: ``gamma_factor <= 1``, or so close to 1
+    that ``gamma`` rounds to ``gamma_min``."""
 
 
 def _roots(poly) -> np.ndarray:
@@ -166,7 +171,7 @@ def central_controller(gs, gamma: float, x=None, z=None):
         x, z = ncf_riccati(a, b, c)
     gamma_min = optimal_gamma(x, z)
     if not gamma > gamma_min * (1 + 1e-9):
-        raise ValueError(f"gamma = {gamma:g} must exceed gamma_min = {gamma_min:g}")
+        raise GammaError(f"gamma = {gamma:g} must exceed gamma_min = {gamma_min:g}")
     n = a.shape[0]
     ell = (1.0 - gamma**2) * np.eye(n) + x @ z
     gain = gamma**2 * np.linalg.solve(ell.T, z @ c.T)
@@ -211,7 +216,7 @@ def design_loop_shaping(plant, weight, gamma_factor: float = DEFAULT_GAMMA_FACTO
     import control
 
     if not gamma_factor > 1.0:
-        raise ValueError(f"gamma_factor must be > 1, got {gamma_factor!r}")
+        raise GammaError(f"gamma_factor must be > 1, got {gamma_factor!r}")
     gs = shaped_plant(plant, weight)
     x, z = ncf_riccati(gs.A, gs.B, gs.C)
     gamma_min = optimal_gamma(x, z)

@@ -89,7 +89,8 @@ def compute_design_summary(
     from cosim.design.adaptation import adapt_controller
     from cosim.design.gap import nugap, select_nominal
     from cosim.design.hinf import stability_margin
-    from cosim.design.loopshaping import DEFAULT_GAMMA_FACTOR, ShapingError, design_loop_shaping
+    from cosim.design.loopshaping import (DEFAULT_GAMMA_FACTOR, GammaError, ShapingError,
+                                          design_loop_shaping)
     from cosim.design.precompensator import design_precompensator
     from cosim.design.reduction import pi_step_fit, reduce_to_pi
 
@@ -109,7 +110,7 @@ def compute_design_summary(
             designs[character] = design_loop_shaping(g0, weight, gamma_factor)
         except ShapingError as exc:
             raise _shaping_error(plants, inputs, character, exc) from None
-        except ValueError as exc:  # gamma_factor so close to 1 that gamma rounds to gamma_min
+        except GammaError as exc:  # gamma_factor so close to 1 that gamma rounds to gamma_min
             raise UserError(f"--gamma-factor {gamma_factor!r}: {exc} (expected a factor that "
                             "takes gamma clear of gamma_min, e.g. 1.001)") from None
         reductions[character] = reduce_to_pi(g0, designs[character].controller, seed=seed)

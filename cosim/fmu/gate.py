@@ -294,7 +294,9 @@ def _inspect_open_archive(path, archive, limits, allow_fmi3, required_inputs, re
 def _open_archive(path: Path) -> Iterator[zipfile.ZipFile]:
     """Open ``path`` as a ZIP archive, turning every way that can fail into a ``UserError``."""
     if not path.is_file():
-        raise UserError(f"{path}: no such FMU file (expected a .fmu ZIP archive)")
+        what = ("is a folder" if path.is_dir() else "is not a regular file") if path.exists() \
+            else "no such FMU file"
+        raise UserError(f"{path}: {what} (expected a .fmu ZIP archive)")
     try:
         archive = zipfile.ZipFile(path, "r")
     except (zipfile.BadZipFile, zipfile.LargeZipFile, OSError, ValueError, EOFError) as exc:

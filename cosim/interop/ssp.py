@@ -43,7 +43,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from cosim.errors import UserError
-from cosim.files import (check_file_replaceable, install_owned_file, make_output_folder,
+from cosim.files import (check_file_replaceable, check_writable_folder, install_owned_file,
                          scratch_folder)
 
 __all__ = [
@@ -214,8 +214,8 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
         raise UserError(f"{scenario.source}: plant.fmu_path: the SSP export packages the "
                         "toolchain's own plant FMU (expected no plant.fmu_path)")
     design = design_from_scenario(scenario, delay_compensation=delay_compensation)
-    out_dir = make_output_folder(out_dir)
-    check_file_replaceable(out_dir / f"{scenario.name}.ssp")  # refused now, not after the builds
+    out_dir = check_writable_folder(out_dir)  # refused now, not after the builds
+    check_file_replaceable(out_dir / f"{scenario.name}.ssp")
     with scratch_folder(out_dir, f"{scenario.name}.ssp") as tmp:
         tmp = Path(tmp)
         plant_fmu = build_plant_fmu(tmp / "plant")

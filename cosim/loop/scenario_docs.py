@@ -9,6 +9,7 @@ is :func:`reference_markdown` (a test keeps it so).  Regenerate it with::
 
 from __future__ import annotations
 
+import os
 import sys
 import tomllib
 from pathlib import Path
@@ -89,13 +90,31 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
         what = "is not a folder" if out_dir.exists() else "no such folder"
         raise UserError(f"--out {out_dir}: {what}")
     path = out_dir / f"{name}.toml"
-    if path.exists():
+    if path.exists() or path.is_symlink():
         raise UserError(f"{path}: exists; not overwritten (choose another name or --out)")
     text = template(name, kind)
     if kind != "csv":  # a csv template names a table the user has yet to write
         sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
-    path.write_text(text, encoding="utf-8")
+    _create_new_file(path, text.encode("utf-8"))
     return path
+
+
+def _create_new_file(path: Path, data: bytes) -> None:
+    """Write ``data`` into a file that must not exist yet: never through a link, never over a
+    file that appeared since the check (``O_EXCL``); a failed write leaves no partial file."""
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
+    try:
+        descriptor = os.open(path, flags, 0o644)
+    except FileExistsError:
+        raise UserError(f"{path}: exists; not overwritten (choose another name or --out)") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be written ({exc.strerror})") from None
+    try:
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(data)
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        raise UserError(f"{path}: cannot be written ({exc.strerror})") from None
 
 
 if __name__ == "__main__":  # pragma: no cover
