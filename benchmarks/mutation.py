@@ -518,6 +518,37 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "the default of the progress bar (every caller passes it): it only draws on stderr"),
     ("guard", "x_guard_threshold*", "read_text(encoding=None)",
      "the locale's codec, UTF-8 on every machine of the project (C.UTF-8)"),
+    # adaptation
+    ("adaptation", "x__check_estimate*", "if -estimate.b0 * estimate.b1 >= 0:",
+     "b0 / b1 and b0 * b1 have the same sign (b1 != 0 here): the same verdict"),
+    ("adaptation", "x__check_estimate*", "if -estimate.b0 / estimate.b1 > 0:",
+     "the quotient is 0 only for b0 = 0, refused just before"),
+    ("adaptation", "x_*", "np.asarray(num, None)", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(num, )", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(den, None)", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(den, )", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(c_full.num[0][0], None)", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(c_full.num[0][0], )", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(c_full.den[0][0], None)", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.asarray(c_full.den[0][0], )", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.atleast_2d(np.asarray(x, None))", _INT_COEFFICIENTS),
+    ("adaptation", "x_*", "np.atleast_2d(np.asarray(x, ))", _INT_COEFFICIENTS),
+    ("adaptation", "x_hankel_singular_values*", "solve_continuous_lyapunov(a, +b @ b.T)",
+     "one Gramian negated negates the product's eigenvalues: their magnitudes, which are "
+     "taken, are the same"),
+    ("adaptation", "x_hankel_singular_values*", "solve_continuous_lyapunov(a.T, +c.T @ c)",
+     "one Gramian negated negates the product's eigenvalues: their magnitudes, which are "
+     "taken, are the same"),
+    ("adaptation", "x_hankel_singular_values*", ".real) > 0:",
+     "a pole exactly on the imaginary axis: the Lyapunov solve refuses it too (a singular "
+     "equation), so the verdict is the same"),
+    ("adaptation", "x_balanced_reduction*", "if hsv[-1] < 1e-12 * hsv[0]:",
+     "the smallest value is exactly at the bound only by accident of rounding"),
+    ("adaptation", "x_adapt_controller*", "stable.D, None, method)",
+     "order None keeps every state, whose singular values are the same, and leaves D (truncate) "
+     "or eliminates them all at steady state (matchdc): the order-0 figures either way"),
+    ("adaptation", "x_adapt_controller*", "sample_time_s, )",
+     "python-control's sample_system defaults to the zero-order hold"),
 ]
 
 

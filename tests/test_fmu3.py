@@ -296,7 +296,7 @@ def test_call_sequence_and_unsupported_functions_are_refused_and_logged(fmu3, tm
     raw.slave.exitInitializationMode()
     with pytest.raises(FMICallException):
         raw.set_int(["active_index"], [3])  # fixed parameter after initialisation
-    assert any("fixed parameter" in m for m in raw.messages)
+    assert any("is not an input: it can be set only before" in m for m in raw.messages)
     with pytest.raises(FMICallException):
         raw.slave.getDirectionalDerivative([2], [1], [1.0])
     assert any("fmi3GetDirectionalDerivative: not provided" in m for m in raw.messages)

@@ -242,7 +242,7 @@ def test_call_out_of_sequence_is_refused_and_logged(fmu, tmp_path):
     slave.exitInitializationMode()
     with pytest.raises(FMICallException):
         slave.setInteger([vr["active_index"]], [2])  # fixed parameter after initialisation
-    assert any("fixed parameter" in m for m in messages)
+    assert any("is not an input: it can be set only before" in m for m in messages)
     slave.doStep(0.0, H_S)
     slave.terminate()
     with pytest.raises(FMICallException):
@@ -335,3 +335,61 @@ def test_a_closed_plant_leaves_fmpy_logging_intact(fmu):
                for line in lines), lines
     assert any(line.startswith("[ERROR]") and "inf" in line for line in lines), lines
     assert lines[-1] == "other refused", lines
+
+
+@pytest.mark.parametrize("fmi_type", ["CoSimulation", "ModelExchange"])
+def test_the_states_start_values_set_before_initialization_are_the_initial_state(fmu, fmi_type):
+    """y_true and x2 are declared initial = "exact" with start 0: an importer may set them
+    before initialization, and the free response (v = 0) then starts there:
+    x(t) = exp(A t) x0 in the observer canonical form of the active plant (G2)."""
+    import fmpy
+    import scipy.linalg
+
+    x0 = np.array([5.0, -300.0])
+    result = fmpy.simulate_fmu(
+        str(fmu), fmi_type=fmi_type, solver="CVode", relative_tolerance=1e-10, stop_time=0.05,
+        step_size=H_S, output_interval=H_S,
+        start_values={"active_index": 2, "y_true": x0[0], "x2": x0[1]}, output=["y_true", "x2"])
+    g = PLANTS[1]
+    a = np.array([[-g.a1, 1.0], [-g.a0, 0.0]])
+    expected = np.array([scipy.linalg.expm(a * t) @ x0 for t in result["time"]])
+    assert result["y_true"][0] == x0[0] and result["x2"][0] == x0[1]
+    tolerance = 1e-9 if fmi_type == "CoSimulation" else 1e-6
+    assert _rel_err(result["y_true"], expected[:, 0]) < tolerance
+    assert _rel_err(result["x2"], expected[:, 1]) < tolerance
+
+
+def test_a_state_start_value_that_is_not_finite_is_refused(fmu):
+    import fmpy
+    from fmpy.fmi1 import FMICallException
+
+    with pytest.raises(FMICallException):
+        fmpy.simulate_fmu(str(fmu), stop_time=0.01, step_size=H_S,
+                          start_values={"y_true": float("nan")})
+
+
+def test_fewer_than_four_plants_with_redraws_need_no_active_index(fmu):
+    """active_index (default 4) names the plant only without redraws: with switch_period > 0
+    and n_plants = 3 it is not checked; without redraws it still is."""
+    import fmpy
+    from fmpy.fmi1 import FMICallException
+
+    result = fmpy.simulate_fmu(str(fmu), stop_time=0.5, step_size=H_S, output_interval=H_S,
+                               start_values={"v": 1.0, "n_plants": 3, "switch_period": 0.1},
+                               output=["plant_index"])
+    assert set(result["plant_index"]) <= {1, 2, 3} and len(set(result["plant_index"])) > 1
+    with pytest.raises(FMICallException):
+        fmpy.simulate_fmu(str(fmu), stop_time=0.01, step_size=H_S,
+                          start_values={"n_plants": 3})
+
+
+def test_the_coefficients_carry_their_units(fmu):
+    import fmpy
+
+    md = fmpy.read_model_description(str(fmu))
+    units = {v.name: v.unit for v in md.modelVariables}
+    defined = {u.name for u in md.unitDefinitions}
+    for i in range(1, len(PLANTS) + 1):
+        assert (units[f"G{i}.b1"], units[f"G{i}.b0"], units[f"G{i}.a1"], units[f"G{i}.a0"]) == (
+            "um/(V.s)", "um/(V.s2)", "1/s", "1/s2")
+    assert {"um/(V.s)", "um/(V.s2)", "1/s", "1/s2"} <= defined

@@ -881,3 +881,19 @@ def test_a_controller_fmu_failing_at_initialization_is_freed(monkeypatch):
     controller.close()
     controller.close()  # nothing left to free: no error
     assert _controller_folders() == before
+
+
+def test_the_controller_fmus_outputs_are_calculated_and_the_coefficients_carry_units():
+    """Outputs declared with a start value (initial = "exact") may be set by an importer
+    before initialization, which the FMU does not take: every output is calculated, with no
+    start; the model coefficients and the gain k have their units."""
+    from cosim.interop.controller_fmu import controller_variables, default_design
+
+    variables = {v.name: v for v in controller_variables(default_design())}
+    outputs = [v for v in variables.values() if v.causality == "output"]
+    assert outputs and all(v.initial == "calculated" and v.start is None for v in outputs)
+    for prefix in ("estimate.", "model.", "G0."):
+        assert tuple(variables[f"{prefix}{c}"].unit for c in ("b1", "b0", "a1", "a0")) == (
+            "um/(V.s)", "um/(V.s2)", "1/s", "1/s2")
+    assert variables["k"].unit == variables["estimate.k"].unit == "um/(V.s)"
+    assert {variables[f"estimate.{n}"].unit for n in ("p1", "p2", "z")} == {"rad/s"}

@@ -115,9 +115,7 @@ def split_integrator(num, den) -> tuple[float, np.ndarray, np.ndarray]:
     m = den[:-1]
     r0 = float(np.polyval(num, 0.0) / np.polyval(m, 0.0))
     remainder = np.polysub(num, r0 * np.polymul([1.0], m))
-    q, rest = np.polydiv(remainder, [1.0, 0.0])
-    if abs(rest[-1]) > 1e-9 * max(1.0, np.max(np.abs(remainder))):
-        raise ValueError("internal: deflation by s left a remainder")
+    q, _ = np.polydiv(remainder, [1.0, 0.0])  # remainder(0) = num(0) - r0 m(0): rounding only
     return r0, q, m
 
 

@@ -48,7 +48,7 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "COMPILE_FLAGS", "FMI_VERSIONS", "FMU_NAME", "FmiWriter", "FmuModel", "LINK_PRIVATE_FLAGS",
-    "MODEL_IDENTIFIER", "PLANT_COEFFICIENTS", "PLANT_VR_BASE", "UNITS", "VARIABLES",
+    "COEFFICIENT_UNITS", "MODEL_IDENTIFIER", "PLANT_COEFFICIENTS", "PLANT_VR_BASE", "UNITS", "VARIABLES",
     "Variable", "WRITERS", "binary_folder", "build_fmu", "build_plant_fmu",
     "check_binary_exports", "compile_binary", "content_hash", "ensure_fmu", "ensure_plant_fmu",
     "instantiation_token", "model_content_hash", "package_folder", "plant_model",
@@ -106,6 +106,9 @@ UNITS = {
     "rad/s": 'rad="1" s="-1"',
     "V/um": 'kg="1" m="1" s="-3" A="-1" factor="1e6"',
     "V/(um.s)": 'kg="1" m="1" s="-4" A="-1" factor="1e6"',
+    "um/(V.s)": 'kg="-1" m="-1" s="2" A="1" factor="1e-6"',
+    "um/(V.s2)": 'kg="-1" m="-1" s="1" A="1" factor="1e-6"',
+    "1/s2": 's="-2"',
 }
 """Every unit a model variable may name, as SI base-unit exponents (and a factor)."""
 
@@ -558,6 +561,8 @@ VARIABLES: tuple[Variable, ...] = (
 """The fixed variables; the plant coefficients ``G<i>.b1 .b0 .a1 .a0`` follow (vr 100 + 4(i-1) + c)."""
 
 PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
+COEFFICIENT_UNITS = {"b1": "um/(V.s)", "b0": "um/(V.s2)", "a1": "1/s", "a0": "1/s2"}
+"""The unit of each coefficient of (b1 s + b0) / (s^2 + a1 s + a0), in um/V."""
 PLANT_VR_BASE = 100
 
 
@@ -569,6 +574,7 @@ def plant_variables(plants: Sequence[PlantModel]) -> list[Variable]:
             out.append(Variable(
                 f"G{i + 1}.{name}", PLANT_VR_BASE + 4 * i + c, "parameter", "fixed",
                 initial="exact", start=repr(float(getattr(model, name))),
+                unit=COEFFICIENT_UNITS[name],
                 description=f"{model.name}: {name} of (b1 s + b0) / (s^2 + a1 s + a0)",
             ))
     return out

@@ -88,7 +88,8 @@ from pathlib import Path
 from cosim.design.inputs import CHARACTERS
 from cosim.errors import UserError
 from cosim.files import make_output_folder
-from cosim.fmu.build import FmuModel, Variable, build_fmu, writer_for, xml_escape
+from cosim.fmu.build import (COEFFICIENT_UNITS, FmuModel, Variable, build_fmu, writer_for,
+                             xml_escape)
 from cosim.plant.data import PlantModel
 
 __all__ = [
@@ -500,37 +501,40 @@ def _real(value: float) -> str:
 
 
 # (name, value reference, causality, type, start ("" = calculated), unit, description);
-# inputs are continuous, outputs discrete (they change at communication points only)
+# inputs are continuous, outputs discrete (they change at communication points only) and
+# calculated: the FMU computes them, so a master cannot set them (FMI: an output with a start
+# value, initial = "exact", may be set before initialization)
 _SIGNALS = (
     ("r", 1, "input", "Real", "0", "um",
      "reference (used when ref_kind = 0, held over the horizon)"),
     ("y", 2, "input", "Real", "0", "um", "measured displacement"),
-    ("v", 3, "output", "Real", "0", "V",
+    ("v", 3, "output", "Real", "", "V",
      "amplifier voltage published at t_k + T: v(k), or v(k+1) with delay_compensation"),
-    ("controller", 4, "output", "Integer", "0", None,
+    ("controller", 4, "output", "Integer", "", None,
      "active PI of the published v: 0 = f, 1 = m, 2 = s"),
-    ("r_used", 5, "output", "Real", "0", "um", "the reference sample the published v used"),
-    ("r_filtered", 115, "output", "Real", "0", "um",
+    ("r_used", 5, "output", "Real", "", "um", "the reference sample the published v used"),
+    ("r_filtered", 115, "output", "Real", "", "um",
      "Cpre r(k) of the sample whose y this step read (r(k) without Cpre; one sample behind "
      "r_used with delay_compensation)"),
     ("p1", 6, "output", "Real", "", "rad/s", "predictor model: first pole"),
     ("p2", 7, "output", "Real", "", "rad/s", "predictor model: second pole"),
     ("z", 8, "output", "Real", "", "rad/s", "predictor model: zero"),
-    ("k", 9, "output", "Real", "", None,
+    ("k", 9, "output", "Real", "", "um/(V.s)",
      "predictor model: gain k of k (s - z) / ((s - p1)(s - p2))"),
-    ("rejected_estimates", 60, "output", "Integer", "0", None, "estimates the guard refused"),
-    ("model_updates", 61, "output", "Integer", "0", None,
+    ("rejected_estimates", 60, "output", "Integer", "", None, "estimates the guard refused"),
+    ("model_updates", 61, "output", "Integer", "", None,
      "estimates accepted (predictor and PIs adapted)"),
-    *((f"estimate.{name}", 62 + i, "output", "Real", "0", None,
+    *((f"estimate.{name}", 62 + i, "output", "Real", "", unit,
        f"last raw estimate of the estimator: {name} (0 before the first, a float32 value)")
-      for i, name in enumerate(("p1", "p2", "z", "k"))),
+      for i, (name, unit) in enumerate((("p1", "rad/s"), ("p2", "rad/s"), ("z", "rad/s"),
+                                        ("k", "um/(V.s)")))),
     ("v_applied", 66, "input", "Real", "0", "V",
      "voltage applied over the last step (used by the estimator when estimator_v_source = 2)"),
-    *((f"estimate.{name}", 68 + i, "output", "Real", "0", None,
+    *((f"estimate.{name}", 68 + i, "output", "Real", "", COEFFICIENT_UNITS[name],
        f"last raw estimate of the estimator: {name} of (b1 s + b0) / (s^2 + a1 s + a0) (0 "
        "before the first; the Kalman filter's starts at G0)")
       for i, name in enumerate(("b1", "b0", "a1", "a0"))),
-    *((f"model.{name}", 72 + i, "output", "Real", "", None,
+    *((f"model.{name}", 72 + i, "output", "Real", "", COEFFICIENT_UNITS[name],
        f"predictor model (G0 or the last accepted estimate): {name}")
       for i, name in enumerate(("b1", "b0", "a1", "a0"))),
 )
@@ -575,7 +579,7 @@ _SETTINGS = (
      "publish v(k+1) from the predicted y(k+1) at t_k + T, so that a master exchanging values "
      "after all FMUs have stepped gives the direct-coupling loop; false: that master adds one "
      "sample of delay", lambda d: _boolean(d.delay_compensation)),
-    *((f"G0.{name}", 30 + c, "Real", None,
+    *((f"G0.{name}", 30 + c, "Real", COEFFICIENT_UNITS[name],
        f"predictor model: {name} of (b1 s + b0) / (s^2 + a1 s + a0)",
        lambda d, name=name: _real(getattr(d.nominal, name)))
       for c, name in enumerate(("b1", "b0", "a1", "a0"))),

@@ -219,8 +219,9 @@ fmi2Status fmi2Reset(fmi2Component c) {
 
 static bool settable(ModelInstance *comp, const char *function, fmi2ValueReference vr) {
     if (isInput(vr) || (comp->s.state & (Instantiated | InitializationMode))) return true;
-    logError(comp, "%s: value reference %u is a fixed parameter; it can be set only before "
-             "fmi2ExitInitializationMode", function, (unsigned)vr);
+    logError(comp, "%s: value reference %u is not an input: it can be set only before "
+             "fmi2ExitInitializationMode, and only if it is a parameter or has a start value",
+             function, (unsigned)vr);
     return false;
 }
 

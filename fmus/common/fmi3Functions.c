@@ -288,8 +288,9 @@ fmi3Status fmi3Reset(fmi3Instance instance) {
 
 static bool settable(ModelInstance *comp, const char *function, fmi3ValueReference vr) {
     if (isInput(vr) || (comp->s.state & (Instantiated | InitializationMode))) return true;
-    logError(comp, "%s: value reference %u is a fixed parameter; it can be set only before "
-             "fmi3ExitInitializationMode", function, (unsigned)vr);
+    logError(comp, "%s: value reference %u is not an input: it can be set only before "
+             "fmi3ExitInitializationMode, and only if it is a parameter or has a start value",
+             function, (unsigned)vr);
     return false;
 }
 

@@ -193,13 +193,14 @@ Status validateParameters(ModelInstance *comp) {
         logError(comp, "n_plants = %d is out of range: expected 1..%d", (int)d->n_plants, N_PLANTS);
         return Error;
     }
-    if (d->active_index < 1 || d->active_index > d->n_plants) {
-        logError(comp, "active_index = %d is out of range: expected 1..%d", (int)d->active_index,
-                 (int)d->n_plants);
-        return Error;
-    }
     if (!(isfinite(d->switch_period) && d->switch_period >= 0.0)) {
         logError(comp, "switch_period = %g: expected a finite number >= 0", d->switch_period);
+        return Error;
+    }
+    /* the active plant is active_index only without redraws (switch_period = 0) */
+    if (d->switch_period == 0.0 && (d->active_index < 1 || d->active_index > d->n_plants)) {
+        logError(comp, "active_index = %d is out of range: expected 1..%d", (int)d->active_index,
+                 (int)d->n_plants);
         return Error;
     }
     if (!(isfinite(d->noise_std) && d->noise_std >= 0.0)) {
@@ -242,8 +243,7 @@ Status initializeModel(ModelInstance *comp) {
     d->redraw_key = streamKey(d->switch_seed, STREAM_REDRAW);
     d->noise_key = streamKey(d->noise_seed, STREAM_NOISE);
     for (int i = 0; i < N_PLANTS; i++) d->cache_h[i] = 0.0;
-    d->x1 = 0.0;
-    d->x2 = 0.0;
+    /* x1 (y_true) and x2 keep their start values: 0, or what was set before this call */
     d->h = 0.0;
     d->v_applied = 0.0;
     d->noise_counter = 0;
@@ -307,6 +307,16 @@ Status setFloat64(ModelInstance *comp, ValueReference vr, double value) {
             return Error;
         }
         d->v = value;
+        return OK;
+    }
+    if (vr == vr_y_true || vr == vr_x2) { /* the states' start values (before initialization) */
+        if (!isfinite(value)) {
+            logError(comp, "start value of %s = %g refused: expected a finite number",
+                     vr == vr_y_true ? "y_true" : "x2", value);
+            return Error;
+        }
+        if (vr == vr_y_true) d->x1 = value;
+        else d->x2 = value;
         return OK;
     }
     double *p = float64Parameter(d, vr);
