@@ -4,6 +4,8 @@ and ``bench_drift.py``'s table of where a study scenario loses."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 from benchmark_modules import load_benchmark
@@ -136,3 +138,15 @@ def test_a_benchmark_scripts_user_error_is_one_message_and_status_2(capsys):
     assert len(scripts) >= 10
     for script in scripts:
         assert f'exit_status_of(main, "{script.name}")' in script.read_text(), script.name
+
+
+def test_the_rest_benchmark_prints_every_case_and_the_matched_noise_moves_nothing(capsys):
+    bench = load_benchmark("bench_kalman_rest")
+    assert bench.main(["--seeds", "1", "--duration", "0.5"]) == 0
+    rows = [line for line in capsys.readouterr().out.splitlines() if " 0.5s " in line]
+    assert [row[:24].strip() for row in rows] == [case[0] for case in bench.CASES]
+    matched = [row for row in rows if row.startswith("matched")]
+    figures = [float(f) for row in matched for f in re.findall(r"[+-]\d+\.\d", row[32:])]
+    assert len(matched) == 2 and len(figures) == 16 and not any(figures)
+    uncompensated = bench.wander(0.0, 0.001, 1, 500, (500,))[0]
+    assert abs(uncompensated[2]) > 50.0  # without a known noise the test refuses nothing

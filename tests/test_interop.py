@@ -316,10 +316,11 @@ def _me_master(estimation):
     return scenario, simulate(scenario)
 
 
-@pytest.mark.parametrize("estimation, least_updates", [(C_ESTIMATION, 100), (OFF_NOMINAL, 4)],
+@pytest.mark.parametrize("estimation, least_updates, v_tolerance",
+                         [(C_ESTIMATION, 100, 1e-10), (OFF_NOMINAL, 4, 1e-9)],
                          ids=["onnx_nugap", "kalman_physical"])
 def test_controller_fmu_with_estimation_reproduces_the_master(tmp_path, estimation,
-                                                              least_updates):
+                                                              least_updates, v_tolerance):
     """square_me_cs, LTI plant, delayed coupling: the FMU fed the master's y(k) commands the v the
     master applies at k + 1, picks the same controllers and accepts the same estimates (the
     earlier least squares + nu-gap guard, and the default Kalman filter + physical guard)."""
@@ -339,7 +340,9 @@ def test_controller_fmu_with_estimation_reproduces_the_master(tmp_path, estimati
         rejected, updates = slave.slave.getInteger([vr["rejected_estimates"], vr["model_updates"]])
     finally:
         slave.close()
-    assert np.max(np.abs(v[:-1] - ts["v_volt"][1:])) <= 1e-10  # measured 2.2e-11 V (README)
+    # measured 2.2e-11 V (onnx + nugap) and 1.7e-10 V (Kalman + physical: the filter's step
+    # amplifies rounding, the more with the covariance grown over the rest before the first edge)
+    assert np.max(np.abs(v[:-1] - ts["v_volt"][1:])) <= v_tolerance
     np.testing.assert_array_equal(c, ts["controller"])
     assert (rejected, updates) == (result.metrics["rejected_estimates"],
                                    result.metrics["model_updates"])
@@ -352,7 +355,7 @@ def test_c_kalman_and_physical_guard_equal_the_python_ones_on_recorded_data(tmp_
     """The rows of an off-nominal noisy run fed to the FMU (estimator_v_source = 2) and to the
     loop's KalmanEstimator (models/estimator_kalman.onnx in onnxruntime) and ModelGuard in the
     master's order: the same estimates accepted and refused, the raw estimates and the accepted
-    models equal to 1e-7 relative (measured 5.4e-9 and 3.2e-10)."""
+    models equal to 1e-7 relative (measured 5.2e-9 and 2.9e-10)."""
     import dataclasses
 
     from cosim.loop.runner import make_estimator_and_guard, simulate
@@ -897,3 +900,28 @@ def test_the_controller_fmus_outputs_are_calculated_and_the_coefficients_carry_u
             "um/(V.s)", "um/(V.s2)", "1/s", "1/s2")
     assert variables["k"].unit == variables["estimate.k"].unit == "um/(V.s)"
     assert {variables[f"estimate.{n}"].unit for n in ("p1", "p2", "z")} == {"rad/s"}
+
+
+def test_the_c_kalman_filter_keeps_g0_on_a_stage_at_rest(tmp_path):
+    """The controller FMU's filter on 2 nm of sensor noise and no voltage (estimator_v_source =
+    2, v_applied = 0) for 1 s: every block fails the excitation test and the raw estimate stays
+    G0's, as the ONNX file's does (tests/test_kalman_rest.py)."""
+    import dataclasses
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"), OFF_NOMINAL)
+    design = dataclasses.replace(design_from_scenario(scenario), estimator_v_source=2)
+    assert design.estimator == "kalman" and design.estimation_noise_std_um == 2e-3
+    slave = ControllerSlave(build_controller_fmu(tmp_path, design))
+    vr = slave.vr
+    raw_vr = [vr[f"estimate.{c}"] for c in ("b1", "b0", "a1", "a0")]
+    noise = 2e-3 * np.random.default_rng(5).standard_normal(1000)
+    try:
+        for y in noise:
+            slave.slave.setReal([vr["y"], vr["v_applied"]], [float(y), 0.0])
+            slave.slave.doStep(slave.time_s, T_S)
+            slave.time_s += T_S
+        raw = slave.slave.getReal(raw_vr)
+    finally:
+        slave.close()
+    nominal = [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1, DESIGN.nominal.a0]
+    np.testing.assert_allclose(raw, nominal, rtol=1e-12)

@@ -48,12 +48,12 @@ from cosim.errors import UserError
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "BLOCK_ROWS", "COEFFICIENTS", "ENVELOPE_FACTOR", "EQUATION_ERROR_STD_UM", "FD_STEP",
-    "GAIN_STD_LOG", "GRAPH_METADATA_OUTPUT", "KalmanEstimator", "KalmanReference",
+    "BLOCK_ROWS", "COEFFICIENTS", "ENVELOPE_FACTOR", "EQUATION_ERROR_STD_UM", "EXCITATION_MIN",
+    "FD_STEP", "GAIN_STD_LOG", "GRAPH_METADATA_OUTPUT", "KalmanEstimator", "KalmanReference",
     "KalmanSettings", "LOWPASS_RAD_S", "POLE_STD_LOG", "PRIOR_STD_LOG", "ROBUST_KAPPA",
     "STATE_SIZE", "STEP_MAX_LOG", "WALK_STD_LOG_PER_SQRT_S", "block_update",
     "build_kalman_graph", "equation_error_coefficients", "equation_error_coefficients_one",
-    "filter_block", "graph_metadata", "kalman_io_docs", "load_kalman_file", "log_coefficients", "model_from_log",
+    "excitation", "filter_block", "graph_metadata", "kalman_io_docs", "load_kalman_file", "log_coefficients", "model_from_log",
     "noise_gram_per_row", "robust_weight",
 ]
 
@@ -83,6 +83,13 @@ STEP_MAX_LOG = 0.05
 """Largest step of one block in any log-coefficient: a block asking for more (far from the
 linearisation point, e.g. the first excited block on a plant 50 % off) is weighted down to it,
 so that one Gauss-Newton step neither overshoots nor collapses the covariance."""
+EXCITATION_MIN = 4.0
+"""A block is used only when its filtered output increments carry this many times the energy the
+known sensor noise gives them, ``sum (yf(j) - yf(j-1))^2 >= EXCITATION_MIN * B * 2 s^2 (1 -
+alpha)`` (``s^2`` the filtered noise's variance; never refused without a known noise).  A block
+of noise alone (a stage at rest) carries no information, but its noise-compensated Gram is
+indefinite, not zero: used, its fluctuation moved a1 by up to 30 % in 3 s at rest
+(``benchmarks/bench_kalman_rest.py``); skipped, the state only follows the random walk."""
 FD_STEP = 1e-6
 """Central-difference step of the Jacobian, in log units."""
 STATE_SIZE = 4 + 16 + 4
@@ -206,6 +213,10 @@ class KalmanSettings:
         self.noise_std_um = float(noise_std_um)
         self.noise_gram, noise_var = noise_gram_per_row(noise_std_um, lowpass_rad_s, sample_time_s)
         self.s2 = equation_error_std_um**2 + 4.0 * noise_var
+        # the least sum (yf(j) - yf(j-1))^2 of a block used (EXCITATION_MIN times the noise's
+        # share; the graph's and the C filter's order of operations)
+        self.excitation_min_um2 = noise_var * (
+            EXCITATION_MIN * (self.block_rows * 2.0 * (1.0 - self.alpha)))
         self.envelope = math.log(envelope_factor)
         self.x_low, self.x_high = self.x0 - self.envelope, self.x0 + self.envelope
 
@@ -239,6 +250,12 @@ def filter_block(settings: KalmanSettings, rows_yv: np.ndarray, tail: np.ndarray
     return regression, new_tail
 
 
+def excitation(gram: np.ndarray) -> float:
+    """``sum (yf(j) - yf(j-1))^2`` of a block from its (uncompensated) Gram matrix, um^2: what
+    :data:`EXCITATION_MIN` compares with the noise's share."""
+    return float(gram[0, 0] + gram[1, 1] - gram[0, 1] * 2.0)
+
+
 def robust_weight(block_error_um2: float, expected_um2: float) -> float:
     """Huber weight of a block: 1 while its equation error under the prior is within
     :data:`ROBUST_KAPPA` standard deviations of what the noise explains, ``kappa / z`` beyond."""
@@ -246,11 +263,23 @@ def robust_weight(block_error_um2: float, expected_um2: float) -> float:
     return 1.0 if z <= ROBUST_KAPPA else ROBUST_KAPPA / z
 
 
+def _walked(state: np.ndarray, p_pred: np.ndarray, tail: np.ndarray) -> np.ndarray:
+    """The state after a block that is not used: x kept, P = P + Q (the random walk), the new
+    filter tail."""
+    out = np.empty(STATE_SIZE)
+    out[:4] = state[:4]
+    out[4:20] = p_pred.reshape(-1)
+    out[20:24] = tail
+    return out
+
+
 def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarray) -> np.ndarray:
     """One filter update from a block of raw rows; returns the new state (float64 reference)."""
     x, p = state[:4], state[4:20].reshape(4, 4) + settings.q
     regression, tail = filter_block(settings, rows_yv, state[20:24])
     gram = regression.T @ regression
+    if not excitation(gram) >= settings.excitation_min_um2:
+        return _walked(state, p, tail)  # noise alone: the random walk only
     gram[:3, :3] -= regression.shape[0] * settings.noise_gram
     t = settings.sample_time_s
     c0 = equation_error_coefficients(x, t)
@@ -415,6 +444,12 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     gram = b.op("MatMul", b.op("Transpose", regression, perm=[1, 0]), regression)
     sigma = b.op("Cast", "noise_std_um", to=11)
     variance = b.op("Mul", b.op("Mul", sigma, sigma), b.d((1.0 - a) / (1.0 + a)))
+    # the excitation test (EXCITATION_MIN) on the uncompensated Gram: G00 + G11 - 2 G01
+    g00, g01 = b.split(b.slice(b.slice(gram, [0], [1], [0]), [0], [2], [1]), [1, 1], axis=1)
+    g11 = b.slice(b.slice(gram, [1], [2], [0]), [1], [2], [1])
+    increments = b.op("Sub", b.op("Add", g00, g11), b.op("Mul", g01, b.d(2.0)))  # (1, 1)
+    excited = b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(
+        EXCITATION_MIN * (n * 2.0 * (1.0 - a)))))
     lag3 = np.abs(np.subtract.outer(np.arange(3), np.arange(3)))
     pattern = np.zeros((5, 5))
     pattern[:3, :3] = n * a**lag3
@@ -432,6 +467,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     kappa = b.d(ROBUST_KAPPA)
     weight = b.op("Where", b.op("Greater", z, kappa), b.op("Div", kappa, b.op("Max", z, kappa)),
                   b.d(1.0))
+    weight = b.op("Where", excited, weight, b.d(0.0))
     scale = b.op("Div", weight, s2)
     jg = b.op("MatMul", jac_t, gram)
     info = b.op("Mul", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), scale)
@@ -447,6 +483,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
                                    b.op("Mul", share, grad), axis=1), 4, 9)
     p_new, step = b.split(solved, [4, 1], axis=1)
     p_new = b.op("Mul", b.op("Add", p_new, b.op("Transpose", p_new, perm=[1, 0])), b.d(0.5))
+    p_new = b.op("Where", excited, p_new, p_pred)  # a block not used: the random walk only
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
@@ -536,9 +573,10 @@ def graph_metadata(settings: KalmanSettings, training_range: dict | None = None)
             "vf(j-1), vf(j-2)] minus the filtered noise's autocovariance; one Gauss-Newton step "
             "in information form on the equation error c(x)' G c(x) of the exact ZOH (Huber-weighted "
             "beyond %g sigma, steps beyond %g weighted down to it), random walk "
-            "on x, x kept within a factor %g of the nominal" % (settings.lowpass_rad_s,
-                                                              ROBUST_KAPPA, STEP_MAX_LOG,
-                                                              math.exp(settings.envelope))
+            "on x, x kept within a factor %g of the nominal; a block whose sum of "
+            "(yf(j) - yf(j-1))^2 is below %g times the noise's share of it is not used (x kept, "
+            "P + Q)" % (settings.lowpass_rad_s, ROBUST_KAPPA, STEP_MAX_LOG,
+                        math.exp(settings.envelope), EXCITATION_MIN)
         ),
         "nominal": json.dumps([settings.nominal.b1, settings.nominal.b0, settings.nominal.a1,
                                settings.nominal.a0]),

@@ -635,8 +635,9 @@ static void kalmanInitialize(ModelData *d) {
     d->kf_count = 0;
 }
 
-/* one filter update from the block's rows (the graph's: rows as float32, low-pass, Gram minus
- * the filtered noise, Huber weight, Gauss-Newton step in information form, step share) */
+/* one filter update from the block's rows (the graph's: rows as float32, low-pass, the
+ * excitation test, Gram minus the filtered noise, Huber weight, Gauss-Newton step in
+ * information form, step share) */
 static void kalmanBlock(ModelData *d) {
     int n = d->kf_block_rows;
     double a = d->kf_alpha, t = d->sample_time;
@@ -653,6 +654,10 @@ static void kalmanBlock(ModelData *d) {
         vf2 = vf1;
         vf1 = vf;
     }
+    /* the excitation test on the uncompensated Gram: the output increments' energy against
+     * the noise's share (KF_EXCITATION_MIN; never refused without a known noise) */
+    double increments = gram[0][0] + gram[1][1] - gram[0][1] * 2.0;
+    int excited = increments >= d->kf_variance * (KF_EXCITATION_MIN * ((double)n * 2.0 * (1.0 - a)));
     for (int r = 0; r < 3; r++)
         for (int c = 0; c < 3; c++)
             gram[r][c] -= d->kf_variance * ((double)n * pow(a, abs(r - c)));
@@ -663,6 +668,7 @@ static void kalmanBlock(ModelData *d) {
     double error = quadraticForm5(gram, c0);
     double z = sqrt((error > 0.0 ? error : 0.0) / (s2 * (double)n));
     double weight = z > KF_ROBUST_KAPPA ? KF_ROBUST_KAPPA / z : 1.0;
+    if (!excited) weight = 0.0;
     double scale = weight / s2, jg[4][5], info[4][4], grad[4];
     for (int i = 0; i < 4; i++)
         for (int c = 0; c < 5; c++) {
@@ -706,7 +712,9 @@ static void kalmanBlock(ModelData *d) {
     }
     gaussJordan(m, 9);
     for (int i = 0; i < 4; i++) {
-        for (int j = 0; j < 4; j++) d->kf_p[4 * i + j] = (m[i][4 + j] + m[j][4 + i]) * 0.5;
+        for (int j = 0; j < 4; j++)
+            d->kf_p[4 * i + j] = excited ? (m[i][4 + j] + m[j][4 + i]) * 0.5
+                                         : d->kf_p[4 * i + j] + (i == j ? d->kf_walk_var : 0.0);
         x[i] = fmin(fmax(x[i] - m[i][8], d->kf_x_low[i]), d->kf_x_high[i]);
     }
     d->kf_tail[0] = yf1;
