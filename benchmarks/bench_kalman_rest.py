@@ -1,6 +1,6 @@
 """What the default estimator does with a stage at rest: sensor noise and nothing else (not a test).
 
-    python benchmarks/bench_kalman_rest.py              # ~10 s
+    python benchmarks/bench_kalman_rest.py              # ~2 s
     python benchmarks/bench_kalman_rest.py --seeds 10 --duration 3
 
 The shipped Kalman filter (``models/estimator_kalman.onnx``, run as the loop runs it) is fed a
@@ -8,7 +8,8 @@ stage at rest at 0 um: v = 0, y = white sensor noise.  Nothing in these data inf
 so an ideal filter would keep G0.  The filter subtracts the known noise's share from each
 block's Gram matrix (bias compensation, ``cosim.estimators.kalman``); over a 10-row block that
 share is an expectation, not what the block holds, so a block of noise alone leaves an
-indefinite Gram whose fluctuation the filter takes as information.  Printed, for each case, the
+indefinite Gram whose fluctuation the filter took as information, until the excitation test
+(``cosim.estimators.kalman.EXCITATION_MIN``) skipped such blocks.  Printed, for each case, the
 change of every coefficient from G0 after 0.5 s and after ``--duration`` seconds, as the median
 and the largest magnitude over the seeds:
 

@@ -539,9 +539,6 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("adaptation", "x_hankel_singular_values*", "solve_continuous_lyapunov(a.T, +c.T @ c)",
      "one Gramian negated negates the product's eigenvalues: their magnitudes, which are "
      "taken, are the same"),
-    ("adaptation", "x_hankel_singular_values*", ".real) > 0:",
-     "a pole exactly on the imaginary axis: the Lyapunov solve refuses it too (a singular "
-     "equation), so the verdict is the same"),
     ("adaptation", "x_balanced_reduction*", "if hsv[-1] < 1e-12 * hsv[0]:",
      "the smallest value is exactly at the bound only by accident of rounding"),
     ("adaptation", "x_adapt_controller*", "stable.D, None, method)",

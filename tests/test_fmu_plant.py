@@ -393,3 +393,17 @@ def test_the_coefficients_carry_their_units(fmu):
         assert (units[f"G{i}.b1"], units[f"G{i}.b0"], units[f"G{i}.a1"], units[f"G{i}.a0"]) == (
             "um/(V.s)", "um/(V.s2)", "1/s", "1/s2")
     assert {"um/(V.s)", "um/(V.s2)", "1/s", "1/s2"} <= defined
+
+
+def test_the_python_plants_take_three_plants_with_redraws_as_the_fmu_does(fmu):
+    """active_index (default 4) is unused with redraws: LtiPlant and FmuPlant take n = 3 with
+    switch_period_s > 0, redraw the same plants, and still refuse it without redraws."""
+    config = PlantConfig(plants=PLANTS[:3], switch_period_s=0.1, switch_seed=2)
+    with FmuPlant(config, fmu) as fmu_plant:
+        got_fmu = _run(fmu_plant, np.ones(500))
+    got_lti = _run(LtiPlant(config), np.ones(500))
+    assert set(got_fmu[:, 2]) <= {1, 2, 3} and len(set(got_fmu[:, 2])) > 1
+    np.testing.assert_array_equal(got_fmu[:, 2], got_lti[:, 2])
+    assert _rel_err(got_fmu[:, 1], got_lti[:, 1]) < 1e-9
+    with pytest.raises(ValueError, match=r"active_index = 4: expected 1\.\.3"):
+        LtiPlant(dataclasses.replace(config, switch_period_s=0.0))

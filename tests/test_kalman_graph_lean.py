@@ -1,5 +1,5 @@
 """The lean Kalman graph against the 272-node graph it replaced: outputs identical to the bit
-(both with the excitation test added since, 12 nodes each).
+(both with the excitation test added since, 9 nodes each).
 
 ``_legacy_kalman_model`` below is the previous ``build_kalman_graph`` (Gauss-Jordan with one-hot
 masks and MatMul per pivot, Slice and Concat for the regression rows and the tail, the filters of
@@ -107,9 +107,8 @@ def _legacy_kalman_model(settings):
     variance = b.op("Mul", b.op("Mul", sigma, sigma), b.d((1.0 - a) / (1.0 + a)))
     # the excitation test, added to the filter after the lean rewrite (the same nodes as the
     # lean graph's, so that the comparison stays one of the rewrite alone)
-    g00, g01 = b.split(b.slice(b.slice(gram, [0], [1], [0]), [0], [2], [1]), [1, 1], axis=1)
-    g11 = b.slice(b.slice(gram, [1], [2], [0]), [1], [2], [1])
-    increments = b.op("Sub", b.op("Add", g00, g11), b.op("Mul", g01, b.d(2.0)))
+    steps = b.op("Sub", b.slice(regression, [0], [1], [1]), b.slice(regression, [1], [2], [1]))
+    increments = b.op("ReduceSum", b.op("Mul", steps, steps), keepdims=1)
     excited = b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(
         kf.EXCITATION_MIN * (n * 2.0 * (1.0 - a)))))
     lag3 = np.abs(np.subtract.outer(np.arange(3), np.arange(3)))
@@ -130,7 +129,6 @@ def _legacy_kalman_model(settings):
     kappa = b.d(ROBUST_KAPPA)
     weight = b.op("Where", b.op("Greater", z, kappa), b.op("Div", kappa, b.op("Max", z, kappa)),
                   b.d(1.0))
-    weight = b.op("Where", excited, weight, b.d(0.0))
     scale = b.op("Div", weight, s2)
     jg = b.op("MatMul", jac_t, gram)
     info = b.op("Mul", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), scale)
@@ -150,6 +148,7 @@ def _legacy_kalman_model(settings):
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
+    x_new = b.op("Where", excited, x_new, x_row)
     new_tail = b.op("Concat", b.slice(yf, [n - 1], [n], [0]), b.slice(yf, [n - 2], [n - 1], [0]),
                     b.slice(vf, [n - 1], [n], [0]), b.slice(vf, [n - 2], [n - 1], [0]), axis=0)
     flat = b.const([-1], np.int64, "flat")
@@ -222,7 +221,7 @@ def test_the_lean_graph_equals_the_legacy_graph_to_the_bit(noise_std_um):
     settings = kf.KalmanSettings(load_plant_set().nominal, 1e-3, noise_std_um=noise_std_um)
     lean = kf.build_kalman_graph(settings)
     legacy = _legacy_kalman_model(settings)
-    gate = 12  # the excitation test's nodes, in both graphs
+    gate = 9  # the excitation test's nodes, in both graphs
     assert len(lean.graph.node) <= 216 + gate < 272 + gate == len(legacy.graph.node)
     rows = _runs()
     new = _trajectory(_session(lean), settings, rows)

@@ -1,6 +1,7 @@
 """The default estimator on a stage at rest: noise alone moves nothing (the excitation test of
-``cosim.estimators.kalman``), in the float64 reference, the shipped ONNX file and the controller
-FMU's C filter; data that do excite the stage still move it."""
+``cosim.estimators.kalman``), in the float64 reference and the shipped ONNX file (the controller
+FMU's C filter: tests/test_interop.py); data that do excite the stage still move it, and a
+noiseless run is never refused a block."""
 
 from __future__ import annotations
 
@@ -67,11 +68,40 @@ def test_the_excitation_is_the_energy_of_the_filtered_output_increments():
     settings = kf.KalmanSettings(G0, noise_std_um=0.002)
     rows = np.column_stack([np.sin(np.arange(10) * 0.3), np.zeros(10)])
     regression, _ = kf.filter_block(settings, rows, np.array([0.1, 0.05, 0.0, 0.0]))
-    gram = regression.T @ regression
-    increments = regression[:, 0] - regression[:, 1]
-    assert kf.excitation(gram) == pytest.approx(float(increments @ increments), rel=1e-12)
+    yf = np.concatenate([[0.1], regression[:, 0]])  # yf(-1), yf(0) .. yf(9)
+    assert kf.excitation(regression) == pytest.approx(float(np.sum(np.diff(yf) ** 2)), rel=1e-12)
+    # a stage held still away from 0: a sum of squares, never below 0 (the Gram's form of it,
+    # G00 + G11 - 2 G01, cancels to a negative value there and refused noiseless blocks)
+    held, _ = kf.filter_block(settings, np.column_stack([np.full(10, 10.0), np.full(10, 0.3)]),
+                              np.array([10.0, 10.0, 0.3, 0.3]))
+    assert kf.excitation(held) >= 0.0
+    assert kf.KalmanSettings(G0, noise_std_um=0.0).excitation_min_um2 == 0.0
     # the bound: EXCITATION_MIN times the noise's share, 2 s^2 (1 - alpha) a row
     _, variance = kf.noise_gram_per_row(0.002, settings.lowpass_rad_s, 1e-3)
     assert settings.excitation_min_um2 == pytest.approx(
         kf.EXCITATION_MIN * 10 * 2.0 * variance * (1.0 - settings.alpha), rel=1e-12)
-    assert kf.KalmanSettings(G0, noise_std_um=0.0).excitation_min_um2 == 0.0
+
+
+def test_without_a_known_noise_no_block_is_skipped():
+    """A stage held still at 10 um, no noise declared: every block is used (each one's
+    increments are a sum of squares >= the bound 0), so the filter equals a filter without the
+    test: the same state as a run whose bound is forced below any figure."""
+    settings = kf.KalmanSettings(G0, noise_std_um=0.0)
+    rows = np.column_stack([np.full(10, 10.0), np.full(10, 10.0 * G0.a0 / G0.b0)])
+    state = forced = settings.initial_state()
+    forced_settings = kf.KalmanSettings(G0, noise_std_um=0.0)
+    forced_settings.excitation_min_um2 = -np.inf
+    for _ in range(50):
+        state = kf.block_update(settings, state, rows)
+        forced = kf.block_update(forced_settings, forced, rows)
+    np.testing.assert_array_equal(state, forced)
+
+
+def test_a_block_not_finite_leaves_x_and_takes_the_random_walk():
+    settings = kf.KalmanSettings(G0, noise_std_um=0.002)
+    state = settings.initial_state()
+    rows = np.column_stack([np.full(10, np.inf), np.zeros(10)])
+    with np.errstate(invalid="ignore"):
+        out = kf.block_update(settings, state, rows)
+    np.testing.assert_array_equal(out[:4], state[:4])
+    np.testing.assert_array_equal(out[4:20], (state[4:20].reshape(4, 4) + settings.q).reshape(-1))

@@ -214,7 +214,8 @@ class KalmanSettings:
         self.noise_gram, noise_var = noise_gram_per_row(noise_std_um, lowpass_rad_s, sample_time_s)
         self.s2 = equation_error_std_um**2 + 4.0 * noise_var
         # the least sum (yf(j) - yf(j-1))^2 of a block used (EXCITATION_MIN times the noise's
-        # share; the graph's and the C filter's order of operations)
+        # share, in the graph's and the C filter's order of operations; the graph's noise
+        # constant is float32, so its bound is ~1e-7 relative off this one); 0 without a noise
         self.excitation_min_um2 = noise_var * (
             EXCITATION_MIN * (self.block_rows * 2.0 * (1.0 - self.alpha)))
         self.envelope = math.log(envelope_factor)
@@ -250,10 +251,13 @@ def filter_block(settings: KalmanSettings, rows_yv: np.ndarray, tail: np.ndarray
     return regression, new_tail
 
 
-def excitation(gram: np.ndarray) -> float:
-    """``sum (yf(j) - yf(j-1))^2`` of a block from its (uncompensated) Gram matrix, um^2: what
-    :data:`EXCITATION_MIN` compares with the noise's share."""
-    return float(gram[0, 0] + gram[1, 1] - gram[0, 1] * 2.0)
+def excitation(regression: np.ndarray) -> float:
+    """``sum (yf(j) - yf(j-1))^2`` over a block's regression rows, um^2: what
+    :data:`EXCITATION_MIN` compares with the noise's share.  A sum of squares, never negative
+    (the same figure from the Gram, ``G00 + G11 - 2 G01``, cancels to about -1e-13 on a stage
+    held still at 10 um)."""
+    increments = regression[:, 0] - regression[:, 1]
+    return float(np.sum(increments * increments))
 
 
 def robust_weight(block_error_um2: float, expected_um2: float) -> float:
@@ -278,8 +282,8 @@ def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarra
     x, p = state[:4], state[4:20].reshape(4, 4) + settings.q
     regression, tail = filter_block(settings, rows_yv, state[20:24])
     gram = regression.T @ regression
-    if not excitation(gram) >= settings.excitation_min_um2:
-        return _walked(state, p, tail)  # noise alone: the random walk only
+    if not excitation(regression) >= settings.excitation_min_um2:
+        return _walked(state, p, tail)  # noise alone (or data not finite): the random walk only
     gram[:3, :3] -= regression.shape[0] * settings.noise_gram
     t = settings.sample_time_s
     c0 = equation_error_coefficients(x, t)
@@ -444,10 +448,10 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     gram = b.op("MatMul", b.op("Transpose", regression, perm=[1, 0]), regression)
     sigma = b.op("Cast", "noise_std_um", to=11)
     variance = b.op("Mul", b.op("Mul", sigma, sigma), b.d((1.0 - a) / (1.0 + a)))
-    # the excitation test (EXCITATION_MIN) on the uncompensated Gram: G00 + G11 - 2 G01
-    g00, g01 = b.split(b.slice(b.slice(gram, [0], [1], [0]), [0], [2], [1]), [1, 1], axis=1)
-    g11 = b.slice(b.slice(gram, [1], [2], [0]), [1], [2], [1])
-    increments = b.op("Sub", b.op("Add", g00, g11), b.op("Mul", g01, b.d(2.0)))  # (1, 1)
+    # the excitation test (EXCITATION_MIN): sum (yf(j) - yf(j-1))^2 against the noise's share
+    # (false too when the block is not finite: the state then only takes the random walk)
+    steps = b.op("Sub", b.slice(regression, [0], [1], [1]), b.slice(regression, [1], [2], [1]))
+    increments = b.op("ReduceSum", b.op("Mul", steps, steps), keepdims=1)  # (1, 1)
     excited = b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(
         EXCITATION_MIN * (n * 2.0 * (1.0 - a)))))
     lag3 = np.abs(np.subtract.outer(np.arange(3), np.arange(3)))
@@ -467,7 +471,6 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     kappa = b.d(ROBUST_KAPPA)
     weight = b.op("Where", b.op("Greater", z, kappa), b.op("Div", kappa, b.op("Max", z, kappa)),
                   b.d(1.0))
-    weight = b.op("Where", excited, weight, b.d(0.0))
     scale = b.op("Div", weight, s2)
     jg = b.op("MatMul", jac_t, gram)
     info = b.op("Mul", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), scale)
@@ -487,6 +490,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
+    x_new = b.op("Where", excited, x_new, x_row)
     new_tail = b.op("Gather", ext, b.const([2 * (n + 1), 2 * n, 2 * (n + 1) + 1, 2 * n + 1],
                                            np.int64, "tail"), axis=0)  # yf(n-1), yf(n-2), vf(n-1), vf(n-2)
     flat = b.const([-1], np.int64, "flat")

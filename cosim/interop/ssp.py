@@ -237,8 +237,8 @@ class LibcosimRecord:
     ``y_um[k]``, ``y_true_um[k]``, ``plant_index[k]``: the plant at t_k; ``v_volt[k]``: the
     voltage applied over [t_k, t_k+1] (the controller's output published at t_k, 0 at k = 0);
     ``controller[k]``: the PI of the voltage computed for sample k (with delay compensation
-    the one applied over [t_k, t_k+1]; ``controller[0]`` is then the FMU's start value, the
-    decision of sample 0 being internal).
+    the one applied over [t_k, t_k+1]; ``controller[0]`` is then the FMU's output after
+    initialization, 0, the decision of sample 0 being internal).
     """
 
     t_s: np.ndarray

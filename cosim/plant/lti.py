@@ -164,10 +164,12 @@ def validate_config(config: PlantConfig) -> None:
     n = len(config.plants)
     if n == 0:
         raise ValueError("PlantConfig.plants is empty: expected at least one model")
-    if isinstance(config.active_index, bool) or not isinstance(config.active_index, int) \
-            or not 1 <= config.active_index <= n:
+    if isinstance(config.active_index, bool) or not isinstance(config.active_index, int):
         raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")
     _finite_nonneg(config.switch_period_s, "switch_period_s")
+    # the active plant is active_index only without redraws (as the FMU checks it)
+    if config.switch_period_s == 0.0 and not 1 <= config.active_index <= n:
+        raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")
     _finite_nonneg(config.noise_std_um, "noise_std_um")
     if config.redraw_state not in REDRAW_STATES:
         raise ValueError(f"PlantConfig.redraw_state = {config.redraw_state!r}: expected one of "

@@ -642,11 +642,13 @@ static void kalmanBlock(ModelData *d) {
     int n = d->kf_block_rows;
     double a = d->kf_alpha, t = d->sample_time;
     double yf1 = d->kf_tail[0], yf2 = d->kf_tail[1], vf1 = d->kf_tail[2], vf2 = d->kf_tail[3];
-    double gram[5][5] = {{0.0}};
+    double gram[5][5] = {{0.0}}, increments = 0.0;
     for (int j = 0; j < n; j++) {
         double y = (double)(float)d->kf_rows[j][0], v = (double)(float)d->kf_rows[j][1];
         double yf = a * yf1 + (1.0 - a) * y, vf = a * vf1 + (1.0 - a) * v;
         double row[5] = {yf, yf1, yf2, vf1, vf2};
+        double step = yf - yf1;
+        increments += step * step;
         for (int r = 0; r < 5; r++)
             for (int c = 0; c < 5; c++) gram[r][c] += row[r] * row[c];
         yf2 = yf1;
@@ -654,10 +656,17 @@ static void kalmanBlock(ModelData *d) {
         vf2 = vf1;
         vf1 = vf;
     }
-    /* the excitation test on the uncompensated Gram: the output increments' energy against
-     * the noise's share (KF_EXCITATION_MIN; never refused without a known noise) */
-    double increments = gram[0][0] + gram[1][1] - gram[0][1] * 2.0;
-    int excited = increments >= d->kf_variance * (KF_EXCITATION_MIN * ((double)n * 2.0 * (1.0 - a)));
+    d->kf_tail[0] = yf1;
+    d->kf_tail[1] = yf2;
+    d->kf_tail[2] = vf1;
+    d->kf_tail[3] = vf2;
+    /* the excitation test: the output increments' energy against the noise's share
+     * (KF_EXCITATION_MIN; never refused without a known noise, always for a block not finite):
+     * a block not used leaves x and takes the random walk, P + Q */
+    if (!(increments >= d->kf_variance * (KF_EXCITATION_MIN * ((double)n * 2.0 * (1.0 - a))))) {
+        for (int i = 0; i < 4; i++) d->kf_p[4 * i + i] += d->kf_walk_var;
+        return;
+    }
     for (int r = 0; r < 3; r++)
         for (int c = 0; c < 3; c++)
             gram[r][c] -= d->kf_variance * ((double)n * pow(a, abs(r - c)));
@@ -668,7 +677,6 @@ static void kalmanBlock(ModelData *d) {
     double error = quadraticForm5(gram, c0);
     double z = sqrt((error > 0.0 ? error : 0.0) / (s2 * (double)n));
     double weight = z > KF_ROBUST_KAPPA ? KF_ROBUST_KAPPA / z : 1.0;
-    if (!excited) weight = 0.0;
     double scale = weight / s2, jg[4][5], info[4][4], grad[4];
     for (int i = 0; i < 4; i++)
         for (int c = 0; c < 5; c++) {
@@ -712,15 +720,9 @@ static void kalmanBlock(ModelData *d) {
     }
     gaussJordan(m, 9);
     for (int i = 0; i < 4; i++) {
-        for (int j = 0; j < 4; j++)
-            d->kf_p[4 * i + j] = excited ? (m[i][4 + j] + m[j][4 + i]) * 0.5
-                                         : d->kf_p[4 * i + j] + (i == j ? d->kf_walk_var : 0.0);
+        for (int j = 0; j < 4; j++) d->kf_p[4 * i + j] = (m[i][4 + j] + m[j][4 + i]) * 0.5;
         x[i] = fmin(fmax(x[i] - m[i][8], d->kf_x_low[i]), d->kf_x_high[i]);
     }
-    d->kf_tail[0] = yf1;
-    d->kf_tail[1] = yf2;
-    d->kf_tail[2] = vf1;
-    d->kf_tail[3] = vf2;
 }
 
 /* the raw estimate b1, b0, a1, a0 (and its p1, p2, z, k outputs) from the filter's x */
