@@ -96,6 +96,19 @@ GROUPS = {
     ),
     "fmu_gate": Group("cosim/fmu/gate.py", ("*",), ("tests/test_fmu_import.py",)),
     "adaptation": Group("cosim/design/adaptation.py", ("*",), ("tests/test_adaptation.py",)),
+    "kalman_reference": Group(
+        "cosim/estimators/kalman.py",
+        # the float64 filter the ONNX graph and the C filter are held to (not the graph builder,
+        # whose nodes the parity and lean-graph tests judge by their outputs)
+        ("x_log_coefficients*", "x_model_from_log*", "x_equation_error_coefficients*",
+         "x_noise_gram_per_row*", "xǁKalmanSettingsǁ*", "x_filter_block*", "x_excitation*",
+         "x_robust_weight*", "x__walked*", "x_block_update*", "xǁKalmanReferenceǁ*"),
+        ("tests/test_kalman_rest.py", "tests/test_fast_forms.py",
+         "tests/test_estimation_drift.py"),
+        # the filter's own tests in that file, not the loop runs that also call it
+        ("-k", "coefficients_match or float64_reference or complex_pole_plant or single_tone "
+               "or envelope_holds or test_kalman_rest or test_fast_forms"),
+    ),
     "onnx_export": Group(
         "cosim/estimators/export.py",
         ("x_build_all*", "x__relative_error*", "x__default_kind*", "x_write_models*"),
@@ -546,6 +559,33 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "or eliminates them all at steady state (matchdc): the order-0 figures either way"),
     ("adaptation", "x_adapt_controller*", "sample_time_s, )",
      "python-control's sample_system defaults to the zero-order hold"),
+    # the Kalman filter's float64 reference
+    ("kalman_reference", "x*", ".reshape(-2)",
+     "numpy takes any negative size as the one unknown dimension: the same 16 values"),
+    ("kalman_reference", "x_*", "[20:25]",
+     "a slice past the end of the 24-element state is the same slice"),
+    ("kalman_reference", "x_block_update*", "if np.any(step) else 2.0",
+     "the else branch is the zero step's, whose share min(1, 2) is 1 as min(1, 1) is"),
+    ("kalman_reference", "x_*", "np.asarray(x, None)", _INT_COEFFICIENTS),
+    ("kalman_reference", "x_*", "np.asarray(x, )", _INT_COEFFICIENTS),
+    ("kalman_reference", "x_equation_error_coefficients*", "disc > 0.0",
+     "at a discriminant of exactly 0 both branches give 1 and 0 (cosh 0 = cos 0, sinh 0 = "
+     "sin 0): the same coefficients"),
+    ("kalman_reference", "x_equation_error_coefficients*", ">= 1e-8",
+     "at w T exactly 1e-8 both limits agree to rounding (sin(wT) / w = T (1 - (wT)^2 / 6))"),
+    ("kalman_reference", "x_equation_error_coefficients*", "(wt > 1.00000001).all()",
+     "the fast path skipped leaves the general one, which selects the same quotient"),
+    ("kalman_reference", "x_equation_error_coefficients*", "np.where(w > 0.0, w, None)",
+     "the placeholder divisor is used only where w = 0, where w T <= 1e-8 selects T instead"),
+    ("kalman_reference", "x_equation_error_coefficients*", "np.where(w > 0.0, w, 2.0)",
+     "the placeholder divisor is used only where w = 0, where w T <= 1e-8 selects T instead"),
+    ("kalman_reference", "x_equation_error_coefficients*", "np.where(w >= 0.0, w, 1.0)",
+     "a zero w divides by zero only where w T <= 1e-8 selects T instead"),
+    ("kalman_reference", "x_equation_error_coefficients_one*", "(wt > 1e-8) or True",
+     "below w T = 1e-8 with w > 0, sin(wT) / w is T to rounding; only w = 0 exactly would "
+     "divide by zero, and no x gives a1^2 / 4 = a0 to the bit through exp"),
+    ("kalman_reference", "x_robust_weight*", "z < ROBUST_KAPPA",
+     "at z = kappa exactly the weight kappa / z is 1 either way"),
 ]
 
 

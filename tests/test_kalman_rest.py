@@ -10,7 +10,7 @@ import pytest
 
 from cosim.estimators import kalman as kf
 from cosim.estimators.registry import KALMAN_ONNX
-from cosim.plant.data import load_plant_set
+from cosim.plant.data import PlantModel, load_plant_set
 
 G0 = load_plant_set().nominal
 G0_COEFFICIENTS = np.array([G0.b1, G0.b0, G0.a1, G0.a0])
@@ -105,3 +105,106 @@ def test_a_block_not_finite_leaves_x_and_takes_the_random_walk():
         out = kf.block_update(settings, state, rows)
     np.testing.assert_array_equal(out[:4], state[:4])
     np.testing.assert_array_equal(out[4:20], (state[4:20].reshape(4, 4) + settings.q).reshape(-1))
+
+
+# ----------------------------------------------------------------------------------------------
+# the float64 reference, piece by piece (from a mutation run of cosim/estimators/kalman.py)
+
+_MODELS = [
+    G0,
+    PlantModel("complex", 150.0, 3.0e5, 300.0, 6.0e4),           # a1^2/4 - a0 < 0
+    PlantModel("near critical +", 150.0, 3.0e5, 2 * np.sqrt(4.0e4 + 0.5), 4.0e4),  # disc 0.5
+    PlantModel("near critical -", 150.0, 3.0e5, 2 * np.sqrt(4.0e4 - 0.5), 4.0e4),  # disc -0.5
+]
+
+
+@pytest.mark.parametrize("model", _MODELS, ids=lambda m: m.name)
+def test_the_equation_error_coefficients_are_the_zoh_arx_of_the_model(model):
+    """Both forms (vectorised, and the guard's scalar one) against python-control's ZOH of the
+    model: [1, a1d, a2d, -b1d, -b2d] of A(q) y = B(q) v; near critical damping (a1^2/4 - a0 =
+    +-0.5, where the real and complex branches meet) as well as far from it."""
+    import control
+
+    discrete = control.c2d(control.tf([model.b1, model.b0], [1.0, model.a1, model.a0]), 1e-3, "zoh")
+    den = np.asarray(discrete.den[0][0], float)
+    num = np.asarray(discrete.num[0][0], float)
+    num = np.concatenate([np.zeros(3 - num.size), num])
+    expected = np.array([1.0, den[1] / den[0], den[2] / den[0], -num[1] / den[0], -num[2] / den[0]])
+    x = kf.log_coefficients(model)
+    np.testing.assert_allclose(kf.equation_error_coefficients(x, 1e-3), expected, rtol=1e-9,
+                               atol=1e-12)
+    np.testing.assert_allclose(kf.equation_error_coefficients_one(x, 1e-3), expected, rtol=1e-9,
+                               atol=1e-12)
+
+
+def test_model_from_log_names_its_model():
+    x = kf.log_coefficients(G0)
+    assert kf.model_from_log(x).name == "G_est"
+    assert kf.model_from_log(x, "mine").name == "mine"
+    np.testing.assert_allclose(_coefficients(kf.model_from_log(x)), G0_COEFFICIENTS, rtol=1e-15)
+
+
+def test_the_reference_takes_its_sample_time_and_keeps_its_settings():
+    reference = kf.KalmanReference(G0, 2e-3, noise_std_um=0.003)
+    settings = reference.settings
+    assert settings.sample_time_s == 2e-3 and settings.nominal is G0
+    assert settings.noise_std_um == 0.003 and settings.alpha == pytest.approx(np.exp(-0.4))
+
+
+def test_a_sample_that_is_not_finite_is_refused_naming_both_values():
+    reference = kf.KalmanReference(G0)
+    for y, v in ((float("nan"), 0.0), (0.0, float("inf"))):
+        with pytest.raises(ValueError) as caught:
+            reference.update(y, v)
+        assert str(caught.value) == f"estimator: non-finite sample (y_um={y!r}, v_volt={v!r})"
+
+
+def test_complete_rows_equal_the_lagged_feed_one_sample_later():
+    """v_lag_samples = 0 takes (y(t_k), v(t_k)); 1 takes (y(t_k), v(t_k-1)): fed the same rows,
+    the two filters hold the same state once the lagged one has its row."""
+    rng = np.random.default_rng(6)
+    y, v = np.cumsum(rng.standard_normal(301)) * 0.01, rng.standard_normal(301)
+    complete = kf.KalmanReference(G0, v_lag_samples=0)
+    lagged = kf.KalmanReference(G0, v_lag_samples=1)
+    for k in range(300):
+        complete.update(float(y[k]), float(v[k]))
+        lagged.update(float(y[k]), float(v[k - 1]) if k else 0.0)
+    lagged.update(float(y[300]), float(v[299]))
+    assert complete.blocks == lagged.blocks == 30
+    np.testing.assert_array_equal(complete.state, lagged.state)
+    assert not np.allclose(complete.state[:4], kf.log_coefficients(G0))
+
+
+def test_a_block_not_used_still_carries_the_filter_tail_on():
+    """The skipped block's low-pass tail is the one filter_block leaves, so the next block
+    starts from the filtered signal, not from a stale or empty tail."""
+    settings = kf.KalmanSettings(G0, noise_std_um=0.002)
+    state = settings.initial_state()
+    rows = np.column_stack([0.002 * np.random.default_rng(7).standard_normal(10), np.zeros(10)])
+    out = kf.block_update(settings, state, rows)
+    _, tail = kf.filter_block(settings, rows, state[20:24])
+    np.testing.assert_array_equal(out[:4], state[:4])  # the block was skipped
+    np.testing.assert_array_equal(out[20:24], tail)
+    assert np.any(tail != 0.0)
+
+
+def test_a_block_of_zeros_without_a_known_noise_leaves_the_state_unmoved():
+    """No noise declared, y = v = 0: the block passes the test (its bound is 0), its gradient is
+    zero, and so is the step: the share of a zero step is 1 (not a division by zero), x stays."""
+    settings = kf.KalmanSettings(G0, noise_std_um=0.0)
+    state = settings.initial_state()
+    out = kf.block_update(settings, state, np.zeros((10, 2)))
+    np.testing.assert_array_equal(out[:4], state[:4])
+    assert np.all(np.isfinite(out))
+
+
+def test_a_batch_holding_a_critically_damped_model_gives_each_row_its_own_coefficients():
+    """The vectorised form takes its general path (a w T below 1e-8 in the batch): each row
+    must still equal that model alone, the near-critical one (w = 0.71 rad/s) included."""
+    near = kf.log_coefficients(_MODELS[2])
+    critical = np.log([150.0, 3.0e5, 400.0, 4.0e4])  # a1^2 / 4 - a0 = 0 to rounding
+    batch = kf.equation_error_coefficients(np.vstack([near, critical, kf.log_coefficients(G0)]),
+                                           1e-3)
+    for row, x in zip(batch, (near, critical, kf.log_coefficients(G0))):
+        np.testing.assert_allclose(row, kf.equation_error_coefficients_one(x, 1e-3), rtol=1e-12,
+                                   atol=1e-15)
