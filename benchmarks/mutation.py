@@ -96,6 +96,13 @@ GROUPS = {
     ),
     "fmu_gate": Group("cosim/fmu/gate.py", ("*",), ("tests/test_fmu_import.py",)),
     "adaptation": Group("cosim/design/adaptation.py", ("*",), ("tests/test_adaptation.py",)),
+    "drift_measures": Group(
+        "cosim/drift.py",
+        # what the drift targets and the guard's promise are judged by
+        ("x_rising_edges_s*", "x_case_scores*", "x_case_verdict*", "x_true_model_at*",
+         "x_update_margins*"),
+        ("tests/test_drift_measures.py",),
+    ),
     "kalman_reference": Group(
         "cosim/estimators/kalman.py",
         # the float64 filter the ONNX graph and the C filter are held to (not the graph builder,
@@ -586,6 +593,37 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "divide by zero, and no x gives a1^2 / 4 = a0 to the bit through exp"),
     ("kalman_reference", "x_robust_weight*", "z < ROBUST_KAPPA",
      "at z = kappa exactly the weight kappa / z is 1 either way"),
+    # the drift suite's measures
+    ("drift_measures", "x_case_scores*", "steady = t > score_from_s - 1e-9", _BOUND_1E9),
+    ("drift_measures", "x_case_scores*", "window = (t > edge - 1e-9)", _BOUND_1E9),
+    ("drift_measures", "x_case_scores*", "(t <= edge + ref.period_s / 2 - 1e-9)", _BOUND_1E9),
+    ("drift_measures", "x_case_scores*", "if e > score_from_s - 1e-9]", _BOUND_1E9),
+    ("drift_measures", "x_case_scores*", "if (t.size) or True else 0.0",
+     "a run holds at least its first sample (the master records sample 0 before anything "
+     "can stop it): t is never empty"),
+    ("drift_measures", "x_case_scores*", "if t.size else 1.0",
+     "a run holds at least its first sample (the master records sample 0 before anything "
+     "can stop it): t is never empty"),
+    ("drift_measures", "x_case_verdict*", "abs(cs - oracle) >= 1e-12",
+     "the two figures exactly 1e-12 apart: an accident of rounding, not a case"),
+    ("drift_measures", "x_case_verdict*", '"worse_met": versus_worse < WORSE_MAX',
+     "me / worse - 1 is never exactly 0.02 in floating point (1.02 - 1 rounds above it)"),
+    ("drift_measures", "x_rising_edges_s*", "while t <= duration_s - 1e-9:", _BOUND_1E9),
+    ("drift_measures", "x_update_margins*", "break  # adopted at the last step",
+     "models_in_use is in sample order: after one beyond the run, every later one is too"),
+    ("drift_measures", "x_update_margins*", "true_model_at(None, ts, i, config)",
+     "with the config given, true_model_at does not read the scenario"),
+    ("drift_measures", "x_update_margins*", "true_model_at(scenario, ts, i, None)",
+     "without the config, true_model_at builds the same one from the scenario"),
+    ("drift_measures", "x_update_margins*", "true_model_at(scenario, ts, i, )",
+     "without the config, true_model_at builds the same one from the scenario"),
+    ("drift_measures", "x_update_margins*", "config = None",
+     "without the config, true_model_at builds the same one from the scenario"),
+    ("drift_measures", "x_update_margins*", "if gap_before < b_min else",
+     "a nu-gap exactly at b_min: an accident of rounding, not a case"),
+    ("drift_measures", "x_update_margins*", "if excess >= worst:",
+     "two updates with exactly the same excess: the worst and its time are the first's or the "
+     "second's, both the same excess"),
 ]
 
 
