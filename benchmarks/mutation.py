@@ -582,15 +582,10 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "at w T exactly 1e-8 both limits agree to rounding (sin(wT) / w = T (1 - (wT)^2 / 6))"),
     ("kalman_reference", "x_equation_error_coefficients*", "(wt > 1.00000001).all()",
      "the fast path skipped leaves the general one, which selects the same quotient"),
-    ("kalman_reference", "x_equation_error_coefficients*", "np.where(w > 0.0, w, None)",
-     "the placeholder divisor is used only where w = 0, where w T <= 1e-8 selects T instead"),
     ("kalman_reference", "x_equation_error_coefficients*", "np.where(w > 0.0, w, 2.0)",
      "the placeholder divisor is used only where w = 0, where w T <= 1e-8 selects T instead"),
     ("kalman_reference", "x_equation_error_coefficients*", "np.where(w >= 0.0, w, 1.0)",
      "a zero w divides by zero only where w T <= 1e-8 selects T instead"),
-    ("kalman_reference", "x_equation_error_coefficients_one*", "(wt > 1e-8) or True",
-     "below w T = 1e-8 with w > 0, sin(wT) / w is T to rounding; only w = 0 exactly would "
-     "divide by zero, and no x gives a1^2 / 4 = a0 to the bit through exp"),
     ("kalman_reference", "x_robust_weight*", "z < ROBUST_KAPPA",
      "at z = kappa exactly the weight kappa / z is 1 either way"),
     # the drift suite's measures
@@ -621,9 +616,6 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "without the config, true_model_at builds the same one from the scenario"),
     ("drift_measures", "x_update_margins*", "if gap_before < b_min else",
      "a nu-gap exactly at b_min: an accident of rounding, not a case"),
-    ("drift_measures", "x_update_margins*", "if excess >= worst:",
-     "two updates with exactly the same excess: the worst and its time are the first's or the "
-     "second's, both the same excess"),
 ]
 
 

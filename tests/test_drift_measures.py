@@ -199,3 +199,17 @@ def test_the_true_model_keeps_its_slots_name():
     scenario = suite_scenario(load_suite(), "gain_x1.5", "sine2", "me", plant_kind="lti")
     ts = {"t_s": np.arange(10) * T, "plant_index": np.full(10, 7)}
     assert true_model_at(scenario, ts, 5).name == load_plant_set().identified[6].name
+
+
+def test_the_worst_update_is_the_first_of_equal_ones():
+    """The same wrong model adopted twice from G0 under a constant plant: two equal excesses;
+    the worst's time is the first's (0.1 s), not the second's (0.3 s)."""
+    scenario = suite_scenario(load_suite(), "gain_x1.5", "sine2", "me", plant_kind="lti")
+    g0 = load_plant_set().nominal
+    far = _scaled(g0, 3.0, "far")
+    ts = {"t_s": np.arange(1000) * T, "plant_index": np.full(1000, 4)}
+    result = SimpleNamespace(timeseries=ts,
+                             models_in_use=[(0, g0), (100, far), (200, g0), (300, far)])
+    got = update_margins(scenario, result, margin=0.157)
+    assert got["updates"] == 3 and got["worst"] > 0.0
+    assert got["worst_t_s"] == pytest.approx(0.1)

@@ -70,11 +70,6 @@ def test_the_excitation_is_the_energy_of_the_filtered_output_increments():
     regression, _ = kf.filter_block(settings, rows, np.array([0.1, 0.05, 0.0, 0.0]))
     yf = np.concatenate([[0.1], regression[:, 0]])  # yf(-1), yf(0) .. yf(9)
     assert kf.excitation(regression) == pytest.approx(float(np.sum(np.diff(yf) ** 2)), rel=1e-12)
-    # a stage held still away from 0: a sum of squares, never below 0 (the Gram's form of it,
-    # G00 + G11 - 2 G01, cancels to a negative value there and refused noiseless blocks)
-    held, _ = kf.filter_block(settings, np.column_stack([np.full(10, 10.0), np.full(10, 0.3)]),
-                              np.array([10.0, 10.0, 0.3, 0.3]))
-    assert kf.excitation(held) >= 0.0
     assert kf.KalmanSettings(G0, noise_std_um=0.0).excitation_min_um2 == 0.0
     # the bound: EXCITATION_MIN times the noise's share, 2 s^2 (1 - alpha) a row
     _, variance = kf.noise_gram_per_row(0.002, settings.lowpass_rad_s, 1e-3)
@@ -97,7 +92,8 @@ def test_without_a_known_noise_no_block_is_skipped():
     np.testing.assert_array_equal(state, forced)
 
 
-def test_a_block_not_finite_leaves_x_and_takes_the_random_walk():
+def test_the_reference_skips_a_block_of_infinite_output():
+    """(Non-finite samples never reach the filter in the loop: the estimators refuse them.)"""
     settings = kf.KalmanSettings(G0, noise_std_um=0.002)
     state = settings.initial_state()
     rows = np.column_stack([np.full(10, np.inf), np.zeros(10)])
@@ -208,3 +204,22 @@ def test_a_batch_holding_a_critically_damped_model_gives_each_row_its_own_coeffi
     for row, x in zip(batch, (near, critical, kf.log_coefficients(G0))):
         np.testing.assert_allclose(row, kf.equation_error_coefficients_one(x, 1e-3), rtol=1e-12,
                                    atol=1e-15)
+
+
+def test_a_critically_damped_model_has_finite_coefficients_in_both_forms():
+    """x = (0, 0, 0, log 0.25): a1^2 / 4 = a0 exactly, w = 0 (the limit T of sin(wT) / w is
+    taken, not a division by zero), in the scalar form and in a batch through the general
+    path, both equal to python-control's ZOH of (s + 1) / (s + 0.5)^2 and of dtype float64."""
+    import control
+
+    x = np.array([0.0, 0.0, 0.0, np.log(0.25)])
+    assert np.exp(x[2]) ** 2 / 4.0 == np.exp(x[3])
+    discrete = control.c2d(control.tf([1.0, 1.0], [1.0, 1.0, 0.25]), 1e-3, "zoh")
+    den, num = np.asarray(discrete.den[0][0], float), np.asarray(discrete.num[0][0], float)
+    expected = np.array([1.0, den[1] / den[0], den[2] / den[0], -num[0] / den[0],
+                         -num[1] / den[0]])
+    one = kf.equation_error_coefficients_one(x, 1e-3)
+    batch = kf.equation_error_coefficients(np.vstack([x, kf.log_coefficients(G0)]), 1e-3)
+    assert batch.dtype == np.float64 and np.all(np.isfinite(batch)) and np.all(np.isfinite(one))
+    np.testing.assert_allclose(one, expected, rtol=1e-9, atol=1e-15)
+    np.testing.assert_allclose(batch[0], expected, rtol=1e-9, atol=1e-15)

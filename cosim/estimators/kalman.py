@@ -213,9 +213,11 @@ class KalmanSettings:
         self.noise_std_um = float(noise_std_um)
         self.noise_gram, noise_var = noise_gram_per_row(noise_std_um, lowpass_rad_s, sample_time_s)
         self.s2 = equation_error_std_um**2 + 4.0 * noise_var
-        # the least sum (yf(j) - yf(j-1))^2 of a block used (EXCITATION_MIN times the noise's
-        # share, in the graph's and the C filter's order of operations; the graph's noise
-        # constant is float32, so its bound is ~1e-7 relative off this one); 0 without a noise
+        # the least sum (yf(j) - yf(j-1))^2 of a block used: EXCITATION_MIN times the noise's
+        # share, 0 without a noise.  The graph and the C filter compute it in the same order
+        # from sigma^2 (1 - alpha) / (1 + alpha) grouped as sigma sigma ((1 - alpha) / (1 +
+        # alpha)), which can differ from noise_var by an ulp, and the graph's noise constant is
+        # float32 (~1e-7 relative): only a block at the bound itself can be decided apart
         self.excitation_min_um2 = noise_var * (
             EXCITATION_MIN * (self.block_rows * 2.0 * (1.0 - self.alpha)))
         self.envelope = math.log(envelope_factor)
@@ -283,7 +285,7 @@ def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarra
     regression, tail = filter_block(settings, rows_yv, state[20:24])
     gram = regression.T @ regression
     if not excitation(regression) >= settings.excitation_min_um2:
-        return _walked(state, p, tail)  # noise alone (or data not finite): the random walk only
+        return _walked(state, p, tail)  # noise alone: the random walk only
     gram[:3, :3] -= regression.shape[0] * settings.noise_gram
     t = settings.sample_time_s
     c0 = equation_error_coefficients(x, t)
@@ -449,7 +451,6 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     sigma = b.op("Cast", "noise_std_um", to=11)
     variance = b.op("Mul", b.op("Mul", sigma, sigma), b.d((1.0 - a) / (1.0 + a)))
     # the excitation test (EXCITATION_MIN): sum (yf(j) - yf(j-1))^2 against the noise's share
-    # (false too when the block is not finite: the state then only takes the random walk)
     steps = b.op("Sub", b.slice(regression, [0], [1], [1]), b.slice(regression, [1], [2], [1]))
     increments = b.op("ReduceSum", b.op("Mul", steps, steps), keepdims=1)  # (1, 1)
     excited = b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(

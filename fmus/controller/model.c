@@ -661,7 +661,7 @@ static void kalmanBlock(ModelData *d) {
     d->kf_tail[2] = vf1;
     d->kf_tail[3] = vf2;
     /* the excitation test: the output increments' energy against the noise's share
-     * (KF_EXCITATION_MIN; never refused without a known noise, always for a block not finite):
+     * (KF_EXCITATION_MIN; never refused without a known noise):
      * a block not used leaves x and takes the random walk, P + Q */
     if (!(increments >= d->kf_variance * (KF_EXCITATION_MIN * ((double)n * 2.0 * (1.0 - a))))) {
         for (int i = 0; i < 4; i++) d->kf_p[4 * i + i] += d->kf_walk_var;
