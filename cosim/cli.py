@@ -424,15 +424,12 @@ def _run_sweep(args, spec, cases, out_dir: Path) -> int:
     """The cases of ``_sweep``, then its tables."""
     from cosim.sweep import run_sweep, summary_markdown, write_results
     from cosim.sweep.executors import make_executor
+    from cosim.sweep.run import CaseStore
 
     from cosim.files import check_writable_folder
 
     check_writable_folder(out_dir)
-    cases_dir = out_dir / "cases"
-    if cases_dir.is_symlink() or (cases_dir.exists() and not cases_dir.is_dir()):
-        raise UserError(f"{cases_dir}: expected the sweep's folder of case records, found "
-                        f"{'a link' if cases_dir.is_symlink() else 'a file'}; not replaced (move "
-                        "it away or choose another --out)")
+    CaseStore(out_dir).check()  # refused before the executor starts
     with make_executor(workers=args.workers, dask=args.dask) as executor:
         n_unique = len({c.case_hash for c in cases})
         print(f"sweep {spec.name}: {len(cases)} cases ({n_unique} distinct scenarios) on "

@@ -217,6 +217,31 @@ def removed_if_left_empty(path: Path | str) -> Iterator[None]:
         raise
 
 
+#: ``os.open`` flags of a file that must be new: never an existing file, never through a link.
+NEW_FILE_FLAGS = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+
+
+def write_new_file(path: Path | str, data: bytes, exists: str = "exists; not replaced") -> Path:
+    """Write ``data`` into ``path``, which must not exist yet (:data:`NEW_FILE_FLAGS`: not over a
+    file that appeared since a check, not through a link, a dangling one included); a failed
+    write leaves no partial file.  UserError naming the path (``exists`` says why when it
+    exists)."""
+    path = Path(path)
+    try:
+        descriptor = os.open(path, NEW_FILE_FLAGS, 0o644)
+    except FileExistsError:
+        raise UserError(f"{path}: {exists}") from None
+    except OSError as exc:
+        raise UserError(f"{path}: cannot be written ({_reason(exc)})") from None
+    try:
+        with os.fdopen(descriptor, "wb") as handle:
+            handle.write(data)
+    except OSError as exc:
+        path.unlink(missing_ok=True)
+        raise UserError(f"{path}: cannot be written ({_reason(exc)})") from None
+    return path
+
+
 def check_writable_folder(path: Path | str) -> Path:
     """Create ``path`` and prove it writable by writing and removing a probe file.
 

@@ -402,18 +402,17 @@ def _design_shape_problem(doc) -> str | None:
     missing = [key for key in DESIGN_KEYS_READ if key not in doc]
     if missing:
         return f"no key {', '.join(repr(k) for k in missing)}"
-    if "nominal_index" in doc and (isinstance(doc["nominal_index"], bool)
-                                   or not isinstance(doc["nominal_index"], int)):
+    if isinstance(doc["nominal_index"], bool) or not isinstance(doc["nominal_index"], int):
         return "'nominal_index' must be an integer"
-    nugap_max = doc.get("nugap_max", [])
+    nugap_max = doc["nugap_max"]
     if not isinstance(nugap_max, list) or not all(
             isinstance(v, (int, float)) and not isinstance(v, bool) for v in nugap_max):
         return "'nugap_max' must be a list of numbers"
     for key in ("margins", "pi", "pi_published", "pi_margin", "precompensators"):
-        if key in doc and not isinstance(doc[key], dict):
+        if key in doc and not isinstance(doc[key], dict):  # precompensators is optional
             return f"'{key}' must be a table by controller (f, m, s)"
     for key in ("margins", "pi", "pi_published"):
-        for character, entry in doc.get(key, {}).items():
+        for character, entry in doc[key].items():
             if not isinstance(entry, dict):
                 return f"'{key}.{character}' must be a table of numbers"
     for character, by_frequency in doc.get("precompensators", {}).items():

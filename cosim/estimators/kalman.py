@@ -283,9 +283,9 @@ def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarra
     """One filter update from a block of raw rows; returns the new state (float64 reference)."""
     x, p = state[:4], state[4:20].reshape(4, 4) + settings.q
     regression, tail = filter_block(settings, rows_yv, state[20:24])
-    gram = regression.T @ regression
     if not excitation(regression) >= settings.excitation_min_um2:
         return _walked(state, p, tail)  # noise alone: the random walk only
+    gram = regression.T @ regression
     gram[:3, :3] -= regression.shape[0] * settings.noise_gram
     t = settings.sample_time_s
     c0 = equation_error_coefficients(x, t)

@@ -845,10 +845,11 @@ def _check_inside(path, dest: Path, target: Path, info) -> None:
 
 def _write_entry(path, archive, info, target: Path, allowed_bytes: int) -> int:
     """Copy one entry to a new file, refusing more than ``allowed_bytes``; the bytes written."""
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0)
+    from cosim.files import NEW_FILE_FLAGS
+
     written = 0
     try:
-        descriptor = os.open(target, flags, 0o644)
+        descriptor = os.open(target, NEW_FILE_FLAGS, 0o644)
         with os.fdopen(descriptor, "wb") as out, archive.open(info) as stream:
             while chunk := stream.read(_CHUNK_BYTES):
                 written += len(chunk)

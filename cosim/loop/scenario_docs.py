@@ -9,12 +9,12 @@ is :func:`reference_markdown` (a test keeps it so).  Regenerate it with::
 
 from __future__ import annotations
 
-import os
 import sys
 import tomllib
 from pathlib import Path
 
 from cosim.errors import UserError
+from cosim.files import write_new_file
 from cosim.loop import scenario as sc
 
 __all__ = [
@@ -95,26 +95,9 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
     text = template(name, kind)
     if kind != "csv":  # a csv template names a table the user has yet to write
         sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
-    _create_new_file(path, text.encode("utf-8"))
+    write_new_file(path, text.encode("utf-8"),
+                   exists="exists; not overwritten (choose another name or --out)")
     return path
-
-
-def _create_new_file(path: Path, data: bytes) -> None:
-    """Write ``data`` into a file that must not exist yet: never through a link, never over a
-    file that appeared since the check (``O_EXCL``); a failed write leaves no partial file."""
-    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0)
-    try:
-        descriptor = os.open(path, flags, 0o644)
-    except FileExistsError:
-        raise UserError(f"{path}: exists; not overwritten (choose another name or --out)") from None
-    except OSError as exc:
-        raise UserError(f"{path}: cannot be written ({exc.strerror})") from None
-    try:
-        with os.fdopen(descriptor, "wb") as handle:
-            handle.write(data)
-    except OSError as exc:
-        path.unlink(missing_ok=True)
-        raise UserError(f"{path}: cannot be written ({exc.strerror})") from None
 
 
 if __name__ == "__main__":  # pragma: no cover

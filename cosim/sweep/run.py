@@ -147,6 +147,14 @@ class CaseStore:
     def __init__(self, out_dir: Path):
         self.folder = Path(out_dir) / "cases"
 
+    def check(self) -> None:
+        """Refuse a ``cases`` that is a link or not a folder (UserError; it is not replaced)."""
+        folder = self.folder
+        if folder.is_symlink() or (folder.exists() and not folder.is_dir()):
+            raise UserError(f"{folder}: expected the sweep's folder of case records, found "
+                            f"{'a link' if folder.is_symlink() else 'a file'}; not replaced "
+                            "(move it away or choose another --out)")
+
     def path(self, case_hash: str) -> Path:
         return self.folder / f"{case_hash}.json"
 
@@ -214,6 +222,7 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
         what finished is kept, and ``interrupted`` is True.
     """
     store = CaseStore(out_dir)
+    store.check()  # before any case
     records: dict = {}
     tasks = []
     seen: set = set()
