@@ -116,6 +116,16 @@ GROUPS = {
         ("-k", "coefficients_match or float64_reference or complex_pole_plant or single_tone "
                "or envelope_holds or test_kalman_rest or test_fast_forms"),
     ),
+    "compensation": Group(
+        # the delay compensation (the model's one-sample prediction, the controller sampled
+        # again on it, v(0)) and the pre-compensator's filter ahead that it carries
+        "cosim/loop/compensation.py", ("*",), ("tests/test_compensation.py",)),
+    "oracle": Group(
+        # what every M.E. figure is judged against: the true plant at the hand-on samples
+        "cosim/estimators/oracle.py", ("*",), ("tests/test_estimation_drift.py",
+                                                "tests/test_compensation.py"),
+        ("-k", "oracle"),
+    ),
     "onnx_export": Group(
         "cosim/estimators/export.py",
         ("x_build_all*", "x__relative_error*", "x__default_kind*", "x_write_models*"),

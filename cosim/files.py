@@ -68,11 +68,12 @@ import numpy as np
 from cosim.errors import UserError
 
 __all__ = [
-    "MANIFEST_NAME", "MAX_TOML_BYTES", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
+    "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
     "check_file_replaceable", "check_replaceable", "check_writable_folder", "clean_stale_folders",
     "clean_stale_temp_folders", "file_ownership_problem", "install_file", "install_owned_file",
     "interrupts_deferred", "json_safe", "make_output_folder", "ownership_problem",
     "read_bytes_bounded", "read_text_bounded", "read_toml", "remove_owned_files",
+    "remove_temp_work_folder",
     "removed_if_left_empty", "scratch_folder", "scratch_path",
     "temp_work_folder", "write_manifest", "write_owned_bytes",
 ]
@@ -472,8 +473,33 @@ def install_file(source: Path | str, path: Path | str) -> Path:
     return path
 
 
+#: The file :func:`temp_work_folder` writes into each folder it makes: the proof that the folder
+#: is the toolchain's, without which :func:`clean_stale_temp_folders` leaves it alone.
+TEMP_MARKER_NAME = ".cosim-work-folder"
+
+
+def _is_our_temp_folder(folder: Path, pid_text: str) -> bool:
+    """Whether ``folder`` carries the marker of a :func:`temp_work_folder` made by ``pid``."""
+    marker = folder / TEMP_MARKER_NAME
+    if marker.is_symlink() or not marker.is_file():
+        return False
+    try:
+        with marker.open("rb") as stream:
+            return stream.read(64) == _temp_marker_text(int(pid_text))
+    except OSError:
+        return False
+
+
+def _temp_marker_text(pid: int) -> bytes:
+    return f"cosim work folder of process {pid}\n".encode()
+
+
 def clean_stale_temp_folders(prefix: str, temp_dir: Path | str | None = None) -> list[Path]:
-    """Remove ``<prefix><pid>-*`` folders of the system temp folder whose process is gone."""
+    """Remove ``<prefix><pid>-*`` folders of the system temp folder whose process is gone.
+
+    Only folders that :func:`temp_work_folder` made (its marker file inside names the pid) are
+    removed: a folder of a user's that happens to match the pattern is never touched.
+    """
     import tempfile
 
     removed = []
@@ -481,19 +507,33 @@ def clean_stale_temp_folders(prefix: str, temp_dir: Path | str | None = None) ->
         pid_text = folder.name[len(prefix):].split("-", 1)[0]
         if folder.is_symlink() or not folder.is_dir() or not pid_text.isdigit():
             continue
-        if not _process_alive(int(pid_text)):
+        if not _process_alive(int(pid_text)) and _is_our_temp_folder(folder, pid_text):
             shutil.rmtree(folder, ignore_errors=True)
             removed.append(folder)
     return removed
 
 
 def temp_work_folder(prefix: str) -> str:
-    """A fresh ``<prefix><pid>-XXXX`` folder in the system temp folder, after removing those
-    that dead processes left (:func:`clean_stale_temp_folders`)."""
+    """A fresh, empty folder ``<prefix><pid>-XXXX/work`` in the system temp folder.
+
+    ``<prefix><pid>-XXXX`` holds it and the marker that makes it the toolchain's
+    (:data:`TEMP_MARKER_NAME`); those that dead processes left are removed first
+    (:func:`clean_stale_temp_folders`).  :func:`remove_temp_work_folder` removes both.
+    """
     import tempfile
 
     clean_stale_temp_folders(prefix)
-    return tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-")
+    folder = tempfile.mkdtemp(prefix=f"{prefix}{os.getpid()}-")
+    with open(os.path.join(folder, TEMP_MARKER_NAME), "xb") as stream:
+        stream.write(_temp_marker_text(os.getpid()))
+    work = os.path.join(folder, "work")
+    os.mkdir(work)
+    return work
+
+
+def remove_temp_work_folder(work: Path | str) -> None:
+    """Remove a folder of :func:`temp_work_folder` with the one that holds it."""
+    shutil.rmtree(Path(work).parent, ignore_errors=True)
 
 
 @contextmanager

@@ -7,6 +7,7 @@ import hashlib
 import json
 import math
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -156,12 +157,16 @@ def test_scratch_paths_are_fresh_and_dead_writers_leftovers_go(tmp_path):
     assert files.scratch_path(tmp_path, "result") != path
 
 
+def _marked(folder, pid):
+    folder.mkdir()
+    (folder / files.TEMP_MARKER_NAME).write_text(f"cosim work folder of process {pid}\n")
+    return folder
+
+
 def test_dead_processes_temp_folders_are_removed_and_fresh_ones_made(tmp_path):
     dead = _dead_pid()
-    stale = tmp_path / f"cosim-x-{dead}-abc"
-    stale.mkdir()
-    live = tmp_path / f"cosim-x-{os.getpid()}-abc"
-    live.mkdir()
+    stale = _marked(tmp_path / f"cosim-x-{dead}-abc", dead)
+    live = _marked(tmp_path / f"cosim-x-{os.getpid()}-abc", os.getpid())
     not_pid = tmp_path / "cosim-x-abc-def"
     not_pid.mkdir()
     a_file = tmp_path / f"cosim-x-{dead}-file"
@@ -170,9 +175,33 @@ def test_dead_processes_temp_folders_are_removed_and_fresh_ones_made(tmp_path):
     assert not stale.exists() and live.exists() and not_pid.exists() and a_file.exists()
     made = Path(files.temp_work_folder("cosim-test-files-"))
     try:
-        assert made.is_dir() and made.name.startswith(f"cosim-test-files-{os.getpid()}-")
+        assert made.is_dir() and not any(made.iterdir()) and made.name == "work"
+        holder = made.parent
+        assert holder.name.startswith(f"cosim-test-files-{os.getpid()}-")
+        assert sorted(p.name for p in holder.iterdir()) == [files.TEMP_MARKER_NAME, "work"]
+        assert files._is_our_temp_folder(holder, str(os.getpid()))
     finally:
-        made.rmdir()
+        files.remove_temp_work_folder(made)
+    assert not made.parent.exists()
+
+
+def test_a_users_folder_that_looks_like_a_dead_processes_work_folder_is_kept(tmp_path):
+    """Only a folder with the toolchain's marker naming its pid is the toolchain's: a user's
+    ``pzt_stage-2024-unzipped`` (process 2024 gone), one with a marker of another pid or a
+    marker that is a link, are left with everything in them."""
+    dead = _dead_pid()
+    users = tmp_path / f"pzt_stage-{dead}-unzipped"
+    users.mkdir()
+    (users / "README.txt").write_text("notes")
+    other_pid = _marked(tmp_path / f"pzt_stage-{dead}-other", dead + 1)
+    linked = tmp_path / f"pzt_stage-{dead}-linked"
+    linked.mkdir()
+    (tmp_path / "elsewhere").write_text(f"cosim work folder of process {dead}\n")
+    (linked / files.TEMP_MARKER_NAME).symlink_to(tmp_path / "elsewhere")
+    ours = _marked(tmp_path / f"pzt_stage-{dead}-ours", dead)
+    assert files.clean_stale_temp_folders("pzt_stage-", tmp_path) == [ours]
+    assert (users / "README.txt").read_text() == "notes"
+    assert other_pid.is_dir() and linked.is_dir() and not ours.exists()
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,10 +26,9 @@ index is fixed after initialisation.
 from __future__ import annotations
 
 import math
-import shutil
 from pathlib import Path
 
-from cosim.files import clean_stale_temp_folders, temp_work_folder
+from cosim.files import clean_stale_temp_folders, remove_temp_work_folder, temp_work_folder
 from cosim.plant.data import PlantModel
 from cosim.plant.interface import REDRAW_STATE_CODES, PlantConfig, PlantSample
 from cosim.plant.lti import switch_interval, validate_config
@@ -374,7 +373,7 @@ class FmuPlant:
             except Exception:  # noqa: BLE001 - terminate is refused after an error; free anyway
                 pass
             slave.freeInstance()
-        shutil.rmtree(self._unzip_dir, ignore_errors=True)
+        remove_temp_work_folder(self._unzip_dir)
 
     def __enter__(self) -> "FmuPlant":
         return self

@@ -29,12 +29,11 @@ from __future__ import annotations
 
 import collections
 import dataclasses
-import shutil
 
 import numpy as np
 
 from cosim.errors import UserError
-from cosim.files import temp_work_folder
+from cosim.files import remove_temp_work_folder, temp_work_folder
 from cosim.fmu.build import PLANT_COEFFICIENTS
 from cosim.plant.data import PlantModel
 
@@ -258,7 +257,7 @@ class FmuController:
             except Exception:  # noqa: BLE001 - refused after an error; free the instance anyway
                 pass
             slave.freeInstance()
-        shutil.rmtree(self._dir, ignore_errors=True)
+        remove_temp_work_folder(self._dir)
 
 
 def controller_fmu_model(scenario):
