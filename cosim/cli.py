@@ -27,14 +27,21 @@ from cosim.errors import UserError
 PLANT_KINDS = ("fmu", "lti")
 
 
+#: Largest ``--seed`` (the scenario seeds' range, 32-bit signed as in the FMUs).
+SEED_MAX = 2**31 - 1
+#: Most held-out windows of ``cosim export onnx``'s parity check (each 1000 samples, 8 KB).
+PARITY_WINDOWS_MAX = 100_000
+
+
 def _seed(text: str) -> int:
-    """argparse type of ``--seed``: an integer >= 0 (numpy's seeds are non-negative)."""
+    """argparse type of ``--seed``: an integer 0 .. :data:`SEED_MAX`."""
+    expected = f"expected an integer 0..{SEED_MAX}"
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r}: expected an integer >= 0")
+        raise argparse.ArgumentTypeError(f"{text!r}: {expected}") from None
+    if not 0 <= value <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"{text!r}: {expected}")
     return value
 
 def _design_options(parser) -> None:
@@ -204,6 +211,12 @@ def _train(args) -> int:
     _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES)
     check_writable_folder(out_dir)  # refused now, not after the training
     if args.kalman_xgb:
+        if args.seed > kalman_xgb_training.SEED_MAX:
+            raise UserError(
+                f"--seed {args.seed}: with --kalman-xgb expected an integer "
+                f"0..{kalman_xgb_training.SEED_MAX} (its training scenarios' seeds are "
+                f"{kalman_xgb_training.SEED_OFFSET} + {kalman_xgb_training.SEEDS_PER_DRAW} seed "
+                f"+ the case, within 0..{SEED_MAX})")
         return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick))
     summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True)
     print(format_table(summary))
@@ -521,8 +534,9 @@ def _export_onnx(args) -> int:
     else:
         models_dir = MODELS_DIR
     windows = PARITY_WINDOWS if args.windows is None else args.windows
-    if windows < 1:
-        raise UserError(f"--windows {windows}: expected a positive integer")
+    if not 1 <= windows <= PARITY_WINDOWS_MAX:
+        raise UserError(f"--windows {windows}: expected an integer 1..{PARITY_WINDOWS_MAX} "
+                        "(each window holds 1000 samples)")
     models, report = build_all(models_dir, windows, args.seed, progress=True)
     for path in write_models(models, out_dir):
         print(f"wrote {path}")

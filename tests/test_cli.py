@@ -82,7 +82,7 @@ def test_a_group_without_its_sub_command_lists_them_and_exits_2(group, capsys):
 
 
 @pytest.mark.parametrize("words", [["design"], ["train", "--quick"], ["export", "onnx"]])
-@pytest.mark.parametrize("seed", ["-1", "1.5", "x"])
+@pytest.mark.parametrize("seed", ["-1", "1.5", "x", "2147483648", "99999999999999999999"])
 def test_a_seed_that_is_not_a_non_negative_integer_is_a_usage_error(words, seed, tmp_path,
                                                                     capsys):
     out = [] if words == ["design"] else ["--out", str(tmp_path / "out")]
@@ -90,8 +90,35 @@ def test_a_seed_that_is_not_a_non_negative_integer_is_a_usage_error(words, seed,
         main([*words, *out, "--seed", seed])
     assert info.value.code == 2
     err = capsys.readouterr().err
-    assert f"argument --seed: '{seed}': expected an integer >= 0" in err
+    assert f"argument --seed: '{seed}': expected an integer 0..2147483647" in err
     assert "Traceback" not in err and not (tmp_path / "out").exists()
+
+
+def test_a_kalman_xgb_training_seed_beyond_its_scenarios_seeds_names_the_seed(tmp_path, capsys):
+    """The training draws scenario seeds 10000 + 100000 seed + case: a seed whose scenarios
+    would leave 0..2^31-1 is refused as ``--seed``, before anything runs (it was refused as
+    an internal scenario's seed after the drawing started)."""
+    pytest.importorskip("xgboost")
+    from cosim.estimators.kalman_xgb_training import SEED_MAX, SEED_OFFSET, SEEDS_PER_DRAW
+
+    assert SEED_OFFSET + SEEDS_PER_DRAW * SEED_MAX + SEEDS_PER_DRAW - 1 <= 2**31 - 1
+    assert SEED_OFFSET + SEEDS_PER_DRAW * (SEED_MAX + 1) + SEEDS_PER_DRAW - 1 > 2**31 - 1
+    out = tmp_path / "out"
+    assert main(["train", "--kalman-xgb", "--quick", "--out", str(out),
+                 "--seed", str(SEED_MAX + 1)]) == 2
+    err = capsys.readouterr().err
+    assert f"--seed {SEED_MAX + 1}: with --kalman-xgb expected an integer 0..{SEED_MAX}" in err
+    assert "Traceback" not in err and not any(out.glob("*.onnx")) and not any(out.glob("*.json"))
+
+
+@pytest.mark.parametrize("windows", ["0", "100001"])
+def test_export_onnx_refuses_a_parity_window_count_out_of_range(windows, tmp_path, capsys):
+    pytest.importorskip("xgboost")
+    out = tmp_path / "out"
+    assert main(["export", "onnx", "--out", str(out), "--windows", windows]) == 2
+    err = capsys.readouterr().err
+    assert f"--windows {windows}: expected an integer 1..100000" in err
+    assert "Traceback" not in err and not any(out.glob("*.onnx"))
 
 
 @pytest.mark.parametrize("options, named, suite", [

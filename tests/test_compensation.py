@@ -15,8 +15,11 @@ T_S = 1e-3
 DESIGN = default_design()
 
 
-def _loop(reference, steps, *, delayed, compensated, gain=1.0, pole=1.0, **options):
-    """The supervisor on an ARX plant (G0's ZOH form, b1d scaled by ``gain``, a1d by ``pole``)."""
+def _loop(reference, steps, *, delayed, compensated, gain=1.0, pole=1.0, measure_first=False,
+          **options):
+    """The supervisor on an ARX plant (G0's ZOH form, b1d scaled by ``gain``, a1d by ``pole``);
+    ``measure_first``: the master calls the compensator's ``measure`` before each ``command``
+    (as ``run_master`` does), else ``command`` alone."""
     controller = Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal, **options)
     if compensated:
         controller = DelayCompensator(controller, T_S)
@@ -28,6 +31,8 @@ def _loop(reference, steps, *, delayed, compensated, gain=1.0, pole=1.0, **optio
     for k in range(steps):
         if k == 0 and compensated and delayed:  # v(0), over the first step (as run_master)
             v_held = controller.initial_voltage(r[:span], y)
+        if measure_first:
+            controller.measure(r[k: k + span], y)
         v_cmd = controller.command(r[k: k + span], y)
         v = v_held if delayed else v_cmd
         v_held = v_cmd
@@ -79,6 +84,53 @@ def test_compensation_with_an_off_nominal_plant_leaves_a_small_residual():
     y_delayed, _ = _loop(Square(), steps, delayed=True, compensated=False, **kwargs)
     assert np.max(np.abs(y_delayed - y_direct)) > 0.1
     assert np.max(np.abs(y_comp - y_direct)) < 0.01
+
+
+@pytest.mark.parametrize("options", [{}, {"integrator": "velocity"}], ids=["shared", "velocity"])
+def test_command_alone_is_measure_then_command_on_a_plant_the_model_misses(options):
+    """``command`` without the master's ``measure`` first samples k again itself, at every
+    step: off nominal (where the prediction of y(k) misses, so sampling again matters) the two
+    ways give the same run, bit for bit."""
+    kwargs = dict(gain=1.3, pole=0.999, delayed=True, compensated=True, **options)
+    y_alone, c_alone = _loop(Square(), 3000, **kwargs)
+    y_measured, c_measured = _loop(Square(), 3000, measure_first=True, **kwargs)
+    assert np.max(np.abs(y_alone)) > 9.0
+    np.testing.assert_array_equal(y_alone, y_measured)
+    np.testing.assert_array_equal(c_alone, c_measured)
+    # and sampling again does matter here: a compensator that skipped it would differ
+    skipped = DelayCompensator(Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal, **options),
+                               T_S)
+    skipped.measure = lambda r, y: None
+    skipped._measured = True
+    span = skipped.lookahead_samples + 1
+    r = Square().samples(np.arange(3000 + span) * T_S)
+    a1d, a2d, b1d, b2d = discrete_arx(DESIGN.nominal, T_S)
+    y = y1 = v1 = v_held = 0.0
+    y_skipped = np.zeros(3000)
+    for k in range(3000):
+        if k == 0:
+            v_held = skipped.initial_voltage(r[:span], y)
+        v_cmd = skipped.command(r[k: k + span], y)
+        skipped._measured = True
+        v, v_held = v_held, v_cmd
+        y_skipped[k] = y
+        y, y1, v1 = -0.999 * a1d * y - a2d * y1 + 1.3 * b1d * v + b2d * v1, y, v
+    assert np.max(np.abs(y_skipped - y_alone)) > 1e-3
+
+
+def test_a_fresh_compensator_predicts_with_nothing_applied_and_then_with_v0():
+    """The one-sample prediction y(k+1) from y(k), y(k-1) and the voltages over the last two
+    steps: before anything is applied those are 0 V (a master that hands on no v(0)); after
+    :meth:`initial_voltage`, v(0) over the first step."""
+    a1d, a2d, b1d, b2d = discrete_arx(DESIGN.nominal, T_S)
+    fresh = DelayCompensator(Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal), T_S)
+    assert fresh.predict_um(2.0) == -a1d * 2.0
+    assert fresh.predict_um(3.0) == -a1d * 3.0 - a2d * 2.0 + (3.0 - (-a1d * 2.0))
+    started = DelayCompensator(Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal), T_S)
+    span = started.lookahead_samples + 1
+    v0 = started.initial_voltage(Step(final_um=5.0).samples(np.arange(span) * T_S), 0.0)
+    assert v0 > 0.1
+    assert started.predict_um(0.0) == b1d * v0
 
 
 def test_scenario_delay_compensation_needs_the_delayed_coupling():
@@ -278,6 +330,34 @@ def test_the_oracle_ahead_reads_the_plant_for_the_next_hand_on():
             if Plant.reads > before:
                 seen.append(k)
         assert seen == read_at, lag
+
+
+def test_the_oracle_reads_every_ten_samples_by_default_and_refuses_what_it_cannot_use():
+    from cosim.estimators.oracle import OracleEstimator
+
+    class Plant:
+        reads = 0
+
+        def true_model(self):
+            Plant.reads += 1
+            return DESIGN.nominal
+
+    oracle, seen = OracleEstimator(Plant()), []
+    for k in range(25):
+        before = Plant.reads
+        assert oracle.update(0.0, 0.0) is DESIGN.nominal  # read at the first call (lag 1)
+        if Plant.reads > before:
+            seen.append(k)
+    assert seen == [0, 10, 20]
+    ahead = OracleEstimator(Plant(), 5, v_lag_samples=0)
+    assert [ahead.update(0.0, 0.0) for _ in range(4)] == [None] * 4  # nothing read yet
+    assert ahead.update(0.0, 0.0) is DESIGN.nominal
+    ahead.reset()
+    assert ahead.update(0.0, 0.0) is None
+    with pytest.raises(ValueError, match=r"v_lag_samples must be 0 \(simultaneous\) or 1"):
+        OracleEstimator(Plant(), 5, v_lag_samples=2)
+    with pytest.raises(UserError, match=r"needs a plant with true_model\(\); object has none"):
+        OracleEstimator(object())
 
 
 def test_a_complete_row_is_the_row_the_lagged_feed_completes_a_sample_later():

@@ -55,6 +55,11 @@ MAX_ROUNDS = 600
 EARLY_STOPPING = 30
 SEED_OFFSET = 10_000
 """Scenario seeds of the training runs start here (the drift suite's seed is 1)."""
+SEEDS_PER_DRAW = 100_000
+"""Case i of a draw with ``seed`` gets the scenario seed ``SEED_OFFSET + SEEDS_PER_DRAW seed + i``
+(the draws' seeds never overlap while a draw has fewer cases)."""
+SEED_MAX = (2**31 - 1 - SEED_OFFSET - (SEEDS_PER_DRAW - 1)) // SEEDS_PER_DRAW
+"""The largest draw seed whose scenario seeds all stay within a scenario's 0 .. 2^31 - 1."""
 VALID_FRACTION = 0.2
 SUITE_DISTANCE = 0.03
 
@@ -138,7 +143,7 @@ def draw_cases(n_cases: int, seed: int, suite=None) -> list[dict]:
         i = len(cases)
         cases.append({
             "name": f"kalman_xgb_training_{i}", "sample_time_s": 1e-3,
-            "seed": SEED_OFFSET + seed * 100_000 + i, "duration_s": duration_s,
+            "seed": SEED_OFFSET + seed * SEEDS_PER_DRAW + i, "duration_s": duration_s,
             "reference": ref, "plant": plant,
             "control": dict(suite.base["control"]),
             "estimation": {"enabled": True, "estimator": "kalman"},

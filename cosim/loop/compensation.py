@@ -168,10 +168,10 @@ class DelayCompensator:
         prefilter = self.prefilter
         if prefilter is None:
             v_volt = inner.command(r_future_um[1:], y_next_um)
-        else:  # from Cpre's state after sample k (restored at the next measure)
+        else:  # from Cpre's state after sample k, which the next measure restores: what the
+            # filter and its selection do here is thrown away there
             r_next_um = r_future_um[1:]
             v_volt = inner.command(prefilter.filter_ahead(r_next_um), y_next_um, r_next_um)
-            prefilter.select(inner.active_controller)
         self._v_before_volt = self._v_now_volt
         self._v_now_volt = v_volt
         return v_volt
