@@ -291,6 +291,10 @@ def _run(args) -> int:
         raise UserError(f"scenario name(s) {duplicates} given twice: each writes DIR/<name>/")
     for scenario in scenarios:  # refused now, not after the first runs
         check_replaceable(Path(args.out) / scenario.name)
+        if args.controller == "fmu":  # what the C controller does not do
+            from cosim.interop.controller_fmu import design_from_scenario
+
+            design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
     status = 0
     for scenario in scenarios:
         result = simulate(scenario, progress=True, fmi_version=args.fmi_version,

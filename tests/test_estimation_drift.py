@@ -201,8 +201,11 @@ def test_an_estimator_built_for_another_sample_time_is_refused():
            "plant": {"kind": "lti"}, "estimation": {"enabled": True}}
     from cosim.loop.scenario import parse_scenario
 
-    with pytest.raises(UserError, match="sample_time_s"):
-        runner.simulate(parse_scenario(doc, "t"))
+    with pytest.raises(UserError, match=r"t: sample_time_s = 0.0005 s, but estimation.estimator "
+                       r"= 'kalman' was built for 0.001 s \(expected sample_time_s = 0.001, "):
+        parse_scenario(doc, "t")  # refused with the scenario, before any run of a batch
+    doc["estimation"]["estimator"] = "rls"  # built for any sample time
+    assert parse_scenario(doc, "t").estimation.estimator == "rls"
 
 
 # ----------------------------------------------------------------------------------------------

@@ -250,6 +250,18 @@ def test_a_scenario_with_its_own_estimator_file_is_refused_by_the_controller_fmu
     assert not out.exists() or not any(out.rglob("*.fmu"))
 
 
+def test_a_batch_with_one_scenario_the_controller_fmu_cannot_run_runs_none(tmp_path, capsys):
+    """``cosim run a.toml b.toml --controller fmu`` with b a fixed-PI scenario: refused before
+    the first run, so that a's results are not written either (they were, then b failed)."""
+    out = tmp_path / "out"
+    code = main(["run", str(SCENARIOS_DIR / "square_cs.toml"),
+                 str(SCENARIOS_DIR / "square_pi_f.toml"), "--controller", "fmu",
+                 "--duration", "0.05", "--plant", "lti", "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == 2 and "control.mode = 'fixed'" in err and "Traceback" not in err
+    assert not out.exists()
+
+
 # --------------------------------------------------------------------------------------------
 # The default estimator in C
 

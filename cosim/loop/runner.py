@@ -173,12 +173,8 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
             noise_std_um=estimation_noise_std_um(scenario), declared_noise_std_um=spec.noise_std_um,
             update_period_samples=spec.update_period_samples, v_lag_samples=v_lag_samples)
         return estimator, make_guard(scenario, nominal)
-    found = entry(spec.estimator)
-    if found.sample_time_s is not None and abs(found.sample_time_s - scenario.sample_time_s) > 1e-15:
-        raise UserError(f"{scenario.source}: estimation.estimator = {spec.estimator!r} was built "
-                        f"for sample_time_s = {found.sample_time_s:g}; the scenario has "
-                        f"{scenario.sample_time_s:g}")
-    estimator = found.factory(nominal=nominal, plant=plant,
+    # the scenario's validation refused an estimator built for another sample time
+    estimator = entry(spec.estimator).factory(nominal=nominal, plant=plant,
                               update_period_samples=spec.update_period_samples,
                               noise_std_um=estimation_noise_std_um(scenario),
                               declared_noise_std_um=spec.noise_std_um,

@@ -28,7 +28,7 @@ from cosim.loop import signals
 from cosim.design.inputs import CHARACTERS
 from cosim import schema
 from cosim.errors import UserError
-from cosim.estimators.registry import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES
+from cosim.estimators.registry import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES, REGISTRY
 
 __all__ = [
     "CONTROL", "CONTROLLER_NAMES", "ControlSpec", "ESTIMATION", "ESTIMATORS", "EstimationSpec",
@@ -562,6 +562,14 @@ def _parse_estimation(doc: dict, where: str, base_dir: Path | None,
                         f"= one of {', '.join(ONNX_ESTIMATOR_NAMES)} (got {spec.estimator!r})")
     if spec.onnx_path is not None or (spec.enabled and spec.estimator in ONNX_ESTIMATOR_NAMES):
         _check_estimator_file(spec, where, base_dir, sample_time_s)
+    elif spec.enabled:
+        built_for = REGISTRY[spec.estimator].sample_time_s
+        if built_for is not None and not math.isclose(built_for, sample_time_s, rel_tol=1e-9):
+            raise UserError(
+                f"{where}: sample_time_s = {sample_time_s:g} s, but estimation.estimator = "
+                f"{spec.estimator!r} was built for {built_for:g} s (expected sample_time_s = "
+                f"{built_for:g}, an estimator for any sample time, or estimation.enabled = "
+                "false)")
     return spec
 
 
