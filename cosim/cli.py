@@ -44,6 +44,20 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r}: {expected}")
     return value
 
+def _named_file(argument: str, folder: Path, what: str = "scenario") -> Path:
+    """The file a command's argument names (:func:`cosim.paths.resolve_shipped`), with a note
+    on stderr when a bare name runs the shipped file while the working folder holds a file of
+    that name with ``.toml``."""
+    from cosim.paths import resolve_shipped, unused_local_file
+
+    resolved = resolve_shipped(argument, folder, what)
+    local = unused_local_file(argument, resolved)
+    if local is not None:
+        print(f"cosim: note: {argument} is the shipped {what} {resolved.name}; the {local} "
+              f"here is not used (name it {local} to run it)", file=sys.stderr)
+    return resolved
+
+
 def _design_options(parser) -> None:
     """Options of ``cosim design``."""
 
@@ -100,7 +114,10 @@ def _design(args) -> int:
     plants = load_plant_set(args.plants)
     inputs = load_design_inputs(args.design_inputs)
     if args.estimate is not None:
-        plants.by_index(args.estimate)
+        try:
+            plants.by_index(args.estimate)
+        except UserError as exc:
+            raise UserError(f"--estimate {args.estimate}: {exc}") from None
     summary = _computed_design(plants, inputs, args)
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
@@ -272,11 +289,11 @@ def _run(args) -> int:
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.loop.runner import simulate, write_results
 
-    from cosim.paths import SCENARIOS_DIR, resolve_shipped
+    from cosim.paths import SCENARIOS_DIR
 
     scenarios = []
     for path in args.scenarios:
-        scenario = load_scenario(resolve_shipped(path, SCENARIOS_DIR))
+        scenario = load_scenario(_named_file(path, SCENARIOS_DIR))
         overrides = {}
         if args.duration is not None:
             overrides["duration_s"] = args.duration
@@ -312,8 +329,10 @@ def _run(args) -> int:
 def _report_options(parser) -> None:
     from cosim.paths import SCENARIOS_DIR
 
-    parser.add_argument("--out", default="report", metavar="DIR",
-                        help="report folder (default: report); replaced only when complete")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="report folder (default: report, and drift with --suite drift: "
+                             "the two reports do not replace each other); replaced only when "
+                             "complete")
     parser.add_argument("--quick", action="store_true",
                         help="CI: shortened runs on the in-process LTI plant (--suite study)")
     parser.add_argument("--scenarios", default=None, metavar="DIR",
@@ -353,6 +372,8 @@ def _report(args) -> int:
         verb = "applies" if len(given) == 1 else "apply"
         raise UserError(f"{', '.join(given)}: {verb} only with {applies} (this is --suite "
                         f"{args.suite})")
+    if args.out is None:
+        args.out = "drift" if args.suite == "drift" else "report"
     if args.suite == "drift":
         return _report_drift(args)
     scenarios_dir = Path(args.scenarios) if args.scenarios is not None else SCENARIOS_DIR
@@ -408,7 +429,7 @@ def _sweep(args) -> int:
 
     from cosim.errors import require_extra
     from cosim.files import removed_if_left_empty
-    from cosim.paths import SWEEPS_DIR, resolve_shipped
+    from cosim.paths import SWEEPS_DIR
     from cosim.sweep import load_sweep, resolve_cases
     from cosim.sweep.executors import check_executor_options
     from cosim.sweep.summary import result_files
@@ -416,7 +437,7 @@ def _sweep(args) -> int:
     check_executor_options(args.workers, args.dask)  # before any folder is made
     if args.dask is not None:
         require_extra("dask")
-    spec = load_sweep(resolve_shipped(args.sweep, SWEEPS_DIR, "sweep"))
+    spec = load_sweep(_named_file(args.sweep, SWEEPS_DIR, "sweep"))
     if args.plant is not None:
         spec = replace(spec, plant_kind=args.plant)
     cases = resolve_cases(spec, progress=not args.no_progress)
@@ -458,12 +479,14 @@ def _run_sweep(args, spec, cases, out_dir: Path) -> int:
 
 
 def _new_scenario_options(parser) -> None:
-    parser.add_argument("name", metavar="NAME", help="scenario name (writes NAME.toml)")
+    parser.add_argument("name", metavar="NAME", help="scenario name (writes NAME.toml; "
+                                                     "NAME.toml means the same)")
     parser.add_argument("--reference", default="square", metavar="KIND",
                         help="reference kind: square, step, ramp, sine, chirp, csv (default "
                              "square)")
     parser.add_argument("--out", default=".", metavar="DIR",
-                        help="folder for NAME.toml (default: the working directory)")
+                        help="folder for NAME.toml, made if missing (default: the working "
+                             "directory)")
     parser.epilog = (f"Every key is explained in {SCENARIO_REFERENCE} (from an install: "
                      "`python -m cosim.loop.scenario_docs`).")
 
@@ -581,9 +604,9 @@ def _export_controller_fmu(args) -> int:
     if args.scenario is not None:
         from cosim.loop.scenario import load_scenario
 
-        from cosim.paths import SCENARIOS_DIR, resolve_shipped
+        from cosim.paths import SCENARIOS_DIR
 
-        design = design_from_scenario(load_scenario(resolve_shipped(args.scenario, SCENARIOS_DIR)),
+        design = design_from_scenario(load_scenario(_named_file(args.scenario, SCENARIOS_DIR)),
                                       delay_compensation=args.delay_compensation)
     else:
         design = dataclasses.replace(default_design(),
@@ -616,9 +639,9 @@ def _export_ssp(args) -> int:
     from cosim.loop.scenario import load_scenario
 
     compensated = not args.no_delay_compensation
-    from cosim.paths import SCENARIOS_DIR, resolve_shipped
+    from cosim.paths import SCENARIOS_DIR
 
-    archive = export_ssp(load_scenario(resolve_shipped(args.scenario, SCENARIOS_DIR)), Path(args.out),
+    archive = export_ssp(load_scenario(_named_file(args.scenario, SCENARIOS_DIR)), Path(args.out),
                          delay_compensation=compensated)
     print(f"wrote {archive} (SSP 1.0: SystemStructure.ssd, resources/pzt_stage.fmu, "
           "resources/pzt_controller.fmu)")

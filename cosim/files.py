@@ -153,6 +153,8 @@ def read_toml(path: Path | str, what: str = "TOML file", max_bytes: int = MAX_TO
         deeply for the parser.
     """
     text = read_text_bounded(path, max_bytes, what)
+    # a byte-order mark (some editors on Windows write one) is not TOML: read past it
+    text = text.removeprefix("\ufeff")
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:

@@ -23,7 +23,7 @@ from cosim.errors import UserError
 __all__ = [
     "BUILD_DIR_ENV", "BUILD_ROOT", "DATA_FOLDERS", "FMU_SOURCES_DIR", "INSTALLED",
     "MODELS_DIR", "PLANTS_FILE", "PROJECT_ROOT", "SCENARIOS_DIR", "SWEEPS_DIR", "build_root",
-    "resolve_shipped",
+    "resolve_shipped", "unused_local_file",
 ]
 
 #: The data folders a wheel ships in its ``_data`` folder (``setup.py`` lists the same).
@@ -105,3 +105,15 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
     shipped = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
     raise UserError(f"{argument}: no such {what} file (neither a path nor a shipped {what}; "
                     f"shipped: {shipped})")
+
+
+def unused_local_file(argument: str, resolved: Path) -> Path | None:
+    """The working folder's ``<argument>.toml`` when the bare name ``argument`` resolved to
+    another file (the shipped one): a user's own copy that the name does not run."""
+    given = Path(argument)
+    if given.is_absolute() or given.parent != Path(".") or given.suffix == ".toml":
+        return None
+    local = Path(f"{argument}.toml")
+    if local.is_file() and local.resolve() != Path(resolved).resolve():
+        return local
+    return None

@@ -1,5 +1,6 @@
 """The command-line frame: usage errors exit 2 with one message, every command has --help."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -164,3 +165,25 @@ def test_a_refused_command_leaves_no_output_folder(words, tmp_path, monkeypatch,
     assert list(tmp_path.iterdir()) == []
     assert main([*words, "--out", "a/b"]) == 2
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_bare_name_runs_the_shipped_scenario_and_notes_the_local_copy_it_leaves(
+        tmp_path, monkeypatch, capsys):
+    """``cosim run square_cs`` runs the shipped file; a ``square_cs.toml`` of the user's in
+    the working folder is named on stderr as not used (``cosim run square_cs.toml`` runs it)."""
+    from cosim.paths import SCENARIOS_DIR
+
+    monkeypatch.chdir(tmp_path)
+    own = (SCENARIOS_DIR / "square_cs.toml").read_text().replace("duration_s = 6.0",
+                                                                  "duration_s = 0.04")
+    assert "duration_s = 0.04" in own
+    (tmp_path / "square_cs.toml").write_text(own)
+    words = ["--plant", "lti", "--duration", "0.05", "--out", "o"]
+    assert main(["run", "square_cs", *words]) == 0
+    err = capsys.readouterr().err
+    assert ("note: square_cs is the shipped scenario square_cs.toml; the square_cs.toml here is "
+            "not used (name it square_cs.toml to run it)") in err
+    assert main(["run", "square_cs.toml", "--plant", "lti", "--out", "o2"]) == 0
+    assert "note:" not in capsys.readouterr().err
+    metrics = json.loads((tmp_path / "o2" / "square_cs" / "metrics.json").read_text())
+    assert metrics["steps"] == 40  # the user's own file

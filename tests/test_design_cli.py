@@ -119,7 +119,9 @@ def test_bad_options_exit_2(tmp_path, capsys):
     # above 1, yet too close for gamma to clear gamma_min: one message, no traceback
     assert "--gamma-factor 1.0000000001" in _run_bad(["--gamma-factor", "1.0000000001"],
                                                      tmp_path, capsys)
-    _run_bad(["--estimate", "11"], tmp_path, capsys)
+    for index in ("11", "0"):
+        assert (f"--estimate {index}: plant index {index} is out of range: expected 1..10"
+                in _run_bad(["--estimate", index], tmp_path, capsys))
     missing = tmp_path / "nope" / "d.json"
     assert main(["design", "--json", str(missing)]) == 2
     assert "does not exist" in capsys.readouterr().err

@@ -588,7 +588,8 @@ def test_a_malformed_suite_file_is_refused_naming_the_key(edit, says, tmp_path, 
     assert says in err and "Traceback" not in err and not (tmp_path / "drift").exists()
 
 
-def test_report_suite_drift_writes_estimation_json(tmp_path):
+def test_report_suite_drift_writes_estimation_json(tmp_path, monkeypatch):
+    """Into drift/ by default, so that it does not replace the study's report/."""
     from cosim.cli import main
 
     suite = tmp_path / "suite.toml"
@@ -598,7 +599,9 @@ def test_report_suite_drift_writes_estimation_json(tmp_path):
                      .replace("duration_s = 6.0", "duration_s = 5.0")
                      + '[plants."gain_x1.5"]\nb1_scale = 1.5\nb0_scale = 1.5\n')
     out = tmp_path / "drift"
-    assert main(["report", "--suite", "drift", "--suite-file", str(suite), "--out", str(out)]) == 0
+    monkeypatch.chdir(tmp_path)
+    assert main(["report", "--suite", "drift", "--suite-file", str(suite)]) == 0
+    assert not (tmp_path / "report").exists()
     import json
 
     doc = json.loads((out / "estimation.json").read_text())

@@ -28,6 +28,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from cosim import cli
+from cosim.estimators.registry import REGISTRY
 from cosim.loop.scenario import load_scenario, parse_scenario, scenario_to_dict
 
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
@@ -396,7 +397,8 @@ def valid_variation(draw):
     plant = doc.setdefault("plant", {})
     plant["kind"] = draw(st.sampled_from(["fmu", "lti"]))
     plant["noise_std_um"] = draw(st.floats(0.0, 10.0, **finite))
-    plant["switch_period_s"] = draw(st.floats(0.0, 1e6, **finite))
+    plant["switch_period_s"] = draw(st.one_of(  # 0 (no redraw), or at least a sample
+        st.just(0.0), st.floats(doc["sample_time_s"], 1e6, **finite)))
     plant["active_index"] = draw(st.integers(1, 10))
     if draw(st.booleans()):
         low = draw(st.floats(-1e4, 1e4 - 1, **finite))
@@ -412,8 +414,10 @@ def valid_variation(draw):
                                              "iv", "nominal"]))
     if draw(st.booleans()):
         est["max_nugap"] = draw(st.floats(1e-6, 1.0, **finite))
-    if est.get("enabled") and est["estimator"].startswith("onnx"):
+    if est.get("enabled") and REGISTRY[est["estimator"]].sample_time_s is not None:
         doc["sample_time_s"] = 1e-3  # the shipped files' T: any other is refused (tested apart)
+        plant["switch_period_s"] = max(plant["switch_period_s"], 1e-3) if plant[
+            "switch_period_s"] else 0.0
     doc["description"] = draw(st.text(max_size=40))
     return doc
 

@@ -77,6 +77,9 @@ def test_overrides_are_validated():
     ({"precompensator": {"enabled": True}}, "precompensator.frequency_hz: missing"),
     ({"name": "../x"}, "name = '../x'"),
     ({"coupling": "late"}, "coupling = 'late'"),
+    ({"plant": {"switch_period_s": 1e-9}},
+     "plant.switch_period_s = 1e-09 s is below sample_time_s = 0.001 s (expected 0, no redraw"),
+    ({"name": "cosim-manifest.json"}, "name = 'cosim-manifest.json': reserved for the list"),
 ])
 def test_bad_documents_name_the_key(change, fragment):
     doc = dict(BASE)
@@ -84,6 +87,20 @@ def test_bad_documents_name_the_key(change, fragment):
     with pytest.raises(UserError) as info:
         parse_scenario(doc, "my.toml", default_name="x")
     assert "my.toml" in str(info.value) and fragment in str(info.value)
+
+
+def test_a_redraw_every_sample_is_the_shortest_period():
+    doc = dict(BASE, plant={"switch_period_s": 1e-3})
+    assert parse_scenario(doc, "my.toml", default_name="x").plant.switch_period_s == 1e-3
+
+
+def test_a_file_with_a_byte_order_mark_reads_as_without(tmp_path):
+    text = 'duration_s = 2.0\n[reference]\nkind = "step"\nfinal_um = 5.0\n'
+    (tmp_path / "plain.toml").write_text(text, encoding="utf-8")
+    (tmp_path / "bom.toml").write_text(text, encoding="utf-8-sig")
+    assert (tmp_path / "bom.toml").read_bytes().startswith(b"\xef\xbb\xbf")
+    a, b = load_scenario(tmp_path / "plain.toml"), load_scenario(tmp_path / "bom.toml")
+    assert a.reference == b.reference and a.duration_s == b.duration_s == 2.0
 
 
 def test_bad_files(tmp_path):

@@ -66,6 +66,24 @@ def test_cosim_new_scenario_writes_a_runnable_file_and_refuses_to_overwrite(tmp_
     assert "is not a folder" in capsys.readouterr().err
 
 
+def test_new_scenario_takes_the_files_name_and_makes_its_folder(tmp_path, capsys):
+    """``mine.toml`` names the scenario ``mine`` (it wrote ``mine.toml.toml``, scenario
+    "mine.toml"); a missing --out folder is made, and not left behind by a refusal."""
+    out = tmp_path / "new" / "dir"
+    assert main(["new", "scenario", "mine.toml", "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["mine.toml"]
+    assert sc.load_scenario(out / "mine.toml").name == "mine"
+    assert "wrote " + str(out / "mine.toml") in capsys.readouterr().out
+    refused = tmp_path / "other"
+    assert main(["new", "scenario", "x", "--reference", "triangle", "--out", str(refused)]) == 2
+    assert not refused.exists()
+    assert main(["new", "scenario", "cosim-manifest.json", "--out", str(refused)]) == 2
+    assert not refused.exists()
+    first = (out / "mine.toml").read_text().splitlines()[:2]
+    assert first == ["# mine: a cosim scenario (every key: docs/scenarios.md, or from an install",
+                     "# `python -m cosim.loop.scenario_docs`)."]
+
+
 def test_run_help_points_to_the_reference(capsys):
     with pytest.raises(SystemExit):
         main(["run", "--help"])

@@ -79,6 +79,10 @@ plant.noise_std_um = {uniform = [0.0, 0.005]}
         ("count = 3\n", "no [random] table"),
         ("seed = 1\ncount = 2\n[grid]\n\"a.b\" = [1]\n[random]\n\"a.b\" = {uniform = [0, 1]}\n",
          "both in [grid] and [random]"),
+        ("[set]\n\"control.slots\" = 2\n[grid]\n\"control.slots\" = [1, 3]\n",
+         "key(s) ['control.slots'] are both in [set] and varied"),
+        ("seed = 1\ncount = 2\n[set]\n\"plant.noise_std_um\" = 0.001\n[random]\n"
+         "\"plant.noise_std_um\" = {uniform = [0, 1]}\n", "both in [set] and varied"),
         ("[configurations]\nfast = 3\n", "[configurations] 'fast' must be a table"),
     ],
 )
@@ -87,6 +91,29 @@ def test_bad_sweep_files_are_refused_naming_file_and_key(tmp_path, body, fragmen
     with pytest.raises(UserError) as info:
         sweep.load_sweep(path)
     assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+@pytest.mark.slow
+def test_a_base_with_its_own_plant_fmu_in_a_sweep_of_the_default_plant_kind_says_so(tmp_path,
+                                                                                     capsys):
+    """The sweep's ``plant`` (default "lti") sets every case's plant.kind: a base naming
+    plant.fmu_path is refused with what to write (it was refused as if the base itself were
+    wrong), and runs with ``plant = "fmu"``."""
+    import shutil
+
+    from cosim.fmu.build import ensure_plant_fmu
+
+    shutil.copy(ensure_plant_fmu(), tmp_path / "stage.fmu")
+    base = BASE_SCENARIO.replace("[plant]\n", '[plant]\nkind = "fmu"\nfmu_path = "stage.fmu"\n')
+    path = write_sweep(tmp_path, "")
+    (tmp_path / "base.toml").write_text(base, encoding="utf-8")
+    spec = sweep.load_sweep(path)
+    with pytest.raises(UserError, match=r"plant = 'lti' \(the sweep's plant kind, default 'lti'\)"
+                       r" .* names plant.fmu_path = 'stage.fmu' \(expected plant = \"fmu\" in"):
+        sweep.resolve_cases(spec)
+    path.write_text('base = "base.toml"\nplant = "fmu"\n', encoding="utf-8")
+    (case,) = sweep.resolve_cases(sweep.load_sweep(path))
+    assert case.scenario_doc["plant"]["fmu_path"] == "stage.fmu"
 
 
 def test_missing_base_scenario_is_named(tmp_path):

@@ -408,6 +408,31 @@ OUTPUTS = schema.Section("outputs", "What `cosim run` writes beside timeseries.c
     K("plot", "boolean", "write plot.png", True),
 ))
 
+#: What the loader checks across keys, beyond each key's own range (the reference page lists
+#: them; each is refused with a message naming the keys).
+CROSS_KEY_RULES = (
+    "`sample_time_s` <= `duration_s`, and `duration_s / sample_time_s` at most "
+    f"{MAX_STEPS:,} steps (the run's record is held in memory).",
+    "`name` is not `cosim-manifest.json` (the list of what cosim writes into a folder).",
+    f"The reference stays within the stage's travel, |r| <= {TRAVEL_UM:g} um at every sample "
+    "of the run (a ramp's slope and a step's or sine's levels count with the duration).",
+    "The sample time represents the reference: a square's `period_s` at least two samples, a "
+    "sine's `frequency_hz` and a chirp's `f0_hz`, `f1_hz` at most the Nyquist frequency "
+    "`0.5 / sample_time_s` (500 Hz at 1 kHz); the pre-compensator's frequency below it.",
+    "`plant.switch_period_s` is 0 (no redraw) or at least `sample_time_s`.",
+    "`plant.v_min_volt` and `plant.v_max_volt` both or neither, the minimum below the maximum; "
+    "`plant.fmu_path` only with `plant.kind = \"fmu\"`.",
+    "`control.horizon_samples` >= `control.slots`.",
+    "`estimation.onnx_path` only with an `onnx*` estimator; with `estimation.enabled`, an "
+    "estimator built for one sample time needs that `sample_time_s` (the shipped ones: "
+    + ", ".join(f"`{name}` {item.sample_time_s:g} s" for name, item in REGISTRY.items()
+                if item.sample_time_s is not None)
+    + "; the others run at any).",
+    "`delay_compensation = true` only with `coupling = \"delayed\"`.",
+    "`precompensator.enabled` on a reference without a frequency (not a sine) needs "
+    "`precompensator.frequency_hz`.",
+)
+
 #: Every table of a scenario file by name (``""``: the top level); ``reference`` by kind.
 SECTIONS = {"": TOP, "plant": PLANT, "control": CONTROL, "estimation": ESTIMATION,
             "precompensator": PRECOMPENSATOR, "metrics": METRICS, "outputs": OUTPUTS}
@@ -668,6 +693,11 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
             f"{where}: name = {name!r}: expected letters, digits, '_', '-' or '.' (a folder "
             "name, not starting with '.' or '-', at most 100 characters)"
         )
+    from cosim.files import MANIFEST_NAME
+
+    if name == MANIFEST_NAME:
+        raise UserError(f"{where}: name = {name!r}: reserved for the list of what cosim writes "
+                        "into a folder (expected another name)")
     duration_s = TOP.key("duration_s").read(top, where)
     sample_time_s = TOP.key("sample_time_s").read(top, where)
     if sample_time_s > duration_s:
@@ -690,6 +720,11 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
                         "compensation removes the delay of coupling = \"delayed\" (expected "
                         "that coupling, or delay_compensation = false)")
     _check_precompensator_nyquist(precompensator, reference, sample_time_s, where)
+    plant = _parse_plant(doc, where, base_dir)
+    if 0.0 < plant.switch_period_s < sample_time_s:
+        raise UserError(f"{where}: plant.switch_period_s = {plant.switch_period_s:g} s is below "
+                        f"sample_time_s = {sample_time_s:g} s (expected 0, no redraw, or a period "
+                        ">= sample_time_s: the loop sees the plant once a sample)")
     return Scenario(
         name=name,
         description=TOP.key("description").read(top, where),
@@ -700,7 +735,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         delay_compensation=delay_compensation,
         divergence_limit_um=TOP.key("divergence_limit_um").read(top, where),
         reference=reference,
-        plant=_parse_plant(doc, where, base_dir),
+        plant=plant,
         control=_parse_control(doc, where),
         estimation=_parse_estimation(doc, where, base_dir, sample_time_s),
         precompensator=precompensator,

@@ -14,7 +14,7 @@ import tomllib
 from pathlib import Path
 
 from cosim.errors import UserError
-from cosim.files import write_new_file
+from cosim.files import MANIFEST_NAME, make_output_folder, removed_if_left_empty, write_new_file
 from cosim.loop import scenario as sc
 
 __all__ = [
@@ -53,6 +53,9 @@ def reference_markdown() -> str:
     for name, section in sc.SECTIONS.items():
         if name:
             parts.append(section.markdown())
+    parts.append("## Rules across keys\n")
+    parts.append("Beyond each key's range above, the loader checks:\n")
+    parts.append("".join(f"- {rule}\n" for rule in sc.CROSS_KEY_RULES))
     return "\n".join(parts)
 
 
@@ -68,7 +71,8 @@ def template(name: str, kind: str = "square") -> str:
     """
     if kind not in sc.REFERENCE:
         raise UserError(f"--reference {kind!r}: expected one of {', '.join(sc.REFERENCE)}")
-    lines = [f"# {name}: a cosim scenario (every key: docs/scenarios.md).",
+    lines = [f"# {name}: a cosim scenario (every key: docs/scenarios.md, or from an install",
+             "# `python -m cosim.loop.scenario_docs`).",
              "# Lines starting with '# key =' show the default (or an example, marked, where the",
              "# default is none or derived from another key); uncomment one to change it.", ""]
     # name stays commented: the results folder is then the file's stem, so a copied and renamed
@@ -82,21 +86,27 @@ def template(name: str, kind: str = "square") -> str:
 
 
 def write_template(name: str, kind: str, out_dir: Path) -> Path:
-    """Write ``out_dir/<name>.toml`` (refusing to overwrite) and check that it loads."""
-    if not sc._NAME_PATTERN.fullmatch(name):
+    """Write ``out_dir/<name>.toml`` (refusing to overwrite) and check that it loads.
+
+    ``name`` may be given as the file's name (``mine.toml``: the scenario ``mine``); ``out_dir``
+    is made when missing (and removed again if the template is refused).
+    """
+    name = name.removesuffix(".toml")
+    if not sc._NAME_PATTERN.fullmatch(name) or name == MANIFEST_NAME:
         raise UserError(f"scenario name {name!r}: expected letters, digits, '_', '-' or '.' "
                         "(a folder name, not starting with '.' or '-')")
-    if not out_dir.is_dir():
-        what = "is not a folder" if out_dir.exists() else "no such folder"
-        raise UserError(f"--out {out_dir}: {what}")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise UserError(f"--out {out_dir}: is not a folder")
     path = out_dir / f"{name}.toml"
     if path.exists() or path.is_symlink():
         raise UserError(f"{path}: exists; not overwritten (choose another name or --out)")
     text = template(name, kind)
     if kind != "csv":  # a csv template names a table the user has yet to write
         sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
-    write_new_file(path, text.encode("utf-8"),
-                   exists="exists; not overwritten (choose another name or --out)")
+    with removed_if_left_empty(out_dir):
+        make_output_folder(out_dir)
+        write_new_file(path, text.encode("utf-8"),
+                       exists="exists; not overwritten (choose another name or --out)")
     return path
 
 

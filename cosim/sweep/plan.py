@@ -201,6 +201,12 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
     prepared = []
     for base_path in spec.bases:
         scenario = load_scenario(base_path)
+        if spec.plant_kind != "fmu" and scenario.plant.fmu_path is not None:
+            raise UserError(
+                f"{where}: plant = {spec.plant_kind!r} (the sweep's plant kind, default 'lti') "
+                f"would run the base scenario {base_path} on the in-process plant, but it names "
+                f"plant.fmu_path = {scenario.plant.fmu_path!r} (expected plant = \"fmu\" in the "
+                "sweep file)")
         scenario = _apply(scenario, {PLANT_KIND_KEY: spec.plant_kind}, f"{where}: 'plant'")
         scenario = _apply(scenario, spec.fixed, f"{where}: [set]")
         by_configuration = {

@@ -186,7 +186,7 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     UserError
         Unknown or missing keys, a base scenario that does not exist, an empty grid list, a
         malformed distribution, random draws without ``seed`` and ``count`` (or the reverse), a
-        key varied twice.
+        key varied twice, a key both set and varied.
     """
     path = Path(path)
     schema.check_keys(doc, TOP_KEYS, str(path))
@@ -217,6 +217,10 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     twice = sorted({k for k in varied if varied.count(k) > 1})
     if twice:
         raise UserError(f"{path}: key(s) {twice} are both in [grid] and [random]; vary a key once")
+    set_and_varied = sorted(set(fixed) & set(varied))
+    if set_and_varied:
+        raise UserError(f"{path}: key(s) {set_and_varied} are both in [set] and varied ([grid] or "
+                        "[random]), which would replace the set value; set a key or vary it")
     return SweepSpec(name=name, source=path, bases=bases, plant_kind=plant_kind, seed=seed,
                      count=count or 1, fixed=fixed, grid=grid, random=draws,
                      configurations=configurations, description=description)

@@ -7,7 +7,7 @@ import numpy as np
 import onnxruntime as ort
 from scipy import signal
 
-MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator_kalman.onnx"  # from any folder
+MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator_kalman.onnx"  # a checkout's models/ (else: pass a path)
 session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else str(MODEL))
 meta = session.get_modelmeta().custom_metadata_map       # B, T, units, initial_state, doc.* texts
 B, T, state = int(meta["block_rows"]), float(meta["sample_time_s"]), np.array(json.loads(meta["initial_state"]))

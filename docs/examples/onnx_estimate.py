@@ -6,7 +6,7 @@ import numpy as np
 import onnxruntime as ort
 from scipy import signal
 
-MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator.onnx"  # from any folder
+MODEL = Path(__file__).resolve().parents[2] / "models" / "estimator.onnx"  # a checkout's models/ (else: pass a path)
 session = ort.InferenceSession(sys.argv[1] if len(sys.argv) > 1 else str(MODEL))
 meta = session.get_modelmeta().custom_metadata_map       # L, T, units, targets, doc.* texts
 L, T = int(meta["window_length"]), float(meta["sample_time_s"])
