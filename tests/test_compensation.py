@@ -354,9 +354,11 @@ def test_the_oracle_reads_every_ten_samples_by_default_and_refuses_what_it_canno
     assert ahead.update(0.0, 0.0) is DESIGN.nominal
     ahead.reset()
     assert ahead.update(0.0, 0.0) is None
-    with pytest.raises(ValueError, match=r"v_lag_samples must be 0 \(simultaneous\) or 1"):
+    with pytest.raises(ValueError, match=r"^v_lag_samples must be 0 \(simultaneous\) or 1 "
+                                         r"\(last applied\)$"):
         OracleEstimator(Plant(), 5, v_lag_samples=2)
-    with pytest.raises(UserError, match=r"needs a plant with true_model\(\); object has none"):
+    with pytest.raises(UserError, match=r"^the oracle estimator needs a plant with "
+                                        r"true_model\(\); object has none$"):
         OracleEstimator(object())
 
 

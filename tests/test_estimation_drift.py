@@ -495,8 +495,8 @@ def test_on_the_studys_ramps_the_guard_keeps_b1_which_alone_sets_kp(name, study_
     """A ramp leaves b1 (the high-frequency gain, which alone sets kp in the adaptation) almost
     unseen, and the estimate wanders in it.  The guard keeps the model in use's b1 within 15 %
     of the true plant's at every update (measured 6.1 % and 3.4 %).  A guard that adopts whole
-    estimates fitting the window took it to +74 % and +60 % (docs/estimators.md, the variants
-    table)."""
+    estimates fitting the window adopted b1 up to +74 % off on the ramp 20 um/s
+    (docs/estimators.md, the variants table)."""
     scenario, result = study_run_lti(name)
     assert result.complete and result.metrics["model_updates"] > 0
     assert _largest_b1_error_over_updates(scenario, result) <= math.log(1.15)
