@@ -217,10 +217,12 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     twice = sorted({k for k in varied if varied.count(k) > 1})
     if twice:
         raise UserError(f"{path}: key(s) {twice} are both in [grid] and [random]; vary a key once")
-    set_and_varied = sorted(set(fixed) & set(varied))
+    replaced = list(grid) + [d.key for d in draws if not d.relative]  # a relative draw scales
+    set_and_varied = sorted(set(fixed) & set(replaced))                # the value [set] gives
     if set_and_varied:
         raise UserError(f"{path}: key(s) {set_and_varied} are both in [set] and varied ([grid] or "
-                        "[random]), which would replace the set value; set a key or vary it")
+                        "a [random] draw that is not relative), which would replace the set "
+                        "value; set a key or vary it")
     return SweepSpec(name=name, source=path, bases=bases, plant_kind=plant_kind, seed=seed,
                      count=count or 1, fixed=fixed, grid=grid, random=draws,
                      configurations=configurations, description=description)
