@@ -44,6 +44,7 @@ def _seed(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r}: {expected}")
     return value
 
+
 def _named_file(argument: str, folder: Path, what: str = "scenario") -> Path:
     """The file a command's argument names (:func:`cosim.paths.resolve_shipped`), with a note
     on stderr when a bare name runs the shipped file while the working folder holds a file of

@@ -68,13 +68,13 @@ import numpy as np
 from cosim.errors import UserError
 
 __all__ = [
-    "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes", "atomic_write_text",
-    "check_file_replaceable", "check_replaceable", "check_writable_folder", "clean_stale_folders",
-    "clean_stale_temp_folders", "file_ownership_problem", "install_file", "install_owned_file",
-    "interrupts_deferred", "json_safe", "make_output_folder", "ownership_problem",
-    "read_bytes_bounded", "read_text_bounded", "read_toml", "remove_owned_files",
-    "remove_temp_work_folder",
-    "removed_if_left_empty", "scratch_folder", "scratch_path",
+    "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes",
+    "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
+    "clean_stale_folders", "clean_stale_temp_folders", "file_ownership_problem", "install_file",
+    "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
+    "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
+    "remove_owned_files", "remove_temp_work_folder", "removed_if_left_empty", "scratch_folder",
+    "scratch_path",
     "temp_work_folder", "write_manifest", "write_owned_bytes",
 ]
 

@@ -78,6 +78,7 @@ def test_new_scenario_takes_the_files_name_and_makes_its_folder(tmp_path, capsys
     assert main(["new", "scenario", "x", "--reference", "triangle", "--out", str(refused)]) == 2
     assert not refused.exists()
     assert main(["new", "scenario", "cosim-manifest.json", "--out", str(refused)]) == 2
+    assert "'cosim-manifest.json': reserved for the list" in capsys.readouterr().err
     assert not refused.exists()
     first = (out / "mine.toml").read_text().splitlines()[:2]
     assert first == ["# mine: a cosim scenario (every key: docs/scenarios.md, or from an install",

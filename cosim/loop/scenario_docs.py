@@ -92,9 +92,12 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
     is made when missing (and removed again if the template is refused).
     """
     name = name.removesuffix(".toml")
-    if not sc._NAME_PATTERN.fullmatch(name) or name == MANIFEST_NAME:
+    if not sc._NAME_PATTERN.fullmatch(name):
         raise UserError(f"scenario name {name!r}: expected letters, digits, '_', '-' or '.' "
                         "(a folder name, not starting with '.' or '-')")
+    if name == MANIFEST_NAME:
+        raise UserError(f"scenario name {name!r}: reserved for the list of what cosim writes "
+                        "into a folder (expected another name)")
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is not a folder")
     path = out_dir / f"{name}.toml"
