@@ -11,6 +11,7 @@ import json
 
 import pytest
 
+from cosim.errors import UserError
 from cosim.sweep import run as sweep_run
 from cosim.sweep.plan import Case
 
@@ -106,7 +107,7 @@ def test_run_sweep_skips_done_cases_reruns_failed_ones_and_counts(tmp_path):
     assert sorted(executor.calls) == ["again", "bad", "boom", "new"]  # "new" once, "done" not
     for task in executor.tasks:  # each task carries what run_case needs, the base folder too
         assert task == {"case_hash": task["case_hash"], "scenario": task["scenario"],
-                        "base_dir": f"/data/{task['case_hash']}"}
+                        "base_dir": f"/data/{task['case_hash']}", "file_digests": None}
     assert (outcome.n_cases, outcome.n_unique, outcome.n_skipped, outcome.n_executed,
             outcome.n_failed, outcome.interrupted) == (6, 5, 1, 4, 2, False)
     assert outcome.records["done"] == done
@@ -156,6 +157,16 @@ def _sound_record(case_hash: str = "h1") -> dict:
     ({"metrics": {"rmse_um": 0.5, "phase_lag_deg": float("inf")}},
      "metrics.phase_lag_deg = inf is not a finite number"),
     ({"metrics": {"overshoot_pct": 6.4}}, "metrics.rmse_um missing from an ok record"),
+    # every other metric is a number, or of the type this version writes there (the tables
+    # average the numbers: a string there ended every resume in a traceback)
+    ({"metrics": {"rmse_um": 0.5, "model_updates": "abc"}},
+     "metrics.model_updates = 'abc' is not a number"),
+    ({"metrics": {"rmse_um": 0.5, "model_updates": [1, 2]}},
+     "metrics.model_updates = [1, 2] is not a number"),
+    ({"metrics": {"rmse_um": 0.5, "switch_count": True}},
+     "metrics.switch_count = True is not a number"),
+    ({"metrics": {"rmse_um": 0.5, "complete": "yes"}}, "metrics.complete = 'yes' is not bool"),
+    ({"metrics": {"rmse_um": 0.5, "refusals": 3}}, "metrics.refusals = 3 is not dict"),
 ])
 def test_record_problem_names_each_defect_of_a_stored_record(change, reason):
     """One defect at a time on an otherwise sound record: the reason says which."""
@@ -169,3 +180,47 @@ def test_a_diverged_or_failed_record_needs_no_rmse():
     for status in (sweep_run.STATUS_DIVERGED, sweep_run.STATUS_ERROR):
         record = {**_sound_record(), "status": status, "error": "stopped", "metrics": {}}
         assert sweep_run.record_problem(record, "h1") is None
+
+
+def test_a_record_path_that_is_a_folder_is_refused_before_any_case(tmp_path):
+    """It was found only when the case's record was saved, after the case ran, and the cases
+    after it were not run."""
+    (tmp_path / "cases" / "h2.json").mkdir(parents=True)
+    executor = InProcessExecutor()
+    with pytest.raises(UserError, match=r"h2.json: expected a case record, found a folder"):
+        sweep_run.run_sweep([case("h1"), case("h2")], tmp_path, executor, progress=False,
+                            case_function=record_of)
+    assert executor.calls == []
+
+
+def test_a_named_file_changed_after_planning_or_during_the_run_gives_an_error_record(
+        tmp_path, monkeypatch):
+    """A case is keyed by the contents of the files it names as planned: a worker that reads
+    other contents (the file edited before or while it runs) records an error, which the next
+    run repeats, instead of results stored under the planned contents' hash."""
+    import cosim.loop.runner as runner
+    from cosim.sweep.plan import named_file_digests
+
+    table = tmp_path / "r.csv"
+    table.write_text("0,0\n0.05,5\n0.2,5\n")
+    scenario = {"name": "csv_case", "duration_s": 0.1,
+                "reference": {"kind": "csv", "path": "r.csv"}, "plant": {"kind": "lti"}}
+    planned = named_file_digests(scenario, str(tmp_path))
+    assert set(planned) == {"reference.path"}
+    task = {"case_hash": "h1", "scenario": scenario, "base_dir": str(tmp_path),
+            "file_digests": planned}
+    assert sweep_run.run_case(task)["status"] == sweep_run.STATUS_OK
+    real = runner.simulate
+
+    def edited_while_running(*args, **kwargs):
+        table.write_text("0,0\n0.05,8\n0.2,8\n")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(runner, "simulate", edited_while_running)
+    during = sweep_run.run_case(task)
+    assert during["status"] == sweep_run.STATUS_ERROR
+    assert ("reference.path: the file changed while the sweep ran (the case is keyed by the "
+            "contents it was planned with); run the sweep again") in during["error"]
+    monkeypatch.setattr(runner, "simulate", real)
+    before = sweep_run.run_case(task)  # the file now differs from the plan before the run
+    assert before["status"] == sweep_run.STATUS_ERROR and "reference.path" in before["error"]

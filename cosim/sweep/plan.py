@@ -128,6 +128,17 @@ def referenced_file_digests(scenario_doc: dict, base_dir, cache: dict | None = N
     paths against ``base_dir``), so that a case is run again when such a file changes, and two
     bases naming different files by the same relative path are two cases; and ``"models/"``,
     the shipped files' digest (:func:`shipped_models_digest`)."""
+    cache = {} if cache is None else cache
+    digests = named_file_digests(scenario_doc, base_dir, cache)
+    if "models/" not in cache:
+        cache["models/"] = shipped_models_digest()
+    digests["models/"] = cache["models/"]
+    return digests
+
+
+def named_file_digests(scenario_doc: dict, base_dir, cache: dict | None = None) -> dict:
+    """The part of :func:`referenced_file_digests` for the files the scenario names itself (a
+    CSV reference, an FMU, an ONNX file): what a worker checks again around its run."""
     from pathlib import Path
 
     cache = {} if cache is None else cache
@@ -146,9 +157,6 @@ def referenced_file_digests(scenario_doc: dict, base_dir, cache: dict | None = N
                 raise UserError(f"{section}.{key} = {text!r}: cannot read {path} ({exc.strerror})"
                                 ) from None
         digests[f"{section}.{key}"] = cache[path]
-    if "models/" not in cache:
-        cache["models/"] = shipped_models_digest()
-    digests["models/"] = cache["models/"]
     return digests
 
 
@@ -168,6 +176,8 @@ class Case:
     parameters: dict
     scenario_doc: dict
     base_dir: str | None = None
+    #: :func:`named_file_digests` at planning (checked again by the worker around its run)
+    file_digests: dict | None = None
 
 
 def _apply(scenario, overrides: dict, where: str):
@@ -240,5 +250,6 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
         base_dir = None if scenario.base_dir is None else str(scenario.base_dir)
         digests = referenced_file_digests(doc, base_dir, file_cache)
         cases.append(Case(plan.index, scenario_hash(doc, digests), scenario_name,
-                          plan.configuration, parameters, doc, base_dir))
+                          plan.configuration, parameters, doc, base_dir,
+                          {k: v for k, v in digests.items() if k != "models/"}))
     return cases

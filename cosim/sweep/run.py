@@ -33,6 +33,11 @@ MAX_RECORD_BYTES = 16 * 1024 * 1024
 #: Metrics of a stored record that must be finite numbers (or None) for it to be trusted.
 CHECKED_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
                    "max_abs_error_um", "phase_lag_deg")
+#: The metrics a run writes that are not numbers (or None): the others must be, as the tables
+#: take them (a record with another type there is not trusted).
+NON_NUMERIC_METRICS = {"complete": bool, "configuration": str, "scenario_name": str,
+                       "message": str, "first_estimator_error": str, "controller_share": dict,
+                       "refusals": dict}
 #: BLAS threads a case may use: one worker process a core, so each case runs single-threaded
 #: (measured: threaded BLAS on small matrices halves a 2-core machine's throughput).
 BLAS_THREADS_PER_CASE = 1
@@ -72,11 +77,14 @@ def run_case(task: dict) -> dict:
         from cosim.loop.scenario import parse_scenario
 
         base_dir = task.get("base_dir")
+        _check_named_files(task)
         scenario = parse_scenario(copy.deepcopy(task["scenario"]),
                                   f"sweep case {task['case_hash']}",
                                   base_dir=None if base_dir is None else Path(base_dir))
         with threadpool_limits(limits=BLAS_THREADS_PER_CASE):
             result = simulate(scenario, progress=False)
+        _check_named_files(task)  # the run read them as planned (a change now would be stored
+        # under the old contents' hash)
         metrics = json_safe({k: v for k, v in result.metrics.items() if k != "scenario"})
         if result.complete:
             status, error = STATUS_OK, ""
@@ -86,6 +94,21 @@ def run_case(task: dict) -> dict:
         status, error = STATUS_ERROR, f"{type(exc).__name__}: {exc}"
     return make_record(task, status, error, metrics, started_unix_s,
                        time.perf_counter() - clock, time.process_time() - cpu_clock)
+
+
+def _check_named_files(task: dict) -> None:
+    """Refuse a case whose named files (a CSV reference, an FMU, an ONNX file) are not what the
+    sweep was planned with: its record is stored under the planned contents' hash."""
+    from cosim.sweep.plan import named_file_digests
+
+    planned = task.get("file_digests")
+    if planned is None:
+        return
+    now = named_file_digests(task["scenario"], task.get("base_dir"))
+    changed = sorted(key for key in set(planned) | set(now) if planned.get(key) != now.get(key))
+    if changed:
+        raise UserError(f"{', '.join(changed)}: the file changed while the sweep ran (the case "
+                        "is keyed by the contents it was planned with); run the sweep again")
 
 
 def make_record(task: dict, status: str, error: str, metrics: dict, started_unix_s: float,
@@ -118,7 +141,8 @@ def record_problem(record, case_hash: str) -> str | None:
 
     A record is kept only when it has this version's shape: the case hash it is stored under,
     a known status, a string error, a scenario table, a ``metrics`` table whose headline
-    metrics (:data:`CHECKED_METRICS`) are finite numbers or None; an ``ok`` record also needs
+    metrics (:data:`CHECKED_METRICS`) are finite numbers or None and whose others are numbers
+    or None, or of their types (:data:`NON_NUMERIC_METRICS`); an ``ok`` record also needs
     ``rmse_um``.
     """
     if not isinstance(record, dict):
@@ -136,6 +160,11 @@ def record_problem(record, case_hash: str) -> str | None:
         value = metrics.get(key)
         if value is not None and not (_is_number(value) and math.isfinite(value)):
             return f"metrics.{key} = {value!r} is not a finite number"
+    for key, value in metrics.items():
+        kind = NON_NUMERIC_METRICS.get(key)
+        if value is None or (isinstance(value, kind) if kind is not None else _is_number(value)):
+            continue
+        return f"metrics.{key} = {value!r} is not {kind.__name__ if kind else 'a number'}"
     if record["status"] == STATUS_OK and "rmse_um" not in metrics:
         return "metrics.rmse_um missing from an ok record"
     return None
@@ -234,8 +263,13 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
         if record is not None and record.get("status") == STATUS_OK:
             records[case.case_hash] = record
         else:
+            path = store.path(case.case_hash)
+            if path.is_symlink() or (path.exists() and not path.is_file()):
+                raise UserError(f"{path}: expected a case record, found "
+                                f"{'a link' if path.is_symlink() else 'a folder'}; not replaced "
+                                "(move it away or choose another --out)")
             tasks.append({"case_hash": case.case_hash, "scenario": case.scenario_doc,
-                          "base_dir": case.base_dir})
+                          "base_dir": case.base_dir, "file_digests": case.file_digests})
     n_unique = len(seen)
     n_skipped = len(records)
     n_failed = 0
