@@ -55,6 +55,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import secrets
 import shutil
 import stat
@@ -70,12 +71,12 @@ from cosim.errors import UserError
 __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes",
     "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
-    "clean_stale_folders", "clean_stale_temp_folders", "file_ownership_problem", "install_file",
+    "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files", "file_ownership_problem", "install_file",
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "remove_owned_files", "remove_temp_work_folder", "removed_if_left_empty", "scratch_folder",
     "scratch_path",
-    "temp_work_folder", "write_manifest", "write_owned_bytes",
+    "temp_work_folder", "write_manifest", "write_owned_bytes", "write_owned_set",
 ]
 
 #: The file that marks a folder as written by the toolchain (and lists what it wrote there).
@@ -298,11 +299,8 @@ def atomic_write_bytes(path: Path | str, data: bytes) -> Path:
     parent = make_output_folder(path.parent)
     tmp = parent / f".{path.name}.{_token()}.tmp"
     try:
-        with open(tmp, "xb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
+        with _write_temporary(tmp, data):
+            os.replace(tmp, path)
     except OSError as exc:
         raise _write_error(path, exc) from None
     finally:
@@ -320,6 +318,62 @@ def atomic_write_text(path: Path | str, text: str) -> Path:
 
 # --------------------------------------------------------------------------------------------
 # Writing: folders
+
+
+@contextmanager
+def _write_temporary(tmp: Path, data: bytes) -> Iterator[None]:
+    """Write and sync the new file ``tmp`` (``.<name>.<pid>-<token>.tmp``), and hold a lock on
+    it until the block (its rename) ends: what :func:`clean_stale_temporary_files` tells a
+    live writer by, where the pid cannot (another PID namespace)."""
+    with open(tmp, "xb") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        handle.write(data)
+        handle.flush()
+        os.fsync(handle.fileno())
+        yield
+
+
+_TEMPORARY_FILE = re.compile(r"\..+\.(\d+)-[0-9a-f]{8}\.tmp")
+
+
+def clean_stale_temporary_files(folder: Path | str) -> list[str]:
+    """Remove the temporary files (``.<name>.<pid>-<token>.tmp``) that writers killed before
+    their rename left in ``folder``: those of a process that is gone and whose lock nobody
+    holds (a live writer holds it until its rename).  Returns the names removed."""
+    removed = []
+    try:
+        entries = list(Path(folder).iterdir())
+    except OSError:
+        return removed
+    for entry in entries:
+        match = _TEMPORARY_FILE.fullmatch(entry.name)
+        if match is None or entry.is_symlink() or not entry.is_file():
+            continue
+        if _process_alive(int(match.group(1))) or _file_held(entry):
+            continue
+        try:
+            entry.unlink()
+            removed.append(entry.name)
+        except OSError:
+            pass
+    return removed
+
+
+def _file_held(path: Path) -> bool:
+    """Whether a writer holds ``path``'s lock now."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    except OSError:
+        return False
+    finally:
+        os.close(fd)
+    return False
 
 
 def _process_alive(pid: int) -> bool:
@@ -692,16 +746,17 @@ def check_file_replaceable(path: Path | str, option: str = "--out") -> Path:
     return path
 
 
-def _claim(path: Path) -> None:
-    """Add ``path`` (just written) to its folder's manifest, among the single-file writes: a
-    folder holding one is not replaced as a whole (:func:`ownership_problem`), so a later run
-    into it cannot delete an export."""
-    folder = path.parent
+def _claim(*paths: Path) -> None:
+    """Add ``paths`` (just written, in one folder) to its manifest, among the single-file
+    writes: a folder holding one is not replaced as a whole (:func:`ownership_problem`), so a
+    later run into it cannot delete an export."""
+    folder = paths[0].parent
     if _shipped_models_folder(folder):
         return
     files, exports = _manifest_lists(folder) or ({}, {})
-    files.pop(path.name, None)
-    exports[path.name] = _sha256(path)
+    for path in paths:
+        files.pop(path.name, None)
+        exports[path.name] = _sha256(path)
     _write_manifest_lists(folder, files, exports)
 
 
@@ -728,25 +783,71 @@ def remove_owned_files(folder: Path | str, pattern: str, keep=()) -> list[str]:
     folder = Path(folder)
     if not folder.is_dir():
         return []
-    removed = []
     with _folder_locks(folder):
-        lists = _manifest_lists(folder)
-        if lists is None:
-            return []
-        files, exports = lists
-        for path in sorted(folder.glob(pattern)):
-            name = path.name
-            digest = exports.get(name, files.get(name))
-            if (name in keep or path.is_symlink() or not path.is_file() or digest is None
-                    or _sha256(path) != digest):
-                continue
-            path.unlink()
-            files.pop(name, None)
-            exports.pop(name, None)
-            removed.append(name)
-        if removed:
-            _write_manifest_lists(folder, files, exports)
+        return _remove_owned(folder, pattern, keep)
+
+
+def _remove_owned(folder: Path, pattern: str, keep) -> list[str]:
+    """:func:`remove_owned_files` under the folder's locks (taken by the caller)."""
+    removed = []
+    lists = _manifest_lists(folder)
+    if lists is None:
+        return []
+    files, exports = lists
+    for path in sorted(folder.glob(pattern)):
+        name = path.name
+        digest = exports.get(name, files.get(name))
+        if (name in keep or path.is_symlink() or not path.is_file() or digest is None
+                or _sha256(path) != digest):
+            continue
+        path.unlink()
+        files.pop(name, None)
+        exports.pop(name, None)
+        removed.append(name)
+    if removed:
+        _write_manifest_lists(folder, files, exports)
     return removed
+
+
+def write_owned_set(folder: Path | str, outputs: dict[str, bytes], stale_pattern: str | None = None,
+                    option: str = "--out") -> list[Path]:
+    """Write the files ``outputs`` (name -> bytes) into ``folder`` as one set, under the
+    folder's locks (another writer's set never interleaves with this one): every name checked
+    as :func:`write_owned_bytes` checks it, every file written in full to a temporary file
+    before any is renamed into place (a write that fails, a full disk, leaves the old set
+    whole), then the files of the toolchain's matching ``stale_pattern`` that the set does not
+    name removed (an earlier run's outputs this one does not write)."""
+    folder = make_output_folder(folder)
+    written: list[tuple[Path, Path]] = []
+    renamed = False
+    try:
+        with _folder_locks(folder):
+            clean_stale_temporary_files(folder)
+            targets = [folder / name for name in outputs]
+            for target in targets:
+                check_file_replaceable(target, option)
+            with contextlib.ExitStack() as held:
+                for target, data in zip(targets, outputs.values()):
+                    tmp = folder / f".{target.name}.{_token()}.tmp"
+                    written.append((tmp, target))
+                    held.enter_context(_write_temporary(tmp, data))
+                renamed = True
+                for tmp, target in written:
+                    os.replace(tmp, target)
+            _claim(*targets)
+            if stale_pattern is not None:
+                _remove_owned(folder, stale_pattern, keep=set(outputs))
+    except OSError as exc:
+        kept = "" if renamed else "; the previous ones are left as they were"
+        raise UserError(f"{folder}: the outputs cannot be written ({_reason(exc)}){kept}"
+                        ) from None
+    finally:
+        for tmp, _target in written:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+    return targets
 
 
 def _put_owned(path: Path | str, option: str, put) -> Path:

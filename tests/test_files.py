@@ -435,3 +435,28 @@ def test_a_failed_block_removes_the_folders_it_made_only_when_left_empty(tmp_pat
     with files.removed_if_left_empty(tmp_path / "ok"):
         (tmp_path / "ok").mkdir()
     assert (tmp_path / "ok").is_dir()  # success: kept, even empty
+
+
+def test_temporary_files_of_dead_writers_are_removed_and_held_ones_kept(tmp_path):
+    """A writer killed between its write and its rename leaves ``.<name>.<pid>-<token>.tmp``:
+    the next write into the folder removes it when the process is gone and nobody holds the
+    file's lock (a writer holds it until its rename, so one in another PID namespace, whose pid
+    looks gone from here, keeps its file)."""
+    import fcntl
+
+    dead = _dead_pid()
+    stale = tmp_path / f".r.json.{dead}-0123abcd.tmp"
+    stale.write_bytes(b"half")
+    held = tmp_path / f".s.json.{dead}-4567cdef.tmp"
+    held.write_bytes(b"being written")
+    live = tmp_path / f".t.json.{os.getpid()}-89abcdef.tmp"
+    live.write_bytes(b"mine")
+    other = tmp_path / ".notes.tmp"
+    other.write_text("a user's")
+    with open(held, "rb") as handle:
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        assert files.clean_stale_temporary_files(tmp_path) == [stale.name]
+    assert held.exists() and live.exists() and other.exists() and not stale.exists()
+    files.atomic_write_bytes(tmp_path / "r.json", b"{}")  # a write leaves no file of its own
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        [held.name, live.name, other.name, "r.json"])

@@ -379,21 +379,67 @@ def test_a_sweeps_tables_and_plots_are_written_whole_through_an_interrupt(tmp_pa
     records = {c.case_hash: CaseStore(out).load(c.case_hash) for c in cases}
     for name in ("cases.csv", "summary.json", "distributions.png", "vs_plant.b1_scale.png"):
         (out / name).unlink()
-    real_write = summary.write_owned_bytes
+    from cosim import files
+
+    real_write = files._write_temporary
     calls = []
 
-    def write_then_interrupt(path, data, *args, **kwargs):
+    def write_then_interrupt(path, data):
         calls.append(Path(path).name)
         if len(calls) == 1:
             os.kill(os.getpid(), signal.SIGINT)
             time.sleep(0.05)
-        return real_write(path, data, *args, **kwargs)
+        return real_write(path, data)
 
-    monkeypatch.setattr(summary, "write_owned_bytes", write_then_interrupt)
+    monkeypatch.setattr(files, "_write_temporary", write_then_interrupt)
     with pytest.raises(KeyboardInterrupt):
         summary.write_results(spec, cases, records, out)
     for name in ("cases.csv", "summary.json", "distributions.png", "vs_plant.b1_scale.png"):
         assert (out / name).is_file(), name
+    assert [name.split(".")[1] for name in calls[:4]] == ["cases", "summary", "distributions",
+                                                           "vs_plant"]
+
+
+def test_a_sweeps_set_of_tables_that_cannot_be_written_whole_leaves_the_old_set(tmp_path,
+                                                                               monkeypatch):
+    """A full disk at the third file: the earlier set stays as it was, every file of it (before,
+    the new tables were in place beside the old plots), and no temporary file is left."""
+    import errno
+
+    from cosim import files
+    from cosim.errors import UserError
+    from cosim.paths import SCENARIOS_DIR
+    from cosim.sweep import load_sweep, resolve_cases, summary
+    from cosim.sweep.run import CaseStore
+
+    sweep_file = tmp_path / "s.toml"
+    sweep_file.write_text(f'name = "s"\nbase = ["{(SCENARIOS_DIR / "square_cs.toml").as_posix()}"]\n'
+                          '[set]\nduration_s = 0.05\n"plant.kind" = "lti"\n'
+                          '[grid]\n"plant.b1_scale" = [1.0, 1.1]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(sweep_file), "--out", str(out), "--no-progress"]) == 0
+    names = ("cases.csv", "summary.json", "distributions.png", "vs_plant.b1_scale.png")
+    before = {name: (out / name).read_bytes() for name in names}
+    spec = load_sweep(sweep_file)
+    cases = resolve_cases(spec)
+    records = {c.case_hash: CaseStore(out).load(c.case_hash) for c in cases}
+    records[cases[0].case_hash] = {**records[cases[0].case_hash], "status": "diverged"}
+    real_write = files._write_temporary
+    calls = []
+
+    def full_at_the_third(path, data):
+        calls.append(path)
+        if len(calls) == 3:
+            path.write_bytes(data[: len(data) // 2])
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(path, data)
+
+    monkeypatch.setattr(files, "_write_temporary", full_at_the_third)
+    with pytest.raises(UserError, match=r"the outputs cannot be written \(No space left on "
+                                        r"device\); the previous ones are left as they were"):
+        summary.write_results(spec, cases, records, out)
+    assert {name: (out / name).read_bytes() for name in names} == before
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_sigterm_during_local_workers_is_deferred_like_ctrl_c():

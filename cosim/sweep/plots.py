@@ -6,9 +6,8 @@ import io
 import math
 import re
 from collections.abc import Sequence
-from pathlib import Path
+
 from cosim.sweep.plan import Case
-from cosim.files import write_owned_bytes
 from cosim.sweep.run import STATUS_OK
 from cosim.sweep.spec import SweepSpec, is_finite_number
 from cosim.sweep.summary import group_label
@@ -17,8 +16,6 @@ __all__ = [
     "METRIC_LABELS", "PLOTTED_METRICS", "is_numeric_parameter", "is_seed_key",
     "plot_distributions", "plot_file_name", "plot_metrics_vs_parameter",
 ]
-
-
 
 
 #: Metrics plotted: the figures of merit of a tracking loop (a metric that does not apply to a
@@ -37,14 +34,14 @@ def is_numeric_parameter(cases: Sequence[Case], key: str) -> bool:
     return all(is_finite_number(c.parameters.get(key)) for c in cases)
 
 
-def _save_figure(figure, path: Path) -> None:
+def _png(figure) -> bytes:
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png", dpi=110)
-    write_owned_bytes(path, buffer.getvalue())
+    return buffer.getvalue()
 
 
-def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict, path: Path) -> None:
-    """Box plots of RMSE, overshoot and settling time per configuration, ok cases only."""
+def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) -> bytes:
+    """Box plots of RMSE, overshoot and settling time per configuration, ok cases only (PNG)."""
     from matplotlib.figure import Figure
 
     several = len(spec.bases) > 1
@@ -64,13 +61,13 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict, pa
         ax.set_title(f"{METRIC_LABELS.get(metric, metric)}, {spec.name}", fontsize=9)
         ax.grid(True, alpha=0.3)
     figure.tight_layout()
-    _save_figure(figure, path)
+    return _png(figure)
 
 
-def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: dict, key: str,
-                              path: Path) -> None:
+def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: dict,
+                              key: str) -> bytes:
     """RMSE, overshoot and settling time against one varied parameter (never a seed), one colour
-    a configuration."""
+    a configuration (PNG)."""
     from matplotlib.figure import Figure
 
     several = len(spec.bases) > 1
@@ -92,7 +89,7 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
         if ax.has_data():
             ax.legend(fontsize=7)
     figure.tight_layout()
-    _save_figure(figure, path)
+    return _png(figure)
 
 
 PLOT_PATTERN = "vs_*.png"

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import UserError
-from cosim.files import atomic_write_bytes, json_safe, read_bytes_bounded
+from cosim.files import atomic_write_bytes, clean_stale_temporary_files, json_safe, read_bytes_bounded
 from cosim.sweep.plan import Case
 
 __all__ = [
@@ -252,6 +252,7 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
     """
     store = CaseStore(out_dir)
     store.check()  # before any case
+    clean_stale_temporary_files(store.folder)  # records a killed run left half-written
     records: dict = {}
     tasks = []
     seen: set = set()

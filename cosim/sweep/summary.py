@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 from cosim.sweep.plan import Case
-from cosim.files import interrupts_deferred, remove_owned_files, write_owned_bytes
+from cosim.files import interrupts_deferred, write_owned_set
 from cosim.sweep.run import STATUS_OK
 from cosim.sweep.spec import SweepSpec, is_finite_number
 
@@ -193,21 +193,18 @@ def result_files(spec: SweepSpec, cases: Sequence[Case]) -> list[str]:
 
 
 def write_results(spec: SweepSpec, cases: Sequence[Case], records: dict, out_dir: Path) -> dict:
-    """Write ``cases.csv``, ``summary.json`` and the plots (each atomically); return the summary."""
+    """Write ``cases.csv``, ``summary.json`` and the plots as one set (all new or all old, even
+    with another sweep writing into the same folder, an interrupt or a full disk; an earlier
+    sweep's plots this one does not make removed); return the summary."""
     from cosim.sweep.plots import (PLOT_PATTERN, plot_distributions, plot_file_name,
                                    plot_metrics_vs_parameter)
 
-    out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     summary = summarise(spec, cases, records)
-    with interrupts_deferred():  # the tables and plots are left whole: all new, or all old
-        write_owned_bytes(out_dir / "cases.csv",
-                          cases_table(cases, records, spec.varied_keys).encode("utf-8"))
-        write_owned_bytes(out_dir / "summary.json",
-                          (json.dumps(summary, indent=2) + "\n").encode("utf-8"))
-        plot_distributions(spec, cases, records, out_dir / "distributions.png")
-        plotted = [plot_file_name(key) for key in _plotted_keys(spec, cases)]
-        for key, name in zip(_plotted_keys(spec, cases), plotted):
-            plot_metrics_vs_parameter(spec, cases, records, key, out_dir / name)
-        remove_owned_files(out_dir, PLOT_PATTERN, keep=plotted)  # an earlier sweep's plots
+    outputs = {"cases.csv": cases_table(cases, records, spec.varied_keys).encode("utf-8"),
+               "summary.json": (json.dumps(summary, indent=2) + "\n").encode("utf-8"),
+               "distributions.png": plot_distributions(spec, cases, records)}
+    for key in _plotted_keys(spec, cases):
+        outputs[plot_file_name(key)] = plot_metrics_vs_parameter(spec, cases, records, key)
+    with interrupts_deferred():
+        write_owned_set(out_dir, outputs, stale_pattern=PLOT_PATTERN)
     return summary
