@@ -342,7 +342,9 @@ def test_write_results_writes_tables_and_plots(tmp_path):
 def test_dask_option_parsing():
     assert parse_dask_option("local:2") == (None, 2)
     assert parse_dask_option("tcp://127.0.0.1:8786") == ("tcp://127.0.0.1:8786", None)
-    for bad in ("local:0", "local:x", "127.0.0.1:8786", ""):
+    assert parse_dask_option("tls://[::1]:8786") == ("tls://[::1]:8786", None)
+    for bad in ("local:0", "local:x", "127.0.0.1:8786", "", "tcp://127.0.0.1",
+                "tcp://127.0.0.1:99999", "tcp://127.0.0.1:0", "inproc://x", "tcp://a b:1"):
         with pytest.raises(UserError, match="--dask"):
             parse_dask_option(bad)
     with pytest.raises(UserError, match="exclude each other"):
@@ -378,6 +380,40 @@ def test_unreachable_dask_scheduler_is_a_user_error():
         port = probe.getsockname()[1]
         with pytest.raises(UserError, match="cannot reach a Dask scheduler"):
             make_executor(dask=f"tcp://127.0.0.1:{port}", connect_timeout_s=2.0)
+
+
+@pytest.mark.parametrize("answer", [None, b"\xff" * 64], ids=["silent", "garbage"])
+def test_a_server_that_is_not_a_dask_scheduler_is_a_user_error_in_bounded_time(answer):
+    """A server there that accepts and says nothing (an HTTP server waiting for a request) held
+    the sweep for minutes; one that answers garbage ended in a traceback (its bytes read as a
+    frame's length: an allocation of exabytes)."""
+    import socket
+    import threading
+    import time
+
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        port = server.getsockname()[1]
+        accepted = []
+
+        def serve():
+            try:
+                while True:
+                    connection, _ = server.accept()
+                    accepted.append(connection)
+                    if answer is not None:
+                        connection.sendall(answer)
+            except OSError:
+                return
+
+        threading.Thread(target=serve, daemon=True).start()
+        started = time.monotonic()
+        with pytest.raises(UserError, match=rf"--dask tcp://127.0.0.1:{port}: "):
+            make_executor(dask=f"tcp://127.0.0.1:{port}", connect_timeout_s=1.0)
+        assert time.monotonic() - started < 30.0
+        for connection in accepted:
+            connection.close()
 
 
 @pytest.mark.parametrize("path", sorted((Path(__file__).parent.parent / "scenarios" / "sweeps")

@@ -38,7 +38,7 @@ __all__ = [
 #: Seconds to wait for a running Dask scheduler to answer before giving up.
 DASK_CONNECT_TIMEOUT_S = 10.0
 
-_DASK_ADDRESS = re.compile(r"^(tcp|tls|ws|wss|inproc)://\S+$")
+_DASK_ADDRESS = re.compile(r"(tcp|tls|ws|wss)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 _DASK_LOCAL = re.compile(r"^local:(\d+)$")
 
 
@@ -263,6 +263,37 @@ class LocalProcessExecutor:
         self.close()
 
 
+def _connect(client_type, address: str, timeout_s: float):
+    """A Dask client of the scheduler at ``address``, or a UserError within about
+    ``timeout_s`` + 5 s: the connection is made on a helper thread, so that a server there that
+    accepts and never answers as a scheduler does (an HTTP server) cannot hold the sweep, and
+    whatever it answers instead (a refusal, garbage read as a frame's length, a security
+    setting it needs) is one message."""
+    import threading
+
+    box: list = []
+
+    def connect() -> None:
+        try:
+            box.append(("ok", client_type(address, timeout=timeout_s)))
+        except BaseException as exc:  # noqa: BLE001 - reported below, whatever it is
+            box.append(("error", exc))
+
+    helper = threading.Thread(target=connect, name="dask-connect", daemon=True)
+    helper.start()
+    helper.join(timeout_s + 5.0)
+    if not box:
+        raise UserError(f"--dask {address}: no Dask scheduler answered within "
+                        f"{timeout_s + 5.0:g} s (is it a scheduler's address?)")
+    kind, value = box[0]
+    if kind == "error":
+        if isinstance(value, KeyboardInterrupt):
+            raise value
+        raise UserError(f"--dask {address}: cannot reach a Dask scheduler there "
+                        f"({type(value).__name__}: {str(value)[:200]})")
+    return value
+
+
 class DaskExecutor:
     """Cases on a Dask distributed cluster: a running one, or a ``LocalCluster`` started here.
 
@@ -309,13 +340,7 @@ class DaskExecutor:
                 raise
             self.description = f"Dask LocalCluster of {local_workers} processes"
         else:
-            try:
-                self._client = Client(address, timeout=connect_timeout_s)
-            except (OSError, TimeoutError) as exc:
-                raise UserError(
-                    f"--dask {address}: cannot reach a Dask scheduler there "
-                    f"({type(exc).__name__}: {exc})"
-                ) from None
+            self._client = _connect(Client, address, connect_timeout_s)
             self.description = f"Dask cluster at {address}"
         self.n_workers = max(1, sum(self._client.nthreads().values()))
 
@@ -375,7 +400,8 @@ def parse_dask_option(value: str) -> tuple[str | None, int | None]:
         if n_workers < 1:
             raise UserError(f"--dask {value}: expected local:N with N >= 1 worker processes")
         return None, n_workers
-    if _DASK_ADDRESS.fullmatch(value):
+    address = _DASK_ADDRESS.fullmatch(value)
+    if address and 1 <= int(address.group(3)) <= 65535:
         return value, None
     raise UserError(
         f"--dask {value!r}: expected a scheduler address such as tcp://host:8786, or local:N "
