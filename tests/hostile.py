@@ -255,6 +255,19 @@ def crash_on_marked_case(task: dict) -> dict:
     return sweep.make_record(task, sweep.STATUS_OK, "", {"rmse_um": 0.25}, 0.0, 0.0)
 
 
+def crash_then_hang(task: dict) -> dict:
+    """A worker's case function: SIGSEGV itself the first time (leaving the marker file the
+    task names), then, run again, hang for a minute."""
+    import time
+
+    marker = Path(task["scenario"]["marker"])
+    if not marker.exists():
+        marker.write_text("crashed once")
+        os.kill(os.getpid(), signal.SIGSEGV)
+    time.sleep(60.0)
+    return {}
+
+
 def children_of(pid: int) -> list[int]:
     """Process ids whose parent is ``pid`` (from /proc)."""
     found = []

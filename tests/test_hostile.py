@@ -438,6 +438,28 @@ def test_a_crashing_sweep_worker_costs_only_its_own_case(tmp_path):
         assert isinstance(outcomes[i], dict) and outcomes[i]["status"] == "ok"
 
 
+def test_ctrl_c_stops_a_sweep_while_a_crashed_case_is_run_again(tmp_path):
+    """The retry of a case whose worker died is waited for in polls, as every case is: a
+    Ctrl-C then stops the sweep at once (it waited for the retried case to end, and a hanging
+    one never did)."""
+    import threading
+
+    from cosim.sweep.executors import LocalProcessExecutor
+
+    tasks = [{"case_hash": "h0", "scenario": {"marker": str(tmp_path / "crashed")}}]
+    timer = threading.Timer(4.0, os.kill, (os.getpid(), signal.SIGINT))
+    started = time.monotonic()
+    with LocalProcessExecutor(1) as executor:
+        timer.start()
+        try:
+            with pytest.raises(KeyboardInterrupt):
+                list(executor.run(hostile.crash_then_hang, tasks))
+        finally:
+            timer.cancel()
+    assert (tmp_path / "crashed").exists()  # the case did crash once, and was retried
+    assert time.monotonic() - started < 20.0
+
+
 def test_a_sweep_with_a_crashing_fmu_case_records_it_and_exits_non_zero(tmp_path, capsys):
     crash = hostile.misbehaving_fmu(tmp_path, "CRASH")
     hostile.scenario_file(tmp_path, plant="fmu")

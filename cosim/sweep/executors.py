@@ -205,6 +205,8 @@ class LocalProcessExecutor:
             if suspects and not running:  # a retry runs alone: a crash then is its own
                 position = suspects.pop()
                 future = self._pool.submit(function, tasks[position])
+                while not wait([future], timeout=INTERRUPT_POLL_S).done:
+                    interrupt.raise_if_requested()  # a retried case is waited for as any
                 try:
                     outcome = future.result()
                 except BrokenProcessPool:
