@@ -782,6 +782,9 @@ def main(argv: list[str] | None = None) -> int:
     sys.stdout = stdout
     try:
         status = _main(argv)
+    except KeyboardInterrupt:  # before a command starts (reading the arguments)
+        print("cosim: interrupted", file=sys.stderr)
+        status = 130
     finally:
         sys.stdout = stdout.stream
     return stdout.finish(status)

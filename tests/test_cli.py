@@ -187,3 +187,34 @@ def test_a_bare_name_runs_the_shipped_scenario_and_notes_the_local_copy_it_leave
     assert "note:" not in capsys.readouterr().err
     metrics = json.loads((tmp_path / "o2" / "square_cs" / "metrics.json").read_text())
     assert metrics["steps"] == 40  # the user's own file
+
+
+def test_a_ctrl_c_while_the_command_loads_is_an_interrupt_not_a_traceback():
+    """The ``cosim`` command's entry (cosim.__main__) loads the CLI itself: a KeyboardInterrupt
+    while the modules load (here raised by an import hook at ``cosim.cli``) ends as every
+    later Ctrl-C does."""
+    code = ("import sys\n"
+            "class Interrupting:\n"
+            "    def find_spec(self, name, path=None, target=None):\n"
+            "        if name == 'cosim.cli':\n"
+            "            raise KeyboardInterrupt\n"
+            "sys.meta_path.insert(0, Interrupting())\n"
+            "from cosim.__main__ import main\n"
+            "sys.exit(main())\n")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert (result.returncode, result.stderr) == (130, "cosim: interrupted\n")
+    normal = subprocess.run([sys.executable, "-m", "cosim", "--version"], capture_output=True,
+                            text=True, timeout=120)
+    assert normal.returncode == 0 and normal.stdout.startswith("cosim ")
+
+
+def test_a_ctrl_c_while_the_arguments_are_read_is_an_interrupt(monkeypatch, capsys):
+    from cosim import cli
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(cli, "build_parser", interrupted)
+    assert main(["run", "square_cs"]) == 130
+    assert capsys.readouterr().err == "cosim: interrupted\n"
