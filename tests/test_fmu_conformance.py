@@ -5,6 +5,7 @@ Mode, all-or-nothing sets of several values, and redraws before t = 0 in model e
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -34,7 +35,7 @@ class _Instance:
     """An FMU instance in Initialization Mode (FMI 2 or 3, co-simulation), the variables by
     name, its log messages kept."""
 
-    def __init__(self, path, tmp_path):
+    def __init__(self, path, tmp_path, start_time_s: float = 0.0):
         self.md = read_model_description(str(path))
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.fmi3 = self.md.fmiVersion.startswith("3")
@@ -45,10 +46,10 @@ class _Instance:
         if self.fmi3:
             self.slave.instantiate(loggingOn=True,
                                    logMessage=lambda *a: self.log.append(str(a[-1])))
-            self.slave.enterInitializationMode(startTime=0.0)
+            self.slave.enterInitializationMode(startTime=start_time_s)
         else:
             self.slave.instantiate(loggingOn=True)
-            self.slave.setupExperiment(startTime=0.0)
+            self.slave.setupExperiment(startTime=start_time_s)
             self.slave.enterInitializationMode()
 
     def real(self, *names):
@@ -172,3 +173,107 @@ def test_debug_logging_of_named_categories_logs_only_those(fmus, tmp_path, name)
     for k in range(5, 10):
         slave.doStep(k * 0.01, 0.01)
     assert "redraw" in " ".join(str(m) for m in messages)
+
+
+def _stepping(instance) -> None:
+    assert instance.exit_status() == 0
+    step = instance.slave.doStep
+    if instance.fmi3:
+        step(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+    else:
+        step(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3", "controller2", "compensated3"])
+def test_a_corrupted_fmu_state_is_refused_and_the_instance_left_as_it_was(fmus, tmp_path, name):
+    """A deserialized state was copied in as it came: a plant index of 1000000 then indexed the
+    plant table out of bounds (an address-sanitizer SEGV in the step).  Every int32 of the
+    state equal to the plant's active index (or the controller's 1, its active controller
+    after a switch, and counters) is set to 1000000, then the mode to an unknown one: both are
+    refused by the deserialization, and a state taken before still restores."""
+    import struct
+
+    i = _Instance(fmus[name], tmp_path)
+    if name.startswith("plant"):  # redrawn: the active index parameter is then unused
+        i.set_real({"switch_period": 0.5})
+        i.set_integer({"switch_seed": 5})
+    _stepping(i)
+    value = i.integer("plant_index")[0] if name.startswith("plant") else 1
+    if name.startswith("plant"):
+        assert value not in (1, 4, 10, 16)  # n_plants, active_index, bw_substeps, redraw_state
+    s = i.slave
+    state = s.getFMUState() if i.fmi3 else s.getFMUstate()
+    blob = bytearray(s.serializeFMUState(state) if i.fmi3 else s.serializeFMUstate(state))
+    header = 8
+    corrupted = bytearray(blob)
+    hits = 0
+    for offset in range(header + 24, len(blob) - 3, 4):
+        if struct.unpack_from("<i", blob, offset)[0] == value:
+            struct.pack_into("<i", corrupted, offset, 1000000)
+            hits += 1
+    assert hits > 0
+    unknown_mode = bytearray(blob)
+    struct.pack_into("<I", unknown_mode, header + 8, 3)  # two modes at once
+    deserialize = s.deserializeFMUState if i.fmi3 else s.deSerializeFMUstate
+    for bad in (corrupted, unknown_mode):
+        with pytest.raises(Exception, match="status 3"):
+            deserialize(bytes(bad))
+    if i.fmi3:  # (fmpy keeps an FMI 2 instance's messages to itself)
+        why = "a plant index out of range" if name.startswith("plant") else "not a state"
+        assert sum("not a state of this FMU" in m for m in i.log) == 2
+        assert any(why in m for m in i.log)
+    restored = deserialize(bytes(blob))
+    (s.setFMUState if i.fmi3 else s.setFMUstate)(restored)
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_a_step_far_beyond_the_redraw_schedules_reach_is_refused_not_hung(fmus, tmp_path, name):
+    """At t = 1e17 s with a 1 ms redraw period, t / period (1e20) overflowed the interval's
+    int64 (undefined in C) and the step's walk over the boundaries never advanced: a hang.  It
+    is now refused with a message (run in a child process: a hang must fail the test, not hold
+    it)."""
+    import subprocess
+    import sys
+
+    code = f"""
+import sys
+sys.path.insert(0, {str(Path(__file__).parent)!r})
+from test_fmu_conformance import _Instance
+i = _Instance({str(fmus[name])!r}, {str(tmp_path)!r}, start_time_s=1e17)
+s = i.slave
+i.set_real({{"switch_period": 1e-3}})
+assert i.exit_status() == 0
+try:
+    s.doStep(currentCommunicationPoint=1e17, communicationStepSize=1e-3)
+except Exception as exc:
+    print("refused", exc, i.log[-1:] if i.fmi3 else "")
+else:
+    print("stepped")
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert "refused" in result.stdout, result.stdout + result.stderr
+    if name == "plant3":
+        assert "beyond 2^52 plant redraw periods of 0.001 s" in result.stdout
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_reading_a_derivative_changes_nothing(fmus, tmp_path, name):
+    """A get of der(y_true) carried the Bouc-Wen state h to the voltage set then: a master that
+    reads every variable while it iterates on the input (v = 15 V tried, then 5 V stepped)
+    changed the run (after 20 steps y_true 25.078 against 24.922)."""
+    runs = []
+    for reads in (False, True):
+        i = _Instance(fmus[name], tmp_path / f"{name}{reads}")
+        i.set_real({"bw_alpha": 0.2, "bw_beta": 0.02, "bw_gamma": 0.02})
+        assert i.exit_status() == 0
+        t = 0.0
+        for k in range(20):
+            if reads:
+                i.set_real({"v": 15.0 if k % 2 else -15.0})
+                i.real("der(y_true)", "der(x2)")
+            i.set_real({"v": 5.0})
+            i.slave.doStep(currentCommunicationPoint=t, communicationStepSize=1e-3)
+            t += 1e-3
+        runs.append(i.real("y_true", "hysteresis"))
+    assert runs[0] == runs[1] and runs[0][1] != 0.0

@@ -285,3 +285,15 @@ def test_a_step_spanning_too_many_redraw_periods_is_refused():
             plant.step(1.0, 1e308 * 10)
         plant.step(1.0, 1e-3)  # refused steps leave the plant usable
         assert plant.read().y_true_um != 0.0
+
+
+def test_a_step_beyond_the_redraw_schedules_reach_is_refused_as_the_fmu_refuses_it():
+    """Past 2^52 redraw periods from 0 the boundaries (j + 1) P stop being distinct doubles and
+    a walk over them would not advance (the FMU hung there); only a plant whose clock has got
+    there (set here by hand) meets it."""
+    config = PlantConfig(plants=load_plant_set().identified, switch_period_s=1e-3, switch_seed=3)
+    with LtiPlant(config) as plant:
+        plant._t_s = 1e17  # noqa: SLF001 - a clock no run reaches
+        with pytest.raises(ValueError, match=r"from t = 1e\+17 s: the time is beyond 2\^52 "
+                                             r"plant redraw periods of 0.001 s"):
+            plant.step(1.0, 1e-3)

@@ -67,7 +67,8 @@ from cosim.plant.counter_rng import (
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "HYSTERESIS_SUBSTEPS", "LtiPlant", "MAX_REDRAWS_PER_STEP", "SWITCH_TIME_TOL",
+    "HYSTERESIS_SUBSTEPS", "LtiPlant", "MAX_REDRAWS_PER_STEP", "MAX_REDRAW_INTERVAL",
+    "SWITCH_TIME_TOL",
     "bouc_wen_jump", "physical_redraw_x2", "switch_interval", "validate_config", "zoh_matrices",
 ]
 
@@ -79,6 +80,10 @@ SWITCH_TIME_TOL = 1e-9
 
 MAX_REDRAWS_PER_STEP = 100_000.0
 """A step may span at most this many redraw periods (each one is a ZOH piece); the FMU alike."""
+
+MAX_REDRAW_INTERVAL = 2.0**52
+"""A step is taken only while |t| / period stays below this (the redraw boundaries (j + 1) P
+are then distinct doubles; beyond, stepping across them would not advance); the FMU alike."""
 
 
 def zoh_matrices(model: PlantModel, h_s: float) -> tuple[tuple[float, float, float, float],
@@ -276,6 +281,13 @@ class LtiPlant:
                 f"LtiPlant.step: dt_s = {dt_s!r} spans more than {MAX_REDRAWS_PER_STEP:g} plant "
                 f"redraw periods of {self._period_s:g} s; use shorter steps"
             )
+        if self._period_s > 0.0 and not (
+                abs(self._t_s) / self._period_s < MAX_REDRAW_INTERVAL
+                and abs(self._t_s + dt) / self._period_s < MAX_REDRAW_INTERVAL):
+            raise ValueError(
+                f"LtiPlant.step: from t = {self._t_s:g} s: the time is beyond 2^52 plant redraw "
+                f"periods of {self._period_s:g} s from 0, where the redraw schedule cannot be "
+                "resolved")
         v_sat = min(max(v, self._v_min_volt), self._v_max_volt)
         h = self._h_volt
         if self._bw_on and v_sat != self._v_applied_volt:

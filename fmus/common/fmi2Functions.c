@@ -362,6 +362,12 @@ fmi2Status fmi2SetFMUstate(fmi2Component c, fmi2FMUstate FMUstate) {
         logError(comp, "fmi2SetFMUstate: null state");
         return fmi2Error;
     }
+    const char *problem = stateProblem(comp, (const SimState *)FMUstate);
+    if (problem) {
+        logError(comp, "fmi2SetFMUstate: not a state of this FMU (%s); the instance is left as "
+                 "it was", problem);
+        return fmi2Error;
+    }
     comp->s = *(SimState *)FMUstate;
     return fmi2OK;
 }
@@ -411,10 +417,21 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         logError(comp, "fmi2DeSerializeFMUstate: not a state of this FMU build");
         return fmi2Error;
     }
-    SimState *copy = *FMUstate ? (SimState *)*FMUstate : (SimState *)malloc(sizeof(SimState));
-    if (!copy) return fmi2Error;
-    memcpy(copy, serializedState + sizeof header, sizeof(SimState));
-    *FMUstate = copy;
+    SimState *state = (SimState *)malloc(sizeof(SimState)); /* large: not on the stack */
+    if (!state) return fmi2Error;
+    memcpy(state, serializedState + sizeof header, sizeof(SimState));
+    const char *problem = stateProblem(comp, state);
+    if (problem) {
+        logError(comp, "fmi2DeSerializeFMUstate: not a state of this FMU (%s)", problem);
+        free(state);
+        return fmi2Error;
+    }
+    if (*FMUstate) { /* into the state given */
+        *(SimState *)*FMUstate = *state;
+        free(state);
+    } else {
+        *FMUstate = state;
+    }
     return fmi2OK;
 }
 

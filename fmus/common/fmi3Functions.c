@@ -674,6 +674,12 @@ fmi3Status fmi3SetFMUState(fmi3Instance instance, fmi3FMUState FMUState) {
         logError(comp, "fmi3SetFMUState: null state");
         return fmi3Error;
     }
+    const char *problem = stateProblem(comp, (const SimState *)FMUState);
+    if (problem) {
+        logError(comp, "fmi3SetFMUState: not a state of this FMU (%s); the instance is left as "
+                 "it was", problem);
+        return fmi3Error;
+    }
     comp->s = *(SimState *)FMUState;
     return fmi3OK;
 }
@@ -723,10 +729,21 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
         logError(comp, "fmi3DeserializeFMUState: not a state of this FMU build");
         return fmi3Error;
     }
-    SimState *copy = *FMUState ? (SimState *)*FMUState : (SimState *)malloc(sizeof(SimState));
-    if (!copy) return fmi3Error;
-    memcpy(copy, serializedState + sizeof header, sizeof(SimState));
-    *FMUState = copy;
+    SimState *state = (SimState *)malloc(sizeof(SimState)); /* large: not on the stack */
+    if (!state) return fmi3Error;
+    memcpy(state, serializedState + sizeof header, sizeof(SimState));
+    const char *problem = stateProblem(comp, state);
+    if (problem) {
+        logError(comp, "fmi3DeserializeFMUState: not a state of this FMU (%s)", problem);
+        free(state);
+        return fmi3Error;
+    }
+    if (*FMUState) { /* into the state given */
+        *(SimState *)*FMUState = *state;
+        free(state);
+    } else {
+        *FMUState = state;
+    }
     return fmi3OK;
 }
 

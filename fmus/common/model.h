@@ -90,6 +90,9 @@ void getNominals(ModelInstance *comp, double nominals[], size_t nx);
 void eventUpdate(ModelInstance *comp);         /* ME: time events (plant redraw) */
 void completedIntegratorStep(ModelInstance *comp);
 Status doStep(ModelInstance *comp, double h);  /* CS: one communication step of size h */
+/* NULL when the discrete state of comp (its indices into arrays, its counters) could be one
+ * of a run of this model, else what is wrong: checked before a given FMU state is used */
+const char *discreteStateProblem(const ModelInstance *comp);
 
 /* fmi*Functions.c */
 void logError(ModelInstance *comp, const char *format, ...);
@@ -140,6 +143,25 @@ static inline ModelInstance *initialView(const ModelInstance *comp) {
     }
     view->log = comp->log;
     return view;
+}
+
+/* An FMU state given to setFMUstate, or deserialized, is used only when it could be one of
+ * this instance's: a single known mode, a finite time, parameters that validate and a discrete
+ * state whose indices stay within their arrays (a corrupted state indexed out of bounds).
+ * NULL when usable, else the reason. */
+static inline const char *stateProblem(const ModelInstance *comp, const SimState *s) {
+    unsigned mode = (unsigned)s->state;
+    if (mode == 0 || (mode & (mode - 1)) != 0 || mode > FatalState) return "an unknown mode";
+    if (!(s->time == s->time) || s->time - s->time != 0.0) return "a time that is not finite";
+    ModelInstance *view = (ModelInstance *)malloc(sizeof *view);
+    if (!view) return "no memory to check it";
+    *view = *comp;
+    view->s = *s;
+    view->log = NULL;
+    const char *problem = validateParameters(view) != OK ? "parameters out of range"
+                                                         : discreteStateProblem(view);
+    free(view);
+    return problem;
 }
 
 /* A set of several values is all or nothing: the state before it, restored when one value is

@@ -1484,6 +1484,29 @@ void eventUpdate(ModelInstance *comp) {
     comp->s.valuesChanged = false;
     comp->s.nextEventTimeDefined = false;
 }
+static bool controlStateUsable(const ControlState *c) {
+    return c->active >= 0 && c->active < N_CONTROLLERS && c->hold_left >= 0;
+}
+
+const char *discreteStateProblem(const ModelInstance *comp) {
+    const ModelData *d = &comp->s.data;
+    if (comp->s.state & (StartAndEnd | Instantiated | InitializationMode))
+        return NULL; /* initializeModel sets the discrete state anew on leaving these */
+    if (!controlStateUsable(&d->ctl) || !controlStateUsable(&d->ctl_saved))
+        return "a controller index out of range";
+    if (d->sample < 0 || d->rows < 0 || d->gd_rows < 0) return "a negative counter";
+    if (d->kf_count < 0 || d->kf_count >= d->kf_block_rows) return "a Kalman block row out of range";
+    int32_t sequences = 1, horizon = 0;
+    for (int l = 0; l < d->slots; l++) {
+        if (d->slot_length[l] < 1) return "a slot length out of range";
+        horizon += d->slot_length[l];
+        sequences *= N_CONTROLLERS;
+    }
+    if (horizon != d->horizon || sequences != d->sequences)
+        return "slots that do not make the horizon";
+    return NULL;
+}
+
 void completedIntegratorStep(ModelInstance *comp) { (void)comp; }
 
 /* A communication step of n samples (dt = n T, n >= 1; an importer's default output interval,

@@ -54,7 +54,9 @@ static int32_t redrawIndex(uint64_t key, uint64_t interval, int32_t n_plants) {
  * then its two's complement (a defined conversion, where a negative double cast to an unsigned
  * type is not) */
 static int64_t switchInterval(double t, double period) {
-    return (int64_t)floor(t / period + SWITCH_TIME_TOL);
+    double q = floor(t / period + SWITCH_TIME_TOL);
+    if (!(fabs(q) < 9.0e18)) q = q > 0.0 ? 9.0e18 : -9.0e18; /* a defined cast (ME time set far) */
+    return (int64_t)q;
 }
 
 /* ---- exact zero-order hold ---- */
@@ -289,6 +291,8 @@ static double *float64Parameter(ModelData *d, ValueReference vr) {
     return NULL;
 }
 
+static void derivatives(const ModelInstance *comp, double dx[]);
+
 Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
     ModelData *d = &comp->s.data;
     double dx[NX];
@@ -298,8 +302,8 @@ Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
         case vr_y: updateOutputs(comp); *value = d->y; return OK;
         case vr_y_true: *value = d->x1; return OK;
         case vr_x2: *value = d->x2; return OK;
-        case vr_der_y_true: getDerivatives(comp, dx, NX); *value = dx[0]; return OK;
-        case vr_der_x2: getDerivatives(comp, dx, NX); *value = dx[1]; return OK;
+        case vr_der_y_true: derivatives(comp, dx); *value = dx[0]; return OK;
+        case vr_der_x2: derivatives(comp, dx); *value = dx[1]; return OK;
         case vr_hysteresis: *value = d->h; return OK;
         default: break;
     }
@@ -400,8 +404,9 @@ Status setContinuousStates(ModelInstance *comp, const double x[], size_t nx) {
     return OK;
 }
 
-/* The held input after saturation and hysteresis; updates h when v has changed. */
-static double plantInput(ModelData *d, double *h_out) {
+/* The held input after saturation, and in *h_out the Bouc-Wen state carried to it (d is not
+ * changed). */
+static double plantInput(const ModelData *d, double *h_out) {
     double v_sat = saturate(d, d->v);
     double h = d->h;
     if (hysteresisOn(d) && v_sat != d->v_applied) h = boucWenJump(d, h, d->v_applied, v_sat);
@@ -409,19 +414,26 @@ static double plantInput(ModelData *d, double *h_out) {
     return v_sat;
 }
 
-void getDerivatives(ModelInstance *comp, double dx[], size_t nx) {
-    (void)nx;
-    ModelData *d = &comp->s.data;
+/* The derivatives at the instance's state and input, with h carried to v (nothing changed:
+ * what a get of der(y_true) or der(x2) returns). */
+static void derivatives(const ModelInstance *comp, double dx[]) {
+    const ModelData *d = &comp->s.data;
     double h;
-    double v_sat = plantInput(d, &h);
-    /* ME: h follows v when the derivatives are first evaluated after v changed */
-    d->h = h;
-    d->v_applied = v_sat;
-    double u = v_sat - h;
+    double u = plantInput(d, &h) - h;
     if (d->gain_drift != 0.0) u *= 1.0 + d->gain_drift * comp->s.time;
     const double *p = d->plants[d->plant_index - 1];
     dx[0] = -p[2] * d->x1 + d->x2 + p[0] * u;
     dx[1] = -p[3] * d->x1 + p[1] * u;
+}
+
+void getDerivatives(ModelInstance *comp, double dx[], size_t nx) {
+    (void)nx;
+    ModelData *d = &comp->s.data;
+    derivatives(comp, dx);
+    /* ME: h follows v when the derivatives are first evaluated after v changed */
+    double h;
+    d->v_applied = plantInput(d, &h);
+    d->h = h;
 }
 
 void getNominals(ModelInstance *comp, double nominals[], size_t nx) {
@@ -457,6 +469,18 @@ void eventUpdate(ModelInstance *comp) {
     }
 }
 
+const char *discreteStateProblem(const ModelInstance *comp) {
+    const ModelData *d = &comp->s.data;
+    if (comp->s.state & (StartAndEnd | Instantiated | InitializationMode))
+        return NULL; /* initializeModel sets the discrete state anew on leaving these */
+    if (d->plant_index < 1 || d->plant_index > d->n_plants || d->state_index < 1
+        || d->state_index > d->n_plants)
+        return "a plant index out of range";
+    if (!isfinite(d->x1) || !isfinite(d->x2) || !isfinite(d->h) || !isfinite(d->v_applied))
+        return "a state that is not finite";
+    return NULL;
+}
+
 void completedIntegratorStep(ModelInstance *comp) {
     comp->s.data.noise_counter++; /* ME: the noise sample advances per integrator step */
 }
@@ -484,6 +508,13 @@ Status doStep(ModelInstance *comp, double dt) {
     if (d->switch_period > 0.0 && dt > MAX_REDRAWS_PER_STEP * d->switch_period) {
         logError(comp, "communication step size %g refused: it spans more than %g plant redraw "
                  "periods of %g s; use shorter steps", dt, MAX_REDRAWS_PER_STEP, d->switch_period);
+        return Error;
+    }
+    if (d->switch_period > 0.0 && !(fabs(t0) / d->switch_period < MAX_REDRAW_INTERVAL
+                                    && fabs(t_end) / d->switch_period < MAX_REDRAW_INTERVAL)) {
+        logError(comp, "step from t = %g s refused: the time is beyond 2^52 plant redraw periods "
+                 "of %g s from 0, where the redraw schedule cannot be resolved", t0,
+                 d->switch_period);
         return Error;
     }
     double x1 = d->x1, x2 = d->x2;
