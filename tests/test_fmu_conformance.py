@@ -277,3 +277,27 @@ def test_reading_a_derivative_changes_nothing(fmus, tmp_path, name):
             t += 1e-3
         runs.append(i.real("y_true", "hysteresis"))
     assert runs[0] == runs[1] and runs[0][1] != 0.0
+
+
+def test_the_fmi3_controller_answers_its_declared_time(fmus, tmp_path):
+    """Its model description declares `time` (value reference 0), as the plant's does; a get
+    of it was refused as an unknown value reference."""
+    c = _Instance(fmus["compensated3"], tmp_path)
+    assert c.exit_status() == 0
+    c.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)
+    assert c.slave.getFloat64([0]) == [1e-3]
+
+
+@pytest.mark.parametrize("name", ["controller2", "compensated3"])
+def test_the_co_simulation_controller_refuses_to_be_model_exchange(fmus, tmp_path, name):
+    """Its model description declares co-simulation alone; instantiated as model exchange it
+    returned an instance whose calls did nothing."""
+    from fmpy.fmi2 import FMU2Model
+    from fmpy.fmi3 import FMU3Model
+
+    md = read_model_description(str(fmus[name]))
+    cls = FMU3Model if md.fmiVersion.startswith("3") else FMU2Model
+    model = cls(guid=md.guid, unzipDirectory=extract(str(fmus[name]), str(tmp_path)),
+                modelIdentifier=md.coSimulation.modelIdentifier, instanceName="me")
+    with pytest.raises(Exception, match="instantiate|NULL|failed"):
+        model.instantiate()

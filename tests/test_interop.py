@@ -599,9 +599,10 @@ def test_a_noisy_compensated_ssp_in_libcosim_is_the_compensated_master(ssp_dir):
     assert np.max(np.abs(record.y_um[1:] - master["y_um"][1:])) <= 1e-10
 
 
-def test_the_compensating_controller_fmu_declares_its_initial_outputs_input_dependent():
-    """Its v after initialization is sample 0's, from y (and r when r is an input): no
-    `dependencies=""` on its initial unknowns then (FMI's default, every known)."""
+def test_the_controller_fmu_declares_its_initial_unknowns_dependent_on_the_knowns():
+    """The initial unknowns follow the parameters set in Initialization Mode (G0.a1 moves p1
+    and the model) and, with the delay compensation, the inputs (v is sample 0's, from y):
+    no `dependencies=""` on them (which said: on nothing), FMI's default, every known."""
     import dataclasses
 
     from cosim.interop.controller_fmu import controller_model, default_design
@@ -611,7 +612,7 @@ def test_the_compensating_controller_fmu_declares_its_initial_outputs_input_depe
         design = dataclasses.replace(default_design(), delay_compensation=compensated)
         text = render_model_description(controller_model(design), "token", 2)
         initial = text.split("<InitialUnknowns>")[1].split("</InitialUnknowns>")[0]
-        assert ('dependencies=""' in initial) is not compensated
+        assert "<Unknown index=" in initial and "dependencies" not in initial
 
 
 def test_fmpy_simulate_ssp_on_the_archive_alone_runs_the_scenarios_plant(ssp_dir):

@@ -708,9 +708,10 @@ def controller_model(design: ControllerDesign) -> FmuModel:
         description={"DESCRIPTION": xml_escape(_description(design)),
                      "STOP_TIME": repr(float(design.stop_time_s)),
                      "STEP_SIZE": repr(float(design.sample_time_s))},
-        # with the delay compensation the outputs after initialization are sample 0's, computed
-        # from the inputs then (no dependencies given: on every known, FMI's default)
-        hash_data=hash_data, initial_dependencies=None if design.delay_compensation else "")
+        # no dependencies given: on every known, FMI's default (the initial unknowns follow
+        # the parameters set in Initialization Mode, G0's coefficients, the bank, and with the
+        # delay compensation the inputs too: sample 0's v)
+        hash_data=hash_data)
 
 
 def _config_values(design: ControllerDesign) -> dict[str, object]:

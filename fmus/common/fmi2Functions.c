@@ -142,6 +142,15 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
                               fmuGUID ? fmuGUID : "(null)", INSTANTIATION_TOKEN);
         return NULL;
     }
+#ifdef CO_SIMULATION_ONLY
+    if (fmuType != fmi2CoSimulation) {
+        if (functions && functions->logger)
+            functions->logger(functions->componentEnvironment, instanceName, fmi2Error,
+                              "logStatusError", "fmi2Instantiate: this FMU implements "
+                              "co-simulation only (fmuType %d)", (int)fmuType);
+        return NULL;
+    }
+#endif
     Fmi2Instance *w = (Fmi2Instance *)calloc(1, sizeof(Fmi2Instance));
     if (!w) return NULL;
     char *name = (char *)malloc(strlen(instanceName) + 1);

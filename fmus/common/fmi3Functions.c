@@ -181,8 +181,18 @@ fmi3Instance fmi3InstantiateModelExchange(fmi3String instanceName, fmi3String in
                                           fmi3LogMessageCallback logMessage) {
     (void)resourcePath;
     (void)visible;
+#ifdef CO_SIMULATION_ONLY
+    (void)instantiationToken;
+    (void)loggingOn;
+    if (logMessage)
+        logMessage(instanceEnvironment, fmi3Error, "logStatusError",
+                   "fmi3InstantiateModelExchange: this FMU implements co-simulation only");
+    (void)instanceName;
+    return NULL;
+#else
     return instantiate("fmi3InstantiateModelExchange", ModelExchange, instanceName,
                        instantiationToken, loggingOn, instanceEnvironment, logMessage);
+#endif
 }
 
 fmi3Instance fmi3InstantiateCoSimulation(

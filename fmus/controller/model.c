@@ -1345,6 +1345,7 @@ static double *float64Variable(ModelData *d, ValueReference vr) {
 Status getFloat64(ModelInstance *comp, ValueReference vr, double *value) {
     ModelData *d = &comp->s.data;
     switch (vr) {
+        case vr_time: *value = comp->s.time; return OK;
         case vr_v: *value = d->v; return OK;
         case vr_r_used: *value = d->r_used; return OK;
         case vr_r_filtered: *value = d->r_filtered; return OK;
