@@ -301,3 +301,15 @@ def test_the_co_simulation_controller_refuses_to_be_model_exchange(fmus, tmp_pat
                 modelIdentifier=md.coSimulation.modelIdentifier, instanceName="me")
     with pytest.raises(Exception, match="instantiate|NULL|failed"):
         model.instantiate()
+
+
+@pytest.mark.parametrize("name", ["controller2", "compensated3"])
+def test_the_controllers_reference_starts_at_the_experiments_start_time(fmus, name):
+    """A step at 0.5 s, the experiment started at 0.5 s: the reference was computed at k T from
+    0 whatever the start time, so it rose at 1.0 s (and a loop started at t0 != 0 fell out of
+    step with the plant's redraws and drift, which use absolute time)."""
+    rows = simulate_fmu(str(fmus[name]), start_time=0.5, stop_time=0.6, output_interval=1e-3,
+                        start_values={"ref_kind": 2, "step_time": 0.55, "step_final": 10.0},
+                        output=["r_used"])
+    risen = rows["time"][np.asarray(rows["r_used"]) == 10.0]
+    assert risen.size and 0.549 < risen[0] < 0.553

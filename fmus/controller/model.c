@@ -113,7 +113,7 @@ static double pyMod(double x, double period) {
 
 static double referenceAt(const ModelData *d, int64_t sample) {
     const double *p = d->ref;
-    double t = (double)sample * d->sample_time;
+    double t = d->start_time + (double)sample * d->sample_time;
     switch (d->ref_kind) {
         case REF_SQUARE: {
             double phase = pyMod(t - p[REF_SQUARE_FIRST_RISE] + 1e-9, p[REF_SQUARE_PERIOD]);
@@ -1286,6 +1286,7 @@ Status initializeModel(ModelInstance *comp) {
     for (int l = 0; l < d->slots; l++) d->slot_length[l] = base + (l < extra ? 1 : 0);
     d->sequences = 1;
     for (int l = 0; l < d->slots; l++) d->sequences *= N_CONTROLLERS;
+    d->start_time = comp->s.time; /* the experiment's start time */
     d->sample = 0;
     d->ctl.integral = d->ctl.bank_v_prev = d->ctl.bank_e_prev = 0.0;
     d->ctl.y_prev = d->ctl.v_prev = d->ctl.y_prev2 = d->ctl.v_prev2 = 0.0;
@@ -1518,7 +1519,12 @@ Status doStep(ModelInstance *comp, double dt) {
     ModelData *d = &comp->s.data;
     double ratio = dt / d->sample_time;
     double n_samples = floor(ratio + 0.5);
-    if (!(isfinite(ratio) && n_samples >= 1.0 && n_samples <= 1e9 &&
+    if (isfinite(ratio) && n_samples > 1e9) {
+        logError(comp, "communication step size %.17g refused: it spans more than 1e9 samples "
+                 "of T = %g s; use shorter steps", dt, d->sample_time);
+        return Error;
+    }
+    if (!(isfinite(ratio) && n_samples >= 1.0 &&
           fabs(dt - n_samples * d->sample_time) <= STEP_TOL * n_samples * d->sample_time)) {
         logError(comp, "communication step size %.17g refused: expected an integer multiple of "
                  "the sample time T = %g s", dt, d->sample_time);
