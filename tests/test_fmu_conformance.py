@@ -173,6 +173,16 @@ def test_debug_logging_of_named_categories_logs_only_those(fmus, tmp_path, name)
     for k in range(5, 10):
         slave.doStep(k * 0.01, 0.01)
     assert "redraw" in " ".join(str(m) for m in messages)
+    # a name that is no category is refused, the settings kept (it turned every message off,
+    # the errors too)
+    with pytest.raises(Exception, match="status 3"):
+        slave.setDebugLogging(True, ["logEvents", "bogusCategory"])
+    assert 'category "bogusCategory" refused: expected logEvents or logStatusError' in str(
+        messages[-1])
+    count = len(messages)
+    for k in range(10, 15):
+        slave.doStep(k * 0.01, 0.01)
+    assert any("redraw" in str(m) for m in messages[count:])
 
 
 def _stepping(instance) -> None:

@@ -124,8 +124,15 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
     CHECK("fmi2SetDebugLogging", MASK_fmi2SetDebugLogging);
+    unsigned mask;
+    const char *unknown = logCategoryMask(nCategories, categories, &mask);
+    if (unknown) {
+        logError(comp, "fmi2SetDebugLogging: category \"%s\" refused: expected logEvents or "
+                 "logStatusError; the settings are kept", unknown);
+        return fmi2Error;
+    }
     comp->loggingOn = loggingOn;
-    comp->logCategories = logCategoryMask(nCategories, categories);
+    comp->logCategories = mask;
     return fmi2OK;
 }
 
@@ -605,8 +612,7 @@ fmi2Status fmi2GetStatus(fmi2Component c, const fmi2StatusKind s, fmi2Status *va
     (void)s;
     (void)value;
     CHECK("fmi2GetStatus", MASK_fmi2GetStatus);
-    logError(comp, "fmi2GetStatus: no asynchronous steps");
-    return fmi2Discard;
+    return fmi2Discard; /* no asynchronous steps: nothing to report, as the other status gets */
 }
 
 fmi2Status fmi2GetRealStatus(fmi2Component c, const fmi2StatusKind s, fmi2Real *value) {

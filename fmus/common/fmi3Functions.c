@@ -131,8 +131,15 @@ const char *fmi3GetVersion(void) { return fmi3Version; }
 fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, size_t nCategories,
                                const fmi3String categories[]) {
     CHECK("fmi3SetDebugLogging", MASK_fmi3SetDebugLogging);
+    unsigned mask;
+    const char *unknown = logCategoryMask(nCategories, categories, &mask);
+    if (unknown) {
+        logError(comp, "fmi3SetDebugLogging: category \"%s\" refused: expected logEvents or "
+                 "logStatusError; the settings are kept", unknown);
+        return fmi3Error;
+    }
     comp->loggingOn = loggingOn;
-    comp->logCategories = logCategoryMask(nCategories, categories);
+    comp->logCategories = mask;
     return fmi3OK;
 }
 
