@@ -288,8 +288,8 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
             records[task["case_hash"]] = outcome
             n_executed += 1
             n_failed += outcome["status"] != STATUS_OK
-            bar.update(1)
             bar.set_postfix(done=n_executed, failed=n_failed, refresh=False)
+            bar.update(1)  # draws the bar with the counts of this case
     except KeyboardInterrupt:
         interrupted = True
     finally:
