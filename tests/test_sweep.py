@@ -476,3 +476,23 @@ def test_a_users_file_of_a_table_name_is_refused_before_any_case_runs(tmp_path, 
     assert f"{mine}: exists and is not listed in its folder's {MANIFEST_NAME}" in err
     assert sorted(p.name for p in out.iterdir()) == ["summary.json"]  # no case ran
     assert (out / "summary.json").read_text() == "my summary"
+
+
+def test_a_sigterm_while_a_local_dask_cluster_starts_is_taken_once_it_is_up():
+    """During the start SIGINT is ignored (the cluster's processes inherit that) and a SIGTERM
+    is recorded, not raised inside Dask's start (which left a half-made cluster whose exit hook
+    printed tracebacks); the caller takes it once the cluster is up, and closes it."""
+    import os
+    import signal
+
+    from cosim.sweep.executors import _sigint_ignored_by_children
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    with _sigint_ignored_by_children() as start:
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), signal.SIGINT)  # ignored
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    with pytest.raises(KeyboardInterrupt):
+        start.raise_if_requested()
+    start.raise_if_requested()  # taken once

@@ -109,15 +109,22 @@ def _sigint_ignored_by_children():
     """SIGINT ignored while a local Dask cluster starts its processes, which inherit it: a
     Ctrl-C at the terminal reaches the whole process group, and Dask's nannies and workers
     printed tracebacks of their own while this process cancelled the sweep and stopped them
-    (the local executor's workers ignore SIGINT the same way).  A no-op off the main thread."""
+    (the local executor's workers ignore SIGINT the same way).  Yields what records a SIGTERM
+    meanwhile (:meth:`_DeferredInterrupt.raise_if_requested` takes it).  A no-op off the main
+    thread."""
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield _DeferredInterrupt()
         return
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # a SIGTERM meanwhile is recorded and taken once the cluster is up (raised in its start,
+    # it left a half-made cluster whose exit hook printed tracebacks)
+    terminated = _DeferredInterrupt()
+    previous_term = signal.signal(signal.SIGTERM, terminated._record)
     try:
-        yield
+        yield terminated
     finally:
         signal.signal(signal.SIGINT, previous)
+        signal.signal(signal.SIGTERM, previous_term)
 
 
 _PR_SET_PDEATHSIG = 1
@@ -325,7 +332,7 @@ class DaskExecutor:
         if local_workers is not None:
             if local_workers < 1:
                 raise UserError(f"--dask local:{local_workers}: expected at least 1 worker")
-            with _sigint_ignored_by_children():
+            with _sigint_ignored_by_children() as start:
                 self._cluster = LocalCluster(
                     n_workers=int(local_workers),
                     threads_per_worker=1,
@@ -336,6 +343,7 @@ class DaskExecutor:
                     silence_logs=logging.ERROR,
                 )
             try:
+                start.raise_if_requested()  # a SIGTERM during the start, taken now
                 self._client = Client(self._cluster)
             except BaseException:
                 self._cluster.close()
