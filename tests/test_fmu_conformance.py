@@ -323,3 +323,22 @@ def test_the_controllers_reference_starts_at_the_experiments_start_time(fmus, na
                         output=["r_used"])
     risen = rows["time"][np.asarray(rows["r_used"]) == 10.0]
     assert risen.size and 0.549 < risen[0] < 0.553
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3", "controller2", "compensated3"])
+def test_the_outputs_declare_no_direct_feedthrough(fmus, name):
+    """No output depends on an input at a communication point (the plant's on its state x1,
+    the controller's are computed in its step); undeclared, they read as depending on every
+    known, which made the closed loop v -> y -> v look like an algebraic loop to masters that
+    read dependencies."""
+    md = read_model_description(str(fmus[name]))
+    by_name = {v.name: v for v in md.modelVariables}
+    inputs = {v.name for v in md.modelVariables if v.causality == "input"}
+    assert md.outputs
+    for unknown in md.outputs:
+        assert unknown.dependencies is not None, unknown.variable.name
+        names = {d.name for d in unknown.dependencies}
+        assert not names & inputs, unknown.variable.name
+    if name.startswith("plant"):
+        y = next(u for u in md.outputs if u.variable.name == "y")
+        assert [d.name for d in y.dependencies] == ["y_true"] and by_name["y_true"]

@@ -92,6 +92,10 @@ class Variable:
     unit: str | None = None
     description: str = ""
     derivative_of: str | None = None
+    #: an output's dependencies, by name (inputs and continuous states it depends on at a
+    #: communication point; ``()``: none, no direct feedthrough); None: not declared, i.e. on
+    #: every known (FMI's default)
+    depends_on: tuple[str, ...] | None = None
 
 
 UNITS = {
@@ -169,8 +173,9 @@ def _structure2(variables: Sequence[Variable], dependencies: str | None) -> dict
     extra = "" if dependencies is None else f' dependencies="{dependencies}"'
     initial = sorted(index_of[v.name] for v in variables if _is_initial_unknown(v))
     return {
-        "OUTPUTS": "\n".join(f'      <Unknown index="{index_of[v.name]}"/>'
-                             for v in variables if v.causality == "output"),
+        "OUTPUTS": "\n".join(
+            f'      <Unknown index="{index_of[v.name]}"{_output_dependencies(v, index_of)}/>'
+            for v in variables if v.causality == "output"),
         "DERIVATIVES": "\n".join(f'      <Unknown index="{index_of[v.name]}"/>'
                                  for v in variables if v.derivative_of),
         "INITIAL_UNKNOWNS": "\n".join(f'      <Unknown index="{i}"{extra}/>' for i in initial),
@@ -197,9 +202,19 @@ def _variables_xml3(variables: Sequence[Variable]) -> str:
     return "\n".join(out)
 
 
+def _output_dependencies(var: Variable, key_of: dict) -> str:
+    """The ``dependencies`` attribute of an output (FMI 2: indices, FMI 3: value references of
+    the knowns), or nothing when it declares none."""
+    if var.depends_on is None:
+        return ""
+    return f' dependencies="{" ".join(str(key_of[name]) for name in var.depends_on)}"'
+
+
 def _structure3(variables: Sequence[Variable], dependencies: str | None) -> dict[str, str]:
     extra = "" if dependencies is None else f' dependencies="{dependencies}"'
-    rows = ([f'    <Output valueReference="{v.vr}"/>' for v in variables if v.causality == "output"]
+    vr_of = {v.name: v.vr for v in variables}
+    rows = ([f'    <Output valueReference="{v.vr}"{_output_dependencies(v, vr_of)}/>'
+             for v in variables if v.causality == "output"]
             + [f'    <ContinuousStateDerivative valueReference="{v.vr}"/>'
                for v in variables if v.derivative_of]
             + [f'    <InitialUnknown valueReference="{v.vr}"{extra}/>'
@@ -515,12 +530,14 @@ FMU_NAME = f"{MODEL_IDENTIFIER}.fmu"
 VARIABLES: tuple[Variable, ...] = (
     Variable("v", 1, "input", "continuous", start="0", unit="V",
              description="amplifier input voltage (held over a step)"),
+    # the outputs depend on the state x1 (y_true), not on v: no direct feedthrough
     Variable("y", 2, "output", "continuous", initial="calculated", unit="um",
-             description="measured displacement (y_true plus sensor noise)"),
+             description="measured displacement (y_true plus sensor noise)",
+             depends_on=("y_true",)),
     Variable("y_true", 3, "output", "continuous", initial="exact", start="0", unit="um",
-             description="true displacement, state x1"),
+             description="true displacement, state x1", depends_on=("y_true",)),
     Variable("plant_index", 4, "output", "discrete", type="Integer", initial="calculated",
-             description="1-based index of the active plant"),
+             description="1-based index of the active plant", depends_on=()),
     Variable("x2", 5, "local", "continuous", initial="exact", start="0", unit="um/s",
              description="second state of the observer canonical form"),
     Variable("der(y_true)", 6, "local", "continuous", initial="calculated", unit="um/s",

@@ -612,7 +612,9 @@ def controller_variables(design: ControllerDesign) -> list[Variable]:
                             start=start or None,
                             initial=None if causality == "input" else
                             ("exact" if start else "calculated"),
-                            unit=unit, description=description))
+                            unit=unit, description=description,
+                            # computed in doStep only: no input feeds through at a point
+                            depends_on=() if causality == "output" else None))
     gains = [(f"{kind}_{c}", base + i, unit, f"{label} gain of PI {c}", values[i])
              for kind, base, unit, label, values in (
                  ("kp", 10, "V/um", "proportional", design.kp),
