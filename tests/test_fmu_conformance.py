@@ -342,3 +342,25 @@ def test_the_outputs_declare_no_direct_feedthrough(fmus, name):
     if name.startswith("plant"):
         y = next(u for u in md.outputs if u.variable.name == "y")
         assert [d.name for d in y.dependencies] == ["y_true"] and by_name["y_true"]
+
+
+@pytest.mark.parametrize("name", ["plant3", "compensated3"])
+def test_a_state_taken_while_parameters_are_being_set_restores(fmus, tmp_path, name):
+    """Before initialization the parameters may pass through an invalid combination (FMI lets
+    them be set in any order): a state taken then (n_plants 2 below the default active index,
+    a horizon of 2 below the default 3 slots) is a legitimate one and restores; the check of
+    the parameters comes at the exit from Initialization Mode."""
+    i = _Instance(fmus[name], tmp_path)
+    if name.startswith("plant"):
+        i.set_integer({"n_plants": 2})
+    else:
+        i.set_integer({"horizon_samples": 2})
+    s = i.slave
+    state = s.getFMUState()
+    s.setFMUState(state)
+    s.setFMUState(s.deserializeFMUState(s.serializeFMUState(state)))
+    if name.startswith("plant"):
+        i.set_integer({"active_index": 1})
+    else:
+        i.set_integer({"slots": 2})
+    assert i.exit_status() == 0

@@ -108,12 +108,34 @@ def test_a_base_with_its_own_plant_fmu_in_a_sweep_of_the_default_plant_kind_says
     path = write_sweep(tmp_path, "")
     (tmp_path / "base.toml").write_text(base, encoding="utf-8")
     spec = sweep.load_sweep(path)
-    with pytest.raises(UserError, match=r"plant = 'lti' \(the sweep's plant kind, default 'lti'\)"
-                       r" .* names plant.fmu_path = 'stage.fmu' \(expected plant = \"fmu\" in"):
+    with pytest.raises(UserError, match=r"plant = 'lti' \(the sweep's plant kind: its file's "
+                       r"`plant`, default 'lti', or --plant\) .* names plant.fmu_path = "
+                       r"'stage.fmu' \(expected plant = \"fmu\", in the sweep file or by "):
         sweep.resolve_cases(spec)
     path.write_text('base = "base.toml"\nplant = "fmu"\n', encoding="utf-8")
     (case,) = sweep.resolve_cases(sweep.load_sweep(path))
     assert case.scenario_doc["plant"]["fmu_path"] == "stage.fmu"
+
+
+def test_a_combination_refused_by_one_table_and_mended_by_a_later_one_is_a_valid_case(tmp_path):
+    """[set] sample_time_s = 5e-4 on an estimating base (its estimator is built for 1 ms) with
+    configurations that turn the estimation off: valid cases, though [set] alone is refused
+    (applied table by table, the sweep was refused at [set]); a configuration that leaves the
+    estimation on is refused, naming [set]."""
+    from cosim.paths import SCENARIOS_DIR
+
+    base = (SCENARIOS_DIR / "square_me_cs.toml").read_text()
+    body = ('[set]\n"sample_time_s" = 5e-4\n'
+            '[configurations."off"]\n"estimation.enabled" = false\n'
+            '[configurations."off, seeded"]\n"estimation.enabled" = false\n"seed" = 3\n')
+    cases = sweep.resolve_cases(sweep.load_sweep(write_sweep(tmp_path, body, base=base)))
+    assert [c.configuration for c in cases] == ["off", "off, seeded"]
+    assert all(c.scenario_doc["sample_time_s"] == 5e-4 and
+               c.scenario_doc["estimation"]["enabled"] is False for c in cases)
+    refused = body + '[configurations."on"]\n"seed" = 4\n'
+    with pytest.raises(UserError, match=r"\[set\]: .*sample_time_s = 0.0005 s, but "
+                                        r"estimation.estimator = 'kalman' was built for"):
+        sweep.resolve_cases(sweep.load_sweep(write_sweep(tmp_path, refused, base=base)))
 
 
 def test_missing_base_scenario_is_named(tmp_path):

@@ -191,6 +191,38 @@ def _apply(scenario, overrides: dict, where: str):
         raise UserError(f"{where}: {exc}") from None
 
 
+@dataclass(frozen=True)
+class _Stage:
+    """A scenario being built table by table ([set], a configuration, a grid point, the draws):
+    the last valid scenario, the overrides whose combination with it was refused so far (a
+    later table may make it valid: [set] sample_time_s = 5e-4 on an estimating base, and
+    configurations that turn the estimation off), and that first refusal, named by its table."""
+
+    scenario: object
+    pending: dict
+    error: UserError | None = None
+
+
+def _stage(stage: _Stage, overrides: dict, where: str) -> _Stage:
+    from cosim.loop.scenario import with_overrides
+
+    if not overrides:
+        return stage
+    pending = {**stage.pending, **overrides}
+    try:
+        return _Stage(with_overrides(stage.scenario, pending), {})
+    except UserError as exc:
+        return _Stage(stage.scenario, pending, stage.error or UserError(f"{where}: {exc}"))
+
+
+def _finished(stage: _Stage):
+    """The case's scenario, or its first refusal when the tables together still do not make
+    a valid one."""
+    if stage.pending:
+        raise stage.error
+    return stage.scenario
+
+
 def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
                   progress: bool = False) -> list[Case]:
     """Apply each plan to its base scenario and key it by the hash of the result (``progress``:
@@ -213,14 +245,15 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
         scenario = load_scenario(base_path)
         if spec.plant_kind != "fmu" and scenario.plant.fmu_path is not None:
             raise UserError(
-                f"{where}: plant = {spec.plant_kind!r} (the sweep's plant kind, default 'lti') "
-                f"would run the base scenario {base_path} on the in-process plant, but it names "
-                f"plant.fmu_path = {scenario.plant.fmu_path!r} (expected plant = \"fmu\" in the "
-                "sweep file)")
+                f"{where}: plant = {spec.plant_kind!r} (the sweep's plant kind: its file's "
+                "`plant`, default 'lti', or --plant) would run the base scenario "
+                f"{base_path} on the in-process plant, but it names plant.fmu_path = "
+                f"{scenario.plant.fmu_path!r} (expected plant = \"fmu\", in the sweep file or "
+                "by --plant fmu)")
         scenario = _apply(scenario, {PLANT_KIND_KEY: spec.plant_kind}, f"{where}: 'plant'")
-        scenario = _apply(scenario, spec.fixed, f"{where}: [set]")
+        fixed = _stage(_Stage(scenario, {}), spec.fixed, f"{where}: [set]")
         by_configuration = {
-            name: _apply(scenario, overrides, f"{where}: [configurations] '{name}'")
+            name: _stage(fixed, overrides, f"{where}: [configurations] '{name}'")
             for name, overrides in (spec.configurations or {"base": {}}).items()
         }
         prepared.append((base_path.stem, by_configuration))
@@ -229,14 +262,15 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
     for plan in tqdm(plans, desc="planning", unit="case", file=sys.stderr, disable=not progress,
                      leave=False, mininterval=0.5, delay=1.0):  # shown once it takes a second
         scenario_name, by_configuration = prepared[plan.base_index]
-        scenario = by_configuration[plan.configuration]
-        scenario = _apply(scenario, plan.grid_values, f"{where}: [grid] case {plan.index}")
+        stage = _stage(by_configuration[plan.configuration], plan.grid_values,
+                       f"{where}: [grid] case {plan.index}")
         values = dict(plan.draw_values)
         for draw in spec.random:
             if draw.relative:
-                base_doc = scenario_to_dict(scenario)
+                base_doc = scenario_to_dict(stage.scenario)
                 try:
-                    base_value = get_dotted(base_doc, draw.key)
+                    base_value = (stage.pending[draw.key] if draw.key in stage.pending
+                                  else get_dotted(base_doc, draw.key))
                 except KeyError:
                     raise UserError(f"{where}: [random] '{draw.key}': the base scenario has no "
                                     "such value to vary relatively") from None
@@ -244,7 +278,7 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
                     raise UserError(f"{where}: [random] '{draw.key}': relative draws need a "
                                     f"number in the base scenario, found {base_value!r}")
                 values[draw.key] = float(base_value) * values[draw.key]
-        scenario = _apply(scenario, values, f"{where}: [random] case {plan.index}")
+        scenario = _finished(_stage(stage, values, f"{where}: [random] case {plan.index}"))
         doc = scenario_to_dict(scenario)
         parameters = {**plan.grid_values, **values}
         base_dir = None if scenario.base_dir is None else str(scenario.base_dir)

@@ -153,17 +153,28 @@ static inline ModelInstance *initialView(const ModelInstance *comp) {
  * this instance's: a single known mode, a finite time, parameters that validate and a discrete
  * state whose indices stay within their arrays (a corrupted state indexed out of bounds).
  * NULL when usable, else the reason. */
+static inline bool boolByte(const bool *b) { /* its byte read as a byte: defined for any */
+    return *(const unsigned char *)b <= 1;
+}
+
 static inline const char *stateProblem(const ModelInstance *comp, const SimState *s) {
-    unsigned mode = (unsigned)s->state;
+    unsigned mode;
+    memcpy(&mode, &s->state, sizeof mode);
     if (mode == 0 || (mode & (mode - 1)) != 0 || mode > FatalState) return "an unknown mode";
     if (!(s->time == s->time) || s->time - s->time != 0.0) return "a time that is not finite";
+    if (!boolByte(&s->newDiscreteStatesNeeded) || !boolByte(&s->terminateSimulation)
+        || !boolByte(&s->valuesChanged) || !boolByte(&s->nextEventTimeDefined))
+        return "a flag that is neither true nor false";
     ModelInstance *view = (ModelInstance *)malloc(sizeof *view);
     if (!view) return "no memory to check it";
     *view = *comp;
     view->s = *s;
     view->log = NULL;
-    const char *problem = validateParameters(view) != OK ? "parameters out of range"
-                                                         : discreteStateProblem(view);
+    /* before initialization the parameters may be set in any order, an invalid combination
+     * on the way included: they are checked when the instance leaves Initialization Mode */
+    bool initialized = !(mode & (StartAndEnd | Instantiated | InitializationMode));
+    const char *problem = initialized && validateParameters(view) != OK
+                              ? "parameters out of range" : discreteStateProblem(view);
     free(view);
     return problem;
 }

@@ -1498,9 +1498,12 @@ const char *discreteStateProblem(const ModelInstance *comp) {
         return "a controller index out of range";
     if (d->sample < 0 || d->rows < 0 || d->gd_rows < 0) return "a negative counter";
     if (d->kf_count < 0 || d->kf_count >= d->kf_block_rows) return "a Kalman block row out of range";
-    int32_t sequences = 1, horizon = 0;
+    if (!boolByte(&d->estimation) || !boolByte(&d->delay_compensation))
+        return "a flag that is neither true nor false";
+    int64_t sequences = 1, horizon = 0;
     for (int l = 0; l < d->slots; l++) {
-        if (d->slot_length[l] < 1) return "a slot length out of range";
+        if (d->slot_length[l] < 1 || d->slot_length[l] > d->horizon)
+            return "a slot length out of range";
         horizon += d->slot_length[l];
         sequences *= N_CONTROLLERS;
     }
