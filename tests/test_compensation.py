@@ -312,15 +312,18 @@ def test_the_master_refuses_estimation_ahead_it_cannot_run():
                    model=DESIGN.nominal, estimator=rows)
 
 
+class Plant:
+    """A plant the oracle reads: the nominal model, its reads counted."""
+
+    reads = 0
+
+    def true_model(self):
+        Plant.reads += 1
+        return DESIGN.nominal
+
+
 def test_the_oracle_ahead_reads_the_plant_for_the_next_hand_on():
     from cosim.estimators.oracle import OracleEstimator
-
-    class Plant:
-        reads = 0
-
-        def true_model(self):
-            Plant.reads += 1
-            return DESIGN.nominal
 
     for lag, read_at in ((1, [0, 5, 10]), (0, [4, 9])):
         oracle, seen = OracleEstimator(Plant(), 5, v_lag_samples=lag), []
@@ -334,13 +337,6 @@ def test_the_oracle_ahead_reads_the_plant_for_the_next_hand_on():
 
 def test_the_oracle_reads_every_ten_samples_by_default_and_refuses_what_it_cannot_use():
     from cosim.estimators.oracle import OracleEstimator
-
-    class Plant:
-        reads = 0
-
-        def true_model(self):
-            Plant.reads += 1
-            return DESIGN.nominal
 
     oracle, seen = OracleEstimator(Plant()), []
     for k in range(25):

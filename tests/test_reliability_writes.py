@@ -359,12 +359,11 @@ def test_previous_results_the_machine_will_not_remove_are_named_not_hidden(tmp_p
     assert any(".old-" in name for name in _hidden(tmp_path))  # named above, not hidden
 
 
-def test_a_sweeps_tables_and_plots_are_written_whole_through_an_interrupt(tmp_path,
-                                                                          monkeypatch):
-    """A Ctrl-C while the first table is written: every table and plot of the set is still
-    written, then the interrupt is raised (before, the rest stayed those of an earlier sweep)."""
+def _a_finished_sweep(tmp_path):
+    """A two-case sweep run to its end: its folder, spec, cases and stored records."""
     from cosim.paths import SCENARIOS_DIR
-    from cosim.sweep import load_sweep, resolve_cases, summary
+    from cosim.sweep import load_sweep, resolve_cases
+    from cosim.sweep.run import CaseStore
 
     sweep_file = tmp_path / "s.toml"
     sweep_file.write_text(f'name = "s"\nbase = ["{(SCENARIOS_DIR / "square_cs.toml").as_posix()}"]\n'
@@ -374,9 +373,16 @@ def test_a_sweeps_tables_and_plots_are_written_whole_through_an_interrupt(tmp_pa
     assert main(["sweep", str(sweep_file), "--out", str(out), "--no-progress"]) == 0
     spec = load_sweep(sweep_file)
     cases = resolve_cases(spec)
-    from cosim.sweep.run import CaseStore
+    return out, spec, cases, {c.case_hash: CaseStore(out).load(c.case_hash) for c in cases}
 
-    records = {c.case_hash: CaseStore(out).load(c.case_hash) for c in cases}
+
+def test_a_sweeps_tables_and_plots_are_written_whole_through_an_interrupt(tmp_path,
+                                                                          monkeypatch):
+    """A Ctrl-C while the first table is written: every table and plot of the set is still
+    written, then the interrupt is raised (before, the rest stayed those of an earlier sweep)."""
+    from cosim.sweep import summary
+
+    out, spec, cases, records = _a_finished_sweep(tmp_path)
     for name in ("cases.csv", "summary.json", "distributions.png", "vs_plant.b1_scale.png"):
         (out / name).unlink()
     from cosim import files
@@ -408,21 +414,11 @@ def test_a_sweeps_set_of_tables_that_cannot_be_written_whole_leaves_the_old_set(
 
     from cosim import files
     from cosim.errors import UserError
-    from cosim.paths import SCENARIOS_DIR
-    from cosim.sweep import load_sweep, resolve_cases, summary
-    from cosim.sweep.run import CaseStore
+    from cosim.sweep import summary
 
-    sweep_file = tmp_path / "s.toml"
-    sweep_file.write_text(f'name = "s"\nbase = ["{(SCENARIOS_DIR / "square_cs.toml").as_posix()}"]\n'
-                          '[set]\nduration_s = 0.05\n"plant.kind" = "lti"\n'
-                          '[grid]\n"plant.b1_scale" = [1.0, 1.1]\n')
-    out = tmp_path / "out"
-    assert main(["sweep", str(sweep_file), "--out", str(out), "--no-progress"]) == 0
+    out, spec, cases, records = _a_finished_sweep(tmp_path)
     names = ("cases.csv", "summary.json", "distributions.png", "vs_plant.b1_scale.png")
     before = {name: (out / name).read_bytes() for name in names}
-    spec = load_sweep(sweep_file)
-    cases = resolve_cases(spec)
-    records = {c.case_hash: CaseStore(out).load(c.case_hash) for c in cases}
     records[cases[0].case_hash] = {**records[cases[0].case_hash], "status": "diverged"}
     real_write = files._write_temporary
     calls = []
