@@ -3,7 +3,7 @@
 ``cosim train`` and ``cosim export onnx`` run phases of many seconds (data generation, tree
 conversion, parity checks) where a progress bar has nothing to count; :class:`PhaseLog` prints
 one line when a phase starts and its duration when it ends, so the command is never silent for
-long.  Loops with a count keep their tqdm bar.
+long.  Loops with a count show a tqdm bar (:func:`progress_bar`).
 """
 
 from __future__ import annotations
@@ -12,8 +12,25 @@ import sys
 import time
 
 __all__ = [
-    "PhaseLog",
+    "NON_TERMINAL_INTERVAL_S", "PhaseLog", "progress_bar",
 ]
+
+#: Seconds between two drawings of a bar on a stderr that is not a terminal (a CI log, a
+#: file): each drawing is a line there, not an update in place.
+NON_TERMINAL_INTERVAL_S = 5.0
+
+
+def progress_bar(iterable=None, **options):
+    """A tqdm bar on stderr (``options`` as tqdm's).  When stderr is not a terminal it is drawn
+    at most every :data:`NON_TERMINAL_INTERVAL_S` and in plain characters, so that a log gets a
+    line now and then, not ten frames a second of block characters."""
+    from tqdm import tqdm
+
+    stream = options.setdefault("file", sys.stderr)
+    if not getattr(stream, "isatty", lambda: False)():
+        options["mininterval"] = max(options.get("mininterval", 0.1), NON_TERMINAL_INTERVAL_S)
+        options["ascii"] = True
+    return tqdm(iterable, **options)
 
 
 class PhaseLog:

@@ -218,3 +218,28 @@ def test_a_ctrl_c_while_the_arguments_are_read_is_an_interrupt(monkeypatch, caps
     monkeypatch.setattr(cli, "build_parser", interrupted)
     assert main(["run", "square_cs"]) == 130
     assert capsys.readouterr().err == "cosim: interrupted\n"
+
+
+def test_a_progress_bar_on_a_log_is_a_line_now_and_then(capsys):
+    """On a stderr that is not a terminal (a CI log; here pytest's capture) a bar is drawn at
+    most every 5 s, in plain characters: it wrote ten carriage-return frames a second of block
+    characters into the log.  On a terminal it keeps tqdm's defaults."""
+    import io
+
+    from cosim.progress import NON_TERMINAL_INTERVAL_S, progress_bar
+
+    class Terminal(io.StringIO):
+        def isatty(self):
+            return True
+
+    logged = progress_bar(total=10)
+    assert logged.mininterval == NON_TERMINAL_INTERVAL_S == 5.0 and logged.ascii is True
+    logged.close()
+    capsys.readouterr()
+    terminal = progress_bar(total=10, file=Terminal())
+    assert terminal.mininterval == 0.1
+    terminal.close()
+    for _ in progress_bar(range(1000), desc="x"):
+        pass
+    err = capsys.readouterr().err
+    assert "█" not in err and err.count("\r") == 2  # its start and its end

@@ -146,7 +146,7 @@ def _wait_until_running(proc, stderr_path: Path, timeout_s: float = 90.0) -> Non
         if proc.poll() is not None:
             raise AssertionError(f"run ended early: {stderr_path.read_text()}")
         text = stderr_path.read_text(errors="replace")
-        if "step" in text and "/600000" in text:
+        if "step" in text and "/3000000" in text:
             return
         time.sleep(0.1)
     raise AssertionError("the run never reported progress")
@@ -155,7 +155,8 @@ def _wait_until_running(proc, stderr_path: Path, timeout_s: float = 90.0) -> Non
 @pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
 def test_interrupted_run_keeps_previous_results_and_leaves_no_partial_folder(tmp_path,
                                                                             signum):
-    path = switching_scenario(tmp_path, name="long", duration=600.0, plot="true")
+    # long enough for the bar to be drawn on a log (every 5 s)
+    path = switching_scenario(tmp_path, name="long", duration=3000.0, plot="true")
     out = tmp_path / "out"
     first = subprocess.run(COSIM + ["run", str(path), "--out", str(out), "--duration", "0.2"],
                            capture_output=True, text=True, timeout=120)

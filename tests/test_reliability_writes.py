@@ -306,7 +306,7 @@ def test_ctrl_c_at_the_terminal_stops_a_local_dask_sweep_with_one_message(tmp_pa
     sweep_file = tmp_path / "long.toml"
     sweep_file.write_text(
         f'name = "long"\nbase = ["{(SCENARIOS_DIR / "square_cs.toml").as_posix()}"]\n'
-        '[set]\nduration_s = 200.0\n"plant.kind" = "lti"\n"outputs.plot" = false\n'
+        '[set]\nduration_s = 600.0\n"plant.kind" = "lti"\n"outputs.plot" = false\n'
         '[grid]\n"plant.b1_scale" = [0.9, 0.95, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25]\n')
     stderr_path = tmp_path / "stderr.txt"
     with open(stderr_path, "wb") as stderr:

@@ -138,7 +138,7 @@ def _wait_for_progress(proc, stderr_path, timeout_s: float = 120.0) -> None:
     while time.monotonic() < deadline:
         if proc.poll() is not None:
             raise AssertionError(f"run ended early: {stderr_path.read_text(errors='replace')}")
-        if "/600000" in stderr_path.read_text(errors="replace"):
+        if "/3000000" in stderr_path.read_text(errors="replace"):
             return
         time.sleep(0.1)
     raise AssertionError("the run never reported progress")
@@ -150,7 +150,7 @@ def test_interrupted_run_leaves_previous_results_and_no_partial_folder(tmp_path,
     out = tmp_path / "out"
     assert main(["run", str(path), "--out", str(out)]) == 0
     before = {p.name: p.read_bytes() for p in (out / "long").iterdir()}
-    path.write_text(GOOD.format(d=600.0))
+    path.write_text(GOOD.format(d=3000.0))  # long enough to be drawn on a log (every 5 s)
     stderr_path = tmp_path / "stderr.txt"
     with open(stderr_path, "wb") as stderr:
         proc = subprocess.Popen([sys.executable, "-m", "cosim.cli", "run", str(path), "--out",

@@ -194,11 +194,11 @@ def record_case(doc: dict, kalman_path=None) -> dict:
 
 
 def record_cases(docs, kalman_path=None, progress: bool = True) -> list[dict]:
-    from tqdm import tqdm
+    from cosim.progress import progress_bar
 
     return [record_case(doc, kalman_path)
-            for doc in tqdm(docs, desc="kalman_xgb: closed-loop runs", unit="run",
-                            disable=not progress)]
+            for doc in progress_bar(docs, desc="kalman_xgb: closed-loop runs", unit="run",
+                                    disable=not progress)]
 
 
 # ----------------------------------------------------------------------------------------------

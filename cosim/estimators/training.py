@@ -108,13 +108,14 @@ def train_paper(data, seed: int, grid: dict, progress: bool = True):
     regressors : list of XGBRegressor (trained on the train rows with ``best_params``)
     scores : list of (params, score)
     """
-    from tqdm import tqdm
+    from cosim.progress import progress_bar
 
     combos = [dict(zip(grid, values)) for values in itertools.product(*grid.values())]
     x_tr = np.ascontiguousarray(data.x_train, np.float32)
     x_va = np.ascontiguousarray(data.x_valid, np.float32)
     best, scores = None, []
-    for params in tqdm(combos, desc="paper grid search", disable=not progress, unit="fit"):
+    for params in progress_bar(combos, desc="paper grid search", disable=not progress,
+                               unit="fit"):
         regs, score = [], 0.0
         for t in range(4):
             reg = _regressor(seed, **params)

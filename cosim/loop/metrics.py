@@ -4,15 +4,18 @@ All figures use the true displacement ``y_true`` (um) against the raw reference 
 pre-compensated one, sampled at t = k T.
 
 Step figures (square and step references), on the *first rising edge* at t_e, over the window
-from t_e to the next falling edge (square: t_e + period/2; step: the end of the run), with
-``low``/``high`` the reference levels and ``D = high - low``:
+from t_e to the next falling edge (square: t_e + period/2; step: the end of the run), cut at
+the run's end when that comes first (the figures are then of the part the run covers: an
+overshoot of 0 for a run stopped before y passed ``high``), with ``low``/``high`` the
+reference levels and ``D = high - low``:
 
 ``rise_time_s``
     time from the first crossing of ``low + 0.1 D`` to the first crossing of ``low + 0.9 D``
     after t_e, crossings linearly interpolated between samples;
 ``settling_time_s``
-    time from t_e to the first sample after which y stays within ``high +- 0.02 D`` until the
-    window ends (null if y is outside the band at the window's last sample);
+    time from t_e to the sample that follows the window's last sample outside
+    ``high +- 0.02 D`` (y stays within the band from it to the window's end; null if y is
+    outside the band at the window's last sample);
 ``settling_time_from_zero_s``
     the study's convention: the same instant measured from t = 0 (``t_e + settling_time_s``);
 ``overshoot_pct``
@@ -32,15 +35,18 @@ draws the plant already in use changes nothing and is not counted):
 ``rmse_steady_no_redraw_um``, ``max_abs_error_steady_no_redraw_um``; ``plant_changes`` counts the
 changes in the whole run.
 
-Phase figures (sine references), over the steady window t >= one reference period:
+Phase figures (sine references), over the steady window t >= one reference period, when it
+holds at least one full period (else null):
 
 ``phase_lag_deg`` (= ``phase_lag_fundamental_deg``)
     lag of y's fundamental behind r's: both are least-squares fitted with
     ``A sin(w t) + B cos(w t) + C``; lag = phase(r) - phase(y), wrapped to (-180, 180];
 ``phase_lag_peak_delay_deg``
     the study's reading: ``360 f T d``, d the mean delay in samples from each extremum (maximum
-    and minimum in each reference period) of r to the same extremum of y within half a period
-    around it; ``peak_delay_samples`` is d.
+    and minimum in each whole reference period of the window, counted from its start) of r to
+    the same extremum of y within half a period centred on it; an extremum whose half period
+    leaves the window is not counted (sine2_cs, 2 Hz over 3 s: 8 of the 10); ``peak_delay_samples``
+    is d.
 
 Figures that do not apply to a reference are None (null in metrics.json).
 """

@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import math
-import sys
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -353,10 +352,10 @@ def _with_dither(scenario: Scenario, reference_um: np.ndarray) -> np.ndarray:
 
 
 def _progress_bar(scenario: Scenario, steps: int):
-    from tqdm import tqdm
+    from cosim.progress import progress_bar
 
-    return tqdm(total=steps, desc=scenario.name, unit="step", file=sys.stderr, delay=1.0,
-                leave=False, disable=scenario.duration_s <= 1.0)
+    return progress_bar(total=steps, desc=scenario.name, unit="step", delay=1.0, leave=False,
+                        disable=scenario.duration_s <= 1.0)
 
 
 def _result(scenario: Scenario, record) -> RunResult:

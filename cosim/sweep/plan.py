@@ -6,7 +6,6 @@ import copy
 import hashlib
 import itertools
 import json
-import sys
 import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -234,7 +233,7 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
         A base scenario or an override is refused by the scenario schema; the message names the
         sweep file and the table the override came from.
     """
-    from tqdm import tqdm
+    from cosim.progress import progress_bar
 
     from cosim.loop.scenario import load_scenario, scenario_to_dict
 
@@ -259,8 +258,8 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
         prepared.append((base_path.stem, by_configuration))
     cases = []
     file_cache: dict = {}
-    for plan in tqdm(plans, desc="planning", unit="case", file=sys.stderr, disable=not progress,
-                     leave=False, mininterval=0.5, delay=1.0):  # shown once it takes a second
+    for plan in progress_bar(plans, desc="planning", unit="case", disable=not progress,
+                             leave=False, mininterval=0.5, delay=1.0):  # once it takes a second
         scenario_name, by_configuration = prepared[plan.base_index]
         stage = _stage(by_configuration[plan.configuration], plan.grid_values,
                        f"{where}: [grid] case {plan.index}")

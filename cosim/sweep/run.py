@@ -7,7 +7,6 @@ import json
 import math
 import os
 import socket
-import sys
 import time
 import uuid
 from collections.abc import Callable, Sequence
@@ -221,10 +220,10 @@ class SweepOutcome:
 
 
 def _progress_bar(total: int, enabled: bool):
-    from tqdm import tqdm
+    from cosim.progress import progress_bar
 
-    return tqdm(total=total, desc="sweep", unit="case", file=sys.stderr, disable=not enabled,
-                dynamic_ncols=True)
+    return progress_bar(total=total, desc="sweep", unit="case", disable=not enabled,
+                        dynamic_ncols=True)
 
 
 def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool = True,
