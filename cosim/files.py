@@ -71,7 +71,8 @@ from cosim.errors import UserError
 __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes",
     "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
-    "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files", "file_ownership_problem", "install_file",
+    "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files",
+    "hold_folder", "file_ownership_problem", "install_file",
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "remove_owned_files", "remove_temp_work_folder", "removed_if_left_empty", "scratch_folder",
@@ -407,6 +408,12 @@ def _hold(folder: Path) -> int:
         os.close(fd)
         raise
     return fd
+
+
+def hold_folder(folder: Path | str) -> int:
+    """An open descriptor of ``folder`` holding its exclusive lock (close it to release), or
+    BlockingIOError when another process holds it: a long writer's claim on its folder."""
+    return _hold(Path(folder))
 
 
 def _held_by_a_writer(folder: Path) -> bool:

@@ -224,3 +224,29 @@ def test_a_named_file_changed_after_planning_or_during_the_run_gives_an_error_re
     monkeypatch.setattr(runner, "simulate", real)
     before = sweep_run.run_case(task)  # the file now differs from the plan before the run
     assert before["status"] == sweep_run.STATUS_ERROR and "reference.path" in before["error"]
+
+
+def test_a_second_sweep_into_a_folder_whose_cases_are_running_is_refused(tmp_path):
+    """The same sweep started twice at once ran every case twice (each looked its records up
+    at its start), and two different ones mixed their records: while one runs its cases, a
+    second is refused, and it may run once the first has ended."""
+    import os
+
+    from cosim.files import hold_folder
+
+    (tmp_path / "cases").mkdir()
+    holder = hold_folder(tmp_path / "cases")  # a sweep running there now
+    executor = InProcessExecutor()
+    try:
+        with pytest.raises(UserError, match="another sweep is running its cases there now"):
+            sweep_run.run_sweep([case("h1")], tmp_path, executor, progress=False,
+                                case_function=record_of)
+    finally:
+        os.close(holder)
+    assert executor.calls == []
+    outcome = sweep_run.run_sweep([case("h1")], tmp_path, executor, progress=False,
+                                  case_function=record_of)
+    assert outcome.n_executed == 1
+    empty = tmp_path / "nothing"
+    sweep_run.run_sweep([], empty, InProcessExecutor(), progress=False, case_function=record_of)
+    assert not (empty / "cases").exists()  # made for the run and left empty: removed

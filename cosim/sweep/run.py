@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -9,12 +10,13 @@ import os
 import socket
 import time
 import uuid
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
 from cosim.errors import UserError
-from cosim.files import atomic_write_bytes, clean_stale_temporary_files, json_safe, read_bytes_bounded
+from cosim.files import (atomic_write_bytes, clean_stale_temporary_files, hold_folder, json_safe,
+                         read_bytes_bounded)
 from cosim.sweep.plan import Case
 
 __all__ = [
@@ -186,6 +188,28 @@ class CaseStore:
     def path(self, case_hash: str) -> Path:
         return self.folder / f"{case_hash}.json"
 
+    @contextlib.contextmanager
+    def running(self) -> Iterator[None]:
+        """Held while a sweep runs its cases here: another sweep into the same folder meanwhile
+        is refused (the same one started twice ran every case twice; two different ones mixed
+        their records).  A ``cases`` folder made here and left empty is removed."""
+        made = not self.folder.exists()
+        self.folder.mkdir(parents=True, exist_ok=True)
+        try:
+            holder = hold_folder(self.folder)
+        except BlockingIOError:
+            raise UserError(f"{self.folder.parent}: another sweep is running its cases there "
+                            "now; wait for it to end, or choose another --out") from None
+        try:
+            yield
+        finally:
+            os.close(holder)
+            if made:
+                try:
+                    self.folder.rmdir()  # only when empty
+                except OSError:
+                    pass
+
     def load(self, case_hash: str) -> dict | None:
         """The stored record, or None when absent, unreadable or malformed (then the case is
         re-run; see :func:`record_problem`)."""
@@ -251,6 +275,12 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
     """
     store = CaseStore(out_dir)
     store.check()  # before any case
+    with store.running():
+        return _run_cases(cases, store, executor, progress, case_function)
+
+
+def _run_cases(cases, store: CaseStore, executor, progress: bool, case_function) -> SweepOutcome:
+    """:func:`run_sweep` while the store is held."""
     clean_stale_temporary_files(store.folder)  # records a killed run left half-written
     records: dict = {}
     tasks = []
