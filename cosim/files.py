@@ -350,7 +350,7 @@ def clean_stale_temporary_files(folder: Path | str) -> list[str]:
         match = _TEMPORARY_FILE.fullmatch(entry.name)
         if match is None or entry.is_symlink() or not entry.is_file():
             continue
-        if _process_alive(int(match.group(1))) or _file_held(entry):
+        if _process_alive(int(match.group(1))) or _held(entry, folder=False):
             continue
         try:
             entry.unlink()
@@ -358,23 +358,6 @@ def clean_stale_temporary_files(folder: Path | str) -> list[str]:
         except OSError:
             pass
     return removed
-
-
-def _file_held(path: Path) -> bool:
-    """Whether a writer holds ``path``'s lock now."""
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return False
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except BlockingIOError:
-        return True
-    except OSError:
-        return False
-    finally:
-        os.close(fd)
-    return False
 
 
 def _process_alive(pid: int) -> bool:
@@ -396,11 +379,11 @@ def _leftover_pid(name: str) -> int | None:
     return None
 
 
-def _hold(folder: Path) -> int:
-    """An open descriptor of ``folder`` with an exclusive lock on it, held by its writer for as
-    long as it works there (closed, or the process gone, the lock goes): what tells a live
-    writer from a dead one where the pid cannot (a writer in another PID namespace, a
-    container sharing the folder)."""
+def hold_folder(folder: Path | str) -> int:
+    """An open descriptor of ``folder`` with an exclusive lock on it (close it to release),
+    held by its writer for as long as it works there (closed, or the process gone, the lock
+    goes); BlockingIOError when another holds it.  What tells a live writer from a dead one
+    where the pid cannot (a writer in another PID namespace, a container sharing the folder)."""
     fd = os.open(folder, os.O_RDONLY | os.O_DIRECTORY)
     try:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -410,20 +393,21 @@ def _hold(folder: Path) -> int:
     return fd
 
 
-def hold_folder(folder: Path | str) -> int:
-    """An open descriptor of ``folder`` holding its exclusive lock (close it to release), or
-    BlockingIOError when another process holds it: a long writer's claim on its folder."""
-    return _hold(Path(folder))
-
-
-def _held_by_a_writer(folder: Path) -> bool:
-    """Whether a writer holds ``folder``'s lock (:func:`_hold`) now."""
+def _held(path: Path, folder: bool = True) -> bool:
+    """Whether a writer holds the lock of ``path`` (a folder's, :func:`hold_folder`, or a
+    temporary file's, :func:`_write_temporary`) now."""
     try:
-        os.close(_hold(folder))
+        fd = os.open(path, os.O_RDONLY | (os.O_DIRECTORY if folder else 0))
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
         return True
     except OSError:
         return False
+    finally:
+        os.close(fd)
     return False
 
 
@@ -434,7 +418,7 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
     Called under the parent's lock.  A ``.<name>.old-*`` folder of a dead process is put back
     as ``<name>`` when ``<name>`` is missing (the kill fell between the two renames of a swap).
     Folders of live processes are left alone: a process of that pid, or a writer holding the
-    folder's lock (:func:`_hold`; its pid may be another PID namespace's).
+    folder's lock (:func:`hold_folder`; its pid may be another PID namespace's).
     """
     try:
         entries = list(parent.iterdir())
@@ -445,7 +429,7 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
         if not entry.startswith(".") or leftover.is_symlink() or not leftover.is_dir():
             continue
         pid = _leftover_pid(entry)
-        if pid is None or _process_alive(pid) or _held_by_a_writer(leftover):
+        if pid is None or _process_alive(pid) or _held(leftover):
             continue
         kind = ".old-" if ".old-" in entry else ".partial-"
         target = parent / entry[1:].rsplit(kind, 1)[0]
@@ -504,7 +488,7 @@ def scratch_folder(parent: Path | str, name: str) -> Iterator[Path]:
         with _locked(folder.parent):  # made and held before a cleaner may look at it
             folder.mkdir()
             try:
-                holder = _hold(folder)
+                holder = hold_folder(folder)
             except OSError:
                 folder.rmdir()
                 raise
@@ -973,7 +957,7 @@ def atomic_folder(target: Path | str) -> Iterator[Path]:
             with _locked(parent):  # made and held before another cleaner may look at it
                 clean_stale_folders(parent)
                 temp.mkdir()
-                holder = _hold(temp)
+                holder = hold_folder(temp)
             yield temp
             write_manifest(temp)
             with _locked(parent):

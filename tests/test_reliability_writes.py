@@ -93,7 +93,7 @@ def test_a_partial_folder_whose_writer_holds_its_lock_is_kept_whatever_its_pid(t
     dead_pid = 2**22 + 12345  # above pid_max: no process has it
     partial = tmp_path / f".square_cs.partial-{dead_pid}-0badc0de"
     partial.mkdir()
-    holder = files._hold(partial)  # noqa: SLF001 - what atomic_folder does for its writer
+    holder = files.hold_folder(partial)  # what atomic_folder does for its writer
     try:
         files.clean_stale_folders(tmp_path)
         assert partial.is_dir()
@@ -109,8 +109,8 @@ def test_a_partial_folder_whose_writer_holds_its_lock_is_kept_whatever_its_pid(t
 def test_a_whole_folder_write_holds_its_partial_folder_while_it_works(tmp_path):
     target = tmp_path / "square_cs"
     with files.atomic_folder(target) as temp:
-        assert files._held_by_a_writer(temp)  # noqa: SLF001
-    assert not files._held_by_a_writer(target)  # noqa: SLF001
+        assert files._held(temp)  # noqa: SLF001
+    assert not files._held(target)  # noqa: SLF001
 
 
 def test_a_signal_inside_a_deferred_block_is_raised_when_the_set_is_written(tmp_path):
@@ -245,7 +245,7 @@ def test_a_scratch_folder_that_cannot_be_held_is_not_left_behind(tmp_path, monke
     def refuse(folder):
         raise OSError(24, "Too many open files")
 
-    monkeypatch.setattr(files, "_hold", refuse)
+    monkeypatch.setattr(files, "hold_folder", refuse)
     with pytest.raises(UserError, match="Too many open files"):
         with files.scratch_folder(tmp_path, "x.ssp"):
             pass
