@@ -79,14 +79,15 @@ class _DeferredInterrupt:
     A no-op outside the main thread (only the main thread may install signal handlers).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, signals=(signal.SIGINT, signal.SIGTERM)) -> None:
         self.requested = False
+        self._signals = tuple(signals)
         self._previous = None
 
     def __enter__(self) -> _DeferredInterrupt:
         if threading.current_thread() is threading.main_thread():
             self._previous = {signum: signal.signal(signum, self._record)
-                              for signum in (signal.SIGINT, signal.SIGTERM)}
+                              for signum in self._signals}
         return self
 
     def _record(self, signum, frame) -> None:  # noqa: ARG002 - signal handler signature
@@ -112,19 +113,17 @@ def _sigint_ignored_by_children():
     (the local executor's workers ignore SIGINT the same way).  Yields what records a SIGTERM
     meanwhile (:meth:`_DeferredInterrupt.raise_if_requested` takes it).  A no-op off the main
     thread."""
-    if threading.current_thread() is not threading.main_thread():
-        yield _DeferredInterrupt()
-        return
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     # a SIGTERM meanwhile is recorded and taken once the cluster is up (raised in its start,
     # it left a half-made cluster whose exit hook printed tracebacks)
-    terminated = _DeferredInterrupt()
-    previous_term = signal.signal(signal.SIGTERM, terminated._record)
-    try:
-        yield terminated
-    finally:
-        signal.signal(signal.SIGINT, previous)
-        signal.signal(signal.SIGTERM, previous_term)
+    with _DeferredInterrupt(signals=(signal.SIGTERM,)) as terminated:
+        if threading.current_thread() is not threading.main_thread():
+            yield terminated
+            return
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            yield terminated
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
 
 _PR_SET_PDEATHSIG = 1
