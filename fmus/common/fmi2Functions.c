@@ -433,21 +433,10 @@ fmi2Status fmi2DeSerializeFMUstate(fmi2Component c, const fmi2Byte serializedSta
         logError(comp, "fmi2DeSerializeFMUstate: not a state of this FMU build");
         return fmi2Error;
     }
-    SimState *state = (SimState *)malloc(sizeof(SimState)); /* large: not on the stack */
+    SimState *state = checkedStateCopy(comp, "fmi2DeSerializeFMUstate", serializedState + sizeof header,
+                                       (SimState *)*FMUstate); /* into the state given, if any */
     if (!state) return fmi2Error;
-    memcpy(state, serializedState + sizeof header, sizeof(SimState));
-    const char *problem = stateProblem(comp, state);
-    if (problem) {
-        logError(comp, "fmi2DeSerializeFMUstate: not a state of this FMU (%s)", problem);
-        free(state);
-        return fmi2Error;
-    }
-    if (*FMUstate) { /* into the state given */
-        *(SimState *)*FMUstate = *state;
-        free(state);
-    } else {
-        *FMUstate = state;
-    }
+    *FMUstate = state;
     return fmi2OK;
 }
 

@@ -746,21 +746,10 @@ fmi3Status fmi3DeserializeFMUState(fmi3Instance instance, const fmi3Byte seriali
         logError(comp, "fmi3DeserializeFMUState: not a state of this FMU build");
         return fmi3Error;
     }
-    SimState *state = (SimState *)malloc(sizeof(SimState)); /* large: not on the stack */
+    SimState *state = checkedStateCopy(comp, "fmi3DeserializeFMUState", serializedState + sizeof header,
+                                       (SimState *)*FMUState); /* into the state given, if any */
     if (!state) return fmi3Error;
-    memcpy(state, serializedState + sizeof header, sizeof(SimState));
-    const char *problem = stateProblem(comp, state);
-    if (problem) {
-        logError(comp, "fmi3DeserializeFMUState: not a state of this FMU (%s)", problem);
-        free(state);
-        return fmi3Error;
-    }
-    if (*FMUState) { /* into the state given */
-        *(SimState *)*FMUState = *state;
-        free(state);
-    } else {
-        *FMUState = state;
-    }
+    *FMUState = state;
     return fmi3OK;
 }
 

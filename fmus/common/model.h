@@ -179,6 +179,26 @@ static inline const char *stateProblem(const ModelInstance *comp, const SimState
     return problem;
 }
 
+/* Deserialization's end: the state's bytes (after the header) checked (stateProblem) and
+ * copied into `into` when it is not NULL, else into a new state; returns it, or NULL after
+ * logging why (`function` names the FMI call). */
+static inline SimState *checkedStateCopy(ModelInstance *comp, const char *function,
+                                         const void *bytes, SimState *into) {
+    SimState *state = (SimState *)malloc(sizeof(SimState)); /* large: not on the stack */
+    if (!state) return NULL;
+    memcpy(state, bytes, sizeof(SimState));
+    const char *problem = stateProblem(comp, state);
+    if (problem) {
+        logError(comp, "%s: not a state of this FMU (%s)", function, problem);
+        free(state);
+        return NULL;
+    }
+    if (!into) return state;
+    *into = *state;
+    free(state);
+    return into;
+}
+
 /* A set of several values is all or nothing: the state before it, restored when one value is
  * refused (NULL for a single value, which is refused before it is written). */
 static inline SimState *stateBeforeSet(const ModelInstance *comp, size_t n) {
