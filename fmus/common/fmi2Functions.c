@@ -124,16 +124,8 @@ const char *fmi2GetVersion(void) { return fmi2Version; }
 fmi2Status fmi2SetDebugLogging(fmi2Component c, fmi2Boolean loggingOn, size_t nCategories,
                                const fmi2String categories[]) {
     CHECK("fmi2SetDebugLogging", MASK_fmi2SetDebugLogging);
-    unsigned mask;
-    const char *unknown = logCategoryMask(nCategories, categories, &mask);
-    if (unknown) {
-        logError(comp, "fmi2SetDebugLogging: category \"%s\" refused: expected logEvents or "
-                 "logStatusError; the settings are kept", unknown);
-        return fmi2Error;
-    }
-    comp->loggingOn = loggingOn;
-    comp->logCategories = mask;
-    return fmi2OK;
+    return setDebugLogging(comp, "fmi2SetDebugLogging", loggingOn, nCategories, categories) == OK
+               ? fmi2OK : fmi2Error;
 }
 
 fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2String fmuGUID,

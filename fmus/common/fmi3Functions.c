@@ -131,16 +131,8 @@ const char *fmi3GetVersion(void) { return fmi3Version; }
 fmi3Status fmi3SetDebugLogging(fmi3Instance instance, fmi3Boolean loggingOn, size_t nCategories,
                                const fmi3String categories[]) {
     CHECK("fmi3SetDebugLogging", MASK_fmi3SetDebugLogging);
-    unsigned mask;
-    const char *unknown = logCategoryMask(nCategories, categories, &mask);
-    if (unknown) {
-        logError(comp, "fmi3SetDebugLogging: category \"%s\" refused: expected logEvents or "
-                 "logStatusError; the settings are kept", unknown);
-        return fmi3Error;
-    }
-    comp->loggingOn = loggingOn;
-    comp->logCategories = mask;
-    return fmi3OK;
+    return setDebugLogging(comp, "fmi3SetDebugLogging", loggingOn, nCategories, categories) == OK
+               ? fmi3OK : fmi3Error;
 }
 
 static fmi3Instance instantiate(const char *function, InterfaceType type,

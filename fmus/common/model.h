@@ -113,21 +113,30 @@ void logEvent(ModelInstance *comp, const char *format, ...);
 #define LOG_STATUS_ERROR 2u
 #define LOG_ALL (LOG_EVENTS | LOG_STATUS_ERROR)
 
-/* The categories a setDebugLogging call enables: all when it names none, else those it names
- * (FMI: with categories given, only those are logged).  NULL, or the first name that is not a
- * category of the model descriptions (the call is then refused, the settings kept: an unknown
- * name used to turn every message off, the errors too). */
-static inline const char *logCategoryMask(size_t n, const char *const names[], unsigned *mask) {
-    *mask = LOG_ALL;
-    if (n == 0 || !names) return NULL;
-    unsigned found = 0;
-    for (size_t i = 0; i < n; i++) {
-        if (names[i] && strcmp(names[i], "logEvents") == 0) found |= LOG_EVENTS;
-        else if (names[i] && strcmp(names[i], "logStatusError") == 0) found |= LOG_STATUS_ERROR;
-        else return names[i] ? names[i] : "(null)";
+/* setDebugLogging, FMI 2 and 3 alike: with categories named only those are logged (FMI), with
+ * none named all of them; a name that is not a category of the model descriptions is refused
+ * and the settings kept (an unknown name used to turn every message off, the errors too). */
+static inline Status setDebugLogging(ModelInstance *comp, const char *function, bool loggingOn,
+                                     size_t n, const char *const names[]) {
+    unsigned mask = LOG_ALL;
+    if (n > 0 && names) {
+        mask = 0;
+        for (size_t i = 0; i < n; i++) {
+            if (names[i] && strcmp(names[i], "logEvents") == 0) {
+                mask |= LOG_EVENTS;
+            } else if (names[i] && strcmp(names[i], "logStatusError") == 0) {
+                mask |= LOG_STATUS_ERROR;
+            } else {
+                logError(comp, "%s: category \"%s\" refused: expected logEvents or "
+                         "logStatusError; the settings are kept", function,
+                         names[i] ? names[i] : "(null)");
+                return Error;
+            }
+        }
     }
-    *mask = found;
-    return NULL;
+    comp->loggingOn = loggingOn;
+    comp->logCategories = mask;
+    return OK;
 }
 
 /* In Initialization Mode a get returns what the knowns set so far give (FMI's initial unknowns:
