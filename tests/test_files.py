@@ -460,3 +460,20 @@ def test_temporary_files_of_dead_writers_are_removed_and_held_ones_kept(tmp_path
     files.atomic_write_bytes(tmp_path / "r.json", b"{}")  # a write leaves no file of its own
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         [held.name, live.name, other.name, "r.json"])
+
+
+def test_a_set_with_a_users_file_in_the_way_writes_none_of_it(tmp_path):
+    """write_owned_set checks every name before it writes any: a user's file of one of the
+    names stops the whole set (exit 2 at the CLI), nothing of it written, no temporary left;
+    files the toolchain wrote are replaced, and a stale one of its own removed."""
+    out = tmp_path / "out"
+    files.write_owned_set(out, {"a.csv": b"1", "vs_x.png": b"p"}, stale_pattern="vs_*.png")
+    (out / "b.json").write_text("the user's")
+    with pytest.raises(UserError, match="b.json"):
+        files.write_owned_set(out, {"a.csv": b"2", "b.json": b"{}"}, stale_pattern="vs_*.png")
+    assert (out / "a.csv").read_bytes() == b"1" and (out / "b.json").read_text() == "the user's"
+    assert (out / "vs_x.png").exists()
+    assert not [p.name for p in out.iterdir() if p.name.endswith(".tmp")]
+    files.write_owned_set(out, {"a.csv": b"3"}, stale_pattern="vs_*.png")
+    assert (out / "a.csv").read_bytes() == b"3" and not (out / "vs_x.png").exists()
+    assert (out / "b.json").read_text() == "the user's"
