@@ -434,6 +434,35 @@ def test_cosim_run_on_fmi3_fmus_equals_fmi2(tmp_path, capsys, controller):
     np.testing.assert_allclose(outputs[3][1], fmi2, rtol=0, atol=1e-12)
 
 
+
+def test_an_exported_fmi3_plant_runs_as_plant_fmu_path_like_the_built_in_plant(fmu3, tmp_path,
+                                                                                capsys):
+    """A plant FMU of FMI 3.0 given as `plant.fmu_path` (a user's exported copy) is accepted
+    when the scenario is read, and run (in its own process) like the built-in FMU: the same
+    timeseries to 1e-12.  It used to be refused when the file was read ("fmiVersion is '3.0';
+    expected '2.0'") although the plant runs FMI 3.0."""
+    import shutil
+
+    from cosim.cli import main
+    from cosim.paths import SCENARIOS_DIR
+
+    shutil.copy(fmu3, tmp_path / "stage3.fmu")
+    text = (SCENARIOS_DIR / "sine2_cs.toml").read_text()
+    assert "[plant]\n" in text and 'name = "sine2_cs"' in text
+    (tmp_path / "mine.toml").write_text(
+        text.replace('name = "sine2_cs"', 'name = "mine"', 1)
+        .replace("[plant]\n", '[plant]\nfmu_path = "stage3.fmu"\n', 1))
+    assert main(["run", str(tmp_path / "mine.toml"), "--duration", "0.5",
+                 "--out", str(tmp_path / "foreign")]) == 0
+    assert main(["run", str(SCENARIOS_DIR / "sine2_cs.toml"), "--duration", "0.5",
+                 "--out", str(tmp_path / "built_in")]) == 0
+    capsys.readouterr()
+    header, built_in = _timeseries(tmp_path / "built_in" / "sine2_cs")
+    foreign_header, foreign = _timeseries(tmp_path / "foreign" / "mine")
+    assert foreign_header == header
+    assert np.nanmax(np.abs(built_in[:, header.index("y_um")])) > 5.0
+    np.testing.assert_allclose(foreign, built_in, rtol=0, atol=1e-12)
+
 def test_controller_fmu_in_the_master_equals_the_python_supervisor():
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import load_scenario, with_overrides

@@ -40,9 +40,20 @@ def test_csv_reference_interpolates_and_holds(tmp_path):
     np.testing.assert_allclose(table.samples(np.array([0.5, 1.5, 5.0])), [5.0, 10.0, 10.0])
 
 
+def test_a_csv_of_uneven_breakpoints_is_a_piecewise_linear_reference(tmp_path):
+    """Rows need not be evenly spaced (it used to be refused as a "gap" longer than twice the
+    median interval): 0,0 1,5 2,5 6,0 ramps up in 1 s, holds 1 s, ramps down over 4 s."""
+    path = tmp_path / "ref.csv"
+    path.write_text("0,0\n1,5\n2,5\n6,0\n")
+    t, r = signals.read_reference_csv(path, "test")
+    assert t == (0.0, 1.0, 2.0, 6.0) and r == (0.0, 5.0, 5.0, 0.0)
+    table = signals.CsvTable(path="ref.csv", resolved=path, t_s=t, r_um=r)
+    np.testing.assert_allclose(table.samples(np.array([0.5, 1.5, 4.0, 5.5, 7.0])),
+                               [2.5, 5.0, 2.5, 0.625, 0.0])
+
+
 @pytest.mark.parametrize("text, fragment", [
     ("t_s,r_um\n0,0\n1,\n2,1\n", "row 3"),
-    ("0,0\n1,1\n5,1\n6,2\n", "gap between t = 1 s and t = 5 s"),
     ("0,0\n2,1\n1,1\n", "increase strictly; row 3 does not"),
     ("t_s,r_um\n0,0\n1,1\n1,2\n", "increase strictly; row 4 does not"),  # the header is row 1
     ("0.5,0\n1,1\n", "first time"),

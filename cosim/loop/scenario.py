@@ -284,9 +284,16 @@ REFERENCE = {
         K("offset_um", "number", "offset, um", 0.0, low=-_BIG, high=_BIG),
     )),
     "csv": schema.Section("reference", "`kind = \"csv\"`: a table of (t_s, r_um) rows, linearly "
-                          "interpolated.", (
+                          "interpolated between rows: two numeric columns, time in s and "
+                          "reference in um, an optional header row first, times increasing "
+                          "strictly from 0. The rows need not be evenly spaced (a table of "
+                          "breakpoints such as `0,0` `1,5` `2,5` `6,0` is a piecewise-linear "
+                          "reference); after the last row the reference holds its last value.",
+                          (
         _KIND,
-        K("path", "string", "the CSV file, relative to the scenario file", R,
+        K("path", "string", "the CSV file, relative to the scenario file: rows t_s, r_um (an "
+          "optional header row; times from 0, increasing; linear between rows, the last value "
+          "held after them)", R,
           example="reference.csv"),
     )),
 }
@@ -295,8 +302,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
                        "and what it adds (noise, saturation, hysteresis, drift).", (
     K("kind", "choice", "`fmu`: the plant FMU (built on demand); `lti`: in-process, the same "
       "equations", "fmu", choices=("fmu", "lti")),
-    K("fmu_path", "string", "a plant FMU to use instead (relative to the scenario file; checked "
-      "when the file is loaded)", None, default_doc="built on demand", example="pzt_stage.fmu"),
+    K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0, the pzt_stage interface) to use "
+      "instead (relative to the scenario file; checked when the file is loaded)", None, default_doc="built on demand", example="pzt_stage.fmu"),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
       low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
@@ -558,7 +565,7 @@ def _check_plant_fmu(fmu_path: str, where: str, base_dir: Path | None) -> None:
 
     resolved = _resolve(fmu_path, base_dir)
     try:
-        info = inspect_plant_fmu(resolved, required_outputs=("y", "y_true"))
+        info = inspect_plant_fmu(resolved, required_outputs=("y", "y_true"), allow_fmi3=True)
     except UserError as exc:
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}") from None
     from cosim.fmu.plant import interface_problem

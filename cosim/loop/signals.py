@@ -166,8 +166,9 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
 
     An optional first header row (non-numeric) is skipped.  Refused, with a message naming the
     file and the row: fewer than two rows, a row without exactly two values, an empty or
-    non-numeric or non-finite value, times that do not increase strictly, a first time other
-    than 0, and a *gap*: an interval longer than twice the median interval of the table.
+    non-numeric or non-finite value, times that do not increase strictly, and a first time other
+    than 0.  The rows need not be evenly spaced: a table of breakpoints (``0,0`` ``1,5``
+    ``2,5`` ``6,0``) is a piecewise-linear reference, as a recorded trajectory is.
 
     Returns
     -------
@@ -213,13 +214,6 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
     if np.any(dt <= 0):
         row = numbers[int(np.argmax(dt <= 0)) + 1]
         raise UserError(f"{path}: times must increase strictly; row {row} does not ({where})")
-    median_dt = float(np.median(dt))
-    if np.any(dt > 2.0 * median_dt):
-        i = int(np.argmax(dt > 2.0 * median_dt))
-        raise UserError(
-            f"{path}: gap between t = {t[i]:g} s and t = {t[i + 1]:g} s (longer than twice the "
-            f"median interval {median_dt:g} s) ({where})"
-        )
     return tuple(times), tuple(values)
 
 
