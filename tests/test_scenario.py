@@ -122,10 +122,10 @@ def test_csv_reference_resolved_against_the_scenario_folder(tmp_path):
     (tmp_path / "s.toml").write_text('duration_s = 2.0\n[reference]\nkind = "csv"\npath = "r.csv"\n')
     s = load_scenario(tmp_path / "s.toml")
     assert s.reference.resolved == tmp_path / "r.csv"
-    (tmp_path / "g.csv").write_text("0,0\n1,5\n9,5\n10,5\n")
-    (tmp_path / "g.toml").write_text('duration_s = 2.0\n[reference]\nkind = "csv"\npath = "g.csv"\n')
-    with pytest.raises(UserError, match="gap"):
-        load_scenario(tmp_path / "g.toml")
+    (tmp_path / "bad.csv").write_text("0,0\n1,5\n1,6\n")
+    (tmp_path / "b.toml").write_text('duration_s = 2.0\n[reference]\nkind = "csv"\npath = "bad.csv"\n')
+    with pytest.raises(UserError, match=r"bad\.csv: times must increase strictly; row 3"):
+        load_scenario(tmp_path / "b.toml")
 
 
 _values = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12),
