@@ -3,6 +3,7 @@ discrete response, libcosim as a second master, parity with the in-process LtiPl
 get/set/serialise, seeded noise and refused input.  The FMU is built once per session."""
 
 import dataclasses
+import hashlib
 import math
 import os
 
@@ -407,3 +408,34 @@ def test_the_python_plants_take_three_plants_with_redraws_as_the_fmu_does(fmu):
     assert _rel_err(got_fmu[:, 1], got_lti[:, 1]) < 1e-9
     with pytest.raises(ValueError, match=r"active_index = 4: expected 1\.\.3"):
         LtiPlant(dataclasses.replace(config, switch_period_s=0.0))
+
+
+@pytest.mark.parametrize("damage", ["truncated", "altered", "no_digest", "missing"])
+def test_a_damaged_cached_build_is_rebuilt_not_reported_forever(tmp_path, damage):
+    """The build cache keeps each FMU's SHA-256 beside it; a cached FMU whose bytes are not the
+    ones it was built with (truncated, altered, or from a build that kept no digest) is
+    discarded and built again, instead of every later run failing on "not a readable ZIP
+    archive".  An intact entry is returned as it is (same bytes, no rebuild)."""
+    from cosim.fmu.build import ensure_fmu, plant_model
+
+    model = plant_model(None)
+    first = ensure_fmu(model, tmp_path, fmi_version=2)
+    good = first.read_bytes()
+    digest = first.with_name(first.name + ".sha256")
+    assert digest.read_text().strip() == hashlib.sha256(good).hexdigest()
+    mtime = first.stat().st_mtime_ns
+    assert ensure_fmu(model, tmp_path, fmi_version=2) == first
+    assert first.stat().st_mtime_ns == mtime  # intact: not rebuilt
+    if damage == "truncated":
+        first.write_bytes(good[: len(good) // 3])
+    elif damage == "altered":
+        first.write_bytes(good[:-1] + bytes([good[-1] ^ 0xFF]))
+    elif damage == "no_digest":
+        digest.unlink()
+    else:
+        first.unlink()
+    again = ensure_fmu(model, tmp_path, fmi_version=2)
+    assert again == first and again.read_bytes() != b""
+    validate_fmu(again)
+    assert digest.read_text().strip() == hashlib.sha256(again.read_bytes()).hexdigest()
+    assert sorted(p.name for p in tmp_path.iterdir()) == [first.parent.name]  # nothing left over

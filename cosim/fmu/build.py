@@ -504,20 +504,58 @@ def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
     key = model_content_hash(model, int(fmi_version), sanitize)[:16]
     final_dir = build_dir / key
     fmu = final_dir / model.fmu_name
-    if fmu.is_file():
+    if _intact_build(fmu):
         return fmu
+    if final_dir.exists() or final_dir.is_symlink():
+        _discard_build(build_dir, final_dir, key)
     tmp_dir = scratch_path(build_dir, key)
     tmp_dir.mkdir()
     try:
-        build_fmu(model, tmp_dir, fmi_version=fmi_version, sanitize=sanitize)
+        built = build_fmu(model, tmp_dir, fmi_version=fmi_version, sanitize=sanitize)
+        _digest_path(built).write_text(_file_sha256(built) + "\n", encoding="ascii")
         try:
             os.rename(tmp_dir, final_dir)
         except OSError:
-            if not fmu.is_file():
+            if not _intact_build(fmu):
                 raise
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
     return fmu
+
+
+def _digest_path(fmu: Path) -> Path:
+    """The SHA-256 a cached build keeps beside its FMU (``<name>.fmu.sha256``)."""
+    return fmu.with_name(fmu.name + ".sha256")
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _intact_build(fmu: Path) -> bool:
+    """Whether a cached build is there and its FMU's bytes are the ones it was built with (a
+    truncated or altered file, or a build from before the digest was kept, is not)."""
+    try:
+        if not fmu.is_file() or fmu.is_symlink():
+            return False
+        expected = _digest_path(fmu).read_text(encoding="ascii").strip()
+        return _file_sha256(fmu) == expected
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def _discard_build(build_dir: Path, final_dir: Path, key: str) -> None:
+    """Move a damaged cached build out of the way (one rename, so a concurrent caller never
+    sees half of it) and remove it: the cache holds only what the toolchain built."""
+    discarded = scratch_path(build_dir, key + ".damaged")
+    try:
+        os.rename(final_dir, discarded)
+    except FileNotFoundError:  # another caller moved it first
+        return
+    if discarded.is_dir() and not discarded.is_symlink():
+        shutil.rmtree(discarded, ignore_errors=True)
+    else:
+        discarded.unlink(missing_ok=True)
 
 
 # ----------------------------------------------------------------------------------------------
