@@ -358,6 +358,31 @@ def test_write_results_writes_tables_and_plots(tmp_path):
     assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_path,
+                                                                          monkeypatch):
+    """A sweep of sines has no overshoot or settling time: those panels say so in words; the
+    RMSE panel holds the data, with no such words."""
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
+             sweep.Case(1, "h1", "base", "base", {"control.slots": 2}, {})]
+    records = {h: _record(h, sweep.STATUS_OK, {"rmse_um": r, "overshoot_pct": None,
+                                               "settling_time_s": None})
+               for h, r in (("h0", 0.1), ("h1", 0.2))}
+    plots.plot_distributions(spec, cases, records)
+    plots.plot_metrics_vs_parameter(spec, cases, records, "control.slots")
+    assert len(figures) == 2
+    for figure in figures:
+        rmse, overshoot, settling = figure.axes
+        said = [" ".join(t.get_text() for t in ax.texts) for ax in figure.axes]
+        assert "not defined" not in said[0] and rmse.has_data()
+        assert "overshoot (%)" in said[1] and "not defined for these cases" in said[1]
+        assert "settling time (s)" in said[2] and "not defined for these cases" in said[2]
+
+
 # ------------------------------------------------------------------------------- executors
 
 

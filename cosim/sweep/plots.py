@@ -40,6 +40,16 @@ def _png(figure) -> bytes:
     return buffer.getvalue()
 
 
+def _say_not_defined(ax, metric: str) -> None:
+    """A panel whose metric no ok case has (the overshoot or settling time of a sine or a ramp):
+    said on the panel, not left as empty axes."""
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.text(0.5, 0.5, f"{METRIC_LABELS.get(metric, metric)}:\nnot defined for these cases\n"
+            "(no step or square edge in the reference)", transform=ax.transAxes, ha="center",
+            va="center", fontsize=8, color="0.35")
+
+
 def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) -> bytes:
     """Box plots of RMSE, overshoot and settling time per configuration, ok cases only (PNG)."""
     from matplotlib.figure import Figure
@@ -55,10 +65,13 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
                       if group_label(c, several) == label and c.case_hash in records
                       and records[c.case_hash]["status"] == STATUS_OK]
             data.append([v for v in values if v is not None and math.isfinite(v)] or [math.nan])
+        ax.set_title(f"{METRIC_LABELS.get(metric, metric)}, {spec.name}", fontsize=9)
+        if all(math.isnan(group[0]) for group in data):
+            _say_not_defined(ax, metric)
+            continue
         ax.boxplot(data, showmeans=True)
         ax.set_xticks(range(1, len(labels) + 1), labels, rotation=20, ha="right", fontsize=8)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
-        ax.set_title(f"{METRIC_LABELS.get(metric, metric)}, {spec.name}", fontsize=9)
         ax.grid(True, alpha=0.3)
     figure.tight_layout()
     return _png(figure)
@@ -83,11 +96,13 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
             if pairs:
                 xs, ys = zip(*pairs)
                 ax.plot(xs, ys, "o", markersize=3, alpha=0.7, label=label)
+        if not ax.has_data():
+            _say_not_defined(ax, metric)
+            continue
         ax.set_xlabel(key)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
         ax.grid(True, alpha=0.3)
-        if ax.has_data():
-            ax.legend(fontsize=7)
+        ax.legend(fontsize=7)
     figure.tight_layout()
     return _png(figure)
 
