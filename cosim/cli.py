@@ -482,9 +482,12 @@ def _run_sweep(args, spec, cases, out_dir: Path) -> int:
 def _new_scenario_options(parser) -> None:
     parser.add_argument("name", metavar="NAME", help="scenario name (writes NAME.toml; "
                                                      "NAME.toml means the same)")
-    parser.add_argument("--reference", default="square", metavar="KIND",
+    parser.add_argument("--reference", default=None, metavar="KIND",
                         help="reference kind: square, step, ramp, sine, chirp, csv (default "
                              "square)")
+    parser.add_argument("--from", dest="from_shipped", default=None, metavar="SHIPPED",
+                        help="start from a copy of a shipped scenario (square_cs, "
+                             "sine2_me_cs_cpre, ...) instead of the template, renamed NAME")
     parser.add_argument("--out", default=".", metavar="DIR",
                         help="folder for NAME.toml, made if missing (default: the working "
                              "directory)")
@@ -493,8 +496,17 @@ def _new_scenario_options(parser) -> None:
 
 
 def _new_scenario(args) -> int:
-    from cosim.loop.scenario_docs import write_template
+    from cosim.loop.scenario_docs import write_shipped_copy, write_template
 
+    if args.from_shipped is not None:
+        if args.reference is not None:
+            raise UserError("cosim new scenario: --reference and --from: give one (the copy "
+                            "keeps the shipped scenario's reference)")
+        path, shipped = write_shipped_copy(args.name, args.from_shipped, Path(args.out))
+        print(f"wrote {path} (a copy of the shipped {shipped.stem}); run it with: cosim run "
+              f"{path}")
+        return 0
+    args.reference = args.reference or "square"
     path = write_template(args.name, args.reference, Path(args.out))
     if args.reference == "csv":  # the template names a table it does not write
         from cosim.loop.scenario import REFERENCE
@@ -818,6 +830,10 @@ def _main(argv: list[str] | None) -> int:
 
     from cosim.files import removed_if_left_empty
 
+    if getattr(args, "out", None) == "":
+        print(f"cosim: error: cosim {args.command}: --out is empty; expected a folder",
+              file=sys.stderr)
+        return 2
     folder = _output_folder(args)
     # SIGTERM is handled like Ctrl-C by every command: stop, remove temporary output, keep old
     # results (without it the process died where it stood, leaving hidden partial files)

@@ -103,6 +103,10 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
         raise UserError(f"{argument}: is not a regular file (a device, pipe or socket); "
                         f"expected a {what} TOML file")
     shipped = ", ".join(sorted(p.stem for p in folder.glob("*.toml")))
+    local = given.with_name(given.name + ".toml")
+    if given.suffix != ".toml" and local.is_file():
+        raise UserError(f"{argument}: no such {what} file, nor a shipped {what}; {local} is here "
+                        f"(a path needs its .toml: name it {local})")
     raise UserError(f"{argument}: no such {what} file (neither a path nor a shipped {what}; "
                     f"shipped: {shipped})")
 

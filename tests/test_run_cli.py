@@ -208,3 +208,22 @@ def test_a_one_sample_run_writes_its_plot_without_a_warning(tmp_path, capsys):
         assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
     assert (tmp_path / "out" / "one" / "plot.png").stat().st_size > 0
     assert "Warning" not in capsys.readouterr().err
+
+
+def test_a_bare_name_with_its_file_here_says_to_add_toml_and_an_empty_out_is_refused(
+        tmp_path, capsys, monkeypatch):
+    """`cosim run mine` with mine.toml in the folder: a bare name means a shipped scenario, so
+    the message names the file that is here and how to run it, instead of only the shipped
+    list.  `--out ""` is refused (it wrote into the working folder)."""
+    monkeypatch.chdir(tmp_path)
+    _write(tmp_path, "mine", GOOD.format(d=0.1))
+    assert main(["run", "mine"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "mine: no such scenario file, nor a shipped scenario; mine.toml is here" in line
+    assert "name it mine.toml" in line and "shipped: " not in line
+    assert main(["run", "other"]) == 2
+    assert "shipped: ramp20_cs" in capsys.readouterr().err
+    assert main(["run", "mine.toml", "--out", ""]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == "cosim: error: cosim run: --out is empty; expected a folder"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]

@@ -1,5 +1,6 @@
 """docs/scenarios.md and `cosim new scenario` come from the schema code and load as they say."""
 
+import dataclasses
 import re
 import tomllib
 from pathlib import Path
@@ -118,3 +119,35 @@ def test_a_csv_template_says_which_table_to_write_before_it_runs(tmp_path, capsy
     (tmp_path / "reference.csv").write_text("t_s,r_um\n0,0\n0.1,1\n0.2,2\n")
     scenario = sc.load_scenario(tmp_path / "mine.toml")
     assert scenario.reference.kind == "csv"
+
+
+def test_new_scenario_from_a_shipped_one_copies_it_under_the_new_name(tmp_path, capsys,
+                                                                      monkeypatch):
+    """`--from sine2_me_cs_cpre` copies the shipped file byte for byte but its `name` line,
+    which says the new name (so the copy runs into its own results folder); the copy loads as
+    the shipped scenario does, but for its name.  Refused: an unknown or path-like shipped
+    name (listing the shipped ones), --reference beside --from, an existing file."""
+    from cosim.paths import SCENARIOS_DIR
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["new", "scenario", "mine", "--from", "sine2_me_cs_cpre"]) == 0
+    assert "a copy of the shipped sine2_me_cs_cpre" in capsys.readouterr().out
+    shipped = (SCENARIOS_DIR / "sine2_me_cs_cpre.toml").read_text()
+    copy = (tmp_path / "mine.toml").read_text()
+    assert copy == shipped.replace('name = "sine2_me_cs_cpre"', 'name = "mine"', 1)
+    assert copy != shipped
+    original = sc.load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml")
+    mine = sc.load_scenario(tmp_path / "mine.toml")
+    assert mine.name == "mine"
+    assert dataclasses.replace(mine, name=original.name, base_dir=original.base_dir,
+                               source=original.source) == original
+    for argv, says in ((["x", "--from", "nope"], "not a shipped scenario (expected one of "
+                                                 "ramp20_cs, ramp20_me_cs,"),
+                       (["x", "--from", "../square_cs"], "not a shipped scenario"),
+                       (["x", "--from", "square_cs", "--reference", "sine"],
+                        "--reference and --from: give one"),
+                       (["mine", "--from", "square_cs"], "exists; not overwritten")):
+        assert main(["new", "scenario", *argv]) == 2
+        err = capsys.readouterr().err
+        assert says in err, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]

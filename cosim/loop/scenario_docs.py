@@ -9,6 +9,7 @@ is :func:`reference_markdown` (a test keeps it so).  Regenerate it with::
 
 from __future__ import annotations
 
+import re
 import sys
 import tomllib
 from pathlib import Path
@@ -85,12 +86,9 @@ def template(name: str, kind: str = "square") -> str:
     return "\n".join(lines)
 
 
-def write_template(name: str, kind: str, out_dir: Path) -> Path:
-    """Write ``out_dir/<name>.toml`` (refusing to overwrite) and check that it loads.
-
-    ``name`` may be given as the file's name (``mine.toml``: the scenario ``mine``); ``out_dir``
-    is made when missing (and removed again if the template is refused).
-    """
+def _new_file_path(name: str, out_dir: Path) -> tuple[str, Path]:
+    """``(name, out_dir/<name>.toml)`` for a new scenario file, refused when the name is not a
+    folder name, is reserved, or the file exists."""
     name = name.removesuffix(".toml")
     if not sc._NAME_PATTERN.fullmatch(name):
         raise UserError(f"scenario name {name!r}: expected letters, digits, '_', '-' or '.' "
@@ -103,14 +101,54 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
     path = out_dir / f"{name}.toml"
     if path.exists() or path.is_symlink():
         raise UserError(f"{path}: exists; not overwritten (choose another name or --out)")
-    text = template(name, kind)
-    if kind != "csv":  # a csv template names a table the user has yet to write
-        sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
+    return name, path
+
+
+def _write_new_scenario(path: Path, text: str, out_dir: Path) -> None:
     with removed_if_left_empty(out_dir):
         make_output_folder(out_dir)
         write_new_file(path, text.encode("utf-8"),
                        exists="exists; not overwritten (choose another name or --out)")
+
+
+def write_template(name: str, kind: str, out_dir: Path) -> Path:
+    """Write ``out_dir/<name>.toml`` (refusing to overwrite) and check that it loads.
+
+    ``name`` may be given as the file's name (``mine.toml``: the scenario ``mine``); ``out_dir``
+    is made when missing (and removed again if the template is refused).
+    """
+    name, path = _new_file_path(name, out_dir)
+    text = template(name, kind)
+    if kind != "csv":  # a csv template names a table the user has yet to write
+        sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir, default_name=name)
+    _write_new_scenario(path, text, out_dir)
     return path
+
+
+_TOP_NAME_LINE = re.compile(r'^name\s*=\s*"[^"\n]*"[ \t]*(#[^\n]*)?$', re.MULTILINE)
+
+
+def write_shipped_copy(name: str, shipped: str, out_dir: Path) -> tuple[Path, Path]:
+    """Write ``out_dir/<name>.toml``, a copy of the shipped scenario ``shipped`` (its name, with
+    or without ``.toml``) whose ``name`` key says ``name``; refuses to overwrite, checks that the
+    copy loads.  Returns ``(the new file, the shipped file)``."""
+    from cosim.paths import SCENARIOS_DIR
+
+    source = SCENARIOS_DIR / f"{shipped.removesuffix('.toml')}.toml"
+    if Path(shipped).name != shipped or not source.is_file():
+        names = ", ".join(sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml")))
+        raise UserError(f"--from {shipped!r}: not a shipped scenario (expected one of {names})")
+    name, path = _new_file_path(name, out_dir)
+    text = source.read_text(encoding="utf-8")
+    head_end = re.search(r"^\[", text, re.MULTILINE)
+    head = text[: head_end.start()] if head_end else text
+    named, count = _TOP_NAME_LINE.subn(f'name = "{name}"', head, count=1)
+    if count == 0:
+        named = f'name = "{name}"\n' + head
+    text = named + text[len(head):]
+    sc.parse_scenario(tomllib.loads(text), str(path), base_dir=out_dir)
+    _write_new_scenario(path, text, out_dir)
+    return path, source
 
 
 if __name__ == "__main__":  # pragma: no cover
