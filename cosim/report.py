@@ -115,8 +115,10 @@ def load_report_scenario(path: Path, input_name: str, quick: bool, estimator: st
     from cosim.loop.scenario import load_scenario, with_overrides
 
     if not path.is_file():
-        raise UserError(f"{path}: missing scenario file (expected one per input and "
-                        f"configuration: {', '.join(INPUTS)} x {', '.join(CONFIGURATIONS)})")
+        wanted = [scenario_path(Path(), name, c).name for name in INPUTS
+                  for c in configurations_of(name)]
+        raise UserError(f"{path}: missing scenario file (expected the {len(wanted)} files "
+                        f"{', '.join(wanted)})")
     scenario = load_scenario(path)
     overrides = {"outputs.plot": False}
     if quick:

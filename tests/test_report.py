@@ -180,7 +180,9 @@ def test_missing_scenario_file_is_a_user_error_and_keeps_the_old_report(tmp_path
     status = main(["report", "--quick", "--scenarios", str(scenarios), "--out", str(out)])
     err = capsys.readouterr().err
     assert status == 2
-    assert "ramp50_me_cs.toml" in err and "missing scenario file" in err
+    assert f"{scenarios / 'ramp50_me_cs.toml'}: missing scenario file (expected the 12 files " \
+        "square_cs.toml, square_me_cs.toml, ramp20_cs.toml" in err, err
+    assert err.count("_cpre.toml") == 2  # only the sines have a Cpre configuration
     assert "Traceback" not in err
     assert (out / "report.md").read_text() == "previous report\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report", "scenarios"]
