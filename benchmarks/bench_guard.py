@@ -67,7 +67,20 @@ def run_cell(plant: str, reference: str, estimator: str, seed: int,
     figure = case_scores(result, suite.references[reference].score_from_s)["figure"]
     return {"case": f"{plant}/{reference}", "estimator": estimator, "seed": seed,
             "complete": result.complete, "figure": figure, **margins,
-            "true_loop": true_loop_margins(scenario, result)}
+            "true_loop": true_loop_margins(scenario, result),
+            "final_dc_gain": final_dc_gains(scenario, result)}
+
+
+def final_dc_gains(scenario, result) -> dict | None:
+    """The static gain b0/a0 (µm/V) of the model in use at the run's end and of the true plant
+    then (None when the run kept no model: C.S.)."""
+    from cosim.drift import true_model_at
+
+    if not result.models_in_use or not len(result.timeseries["t_s"]):
+        return None
+    _, model = result.models_in_use[-1]
+    true = true_model_at(scenario, result.timeseries, len(result.timeseries["t_s"]) - 1)
+    return {"model_in_use_um_per_v": model.b0 / model.a0, "true_plant_um_per_v": true.b0 / true.a0}
 
 
 def with_tracking_ratio(rows: list[dict]) -> list[dict]:
