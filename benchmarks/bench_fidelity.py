@@ -2,7 +2,7 @@
 
     python benchmarks/bench_fidelity.py            # ~1-2 min on the in-process plant
 
-Prints four tables, each from runs of the shipped scenarios on the in-process LTI plant (equal
+Prints five tables, each from runs of the shipped scenarios on the in-process LTI plant (equal
 to the plant FMU to 1e-9) with the study's redraw (true plant drawn from G1..G10 every 0.5 s):
 
 1. C.S. + Cpre on the study's seed (1), sines at 2, 5 and 8 Hz: steady-state RMSE (t >= 1 s) as a
@@ -11,12 +11,14 @@ to the plant FMU to 1e-9) with the study's redraw (true plant drawn from G1..G10
    and together.  Targets: <= 2 % at 2 Hz, <= 4 % at 5 and 8 Hz.
 2. M.E. + C.S. + Cpre on redraw seeds 1-10 against C.S. on the same seed, with the true plant
    model handed to the supervisor (an oracle estimator: it needs a good estimator, and the
-   oracle bounds what one can give) and with the shipped estimator.  Target: <= 1 % on every
-   seed.
+   oracle bounds what one can give) through the earlier nu-gap guard and through the default
+   one, and with the shipped estimator.  Target: <= 1 % on every seed.
 3. The plant redraw: max |e| and RMSE over the run, in steady state, and in steady state
    without the 50 ms after each redraw, for ``plant.redraw_state`` physical and canonical.
 4. Slot-boundary decisions on the square: overshoot against where the edge falls in the
-   7-sample decision grid.
+   7-sample decision grid; every-sample decisions with the shared and the velocity-form PIs.
+5. The shipped robustness case (hysteresis, noise, redraw) as shipped, and with its estimation
+   and then its Cpre switched off: steady and whole-run RMSE.
 """
 
 from __future__ import annotations
@@ -147,9 +149,10 @@ def table_cpre_seed1() -> list[str]:
 def table_me_seeds() -> list[str]:
     lines = ["| M.E. + C.S. + Cpre, steady RMSE % of C.S. | f Hz | seeds 1-10 | worst |",
              "|---|---|---|---|"]
-    for label, kind in (("C.S. + Cpre (G0 only)", "none"),
-                        ("oracle: the true plant model", "oracle"),
-                        ("shipped estimator (kalman)", "kalman")):
+    for label, kind, guard in (("C.S. + Cpre (G0 only)", "none", None),
+                               ("oracle through the nu-gap guard", "oracle", "nugap"),
+                               ("oracle: the true plant model", "oracle", None),
+                               ("shipped estimator (kalman)", "kalman", None)):
         for f in FREQUENCIES_HZ:
             shares = []
             for seed in SEEDS:
@@ -157,6 +160,8 @@ def table_me_seeds() -> list[str]:
                 overrides = {"precompensator.enabled": True}
                 if kind != "none":
                     overrides["estimation.enabled"] = True
+                if guard is not None:
+                    overrides["estimation.guard"] = guard
                 scenario = sine_scenario(f, seed, **overrides)
                 estimator = OracleEstimator(scenario) if kind == "oracle" else None
                 shares.append(100 * steady_rmse_um(scenario, estimator) / cs)
@@ -210,6 +215,29 @@ def table_slot_phase() -> list[str]:
     every = simulate(with_overrides(base, {"plant.kind": "lti", "outputs.plot": False}))
     lines.append(f"| every-sample decisions (1.500 s) | – | {every.metrics['overshoot_pct']:.2f} "
                  "| | |")
+    velocity = simulate(with_overrides(base, {"plant.kind": "lti", "outputs.plot": False,
+                                              "control.integrator": "velocity"}))
+    lines.append("| every-sample decisions, velocity-form PIs (1.500 s) | – | "
+                 f"{velocity.metrics['overshoot_pct']:.2f} | | |")
+    return lines
+
+
+def table_robust_case() -> list[str]:
+    """The shipped robustness case (Bouc-Wen hysteresis, 2 nm noise, the redraw) as shipped and
+    with its estimation, then its Cpre too, switched off: steady RMSE (t >= 1 s)."""
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+
+    base = load_scenario(ROOT / "scenarios" / "robust_sine2_me_cs_cpre.toml")
+    lines = ["| robust_sine2_me_cs_cpre (in-process plant) | steady RMSE (µm) | whole-run RMSE (µm) |",
+             "|---|---|---|"]
+    for label, extra in (("as shipped: M.E. + C.S. + Cpre", {}),
+                         ("estimation off: C.S. + Cpre", {"estimation.enabled": False}),
+                         ("estimation and Cpre off: C.S.", {"estimation.enabled": False,
+                                                            "precompensator.enabled": False})):
+        metrics = simulate(with_overrides(base, {"plant.kind": "lti", "outputs.plot": False,
+                                                 **extra})).metrics
+        lines.append(f"| {label} | {metrics['rmse_steady_um']:.4f} | {metrics['rmse_um']:.4f} |")
     return lines
 
 
@@ -218,7 +246,8 @@ def main() -> int:
     for title, table in (("Pre-compensator, study's seed", table_cpre_seed1),
                          ("Pre-compensator with a model, redraw seeds 1-10", table_me_seeds),
                          ("Plant redraw", table_redraw),
-                         ("Slot-boundary decisions", table_slot_phase)):
+                         ("Slot-boundary decisions", table_slot_phase),
+                         ("The robustness case", table_robust_case)):
         print(f"\n{title}\n")
         print("\n".join(table()))
     print(f"\n({time.perf_counter() - start:.0f} s)")
