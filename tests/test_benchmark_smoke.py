@@ -150,3 +150,11 @@ def test_the_rest_benchmark_prints_every_case_and_the_matched_noise_moves_nothin
     assert len(matched) == 2 and len(figures) == 16 and not any(figures)
     uncompensated = bench.wander(0.0, 0.001, 1, 500, (500,))[0]
     assert abs(uncompensated[2]) > 50.0  # without a known noise the test refuses nothing
+
+
+def test_the_isolation_benchmark_runs_both_ways_to_the_same_y(capsys):
+    bench = load_benchmark("bench_isolated")
+    assert bench.main(["--steps", "200", "--repeats", "1"]) == 0
+    out = capsys.readouterr().out
+    assert "| in process (FmuPlant) |" in out and "| own process (IsolatedFmuPlant) |" in out
+    assert out.rstrip().endswith("largest |Δy| between the two: 0 µm"), out
