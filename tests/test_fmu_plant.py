@@ -439,3 +439,32 @@ def test_a_damaged_cached_build_is_rebuilt_not_reported_forever(tmp_path, damage
     validate_fmu(again)
     assert digest.read_text().strip() == hashlib.sha256(again.read_bytes()).hexdigest()
     assert sorted(p.name for p in tmp_path.iterdir()) == [first.parent.name]  # nothing left over
+
+
+def test_the_model_exchange_example_gives_the_figures_plant_md_quotes(fmu):
+    """docs/examples/me_held_input.py on the plant FMU: a sampled input as one row a sample is
+    another, interpolated, signal (0.81 µm from the ZOH response at rtol 1e-6) and CVode refuses
+    it at 1e-8; as held samples the run is the ZOH response to 1e-5 µm at 1e-8 and 2.4e-7 µm at
+    1e-10.  docs/plant.md quotes these lines."""
+    import re
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, str(root / "docs" / "examples" / "me_held_input.py"),
+                           str(fmu)], capture_output=True, text=True, timeout=300,
+                          stdin=subprocess.DEVNULL)
+    assert proc.returncode == 0, proc.stderr
+    figures = {}
+    for line in proc.stdout.splitlines():
+        match = re.match(r"(.+?)\s{2,}(fmpy's default|rtol \S+)\s*: (.*)$", line)
+        assert match, line
+        figures[(match[1].strip(), match[2])] = match[3]
+    interpolated, held = "one row a sample (interpolated)", "held samples"
+    assert figures[(interpolated, "rtol 1e-06")] == "max |y - y_zoh| = 0.81 um"
+    assert figures[(interpolated, "rtol 1e-08")].startswith("fails (CVode error")
+    assert figures[(held, "rtol 1e-08")] == "max |y - y_zoh| = 1e-05 um"
+    assert figures[(held, "rtol 1e-10")] == "max |y - y_zoh| = 2.4e-07 um"
+    text = (root / "docs" / "plant.md").read_text()
+    assert "python docs/examples/me_held_input.py" in text
