@@ -72,8 +72,8 @@ def run_cell(plant: str, reference: str, estimator: str, seed: int,
 
 
 def final_dc_gains(scenario, result) -> dict | None:
-    """The static gain b0/a0 (µm/V) of the model in use at the run's end and of the true plant
-    then (None when the run kept no model: C.S.)."""
+    """The static gain b0/a0 (µm/V) of the model in use at the run's end (G0's when no update
+    was made, as in C.S.) and of the true plant then; None for a run without a sample."""
     from cosim.drift import true_model_at
 
     if not result.models_in_use or not len(result.timeseries["t_s"]):

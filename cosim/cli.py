@@ -495,6 +495,18 @@ def _new_scenario_options(parser) -> None:
                      "`python -m cosim.loop.scenario_docs`).")
 
 
+def _note_shipped_name(path: Path) -> None:
+    """A note when a new scenario takes a shipped scenario's name: the bare name runs the
+    shipped file, and both write results/<name>/."""
+    from cosim.paths import SCENARIOS_DIR
+
+    if (SCENARIOS_DIR / path.name).is_file():
+        print(f"cosim: note: {path.stem} is also a shipped scenario's name: `cosim run "
+              f"{path.stem}` runs the shipped one (run yours as {path}), and both write "
+              f"results/{path.stem}/ (choose another name to keep their results apart)",
+              file=sys.stderr)
+
+
 def _new_scenario(args) -> int:
     from cosim.loop.scenario_docs import write_shipped_copy, write_template
 
@@ -505,8 +517,10 @@ def _new_scenario(args) -> int:
         path, shipped = write_shipped_copy(args.name, args.from_shipped, Path(args.out))
         print(f"wrote {path} (a copy of the shipped {shipped.stem}); run it with: cosim run "
               f"{path}")
+        _note_shipped_name(path)
         return 0
-    args.reference = args.reference or "square"
+    if args.reference is None:
+        args.reference = "square"
     path = write_template(args.name, args.reference, Path(args.out))
     if args.reference == "csv":  # the template names a table it does not write
         from cosim.loop.scenario import REFERENCE
@@ -516,6 +530,7 @@ def _new_scenario(args) -> int:
               f"t = 0), then run it with: cosim run {path}")
     else:
         print(f"wrote {path}; run it with: cosim run {path}")
+    _note_shipped_name(path)
     return 0
 
 

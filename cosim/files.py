@@ -72,7 +72,7 @@ __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes",
     "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
     "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files",
-    "hold_folder", "file_ownership_problem", "install_file",
+    "folder_lock", "hold_folder", "file_ownership_problem", "install_file",
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "remove_owned_files", "remove_temp_work_folder", "removed_if_left_empty", "scratch_folder",
@@ -581,6 +581,13 @@ def temp_work_folder(prefix: str) -> str:
 def remove_temp_work_folder(work: Path | str) -> None:
     """Remove a folder of :func:`temp_work_folder` with the one that holds it."""
     shutil.rmtree(Path(work).parent, ignore_errors=True)
+
+
+def folder_lock(parent: Path | str):
+    """An exclusive lock of the folder ``parent`` among the toolchain's processes (a context
+    manager; not reentrant: a process that holds it must not take it again, which
+    :func:`scratch_path` does)."""
+    return _locked(Path(parent))
 
 
 @contextmanager

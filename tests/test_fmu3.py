@@ -434,7 +434,6 @@ def test_cosim_run_on_fmi3_fmus_equals_fmi2(tmp_path, capsys, controller):
     np.testing.assert_allclose(outputs[3][1], fmi2, rtol=0, atol=1e-12)
 
 
-
 def test_an_exported_fmi3_plant_runs_as_plant_fmu_path_like_the_built_in_plant(fmu3, tmp_path,
                                                                                 capsys):
     """A plant FMU of FMI 3.0 given as `plant.fmu_path` (a user's exported copy) is accepted
@@ -462,6 +461,7 @@ def test_an_exported_fmi3_plant_runs_as_plant_fmu_path_like_the_built_in_plant(f
     assert foreign_header == header
     assert np.nanmax(np.abs(built_in[:, header.index("y_um")])) > 5.0
     np.testing.assert_allclose(foreign, built_in, rtol=0, atol=1e-12)
+
 
 def test_controller_fmu_in_the_master_equals_the_python_supervisor():
     from cosim.loop.runner import simulate

@@ -462,9 +462,32 @@ def test_the_model_exchange_example_gives_the_figures_plant_md_quotes(fmu):
         assert match, line
         figures[(match[1].strip(), match[2])] = match[3]
     interpolated, held = "one row a sample (interpolated)", "held samples"
-    assert figures[(interpolated, "rtol 1e-06")] == "max |y - y_zoh| = 0.81 um"
+    quoted = {(interpolated, "fmpy's default"): "0.83", (interpolated, "rtol 1e-06"): "0.81",
+              (interpolated, "rtol 1e-07"): "0.82", (held, "rtol 1e-08"): "1e-05",
+              (held, "rtol 1e-10"): "2.4e-07"}
+    for key, um in quoted.items():
+        assert figures[key] == f"max |y - y_zoh| = {um} um", (key, figures[key])
     assert figures[(interpolated, "rtol 1e-08")].startswith("fails (CVode error")
-    assert figures[(held, "rtol 1e-08")] == "max |y - y_zoh| = 1e-05 um"
-    assert figures[(held, "rtol 1e-10")] == "max |y - y_zoh| = 2.4e-07 um"
     text = (root / "docs" / "plant.md").read_text()
     assert "python docs/examples/me_held_input.py" in text
+    for phrase in ("0.81 µm from the ZOH response", "`rtol = 1e-6`; 0.82 µm at 1e-7, 0.83 µm at "
+                   "fmpy's default", "`rtol = 1e-8`: \"the error", "1.0e-5 µm at `rtol = 1e-8`",
+                   "2.4e-7 µm\nat `rtol = 1e-10`"):
+        assert phrase in text, phrase
+
+
+def test_a_build_renamed_into_place_after_a_failed_check_is_not_discarded(tmp_path):
+    """The interleaving of two processes on a cold cache: B finds no intact entry, A's build
+    then lands, B goes on to discard what is there.  B must leave A's fresh build alone (A may
+    already have handed out its path); only a damaged entry is moved away."""
+    from cosim.fmu import build
+
+    model = build.plant_model(None)
+    fmu = build.ensure_fmu(model, tmp_path, fmi_version=2)  # A's build, in place
+    good = fmu.read_bytes()
+    build._discard_damaged_build(tmp_path, fmu.parent, fmu, fmu.parent.name)  # B, late
+    assert fmu.read_bytes() == good
+    fmu.write_bytes(good[:100])  # now damaged: B's discard moves it away, leaving nothing
+    build._discard_damaged_build(tmp_path, fmu.parent, fmu, fmu.parent.name)
+    assert not fmu.parent.exists()
+    assert list(tmp_path.iterdir()) == []

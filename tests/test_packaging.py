@@ -72,6 +72,13 @@ def test_wheel_ships_the_data_and_the_first_readme_command_runs_from_any_folder(
         expected |= {f"cosim/_data/{name}" for name in _data_files(ROOT / folder)}
     assert expected - names == set(), "data files missing from the wheel"
     assert "cosim/cli.py" in names and "cosim/loop/scenario.py" in names
+    with zipfile.ZipFile(wheel) as archive:
+        (metadata,) = [n for n in names if n.endswith(".dist-info/METADATA")]
+        fields = archive.read(metadata).decode("utf-8").split("\n\n", 1)[0].splitlines()
+        (licence_file,) = [n for n in names if n.endswith(".dist-info/licenses/LICENSE")]
+        assert archive.read(licence_file) == (ROOT / "LICENSE").read_bytes()
+    assert "License-Expression: MIT" in fields and "License-File: LICENSE" in fields
+    assert not any(f.startswith("Classifier: License ::") for f in fields)  # deprecated form
 
     site = tmp_path / "site"
     subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "-q", "--target",

@@ -10,6 +10,7 @@ import pytest
 from cosim.cli import main
 from cosim.loop import scenario as sc
 from cosim.loop.scenario_docs import reference_markdown, template
+from cosim.paths import SCENARIOS_DIR
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -121,26 +122,36 @@ def test_a_csv_template_says_which_table_to_write_before_it_runs(tmp_path, capsy
     assert scenario.reference.kind == "csv"
 
 
-def test_new_scenario_from_a_shipped_one_copies_it_under_the_new_name(tmp_path, capsys,
-                                                                      monkeypatch):
-    """`--from sine2_me_cs_cpre` copies the shipped file byte for byte but its `name` line,
-    which says the new name (so the copy runs into its own results folder); the copy loads as
-    the shipped scenario does, but for its name.  Refused: an unknown or path-like shipped
-    name (listing the shipped ones), --reference beside --from, an existing file."""
-    from cosim.paths import SCENARIOS_DIR
-
-    monkeypatch.chdir(tmp_path)
-    assert main(["new", "scenario", "mine", "--from", "sine2_me_cs_cpre"]) == 0
-    assert "a copy of the shipped sine2_me_cs_cpre" in capsys.readouterr().out
-    shipped = (SCENARIOS_DIR / "sine2_me_cs_cpre.toml").read_text()
+@pytest.mark.parametrize("shipped", sorted(p.stem for p in SCENARIOS_DIR.glob("*.toml")))
+def test_new_scenario_from_any_shipped_one_copies_it_under_the_new_name(shipped, tmp_path,
+                                                                        capsys):
+    """`--from` copies the shipped file byte for byte but its `name` line, which says the new
+    name (so the copy runs into its own results folder); the copy loads as the shipped
+    scenario does, but for its name and file."""
+    assert main(["new", "scenario", "mine", "--from", shipped, "--out", str(tmp_path)]) == 0
+    assert f"a copy of the shipped {shipped}" in capsys.readouterr().out
+    text = (SCENARIOS_DIR / f"{shipped}.toml").read_text()
     copy = (tmp_path / "mine.toml").read_text()
-    assert copy == shipped.replace('name = "sine2_me_cs_cpre"', 'name = "mine"', 1)
-    assert copy != shipped
-    original = sc.load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml")
+    assert tomllib.loads(copy)["name"] == "mine"
+    assert copy.replace('name = "mine"', f'name = "{shipped}"', 1) == text
+    original = sc.load_scenario(SCENARIOS_DIR / f"{shipped}.toml")
     mine = sc.load_scenario(tmp_path / "mine.toml")
-    assert mine.name == "mine"
     assert dataclasses.replace(mine, name=original.name, base_dir=original.base_dir,
                                source=original.source) == original
+
+
+def test_new_scenario_from_refuses_what_it_cannot_copy_and_notes_a_shipped_name(tmp_path,
+                                                                               capsys,
+                                                                               monkeypatch):
+    """Refused: an unknown or path-like shipped name (listing the shipped ones), --reference
+    beside --from, an existing file; a new file named as a shipped scenario gets a note (the
+    bare name runs the shipped one; both write results/<name>/).  A single-quoted name line
+    is renamed too, its comment kept."""
+    from cosim.loop import scenario_docs
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["new", "scenario", "mine", "--from", "square_cs"]) == 0
+    capsys.readouterr()
     for argv, says in ((["x", "--from", "nope"], "not a shipped scenario (expected one of "
                                                  "ramp20_cs, ramp20_me_cs,"),
                        (["x", "--from", "../square_cs"], "not a shipped scenario"),
@@ -151,3 +162,11 @@ def test_new_scenario_from_a_shipped_one_copies_it_under_the_new_name(tmp_path, 
         err = capsys.readouterr().err
         assert says in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]
+    assert main(["new", "scenario", "square_cs", "--from", "sine2_cs"]) == 0
+    assert ("note: square_cs is also a shipped scenario's name: `cosim run square_cs` runs the "
+            "shipped one (run yours as square_cs.toml)") in capsys.readouterr().err
+    assert main(["new", "scenario", "other"]) == 0
+    assert "note:" not in capsys.readouterr().err
+    renamed = scenario_docs._TOP_NAME_LINE.sub(lambda m: 'name = "x"' + m["rest"],
+                                               "name = 'old'  # kept\n")
+    assert renamed == 'name = "x"  # kept\n'

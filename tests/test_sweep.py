@@ -358,10 +358,8 @@ def test_write_results_writes_tables_and_plots(tmp_path):
     assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_path,
-                                                                          monkeypatch):
-    """A sweep of sines has no overshoot or settling time: those panels say so in words; the
-    RMSE panel holds the data, with no such words."""
+def _panel_texts(monkeypatch, tmp_path, records):
+    """The words on each panel of both sweep figures, for two cases with these records."""
     from cosim.sweep import plots
 
     figures = []
@@ -369,18 +367,33 @@ def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_pa
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
              sweep.Case(1, "h1", "base", "base", {"control.slots": 2}, {})]
-    records = {h: _record(h, sweep.STATUS_OK, {"rmse_um": r, "overshoot_pct": None,
-                                               "settling_time_s": None})
-               for h, r in (("h0", 0.1), ("h1", 0.2))}
     plots.plot_distributions(spec, cases, records)
     plots.plot_metrics_vs_parameter(spec, cases, records, "control.slots")
     assert len(figures) == 2
-    for figure in figures:
-        rmse, overshoot, settling = figure.axes
-        said = [" ".join(t.get_text() for t in ax.texts) for ax in figure.axes]
-        assert "not defined" not in said[0] and rmse.has_data()
-        assert "overshoot (%)" in said[1] and "not defined for these cases" in said[1]
-        assert "settling time (s)" in said[2] and "not defined for these cases" in said[2]
+    return [[" ".join(t.get_text() for t in ax.texts) for ax in figure.axes]
+            for figure in figures]
+
+
+def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_path,
+                                                                          monkeypatch):
+    """A sweep of sines has no overshoot or settling time: those panels say so and why; the
+    RMSE panel holds the data, with no such words."""
+    records = {h: _record(h, sweep.STATUS_OK, {"rmse_um": r, "overshoot_pct": None,
+                                               "settling_time_s": None})
+               for h, r in (("h0", 0.1), ("h1", 0.2))}
+    for rmse, overshoot, settling in _panel_texts(monkeypatch, tmp_path, records):
+        assert rmse == ""
+        assert overshoot == ("overshoot (%):\nno case has a value\n(defined for step and "
+                             "square references only)")
+        assert settling.startswith("settling time (s):\nno case has a value\n(defined for "
+                                   "step and square references, once the response settles")
+
+
+def test_a_sweep_whose_cases_all_failed_says_so_on_every_panel(tmp_path, monkeypatch):
+    records = {"h0": _record("h0", sweep.STATUS_DIVERGED, {"rmse_um": 3.0}),
+               "h1": _record("h1", sweep.STATUS_ERROR, {})}
+    for panels in _panel_texts(monkeypatch, tmp_path, records):
+        assert [p.split(":")[1] for p in panels] == ["\nno case ran to completion"] * 3
 
 
 # ------------------------------------------------------------------------------- executors

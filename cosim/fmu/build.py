@@ -42,8 +42,8 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from cosim.errors import UserError
-from cosim.files import (install_file, install_owned_file, make_output_folder, scratch_folder,
-                         scratch_path)
+from cosim.files import (folder_lock, install_file, install_owned_file, make_output_folder,
+                         scratch_folder, scratch_path)
 from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
@@ -496,18 +496,19 @@ def build_fmu(model: FmuModel, out_dir: Path | str, fmi_version: int = 2,
 
 def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
                sanitize: bool = False) -> Path:
-    """``model``'s FMU under ``build_dir/<hash>/``, built when absent or stale.
+    """``model``'s FMU under ``build_dir/<hash>/``, built when absent, stale or damaged.
 
-    The key is the content hash; two processes calling this at once each build in a temporary
-    folder and the first rename wins.
+    The key is the content hash.  Two processes calling this at once each build in a temporary
+    folder and the first rename wins.  A damaged entry (its FMU's bytes not those its digest
+    records) is moved away under the build folder's lock, checked again there, so that no
+    process discards the good build another has just renamed into place.
     """
     key = model_content_hash(model, int(fmi_version), sanitize)[:16]
     final_dir = build_dir / key
     fmu = final_dir / model.fmu_name
     if _intact_build(fmu):
         return fmu
-    if final_dir.exists() or final_dir.is_symlink():
-        _discard_build(build_dir, final_dir, key)
+    _discard_damaged_build(build_dir, final_dir, fmu, key)
     tmp_dir = scratch_path(build_dir, key)
     tmp_dir.mkdir()
     try:
@@ -544,14 +545,20 @@ def _intact_build(fmu: Path) -> bool:
         return False
 
 
-def _discard_build(build_dir: Path, final_dir: Path, key: str) -> None:
-    """Move a damaged cached build out of the way (one rename, so a concurrent caller never
-    sees half of it) and remove it: the cache holds only what the toolchain built."""
-    discarded = scratch_path(build_dir, key + ".damaged")
-    try:
+def _discard_damaged_build(build_dir: Path, final_dir: Path, fmu: Path, key: str) -> None:
+    """Move a damaged cached build out of the way and remove it: the cache holds only what the
+    toolchain built.
+
+    Under the build folder's lock the entry is seen to exist first and then found damaged: a
+    build renamed into place is complete (its digest is written before the rename) and cannot
+    replace an existing entry, so what was seen is the damaged one, not a fresh build; and the
+    lock keeps a second discarder from moving the rebuild that follows the first.
+    """
+    discarded = scratch_path(build_dir, key + ".damaged")  # a fresh name (takes the lock itself)
+    with folder_lock(build_dir):
+        if not (final_dir.exists() or final_dir.is_symlink()) or _intact_build(fmu):
+            return  # absent (to be built), or another process's fresh build
         os.rename(final_dir, discarded)
-    except FileNotFoundError:  # another caller moved it first
-        return
     if discarded.is_dir() and not discarded.is_symlink():
         shutil.rmtree(discarded, ignore_errors=True)
     else:

@@ -303,7 +303,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("kind", "choice", "`fmu`: the plant FMU (built on demand); `lti`: in-process, the same "
       "equations", "fmu", choices=("fmu", "lti")),
     K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0, the pzt_stage interface) to use "
-      "instead (relative to the scenario file; checked when the file is loaded)", None, default_doc="built on demand", example="pzt_stage.fmu"),
+      "instead (relative to the scenario file; checked when the file is loaded)", None,
+      default_doc="built on demand", example="pzt_stage.fmu"),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
       low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",

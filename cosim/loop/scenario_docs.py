@@ -125,7 +125,9 @@ def write_template(name: str, kind: str, out_dir: Path) -> Path:
     return path
 
 
-_TOP_NAME_LINE = re.compile(r'^name\s*=\s*"[^"\n]*"[ \t]*(#[^\n]*)?$', re.MULTILINE)
+#: A top-level ``name = "..."`` (or '...') line, its comment kept.
+_TOP_NAME_LINE = re.compile(r"""^name\s*=\s*(?:"[^"\n]*"|'[^'\n]*')(?P<rest>[ \t]*(?:#[^\n]*)?)$""",
+                            re.MULTILINE)
 
 
 def write_shipped_copy(name: str, shipped: str, out_dir: Path) -> tuple[Path, Path]:
@@ -142,7 +144,7 @@ def write_shipped_copy(name: str, shipped: str, out_dir: Path) -> tuple[Path, Pa
     text = source.read_text(encoding="utf-8")
     head_end = re.search(r"^\[", text, re.MULTILINE)
     head = text[: head_end.start()] if head_end else text
-    named, count = _TOP_NAME_LINE.subn(f'name = "{name}"', head, count=1)
+    named, count = _TOP_NAME_LINE.subn(lambda m: f'name = "{name}"' + m["rest"], head, count=1)
     if count == 0:
         named = f'name = "{name}"\n' + head
     text = named + text[len(head):]

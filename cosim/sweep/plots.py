@@ -40,14 +40,30 @@ def _png(figure) -> bytes:
     return buffer.getvalue()
 
 
-def _say_not_defined(ax, metric: str) -> None:
-    """A panel whose metric no ok case has (the overshoot or settling time of a sine or a ramp):
-    said on the panel, not left as empty axes."""
+#: Why a metric can be null in a run that completed (metrics.json's definitions).
+WHY_NULL = {"overshoot_pct": "defined for step and square references only",
+            "settling_time_s": "defined for step and square references, once the response "
+                               "settles within the run"}
+
+
+def _say_no_value(ax, metric: str, any_ok: bool) -> None:
+    """A panel with nothing to plot, said in words on it instead of empty axes: no case ran to
+    completion, or none has this metric (the overshoot of a sine)."""
     ax.set_xticks([])
     ax.set_yticks([])
-    ax.text(0.5, 0.5, f"{METRIC_LABELS.get(metric, metric)}:\nnot defined for these cases\n"
-            "(no step or square edge in the reference)", transform=ax.transAxes, ha="center",
-            va="center", fontsize=8, color="0.35")
+    label = METRIC_LABELS.get(metric, metric)
+    if not any_ok:
+        text = f"{label}:\nno case ran to completion"
+    else:
+        why = WHY_NULL.get(metric)
+        text = f"{label}:\nno case has a value" + (f"\n({why})" if why else "")
+    ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=8,
+            color="0.35", wrap=True)
+
+
+def _ok_cases(cases: Sequence[Case], records: dict) -> list[Case]:
+    return [c for c in cases if c.case_hash in records
+            and records[c.case_hash]["status"] == STATUS_OK]
 
 
 def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) -> bytes:
@@ -58,6 +74,7 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
     labels = list(dict.fromkeys(group_label(c, several) for c in sorted(cases, key=lambda c: c.index)))
     figure = Figure(figsize=(5.0 + 1.2 * len(labels), 4.2))
     axes = figure.subplots(1, len(PLOTTED_METRICS), squeeze=False)[0]
+    any_ok = bool(_ok_cases(cases, records))
     for ax, metric in zip(axes, PLOTTED_METRICS):
         data = []
         for label in labels:
@@ -67,7 +84,7 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
             data.append([v for v in values if v is not None and math.isfinite(v)] or [math.nan])
         ax.set_title(f"{METRIC_LABELS.get(metric, metric)}, {spec.name}", fontsize=9)
         if all(math.isnan(group[0]) for group in data):
-            _say_not_defined(ax, metric)
+            _say_no_value(ax, metric, any_ok)
             continue
         ax.boxplot(data, showmeans=True)
         ax.set_xticks(range(1, len(labels) + 1), labels, rotation=20, ha="right", fontsize=8)
@@ -87,6 +104,7 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
     labels = list(dict.fromkeys(group_label(c, several) for c in sorted(cases, key=lambda c: c.index)))
     figure = Figure(figsize=(4.0 * len(PLOTTED_METRICS), 4.2))
     axes = figure.subplots(1, len(PLOTTED_METRICS), squeeze=False)[0]
+    any_ok = bool(_ok_cases(cases, records))
     for ax, metric in zip(axes, PLOTTED_METRICS):
         for label in labels:
             pairs = [(c.parameters[key], records[c.case_hash]["metrics"].get(metric))
@@ -97,7 +115,7 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
                 xs, ys = zip(*pairs)
                 ax.plot(xs, ys, "o", markersize=3, alpha=0.7, label=label)
         if not ax.has_data():
-            _say_not_defined(ax, metric)
+            _say_no_value(ax, metric, any_ok)
             continue
         ax.set_xlabel(key)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
