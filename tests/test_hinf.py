@@ -72,3 +72,23 @@ def test_mimo_margin_matches_four_block_frequency_sweep():
     block = np.concatenate([kj, eye], axis=1) @ s_inv @ np.concatenate([eye, gj], axis=2)
     worst = np.max(np.linalg.svd(block, compute_uv=False)[:, 0])
     assert b > 0 and b == pytest.approx(1 / worst, rel=1e-5)
+
+
+@pytest.mark.parametrize("character", ["f", "m", "s"])
+def test_the_margin_of_the_loop_shaping_controllers_matches_the_dense_grid(character):
+    """The Glover-McFarlane K's are stiff (a pole near -7e4 rad/s beside a peak near 100 rad/s):
+    near the peak the two crossings of the Hamiltonian nearly coalesce and leave the imaginary
+    axis by more than the strict tolerance.  The norm stopped at its first lower bound there,
+    b(G0, K) 1e-6 to 2e-6 too high; the near-axis candidates now reach the grid's figure to
+    1e-10 relative, on G0 and on the shaped plant."""
+    from cosim.design.hinf import four_block_closed_loop
+    from cosim.design.loopshaping import design_loop_shaping
+
+    g0 = load_plant_set().nominal
+    design = design_loop_shaping(g0, load_design_inputs().weights[character])
+    for plant, controller in ((g0.tf(), design.controller),
+                              (design.shaped_plant, design.controller_shaped)):
+        loop = control.ss(*four_block_closed_loop(plant, controller))
+        grid = hinf_norm_grid(loop)
+        assert hinf_norm(loop) == pytest.approx(grid, rel=1e-10)
+        assert stability_margin(plant, controller) == pytest.approx(1.0 / grid, rel=1e-10)

@@ -22,7 +22,8 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = [
-    "HINF_RTOL", "four_block_closed_loop", "hinf_norm", "hinf_norm_grid", "stability_margin",
+    "HINF_RTOL", "NEAR_AXIS_RTOL", "four_block_closed_loop", "hinf_norm", "hinf_norm_grid",
+    "stability_margin",
 ]
 
 #: Relative accuracy of :func:`hinf_norm` (the returned value is a lower bound within it).
@@ -65,8 +66,19 @@ def _sigma_max_many(a, b, c, d, omega_rad_s: np.ndarray) -> np.ndarray:
     return np.linalg.svd(response, compute_uv=False)[:, 0]
 
 
-def _imaginary_eigenvalues(a, b, c, d, gamma: float) -> np.ndarray:
-    """Positive frequencies w where sigma_i(G(jw)) = gamma (imaginary eigenvalues of H(gamma))."""
+#: Relative distance from the imaginary axis (|Re l| / |l|) within which an eigenvalue of the
+#: Hamiltonian is still tried as a crossing when none lies within the strict tolerance: in a
+#: stiff loop (a controller pole at -7e4 rad/s beside a peak near 100 rad/s) the two crossings
+#: around a peak nearly coalesce as gamma nears it, and a near-double eigenvalue leaves the
+#: axis by ~sqrt(eps) of the matrix's scale.  sigma is evaluated exactly at the candidates, so a
+#: false one costs an evaluation and the result stays a lower bound.
+NEAR_AXIS_RTOL = 1e-2
+
+
+def _imaginary_eigenvalues(a, b, c, d, gamma: float, near: bool = False) -> np.ndarray:
+    """Positive frequencies w where sigma_i(G(jw)) = gamma (imaginary eigenvalues of H(gamma));
+    ``near``: those within :data:`NEAR_AXIS_RTOL` of the axis, each relative to its own
+    magnitude (the fallback of :func:`hinf_norm`)."""
     m = b.shape[1]
     r = gamma**2 * np.eye(m) - d.T @ d
     r_inv = np.linalg.inv(r)
@@ -78,8 +90,11 @@ def _imaginary_eigenvalues(a, b, c, d, gamma: float) -> np.ndarray:
         ]
     )
     eigenvalues = np.linalg.eigvals(hamiltonian)
-    scale = max(1.0, float(np.max(np.abs(eigenvalues)))) if eigenvalues.size else 1.0
-    on_axis = np.abs(eigenvalues.real) <= 1e-7 * scale
+    if near:
+        on_axis = np.abs(eigenvalues.real) <= NEAR_AXIS_RTOL * np.abs(eigenvalues)
+    else:
+        scale = max(1.0, float(np.max(np.abs(eigenvalues)))) if eigenvalues.size else 1.0
+        on_axis = np.abs(eigenvalues.real) <= 1e-7 * scale
     omegas = np.abs(eigenvalues[on_axis].imag)
     return np.unique(np.round(omegas[omegas >= 0], 12))
 
@@ -114,6 +129,8 @@ def hinf_norm(system, rtol: float = HINF_RTOL) -> float:
     for _ in range(100):
         gamma = (1.0 + 2.0 * rtol) * gamma_low
         omegas = _imaginary_eigenvalues(a, b, c, d, gamma)
+        if omegas.size == 0:  # none on the axis: try those that ill-conditioning moved off it
+            omegas = _imaginary_eigenvalues(a, b, c, d, gamma, near=True)
         if omegas.size == 0:
             return gamma_low
         if omegas.size == 1:
