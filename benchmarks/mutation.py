@@ -137,6 +137,31 @@ GROUPS = {
         timeout_constant_s=120.0,  # the shipped export fixture (~15-20 s) is set up per mutant
         env=(("OMP_NUM_THREADS", "1"),),
     ),
+    "hinf": Group(
+        # the H-infinity norm (Hamiltonian) and b(G, K): every margin of the design is this;
+        # not hinf_norm_grid and its batched _sigma_max_many: the dense-grid estimate the tests
+        # compare the Hamiltonian method to (a test oracle, called by no other module)
+        "cosim/design/hinf.py",
+        ("x__matrices*", "x__sigma_max__mutmut_*", "x__imaginary_eigenvalues*",
+         "x_hinf_norm__mutmut_*", "x_four_block_closed_loop*", "x_stability_margin*"),
+        ("tests/test_hinf.py", "tests/test_loopshaping.py"),
+    ),
+    "reduction": Group(
+        # the PI reduction: the exact step responses two ways, the fit, the optimiser's call
+        "cosim/design/reduction.py", ("*",),
+        # and the shipped design.json, exactly what `cosim design` writes: the reduced gains to
+        # the 6 digits it keeps, which a setting of the search (population, tolerance) moves
+        ("tests/test_reduction.py", "tests/test_design_cli.py"),
+        ("-k", "test_reduction or shipped_design_json_is_exactly"),
+    ),
+    "precompensator": Group(
+        # Cpre's closed form on the continuous and the sampled loop
+        "cosim/design/precompensator.py", ("*",), ("tests/test_precompensator.py",)),
+    "loopshaping": Group(
+        # the Glover-McFarlane synthesis: the checks of the shaped plant, the Riccati
+        # equations, gamma_min, the central controller
+        "cosim/design/loopshaping.py", ("*",), ("tests/test_loopshaping.py",
+                                                "tests/test_reduction.py")),
 }
 
 #: Surviving mutants that no test can tell from the original: (group, function pattern, text of
@@ -192,6 +217,35 @@ _MIRROR = ("the ring buffer is written twice, at j and j + size (half its length
            "index -size from j is j + size")
 _SWALLOWED_MESSAGE = ("the word naming the file in a UserError that load catches (an unreadable "
                       "record is re-run): no caller sees the message")
+_SQUARE = "A of a state-space model is square: its shape[1] is its shape[0]"
+_LTI_FLOAT = ("python-control keeps A, B, C, D as float64 arrays (an integer model included): the "
+              "cast changes nothing")
+_NONEMPTY_HAMILTONIAN = ("the Hamiltonian is 2n x 2n with n >= 1 (hinf_norm returns a static "
+                         "gain's norm before it): it always has eigenvalues")
+_EVERY_EIGENVALUE = ("counts every eigenvalue of H as on the axis: the true crossings are still "
+                     "among the frequencies, a midpoint between a crossing and a spurious one "
+                     "lies in the same interval above the level, so each step still raises "
+                     "gamma_low while the level is crossed, and with no true crossing every "
+                     "spurious midpoint lies below the level: gamma_low stays a value of sigma "
+                     "within 2 rtol of the norm, the stated accuracy")
+_STOP_TEST = ("the stop test on the midpoints' best is reached only when the crossings found are "
+              "numerical (inside a true crossing interval every midpoint lies above the level, "
+              "> gamma_low (1 + rtol)); a stricter test iterates on with gamma_low still a value "
+              "of sigma below the level: the same lower bound within 2 rtol")
+_COMPLEX_SOLVE = ("solving with a complex matrix promotes a real right-hand side to complex: the "
+                  "same solution")
+_EINSUM_CASE = "einsum's subscripts are labels: upper-case letters name the same axes"
+_RICCATI_FLOAT = ("callers hand python-control's float arrays, and scipy's Riccati solver works "
+                  "in floating point whatever it is handed: the same X and Z")
+_GENERATION_CAP = ("the generation cap (60): the three designs' searches end by their tolerance, "
+                   "in 41 to 56 generations, so the summary is the same; a search that reaches "
+                   "the cap (a PI reduced to itself) ends at that PI either way, within 3e-8 "
+                   "relative")
+_ROOTS_FLOAT = ("np.roots casts integer coefficients (python-control keeps a transfer function's "
+                "as given) to float itself, and trim_zeros compares with 0 alike: the same roots")
+_NO_ROOTS = "np.roots of a constant (or of no coefficient) is empty, as np.zeros(0) is"
+_RICCATI_AGAIN = ("handed no Riccati solution (or only one), central_controller solves the same "
+                  "equations itself (tests/test_loopshaping.py)")
 
 EQUIVALENT: list[tuple[str, str, str, str]] = [
     # metrics
@@ -611,6 +665,118 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "a zero w divides by zero only where w T <= 1e-8 selects T instead"),
     ("kalman_reference", "x_robust_weight*", "z < ROBUST_KAPPA",
      "at z = kappa exactly the weight kappa / z is 1 either way"),
+    # the H-infinity norm and b(G, K)
+    ("hinf", "x_*", "n = a.shape[1]", _SQUARE),
+    ("hinf", "x_four_block_closed_loop*", "ag.shape[1]", _SQUARE),
+    ("hinf", "x_four_block_closed_loop*", "ak.shape[1]", _SQUARE),
+    ("hinf", "x__matrices*", "np.asarray(x, None)", _LTI_FLOAT),
+    ("hinf", "x__matrices*", "np.asarray(x, )", _LTI_FLOAT),
+    ("hinf", "x__imaginary_eigenvalues*", "if (eigenvalues.size) or True else 1.0",
+     _NONEMPTY_HAMILTONIAN),
+    ("hinf", "x__imaginary_eigenvalues*", "if eigenvalues.size else 2.0", _NONEMPTY_HAMILTONIAN),
+    ("hinf", "x__imaginary_eigenvalues*", "scale = max(2.0,",
+     "the floor of the axis tolerance's scale (1 or 2) decides only for an eigenvalue whose real "
+     "part lies between 1e-7 and 2e-7 in a Hamiltonian whose eigenvalues are all below 2 in "
+     "magnitude, where neither verdict is well conditioned"),
+    ("hinf", "x__imaginary_eigenvalues*", "np.abs(eigenvalues.real) < 1e-7 * scale",
+     "an eigenvalue's real part exactly at the tolerance: an accident of rounding, not a case"),
+    ("hinf", "x__imaginary_eigenvalues*", "on_axis = None", _EVERY_EIGENVALUE),
+    ("hinf", "x__imaginary_eigenvalues*", "<= 1.0000001 * scale", _EVERY_EIGENVALUE),
+    ("hinf", "x__imaginary_eigenvalues*", "omegas[omegas > 0]",
+     "drops only a frequency of exactly 0 (an eigenvalue taken as on the axis with no imaginary "
+     "part): sigma(G(0)) <= gamma_low < level, so w = 0 is no crossing and the interval below "
+     "the first crossing lies below the level; its midpoint never decides the step"),
+    ("hinf", "x__imaginary_eigenvalues*", "omegas[omegas >= 0], 13)",
+     "the rounding only merges equal frequencies (a conjugate pair's); two frequencies within "
+     "1e-12 of each other left unmerged have a midpoint at the same frequency"),
+    ("hinf", "x_hinf_norm__mutmut_*", 'return float("INF")', "float() reads 'INF' as 'inf'"),
+    ("hinf", "x_hinf_norm__mutmut_*", "for _ in range(101):",
+     "the iteration converges quadratically: at most 16 steps on 300 random systems and the "
+     "resonances, never near the cap of 100"),
+    ("hinf", "x_hinf_norm__mutmut_*", "(omegas[:+1] + omegas[1:])",
+     "pairs the first crossing with every later one: the first midpoint is still that of the "
+     "first interval above the level (sigma(0) <= gamma_low lies below it), so each step still "
+     "raises gamma_low while the level is crossed and the loop still ends only when it is not: "
+     "the same bound, in more steps"),
+    ("hinf", "x_hinf_norm__mutmut_*", "if best < gamma_low * (1.0 + rtol):",
+     "the best midpoint exactly at gamma_low (1 + rtol): an accident of rounding, not a case"),
+    ("hinf", "x_hinf_norm__mutmut_*", "if best <= gamma_low / (1.0 + rtol):", _STOP_TEST),
+    ("hinf", "x_hinf_norm__mutmut_*", "if best <= gamma_low * (1.0 - rtol):", _STOP_TEST),
+    ("hinf", "x_stability_margin*", "np.max(np.linalg.eigvals(a).real) > -1e-12",
+     "a closed-loop pole exactly at -1e-12: an accident of rounding, not a case"),
+    # the PI reduction
+    ("reduction", "x_controller_step_response*", "control.ss(controller), )",
+     "python-control's feedback defaults to unit negative feedback (sys2 = 1, sign = -1): the "
+     "same loop"),
+    ("reduction", "x_modal_step_responses*", "b[..., None].astype(None)", _COMPLEX_SOLVE),
+    ("reduction", "x_*", 'np.einsum("I,PIJ->PJ"', _EINSUM_CASE),
+    ("reduction", "x_*", 'np.einsum("P', _EINSUM_CASE),
+    ("reduction", "x_modal_step_responses*", "np.linalg.cond(vectors) <= 1e8",
+     "a row whose eigenvectors' condition number is exactly 1e8: an accident of rounding"),
+    ("reduction", "x_modal_step_responses*", "np.linalg.cond(vectors) < 100000001.0",
+     "moves the conditioning cut by 1e-8 relative: only a row conditioned between 1e8 and "
+     "1e8 + 1, computed validly by either form there"),
+    ("reduction", "x_step_fit_error*", "np.flatnonzero(~ok | ~unstable)",
+     "steps every stable row in time, not only the ill-conditioned ones: the two forms agree to "
+     "1e-10 (tests/test_reduction.py), far inside any fit compared"),
+    ("reduction", "x_pi_closed_loop_matrices*", "np.asarray(kp, None)", _INT_COEFFICIENTS),
+    ("reduction", "x_pi_closed_loop_matrices*", "np.asarray(kp, )", _INT_COEFFICIENTS),
+    ("reduction", "x_pi_closed_loop_matrices*", "np.asarray(ki, None)", _INT_COEFFICIENTS),
+    ("reduction", "x_pi_closed_loop_matrices*", "np.asarray(ki, )", _INT_COEFFICIENTS),
+    ("reduction", "x_step_responses*", "with np.errstate(",
+     "numpy's einsum raises no floating-point warning, and the additions after it only carry "
+     "inf and nan along: a growing row warns of nothing with or without the errstate"),
+    ("reduction", "x_reduce_to_pi*", "-:vectorized=True,",
+     "vectorised or one at a time, differential evolution evaluates the same population in the "
+     "same order ('deferred' updating): the same result, in more calls"),
+    ("reduction", "x_reduce_to_pi*", '-:updating="deferred",',
+     "scipy's differential evolution updates a vectorised population deferred in any case"),
+    ("reduction", "x_reduce_to_pi*", "maxiter: int = 61,", _GENERATION_CAP),
+    ("reduction", "x_reduce_to_pi*", "-:maxiter=maxiter,", _GENERATION_CAP),
+    ("reduction", "x_reduce_to_pi*", "-:polish=True,",
+     "without the final L-BFGS-B polish the search ends at the same minimum to the fit's "
+     "flatness: the f and m gains unchanged, the s kp 3.5e-6 relative off with its fit 1.5e-10 "
+     "relative above, the same to the 6 digits the summary keeps"),
+    ("reduction", "x_reduce_to_pi*", "np.asarray(params, None)",
+     "differential evolution hands the cost float arrays: the cast changes nothing"),
+    ("reduction", "x_reduce_to_pi*", "np.asarray(params, )",
+     "differential evolution hands the cost float arrays: the cast changes nothing"),
+    # the Glover-McFarlane synthesis
+    ("loopshaping", "x_*", "n = a.shape[1]", _SQUARE),
+    ("loopshaping", "x_design_loop_shaping*", "np.asarray(k.A).shape[1]", _SQUARE),
+    ("loopshaping", "x_central_controller*", "np.asarray(m, None)", _LTI_FLOAT),
+    ("loopshaping", "x_central_controller*", "np.asarray(m, )", _LTI_FLOAT),
+    ("loopshaping", "x__roots*", "np.asarray(poly, None)", _ROOTS_FLOAT),
+    ("loopshaping", "x__roots*", "np.asarray(poly, )", _ROOTS_FLOAT),
+    ("loopshaping", "x_ncf_riccati*", "np.asarray(x, None)", _RICCATI_FLOAT),
+    ("loopshaping", "x_ncf_riccati*", "np.asarray(x, )", _RICCATI_FLOAT),
+    ("loopshaping", "x__roots*", '"F")', "numpy's trim_zeros reads its trim argument in either case"),
+    ("loopshaping", "x__roots*", "if (poly.size > 1) or True else", _NO_ROOTS),
+    ("loopshaping", "x__roots*", "if poly.size >= 1 else", _NO_ROOTS),
+    ("loopshaping", "x__check_no_cancellation*", "abs(z - p) < rtol * max(1.0, abs(p))",
+     "a zero exactly 1e-6 relative from a pole: an accident of rounding, not a case"),
+    ("loopshaping", "x__check_no_cancellation*", "rtol * max(2.0, abs(p))",
+     "the floor of the cancellation tolerance (1 or 2 times 1e-6) matters only for a zero "
+     "between 1e-6 and 2e-6 from a pole below 2 rad/s, a near-cancellation either way"),
+    ("loopshaping", "x__check_stabilisable_detectable*", "lam.real <= -1e-9 * max(1.0, abs(lam))",
+     "a mode exactly 1e-9 relative left of the axis: an accident of rounding, not a case"),
+    ("loopshaping", "x__check_stabilisable_detectable*", "-1e-9 * max(2.0, abs(lam))",
+     "the floor of the axis tolerance (1 or 2 times 1e-9) matters only for a mode between 1e-9 "
+     "and 2e-9 left of the axis below 2 rad/s, on the axis either way to that accuracy"),
+    ("loopshaping", "x__check_stabilisable_detectable*", "tol = 1e-9 * max(2.0, np.linalg.norm(a))",
+     "the floor of the rank tolerance (1 or 2 times 1e-9) matters only for a shaped plant with "
+     "||A|| < 2 and a mode reached or seen through between 1e-9 and 2e-9 of it"),
+    ("loopshaping", "x_central_controller*", "if not gamma >= gamma_min * (1 + 1e-9):",
+     "gamma exactly gamma_min (1 + 1e-9): an accident of rounding, not a case"),
+    ("loopshaping", "x_design_loop_shaping*", "central_controller(gs, gamma, None, z)", _RICCATI_AGAIN),
+    ("loopshaping", "x_design_loop_shaping*", "central_controller(gs, gamma, x, None)", _RICCATI_AGAIN),
+    ("loopshaping", "x_design_loop_shaping*", "central_controller(gs, gamma, z)", _RICCATI_AGAIN),
+    ("loopshaping", "x_design_loop_shaping*", "central_controller(gs, gamma, x, )", _RICCATI_AGAIN),
+    ("loopshaping", "x_design_loop_shaping*",
+     "plant_tf = plant if (isinstance(plant, control.TransferFunction)) or True",
+     "stability_margin takes the PlantModel itself (as its transfer function): the same b"),
+    # the pre-compensator
+    ("precompensator", "x_zoh_response_at*", "gamma.astype(None)", _COMPLEX_SOLVE),
     # the drift suite's measures
     ("drift_measures", "x_case_scores*", "steady = t > score_from_s - 1e-9", _BOUND_1E9),
     ("drift_measures", "x_case_scores*", "window = (t > edge - 1e-9)", _BOUND_1E9),

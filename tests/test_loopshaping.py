@@ -1,5 +1,7 @@
 """Glover-McFarlane loop shaping: eps_max two ways, the central controller's margin, errors."""
 
+import os
+
 import control
 import numpy as np
 import pytest
@@ -9,6 +11,7 @@ from cosim.design.inputs import CHARACTERS, LoopShapingWeight, load_design_input
 from cosim.design.hinf import stability_margin
 from cosim.design.loopshaping import (
     DEFAULT_GAMMA_FACTOR,
+    GammaError,
     ShapingError,
     central_controller,
     design_loop_shaping,
@@ -19,10 +22,26 @@ from cosim.design.loopshaping import (
 from cosim.plant.data import PlantModel, load_plant_set
 
 
-@pytest.fixture(scope="module")
-def designs():
+def _design_all():
     g0 = load_plant_set().nominal
     return {c: design_loop_shaping(g0, w) for c, w in load_design_inputs().weights.items()}
+
+
+@pytest.fixture(scope="module")
+def _designs_once():
+    return _design_all()
+
+
+@pytest.fixture
+def designs(request):
+    """The three designs, made once for the module and shared by its tests.
+
+    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): there
+    they are made again for every test that reads them, so that each of those tests is selected
+    for the mutants of design_loop_shaping (a shared fixture calls it from the first test only)."""
+    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+        return _design_all()
+    return request.getfixturevalue("_designs_once")
 
 
 @pytest.mark.parametrize("character", CHARACTERS)
@@ -82,3 +101,106 @@ def test_cancellations_are_refused():
         shaped_plant(differentiator, load_design_inputs().weights["f"])
     with pytest.raises(ShapingError, match="weight is zero"):
         shaped_plant(g0, control.tf([0.0], [1.0, 1.0, 0.0]))
+
+
+def test_refusals_name_the_mode_and_what_was_expected():
+    """Each refusal of the shaped plant says what is wrong and what was expected: a weight zero
+    within 1e-6 relative of a plant pole (here 5e-7 relative off the slow pole at -109.2 rad/s),
+    a plant zero on the weight's integrator, a plant with a cancelled mode of its own
+    ((s - 1) / ((s - 1)(s + 2)): the mode at +1 is unobservable in the realisation), a shaped
+    plant with direct feedthrough."""
+    import re
+
+    g0 = load_plant_set().nominal
+    pole = float(np.roots(g0.den).real.max())
+    near = LoopShapingWeight(gain=30.0, zero_rad_s=-pole * (1 + 5e-7), pole_rad_s=47.0)
+    expected = (f"weight zero at s = {pole:.6g} cancels the plant pole at s = {pole:.6g}: the "
+                "shaped plant G0 W has a hidden mode (expected no pole-zero cancellation between "
+                "plant and weight)")
+    with pytest.raises(ShapingError, match=f"^{re.escape(expected)}$"):
+        shaped_plant(g0, near)
+    differentiator = PlantModel("G", 148.9, 0.0, 521.3, 4.5e4)
+    with pytest.raises(ShapingError, match=r"^plant zero at s = -?0 cancels the weight pole at "
+                                           r"s = -?0: the shaped plant G0 W has a hidden mode "
+                                           r"\(expected no pole-zero cancellation between plant "
+                                           r"and weight\)$"):
+        shaped_plant(differentiator, load_design_inputs().weights["f"])
+    with pytest.raises(ShapingError, match=r"^the weight is zero: the shaped plant G0 W has no "
+                                           r"input \(expected gain > 0\)$"):
+        shaped_plant(g0, control.tf([0.0], [1.0, 1.0, 0.0]))
+    hidden = control.tf([1.0, -1.0], [1.0, 1.0, -2.0])
+    with pytest.raises(ShapingError, match=r"^shaped plant G0 W is not detectable: its mode at "
+                                           r"s = 1 is unobservable \(expected every pole with "
+                                           r"Re >= 0 to be seen at the output\)$"):
+        shaped_plant(hidden, load_design_inputs().weights["f"])
+    with pytest.raises(ShapingError, match="^shaped plant G0 W must be strictly proper$"):
+        shaped_plant(control.tf([1.0, 3.0], [1.0, 1.0]), control.tf([1.0, 5.0], [1.0, 2.0]))
+
+
+def test_a_plant_without_zeros_and_transfer_function_inputs_are_accepted():
+    """G0's poles over a constant numerator (no zero to cancel the weight's integrator) shape
+    without complaint; G0 and W given as transfer functions give the design of the
+    PlantModel and LoopShapingWeight, figure for figure."""
+    g0 = load_plant_set().nominal
+    weight = load_design_inputs().weights["m"]
+    no_zeros = control.tf([g0.b0], g0.den)
+    assert shaped_plant(no_zeros, weight).nstates == 4
+    given = design_loop_shaping(g0, weight)
+    as_tf = design_loop_shaping(g0.tf(), weight.tf())
+    assert (as_tf.gamma_min, as_tf.b_shaped, as_tf.b) == pytest.approx(
+        (given.gamma_min, given.b_shaped, given.b), rel=1e-12)
+
+
+def test_pbh_check_refuses_unreachable_or_unseen_modes_on_or_right_of_the_axis():
+    """The PBH test at each eigenvalue with Re >= 0 (within 1e-9 relative of the axis): a mode at
+    +1 reached only through 1e-9 of the input (below the rank tolerance 1e-9 ||A|| = 1e-5 next to
+    a mode at -1e4, listed first), the same mode seen through 1e-9 of the output, a mode at s = 0
+    exactly, and a lightly damped pair at -1e-8 +- 100j (on the axis within 1e-9 of its
+    magnitude); a stable mode neither reached nor seen is accepted."""
+    from cosim.design.loopshaping import _check_stabilisable_detectable
+
+    fast_unstable = np.diag([-1e4, 1.0])
+    with pytest.raises(ShapingError, match=r"^shaped plant G0 W is not stabilisable: its mode at "
+                                           r"s = 1 is uncontrollable \(expected every pole with "
+                                           r"Re >= 0 to be reachable from the input\)$"):
+        _check_stabilisable_detectable(fast_unstable, np.array([[1.0], [1e-9]]), np.ones((1, 2)))
+    with pytest.raises(ShapingError, match=r"^shaped plant G0 W is not detectable: its mode at "
+                                           r"s = 1 is unobservable \(expected every pole with "
+                                           r"Re >= 0 to be seen at the output\)$"):
+        _check_stabilisable_detectable(fast_unstable, np.ones((2, 1)), np.array([[1.0, 1e-9]]))
+    with pytest.raises(ShapingError, match="mode at s = 0 is uncontrollable"):
+        _check_stabilisable_detectable(np.diag([-2.0, 0.0]), np.array([[1.0], [0.0]]),
+                                       np.ones((1, 2)))
+    pair = np.zeros((3, 3))
+    pair[:2, :2] = [[-1e-8, 100.0], [-100.0, -1e-8]]
+    pair[2, 2] = -1.0
+    with pytest.raises(ShapingError, match="mode at s = -1e-08 is uncontrollable"):
+        _check_stabilisable_detectable(pair, np.array([[0.0], [0.0], [1.0]]), np.ones((1, 3)))
+    _check_stabilisable_detectable(np.diag([-1.0, 1.0]), np.array([[0.0], [1.0]]),
+                                   np.array([[0.0, 1.0]]))
+
+
+def test_central_controller_solves_its_riccati_equations_when_not_handed_them():
+    """Without X and Z (or with only one of them) the central controller is the one made from
+    them, and it keeps its guarantee b(Gs, K) >= 1/gamma; a level not above gamma_min by more than 1e-9 relative (where
+    L = (1 - gamma^2) I + X Z is singular) is refused, as is gamma_factor <= 1, each saying why."""
+    g0 = load_plant_set().nominal
+    weight = load_design_inputs().weights["s"]
+    gs = shaped_plant(g0, weight)
+    x, z = ncf_riccati(gs.A, gs.B, gs.C)
+    gamma_min = optimal_gamma(x, z)
+    gamma = 1.01 * gamma_min
+    alone = central_controller(gs, gamma)
+    handed = central_controller(gs, gamma, x, z)
+    for partly in (alone, central_controller(gs, gamma, x=x), central_controller(gs, gamma, z=z)):
+        for mine, theirs in zip((partly.A, partly.B, partly.C, partly.D),
+                                (handed.A, handed.B, handed.C, handed.D)):
+            np.testing.assert_allclose(mine, theirs, rtol=1e-9, atol=1e-9 * np.abs(theirs).max())
+    assert stability_margin(gs, alone) >= 1 / gamma - 1e-12
+    for level in (gamma_min, gamma_min * (1 + 1e-10)):
+        with pytest.raises(GammaError, match="must exceed gamma_min"):
+            central_controller(gs, level, x, z)
+    with pytest.raises(GammaError, match=rf"^gamma = 1 must exceed gamma_min = {gamma_min:g}$"):
+        central_controller(gs, 1.0, x, z)
+    with pytest.raises(GammaError, match=r"^gamma_factor must be > 1, got 1\.0$"):
+        design_loop_shaping(g0, weight, 1.0)

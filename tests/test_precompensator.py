@@ -184,3 +184,52 @@ def test_the_shared_cpre_is_designed_for_the_pi_in_use(mode, fixed, designed_for
     pi = inputs.published_pi[designed_for]
     k, b = design_precompensator(g0, pi.kp, pi.ki, 5.0, 1e4, design="sampled", sample_time_s=T_S)
     assert all((d.k, d.b_rad_s) == (k, b) for d in bank.designs)
+
+
+def test_default_pole_is_the_studys_10000_rad_s():
+    """Without a pole the design and the transfer function use a = 10,000 rad/s (the study's):
+    Cpre = k (s + b) / (s + 1e4) built by hand meets Cpre(j w0) T(j w0) = 1 at 5 Hz."""
+    g0 = load_plant_set().nominal
+    pi = load_design_inputs().published_pi["m"]
+    k, b = design_precompensator(g0, pi.kp, pi.ki, 5.0)
+    s0 = 2j * math.pi * 5.0
+    by_hand = k * (s0 + b) / (s0 + 1e4)
+    assert abs(by_hand * complex(_closed_loop_tf(g0, pi.kp, pi.ki)(s0)) - 1.0) < 1e-9
+    np.testing.assert_allclose(precompensator_tf(k, b).poles(), [-1e4], rtol=1e-15)
+
+
+def test_sampled_closed_loop_defaults_to_no_extra_delay():
+    """sampled_closed_loop_at without delay_samples is the loop with d = 0: python-control's
+    ZOH plant and discrete PI closed at z0 = e^{j w0 T} (7 Hz, T = 1 ms, the fast PI)."""
+    from cosim.design.precompensator import sampled_closed_loop_at
+
+    g0 = load_plant_set().nominal
+    pi = load_design_inputs().published_pi["f"]
+    w0 = 2 * math.pi * 7.0
+    z0 = cmath.exp(1j * w0 * T_S)
+    expected = complex(_sampled_closed_loop_tf(g0, pi.kp, pi.ki, 0)(z0))
+    assert abs(sampled_closed_loop_at(g0, pi.kp, pi.ki, w0, T_S) - expected) < 1e-12
+
+
+def test_refusals_say_what_was_expected(monkeypatch):
+    """Each refusal names its reason: a frequency not above 0 Hz, a sample time not above 0 s
+    (0 included), a frequency at the Nyquist frequency (both figures in Hz), an unknown design,
+    and a closed loop in phase with (j w0 + a) at w0, where k = Im(q) / w0 = 0 leaves no real
+    zero (made here by a closed loop of exactly j with a = 0: q = w0 exactly)."""
+    import cosim.design.precompensator as pre
+
+    g0 = load_plant_set().nominal
+    with pytest.raises(ValueError, match=r"^pre-compensator frequency must be > 0 Hz, got -1\.0$"):
+        design_precompensator(g0, 0.07, 24.0, -1.0)
+    with pytest.raises(ValueError, match=r"^the sampled design needs a sample time > 0 s, got 0\.0$"):
+        design_precompensator(g0, 0.07, 24.0, 5.0, design="sampled", sample_time_s=0.0)
+    with pytest.raises(ValueError, match=r"^pre-compensator frequency 500 Hz is not below the "
+                                         r"Nyquist frequency 500 Hz$"):
+        design_precompensator(g0, 0.07, 24.0, 500.0, design="sampled", sample_time_s=T_S)
+    with pytest.raises(ValueError, match=r"^design must be one of \('sampled', 'continuous'\), "
+                                         r"got 'tustin'$"):
+        design_precompensator(g0, 0.07, 24.0, 5.0, design="tustin")
+    monkeypatch.setattr(pre, "closed_loop_at", lambda *args: 1j)
+    with pytest.raises(ValueError, match=r"^no pre-compensator with a real zero exists at 5 Hz "
+                                         r"\(k = 0\)$"):
+        design_precompensator(g0, 0.07, 24.0, 5.0, pole_rad_s=0.0)

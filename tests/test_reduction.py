@@ -1,5 +1,7 @@
 """PI reduction: exact step responses two ways, recovery of a known PI, the three designs."""
 
+import os
+
 import control
 import numpy as np
 import pytest
@@ -40,14 +42,31 @@ def test_a_pi_controller_is_reduced_to_itself():
     assert reduced.fit_rms_rel < 1e-6
 
 
-@pytest.fixture(scope="module")
-def reductions():
+def _reduce_all():
     g0 = load_plant_set().nominal
     out = {}
     for character, weight in load_design_inputs().weights.items():
         design = design_loop_shaping(g0, weight)
         out[character] = (design, reduce_to_pi(g0, design.controller, seed=0))
     return out
+
+
+@pytest.fixture(scope="module")
+def _reductions_once():
+    return _reduce_all()
+
+
+@pytest.fixture
+def reductions(request):
+    """The three designs and their reductions (seed 0), made once for the module.
+
+    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): there
+    they are made again for every test that reads them, so that each of those tests is selected
+    for the mutants of the reduction and the design (a shared fixture calls them from the first
+    test only)."""
+    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+        return _reduce_all()
+    return request.getfixturevalue("_reductions_once")
 
 
 def test_reduced_pis_fit_their_controllers_and_keep_the_characters(reductions):
@@ -91,3 +110,110 @@ def test_reduction_is_deterministic_for_a_seed(reductions):
     assert (again.kp, again.ki, again.fit_rms_rel) == (first.kp, first.ki, first.fit_rms_rel)
     k_step = controller_step_response(g0, design.controller, 1e-3, 10)
     assert k_step[0] == 0.0 and np.all(np.diff(k_step) >= 0)
+
+
+def _triple_pole_gains(plant):
+    """kp, ki that put all three closed-loop poles at one point -p: matching
+    s^3 + (a1 + b1 kp) s^2 + (a0 + b0 kp + b1 ki) s + b0 ki = (s + p)^3 gives kp = (3p - a1)/b1,
+    ki = p^3/b0 and the cubic (b1/b0) p^3 - 3 p^2 + (3 b0/b1) p + a0 - b0 a1/b1 = 0 for p."""
+    b1, b0, a1, a0 = plant.b1, plant.b0, plant.a1, plant.a0
+    roots = np.roots([b1 / b0, -3.0, 3.0 * b0 / b1, a0 - b0 * a1 / b1])
+    p = max(r.real for r in roots if abs(r.imag) < 1e-9 and (3 * r.real - a1) / b1 > 0)
+    return (3 * p - a1) / b1, p**3 / b0, p
+
+
+def test_step_fit_error_redoes_defective_rows_and_prices_unstable_ones():
+    """Four gain pairs on G0 against python-control's step response of the published medium PI:
+    that PI itself (fit 0), a pair with a triple closed-loop pole at -182 rad/s (its
+    eigenvectors are parallel, so the modal form, ~1e-6 off there, is not used and the row is
+    stepped in time: its fit is python-control's RMS difference, and its fit to python-control's
+    own response of that loop is 0 to 1e-10), ki = 0 (a pole at s = 0 exactly: the integral of
+    the P loop's steady error grows without bound) and ki = -0.1 V/(um s) (a pole at
+    +0.55 rad/s, growing slowly over the 0.5 s): both unstable ones cost exactly 1e6."""
+    from cosim.design.reduction import step_fit_error
+
+    g0 = load_plant_set().nominal
+    dt, n = 2.5e-4, 2000
+    t = dt * np.arange(n + 1)
+    kp3, ki3, p = _triple_pole_gains(g0)
+    loop3 = control.feedback(g0.tf() * control.tf([kp3, ki3], [1, 0]), 1)
+    np.testing.assert_allclose(loop3.poles(), -p, rtol=1e-4)
+    target = control.step_response(
+        control.feedback(g0.tf() * control.tf([0.0407, 7.2924], [1, 0]), 1), t).outputs
+    y3 = control.step_response(loop3, t).outputs
+    unstable = control.feedback(g0.tf() * control.tf([0.04, -0.1], [1, 0]), 1).poles()
+    assert 0 < np.max(unstable.real) < 1  # slightly unstable: a growth rate below 1/s
+    cost = step_fit_error(g0, [0.0407, kp3, 0.04, 0.04], [7.2924, ki3, 0.0, -0.1], target, dt)
+    assert cost[0] < 1e-9
+    assert cost[1] == pytest.approx(np.sqrt(np.mean((y3 - target) ** 2)), rel=1e-6)
+    assert cost[2] == 1e6 and cost[3] == 1e6
+    assert step_fit_error(g0, [0.0407, kp3], [7.2924, ki3], y3, dt)[1] < 1e-10
+
+
+def test_modal_form_marks_what_it_cannot_compute_and_takes_a_row_per_output():
+    """The modal form's ok mask: a stable row True beside a pole at s = 0 exactly (ki = 0), a
+    slowly unstable row (ki < 0) and a triple pole, all False, the stable row computed right in
+    their company, without a warning of their divisions; with one output row per gain pair (here
+    the integral of the error, c = (0, 0, 1)) it matches python-control's response of that
+    output."""
+    import warnings
+
+    g0 = load_plant_set().nominal
+    kp3, ki3, _ = _triple_pole_gains(g0)
+    a, b, c = pi_closed_loop_matrices(g0, [0.0407, 0.04, 0.04, kp3], [7.2924, 0.0, -0.1, ki3])
+    t = 2.5e-4 * np.arange(801)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        y, ok = modal_step_responses(a, b, c, t)
+    assert ok.tolist() == [True, False, False, False]
+    loop = control.feedback(g0.tf() * control.tf([0.0407, 7.2924], [1, 0]), 1)
+    np.testing.assert_allclose(y[0], control.step_response(loop, t).outputs, atol=1e-8)
+    integral = np.array([0.0, 0.0, 1.0])
+    per_row = np.vstack([c, integral])
+    y2, ok2 = modal_step_responses(a[[0, 0]], b[[0, 0]], per_row, t)
+    assert ok2.all()
+    np.testing.assert_allclose(y2[0], y[0], atol=1e-12)
+    reference = control.step_response(control.ss(a[0], b[0][:, None], integral[None], 0), t)
+    np.testing.assert_allclose(y2[1], reference.outputs, atol=1e-10)
+
+
+def test_time_stepping_carries_the_direct_term_and_overflows_quietly():
+    """step_responses with D = 1: (s + 2)/(s + 1) steps from 1 to 2 as 2 - e^-t (python-control
+    agrees); an unstable row (a mode at +10 1/s, dt = 1 s) overflows to inf without a warning,
+    beside a stable row that stays exact."""
+    import warnings
+
+    t = 0.05 * np.arange(41)
+    biproper = control.ss([[-1.0]], [[1.0]], [[1.0]], [[1.0]])
+    y = step_responses(np.array([[[-1.0]]]), np.array([[1.0]]), np.array([1.0]), 1.0, 0.05, 40)
+    np.testing.assert_allclose(y[0], 2.0 - np.exp(-t), atol=1e-13)
+    np.testing.assert_allclose(y[0], control.step_response(biproper, t).outputs, atol=1e-12)
+    a = np.array([[[10.0, 0.0], [0.0, -1.0]], [[-1.0, 0.0], [0.0, -2.0]]])
+    b = np.ones((2, 2))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = step_responses(a, b, np.array([1.0, 0.0]), 0.0, 1.0, 100)
+    assert not np.isfinite(out[0, -1])
+    np.testing.assert_allclose(out[1], 1.0 - np.exp(-np.arange(101.0)), atol=1e-12)
+
+
+def test_the_search_ends_at_a_minimum_and_defaults_to_seed_0(reductions):
+    """The reduction's differential evolution converges: Nelder-Mead (another optimiser) started
+    at the reduced f and m PIs finds no fit lower by more than 1e-7 relative; and without a seed
+    the reduction is that of seed 0, which it records."""
+    from scipy.optimize import minimize
+
+    from cosim.design.reduction import step_fit_error
+
+    g0 = load_plant_set().nominal
+    for character in "fm":
+        design, reduced = reductions[character]
+        n = int(round(reduced.horizon_s / reduced.dt_s))
+        target = controller_step_response(g0, design.controller, reduced.dt_s, n)
+        found = minimize(lambda x: step_fit_error(g0, x[0], x[1], target, reduced.dt_s)[0],
+                         [reduced.kp, reduced.ki], method="Nelder-Mead",
+                         options={"xatol": 1e-10, "fatol": 1e-14, "maxiter": 400})
+        assert found.fun >= reduced.fit_rms_rel * (1 - 1e-7)
+    design, seeded = reductions["m"]
+    default = reduce_to_pi(g0, design.controller)
+    assert default == seeded and default.seed == 0

@@ -180,7 +180,8 @@ def four_block_closed_loop(plant, controller, feedback: str = "negative"):
 
     The loop: ``y = G (w2 + u)``, ``z = w1 + y``, ``u = -K z``; outputs ``(K z, z)``, inputs
     ``(w1, w2)``.  Each state of G and K appears once, so A's eigenvalues are the closed-loop
-    poles.  With ``feedback="positive"`` (u = K z) the outputs are ``(-K z, z)``.
+    poles.  With ``feedback="positive"`` (u = K z) the outputs are ``(K z, z)`` as well: the
+    realisation is then ``[K; I] (I - G K)^-1 [I  G]``.
     """
     ag, bg, cg, dg = _matrices(plant)
     ak, bk, ck, dk = _matrices(controller)
