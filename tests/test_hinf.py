@@ -156,9 +156,9 @@ def test_poles_on_or_right_of_the_axis_give_an_infinite_norm():
 def test_two_mode_norm_does_not_depend_on_the_time_unit():
     """Two resonances (zeta 0.3 at wn, 0.05 at 3 wn): G(s / wn) has the norm of G(s) for every
     wn.  At wn = 1e4 rad/s (the piezo's range) the Hamiltonian's eigenvalues are ~1e4, so the
-    test that an eigenvalue is on the imaginary axis must scale with them (an absolute 1e-7 misses
-    the crossings and returns the first candidate, 0.4 % low); checked against python-control's
-    dense frequency response."""
+    test that an eigenvalue is on the imaginary axis must scale with them (or the near-axis
+    fallback find what an absolute 1e-7 misses: without either, the first candidate is returned,
+    0.4 % low); checked against python-control's dense frequency response."""
     def two_modes(wn):
         return (control.tf([wn**2], [1, 2 * 0.3 * wn, wn**2])
                 * control.tf([(3 * wn) ** 2], [1, 2 * 0.05 * 3 * wn, (3 * wn) ** 2]))
