@@ -18,7 +18,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import io
-import os
 import signal
 from pathlib import Path
 
@@ -29,6 +28,7 @@ settings.register_profile("cosim", derandomize=True, database=None)
 settings.load_profile("cosim")
 
 from cosim.paths import BUILD_DIR_ENV
+from mutation_stats import shared_unless_stats_run
 
 if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
     signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -87,12 +87,8 @@ def _shipped_export_once(tmp_path_factory) -> ExportRun:
 @pytest.fixture
 def shipped_export(request, tmp_path_factory) -> ExportRun:
     """The shipped bundles' export, run once for the session and shared by the export tests
-    (building the graphs and the Kalman parity take ~7 s).
-
-    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): mutmut
-    selects, for each mutant, the tests that called the mutated function, and a shared export
-    is called by the first test only; rebuilt there for every test, each test that reads the
-    export is selected for the export's mutants (which then share one export again)."""
-    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
-        return _export_shipped_bundles(tmp_path_factory.mktemp("shipped_export"))
-    return request.getfixturevalue("_shipped_export_once")
+    (building the graphs and the Kalman parity take ~7 s; run for each test in mutmut's stats
+    run, ``tests/mutation_stats.py``, so that each is selected for the export's mutants)."""
+    return shared_unless_stats_run(
+        request, "_shipped_export_once",
+        lambda: _export_shipped_bundles(tmp_path_factory.mktemp("shipped_export")))

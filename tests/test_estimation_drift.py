@@ -10,7 +10,6 @@ docs/estimators.md; ``benchmarks/bench_guard.py`` measures the same over the who
 
 import functools
 import math
-import os
 from dataclasses import replace
 
 import numpy as np
@@ -33,6 +32,7 @@ from cosim.paths import SCENARIOS_DIR
 from cosim.plant.data import PlantModel, load_plant_set
 from cosim.plant.interface import PlantConfig
 from cosim.plant.lti import LtiPlant
+from mutation_stats import in_mutmut_stats_run
 
 T = 1e-3
 PLANTS = load_plant_set()
@@ -477,7 +477,7 @@ def study_run_lti():
     mutant run never sees a result of the unmutated code; in mutmut's stats run every test runs
     its own, so that each is selected for the mutants it reaches (see ``shipped_export`` in
     conftest.py)."""
-    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
+    if in_mutmut_stats_run():
         return _run_study_lti
     return functools.lru_cache(maxsize=None)(_run_study_lti)
 

@@ -1,6 +1,5 @@
 """Glover-McFarlane loop shaping: eps_max two ways, the central controller's margin, errors."""
 
-import os
 
 import control
 import numpy as np
@@ -20,6 +19,7 @@ from cosim.design.loopshaping import (
     shaped_plant,
 )
 from cosim.plant.data import PlantModel, load_plant_set
+from mutation_stats import shared_unless_stats_run
 
 
 def _design_all():
@@ -34,14 +34,9 @@ def _designs_once():
 
 @pytest.fixture
 def designs(request):
-    """The three designs, made once for the module and shared by its tests.
-
-    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): there
-    they are made again for every test that reads them, so that each of those tests is selected
-    for the mutants of design_loop_shaping (a shared fixture calls it from the first test only)."""
-    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
-        return _design_all()
-    return request.getfixturevalue("_designs_once")
+    """The three designs, made once for the module and shared by its tests (made for each test
+    in mutmut's stats run: ``tests/mutation_stats.py``)."""
+    return shared_unless_stats_run(request, "_designs_once", _design_all)
 
 
 @pytest.mark.parametrize("character", CHARACTERS)

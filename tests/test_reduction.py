@@ -1,6 +1,5 @@
 """PI reduction: exact step responses two ways, recovery of a known PI, the three designs."""
 
-import os
 
 import control
 import numpy as np
@@ -17,6 +16,7 @@ from cosim.design.reduction import (
     reduce_to_pi,
     step_responses,
 )
+from mutation_stats import shared_unless_stats_run
 
 
 def test_modal_and_time_stepping_step_responses_agree_with_python_control():
@@ -58,15 +58,9 @@ def _reductions_once():
 
 @pytest.fixture
 def reductions(request):
-    """The three designs and their reductions (seed 0), made once for the module.
-
-    Except in mutmut's stats run (``MUTANT_UNDER_TEST=stats``, benchmarks/mutation.py): there
-    they are made again for every test that reads them, so that each of those tests is selected
-    for the mutants of the reduction and the design (a shared fixture calls them from the first
-    test only)."""
-    if os.environ.get("MUTANT_UNDER_TEST") == "stats":
-        return _reduce_all()
-    return request.getfixturevalue("_reductions_once")
+    """The three designs and their reductions (seed 0), made once for the module (made for each
+    test in mutmut's stats run: ``tests/mutation_stats.py``)."""
+    return shared_unless_stats_run(request, "_reductions_once", _reduce_all)
 
 
 def test_reduced_pis_fit_their_controllers_and_keep_the_characters(reductions):
