@@ -491,3 +491,24 @@ def test_a_build_renamed_into_place_after_a_failed_check_is_not_discarded(tmp_pa
     build._discard_damaged_build(tmp_path, fmu.parent, fmu, fmu.parent.name)
     assert not fmu.parent.exists()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_link_at_a_cache_entry_is_replaced_and_what_it_points_to_is_left_alone(tmp_path):
+    """A symbolic link where a cached build belongs (to a user's folder holding a file of the
+    FMU's name) is not a build the toolchain made: the link is moved away and the FMU built in
+    its place; the folder it pointed to and the file in it are untouched."""
+    from cosim.fmu.build import ensure_fmu, model_content_hash, plant_model
+
+    model = plant_model(None)
+    key = model_content_hash(model, 2, False)[:16]
+    users = tmp_path / "users"
+    users.mkdir()
+    (users / model.fmu_name).write_bytes(b"the user's own file")
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / key).symlink_to(users, target_is_directory=True)
+    fmu = ensure_fmu(model, cache, fmi_version=2)
+    assert fmu == cache / key / model.fmu_name and not (cache / key).is_symlink()
+    validate_fmu(fmu)
+    assert sorted(p.name for p in users.iterdir()) == [model.fmu_name]
+    assert (users / model.fmu_name).read_bytes() == b"the user's own file"
