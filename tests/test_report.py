@@ -210,3 +210,21 @@ def test_quick_shortens_and_uses_the_lti_plant():
     me = report.load_report_scenario(report.scenario_path(SCENARIOS_DIR, "sine2", "me_cs"),
                                      "sine2", quick=True, estimator="rls")
     assert me.estimation.estimator == "rls"
+
+
+def test_a_quick_report_over_a_full_one_says_it_replaced_it(tmp_path, capsys):
+    """The toolchain replaces its own report, but a quick one written over a full one (minutes
+    of runs) says so; over a quick one it says nothing."""
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "report.md").write_text("# cosim: reproduction of the study\n\nThe study: ...\n\n"
+                                   "Mode: full (the shipped scenario files as they are). 12 "
+                                   "runs, 60.0 s of wall time.\n")
+    write_manifest(out)  # as a previous cosim report
+    assert main(_quick_args(out)) == 0
+    err = capsys.readouterr().err
+    assert (f"cosim: note: the quick report replaced the full one that was in {out} (give --out "
+            "another folder to keep both)") in err
+    assert "\nMode: **quick**" in (out / "report.md").read_text()
+    assert main(_quick_args(out)) == 0
+    assert "replaced" not in capsys.readouterr().err
