@@ -538,21 +538,49 @@ def test_a_users_file_of_a_table_name_is_refused_before_any_case_runs(tmp_path, 
     assert (out / "summary.json").read_text() == "my summary"
 
 
-def test_a_sigterm_while_a_local_dask_cluster_starts_is_taken_once_it_is_up():
-    """During the start SIGINT is ignored (the cluster's processes inherit that) and a SIGTERM
-    is recorded, not raised inside Dask's start (which left a half-made cluster whose exit hook
-    printed tracebacks); the caller takes it once the cluster is up, and closes it."""
-    import os
+@pytest.mark.parametrize("signame, where", [("SIGTERM", "main"), ("SIGINT", "main"),
+                                            ("SIGINT", "other thread")])
+def test_a_sigterm_or_ctrl_c_while_a_local_dask_cluster_starts_is_taken_once_it_is_up(signame,
+                                                                                    where):
+    """During the start SIGINT is blocked in the starting thread (the cluster's processes
+    inherit the mask, so a Ctrl-C at the terminal never reaches them) and both signals are
+    recorded, not raised inside Dask's start (which left a half-made cluster whose exit hook
+    printed tracebacks); the caller takes either once the cluster is up, and closes it.  A
+    Ctrl-C used to be lost there (ignored).  It reaches a thread that does not block it (a
+    native library's threads, made at import) and is recorded at once, or it stays pending on
+    the blocked ones and is taken at the start's end."""
     import signal
+    import threading
+    import time
 
-    from cosim.sweep.executors import _sigint_ignored_by_children
+    from cosim.sweep.executors import _sigint_held_from_children
 
     before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
-    with _sigint_ignored_by_children() as start:
-        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
-        os.kill(os.getpid(), signal.SIGTERM)
-        os.kill(os.getpid(), signal.SIGINT)  # ignored
+    mask_before = signal.pthread_sigmask(signal.SIG_BLOCK, set())
+    unblocked = threading.Event()
+    release = threading.Event()
+    other = threading.Thread(target=lambda: (unblocked.set(), release.wait(10)))
+    other.start()  # made before the start: SIGINT not blocked there
+    unblocked.wait(10)
+    try:
+        with _sigint_held_from_children() as start:
+            assert signal.SIGINT in signal.pthread_sigmask(signal.SIG_BLOCK, set())
+            target = threading.main_thread() if where == "main" else other
+            signal.pthread_kill(target.ident, getattr(signal, signame))
+            if where == "main" and signame == "SIGINT":
+                assert not start.requested and signal.SIGINT in signal.sigpending()
+            else:  # delivered now; the handler runs in the main thread at its next check
+                for _ in range(1000):
+                    if start.requested:
+                        break
+                    time.sleep(0.001)
+                assert start.requested
+    finally:
+        release.set()
+        other.join(10)
     assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
+    assert signal.pthread_sigmask(signal.SIG_BLOCK, set()) == mask_before
+    assert signal.SIGINT not in signal.sigpending()
     with pytest.raises(KeyboardInterrupt):
         start.raise_if_requested()
     start.raise_if_requested()  # taken once

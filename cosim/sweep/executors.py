@@ -106,24 +106,36 @@ class _DeferredInterrupt:
 
 
 @contextlib.contextmanager
-def _sigint_ignored_by_children():
-    """SIGINT ignored while a local Dask cluster starts its processes, which inherit it: a
-    Ctrl-C at the terminal reaches the whole process group, and Dask's nannies and workers
-    printed tracebacks of their own while this process cancelled the sweep and stopped them
-    (the local executor's workers ignore SIGINT the same way).  Yields what records a SIGTERM
-    meanwhile (:meth:`_DeferredInterrupt.raise_if_requested` takes it).  A no-op off the main
-    thread."""
-    # a SIGTERM meanwhile is recorded and taken once the cluster is up (raised in its start,
-    # it left a half-made cluster whose exit hook printed tracebacks)
-    with _DeferredInterrupt(signals=(signal.SIGTERM,)) as terminated:
-        if threading.current_thread() is not threading.main_thread():
+def _sigint_held_from_children():
+    """SIGINT kept from the processes a local Dask cluster starts: a Ctrl-C at the terminal
+    reaches the whole process group, and Dask's nannies and workers printed tracebacks of their
+    own while this process cancelled the sweep and stopped them (the local executor's workers
+    ignore SIGINT the same way).  Yields what records a SIGTERM or a Ctrl-C meanwhile
+    (:meth:`_DeferredInterrupt.raise_if_requested` takes it once the cluster is up: raised in
+    its start, it left a half-made cluster whose exit hook printed tracebacks).  Off the main
+    thread, only a SIGTERM is recorded and SIGINT is left as it is."""
+    if threading.current_thread() is not threading.main_thread():
+        with _DeferredInterrupt(signals=(signal.SIGTERM,)) as terminated:
             yield terminated
-            return
-        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        return
+    from multiprocessing import resource_tracker
+
+    # multiprocessing unblocks SIGINT in the thread that first starts its resource tracker:
+    # started now, before the mask below is set
+    resource_tracker.ensure_running()
+    with _DeferredInterrupt(signals=(signal.SIGTERM, signal.SIGINT)) as interrupted:
+        # the processes the start spawns inherit SIGINT blocked (a handler is not inherited
+        # through exec, a mask is): a Ctrl-C at the terminal never reaches them.  This process
+        # records it (in whichever of its threads the kernel delivers it to) and the caller
+        # takes it once the cluster is up
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
-            yield terminated
+            yield interrupted
         finally:
-            signal.signal(signal.SIGINT, previous)
+            if signal.SIGINT in signal.sigpending():
+                signal.sigtimedwait({signal.SIGINT}, 0)  # pending on a blocked thread: taken
+                interrupted.requested = True
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 _PR_SET_PDEATHSIG = 1
@@ -331,7 +343,7 @@ class DaskExecutor:
         if local_workers is not None:
             if local_workers < 1:
                 raise UserError(f"--dask local:{local_workers}: expected at least 1 worker")
-            with _sigint_ignored_by_children() as start:
+            with _sigint_held_from_children() as start:
                 self._cluster = LocalCluster(
                     n_workers=int(local_workers),
                     threads_per_worker=1,
