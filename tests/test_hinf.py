@@ -223,3 +223,19 @@ def test_first_order_margin_has_its_closed_form():
     assert stability_margin(control.tf([1], [1, 0.1]), control.tf([0.1], [1])) == pytest.approx(
         0.2 / 1.01, rel=1e-9)
     assert stability_margin(control.tf([1], [1, 1.0]), control.tf([-1 + 1e-13], [1])) == 0.0
+
+
+def test_a_lightly_damped_mode_elsewhere_does_not_stop_the_near_axis_candidates():
+    """The near-axis candidates are tried whenever the crossings on the axis give nothing
+    higher, not only when there are none: a decoupled, lightly damped mode that adds nothing to
+    the norm (1e-9 / (s^2 + 2e-3 s + 100)) keeps an eigenvalue on the axis, and the stiff f loop
+    beside it came out 1.1e-6 low."""
+    from cosim.design.hinf import four_block_closed_loop
+    from cosim.design.loopshaping import design_loop_shaping
+
+    g0 = load_plant_set().nominal
+    design = design_loop_shaping(g0, load_design_inputs().weights["f"])
+    loop = control.ss(*four_block_closed_loop(g0.tf(), design.controller))
+    quiet_mode = control.ss(control.tf([1e-9], [1.0, 2e-3, 100.0]))
+    both = control.append(loop, quiet_mode)
+    assert hinf_norm(both) == pytest.approx(hinf_norm_grid(loop), rel=1e-10)

@@ -26,7 +26,8 @@ __all__ = [
     "stability_margin",
 ]
 
-#: Relative accuracy of :func:`hinf_norm` (the returned value is a lower bound within it).
+#: Relative accuracy of :func:`hinf_norm` (the returned value is a lower bound within it, as far
+#: as the Hamiltonian's eigenvalues are accurate: see :func:`hinf_norm`).
 HINF_RTOL = 1e-10
 
 
@@ -107,8 +108,10 @@ def hinf_norm(system, rtol: float = HINF_RTOL) -> float:
     system : control.StateSpace, control.TransferFunction or PlantModel
         SISO or MIMO, continuous time.
     rtol : float
-        Relative accuracy; the result is a lower bound ``gamma`` with ``||G|| <= (1 + 2 rtol)
-        gamma``.
+        Relative accuracy; the result is a lower bound ``gamma`` (a value of sigma_max at some
+        frequency) with ``||G|| <= (1 + 2 rtol) gamma`` as far as the Hamiltonian's eigenvalues
+        are accurate: on stiff, lightly damped systems they are not, and the result can be low
+        by up to ~1e-6 relative (never high).
 
     Returns
     -------
@@ -128,20 +131,26 @@ def hinf_norm(system, rtol: float = HINF_RTOL) -> float:
         return 0.0
     for _ in range(100):
         gamma = (1.0 + 2.0 * rtol) * gamma_low
-        omegas = _imaginary_eigenvalues(a, b, c, d, gamma)
-        if omegas.size == 0:  # none on the axis: try those that ill-conditioning moved off it
-            omegas = _imaginary_eigenvalues(a, b, c, d, gamma, near=True)
-        if omegas.size == 0:
-            return gamma_low
-        if omegas.size == 1:
-            midpoints = omegas
-        else:
-            midpoints = (omegas[:-1] + omegas[1:]) / 2.0
-        best = max(_sigma_max(a, b, c, d, w) for w in midpoints)
-        if best <= gamma_low * (1.0 + rtol):
+        best = _best_at_crossings(a, b, c, d, gamma, near=False)
+        if not best > gamma_low * (1.0 + rtol):
+            # nothing higher between the crossings on the axis (or none there): try those that
+            # ill-conditioning moved off it before concluding (one lightly damped mode elsewhere
+            # keeps the strict set from being empty)
+            best = _best_at_crossings(a, b, c, d, gamma, near=True)
+        if not best > gamma_low * (1.0 + rtol):
             return gamma_low  # converged to within the eigenvalue tolerance
         gamma_low = best
     return gamma_low
+
+
+def _best_at_crossings(a, b, c, d, gamma: float, near: bool) -> float:
+    """The largest sigma_max at the midpoints between the level-``gamma`` crossings (at the one
+    crossing when there is one; -inf when there is none)."""
+    omegas = _imaginary_eigenvalues(a, b, c, d, gamma, near=near)
+    if omegas.size == 0:
+        return -np.inf
+    midpoints = omegas if omegas.size == 1 else (omegas[:-1] + omegas[1:]) / 2.0
+    return max(_sigma_max(a, b, c, d, w) for w in midpoints)
 
 
 def hinf_norm_grid(system, omega_rad_s=None, refine: bool = True) -> float:
