@@ -358,7 +358,7 @@ def _report(args) -> int:
     from cosim.estimators.registry import ESTIMATOR_NAMES
     from cosim.files import check_replaceable
     from cosim.paths import SCENARIOS_DIR
-    from cosim.report import design_document, run_all, write_report
+    from cosim.report import design_document, is_full_report, run_all, write_report
 
     if args.estimator is not None and args.estimator not in ESTIMATOR_NAMES:
         raise UserError(f"--estimator {args.estimator!r}: expected one of "
@@ -383,7 +383,9 @@ def _report(args) -> int:
     design_json = None if args.design_json is None else Path(args.design_json)
     design_document(design_json)  # refused now, not after every run
     out_dir = check_replaceable(Path(args.out))
-    replaced_full = args.quick and _is_full_report(out_dir / "report.md")
+    if args.quick and is_full_report(out_dir / "report.md"):  # said before the runs: Ctrl-C keeps it
+        print(f"cosim: note: the quick report will replace the full one in {out_dir} (give --out "
+              "another folder to keep both)", file=sys.stderr)
     start = time.perf_counter()
     runs = run_all(scenarios_dir, args.quick, args.estimator)
     folder = write_report(runs, out_dir, design_json, args.quick,
@@ -391,20 +393,7 @@ def _report(args) -> int:
     incomplete = [r.result.scenario.name for r in runs if not r.result.complete]
     print(f"report: {folder / 'report.md'} and {folder / 'table2.json'} "
           f"({len(runs)} runs{', INCOMPLETE: ' + ', '.join(incomplete) if incomplete else ''})")
-    if replaced_full:
-        print(f"cosim: note: the quick report replaced the full one that was in {folder} "
-              "(give --out another folder to keep both)", file=sys.stderr)
     return 1 if incomplete else 0
-
-
-def _is_full_report(report_md: Path) -> bool:
-    """Whether ``report_md`` is a full (not quick) report this toolchain wrote (its Mode line)."""
-    try:
-        with open(report_md, encoding="utf-8") as handle:
-            head = handle.read(4096)
-    except (OSError, UnicodeDecodeError):
-        return False
-    return "\nMode: full " in head
 
 
 def _report_drift(args) -> int:

@@ -516,14 +516,29 @@ STUDY_CITATION = ("*AI-Based Model Estimation for a Precision Positioning Stage 
                   "<https://doi.org/10.3390/mi16121305>")
 
 
+#: report.md's mode line starts with MODE_PREFIX; a full report's goes on with FULL_MODE.
+MODE_PREFIX = "Mode: "
+FULL_MODE = "full (the shipped scenario files as they are)"
+
+
+def is_full_report(report_md: Path) -> bool:
+    """Whether ``report_md`` is a full (not quick) report of :func:`report_markdown`."""
+    try:
+        with open(report_md, encoding="utf-8") as handle:
+            head = handle.read(4096)
+    except (OSError, UnicodeDecodeError):
+        return False
+    return f"\n{MODE_PREFIX}{FULL_MODE}" in head
+
+
 def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
                     design_md: str, quick: bool, estimator: str | None, total_wall_s: float) -> str:
     """The whole ``report.md`` text."""
     sections = ["# cosim: reproduction of the study", "",
                 f"The study: {STUDY_CITATION}", ""]
     mode = ("**quick** (shortened runs on the in-process LTI plant; not the study's figures)"
-            if quick else "full (the shipped scenario files as they are)")
-    sections += [f"Mode: {mode}. {len(runs)} runs, {total_wall_s:.1f} s of wall time.", ""]
+            if quick else FULL_MODE)
+    sections += [f"{MODE_PREFIX}{mode}. {len(runs)} runs, {total_wall_s:.1f} s of wall time.", ""]
     sections += ["## Metrics (the study's table)", "",
                  "All figures on the true displacement y_true against the raw reference r "
                  "(definitions: `cosim/loop/metrics.py` and docs/usage.md). The \"study\" column holds "

@@ -45,6 +45,10 @@ def test_margin_of_published_pis_matches_sensitivity_sweep(character):
     sweep = _sweep_margin(g0, pi.kp, pi.ki)
     assert b <= sweep + 1e-12 and b == pytest.approx(sweep, rel=1e-6)
     assert stability_margin(g0, -k, feedback="positive") == pytest.approx(b, rel=1e-12)
+    from cosim.design.hinf import four_block_closed_loop
+
+    loop = control.ss(*four_block_closed_loop(g0, k))
+    assert b == pytest.approx(1.0 / hinf_norm_grid(loop), rel=1e-10)
 
 
 def test_unstable_loop_has_zero_margin_and_mimo_diagonal_is_min_of_channels():

@@ -212,19 +212,25 @@ def test_quick_shortens_and_uses_the_lti_plant():
     assert me.estimation.estimator == "rls"
 
 
-def test_a_quick_report_over_a_full_one_says_it_replaced_it(tmp_path, capsys):
-    """The toolchain replaces its own report, but a quick one written over a full one (minutes
-    of runs) says so; over a quick one it says nothing."""
+def test_a_quick_report_over_a_full_one_says_it_will_replace_it(tmp_path, capsys,
+                                                                  monkeypatch):
+    """The toolchain replaces its own report, but a quick one about to be written over a full
+    one (minutes of runs) says so before its runs, while a Ctrl-C still keeps the full one; over
+    a quick one it says nothing.  The full report is the text report_markdown writes."""
+    full = report.report_markdown([], {}, None, "", quick=False, estimator=None,
+                                  total_wall_s=60.0)
     out = tmp_path / "report"
     out.mkdir()
-    (out / "report.md").write_text("# cosim: reproduction of the study\n\nThe study: ...\n\n"
-                                   "Mode: full (the shipped scenario files as they are). 12 "
-                                   "runs, 60.0 s of wall time.\n")
+    (out / "report.md").write_text(full)
     write_manifest(out)  # as a previous cosim report
+    assert report.is_full_report(out / "report.md")
+    said_before_the_runs = []
+    real_run_all = report.run_all
+    monkeypatch.setattr(report, "run_all", lambda *a, **k: (
+        said_before_the_runs.append(capsys.readouterr().err), real_run_all(*a, **k))[1])
     assert main(_quick_args(out)) == 0
-    err = capsys.readouterr().err
-    assert (f"cosim: note: the quick report replaced the full one that was in {out} (give --out "
-            "another folder to keep both)") in err
-    assert "\nMode: **quick**" in (out / "report.md").read_text()
+    assert (f"cosim: note: the quick report will replace the full one in {out} (give --out "
+            "another folder to keep both)") in said_before_the_runs[0]
+    assert not report.is_full_report(out / "report.md")
     assert main(_quick_args(out)) == 0
-    assert "replaced" not in capsys.readouterr().err
+    assert "will replace" not in said_before_the_runs[1] + capsys.readouterr().err

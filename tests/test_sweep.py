@@ -538,6 +538,37 @@ def test_a_users_file_of_a_table_name_is_refused_before_any_case_runs(tmp_path, 
     assert (out / "summary.json").read_text() == "my summary"
 
 
+def test_a_process_started_while_a_local_dask_cluster_starts_has_sigint_blocked():
+    """What the cluster's processes inherit: SIGINT blocked (a Ctrl-C at the terminal stays
+    pending in them, no traceback), where a process started outside has it unblocked."""
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from cosim.sweep.executors import _sigint_held_from_children
+
+    def sigint_blocked(pid: int) -> bool:
+        for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+            if line.startswith("SigBlk:"):
+                return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
+        raise AssertionError("no SigBlk line")
+
+    children = []
+    try:
+        with _sigint_held_from_children():
+            children.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                                             stdin=subprocess.DEVNULL))
+        children.append(subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"],
+                                         stdin=subprocess.DEVNULL))
+        inside, outside = children
+        assert sigint_blocked(inside.pid) and not sigint_blocked(outside.pid)
+    finally:
+        for child in children:
+            child.kill()
+            child.wait(10)
+
+
 @pytest.mark.parametrize("signame, where", [("SIGTERM", "main"), ("SIGINT", "main"),
                                             ("SIGINT", "other thread")])
 def test_a_sigterm_or_ctrl_c_while_a_local_dask_cluster_starts_is_taken_once_it_is_up(signame,

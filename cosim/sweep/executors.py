@@ -112,8 +112,9 @@ def _sigint_held_from_children():
     own while this process cancelled the sweep and stopped them (the local executor's workers
     ignore SIGINT the same way).  Yields what records a SIGTERM or a Ctrl-C meanwhile
     (:meth:`_DeferredInterrupt.raise_if_requested` takes it once the cluster is up: raised in
-    its start, it left a half-made cluster whose exit hook printed tracebacks).  Off the main
-    thread, only a SIGTERM is recorded and SIGINT is left as it is."""
+    its start, it left a half-made cluster whose exit hook printed tracebacks).  A no-op off
+    the main thread (only the main thread may install signal handlers).  The workers keep a
+    Ctrl-C pending, blocked, for good: nothing in them unblocks SIGINT."""
     if threading.current_thread() is not threading.main_thread():
         with _DeferredInterrupt(signals=(signal.SIGTERM,)) as terminated:
             yield terminated
@@ -133,7 +134,8 @@ def _sigint_held_from_children():
             yield interrupted
         finally:
             if signal.SIGINT in signal.sigpending():
-                signal.sigtimedwait({signal.SIGINT}, 0)  # pending on a blocked thread: taken
+                if hasattr(signal, "sigtimedwait"):  # Linux; elsewhere delivered on unblocking
+                    signal.sigtimedwait({signal.SIGINT}, 0)  # pending on a blocked thread: taken
                 interrupted.requested = True
             signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
@@ -343,21 +345,24 @@ class DaskExecutor:
         if local_workers is not None:
             if local_workers < 1:
                 raise UserError(f"--dask local:{local_workers}: expected at least 1 worker")
-            with _sigint_held_from_children() as start:
-                self._cluster = LocalCluster(
-                    n_workers=int(local_workers),
-                    threads_per_worker=1,
-                    processes=True,
-                    host="127.0.0.1",
-                    dashboard_address=None,
-                    # its processes' warnings of the tasks this process cancels on Ctrl-C
-                    silence_logs=logging.ERROR,
-                )
             try:
-                start.raise_if_requested()  # a SIGTERM during the start, taken now
+                with _sigint_held_from_children() as start:
+                    self._cluster = LocalCluster(
+                        n_workers=int(local_workers),
+                        threads_per_worker=1,
+                        processes=True,
+                        host="127.0.0.1",
+                        dashboard_address=None,
+                        # its processes' warnings of the tasks this process cancels on Ctrl-C
+                        silence_logs=logging.ERROR,
+                    )
+                start.raise_if_requested()  # a SIGTERM or Ctrl-C during the start, taken now
                 self._client = Client(self._cluster)
             except BaseException:
-                self._cluster.close()
+                # also an interrupt that lands between the start's end and the client: the
+                # cluster, once made, is never left running
+                if self._cluster is not None:
+                    self._cluster.close()
                 raise
             self.description = f"Dask LocalCluster of {local_workers} processes"
         else:
