@@ -718,10 +718,23 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "first interval above the level (sigma(0) <= gamma_low lies below it), so each step still "
      "raises gamma_low while the level is crossed and the loop still ends only when it is not: "
      "the same bound, in more steps"),
-    ("hinf", "x_hinf_norm__mutmut_*", "if best < gamma_low * (1.0 + rtol):",
+    ("hinf", "x_hinf_norm__mutmut_*", "if not best >= gamma_low * (1.0 + rtol):",
      "the best midpoint exactly at gamma_low (1 + rtol): an accident of rounding, not a case"),
-    ("hinf", "x_hinf_norm__mutmut_*", "if best <= gamma_low / (1.0 + rtol):", _STOP_TEST),
-    ("hinf", "x_hinf_norm__mutmut_*", "if best <= gamma_low * (1.0 - rtol):", _STOP_TEST),
+    ("hinf", "x_hinf_norm__mutmut_*", "if not best > gamma_low / (1.0 + rtol):", _STOP_TEST),
+    ("hinf", "x_hinf_norm__mutmut_*", "if not best > gamma_low * (1.0 - rtol):", _STOP_TEST),
+    ("hinf", "x_hinf_norm__mutmut_*", "if not best > gamma_low * (2.0 + rtol):",
+     "the strict pass's stop test made so strict that the near-axis pass always follows it: its "
+     "candidates include the strict ones (all but eigenvalues below 1e-5 of the largest in "
+     "magnitude, far below any crossing of these systems) and sigma is evaluated exactly at "
+     "each, so the step and the end are the same (on the near pass's own test the same mutant "
+     "is killed)"),
+    ("hinf", "x_hinf_norm__mutmut_*", "best = _best_at_crossings(a, b, c, d, gamma, near=None)",
+     "near=None is falsy: the strict test, as near=False"),
+    ("hinf", "x_hinf_norm__mutmut_*", "best = _best_at_crossings(a, b, c, d, gamma, near=True)",
+     "the near-axis candidates first: they include the strict ones (but eigenvalues below 1e-5 of "
+     "the largest in magnitude) and sigma is evaluated exactly at each, so a false one only "
+     "costs an evaluation: the same steps and end (as the near-axis test made the default, "
+     "above)"),
     ("hinf", "x_stability_margin*", "np.max(np.linalg.eigvals(a).real) > -1e-12",
      "a closed-loop pole exactly at -1e-12: an accident of rounding, not a case"),
     # the PI reduction
