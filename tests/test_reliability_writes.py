@@ -288,18 +288,28 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _ignores_sigint(pid: int) -> bool:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("SigIgn:"):
+def _signal_set_has_sigint(status_path: Path, field: str) -> bool:
+    for line in status_path.read_text().splitlines():
+        if line.startswith(f"{field}:"):
             return bool(int(line.split()[1], 16) & (1 << (signal.SIGINT - 1)))
     return False
+
+
+def _never_takes_sigint(pid: int) -> bool:
+    """The process ignores SIGINT, or every one of its threads blocks it (a Ctrl-C then stays
+    pending in it): either way a terminal's Ctrl-C never reaches its code."""
+    if _signal_set_has_sigint(Path(f"/proc/{pid}/status"), "SigIgn"):
+        return True
+    threads = list(Path(f"/proc/{pid}/task").iterdir())
+    return bool(threads) and all(_signal_set_has_sigint(t / "status", "SigBlk") for t in threads)
 
 
 @pytest.mark.slow
 def test_ctrl_c_at_the_terminal_stops_a_local_dask_sweep_with_one_message(tmp_path):
     """A terminal's Ctrl-C reaches the whole process group: Dask's nannies and workers printed
     tracebacks of their own (CancelledError, KeyboardInterrupt) while the sweep stopped them.
-    They now ignore SIGINT, as the local executor's workers do, and are quiet below errors."""
+    They now never take SIGINT (the cluster's processes inherit it blocked; the local
+    executor's workers ignore it), and are quiet below errors."""
     pytest.importorskip("distributed")
     from cosim.paths import SCENARIOS_DIR
 
@@ -319,10 +329,12 @@ def test_ctrl_c_at_the_terminal_stops_a_local_dask_sweep_with_one_message(tmp_pa
                 assert proc.poll() is None and time.monotonic() < deadline, \
                     stderr_path.read_text(errors="replace")
                 time.sleep(0.05)
-            # every process the sweep started ignores SIGINT (deterministic, where whether their
-            # tracebacks reach stderr before they are stopped depends on the machine's load)
+            # no process the sweep started takes SIGINT: ignored or blocked in all its threads
+            # (deterministic, where whether their tracebacks reach stderr before they are
+            # stopped depends on the machine's load)
             children = _descendants(proc.pid)
-            assert children and all(_ignores_sigint(pid) for pid in children), children
+            assert children and all(_never_takes_sigint(pid) for pid in children), children
+            assert not _never_takes_sigint(os.getpid())  # the check can tell: this one takes it
             os.killpg(proc.pid, signal.SIGINT)  # what the terminal does
             status = proc.wait(timeout=120)
         finally:

@@ -110,7 +110,7 @@ def _sigint_held_from_children():
     """SIGINT kept from the processes a local Dask cluster starts: a Ctrl-C at the terminal
     reaches the whole process group, and Dask's nannies and workers printed tracebacks of their
     own while this process cancelled the sweep and stopped them (the local executor's workers
-    ignore SIGINT the same way).  Yields what records a SIGTERM or a Ctrl-C meanwhile
+    ignore SIGINT, to the same end).  Yields what records a SIGTERM or a Ctrl-C meanwhile
     (:meth:`_DeferredInterrupt.raise_if_requested` takes it once the cluster is up: raised in
     its start, it left a half-made cluster whose exit hook printed tracebacks).  A no-op off
     the main thread (only the main thread may install signal handlers).  The workers keep a
