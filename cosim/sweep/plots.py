@@ -74,17 +74,16 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
     labels = list(dict.fromkeys(group_label(c, several) for c in sorted(cases, key=lambda c: c.index)))
     figure = Figure(figsize=(5.0 + 1.2 * len(labels), 4.2))
     axes = figure.subplots(1, len(PLOTTED_METRICS), squeeze=False)[0]
-    any_ok = bool(_ok_cases(cases, records))
+    ok = _ok_cases(cases, records)
     for ax, metric in zip(axes, PLOTTED_METRICS):
         data = []
         for label in labels:
-            values = [records[c.case_hash]["metrics"].get(metric) for c in cases
-                      if group_label(c, several) == label and c.case_hash in records
-                      and records[c.case_hash]["status"] == STATUS_OK]
+            values = [records[c.case_hash]["metrics"].get(metric) for c in ok
+                      if group_label(c, several) == label]
             data.append([v for v in values if v is not None and math.isfinite(v)] or [math.nan])
         ax.set_title(f"{METRIC_LABELS.get(metric, metric)}, {spec.name}", fontsize=9)
         if all(math.isnan(group[0]) for group in data):
-            _say_no_value(ax, metric, any_ok)
+            _say_no_value(ax, metric, bool(ok))
             continue
         ax.boxplot(data, showmeans=True)
         ax.set_xticks(range(1, len(labels) + 1), labels, rotation=20, ha="right", fontsize=8)
@@ -104,18 +103,17 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
     labels = list(dict.fromkeys(group_label(c, several) for c in sorted(cases, key=lambda c: c.index)))
     figure = Figure(figsize=(4.0 * len(PLOTTED_METRICS), 4.2))
     axes = figure.subplots(1, len(PLOTTED_METRICS), squeeze=False)[0]
-    any_ok = bool(_ok_cases(cases, records))
+    ok = _ok_cases(cases, records)
     for ax, metric in zip(axes, PLOTTED_METRICS):
         for label in labels:
             pairs = [(c.parameters[key], records[c.case_hash]["metrics"].get(metric))
-                     for c in cases if group_label(c, several) == label
-                     and c.case_hash in records and records[c.case_hash]["status"] == STATUS_OK]
+                     for c in ok if group_label(c, several) == label]
             pairs = [(x, y) for x, y in pairs if y is not None and math.isfinite(y)]
             if pairs:
                 xs, ys = zip(*pairs)
                 ax.plot(xs, ys, "o", markersize=3, alpha=0.7, label=label)
         if not ax.has_data():
-            _say_no_value(ax, metric, any_ok)
+            _say_no_value(ax, metric, bool(ok))
             continue
         ax.set_xlabel(key)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
