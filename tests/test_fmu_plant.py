@@ -493,6 +493,40 @@ def test_a_build_renamed_into_place_after_a_failed_check_is_not_discarded(tmp_pa
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize("killed", ["after_rename", "before_rename"])
+def test_a_discard_killed_midway_leaves_nothing_after_the_next_use_of_its_entry(tmp_path, killed):
+    """A process killed while discarding a damaged entry leaves its hidden
+    ``.<key>.damaged.partial-<pid>-<token>`` folder (after its rename: the entry missing; before
+    it: the entry still damaged and a scratch name taken).  The next run that needs the entry
+    removes that leftover of the dead process and builds the entry; a live discarder's folder
+    (this process's pid) is left alone."""
+    import subprocess
+    import sys
+
+    from cosim.fmu.build import ensure_fmu, plant_model
+
+    model = plant_model(None)
+    fmu = ensure_fmu(model, tmp_path, fmi_version=2)
+    good = fmu.read_bytes()
+    key = fmu.parent.name
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"],
+                          capture_output=True, text=True, check=True)
+    leftover = tmp_path / f".{key}.damaged.partial-{int(dead.stdout)}-0123abcd"
+    live = tmp_path / f".{key}.damaged.partial-{os.getpid()}-4567cdef"
+    live.mkdir()
+    fmu.write_bytes(good[:100])
+    if killed == "after_rename":
+        os.rename(fmu.parent, leftover)  # the kill fell between the rename and the removal
+    else:
+        leftover.mkdir()
+    again = ensure_fmu(model, tmp_path, fmi_version=2)
+    assert again == fmu
+    validate_fmu(again)
+    digest = again.with_name(again.name + ".sha256").read_text().strip()
+    assert digest == hashlib.sha256(again.read_bytes()).hexdigest()
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([key, live.name])
+
+
 def test_a_link_at_a_cache_entry_is_replaced_and_what_it_points_to_is_left_alone(tmp_path):
     """A symbolic link where a cached build belongs (to a user's folder holding a file of the
     FMU's name) is not a build the toolchain made: the link is moved away and the FMU built in
