@@ -132,13 +132,21 @@ def misbehaving_fmu(folder: Path, behaviour: str) -> Path:
     return repackaged_plant_fmu(folder, behaviour.lower(), library)
 
 
-def fmu_with_only(folder: Path, kept=("v", "y", "y_true")) -> Path:
-    """The plant FMU's model description cut down to the scalar variables ``kept``."""
+def fmu_with_only(folder: Path, kept=("v", "y", "y_true"), renamed=None) -> Path:
+    """The plant FMU's model description cut down to the scalar variables ``kept``, each
+    renamed by ``renamed`` (a dict, old name to new) if given: an FMU of another interface with
+    the same library (the value references are unchanged)."""
+    renamed = dict(renamed or {})
+
+    def rename(variable: str) -> str:
+        name = re.search(r'name="([^"]+)"', variable).group(1)
+        return variable.replace(f'name="{name}"', f'name="{renamed.get(name, name)}"', 1)
 
     def cut(xml: bytes) -> bytes:
         text = xml.decode()
         variables = re.findall(r"<ScalarVariable.*?</ScalarVariable>", text, re.S)
-        keep = [v for v in variables if re.search(r'name="([^"]+)"', v).group(1) in kept]
+        keep = [rename(v) for v in variables
+                if re.search(r'name="([^"]+)"', v).group(1) in kept]
         body = "<ModelVariables>" + "".join(keep) + "</ModelVariables>"
         text = re.sub(r"<ModelVariables>.*</ModelVariables>", body, text, flags=re.S)
         outputs = [i + 1 for i, v in enumerate(keep) if 'causality="output"' in v]
@@ -148,7 +156,8 @@ def fmu_with_only(folder: Path, kept=("v", "y", "y_true")) -> Path:
                       f"<ModelStructure>{structure}</ModelStructure>", text, flags=re.S)
         return text.encode()
 
-    return repackaged_plant_fmu(folder, "only_" + "_".join(kept), model_description=cut)
+    name = "only_" + "_".join(renamed.get(k, k) for k in kept)
+    return repackaged_plant_fmu(folder, name, model_description=cut)
 
 
 def small_entries_bomb(path: Path, entries: int = 530, entry_bytes: int = 1_000_000) -> Path:

@@ -58,11 +58,13 @@ class IsolatedFmuPlant:
         As for ``FmuPlant``.
     fmu_path : Path
         The foreign FMU.
+    binding : FmuBinding, optional
+        As for ``FmuPlant``: the FMU run as a plain plant of one input and one output.
     step_timeout_s, start_timeout_s : float
         The watchdog's limits, s.
     """
 
-    def __init__(self, config: PlantConfig, fmu_path: Path | str,
+    def __init__(self, config: PlantConfig, fmu_path: Path | str, binding=None,
                  step_timeout_s: float = STEP_TIMEOUT_S, start_timeout_s: float = START_TIMEOUT_S):
         self.fmu_path = Path(fmu_path).resolve()
         self.step_timeout_s = float(step_timeout_s)
@@ -82,7 +84,7 @@ class IsolatedFmuPlant:
             child_end.close()
         self._conn = parent_end
         try:
-            self._conn.send(("start", config, str(self.fmu_path)))
+            self._conn.send(("start", config, str(self.fmu_path), binding))
             self._values = self._answer("start", start_timeout_s)
         except BaseException:
             self.close()
@@ -225,8 +227,8 @@ def _serve(conn: Connection) -> None:
     from cosim.fmu.plant import FmuPlant
 
     try:
-        _, config, fmu_path = conn.recv()
-        plant = FmuPlant(config, fmu_path=fmu_path)
+        _, config, fmu_path, binding = conn.recv()
+        plant = FmuPlant(config, fmu_path=fmu_path, binding=binding)
     except EOFError:
         return
     except Exception as exc:  # noqa: BLE001 - reported to the parent, which raises

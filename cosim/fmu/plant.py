@@ -36,7 +36,7 @@ from cosim.plant.lti import switch_interval, validate_config
 from dataclasses import dataclass
 
 __all__ = [
-    "EXTRACTION_PREFIX", "FMI_CALLS", "FmiCalls", "FmuPlant", "HotPathCalls",
+    "EXTRACTION_PREFIX", "FMI_CALLS", "FmiCalls", "FmuBinding", "FmuPlant", "HotPathCalls",
     "INDEX_RECHECK_FRACTION",
     "INTEGER_PARAMETERS", "REAL_PARAMETERS", "clean_stale_extractions", "extraction_folder",
     "fmu_parameters", "hot_path_calls", "interface_problem",
@@ -44,6 +44,23 @@ __all__ = [
 
 _PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
 _FMI2_WARNING = 1
+
+
+@dataclass(frozen=True)
+class FmuBinding:
+    """How a plant FMU of another interface than pzt_stage's is run (``plant.fmu_input`` ...).
+
+    The FMU's real input ``input_name`` takes ``input_scale`` times the loop's command v (V);
+    its real output ``output_name`` times ``output_scale`` is the measured displacement y (um),
+    and also stands for y_true (such an FMU says nothing of a true displacement apart from what
+    it outputs).  None of the pzt_stage parameters is set: the FMU runs with its own start
+    values; no redraw, so ``plant_index`` is 0 throughout.
+    """
+
+    input_name: str = "v"
+    output_name: str = "y"
+    input_scale: float = 1.0
+    output_scale: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -216,10 +233,15 @@ class FmuPlant:
         ``fmi_version`` (built on first use).
     fmi_version : int
         The default FMU's FMI version (2 or 3); a given ``fmu_path`` says its own.
+    binding : FmuBinding, optional
+        Run a given ``fmu_path`` as a plain plant of one input and one output
+        (:class:`FmuBinding`) instead of through the pzt_stage interface; ``config`` then
+        contributes nothing to the FMU (its redraw, noise, saturation, hysteresis and drift must
+        be off: a scenario with them is refused when it loads).
     """
 
     def __init__(self, config: PlantConfig, fmu_path: Path | str | None = None,
-                 fmi_version: int = 2):
+                 fmi_version: int = 2, binding: FmuBinding | None = None):
         from fmpy import read_model_description
 
         from cosim.fmu.gate import safe_extract_fmu
@@ -234,29 +256,41 @@ class FmuPlant:
         self._log_count = 0
         self._slave = None
         self._unzip_dir = extraction_folder()
+        self._binding = binding
+        own = binding or FmuBinding()
+        self._input_scale, self._output_scale = float(own.input_scale), float(own.output_scale)
         try:
             # the foreign-FMU gate: inspected before anything is extracted or loaded
-            safe_extract_fmu(fmu_path, self._unzip_dir, required_outputs=("y", "y_true"),
-                             allow_fmi3=True)
+            outputs = ("y", "y_true") if binding is None else (own.output_name,)
+            safe_extract_fmu(fmu_path, self._unzip_dir, required_inputs=(own.input_name,),
+                             required_outputs=outputs, allow_fmi3=True)
             md = read_model_description(self._unzip_dir)
             self._calls = FMI_CALLS[3 if md.fmiVersion.startswith("3") else 2]
             self._vr = {v.name: v.valueReference for v in md.modelVariables}
-            n_slots = sum(1 for name in self._vr if name.endswith(".b1"))
-            if len(config.plants) > n_slots:
-                raise ValueError(
-                    f"{fmu_path}: the FMU has {n_slots} plant slots, the configuration "
-                    f"{len(config.plants)} plants (build it with plants=...)"
-                )
+            if binding is None:
+                n_slots = sum(1 for name in self._vr if name.endswith(".b1"))
+                if len(config.plants) > n_slots:
+                    raise ValueError(
+                        f"{fmu_path}: the FMU has {n_slots} plant slots, the configuration "
+                        f"{len(config.plants)} plants (build it with plants=...)"
+                    )
             self._slave = self._instantiate(md)
-            self._set_parameters(config)
+            if binding is None:
+                self._set_parameters(config)
             self._call(self._slave.exitInitializationMode)
         except BaseException:
             self.close()
             raise
-        self._vr_in = [self._vr["v"]]
-        self._vr_real_out = [self._vr["y"], self._vr["y_true"]]
-        self._vr_int_out = [self._vr["plant_index"]]
+        self._vr_in = [self._vr[own.input_name]]
+        if binding is None:
+            self._vr_real_out = [self._vr["y"], self._vr["y_true"]]
+            self._vr_int_out = [self._vr["plant_index"]]
+        else:  # the one output read twice: y and, for want of another, y_true
+            self._vr_real_out = [self._vr[own.output_name]] * 2
+            self._vr_int_out = []
         self._prepare_hot_path(config)
+        if binding is not None:
+            self._index_recheck_s = math.inf  # no plant_index: 0 throughout
         self._t_s = 0.0
         self._closed = False
 
@@ -331,14 +365,18 @@ class FmuPlant:
             self._raise_refused("fmi2GetReal", status, mark)
         if self._t_s >= self._index_recheck_s:
             self._read_index()
-        out = self._real_out
-        return out[0], out[1], self._index
+        out, scale = self._real_out, self._output_scale
+        return out[0] * scale, out[1] * scale, self._index
 
     def true_model(self) -> PlantModel:
         """The linear part of the active plant now, read from the FMU: ``plant_index``, that
         slot's parameters ``G<i>.b1 .. G<i>.a0`` and ``gain_drift`` (b1 and b0 scaled by
         ``1 + gain_drift t``, as the FMU scales its input)."""
         self._require_open("true_model")
+        if self._binding is not None:
+            raise ValueError("true_model(): a plant FMU run through plant.fmu_input / "
+                             "fmu_output has no known linear model (only the pzt_stage "
+                             "interface gives one)")
         index = int(self._call(self._slave.getInteger, [self._vr["plant_index"]])[0])
         names = [f"G{index}.{c}" for c in _PLANT_COEFFICIENTS] + ["gain_drift"]
         values = self._call(self._slave.getReal, [self._vr[n] for n in names])
@@ -351,7 +389,7 @@ class FmuPlant:
         """Hold ``v_volt`` (V) over ``[t, t + dt_s]`` and advance (``fmi2DoStep``)."""
         if self._closed:
             raise ValueError("FmuPlant.step() after close()")
-        self._v_arr[0] = v_volt
+        self._v_arr[0] = v_volt * self._input_scale
         mark = self._log_count
         status = self._set_real(self._component, self._vr_in_arr, 1, self._v_arr)
         if status > _FMI2_WARNING:

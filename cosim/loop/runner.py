@@ -93,7 +93,9 @@ def plant_config(scenario: Scenario, plants) -> PlantConfig:
 def make_plant(scenario: Scenario, config: PlantConfig, fmi_version: int = 2):
     """The in-process :class:`~cosim.plant.lti.LtiPlant`, the toolchain's plant FMU (built on
     demand, FMI 2.0 or 3.0 by ``fmi_version``, in-process), or a foreign ``plant.fmu_path`` in a
-    watched child process (:class:`~cosim.fmu.isolated.IsolatedFmuPlant`)."""
+    watched child process (:class:`~cosim.fmu.isolated.IsolatedFmuPlant`; through the
+    pzt_stage interface, or as a plain plant of one input and one output with
+    ``plant.fmu_input`` / ``fmu_output``)."""
     if scenario.plant.kind == "lti":
         from cosim.plant.lti import LtiPlant
 
@@ -104,10 +106,11 @@ def make_plant(scenario: Scenario, config: PlantConfig, fmi_version: int = 2):
     if fmu_path is None:
         return FmuPlant(config, fmi_version=fmi_version)
     from cosim.fmu.isolated import IsolatedFmuPlant
+    from cosim.loop.scenario import fmu_binding
 
     if scenario.base_dir is not None and not Path(fmu_path).is_absolute():
         fmu_path = str(scenario.base_dir / fmu_path)
-    return IsolatedFmuPlant(config, fmu_path)
+    return IsolatedFmuPlant(config, fmu_path, fmu_binding(scenario.plant))
 
 
 def make_controller(scenario: Scenario, nominal, kp, ki):

@@ -61,6 +61,10 @@ class PlantSpec:
 
     kind: str = "fmu"
     fmu_path: str | None = None
+    fmu_input: str | None = None
+    fmu_output: str | None = None
+    fmu_input_scale: float = 1.0
+    fmu_output_scale: float = 1.0
     active_index: int = 4
     switch_period_s: float = 0.5
     switch_seed: int | None = None
@@ -302,9 +306,22 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
                        "and what it adds (noise, saturation, hysteresis, drift).", (
     K("kind", "choice", "`fmu`: the plant FMU (built on demand); `lti`: in-process, the same "
       "equations", "fmu", choices=("fmu", "lti")),
-    K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0, the pzt_stage interface) to use "
-      "instead (relative to the scenario file; checked when the file is loaded)", None,
+    K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0) to use instead: the pzt_stage "
+      "interface, or any plant of one real input and one real output named by fmu_input and "
+      "fmu_output (relative to the scenario file; checked when the file is loaded)", None,
       default_doc="built on demand", example="pzt_stage.fmu"),
+    K("fmu_input", "string", "with fmu_path: run an FMU of its own interface (not pzt_stage's) "
+      "as a plain plant, the command v into its real input of this name; its parameters keep "
+      "their start values, and redraw, noise, saturation, hysteresis, drift and the coefficient "
+      "scales are refused (they are pzt_stage parameters)", None,
+      default_doc="\"v\" (with fmu_output), else the pzt_stage interface", example="u"),
+    K("fmu_output", "string", "with fmu_path: the real output of that FMU read as the measured "
+      "displacement y (also written as y_true)", None,
+      default_doc="\"y\" (with fmu_input), else the pzt_stage interface", example="x"),
+    K("fmu_input_scale", "number", "with fmu_input / fmu_output: the FMU's input per volt of the "
+      "command", 1.0, low=0.0, low_open=True, high=1e12),
+    K("fmu_output_scale", "number", "with fmu_input / fmu_output: um of y per unit of the FMU's "
+      "output (1e6 for an output in metres)", 1.0, low=0.0, low_open=True, high=1e12),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
       low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
@@ -430,6 +447,10 @@ CROSS_KEY_RULES = (
     "`plant.switch_period_s` is 0 (no redraw) or at least `sample_time_s`.",
     "`plant.v_min_volt` and `plant.v_max_volt` both or neither, the minimum below the maximum; "
     "`plant.fmu_path` only with `plant.kind = \"fmu\"`.",
+    "`plant.fmu_input`, `plant.fmu_output` only with `plant.fmu_path`, and then the FMU's real "
+    "input and output of those names; its `[plant]` keys of the pzt_stage interface left out "
+    "(or at the values that set nothing: `switch_period_s = 0`, `noise_std_um = 0`, ...), the "
+    "scales only with them, and no `oracle` estimator (the FMU gives no true model).",
     "`control.horizon_samples` >= `control.slots`.",
     "`estimation.onnx_path` only with an `onnx*` estimator; with `estimation.enabled`, an "
     "estimator built for one sample time needs that `sample_time_s` (the shipped ones: "
@@ -551,30 +572,96 @@ def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSp
         raise UserError(f"{where}: plant.v_min_volt must be below plant.v_max_volt")
     if spec.kind == "lti" and spec.fmu_path is not None:
         raise UserError(f"{where}: plant.fmu_path is only allowed with plant.kind = \"fmu\"")
+    if plain_fmu_plant(spec):
+        spec = _plain_fmu_spec(spec, schema.table(doc, "plant", where), where)
+    else:
+        for name in _PLAIN_FMU_KEYS[2:]:
+            if getattr(spec, name) != 1.0:
+                raise UserError(f"{where}: plant.{name} is only allowed with plant.fmu_input or "
+                                "plant.fmu_output (a plant FMU of its own interface)")
     if spec.fmu_path is not None:
-        _check_plant_fmu(spec.fmu_path, where, base_dir)
+        _check_plant_fmu(spec, where, base_dir)
     return spec
 
 
-def _check_plant_fmu(fmu_path: str, where: str, base_dir: Path | None) -> None:
+_PLAIN_FMU_KEYS = ("fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale")
+#: The [plant] keys that set pzt_stage parameters, with the value that sets nothing: what a
+#: plant FMU of its own interface (``plant.fmu_input`` / ``fmu_output``) is run with.
+_PZT_STAGE_ONLY = (("active_index", 4), ("switch_period_s", 0.0), ("switch_seed", None),
+                   ("redraw_state", "physical"), ("noise_std_um", 0.0), ("noise_seed", None),
+                   ("v_min_volt", None), ("v_max_volt", None), ("hysteresis_alpha", 0.0),
+                   ("hysteresis_beta", 0.0), ("hysteresis_gamma", 0.0),
+                   ("gain_drift_per_s", 0.0), ("b1_scale", 1.0), ("b0_scale", 1.0),
+                   ("a1_scale", 1.0), ("a0_scale", 1.0))
+
+
+def plain_fmu_plant(spec: PlantSpec) -> bool:
+    """Whether ``[plant]`` runs an FMU of its own interface: ``fmu_input`` or ``fmu_output``
+    given (with ``fmu_path``), the FMU one input and one output, none of pzt_stage's parameters
+    set."""
+    return spec.fmu_input is not None or spec.fmu_output is not None
+
+
+def _plain_fmu_spec(spec: PlantSpec, table: dict, where: str) -> PlantSpec:
+    """``spec`` of a plain plant FMU: its pzt_stage keys checked to set nothing (the redraw
+    period, 0.5 s by default, is 0 unless given), the mapping's defaults filled in."""
+    if spec.fmu_path is None:
+        given = "fmu_input" if spec.fmu_input is not None else "fmu_output"
+        raise UserError(f"{where}: plant.{given} names a variable of plant.fmu_path, which is "
+                        "not given (expected plant.fmu_path = \"your.fmu\")")
+    if "switch_period_s" not in table:
+        spec = replace(spec, switch_period_s=0.0)
+    for name, neutral in _PZT_STAGE_ONLY:
+        if getattr(spec, name) != neutral:
+            raise UserError(
+                f"{where}: plant.{name} = {schema.toml_value(getattr(spec, name))}: a plant FMU "
+                f"run through plant.fmu_input / fmu_output keeps its own parameters, and this "
+                "key sets one of the pzt_stage interface's (expected it left out"
+                + ("" if neutral is None else f", or {schema.toml_value(neutral)}") + ")")
+    return replace(spec, fmu_input=spec.fmu_input or "v", fmu_output=spec.fmu_output or "y")
+
+
+def fmu_binding(spec: PlantSpec):
+    """The :class:`cosim.fmu.plant.FmuBinding` of a plain plant FMU's ``[plant]``, else None
+    (the pzt_stage interface)."""
+    if not plain_fmu_plant(spec):
+        return None
+    from cosim.fmu.plant import FmuBinding
+
+    return FmuBinding(spec.fmu_input, spec.fmu_output, spec.fmu_input_scale,
+                      spec.fmu_output_scale)
+
+
+def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None:
     """Refuse a missing or unusable ``plant.fmu_path`` when the scenario is loaded.
 
     The FMU archive is inspected (not extracted, no code loaded) by the foreign-FMU gate, so a
-    batch of scenarios is refused before the first one runs.
+    batch of scenarios is refused before the first one runs: the pzt_stage interface, or the
+    input and output a plain plant FMU's ``fmu_input`` / ``fmu_output`` name.
     """
     from cosim.fmu.gate import inspect_plant_fmu
 
+    fmu_path = spec.fmu_path
     resolved = _resolve(fmu_path, base_dir)
+    plain = plain_fmu_plant(spec)
+    variables = {"required_inputs": (spec.fmu_input,), "required_outputs": (spec.fmu_output,)} \
+        if plain else {"required_outputs": ("y", "y_true")}
     try:
-        info = inspect_plant_fmu(resolved, required_outputs=("y", "y_true"), allow_fmi3=True)
+        info = inspect_plant_fmu(resolved, allow_fmi3=True, **variables)
     except UserError as exc:
-        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}") from None
+        hint = "" if plain else (" (a plant FMU of another interface runs as a plain plant: name "
+                                 "its input and output with plant.fmu_input and plant.fmu_output)")
+        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}{hint}") from None
+    if plain:
+        return
     from cosim.fmu.plant import interface_problem
     from cosim.plant.data import load_plant_set
 
     problem = interface_problem(info.variables, len(load_plant_set().identified))
     if problem is not None:
-        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem}")
+        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem} (a plant "
+                        "FMU of another interface runs as a plain plant: name its input and "
+                        "output with plant.fmu_input and plant.fmu_output)")
 
 
 def _parse_control(doc: dict, where: str) -> ControlSpec:
@@ -733,6 +820,12 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         raise UserError(f"{where}: plant.switch_period_s = {plant.switch_period_s:g} s is below "
                         f"sample_time_s = {sample_time_s:g} s (expected 0, no redraw, or a period "
                         ">= sample_time_s: the loop sees the plant once a sample)")
+    estimation = _parse_estimation(doc, where, base_dir, sample_time_s)
+    if (plain_fmu_plant(plant) and estimation.enabled
+            and REGISTRY[estimation.estimator].needs_plant):
+        raise UserError(f"{where}: estimation.estimator = {estimation.estimator!r} reads the true "
+                        "plant's model, which a plant FMU run through plant.fmu_input / "
+                        "fmu_output does not give (expected another estimator, e.g. \"kalman\")")
     return Scenario(
         name=name,
         description=TOP.key("description").read(top, where),
@@ -745,7 +838,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         reference=reference,
         plant=plant,
         control=_parse_control(doc, where),
-        estimation=_parse_estimation(doc, where, base_dir, sample_time_s),
+        estimation=estimation,
         precompensator=precompensator,
         metrics=_parse_metrics(doc, where),
         outputs=OutputSpec(**outputs),

@@ -1,0 +1,172 @@
+"""A plant FMU of its own interface, run as a plain plant (``plant.fmu_input`` / ``fmu_output``).
+
+The FMU here is the toolchain's plant library behind a model description cut down to two
+variables and renamed (``v`` -> ``u``, ``y`` -> ``x``; no ``y_true``, no ``plant_index``, no
+parameters): an FMU another tool could have written.  Its parameters keep their start values
+(plant G4, no redraw, no noise), so the run must be the in-process plant's with G4 fixed.
+"""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+import hostile
+from cosim.cli import main
+from cosim.errors import UserError
+from cosim.loop.runner import simulate
+from cosim.loop.scenario import load_scenario, parse_scenario, scenario_to_dict
+
+pytestmark = pytest.mark.slow
+
+BASE = """name = "own"
+duration_s = {duration}
+[reference]
+kind = "square"
+period_s = 1.0
+first_rise_s = 0.1
+[outputs]
+plot = false
+"""
+
+
+@pytest.fixture(scope="module")
+def own_fmu(tmp_path_factory):
+    return hostile.fmu_with_only(tmp_path_factory.mktemp("own"), kept=("v", "y"),
+                                 renamed={"v": "u", "y": "x"})
+
+
+def _scenario(tmp_path, text, duration=1.0, name="s.toml"):
+    path = tmp_path / name
+    path.write_text(BASE.format(duration=duration) + text)
+    return path
+
+
+def _own_plant(fmu, input_scale=2.0, output_scale=0.5):
+    return (f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "u"\nfmu_output = "x"\n'
+            f"fmu_input_scale = {input_scale}\nfmu_output_scale = {output_scale}\n")
+
+
+#: G4 fixed, its gain doubled: what the loop sees through an input or an output scale of 2
+DOUBLED_IN_PROCESS = '[plant]\nkind = "lti"\nswitch_period_s = 0\nb1_scale = 2\nb0_scale = 2\n'
+
+
+@pytest.mark.parametrize("estimation", ["", "[estimation]\nenabled = true\n"],
+                         ids=["C.S.", "M.E. + C.S."])
+@pytest.mark.parametrize("input_scale, output_scale", [(2.0, 1.0), (1.0, 2.0)],
+                         ids=["input x2", "output x2"])
+def test_an_fmu_of_its_own_interface_runs_as_the_same_plant_in_process(
+        tmp_path, own_fmu, estimation, input_scale, output_scale):
+    """The command goes in times fmu_input_scale, the output comes out times
+    fmu_output_scale: either scale at 2 is the plant G4 of twice the gain, and the run is the
+    in-process plant's with b1, b0 x2 to rounding, M.E. (default estimator and guard)
+    included; y_true is y, plant_index 0.  (The FMU scales v, the in-process plant its
+    coefficients: ~1e-13 apart, which the estimator's updates carry to ~1e-9 um.)"""
+    own = simulate(load_scenario(_scenario(
+        tmp_path, _own_plant(own_fmu, input_scale, output_scale) + estimation)))
+    lti = simulate(load_scenario(_scenario(tmp_path, DOUBLED_IN_PROCESS + estimation,
+                                           name="lti.toml")))
+    y_own, y_lti = own.timeseries["y_um"], lti.timeseries["y_um"]
+    assert np.max(np.abs(y_lti)) > 10.0  # the square's edges were followed
+    np.testing.assert_allclose(y_own, y_lti, rtol=0, atol=1e-8 if estimation else 1e-11)
+    np.testing.assert_array_equal(own.timeseries["y_true_um"], y_own)
+    assert set(own.timeseries["plant_index"]) == {0}
+    assert own.metrics["model_updates"] == lti.metrics["model_updates"]
+    assert own.metrics["overshoot_pct"] == pytest.approx(lti.metrics["overshoot_pct"], abs=1e-6)
+
+
+def test_the_scales_are_applied(tmp_path, own_fmu):
+    """Negative control of the test above: with both scales 1 the same FMU is G4 itself, not
+    the doubled plant, so the comparison can fail."""
+    own = simulate(load_scenario(_scenario(tmp_path, _own_plant(own_fmu, 1.0, 1.0),
+                                           duration=0.3)))
+    lti = simulate(load_scenario(_scenario(tmp_path, DOUBLED_IN_PROCESS, duration=0.3,
+                                           name="lti.toml")))
+    assert np.max(np.abs(own.timeseries["y_um"] - lti.timeseries["y_um"])) > 0.1
+
+
+def test_cosim_run_writes_the_results_of_an_fmu_of_its_own_interface(tmp_path, own_fmu, capsys):
+    path = _scenario(tmp_path, _own_plant(own_fmu), duration=0.3)
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 0
+    with open(tmp_path / "out" / "own" / "timeseries.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 300 and {r["plant_index"] for r in rows} == {"0"}
+    assert all(r["y_um"] == r["y_true_um"] for r in rows)
+    assert "own: RMSE" in capsys.readouterr().out
+
+
+def test_the_controller_fmu_runs_the_same_loop_around_it(tmp_path, own_fmu):
+    """``--controller fmu`` (the loop's controller as a C FMU in the master) around the plain
+    plant FMU: the Python loop's output within the controller FMU's stated tolerance."""
+    path = _scenario(tmp_path, _own_plant(own_fmu) + "[estimation]\nenabled = true\n",
+                     duration=0.5)
+    python_loop = simulate(load_scenario(path))
+    c_loop = simulate(load_scenario(path), controller_kind="fmu")
+    np.testing.assert_allclose(c_loop.timeseries["y_um"], python_loop.timeseries["y_um"],
+                               rtol=0, atol=1e-6)
+
+
+def test_the_scenario_round_trips(tmp_path, own_fmu):
+    scenario = load_scenario(_scenario(tmp_path, _own_plant(own_fmu)))
+    again = parse_scenario(scenario_to_dict(scenario), "again", scenario.base_dir)
+    assert again.plant == scenario.plant
+    assert scenario.plant.switch_period_s == 0.0  # the study's 0.5 s redraw is a pzt parameter
+
+
+@pytest.mark.parametrize("plant, extra, fragment", [
+    ('fmu_input = "uu"\nfmu_output = "x"', "", "variable 'uu' is missing; expected a scalar Real "
+     "variable with causality 'input'"),
+    ('fmu_input = "x"\nfmu_output = "u"', "", "variable 'x' has causality 'output'; expected a "
+     "scalar Real variable with causality 'input'"),
+    ('fmu_input = "u"', "", "variable 'y' is missing; expected a scalar Real variable with "
+     "causality 'output'"),
+    ('fmu_input = "u"\nfmu_output = "x"\nhysteresis_alpha = 0.2', "",
+     "plant.hysteresis_alpha = 0.2: a plant FMU run through plant.fmu_input / fmu_output keeps "
+     "its own parameters"),
+    ('fmu_input = "u"\nfmu_output = "x"\nswitch_period_s = 0.5', "",
+     "plant.switch_period_s = 0.5: a plant FMU run through"),
+    ('fmu_input = "u"\nfmu_output = "x"\nswitch_seed = 3', "",
+     "plant.switch_seed = 3: a plant FMU run through"),
+    ('fmu_input = "u"\nfmu_output = "x"\nb1_scale = 1.2', "", "plant.b1_scale = 1.2"),
+    ('fmu_input = "u"\nfmu_output = "x"', '[estimation]\nenabled = true\nestimator = "oracle"',
+     "estimation.estimator = 'oracle' reads the true plant's model"),
+    ('fmu_output_scale = 2.0', "", "plant.fmu_output_scale is only allowed with "
+     "plant.fmu_input or plant.fmu_output"),
+    ("", "", "variable 'v' is missing; expected a scalar Real variable with causality 'input' "
+     "(a plant FMU of another interface runs as a plain plant: name its input and output with "
+     "plant.fmu_input and plant.fmu_output)"),
+])
+def test_what_a_plain_plant_fmu_cannot_do_is_refused_when_the_scenario_loads(
+        tmp_path, own_fmu, plant, extra, fragment):
+    path = _scenario(tmp_path, f'[plant]\nfmu_path = "{own_fmu}"\n{plant}\n{extra}\n')
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(path)
+    assert fragment in str(excinfo.value)
+    assert str(path) in str(excinfo.value)
+
+
+def test_the_values_that_set_nothing_are_accepted(tmp_path, own_fmu):
+    """The pzt_stage keys at the values that set nothing (what ``scenario_to_dict`` writes)
+    are no refusal."""
+    text = _own_plant(own_fmu) + ("switch_period_s = 0\nnoise_std_um = 0\nactive_index = 4\n"
+                                  'redraw_state = "physical"\nhysteresis_alpha = 0\n'
+                                  "gain_drift_per_s = 0\nb1_scale = 1\n")
+    assert load_scenario(_scenario(tmp_path, text)).plant.fmu_input == "u"
+
+
+def test_fmu_input_without_fmu_path_is_refused(tmp_path):
+    path = _scenario(tmp_path, '[plant]\nfmu_input = "u"\n')
+    with pytest.raises(UserError, match=r"plant\.fmu_input names a variable of plant\.fmu_path, "
+                                        r"which is not given"):
+        load_scenario(path)
+
+
+def test_a_refused_plain_fmu_scenario_exits_2_and_writes_nothing(tmp_path, own_fmu, capsys):
+    path = _scenario(tmp_path, _own_plant(own_fmu) + "noise_std_um = 0.002\n")
+    out = tmp_path / "out"
+    assert main(["run", str(path), "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "plant.noise_std_um = 0.002" in err and "Traceback" not in err
+    assert not out.exists()
