@@ -63,8 +63,8 @@ class PlantSpec:
     fmu_path: str | None = None
     fmu_input: str | None = None
     fmu_output: str | None = None
-    fmu_input_scale: float = 1.0
-    fmu_output_scale: float = 1.0
+    fmu_input_scale: float | None = None
+    fmu_output_scale: float | None = None
     active_index: int = 4
     switch_period_s: float = 0.5
     switch_seed: int | None = None
@@ -319,9 +319,10 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
       "displacement y (also written as y_true)", None,
       default_doc="\"y\" (with fmu_input), else the pzt_stage interface", example="x"),
     K("fmu_input_scale", "number", "with fmu_input / fmu_output: the FMU's input per volt of the "
-      "command", 1.0, low=0.0, low_open=True, high=1e12),
+      "command", None, low=0.0, low_open=True, high=1e12, default_doc="1", example=1.0),
     K("fmu_output_scale", "number", "with fmu_input / fmu_output: um of y per unit of the FMU's "
-      "output (1e6 for an output in metres)", 1.0, low=0.0, low_open=True, high=1e12),
+      "output (1e6 for an output in metres)", None, low=0.0, low_open=True, high=1e12,
+      default_doc="1", example=1.0),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
       low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
@@ -576,7 +577,7 @@ def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSp
         spec = _plain_fmu_spec(spec, schema.table(doc, "plant", where), where)
     else:
         for name in _PLAIN_FMU_KEYS[2:]:
-            if getattr(spec, name) != 1.0:
+            if getattr(spec, name) is not None:
                 raise UserError(f"{where}: plant.{name} is only allowed with plant.fmu_input or "
                                 "plant.fmu_output (a plant FMU of its own interface)")
     if spec.fmu_path is not None:
@@ -628,8 +629,11 @@ def fmu_binding(spec: PlantSpec):
         return None
     from cosim.fmu.plant import FmuBinding
 
-    return FmuBinding(spec.fmu_input, spec.fmu_output, spec.fmu_input_scale,
-                      spec.fmu_output_scale)
+    def scale(value):
+        return 1.0 if value is None else float(value)
+
+    return FmuBinding(spec.fmu_input, spec.fmu_output, scale(spec.fmu_input_scale),
+                      scale(spec.fmu_output_scale))
 
 
 def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None:
