@@ -265,6 +265,7 @@ class FmuPlant:
             safe_extract_fmu(fmu_path, self._unzip_dir, required_inputs=(own.input_name,),
                              required_outputs=outputs, allow_fmi3=True)
             md = read_model_description(self._unzip_dir)
+            self._identifier = md.coSimulation.modelIdentifier
             self._calls = FMI_CALLS[3 if md.fmiVersion.startswith("3") else 2]
             self._vr = {v.name: v.valueReference for v in md.modelVariables}
             if binding is None:
@@ -483,7 +484,11 @@ class FmuPlant:
         fresh = self._log_count > mark
         detail = self._messages[-1] if (fresh and self._messages) else \
             f"{function} failed with status {status}"
-        raise ValueError(f"pzt_stage FMU refused the call: {detail}")
+        raise ValueError(f"{self._label()} FMU refused the call: {detail}")
+
+    def _label(self) -> str:
+        """The FMU's model identifier, for messages (pzt_stage for the toolchain's plant)."""
+        return getattr(self, "_identifier", None) or "pzt_stage"
 
     def _require_open(self, method: str) -> None:
         if self._closed:
@@ -539,7 +544,7 @@ class FmuPlant:
             return function(*args)
         except FMICallException as exc:
             detail = self._messages[-1] if self._messages else str(exc)
-            raise ValueError(f"pzt_stage FMU refused the call: {detail}") from None
+            raise ValueError(f"{self._label()} FMU refused the call: {detail}") from None
 
     def _set_parameters(self, config: PlantConfig) -> None:
         reals, ints = fmu_parameters(config)
