@@ -389,7 +389,7 @@ def _report(args) -> int:
     start = time.perf_counter()
     runs = run_all(scenarios_dir, args.quick, args.estimator)
     folder = write_report(runs, out_dir, design_json, args.quick,
-                          args.estimator, time.perf_counter() - start)
+                          args.estimator, time.perf_counter() - start, scenarios_dir)
     incomplete = [r.result.scenario.name for r in runs if not r.result.complete]
     print(f"report: {folder / 'report.md'} and {folder / 'table2.json'} "
           f"({len(runs)} runs{', INCOMPLETE: ' + ', '.join(incomplete) if incomplete else ''})")

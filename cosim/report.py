@@ -29,7 +29,7 @@ import numpy as np
 
 from cosim.design.inputs import CHARACTERS
 from cosim.errors import UserError
-from cosim.paths import MODELS_DIR
+from cosim.paths import MODELS_DIR, SCENARIOS_DIR
 
 __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "GAP_STRIDE", "INPUTS", "INPUT_LABELS",
@@ -516,9 +516,11 @@ STUDY_CITATION = ("*AI-Based Model Estimation for a Precision Positioning Stage 
                   "<https://doi.org/10.3390/mi16121305>")
 
 
-#: report.md's mode line starts with MODE_PREFIX; a full report's goes on with FULL_MODE.
+#: report.md's mode line starts with MODE_PREFIX; a full report's goes on with FULL_MODE
+#: (the shipped files) or FULL_MODE_OF (the files of another folder, ``--scenarios DIR``).
 MODE_PREFIX = "Mode: "
 FULL_MODE = "full (the shipped scenario files as they are)"
+FULL_MODE_OF = "full (the scenario files of {folder}, not the shipped ones)"
 
 
 def is_full_report(report_md: Path) -> bool:
@@ -528,16 +530,21 @@ def is_full_report(report_md: Path) -> bool:
             head = handle.read(4096)
     except (OSError, UnicodeDecodeError):
         return False
-    return f"\n{MODE_PREFIX}{FULL_MODE}" in head
+    return f"\n{MODE_PREFIX}full (" in head
 
 
 def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
-                    design_md: str, quick: bool, estimator: str | None, total_wall_s: float) -> str:
-    """The whole ``report.md`` text."""
+                    design_md: str, quick: bool, estimator: str | None, total_wall_s: float,
+                    scenarios_dir: Path | None = None) -> str:
+    """The whole ``report.md`` text; ``scenarios_dir``: the folder the runs' files came from,
+    None for the shipped one (named, with each file and plant FMU, when it is another)."""
     sections = ["# cosim: reproduction of the study", "",
                 f"The study: {STUDY_CITATION}", ""]
-    mode = ("**quick** (shortened runs on the in-process LTI plant; not the study's figures)"
-            if quick else FULL_MODE)
+    own = scenarios_dir is not None and not _same_folder(scenarios_dir, SCENARIOS_DIR)
+    if quick:
+        mode = "**quick** (shortened runs on the in-process LTI plant; not the study's figures)"
+    else:
+        mode = FULL_MODE_OF.format(folder=f"`{scenarios_dir}`") if own else FULL_MODE
     sections += [f"{MODE_PREFIX}{mode}. {len(runs)} runs, {total_wall_s:.1f} s of wall time.", ""]
     sections += ["## Metrics (the study's table)", "",
                  "All figures on the true displacement y_true against the raw reference r "
@@ -580,17 +587,29 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
     for run in runs:
         s = run.result.scenario
         est = s.estimation.estimator if s.estimation.enabled else "—"
-        sections.append(f"| {s.name} | `scenarios/{run.path.name}` | {s.plant.kind} | {est} | "
+        file = f"`{run.path}`" if own else f"`scenarios/{run.path.name}`"
+        plant = s.plant.kind + (f" (`{s.plant.fmu_path}`)" if s.plant.fmu_path else "")
+        sections.append(f"| {s.name} | {file} | {plant} | {est} | "
                         f"{s.duration_s:g} | {s.seed} | {run.wall_s:.2f} |")
     command = "cosim report" + (" --quick" if quick else "")
+    if own:
+        command += f" --scenarios {scenarios_dir}"
     if estimator is not None:
         command += f" --estimator {estimator}"
     sections += ["", f"Command: `{command}`.", ""]
     return "\n".join(sections)
 
 
+def _same_folder(a: Path, b: Path) -> bool:
+    try:
+        return Path(a).resolve() == Path(b).resolve()
+    except OSError:
+        return False
+
+
 def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick: bool,
-                 estimator: str | None, total_wall_s: float) -> Path:
+                 estimator: str | None, total_wall_s: float,
+                 scenarios_dir: Path | None = None) -> Path:
     """Write the report folder atomically (temporary sibling, renamed into place)."""
     from cosim.design.inputs import load_design_inputs
     from cosim.files import atomic_folder
@@ -618,6 +637,6 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
         (temp / "table2.json").write_text(
             json.dumps(table, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
         text = report_markdown(runs, table, estimation, design_markdown(doc, source), quick,
-                               estimator, total_wall_s)
+                               estimator, total_wall_s, scenarios_dir)
         (temp / "report.md").write_text(text, encoding="utf-8")
     return out_dir

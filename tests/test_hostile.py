@@ -404,12 +404,20 @@ def test_a_library_without_the_fmi2_entry_points_is_never_loaded(tmp_path):
 
 
 def test_a_segfaulting_foreign_fmu_ends_the_run_with_one_message(tmp_path):
+    """A crash during a step ends that run as a step the FMU refuses does: one message naming
+    the FMU and the signal, the results up to there kept and marked incomplete, exit 1 (not
+    139), and the next scenario of the batch still runs."""
     fmu = hostile.misbehaving_fmu(tmp_path, "CRASH")
     scenario = hostile.scenario_file(tmp_path, plant="fmu", plant_extra=f'fmu_path = "{fmu}"')
-    result = _cosim("run", scenario, "--out", tmp_path / "out")
+    after = hostile.scenario_file(tmp_path, name="after")
+    result = _cosim("run", scenario, after, "--out", tmp_path / "out")
     line = _one_error_line(result.stderr)
-    assert result.returncode == 2, result.stderr  # not 139
+    assert result.returncode == 1, result.stderr  # not 139
     assert "crash.fmu" in line and "crashed" in line and "SIGSEGV" in line
+    assert "incomplete results in" in line
+    metrics = json.loads((tmp_path / "out" / "loop" / "metrics.json").read_text())
+    assert metrics["complete"] is False and "SIGSEGV" in metrics["message"]
+    assert (tmp_path / "out" / "after" / "metrics.json").is_file()
 
 
 def test_a_hanging_foreign_fmu_is_stopped_by_the_step_watchdog(tmp_path):

@@ -123,12 +123,16 @@ def test_the_scenario_round_trips(tmp_path, own_fmu):
     ('fmu_input = "u"', "", "variable 'y' is missing; expected a scalar Real variable with "
      "causality 'output'"),
     ('fmu_input = "u"\nfmu_output = "x"\nhysteresis_alpha = 0.2', "",
-     "plant.hysteresis_alpha = 0.2: a plant FMU run through plant.fmu_input / fmu_output keeps "
-     "its own parameters"),
-    ('fmu_input = "u"\nfmu_output = "x"\nswitch_period_s = 0.5', "",
-     "plant.switch_period_s = 0.5: a plant FMU run through"),
-    ('fmu_input = "u"\nfmu_output = "x"\nswitch_seed = 3', "",
-     "plant.switch_seed = 3: a plant FMU run through"),
+     "a plant FMU run through plant.fmu_input / fmu_output keeps its own parameters, and 1 "
+     "key(s) set those of the pzt_stage interface: plant.hysteresis_alpha = 0.2 (expected it "
+     "left out, or 0.0)"),
+    ('fmu_input = "u"\nfmu_output = "x"\nswitch_period_s = 0.5\nswitch_seed = 3\n'
+     "v_min_volt = -10\nv_max_volt = 10", "",
+     "4 key(s) set those of the pzt_stage interface: plant.switch_period_s = 0.5 (expected it "
+     "left out, or 0.0); plant.switch_seed = 3 (expected it left out); plant.v_min_volt = -10.0 "
+     "(expected it left out); plant.v_max_volt = 10.0 (expected it left out)"),
+    ('fmu_input = "U"\nfmu_output = "x"', "", "variable 'U' is missing; expected a scalar Real "
+     "variable with causality 'input' (its real inputs: u; real outputs: x)"),
     ('fmu_input = "u"\nfmu_output = "x"\nb1_scale = 1.2', "", "plant.b1_scale = 1.2"),
     ('fmu_input = "u"\nfmu_output = "x"', '[estimation]\nenabled = true\nestimator = "oracle"',
      "estimation.estimator = 'oracle' reads the true plant's model"),
@@ -170,3 +174,52 @@ def test_a_refused_plain_fmu_scenario_exits_2_and_writes_nothing(tmp_path, own_f
     err = capsys.readouterr().err
     assert "plant.noise_std_um = 0.002" in err and "Traceback" not in err
     assert not out.exists()
+
+
+def _with_unit(fmu, folder, variable: str, unit: str, definition: str):
+    """A copy of ``fmu`` whose model description declares ``variable`` in ``unit``, defined by
+    ``definition`` (a ``<Unit>`` element) among its unit definitions."""
+    import re
+    import zipfile
+
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{variable}_in_{unit}.fmu"
+    with zipfile.ZipFile(fmu) as src, zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as dst:
+        for item in src.infolist():
+            data = src.read(item)
+            if item.filename == "modelDescription.xml":
+                text = data.decode()
+                block = re.search(rf'<ScalarVariable name="{variable}".*?</ScalarVariable>',
+                                  text, re.S).group(0)
+                text = text.replace(block, re.sub(r'unit="[^"]*"', f'unit="{unit}"', block))
+                text = text.replace("<UnitDefinitions>", "<UnitDefinitions>" + definition, 1)
+                data = text.encode()
+            dst.writestr(item, data)
+    return path
+
+
+@pytest.mark.parametrize("variable, unit, definition, fragment", [
+    ("u", "mV", '<Unit name="mV"/>',  # no base unit: known by its name
+     "plant.fmu_input = 'u': the FMU declares it in 'mV', and the loop works with the "
+     "command in V (expected plant.fmu_input_scale = 1000, mV per V)"),
+    ("x", "mm_stage", '<Unit name="mm_stage"><BaseUnit m="1" factor="0.001"/></Unit>',
+     "plant.fmu_output = 'x': the FMU declares it in 'mm_stage', and the loop works with y "
+     "in um (expected plant.fmu_output_scale = 1000, um per mm_stage)"),
+])
+def test_a_variable_declared_in_another_unit_needs_its_scale(tmp_path, own_fmu, variable, unit,
+                                                             definition, fragment):
+    """A unit of the loop's quantity other than its own (read from its base units, or by its
+    name when it has none) is refused without the scale, which the message gives; with the
+    scale given, or a unit of another quantity, the scenario loads."""
+    fmu = _with_unit(own_fmu, tmp_path, variable, unit, definition)
+    plain = f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "u"\nfmu_output = "x"\n'
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(_scenario(tmp_path, plain))
+    assert fragment in str(excinfo.value)
+    role = "input" if variable == "u" else "output"
+    assert load_scenario(_scenario(tmp_path, plain + f"fmu_{role}_scale = 1000\n",
+                                   name="scaled.toml"))
+    other = _with_unit(own_fmu, tmp_path / "other", variable, "kg_stage",
+                       '<Unit name="kg_stage"><BaseUnit kg="1"/></Unit>')
+    assert load_scenario(_scenario(tmp_path, plain.replace(str(fmu), str(other)),
+                                   name="other.toml"))

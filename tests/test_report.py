@@ -234,3 +234,19 @@ def test_a_quick_report_over_a_full_one_says_it_will_replace_it(tmp_path, capsys
     assert not report.is_full_report(out / "report.md")
     assert main(_quick_args(out)) == 0
     assert "will replace" not in said_before_the_runs[1] + capsys.readouterr().err
+
+
+def test_a_report_of_another_folder_names_it_and_does_not_claim_the_shipped_files(tmp_path):
+    """``--scenarios DIR``: the mode line, the command and the files are DIR's, and the report
+    is still a full one (a quick report over it says so); the shipped folder given explicitly
+    is the shipped mode."""
+    own = report.report_markdown([], {}, None, "", quick=False, estimator=None,
+                                 total_wall_s=1.0, scenarios_dir=tmp_path / "mine")
+    assert report.FULL_MODE not in own
+    assert f"Mode: full (the scenario files of `{tmp_path / 'mine'}`, not the shipped ones)" in own
+    assert f"Command: `cosim report --scenarios {tmp_path / 'mine'}`." in own
+    (tmp_path / "report.md").write_text(own)
+    assert report.is_full_report(tmp_path / "report.md")
+    shipped = report.report_markdown([], {}, None, "", quick=False, estimator=None,
+                                     total_wall_s=1.0, scenarios_dir=SCENARIOS_DIR)
+    assert f"Mode: {report.FULL_MODE}" in shipped and "Command: `cosim report`." in shipped

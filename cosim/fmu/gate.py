@@ -139,6 +139,11 @@ class FmuInfo:
     variables : Mapping[str, tuple[str, str]]
         ``(causality, type)`` of every scalar model variable, by name (what a caller needs to
         check an FMU's whole interface before loading it).
+    units : Mapping[str, tuple[str, tuple[int, ...] | None, float]]
+        The declared unit of every scalar variable that has one (its own ``unit`` or its
+        declared type's), by name: ``(unit name, SI base-unit exponents (kg, m, s, A, K, mol,
+        cd, rad) or None when the model description does not define the unit, factor)``; a
+        value in that unit is ``factor`` times the SI base units.
     """
 
     path: Path
@@ -152,6 +157,8 @@ class FmuInfo:
     entry_count: int
     unpacked_bytes: int
     variables: Mapping[str, tuple[str, str]] = field(default_factory=lambda: MappingProxyType({}))
+    units: Mapping[str, tuple[str, tuple[int, ...] | None, float]] = field(
+        default_factory=lambda: MappingProxyType({}))
 
 
 # --------------------------------------------------------------------------------------------
@@ -287,7 +294,29 @@ def _inspect_open_archive(path, archive, limits, allow_fmi3, required_inputs, re
         variables=MappingProxyType({
             v.name: (str(v.causality), str(v.type)) for v in description.modelVariables
             if not getattr(v, "dimensions", None)}),
+        units=MappingProxyType(_declared_units(description)),
     )
+
+
+_BASE_UNITS = ("kg", "m", "s", "A", "K", "mol", "cd", "rad")
+
+
+def _declared_units(description) -> dict[str, tuple[str, tuple[int, ...] | None, float]]:
+    """:attr:`FmuInfo.units` of a parsed model description."""
+    definitions = {}
+    for unit in description.unitDefinitions or ():
+        base = unit.baseUnit
+        if base is not None:
+            definitions[unit.name] = (tuple(int(getattr(base, n) or 0) for n in _BASE_UNITS),
+                                      float(base.factor if base.factor is not None else 1.0))
+    units = {}
+    for v in description.modelVariables:
+        declared = getattr(v, "declaredType", None)
+        name = getattr(v, "unit", None) or (getattr(declared, "unit", None) if declared else None)
+        if name and not getattr(v, "dimensions", None):
+            exponents, factor = definitions.get(name, (None, 1.0))
+            units[v.name] = (str(name), exponents, factor)
+    return units
 
 
 @contextmanager

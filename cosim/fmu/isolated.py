@@ -6,7 +6,10 @@ it in a child process of its own (``python -m cosim.fmu.isolated``), talking ove
 one round trip a step.  Then
 
 - a crash ends the child, not the run's process: the run stops with one message naming the FMU,
-  the signal and the simulated time (:class:`ForeignFmuError`, exit 2);
+  the signal and the simulated time; during a step (:class:`ForeignFmuStepError`) the run's
+  results up to there are kept, marked incomplete (exit 1), as for a step the FMU refuses; at
+  the start (:class:`ForeignFmuError`: also an FMU that will not instantiate or initialize) the
+  run has not begun (exit 2);
 - a call that does not answer within :data:`STEP_TIMEOUT_S` (instantiation:
   :data:`START_TIMEOUT_S`) is a hang: the child is killed and the run stops the same way;
 - Ctrl-C and SIGTERM reach the parent, which kills the child on its way out; a parent killed by
@@ -32,7 +35,8 @@ from cosim.errors import UserError
 from cosim.paths import PROJECT_ROOT
 from cosim.plant.interface import PlantConfig, PlantSample
 
-__all__ = ["ForeignFmuError", "IsolatedFmuPlant", "START_TIMEOUT_S", "STEP_TIMEOUT_S"]
+__all__ = ["ForeignFmuError", "ForeignFmuStepError", "IsolatedFmuPlant", "START_TIMEOUT_S",
+           "STEP_TIMEOUT_S"]
 
 #: Seconds a foreign FMU may take to answer one doStep (with its reads).
 STEP_TIMEOUT_S = 10.0
@@ -46,7 +50,14 @@ _OK, _FAILED = b"\x00", b"\x01"
 
 
 class ForeignFmuError(UserError):
-    """A foreign plant FMU crashed or hung; the message names it, the signal and the time."""
+    """A foreign plant FMU would not start, crashed or hung; the message names it (and the
+    signal and the time)."""
+
+
+class ForeignFmuStepError(ForeignFmuError, ValueError):
+    """A foreign plant FMU crashed or hung during a step: to the master a step the plant could
+    not make (a ``ValueError``, as a refused step), so the run ends incomplete with what it
+    computed up to there kept and the message in its results."""
 
 
 class IsolatedFmuPlant:
@@ -163,18 +174,23 @@ class IsolatedFmuPlant:
             kind, payload = conn.recv()
         except (EOFError, OSError):
             self._crashed(call)
+        if call == "start" and kind == "error":  # the FMU's own refusal to start, not ours
+            raise ForeignFmuError(f"{self.fmu_path}: the plant FMU did not start: {payload}")
         return self._raise_reply(kind, payload)
+
+    def _error_class(self, call: str):
+        return ForeignFmuStepError if call == "step" else ForeignFmuError
 
     def _hung(self, call: str, timeout_s: float):
         self._kill()
-        raise ForeignFmuError(
+        raise self._error_class(call)(
             f"{self.fmu_path}: the foreign plant FMU did not answer {call} within "
             f"{timeout_s:g} s at t = {self._t_s:g} s (it hangs); it was stopped")
 
     def _crashed(self, call: str):
         code = self._kill()
         how = _signal_text(-code) if code and code < 0 else f"exit status {code}"
-        raise ForeignFmuError(
+        raise self._error_class(call)(
             f"{self.fmu_path}: the foreign plant FMU crashed during {call} at t = "
             f"{self._t_s:g} s ({how}); the run was stopped") from None
 

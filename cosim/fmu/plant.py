@@ -275,7 +275,14 @@ class FmuPlant:
                         f"{fmu_path}: the FMU has {n_slots} plant slots, the configuration "
                         f"{len(config.plants)} plants (build it with plants=...)"
                     )
-            self._slave = self._instantiate(md)
+            try:
+                self._slave = self._instantiate(md)
+            except ValueError:
+                raise
+            except Exception as exc:  # noqa: BLE001 - fmpy's "Failed to instantiate": say why
+                said = f" (the FMU's log: {self._messages[-1]})" if self._messages else ""
+                raise ValueError(f"{self._label()} FMU could not be instantiated and "
+                                 f"initialized: {exc}{said}") from None
             if binding is None:
                 self._set_parameters(config)
             self._call(self._slave.exitInitializationMode)

@@ -282,7 +282,11 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             f"{scenario.name}: an estimator was given but estimation.enabled is false")
     plant = controller = None
     try:
-        plant = make_plant(scenario, plant_config(scenario, plant_set.identified), fmi_version)
+        try:
+            plant = make_plant(scenario, plant_config(scenario, plant_set.identified),
+                               fmi_version)
+        except UserError as exc:  # a plant FMU that will not start: name the scenario too
+            raise type(exc)(f"{scenario.source}: {exc}") from None
         if controller_kind == "fmu":
             from cosim.interop.fmu_controller import make_fmu_controller
 

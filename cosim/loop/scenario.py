@@ -612,13 +612,16 @@ def _plain_fmu_spec(spec: PlantSpec, table: dict, where: str) -> PlantSpec:
                         "not given (expected plant.fmu_path = \"your.fmu\")")
     if "switch_period_s" not in table:
         spec = replace(spec, switch_period_s=0.0)
-    for name, neutral in _PZT_STAGE_ONLY:
-        if getattr(spec, name) != neutral:
-            raise UserError(
-                f"{where}: plant.{name} = {schema.toml_value(getattr(spec, name))}: a plant FMU "
-                f"run through plant.fmu_input / fmu_output keeps its own parameters, and this "
-                "key sets one of the pzt_stage interface's (expected it left out"
-                + ("" if neutral is None else f", or {schema.toml_value(neutral)}") + ")")
+    setting = [(name, neutral) for name, neutral in _PZT_STAGE_ONLY
+               if getattr(spec, name) != neutral]
+    if setting:
+        listed = "; ".join(
+            f"plant.{name} = {schema.toml_value(getattr(spec, name))} (expected it left out"
+            + ("" if neutral is None else f", or {schema.toml_value(neutral)}") + ")"
+            for name, neutral in setting)
+        raise UserError(f"{where}: a plant FMU run through plant.fmu_input / fmu_output keeps "
+                        f"its own parameters, and {len(setting)} key(s) set those of the "
+                        f"pzt_stage interface: {listed}")
     return replace(spec, fmu_input=spec.fmu_input or "v", fmu_output=spec.fmu_output or "y")
 
 
@@ -634,6 +637,60 @@ def fmu_binding(spec: PlantSpec):
 
     return FmuBinding(spec.fmu_input, spec.fmu_output, scale(spec.fmu_input_scale),
                       scale(spec.fmu_output_scale))
+
+
+def _real_variables_hint(fmu: Path) -> str:
+    """`` (its real inputs: u; real outputs: x, x_um)`` of an FMU the gate otherwise accepts
+    (what to name in plant.fmu_input / fmu_output), or "" when it is refused as a whole."""
+    from cosim.fmu.gate import inspect_plant_fmu
+
+    try:
+        info = inspect_plant_fmu(fmu, allow_fmi3=True, required_inputs=(), required_outputs=())
+    except UserError:
+        return ""
+    real = {"Real", "Float64"}
+
+    def named(causality):
+        names = [n for n, (c, kind) in info.variables.items() if c == causality and kind in real]
+        return ", ".join(names) if names else "none"
+    return f" (its real inputs: {named('input')}; real outputs: {named('output')})"
+
+
+#: The units a plain plant FMU's variables may declare, by SI base-unit exponents (kg, m, s, A,
+#: K, mol, cd, rad): the loop's own unit of each, in SI; and the names understood without a
+#: definition in the model description.
+_LOOP_UNITS = {"output": ("y in um", (0, 1, 0, 0, 0, 0, 0, 0), 1e-6),
+               "input": ("the command in V", (1, 2, -3, -1, 0, 0, 0, 0), 1.0)}
+_UNIT_NAMES = {"m": ((0, 1, 0, 0, 0, 0, 0, 0), 1.0), "cm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-2),
+               "mm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-3), "um": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-6),
+               "µm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-6), "nm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-9),
+               "V": ((1, 2, -3, -1, 0, 0, 0, 0), 1.0), "mV": ((1, 2, -3, -1, 0, 0, 0, 0), 1e-3),
+               "kV": ((1, 2, -3, -1, 0, 0, 0, 0), 1e3)}
+
+
+def _check_declared_units(spec: PlantSpec, info, where: str) -> None:
+    """Refuse a plain plant FMU's input or output declared in another unit of the same
+    quantity than the loop's (V, um: a stage's output in metres, say) when its scale is not
+    given; the message names the scale it takes.  A given scale is the user's word; a unit of
+    another quantity, or none, is not checked."""
+    for role, variable, scale in (("output", spec.fmu_output, spec.fmu_output_scale),
+                                  ("input", spec.fmu_input, spec.fmu_input_scale)):
+        declared = info.units.get(variable)
+        if scale is not None or declared is None:
+            continue
+        unit, exponents, factor = declared
+        if exponents is None:
+            exponents, factor = _UNIT_NAMES.get(unit, (None, 1.0))
+        loop_text, loop_exponents, loop_factor = _LOOP_UNITS[role]
+        if exponents != loop_exponents:
+            continue
+        needed = factor / loop_factor if role == "output" else loop_factor / factor
+        if not math.isclose(needed, 1.0, rel_tol=1e-9):
+            per = f"um per {unit}" if role == "output" else f"{unit} per V"
+            raise UserError(
+                f"{where}: plant.fmu_{role} = {variable!r}: the FMU declares it in {unit!r}, "
+                f"and the loop works with {loop_text} (expected plant.fmu_{role}_scale = "
+                f"{needed:g}, {per})")
 
 
 def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None:
@@ -653,10 +710,12 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
     try:
         info = inspect_plant_fmu(resolved, allow_fmi3=True, **variables)
     except UserError as exc:
-        hint = "" if plain else (" (a plant FMU of another interface runs as a plain plant: name "
-                                 "its input and output with plant.fmu_input and plant.fmu_output)")
+        hint = _real_variables_hint(resolved) if plain else (
+            " (a plant FMU of another interface runs as a plain plant: name its input and "
+            "output with plant.fmu_input and plant.fmu_output)")
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}{hint}") from None
     if plain:
+        _check_declared_units(spec, info, where)
         return
     from cosim.fmu.plant import interface_problem
     from cosim.plant.data import load_plant_set
