@@ -110,6 +110,22 @@ def string(value: Any, where: str, name: str) -> str:
     return value
 
 
+def value_table(value: Any, where: str, name: str) -> dict[str, int | float | bool]:
+    """A table of names to scalars: finite numbers (integers kept as such) or booleans (the
+    start values of an FMU's parameters, say)."""
+    if not isinstance(value, dict):
+        raise UserError(f"{where}: {name} = {value!r}: expected a table of names to numbers or "
+                        f"booleans, got {_type_name(value)}")
+    out = {}
+    for key, item in value.items():
+        entry = f"{name}.{key}"
+        if isinstance(item, bool) or isinstance(item, int):
+            out[str(key)] = item
+        else:
+            out[str(key)] = number(item, where, entry)
+    return out
+
+
 def number_list(value: Any, where: str, name: str, *, length: int | None = None,
                 low: float | None = None, low_open: bool = False,
                 what: str = "numbers") -> list[float]:
@@ -154,7 +170,8 @@ def check_keys(doc: dict, allowed: Iterable[str], where: str, section: str = "")
 class Key:
     """One key of a table: its type, default, bounds and meaning.
 
-    ``kind`` is ``"number"``, ``"integer"``, ``"choice"``, ``"boolean"`` or ``"string"``.  A
+    ``kind`` is ``"number"``, ``"integer"``, ``"choice"``, ``"boolean"``, ``"string"`` or
+    ``"table"`` (names to numbers or booleans, :func:`value_table`).  A
     ``default`` of :data:`REQUIRED` makes the key required; ``None`` means "not set" (no
     saturation, the file's stem, ...), told in words by ``default_doc``.  ``example`` is what
     the template writes (the default when not given).
@@ -192,6 +209,8 @@ class Key:
             return "one of " + ", ".join(f'"{c}"' for c in self.choices)
         if self.kind == "boolean":
             return "true or false"
+        if self.kind == "table":
+            return "a table of names to numbers or booleans"
         return "a string"
 
     def check(self, value: Any, where: str, section: str = "") -> Any:
@@ -208,6 +227,8 @@ class Key:
             return boolean(value, where, name)
         if self.kind == "string":
             return string(value, where, name)
+        if self.kind == "table":
+            return value_table(value, where, name)
         raise ValueError(f"unknown key kind {self.kind!r}")
 
     def read(self, table: dict, where: str, section: str = "") -> Any:
@@ -289,13 +310,19 @@ def _placeholder(key: Key) -> Any:
         return False
     if key.kind == "string":
         return "..."
+    if key.kind == "table":
+        return {}
     if key.kind == "integer":
         return key.low if key.low is not None else 0
     return key.low if key.low is not None and not key.low_open else 1.0
 
 
 def toml_value(value: Any) -> str:
-    """A scalar as TOML writes it (strings quoted, booleans lower case)."""
+    """A scalar as TOML writes it (strings quoted, booleans lower case; a table of scalars as
+    an inline table)."""
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(v)}" for k, v in value.items()) \
+            + " }" if value else "{}"
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
@@ -303,6 +330,13 @@ def toml_value(value: Any) -> str:
     if isinstance(value, float):
         return repr(value)
     return str(value)
+
+
+def _toml_key(key: str) -> str:
+    """A key as TOML writes it: bare when it can be, else quoted (an FMU's ``a.b[1]``)."""
+    import re
+
+    return key if re.fullmatch(r"[A-Za-z0-9_-]+", key) else toml_value(str(key))
 
 
 def unknown_keys(doc: dict, sections: dict[str, Section]) -> list[str]:

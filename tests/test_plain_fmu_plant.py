@@ -223,3 +223,66 @@ def test_a_variable_declared_in_another_unit_needs_its_scale(tmp_path, own_fmu, 
                        '<Unit name="kg_stage"><BaseUnit kg="1"/></Unit>')
     assert load_scenario(_scenario(tmp_path, plain.replace(str(fmu), str(other)),
                                    name="other.toml"))
+
+
+@pytest.fixture(scope="module")
+def fmu_with_parameters(tmp_path_factory):
+    """The same library with two of its parameters kept, renamed: an Integer (the active plant)
+    and a Real (the gain drift, 1/s)."""
+    return hostile.fmu_with_only(
+        tmp_path_factory.mktemp("own_parameters"), kept=("v", "y", "active_index", "gain_drift"),
+        renamed={"v": "u", "y": "x", "active_index": "plant_no", "gain_drift": "drift"})
+
+
+def test_fmu_parameters_set_the_fmus_start_values(tmp_path, fmu_with_parameters):
+    """``fmu_parameters = { plant_no = 2, drift = 0.05 }`` makes the FMU G2 with a 5 %/s gain
+    drift: the in-process plant with active_index 2 and gain_drift_per_s 0.05, to rounding;
+    without the table it is G4 without drift (the FMU's start values)."""
+    plain = (f'[plant]\nfmu_path = "{fmu_with_parameters}"\nfmu_input = "u"\n'
+             'fmu_output = "x"\n')
+    own = simulate(load_scenario(_scenario(
+        tmp_path, plain + "fmu_parameters = { plant_no = 2, drift = 0.05 }\n")))
+    lti = simulate(load_scenario(_scenario(
+        tmp_path, '[plant]\nkind = "lti"\nswitch_period_s = 0\nactive_index = 2\n'
+        "gain_drift_per_s = 0.05\n", name="lti.toml")))
+    np.testing.assert_allclose(own.timeseries["y_um"], lti.timeseries["y_um"], rtol=0,
+                               atol=1e-9)
+    default = simulate(load_scenario(_scenario(tmp_path, plain, name="default.toml")))
+    assert np.max(np.abs(default.timeseries["y_um"] - own.timeseries["y_um"])) > 0.01
+
+
+@pytest.mark.parametrize("table, fragment", [
+    ("{ plant_no = true }", "'plant_no' is Integer: expected a 32-bit integer, got True"),
+    ("{ plant_no = 2.5 }", "'plant_no' is Integer: expected a 32-bit integer, got 2.5"),
+    ("{ drift = true }", "'drift' is Real: expected a number, got True"),
+    ("{ gain = 1.0 }", "'gain' is not a variable of the FMU (the FMU's parameters: drift, "
+     "plant_no)"),
+    ("{ x = 1.0 }", "'x' is output Real, not a Real, Integer or Boolean parameter"),
+    ('{ drift = "fast" }', "plant.fmu_parameters.drift = 'fast': expected a number"),
+    ("1.5", "plant.fmu_parameters = 1.5: expected a table of names to numbers or booleans"),
+])
+def test_fmu_parameters_that_the_fmu_cannot_take_are_refused(tmp_path, fmu_with_parameters,
+                                                             table, fragment):
+    path = _scenario(tmp_path, f'[plant]\nfmu_path = "{fmu_with_parameters}"\nfmu_input = "u"\n'
+                               f'fmu_output = "x"\nfmu_parameters = {table}\n')
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(path)
+    assert fragment in str(excinfo.value)
+
+
+def test_fmu_parameters_round_trip_and_take_overrides(tmp_path, fmu_with_parameters):
+    """The table goes through scenario_to_dict and with_overrides (a sweep's way) as a whole;
+    on the pzt_stage interface it is refused."""
+    from cosim.loop.scenario import with_overrides
+
+    scenario = load_scenario(_scenario(
+        tmp_path, f'[plant]\nfmu_path = "{fmu_with_parameters}"\nfmu_input = "u"\n'
+                  'fmu_output = "x"\nfmu_parameters = { plant_no = 3 }\n'))
+    again = parse_scenario(scenario_to_dict(scenario), "again", scenario.base_dir)
+    assert again.plant == scenario.plant
+    assert with_overrides(scenario, {"plant.fmu_parameters": {"drift": 0.01}}).plant \
+        .fmu_parameters == {"drift": 0.01}
+    with pytest.raises(UserError, match=r"plant\.fmu_parameters is only allowed with "
+                                        r"plant\.fmu_input or plant\.fmu_output"):
+        load_scenario(_scenario(tmp_path, "[plant]\nfmu_parameters = { k = 1 }\n",
+                                name="pzt.toml"))

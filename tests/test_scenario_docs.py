@@ -44,7 +44,8 @@ def test_uncommenting_every_default_of_the_template_gives_the_same_scenario():
     for section in ("plant", "control", "estimation", "precompensator", "outputs"):
         assert set(doc[section]) == sc.SECTIONS[section].names(), section
     doc["estimation"].pop("onnx_path")  # the example file does not exist
-    for key in ("fmu_path", "fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale"):
+    for key in ("fmu_path", "fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale",
+                "fmu_parameters"):
         doc["plant"].pop(key)  # a plain plant FMU's keys: the example file does not exist
     full = sc.parse_scenario(doc, "uncommented", default_name="t")
     plain = sc.parse_scenario(tomllib.loads(text), "plain", default_name="t")

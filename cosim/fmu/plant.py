@@ -54,13 +54,16 @@ class FmuBinding:
     its real output ``output_name`` times ``output_scale`` is the measured displacement y (um),
     and also stands for y_true (such an FMU says nothing of a true displacement apart from what
     it outputs).  None of the pzt_stage parameters is set: the FMU runs with its own start
-    values; no redraw, so ``plant_index`` is 0 throughout.
+    values, but for ``parameters``; no redraw, so ``plant_index`` is 0 throughout.
     """
 
     input_name: str = "v"
     output_name: str = "y"
     input_scale: float = 1.0
     output_scale: float = 1.0
+    #: ``(name, value)`` start values set on the FMU's parameters in its initialization mode
+    #: (a float for a Real, an int for an Integer, a bool for a Boolean parameter)
+    parameters: tuple = ()
 
 
 @dataclass(frozen=True)
@@ -285,6 +288,8 @@ class FmuPlant:
                                  f"initialized: {exc}{said}") from None
             if binding is None:
                 self._set_parameters(config)
+            else:
+                self._set_start_values(md, binding.parameters)
             self._call(self._slave.exitInitializationMode)
         except BaseException:
             self.close()
@@ -552,6 +557,20 @@ class FmuPlant:
         except FMICallException as exc:
             detail = self._messages[-1] if self._messages else str(exc)
             raise ValueError(f"{self._label()} FMU refused the call: {detail}") from None
+
+    def _set_start_values(self, md, parameters) -> None:
+        """A plain plant FMU's ``parameters`` (name, value), each by its variable's type."""
+        types = {v.name: str(v.type) for v in md.modelVariables}
+        three = self._calls.version == 3
+        setters = {"Real": self._slave.setReal if not three else None,
+                   "Float64": self._slave.setFloat64 if three else None,
+                   "Integer": self._slave.setInteger if not three else None,
+                   "Int32": self._slave.setInt32 if three else None,
+                   "Boolean": self._slave.setBoolean}
+        for name, value in parameters:
+            kind = types[name]
+            value = float(value) if kind in ("Real", "Float64") else value
+            self._call(setters[kind], [self._vr[name]], [value])
 
     def _set_parameters(self, config: PlantConfig) -> None:
         reals, ints = fmu_parameters(config)

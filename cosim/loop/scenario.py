@@ -65,6 +65,7 @@ class PlantSpec:
     fmu_output: str | None = None
     fmu_input_scale: float | None = None
     fmu_output_scale: float | None = None
+    fmu_parameters: dict | None = None
     active_index: int = 4
     switch_period_s: float = 0.5
     switch_seed: int | None = None
@@ -323,6 +324,9 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("fmu_output_scale", "number", "with fmu_input / fmu_output: um of y per unit of the FMU's "
       "output (1e6 for an output in metres)", None, low=0.0, low_open=True, high=1e12,
       default_doc="1", example=1.0),
+    K("fmu_parameters", "table", "with fmu_input / fmu_output: start values of the FMU's "
+      "parameters (causality parameter, Real, Integer or Boolean), by name: a table such as "
+      "{ k = 1.4 }", None, default_doc="the FMU's own", example={"k": 1.0}),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
       low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
@@ -585,7 +589,8 @@ def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSp
     return spec
 
 
-_PLAIN_FMU_KEYS = ("fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale")
+_PLAIN_FMU_KEYS = ("fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale",
+                   "fmu_parameters")
 #: The [plant] keys that set pzt_stage parameters, with the value that sets nothing: what a
 #: plant FMU of its own interface (``plant.fmu_input`` / ``fmu_output``) is run with.
 _PZT_STAGE_ONLY = (("active_index", 4), ("switch_period_s", 0.0), ("switch_seed", None),
@@ -636,7 +641,8 @@ def fmu_binding(spec: PlantSpec):
         return 1.0 if value is None else float(value)
 
     return FmuBinding(spec.fmu_input, spec.fmu_output, scale(spec.fmu_input_scale),
-                      scale(spec.fmu_output_scale))
+                      scale(spec.fmu_output_scale),
+                      tuple((spec.fmu_parameters or {}).items()))
 
 
 def _real_variables_hint(fmu: Path) -> str:
@@ -693,6 +699,37 @@ def _check_declared_units(spec: PlantSpec, info, where: str) -> None:
                 f"{needed:g}, {per})")
 
 
+#: The FMU types a plain plant FMU's parameter may have, by the Python type its value must be.
+_PARAMETER_TYPES = {"Real": float, "Float64": float, "Integer": int, "Int32": int,
+                    "Boolean": bool}
+
+
+def _check_fmu_parameters(spec: PlantSpec, info, where: str) -> None:
+    """Refuse a ``plant.fmu_parameters`` entry that is not a settable parameter of the FMU of a
+    supported type, or whose value is not of that type (every problem in one message)."""
+    problems = []
+    parameters = sorted(n for n, (c, kind) in info.variables.items()
+                        if c == "parameter" and kind in _PARAMETER_TYPES)
+    for name, value in (spec.fmu_parameters or {}).items():
+        causality, kind = info.variables.get(name, (None, None))
+        if causality is None:
+            problems.append(f"{name!r} is not a variable of the FMU")
+        elif causality != "parameter" or kind not in _PARAMETER_TYPES:
+            problems.append(f"{name!r} is {causality} {kind}, not a Real, Integer or Boolean "
+                            "parameter")
+        elif _PARAMETER_TYPES[kind] is bool and not isinstance(value, bool):
+            problems.append(f"{name!r} is Boolean: expected true or false, got {value!r}")
+        elif _PARAMETER_TYPES[kind] is int and (isinstance(value, bool) or not isinstance(
+                value, int) or not -2**31 <= value < 2**31):
+            problems.append(f"{name!r} is {kind}: expected a 32-bit integer, got {value!r}")
+        elif _PARAMETER_TYPES[kind] is float and isinstance(value, bool):
+            problems.append(f"{name!r} is {kind}: expected a number, got {value!r}")
+    if problems:
+        shown = ", ".join(parameters) if parameters else "none"
+        raise UserError(f"{where}: plant.fmu_parameters: " + "; ".join(problems)
+                        + f" (the FMU's parameters: {shown})")
+
+
 def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None:
     """Refuse a missing or unusable ``plant.fmu_path`` when the scenario is loaded.
 
@@ -716,6 +753,7 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}{hint}") from None
     if plain:
         _check_declared_units(spec, info, where)
+        _check_fmu_parameters(spec, info, where)
         return
     from cosim.fmu.plant import interface_problem
     from cosim.plant.data import load_plant_set
