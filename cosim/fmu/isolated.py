@@ -174,7 +174,7 @@ class IsolatedFmuPlant:
             kind, payload = conn.recv()
         except (EOFError, OSError):
             self._crashed(call)
-        if call == "start" and kind == "error":  # the FMU's own refusal to start, not ours
+        if call == "start" and kind == "refused":  # the FMU's own refusal to start, not ours
             raise ForeignFmuError(f"{self.fmu_path}: the plant FMU did not start: {payload}")
         return self._raise_reply(kind, payload)
 
@@ -200,7 +200,9 @@ class IsolatedFmuPlant:
             return payload
         if kind == "user-error":
             raise UserError(payload)
-        raise ValueError(payload)
+        if kind == "refused":  # a call the FMU refused (FmuPlant's ValueError)
+            raise ValueError(payload)
+        raise RuntimeError(f"the foreign plant FMU's process failed: {payload}")
 
     def _kill(self) -> int | None:
         process = self._process
@@ -231,7 +233,14 @@ def _die_with_parent(parent_pid: int) -> None:
 
 
 def _error_reply(exc: BaseException) -> tuple[str, str]:
-    return ("user-error" if isinstance(exc, UserError) else "error"), str(exc)
+    """``(kind, message)``: "user-error" (the gate's refusals), "refused" (a call the FMU
+    refused: :class:`~cosim.fmu.plant.FmuPlant` raises ValueError for those) or "error" (a
+    fault of this process, not the FMU's, kept apart so that it is not taken for one)."""
+    if isinstance(exc, UserError):
+        return "user-error", str(exc)
+    if isinstance(exc, ValueError):
+        return "refused", str(exc)
+    return "error", f"{type(exc).__name__}: {exc}"
 
 
 def _serve(conn: Connection) -> None:
