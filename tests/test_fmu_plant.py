@@ -546,3 +546,14 @@ def test_a_link_at_a_cache_entry_is_replaced_and_what_it_points_to_is_left_alone
     validate_fmu(fmu)
     assert sorted(p.name for p in users.iterdir()) == [model.fmu_name]
     assert (users / model.fmu_name).read_bytes() == b"the user's own file"
+
+
+def test_a_refused_hot_path_call_without_a_log_message_names_the_status():
+    """An FMU that refuses a step without logging why: the message names the call and the
+    status by its FMI name (a plain plant FMU returning fmi2Discard, say)."""
+    plant = FmuPlant.__new__(FmuPlant)
+    plant._messages, plant._log_count = [], 0
+    with pytest.raises(ValueError, match=r"^stage FMU refused the call: fmi2DoStep failed with "
+                                         r"status 2 \(Discard\)$"):
+        plant._identifier = "stage"
+        plant._raise_refused("fmi2DoStep", 2, 0)

@@ -44,6 +44,8 @@ __all__ = [
 
 _PLANT_COEFFICIENTS = ("b1", "b0", "a1", "a0")
 _FMI2_WARNING = 1
+#: The FMI status codes by value (FMI 2: fmi2OK .. fmi2Pending; FMI 3 the same up to Fatal)
+_STATUS_NAMES = {0: "OK", 1: "Warning", 2: "Discard", 3: "Error", 4: "Fatal", 5: "Pending"}
 
 
 @dataclass(frozen=True)
@@ -495,7 +497,7 @@ class FmuPlant:
         """Raise as :meth:`_call` does for a refused hot-path call: the message it logged."""
         fresh = self._log_count > mark
         detail = self._messages[-1] if (fresh and self._messages) else \
-            f"{function} failed with status {status}"
+            f"{function} failed with status {status} ({_STATUS_NAMES.get(status, 'unknown')})"
         raise ValueError(f"{self._label()} FMU refused the call: {detail}")
 
     def _label(self) -> str:
