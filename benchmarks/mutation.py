@@ -71,7 +71,7 @@ GROUPS = {
          "x_bank_within_radius*", "x_bank_pole_radius*", "x_log_coefficients*", "x__from_log*",
          "xǁModelGuardǁ*", "xǁRecentDataǁ*"),
         ("tests/test_estimation_drift.py", "tests/test_fast_forms.py",
-         "tests/test_guard_boundary.py"),
+         "tests/test_guard_boundary.py", "tests/test_guard_mutants.py"),
         # the suite report's end-to-end run (18 s) reaches the guard only through the loop the
         # guard's own tests in the same file drive directly
         ("--deselect",
@@ -585,8 +585,6 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "without the ARX, bank_within_radius computes the same one from the model in use"),
     ("model_guard", "x_discrete_char_poly*", "if (arx is None) or True",
      "recomputing the ARX of the model gives the one the caller passed, to the bit"),
-    ("model_guard", "xǁRecentDataǁ__init__*", "sample_time_s: float = 1.001",
-     "a default no caller uses: ModelGuard passes its sample time"),
     ("model_guard", "xǁRecentDataǁgram*", "start: start - self._size", _MIRROR),
     ("model_guard", "xǁRecentDataǁobserve*", "flat[i - off]", _MIRROR),
     ("model_guard", "xǁRecentDataǁobserve*", "flat[i + 1 - off]", _MIRROR),
@@ -598,6 +596,26 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("model_guard", "xǁModelGuardǁ_largest_change*", "math.isnan(sum(changes))) and False",
      "the log-coefficients compared are finite (the physical test refuses anything else "
      "first), so no change is NaN"),
+    ("model_guard", "xǁModelGuardǁ_bank_ok*", "-:self._model_in_use()[3]))",
+     "without the ARX, bank_within_radius computes the same one from the model in use"),
+    ("model_guard", "x_cubic_roots_within*", "if not c3 >= 0.0:",
+     "differs only at c3 = 0 (or -0.0), where the test goes on to abs(c0) < c3, false for "
+     "every c0 (abs(c0) >= 0, NaN compares false): False either way"),
+    ("model_guard", "x_cubic_roots_within*", "abs(c0) <= c3",
+     "differs only at abs(c0) == c3, where c0 * c0 == c3 * c3 exactly (the same magnitude "
+     "squared), so the last inequality reads 0 > abs(...), false: False either way"),
+    ("model_guard", "xǁRecentDataǁ__init__*", "reshape(-2)",
+     "numpy (2.4, no warning) takes any negative size in reshape as the one to infer: the "
+     "same flat view of the buffer"),
+    ("model_guard", "xǁModelGuardǁ_supported*", 'informed_full = ""',
+     "the first window tried is always the whole one (_recent_rows starts with window_rows), "
+     "which sets all three before any is read"),
+    ("model_guard", "xǁModelGuardǁ_supported*", "if (rows == full) and False else",
+     "at rows == full, rows * _floor_row is window_rows * _floor_row, the very product "
+     "_floor holds"),
+    ("model_guard", "xǁModelGuardǁ_supported*", "self.informed_change(gram, None, x - x_used",
+     "informed_change reads x_used only to compute the Jacobian when none is given, and "
+     "_supported always passes check's (from _model_in_use, never None)"),
     # sweep store
     ("sweep_store", "x_write_atomically*", "uuid.uuid4().hex[:9]",
      "the length of the temporary file's random suffix"),
