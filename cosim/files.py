@@ -370,13 +370,20 @@ def _process_alive(pid: int) -> bool:
     return True
 
 
-def _leftover_pid(name: str) -> int | None:
-    """The writer's pid in ``.<x>.partial-<pid>-<token>`` / ``.<x>.old-<pid>-<token>``."""
-    for kind in (".partial-", ".old-"):
-        if kind in name:
-            pid_text = name.rsplit(kind, 1)[1].split("-", 1)[0]
-            return int(pid_text) if pid_text.isdigit() else None
-    return None
+#: A writer's hidden folder, exactly as :func:`atomic_folder` and :func:`scratch_path` name it:
+#: ``.<x>.partial-<pid>-<token>`` (the new folder) or ``.<x>.old-<pid>-<token>`` (the one it
+#: replaces), the token 8 hex digits (:func:`_token`).  Nothing else is a leftover: a user's
+#: ``.data.old-2023-backup`` is not.
+_LEFTOVER_FOLDER = re.compile(r"\.(.+)\.(partial|old)-(\d+)-[0-9a-f]{8}")
+
+
+def _leftover(name: str) -> tuple[str, str, int] | None:
+    """``(x, kind, pid)`` of the writer's hidden folder ``name`` (kind "partial" or "old"), or
+    None when ``name`` is not of that form."""
+    match = _LEFTOVER_FOLDER.fullmatch(name)
+    if match is None:
+        return None
+    return match.group(1), match.group(2), int(match.group(3))
 
 
 def hold_folder(folder: Path | str) -> int:
@@ -412,7 +419,9 @@ def _held(path: Path, folder: bool = True) -> bool:
 
 
 def clean_stale_folders(parent: Path, name: str | None = None) -> None:
-    """Remove the hidden partial and old folders that dead writers left in ``parent``.
+    """Remove the hidden partial and old folders that dead writers left in ``parent``: only
+    folders named exactly ``.<name>.partial-<pid>-<token>`` or ``.<name>.old-<pid>-<token>``
+    (:data:`_LEFTOVER_FOLDER`), never a user's folder of another form.
 
     ``name`` limits the cleaning to the leftovers of ``parent/name`` (default: all).
     Called under the parent's lock.  A ``.<name>.old-*`` folder of a dead process is put back
@@ -425,17 +434,14 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
     except OSError:
         return
     for leftover in entries:
-        entry = leftover.name
-        if not entry.startswith(".") or leftover.is_symlink() or not leftover.is_dir():
+        found = _leftover(leftover.name)
+        if found is None or leftover.is_symlink() or not leftover.is_dir():
             continue
-        pid = _leftover_pid(entry)
-        if pid is None or _process_alive(pid) or _held(leftover):
+        target_name, kind, pid = found
+        if (name is not None and target_name != name) or _process_alive(pid) or _held(leftover):
             continue
-        kind = ".old-" if ".old-" in entry else ".partial-"
-        target = parent / entry[1:].rsplit(kind, 1)[0]
-        if name is not None and target.name != name:
-            continue
-        if kind == ".old-" and not target.exists():
+        target = parent / target_name
+        if kind == "old" and not target.exists():
             os.replace(leftover, target)
         else:
             shutil.rmtree(leftover, ignore_errors=True)

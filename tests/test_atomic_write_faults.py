@@ -253,12 +253,12 @@ def test_clean_stale_folders_removes_only_dead_writers_leftovers(tmp_path):
     name = "my-run"  # a name with a dash: the PID is what follows the last one
     (tmp_path / name).mkdir()
     dead = [_dead_pid() for _ in range(4)]
-    for pid in dead:
-        (tmp_path / f".{name}.partial-{pid}").mkdir()
-        (tmp_path / f".{name}.old-{pid}").mkdir()
-    live = tmp_path / f".{name}.partial-{os.getpid()}"
+    for pid in dead:  # named as the writers name them: .<name>.<kind>-<pid>-<8 hex digits>
+        (tmp_path / f".{name}.partial-{pid}-0123abcd").mkdir()
+        (tmp_path / f".{name}.old-{pid}-4567cdef").mkdir()
+    live = tmp_path / f".{name}.partial-{os.getpid()}-89abcdef"
     live.mkdir()
-    odd = tmp_path / f".{name}.partial-abc"
+    odd = tmp_path / f".{name}.partial-abc-0123abcd"
     odd.mkdir()
     files.clean_stale_folders(tmp_path, name)
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, live.name, odd.name])
@@ -266,7 +266,7 @@ def test_clean_stale_folders_removes_only_dead_writers_leftovers(tmp_path):
 
 def test_a_dead_writers_old_folder_comes_back_only_when_the_target_is_missing(tmp_path):
     pid = _dead_pid()
-    old = tmp_path / f".run.old-{pid}"
+    old = tmp_path / f".run.old-{pid}-0123abcd"
     old.mkdir()
     (old / "metrics.json").write_text("old")
     (tmp_path / "run").mkdir()

@@ -322,17 +322,18 @@ def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     dead = _dead_pid()
-    (out / f".loop.partial-{dead}").mkdir()
-    (out / f".loop.partial-{dead}" / "timeseries.csv").write_text("half")
-    aside = out / f".loop.old-{dead}"
+    partial = out / f".loop.partial-{dead}-0123abcd"  # the writers' form: <pid>-<8 hex digits>
+    partial.mkdir()
+    (partial / "timeseries.csv").write_text("half")
+    aside = out / f".loop.old-{dead}-4567cdef"
     aside.mkdir()
     (aside / "metrics.json").write_text("{}")
     write_manifest(aside)  # an old folder is always one the toolchain wrote
     clean_stale_folders(out, "loop")
-    assert not (out / f".loop.partial-{dead}").exists()
+    assert not partial.exists()
     assert (out / "loop" / "metrics.json").read_text() == "{}"  # restored, not lost
     assert not aside.exists()
-    (out / f".loop.old-{dead}").mkdir()
+    (out / f".loop.old-{dead}-89abcdef").mkdir()
     runner.write_results(result, out)
     assert sorted(p.name for p in out.iterdir()) == ["loop"]
     assert json.loads((out / "loop" / "metrics.json").read_text())["steps"] == 200
@@ -341,7 +342,7 @@ def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
 def test_a_live_runs_temporary_folder_is_left_alone(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
-    live = out / f".loop.partial-{os.getppid()}"
+    live = out / f".loop.partial-{os.getppid()}-0123abcd"
     live.mkdir()
     clean_stale_folders(out, "loop")
     assert live.exists()
