@@ -58,7 +58,8 @@ class Group:
 
 GROUPS = {
     "nugap": Group("cosim/design/gap.py", ("*",), ("tests/test_gap.py",)),
-    "metrics": Group("cosim/loop/metrics.py", ("*",), ("tests/test_metrics.py",)),
+    "metrics": Group("cosim/loop/metrics.py", ("*",), ("tests/test_metrics.py",
+                                                        "tests/test_metrics_mutants.py")),
     "guard": Group(
         "cosim/estimators/guard.py",
         ("x_pi_stability_margin*", "x_guard_threshold*", "xǁEstimateGuardǁ*"),
@@ -87,6 +88,7 @@ GROUPS = {
         ("tests/test_supervisor.py",),
     ),
     "writers": Group("cosim/files.py", ("*",), ("tests/test_files.py",
+                                                "tests/test_files_mutants.py",
                                                 "tests/test_atomic_write_faults.py",
                                                 "tests/test_sweep_store.py")),
     "sweep_store": Group(
@@ -172,6 +174,26 @@ _BOUND_1E9 = ("differs only for a sample exactly 1e-9 s from the bound; samples 
 _ROUTING = ("the regularity threshold only decides which exact count a row gets (Routh's or the "
             "eigenvalues'); both agree except on rows within ~1e-9 relative of a degenerate "
             "Routh array, where neither count is well conditioned")
+_NO_SPAN = ("lets an exclusion of 0 s or less (or, for the 'and', a plant index of fewer than 2 "
+            "samples) on past the early return: a span [t_c, t_c + exclusion_s - 1e-9) of "
+            "length <= 0 holds no sample (each sample searched has t >= t_c - 1e-12), and an index "
+            "of fewer than 2 samples has no change (np.diff is empty): no sample is marked either "
+            "way (the schedules of test_the_samples_after_redraws_are_those_of_every_changes_span "
+            "include exclusion 0)")
+_OPEN_FOLDER = ("opens a path just found a folder (is_dir) read-only with or without O_DIRECTORY, "
+                "which only refuses what is not a folder: the same descriptor (every caller of "
+                "_held with folder=True hands it such a folder)")
+_MARKER_READ = ("the marker text is under 64 bytes (37 with a 7-digit pid, the most Linux "
+                "gives), so reading 64 bytes, 65 or all of the file compares equal exactly when "
+                "the file is that text")
+_PY311 = ("the project runs on Python 3.11 (shutil.rmtree has no onexc): the 3.12 branch is not "
+          "taken, and onerror's error is always an exc_info tuple")
+_NAME_MAX = ("every file system the toolchain writes on here has NAME_MAX 255, the fallback too: "
+             "which folder pathconf asks, or failing it, gives 255 (and pathconf of an existing "
+             "folder, or of the current one, just resolved, does not fail)")
+_FIRST_PART = "the first part of a split is the same whatever its maxsplit"
+_JUST_CREATED = ("the file was created by this call (O_EXCL) just before: it exists when removed "
+                 "after the failed write, so missing_ok is not used")
 _INT_COEFFICIENTS = ("without the float cast an integer input stays an integer array until its "
                      "first product with a float: every value is the same (no coefficient of a "
                      "model here is near 2^63)")
@@ -262,6 +284,14 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("metrics", "x_sine_metrics*", "steady = t_s > period_s - 1e-9", _BOUND_1E9),
     ("metrics", "x_step_metrics*", "inside = (t_s > edge_s - 1e-9)", _BOUND_1E9),
     ("metrics", "x_step_metrics*", "(t_s <= window_end_s - 1e-9)", _BOUND_1E9),
+    ("metrics", "x_windowed_errors*", "steady = t_s > steady_start_s - 1e-9", _BOUND_1E9),
+    ("metrics", "x__after_redraws*", "near[after] = t_s[after] <= change_t_s",
+     "differs only for a sample exactly at t_c + exclusion_s - 1e-9 (as rounded): the samples "
+     "and the changes lie on the run's grid, so only an exclusion 1e-9 s longer than a whole "
+     "number of sample times (not the 50 ms default, nor any setting of the scenarios) puts a "
+     "sample there"),
+    ("metrics", "x__after_redraws*", "or exclusion_s < 0.0:", _NO_SPAN),
+    ("metrics", "x__after_redraws*", "plant_index.size < 2 and exclusion_s <= 0.0:", _NO_SPAN),
     # nu-gap
     ("nugap", "x__routh_rhp_count_quartic*", "np.errstate(",
      "errstate only silences the warnings of the divisions; values and mask are unchanged"),
@@ -568,6 +598,71 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("writers", "x_clean_stale_folders*", "shutil.rmtree(leftover, ",
      "the leftover is a folder this module made; removing it fails only on a permission "
      "problem, which a test run as its owner cannot produce"),
+    ("writers", "x__write_manifest_lists*", "json.dumps(doc, indent=", _MANIFEST_LAYOUT),
+    ("writers", "x__write_manifest_lists*", "json.dumps(doc, sort_keys=True)", _MANIFEST_LAYOUT),
+    ("writers", "x_check_writable_folder*", 'handle.write(b"XX0XX")',
+     "the probe's bytes are never read: the probe is removed right after its write"),
+    ("writers", "x__held*", "folder: bool = False", _OPEN_FOLDER),
+    ("writers", "x__held*", "os.O_RDONLY & (os.O_DIRECTORY", _OPEN_FOLDER),
+    ("writers", "x__held*", "if (folder) and False else 0", _OPEN_FOLDER),
+    ("writers", "x__held*", "if folder else 1))",
+     "opens a temporary file write-only to try its lock: flock takes it on any descriptor; "
+     "it differs only for a file its owner may not write, which a test run as root cannot "
+     "produce"),
+    ("writers", "x_hold_folder*", "os.O_RDONLY & os.O_DIRECTORY", _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", "if (path.parent.is_dir()) or True else",
+     "the manifest of a folder that does not exist (or is a file) is not found: "
+     "_manifest_lists gives ({}, {}), the default"),
+    ("writers", "x_file_ownership_problem*", 'os.O_RDONLY & getattr(os, "O_DIRECTORY"',
+     _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", 'getattr(None, "O_DIRECTORY"', _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", '"O_DIRECTORY", None)', _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", '"O_DIRECTORY", )', _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", '"XXO_DIRECTORYXX"', _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", '"o_directory"', _OPEN_FOLDER),
+    ("writers", "x_file_ownership_problem*", '"O_DIRECTORY", 1)', _OPEN_FOLDER),
+    ("writers", "x__is_our_temp_folder*", "stream.read(None)", _MARKER_READ),
+    ("writers", "x__is_our_temp_folder*", "stream.read(65)", _MARKER_READ),
+    ("writers", "x__is_our_temp_folder*", "        return True",
+     "the marker was just found a regular file (not a link): opening it fails only when it "
+     "vanished since (a race) or for lack of read permission, which a test run as root cannot "
+     "produce"),
+    ("writers", "x__shipped_models_folder*", "        return True",
+     "Path.resolve() (not strict) raises no OSError on Python 3.11: it passes over a failing "
+     "lstat, and a symbolic link loop raises RuntimeError"),
+    ("writers", "x__remove_or_warn*", "if sys.version_info > (3, 12):", _PY311),
+    ("writers", "x__remove_or_warn*", "if sys.version_info >= (4, 12):", _PY311),
+    ("writers", "x__remove_or_warn*", "if sys.version_info >= (3, 13):", _PY311),
+    ("writers", "x__remove_or_warn*", "onexc=", _PY311),
+    ("writers", "x__remove_or_warn*", "        shutil.rmtree(folder, )", _PY311),
+    ("writers", "x__remove_or_warn*", "if (isinstance(error, tuple)) or True else error", _PY311),
+    ("writers", "x__remove_or_warn*", "if (isinstance(error, OSError)) or True else error",
+     "shutil.rmtree reports only OSErrors of the removal (its TypeError for a bad argument "
+     "aside, and the folder is a path)"),
+    ("writers", "x__refuse_special_target*", 'target.name in ("XXXX", ".", "..")',
+     "a path whose name is empty is '.', '' or '/': the current or the root folder, refused "
+     "by the tests before it"),
+    ("writers", "x__refuse_special_target*", 'target.name in ("", "XX.XX", "..")',
+     "pathlib drops '.' components (Path('a/.') is Path('a'), Path('.').name is ''): no "
+     "path's name is '.'"),
+    ("writers", "x__refuse_special_target*", "if (target.parent.is_dir()) and False else",
+     _NAME_MAX),
+    ("writers", "x__refuse_special_target*", "if (target.parent.is_dir()) or True else",
+     _NAME_MAX),
+    ("writers", "x__refuse_special_target*", 'else "XX.XX", "PC_NAME_MAX"', _NAME_MAX),
+    ("writers", "x__refuse_special_target*", '"XXPC_NAME_MAXXX"', _NAME_MAX),
+    ("writers", "x__refuse_special_target*", '"pc_name_max"', _NAME_MAX),
+    ("writers", "x__refuse_special_target*", "name_max = None", _NAME_MAX),
+    ("writers", "x__refuse_special_target*", "name_max = 256", _NAME_MAX),
+    ("writers", "x_clean_stale_temp_folders*", '[len(prefix):].split("-", )[0]', _FIRST_PART),
+    ("writers", "x_clean_stale_temp_folders*", '[len(prefix):].split("-", 2)[0]', _FIRST_PART),
+    ("writers", "x_clean_stale_temporary_files*", "_held(entry, folder=None)",
+     "None is false, as False is: the same flags"),
+    ("writers", "x_write_new_file*", "path.unlink(missing_ok=None)", _JUST_CREATED),
+    ("writers", "x_write_new_file*", "path.unlink(missing_ok=False)", _JUST_CREATED),
+    ("writers", "x_write_owned_set*", "=:    renamed = None",
+     "the first value of renamed (before the loop sets it True) is only tested for truth: "
+     "None is false, as False is"),
     # the default guard (ModelGuard, RecentData, the closed-loop check)
     ("model_guard", "xǁModelGuardǁ__init__*", 'self._used = ""',
      "no model is the empty string either: the first _model_in_use fills the cache as with None"),
@@ -911,7 +1006,8 @@ def _diff(folder: Path, name: str) -> str:
 def _equivalence(group_name: str, name: str, diff: str) -> str | None:
     """The reason from ``EQUIVALENT`` that matches the mutant, or None.  The text is sought in
     the mutant's added lines, or, written ``"-:text"``, in its removed lines (for a mutant that
-    only deletes an argument line)."""
+    only deletes an argument line), or, written ``"=:text"``, must be one whole added line
+    (for a line that is also part of another, distinguishable mutant's line)."""
     function = name.rsplit(".", 1)[-1]
     added = "\n".join(line[1:] for line in diff.splitlines() if line.startswith("+"))
     removed = "\n".join(line[1:] for line in diff.splitlines() if line.startswith("-"))
@@ -920,7 +1016,9 @@ def _equivalence(group_name: str, name: str, diff: str) -> str | None:
             continue
         if text.startswith("-:") and text[2:] in removed:
             return reason
-        if not text.startswith("-:") and text in added:
+        if text.startswith("=:") and text[2:] in added.splitlines():
+            return reason
+        if not text.startswith(("-:", "=:")) and text in added:
             return reason
     return None
 

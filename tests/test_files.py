@@ -10,6 +10,7 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -174,14 +175,19 @@ def test_dead_processes_temp_folders_are_removed_and_fresh_ones_made(tmp_path):
     assert files.clean_stale_temp_folders("cosim-x-", tmp_path) == [stale]
     assert not stale.exists() and live.exists() and not_pid.exists() and a_file.exists()
     made = Path(files.temp_work_folder("cosim-test-files-"))
+    # removed below only when it is where it must be: a wrong path handed back (a relative
+    # "work", whose parent is the current folder) must not have its parent deleted by the test
+    in_temp = made.is_absolute() and made.parent.parent == Path(tempfile.gettempdir())
     try:
+        assert in_temp, made
         assert made.is_dir() and not any(made.iterdir()) and made.name == "work"
         holder = made.parent
         assert holder.name.startswith(f"cosim-test-files-{os.getpid()}-")
         assert sorted(p.name for p in holder.iterdir()) == [files.TEMP_MARKER_NAME, "work"]
         assert files._is_our_temp_folder(holder, str(os.getpid()))
     finally:
-        files.remove_temp_work_folder(made)
+        if in_temp:
+            files.remove_temp_work_folder(made)
     assert not made.parent.exists()
 
 
