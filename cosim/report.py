@@ -247,6 +247,9 @@ def nugaps_over_time(model_coefficients: np.ndarray, plant_index: np.ndarray, pl
     est = np.full(plant_index.shape, np.nan)
     nominal_gap = np.full(plant_index.shape, np.nan)
     for index in np.unique(plant_index):
+        if not 1 <= int(index) <= len(plants):
+            raise ValueError(f"plant_index {int(index)}: expected 1..{len(plants)} (a run whose "
+                             "true plant is one of those plants)")
         rows = plant_index == index
         true = plants[int(index) - 1]
         finite = rows & np.all(np.isfinite(coeffs), axis=1)
@@ -516,6 +519,11 @@ STUDY_CITATION = ("*AI-Based Model Estimation for a Precision Positioning Stage 
                   "<https://doi.org/10.3390/mi16121305>")
 
 
+#: What the estimation section says of a run on a plant FMU of its own interface.
+NO_TRUE_PLANT = ("The sine2 M.E. + C.S. run's plant is a plant FMU of its own interface "
+                 "(`plant.fmu_input` / `fmu_output`), which gives no true model: the ν-gaps "
+                 "of the estimates to the true plant are not computed, and there is no figure.")
+
 #: report.md's mode line starts with MODE_PREFIX; a full report's goes on with FULL_MODE
 #: (the shipped files) or FULL_MODE_OF (the files of another folder, ``--scenarios DIR``).
 MODE_PREFIX = "Mode: "
@@ -533,7 +541,7 @@ def is_full_report(report_md: Path) -> bool:
     return f"\n{MODE_PREFIX}full (" in head
 
 
-def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
+def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | str | None,
                     design_md: str, quick: bool, estimator: str | None, total_wall_s: float,
                     scenarios_dir: Path | None = None) -> str:
     """The whole ``report.md`` text; ``scenarios_dir``: the folder the runs' files came from,
@@ -562,6 +570,8 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | None,
     sections += ["## Estimation on the 2 Hz sine (M.E. + C.S.)", ""]
     if estimation is None:
         sections += ["No sine2 M.E. + C.S. run.", ""]
+    elif estimation is NO_TRUE_PLANT:
+        sections += [NO_TRUE_PLANT, ""]
     else:
         first = estimation["first_update_s"]
         sections += [
@@ -630,10 +640,14 @@ def write_report(runs: list[ReportRun], out_dir: Path, design_json: Path, quick:
         if sine2:
             from cosim.loop.plots import true_plants
 
-            plants = true_plants(sine2[0].result.scenario) or plant_set.identified
-            estimation = estimation_summary(sine2[0].result, plants, plant_set.nominal, kp0, ki0)
-            plot_estimation(estimation, sine2[0].result.timeseries["plant_index"],
-                            temp / "estimation_sine2.png", plants)
+            plants = true_plants(sine2[0].result.scenario)
+            if plants is None:
+                estimation = NO_TRUE_PLANT
+            else:
+                estimation = estimation_summary(sine2[0].result, plants, plant_set.nominal,
+                                                kp0, ki0)
+                plot_estimation(estimation, sine2[0].result.timeseries["plant_index"],
+                                temp / "estimation_sine2.png", plants)
         (temp / "table2.json").write_text(
             json.dumps(table, indent=2, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
         text = report_markdown(runs, table, estimation, design_markdown(doc, source), quick,

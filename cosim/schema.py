@@ -110,19 +110,22 @@ def string(value: Any, where: str, name: str) -> str:
     return value
 
 
-def value_table(value: Any, where: str, name: str) -> dict[str, int | float | bool]:
+def value_table(value: Any, where: str, name: str, prefix: str = "") -> dict[str, int | float | bool]:
     """A table of names to scalars: finite numbers (integers kept as such) or booleans (the
-    start values of an FMU's parameters, say)."""
+    start values of an FMU's parameters, say).  A nested table is a dotted name, as TOML reads
+    an unquoted one: ``{ spring.c = 1e4 }`` is ``{"spring.c": 1e4}``."""
     if not isinstance(value, dict):
         raise UserError(f"{where}: {name} = {value!r}: expected a table of names to numbers or "
                         f"booleans, got {_type_name(value)}")
     out = {}
     for key, item in value.items():
-        entry = f"{name}.{key}"
-        if isinstance(item, bool) or isinstance(item, int):
-            out[str(key)] = item
+        dotted = f"{prefix}{key}"
+        if isinstance(item, dict):
+            out.update(value_table(item, where, name, prefix=f"{dotted}."))
+        elif isinstance(item, (bool, int)):
+            out[dotted] = item
         else:
-            out[str(key)] = number(item, where, entry)
+            out[dotted] = number(item, where, f"{name}.{dotted}")
     return out
 
 

@@ -421,7 +421,7 @@ def test_a_segfaulting_foreign_fmu_ends_the_run_with_one_message(tmp_path):
 
 
 def test_a_hanging_foreign_fmu_is_stopped_by_the_step_watchdog(tmp_path):
-    from cosim.fmu.isolated import ForeignFmuError, IsolatedFmuPlant
+    from cosim.fmu.isolated import ForeignFmuStepError, IsolatedFmuPlant
     from cosim.plant.data import load_plant_set
     from cosim.plant.interface import PlantConfig
 
@@ -429,7 +429,8 @@ def test_a_hanging_foreign_fmu_is_stopped_by_the_step_watchdog(tmp_path):
     plant = IsolatedFmuPlant(PlantConfig(plants=tuple(load_plant_set().identified)), fmu,
                              step_timeout_s=2.0)
     child = plant._process
-    with pytest.raises(ForeignFmuError, match="hang.fmu.*did not answer step within 2 s"):
+    # a step the plant could not make (a ValueError to the master): the run ends incomplete
+    with pytest.raises(ForeignFmuStepError, match="hang.fmu.*did not answer step within 2 s"):
         plant.step(0.0, 1e-3)
     assert child.poll() is not None  # killed, although it ignores SIGTERM
 

@@ -265,3 +265,7 @@ def test_a_report_of_own_scenarios_does_not_claim_the_shipped_files(tmp_path):
     assert FULL_MODE not in report
     assert fmu.name in report
     assert "`scenarios/square_cs.toml`" not in report
+    # no true plant: no nu-gaps to one (they were computed against G10 as plant_index 0)
+    from cosim.report import NO_TRUE_PLANT
+
+    assert NO_TRUE_PLANT in report and not (out / "estimation_sine2.png").exists()

@@ -129,7 +129,9 @@ def test_the_scenario_round_trips(tmp_path, own_fmu):
     ('fmu_input = "u"\nfmu_output = "x"\nswitch_period_s = 0.5\nswitch_seed = 3\n'
      "v_min_volt = -10\nv_max_volt = 10", "",
      "4 key(s) set those of the pzt_stage interface: plant.switch_period_s = 0.5 (expected it "
-     "left out, or 0.0); plant.switch_seed = 3 (expected it left out); plant.v_min_volt = -10.0 "
+     "left out, or 0.0; 0.5 s is the toolchain plant's default redraw, written out when a "
+     "scenario of it is overridden: give plant.switch_period_s = 0 with the override); "
+     "plant.switch_seed = 3 (expected it left out); plant.v_min_volt = -10.0 "
      "(expected it left out); plant.v_max_volt = 10.0 (expected it left out)"),
     ('fmu_input = "U"\nfmu_output = "x"', "", "variable 'U' is missing; expected a scalar Real "
      "variable with causality 'input' (its real inputs: u; real outputs: x)"),
@@ -254,7 +256,9 @@ def test_fmu_parameters_set_the_fmus_start_values(tmp_path, fmu_with_parameters)
 @pytest.mark.parametrize("table, fragment", [
     ("{ plant_no = true }", "'plant_no' is Integer: expected a 32-bit integer, got True"),
     ("{ plant_no = 2.5 }", "'plant_no' is Integer: expected a 32-bit integer, got 2.5"),
-    ("{ drift = true }", "'drift' is Real: expected a number, got True"),
+    ("{ drift = true }", "'drift' is Real: expected a finite number, got True"),
+    ("{ drift = " + "9" * 400 + " }", "'drift' is Real: expected a finite number, got 999"),
+    ("{ spring.c = 1.0 }", "'spring.c' is not a variable of the FMU"),  # a dotted name
     ("{ gain = 1.0 }", "'gain' is not a variable of the FMU (the FMU's parameters: drift, "
      "plant_no)"),
     ("{ x = 1.0 }", "'x' is output Real, not a Real, Integer or Boolean parameter"),
@@ -281,8 +285,56 @@ def test_fmu_parameters_round_trip_and_take_overrides(tmp_path, fmu_with_paramet
     again = parse_scenario(scenario_to_dict(scenario), "again", scenario.base_dir)
     assert again.plant == scenario.plant
     assert with_overrides(scenario, {"plant.fmu_parameters": {"drift": 0.01}}).plant \
-        .fmu_parameters == {"drift": 0.01}
+        .fmu_parameters == (("drift", 0.01),)
+    assert hash(scenario.plant) == hash(again.plant)  # the spec stays hashable
     with pytest.raises(UserError, match=r"plant\.fmu_parameters is only allowed with "
                                         r"plant\.fmu_input or plant\.fmu_output"):
         load_scenario(_scenario(tmp_path, "[plant]\nfmu_parameters = { k = 1 }\n",
                                 name="pzt.toml"))
+
+
+def test_an_empty_variable_name_is_refused(tmp_path, own_fmu):
+    path = _scenario(tmp_path, f'[plant]\nfmu_path = "{own_fmu}"\nfmu_input = ""\n'
+                               'fmu_output = "x"\n')
+    with pytest.raises(UserError, match=r'plant\.fmu_input = "": expected the name of one of '
+                                        r"the FMU's variables"):
+        load_scenario(path)
+
+
+def test_the_input_scale_is_not_the_output_scale(tmp_path):
+    """On a plant that is not linear (the toolchain's FMU run as a plain plant, its amplifier
+    saturating at 1 V: fmu_parameters) an input scale of 2 is the in-process plant of twice the
+    gain saturating at 0.5 V, and an output scale of 2 is not (it saturates at 1 V)."""
+    from cosim.fmu.build import ensure_plant_fmu
+
+    fmu = ensure_plant_fmu()
+    plain = (f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "v"\nfmu_output = "y_true"\n'
+             "fmu_parameters = { v_max = 1.0 }\n")
+    lti = simulate(load_scenario(_scenario(
+        tmp_path, DOUBLED_IN_PROCESS + "v_min_volt = -1e4\nv_max_volt = 0.5\n", name="lti.toml")))
+    by_input = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_input_scale = 2\n")))
+    by_output = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_output_scale = 2\n",
+                                                 name="out.toml")))
+    assert np.max(lti.timeseries["v_volt"]) > 0.6  # the saturation is reached
+    np.testing.assert_allclose(by_input.timeseries["y_um"], lti.timeseries["y_um"], rtol=0,
+                               atol=1e-9)
+    assert np.max(np.abs(by_output.timeseries["y_um"] - lti.timeseries["y_um"])) > 0.1
+
+
+@pytest.mark.parametrize("table", ['[set]\n"plant.fmu_parameters" = { plant_no = 2 }\n',
+                                   "[set]\nplant.fmu_parameters = { plant_no = 2 }\n",
+                                   "[configurations.g2]\nplant.fmu_parameters = { plant_no = 2 }"
+                                   "\n",
+                                   '[grid]\n"plant.fmu_parameters" = [{ plant_no = 2 }]\n'])
+def test_a_sweep_sets_and_varies_fmu_parameters_as_a_whole(tmp_path, fmu_with_parameters, table):
+    """``[set]``, ``[configurations.NAME]`` and ``[grid]`` give the table whole: a nested TOML
+    table is not taken for two more levels of keys."""
+    import cosim.sweep as sweep
+
+    (tmp_path / "base.toml").write_text(
+        BASE.format(duration=0.2) + f'[plant]\nfmu_path = "{fmu_with_parameters}"\n'
+        'fmu_input = "u"\nfmu_output = "x"\n')
+    path = tmp_path / "s.toml"
+    path.write_text('base = "base.toml"\nplant = "fmu"\n' + table)
+    (case,) = sweep.resolve_cases(sweep.load_sweep(path))
+    assert case.scenario_doc["plant"]["fmu_parameters"] == {"plant_no": 2}

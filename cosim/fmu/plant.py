@@ -563,16 +563,14 @@ class FmuPlant:
     def _set_start_values(self, md, parameters) -> None:
         """A plain plant FMU's ``parameters`` (name, value), each by its variable's type."""
         types = {v.name: str(v.type) for v in md.modelVariables}
-        three = self._calls.version == 3
-        setters = {"Real": self._slave.setReal if not three else None,
-                   "Float64": self._slave.setFloat64 if three else None,
-                   "Integer": self._slave.setInteger if not three else None,
-                   "Int32": self._slave.setInt32 if three else None,
-                   "Boolean": self._slave.setBoolean}
-        for name, value in parameters:
-            kind = types[name]
-            value = float(value) if kind in ("Real", "Float64") else value
-            self._call(setters[kind], [self._vr[name]], [value])
+        slave = self._slave
+        setters = {"Real": lambda vr, x: slave.setReal(vr, [float(x)]),
+                   "Float64": lambda vr, x: slave.setFloat64(vr, [float(x)]),
+                   "Integer": lambda vr, x: slave.setInteger(vr, [x]),
+                   "Int32": lambda vr, x: slave.setInt32(vr, [x]),
+                   "Boolean": lambda vr, x: slave.setBoolean(vr, [x])}
+        for name, value in parameters:  # types checked when the scenario loaded
+            self._call(setters[types[name]], [self._vr[name]], value)
 
     def _set_parameters(self, config: PlantConfig) -> None:
         reals, ints = fmu_parameters(config)

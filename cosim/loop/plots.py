@@ -20,12 +20,14 @@ CONTROLLER_LABELS = CHARACTERS
 
 def true_plants(scenario):
     """The plants a run of ``scenario`` draws from, ``[plant]`` scales applied (as the runner
-    builds them), or None for a foreign ``plant.fmu_path``, whose plants the toolchain does
-    not know."""
+    builds them and sets them on a pzt_stage FMU, the toolchain's or a foreign one), or None
+    for a plant FMU of its own interface (``plant.fmu_input`` / ``fmu_output``), whose plant
+    the toolchain does not know."""
     from cosim.loop.runner import scaled_plants
+    from cosim.loop.scenario import plain_fmu_plant
     from cosim.plant.data import load_plant_set
 
-    if scenario.plant.fmu_path is not None:
+    if plain_fmu_plant(scenario.plant):
         return None
     return scaled_plants(scenario.plant, load_plant_set().identified)
 

@@ -65,7 +65,8 @@ class PlantSpec:
     fmu_output: str | None = None
     fmu_input_scale: float | None = None
     fmu_output_scale: float | None = None
-    fmu_parameters: dict | None = None
+    #: ``(name, value)`` pairs (a tuple, so that the spec stays hashable); a table in the file
+    fmu_parameters: tuple[tuple[str, int | float | bool], ...] | None = None
     active_index: int = 4
     switch_period_s: float = 0.5
     switch_seed: int | None = None
@@ -313,8 +314,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
       default_doc="built on demand", example="pzt_stage.fmu"),
     K("fmu_input", "string", "with fmu_path: run an FMU of its own interface (not pzt_stage's) "
       "as a plain plant, the command v into its real input of this name; its parameters keep "
-      "their start values, and redraw, noise, saturation, hysteresis, drift and the coefficient "
-      "scales are refused (they are pzt_stage parameters)", None,
+      "their start values (but for fmu_parameters), and redraw, noise, saturation, hysteresis, "
+      "drift and the coefficient scales are refused (they are pzt_stage parameters)", None,
       default_doc="\"v\" (with fmu_output), else the pzt_stage interface", example="u"),
     K("fmu_output", "string", "with fmu_path: the real output of that FMU read as the measured "
       "displacement y (also written as y_true)", None,
@@ -570,7 +571,10 @@ def _check_travel(ref: signals.Reference, duration_s: float, sample_time_s: floa
 
 
 def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSpec:
-    spec = PlantSpec(**PLANT.read(schema.table(doc, "plant", where), where))
+    values = PLANT.read(schema.table(doc, "plant", where), where)
+    if values["fmu_parameters"] is not None:
+        values["fmu_parameters"] = tuple(values["fmu_parameters"].items())
+    spec = PlantSpec(**values)
     if (spec.v_min_volt is None) != (spec.v_max_volt is None):
         raise UserError(f"{where}: plant.v_min_volt and plant.v_max_volt: give both or neither")
     if spec.v_min_volt is not None and spec.v_min_volt >= spec.v_max_volt:
@@ -601,10 +605,14 @@ _PZT_STAGE_ONLY = (("active_index", 4), ("switch_period_s", 0.0), ("switch_seed"
                    ("a1_scale", 1.0), ("a0_scale", 1.0))
 
 
+_DEFAULT_REDRAW_NOTE = ("; 0.5 s is the toolchain plant's default redraw, written out when "
+                        "a scenario of it is overridden: give plant.switch_period_s = 0 with "
+                        "the override")
+
+
 def plain_fmu_plant(spec: PlantSpec) -> bool:
-    """Whether ``[plant]`` runs an FMU of its own interface: ``fmu_input`` or ``fmu_output``
-    given (with ``fmu_path``), the FMU one input and one output, none of pzt_stage's parameters
-    set."""
+    """Whether ``[plant]`` asks for an FMU of its own interface: ``fmu_input`` or
+    ``fmu_output`` given (what that requires is checked by :func:`_parse_plant`)."""
     return spec.fmu_input is not None or spec.fmu_output is not None
 
 
@@ -622,12 +630,18 @@ def _plain_fmu_spec(spec: PlantSpec, table: dict, where: str) -> PlantSpec:
     if setting:
         listed = "; ".join(
             f"plant.{name} = {schema.toml_value(getattr(spec, name))} (expected it left out"
-            + ("" if neutral is None else f", or {schema.toml_value(neutral)}") + ")"
+            + ("" if neutral is None else f", or {schema.toml_value(neutral)}")
+            + (_DEFAULT_REDRAW_NOTE if name == "switch_period_s" else "") + ")"
             for name, neutral in setting)
         raise UserError(f"{where}: a plant FMU run through plant.fmu_input / fmu_output keeps "
                         f"its own parameters, and {len(setting)} key(s) set those of the "
                         f"pzt_stage interface: {listed}")
-    return replace(spec, fmu_input=spec.fmu_input or "v", fmu_output=spec.fmu_output or "y")
+    for key in ("fmu_input", "fmu_output"):
+        if getattr(spec, key) == "":
+            raise UserError(f"{where}: plant.{key} = \"\": expected the name of one of the FMU's "
+                            "variables")
+    return replace(spec, fmu_input="v" if spec.fmu_input is None else spec.fmu_input,
+                   fmu_output="y" if spec.fmu_output is None else spec.fmu_output)
 
 
 def fmu_binding(spec: PlantSpec):
@@ -642,7 +656,19 @@ def fmu_binding(spec: PlantSpec):
 
     return FmuBinding(spec.fmu_input, spec.fmu_output, scale(spec.fmu_input_scale),
                       scale(spec.fmu_output_scale),
-                      tuple((spec.fmu_parameters or {}).items()))
+                      spec.fmu_parameters or ())
+
+
+_PLAIN_FMU_HINT = (" (a plant FMU of another interface runs as a plain plant: name its input "
+                   "and output with plant.fmu_input and plant.fmu_output)")
+
+
+def _listed(names: list[str], most: int = 20) -> str:
+    """``a, b, c`` (``none`` when empty), the first ``most`` of a long list and its count."""
+    if not names:
+        return "none"
+    shown = ", ".join(names[:most])
+    return shown if len(names) <= most else f"{shown}, ... ({len(names)} in all)"
 
 
 def _real_variables_hint(fmu: Path) -> str:
@@ -654,24 +680,23 @@ def _real_variables_hint(fmu: Path) -> str:
         info = inspect_plant_fmu(fmu, allow_fmi3=True, required_inputs=(), required_outputs=())
     except UserError:
         return ""
-    real = {"Real", "Float64"}
-
     def named(causality):
-        names = [n for n, (c, kind) in info.variables.items() if c == causality and kind in real]
-        return ", ".join(names) if names else "none"
+        return _listed([n for n, (c, kind) in info.variables.items()
+                        if c == causality and _PARAMETER_TYPES.get(kind) is float])
     return f" (its real inputs: {named('input')}; real outputs: {named('output')})"
 
 
 #: The units a plain plant FMU's variables may declare, by SI base-unit exponents (kg, m, s, A,
 #: K, mol, cd, rad): the loop's own unit of each, in SI; and the names understood without a
 #: definition in the model description.
-_LOOP_UNITS = {"output": ("y in um", (0, 1, 0, 0, 0, 0, 0, 0), 1e-6),
-               "input": ("the command in V", (1, 2, -3, -1, 0, 0, 0, 0), 1.0)}
-_UNIT_NAMES = {"m": ((0, 1, 0, 0, 0, 0, 0, 0), 1.0), "cm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-2),
-               "mm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-3), "um": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-6),
-               "µm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-6), "nm": ((0, 1, 0, 0, 0, 0, 0, 0), 1e-9),
-               "V": ((1, 2, -3, -1, 0, 0, 0, 0), 1.0), "mV": ((1, 2, -3, -1, 0, 0, 0, 0), 1e-3),
-               "kV": ((1, 2, -3, -1, 0, 0, 0, 0), 1e3)}
+_LENGTH = (0, 1, 0, 0, 0, 0, 0, 0)
+_VOLTAGE = (1, 2, -3, -1, 0, 0, 0, 0)
+_LOOP_UNITS = {"output": ("y in um", _LENGTH, 1e-6), "input": ("the command in V", _VOLTAGE, 1.0)}
+_UNIT_NAMES = {**{name: (_LENGTH, factor) for name, factor in
+                  (("m", 1.0), ("cm", 1e-2), ("mm", 1e-3), ("um", 1e-6), ("µm", 1e-6),
+                   ("nm", 1e-9))},
+               **{name: (_VOLTAGE, factor) for name, factor in
+                  (("V", 1.0), ("mV", 1e-3), ("kV", 1e3))}}
 
 
 def _check_declared_units(spec: PlantSpec, info, where: str) -> None:
@@ -704,13 +729,24 @@ _PARAMETER_TYPES = {"Real": float, "Float64": float, "Integer": int, "Int32": in
                     "Boolean": bool}
 
 
+def _finite_real(value) -> bool:
+    """Whether a parameter value is a number a Real takes: finite as a double (a TOML integer
+    of 400 digits is not), not a boolean."""
+    if isinstance(value, bool):
+        return False
+    try:
+        return math.isfinite(float(value))
+    except OverflowError:
+        return False
+
+
 def _check_fmu_parameters(spec: PlantSpec, info, where: str) -> None:
     """Refuse a ``plant.fmu_parameters`` entry that is not a settable parameter of the FMU of a
     supported type, or whose value is not of that type (every problem in one message)."""
     problems = []
     parameters = sorted(n for n, (c, kind) in info.variables.items()
                         if c == "parameter" and kind in _PARAMETER_TYPES)
-    for name, value in (spec.fmu_parameters or {}).items():
+    for name, value in spec.fmu_parameters or ():
         causality, kind = info.variables.get(name, (None, None))
         if causality is None:
             problems.append(f"{name!r} is not a variable of the FMU")
@@ -722,12 +758,11 @@ def _check_fmu_parameters(spec: PlantSpec, info, where: str) -> None:
         elif _PARAMETER_TYPES[kind] is int and (isinstance(value, bool) or not isinstance(
                 value, int) or not -2**31 <= value < 2**31):
             problems.append(f"{name!r} is {kind}: expected a 32-bit integer, got {value!r}")
-        elif _PARAMETER_TYPES[kind] is float and isinstance(value, bool):
-            problems.append(f"{name!r} is {kind}: expected a number, got {value!r}")
+        elif _PARAMETER_TYPES[kind] is float and not _finite_real(value):
+            problems.append(f"{name!r} is {kind}: expected a finite number, got {value!r}")
     if problems:
-        shown = ", ".join(parameters) if parameters else "none"
         raise UserError(f"{where}: plant.fmu_parameters: " + "; ".join(problems)
-                        + f" (the FMU's parameters: {shown})")
+                        + f" (the FMU's parameters: {_listed(parameters)})")
 
 
 def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None:
@@ -747,9 +782,7 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
     try:
         info = inspect_plant_fmu(resolved, allow_fmi3=True, **variables)
     except UserError as exc:
-        hint = _real_variables_hint(resolved) if plain else (
-            " (a plant FMU of another interface runs as a plain plant: name its input and "
-            "output with plant.fmu_input and plant.fmu_output)")
+        hint = _real_variables_hint(resolved) if plain else _PLAIN_FMU_HINT
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {exc}{hint}") from None
     if plain:
         _check_declared_units(spec, info, where)
@@ -760,9 +793,8 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
 
     problem = interface_problem(info.variables, len(load_plant_set().identified))
     if problem is not None:
-        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem} (a plant "
-                        "FMU of another interface runs as a plain plant: name its input and "
-                        "output with plant.fmu_input and plant.fmu_output)")
+        raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem}"
+                        f"{_PLAIN_FMU_HINT}")
 
 
 def _parse_control(doc: dict, where: str) -> ControlSpec:
@@ -964,6 +996,14 @@ def _section_dict(spec) -> dict:
             if getattr(spec, f.name) is not None}
 
 
+def _plant_dict(spec: PlantSpec) -> dict:
+    """``[plant]`` as the file writes it: ``fmu_parameters`` a table again."""
+    doc = _section_dict(spec)
+    if spec.fmu_parameters is not None:
+        doc["fmu_parameters"] = dict(spec.fmu_parameters)
+    return doc
+
+
 def _reference_dict(ref: signals.Reference) -> dict:
     out: dict[str, Any] = {"kind": ref.kind}
     if isinstance(ref, signals.CsvTable):
@@ -991,7 +1031,7 @@ def scenario_to_dict(scenario: Scenario) -> dict:
         "coupling": scenario.coupling,
         "divergence_limit_um": scenario.divergence_limit_um,
         "reference": _reference_dict(scenario.reference),
-        "plant": _section_dict(scenario.plant),
+        "plant": _plant_dict(scenario.plant),
         "control": _control_dict(scenario.control),
         "estimation": _section_dict(scenario.estimation),
         "precompensator": _section_dict(scenario.precompensator),

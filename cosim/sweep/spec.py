@@ -76,16 +76,27 @@ def flatten_keys(table: dict, prefix: str = "", *, leaf: Callable[[object], bool
     """Flatten nested TOML tables into dotted keys (``a = {b = 1}`` -> ``{"a.b": 1}``).
 
     Quoted dotted keys (``"a.b" = 1``) and nested tables mean the same.  ``leaf(value)`` stops
-    the descent at a table that is a value (a ``[random]`` distribution).
+    the descent at a table that is a value (a ``[random]`` distribution), as does a scenario
+    key whose value is a table (:func:`_table_valued_keys`).
     """
     out = {}
     for key, value in table.items():
         dotted = f"{prefix}.{key}" if prefix else key
-        if isinstance(value, dict) and value and not (leaf and leaf(value)):
+        if isinstance(value, dict) and value and not (leaf and leaf(value)) \
+                and dotted not in _table_valued_keys():
             out.update(flatten_keys(value, dotted, leaf=leaf))
         else:
             out[dotted] = value
     return out
+
+
+def _table_valued_keys() -> frozenset[str]:
+    """The scenario keys whose value is itself a table (``plant.fmu_parameters``): a sweep sets
+    and varies them whole, so :func:`flatten_keys` stops there."""
+    from cosim.loop.scenario import SECTIONS
+
+    return frozenset(f"{section}.{key.name}" for section, declared in SECTIONS.items()
+                     for key in declared.keys if key.kind == "table")
 
 
 def is_finite_number(value: object) -> bool:
