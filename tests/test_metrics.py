@@ -421,7 +421,8 @@ def test_the_samples_after_redraws_are_those_of_every_changes_span():
 def test_the_run_plot_shows_the_true_plants_the_run_drew(tmp_path):
     """The plot's "true plant" poles are those of the plants the run drew, `[plant]` scales
     applied (a drift case's moved poles, complex ones as gaps), not the shipped table's; a
-    foreign plant FMU's are unknown and not drawn."""
+    foreign FMU of the pzt_stage interface has the plants the run sets on it, a plant FMU of
+    its own interface none known, and they are not drawn."""
     from cosim.loop.plots import plot_run, true_model_pzk, true_plants
     from cosim.loop.runner import simulate
     from cosim.loop.scenario import load_scenario, with_overrides
@@ -439,6 +440,9 @@ def test_the_run_plot_shows_the_true_plants_the_run_drew(tmp_path):
     complex_poles = with_overrides(base, {"plant.a1_scale": 0.5, "plant.a0_scale": 1.5})
     assert np.isnan(true_model_pzk(index, true_plants(complex_poles))[:, 0]).all()
     foreign = dataclasses.replace(base, plant=dataclasses.replace(base.plant, fmu_path="x.fmu"))
-    assert true_plants(foreign) is None
+    assert true_plants(foreign) == true_plants(base)  # its slots are set from [plant]
+    plain = dataclasses.replace(base, plant=dataclasses.replace(
+        base.plant, fmu_path="x.fmu", fmu_input="u", fmu_output="x", switch_period_s=0.0))
+    assert true_plants(plain) is None
     plot_run(simulate(moved), tmp_path / "plot.png")
     assert (tmp_path / "plot.png").stat().st_size > 10_000
