@@ -680,6 +680,7 @@ def _real_variables_hint(fmu: Path) -> str:
         info = inspect_plant_fmu(fmu, allow_fmi3=True, required_inputs=(), required_outputs=())
     except UserError:
         return ""
+
     def named(causality):
         return _listed([n for n, (c, kind) in info.variables.items()
                         if c == causality and _PARAMETER_TYPES.get(kind) is float])
