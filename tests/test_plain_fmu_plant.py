@@ -338,3 +338,16 @@ def test_a_sweep_sets_and_varies_fmu_parameters_as_a_whole(tmp_path, fmu_with_pa
     path.write_text('base = "base.toml"\nplant = "fmu"\n' + table)
     (case,) = sweep.resolve_cases(sweep.load_sweep(path))
     assert case.scenario_doc["plant"]["fmu_parameters"] == {"plant_no": 2}
+
+
+def test_metrics_record_the_sha256_of_the_plant_fmu_the_run_read(tmp_path, own_fmu):
+    """A run records the digest of each file its scenario names (the plant FMU here), so that a
+    result says which FMU made it; a scenario that names none has no such key."""
+    import hashlib
+
+    own = simulate(load_scenario(_scenario(tmp_path, _own_plant(own_fmu), duration=0.05)))
+    assert own.metrics["file_sha256"] == {
+        "plant.fmu_path": hashlib.sha256(own_fmu.read_bytes()).hexdigest()}
+    lti = simulate(load_scenario(_scenario(tmp_path, DOUBLED_IN_PROCESS, duration=0.05,
+                                           name="lti.toml")))
+    assert "file_sha256" not in lti.metrics

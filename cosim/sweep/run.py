@@ -86,7 +86,9 @@ def run_case(task: dict) -> dict:
             result = simulate(scenario, progress=False)
         _check_named_files(task)  # the run read them as planned (a change now would be stored
         # under the old contents' hash)
-        metrics = json_safe({k: v for k, v in result.metrics.items() if k != "scenario"})
+        # the scenario and its files' digests are the record's own (its case hash covers them)
+        metrics = json_safe({k: v for k, v in result.metrics.items()
+                             if k not in ("scenario", "file_sha256")})
         if result.complete:
             status, error = STATUS_OK, ""
         else:
