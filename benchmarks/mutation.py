@@ -56,6 +56,18 @@ class Group:
     env: tuple[tuple[str, str], ...] = ()
 
 
+#: The tests of a plant FMU of its own interface, shared by its three groups
+_PLAIN_FMU_TESTS = ("tests/test_plain_fmu_plant.py", "tests/test_plain_fmu_mutants.py",
+                    "tests/test_plain_fmu_foreign.py", "tests/test_scenario.py",
+                    "tests/test_scenario_docs.py")
+#: the report of 15 own scenarios (12 s a run) reaches the plain plant's code only as the other
+#: tests of the files do, one scenario each
+_PLAIN_FMU_ARGS = ("--deselect", "tests/test_plain_fmu_foreign.py::"
+                   "test_a_report_of_own_scenarios_does_not_claim_the_shipped_files")
+#: the FMUs these tests build in module fixtures (a C compile, ~1-3 s each) are not in
+#: mutmut's per-test time estimate
+_PLAIN_FMU_TIMEOUT_S = 30.0
+
 GROUPS = {
     "nugap": Group("cosim/design/gap.py", ("*",), ("tests/test_gap.py",)),
     "metrics": Group("cosim/loop/metrics.py", ("*",), ("tests/test_metrics.py",
@@ -164,6 +176,31 @@ GROUPS = {
         # equations, gamma_min, the central controller
         "cosim/design/loopshaping.py", ("*",), ("tests/test_loopshaping.py",
                                                 "tests/test_reduction.py")),
+    # a plant FMU of the user's own interface (plant.fmu_input / fmu_output): one module a
+    # group, so three groups; its [plant] keys read, checked against the FMU's model
+    # description and written back
+    "plain_fmu": Group(
+        "cosim/loop/scenario.py",
+        ("x_plain_fmu_plant*", "x__plain_fmu_spec*", "x_fmu_binding*", "x__listed*",
+         "x__real_variables_hint*", "x__check_declared_units*", "x__finite_real*",
+         "x__check_fmu_parameters*", "x__check_plant_fmu*", "x__parse_plant*", "x__plant_dict*"),
+        _PLAIN_FMU_TESTS, _PLAIN_FMU_ARGS, timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
+    ),
+    # the FMU run through its binding (FmuBinding is a dataclass without methods: no mutant);
+    # __init__, read_values and step are the pzt_stage path's too, hence tests/test_fmu_plant.py
+    "plain_fmu_plant": Group(
+        "cosim/fmu/plant.py",
+        ("xǁFmuPlantǁ__init__*", "xǁFmuPlantǁread_values*", "xǁFmuPlantǁstep*",
+         "xǁFmuPlantǁtrue_model*", "xǁFmuPlantǁ_set_start_values*", "xǁFmuPlantǁ_label*",
+         "xǁFmuPlantǁ_raise_refused*"),
+        (*_PLAIN_FMU_TESTS, "tests/test_fmu_plant.py"), _PLAIN_FMU_ARGS,
+        timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
+    ),
+    # plant.fmu_parameters read as a table (dotted names) and written back as TOML
+    "plain_fmu_schema": Group(
+        "cosim/schema.py", ("x_value_table*", "x_toml_value*", "x__toml_key*"),
+        _PLAIN_FMU_TESTS, _PLAIN_FMU_ARGS, timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
+    ),
 }
 
 #: Surviving mutants that no test can tell from the original: (group, function pattern, text of
@@ -921,6 +958,15 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("loopshaping", "x_design_loop_shaping*",
      "plant_tf = plant if (isinstance(plant, control.TransferFunction)) or True",
      "stability_margin takes the PlantModel itself (as its transfer function): the same b"),
+    # a plant FMU of its own interface: [plant] read and checked
+    ("plain_fmu", "x__check_declared_units*", "_UNIT_NAMES.get(unit, (None, 2.0))",
+     "the factor of a unit neither defined nor known by name is never used: its exponents "
+     "(None) are not the loop's, so the next line goes on to the next variable"),
+    ("plain_fmu", "x__check_declared_units*", "math.isclose(needed, 1.0, )",
+     "math.isclose's default rel_tol is 1e-9, the one given"),
+    ("plain_fmu", "x__parse_plant*", 'schema.table(doc, "plant", None), where)',
+     "the same [plant] was read from the same doc by schema.table at the top of _parse_plant, "
+     "which refuses one that is not a table: this call returns it and never uses where"),
     # the pre-compensator
     ("precompensator", "x_zoh_response_at*", "gamma.astype(None)", _COMPLEX_SOLVE),
     # the drift suite's measures

@@ -215,10 +215,12 @@ def test_a_variable_declared_in_another_unit_needs_its_scale(tmp_path, own_fmu, 
     scale given, or a unit of another quantity, the scenario loads."""
     fmu = _with_unit(own_fmu, tmp_path, variable, unit, definition)
     plain = f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "u"\nfmu_output = "x"\n'
-    with pytest.raises(UserError) as excinfo:
-        load_scenario(_scenario(tmp_path, plain))
-    assert fragment in str(excinfo.value)
     role = "input" if variable == "u" else "output"
+    refused = _scenario(tmp_path, plain)
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(refused)
+    assert fragment in str(excinfo.value)
+    assert str(excinfo.value).startswith(f"{refused}: plant.fmu_{role} = ")
     assert load_scenario(_scenario(tmp_path, plain + f"fmu_{role}_scale = 1000\n",
                                    name="scaled.toml"))
     other = _with_unit(own_fmu, tmp_path / "other", variable, "kg_stage",
@@ -272,6 +274,7 @@ def test_fmu_parameters_that_the_fmu_cannot_take_are_refused(tmp_path, fmu_with_
     with pytest.raises(UserError) as excinfo:
         load_scenario(path)
     assert fragment in str(excinfo.value)
+    assert str(excinfo.value).startswith(f"{path}: plant.fmu_parameters")
 
 
 def test_fmu_parameters_round_trip_and_take_overrides(tmp_path, fmu_with_parameters):
