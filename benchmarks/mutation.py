@@ -967,6 +967,16 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("plain_fmu", "x__parse_plant*", 'schema.table(doc, "plant", None), where)',
      "the same [plant] was read from the same doc by schema.table at the top of _parse_plant, "
      "which refuses one that is not a table: this call returns it and never uses where"),
+    # the plant FMU run through its binding
+    ("plain_fmu_plant", "xǁFmuPlantǁ__init__*", "self._log_count = 1",
+     "the log count is only ever compared with itself as read before a call (mark = "
+     "_log_count; fresh = _log_count > mark): counting from 1 or 0 gives the same answers"),
+    ("plain_fmu_plant", "xǁFmuPlantǁ__init__*", "self._closed = None",
+     "_closed is only tested for truth (if self._closed) and close() sets it True: None is "
+     "False there"),
+    ("plain_fmu_plant", "xǁFmuPlantǁtrue_model*", "values[:5]",
+     "zip stops at the shorter: the four coefficient names take the first four values whether "
+     "four or five are handed"),
     # the pre-compensator
     ("precompensator", "x_zoh_response_at*", "gamma.astype(None)", _COMPLEX_SOLVE),
     # the drift suite's measures

@@ -599,3 +599,39 @@ def test_value_table_names_a_nested_entry_by_its_dotted_name():
         value_table([1], "here", "plant.fmu_parameters")
     assert str(excinfo.value) == ("here: plant.fmu_parameters = [1]: expected a table of names "
                                   "to numbers or booleans, got list")
+
+
+def test_the_pzt_stage_interface_in_process_needs_y_true(pzt_cut):
+    """Without a binding the gate asks for y and y_true (before the plant slots are counted)."""
+    from cosim.fmu.plant import FmuPlant
+    from cosim.plant.interface import PlantConfig
+
+    with pytest.raises(UserError, match=r"variable 'y_true' is missing; expected a scalar Real "
+                                        r"variable with causality 'output'$"):
+        FmuPlant(PlantConfig(plants=_plants()), pzt_cut[("v", "y")])
+
+
+def test_an_instantiation_that_fails_without_a_log_message_says_only_why(monkeypatch):
+    """fmpy's exception, nothing more, when the FMU logged nothing."""
+    from cosim.fmu.build import ensure_plant_fmu
+    from cosim.fmu.plant import FmuBinding, FmuPlant
+    from cosim.plant.interface import PlantConfig
+
+    def refuse(self, md):
+        raise RuntimeError("Failed to instantiate model")
+
+    monkeypatch.setattr(FmuPlant, "_instantiate", refuse)
+    with pytest.raises(ValueError) as excinfo:
+        FmuPlant(PlantConfig(plants=_plants()), ensure_plant_fmu(), binding=FmuBinding())
+    assert str(excinfo.value) == ("pzt_stage FMU could not be instantiated and initialized: "
+                                  "Failed to instantiate model")
+
+
+def test_the_true_model_of_a_closed_plant_is_refused():
+    from cosim.fmu.plant import FmuPlant
+    from cosim.plant.interface import PlantConfig
+
+    plant = FmuPlant(PlantConfig(plants=_plants()))
+    plant.close()
+    with pytest.raises(ValueError, match=r"^FmuPlant\.true_model\(\) after close\(\)$"):
+        plant.true_model()
