@@ -296,7 +296,7 @@ def test_start_values_are_set_by_the_variables_type():
     """A Real (FMI 2) or Float64 (FMI 3) parameter is set as a float, even from a TOML integer;
     an Integer / Int32 as the integer, a Boolean as the boolean; each by its value reference,
     in the table's order."""
-    from cosim.fmu.plant import FmuPlant
+    from cosim.fmu.plant import FMI_CALLS, FmuPlant
 
     types = {"k": "Real", "k3": "Float64", "n": "Integer", "n3": "Int32", "on": "Boolean"}
     md = SimpleNamespace(modelVariables=[SimpleNamespace(name=name, type=kind)
@@ -348,7 +348,7 @@ class _HotPath:
 def _stand_in(statuses=None, logs=None, recheck_s=math.inf):
     """An FmuPlant of the model identifier "stage" on stand-in calls: input scale 2, output
     scale 3 (a plain plant's binding), at t = 0.25 s."""
-    from cosim.fmu.plant import FmuPlant
+    from cosim.fmu.plant import FMI_CALLS, FmuPlant
 
     plant = FmuPlant.__new__(FmuPlant)
     plant._messages, plant._log_count, plant._identifier = [], 0, "stage"
@@ -357,6 +357,7 @@ def _stand_in(statuses=None, logs=None, recheck_s=math.inf):
     plant._vr_in_arr, plant._vr_real_arr, plant._vr_int_arr = [0], [1, 1], [2]
     plant._v_arr, plant._real_out, plant._int_out = [0.0], [0.0, 0.0], [0]
     plant._index, plant._index_recheck_s, plant._switch_period_s = 0, recheck_s, 0.0
+    plant._calls = FMI_CALLS[2]  # the refusals name the FMU version's calls
     calls = _HotPath(plant, statuses, logs)
     plant._get_real, plant._get_integer = calls.get_real, calls.get_integer
     plant._set_real, plant._do_step = calls.set_real, calls.do_step
@@ -635,3 +636,15 @@ def test_the_true_model_of_a_closed_plant_is_refused():
     plant.close()
     with pytest.raises(ValueError, match=r"^FmuPlant\.true_model\(\) after close\(\)$"):
         plant.true_model()
+
+
+def test_an_fmi3_fmus_refused_step_names_the_fmi3_call():
+    """The refusal names the call of the FMU's own FMI version (fmi3DoStep for an FMI 3 FMU)."""
+    from cosim.fmu.plant import FMI_CALLS, FmuPlant
+
+    plant = FmuPlant.__new__(FmuPlant)
+    plant._messages, plant._log_count, plant._identifier = [], 0, "stage"
+    plant._calls = FMI_CALLS[3]
+    with pytest.raises(ValueError, match=r"^stage FMU refused the call: fmi3DoStep failed with "
+                                         r"status 3 \(Error\)$"):
+        plant._raise_refused(plant._calls.do_step, 3, 0)

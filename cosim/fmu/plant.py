@@ -377,7 +377,7 @@ class FmuPlant:
         mark = self._log_count
         status = self._get_real(self._component, self._vr_real_arr, 2, self._real_out)
         if status > _FMI2_WARNING:
-            self._raise_refused("fmi2GetReal", status, mark)
+            self._raise_refused(self._calls.get_real, status, mark)
         if self._t_s >= self._index_recheck_s:
             self._read_index()
         out, scale = self._real_out, self._output_scale
@@ -408,12 +408,12 @@ class FmuPlant:
         mark = self._log_count
         status = self._set_real(self._component, self._vr_in_arr, 1, self._v_arr)
         if status > _FMI2_WARNING:
-            self._raise_refused("fmi2SetReal", status, mark)
+            self._raise_refused(self._calls.set_real, status, mark)
         t_s = self._t_s
         dt_s = float(dt_s)
         status = self._do_step(self._component, t_s, dt_s, 1)
         if status > _FMI2_WARNING:
-            self._raise_refused("fmi2DoStep", status, mark)
+            self._raise_refused(self._calls.do_step, status, mark)
         self._t_s = t_s + dt_s
 
     def close(self) -> None:
@@ -484,7 +484,7 @@ class FmuPlant:
         mark = self._log_count
         status = self._get_integer(self._component, self._vr_int_arr, 1, self._int_out)
         if status > _FMI2_WARNING:
-            self._raise_refused("fmi2GetInteger", status, mark)
+            self._raise_refused(self._calls.get_integer, status, mark)
         self._index = int(self._int_out[0])
         period = self._switch_period_s
         if period > 0.0:
