@@ -49,6 +49,25 @@ def scenario_file(folder: Path, name: str = "loop", duration: float = 0.2, plant
     return path
 
 
+#: A short square-wave scenario with no [plant] table: the plant-FMU tests append their own.
+SQUARE_SCENARIO = """name = "own"
+duration_s = {duration}
+[reference]
+kind = "square"
+period_s = 1.0
+first_rise_s = 0.1
+[outputs]
+plot = false
+"""
+
+
+def square_scenario(folder: Path, text: str, duration: float, name: str = "s.toml") -> Path:
+    """``folder/name``: :data:`SQUARE_SCENARIO` of ``duration`` s followed by ``text``."""
+    path = folder / name
+    path.write_text(SQUARE_SCENARIO.format(duration=duration) + text, encoding="utf-8")
+    return path
+
+
 def nested_toml(depth: int = 100_000) -> str:
     """A TOML document nested ``depth`` arrays deep (the parser's recursion runs out)."""
     return "duration_s = 1.0\nx = " + "[" * depth + "]" * depth + "\n"

@@ -21,25 +21,13 @@ from cosim.loop.scenario import (
     load_scenario,
 )
 
-BASE = """name = "own"
-duration_s = {duration}
-[reference]
-kind = "square"
-period_s = 1.0
-first_rise_s = 0.1
-[outputs]
-plot = false
-"""
-
 #: what every refusal of an FMU of another interface than pzt_stage's on that path ends with
 PLAIN_FMU_HINT = (" (a plant FMU of another interface runs as a plain plant: name its input "
                   "and output with plant.fmu_input and plant.fmu_output)")
 
 
 def _scenario(tmp_path, text, duration=0.2, name="s.toml"):
-    path = tmp_path / name
-    path.write_text(BASE.format(duration=duration) + text)
-    return path
+    return hostile.square_scenario(tmp_path, text, duration, name)
 
 
 def _refusal(path) -> str:
@@ -345,7 +333,7 @@ class _HotPath:
         return self._status("do_step")
 
 
-def _stand_in(statuses=None, logs=None, recheck_s=math.inf):
+def _stand_in(statuses=None, logs=None, recheck_s=math.inf, fmi_version=2):
     """An FmuPlant of the model identifier "stage" on stand-in calls: input scale 2, output
     scale 3 (a plain plant's binding), at t = 0.25 s."""
     from cosim.fmu.plant import FMI_CALLS, FmuPlant
@@ -357,7 +345,7 @@ def _stand_in(statuses=None, logs=None, recheck_s=math.inf):
     plant._vr_in_arr, plant._vr_real_arr, plant._vr_int_arr = [0], [1, 1], [2]
     plant._v_arr, plant._real_out, plant._int_out = [0.0], [0.0, 0.0], [0]
     plant._index, plant._index_recheck_s, plant._switch_period_s = 0, recheck_s, 0.0
-    plant._calls = FMI_CALLS[2]  # the refusals name the FMU version's calls
+    plant._calls = FMI_CALLS[fmi_version]  # the refusals name the FMU version's calls
     calls = _HotPath(plant, statuses, logs)
     plant._get_real, plant._get_integer = calls.get_real, calls.get_integer
     plant._set_real, plant._do_step = calls.set_real, calls.do_step
@@ -638,13 +626,12 @@ def test_the_true_model_of_a_closed_plant_is_refused():
         plant.true_model()
 
 
-def test_an_fmi3_fmus_refused_step_names_the_fmi3_call():
-    """The refusal names the call of the FMU's own FMI version (fmi3DoStep for an FMI 3 FMU)."""
-    from cosim.fmu.plant import FMI_CALLS, FmuPlant
-
-    plant = FmuPlant.__new__(FmuPlant)
-    plant._messages, plant._log_count, plant._identifier = [], 0, "stage"
-    plant._calls = FMI_CALLS[3]
-    with pytest.raises(ValueError, match=r"^stage FMU refused the call: fmi3DoStep failed with "
-                                         r"status 3 \(Error\)$"):
-        plant._raise_refused(plant._calls.do_step, 3, 0)
+@pytest.mark.parametrize("call, name", [("do_step", "fmi3DoStep"), ("set_real", "fmi3SetFloat64"),
+                                        ("get_real", "fmi3GetFloat64")])
+def test_an_fmi3_fmus_refused_call_names_the_fmi3_call(call, name):
+    """A hot-path refusal names the call of the FMU's own FMI version (fmi3DoStep for an FMI 3
+    FMU, not fmi2DoStep), through step() and read_values() themselves."""
+    plant, _ = _stand_in(statuses={call: 3}, fmi_version=3)
+    with pytest.raises(ValueError) as excinfo:
+        plant.read_values() if call == "get_real" else plant.step(0.5, 1e-3)
+    assert str(excinfo.value) == f"stage FMU refused the call: {name} failed with status 3 (Error)"

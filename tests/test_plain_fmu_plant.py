@@ -21,16 +21,6 @@ from cosim.loop.scenario import load_scenario, parse_scenario, scenario_to_dict
 
 pytestmark = pytest.mark.slow
 
-BASE = """name = "own"
-duration_s = {duration}
-[reference]
-kind = "square"
-period_s = 1.0
-first_rise_s = 0.1
-[outputs]
-plot = false
-"""
-
 
 @pytest.fixture(scope="module")
 def own_fmu(tmp_path_factory):
@@ -39,9 +29,7 @@ def own_fmu(tmp_path_factory):
 
 
 def _scenario(tmp_path, text, duration=1.0, name="s.toml"):
-    path = tmp_path / name
-    path.write_text(BASE.format(duration=duration) + text)
-    return path
+    return hostile.square_scenario(tmp_path, text, duration, name)
 
 
 def _own_plant(fmu, input_scale=2.0, output_scale=0.5):
@@ -335,7 +323,7 @@ def test_a_sweep_sets_and_varies_fmu_parameters_as_a_whole(tmp_path, fmu_with_pa
     import cosim.sweep as sweep
 
     (tmp_path / "base.toml").write_text(
-        BASE.format(duration=0.2) + f'[plant]\nfmu_path = "{fmu_with_parameters}"\n'
+        hostile.SQUARE_SCENARIO.format(duration=0.2) + f'[plant]\nfmu_path = "{fmu_with_parameters}"\n'
         'fmu_input = "u"\nfmu_output = "x"\n')
     path = tmp_path / "s.toml"
     path.write_text('base = "base.toml"\nplant = "fmu"\n' + table)

@@ -282,8 +282,9 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             f"{scenario.name}: an estimator was given but estimation.enabled is false")
     from cosim.sweep.plan import named_file_digests
 
-    # the files the run reads, as they are now (what its metrics.json records)
-    file_digests = named_file_digests(scenario_to_dict(scenario), scenario.base_dir)
+    # the scenario as written, and the files the run reads as they are now (its metrics.json)
+    scenario_doc = scenario_to_dict(scenario)
+    file_digests = named_file_digests(scenario_doc, scenario.base_dir)
     plant = controller = None
     try:
         try:
@@ -347,7 +348,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             bar.close()
     if drive_um is not reference_um:  # the figures are scored against r without the dither
         record.r_um[:] = reference_um[:record.r_um.shape[0]]
-    return _result(scenario, record, file_digests)
+    return _result(scenario, record, scenario_doc, file_digests)
 
 
 def _with_dither(scenario: Scenario, reference_um: np.ndarray) -> np.ndarray:
@@ -369,8 +370,9 @@ def _progress_bar(scenario: Scenario, steps: int):
                         disable=scenario.duration_s <= 1.0)
 
 
-def _result(scenario: Scenario, record, file_digests: dict | None = None) -> RunResult:
-    """The run's result; ``file_digests``: the SHA-256 of each file the scenario names
+def _result(scenario: Scenario, record, scenario_doc: dict, file_digests: dict) -> RunResult:
+    """The run's result; ``scenario_doc``: :func:`scenario_to_dict` of ``scenario`` (written as
+    ``metrics["scenario"]``); ``file_digests``: the SHA-256 of each file the scenario names
     (``{"plant.fmu_path": ...}``), written as ``metrics["file_sha256"]`` when there are any."""
     from cosim.loop.metrics import compute_metrics
 
@@ -406,7 +408,7 @@ def _result(scenario: Scenario, record, file_digests: dict | None = None) -> Run
         "switch_seed": scenario.switch_seed,
         "noise_seed": scenario.noise_seed,
         **({"file_sha256": dict(file_digests)} if file_digests else {}),
-        "scenario": scenario_to_dict(scenario),
+        "scenario": scenario_doc,
     })
     return RunResult(scenario=scenario, timeseries=timeseries, metrics=json_safe(metrics),
                      complete=record.complete, message=record.message,
