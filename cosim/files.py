@@ -21,7 +21,11 @@ Writing a folder (:func:`atomic_folder`)
     folder (``flock``), so concurrent writers of the same folder never fail and the last one to
     finish wins; no ``.old`` folder survives a write.  What a killed writer (SIGKILL, power loss)
     leaves behind -- the hidden partial folder of a process that no longer exists -- is removed
-    by the next write in the same parent folder.
+    by the next write in the same parent folder, and only when it is provably the toolchain's:
+    a partial folder carries :data:`SCRATCH_MARKER_NAME` (naming its process) from the moment
+    it is made until its manifest is written, and an ``.old`` folder is a previous result whose
+    manifest still lists all it holds.  A user's folder that happens to have a writer's name is
+    left alone.
 
 Writing a file into a user's folder (:func:`write_owned_bytes`, :func:`install_owned_file`)
     The exports and the other single-file outputs (an FMU, an SSP, estimator files, a sweep's
@@ -69,14 +73,15 @@ import numpy as np
 from cosim.errors import UserError
 
 __all__ = [
-    "MANIFEST_NAME", "MAX_TOML_BYTES", "TEMP_MARKER_NAME", "atomic_folder", "atomic_write_bytes",
+    "MANIFEST_NAME", "MAX_TOML_BYTES", "SCRATCH_MARKER_NAME", "TEMP_MARKER_NAME", "atomic_folder",
+    "atomic_write_bytes",
     "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
     "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files",
     "folder_lock", "hold_folder", "file_ownership_problem", "install_file",
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
-    "remove_owned_files", "remove_temp_work_folder", "removed_if_left_empty", "scratch_folder",
-    "scratch_path",
+    "make_scratch_folder", "mark_scratch_folder", "remove_owned_files", "remove_temp_work_folder",
+    "removed_if_left_empty", "scratch_folder", "scratch_path", "unmark_scratch_folder",
     "temp_work_folder", "write_manifest", "write_owned_bytes", "write_owned_set",
 ]
 
@@ -377,6 +382,63 @@ def _process_alive(pid: int) -> bool:
 _LEFTOVER_FOLDER = re.compile(r"\.(.+)\.(partial|old)-(\d+)-[0-9a-f]{8}")
 
 
+#: The file a writer's hidden partial folder holds from the moment it is made
+#: (:func:`make_scratch_folder`) until the folder is whole (its manifest written, or its
+#: content moved on): with the pid of its folder's name inside, the proof that a dead
+#: writer's leftover is the toolchain's and not a user's folder of the same name.
+SCRATCH_MARKER_NAME = ".cosim-partial"
+
+
+def _scratch_marker_text(pid: int) -> bytes:
+    return f"cosim partial folder of process {pid}\n".encode()
+
+
+def make_scratch_folder(folder: Path | str) -> Path:
+    """Make the hidden partial folder ``folder`` (a :func:`scratch_path`) with its
+    :data:`SCRATCH_MARKER_NAME` in it; nothing is left when either fails (OSError)."""
+    folder = Path(folder)
+    folder.mkdir()
+    try:
+        mark_scratch_folder(folder)
+    except BaseException:
+        shutil.rmtree(folder, ignore_errors=True)
+        raise
+    return folder
+
+
+def mark_scratch_folder(folder: Path | str) -> None:
+    """Put this process's :data:`SCRATCH_MARKER_NAME` into ``folder`` (replacing one there)."""
+    (Path(folder) / SCRATCH_MARKER_NAME).write_bytes(_scratch_marker_text(os.getpid()))
+
+
+def unmark_scratch_folder(folder: Path | str) -> None:
+    """Remove ``folder``'s :data:`SCRATCH_MARKER_NAME`: its content goes on to be an output."""
+    (Path(folder) / SCRATCH_MARKER_NAME).unlink(missing_ok=True)
+
+
+def _carries_marker(folder: Path, name: str, text: bytes) -> bool:
+    """Whether ``folder/name`` is a regular file whose content is ``text`` exactly."""
+    marker = folder / name
+    if marker.is_symlink() or not marker.is_file():
+        return False
+    try:
+        with marker.open("rb") as stream:
+            return stream.read(len(text) + 1) == text
+    except OSError:
+        return False
+
+
+def _toolchains_leftover(folder: Path, kind: str, pid: int) -> bool:
+    """Whether the dead writer's folder ``folder`` (of :func:`_leftover`'s ``kind`` and ``pid``)
+    is provably the toolchain's: a partial folder with its process's marker, or a folder (an
+    ``.old`` one, or a partial one whose manifest was written) of the toolchain's manifest
+    listing all it holds.  A user's folder that merely has a writer's name is neither."""
+    if kind == "partial" and _carries_marker(folder, SCRATCH_MARKER_NAME,
+                                             _scratch_marker_text(pid)):
+        return True
+    return (folder / MANIFEST_NAME).is_file() and ownership_problem(folder) is None
+
+
 def _leftover(name: str) -> tuple[str, str, int] | None:
     """``(x, kind, pid)`` of the writer's hidden folder ``name`` (kind "partial" or "old"), or
     None when ``name`` is not of that form."""
@@ -421,7 +483,8 @@ def _held(path: Path, folder: bool = True) -> bool:
 def clean_stale_folders(parent: Path, name: str | None = None) -> None:
     """Remove the hidden partial and old folders that dead writers left in ``parent``: only
     folders named exactly ``.<name>.partial-<pid>-<token>`` or ``.<name>.old-<pid>-<token>``
-    (:data:`_LEFTOVER_FOLDER`), never a user's folder of another form.
+    (:data:`_LEFTOVER_FOLDER`) and provably the toolchain's (:func:`_toolchains_leftover`: its
+    marker, or its manifest listing all it holds), never a user's folder, of that name or not.
 
     ``name`` limits the cleaning to the leftovers of ``parent/name`` (default: all).
     Called under the parent's lock.  A ``.<name>.old-*`` folder of a dead process is put back
@@ -439,6 +502,8 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
             continue
         target_name, kind, pid = found
         if (name is not None and target_name != name) or _process_alive(pid) or _held(leftover):
+            continue
+        if not _toolchains_leftover(leftover, kind, pid):
             continue
         target = parent / target_name
         if kind == "old" and not target.exists():
@@ -492,11 +557,11 @@ def scratch_folder(parent: Path | str, name: str) -> Iterator[Path]:
     folder = scratch_path(parent, name)
     try:
         with _locked(folder.parent):  # made and held before a cleaner may look at it
-            folder.mkdir()
+            make_scratch_folder(folder)
             try:
                 holder = hold_folder(folder)
             except OSError:
-                folder.rmdir()
+                shutil.rmtree(folder, ignore_errors=True)
                 raise
     except OSError as exc:
         raise _write_error(folder, exc) from None
@@ -533,14 +598,7 @@ TEMP_MARKER_NAME = ".cosim-work-folder"
 
 def _is_our_temp_folder(folder: Path, pid_text: str) -> bool:
     """Whether ``folder`` carries the marker of a :func:`temp_work_folder` made by ``pid``."""
-    marker = folder / TEMP_MARKER_NAME
-    if marker.is_symlink() or not marker.is_file():
-        return False
-    try:
-        with marker.open("rb") as stream:
-            return stream.read(64) == _temp_marker_text(int(pid_text))
-    except OSError:
-        return False
+    return _carries_marker(folder, TEMP_MARKER_NAME, _temp_marker_text(int(pid_text)))
 
 
 def _temp_marker_text(pid: int) -> bytes:
@@ -608,10 +666,12 @@ def _locked(parent: Path) -> Iterator[None]:
 
 
 def _manifest_entries(folder: Path) -> dict[str, str]:
-    """Relative path -> sha256 of every file under ``folder`` (the manifest excluded)."""
+    """Relative path -> sha256 of every file under ``folder`` (the manifest and a partial
+    folder's marker excluded)."""
     entries = {}
     for path in sorted(folder.rglob("*")):
-        if path.is_file() and path.relative_to(folder).as_posix() != MANIFEST_NAME:
+        if path.is_file() and path.relative_to(folder).as_posix() not in (MANIFEST_NAME,
+                                                                         SCRATCH_MARKER_NAME):
             entries[path.relative_to(folder).as_posix()] = hashlib.sha256(
                 path.read_bytes()).hexdigest()
     return entries
@@ -969,10 +1029,11 @@ def atomic_folder(target: Path | str) -> Iterator[Path]:
         try:
             with _locked(parent):  # made and held before another cleaner may look at it
                 clean_stale_folders(parent)
-                temp.mkdir()
+                make_scratch_folder(temp)
                 holder = hold_folder(temp)
             yield temp
-            write_manifest(temp)
+            write_manifest(temp)  # the toolchain's by its manifest now: the marker may go
+            unmark_scratch_folder(temp)
             with _locked(parent):
                 problem = ownership_problem(target)
                 if problem is not None:

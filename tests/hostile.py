@@ -68,6 +68,26 @@ def square_scenario(folder: Path, text: str, duration: float, name: str = "s.tom
     return path
 
 
+def writers_leftover(path: Path, note: str = "x") -> Path:
+    """The hidden folder ``path`` (``.<name>.partial-<pid>-<token>`` or ``.<name>.old-...``) as a
+    writer of that pid leaves it when killed: a partial folder with its marker naming the pid
+    (what :func:`cosim.files.make_scratch_folder` writes), an old one a previous result with
+    its manifest; either with ``inside.txt`` holding ``note``."""
+    from cosim import files
+
+    found = files._leftover(path.name)  # noqa: SLF001 - the writers' own form
+    assert found is not None, f"{path.name} is not named as a writer names its folders"
+    _, kind, pid = found
+    path.mkdir()
+    (path / "inside.txt").write_text(note)
+    if kind == "partial":
+        (path / files.SCRATCH_MARKER_NAME).write_bytes(
+            f"cosim partial folder of process {pid}\n".encode())
+    else:
+        files.write_manifest(path)
+    return path
+
+
 def nested_toml(depth: int = 100_000) -> str:
     """A TOML document nested ``depth`` arrays deep (the parser's recursion runs out)."""
     return "duration_s = 1.0\nx = " + "[" * depth + "]" * depth + "\n"

@@ -29,6 +29,7 @@ import pytest
 from cosim import files
 from cosim.paths import PROJECT_ROOT
 from cosim.sweep import run as sweep_run
+from hostile import writers_leftover
 
 
 def _tree(folder: Path) -> dict[str, bytes]:
@@ -253,11 +254,10 @@ def test_clean_stale_folders_removes_only_dead_writers_leftovers(tmp_path):
     name = "my-run"  # a name with a dash: the PID is what follows the last one
     (tmp_path / name).mkdir()
     dead = [_dead_pid() for _ in range(4)]
-    for pid in dead:  # named as the writers name them: .<name>.<kind>-<pid>-<8 hex digits>
-        (tmp_path / f".{name}.partial-{pid}-0123abcd").mkdir()
-        (tmp_path / f".{name}.old-{pid}-4567cdef").mkdir()
-    live = tmp_path / f".{name}.partial-{os.getpid()}-89abcdef"
-    live.mkdir()
+    for pid in dead:  # as the writers leave them: .<name>.<kind>-<pid>-<8 hex digits>
+        writers_leftover(tmp_path / f".{name}.partial-{pid}-0123abcd")
+        writers_leftover(tmp_path / f".{name}.old-{pid}-4567cdef")
+    live = writers_leftover(tmp_path / f".{name}.partial-{os.getpid()}-89abcdef")
     odd = tmp_path / f".{name}.partial-abc-0123abcd"
     odd.mkdir()
     files.clean_stale_folders(tmp_path, name)
@@ -266,9 +266,7 @@ def test_clean_stale_folders_removes_only_dead_writers_leftovers(tmp_path):
 
 def test_a_dead_writers_old_folder_comes_back_only_when_the_target_is_missing(tmp_path):
     pid = _dead_pid()
-    old = tmp_path / f".run.old-{pid}-0123abcd"
-    old.mkdir()
-    (old / "metrics.json").write_text("old")
+    old = writers_leftover(tmp_path / f".run.old-{pid}-0123abcd", "old")
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "metrics.json").write_text("new")
     files.clean_stale_folders(tmp_path, "run")  # the target exists: the old copy is dropped

@@ -18,6 +18,7 @@ import pytest
 
 from cosim import files
 from cosim.errors import UserError
+from hostile import writers_leftover
 
 
 def _dead_pid() -> int:
@@ -146,12 +147,9 @@ def test_text_is_written_whole_in_utf8_and_files_are_installed_by_rename(tmp_pat
 
 def test_scratch_paths_are_fresh_and_dead_writers_leftovers_go(tmp_path):
     dead = _dead_pid()
-    stale = tmp_path / f".result.partial-{dead}-abcd1234"
-    stale.mkdir()
-    alive = tmp_path / f".result.partial-{os.getpid()}-abcd1234"
-    alive.mkdir()
-    other = tmp_path / f".other.partial-{dead}-abcd1234"
-    other.mkdir()
+    stale = writers_leftover(tmp_path / f".result.partial-{dead}-abcd1234")
+    alive = writers_leftover(tmp_path / f".result.partial-{os.getpid()}-abcd1234")
+    other = writers_leftover(tmp_path / f".other.partial-{dead}-abcd1234")
     path = files.scratch_path(tmp_path, "result")
     assert path.parent == tmp_path and path.name.startswith(f".result.partial-{os.getpid()}-")
     assert not path.exists() and not stale.exists() and alive.exists() and other.exists()

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 
 from cosim import files
+from hostile import writers_leftover
 
 
 def _dead_pids(count: int) -> list[int]:
@@ -70,6 +71,68 @@ def test_a_users_hidden_folders_that_resemble_leftovers_survive_a_write(tmp_path
     assert _names(tmp_path) == sorted(["data", "result"] + [p.name for p in users])
 
 
+def test_a_users_folder_named_exactly_as_a_dead_writers_is_left_alone(tmp_path):
+    """The name alone does not make a leftover: a user's ``.result.partial-<pid>-<8 hex>`` (pid
+    a process now gone) is removed only with the marker its writer put in it, naming that pid,
+    and a ``.result.old-<pid>-<8 hex>`` only when the toolchain's manifest lists all it holds.
+    Neither is removed, nor an old one renamed to its target, by a write or a cleaning."""
+    dead = _dead_pids(2)
+    marker = files.SCRATCH_MARKER_NAME
+    users = [
+        _folder(tmp_path / f".result.partial-{dead[0]}-0123abcd", "precious"),  # no marker
+        _folder(tmp_path / f".gone.old-{dead[0]}-0123abcd", "precious"),  # no manifest: kept
+    ]
+    other_pid = _folder(tmp_path / f".result.partial-{dead[0]}-89abcdef")  # another's marker
+    (other_pid / marker).write_bytes(f"cosim partial folder of process {dead[1]}\n".encode())
+    longer = _folder(tmp_path / f".result.partial-{dead[0]}-4567cdef")  # the text and more
+    (longer / marker).write_bytes(f"cosim partial folder of process {dead[0]}\nmine".encode())
+    linked = _folder(tmp_path / f".result.partial-{dead[0]}-fedcba98")  # a link to the text
+    (tmp_path / "text").write_bytes(f"cosim partial folder of process {dead[0]}\n".encode())
+    (linked / marker).symlink_to(tmp_path / "text")
+    folder_marker = _folder(tmp_path / f".result.partial-{dead[0]}-76543210")
+    (folder_marker / marker).mkdir()  # a folder of the marker's name
+    added = writers_leftover(tmp_path / f".result.old-{dead[1]}-0123abcd")
+    (added / "mine.txt").write_text("added since")  # a result the user has added to
+    users += [other_pid, longer, linked, folder_marker, added]
+    before = _names(tmp_path)
+    with files.atomic_folder(tmp_path / "result") as temp:
+        (temp / "metrics.json").write_text("{}")
+    files.clean_stale_folders(tmp_path)
+    assert _names(tmp_path) == sorted(before + ["result"])
+    assert all((p / "inside.txt").exists() for p in users)
+    assert (users[0] / "inside.txt").read_text() == "precious"
+
+
+def test_a_writers_partial_folder_is_its_own_by_marker_then_by_manifest(tmp_path):
+    """While the body writes, the partial folder carries the marker naming this process; the
+    finished folder has neither the marker nor a manifest entry for it.  A dead writer's
+    partial folder whose manifest was written (the marker then gone) is still its own."""
+    seen = []
+    with files.atomic_folder(tmp_path / "result") as temp:
+        seen.append((temp / files.SCRATCH_MARKER_NAME).read_bytes())
+        (temp / "metrics.json").write_text("{}")
+    assert seen == [f"cosim partial folder of process {os.getpid()}\n".encode()]
+    assert _names(tmp_path / "result") == [files.MANIFEST_NAME, "metrics.json"]
+    assert files.ownership_problem(tmp_path / "result") is None
+    dead = _dead_pids(1)[0]
+    manifested = _folder(tmp_path / f".result.partial-{dead}-0123abcd")
+    files.write_manifest(manifested)
+    files.clean_stale_folders(tmp_path)
+    assert _names(tmp_path) == ["result"]
+
+
+def test_a_scratch_folder_carries_its_marker_and_leaves_nothing(tmp_path):
+    with files.scratch_folder(tmp_path, "loop.ssp") as folder:
+        assert _names(folder) == [files.SCRATCH_MARKER_NAME]
+        assert files._toolchains_leftover(folder, "partial", os.getpid())  # noqa: SLF001
+        assert not files._toolchains_leftover(folder, "partial", os.getpid() + 1)  # noqa: SLF001
+    assert _names(tmp_path) == []
+    made = files.make_scratch_folder(tmp_path / ".x.partial-1-0123abcd")
+    files.unmark_scratch_folder(made)
+    files.unmark_scratch_folder(made)  # twice: nothing to remove is no error
+    assert _names(made) == []
+
+
 def test_only_dead_writers_leftovers_of_the_exact_form_are_cleaned_whatever_the_order(
         tmp_path):
     """Several leftovers to clean among several entries to skip (a user's folder, a file and a
@@ -77,21 +140,22 @@ def test_only_dead_writers_leftovers_of_the_exact_form_are_cleaned_whatever_the_
     every skipped entry leaves the cleaning of the later ones going."""
     dead = _dead_pids(6)
     (tmp_path / "my-run").mkdir()  # the target exists: its dead writers' folders go
-    stale = [_folder(tmp_path / f".my-run.partial-{pid}-0123abcd") for pid in dead[:3]]
-    stale += [_folder(tmp_path / f".my-run.old-{pid}-89abcdef") for pid in dead[3:]]
+    stale = [writers_leftover(tmp_path / f".my-run.partial-{pid}-0123abcd") for pid in dead[:3]]
+    stale += [writers_leftover(tmp_path / f".my-run.old-{pid}-89abcdef") for pid in dead[3:]]
     # a target whose own name holds the marks: the pid is the last one's
-    stale.append(_folder(tmp_path / f".a.partial-1-0123abcd.old-2.partial-{dead[0]}-fedcba98"))
+    stale.append(writers_leftover(
+        tmp_path / f".a.partial-1-0123abcd.old-2.partial-{dead[0]}-fedcba98"))
     kept = [
         _folder(tmp_path / f".my-run.backup-{dead[0]}-0123abcd"),
         _folder(tmp_path / f"my-run.partial-{dead[0]}-0123abcd"),  # not hidden
-        _folder(tmp_path / f".my-run.partial-{os.getpid()}-0123abcd"),  # a live writer's
+        writers_leftover(tmp_path / f".my-run.partial-{os.getpid()}-0123abcd"),  # live writer's
         _folder(tmp_path / f".my-run.partial-{dead[1]}-{dead[2]}"),  # no token
     ]
     a_file = tmp_path / f".my-run.partial-{dead[1]}-aaaabbbb"
     a_file.write_text("a file of the form: not a folder")
     link = tmp_path / f".my-run.partial-{dead[2]}-ccccdddd"
     link.symlink_to(tmp_path / "my-run")
-    held = _folder(tmp_path / f".my-run.partial-{dead[3]}-eeeeffff")
+    held = writers_leftover(tmp_path / f".my-run.partial-{dead[3]}-eeeeffff")
     holder = files.hold_folder(held)
     try:
         files.clean_stale_folders(tmp_path)
@@ -105,8 +169,8 @@ def test_only_dead_writers_leftovers_of_the_exact_form_are_cleaned_whatever_the_
 def test_the_cleaning_of_one_name_leaves_the_leftovers_of_others(tmp_path):
     dead = _dead_pids(4)
     for other in ("run", "my-run-2", "my", "my-run.old"):
-        _folder(tmp_path / f".{other}.partial-{dead[0]}-0123abcd")
-    ours = [_folder(tmp_path / f".my-run.partial-{pid}-0123abcd") for pid in dead]
+        writers_leftover(tmp_path / f".{other}.partial-{dead[0]}-0123abcd")
+    ours = [writers_leftover(tmp_path / f".my-run.partial-{pid}-0123abcd") for pid in dead]
     files.clean_stale_folders(tmp_path, "my-run")
     assert not any(p.exists() for p in ours)
     assert _names(tmp_path) == sorted(f".{other}.partial-{dead[0]}-0123abcd"
@@ -126,8 +190,8 @@ def test_a_dead_writers_old_folder_is_put_back_under_its_own_name(tmp_path):
     """The target's name is all before the last ``.old-<pid>-<token>``, dashes and marks in it
     included: ``.my-run.old-1.old-<pid>-<token>`` comes back as ``my-run.old-1``."""
     dead = _dead_pids(2)
-    first = _folder(tmp_path / f".my-run.old-1.old-{dead[0]}-0123abcd", "first")
-    second = _folder(tmp_path / f".b-2.partial-3.old-{dead[1]}-0123abcd", "second")
+    first = writers_leftover(tmp_path / f".my-run.old-1.old-{dead[0]}-0123abcd", "first")
+    second = writers_leftover(tmp_path / f".b-2.partial-3.old-{dead[1]}-0123abcd", "second")
     files.clean_stale_folders(tmp_path)
     assert _names(tmp_path) == ["b-2.partial-3", "my-run.old-1"]
     assert (tmp_path / "my-run.old-1" / "inside.txt").read_text() == "first"

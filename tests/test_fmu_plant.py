@@ -11,6 +11,7 @@ import control
 import numpy as np
 import pytest
 
+from cosim.files import SCRATCH_MARKER_NAME
 from cosim.plant.interface import PlantConfig
 from cosim.fmu.build import build_plant_fmu, validate_fmu
 from cosim.fmu.plant import FmuPlant
@@ -495,11 +496,11 @@ def test_a_build_renamed_into_place_after_a_failed_check_is_not_discarded(tmp_pa
 
 @pytest.mark.parametrize("killed", ["after_rename", "before_rename"])
 def test_a_discard_killed_midway_leaves_nothing_after_the_next_use_of_its_entry(tmp_path, killed):
-    """A process killed while discarding a damaged entry leaves its hidden
-    ``.<key>.damaged.partial-<pid>-<token>`` folder (after its rename: the entry missing; before
-    it: the entry still damaged and a scratch name taken).  The next run that needs the entry
-    removes that leftover of the dead process and builds the entry; a live discarder's folder
-    (this process's pid) is left alone."""
+    """A process killed while discarding a damaged entry leaves, after its rename, its hidden
+    ``.<key>.damaged.partial-<pid>-<token>`` folder with the marker it put into the entry
+    (the entry missing), before it the damaged entry with that marker.  The next run that needs
+    the entry removes that leftover of the dead process and builds the entry, with no marker in
+    it; a live discarder's folder (this process's pid) is left alone."""
     import subprocess
     import sys
 
@@ -515,16 +516,17 @@ def test_a_discard_killed_midway_leaves_nothing_after_the_next_use_of_its_entry(
     live = tmp_path / f".{key}.damaged.partial-{os.getpid()}-4567cdef"
     live.mkdir()
     fmu.write_bytes(good[:100])
+    (fmu.parent / SCRATCH_MARKER_NAME).write_text(f"cosim partial folder of process "
+                                                  f"{int(dead.stdout)}\n")
     if killed == "after_rename":
         os.rename(fmu.parent, leftover)  # the kill fell between the rename and the removal
-    else:
-        leftover.mkdir()
     again = ensure_fmu(model, tmp_path, fmi_version=2)
     assert again == fmu
     validate_fmu(again)
     digest = again.with_name(again.name + ".sha256").read_text().strip()
     assert digest == hashlib.sha256(again.read_bytes()).hexdigest()
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([key, live.name])
+    assert sorted(p.name for p in fmu.parent.iterdir()) == sorted([fmu.name, fmu.name + ".sha256"])
 
 
 def test_a_link_at_a_cache_entry_is_replaced_and_what_it_points_to_is_left_alone(tmp_path):

@@ -25,8 +25,9 @@ import pytest
 
 from cosim.errors import UserError
 from cosim.loop import runner
-from cosim.files import MANIFEST_NAME, clean_stale_folders, write_manifest
+from cosim.files import MANIFEST_NAME, SCRATCH_MARKER_NAME, clean_stale_folders, write_manifest
 from cosim.loop.scenario import load_scenario
+from hostile import writers_leftover
 
 COSIM = [sys.executable, "-m", "cosim.cli"]
 
@@ -98,7 +99,8 @@ def test_results_are_written_in_a_temporary_folder_and_renamed_into_place(tmp_pa
     runner.write_results(second, out)
     assert seen["folder"] != out / "loop" and seen["folder"].parent == out
     assert seen["target_then"] == old
-    assert seen["temp_then"] == ["metrics.json", "timeseries.csv"]
+    # with the marker that makes it the toolchain's should the writer be killed now
+    assert seen["temp_then"] == [SCRATCH_MARKER_NAME, "metrics.json", "timeseries.csv"]
     assert not seen["folder"].exists()
     assert sorted(p.name for p in out.iterdir()) == ["loop"]
     new = snapshot(out / "loop")
@@ -322,9 +324,8 @@ def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     dead = _dead_pid()
-    partial = out / f".loop.partial-{dead}-0123abcd"  # the writers' form: <pid>-<8 hex digits>
-    partial.mkdir()
-    (partial / "timeseries.csv").write_text("half")
+    # the writers' form, <pid>-<8 hex digits>, and what they leave: the partial folder's marker
+    partial = writers_leftover(out / f".loop.partial-{dead}-0123abcd", "half")
     aside = out / f".loop.old-{dead}-4567cdef"
     aside.mkdir()
     (aside / "metrics.json").write_text("{}")
@@ -333,7 +334,7 @@ def test_leftovers_of_a_killed_run_are_cleaned_or_restored(tmp_path):
     assert not partial.exists()
     assert (out / "loop" / "metrics.json").read_text() == "{}"  # restored, not lost
     assert not aside.exists()
-    (out / f".loop.old-{dead}-89abcdef").mkdir()
+    writers_leftover(out / f".loop.old-{dead}-89abcdef")
     runner.write_results(result, out)
     assert sorted(p.name for p in out.iterdir()) == ["loop"]
     assert json.loads((out / "loop" / "metrics.json").read_text())["steps"] == 200

@@ -18,6 +18,7 @@ import pytest
 from cosim import files
 from cosim.cli import main
 from cosim.errors import UserError
+from hostile import writers_leftover
 
 COSIM = [sys.executable, "-m", "cosim.cli"]
 
@@ -91,8 +92,7 @@ def test_a_partial_folder_whose_writer_holds_its_lock_is_kept_whatever_its_pid(t
     """A writer in another PID namespace (another container on the same results volume) has a
     pid that looks dead from here; its lock on the folder shows it alive."""
     dead_pid = 2**22 + 12345  # above pid_max: no process has it
-    partial = tmp_path / f".square_cs.partial-{dead_pid}-0badc0de"
-    partial.mkdir()
+    partial = writers_leftover(tmp_path / f".square_cs.partial-{dead_pid}-0badc0de")
     holder = files.hold_folder(partial)  # what atomic_folder does for its writer
     try:
         files.clean_stale_folders(tmp_path)

@@ -29,6 +29,7 @@ git-ignored ``build/fmu/``.  The switching controller, ``fmus/controller``, is d
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import math
 import os
@@ -43,7 +44,8 @@ from typing import Callable, Mapping, Sequence
 
 from cosim.errors import UserError
 from cosim.files import (folder_lock, install_file, install_owned_file, make_output_folder,
-                         scratch_folder, scratch_path)
+                         make_scratch_folder, mark_scratch_folder, scratch_folder, scratch_path,
+                         unmark_scratch_folder)
 from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
@@ -509,11 +511,11 @@ def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
     if _intact_build(fmu):
         return fmu
     _discard_damaged_build(build_dir, final_dir, fmu, key)
-    tmp_dir = scratch_path(build_dir, key)
-    tmp_dir.mkdir()
+    tmp_dir = make_scratch_folder(scratch_path(build_dir, key))
     try:
         built = build_fmu(model, tmp_dir, fmi_version=fmi_version, sanitize=sanitize)
         _digest_path(built).write_text(_file_sha256(built) + "\n", encoding="ascii")
+        unmark_scratch_folder(tmp_dir)  # the cache entry holds the build alone
         try:
             os.rename(tmp_dir, final_dir)
         except OSError:
@@ -558,6 +560,9 @@ def _discard_damaged_build(build_dir: Path, final_dir: Path, fmu: Path, key: str
     with folder_lock(build_dir):
         if not (final_dir.exists() or final_dir.is_symlink()) or _intact_build(fmu):
             return  # absent (to be built), or another process's fresh build
+        if final_dir.is_dir() and not final_dir.is_symlink():
+            with contextlib.suppress(OSError):  # a kill before the removal leaves it the cache's
+                mark_scratch_folder(final_dir)
         os.rename(final_dir, discarded)
     if discarded.is_dir() and not discarded.is_symlink():
         shutil.rmtree(discarded, ignore_errors=True)
