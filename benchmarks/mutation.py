@@ -635,6 +635,25 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("writers", "x_clean_stale_folders*", "shutil.rmtree(leftover, ",
      "the leftover is a folder this module made; removing it fails only on a permission "
      "problem, which a test run as its owner cannot produce"),
+    ("writers", "x_clean_stale_folders*",
+     "leftover.is_symlink() and not leftover.is_dir()",
+     "a link or a file let through is never acted on: ownership_problem refuses a link, a "
+     "file holds no marker or manifest, and rmtree refuses a link to a marked folder"),
+    ("writers", "x__carries_marker*", "stream.read(len(text) + 2)",
+     "any read of more than len(text) bytes tells the marker from a longer file alike; the "
+     "read is bounded at len(text) + 1"),
+    ("writers", "x__carries_marker*", "stream.read(None)",
+     "a read of the whole file tells the marker from a longer file alike (unbounded: the "
+     "shipped read stops at len(text) + 1)"),
+    ("writers", "x_make_scratch_folder*", "shutil.rmtree(folder, ignore_errors=None)",
+     "the folder this call made a moment ago holds at most the marker: its removal does not "
+     "fail, so whether errors are ignored does not show"),
+    ("writers", "x_make_scratch_folder*", "shutil.rmtree(folder, )",
+     "the folder this call made a moment ago holds at most the marker: its removal does not "
+     "fail, so whether errors are ignored does not show"),
+    ("writers", "x_make_scratch_folder*", "shutil.rmtree(folder, ignore_errors=False)",
+     "the folder this call made a moment ago holds at most the marker: its removal does not "
+     "fail, so whether errors are ignored does not show"),
     ("writers", "x__write_manifest_lists*", "json.dumps(doc, indent=", _MANIFEST_LAYOUT),
     ("writers", "x__write_manifest_lists*", "json.dumps(doc, sort_keys=True)", _MANIFEST_LAYOUT),
     ("writers", "x_check_writable_folder*", 'handle.write(b"XX0XX")',

@@ -820,6 +820,28 @@ def main(argv: list[str] | None = None) -> int:
     return stdout.finish(status)
 
 
+def _refuse_shipped_models_output(args) -> None:
+    """An ``--out`` or ``--json`` in the shipped ``models/`` folder (or under it) is refused:
+    what every run reads by default changes only with ``--update-shipped``, which names that
+    folder itself (a source checkout only)."""
+    from cosim.paths import MODELS_DIR
+
+    shipped = MODELS_DIR.resolve()
+    for option in ("out", "json"):
+        value = getattr(args, option, None)
+        if value is None:
+            continue
+        try:
+            inside = Path(value).resolve().is_relative_to(shipped)
+        except (OSError, RuntimeError):  # a link loop: the write refuses it with its reason
+            continue
+        if inside:
+            raise UserError(f"--{option} {value}: is in the toolchain's shipped models folder "
+                            f"({MODELS_DIR}), which only --update-shipped writes (a source "
+                            f"checkout; the files every run reads by default); choose another "
+                            f"--{option}")
+
+
 def _output_folder(args) -> Path | None:
     """The folder a command may create for its output (``--out``, or where ``cosim train`` and
     ``cosim export onnx`` write by default): removed again when the command fails and leaves it
@@ -852,6 +874,11 @@ def _main(argv: list[str] | None) -> int:
         print(f"cosim: error: cosim {args.command}: --out is empty; expected a folder",
               file=sys.stderr)
         return 2
+    try:
+        _refuse_shipped_models_output(args)
+    except UserError as exc:
+        print(f"cosim: error: {exc}", file=sys.stderr)
+        return exc.exit_code
     folder = _output_folder(args)
     # SIGTERM is handled like Ctrl-C by every command: stop, remove temporary output, keep old
     # results (without it the process died where it stood, leaving hidden partial files)

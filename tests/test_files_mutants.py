@@ -178,12 +178,64 @@ def test_the_cleaning_of_one_name_leaves_the_leftovers_of_others(tmp_path):
 
 
 def test_a_link_named_as_a_dead_writers_old_folder_is_not_put_back(tmp_path):
+    """Not even when it points to a folder the toolchain wrote (its manifest listing all it
+    holds), nor one named as a partial folder to a folder with the dead writer's marker: a link
+    is not followed."""
     dead = _dead_pids(1)[0]
     users = _folder(tmp_path / "users")
+    files.write_manifest(users)
+    marked = writers_leftover(tmp_path / f".kept.partial-{dead}-0123abcd")
     link = tmp_path / f".gone.old-{dead}-0123abcd"
     link.symlink_to(users)
+    partial_link = tmp_path / f".kept2.partial-{dead}-0123abcd"
+    partial_link.symlink_to(marked)
+    holder = files.hold_folder(marked)  # the folder it points to is held: itself kept
+    try:
+        files.clean_stale_folders(tmp_path)
+    finally:
+        os.close(holder)
+    assert _names(tmp_path) == sorted([link.name, partial_link.name, marked.name, "users"])
+    assert link.is_symlink() and partial_link.is_symlink()
+    assert _names(marked) == [files.SCRATCH_MARKER_NAME, "inside.txt"]
+
+
+def test_a_users_folder_of_a_writers_name_listed_first_leaves_the_cleaning_going(tmp_path,
+                                                                                   monkeypatch):
+    """The folders listed in name order, a user's before and after each leftover: every
+    leftover goes, every user's folder stays."""
+    dead = _dead_pids(1)[0]
+    names = [f".{c}.partial-{dead}-0123abcd" for c in "abcdef"]
+    users = [_folder(tmp_path / name) for name in names[::2]]
+    ours = [writers_leftover(tmp_path / name) for name in names[1::2]]
+    listed = Path.iterdir
+    monkeypatch.setattr(Path, "iterdir", lambda self: iter(sorted(listed(self))))
     files.clean_stale_folders(tmp_path)
-    assert _names(tmp_path) == [link.name, "users"] and link.is_symlink()
+    assert _names(tmp_path) == [p.name for p in users] and not any(p.exists() for p in ours)
+
+
+def test_a_marker_that_cannot_be_read_makes_no_leftover(tmp_path, monkeypatch):
+    dead = _dead_pids(1)[0]
+    leftover = writers_leftover(tmp_path / f".r.partial-{dead}-0123abcd")
+    real_open = Path.open
+
+    def refusing_open(self, *args, **kwargs):
+        if self.name == files.SCRATCH_MARKER_NAME:
+            raise PermissionError(13, "Permission denied")
+        return real_open(self, *args, **kwargs)
+
+    monkeypatch.setattr(Path, "open", refusing_open)
+    files.clean_stale_folders(tmp_path)
+    assert _names(leftover) == [files.SCRATCH_MARKER_NAME, "inside.txt"]
+
+
+def test_a_scratch_folder_whose_marker_cannot_be_written_is_not_left(tmp_path, monkeypatch):
+    def refuse(folder):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(files, "mark_scratch_folder", refuse)
+    with pytest.raises(OSError, match="No space left"):
+        files.make_scratch_folder(tmp_path / ".r.partial-1-0123abcd")
+    assert _names(tmp_path) == []
 
 
 def test_a_dead_writers_old_folder_is_put_back_under_its_own_name(tmp_path):

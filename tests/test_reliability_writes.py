@@ -468,3 +468,34 @@ def test_a_dask_address_with_a_trailing_newline_is_refused():
     for bad in ("tcp://host:8786\n", "local:2\n"):
         with pytest.raises(UserError):
             parse_dask_option(bad)
+
+
+@pytest.mark.parametrize("argv", [
+    ["design", "--json", "{models}/design.json"],
+    ["export", "fmu", "--out", "{models}"],
+    ["export", "onnx", "--out", "{models}"],
+    ["train", "--quick", "--out", "{models}"],
+    ["run", "square_cs", "--out", "{models}/runs"],
+    ["export", "ssp", "square_cs", "--out", "{models}/../models/ssp"],
+])
+def test_no_output_lands_in_the_shipped_models_folder_without_update_shipped(argv, tmp_path,
+                                                                            monkeypatch,
+                                                                            capsys):
+    """What every run reads by default (the estimators, design.json) changes only with
+    ``--update-shipped``: an ``--out`` or ``--json`` naming that folder, or a folder under it,
+    is refused before any work, naming the option, and the folder is left as it was."""
+    import cosim.paths
+
+    models = tmp_path / "pkg" / "models"
+    shutil.copytree(cosim.paths.MODELS_DIR, models)
+    before = {p.relative_to(models): p.read_bytes() for p in models.rglob("*") if p.is_file()}
+    monkeypatch.setattr(cosim.paths, "MODELS_DIR", models)
+    argv = [word.replace("{models}", str(models)) for word in argv]
+    option = "--json" if "--json" in argv else "--out"
+    assert main(argv) == 2
+    message = capsys.readouterr().err
+    assert message.startswith(f"cosim: error: {option} {argv[argv.index(option) + 1]}: is in "
+                              "the toolchain's shipped models folder")
+    assert "--update-shipped" in message and "Traceback" not in message
+    after = {p.relative_to(models): p.read_bytes() for p in models.rglob("*") if p.is_file()}
+    assert after == before
