@@ -561,6 +561,10 @@ def _export_fmu(args) -> int:
                           owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation + model exchange, "
           "validated by fmpy)")
+    if args.sanitize:
+        print("note: a sanitizer test build: it loads only with the sanitizer runtime preloaded "
+              "(LD_PRELOAD of libasan), so fmpy's simulate_fmu and other importers cannot run "
+              "it as it is; export without --sanitize for use elsewhere")
     return 0
 
 
@@ -750,7 +754,7 @@ def build_parser() -> argparse.ArgumentParser:
                 leaf, help=command.help, description=command.help
             )
         command.options(sub)
-        sub.set_defaults(_run=command.run)
+        sub.set_defaults(_run=command.run, _parser=sub)  # _parser: its usage for an error
     return parser
 
 
@@ -855,7 +859,10 @@ def _output_folder(args) -> Path | None:
 
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown:  # the command's own usage, not the top level's
+        command_parser = getattr(args, "_parser", getattr(args, "_group_parser", parser))
+        command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if not hasattr(args, "_run"):
         group_parser = getattr(args, "_group_parser", None)
         if group_parser is None:

@@ -24,6 +24,22 @@ def test_unknown_command_is_a_usage_error(capsys):
     assert "cosim: error:" in err and "no-such-command" in err
 
 
+@pytest.mark.parametrize("argv, usage", [
+    (["export", "fmu", "--bogus"], "usage: cosim export fmu "),
+    (["run", "square_cs", "--bogus", "x"], "usage: cosim run "),
+    (["export", "--bogus"], "usage: cosim export "),
+    (["--bogus"], "usage: cosim "),
+])
+def test_an_unknown_option_is_refused_with_its_commands_usage(argv, usage, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.startswith(usage)
+    assert err.endswith("cosim: error: unrecognized arguments: " + " ".join(argv[-2:] if
+                        argv[-1] == "x" else argv[-1:]) + "\n")
+
+
 def test_version(capsys):
     with pytest.raises(SystemExit) as info:
         main(["--version"])

@@ -56,3 +56,16 @@ def test_sanitized_fmu_runs_without_a_sanitizer_report(tmp_path):
     assert "finished" in result.stdout
     for marker in ("AddressSanitizer", "runtime error", "UndefinedBehaviorSanitizer"):
         assert marker not in result.stderr
+
+
+def test_the_sanitizer_export_says_it_is_a_test_build(tmp_path, capsys):
+    """``cosim export fmu --sanitize`` writes an FMU that loads only with the sanitizer runtime
+    preloaded: its success message says so, so nobody ships it as the plant."""
+    from cosim.cli import main
+
+    assert main(["export", "fmu", "--sanitize", "--out", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "validated by fmpy" in out
+    assert "note: a sanitizer test build: it loads only with the sanitizer runtime preloaded" in out
+    assert main(["export", "fmu", "--out", str(tmp_path)]) == 0
+    assert "note:" not in capsys.readouterr().out

@@ -919,6 +919,31 @@ def test_the_controller_fmu_refuses_a_wrong_precompensator(controller_fmu, integ
     assert any(message in m for m in messages), messages
 
 
+@pytest.mark.parametrize("kind,reals,message", [
+    ("sine", {"sine_frequency": 1e6}, "sine_frequency = 1e+06 Hz: expected 0 < f at most the "
+     "Nyquist frequency, half the sample rate (500 Hz)"),
+    ("sine", {"sine_frequency": 0.0}, "sine_frequency = 0 Hz: expected 0 < f"),
+    ("sine", {"sine_frequency": float("nan")}, "value reference 53 = nan refused: expected a "
+     "finite number"),  # refused as it is set
+    ("square", {"square_period": 0.0015}, "square_period = 0.0015 s: expected at least two "
+     "samples a period (>= 2 x sample_time = 0.002 s)"),
+])
+def test_the_controller_fmu_refuses_a_reference_its_samples_cannot_represent(
+        controller_fmu, kind, reals, message):
+    """The scenario's own checks, in the FMU: a sine above the Nyquist frequency or a square
+    of less than two samples a period is refused when initialization ends, naming the
+    parameter; at the limits (500 Hz, 2 ms) it runs."""
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, integers={"ref_kind": REF_KINDS[kind]}, reals=reals,
+                        log=messages.append)
+    assert any(message in m for m in messages), messages
+    limit = {"sine_frequency": 500.0} if kind == "sine" else {"square_period": 0.002}
+    ControllerSlave(controller_fmu, integers={"ref_kind": REF_KINDS[kind]}, reals=limit).close()
+
+
 @pytest.mark.parametrize("delay_samples", [1, 0])
 def test_the_controller_fmu_filters_an_input_reference_when_cpre_is_set(controller_fmu,
                                                                         delay_samples):

@@ -499,3 +499,41 @@ def test_no_output_lands_in_the_shipped_models_folder_without_update_shipped(arg
     assert "--update-shipped" in message and "Traceback" not in message
     after = {p.relative_to(models): p.read_bytes() for p in models.rglob("*") if p.is_file()}
     assert after == before
+
+
+def test_the_compilers_temporary_files_go_with_the_builds_scratch_folder(tmp_path,
+                                                                         monkeypatch):
+    """An interrupt kills ``cc`` before it removes its temporary files; they are made in the
+    build's scratch folder (``TMPDIR``), which goes whatever happens, so none is left in the
+    system's temporary folder.  A ``cc`` on PATH that records its TMPDIR and leaves a file there
+    (as a killed compiler does) shows both."""
+    from cosim.fmu.build import build_plant_fmu
+
+    real_cc = shutil.which("cc")
+    tools = tmp_path / "tools"
+    tools.mkdir()
+    record = tmp_path / "tmpdir.txt"
+    (tools / "cc").write_text(f'#!/bin/sh\necho "$TMPDIR" > "{record}"\n'
+                              f'touch "$TMPDIR/ccLEFT.o"\nexec "{real_cc}" "$@"\n')
+    (tools / "cc").chmod(0o755)
+    monkeypatch.setenv("PATH", f"{tools}{os.pathsep}{os.environ['PATH']}")
+    out = tmp_path / "out"
+    fmu = build_plant_fmu(out)
+    used = Path(record.read_text().strip())
+    assert used.name == "cc-tmp" and used.parent.name.startswith(".pzt_stage.fmu.partial-")
+    assert used.parent.parent == out and not used.parent.exists()
+    assert sorted(p.name for p in out.iterdir()) == [fmu.name]
+
+
+def test_a_build_cache_that_cannot_be_made_is_named_as_the_cache(tmp_path, monkeypatch, capsys):
+    """A run builds its plant FMU in the cache: a cache folder that cannot be made is refused
+    as the cache (with the variable that moves it), not as if the run's output were at fault,
+    and the run's --out is not created."""
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    monkeypatch.setenv("COSIM_BUILD_DIR", str(blocker / "cache"))
+    assert main(["run", "square_cs", "--out", str(tmp_path / "results")]) == 2
+    err = capsys.readouterr().err
+    assert (f": the cache of FMUs built on demand: {blocker / 'cache' / 'fmu'}: cannot create "
+            "the output folder (Not a directory); set COSIM_BUILD_DIR") in err
+    assert "Traceback" not in err and not (tmp_path / "results").exists()

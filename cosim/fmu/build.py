@@ -43,10 +43,10 @@ from pathlib import Path
 from typing import Callable, Mapping, Sequence
 
 from cosim.errors import UserError
-from cosim.files import (folder_lock, install_file, install_owned_file, make_output_folder,
-                         make_scratch_folder, mark_scratch_folder, scratch_folder, scratch_path,
-                         unmark_scratch_folder)
-from cosim.paths import FMU_SOURCES_DIR, PROJECT_ROOT, build_root
+from cosim.files import (check_writable_folder, folder_lock, install_file, install_owned_file,
+                         make_output_folder, make_scratch_folder, mark_scratch_folder,
+                         scratch_folder, scratch_path, unmark_scratch_folder)
+from cosim.paths import BUILD_DIR_ENV, FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
 __all__ = [
@@ -391,10 +391,13 @@ def render_sources(src_dir: Path, model: FmuModel, token: str, fmi_version: int 
 
 
 def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int = 2,
-                   model_folder: str = "") -> None:
+                   model_folder: str = "", temp_dir: Path | None = None) -> None:
     """Compile ``sources/`` into a shared object with ``cc``; a failure raises UserError.
 
     The sources and preprocessor definitions are those of ``sources/buildDescription.xml``.
+    ``temp_dir`` (made here, removed by the caller) takes the compiler's own temporary files
+    (``TMPDIR``): an interrupt kills the compiler before it removes them, and they then go with
+    the caller's scratch folder instead of staying in the system's temporary folder.
     """
     writer = writer_for(fmi_version)
     compiler = shutil.which("cc")
@@ -406,7 +409,11 @@ def compile_binary(src_dir: Path, out_so: Path, sanitize: bool, fmi_version: int
            "-o", str(out_so), str(src_dir / "model.c"), str(src_dir / writer.functions_c), "-lm"]
     if sanitize:
         cmd[1:1] = list(_SANITIZE_FLAGS)
-    result = subprocess.run(cmd, capture_output=True, text=True)
+    env = None
+    if temp_dir is not None:
+        temp_dir.mkdir(parents=True, exist_ok=True)
+        env = {**os.environ, "TMPDIR": str(temp_dir)}
+    result = subprocess.run(cmd, capture_output=True, text=True, env=env)
     if result.returncode != 0:
         raise UserError(f"fmus/{model_folder}: the C compiler failed (exit {result.returncode}):"
                         f"\n{result.stderr.strip()}")
@@ -485,7 +492,8 @@ def build_fmu(model: FmuModel, out_dir: Path | str, fmi_version: int = 2,
         (stage / "modelDescription.xml").write_text(
             render_model_description(model, token, writer.version))
         binary = stage / "binaries" / writer.binary_folder() / f"{model.model_identifier}.so"
-        compile_binary(src, binary, sanitize, writer.version, model.folder)
+        compile_binary(src, binary, sanitize, writer.version, model.folder,
+                       temp_dir=Path(tmp) / "cc-tmp")
         if not sanitize:
             check_binary_exports(binary, writer.version)
         tmp_fmu = Path(tmp) / model.fmu_name
@@ -510,6 +518,7 @@ def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
     fmu = final_dir / model.fmu_name
     if _intact_build(fmu):
         return fmu
+    _check_build_cache(build_dir)
     _discard_damaged_build(build_dir, final_dir, fmu, key)
     tmp_dir = make_scratch_folder(scratch_path(build_dir, key))
     try:
@@ -524,6 +533,17 @@ def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
     finally:
         shutil.rmtree(tmp_dir, ignore_errors=True)
     return fmu
+
+
+def _check_build_cache(build_dir: Path) -> None:
+    """Refuse, as the cache it is, a build folder that cannot be made or written (a scenario's
+    run builds there: the message would otherwise read as if the run's output were at fault)."""
+    try:
+        check_writable_folder(build_dir)
+    except UserError as exc:
+        raise UserError(f"the cache of FMUs built on demand: {exc}; set {BUILD_DIR_ENV} (or, "
+                        "for an installed package, COSIM_CACHE_DIR) to a writable folder"
+                        ) from None
 
 
 def _digest_path(fmu: Path) -> Path:

@@ -1253,8 +1253,19 @@ Status validateParameters(ModelInstance *comp) {
                  "for T = %g s", d->sample_time, EST_SAMPLE_TIME);
         return Error;
     }
-    if (d->ref_kind == REF_SQUARE && !(d->ref[REF_SQUARE_PERIOD] > 0.0))
-        return refuse(comp, "square_period: expected a period > 0 (s)");
+    /* as the scenario's checks: a period the samples can represent (two a period at least) */
+    if (d->ref_kind == REF_SQUARE && !(d->ref[REF_SQUARE_PERIOD] >= 2.0 * d->sample_time)) {
+        logError(comp, "square_period = %g s: expected at least two samples a period (>= 2 x "
+                 "sample_time = %g s)", d->ref[REF_SQUARE_PERIOD], 2.0 * d->sample_time);
+        return Error;
+    }
+    if (d->ref_kind == REF_SINE && !(d->ref[REF_SINE_FREQUENCY] > 0.0 &&
+                                     d->ref[REF_SINE_FREQUENCY] * d->sample_time <= 0.5)) {
+        logError(comp, "sine_frequency = %g Hz: expected 0 < f at most the Nyquist frequency, "
+                 "half the sample rate (%g Hz)", d->ref[REF_SINE_FREQUENCY],
+                 0.5 / d->sample_time);
+        return Error;
+    }
     if (d->cpre_mode < CPRE_OFF || d->cpre_mode > CPRE_PER_CONTROLLER)
         return refuse(comp, "precompensator: expected 0 (off), 1 (shared) or 2 (per_controller)");
     if (d->cpre_mode != CPRE_OFF) {
