@@ -467,9 +467,10 @@ def _run_sweep(args, spec, cases, out_dir: Path) -> int:
               f"{executor.description}", file=sys.stderr)
         outcome = run_sweep(cases, out_dir, executor, progress=not args.no_progress)
     if outcome.interrupted:
-        print(f"cosim: sweep interrupted: {outcome.n_skipped + outcome.n_executed} of "
-              f"{outcome.n_unique} scenarios stored in {out_dir / 'cases'}; run the same "
-              "command again to finish the rest", file=sys.stderr)
+        stored = outcome.n_skipped + outcome.n_executed
+        where = f" in {out_dir / 'cases'}" if stored else ""
+        print(f"cosim: sweep interrupted: {stored} of {outcome.n_unique} scenarios stored"
+              f"{where}; run the same command again to finish the rest", file=sys.stderr)
         return 130
     summary = write_results(spec, cases, outcome.records, out_dir)
     print(f"sweep {spec.name}: {outcome.n_skipped} already done, {outcome.n_executed} run, "

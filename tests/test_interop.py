@@ -712,6 +712,29 @@ def test_a_compensated_loop_that_starts_off_its_reference_gets_v0_in_every_maste
     assert late.y_um[1] == 0.0 and np.max(np.abs(late.y_um - direct["y_um"])) > 0.1
 
 
+@pytest.mark.parametrize("compensated", [False, True])
+def test_cpre_starts_at_the_steady_state_of_the_reference_in_python_and_in_c(compensated):
+    """A sine with an offset (r(0) = 20 um) through Cpre: the filter starts as if r had been
+    held at r(0) (r(-1) = r(0), Cpre r(-1) = Cpre(1) r(0)), not from rest, whose step into the
+    lead filter (high-frequency gain ~10 at T = 1 ms) sent the filtered reference to 212.8 um
+    and -107.5 um and v to 15.2 V.  Measured: r_filtered within 9.89 .. 29.77 um, |v| <= 4.21 V;
+    the controller FMU's C filter starts the same way (y to 1e-9 um)."""
+    from cosim.loop.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"), {
+        "reference.offset_um": 20.0, "duration_s": 0.4, "estimation.enabled": False,
+        "plant.switch_period_s": 0.0, "name": "offset_sine_cpre"})
+    if compensated:
+        scenario = with_overrides(scenario, {"coupling": "delayed", "delay_compensation": True})
+    python = simulate(scenario).timeseries
+    fmu = simulate(scenario, controller_kind="fmu").timeseries
+    assert python["r_um"][0] == 20.0
+    assert 9.0 < np.min(python["r_filtered_um"]) and np.max(python["r_filtered_um"]) < 31.0
+    assert np.max(np.abs(python["v_volt"])) < 5.0
+    np.testing.assert_allclose(fmu["y_um"], python["y_um"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fmu["r_filtered_um"], python["r_filtered_um"], rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("case, least_updates", [("square_me_cs", 1), ("square_me_cs-onnx", 100)])
 def test_uncompensated_me_ssp_in_libcosim_is_the_delayed_master(ssp_dir, case, least_updates):
     """M.E. + C.S. in libcosim: estimator, guard and adaptation in the controller FMU."""

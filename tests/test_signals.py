@@ -40,6 +40,32 @@ def test_csv_reference_interpolates_and_holds(tmp_path):
     np.testing.assert_allclose(table.samples(np.array([0.5, 1.5, 5.0])), [5.0, 10.0, 10.0])
 
 
+@pytest.mark.parametrize("header, refused", [
+    ("t_ms,r_um", "row 1 names column 1 't_ms', in ms; expected t_s"),
+    ("t_s,r_nm", "row 1 names column 2 'r_nm', in nm; expected r_um"),
+    ("time [ms],position", "column 1 'time [ms]', in ms"),
+    ("t_s,position (mm)", "column 2 'position (mm)', in mm"),
+    ("t_s,r_m", "column 2 'r_m', in m; expected r_um"),
+    ("t_s,r_um", None), ("T_S,R_UM", None), ("t (s),r (µm)", None), ("time,reference", None),
+    ("t,r", None),
+])
+def test_a_csv_header_naming_other_units_is_refused(tmp_path, header, refused):
+    """The table is read in seconds and micrometres whatever its header says: a header that
+    names another unit (``t_ms``: a trajectory in milliseconds ran 1000 times too slowly,
+    silently) is refused naming the column; a header of no unit or of these is skipped."""
+    path = tmp_path / "ref.csv"
+    path.write_text(f"{header}\n0,0\n1,5\n")
+    if refused is None:
+        assert signals.read_reference_csv(path, "s.toml: reference.path") == ((0.0, 1.0),
+                                                                             (0.0, 5.0))
+        return
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml: reference.path")
+    assert str(info.value).startswith(f"{path}: row 1 names ") and refused in str(info.value)
+    assert str(info.value).endswith("(the table is read in seconds and micrometres: convert the "
+                                    "column) (s.toml: reference.path)")
+
+
 def test_a_csv_of_uneven_breakpoints_is_a_piecewise_linear_reference(tmp_path):
     """Rows need not be evenly spaced (it used to be refused as a "gap" longer than twice the
     median interval): 0,0 1,5 2,5 6,0 ramps up in 1 s, holds 1 s, ramps down over 4 s."""

@@ -62,6 +62,30 @@ plant.noise_std_um = {uniform = [0.0, 0.005]}
     assert spec.varied_keys == ("plant.noise_std_um", "plant.switch_seed")
 
 
+def test_seed_and_count_written_under_a_table_are_pointed_at(tmp_path):
+    path = write_sweep(tmp_path, '[set]\n"duration_s" = 1\nseed = 1\ncount = 2\n[random]\n'
+                                 '"plant.noise_std_um" = {uniform = [0, 0.001]}\n')
+    with pytest.raises(UserError) as info:
+        sweep.load_sweep(path)
+    assert str(info.value) == (
+        f"{path}: [random] needs 'seed' (an integer >= 0) and 'count' (the number of draws, "
+        ">= 1); found 'count' in [set], 'seed' in [set]: TOML puts a key under the table above "
+        "it, so seed and count go before the first [table]")
+
+
+def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
+    for folder in ("a", "b"):
+        (tmp_path / folder).mkdir()
+        (tmp_path / folder / "x.toml").write_text(BASE_SCENARIO, encoding="utf-8")
+    path = tmp_path / "study.toml"
+    path.write_text('base = ["a/x.toml", "b/x.toml"]\n', encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        sweep.load_sweep(path)
+    assert str(info.value) == (f"{path}: 'base' lists 2 scenario files named 'x' (a/x.toml, "
+                               "b/x.toml): a case is named after its base's file, so give each "
+                               "base a file name of its own")
+
+
 @pytest.mark.parametrize(
     "body, fragment",
     [
@@ -84,6 +108,11 @@ plant.noise_std_um = {uniform = [0.0, 0.005]}
         ("seed = 1\ncount = 2\n[set]\n\"plant.noise_std_um\" = 0.001\n[random]\n"
          "\"plant.noise_std_um\" = {uniform = [0, 1]}\n", "both in [set] and varied"),
         ("[configurations]\nfast = 3\n", "[configurations] 'fast' must be a table"),
+        ("[grid]\n\"duration_s\" = [1, 2]\n[configurations.A]\n\"duration_s\" = 3\n",
+         "key(s) ['duration_s'] are both in [configurations] and varied"),
+        ("seed = 1\ncount = 2\n[random]\n\"plant.noise_std_um\" = {uniform = [0, 1]}\n"
+         "[configurations.A]\n\"plant.noise_std_um\" = 0.001\n", "both in [configurations] and "
+         "varied"),
     ],
 )
 def test_bad_sweep_files_are_refused_naming_file_and_key(tmp_path, body, fragment):
@@ -615,3 +644,25 @@ def test_a_sigterm_or_ctrl_c_while_a_local_dask_cluster_starts_is_taken_once_it_
     with pytest.raises(KeyboardInterrupt):
         start.raise_if_requested()
     start.raise_if_requested()  # taken once
+
+
+@pytest.mark.parametrize("stored, says", [
+    (0, "cosim: sweep interrupted: 0 of 2 scenarios stored; run the same command again"),
+    (1, "cosim: sweep interrupted: 1 of 2 scenarios stored in {cases}; run the same command"),
+])
+def test_an_interrupted_sweep_names_its_store_only_when_it_holds_a_case(tmp_path, monkeypatch,
+                                                                        capsys, stored, says):
+    """Interrupted before any case was stored, there is no cases folder to point at."""
+    import cosim.sweep
+    from cosim.cli import main
+    from cosim.sweep.run import SweepOutcome
+
+    def interrupted(cases, out_dir, executor, progress=True):
+        return SweepOutcome(n_cases=2, n_unique=2, n_skipped=0, n_executed=stored, n_failed=0,
+                            records={}, interrupted=True)
+
+    monkeypatch.setattr(cosim.sweep, "run_sweep", interrupted)
+    path = write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 130
+    assert says.format(cases=out / "cases") in capsys.readouterr().err

@@ -295,6 +295,16 @@ class PrecompensatorBank:
         """Use the Cpre of controller ``index`` from the next sample on."""
         self._active = index
 
+    def settle(self, r_um: float) -> None:
+        """Start the filter at its steady state for a reference held at ``r_um`` before t = 0:
+        r(-1) = r_um and Cpre r(-1) = Cpre(1) r_um (the active Cpre's DC gain).  From rest a
+        reference that does not start at 0 (a sine's offset) would be a step into the lead
+        filter, whose high-frequency gain (~10 at T = 1 ms) kicks the filtered reference far
+        beyond the stage's travel."""
+        n0, n1, d1 = self._coefficients[self._active]
+        self._r_prev_um = float(r_um)
+        self._out_prev_um = (n0 + n1) / (1.0 + d1) * float(r_um)
+
     def filter_state(self) -> tuple[float, float, int]:
         """What :meth:`filter_ahead` and :meth:`select` advance: r(k-1), Cpre r(k-1) and the
         controller whose Cpre filters next (for :meth:`restore_filter_state`; the designs are

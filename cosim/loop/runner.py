@@ -230,6 +230,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
                               controller.lookahead_samples)
     bank.set_model(nominal, *controller.gains)
     bank.select(controller.active_controller)
+    bank.settle(float(scenario.reference.samples(np.zeros(1))[0]))  # r as if held before t = 0
     return bank
 
 

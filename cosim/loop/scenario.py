@@ -281,7 +281,9 @@ REFERENCE = {
         K("offset_um", "number", "offset, um", 0.0, low=-_BIG, high=_BIG),
         K("phase_deg", "number", "phase at t = 0, degrees", 0.0, low=-360.0, high=360.0),
     )),
-    "chirp": schema.Section("reference", "`kind = \"chirp\"`: a linear frequency sweep.", (
+    "chirp": schema.Section("reference", "`kind = \"chirp\"`: a linear frequency sweep from "
+                            "`f0_hz` at t = 0 to `f1_hz` at `sweep_s`, then a sine at `f1_hz` "
+                            "(the phase continuous).", (
         _KIND,
         K("amplitude_um", "number", "amplitude, um", 5.0, low=0.0, high=_BIG),
         K("f0_hz", "number", "start frequency, Hz", R, low=0.0, high=_BIG, example=0.5),
@@ -291,7 +293,9 @@ REFERENCE = {
     )),
     "csv": schema.Section("reference", "`kind = \"csv\"`: a table of (t_s, r_um) rows, linearly "
                           "interpolated between rows: two numeric columns, time in s and "
-                          "reference in um, an optional header row first, times increasing "
+                          "reference in um, an optional header row first (one that names "
+                          "another unit, `t_ms` or `r_nm`, is refused: convert the column), "
+                          "times increasing "
                           "strictly from 0. The rows need not be evenly spaced (a table of "
                           "breakpoints such as `0,0` `1,5` `2,5` `6,0` is a piecewise-linear "
                           "reference); after the last row the reference holds its last value.",

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -161,6 +162,25 @@ Reference = Square | Step | Ramp | Sine | Chirp | CsvTable
 MAX_REFERENCE_CSV_BYTES = 64 * 1024 * 1024
 
 
+#: A unit at the end of a header name: ``t_ms``, ``r_nm``, ``time [ms]``, ``position (mm)``
+_HEADER_UNIT = re.compile(r"(?:_|\s*[\[(]\s*)(s|ms|us|µs|ns|min|h|um|µm|nm|mm|cm|m)\s*[\])]?\s*$",
+                          re.IGNORECASE)
+#: The units a reference table's columns must be in, by column
+_TABLE_UNITS = (("s",), ("um", "µm"))
+
+
+def _check_header_units(header: list[str], path: Path, where: str) -> None:
+    """Refuse a header row that names a unit other than the table's (s, then µm): the values
+    would be read as seconds and micrometres whatever it says."""
+    for column, (name, allowed, expected) in enumerate(zip(header, _TABLE_UNITS,
+                                                           ("t_s", "r_um"))):
+        match = _HEADER_UNIT.search(name.strip())
+        if match is not None and match.group(1).lower() not in allowed:
+            raise UserError(f"{path}: row 1 names column {column + 1} {name.strip()!r}, in "
+                            f"{match.group(1)}; expected {expected} (the table is read in "
+                            f"seconds and micrometres: convert the column) ({where})")
+
+
 def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Read and validate a reference table: two numeric columns ``t_s, r_um``.
 
@@ -191,6 +211,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
     numbers: list[int] = []  # each kept row's number, as the other messages count (header = 1)
     for number, row in enumerate(rows, start=1):
         if number == 1 and not _is_number(row[0]):
+            _check_header_units(row, path, where)
             continue
         if len(row) != 2:
             raise UserError(

@@ -353,8 +353,11 @@ class DaskExecutor:
                         processes=True,
                         host="127.0.0.1",
                         dashboard_address=None,
-                        # its processes' warnings of the tasks this process cancels on Ctrl-C
-                        silence_logs=logging.ERROR,
+                        # its processes' warnings of the tasks this process cancels on Ctrl-C,
+                        # and the ERROR a worker may log with a traceback when its heartbeat
+                        # meets the scheduler closing at the end of a sweep (seen once in ten
+                        # local:2 sweeps); a task's own failure reaches the sweep as its result
+                        silence_logs=logging.CRITICAL,
                     )
                 start.raise_if_requested()  # a SIGTERM or Ctrl-C during the start, taken now
                 self._client = Client(self._cluster)

@@ -121,8 +121,13 @@ def _parse_bases(doc: dict, path: Path) -> tuple[Path, ...]:
             raise UserError(f"{path}: 'base' = {entry!r}: no such scenario file ({base.name} "
                             f"relative to the sweep file's folder)")
         bases.append(base)
-    if len({b.stem for b in bases}) != len(bases):
-        raise UserError(f"{path}: 'base' lists two scenarios with the same name")
+    stems = [b.stem for b in bases]
+    for stem in stems:
+        if stems.count(stem) > 1:
+            same = [entry for entry, b in zip(entries, bases) if b.stem == stem]
+            raise UserError(f"{path}: 'base' lists {len(same)} scenario files named {stem!r} "
+                            f"({', '.join(same)}): a case is named after its base's file, so "
+                            "give each base a file name of its own")
     return tuple(bases)
 
 
@@ -215,8 +220,13 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     seed = _parse_int(doc, "seed", path, 0)
     count = _parse_int(doc, "count", path, 1)
     if draws and (seed is None or count is None):
+        misplaced = sorted({f"'{key}' in [{table}]" for table, values in doc.items()
+                            if isinstance(values, dict)
+                            for key in ("seed", "count") if key in values})
+        hint = (f"; found {', '.join(misplaced)}: TOML puts a key under the table above it, so "
+                "seed and count go before the first [table]" if misplaced else "")
         raise UserError(f"{path}: [random] needs 'seed' (an integer >= 0) and 'count' "
-                        "(the number of draws, >= 1)")
+                        f"(the number of draws, >= 1){hint}")
     if not draws and count is not None:
         raise UserError(f"{path}: 'count' = {count} but there is no [random] table to draw from")
     n_cases = (len(bases) * max(1, len(configurations)) * math.prod(len(v) for v in grid.values())
@@ -234,6 +244,13 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
         raise UserError(f"{path}: key(s) {set_and_varied} are both in [set] and varied ([grid] or "
                         "a [random] draw that is not relative), which would replace the set "
                         "value; set a key or vary it")
+    configured_and_varied = sorted({key for overrides in configurations.values()
+                                    for key in overrides} & set(replaced))
+    if configured_and_varied:
+        raise UserError(f"{path}: key(s) {configured_and_varied} are both in [configurations] "
+                        "and varied ([grid] or a [random] draw that is not relative), which "
+                        "would replace the configuration's value in every case; give each key "
+                        "in one place")
     return SweepSpec(name=name, source=path, bases=bases, plant_kind=plant_kind, seed=seed,
                      count=count or 1, fixed=fixed, grid=grid, random=draws,
                      configurations=configurations, description=description)

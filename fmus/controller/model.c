@@ -1323,6 +1323,14 @@ Status initializeModel(ModelInstance *comp) {
                  "bank's gains (k = 0)", d->cpre_frequency);
         return Error;
     }
+    if (d->cpre_mode != CPRE_OFF) {
+        /* the filter at its steady state for r held at r(0) before t0, as
+         * cosim.loop.controllers.PrecompensatorBank.settle (the input r: its value now) */
+        const double *c = d->cpre_coef[d->ctl.active];
+        double r0 = referenceAt(d, 0);
+        d->ctl.cpre_r_prev = r0;
+        d->ctl.cpre_out_prev = (c[0] + c[1]) / (1.0 + c[2]) * r0;
+    }
     if (d->estimator == ESTIMATOR_KALMAN) kalmanEstimate(d); /* the prior: G0 */
     d->ctl_saved = d->ctl;
     d->y_meas_prev = d->y_pred = 0.0;
