@@ -231,7 +231,7 @@ def long_run(steps: int, warmup_steps: int = 10_000, trace: bool = True,
         "rss_end_kib": probe.rss[-1][1] if probe.rss else rss_kib(),
         "record_kib": sum(getattr(record, n).nbytes for n in (
             "t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt", "controller",
-            "plant_index", "model_pzk")) / 1024.0,
+            "plant_index", "model_columns")) / 1024.0,
     }
 
 

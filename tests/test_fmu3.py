@@ -509,7 +509,8 @@ def test_controller_fmu_selects_as_the_python_supervisor_for_every_slot_layout(c
 
 
 MODEL_COLUMNS = ("p1_rad_s", "p2_rad_s", "z_rad_s", "k",
-                 "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
+                 "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k",
+                 "a1_per_s", "a0_per_s2", "est_a1_per_s", "est_a0_per_s2")
 
 
 DELAYED = {"coupling": "delayed"}

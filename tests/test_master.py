@@ -92,8 +92,9 @@ def test_estimator_faults_keep_the_last_good_model_and_are_counted():
     assert sup.model.name == "G_est" and rec.model_updates == 19  # k = 10, 20, ..., 190
     # the recorded predictor model is the good estimate from its first update on
     p1, p2, z, k = PLANTS.nominal.poles_zero_gain()
-    assert rec.model_pzk[0, 3] == k
-    np.testing.assert_allclose(rec.model_pzk[-1], sup.model.poles_zero_gain())
+    assert rec.model_columns[0, 3] == k
+    np.testing.assert_allclose(rec.model_columns[-1, :4], sup.model.poles_zero_gain())
+    assert tuple(rec.model_columns[-1, 4:]) == (sup.model.a1, sup.model.a0)
 
 
 def test_a_diverged_runs_last_row_names_the_pi_in_use():

@@ -1,6 +1,7 @@
 """`cosim run`: shipped scenarios, outputs, bad input, interruption, determinism."""
 
 import json
+import math
 import signal
 import subprocess
 import sys
@@ -78,7 +79,8 @@ def test_outputs_columns_and_metrics(tmp_path):
     header = (folder / "timeseries.csv").read_text().splitlines()[0].split(",")
     assert header == ["t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
                       "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k",
-                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k"]
+                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k",
+                      "a1_per_s", "a0_per_s2", "est_a1_per_s", "est_a0_per_s2"]
     metrics = json.loads((folder / "metrics.json").read_text())
     for key in ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
                 "max_abs_error_um", "phase_lag_deg", "switch_count", "rejected_estimates",
@@ -193,6 +195,40 @@ def test_raw_estimates_are_recorded_beside_the_predictors_model(tmp_path):
     assert np.unique(raw[first:, 3]).size > 1
     nominal_run = simulate(with_overrides(sine, {"estimation.enabled": False})).timeseries
     assert np.isnan(nominal_run["est_k"]).all()
+
+
+def test_the_timeseries_rebuilds_a_model_in_use_with_complex_poles(tmp_path):
+    """On a plant whose poles are complex (a1 x0.6, a0 x1.5: a1^2 < 4 a0) the adopted models'
+    poles are nan; k = b1, b0 = -z k and the a1, a0 columns give back every model in use, as
+    the CSV is read back, and the raw estimates' the same way."""
+    import csv
+
+    from cosim.loop.runner import simulate, write_results
+    from cosim.loop.scenario import load_scenario, with_overrides
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"), {
+        "duration_s": 3.0, "reference.period_s": 1.0, "plant.kind": "lti",
+        "plant.switch_period_s": 0.0, "plant.a1_scale": 0.6, "plant.a0_scale": 1.5,
+        "name": "complex"})
+    result = simulate(scenario)
+    write_results(result, tmp_path)
+    with open(tmp_path / "complex" / "timeseries.csv", newline="") as stream:
+        rows = list(csv.DictReader(stream))
+    updates = result.models_in_use[1:]
+    assert updates, "the case must adopt an estimate"
+    complex_seen = 0
+    for start, model in result.models_in_use:
+        row = {name: float(value) for name, value in rows[start].items() if name != "controller"}
+        if model.a1 ** 2 < 4.0 * model.a0:
+            complex_seen += 1
+            assert math.isnan(row["p1_rad_s"]) and math.isnan(row["p2_rad_s"])
+        b1, b0 = row["k"], -row["z_rad_s"] * row["k"]
+        rebuilt = (b1, b0, row["a1_per_s"], row["a0_per_s2"])
+        np.testing.assert_allclose(rebuilt, (model.b1, model.b0, model.a1, model.a0),
+                                   rtol=1e-11)
+    assert complex_seen >= 1
+    last = {name: float(value) for name, value in rows[-1].items() if name != "controller"}
+    assert math.isfinite(last["est_a1_per_s"]) and math.isfinite(last["est_a0_per_s2"])
 
 
 def test_a_one_sample_run_writes_its_plot_without_a_warning(tmp_path, capsys):

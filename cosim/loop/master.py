@@ -72,14 +72,16 @@ class MasterRecord:
     v_volt: np.ndarray
     controller: np.ndarray
     plant_index: np.ndarray
-    model_pzk: np.ndarray
-    """Predictor model in use at each sample as columns p1, p2 (rad/s), z (rad/s), k."""
-    estimate_pzk: np.ndarray
+    model_columns: np.ndarray
+    """Predictor model in use at each sample as columns p1, p2 (rad/s), z (rad/s), k = b1
+    (um/(V s)), a1 (1/s), a0 (1/s^2): :func:`model_columns`; the poles NaN where complex, the
+    coefficients rebuild it whatever its poles."""
+    estimate_columns: np.ndarray
     """The estimator's latest estimate handed to the guard (accepted or not), same columns,
     held until the next one; NaN before the first (and without an estimator)."""
     models_in_use: list[tuple[int, PlantModel]] = field(default_factory=list)
     """The predictor's model from sample 0 and each one adopted, as (first sample, model): the
-    coefficients, which ``model_pzk`` cannot carry when the poles are complex."""
+    coefficients."""
     complete: bool = True
     message: str = ""
     steps_done: int = 0
@@ -102,13 +104,14 @@ def _allocate(steps: int, sample_time_s: float) -> MasterRecord:
         r_um=empty.copy(), r_filtered_um=empty.copy(), y_um=empty.copy(),
         y_true_um=empty.copy(), v_volt=empty.copy(),
         controller=np.zeros(steps, dtype=np.int64), plant_index=np.zeros(steps, dtype=np.int64),
-        model_pzk=np.full((steps, 4), np.nan), estimate_pzk=np.full((steps, 4), np.nan),
+        model_columns=np.full((steps, MODEL_COLUMNS), np.nan),
+        estimate_columns=np.full((steps, MODEL_COLUMNS), np.nan),
     )
 
 
 def _truncate(record: MasterRecord, steps_done: int) -> MasterRecord:
     for name in ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt", "controller",
-                 "plant_index", "model_pzk", "estimate_pzk"):
+                 "plant_index", "model_columns", "estimate_columns"):
         setattr(record, name, getattr(record, name)[:steps_done])
     record.steps_done = steps_done
     return record
@@ -191,7 +194,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     yt_rec, v_rec = record.y_true_um, record.v_volt
     c_rec, p_rec = record.controller, record.plant_index
     model_changes: list[tuple[int, PlantModel]] = [(0, model)]
-    estimate_rec = record.estimate_pzk  # raw estimates at their samples, forward-filled at the end
+    estimate_rec = record.estimate_columns  # raw estimates at their samples, forward-filled at the end
     estimated_at = np.zeros(steps, dtype=bool)
     delayed = coupling == "delayed"
     v_held_volt = 0.0
@@ -257,7 +260,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             k_hand = k + hand_shift  # ahead, the last step would serve sample `steps`: none
             if (estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0
                     and k_hand < steps):
-                estimate_rec[k_hand] = model_pzk(estimate)
+                estimate_rec[k_hand] = model_columns(estimate)
                 estimated_at[k_hand] = True
                 _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand)
         if filter_ahead is not None:
@@ -299,8 +302,8 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     if guard is not None and estimator is not None and hasattr(guard, "refusals"):
         record.extra["refusals"] = dict(guard.refusals)
     record.models_in_use = model_changes
-    _fill_models(record.model_pzk, model_changes)
-    _hold_rows(record.estimate_pzk, estimated_at)
+    _fill_models(record.model_columns, model_changes)
+    _hold_rows(record.estimate_columns, estimated_at)
     return _truncate(record, steps_done)
 
 
@@ -383,13 +386,13 @@ def record_estimation(record: MasterRecord, model: PlantModel,
     steps = record.steps_done
     kept = [(k, accepted) for k, accepted in changes if k <= steps]
     record.models_in_use = [(0, model)] + kept
-    _fill_models(record.model_pzk, record.models_in_use)
+    _fill_models(record.model_columns, record.models_in_use)
     written = np.zeros(steps, dtype=bool)
     for k, estimate in estimates:
         if k < steps:
-            record.estimate_pzk[k] = model_pzk(estimate)
+            record.estimate_columns[k] = model_columns(estimate)
             written[k] = True
-    _hold_rows(record.estimate_pzk, written)
+    _hold_rows(record.estimate_columns, written)
     record.model_updates = len(kept)
     record.rejected_estimates = int(rejected_estimates)
 
@@ -402,7 +405,18 @@ def _hold_rows(rows: np.ndarray, written: np.ndarray) -> None:
     rows[held] = rows[last[held]]
 
 
+#: Columns of :func:`model_columns`
+MODEL_COLUMNS = 6
+
+
+def model_columns(model: PlantModel) -> tuple[float, ...]:
+    """``(p1, p2, z, k, a1, a0)`` of a model (:func:`cosim.plant.data.model_pzk` and the
+    denominator's coefficients): with k = b1 and b0 = -z k, the coefficients rebuild the model
+    where its poles, complex, are NaN."""
+    return (*model_pzk(model), float(model.a1), float(model.a0))
+
+
 def _fill_models(out: np.ndarray, changes: list[tuple[int, PlantModel]]) -> None:
-    """Forward-fill the (p1, p2, z, k) columns from the list of (first sample, model)."""
+    """Forward-fill the :func:`model_columns` from the list of (first sample, model)."""
     for (start, model), (stop, _) in zip(changes, changes[1:] + [(out.shape[0], None)]):
-        out[start:stop] = model_pzk(model)
+        out[start:stop] = model_columns(model)

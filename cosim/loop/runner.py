@@ -33,9 +33,12 @@ __all__ = [
 
 TIMESERIES_COLUMNS = ("t_s", "r_um", "r_filtered_um", "y_um", "y_true_um", "v_volt",
                       "controller", "plant_index", "p1_rad_s", "p2_rad_s", "z_rad_s", "k",
-                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k")
+                      "est_p1_rad_s", "est_p2_rad_s", "est_z_rad_s", "est_k",
+                      "a1_per_s", "a0_per_s2", "est_a1_per_s", "est_a0_per_s2")
 """timeseries.csv columns: p1 .. k are the predictor's model (the last accepted estimate, G0
-before), est_p1 .. est_k the estimator's latest raw estimate, accepted or not (nan before)."""
+before), est_p1 .. est_k the estimator's latest raw estimate, accepted or not (nan before);
+then the denominators' a1, a0 of both, which with k = b1 and b0 = -z k rebuild a model whose
+poles are complex (its p1, p2 nan)."""
 
 
 @dataclass
@@ -381,10 +384,14 @@ def _result(scenario: Scenario, record, scenario_doc: dict, file_digests: dict) 
         "t_s": record.t_s, "r_um": record.r_um, "r_filtered_um": record.r_filtered_um,
         "y_um": record.y_um, "y_true_um": record.y_true_um, "v_volt": record.v_volt,
         "controller": record.controller, "plant_index": record.plant_index,
-        "p1_rad_s": record.model_pzk[:, 0], "p2_rad_s": record.model_pzk[:, 1],
-        "z_rad_s": record.model_pzk[:, 2], "k": record.model_pzk[:, 3],
-        "est_p1_rad_s": record.estimate_pzk[:, 0], "est_p2_rad_s": record.estimate_pzk[:, 1],
-        "est_z_rad_s": record.estimate_pzk[:, 2], "est_k": record.estimate_pzk[:, 3],
+        "p1_rad_s": record.model_columns[:, 0], "p2_rad_s": record.model_columns[:, 1],
+        "z_rad_s": record.model_columns[:, 2], "k": record.model_columns[:, 3],
+        "est_p1_rad_s": record.estimate_columns[:, 0],
+        "est_p2_rad_s": record.estimate_columns[:, 1],
+        "est_z_rad_s": record.estimate_columns[:, 2], "est_k": record.estimate_columns[:, 3],
+        "a1_per_s": record.model_columns[:, 4], "a0_per_s2": record.model_columns[:, 5],
+        "est_a1_per_s": record.estimate_columns[:, 4],
+        "est_a0_per_s2": record.estimate_columns[:, 5],
     }
     metrics = compute_metrics(scenario.reference, record.t_s, record.r_um, record.y_true_um,
                               scenario.sample_time_s,
