@@ -108,7 +108,8 @@ GROUPS = {
         ("xǁCaseStoreǁ*", "x_run_sweep*", "x_make_record*", "x_record_problem*"),
         ("tests/test_sweep_store.py", "tests/test_atomic_write_faults.py", "tests/test_sweep.py"),
     ),
-    "fmu_gate": Group("cosim/fmu/gate.py", ("*",), ("tests/test_fmu_import.py",)),
+    "fmu_gate": Group("cosim/fmu/gate.py", ("*",), ("tests/test_fmu_import.py",
+                                                     "tests/test_gate_mutants.py")),
     "adaptation": Group("cosim/design/adaptation.py", ("*",), ("tests/test_adaptation.py",)),
     "drift_measures": Group(
         "cosim/drift.py",
@@ -250,6 +251,18 @@ _CLOEXEC = ("close-on-exec of the file being written: the extraction starts no p
 _DECLARED = ("inspection has held every declared size to the limits, and zipfile stops reading an "
              "entry at its declared size (then fails its CRC): the allowance is the declared size "
              "whichever terms are kept")
+_NO_FETCH = ("with load_dtd and resolve_entities off the parser opens nothing, file or URL (an "
+             "external DTD is never read, an entity stays a reference: tests/test_gate_mutants.py):"
+             " whether it may use the network is unobservable")
+_LXML_DEFAULT = "lxml's XMLParser defaults this option to False and takes None as false"
+_ONE_DOCTYPE = ("libxml2 keeps every <!DOCTYPE> as an internal subset (internalDTD), which "
+                "docinfo.doctype then names, and an entity reference parses only under a DOCTYPE "
+                "(undeclared, it is a well-formedness error without one): the three tests are "
+                "true together or not at all")
+_FMPY_ATTRIBUTE = ("fmpy's ModelVariable and SimpleType always have this attribute (attrs fields "
+                   "with defaults): getattr finds it with or without a default")
+_FMPY_FACTOR = ("fmpy's BaseUnit.factor is 1.0 unless the attribute is given, a float then: "
+                "never None")
 _LAST_CHECK = ("each component was just made or found a real folder inside dest, so this check "
                "cannot fail here; path and info only feed its message (tested directly)")
 _EXISTS = "the folder exists at that point (found or just made): strict or not resolves alike"
@@ -594,6 +607,40 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("fmu_gate", "x__remove_written*", "shutil.rmtree(child, )", _OWN_FOLDER),
     ("fmu_gate", "x__remove_written*", "missing_ok=None", "the child was just listed: it exists"),
     ("fmu_gate", "x__remove_written*", "missing_ok=False", "the child was just listed: it exists"),
+    ("fmu_gate", "x__parse_defensively*", "resolve_entities=None,",
+     "lxml takes resolve_entities=None as false, as False: entities stay references (tested)"),
+    ("fmu_gate", "x__parse_defensively*", "no_network=None,", _NO_FETCH),
+    ("fmu_gate", "x__parse_defensively*", "no_network=False,", _NO_FETCH),
+    ("fmu_gate", "x__parse_defensively*", "resolve_entities=False, load_dtd=False,", _NO_FETCH),
+    ("fmu_gate", "x__parse_defensively*", "load_dtd=None,", _LXML_DEFAULT),
+    ("fmu_gate", "x__parse_defensively*", "no_network=True, dtd_validation=False,", _LXML_DEFAULT),
+    ("fmu_gate", "x__parse_defensively*", "dtd_validation=None,", _LXML_DEFAULT),
+    ("fmu_gate", "x__parse_defensively*", "load_dtd=False, huge_tree=False,", _LXML_DEFAULT),
+    ("fmu_gate", "x__parse_defensively*", "huge_tree=None,", _LXML_DEFAULT),
+    ("fmu_gate", "x__parse_defensively*", "=:        )", _LXML_DEFAULT),  # huge_tree left out
+    ("fmu_gate", "x__parse_defensively*", "has_entities = None", _ONE_DOCTYPE),
+    ("fmu_gate", "x__parse_defensively*", "internalDTD is not None and has_entities", _ONE_DOCTYPE),
+    ("fmu_gate", "x__parse_defensively*", "docinfo.doctype and docinfo.internalDTD", _ONE_DOCTYPE),
+    ("fmu_gate", "x__read_with_fmpy*", "buffer.seek(1)",
+     "zipfile finds the archive by its end record, read from the buffer's end: where the buffer "
+     "was left does not matter"),
+    ("fmu_gate", "x__read_with_fmpy*", "read_model_description(buffer, )",
+     "fmpy's read_model_description validates by default (validate=True)"),
+    ("fmu_gate", "x__declared_units*", "(base.factor is not None) or True", _FMPY_FACTOR),
+    ("fmu_gate", "x__declared_units*", "if base.factor is not None else 2.0", _FMPY_FACTOR),
+    ("fmu_gate", "x__declared_units*", 'getattr(v, "declaredType", )', _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__declared_units*", 'getattr(v, "unit", )', _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__declared_units*", 'getattr(declared, "unit", )', _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__declared_units*", 'getattr(v, "dimensions", )', _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__inspect_open_archive*", 'getattr(v, "dimensions", )', _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__required_value_references*", 'getattr(variable, "dimensions", )',
+     _FMPY_ATTRIBUTE),
+    ("fmu_gate", "x__declared_units*", "if (declared) or True else None",
+     "without a declared type getattr(None, 'unit', None) is None, as the else branch gives"),
+    ("fmu_gate", "x__split_inspect_options*", 'options.get("allow_fmi3", None)',
+     "bool(None) is False, the default it replaces"),
+    ("fmu_gate", "x__split_inspect_options*", 'options.get("allow_fmi3", )',
+     "bool(None) is False, the default it replaces"),
     # ONNX export
     ("onnx_export", "x__default_kind*", 'read_text(encoding="UTF-8")', "the same codec"),
     ("onnx_export", "x_build_all*", ".astype(None)",

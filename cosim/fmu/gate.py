@@ -677,7 +677,8 @@ def _check_shared_library_header(path, archive, entry: str) -> None:
 
 
 #: The functions a co-simulation library must export (checked in its dynamic symbol table,
-#: without loading it): FMI 2.0 section 2.1 and 4.2, FMI 3.0 the calls a master makes.
+#: without loading it): FMI 2.0 section 2.1 and 4.2, FMI 3.0 the calls a master makes (every
+#: 3.x is held to 3.0's: a minor version keeps them).
 REQUIRED_FUNCTIONS = {
     "2.0": tuple(f"fmi2{name}" for name in (
         "GetTypesPlatform", "GetVersion", "SetDebugLogging", "Instantiate", "FreeInstance",
@@ -759,7 +760,8 @@ def _check_exported_functions(path, archive, entry: str, fmi_version: str,
     except (ValueError, struct.error) as exc:
         raise UserError(f"{path}: entry '{entry}': cannot read its symbol table ({exc}); "
                         "expected an intact ELF shared library") from None
-    missing = [name for name in REQUIRED_FUNCTIONS.get(fmi_version, ()) if name not in defined]
+    required = REQUIRED_FUNCTIONS["2.0" if fmi_version == "2.0" else "3.0"]
+    missing = [name for name in required if name not in defined]
     if missing:
         shown = ", ".join(missing[:5]) + (", ..." if len(missing) > 5 else "")
         raise UserError(f"{path}: entry '{entry}' does not export {len(missing)} FMI "
