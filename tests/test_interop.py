@@ -713,12 +713,15 @@ def test_a_compensated_loop_that_starts_off_its_reference_gets_v0_in_every_maste
 
 
 @pytest.mark.parametrize("compensated", [False, True])
-def test_cpre_starts_at_the_steady_state_of_the_reference_in_python_and_in_c(compensated):
-    """A sine with an offset (r(0) = 20 um) through Cpre: the filter starts as if r had been
-    held at r(0) (r(-1) = r(0), Cpre r(-1) = Cpre(1) r(0)), not from rest, whose step into the
-    lead filter (high-frequency gain ~10 at T = 1 ms) sent the filtered reference to 212.8 um
-    and -107.5 um and v to 15.2 V.  Measured: r_filtered within 9.89 .. 29.77 um, |v| <= 4.21 V;
-    the controller FMU's C filter starts the same way (y to 1e-9 um)."""
+def test_cpre_filters_a_sines_oscillation_and_passes_its_offset_in_python_and_in_c(compensated):
+    """A sine with an offset (r(0) = 20 um) through Cpre.  The filter starts at its steady
+    state for r(0), not from rest, whose step into the lead filter (high-frequency gain ~10 at
+    T = 1 ms) sent the filtered reference to 212.8 um and -107.5 um and v to 15.2 V.  And it
+    filters r - offset only: its DC gain (0.99) on the offset left a steady error of 0.11 um,
+    which the supervisor fought with 229 switches in 1 s.  Measured over 0.4 s: r_filtered
+    within 10.06 .. 29.94 um, |v| <= 4.23 V, 3 switches, the error after 0.2 s 2.8e-4 um rms
+    (a zero offset: 2 switches, 2.7e-4 um); the controller FMU's C filter does the same (y to
+    1e-9 um)."""
     from cosim.loop.runner import simulate
 
     scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"), {
@@ -731,6 +734,10 @@ def test_cpre_starts_at_the_steady_state_of_the_reference_in_python_and_in_c(com
     assert python["r_um"][0] == 20.0
     assert 9.0 < np.min(python["r_filtered_um"]) and np.max(python["r_filtered_um"]) < 31.0
     assert np.max(np.abs(python["v_volt"])) < 5.0
+    steady = python["t_s"] >= 0.2
+    error_um = python["r_um"][steady] - python["y_true_um"][steady]
+    assert np.sqrt(np.mean(error_um ** 2)) < 1e-3
+    assert np.count_nonzero(np.diff(python["controller"])) <= 5
     np.testing.assert_allclose(fmu["y_um"], python["y_um"], rtol=0, atol=1e-9)
     np.testing.assert_allclose(fmu["r_filtered_um"], python["r_filtered_um"], rtol=0, atol=1e-9)
 

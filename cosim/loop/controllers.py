@@ -255,12 +255,19 @@ class PrecompensatorBank:
     supervisor decides after the filter).  :meth:`filter_ahead` also returns the filtered
     future reference the supervisor predicts with: the current filter continued over the
     known future samples (one precomputed matrix product).
+
+    ``offset_um`` (a sine's offset) passes by the filter, which sees ``r - offset_um`` only:
+    Cpre is designed for the tone, and its DC gain (0.99 for the shipped design) on an offset
+    would be a steady error the supervisor then fights (0.11 um and 229 switches in 1 s on a 20
+    um offset, where a zero offset gives 2).  The state is kept in those deviations.
     """
 
     def __init__(self, design: Callable[[PlantModel, np.ndarray, np.ndarray],
                                         list[PrecompensatorDesign]],
-                 frequency_hz: float, sample_time_s: float, lookahead_samples: int):
+                 frequency_hz: float, sample_time_s: float, lookahead_samples: int,
+                 offset_um: float = 0.0):
         self._design = design
+        self._offset_um = float(offset_um)
         self._w0_rad_s = 2.0 * math.pi * frequency_hz
         self._sample_time_s = sample_time_s
         self._length = lookahead_samples + 1
@@ -270,6 +277,7 @@ class PrecompensatorBank:
         self._state = np.zeros(2)
         self._out = np.zeros(self._length)
         self._tmp = np.zeros(self._length)
+        self._deviation = np.zeros(self._length)
         self._input_maps: list[np.ndarray] = []
         self._state_maps: list[np.ndarray] = []
         self._coefficients: list[tuple[float, float, float]] = []
@@ -297,13 +305,14 @@ class PrecompensatorBank:
 
     def settle(self, r_um: float) -> None:
         """Start the filter at its steady state for a reference held at ``r_um`` before t = 0:
-        r(-1) = r_um and Cpre r(-1) = Cpre(1) r_um (the active Cpre's DC gain).  From rest a
-        reference that does not start at 0 (a sine's offset) would be a step into the lead
-        filter, whose high-frequency gain (~10 at T = 1 ms) kicks the filtered reference far
-        beyond the stage's travel."""
+        r(-1) = r_um and Cpre r(-1) = Cpre(1) r_um (the active Cpre's DC gain; both as
+        deviations from the offset).  From rest a reference that does not start there would be
+        a step into the lead filter, whose high-frequency gain (~10 at T = 1 ms) kicks the
+        filtered reference far beyond the stage's travel."""
         n0, n1, d1 = self._coefficients[self._active]
-        self._r_prev_um = float(r_um)
-        self._out_prev_um = (n0 + n1) / (1.0 + d1) * float(r_um)
+        deviation_um = float(r_um) - self._offset_um
+        self._r_prev_um = deviation_um
+        self._out_prev_um = (n0 + n1) / (1.0 + d1) * deviation_um
 
     def filter_state(self) -> tuple[float, float, int]:
         """What :meth:`filter_ahead` and :meth:`select` advance: r(k-1), Cpre r(k-1) and the
@@ -321,19 +330,24 @@ class PrecompensatorBank:
         """
         self._state[0] = self._r_prev_um
         self._state[1] = self._out_prev_um
+        if self._offset_um != 0.0:  # (without one, the arithmetic of r itself, to the bit)
+            r_future_um = np.subtract(r_future_um, self._offset_um, out=self._deviation)
         np.dot(self._input_maps[self._active], r_future_um, out=self._out)
         np.dot(self._state_maps[self._active], self._state, out=self._tmp)
         self._out += self._tmp
         self._r_prev_um = float(r_future_um[0])
         self._out_prev_um = float(self._out[0])
+        if self._offset_um != 0.0:
+            self._out += self._offset_um
         return self._out
 
     def filter(self, r_um: float) -> float:
         """Filter one sample r(k) (advancing the state)."""
         n0, n1, d1 = self._coefficients[self._active]
-        out = n0 * r_um + n1 * self._r_prev_um - d1 * self._out_prev_um
-        self._r_prev_um, self._out_prev_um = r_um, out
-        return out
+        deviation_um = r_um - self._offset_um if self._offset_um != 0.0 else r_um
+        out = n0 * deviation_um + n1 * self._r_prev_um - d1 * self._out_prev_um
+        self._r_prev_um, self._out_prev_um = deviation_um, out
+        return out + self._offset_um if self._offset_um != 0.0 else out
 
 
 def _first_order_maps(n0: float, n1: float, d1: float, length: int) -> tuple[np.ndarray,

@@ -211,6 +211,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
     if not spec.enabled:
         return None
     from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
+    from cosim.loop.signals import reference_offset_um
     from cosim.design.precompensator import design_precompensator
 
     frequency_hz = scenario.precompensator_frequency_hz
@@ -230,7 +231,8 @@ def make_prefilter(scenario: Scenario, controller, nominal):
         return [design_one(model, kp_i, ki_i) for kp_i, ki_i in zip(kp, ki)]
 
     bank = PrecompensatorBank(design, frequency_hz, scenario.sample_time_s,
-                              controller.lookahead_samples)
+                              controller.lookahead_samples,
+                              offset_um=reference_offset_um(scenario.reference))
     bank.set_model(nominal, *controller.gains)
     bank.select(controller.active_controller)
     bank.settle(float(scenario.reference.samples(np.zeros(1))[0]))  # r as if held before t = 0

@@ -253,6 +253,14 @@ def reference_frequency_hz(reference: Reference) -> float | None:
     return None
 
 
+def reference_offset_um(reference: Reference) -> float:
+    """The level a sine or a chirp oscillates about (``offset_um``), else 0: what the
+    pre-compensator passes by, filtering only the oscillation (its DC gain is not 1)."""
+    if isinstance(reference, (Sine, Chirp)):
+        return float(reference.offset_um)
+    return 0.0
+
+
 def binary_dither_um(samples: int, amplitude_um: float, seed: int) -> np.ndarray:
     """A random binary dither: +/- ``amplitude_um`` with a new level at every sample.
 

@@ -317,16 +317,29 @@ static int cpreDesign(ModelData *d) {
 
 /* Cpre r(k .. k + HP) with the Cpre of the PI active at the last sample: r(k) filtered (the
  * state advances), the later samples the same filter continued over the known reference */
+/* the level the filter passes by: a sine's offset (Cpre filters r - offset; its DC gain is not 1),
+ * as cosim.loop.signals.reference_offset_um; 0 for the other kinds and the input r */
+static double cpreOffset(const ModelData *d) {
+    return d->ref_kind == REF_SINE ? d->ref[REF_SINE_OFFSET] : 0.0;
+}
+
 static void cpreFilterAhead(ModelData *d, const double r[], double out[]) {
     const double *c = d->cpre_coef[d->ctl.active];
-    double r_prev = d->ctl.cpre_r_prev, out_prev = d->ctl.cpre_out_prev;
+    const double offset = cpreOffset(d);
+    /* the state as deviations from the offset */
+    double r_prev = d->ctl.cpre_r_prev, out_prev = d->ctl.cpre_out_prev, out0 = 0.0;
     for (int j = 0; j <= d->horizon; j++) {
-        out[j] = c[0] * r[j] + c[1] * r_prev - c[2] * out_prev;
-        r_prev = r[j];
-        out_prev = out[j];
+        double deviation = offset != 0.0 ? r[j] - offset : r[j];
+        double filtered = c[0] * deviation + c[1] * r_prev - c[2] * out_prev;
+        if (j == 0) {
+            d->ctl.cpre_r_prev = deviation;
+            out0 = filtered;
+        }
+        r_prev = deviation;
+        out_prev = filtered;
+        out[j] = offset != 0.0 ? filtered + offset : filtered;
     }
-    d->ctl.cpre_r_prev = r[0];
-    d->ctl.cpre_out_prev = out[0];
+    d->ctl.cpre_out_prev = out0;
 }
 
 /* ---- the least-squares estimator ('onnx'), as cosim.estimators.graphs.build_ls_graph ---- */
@@ -1327,9 +1340,9 @@ Status initializeModel(ModelInstance *comp) {
         /* the filter at its steady state for r held at r(0) before t0, as
          * cosim.loop.controllers.PrecompensatorBank.settle (the input r: its value now) */
         const double *c = d->cpre_coef[d->ctl.active];
-        double r0 = referenceAt(d, 0);
-        d->ctl.cpre_r_prev = r0;
-        d->ctl.cpre_out_prev = (c[0] + c[1]) / (1.0 + c[2]) * r0;
+        double deviation = referenceAt(d, 0) - cpreOffset(d);
+        d->ctl.cpre_r_prev = deviation;
+        d->ctl.cpre_out_prev = (c[0] + c[1]) / (1.0 + c[2]) * deviation;
     }
     if (d->estimator == ESTIMATOR_KALMAN) kalmanEstimate(d); /* the prior: G0 */
     d->ctl_saved = d->ctl;
