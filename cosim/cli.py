@@ -63,6 +63,9 @@ def _design_options(parser) -> None:
     """Options of ``cosim design``."""
 
     parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
+    parser.add_argument("--update-shipped", action="store_true",
+                        help="write the summary into the shipped models/design.json instead (a "
+                             "source checkout only; the file is tracked by git)")
     parser.add_argument(
         "--plants", metavar="PATH", type=Path, help="plant file (default models/plants.toml)"
     )
@@ -104,6 +107,8 @@ def _design(args) -> int:
     if args.gamma_factor is not None and not 1.0 < args.gamma_factor <= MAX_GAMMA_FACTOR:
         raise UserError(f"--gamma-factor {args.gamma_factor!r}: expected a number > 1 and at most "
                         f"{MAX_GAMMA_FACTOR:g} (gamma / gamma_min; 1.001 to 1.2 is usual)")
+    if args.update_shipped:
+        args.json = _shipped_models_dir(args, "json") / "design.json"
     if args.json is not None and not Path(args.json).parent.is_dir():
         raise UserError(f"--json {args.json}: folder {Path(args.json).parent} does not exist")
     if args.json is not None:
@@ -181,17 +186,23 @@ def _models_out_options(parser, what: str) -> None:
                              "only; the files are tracked by git)")
 
 
-def _models_out_dir(args) -> Path:
-    """The folder ``--out`` / ``--update-shipped`` name, refused when it cannot be written."""
+def _shipped_models_dir(args, option: str) -> Path:
+    """The shipped ``models/`` folder for ``--update-shipped`` (refused beside ``--<option>``,
+    and in an installed package)."""
     from cosim.paths import INSTALLED, MODELS_DIR
 
+    if getattr(args, option) is not None:
+        raise UserError(f"--{option} and --update-shipped exclude each other")
+    if INSTALLED:
+        raise UserError(f"--update-shipped: {MODELS_DIR} belongs to the installed package; "
+                        "update the shipped models in a source checkout")
+    return MODELS_DIR
+
+
+def _models_out_dir(args) -> Path:
+    """The folder ``--out`` / ``--update-shipped`` name, refused when it cannot be written."""
     if args.update_shipped:
-        if args.out is not None:
-            raise UserError("--out and --update-shipped exclude each other")
-        if INSTALLED:
-            raise UserError(f"--update-shipped: {MODELS_DIR} belongs to the installed package; "
-                            "update the shipped models in a source checkout")
-        return MODELS_DIR
+        return _shipped_models_dir(args, "out")
     out_dir = Path(args.out) if args.out is not None else BUILD_MODELS_DIR
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: exists and is not a folder; expected a folder")
@@ -831,6 +842,8 @@ def _refuse_shipped_models_output(args) -> None:
     folder itself (a source checkout only)."""
     from cosim.paths import MODELS_DIR
 
+    if getattr(args, "update_shipped", False):
+        return  # the command's own checks: --update-shipped beside --out or --json is refused
     shipped = MODELS_DIR.resolve()
     for option in ("out", "json"):
         value = getattr(args, option, None)
@@ -842,9 +855,9 @@ def _refuse_shipped_models_output(args) -> None:
             continue
         if inside:
             raise UserError(f"--{option} {value}: is in the toolchain's shipped models folder "
-                            f"({MODELS_DIR}), which only --update-shipped writes (a source "
-                            f"checkout; the files every run reads by default); choose another "
-                            f"--{option}")
+                            f"({MODELS_DIR}), the files every run reads by default, which only "
+                            "`cosim train`, `cosim export onnx` and `cosim design` write, with "
+                            f"--update-shipped, in a source checkout; choose another --{option}")
 
 
 def _output_folder(args) -> Path | None:
@@ -853,8 +866,8 @@ def _output_folder(args) -> Path | None:
     empty (a sweep's default folder, known only from its file, is handled by ``_sweep``)."""
     if getattr(args, "out", None) is not None:
         return Path(args.out)
-    if getattr(args, "update_shipped", None) is False:
-        return BUILD_MODELS_DIR
+    if getattr(args, "update_shipped", None) is False and hasattr(args, "out"):
+        return BUILD_MODELS_DIR  # (cosim design's --update-shipped has no default folder)
     return None
 
 

@@ -80,7 +80,7 @@ __all__ = [
     "folder_lock", "hold_folder", "file_ownership_problem", "install_file",
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
-    "make_scratch_folder", "mark_scratch_folder", "remove_owned_files", "remove_temp_work_folder",
+    "make_scratch_folder", "mark_scratch_folder", "remove_own_folder", "remove_owned_files", "remove_temp_work_folder",
     "removed_if_left_empty", "scratch_folder", "scratch_path", "unmark_scratch_folder",
     "temp_work_folder", "write_manifest", "write_owned_bytes", "write_owned_set",
 ]
@@ -407,8 +407,13 @@ def make_scratch_folder(folder: Path | str) -> Path:
 
 
 def mark_scratch_folder(folder: Path | str) -> None:
-    """Put this process's :data:`SCRATCH_MARKER_NAME` into ``folder`` (replacing one there)."""
-    (Path(folder) / SCRATCH_MARKER_NAME).write_bytes(_scratch_marker_text(os.getpid()))
+    """Put this process's :data:`SCRATCH_MARKER_NAME` into ``folder``: a file of that name
+    there, or a link (never followed: what it points to is left alone), is replaced."""
+    marker = Path(folder) / SCRATCH_MARKER_NAME
+    marker.unlink(missing_ok=True)
+    descriptor = os.open(marker, NEW_FILE_FLAGS, 0o644)
+    with os.fdopen(descriptor, "wb") as handle:
+        handle.write(_scratch_marker_text(os.getpid()))
 
 
 def unmark_scratch_folder(folder: Path | str) -> None:
@@ -509,7 +514,7 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
         if kind == "old" and not target.exists():
             os.replace(leftover, target)
         else:
-            shutil.rmtree(leftover, ignore_errors=True)
+            remove_own_folder(leftover)
 
 
 @contextmanager
@@ -569,7 +574,7 @@ def scratch_folder(parent: Path | str, name: str) -> Iterator[Path]:
         yield folder
     finally:
         os.close(holder)
-        shutil.rmtree(folder, ignore_errors=True)
+        remove_own_folder(folder)
 
 
 def install_file(source: Path | str, path: Path | str) -> Path:
@@ -978,22 +983,61 @@ def check_replaceable(target: Path | str) -> Path:
     return target
 
 
+def remove_own_folder(folder: Path | str, refused: list[str] | None = None) -> None:
+    """Remove the toolchain's folder ``folder`` (a link or a missing folder: nothing) with its
+    proofs of ownership last: every other entry first, then :data:`MANIFEST_NAME` and
+    :data:`SCRATCH_MARKER_NAME`, then the folder.  A kill midway (``shutil.rmtree`` goes in
+    the file system's order, the proof perhaps first) leaves a folder the next cleaning still
+    knows for the toolchain's (:func:`clean_stale_folders`), not one left for ever.  What the
+    machine refuses is appended to ``refused`` (path and reason), the rest goes on."""
+    import sys
+
+    folder = Path(folder)
+    if folder.is_symlink() or not folder.is_dir():
+        return
+    notes = refused if refused is not None else []
+
+    def note(function, path, error):  # noqa: ARG001 - shutil's onexc signature
+        error = error[1] if isinstance(error, tuple) else error  # onerror's exc_info
+        notes.append(f"{path} ({_reason(error) if isinstance(error, OSError) else error})")
+
+    def remove(path: Path) -> None:
+        try:
+            if path.is_dir() and not path.is_symlink():
+                if sys.version_info >= (3, 12):
+                    shutil.rmtree(path, onexc=note)
+                else:
+                    shutil.rmtree(path, onerror=note)
+            else:
+                path.unlink(missing_ok=True)
+        except OSError as exc:
+            note(None, path, exc)
+
+    proofs = (MANIFEST_NAME, SCRATCH_MARKER_NAME)
+    try:
+        entries = list(folder.iterdir())
+    except OSError as exc:
+        note(None, folder, exc)
+        return
+    for entry in entries:
+        if entry.name not in proofs:
+            remove(entry)
+    for name in proofs:
+        remove(folder / name)
+    try:
+        folder.rmdir()
+    except OSError as exc:
+        note(None, folder, exc)
+
+
 def _remove_or_warn(folder: Path, what: str) -> None:
-    """``shutil.rmtree(folder)``; where the machine refuses part of it (an immutable file, a
+    """:func:`remove_own_folder`; where the machine refuses part of it (an immutable file, a
     read-only sub-folder) the rest goes and one warning on stderr names what stayed, instead of
     a hidden folder left in silence."""
     import sys
 
     refused: list[str] = []
-
-    def note(function, path, error):  # noqa: ARG001 - shutil's onexc signature
-        error = error[1] if isinstance(error, tuple) else error  # onerror's exc_info
-        refused.append(f"{path} ({_reason(error) if isinstance(error, OSError) else error})")
-
-    if sys.version_info >= (3, 12):
-        shutil.rmtree(folder, onexc=note)
-    else:
-        shutil.rmtree(folder, onerror=note)
+    remove_own_folder(folder, refused)
     if refused and folder.exists():
         print(f"cosim: warning: {folder}: {what} could not be removed wholly: {refused[0]}; "
               "remove it by hand", file=sys.stderr)
@@ -1053,5 +1097,5 @@ def atomic_folder(target: Path | str) -> Iterator[Path]:
     finally:
         if holder is not None:
             os.close(holder)
-        shutil.rmtree(temp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
+        remove_own_folder(temp)
+        remove_own_folder(old)

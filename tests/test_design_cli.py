@@ -183,3 +183,28 @@ def test_json_never_replaces_a_users_file(tmp_path, capsys, monkeypatch):
     assert main(["design", "--json", str(own)]) == 0
     assert main(["design", "--json", str(own)]) == 0
     assert own.read_bytes() == DESIGN_JSON.read_bytes()
+
+
+def test_update_shipped_rewrites_the_shipped_design_json_and_nothing_else(tmp_path,
+                                                                         monkeypatch, capsys):
+    """``cosim design --update-shipped`` is the one way to rewrite models/design.json (an
+    ``--json`` naming it is refused); beside ``--json`` it is refused, as ``--out`` beside it
+    is for the estimator commands."""
+    import shutil
+
+    import cosim.paths
+
+    models = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    (models / "design.json").write_text("{}")
+    monkeypatch.setattr(cosim.paths, "MODELS_DIR", models)
+    assert main(["design", "--update-shipped"]) == 0
+    assert (models / "design.json").read_bytes() == DESIGN_JSON.read_bytes()
+    capsys.readouterr()
+    assert main(["design", "--update-shipped", "--json", str(tmp_path / "d.json")]) == 2
+    assert capsys.readouterr().err == ("cosim: error: --json and --update-shipped exclude each "
+                                       "other\n")
+    assert main(["export", "onnx", "--update-shipped", "--out", str(models)]) == 2
+    assert capsys.readouterr().err == ("cosim: error: --out and --update-shipped exclude each "
+                                       "other\n")
+    assert not (tmp_path / "d.json").exists()

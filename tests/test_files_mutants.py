@@ -738,3 +738,58 @@ def test_what_cannot_be_removed_of_an_old_folder_is_named_once(tmp_path, monkeyp
     assert capsys.readouterr().err == (
         f"cosim: warning: {old}: the previous results could not be removed wholly: "
         f"{old / 'sub' / 'stuck.bin'} (Operation not permitted); remove it by hand\n")
+
+
+def test_a_writers_folder_loses_its_proof_last_so_a_kill_midway_leaves_it_cleanable(
+        tmp_path, monkeypatch):
+    """``shutil.rmtree`` goes in the file system's order and may remove the marker or the
+    manifest first; a kill then left a folder nothing would ever clean.  The toolchain removes
+    its folders with the proofs last: interrupted after its first file, the folder still
+    carries them, and the next cleaning removes it."""
+    dead = _dead_pids(1)[0]
+    for kind in ("partial", "old"):
+        folder = writers_leftover(tmp_path / f".r{kind}.{kind}-{dead}-0123abcd")
+        for i in range(5):
+            (folder / f"f{i}.txt").write_text("x")
+        if kind == "old":
+            files.write_manifest(folder)
+        removed: list[str] = []
+        real_unlink = Path.unlink
+
+        def unlink_then_die(self, missing_ok=False):
+            real_unlink(self, missing_ok=missing_ok)
+            removed.append(self.name)
+            if len(removed) == 1:
+                raise KeyboardInterrupt  # stands for the kill
+
+        monkeypatch.setattr(Path, "unlink", unlink_then_die)
+        with pytest.raises(KeyboardInterrupt):
+            files.remove_own_folder(folder)
+        monkeypatch.setattr(Path, "unlink", real_unlink)
+        assert removed[0] not in (files.MANIFEST_NAME, files.SCRATCH_MARKER_NAME)
+        (tmp_path / f"r{kind}").mkdir()  # the target is there: the leftover is to go
+        files.clean_stale_folders(tmp_path, f"r{kind}")
+        assert not folder.exists(), kind
+    order: list[str] = []
+    folder = writers_leftover(tmp_path / f".z.partial-{dead}-0123abcd")
+    files.write_manifest(folder)
+    real_unlink = Path.unlink
+    monkeypatch.setattr(Path, "unlink", lambda self, missing_ok=False: (
+        order.append(self.name), real_unlink(self, missing_ok=missing_ok)))
+    files.remove_own_folder(folder)
+    assert order[-2:] == [files.MANIFEST_NAME, files.SCRATCH_MARKER_NAME] and not folder.exists()
+
+
+def test_the_marker_is_never_written_through_a_link(tmp_path):
+    """A link named as the marker in a folder being marked (a damaged cache entry) is replaced
+    by the marker; the file it pointed to is left as it was."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("mine")
+    folder = tmp_path / "entry"
+    folder.mkdir()
+    (folder / files.SCRATCH_MARKER_NAME).symlink_to(notes)
+    files.mark_scratch_folder(folder)
+    assert notes.read_text() == "mine"
+    marker = folder / files.SCRATCH_MARKER_NAME
+    assert not marker.is_symlink()
+    assert marker.read_bytes() == f"cosim partial folder of process {os.getpid()}\n".encode()

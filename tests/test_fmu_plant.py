@@ -559,3 +559,33 @@ def test_a_refused_hot_path_call_without_a_log_message_names_the_status():
                                          r"status 2 \(Discard\)$"):
         plant._identifier = "stage"
         plant._raise_refused("fmi2DoStep", 2, 0)
+
+
+def test_a_build_killed_before_its_rename_into_the_cache_is_cleaned_by_the_next(tmp_path):
+    """The partial build folder keeps its marker until it is the cache entry: a build killed
+    just before that rename (a child that SIGKILLs itself there) leaves a folder that the next
+    build of the entry removes; the entry then holds the FMU and its digest alone."""
+    import subprocess
+    import sys
+
+    from cosim.fmu.build import ensure_fmu, plant_model
+
+    child = (
+        "import os, signal, sys\n"
+        "import cosim.fmu.build as build\n"
+        "real = build.os.rename\n"
+        "def rename(src, dst):\n"
+        "    if '.partial-' in str(src):\n"
+        "        os.kill(os.getpid(), signal.SIGKILL)\n"
+        "    return real(src, dst)\n"
+        "build.os.rename = rename\n"
+        "from pathlib import Path\n"
+        "build.ensure_fmu(build.plant_model(None), Path(sys.argv[1]), fmi_version=2)\n")
+    done = subprocess.run([sys.executable, "-c", child, str(tmp_path)], capture_output=True,
+                          text=True, timeout=300)
+    assert done.returncode == -9, done.stderr[-2000:]
+    left = [p.name for p in tmp_path.iterdir()]
+    assert len(left) == 1 and ".partial-" in left[0], left
+    fmu = ensure_fmu(plant_model(None), tmp_path, fmi_version=2)
+    assert [p.name for p in tmp_path.iterdir()] == [fmu.parent.name]
+    assert sorted(p.name for p in fmu.parent.iterdir()) == sorted([fmu.name, fmu.name + ".sha256"])

@@ -742,6 +742,33 @@ def test_cpre_filters_a_sines_oscillation_and_passes_its_offset_in_python_and_in
     np.testing.assert_allclose(fmu["r_filtered_um"], python["r_filtered_um"], rtol=0, atol=1e-9)
 
 
+@pytest.mark.parametrize("reference", [
+    {"kind": "step", "initial_um": 0.0, "final_um": 10.0, "time_s": 0.0},
+    {"kind": "step", "initial_um": 5.0, "final_um": 10.0, "time_s": 0.0},
+    {"kind": "square", "low_um": 2.0, "high_um": 10.0, "period_s": 0.2, "first_rise_s": 0.0},
+], ids=["step-from-0", "step-from-5", "square-rising-at-0"])
+def test_cpre_sees_a_step_at_t0_from_the_level_before_it(reference):
+    """A step (or a square's first rise) at t = 0 is a step Cpre must see: the filter starts
+    at rest at the level before it (the step's initial, the square's low level), not at r(0),
+    where it would be settled already and the lead filter would do nothing (measured on the
+    step to 10 um: overshoot 6.15 % instead of 23.49 %).  Python and the controller FMU alike."""
+    from cosim.loop.runner import simulate
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"), {
+        "reference": reference, "precompensator.frequency_hz": 2.0, "duration_s": 0.2,
+        "estimation.enabled": False, "plant.switch_period_s": 0.0, "name": "step_cpre"})
+    python = simulate(scenario).timeseries
+    fmu = simulate(scenario, controller_kind="fmu").timeseries
+    before = reference.get("initial_um", reference.get("low_um"))
+    step = python["r_um"][0] - before
+    assert step > 0
+    # the lead filter's kick on the step (its high-frequency gain is ~10): settled at r(0),
+    # the first filtered sample would be 0.99 r(0)
+    assert python["r_filtered_um"][0] > before + 5.0 * step
+    np.testing.assert_allclose(fmu["r_filtered_um"], python["r_filtered_um"], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(fmu["y_um"], python["y_um"], rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("case, least_updates", [("square_me_cs", 1), ("square_me_cs-onnx", 100)])
 def test_uncompensated_me_ssp_in_libcosim_is_the_delayed_master(ssp_dir, case, least_updates):
     """M.E. + C.S. in libcosim: estimator, guard and adaptation in the controller FMU."""

@@ -356,8 +356,9 @@ def test_previous_results_the_machine_will_not_remove_are_named_not_hidden(tmp_p
         (temp / "metrics.json").write_text("{}")
     real_unlink = os.unlink
 
-    def refuse_old(path, *args, **kwargs):  # shutil.rmtree unlinks by name in its folder
-        if str(path).endswith("metrics.json") and kwargs.get("dir_fd") is not None:
+    def refuse_old(path, *args, **kwargs):  # by name in its folder (rmtree) or by path
+        if str(path).endswith("metrics.json") and (kwargs.get("dir_fd") is not None
+                                                   or ".old-" in str(path)):
             raise PermissionError(1, "Operation not permitted", str(path))
         return real_unlink(path, *args, **kwargs)
 
@@ -534,6 +535,6 @@ def test_a_build_cache_that_cannot_be_made_is_named_as_the_cache(tmp_path, monke
     monkeypatch.setenv("COSIM_BUILD_DIR", str(blocker / "cache"))
     assert main(["run", "square_cs", "--out", str(tmp_path / "results")]) == 2
     err = capsys.readouterr().err
-    assert (f": the cache of FMUs built on demand: {blocker / 'cache' / 'fmu'}: cannot create "
-            "the output folder (Not a directory); set COSIM_BUILD_DIR") in err
+    assert (f": {blocker / 'cache' / 'fmu'}: the cache of FMUs built on demand cannot be made "
+            "(Not a directory); set COSIM_BUILD_DIR") in err
     assert "Traceback" not in err and not (tmp_path / "results").exists()

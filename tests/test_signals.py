@@ -46,15 +46,17 @@ def test_csv_reference_interpolates_and_holds(tmp_path):
     ("time [ms],position", "column 1 'time [ms]', in ms"),
     ("t_s,position (mm)", "column 2 'position (mm)', in mm"),
     ("t_s,r_m", "column 2 'r_m', in m; expected r_um"),
+    ("t_msec,r", "column 1 't_msec', in msec"),
     ("t_s,r_um", None), ("T_S,R_UM", None), ("t (s),r (µm)", None), ("time,reference", None),
-    ("t,r", None),
+    ("t,r", None), ("t_s,r_\u03bcm", None),  # the Greek mu, as the micro sign
+    ("t_s,r_s", None), ("t_s,r_um_filtered_s", None), ("time_sec,r", None),  # not a length unit
 ])
 def test_a_csv_header_naming_other_units_is_refused(tmp_path, header, refused):
     """The table is read in seconds and micrometres whatever its header says: a header that
     names another unit (``t_ms``: a trajectory in milliseconds ran 1000 times too slowly,
     silently) is refused naming the column; a header of no unit or of these is skipped."""
     path = tmp_path / "ref.csv"
-    path.write_text(f"{header}\n0,0\n1,5\n")
+    path.write_text(f"{header}\n0,0\n1,5\n", encoding="utf-8")
     if refused is None:
         assert signals.read_reference_csv(path, "s.toml: reference.path") == ((0.0, 1.0),
                                                                              (0.0, 5.0))

@@ -108,6 +108,9 @@ def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
         ("seed = 1\ncount = 2\n[set]\n\"plant.noise_std_um\" = 0.001\n[random]\n"
          "\"plant.noise_std_um\" = {uniform = [0, 1]}\n", "both in [set] and varied"),
         ("[configurations]\nfast = 3\n", "[configurations] 'fast' must be a table"),
+        ("[random]\n\"plant.noise_std_um\" = {uniform = [0, 1]}\nseed = 1\ncount = 2\n",
+         "[random] holds 'seed', 'count', which are top-level keys of the sweep file: TOML puts "
+         "a key under the table above it, so write seed and count before the first [table]"),
         ("[grid]\n\"duration_s\" = [1, 2]\n[configurations.A]\n\"duration_s\" = 3\n",
          "key(s) ['duration_s'] are both in [configurations] and varied"),
         ("seed = 1\ncount = 2\n[random]\n\"plant.noise_std_um\" = {uniform = [0, 1]}\n"

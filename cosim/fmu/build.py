@@ -45,7 +45,7 @@ from typing import Callable, Mapping, Sequence
 from cosim.errors import UserError
 from cosim.files import (check_writable_folder, folder_lock, install_file, install_owned_file,
                          make_output_folder, make_scratch_folder, mark_scratch_folder,
-                         scratch_folder, scratch_path, unmark_scratch_folder)
+                         remove_own_folder, scratch_folder, scratch_path, unmark_scratch_folder)
 from cosim.paths import BUILD_DIR_ENV, FMU_SOURCES_DIR, PROJECT_ROOT, build_root
 from cosim.plant.data import PlantModel
 
@@ -524,26 +524,33 @@ def ensure_fmu(model: FmuModel, build_dir: Path, fmi_version: int = 2,
     try:
         built = build_fmu(model, tmp_dir, fmi_version=fmi_version, sanitize=sanitize)
         _digest_path(built).write_text(_file_sha256(built) + "\n", encoding="ascii")
-        unmark_scratch_folder(tmp_dir)  # the cache entry holds the build alone
         try:
             os.rename(tmp_dir, final_dir)
         except OSError:
             if not _intact_build(fmu):
                 raise
+        else:  # the cache entry holds the build alone (a kill before leaves a harmless marker)
+            with contextlib.suppress(OSError):
+                unmark_scratch_folder(final_dir)
     finally:
-        shutil.rmtree(tmp_dir, ignore_errors=True)
+        remove_own_folder(tmp_dir)
     return fmu
 
 
 def _check_build_cache(build_dir: Path) -> None:
     """Refuse, as the cache it is, a build folder that cannot be made or written (a scenario's
     run builds there: the message would otherwise read as if the run's output were at fault)."""
+    moved_by = (f"set {BUILD_DIR_ENV} (or, for an installed package, COSIM_CACHE_DIR) to a "
+                "writable folder")
+    try:
+        build_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"{build_dir}: the cache of FMUs built on demand cannot be made "
+                        f"({exc.strerror or exc}); {moved_by}") from None
     try:
         check_writable_folder(build_dir)
     except UserError as exc:
-        raise UserError(f"the cache of FMUs built on demand: {exc}; set {BUILD_DIR_ENV} (or, "
-                        "for an installed package, COSIM_CACHE_DIR) to a writable folder"
-                        ) from None
+        raise UserError(f"the cache of FMUs built on demand: {exc}; {moved_by}") from None
 
 
 def _digest_path(fmu: Path) -> Path:
@@ -585,7 +592,7 @@ def _discard_damaged_build(build_dir: Path, final_dir: Path, fmu: Path, key: str
                 mark_scratch_folder(final_dir)
         os.rename(final_dir, discarded)
     if discarded.is_dir() and not discarded.is_symlink():
-        shutil.rmtree(discarded, ignore_errors=True)
+        remove_own_folder(discarded)
     else:
         discarded.unlink(missing_ok=True)
 

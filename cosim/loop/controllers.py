@@ -304,11 +304,12 @@ class PrecompensatorBank:
         self._active = index
 
     def settle(self, r_um: float) -> None:
-        """Start the filter at its steady state for a reference held at ``r_um`` before t = 0:
-        r(-1) = r_um and Cpre r(-1) = Cpre(1) r_um (the active Cpre's DC gain; both as
-        deviations from the offset).  From rest a reference that does not start there would be
-        a step into the lead filter, whose high-frequency gain (~10 at T = 1 ms) kicks the
-        filtered reference far beyond the stage's travel."""
+        """Start the filter at its steady state for a reference held at ``r_um`` before t = 0
+        (:func:`cosim.loop.signals.level_before_start_um`): r(-1) = r_um and Cpre r(-1) =
+        Cpre(1) r_um (the active Cpre's DC gain; both as deviations from the offset).  From
+        rest a reference that does not start there (a sine's offset) would be a step into the
+        lead filter, whose high-frequency gain (~10 at T = 1 ms) kicks the filtered reference
+        far beyond the stage's travel."""
         n0, n1, d1 = self._coefficients[self._active]
         deviation_um = float(r_um) - self._offset_um
         self._r_prev_um = deviation_um

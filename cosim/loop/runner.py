@@ -211,7 +211,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
     if not spec.enabled:
         return None
     from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
-    from cosim.loop.signals import reference_offset_um
+    from cosim.loop.signals import level_before_start_um, reference_offset_um
     from cosim.design.precompensator import design_precompensator
 
     frequency_hz = scenario.precompensator_frequency_hz
@@ -235,7 +235,7 @@ def make_prefilter(scenario: Scenario, controller, nominal):
                               offset_um=reference_offset_um(scenario.reference))
     bank.set_model(nominal, *controller.gains)
     bank.select(controller.active_controller)
-    bank.settle(float(scenario.reference.samples(np.zeros(1))[0]))  # r as if held before t = 0
+    bank.settle(level_before_start_um(scenario.reference))
     return bank
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import math
 import re
+import unicodedata
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,19 +164,21 @@ MAX_REFERENCE_CSV_BYTES = 64 * 1024 * 1024
 
 
 #: A unit at the end of a header name: ``t_ms``, ``r_nm``, ``time [ms]``, ``position (mm)``
-_HEADER_UNIT = re.compile(r"(?:_|\s*[\[(]\s*)(s|ms|us|µs|ns|min|h|um|µm|nm|mm|cm|m)\s*[\])]?\s*$",
-                          re.IGNORECASE)
-#: The units a reference table's columns must be in, by column
-_TABLE_UNITS = (("s",), ("um", "µm"))
+_HEADER_UNIT = re.compile(r"(?:_|\s*[\[(]\s*)([a-zμ]+)\s*[\])]?\s*$")
+#: Per column, the units that are not the table's (time in s, then the reference in µm): only
+#: those are refused, so a name that merely ends in other letters is not
+_OTHER_UNITS = ({"ms", "msec", "us", "usec", "μs", "ns", "min", "h", "hr"},
+                {"nm", "mm", "cm", "m"})
 
 
 def _check_header_units(header: list[str], path: Path, where: str) -> None:
-    """Refuse a header row that names a unit other than the table's (s, then µm): the values
-    would be read as seconds and micrometres whatever it says."""
-    for column, (name, allowed, expected) in enumerate(zip(header, _TABLE_UNITS,
-                                                           ("t_s", "r_um"))):
-        match = _HEADER_UNIT.search(name.strip())
-        if match is not None and match.group(1).lower() not in allowed:
+    """Refuse a header row that names, for a column, a unit other than the table's (the time
+    in s, the reference in µm): the values would be read as seconds and micrometres whatever
+    it says.  Compared in NFKC lower case (the micro sign and the Greek mu alike)."""
+    for column, (name, others, expected) in enumerate(zip(header, _OTHER_UNITS,
+                                                          ("t_s", "r_um"))):
+        match = _HEADER_UNIT.search(unicodedata.normalize("NFKC", name.strip()).lower())
+        if match is not None and match.group(1) in others:
             raise UserError(f"{path}: row 1 names column {column + 1} {name.strip()!r}, in "
                             f"{match.group(1)}; expected {expected} (the table is read in "
                             f"seconds and micrometres: convert the column) ({where})")
@@ -259,6 +262,18 @@ def reference_offset_um(reference: Reference) -> float:
     if isinstance(reference, (Sine, Chirp)):
         return float(reference.offset_um)
     return 0.0
+
+
+def level_before_start_um(reference: Reference) -> float:
+    """The reference as held before t = 0, where the pre-compensator starts at rest: a step's
+    ``initial_um`` and a square's ``low_um`` (so that a step or a first rise at t = 0 is a step
+    Cpre sees), else r(0) (a sine's phase, a ramp's or a table's first value: no step into
+    the lead filter at the start)."""
+    if isinstance(reference, Step):
+        return float(reference.initial_um)
+    if isinstance(reference, Square):
+        return float(reference.low_um)
+    return float(reference.samples(np.zeros(1))[0])
 
 
 def binary_dither_um(samples: int, amplitude_um: float, seed: int) -> np.ndarray:

@@ -174,6 +174,11 @@ def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
 
 def _parse_random(doc: dict, path: Path) -> tuple[RandomDraw, ...]:
     table = flatten_keys(_table(doc, "random", str(path)), leaf=_is_distribution)
+    misplaced = [key for key in ("seed", "count") if key in table]
+    if misplaced:
+        raise UserError(f"{path}: [random] holds {', '.join(repr(k) for k in misplaced)}, "
+                        "which are top-level keys of the sweep file: TOML puts a key under the "
+                        "table above it, so write seed and count before the first [table]")
     return tuple(_parse_draw(k, v, f"{path}: [random]") for k, v in table.items())
 
 

@@ -1337,10 +1337,14 @@ Status initializeModel(ModelInstance *comp) {
         return Error;
     }
     if (d->cpre_mode != CPRE_OFF) {
-        /* the filter at its steady state for r held at r(0) before t0, as
-         * cosim.loop.controllers.PrecompensatorBank.settle (the input r: its value now) */
+        /* the filter at its steady state for r as held before t0, as
+         * cosim.loop.signals.level_before_start_um and PrecompensatorBank.settle: a step's
+         * initial and a square's low level, else r(0) (the input r: its value now) */
         const double *c = d->cpre_coef[d->ctl.active];
-        double deviation = referenceAt(d, 0) - cpreOffset(d);
+        double before = d->ref_kind == REF_STEP     ? d->ref[REF_STEP_INITIAL]
+                        : d->ref_kind == REF_SQUARE ? d->ref[REF_SQUARE_LOW]
+                                                    : referenceAt(d, 0);
+        double deviation = before - cpreOffset(d);
         d->ctl.cpre_r_prev = deviation;
         d->ctl.cpre_out_prev = (c[0] + c[1]) / (1.0 + c[2]) * deviation;
     }
