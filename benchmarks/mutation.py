@@ -733,15 +733,22 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("writers", "x__shipped_models_folder*", "        return True",
      "Path.resolve() (not strict) raises no OSError on Python 3.11: it passes over a failing "
      "lstat, and a symbolic link loop raises RuntimeError"),
-    ("writers", "x__remove_or_warn*", "if sys.version_info > (3, 12):", _PY311),
-    ("writers", "x__remove_or_warn*", "if sys.version_info >= (4, 12):", _PY311),
-    ("writers", "x__remove_or_warn*", "if sys.version_info >= (3, 13):", _PY311),
-    ("writers", "x__remove_or_warn*", "onexc=", _PY311),
-    ("writers", "x__remove_or_warn*", "        shutil.rmtree(folder, )", _PY311),
-    ("writers", "x__remove_or_warn*", "if (isinstance(error, tuple)) or True else error", _PY311),
-    ("writers", "x__remove_or_warn*", "if (isinstance(error, OSError)) or True else error",
-     "shutil.rmtree reports only OSErrors of the removal (its TypeError for a bad argument "
-     "aside, and the folder is a path)"),
+    ("writers", "x_remove_own_folder*", "if sys.version_info > (3, 12):", _PY311),
+    ("writers", "x_remove_own_folder*", "if sys.version_info >= (4, 12):", _PY311),
+    ("writers", "x_remove_own_folder*", "if sys.version_info >= (3, 13):", _PY311),
+    ("writers", "x_remove_own_folder*", "onexc=", _PY311),
+    ("writers", "x_remove_own_folder*", "=:                    shutil.rmtree(path, )", _PY311),
+    ("writers", "x_remove_own_folder*", "if (isinstance(error, tuple)) or True else error", _PY311),
+    ("writers", "x_remove_own_folder*", "if (isinstance(error, OSError)) or True else error",
+     "shutil.rmtree and the unlinks report only OSErrors of the removal (its TypeError for a "
+     "bad argument aside, and the folder is a path)"),
+    ("writers", "x__remove_or_warn*", "if refused or folder.exists():",
+     "it is called on the old results only, a folder the swap renamed there (never a link): "
+     "remove_own_folder leaves it only where something was refused, and noted"),
+    ("writers", "x_mark_scratch_folder*", "os.open(marker, NEW_FILE_FLAGS, )",
+     "the marker's permission bits: the tests read it as its owner (root), whatever they are"),
+    ("writers", "x_mark_scratch_folder*", "os.open(marker, NEW_FILE_FLAGS, 421)",
+     "the marker's permission bits: the tests read it as its owner (root), whatever they are"),
     ("writers", "x__refuse_special_target*", 'target.name in ("XXXX", ".", "..")',
      "a path whose name is empty is '.', '' or '/': the current or the root folder, refused "
      "by the tests before it"),

@@ -793,3 +793,68 @@ def test_the_marker_is_never_written_through_a_link(tmp_path):
     marker = folder / files.SCRATCH_MARKER_NAME
     assert not marker.is_symlink()
     assert marker.read_bytes() == f"cosim partial folder of process {os.getpid()}\n".encode()
+
+
+def test_what_the_machine_refuses_in_a_removal_is_noted_and_the_rest_goes(tmp_path,
+                                                                           monkeypatch):
+    """:func:`remove_own_folder` notes each refusal as ``path (reason)`` and goes on: a file it
+    may not unlink, a folder it may not list, a folder it may not remove; without a list to
+    note into it raises nothing.  A proof that is not there (a partial folder past its
+    manifest has no marker) is no refusal."""
+    folder = tmp_path / ".r.partial-1-0123abcd"
+    folder.mkdir()
+    for name in ("a.txt", "b.txt", "keep.txt"):
+        (folder / name).write_text("x")
+    (folder / "sub").mkdir()
+    (folder / "sub" / "c.txt").write_text("x")
+    files.write_manifest(folder)
+    real_unlink = Path.unlink
+
+    def refuse(self, missing_ok=False):
+        if self.name == "keep.txt":
+            raise PermissionError(1, "Operation not permitted", str(self))
+        return real_unlink(self, missing_ok=missing_ok)
+
+    monkeypatch.setattr(Path, "unlink", refuse)
+    refused: list[str] = []
+    files.remove_own_folder(folder, refused)
+    assert refused == [f"{folder / 'keep.txt'} (Operation not permitted)",
+                       f"{folder} ({os.strerror(39)})"]
+    assert _names(folder) == ["keep.txt"]
+    files.remove_own_folder(folder)  # no list: noted nowhere, raised never
+    monkeypatch.setattr(Path, "unlink", real_unlink)
+    files.remove_own_folder(folder, refused := [])
+    assert refused == [] and not folder.exists()
+
+
+def test_a_folder_that_cannot_be_listed_or_removed_is_noted(tmp_path, monkeypatch):
+    folder = tmp_path / "f"
+    folder.mkdir()
+    real_iterdir, real_rmdir = Path.iterdir, Path.rmdir
+
+    def no_listing(self):
+        if self == folder:
+            raise PermissionError(13, "Permission denied", str(self))
+        return real_iterdir(self)
+
+    monkeypatch.setattr(Path, "iterdir", no_listing)
+    files.remove_own_folder(folder, refused := [])
+    assert refused == [f"{folder} (Permission denied)"] and folder.is_dir()
+    monkeypatch.setattr(Path, "iterdir", real_iterdir)
+
+    def no_rmdir(self):
+        raise OSError(16, "Device or resource busy", str(self))
+
+    monkeypatch.setattr(Path, "rmdir", no_rmdir)
+    files.remove_own_folder(folder, refused := [])
+    assert refused == [f"{folder} (Device or resource busy)"]
+    monkeypatch.setattr(Path, "rmdir", real_rmdir)
+
+
+def test_a_link_given_for_removal_is_not_followed(tmp_path):
+    users = _folder(tmp_path / "users", "precious")
+    link = tmp_path / ".l.partial-1-0123abcd"
+    link.symlink_to(users)
+    files.remove_own_folder(link, refused := [])
+    assert refused == [] and link.is_symlink()
+    assert (users / "inside.txt").read_text() == "precious"
