@@ -874,8 +874,12 @@ def _output_folder(args) -> Path | None:
 def _main(argv: list[str] | None) -> int:
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
-    if unknown:  # the command's own usage, not the top level's
-        command_parser = getattr(args, "_parser", getattr(args, "_group_parser", parser))
+    if unknown:  # the command's own usage, not the top level's (unless given before it)
+        words = list(sys.argv[1:] if argv is None else argv)
+        command_at = words.index(args.command) if args.command in words else len(words)
+        before_command = any(word in words[:command_at] for word in unknown)
+        command_parser = (parser if before_command else
+                          getattr(args, "_parser", getattr(args, "_group_parser", parser)))
         command_parser.error(f"unrecognized arguments: {' '.join(unknown)}")
     if not hasattr(args, "_run"):
         group_parser = getattr(args, "_group_parser", None)

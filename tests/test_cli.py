@@ -29,6 +29,7 @@ def test_unknown_command_is_a_usage_error(capsys):
     (["run", "square_cs", "--bogus", "x"], "usage: cosim run "),
     (["export", "--bogus"], "usage: cosim export "),
     (["--bogus"], "usage: cosim "),
+    (["--bogus", "run", "square_cs"], "usage: cosim [-h]"),  # a top-level option: top's usage
 ])
 def test_an_unknown_option_is_refused_with_its_commands_usage(argv, usage, capsys):
     with pytest.raises(SystemExit) as info:
@@ -36,8 +37,8 @@ def test_an_unknown_option_is_refused_with_its_commands_usage(argv, usage, capsy
     assert info.value.code == 2
     err = capsys.readouterr().err
     assert err.startswith(usage)
-    assert err.endswith("cosim: error: unrecognized arguments: " + " ".join(argv[-2:] if
-                        argv[-1] == "x" else argv[-1:]) + "\n")
+    bogus = [w for w in argv if w in ("--bogus", "x")]
+    assert err.endswith("cosim: error: unrecognized arguments: " + " ".join(bogus) + "\n")
 
 
 def test_version(capsys):
