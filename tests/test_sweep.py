@@ -69,8 +69,15 @@ def test_seed_and_count_written_under_a_table_are_pointed_at(tmp_path):
         sweep.load_sweep(path)
     assert str(info.value) == (
         f"{path}: [random] needs 'seed' (an integer >= 0) and 'count' (the number of draws, "
-        ">= 1); found 'count' in [set], 'seed' in [set]: TOML puts a key under the table above "
-        "it, so seed and count go before the first [table]")
+        ">= 1); found 'count' in [set], 'seed' in [set]: if meant for the sweep, write them "
+        "before the first [table] (TOML puts a key under the table above it)")
+
+
+def test_a_draw_of_the_scenarios_own_seed_is_not_taken_for_a_misplaced_sweep_seed(tmp_path):
+    """``seed`` is also a scenario key: ``[random] seed = {integers = ...}`` draws it."""
+    path = write_sweep(tmp_path, 'seed = 1\ncount = 2\n[random]\nseed = {integers = [0, 9]}\n')
+    spec = sweep.load_sweep(path)
+    assert [draw.key for draw in spec.random] == ["seed"]
 
 
 def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):

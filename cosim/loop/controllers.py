@@ -342,14 +342,6 @@ class PrecompensatorBank:
             self._out += self._offset_um
         return self._out
 
-    def filter(self, r_um: float) -> float:
-        """Filter one sample r(k) (advancing the state)."""
-        n0, n1, d1 = self._coefficients[self._active]
-        deviation_um = r_um - self._offset_um if self._offset_um != 0.0 else r_um
-        out = n0 * deviation_um + n1 * self._r_prev_um - d1 * self._out_prev_um
-        self._r_prev_um, self._out_prev_um = deviation_um, out
-        return out + self._offset_um if self._offset_um != 0.0 else out
-
 
 def _first_order_maps(n0: float, n1: float, d1: float, length: int) -> tuple[np.ndarray,
                                                                           np.ndarray]:

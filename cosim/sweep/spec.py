@@ -174,7 +174,10 @@ def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
 
 def _parse_random(doc: dict, path: Path) -> tuple[RandomDraw, ...]:
     table = flatten_keys(_table(doc, "random", str(path)), leaf=_is_distribution)
-    misplaced = [key for key in ("seed", "count") if key in table]
+    # a plain number there is the sweep's seed or count misplaced; a distribution of the
+    # scenario's own top-level `seed` is a draw like any other
+    misplaced = [key for key in ("seed", "count") if key in table
+                 and not _is_distribution(table[key])]
     if misplaced:
         raise UserError(f"{path}: [random] holds {', '.join(repr(k) for k in misplaced)}, "
                         "which are top-level keys of the sweep file: TOML puts a key under the "
@@ -228,8 +231,9 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
         misplaced = sorted({f"'{key}' in [{table}]" for table, values in doc.items()
                             if isinstance(values, dict)
                             for key in ("seed", "count") if key in values})
-        hint = (f"; found {', '.join(misplaced)}: TOML puts a key under the table above it, so "
-                "seed and count go before the first [table]" if misplaced else "")
+        hint = (f"; found {', '.join(misplaced)}: if meant for the sweep, write them before "
+                "the first [table] (TOML puts a key under the table above it)"
+                if misplaced else "")
         raise UserError(f"{path}: [random] needs 'seed' (an integer >= 0) and 'count' "
                         f"(the number of draws, >= 1){hint}")
     if not draws and count is not None:

@@ -315,14 +315,14 @@ static int cpreDesign(ModelData *d) {
     return 1;
 }
 
-/* Cpre r(k .. k + HP) with the Cpre of the PI active at the last sample: r(k) filtered (the
- * state advances), the later samples the same filter continued over the known reference */
 /* the level the filter passes by: a sine's offset (Cpre filters r - offset; its DC gain is not 1),
  * as cosim.loop.signals.reference_offset_um; 0 for the other kinds and the input r */
 static double cpreOffset(const ModelData *d) {
     return d->ref_kind == REF_SINE ? d->ref[REF_SINE_OFFSET] : 0.0;
 }
 
+/* Cpre r(k .. k + HP) with the Cpre of the PI active at the last sample: r(k) filtered (the
+ * state advances), the later samples the same filter continued over the known reference */
 static void cpreFilterAhead(ModelData *d, const double r[], double out[]) {
     const double *c = d->cpre_coef[d->ctl.active];
     const double offset = cpreOffset(d);
