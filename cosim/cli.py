@@ -112,7 +112,7 @@ def _design(args) -> int:
     if args.json is not None and not Path(args.json).parent.is_dir():
         raise UserError(f"--json {args.json}: folder {Path(args.json).parent} does not exist")
     if args.json is not None:
-        check_file_replaceable(args.json, "--json")  # refused now, not after the design
+        check_file_replaceable(args.json, "--json", shipped=args.update_shipped)  # now, not after
         try:
             check_writable_folder(Path(args.json).parent)
         except UserError as exc:
@@ -128,7 +128,7 @@ def _design(args) -> int:
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
     if text is not None:
-        write_owned_bytes(args.json, text.encode("utf-8"), "--json")
+        write_owned_bytes(args.json, text.encode("utf-8"), "--json", shipped=args.update_shipped)
         print(f"\nwrote {args.json}")
     return 0
 
@@ -154,11 +154,11 @@ def _computed_design(plants, inputs, args):
                         "stage, as in the shipped models/plants.toml)") from None
 
 
-def _train_kalman_xgb(out_dir: Path, seed: int, quick: bool) -> int:
+def _train_kalman_xgb(out_dir: Path, seed: int, quick: bool, shipped: bool) -> int:
     from cosim.estimators.kalman_xgb_training import (CORRECTION_FILE, CORRECTION_REPORT,
                                                       train_kalman_xgb)
 
-    report = train_kalman_xgb(out_dir, seed, quick=quick, progress=True)
+    report = train_kalman_xgb(out_dir, seed, quick=quick, progress=True, shipped=shipped)
     names = ("b1", "b0", "a1", "a0")
     print(f"{report['runs_train']} training runs ({report['rows_train']} blocks), "
           f"{report['runs_valid']} validation runs ({report['rows_valid']} blocks); rounds "
@@ -219,13 +219,14 @@ def _train_options(parser) -> None:
                              "closed-loop runs (estimator_kalman_xgb.onnx, kalman_xgb_training.json)")
 
 
-def _check_outputs(out_dir: Path, names) -> None:
+def _check_outputs(out_dir: Path, names, shipped: bool = False) -> None:
     """Refuse now, not after the work, a file of these names in ``out_dir`` that the toolchain
-    did not write (:func:`cosim.files.check_file_replaceable`)."""
+    did not write (:func:`cosim.files.check_file_replaceable`; the shipped ``models/`` folder
+    only with ``shipped``, ``--update-shipped``)."""
     from cosim.files import check_file_replaceable
 
     for name in names:
-        check_file_replaceable(out_dir / name)
+        check_file_replaceable(out_dir / name, shipped=shipped)
 
 
 def _train(args) -> int:
@@ -237,7 +238,8 @@ def _train(args) -> int:
 
     require_extra("train")
     out_dir = _models_out_dir(args)
-    _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES)
+    _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES,
+                   args.update_shipped)
     check_writable_folder(out_dir)  # refused now, not after the training
     if args.kalman_xgb:
         if args.seed > kalman_xgb_training.SEED_MAX:
@@ -246,8 +248,9 @@ def _train(args) -> int:
                 f"0..{kalman_xgb_training.SEED_MAX} (its training scenarios' seeds are "
                 f"{kalman_xgb_training.SEED_OFFSET} + {kalman_xgb_training.SEEDS_PER_DRAW} seed "
                 f"+ the case, within 0..{SEED_MAX})")
-        return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick))
-    summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True)
+        return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick), args.update_shipped)
+    summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True,
+                        shipped=args.update_shipped)
     print(format_table(summary))
     print("\nwrote " + ", ".join(str(out_dir / name) for name in OUTPUT_FILES))
     return 0
@@ -599,7 +602,7 @@ def _export_onnx(args) -> int:
     from cosim.paths import MODELS_DIR
 
     require_extra("train")
-    _check_outputs(_models_out_dir(args), OUTPUT_FILES)
+    _check_outputs(_models_out_dir(args), OUTPUT_FILES, args.update_shipped)
     out_dir = check_writable_folder(_models_out_dir(args))  # refused now, not after the parity check
     if args.models is not None:
         models_dir = Path(args.models)
@@ -612,7 +615,7 @@ def _export_onnx(args) -> int:
         raise UserError(f"--windows {windows}: expected an integer 1..{PARITY_WINDOWS_MAX} "
                         "(each window holds 1000 samples)")
     models, report = build_all(models_dir, windows, args.seed, progress=True)
-    for path in write_models(models, out_dir):
+    for path in write_models(models, out_dir, shipped=args.update_shipped):
         print(f"wrote {path}")
     print(f"parity on {report['windows']} held-out windows ({report['plausible_windows']} with a "
           f"plausible LS estimate; all windows: LS {report['ls_max_rel_error_all_windows']:.2e}) "
@@ -839,25 +842,17 @@ def main(argv: list[str] | None = None) -> int:
 def _refuse_shipped_models_output(args) -> None:
     """An ``--out`` or ``--json`` in the shipped ``models/`` folder (or under it) is refused:
     what every run reads by default changes only with ``--update-shipped``, which names that
-    folder itself (a source checkout only)."""
-    from cosim.paths import MODELS_DIR
+    folder itself (a source checkout only).  The writers refuse the same
+    (:func:`cosim.files.shipped_models_problem`); this names the option, before any work."""
+    from cosim.files import shipped_models_problem
 
     if getattr(args, "update_shipped", False):
         return  # the command's own checks: --update-shipped beside --out or --json is refused
-    shipped = MODELS_DIR.resolve()
     for option in ("out", "json"):
         value = getattr(args, option, None)
-        if value is None:
-            continue
-        try:
-            inside = Path(value).resolve().is_relative_to(shipped)
-        except (OSError, RuntimeError):  # a link loop: the write refuses it with its reason
-            continue
-        if inside:
-            raise UserError(f"--{option} {value}: is in the toolchain's shipped models folder "
-                            f"({MODELS_DIR}), the files every run reads by default, which only "
-                            "`cosim train`, `cosim export onnx` and `cosim design` write, with "
-                            f"--update-shipped, in a source checkout; choose another --{option}")
+        problem = None if value is None else shipped_models_problem(value)
+        if problem is not None:
+            raise UserError(f"--{option} {value}: {problem}; choose another --{option}")
 
 
 def _output_folder(args) -> Path | None:

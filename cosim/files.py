@@ -35,8 +35,10 @@ Writing a file into a user's folder (:func:`write_owned_bytes`, :func:`install_o
     manifest among its ``exports``, and a folder holding an export is not replaced as a whole
     (a new run there would delete it).  The write and a whole-folder write of the same folder
     hold the same lock (the folder's parent's).  :func:`check_file_replaceable` refuses the
-    same before work starts.  The shipped ``models/`` folder of a source checkout
-    (``--update-shipped``) is the toolchain's own and gets no manifest.
+    same before work starts.  The shipped ``models/`` folder is the toolchain's own and gets
+    no manifest; every writer here refuses a path in it or under it
+    (:func:`shipped_models_problem`), except a file directly in it written with
+    ``shipped=True`` (what ``--update-shipped`` passes, in a source checkout).
 
 Every ``OSError`` of a write (read-only folder or mount, full disk, a path that is a file) is a
 :class:`~cosim.errors.UserError` naming the path.
@@ -81,7 +83,8 @@ __all__ = [
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "make_scratch_folder", "mark_scratch_folder", "remove_own_folder", "remove_owned_files", "remove_temp_work_folder",
-    "removed_if_left_empty", "scratch_folder", "scratch_path", "unmark_scratch_folder",
+    "removed_if_left_empty", "scratch_folder", "scratch_path", "shipped_models_problem",
+    "unmark_scratch_folder",
     "temp_work_folder", "write_manifest", "write_owned_bytes", "write_owned_set",
 ]
 
@@ -781,10 +784,39 @@ def _shipped_models_folder(folder: Path) -> bool:
         return False
 
 
-def file_ownership_problem(path: Path | str) -> str | None:
-    """Why the file ``path`` may not be replaced (None: it is absent, or the toolchain wrote it
-    and it is unchanged since, or it is in the shipped ``models/`` folder)."""
+def shipped_models_problem(path: Path | str, shipped: bool = False) -> str | None:
+    """Why nothing may be written at ``path``: it is the shipped ``models/`` folder or in or
+    under it (the estimators and the design every run reads by default), unless ``shipped``
+    and ``path`` is a file directly in that folder (``--update-shipped``).  None otherwise."""
+    from cosim.paths import MODELS_DIR
+
     path = Path(path)
+    try:
+        resolved, models = path.resolve(), MODELS_DIR.resolve()
+        inside = resolved.is_relative_to(models)
+    except (OSError, RuntimeError):  # a link loop: the write itself refuses it with its reason
+        return None
+    if not inside or (shipped and resolved.parent == models):
+        return None
+    return (f"is in the toolchain's shipped models folder ({MODELS_DIR}), the files every run "
+            "reads by default, which only `cosim train`, `cosim export onnx` and `cosim design` "
+            "write, with --update-shipped, in a source checkout")
+
+
+def _refuse_shipped_models(path: Path, shipped: bool = False) -> None:
+    problem = shipped_models_problem(path, shipped)
+    if problem is not None:
+        raise UserError(f"{path}: {problem}; not written (choose another folder)")
+
+
+def file_ownership_problem(path: Path | str, shipped: bool = False) -> str | None:
+    """Why the file ``path`` may not be replaced (None: it is absent, or the toolchain wrote it
+    and it is unchanged since, or, with ``shipped``, it is in the shipped ``models/`` folder:
+    :func:`shipped_models_problem`)."""
+    path = Path(path)
+    problem = shipped_models_problem(path, shipped)
+    if problem is not None:
+        return problem
     if path.is_symlink() or (path.exists() and not path.is_file()):
         return "exists and is not a regular file"
     lists = _manifest_lists(path.parent) if path.parent.is_dir() else ({}, {})
@@ -805,10 +837,11 @@ def file_ownership_problem(path: Path | str) -> str | None:
     return None
 
 
-def check_file_replaceable(path: Path | str, option: str = "--out") -> Path:
+def check_file_replaceable(path: Path | str, option: str = "--out", shipped: bool = False) -> Path:
     """Refuse now (a UserError naming the file) what :func:`write_owned_bytes` would refuse."""
     path = Path(path)
-    problem = file_ownership_problem(path)
+    _refuse_shipped_models(path, shipped)
+    problem = file_ownership_problem(path, shipped)
     if problem is not None:
         raise UserError(f"{path}: {problem}; not replaced (move it away or choose another "
                         f"{option})")
@@ -886,6 +919,7 @@ def write_owned_set(folder: Path | str, outputs: dict[str, bytes], stale_pattern
     before any is renamed into place (a write that fails, a full disk, leaves the old set
     whole), then the files of the toolchain's matching ``stale_pattern`` that the set does not
     name removed (an earlier run's outputs this one does not write)."""
+    _refuse_shipped_models(Path(folder))
     folder = make_output_folder(folder)
     written: list[tuple[Path, Path]] = []
     renamed = False
@@ -919,15 +953,16 @@ def write_owned_set(folder: Path | str, outputs: dict[str, bytes], stale_pattern
     return targets
 
 
-def _put_owned(path: Path | str, option: str, put) -> Path:
+def _put_owned(path: Path | str, option: str, put, shipped: bool = False) -> Path:
     """Refuse a file the toolchain did not write, ``put(path)`` the new one, list it in the
     manifest; under the locks of the folder and of its parent, which a whole-folder write of
     that folder takes (:func:`atomic_folder`), so the two never interleave."""
     path = Path(path)
+    _refuse_shipped_models(path, shipped)  # before its folder is made
     folder = make_output_folder(path.parent)
     try:
         with _folder_locks(folder):
-            check_file_replaceable(path, option)
+            check_file_replaceable(path, option, shipped)
             put(path)
             _claim(path)
     except OSError as exc:
@@ -935,10 +970,12 @@ def _put_owned(path: Path | str, option: str, put) -> Path:
     return path
 
 
-def write_owned_bytes(path: Path | str, data: bytes, option: str = "--out") -> Path:
+def write_owned_bytes(path: Path | str, data: bytes, option: str = "--out",
+                      shipped: bool = False) -> Path:
     """:func:`atomic_write_bytes` of an output into a folder that may hold the user's files:
-    an existing file is replaced only when the toolchain wrote it (module docstring)."""
-    return _put_owned(path, option, lambda target: atomic_write_bytes(target, data))
+    an existing file is replaced only when the toolchain wrote it (module docstring).  A path
+    in the shipped ``models/`` folder is refused unless ``shipped`` (``--update-shipped``)."""
+    return _put_owned(path, option, lambda target: atomic_write_bytes(target, data), shipped)
 
 
 def install_owned_file(source: Path | str, path: Path | str, option: str = "--out") -> Path:
@@ -969,6 +1006,7 @@ def check_replaceable(target: Path | str) -> Path:
     """Refuse now what :func:`atomic_folder` would refuse at the end (before work starts)."""
     target = Path(target)
     _refuse_special_target(target)
+    _refuse_shipped_models(target)
     problem = None
     if target.parent.is_dir():
         with _locked(target.parent):
@@ -1059,6 +1097,7 @@ def atomic_folder(target: Path | str) -> Iterator[Path]:
     """
     target = Path(target)
     _refuse_special_target(target)
+    _refuse_shipped_models(target)  # before its parent is made
     parent = make_output_folder(target.parent)
     with _locked(parent):  # a concurrent writer's swap never shows half a folder
         problem = ownership_problem(target)

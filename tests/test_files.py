@@ -410,16 +410,68 @@ def test_an_owned_install_follows_the_same_rule(tmp_path):
 
 
 def test_the_shipped_models_folder_is_replaced_without_a_manifest(tmp_path, monkeypatch):
-    """``--update-shipped``: the files there are the toolchain's own (tracked by git)."""
+    """``--update-shipped`` (``shipped=True``): the files there are the toolchain's own
+    (tracked by git)."""
     import cosim.paths
 
     shipped = tmp_path / "models"
     shipped.mkdir()
     (shipped / "estimator.onnx").write_bytes(b"old")
     monkeypatch.setattr(cosim.paths, "MODELS_DIR", shipped)
-    files.write_owned_bytes(shipped / "estimator.onnx", b"new")
+    files.write_owned_bytes(shipped / "estimator.onnx", b"new", shipped=True)
     assert (shipped / "estimator.onnx").read_bytes() == b"new"
     assert not (shipped / files.MANIFEST_NAME).exists()
+    # shipped=True reaches the folder itself only, not a folder under it
+    with pytest.raises(UserError, match="shipped models folder"):
+        files.write_owned_bytes(shipped / "sub" / "x.onnx", b"new", shipped=True)
+    assert sorted(p.name for p in shipped.iterdir()) == ["estimator.onnx"]
+
+
+def _shipped_copy(tmp_path, monkeypatch):
+    import cosim.paths
+
+    shipped = tmp_path / "pkg" / "models"
+    shipped.mkdir(parents=True)
+    (shipped / "estimator.onnx").write_bytes(b"shipped")
+    monkeypatch.setattr(cosim.paths, "MODELS_DIR", shipped)
+    return shipped
+
+
+@pytest.mark.parametrize("write", [
+    lambda m: files.write_owned_bytes(m / "estimator.onnx", b"mine"),
+    lambda m: files.write_owned_bytes(m / "new.json", b"mine"),
+    lambda m: files.write_owned_bytes(m / "runs" / "new.json", b"mine"),
+    lambda m: files.write_owned_bytes(m.parent / "models" / "estimator.onnx", b"mine"),
+    lambda m: files.install_owned_file(m.parent / "source.bin", m / "plant.fmu"),
+    lambda m: files.write_owned_set(m / "sweep", {"summary.csv": b"x"}),
+    lambda m: files.write_owned_set(m, {"summary.csv": b"x"}),
+    lambda m: files.check_file_replaceable(m / "design.json", "--json"),
+    lambda m: files.check_replaceable(m / "square_cs"),
+    lambda m: files.atomic_folder(m / "square_cs").__enter__(),
+    lambda m: files.atomic_folder(m).__enter__(),
+])
+def test_no_writer_of_the_python_api_writes_into_the_shipped_models_folder(write, tmp_path,
+                                                                           monkeypatch):
+    """The rule the CLI states for ``--out``/``--json`` holds in the writers themselves, so a
+    script that names the shipped ``models/`` folder (or a folder under it) is refused too,
+    naming the path, and the folder is left as it was (no file, no folder made)."""
+    shipped = _shipped_copy(tmp_path, monkeypatch)
+    (shipped.parent / "source.bin").write_bytes(b"fmu")
+    with pytest.raises(UserError) as refused:
+        write(shipped)
+    assert "is in the toolchain's shipped models folder" in str(refused.value)
+    assert sorted(p.name for p in shipped.iterdir()) == ["estimator.onnx"]
+    assert (shipped / "estimator.onnx").read_bytes() == b"shipped"
+
+
+def test_the_shipped_models_rule_sees_through_a_link(tmp_path, monkeypatch):
+    shipped = _shipped_copy(tmp_path, monkeypatch)
+    link = tmp_path / "elsewhere"
+    link.symlink_to(shipped, target_is_directory=True)
+    assert files.shipped_models_problem(link / "estimator.onnx") is not None
+    assert files.shipped_models_problem(link / "estimator.onnx", shipped=True) is None
+    assert files.shipped_models_problem(tmp_path / "pkg" / "modelsX" / "a") is None
+    assert files.shipped_models_problem(tmp_path / "pkg" / "a") is None
 
 
 def test_a_failed_block_removes_the_folders_it_made_only_when_left_empty(tmp_path):
@@ -481,3 +533,29 @@ def test_a_set_with_a_users_file_in_the_way_writes_none_of_it(tmp_path):
     files.write_owned_set(out, {"a.csv": b"3"}, stale_pattern="vs_*.png")
     assert (out / "a.csv").read_bytes() == b"3" and not (out / "vs_x.png").exists()
     assert (out / "b.json").read_text() == "the user's"
+
+
+def test_the_estimator_writers_refuse_the_shipped_models_folder_before_any_work(tmp_path,
+                                                                               monkeypatch):
+    """``train_all``, ``train_kalman_xgb`` and ``write_models`` refuse the shipped folder at
+    once (no data drawn, no training: each would take minutes first) unless ``shipped``."""
+    from cosim.estimators.export import write_models
+    from cosim.estimators.kalman_xgb_training import train_kalman_xgb
+    from cosim.estimators.training import train_all
+
+    shipped = _shipped_copy(tmp_path, monkeypatch)
+
+    class Model:
+        def SerializeToString(self):
+            return b"graph"
+
+    for call in (lambda: train_all(shipped, 0, quick=True, progress=False),
+                 lambda: train_kalman_xgb(shipped, 0, quick=True, progress=False),
+                 lambda: write_models({"estimator.onnx": Model()}, shipped),
+                 lambda: write_models({"estimator.onnx": Model()}, shipped / "sub", shipped=True)):
+        with pytest.raises(UserError, match="shipped models folder"):
+            call()
+    assert sorted(p.name for p in shipped.iterdir()) == ["estimator.onnx"]
+    assert (shipped / "estimator.onnx").read_bytes() == b"shipped"
+    write_models({"estimator.onnx": Model()}, shipped, shipped=True)
+    assert (shipped / "estimator.onnx").read_bytes() == b"graph"

@@ -202,11 +202,12 @@ def _default_kind(models_dir: Path) -> str:
     return kind
 
 
-def write_models(models: dict, out_dir: Path) -> list[Path]:
+def write_models(models: dict, out_dir: Path, shipped: bool = False) -> list[Path]:
     """Write each model through a temporary file renamed into place (a file of that name
-    already there is replaced only when the toolchain wrote it: a user's file is refused)."""
+    already there is replaced only when the toolchain wrote it: a user's file is refused; the
+    shipped ``models/`` folder only with ``shipped``, ``--update-shipped``)."""
+    for name in models:  # refused before any is written, and before the folder is made
+        check_file_replaceable(Path(out_dir) / name, shipped=shipped)
     out_dir = make_output_folder(out_dir)
-    for name in models:  # refused before any is written
-        check_file_replaceable(out_dir / name)
-    return [write_owned_bytes(out_dir / name, model.SerializeToString())
+    return [write_owned_bytes(out_dir / name, model.SerializeToString(), shipped=shipped)
             for name, model in models.items()]

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_bytes, write_owned_bytes
+from cosim.files import atomic_write_bytes, check_file_replaceable, write_owned_bytes
 from cosim.progress import PhaseLog
 
 __all__ = [
@@ -284,13 +284,18 @@ def _config(quick: bool) -> dict:
 
 
 def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress: bool = True,
-                     cases: int | None = None, runs_cache: Path | None = None) -> dict:
+                     cases: int | None = None, runs_cache: Path | None = None,
+                     shipped: bool = False) -> dict:
     """Draw, record, train, export; writes :data:`CORRECTION_FILE` and :data:`CORRECTION_REPORT`
     into ``out_dir`` and returns the report.  ``runs_cache``: a pickle of the recorded runs,
-    read when it exists (written otherwise), so that a retraining need not rerun the loops."""
+    read when it exists (written otherwise), so that a retraining need not rerun the loops.
+    A file of those names that the toolchain did not write, or an ``out_dir`` in the shipped
+    ``models/`` folder without ``shipped`` (``--update-shipped``), is refused before any work."""
     from cosim.estimators.graphs import convert_tree_models
     from cosim.estimators.kalman_xgb import FEATURES, build_correction_graph
 
+    for name in OUTPUT_FILES:
+        check_file_replaceable(Path(out_dir) / name, shipped=shipped)
     cfg = _config(quick)
     n_cases = int(cases or cfg["cases"])
     phases = PhaseLog("cosim train --kalman-xgb", enabled=progress)
@@ -325,8 +330,9 @@ def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress
     phases.start(f"writing {out_dir}")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    write_owned_bytes(out_dir / CORRECTION_FILE, model.SerializeToString())
+    write_owned_bytes(out_dir / CORRECTION_FILE, model.SerializeToString(), shipped=shipped)
     write_owned_bytes(out_dir / CORRECTION_REPORT,
-                      (json.dumps(report, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+                      (json.dumps(report, indent=2, sort_keys=True) + "\n").encode("utf-8"),
+                      shipped=shipped)
     phases.done()
     return report

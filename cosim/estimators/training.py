@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import write_owned_bytes
+from cosim.files import check_file_replaceable, write_owned_bytes
 from cosim.progress import PhaseLog
 
 __all__ = [
@@ -446,12 +446,19 @@ def _config(quick: bool) -> dict:
 
 
 def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = True,
-              report: bool = True) -> dict:
-    """Generate data, train both XGBoost estimators, evaluate; write bundles and report."""
+              report: bool = True, shipped: bool = False) -> dict:
+    """Generate data, train both XGBoost estimators, evaluate; write bundles and report.
+
+    A file of :data:`OUTPUT_FILES` in ``out_dir`` that the toolchain did not write, or an
+    ``out_dir`` in the shipped ``models/`` folder without ``shipped`` (``--update-shipped``),
+    is refused before any work (:func:`cosim.files.check_file_replaceable`)."""
     from cosim.estimators import data as ed
     from cosim.design.inputs import load_design_inputs
     from cosim.plant.data import load_plant_set
 
+    out_dir = Path(out_dir)
+    for name in OUTPUT_FILES if report else (PAPER_BUNDLE, HYBRID_BUNDLE):
+        check_file_replaceable(out_dir / name, shipped=shipped)
     cfg = _config(quick)
     plants = load_plant_set()
     nominal = plants.nominal
@@ -514,12 +521,12 @@ def train_all(out_dir: Path, seed: int, quick: bool = False, progress: bool = Tr
     from cosim.files import interrupts_deferred
 
     with interrupts_deferred():  # the set of files is left whole: all new, or all old
-        _write_json(out_dir / PAPER_BUNDLE, paper_doc)
-        _write_json(out_dir / HYBRID_BUNDLE, hybrid_doc)
+        _write_json(out_dir / PAPER_BUNDLE, paper_doc, shipped)
+        _write_json(out_dir / HYBRID_BUNDLE, hybrid_doc, shipped)
         if report:
             phases.start("writing the report and its figure")
-            _write_json(out_dir / REPORT_JSON, summary)
-            plot_report(summary, out_dir / REPORT_PNG)
+            _write_json(out_dir / REPORT_JSON, summary, shipped)
+            plot_report(summary, out_dir / REPORT_PNG, shipped)
     phases.done()
     return summary
 
@@ -577,9 +584,9 @@ def _hybrid_better_on_both(tables) -> bool:
                     for s in ("heldout_plants", "heldout_inputs")))
 
 
-def _write_json(path: Path, doc) -> None:
+def _write_json(path: Path, doc, shipped: bool = False) -> None:
     text = json.dumps(doc, indent=1, sort_keys=True, default=float) + "\n"
-    write_owned_bytes(path, text.encode("utf-8"))
+    write_owned_bytes(path, text.encode("utf-8"), shipped=shipped)
 
 
 def format_table(summary: dict) -> str:
@@ -615,7 +622,7 @@ def format_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
-def plot_report(summary: dict, path: Path) -> None:
+def plot_report(summary: dict, path: Path, shipped: bool = False) -> None:
     """Bar chart of the 1 s nu-gaps per set, and the noise and window-length curves."""
     import matplotlib
 
@@ -648,4 +655,4 @@ def plot_report(summary: dict, path: Path) -> None:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=110)
     plt.close(fig)
-    write_owned_bytes(path, buffer.getvalue())
+    write_owned_bytes(path, buffer.getvalue(), shipped=shipped)
