@@ -55,6 +55,46 @@ def test_velocity_form_is_bumpless_and_shared_form_jumps():
     assert abs(jumps["velocity"]) < 0.2 * abs(jumps["shared"])
 
 
+def test_the_shared_integrator_clamps_v_and_stops_integrating_into_the_limit():
+    """Conditional integration, worked by hand with kp = 1, ki T = 0.5 and the range [-1, 2]
+    V: e = 1.5 gives v = 1.5 (I 0 -> 0.75), then 2.25 clamped to 2 (I held at 0.75: its
+    increment would push further), again 2 (I held); e = -1 gives v = -0.25 (I 0.75 -> 0.25,
+    back into the range); e = -4 gives v = -3.75 clamped to -1 (I held at 0.25); e = 1 with I
+    below the limit's side integrates again (v = 1.25, I 0.25 -> 0.75)."""
+    bank = PIBank([1.0], [500.0], T, "shared", v_limits_volt=(-1.0, 2.0))
+    seen = []
+    for e_um in (1.5, 1.5, 1.5, -1.0, -4.0, 1.0):
+        seen.append((bank.step(0, e_um), bank.state()[0]))
+    assert seen == [(1.5, 0.75), (2.0, 0.75), (2.0, 0.75), (-0.25, 0.25), (-1.0, 0.25),
+                    (1.25, 0.75)]
+
+
+def test_the_velocity_form_continues_from_the_clamped_voltage():
+    """v(k) = v(k-1) + kp (e - e(k-1)) + ki T e(k-1), clamped, and v(k-1) is the clamped v:
+    with kp = 1, ki T = 0.5, range [-1, 2] V and e = 3, 3, 3, 0: v = 2 (3 clamped), 2 (3.5
+    clamped), 2, then 2 - 3 + 1.5 = 0.5 (not 3.5 - 3 + 1.5 + ... of an unclamped state)."""
+    bank = PIBank([1.0], [500.0], T, "velocity", v_limits_volt=(-1.0, 2.0))
+    assert [bank.step(0, e) for e in (3.0, 3.0, 3.0, 0.0)] == [2.0, 2.0, 2.0, 0.5]
+    free = PIBank([1.0], [500.0], T, "velocity")
+    assert [free.step(0, e) for e in (3.0, 3.0, 3.0, 0.0)] == [3.0, 4.5, 6.0, 4.5]
+
+
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_infinite_limits_leave_the_bank_unchanged(integrator):
+    rng = np.random.default_rng(5)
+    free, limited = PIBank(KP, KI, T, integrator), PIBank(KP, KI, T, integrator,
+                                                          v_limits_volt=(-math.inf, math.inf))
+    for _ in range(100):
+        i, e = int(rng.integers(3)), float(rng.normal())
+        assert limited.step(i, e) == free.step(i, e)
+
+
+@pytest.mark.parametrize("limits", [(1.0, 1.0), (2.0, -2.0), (math.nan, 1.0)])
+def test_a_voltage_range_that_is_not_one_is_refused(limits):
+    with pytest.raises(ValueError, match="expected v_min < v_max"):
+        PIBank(KP, KI, T, v_limits_volt=limits)
+
+
 def test_fixed_pi_adapts_only_with_an_adapt_function():
     calls = []
 

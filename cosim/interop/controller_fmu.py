@@ -153,6 +153,10 @@ class ControllerDesign:
         ``every_sample`` | ``slot_boundary``; ``shared`` | ``velocity``.
     switch_hysteresis : float
         Relative cost advantage needed to change controller.
+    v_min_volt, v_max_volt : float
+        The amplifier's range, V: v is clamped to it with anti-windup, as
+        :class:`cosim.loop.controllers.PIBank` does (the scenario's ``plant.v_min_volt``,
+        ``plant.v_max_volt``; infinite = none).
     predictor : str
         ``level`` | ``incremental`` (``[control] predictor``, :mod:`cosim.loop.supervisor`).
     reference_kind : str
@@ -206,6 +210,8 @@ class ControllerDesign:
     decision: str = "every_sample"
     integrator: str = "shared"
     switch_hysteresis: float = 0.0
+    v_min_volt: float = -math.inf
+    v_max_volt: float = math.inf
     predictor: str = "level"
     reference_kind: str = "input"
     reference: dict = field(default_factory=dict)
@@ -308,6 +314,9 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
             values[name] = float(value)
     base = default_design()
     control = scenario.control
+    from cosim.loop.runner import voltage_limits_volt
+
+    v_min_volt, v_max_volt = voltage_limits_volt(scenario)
     estimation_fields = {}
     if spec.enabled:
         from cosim.loop.runner import estimation_noise_std_um
@@ -319,6 +328,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         kp=base.kp, ki=base.ki, sample_time_s=scenario.sample_time_s, nominal=base.nominal,
         horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
         integrator=control.integrator, switch_hysteresis=control.switch_hysteresis,
+        v_min_volt=v_min_volt, v_max_volt=v_max_volt,
         predictor=control.predictor, reference_kind=ref.kind, reference=values,
         stop_time_s=scenario.duration_s,
         estimation=bool(spec.enabled), update_period_samples=int(spec.update_period_samples),
@@ -552,6 +562,11 @@ _SETTINGS = (
     ("switch_hysteresis", 25, "Real", None,
      "relative cost advantage needed to switch, 0 <= h < 1",
      lambda d: _real(d.switch_hysteresis)),
+    ("v_min", 117, "Real", "V",
+     "the amplifier's range, lower bound: v is clamped to [v_min, v_max] with anti-windup "
+     "(-INF = none)", lambda d: _real(d.v_min_volt)),
+    ("v_max", 118, "Real", "V", "the amplifier's range, upper bound (INF = none)",
+     lambda d: _real(d.v_max_volt)),
     ("predictor", 116, "Integer", None,
      "the prediction's plant state: 0 = level (the model from the measured y(k), y(k-1), "
      "v(k-1)), 1 = incremental (its increments from the measured level)",
@@ -735,6 +750,8 @@ def _config_values(design: ControllerDesign) -> dict[str, object]:
         DEFAULT_DECISION=DECISIONS[design.decision],
         DEFAULT_INTEGRATOR=INTEGRATORS[design.integrator],
         DEFAULT_HYSTERESIS=repr(float(design.switch_hysteresis)),
+        DEFAULT_V_MIN=_c_real(design.v_min_volt),
+        DEFAULT_V_MAX=_c_real(design.v_max_volt),
         DEFAULT_PREDICTOR=PREDICTORS[design.predictor],
         DEFAULT_REF_KIND=REF_KINDS[design.reference_kind],
         DEFAULT_ESTIMATION=int(design.estimation),

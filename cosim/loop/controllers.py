@@ -16,6 +16,14 @@ velocity (bumpless)
     For a fixed i both forms give the same v; at a switch the velocity form continues from
     the previous voltage (no proportional jump).
 
+Amplifier limits (anti-windup)
+    With the amplifier's range ``[v_min, v_max]`` given (the scenario's ``plant.v_min_volt``,
+    ``plant.v_max_volt``), v(k) is clamped to it, so the voltage the bank puts out, records and
+    remembers is the one the amplifier applies.  The velocity form then continues from the
+    clamped v(k-1) (its natural anti-windup); the shared form integrates only while the
+    output is not saturated or the error drives it back into the range (conditional
+    integration).  Without limits (the default, infinite) nothing changes.
+
 Both are written as one linear state space per controller (used by the supervisor's
 predictor): ``x(k+1) = Ac_i x(k) + Bc_i e(k)``, ``v(k) = Cc_i x(k) + Dc_i e(k)``.
 
@@ -41,7 +49,8 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "AdaptFunction", "FixedPI", "INTEGRATOR_FORMS", "PIBank", "PrecompensatorBank",
-    "PrecompensatorDesign", "adapt_bank", "pi_state_space", "tustin_prewarped",
+    "PrecompensatorDesign", "adapt_bank", "check_voltage_limits", "pi_state_space",
+    "tustin_prewarped",
 ]
 
 AdaptFunction = Callable[[float, float, PlantModel, PlantModel], tuple[float, float]]
@@ -86,6 +95,15 @@ def pi_state_space(kp: np.ndarray, ki: np.ndarray, sample_time_s: float,
     return ac, bc, cc, kp.copy()
 
 
+def check_voltage_limits(v_limits_volt) -> tuple[float, float]:
+    """``(v_min, v_max)`` in V as floats; refused (ValueError) unless v_min < v_max, no NaN."""
+    v_min_volt, v_max_volt = (float(v) for v in v_limits_volt)
+    if not v_min_volt < v_max_volt:  # also NaN
+        raise ValueError(f"v_limits_volt = ({v_min_volt!r}, {v_max_volt!r}): expected "
+                         "v_min < v_max (V)")
+    return v_min_volt, v_max_volt
+
+
 class PIBank:
     """M discrete PIs sharing one controller state (either integrator form).
 
@@ -96,13 +114,19 @@ class PIBank:
     sample_time_s : float
         T, s.
     integrator : {"shared", "velocity"}
+    v_limits_volt : (float, float)
+        The amplifier's range ``(v_min, v_max)``, V: v is clamped to it, with anti-windup
+        (module docstring).  Default unlimited.
     """
 
-    def __init__(self, kp, ki, sample_time_s: float, integrator: str = "shared"):
+    def __init__(self, kp, ki, sample_time_s: float, integrator: str = "shared",
+                 v_limits_volt: tuple[float, float] = (-math.inf, math.inf)):
         if integrator not in INTEGRATOR_FORMS:
             raise ValueError(f"integrator must be one of {INTEGRATOR_FORMS}, got {integrator!r}")
         self.sample_time_s = float(sample_time_s)
         self.integrator = integrator
+        self.v_min_volt, self.v_max_volt = check_voltage_limits(v_limits_volt)
+        self._limited = math.isfinite(self.v_min_volt) or math.isfinite(self.v_max_volt)
         self._kp = [float(x) for x in kp]
         self._ki_t = [float(x) * self.sample_time_s for x in ki]
         self._integral_volt = 0.0
@@ -146,17 +170,32 @@ class PIBank:
         self._integral_volt, self._v_prev_volt, self._e_prev_um = state
 
     def step(self, index: int, e_um: float) -> float:
-        """Apply controller ``index`` to the error ``e_um``: return v (V) and advance the state."""
+        """Apply controller ``index`` to the error ``e_um``: return v (V) and advance the state
+        (v clamped to the amplifier's range, with anti-windup, when one is given)."""
         kp = self._kp[index]
         if self.integrator == "shared":
             v_volt = kp * e_um + self._integral_volt
-            self._integral_volt += self._ki_t[index] * e_um
+            increment_volt = self._ki_t[index] * e_um
+            if self._limited:
+                v_volt, increment_volt = self._clamp_shared(v_volt, increment_volt)
+            self._integral_volt += increment_volt
         else:
             v_volt = (self._v_prev_volt + kp * (e_um - self._e_prev_um)
                       + self._ki_t[index] * self._e_prev_um)
+            if self._limited:
+                v_volt = min(max(v_volt, self.v_min_volt), self.v_max_volt)
             self._v_prev_volt = v_volt
             self._e_prev_um = e_um
         return v_volt
+
+    def _clamp_shared(self, v_volt: float, increment_volt: float) -> tuple[float, float]:
+        """The clamped v and the integrator's increment under conditional integration: none
+        while v is beyond a limit and the increment would push it further."""
+        if v_volt > self.v_max_volt:
+            return self.v_max_volt, min(increment_volt, 0.0)
+        if v_volt < self.v_min_volt:
+            return self.v_min_volt, max(increment_volt, 0.0)
+        return v_volt, increment_volt
 
 
 class FixedPI:
@@ -169,10 +208,11 @@ class FixedPI:
     lookahead_samples = 0
 
     def __init__(self, kp, ki, index: int, sample_time_s: float, integrator: str = "shared",
-                 nominal: PlantModel | None = None, adapt: AdaptFunction | None = None):
+                 nominal: PlantModel | None = None, adapt: AdaptFunction | None = None,
+                 v_limits_volt: tuple[float, float] = (-math.inf, math.inf)):
         self._kp0 = [float(x) for x in kp]
         self._ki0 = [float(x) for x in ki]
-        self._bank = PIBank(kp, ki, sample_time_s, integrator)
+        self._bank = PIBank(kp, ki, sample_time_s, integrator, v_limits_volt)
         self._index = int(index)
         self._nominal = nominal
         self._adapt = adapt

@@ -26,6 +26,7 @@ from cosim.loop.scenario import CONTROLLER_NAMES, Scenario, scenario_to_dict
 __all__ = [
     "CONTROLLER_KINDS", "RunResult", "TIMESERIES_COLUMNS", "estimation_noise_std_um",
     "make_controller", "make_estimator_and_guard", "make_guard", "make_plant",
+    "voltage_limits_volt",
     "make_prefilter", "metrics_json_text", "plant_config", "scaled_plants", "simulate",
     "timeseries_csv_text", "write_results",
 ]
@@ -116,8 +117,19 @@ def make_plant(scenario: Scenario, config: PlantConfig, fmi_version: int = 2):
     return IsolatedFmuPlant(config, fmu_path, fmu_binding(scenario.plant))
 
 
+def voltage_limits_volt(scenario: Scenario) -> tuple[float, float]:
+    """The amplifier's range the controllers clamp v to (``plant.v_min_volt``,
+    ``plant.v_max_volt``; unlimited when the scenario sets none)."""
+    plant = scenario.plant
+    if plant.v_min_volt is None:
+        return -math.inf, math.inf
+    return float(plant.v_min_volt), float(plant.v_max_volt)
+
+
 def make_controller(scenario: Scenario, nominal, kp, ki):
-    """The switching :class:`~cosim.loop.supervisor.Supervisor` or one :class:`~cosim.loop.controllers.FixedPI`."""
+    """The switching :class:`~cosim.loop.supervisor.Supervisor` or one
+    :class:`~cosim.loop.controllers.FixedPI`, its v clamped to the amplifier's range (with
+    anti-windup) when the scenario's plant saturates."""
     from cosim.loop.controllers import FixedPI
     from cosim.loop.supervisor import Supervisor
 
@@ -129,12 +141,13 @@ def make_controller(scenario: Scenario, nominal, kp, ki):
     control = scenario.control
     if control.mode == "fixed":
         return FixedPI(kp, ki, CONTROLLER_NAMES.index(control.fixed_controller),
-                       scenario.sample_time_s, control.integrator, nominal=nominal, adapt=adapt)
+                       scenario.sample_time_s, control.integrator, nominal=nominal, adapt=adapt,
+                       v_limits_volt=voltage_limits_volt(scenario))
     return Supervisor(kp, ki, scenario.sample_time_s, nominal,
                       horizon_samples=control.horizon_samples, slots=control.slots,
                       decision=control.decision, integrator=control.integrator,
                       switch_hysteresis=control.switch_hysteresis, adapt=adapt,
-                      predictor=control.predictor)
+                      predictor=control.predictor, v_limits_volt=voltage_limits_volt(scenario))
 
 
 def estimation_noise_std_um(scenario: Scenario) -> float:

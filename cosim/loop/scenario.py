@@ -345,7 +345,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("noise_seed", "integer", "seed of the noise", None, low=0, high=2**31 - 1,
       default_doc="seed", example=1),
     K("v_min_volt", "number", "amplifier saturation, lower bound, V (give both bounds or "
-      "neither)", None, low=-1e4, high=1e4, default_doc="none", example=-100.0),
+      "neither); the controllers clamp v to the range, with anti-windup, and the estimator "
+      "sees the clamped v", None, low=-1e4, high=1e4, default_doc="none", example=-100.0),
     K("v_max_volt", "number", "amplifier saturation, upper bound, V", None, low=-1e4, high=1e4,
       default_doc="none", example=100.0),
     K("hysteresis_alpha", "number", "Bouc-Wen hysteresis weight (0 = none)", 0.0, low=0.0,

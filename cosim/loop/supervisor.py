@@ -291,12 +291,16 @@ class Supervisor:
     predictor : {"level", "incremental"}
         The prediction's plant state (module docstring): the level form (default) or the
         incremental one.
+    v_limits_volt : (float, float)
+        The amplifier's range, V: the bank's v is clamped to it with anti-windup
+        (:class:`cosim.loop.controllers.PIBank`); the prediction stays linear.
     """
 
     def __init__(self, kp, ki, sample_time_s: float, nominal: PlantModel, *,
                  horizon_samples: int = 20, slots: int = 3, decision: str = "every_sample",
                  integrator: str = "shared", switch_hysteresis: float = 0.0,
-                 adapt: AdaptFunction | None = None, predictor: str = "level"):
+                 adapt: AdaptFunction | None = None, predictor: str = "level",
+                 v_limits_volt: tuple[float, float] = (-math.inf, math.inf)):
         if decision not in ("every_sample", "slot_boundary"):
             raise ValueError(f"decision must be every_sample or slot_boundary, got {decision!r}")
         if predictor not in PREDICTORS:
@@ -316,7 +320,7 @@ class Supervisor:
         self._ki0 = [float(x) for x in ki]
         self._nominal = nominal
         self._adapt = adapt
-        self._bank = PIBank(kp, ki, sample_time_s, integrator)
+        self._bank = PIBank(kp, ki, sample_time_s, integrator, v_limits_volt)
         self.sequences = candidate_sequences(self._bank.size, slots)
         self._first = self.sequences[:, 0].copy()
         self._first_list = [int(i) for i in self._first]

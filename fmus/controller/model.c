@@ -142,14 +142,26 @@ static double referenceAt(const ModelData *d, int64_t sample) {
 
 /* ---- the PI bank, as cosim.controllers.PIBank ---- */
 
+/* v clamped to the amplifier's range [v_min, v_max] (infinite: none) with anti-windup: the
+ * velocity form continues from the clamped v(k-1); the shared one integrates only while v is
+ * within the range or the error drives it back (conditional integration) */
 static double bankStep(ModelData *d, int index, double e) {
     double kp = d->kp_act[index], ki_t = d->ki_act[index] * d->sample_time;
     if (d->integrator == INTEGRATOR_SHARED) {
-        double v = kp * e + d->ctl.integral;
-        d->ctl.integral += ki_t * e;
+        double v = kp * e + d->ctl.integral, increment = ki_t * e;
+        if (v > d->v_max) {
+            v = d->v_max;
+            if (increment > 0.0) increment = 0.0;
+        } else if (v < d->v_min) {
+            v = d->v_min;
+            if (increment < 0.0) increment = 0.0;
+        }
+        d->ctl.integral += increment;
         return v;
     }
     double v = d->ctl.bank_v_prev + kp * (e - d->ctl.bank_e_prev) + ki_t * d->ctl.bank_e_prev;
+    if (v > d->v_max) v = d->v_max;
+    else if (v < d->v_min) v = d->v_min;
     d->ctl.bank_v_prev = v;
     d->ctl.bank_e_prev = e;
     return v;
@@ -1172,6 +1184,8 @@ void setStartValues(ModelInstance *comp) {
     d->integrator = DEFAULT_INTEGRATOR;
     d->predictor = DEFAULT_PREDICTOR;
     d->hysteresis = DEFAULT_HYSTERESIS;
+    d->v_min = DEFAULT_V_MIN;
+    d->v_max = DEFAULT_V_MAX;
     d->ref_kind = DEFAULT_REF_KIND;
     memcpy(d->ref, ref, sizeof ref);
     d->estimation = DEFAULT_ESTIMATION;
@@ -1228,6 +1242,8 @@ Status validateParameters(ModelInstance *comp) {
         return refuse(comp, "predictor: expected 0 (level) or 1 (incremental)");
     if (!(d->hysteresis >= 0.0 && d->hysteresis < 1.0))
         return refuse(comp, "switch_hysteresis: expected 0 <= h < 1");
+    if (!(d->v_min < d->v_max))
+        return refuse(comp, "v_min, v_max: expected v_min < v_max (V; -INF, INF = no limit)");
     const double *g = d->nominal;
     if (!(isfinite(g[0]) && g[0] != 0.0 && isfinite(g[1]) && g[2] > 0.0 && g[3] > 0.0 &&
           isfinite(g[2]) && isfinite(g[3])))
@@ -1373,6 +1389,8 @@ static double *float64Variable(ModelData *d, ValueReference vr) {
         case vr_max_nugap: return &d->max_nugap;
         case vr_sample_time: return &d->sample_time;
         case vr_hysteresis: return &d->hysteresis;
+        case vr_v_min: return &d->v_min;
+        case vr_v_max: return &d->v_max;
         case vr_cpre_frequency: return &d->cpre_frequency;
         case vr_cpre_pole: return &d->cpre_pole;
         default: return NULL;
