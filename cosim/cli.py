@@ -691,12 +691,32 @@ def _export_ssp(args) -> int:
     compensated = not args.no_delay_compensation
     from cosim.paths import SCENARIOS_DIR
 
-    archive = export_ssp(load_scenario(_named_file(args.scenario, SCENARIOS_DIR)), Path(args.out),
-                         delay_compensation=compensated)
+    scenario = load_scenario(_named_file(args.scenario, SCENARIOS_DIR))
+    archive = export_ssp(scenario, Path(args.out), delay_compensation=compensated)
     print(f"wrote {archive} (SSP 1.0: SystemStructure.ssd, resources/pzt_stage.fmu, "
           "resources/pzt_controller.fmu)")
     print(f"expected master behaviour: {expected_master_behaviour(compensated)}")
+    note = _ssp_coupling_note(scenario, compensated)
+    if note is not None:
+        print(f"note: {note}")
     return 0
+
+
+def _ssp_coupling_note(scenario, compensated: bool) -> str | None:
+    """What to say when the archive's loop is not the scenario's own (its ``coupling`` and
+    ``delay_compensation``): the export's option decides the archive's, not the file."""
+    scenario_direct = scenario.coupling == "direct" or scenario.delay_compensation
+    if scenario_direct == compensated:
+        return None
+    own = (f"coupling = \"{scenario.coupling}\""
+           + (", delay_compensation = true" if scenario.delay_compensation else ""))
+    if compensated:
+        return (f"{scenario.source} sets {own}, a loop with one sample of delay; this archive "
+                "reproduces the direct loop (the export's default); for the scenario's own "
+                "loop, export with --no-delay-compensation")
+    return (f"{scenario.source} sets {own}, the direct loop; this archive reproduces "
+            "coupling = \"delayed\" (--no-delay-compensation); for the scenario's own loop, "
+            "export without it")
 
 
 class Command(NamedTuple):

@@ -225,6 +225,50 @@ def test_export_ssp_of_an_me_scenario_with_another_estimator_exits_2(tmp_path, c
     assert not (tmp_path / "out" / "pzt_controller.fmu").exists()
 
 
+def test_an_ssp_export_is_the_same_file_each_time_and_says_when_its_loop_is_not_the_files(
+        tmp_path, capsys):
+    """Two exports of one scenario are the same bytes (every entry stamped with one fixed time;
+    before, the export's clock made each file differ), and a scenario whose own loop is not the
+    one the archive reproduces (``coupling = "delayed"`` exported compensated, the default)
+    gets a note naming the option for its own loop; the matching option gets none."""
+    text = (SCENARIOS_DIR / "square_cs.toml").read_text()
+    path = tmp_path / "delayed.toml"
+    path.write_text(text.replace('name = "square_cs"', 'name = "delayed"\ncoupling = "delayed"'))
+    assert load_scenario(path).coupling == "delayed"
+    assert main(["export", "ssp", str(path), "--out", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert 'note: ' in out and 'sets coupling = "delayed"' in out
+    assert "export with --no-delay-compensation" in out
+    assert main(["export", "ssp", str(path), "--out", str(tmp_path / "b")]) == 0
+    capsys.readouterr()
+    first, second = (tmp_path / d / "delayed.ssp" for d in "ab")
+    assert first.read_bytes() == second.read_bytes()
+    with zipfile.ZipFile(first) as zf:
+        assert {info.date_time for info in zf.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+        with zipfile.ZipFile(zf.open("resources/pzt_stage.fmu")) as plant:
+            assert {info.date_time for info in plant.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+    assert main(["export", "ssp", str(path), "--out", str(tmp_path / "c"),
+                 "--no-delay-compensation"]) == 0
+    assert "note: " not in capsys.readouterr().out
+
+
+def test_an_ssp_export_of_a_plant_fmu_of_your_own_names_the_ways_to_do_it(tmp_path, capsys):
+    text = (SCENARIOS_DIR / "square_cs.toml").read_text()
+    path = tmp_path / "mine.toml"
+    from cosim.fmu.build import build_plant_fmu
+
+    fmu = build_plant_fmu(tmp_path / "fmu")  # the toolchain's, run as a plant of its own
+    assert "switch_period_s = 0.5" in text
+    path.write_text(text.replace("switch_period_s = 0.5", 'switch_period_s = 0.0\n'
+                                 f'fmu_path = "{fmu.as_posix()}"\nfmu_input = "v"\n'
+                                 'fmu_output = "y"'))
+    assert main(["export", "ssp", str(path), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "plant.fmu_path" in err and "cosim export controller-fmu --scenario" in err
+    assert "plant.b1_scale" in err and "Traceback" not in err
+    assert not (tmp_path / "out").exists()
+
+
 @pytest.mark.parametrize("words", [["run", "--controller", "fmu"],
                                    ["export", "controller-fmu", "--scenario"], ["export", "ssp"]],
                          ids=["run", "controller-fmu", "ssp"])

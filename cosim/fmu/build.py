@@ -440,12 +440,28 @@ def check_binary_exports(binary: Path, fmi_version: int) -> None:
         raise UserError(f"{binary.name}: {name}() returned {version!r}; expected '{fmi_version}.0'")
 
 
-def package_folder(stage: Path, archive: Path) -> None:
-    """Zip every file under ``stage`` into ``archive`` (sorted, paths relative to ``stage``)."""
+#: The time stamp of every archive entry: the same build gives the same bytes (the earliest a
+#: zip file can hold; the build's own time says nothing about its content).
+ZIP_ENTRY_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+def write_archive(archive: Path, entries) -> None:
+    """Zip ``entries`` (name in the archive -> bytes, in the order given) into ``archive``,
+    deflated, each with :data:`ZIP_ENTRY_TIME` and mode 0644: an archive's bytes depend on its
+    content alone, so two exports of the same thing are the same file."""
     with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
-        for path in sorted(stage.rglob("*")):
-            if path.is_file():
-                zf.write(path, path.relative_to(stage).as_posix())
+        for name, data in entries:
+            info = zipfile.ZipInfo(name, date_time=ZIP_ENTRY_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            zf.writestr(info, data)
+
+
+def package_folder(stage: Path, archive: Path) -> None:
+    """Zip every file under ``stage`` into ``archive`` (sorted, paths relative to ``stage``;
+    :func:`write_archive`)."""
+    write_archive(archive, ((path.relative_to(stage).as_posix(), path.read_bytes())
+                            for path in sorted(stage.rglob("*")) if path.is_file()))
 
 
 def validate_fmu(fmu_path: Path) -> None:

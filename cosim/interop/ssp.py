@@ -228,11 +228,14 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
     """
     from cosim.interop.controller_fmu import build_controller_fmu, design_from_scenario, \
         parameter_values
-    from cosim.fmu.build import build_plant_fmu
+    from cosim.fmu.build import build_plant_fmu, write_archive
 
     if scenario.plant.fmu_path is not None:
         raise UserError(f"{scenario.source}: plant.fmu_path: the SSP export packages the "
-                        "toolchain's own plant FMU (expected no plant.fmu_path)")
+                        "toolchain's own plant FMU (expected no plant.fmu_path; for a plant "
+                        "FMU of your own, `cosim export controller-fmu --scenario` gives the "
+                        "controller FMU to connect to it in your own system, or the "
+                        "toolchain's plant takes your coefficients: plant.b1_scale .. a0_scale)")
     design = design_from_scenario(scenario, delay_compensation=delay_compensation)
     out_dir = check_writable_folder(out_dir)  # refused now, not after the builds
     check_file_replaceable(out_dir / f"{scenario.name}.ssp")
@@ -242,10 +245,10 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
         controller_fmu = build_controller_fmu(tmp / "controller", design)
         ssd = render_ssd(scenario, parameter_values(design), delay_compensation)
         archive = tmp / "loop.ssp"
-        with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as zf:
-            zf.writestr("SystemStructure.ssd", ssd)
-            zf.write(plant_fmu, "resources/pzt_stage.fmu")
-            zf.write(controller_fmu, "resources/pzt_controller.fmu")
+        write_archive(archive, [("SystemStructure.ssd", ssd.encode("utf-8")),
+                                ("resources/pzt_stage.fmu", Path(plant_fmu).read_bytes()),
+                                ("resources/pzt_controller.fmu",
+                                 Path(controller_fmu).read_bytes())])
         final = install_owned_file(archive, out_dir / f"{scenario.name}.ssp")
     return final
 
