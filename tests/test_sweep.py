@@ -676,3 +676,40 @@ def test_an_interrupted_sweep_names_its_store_only_when_it_holds_a_case(tmp_path
     out = tmp_path / "out"
     assert main(["sweep", str(path), "--out", str(out), "--no-progress"]) == 130
     assert says.format(cases=out / "cases") in capsys.readouterr().err
+
+
+def test_a_script_that_starts_a_sweep_without_a_main_guard_is_told_so(tmp_path):
+    """The workers are spawned and import the main script again: a script that starts a sweep
+    at its top level started it in every worker, whose sweep then found the folder held by
+    the first ("another sweep is running its cases there now") and died, and every case was
+    reported as a crash of foreign code.  The worker now stops at once with the reason, and
+    the case's failure names it; with the guard the same script runs its case."""
+    import subprocess
+    import sys
+
+    from cosim.sweep.executors import UNGUARDED_SCRIPT
+
+    write_sweep(tmp_path, '[grid]\n"reference.final_um" = [2.0]\n',
+                base=BASE_SCENARIO.replace("[plant]\n", '[plant]\nkind = "lti"\n'))
+    body = ("from pathlib import Path\n"
+            "from cosim import load_sweep, resolve_cases, run_sweep\n"
+            "from cosim.sweep.executors import make_executor\n"
+            "spec = load_sweep('study.toml')\n"
+            "with make_executor(workers=1) as executor:\n"
+            "    outcome = run_sweep(resolve_cases(spec), Path('out'), executor, progress=False)\n"
+            "print('failed', outcome.n_failed)\n")
+    (tmp_path / "unguarded.py").write_text(body, encoding="utf-8")
+    done = subprocess.run([sys.executable, "unguarded.py"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert UNGUARDED_SCRIPT in done.stderr
+    assert "another sweep is running" not in done.stderr
+    assert "failed 1" in done.stdout
+    record = json.loads(next((tmp_path / "out" / "cases").glob("*.json")).read_text())
+    assert 'if __name__ == \\"__main__\\":' in json.dumps(record) or \
+        "__main__" in json.dumps(record)
+    guarded = "def main():\n" + "".join(f"    {line}\n" for line in body.splitlines()) + \
+        "\nif __name__ == '__main__':\n    main()\n"
+    (tmp_path / "guarded.py").write_text(guarded.replace("'out'", "'out2'"), encoding="utf-8")
+    done = subprocess.run([sys.executable, "guarded.py"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=300, stdin=subprocess.DEVNULL)
+    assert done.returncode == 0 and "failed 0" in done.stdout, done.stderr

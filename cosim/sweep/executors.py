@@ -31,8 +31,8 @@ from cosim.errors import UserError
 
 __all__ = [
     "CaseExecutor", "DASK_CONNECT_TIMEOUT_S", "DaskExecutor", "INTERRUPT_POLL_S",
-    "LocalProcessExecutor", "WorkerCrashed", "default_worker_count", "make_executor",
-    "parse_dask_option",
+    "LocalProcessExecutor", "UNGUARDED_SCRIPT", "WorkerCrashed", "default_worker_count",
+    "make_executor", "parse_dask_option", "refuse_inside_a_spawned_import",
 ]
 
 #: Seconds to wait for a running Dask scheduler to answer before giving up.
@@ -155,6 +155,28 @@ def _die_with_parent() -> None:
         return
 
 
+#: Why a sweep cannot start inside a worker that is importing the user's script.
+UNGUARDED_SCRIPT = (
+    "a sweep was started while a worker process was importing the script that starts it: "
+    "the workers are spawned, and each imports the main script again, so a script that "
+    "starts a sweep at its top level starts it in every worker; put the sweep under "
+    "`if __name__ == \"__main__\":`")
+
+
+def refuse_inside_a_spawned_import() -> None:
+    """Raise :class:`RuntimeError` (:data:`UNGUARDED_SCRIPT`) when called while a spawned
+    worker imports the main script: a sweep or an executor made there would run in every
+    worker, and wait on the sweep that spawned it.  multiprocessing runs that import as the
+    module ``__mp_main__`` and makes it ``__main__`` only once it is done (its
+    ``parent_process()`` is not set yet either), so the import is the time when the two
+    differ; a parent process has no ``__mp_main__``."""
+    import sys
+
+    importing = sys.modules.get("__mp_main__")
+    if importing is not None and sys.modules.get("__main__") is not importing:
+        raise RuntimeError(UNGUARDED_SCRIPT)
+
+
 def _worker_initializer(parent_pid: int) -> None:
     """Worker start: leave Ctrl-C to the parent, die with the parent."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -183,6 +205,7 @@ class LocalProcessExecutor:
     """
 
     def __init__(self, n_workers: int):
+        refuse_inside_a_spawned_import()
         if n_workers < 1:
             raise UserError(f"--workers {n_workers}: expected a number of processes >= 1")
         self.n_workers = int(n_workers)
@@ -233,7 +256,9 @@ class LocalProcessExecutor:
                     self._replace_broken_pool()
                     outcome = WorkerCrashed(
                         "the worker process died while running this case, twice (a crash "
-                        "of foreign code, e.g. a plant FMU)")
+                        "of foreign code, e.g. a plant FMU; or, run from a script of your "
+                        "own, a sweep started there without `if __name__ == \"__main__\":`, "
+                        "which every worker then imports and runs again)")
                 except Exception as exc:  # noqa: BLE001 - the task raised
                     outcome = exc
                 yield position, outcome
@@ -470,6 +495,7 @@ def make_executor(workers: int | None = None, dask: str | None = None,
     CaseExecutor
         To be used as a context manager (it owns processes or a cluster connection).
     """
+    refuse_inside_a_spawned_import()  # a script without a main guard, imported by a worker
     check_executor_options(workers, dask)
     if dask is not None:
         address, n_local = parse_dask_option(dask)

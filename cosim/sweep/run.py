@@ -275,6 +275,9 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
         Counts and the records by hash.  On KeyboardInterrupt the pending cases are cancelled,
         what finished is kept, and ``interrupted`` is True.
     """
+    from cosim.sweep.executors import refuse_inside_a_spawned_import
+
+    refuse_inside_a_spawned_import()  # a script without a main guard, imported by a worker
     store = CaseStore(out_dir)
     store.check()  # before any case
     with store.running():
