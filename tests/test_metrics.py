@@ -446,3 +446,34 @@ def test_the_run_plot_shows_the_true_plants_the_run_drew(tmp_path):
     assert true_plants(plain) is None
     plot_run(simulate(moved), tmp_path / "plot.png")
     assert (tmp_path / "plot.png").stat().st_size > 10_000
+
+
+def test_the_run_plot_draws_the_models_by_figures_complex_poles_have_too(tmp_path):
+    """The plot's last panels are the DC gain b0/a0 and a1 (p1 + p2, or 2 zeta wn) of the
+    true plant and of the predictor's model, finite where the poles are complex (the poles
+    p1, p2 drawn before were NaN there: an empty panel with a legend); the model in use
+    is read from the run's models in use, sample by sample."""
+    from cosim.loop.plots import model_figures, models_per_sample, plot_run, true_plants
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+    from cosim.plant.data import PlantModel
+
+    gain, a1 = model_figures([4.0e5, 2.0e5], [300.0, 500.0], [4.0e4, 1.0e4])
+    assert list(gain) == [10.0, 20.0] and list(a1) == [300.0, 500.0]
+    g0, g1 = (PlantModel(name=n, b1=1.0, b0=b0, a1=10.0, a0=a0)
+              for n, b0, a0 in (("a", 4.0, 2.0), ("b", 9.0, 3.0)))
+    b0, a1, a0 = models_per_sample(((0, g0), (3, g1)), 5)
+    assert list(b0) == [4.0, 4.0, 4.0, 9.0, 9.0] and list(a0) == [2.0, 2.0, 2.0, 3.0, 3.0]
+    assert list(a1) == [10.0] * 5
+    base = load_scenario(SCENARIOS_DIR / "square_me_cs.toml")
+    complex_poles = with_overrides(base, {"plant.a1_scale": 0.5, "plant.a0_scale": 1.5,
+                                          "plant.kind": "lti", "duration_s": 2.0})
+    plants = true_plants(complex_poles)
+    assert all(g.a1 ** 2 < 4 * g.a0 for g in plants)  # every one complex
+    assert np.isfinite(model_figures(*([getattr(g, n) for g in plants]
+                                       for n in ("b0", "a1", "a0")))).all()
+    run = simulate(complex_poles)
+    assert np.isfinite(model_figures(*models_per_sample(run.models_in_use, 2000))).all()
+    plot_run(run, tmp_path / "plot.png")
+    assert (tmp_path / "plot.png").stat().st_size > 10_000

@@ -12,7 +12,8 @@ import numpy as np
 from cosim.design.inputs import CHARACTER_NAMES, CHARACTERS
 
 __all__ = [
-    "CONTROLLER_LABELS", "edge_window", "plot_run", "true_model_pzk", "true_plants",
+    "CONTROLLER_LABELS", "edge_window", "model_figures", "models_per_sample", "plot_run",
+    "true_model_pzk", "true_plants",
 ]
 
 CONTROLLER_LABELS = CHARACTERS
@@ -41,6 +42,23 @@ def true_model_pzk(plant_index: np.ndarray, plants=None) -> np.ndarray:
     table = np.array([model_pzk(g) for g in plants])
     index = np.clip(plant_index - 1, 0, len(table) - 1)
     return table[index]
+
+
+def model_figures(b0, a1, a0) -> tuple[np.ndarray, np.ndarray]:
+    """The DC gain b0 / a0 (um/V) and a1 (1/s: p1 + p2 for real poles, 2 zeta wn for complex
+    ones) of models (b1 s + b0) / (s^2 + a1 s + a0): both defined for complex poles as for
+    real ones (the poles p1, p2 are not), and the two in which the identified plants differ."""
+    b0, a1, a0 = (np.asarray(x, float) for x in (b0, a1, a0))
+    return b0 / a0, a1
+
+
+def models_per_sample(models_in_use, samples: int) -> tuple[np.ndarray, ...]:
+    """``(b0, a1, a0)`` of the predictor's model at each of ``samples`` samples, from a run's
+    ``models_in_use`` ((first sample, PlantModel), in order)."""
+    b0, a1, a0 = (np.full(samples, np.nan) for _ in range(3))
+    for first, model in models_in_use:
+        b0[first:], a1[first:], a0[first:] = model.b0, model.a1, model.a0
+    return b0, a1, a0
 
 
 def edge_window(t_s: np.ndarray, r_um: np.ndarray,
@@ -76,9 +94,9 @@ def plot_run(result, path: Path) -> None:
 
     Panels: reference and response, a zoom on a square edge (or the end of the run), the error,
     the amplifier voltage v (saturation is the first thing to check on a PZT stage), the
-    controller in use (step plot, named), and the poles p1, p2 of the true plant and of the
-    predictor's model, each on its own scale so that the differences between plants show.
-    Legends sit outside the data.
+    controller in use (step plot, named), and the DC gain and a1 of the true plant and of
+    the predictor's model (defined for complex poles too), each on its own scale
+    so that the differences between plants show.  Legends sit outside the data.
     """
     import matplotlib
 
@@ -95,8 +113,8 @@ def plot_run(result, path: Path) -> None:
     ax_e = fig.add_subplot(grid[1, :], sharex=ax_y)
     ax_v = fig.add_subplot(grid[2, :], sharex=ax_y)
     ax_c = fig.add_subplot(grid[3, :], sharex=ax_y)
-    ax_p1 = fig.add_subplot(grid[4, 0], sharex=ax_y)
-    ax_p2 = fig.add_subplot(grid[4, 1])
+    ax_gain = fig.add_subplot(grid[4, 0], sharex=ax_y)
+    ax_a1 = fig.add_subplot(grid[4, 1], sharex=ax_y)
     title = f"{scenario.name} ({scenario.configuration})"
     if not result.complete:
         title += " - INCOMPLETE"
@@ -139,16 +157,22 @@ def plot_run(result, path: Path) -> None:
     ax_c.set_ylabel("controller in use")
 
     plants = true_plants(scenario)
-    true = None if plants is None else true_model_pzk(ts["plant_index"], plants)
-    for ax, column, name, colour in ((ax_p1, 0, "p1", "tab:purple"), (ax_p2, 1, "p2", "tab:brown")):
+    true = None
+    if plants is not None:
+        index = np.clip(np.asarray(ts["plant_index"]) - 1, 0, len(plants) - 1)
+        true = model_figures(*([getattr(plants[i], name) for i in index]
+                               for name in ("b0", "a1", "a0")))
+    used = model_figures(*models_per_sample(result.models_in_use, len(t)))
+    panels = ((ax_gain, 0, "DC gain b0/a0 (µm/V)", "tab:purple"),
+              (ax_a1, 1, "a1 = p1 + p2 or 2ζωn (1/s)", "tab:brown"))
+    for ax, column, name, colour in panels:
         if true is not None:
-            ax.plot(t, true[:, column], color=colour, lw=1, label=f"{name} of the true plant")
-        ax.plot(t, ts[f"{name}_rad_s"], color="k", lw=1, ls="--", label=f"{name} in the predictor")
-        limits = _robust_limits(ts[f"{name}_rad_s"] if true is None else true[:, column],
-                                ts[f"{name}_rad_s"])
+            ax.plot(t, true[column], color=colour, lw=1, label="true plant")
+        ax.plot(t, used[column], color="k", lw=1, ls="--", label="predictor's model")
+        limits = _robust_limits(used[column] if true is None else true[column], used[column])
         if limits is not None:
             ax.set_ylim(*limits)
-        ax.set_ylabel(f"pole {name} (rad/s)")
+        ax.set_ylabel(name)
         ax.set_xlabel("t (s)")
         ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=2, fontsize=8, frameon=False)
     fig.savefig(path, dpi=90)
