@@ -342,3 +342,16 @@ def test_metrics_record_the_sha256_of_the_plant_fmu_the_run_read(tmp_path, own_f
     lti = simulate(load_scenario(_scenario(tmp_path, DOUBLED_IN_PROCESS, duration=0.05,
                                            name="lti.toml")))
     assert "file_sha256" not in lti.metrics
+
+
+def test_an_fmu_that_refuses_to_start_is_named_with_the_parameters_the_scenario_set(
+        tmp_path, fmu_with_parameters, capsys):
+    """An FMU that refuses its start values (here its active plant 11 of 10) is reported with
+    the ``plant.fmu_parameters`` the scenario set, which its refusal is likely about, beside
+    its own log line."""
+    path = _scenario(tmp_path, f'[plant]\nfmu_path = "{fmu_with_parameters}"\nfmu_input = "u"\n'
+                               'fmu_output = "x"\nfmu_parameters = { plant_no = 11 }\n')
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) != 0
+    err = capsys.readouterr().err
+    assert "the plant FMU did not start with plant.fmu_parameters plant_no = 11: " in err
+    assert "out of range" in err and "Traceback" not in err

@@ -80,6 +80,7 @@ class IsolatedFmuPlant:
         self.fmu_path = Path(fmu_path).resolve()
         self.step_timeout_s = float(step_timeout_s)
         self._t_s = 0.0
+        self._binding = binding
         self._process = None
         self._conn = None
         parent_end, child_end = Pipe(duplex=True)
@@ -175,8 +176,17 @@ class IsolatedFmuPlant:
         except (EOFError, OSError):
             self._crashed(call)
         if call == "start" and kind == "refused":  # the FMU's own refusal to start, not ours
-            raise ForeignFmuError(f"{self.fmu_path}: the plant FMU did not start: {payload}")
+            raise ForeignFmuError(f"{self.fmu_path}: the plant FMU did not start"
+                                  f"{self._parameters_note()}: {payload}")
         return self._raise_reply(kind, payload)
+
+    def _parameters_note(self) -> str:
+        """The start values the scenario set on the FMU, which its refusal may be about."""
+        parameters = getattr(self._binding, "parameters", ())
+        if not parameters:
+            return ""
+        shown = ", ".join(f"{name} = {value!r}" for name, value in parameters)
+        return f" with plant.fmu_parameters {shown}"
 
     def _error_class(self, call: str):
         return ForeignFmuStepError if call == "step" else ForeignFmuError
