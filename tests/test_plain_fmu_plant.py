@@ -294,21 +294,26 @@ def test_an_empty_variable_name_is_refused(tmp_path, own_fmu):
 
 def test_the_input_scale_is_not_the_output_scale(tmp_path):
     """On a plant that is not linear (the toolchain's FMU run as a plain plant, its amplifier
-    saturating at 1 V: fmu_parameters) an input scale of 2 is the in-process plant of twice the
-    gain saturating at 0.5 V, and an output scale of 2 is not (it saturates at 1 V)."""
+    saturating at 1 V: fmu_parameters) an input scale of 2 is the same FMU with twice the gain
+    of its plant G4 saturating at 0.5 V, and an output scale of 2 is not (it saturates at 1 V).
+    (The saturation is the FMU's own, which the controllers do not know; a scenario's
+    ``plant.v_max_volt`` they do know, and clamp v to it: ``tests/test_saturation.py``.)"""
     from cosim.fmu.build import ensure_plant_fmu
+    from cosim.plant.data import load_plant_set
 
     fmu = ensure_plant_fmu()
+    g4 = load_plant_set().identified[3]
     plain = (f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "v"\nfmu_output = "y_true"\n'
              "fmu_parameters = { v_max = 1.0 }\n")
-    lti = simulate(load_scenario(_scenario(
-        tmp_path, DOUBLED_IN_PROCESS + "v_min_volt = -1e4\nv_max_volt = 0.5\n", name="lti.toml")))
+    doubled = plain.replace("{ v_max = 1.0 }", f'{{ v_max = 0.5, "G4.b1" = {2 * g4.b1!r}, '
+                                                 f'"G4.b0" = {2 * g4.b0!r} }}')
+    lti = simulate(load_scenario(_scenario(tmp_path, doubled, name="lti.toml")))
     by_input = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_input_scale = 2\n")))
     by_output = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_output_scale = 2\n",
                                                  name="out.toml")))
     assert np.max(lti.timeseries["v_volt"]) > 0.6  # the saturation is reached
     np.testing.assert_allclose(by_input.timeseries["y_um"], lti.timeseries["y_um"], rtol=0,
-                               atol=1e-9)
+                               atol=1e-8)  # to rounding (measured 2.3e-9 um)
     assert np.max(np.abs(by_output.timeseries["y_um"] - lti.timeseries["y_um"])) > 0.1
 
 
