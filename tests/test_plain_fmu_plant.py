@@ -307,14 +307,14 @@ def test_the_input_scale_is_not_the_output_scale(tmp_path):
              "fmu_parameters = { v_max = 1.0 }\n")
     doubled = plain.replace("{ v_max = 1.0 }", f'{{ v_max = 0.5, "G4.b1" = {2 * g4.b1!r}, '
                                                  f'"G4.b0" = {2 * g4.b0!r} }}')
-    lti = simulate(load_scenario(_scenario(tmp_path, doubled, name="lti.toml")))
+    doubled_run = simulate(load_scenario(_scenario(tmp_path, doubled, name="doubled.toml")))
     by_input = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_input_scale = 2\n")))
     by_output = simulate(load_scenario(_scenario(tmp_path, plain + "fmu_output_scale = 2\n",
                                                  name="out.toml")))
-    assert np.max(lti.timeseries["v_volt"]) > 0.6  # the saturation is reached
-    np.testing.assert_allclose(by_input.timeseries["y_um"], lti.timeseries["y_um"], rtol=0,
+    assert np.max(doubled_run.timeseries["v_volt"]) > 0.6  # the saturation is reached
+    np.testing.assert_allclose(by_input.timeseries["y_um"], doubled_run.timeseries["y_um"], rtol=0,
                                atol=1e-8)  # to rounding (measured 2.3e-9 um)
-    assert np.max(np.abs(by_output.timeseries["y_um"] - lti.timeseries["y_um"])) > 0.1
+    assert np.max(np.abs(by_output.timeseries["y_um"] - doubled_run.timeseries["y_um"])) > 0.1
 
 
 @pytest.mark.parametrize("table", ['[set]\n"plant.fmu_parameters" = { plant_no = 2 }\n',
