@@ -4,9 +4,11 @@ piezoelectric nano-positioning stage.
 The face of the package: the names a user needs, importable from ``cosim`` directly::
 
     from cosim import load_scenario, with_overrides, simulate, write_results
-    result = simulate(with_overrides(load_scenario("scenarios/square_cs.toml"),
-                                     {"duration_s": 3.0}))
+    result = simulate(with_overrides(load_scenario("square_cs"), {"duration_s": 3.0}))
     print(result.metrics["overshoot_pct"])
+
+``load_scenario`` and ``load_sweep`` take a path, or a shipped scenario or sweep by name
+(``"square_cs"``, ``"monte_carlo"``) as ``cosim run`` and ``cosim sweep`` do.
 
 Each name lives in the module of its concept (the folder map is in docs/architecture.md):
 

@@ -6,7 +6,8 @@ message on stderr and exits with status 2; it never shows a traceback for a ``Us
 """
 
 __all__ = [
-    "EXTRAS", "UserError", "exit_status_of", "import_optional", "require_extra",
+    "ArgumentTypeError", "EXTRAS", "UserError", "exit_status_of", "import_optional",
+    "require_extra", "require_type",
 ]
 
 
@@ -14,6 +15,21 @@ class UserError(Exception):
     """Bad input from the user: the message says what was wrong and where."""
 
     exit_code = 2
+
+
+class ArgumentTypeError(UserError, TypeError):
+    """An argument of a Python entry point of the wrong type (a ``TypeError`` too): the message
+    names the function, the argument and what it takes."""
+
+
+def require_type(value, types, function: str, argument: str, expected: str) -> None:
+    """Refuse ``value`` unless it is an instance of ``types``: an :class:`ArgumentTypeError`
+    ``function(argument=...): expected EXPECTED, got TYPE``."""
+    import reprlib
+
+    if not isinstance(value, types):
+        raise ArgumentTypeError(f"{function}({argument}={reprlib.repr(value)}): expected "
+                                f"{expected}, got {type(value).__name__}")
 
 
 #: The optional parts of the toolchain: ``pip install 'cosim[EXTRA]'`` brings each.

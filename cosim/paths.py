@@ -23,7 +23,7 @@ from cosim.errors import UserError
 __all__ = [
     "BUILD_DIR_ENV", "BUILD_ROOT", "DATA_FOLDERS", "FMU_SOURCES_DIR", "INSTALLED",
     "MODELS_DIR", "PLANTS_FILE", "PROJECT_ROOT", "SCENARIOS_DIR", "SWEEPS_DIR", "build_root",
-    "resolve_shipped", "unused_local_file",
+    "resolve_shipped", "resolve_shipped_argument", "unused_local_file",
 ]
 
 #: The data folders a wheel ships in its ``_data`` folder (``setup.py`` lists the same).
@@ -109,6 +109,17 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
                         f"(a path needs its .toml: name it {local})")
     raise UserError(f"{argument}: no such {what} file (neither a path nor a shipped {what}; "
                     f"shipped: {shipped})")
+
+
+def resolve_shipped_argument(path, folder: Path, what: str, function: str) -> Path:
+    """:func:`resolve_shipped` for the ``path`` argument of a Python entry point
+    (``load_scenario``, ``load_sweep``): a ``str`` or ``os.PathLike``, else an
+    :class:`~cosim.errors.ArgumentTypeError` naming ``function``."""
+    from cosim.errors import require_type
+
+    require_type(path, (str, os.PathLike), function, "path",
+                 f"a {what} file path or a shipped {what}'s name (str or pathlib.Path)")
+    return resolve_shipped(os.fspath(path), folder, what)
 
 
 def unused_local_file(argument: str, resolved: Path) -> Path | None:

@@ -986,10 +986,18 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
 
 
 def load_scenario(path: Path | str) -> Scenario:
-    """Read and validate a scenario TOML file (the one loader of scenario files)."""
-    from cosim.files import read_toml
+    """Read and validate a scenario TOML file (the one loader of scenario files).
 
-    path = Path(path)
+    ``path`` is resolved as ``cosim run`` resolves its argument
+    (:func:`cosim.paths.resolve_shipped`): a path that exists wins; else the same relative path
+    among the shipped data (``"scenarios/square_cs.toml"`` from any folder, and from an
+    installed package), else a shipped scenario by name (``"square_cs"``).  When nothing
+    matches, the :class:`~cosim.errors.UserError` lists the shipped names.
+    """
+    from cosim.files import read_toml
+    from cosim.paths import SCENARIOS_DIR, resolve_shipped_argument
+
+    path = resolve_shipped_argument(path, SCENARIOS_DIR, "scenario", "load_scenario")
     doc = read_toml(path, "scenario file")
     if not doc:
         raise UserError(f"{path}: empty scenario (expected at least duration_s and [reference])")

@@ -266,6 +266,14 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
 
 
 def load_sweep(path: Path | str) -> SweepSpec:
-    """Read and validate a sweep file (see the module docstring for its schema)."""
-    path = Path(path)
+    """Read and validate a sweep file (see the module docstring for its schema).
+
+    ``path`` is resolved as ``cosim sweep`` resolves its argument
+    (:func:`cosim.paths.resolve_shipped`): a path that exists wins; else the same relative path
+    among the shipped data (``"scenarios/sweeps/monte_carlo.toml"``), else a shipped sweep by
+    name (``"monte_carlo"``); when nothing matches, the error lists the shipped names.
+    """
+    from cosim.paths import SWEEPS_DIR, resolve_shipped_argument
+
+    path = resolve_shipped_argument(path, SWEEPS_DIR, "sweep", "load_sweep")
     return parse_sweep(read_toml(path, "sweep file"), path)
