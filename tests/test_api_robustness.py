@@ -42,3 +42,59 @@ def test_a_name_that_matches_nothing_lists_the_shipped_ones(tmp_path, monkeypatc
         load_scenario("no_such")
     with pytest.raises(UserError, match=r"no such sweep file .*shipped: .*monte_carlo"):
         load_sweep("no_such")
+
+
+# --------------------------------------------------------------------------------------------
+# One estimator object, two runs
+
+
+def _short_estimating_scenario(**overrides):
+    scenario = load_scenario("sine2_me_cs")
+    return with_overrides(scenario, {"plant.kind": "lti", "duration_s": 1.5,
+                                     "plant.b1_scale": 1.4, "plant.b0_scale": 1.4, **overrides})
+
+
+def _same_runs(first, second) -> None:
+    assert first.metrics == second.metrics
+    for name, values in first.timeseries.items():
+        assert values.tobytes() == second.timeseries[name].tobytes(), name
+
+
+def test_one_kalman_estimator_given_to_two_runs_gives_the_same_results():
+    from cosim import make_estimator
+    from cosim.plant.data import load_plant_set
+
+    scenario = _short_estimating_scenario()
+    estimator = make_estimator("kalman", nominal=load_plant_set().nominal)
+    first = simulate(scenario, estimator=estimator)
+    second = simulate(scenario, estimator=estimator)
+    _same_runs(first, second)
+    _same_runs(first, simulate(scenario, estimator=make_estimator(
+        "kalman", nominal=load_plant_set().nominal)))
+
+
+@pytest.mark.parametrize("fault", ["noise", "stale", "jumps"])
+def test_one_faulty_estimator_given_to_two_runs_gives_the_same_results(fault):
+    from cosim.estimators.faults import FaultyEstimator, make_fault
+    from cosim.plant.data import load_plant_set
+
+    scenario = _short_estimating_scenario()
+    estimator = FaultyEstimator(make_fault(fault, load_plant_set().nominal))
+    first = simulate(scenario, estimator=estimator)
+    _same_runs(first, simulate(scenario, estimator=estimator))
+
+
+def test_a_fault_s_reset_rebuilds_it():
+    from cosim.estimators.faults import make_fault
+    from cosim.plant.data import load_plant_set
+
+    nominal, truth = load_plant_set().nominal, load_plant_set().identified[0]
+    noisy = make_fault("noise", nominal)
+    drawn = [noisy(truth, k) for k in (1, 2)]
+    noisy.reset()
+    assert [noisy(truth, k) for k in (1, 2)] == drawn
+    stale = make_fault("stale", nominal)
+    for k in range(1, 402):
+        stale(truth, k)
+    stale.reset()
+    assert stale(truth, 401) == nominal  # its past is gone: G0 again

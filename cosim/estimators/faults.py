@@ -86,7 +86,23 @@ def make_fault(name: str, nominal: PlantModel, seed: int = 3):
     }
     if name not in makers:
         raise ValueError(f"fault {name!r}: expected one of {FAULT_NAMES}")
-    return makers[name]()
+    return _Fault(makers[name])
+
+
+class _Fault:
+    """A fault of :func:`make_fault`, ``fault(truth, k) -> PlantModel``, and its builder:
+    :meth:`reset` builds it anew (the random ones reseeded, ``stale``'s past cleared), so that
+    every run starts from the same fault."""
+
+    def __init__(self, build) -> None:
+        self._build = build
+        self._fault = build()
+
+    def __call__(self, truth: PlantModel, k: int) -> PlantModel:
+        return self._fault(truth, k)
+
+    def reset(self) -> None:
+        self._fault = self._build()
 
 
 class FaultyEstimator:
@@ -112,7 +128,11 @@ class FaultyEstimator:
         self.plant = plant
 
     def reset(self) -> None:
+        """Start again: the count at 0 and the fault rebuilt (when it has a ``reset``, as
+        those of :func:`make_fault` have), so that a run after a reset repeats the first."""
         self.k = 0
+        if callable(getattr(self.fault, "reset", None)):
+            self.fault.reset()
 
     def update(self, y_um: float, v_volt: float) -> PlantModel:
         self.k += 1

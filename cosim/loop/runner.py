@@ -261,7 +261,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         ``[estimation]`` names (which must be enabled); the scenario's guard still applies.  One
         that reads the plant, as the oracle does, gets the plant being run through its
         ``bind_plant(plant)`` method (when it has one) before the run
-        (:class:`cosim.estimators.faults.FaultyEstimator`).
+        (:class:`cosim.estimators.faults.FaultyEstimator`).  Its ``reset()`` is called at the
+        start of the run, so one object given to two runs gives the same results twice.
     fmi_version : int
         FMI version (2 or 3) of the FMUs built on demand: the plant FMU (``plant.kind = "fmu"``
         without ``fmu_path``) and, with ``controller_kind = "fmu"``, the controller FMU.
@@ -326,6 +327,7 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             _check_given_estimator(scenario, estimator)
             if callable(getattr(estimator, "bind_plant", None)):
                 estimator.bind_plant(plant)
+            estimator.reset()  # every run from the same state: a reused object repeats its run
             guard = make_guard(scenario, nominal)
     except BaseException:
         if plant is not None:
