@@ -23,7 +23,7 @@ from cosim.errors import UserError
 
 __all__ = [
     "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "integer", "missing",
-    "number", "number_list", "qualified", "refuse_unknown_keys", "string", "table",
+    "number", "number_list", "plain_scalar", "qualified", "refuse_unknown_keys", "string", "table",
     "toml_value", "unknown_keys",
 ]
 
@@ -51,6 +51,26 @@ def _type_name(value: Any) -> str:
     return type(value).__name__
 
 
+def plain_scalar(value: Any) -> Any:
+    """A number of another type as the plain Python ``bool``, ``int`` or ``float`` it stands for
+    (NumPy's ``bool_``, ``int64``, ``float32``, ...: a :class:`numbers.Integral` not a bool
+    becomes an ``int``, any other :class:`numbers.Real` a ``float``); anything else unchanged,
+    to be judged by the check that called this."""
+    import numbers
+    import sys
+
+    if isinstance(value, (bool, str)) or type(value) in (int, float):
+        return value
+    numpy = sys.modules.get("numpy")  # a NumPy scalar exists only once NumPy is imported
+    if numpy is not None and isinstance(value, numpy.bool_):
+        return bool(value)
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    if isinstance(value, numbers.Real):
+        return float(value)
+    return value
+
+
 # --------------------------------------------------------------------------------------------
 # Value checks
 
@@ -63,6 +83,7 @@ def missing(where: str, name: str, expected: str) -> UserError:
 def number(value: Any, where: str, name: str, *, low: float | None = None,
            high: float | None = None, low_open: bool = False) -> float:
     """A finite float (ints accepted) within ``[low, high]`` (``(low, high]`` with low_open)."""
+    value = plain_scalar(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(f"{where}: {name} = {value!r}: expected a number, got {_type_name(value)}")
     value = float(value)
@@ -79,6 +100,7 @@ def number(value: Any, where: str, name: str, *, low: float | None = None,
 def integer(value: Any, where: str, name: str, *, low: int | None = None,
             high: int | None = None) -> int:
     """An integer (not a bool, not a float) within ``[low, high]``."""
+    value = plain_scalar(value)
     if isinstance(value, bool) or not isinstance(value, int):
         raise UserError(f"{where}: {name} = {value!r}: expected an integer, got "
                         f"{_type_name(value)}")
@@ -98,6 +120,7 @@ def choice(value: Any, where: str, name: str, allowed: Iterable[str]) -> str:
 
 def boolean(value: Any, where: str, name: str) -> bool:
     """``true`` or ``false`` (not 0/1)."""
+    value = plain_scalar(value)
     if not isinstance(value, bool):
         raise UserError(f"{where}: {name} = {value!r}: expected true or false")
     return value
@@ -120,6 +143,7 @@ def value_table(value: Any, where: str, name: str, prefix: str = "") -> dict[str
     out = {}
     for key, item in value.items():
         dotted = f"{prefix}{key}"
+        item = plain_scalar(item)
         if isinstance(item, dict):
             out.update(value_table(item, where, name, prefix=f"{dotted}."))
         elif isinstance(item, (bool, int)):

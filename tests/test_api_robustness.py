@@ -98,3 +98,87 @@ def test_a_fault_s_reset_rebuilds_it():
         stale(truth, k)
     stale.reset()
     assert stale(truth, 401) == nominal  # its past is gone: G0 again
+
+
+# --------------------------------------------------------------------------------------------
+# with_overrides: tables, NumPy numbers, None, paths
+
+
+def test_a_table_given_to_a_section_is_merged_into_it():
+    scenario = load_scenario("robust_square_me_cs")
+    assert scenario.plant.hysteresis_alpha > 0.0
+    merged = with_overrides(scenario, {"plant": {"noise_std_um": 1e-3}})
+    assert merged == with_overrides(scenario, {"plant.noise_std_um": 1e-3})
+    assert merged.plant.hysteresis_alpha == scenario.plant.hysteresis_alpha
+    assert merged.plant.noise_std_um == 1e-3
+
+
+def test_a_reference_table_of_another_kind_starts_from_that_kind():
+    scenario = load_scenario("square_cs")
+    sine = with_overrides(scenario, {"reference": {"kind": "sine", "frequency_hz": 2.0}})
+    assert sine.reference.kind == "sine" and sine.reference.frequency_hz == 2.0
+    same_kind = with_overrides(scenario, {"reference": {"period_s": 2.0}})
+    assert same_kind.reference.high_um == scenario.reference.high_um
+
+
+@pytest.mark.parametrize("key, value, plain", [
+    ("seed", "int64", int), ("seed", "int32", int), ("outputs.plot", "bool_", bool),
+    ("duration_s", "float32", float), ("duration_s", "int64", float)])
+def test_numpy_numbers_are_taken_as_the_python_ones(key, value, plain):
+    import numpy as np
+
+    scenario = load_scenario("square_cs")
+    given = {"int64": np.int64(3), "int32": np.int32(3), "bool_": np.bool_(False),
+             "float32": np.float32(2.0)}[value]
+    out = with_overrides(scenario, {key: given})
+    section, _, name = key.rpartition(".")
+    got = getattr(getattr(out, section) if section else out, name)
+    assert type(got) is plain and got == given
+
+
+def test_a_numpy_bool_is_not_an_integer():
+    import numpy as np
+
+    with pytest.raises(UserError, match="seed = True: expected an integer, got bool"):
+        with_overrides(load_scenario("square_cs"), {"seed": np.bool_(True)})
+
+
+def test_none_removes_a_key_back_to_its_default():
+    scenario = with_overrides(load_scenario("square_cs"),
+                              {"plant.v_min_volt": -50.0, "plant.v_max_volt": 50.0})
+    unset = with_overrides(scenario, {"plant.v_min_volt": None, "plant.v_max_volt": None})
+    assert unset.plant.v_min_volt is None and unset.plant.v_max_volt is None
+    assert unset == load_scenario("square_cs")
+    assert with_overrides(scenario, {"plant": {"v_min_volt": None, "v_max_volt": None}}) == unset
+
+
+def test_a_relative_path_in_an_override_is_relative_to_the_current_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ref.csv").write_text("t_s,r_um\n0,0\n1,5\n")
+    csv = with_overrides(load_scenario("square_cs"),
+                         {"reference": {"kind": "csv", "path": "ref.csv"}})
+    assert csv.reference.resolved == tmp_path / "ref.csv"
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "ref.csv").write_text("t_s,r_um\n0,0\n1,7\n")
+    given = with_overrides(load_scenario("square_cs"),
+                           {"reference.kind": "csv", "reference.path": "ref.csv"},
+                           base_dir=other)
+    assert given.reference.resolved == other / "ref.csv"
+
+
+def test_a_sweep_s_paths_stay_relative_to_its_base_scenario(tmp_path, monkeypatch):
+    from cosim.sweep import resolve_cases
+
+    base = tmp_path / "base"
+    base.mkdir()
+    (base / "ref.csv").write_text("t_s,r_um\n0,0\n1,5\n")
+    (base / "s.toml").write_text('duration_s = 0.5\n[reference]\nkind = "square"\n'
+                                 '[plant]\nkind = "lti"\n')
+    (tmp_path / "sweep.toml").write_text('base = "base/s.toml"\n[set]\n'
+                                         '"reference.kind" = "csv"\n'
+                                         '"reference.path" = "ref.csv"\n')
+    monkeypatch.chdir(base.parent.parent)  # neither the sweep's folder nor the base's
+    (case,) = resolve_cases(load_sweep(tmp_path / "sweep.toml"))
+    assert case.scenario_doc["reference"] == {"kind": "csv", "path": "ref.csv"}
+    assert case.base_dir == str(base)

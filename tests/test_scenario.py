@@ -111,7 +111,8 @@ def test_bad_files(tmp_path):
     broken = tmp_path / "broken.toml"
     broken.write_text("duration_s = = 3")
     for path, fragment in ((empty, "empty scenario"), (binary, "not a text file"),
-                           (broken, "not valid TOML"), (tmp_path / "none.toml", "cannot read")):
+                           (broken, "not valid TOML"),
+                           (tmp_path / "none.toml", "no such scenario file")):
         with pytest.raises(UserError) as info:
             load_scenario(path)
         assert str(path) in str(info.value) and fragment in str(info.value)

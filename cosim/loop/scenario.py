@@ -33,7 +33,8 @@ from cosim.estimators.registry import DEFAULT_ESTIMATOR, ESTIMATOR_NAMES, REGIST
 __all__ = [
     "CONTROL", "CONTROLLER_NAMES", "ControlSpec", "ESTIMATION", "ESTIMATORS", "EstimationSpec",
     "GUARDS", "K", "MAX_DURATION_S", "MAX_STEPS", "METRICS", "MetricsSpec",
-    "ONNX_ESTIMATOR_NAMES", "OUTPUTS", "OutputSpec", "PLANT", "PRECOMPENSATOR", "PlantSpec",
+    "ONNX_ESTIMATOR_NAMES", "OUTPUTS", "OutputSpec", "PATH_KEYS", "PLANT", "PRECOMPENSATOR",
+    "PlantSpec",
     "PrecompensatorSpec", "R", "REFERENCE", "SECTIONS", "Scenario", "TOP", "TRAVEL_UM",
     "estimator_file", "load_scenario", "parse_scenario", "scenario_to_dict", "with_overrides",
 ]
@@ -1065,26 +1066,97 @@ def _control_dict(control: ControlSpec) -> dict:
     return doc
 
 
-def with_overrides(scenario: Scenario, overrides: dict[str, Any]) -> Scenario:
-    """A copy of ``scenario`` with dotted-path overrides applied and validated.
+#: The keys whose value is a file path (relative paths: see :func:`with_overrides`).
+PATH_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"))
 
-    ``with_overrides(s, {"plant.noise_std_um": 2e-3, "duration_s": 1.0})``.  A path names a
-    top-level key or ``section.key``; the result goes through :func:`parse_scenario`, so an
-    unknown key or a bad value is refused like in a file.
+
+def with_overrides(scenario: Scenario, overrides: dict[str, Any],
+                   base_dir: Path | str | None = None) -> Scenario:
+    """A copy of ``scenario`` with overrides applied and validated.
+
+    ``with_overrides(s, {"plant.noise_std_um": 2e-3, "duration_s": 1.0})``.  A key names a
+    top-level key or ``section.key``; a section may also be given a table, which is merged into
+    it key by key (``{"plant": {"noise_std_um": 2e-3}}`` is ``{"plant.noise_std_um": 2e-3}``:
+    the section's other keys stay), as a sweep file's nested tables mean its dotted keys.  A key
+    whose value is itself a table (``plant.fmu_parameters``) is set whole.  A ``[reference]``
+    override that changes ``kind`` starts from that kind's defaults (the old kind's keys do not
+    apply to it).  A value of ``None`` removes the key, which is back to its default
+    (``{"plant.v_min_volt": None, "plant.v_max_volt": None}``: no saturation).  Numbers of
+    other types (NumPy's ``int64``, ``float32``, ``bool_``) are taken as the Python ``int``,
+    ``float`` or ``bool`` they stand for.
+
+    A relative file path given in ``overrides`` (``reference.path``, ``plant.fmu_path``,
+    ``estimation.onnx_path``) is relative to ``base_dir``: by default the current folder, as a
+    path typed in a script is, not the scenario's folder (which is a shipped scenario's inside the
+    package); it is written into the scenario as an absolute path.  A sweep passes the base
+    scenario's folder (docs/sweeps.md).  The scenario's own paths keep its folder.
+
+    The result goes through :func:`parse_scenario`, so an unknown key or a bad value is refused
+    like in a file.
     """
+    from cosim.errors import require_type
+
+    require_type(scenario, Scenario, "with_overrides", "scenario",
+                 "a Scenario (from load_scenario or parse_scenario)")
+    require_type(overrides, dict, "with_overrides", "overrides",
+                 "a dict of dotted keys to values ({\"duration_s\": 1.0})")
     doc = scenario_to_dict(scenario)
-    for dotted, value in overrides.items():
-        parts = str(dotted).split(".")
-        if len(parts) > 2 or not all(parts):
-            raise UserError(f"{scenario.source}: override {dotted!r}: expected 'key' or "
-                            "'section.key'")
-        if len(parts) == 1:
-            doc[parts[0]] = value
-            continue
-        section, key = parts
-        if not isinstance(doc.get(section), dict):
-            raise UserError(f"{scenario.source}: override {dotted!r}: no section [{section}]")
-        doc[section][key] = value
+    grouped = _grouped_overrides(overrides, doc, scenario.source)
+    _absolute_override_paths(grouped, scenario.base_dir, base_dir)
+    for name, value in grouped.pop("", {}).items():
+        _set_or_remove(doc, name, value)
+    for section, values in grouped.items():
+        table = dict(doc[section])
+        if section == "reference" and values.get("kind", table.get("kind")) != table.get("kind"):
+            table = {}
+        for key, value in values.items():
+            _set_or_remove(table, key, value)
+        doc[section] = table
     where = f"{scenario.source} (overrides {', '.join(map(str, overrides))})"
     return replace(parse_scenario(doc, where, base_dir=scenario.base_dir),
                    source=scenario.source)
+
+
+def _grouped_overrides(overrides: dict, doc: dict, source: str) -> dict[str, dict]:
+    """``{"": top-level values, section: {key: value}}`` of the overrides, in their order (a
+    table given to a section spread into its keys)."""
+    grouped: dict[str, dict] = {"": {}}
+    for dotted, value in overrides.items():
+        if not isinstance(dotted, str):
+            raise UserError(f"{source}: override {dotted!r}: expected a key 'key' or "
+                            f"'section.key' (a str), got {type(dotted).__name__}")
+        parts = dotted.split(".")
+        if len(parts) > 2 or not all(parts):
+            raise UserError(f"{source}: override {dotted!r}: expected 'key' or 'section.key'")
+        if len(parts) == 1 and isinstance(value, dict) and isinstance(doc.get(dotted), dict):
+            grouped.setdefault(dotted, {}).update(value)
+        elif len(parts) == 1:
+            grouped[""][dotted] = value
+        elif not isinstance(doc.get(parts[0]), dict):
+            raise UserError(f"{source}: override {dotted!r}: no section [{parts[0]}]")
+        else:
+            grouped.setdefault(parts[0], {})[parts[1]] = value
+    return grouped
+
+
+def _absolute_override_paths(grouped: dict[str, dict], scenario_dir: Path | None,
+                             base_dir: Path | str | None) -> None:
+    """Rewrite, in place, each relative path of :data:`PATH_KEYS` given in the overrides as an
+    absolute path under ``base_dir`` (the current folder when None), unless that is the folder
+    the scenario's own paths resolve against (they are kept as written, as a sweep's are)."""
+    target = (Path.cwd() if base_dir is None else Path(base_dir)).absolute()
+    own = (Path.cwd() if scenario_dir is None else Path(scenario_dir)).absolute()
+    if target == own:
+        return
+    for section, key in PATH_KEYS:
+        text = grouped.get(section, {}).get(key)
+        if isinstance(text, str) and text and not Path(text).is_absolute():
+            grouped[section][key] = str(target / text)
+
+
+def _set_or_remove(table: dict, key: str, value: Any) -> None:
+    """``table[key] = value``; ``None`` removes the key (back to its default)."""
+    if value is None:
+        table.pop(key, None)
+    else:
+        table[key] = value

@@ -185,7 +185,7 @@ def _apply(scenario, overrides: dict, where: str):
     if not overrides:
         return scenario
     try:
-        return with_overrides(scenario, overrides)
+        return with_overrides(scenario, overrides, base_dir=scenario.base_dir)
     except UserError as exc:
         raise UserError(f"{where}: {exc}") from None
 
@@ -209,7 +209,8 @@ def _stage(stage: _Stage, overrides: dict, where: str) -> _Stage:
         return stage
     pending = {**stage.pending, **overrides}
     try:
-        return _Stage(with_overrides(stage.scenario, pending), {})
+        return _Stage(with_overrides(stage.scenario, pending, base_dir=stage.scenario.base_dir),
+                      {})
     except UserError as exc:
         return _Stage(stage.scenario, pending, stage.error or UserError(f"{where}: {exc}"))
 
