@@ -182,3 +182,79 @@ def test_a_sweep_s_paths_stay_relative_to_its_base_scenario(tmp_path, monkeypatc
     (case,) = resolve_cases(load_sweep(tmp_path / "sweep.toml"))
     assert case.scenario_doc["reference"] == {"kind": "csv", "path": "ref.csv"}
     assert case.base_dir == str(base)
+
+
+# --------------------------------------------------------------------------------------------
+# simulate: scenarios built by hand and arguments of the wrong type
+
+
+def _short_lti():
+    return with_overrides(load_scenario("square_cs"), {"plant.kind": "lti", "duration_s": 0.2})
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"duration_s": -5.0}, "duration_s = -5: expected > 0"),
+    ({"plant": {"b1_scale": 50.0}}, "plant.b1_scale = 50: expected <= 2"),
+    ({"plant": {"kind": "LTI"}}, "plant.kind = 'LTI': expected one of fmu, lti"),
+])
+def test_a_scenario_built_with_replace_is_validated_by_simulate(change, message):
+    scenario = _short_lti()
+    for name, value in change.items():
+        if isinstance(value, dict):
+            value = dataclasses.replace(getattr(scenario, name), **value)
+        scenario = dataclasses.replace(scenario, **{name: value})
+    with pytest.raises(UserError, match=rf"given to simulate\): {message}"):
+        simulate(scenario)
+
+
+class _TupleEstimator:
+    v_lag_samples = 1
+
+    def update(self, y_um, v_volt):
+        from cosim.plant.data import load_plant_set
+
+        return (load_plant_set().nominal, 1.0)
+
+    def reset(self):
+        pass
+
+
+@pytest.mark.parametrize("arguments, message", [
+    ({"scenario": "square_cs"}, r"simulate\(scenario='square_cs'\): expected a Scenario"),
+    ({"scenario": {"duration_s": 1.0}}, r"simulate\(scenario=\{.*expected a Scenario.*got dict"),
+    ({"estimator": "oracle"}, r"simulate\(estimator='oracle'\): expected an estimator object"),
+    ({"fmi_version": None}, r"simulate\(fmi_version=None\): expected the FMI version"),
+    ({"fmi_version": 4}, r"simulate\(fmi_version=4\): expected 2 or 3"),
+    ({"controller_kind": "c"}, r"simulate\(controller_kind='c'\): expected one of"),
+])
+def test_simulate_names_the_argument_of_a_wrong_type_or_value(arguments, message):
+    scenario = with_overrides(_short_lti(), {"estimation.enabled": True})
+    with pytest.raises(UserError, match=message):
+        simulate(**{"scenario": scenario, **arguments})
+
+
+def test_fmi_version_is_checked_with_the_lti_plant_too():
+    with pytest.raises(UserError, match=r"fmi_version=4"):
+        simulate(_short_lti(), fmi_version=4)
+
+
+def test_an_estimator_returning_something_else_than_a_model_stops_at_its_first_estimate():
+    scenario = with_overrides(_short_lti(), {"estimation.enabled": True})
+    with pytest.raises(TypeError, match=r"_TupleEstimator: update\(\) returned tuple .* at "
+                                        r"t = 0.01 s; expected a cosim.plant.data.PlantModel"):
+        simulate(scenario, estimator=_TupleEstimator())
+
+
+@pytest.mark.parametrize("call, message", [
+    (lambda: with_overrides(load_scenario("square_cs"), [("duration_s", 1.0)]),
+     r"with_overrides\(overrides=\[.*expected a dict"),
+    (lambda: with_overrides("square_cs", {"duration_s": 1.0}),
+     r"with_overrides\(scenario='square_cs'\): expected a Scenario"),
+    (lambda: with_overrides(load_scenario("square_cs"), {("duration_s",): 1.0}),
+     r"override \('duration_s',\): expected a key"),
+    (lambda: load_scenario(5), r"load_scenario\(path=5\): expected a scenario file path"),
+    (lambda: load_sweep(None), r"load_sweep\(path=None\): expected a sweep file path"),
+])
+def test_the_loaders_and_with_overrides_name_an_argument_of_the_wrong_type(call, message):
+    with pytest.raises(UserError, match=message):
+        call()

@@ -260,6 +260,8 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             k_hand = k + hand_shift  # ahead, the last step would serve sample `steps`: none
             if (estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0
                     and k_hand < steps):
+                if not isinstance(estimate, PlantModel):
+                    raise _not_a_model(estimator, estimate, k, sample_time_s)
                 estimate_rec[k_hand] = model_columns(estimate)
                 estimated_at[k_hand] = True
                 _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand)
@@ -337,6 +339,24 @@ def _check_ahead(controller, guard, coupling: str) -> None:
     if hasattr(guard, "observe") and not callable(getattr(guard, "observe_row", None)):
         raise ValueError(f"estimation_ahead feeds the guard complete rows: "
                          f"{type(guard).__name__} has observe() but no observe_row()")
+
+
+def _not_a_model(estimator, estimate, k: int, sample_time_s: float) -> Exception:
+    """The error of an estimator whose ``update`` returned something else than a model or None
+    (a mistake in its code, not a fault of the run: the run stops at its first estimate)."""
+    from cosim.errors import ArgumentTypeError
+
+    return ArgumentTypeError(
+        f"estimator {type(estimator).__name__}: update() returned {type(estimate).__name__} "
+        f"{_short(estimate)} at t = {k * sample_time_s:.6g} s; expected a "
+        "cosim.plant.data.PlantModel (or None while it has no estimate: "
+        "cosim.loop.interfaces.Estimator)")
+
+
+def _short(value) -> str:
+    import reprlib
+
+    return reprlib.repr(value)
 
 
 def _estimator_failed(record: MasterRecord, exc: Exception, k: int, sample_time_s: float) -> None:

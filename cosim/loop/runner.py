@@ -275,11 +275,11 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     from cosim.loop.master import run_master
     from cosim.plant.data import load_plant_set
 
+    fmi_version = _check_arguments(scenario, estimator, fmi_version, controller_kind)
+    _check_valid(scenario)
     plant_set = load_plant_set()
     nominal = plant_set.nominal
     kp, ki = load_design_inputs().published_bank()
-    if controller_kind not in CONTROLLER_KINDS:
-        raise UserError(f"controller {controller_kind!r}: expected one of {CONTROLLER_KINDS}")
     if controller_kind == "fmu" and estimator is not None:
         raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, which "
                         "runs the scenario's own estimator inside (expected controller_kind = "
@@ -357,6 +357,43 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     if drive_um is not reference_um:  # the figures are scored against r without the dither
         record.r_um[:] = reference_um[:record.r_um.shape[0]]
     return _result(scenario, record, scenario_doc, file_digests)
+
+
+def _check_arguments(scenario, estimator, fmi_version, controller_kind) -> int:
+    """Refuse arguments of :func:`simulate` of the wrong type or value, naming the argument
+    (whatever the plant: ``fmi_version`` too); the FMI version as a plain ``int``."""
+    from cosim.errors import ArgumentTypeError, require_type
+    from cosim.fmu.build import FMI_VERSIONS
+    from cosim.schema import plain_scalar
+
+    require_type(scenario, Scenario, "simulate", "scenario",
+                 "a Scenario (cosim.load_scenario(\"square_cs\") loads one by name or path; "
+                 "cosim.parse_scenario(doc, where) validates a dict)")
+    if estimator is not None and not all(callable(getattr(estimator, method, None))
+                                         for method in ("update", "reset")):
+        raise ArgumentTypeError(
+            f"simulate(estimator={estimator!r}): expected an estimator object with update(y_um, "
+            f"v_volt) and reset() (cosim.loop.interfaces.Estimator), got "
+            f"{type(estimator).__name__} (to run an estimator by name, override "
+            "estimation.estimator: with_overrides(s, {\"estimation.estimator\": NAME}))")
+    version = plain_scalar(fmi_version)
+    require_type(version, int, "simulate", "fmi_version", "the FMI version, 2 or 3")
+    if isinstance(version, bool) or version not in FMI_VERSIONS:
+        raise UserError(f"simulate(fmi_version={fmi_version!r}): expected 2 or 3 (the FMI "
+                        "version of the FMUs built on demand)")
+    if controller_kind not in CONTROLLER_KINDS:
+        raise UserError(f"simulate(controller_kind={controller_kind!r}): expected one of "
+                        f"{', '.join(map(repr, CONTROLLER_KINDS))}")
+    return version
+
+
+def _check_valid(scenario: Scenario) -> None:
+    """Validate ``scenario`` as a file is (one built with :func:`dataclasses.replace` skipped the
+    schema): its canonical document through :func:`~cosim.loop.scenario.parse_scenario`."""
+    from cosim.loop.scenario import parse_scenario
+
+    parse_scenario(scenario_to_dict(scenario), f"{scenario.source} (the scenario given to "
+                   "simulate)", base_dir=scenario.base_dir)
 
 
 def _with_dither(scenario: Scenario, reference_um: np.ndarray) -> np.ndarray:
