@@ -258,3 +258,31 @@ def test_an_estimator_returning_something_else_than_a_model_stops_at_its_first_e
 def test_the_loaders_and_with_overrides_name_an_argument_of_the_wrong_type(call, message):
     with pytest.raises(UserError, match=message):
         call()
+
+
+# --------------------------------------------------------------------------------------------
+# Estimators: the noise they assume, and their options
+
+
+@pytest.mark.parametrize("noise_std_um", [-1.0, float("nan"), float("inf")])
+def test_an_estimator_refuses_a_negative_or_non_finite_noise(noise_std_um):
+    from cosim import load_onnx_estimator, make_estimator
+    from cosim.estimators.kalman import KalmanReference
+    from cosim.paths import MODELS_DIR
+    from cosim.plant.data import load_plant_set
+
+    with pytest.raises(UserError, match=r"estimator_ls.onnx: noise_std_um = .*: expected"):
+        load_onnx_estimator(MODELS_DIR / "estimator_ls.onnx", noise_std_um=noise_std_um)
+    with pytest.raises(UserError, match=r"estimator_kalman.onnx: noise_std_um = "):
+        make_estimator("kalman", noise_std_um=noise_std_um)
+    with pytest.raises(UserError, match=r"noise_std_um = "):
+        KalmanReference(load_plant_set().nominal, noise_std_um=noise_std_um)
+
+
+def test_make_estimator_refuses_an_option_no_estimator_takes():
+    from cosim import make_estimator
+
+    with pytest.raises(UserError, match=r"unknown option\(s\) 'noise_stdum' \(did you mean "
+                                        r"'noise_std_um'\?\)"):
+        make_estimator("kalman", noise_stdum=0.002)
+    make_estimator("rls", noise_std_um=0.002)  # another estimator's option: ignored, as designed

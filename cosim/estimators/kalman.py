@@ -210,7 +210,9 @@ class KalmanSettings:
         self.p0 = (np.eye(4) * prior_std_log**2 + gain_std_log**2 * np.outer(gain, gain)
                    + np.diag([0.0, 0.0, 1.0, 1.0]) * pole_std_log**2)
         self.q = np.eye(4) * walk_std_log_per_sqrt_s**2 * self.block_rows * self.sample_time_s
-        self.noise_std_um = float(noise_std_um)
+        from cosim.estimators.runtime import checked_noise_std_um
+
+        self.noise_std_um = checked_noise_std_um(noise_std_um, "KalmanSettings")
         self.noise_gram, noise_var = noise_gram_per_row(noise_std_um, lowpass_rad_s, sample_time_s)
         self.s2 = equation_error_std_um**2 + 4.0 * noise_var
         # the least sum (yf(j) - yf(j-1))^2 of a block used: EXCITATION_MIN times the noise's
@@ -622,10 +624,12 @@ def load_kalman_file(path, noise_std_um: float | None = None):
 
     from pathlib import Path
 
-    from cosim.estimators.runtime import MAX_ONNX_BYTES, loop_session_options, with_noise_constant
+    from cosim.estimators.runtime import (MAX_ONNX_BYTES, checked_noise_std_um,
+                                          loop_session_options, with_noise_constant)
     from cosim.files import read_bytes_bounded
 
     path = Path(path)
+    noise_std_um = checked_noise_std_um(noise_std_um, str(path))
     data = read_bytes_bounded(path, MAX_ONNX_BYTES, "estimator file")
     try:
         model = onnx.load_from_string(data)

@@ -3,7 +3,8 @@
 The scenario schema (``[estimation] estimator``), the runner, ``cosim report --estimator`` and
 the controller-FMU export all read this table; nothing else lists estimator names.
 
-Each factory takes keyword options (those it does not use are ignored):
+Each factory takes keyword options (those it does not use are ignored; :func:`make_estimator`
+refuses one that none takes, :data:`OPTIONS`):
 ``nominal`` (G0), ``plant`` (the plant being run, for the oracle), ``update_period_samples``,
 ``noise_std_um`` (the sensor noise the estimator assumes: the scenario's
 ``estimation.noise_std_um``, else its plant's), ``declared_noise_std_um`` (the scenario's
@@ -24,7 +25,7 @@ from cosim.paths import MODELS_DIR
 
 __all__ = [
     "DEFAULT_ESTIMATOR", "ESTIMATOR_NAMES", "EstimatorEntry", "KALMAN_ONNX", "KALMAN_XGB_ONNX",
-    "REGISTRY",
+    "OPTIONS", "REGISTRY",
     "entry", "make_estimator",
 ]
 
@@ -167,6 +168,24 @@ def entry(name: str) -> EstimatorEntry:
                         f"{', '.join(ESTIMATOR_NAMES)}") from None
 
 
+#: The keyword options of :func:`make_estimator` (the module docstring): each estimator takes
+#: those it uses and ignores the others, so that one set of options builds any of them.
+OPTIONS = ("nominal", "plant", "update_period_samples", "noise_std_um", "declared_noise_std_um",
+           "path", "v_lag_samples")
+
+
 def make_estimator(name: str, **options):
-    """Build the estimator ``name`` (options as in the module docstring)."""
+    """Build the estimator ``name`` (options as in the module docstring).
+
+    An option that no estimator takes (a misspelt ``noise_stdum``) is refused; one that
+    another estimator takes is ignored by one that does not use it.
+    """
+    unknown = sorted(set(options) - set(OPTIONS))
+    if unknown:
+        import difflib
+
+        hints = [f"{key!r} (did you mean {close[0]!r}?)" if close else repr(key)
+                 for key in unknown for close in [difflib.get_close_matches(key, OPTIONS, 1)]]
+        raise UserError(f"make_estimator({name!r}): unknown option(s) {', '.join(hints)}; "
+                        f"expected among {', '.join(OPTIONS)}")
     return entry(name).factory(**options)

@@ -44,7 +44,8 @@ __all__ = [
     "InterruptibleSession", "IvEstimator", "LAMBDA_MAX", "LAMBDA_MIN", "MAX_ONNX_BYTES",
     "MAX_WINDOW_LENGTH", "NominalEstimator", "OnnxEstimator", "OnnxEstimatorFile",
     "PAPER_JSON", "PAPER_ONNX", "RIDGE_PER_ROW", "RlsEstimator", "XGB_ONNX", "XgbEstimator",
-    "arx_to_params", "estimator_file_facts", "hybrid_correction", "hybrid_features",
+    "arx_to_params", "checked_noise_std_um", "estimator_file_facts", "hybrid_correction",
+    "hybrid_features",
     "load_onnx_estimator", "load_xgb_bundle", "loop_session_options", "ls_fit_windows",
     "make_estimator", "predict_bundle", "predict_windows", "recursive_arx", "with_noise_constant",
 ]
@@ -466,6 +467,18 @@ def with_noise_constant(model, noise_std_um: float | None) -> bytes | None:
     return model.SerializeToString()
 
 
+def checked_noise_std_um(noise_std_um, where: str) -> float | None:
+    """An estimator's assumed sensor noise ``noise_std_um`` (um) as a float, None kept; a
+    negative, NaN or infinite one (or not a number) is a :class:`~cosim.errors.UserError` naming
+    ``where``: a negative std would subtract the wrong sign of noise from the data, NaN would
+    make every estimate NaN."""
+    if noise_std_um is None:
+        return None
+    from cosim import schema
+
+    return schema.number(noise_std_um, where, "noise_std_um", low=0.0)
+
+
 def load_onnx_estimator(path, noise_std_um: float | None = None) -> OnnxEstimatorFile:
     """Open an estimator ONNX file and check its contract.
 
@@ -480,12 +493,13 @@ def load_onnx_estimator(path, noise_std_um: float | None = None) -> OnnxEstimato
     path : path-like
     noise_std_um : float, optional
         Run with this sensor noise std, um, instead of the file's: the constant is rewritten
-        before the session is made (ignored by graphs without one).
+        before the session is made (ignored by graphs without one).  Finite and >= 0.
 
     Raises
     ------
     UserError
-        Naming the file and what was expected (missing, unreadable, corrupt, contract broken).
+        Naming the file and what was expected (missing, unreadable, corrupt, contract broken;
+        a negative or non-finite ``noise_std_um``).
     """
     import onnx
     import onnxruntime as ort
@@ -493,6 +507,7 @@ def load_onnx_estimator(path, noise_std_um: float | None = None) -> OnnxEstimato
     from cosim.files import read_bytes_bounded
 
     path = Path(path)
+    noise_std_um = checked_noise_std_um(noise_std_um, str(path))
     data = read_bytes_bounded(path, MAX_ONNX_BYTES, "estimator file")
     try:
         model = onnx.load_from_string(data)
