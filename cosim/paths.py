@@ -51,16 +51,29 @@ def _cache_dir() -> Path:
     return Path(base) / "cosim"
 
 
-#: Where FMUs built on demand are kept (``build/`` of a checkout, the user cache when installed).
-BUILD_ROOT = _cache_dir() if INSTALLED else PROJECT_ROOT / "build"
+def _default_build_root() -> Path:
+    """``build/`` of a checkout; the user cache when installed, from the environment as it is
+    now (``$COSIM_CACHE_DIR`` set in-process after the import counts)."""
+    return _cache_dir() if INSTALLED else PROJECT_ROOT / "build"
+
+
+def __getattr__(name: str):
+    """:data:`BUILD_ROOT`, where FMUs built on demand are kept (``build/`` of a checkout, the
+    user cache when installed), computed when read (PEP 562), as :func:`build_root` does."""
+    if name == "BUILD_ROOT":
+        return _default_build_root()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: Set to a folder, it replaces :data:`BUILD_ROOT` (a test run points it at a temporary folder).
 BUILD_DIR_ENV = "COSIM_BUILD_DIR"
 
 
 def build_root() -> Path:
-    """The folder of build caches: ``$COSIM_BUILD_DIR`` when set, else :data:`BUILD_ROOT`."""
+    """The folder of build caches: ``$COSIM_BUILD_DIR`` when set, else :data:`BUILD_ROOT`; both
+    read from the environment when called."""
     override = os.environ.get(BUILD_DIR_ENV)
-    return Path(override) if override else BUILD_ROOT
+    return Path(override) if override else _default_build_root()
 
 
 def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path:

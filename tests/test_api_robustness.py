@@ -286,3 +286,17 @@ def test_make_estimator_refuses_an_option_no_estimator_takes():
                                         r"'noise_std_um'\?\)"):
         make_estimator("kalman", noise_stdum=0.002)
     make_estimator("rls", noise_std_um=0.002)  # another estimator's option: ignored, as designed
+
+
+# --------------------------------------------------------------------------------------------
+# The cache folder
+
+
+def test_cosim_cache_dir_set_after_the_import_is_honoured(tmp_path, monkeypatch):
+    from cosim import paths
+
+    monkeypatch.setattr(paths, "INSTALLED", True)  # the cache folder is an installed package's
+    monkeypatch.delenv(paths.BUILD_DIR_ENV, raising=False)
+    monkeypatch.setenv("COSIM_CACHE_DIR", str(tmp_path / "cache"))
+    assert paths.build_root() == tmp_path / "cache"
+    assert paths.BUILD_ROOT == tmp_path / "cache"
