@@ -300,3 +300,18 @@ def test_cosim_cache_dir_set_after_the_import_is_honoured(tmp_path, monkeypatch)
     monkeypatch.setenv("COSIM_CACHE_DIR", str(tmp_path / "cache"))
     assert paths.build_root() == tmp_path / "cache"
     assert paths.BUILD_ROOT == tmp_path / "cache"
+
+
+# --------------------------------------------------------------------------------------------
+# Messages
+
+
+def test_a_file_stem_that_is_not_a_name_says_the_name_is_its_default(tmp_path):
+    path = tmp_path / "my scen.toml"
+    path.write_text('duration_s = 1.0\n[reference]\nkind = "square"\n')
+    with pytest.raises(UserError, match=r"my scen.toml: the file gives no name, and its stem "
+                                        r"'my scen', the default, is not one: expected letters"
+                                        r".*\(set name = \"...\" in the file\)"):
+        load_scenario(path)
+    path.write_text('name = "my_scen"\nduration_s = 1.0\n[reference]\nkind = "square"\n')
+    assert load_scenario(path).name == "my_scen"

@@ -916,16 +916,20 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         raise UserError(f"{where}: expected a table of scenario keys")
     schema.refuse_unknown_keys(doc, _all_sections(doc), where)
     top = {k.name: doc[k.name] for k in TOP.keys if k.name in doc}
-    if "name" not in top and default_name is not None:
+    from_stem = "name" not in top and default_name is not None
+    if from_stem:
         top["name"] = default_name
     name_key = TOP.key("name")
     if "name" not in top:
         raise schema.missing(where, "name", name_key.expected())
     name = name_key.check(top["name"], where)
     if not _NAME_PATTERN.fullmatch(name):
+        given = (f"the file gives no name, and its stem {name!r}, the default, is not one"
+                 if from_stem else f"name = {name!r}")
+        hint = " (set name = \"...\" in the file)" if from_stem else ""
         raise UserError(
-            f"{where}: name = {name!r}: expected letters, digits, '_', '-' or '.' (a folder "
-            "name, not starting with '.' or '-', at most 100 characters)"
+            f"{where}: {given}: expected letters, digits, '_', '-' or '.' (a folder "
+            f"name, not starting with '.' or '-', at most 100 characters){hint}"
         )
     from cosim.files import MANIFEST_NAME
 
@@ -1031,10 +1035,15 @@ def _reference_dict(ref: signals.Reference) -> dict:
 
 
 def scenario_to_dict(scenario: Scenario) -> dict:
-    """The canonical document of a scenario: every key explicit, defaults resolved.
+    """The canonical document of a scenario: every key explicit, defaults resolved, but for
+    the keys below.
 
     Round-trips: ``parse_scenario(scenario_to_dict(s), where, s.base_dir) == s`` (up to
-    ``source``).  Keys whose value is "none" (no saturation, ...) are left out.
+    ``source``).  Keys whose value is "none" (no saturation, ...) are left out, and so, on
+    purpose, are two keys at their defaults: ``control.predictor = "level"`` and
+    ``delay_compensation = false`` are written only when set otherwise, so that the documents of
+    scenarios older than those keys (metrics.json's ``scenario``, a sweep's case hashes) stay
+    byte-identical.
     """
     doc: dict[str, Any] = {
         "name": scenario.name,
