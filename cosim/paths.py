@@ -23,7 +23,7 @@ from cosim.errors import UserError
 __all__ = [
     "BUILD_DIR_ENV", "BUILD_ROOT", "DATA_FOLDERS", "FMU_SOURCES_DIR", "INSTALLED",
     "MODELS_DIR", "PLANTS_FILE", "PROJECT_ROOT", "SCENARIOS_DIR", "SWEEPS_DIR", "build_root",
-    "resolve_shipped", "unused_local_file",
+    "resolve_shipped", "resolve_shipped_argument", "unused_local_file",
 ]
 
 #: The data folders a wheel ships in its ``_data`` folder (``setup.py`` lists the same).
@@ -51,16 +51,29 @@ def _cache_dir() -> Path:
     return Path(base) / "cosim"
 
 
-#: Where FMUs built on demand are kept (``build/`` of a checkout, the user cache when installed).
-BUILD_ROOT = _cache_dir() if INSTALLED else PROJECT_ROOT / "build"
+def _default_build_root() -> Path:
+    """``build/`` of a checkout; the user cache when installed, from the environment as it is
+    now (``$COSIM_CACHE_DIR`` set in-process after the import counts)."""
+    return _cache_dir() if INSTALLED else PROJECT_ROOT / "build"
+
+
+def __getattr__(name: str):
+    """:data:`BUILD_ROOT`, where FMUs built on demand are kept (``build/`` of a checkout, the
+    user cache when installed), computed when read (PEP 562), as :func:`build_root` does."""
+    if name == "BUILD_ROOT":
+        return _default_build_root()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+
 #: Set to a folder, it replaces :data:`BUILD_ROOT` (a test run points it at a temporary folder).
 BUILD_DIR_ENV = "COSIM_BUILD_DIR"
 
 
 def build_root() -> Path:
-    """The folder of build caches: ``$COSIM_BUILD_DIR`` when set, else :data:`BUILD_ROOT`."""
+    """The folder of build caches: ``$COSIM_BUILD_DIR`` when set, else :data:`BUILD_ROOT`; both
+    read from the environment when called."""
     override = os.environ.get(BUILD_DIR_ENV)
-    return Path(override) if override else BUILD_ROOT
+    return Path(override) if override else _default_build_root()
 
 
 def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path:
@@ -109,6 +122,17 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
                         f"(a path needs its .toml: name it {local})")
     raise UserError(f"{argument}: no such {what} file (neither a path nor a shipped {what}; "
                     f"shipped: {shipped})")
+
+
+def resolve_shipped_argument(path, folder: Path, what: str, function: str) -> Path:
+    """:func:`resolve_shipped` for the ``path`` argument of a Python entry point
+    (``load_scenario``, ``load_sweep``): a ``str`` or ``os.PathLike``, else an
+    :class:`~cosim.errors.ArgumentTypeError` naming ``function``."""
+    from cosim.errors import require_type
+
+    require_type(path, (str, os.PathLike), function, "path",
+                 f"a {what} file path or a shipped {what}'s name (str or pathlib.Path)")
+    return resolve_shipped(os.fspath(path), folder, what)
 
 
 def unused_local_file(argument: str, resolved: Path) -> Path | None:
