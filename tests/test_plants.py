@@ -68,3 +68,48 @@ def test_unreadable_and_invalid_files(tmp_path):
     bad.write_text(GOOD_HEADER)
     with pytest.raises(UserError, match=r"missing \[\[identified\]\]"):
         load_plant_set(bad)
+
+
+_ENTRY = 'num = [148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]\n'
+
+
+def test_two_plants_with_one_name_are_refused_naming_both_entries(tmp_path):
+    path = tmp_path / "plants.toml"
+    path.write_text(GOOD_HEADER + "".join(f'\n[[identified]]\nname = "{n}"\n{_ENTRY}'
+                                          for n in ("A1", "A2", "A1")))
+    with pytest.raises(UserError) as info:
+        load_plant_set(path)
+    message = str(info.value)
+    assert str(path) in message
+    assert "[[identified]] #1 and [[identified]] #3 are both named 'A1'" in message
+    # the nominal's name counts too
+    path.write_text(GOOD_HEADER + f'\n[[identified]]\nname = "G0"\n{_ENTRY}')
+    with pytest.raises(UserError, match=r"\[nominal\] and \[\[identified\]\] #1 are both named "
+                                        "'G0'"):
+        load_plant_set(path)
+
+
+def test_a_plant_without_a_name_is_g_and_its_index(tmp_path):
+    """A short default (G0 for the nominal, G<k> for the k-th identified plant, as the shipped
+    file names them) keeps the design's table headers readable; it collides like any name."""
+    path = tmp_path / "plants.toml"
+    header = GOOD_HEADER.replace('name = "G0"\n', "")
+    path.write_text(header + f"\n[[identified]]\n{_ENTRY}\n[[identified]]\nname = \"A2\"\n{_ENTRY}"
+                    f"\n[[identified]]\n{_ENTRY}")
+    plants = load_plant_set(path)
+    assert plants.nominal.name == "G0"
+    assert [g.name for g in plants.identified] == ["G1", "A2", "G3"]
+    path.write_text(header + f'\n[[identified]]\nname = "G2"\n{_ENTRY}\n[[identified]]\n{_ENTRY}')
+    with pytest.raises(UserError, match=r"#1 and \[\[identified\]\] #2 are both named 'G2'"):
+        load_plant_set(path)
+    path.write_text(GOOD_HEADER + f'\n[[identified]]\nname = " "\n{_ENTRY}')
+    with pytest.raises(UserError, match=r"#1: name = ' ': expected a non-empty name"):
+        load_plant_set(path)
+
+
+def test_the_plant_set_records_the_files_sha256(tmp_path):
+    import hashlib
+
+    path = tmp_path / "plants.toml"
+    path.write_text(GOOD_HEADER + f'\n[[identified]]\nname = "A1"\n{_ENTRY}')
+    assert load_plant_set(path).source_sha256 == hashlib.sha256(path.read_bytes()).hexdigest()

@@ -9,6 +9,7 @@ The data lives in ``models/plants.toml``; :func:`load_plant_set` reads and valid
 
 from __future__ import annotations
 
+import hashlib
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,11 +18,12 @@ import numpy as np
 
 from cosim import schema
 from cosim.errors import UserError
-from cosim.files import read_toml
+from cosim.files import MAX_TOML_BYTES, read_bytes_bounded, read_toml
 from cosim.paths import PLANTS_FILE
 
 __all__ = [
-    "PlantModel", "PlantSet", "load_plant_set", "model_pzk", "plant_from_entry",
+    "DEFAULT_NOMINAL_NAME", "PlantModel", "PlantSet", "default_identified_name",
+    "load_plant_set", "model_pzk", "plant_from_entry",
 ]
 
 
@@ -86,6 +88,8 @@ class PlantSet:
     identified: tuple[PlantModel, ...]
     nominal: PlantModel
     source: Path
+    source_sha256: str | None = None
+    """SHA-256 (hex) of the plant file's bytes, as read (None for a set built in code)."""
 
     def by_index(self, index_1based: int) -> PlantModel:
         """Identified plant by its 1-based index (G1 is index 1)."""
@@ -105,17 +109,22 @@ def _coefficients(entry: dict, key: str, where: str, expected_len: int) -> list[
                                    "model")
 
 
-def plant_from_entry(entry: object, where: str) -> PlantModel:
+def plant_from_entry(entry: object, where: str, default_name: str | None = None) -> PlantModel:
     """Validate one plant table (``name``, ``num``, ``den``) and return the model.
 
-    ``where`` names the file and entry in error messages.  Refused: missing or non-numeric
+    ``where`` names the file and entry in error messages; a table without ``name`` is called
+    ``default_name`` (``where`` when that is None).  Refused: missing or non-numeric
     coefficients, an improper model (numerator degree above one), a non-monic or non-second-order
     denominator, a zero gain, a non-positive b1 or b0 (a negative gain or a zero outside the left
     half plane), and an unstable model.
     """
     if not isinstance(entry, dict):
         raise UserError(f"{where}: expected a table with keys name, num, den")
-    name = schema.string(entry.get("name", where), where, "name")
+    name = schema.string(entry.get("name", where if default_name is None else default_name),
+                         where, "name")
+    if not name.strip():
+        raise UserError(f"{where}: name = {name!r}: expected a non-empty name (it labels the "
+                        "plant's rows and columns in the design's tables)")
     schema.check_keys(entry, ("name", "num", "den"), f"{where} ({name})")
     if "num" in entry and isinstance(entry["num"], list) and len(entry["num"]) > 2:
         raise UserError(
@@ -143,20 +152,54 @@ def plant_from_entry(entry: object, where: str) -> PlantModel:
     return model
 
 
+#: The name of a ``[nominal]`` table without ``name``; the k-th ``[[identified]]`` table without
+#: one is ``G<k>`` (1-based), as the shipped file names them.
+DEFAULT_NOMINAL_NAME = "G0"
+
+
+def default_identified_name(index_1based: int) -> str:
+    """``G<k>``: the name of the k-th ``[[identified]]`` table when it has none."""
+    return f"G{index_1based}"
+
+
+def _check_unique_names(path: Path, nominal: PlantModel, identified) -> None:
+    """Refuse two plants of one file with the same name (they label the design's tables)."""
+    entries = [("[nominal]", nominal.name)] + [
+        (f"[[identified]] #{i + 1}", g.name) for i, g in enumerate(identified)]
+    seen = {}
+    for where, name in entries:
+        if name in seen:
+            raise UserError(
+                f"{path}: {seen[name]} and {where} are both named {name!r} (a name left out is "
+                f"{DEFAULT_NOMINAL_NAME} for [nominal] and G<k> for the k-th [[identified]]); "
+                "expected a different name for each plant")
+        seen[name] = where
+
+
+def _file_sha256(path: Path) -> str:
+    return hashlib.sha256(read_bytes_bounded(path, MAX_TOML_BYTES, "plant file")).hexdigest()
+
+
 def load_plant_set(path: Path | str | None = None) -> PlantSet:
-    """Read and validate a plant file (default ``models/plants.toml``)."""
+    """Read and validate a plant file (default ``models/plants.toml``).
+
+    A ``[nominal]`` without ``name`` is ``G0``, the k-th ``[[identified]]`` without one ``G<k>``;
+    two plants with one name are refused (naming both entries).
+    """
     path = Path(path) if path is not None else PLANTS_FILE
     doc = read_toml(path, "plant file")
     if "nominal" not in doc:
         raise UserError(f"{path}: missing table [nominal]")
     if "identified" not in doc or not isinstance(doc["identified"], list) or not doc["identified"]:
         raise UserError(f"{path}: missing [[identified]] plant tables (expected at least one)")
-    nominal = plant_from_entry(doc["nominal"], f"{path}: [nominal]")
+    nominal = plant_from_entry(doc["nominal"], f"{path}: [nominal]", DEFAULT_NOMINAL_NAME)
     identified = tuple(
-        plant_from_entry(entry, f"{path}: [[identified]] #{i + 1}")
+        plant_from_entry(entry, f"{path}: [[identified]] #{i + 1}", default_identified_name(i + 1))
         for i, entry in enumerate(doc["identified"])
     )
-    return PlantSet(identified=identified, nominal=nominal, source=path)
+    _check_unique_names(path, nominal, identified)
+    return PlantSet(identified=identified, nominal=nominal, source=path,
+                    source_sha256=_file_sha256(path))
 
 
 def model_pzk(model: PlantModel) -> tuple[float, float, float, float]:
