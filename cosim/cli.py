@@ -97,8 +97,13 @@ MAX_GAMMA_FACTOR = 1e6
 
 
 def _design(args) -> int:
-    """Compute, print the tables, and write ``--json`` if asked."""
-    from cosim.design.summary import format_tables, summary_json
+    """Compute, print the tables, and write ``--json`` if asked.
+
+    A plant outside a PI's nu-gap guarantee is a warning on stderr; a published PI that does not
+    stabilise a plant (continuous or sampled) is an error on stderr and exit status 1, after the
+    tables and the ``--json`` (which records it; ``--update-shipped`` then writes nothing).
+    """
+    from cosim.design.summary import format_tables, robustness_messages, summary_json
     from cosim.files import check_file_replaceable, check_writable_folder, write_owned_bytes
 
     from cosim.design.inputs import load_design_inputs
@@ -127,10 +132,19 @@ def _design(args) -> int:
     summary = _computed_design(plants, inputs, args)
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
+    unstable, outside = robustness_messages(summary)
+    for line in outside:
+        print(f"cosim: warning: {line}", file=sys.stderr)
+    if unstable and args.update_shipped:
+        text = None  # the shipped design is never one that is unstable on its plants
+        print(f"cosim: note: {args.json} not rewritten: the bank is unstable on these plants",
+              file=sys.stderr)
     if text is not None:
         write_owned_bytes(args.json, text.encode("utf-8"), "--json", shipped=args.update_shipped)
         print(f"\nwrote {args.json}")
-    return 0
+    for line in unstable:
+        print(f"cosim: error: the published bank is {line}", file=sys.stderr)
+    return 1 if unstable else 0
 
 
 def _computed_design(plants, inputs, args):

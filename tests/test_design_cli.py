@@ -1,5 +1,6 @@
 """`cosim design`: the shipped summary is what the command writes; bad input exits 2."""
 
+import hashlib
 import json
 import math
 
@@ -27,7 +28,7 @@ def test_summary_keys_and_values(regenerated):
     doc = json.loads(regenerated.read_text())
     assert list(doc) == [
         "nominal_index", "nugap_max", "margins", "pi", "precompensators", "pi_published", "pi_margin",
-        "pi_fit",
+        "pi_fit", "plants", "robust_stability",
     ]
     assert doc["nominal_index"] == 4 and len(doc["nugap_max"]) == 10
     assert doc["nugap_max"].index(min(doc["nugap_max"])) == 3
@@ -42,6 +43,23 @@ def test_summary_keys_and_values(regenerated):
     assert doc["pi_published"]["f"] == {"kp": 0.0715, "ki": 24.2909}
     # the guard threshold exceeds every identified plant's gap to G0
     assert min(doc["pi_margin"].values()) > max(doc["nugap_max"])
+    assert doc["plants"] == {
+        "file": "plants.toml", "sha256": hashlib.sha256(PLANTS_FILE.read_bytes()).hexdigest(),
+        "nominal": "G0", "identified": [f"G{i}" for i in range(1, 11)]}
+    robust = doc["robust_stability"]
+    assert robust["stable"] and robust["unstable"] == [] and robust["outside_guarantee"] == []
+    assert robust["sample_time_s"] == 1e-3 and robust["coupling"] == "direct"
+    assert list(robust["by_plant"]) == ["G0", *doc["plants"]["identified"]]
+    for name, entry in robust["by_plant"].items():
+        assert entry["nominal"] == (name == "G0")
+        for c in "fms":
+            loop = entry[c]
+            assert loop["covered"] and loop["stable"]
+            assert loop["max_real_pole_rad_s"] < 0 and loop["max_pole_radius_sampled"] < 1
+            # Vinnicombe: arcsin b(G, C) >= arcsin b(G0, C) - arcsin nu-gap(G0, G)
+            assert math.asin(loop["b"]) >= (math.asin(doc["pi_margin"][c])
+                                             - math.asin(entry["nugap_to_nominal"]) - 1e-9)
+    assert robust["by_plant"]["G0"]["f"]["b"] == doc["pi_margin"]["f"]
 
 
 def test_tables_are_printed(capsys):
@@ -208,3 +226,105 @@ def test_update_shipped_rewrites_the_shipped_design_json_and_nothing_else(tmp_pa
     assert capsys.readouterr().err == ("cosim: error: --out and --update-shipped exclude each "
                                        "other\n")
     assert not (tmp_path / "d.json").exists()
+
+
+#: The engineer's report: a nominal N0 of their own and a plant A1 far from it, on which the
+#: published f and m PIs are unstable (continuous poles at Re +7.17 and +0.34 rad/s).
+FAR_PLANTS = """
+[nominal]
+name = "N0"
+num = [193.6, 4.16e5]
+den = [1.0, 521.3, 4.5e4]
+[[identified]]
+name = "A1"
+num = [19.0, 4.15e4]
+den = [1.0, 5.0, 4.5e4]
+"""
+
+#: A1 0.176 from N0 in nu-gap, beyond every b(N0, C) (0.135 / 0.135 / 0.125), yet stabilised.
+MILD_PLANTS = FAR_PLANTS.replace("num = [19.0, 4.15e4]\nden = [1.0, 5.0, 4.5e4]",
+                                 "num = [193.6, 4.16e5]\nden = [1.0, 300.0, 4.5e4]")
+
+
+def _design_of(tmp_path, capsys, plants_text, name="mine.toml"):
+    plants = tmp_path / name
+    plants.write_text(plants_text)
+    out = tmp_path / "design.json"
+    code = main(["design", "--plants", str(plants), "--json", str(out)])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err, json.loads(out.read_text()), plants
+
+
+def test_a_bank_unstable_on_a_users_plant_exits_1_and_says_where(tmp_path, capsys):
+    code, out, err, doc, plants = _design_of(tmp_path, capsys, FAR_PLANTS)
+    assert code == 1 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    assert lines[0].startswith("cosim: warning: A1 is outside the nu-gap guarantee of f, m, s: "
+                               "nu-gap to N0 0.749583 >= b(N0, C) 0.134826 / 0.134686 / 0.125255")
+    assert lines[1].startswith("cosim: error: the published bank is unstable on A1: PI f "
+                               "(continuous max Re +7.1652 rad/s, sampled max |z| 1.008129), "
+                               "PI m (continuous max Re +0.3444 rad/s")
+    assert len(lines) == 2
+    row = next(line for line in out.splitlines() if line.split()[:2] == ["A1", "f"])
+    assert row.split() == ["A1", "f", "0.749583", "0.134826", "NO", "0.000000", "+7.1652",
+                           "1.008129", "NO", "(both)"]
+    robust = doc["robust_stability"]
+    assert robust["stable"] is False
+    assert robust["unstable"] == [{"plant": "A1", "controllers": ["f", "m"]}]
+    assert robust["outside_guarantee"] == [{"plant": "A1", "controllers": ["f", "m", "s"]}]
+    assert robust["by_plant"]["A1"]["f"]["max_real_pole_rad_s"] == pytest.approx(7.1652, abs=1e-4)
+    assert robust["by_plant"]["A1"]["s"]["stable"] and robust["by_plant"]["N0"]["m"]["stable"]
+    assert doc["plants"] == {"file": "mine.toml",
+                             "sha256": hashlib.sha256(plants.read_bytes()).hexdigest(),
+                             "nominal": "N0", "identified": ["A1"]}
+    assert str(tmp_path) not in json.dumps(doc)  # the file's name, never its folder
+
+
+def test_a_plant_outside_the_guarantee_is_a_warning_not_a_failure(tmp_path, capsys):
+    code, out, err, doc, _ = _design_of(tmp_path, capsys, MILD_PLANTS)
+    assert code == 0
+    assert err.startswith("cosim: warning: A1 is outside the nu-gap guarantee of f, m, s: "
+                          "nu-gap to N0 0.176258 >= b(N0, C) 0.134826 / 0.134686 / 0.125255")
+    assert len(err.strip().splitlines()) == 1
+    assert "\nwarning: A1 is outside the nu-gap guarantee" in out
+    assert doc["robust_stability"]["stable"] is True
+    assert doc["robust_stability"]["outside_guarantee"] == [{"plant": "A1",
+                                                             "controllers": ["f", "m", "s"]}]
+
+
+def test_the_shipped_plants_are_all_inside_the_guarantee_and_stable(capsys):
+    assert main(["design"]) == 0
+    captured = capsys.readouterr()
+    assert captured.err == ""
+    assert ("Every plant is within the nu-gap guarantee of each PI, and every PI stabilises "
+            "every plant (continuous and sampled).") in captured.out
+    section = captured.out.split("Robust stability of the published PIs on each plant")[1]
+    rows = [line.split() for line in section.splitlines()[4:37]]
+    assert [row[-1] for row in rows] == ["yes"] * 33 and all("holds" in row for row in rows)
+    assert [row[0] for row in rows[::3]] == [f"G{i}" for i in range(11)]
+
+
+def test_a_users_nominal_is_named_as_itself_not_as_the_published_g0(tmp_path, capsys):
+    _, out, _, _, _ = _design_of(tmp_path, capsys, MILD_PLANTS)
+    assert "designs use the nominal N0 of mine.toml ([nominal])." in out
+    assert "published N0" not in out
+    for header in ("b = b(N0, K)", "b(N0,K)", "b(N0,C published)", "C_est = C N0/G_est",
+                   "for the published PIs on N0", "step response on N0 minus K's"):
+        assert header in out
+    assert "G0" not in out
+
+
+def test_update_shipped_never_writes_a_bank_unstable_on_its_plants(tmp_path, monkeypatch,
+                                                                    capsys):
+    import shutil
+
+    import cosim.paths
+
+    models = tmp_path / "models"
+    shutil.copytree(MODELS_DIR, models)
+    monkeypatch.setattr(cosim.paths, "MODELS_DIR", models)
+    plants = tmp_path / "far.toml"
+    plants.write_text(FAR_PLANTS)
+    assert main(["design", "--update-shipped", "--plants", str(plants)]) == 1
+    assert "not rewritten: the bank is unstable" in capsys.readouterr().err
+    assert (models / "design.json").read_bytes() == DESIGN_JSON.read_bytes()

@@ -2,15 +2,19 @@
 
 Nominal selection by nu-gap (the whole table), Glover-McFarlane margins for the three weights,
 PI reduction beside the published gains, the adapted-controller error for a sample estimate,
-and the nine pre-compensators of the published PIs.  ``--json PATH`` writes the summary
+the nine pre-compensators of the published PIs, and the published PIs' robust stability on
+every plant of the file (:mod:`cosim.design.robustness`).  ``--json PATH`` writes the summary
 (``models/design.json`` is exactly that file for the shipped inputs).
 
 JSON keys (the contract other tools read, plus ``pi_published`` and ``pi_margin``): ``nominal_index`` (1-based),
 ``nugap_max`` (per candidate), ``margins`` ``{f,m,s: {eps_max, b_shaped, b}}``, ``pi`` (as
 reduced here), ``precompensators`` ``{f,m,s: {"2","5","8": {k, b, a}}}`` (for the published PIs
 on G0), ``pi_published``, ``pi_margin`` ``{f,m,s: b(G0, C)}`` of the published PIs (negative
-feedback; an estimate guard rejects estimates whose nu-gap to G0 exceeds their minimum).
-Floats are rounded to 10 significant digits (reduced PI gains to 6: an optimiser's result is
+feedback; an estimate guard rejects estimates whose nu-gap to G0 exceeds their minimum),
+``pi_fit``, ``plants`` ``{file, sha256, nominal, identified}`` (the plant file's name and the
+SHA-256 of its bytes, the plants' names in the file's order: ``nugap_max[i]`` is
+``identified[i]``'s) and ``robust_stability`` (the published PIs on every plant:
+:func:`robust_stability_document`).  Floats are rounded to 10 significant digits (reduced PI gains to 6: an optimiser's result is
 not meaningful beyond that), so the file is the same bytes on every run.
 """
 
@@ -23,6 +27,7 @@ from cosim.errors import UserError
 
 __all__ = [
     "DesignSummary", "FLOAT_DIGITS", "PI_DIGITS", "compute_design_summary", "format_tables",
+    "robust_stability_document", "robustness_findings", "robustness_messages",
     "summary_document", "summary_json",
 ]
 
@@ -51,6 +56,9 @@ class DesignSummary:
     """The reduction's measure for the published PI on the same K: {character: fit}."""
     gamma_factor: float
     seed: int
+    robustness: tuple = ()
+    """The published PIs on the nominal and on each identified plant
+    (:func:`cosim.design.robustness.check_bank`)."""
 
 
 def _shaping_error(plants, inputs, character, exc) -> UserError:
@@ -93,6 +101,7 @@ def compute_design_summary(
                                           design_loop_shaping)
     from cosim.design.precompensator import design_precompensator
     from cosim.design.reduction import pi_step_fit, reduce_to_pi
+    from cosim.design.robustness import check_bank
 
     if gamma_factor is None:
         gamma_factor = DEFAULT_GAMMA_FACTOR
@@ -144,6 +153,8 @@ def compute_design_summary(
         published_fit=published_fit,
         gamma_factor=gamma_factor,
         seed=seed,
+        robustness=check_bank(plants, to_nominal, inputs.published_pi, margins,
+                              inputs.sample_time_s),
     )
 
 
@@ -193,6 +204,59 @@ def summary_document(summary: DesignSummary) -> dict:
                 "published": _r(summary.published_fit[c], PI_DIGITS)}
             for c, r in summary.reductions.items()
         },
+        "plants": plants_document(summary.plants),
+        "robust_stability": robust_stability_document(summary),
+    }
+
+
+def plants_document(plants) -> dict:
+    """``{file, sha256, nominal, identified}``: the plant file's name (not its folder) and the
+    SHA-256 of its bytes, the nominal's name and the identified plants' names in order."""
+    return {
+        "file": plants.source.name,
+        "sha256": plants.source_sha256,
+        "nominal": plants.nominal.name,
+        "identified": [g.name for g in plants.identified],
+    }
+
+
+def robustness_findings(summary: DesignSummary) -> tuple[list, list]:
+    """``(unstable, uncovered)``: lists of ``(plant, characters)`` where a published PI does not
+    stabilise the plant (continuous or sampled at T), and where the nu-gap guarantee does not
+    cover it (nu-gap(G0, G) >= b(G0, C)), in the file's order."""
+    unstable = [(r, r.unstable()) for r in summary.robustness if r.unstable()]
+    uncovered = [(r, r.uncovered()) for r in summary.robustness if r.uncovered()]
+    return unstable, uncovered
+
+
+def robust_stability_document(summary: DesignSummary) -> dict:
+    """The ``robust_stability`` key of design.json.
+
+    ``sample_time_s`` and ``coupling`` of the sampled loop; ``stable`` (every published PI
+    stabilises every plant, continuous and sampled); ``by_plant`` ``{name: {nominal,
+    nugap_to_nominal, f/m/s: {covered, b, max_real_pole_rad_s, max_pole_radius_sampled,
+    stable}}}`` (the nominal first; ``covered``: nu-gap(G0, G) < ``pi_margin``, ``b`` = b(G, C));
+    ``unstable`` and ``outside_guarantee``: lists of ``{plant, controllers}``.
+    """
+    unstable, uncovered = robustness_findings(summary)
+    return {
+        "sample_time_s": _r(summary.inputs.sample_time_s),
+        "coupling": "direct",
+        "stable": not unstable,
+        "by_plant": {
+            r.name: {
+                "nominal": r.is_nominal,
+                "nugap_to_nominal": _r(r.nugap_to_nominal),
+                **{c: {"covered": loop.covered, "b": _r(loop.margin),
+                       "max_real_pole_rad_s": _r(loop.max_real_pole_rad_s),
+                       "max_pole_radius_sampled": _r(loop.max_pole_radius_sampled),
+                       "stable": loop.stable}
+                   for c, loop in r.loops.items()},
+            }
+            for r in summary.robustness
+        },
+        "unstable": [{"plant": r.name, "controllers": cs} for r, cs in unstable],
+        "outside_guarantee": [{"plant": r.name, "controllers": cs} for r, cs in uncovered],
     }
 
 
@@ -209,12 +273,23 @@ def _table(header: list[str], rows: list[list[str]]) -> str:
     return "\n".join([line, rule, *body])
 
 
+def _nominal_phrase(plants) -> str:
+    """``the published G0`` for the study's nominal (the shipped one), else the nominal's own
+    name and file."""
+    from cosim.plant.data import load_plant_set
+
+    if plants.nominal == load_plant_set().nominal:
+        return f"the published {plants.nominal.name}"
+    return f"the nominal {plants.nominal.name} of {plants.source.name} ([nominal])"
+
+
 def format_tables(summary: DesignSummary) -> str:
     """Readable tables of the whole design (the text ``cosim design`` prints)."""
     from cosim.design.inputs import CHARACTER_NAMES
 
     plants, inputs = summary.plants, summary.inputs
     names = [g.name for g in plants.identified]
+    g0 = plants.nominal.name
     sel = summary.selection
     out = [f"Nominal selection (Vinnicombe nu-gap, {plants.source.name})", ""]
     rows = [
@@ -226,10 +301,10 @@ def format_tables(summary: DesignSummary) -> str:
     out += [
         "",
         f"Selected nominal: {best} (smallest largest gap, {sel.row_max[sel.index_1based - 1]:.6f}); "
-        f"designs use the published {plants.nominal.name}.",
+        f"designs use {_nominal_phrase(plants)}.",
         "",
         f"Loop shaping (Glover-McFarlane, gamma = {summary.gamma_factor:g} gamma_min; "
-        "b = b(G0, K), negative feedback)",
+        f"b = b({g0}, K), negative feedback)",
         "",
     ]
     rows = [
@@ -243,9 +318,9 @@ def format_tables(summary: DesignSummary) -> str:
         ]
         for c, d in summary.designs.items()
     ]
-    out.append(_table(["weight", "eps_max", "1/gamma", "b(Gs,Kbar)", "b(G0,K)", "order K"], rows))
+    out.append(_table(["weight", "eps_max", "1/gamma", "b(Gs,Kbar)", f"b({g0},K)", "order K"], rows))
     out += ["", f"PI reduction (differential evolution, seed {summary.seed}): minimise the fit = "
-            "RMS over 0.5 s of the PI's closed-loop unit-step response on G0 minus K's", ""]
+            f"RMS over 0.5 s of the PI's closed-loop unit-step response on {g0} minus K's", ""]
     rows = []
     for c, r in summary.reductions.items():
         p = inputs.published_pi[c]
@@ -255,7 +330,7 @@ def format_tables(summary: DesignSummary) -> str:
              f"{summary.pi_margin[c]:.6f}"]
         )
     out.append(_table(["", "kp", "ki", "fit", "kp published", "ki published", "fit published",
-                       "b(G0,C published)"], rows))
+                       f"b({g0},C published)"], rows))
     bad = [c for c, r in summary.reductions.items() if not (r.kp > 0 and r.ki > 0)]
     if bad:
         out.append(f"note: the reduced PI of {', '.join(bad)} has kp <= 0 or ki <= 0: its K has "
@@ -263,8 +338,8 @@ def format_tables(summary: DesignSummary) -> str:
     est = plants.by_index(summary.estimate_index)
     out += [
         "",
-        f"Controller adaptation to G_est = {est.name} (farthest from {plants.nominal.name} unless "
-        f"chosen): C_est = C G0/G_est, Hankel reduction to PI, ZOH at T = {inputs.sample_time_s:g} s",
+        f"Controller adaptation to G_est = {est.name} (farthest from {g0} unless "
+        f"chosen): C_est = C {g0}/G_est, Hankel reduction to PI, ZOH at T = {inputs.sample_time_s:g} s",
         "",
     ]
     rows = []
@@ -276,7 +351,7 @@ def format_tables(summary: DesignSummary) -> str:
         )
     out.append(_table(["", "kp_est", "ki_est", "max err 0.1-1000 rad/s", "rms err", "Hankel s.v."], rows))
     pole = inputs.precompensator_pole_rad_s
-    out += ["", f"Pre-compensators k (s + b)/(s + {pole:g}) for the published PIs on G0: the "
+    out += ["", f"Pre-compensators k (s + b)/(s + {pole:g}) for the published PIs on {g0}: the "
             "study's Cpre(jw0) T(jw0) = 1, and on the sampled loop Cpre T_d = 1 at "
             f"e^(jw0 T), T = {inputs.sample_time_s:g} s (the loop's default)", ""]
     rows = [
@@ -286,4 +361,62 @@ def format_tables(summary: DesignSummary) -> str:
         for f, (k, b) in by_f.items()
     ]
     out.append(_table(["", "f", "k", "b (rad/s)", "k sampled", "b sampled (rad/s)"], rows))
+    out += ["", *_robustness_tables(summary)]
     return "\n".join(out) + "\n"
+
+
+def _stability_cell(loop) -> str:
+    if loop.stable:
+        return "yes"
+    if not (loop.stable_continuous or loop.stable_sampled):
+        return "NO (both)"
+    return "NO (continuous)" if not loop.stable_continuous else "NO (sampled)"
+
+
+def _robustness_rows(summary: DesignSummary) -> list[list[str]]:
+    rows = []
+    for r in summary.robustness:
+        for i, (c, loop) in enumerate(r.loops.items()):
+            rows.append([r.name if i == 0 else "", c,
+                         f"{r.nugap_to_nominal:.6f}" if i == 0 else "",
+                         f"{loop.margin_nominal:.6f}", "holds" if loop.covered else "NO",
+                         f"{loop.margin:.6f}", f"{loop.max_real_pole_rad_s:+.4f}",
+                         f"{loop.max_pole_radius_sampled:.6f}", _stability_cell(loop)])
+    return rows
+
+
+def robustness_messages(summary: DesignSummary) -> tuple[list[str], list[str]]:
+    """``(unstable, uncovered)``: one line per plant where a published PI is unstable, and one
+    per plant outside the nu-gap guarantee of a PI (what ``cosim design`` prints on stderr)."""
+    g0 = summary.plants.nominal.name
+    unstable, uncovered = robustness_findings(summary)
+    bad = []
+    for r, characters in unstable:
+        bad.append(f"unstable on {r.name}: " + ", ".join(
+            f"PI {c} (continuous max Re {r.loops[c].max_real_pole_rad_s:+.4f} rad/s, sampled max "
+            f"|z| {r.loops[c].max_pole_radius_sampled:.6f})" for c in characters))
+    outside = [
+        f"{r.name} is outside the nu-gap guarantee of {', '.join(characters)}: nu-gap to {g0} "
+        f"{r.nugap_to_nominal:.6f} >= b({g0}, C) "
+        f"{' / '.join(f'{r.loops[c].margin_nominal:.6f}' for c in characters)} (robust "
+        "stability is not guaranteed there; the closed-loop poles decide)"
+        for r, characters in uncovered]
+    return bad, outside
+
+
+def _robustness_tables(summary: DesignSummary) -> list[str]:
+    g0, t_s = summary.plants.nominal.name, summary.inputs.sample_time_s
+    out = [f"Robust stability of the published PIs on each plant: guaranteed where nu-gap({g0}, G) "
+           f"< b({g0}, C) (Vinnicombe); closed-loop poles continuous and sampled at T = {t_s:g} s "
+           "(ZOH plant, discrete PI, direct coupling)", ""]
+    out.append(_table(["plant", "PI", f"nu-gap to {g0}", f"b({g0},C)", "guarantee", "b(G,C)",
+                       "max Re pole (rad/s)", "max |z| at T", "stable"],
+                      _robustness_rows(summary)))
+    bad, outside = robustness_messages(summary)
+    out.append("")
+    if not (bad or outside):
+        out.append("Every plant is within the nu-gap guarantee of each PI, and every PI stabilises "
+                   "every plant (continuous and sampled).")
+    out += [f"warning: {line}" for line in outside]
+    out += [f"error: {line}" for line in bad]
+    return out
