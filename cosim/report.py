@@ -35,7 +35,7 @@ __all__ = [
     "CONFIGURATIONS", "CONFIGURATION_LABELS", "GAP_STRIDE", "INPUTS", "INPUT_LABELS",
     "MAX_DESIGN_JSON_BYTES", "QUICK_DURATION_S", "ReportRun", "SINES", "STEADY_ROWS",
     "STUDY_CITATION", "STUDY_VALUES", "TABLE_ROWS", "adapted_gains_over_time",
-    "coefficients_over_time", "configurations_of", "design_document", "design_markdown", "estimation_summary",
+    "coefficients_over_time", "configurations_of", "design_document", "design_markdown", "design_plant_names", "estimation_summary",
     "load_report_scenario", "metrics_table_markdown", "nugaps_over_time",
     "params_to_coefficients", "plot_estimation", "plot_responses", "report_markdown",
     "run_all", "scenario_path", "switching_table_markdown", "table2", "write_report",
@@ -424,6 +424,28 @@ def _design_shape_problem(doc) -> str | None:
         if not isinstance(by_frequency, dict) or not all(
                 isinstance(entry, dict) for entry in by_frequency.values()):
             return f"'precompensators.{character}' must be a table of frequency -> {{k, b, a}}"
+    return _plants_shape_problem(doc)
+
+
+def _plants_shape_problem(doc: dict) -> str | None:
+    """The optional ``plants`` and ``robust_stability`` keys (a design.json written before them
+    has neither)."""
+    plants = doc.get("plants", {})
+    if not isinstance(plants, dict):
+        return "'plants' must be a table {file, sha256, nominal, identified}"
+    names = plants.get("identified", [None] * len(doc["nugap_max"]))
+    if "identified" in plants and (not isinstance(names, list) or not all(
+            isinstance(n, str) for n in names)):
+        return "'plants.identified' must be a list of plant names"
+    if len(names) != len(doc["nugap_max"]):
+        return (f"'plants.identified' names {len(names)} plants and 'nugap_max' has "
+                f"{len(doc['nugap_max'])} (expected one gap per plant)")
+    if "nominal" in plants and not isinstance(plants["nominal"], str):
+        return "'plants.nominal' must be a plant name"
+    robust = doc.get("robust_stability", {})
+    if not isinstance(robust, dict) or not isinstance(robust.get("by_plant", {}), dict) or not all(
+            isinstance(entry, dict) for entry in robust.get("by_plant", {}).values()):
+        return "'robust_stability' must be a table with 'by_plant' a table by plant name"
     return None
 
 
@@ -469,20 +491,96 @@ def _num(value, fmt: str = "{:.4g}") -> str:
     return "—" if not isinstance(value, (int, float)) else fmt.format(value)
 
 
+#: Numbers written as words in the report's text (the shipped file has ten plants).
+_COUNT_WORDS = ("no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine",
+                "ten", "eleven", "twelve")
+
+
+def _count_words(n: int) -> str:
+    return _COUNT_WORDS[n] if 0 <= n < len(_COUNT_WORDS) else str(n)
+
+
+def design_plant_names(doc: dict) -> tuple[str, list[str]]:
+    """``(nominal, identified)`` names of a design summary: its ``plants`` key, or G0 and
+    G1..Gn (n = the length of ``nugap_max``) for a summary written before that key."""
+    plants = doc.get("plants") if isinstance(doc.get("plants"), dict) else {}
+    count = len(doc.get("nugap_max") or [])
+    names = plants.get("identified")
+    if not (isinstance(names, list) and len(names) == count):
+        names = [f"G{i + 1}" for i in range(count)]
+    nominal = plants.get("nominal")
+    return (nominal if isinstance(nominal, str) else "G0"), [str(n) for n in names]
+
+
+def _plants_source_markdown(doc: dict) -> list[str]:
+    plants = doc.get("plants")
+    if not isinstance(plants, dict) or not isinstance(plants.get("file"), str):
+        return []
+    digest = plants.get("sha256")
+    return [f"Plants: `{plants['file']}`" + (f" (sha256 `{digest}`)" if isinstance(digest, str)
+                                             else "") + ".", ""]
+
+
+def _robust_stability_markdown(doc: dict, nominal: str) -> list[str]:
+    robust = doc.get("robust_stability")
+    if not isinstance(robust, dict) or not isinstance(robust.get("by_plant"), dict):
+        return []
+    lines = ["", f"Robust stability of the published PIs on each plant (guaranteed where "
+             f"nu-gap({nominal}, G) < b({nominal}, C); closed-loop poles continuous and sampled at "
+             f"T = {_num(robust.get('sample_time_s'), '{:g}')} s):", "",
+             f"| plant | nu-gap to {nominal} | " + " | ".join(
+                 f"{c}: guarantee, b(G, C), max Re pole, max \\|z\\|, stable" for c in CHARACTERS)
+             + " |", "|---|---|" + "---|" * len(CHARACTERS)]
+    for name, entry in robust["by_plant"].items():
+        cells = []
+        for c in CHARACTERS:
+            loop = entry.get(c) if isinstance(entry.get(c), dict) else {}
+            cells.append(f"{_yes_no(loop.get('covered'), 'holds', 'NO')}, {_num(loop.get('b'))}, "
+                         f"{_num(loop.get('max_real_pole_rad_s'))}, "
+                         f"{_num(loop.get('max_pole_radius_sampled'))}, "
+                         f"{_yes_no(loop.get('stable'), 'yes', 'NO')}")
+        lines.append(f"| {name} | {_num(entry.get('nugap_to_nominal'))} | " + " | ".join(cells)
+                     + " |")
+    outside = _plants_and_controllers(robust.get("outside_guarantee"))
+    if outside:
+        lines += ["", f"Outside the nu-gap guarantee: {outside}."]
+    if robust.get("stable") is False:
+        lines += ["", f"**The published bank is unstable on: "
+                      f"{_plants_and_controllers(robust.get('unstable'))}.**"]
+    return lines
+
+
+def _plants_and_controllers(entries) -> str:
+    """``A1 (f, m); A2 (s)`` of a list of ``{plant, controllers}``."""
+    if not isinstance(entries, list):
+        return ""
+    return "; ".join(f"{e.get('plant')} ({', '.join(map(str, e.get('controllers') or []))})"
+                     for e in entries if isinstance(e, dict))
+
+
+def _yes_no(value, yes: str, no: str) -> str:
+    return "—" if not isinstance(value, bool) else (yes if value else no)
+
+
 def design_markdown(doc: dict, source: str) -> str:
-    """Nominal selection, margins, PIs (reduced and published) and pre-compensators."""
-    lines = [f"Source: `{source}`.", ""]
+    """Nominal selection, margins, PIs (reduced and published), pre-compensators and the bank's
+    robust stability on each plant (named as ``plants`` names them)."""
+    lines = [f"Source: `{source}`.", "", *_plants_source_markdown(doc)]
     nugap_max = doc.get("nugap_max") or []
+    nominal, names = design_plant_names(doc)
     index = doc.get("nominal_index")
-    lines.append(f"Nominal selection (min over candidates of the max nu-gap to the ten plants): "
-                 f"G{index}.")
+    chosen = (names[index - 1] if isinstance(index, int) and 1 <= index <= len(names)
+              else f"candidate {index}")
+    plants = "the one plant" if len(names) == 1 else f"the {_count_words(len(names))} plants"
+    lines.append(f"Nominal selection (min over candidates of the max nu-gap to {plants}): "
+                 f"{chosen}.")
     lines.append("")
-    lines.append("| candidate | " + " | ".join(f"G{i + 1}" for i in range(len(nugap_max))) + " |")
+    lines.append("| candidate | " + " | ".join(names) + " |")
     lines.append("|---|" + "---|" * len(nugap_max))
     lines.append("| max nu-gap | " + " | ".join(_num(v) for v in nugap_max) + " |")
     lines.append("")
-    lines.append("| controller | eps_max (shaped) | b(Gs, Kbar) | b(G0, K) | kp reduced | "
-                 "ki reduced | kp published | ki published | b(G0, C published) |")
+    lines.append(f"| controller | eps_max (shaped) | b(Gs, Kbar) | b({nominal}, K) | kp reduced | "
+                 f"ki reduced | kp published | ki published | b({nominal}, C published) |")
     lines.append("|---|---|---|---|---|---|---|---|---|")
     for c in CHARACTERS:
         lines.append(
@@ -495,7 +593,8 @@ def design_markdown(doc: dict, source: str) -> str:
     freqs = sorted({f for by_f in pre.values() for f in by_f}, key=float)
     if freqs:
         lines.append("")
-        lines.append("Pre-compensators `Cpre(s) = k (s + b) / (s + a)` (published PIs on G0):")
+        lines.append(f"Pre-compensators `Cpre(s) = k (s + b) / (s + a)` (published PIs on "
+                     f"{nominal}):")
         lines.append("")
         lines.append("| controller | " + " | ".join(f"{f} Hz: k, b, a" for f in freqs) + " |")
         lines.append("|---|" + "---|" * len(freqs))
@@ -506,6 +605,7 @@ def design_markdown(doc: dict, source: str) -> str:
                 cells.append(f"{_num(entry.get('k'))}, {_num(entry.get('b'))}, "
                              f"{_num(entry.get('a'), '{:g}')}")
             lines.append(f"| {c} | " + " | ".join(cells) + " |")
+    lines += _robust_stability_markdown(doc, nominal)
     return "\n".join(lines) + "\n"
 
 

@@ -250,3 +250,61 @@ def test_a_report_of_another_folder_names_it_and_does_not_claim_the_shipped_file
     shipped = report.report_markdown([], {}, None, "", quick=False, estimator=None,
                                      total_wall_s=1.0, scenarios_dir=SCENARIOS_DIR)
     assert f"Mode: {report.FULL_MODE}" in shipped and "Command: `cosim report`." in shipped
+
+
+def _three_plant_design(tmp_path):
+    """The design.json of a user's 3-plant file named A1..A3 with a nominal N0 (the design's
+    own keys, as cosim design writes them, with every figure made up but the names)."""
+    doc = json.loads((report.MODELS_DIR / "design.json").read_text())
+    doc["nominal_index"] = 2
+    doc["nugap_max"] = doc["nugap_max"][:3]
+    doc["plants"] = {"file": "mine.toml", "sha256": "ab" * 32, "nominal": "N0",
+                     "identified": ["A1", "A2", "A3"]}
+    by_plant = doc["robust_stability"]["by_plant"]
+    doc["robust_stability"]["by_plant"] = {new: by_plant[old] for new, old in
+                                           (("N0", "G0"), ("A1", "G1"), ("A2", "G2"), ("A3", "G3"))}
+    doc["robust_stability"]["stable"] = False
+    doc["robust_stability"]["unstable"] = [{"plant": "A3", "controllers": ["f"]}]
+    path = tmp_path / "design.json"
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_the_design_section_names_a_users_plants_and_counts_them(tmp_path):
+    doc, source = report.design_document(_three_plant_design(tmp_path))
+    text = report.design_markdown(doc, source)
+    assert "max nu-gap to the three plants): A2." in text
+    assert "| candidate | A1 | A2 | A3 |" in text and "G1" not in text and "ten" not in text
+    assert f"Plants: `mine.toml` (sha256 `{'ab' * 32}`)." in text
+    assert "| controller | eps_max (shaped) | b(Gs, Kbar) | b(N0, K) |" in text
+    assert "b(N0, C published)" in text and "(published PIs on N0)" in text
+    assert "| A3 | " in text and "nu-gap to N0" in text
+    assert "**The published bank is unstable on: A3 (f).**" in text
+    assert "G0" not in text
+
+
+def test_a_design_json_without_plant_names_reads_as_before(tmp_path):
+    doc = json.loads((report.MODELS_DIR / "design.json").read_text())
+    for key in ("plants", "robust_stability"):
+        del doc[key]
+    path = tmp_path / "design.json"
+    path.write_text(json.dumps(doc))
+    text = report.design_markdown(*report.design_document(path))
+    assert "max nu-gap to the ten plants): G4." in text
+    assert "| candidate | " + " | ".join(f"G{i}" for i in range(1, 11)) + " |" in text
+    assert "b(G0, K)" in text and "Robust stability" not in text and "Plants:" not in text
+
+
+@pytest.mark.parametrize("plants, fragment", [
+    ([], "'plants' must be a table"),
+    ({"identified": ["A1"]}, "'plants.identified' names 1 plants and 'nugap_max' has 10"),
+    ({"identified": "A1"}, "'plants.identified' must be a list of plant names"),
+    ({"nominal": 3, "identified": [f"G{i}" for i in range(1, 11)]}, "'plants.nominal' must be"),
+])
+def test_a_design_json_with_a_bad_plants_key_is_refused(tmp_path, plants, fragment):
+    doc = json.loads((report.MODELS_DIR / "design.json").read_text())
+    doc["plants"] = plants
+    path = tmp_path / "design.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(report.UserError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
+        report.design_document(path)
