@@ -328,3 +328,18 @@ def test_update_shipped_never_writes_a_bank_unstable_on_its_plants(tmp_path, mon
     assert main(["design", "--update-shipped", "--plants", str(plants)]) == 1
     assert "not rewritten: the bank is unstable" in capsys.readouterr().err
     assert (models / "design.json").read_bytes() == DESIGN_JSON.read_bytes()
+
+
+def test_docs_quote_the_shipped_robust_stability_figures():
+    """docs/design.md's figures of the shipped plants are design.json's, rounded as shown."""
+    doc = json.loads(DESIGN_JSON.read_text())
+    by_plant = doc["robust_stability"]["by_plant"]
+    text = " ".join((MODELS_DIR.parent / "docs" / "design.md").read_text().split())
+    worst_re = [max(e[c]["max_real_pole_rad_s"] for e in by_plant.values()) for c in "fms"]
+    worst_z = [max(e[c]["max_pole_radius_sampled"] for e in by_plant.values()) for c in "fms"]
+    gap = max(e["nugap_to_nominal"] for e in by_plant.values())
+    assert f"largest gap {gap:.6f}, G2" in text
+    assert ("b(G2, C) = " + " / ".join(f"{by_plant['G2'][c]['b']:.6f}" for c in "fms")) in text
+    assert ("continuous max Re " + " / ".join(f"{v:.2f}" for v in worst_re).replace("-", "−")
+            + " rad/s at worst") in text
+    assert ("sampled max |z| " + " / ".join(f"{v:.6f}" for v in worst_z)) in text
