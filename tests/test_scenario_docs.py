@@ -47,6 +47,8 @@ def test_uncommenting_every_default_of_the_template_gives_the_same_scenario():
     for key in ("fmu_path", "fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_scale",
                 "fmu_parameters"):
         doc["plant"].pop(key)  # a plain plant FMU's keys: the example file does not exist
+    doc["plant"].pop("plants_file")  # nor do the example plants and design files
+    doc["control"].pop("design_file")
     full = sc.parse_scenario(doc, "uncommented", default_name="t")
     plain = sc.parse_scenario(tomllib.loads(text), "plain", default_name="t")
     assert full.control == plain.control and full.reference == plain.reference

@@ -312,7 +312,10 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
             if value is None:  # a ramp without final_um: ramp_final = INF (none)
                 value = math.inf
             values[name] = float(value)
-    base = default_design()
+    from cosim.loop.own_design import scenario_bank, scenario_plant_set
+
+    kp, ki = scenario_bank(scenario)
+    nominal = scenario_plant_set(scenario).nominal
     control = scenario.control
     from cosim.loop.runner import voltage_limits_volt
 
@@ -325,7 +328,7 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
                                  estimation_noise_std_um=float(estimation_noise_std_um(scenario)),
                                  least_squares_noise_std_um=spec.noise_std_um)
     return ControllerDesign(
-        kp=base.kp, ki=base.ki, sample_time_s=scenario.sample_time_s, nominal=base.nominal,
+        kp=tuple(kp), ki=tuple(ki), sample_time_s=scenario.sample_time_s, nominal=nominal,
         horizon_samples=control.horizon_samples, slots=control.slots, decision=control.decision,
         integrator=control.integrator, switch_hysteresis=control.switch_hysteresis,
         v_min_volt=v_min_volt, v_max_volt=v_max_volt,

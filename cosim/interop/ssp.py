@@ -85,10 +85,10 @@ def _scenario_plant(scenario):
     """``(config, reals, ints)``: the scenario's plant configuration and the plant FMU
     parameters that carry it (:func:`cosim.fmu.plant.fmu_parameters`)."""
     from cosim.fmu.plant import fmu_parameters
+    from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import plant_config
-    from cosim.plant.data import load_plant_set
 
-    config = plant_config(scenario, load_plant_set().identified)
+    config = plant_config(scenario, scenario_plant_set(scenario).identified)
     return (config, *fmu_parameters(config))
 
 

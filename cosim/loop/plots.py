@@ -24,13 +24,13 @@ def true_plants(scenario):
     builds them and sets them on a pzt_stage FMU, the toolchain's or a foreign one), or None
     for a plant FMU of its own interface (``plant.fmu_input`` / ``fmu_output``), whose plant
     the toolchain does not know."""
+    from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import scaled_plants
     from cosim.loop.scenario import plain_fmu_plant
-    from cosim.plant.data import load_plant_set
 
     if plain_fmu_plant(scenario.plant):
         return None
-    return scaled_plants(scenario.plant, load_plant_set().identified)
+    return scaled_plants(scenario.plant, scenario_plant_set(scenario).identified)
 
 
 def true_model_pzk(plant_index: np.ndarray, plants=None) -> np.ndarray:

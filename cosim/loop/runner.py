@@ -284,15 +284,14 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         (:mod:`cosim.interop.fmu_controller`; with M.E. the FMU runs the scenario's estimator,
         guard and adaptation inside, and ``estimator`` must not be given).
     """
-    from cosim.design.inputs import load_design_inputs
     from cosim.loop.master import run_master
-    from cosim.plant.data import load_plant_set
+    from cosim.loop.own_design import scenario_bank, scenario_plant_set
 
     fmi_version = _check_arguments(scenario, estimator, fmi_version, controller_kind)
     _check_valid(scenario)
-    plant_set = load_plant_set()
+    plant_set = scenario_plant_set(scenario)
     nominal = plant_set.nominal
-    kp, ki = load_design_inputs().published_bank()
+    kp, ki = scenario_bank(scenario)
     if controller_kind == "fmu" and estimator is not None:
         raise UserError(f"{scenario.name}: an estimator was given with the controller FMU, which "
                         "runs the scenario's own estimator inside (expected controller_kind = "

@@ -61,6 +61,7 @@ class PlantSpec:
     """The simulated stage (see the module docstring for every key)."""
 
     kind: str = "fmu"
+    plants_file: str | None = None
     fmu_path: str | None = None
     fmu_input: str | None = None
     fmu_output: str | None = None
@@ -98,6 +99,7 @@ class ControlSpec:
     decision: str = "every_sample"
     switch_hysteresis: float = 0.0
     predictor: str = "level"
+    design_file: str | None = None
 
 
 @dataclass(frozen=True)
@@ -313,6 +315,10 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
                        "and what it adds (noise, saturation, hysteresis, drift).", (
     K("kind", "choice", "`fmu`: the plant FMU (built on demand); `lti`: in-process, the same "
       "equations", "fmu", choices=("fmu", "lti")),
+    K("plants_file", "string", "your own plants (the format of models/plants.toml, relative to "
+      "the scenario file): the true plant is drawn from its [[identified]] G1..Gn (at most 10 "
+      "with the plant FMU), and the predictor's model is its [nominal]; checked when the file "
+      "is loaded", None, default_doc="models/plants.toml", example="my_plants.toml"),
     K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0) to use instead: the pzt_stage "
       "interface, or any plant of one real input and one real output named by fmu_input and "
       "fmu_output (relative to the scenario file; checked when the file is loaded)", None,
@@ -333,8 +339,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("fmu_parameters", "table", "with fmu_input / fmu_output: start values of the FMU's "
       "parameters (causality parameter, Real, Integer or Boolean), by name: a table such as "
       "{ k = 1.4 }", None, default_doc="the FMU's own", example={"k": 1.0}),
-    K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0", 4,
-      low=1, high=10),
+    K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0 (with "
+      "plants_file: 1..n, default 1)", 4, low=1, high=10),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
       0.5, low=0.0, high=_BIG),
     K("switch_seed", "integer", "seed of the redraw", None, low=0, high=2**31 - 1,
@@ -380,6 +386,11 @@ CONTROL = schema.Section("control", "One fixed PI, or the switching supervisor o
       "measured y(k), y(k-1), v(k-1)) or `incremental` (its increments from the measured "
       "level: a model off in static gain no longer predicts a drift; docs/method.md §4)",
       "level", choices=("level", "incremental")),
+    K("design_file", "string", "the design.json of `cosim design --plants FILE --json PATH` "
+      "(relative to the scenario file): the bank runs that design's PIs (its `pi`, the PI "
+      "reduction of its loop shaping), made for the scenario's plants (plant.plants_file, or "
+      "the shipped plants: checked by the file's sha256); not with estimation", None,
+      default_doc="the study's published bank", example="my_design.json"),
 ))
 
 ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): the estimator "
@@ -581,6 +592,8 @@ def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSp
     if values["fmu_parameters"] is not None:
         values["fmu_parameters"] = tuple(values["fmu_parameters"].items())
     spec = PlantSpec(**values)
+    if spec.plants_file is not None and "active_index" not in schema.table(doc, "plant", where):
+        spec = replace(spec, active_index=1)  # G4 is the shipped file's: the first of one's own
     if (spec.v_min_volt is None) != (spec.v_max_volt is None):
         raise UserError(f"{where}: plant.v_min_volt and plant.v_max_volt: give both or neither")
     if spec.v_min_volt is not None and spec.v_min_volt >= spec.v_max_volt:
@@ -798,7 +811,8 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
     from cosim.fmu.plant import interface_problem
     from cosim.plant.data import load_plant_set
 
-    problem = interface_problem(info.variables, len(load_plant_set().identified))
+    plants_file = None if spec.plants_file is None else _resolve(spec.plants_file, base_dir)
+    problem = interface_problem(info.variables, len(load_plant_set(plants_file).identified))
     if problem is not None:
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem}"
                         f"{_PLAIN_FMU_HINT}")
@@ -965,6 +979,10 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
                         f"sample_time_s = {sample_time_s:g} s (expected 0, no redraw, or a period "
                         ">= sample_time_s: the loop sees the plant once a sample)")
     estimation = _parse_estimation(doc, where, base_dir, sample_time_s)
+    control = _parse_control(doc, where)
+    from cosim.loop.own_design import check_own_design
+
+    check_own_design(plant, control, estimation, where, base_dir, sample_time_s)
     if (plain_fmu_plant(plant) and estimation.enabled
             and REGISTRY[estimation.estimator].needs_plant):
         raise UserError(f"{where}: estimation.estimator = {estimation.estimator!r} reads the true "
@@ -981,7 +999,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         divergence_limit_um=TOP.key("divergence_limit_um").read(top, where),
         reference=reference,
         plant=plant,
-        control=_parse_control(doc, where),
+        control=control,
         estimation=estimation,
         precompensator=precompensator,
         metrics=_parse_metrics(doc, where),
@@ -1077,7 +1095,8 @@ def _control_dict(control: ControlSpec) -> dict:
 
 
 #: The keys whose value is a file path (relative paths: see :func:`with_overrides`).
-PATH_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"))
+PATH_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"),
+             ("plant", "plants_file"), ("control", "design_file"))
 
 
 def with_overrides(scenario: Scenario, overrides: dict[str, Any],

@@ -96,7 +96,8 @@ def scenario_hash(scenario_doc: dict, file_digests: dict | None = None) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()[:16]
 
 
-REFERENCED_FILE_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"))
+REFERENCED_FILE_KEYS = (("reference", "path"), ("plant", "fmu_path"), ("estimation", "onnx_path"),
+                        ("plant", "plants_file"), ("control", "design_file"))
 """Where a scenario names a file whose contents shape the run: a CSV reference, a plant FMU,
 an estimator ONNX file."""
 

@@ -1,0 +1,172 @@
+"""A scenario's own plants and bank: ``[plant] plants_file`` and ``[control] design_file``.
+
+A control engineer with plants of their own designs a bank for them (``cosim design --plants
+FILE --json PATH``) and runs it on them: the true plant is drawn from their file, the
+predictor's model is their nominal, the bank runs their design's PIs; in-process, through the
+plant FMU, and with the controller FMU alike.
+"""
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+
+from cosim.cli import main
+from cosim.errors import UserError
+from cosim.loop.runner import simulate
+from cosim.loop.scenario import load_scenario, with_overrides
+from cosim.paths import SCENARIOS_DIR
+
+PLANTS = """
+[nominal]
+name = "N0"
+num = [193.6, 4.16e5]
+den = [1.0, 521.3, 4.5e4]
+
+[[identified]]
+name = "A1"
+num = [190.0, 4.1e5]
+den = [1.0, 510.0, 4.4e4]
+
+[[identified]]
+name = "A2"
+num = [195.0, 4.2e5]
+den = [1.0, 300.0, 4.5e4]
+
+[[identified]]
+name = "A3"
+num = [197.0, 4.2e5]
+den = [1.0, 560.0, 4.6e4]
+"""
+
+
+@pytest.fixture(scope="module")
+def own(tmp_path_factory):
+    """A folder with the plants file, its design (``cosim design --plants --json``) and a
+    square scenario naming both."""
+    folder = tmp_path_factory.mktemp("own_design")
+    (folder / "my_plants.toml").write_text(PLANTS, encoding="utf-8")
+    assert main(["design", "--plants", str(folder / "my_plants.toml"),
+                 "--json", str(folder / "my_design.json")]) == 0
+    text = (SCENARIOS_DIR / "square_cs.toml").read_text()
+    text = (text.replace("[plant]\n", '[plant]\nplants_file = "my_plants.toml"\n', 1)
+            .replace("[control]\n", '[control]\ndesign_file = "my_design.json"\n', 1)
+            .replace('name = "square_cs"', 'name = "square_mine"'))
+    (folder / "square_mine.toml").write_text(text, encoding="utf-8")
+    return folder
+
+
+def _scenario(own, **overrides):
+    scenario = load_scenario(own / "square_mine.toml")
+    return with_overrides(scenario, {"duration_s": 3.0, **overrides}) if overrides else scenario
+
+
+def test_a_run_draws_from_its_own_plants_and_runs_its_own_bank(own):
+    """The true plant is one of A1..A3 (plant_index 1..3, starting at the first), the model in
+    use is N0, the bank is the design's ``pi`` (the controller FMU's design says so too), and
+    the run differs from the shipped plants' and bank's; metrics.json records both files'
+    sha256."""
+    from cosim.interop.controller_fmu import design_from_scenario
+
+    scenario = _scenario(own, **{"plant.kind": "lti"})
+    assert scenario.plant.active_index == 1  # the shipped default G4 is the shipped file's
+    run = simulate(scenario)
+    assert set(np.unique(run.timeseries["plant_index"])) <= {1, 2, 3}
+    assert run.timeseries["plant_index"][0] == 1
+    nominal = run.models_in_use[0][1]
+    assert (nominal.name, nominal.b1, nominal.a1) == ("N0", 193.6, 521.3)
+    design = json.loads((own / "my_design.json").read_text())
+    fmu_design = design_from_scenario(scenario)
+    assert list(fmu_design.kp) == [design["pi"][c]["kp"] for c in "fms"]
+    assert list(fmu_design.ki) == [design["pi"][c]["ki"] for c in "fms"]
+    assert fmu_design.nominal.name == "N0"
+    shipped = simulate(with_overrides(load_scenario(SCENARIOS_DIR / "square_cs.toml"),
+                                      {"duration_s": 3.0, "plant.kind": "lti"}))
+    assert np.max(np.abs(run.timeseries["y_um"] - shipped.timeseries["y_um"])) > 0.1
+    digests = run.metrics["file_sha256"]
+    for key, name in (("plant.plants_file", "my_plants.toml"),
+                      ("control.design_file", "my_design.json")):
+        assert digests[key] == hashlib.sha256((own / name).read_bytes()).hexdigest()
+
+
+@pytest.mark.slow
+def test_the_plant_fmu_and_the_controller_fmu_run_the_same_own_loop(own):
+    """The plant FMU takes the file's plants in its first slots (3 of 10) and the controller
+    FMU the design's bank and nominal: the same run as in process (measured: y within 1e-10
+    um)."""
+    scenario = _scenario(own)
+    lti = simulate(with_overrides(scenario, {"plant.kind": "lti"})).timeseries
+    fmu = simulate(scenario).timeseries
+    controller_fmu = simulate(scenario, controller_kind="fmu").timeseries
+    for other in (fmu, controller_fmu):
+        assert np.max(np.abs(other["y_um"] - lti["y_um"])) <= 1e-8
+        np.testing.assert_array_equal(other["plant_index"], lti["plant_index"])
+        np.testing.assert_array_equal(other["controller"], lti["controller"])
+
+
+def _refused(own, tmp_path, replace_from, replace_to, fragment, extra=None):
+    text = (own / "square_mine.toml").read_text().replace(replace_from, replace_to, 1)
+    for name in ("my_plants.toml", "my_design.json"):
+        (tmp_path / name).write_bytes((own / name).read_bytes())
+    if extra:
+        extra(tmp_path)
+    path = tmp_path / "s.toml"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(UserError) as refused:
+        load_scenario(path)
+    assert fragment in str(refused.value), str(refused.value)
+    assert str(refused.value).startswith(str(path))
+
+
+def test_a_design_for_other_plants_is_refused(own, tmp_path):
+    """A bank is a design for one nominal: a design.json made for another plants file (here
+    the shipped models/design.json, made for models/plants.toml) is refused."""
+    from cosim.paths import MODELS_DIR
+
+    _refused(own, tmp_path, 'design_file = "my_design.json"', 'design_file = "other.json"',
+             "was designed for another plants file",
+             extra=lambda f: (f / "other.json").write_bytes((MODELS_DIR / "design.json").read_bytes()))
+
+
+def test_a_bank_that_does_not_stabilise_a_plant_is_refused_when_the_file_loads(own, tmp_path):
+    """The gains of the design file are checked on every plant of the scenario, continuous
+    and sampled at T: a fast PI with kp x200 (sampled pole radius 3.7 on N0) is named."""
+    def boosted(folder):
+        doc = json.loads((folder / "my_design.json").read_text())
+        doc["pi"]["f"]["kp"] *= 200.0
+        (folder / "my_design.json").write_text(json.dumps(doc))
+
+    _refused(own, tmp_path, "x", "x", "its bank does not stabilise every plant of the "
+             "scenario: f on N0", extra=boosted)
+
+
+@pytest.mark.parametrize("replace_from, replace_to, fragment", [
+    ("[plant]\n", "[plant]\nactive_index = 4\n",
+     "plant.active_index = 4: plant.plants_file = 'my_plants.toml' has 3 plant(s) (expected 1..3)"),
+    ('plants_file = "my_plants.toml"', 'plants_file = "none.toml"', "plant.plants_file = "
+     "'none.toml': "),
+    ("[control]\n", "[estimation]\nenabled = true\n\n[control]\n",
+     "with estimation.enabled: the estimators, the guard and the adaptation are built around"),
+], ids=["active_index", "missing", "estimation"])
+def test_what_an_own_design_cannot_run_is_refused_when_the_file_loads(own, tmp_path,
+                                                                      replace_from, replace_to,
+                                                                      fragment):
+    _refused(own, tmp_path, replace_from, replace_to, fragment)
+
+
+def test_more_plants_than_the_plant_fmu_has_slots_are_refused_with_it(own, tmp_path):
+    """Eleven plants run in process, not through the plant FMU's ten slots."""
+    many = PLANTS + "".join(
+        f'\n[[identified]]\nname = "B{i}"\nnum = [190.0, 4.1e5]\nden = [1.0, {500 + i}.0, 4.4e4]\n'
+        for i in range(8))
+
+    text = (own / "square_mine.toml").read_text().replace('design_file = "my_design.json"\n', "")
+    (tmp_path / "my_plants.toml").write_text(many)
+    path = tmp_path / "s.toml"
+    path.write_text(text)
+    with pytest.raises(UserError, match="has 11 plants; the plant FMU has 10 slots"):
+        load_scenario(path)
+    path.write_text(text.replace('kind = "fmu"', 'kind = "lti"'))
+    assert len(simulate(with_overrides(load_scenario(path), {"duration_s": 0.6})).timeseries[
+        "t_s"]) == 600
