@@ -266,7 +266,7 @@ def writer_for(fmi_version: int) -> FmiWriter:
     try:
         return WRITERS[int(fmi_version)]
     except (KeyError, TypeError, ValueError):
-        raise UserError(f"--fmi-version {fmi_version}: expected 2 or 3") from None
+        raise UserError(f"fmi_version = {fmi_version!r} (--fmi-version): expected 2 or 3") from None
 
 
 def binary_folder(fmi_version: int) -> str:
