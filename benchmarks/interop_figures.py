@@ -4,8 +4,9 @@
 
 Two tables, for the study's square and 2 Hz sine C.S. scenarios (fixed G4 and the random
 redraw), the square M.E. + C.S. scenario, the 2 Hz sine M.E. + C.S. + Cpre scenario (Cpre in
-the controller FMU) and a drift case (square_cs with the plant gain drifting by 5 %/s, so that
-the true plant moves off every model the controller holds):
+the controller FMU), a drift case (square_cs with the plant gain drifting by 5 %/s, so that
+the true plant moves off every model the controller holds) and square_cs on a plant 30 % above
+G0 in gain (b1, b0 x1.3, fixed):
 
 1. *uncompensated* archives (``cosim export ssp --no-delay-compensation``) in libcosim against
    the master with ``coupling = "delayed"`` (what such a master does): max |dy|, max |dv| and
@@ -34,17 +35,22 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 DELAYED_CASES = (("square_cs", False), ("square_cs", True), ("sine2_cs", False),
                  ("sine2_cs", True), ("square_me_cs", True), ("sine2_me_cs_cpre", True))
 DIRECT_CASES = ("square_cs", "sine2_cs", "square_me_cs", "sine2_me_cs", "ramp20_me_cs",
-                "sine2_me_cs_cpre", "drift")
+                "sine2_me_cs_cpre", "drift", "gain_x1.3")
 DRIFT = {"plant.gain_drift_per_s": 0.05}
+#: square_cs on G4 with its gain 30 % up (b1, b0): a plant far from the G0 the controller holds
+GAIN_X13 = {"plant.b1_scale": 1.3, "plant.b0_scale": 1.3, "plant.switch_period_s": 0.0}
 
 
 def _scenario(name: str, redraw: bool = True):
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 
-    scenario = load_scenario(SCENARIOS_DIR / f"{'square_cs' if name == 'drift' else name}.toml")
+    base = "square_cs" if name in ("drift", "gain_x1.3") else name
+    scenario = load_scenario(SCENARIOS_DIR / f"{base}.toml")
     if name == "drift":
         scenario = with_overrides(scenario, DRIFT)
+    if name == "gain_x1.3":
+        scenario = with_overrides(scenario, GAIN_X13)
     if not redraw:
         scenario = with_overrides(scenario, {"plant.switch_period_s": 0.0})
     return scenario

@@ -83,7 +83,8 @@ __all__ = [
     "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "make_scratch_folder", "mark_scratch_folder", "remove_own_folder", "remove_owned_files", "remove_temp_work_folder",
-    "removed_if_left_empty", "scratch_folder", "scratch_path", "shipped_models_problem",
+    "refuse_shipped_models", "removed_if_left_empty", "scratch_folder", "scratch_path",
+    "shipped_models_problem",
     "unmark_scratch_folder",
     "temp_work_folder", "write_manifest", "write_owned_bytes", "write_owned_set",
 ]
@@ -803,7 +804,10 @@ def shipped_models_problem(path: Path | str, shipped: bool = False) -> str | Non
             "write, with --update-shipped, in a source checkout")
 
 
-def _refuse_shipped_models(path: Path, shipped: bool = False) -> None:
+def refuse_shipped_models(path: Path | str, shipped: bool = False) -> None:
+    """Raise a UserError naming ``path`` when :func:`shipped_models_problem` has one (for a
+    writer that makes its folders itself: a sweep's case store, a cache file)."""
+    path = Path(path)
     problem = shipped_models_problem(path, shipped)
     if problem is not None:
         raise UserError(f"{path}: {problem}; not written (choose another folder)")
@@ -840,7 +844,7 @@ def file_ownership_problem(path: Path | str, shipped: bool = False) -> str | Non
 def check_file_replaceable(path: Path | str, option: str = "--out", shipped: bool = False) -> Path:
     """Refuse now (a UserError naming the file) what :func:`write_owned_bytes` would refuse."""
     path = Path(path)
-    _refuse_shipped_models(path, shipped)
+    refuse_shipped_models(path, shipped)
     problem = file_ownership_problem(path, shipped)
     if problem is not None:
         raise UserError(f"{path}: {problem}; not replaced (move it away or choose another "
@@ -919,7 +923,7 @@ def write_owned_set(folder: Path | str, outputs: dict[str, bytes], stale_pattern
     before any is renamed into place (a write that fails, a full disk, leaves the old set
     whole), then the files of the toolchain's matching ``stale_pattern`` that the set does not
     name removed (an earlier run's outputs this one does not write)."""
-    _refuse_shipped_models(Path(folder))
+    refuse_shipped_models(Path(folder))
     folder = make_output_folder(folder)
     written: list[tuple[Path, Path]] = []
     renamed = False
@@ -958,7 +962,7 @@ def _put_owned(path: Path | str, option: str, put, shipped: bool = False) -> Pat
     manifest; under the locks of the folder and of its parent, which a whole-folder write of
     that folder takes (:func:`atomic_folder`), so the two never interleave."""
     path = Path(path)
-    _refuse_shipped_models(path, shipped)  # before its folder is made
+    refuse_shipped_models(path, shipped)  # before its folder is made
     folder = make_output_folder(path.parent)
     try:
         with _folder_locks(folder):
@@ -1006,7 +1010,7 @@ def check_replaceable(target: Path | str) -> Path:
     """Refuse now what :func:`atomic_folder` would refuse at the end (before work starts)."""
     target = Path(target)
     _refuse_special_target(target)
-    _refuse_shipped_models(target)
+    refuse_shipped_models(target)
     problem = None
     if target.parent.is_dir():
         with _locked(target.parent):
@@ -1097,7 +1101,7 @@ def atomic_folder(target: Path | str) -> Iterator[Path]:
     """
     target = Path(target)
     _refuse_special_target(target)
-    _refuse_shipped_models(target)  # before its parent is made
+    refuse_shipped_models(target)  # before its parent is made
     parent = make_output_folder(target.parent)
     with _locked(parent):  # a concurrent writer's swap never shows half a folder
         problem = ownership_problem(target)

@@ -132,7 +132,15 @@ def resolve_shipped_argument(path, folder: Path, what: str, function: str) -> Pa
 
     require_type(path, (str, os.PathLike), function, "path",
                  f"a {what} file path or a shipped {what}'s name (str or pathlib.Path)")
-    return resolve_shipped(os.fspath(path), folder, what)
+    resolved = resolve_shipped(os.fspath(path), folder, what)
+    local = unused_local_file(os.fspath(path), resolved)
+    if local is not None:  # as the CLI's note: a user's copy the bare name does not load
+        import warnings
+
+        warnings.warn(f"{function}({os.fspath(path)!r}) is the shipped {what} {resolved.name}; "
+                      f"the {local} here is not used (pass {str(local)!r} to load it)",
+                      UserWarning, stacklevel=3)
+    return resolved
 
 
 def unused_local_file(argument: str, resolved: Path) -> Path | None:

@@ -315,3 +315,18 @@ def test_a_file_stem_that_is_not_a_name_says_the_name_is_its_default(tmp_path):
         load_scenario(path)
     path.write_text('name = "my_scen"\nduration_s = 1.0\n[reference]\nkind = "square"\n')
     assert load_scenario(path).name == "my_scen"
+
+
+def test_a_shipped_name_that_leaves_a_local_copy_unused_says_so(tmp_path, monkeypatch):
+    """As the CLI's note: ``load_scenario("square_cs")`` in a folder holding a square_cs.toml
+    of the user's loads the shipped one, and warns that the local file is not used."""
+    from cosim import load_scenario
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "square_cs.toml").write_text('duration_s = 1.0\n[reference]\nkind = "step"\n'
+                                           'final_um = 5.0\n')
+    with pytest.warns(UserWarning, match=r"the square_cs.toml here is not used \(pass "
+                                         r"'square_cs.toml' to load it\)"):
+        scenario = load_scenario("square_cs")
+    assert scenario.duration_s == 6.0
+    assert load_scenario("square_cs.toml").duration_s == 1.0

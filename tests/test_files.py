@@ -559,3 +559,20 @@ def test_the_estimator_writers_refuse_the_shipped_models_folder_before_any_work(
     assert (shipped / "estimator.onnx").read_bytes() == b"shipped"
     write_models({"estimator.onnx": Model()}, shipped, shipped=True)
     assert (shipped / "estimator.onnx").read_bytes() == b"graph"
+
+
+def test_a_sweep_into_the_shipped_models_folder_is_refused_before_any_case(tmp_path,
+                                                                           monkeypatch):
+    """The case store makes its folders itself: the refusal comes before the first case (it
+    came at the tables, after every case had written its record there)."""
+    from cosim.sweep.run import run_sweep
+
+    shipped = _shipped_copy(tmp_path, monkeypatch)
+
+    class NoExecutor:
+        def run(self, function, tasks):  # pragma: no cover - never reached
+            raise AssertionError("a case ran")
+
+    with pytest.raises(UserError, match="shipped models folder"):
+        run_sweep([], shipped / "mystudy", NoExecutor(), progress=False)
+    assert sorted(p.name for p in shipped.iterdir()) == ["estimator.onnx"]

@@ -265,7 +265,7 @@ def test_an_ssp_export_of_a_plant_fmu_of_your_own_names_the_ways_to_do_it(tmp_pa
     assert main(["export", "ssp", str(path), "--out", str(tmp_path / "out")]) == 2
     err = capsys.readouterr().err
     assert "plant.fmu_path" in err and "cosim export controller-fmu --scenario" in err
-    assert "plant.b1_scale" in err and "Traceback" not in err
+    assert "plant.plants_file" in err and "plant.b1_scale" in err and "Traceback" not in err
     assert not (tmp_path / "out").exists()
 
 

@@ -7,6 +7,8 @@ reference fell to 0, and the estimator, fed the command instead of the applied v
 16 models adopted whose DC gain fell from 7.11 to 2.66 um/V on a plant that did not change.
 """
 
+import math
+
 import numpy as np
 import pytest
 
@@ -92,5 +94,35 @@ def test_the_controller_fmu_refuses_a_range_that_is_not_one(tmp_path):
     slave.setFloat64(vrs, [-1.0, 1.0])
     slave.exitInitializationMode()
     assert slave.getFloat64(vrs) == [-1.0, 1.0]
+    slave.terminate()
+    slave.freeInstance()
+
+
+@pytest.mark.slow
+def test_the_controller_fmu_takes_no_limit_back(tmp_path):
+    """-INF and INF, the start values that say "no limit", may be set again (an FMU exported
+    with a scenario's range compiled in can be run without it); NaN and the wrong infinity
+    are refused."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi1 import FMICallException
+    from fmpy.fmi3 import FMU3Slave
+
+    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+
+    fmu = build_controller_fmu(tmp_path, fmi_version=3)
+    md = read_model_description(str(fmu))
+    variables = {v.name: v.valueReference for v in md.modelVariables}
+    vrs = [variables["v_min"], variables["v_max"]]
+    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp_path / "x")),
+                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
+    slave.instantiate()
+    slave.enterInitializationMode(startTime=0.0)
+    slave.setFloat64(vrs, [-1.0, 1.0])
+    slave.setFloat64(vrs, [-math.inf, math.inf])
+    for wrong in ([math.inf, 1.0], [-1.0, -math.inf], [math.nan, 1.0]):
+        with pytest.raises(FMICallException):
+            slave.setFloat64(vrs, wrong)
+    slave.exitInitializationMode()
+    assert slave.getFloat64(vrs) == [-math.inf, math.inf]
     slave.terminate()
     slave.freeInstance()

@@ -705,8 +705,7 @@ def test_a_script_that_starts_a_sweep_without_a_main_guard_is_told_so(tmp_path):
     assert "another sweep is running" not in done.stderr
     assert "failed 1" in done.stdout
     record = json.loads(next((tmp_path / "out" / "cases").glob("*.json")).read_text())
-    assert 'if __name__ == \\"__main__\\":' in json.dumps(record) or \
-        "__main__" in json.dumps(record)
+    assert "a sweep started there without `if __name__" in json.dumps(record)
     guarded = "def main():\n" + "".join(f"    {line}\n" for line in body.splitlines()) + \
         "\nif __name__ == '__main__':\n    main()\n"
     (tmp_path / "guarded.py").write_text(guarded.replace("'out'", "'out2'"), encoding="utf-8")

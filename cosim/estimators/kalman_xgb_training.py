@@ -33,7 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.files import atomic_write_bytes, check_file_replaceable, write_owned_bytes
+from cosim.files import (atomic_write_bytes, check_file_replaceable, refuse_shipped_models,
+                         write_owned_bytes)
 from cosim.progress import PhaseLog
 
 __all__ = [
@@ -296,6 +297,8 @@ def train_kalman_xgb(out_dir: Path, seed: int = 0, quick: bool = False, progress
 
     for name in OUTPUT_FILES:
         check_file_replaceable(Path(out_dir) / name, shipped=shipped)
+    if runs_cache is not None:
+        refuse_shipped_models(Path(runs_cache))
     cfg = _config(quick)
     n_cases = int(cases or cfg["cases"])
     phases = PhaseLog("cosim train --kalman-xgb", enabled=progress)

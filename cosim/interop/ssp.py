@@ -234,8 +234,9 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
         raise UserError(f"{scenario.source}: plant.fmu_path: the SSP export packages the "
                         "toolchain's own plant FMU (expected no plant.fmu_path; for a plant "
                         "FMU of your own, `cosim export controller-fmu --scenario` gives the "
-                        "controller FMU to connect to it in your own system, or the "
-                        "toolchain's plant takes your coefficients: plant.b1_scale .. a0_scale)")
+                        "controller FMU to connect to it in your own system; or run the "
+                        "toolchain's plant with plants of your own, plant.plants_file, or with "
+                        "its G1..G10 scaled, plant.b1_scale .. a0_scale)")
     design = design_from_scenario(scenario, delay_compensation=delay_compensation)
     out_dir = check_writable_folder(out_dir)  # refused now, not after the builds
     check_file_replaceable(out_dir / f"{scenario.name}.ssp")

@@ -45,8 +45,8 @@ def true_model_pzk(plant_index: np.ndarray, plants=None) -> np.ndarray:
 
 
 def model_figures(b0, a1, a0) -> tuple[np.ndarray, np.ndarray]:
-    """The DC gain b0 / a0 (um/V) and a1 (1/s: p1 + p2 for real poles, 2 zeta wn for complex
-    ones) of models (b1 s + b0) / (s^2 + a1 s + a0): both defined for complex poles as for
+    """The DC gain b0 / a0 (um/V) and a1 (1/s: -(p1 + p2) for the real poles p1, p2 < 0, 2 zeta
+    wn for complex ones) of models (b1 s + b0) / (s^2 + a1 s + a0): both defined for complex poles as for
     real ones (the poles p1, p2 are not), and the two in which the identified plants differ."""
     b0, a1, a0 = (np.asarray(x, float) for x in (b0, a1, a0))
     return b0 / a0, a1
@@ -164,7 +164,7 @@ def plot_run(result, path: Path) -> None:
                                for name in ("b0", "a1", "a0")))
     used = model_figures(*models_per_sample(result.models_in_use, len(t)))
     panels = ((ax_gain, 0, "DC gain b0/a0 (µm/V)", "tab:purple"),
-              (ax_a1, 1, "a1 = p1 + p2 or 2ζωn (1/s)", "tab:brown"))
+              (ax_a1, 1, "a1 = −(p1 + p2) = 2ζωn (1/s)", "tab:brown"))
     for ax, column, name, colour in panels:
         if true is not None:
             ax.plot(t, true[column], color=colour, lw=1, label="true plant")

@@ -278,6 +278,9 @@ def run_sweep(cases: Sequence[Case], out_dir: Path, executor, *, progress: bool 
     from cosim.sweep.executors import refuse_inside_a_spawned_import
 
     refuse_inside_a_spawned_import()  # a script without a main guard, imported by a worker
+    from cosim.files import refuse_shipped_models
+
+    refuse_shipped_models(Path(out_dir))  # before any case, not at the tables after them all
     store = CaseStore(out_dir)
     store.check()  # before any case
     with store.running():

@@ -1436,7 +1436,9 @@ Status setFloat64(ModelInstance *comp, ValueReference vr, double value) {
         logError(comp, "Real value reference %u cannot be set", (unsigned)vr);
         return Error;
     }
-    bool may_be_infinite = vr == vr_ref_base + REF_RAMP_FINAL;
+    /* INF: a ramp with no final level; -INF / INF: no amplifier limit on that side */
+    bool may_be_infinite = vr == vr_ref_base + REF_RAMP_FINAL ||
+                           (vr == vr_v_min && value < 0.0) || (vr == vr_v_max && value > 0.0);
     if (isnan(value) || (isinf(value) && !may_be_infinite)) {
         logError(comp, "value reference %u = %g refused: expected a finite number",
                  (unsigned)vr, value);
