@@ -335,8 +335,12 @@ def _run(args) -> int:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise UserError(f"scenario name(s) {duplicates} given twice: each writes DIR/<name>/")
+    from cosim.loop.own_design import plant_slots_problem
+
     for scenario in scenarios:  # refused now, not after the first runs
         check_replaceable(Path(args.out) / scenario.name)
+        if plant_slots_problem(scenario) is not None:
+            raise UserError(plant_slots_problem(scenario))
         if args.controller == "fmu":  # what the C controller does not do
             from cosim.interop.controller_fmu import design_from_scenario
 

@@ -72,8 +72,7 @@ def test_a_run_draws_from_its_own_plants_and_runs_its_own_bank(own):
     scenario = _scenario(own, **{"plant.kind": "lti"})
     assert scenario.plant.active_index == 1  # the shipped default G4 is the shipped file's
     run = simulate(scenario)
-    assert set(np.unique(run.timeseries["plant_index"])) <= {1, 2, 3}
-    assert run.timeseries["plant_index"][0] == 1
+    assert set(np.unique(run.timeseries["plant_index"])) == {1, 2, 3}  # redrawn among them
     nominal = run.models_in_use[0][1]
     assert (nominal.name, nominal.b1, nominal.a1) == ("N0", 193.6, 521.3)
     design = json.loads((own / "my_design.json").read_text())
@@ -121,12 +120,15 @@ def _refused(own, tmp_path, replace_from, replace_to, fragment, extra=None):
 
 def test_a_design_for_other_plants_is_refused(own, tmp_path):
     """A bank is a design for one nominal: a design.json made for another plants file (here
-    the shipped models/design.json, made for models/plants.toml) is refused."""
+    the shipped models/design.json, made for models/plants.toml) is refused, naming the file
+    it was made for; so is the scenario's own design without the scenario's plants file."""
     from cosim.paths import MODELS_DIR
 
     _refused(own, tmp_path, 'design_file = "my_design.json"', 'design_file = "other.json"',
-             "was designed for another plants file",
+             "was designed for the plants file plants.toml",
              extra=lambda f: (f / "other.json").write_bytes((MODELS_DIR / "design.json").read_bytes()))
+    _refused(own, tmp_path, 'plants_file = "my_plants.toml"\n', "",
+             "was designed for the plants file my_plants.toml (sha256 ")
 
 
 def test_a_bank_that_does_not_stabilise_a_plant_is_refused_when_the_file_loads(own, tmp_path):
@@ -137,8 +139,42 @@ def test_a_bank_that_does_not_stabilise_a_plant_is_refused_when_the_file_loads(o
         doc["pi"]["f"]["kp"] *= 200.0
         (folder / "my_design.json").write_text(json.dumps(doc))
 
-    _refused(own, tmp_path, "x", "x", "its bank does not stabilise every plant of the "
-             "scenario: f on N0", extra=boosted)
+    _refused(own, tmp_path, "x", "x", "its PIs (pi) do not all stabilise the loop on the "
+             "scenario's plants: f on N0", extra=boosted)
+
+
+def test_the_stability_check_is_of_the_loop_the_coupling_makes(own, tmp_path):
+    """A fast PI with kp = 2 V/um is stable sampled on the direct loop (pole radius 0.986 on
+    N0) but not with the sample of delay of ``coupling = "delayed"`` (1.04 and more, and a
+    run diverged at 0.08 s): refused there, accepted with the compensation that removes the
+    delay."""
+    def kp2(folder):
+        doc = json.loads((folder / "my_design.json").read_text())
+        doc["pi"]["f"]["kp"] = 2.0
+        (folder / "my_design.json").write_text(json.dumps(doc))
+
+    _refused(own, tmp_path, 'name = "square_mine"', 'name = "square_mine"\ncoupling = "delayed"',
+             "do not all stabilise the delayed loop (coupling = \"delayed\", one sample of "
+             "delay) on the scenario's plants: f on N0", extra=kp2)
+    text = (tmp_path / "s.toml").read_text()
+    (tmp_path / "direct.toml").write_text(text.replace('coupling = "delayed"\n', ""))
+    assert load_scenario(tmp_path / "direct.toml").control.design_file == "my_design.json"
+    (tmp_path / "compensated.toml").write_text(text.replace(
+        'coupling = "delayed"', 'coupling = "delayed"\ndelay_compensation = true'))
+    assert load_scenario(tmp_path / "compensated.toml").delay_compensation
+
+
+def test_a_design_file_that_cannot_be_read_names_the_scenario_and_the_key(own, tmp_path):
+    for value, fragment in (("nope.json", "control.design_file = "),
+                            ("", "control.design_file = '': expected a file name")):
+        text = (own / "square_mine.toml").read_text().replace(
+            'design_file = "my_design.json"', f'design_file = "{value}"')
+        path = tmp_path / "s.toml"
+        path.write_text(text)
+        (tmp_path / "my_plants.toml").write_bytes((own / "my_plants.toml").read_bytes())
+        with pytest.raises(UserError) as refused:
+            load_scenario(path)
+        assert str(refused.value).startswith(f"{path}: {fragment}"), str(refused.value)
 
 
 @pytest.mark.parametrize("replace_from, replace_to, fragment", [
@@ -164,9 +200,14 @@ def test_more_plants_than_the_plant_fmu_has_slots_are_refused_with_it(own, tmp_p
     text = (own / "square_mine.toml").read_text().replace('design_file = "my_design.json"\n', "")
     (tmp_path / "my_plants.toml").write_text(many)
     path = tmp_path / "s.toml"
-    path.write_text(text)
+    path.write_text(text.replace("[plant]\n", "[plant]\nactive_index = 11\n", 1))
+    scenario = with_overrides(load_scenario(path), {"duration_s": 0.6})
     with pytest.raises(UserError, match="has 11 plants; the plant FMU has 10 slots"):
-        load_scenario(path)
-    path.write_text(text.replace('kind = "fmu"', 'kind = "lti"'))
-    assert len(simulate(with_overrides(load_scenario(path), {"duration_s": 0.6})).timeseries[
-        "t_s"]) == 600
+        simulate(scenario)
+    assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert not (tmp_path / "out").exists()
+    # in process (the file's kind, or --plant lti over a kind = "fmu" file): the 11th plant runs
+    run = simulate(with_overrides(scenario, {"plant.kind": "lti", "plant.switch_period_s": 0}))
+    assert set(run.timeseries["plant_index"]) == {11}
+    assert main(["run", str(path), "--plant", "lti", "--duration", "0.2",
+                 "--out", str(tmp_path / "out")]) == 0

@@ -11,12 +11,14 @@
     its PIs, ``pi`` (the PI reduction of its loop shaping), instead of the study's published
     gains.  The file records the sha256 of the plants file it was designed for, which must be
     the scenario's (``plants_file``, or the shipped ``models/plants.toml``): a bank is a design
-    for one nominal.  Each PI must stabilise each of the scenario's plants, in continuous time
-    and sampled at the scenario's T (:mod:`cosim.design.robustness`), or the scenario is
-    refused when it loads.
+    for one nominal.  Each PI must stabilise each of the scenario's plants (its ``[plant]``
+    scales applied), in continuous time and sampled at the scenario's T as the loop runs it
+    (with the sample of delay of ``coupling = "delayed"`` without ``delay_compensation``;
+    :mod:`cosim.design.robustness`), or the scenario is refused when it loads.
 
-Model estimation (M.E.) is refused with either: the estimators' prior and envelope, the guard's
-bank check and the adaptation are built around the shipped G0 and the published bank.
+Model estimation (M.E.) is refused with a ``design_file``, and with a ``plants_file`` whose
+nominal is not the shipped G0: the estimators' prior and envelope, the guard's bank check and
+the adaptation are built around the shipped G0 and the published bank.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ from pathlib import Path
 
 from cosim.errors import UserError
 
-__all__ = ["MAX_DESIGN_BYTES", "check_own_design", "read_design_bank", "scenario_bank",
-           "scenario_plant_set"]
+__all__ = ["MAX_DESIGN_BYTES", "check_own_design", "plant_slots_problem", "read_design_bank",
+           "scenario_bank", "scenario_plant_set"]
 
 #: Largest design.json read, bytes (the shipped one is about 10 kB).
 MAX_DESIGN_BYTES = 4 * 1024 * 1024
@@ -48,97 +50,148 @@ def _load_plants(text: str, base_dir: Path | None, where: str):
         raise UserError(f"{where}: plant.plants_file = {text!r}: {exc}") from None
 
 
-def read_design_bank(path: Path, where: str) -> tuple[list[float], list[float], str]:
-    """``(kp, ki, plants_sha256)`` of a design.json: its ``pi`` gains in f, m, s order and the
-    sha256 of the plants file it was designed for."""
+def read_design_bank(path: Path, where: str, key: str = "control.design_file"
+                     ) -> tuple[list[float], list[float], dict]:
+    """``(kp, ki, plants)`` of a design.json: its ``pi`` gains in f, m, s order and its
+    ``plants`` record (``file``, ``sha256``: the plants file it was designed for); every
+    problem a UserError naming ``where`` and ``key``."""
     from cosim.design.inputs import CHARACTERS
     from cosim.files import read_text_bounded
 
-    text = read_text_bounded(path, MAX_DESIGN_BYTES, "design file")
+    named = f"{where}: {key} = {str(path)!r}"
+    try:
+        text = read_text_bounded(path, MAX_DESIGN_BYTES, "design file")
+    except UserError as exc:
+        raise UserError(f"{named}: {exc}") from None
     try:
         doc = json.loads(text)
     except ValueError as exc:
-        raise UserError(f"{where}: {path}: not valid JSON ({exc})") from None
+        raise UserError(f"{named}: not valid JSON ({exc})") from None
     try:
         pis = [doc["pi"][c] for c in CHARACTERS]
         kp, ki = [float(pi["kp"]) for pi in pis], [float(pi["ki"]) for pi in pis]
-        plants_sha256 = str(doc["plants"]["sha256"])
+        plants = {"file": str(doc["plants"]["file"]), "sha256": str(doc["plants"]["sha256"])}
     except (KeyError, TypeError, ValueError):
-        raise UserError(f"{where}: {path}: not a design.json of `cosim design --json` (expected "
-                        "pi.f/m/s.kp and .ki, and plants.sha256; a file written before the "
-                        "design recorded its plants file has no plants.sha256: write it again)"
+        raise UserError(f"{named}: not a design.json of `cosim design --json` (expected "
+                        "pi.f/m/s.kp and .ki, and plants.file and .sha256; a file written "
+                        "before the design recorded its plants file has none: write it again)"
                         ) from None
     bad = [f"{c}: kp = {p:g}, ki = {i:g}" for c, p, i in zip(CHARACTERS, kp, ki)
            if not (math.isfinite(p) and math.isfinite(i) and p > 0.0 and i > 0.0)]
     if bad:
-        raise UserError(f"{where}: {path}: pi {'; '.join(bad)}: expected finite gains > 0")
-    return kp, ki, plants_sha256
+        raise UserError(f"{named}: pi {'; '.join(bad)}: expected finite gains > 0")
+    return kp, ki, plants
 
 
-def _check_bank_stable(kp, ki, plants, sample_time_s: float, where: str, text: str) -> None:
-    """Refuse a bank with a PI that does not stabilise a plant of the set (continuous, or
-    sampled at T as the loop runs it)."""
-    from cosim.design.inputs import CHARACTERS
+def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool):
+    """The largest real part of the continuous loop's poles (rad/s) and the sampled loop's
+    largest pole radius, with the one sample of delay of an uncompensated delayed coupling."""
+    import control
+
     from cosim.design.robustness import continuous_closed_loop_poles, sampled_closed_loop_poles
 
+    real = float(max(continuous_closed_loop_poles(plant, kp, ki).real))
+    if not delayed:
+        return real, float(max(abs(sampled_closed_loop_poles(plant, kp, ki, sample_time_s))))
+    g_d = control.c2d(plant.tf(), sample_time_s, method="zoh")
+    c_d = control.tf([kp, ki * sample_time_s - kp], [1.0, -1.0], sample_time_s)
+    delay = control.tf([1.0], [1.0, 0.0], sample_time_s)
+    return real, float(max(abs(control.feedback(delay * g_d * c_d, 1).poles())))
+
+
+def _check_bank_stable(kp, ki, plants, sample_time_s: float, delayed: bool, where: str,
+                       text: str) -> None:
+    """Refuse a bank with a PI that does not stabilise a plant the run may meet (continuous,
+    and sampled at T as the loop runs it: with the delay of ``coupling = "delayed"`` when no
+    compensation removes it)."""
+    from cosim.design.inputs import CHARACTERS
+
     unstable = []
-    for plant in (plants.nominal, *plants.identified):
+    for plant in plants:
         for c, p, i in zip(CHARACTERS, kp, ki):
-            real = float(max(continuous_closed_loop_poles(plant, p, i).real))
-            radius = float(max(abs(sampled_closed_loop_poles(plant, p, i, sample_time_s))))
+            real, radius = _loop_poles(plant, p, i, sample_time_s, delayed)
             if not (real < 0.0 and radius < 1.0):
                 unstable.append(f"{c} on {plant.name} (largest real part {real:+.4g} rad/s, "
                                 f"sampled pole radius {radius:.6f})")
     if unstable:
-        raise UserError(f"{where}: control.design_file = {text!r}: its bank does not stabilise "
-                        f"every plant of the scenario: {'; '.join(unstable)} (expected a design "
-                        "whose PIs stabilise its plants: see `cosim design`'s robust-stability "
-                        "table)")
+        loop = ("the delayed loop (coupling = \"delayed\", one sample of delay)" if delayed
+                else "the loop")
+        raise UserError(f"{where}: control.design_file = {text!r}: its PIs (pi) do not all "
+                        f"stabilise {loop} on the scenario's plants: {'; '.join(unstable)} "
+                        "(expected PIs that stabilise every plant, checked in continuous time "
+                        "and sampled at T)")
+
+
+def plant_slots_problem(scenario) -> str | None:
+    """Why the scenario's plants do not fit the plant FMU (more than its 10 slots), checked
+    when the run is built (after ``--plant lti`` or a sweep's ``plant``); None when they do."""
+    from cosim.loop.scenario import plain_fmu_plant
+
+    spec = scenario.plant
+    if spec.plants_file is None or spec.kind != "fmu" or plain_fmu_plant(spec):
+        return None
+    n = len(scenario_plant_set(scenario).identified)
+    if n <= 10:
+        return None
+    return (f"{scenario.source}: plant.plants_file = {spec.plants_file!r} has {n} plants; the "
+            "plant FMU has 10 slots (expected at most 10, or plant.kind = \"lti\": --plant lti)")
+
+
+def _check_text(text: str | None, key: str, where: str) -> None:
+    if text is not None and not text.strip():
+        raise UserError(f"{where}: {key} = {text!r}: expected a file name")
 
 
 def check_own_design(plant, control, estimation, where: str, base_dir: Path | None,
-                     sample_time_s: float) -> None:
+                     sample_time_s: float, delayed: bool = False) -> None:
     """Refuse, when the scenario is loaded, what its ``plants_file`` / ``design_file`` cannot
-    run (module docstring)."""
+    run (module docstring); ``delayed``: the coupling adds a sample of delay (``coupling =
+    "delayed"`` without ``delay_compensation``)."""
+    from cosim.loop.runner import scaled_plants
     from cosim.loop.scenario import plain_fmu_plant
     from cosim.plant.data import load_plant_set
 
+    _check_text(plant.plants_file, "plant.plants_file", where)
+    _check_text(control.design_file, "control.design_file", where)
+    plants = (load_plant_set() if plant.plants_file is None
+              else _load_plants(plant.plants_file, base_dir, where))
+    n = len(plants.identified)
+    if not plain_fmu_plant(plant) and not 1 <= plant.active_index <= n:
+        given = ("the shipped plants" if plant.plants_file is None
+                 else f"plant.plants_file = {plant.plants_file!r}")
+        raise UserError(f"{where}: plant.active_index = {plant.active_index}: {given} has {n} "
+                        f"plant(s) (expected 1..{n})")
     if plant.plants_file is None and control.design_file is None:
         return
     if plant.plants_file is not None and plain_fmu_plant(plant):
         raise UserError(f"{where}: plant.plants_file with plant.fmu_input / fmu_output: a plant "
                         "FMU of its own interface is its own plant (expected no plants_file)")
-    plants = (load_plant_set() if plant.plants_file is None
-              else _load_plants(plant.plants_file, base_dir, where))
-    n = len(plants.identified)
-    if plant.plants_file is not None and plant.active_index > n:
-        raise UserError(f"{where}: plant.active_index = {plant.active_index}: "
-                        f"plant.plants_file = {plant.plants_file!r} has {n} plant(s) "
-                        f"(expected 1..{n})")
-    if plant.plants_file is not None and plant.kind == "fmu" and n > 10:
-        raise UserError(f"{where}: plant.plants_file = {plant.plants_file!r} has {n} plants; the "
-                        "plant FMU has 10 slots (expected at most 10, or plant.kind = \"lti\")")
     if estimation.enabled:
-        keys = [k for k, v in (("plant.plants_file", plant.plants_file),
-                               ("control.design_file", control.design_file)) if v is not None]
         shipped = load_plant_set().nominal
-        same = all(getattr(plants.nominal, c) == getattr(shipped, c) for c in ("b1", "b0", "a1", "a0"))
+        same = all(getattr(plants.nominal, c) == getattr(shipped, c)
+                   for c in ("b1", "b0", "a1", "a0"))
         if control.design_file is not None or not same:
-            raise UserError(f"{where}: {' and '.join(keys)} with estimation.enabled: the "
-                            "estimators, the guard and the adaptation are built around the "
-                            "shipped G0 and the published bank (expected estimation.enabled = "
-                            "false, or the shipped nominal and bank)")
+            key = "control.design_file" if control.design_file is not None else (
+                "plant.plants_file, whose [nominal] is not the shipped G0,")
+            raise UserError(f"{where}: {key} with estimation.enabled: the estimators, the "
+                            "guard and the adaptation are built around the shipped G0 and the "
+                            "published bank (expected estimation.enabled = false, or a plants "
+                            "file with the shipped nominal and no design_file)")
     if control.design_file is None:
         return
     text = control.design_file
     kp, ki, designed_for = read_design_bank(_resolve(text, base_dir), where)
-    if designed_for != plants.source_sha256:
-        raise UserError(f"{where}: control.design_file = {text!r} was designed for another "
-                        f"plants file (sha256 {designed_for[:12]}...) than the scenario's "
-                        f"{plants.source.name} (sha256 {str(plants.source_sha256)[:12]}...): a "
-                        "bank is a design for one nominal (expected `cosim design --plants "
-                        f"{plants.source.name} --json ...` of the scenario's plant.plants_file)")
-    _check_bank_stable(kp, ki, plants, sample_time_s, where, text)
+    if designed_for["sha256"] != plants.source_sha256:
+        now = ("the shipped plants (no plant.plants_file)" if plant.plants_file is None
+               else f"plant.plants_file = {plant.plants_file!r}")
+        raise UserError(f"{where}: control.design_file = {text!r} was designed for the plants "
+                        f"file {designed_for['file']} (sha256 {designed_for['sha256'][:12]}...), "
+                        f"not for {now} (sha256 {str(plants.source_sha256)[:12]}...): a bank "
+                        "is a design for one nominal (expected plant.plants_file naming that "
+                        "file as it was designed, or a design of the scenario's plants: `cosim "
+                        "design --plants FILE --json PATH`)")
+    checked = (plants.nominal, *scaled_plants(plant, plants.identified))
+    _check_bank_stable(kp, ki, checked, sample_time_s, delayed, where, text)
 
 
 def scenario_plant_set(scenario):

@@ -285,10 +285,13 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         guard and adaptation inside, and ``estimator`` must not be given).
     """
     from cosim.loop.master import run_master
-    from cosim.loop.own_design import scenario_bank, scenario_plant_set
+    from cosim.loop.own_design import plant_slots_problem, scenario_bank, scenario_plant_set
 
     fmi_version = _check_arguments(scenario, estimator, fmi_version, controller_kind)
     _check_valid(scenario)
+    slots = plant_slots_problem(scenario)
+    if slots is not None:
+        raise UserError(slots)
     plant_set = scenario_plant_set(scenario)
     nominal = plant_set.nominal
     kp, ki = scenario_bank(scenario)

@@ -311,14 +311,17 @@ REFERENCE = {
     )),
 }
 
+#: The most plants a plants file of one's own may give a scenario (the shipped file has 10).
+MAX_PLANTS = 1000
+
 PLANT = schema.Section("plant", "The simulated stage: which implementation, which true plant "
                        "and what it adds (noise, saturation, hysteresis, drift).", (
     K("kind", "choice", "`fmu`: the plant FMU (built on demand); `lti`: in-process, the same "
       "equations", "fmu", choices=("fmu", "lti")),
     K("plants_file", "string", "your own plants (the format of models/plants.toml, relative to "
       "the scenario file): the true plant is drawn from its [[identified]] G1..Gn (at most 10 "
-      "with the plant FMU), and the predictor's model is its [nominal]; checked when the file "
-      "is loaded", None, default_doc="models/plants.toml", example="my_plants.toml"),
+      "with the plant FMU), and the predictor's model is its [nominal] (estimation only when "
+      "that is the shipped G0); checked when the file is loaded", None, default_doc="models/plants.toml", example="my_plants.toml"),
     K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0) to use instead: the pzt_stage "
       "interface, or any plant of one real input and one real output named by fmu_input and "
       "fmu_output (relative to the scenario file; checked when the file is loaded)", None,
@@ -340,7 +343,7 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
       "parameters (causality parameter, Real, Integer or Boolean), by name: a table such as "
       "{ k = 1.4 }", None, default_doc="the FMU's own", example={"k": 1.0}),
     K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0 (with "
-      "plants_file: 1..n, default 1)", 4, low=1, high=10),
+      "plants_file: 1..n, default 1)", 4, low=1, high=MAX_PLANTS),
     K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
       0.5, low=0.0, high=_BIG),
     K("switch_seed", "integer", "seed of the redraw", None, low=0, high=2**31 - 1,
@@ -389,7 +392,8 @@ CONTROL = schema.Section("control", "One fixed PI, or the switching supervisor o
     K("design_file", "string", "the design.json of `cosim design --plants FILE --json PATH` "
       "(relative to the scenario file): the bank runs that design's PIs (its `pi`, the PI "
       "reduction of its loop shaping), made for the scenario's plants (plant.plants_file, or "
-      "the shipped plants: checked by the file's sha256); not with estimation", None,
+      "the shipped plants: checked by the file's sha256), its PIs checked to stabilise them; "
+      "not with estimation", None,
       default_doc="the study's published bank", example="my_design.json"),
 ))
 
@@ -982,7 +986,8 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
     control = _parse_control(doc, where)
     from cosim.loop.own_design import check_own_design
 
-    check_own_design(plant, control, estimation, where, base_dir, sample_time_s)
+    check_own_design(plant, control, estimation, where, base_dir, sample_time_s,
+                     delayed=coupling == "delayed" and not delay_compensation)
     if (plain_fmu_plant(plant) and estimation.enabled
             and REGISTRY[estimation.estimator].needs_plant):
         raise UserError(f"{where}: estimation.estimator = {estimation.estimator!r} reads the true "
