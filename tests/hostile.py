@@ -341,3 +341,27 @@ def alive(pid: int) -> bool:
 
 
 COSIM = [sys.executable, "-m", "cosim.cli"]
+
+
+# ------------------------------------------------------------------------------------------------
+# the controller FMU, driven call by call
+
+
+def controller_fmu3_slave(folder: Path):
+    """The default controller FMU (FMI 3.0) built into ``folder`` and instantiated with a log
+    that collects its messages, in initialization mode: ``(slave, value references by name,
+    messages)`` for a test that sets parameters and ends the initialization itself."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi3 import FMU3Slave
+
+    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+
+    fmu = build_controller_fmu(folder, fmi_version=3)
+    md = read_model_description(str(fmu))
+    messages: list[str] = []
+    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(folder / "x")),
+                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
+    slave.instantiate(logMessage=lambda env, status, category, message:
+                      messages.append(message.decode("utf-8", "replace")))
+    slave.enterInitializationMode(startTime=0.0)
+    return slave, {v.name: v for v in md.modelVariables}, messages

@@ -759,21 +759,12 @@ def test_the_controller_fmu_steps_through_raw_calls_and_says_what_it_refused(fmi
 def test_the_controller_fmu_refuses_an_unknown_predictor_and_says_so(tmp_path):
     """``predictor`` takes 0 (level) or 1 (incremental): 2 is refused when initialisation
     ends, with a log message naming the parameter; then 1 is taken."""
-    from fmpy import extract, read_model_description
     from fmpy.fmi1 import FMICallException
-    from fmpy.fmi3 import FMU3Slave
 
-    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+    from hostile import controller_fmu3_slave
 
-    fmu = build_controller_fmu(tmp_path, fmi_version=3)
-    md = read_model_description(str(fmu))
-    vr = {v.name: v.valueReference for v in md.modelVariables}["predictor"]
-    messages = []
-    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp_path / "x")),
-                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
-    slave.instantiate(logMessage=lambda env, status, category, message:
-                      messages.append(message.decode("utf-8", "replace")))
-    slave.enterInitializationMode(startTime=0.0)
+    slave, variables, messages = controller_fmu3_slave(tmp_path)
+    vr = variables["predictor"].valueReference
     slave.setInt32([vr], [2])
     with pytest.raises(FMICallException):
         slave.exitInitializationMode()

@@ -70,23 +70,13 @@ def test_the_controller_fmu_clamps_as_the_python_loop(integrator):
 def test_the_controller_fmu_refuses_a_range_that_is_not_one(tmp_path):
     """``v_min`` at or above ``v_max`` is refused when initialisation ends, naming both; the
     default is no range (-INF, INF), and a finite one is then taken."""
-    from fmpy import extract, read_model_description
     from fmpy.fmi1 import FMICallException
-    from fmpy.fmi3 import FMU3Slave
 
-    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+    from hostile import controller_fmu3_slave
 
-    fmu = build_controller_fmu(tmp_path, fmi_version=3)
-    md = read_model_description(str(fmu))
-    variables = {v.name: v for v in md.modelVariables}
+    slave, variables, messages = controller_fmu3_slave(tmp_path)
     assert (variables["v_min"].start, variables["v_max"].start) == ("-INF", "INF")
     vrs = [variables["v_min"].valueReference, variables["v_max"].valueReference]
-    messages = []
-    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp_path / "x")),
-                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
-    slave.instantiate(logMessage=lambda env, status, category, message:
-                      messages.append(message.decode("utf-8", "replace")))
-    slave.enterInitializationMode(startTime=0.0)
     slave.setFloat64(vrs, [1.0, 1.0])
     with pytest.raises(FMICallException):
         slave.exitInitializationMode()
@@ -103,20 +93,12 @@ def test_the_controller_fmu_takes_no_limit_back(tmp_path):
     """-INF and INF, the start values that say "no limit", may be set again (an FMU exported
     with a scenario's range compiled in can be run without it); NaN and the wrong infinity
     are refused."""
-    from fmpy import extract, read_model_description
     from fmpy.fmi1 import FMICallException
-    from fmpy.fmi3 import FMU3Slave
 
-    from cosim.interop.controller_fmu import MODEL_IDENTIFIER, build_controller_fmu
+    from hostile import controller_fmu3_slave
 
-    fmu = build_controller_fmu(tmp_path, fmi_version=3)
-    md = read_model_description(str(fmu))
-    variables = {v.name: v.valueReference for v in md.modelVariables}
-    vrs = [variables["v_min"], variables["v_max"]]
-    slave = FMU3Slave(guid=md.guid, unzipDirectory=extract(str(fmu), str(tmp_path / "x")),
-                      modelIdentifier=MODEL_IDENTIFIER, instanceName="controller")
-    slave.instantiate()
-    slave.enterInitializationMode(startTime=0.0)
+    slave, variables, _ = controller_fmu3_slave(tmp_path)
+    vrs = [variables["v_min"].valueReference, variables["v_max"].valueReference]
     slave.setFloat64(vrs, [-1.0, 1.0])
     slave.setFloat64(vrs, [-math.inf, math.inf])
     for wrong in ([math.inf, 1.0], [-1.0, -math.inf], [math.nan, 1.0]):
