@@ -33,7 +33,8 @@ def test_a_path_that_exists_wins_over_the_shipped_name(tmp_path, monkeypatch):
         "duration_s = ", "duration_s = 1.0\n# was: duration_s = ", 1)
     (tmp_path / "square_cs.toml").write_text(own)
     assert load_scenario("square_cs.toml").duration_s == 1.0
-    assert load_scenario("square_cs").duration_s != 1.0  # the bare name: the shipped one, as cosim run
+    with pytest.warns(UserWarning, match="is not used"):  # the bare name: the shipped one
+        assert load_scenario("square_cs").duration_s != 1.0
 
 
 def test_a_name_that_matches_nothing_lists_the_shipped_ones(tmp_path, monkeypatch):
