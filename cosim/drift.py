@@ -266,11 +266,12 @@ def true_model_at(scenario, timeseries: dict, i: int, config=None):
     plants: the slot ``plant_index`` names, its ``[plant]`` scales and gain drift applied
     (``config``: the scenario's :class:`~cosim.plant.interface.PlantConfig`, built when not
     given)."""
+    from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import plant_config
-    from cosim.plant.data import PlantModel, load_plant_set
+    from cosim.plant.data import PlantModel
 
     if config is None:
-        config = plant_config(scenario, load_plant_set().identified)
+        config = plant_config(scenario, scenario_plant_set(scenario).identified)
     model = config.plants[int(timeseries["plant_index"][i]) - 1]
     gain = 1.0 + config.gain_drift_per_s * float(timeseries["t_s"][i])
     return PlantModel(model.name, model.b1 * gain, model.b0 * gain, model.a1, model.a0)
@@ -291,11 +292,11 @@ def update_margins(scenario, result, margin: float | None = None) -> dict:
     """
     from cosim.design.gap import nugap
     from cosim.estimators.guard import guard_threshold
+    from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import plant_config
-    from cosim.plant.data import load_plant_set
 
     b_min = guard_threshold() if margin is None else float(margin)
-    config = plant_config(scenario, load_plant_set().identified)
+    config = plant_config(scenario, scenario_plant_set(scenario).identified)
     ts = result.timeseries
     steps = ts["t_s"].shape[0]
     models = list(result.models_in_use)
@@ -339,10 +340,10 @@ def true_loop_margins(scenario, result) -> dict | None:
     from cosim.design.inputs import load_design_inputs
     from cosim.estimators.guard import bank_pole_radius, pi_stability_margin
     from cosim.loop.controllers import adapt_bank
+    from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import plant_config
-    from cosim.plant.data import load_plant_set
 
-    plants = load_plant_set()
+    plants = scenario_plant_set(scenario)
     config = plant_config(scenario, plants.identified)
     published = load_design_inputs().published_bank()
     ts = result.timeseries

@@ -63,14 +63,13 @@ def _scenario(own, **overrides):
 
 
 def test_a_run_draws_from_its_own_plants_and_runs_its_own_bank(own):
-    """The true plant is one of A1..A3 (plant_index 1..3, starting at the first), the model in
+    """The true plant is one of A1..A3 (plant_index 1..3, redrawn among them), the model in
     use is N0, the bank is the design's ``pi`` (the controller FMU's design says so too), and
     the run differs from the shipped plants' and bank's; metrics.json records both files'
     sha256."""
     from cosim.interop.controller_fmu import design_from_scenario
 
     scenario = _scenario(own, **{"plant.kind": "lti"})
-    assert scenario.plant.active_index == 1  # the shipped default G4 is the shipped file's
     run = simulate(scenario)
     assert set(np.unique(run.timeseries["plant_index"])) == {1, 2, 3}  # redrawn among them
     nominal = run.models_in_use[0][1]
@@ -178,7 +177,7 @@ def test_a_design_file_that_cannot_be_read_names_the_scenario_and_the_key(own, t
 
 
 @pytest.mark.parametrize("replace_from, replace_to, fragment", [
-    ("[plant]\n", "[plant]\nactive_index = 4\n",
+    ("switch_period_s = 0.5", "switch_period_s = 0.0",  # active_index 4 by default
      "plant.active_index = 4: plant.plants_file = 'my_plants.toml' has 3 plant(s) (expected 1..3)"),
     ('plants_file = "my_plants.toml"', 'plants_file = "none.toml"', "plant.plants_file = "
      "'none.toml': "),
@@ -211,3 +210,56 @@ def test_more_plants_than_the_plant_fmu_has_slots_are_refused_with_it(own, tmp_p
     assert set(run.timeseries["plant_index"]) == {11}
     assert main(["run", str(path), "--plant", "lti", "--duration", "0.2",
                  "--out", str(tmp_path / "out")]) == 0
+
+
+def test_a_sweep_or_an_override_takes_a_plants_file_on_a_shipped_scenario(own, tmp_path):
+    """``with_overrides`` (a sweep's values alike) setting plant.plants_file on the shipped
+    square, which redraws: active_index is not read then, and its default 4 is not refused; the
+    run draws from the three plants.  Without redraws it must name one of them."""
+    from cosim.paths import SCENARIOS_DIR
+
+    base = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    plants = str(own / "my_plants.toml")
+    moved = with_overrides(base, {"plant.plants_file": plants, "plant.kind": "lti",
+                                  "duration_s": 1.0})
+    assert set(np.unique(simulate(moved).timeseries["plant_index"])) <= {1, 2, 3}
+    with pytest.raises(UserError, match=r"plant.active_index = 4: .* has 3 plant\(s\)"):
+        with_overrides(moved, {"plant.switch_period_s": 0.0})
+    fixed = with_overrides(moved, {"plant.switch_period_s": 0.0, "plant.active_index": 2})
+    assert set(simulate(fixed).timeseries["plant_index"]) == {2}
+
+
+@pytest.mark.parametrize("content, fragment", [
+    ("[" * 200000 + "]" * 200000, "not valid JSON (RecursionError)"),
+    (json.dumps({"pi": {c: {"kp": True, "ki": 1.0} for c in "fms"},
+                 "plants": {"file": "x", "sha256": "0"}}), "not a design.json"),
+    (json.dumps({"pi": {c: {"kp": "0.08", "ki": 1.0} for c in "fms"},
+                 "plants": {"file": "x", "sha256": "0"}}), "not a design.json"),
+    (json.dumps({"pi": {c: {"kp": 0.08, "ki": 1.0} for c in "fms"},
+                 "plants": {"file": "x", "sha256": None}}), "not a design.json"),
+], ids=["deep", "bool", "string", "null-sha"])
+def test_a_design_file_of_the_wrong_shape_is_refused_with_a_message(own, tmp_path, content,
+                                                                    fragment):
+    def write(folder):
+        (folder / "my_design.json").write_text(content)
+
+    _refused(own, tmp_path, "x", "x", fragment, extra=write)
+
+
+def test_a_pzt_stage_fmu_of_ones_own_is_held_to_its_own_slots_not_ten(own):
+    """The 10-slot limit is the toolchain's plant FMU's; a pzt_stage FMU of one's own
+    (plant.fmu_path) was checked against its real slots when the scenario loaded."""
+    import dataclasses
+
+    from cosim.loop.own_design import plant_slots_problem
+
+    scenario = load_scenario(own / "square_mine.toml")
+    many = dataclasses.replace(scenario, plant=dataclasses.replace(
+        scenario.plant, plants_file=str(own / "eleven.toml")))
+    (own / "eleven.toml").write_text(PLANTS + "".join(
+        f'\n[[identified]]\nname = "B{i}"\nnum = [190.0, 4.1e5]\nden = [1.0, {500 + i}.0, 4.4e4]\n'
+        for i in range(8)))
+    assert "the plant FMU has 10 slots" in plant_slots_problem(many)
+    own_fmu = dataclasses.replace(many, plant=dataclasses.replace(many.plant,
+                                                                  fmu_path="stage11.fmu"))
+    assert plant_slots_problem(own_fmu) is None

@@ -23,14 +23,15 @@ the adaptation are built around the shipped G0 and the published bank.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
 
 from cosim.errors import UserError
 
-__all__ = ["MAX_DESIGN_BYTES", "check_own_design", "plant_slots_problem", "read_design_bank",
-           "scenario_bank", "scenario_plant_set"]
+__all__ = ["MAX_DESIGN_BYTES", "check_own_design", "load_scenario_plants", "plant_slots_problem",
+           "read_design_bank", "scenario_bank", "scenario_plant_set"]
 
 #: Largest design.json read, bytes (the shipped one is about 10 kB).
 MAX_DESIGN_BYTES = 4 * 1024 * 1024
@@ -41,13 +42,28 @@ def _resolve(text: str, base_dir: Path | None) -> Path:
     return path if path.is_absolute() or base_dir is None else Path(base_dir) / path
 
 
-def _load_plants(text: str, base_dir: Path | None, where: str):
+def load_scenario_plants(text: str, base_dir: Path | None, where: str):
+    """The plants file a scenario's ``plant.plants_file`` names, its problems a UserError
+    naming ``where`` and the key."""
     from cosim.plant.data import load_plant_set
 
     try:
         return load_plant_set(_resolve(text, base_dir))
     except UserError as exc:
         raise UserError(f"{where}: plant.plants_file = {text!r}: {exc}") from None
+
+
+def _real(value) -> float:
+    """A JSON number as a float (a boolean or a string is not one: TypeError)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise TypeError(f"expected a number, got {type(value).__name__}")
+    return float(value)
+
+
+def _text(value) -> str:
+    if not isinstance(value, str):
+        raise TypeError(f"expected a string, got {type(value).__name__}")
+    return value
 
 
 def read_design_bank(path: Path, where: str, key: str = "control.design_file"
@@ -65,12 +81,12 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
         raise UserError(f"{named}: {exc}") from None
     try:
         doc = json.loads(text)
-    except ValueError as exc:
-        raise UserError(f"{named}: not valid JSON ({exc})") from None
+    except (ValueError, RecursionError) as exc:  # a nesting deeper than the parser goes
+        raise UserError(f"{named}: not valid JSON ({type(exc).__name__})") from None
     try:
         pis = [doc["pi"][c] for c in CHARACTERS]
-        kp, ki = [float(pi["kp"]) for pi in pis], [float(pi["ki"]) for pi in pis]
-        plants = {"file": str(doc["plants"]["file"]), "sha256": str(doc["plants"]["sha256"])}
+        kp, ki = [_real(pi["kp"]) for pi in pis], [_real(pi["ki"]) for pi in pis]
+        plants = {"file": _text(doc["plants"]["file"]), "sha256": _text(doc["plants"]["sha256"])}
     except (KeyError, TypeError, ValueError):
         raise UserError(f"{named}: not a design.json of `cosim design --json` (expected "
                         "pi.f/m/s.kp and .ki, and plants.file and .sha256; a file written "
@@ -99,11 +115,11 @@ def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool
     return real, float(max(abs(control.feedback(delay * g_d * c_d, 1).poles())))
 
 
-def _check_bank_stable(kp, ki, plants, sample_time_s: float, delayed: bool, where: str,
-                       text: str) -> None:
-    """Refuse a bank with a PI that does not stabilise a plant the run may meet (continuous,
-    and sampled at T as the loop runs it: with the delay of ``coupling = "delayed"`` when no
-    compensation removes it)."""
+@functools.lru_cache(maxsize=64)
+def _unstable_loops(kp: tuple, ki: tuple, plants: tuple, sample_time_s: float,
+                    delayed: bool) -> tuple[str, ...]:
+    """Each PI of ``(kp, ki)`` that does not stabilise a plant, described (cached: a sweep
+    parses its scenario once a case, and each check takes ~5 ms a plant)."""
     from cosim.design.inputs import CHARACTERS
 
     unstable = []
@@ -113,6 +129,16 @@ def _check_bank_stable(kp, ki, plants, sample_time_s: float, delayed: bool, wher
             if not (real < 0.0 and radius < 1.0):
                 unstable.append(f"{c} on {plant.name} (largest real part {real:+.4g} rad/s, "
                                 f"sampled pole radius {radius:.6f})")
+    return tuple(unstable)
+
+
+def _check_bank_stable(kp, ki, plants, sample_time_s: float, delayed: bool, where: str,
+                       text: str) -> None:
+    """Refuse a bank with a PI that does not stabilise a plant the run may meet (continuous,
+    and sampled at T as the loop runs it: with the delay of ``coupling = "delayed"`` when no
+    compensation removes it)."""
+    unstable = _unstable_loops(tuple(kp), tuple(ki), tuple(plants), float(sample_time_s),
+                               bool(delayed))
     if unstable:
         loop = ("the delayed loop (coupling = \"delayed\", one sample of delay)" if delayed
                 else "the loop")
@@ -128,7 +154,10 @@ def plant_slots_problem(scenario) -> str | None:
     from cosim.loop.scenario import plain_fmu_plant
 
     spec = scenario.plant
-    if spec.plants_file is None or spec.kind != "fmu" or plain_fmu_plant(spec):
+    # a plant FMU of the pzt_stage interface of one's own (fmu_path) is checked against its own
+    # slots when the scenario loads
+    if (spec.plants_file is None or spec.kind != "fmu" or spec.fmu_path is not None
+            or plain_fmu_plant(spec)):
         return None
     n = len(scenario_plant_set(scenario).identified)
     if n <= 10:
@@ -154,9 +183,13 @@ def check_own_design(plant, control, estimation, where: str, base_dir: Path | No
     _check_text(plant.plants_file, "plant.plants_file", where)
     _check_text(control.design_file, "control.design_file", where)
     plants = (load_plant_set() if plant.plants_file is None
-              else _load_plants(plant.plants_file, base_dir, where))
+              else load_scenario_plants(plant.plants_file, base_dir, where))
     n = len(plants.identified)
-    if not plain_fmu_plant(plant) and not 1 <= plant.active_index <= n:
+    # the plant (in process and FMU) reads active_index only without redraws: with a plants
+    # file of fewer than 4 plants the default 4 is then no mistake; of the shipped ten it
+    # never is one, and a typo there is still refused
+    read = plant.switch_period_s == 0.0 or plant.plants_file is None
+    if read and not plain_fmu_plant(plant) and not 1 <= plant.active_index <= n:
         given = ("the shipped plants" if plant.plants_file is None
                  else f"plant.plants_file = {plant.plants_file!r}")
         raise UserError(f"{where}: plant.active_index = {plant.active_index}: {given} has {n} "

@@ -342,9 +342,10 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("fmu_parameters", "table", "with fmu_input / fmu_output: start values of the FMU's "
       "parameters (causality parameter, Real, Integer or Boolean), by name: a table such as "
       "{ k = 1.4 }", None, default_doc="the FMU's own", example={"k": 1.0}),
-    K("active_index", "integer", "1-based plant G1..G10 used when switch_period_s = 0 (with "
-      "plants_file: 1..n, default 1)", 4, low=1, high=MAX_PLANTS),
-    K("switch_period_s", "number", "redraw the true plant from G1..G10 this often, s (0 = never)",
+    K("active_index", "integer", "1-based plant G1..G10 (of plants_file: G1..Gn) used when "
+      "switch_period_s = 0", 4, low=1, high=MAX_PLANTS),
+    K("switch_period_s", "number", "redraw the true plant from G1..G10 (of plants_file: G1..Gn) "
+      "this often, s (0 = never)",
       0.5, low=0.0, high=_BIG),
     K("switch_seed", "integer", "seed of the redraw", None, low=0, high=2**31 - 1,
       default_doc="seed", example=1),
@@ -596,8 +597,6 @@ def _parse_plant(doc: dict, where: str, base_dir: Path | None = None) -> PlantSp
     if values["fmu_parameters"] is not None:
         values["fmu_parameters"] = tuple(values["fmu_parameters"].items())
     spec = PlantSpec(**values)
-    if spec.plants_file is not None and "active_index" not in schema.table(doc, "plant", where):
-        spec = replace(spec, active_index=1)  # G4 is the shipped file's: the first of one's own
     if (spec.v_min_volt is None) != (spec.v_max_volt is None):
         raise UserError(f"{where}: plant.v_min_volt and plant.v_max_volt: give both or neither")
     if spec.v_min_volt is not None and spec.v_min_volt >= spec.v_max_volt:
@@ -815,8 +814,13 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
     from cosim.fmu.plant import interface_problem
     from cosim.plant.data import load_plant_set
 
-    plants_file = None if spec.plants_file is None else _resolve(spec.plants_file, base_dir)
-    problem = interface_problem(info.variables, len(load_plant_set(plants_file).identified))
+    if spec.plants_file is None:
+        n_plants = len(load_plant_set().identified)
+    else:
+        from cosim.loop.own_design import load_scenario_plants
+
+        n_plants = len(load_scenario_plants(spec.plants_file, base_dir, where).identified)
+    problem = interface_problem(info.variables, n_plants)
     if problem is not None:
         raise UserError(f"{where}: plant.fmu_path = {fmu_path!r}: {resolved} {problem}"
                         f"{_PLAIN_FMU_HINT}")
@@ -920,7 +924,8 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
     where : str
         Names the source in messages (usually the file path).
     base_dir : Path, optional
-        Folder that relative paths (a CSV reference, ``fmu_path``, ``onnx_path``) are resolved
+        Folder that relative paths (a CSV reference, ``fmu_path``, ``onnx_path``, ``plants_file``,
+        ``design_file``) are resolved
         against.
     default_name : str, optional
         Name when the document has no ``name`` (the file stem).
@@ -1120,7 +1125,8 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any],
     ``float`` or ``bool`` they stand for.
 
     A relative file path given in ``overrides`` (``reference.path``, ``plant.fmu_path``,
-    ``estimation.onnx_path``) is relative to ``base_dir``: by default the current folder, as a
+    ``estimation.onnx_path``, ``plant.plants_file``, ``control.design_file``: :data:`PATH_KEYS`)
+    is relative to ``base_dir``: by default the current folder, as a
     path typed in a script is, not the scenario's folder (which is a shipped scenario's inside the
     package); it is written into the scenario as an absolute path.  A sweep passes the base
     scenario's folder (docs/sweeps.md).  The scenario's own paths keep its folder.
