@@ -26,9 +26,8 @@ from cosim.loop.scenario import CONTROLLER_NAMES, Scenario, scenario_to_dict
 __all__ = [
     "CONTROLLER_KINDS", "RunResult", "TIMESERIES_COLUMNS", "estimation_noise_std_um",
     "make_controller", "make_estimator_and_guard", "make_guard", "make_plant",
-    "voltage_limits_volt",
     "make_prefilter", "metrics_json_text", "plant_config", "scaled_plants", "simulate",
-    "timeseries_csv_text", "write_results",
+    "timeseries_csv_text", "voltage_limits_volt", "write_results",
 ]
 
 
