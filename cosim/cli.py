@@ -103,7 +103,8 @@ def _design(args) -> int:
     stabilise a plant (continuous or sampled) is an error on stderr and exit status 1, after the
     tables and the ``--json`` (which records it; ``--update-shipped`` then writes nothing).
     """
-    from cosim.design.summary import format_tables, robustness_messages, summary_json
+    from cosim.design.summary import (format_tables, reduced_unstable_messages,
+                                      robustness_messages, summary_json)
     from cosim.files import check_file_replaceable, check_writable_folder, write_owned_bytes
 
     from cosim.design.inputs import load_design_inputs
@@ -133,7 +134,7 @@ def _design(args) -> int:
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
     unstable, outside = robustness_messages(summary)
-    for line in outside:
+    for line in outside + reduced_unstable_messages(summary):
         print(f"cosim: warning: {line}", file=sys.stderr)
     if unstable and args.update_shipped:
         text = None  # the shipped design is never one that is unstable on its plants

@@ -28,7 +28,7 @@ def test_summary_keys_and_values(regenerated):
     doc = json.loads(regenerated.read_text())
     assert list(doc) == [
         "nominal_index", "nugap_max", "margins", "pi", "precompensators", "pi_published", "pi_margin",
-        "pi_fit", "plants", "robust_stability",
+        "pi_fit", "plants", "robust_stability", "robust_stability_pi",
     ]
     assert doc["nominal_index"] == 4 and len(doc["nugap_max"]) == 10
     assert doc["nugap_max"].index(min(doc["nugap_max"])) == 3
@@ -261,10 +261,19 @@ def test_a_bank_unstable_on_a_users_plant_exits_1_and_says_where(tmp_path, capsy
     lines = err.strip().splitlines()
     assert lines[0].startswith("cosim: warning: A1 is outside the nu-gap guarantee of f, m, s: "
                                "nu-gap to N0 0.749583 >= b(N0, C) 0.134826 / 0.134686 / 0.125255")
-    assert lines[1].startswith("cosim: error: the published bank is unstable on A1: PI f "
+    # the reduced PIs (pi), the bank a scenario's design_file runs: f and m unstable too
+    assert lines[1] == ("cosim: warning: the reduced PI(s) f, m (pi) do not stabilise A1: a "
+                        "scenario's control.design_file of this design is refused")
+    assert lines[2].startswith("cosim: error: the published bank is unstable on A1: PI f "
                                "(continuous max Re +7.1652 rad/s, sampled max |z| 1.008129), "
                                "PI m (continuous max Re +0.3444 rad/s")
-    assert len(lines) == 2
+    assert len(lines) == 3
+    reduced = doc["robust_stability_pi"]
+    assert reduced["stable"] is False
+    assert reduced["unstable"] == [{"plant": "A1", "controllers": ["f", "m"]}]
+    assert reduced["by_plant"]["A1"]["f"]["max_real_pole_rad_s"] == pytest.approx(8.1218,
+                                                                                  abs=1e-4)
+    assert reduced["by_plant"]["A1"]["s"]["stable"]
     row = next(line for line in out.splitlines() if line.split()[:2] == ["A1", "f"])
     assert row.split() == ["A1", "f", "0.749583", "0.134826", "NO", "0.000000", "+7.1652",
                            "1.008129", "NO", "(both)"]
@@ -302,6 +311,14 @@ def test_the_shipped_plants_are_all_inside_the_guarantee_and_stable(capsys):
     rows = [line.split() for line in section.splitlines()[4:37]]
     assert [row[-1] for row in rows] == ["yes"] * 33 and all("holds" in row for row in rows)
     assert [row[0] for row in rows[::3]] == [f"G{i}" for i in range(11)]
+    reduced = section.split("The same for the reduced PIs")[1]
+    rows = [line.split() for line in reduced.splitlines()[4:37]]
+    assert [row[-1] for row in rows] == ["yes"] * 33
+    assert "Every reduced PI stabilises every plant (continuous and sampled)." in reduced
+    from cosim.paths import MODELS_DIR
+
+    shipped = json.loads((MODELS_DIR / "design.json").read_text())
+    assert shipped["robust_stability_pi"]["stable"] is True
 
 
 def test_a_users_nominal_is_named_as_itself_not_as_the_published_g0(tmp_path, capsys):

@@ -13,8 +13,8 @@ on G0), ``pi_published``, ``pi_margin`` ``{f,m,s: b(G0, C)}`` of the published P
 feedback; an estimate guard rejects estimates whose nu-gap to G0 exceeds their minimum),
 ``pi_fit``, ``plants`` ``{file, sha256, nominal, identified}`` (the plant file's name and the
 SHA-256 of its bytes, the plants' names in the file's order: ``nugap_max[i]`` is
-``identified[i]``'s) and ``robust_stability`` (the published PIs on every plant:
-:func:`robust_stability_document`).  Floats are rounded to 10 significant digits (reduced PI gains to 6: an optimiser's result is
+``identified[i]``'s), ``robust_stability`` (the published PIs on every plant:
+:func:`robust_stability_document`) and ``robust_stability_pi`` (the reduced PIs, ``pi``, alike).  Floats are rounded to 10 significant digits (reduced PI gains to 6: an optimiser's result is
 not meaningful beyond that), so the file is the same bytes on every run.
 """
 
@@ -27,8 +27,8 @@ from cosim.errors import UserError
 
 __all__ = [
     "DesignSummary", "FLOAT_DIGITS", "PI_DIGITS", "compute_design_summary", "format_tables",
-    "robust_stability_document", "robustness_findings", "robustness_messages",
-    "summary_document", "summary_json",
+    "reduced_unstable_messages", "robust_stability_document", "robustness_findings",
+    "robustness_messages", "summary_document", "summary_json",
 ]
 
 FLOAT_DIGITS = 10
@@ -59,6 +59,9 @@ class DesignSummary:
     robustness: tuple = ()
     """The published PIs on the nominal and on each identified plant
     (:func:`cosim.design.robustness.check_bank`)."""
+    robustness_reduced: tuple = ()
+    """The same for the reduced PIs (``pi``): the bank a scenario's ``control.design_file`` of
+    this design runs."""
 
 
 def _shaping_error(plants, inputs, character, exc) -> UserError:
@@ -155,6 +158,9 @@ def compute_design_summary(
         seed=seed,
         robustness=check_bank(plants, to_nominal, inputs.published_pi, margins,
                               inputs.sample_time_s),
+        robustness_reduced=check_bank(plants, to_nominal, reductions, {
+            c: stability_margin(g0, control.tf([r.kp, r.ki], [1.0, 0.0]))
+            for c, r in reductions.items()}, inputs.sample_time_s),
     )
 
 
@@ -206,6 +212,7 @@ def summary_document(summary: DesignSummary) -> dict:
         },
         "plants": plants_document(summary.plants),
         "robust_stability": robust_stability_document(summary),
+        "robust_stability_pi": robust_stability_document(summary, summary.robustness_reduced),
     }
 
 
@@ -220,17 +227,20 @@ def plants_document(plants) -> dict:
     }
 
 
-def robustness_findings(summary: DesignSummary) -> tuple[list, list]:
+def robustness_findings(summary: DesignSummary, robustness: tuple | None = None
+                        ) -> tuple[list, list]:
     """``(unstable, uncovered)``: lists of ``(plant, characters)`` where a published PI does not
     stabilise the plant (continuous or sampled at T), and where the nu-gap guarantee does not
     cover it (nu-gap(G0, G) >= b(G0, C)), in the file's order."""
-    unstable = [(r, r.unstable()) for r in summary.robustness if r.unstable()]
-    uncovered = [(r, r.uncovered()) for r in summary.robustness if r.uncovered()]
+    robustness = summary.robustness if robustness is None else robustness
+    unstable = [(r, r.unstable()) for r in robustness if r.unstable()]
+    uncovered = [(r, r.uncovered()) for r in robustness if r.uncovered()]
     return unstable, uncovered
 
 
-def robust_stability_document(summary: DesignSummary) -> dict:
-    """The ``robust_stability`` key of design.json.
+def robust_stability_document(summary: DesignSummary, robustness: tuple | None = None) -> dict:
+    """The ``robust_stability`` key of design.json (of ``robustness``, default the published
+    PIs'; ``robust_stability_pi``: the reduced PIs', ``summary.robustness_reduced``).
 
     ``sample_time_s`` and ``coupling`` of the sampled loop; ``stable`` (every published PI
     stabilises every plant, continuous and sampled); ``by_plant`` ``{name: {nominal,
@@ -238,7 +248,8 @@ def robust_stability_document(summary: DesignSummary) -> dict:
     stable}}}`` (the nominal first; ``covered``: nu-gap(G0, G) < ``pi_margin``, ``b`` = b(G, C));
     ``unstable`` and ``outside_guarantee``: lists of ``{plant, controllers}``.
     """
-    unstable, uncovered = robustness_findings(summary)
+    robustness = summary.robustness if robustness is None else robustness
+    unstable, uncovered = robustness_findings(summary, robustness)
     return {
         "sample_time_s": _r(summary.inputs.sample_time_s),
         "coupling": "direct",
@@ -253,7 +264,7 @@ def robust_stability_document(summary: DesignSummary) -> dict:
                        "stable": loop.stable}
                    for c, loop in r.loops.items()},
             }
-            for r in summary.robustness
+            for r in robustness
         },
         "unstable": [{"plant": r.name, "controllers": cs} for r, cs in unstable],
         "outside_guarantee": [{"plant": r.name, "controllers": cs} for r, cs in uncovered],
@@ -373,9 +384,9 @@ def _stability_cell(loop) -> str:
     return "NO (continuous)" if not loop.stable_continuous else "NO (sampled)"
 
 
-def _robustness_rows(summary: DesignSummary) -> list[list[str]]:
+def _robustness_rows(robustness: tuple) -> list[list[str]]:
     rows = []
-    for r in summary.robustness:
+    for r in robustness:
         for i, (c, loop) in enumerate(r.loops.items()):
             rows.append([r.name if i == 0 else "", c,
                          f"{r.nugap_to_nominal:.6f}" if i == 0 else "",
@@ -411,7 +422,7 @@ def _robustness_tables(summary: DesignSummary) -> list[str]:
            "(ZOH plant, discrete PI, direct coupling)", ""]
     out.append(_table(["plant", "PI", f"nu-gap to {g0}", f"b({g0},C)", "guarantee", "b(G,C)",
                        "max Re pole (rad/s)", "max |z| at T", "stable"],
-                      _robustness_rows(summary)))
+                      _robustness_rows(summary.robustness)))
     bad, outside = robustness_messages(summary)
     out.append("")
     if not (bad or outside):
@@ -419,4 +430,21 @@ def _robustness_tables(summary: DesignSummary) -> list[str]:
                    "every plant (continuous and sampled).")
     out += [f"warning: {line}" for line in outside]
     out += [f"error: {line}" for line in bad]
+    out += ["", "The same for the reduced PIs (pi above: the bank a scenario's "
+            "control.design_file of this design runs)", ""]
+    out.append(_table(["plant", "PI", f"nu-gap to {g0}", f"b({g0},C)", "guarantee", "b(G,C)",
+                       "max Re pole (rad/s)", "max |z| at T", "stable"],
+                      _robustness_rows(summary.robustness_reduced)))
+    reduced_bad = reduced_unstable_messages(summary)
+    out.append("")
+    out.append("warning: " + "; ".join(reduced_bad) if reduced_bad else
+               "Every reduced PI stabilises every plant (continuous and sampled).")
     return out
+
+
+def reduced_unstable_messages(summary: DesignSummary) -> list[str]:
+    """One line per plant where a reduced PI (``pi``) does not stabilise it: a scenario naming
+    this design as its ``control.design_file`` is then refused when it loads."""
+    unstable, _ = robustness_findings(summary, summary.robustness_reduced)
+    return [f"the reduced PI(s) {', '.join(cs)} (pi) do not stabilise {r.name}: a scenario's "
+            "control.design_file of this design is refused" for r, cs in unstable]
