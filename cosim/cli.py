@@ -340,8 +340,9 @@ def _run(args) -> int:
 
     for scenario in scenarios:  # refused now, not after the first runs
         check_replaceable(Path(args.out) / scenario.name)
-        if plant_slots_problem(scenario) is not None:
-            raise UserError(plant_slots_problem(scenario))
+        slots = plant_slots_problem(scenario)
+        if slots is not None:
+            raise UserError(slots)
         if args.controller == "fmu":  # what the C controller does not do
             from cosim.interop.controller_fmu import design_from_scenario
 

@@ -67,3 +67,24 @@ def test_check_bank_rows_and_verdicts():
     edge = check_bank(plants, [margins["s"]], bank, margins, T)[1]
     assert not edge.loops["s"].covered
     assert math.isclose(edge.loops["s"].margin_nominal, margins["s"])
+
+
+def test_a_sample_of_delay_adds_a_pole_and_can_destabilise_a_stable_pi():
+    """``delay_samples = 1`` is the loop z^-1 G_d C_d: one pole more, and a PI stable on the
+    direct loop (kp = 2 V/um on the nominal: radius below 1) is unstable delayed, as a
+    recursion of the delayed loop itself says (its output grows)."""
+    import control
+
+    from cosim.design.robustness import sampled_closed_loop_poles
+    from cosim.plant.data import PlantModel
+
+    g = PlantModel(name="N0", b1=193.6, b0=4.16e5, a1=521.3, a0=4.5e4)
+    direct = sampled_closed_loop_poles(g, 2.0, 27.16, 1e-3)
+    delayed = sampled_closed_loop_poles(g, 2.0, 27.16, 1e-3, delay_samples=1)
+    assert len(delayed) == len(direct) + 1
+    assert max(abs(direct)) < 1.0 < max(abs(delayed))
+    loop = control.feedback(control.tf([1.0], [1.0, 0.0], 1e-3)
+                            * control.c2d(g.tf(), 1e-3, method="zoh")
+                            * control.tf([2.0, 27.16e-3 - 2.0], [1.0, -1.0], 1e-3), 1)
+    _, y = control.step_response(loop, T=np.arange(400) * 1e-3)
+    assert np.max(np.abs(y[-50:])) > 10.0

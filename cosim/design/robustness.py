@@ -96,13 +96,16 @@ def continuous_closed_loop_poles(plant: PlantModel, kp: float, ki: float) -> np.
 
 
 def sampled_closed_loop_poles(plant: PlantModel, kp: float, ki: float,
-                              sample_time_s: float) -> np.ndarray:
-    """Poles (z) of ``G_d C_d / (1 + G_d C_d)``: ZOH plant at T, ``C_d = kp + ki T / (z - 1)``."""
+                              sample_time_s: float, delay_samples: int = 0) -> np.ndarray:
+    """Poles (z) of ``G_d C_d / (1 + G_d C_d)``: ZOH plant at T, ``C_d = kp + ki T / (z - 1)``;
+    ``delay_samples`` more samples of loop delay ``z^-d`` (1: a master that applies v a step
+    late, ``coupling = "delayed"`` without compensation)."""
     import control
 
     g_d = control.c2d(plant.tf(), sample_time_s, method="zoh")
     c_d = control.tf([kp, ki * sample_time_s - kp], [1.0, -1.0], sample_time_s)
-    return np.asarray(control.feedback(g_d * c_d, 1).poles())
+    delay = control.tf([1.0], [1.0] + [0.0] * int(delay_samples), sample_time_s)
+    return np.asarray(control.feedback(delay * g_d * c_d, 1).poles())
 
 
 def _loop_check(plant: PlantModel, nugap_to_nominal: float, margin_nominal: float, pi,

@@ -38,8 +38,10 @@ MAX_DESIGN_BYTES = 4 * 1024 * 1024
 
 
 def _resolve(text: str, base_dir: Path | None) -> Path:
-    path = Path(text)
-    return path if path.is_absolute() or base_dir is None else Path(base_dir) / path
+    """A scenario's relative path against its folder, as every path key is resolved."""
+    from cosim.loop.scenario import _resolve as resolve_scenario_path
+
+    return resolve_scenario_path(text, None if base_dir is None else Path(base_dir))
 
 
 def load_scenario_plants(text: str, base_dir: Path | None, where: str):
@@ -102,17 +104,11 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
 def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool):
     """The largest real part of the continuous loop's poles (rad/s) and the sampled loop's
     largest pole radius, with the one sample of delay of an uncompensated delayed coupling."""
-    import control
-
     from cosim.design.robustness import continuous_closed_loop_poles, sampled_closed_loop_poles
 
     real = float(max(continuous_closed_loop_poles(plant, kp, ki).real))
-    if not delayed:
-        return real, float(max(abs(sampled_closed_loop_poles(plant, kp, ki, sample_time_s))))
-    g_d = control.c2d(plant.tf(), sample_time_s, method="zoh")
-    c_d = control.tf([kp, ki * sample_time_s - kp], [1.0, -1.0], sample_time_s)
-    delay = control.tf([1.0], [1.0, 0.0], sample_time_s)
-    return real, float(max(abs(control.feedback(delay * g_d * c_d, 1).poles())))
+    poles = sampled_closed_loop_poles(plant, kp, ki, sample_time_s, delay_samples=int(delayed))
+    return real, float(max(abs(poles)))
 
 
 @functools.lru_cache(maxsize=64)
