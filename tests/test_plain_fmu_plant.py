@@ -115,12 +115,12 @@ def test_the_scenario_round_trips(tmp_path, own_fmu):
      "key(s) set those of the pzt_stage interface: plant.hysteresis_alpha = 0.2 (expected it "
      "left out, or 0.0)"),
     ('fmu_input = "u"\nfmu_output = "x"\nswitch_period_s = 0.5\nswitch_seed = 3\n'
-     "v_min_volt = -10\nv_max_volt = 10", "",
-     "4 key(s) set those of the pzt_stage interface: plant.switch_period_s = 0.5 (expected it "
+     "noise_std_um = 0.002\nv_min_volt = -10\nv_max_volt = 10", "",
+     "3 key(s) set those of the pzt_stage interface: plant.switch_period_s = 0.5 (expected it "
      "left out, or 0.0; 0.5 s is the toolchain plant's default redraw, written out when a "
      "scenario of it is overridden: give plant.switch_period_s = 0 with the override); "
-     "plant.switch_seed = 3 (expected it left out); plant.v_min_volt = -10.0 "
-     "(expected it left out); plant.v_max_volt = 10.0 (expected it left out)"),
+     "plant.switch_seed = 3 (expected it left out); plant.noise_std_um = 0.002 "
+     "(expected it left out, or 0.0)"),
     ('fmu_input = "U"\nfmu_output = "x"', "", "variable 'U' is missing; expected a scalar Real "
      "variable with causality 'input' (its real inputs: u; real outputs: x)"),
     ('fmu_input = "u"\nfmu_output = "x"\nb1_scale = 1.2', "", "plant.b1_scale = 1.2"),
@@ -315,6 +315,31 @@ def test_the_input_scale_is_not_the_output_scale(tmp_path):
     np.testing.assert_allclose(by_input.timeseries["y_um"], doubled_run.timeseries["y_um"], rtol=0,
                                atol=1e-8)  # to rounding (measured 2.3e-9 um)
     assert np.max(np.abs(by_output.timeseries["y_um"] - doubled_run.timeseries["y_um"])) > 0.1
+
+
+def test_the_amplifier_range_of_a_plain_plant_fmu_is_known_to_the_controllers(tmp_path):
+    """``plant.v_min_volt`` / ``v_max_volt`` with a plain plant FMU: the range of its input
+    that the controllers clamp v to, with anti-windup.  The toolchain's FMU run as a plain
+    plant, saturating at +-1 V by its own parameters and with that range given, is the
+    toolchain's plant with the same saturation (which the controllers know); without the
+    range the PIs wind up on what the FMU cannot apply, and the run differs."""
+    from cosim.fmu.build import ensure_plant_fmu
+
+    fmu = ensure_plant_fmu()
+    plain = (f'[plant]\nfmu_path = "{fmu}"\nfmu_input = "v"\nfmu_output = "y_true"\n'
+             "fmu_parameters = { v_min = -1.0, v_max = 1.0 }\n")
+    known = simulate(load_scenario(_scenario(
+        tmp_path, plain + "v_min_volt = -1\nv_max_volt = 1\n", name="known.toml")))
+    unknown = simulate(load_scenario(_scenario(tmp_path, plain, name="unknown.toml")))
+    toolchain = simulate(load_scenario(_scenario(
+        tmp_path, '[plant]\nkind = "fmu"\nswitch_period_s = 0\nv_min_volt = -1\n'
+                  "v_max_volt = 1\n", name="toolchain.toml")))
+    v_known = known.timeseries["v_volt"]
+    assert np.max(v_known) == pytest.approx(1.0) and np.min(v_known) >= -1.0
+    assert np.max(unknown.timeseries["v_volt"]) > 2.0  # the PIs wind up on the FMU's range
+    np.testing.assert_allclose(known.timeseries["y_um"], toolchain.timeseries["y_um"], rtol=0,
+                               atol=1e-9)
+    assert np.max(np.abs(unknown.timeseries["y_um"] - known.timeseries["y_um"])) > 0.1
 
 
 @pytest.mark.parametrize("table", ['[set]\n"plant.fmu_parameters" = { plant_no = 2 }\n',

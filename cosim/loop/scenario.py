@@ -328,8 +328,10 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
       default_doc="built on demand", example="pzt_stage.fmu"),
     K("fmu_input", "string", "with fmu_path: run an FMU of its own interface (not pzt_stage's) "
       "as a plain plant, the command v into its real input of this name; its parameters keep "
-      "their start values (but for fmu_parameters), and redraw, noise, saturation, hysteresis, "
-      "drift and the coefficient scales are refused (they are pzt_stage parameters)", None,
+      "their start values (but for fmu_parameters), and redraw, noise, hysteresis, drift and "
+      "the coefficient scales are refused (they are pzt_stage parameters); v_min_volt / "
+      "v_max_volt then give the range of its input, in the loop's volts, that the controllers "
+      "clamp v to", None,
       default_doc="\"v\" (with fmu_output), else the pzt_stage interface", example="u"),
     K("fmu_output", "string", "with fmu_path: the real output of that FMU read as the measured "
       "displacement y (also written as y_true)", None,
@@ -621,8 +623,7 @@ _PLAIN_FMU_KEYS = ("fmu_input", "fmu_output", "fmu_input_scale", "fmu_output_sca
 #: plant FMU of its own interface (``plant.fmu_input`` / ``fmu_output``) is run with.
 _PZT_STAGE_ONLY = (("active_index", 4), ("switch_period_s", 0.0), ("switch_seed", None),
                    ("redraw_state", "physical"), ("noise_std_um", 0.0), ("noise_seed", None),
-                   ("v_min_volt", None), ("v_max_volt", None), ("hysteresis_alpha", 0.0),
-                   ("hysteresis_beta", 0.0), ("hysteresis_gamma", 0.0),
+                   ("hysteresis_alpha", 0.0), ("hysteresis_beta", 0.0), ("hysteresis_gamma", 0.0),
                    ("gain_drift_per_s", 0.0), ("b1_scale", 1.0), ("b0_scale", 1.0),
                    ("a1_scale", 1.0), ("a0_scale", 1.0))
 
