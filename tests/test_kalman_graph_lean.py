@@ -222,7 +222,8 @@ def test_the_lean_graph_equals_the_legacy_graph_to_the_bit(noise_std_um):
     lean = kf.build_kalman_graph(settings)
     legacy = _legacy_kalman_model(settings)
     gate = 9  # the excitation test's nodes, in both graphs
-    assert len(lean.graph.node) <= 216 + gate < 272 + gate == len(legacy.graph.node)
+    finite = 5  # the test that every sample is finite, in the lean graph alone
+    assert len(lean.graph.node) <= 216 + gate + finite < 272 + gate == len(legacy.graph.node)
     rows = _runs()
     new = _trajectory(_session(lean), settings, rows)
     old = _trajectory(_session(legacy), settings, rows)

@@ -280,3 +280,46 @@ def test_a_sample_time_other_than_the_estimators_is_refused(tmp_path):
     assert load_scenario(_scenario(tmp_path, "enabled = false", sample_time_s=0.01))
     assert load_scenario(_scenario(tmp_path, 'enabled = true\nestimator = "rls"',
                                    sample_time_s=0.01))
+
+
+def _kalman_blocks(session, rows, state, block_rows):
+    states = []
+    for block in rows.reshape(-1, 1, block_rows, 2):
+        params, state = session.run(None, {"history": block, "state": state})
+        states.append(state)
+    return params[0].astype(np.float64), states
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_a_kalman_block_with_a_sample_that_is_not_finite_is_not_used(bad):
+    """A block holding a NaN or an infinite sample leaves x, takes the random walk (P + Q) and
+    keeps the filter's tail, as the float64 reference does; the blocks after it go on learning.
+    (Before, the tail became NaN for good: the filter froze at a plausible, wrong model.)"""
+    import json
+
+    import onnxruntime as ort
+    from scipy import signal
+
+    from cosim.estimators import kalman as kf
+    from cosim.plant.data import load_plant_set
+
+    session = ort.InferenceSession(str(KALMAN))
+    meta = session.get_modelmeta().custom_metadata_map
+    block_rows, initial = int(meta["block_rows"]), np.array(json.loads(meta["initial_state"]))
+    v = np.repeat(np.random.default_rng(0).uniform(-1.0, 2.0, 60), 5 * block_rows)
+    _, y, _ = signal.lsim(signal.lti([1.5 * 148.9, 1.5 * 3.2e5], [1.0, 521.3, 4.5e4]), v,
+                          np.arange(v.size) * 1e-3, interp=False)
+    clean = np.stack([y, v], axis=-1).astype(np.float32)
+    faulty = clean.copy()
+    faulty[3 * block_rows + 4, 0] = bad
+    params_clean, _ = _kalman_blocks(session, clean, initial, block_rows)
+    params, states = _kalman_blocks(session, faulty, initial, block_rows)
+    before, after = states[2], states[3]
+    np.testing.assert_array_equal(after[:4], before[:4])
+    np.testing.assert_array_equal(after[20:24], before[20:24])
+    settings = kf.KalmanSettings(load_plant_set().nominal, 1e-3, noise_std_um=0.002)
+    reference = kf.block_update(settings, before, faulty[30:40].astype(np.float64))
+    np.testing.assert_allclose(after, reference, rtol=1e-12, atol=0)
+    assert np.all(np.isfinite(np.concatenate(states)))
+    np.testing.assert_allclose(params, params_clean, rtol=1e-4)  # measured: equal in float32
+    assert abs(params[0] / (1.5 * 148.9) - 1.0) < 0.01

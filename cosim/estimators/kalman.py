@@ -284,6 +284,8 @@ def _walked(state: np.ndarray, p_pred: np.ndarray, tail: np.ndarray) -> np.ndarr
 def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarray) -> np.ndarray:
     """One filter update from a block of raw rows; returns the new state (float64 reference)."""
     x, p = state[:4], state[4:20].reshape(4, 4) + settings.q
+    if not np.all(np.isfinite(rows_yv)):
+        return _walked(state, p, state[20:24])  # a NaN or infinite sample: the block not used
     regression, tail = filter_block(settings, rows_yv, state[20:24])
     if not excitation(regression) >= settings.excitation_min_um2:
         return _walked(state, p, tail)  # noise alone: the random walk only
@@ -434,6 +436,9 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     t = settings.sample_time_s
     b = _Builder("kf_")
     h = b.op("Reshape", b.op("Cast", "history", to=11), b.const([n, 2], np.int64, "shape"))
+    # a block with a NaN or an infinite sample is not used and leaves the tail as it was
+    # (sum of h * 0: NaN exactly when a sample is not finite)
+    finite = b.op("Equal", b.op("ReduceSum", b.op("Mul", h, b.d(0.0)), keepdims=0), b.d(0.0))
     x, p_flat, tail = b.split("state", [4, 16, 4], axis=0)
     # tail = [yf(-1), yf(-2), vf(-1), vf(-2)] as (y, v) pairs: [[yf(-2), vf(-2)], [yf(-1), vf(-1)]]
     before = b.op("Gather", tail, b.const([[1, 3], [0, 2]], np.int64, "pairs"), axis=0)
@@ -455,8 +460,8 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     # the excitation test (EXCITATION_MIN): sum (yf(j) - yf(j-1))^2 against the noise's share
     steps = b.op("Sub", b.slice(regression, [0], [1], [1]), b.slice(regression, [1], [2], [1]))
     increments = b.op("ReduceSum", b.op("Mul", steps, steps), keepdims=1)  # (1, 1)
-    excited = b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(
-        EXCITATION_MIN * (n * 2.0 * (1.0 - a)))))
+    excited = b.op("And", b.op("GreaterOrEqual", increments, b.op("Mul", variance, b.d(
+        EXCITATION_MIN * (n * 2.0 * (1.0 - a))))), finite)
     lag3 = np.abs(np.subtract.outer(np.arange(3), np.arange(3)))
     pattern = np.zeros((5, 5))
     pattern[:3, :3] = n * a**lag3
@@ -496,6 +501,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
     x_new = b.op("Where", excited, x_new, x_row)
     new_tail = b.op("Gather", ext, b.const([2 * (n + 1), 2 * n, 2 * (n + 1) + 1, 2 * n + 1],
                                            np.int64, "tail"), axis=0)  # yf(n-1), yf(n-2), vf(n-1), vf(n-2)
+    new_tail = b.op("Where", finite, new_tail, tail)
     flat = b.const([-1], np.int64, "flat")
     b.nodes.append(helper.make_node(
         "Concat", [b.op("Reshape", x_new, flat), b.op("Reshape", p_new, flat),
@@ -531,7 +537,9 @@ def kalman_io_docs(block_rows: int) -> dict[str, str]:
         "history": f"float32 [1, {block_rows}, 2]: the block's {block_rows} raw samples, oldest "
                    "first; column 0 the measured displacement y in um, column 1 the amplifier "
                    "voltage v in V; row k is (y(t_k), v(t_k)) with v(t_k) held over [t_k, t_k "
-                   "+ T] (T: metadata sample_time_s; consecutive calls take consecutive blocks)",
+                   "+ T] (T: metadata sample_time_s; consecutive calls take consecutive blocks); "
+                   "a block with a NaN or infinite sample is not used (x kept, P + Q, the tail "
+                   "kept)",
         "state": f"float64 [{STATE_SIZE}]: the filter state before the block, the previous "
                  "call's state_out (first call: metadata initial_state); [0:4] x = log(b1, b0, "
                  "a1, a0), [4:20] the covariance P of x row-major (log units squared), [20:24] "
