@@ -232,7 +232,7 @@ def train_correction(runs, seed: int, max_rounds: int = MAX_ROUNDS):
 
     Returns ``(regressors, blend, report)``.
     """
-    from cosim.estimators.training import _fit  # an interrupt waits for each fit
+    from cosim.estimators.training import fit_uninterrupted  # an interrupt waits for each fit
 
     rng = np.random.default_rng([seed, 7272])
     order = rng.permutation(len(runs))
@@ -245,10 +245,10 @@ def train_correction(runs, seed: int, max_rounds: int = MAX_ROUNDS):
     regressors, rounds = [], []
     for j in range(4):
         reg = _regressor(seed + j, max_rounds, EARLY_STOPPING)
-        _fit(reg, f_train, t_train[:, j], eval_set=[(f_valid, t_valid[:, j])], verbose=False)
+        fit_uninterrupted(reg, f_train, t_train[:, j], eval_set=[(f_valid, t_valid[:, j])], verbose=False)
         best = int(reg.best_iteration) + 1
         final = _regressor(seed + j, best, None)  # refit with exactly the chosen rounds
-        _fit(final, f_train, t_train[:, j], verbose=False)
+        fit_uninterrupted(final, f_train, t_train[:, j], verbose=False)
         regressors.append(final)
         rounds.append(best)
     raw = np.clip(np.column_stack([r.predict(f_valid) for r in regressors]), -CLIP_LOG, CLIP_LOG)

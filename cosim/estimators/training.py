@@ -74,7 +74,7 @@ def _xgb():
     return import_optional("xgboost", "train")
 
 
-def _fit(regressor, *args, **kwargs):
+def fit_uninterrupted(regressor, *args, **kwargs):
     """``regressor.fit(*args, **kwargs)`` with Ctrl-C and SIGTERM held until it returns.
 
     XGBoost builds its training matrix through ctypes callbacks into Python; a signal handler
@@ -133,7 +133,7 @@ def train_paper(data, seed: int, grid: dict, progress: bool = True):
         regs, score = [], 0.0
         for t in range(4):
             reg = _regressor(seed, **params)
-            _fit(reg, x_tr, data.y_train[:, t])
+            fit_uninterrupted(reg, x_tr, data.y_train[:, t])
             err = reg.predict(x_va) - data.y_valid[:, t]
             score += float(np.mean(err**2) / max(np.var(data.y_valid[:, t]), 1e-300)) / 4.0
             regs.append(reg)
@@ -229,7 +229,7 @@ def train_hybrid(runs, window_length, starts, noise_std_um, seed, params, grid=N
         rounds, pred = [], []
         for t in range(4):
             reg = _hybrid_regressor(seed, max_rounds, HYBRID_EARLY_STOPPING, **p)
-            _fit(reg, x, r[:, t], eval_set=[(xv, rv[:, t])], verbose=False)
+            fit_uninterrupted(reg, x, r[:, t], eval_set=[(xv, rv[:, t])], verbose=False)
             rounds.append(int(reg.best_iteration) + 1)
             pred.append(reg.predict(xv, iteration_range=(0, rounds[-1])))
         pred = np.column_stack(pred).astype(np.float64)
@@ -243,7 +243,7 @@ def train_hybrid(runs, window_length, starts, noise_std_um, seed, params, grid=N
     regs = []
     for t in range(4):
         reg = _hybrid_regressor(seed, rounds[t], None, **p)
-        _fit(reg, x, r[:, t])
+        fit_uninterrupted(reg, x, r[:, t])
         regs.append(reg)
     info = {"blend": blend, "params": p, "rounds": rounds, "grid_scores": grid_scores,
             "blend_scores": {f"{a:g}": g for a, g in blend_scores.items()},
