@@ -45,15 +45,16 @@ def _seed(text: str) -> int:
     return value
 
 
-def _named_file(argument: str, folder: Path, what: str = "scenario") -> Path:
+def _named_file(argument: str, folder: Path, what: str = "scenario",
+                others: tuple[str, ...] = ()) -> Path:
     """The file a command's argument names (:func:`cosim.paths.resolve_shipped`), with a note
     on stderr when a bare name runs the shipped file while the working folder holds a file of
-    that name with ``.toml``."""
+    that name with ``.toml`` (unless ``others``, the command's other arguments, name it)."""
     from cosim.paths import resolve_shipped, unused_local_file
 
     resolved = resolve_shipped(argument, folder, what)
     local = unused_local_file(argument, resolved)
-    if local is not None:
+    if local is not None and not any(Path(o).resolve() == Path(local).resolve() for o in others):
         print(f"cosim: note: {argument} is the shipped {what} {resolved.name}; the {local} "
               f"here is not used (name it {local} to run it)", file=sys.stderr)
     return resolved
@@ -323,7 +324,7 @@ def _run(args) -> int:
 
     scenarios = []
     for path in args.scenarios:
-        scenario = load_scenario(_named_file(path, SCENARIOS_DIR))
+        scenario = load_scenario(_named_file(path, SCENARIOS_DIR, others=tuple(args.scenarios)))
         overrides = {}
         if args.duration is not None:
             overrides["duration_s"] = args.duration

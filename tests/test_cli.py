@@ -204,6 +204,11 @@ def test_a_bare_name_runs_the_shipped_scenario_and_notes_the_local_copy_it_leave
     assert "note:" not in capsys.readouterr().err
     metrics = json.loads((tmp_path / "o2" / "square_cs" / "metrics.json").read_text())
     assert metrics["steps"] == 40  # the user's own file
+    # named as well, the copy is not "not used": no note, and the two runs' shared name is the
+    # one problem said
+    assert main(["run", "square_cs", "square_cs.toml", "--plant", "lti", "--out", "o3"]) == 2
+    err = capsys.readouterr().err
+    assert "note:" not in err and "given twice" in err
 
 
 def test_a_ctrl_c_while_the_command_loads_is_an_interrupt_not_a_traceback():
