@@ -121,6 +121,9 @@ def read_bytes_bounded(path: Path | str, max_bytes: int, what: str = "file") -> 
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except OSError as exc:
         raise UserError(f"{path}: cannot read {what} ({_reason(exc)})") from None
+    except ValueError as exc:  # a NUL character, or one the file system encoding cannot write
+        raise UserError(f"{str(path)!r}: cannot read {what} (not a file name this system "
+                        f"can open: {exc})") from None
     try:
         info = os.fstat(fd)
         if not stat.S_ISREG(info.st_mode):

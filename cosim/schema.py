@@ -86,7 +86,11 @@ def number(value: Any, where: str, name: str, *, low: float | None = None,
     value = plain_scalar(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(f"{where}: {name} = {value!r}: expected a number, got {_type_name(value)}")
-    value = float(value)
+    try:
+        value = float(value)
+    except OverflowError:  # an integer beyond the largest float (about 1.8e308)
+        raise UserError(f"{where}: {name} = an integer of {len(str(abs(value)))} digits: "
+                        "expected a finite number") from None
     if not math.isfinite(value):
         raise UserError(f"{where}: {name} = {value!r}: expected a finite number")
     if low is not None and (value < low or (low_open and value <= low)):

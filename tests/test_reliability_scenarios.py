@@ -339,6 +339,37 @@ def test_binary_garbage_is_refused(garbage):
     assert_refused(garbage, None)
 
 
+@pytest.mark.parametrize("section, key", [(None, "duration_s"), ("reference", "high_um"),
+                                          ("reference", "low_um"), ("plant", "noise_std_um")])
+@pytest.mark.parametrize("sign", ["", "-"])
+def test_an_integer_beyond_the_largest_float_is_refused_naming_the_key(section, key, sign):
+    """TOML integers have no bound: one of 400 digits is no finite number (it was an
+    OverflowError and a traceback, converted to a float before the finiteness check)."""
+    huge = sign + "9" * 400
+    lines = {None: ["duration_s = 0.2"], "reference": ['kind = "square"'], "plant": []}
+    lines[section] = [line for line in lines[section] if not line.startswith(key)]
+    lines[section].append(f"{key} = {huge}")
+    text = "\n".join(lines[None]) + "\n[reference]\n" + "\n".join(lines["reference"]) \
+        + "\n[plant]\n" + "\n".join(lines["plant"]) + "\n"
+    assert_refused(text, key, section)
+
+
+@pytest.mark.parametrize("section, key, table", [
+    ("reference", "path", 'kind = "csv"\npath = "a\\u0000b.csv"'),
+    ("plant", "plants_file", 'plants_file = "a\\u0000b.toml"'),
+    ("control", "design_file", 'design_file = "a\\u0000b.json"'),
+    ("estimation", "onnx_path",
+     'enabled = true\nestimator = "onnx"\nonnx_path = "a\\u0000b.onnx"'),
+])
+def test_a_file_path_holding_a_nul_character_is_refused_naming_the_key(section, key, table):
+    """A TOML string may hold "\\u0000", which no file name can: the path keys said so with a
+    ValueError and a traceback (os.open, Path.stat)."""
+    tables = {"reference": 'kind = "square"', "plant": 'kind = "lti"', section: table}
+    text = "duration_s = 0.2\n" + "".join(f"[{name}]\n{body}\n" for name, body in tables.items())
+    assert_refused(text, None, section)
+    assert f"{section}.{key}" in run_cli(text)[2]
+
+
 def test_too_many_steps_is_refused_naming_both_keys():
     doc = _set(SHIPPED_DOCS["square_cs.toml"], None, "duration_s", 3600.0)
     doc = _set(doc, None, "sample_time_s", 1e-5)

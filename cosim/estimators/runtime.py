@@ -610,7 +610,7 @@ def estimator_file_facts(path) -> tuple[int, float]:
     path = Path(path)
     try:
         stat = path.stat()
-    except OSError:
+    except (OSError, ValueError):  # ValueError: a name no file can have (a NUL character)
         file = load_onnx_estimator(path)  # the contract check names what is wrong
         return file.window_length, file.sample_time_s
     return _checked_file_facts(str(path.resolve()), stat.st_size, stat.st_mtime_ns)
