@@ -106,6 +106,15 @@ def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
         ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {normal = [0, -1]}\n", "std >= 0"),
         ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {integers = [0.5, 3]}\n", "integers low <= high"),
         ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {relative_uniform = [-1.5, 0.2]}\n", "low > -1"),
+        # beyond what the generator draws: numpy's ValueError and OverflowError, tracebacks
+        ("seed = 1\ncount = 2\n[random]\n\"seed\" = {integers = [0, 99999999999999999999]}\n",
+         "'seed' integers needs [low, high] within -9223372036854775808..9223372036854775807"),
+        ("seed = 1\ncount = 2\n[random]\n\"seed\" = {integers = [-9223372036854775809, 0]}\n",
+         "within -9223372036854775808..9223372036854775807"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = [-1e308, 1e308]}\n",
+         "'a.b' uniform needs [low, high] whose span high - low is a finite number"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = [0, " + "9" * 400 + "]}\n",
+         "'a.b' uniform needs two finite numbers"),
         ("seed = 1\ncount = 0\n[random]\n\"a.b\" = {uniform = [0, 1]}\n", "count = 0: expected an integer >= 1"),
         ("count = 3\n", "no [random] table"),
         ("seed = 1\ncount = 2\n[grid]\n\"a.b\" = [1]\n[random]\n\"a.b\" = {uniform = [0, 1]}\n",
@@ -130,6 +139,16 @@ def test_bad_sweep_files_are_refused_naming_file_and_key(tmp_path, body, fragmen
     with pytest.raises(UserError) as info:
         sweep.load_sweep(path)
     assert str(path) in str(info.value) and fragment in str(info.value)
+
+
+def test_a_base_path_holding_a_nul_character_is_refused_naming_it(tmp_path):
+    """"\\u0000" in a TOML string is no file name: 'base' ended in a ValueError traceback."""
+    path = tmp_path / "study.toml"
+    path.write_text('base = "a\\u0000b.toml"\n', encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        sweep.load_sweep(path)
+    assert str(info.value) == (f"{path}: 'base' = 'a\\x00b.toml': not a file name this system "
+                               "can open")
 
 
 @pytest.mark.slow

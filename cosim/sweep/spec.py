@@ -100,7 +100,13 @@ def _table_valued_keys() -> frozenset[str]:
 
 
 def is_finite_number(value: object) -> bool:
-    return not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    """A finite int or float, not a bool (an int beyond the largest float is not one)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer of more than 308 digits
+        return False
 
 
 def _table(doc: dict, key: str, where: str) -> dict:
@@ -116,7 +122,11 @@ def _parse_bases(doc: dict, path: Path) -> tuple[Path, ...]:
         raise UserError(f"{path}: 'base' must be a scenario file path or a non-empty list of them")
     bases = []
     for entry in entries:
-        base = (path.parent / entry).resolve()
+        try:
+            base = (path.parent / entry).resolve()
+        except ValueError:  # a NUL character: no file has that name
+            raise UserError(f"{path}: 'base' = {entry!r}: not a file name this system can "
+                            "open") from None
         if not base.is_file():
             raise UserError(f"{path}: 'base' = {entry!r}: no such scenario file ({base.name} "
                             f"relative to the sweep file's folder)")
@@ -140,6 +150,9 @@ def _parse_grid(doc: dict, path: Path) -> dict:
     return grid
 
 
+_INT64_MIN, _INT64_MAX = -2**63, 2**63 - 1
+
+
 def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
     if not _is_distribution(entry) or len(entry) != 1:
         raise UserError(f"{where}: '{key}' must be one distribution, e.g. {{uniform = [0.0, 1.0]}}; "
@@ -159,9 +172,16 @@ def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
         if not all(isinstance(p, int) for p in parameters) or low > high:
             raise UserError(f"{where}: '{key}' integers needs [low, high] with integers low <= high, "
                             f"got {parameters!r}")
+        if low < _INT64_MIN or high > _INT64_MAX:  # the generator draws 64-bit integers
+            raise UserError(f"{where}: '{key}' integers needs [low, high] within "
+                            f"{_INT64_MIN}..{_INT64_MAX}, got {parameters!r}")
     elif distribution in ("uniform", "relative_uniform") and low > high:
         raise UserError(f"{where}: '{key}' {distribution} needs [low, high] with low <= high, "
                         f"got {parameters!r}")
+    elif distribution in ("uniform", "relative_uniform") and not math.isfinite(
+            float(high) - float(low)):
+        raise UserError(f"{where}: '{key}' {distribution} needs [low, high] whose span high - "
+                        f"low is a finite number, got {parameters!r}")
     elif distribution in ("normal", "relative_normal") and high < 0:
         raise UserError(f"{where}: '{key}' {distribution} needs [mean, std] with std >= 0, "
                         f"got {parameters!r}")
