@@ -73,6 +73,20 @@ def test_unreadable_and_invalid_files(tmp_path):
 _ENTRY = 'num = [148.0, 3.2e5]\nden = [1.0, 519.3, 4.4e4]\n'
 
 
+@pytest.mark.parametrize("extra", ['[[identifed]]\nname = "G2"\n' + _ENTRY,
+                                   '[nominall]\n' + _ENTRY, 'sample_time_s = 1e-3\n'])
+def test_a_key_or_table_outside_nominal_and_identified_is_refused(tmp_path, extra):
+    """A misspelt [[identified]] table was ignored: its plant was left out of the set (of the
+    design, of a scenario's plants_file redraw) without a word."""
+    path = tmp_path / "plants.toml"
+    path.write_text(extra + GOOD_HEADER + "[[identified]]\n" + _ENTRY)
+    with pytest.raises(UserError) as info:
+        load_plant_set(path)
+    unknown = extra.split("\n")[0].strip("[]").split(" ")[0]
+    assert str(info.value) == (f"{path}: unknown key(s) [{unknown!r}]; allowed: identified, "
+                               "nominal")
+
+
 def test_two_plants_with_one_name_are_refused_naming_both_entries(tmp_path):
     path = tmp_path / "plants.toml"
     path.write_text(GOOD_HEADER + "".join(f'\n[[identified]]\nname = "{n}"\n{_ENTRY}'

@@ -183,11 +183,14 @@ def _file_sha256(path: Path) -> str:
 def load_plant_set(path: Path | str | None = None) -> PlantSet:
     """Read and validate a plant file (default ``models/plants.toml``).
 
-    A ``[nominal]`` without ``name`` is ``G0``, the k-th ``[[identified]]`` without one ``G<k>``;
+    Its top level holds ``[nominal]`` and ``[[identified]]`` only (any other key is refused). A
+    ``[nominal]`` without ``name`` is ``G0``, the k-th ``[[identified]]`` without one ``G<k>``;
     two plants with one name are refused (naming both entries).
     """
     path = Path(path) if path is not None else PLANTS_FILE
     doc = read_toml(path, "plant file")
+    # a misspelt table ([[identifed]]) dropped its plants from the set without a word
+    schema.check_keys(doc, ("nominal", "identified"), str(path))
     if "nominal" not in doc:
         raise UserError(f"{path}: missing table [nominal]")
     if "identified" not in doc or not isinstance(doc["identified"], list) or not doc["identified"]:
