@@ -107,6 +107,15 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     return suite
 
 
+def _finite(value: int | float) -> bool:
+    """Finite as a float (an integer of more than 308 digits is not: math.isfinite raised
+    OverflowError on it)."""
+    try:
+        return math.isfinite(value)
+    except OverflowError:
+        return False
+
+
 def _suite_reference(path: Path, name: str, table) -> SuiteReference:
     """``[references.<name>]`` of a suite file, its keys and their types checked (UserError
     naming the key otherwise)."""
@@ -124,8 +133,10 @@ def _suite_reference(path: Path, name: str, table) -> SuiteReference:
     for key in ("duration_s", "score_from_s"):
         value = table[key]
         if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not math.isfinite(value):
-            raise UserError(f"{where}.{key} = {value!r}: expected a finite number of seconds")
+                or not _finite(value):
+            shown = (f"an integer of {len(str(abs(value)))} digits" if isinstance(value, int)
+                     and not isinstance(value, bool) else repr(value))
+            raise UserError(f"{where}.{key} = {shown}: expected a finite number of seconds")
     if not isinstance(table["reference"], dict):
         raise UserError(f"{where}.reference = {table['reference']!r}: expected a table of "
                         "[reference] keys (e.g. { kind = \"sine\", ... })")

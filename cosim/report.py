@@ -449,6 +449,18 @@ def _plants_shape_problem(doc: dict) -> str | None:
     return None
 
 
+def _float_sized_int(text: str) -> int:
+    """A JSON integer, refused (ValueError) beyond the largest float: the report prints every
+    number as a float, and one of 400 digits ended in an OverflowError after all the runs."""
+    value = int(text)
+    try:
+        float(value)
+    except OverflowError:
+        raise ValueError(f"an integer of {len(text.lstrip('-'))} digits, beyond the largest "
+                         "number") from None
+    return value
+
+
 def design_document(design_json: Path | None) -> tuple[dict, str]:
     """The design summary document and where it came from.
 
@@ -463,7 +475,7 @@ def design_document(design_json: Path | None) -> tuple[dict, str]:
     if design_json is not None:
         data = read_bytes_bounded(design_json, MAX_DESIGN_JSON_BYTES, "design summary")
         try:
-            doc = json.loads(data)
+            doc = json.loads(data, parse_int=_float_sized_int)
         except (ValueError, RecursionError) as exc:
             raise UserError(f"{design_json}: cannot read the design summary ({exc})") from None
         problem = _design_shape_problem(doc)

@@ -640,6 +640,57 @@ def test_report_refuses_a_design_json_without_the_keys_it_reads(tmp_path, capsys
     assert not (tmp_path / "rep").exists()
 
 
+def _design_json_with_a_huge_kp(folder: Path) -> Path:
+    """The shipped design summary (made for the shipped plants) with pi.f.kp an integer of 400
+    digits, which JSON allows."""
+    import json
+
+    from cosim.paths import MODELS_DIR
+
+    text = (MODELS_DIR / "design.json").read_text()
+    kp = json.dumps(json.loads(text)["pi"]["f"]["kp"])
+    start = text.index(f'"kp": {kp}', text.index('"pi": {'))
+    path = folder / "design.json"
+    path.write_text(text[:start] + '"kp": ' + "9" * 400 + text[start + len(f'"kp": {kp}'):])
+    assert json.loads(path.read_text())["pi"]["f"]["kp"] == int("9" * 400)
+    return path
+
+
+def test_report_refuses_a_design_json_number_beyond_the_largest_float_before_running(
+        tmp_path, capsys, monkeypatch):
+    """It passed the shape check (an integer is a number) and ended in an OverflowError
+    traceback when report.md printed it, after all the runs."""
+    import cosim.report
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("a run started before the design summary was checked")
+
+    monkeypatch.setattr(cosim.report, "run_all", no_run)
+    path = _design_json_with_a_huge_kp(tmp_path)
+    assert main(["report", "--quick", "--out", str(tmp_path / "rep"),
+                 "--design-json", str(path)]) == 2
+    assert _one_error_line(capsys.readouterr().err) == (
+        f"cosim: error: {path}: cannot read the design summary (an integer of 400 digits, "
+        "beyond the largest number)")
+    assert not (tmp_path / "rep").exists()
+
+
+def test_a_design_file_gain_beyond_the_largest_float_is_refused_naming_the_key(tmp_path):
+    """control.design_file's gains are converted to floats: one of 400 digits raised
+    OverflowError (a traceback) instead of being refused as not finite."""
+    from cosim.loop.scenario import load_scenario
+
+    _design_json_with_a_huge_kp(tmp_path)
+    path = tmp_path / "s.toml"
+    path.write_text('duration_s = 0.2\n[reference]\nkind = "square"\n[plant]\nkind = "lti"\n'
+                    '[control]\ndesign_file = "design.json"\n')
+    with pytest.raises(UserError) as caught:
+        load_scenario(path)
+    assert str(caught.value).startswith(f"{path}: control.design_file = "
+                                        f"'{tmp_path / 'design.json'}': pi f: kp = inf, ki = ")
+    assert str(caught.value).endswith("expected finite gains > 0")
+
+
 _SUITE = """[base]
 sample_time_s = 1e-3
 plant = { kind = "fmu", switch_period_s = 0.0 }
@@ -669,6 +720,11 @@ b1_scale = 1.5
     (('reference = { kind = "sine", amplitude_um = 10.0, frequency_hz = 2.0 }', "reference = 5"),
      "references.sq.reference = 5: expected a table of [reference] keys"),
     (("score_from_s = 0.05\n", ""), "references.sq: no 'score_from_s'"),
+    # an integer beyond the largest float: math.isfinite raised OverflowError, a traceback
+    (("duration_s = 0.3", "duration_s = " + "9" * 400),
+     "references.sq.duration_s = an integer of 400 digits: expected a finite number of seconds"),
+    (("score_from_s = 0.05", "score_from_s = -" + "9" * 400),
+     "references.sq.score_from_s = an integer of 400 digits: expected a finite number"),
 ])
 def test_a_drift_suite_file_is_checked_key_by_key(tmp_path, change, message):
     from cosim.drift import load_suite

@@ -59,7 +59,10 @@ def _real(value) -> float:
     """A JSON number as a float (a boolean or a string is not one: TypeError)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"expected a number, got {type(value).__name__}")
-    return float(value)
+    try:
+        return float(value)
+    except OverflowError:  # an integer of more than 308 digits: refused as not finite
+        return math.inf
 
 
 def _text(value) -> str:
