@@ -167,6 +167,10 @@ def _sound_record(case_hash: str = "h1") -> dict:
      "metrics.switch_count = True is not a number"),
     ({"metrics": {"rmse_um": 0.5, "complete": "yes"}}, "metrics.complete = 'yes' is not bool"),
     ({"metrics": {"rmse_um": 0.5, "refusals": 3}}, "metrics.refusals = 3 is not dict"),
+    # an integer no float holds (JSON allows one): a traceback of OverflowError on resume
+    ({"metrics": {"rmse_um": 10**400}}, f"metrics.rmse_um = {10**400} is not a finite number"),
+    ({"metrics": {"rmse_um": 0.5, "switch_count": -10**400}},
+     f"metrics.switch_count = {-10**400} is not a number"),
 ])
 def test_record_problem_names_each_defect_of_a_stored_record(change, reason):
     """One defect at a time on an otherwise sound record: the reason says which."""

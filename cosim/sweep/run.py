@@ -136,7 +136,15 @@ def make_record(task: dict, status: str, error: str, metrics: dict, started_unix
 
 
 def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
+    """An int or float, not a bool, that a float holds (the tables compute in floats; an
+    integer of more than 308 digits raised OverflowError there and in math.isfinite)."""
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        return False
+    try:
+        float(value)
+    except OverflowError:
+        return False
+    return True
 
 
 def record_problem(record, case_hash: str) -> str | None:
