@@ -255,6 +255,9 @@ def test_an_estimator_returning_something_else_than_a_model_stops_at_its_first_e
      r"override \('duration_s',\): expected a key"),
     (lambda: load_scenario(5), r"load_scenario\(path=5\): expected a scenario file path"),
     (lambda: load_sweep(None), r"load_sweep\(path=None\): expected a sweep file path"),
+    # a raw TypeError of os.fspath, naming neither the function nor the argument
+    (lambda: with_overrides(load_scenario("square_cs"), {"duration_s": 1.0}, base_dir=5),
+     r"with_overrides\(base_dir=5\): expected the folder of the overrides' relative paths"),
 ])
 def test_the_loaders_and_with_overrides_name_an_argument_of_the_wrong_type(call, message):
     with pytest.raises(UserError, match=message):

@@ -17,6 +17,7 @@ from :mod:`cosim.schema`): the loader reads it, and so do the reference page
 from __future__ import annotations
 
 import math
+import os
 import re
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -1140,6 +1141,8 @@ def with_overrides(scenario: Scenario, overrides: dict[str, Any],
                  "a Scenario (from load_scenario or parse_scenario)")
     require_type(overrides, dict, "with_overrides", "overrides",
                  "a dict of dotted keys to values ({\"duration_s\": 1.0})")
+    require_type(base_dir, (str, os.PathLike, type(None)), "with_overrides", "base_dir",
+                 "the folder of the overrides' relative paths (str or pathlib.Path) or None")
     doc = scenario_to_dict(scenario)
     grouped = _grouped_overrides(overrides, doc, scenario.source)
     _absolute_override_paths(grouped, scenario.base_dir, base_dir)
