@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cosim import schema
 from cosim.errors import UserError
 from cosim.paths import SCENARIOS_DIR
 
@@ -107,15 +108,6 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     return suite
 
 
-def _finite(value: int | float) -> bool:
-    """Finite as a float (an integer of more than 308 digits is not: math.isfinite raised
-    OverflowError on it)."""
-    try:
-        return math.isfinite(value)
-    except OverflowError:
-        return False
-
-
 def _suite_reference(path: Path, name: str, table) -> SuiteReference:
     """``[references.<name>]`` of a suite file, its keys and their types checked (UserError
     naming the key otherwise)."""
@@ -132,8 +124,7 @@ def _suite_reference(path: Path, name: str, table) -> SuiteReference:
                         "score_from_s; precompensator optional)")
     for key in ("duration_s", "score_from_s"):
         value = table[key]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) \
-                or not _finite(value):
+        if not schema.is_finite_number(value):
             shown = (f"an integer of {len(str(abs(value)))} digits" if isinstance(value, int)
                      and not isinstance(value, bool) else repr(value))
             raise UserError(f"{where}.{key} = {shown}: expected a finite number of seconds")

@@ -22,7 +22,8 @@ from typing import Any, Iterable
 from cosim.errors import UserError
 
 __all__ = [
-    "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "integer", "missing",
+    "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "integer",
+    "is_finite_number", "missing",
     "number", "number_list", "plain_scalar", "qualified", "refuse_unknown_keys", "string", "table",
     "toml_value", "unknown_keys",
 ]
@@ -78,6 +79,16 @@ def plain_scalar(value: Any) -> Any:
 def missing(where: str, name: str, expected: str) -> UserError:
     """The error of a required key that is absent."""
     return UserError(f"{where}: missing key '{name}' (expected {expected})")
+
+
+def is_finite_number(value: object) -> bool:
+    """A finite int or float, not a bool (an int beyond the largest float is not one)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        return False
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an integer of more than 308 digits
+        return False
 
 
 def number(value: Any, where: str, name: str, *, low: float | None = None,

@@ -10,6 +10,7 @@ from pathlib import Path
 
 
 from cosim import schema
+from cosim.schema import is_finite_number
 from cosim.errors import UserError
 from cosim.files import read_toml
 
@@ -97,16 +98,6 @@ def _table_valued_keys() -> frozenset[str]:
 
     return frozenset(f"{section}.{key.name}" for section, declared in SECTIONS.items()
                      for key in declared.keys if key.kind == "table")
-
-
-def is_finite_number(value: object) -> bool:
-    """A finite int or float, not a bool (an int beyond the largest float is not one)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        return False
-    try:
-        return math.isfinite(value)
-    except OverflowError:  # an integer of more than 308 digits
-        return False
 
 
 def _table(doc: dict, key: str, where: str) -> dict:
