@@ -171,6 +171,8 @@ def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
 @pytest.mark.parametrize("words", [
     ["sweep", "monte_carlo", "--workers", "0"],
     ["sweep", "monte_carlo", "--dask", "local:0"],
+    ["sweep", "monte_carlo", "--dask", "local:100000"],
+    ["sweep", "monte_carlo", "--workers", "100000"],
     ["export", "onnx", "--models", "no/such/folder"],
 ])
 def test_a_refused_command_leaves_no_output_folder(words, tmp_path, monkeypatch, capsys):

@@ -469,6 +469,15 @@ def test_dask_option_parsing():
         make_executor(workers=2, dask="local:2")
     with pytest.raises(UserError, match="--workers 0"):
         make_executor(workers=0)
+    # a digit too many is refused before anything starts (it started a cluster that filled
+    # the memory and could not be interrupted); the limit itself is accepted
+    assert parse_dask_option("local:256") == (None, 256)
+    for option, call in (("--dask local:257", lambda: parse_dask_option("local:257")),
+                         ("--workers 100000", lambda: make_executor(workers=100000)),
+                         ("--dask local:100000", lambda: make_executor(dask="local:100000"))):
+        with pytest.raises(UserError, match=f"{option}: expected a number of worker processes "
+                                            "from 1 to 256 on this machine"):
+            call()
 
 
 def test_local_executor_yields_every_outcome_and_keeps_exceptions():

@@ -41,6 +41,11 @@ DASK_CONNECT_TIMEOUT_S = 10.0
 _DASK_ADDRESS = re.compile(r"(tcp|tls|ws|wss)://(\[[0-9A-Fa-f:.]+\]|[A-Za-z0-9_.-]+):(\d{1,5})")
 _DASK_LOCAL = re.compile(r"^local:(\d+)$")
 
+#: The most worker processes one machine is asked to start (``--workers``, ``--dask local:N``):
+#: a typo of a digit too many started a cluster that filled the memory before its first worker
+#: came up, and could not be interrupted.  More workers than this: a scheduler's address.
+MAX_LOCAL_WORKERS = 256
+
 
 @runtime_checkable
 class CaseExecutor(Protocol):
@@ -206,8 +211,7 @@ class LocalProcessExecutor:
 
     def __init__(self, n_workers: int):
         refuse_inside_a_spawned_import()
-        if n_workers < 1:
-            raise UserError(f"--workers {n_workers}: expected a number of processes >= 1")
+        _check_local_workers(n_workers, f"--workers {n_workers}")
         self.n_workers = int(n_workers)
         self.description = f"{self.n_workers} local process{'es' if self.n_workers > 1 else ''}"
         self._pool = None
@@ -368,8 +372,7 @@ class DaskExecutor:
         self._cluster = None
         self._futures: list = []
         if local_workers is not None:
-            if local_workers < 1:
-                raise UserError(f"--dask local:{local_workers}: expected at least 1 worker")
+            _check_local_workers(local_workers, f"--dask local:{local_workers}")
             try:
                 with _sigint_held_from_children() as start:
                     self._cluster = LocalCluster(
@@ -451,8 +454,7 @@ def parse_dask_option(value: str) -> tuple[str | None, int | None]:
     match = _DASK_LOCAL.fullmatch(value)
     if match:
         n_workers = int(match.group(1))
-        if n_workers < 1:
-            raise UserError(f"--dask {value}: expected local:N with N >= 1 worker processes")
+        _check_local_workers(n_workers, f"--dask {value}")
         return None, n_workers
     address = _DASK_ADDRESS.fullmatch(value)
     if address and 1 <= int(address.group(3)) <= 65535:
@@ -473,8 +475,16 @@ def check_executor_options(workers: int | None = None, dask: str | None = None) 
                 "use --dask local:N for N local Dask workers)"
             )
         parse_dask_option(dask)
-    elif workers is not None and workers < 1:
-        raise UserError(f"--workers {workers}: expected a number of processes >= 1")
+    elif workers is not None:
+        _check_local_workers(workers, f"--workers {workers}")
+
+
+def _check_local_workers(n_workers: int, option: str) -> None:
+    """Refuse a number of local worker processes outside 1 .. :data:`MAX_LOCAL_WORKERS`."""
+    if not 1 <= n_workers <= MAX_LOCAL_WORKERS:
+        raise UserError(f"{option}: expected a number of worker processes from 1 to "
+                        f"{MAX_LOCAL_WORKERS} on this machine (a larger cluster: the address of "
+                        "its scheduler, --dask tcp://host:8786)")
 
 
 def make_executor(workers: int | None = None, dask: str | None = None,
