@@ -153,17 +153,23 @@ def _computed_design(plants, inputs, args):
     """The design summary, with numpy's floating-point faults raised, not warned: a plant or a
     weight the synthesis cannot handle numerically (coefficients of 1e300, say) is one message
     naming both files, not warnings and a traceback."""
+    import warnings
+
     import numpy as np
+    from scipy.signal import BadCoefficients
 
     from cosim.design.summary import compute_design_summary
 
     try:
-        with np.errstate(over="raise", invalid="raise", divide="raise"):
+        with np.errstate(over="raise", invalid="raise", divide="raise"), \
+                warnings.catch_warnings():
+            # scipy's warning that a numerator's leading coefficients are ~0 (1e-300): raised
+            warnings.simplefilter("error", BadCoefficients)
             return compute_design_summary(plants, inputs, gamma_factor=args.gamma_factor,
                                           seed=args.seed, estimate_index=args.estimate)
     except UserError:
         raise
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError, BadCoefficients) as exc:
         raise UserError(f"the design failed numerically on the nominal plant of {plants.source} "
                         f"([nominal] {plants.nominal.name}) with the weights of {inputs.source}: "
                         f"{type(exc).__name__}: {exc} (expected coefficients of a physical "

@@ -617,6 +617,19 @@ def test_design_blames_a_plants_file_the_synthesis_cannot_handle_on_that_file(tm
     assert "--gamma-factor" not in line
 
 
+def test_design_says_a_nominal_plant_of_vanishing_gain_in_one_line(tmp_path, capsys):
+    """A numerator of 1e-300: scipy's two lines of BadCoefficients warning came first."""
+    from cosim.paths import MODELS_DIR
+
+    text = (MODELS_DIR / "plants.toml").read_text()
+    plants = tmp_path / "plants.toml"
+    plants.write_text(text.replace("num = [148.9, 3.2e5]", "num = [1e-300, 1e-300]", 1))
+    assert main(["design", "--plants", str(plants)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert f"the design failed numerically on the nominal plant of {plants}" in line
+    assert "BadCoefficients" in line
+
+
 def test_design_refuses_a_json_path_in_an_unwritable_folder_before_designing(capsys, monkeypatch):
     import cosim.design.summary
 
