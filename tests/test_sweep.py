@@ -151,6 +151,18 @@ def test_a_base_path_holding_a_nul_character_is_refused_naming_it(tmp_path):
                                "can open")
 
 
+@pytest.mark.parametrize("base", [".", "sub"])
+def test_a_base_that_is_a_folder_is_named_a_folder(tmp_path, base):
+    """It said 'no such scenario file' of a path that exists."""
+    (tmp_path / "sub").mkdir()
+    path = tmp_path / "study.toml"
+    path.write_text(f'base = "{base}"\n', encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        sweep.load_sweep(path)
+    assert str(info.value) == (f"{path}: 'base' = {base!r}: is a folder; expected a scenario "
+                               "TOML file (relative to the sweep file's folder)")
+
+
 @pytest.mark.slow
 def test_a_base_with_its_own_plant_fmu_in_a_sweep_of_the_default_plant_kind_says_so(tmp_path,
                                                                                      capsys):

@@ -118,6 +118,9 @@ def _parse_bases(doc: dict, path: Path) -> tuple[Path, ...]:
         except ValueError:  # a NUL character: no file has that name
             raise UserError(f"{path}: 'base' = {entry!r}: not a file name this system can "
                             "open") from None
+        if base.is_dir():
+            raise UserError(f"{path}: 'base' = {entry!r}: is a folder; expected a scenario TOML "
+                            "file (relative to the sweep file's folder)")
         if not base.is_file():
             raise UserError(f"{path}: 'base' = {entry!r}: no such scenario file ({base.name} "
                             f"relative to the sweep file's folder)")
