@@ -54,7 +54,7 @@ def _named_file(argument: str, folder: Path, what: str = "scenario",
 
     resolved = resolve_shipped(argument, folder, what)
     local = unused_local_file(argument, resolved)
-    if local is not None and not any(Path(o).resolve() == Path(local).resolve() for o in others):
+    if local is not None and not any(os.path.abspath(o) == os.path.abspath(local) for o in others):
         print(f"cosim: note: {argument} is the shipped {what} {resolved.name}; the {local} "
               f"here is not used (name it {local} to run it)", file=sys.stderr)
     return resolved
@@ -150,9 +150,10 @@ def _design(args) -> int:
 
 
 def _computed_design(plants, inputs, args):
-    """The design summary, with numpy's floating-point faults raised, not warned: a plant or a
-    weight the synthesis cannot handle numerically (coefficients of 1e300, say) is one message
-    naming both files, not warnings and a traceback."""
+    """The design summary, with numpy's floating-point faults and the libraries' runtime
+    warnings raised, not warned: a plant or a weight the synthesis cannot handle numerically
+    (coefficients of 1e300, say, or a b1 of 1e-20 that the adaptation divides by) is one
+    message naming both files, not warnings and a traceback."""
     import warnings
 
     import numpy as np
@@ -163,15 +164,19 @@ def _computed_design(plants, inputs, args):
     try:
         with np.errstate(over="raise", invalid="raise", divide="raise"), \
                 warnings.catch_warnings():
-            # scipy's warning that a numerator's leading coefficients are ~0 (1e-300): raised
-            warnings.simplefilter("error", BadCoefficients)
+            # scipy's warning that a numerator's leading coefficient is ~0 (below 1e-14), which
+            # it then drops: the design of b1 = 1e-20 is that of b1 = 0, and one of 1e-300 fails
+            # further on, in one message
+            warnings.simplefilter("ignore", BadCoefficients)
+            warnings.simplefilter("error", RuntimeWarning)  # scipy's Lyapunov solver's, say
             return compute_design_summary(plants, inputs, gamma_factor=args.gamma_factor,
                                           seed=args.seed, estimate_index=args.estimate)
     except UserError:
         raise
-    except (ArithmeticError, ValueError, np.linalg.LinAlgError, BadCoefficients) as exc:
-        raise UserError(f"the design failed numerically on the nominal plant of {plants.source} "
-                        f"([nominal] {plants.nominal.name}) with the weights of {inputs.source}: "
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError, RuntimeWarning) as exc:
+        raise UserError(f"the design failed numerically on the plants of {plants.source} "
+                        f"([nominal] {plants.nominal.name} and {len(plants.identified)} "
+                        f"[[identified]]) with the weights of {inputs.source}: "
                         f"{type(exc).__name__}: {exc} (expected coefficients of a physical "
                         "stage, as in the shipped models/plants.toml)") from None
 

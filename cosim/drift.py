@@ -125,9 +125,8 @@ def _suite_reference(path: Path, name: str, table) -> SuiteReference:
     for key in ("duration_s", "score_from_s"):
         value = table[key]
         if not schema.is_finite_number(value):
-            shown = (f"an integer of {len(str(abs(value)))} digits" if isinstance(value, int)
-                     and not isinstance(value, bool) else repr(value))
-            raise UserError(f"{where}.{key} = {shown}: expected a finite number of seconds")
+            raise UserError(f"{where}.{key} = {schema.shown_number(value)}: expected a finite "
+                            "number of seconds")
     if not isinstance(table["reference"], dict):
         raise UserError(f"{where}.reference = {table['reference']!r}: expected a table of "
                         "[reference] keys (e.g. { kind = \"sine\", ... })")

@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.design.inputs import CHARACTERS
+from cosim import schema
 from cosim.errors import UserError
 from cosim.paths import MODELS_DIR, SCENARIOS_DIR
 
@@ -456,8 +457,7 @@ def _float_sized_int(text: str) -> int:
     try:
         float(value)
     except OverflowError:
-        raise ValueError(f"an integer of {len(text.lstrip('-'))} digits, beyond the largest "
-                         "number") from None
+        raise ValueError(schema.shown_number(value)) from None
     return value
 
 

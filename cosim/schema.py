@@ -23,7 +23,7 @@ from cosim.errors import UserError
 
 __all__ = [
     "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "integer",
-    "is_finite_number", "missing",
+    "is_finite_number", "missing", "shown_number",
     "number", "number_list", "plain_scalar", "qualified", "refuse_unknown_keys", "string", "table",
     "toml_value", "unknown_keys",
 ]
@@ -91,19 +91,23 @@ def is_finite_number(value: object) -> bool:
         return False
 
 
+def shown_number(value: object) -> str:
+    """A value as a message shows it: its repr, but an integer that no float holds as what it
+    is (its digits may be thousands, past what ``str`` of an int converts)."""
+    if isinstance(value, int) and not isinstance(value, bool) and not is_finite_number(value):
+        return "an integer beyond the largest float (about 1.8e308)"
+    return repr(value)
+
+
 def number(value: Any, where: str, name: str, *, low: float | None = None,
            high: float | None = None, low_open: bool = False) -> float:
     """A finite float (ints accepted) within ``[low, high]`` (``(low, high]`` with low_open)."""
     value = plain_scalar(value)
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise UserError(f"{where}: {name} = {value!r}: expected a number, got {_type_name(value)}")
-    try:
-        value = float(value)
-    except OverflowError:  # an integer beyond the largest float (about 1.8e308)
-        raise UserError(f"{where}: {name} = an integer of {len(str(abs(value)))} digits: "
-                        "expected a finite number") from None
-    if not math.isfinite(value):
-        raise UserError(f"{where}: {name} = {value!r}: expected a finite number")
+    if not is_finite_number(value):
+        raise UserError(f"{where}: {name} = {shown_number(value)}: expected a finite number")
+    value = float(value)
     if low is not None and (value < low or (low_open and value <= low)):
         bound = f"> {low:g}" if low_open else f">= {low:g}"
         raise UserError(f"{where}: {name} = {value:g}: expected {bound}")
@@ -121,7 +125,7 @@ def integer(value: Any, where: str, name: str, *, low: int | None = None,
                         f"{_type_name(value)}")
     if (low is not None and value < low) or (high is not None and value > high):
         span = f"{low}..{high}" if high is not None else f">= {low}"
-        raise UserError(f"{where}: {name} = {value}: expected an integer {span}")
+        raise UserError(f"{where}: {name} = {shown_number(value)}: expected an integer {span}")
     return value
 
 

@@ -211,6 +211,12 @@ def test_a_bare_name_runs_the_shipped_scenario_and_notes_the_local_copy_it_leave
     assert main(["run", "square_cs", "square_cs.toml", "--plant", "lti", "--out", "o3"]) == 2
     err = capsys.readouterr().err
     assert "note:" not in err and "given twice" in err
+    # an argument that is a link to itself: its own one-line error, not a traceback from the
+    # note's check
+    (tmp_path / "loop.toml").symlink_to(tmp_path / "loop.toml")
+    assert main(["run", "square_cs", "loop.toml", "--plant", "lti", "--out", "o4"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "cosim: error: loop.toml" in err
 
 
 def test_a_ctrl_c_while_the_command_loads_is_an_interrupt_not_a_traceback():

@@ -613,21 +613,43 @@ def test_design_blames_a_plants_file_the_synthesis_cannot_handle_on_that_file(tm
     plants.write_text(text[:num] + "num = [1e300, 1e300" + text[end:])
     assert main(["design", "--plants", str(plants)]) == 2
     line = _one_error_line(capsys.readouterr().err)
-    assert f"the design failed numerically on the nominal plant of {plants}" in line
+    assert f"the design failed numerically on the plants of {plants} ([nominal] G0 and 10 " \
+           "[[identified]])" in line
     assert "--gamma-factor" not in line
 
 
-def test_design_says_a_nominal_plant_of_vanishing_gain_in_one_line(tmp_path, capsys):
-    """A numerator of 1e-300: scipy's two lines of BadCoefficients warning came first."""
+@pytest.mark.parametrize("which, num, refusal", [
+    ("nominal", "[1e-20, 3.2e5]", None),
+    ("G1", "[1e-20, 3.2e5]", "the design failed numerically on the plants of {plants} "),
+    ("nominal", "[1e-300, 1e-300]", "with the nominal plant of {plants}: [nominal] (G0): shaped "
+                                    "plant G0 W is not detectable")])
+def test_design_of_a_vanishing_b1_is_a_design_or_one_line(tmp_path, capsys, which, num,
+                                                          refusal):
+    """scipy drops a numerator's leading coefficient below 1e-14 with a BadCoefficients
+    warning: a nominal b1 of 1e-20 designs as b1 = 0, without the warning; a G1 of b1 = 1e-20
+    makes the example adaptation divide by it (scipy's Lyapunov solver warned, and the design
+    went on); a nominal numerator of 1e-300 fails.  Each failure is one line naming the
+    plants file, not the libraries' warnings."""
     from cosim.paths import MODELS_DIR
 
     text = (MODELS_DIR / "plants.toml").read_text()
+    start = text.index("num = [", text.index("[nominal]" if which == "nominal" else
+                                             "[[identified]]"))
     plants = tmp_path / "plants.toml"
-    plants.write_text(text.replace("num = [148.9, 3.2e5]", "num = [1e-300, 1e-300]", 1))
-    assert main(["design", "--plants", str(plants)]) == 2
-    line = _one_error_line(capsys.readouterr().err)
-    assert f"the design failed numerically on the nominal plant of {plants}" in line
-    assert "BadCoefficients" in line
+    plants.write_text(text[:start] + f"num = {num}" + text[text.index("]", start) + 1:])
+    import warnings
+
+    with warnings.catch_warnings(record=True) as shown:  # what the command would print
+        warnings.simplefilter("always")
+        status = main(["design", "--plants", str(plants)])
+    out, err = capsys.readouterr()
+    assert [str(w.message) for w in shown] == []
+    if refusal is None:
+        assert status == 0 and err == "" and "Nominal" in out
+    else:
+        assert status == 2
+        assert refusal.format(plants=plants) in _one_error_line(err)
+
 
 
 def test_design_refuses_a_json_path_in_an_unwritable_folder_before_designing(capsys, monkeypatch):
@@ -683,8 +705,7 @@ def test_report_refuses_a_design_json_number_beyond_the_largest_float_before_run
     assert main(["report", "--quick", "--out", str(tmp_path / "rep"),
                  "--design-json", str(path)]) == 2
     assert _one_error_line(capsys.readouterr().err) == (
-        f"cosim: error: {path}: cannot read the design summary (an integer of 400 digits, "
-        "beyond the largest number)")
+        f"cosim: error: {path}: cannot read the design summary (an integer beyond the largest float (about 1.8e308))")
     assert not (tmp_path / "rep").exists()
 
 
@@ -700,7 +721,7 @@ def test_a_design_file_gain_beyond_the_largest_float_is_refused_naming_the_key(t
     with pytest.raises(UserError) as caught:
         load_scenario(path)
     assert str(caught.value).startswith(f"{path}: control.design_file = "
-                                        f"'{tmp_path / 'design.json'}': pi f: kp = inf, ki = ")
+                                        f"'{tmp_path / 'design.json'}': pi f: kp = an integer beyond the largest float (about 1.8e308), ki = ")
     assert str(caught.value).endswith("expected finite gains > 0")
 
 
@@ -735,9 +756,10 @@ b1_scale = 1.5
     (("score_from_s = 0.05\n", ""), "references.sq: no 'score_from_s'"),
     # an integer beyond the largest float: math.isfinite raised OverflowError, a traceback
     (("duration_s = 0.3", "duration_s = " + "9" * 400),
-     "references.sq.duration_s = an integer of 400 digits: expected a finite number of seconds"),
+     "references.sq.duration_s = an integer beyond the largest float (about 1.8e308): expected a finite number of "
+     "seconds"),
     (("score_from_s = 0.05", "score_from_s = -" + "9" * 400),
-     "references.sq.score_from_s = an integer of 400 digits: expected a finite number"),
+     "references.sq.score_from_s = an integer beyond the largest float (about 1.8e308): expected a finite number"),
 ])
 def test_a_drift_suite_file_is_checked_key_by_key(tmp_path, change, message):
     from cosim.drift import load_suite

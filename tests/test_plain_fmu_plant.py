@@ -247,7 +247,8 @@ def test_fmu_parameters_set_the_fmus_start_values(tmp_path, fmu_with_parameters)
     ("{ plant_no = true }", "'plant_no' is Integer: expected a 32-bit integer, got True"),
     ("{ plant_no = 2.5 }", "'plant_no' is Integer: expected a 32-bit integer, got 2.5"),
     ("{ drift = true }", "'drift' is Real: expected a finite number, got True"),
-    ("{ drift = " + "9" * 400 + " }", "'drift' is Real: expected a finite number, got 999"),
+    ("{ drift = " + "9" * 400 + " }", "'drift' is Real: expected a finite number, got an integer beyond the "
+     "largest float"),
     ("{ spring.c = 1.0 }", "'spring.c' is not a variable of the FMU"),  # a dotted name
     ("{ gain = 1.0 }", "'gain' is not a variable of the FMU (the FMU's parameters: drift, "
      "plant_no)"),

@@ -115,6 +115,10 @@ def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
          "'a.b' uniform needs [low, high] whose span high - low is a finite number"),
         ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = [0, " + "9" * 400 + "]}\n",
          "'a.b' uniform needs two finite numbers"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = [0, 0x" + "F" * 5000 + "]}\n",
+         "'a.b' uniform needs two finite numbers, got [0, an integer beyond the largest float"),
+        ("seed = 1\ncount = 2\n[random]\n\"a.b\" = {uniform = 0x" + "F" * 5000 + "}\n",
+         "'a.b' uniform needs a list, got an integer beyond the largest float"),
         ("seed = 1\ncount = 0\n[random]\n\"a.b\" = {uniform = [0, 1]}\n", "count = 0: expected an integer >= 1"),
         ("count = 3\n", "no [random] table"),
         ("seed = 1\ncount = 2\n[grid]\n\"a.b\" = [1]\n[random]\n\"a.b\" = {uniform = [0, 1]}\n",
@@ -490,6 +494,18 @@ def test_dask_option_parsing():
         with pytest.raises(UserError, match=f"{option}: expected a number of worker processes "
                                             "from 1 to 256 on this machine"):
             call()
+
+
+def test_the_default_worker_count_is_the_usable_cpus_up_to_the_limit(monkeypatch):
+    """A machine of 384 CPUs runs a sweep of no worker option on 256 processes: the limit on
+    what is asked for is no refusal of what is not."""
+    from cosim.sweep import executors
+
+    for usable, expected in ((384, 256), (3, 3), (0, 1)):
+        monkeypatch.setattr(executors.os, "sched_getaffinity", lambda pid, n=usable: range(n),
+                            raising=False)
+        assert executors.default_worker_count() == expected
+    executors.check_executor_options(workers=None, dask=None)
 
 
 def test_local_executor_yields_every_outcome_and_keeps_exceptions():

@@ -241,8 +241,9 @@ class FmuPlant:
     binding : FmuBinding, optional
         Run a given ``fmu_path`` as a plain plant of one input and one output
         (:class:`FmuBinding`) instead of through the pzt_stage interface; ``config`` then
-        contributes nothing to the FMU (its redraw, noise, saturation, hysteresis and drift must
-        be off: a scenario with them is refused when it loads).
+        contributes nothing to the FMU (its redraw, noise, hysteresis and drift must be off: a
+        scenario with them is refused when it loads; an amplifier range there is the
+        controllers' to clamp v to, not the FMU's).
     """
 
     def __init__(self, config: PlantConfig, fmu_path: Path | str | None = None,

@@ -25,9 +25,9 @@ from __future__ import annotations
 
 import functools
 import json
-import math
 from pathlib import Path
 
+from cosim import schema
 from cosim.errors import UserError
 
 __all__ = ["MAX_DESIGN_BYTES", "check_own_design", "load_scenario_plants", "plant_slots_problem",
@@ -55,14 +55,11 @@ def load_scenario_plants(text: str, base_dir: Path | None, where: str):
         raise UserError(f"{where}: plant.plants_file = {text!r}: {exc}") from None
 
 
-def _real(value) -> float:
-    """A JSON number as a float (a boolean or a string is not one: TypeError)."""
+def _real(value) -> int | float:
+    """A JSON number, as it is (a boolean or a string is not one: TypeError)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"expected a number, got {type(value).__name__}")
-    try:
-        return float(value)
-    except OverflowError:  # an integer of more than 308 digits: refused as not finite
-        return math.inf
+    return value
 
 
 def _text(value) -> str:
@@ -97,11 +94,12 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
                         "pi.f/m/s.kp and .ki, and plants.file and .sha256; a file written "
                         "before the design recorded its plants file has none: write it again)"
                         ) from None
-    bad = [f"{c}: kp = {p:g}, ki = {i:g}" for c, p, i in zip(CHARACTERS, kp, ki)
-           if not (math.isfinite(p) and math.isfinite(i) and p > 0.0 and i > 0.0)]
+    bad = [f"{c}: kp = {schema.shown_number(p)}, ki = {schema.shown_number(i)}"
+           for c, p, i in zip(CHARACTERS, kp, ki) if not (
+               schema.is_finite_number(p) and schema.is_finite_number(i) and p > 0 and i > 0)]
     if bad:
         raise UserError(f"{named}: pi {'; '.join(bad)}: expected finite gains > 0")
-    return kp, ki, plants
+    return [float(p) for p in kp], [float(i) for i in ki], plants
 
 
 def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool):

@@ -754,17 +754,6 @@ _PARAMETER_TYPES = {"Real": float, "Float64": float, "Integer": int, "Int32": in
                     "Boolean": bool}
 
 
-def _finite_real(value) -> bool:
-    """Whether a parameter value is a number a Real takes: finite as a double (a TOML integer
-    of 400 digits is not), not a boolean."""
-    if isinstance(value, bool):
-        return False
-    try:
-        return math.isfinite(float(value))
-    except OverflowError:
-        return False
-
-
 def _check_fmu_parameters(spec: PlantSpec, info, where: str) -> None:
     """Refuse a ``plant.fmu_parameters`` entry that is not a settable parameter of the FMU of a
     supported type, or whose value is not of that type (every problem in one message)."""
@@ -782,9 +771,11 @@ def _check_fmu_parameters(spec: PlantSpec, info, where: str) -> None:
             problems.append(f"{name!r} is Boolean: expected true or false, got {value!r}")
         elif _PARAMETER_TYPES[kind] is int and (isinstance(value, bool) or not isinstance(
                 value, int) or not -2**31 <= value < 2**31):
-            problems.append(f"{name!r} is {kind}: expected a 32-bit integer, got {value!r}")
-        elif _PARAMETER_TYPES[kind] is float and not _finite_real(value):
-            problems.append(f"{name!r} is {kind}: expected a finite number, got {value!r}")
+            problems.append(f"{name!r} is {kind}: expected a 32-bit integer, got "
+                            f"{schema.shown_number(value)}")
+        elif _PARAMETER_TYPES[kind] is float and not schema.is_finite_number(value):
+            problems.append(f"{name!r} is {kind}: expected a finite number, got "
+                            f"{schema.shown_number(value)}")
     if problems:
         raise UserError(f"{where}: plant.fmu_parameters: " + "; ".join(problems)
                         + f" (the FMU's parameters: {_listed(parameters)})")

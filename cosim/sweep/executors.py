@@ -436,11 +436,13 @@ class DaskExecutor:
 
 
 def default_worker_count() -> int:
-    """Local worker processes by default: the CPUs this process may use."""
+    """Local worker processes by default: the CPUs this process may use, at most
+    :data:`MAX_LOCAL_WORKERS`."""
     try:
-        return max(1, len(os.sched_getaffinity(0)))
+        usable = len(os.sched_getaffinity(0))
     except AttributeError:  # not on Linux
-        return max(1, os.cpu_count() or 1)
+        usable = os.cpu_count() or 1
+    return min(max(1, usable), MAX_LOCAL_WORKERS)
 
 
 def parse_dask_option(value: str) -> tuple[str | None, int | None]:

@@ -14,6 +14,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
+from cosim import schema
 from cosim.errors import UserError
 from cosim.files import (atomic_write_bytes, clean_stale_temporary_files, hold_folder, json_safe,
                          read_bytes_bounded)
@@ -169,7 +170,7 @@ def record_problem(record, case_hash: str) -> str | None:
         return "metrics is not a table"
     for key in CHECKED_METRICS:
         value = metrics.get(key)
-        if value is not None and not (_is_number(value) and math.isfinite(value)):
+        if value is not None and not schema.is_finite_number(value):
             return f"metrics.{key} = {value!r} is not a finite number"
     for key, value in metrics.items():
         kind = NON_NUMERIC_METRICS.get(key)

@@ -153,14 +153,16 @@ def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
                         f"allowed: {', '.join(DISTRIBUTIONS)}")
     (distribution, parameters), = entry.items()
     if not isinstance(parameters, list):
-        raise UserError(f"{where}: '{key}' {distribution} needs a list, got {parameters!r}")
+        raise UserError(f"{where}: '{key}' {distribution} needs a list, got "
+                        f"{schema.shown_number(parameters)}")
     if distribution == "choice":
         if not parameters:
             raise UserError(f"{where}: '{key}' choice needs a non-empty list of values")
         return RandomDraw(key, distribution, tuple(parameters))
     if len(parameters) != 2 or not all(is_finite_number(p) for p in parameters):
+        shown = ", ".join(schema.shown_number(p) for p in parameters)
         raise UserError(f"{where}: '{key}' {distribution} needs two finite numbers, "
-                        f"got {parameters!r}")
+                        f"got [{shown}]")
     low, high = parameters
     if distribution == "integers":
         if not all(isinstance(p, int) for p in parameters) or low > high:
