@@ -16,6 +16,15 @@ def test_square_is_low_then_high_from_the_first_rising_edge():
     assert r[1499] == 0.0 and r[1500] == 10.0 and r[2999] == 10.0 and r[3000] == 0.0
     assert r[4500] == 10.0 and np.count_nonzero(np.diff(r)) == 4  # up 1.5, down 3, up 4.5, down 6
     np.testing.assert_allclose(sq.rising_edges_s(6.0), [1.5, 4.5])
+    # the study's first rise is half a period, where t - first_rise and t + first_rise give the
+    # same phase: a first rise of 1 s in a 3 s period (and a low level other than 0) tells them
+    # apart: up at 1, down at 2.5, up at 4, down at 5.5
+    sq = signals.Square(low_um=-2.0, high_um=8.0, period_s=3.0, first_rise_s=1.0)
+    r = sq.samples(t)
+    assert r[0] == r[999] == -2.0 and r[1000] == r[2499] == 8.0 and r[2500] == r[3999] == -2.0
+    assert r[4000] == r[5499] == 8.0 and r[5500] == r[6000] == -2.0
+    assert np.count_nonzero(np.diff(r)) == 4
+    np.testing.assert_allclose(sq.rising_edges_s(6.0), [1.0, 4.0])
 
 
 def test_ramp_sine_step_and_chirp():
@@ -23,13 +32,27 @@ def test_ramp_sine_step_and_chirp():
     np.testing.assert_allclose(signals.Ramp(20.0).samples(t), [0, 10, 20, 40])
     np.testing.assert_allclose(signals.Ramp(20.0, final_um=15.0).samples(t), [0, 10, 15, 15])
     np.testing.assert_allclose(signals.Step(0.0, 5.0, 1.0).samples(t), [0, 0, 5, 5])
-    sine = signals.Sine(10.0, 2.0).samples(np.array([0.125, 0.375]))
-    np.testing.assert_allclose(sine, [10.0, -10.0], atol=1e-12)
-    # chirp: phase 2 pi (f0 t + (f1 - f0) t^2 / (2 sweep)) inside the sweep, f1 after it
-    chirp = signals.Chirp(amplitude_um=1.0, f0_hz=1.0, f1_hz=5.0, sweep_s=4.0)
-    values = chirp.samples(np.array([0.3, 2.0, 6.0]))
-    cycles = [0.3 + 0.5 * 0.09, 2.0 + 0.5 * 4.0, 1.0 * 4.0 + 0.5 * 16.0 + 5.0 * 2.0]
-    np.testing.assert_allclose(values, np.sin(2 * math.pi * np.array(cycles)), atol=1e-9)
+    # a ramp that starts late from a level, and one that falls to its final value
+    np.testing.assert_allclose(signals.Ramp(20.0, start_s=0.5, initial_um=2.0).samples(t),
+                               [2, 2, 12, 32])
+    np.testing.assert_allclose(signals.Ramp(-20.0, initial_um=10.0, final_um=-5.0).samples(t),
+                               [10, 0, -5, -5])
+    # sine: an offset, a phase, and instants where sin is neither 0 nor +-1 (at the peaks a
+    # square wave of the same amplitude gives the same values); angles 30, 66 and 246 degrees
+    sine = signals.Sine(10.0, 2.0, offset_um=1.0, phase_deg=30.0).samples(
+        np.array([0.0, 0.05, 0.3]))
+    np.testing.assert_allclose(sine, 1.0 + 10.0 * np.sin(np.radians([30.0, 66.0, 246.0])),
+                               atol=1e-12)
+    # chirp: phase 2 pi (f0 t + (f1 - f0) t^2 / (2 sweep)) inside the sweep, f1 after it; a
+    # sweep rate other than 1 Hz/s and instants of a fractional cycle count (at whole cycles
+    # sin is 0 whichever frequency is held after the sweep)
+    chirp = signals.Chirp(amplitude_um=2.0, f0_hz=1.0, f1_hz=4.0, sweep_s=2.0, offset_um=0.5)
+    values = chirp.samples(np.array([0.3, 1.0, 2.6, 3.35]))
+    # rate 1.5 Hz/s: 0.3 + 0.75 * 0.09, 1 + 0.75, then 2 + 0.75 * 4 = 5 cycles at the sweep's
+    # end plus 4 Hz for 0.6 s and for 1.35 s
+    cycles = [0.3675, 1.75, 7.4, 10.4]
+    np.testing.assert_allclose(values, 0.5 + 2.0 * np.sin(2 * math.pi * np.array(cycles)),
+                               atol=1e-9)
 
 
 def test_csv_reference_interpolates_and_holds(tmp_path):
