@@ -213,23 +213,36 @@ def test_equation_error_coefficients_equal_the_elementwise_form():
 
 def test_the_window_gram_equals_the_column_stack_form():
     """RecentData.gram fills a reused buffer; the Gram of the column_stack of the same lags
-    (the earlier form) must be equal to the bit: before the window fills, and as it wraps."""
+    (the earlier form) must be equal to the bit: before the window fills, and as it wraps.
+    The window is kept here independently of RecentData's ring buffer (the rows low-passed as
+    the docstring says, zeros before the first ones), so a buffer that loses or misplaces rows
+    cannot check itself."""
     from cosim.estimators.guard import RecentData
 
     rng = np.random.default_rng(21)
     recent = RecentData(window_rows=50)
+    size = recent.window_rows + 2
+    a = math.exp(-200.0 * T)  # the default low-pass, 200 rad/s at 1 ms
+    rows_seen = [(0.0, 0.0)] * size  # the missing rows of a window not yet full are zeros
+    yf = vf = 0.0
+    pending = None
     checked = 0
     for k in range(400):
-        recent.observe(float(rng.normal(scale=5.0)), float(rng.uniform(-1.0, 2.0)))
+        y_um, v_volt = float(rng.normal(scale=5.0)), float(rng.uniform(-1.0, 2.0))
+        recent.observe(y_um, v_volt)
+        if pending is not None:  # observe(y(t_k), v(t_k-1)) completes the row (y(t_k-1), v)
+            yf = a * yf + (1.0 - a) * pending
+            vf = a * vf + (1.0 - a) * v_volt
+            rows_seen.append((yf, vf))
+        pending = y_um
         if k % 7:
             continue
-        start = recent.rows % recent._size  # noqa: SLF001
+        window = np.array(rows_seen[-size:])
         for rows in (None, 25, 12):  # the whole window, its newest half and quarter
-            w = recent._buffer[start: start + recent._size]  # noqa: SLF001
-            if rows is not None:
-                w = w[recent.window_rows - rows:]
+            w = window if rows is None else window[recent.window_rows - rows:]
             y, v = w[:, 0], w[:, 1]
             regression = np.column_stack([y[2:], y[1:-1], y[:-2], v[1:-1], v[:-2]])
             np.testing.assert_array_equal(recent.gram(rows), regression.T @ regression)
         checked += 1
     assert checked > 50 and recent.rows > 3 * recent.window_rows
+    assert recent.rows == len(rows_seen) - size
