@@ -99,15 +99,28 @@ def test_fixed_pi_adapts_only_with_an_adapt_function():
     calls = []
 
     def adapt(kp, ki, nominal, model):
-        calls.append((kp, ki))
+        calls.append((kp, ki, nominal, model))
         return 2 * kp, 3 * ki
 
-    pi = FixedPI(KP, KI, 1, T, nominal=object(), adapt=adapt)
-    pi.set_model(object())
+    nominal, model = object(), object()
+    pi = FixedPI(KP, KI, 1, T, nominal=nominal, adapt=adapt)
+    pi.set_model(model)
     kp, ki = pi.gains
     np.testing.assert_allclose(kp, 2 * np.array(KP))
     np.testing.assert_allclose(ki, 3 * np.array(KI))
-    assert len(calls) == 3 and pi.active_controller == 1
+    assert len(calls) == 3 and pi.active_controller == 1 and pi.model is model
+    # each published PI adapted from the nominal to the new model, in that order
+    assert [(c[0], c[1]) for c in calls] == list(zip(KP, KI))
+    assert all(c[2] is nominal and c[3] is model for c in calls)
+    # without an adapt function the model is recorded and the gains stay the published ones
+    from cosim.plant.data import load_plant_set
+
+    plants = load_plant_set()
+    fixed = FixedPI(KP, KI, 1, T, nominal=plants.nominal)
+    fixed.set_model(plants.identified[6])
+    assert fixed.model is plants.identified[6]
+    np.testing.assert_array_equal(fixed.gains[0], KP)
+    np.testing.assert_array_equal(fixed.gains[1], KI)
 
 
 def test_tustin_prewarped_matches_python_control_and_the_continuous_response():
