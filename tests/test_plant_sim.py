@@ -157,6 +157,18 @@ def test_step_crossing_a_redraw_time_is_split_there():
     coarse = _run(LtiPlant(cfg), np.full(100, 0.7), h_s=3e-3)
     fine = _run(LtiPlant(cfg), np.full(300, 0.7), h_s=1e-3)
     assert _rel_err(coarse[:, 0], fine[::3, 0]) < 1e-9
+    # A 3 ms step never holds a redraw of its own state: it crosses at most one boundary, and
+    # the state it starts from is already that of the boundary's first side.  25 ms steps span
+    # two or three boundaries, each carrying the state over to the next plant mid-step
+    # ("physical": y and dy/dt kept), in both redraw states.
+    for redraw_state in ("physical", "canonical"):
+        cfg = PlantConfig(plants=PLANTS, switch_period_s=0.01, switch_seed=3,
+                          redraw_state=redraw_state)
+        coarse = _run(LtiPlant(cfg), np.full(20, 0.7), h_s=25e-3)
+        fine = _run(LtiPlant(cfg), np.full(500, 0.7), h_s=1e-3)
+        assert len(set(fine[:, 2])) > 3  # the plant really changes inside the coarse steps
+        assert _rel_err(coarse[:, 0], fine[::25, 0]) < 1e-9, redraw_state
+        np.testing.assert_array_equal(coarse[:, 2], fine[::25, 2])
 
 
 def test_splitmix64_matches_the_published_sequence():
