@@ -79,6 +79,15 @@ def test_a_run_draws_from_its_own_plants_and_runs_its_own_bank(own):
     assert list(fmu_design.kp) == [design["pi"][c]["kp"] for c in "fms"]
     assert list(fmu_design.ki) == [design["pi"][c]["ki"] for c in "fms"]
     assert fmu_design.nominal.name == "N0"
+    # and the Python loop runs them: at the first rising edge, the loop at rest before it (the
+    # integral still 0), v is the kp of the PI in use times the error (the design's kp_f is
+    # 0.0838 V/um here, the published one 0.0715)
+    ts = run.timeseries
+    k = int(np.argmax(ts["r_um"] > 0.0))
+    assert k > 0 and np.all(ts["v_volt"][:k] == 0.0)
+    in_use = "fms"[int(ts["controller"][k])]
+    assert ts["v_volt"][k] == pytest.approx(
+        design["pi"][in_use]["kp"] * (ts["r_um"][k] - ts["y_um"][k]), rel=1e-12)
     shipped = simulate(with_overrides(load_scenario(SCENARIOS_DIR / "square_cs.toml"),
                                       {"duration_s": 3.0, "plant.kind": "lti"}))
     assert np.max(np.abs(run.timeseries["y_um"] - shipped.timeseries["y_um"])) > 0.1
