@@ -394,18 +394,44 @@ def test_without_the_guard_the_redraws_jumps_get_wrong_models_through(monkeypatc
 
 
 def test_the_faults_are_what_they_say():
+    """Each fault of cosim.estimators.faults, held to the module docstring's definition: the
+    guard's tests are only as strong as the faults are really faults."""
     truth = scaled(G0, b=1.2)
+
+    def factors_of(models):
+        return np.array([[m.b1 / truth.b1, m.b0 / truth.b0, m.a1 / truth.a1, m.a0 / truth.a0]
+                         for m in models])
+
+    for name, expected in (("bias", (1.3, 1.3, 1.0, 1.0)), ("gross_bias", (2.0, 2.0, 1.0, 1.0)),
+                           ("pole_bias", (1.0, 1.0, 0.6, 1.6))):
+        fault = make_fault(name, G0)
+        np.testing.assert_allclose(factors_of([fault(truth, k) for k in (1, 2, 500)]),
+                                   [expected] * 3, rtol=1e-12, err_msg=name)
+    garbage = make_fault("garbage", G0)
+    for k in (1, 7, 1000):
+        model = garbage(truth, k)
+        assert (model.b1, model.b0, model.a1, model.a0) == (k, -k, k, k)
+    # noise: every coefficient times its own log-normal factor of 20 % std, drawn each sample
+    noisy = make_fault("noise", G0)
+    n = 4000
+    logs = np.log(factors_of([noisy(truth, k) for k in range(1, n + 1)]))
+    assert np.all(np.abs(logs.mean(axis=0)) < 4 * 0.2 / math.sqrt(n))
+    np.testing.assert_allclose(logs.std(axis=0), 0.2, rtol=0.05)  # 4.5 sigma of the estimate
+    assert np.all(np.abs(np.corrcoef(logs.T) - np.eye(4)) < 4 / math.sqrt(n))  # independent
+    assert np.all(np.abs([np.corrcoef(logs[:-1, i], logs[1:, i])[0, 1] for i in range(4)])
+                  < 4 / math.sqrt(n))  # drawn anew each sample
+    # jumps: every 500 samples each coefficient scaled anew, uniformly in [0.7, 1.3], held
     jumps = make_fault("jumps", G0, seed=5)
-    held = [jumps(truth, k) for k in range(1, 1002)]
-    factors = np.array([[m.b1 / truth.b1, m.b0 / truth.b0, m.a1 / truth.a1, m.a0 / truth.a0]
-                        for m in held])
-    assert np.all((factors >= 0.7) & (factors <= 1.3))
-    assert np.all(factors[:500] == factors[0]) and np.all(factors[500:1000] == factors[500])
-    assert not np.allclose(factors[0], factors[500]) and not np.allclose(factors[500], factors[1000])
+    held = factors_of([jumps(truth, k) for k in range(1, 50 * 500 + 2)])
+    assert np.all((held >= 0.7) & (held <= 1.3))
+    segments = held[:-1].reshape(50, 500, 4)
+    assert np.all(segments == segments[:, :1])
+    draws = held[::500]  # the 51 draws, at k = 1, 501, ..., 25001
+    assert not np.any(np.all(np.diff(draws, axis=0) == 0.0, axis=1))
+    assert draws.min() < 0.72 and draws.max() > 1.28 and abs(draws.mean() - 1.0) < 0.05
     stale = make_fault("stale", G0)
     seen = [stale(scaled(G0, b=1.0 + k / 1e4), k) for k in range(1, 402)]
     assert seen[399] is G0 and seen[400].b1 == pytest.approx(G0.b1 * 1.0001)
-    assert make_fault("gross_bias", G0)(truth, 1).b0 == pytest.approx(2.0 * truth.b0)
     with pytest.raises(ValueError, match="expected one of"):
         make_fault("drift", G0)
 
