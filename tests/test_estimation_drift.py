@@ -364,6 +364,10 @@ def test_a_faulty_estimator_never_gets_a_wrong_model_to_the_controllers(plant_ca
     loops = true_loop_margins(scenario, result)
     if loops is None:  # nothing adopted: then the guard refused what the faulty estimator gave
         assert result.metrics["model_updates"] == 0 and result.metrics["rejected_estimates"] > 0
+        # the guard, not the adaptation (which refuses a model it cannot use, garbage's
+        # negative b0, when a guard lets it through): every rejection is one of the guard's
+        assert sum(result.metrics["refusals"].values()) == result.metrics["rejected_estimates"]
+        assert result.metrics["first_estimator_error"] is None
     else:
         assert loops["worst_radius"] < 1.0, "an adapted loop unstable on the plant"
     assert worst_update(scenario, result) <= 1e-3, "an update got a model beyond the margin"
@@ -549,6 +553,12 @@ def test_a_faulty_estimator_on_the_nominal_plant_changes_nothing_that_matters(fa
     scenario, result = run_faulty("study", "square", fault, monkeypatch)
     cs = runner.simulate(suite_scenario(load_suite(), "study", "square", "cs", plant_kind="lti"))
     assert abs(result.metrics["overshoot_pct"] - cs.metrics["overshoot_pct"]) < 1.0
+    # and it is the guard that kept it so: every rejection is one of the guard's, and nothing
+    # it let through failed in the adaptation (garbage's negative b0, let through, is refused
+    # by the adaptation instead, and the loop is the same: the overshoot alone cannot tell a
+    # guard that accepts anything)
+    assert sum(result.metrics["refusals"].values()) == result.metrics["rejected_estimates"]
+    assert result.metrics["first_estimator_error"] is None
 
 
 # ----------------------------------------------------------------------------------------------
