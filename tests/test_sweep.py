@@ -363,20 +363,22 @@ def test_cases_table_is_ordered_by_index_with_status_and_metrics():
 def test_summary_statistics_against_hand_computed_values(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, ""))
     rmse = [1.0, 2.0, 3.0, 4.0, 10.0]
-    rows = [(f"h{i}", "A", {}) for i in range(5)] + [("h5", "A", {}), ("h6", "B", {})]
+    # a case without a record in each configuration, so that the totals add over both
+    rows = [(f"h{i}", "A", {}) for i in range(5)] + [("h5", "A", {}), ("h6", "B", {}),
+                                                      ("h7", "A", {})]
     cases = _cases(rows)
     records = {f"h{i}": _record(f"h{i}", sweep.STATUS_OK, {"rmse_um": v, "overshoot_pct": None})
                for i, v in enumerate(rmse)}
     records["h5"] = _record("h5", sweep.STATUS_DIVERGED, {"rmse_um": 1e9}, "diverged")
     summary = sweep.summarise(spec, cases, records)
     group = summary["configurations"]["A"]
-    assert (group["n_cases"], group["n_ok"], group["n_failed"], group["n_missing"]) == (6, 5, 1, 0)
+    assert (group["n_cases"], group["n_ok"], group["n_failed"], group["n_missing"]) == (7, 5, 1, 1)
     stats = group["metrics"]["rmse_um"]
     # p50 of [1, 2, 3, 4, 10] is 3; p95 by linear interpolation: 4 + 0.8 * (10 - 4) = 8.8.
     assert stats == {"n": 5, "mean": 4.0, "p50": 3.0, "p95": pytest.approx(8.8), "worst": 10.0}
     assert group["metrics"]["overshoot_pct"]["n"] == 0
     assert summary["configurations"]["B"]["n_missing"] == 1
-    assert (summary["n_ok"], summary["n_failed"], summary["n_missing"]) == (5, 1, 1)
+    assert (summary["n_ok"], summary["n_failed"], summary["n_missing"]) == (5, 1, 2)
     table = sweep.summary_markdown(summary)
     assert "| A | rmse_um | 5 | 4 | 3 | 8.8 | 10 |" in table
 
