@@ -205,21 +205,33 @@ def test_invalid_toml_exits_2(tmp_path, capsys):
 
 
 def test_draws_are_seeded_per_key_and_follow_their_distribution(tmp_path):
+    # the ranges are not symmetric about 0 and the integers do not start at 0: a relative
+    # factor 1 - draw, a normal's mean and std swapped or an integer draw that drops its lower
+    # end would give the same figures on [-0.2, 0.2] and [0, 2]
     draws = (
         sweep.RandomDraw("x.u", "uniform", (2.0, 3.0)),
-        sweep.RandomDraw("x.i", "integers", (0, 2)),
-        sweep.RandomDraw("x.r", "relative_uniform", (-0.2, 0.2)),
+        sweep.RandomDraw("x.i", "integers", (3, 5)),
+        sweep.RandomDraw("x.r", "relative_uniform", (-0.1, 0.3)),
         sweep.RandomDraw("x.c", "choice", ("a", "b")),
+        sweep.RandomDraw("x.n", "normal", (10.0, 2.0)),
+        sweep.RandomDraw("x.rn", "relative_normal", (0.05, 0.1)),
     )
     values = sweep.draw_values(draws, seed=11, count=400)
     assert len(values) == 400
     # Independent computation of one key's stream.
     rng = np.random.default_rng([11, zlib.crc32(b"x.u")])
     np.testing.assert_array_equal([v["x.u"] for v in values], rng.uniform(2.0, 3.0, size=400))
-    assert {v["x.i"] for v in values} == {0, 1, 2}  # both ends included
-    factors = np.array([v["x.r"] for v in values])
-    assert factors.min() >= 0.8 and factors.max() <= 1.2 and abs(factors.mean() - 1.0) < 0.02
+    assert {v["x.i"] for v in values} == {3, 4, 5}  # both ends included
+    factors = np.array([v["x.r"] for v in values])  # 1 + a draw in [-0.1, 0.3]
+    assert factors.min() >= 0.9 and factors.max() <= 1.3 and abs(factors.mean() - 1.1) < 0.02
+    assert factors.min() < 0.92 and factors.max() > 1.28
     assert {v["x.c"] for v in values} == {"a", "b"}
+    normal = np.array([v["x.n"] for v in values])  # mean 10, std 2: within 4 sigma of each
+    assert abs(normal.mean() - 10.0) < 4 * 2.0 / math.sqrt(400)
+    assert abs(normal.std() / 2.0 - 1.0) < 4 / math.sqrt(2 * 400)
+    factors = np.array([v["x.rn"] for v in values])  # 1 + a draw of mean 0.05, std 0.1
+    assert abs(factors.mean() - 1.05) < 4 * 0.1 / math.sqrt(400)
+    assert abs(factors.std() / 0.1 - 1.0) < 4 / math.sqrt(2 * 400)
     # Adding a key leaves the other keys' draws unchanged.
     fewer = sweep.draw_values(draws[:1], seed=11, count=400)
     assert [v["x.u"] for v in fewer] == [v["x.u"] for v in values]
@@ -287,10 +299,13 @@ count = 5
 [set]
 "plant.hysteresis_alpha" = 0.25
 [random]
-"plant.hysteresis_alpha" = {relative_uniform = [-0.2, 0.2]}
+"plant.hysteresis_alpha" = {relative_uniform = [-0.2, 0.1]}
 """))
-    factors = [d["plant.hysteresis_alpha"] for d in sweep.draw_values(spec.random, 2, 5)]
+    # the factors from the key's own stream (not from draw_values, the code under test)
+    rng = np.random.default_rng([2, zlib.crc32(b"plant.hysteresis_alpha")])
+    factors = 1.0 + rng.uniform(-0.2, 0.1, size=5)
     cases = sweep.resolve_cases(spec)
+    assert len(cases) == 5
     for case, factor in zip(cases, factors):
         assert case.scenario_doc["plant"]["hysteresis_alpha"] == pytest.approx(0.25 * factor)
         assert case.parameters["plant.hysteresis_alpha"] == pytest.approx(0.25 * factor)
