@@ -132,6 +132,32 @@ def test_bad_sweep_files_are_refused_naming_file_and_key(tmp_path, body, fragmen
     assert str(path) in str(info.value) and fragment in str(info.value)
 
 
+@pytest.mark.parametrize("entry, parameters", [
+    ("{normal = [5, 1]}", (5.0, 1.0)),
+    ("{normal = [0, 0]}", (0.0, 0.0)),  # std 0 is >= 0
+    ("{relative_normal = [0, 0.1]}", (0.0, 0.1)),
+    ("{uniform = [1, 1]}", (1.0, 1.0)),  # low <= high
+    ("{integers = [3, 3]}", (3, 3)),
+    ("{relative_uniform = [-0.99, 0.2]}", (-0.99, 0.2)),  # low > -1
+    ('{choice = ["a"]}', ("a",)),
+])
+def test_draws_at_the_edge_of_each_refusal_are_accepted(tmp_path, entry, parameters):
+    """The positive side of the refusals above: each check refuses only what it says (a check
+    that refused every normal draw, or a uniform of equal bounds, passed those tests)."""
+    path = write_sweep(tmp_path, f'seed = 1\ncount = 2\n[random]\n"a.b" = {entry}\n')
+    (draw,) = sweep.load_sweep(path).random
+    assert draw.key == "a.b" and draw.parameters == parameters
+    assert [type(p) for p in draw.parameters] == [type(p) for p in parameters]
+
+
+def test_a_relative_uniform_from_minus_one_is_refused(tmp_path):
+    path = write_sweep(tmp_path, 'seed = 1\ncount = 2\n[random]\n'
+                                 '"a.b" = {relative_uniform = [-1, 0.2]}\n')
+    with pytest.raises(UserError, match=r"relative_uniform low = -1 would make the value change "
+                                        r"sign or vanish \(expected low > -1\)"):
+        sweep.load_sweep(path)
+
+
 @pytest.mark.slow
 def test_a_base_with_its_own_plant_fmu_in_a_sweep_of_the_default_plant_kind_says_so(tmp_path,
                                                                                      capsys):
