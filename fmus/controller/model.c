@@ -394,48 +394,37 @@ static void analyticMap(const double th[4], double T, double out[4]) {
     out[3] = k;
 }
 
-/* row i of the fit's columns (y(k-1), y(k-2), v(k-1), v(k-2), y(k)) from the ring buffer of
- * the last L rows that starts at `start` */
-static void lsColumns(const ModelData *d, int64_t start, int i, double out[5]) {
-    const float *a = d->hist[(start + i) % EST_WINDOW], *b = d->hist[(start + i + 1) % EST_WINDOW],
-                *c = d->hist[(start + i + 2) % EST_WINDOW];
-    out[0] = b[0];
-    out[1] = a[0];
-    out[2] = b[1];
-    out[3] = a[1];
-    out[4] = c[0];
-}
-
 /* the bias-compensated LS ARX(2,2) fit of the last L rows; the result rounded to float32 as the
  * ONNX file's params output is */
 static void lsFit(ModelData *d) {
     enum { L = EST_WINDOW, N = EST_WINDOW - 2 };
-    /* the five columns y(k-1), y(k-2), v(k-1), v(k-2), y(k) over the rows, read from the ring
-     * buffer as they are needed: no scratch buffer outside the instance (a static one was
-     * shared by every instance of the library, and two instances fitting at the same time in
-     * two threads overwrote each other's data).  Means first, then the Gram matrix of the
-     * centred columns, each sum over the rows in order: the same operations as before. */
+    /* y(k-1), y(k-2), v(k-1), v(k-2), y(k) over the rows: on the stack (40 KB), one copy a
+     * call; a static one was shared by every instance of the library, and two instances
+     * fitting at the same time in two threads overwrote each other's data */
+    double col[5][N];
     int64_t start = d->rows % L;
-    double mean[5];
-    for (int j = 0; j < 5; j++) mean[j] = 0.0;
     for (int i = 0; i < N; i++) {
-        double row[5];
-        lsColumns(d, start, i, row);
-        for (int j = 0; j < 5; j++) mean[j] += row[j];
+        const float *a = d->hist[(start + i) % L], *b = d->hist[(start + i + 1) % L],
+                    *c = d->hist[(start + i + 2) % L];
+        col[0][i] = b[0];
+        col[1][i] = a[0];
+        col[2][i] = b[1];
+        col[3][i] = a[1];
+        col[4][i] = c[0];
     }
-    for (int j = 0; j < 5; j++) mean[j] /= N;
+    for (int j = 0; j < 5; j++) {
+        double sum = 0.0;
+        for (int i = 0; i < N; i++) sum += col[j][i];
+        double mean = sum / N;
+        for (int i = 0; i < N; i++) col[j][i] -= mean;
+    }
     double gram[5][5];
     for (int a = 0; a < 5; a++)
-        for (int b = a; b < 5; b++) gram[a][b] = 0.0;
-    for (int i = 0; i < N; i++) {
-        double row[5];
-        lsColumns(d, start, i, row);
-        for (int j = 0; j < 5; j++) row[j] -= mean[j];
-        for (int a = 0; a < 5; a++)
-            for (int b = a; b < 5; b++) gram[a][b] += row[a] * row[b];
-    }
-    for (int a = 0; a < 5; a++)
-        for (int b = 0; b < a; b++) gram[a][b] = gram[b][a];
+        for (int b = a; b < 5; b++) {
+            double sum = 0.0;
+            for (int i = 0; i < N; i++) sum += col[a][i] * col[b][i];
+            gram[a][b] = gram[b][a] = sum;
+        }
     double sigma = EST_NOISE_STD_UM;
     double compensation = sigma * sigma * (double)(N - 1);
     double ridge = 1.0 * EST_RIDGE_PER_ROW * N;
