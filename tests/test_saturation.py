@@ -49,6 +49,34 @@ def test_without_limits_the_loop_is_the_one_without_saturation():
     assert np.max(simulate(scenario).timeseries["v_volt"]) > 1.6
 
 
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+@pytest.mark.parametrize("limits", [(-math.inf, 0.5), (-0.5, math.inf)],
+                         ids=["upper only", "lower only"])
+def test_a_range_limited_on_one_side_clamps_that_side_alone(integrator, limits):
+    """The bank's own range may be one-sided (the controller FMU takes -INF or INF for
+    either bound): v is clamped on the limited side, and on the other it is the unlimited
+    bank's, step for step, as long as neither has been clamped yet; once clamped, the
+    anti-windup keeps the integrator from running on and v comes off the limit at once."""
+    from cosim.loop.controllers import PIBank
+
+    kp, ki = [0.07, 0.04], [24.0, 7.0]
+    limited = PIBank(kp, ki, 1e-3, integrator, limits)
+    free = PIBank(kp, ki, 1e-3, integrator)
+    sign = 1.0 if math.isfinite(limits[1]) else -1.0  # the limited side's direction
+    # away from the limit first: no clamp, the same v as the unlimited bank
+    away = [limited.step(k % 2, -sign * 2.0) for k in range(50)]
+    assert away == [free.step(k % 2, -sign * 2.0) for k in range(50)]
+    assert max(-sign * v for v in away) > 0.5  # past where a two-sided +-0.5 would clamp
+    # toward it: clamped at the limit, where the unlimited bank goes on
+    toward = [limited.step(0, sign * 20.0) for _ in range(200)]
+    beyond = [free.step(0, sign * 20.0) for _ in range(200)]
+    bound = limits[1] if sign > 0 else limits[0]
+    assert toward[-1] == bound and sign * beyond[-1] > 10.0
+    assert all(sign * v <= sign * bound for v in toward)
+    # the error reversed: the clamped bank leaves the limit on the first step
+    assert sign * limited.step(0, -sign * 1.0) < sign * bound
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("integrator", ["shared", "velocity"])
 def test_the_controller_fmu_clamps_as_the_python_loop(integrator):
