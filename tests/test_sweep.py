@@ -475,6 +475,38 @@ def test_write_results_writes_tables_and_plots(tmp_path):
     assert (tmp_path / "out" / "distributions.png").read_bytes()[:4] == b"\x89PNG"
 
 
+def test_the_cases_table_has_a_column_per_varied_key_and_each_case_in_its_row(tmp_path):
+    """``cases.csv``: the varied keys in the spec's order, each case's own values in them (a
+    bool as true/false, a table as compact JSON), rows by case index whatever the order of the
+    cases given, a missing record marked missing with empty metric cells."""
+    import csv
+    import io
+
+    spec = sweep.load_sweep(write_sweep(
+        tmp_path, '[grid]\n"control.slots" = [1, 2]\n"estimation.enabled" = [true, false]\n'))
+    assert spec.varied_keys == ("control.slots", "estimation.enabled")
+    cases = [sweep.Case(2, "h2", "base", "cfg", {"control.slots": 2, "estimation.enabled": True},
+                        {}),
+             sweep.Case(0, "h0", "base", "base", {"control.slots": 1, "estimation.enabled": False},
+                        {}),
+             sweep.Case(1, "h1", "base", "base", {"control.slots": 7, "estimation.enabled": True},
+                        {})]
+    records = {"h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.25}),
+               "h2": _record("h2", sweep.STATUS_OK, {"rmse_um": 0.5})}
+    rows = list(csv.reader(io.StringIO(sweep.summary.cases_table(cases, records,
+                                                                 spec.varied_keys))))
+    assert rows[0][:8] == ["case_index", "case_hash", "scenario", "configuration",
+                           "control.slots", "estimation.enabled", "status", "error"]
+    rmse = rows[0].index("rmse_um")
+    assert [row[:8] + [row[rmse]] for row in rows[1:]] == [
+        ["0", "h0", "base", "base", "1", "false", "ok", "", "0.25"],
+        ["1", "h1", "base", "base", "7", "true", "missing", "", ""],
+        ["2", "h2", "base", "cfg", "2", "true", "ok", "", "0.5"]]
+    assert all(len(row) == len(rows[0]) for row in rows)
+    assert all(cell == "" for cell in rows[2][8:])  # the missing case: no metric at all
+    assert sweep.summary._cell({"k": 1.5, "a": [1, 2]}) == '{"a":[1,2],"k":1.5}'
+
+
 def _panel_texts(monkeypatch, tmp_path, records):
     """The words on each panel of both sweep figures, for two cases with these records."""
     from cosim.sweep import plots
