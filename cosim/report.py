@@ -27,8 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cosim.design.inputs import CHARACTERS
 from cosim import schema
+from cosim.design.inputs import CHARACTERS
 from cosim.errors import UserError
 from cosim.paths import MODELS_DIR, SCENARIOS_DIR
 
@@ -454,10 +454,8 @@ def _float_sized_int(text: str) -> int:
     """A JSON integer, refused (ValueError) beyond the largest float: the report prints every
     number as a float, and one of 400 digits ended in an OverflowError after all the runs."""
     value = int(text)
-    try:
-        float(value)
-    except OverflowError:
-        raise ValueError(schema.shown_number(value)) from None
+    if not schema.is_finite_number(value):
+        raise ValueError(schema.shown_number(value))
     return value
 
 

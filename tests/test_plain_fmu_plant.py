@@ -338,9 +338,13 @@ def test_the_amplifier_range_of_a_plain_plant_fmu_is_known_to_the_controllers(tm
     v_known = known.timeseries["v_volt"]
     assert np.max(v_known) == pytest.approx(1.0) and np.min(v_known) >= -1.0
     assert np.max(unknown.timeseries["v_volt"]) > 2.0  # the PIs wind up on the FMU's range
+    # the figures docs/plant.md quotes: v to 23 V, y 7.7 um off
+    assert np.max(unknown.timeseries["v_volt"]) == pytest.approx(23.2, abs=0.05)
     np.testing.assert_allclose(known.timeseries["y_um"], toolchain.timeseries["y_um"], rtol=0,
                                atol=1e-9)
     assert np.max(np.abs(unknown.timeseries["y_um"] - known.timeseries["y_um"])) > 0.1
+    assert np.max(np.abs(unknown.timeseries["y_um"] - known.timeseries["y_um"])) == \
+        pytest.approx(7.66, abs=0.01)
 
 
 @pytest.mark.parametrize("table", ['[set]\n"plant.fmu_parameters" = { plant_no = 2 }\n',

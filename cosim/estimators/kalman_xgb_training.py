@@ -245,7 +245,8 @@ def train_correction(runs, seed: int, max_rounds: int = MAX_ROUNDS):
     regressors, rounds = [], []
     for j in range(4):
         reg = _regressor(seed + j, max_rounds, EARLY_STOPPING)
-        fit_uninterrupted(reg, f_train, t_train[:, j], eval_set=[(f_valid, t_valid[:, j])], verbose=False)
+        fit_uninterrupted(reg, f_train, t_train[:, j], eval_set=[(f_valid, t_valid[:, j])],
+                          verbose=False)
         best = int(reg.best_iteration) + 1
         final = _regressor(seed + j, best, None)  # refit with exactly the chosen rounds
         fit_uninterrupted(final, f_train, t_train[:, j], verbose=False)

@@ -55,7 +55,7 @@ def load_scenario_plants(text: str, base_dir: Path | None, where: str):
         raise UserError(f"{where}: plant.plants_file = {text!r}: {exc}") from None
 
 
-def _real(value) -> int | float:
+def _number(value) -> int | float:
     """A JSON number, as it is (a boolean or a string is not one: TypeError)."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise TypeError(f"expected a number, got {type(value).__name__}")
@@ -87,7 +87,7 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
         raise UserError(f"{named}: not valid JSON ({type(exc).__name__})") from None
     try:
         pis = [doc["pi"][c] for c in CHARACTERS]
-        kp, ki = [_real(pi["kp"]) for pi in pis], [_real(pi["ki"]) for pi in pis]
+        kp, ki = [_number(pi["kp"]) for pi in pis], [_number(pi["ki"]) for pi in pis]
         plants = {"file": _text(doc["plants"]["file"]), "sha256": _text(doc["plants"]["sha256"])}
     except (KeyError, TypeError, ValueError):
         raise UserError(f"{named}: not a design.json of `cosim design --json` (expected "

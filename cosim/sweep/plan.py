@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from cosim.errors import UserError
-from cosim.sweep.spec import PLANT_KIND_KEY, RandomDraw, SweepSpec, is_finite_number
+from cosim.schema import is_finite_number
+from cosim.sweep.spec import PLANT_KIND_KEY, RandomDraw, SweepSpec
 
 __all__ = [
     "Case", "CasePlan", "REFERENCED_FILE_KEYS", "draw_values", "get_dotted", "plan_cases",

@@ -9,7 +9,8 @@ from collections.abc import Sequence
 
 from cosim.sweep.plan import Case
 from cosim.sweep.run import STATUS_OK
-from cosim.sweep.spec import SweepSpec, is_finite_number
+from cosim.schema import is_finite_number
+from cosim.sweep.spec import SweepSpec
 from cosim.sweep.summary import group_label
 
 __all__ = [

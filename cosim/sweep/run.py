@@ -5,7 +5,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import json
-import math
 import os
 import socket
 import time
@@ -137,15 +136,9 @@ def make_record(task: dict, status: str, error: str, metrics: dict, started_unix
 
 
 def _is_number(value) -> bool:
-    """An int or float, not a bool, that a float holds (the tables compute in floats; an
-    integer of more than 308 digits raised OverflowError there and in math.isfinite)."""
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        return False
-    try:
-        float(value)
-    except OverflowError:
-        return False
-    return True
+    """A float, or an int (not a bool) that a float holds: the tables compute in floats, and an
+    integer of more than 308 digits raised OverflowError there."""
+    return isinstance(value, float) or schema.is_finite_number(value)
 
 
 def record_problem(record, case_hash: str) -> str | None:

@@ -10,13 +10,12 @@ from pathlib import Path
 
 
 from cosim import schema
-from cosim.schema import is_finite_number
 from cosim.errors import UserError
 from cosim.files import read_toml
 
 __all__ = [
     "DISTRIBUTIONS", "MAX_CASES", "PLANT_KINDS", "PLANT_KIND_KEY", "RandomDraw", "SweepSpec",
-    "TOP_KEYS", "flatten_keys", "is_finite_number", "load_sweep", "parse_sweep",
+    "TOP_KEYS", "flatten_keys", "load_sweep", "parse_sweep",
 ]
 
 
@@ -159,7 +158,7 @@ def _parse_draw(key: str, entry: object, where: str) -> RandomDraw:
         if not parameters:
             raise UserError(f"{where}: '{key}' choice needs a non-empty list of values")
         return RandomDraw(key, distribution, tuple(parameters))
-    if len(parameters) != 2 or not all(is_finite_number(p) for p in parameters):
+    if len(parameters) != 2 or not all(schema.is_finite_number(p) for p in parameters):
         shown = ", ".join(schema.shown_number(p) for p in parameters)
         raise UserError(f"{where}: '{key}' {distribution} needs two finite numbers, "
                         f"got [{shown}]")

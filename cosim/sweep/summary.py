@@ -13,7 +13,8 @@ import numpy as np
 from cosim.sweep.plan import Case
 from cosim.files import interrupts_deferred, write_owned_set
 from cosim.sweep.run import STATUS_OK
-from cosim.sweep.spec import SweepSpec, is_finite_number
+from cosim.schema import is_finite_number
+from cosim.sweep.spec import SweepSpec
 
 __all__ = [
     "NON_METRIC_KEYS", "PREFERRED_METRICS", "cases_table", "cell_label", "group_label",
