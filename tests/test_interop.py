@@ -659,6 +659,27 @@ def test_the_controller_fmu_declares_its_initial_unknowns_dependent_on_the_known
         assert "<Unknown index=" in initial and "dependencies" not in initial
 
 
+def test_the_controller_fmus_description_says_which_model_it_predicts_with():
+    """A build with estimation predicts with the accepted estimates, not with G0 alone: the
+    modelDescription said "predicting with G0" on every build."""
+    import dataclasses
+
+    from cosim.interop.controller_fmu import controller_model, default_design
+    from cosim.fmu.build import render_model_description
+
+    def description(design):
+        text = render_model_description(controller_model(design), "token", 2)
+        return text.split('description="')[1].split('"')[0]
+
+    fixed = dataclasses.replace(default_design(), estimation=False)
+    assert "predicting with G0 (" in description(fixed)
+    for estimator, guard in (("kalman", "physical"), ("onnx", "nugap")):
+        adapted = dataclasses.replace(fixed, estimation=True, estimator=estimator, guard=guard)
+        text = description(adapted)
+        assert "predicting with G0 (" not in text
+        assert f"the {estimator} estimator's estimates that the {guard} guard accepts" in text
+
+
 def test_fmpy_simulate_ssp_on_the_archive_alone_runs_the_scenarios_plant(ssp_dir):
     """fmpy's simulate_ssp applies no SSD binding unless passed a parameter set: it ran the
     plant FMU's defaults (one fixed plant, no noise; 0.75 um off on square_cs). The archive's

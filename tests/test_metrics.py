@@ -477,3 +477,40 @@ def test_the_run_plot_draws_the_models_by_figures_complex_poles_have_too(tmp_pat
     assert np.isfinite(model_figures(*models_per_sample(run.models_in_use, 2000))).all()
     plot_run(run, tmp_path / "plot.png")
     assert (tmp_path / "plot.png").stat().st_size > 10_000
+
+
+def test_the_model_panels_show_every_model_the_predictor_used(tmp_path, monkeypatch):
+    """The DC-gain and a1 panels keep the starting model G0 in view: held only until the first
+    accepted estimate, it fell outside the quantile limits (on a plant 25 % above nominal the
+    G0 line sat below the axis)."""
+    from matplotlib.figure import Figure
+
+    from cosim.loop.plots import (model_axis_limits, model_figures, models_per_sample,
+                                  plot_run, true_plants)
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    true = np.full(10_000, 8.9)
+    used = np.concatenate([np.full(10, 7.1), np.full(9_990, 8.9)])
+    low, high = model_axis_limits(true, used)
+    assert low < 7.1 and high > 8.9
+    assert model_axis_limits(None, used)[0] < 7.1
+    assert model_axis_limits(true, np.full(10_000, np.nan)) is not None
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                              {"plant.b1_scale": 1.25, "plant.b0_scale": 1.25,
+                               "plant.kind": "lti", "plant.switch_period_s": 0.0,
+                               "duration_s": 1.0})
+    run = simulate(scenario)
+    steps = len(run.timeseries["t_s"])
+    gain, a1 = model_figures(*models_per_sample(run.models_in_use, steps))
+    assert len(run.models_in_use) > 1 and gain[0] != gain[-1]
+    figures = []
+    monkeypatch.setattr(Figure, "savefig", lambda self, path, **kw: figures.append(self))
+    plot_run(run, tmp_path / "plot.png")
+    ax_gain, ax_a1 = figures[0].axes[-2:]
+    for ax, series in ((ax_gain, gain), (ax_a1, a1)):
+        low, high = ax.get_ylim()
+        assert low <= np.nanmin(series) and np.nanmax(series) <= high
+    assert true_plants(scenario) is not None

@@ -706,8 +706,14 @@ def coupling_reproduced(delay_compensation: bool) -> str:
 
 
 def _description(design: ControllerDesign) -> str:
+    if design.estimation:
+        model = (f"predicting with the model in use: G0 at first, then the {design.estimator} "
+                 f"estimator's estimates that the {design.guard} guard accepts, the bank "
+                 "adapted to each")
+    else:
+        model = "predicting with G0"
     return ("Switching robust-PI supervisor of the PZT stage: a bank of three PIs and an "
-            "M^SP-sequence receding-horizon selector predicting with G0 (cosim.loop.supervisor); "
+            f"M^SP-sequence receding-horizon selector {model} (cosim.loop.supervisor); "
             "the reference is generated inside or taken from the input r. Coupling: "
             + coupling_reproduced(design.delay_compensation))
 

@@ -89,6 +89,22 @@ def _robust_limits(*series: np.ndarray) -> tuple[float, float] | None:
     return float(lo - pad), float(hi + pad)
 
 
+def model_axis_limits(true_series: np.ndarray | None,
+                      used_series: np.ndarray) -> tuple[float, float] | None:
+    """Limits of a model panel: the spread of the true plants (robust quantiles, as
+    :func:`_robust_limits`), widened to every model the predictor used, however briefly (the
+    starting model G0 is held only until the first accepted estimate, too few samples for
+    a quantile to keep)."""
+    used = np.asarray(used_series, float)
+    limits = _robust_limits(used if true_series is None else true_series, used)
+    finite = used[np.isfinite(used)]
+    if limits is None or finite.size == 0:
+        return limits
+    lo, hi = min(limits[0], float(finite.min())), max(limits[1], float(finite.max()))
+    pad = 0.05 * (hi - lo)
+    return (lo - pad if lo < limits[0] else lo), (hi + pad if hi > limits[1] else hi)
+
+
 def plot_run(result, path: Path) -> None:
     """Write the PNG of one run (a :class:`cosim.loop.runner.RunResult`) to ``path``.
 
@@ -169,7 +185,7 @@ def plot_run(result, path: Path) -> None:
         if true is not None:
             ax.plot(t, true[column], color=colour, lw=1, label="true plant")
         ax.plot(t, used[column], color="k", lw=1, ls="--", label="predictor's model")
-        limits = _robust_limits(used[column] if true is None else true[column], used[column])
+        limits = model_axis_limits(None if true is None else true[column], used[column])
         if limits is not None:
             ax.set_ylim(*limits)
         ax.set_ylabel(name)
