@@ -584,6 +584,27 @@ def _new_scenario(args) -> int:
     return 0
 
 
+def _new_sweep_options(parser) -> None:
+    parser.add_argument("name", metavar="NAME", help="sweep name (writes NAME.toml; NAME.toml "
+                                                     "means the same)")
+    parser.add_argument("--base", required=True, metavar="SCENARIO",
+                        help="the scenario file the cases vary (a path; to sweep a shipped "
+                             "scenario, copy it first with `cosim new scenario mine --from "
+                             "square_cs`)")
+    parser.add_argument("--out", default=".", metavar="DIR",
+                        help="folder for NAME.toml, made if missing (default: the working "
+                             "directory)")
+    parser.epilog = "The sweep file's tables are explained in docs/sweeps.md."
+
+
+def _new_sweep(args) -> int:
+    from cosim.sweep.template import write_sweep_template
+
+    path = write_sweep_template(args.name, args.base, Path(args.out))
+    print(f"wrote {path}; run it with: cosim sweep {path} --out results/sweeps/{path.stem}")
+    return 0
+
+
 def _export_fmu_options(parser) -> None:
     parser.add_argument("--out", default="build/fmu", metavar="DIR",
                         help="folder for pzt_stage.fmu (default: build/fmu)")
@@ -768,6 +789,8 @@ COMMANDS: tuple[Command, ...] = (
             _train_options, _train),
     Command(('new', 'scenario'), 'write an annotated scenario template NAME.toml (every key, '
             'its default and meaning)', _new_scenario_options, _new_scenario),
+    Command(('new', 'sweep'), 'write an annotated sweep file NAME.toml over a scenario of '
+            'yours (C.S. against M.E. + C.S. on drawn plants)', _new_sweep_options, _new_sweep),
     Command(('run',), 'run scenario files: timeseries.csv, metrics.json and plot.png per scenario',
             _run_options, _run),
     Command(('report',), "run the study's inputs in every configuration; write report.md, plots, table2.json",

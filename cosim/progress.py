@@ -12,7 +12,7 @@ import sys
 import time
 
 __all__ = [
-    "NON_TERMINAL_INTERVAL_S", "PhaseLog", "progress_bar",
+    "NON_TERMINAL_INTERVAL_S", "LineStream", "PhaseLog", "progress_bar",
 ]
 
 #: Seconds between two drawings of a bar on a stderr that is not a terminal (a CI log, a
@@ -30,7 +30,33 @@ def progress_bar(iterable=None, **options):
     if not getattr(stream, "isatty", lambda: False)():
         options["mininterval"] = max(options.get("mininterval", 0.1), NON_TERMINAL_INTERVAL_S)
         options["ascii"] = True
+        options["file"] = LineStream(stream)
     return tqdm(iterable, **options)
+
+
+class LineStream:
+    """A text stream that ends a line where tqdm would return the cursor to redraw in place:
+    on a log each drawing of a bar is then a line of its own (with the carriage returns kept,
+    a file shows one line that a pager prints as ``^M``-joined frames)."""
+
+    def __init__(self, stream) -> None:
+        self._stream = stream
+        self._at_line_start = True
+
+    def write(self, text: str) -> int:
+        out = []
+        for i, part in enumerate(text.split("\r")):
+            if i > 0 and not self._at_line_start:  # a carriage return ends a drawn line
+                out.append("\n")
+                self._at_line_start = True
+            if part:
+                out.append(part)
+                self._at_line_start = part.endswith("\n")
+        self._stream.write("".join(out))
+        return len(text)
+
+    def flush(self) -> None:
+        self._stream.flush()
 
 
 class PhaseLog:

@@ -250,12 +250,15 @@ def test_a_ctrl_c_while_the_arguments_are_read_is_an_interrupt(monkeypatch, caps
     assert capsys.readouterr().err == "cosim: interrupted\n"
 
 
-def test_a_progress_bar_on_a_log_is_a_line_now_and_then(capsys):
+def test_a_progress_bar_on_a_log_is_a_line_now_and_then(capsys, monkeypatch):
     """On a stderr that is not a terminal (a CI log; here pytest's capture) a bar is drawn at
-    most every 5 s, in plain characters: it wrote ten carriage-return frames a second of block
-    characters into the log.  On a terminal it keeps tqdm's defaults."""
+    most every 5 s, in plain characters, each drawing a line of its own: it wrote ten
+    carriage-return frames a second of block characters into the log, then (at 5 s) frames
+    joined by carriage returns on one line.  On a terminal it keeps tqdm's defaults."""
     import io
+    import time
 
+    import cosim.progress
     from cosim.progress import NON_TERMINAL_INTERVAL_S, progress_bar
 
     class Terminal(io.StringIO):
@@ -272,4 +275,11 @@ def test_a_progress_bar_on_a_log_is_a_line_now_and_then(capsys):
     for _ in progress_bar(range(1000), desc="x"):
         pass
     err = capsys.readouterr().err
-    assert "█" not in err and err.count("\r") == 2  # its start and its end
+    assert "█" not in err and "\r" not in err
+    assert err.endswith("\n") and [line[:2] for line in err.splitlines()] == ["x:"] * 2
+    monkeypatch.setattr(cosim.progress, "NON_TERMINAL_INTERVAL_S", 0.01)
+    for _ in progress_bar(range(5), desc="y", miniters=1):
+        time.sleep(0.02)
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) >= 3 and all(line.startswith("y:") for line in lines), lines
+    assert lines[-1].startswith("y: 100%")

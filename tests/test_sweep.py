@@ -843,3 +843,39 @@ def test_a_script_that_starts_a_sweep_without_a_main_guard_is_told_so(tmp_path):
     done = subprocess.run([sys.executable, "guarded.py"], cwd=tmp_path, capture_output=True,
                           text=True, timeout=300, stdin=subprocess.DEVNULL)
     assert done.returncode == 0 and "failed 0" in done.stdout, done.stderr
+
+
+def test_cosim_new_sweep_writes_a_sweep_over_the_users_scenario(tmp_path, capsys, monkeypatch):
+    """`cosim new sweep NAME --base FILE` writes an annotated sweep file whose base is FILE
+    relative to it; the file loads and plans its 20 cases (10 draws x C.S., M.E. + C.S.);
+    an existing file is not overwritten, a shipped scenario's bare name is refused with the
+    way to copy it, and a refusal leaves no folder behind."""
+    from cosim.sweep.plan import resolve_cases
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["new", "scenario", "mine", "--from", "square_cs"]) == 0
+    assert main(["new", "sweep", "study", "--base", "mine.toml", "--out", "sweeps/a"]) == 0
+    path = tmp_path / "sweeps" / "a" / "study.toml"
+    text = path.read_text(encoding="utf-8")
+    assert 'base = "../../mine.toml"' in text and 'plant = "lti"' in text
+    spec = sweep.load_sweep(path)
+    assert spec.name == "study" and spec.bases == ((tmp_path / "mine.toml").resolve(),)
+    cases = resolve_cases(spec)
+    assert len(cases) == 20
+    assert {c.configuration for c in cases} == {"C.S.", "M.E. + C.S."}
+    cs, me = cases[3], cases[13]  # draw 3 of each configuration: the same plant
+    assert (cs.configuration, me.configuration) == ("C.S.", "M.E. + C.S.")
+    assert cs.parameters == me.parameters and 0.8 <= cs.parameters["plant.b1_scale"] <= 1.2
+    assert cs.scenario_doc["plant"] == me.scenario_doc["plant"]
+    assert me.scenario_doc["estimation"]["enabled"] and not cs.scenario_doc["estimation"]["enabled"]
+    assert "cosim sweep" in capsys.readouterr().out
+
+    assert main(["new", "sweep", "study", "--base", "mine.toml", "--out", "sweeps/a"]) == 2
+    assert "not overwritten" in capsys.readouterr().err
+    assert path.read_text(encoding="utf-8") == text
+    for base, message in (("square_cs", "cosim new scenario mine --from square_cs"),
+                          ("nothere.toml", "no such scenario file"),
+                          ("sweeps", "is a folder")):
+        assert main(["new", "sweep", "other", "--base", base, "--out", "fresh"]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "fresh").exists()

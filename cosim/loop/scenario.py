@@ -229,7 +229,8 @@ def _scale_key(name: str, what: str) -> schema.Key:
 
 
 TOP = schema.Section("", "The run: its name, length, sample time and seeds.", (
-    K("name", "string", "folder name of the results: letters, digits, `_`, `-`, `.`", None,
+    K("name", "string", "folder name of the results: letters, digits, `_`, `-`, `.`, not "
+      "starting with `.` or `-`, at most 100 characters", None,
       default_doc="the file's stem", example="my_scenario"),
     K("description", "string", "free text, copied into metrics.json", ""),
     K("duration_s", "number", "length of the run, s", R, low=0.0, low_open=True,

@@ -87,15 +87,15 @@ def template(name: str, kind: str = "square") -> str:
     return "\n".join(lines)
 
 
-def _new_file_path(name: str, out_dir: Path) -> tuple[str, Path]:
-    """``(name, out_dir/<name>.toml)`` for a new scenario file, refused when the name is not a
-    folder name, is reserved, or the file exists."""
+def _new_file_path(name: str, out_dir: Path, what: str = "scenario") -> tuple[str, Path]:
+    """``(name, out_dir/<name>.toml)`` for a new ``what`` (scenario or sweep) file, refused when
+    the name is not a folder name, is reserved, or the file exists."""
     name = name.removesuffix(".toml")
     if not sc._NAME_PATTERN.fullmatch(name):
-        raise UserError(f"scenario name {name!r}: expected letters, digits, '_', '-' or '.' "
-                        "(a folder name, not starting with '.' or '-')")
+        raise UserError(f"{what} name {name!r}: expected letters, digits, '_', '-' or '.' "
+                        "(a folder name, not starting with '.' or '-', at most 100 characters)")
     if name == MANIFEST_NAME:
-        raise UserError(f"scenario name {name!r}: reserved for the list of what cosim writes "
+        raise UserError(f"{what} name {name!r}: reserved for the list of what cosim writes "
                         "into a folder (expected another name)")
     if out_dir.exists() and not out_dir.is_dir():
         raise UserError(f"--out {out_dir}: is not a folder")
