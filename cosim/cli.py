@@ -256,6 +256,27 @@ def _check_outputs(out_dir: Path, names, shipped: bool = False) -> None:
         check_file_replaceable(out_dir / name, shipped=shipped)
 
 
+def _fmi_version_of(fmu: Path) -> str | None:
+    """The FMI version of an FMU file already at ``fmu`` (None when there is none, or it does
+    not read as an FMU)."""
+    if not fmu.is_file():
+        return None
+    try:
+        from fmpy import read_model_description
+
+        return read_model_description(str(fmu), validate=False).fmiVersion
+    except Exception:  # noqa: BLE001 - a file that is no FMU: nothing to say about it
+        return None
+
+
+def _replaced_note(fmu: Path, earlier: str | None, fmi_version: int) -> None:
+    """Say so when the export replaced an FMU of the other FMI version: both are named alike,
+    so exporting both versions into one folder keeps the second only."""
+    if earlier is not None and not earlier.startswith(f"{fmi_version}."):
+        print(f"note: this replaced the FMI {earlier} {fmu.name} that was there (both versions "
+              "have this name: export each to a folder of its own, --out, to keep both)")
+
+
 def _train(args) -> int:
     from cosim.estimators import kalman_xgb_training
     from cosim.estimators.training import OUTPUT_FILES, format_table, train_all
@@ -625,10 +646,12 @@ def _export_fmu(args) -> int:
 
     _check_outputs(Path(args.out), [FMU_NAME])
     out_dir = check_writable_folder(Path(args.out))  # refused now, not after the compile
+    earlier = _fmi_version_of(out_dir / FMU_NAME)
     fmu = build_plant_fmu(out_dir, fmi_version=args.fmi_version, sanitize=args.sanitize,
                           owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation + model exchange, "
           "validated by fmpy)")
+    _replaced_note(fmu, earlier, args.fmi_version)
     if args.sanitize:
         print("note: a sanitizer test build: it loads only with the sanitizer runtime preloaded "
               "(LD_PRELOAD of libasan), so fmpy's simulate_fmu and other importers cannot run "
@@ -718,8 +741,10 @@ def _export_controller_fmu(args) -> int:
 
     _check_outputs(Path(args.out), [FMU_NAME])
     out_dir = check_writable_folder(Path(args.out))  # refused now, not after the compile
+    earlier = _fmi_version_of(out_dir / FMU_NAME)
     fmu = build_controller_fmu(out_dir, design, fmi_version=args.fmi_version, owned=True)
     print(f"wrote {fmu} (FMI {args.fmi_version}.0 co-simulation, validated by fmpy)")
+    _replaced_note(fmu, earlier, args.fmi_version)
     print(f"coupling: {coupling_reproduced(design.delay_compensation)}")
     return 0
 
@@ -749,6 +774,11 @@ def _export_ssp(args) -> int:
     print(f"wrote {archive} (SSP 1.0: SystemStructure.ssd, resources/pzt_stage.fmu, "
           "resources/pzt_controller.fmu)")
     print(f"expected master behaviour: {expected_master_behaviour(compensated)}")
+    print(f"fixed step: {scenario.sample_time_s:g} s from 0 to {scenario.duration_s:g} s (the "
+          "archive's DefaultExperiment and step annotation, which libcosim follows; fmpy's "
+          "simulate_ssp ignores them and its defaults run 1 s at a step of 1/100 of that, "
+          "another loop: give them, simulate_ssp(archive, stop_time="
+          f"{scenario.duration_s:g}, step_size={scenario.sample_time_s:g}))")
     note = _ssp_coupling_note(scenario, compensated)
     if note is not None:
         print(f"note: {note}")

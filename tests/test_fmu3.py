@@ -352,6 +352,26 @@ def test_cli_exports_the_fmi3_fmu(tmp_path, capsys):
     assert info.fmi_version == "3.0"
 
 
+def test_exporting_the_other_fmi_version_into_the_same_folder_says_it_replaced_one(tmp_path,
+                                                                                   capsys):
+    """Both FMI versions of an FMU have one file name: exporting both into one folder keeps
+    the second only, and said nothing but "wrote"."""
+    from cosim.cli import main
+
+    for command in (["export", "fmu"], ["export", "controller-fmu"]):
+        out = tmp_path / command[-1]
+        name = "pzt_stage.fmu" if command[-1] == "fmu" else "pzt_controller.fmu"
+        assert main([*command, "--out", str(out)]) == 0
+        assert "note:" not in capsys.readouterr().out
+        assert main([*command, "--out", str(out), "--fmi-version", "3"]) == 0
+        printed = capsys.readouterr().out
+        assert f"note: this replaced the FMI 2.0 {name} that was there" in printed
+        assert main([*command, "--out", str(out), "--fmi-version", "3"]) == 0
+        assert "note:" not in capsys.readouterr().out  # the same version: nothing to say
+        assert main([*command, "--out", str(out), "--fmi-version", "2"]) == 0
+        assert f"replaced the FMI 3.0 {name}" in capsys.readouterr().out
+
+
 def test_unknown_fmi_version_is_a_user_error(tmp_path):
     with pytest.raises(UserError, match="expected 2 or 3"):
         build_plant_fmu(tmp_path, fmi_version=1)

@@ -898,6 +898,8 @@ def test_export_ssp_prints_the_expected_master_behaviour(tmp_path, capsys):
     assert main(["export", "ssp", str(SCENARIOS_DIR / "sine2_cs.toml"), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "expected master behaviour" in printed and 'coupling = "direct"' in printed
+    # fmpy's simulate_ssp defaults (1 s, 10 ms steps) run another loop: the step is printed
+    assert "simulate_ssp(archive, stop_time=3, step_size=0.001)" in printed
     from fmpy import read_model_description
 
     with zipfile.ZipFile(out / "sine2_cs.ssp") as zf:

@@ -879,3 +879,42 @@ def test_cosim_new_sweep_writes_a_sweep_over_the_users_scenario(tmp_path, capsys
         assert main(["new", "sweep", "other", "--base", base, "--out", "fresh"]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "fresh").exists()
+
+
+def test_closing_the_local_executor_gives_its_busy_workers_one_grace_together(monkeypatch):
+    """After a Ctrl-C the executor waits for the cases in flight, then kills the workers still
+    busy: each worker had a grace of its own (5 s each: a Ctrl-C on two busy workers took up to
+    10 s); now the grace is shared."""
+    from cosim.sweep import executors
+
+    clock = {"now_s": 100.0}
+    monkeypatch.setattr(executors.time, "monotonic", lambda: clock["now_s"])
+
+    class BusyWorker:
+        def __init__(self):
+            self.killed = False
+
+        def join(self, timeout=None):
+            if timeout is not None:  # a case that never ends: the whole wait is spent
+                clock["now_s"] += timeout
+
+        def is_alive(self):
+            return not self.killed
+
+        def kill(self):
+            self.killed = True
+
+    workers = [BusyWorker() for _ in range(3)]
+
+    class Pool:
+        _processes = {i: w for i, w in enumerate(workers)}
+
+        def shutdown(self, wait, cancel_futures):
+            assert (wait, cancel_futures) == (False, True)
+
+    executor = executors.LocalProcessExecutor.__new__(executors.LocalProcessExecutor)
+    executor._pool = Pool()
+    executor.close()
+    assert all(w.killed for w in workers)
+    assert clock["now_s"] - 100.0 == pytest.approx(executors.CLOSE_GRACE_S)
+    assert executor._pool is None

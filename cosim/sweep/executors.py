@@ -24,6 +24,7 @@ import os
 import re
 import signal
 import threading
+import time
 from collections.abc import Callable, Iterator, Sequence
 from typing import Protocol, runtime_checkable
 
@@ -74,6 +75,9 @@ class CaseExecutor(Protocol):
 
 #: Seconds between two looks at a deferred Ctrl-C while waiting for local workers.
 INTERRUPT_POLL_S = 0.2
+#: Seconds the workers get, together, to end the cases in flight when the executor closes
+#: (after a Ctrl-C: their results are not kept); a worker still busy then is killed.
+CLOSE_GRACE_S = 5.0
 
 
 class _DeferredInterrupt:
@@ -301,8 +305,9 @@ class LocalProcessExecutor:
             pool, self._pool = self._pool, None
             processes = list(getattr(pool, "_processes", {}).values())
             pool.shutdown(wait=False, cancel_futures=True)
+            deadline_s = time.monotonic() + CLOSE_GRACE_S  # one grace for all the workers
             for process in processes:  # a case stuck in foreign code must not hold the exit
-                process.join(timeout=5)
+                process.join(timeout=max(0.0, deadline_s - time.monotonic()))
                 if process.is_alive():
                     process.kill()
                     process.join()
