@@ -350,6 +350,7 @@ def _run_summary(metrics: dict) -> str:
 def _run(args) -> int:
     from cosim.files import check_replaceable
     from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.loop.notes import run_notes
     from cosim.loop.runner import simulate, write_results
 
     from cosim.paths import SCENARIOS_DIR
@@ -387,6 +388,8 @@ def _run(args) -> int:
         folder = write_results(result, args.out)
         if result.complete:
             print(f"{scenario.name}: {_run_summary(result.metrics)} -> {folder}")
+            for note in run_notes(result):
+                print(f"cosim: note: {scenario.name}: {note}", file=sys.stderr)
         else:
             print(f"cosim: {scenario.name}: {result.message}; incomplete results in "
                   f"{folder}", file=sys.stderr)

@@ -263,3 +263,38 @@ def test_a_bare_name_with_its_file_here_says_to_add_toml_and_an_empty_out_is_ref
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert line == "cosim: error: cosim run: --out is empty; expected a folder"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]
+
+
+def test_cosim_run_notes_a_reference_table_in_ms_and_a_range_that_saturates(tmp_path, capsys,
+                                                                           monkeypatch):
+    """Two valid scenarios that are likely slips ran without a word: a CSV reference whose
+    times are in ms (the run follows 0.2 % of it) and an amplifier range typed in mV (v sits
+    at the limit most of the run).  Each now gets a note naming the key and the figure; a
+    shipped scenario gets none, and the results are the same files either way."""
+    from cosim.loop.notes import run_notes
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ms.csv").write_text("0,0\n1000,5\n")
+    (tmp_path / "table.toml").write_text(
+        'duration_s = 2.0\n[reference]\nkind = "csv"\npath = "ms.csv"\n'
+        '[plant]\nkind = "lti"\n')
+    (tmp_path / "narrow.toml").write_text(
+        'duration_s = 1.0\n[reference]\nkind = "sine"\nfrequency_hz = 2.0\namplitude_um = 10.0\n'
+        '[plant]\nkind = "lti"\nv_min_volt = -0.15\nv_max_volt = 0.15\n')
+    assert main(["run", "table.toml", "narrow.toml", "--out", "r"]) == 0
+    err = capsys.readouterr().err
+    assert ("cosim: note: table: reference.path = 'ms.csv': its times run to 1000 s and the "
+            "run lasts 2 s, so it followed the first 0.2 % of the table") in err
+    assert "cosim: note: narrow: v sat at the amplifier's limit in " in err
+    assert "(plant.v_min_volt .. v_max_volt = -0.15 .. 0.15 V)" in err
+    assert sorted(p.name for p in (tmp_path / "r" / "table").iterdir()) == [
+        "cosim-manifest.json", "metrics.json", "plot.png", "timeseries.csv"]
+    assert main(["run", "square_cs", "--plant", "lti", "--duration", "1", "--out", "r"]) == 0
+    assert "note" not in capsys.readouterr().err
+    wide = simulate(load_scenario(tmp_path / "narrow.toml"))
+    assert run_notes(wide)  # the figures behind it: at the limit in most samples
+    share = np.mean(np.abs(np.abs(wide.timeseries["v_volt"]) - 0.15) < 1e-9)
+    assert share > 0.5
+    relaxed = simulate(with_overrides(load_scenario(tmp_path / "narrow.toml"),
+                                      {"plant.v_min_volt": -150.0, "plant.v_max_volt": 150.0}))
+    assert run_notes(relaxed) == []

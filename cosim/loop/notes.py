@@ -1,0 +1,55 @@
+"""What a finished run's figures ask its user to check: notes that ``cosim run`` prints.
+
+A scenario can be valid and still not be what its author meant: a reference table whose times
+were written in milliseconds, an amplifier range typed in millivolts.  Both run without error
+and give figures that look like a bad controller.  The notes name the key and the figure; they
+are printed, never written into the results (which stay the run's alone).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "run_notes"]
+
+#: A reference table whose times run this many times past the run's end is noted.
+TABLE_SPAN_NOTED = 10.0
+#: A run whose v sits at the amplifier's limit in more than this share of its samples is noted.
+SATURATED_SHARE_NOTED = 0.2
+
+
+def reference_span_note(scenario) -> str | None:
+    """A note when the CSV reference's times run far past the run's end (a table in ms)."""
+    reference = scenario.reference
+    if getattr(reference, "kind", None) != "csv" or not reference.t_s:
+        return None
+    table_end_s, duration_s = float(reference.t_s[-1]), float(scenario.duration_s)
+    if table_end_s <= TABLE_SPAN_NOTED * duration_s:
+        return None
+    return (f"reference.path = {reference.path!r}: its times run to {table_end_s:g} s and the "
+            f"run lasts {duration_s:g} s, so it followed the first "
+            f"{100.0 * duration_s / table_end_s:.2g} % of the table (its first column is t in "
+            "seconds: a table in milliseconds is read 1000 times too slow)")
+
+
+def saturation_note(result) -> str | None:
+    """A note when v sat at the amplifier's limit in much of the run (a range typed in mV)."""
+    plant = result.scenario.plant
+    v_volt = np.asarray(result.timeseries["v_volt"], float)
+    if plant.v_min_volt is None or v_volt.size == 0:
+        return None
+    low, high = float(plant.v_min_volt), float(plant.v_max_volt)
+    tolerance = 1e-9 * max(high - low, 1e-12)
+    at_limit = (v_volt <= low + tolerance) | (v_volt >= high - tolerance)
+    share = float(np.mean(at_limit))
+    if share <= SATURATED_SHARE_NOTED:
+        return None
+    return (f"v sat at the amplifier's limit in {100.0 * share:.0f} % of the samples "
+            f"(plant.v_min_volt .. v_max_volt = {low:g} .. {high:g} V): the stage cannot follow "
+            "this reference within that range (the bounds are in volts)")
+
+
+def run_notes(result) -> list[str]:
+    """The notes of a finished run (a :class:`cosim.loop.runner.RunResult`), in order."""
+    notes = (reference_span_note(result.scenario), saturation_note(result))
+    return [note for note in notes if note is not None]
