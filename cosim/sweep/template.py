@@ -14,6 +14,8 @@ from pathlib import Path
 
 from cosim.errors import UserError
 
+__all__ = ["TEMPLATE", "sweep_template", "write_sweep_template"]
+
 #: The template; {name} and {base} are filled in.  Keep it valid for any base scenario that
 #: runs the stage's own plant (the checks below load it before it is written).
 TEMPLATE = '''\
