@@ -372,6 +372,31 @@ count = 5
         assert case.parameters["plant.hysteresis_alpha"] == pytest.approx(0.25 * factor)
 
 
+@pytest.mark.parametrize("value, shown", [
+    ("0x" + "F" * 5000, "an integer beyond the largest float (about 1.8e308)"),
+    ("inf", "inf"),
+    ('"0.25"', "'0.25'"),
+], ids=["5000-digit integer", "inf", "string"])
+def test_a_relative_draw_of_a_set_value_that_is_no_finite_number_is_refused_naming_it(
+        tmp_path, value, shown):
+    """A [set] value the scenario refuses stays pending, and a relative draw of that key
+    scales it: one that is no finite number is named in the draw's message.  An infinite one
+    was scaled into the case and refused there instead, and the repr of a 5000-digit integer
+    raised ValueError (a traceback, not a message)."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, f"""
+seed = 2
+count = 2
+[set]
+"plant.hysteresis_alpha" = {value}
+[random]
+"plant.hysteresis_alpha" = {{relative_uniform = [-0.2, 0.1]}}
+"""))
+    with pytest.raises(UserError) as info:
+        sweep.resolve_cases(spec)
+    assert str(info.value) == (f"{spec.source}: [random] 'plant.hysteresis_alpha': relative "
+                               f"draws need a number in the base scenario, found {shown}")
+
+
 def test_an_override_the_scenario_refuses_names_the_sweep_table(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [2, 9]\n'))
     with pytest.raises(UserError) as info:

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cosim.errors import UserError
-from cosim.schema import is_finite_number
+from cosim.schema import is_finite_number, shown_number
 from cosim.sweep.spec import PLANT_KIND_KEY, RandomDraw, SweepSpec
 
 __all__ = [
@@ -278,7 +278,8 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
                                     "such value to vary relatively") from None
                 if not is_finite_number(base_value):
                     raise UserError(f"{where}: [random] '{draw.key}': relative draws need a "
-                                    f"number in the base scenario, found {base_value!r}")
+                                    "number in the base scenario, found "
+                                    f"{shown_number(base_value)}")
                 values[draw.key] = float(base_value) * values[draw.key]
         scenario = _finished(_stage(stage, values, f"{where}: [random] case {plan.index}"))
         doc = scenario_to_dict(scenario)
