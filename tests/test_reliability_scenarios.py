@@ -340,7 +340,8 @@ def test_binary_garbage_is_refused(garbage):
 
 
 @pytest.mark.parametrize("section, key", [(None, "duration_s"), ("reference", "high_um"),
-                                          ("reference", "low_um"), ("plant", "noise_std_um")])
+                                          ("reference", "low_um"), ("plant", "noise_std_um"),
+                                          (None, "seed"), ("plant", "active_index")])
 @pytest.mark.parametrize("sign, digits", [("", "9" * 400), ("-", "9" * 400),
                                            ("", "0x" + "F" * 5000)])
 def test_an_integer_beyond_the_largest_float_is_refused_naming_the_key(section, key, sign,
@@ -348,7 +349,7 @@ def test_an_integer_beyond_the_largest_float_is_refused_naming_the_key(section, 
     """TOML integers have no bound: one of 400 digits is no finite number (it was an
     OverflowError and a traceback, converted to a float before the finiteness check); a hex
     one of 5000 digits is past what str() of an int converts, and the message does not print
-    it."""
+    it (nor does an integer key's range message: seed, active_index)."""
     huge = sign + digits
     lines = {None: ["duration_s = 0.2"], "reference": ['kind = "square"'], "plant": []}
     lines[section] = [line for line in lines[section] if not line.startswith(key)]
