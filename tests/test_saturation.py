@@ -43,6 +43,23 @@ def test_a_saturating_amplifier_neither_winds_up_nor_misleads_the_estimator(inte
     np.testing.assert_allclose(dc_gains, 7.1111, rtol=1e-3)
 
 
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_the_lower_bound_is_known_to_the_controllers_as_the_upper_one_is(integrator):
+    """The same square mirrored, -10 um <-> 0 (low first, the rise to 0 at 1.5 s): the command
+    stays at -1 V, not below, and 0.1 s after the rise the stage is back at 0 (measured within
+    2e-3 um); the bank told only the upper bound wound down to -246 V, the stage stayed at
+    -7.11 um, and the models adopted lost the plant's DC gain (7.11 -> 3.35 um/V)."""
+    run = simulate(_square(integrator, **{"reference.low_um": -10.0, "reference.high_um": 0.0}))
+    ts = run.timeseries
+    v, y, t = ts["v_volt"], ts["y_um"], ts["t_s"]
+    assert np.min(v) == pytest.approx(-1.0) and np.max(v) <= 1.0
+    assert np.min(y) == pytest.approx(-7.111, abs=0.01)
+    assert abs(y[np.searchsorted(t, 1.6)]) < 0.01
+    dc_gains = [m.b0 / m.a0 for _, m in run.models_in_use]
+    assert len(dc_gains) >= 2
+    np.testing.assert_allclose(dc_gains, 7.1111, rtol=1e-3)
+
+
 def test_without_limits_the_loop_is_the_one_without_saturation():
     """No range given: the bank is the unlimited one (v reaches 1.69 V on the same square)."""
     scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_me_cs.toml"), FIXED_PLANT)
