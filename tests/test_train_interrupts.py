@@ -33,7 +33,8 @@ class NativeFit:
         self.best_iteration = 0
 
     def fit(self, x, y, **kwargs):  # noqa: ARG002
-        os.kill(os.getpid(), self.signum)
+        if self.signum is not None:
+            os.kill(os.getpid(), self.signum)
         total = 0
         for i in range(1000):  # bytecodes, where a pending handler would run
             total += i
@@ -92,3 +93,41 @@ def test_an_interrupt_during_a_kalman_xgb_fit_waits_for_the_fit(monkeypatch, sig
     with pytest.raises(KeyboardInterrupt):
         kalman_xgb_training.train_correction(runs, 0, max_rounds=2)
     assert made and all(reg.finished for reg in made)
+
+
+def _final_fit_factory(made, signum):
+    """Regressors whose fit signals only when made for a final refit (no early stopping, the
+    third argument None): the search's fits before them run undisturbed."""
+    def make(seed, rounds, early_stopping, **params):
+        reg = NativeFit(seed, rounds, early_stopping,
+                        signum=signum if early_stopping is None else None, **params)
+        made.append((early_stopping, reg))
+        return reg
+    return make
+
+
+def test_an_interrupt_during_a_hybrid_refit_waits_for_the_refit(monkeypatch, signum):
+    """The final refits on the chosen rounds hold the interrupt as the search's fits do."""
+    made = []
+    monkeypatch.setattr(training, "_hybrid_regressor", _final_fit_factory(made, signum))
+    monkeypatch.setattr(training, "_split_runs", lambda runs, fraction, seed: (None, None))
+    arrays = (np.zeros((8, 3), np.float32), np.ones((8, 4)), np.ones((8, 4)), np.ones((8, 4)))
+    monkeypatch.setattr(training, "hybrid_training_set", lambda *args, **kwargs: arrays)
+    monkeypatch.setattr(training, "mean_nugap", lambda *args: 0.0)
+    with pytest.raises(KeyboardInterrupt):
+        training.train_hybrid(None, 100, [0], 1e-3, 0, {}, grid={"max_depth": (2,)})
+    # the search's four fits, then the first refit, after which the interrupt is raised
+    assert [early_stopping is None for early_stopping, _ in made] == [False] * 4 + [True]
+    assert all(reg.finished for _, reg in made)
+
+
+def test_an_interrupt_during_a_kalman_xgb_refit_waits_for_the_refit(monkeypatch, signum):
+    made = []
+    monkeypatch.setattr(kalman_xgb_training, "_regressor", _final_fit_factory(made, signum))
+    runs = [{"features": np.zeros((4, 3)), "x": np.zeros((4, 4)), "truth": np.zeros((4, 4)),
+             "p": np.zeros((4, 4, 4))} for _ in range(4)]
+    with pytest.raises(KeyboardInterrupt):
+        kalman_xgb_training.train_correction(runs, 0, max_rounds=2)
+    # the first target's early-stopping fit, then its refit, after which the interrupt is raised
+    assert [early_stopping is None for early_stopping, _ in made] == [False, True]
+    assert all(reg.finished for _, reg in made)
