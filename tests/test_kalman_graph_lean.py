@@ -232,3 +232,31 @@ def test_the_lean_graph_equals_the_legacy_graph_to_the_bit(noise_std_um):
     np.testing.assert_array_equal(new.view(np.uint64), old.view(np.uint64))
     # the runs do move the filter (an equality of two constant trajectories would prove nothing)
     assert np.ptp(old[:, 0]) > 0.1 and np.ptp(old[:, 3]) > 0.05
+
+
+@pytest.mark.parametrize("column", [0, 1], ids=["y", "v"])
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_the_built_graph_leaves_out_a_block_with_a_sample_that_is_not_finite(bad, column):
+    """The graph as build_kalman_graph makes it (the shipped file's test runs that file, not
+    the builder): a block with a NaN or an infinite y or v keeps x and the filter tail and
+    takes P + Q, as the float64 reference does, and the blocks after it are used again."""
+    settings = kf.KalmanSettings(load_plant_set().nominal, 1e-3, noise_std_um=0.002)
+    session = _session(kf.build_kalman_graph(settings))
+    n = settings.block_rows
+    v = np.repeat(np.random.default_rng(7).uniform(-1.0, 2.0, 12), 2 * n)
+    rows = np.column_stack([_zoh(PlantModel("g", 1.5 * 148.9, 1.5 * 3.2e5, 521.3, 4.5e4), v),
+                            v]).astype(np.float32)
+    faulty = rows.copy()
+    faulty[3 * n + n // 2, column] = bad
+    state, states = settings.initial_state(), []
+    for j in range(rows.shape[0] // n):
+        _, state = session.run(None, {"history": faulty[j * n:(j + 1) * n][None], "state": state})
+        states.append(state)
+    before, after = states[2], states[3]
+    np.testing.assert_array_equal(after[:4], before[:4])
+    np.testing.assert_array_equal(after[20:24], before[20:24])
+    reference = kf.block_update(settings, before, faulty[3 * n:4 * n].astype(np.float64))
+    np.testing.assert_allclose(after, reference, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(after[4:20], before[4:20] + settings.q.reshape(-1), rtol=1e-12)
+    assert np.all(np.isfinite(np.concatenate(states)))
+    assert np.any(states[4][:4] != after[:4])  # the next block is used
