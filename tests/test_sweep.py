@@ -596,6 +596,31 @@ def test_dask_option_parsing():
             call()
 
 
+def test_each_way_to_local_workers_holds_to_the_limit_itself(monkeypatch):
+    """The CLI's check before the sweep is read (check_executor_options) and the two executors
+    built directly (both public) refuse past 256, not make_executor alone: a check left in one
+    place only passed the test above.  (No cluster may start: 257 workers would.)"""
+    import distributed
+
+    from cosim.sweep import executors
+
+    def no_cluster(*args, **kwargs):
+        raise AssertionError("a LocalCluster was started")
+
+    monkeypatch.setattr(distributed, "LocalCluster", no_cluster)
+    executors.check_executor_options(workers=256)
+    executors.check_executor_options(dask="local:256")
+    for option, call in (
+            ("--workers 257", lambda: executors.check_executor_options(workers=257)),
+            ("--dask local:257", lambda: executors.check_executor_options(dask="local:257")),
+            ("--workers 257", lambda: LocalProcessExecutor(257)),
+            ("--workers 0", lambda: LocalProcessExecutor(0)),
+            ("--dask local:257", lambda: executors.DaskExecutor(local_workers=257))):
+        with pytest.raises(UserError, match=f"{option}: expected a number of worker processes "
+                                            "from 1 to 256 on this machine"):
+            call()
+
+
 def test_the_default_worker_count_is_the_usable_cpus_up_to_the_limit(monkeypatch):
     """A machine of 384 CPUs runs a sweep of no worker option on 256 processes: the limit on
     what is asked for is no refusal of what is not."""
