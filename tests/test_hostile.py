@@ -678,16 +678,21 @@ def test_report_refuses_a_design_json_without_the_keys_it_reads(tmp_path, capsys
 def _design_json_with_a_huge_kp(folder: Path) -> Path:
     """The shipped design summary (made for the shipped plants) with pi.f.kp an integer of 400
     digits, which JSON allows."""
+    return _design_json_with_a_gain(folder, "kp", "9" * 400)
+
+
+def _design_json_with_a_gain(folder: Path, gain: str, value: str) -> Path:
+    """The shipped design summary with pi.f's ``gain`` (kp or ki) written as the JSON ``value``."""
     import json
 
     from cosim.paths import MODELS_DIR
 
     text = (MODELS_DIR / "design.json").read_text()
-    kp = json.dumps(json.loads(text)["pi"]["f"]["kp"])
-    start = text.index(f'"kp": {kp}', text.index('"pi": {'))
+    old = f'"{gain}": ' + json.dumps(json.loads(text)["pi"]["f"][gain])
+    start = text.index(old, text.index('"pi": {'))
     path = folder / "design.json"
-    path.write_text(text[:start] + '"kp": ' + "9" * 400 + text[start + len(f'"kp": {kp}'):])
-    assert json.loads(path.read_text())["pi"]["f"]["kp"] == int("9" * 400)
+    path.write_text(text[:start] + f'"{gain}": {value}' + text[start + len(old):])
+    assert json.loads(path.read_text())["pi"]["f"][gain] == json.loads(value)
     return path
 
 
@@ -723,6 +728,27 @@ def test_a_design_file_gain_beyond_the_largest_float_is_refused_naming_the_key(t
     assert str(caught.value).startswith(f"{path}: control.design_file = "
                                         f"'{tmp_path / 'design.json'}': pi f: kp = an integer beyond the largest float (about 1.8e308), ki = ")
     assert str(caught.value).endswith("expected finite gains > 0")
+
+
+@pytest.mark.parametrize("gain, value, shown", [
+    ("ki", "9" * 400, "an integer beyond the largest float (about 1.8e308)"),
+    ("ki", "0", "0"), ("ki", "-0.5", "-0.5"), ("kp", "0.0", "0.0")])
+def test_a_design_file_gain_not_finite_and_positive_is_refused_naming_it(tmp_path, gain, value,
+                                                                         shown):
+    """Each gain of each PI, ki as kp: an integral gain of 0 (no integral action) or below,
+    or one no float holds, is refused when the scenario loads."""
+    from cosim.loop.scenario import load_scenario
+
+    _design_json_with_a_gain(tmp_path, gain, value)
+    path = tmp_path / "s.toml"
+    path.write_text('duration_s = 0.2\n[reference]\nkind = "square"\n[plant]\nkind = "lti"\n'
+                    '[control]\ndesign_file = "design.json"\n')
+    with pytest.raises(UserError) as caught:
+        load_scenario(path)
+    message = str(caught.value)
+    assert message.startswith(f"{path}: control.design_file = '{tmp_path / 'design.json'}': "
+                              "pi f: kp = ")
+    assert f"{gain} = {shown}" in message and message.endswith(": expected finite gains > 0")
 
 
 _SUITE = """[base]
