@@ -363,6 +363,11 @@ def _placeholder(key: Key) -> Any:
     return key.low if key.low is not None and not key.low_open else 1.0
 
 
+#: The escapes of a TOML basic string; any other control character is written as \uXXXX.
+_TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f",
+                 "\r": "\\r"}
+
+
 def toml_value(value: Any) -> str:
     """A scalar as TOML writes it (strings quoted, booleans lower case; a table of scalars as
     an inline table)."""
@@ -372,10 +377,17 @@ def toml_value(value: Any) -> str:
     if isinstance(value, bool):
         return "true" if value else "false"
     if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        return '"' + "".join(_toml_character(c) for c in value) + '"'
     if isinstance(value, float):
         return repr(value)
     return str(value)
+
+
+def _toml_character(character: str) -> str:
+    """One character of a TOML basic string: escaped when TOML wants it escaped."""
+    if character in _TOML_ESCAPES:
+        return _TOML_ESCAPES[character]
+    return f"\\u{ord(character):04X}" if character < " " or character == "\x7f" else character
 
 
 def _toml_key(key: str) -> str:

@@ -881,6 +881,37 @@ def test_cosim_new_sweep_writes_a_sweep_over_the_users_scenario(tmp_path, capsys
     assert not (tmp_path / "fresh").exists()
 
 
+@pytest.mark.parametrize("folder", ["sp ace", 'q"uote', "back\\slash", "it's", "\u00fcn\u00ef",
+                                    "\U0001F600", "tab\there", "new\nline", "del\x7f"])
+def test_cosim_new_sweep_names_a_base_whatever_its_folder_is_called(tmp_path, capsys,
+                                                                   monkeypatch, folder):
+    """The base's path is written as a TOML string: a character outside the BMP (escaped by
+    JSON as a surrogate pair, which TOML refuses) ended in a TOMLDecodeError traceback."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / folder).mkdir()
+    assert main(["new", "scenario", "mine", "--from", "square_cs", "--out", folder]) == 0
+    assert main(["new", "sweep", "study", "--base", f"{folder}/mine.toml", "--out", "s"]) == 0
+    capsys.readouterr()
+    spec = sweep.load_sweep(tmp_path / "s" / "study.toml")
+    assert spec.bases == ((tmp_path / folder / "mine.toml").resolve(),)
+
+
+def test_cosim_new_sweep_refuses_a_base_path_that_is_not_utf8(tmp_path, capsys, monkeypatch):
+    """A file name of bytes that are not UTF-8 (surrogates in Python) has no TOML spelling:
+    it ended in a TOMLDecodeError traceback."""
+    import os
+
+    monkeypatch.chdir(tmp_path)
+    assert main(["new", "scenario", "mine", "--from", "square_cs"]) == 0
+    name = os.fsdecode(b"bad\xff.toml")
+    (tmp_path / "mine.toml").rename(tmp_path / name)
+    capsys.readouterr()
+    assert main(["new", "sweep", "study", "--base", name, "--out", "s"]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("cosim: error: --base ") and "not UTF-8" in line
+    assert not (tmp_path / "s").exists()
+
+
 def test_closing_the_local_executor_gives_its_busy_workers_one_grace_together(monkeypatch):
     """After a Ctrl-C the executor waits for the cases in flight, then kills the workers still
     busy: each worker had a grace of its own (5 s each: a Ctrl-C on two busy workers took up to

@@ -7,12 +7,12 @@ file is present and explained, the optional ones commented out.
 
 from __future__ import annotations
 
-import json
 import os
 import tomllib
 from pathlib import Path
 
 from cosim.errors import UserError
+from cosim.schema import toml_value
 
 __all__ = ["TEMPLATE", "sweep_template", "write_sweep_template"]
 
@@ -65,7 +65,7 @@ count = 10                      # draws: the cases of each configuration and gri
 def sweep_template(name: str, base: str, plant: str = "lti") -> str:
     """The text of a sweep file ``name`` over the scenario ``base`` (a path relative to it),
     on the ``plant`` kind (``lti`` or ``fmu``)."""
-    return TEMPLATE.format(name=name, base=json.dumps(base), plant=plant, file=f"{name}.toml")
+    return TEMPLATE.format(name=name, base=toml_value(base), plant=plant, file=f"{name}.toml")
 
 
 def _base_path(base: str, out_dir: Path) -> str:
@@ -81,7 +81,13 @@ def _base_path(base: str, out_dir: Path) -> str:
             hint = (f"; to sweep the shipped {path.stem}, copy it first: cosim new scenario "
                     f"mine --from {path.stem}, then --base mine.toml")
         raise UserError(f"--base {base!r}: no such scenario file{hint}")
-    return Path(os.path.relpath(path.resolve(), out_dir.resolve())).as_posix()
+    relative = Path(os.path.relpath(path.resolve(), out_dir.resolve())).as_posix()
+    try:
+        relative.encode("utf-8")
+    except UnicodeEncodeError:  # bytes that are not UTF-8, kept as surrogates: TOML has no way
+        raise UserError(f"--base {base!r}: its path is not UTF-8, which a TOML file cannot "
+                        "name (rename it)") from None
+    return relative
 
 
 def write_sweep_template(name: str, base: str, out_dir: Path) -> Path:
