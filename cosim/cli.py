@@ -781,7 +781,7 @@ def _export_ssp(args) -> int:
           "archive's DefaultExperiment and step annotation, which libcosim follows; fmpy's "
           "simulate_ssp ignores them and its defaults run 1 s at a step of 1/100 of that, "
           "another loop: give them, simulate_ssp(archive, stop_time="
-          f"{scenario.duration_s:g}, step_size={scenario.sample_time_s:g}))")
+          f"{float(scenario.duration_s)!r}, step_size={float(scenario.sample_time_s)!r}))")
     note = _ssp_coupling_note(scenario, compensated)
     if note is not None:
         print(f"note: {note}")

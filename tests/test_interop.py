@@ -893,13 +893,31 @@ def test_cpre_ssp_in_libcosim_is_the_toolchains_master(ssp_dir, compensated):
     assert np.max(np.abs(record.y_um - without.timeseries["y_um"])) > 0.01
 
 
+def test_export_ssp_prints_the_simulate_ssp_call_with_the_archives_own_step(tmp_path, capsys):
+    """The printed call gave the step to 6 digits (:g): T = 1/3000 s printed as 0.000333333,
+    which the controller FMU refuses (not a multiple of its T), so the call failed in fmpy."""
+    import re
+
+    text = (SCENARIOS_DIR / "sine2_cs.toml").read_text(encoding="utf-8")
+    text = re.sub(r"(?m)^duration_s = .*$", "duration_s = 1.0", text)
+    text = re.sub(r"(?m)^sample_time_s = .*$", f"sample_time_s = {1 / 3000!r}", text)
+    (tmp_path / "odd.toml").write_text(text, encoding="utf-8")
+    assert main(["export", "ssp", str(tmp_path / "odd.toml"), "--out", str(tmp_path / "o")]) == 0
+    printed = capsys.readouterr().out
+    call = re.search(r"simulate_ssp\(archive, stop_time=(\S+), step_size=([^)]+)\)", printed)
+    assert float(call[1]) == 1.0 and float(call[2]) == 1 / 3000
+    (archive,) = (tmp_path / "o").glob("*.ssp")
+    ssd = zipfile.ZipFile(archive).read("SystemStructure.ssd").decode()
+    assert f'baseStepSize="{call[2]}"' in ssd
+
+
 def test_export_ssp_prints_the_expected_master_behaviour(tmp_path, capsys):
     out = tmp_path / "ssp"
     assert main(["export", "ssp", str(SCENARIOS_DIR / "sine2_cs.toml"), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "expected master behaviour" in printed and 'coupling = "direct"' in printed
     # fmpy's simulate_ssp defaults (1 s, 10 ms steps) run another loop: the step is printed
-    assert "simulate_ssp(archive, stop_time=3, step_size=0.001)" in printed
+    assert "simulate_ssp(archive, stop_time=3.0, step_size=0.001)" in printed
     from fmpy import read_model_description
 
     with zipfile.ZipFile(out / "sine2_cs.ssp") as zf:
