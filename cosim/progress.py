@@ -37,7 +37,9 @@ def progress_bar(iterable=None, **options):
 class LineStream:
     """A text stream that ends a line where tqdm would return the cursor to redraw in place:
     on a log each drawing of a bar is then a line of its own (with the carriage returns kept,
-    a file shows one line that a pager prints as ``^M``-joined frames)."""
+    a file shows one line that a pager prints as ``^M``-joined frames).  The spaces with which
+    tqdm erases a longer drawing are left out, and so is the drawing of spaces alone with which
+    a bar that is not left (``leave=False``) clears itself: on a log, a blank line."""
 
     def __init__(self, stream) -> None:
         self._stream = stream
@@ -49,6 +51,8 @@ class LineStream:
             if i > 0 and not self._at_line_start:  # a carriage return ends a drawn line
                 out.append("\n")
                 self._at_line_start = True
+            if not part.endswith("\n"):  # the spaces that erase a longer drawing in place:
+                part = part.rstrip(" ")    # on a log there is nothing to erase
             if part:
                 out.append(part)
                 self._at_line_start = part.endswith("\n")

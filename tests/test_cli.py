@@ -283,3 +283,25 @@ def test_a_progress_bar_on_a_log_is_a_line_now_and_then(capsys, monkeypatch):
     lines = capsys.readouterr().err.splitlines()
     assert len(lines) >= 3 and all(line.startswith("y:") for line in lines), lines
     assert lines[-1].startswith("y: 100%")
+
+
+def test_a_progress_bar_on_a_log_writes_no_blank_line_nor_trailing_spaces(capsys, monkeypatch):
+    """tqdm erases in place with spaces: a shorter drawing is padded to the longer one's width,
+    and a bar with leave=False (the bar of cosim run) clears itself with a drawing of spaces
+    alone, which on a log became a line of blanks after the bar."""
+    import time
+
+    import cosim.progress
+    from cosim.progress import progress_bar
+
+    monkeypatch.setattr(cosim.progress, "NON_TERMINAL_INTERVAL_S", 0.01)
+    bar = progress_bar(total=3, desc="z", leave=False, miniters=1, mininterval=0.1)
+    for postfix in ("x" * 30, "x", ""):
+        time.sleep(0.15)  # past tqdm's mininterval of 0.1 s
+        bar.set_postfix_str(postfix, refresh=False)
+        bar.update(1)
+    bar.close()
+    err = capsys.readouterr().err
+    lines = err.splitlines()
+    assert len(lines) >= 3 and err.endswith("\n") and "\r" not in err
+    assert all(line.startswith("z:") and line == line.rstrip() for line in lines), lines
