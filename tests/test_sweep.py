@@ -912,6 +912,29 @@ def test_cosim_new_sweep_refuses_a_base_path_that_is_not_utf8(tmp_path, capsys, 
     assert not (tmp_path / "s").exists()
 
 
+def test_cosim_new_sweep_over_a_plant_fmu_of_its_own_interface_says_why_not(tmp_path, capsys,
+                                                                           monkeypatch):
+    """A base whose plant FMU runs through plant.fmu_input / fmu_output keeps its own
+    parameters: the template's draws of pzt_stage's coefficients cannot apply.  The refusal
+    named a sweep file that was never written (by its absolute path), its "[random] case 0"
+    and six drawn values, not the reason; a pzt_stage FMU of the user's gets plant = "fmu"."""
+    from cosim.fmu.build import build_plant_fmu
+
+    monkeypatch.chdir(tmp_path)
+    build_plant_fmu(tmp_path / "fmu")
+    own = ('duration_s = 1.0\n[reference]\nkind = "sine"\nfrequency_hz = 2.0\n'
+           'amplitude_um = 5.0\n[plant]\nkind = "fmu"\nfmu_path = "fmu/pzt_stage.fmu"\n')
+    (tmp_path / "stage.toml").write_text(own)
+    (tmp_path / "plain.toml").write_text(own + 'fmu_input = "v"\nfmu_output = "y"\n')
+    assert main(["new", "sweep", "plain", "--base", "plain.toml", "--out", "s"]) == 2
+    (line,) = capsys.readouterr().err.splitlines()
+    assert line.startswith("cosim: error: --base 'plain.toml': its plant FMU has an interface")
+    assert "plant.fmu_input" in line and str(tmp_path) not in line
+    assert not (tmp_path / "s").exists()
+    assert main(["new", "sweep", "stage", "--base", "stage.toml", "--out", "s"]) == 0
+    assert 'plant = "fmu"' in (tmp_path / "s" / "stage.toml").read_text()
+
+
 def test_closing_the_local_executor_gives_its_busy_workers_one_grace_together(monkeypatch):
     """After a Ctrl-C the executor waits for the cases in flight, then kills the workers still
     busy: each worker had a grace of its own (5 s each: a Ctrl-C on two busy workers took up to

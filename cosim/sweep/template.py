@@ -93,17 +93,22 @@ def _base_path(base: str, out_dir: Path) -> str:
 def write_sweep_template(name: str, base: str, out_dir: Path) -> Path:
     """Write ``out_dir/<name>.toml`` (refusing to overwrite), a sweep over the scenario file
     ``base``, after checking that it loads as a sweep file (its every case validated)."""
-    from cosim.loop.scenario import load_scenario
+    from cosim.loop.scenario import load_scenario, plain_fmu_plant
     from cosim.loop.scenario_docs import _new_file_path, _write_new_scenario
     from cosim.sweep.plan import resolve_cases
     from cosim.sweep.spec import parse_sweep
 
     name, path = _new_file_path(name, out_dir, what="sweep")
     relative = _base_path(base, out_dir)
-    plant = "fmu" if load_scenario(Path(base)).plant.fmu_path is not None else "lti"
-    text = sweep_template(name, relative, plant)
+    plant_spec = load_scenario(Path(base)).plant
+    if plain_fmu_plant(plant_spec):
+        raise UserError(f"--base {base!r}: its plant FMU has an interface of its own "
+                        "(plant.fmu_input / fmu_output) and keeps its own parameters, while the "
+                        "template draws pzt_stage's coefficients and noise (write the [random] "
+                        "table over keys of yours: docs/sweeps.md)")
+    text = sweep_template(name, relative, "fmu" if plant_spec.fmu_path is not None else "lti")
     try:
-        resolve_cases(parse_sweep(tomllib.loads(text), out_dir.resolve() / path.name))
+        resolve_cases(parse_sweep(tomllib.loads(text), path))
     except UserError as error:
         raise UserError(f"--base {base!r}: the template does not apply to it: {error}") from None
     _write_new_scenario(path, text, out_dir)
