@@ -7,12 +7,12 @@ file is present and explained, the optional ones commented out.
 
 from __future__ import annotations
 
-import json
 import os
 import tomllib
 from pathlib import Path
 
 from cosim.errors import UserError
+from cosim.schema import toml_value
 
 __all__ = ["TEMPLATE", "sweep_template", "write_sweep_template"]
 
@@ -65,7 +65,7 @@ count = 10                      # draws: the cases of each configuration and gri
 def sweep_template(name: str, base: str, plant: str = "lti") -> str:
     """The text of a sweep file ``name`` over the scenario ``base`` (a path relative to it),
     on the ``plant`` kind (``lti`` or ``fmu``)."""
-    return TEMPLATE.format(name=name, base=json.dumps(base), plant=plant, file=f"{name}.toml")
+    return TEMPLATE.format(name=name, base=toml_value(base), plant=plant, file=f"{name}.toml")
 
 
 def _base_path(base: str, out_dir: Path) -> str:
@@ -81,23 +81,34 @@ def _base_path(base: str, out_dir: Path) -> str:
             hint = (f"; to sweep the shipped {path.stem}, copy it first: cosim new scenario "
                     f"mine --from {path.stem}, then --base mine.toml")
         raise UserError(f"--base {base!r}: no such scenario file{hint}")
-    return Path(os.path.relpath(path.resolve(), out_dir.resolve())).as_posix()
+    relative = Path(os.path.relpath(path.resolve(), out_dir.resolve())).as_posix()
+    try:
+        relative.encode("utf-8")
+    except UnicodeEncodeError:  # bytes that are not UTF-8, kept as surrogates: TOML has no way
+        raise UserError(f"--base {base!r}: its path is not UTF-8, which a TOML file cannot "
+                        "name (rename it)") from None
+    return relative
 
 
 def write_sweep_template(name: str, base: str, out_dir: Path) -> Path:
     """Write ``out_dir/<name>.toml`` (refusing to overwrite), a sweep over the scenario file
     ``base``, after checking that it loads as a sweep file (its every case validated)."""
-    from cosim.loop.scenario import load_scenario
+    from cosim.loop.scenario import load_scenario, plain_fmu_plant
     from cosim.loop.scenario_docs import _new_file_path, _write_new_scenario
     from cosim.sweep.plan import resolve_cases
     from cosim.sweep.spec import parse_sweep
 
     name, path = _new_file_path(name, out_dir, what="sweep")
     relative = _base_path(base, out_dir)
-    plant = "fmu" if load_scenario(Path(base)).plant.fmu_path is not None else "lti"
-    text = sweep_template(name, relative, plant)
+    plant_spec = load_scenario(Path(base)).plant
+    if plain_fmu_plant(plant_spec):
+        raise UserError(f"--base {base!r}: its plant FMU has an interface of its own "
+                        "(plant.fmu_input / fmu_output) and keeps its own parameters, while the "
+                        "template draws pzt_stage's coefficients and noise (write the [random] "
+                        "table over keys of yours: docs/sweeps.md)")
+    text = sweep_template(name, relative, "fmu" if plant_spec.fmu_path is not None else "lti")
     try:
-        resolve_cases(parse_sweep(tomllib.loads(text), out_dir.resolve() / path.name))
+        resolve_cases(parse_sweep(tomllib.loads(text), path))
     except UserError as error:
         raise UserError(f"--base {base!r}: the template does not apply to it: {error}") from None
     _write_new_scenario(path, text, out_dir)
