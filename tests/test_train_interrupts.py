@@ -63,6 +63,19 @@ def _factory(made, signum):
     return make
 
 
+def _hybrid_data(monkeypatch) -> None:
+    """train_hybrid on eight rows of zeros, one split: no simulation behind it."""
+    monkeypatch.setattr(training, "_split_runs", lambda runs, fraction, seed: (None, None))
+    arrays = (np.zeros((8, 3), np.float32), np.ones((8, 4)), np.ones((8, 4)), np.ones((8, 4)))
+    monkeypatch.setattr(training, "hybrid_training_set", lambda *args, **kwargs: arrays)
+
+
+def _kalman_runs() -> list[dict]:
+    """Four closed-loop runs of zeros in the shape train_correction reads."""
+    return [{"features": np.zeros((4, 3)), "x": np.zeros((4, 4)), "truth": np.zeros((4, 4)),
+             "p": np.zeros((4, 4, 4))} for _ in range(4)]
+
+
 def test_an_interrupt_during_a_paper_fit_waits_for_the_fit(monkeypatch, signum):
     made = []
     monkeypatch.setattr(training, "_regressor", _factory(made, signum))
@@ -77,9 +90,7 @@ def test_an_interrupt_during_a_paper_fit_waits_for_the_fit(monkeypatch, signum):
 def test_an_interrupt_during_a_hybrid_fit_waits_for_the_fit(monkeypatch, signum):
     made = []
     monkeypatch.setattr(training, "_hybrid_regressor", _factory(made, signum))
-    monkeypatch.setattr(training, "_split_runs", lambda runs, fraction, seed: (None, None))
-    arrays = (np.zeros((8, 3), np.float32), np.ones((8, 4)), np.ones((8, 4)), np.ones((8, 4)))
-    monkeypatch.setattr(training, "hybrid_training_set", lambda *args, **kwargs: arrays)
+    _hybrid_data(monkeypatch)
     with pytest.raises(KeyboardInterrupt):
         training.train_hybrid(None, 100, [0], 1e-3, 0, {}, grid={"max_depth": (2,)})
     assert made and all(reg.finished for reg in made)
@@ -88,10 +99,8 @@ def test_an_interrupt_during_a_hybrid_fit_waits_for_the_fit(monkeypatch, signum)
 def test_an_interrupt_during_a_kalman_xgb_fit_waits_for_the_fit(monkeypatch, signum):
     made = []
     monkeypatch.setattr(kalman_xgb_training, "_regressor", _factory(made, signum))
-    runs = [{"features": np.zeros((4, 3)), "x": np.zeros((4, 4)), "truth": np.zeros((4, 4)),
-             "p": np.zeros((4, 4, 4))} for _ in range(4)]
     with pytest.raises(KeyboardInterrupt):
-        kalman_xgb_training.train_correction(runs, 0, max_rounds=2)
+        kalman_xgb_training.train_correction(_kalman_runs(), 0, max_rounds=2)
     assert made and all(reg.finished for reg in made)
 
 
@@ -110,9 +119,7 @@ def test_an_interrupt_during_a_hybrid_refit_waits_for_the_refit(monkeypatch, sig
     """The final refits on the chosen rounds hold the interrupt as the search's fits do."""
     made = []
     monkeypatch.setattr(training, "_hybrid_regressor", _final_fit_factory(made, signum))
-    monkeypatch.setattr(training, "_split_runs", lambda runs, fraction, seed: (None, None))
-    arrays = (np.zeros((8, 3), np.float32), np.ones((8, 4)), np.ones((8, 4)), np.ones((8, 4)))
-    monkeypatch.setattr(training, "hybrid_training_set", lambda *args, **kwargs: arrays)
+    _hybrid_data(monkeypatch)
     monkeypatch.setattr(training, "mean_nugap", lambda *args: 0.0)
     with pytest.raises(KeyboardInterrupt):
         training.train_hybrid(None, 100, [0], 1e-3, 0, {}, grid={"max_depth": (2,)})
@@ -124,10 +131,8 @@ def test_an_interrupt_during_a_hybrid_refit_waits_for_the_refit(monkeypatch, sig
 def test_an_interrupt_during_a_kalman_xgb_refit_waits_for_the_refit(monkeypatch, signum):
     made = []
     monkeypatch.setattr(kalman_xgb_training, "_regressor", _final_fit_factory(made, signum))
-    runs = [{"features": np.zeros((4, 3)), "x": np.zeros((4, 4)), "truth": np.zeros((4, 4)),
-             "p": np.zeros((4, 4, 4))} for _ in range(4)]
     with pytest.raises(KeyboardInterrupt):
-        kalman_xgb_training.train_correction(runs, 0, max_rounds=2)
+        kalman_xgb_training.train_correction(_kalman_runs(), 0, max_rounds=2)
     # the first target's early-stopping fit, then its refit, after which the interrupt is raised
     assert [early_stopping is None for early_stopping, _ in made] == [False, True]
     assert all(reg.finished for _, reg in made)
