@@ -381,8 +381,13 @@ def _run(args) -> int:
             from cosim.interop.controller_fmu import design_from_scenario
 
             design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
+    from cosim.loop.own_design import published_bank_note
+
     status = 0
     for scenario in scenarios:
+        bank_note = published_bank_note(scenario)
+        if bank_note is not None:
+            print(f"cosim: note: {scenario.name}: {bank_note}", file=sys.stderr)
         result = simulate(scenario, progress=True, fmi_version=args.fmi_version,
                           controller_kind=args.controller)
         folder = write_results(result, args.out)

@@ -360,3 +360,33 @@ def test_docs_quote_the_shipped_robust_stability_figures():
     assert ("continuous max Re " + " / ".join(f"{v:.2f}" for v in worst_re).replace("-", "−")
             + " rad/s at worst") in text
     assert ("sampled max |z| " + " / ".join(f"{v:.6f}" for v in worst_z)) in text
+
+
+#: FAR_PLANTS's nominal with time slowed 2 pi-fold (the coefficients of a rad/s-for-Hz slip):
+#: the published f does not stabilise it.
+SLOW_NOMINAL_PLANTS = """
+[nominal]
+name = "N0"
+num = [30.81, 10537.0]
+den = [1.0, 82.97, 1139.8]
+
+[[identified]]
+name = "A1"
+num = [30.5, 10400.0]
+den = [1.0, 81.0, 1120.0]
+"""
+
+
+def test_a_published_pi_unstable_on_the_nominal_is_said_so_not_as_a_sentinel(tmp_path, capsys):
+    """A published PI that does not stabilise the nominal has no step fit (its cost is a
+    sentinel, printed as "100000000.00 %") and b(N0, C) = 0 (printed as "nu-gap 0.000000 >=
+    b(N0, C) 0.000000"): the table says "unstable", the warning that the PI does not
+    stabilise N0."""
+    code, out, err, doc, _ = _design_of(tmp_path, capsys, SLOW_NOMINAL_PLANTS)
+    assert code == 1
+    row = next(line for line in out.splitlines() if line.startswith("f ")
+               and "unstable" in line)
+    assert "%" not in row.split("unstable")[0].split()[-1]
+    assert "100000000" not in out
+    assert "b(N0, C) 0 (the PI does not stabilise N0)" in err
+    assert doc["pi_fit"]["f"]["published"] >= 1e6  # the file keeps the cost as it was

@@ -272,3 +272,55 @@ def test_a_pzt_stage_fmu_of_ones_own_is_held_to_its_own_slots_not_ten(own):
     own_fmu = dataclasses.replace(many, plant=dataclasses.replace(many.plant,
                                                                   fmu_path="stage11.fmu"))
     assert plant_slots_problem(own_fmu) is None
+
+
+def _time_scaled_plants(factor: float) -> str:
+    """PLANTS with time scaled by ``factor`` (s -> s / factor): coefficients a rad/s-for-Hz
+    slip multiplies by 2 pi (b1, a1) and 4 pi^2 (b0, a0)."""
+    import re
+
+    def scaled(match):
+        b1, b0, a1, a0 = (float(x) for x in match.groups())
+        return (f"num = [{b1 * factor!r}, {b0 * factor ** 2!r}]\n"
+                f"den = [1.0, {a1 * factor!r}, {a0 * factor ** 2!r}]")
+    return re.sub(r"num = \[(\S+), (\S+)\]\nden = \[1\.0, (\S+), (\S+)\]", scaled, PLANTS)
+
+
+def test_a_run_of_the_published_bank_on_plants_it_does_not_stabilise_is_noted(tmp_path, capsys):
+    """Plants of one's own with no design_file run the published bank: on plants whose
+    coefficients were scaled as by a rad/s-for-Hz slip its fast PI is unstable, and the run
+    diverged with no word of why; `cosim run` now notes it before the run, naming the PI, the
+    plants and the command that designs a bank for them.  On the plants of PLANTS, none."""
+    from cosim.loop.own_design import published_bank_note
+
+    (tmp_path / "slow.toml").write_text(_time_scaled_plants(1.0 / (2.0 * np.pi)))
+    (tmp_path / "near.toml").write_text(PLANTS)
+    for name, plants in (("slow_run", "slow.toml"), ("near_run", "near.toml")):
+        (tmp_path / f"{name}.toml").write_text(
+            f'duration_s = 0.2\n[reference]\nkind = "step"\nfinal_um = 10.0\n[plant]\nkind = "lti"\n'
+            f'plants_file = "{plants}"\n')
+    note = published_bank_note(load_scenario(tmp_path / "slow_run.toml"))
+    assert note is not None and "not every PI of it stabilises those plants: f on N0" in note
+    assert "`cosim design --plants slow.toml --json D`" in note
+    assert published_bank_note(load_scenario(tmp_path / "near_run.toml")) is None
+    assert published_bank_note(load_scenario(SCENARIOS_DIR / "square_cs.toml")) is None
+    main(["run", str(tmp_path / "slow_run.toml"), str(tmp_path / "near_run.toml"),
+          "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert "cosim: note: slow_run: the published bank runs on plant.plants_file" in err
+    assert "near_run:" not in err
+
+
+def test_a_design_of_a_plants_file_edited_since_says_so(own, tmp_path):
+    """The design records its plants file's sha256: after an edit (a comment will do) the
+    refusal named two hashes and asked for the file "as it was designed"; it now says the file
+    changed since, and gives the command that designs the bank again."""
+    text = (own / "square_mine.toml").read_text(encoding="utf-8")
+    (tmp_path / "my_plants.toml").write_text(PLANTS + "# edited\n", encoding="utf-8")
+    (tmp_path / "my_design.json").write_bytes((own / "my_design.json").read_bytes())
+    (tmp_path / "square_mine.toml").write_text(text, encoding="utf-8")
+    with pytest.raises(UserError, match=r"plant.plants_file = 'my_plants.toml' has changed since "
+                                        r".*`cosim design --plants my_plants.toml --json "
+                                        r"my_design.json`"):
+        load_scenario(tmp_path / "square_mine.toml")
+

@@ -390,3 +390,21 @@ def test_an_fmu_that_refuses_to_start_is_named_with_the_parameters_the_scenario_
     err = capsys.readouterr().err
     assert "the plant FMU did not start with plant.fmu_parameters plant_no = 11: " in err
     assert "out of range" in err and "Traceback" not in err
+
+
+def test_a_design_file_with_a_plant_fmu_of_its_own_says_which_design_applies(tmp_path, own_fmu):
+    """A plant FMU of its own interface refuses plants_file; the refusal of a design of other
+    plants then asked for "plant.plants_file naming that file", the key just refused.  It now
+    says that such a plant runs with the shipped plants, and which design applies."""
+    (tmp_path / "mine.toml").write_text(
+        '[nominal]\nname = "N0"\nnum = [193.6, 4.16e5]\nden = [1.0, 521.3, 4.5e4]\n'
+        '[[identified]]\nname = "A1"\nnum = [190.0, 4.1e5]\nden = [1.0, 510.0, 4.4e4]\n')
+    assert main(["design", "--plants", str(tmp_path / "mine.toml"),
+                 "--json", str(tmp_path / "mine.json")]) == 0
+    path = _scenario(tmp_path, _own_plant(own_fmu) + "switch_period_s = 0\n"
+                     + '[control]\ndesign_file = "mine.json"\n')
+    with pytest.raises(UserError) as refused:
+        load_scenario(path)
+    message = str(refused.value)
+    assert "runs with the shipped plants" in message and "cosim design --json PATH" in message
+    assert "expected plant.plants_file naming that file" not in message

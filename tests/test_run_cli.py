@@ -298,3 +298,22 @@ def test_cosim_run_notes_a_reference_table_in_ms_and_a_range_that_saturates(tmp_
     relaxed = simulate(with_overrides(load_scenario(tmp_path / "narrow.toml"),
                                       {"plant.v_min_volt": -150.0, "plant.v_max_volt": 150.0}))
     assert run_notes(relaxed) == []
+
+
+def test_a_cpre_frequency_2_pi_times_the_sines_is_noted():
+    """precompensator.frequency_hz = 12.566 on a 2 Hz sine (rad/s typed for Hz) ran with no
+    word, RMSE 2.33 um against 0.04 um; a design frequency of another tone is not a slip."""
+    from cosim.loop.notes import precompensator_frequency_note
+
+    base = load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml")
+    assert base.reference.frequency_hz == 2.0
+    for frequency_hz, noted in ((4 * math.pi, True), (1 / math.pi, True), (2.0, False),
+                                (5.0, False), (4 * math.pi * 1.02, False)):
+        scenario = with_overrides(base, {"precompensator.frequency_hz": frequency_hz})
+        note = precompensator_frequency_note(scenario)
+        assert (note is not None) == noted, frequency_hz
+        if noted:
+            assert note.startswith(f"precompensator.frequency_hz = {frequency_hz:g} is ")
+    assert precompensator_frequency_note(base) is None  # the sine's own frequency, by default
+    off = with_overrides(base, {"precompensator.enabled": False})
+    assert precompensator_frequency_note(off) is None

@@ -140,10 +140,14 @@ def modal_step_responses(a, b, c, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarr
     return y, ok
 
 
+#: The fit of a PI whose closed loop on the plant is unstable (no step response to compare).
+UNSTABLE_FIT = 1e6
+
+
 def step_fit_error(plant: PlantModel, kp, ki, target: np.ndarray, dt_s: float) -> np.ndarray:
     """RMS of ``y_PI - target`` over the horizon, per gain pair (unit step, so relative).
 
-    Unstable closed loops cost 1e6.
+    Unstable closed loops cost :data:`UNSTABLE_FIT` (1e6).
     """
     a, b, c = pi_closed_loop_matrices(plant, kp, ki)
     t_s = dt_s * np.arange(target.size)
@@ -153,7 +157,7 @@ def step_fit_error(plant: PlantModel, kp, ki, target: np.ndarray, dt_s: float) -
     if redo.size:
         y[redo] = step_responses(a[redo], b[redo], c, 0.0, dt_s, target.size - 1)
     error = np.sqrt(np.mean((y - target) ** 2, axis=1))
-    return np.where(np.isfinite(error) & ~unstable, error, 1e6)
+    return np.where(np.isfinite(error) & ~unstable, error, UNSTABLE_FIT)
 
 
 def pi_step_fit(plant: PlantModel, controller, kp: float, ki: float, *,

@@ -336,8 +336,8 @@ def format_tables(summary: DesignSummary) -> str:
     for c, r in summary.reductions.items():
         p = inputs.published_pi[c]
         rows.append(
-            [c, f"{r.kp:.5g}", f"{r.ki:.5g}", f"{100 * r.fit_rms_rel:.2f} %", f"{p.kp:.4g}",
-             f"{p.ki:.6g}", f"{100 * summary.published_fit[c]:.2f} %",
+            [c, f"{r.kp:.5g}", f"{r.ki:.5g}", _fit_text(r.fit_rms_rel), f"{p.kp:.4g}",
+             f"{p.ki:.6g}", _fit_text(summary.published_fit[c]),
              f"{summary.pi_margin[c]:.6f}"]
         )
     out.append(_table(["", "kp", "ki", "fit", "kp published", "ki published", "fit published",
@@ -396,6 +396,19 @@ def _robustness_rows(robustness: tuple) -> list[list[str]]:
     return rows
 
 
+def _fit_text(fit_rms_rel: float) -> str:
+    """A PI's step-response fit as the table shows it: a percentage, or "unstable" for the
+    cost of a PI that does not stabilise the nominal (no response to compare)."""
+    from cosim.design.reduction import UNSTABLE_FIT
+
+    return "unstable" if fit_rms_rel >= UNSTABLE_FIT else f"{100 * fit_rms_rel:.2f} %"
+
+
+def _margin_text(margin: float, nominal: str) -> str:
+    """b(G0, C) in a warning: 0 means the PI does not stabilise the nominal at all."""
+    return f"{margin:.6f}" if margin > 0 else f"0 (the PI does not stabilise {nominal})"
+
+
 def robustness_messages(summary: DesignSummary) -> tuple[list[str], list[str]]:
     """``(unstable, uncovered)``: one line per plant where a published PI is unstable, and one
     per plant outside the nu-gap guarantee of a PI (what ``cosim design`` prints on stderr)."""
@@ -409,7 +422,7 @@ def robustness_messages(summary: DesignSummary) -> tuple[list[str], list[str]]:
     outside = [
         f"{r.name} is outside the nu-gap guarantee of {', '.join(characters)}: nu-gap to {g0} "
         f"{r.nugap_to_nominal:.6f} >= b({g0}, C) "
-        f"{' / '.join(f'{r.loops[c].margin_nominal:.6f}' for c in characters)} (robust "
+        f"{' / '.join(_margin_text(r.loops[c].margin_nominal, g0) for c in characters)} (robust "
         "stability is not guaranteed there; the closed-loop poles decide)"
         for r, characters in uncovered]
     return bad, outside

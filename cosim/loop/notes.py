@@ -8,9 +8,12 @@ are printed, never written into the results (which stay the run's alone).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "run_notes"]
+__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "precompensator_frequency_note",
+           "reference_span_note", "run_notes", "saturation_note"]
 
 #: A reference table whose times run this many times past the run's end is noted.
 TABLE_SPAN_NOTED = 10.0
@@ -32,6 +35,21 @@ def reference_span_note(scenario) -> str | None:
             "seconds: a table in milliseconds is read 1000 times too slow)")
 
 
+def precompensator_frequency_note(scenario) -> str | None:
+    """A note when Cpre's design frequency is 2 pi times the sine's (or 1 / 2 pi of it): a
+    frequency in rad/s typed into ``precompensator.frequency_hz``."""
+    reference, cpre = scenario.reference, scenario.precompensator
+    if not cpre.enabled or cpre.frequency_hz is None or getattr(reference, "kind", None) != "sine":
+        return None
+    ratio = float(cpre.frequency_hz) / float(reference.frequency_hz)
+    if not any(abs(ratio / factor - 1.0) <= 0.01 for factor in (2.0 * math.pi, 0.5 / math.pi)):
+        return None
+    return (f"precompensator.frequency_hz = {cpre.frequency_hz:g} is {ratio:.4g} times the sine's "
+            f"reference.frequency_hz = {reference.frequency_hz:g}: a frequency in rad/s where Hz "
+            "is meant (or the other way)? Cpre removes the lag at the frequency it is designed "
+            "for (left out, it takes the sine's)")
+
+
 def saturation_note(result) -> str | None:
     """A note when v sat at the amplifier's limit in much of the run (a range typed in mV)."""
     plant = result.scenario.plant
@@ -51,5 +69,6 @@ def saturation_note(result) -> str | None:
 
 def run_notes(result) -> list[str]:
     """The notes of a finished run (a :class:`cosim.loop.runner.RunResult`), in order."""
-    notes = (reference_span_note(result.scenario), saturation_note(result))
+    notes = (reference_span_note(result.scenario), precompensator_frequency_note(result.scenario),
+             saturation_note(result))
     return [note for note in notes if note is not None]

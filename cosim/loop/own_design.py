@@ -212,6 +212,21 @@ def check_own_design(plant, control, estimation, where: str, base_dir: Path | No
     text = control.design_file
     kp, ki, designed_for = read_design_bank(_resolve(text, base_dir), where)
     if designed_for["sha256"] != plants.source_sha256:
+        if plain_fmu_plant(plant):
+            raise UserError(
+                f"{where}: control.design_file = {text!r} was designed for the plants file "
+                f"{designed_for['file']}, but a plant FMU of its own interface (plant.fmu_input "
+                "/ fmu_output) runs with the shipped plants, as no plants_file applies to it "
+                "(expected a design of the shipped plants, `cosim design --json PATH`, or no "
+                "control.design_file)")
+        if (plant.plants_file is not None
+                and Path(str(designed_for["file"])).name == Path(plant.plants_file).name):
+            raise UserError(
+                f"{where}: control.design_file = {text!r} was designed for "
+                f"{designed_for['file']} as it was then (sha256 {designed_for['sha256'][:12]}...)"
+                f"; plant.plants_file = {plant.plants_file!r} has changed since (sha256 "
+                f"{str(plants.source_sha256)[:12]}...; any edit counts, a comment too): design "
+                f"the bank again, `cosim design --plants {plant.plants_file} --json {text}`")
         now = ("the shipped plants (no plant.plants_file)" if plant.plants_file is None
                else f"plant.plants_file = {plant.plants_file!r}")
         raise UserError(f"{where}: control.design_file = {text!r} was designed for the plants "
@@ -222,6 +237,28 @@ def check_own_design(plant, control, estimation, where: str, base_dir: Path | No
                         "design --plants FILE --json PATH`)")
     checked = (plants.nominal, *scaled_plants(plant, plants.identified))
     _check_bank_stable(kp, ki, checked, sample_time_s, delayed, where, text)
+
+
+def published_bank_note(scenario) -> str | None:
+    """A note when a scenario runs the published bank (no ``control.design_file``) on plants of
+    its own (``plant.plants_file``) on which a PI of it is unstable: the run will diverge, and
+    ``cosim design`` makes a bank for those plants."""
+    from cosim.loop.runner import scaled_plants
+
+    if scenario.plant.plants_file is None or scenario.control.design_file is not None:
+        return None
+    kp, ki = scenario_bank(scenario)
+    plants = scenario_plant_set(scenario)
+    delayed = scenario.coupling == "delayed" and not scenario.delay_compensation
+    unstable = _unstable_loops(tuple(kp), tuple(ki),
+                               (plants.nominal, *scaled_plants(scenario.plant, plants.identified)),
+                               float(scenario.sample_time_s), bool(delayed))
+    if not unstable:
+        return None
+    return (f"the published bank runs on plant.plants_file = {scenario.plant.plants_file!r}, "
+            f"and not every PI of it stabilises those plants: {'; '.join(unstable)}; a bank of "
+            f"their own: `cosim design --plants {scenario.plant.plants_file} --json D`, then "
+            "control.design_file = D")
 
 
 def scenario_plant_set(scenario):
