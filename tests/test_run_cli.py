@@ -317,3 +317,21 @@ def test_a_cpre_frequency_2_pi_times_the_sines_is_noted():
     assert precompensator_frequency_note(base) is None  # the sine's own frequency, by default
     off = with_overrides(base, {"precompensator.enabled": False})
     assert precompensator_frequency_note(off) is None
+
+
+def test_a_sweep_or_a_suite_file_given_as_a_scenario_says_what_it_is(tmp_path, capsys):
+    """`cosim run` (and `cosim new sweep --base`) on a sweep file or the drift suite file
+    listed its keys as unknown scenario keys; it now says which kind of file it is and which
+    command runs it."""
+    from cosim.paths import SCENARIOS_DIR as SHIPPED
+
+    sweep_file = SHIPPED / "sweeps" / "robustness.toml"
+    suite_file = SHIPPED / "drift" / "suite.toml"
+    assert main(["run", str(sweep_file), "--out", str(tmp_path / "r")]) == 2
+    assert f"a sweep file (it has 'base'), not a scenario (run it with: cosim sweep {sweep_file})" \
+        in capsys.readouterr().err
+    assert main(["run", str(suite_file), "--out", str(tmp_path / "r")]) == 2
+    assert "a drift suite file" in capsys.readouterr().err
+    assert main(["new", "sweep", "s", "--base", str(sweep_file), "--out", str(tmp_path)]) == 2
+    assert "a sweep file (it has 'base')" in capsys.readouterr().err
+    assert not (tmp_path / "r").exists() and not (tmp_path / "s.toml").exists()

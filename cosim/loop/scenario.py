@@ -1029,7 +1029,20 @@ def load_scenario(path: Path | str) -> Scenario:
     doc = read_toml(path, "scenario file")
     if not doc:
         raise UserError(f"{path}: empty scenario (expected at least duration_s and [reference])")
+    _refuse_other_kind_of_file(doc, path)
     return parse_scenario(doc, str(path), base_dir=path.parent, default_name=path.stem)
+
+
+def _refuse_other_kind_of_file(doc: dict, path: Path) -> None:
+    """A sweep file or a drift suite file given where a scenario is expected: say which it is
+    and what runs it (the schema would list its keys as unknown ones)."""
+    if "base" not in doc or "duration_s" in doc:
+        return
+    if "references" in doc or "plants" in doc:
+        raise UserError(f"{path}: a drift suite file (it has 'base', 'plants', 'references'), not "
+                        f"a scenario (run it with: cosim report --suite drift --suite-file {path})")
+    raise UserError(f"{path}: a sweep file (it has 'base'), not a scenario (run it with: cosim "
+                    f"sweep {path})")
 
 
 def _section_dict(spec) -> dict:
