@@ -146,6 +146,10 @@ def _design(args) -> int:
         print(f"\nwrote {args.json}")
     for line in unstable:
         print(f"cosim: error: the published bank is {line}", file=sys.stderr)
+    if unstable and args.plants is not None and not reduced_unstable_messages(summary):
+        print("cosim: note: the exit status follows the published bank; the reduced PIs (pi), "
+              "the bank a scenario's control.design_file of this design runs, stabilise every "
+              "plant", file=sys.stderr)
     return 1 if unstable else 0
 
 

@@ -389,4 +389,9 @@ def test_a_published_pi_unstable_on_the_nominal_is_said_so_not_as_a_sentinel(tmp
     assert "%" not in row.split("unstable")[0].split()[-1]
     assert "100000000" not in out
     assert "b(N0, C) 0 (the PI does not stabilise N0)" in err
+    # exit 1 is the published bank's; the user's own bank, which a design_file runs, is fine
+    assert doc["robust_stability_pi"]["stable"] is True
+    assert err.rstrip().endswith("cosim: note: the exit status follows the published bank; the "
+                                 "reduced PIs (pi), the bank a scenario's control.design_file "
+                                 "of this design runs, stabilise every plant")
     assert doc["pi_fit"]["f"]["published"] >= 1e6  # the file keeps the cost as it was
