@@ -80,7 +80,8 @@ __all__ = [
     "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
     "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files",
     "folder_lock", "hold_folder", "file_ownership_problem", "install_file",
-    "install_owned_file", "interrupts_deferred", "json_safe", "make_output_folder",
+    "handled_signals", "install_owned_file", "interrupts_deferred", "json_safe",
+    "make_output_folder",
     "ownership_problem", "read_bytes_bounded", "read_text_bounded", "read_toml",
     "make_scratch_folder", "mark_scratch_folder", "remove_own_folder", "remove_owned_files", "remove_temp_work_folder",
     "refuse_shipped_models", "removed_if_left_empty", "scratch_folder", "scratch_path",
@@ -524,6 +525,15 @@ def clean_stale_folders(parent: Path, name: str | None = None) -> None:
             remove_own_folder(leftover)
 
 
+def handled_signals(signals) -> tuple:
+    """The ``signals`` this process does not ignore.  A signal ignored when the process
+    started (SIGINT in a job started with ``&`` from a script) stays ignored: catching it for a
+    while would make it count in some spans of the run and not in others."""
+    import signal
+
+    return tuple(signum for signum in signals if signal.getsignal(signum) is not signal.SIG_IGN)
+
+
 @contextmanager
 def interrupts_deferred() -> Iterator[None]:
     """Ctrl-C (SIGINT) and SIGTERM held until the block ends, then raised (KeyboardInterrupt):
@@ -541,7 +551,8 @@ def interrupts_deferred() -> Iterator[None]:
     def record(signum, frame):  # noqa: ARG001 - signal handler signature
         received.append(signum)
 
-    previous = {signum: signal.signal(signum, record) for signum in (signal.SIGINT, signal.SIGTERM)}
+    previous = {signum: signal.signal(signum, record) for signum in handled_signals(
+        (signal.SIGINT, signal.SIGTERM))}
     try:
         yield
     finally:

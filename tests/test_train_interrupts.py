@@ -136,3 +136,34 @@ def test_an_interrupt_during_a_kalman_xgb_refit_waits_for_the_refit(monkeypatch,
     # the first target's early-stopping fit, then its refit, after which the interrupt is raised
     assert [early_stopping is None for early_stopping, _ in made] == [False, True]
     assert all(reg.finished for _, reg in made)
+
+
+def test_a_sigint_ignored_from_the_start_stays_ignored():
+    """A job started with `&` from a script begins with SIGINT ignored; cosim caught it while a
+    fit or a sweep's wait ran (interrupted at 8 s, not at 3 or 20 s). An ignored signal is now
+    left ignored, and one that is not ignored is still held and raised after the block."""
+    import os
+    import signal
+
+    from cosim.files import handled_signals, interrupts_deferred
+    from cosim.sweep.executors import _DeferredInterrupt
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        assert handled_signals((signal.SIGINT, signal.SIGTERM)) == (signal.SIGTERM,)
+        with interrupts_deferred():
+            os.kill(os.getpid(), signal.SIGINT)
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        with _DeferredInterrupt() as deferred:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert not deferred.requested
+        assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        with pytest.raises(KeyboardInterrupt):
+            with interrupts_deferred():
+                os.kill(os.getpid(), signal.SIGINT)
+        with _DeferredInterrupt() as deferred:
+            os.kill(os.getpid(), signal.SIGINT)
+            assert deferred.requested
+    finally:
+        signal.signal(signal.SIGINT, previous)

@@ -95,8 +95,10 @@ class _DeferredInterrupt:
 
     def __enter__(self) -> _DeferredInterrupt:
         if threading.current_thread() is threading.main_thread():
+            from cosim.files import handled_signals
+
             self._previous = {signum: signal.signal(signum, self._record)
-                              for signum in self._signals}
+                              for signum in handled_signals(self._signals)}
         return self
 
     def _record(self, signum, frame) -> None:  # noqa: ARG002 - signal handler signature
