@@ -335,3 +335,26 @@ def test_a_sweep_or_a_suite_file_given_as_a_scenario_says_what_it_is(tmp_path, c
     assert main(["new", "sweep", "s", "--base", str(sweep_file), "--out", str(tmp_path)]) == 2
     assert "a sweep file (it has 'base')" in capsys.readouterr().err
     assert not (tmp_path / "r").exists() and not (tmp_path / "s.toml").exists()
+
+
+def test_a_run_whose_estimation_adopted_nothing_is_noted(tmp_path):
+    """The windowed LS estimator on a pure sine under the default physical guard has every
+    estimate refused: the run is C.S., and its summary line looked like any other M.E. run.
+    The note says so with the refusals' reasons; a run that adopted a model has no note."""
+    from cosim.loop.notes import estimation_note
+
+    path = tmp_path / "lsine.toml"
+    path.write_text('duration_s = 1.5\n[reference]\nkind = "sine"\nfrequency_hz = 2.0\n'
+                    'amplitude_um = 10.0\n[plant]\nkind = "lti"\n[estimation]\nenabled = true\n'
+                    'estimator = "onnx"\n')
+    run = simulate(load_scenario(path))
+    assert run.metrics["model_updates"] == 0 and run.metrics["rejected_estimates"] > 0
+    note = estimation_note(run)
+    assert note.startswith("model estimation (onnx, guard physical) adopted none of its "
+                           f"estimates ({run.metrics['rejected_estimates']} refused: ")
+    assert "so the run was C.S. with G0" in note
+    oracle = simulate(with_overrides(load_scenario(path), {
+        "estimation.estimator": "oracle", "plant.b1_scale": 1.5, "plant.b0_scale": 1.5}))
+    assert oracle.metrics["model_updates"] > 0 and estimation_note(oracle) is None
+    off = simulate(with_overrides(load_scenario(path), {"estimation.enabled": False}))
+    assert estimation_note(off) is None

@@ -12,7 +12,8 @@ import math
 
 import numpy as np
 
-__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "precompensator_frequency_note",
+__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "estimation_note",
+           "precompensator_frequency_note",
            "reference_span_note", "run_notes", "saturation_note"]
 
 #: A reference table whose times run this many times past the run's end is noted.
@@ -67,8 +68,26 @@ def saturation_note(result) -> str | None:
             "this reference within that range (the bounds are in volts)")
 
 
+def estimation_note(result) -> str | None:
+    """A note when model estimation was on and adopted none of its estimates: the run was
+    C.S. on G0, which its summary line does not show (a windowed estimator of one's own under
+    the default physical guard, on a reference that leaves coefficients unexcited)."""
+    estimation, metrics = result.scenario.estimation, result.metrics
+    if not estimation.enabled or metrics.get("model_updates") != 0:
+        return None
+    refused = int(metrics.get("rejected_estimates") or 0)
+    if refused == 0:
+        return None
+    reasons = ", ".join(f"{count} {reason}" for reason, count
+                        in sorted((metrics.get("refusals") or {}).items()) if count)
+    return (f"model estimation ({estimation.estimator}, guard {estimation.guard}) adopted none of "
+            f"its estimates ({refused} refused: {reasons}), so the run was C.S. with G0; "
+            "docs/estimators.md says what each reference lets an estimate show, and what each "
+            "guard asks of it")
+
+
 def run_notes(result) -> list[str]:
     """The notes of a finished run (a :class:`cosim.loop.runner.RunResult`), in order."""
     notes = (reference_span_note(result.scenario), precompensator_frequency_note(result.scenario),
-             saturation_note(result))
+             saturation_note(result), estimation_note(result))
     return [note for note in notes if note is not None]
