@@ -428,13 +428,28 @@ def run_suite(suite: Suite, estimator: str | None = None, plant_kind: str | None
     return doc
 
 
+#: What the columns of :func:`suite_table` mean (printed above it in estimation.md).
+SUITE_LEGEND = (
+    "Each case is one drifted plant on one reference, scored after the reference's first period "
+    "(the square: overshoot at its second rising edge; the others: RMSE). C.S. is control "
+    "switching on G0 alone (with the pre-compensator on the sines); M.E. + C.S. adds the "
+    "estimator named above; the oracle is M.E. + C.S. handed the true plant at every update, "
+    "through the same guard: what estimation could buy at best. *Oracle gain*: the oracle's "
+    "improvement over C.S. (negative: the exact model does worse, as the nominal design's "
+    "ramp lag can). *Recovered*: the share of that gain M.E. gets, shown where the gain is at "
+    "least 10 % (the target there: 80 %). *M.E. vs worse*: M.E. against the worse of C.S. and "
+    "the oracle (the target: at most +2 %). A case MISSED is explained, with its figures, in "
+    "the project's docs/estimators.md.\n")
+
+
 def suite_table(doc: dict) -> str:
     """A Markdown table of the figures of every case."""
     lines = ["| case | figure | C.S. | M.E. + C.S. | oracle | oracle gain | recovered | "
              "M.E. vs worse | updates (M.E.) | refused (M.E.) | verdict |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for name, c in doc["cases"].items():
-        recovered = "—" if c["recovered"] is None else f"{100 * c['recovered']:.0f} %"
+        recovered = ("—" if c["recovered"] is None or not c["recovery_target_applies"]
+                     else f"{100 * c['recovered']:.0f} %")
         verdict = "ok" if (c["recovery_met"] is not False and c["worse_met"]) else "MISSED"
         unit = "%" if c["figure_name"] == "overshoot_steady_pct" else "µm"
         lines.append(
@@ -486,8 +501,8 @@ def write_suite_report(doc: dict, out_dir: Path | str) -> Path:
         text = (f"# Drift suite ({doc['estimator']} estimator, {doc['plant_kind']} plant)\n\n"
                 f"Recovery target met on {s['recovery_met']} of {s['recovery_cases']} cases where "
                 f"the oracle gains >= 10 %; within 2 % of the worse of C.S. and the oracle on "
-                f"{s['worse_met']} of {s['cases']} cases.\n\n" + suite_table(doc) +
-                "\n![figures relative to C.S.](estimation.png)\n")
+                f"{s['worse_met']} of {s['cases']} cases.\n\n" + SUITE_LEGEND + "\n"
+                + suite_table(doc) + "\n![figures relative to C.S.](estimation.png)\n")
         (temp / "estimation.md").write_text(text, encoding="utf-8")
         plot_suite(doc, temp / "estimation.png")
     return out_dir

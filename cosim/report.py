@@ -670,7 +670,8 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | str |
                  "only the figures the study publishes as numbers; it does not say in which "
                  "configuration they were measured. The study's phase lags are 9 whole samples "
                  "at both frequencies, which fits the peak-delay reading better than the "
-                 "fundamental's lag.", "",
+                 "fundamental's lag. Which of the study's figures this reproduces, which it "
+                 "does not, by how much and why: the project's docs/study.md.", "",
                  metrics_table_markdown(table), "",
                  "Switching and estimation counts:", "", switching_table_markdown(table), ""]
     sections += ["## Responses", ""]

@@ -213,3 +213,26 @@ def test_the_worst_update_is_the_first_of_equal_ones():
     got = update_margins(scenario, result, margin=0.157)
     assert got["updates"] == 3 and got["worst"] > 0.0
     assert got["worst_t_s"] == pytest.approx(0.1)
+
+
+def test_the_suite_report_explains_its_columns_and_shows_recovery_only_where_it_is_judged(
+        tmp_path):
+    """estimation.md had no legend, and printed "recovered 98 %" on a case where the oracle
+    loses 388 % (the target does not apply there): a reader could not tell."""
+    from cosim.drift import SUITE_LEGEND, suite_table, write_suite_report
+
+    def case(cs, me, oracle):
+        scores = {name: {"figure": value, "model_updates": 1, "refused_estimates": 0}
+                  for name, value in (("cs", cs), ("me", me), ("oracle", oracle))}
+        return {"figure_name": "rmse_steady_um", **scores, **case_verdict(cs, me, oracle)}
+
+    doc = {"estimator": "default", "plant_kind": "lti",
+           "summary": {"recovery_met": 1, "recovery_cases": 1, "worse_met": 2, "cases": 2},
+           "cases": {"a/ramp20": case(1.0, 0.55, 0.5), "b/square": case(1.0, 4.8, 4.88)}}
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in suite_table(doc).splitlines()}
+    assert " | 90 % | " in rows["a/ramp20"]
+    assert " | -388.0 % | — | " in rows["b/square"]  # the oracle loses: not judged, not shown
+    write_suite_report(doc, tmp_path / "drift")
+    text = (tmp_path / "drift" / "estimation.md").read_text(encoding="utf-8")
+    assert SUITE_LEGEND in text and text.index(SUITE_LEGEND) < text.index("| case |")
+    assert "docs/estimators.md" in SUITE_LEGEND and "at least 10 %" in SUITE_LEGEND

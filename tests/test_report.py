@@ -73,6 +73,8 @@ def test_report_markdown_links_its_images_and_quotes_only_spec_values(quick_repo
     assert "| input | figure | unit | C.S. | M.E. + C.S. | M.E. + C.S. + Cpre | study (published) |" in text
     assert "6.46 (published, square wave)" in text
     assert "quick" in text
+    # what reproduces the study and what does not is said in one place, which the report names
+    assert "by how much and why: the project's docs/study.md." in text
     assert "Nominal selection" in text and "G4" in text
     # every number of the study column is one of the three published figures
     metrics_section = text.split("## Metrics", 1)[1].split("Switching and estimation", 1)[0]
