@@ -70,6 +70,21 @@ class Suite:
     plants: dict[str, dict]
 
 
+def _check_plant_keys(path: Path, base_plant: dict, plants: dict) -> None:
+    """Refuse a key of no [plant] table in ``base.plant`` or a ``plants.*`` table, naming the
+    table it is in (every cell of the matrix merges both, so the scenario loader's message
+    named the first cell, whichever table the key came from)."""
+    from cosim.loop.scenario import SECTIONS
+
+    allowed = {key.name for key in SECTIONS["plant"].keys}
+    for where, table in (("base.plant", base_plant),
+                         *((f"plants.{name}", table) for name, table in plants.items())):
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            raise UserError(f"{path}: {where}: unknown key(s) {unknown} (expected keys of a "
+                            f"scenario's [plant] table: {', '.join(sorted(allowed))})")
+
+
 def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     """Read and check a suite file (UserError naming the file and key otherwise)."""
     from cosim.files import read_toml
@@ -96,6 +111,7 @@ def load_suite(path: Path | str = SUITE_FILE) -> Suite:
     for key, value in doc["base"].items():
         if key in SECTIONS and key and not isinstance(value, dict):
             raise UserError(f"{path}: base.{key} = {value!r}: expected a table of [{key}] keys")
+    _check_plant_keys(path, doc["base"].get("plant", {}), plants)
     suite = Suite(path, doc["base"], references, plants)
     for plant in plants:  # every scenario of the matrix validates before anything runs
         for ref in references:

@@ -610,7 +610,14 @@ def test_a_scored_span_with_nothing_to_score_is_refused_naming_the_key(score_fro
     (lambda head: head.replace('plant = { kind = "fmu", switch_period_s = 0.0 }',
                                'plant = "fmu"', 1) + "[plants.study]\n",
      "base.plant = 'fmu': expected a table of [plant] keys"),
-], ids=["plant_not_a_table", "base_section_not_a_table"])
+    # a typo in [base]'s plant was blamed on the first cell, "plants.study x references.square"
+    (lambda head: head.replace('switch_period_s = 0.0 }', 'swich_period_s = 0.0 }', 1)
+     + "[plants.study]\n",
+     "suite.toml: base.plant: unknown key(s) ['swich_period_s'] (expected keys of a scenario's "
+     "[plant] table: "),
+    (lambda head: head + "[plants.study]\nswitch_period_s = 0.5\n[plants.mine]\nb1_scael = 2\n",
+     "suite.toml: plants.mine: unknown key(s) ['b1_scael']"),
+], ids=["plant_not_a_table", "base_section_not_a_table", "base_plant_typo", "plant_typo"])
 def test_a_malformed_suite_file_is_refused_naming_the_key(edit, says, tmp_path, capsys):
     from cosim.cli import main
 
