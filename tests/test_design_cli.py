@@ -8,6 +8,7 @@ import pytest
 
 from cosim.cli import main
 from cosim.paths import MODELS_DIR, PLANTS_FILE
+from plant_texts import NOMINAL_N0, OWN_PLANTS, time_scaled_plants
 
 DESIGN_JSON = MODELS_DIR / "design.json"
 DESIGN_TOML = MODELS_DIR / "design.toml"
@@ -230,12 +231,7 @@ def test_update_shipped_rewrites_the_shipped_design_json_and_nothing_else(tmp_pa
 
 #: The engineer's report: a nominal N0 of their own and a plant A1 far from it, on which the
 #: published f and m PIs are unstable (continuous poles at Re +7.17 and +0.34 rad/s).
-FAR_PLANTS = """
-[nominal]
-name = "N0"
-num = [193.6, 4.16e5]
-den = [1.0, 521.3, 4.5e4]
-[[identified]]
+FAR_PLANTS = "\n" + NOMINAL_N0 + """[[identified]]
 name = "A1"
 num = [19.0, 4.15e4]
 den = [1.0, 5.0, 4.5e4]
@@ -362,19 +358,9 @@ def test_docs_quote_the_shipped_robust_stability_figures():
     assert ("sampled max |z| " + " / ".join(f"{v:.6f}" for v in worst_z)) in text
 
 
-#: FAR_PLANTS's nominal with time slowed 2 pi-fold (the coefficients of a rad/s-for-Hz slip):
-#: the published f does not stabilise it.
-SLOW_NOMINAL_PLANTS = """
-[nominal]
-name = "N0"
-num = [30.81, 10537.0]
-den = [1.0, 82.97, 1139.8]
-
-[[identified]]
-name = "A1"
-num = [30.5, 10400.0]
-den = [1.0, 81.0, 1120.0]
-"""
+#: Plants of one's own with time slowed 2 pi-fold (the coefficients of a rad/s-for-Hz slip):
+#: the published f does not stabilise their nominal, the reduced PIs stabilise every one.
+SLOW_NOMINAL_PLANTS = time_scaled_plants(OWN_PLANTS, 1.0 / (2.0 * math.pi))
 
 
 def test_a_published_pi_unstable_on_the_nominal_is_said_so_not_as_a_sentinel(tmp_path, capsys):

@@ -17,28 +17,9 @@ from cosim.errors import UserError
 from cosim.loop.runner import simulate
 from cosim.loop.scenario import load_scenario, with_overrides
 from cosim.paths import SCENARIOS_DIR
+from plant_texts import OWN_PLANTS, time_scaled_plants
 
-PLANTS = """
-[nominal]
-name = "N0"
-num = [193.6, 4.16e5]
-den = [1.0, 521.3, 4.5e4]
-
-[[identified]]
-name = "A1"
-num = [190.0, 4.1e5]
-den = [1.0, 510.0, 4.4e4]
-
-[[identified]]
-name = "A2"
-num = [195.0, 4.2e5]
-den = [1.0, 300.0, 4.5e4]
-
-[[identified]]
-name = "A3"
-num = [197.0, 4.2e5]
-den = [1.0, 560.0, 4.6e4]
-"""
+PLANTS = OWN_PLANTS
 
 
 @pytest.fixture(scope="module")
@@ -274,18 +255,6 @@ def test_a_pzt_stage_fmu_of_ones_own_is_held_to_its_own_slots_not_ten(own):
     assert plant_slots_problem(own_fmu) is None
 
 
-def _time_scaled_plants(factor: float) -> str:
-    """PLANTS with time scaled by ``factor`` (s -> s / factor): coefficients a rad/s-for-Hz
-    slip multiplies by 2 pi (b1, a1) and 4 pi^2 (b0, a0)."""
-    import re
-
-    def scaled(match):
-        b1, b0, a1, a0 = (float(x) for x in match.groups())
-        return (f"num = [{b1 * factor!r}, {b0 * factor ** 2!r}]\n"
-                f"den = [1.0, {a1 * factor!r}, {a0 * factor ** 2!r}]")
-    return re.sub(r"num = \[(\S+), (\S+)\]\nden = \[1\.0, (\S+), (\S+)\]", scaled, PLANTS)
-
-
 def test_a_run_of_the_published_bank_on_plants_it_does_not_stabilise_is_noted(tmp_path, capsys):
     """Plants of one's own with no design_file run the published bank: on plants whose
     coefficients were scaled as by a rad/s-for-Hz slip its fast PI is unstable, and the run
@@ -293,7 +262,7 @@ def test_a_run_of_the_published_bank_on_plants_it_does_not_stabilise_is_noted(tm
     plants and the command that designs a bank for them.  On the plants of PLANTS, none."""
     from cosim.loop.own_design import published_bank_note
 
-    (tmp_path / "slow.toml").write_text(_time_scaled_plants(1.0 / (2.0 * np.pi)))
+    (tmp_path / "slow.toml").write_text(time_scaled_plants(PLANTS, 1.0 / (2.0 * np.pi)))
     (tmp_path / "near.toml").write_text(PLANTS)
     for name, plants in (("slow_run", "slow.toml"), ("near_run", "near.toml")):
         (tmp_path / f"{name}.toml").write_text(
