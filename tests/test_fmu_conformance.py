@@ -364,3 +364,39 @@ def test_a_state_taken_while_parameters_are_being_set_restores(fmus, tmp_path, n
     else:
         i.set_integer({"slots": 2})
     assert i.exit_status() == 0
+
+
+def test_the_fmi3_state_derivatives_in_initialization_mode_follow_the_knowns_set_there(
+        fmus, tmp_path):
+    """fmi3GetContinuousStateDerivatives, which FMI 3 allows in Initialization Mode, read the
+    instance as it was before its initialization: the derivatives of the start values' plant
+    (G4), not of the plant the parameters set there select (active_index 7, or the redraw
+    schedule's first plant), while a get of der(y_true) and der(x2) gave the selected one's."""
+    import ctypes
+
+    from fmpy.fmi3 import FMU3Model
+
+    path = fmus["plant3"]
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    for case, (reals, integers) in enumerate([({"v": 1.0}, {"active_index": 7}),
+                                              ({"v": 1.0, "switch_period": 0.5},
+                                               {"switch_seed": 3})]):
+        model = FMU3Model(guid=md.guid, unzipDirectory=extract(str(path), str(tmp_path / str(case))),
+                          modelIdentifier=md.modelExchange.modelIdentifier, instanceName="me")
+        model.instantiate()
+        model.enterInitializationMode(startTime=0.0)
+        model.setFloat64([vr[n] for n in reals], list(reals.values()))
+        model.setInt32([vr[n] for n in integers], list(integers.values()))
+        dx = np.zeros(2)
+        pointer = dx.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        model.getContinuousStateDerivatives(pointer, 2)
+        in_initialization = dx.copy()
+        declared = model.getFloat64([vr["der(y_true)"], vr["der(x2)"]])
+        model.exitInitializationMode()
+        model.getContinuousStateDerivatives(pointer, 2)
+        assert list(in_initialization) == declared == list(dx), case
+        # not G4's (b1 = 148.9, b0 = 3.2e5 at v = 1 V from rest)
+        assert in_initialization[0] != 148.9, case
+        model.terminate()
+        model.freeInstance()

@@ -827,7 +827,11 @@ fmi3Status fmi3GetContinuousStateDerivatives(fmi3Instance instance, fmi3Float64 
                  nContinuousStates, NX);
         return fmi3Error;
     }
-    getDerivatives(comp, derivatives, nContinuousStates);
+    /* in Initialization Mode (allowed there) from what the knowns set so far give, as the get
+     * of der(...) does: the instance itself is not initialized yet */
+    ModelInstance *view = initialView(comp);
+    getDerivatives(view ? view : comp, derivatives, nContinuousStates);
+    free(view);
     return fmi3OK;
 }
 
