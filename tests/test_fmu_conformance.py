@@ -400,3 +400,44 @@ def test_the_fmi3_state_derivatives_in_initialization_mode_follow_the_knowns_set
         assert in_initialization[0] != 148.9, case
         model.terminate()
         model.freeInstance()
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_a_state_of_the_other_interface_is_refused(fmus, tmp_path, name):
+    """A state taken by a model-exchange instance (in Event Mode) was set into a co-simulation
+    instance of the same FMU, and one taken in Step Mode into a model-exchange instance: each
+    was accepted, and the instance was then in a mode its interface never leaves (the
+    co-simulation one refused every step after, as an illegal call sequence)."""
+    from fmpy.fmi2 import FMU2Model
+    from fmpy.fmi3 import FMU3Model
+
+    path = fmus[name]
+    md = read_model_description(str(path))
+    fmi3 = md.fmiVersion.startswith("3")
+    cs = _Instance(path, tmp_path / "cs")
+    assert cs.exit_status() == 0
+    model = (FMU3Model if fmi3 else FMU2Model)(
+        guid=md.guid, unzipDirectory=extract(str(path), str(tmp_path / "me")),
+        modelIdentifier=md.modelExchange.modelIdentifier, instanceName="me")
+    model.instantiate()
+    if fmi3:
+        model.enterInitializationMode(startTime=0.0)
+    else:
+        model.setupExperiment(startTime=0.0)
+        model.enterInitializationMode()
+    model.exitInitializationMode()
+
+    def state_of(instance):
+        s = instance.getFMUState() if fmi3 else instance.getFMUstate()
+        return s, bytes(instance.serializeFMUState(s) if fmi3 else instance.serializeFMUstate(s))
+
+    me_state, me_bytes = state_of(model)
+    cs_state, cs_bytes = state_of(cs.slave)
+    for target, state, blob in ((cs.slave, me_state, me_bytes), (model, cs_state, cs_bytes)):
+        with pytest.raises(Exception, match="status 3"):
+            (target.setFMUState if fmi3 else target.setFMUstate)(state)
+        with pytest.raises(Exception, match="status 3"):
+            (target.deserializeFMUState if fmi3 else target.deSerializeFMUstate)(blob)
+    if fmi3:
+        assert any("other interface" in m for m in cs.log)
+    cs.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)  # as it was

@@ -170,6 +170,13 @@ static inline const char *stateProblem(const ModelInstance *comp, const SimState
     unsigned mode;
     memcpy(&mode, &s->state, sizeof mode);
     if (mode == 0 || (mode & (mode - 1)) != 0 || mode > FatalState) return "an unknown mode";
+    /* a mode only the other interface has: a model-exchange state in a co-simulation instance
+     * (co-simulation here has no event mode) or a co-simulation one in a model-exchange
+     * instance; set, it left the instance in a mode it never leaves */
+    unsigned other = comp->type == ModelExchange
+                         ? (unsigned)(StepComplete | StepInProgress | StepFailed | StepCanceled)
+                         : (unsigned)(EventMode | ContinuousTimeMode);
+    if (mode & other) return "a mode of the other interface (model exchange / co-simulation)";
     if (!(s->time == s->time) || s->time - s->time != 0.0) return "a time that is not finite";
     if (!boolByte(&s->newDiscreteStatesNeeded) || !boolByte(&s->terminateSimulation)
         || !boolByte(&s->valuesChanged) || !boolByte(&s->nextEventTimeDefined))
