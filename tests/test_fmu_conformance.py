@@ -441,3 +441,47 @@ def test_a_state_of_the_other_interface_is_refused(fmus, tmp_path, name):
     if fmi3:
         assert any("other interface" in m for m in cs.log)
     cs.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)  # as it was
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3", "controller2", "compensated3"])
+def test_a_step_past_the_defined_stop_time_is_refused(fmus, tmp_path, name):
+    """With a stop time defined (fmi2SetupExperiment, fmi3EnterInitializationMode) FMI has the
+    FMU return an error when the importer computes past it, as the Modelica Association's
+    Reference FMUs do; these FMUs ignored the stop time and stepped on.  Steps up to it (their
+    sum rounded) are taken, the one past it refused with a message, the instance as it was."""
+    md = read_model_description(str(fmus[name]))
+    fmi3 = md.fmiVersion.startswith("3")
+    log: list[str] = []
+    cls = FMU3Slave if fmi3 else FMU2Slave
+    slave = cls(guid=md.guid, unzipDirectory=extract(str(fmus[name]), str(tmp_path)),
+                modelIdentifier=md.coSimulation.modelIdentifier, instanceName="i")
+    if fmi3:
+        slave.instantiate(logMessage=lambda *a: log.append(str(a[-1])))
+        slave.enterInitializationMode(startTime=0.5, stopTime=0.51)
+    else:
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.5, stopTime=0.51)
+        slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    t = 0.5
+    for _ in range(10):  # t accumulates the steps' rounding, as a master's does
+        slave.doStep(currentCommunicationPoint=t, communicationStepSize=1e-3)
+        t += 1e-3
+    with pytest.raises(Exception, match="status 3"):
+        slave.doStep(currentCommunicationPoint=t, communicationStepSize=1e-3)
+    if fmi3:
+        assert any("past the stop time 0.51" in m for m in log)
+        assert slave.getFloat64([0]) == pytest.approx([0.51])
+    # without a stop time the same steps go on (fmpy's simulate_fmu defines one: its run ends
+    # there)
+    rows = simulate_fmu(str(fmus[name]), start_time=0.5, stop_time=0.51, output_interval=1e-3)
+    assert rows["time"][-1] == pytest.approx(0.51)
+    slave.reset()
+    if fmi3:
+        slave.enterInitializationMode(startTime=0.5)
+    else:
+        slave.setupExperiment(startTime=0.5)
+        slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    for k in range(12):
+        slave.doStep(currentCommunicationPoint=0.5 + k * 1e-3, communicationStepSize=1e-3)

@@ -166,6 +166,7 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType, fmi2Str
     comp->log = fmi2Log;
     comp->loggingOn = loggingOn;
     comp->logCategories = LOG_ALL;
+    comp->stopTime = INFINITY;
     setStartValues(comp);
     comp->s.time = 0.0;
     comp->s.state = Instantiated;
@@ -184,14 +185,18 @@ fmi2Status fmi2SetupExperiment(fmi2Component c, fmi2Boolean toleranceDefined,
                                fmi2Boolean stopTimeDefined, fmi2Real stopTime) {
     (void)toleranceDefined;
     (void)tolerance;
-    (void)stopTimeDefined;
-    (void)stopTime;
     CHECK("fmi2SetupExperiment", MASK_fmi2SetupExperiment);
     if (!isfinite(startTime)) {
         logError(comp, "fmi2SetupExperiment: start time %g is not finite", startTime);
         return fmi2Error;
     }
+    if (stopTimeDefined && !(stopTime >= startTime)) {
+        logError(comp, "fmi2SetupExperiment: stop time %g before the start time %g", stopTime,
+                 startTime);
+        return fmi2Error;
+    }
     comp->s.time = startTime;
+    comp->stopTime = stopTimeDefined ? stopTime : INFINITY;
     return fmi2OK;
 }
 
@@ -220,6 +225,7 @@ fmi2Status fmi2Reset(fmi2Component c) {
     setStartValues(comp);
     memset(&comp->s, 0, sizeof comp->s);
     setStartValues(comp);
+    comp->stopTime = INFINITY; /* until the next fmi2SetupExperiment */
     comp->s.state = Instantiated;
     return fmi2OK;
 }
@@ -581,6 +587,7 @@ fmi2Status fmi2DoStep(fmi2Component c, fmi2Real currentCommunicationPoint,
                  currentCommunicationPoint, comp->s.time);
         return fmi2Error;
     }
+    if (pastStopTime(comp, "fmi2DoStep", comp->s.time, communicationStepSize)) return fmi2Error;
     return doStep(comp, communicationStepSize) == OK ? fmi2OK : fmi2Error;
 }
 

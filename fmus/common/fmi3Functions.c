@@ -167,6 +167,7 @@ static fmi3Instance instantiate(const char *function, InterfaceType type,
     comp->log = fmi3Log;
     comp->loggingOn = loggingOn;
     comp->logCategories = LOG_ALL;
+    comp->stopTime = INFINITY;
     setStartValues(comp);
     comp->s.time = 0.0;
     comp->s.state = Instantiated;
@@ -250,14 +251,18 @@ fmi3Status fmi3EnterInitializationMode(fmi3Instance instance, fmi3Boolean tolera
                                        fmi3Boolean stopTimeDefined, fmi3Float64 stopTime) {
     (void)toleranceDefined;
     (void)tolerance;
-    (void)stopTimeDefined;
-    (void)stopTime;
     CHECK("fmi3EnterInitializationMode", MASK_fmi3EnterInitializationMode);
     if (!isfinite(startTime)) {
         logError(comp, "fmi3EnterInitializationMode: start time %g is not finite", startTime);
         return fmi3Error;
     }
+    if (stopTimeDefined && !(stopTime >= startTime)) {
+        logError(comp, "fmi3EnterInitializationMode: stop time %g before the start time %g",
+                 stopTime, startTime);
+        return fmi3Error;
+    }
     comp->s.time = startTime;
+    comp->stopTime = stopTimeDefined ? stopTime : INFINITY;
     comp->s.state = InitializationMode;
     return fmi3OK;
 }
@@ -290,6 +295,7 @@ fmi3Status fmi3Reset(fmi3Instance instance) {
     CHECK("fmi3Reset", MASK_fmi3Reset);
     memset(&comp->s, 0, sizeof comp->s);
     setStartValues(comp);
+    comp->stopTime = INFINITY; /* until the next fmi3EnterInitializationMode */
     comp->s.state = Instantiated;
     return fmi3OK;
 }
@@ -918,6 +924,7 @@ fmi3Status fmi3DoStep(fmi3Instance instance, fmi3Float64 currentCommunicationPoi
                  currentCommunicationPoint, comp->s.time);
         return fmi3Error;
     }
+    if (pastStopTime(comp, "fmi3DoStep", comp->s.time, communicationStepSize)) return fmi3Error;
     if (doStep(comp, communicationStepSize) != OK) return fmi3Error;
     *lastSuccessfulTime = comp->s.time;
     return fmi3OK;

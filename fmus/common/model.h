@@ -67,6 +67,7 @@ typedef struct {
     LogFunction log;
     bool loggingOn;
     unsigned logCategories; /* LOG_EVENTS | LOG_STATUS_ERROR: those setDebugLogging named */
+    double stopTime;        /* the experiment's stop time when defined, else INFINITY */
     SimState s;
 } ModelInstance;
 
@@ -105,6 +106,7 @@ void logEvent(ModelInstance *comp, const char *format, ...);
 
 /* ---- shared by fmi2Functions.c and fmi3Functions.c ---- */
 
+#include <math.h>
 #include <stdlib.h>
 #include <string.h>
 
@@ -213,6 +215,17 @@ static inline SimState *checkedStateCopy(ModelInstance *comp, const char *functi
     *into = *state;
     free(state);
     return into;
+}
+
+/* A co-simulation step that would end past the experiment's defined stop time: FMI has the FMU
+ * return an error (as the Reference FMUs do), with the step's sum rounded as in a master's
+ * t += h.  true when it is refused (logged). */
+static inline bool pastStopTime(ModelInstance *comp, const char *function, double t, double h) {
+    double tol = 1e-9 * (fabs(comp->stopTime) > 1.0 ? fabs(comp->stopTime) : 1.0);
+    if (!(t + h > comp->stopTime + tol)) return false;
+    logError(comp, "%s: a step of %.17g s from t = %.17g s ends past the stop time %.17g s "
+             "defined for the experiment; step refused", function, h, t, comp->stopTime);
+    return true;
 }
 
 /* A set of several values is all or nothing: the state before it, restored when one value is
