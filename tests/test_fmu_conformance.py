@@ -364,3 +364,124 @@ def test_a_state_taken_while_parameters_are_being_set_restores(fmus, tmp_path, n
     else:
         i.set_integer({"slots": 2})
     assert i.exit_status() == 0
+
+
+def test_the_fmi3_state_derivatives_in_initialization_mode_follow_the_knowns_set_there(
+        fmus, tmp_path):
+    """fmi3GetContinuousStateDerivatives, which FMI 3 allows in Initialization Mode, read the
+    instance as it was before its initialization: the derivatives of the start values' plant
+    (G4), not of the plant the parameters set there select (active_index 7, or the redraw
+    schedule's first plant), while a get of der(y_true) and der(x2) gave the selected one's."""
+    import ctypes
+
+    from fmpy.fmi3 import FMU3Model
+
+    path = fmus["plant3"]
+    md = read_model_description(str(path))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    for case, (reals, integers) in enumerate([({"v": 1.0}, {"active_index": 7}),
+                                              ({"v": 1.0, "switch_period": 0.5},
+                                               {"switch_seed": 3})]):
+        model = FMU3Model(guid=md.guid, unzipDirectory=extract(str(path), str(tmp_path / str(case))),
+                          modelIdentifier=md.modelExchange.modelIdentifier, instanceName="me")
+        model.instantiate()
+        model.enterInitializationMode(startTime=0.0)
+        model.setFloat64([vr[n] for n in reals], list(reals.values()))
+        model.setInt32([vr[n] for n in integers], list(integers.values()))
+        dx = np.zeros(2)
+        pointer = dx.ctypes.data_as(ctypes.POINTER(ctypes.c_double))
+        model.getContinuousStateDerivatives(pointer, 2)
+        in_initialization = dx.copy()
+        declared = model.getFloat64([vr["der(y_true)"], vr["der(x2)"]])
+        model.exitInitializationMode()
+        model.getContinuousStateDerivatives(pointer, 2)
+        assert list(in_initialization) == declared == list(dx), case
+        # not G4's (b1 = 148.9, b0 = 3.2e5 at v = 1 V from rest)
+        assert in_initialization[0] != 148.9, case
+        model.terminate()
+        model.freeInstance()
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_a_state_of_the_other_interface_is_refused(fmus, tmp_path, name):
+    """A state taken by a model-exchange instance (in Event Mode) was set into a co-simulation
+    instance of the same FMU, and one taken in Step Mode into a model-exchange instance: each
+    was accepted, and the instance was then in a mode its interface never leaves (the
+    co-simulation one refused every step after, as an illegal call sequence)."""
+    from fmpy.fmi2 import FMU2Model
+    from fmpy.fmi3 import FMU3Model
+
+    path = fmus[name]
+    md = read_model_description(str(path))
+    fmi3 = md.fmiVersion.startswith("3")
+    cs = _Instance(path, tmp_path / "cs")
+    assert cs.exit_status() == 0
+    model = (FMU3Model if fmi3 else FMU2Model)(
+        guid=md.guid, unzipDirectory=extract(str(path), str(tmp_path / "me")),
+        modelIdentifier=md.modelExchange.modelIdentifier, instanceName="me")
+    model.instantiate()
+    if fmi3:
+        model.enterInitializationMode(startTime=0.0)
+    else:
+        model.setupExperiment(startTime=0.0)
+        model.enterInitializationMode()
+    model.exitInitializationMode()
+
+    def state_of(instance):
+        s = instance.getFMUState() if fmi3 else instance.getFMUstate()
+        return s, bytes(instance.serializeFMUState(s) if fmi3 else instance.serializeFMUstate(s))
+
+    me_state, me_bytes = state_of(model)
+    cs_state, cs_bytes = state_of(cs.slave)
+    for target, state, blob in ((cs.slave, me_state, me_bytes), (model, cs_state, cs_bytes)):
+        with pytest.raises(Exception, match="status 3"):
+            (target.setFMUState if fmi3 else target.setFMUstate)(state)
+        with pytest.raises(Exception, match="status 3"):
+            (target.deserializeFMUState if fmi3 else target.deSerializeFMUstate)(blob)
+    if fmi3:
+        assert any("other interface" in m for m in cs.log)
+    cs.slave.doStep(currentCommunicationPoint=0.0, communicationStepSize=1e-3)  # as it was
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3", "controller2", "compensated3"])
+def test_a_step_past_the_defined_stop_time_is_refused(fmus, tmp_path, name):
+    """With a stop time defined (fmi2SetupExperiment, fmi3EnterInitializationMode) FMI has the
+    FMU return an error when the importer computes past it, as the Modelica Association's
+    Reference FMUs do; these FMUs ignored the stop time and stepped on.  Steps up to it (their
+    sum rounded) are taken, the one past it refused with a message, the instance as it was."""
+    md = read_model_description(str(fmus[name]))
+    fmi3 = md.fmiVersion.startswith("3")
+    log: list[str] = []
+    cls = FMU3Slave if fmi3 else FMU2Slave
+    slave = cls(guid=md.guid, unzipDirectory=extract(str(fmus[name]), str(tmp_path)),
+                modelIdentifier=md.coSimulation.modelIdentifier, instanceName="i")
+    if fmi3:
+        slave.instantiate(logMessage=lambda *a: log.append(str(a[-1])))
+        slave.enterInitializationMode(startTime=0.5, stopTime=0.51)
+    else:
+        slave.instantiate()
+        slave.setupExperiment(startTime=0.5, stopTime=0.51)
+        slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    t = 0.5
+    for _ in range(10):  # t accumulates the steps' rounding, as a master's does
+        slave.doStep(currentCommunicationPoint=t, communicationStepSize=1e-3)
+        t += 1e-3
+    with pytest.raises(Exception, match="status 3"):
+        slave.doStep(currentCommunicationPoint=t, communicationStepSize=1e-3)
+    if fmi3:
+        assert any("past the stop time 0.51" in m for m in log)
+        assert slave.getFloat64([0]) == pytest.approx([0.51])
+    # without a stop time the same steps go on (fmpy's simulate_fmu defines one: its run ends
+    # there)
+    rows = simulate_fmu(str(fmus[name]), start_time=0.5, stop_time=0.51, output_interval=1e-3)
+    assert rows["time"][-1] == pytest.approx(0.51)
+    slave.reset()
+    if fmi3:
+        slave.enterInitializationMode(startTime=0.5)
+    else:
+        slave.setupExperiment(startTime=0.5)
+        slave.enterInitializationMode()
+    slave.exitInitializationMode()
+    for k in range(12):
+        slave.doStep(currentCommunicationPoint=0.5 + k * 1e-3, communicationStepSize=1e-3)
