@@ -250,11 +250,14 @@ def test_the_default_estimator_follows_the_training_report(tmp_path, content, ex
     ('{"default_estimator": "magic"}', "key 'default_estimator' = 'magic'; expected 'ls' or "
                                        "'hybrid'"),
     ("{not json", "cannot read the training report"),
+    (b"\xff\xfe not text", "cannot read the training report"),
+    ("[1, 2]", "expected a JSON object (the training report of cosim train), got list"),
 ])
 def test_a_bad_training_report_is_a_user_error(tmp_path, content, message):
     from cosim.estimators.export import _default_kind
 
-    (tmp_path / "estimator_training.json").write_text(content)
+    report = tmp_path / "estimator_training.json"
+    report.write_bytes(content) if isinstance(content, bytes) else report.write_text(content)
     with pytest.raises(UserError) as refused:
         _default_kind(tmp_path)
     assert str(refused.value).startswith(f"{tmp_path / 'estimator_training.json'}: ")

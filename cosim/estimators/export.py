@@ -104,6 +104,7 @@ def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0,
     phases.start(f"reading the XGBoost bundles in {models_dir}")
     paper_kind, paper_regs, paper_doc = load_xgb_bundle(models_dir / "estimator_paper_xgb.json")
     hybrid_kind, hybrid_regs, hybrid_doc = load_xgb_bundle(models_dir / "estimator_hybrid_xgb.json")
+    default = _default_kind(models_dir)  # a bad training report stops it before the work
     if paper_kind != "paper" or hybrid_kind != "hybrid":
         raise UserError(f"{models_dir}: bundles of the wrong kind (expected 'paper' and 'hybrid'; "
                         "run cosim train)")
@@ -151,7 +152,6 @@ def build_all(models_dir: Path, n_windows: int = PARITY_WINDOWS, seed: int = 0,
     if not report["kalman_max_rel_error"] <= KALMAN_RTOL:
         raise UserError(f"{models_dir}: ONNX parity check failed (relative error): Kalman "
                         f"{report['kalman_max_rel_error']:.3g} > {KALMAN_RTOL:g}")
-    default = _default_kind(models_dir)
     models["estimator.onnx"] = models["estimator_ls.onnx" if default == "ls" else "estimator_xgb.onnx"]
     report["default"] = default
     return models, report
@@ -194,9 +194,13 @@ def _default_kind(models_dir: Path) -> str:
     if not path.exists():
         return "ls"
     try:
-        kind = json.loads(path.read_text(encoding="utf-8")).get("default_estimator", "ls")
-    except (OSError, json.JSONDecodeError) as exc:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:  # ValueError: not JSON, or not UTF-8 text
         raise UserError(f"{path}: cannot read the training report ({exc})") from None
+    if not isinstance(doc, dict):
+        raise UserError(f"{path}: expected a JSON object (the training report of cosim train), "
+                        f"got {type(doc).__name__}")
+    kind = doc.get("default_estimator", "ls")
     if kind not in ("ls", "hybrid"):
         raise UserError(f"{path}: key 'default_estimator' = {kind!r}; expected 'ls' or 'hybrid'")
     return kind
