@@ -45,6 +45,20 @@ def _seed(text: str) -> int:
     return value
 
 
+def _path(text: str) -> str:
+    """argparse type of an argument that names a file or folder to read or write: an empty one
+    is refused (as a path it meant the working folder, so that ``--json ""`` or
+    ``cosim run ""`` was blamed on ``.``, or on no name at all)."""
+    if text == "":
+        raise argparse.ArgumentTypeError("is empty; expected a path")
+    return text
+
+
+def _file_path(text: str) -> Path:
+    """:func:`_path` as a :class:`~pathlib.Path`."""
+    return Path(_path(text))
+
+
 def _named_file(argument: str, folder: Path, what: str = "scenario",
                 others: tuple[str, ...] = ()) -> Path:
     """The file a command's argument names (:func:`cosim.paths.resolve_shipped`), with a note
@@ -63,17 +77,17 @@ def _named_file(argument: str, folder: Path, what: str = "scenario",
 def _design_options(parser) -> None:
     """Options of ``cosim design``."""
 
-    parser.add_argument("--json", metavar="PATH", type=Path, help="write the summary as JSON")
+    parser.add_argument("--json", metavar="PATH", type=_file_path, help="write the summary as JSON")
     parser.add_argument("--update-shipped", action="store_true",
                         help="write the summary into the shipped models/design.json instead (a "
                              "source checkout only; the file is tracked by git)")
     parser.add_argument(
-        "--plants", metavar="PATH", type=Path, help="plant file (default models/plants.toml)"
+        "--plants", metavar="PATH", type=_file_path, help="plant file (default models/plants.toml)"
     )
     parser.add_argument(
         "--design-inputs",
         metavar="PATH",
-        type=Path,
+        type=_file_path,
         help="weights, published PIs, pre-compensator settings (default models/design.toml)",
     )
     parser.add_argument("--seed", type=_seed, default=0, help="seed of the PI reduction (default 0)")
@@ -316,7 +330,9 @@ def _run_options(parser) -> None:
     parser.epilog = (f"Scenario keys: {SCENARIO_REFERENCE} in the repository, or `python -m "
                      "cosim.loop.scenario_docs` from an install (every key, its unit, default "
                      "and range); `cosim new scenario NAME` writes an annotated template.")
-    parser.add_argument("scenarios", nargs="+", metavar="SCENARIO", help="scenario TOML file(s), or the name of a shipped scenario (square_cs)")
+    parser.add_argument("scenarios", nargs="+", metavar="SCENARIO", type=_path,
+                        help="scenario TOML file(s), or the name of a shipped scenario "
+                             "(square_cs)")
     parser.add_argument("--out", default="results", metavar="DIR",
                         help="output folder (default: results); one sub-folder per scenario")
     parser.add_argument("--duration", type=float, default=None, metavar="S",
@@ -415,19 +431,19 @@ def _report_options(parser) -> None:
                              "complete")
     parser.add_argument("--quick", action="store_true",
                         help="CI: shortened runs on the in-process LTI plant (--suite study)")
-    parser.add_argument("--scenarios", default=None, metavar="DIR",
+    parser.add_argument("--scenarios", default=None, metavar="DIR", type=_path,
                         help=f"folder of <input>_<configuration>.toml (default: the shipped "
                              f"ones, {SCENARIOS_DIR.name}/)")
     parser.add_argument("--estimator", default=None, metavar="NAME",
                         help="override estimation.estimator of the M.E. runs (e.g. rls)")
-    parser.add_argument("--design-json", default=None, metavar="PATH",
+    parser.add_argument("--design-json", default=None, metavar="PATH", type=_path,
                         help="design summary to quote (default: models/design.json)")
     parser.add_argument("--suite", choices=("study", "drift"), default="study",
                         help="study (default): the study's scenarios, report.md and table2.json; "
                              "drift: the drift suite (scenarios/drift/suite.toml) in C.S., "
                              "M.E. + C.S. and oracle M.E. + C.S.: estimation.json, "
                              "estimation.md, estimation.png")
-    parser.add_argument("--suite-file", default=None, metavar="PATH",
+    parser.add_argument("--suite-file", default=None, metavar="PATH", type=_path,
                         help="with --suite drift: another suite file")
     parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
                         help="with --suite drift: override plant.kind of every run")
@@ -493,7 +509,7 @@ def _report_drift(args) -> int:
 
 
 def _sweep_options(parser) -> None:
-    parser.add_argument("sweep", metavar="SWEEP.toml",
+    parser.add_argument("sweep", metavar="SWEEP.toml", type=_path,
                         help="the sweep file, or the name of a shipped sweep (monte_carlo)")
     parser.add_argument("--out", metavar="DIR", default=None,
                         help="output folder (default results/sweeps/<sweep name>)")
@@ -620,7 +636,7 @@ def _new_scenario(args) -> int:
 def _new_sweep_options(parser) -> None:
     parser.add_argument("name", metavar="NAME", help="sweep name (writes NAME.toml; NAME.toml "
                                                      "means the same)")
-    parser.add_argument("--base", required=True, metavar="SCENARIO",
+    parser.add_argument("--base", required=True, metavar="SCENARIO", type=_path,
                         help="the scenario file the cases vary (a path; to sweep a shipped "
                              "scenario, copy it first with `cosim new scenario mine --from "
                              "square_cs`)")
@@ -673,7 +689,7 @@ def _export_fmu(args) -> int:
 
 def _export_onnx_options(parser) -> None:
     _models_out_options(parser, "the ONNX files")
-    parser.add_argument("--models", default=None, metavar="DIR",
+    parser.add_argument("--models", default=None, metavar="DIR", type=_path,
                         help="folder with the bundles of cosim train (default: the output folder "
                              "when it holds them, else the shipped models/)")
     parser.add_argument("--seed", type=_seed, default=0, help="seed of the parity windows (0)")
@@ -719,7 +735,7 @@ def _export_onnx(args) -> int:
 def _export_controller_fmu_options(parser) -> None:
     parser.add_argument("--out", default="build/fmu", metavar="DIR",
                         help="folder for pzt_controller.fmu (default: build/fmu)")
-    parser.add_argument("--scenario", default=None, metavar="PATH",
+    parser.add_argument("--scenario", default=None, metavar="PATH", type=_path,
                         help="take the control settings, the estimation (M.E. + C.S.), the "
                              "pre-compensator and the reference of this scenario as start "
                              "values (default: the study's settings, reference from the "
@@ -762,7 +778,7 @@ def _export_controller_fmu(args) -> int:
 
 
 def _export_ssp_options(parser) -> None:
-    parser.add_argument("scenario", metavar="SCENARIO",
+    parser.add_argument("scenario", metavar="SCENARIO", type=_path,
                         help="a C.S. or M.E. + C.S. scenario TOML file (Cpre included), or the name "
                              "of a shipped scenario (square_cs)")
     parser.add_argument("--out", default="build/ssp", metavar="DIR",

@@ -168,6 +168,31 @@ def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
     assert "is a folder; expected a sweep TOML file" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("words, argument", [
+    (["design", "--json", ""], "--json"), (["design", "--plants", ""], "--plants"),
+    (["design", "--design-inputs", ""], "--design-inputs"), (["run", ""], "SCENARIO"),
+    (["run", "square_cs", ""], "SCENARIO"), (["sweep", ""], "SWEEP.toml"),
+    (["report", "--scenarios", ""], "--scenarios"),
+    (["report", "--design-json", ""], "--design-json"),
+    (["report", "--suite", "drift", "--suite-file", ""], "--suite-file"),
+    (["new", "sweep", "x", "--base", ""], "--base"),
+    (["export", "onnx", "--models", ""], "--models"),
+    (["export", "controller-fmu", "--scenario", ""], "--scenario"),
+    (["export", "ssp", ""], "SCENARIO"),
+])
+def test_an_empty_path_argument_is_a_usage_error_naming_it(words, argument, tmp_path, monkeypatch,
+                                                           capsys):
+    """An empty path was the working folder: `--json ""` was blamed on `.` and `cosim run ""`
+    said `: is a folder`; `report --scenarios ""` looked for the study's files here."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main(words)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"cosim: error: argument {argument}: is empty; expected a path" in err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == []
+
+
 @pytest.mark.parametrize("words", [
     ["sweep", "monte_carlo", "--workers", "0"],
     ["sweep", "monte_carlo", "--dask", "local:0"],
