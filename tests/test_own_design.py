@@ -221,13 +221,16 @@ def test_a_sweep_or_an_override_takes_a_plants_file_on_a_shipped_scenario(own, t
 
 @pytest.mark.parametrize("content, fragment", [
     ("[" * 200000 + "]" * 200000, "not valid JSON (RecursionError)"),
+    ('{\n  "pi": {},,\n  "plants": {}\n}\n',
+     "not valid JSON (Expecting property name enclosed in double quotes at line 2, column 12)"),
+    ("", "not valid JSON (Expecting value at line 1, column 1)"),
     (json.dumps({"pi": {c: {"kp": True, "ki": 1.0} for c in "fms"},
                  "plants": {"file": "x", "sha256": "0"}}), "not a design.json"),
     (json.dumps({"pi": {c: {"kp": "0.08", "ki": 1.0} for c in "fms"},
                  "plants": {"file": "x", "sha256": "0"}}), "not a design.json"),
     (json.dumps({"pi": {c: {"kp": 0.08, "ki": 1.0} for c in "fms"},
                  "plants": {"file": "x", "sha256": None}}), "not a design.json"),
-], ids=["deep", "bool", "string", "null-sha"])
+], ids=["deep", "syntax", "empty", "bool", "string", "null-sha"])
 def test_a_design_file_of_the_wrong_shape_is_refused_with_a_message(own, tmp_path, content,
                                                                     fragment):
     def write(folder):
