@@ -47,6 +47,18 @@ def test_nested_and_quoted_dotted_keys_mean_the_same(tmp_path):
     assert quoted.grid == nested.grid == {"control.slots": [1, 2]}
 
 
+def test_a_grid_of_tables_beside_a_set_key_it_leaves_alone_is_taken(tmp_path):
+    """A table of values is merged into its section, so it clashes only with the keys it
+    holds: [set] plant.b1_scale stays in every case."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[set]\n"plant.b1_scale" = 1.1\n[grid]\n'
+                                                  "plant = [{noise_std_um = 0.001}]\n"))
+    from cosim.sweep.plan import resolve_cases
+
+    (case,) = resolve_cases(spec)
+    plant = case.scenario_doc["plant"]
+    assert plant["b1_scale"] == 1.1 and plant["noise_std_um"] == 0.001
+
+
 def test_random_table_keeps_distributions_as_leaves(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, """
 seed = 3
@@ -127,6 +139,21 @@ def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
          "key(s) ['control.slots'] are both in [set] and varied"),
         ("seed = 1\ncount = 2\n[set]\n\"plant.noise_std_um\" = 0.001\n[random]\n"
          "\"plant.noise_std_um\" = {uniform = [0, 1]}\n", "both in [set] and varied"),
+        # a table of values set its keys as well: the [set] value, the configuration's or
+        # the other grid key was dropped in every case without a word
+        ("[set]\n\"plant.noise_std_um\" = 0.5\n[grid]\nplant = [{noise_std_um = 0.001}]\n",
+         "key(s) ['plant.noise_std_um'] are both in [set] and varied"),
+        ("[grid]\nplant = [{noise_std_um = 0.001}]\n\"plant.noise_std_um\" = [0.0, 0.002]\n",
+         "[grid] sets key(s) ['plant.noise_std_um'] twice (a key and a table that holds it)"),
+        ("seed = 1\ncount = 2\n[random]\nplant = {choice = [{noise_std_um = 0.001}]}\n"
+         "\"plant.noise_std_um\" = {uniform = [0, 1]}\n",
+         "[random] sets key(s) ['plant.noise_std_um'] twice"),
+        ("seed = 1\ncount = 2\n[grid]\nplant = [{noise_std_um = 0.001}]\n[random]\n"
+         "\"plant.noise_std_um\" = {uniform = [0, 1]}\n",
+         "key(s) ['plant.noise_std_um'] are both in [grid] and [random]"),
+        ("[grid]\nplant = [{noise_std_um = 0.001}]\n[configurations.A]\n"
+         "\"plant.noise_std_um\" = 0.1\n",
+         "key(s) ['plant.noise_std_um'] are both in [configurations] and varied"),
         ("[configurations]\nfast = 3\n", "[configurations] 'fast' must be a table"),
         ("[random]\n\"plant.noise_std_um\" = {uniform = [0, 1]}\nseed = 1\ncount = 2\n",
          "[random] holds 'seed', 'count', which are top-level keys of the sweep file: TOML puts "

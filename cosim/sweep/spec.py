@@ -217,6 +217,26 @@ def _parse_int(doc: dict, key: str, path: Path, minimum: int) -> int | None:
     return schema.integer(doc[key], str(path), key, low=minimum)
 
 
+def _keys_set(key: str, values) -> set[str]:
+    """The dotted keys a varied ``key`` sets over ``values``: a table given to a section or to
+    a table of one is merged into it (``plant = {noise_std_um = 0.001}`` sets
+    ``plant.noise_std_um`` only), any other value sets ``key`` itself."""
+    keys = set()
+    for value in values:
+        table = isinstance(value, dict) and value and key not in _table_valued_keys()
+        keys.update(flatten_keys(value, key) if table else (key,))
+    return keys
+
+
+def _set_by(varied: dict) -> dict:
+    """``{dotted key set: [the varied keys that set it]}`` of ``{varied key: values}``."""
+    out: dict = {}
+    for key, values in varied.items():
+        for dotted in _keys_set(key, values):
+            out.setdefault(dotted, []).append(key)
+    return out
+
+
 def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     """Validate a parsed sweep file; ``path`` locates the base scenarios and names errors.
 
@@ -258,18 +278,27 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     if n_cases > MAX_CASES:
         raise UserError(f"{path}: the sweep has {n_cases} cases (bases x configurations x grid "
                         f"points x count); expected at most {MAX_CASES}")
-    varied = list(grid) + [d.key for d in draws]
-    twice = sorted({k for k in varied if varied.count(k) > 1})
+    # a table of values is merged into its section: [grid] plant = [{noise_std_um = 1}] sets
+    # plant.noise_std_um, as that key given itself would, so each is compared by the keys it sets
+    drawn = {d.key: d.parameters if d.distribution == "choice" else (None,) for d in draws}
+    set_in_grid, set_in_random = _set_by(grid), _set_by(drawn)
+    for table, by_key in (("grid", set_in_grid), ("random", set_in_random)):
+        twice = sorted(key for key, setters in by_key.items() if len(setters) > 1)
+        if twice:
+            raise UserError(f"{path}: [{table}] sets key(s) {twice} twice (a key and a table "
+                            "that holds it); vary a key once")
+    twice = sorted(set(set_in_grid) & set(set_in_random))
     if twice:
         raise UserError(f"{path}: key(s) {twice} are both in [grid] and [random]; vary a key once")
-    replaced = list(grid) + [d.key for d in draws if not d.relative]  # a relative draw scales
-    set_and_varied = sorted(set(fixed) & set(replaced))                # the value [set] gives
+    replaced = set(set_in_grid) | set(_set_by(     # a relative draw scales the value [set] gives
+        {d.key: drawn[d.key] for d in draws if not d.relative}))
+    set_and_varied = sorted(set(fixed) & replaced)
     if set_and_varied:
         raise UserError(f"{path}: key(s) {set_and_varied} are both in [set] and varied ([grid] or "
                         "a [random] draw that is not relative), which would replace the set "
                         "value; set a key or vary it")
     configured_and_varied = sorted({key for overrides in configurations.values()
-                                    for key in overrides} & set(replaced))
+                                    for key in overrides} & replaced)
     if configured_and_varied:
         raise UserError(f"{path}: key(s) {configured_and_varied} are both in [configurations] "
                         "and varied ([grid] or a [random] draw that is not relative), which "
