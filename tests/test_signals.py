@@ -91,6 +91,23 @@ def test_a_csv_header_naming_other_units_is_refused(tmp_path, header, refused):
                                     "column) (s.toml: reference.path)")
 
 
+@pytest.mark.parametrize("header", ["r_um,t_s", "position_um,time_s", "r, Time",
+                                    "ref,time [s]", "r_um,t_ms"])
+def test_a_csv_header_naming_the_time_second_is_refused(tmp_path, header):
+    """The first column is read as the time whatever the header says: a table written r_um,
+    t_s ran with its columns swapped, silently where both increase (this one's times ran to
+    10 s, and the run followed the reference's values as times)."""
+    path = tmp_path / "ref.csv"
+    path.write_text(f"{header}\n0,0\n5,0.1\n10,1\n", encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml: reference.path")
+    second = header.split(",")[1].strip()
+    assert str(info.value) == (
+        f"{path}: row 1 names column 2 {second!r}, a time; expected the columns t_s, r_um in "
+        "that order (the first column is read as the time: swap the columns) "
+        "(s.toml: reference.path)")
+
+
 def test_a_csv_of_uneven_breakpoints_is_a_piecewise_linear_reference(tmp_path):
     """Rows need not be evenly spaced (it used to be refused as a "gap" longer than twice the
     median interval): 0,0 1,5 2,5 6,0 ramps up in 1 s, holds 1 s, ramps down over 4 s."""

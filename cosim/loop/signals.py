@@ -184,6 +184,23 @@ def _check_header_units(header: list[str], path: Path, where: str) -> None:
                             f"seconds and micrometres: convert the column) ({where})")
 
 
+#: Header names of a time column (with or without a unit: ``t_s``, ``time [s]``, ``Time``)
+_TIME_NAMES = {"t", "time"}
+
+
+def _check_header_order(header: list[str], path: Path, where: str) -> None:
+    """Refuse a header row that names the time as its second column (``r_um, t_s``): the
+    first column is read as the time whatever the header says, so the table ran swapped, and
+    silently where both columns increase."""
+    if len(header) != 2:
+        return
+    name = unicodedata.normalize("NFKC", header[1].strip()).lower()
+    if _HEADER_UNIT.sub("", name).strip() in _TIME_NAMES:
+        raise UserError(f"{path}: row 1 names column 2 {header[1].strip()!r}, a time; expected "
+                        f"the columns t_s, r_um in that order (the first column is read as the "
+                        f"time: swap the columns) ({where})")
+
+
 def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Read and validate a reference table: two numeric columns ``t_s, r_um``.
 
@@ -215,6 +232,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
     for number, row in enumerate(rows, start=1):
         if number == 1 and not _is_number(row[0]):
             _check_header_units(row, path, where)
+            _check_header_order(row, path, where)
             continue
         if len(row) != 2:
             raise UserError(
