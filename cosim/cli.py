@@ -710,6 +710,11 @@ def _export_onnx(args) -> int:
     out_dir = check_writable_folder(_models_out_dir(args))  # refused now, not after the parity check
     if args.models is not None:
         models_dir = Path(args.models)
+        if not models_dir.is_dir():
+            said = "does not exist" if not models_dir.exists() else "is not a folder"
+            raise UserError(f"--models {args.models}: {said}; expected the folder of the "
+                            "bundles of cosim train (estimator_paper_xgb.json, "
+                            "estimator_hybrid_xgb.json)")
     elif any(out_dir.glob("estimator_*_xgb.json")):
         models_dir = out_dir
     else:

@@ -139,6 +139,22 @@ def test_export_onnx_refuses_a_parity_window_count_out_of_range(windows, tmp_pat
     assert "Traceback" not in err and not any(out.glob("*.onnx"))
 
 
+def test_export_onnx_refuses_a_models_path_that_is_not_a_folder_naming_the_option(tmp_path,
+                                                                                  capsys):
+    """It was blamed on afile/estimator_paper_xgb.json ('Not a directory')."""
+    pytest.importorskip("xgboost")
+    (tmp_path / "afile").write_text("mine")
+    out = tmp_path / "out"
+    for models, said in (("afile", "is not a folder"), ("no/such", "does not exist")):
+        assert main(["export", "onnx", "--models", str(tmp_path / models),
+                     "--out", str(out)]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line == (f"cosim: error: --models {tmp_path / models}: {said}; expected the "
+                        "folder of the bundles of cosim train (estimator_paper_xgb.json, "
+                        "estimator_hybrid_xgb.json)")
+    assert not out.exists() and (tmp_path / "afile").read_text() == "mine"
+
+
 @pytest.mark.parametrize("options, named, suite", [
     (["--suite-file", "missing.toml"], "--suite-file", "drift"),
     (["--quick", "--plant", "fmu"], "--plant", "drift"),
