@@ -87,6 +87,24 @@ def test_a_key_or_table_outside_nominal_and_identified_is_refused(tmp_path, extr
                                "nominal")
 
 
+@pytest.mark.parametrize("identified, said", [
+    ("[identified]\n" + _ENTRY, "[identified] is a single table; expected [[identified]] tables "
+                                 "(double brackets), one a plant"),
+    ("identified = 5\n", "identified = 5: expected [[identified]] tables (double brackets), one "
+                          "a plant with keys name, num, den"),
+])
+def test_identified_plants_not_written_as_an_array_of_tables_are_named_so(tmp_path, identified,
+                                                                         said):
+    """[identified] with one bracket was refused as 'missing [[identified]] plant tables',
+    of a file that has them, only mistyped."""
+    path = tmp_path / "plants.toml"
+    path.write_text(identified + GOOD_HEADER if identified.startswith("identified =")
+                    else GOOD_HEADER + identified)
+    with pytest.raises(UserError) as info:
+        load_plant_set(path)
+    assert str(info.value) == f"{path}: {said}"
+
+
 def test_two_plants_with_one_name_are_refused_naming_both_entries(tmp_path):
     path = tmp_path / "plants.toml"
     path.write_text(GOOD_HEADER + "".join(f'\n[[identified]]\nname = "{n}"\n{_ENTRY}'

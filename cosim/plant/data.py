@@ -193,8 +193,14 @@ def load_plant_set(path: Path | str | None = None) -> PlantSet:
     schema.check_keys(doc, ("nominal", "identified"), str(path))
     if "nominal" not in doc:
         raise UserError(f"{path}: missing table [nominal]")
-    if "identified" not in doc or not isinstance(doc["identified"], list) or not doc["identified"]:
+    if "identified" not in doc or (isinstance(doc["identified"], list) and not doc["identified"]):
         raise UserError(f"{path}: missing [[identified]] plant tables (expected at least one)")
+    if isinstance(doc["identified"], dict):  # [identified], one bracket: one table, not a list
+        raise UserError(f"{path}: [identified] is a single table; expected [[identified]] "
+                        "tables (double brackets), one a plant")
+    if not isinstance(doc["identified"], list):
+        raise UserError(f"{path}: identified = {doc['identified']!r}: expected [[identified]] "
+                        "tables (double brackets), one a plant with keys name, num, den")
     nominal = plant_from_entry(doc["nominal"], f"{path}: [nominal]", DEFAULT_NOMINAL_NAME)
     identified = tuple(
         plant_from_entry(entry, f"{path}: [[identified]] #{i + 1}", default_identified_name(i + 1))
