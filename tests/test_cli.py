@@ -139,6 +139,22 @@ def test_export_onnx_refuses_a_parity_window_count_out_of_range(windows, tmp_pat
     assert "Traceback" not in err and not any(out.glob("*.onnx"))
 
 
+def test_export_onnx_refuses_a_models_path_that_is_not_a_folder_naming_the_option(tmp_path,
+                                                                                  capsys):
+    """It was blamed on afile/estimator_paper_xgb.json ('Not a directory')."""
+    pytest.importorskip("xgboost")
+    (tmp_path / "afile").write_text("mine")
+    out = tmp_path / "out"
+    for models, said in (("afile", "is not a folder"), ("no/such", "does not exist")):
+        assert main(["export", "onnx", "--models", str(tmp_path / models),
+                     "--out", str(out)]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line == (f"cosim: error: --models {tmp_path / models}: {said}; expected the "
+                        "folder of the bundles of cosim train (estimator_paper_xgb.json, "
+                        "estimator_hybrid_xgb.json)")
+    assert not out.exists() and (tmp_path / "afile").read_text() == "mine"
+
+
 @pytest.mark.parametrize("options, named, suite", [
     (["--suite-file", "missing.toml"], "--suite-file", "drift"),
     (["--quick", "--plant", "fmu"], "--plant", "drift"),
@@ -166,6 +182,31 @@ def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
         assert f"cosim: error: {path}: {says}" in capsys.readouterr().err
     assert main(["sweep", str(folder)]) == 2
     assert "is a folder; expected a sweep TOML file" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("words, argument", [
+    (["design", "--json", ""], "--json"), (["design", "--plants", ""], "--plants"),
+    (["design", "--design-inputs", ""], "--design-inputs"), (["run", ""], "SCENARIO"),
+    (["run", "square_cs", ""], "SCENARIO"), (["sweep", ""], "SWEEP.toml"),
+    (["report", "--scenarios", ""], "--scenarios"),
+    (["report", "--design-json", ""], "--design-json"),
+    (["report", "--suite", "drift", "--suite-file", ""], "--suite-file"),
+    (["new", "sweep", "x", "--base", ""], "--base"),
+    (["export", "onnx", "--models", ""], "--models"),
+    (["export", "controller-fmu", "--scenario", ""], "--scenario"),
+    (["export", "ssp", ""], "SCENARIO"),
+])
+def test_an_empty_path_argument_is_a_usage_error_naming_it(words, argument, tmp_path, monkeypatch,
+                                                           capsys):
+    """An empty path was the working folder: `--json ""` was blamed on `.` and `cosim run ""`
+    said `: is a folder`; `report --scenarios ""` looked for the study's files here."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        main(words)
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert f"cosim: error: argument {argument}: is empty; expected a path" in err
+    assert "Traceback" not in err and list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize("words", [
