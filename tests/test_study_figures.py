@@ -249,7 +249,7 @@ def test_the_usage_doc_table_parses_into_shipped_scenarios():
     names = {name for name, _, _ in cells}
     assert {"square_pi_m", "ramp20_me_cs", "sine5_me_cs", "robust_sine2_me_cs_cpre"} <= names
     assert all((SCENARIOS_DIR / f"{name}.toml").is_file() for name in names)
-    assert len(names) == 16 and len(cells) == 108
+    assert len(names) == 21 and len(cells) == 141  # every shipped scenario
 
 
 @pytest.mark.slow
