@@ -227,11 +227,21 @@ class _TupleEstimator:
     ({"fmi_version": None}, r"simulate\(fmi_version=None\): expected the FMI version"),
     ({"fmi_version": 4}, r"simulate\(fmi_version=4\): expected 2 or 3"),
     ({"controller_kind": "c"}, r"simulate\(controller_kind='c'\): expected one of"),
+    ({"progress": "no"}, r"simulate\(progress='no'\): expected True or False.*got str"),
+    ({"progress": None}, r"simulate\(progress=None\): expected True or False"),
 ])
 def test_simulate_names_the_argument_of_a_wrong_type_or_value(arguments, message):
     scenario = with_overrides(_short_lti(), {"estimation.enabled": True})
     with pytest.raises(UserError, match=message):
         simulate(**{"scenario": scenario, **arguments})
+
+
+def test_progress_takes_a_numpy_bool_as_the_bool_it_stands_for(capsys):
+    """A string such as "no" was taken as true and drew a bar; NumPy's bool_ is a bool."""
+    import numpy as np
+
+    result = simulate(_short_lti(), progress=np.bool_(False))
+    assert result.complete and capsys.readouterr().err == ""
 
 
 def test_fmi_version_is_checked_with_the_lti_plant_too():

@@ -286,7 +286,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     from cosim.loop.master import run_master
     from cosim.loop.own_design import plant_slots_problem, scenario_bank, scenario_plant_set
 
-    fmi_version = _check_arguments(scenario, estimator, fmi_version, controller_kind)
+    fmi_version, progress = _check_arguments(scenario, progress, estimator, fmi_version,
+                                             controller_kind)
     _check_valid(scenario)
     slots = plant_slots_problem(scenario)
     if slots is not None:
@@ -373,9 +374,11 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     return _result(scenario, record, scenario_doc, file_digests)
 
 
-def _check_arguments(scenario, estimator, fmi_version, controller_kind) -> int:
+def _check_arguments(scenario, progress, estimator, fmi_version,
+                     controller_kind) -> tuple[int, bool]:
     """Refuse arguments of :func:`simulate` of the wrong type or value, naming the argument
-    (whatever the plant: ``fmi_version`` too); the FMI version as a plain ``int``."""
+    (whatever the plant: ``fmi_version`` too); the FMI version as a plain ``int`` and
+    ``progress`` as a plain ``bool`` (a string such as ``"no"`` is refused, not taken as true)."""
     from cosim.errors import ArgumentTypeError, require_type
     from cosim.fmu.build import FMI_VERSIONS
     from cosim.schema import plain_scalar
@@ -383,6 +386,8 @@ def _check_arguments(scenario, estimator, fmi_version, controller_kind) -> int:
     require_type(scenario, Scenario, "simulate", "scenario",
                  "a Scenario (cosim.load_scenario(\"square_cs\") loads one by name or path; "
                  "cosim.parse_scenario(doc, where) validates a dict)")
+    show = plain_scalar(progress)
+    require_type(show, bool, "simulate", "progress", "True or False (a progress bar on stderr)")
     if estimator is not None and not all(callable(getattr(estimator, method, None))
                                          for method in ("update", "reset")):
         raise ArgumentTypeError(
@@ -398,7 +403,7 @@ def _check_arguments(scenario, estimator, fmi_version, controller_kind) -> int:
     if controller_kind not in CONTROLLER_KINDS:
         raise UserError(f"simulate(controller_kind={controller_kind!r}): expected one of "
                         f"{', '.join(map(repr, CONTROLLER_KINDS))}")
-    return version
+    return version, show
 
 
 def _check_valid(scenario: Scenario) -> None:
