@@ -68,13 +68,16 @@ def _design_options(parser) -> None:
                         help="write the summary into the shipped models/design.json instead (a "
                              "source checkout only; the file is tracked by git)")
     parser.add_argument(
-        "--plants", metavar="PATH", type=Path, help="plant file (default models/plants.toml)"
+        "--plants", metavar="PATH", type=Path,
+        help="plant file (default: the shipped models/plants.toml, not a file of the working "
+             "folder)",
     )
     parser.add_argument(
         "--design-inputs",
         metavar="PATH",
         type=Path,
-        help="weights, published PIs, pre-compensator settings (default models/design.toml)",
+        help="weights, published PIs, pre-compensator settings (default: the shipped "
+             "models/design.toml)",
     )
     parser.add_argument("--seed", type=_seed, default=0, help="seed of the PI reduction (default 0)")
     parser.add_argument(
@@ -421,7 +424,7 @@ def _report_options(parser) -> None:
     parser.add_argument("--estimator", default=None, metavar="NAME",
                         help="override estimation.estimator of the M.E. runs (e.g. rls)")
     parser.add_argument("--design-json", default=None, metavar="PATH",
-                        help="design summary to quote (default: models/design.json)")
+                        help="design summary to quote (default: the shipped models/design.json)")
     parser.add_argument("--suite", choices=("study", "drift"), default="study",
                         help="study (default): the study's scenarios, report.md and table2.json; "
                              "drift: the drift suite (scenarios/drift/suite.toml) in C.S., "

@@ -305,3 +305,19 @@ def test_a_progress_bar_on_a_log_writes_no_blank_line_nor_trailing_spaces(capsys
     lines = err.splitlines()
     assert len(lines) >= 3 and err.endswith("\n") and "\r" not in err
     assert all(line.startswith("z:") and line == line.rstrip() for line in lines), lines
+
+
+@pytest.mark.parametrize("words, option, shipped", [
+    (["design"], "--plants", "models/plants.toml"),
+    (["design"], "--design-inputs", "models/design.toml"),
+    (["report"], "--design-json", "models/design.json"),
+])
+def test_a_default_of_the_shipped_models_is_said_to_be_the_shipped_file(words, option, shipped,
+                                                                       capsys):
+    """From an install, "default models/plants.toml" read as a file of the working folder; a
+    models/plants.toml there is not read."""
+    with pytest.raises(SystemExit):
+        main([*words, "--help"])
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert f"{option} PATH" in help_text
+    assert f"(default: the shipped {shipped}" in help_text
