@@ -323,7 +323,8 @@ PLANT = schema.Section("plant", "The simulated stage: which implementation, whic
     K("plants_file", "string", "your own plants (the format of models/plants.toml, relative to "
       "the scenario file): the true plant is drawn from its [[identified]] G1..Gn (at most 10 "
       "with the plant FMU), and the predictor's model is its [nominal] (estimation only when "
-      "that is the shipped G0); checked when the file is loaded", None, default_doc="models/plants.toml", example="my_plants.toml"),
+      "that is the shipped G0); checked when the file is loaded", None,
+      default_doc="the shipped models/plants.toml", example="my_plants.toml"),
     K("fmu_path", "string", "a plant FMU (FMI 2.0 or 3.0) to use instead: the pzt_stage "
       "interface, or any plant of one real input and one real output named by fmu_input and "
       "fmu_output (relative to the scenario file; checked when the file is loaded)", None,

@@ -34,11 +34,12 @@ the study runs sines at 2 and 5 Hz and ramps at 20 and 50 um/s, so a sine's freq
 ramp's slope must be written; the square wave defaults to the study's 0 <-> 10 um, 3 s.
 
 `cosim new scenario NAME` writes an annotated template with every key below; the shipped
-scenarios are in `scenarios/` (`cosim new scenario NAME --from SHIPPED` copies one to edit).  An
+scenarios are in `scenarios/` of the repository, and an install runs them by name (`cosim run
+square_cs`; `cosim new scenario NAME --from SHIPPED` copies one to edit).  An
 unknown key, a missing required key or a value out of range
 is refused with one message naming the file, the key and what is allowed (every unknown key of
-the file at once).  Relative paths (`reference.path`, `plant.fmu_path`,
-`estimation.onnx_path`) are relative to the scenario file.
+the file at once).  Relative paths (`reference.path`, `plant.plants_file`, `plant.fmu_path`,
+`control.design_file`, `estimation.onnx_path`) are relative to the scenario file.
 
 This page is generated from the schema code (`python -m cosim.loop.scenario_docs`); a test
 keeps it in sync.
