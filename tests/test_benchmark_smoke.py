@@ -84,8 +84,8 @@ def test_the_guard_benchmark_measures_every_estimator_on_a_case(capsys):
 def test_the_study_ramps_loss_splits_into_adoption_latency_and_adaptation():
     """ramp50_me_cs (LTI plant), with the published bank kept: the true model at once, with no
     guard, tracks as C.S. does (the adapted bank with the same models is 0.8 % worse), while
-    the guarded oracle, adopting each redraw late, is still over 5 % worse (measured +7.44 %)
-    and M.E. over 3 % (+4.84 %); the ablation leaves the runner as it found it."""
+    the guarded oracle, adopting each redraw late, is still over 5 % worse; the ablation
+    leaves the runner as it found it."""
     import cosim.loop.runner as runner
 
     bench = load_benchmark("bench_drift")
@@ -96,7 +96,7 @@ def test_the_study_ramps_loss_splits_into_adoption_latency_and_adaptation():
     assert exact == pytest.approx(cs, rel=1e-3)
     adapted_exact = bench.delayed_truth_rows("ramp50_me_cs", "lti")[0]
     assert adapted_exact > 1.005 * exact
-    assert oracle > 1.05 * cs and me > 1.03 * cs
+    assert oracle > 1.05 * cs and me > 1.05 * cs
 
 
 def test_a_one_percent_b1_error_brackets_the_exact_models_square_overshoot():
