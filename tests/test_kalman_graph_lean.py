@@ -1,6 +1,5 @@
 """The lean Kalman graph against the 272-node graph it replaced: outputs identical to the bit
-(both with the excitation test added since, 9 nodes each, and the random walk along what each
-block excites, 67 and 91 nodes).
+(both with the excitation test added since, 9 nodes each).
 
 ``_legacy_kalman_model`` below is the previous ``build_kalman_graph`` (Gauss-Jordan with one-hot
 masks and MatMul per pivot, Slice and Concat for the regression rows and the tail, the filters of
@@ -132,19 +131,11 @@ def _legacy_kalman_model(settings):
                   b.d(1.0))
     scale = b.op("Div", weight, s2)
     jg = b.op("MatMul", jac_t, gram)
-    # the random walk along what the block excites, added to the filter after the lean rewrite
-    # (the lean graph's nodes, with this graph's Gauss-Jordan)
-    informed = b.op("Div", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), s2)
-    info = b.op("Mul", informed, weight)
+    info = b.op("Mul", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), scale)
     grad = b.op("Mul", b.op("MatMul", jg, c0_t), scale)  # (4, 1)
+    p_pred = b.op("Add", b.op("Reshape", p_flat, b.const([4, 4], np.int64, "shape")),
+                  b.const(settings.q, np.float64, "walk"))
     eye = b.const(np.eye(4), np.float64, "eye")
-    p_before = b.op("Reshape", p_flat, b.const([4, 4], np.int64, "shape"))
-    p_before_inv = _legacy_gauss_jordan(b, b.op("Concat", p_before, eye, axis=1), 4, 8)
-    share_of_walk = _legacy_gauss_jordan(b, b.op("Concat", b.op("Add", informed, b.op(
-        "Mul", p_before_inv, b.d(kf.WALK_INFORMATION_RATIO))), informed, axis=1), 4, 8)
-    p_pred = b.op("Add", p_before, b.op("Mul", b.op("MatMul", b.op(
-        "Transpose", share_of_walk, perm=[1, 0]), share_of_walk), b.d(settings.walk_var)))
-    p_walked = b.op("Add", p_before, b.const(settings.q, np.float64, "walk"))
     p_inv = _legacy_gauss_jordan(b, b.op("Concat", p_pred, eye, axis=1), 4, 8)
     first = _legacy_gauss_jordan(b, b.op("Concat", b.op("Add", p_inv, info), grad, axis=1), 4, 5)
     largest = b.op("Max", b.op("ReduceMax", b.op("Abs", first), keepdims=1), b.d(1e-300))
@@ -153,7 +144,7 @@ def _legacy_kalman_model(settings):
                                    b.op("Mul", share, grad), axis=1), 4, 9)
     p_new, step = b.split(solved, [4, 1], axis=1)
     p_new = b.op("Mul", b.op("Add", p_new, b.op("Transpose", p_new, perm=[1, 0])), b.d(0.5))
-    p_new = b.op("Where", excited, p_new, p_walked)
+    p_new = b.op("Where", excited, p_new, p_pred)
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
@@ -232,9 +223,7 @@ def test_the_lean_graph_equals_the_legacy_graph_to_the_bit(noise_std_um):
     legacy = _legacy_kalman_model(settings)
     gate = 9  # the excitation test's nodes, in both graphs
     finite = 5  # the test that every sample is finite, in the lean graph alone
-    walk = 67, 91  # the random walk along what the block excites: lean, legacy nodes
-    assert (len(lean.graph.node) <= 216 + gate + finite + walk[0]
-            < 272 + gate + walk[1] == len(legacy.graph.node))
+    assert len(lean.graph.node) <= 216 + gate + finite < 272 + gate == len(legacy.graph.node)
     rows = _runs()
     new = _trajectory(_session(lean), settings, rows)
     old = _trajectory(_session(legacy), settings, rows)

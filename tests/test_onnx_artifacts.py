@@ -321,8 +321,5 @@ def test_a_kalman_block_with_a_sample_that_is_not_finite_is_not_used(bad):
     reference = kf.block_update(settings, before, faulty[30:40].astype(np.float64))
     np.testing.assert_allclose(after, reference, rtol=1e-12, atol=0)
     assert np.all(np.isfinite(np.concatenate(states)))
-    # the blocks after it learn on: measured 1.3e-4 off the clean run's estimate (equal in
-    # float32 before the random walk went along what each block excites: a block not used
-    # takes the whole walk, the clean run's block the share it excites)
-    np.testing.assert_allclose(params, params_clean, rtol=1e-3)
+    np.testing.assert_allclose(params, params_clean, rtol=1e-4)  # measured: equal in float32
     assert abs(params[0] / (1.5 * 148.9) - 1.0) < 0.01

@@ -15,9 +15,7 @@ State
     :data:`POLE_STD_LOG` on a1 and a0: what drifts in a stage is its gain and its poles; the
     high-frequency gain b1 on its own, least identifiable under smooth references, is held
     closest to the common gain.  Between blocks the state follows a random walk of
-    :data:`WALK_STD_LOG_PER_SQRT_S` along the directions the block's data excite (each
-    direction's share set by :data:`WALK_INFORMATION_RATIO`); a block not used walks in every
-    direction.  The state is kept inside a physical envelope: each
+    :data:`WALK_STD_LOG_PER_SQRT_S`.  The state is kept inside a physical envelope: each
     coefficient within a factor :data:`ENVELOPE_FACTOR` of G0's.
 Data
     y (um) and v (V) are both low-pass filtered (first order, :data:`LOWPASS_RAD_S`; the same
@@ -53,10 +51,9 @@ __all__ = [
     "BLOCK_ROWS", "COEFFICIENTS", "ENVELOPE_FACTOR", "EQUATION_ERROR_STD_UM", "EXCITATION_MIN",
     "FD_STEP", "GAIN_STD_LOG", "GRAPH_METADATA_OUTPUT", "KalmanEstimator", "KalmanReference",
     "KalmanSettings", "LOWPASS_RAD_S", "POLE_STD_LOG", "PRIOR_STD_LOG", "ROBUST_KAPPA",
-    "STATE_SIZE", "STEP_MAX_LOG", "WALK_INFORMATION_RATIO", "WALK_STD_LOG_PER_SQRT_S", "block_update",
+    "STATE_SIZE", "STEP_MAX_LOG", "WALK_STD_LOG_PER_SQRT_S", "block_update",
     "build_kalman_graph", "equation_error_coefficients", "equation_error_coefficients_one",
-    "excitation", "filter_block", "graph_metadata", "informed_walk", "kalman_io_docs", "load_kalman_file",
-    "log_coefficients", "model_from_log",
+    "excitation", "filter_block", "graph_metadata", "kalman_io_docs", "load_kalman_file", "log_coefficients", "model_from_log",
     "noise_gram_per_row", "robust_weight",
 ]
 
@@ -74,19 +71,6 @@ POLE_STD_LOG = 0.3
 mount moves the poles."""
 WALK_STD_LOG_PER_SQRT_S = 0.05
 """Random-walk standard deviation of each log-coefficient, per square root of a second."""
-WALK_INFORMATION_RATIO = 1.0
-"""How a used block's random walk is shared out among directions (:func:`informed_walk`).  With
-``I`` the block's information (its regressors' excitation, ``H' G H / s2``, before the Huber
-weight), ``P`` the covariance before the block and ``r`` this ratio, the walk added is ``q Pi
-Pi'``, ``Pi = I P (I P + r)^-1 = ((I + r P^-1)^-1 I)'``, ``q`` the walk's variance per block.
-Pi's eigenvalues are ``lambda / (lambda + r)``, ``lambda`` the generalized eigenvalues of ``I``
-against ``P^-1`` (how many times what the filter knows the block informs a direction): the
-walk passes nearly whole where the block informs much more than the filter knows, at half where
-as much, and not at all along a direction the block leaves unexcited.  A random walk in every
-direction let the directions a ramp or a single tone leave unexcited grow uncertain, and the
-estimate wandered in them: on the study's ramp 20 um/s it took the model in use to nu-gap 0.178
-from the plant, beyond the bank's margin 0.157 (docs/estimators.md).  A block not used takes
-the whole walk."""
 EQUATION_ERROR_STD_UM = 1e-4
 """Standard deviation of the equation error of one row without sensor noise, um."""
 ENVELOPE_FACTOR = 2.5
@@ -225,8 +209,7 @@ class KalmanSettings:
         gain = np.array([1.0, 1.0, 0.0, 0.0])
         self.p0 = (np.eye(4) * prior_std_log**2 + gain_std_log**2 * np.outer(gain, gain)
                    + np.diag([0.0, 0.0, 1.0, 1.0]) * pole_std_log**2)
-        self.walk_var = walk_std_log_per_sqrt_s**2 * self.block_rows * self.sample_time_s
-        self.q = np.eye(4) * self.walk_var
+        self.q = np.eye(4) * walk_std_log_per_sqrt_s**2 * self.block_rows * self.sample_time_s
         from cosim.estimators.runtime import checked_noise_std_um
 
         self.noise_std_um = checked_noise_std_um(noise_std_um, "KalmanSettings")
@@ -298,26 +281,14 @@ def _walked(state: np.ndarray, p_pred: np.ndarray, tail: np.ndarray) -> np.ndarr
     return out
 
 
-def informed_walk(settings: KalmanSettings, p_before: np.ndarray, excited: np.ndarray) -> np.ndarray:
-    """The random walk a used block adds, ``q W' W`` with ``W = (I + r P^-1)^-1 I`` (= Pi' of
-    :data:`WALK_INFORMATION_RATIO`): ``excited`` the block's information ``I`` (4, 4) before
-    the Huber weight, ``p_before`` the covariance before the block.  ``I + r P^-1`` is
-    symmetric positive definite, so the graph and the C filter solve it by Gauss-Jordan
-    without pivoting, as the rest of the update."""
-    s = excited + WALK_INFORMATION_RATIO * np.linalg.inv(p_before)
-    w = np.linalg.solve(s, excited)
-    return settings.walk_var * (w.T @ w)
-
-
 def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarray) -> np.ndarray:
     """One filter update from a block of raw rows; returns the new state (float64 reference)."""
-    x, p_before = state[:4], state[4:20].reshape(4, 4)
+    x, p = state[:4], state[4:20].reshape(4, 4) + settings.q
     if not np.all(np.isfinite(rows_yv)):
-        # a NaN or infinite sample: the block not used, the random walk in every direction
-        return _walked(state, p_before + settings.q, state[20:24])
+        return _walked(state, p, state[20:24])  # a NaN or infinite sample: the block not used
     regression, tail = filter_block(settings, rows_yv, state[20:24])
     if not excitation(regression) >= settings.excitation_min_um2:
-        return _walked(state, p_before + settings.q, tail)  # noise alone: the random walk only
+        return _walked(state, p, tail)  # noise alone: the random walk only
     gram = regression.T @ regression
     gram[:3, :3] -= regression.shape[0] * settings.noise_gram
     t = settings.sample_time_s
@@ -326,9 +297,7 @@ def block_update(settings: KalmanSettings, state: np.ndarray, rows_yv: np.ndarra
     c = equation_error_coefficients(x + offsets, t)
     jac = ((c[:4] - c[4:]) / (2.0 * FD_STEP)).T  # (5, 4)
     weight = robust_weight(float(c0 @ gram @ c0), regression.shape[0] * settings.s2)
-    excited = (jac.T @ gram @ jac) / settings.s2
-    p = p_before + informed_walk(settings, p_before, excited)
-    info = weight * excited
+    info = weight * (jac.T @ gram @ jac) / settings.s2
     grad = weight * (jac.T @ gram @ c0) / settings.s2
     # information form: P+ = (P^-1 + info)^-1, x+ = x - P+ grad
     p_inv = np.linalg.inv(p)
@@ -512,19 +481,11 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
                   b.d(1.0))
     scale = b.op("Div", weight, s2)
     jg = b.op("MatMul", jac_t, gram)
-    # the block's information before the Huber weight, H' G H / s2, and with it
-    informed = b.op("Div", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), s2)
-    info = b.op("Mul", informed, weight)
+    info = b.op("Mul", b.op("MatMul", jg, b.op("Transpose", jac_t, perm=[1, 0])), scale)
     grad = b.op("Mul", b.op("MatMul", jg, c0_t), scale)  # (4, 1)
+    p_pred = b.op("Add", b.op("Reshape", p_flat, b.const([4, 4], np.int64, "shape")),
+                  b.const(settings.q, np.float64, "walk"))
     eye = b.const(np.eye(4), np.float64, "eye")
-    # the random walk along what the block excites (informed_walk): q W' W, W = (I + r P^-1)^-1 I
-    p_before = b.op("Reshape", p_flat, b.const([4, 4], np.int64, "shape"))
-    p_before_inv = _gauss_jordan(b, b.op("Concat", p_before, eye, axis=1), 4, 8)
-    share_of_walk = _gauss_jordan(b, b.op("Concat", b.op("Add", informed, b.op(
-        "Mul", p_before_inv, b.d(WALK_INFORMATION_RATIO))), informed, axis=1), 4, 8)
-    p_pred = b.op("Add", p_before, b.op("Mul", b.op("MatMul", b.op(
-        "Transpose", share_of_walk, perm=[1, 0]), share_of_walk), b.d(settings.walk_var)))
-    p_walked = b.op("Add", p_before, b.const(settings.q, np.float64, "walk"))
     p_inv = _gauss_jordan(b, b.op("Concat", p_pred, eye, axis=1), 4, 8)
     first = _gauss_jordan(b, b.op("Concat", b.op("Add", p_inv, info), grad, axis=1), 4, 5)
     largest = b.op("Max", b.op("ReduceMax", b.op("Abs", first), keepdims=1), b.d(1e-300))
@@ -533,7 +494,7 @@ def build_kalman_graph(settings: KalmanSettings, training_range: dict | None = N
                                    b.op("Mul", share, grad), axis=1), 4, 9)
     p_new, step = b.split(solved, [4, 1], axis=1)
     p_new = b.op("Mul", b.op("Add", p_new, b.op("Transpose", p_new, perm=[1, 0])), b.d(0.5))
-    p_new = b.op("Where", excited, p_new, p_walked)  # a block not used: the random walk only
+    p_new = b.op("Where", excited, p_new, p_pred)  # a block not used: the random walk only
     x_new = b.op("Min", b.op("Max", b.op("Sub", x_row, b.op("Transpose", step, perm=[1, 0])),
                              b.const(settings.x_low.reshape(1, 4), np.float64, "low")),
                  b.const(settings.x_high.reshape(1, 4), np.float64, "high"))
@@ -627,12 +588,10 @@ def graph_metadata(settings: KalmanSettings, training_range: dict | None = None)
             "vf(j-1), vf(j-2)] minus the filtered noise's autocovariance; one Gauss-Newton step "
             "in information form on the equation error c(x)' G c(x) of the exact ZOH (Huber-weighted "
             "beyond %g sigma, steps beyond %g weighted down to it), random walk "
-            "on x along the directions the block excites (scaled by lambda / (lambda + %g), "
-            "lambda the block's information against P^-1; every direction in a block not "
-            "used), x kept within a factor %g of the nominal; a block whose sum of "
+            "on x, x kept within a factor %g of the nominal; a block whose sum of "
             "(yf(j) - yf(j-1))^2 is below %g times the noise's share of it is not used (x kept, "
             "P + Q)" % (settings.lowpass_rad_s, ROBUST_KAPPA, STEP_MAX_LOG,
-                        WALK_INFORMATION_RATIO, math.exp(settings.envelope), EXCITATION_MIN)
+                        math.exp(settings.envelope), EXCITATION_MIN)
         ),
         "nominal": json.dumps([settings.nominal.b1, settings.nominal.b0, settings.nominal.a1,
                                settings.nominal.a0]),

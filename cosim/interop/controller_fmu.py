@@ -808,7 +808,6 @@ def _estimation_config(design: ControllerDesign) -> dict[str, object]:
     out.update(KF_ROBUST_KAPPA=repr(float(kalman.ROBUST_KAPPA)),
                KF_EXCITATION_MIN=repr(float(kalman.EXCITATION_MIN)),
                KF_STEP_MAX_LOG=repr(float(kalman.STEP_MAX_LOG)),
-               KF_WALK_INFORMATION_RATIO=repr(float(kalman.WALK_INFORMATION_RATIO)),
                KF_FD_STEP=repr(float(kalman.FD_STEP)), GD_FD_STEP=repr(float(guard._FD)),
                GD_RECENT_HALVINGS=int(guard.GuardSettings().recent_halvings),
                GD_CHANGE_RATIO=repr(float(guard.GuardSettings().change_ratio)))

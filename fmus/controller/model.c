@@ -705,7 +705,7 @@ static void kalmanBlock(ModelData *d) {
     double error = quadraticForm5(gram, c0);
     double z = sqrt((error > 0.0 ? error : 0.0) / (s2 * (double)n));
     double weight = z > KF_ROBUST_KAPPA ? KF_ROBUST_KAPPA / z : 1.0;
-    double scale = weight / s2, jg[4][5], informed[4][4], info[4][4], grad[4];
+    double scale = weight / s2, jg[4][5], info[4][4], grad[4];
     for (int i = 0; i < 4; i++)
         for (int c = 0; c < 5; c++) {
             double sum = 0.0;
@@ -716,39 +716,16 @@ static void kalmanBlock(ModelData *d) {
         for (int j = 0; j < 4; j++) {
             double sum = 0.0;
             for (int c = 0; c < 5; c++) sum += jg[i][c] * jac[c][j];
-            informed[i][j] = sum / s2; /* the block's information before the Huber weight */
-            info[i][j] = informed[i][j] * weight;
+            info[i][j] = sum * scale;
         }
         double sum = 0.0;
         for (int c = 0; c < 5; c++) sum += jg[i][c] * c0[c];
         grad[i] = sum * scale;
     }
-    /* the random walk along what the block excites (kalman.informed_walk): q W' W,
-     * W = (I + r P^-1)^-1 I with I the block's information and P the covariance before it */
-    double m[4][9], p_inv[4][4], walk[4][4];
+    double m[4][9], p_inv[4][4];
     for (int i = 0; i < 4; i++)
         for (int j = 0; j < 4; j++) {
-            m[i][j] = d->kf_p[4 * i + j];
-            m[i][4 + j] = i == j ? 1.0 : 0.0;
-        }
-    gaussJordan(m, 8);
-    for (int i = 0; i < 4; i++)
-        for (int j = 0; j < 4; j++) p_inv[i][j] = m[i][4 + j];
-    for (int i = 0; i < 4; i++)
-        for (int j = 0; j < 4; j++) {
-            m[i][j] = informed[i][j] + p_inv[i][j] * KF_WALK_INFORMATION_RATIO;
-            m[i][4 + j] = informed[i][j];
-        }
-    gaussJordan(m, 8);
-    for (int i = 0; i < 4; i++)
-        for (int j = 0; j < 4; j++) {
-            double sum = 0.0;
-            for (int k = 0; k < 4; k++) sum += m[k][4 + i] * m[k][4 + j];
-            walk[i][j] = sum * d->kf_walk_var;
-        }
-    for (int i = 0; i < 4; i++)
-        for (int j = 0; j < 4; j++) {
-            m[i][j] = d->kf_p[4 * i + j] + walk[i][j];
+            m[i][j] = d->kf_p[4 * i + j] + (i == j ? d->kf_walk_var : 0.0);
             m[i][4 + j] = i == j ? 1.0 : 0.0;
         }
     gaussJordan(m, 8);
