@@ -227,10 +227,10 @@ def test_on_the_studys_ramp_the_compensated_loop_parts_only_at_a_flipped_decisio
     assert compensated.metrics["rmse_um"] == pytest.approx(direct.metrics["rmse_um"], rel=0.02)
 
 
-CPRE_CASES = {"study-sine2": ("study", "sine2", {}, 0.002),
+CPRE_CASES = {"study-sine2": ("study", "sine2", {}, 5e-4),
               "gain_x1.5-sine2": ("gain_x1.5", "sine2", {}, 0.005),
               "per-controller": ("poles_apart", "sine2", {"precompensator.bank": "per_controller"},
-                                 0.01)}
+                                 2e-3)}
 
 
 @pytest.mark.parametrize("case", list(CPRE_CASES))
@@ -239,9 +239,11 @@ def test_compensated_cpre_loop_is_the_direct_cpre_loop(case):
     (sample k filters r(k) from Cpre's state after sample k-1, with the Cpre of the PI active
     then; sample k + 1 from the state after k, with the design of an estimate just handed on):
     the direct loop's updates and refusals, Cpre r within 1e-4 um and y within the case's
-    tolerance (measured 1.9e-4, 1.3e-3 and 6.0e-4 um; the uncompensated delayed loop is 0.11 to
-    0.39 um off); the record's Cpre r is the compensator's, not r; the sampled design is made
-    for the direct loop, not the delayed one."""
+    tolerance (measured 1.9e-4, 1.3e-3 and 6.0e-4 um against 5e-4, 5e-3 and 2e-3; the
+    uncompensated delayed loop is 0.11 to 0.39 um off, and a compensator that drops its
+    correction by the last prediction error 1.1e-3, 7.2e-3 and 8.5e-2 um: each case fails it);
+    the record's Cpre r is the compensator's, not r; the sampled design is made for the direct
+    loop, not the delayed one."""
     from cosim.loop.runner import simulate
 
     plant_case, ref, overrides, tolerance_um = CPRE_CASES[case]
