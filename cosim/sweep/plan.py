@@ -104,10 +104,10 @@ an estimator ONNX file."""
 
 
 SHIPPED_REPORTS = ("estimator_training.json", "estimator_training.png", "kalman_xgb_training.json")
+"""The files of the shipped ``models/`` folder that are training reports: read by no run."""
 MODEL_SUFFIXES = (".onnx", ".json", ".toml")
 """What the shipped files a run reads end in (a hidden temporary file of a concurrent
 ``--update-shipped``, an editor's backup are not among them)."""
-"""The files of the shipped ``models/`` folder that are training reports: read by no run."""
 
 
 def shipped_models_digest() -> str:
