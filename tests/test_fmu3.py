@@ -280,6 +280,23 @@ def test_bad_input_is_refused_with_a_log_message(fmu3, tmp_path, v, fragment):
     raw.free()
 
 
+def test_bw_substeps_beyond_its_bound_is_refused_at_exit_initialization(fmu3, tmp_path):
+    """Unbounded, 2^31 - 1 RK4 sub-steps ran at each change of v (tens of seconds a step)."""
+    from fmpy.fmi1 import FMICallException
+
+    raw = RawSlave(fmu3, tmp_path / "x")
+    raw.slave.enterInitializationMode(startTime=0.0)
+    raw.set_int(["bw_substeps"], [2**31 - 1])
+    with pytest.raises(FMICallException):
+        raw.slave.exitInitializationMode()
+    assert any("bw_substeps = 2147483647 is out of range: expected 1..65536" in m
+               for m in raw.messages)
+    raw.set_int(["bw_substeps"], [65536])
+    raw.slave.exitInitializationMode()
+    raw.step(1.0)
+    raw.free()
+
+
 def test_call_sequence_and_unsupported_functions_are_refused_and_logged(fmu3, tmp_path):
     from fmpy.fmi1 import FMICallException
 

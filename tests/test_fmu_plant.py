@@ -207,6 +207,10 @@ def _raw_slave(fmu, tmp_path):
     ({"active_index": 11}, {}, "active_index = 11 is out of range"),
     ({"active_index": 0}, {}, "active_index = 0 is out of range"),
     ({}, {"v_min": 2.0, "v_max": 1.0}, "expected v_min <= v_max"),
+    # unbounded, 2^31 - 1 RK4 sub-steps ran at each change of v: tens of seconds a step
+    ({"bw_substeps": 2**31 - 1}, {}, "bw_substeps = 2147483647 is out of range: expected 1..65536"),
+    ({"bw_substeps": 65537}, {}, "bw_substeps = 65537 is out of range: expected 1..65536"),
+    ({"bw_substeps": 0}, {}, "bw_substeps = 0 is out of range: expected 1..65536"),
 ])
 def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, reals, fragment):
     from fmpy.fmi1 import FMICallException
@@ -226,6 +230,16 @@ def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, 
         slave.exitInitializationMode()
     assert any(fragment in m for m in cfg_messages)
     slave.freeInstance()
+
+
+def test_bw_substeps_at_its_bound_is_taken(fmu):
+    """65536 sub-steps, the documented bound, initialise and step (the refusal is above it)."""
+    from fmpy import simulate_fmu
+
+    res = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=5 * H_S,
+                       output_interval=H_S, output=["y_true"],
+                       start_values={"bw_substeps": 65536, "bw_alpha": 0.2, "v": 1.0})
+    assert len(res) == 6 and res["y_true"][-1] > 0.0
 
 
 def test_call_out_of_sequence_is_refused_and_logged(fmu, tmp_path):

@@ -238,8 +238,15 @@ Status validateParameters(ModelInstance *comp) {
         return Error;
     }
     if (!isfinite(d->bw_alpha) || !isfinite(d->bw_beta) || !isfinite(d->bw_gamma) ||
-        d->bw_substeps < 1 || !isfinite(d->gain_drift)) {
-        logError(comp, "hysteresis or gain drift parameters not finite, or bw_substeps < 1");
+        !isfinite(d->gain_drift)) {
+        logError(comp, "hysteresis or gain drift parameters not finite");
+        return Error;
+    }
+    /* each step with a change of v runs bw_substeps RK4 sub-steps: unbounded, 2^31 - 1 of them
+     * took tens of seconds a step */
+    if (d->bw_substeps < 1 || d->bw_substeps > MAX_BW_SUBSTEPS) {
+        logError(comp, "bw_substeps = %d is out of range: expected 1..%d", (int)d->bw_substeps,
+                 MAX_BW_SUBSTEPS);
         return Error;
     }
     for (int i = 0; i < d->n_plants; i++) {
