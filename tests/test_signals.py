@@ -108,6 +108,22 @@ def test_a_csv_header_naming_the_time_second_is_refused(tmp_path, header):
         "(s.toml: reference.path)")
 
 
+@pytest.mark.parametrize("header, names", [
+    ("x,t_s,extra", "3 columns ('x', 't_s', 'extra')"),
+    ("t_s,r_um,", "3 columns ('t_s', 'r_um', '')"),
+    ("reference", "1 column ('reference')"),
+])
+def test_a_csv_header_of_other_than_two_names_is_refused(tmp_path, header, names):
+    """The rows are read as t_s, r_um whatever the header names: x,t_s,extra over rows of two
+    values was skipped silently, and the table ran as if its header said t_s, r_um."""
+    path = tmp_path / "ref.csv"
+    path.write_text(f"{header}\n0,0\n5,0.1\n", encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml: reference.path")
+    assert str(info.value) == (f"{path}: row 1 names {names}, expected 2 (t_s, r_um) "
+                               "(s.toml: reference.path)")
+
+
 def test_a_csv_of_uneven_breakpoints_is_a_piecewise_linear_reference(tmp_path):
     """Rows need not be evenly spaced (it used to be refused as a "gap" longer than twice the
     median interval): 0,0 1,5 2,5 6,0 ramps up in 1 s, holds 1 s, ramps down over 4 s."""

@@ -201,13 +201,23 @@ def _check_header_order(header: list[str], path: Path, where: str) -> None:
                         f"time: swap the columns) ({where})")
 
 
+def _check_header_length(header: list[str], path: Path, where: str) -> None:
+    """Refuse a header row of other than two names (``x,t_s,extra`` over rows of two values):
+    the rows are read as t_s, r_um whatever it names, so such a header ran silently."""
+    if len(header) != 2:
+        names = ", ".join(repr(name.strip()) for name in header)
+        raise UserError(f"{path}: row 1 names {len(header)} "
+                        f"{'column' if len(header) == 1 else 'columns'} ({names}), expected 2 "
+                        f"(t_s, r_um) ({where})")
+
+
 def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
     """Read and validate a reference table: two numeric columns ``t_s, r_um``.
 
     An optional first header row (non-numeric) is skipped.  Refused, with a message naming the
-    file and the row: fewer than two rows, a row without exactly two values, an empty or
-    non-numeric or non-finite value, times that do not increase strictly, and a first time other
-    than 0.  The rows need not be evenly spaced: a table of breakpoints (``0,0`` ``1,5``
+    file and the row: fewer than two rows, a row (the header too) without exactly two values, an
+    empty or non-numeric or non-finite value, times that do not increase strictly, and a first
+    time other than 0.  The rows need not be evenly spaced: a table of breakpoints (``0,0`` ``1,5``
     ``2,5`` ``6,0``) is a piecewise-linear reference, as a recorded trajectory is.
 
     Returns
@@ -233,6 +243,7 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
         if number == 1 and not _is_number(row[0]):
             _check_header_units(row, path, where)
             _check_header_order(row, path, where)
+            _check_header_length(row, path, where)
             continue
         if len(row) != 2:
             raise UserError(
