@@ -124,6 +124,29 @@ def test_a_csv_header_of_other_than_two_names_is_refused(tmp_path, header, names
                                "(s.toml: reference.path)")
 
 
+@pytest.mark.parametrize("text, refused", [
+    ("t_s,r_um\n0\t0\n0.1\t5\n",
+     "row 2 has 1 values, expected 2 (t_s, r_um; the row holds a tab: the separator is a comma)"),
+    ("t_s,r_um\n0;0\n0.1;5\n",
+     "row 2 has 1 values, expected 2 (t_s, r_um; the row holds a ';': the separator is a comma)"),
+    ("t_s\tr_um\n0\t0\n0.1\t5\n", "row 1 names 1 column ('t_s\\tr_um'), expected 2 "
+     "(t_s, r_um; the row holds a tab: the separator is a comma)"),
+    ("0;0\n0.1;5\n", "row 1 names 1 column ('0;0'), expected 2 "
+     "(t_s, r_um; the row holds a ';': the separator is a comma)"),
+    ("t_s,r_um\n0;0,5\n0.1;1,0\n", "row 2: '0;0' is not a finite number (gap or bad value; "
+     "expected t_s, r_um; the row holds a ';': the separator is a comma)"),  # decimal commas
+    ("t_s,r_um\n0,0,1\n0.1,5\n", "row 2 has 3 values, expected 2 (t_s, r_um)"),  # no hint
+])
+def test_a_csv_separated_by_tabs_or_semicolons_is_refused_with_a_hint(tmp_path, text, refused):
+    """A tab- or ';'-separated table is read as one value a row: the refusal said only "row 2
+    has 1 values, expected 2"; it now says the separator is a comma."""
+    path = tmp_path / "ref.csv"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml: reference.path")
+    assert str(info.value) == f"{path}: {refused} (s.toml: reference.path)"
+
+
 def test_a_csv_of_uneven_breakpoints_is_a_piecewise_linear_reference(tmp_path):
     """Rows need not be evenly spaced (it used to be refused as a "gap" longer than twice the
     median interval): 0,0 1,5 2,5 6,0 ramps up in 1 s, holds 1 s, ramps down over 4 s."""

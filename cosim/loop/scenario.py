@@ -297,7 +297,8 @@ REFERENCE = {
         K("offset_um", "number", "offset, um", 0.0, low=-_BIG, high=_BIG),
     )),
     "csv": schema.Section("reference", "`kind = \"csv\"`: a table of (t_s, r_um) rows, linearly "
-                          "interpolated between rows: two numeric columns, time in s and "
+                          "interpolated between rows: two numeric columns separated by a comma, "
+                          "time in s and "
                           "reference in um, an optional header row first (one that names "
                           "another unit, `t_ms` or `r_nm`, is refused: convert the column; "
                           "so is one that names the time second, `r_um,t_s`, and one of "

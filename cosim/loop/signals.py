@@ -201,6 +201,15 @@ def _check_header_order(header: list[str], path: Path, where: str) -> None:
                         f"time: swap the columns) ({where})")
 
 
+def _separator_hint(row: list[str]) -> str:
+    """``"; ..."``, said in a refusal of ``row``, when it holds a tab or a ``;`` (a table
+    separated by those is read as one value a row), else ``""``."""
+    for char, name in (("\t", "a tab"), (";", "a ';'")):
+        if any(char in cell for cell in row):
+            return f"; the row holds {name}: the separator is a comma"
+    return ""
+
+
 def _check_header_length(header: list[str], path: Path, where: str) -> None:
     """Refuse a header row of other than two names (``x,t_s,extra`` over rows of two values):
     the rows are read as t_s, r_um whatever it names, so such a header ran silently."""
@@ -208,7 +217,7 @@ def _check_header_length(header: list[str], path: Path, where: str) -> None:
         names = ", ".join(repr(name.strip()) for name in header)
         raise UserError(f"{path}: row 1 names {len(header)} "
                         f"{'column' if len(header) == 1 else 'columns'} ({names}), expected 2 "
-                        f"(t_s, r_um) ({where})")
+                        f"(t_s, r_um{_separator_hint(header)}) ({where})")
 
 
 def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
@@ -241,19 +250,20 @@ def read_reference_csv(path: Path, where: str) -> tuple[tuple[float, ...], tuple
     numbers: list[int] = []  # each kept row's number, as the other messages count (header = 1)
     for number, row in enumerate(rows, start=1):
         if number == 1 and not _is_number(row[0]):
+            _check_header_length(row, path, where)  # first: a tab or ';' table is one name
             _check_header_units(row, path, where)
             _check_header_order(row, path, where)
-            _check_header_length(row, path, where)
             continue
         if len(row) != 2:
             raise UserError(
-                f"{path}: row {number} has {len(row)} values, expected 2 (t_s, r_um) ({where})"
+                f"{path}: row {number} has {len(row)} values, expected 2 "
+                f"(t_s, r_um{_separator_hint(row)}) ({where})"
             )
         for cell in row:
             if not _is_number(cell) or not math.isfinite(float(cell)):
                 raise UserError(
                     f"{path}: row {number}: {cell.strip()!r} is not a finite number "
-                    f"(gap or bad value; expected t_s, r_um) ({where})"
+                    f"(gap or bad value; expected t_s, r_um{_separator_hint(row)}) ({where})"
                 )
         times.append(float(row[0]))
         values.append(float(row[1]))
