@@ -77,7 +77,7 @@ from cosim.errors import UserError
 __all__ = [
     "MANIFEST_NAME", "MAX_TOML_BYTES", "SCRATCH_MARKER_NAME", "TEMP_MARKER_NAME", "atomic_folder",
     "atomic_write_bytes",
-    "atomic_write_text", "check_file_replaceable", "check_replaceable", "check_writable_folder",
+    "atomic_write_text", "broken_link", "check_file_replaceable", "check_replaceable", "check_writable_folder",
     "clean_stale_folders", "clean_stale_temp_folders", "clean_stale_temporary_files",
     "folder_lock", "hold_folder", "file_ownership_problem", "install_file",
     "handled_signals", "install_owned_file", "interrupts_deferred", "json_safe",
@@ -204,11 +204,33 @@ def json_safe(value):
 # Writing: folders to write into
 
 
+def broken_link(path: Path | str) -> str | None:
+    """What makes ``path`` unreachable through a symbolic link, said for a message: ``"a
+    symbolic link to a missing target"`` or ``"a loop of symbolic links"`` when ``path`` is
+    one, ``"<p> is ..."`` when its nearest-the-root broken link is its folder ``p``; None when
+    no symbolic link on the way is broken (``path`` itself may still be missing)."""
+    path = Path(path)
+    for part in (*reversed(path.parents), path):
+        if not part.is_symlink():
+            continue
+        try:
+            os.stat(part)
+        except OSError as exc:
+            what = ("a loop of symbolic links" if exc.errno == errno.ELOOP
+                    else "a symbolic link to a missing target")
+            return what if part == path else f"{part} is {what}"
+    return None
+
+
 def make_output_folder(path: Path | str) -> Path:
     """Create ``path`` (and its parents) or raise a UserError naming it."""
     path = Path(path)
     if path.exists() and not path.is_dir():
         raise UserError(f"{path}: exists and is not a folder; expected an output folder")
+    if not path.exists():
+        problem = broken_link(path)  # mkdir said only "File exists" (or "Too many levels")
+        if problem is not None:
+            raise UserError(f"{path}: {problem}; expected an output folder")
     try:
         path.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -1002,7 +1024,11 @@ def install_owned_file(source: Path | str, path: Path | str, option: str = "--ou
 
 
 def _refuse_special_target(target: Path) -> None:
-    resolved = target.resolve()
+    try:
+        resolved = target.resolve()
+    except (OSError, RuntimeError):  # a loop of symbolic links (RuntimeError before 3.13)
+        raise UserError(f"{target}: {broken_link(target) or 'cannot be resolved'}; expected a "
+                        "folder to write into") from None
     if resolved == Path.cwd().resolve() or resolved.parent == resolved or target.name in ("", ".", ".."):
         raise UserError(f"{target}: expected a sub-folder to write into, not the current, "
                         "parent or root folder")

@@ -107,9 +107,11 @@ def resolve_shipped(argument: str, folder: Path, what: str = "scenario") -> Path
     for candidate in candidates:
         if candidate.is_file():
             return candidate
-    if given.is_symlink() and not given.exists():
-        raise UserError(f"{argument}: a symbolic link to a missing file; expected a {what} "
-                        "TOML file")
+    from cosim.files import broken_link
+
+    problem = broken_link(given)  # a link to a missing target, or a loop of links
+    if problem is not None:
+        raise UserError(f"{argument}: {problem}; expected a {what} TOML file")
     if given.is_dir():
         raise UserError(f"{argument}: is a folder; expected a {what} TOML file")
     if given.exists():

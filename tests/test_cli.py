@@ -175,9 +175,14 @@ def test_a_scenario_path_that_is_not_a_file_says_what_it_is(tmp_path, capsys):
     folder.mkdir()
     broken = tmp_path / "link.toml"
     broken.symlink_to(tmp_path / "missing.toml")
+    loop = tmp_path / "loop1"  # a loop of links was "a symbolic link to a missing file"
+    loop.symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(loop)
     for path, says in ((folder, "is a folder; expected a scenario TOML file"),
                        (Path("/dev/null"), "is not a regular file"),
-                       (broken, "a symbolic link to a missing file")):
+                       (broken, "a symbolic link to a missing target; expected a scenario TOML "
+                                "file"),
+                       (loop, "a loop of symbolic links; expected a scenario TOML file")):
         assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 2
         assert f"cosim: error: {path}: {says}" in capsys.readouterr().err
     assert main(["sweep", str(folder)]) == 2

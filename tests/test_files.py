@@ -122,6 +122,27 @@ def test_output_folders_are_made_and_proven_writable(tmp_path):
         files.check_writable_folder("/sys")
 
 
+def test_an_output_folder_behind_a_broken_symbolic_link_says_so(tmp_path):
+    """mkdir said only "File exists" for a dangling link (and "Too many levels of symbolic
+    links" for a loop): the message says which link is broken and how."""
+    dangling = tmp_path / "dl"
+    dangling.symlink_to(tmp_path / "nowhere")
+    (tmp_path / "loop1").symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(tmp_path / "loop1")
+    for path, says in (
+            (dangling, f"{dangling}: a symbolic link to a missing target"),
+            (dangling / "sub", f"{dangling / 'sub'}: {dangling} is a symbolic link to a missing "
+                               "target"),
+            (tmp_path / "loop1", f"{tmp_path / 'loop1'}: a loop of symbolic links"),
+            (tmp_path / "loop1" / "sub", f"{tmp_path / 'loop1' / 'sub'}: {tmp_path / 'loop1'} "
+                                         "is a loop of symbolic links")):
+        with pytest.raises(UserError) as refused:
+            files.make_output_folder(path)
+        assert str(refused.value) == f"{says}; expected an output folder"
+    assert not (tmp_path / "nowhere").exists()
+    assert files.broken_link(tmp_path / "missing" / "sub") is None  # missing, no link broken
+
+
 def test_text_is_written_whole_in_utf8_and_files_are_installed_by_rename(tmp_path):
     target = tmp_path / "out" / "report.md"
     assert files.atomic_write_text(target, "µm ✓\n") == target

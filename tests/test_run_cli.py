@@ -107,6 +107,26 @@ def test_bad_input_exits_2_with_one_message_and_writes_nothing(tmp_path, capsys)
     assert not out.exists()
 
 
+def test_an_out_behind_a_broken_symbolic_link_is_refused_saying_so(tmp_path, capsys):
+    """`--out` a dangling link said "cannot create the output folder (File exists)"; a loop of
+    links ended in a traceback (RuntimeError: Symlink loop)."""
+    good = _write(tmp_path, "good", GOOD.format(d=0.1))
+    dangling = tmp_path / "dl"
+    dangling.symlink_to(tmp_path / "nowhere")
+    loop = tmp_path / "loop1"
+    loop.symlink_to(tmp_path / "loop2")
+    (tmp_path / "loop2").symlink_to(loop)
+    assert main(["run", str(good), "--out", str(dangling)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == (f"cosim: error: {dangling / 'good'}: cannot be written ({dangling}: a "
+                    "symbolic link to a missing target; expected an output folder)")
+    assert main(["run", str(good), "--out", str(loop)]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == (f"cosim: error: {loop / 'good'}: {loop} is a loop of symbolic links; "
+                    "expected a folder to write into")
+    assert not (tmp_path / "nowhere").exists()
+
+
 def test_diverging_run_is_written_marked_incomplete(tmp_path, capsys):
     path = _write(tmp_path, "div", "divergence_limit_um = 10.2\n" + GOOD.format(d=3.0))
     assert main(["run", str(path), "--out", str(tmp_path / "out")]) == 1
