@@ -305,18 +305,19 @@ def _train(args) -> int:
     from cosim.errors import require_extra
     from cosim.files import check_writable_folder
 
+    # the arguments first: a wrong one is said before the check of the [train] extra
+    if args.kalman_xgb and args.seed > kalman_xgb_training.SEED_MAX:
+        raise UserError(
+            f"--seed {args.seed}: with --kalman-xgb expected an integer "
+            f"0..{kalman_xgb_training.SEED_MAX} (its training scenarios' seeds are "
+            f"{kalman_xgb_training.SEED_OFFSET} + {kalman_xgb_training.SEEDS_PER_DRAW} seed "
+            f"+ the case, within 0..{SEED_MAX})")
     require_extra("train")
     out_dir = _models_out_dir(args)
     _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES,
                    args.update_shipped)
     check_writable_folder(out_dir)  # refused now, not after the training
     if args.kalman_xgb:
-        if args.seed > kalman_xgb_training.SEED_MAX:
-            raise UserError(
-                f"--seed {args.seed}: with --kalman-xgb expected an integer "
-                f"0..{kalman_xgb_training.SEED_MAX} (its training scenarios' seeds are "
-                f"{kalman_xgb_training.SEED_OFFSET} + {kalman_xgb_training.SEEDS_PER_DRAW} seed "
-                f"+ the case, within 0..{SEED_MAX})")
         return _train_kalman_xgb(out_dir, int(args.seed), bool(args.quick), args.update_shipped)
     summary = train_all(out_dir, int(args.seed), quick=bool(args.quick), progress=True,
                         shipped=args.update_shipped)
@@ -708,9 +709,11 @@ def _export_onnx(args) -> int:
     from cosim.files import check_writable_folder
     from cosim.paths import MODELS_DIR
 
-    require_extra("train")
-    _check_outputs(_models_out_dir(args), OUTPUT_FILES, args.update_shipped)
-    out_dir = check_writable_folder(_models_out_dir(args))  # refused now, not after the parity check
+    # the arguments first: a wrong one is said before the check of the [train] extra
+    windows = PARITY_WINDOWS if args.windows is None else args.windows
+    if not 1 <= windows <= PARITY_WINDOWS_MAX:
+        raise UserError(f"--windows {windows}: expected an integer 1..{PARITY_WINDOWS_MAX} "
+                        "(each window holds 1000 samples)")
     if args.models is not None:
         models_dir = Path(args.models)
         if not models_dir.is_dir():
@@ -718,14 +721,11 @@ def _export_onnx(args) -> int:
             raise UserError(f"--models {args.models}: {said}; expected the folder of the "
                             "bundles of cosim train (estimator_paper_xgb.json, "
                             "estimator_hybrid_xgb.json)")
-    elif any(out_dir.glob("estimator_*_xgb.json")):
-        models_dir = out_dir
-    else:
-        models_dir = MODELS_DIR
-    windows = PARITY_WINDOWS if args.windows is None else args.windows
-    if not 1 <= windows <= PARITY_WINDOWS_MAX:
-        raise UserError(f"--windows {windows}: expected an integer 1..{PARITY_WINDOWS_MAX} "
-                        "(each window holds 1000 samples)")
+    require_extra("train")
+    _check_outputs(_models_out_dir(args), OUTPUT_FILES, args.update_shipped)
+    out_dir = check_writable_folder(_models_out_dir(args))  # refused now, not after the parity check
+    if args.models is None:
+        models_dir = out_dir if any(out_dir.glob("estimator_*_xgb.json")) else MODELS_DIR
     models, report = build_all(models_dir, windows, args.seed, progress=True)
     for path in write_models(models, out_dir, shipped=args.update_shipped):
         print(f"wrote {path}")

@@ -139,6 +139,30 @@ def test_export_onnx_refuses_a_parity_window_count_out_of_range(windows, tmp_pat
     assert "Traceback" not in err and not any(out.glob("*.onnx"))
 
 
+@pytest.mark.parametrize("argv, says", [
+    (["export", "onnx", "--windows", "0"], "--windows 0: expected an integer 1..100000"),
+    (["export", "onnx", "--models", "no/such"], "--models no/such: does not exist"),
+    (["train", "--kalman-xgb", "--seed", "21474"], "--seed 21474: with --kalman-xgb expected "
+                                                   "an integer 0..21473"),
+])
+def test_a_bad_argument_is_said_before_the_missing_train_extra(argv, says, tmp_path,
+                                                               monkeypatch, capsys):
+    """Without the [train] extra the install message came first, and the wrong argument was
+    said only once it was installed (21473: kalman_xgb_training.SEED_MAX, pinned in
+    test_a_kalman_xgb_training_seed_beyond_its_scenarios_seeds_names_the_seed)."""
+    from cosim.estimators.kalman_xgb_training import SEED_MAX
+
+    assert SEED_MAX == 21473
+    monkeypatch.setitem(sys.modules, "xgboost", None)  # import of it raises ImportError
+    monkeypatch.chdir(tmp_path)
+    assert main([*argv, "--out", str(tmp_path / "out")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith(f"cosim: error: {says}") and "pip install" not in line
+    assert not any(tmp_path.iterdir())
+    assert main([*argv[:2], "--out", str(tmp_path / "out")]) == 2
+    assert "pip install 'cosim[train]'" in capsys.readouterr().err
+
+
 def test_export_onnx_refuses_a_models_path_that_is_not_a_folder_naming_the_option(tmp_path,
                                                                                   capsys):
     """It was blamed on afile/estimator_paper_xgb.json ('Not a directory')."""
