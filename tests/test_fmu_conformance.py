@@ -35,7 +35,8 @@ class _Instance:
     """An FMU instance in Initialization Mode (FMI 2 or 3, co-simulation), the variables by
     name, its log messages kept."""
 
-    def __init__(self, path, tmp_path, start_time_s: float = 0.0):
+    def __init__(self, path, tmp_path, start_time_s: float = 0.0,
+                 stop_time_s: float | None = None):
         self.md = read_model_description(str(path))
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.fmi3 = self.md.fmiVersion.startswith("3")
@@ -46,10 +47,10 @@ class _Instance:
         if self.fmi3:
             self.slave.instantiate(loggingOn=True,
                                    logMessage=lambda *a: self.log.append(str(a[-1])))
-            self.slave.enterInitializationMode(startTime=start_time_s)
+            self.slave.enterInitializationMode(startTime=start_time_s, stopTime=stop_time_s)
         else:
             self.slave.instantiate(loggingOn=True)
-            self.slave.setupExperiment(startTime=start_time_s)
+            self.slave.setupExperiment(startTime=start_time_s, stopTime=stop_time_s)
             self.slave.enterInitializationMode()
 
     def real(self, *names):
@@ -449,19 +450,8 @@ def test_a_step_past_the_defined_stop_time_is_refused(fmus, tmp_path, name):
     FMU return an error when the importer computes past it, as the Modelica Association's
     Reference FMUs do; these FMUs ignored the stop time and stepped on.  Steps up to it (their
     sum rounded) are taken, the one past it refused with a message, the instance as it was."""
-    md = read_model_description(str(fmus[name]))
-    fmi3 = md.fmiVersion.startswith("3")
-    log: list[str] = []
-    cls = FMU3Slave if fmi3 else FMU2Slave
-    slave = cls(guid=md.guid, unzipDirectory=extract(str(fmus[name]), str(tmp_path)),
-                modelIdentifier=md.coSimulation.modelIdentifier, instanceName="i")
-    if fmi3:
-        slave.instantiate(logMessage=lambda *a: log.append(str(a[-1])))
-        slave.enterInitializationMode(startTime=0.5, stopTime=0.51)
-    else:
-        slave.instantiate()
-        slave.setupExperiment(startTime=0.5, stopTime=0.51)
-        slave.enterInitializationMode()
+    instance = _Instance(fmus[name], tmp_path, start_time_s=0.5, stop_time_s=0.51)
+    slave, log, fmi3 = instance.slave, instance.log, instance.fmi3
     slave.exitInitializationMode()
     t = 0.5
     for _ in range(10):  # t accumulates the steps' rounding, as a master's does
@@ -485,3 +475,19 @@ def test_a_step_past_the_defined_stop_time_is_refused(fmus, tmp_path, name):
     slave.exitInitializationMode()
     for k in range(12):
         slave.doStep(currentCommunicationPoint=0.5 + k * 1e-3, communicationStepSize=1e-3)
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_a_step_ending_less_than_half_a_step_past_the_stop_time_is_taken(fmus, tmp_path, name):
+    """A master that sums its time (t += h) drifts from k h: over 7.2e7 steps of 50 us it ends
+    5e-6 s past a stop time of 3600 s, a tenth of its step, where a tolerance of 1e-9 of the
+    stop time (3.6e-6 s) refused its last step.  Past the stop time by less than half the step
+    is rounding and taken; by a whole step, refused (the test above)."""
+    instance = _Instance(fmus[name], tmp_path, start_time_s=0.5, stop_time_s=0.51)
+    instance.slave.exitInitializationMode()
+    for k in range(9):
+        instance.slave.doStep(currentCommunicationPoint=0.5 + k * 1e-3, communicationStepSize=1e-3)
+    t = 0.5 + 9e-3
+    instance.slave.doStep(currentCommunicationPoint=t, communicationStepSize=1.4e-3)  # 0.4 ms past
+    with pytest.raises(Exception, match="status 3"):
+        instance.slave.doStep(currentCommunicationPoint=t + 1.4e-3, communicationStepSize=1e-4)

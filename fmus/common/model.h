@@ -221,7 +221,10 @@ static inline SimState *checkedStateCopy(ModelInstance *comp, const char *functi
  * return an error (as the Reference FMUs do), with the step's sum rounded as in a master's
  * t += h.  true when it is refused (logged). */
 static inline bool pastStopTime(ModelInstance *comp, const char *function, double t, double h) {
+    /* past by more than half the step: one step too many, not a master's accumulated rounding
+     * (a time summed as t += h over 7.2e7 steps of 50 us ends 5e-6 s past 3600 s) */
     double tol = 1e-9 * (fabs(comp->stopTime) > 1.0 ? fabs(comp->stopTime) : 1.0);
+    if (0.5 * h > tol) tol = 0.5 * h;
     if (!(t + h > comp->stopTime + tol)) return false;
     logError(comp, "%s: a step of %.17g s from t = %.17g s ends past the stop time %.17g s "
              "defined for the experiment; step refused", function, h, t, comp->stopTime);
