@@ -264,6 +264,28 @@ def test_a_bad_training_report_is_a_user_error(tmp_path, content, message):
     assert message in str(refused.value)
 
 
+def test_a_bad_training_report_stops_the_export_before_the_trees_are_converted(tmp_path,
+                                                                              monkeypatch):
+    """The report is read right after the bundles: a bad one is refused before any of the
+    conversion and parity work (it used to be read only once the parity checks had run)."""
+    pytest.importorskip("xgboost")
+    import shutil
+
+    from cosim.estimators import graphs
+    from cosim.estimators.export import build_all
+
+    for name in ("estimator_paper_xgb.json", "estimator_hybrid_xgb.json"):
+        shutil.copy(MODELS_DIR / name, tmp_path / name)
+    (tmp_path / "estimator_training.json").write_text("[1, 2]")
+
+    def reached(*args, **kwargs):
+        raise AssertionError("the trees were converted before the training report was read")
+
+    monkeypatch.setattr(graphs, "convert_tree_models", reached)
+    with pytest.raises(UserError, match="expected a JSON object"):
+        build_all(tmp_path, n_windows=8)
+
+
 def test_write_models_writes_each_graph_whole_and_leaves_no_temporary_file(tmp_path,
                                                                           shipped_export):
     from cosim.estimators.export import write_models
