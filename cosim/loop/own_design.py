@@ -84,9 +84,9 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
     try:
         doc = json.loads(text)
     except (ValueError, RecursionError) as exc:  # a nesting deeper than the parser goes
-        where = (f"{exc.msg} at line {exc.lineno}, column {exc.colno}"
-                 if isinstance(exc, json.JSONDecodeError) else type(exc).__name__)
-        raise UserError(f"{named}: not valid JSON ({where})") from None
+        detail = (f"{exc.msg} at line {exc.lineno}, column {exc.colno}"
+                  if isinstance(exc, json.JSONDecodeError) else type(exc).__name__)
+        raise UserError(f"{named}: not valid JSON ({detail})") from None
     try:
         pis = [doc["pi"][c] for c in CHARACTERS]
         kp, ki = [_number(pi["kp"]) for pi in pis], [_number(pi["ki"]) for pi in pis]
