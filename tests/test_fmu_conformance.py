@@ -31,6 +31,17 @@ def fmus(tmp_path_factory):
     }
 
 
+def _enter_initialization(instance, fmi3: bool, start_time_s: float = 0.0,
+                          stop_time_s: float | None = None) -> None:
+    """Into Initialization Mode, an FMI 2 instance by way of fmi2SetupExperiment (a slave or a
+    model-exchange instance, instantiated or reset)."""
+    if fmi3:
+        instance.enterInitializationMode(startTime=start_time_s, stopTime=stop_time_s)
+    else:
+        instance.setupExperiment(startTime=start_time_s, stopTime=stop_time_s)
+        instance.enterInitializationMode()
+
+
 class _Instance:
     """An FMU instance in Initialization Mode (FMI 2 or 3, co-simulation), the variables by
     name, its log messages kept."""
@@ -47,11 +58,9 @@ class _Instance:
         if self.fmi3:
             self.slave.instantiate(loggingOn=True,
                                    logMessage=lambda *a: self.log.append(str(a[-1])))
-            self.slave.enterInitializationMode(startTime=start_time_s, stopTime=stop_time_s)
         else:
             self.slave.instantiate(loggingOn=True)
-            self.slave.setupExperiment(startTime=start_time_s, stopTime=stop_time_s)
-            self.slave.enterInitializationMode()
+        _enter_initialization(self.slave, self.fmi3, start_time_s, stop_time_s)
 
     def real(self, *names):
         get = self.slave.getFloat64 if self.fmi3 else self.slave.getReal
@@ -421,11 +430,7 @@ def test_a_state_of_the_other_interface_is_refused(fmus, tmp_path, name):
         guid=md.guid, unzipDirectory=extract(str(path), str(tmp_path / "me")),
         modelIdentifier=md.modelExchange.modelIdentifier, instanceName="me")
     model.instantiate()
-    if fmi3:
-        model.enterInitializationMode(startTime=0.0)
-    else:
-        model.setupExperiment(startTime=0.0)
-        model.enterInitializationMode()
+    _enter_initialization(model, fmi3)
     model.exitInitializationMode()
 
     def state_of(instance):
@@ -467,11 +472,7 @@ def test_a_step_past_the_defined_stop_time_is_refused(fmus, tmp_path, name):
     rows = simulate_fmu(str(fmus[name]), start_time=0.5, stop_time=0.51, output_interval=1e-3)
     assert rows["time"][-1] == pytest.approx(0.51)
     slave.reset()
-    if fmi3:
-        slave.enterInitializationMode(startTime=0.5)
-    else:
-        slave.setupExperiment(startTime=0.5)
-        slave.enterInitializationMode()
+    _enter_initialization(slave, fmi3, start_time_s=0.5)
     slave.exitInitializationMode()
     for k in range(12):
         slave.doStep(currentCommunicationPoint=0.5 + k * 1e-3, communicationStepSize=1e-3)
