@@ -191,9 +191,8 @@ _TIME_NAMES = {"t", "time"}
 def _check_header_order(header: list[str], path: Path, where: str) -> None:
     """Refuse a header row that names the time as its second column (``r_um, t_s``): the
     first column is read as the time whatever the header says, so the table ran swapped, and
-    silently where both columns increase."""
-    if len(header) != 2:
-        return
+    silently where both columns increase.  Called after :func:`_check_header_length`: the
+    header holds two names."""
     name = unicodedata.normalize("NFKC", header[1].strip()).lower()
     if _HEADER_UNIT.sub("", name).strip() in _TIME_NAMES:
         raise UserError(f"{path}: row 1 names column 2 {header[1].strip()!r}, a time; expected "
