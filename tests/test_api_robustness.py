@@ -236,6 +236,26 @@ def test_simulate_names_the_argument_of_a_wrong_type_or_value(arguments, message
         simulate(**{"scenario": scenario, **arguments})
 
 
+@pytest.mark.parametrize("arguments, message", [
+    # the scenario for its result: an AttributeError from inside write_results
+    ({"result": "scenario"}, r"write_results\(result=Scenario\(.*expected a RunResult"),
+    ({"result": None}, r"write_results\(result=None\): expected a RunResult"),
+    # os.fspath's TypeError, naming neither the function nor the argument
+    ({"out_dir": 5}, r"write_results\(out_dir=5\): expected the folder"),
+    ({"out_dir": None}, r"write_results\(out_dir=None\): expected the folder"),
+])
+def test_write_results_names_the_argument_of_a_wrong_type(tmp_path, arguments, message):
+    from cosim import write_results
+
+    scenario = _short_lti()
+    given = {"result": simulate(scenario), "out_dir": tmp_path, **arguments}
+    if given["result"] == "scenario":
+        given["result"] = scenario
+    with pytest.raises(UserError, match=message):
+        write_results(**given)
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_progress_takes_a_numpy_bool_as_the_bool_it_stands_for(capsys):
     """A string such as "no" was taken as true and drew a bar; NumPy's bool_ is a bool."""
     import numpy as np

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -522,8 +523,13 @@ def write_results(result: RunResult, out_dir: Path | str) -> Path:
     An existing folder of the same name is replaced only once the new one is complete; on any
     error or interruption the temporary folder is removed and the old results stay untouched.
     """
+    from cosim.errors import require_type
     from cosim.files import atomic_folder
 
+    require_type(result, RunResult, "write_results", "result",
+                 "a RunResult (what simulate(scenario) returns)")
+    require_type(out_dir, (str, os.PathLike), "write_results", "out_dir",
+                 "the folder the run's folder is written into (str or pathlib.Path)")
     target = Path(out_dir) / result.scenario.name
     with atomic_folder(target) as temp:
         (temp / "timeseries.csv").write_text(timeseries_csv_text(result.timeseries),
