@@ -1,8 +1,9 @@
 """The drift suite: what estimation buys where the plant really moves (docs/method.md §5.3).
 
 ``scenarios/drift/suite.toml`` names a few plants far from the identified ones and the study's
-five references; :func:`suite_scenarios` builds the matrix (plant x reference x configuration)
-in code.  Each case runs in three configurations:
+five references (:func:`load_suite` reads it); :func:`suite_scenario` builds the scenario of one
+cell of the matrix (plant x reference x configuration) in code, and :func:`run_suite` runs the
+whole matrix.  Each case runs in three configurations:
 
 ``cs``
     C.S.: switching on the nominal G0, no estimation;
