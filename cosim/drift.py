@@ -178,8 +178,17 @@ def suite_scenario(suite: Suite, plant: str, reference: str, configuration: str,
                    control: dict | None = None):
     """The scenario of one cell of the matrix (validated by the scenario loader); ``control``:
     ``[control]`` keys over the suite's (e.g. ``{"predictor": "incremental"}``)."""
+    from cosim.errors import require_type
     from cosim.loop.scenario import parse_scenario
 
+    require_type(suite, Suite, "suite_scenario", "suite",
+                 "a Suite (cosim.drift.load_suite() reads the shipped one, load_suite(PATH) yours)")
+    for argument, value, names in (("plant", plant, suite.plants),
+                                   ("reference", reference, suite.references),
+                                   ("configuration", configuration, CONFIGURATIONS)):
+        if not isinstance(value, str) or value not in names:
+            raise UserError(f"suite_scenario({argument}={value!r}): expected one of "
+                            f"{', '.join(names)} ({suite.path})")
     ref = suite.references[reference]
     plant_table = dict(suite.base.get("plant", {}))
     plant_table.update(suite.plants[plant])

@@ -13,6 +13,7 @@ from cosim.design.gap import nugap
 from cosim.drift import (IMPROVEMENT_MIN, RECOVERY_MIN, WORSE_MAX, case_scores, case_verdict,
                          load_suite, rising_edges_s, suite_scenario, true_model_at,
                          update_margins)
+from cosim.errors import UserError
 from cosim.loop.signals import Ramp, Square
 from cosim.plant.data import PlantModel, load_plant_set
 
@@ -144,6 +145,22 @@ def test_the_promise_is_the_nugap_excess_of_each_update_over_the_margin_or_befor
     none = update_margins(scenario, SimpleNamespace(timeseries=ts, models_in_use=[(0, g0)]))
     assert none == {"worst": -1.0, "worst_t_s": None, "updates": 0, "worst_made_wrong": -1.0,
                     "worst_more_wrong": -1.0}
+
+
+@pytest.mark.parametrize("arguments, message", [
+    # each was a bare KeyError of the name ('gain_x2'), or an AttributeError for the suite
+    ({"plant": "gain_x2"}, r"suite_scenario\(plant='gain_x2'\): expected one of study, .*gain_x1\.5"),
+    ({"reference": "sine3"}, r"suite_scenario\(reference='sine3'\): expected one of square, "),
+    ({"configuration": "orcale"},
+     r"suite_scenario\(configuration='orcale'\): expected one of cs, me, oracle"),
+    ({"configuration": None}, r"suite_scenario\(configuration=None\): expected one of cs, me"),
+    ({"suite": "suite.toml"}, r"suite_scenario\(suite='suite.toml'\): expected a Suite"),
+])
+def test_suite_scenario_names_an_unknown_cell(arguments, message):
+    given = {"suite": load_suite(), "plant": "gain_x1.5", "reference": "sine2",
+             "configuration": "me", **arguments}
+    with pytest.raises(UserError, match=message):
+        suite_scenario(**given)
 
 
 def test_the_true_model_carries_the_gain_drift_at_its_sample():
