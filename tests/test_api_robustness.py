@@ -85,6 +85,25 @@ def test_one_faulty_estimator_given_to_two_runs_gives_the_same_results(fault):
     _same_runs(first, simulate(scenario, estimator=estimator))
 
 
+def test_a_faulty_estimator_refuses_a_fault_s_name_for_the_fault():
+    """FaultyEstimator("bias") was taken: every update then failed (a str is not callable),
+    and simulate ran the whole run as C.S., counting one estimator failure a sample."""
+    from cosim.estimators.faults import FaultyEstimator
+
+    with pytest.raises(UserError, match=r"FaultyEstimator\(fault='bias'\): expected a callable "
+                                        r"fault\(truth, k\).*make_fault\(name, nominal\).*got str"):
+        FaultyEstimator("bias")
+
+
+def test_a_faulty_estimator_with_no_plant_says_so():
+    from cosim.estimators.faults import FaultyEstimator, make_fault
+    from cosim.plant.data import load_plant_set
+
+    estimator = FaultyEstimator(make_fault("bias", load_plant_set().nominal))
+    with pytest.raises(UserError, match=r"FaultyEstimator: no plant .*bind_plant\(plant\)"):
+        estimator.update(0.0, 0.0)
+
+
 def test_a_fault_s_reset_rebuilds_it():
     from cosim.estimators.faults import make_fault
     from cosim.plant.data import load_plant_set

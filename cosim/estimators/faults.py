@@ -120,6 +120,13 @@ class FaultyEstimator:
     v_lag_samples = 1
 
     def __init__(self, fault, plant=None) -> None:
+        if not callable(fault):  # a fault's name: else every update would fail and be counted
+            from cosim.errors import ArgumentTypeError
+
+            raise ArgumentTypeError(
+                f"FaultyEstimator(fault={fault!r}): expected a callable fault(truth, k) -> "
+                f"PlantModel (make_fault(name, nominal), name one of {', '.join(FAULT_NAMES)}), "
+                f"got {type(fault).__name__}")
         self.fault = fault
         self.plant = plant
         self.k = 0
@@ -135,5 +142,11 @@ class FaultyEstimator:
             self.fault.reset()
 
     def update(self, y_um: float, v_volt: float) -> PlantModel:
+        if self.plant is None:
+            from cosim.errors import UserError
+
+            raise UserError("FaultyEstimator: no plant to read the true model from (simulate "
+                            "binds the plant it runs; outside it, give FaultyEstimator(fault, "
+                            "plant) or call bind_plant(plant))")
         self.k += 1
         return self.fault(self.plant.true_model(), self.k)
