@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 
 from cosim import load_scenario, load_sweep, simulate, with_overrides
@@ -293,6 +294,45 @@ def test_an_estimator_returning_something_else_than_a_model_stops_at_its_first_e
     with pytest.raises(TypeError, match=r"_TupleEstimator: update\(\) returned tuple .* at "
                                         r"t = 0.01 s; expected a cosim.plant.data.PlantModel"):
         simulate(scenario, estimator=_TupleEstimator())
+
+
+class _CoefficientEstimator:
+    """G0 with b1 as ``value``: a PlantModel, but of coefficients that are not numbers."""
+
+    v_lag_samples = 1
+
+    def __init__(self, value):
+        self.value = value
+
+    def update(self, y_um, v_volt):
+        from cosim.plant.data import load_plant_set
+
+        return dataclasses.replace(load_plant_set().nominal, b1=self.value)
+
+    def reset(self):
+        pass
+
+
+@pytest.mark.parametrize("value, kind", [
+    ("148.9", "str"),  # was a TypeError from inside the model's zero: float / str
+    (np.array([148.9]), "ndarray"),  # was a ValueError of NumPy's, setting an array element
+    (None, "NoneType"),
+])
+def test_an_estimator_returning_a_model_of_coefficients_not_numbers_stops_naming_them(value,
+                                                                                      kind):
+    scenario = with_overrides(_short_lti(), {"estimation.enabled": True})
+    with pytest.raises(TypeError, match=rf"_CoefficientEstimator: update\(\) returned a PlantModel "
+                                        rf"at t = 0.01 s whose coefficients are not all real "
+                                        rf"numbers: .*got b1 {kind}, b0 float, a1 float, a0 float"):
+        simulate(scenario, estimator=_CoefficientEstimator(value))
+
+
+@pytest.mark.parametrize("value", [np.float32(148.9), np.array(148.9), 149, float("nan")])
+def test_numpy_integer_and_non_finite_coefficients_reach_the_guard(value):
+    """NaN is for the guard to refuse (physical), NumPy scalars and ints are numbers."""
+    scenario = with_overrides(_short_lti(), {"estimation.enabled": True})
+    result = simulate(scenario, estimator=_CoefficientEstimator(value))
+    assert result.complete and result.metrics["estimator_failures"] == 0
 
 
 @pytest.mark.parametrize("call, message", [

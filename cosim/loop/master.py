@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import functools
 import math
+import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -260,7 +261,7 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
             k_hand = k + hand_shift  # ahead, the last step would serve sample `steps`: none
             if (estimate is not None and k_hand != 0 and k_hand % update_period_samples == 0
                     and k_hand < steps):
-                if not isinstance(estimate, PlantModel):
+                if not isinstance(estimate, PlantModel) or not _real_coefficients(estimate):
                     raise _not_a_model(estimator, estimate, k, sample_time_s)
                 estimate_rec[k_hand] = model_columns(estimate)
                 estimated_at[k_hand] = True
@@ -341,11 +342,33 @@ def _check_ahead(controller, guard, coupling: str) -> None:
                          f"{type(guard).__name__} has observe() but no observe_row()")
 
 
+def _real_coefficients(model: PlantModel) -> bool:
+    """Whether b1, b0, a1, a0 are each a real number (NaN and inf included: the guard refuses
+    those), not a string, an array or None."""
+    return all(_real(c) for c in (model.b1, model.b0, model.a1, model.a0))
+
+
+def _real(value) -> bool:
+    """A real number: Python's or NumPy's (a 0-d array of one too), not a bool."""
+    if isinstance(value, (bool, np.bool_)):
+        return False
+    if isinstance(value, np.ndarray):
+        return value.ndim == 0 and value.dtype.kind in "fiu"
+    return isinstance(value, numbers.Real)
+
+
 def _not_a_model(estimator, estimate, k: int, sample_time_s: float) -> Exception:
     """The error of an estimator whose ``update`` returned something else than a model or None
     (a mistake in its code, not a fault of the run: the run stops at its first estimate)."""
     from cosim.errors import ArgumentTypeError
 
+    if isinstance(estimate, PlantModel):
+        return ArgumentTypeError(
+            f"estimator {type(estimator).__name__}: update() returned a PlantModel at t = "
+            f"{k * sample_time_s:.6g} s whose coefficients are not all real numbers: expected "
+            "b1, b0, a1, a0 each a float, got " + ", ".join(
+                f"{name} {type(getattr(estimate, name)).__name__}"
+                for name in ("b1", "b0", "a1", "a0")))
     return ArgumentTypeError(
         f"estimator {type(estimator).__name__}: update() returned {type(estimate).__name__} "
         f"{_short(estimate)} at t = {k * sample_time_s:.6g} s; expected a "
