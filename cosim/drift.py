@@ -496,7 +496,9 @@ def plot_suite(doc: dict, path: Path) -> None:
     ax.axhline(1.0, color="k", lw=0.8)
     ax.set_yscale("log")
     ax.set_xticks(x, names, rotation=90, fontsize=7)
-    ax.set_ylabel("figure / C.S. figure (overshoot for the square, RMSE otherwise)")
+    # two short lines: on one, the label ran past the figure's top and bottom (the rotated
+    # case names leave the axes under 2 inches of the figure's 4.8)
+    ax.set_ylabel("figure / C.S. figure\n(square: overshoot; others: RMSE)")
     ax.set_title(f"drift suite: estimator {doc['estimator']}, after the first period")
     ax.legend()
     fig.tight_layout()

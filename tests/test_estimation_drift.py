@@ -654,6 +654,42 @@ def test_report_suite_drift_writes_estimation_json(tmp_path, monkeypatch):
     assert (out / "estimation.png").stat().st_size > 0
 
 
+def test_the_suite_figure_keeps_its_labels_inside_the_picture(tmp_path, monkeypatch):
+    """estimation.png of the whole suite (11 plants x 5 references): the y label, the title and
+    the legend are drawn whole; the label on one line ran past the figure's top and bottom."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from cosim.drift import plot_suite
+
+    drawn = []
+    save = Figure.savefig
+
+    def keep(figure, *args, **kwargs):
+        save(figure, *args, **kwargs)
+        drawn.append(figure)
+
+    monkeypatch.setattr(Figure, "savefig", keep)
+    plants = ["study", "gain_x0.6", "gain_x1.5", "poles_apart", "poles_complex", "poles_slow",
+              "gain_drift", "hysteresis", "noise_2nm", "redraw_up30", "redraw_down30"]
+    cases = {f"{p}/{r}": {"cs": {"figure": 1.0}, "me": {"figure": 0.5}, "oracle": {"figure": 0.4}}
+             for p in plants for r in ("square", "ramp20", "ramp50", "sine2", "sine5")}
+    plot_suite({"cases": cases, "estimator": "default"}, tmp_path / "estimation.png")
+    (figure,) = drawn
+    canvas = FigureCanvasAgg(figure)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    (ax,) = figure.axes
+    texts = [ax.yaxis.label, ax.title, *ax.get_legend().get_texts()]
+    for text in texts:
+        box = text.get_window_extent(renderer)
+        assert (box.x0 >= 0 and box.y0 >= 0 and box.x1 <= figure.bbox.width
+                and box.y1 <= figure.bbox.height), (text.get_text(), box.bounds)
+
+
 def test_jury_agrees_with_the_roots_on_random_banks():
     from cosim.estimators.guard import bank_within_radius
 
