@@ -688,7 +688,8 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | str |
         sections += [
             "The dashed curves are the model in the predictor, i.e. the last estimate the "
             "guard accepted (G0 until one is); the dots are the estimator's raw estimates, "
-            "accepted or not (those beyond ten times the true value's scale are counted in the "
+            "accepted or not (those off the panel's scale, the range of the true plant and "
+            "the predictor's model widened by that range on each side, are counted in the "
             "legend, not drawn); the gains are the bank's adapted PIs, recomputed from the "
             "predictor's model with the function the supervisor uses (`adapt_bank` with "
             "`adapt_pi`).", "",

@@ -84,6 +84,18 @@ def test_report_markdown_links_its_images_and_quotes_only_spec_values(quick_repo
     assert len(quoted) == 3, quoted
 
 
+def test_the_estimation_section_says_which_raw_estimates_the_figure_leaves_out(quick_report):
+    """The figure leaves out a raw estimate off its panel's scale (the true plant's and the
+    predictor's range, widened by that range each side: a few per cent on the study's plants);
+    the text said "beyond ten times the true value's scale", a rule the figure no longer has."""
+    _, out = quick_report
+    section = (out / "report.md").read_text().split("## Estimation on the 2 Hz sine", 1)[1]
+    section = section.split("\n## ", 1)[0]
+    assert "ten times" not in section
+    assert ("those off the panel's scale, the range of the true plant and the predictor's "
+            "model widened by that range on each side, are counted in the legend") in section
+
+
 def test_metrics_table_rows_and_missing_columns():
     table = {"square": {"cs": {"rise_time_s": 0.01, "settling_time_s": None,
                                "settling_time_from_zero_s": None, "overshoot_pct": 6.4,
