@@ -668,7 +668,11 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | str |
                  "All figures on the true displacement y_true against the raw reference r "
                  "(definitions: `cosim/loop/metrics.py` and docs/usage.md). The \"study\" column holds "
                  "only the figures the study publishes as numbers; it does not say in which "
-                 "configuration they were measured. The study's phase lags are 9 whole samples "
+                 "configuration they were measured. A cell \"n/a\": the configuration is not "
+                 "run on that input (Cpre only on the sines); \"—\": the run has no such figure "
+                 "(null in table2.json: a steady-state figure of a run that ends by "
+                 "t = 1 s, a settling time the run does not reach). "
+                 "The study's phase lags are 9 whole samples "
                  "at both frequencies, which fits the peak-delay reading better than the "
                  "fundamental's lag. Which of the study's figures this reproduces, which it "
                  "does not, by how much and why: the project's docs/study.md.", "",

@@ -96,6 +96,17 @@ def test_the_estimation_section_says_which_raw_estimates_the_figure_leaves_out(q
             "model widened by that range on each side, are counted in the legend") in section
 
 
+def test_the_metrics_section_says_what_its_empty_cells_mean(quick_report):
+    """The table has two marks for a missing figure, "n/a" and "—"; the text says which is which
+    (the quick ramps, 1 s long, have a "—" in every steady-state row)."""
+    _, out = quick_report
+    section = (out / "report.md").read_text().split("## Metrics", 1)[1]
+    section = section.split("Switching and estimation", 1)[0]
+    assert "| — |" in section and "| n/a |" in section
+    assert 'A cell "n/a": the configuration is not run on that input' in section
+    assert '"—": the run has no such figure (null in table2.json' in section
+
+
 def test_metrics_table_rows_and_missing_columns():
     table = {"square": {"cs": {"rise_time_s": 0.01, "settling_time_s": None,
                                "settling_time_from_zero_s": None, "overshoot_pct": 6.4,
