@@ -539,7 +539,8 @@ def _robust_stability_markdown(doc: dict, nominal: str) -> list[str]:
              f"nu-gap({nominal}, G) < b({nominal}, C); closed-loop poles continuous and sampled at "
              f"T = {_num(robust.get('sample_time_s'), '{:g}')} s):", "",
              f"| plant | nu-gap to {nominal} | " + " | ".join(
-                 f"{c}: guarantee, b(G, C), max Re pole, max \\|z\\|, stable" for c in CHARACTERS)
+                 f"{c}: guarantee, b(G, C), max Re pole (rad/s), max \\|z\\|, stable"
+                 for c in CHARACTERS)
              + " |", "|---|---|" + "---|" * len(CHARACTERS)]
     for name, entry in robust["by_plant"].items():
         cells = []
@@ -599,6 +600,15 @@ def design_markdown(doc: dict, source: str) -> str:
             f"{_num(_get(doc, 'pi', c, 'kp'))} | {_num(_get(doc, 'pi', c, 'ki'))} | "
             f"{_num(_get(doc, 'pi_published', c, 'kp'))} | "
             f"{_num(_get(doc, 'pi_published', c, 'ki'))} | {_num(_get(doc, 'pi_margin', c))} |")
+    lines += ["", f"eps_max (shaped): the largest generalized stability margin of the shaped "
+              f"plant Gs = {nominal} W (1/gamma_min of the Glover–McFarlane synthesis); "
+              f"b(Gs, Kbar): the margin of its central controller Kbar (at the design's "
+              f"gamma, 1.001 gamma_min by default); "
+              f"b({nominal}, K): that of the loop-shaping controller K = W Kbar on the nominal; "
+              f"kp, ki: the PI reduced from K and the published one, kp in V/µm and ki in "
+              f"V/(µm s); b({nominal}, C published): the published PI's margin on the nominal. "
+              f"A margin b is between 0 and 1: C stabilises every plant within nu-gap b of "
+              f"the plant it is computed on."]
     pre = doc.get("precompensators") or {}
     freqs = sorted({f for by_f in pre.values() for f in by_f}, key=float)
     if freqs:
@@ -606,7 +616,8 @@ def design_markdown(doc: dict, source: str) -> str:
         lines.append(f"Pre-compensators `Cpre(s) = k (s + b) / (s + a)` (published PIs on "
                      f"{nominal}):")
         lines.append("")
-        lines.append("| controller | " + " | ".join(f"{f} Hz: k, b, a" for f in freqs) + " |")
+        lines.append("| controller | " + " | ".join(f"{f} Hz: k, b (rad/s), a (rad/s)"
+                                                   for f in freqs) + " |")
         lines.append("|---|" + "---|" * len(freqs))
         for c in CHARACTERS:
             cells = []

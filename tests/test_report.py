@@ -333,3 +333,16 @@ def test_a_design_json_with_a_bad_plants_key_is_refused(tmp_path, plants, fragme
     path.write_text(json.dumps(doc))
     with pytest.raises(report.UserError, match=fragment.replace("(", r"\(").replace(")", r"\)")):
         report.design_document(path)
+
+
+def test_the_design_section_explains_its_columns_and_their_units():
+    """The design tables' columns were named and not explained ("eps_max (shaped)", "b(Gs,
+    Kbar)"), the gains, the pre-compensators' corners and the poles' real parts had no unit."""
+    doc, source = report.design_document(report.MODELS_DIR / "design.json")
+    text = report.design_markdown(doc, source)
+    nominal = report.design_plant_names(doc)[0]
+    assert f"eps_max (shaped): the largest generalized stability margin of the shaped plant " \
+           f"Gs = {nominal} W" in text
+    assert "kp in V/µm and ki in V/(µm s)" in text
+    assert "Hz: k, b (rad/s), a (rad/s)" in text
+    assert "max Re pole (rad/s)" in text
