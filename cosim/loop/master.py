@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import functools
 import math
-import numbers
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -51,6 +50,7 @@ import numpy as np
 from cosim.loop.interfaces import Estimator, Plant
 from cosim.loop.interfaces import Controller, Guard, ReferenceFilter
 from cosim.plant.data import PlantModel, model_pzk
+from cosim.schema import plain_scalar
 
 __all__ = [
     "COUPLINGS", "MasterRecord", "PROGRESS_CHUNK", "estimator_feed_problem", "record_estimation",
@@ -349,12 +349,11 @@ def _real_coefficients(model: PlantModel) -> bool:
 
 
 def _real(value) -> bool:
-    """A real number: Python's or NumPy's (a 0-d array of one too), not a bool."""
-    if isinstance(value, (bool, np.bool_)):
-        return False
-    if isinstance(value, np.ndarray):
-        return value.ndim == 0 and value.dtype.kind in "fiu"
-    return isinstance(value, numbers.Real)
+    """A real number: Python's or NumPy's (a 0-d array of one too), not a bool
+    (:func:`cosim.schema.plain_scalar` judges the scalar)."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value.item()
+    return type(plain_scalar(value)) in (int, float)
 
 
 def _not_a_model(estimator, estimate, k: int, sample_time_s: float) -> Exception:
