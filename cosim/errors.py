@@ -6,7 +6,7 @@ message on stderr and exits with status 2; it never shows a traceback for a ``Us
 """
 
 __all__ = [
-    "ArgumentTypeError", "EXTRAS", "UserError", "exit_status_of", "import_optional",
+    "ArgumentTypeError", "ArgumentValueError", "EXTRAS", "UserError", "exit_status_of", "import_optional",
     "require_extra", "require_type",
 ]
 
@@ -20,6 +20,11 @@ class UserError(Exception):
 class ArgumentTypeError(UserError, TypeError):
     """An argument of a Python entry point of the wrong type (a ``TypeError`` too): the message
     names the function, the argument and what it takes."""
+
+
+class ArgumentValueError(UserError, ValueError):
+    """An argument of a Python entry point of the right type but not one of the values it takes
+    (a ``ValueError`` too): the message names the function, the argument and the choices."""
 
 
 def require_type(value, types, function: str, argument: str, expected: str) -> None:

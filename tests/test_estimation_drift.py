@@ -19,7 +19,7 @@ from cosim.design.adaptation import adapt_pi
 from cosim.design.gap import nugap
 from cosim.drift import (case_verdict, load_suite, suite_scenario, true_loop_margins, true_model_at,
                          update_margins)
-from cosim.errors import UserError
+from cosim.errors import ArgumentValueError, UserError
 from cosim.estimators import kalman as kf
 from cosim.estimators.faults import FAULT_NAMES, FaultyEstimator, make_fault
 from cosim.estimators.guard import (GuardSettings, ModelGuard, RecentData, bank_pole_radius,
@@ -436,7 +436,8 @@ def test_the_faults_are_what_they_say():
     stale = make_fault("stale", G0)
     seen = [stale(scaled(G0, b=1.0 + k / 1e4), k) for k in range(1, 402)]
     assert seen[399] is G0 and seen[400].b1 == pytest.approx(G0.b1 * 1.0001)
-    with pytest.raises(ValueError, match="expected one of"):
+    with pytest.raises(ArgumentValueError, match=r"make_fault\(name='drift'\): expected one of "
+                                                 r"noise, bias, .*garbage"):
         make_fault("drift", G0)
 
 

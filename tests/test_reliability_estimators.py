@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from cosim.errors import UserError
 from cosim.estimators.guard import EstimateGuard, guard_threshold
 from cosim.estimators.runtime import OnnxEstimator, load_onnx_estimator, make_estimator
 from cosim.plant.data import PlantModel, load_plant_set
+from cosim.loop.notes import EstimatorFailureWarning, estimator_failure_note
 from cosim.loop.scenario import load_scenario
 
 L = 50
@@ -276,8 +278,15 @@ def run_with(tmp_path, monkeypatch, estimator, plant="lti"):
 UPDATES = (STEPS - 1) // PERIOD  # the guard sees an estimate at k = PERIOD, 2 PERIOD, ...
 
 
+MAKE_ESTIMATOR_AND_GUARD = runner.make_estimator_and_guard
+
+
 def nominal_run(tmp_path):
-    return runner.simulate(scenario(tmp_path, enabled=False, name="nominal"))
+    """The C.S. run on G0: estimation off, and the toolchain's own estimator set-up (a test's
+    patched one would still hand its estimator to the master)."""
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(runner, "make_estimator_and_guard", MAKE_ESTIMATOR_AND_GUARD)
+        return runner.simulate(scenario(tmp_path, enabled=False, name="nominal"))
 
 
 @pytest.mark.parametrize("plant", ["lti", "fmu"])
@@ -328,7 +337,8 @@ def test_onnx_graph_failing_at_run_time_counts_as_failure_and_the_run_goes_on(tm
                                                                               monkeypatch):
     path = save(contract_model(computed_columns=3, fail_at_run=True), tmp_path / "bad.onnx")
     estimator = OnnxEstimator(path, update_period_samples=PERIOD)  # passes the load checks
-    result, metrics, _ = run_with(tmp_path, monkeypatch, estimator)
+    with pytest.warns(EstimatorFailureWarning, match=r"first at t = 0\.05 s: Fail: "):
+        result, metrics, _ = run_with(tmp_path, monkeypatch, estimator)
     assert result.complete and metrics["steps"] == STEPS
     assert metrics["estimator_failures"] > 0 and metrics["model_updates"] == 0
     assert metrics["first_estimator_error"]
@@ -336,7 +346,11 @@ def test_onnx_graph_failing_at_run_time_counts_as_failure_and_the_run_goes_on(tm
 
 def test_estimator_raising_mid_run_keeps_the_last_good_model(tmp_path, monkeypatch):
     fail_at = 600
-    result, metrics, _ = run_with(tmp_path, monkeypatch, FailingEstimator(fail_at))
+    with pytest.warns(EstimatorFailureWarning, match=(
+            r"^faulty: the estimator raised at 900 of the run's 1500 samples \(first at t = 0\.6 s: "
+            r"RuntimeError: estimator process lost\); the run went on with the model in use "
+            r"there \(G0 until an estimate is adopted\); metrics")):
+        result, metrics, _ = run_with(tmp_path, monkeypatch, FailingEstimator(fail_at))
     assert result.complete and metrics["complete"] is True and metrics["steps"] == STEPS
     assert metrics["estimator_failures"] == STEPS - fail_at
     assert "RuntimeError: estimator process lost" in metrics["first_estimator_error"]
@@ -364,12 +378,53 @@ def test_nan_after_good_estimates_keeps_the_last_good_model(tmp_path, monkeypatc
 
 
 def test_estimator_raising_from_the_first_sample_runs_on_the_nominal(tmp_path, monkeypatch):
-    result, metrics, _ = run_with(tmp_path, monkeypatch,
-                                  FailingEstimator(0, ValueError("bad window")))
+    with pytest.warns(EstimatorFailureWarning,
+                      match=r"raised at every one of the run's samples \(first at t = 0 s: ValueError: "
+                            r"bad window\).*, so it was C\.S\. with G0;") as caught:
+        result, metrics, _ = run_with(tmp_path, monkeypatch,
+                                      FailingEstimator(0, ValueError("bad window")))
+    assert len(caught) == 1 and caught[0].filename == __file__  # at the caller of simulate
     assert result.complete and metrics["estimator_failures"] == STEPS
     assert metrics["model_updates"] == 0
-    np.testing.assert_array_equal(result.timeseries["v_volt"],
-                                  nominal_run(tmp_path).timeseries["v_volt"])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # estimation off: no estimator, nothing to warn of
+        nominal = nominal_run(tmp_path)
+    assert nominal.metrics["estimator_failures"] == 0
+    np.testing.assert_array_equal(result.timeseries["v_volt"], nominal.timeseries["v_volt"])
+
+
+def test_cosim_run_notes_an_estimator_that_fails_once_and_warns_nothing_besides(tmp_path):
+    """The CLI names the failures among its notes (one line), not as a Python warning too."""
+    import contextlib
+    import io
+
+    from cosim.cli import main
+
+    save(contract_model(computed_columns=3, fail_at_run=True), tmp_path / "bad.onnx")
+    path = tmp_path / "broken.toml"
+    path.write_text(SCENARIO.format(name="broken", duration=0.3, plant="lti", enabled="true",
+                                    period=PERIOD).replace(
+        'estimator = "rls"', 'estimator = "onnx"\nonnx_path = "bad.onnx"'))
+    stdout, stderr = io.StringIO(), io.StringIO()
+    with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(stdout), \
+            contextlib.redirect_stderr(stderr):
+        warnings.simplefilter("always")
+        code = main(["run", str(path), "--out", str(tmp_path / "out")])
+    assert code == 0, stderr.getvalue()
+    assert not [w for w in caught if issubclass(w.category, EstimatorFailureWarning)]
+    notes = [line for line in stderr.getvalue().splitlines() if "the estimator raised" in line]
+    assert len(notes) == 1 and notes[0].startswith("cosim: note: broken: the estimator raised at ")
+    assert "so it was C.S. with G0" in notes[0]
+    metrics = json.loads((tmp_path / "out" / "broken" / "metrics.json").read_text())
+    assert metrics["estimator_failures"] > 0 and metrics["model_updates"] == 0
+
+
+def test_a_run_whose_estimator_never_fails_warns_nothing(tmp_path, monkeypatch):
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EstimatorFailureWarning)
+        result, metrics, _ = run_with(tmp_path, monkeypatch, CyclingEstimator([G7]))
+    assert metrics["estimator_failures"] == 0 and metrics["model_updates"] > 0
+    assert estimator_failure_note(result) is None
 
 
 def test_simulate_takes_any_estimator_object_and_guards_it(tmp_path):

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from cosim.errors import ArgumentTypeError, ArgumentValueError, UserError
 from cosim.plant.data import PlantModel
 
 __all__ = ["FAULT_NAMES", "FaultyEstimator", "make_fault"]
@@ -85,7 +86,8 @@ def make_fault(name: str, nominal: PlantModel, seed: int = 3):
         "garbage": lambda: (lambda m, k: PlantModel("garbage", k, -k, k, k)),
     }
     if name not in makers:
-        raise ValueError(f"fault {name!r}: expected one of {FAULT_NAMES}")
+        raise ArgumentValueError(f"make_fault(name={name!r}): expected one of "
+                                 f"{', '.join(FAULT_NAMES)}")
     return _Fault(makers[name])
 
 
@@ -121,8 +123,6 @@ class FaultyEstimator:
 
     def __init__(self, fault, plant=None) -> None:
         if not callable(fault):  # a fault's name: else every update would fail and be counted
-            from cosim.errors import ArgumentTypeError
-
             raise ArgumentTypeError(
                 f"FaultyEstimator(fault={fault!r}): expected a callable fault(truth, k) -> "
                 f"PlantModel (make_fault(name, nominal), name one of {', '.join(FAULT_NAMES)}), "
@@ -143,8 +143,6 @@ class FaultyEstimator:
 
     def update(self, y_um: float, v_volt: float) -> PlantModel:
         if self.plant is None:
-            from cosim.errors import UserError
-
             raise UserError("FaultyEstimator: no plant to read the true model from (simulate "
                             "binds the plant it runs; outside it, give FaultyEstimator(fault, "
                             "plant) or call bind_plant(plant))")

@@ -8,13 +8,16 @@ are printed, never written into the results (which stay the run's alone).
 
 from __future__ import annotations
 
+import contextlib
 import math
+import warnings
 
 import numpy as np
 
-__all__ = ["SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED", "estimation_note",
-           "precompensator_frequency_note",
-           "reference_span_note", "run_notes", "saturation_note"]
+__all__ = ["EstimatorFailureWarning", "SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED",
+           "estimation_note", "estimator_failure_note", "estimator_failures_reported",
+           "precompensator_frequency_note", "reference_span_note", "run_notes",
+           "saturation_note", "warn_estimator_failures"]
 
 #: A reference table whose times run this many times past the run's end is noted.
 TABLE_SPAN_NOTED = 10.0
@@ -86,8 +89,47 @@ def estimation_note(result) -> str | None:
             "guard asks of it")
 
 
+class EstimatorFailureWarning(RuntimeWarning):
+    """:func:`cosim.loop.runner.simulate` gives this when the run's estimator raised at some of
+    its samples (:func:`estimator_failure_note`): the run went on with the model in use."""
+
+
+def estimator_failure_note(result) -> str | None:
+    """A note when the estimator raised at some of its samples: the master kept the model in
+    use there (G0 until an estimate is adopted), so a run whose estimator failed at every
+    sample was C.S. with G0 although its scenario asks for M.E."""
+    metrics = result.metrics
+    failures = int(metrics.get("estimator_failures") or 0)
+    if failures == 0:
+        return None
+    steps = int(metrics.get("steps") or 0)
+    share = "every one of the run's" if failures >= steps else f"{failures} of the run's {steps}"
+    first = " ".join(str(metrics.get("first_estimator_error")).split())  # a note is one line
+    return (f"the estimator raised at {share} samples (first at {first}); the run went on "
+            "with the model in use "
+            "there (G0 until an estimate is adopted)"
+            + (", so it was C.S. with G0" if int(metrics.get("model_updates") or 0) == 0
+               else "") + "; metrics.json counts them as estimator_failures")
+
+
+def warn_estimator_failures(result) -> None:
+    """Give an :class:`EstimatorFailureWarning` when :func:`estimator_failure_note` has one."""
+    note = estimator_failure_note(result)
+    if note is not None:
+        warnings.warn(f"{result.scenario.name}: {note}", EstimatorFailureWarning, stacklevel=3)
+
+
+@contextlib.contextmanager
+def estimator_failures_reported():
+    """Runs whose caller reports estimator failures itself (``cosim run``'s notes, a sweep's
+    records, the reports' tables): no :class:`EstimatorFailureWarning` besides."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", EstimatorFailureWarning)
+        yield
+
+
 def run_notes(result) -> list[str]:
     """The notes of a finished run (a :class:`cosim.loop.runner.RunResult`), in order."""
     notes = (reference_span_note(result.scenario), precompensator_frequency_note(result.scenario),
-             saturation_note(result), estimation_note(result))
+             saturation_note(result), estimator_failure_note(result), estimation_note(result))
     return [note for note in notes if note is not None]

@@ -283,8 +283,15 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         The Python supervisor (default) or the controller FMU
         (:mod:`cosim.interop.fmu_controller`; with M.E. the FMU runs the scenario's estimator,
         guard and adaptation inside, and ``estimator`` must not be given).
+
+    Warns
+    -----
+    cosim.loop.notes.EstimatorFailureWarning
+        When the estimator raised at some of its samples (``metrics["estimator_failures"]``):
+        the run went on with the model in use there, and with none adopted it was C.S. with G0.
     """
     from cosim.loop.master import run_master
+    from cosim.loop.notes import warn_estimator_failures
     from cosim.loop.own_design import plant_slots_problem, scenario_bank, scenario_plant_set
 
     fmi_version, progress = _check_arguments(scenario, progress, estimator, fmi_version,
@@ -372,7 +379,9 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
             bar.close()
     if drive_um is not reference_um:  # the figures are scored against r without the dither
         record.r_um[:] = reference_um[:record.r_um.shape[0]]
-    return _result(scenario, record, scenario_doc, file_digests)
+    result = _result(scenario, record, scenario_doc, file_digests)
+    warn_estimator_failures(result)
+    return result
 
 
 def _check_arguments(scenario, progress, estimator, fmi_version,
