@@ -590,6 +590,42 @@ def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_pa
                                    "step and square references, once the response settles")
 
 
+def test_the_box_plots_say_what_each_mark_is_and_how_many_cases_each_box_holds(tmp_path,
+                                                                                monkeypatch):
+    """The legend names the box, the median, the mean and the outliers, drawn in the styles the
+    boxes use; each group's tick gives its count of cases with a value (the failed case and the
+    one without the metric are not counted)."""
+    import matplotlib.colors as mcolors
+
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(i, f"h{i}", "base", "base" if i < 3 else "cfg", {"control.slots": 1}, {})
+             for i in range(5)]
+    records = {"h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.1}),
+               "h1": _record("h1", sweep.STATUS_OK, {"rmse_um": 0.3}),
+               "h2": _record("h2", sweep.STATUS_DIVERGED, {"rmse_um": 9.0}),
+               "h3": _record("h3", sweep.STATUS_OK, {"rmse_um": 0.2}),
+               "h4": _record("h4", sweep.STATUS_OK, {"rmse_um": None})}
+    plots.plot_distributions(spec, cases, records)
+    (figure,) = figures
+    (legend,) = figure.legends
+    assert [t.get_text() for t in legend.get_texts()] == [
+        "quartiles (box)", "median", "mean", "beyond 1.5 IQR (whiskers: within)"]
+    rmse_axes = figure.axes[0]
+    assert [t.get_text() for t in rmse_axes.get_xticklabels()] == ["base (n = 2)", "cfg (n = 1)"]
+    handles = {t.get_text(): h for t, h in zip(legend.get_texts(), legend.legend_handles)}
+    means = [line for line in rmse_axes.lines if line.get_marker() == "^"]
+    assert len(means) == 2 and means[0].get_ydata()[0] == pytest.approx(0.2)
+    assert handles["mean"].get_marker() == "^" and mcolors.same_color(
+        handles["mean"].get_markerfacecolor(), means[0].get_markerfacecolor())
+    medians = [line for line in rmse_axes.lines
+               if mcolors.same_color(line.get_color(), plots.MEDIAN_STYLE["color"])]
+    assert len(medians) == 2 and mcolors.same_color(handles["median"].get_color(), "C1")
+
+
 def test_a_sweep_whose_cases_all_failed_says_so_on_every_panel(tmp_path, monkeypatch):
     records = {"h0": _record("h0", sweep.STATUS_DIVERGED, {"rmse_um": 3.0}),
                "h1": _record("h1", sweep.STATUS_ERROR, {})}

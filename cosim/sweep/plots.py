@@ -86,12 +86,39 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
         if all(math.isnan(group[0]) for group in data):
             _say_no_value(ax, metric, bool(ok))
             continue
-        ax.boxplot(data, showmeans=True)
-        ax.set_xticks(range(1, len(labels) + 1), labels, rotation=20, ha="right", fontsize=8)
+        ax.boxplot(data, showmeans=True, whis=BOX_WHISKER_IQR, medianprops=MEDIAN_STYLE,
+                   meanprops=MEAN_STYLE, flierprops=OUTLIER_STYLE)
+        counts = [sum(1 for v in group if not math.isnan(v)) for group in data]
+        ax.set_xticks(range(1, len(labels) + 1),
+                      [f"{label} (n = {n})" for label, n in zip(labels, counts)],
+                      rotation=20, ha="right", fontsize=8)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
         ax.grid(True, alpha=0.3)
-    figure.tight_layout()
+    figure.legend(handles=_box_legend_handles(), loc="lower center", ncol=4, fontsize=7,
+                  frameon=False)
+    figure.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
     return _png(figure)
+
+
+#: The box plots' marks: the box from the first to the third quartile, whiskers to the farthest
+#: value within this many interquartile ranges of the box, the values beyond it drawn one by one.
+BOX_WHISKER_IQR = 1.5
+MEDIAN_STYLE = {"color": "C1", "linewidth": 1.5}
+MEAN_STYLE = {"marker": "^", "markerfacecolor": "C2", "markeredgecolor": "C2", "markersize": 6}
+OUTLIER_STYLE = {"marker": "o", "markerfacecolor": "none", "markeredgecolor": "0.2",
+                 "markersize": 5}
+
+
+def _box_legend_handles() -> list:
+    """What each mark of the box plots is (n: the cases of the group with a value)."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    return [Patch(facecolor="none", edgecolor="black", label="quartiles (box)"),
+            Line2D([], [], label="median", **MEDIAN_STYLE),
+            Line2D([], [], linestyle="none", label="mean", **MEAN_STYLE),
+            Line2D([], [], linestyle="none",
+                   label=f"beyond {BOX_WHISKER_IQR:g} IQR (whiskers: within)", **OUTLIER_STYLE)]
 
 
 def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: dict,
