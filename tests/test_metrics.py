@@ -479,6 +479,40 @@ def test_the_run_plot_draws_the_models_by_figures_complex_poles_have_too(tmp_pat
     assert (tmp_path / "plot.png").stat().st_size > 10_000
 
 
+def test_the_run_plots_true_dc_gain_drifts_with_the_plants_gain(tmp_path, monkeypatch):
+    """With `plant.gain_drift_per_s` the "true plant" DC gain of the plot is the drifting
+    plant's, (1 + drift t) times the drawn slot's, as the plant runs it
+    (`cosim.drift.true_model_at`): drawn without it, a 2 %/s drift on a 4 s sine put the
+    predictor's model, which tracked the stage, 8 % above the "true plant" line at the end."""
+    from matplotlib.figure import Figure
+
+    from cosim.drift import true_model_at
+    from cosim.loop.own_design import scenario_plant_set
+    from cosim.loop.plots import plot_run
+    from cosim.loop.runner import plant_config, simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "square_cs.toml"),
+                              {"plant.gain_drift_per_s": 0.05, "plant.kind": "lti",
+                               "duration_s": 2.0})
+    run = simulate(scenario)
+    figures = []
+    monkeypatch.setattr(Figure, "savefig", lambda self, path, **kw: figures.append(self))
+    plot_run(run, tmp_path / "plot.png")
+    ax_gain = figures[0].axes[-2]
+    assert ax_gain.get_ylabel().startswith("DC gain")
+    (true_line,) = [line for line in ax_gain.get_lines() if line.get_label() == "true plant"]
+    ts = run.timeseries
+    config = plant_config(scenario, scenario_plant_set(scenario).identified)
+    expected = [(m.b0 / m.a0) for m in (true_model_at(scenario, ts, i, config)
+                                        for i in range(len(ts["t_s"])))]
+    np.testing.assert_allclose(true_line.get_ydata(), expected, rtol=1e-12)
+    slots = [config.plants[int(i) - 1] for i in ts["plant_index"]]
+    undrifted = np.array([g.b0 / g.a0 for g in slots])
+    assert true_line.get_ydata()[-1] / undrifted[-1] == pytest.approx(1.0 + 0.05 * 1.999)
+
+
 def test_the_model_panels_show_every_model_the_predictor_used(tmp_path, monkeypatch):
     """The DC-gain and a1 panels keep the starting model G0 in view: held only until the first
     accepted estimate, it fell outside the quantile limits (on a plant 25 % above nominal the

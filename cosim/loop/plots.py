@@ -110,9 +110,9 @@ def plot_run(result, path: Path) -> None:
 
     Panels: reference and response, a zoom on a square edge (or the end of the run), the error,
     the amplifier voltage v (saturation is the first thing to check on a PZT stage), the
-    controller in use (step plot, named), and the DC gain and a1 of the true plant and of
-    the predictor's model (defined for complex poles too), each on its own scale
-    so that the differences between plants show.  Legends sit outside the data.
+    controller in use (step plot, named), and the DC gain and a1 of the true plant (its gain
+    drift applied) and of the predictor's model (defined for complex poles too), each on its
+    own scale so that the differences between plants show.  Legends sit outside the data.
     """
     import matplotlib
 
@@ -176,8 +176,12 @@ def plot_run(result, path: Path) -> None:
     true = None
     if plants is not None:
         index = np.clip(np.asarray(ts["plant_index"]) - 1, 0, len(plants) - 1)
-        true = model_figures(*([getattr(plants[i], name) for i in index]
-                               for name in ("b0", "a1", "a0")))
+        gain, a1 = model_figures(*([getattr(plants[i], name) for i in index]
+                                   for name in ("b0", "a1", "a0")))
+        # the plant's gain drift scales b1 and b0 by 1 + gain_drift_per_s t (the step's start),
+        # as the plant runs it (cosim.drift.true_model_at): the DC gain drifts, a1 does not
+        drift = 1.0 + scenario.plant.gain_drift_per_s * np.asarray(t, float)
+        true = (gain * drift, a1)
     used = model_figures(*models_per_sample(result.models_in_use, len(t)))
     panels = ((ax_gain, 0, "DC gain b0/a0 (µm/V)", "tab:purple"),
               (ax_a1, 1, "a1 = −(p1 + p2) = 2ζωn (1/s)", "tab:brown"))
