@@ -584,10 +584,73 @@ def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_pa
                for h, r in (("h0", 0.1), ("h1", 0.2))}
     for rmse, overshoot, settling in _panel_texts(monkeypatch, tmp_path, records):
         assert rmse == ""
-        assert overshoot == ("overshoot (%):\nno case has a value\n(defined for step and "
+        overshoot, settling = (" ".join(text.split()) for text in (overshoot, settling))
+        assert overshoot == ("overshoot (%): no case has a value (defined for step and "
                              "square references only)")
-        assert settling.startswith("settling time (s):\nno case has a value\n(defined for "
+        assert settling.startswith("settling time (s): no case has a value (defined for "
                                    "step and square references, once the response settles")
+
+
+def _drawn_figures(monkeypatch, spec, cases, records, key):
+    """Both sweep figures of these cases, drawn, with their renderer."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    plots.plot_distributions(spec, cases, records)
+    plots.plot_metrics_vs_parameter(spec, cases, records, key)
+    drawn = []
+    for figure in figures:
+        canvas = FigureCanvasAgg(figure)
+        canvas.draw()
+        drawn.append((figure, canvas.get_renderer()))
+    return drawn
+
+
+def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch):
+    """The words on a panel with no value (a sweep of sines: no overshoot, no settling time)
+    fit inside that panel: with matplotlib's wrap, which wraps at the figure's edge, "(defined
+    for step and square references only)" ran across the neighbouring panels."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(i, f"h{i}", "base", configuration, {"control.slots": 1 + i % 2}, {})
+             for i, configuration in enumerate(("C.S.", "C.S.", "M.E. + C.S.", "M.E. + C.S."))]
+    records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
+                                    {"rmse_um": 0.5 + 0.01 * c.index, "overshoot_pct": None,
+                                     "settling_time_s": None}) for c in cases}
+    worded = 0
+    for figure, renderer in _drawn_figures(monkeypatch, spec, cases, records, "control.slots"):
+        for ax in figure.axes:
+            box = ax.get_window_extent(renderer)
+            for text in ax.texts:
+                inner = text.get_window_extent(renderer)
+                assert box.x0 <= inner.x0 and inner.x1 <= box.x1, text.get_text()
+                worded += 1
+    assert worded == 4  # overshoot and settling time, on both figures
+
+
+def test_the_tick_labels_of_a_small_parameter_do_not_run_into_each_other(tmp_path,
+                                                                         monkeypatch):
+    """A sensor noise drawn from 0 .. 0.002 um: its ticks, written out as 0.00025, 0.00050,
+    ..., overlapped into one unreadable line under each panel of `vs_plant.noise_std_um.png`;
+    in powers of ten they are apart."""
+    spec = sweep.load_sweep(write_sweep(
+        tmp_path, 'seed = 1\ncount = 6\n[random]\n"plant.noise_std_um" = '
+                  '{uniform = [0.0, 0.002]}\n'))
+    noises = (0.00017, 0.00052, 0.00071, 0.00125, 0.00148, 0.00159)
+    cases = [sweep.Case(i, f"h{i}", "base", "base", {"plant.noise_std_um": x}, {})
+             for i, x in enumerate(noises)]
+    records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
+                                    {"rmse_um": 0.5 + c.index * 0.01, "overshoot_pct": 1.0,
+                                     "settling_time_s": 0.05}) for c in cases}
+    (_, _), (figure, renderer) = _drawn_figures(monkeypatch, spec, cases, records,
+                                                "plant.noise_std_um")
+    for ax in figure.axes:
+        boxes = sorted((label.get_window_extent(renderer) for label in ax.get_xticklabels()
+                        if label.get_text() and label.get_visible()), key=lambda b: b.x0)
+        assert len(boxes) >= 3
+        assert all(a.x1 < b.x0 for a, b in zip(boxes, boxes[1:])), ax.get_xlabel()
 
 
 def test_a_sweep_whose_cases_all_failed_says_so_on_every_panel(tmp_path, monkeypatch):

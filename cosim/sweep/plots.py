@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import textwrap
 from collections.abc import Sequence
 
 from cosim.sweep.plan import Case
@@ -47,6 +48,10 @@ WHY_NULL = {"overshoot_pct": "defined for step and square references only",
                                "settles within the run"}
 
 
+#: Characters a line of a panel's words holds (the narrowest panel, at font size 8).
+WHY_NULL_WIDTH = 28
+
+
 def _say_no_value(ax, metric: str, any_ok: bool) -> None:
     """A panel with nothing to plot, said in words on it instead of empty axes: no case ran to
     completion, or none has this metric (the overshoot of a sine)."""
@@ -57,9 +62,12 @@ def _say_no_value(ax, metric: str, any_ok: bool) -> None:
         text = f"{label}:\nno case ran to completion"
     else:
         why = WHY_NULL.get(metric)
-        text = f"{label}:\nno case has a value" + (f"\n({why})" if why else "")
+        # broken into lines that fit the panel: matplotlib's own wrap=True wraps at the
+        # figure's edge, so the words ran across the neighbouring panels
+        text = f"{label}:\nno case has a value" + (
+            "\n" + textwrap.fill(f"({why})", WHY_NULL_WIDTH) if why else "")
     ax.text(0.5, 0.5, text, transform=ax.transAxes, ha="center", va="center", fontsize=8,
-            color="0.35", wrap=True)
+            color="0.35")
 
 
 def _ok_cases(cases: Sequence[Case], records: dict) -> list[Case]:
@@ -117,6 +125,9 @@ def plot_metrics_vs_parameter(spec: SweepSpec, cases: Sequence[Case], records: d
             _say_no_value(ax, metric, bool(ok))
             continue
         ax.set_xlabel(key)
+        # small or large values (a noise of 0 .. 0.002 um) in powers of ten: written out, at
+        # 0.00025 a tick, their labels ran into each other
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(-2, 4), useMathText=True)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
         ax.grid(True, alpha=0.3)
         ax.legend(fontsize=7)
