@@ -740,6 +740,30 @@ def test_dask_local_cluster_executor_yields_every_outcome_and_keeps_exceptions()
     assert isinstance(outcomes[1], ValueError)
 
 
+def test_a_local_dask_cluster_beside_a_running_one_takes_a_free_port_without_a_warning():
+    """`--dask local:N` on a machine where a Dask cluster already runs (the one a sweep's
+    `--dask tcp://...` uses): the local cluster's scheduler put its HTTP server on Dask's
+    fixed port 8787, found it taken and printed Dask's UserWarning ("Port 8787 is already in
+    use. Perhaps you already have a cluster running?", with a path into Dask's source) on the
+    sweep's stderr; it takes a free loopback port instead."""
+    import socket
+    import warnings
+
+    holder = socket.socket()
+    try:
+        holder.bind(("0.0.0.0", 8787))
+        holder.listen()
+    except OSError:  # taken already, by a running cluster or another process: the same case
+        pass
+    with holder, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with make_executor(dask="local:1") as executor:
+            assert dict(executor.run(math.sqrt, [4.0])) == {0: 2.0}
+            server = executor._cluster.scheduler.http_server
+            assert server.address == "127.0.0.1" and server.port != 8787
+    assert [str(w.message) for w in caught if "already in use" in str(w.message)] == []
+
+
 def test_unreachable_dask_scheduler_is_a_user_error():
     import socket
 

@@ -361,8 +361,8 @@ class DaskExecutor:
         Scheduler address of a running cluster (``tcp://host:8786``).
     local_workers : int, optional
         Instead of ``address``: start ``LocalCluster(n_workers=local_workers,
-        threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)`` and
-        stop it on :meth:`close`.
+        threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None)``
+        (the scheduler's HTTP server on a free loopback port) and stop it on :meth:`close`.
     connect_timeout_s : float
         Seconds to wait for a running scheduler at ``address``.
     """
@@ -388,6 +388,11 @@ class DaskExecutor:
                         processes=True,
                         host="127.0.0.1",
                         dashboard_address=None,
+                        # no dashboard, but the scheduler serves HTTP all the same: on the
+                        # fixed port 8787 unless told otherwise, and beside a cluster already
+                        # running there (the one a --dask tcp:// sweep uses) it printed
+                        # Dask's "Port 8787 is already in use" warning on every sweep
+                        scheduler_kwargs={"dashboard_address": "127.0.0.1:0"},
                         # its processes' warnings of the tasks this process cancels on Ctrl-C,
                         # and the ERROR a worker may log with a traceback when its heartbeat
                         # meets the scheduler closing at the end of a sweep (seen once in ten
