@@ -399,6 +399,28 @@ count = 5
         assert case.parameters["plant.hysteresis_alpha"] == pytest.approx(0.25 * factor)
 
 
+@pytest.mark.parametrize("key, said", [
+    ("plant.b1_scal", "[plant] unknown key(s) ['b1_scal'] (allowed: a0_scale, a1_scale, "),
+    ("plnt.b1_scale", "unknown key(s) ['plnt'] (allowed: "),
+    ("duration", "unknown key(s) ['duration'] (allowed: "),
+    ("plant.v_min_volt", "the base scenario sets no value for it (its default is none) to "
+                         "vary relatively; give one in [set]"),
+], ids=["misspelt key", "misspelt section", "misspelt top-level key", "default none"])
+def test_a_relative_draw_of_a_key_the_base_has_no_value_for_says_why(tmp_path, key, said):
+    """A misspelt key drawn relatively is refused as an unknown key, with what is allowed, as
+    a [set], [grid] or absolute [random] key is: it said only that "the base scenario has no
+    such value to vary relatively", as for a real key whose default is none."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, f"""
+seed = 2
+count = 2
+[random]
+"{key}" = {{relative_uniform = [-0.2, 0.1]}}
+"""))
+    with pytest.raises(UserError) as info:
+        sweep.resolve_cases(spec)
+    assert str(info.value).startswith(f"{spec.source}: [random] '{key}': {said}")
+
+
 @pytest.mark.parametrize("value, shown", [
     ("0x" + "F" * 5000, "an integer beyond the largest float (about 1.8e308)"),
     ("inf", "inf"),

@@ -225,6 +225,23 @@ def _finished(stage: _Stage):
     return stage.scenario
 
 
+def _no_base_value(where: str, key: str, base_doc: dict) -> UserError:
+    """Why a relative draw of ``key`` finds no value in the base scenario: a key the scenario
+    schema does not know (a misspelling, refused as any unknown key is, with what is allowed),
+    or one the base leaves at a default of none (``plant.v_min_volt``), which [set] can give."""
+    from cosim import schema
+    from cosim.loop.scenario import _all_sections
+
+    section, _, name = key.rpartition(".")
+    probe = {section: {name: 0}} if section else {name: 0}
+    try:
+        schema.refuse_unknown_keys(probe, _all_sections(base_doc), where)
+    except UserError as exc:
+        return exc
+    return UserError(f"{where}: the base scenario sets no value for it (its default is none) "
+                     "to vary relatively; give one in [set], or draw it with uniform or normal")
+
+
 def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
                   progress: bool = False) -> list[Case]:
     """Apply each plan to its base scenario and key it by the hash of the result (``progress``:
@@ -274,8 +291,8 @@ def resolve_cases(spec: SweepSpec, plans: Sequence[CasePlan] | None = None,
                     base_value = (stage.pending[draw.key] if draw.key in stage.pending
                                   else get_dotted(base_doc, draw.key))
                 except KeyError:
-                    raise UserError(f"{where}: [random] '{draw.key}': the base scenario has no "
-                                    "such value to vary relatively") from None
+                    raise _no_base_value(f"{where}: [random] '{draw.key}'", draw.key,
+                                         base_doc) from None
                 if not is_finite_number(base_value):
                     raise UserError(f"{where}: [random] '{draw.key}': relative draws need a "
                                     "number in the base scenario, found "
