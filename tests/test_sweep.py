@@ -41,6 +41,19 @@ def write_sweep(folder: Path, body: str, base: str = BASE_SCENARIO) -> Path:
 # ---------------------------------------------------------------------------------- schema
 
 
+def test_a_scenario_file_given_as_a_sweep_says_what_it_is(tmp_path, capsys):
+    """`cosim sweep` on a scenario file (a user's `mine.toml` instead of the sweep over it)
+    listed every table of the scenario as an unknown sweep key; it now says it is a scenario
+    and which commands run it or sweep it, as `cosim run` does of a sweep file."""
+    (tmp_path / "mine.toml").write_text(BASE_SCENARIO, encoding="utf-8")
+    assert main(["sweep", str(tmp_path / "mine.toml"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert (f"{tmp_path / 'mine.toml'}: a scenario file (it has [reference]), not a sweep (run "
+            f"it with: cosim run {tmp_path / 'mine.toml'}; a sweep over it: cosim new sweep "
+            f"NAME --base {tmp_path / 'mine.toml'})") in err
+    assert "unknown key" not in err and not (tmp_path / "out").exists()
+
+
 def test_nested_and_quoted_dotted_keys_mean_the_same(tmp_path):
     quoted = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     nested = sweep.load_sweep(write_sweep(tmp_path, "[grid]\ncontrol.slots = [1, 2]\n"))

@@ -248,6 +248,12 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
         key varied twice, a key both set and varied.
     """
     path = Path(path)
+    if "base" not in doc and isinstance(doc.get("reference"), dict):
+        # a scenario where a sweep is expected: say so, as `cosim run` does of a sweep file,
+        # instead of listing every table of the scenario as an unknown key
+        raise UserError(f"{path}: a scenario file (it has [reference]), not a sweep (run it "
+                        f"with: cosim run {path}; a sweep over it: cosim new sweep NAME --base "
+                        f"{path})")
     schema.check_keys(doc, TOP_KEYS, str(path))
     name = schema.string(doc.get("name", path.stem), str(path), "name")
     if not re.fullmatch(r"[A-Za-z0-9_][A-Za-z0-9_.-]{0,99}", name):
