@@ -546,6 +546,18 @@ def test_summary_statistics_against_hand_computed_values(tmp_path):
     assert "| A | rmse_um | 5 | 4 | 3 | 8.8 | 10 |" in table
 
 
+def test_the_printed_table_keeps_a_configuration_whose_cases_all_failed(tmp_path):
+    """A configuration with no `ok` case (every run diverged) had no row at all in the table
+    the sweep prints: it read as a sweep of the other configurations only."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, ""))
+    cases = _cases([("h0", "loose", {}), ("h1", "tight", {}), ("h2", "tight", {})])
+    records = {"h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.5}),
+               "h1": _record("h1", sweep.STATUS_DIVERGED, {"rmse_um": 0.7}, "diverged")}
+    table = sweep.summary_markdown(sweep.summarise(spec, cases, records))
+    assert "| loose | rmse_um | 1 | 0.5 | 0.5 | 0.5 | 0.5 |" in table
+    assert "| tight | no case ok (1 failed, 1 missing) | 0 | – | – | – | – |" in table
+
+
 def test_write_results_writes_tables_and_plots(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),

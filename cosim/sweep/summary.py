@@ -155,12 +155,16 @@ def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) 
     lines = ["| configuration | metric | n | mean | p50 | p95 | worst |",
              "|---|---|---|---|---|---|---|"]
     for label, group in summary["configurations"].items():
+        rows = len(lines)
         for metric in metrics:
             stats = group["metrics"].get(metric)
             if stats is None or stats["n"] == 0:
                 continue
             cells = [f"{stats[k]:.4g}" for k in ("mean", "p50", "p95", "worst")]
             lines.append(f"| {label} | {metric} | {stats['n']} | " + " | ".join(cells) + " |")
+        if len(lines) == rows:  # no figure at all: the configuration still gets its row
+            lines.append(f"| {label} | no case ok ({group['n_failed']} failed, "
+                         f"{group['n_missing']} missing) | 0 | – | – | – | – |")
     if summary.get("grid_cells"):
         lines += ["", "Per grid cell (configuration at grid point, over the random draws):", "",
                   "| cell | metric | n | mean | p50 | p95 | worst |",
