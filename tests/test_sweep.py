@@ -811,6 +811,50 @@ def test_a_local_dask_cluster_beside_a_running_one_takes_a_free_port_without_a_w
     assert [str(w.message) for w in caught if "already in use" in str(w.message)] == []
 
 
+def test_a_dask_scheduler_lost_while_the_cases_run_is_one_message(caplog):
+    """A remote scheduler that goes away mid-sweep: the client cancelled every pending case at
+    once, each was recorded as a failed case ("worker failed: FutureCancelledError ...
+    scheduler-connection-lost") and written into the tables, and Dask's client logged an ERROR
+    with two chained tracebacks. It is one UserError naming the address, the finished cases
+    kept, and no ERROR of Dask's."""
+    import logging
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+         "--port", str(port), "--no-dashboard"], stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+         "--no-nanny", "--no-dashboard"], stderr=subprocess.DEVNULL)
+    outcomes = []
+    try:
+        with caplog.at_level(logging.ERROR, logger="distributed.client"):
+            with pytest.raises(UserError) as info:
+                with make_executor(dask=address, connect_timeout_s=30.0) as executor:
+                    for position, outcome in executor.run(time.sleep, [0.2] * 20):
+                        outcomes.append((position, outcome))
+                        if scheduler.poll() is None:
+                            scheduler.kill()
+                            scheduler.wait()
+    finally:
+        worker.kill()
+        scheduler.kill()
+        worker.wait()
+        scheduler.wait()
+    assert str(info.value) == (f"--dask {address}: lost the connection to the Dask scheduler "
+                               "while the sweep ran; the cases that finished are kept: run "
+                               "the same command again to run the rest")
+    assert len(outcomes) == 1 and outcomes[0][1] is None  # the case that finished, no other
+    assert [r for r in caplog.records if r.name.startswith("distributed.client")] == []
+
+
 def test_unreachable_dask_scheduler_is_a_user_error():
     import socket
 

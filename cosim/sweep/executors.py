@@ -377,6 +377,7 @@ class DaskExecutor:
         if (address is None) == (local_workers is None):
             raise ValueError("give exactly one of address and local_workers")
         self._cluster = None
+        self._address = address
         self._futures: list = []
         if local_workers is not None:
             _check_local_workers(local_workers, f"--dask local:{local_workers}")
@@ -423,8 +424,32 @@ class DaskExecutor:
             try:
                 outcome = future.result()
             except Exception as exc:  # the task raised, or its worker was killed
+                if self._scheduler_lost(exc):
+                    # not the case's failure: every case still pending was cancelled at once,
+                    # and recording each as an error case wrote tables of cases that never ran
+                    raise self._lost_error() from None
                 outcome = exc
             yield positions[future.key], outcome
+
+    def _scheduler_lost(self, exc: BaseException) -> bool:
+        """Whether ``exc`` is the client's cancelling of a task because it lost the
+        scheduler (Dask's ``FutureCancelledError`` with reason ``scheduler-connection-lost``),
+        not a failure of the task or of its worker."""
+        from concurrent.futures import CancelledError
+
+        if not isinstance(exc, CancelledError):
+            return False
+        return (getattr(exc, "reason", None) == "scheduler-connection-lost"
+                or getattr(self._client, "status", "running") != "running")
+
+    def _lost_error(self) -> UserError:
+        # the client's reconnection, given up when it is closed, logs an ERROR with two chained
+        # tracebacks of Dask's; the message below says all of it
+        logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+        where = f"--dask {self._address}" if self._address else self.description
+        return UserError(f"{where}: lost the connection to the Dask scheduler while the sweep "
+                         "ran; the cases that finished are kept: run the same command again "
+                         "to run the rest")
 
     def close(self) -> None:
         if self._futures:
