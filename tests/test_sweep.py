@@ -41,6 +41,19 @@ def write_sweep(folder: Path, body: str, base: str = BASE_SCENARIO) -> Path:
 # ---------------------------------------------------------------------------------- schema
 
 
+def test_a_scenario_file_given_as_a_sweep_says_what_it_is(tmp_path, capsys):
+    """`cosim sweep` on a scenario file (a user's `mine.toml` instead of the sweep over it)
+    listed every table of the scenario as an unknown sweep key; it now says it is a scenario
+    and which commands run it or sweep it, as `cosim run` does of a sweep file."""
+    (tmp_path / "mine.toml").write_text(BASE_SCENARIO, encoding="utf-8")
+    assert main(["sweep", str(tmp_path / "mine.toml"), "--out", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert (f"{tmp_path / 'mine.toml'}: a scenario file (it has [reference]), not a sweep (run "
+            f"it with: cosim run {tmp_path / 'mine.toml'}; a sweep over it: cosim new sweep "
+            f"NAME --base {tmp_path / 'mine.toml'})") in err
+    assert "unknown key" not in err and not (tmp_path / "out").exists()
+
+
 def test_nested_and_quoted_dotted_keys_mean_the_same(tmp_path):
     quoted = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     nested = sweep.load_sweep(write_sweep(tmp_path, "[grid]\ncontrol.slots = [1, 2]\n"))
@@ -399,6 +412,28 @@ count = 5
         assert case.parameters["plant.hysteresis_alpha"] == pytest.approx(0.25 * factor)
 
 
+@pytest.mark.parametrize("key, said", [
+    ("plant.b1_scal", "[plant] unknown key(s) ['b1_scal'] (allowed: a0_scale, a1_scale, "),
+    ("plnt.b1_scale", "unknown key(s) ['plnt'] (allowed: "),
+    ("duration", "unknown key(s) ['duration'] (allowed: "),
+    ("plant.v_min_volt", "the base scenario sets no value for it (its default is none) to "
+                         "vary relatively; give one in [set]"),
+], ids=["misspelt key", "misspelt section", "misspelt top-level key", "default none"])
+def test_a_relative_draw_of_a_key_the_base_has_no_value_for_says_why(tmp_path, key, said):
+    """A misspelt key drawn relatively is refused as an unknown key, with what is allowed, as
+    a [set], [grid] or absolute [random] key is: it said only that "the base scenario has no
+    such value to vary relatively", as for a real key whose default is none."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, f"""
+seed = 2
+count = 2
+[random]
+"{key}" = {{relative_uniform = [-0.2, 0.1]}}
+"""))
+    with pytest.raises(UserError) as info:
+        sweep.resolve_cases(spec)
+    assert str(info.value).startswith(f"{spec.source}: [random] '{key}': {said}")
+
+
 @pytest.mark.parametrize("value, shown", [
     ("0x" + "F" * 5000, "an integer beyond the largest float (about 1.8e308)"),
     ("inf", "inf"),
@@ -511,6 +546,18 @@ def test_summary_statistics_against_hand_computed_values(tmp_path):
     assert "| A | rmse_um | 5 | 4 | 3 | 8.8 | 10 |" in table
 
 
+def test_the_printed_table_keeps_a_configuration_whose_cases_all_failed(tmp_path):
+    """A configuration with no `ok` case (every run diverged) had no row at all in the table
+    the sweep prints: it read as a sweep of the other configurations only."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, ""))
+    cases = _cases([("h0", "loose", {}), ("h1", "tight", {}), ("h2", "tight", {})])
+    records = {"h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.5}),
+               "h1": _record("h1", sweep.STATUS_DIVERGED, {"rmse_um": 0.7}, "diverged")}
+    table = sweep.summary_markdown(sweep.summarise(spec, cases, records))
+    assert "| loose | rmse_um | 1 | 0.5 | 0.5 | 0.5 | 0.5 |" in table
+    assert "| tight | no case ok (1 failed, 1 missing) | 0 | – | – | – | – |" in table
+
+
 def test_write_results_writes_tables_and_plots(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
@@ -584,10 +631,73 @@ def test_a_metric_no_case_has_is_said_on_its_panel_not_left_as_empty_axes(tmp_pa
                for h, r in (("h0", 0.1), ("h1", 0.2))}
     for rmse, overshoot, settling in _panel_texts(monkeypatch, tmp_path, records):
         assert rmse == ""
-        assert overshoot == ("overshoot (%):\nno case has a value\n(defined for step and "
+        overshoot, settling = (" ".join(text.split()) for text in (overshoot, settling))
+        assert overshoot == ("overshoot (%): no case has a value (defined for step and "
                              "square references only)")
-        assert settling.startswith("settling time (s):\nno case has a value\n(defined for "
+        assert settling.startswith("settling time (s): no case has a value (defined for "
                                    "step and square references, once the response settles")
+
+
+def _drawn_figures(monkeypatch, spec, cases, records, key):
+    """Both sweep figures of these cases, drawn, with their renderer."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    plots.plot_distributions(spec, cases, records)
+    plots.plot_metrics_vs_parameter(spec, cases, records, key)
+    drawn = []
+    for figure in figures:
+        canvas = FigureCanvasAgg(figure)
+        canvas.draw()
+        drawn.append((figure, canvas.get_renderer()))
+    return drawn
+
+
+def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch):
+    """The words on a panel with no value (a sweep of sines: no overshoot, no settling time)
+    fit inside that panel: with matplotlib's wrap, which wraps at the figure's edge, "(defined
+    for step and square references only)" ran across the neighbouring panels."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(i, f"h{i}", "base", configuration, {"control.slots": 1 + i % 2}, {})
+             for i, configuration in enumerate(("C.S.", "C.S.", "M.E. + C.S.", "M.E. + C.S."))]
+    records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
+                                    {"rmse_um": 0.5 + 0.01 * c.index, "overshoot_pct": None,
+                                     "settling_time_s": None}) for c in cases}
+    worded = 0
+    for figure, renderer in _drawn_figures(monkeypatch, spec, cases, records, "control.slots"):
+        for ax in figure.axes:
+            box = ax.get_window_extent(renderer)
+            for text in ax.texts:
+                inner = text.get_window_extent(renderer)
+                assert box.x0 <= inner.x0 and inner.x1 <= box.x1, text.get_text()
+                worded += 1
+    assert worded == 4  # overshoot and settling time, on both figures
+
+
+def test_the_tick_labels_of_a_small_parameter_do_not_run_into_each_other(tmp_path,
+                                                                         monkeypatch):
+    """A sensor noise drawn from 0 .. 0.002 um: its ticks, written out as 0.00025, 0.00050,
+    ..., overlapped into one unreadable line under each panel of `vs_plant.noise_std_um.png`;
+    in powers of ten they are apart."""
+    spec = sweep.load_sweep(write_sweep(
+        tmp_path, 'seed = 1\ncount = 6\n[random]\n"plant.noise_std_um" = '
+                  '{uniform = [0.0, 0.002]}\n'))
+    noises = (0.00017, 0.00052, 0.00071, 0.00125, 0.00148, 0.00159)
+    cases = [sweep.Case(i, f"h{i}", "base", "base", {"plant.noise_std_um": x}, {})
+             for i, x in enumerate(noises)]
+    records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
+                                    {"rmse_um": 0.5 + c.index * 0.01, "overshoot_pct": 1.0,
+                                     "settling_time_s": 0.05}) for c in cases}
+    (_, _), (figure, renderer) = _drawn_figures(monkeypatch, spec, cases, records,
+                                                "plant.noise_std_um")
+    for ax in figure.axes:
+        boxes = sorted((label.get_window_extent(renderer) for label in ax.get_xticklabels()
+                        if label.get_text() and label.get_visible()), key=lambda b: b.x0)
+        assert len(boxes) >= 3
+        assert all(a.x1 < b.x0 for a, b in zip(boxes, boxes[1:])), ax.get_xlabel()
 
 
 def test_the_box_plots_say_what_each_mark_is_and_how_many_cases_each_box_holds(tmp_path,
@@ -711,6 +821,74 @@ def test_dask_local_cluster_executor_yields_every_outcome_and_keeps_exceptions()
         outcomes = dict(executor.run(math.sqrt, [4.0, -1.0, 9.0]))
     assert outcomes[0] == 2.0 and outcomes[2] == 3.0
     assert isinstance(outcomes[1], ValueError)
+
+
+def test_a_local_dask_cluster_beside_a_running_one_takes_a_free_port_without_a_warning():
+    """`--dask local:N` on a machine where a Dask cluster already runs (the one a sweep's
+    `--dask tcp://...` uses): the local cluster's scheduler put its HTTP server on Dask's
+    fixed port 8787, found it taken and printed Dask's UserWarning ("Port 8787 is already in
+    use. Perhaps you already have a cluster running?", with a path into Dask's source) on the
+    sweep's stderr; it takes a free loopback port instead."""
+    import socket
+    import warnings
+
+    holder = socket.socket()
+    try:
+        holder.bind(("0.0.0.0", 8787))
+        holder.listen()
+    except OSError:  # taken already, by a running cluster or another process: the same case
+        pass
+    with holder, warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        with make_executor(dask="local:1") as executor:
+            assert dict(executor.run(math.sqrt, [4.0])) == {0: 2.0}
+            server = executor._cluster.scheduler.http_server
+            assert server.address == "127.0.0.1" and server.port != 8787
+    assert [str(w.message) for w in caught if "already in use" in str(w.message)] == []
+
+
+def test_a_dask_scheduler_lost_while_the_cases_run_is_one_message(caplog):
+    """A remote scheduler that goes away mid-sweep: the client cancelled every pending case at
+    once, each was recorded as a failed case ("worker failed: FutureCancelledError ...
+    scheduler-connection-lost") and written into the tables, and Dask's client logged an ERROR
+    with two chained tracebacks. It is one UserError naming the address, the finished cases
+    kept, and no ERROR of Dask's."""
+    import logging
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    address = f"tcp://127.0.0.1:{port}"
+    scheduler = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+         "--port", str(port), "--no-dashboard"], stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen(
+        [sys.executable, "-m", "distributed.cli.dask_worker", address, "--nthreads", "1",
+         "--no-nanny", "--no-dashboard"], stderr=subprocess.DEVNULL)
+    outcomes = []
+    try:
+        with caplog.at_level(logging.ERROR, logger="distributed.client"):
+            with pytest.raises(UserError) as info:
+                with make_executor(dask=address, connect_timeout_s=30.0) as executor:
+                    for position, outcome in executor.run(time.sleep, [0.2] * 20):
+                        outcomes.append((position, outcome))
+                        if scheduler.poll() is None:
+                            scheduler.kill()
+                            scheduler.wait()
+    finally:
+        worker.kill()
+        scheduler.kill()
+        worker.wait()
+        scheduler.wait()
+    assert str(info.value) == (f"--dask {address}: lost the connection to the Dask scheduler "
+                               "while the sweep ran; the cases that finished are kept: run "
+                               "the same command again to run the rest")
+    assert len(outcomes) == 1 and outcomes[0][1] is None  # the case that finished, no other
+    assert [r for r in caplog.records if r.name.startswith("distributed.client")] == []
 
 
 def test_unreachable_dask_scheduler_is_a_user_error():
