@@ -711,6 +711,64 @@ def test_fmpy_simulate_ssp_on_the_archive_alone_runs_the_scenarios_plant(ssp_dir
     assert float(start["G1.b1"]) == pytest.approx(1.2 * load_plant_set().identified[0].b1)
 
 
+def test_an_archive_declares_the_units_of_its_fmus_and_defines_each_in_its_scope(ssp_dir):
+    """Every real connector and parameter value of the SSD carries its FMU variable's unit; the
+    system's units are defined in ssd:Units and each parameter set's in its own ssv:Units, with
+    the base units the FMUs define; and the file still passes the SSP 1.0 schema (fmpy)."""
+    import io
+    import xml.etree.ElementTree as ET
+
+    from fmpy import read_model_description
+    from fmpy.ssp.ssd import read_ssd
+
+    from cosim.interop.ssp import CONTROLLER, PLANT, SSD_NAMESPACES, export_ssp
+
+    archive = export_ssp(load_scenario(SCENARIOS_DIR / "sine2_me_cs_cpre.toml"),
+                         ssp_dir / "units")
+    read_ssd(str(archive), validate=True)
+    with zipfile.ZipFile(archive) as zf:
+        root = ET.fromstring(zf.read("SystemStructure.ssd"))
+        fmus = {name: read_model_description(io.BytesIO(zf.read(f"resources/{file}")))
+                for name, file in ((PLANT, "pzt_stage.fmu"), (CONTROLLER, "pzt_controller.fmu"))}
+    ns = SSD_NAMESPACES
+
+    def definitions(element):
+        return {u.get("name"): {k: float(v) for k, v in u.find("ssc:BaseUnit", ns).attrib.items()}
+                for u in element.findall("ssc:Unit", ns)}
+
+    fmu_definitions = {}
+    for md in fmus.values():
+        for u in md.unitDefinitions:
+            fmu_definitions[u.name] = {k: float(getattr(u.baseUnit, k)) for k in
+                                       ("kg", "m", "s", "A", "K", "mol", "cd", "rad", "factor",
+                                        "offset")}
+    system_units = definitions(root.find("ssd:Units", ns))
+    assert set(system_units) == {"V", "um"}
+    checked = 0
+    for component in root.iter(f"{{{ns['ssd']}}}Component"):
+        units = {v.name: v.unit for v in fmus[component.get("name")].modelVariables}
+        for connector in component.iter(f"{{{ns['ssd']}}}Connector"):
+            real = connector.find("ssc:Real", ns)
+            if real is not None:
+                assert real.get("unit") == units[connector.get("name")] is not None
+                assert real.get("unit") in system_units
+                checked += 1
+        parameter_set = component.find(".//ssv:ParameterSet", ns)
+        set_units = definitions(parameter_set.find("ssv:Units", ns))
+        for parameter in parameter_set.iter(f"{{{ns['ssv']}}}Parameter"):
+            real = parameter.find("ssv:Real", ns)
+            if real is not None:
+                assert real.get("unit") == units[parameter.get("name")], parameter.get("name")
+                assert real.get("unit") is None or real.get("unit") in set_units
+                checked += 1
+        for name, base in {**system_units, **set_units}.items():
+            expected = {k: v for k, v in fmu_definitions[name].items()
+                        if v != (1.0 if k == "factor" else 0.0)}
+            assert {k: v for k, v in base.items() if v != (1.0 if k == "factor" else 0.0)} \
+                == pytest.approx(expected), name
+    assert checked > 50  # the connectors and the coefficients, gains and settings
+
+
 def test_every_plant_parameter_of_a_scenario_is_compiled_into_its_archive(ssp_dir):
     """Hysteresis, drift and saturation too (the scenario above has none of them, so its run
     could not show them), in the model description and in the C code the FMU runs."""

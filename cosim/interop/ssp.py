@@ -8,7 +8,8 @@
     :mod:`cosim.interop.controller_fmu`), their ``ssd:Connector`` lists, the connections
     ``controller.v -> plant.v`` and ``plant.y -> controller.y``, one parameter set per component
     (the scenario's plant schedule and the controller's bank, T, HP, SP, decision mode,
-    integrator form, hysteresis and reference), a ``DefaultExperiment`` from 0 to the
+    integrator form, hysteresis and reference), the units of the FMUs' variables on the real
+    connectors and parameter values (with their definitions), a ``DefaultExperiment`` from 0 to the
     scenario's duration and the OSP annotation ``osp:FixedStepAlgorithm`` with
     ``baseStepSize = T`` and ``numWorkerThreads = "1"``;
 ``resources/``
@@ -50,7 +51,7 @@ __all__ = [
     "CONNECTIONS", "CONTROLLER", "CONTROLLER_CONNECTORS", "COUPLING_ANNOTATION",
     "LibcosimRecord", "PLANT", "PLANT_CONNECTORS", "SSD_NAMESPACES",
     "archive_delay_compensation", "expected_master_behaviour", "export_ssp",
-    "plant_parameters", "render_ssd", "run_with_fmpy", "run_with_libcosim",
+    "fmu_variable_units", "plant_parameters", "render_ssd", "run_with_fmpy", "run_with_libcosim",
 ]
 
 
@@ -103,8 +104,35 @@ def scenario_plant_build(scenario) -> dict:
     return {"plants": tuple(config.plants), "parameters": parameters}
 
 
-def _parameter_set_xml(name: str, parameters, indent: str) -> str:
+def fmu_variable_units(fmu_path: Path | str) -> dict[str, str]:
+    """``{variable: unit}`` of an FMU's variables that declare a unit (its model description,
+    read by fmpy): what the archive's connectors and parameter values then declare."""
+    from fmpy import read_model_description
+
+    return {v.name: v.unit for v in read_model_description(str(fmu_path)).modelVariables
+            if getattr(v, "unit", None)}
+
+
+def _unit_attribute(unit: str | None) -> str:
+    return "" if unit is None else f" unit={quoteattr(unit)}"
+
+
+def _units_xml(tag: str, units, indent: str) -> str:
+    """``<tag>`` with an ``ssc:Unit`` of each unit of ``units`` (the FMUs' own definitions,
+    :data:`cosim.fmu.build.UNITS`); "" when there are none."""
+    from cosim.fmu.build import UNITS
+
+    names = [name for name in UNITS if name in set(units)]
+    if not names:
+        return ""
+    rows = "\n".join(f'{indent}  <ssc:Unit name={quoteattr(name)}><ssc:BaseUnit {UNITS[name]}/>'
+                     f'</ssc:Unit>' for name in names)
+    return f'{indent}<{tag}>\n{rows}\n{indent}</{tag}>\n'
+
+
+def _parameter_set_xml(name: str, parameters, indent: str, units: dict[str, str]) -> str:
     rows = []
+    used = []
     for pname, ptype, value in parameters:
         if ptype == "Real" and not math.isfinite(value):
             continue  # the FMU's start value (INF) already; libcosim cannot parse "INF"
@@ -112,24 +140,33 @@ def _parameter_set_xml(name: str, parameters, indent: str) -> str:
             text = "true" if value else "false"
         else:
             text = str(int(value)) if ptype == "Integer" else repr(float(value))
+        unit = units.get(pname) if ptype == "Real" else None
+        used += [unit] if unit is not None else []
         rows.append(f'{indent}      <ssv:Parameter name={quoteattr(pname)}>'
-                    f'<ssv:{ptype} value="{text}"/></ssv:Parameter>')
+                    f'<ssv:{ptype} value="{text}"{_unit_attribute(unit)}/></ssv:Parameter>')
     body = "\n".join(rows)
     return (f'{indent}<ssd:ParameterBindings>\n{indent}  <ssd:ParameterBinding>\n'
             f'{indent}    <ssd:ParameterValues>\n'
             f'{indent}    <ssv:ParameterSet version="1.0" name={quoteattr(name)}>\n'
             f'{indent}     <ssv:Parameters>\n{body}\n{indent}     </ssv:Parameters>\n'
+            f'{_units_xml("ssv:Units", used, indent + "     ")}'
             f'{indent}    </ssv:ParameterSet>\n{indent}    </ssd:ParameterValues>\n'
             f'{indent}  </ssd:ParameterBinding>\n{indent}</ssd:ParameterBindings>')
 
 
-def _component_xml(name: str, source: str, connectors, parameters) -> str:
+def _connector_units(connectors, units: dict[str, str]) -> list[str | None]:
+    return [units.get(c) if t == "Real" else None for c, _, t in connectors]
+
+
+def _component_xml(name: str, source: str, connectors, parameters,
+                   units: dict[str, str]) -> str:
     ind = "        "
-    conn = "\n".join(f'{ind}  <ssd:Connector name="{c}" kind="{kind}"><ssc:{t}/></ssd:Connector>'
-                     for c, kind, t in connectors)
+    conn = "\n".join(f'{ind}  <ssd:Connector name="{c}" kind="{kind}">'
+                     f'<ssc:{t}{_unit_attribute(unit)}/></ssd:Connector>'
+                     for (c, kind, t), unit in zip(connectors, _connector_units(connectors, units)))
     return (f'      <ssd:Component name="{name}" type="application/x-fmu-sharedlibrary" '
             f'source="{source}">\n{ind}<ssd:Connectors>\n{conn}\n{ind}</ssd:Connectors>\n'
-            f'{_parameter_set_xml(name + "_parameters", parameters, ind)}\n'
+            f'{_parameter_set_xml(name + "_parameters", parameters, ind, units)}\n'
             f'      </ssd:Component>')
 
 
@@ -170,19 +207,28 @@ def archive_delay_compensation(ssp_path: Path | str) -> bool:
     return element is not None and element.get("delayCompensation") == "true"
 
 
-def render_ssd(scenario, controller_parameters, delay_compensation: bool = True) -> str:
+def render_ssd(scenario, controller_parameters, delay_compensation: bool = True,
+               units: dict[str, dict[str, str]] | None = None) -> str:
     """The ``SystemStructure.ssd`` text of a scenario's closed loop.
 
     The system's annotation :data:`COUPLING_ANNOTATION` names the coupling a master that
-    exchanges values after all FMUs have stepped reproduces with it.
+    exchanges values after all FMUs have stepped reproduces with it.  ``units``:
+    ``{component: {variable: unit}}`` (:func:`fmu_variable_units` of each FMU), which the real
+    connectors and parameter values declare, with the units' definitions (``ssd:Units``, and
+    ``ssv:Units`` in each parameter set); none without it.
     """
+    units = units or {}
+    plant_units, controller_units = units.get(PLANT, {}), units.get(CONTROLLER, {})
     ns = " ".join(f'xmlns:{k}="{v}"' for k, v in SSD_NAMESPACES.items())
     components = "\n".join([
         _component_xml(PLANT, "resources/pzt_stage.fmu", PLANT_CONNECTORS,
-                       plant_parameters(scenario)),
+                       plant_parameters(scenario), plant_units),
         _component_xml(CONTROLLER, "resources/pzt_controller.fmu", CONTROLLER_CONNECTORS,
-                       controller_parameters),
+                       controller_parameters, controller_units),
     ])
+    connector_units = (_connector_units(PLANT_CONNECTORS, plant_units)
+                       + _connector_units(CONTROLLER_CONNECTORS, controller_units))
+    system_units = _units_xml("ssd:Units", [u for u in connector_units if u is not None], "  ")
     connections = "\n".join(
         f'      <ssd:Connection startElement="{a}" startConnector="{ac}" endElement="{b}" '
         f'endConnector="{bc}"/>' for a, ac, b, bc in CONNECTIONS)
@@ -198,7 +244,7 @@ def render_ssd(scenario, controller_parameters, delay_compensation: bool = True)
     </ssd:Connections>
 {_coupling_annotation_xml(delay_compensation)}
   </ssd:System>
-  <ssd:DefaultExperiment startTime="0" stopTime="{float(scenario.duration_s)!r}">
+{system_units}  <ssd:DefaultExperiment startTime="0" stopTime="{float(scenario.duration_s)!r}">
     <ssd:Annotations>
       <ssc:Annotation type="com.opensimulationplatform">
         <osp:Algorithm>
@@ -244,7 +290,9 @@ def export_ssp(scenario, out_dir: Path | str, delay_compensation: bool = True) -
         tmp = Path(tmp)
         plant_fmu = build_plant_fmu(tmp / "plant", **scenario_plant_build(scenario))
         controller_fmu = build_controller_fmu(tmp / "controller", design)
-        ssd = render_ssd(scenario, parameter_values(design), delay_compensation)
+        ssd = render_ssd(scenario, parameter_values(design), delay_compensation,
+                         units={PLANT: fmu_variable_units(plant_fmu),
+                                CONTROLLER: fmu_variable_units(controller_fmu)})
         archive = tmp / "loop.ssp"
         write_archive(archive, [("SystemStructure.ssd", ssd.encode("utf-8")),
                                 ("resources/pzt_stage.fmu", Path(plant_fmu).read_bytes()),
