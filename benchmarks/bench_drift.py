@@ -328,6 +328,28 @@ def loss_by_span(me_file: str, plant_kind: str | None, span_s: float = 0.1,
     return rows
 
 
+WORSE_THAN_CS = 0.02
+"""M.E. + C.S. this much worse than C.S. alone is listed by :func:`worse_than_cs_line`."""
+
+
+def worse_than_cs_line(doc: dict) -> str:
+    """The cases where M.E. + C.S. is more than 2 % worse than C.S. alone, and how many of them
+    the oracle is too: the ≤ 2 % target is judged against the worse of C.S. and the oracle,
+    because an exact model restores the nominal design, which a detuned C.S. loop beats on
+    some plants (a ramp's lag, a square's overshoot)."""
+    cases = doc["cases"]
+    worse = [name for name, c in cases.items()
+             if c["me"]["figure"] > (1.0 + WORSE_THAN_CS) * c["cs"]["figure"]]
+    oracle_too = [name for name in worse if cases[name]["oracle"]["figure"]
+                  > (1.0 + WORSE_THAN_CS) * cases[name]["cs"]["figure"]]
+    alone = [name for name in worse if name not in oracle_too]
+    return (f"M.E. + C.S. more than {100 * WORSE_THAN_CS:g} % worse than C.S. alone: {len(worse)} "
+            f"of {len(cases)} cases, the oracle too on {len(oracle_too)} of them (the exact model "
+            f"restores the nominal design; C.S. on the drifted plant is a detuned loop)"
+            + (f"; M.E. alone: {', '.join(alone)}" if alone else "")
+            + (f"\n  {', '.join(worse)}" if worse else ""))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--plant", choices=("fmu", "lti"), default=None,
@@ -351,6 +373,7 @@ def main(argv=None) -> int:
     print(f"targets: recovery >= 80 % where the oracle gains >= 10 %: {s['recovery_met']} of "
           f"{s['recovery_cases']} cases; within 2 % of the worse of C.S. and the oracle: "
           f"{s['worse_met']} of {s['cases']} cases; missed: {', '.join(s['failures']) or 'none'}")
+    print(worse_than_cs_line(doc))
     if args.json:
         Path(args.json).write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n")
     if s["failures"]:

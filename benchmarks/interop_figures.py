@@ -16,9 +16,15 @@ G0 in gain (b1, b0 x1.3, fixed):
    targets are 0.01 um and 0.1 percentage point), and the first sample (in s) at which the
    two run another PI (a switching decision that flips is where two such loops part); and,
    for comparison, the same master's uncompensated loop. The shipped sine 2 Hz and ramp
-   20 um/s M.E. + C.S. scenarios are in this table too.
+   20 um/s M.E. + C.S. scenarios are in this table too;
+3. the controller FMU in the toolchain's own master (``cosim run --controller fmu``: the
+   Kalman filter, guard, adaptation and supervisor in C) against the Python loop, on the drift
+   cases of ``tests/test_fmu3.py`` (each coupling, the incremental predictor) and its 6 s case
+   with many updates: the model updates and refusals of both, max |dy|, whether the PI chosen
+   agrees at every sample, and the largest relative difference of the models in use.
 
-``tests/test_interop.py`` holds the same comparisons to their tolerances.
+``tests/test_interop.py`` and ``tests/test_fmu3.py`` hold the same comparisons to their
+tolerances.
 """
 
 from __future__ import annotations
@@ -105,6 +111,58 @@ def compare_direct(name: str, out_dir: Path) -> list[tuple]:
     return rows
 
 
+DELAYED_COUPLING = {"coupling": "delayed"}
+COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
+INCREMENTAL = {"control.predictor": "incremental"}
+#: (drift plant, reference, what the overrides are, overrides), run for 2.5 s without Cpre:
+#: tests/test_fmu3.py's cases
+FMU_CONTROLLER_CASES = (
+    ("gain_x1.5", "sine2", "", {}), ("poles_complex", "square", "", {}),
+    ("poles_complex", "square", "delayed", DELAYED_COUPLING),
+    ("gain_x1.5", "sine2", "compensated", COMPENSATED),
+    ("redraw_down30", "ramp20", "compensated", COMPENSATED),
+    ("gain_x1.5", "square", "incremental", INCREMENTAL),
+    ("redraw_down30", "ramp20", "compensated, incremental", {**COMPENSATED, **INCREMENTAL}),
+    ("poles_complex", "square", "incremental, velocity",
+     {**INCREMENTAL, "control.integrator": "velocity"}))
+#: sine5_me_cs made 6 s of a 5 Hz sine of 20 +- 20 um, b0 x1.3 and a 5 %/s gain drift
+LONG_RUN = {"duration_s": 6.0, "reference": {"kind": "sine", "amplitude_um": 20.0,
+                                             "offset_um": 20.0, "frequency_hz": 5.0},
+            "plant": {"kind": "lti", "b0_scale": 1.3, "gain_drift_per_s": 0.05}}
+
+
+def _controller_fmu_scenarios():
+    """(label, scenario) of the third table."""
+    from cosim.drift import load_suite, suite_scenario
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    suite = load_suite()
+    for plant, ref, what, overrides in FMU_CONTROLLER_CASES:
+        yield f"{plant}/{ref}" + (f", {what}" if what else ""), with_overrides(suite_scenario(suite, plant, ref, "me", plant_kind="lti"),
+                                    {"precompensator.enabled": False, "duration_s": 2.5,
+                                     **overrides})
+    yield "sine5_me_cs, 6 s, drift", with_overrides(
+        load_scenario(SCENARIOS_DIR / "sine5_me_cs.toml"), LONG_RUN)
+
+
+def compare_controller_fmu(scenario) -> tuple:
+    """(updates Python / FMU, refusals Python / FMU, max |dy| um, same PI at every sample,
+    largest relative difference of the models in use)."""
+    from cosim.loop.runner import simulate
+
+    python, fmu = simulate(scenario), simulate(scenario, controller_kind="fmu")
+    dy = float(np.max(np.abs(python.timeseries["y_um"] - fmu.timeseries["y_um"])))
+    same_pi = bool(np.array_equal(python.timeseries["controller"], fmu.timeseries["controller"]))
+    models = [np.array([[m.b1, m.b0, m.a1, m.a0] for _, m in run.models_in_use])
+              for run in (python, fmu)]
+    model_rel = (float(np.max(np.abs(models[1] / models[0] - 1.0)))
+                 if models[0].shape == models[1].shape and models[0].size else math.nan)
+    return ((python.metrics["model_updates"], fmu.metrics["model_updates"]),
+            (python.metrics["rejected_estimates"], fmu.metrics["rejected_estimates"]),
+            dy, same_pi, model_rel)
+
+
 def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         print("uncompensated SSP in libcosim vs the master with coupling = \"delayed\"")
@@ -127,6 +185,15 @@ def main() -> int:
                 print(f"{label:<16} {master:<34} {dy:11.2e} {overshoot:12.4f} {os_direct:9.4f} "
                       f"{rmse:8.4f} {rmse_direct:8.4f} {parted:>16}")
     print(f"(drift case: square_cs with {DRIFT}; plants redrawn every 0.5 s, seed 1)")
+    print()
+    print("the controller FMU in cosim's master (--controller fmu) vs the Python loop, M.E. + C.S.")
+    print(f"{'case':<46} {'updates':>9} {'refused':>9} {'max|dy| um':>11}  {'PI':<5} "
+          f"{'models rel':>10}   (updates, refused: Python / FMU; models rel: the largest "
+          "relative difference of the models in use)")
+    for label, scenario in _controller_fmu_scenarios():
+        updates, refused, dy, same_pi, model_rel = compare_controller_fmu(scenario)
+        print(f"{label:<46} {updates[0]:>4}/{updates[1]:<4} {refused[0]:>4}/{refused[1]:<4} "
+              f"{dy:11.2e}  {'same' if same_pi else 'DIFF':<5} {model_rel:10.2e}")
     return 0
 
 

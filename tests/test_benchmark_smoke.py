@@ -99,6 +99,38 @@ def test_the_study_ramps_loss_splits_into_adoption_latency_and_adaptation():
     assert oracle > 1.05 * cs and me > 1.05 * cs
 
 
+def test_the_drift_bench_lists_where_me_is_worse_than_cs_alone_and_whether_the_oracle_is():
+    """Beside the targets (judged against the worse of C.S. and the oracle), the cases where
+    M.E. + C.S. is more than 2 % worse than C.S. alone, and which of them the oracle is not."""
+    bench = load_benchmark("bench_drift")
+
+    def case(cs, me, oracle):
+        return {"cs": {"figure": cs}, "me": {"figure": me}, "oracle": {"figure": oracle}}
+
+    doc = {"cases": {"a/ramp20": case(1.0, 1.5, 1.5), "b/square": case(1.0, 4.0, 1.0),
+                     "c/sine2": case(1.0, 0.1, 0.1), "d/ramp50": case(1.0, 1.019, 1.5)}}
+    line = bench.worse_than_cs_line(doc)
+    assert line.splitlines() == [
+        "M.E. + C.S. more than 2 % worse than C.S. alone: 2 of 4 cases, the oracle too on 1 of "
+        "them (the exact model restores the nominal design; C.S. on the drifted plant is a "
+        "detuned loop); M.E. alone: b/square", "  a/ramp20, b/square"]
+
+
+def test_the_interop_figures_compare_the_controller_fmu_with_the_python_loop():
+    """The third table's row on a shortened case: both loops' updates and refusals, the same
+    PI at every sample and y within the tests' bound."""
+    from cosim.loop.scenario import with_overrides
+
+    bench = load_benchmark("interop_figures")
+    labels = [label for label, _ in bench._controller_fmu_scenarios()]
+    assert len(labels) == len(bench.FMU_CONTROLLER_CASES) + 1 == len(set(labels))
+    label, scenario = next(bench._controller_fmu_scenarios())
+    updates, refused, dy, same_pi, model_rel = bench.compare_controller_fmu(
+        with_overrides(scenario, {"duration_s": 1.0}))
+    assert label == "gain_x1.5/sine2" and updates[0] == updates[1] >= 1
+    assert refused[0] == refused[1] and same_pi and dy <= 1e-6 and model_rel <= 1e-4
+
+
 def test_a_one_percent_b1_error_brackets_the_exact_models_square_overshoot():
     """The resolution columns of the missed cases: on redraw_down30 / square the overshoot
     grows with the model's b1 (measured: 7.604 / 7.660 / 7.716 % at b1 x0.99 / x1 / x1.01), so
