@@ -599,6 +599,26 @@ def test_the_five_highest_local_maxima_are_refined_whatever_their_frequency():
     assert best == pytest.approx(_fine_maximum(kappa, peaks), abs=1e-9)
 
 
+def test_the_fifth_highest_local_maximum_on_the_grid_is_refined_too():
+    """Four broad bumps hold the four highest grid values (0.60 to 0.66); a sharp one (true
+    height 0.95, width 0.03 decade) is only the fifth on the grid (~0.35, its centre 0.3 of a
+    step off the grid point); a sixth, lower one follows.  The refinement reaches the fifth
+    maximum and finds 0.95 (a refinement of only the four highest would return ~0.67)."""
+    from cosim.design.gap import _refine_maximum
+
+    grid = np.logspace(0.0, 6.0, 61)  # 0.1 decade apart
+    peaks = [(0.5, 0.60, 0.3), (1.5, 0.62, 0.3), (2.5, 0.64, 0.3), (5.5, 0.66, 0.3),
+             (3.53, 0.95, 0.03), (4.5, 0.2, 0.2)]
+    kappa = _bumps(peaks)
+    values = kappa(grid)
+    interior = np.flatnonzero((values[1:-1] >= values[:-2]) & (values[1:-1] >= values[2:])) + 1
+    ranked = sorted(interior.tolist(), key=lambda i: -values[i])
+    assert ranked[4] == 35 and len(ranked) == 6 and values[35] < 0.4
+    best = _refine_maximum(grid, values, kappa, 1e-10)
+    assert best == pytest.approx(_fine_maximum(kappa, peaks), abs=1e-9)
+    assert best > 0.95
+
+
 def test_models_with_a_zero_at_the_origin_or_a_double_integrator_are_kept_whole():
     """s/(s^2 + s + 4) (a zero at s = 0) and 2/(s (s + 3)) (a pole at s = 0): their trailing
     zero coefficients are roots, not padding; the gaps agree with a dense grid."""
@@ -616,6 +636,21 @@ def test_models_with_a_zero_at_the_origin_or_a_double_integrator_are_kept_whole(
     stable = control.tf([2.0], [1.0, 3.0, 1.0])
     assert nugap(integrating, stable) == pytest.approx(
         brute(2 / (s * (s + 3)), 2 / (s * s + 3 * s + 1)), abs=1e-5)
+
+
+def test_a_pole_at_the_origin_skips_kappa_at_zero_without_a_division_by_zero():
+    """kappa(0) is an extreme only when neither model has a pole at s = 0: with one integrator
+    (in either order) the origin is left to the grid, not evaluated as 1/0 (no NaN, no numpy
+    warning, even under warnings-as-errors)."""
+    import warnings
+
+    integrating = control.tf([2.0], [1.0, 3.0, 0.0])
+    stable = control.tf([2.0], [1.0, 3.0, 1.0])
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        forward, backward = nugap(integrating, stable), nugap(stable, integrating)
+    assert math.isfinite(forward) and forward == pytest.approx(backward, abs=1e-9)
+    assert 0.0 < forward < 1.0
 
 
 def test_biproper_models_with_non_monic_denominators_use_their_true_feedthrough():
