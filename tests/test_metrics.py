@@ -56,6 +56,19 @@ def test_delayed_sine_phase_lag_and_peak_delay(frequency_hz, delay_samples):
     assert out["phase_lag_peak_delay_deg"] == pytest.approx(expected_deg)
 
 
+def test_the_fundamental_fit_takes_out_each_signals_own_offset():
+    """A sine about 20 um (y about 19.5 um: a steady offset of its own) over a steady window
+    of 2.6 periods, not whole ones: the fit's constant term takes each offset out, so the
+    lag is the delay's, 360 f d T, to rounding (a fit of sin and cos only would lean on the
+    offsets over the part period)."""
+    dt, f, delay = 1e-3, 2.0, 9
+    t = np.arange(0, 1.8, dt)
+    r = 20.0 + 10 * np.sin(2 * math.pi * f * t)
+    y = 19.5 + 10 * np.sin(2 * math.pi * f * (t - delay * dt))
+    out = metrics.sine_metrics(t, r, y, f, dt)
+    assert out["phase_lag_fundamental_deg"] == pytest.approx(360.0 * f * delay * dt, abs=1e-9)
+
+
 def test_tracking_errors_and_compute_metrics_dispatch():
     r = np.array([0.0, 1.0, 2.0, 3.0])
     y = np.array([0.0, 0.0, 2.0, 5.0])
