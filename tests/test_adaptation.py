@@ -211,6 +211,21 @@ def test_a_gramian_factor_reproduces_the_gramian_even_when_singular():
     np.testing.assert_allclose(_gramian_factor(full) @ _gramian_factor(full).T, full, rtol=1e-12)
 
 
+def test_a_gramian_factor_gives_a_slightly_negative_eigenvalue_no_weight():
+    """A Gramian of rank 2 whose null directions came out at 0 and -1e-10 (round-off of a
+    Lyapunov solve): the factor is that of the Gramian with both set to 0 (clipped, not
+    sqrt(|-1e-10|) = 1e-5 along a direction no input reaches), so L L' is the positive
+    semi-definite Gramian and L has no weight along the null directions."""
+    from cosim.design.adaptation import _gramian_factor
+
+    q, _ = np.linalg.qr(np.random.default_rng(5).standard_normal((4, 4)))
+    gramian = q @ np.diag([2.0, 1.0, 0.0, -1e-10]) @ q.T
+    factor = _gramian_factor(gramian)
+    assert np.linalg.norm(factor.T @ q[:, 2:]) < 1e-7
+    np.testing.assert_allclose(factor @ factor.T, q @ np.diag([2.0, 1.0, 0.0, 0.0]) @ q.T,
+                               atol=1e-12)
+
+
 def _tf_of(a, b, c, d, s):
     return (c @ np.linalg.solve(s * np.eye(a.shape[0]) - a, b) + d)[0, 0] if a.size else d[0, 0]
 
