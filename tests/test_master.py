@@ -12,7 +12,7 @@ from cosim.plant.data import PlantModel, load_plant_set
 from cosim.loop.scenario import load_scenario, with_overrides
 from cosim.paths import SCENARIOS_DIR
 from cosim.loop.runner import simulate
-from cosim.loop.signals import Square
+from cosim.loop.signals import Sine, Square
 from cosim.loop.supervisor import Supervisor
 
 KP = [0.0715, 0.0407, 0.0232]
@@ -116,3 +116,170 @@ def test_diverging_run_stops_and_keeps_its_data():
     assert not rec.complete and "diverged" in rec.message
     assert 1500 < rec.steps_done < steps and rec.y_um.shape == (rec.steps_done,)
     assert abs(rec.y_um[-1]) > 200.0 and np.all(np.abs(rec.y_um[:-1]) <= 200.0)
+
+
+class _RecordingEstimator:
+    """Keeps every (y, v) it is fed; never has an estimate."""
+
+    def __init__(self):
+        self.rows = []
+
+    def update(self, y_um, v_volt):
+        self.rows.append((y_um, v_volt))
+        return None
+
+    def reset(self):
+        self.rows = []
+
+
+class _RecordingGuard:
+    """Keeps every (y, v) it observes; refuses nothing (it is never asked)."""
+
+    rejected_count = 0
+
+    def __init__(self):
+        self.rows = []
+
+    def observe(self, y_um, v_volt):
+        self.rows.append((y_um, v_volt))
+
+    def accept(self, model):
+        return model
+
+
+@pytest.mark.parametrize("coupling", ["direct", "delayed"])
+def test_the_estimator_and_the_guard_get_the_voltage_applied_over_the_last_step(coupling):
+    """(y(k), v(k-1)) with v(k-1) the voltage the plant got over [t_k-1, t_k] (the recorded
+    v_volt, 0 at k = 0): under the delayed coupling that is the command of k - 2, not the one
+    of k - 1 the plant gets next."""
+    steps = 60
+    estimator, guard = _RecordingEstimator(), _RecordingGuard()
+    r = Sine().samples(np.arange(steps) * T)
+    rec = run_master(LtiPlant(_config()), FixedPI(KP, KI, 0, T), r, sample_time_s=T,
+                     steps=steps, model=PLANTS.nominal, estimator=estimator, guard=guard,
+                     coupling=coupling)
+    assert rec.complete
+    expected = list(zip(rec.y_um.tolist(), [0.0] + rec.v_volt[:-1].tolist()))
+    assert estimator.rows == expected
+    assert guard.rows == expected
+    assert len(set(rec.v_volt[1:].tolist())) > 10  # the voltages differ from sample to sample
+
+
+class _ConstantPlant:
+    """Reads a fixed y (= y_true) whatever it is given."""
+
+    def __init__(self, y_um):
+        self.y_um = y_um
+
+    def read_values(self):
+        return self.y_um, self.y_um, 1
+
+    def step(self, v_volt, dt_s):
+        pass
+
+
+@pytest.mark.parametrize("y_um", [200.0, -200.0])
+def test_a_reading_exactly_at_the_divergence_limit_is_not_a_divergence(y_um):
+    """The run stops when |y| exceeds the limit: at the limit it goes on; a hair beyond, it
+    stops at the first sample."""
+    steps = 20
+    rec = run_master(_ConstantPlant(y_um), FixedPI(KP, KI, 0, T), _reference(steps, 0),
+                     sample_time_s=T, steps=steps, model=PLANTS.nominal,
+                     divergence_limit_um=200.0)
+    assert rec.complete and rec.steps_done == steps
+    beyond = np.nextafter(y_um, 2.0 * y_um)
+    rec = run_master(_ConstantPlant(beyond), FixedPI(KP, KI, 0, T), _reference(steps, 0),
+                     sample_time_s=T, steps=steps, model=PLANTS.nominal,
+                     divergence_limit_um=200.0)
+    assert not rec.complete and rec.steps_done == 1
+
+
+def test_a_diverged_runs_last_row_has_a_reference_but_no_filtered_reference():
+    """The row a divergence stops at has its y and r, but no command was computed there: its
+    r_filtered stays NaN (every earlier row's is r, no pre-compensator)."""
+    steps = 3000
+    unstable = FixedPI([-0.5, 0, 0], [-50.0, 0, 0], 0, T)  # positive feedback
+    r = _reference(steps, 0)
+    rec = run_master(LtiPlant(_config()), unstable, r, sample_time_s=T, steps=steps,
+                     model=PLANTS.nominal, divergence_limit_um=200.0)
+    n = rec.steps_done
+    assert not rec.complete and 1 < n < steps
+    np.testing.assert_array_equal(rec.r_um, r[:n])
+    np.testing.assert_array_equal(rec.r_filtered_um[:-1], r[:n - 1])
+    assert np.isnan(rec.r_filtered_um[-1])
+
+
+class _Unadaptable:
+    """Returns, every sample, a stable model with its zero in the right half plane
+    (b0 < 0): the adaptation C G0 / G_est refuses it."""
+
+    v_lag_samples = 1
+
+    def update(self, y_um, v_volt):
+        return PlantModel("rhp_zero", 149.0, -3.2e5, 521.3, 4.5e4)
+
+    def reset(self):
+        pass
+
+
+class _EveryOtherGuard:
+    """Accepts its 1st, 3rd, 5th ... estimate and refuses the others (counted)."""
+
+    def __init__(self):
+        self.calls = 0
+        self.rejected_count = 0
+
+    def accept(self, model):
+        self.calls += 1
+        if self.calls % 2:
+            return model
+        self.rejected_count += 1
+        return None
+
+
+def test_refusals_count_the_guards_and_the_adaptations_alike():
+    """rejected_estimates = the guard's refusals + the accepted estimates the adaptation could
+    not use (the model in use is kept through both)."""
+    from cosim.design.adaptation import adapt_pi
+
+    steps = 200
+    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
+    guard = _EveryOtherGuard()
+    rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
+                     model=PLANTS.nominal, estimator=_Unadaptable(), guard=guard,
+                     update_period_samples=10)
+    assert rec.complete and guard.calls == 19  # k = 10, 20, ..., 190
+    assert guard.rejected_count == 9 and rec.model_updates == 0
+    assert rec.rejected_estimates == 19  # 9 refused by the guard, 10 by the adaptation
+    assert "adaptation to" in rec.first_estimator_error and sup.model is PLANTS.nominal
+
+
+class _SteppedLti(LtiPlant):
+    """An LtiPlant that counts its steps."""
+
+    steps_taken = 0
+
+    def step(self, v_volt, dt_s):
+        self.steps_taken += 1
+        return super().step(v_volt, dt_s)
+
+
+def test_progress_is_reported_once_each_chunk_of_steps_is_done():
+    """update(PROGRESS_CHUNK) each time another PROGRESS_CHUNK steps have been taken: never
+    ahead of the run (2500 steps: at 1000 and 2000 steps; the rest is the bar's close)."""
+    from cosim.loop.master import PROGRESS_CHUNK
+
+    steps = 2500
+    plant = _SteppedLti(_config())
+
+    class Progress:
+        seen = []
+
+        def update(self, n):
+            self.seen.append((n, plant.steps_taken))
+
+    progress = Progress()
+    rec = run_master(plant, FixedPI(KP, KI, 0, T), _reference(steps, 0), sample_time_s=T,
+                     steps=steps, model=PLANTS.nominal, progress=progress)
+    assert rec.complete and PROGRESS_CHUNK == 1000
+    assert progress.seen == [(1000, 1000), (1000, 2000)]
