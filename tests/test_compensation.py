@@ -259,6 +259,46 @@ def test_compensated_cpre_loop_is_the_direct_cpre_loop(case):
     assert np.max(np.abs(uncompensated["y_um"] - a["y_um"])) > 20 * tolerance_um
 
 
+class _DriftingEstimate:
+    """Complete rows (v_lag_samples 0); call n returns G0 with b1 scaled by 1 + 1e-4 n, so
+    each estimate names the sample it was made at."""
+
+    v_lag_samples = 0
+
+    def __init__(self):
+        self.calls = 0
+
+    def update(self, y_um, v_volt):
+        self.calls += 1
+        g0 = DESIGN.nominal
+        return g0.__class__("drift", g0.b1 * (1.0 + 1e-4 * self.calls), g0.b0, g0.a1, g0.a0)
+
+    def reset(self):
+        self.calls = 0
+
+
+def test_an_estimate_made_ahead_is_recorded_at_the_sample_it_is_handed_on_for():
+    """M.E. one sample ahead: the estimate of step k serves sample k + 1, where the model in use
+    changes; its columns are recorded from that sample too (every 10th, first at 10), so the
+    estimate and the model in use agree at every hand-on, as in the direct loop."""
+    from cosim.loop.master import run_master
+    from cosim.plant.interface import PlantConfig
+    from cosim.plant.lti import LtiPlant
+
+    steps = 100
+    controller = DelayCompensator(Supervisor(DESIGN.kp, DESIGN.ki, T_S, DESIGN.nominal), T_S)
+    r = Square().samples(np.arange(steps + controller.lookahead_samples) * T_S)
+    plant = LtiPlant(PlantConfig(plants=(DESIGN.nominal,), active_index=1))
+    rec = run_master(plant, controller, r, sample_time_s=T_S, steps=steps,
+                     model=DESIGN.nominal, estimator=_DriftingEstimate(), coupling="delayed",
+                     estimation_ahead=True, update_period_samples=10)
+    assert rec.complete and rec.model_updates == 9  # samples 10, 20, ..., 90
+    est_k, model_k = rec.estimate_columns[:, 3], rec.model_columns[:, 3]
+    assert np.all(np.isnan(est_k[:10])) and not np.isnan(est_k[10])
+    np.testing.assert_array_equal(est_k[10:], model_k[10:])
+    assert [k for k, _ in rec.models_in_use] == list(range(0, 100, 10))
+
+
 def test_the_master_refuses_a_second_prefilter_beside_the_compensators():
     from cosim.loop.controllers import PrecompensatorBank
     from cosim.loop.master import run_master
