@@ -374,7 +374,7 @@ def _run_summary(metrics: dict) -> str:
 def _run(args) -> int:
     from cosim.files import check_replaceable
     from cosim.loop.scenario import load_scenario, with_overrides
-    from cosim.loop.notes import estimator_failures_reported, run_notes
+    from cosim.loop.notes import estimator_failure_note, estimator_failures_reported, run_notes
     from cosim.loop.runner import simulate, write_results
 
     from cosim.paths import SCENARIOS_DIR
@@ -412,7 +412,7 @@ def _run(args) -> int:
         bank_note = published_bank_note(scenario)
         if bank_note is not None:
             print(f"cosim: note: {scenario.name}: {bank_note}", file=sys.stderr)
-        with estimator_failures_reported():  # among the run's notes below
+        with estimator_failures_reported():  # noted below, complete or not
             result = simulate(scenario, progress=True, fmi_version=args.fmi_version,
                               controller_kind=args.controller)
         folder = write_results(result, args.out)
@@ -423,6 +423,9 @@ def _run(args) -> int:
         else:
             print(f"cosim: {scenario.name}: {result.message}; incomplete results in "
                   f"{folder}", file=sys.stderr)
+            failures = estimator_failure_note(result)  # the warning is held above
+            if failures is not None:
+                print(f"cosim: note: {scenario.name}: {failures}", file=sys.stderr)
             status = 1
     return status
 

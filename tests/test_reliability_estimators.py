@@ -393,8 +393,9 @@ def test_estimator_raising_from_the_first_sample_runs_on_the_nominal(tmp_path, m
     np.testing.assert_array_equal(result.timeseries["v_volt"], nominal.timeseries["v_volt"])
 
 
-def test_cosim_run_notes_an_estimator_that_fails_once_and_warns_nothing_besides(tmp_path):
-    """The CLI names the failures among its notes (one line), not as a Python warning too."""
+def cosim_run_broken_onnx(tmp_path, top_keys: str = "") -> tuple[int, str, list]:
+    """`cosim run` of a scenario whose ONNX estimator raises at every update (``top_keys``: more
+    top-level keys); (exit code, stderr, the EstimatorFailureWarnings given)."""
     import contextlib
     import io
 
@@ -404,19 +405,39 @@ def test_cosim_run_notes_an_estimator_that_fails_once_and_warns_nothing_besides(
     path = tmp_path / "broken.toml"
     path.write_text(SCENARIO.format(name="broken", duration=0.3, plant="lti", enabled="true",
                                     period=PERIOD).replace(
-        'estimator = "rls"', 'estimator = "onnx"\nonnx_path = "bad.onnx"'))
+        'estimator = "rls"', 'estimator = "onnx"\nonnx_path = "bad.onnx"').replace(
+        "seed = 2\n", f"seed = 2\n{top_keys}"))
     stdout, stderr = io.StringIO(), io.StringIO()
     with warnings.catch_warnings(record=True) as caught, contextlib.redirect_stdout(stdout), \
             contextlib.redirect_stderr(stderr):
         warnings.simplefilter("always")
         code = main(["run", str(path), "--out", str(tmp_path / "out")])
-    assert code == 0, stderr.getvalue()
-    assert not [w for w in caught if issubclass(w.category, EstimatorFailureWarning)]
-    notes = [line for line in stderr.getvalue().splitlines() if "the estimator raised" in line]
+    return code, stderr.getvalue(), [w for w in caught
+                                     if issubclass(w.category, EstimatorFailureWarning)]
+
+
+def test_cosim_run_notes_an_estimator_that_fails_once_and_warns_nothing_besides(tmp_path):
+    """The CLI names the failures among its notes (one line), not as a Python warning too."""
+    code, stderr, warned = cosim_run_broken_onnx(tmp_path)
+    assert code == 0, stderr
+    assert not warned
+    notes = [line for line in stderr.splitlines() if "the estimator raised" in line]
     assert len(notes) == 1 and notes[0].startswith("cosim: note: broken: the estimator raised at ")
     assert "so it was C.S. with G0" in notes[0]
     metrics = json.loads((tmp_path / "out" / "broken" / "metrics.json").read_text())
     assert metrics["estimator_failures"] > 0 and metrics["model_updates"] == 0
+
+
+def test_cosim_run_notes_the_estimators_failures_of_a_run_that_diverged(tmp_path):
+    """An incomplete run prints no notes, but the warning of its estimator's failures is held
+    all the same: without this note they were said nowhere but in metrics.json."""
+    code, stderr, warned = cosim_run_broken_onnx(tmp_path, "divergence_limit_um = 5.0\n")
+    assert code == 1 and "broken: run diverged at t = " in stderr, stderr
+    assert not warned
+    notes = [line for line in stderr.splitlines() if "the estimator raised" in line]
+    assert len(notes) == 1 and notes[0].startswith("cosim: note: broken: the estimator raised at ")
+    metrics = json.loads((tmp_path / "out" / "broken" / "metrics.json").read_text())
+    assert metrics["complete"] is False and metrics["estimator_failures"] > 0
 
 
 def test_a_run_whose_estimator_never_fails_warns_nothing(tmp_path, monkeypatch):
