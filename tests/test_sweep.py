@@ -656,13 +656,16 @@ def _drawn_figures(monkeypatch, spec, cases, records, key):
     return drawn
 
 
-def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch):
+@pytest.mark.parametrize("configurations", [("C.S.", "M.E. + C.S."), ("base",)],
+                         ids=["two configurations", "one (the narrowest panels)"])
+def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch, configurations):
     """The words on a panel with no value (a sweep of sines: no overshoot, no settling time)
     fit inside that panel: with matplotlib's wrap, which wraps at the figure's edge, "(defined
-    for step and square references only)" ran across the neighbouring panels."""
+    for step and square references only)" ran across the neighbouring panels; and lines of 28
+    characters still ran past the edges of a sweep of one configuration's box plots."""
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
-    cases = [sweep.Case(i, f"h{i}", "base", configuration, {"control.slots": 1 + i % 2}, {})
-             for i, configuration in enumerate(("C.S.", "C.S.", "M.E. + C.S.", "M.E. + C.S."))]
+    cases = [sweep.Case(i, f"h{i}", "base", configurations[i % len(configurations)],
+                        {"control.slots": 1 + i % 2}, {}) for i in range(4)]
     records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
                                     {"rmse_um": 0.5 + 0.01 * c.index, "overshoot_pct": None,
                                      "settling_time_s": None}) for c in cases}

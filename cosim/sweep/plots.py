@@ -48,8 +48,9 @@ WHY_NULL = {"overshoot_pct": "defined for step and square references only",
                                "settles within the run"}
 
 
-#: Characters a line of a panel's words holds (the narrowest panel, at font size 8).
-WHY_NULL_WIDTH = 28
+#: Characters a line of a panel's words holds (the narrowest panel, at font size 8: the box
+#: plots of a sweep of one configuration, whose panels 26 fill).
+WHY_NULL_WIDTH = 24
 
 
 def _say_no_value(ax, metric: str, any_ok: bool) -> None:
