@@ -746,6 +746,24 @@ def test_a_sweep_whose_cases_all_failed_says_so_on_every_panel(tmp_path, monkeyp
         assert [p.split(":")[1] for p in panels] == ["\nno case ran to completion"] * 3
 
 
+def test_box_plots_with_no_box_have_no_legend_of_the_marks(tmp_path, monkeypatch):
+    """A sweep whose cases all failed draws no box: a legend naming the box, median, mean and
+    outliers had nothing to name there."""
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
+             sweep.Case(1, "h1", "base", "base", {"control.slots": 2}, {})]
+    failed = {"h0": _record("h0", sweep.STATUS_DIVERGED, {"rmse_um": 3.0}),
+              "h1": _record("h1", sweep.STATUS_ERROR, {})}
+    plots.plot_distributions(spec, cases, failed)
+    plots.plot_distributions(spec, cases, {**failed, "h1": _record("h1", sweep.STATUS_OK,
+                                                                   {"rmse_um": 0.5})})
+    assert [len(figure.legends) for figure in figures] == [0, 1]
+
+
 # ------------------------------------------------------------------------------- executors
 
 

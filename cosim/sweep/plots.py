@@ -85,6 +85,7 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
     figure = Figure(figsize=(5.0 + 1.2 * len(labels), 4.2))
     axes = figure.subplots(1, len(PLOTTED_METRICS), squeeze=False)[0]
     ok = _ok_cases(cases, records)
+    boxes = False
     for ax, metric in zip(axes, PLOTTED_METRICS):
         data = []
         for label in labels:
@@ -97,15 +98,17 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
             continue
         ax.boxplot(data, showmeans=True, whis=BOX_WHISKER_IQR, medianprops=MEDIAN_STYLE,
                    meanprops=MEAN_STYLE, flierprops=OUTLIER_STYLE)
+        boxes = True
         counts = [sum(1 for v in group if not math.isnan(v)) for group in data]
         ax.set_xticks(range(1, len(labels) + 1),
                       [f"{label} (n = {n})" for label, n in zip(labels, counts)],
                       rotation=20, ha="right", fontsize=8)
         ax.set_ylabel(METRIC_LABELS.get(metric, metric))
         ax.grid(True, alpha=0.3)
-    figure.legend(handles=_box_legend_handles(), loc="lower center", ncol=4, fontsize=7,
-                  frameon=False)
-    figure.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
+    if boxes:  # else every panel says in words why it has none: no marks to name
+        figure.legend(handles=_box_legend_handles(), loc="lower center", ncol=4, fontsize=7,
+                      frameon=False)
+    figure.tight_layout(rect=(0.0, 0.07 if boxes else 0.0, 1.0, 1.0))
     return _png(figure)
 
 
