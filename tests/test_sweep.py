@@ -898,8 +898,11 @@ def test_a_dask_scheduler_lost_while_the_cases_run_is_one_message(caplog):
                     for position, outcome in executor.run(time.sleep, [0.2] * 20):
                         outcomes.append((position, outcome))
                         if scheduler.poll() is None:
+                            log_level = logging.getLogger("distributed.client").level
                             scheduler.kill()
                             scheduler.wait()
+            # the client's log, held while the lost client closed, is the process's again
+            assert logging.getLogger("distributed.client").level == log_level
     finally:
         worker.kill()
         scheduler.kill()

@@ -379,6 +379,7 @@ class DaskExecutor:
         self._cluster = None
         self._address = address
         self._futures: list = []
+        self._client_log_level: int | None = None  # while a lost scheduler's log is held
         if local_workers is not None:
             _check_local_workers(local_workers, f"--dask local:{local_workers}")
             try:
@@ -444,8 +445,12 @@ class DaskExecutor:
 
     def _lost_error(self) -> UserError:
         # the client's reconnection, given up when it is closed, logs an ERROR with two chained
-        # tracebacks of Dask's; the message below says all of it
-        logging.getLogger("distributed.client").setLevel(logging.CRITICAL)
+        # tracebacks of Dask's; the message below says all of it (the level is put back by
+        # close, once the client is closed: the process's logging is not this sweep's)
+        client_log = logging.getLogger("distributed.client")
+        if self._client_log_level is None:
+            self._client_log_level = client_log.level
+        client_log.setLevel(logging.CRITICAL)
         where = f"--dask {self._address}" if self._address else self.description
         return UserError(f"{where}: lost the connection to the Dask scheduler while the sweep "
                          "ran; the cases that finished are kept: run the same command again "
@@ -461,6 +466,9 @@ class DaskExecutor:
         if self._client is not None:
             self._client.close()
             self._client = None
+        if self._client_log_level is not None:
+            logging.getLogger("distributed.client").setLevel(self._client_log_level)
+            self._client_log_level = None
         if self._cluster is not None:
             self._cluster.close()
             self._cluster = None
