@@ -769,6 +769,18 @@ def test_an_archive_declares_the_units_of_its_fmus_and_defines_each_in_its_scope
     assert checked > 50  # the connectors and the coefficients, gains and settings
 
 
+def test_an_archive_refuses_a_unit_it_cannot_define():
+    """A unit outside the FMUs' definitions (cosim.fmu.build.UNITS) was left out of ssd:Units
+    while its connector still declared it: an SSD naming a unit nothing in it defines."""
+    from cosim.errors import ArgumentValueError
+    from cosim.interop.ssp import CONTROLLER, PLANT, render_ssd
+
+    scenario = load_scenario(SCENARIOS_DIR / "square_cs.toml")
+    with pytest.raises(ArgumentValueError, match=r"render_ssd\(units=\.\.\.\): units without a "
+                       r"definition in cosim\.fmu\.build\.UNITS: plant\.y \('mm'\)$"):
+        render_ssd(scenario, [], units={PLANT: {"v": "V", "y": "mm"}, CONTROLLER: {"v": "V"}})
+
+
 def test_every_plant_parameter_of_a_scenario_is_compiled_into_its_archive(ssp_dir):
     """Hysteresis, drift and saturation too (the scenario above has none of them, so its run
     could not show them), in the model description and in the C code the FMU runs."""

@@ -130,6 +130,20 @@ def _units_xml(tag: str, units, indent: str) -> str:
     return f'{indent}<{tag}>\n{rows}\n{indent}</{tag}>\n'
 
 
+def _check_units(units: dict[str, dict[str, str]]) -> None:
+    """Refuse a unit the archive could not define (it defines those of
+    :data:`cosim.fmu.build.UNITS`, as the FMUs do): declared without a definition, the SSD
+    would name a unit no element of it defines."""
+    from cosim.errors import ArgumentValueError
+    from cosim.fmu.build import UNITS
+
+    unknown = [f"{component}.{variable} ({unit!r})" for component, table in units.items()
+               for variable, unit in table.items() if unit not in UNITS]
+    if unknown:
+        raise ArgumentValueError(f"render_ssd(units=...): units without a definition in "
+                                 f"cosim.fmu.build.UNITS: {', '.join(unknown)}")
+
+
 def _parameter_set_xml(name: str, parameters, indent: str, units: dict[str, str]) -> str:
     rows = []
     used = []
@@ -218,6 +232,7 @@ def render_ssd(scenario, controller_parameters, delay_compensation: bool = True,
     ``ssv:Units`` in each parameter set); none without it.
     """
     units = units or {}
+    _check_units(units)
     plant_units, controller_units = units.get(PLANT, {}), units.get(CONTROLLER, {})
     ns = " ".join(f'xmlns:{k}="{v}"' for k, v in SSD_NAMESPACES.items())
     components = "\n".join([
