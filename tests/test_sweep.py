@@ -656,13 +656,16 @@ def _drawn_figures(monkeypatch, spec, cases, records, key):
     return drawn
 
 
-def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch):
+@pytest.mark.parametrize("configurations", [("C.S.", "M.E. + C.S."), ("base",)],
+                         ids=["two configurations", "one (the narrowest panels)"])
+def test_a_panels_words_stay_inside_the_panel(tmp_path, monkeypatch, configurations):
     """The words on a panel with no value (a sweep of sines: no overshoot, no settling time)
     fit inside that panel: with matplotlib's wrap, which wraps at the figure's edge, "(defined
-    for step and square references only)" ran across the neighbouring panels."""
+    for step and square references only)" ran across the neighbouring panels; and lines of 28
+    characters still ran past the edges of a sweep of one configuration's box plots."""
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
-    cases = [sweep.Case(i, f"h{i}", "base", configuration, {"control.slots": 1 + i % 2}, {})
-             for i, configuration in enumerate(("C.S.", "C.S.", "M.E. + C.S.", "M.E. + C.S."))]
+    cases = [sweep.Case(i, f"h{i}", "base", configurations[i % len(configurations)],
+                        {"control.slots": 1 + i % 2}, {}) for i in range(4)]
     records = {c.case_hash: _record(c.case_hash, sweep.STATUS_OK,
                                     {"rmse_um": 0.5 + 0.01 * c.index, "overshoot_pct": None,
                                      "settling_time_s": None}) for c in cases}
@@ -741,6 +744,24 @@ def test_a_sweep_whose_cases_all_failed_says_so_on_every_panel(tmp_path, monkeyp
                "h1": _record("h1", sweep.STATUS_ERROR, {})}
     for panels in _panel_texts(monkeypatch, tmp_path, records):
         assert [p.split(":")[1] for p in panels] == ["\nno case ran to completion"] * 3
+
+
+def test_box_plots_with_no_box_have_no_legend_of_the_marks(tmp_path, monkeypatch):
+    """A sweep whose cases all failed draws no box: a legend naming the box, median, mean and
+    outliers had nothing to name there."""
+    from cosim.sweep import plots
+
+    figures = []
+    monkeypatch.setattr(plots, "_png", lambda figure: figures.append(figure) or b"")
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),
+             sweep.Case(1, "h1", "base", "base", {"control.slots": 2}, {})]
+    failed = {"h0": _record("h0", sweep.STATUS_DIVERGED, {"rmse_um": 3.0}),
+              "h1": _record("h1", sweep.STATUS_ERROR, {})}
+    plots.plot_distributions(spec, cases, failed)
+    plots.plot_distributions(spec, cases, {**failed, "h1": _record("h1", sweep.STATUS_OK,
+                                                                   {"rmse_um": 0.5})})
+    assert [len(figure.legends) for figure in figures] == [0, 1]
 
 
 # ------------------------------------------------------------------------------- executors
@@ -877,8 +898,11 @@ def test_a_dask_scheduler_lost_while_the_cases_run_is_one_message(caplog):
                     for position, outcome in executor.run(time.sleep, [0.2] * 20):
                         outcomes.append((position, outcome))
                         if scheduler.poll() is None:
+                            log_level = logging.getLogger("distributed.client").level
                             scheduler.kill()
                             scheduler.wait()
+            # the client's log, held while the lost client closed, is the process's again
+            assert logging.getLogger("distributed.client").level == log_level
     finally:
         worker.kill()
         scheduler.kill()
