@@ -346,7 +346,7 @@ def worse_than_cs_line(doc: dict) -> str:
     return (f"M.E. + C.S. more than {100 * WORSE_THAN_CS:g} % worse than C.S. alone: {len(worse)} "
             f"of {len(cases)} cases, the oracle too on {len(oracle_too)} of them (the exact model "
             f"restores the nominal design; C.S. on the drifted plant is a detuned loop)"
-            + (f"; M.E. alone: {', '.join(alone)}" if alone else "")
+            + (f"; M.E. but not the oracle: {', '.join(alone)}" if alone else "")
             + (f"\n  {', '.join(worse)}" if worse else ""))
 
 

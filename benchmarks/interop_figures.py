@@ -139,9 +139,9 @@ def _controller_fmu_scenarios():
 
     suite = load_suite()
     for plant, ref, what, overrides in FMU_CONTROLLER_CASES:
-        yield f"{plant}/{ref}" + (f", {what}" if what else ""), with_overrides(suite_scenario(suite, plant, ref, "me", plant_kind="lti"),
-                                    {"precompensator.enabled": False, "duration_s": 2.5,
-                                     **overrides})
+        scenario = suite_scenario(suite, plant, ref, "me", plant_kind="lti")
+        yield f"{plant}/{ref}" + (f", {what}" if what else ""), with_overrides(
+            scenario, {"precompensator.enabled": False, "duration_s": 2.5, **overrides})
     yield "sine5_me_cs, 6 s, drift", with_overrides(
         load_scenario(SCENARIOS_DIR / "sine5_me_cs.toml"), LONG_RUN)
 

@@ -113,7 +113,7 @@ def test_the_drift_bench_lists_where_me_is_worse_than_cs_alone_and_whether_the_o
     assert line.splitlines() == [
         "M.E. + C.S. more than 2 % worse than C.S. alone: 2 of 4 cases, the oracle too on 1 of "
         "them (the exact model restores the nominal design; C.S. on the drifted plant is a "
-        "detuned loop); M.E. alone: b/square", "  a/ramp20, b/square"]
+        "detuned loop); M.E. but not the oracle: b/square", "  a/ramp20, b/square"]
 
 
 def test_the_interop_figures_compare_the_controller_fmu_with_the_python_loop():
