@@ -374,7 +374,7 @@ def _run_summary(metrics: dict) -> str:
 def _run(args) -> int:
     from cosim.files import check_replaceable
     from cosim.loop.scenario import load_scenario, with_overrides
-    from cosim.loop.notes import estimator_failure_note, estimator_failures_reported, run_notes
+    from cosim.loop.notes import estimator_failure_note, run_notes
     from cosim.loop.runner import simulate, write_results
 
     from cosim.paths import SCENARIOS_DIR
@@ -412,9 +412,9 @@ def _run(args) -> int:
         bank_note = published_bank_note(scenario)
         if bank_note is not None:
             print(f"cosim: note: {scenario.name}: {bank_note}", file=sys.stderr)
-        with estimator_failures_reported():  # noted below, complete or not
-            result = simulate(scenario, progress=True, fmi_version=args.fmi_version,
-                              controller_kind=args.controller)
+        result = simulate(scenario, progress=True, fmi_version=args.fmi_version,
+                          controller_kind=args.controller,
+                          warn_failures=False)  # noted below, complete or not
         folder = write_results(result, args.out)
         if result.complete:
             print(f"{scenario.name}: {_run_summary(result.metrics)} -> {folder}")

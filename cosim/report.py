@@ -135,7 +135,6 @@ def load_report_scenario(path: Path, input_name: str, quick: bool, estimator: st
 
 def run_all(scenarios_dir: Path, quick: bool, estimator: str | None, log=print) -> list[ReportRun]:
     """Simulate every (input, configuration) of the report, in the table's order."""
-    from cosim.loop.notes import estimator_failures_reported
     from cosim.loop.runner import simulate
 
     scenarios = [(i, c, scenario_path(scenarios_dir, i, c)) for i in INPUTS
@@ -144,8 +143,7 @@ def run_all(scenarios_dir: Path, quick: bool, estimator: str | None, log=print) 
     runs = []
     for input_name, configuration, path, scenario in loaded:
         start = time.perf_counter()
-        with estimator_failures_reported():  # the report's table has estimator_failures
-            result = simulate(scenario)
+        result = simulate(scenario, warn_failures=False)  # its table has estimator_failures
         wall_s = time.perf_counter() - start
         if not result.complete:
             log(f"cosim report: {scenario.name}: {result.message}")

@@ -249,6 +249,7 @@ class _TupleEstimator:
     ({"controller_kind": "c"}, r"simulate\(controller_kind='c'\): expected one of"),
     ({"progress": "no"}, r"simulate\(progress='no'\): expected True or False.*got str"),
     ({"progress": None}, r"simulate\(progress=None\): expected True or False"),
+    ({"warn_failures": "no"}, r"simulate\(warn_failures='no'\): expected True or False"),
 ])
 def test_simulate_names_the_argument_of_a_wrong_type_or_value(arguments, message):
     scenario = with_overrides(_short_lti(), {"estimation.enabled": True})

@@ -442,6 +442,39 @@ def test_cosim_run_notes_the_estimators_failures_of_a_run_that_diverged(tmp_path
     assert metrics["complete"] is False and metrics["estimator_failures"] > 0
 
 
+def test_a_caller_that_reports_the_failures_itself_gets_no_warning(tmp_path, monkeypatch):
+    """``warn_failures=False`` (what ``cosim run``, sweeps and reports pass): the same run and
+    metrics, no warning; nothing process-wide is changed for it (the next run warns again)."""
+    guard = EstimateGuard(G0, guard_threshold())
+    monkeypatch.setattr(runner, "make_estimator_and_guard",
+                        lambda s, nominal, plant=None: (FailingEstimator(0), guard))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EstimatorFailureWarning)
+        quiet = runner.simulate(scenario(tmp_path), warn_failures=False)
+    assert quiet.metrics["estimator_failures"] == STEPS
+    with pytest.warns(EstimatorFailureWarning):
+        loud = runner.simulate(scenario(tmp_path))
+    np.testing.assert_array_equal(quiet.timeseries["v_volt"], loud.timeseries["v_volt"])
+
+
+def test_a_sweep_case_whose_estimator_fails_is_recorded_without_a_warning(tmp_path, monkeypatch):
+    """The sweep's record keeps the failures (estimator_failures, first_estimator_error)."""
+    from cosim.loop.scenario import scenario_to_dict
+    from cosim.sweep import run as sweep_run
+
+    guard = EstimateGuard(G0, guard_threshold())
+    monkeypatch.setattr(runner, "make_estimator_and_guard",
+                        lambda s, nominal, plant=None: (FailingEstimator(0), guard))
+    task = {"case_hash": "h1", "scenario": scenario_to_dict(scenario(tmp_path)),
+            "base_dir": str(tmp_path), "file_digests": {}}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", EstimatorFailureWarning)
+        record = sweep_run.run_case(task)
+    assert record["status"] == sweep_run.STATUS_OK, record["error"]
+    assert record["metrics"]["estimator_failures"] == STEPS
+    assert "RuntimeError: estimator process lost" in record["metrics"]["first_estimator_error"]
+
+
 def test_a_run_whose_estimator_never_fails_warns_nothing(tmp_path, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error", EstimatorFailureWarning)

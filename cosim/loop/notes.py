@@ -8,14 +8,13 @@ are printed, never written into the results (which stay the run's alone).
 
 from __future__ import annotations
 
-import contextlib
 import math
 import warnings
 
 import numpy as np
 
 __all__ = ["EstimatorFailureWarning", "SATURATED_SHARE_NOTED", "TABLE_SPAN_NOTED",
-           "estimation_note", "estimator_failure_note", "estimator_failures_reported",
+           "estimation_note", "estimator_failure_note",
            "precompensator_frequency_note", "reference_span_note", "run_notes",
            "saturation_note", "warn_estimator_failures"]
 
@@ -117,15 +116,6 @@ def warn_estimator_failures(result) -> None:
     note = estimator_failure_note(result)
     if note is not None:
         warnings.warn(f"{result.scenario.name}: {note}", EstimatorFailureWarning, stacklevel=3)
-
-
-@contextlib.contextmanager
-def estimator_failures_reported():
-    """Runs whose caller reports estimator failures itself (``cosim run``'s notes, a sweep's
-    records, the reports' tables): no :class:`EstimatorFailureWarning` besides."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", EstimatorFailureWarning)
-        yield
 
 
 def run_notes(result) -> list[str]:

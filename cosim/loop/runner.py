@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 
 from cosim.plant.interface import BoucWen, PlantConfig
-from cosim.errors import UserError
+from cosim.errors import UserError, require_type
 from cosim.files import json_safe
+from cosim.schema import plain_scalar
 from cosim.plant.data import PlantModel
 from cosim.loop.scenario import CONTROLLER_NAMES, Scenario, scenario_to_dict
 
@@ -260,7 +261,7 @@ CONTROLLER_KINDS = ("python", "fmu")
 
 
 def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_version: int = 2,
-             controller_kind: str = "python") -> RunResult:
+             controller_kind: str = "python", warn_failures: bool = True) -> RunResult:
     """Run one scenario and return the result in memory (nothing is written).
 
     Parameters
@@ -283,6 +284,9 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
         The Python supervisor (default) or the controller FMU
         (:mod:`cosim.interop.fmu_controller`; with M.E. the FMU runs the scenario's estimator,
         guard and adaptation inside, and ``estimator`` must not be given).
+    warn_failures : bool
+        Give the warning below (False: the caller reports ``metrics["estimator_failures"]``
+        itself, as ``cosim run``'s notes, a sweep's records and the reports do).
 
     Warns
     -----
@@ -294,8 +298,8 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     from cosim.loop.notes import warn_estimator_failures
     from cosim.loop.own_design import plant_slots_problem, scenario_bank, scenario_plant_set
 
-    fmi_version, progress = _check_arguments(scenario, progress, estimator, fmi_version,
-                                             controller_kind)
+    fmi_version, progress, warn_failures = _check_arguments(
+        scenario, progress, estimator, fmi_version, controller_kind, warn_failures)
     _check_valid(scenario)
     slots = plant_slots_problem(scenario)
     if slots is not None:
@@ -380,24 +384,27 @@ def simulate(scenario: Scenario, progress: bool = False, estimator=None, fmi_ver
     if drive_um is not reference_um:  # the figures are scored against r without the dither
         record.r_um[:] = reference_um[:record.r_um.shape[0]]
     result = _result(scenario, record, scenario_doc, file_digests)
-    warn_estimator_failures(result)
+    if warn_failures:
+        warn_estimator_failures(result)
     return result
 
 
-def _check_arguments(scenario, progress, estimator, fmi_version,
-                     controller_kind) -> tuple[int, bool]:
+def _check_arguments(scenario, progress, estimator, fmi_version, controller_kind,
+                     warn_failures) -> tuple[int, bool, bool]:
     """Refuse arguments of :func:`simulate` of the wrong type or value, naming the argument
-    (whatever the plant: ``fmi_version`` too); the FMI version as a plain ``int`` and
-    ``progress`` as a plain ``bool`` (a string such as ``"no"`` is refused, not taken as true)."""
-    from cosim.errors import ArgumentTypeError, require_type
+    (whatever the plant: ``fmi_version`` too); the FMI version as a plain ``int``, ``progress``
+    and ``warn_failures`` as plain ``bool`` (a string such as ``"no"`` is refused, not taken as
+    true)."""
+    from cosim.errors import ArgumentTypeError
     from cosim.fmu.build import FMI_VERSIONS
-    from cosim.schema import plain_scalar
 
     require_type(scenario, Scenario, "simulate", "scenario",
                  "a Scenario (cosim.load_scenario(\"square_cs\") loads one by name or path; "
                  "cosim.parse_scenario(doc, where) validates a dict)")
-    show = plain_scalar(progress)
+    show, warn = plain_scalar(progress), plain_scalar(warn_failures)
     require_type(show, bool, "simulate", "progress", "True or False (a progress bar on stderr)")
+    require_type(warn, bool, "simulate", "warn_failures",
+                 "True or False (an EstimatorFailureWarning when the estimator raised)")
     if estimator is not None and not all(callable(getattr(estimator, method, None))
                                          for method in ("update", "reset")):
         raise ArgumentTypeError(
@@ -413,7 +420,7 @@ def _check_arguments(scenario, progress, estimator, fmi_version,
     if controller_kind not in CONTROLLER_KINDS:
         raise UserError(f"simulate(controller_kind={controller_kind!r}): expected one of "
                         f"{', '.join(map(repr, CONTROLLER_KINDS))}")
-    return version, show
+    return version, show, warn
 
 
 def _check_valid(scenario: Scenario) -> None:

@@ -74,7 +74,6 @@ def run_case(task: dict) -> dict:
         import scipy.linalg  # noqa: F401 - loads scipy's BLAS, so that the limit below covers it
         from threadpoolctl import threadpool_limits
 
-        from cosim.loop.notes import estimator_failures_reported
         from cosim.loop.runner import simulate
         from cosim.loop.scenario import parse_scenario
 
@@ -84,8 +83,8 @@ def run_case(task: dict) -> dict:
                                   f"sweep case {task['case_hash']}",
                                   base_dir=None if base_dir is None else Path(base_dir))
         # the record keeps estimator_failures and first_estimator_error
-        with threadpool_limits(limits=BLAS_THREADS_PER_CASE), estimator_failures_reported():
-            result = simulate(scenario, progress=False)
+        with threadpool_limits(limits=BLAS_THREADS_PER_CASE):
+            result = simulate(scenario, progress=False, warn_failures=False)
         _check_named_files(task)  # the run read them as planned (a change now would be stored
         # under the old contents' hash)
         # the scenario and its files' digests are the record's own (its case hash covers them)
