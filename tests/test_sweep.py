@@ -915,6 +915,30 @@ def test_a_dask_scheduler_lost_while_the_cases_run_is_one_message(caplog):
     assert [r for r in caplog.records if r.name.startswith("distributed.client")] == []
 
 
+def test_what_counts_as_the_scheduler_lost_and_what_as_a_cases_failure():
+    """A cancelled task or a closed connection met while fetching a result counts as the
+    scheduler lost once the client no longer runs; with the client running, the same errors
+    (a case's own OSError, a task cancelled by someone else) are the case's outcome."""
+    from concurrent.futures import CancelledError
+    from types import SimpleNamespace
+
+    from distributed.comm.core import CommClosedError
+
+    from cosim.sweep.executors import DaskExecutor
+
+    executor = object.__new__(DaskExecutor)
+    lost = CancelledError("key")
+    lost.reason = "scheduler-connection-lost"
+    for status, exc, expected in (
+            ("running", lost, True), ("running", CancelledError("key"), False),
+            ("running", CommClosedError("in <TCP>"), False), ("running", OSError("disk"), False),
+            ("running", ValueError("case"), False), ("closed", CancelledError("key"), True),
+            ("connecting", CommClosedError("in <TCP>"), True),
+            ("closed", ValueError("case"), False)):
+        executor._client = SimpleNamespace(status=status)
+        assert executor._scheduler_lost(exc) is expected, (status, exc)
+
+
 def test_unreachable_dask_scheduler_is_a_user_error():
     import socket
 

@@ -433,15 +433,18 @@ class DaskExecutor:
             yield positions[future.key], outcome
 
     def _scheduler_lost(self, exc: BaseException) -> bool:
-        """Whether ``exc`` is the client's cancelling of a task because it lost the
-        scheduler (Dask's ``FutureCancelledError`` with reason ``scheduler-connection-lost``),
-        not a failure of the task or of its worker."""
+        """Whether ``exc`` is the client's loss of the scheduler, not a failure of the task or
+        of its worker: Dask's ``FutureCancelledError`` with reason
+        ``scheduler-connection-lost``, or a cancelled task or a closed connection
+        (``CommClosedError``, an ``OSError``) met while fetching a result once the client is
+        no longer running."""
         from concurrent.futures import CancelledError
 
-        if not isinstance(exc, CancelledError):
-            return False
-        return (getattr(exc, "reason", None) == "scheduler-connection-lost"
-                or getattr(self._client, "status", "running") != "running")
+        if isinstance(exc, CancelledError) and (
+                getattr(exc, "reason", None) == "scheduler-connection-lost"):
+            return True
+        return (isinstance(exc, (CancelledError, OSError))
+                and getattr(self._client, "status", "running") != "running")
 
     def _lost_error(self) -> UserError:
         # the client's reconnection, given up when it is closed, logs an ERROR with two chained
