@@ -556,6 +556,11 @@ def test_the_printed_table_keeps_a_configuration_whose_cases_all_failed(tmp_path
     table = sweep.summary_markdown(sweep.summarise(spec, cases, records))
     assert "| loose | rmse_um | 1 | 0.5 | 0.5 | 0.5 | 0.5 |" in table
     assert "| tight | no case ok (1 failed, 1 missing) | 0 | – | – | – | – |" in table
+    # ok cases without a value of the printed metrics are said so, not "no case ok"
+    records["h2"] = _record("h2", sweep.STATUS_OK, {"rmse_um": None})
+    table = sweep.summary_markdown(sweep.summarise(spec, cases, records))
+    assert ("| tight | 1 ok without a value of these metrics (1 failed, 0 missing) | 0 | – |"
+            in table)
 
 
 def test_write_results_writes_tables_and_plots(tmp_path):

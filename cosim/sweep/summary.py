@@ -163,7 +163,9 @@ def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) 
             cells = [f"{stats[k]:.4g}" for k in ("mean", "p50", "p95", "worst")]
             lines.append(f"| {label} | {metric} | {stats['n']} | " + " | ".join(cells) + " |")
         if len(lines) == rows:  # no figure at all: the configuration still gets its row
-            lines.append(f"| {label} | no case ok ({group['n_failed']} failed, "
+            what = ("no case ok" if not group.get("n_ok") else
+                    f"{group['n_ok']} ok without a value of these metrics")
+            lines.append(f"| {label} | {what} ({group['n_failed']} failed, "
                          f"{group['n_missing']} missing) | 0 | – | – | – | – |")
     if summary.get("grid_cells"):
         lines += ["", "Per grid cell (configuration at grid point, over the random draws):", "",
