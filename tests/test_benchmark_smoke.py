@@ -121,7 +121,12 @@ def test_the_interop_figures_compare_the_controller_fmu_with_the_python_loop():
     PI at every sample and y within the tests' bound."""
     from cosim.loop.scenario import with_overrides
 
+    from test_fmu3 import LONG_RUN, ME_CASES
+
     bench = load_benchmark("interop_figures")
+    # the table's cases are the tests' (tests/test_fmu3.py), its long case the tests' too
+    assert [(p, r, o) for p, r, _, o in bench.FMU_CONTROLLER_CASES] == ME_CASES
+    assert bench.LONG_RUN == LONG_RUN
     labels = [label for label, _ in bench._controller_fmu_scenarios()]
     assert len(labels) == len(bench.FMU_CONTROLLER_CASES) + 1 == len(set(labels))
     label, scenario = next(bench._controller_fmu_scenarios())

@@ -555,12 +555,17 @@ COMPENSATED = {"coupling": "delayed", "delay_compensation": True}
 INCREMENTAL = {"control.predictor": "incremental"}
 
 
-@pytest.mark.parametrize("plant_case,ref,coupling", [
+#: the drift cases the controller FMU runs as the Python loop (benchmarks/interop_figures.py
+#: prints their figures, FMU_CONTROLLER_CASES, kept the same by tests/test_benchmark_smoke.py)
+ME_CASES = [
     ("gain_x1.5", "sine2", {}), ("poles_complex", "square", {}),
     ("poles_complex", "square", DELAYED), ("gain_x1.5", "sine2", COMPENSATED),
     ("redraw_down30", "ramp20", COMPENSATED), ("gain_x1.5", "square", INCREMENTAL),
     ("redraw_down30", "ramp20", {**COMPENSATED, **INCREMENTAL}),
-    ("poles_complex", "square", {**INCREMENTAL, "control.integrator": "velocity"})],
+    ("poles_complex", "square", {**INCREMENTAL, "control.integrator": "velocity"})]
+
+
+@pytest.mark.parametrize("plant_case,ref,coupling", ME_CASES,
     ids=["gain_x1.5-sine2", "poles_complex-square", "delayed", "compensated",
          "compensated-redraw", "incremental", "incremental-compensated-redraw",
          "incremental-velocity"])
@@ -599,6 +604,12 @@ def test_controller_fmu_in_the_master_runs_me_as_the_python_loop(plant_case, ref
                                rtol=1e-4)
 
 
+#: sine5_me_cs made 6 s of a 5 Hz sine of 20 +- 20 um, b0 x1.3 and a 5 %/s gain drift
+LONG_RUN = {"duration_s": 6.0, "reference": {"kind": "sine", "amplitude_um": 20.0,
+                                             "offset_um": 20.0, "frequency_hz": 5.0},
+            "plant": {"kind": "lti", "b0_scale": 1.3, "gain_drift_per_s": 0.05}}
+
+
 def test_controller_fmu_on_a_long_run_with_many_updates_parts_by_rounding_only():
     """A user's kind of case, sine5_me_cs made 6 s of a 5 Hz sine of 20 +- 20 um on a plant
     with b0 x1.3 and a 5 %/s gain drift: the same 51 updates at the same samples and the same
@@ -609,10 +620,7 @@ def test_controller_fmu_on_a_long_run_with_many_updates_parts_by_rounding_only()
     from cosim.loop.scenario import load_scenario, with_overrides
     from cosim.paths import SCENARIOS_DIR
 
-    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine5_me_cs.toml"), {
-        "duration_s": 6.0, "reference": {"kind": "sine", "amplitude_um": 20.0,
-                                         "offset_um": 20.0, "frequency_hz": 5.0},
-        "plant": {"kind": "lti", "b0_scale": 1.3, "gain_drift_per_s": 0.05}})
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine5_me_cs.toml"), LONG_RUN)
     python, fmu = simulate(scenario), simulate(scenario, controller_kind="fmu")
     assert len(python.models_in_use) >= 30
     assert [k for k, _ in fmu.models_in_use] == [k for k, _ in python.models_in_use]
