@@ -423,7 +423,7 @@ def _run(args) -> int:
         else:
             print(f"cosim: {scenario.name}: {result.message}; incomplete results in "
                   f"{folder}", file=sys.stderr)
-            failures = estimator_failure_note(result)  # the warning is held above
+            failures = estimator_failure_note(result)  # simulate's own warning is off above
             if failures is not None:
                 print(f"cosim: note: {scenario.name}: {failures}", file=sys.stderr)
             status = 1

@@ -6,8 +6,8 @@ message on stderr and exits with status 2; it never shows a traceback for a ``Us
 """
 
 __all__ = [
-    "ArgumentTypeError", "ArgumentValueError", "EXTRAS", "UserError", "exit_status_of", "import_optional",
-    "require_extra", "require_type",
+    "ArgumentTypeError", "ArgumentValueError", "EXTRAS", "UserError", "exit_status_of",
+    "import_optional", "require_extra", "require_type",
 ]
 
 
