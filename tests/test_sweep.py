@@ -122,6 +122,13 @@ def test_two_bases_of_one_file_name_are_refused_naming_them(tmp_path):
     "body, fragment",
     [
         ("colour = 3\n", "unknown key(s) ['colour']"),
+        # a key one level too deep: "[plant] unknown key(s) ['b1_scale']" (a key it allows)
+        ("seed = 1\ncount = 2\n[random]\n\"plant.b1_scale.x\" = {relative_uniform = [0, 1]}\n",
+         "[random] 'plant.b1_scale.x': expected 'key' or 'section.key'"),
+        ("[grid]\n\"plant.b1_scale.x\" = [1, 2]\n", "[grid] 'plant.b1_scale.x': expected 'key'"),
+        ("[set]\nplant.b1_scale.x = 1\n", "[set] 'plant.b1_scale.x': expected 'key'"),
+        ("[configurations.a]\n\"plant..x\" = 1\n",
+         "[configurations.a] 'plant..x': expected 'key' or 'section.key'"),
         ('plant = "spice"\n', "plant = 'spice': expected one of"),
         ("[grid]\n\"control.slots\" = []\n", "[grid] 'control.slots' must be a non-empty list"),
         ("[grid]\n\"control.slots\" = 2\n", "[grid] 'control.slots' must be a non-empty list"),

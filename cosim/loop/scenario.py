@@ -37,7 +37,8 @@ __all__ = [
     "ONNX_ESTIMATOR_NAMES", "OUTPUTS", "OutputSpec", "PATH_KEYS", "PLANT", "PRECOMPENSATOR",
     "PlantSpec",
     "PrecompensatorSpec", "R", "REFERENCE", "SECTIONS", "Scenario", "TOP", "TRAVEL_UM",
-    "estimator_file", "load_scenario", "parse_scenario", "scenario_to_dict", "with_overrides",
+    "estimator_file", "load_scenario", "parse_scenario", "scenario_sections", "scenario_to_dict",
+    "with_overrides",
 ]
 
 TRAVEL_UM = 100.0
@@ -504,7 +505,7 @@ SECTIONS = {"": TOP, "plant": PLANT, "control": CONTROL, "estimation": ESTIMATIO
 ONNX_ESTIMATOR_NAMES = ("onnx", "onnx-xgb", "onnx-paper")
 
 
-def _all_sections(doc: dict) -> dict[str, schema.Section]:
+def scenario_sections(doc: dict) -> dict[str, schema.Section]:
     """:data:`SECTIONS` plus the ``[reference]`` of the document's kind (every kind's keys when
     the kind is missing or wrong: that error comes first anyway)."""
     raw = doc.get("reference")
@@ -936,7 +937,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
     """
     if not isinstance(doc, dict):
         raise UserError(f"{where}: expected a table of scenario keys")
-    schema.refuse_unknown_keys(doc, _all_sections(doc), where)
+    schema.refuse_unknown_keys(doc, scenario_sections(doc), where)
     top = {k.name: doc[k.name] for k in TOP.keys if k.name in doc}
     from_stem = "name" not in top and default_name is not None
     if from_stem:

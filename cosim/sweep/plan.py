@@ -230,12 +230,12 @@ def _no_base_value(where: str, key: str, base_doc: dict) -> UserError:
     schema does not know (a misspelling, refused as any unknown key is, with what is allowed),
     or one the base leaves at a default of none (``plant.v_min_volt``), which [set] can give."""
     from cosim import schema
-    from cosim.loop.scenario import _all_sections
+    from cosim.loop.scenario import scenario_sections
 
     section, _, name = key.rpartition(".")
     probe = {section: {name: 0}} if section else {name: 0}
     try:
-        schema.refuse_unknown_keys(probe, _all_sections(base_doc), where)
+        schema.refuse_unknown_keys(probe, scenario_sections(base_doc), where)
     except UserError as exc:
         return exc
     return UserError(f"{where}: the base scenario sets no value for it (its default is none) "

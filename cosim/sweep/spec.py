@@ -211,6 +211,18 @@ def _parse_configurations(doc: dict, path: Path) -> dict:
     return out
 
 
+def _check_key_shapes(path: Path, tables: dict[str, dict]) -> None:
+    """Every varied or set key names a scenario key, ``key`` or ``section.key``: a deeper one
+    (``plant.b1_scale.x``) was refused only later, or as an unknown key of its section."""
+    for table, keys in tables.items():
+        for key in keys:
+            parts = key.split(".")
+            if len(parts) > 2 or not all(parts):
+                raise UserError(f"{path}: [{table}] '{key}': expected 'key' or 'section.key' "
+                                "(a scenario key; a key whose value is a table takes the "
+                                "table whole: 'plant.fmu_parameters' = {...})")
+
+
 def _parse_int(doc: dict, key: str, path: Path, minimum: int) -> int | None:
     if key not in doc:
         return None
@@ -266,6 +278,9 @@ def parse_sweep(doc: dict, path: Path) -> SweepSpec:
     grid = _parse_grid(doc, path)
     draws = _parse_random(doc, path)
     configurations = _parse_configurations(doc, path)
+    _check_key_shapes(path, {"set": fixed, "grid": grid, "random": [d.key for d in draws],
+                             **{f"configurations.{name}": overrides
+                                for name, overrides in configurations.items()}})
     seed = _parse_int(doc, "seed", path, 0)
     count = _parse_int(doc, "count", path, 1)
     if draws and (seed is None or count is None):
