@@ -98,6 +98,18 @@ def test_cancellations_are_refused():
         shaped_plant(g0, control.tf([0.0], [1.0, 1.0, 0.0]))
 
 
+def test_a_plant_zero_within_tolerance_of_the_weights_integrator_is_refused():
+    """The cancellation tolerance is 1e-6 relative to max(1, |pole|): a plant zero 5e-7 rad/s
+    off the weight's integrator (a pole at 0, whose own magnitude gives no tolerance at all)
+    is named as the cancellation it is, not left to the PBH test (which refuses it too, but as
+    an unobservable mode at s = 0, hiding its cause)."""
+    weight = load_design_inputs().weights["f"]
+    near = PlantModel("G", 148.9, 148.9 * 5e-7, 521.3, 4.5e4)  # zero at s = -5e-7
+    with pytest.raises(ShapingError, match=r"^plant zero at s = -5e-07 cancels the weight pole "
+                                           r"at s = -?0: "):
+        shaped_plant(near, weight)
+
+
 def test_refusals_name_the_mode_and_what_was_expected():
     """Each refusal of the shaped plant says what is wrong and what was expected: a weight zero
     within 1e-6 relative of a plant pole (here 5e-7 relative off the slow pole at -109.2 rad/s),
