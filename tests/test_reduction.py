@@ -211,3 +211,24 @@ def test_the_search_ends_at_a_minimum_and_defaults_to_seed_0(reductions):
     design, seeded = reductions["m"]
     default = reduce_to_pi(g0, design.controller)
     assert default == seeded and default.seed == 0
+
+
+def test_pi_step_fit_samples_the_controller_at_the_step_it_is_given():
+    """pi_step_fit at a dt_s other than the default: the controller's response is sampled at
+    that dt_s too (one sampled at the default 0.25 ms would be compared with the PI's at 0.5
+    ms, a fit of a PI on itself far from 0); the figure equals the RMS step difference computed
+    here with python-control."""
+    g0 = load_plant_set().nominal
+    k = control.tf([0.0407, 7.2924], [1, 0])
+    dt, horizon = 5e-4, 0.25
+    assert pi_step_fit(g0, k, 0.0407, 7.2924, horizon_s=horizon, dt_s=dt) < 1e-9
+    t = dt * np.arange(int(round(horizon / dt)) + 1)
+
+    def step(kp, ki):
+        loop = control.feedback(g0.tf() * control.tf([kp, ki], [1, 0]), 1)
+        return np.asarray(control.step_response(loop, t).outputs)
+
+    expected = float(np.sqrt(np.mean((step(0.0715, 24.2909) - step(0.0407, 7.2924)) ** 2)))
+    assert expected > 1e-2
+    assert pi_step_fit(g0, k, 0.0715, 24.2909, horizon_s=horizon, dt_s=dt) == pytest.approx(
+        expected, rel=1e-6)
