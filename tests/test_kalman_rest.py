@@ -223,3 +223,25 @@ def test_a_critically_damped_model_has_finite_coefficients_in_both_forms():
     assert batch.dtype == np.float64 and np.all(np.isfinite(batch)) and np.all(np.isfinite(one))
     np.testing.assert_allclose(one, expected, rtol=1e-9, atol=1e-15)
     np.testing.assert_allclose(batch[0], expected, rtol=1e-9, atol=1e-15)
+
+
+@pytest.mark.parametrize("make", [
+    lambda: kf.KalmanReference(G0),
+    lambda: kf.KalmanEstimator(KALMAN_ONNX),
+], ids=["reference", "onnx"])
+def test_the_estimate_returned_is_the_state_of_the_block_just_completed(make):
+    """The sample that completes a block returns the model of the state that block left, not
+    the one before it: an estimate taken before the block is run would reach the controllers
+    one block (10 ms) late, and the first excited block would return G0 unchanged."""
+    rng = np.random.default_rng(8)
+    y, v = np.cumsum(rng.standard_normal(40)) * 0.01, rng.standard_normal(40)
+    estimator = make()
+    moved = 0
+    for k in range(40):
+        before = estimator.blocks
+        model = estimator.update(float(y[k]), float(v[k]))
+        np.testing.assert_array_equal(kf.log_coefficients(model),
+                                      kf.log_coefficients(kf.model_from_log(estimator.state[:4])))
+        if estimator.blocks > before:
+            moved += int(not np.allclose(_coefficients(model), G0_COEFFICIENTS, rtol=1e-9))
+    assert estimator.blocks == 3 and moved >= 1  # 39 complete rows: blocks at rows 10, 20, 30
