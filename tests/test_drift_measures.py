@@ -253,3 +253,32 @@ def test_the_suite_report_explains_its_columns_and_shows_recovery_only_where_it_
     text = (tmp_path / "drift" / "estimation.md").read_text(encoding="utf-8")
     assert SUITE_LEGEND in text and text.index(SUITE_LEGEND) < text.index("| case |")
     assert "docs/estimators.md" in SUITE_LEGEND and "at least 10 %" in SUITE_LEGEND
+
+
+def test_the_suite_summary_counts_each_target_and_names_the_cases_missed(monkeypatch):
+    """run_suite's summary, on figures given here (the runs and their scores replaced): the
+    recovery target is counted over the cases where it applies only, the worse-of target over
+    every case, and a case is a failure when it misses either target, the recovery one
+    included."""
+    import cosim.drift as drift
+    import cosim.loop.runner as runner
+
+    figures = {  # (cs, me, oracle) per plant on the one reference
+        "gain_x1.5": (1.0, 0.55, 0.5),    # applies (50 %), recovers 90 %: met, worse met
+        "poles_complex": (1.0, 0.9, 0.5),  # applies, recovers 20 %: missed, worse met
+        "study": (1.0, 1.1, 1.0),          # does not apply; M.E. 10 % worse: missed
+        "poles_slow": (1.0, 1.0, 1.05),    # does not apply (the oracle loses); worse met
+    }
+    suite = load_suite()
+    assert set(figures) <= set(suite.plants)
+    monkeypatch.setattr(runner, "simulate", lambda scenario: scenario.name)
+
+    def scores(name, score_from_s):
+        plant, configuration = name.rsplit("_ramp20_", 1)
+        value = figures[plant][drift.CONFIGURATIONS.index(configuration)]
+        return {"figure": value, "figure_name": "rmse_steady_um"}
+
+    monkeypatch.setattr(drift, "case_scores", scores)
+    doc = drift.run_suite(suite, plants=list(figures), references=["ramp20"])
+    assert doc["summary"] == {"cases": 4, "recovery_cases": 2, "recovery_met": 1, "worse_met": 3,
+                              "failures": ["poles_complex/ramp20", "study/ramp20"]}
