@@ -110,6 +110,18 @@ def test_a_plant_zero_within_tolerance_of_the_weights_integrator_is_refused():
         shaped_plant(near, weight)
 
 
+def test_the_pbh_rank_tolerance_scales_with_the_shaped_plants_size():
+    """Beyond the cancellation tolerance, a plant zero 1e-5 rad/s off the weight's integrator
+    still leaves the mode at s = 0 nearly unobservable; the PBH rank test, its tolerance 1e-9
+    relative to ||A|| (about 5e4 here), refuses it, where an absolute 1e-9 would let the design
+    go on with a near-hidden integrator.  A zero 1e-3 rad/s off shapes."""
+    weight = load_design_inputs().weights["f"]
+    with pytest.raises(ShapingError, match=r"^shaped plant G0 W is not detectable: its mode at "
+                                           r"s = -?0 is unobservable "):
+        shaped_plant(PlantModel("G", 148.9, 148.9 * 1e-5, 521.3, 4.5e4), weight)
+    assert shaped_plant(PlantModel("G", 148.9, 148.9 * 1e-3, 521.3, 4.5e4), weight).nstates == 4
+
+
 def test_refusals_name_the_mode_and_what_was_expected():
     """Each refusal of the shaped plant says what is wrong and what was expected: a weight zero
     within 1e-6 relative of a plant pole (here 5e-7 relative off the slow pole at -109.2 rad/s),
