@@ -245,3 +245,12 @@ def test_the_estimate_returned_is_the_state_of_the_block_just_completed(make):
         if estimator.blocks > before:
             moved += int(not np.allclose(_coefficients(model), G0_COEFFICIENTS, rtol=1e-9))
     assert estimator.blocks == 3 and moved >= 1  # 39 complete rows: blocks at rows 10, 20, 30
+
+
+def test_a_negative_block_error_weighs_as_none():
+    """The noise-compensated Gram is indefinite, so a block's squared equation error c' G c can
+    come out below 0: it is read as 0 (full weight), not by its magnitude (which would weigh a
+    block down for an error it does not have)."""
+    assert kf.robust_weight(-100.0, 1.0) == 1.0
+    assert kf.robust_weight(9.0, 1.0) == 1.0  # z = 3, the threshold itself
+    assert kf.robust_weight(36.0, 1.0) == pytest.approx(kf.ROBUST_KAPPA / 6.0)
