@@ -232,3 +232,15 @@ def test_pi_step_fit_samples_the_controller_at_the_step_it_is_given():
     assert expected > 1e-2
     assert pi_step_fit(g0, k, 0.0715, 24.2909, horizon_s=horizon, dt_s=dt) == pytest.approx(
         expected, rel=1e-6)
+
+
+def test_the_search_keeps_within_the_bounds_it_is_given():
+    """kp_bounds and ki_bounds reach the optimiser: a PI (0.0407, 7.2924) fitted within kp in
+    [0.1, 1] (ki free) ends with kp in that box, and within ki in [0, 5] (kp free) with ki in
+    that one, not at the PI itself (which the default box holds)."""
+    g0 = load_plant_set().nominal
+    k = control.tf([0.0407, 7.2924], [1, 0])
+    by_kp = reduce_to_pi(g0, k, seed=3, maxiter=15, kp_bounds=(0.1, 1.0))
+    assert 0.1 <= by_kp.kp <= 1.0 and by_kp.fit_rms_rel > 1e-3
+    by_ki = reduce_to_pi(g0, k, seed=3, maxiter=15, ki_bounds=(0.0, 5.0))
+    assert 0.0 <= by_ki.ki <= 5.0 and by_ki.fit_rms_rel > 1e-3
