@@ -282,3 +282,20 @@ def test_the_suite_summary_counts_each_target_and_names_the_cases_missed(monkeyp
     doc = drift.run_suite(suite, plants=list(figures), references=["ramp20"])
     assert doc["summary"] == {"cases": 4, "recovery_cases": 2, "recovery_met": 1, "worse_met": 3,
                               "failures": ["poles_complex/ramp20", "study/ramp20"]}
+
+
+def test_an_update_from_a_model_exactly_at_the_margin_is_one_that_made_it_wrong():
+    """The kinds part at the margin itself (within b_min: 'made wrong'; beyond: 'more
+    wrong'): with b_min set to G0's own gap to the plant, the update from G0 to gain x3 counts
+    as made wrong, and no update is left for the other kind."""
+    scenario = suite_scenario(load_suite(), "gain_x1.5", "sine2", "me", plant_kind="lti")
+    g0 = load_plant_set().nominal
+    ts = {"t_s": np.arange(1000) * T, "plant_index": np.full(1000, 4)}
+    truth = true_model_at(scenario, ts, 100).tf()
+    b_min = float(nugap(g0.tf(), truth))
+    far = _scaled(g0, 3.0, "far")
+    result = SimpleNamespace(timeseries=ts, models_in_use=[(0, g0), (100, far)])
+    got = update_margins(scenario, result, margin=b_min)
+    assert got["updates"] == 1 and got["worst_more_wrong"] == -1.0
+    assert got["worst_made_wrong"] == pytest.approx(float(nugap(far.tf(), truth)) - b_min)
+    assert got["worst_made_wrong"] > 0.0
