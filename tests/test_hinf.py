@@ -219,6 +219,17 @@ def test_four_block_refusals_name_what_was_expected():
         four_block_closed_loop(g, control.ss([[-1.0]], [[1.0]], [[1.0], [1.0]], [[0.0], [0.0]]))
 
 
+def test_a_controller_with_the_right_inputs_but_too_few_outputs_is_refused():
+    """Both of K's dimensions are checked, not its rows alone: a 1x1 controller on a 2x1 plant
+    has as many rows as G has inputs, and with the rows alone checked it ended in numpy's
+    matmul error, naming neither K nor the shape expected."""
+    from cosim.design.hinf import four_block_closed_loop
+
+    g, _ = _biproper_mimo_pair()
+    with pytest.raises(ValueError, match=r"^controller must be 1x2 for a 2x1 plant, got \(1, 1\)$"):
+        four_block_closed_loop(g, control.ss([[-1.0]], [[1.0]], [[1.0]], [[0.5]]))
+
+
 def test_first_order_margin_has_its_closed_form():
     """G = 1/(s + a), K = k: b^2 = min over x = w^2 of (x + (a + k)^2) / ((x + a^2 + 1)(1 + k^2)),
     monotone in x, so b = min(|a + k| / sqrt(a^2 + 1), 1) / sqrt(1 + k^2).  For a = k = 0.1
