@@ -296,11 +296,12 @@ def true_model_at(scenario, timeseries: dict, i: int, config=None):
     from cosim.loop.own_design import scenario_plant_set
     from cosim.loop.runner import plant_config
     from cosim.plant.data import PlantModel
+    from cosim.plant.interface import drift_gain
 
     if config is None:
         config = plant_config(scenario, scenario_plant_set(scenario).identified)
     model = config.plants[int(timeseries["plant_index"][i]) - 1]
-    gain = 1.0 + config.gain_drift_per_s * float(timeseries["t_s"][i])
+    gain = drift_gain(config.gain_drift_per_s, float(timeseries["t_s"][i]))
     return PlantModel(model.name, model.b1 * gain, model.b0 * gain, model.a1, model.a0)
 
 

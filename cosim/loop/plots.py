@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cosim.design.inputs import CHARACTER_NAMES, CHARACTERS
+from cosim.plant.interface import drift_gain
 
 __all__ = [
     "CONTROLLER_LABELS", "edge_window", "model_figures", "models_per_sample", "plot_run",
@@ -178,10 +179,9 @@ def plot_run(result, path: Path) -> None:
         index = np.clip(np.asarray(ts["plant_index"]) - 1, 0, len(plants) - 1)
         gain, a1 = model_figures(*([getattr(plants[i], name) for i in index]
                                    for name in ("b0", "a1", "a0")))
-        # the plant's gain drift scales b1 and b0 by 1 + gain_drift_per_s t (the step's start),
-        # as the plant runs it (cosim.drift.true_model_at): the DC gain drifts, a1 does not
-        drift = 1.0 + scenario.plant.gain_drift_per_s * np.asarray(t, float)
-        true = (gain * drift, a1)
+        # the plant's gain drift scales b1 and b0, as the plant runs it: the DC gain drifts, a1
+        # does not
+        true = (gain * drift_gain(scenario.plant.gain_drift_per_s, np.asarray(t, float)), a1)
     used = model_figures(*models_per_sample(result.models_in_use, len(t)))
     panels = ((ax_gain, 0, "DC gain b0/a0 (µm/V)", "tab:purple"),
               (ax_a1, 1, "a1 = −(p1 + p2) = 2ζωn (1/s)", "tab:brown"))

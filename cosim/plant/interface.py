@@ -12,7 +12,14 @@ from typing import Protocol, runtime_checkable
 
 from cosim.plant.data import PlantModel
 
-__all__ = ["BoucWen", "PlantConfig", "PlantSample", "Plant"]
+__all__ = ["BoucWen", "PlantConfig", "PlantSample", "Plant", "drift_gain"]
+
+
+def drift_gain(gain_drift_per_s: float, t_s):
+    """The factor ``1 + gain_drift_per_s t`` by which the gain drift scales the plant's b1 and
+    b0 at time ``t_s`` (s; a float or an array of them), ``t`` the step's start: what the
+    plants run (the in-process plant's step inlines it)."""
+    return 1.0 + gain_drift_per_s * t_s
 
 
 @dataclass(frozen=True)

@@ -55,7 +55,7 @@ import math
 import numpy as np
 import scipy.linalg
 
-from cosim.plant.interface import REDRAW_STATES, BoucWen, PlantConfig, PlantSample
+from cosim.plant.interface import REDRAW_STATES, BoucWen, PlantConfig, PlantSample, drift_gain
 from cosim.plant.counter_rng import (
     STREAM_NOISE,
     STREAM_REDRAW,
@@ -260,7 +260,7 @@ class LtiPlant:
         gain drift ``1 + gain_drift_per_s t`` (hysteresis and saturation are not linear and
         are left out)."""
         model = self._plants[self._index - 1]
-        gain = 1.0 + self._drift_per_s * self._t_s
+        gain = drift_gain(self._drift_per_s, self._t_s)
         if gain == 1.0:
             return model
         return PlantModel(name=model.name, b1=model.b1 * gain, b0=model.b0 * gain, a1=model.a1,

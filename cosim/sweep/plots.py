@@ -76,6 +76,15 @@ def _ok_cases(cases: Sequence[Case], records: dict) -> list[Case]:
             and records[c.case_hash]["status"] == STATUS_OK]
 
 
+#: The box plots' marks: the box from the first to the third quartile, whiskers to the farthest
+#: value within this many interquartile ranges of the box, the values beyond it drawn one by one.
+BOX_WHISKER_IQR = 1.5
+MEDIAN_STYLE = {"color": "C1", "linewidth": 1.5}
+MEAN_STYLE = {"marker": "^", "markerfacecolor": "C2", "markeredgecolor": "C2", "markersize": 6}
+OUTLIER_STYLE = {"marker": "o", "markerfacecolor": "none", "markeredgecolor": "0.2",
+                 "markersize": 5}
+
+
 def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) -> bytes:
     """Box plots of RMSE, overshoot and settling time per configuration, ok cases only (PNG)."""
     from matplotlib.figure import Figure
@@ -110,15 +119,6 @@ def plot_distributions(spec: SweepSpec, cases: Sequence[Case], records: dict) ->
                       frameon=False)
     figure.tight_layout(rect=(0.0, 0.07 if boxes else 0.0, 1.0, 1.0))
     return _png(figure)
-
-
-#: The box plots' marks: the box from the first to the third quartile, whiskers to the farthest
-#: value within this many interquartile ranges of the box, the values beyond it drawn one by one.
-BOX_WHISKER_IQR = 1.5
-MEDIAN_STYLE = {"color": "C1", "linewidth": 1.5}
-MEAN_STYLE = {"marker": "^", "markerfacecolor": "C2", "markeredgecolor": "C2", "markersize": 6}
-OUTLIER_STYLE = {"marker": "o", "markerfacecolor": "none", "markeredgecolor": "0.2",
-                 "markersize": 5}
 
 
 def _box_legend_handles() -> list:
