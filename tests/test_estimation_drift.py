@@ -367,6 +367,8 @@ def test_a_faulty_estimator_never_gets_a_wrong_model_to_the_controllers(plant_ca
         # the guard, not the adaptation (which refuses a model it cannot use, garbage's
         # negative b0, when a guard lets it through): every rejection is one of the guard's
         assert sum(result.metrics["refusals"].values()) == result.metrics["rejected_estimates"]
+        assert result.metrics["refusals"]["adaptation"] == 0
+        assert result.metrics["first_adaptation_error"] is None
         assert result.metrics["first_estimator_error"] is None
     else:
         assert loops["worst_radius"] < 1.0, "an adapted loop unstable on the plant"
@@ -559,6 +561,8 @@ def test_a_faulty_estimator_on_the_nominal_plant_changes_nothing_that_matters(fa
     # by the adaptation instead, and the loop is the same: the overshoot alone cannot tell a
     # guard that accepts anything)
     assert sum(result.metrics["refusals"].values()) == result.metrics["rejected_estimates"]
+    assert result.metrics["refusals"]["adaptation"] == 0
+    assert result.metrics["first_adaptation_error"] is None
     assert result.metrics["first_estimator_error"] is None
 
 

@@ -251,7 +251,88 @@ def test_refusals_count_the_guards_and_the_adaptations_alike():
     assert rec.complete and guard.calls == 19  # k = 10, 20, ..., 190
     assert guard.rejected_count == 9 and rec.model_updates == 0
     assert rec.rejected_estimates == 19  # 9 refused by the guard, 10 by the adaptation
-    assert "adaptation to" in rec.first_estimator_error and sup.model is PLANTS.nominal
+    # the adaptation's failure is not the estimator's: the first is kept apart, with its time
+    assert rec.first_adaptation_error.startswith("t = 0.01 s: adaptation to")
+    assert rec.first_estimator_error == "" and rec.estimator_failures == 0
+    assert sup.model is PLANTS.nominal
+
+
+class _UnadaptableThenBroken(_Unadaptable):
+    """An estimate the adaptation refuses up to sample 50, then a raise at every sample."""
+
+    def __init__(self):
+        self.k = 0
+
+    def update(self, y_um, v_volt):
+        self.k += 1
+        if self.k > 50:
+            raise RuntimeError("estimator broke")
+        return super().update(y_um, v_volt)
+
+
+def test_the_estimators_first_error_is_its_own_not_the_adaptations():
+    """A run whose adaptation fails (t = 0.01 s) before its estimator raises (t = 0.05 s):
+    first_estimator_error names the raise, which the run's note quotes as the estimator's,
+    and first_adaptation_error the adaptation's failure, each with its time."""
+    from cosim.design.adaptation import adapt_pi
+
+    steps = 100
+    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
+    rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
+                     model=PLANTS.nominal, estimator=_UnadaptableThenBroken(),
+                     guard=_EveryOtherGuard(), update_period_samples=10)
+    assert rec.complete and rec.estimator_failures == steps - 50
+    assert rec.first_estimator_error == "t = 0.05 s: RuntimeError: estimator broke"
+    assert rec.first_adaptation_error.startswith("t = 0.01 s: adaptation to PlantModel(")
+    assert "left half plane" in rec.first_adaptation_error
+
+
+class _ModelGuardPassingAll:
+    """The default guard's bookkeeping (accept, refusals, the model in use) with its tests
+    replaced by "every estimate passes": what reaches the adaptation is up to the test."""
+
+    def __new__(cls):
+        from cosim.estimators.guard import ModelGuard
+
+        guard = ModelGuard(PLANTS.nominal, KP, KI, T)
+        guard.check = lambda model: (model, "")
+        return guard
+
+
+def _refusing_adapt(kp, ki, nominal, model):
+    raise ValueError(f"{model.name}: no PI for it")
+
+
+def test_a_model_the_adaptation_refuses_is_not_the_guards_model_in_use():
+    """The default guard accepts an estimate, and the controllers' adaptation cannot use it:
+    the controllers keep G0, and so must the guard (the next estimate is judged against the
+    model the controllers use), the refusal counted once, as the guard's adaptation."""
+    from cosim.estimators.guard import log_coefficients
+
+    steps = 100
+    guard = _ModelGuardPassingAll()
+    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=_refusing_adapt)
+    estimator = _FlakyEstimator()  # G_est up to sample 200: a model in every way acceptable
+    rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
+                     model=PLANTS.nominal, estimator=estimator, guard=guard,
+                     update_period_samples=10)
+    hand_ons = 9  # k = 10, 20, ..., 90
+    assert rec.complete and rec.model_updates == 0 and sup.model is PLANTS.nominal
+    assert guard.last_good is PLANTS.nominal and guard.accepted_count == 0
+    np.testing.assert_array_equal(guard._model_in_use()[0], log_coefficients(PLANTS.nominal))
+    assert guard.refusals["adaptation"] == hand_ons == guard.rejected_count
+    assert rec.rejected_estimates == hand_ons  # once each, not by both the guard and the master
+    assert rec.first_adaptation_error.startswith("t = 0.01 s: adaptation to PlantModel(")
+
+
+def test_the_nugap_guard_hears_of_an_adaptation_failure_too():
+    """The same with the nu-gap guard: its last good model is G0 again, the refusal counted."""
+    guard = EstimateGuard(PLANTS.nominal, 0.3)
+    good = PlantModel("G_est", 149.4, 3.3e5, 524.5, 4.5e4)
+    assert guard.accept(good) is good and guard.last_good is good
+    guard.refuse_after_accept()
+    assert guard.last_good is PLANTS.nominal
+    assert (guard.accepted_count, guard.rejected_count) == (0, 1)
 
 
 class _SteppedLti(LtiPlant):

@@ -180,6 +180,15 @@ def test_record_problem_names_each_defect_of_a_stored_record(change, reason):
     assert sweep_run.record_problem([record], "h1") == "not a JSON object"
 
 
+def test_a_record_with_the_runs_error_texts_is_trusted():
+    """The text metrics a run writes (its message, the estimator's and the adaptation's first
+    error) are of their type, not defects: such a case is not run again on resume."""
+    texts = {"message": "run diverged at t = 1 s", "first_estimator_error": "t = 0.05 s: boom",
+             "first_adaptation_error": "t = 0.01 s: adaptation to G: unstable"}
+    record = {**_sound_record(), "metrics": {"rmse_um": 0.5, **texts}}
+    assert sweep_run.record_problem(record, "h1") is None
+
+
 def test_a_diverged_or_failed_record_needs_no_rmse():
     for status in (sweep_run.STATUS_DIVERGED, sweep_run.STATUS_ERROR):
         record = {**_sound_record(), "status": status, "error": "stopped", "metrics": {}}

@@ -297,6 +297,7 @@ class ModelGuard:
         self.observe = self.recent.observe
         self.observe_row = self.recent.observe_row
         self.last_good = nominal
+        self._before_accept = nominal  # the model in use before the last accepted one
         self._used = None  # the model whose quantities below are cached (see _model_in_use)
         self.accepted_count = 0
         self.refusals = dict.fromkeys(REFUSAL_REASONS, 0)
@@ -471,12 +472,17 @@ class ModelGuard:
             return None
         if candidate is self.last_good:
             return None  # nothing new worth an update: no update, no refusal
+        self._before_accept = self.last_good
         self.last_good = candidate
         self.accepted_count += 1
         return candidate
 
     def refuse_after_accept(self) -> None:
-        """The adaptation could not use an accepted model (counted as an ``adaptation`` refusal)."""
+        """The controllers could not use the model just accepted (the master calls this when
+        their adaptation raised): the model in use is again the one before it, which the
+        controllers kept, and the estimate counts as an ``adaptation`` refusal."""
+        self.last_good = self._before_accept
+        self.accepted_count -= 1
         self._refuse("adaptation")
 
 
@@ -539,6 +545,7 @@ class EstimateGuard:
         self.nominal = nominal
         self.max_nugap = float(max_nugap)
         self.last_good = nominal
+        self._before_accept = nominal
         self.rejected_count = 0
         self.accepted_count = 0
 
@@ -571,10 +578,18 @@ class EstimateGuard:
         if model is None:
             return None
         if self.plausible(model):
+            self._before_accept = self.last_good
             self.last_good = model
             self.accepted_count += 1
             return model
         self.rejected_count += 1
         return None
+
+    def refuse_after_accept(self) -> None:
+        """The controllers could not use the model just accepted: the one before it is again
+        ``last_good``, and the estimate counts as rejected."""
+        self.last_good = self._before_accept
+        self.accepted_count -= 1
+        self.rejected_count += 1
 
 

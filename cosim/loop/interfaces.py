@@ -45,6 +45,10 @@ class Guard(Protocol):
     ``observe(y_um, v_volt)``: the master then feeds it every sample, as it feeds the estimator
     (looked up once per run; the nu-gap guard has none), and ``observe_row(y_um, v_volt)`` for
     the complete rows of M.E. one sample ahead under delay compensation (:mod:`cosim.loop.master`).
+    And it may offer ``refuse_after_accept()``: the master calls it when the controllers could
+    not use the model the guard has just accepted (their adaptation raised), so that the guard's
+    model in use is again the one the controllers kept; the guard then counts the refusal in
+    ``rejected_count`` (without the method, the master counts it).
     """
 
     rejected_count: int

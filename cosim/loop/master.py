@@ -90,6 +90,9 @@ class MasterRecord:
     rejected_estimates: int = 0
     estimator_failures: int = 0
     first_estimator_error: str = ""
+    """The estimator's first raise, with its time ("" when it never raised)."""
+    first_adaptation_error: str = ""
+    """The first accepted estimate the adaptation could not use, with its time ("" when none)."""
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
@@ -265,7 +268,8 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
                     raise _not_a_model(estimator, estimate, k, sample_time_s)
                 estimate_rec[k_hand] = model_columns(estimate)
                 estimated_at[k_hand] = True
-                _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand)
+                _hand_on(estimate, guard, controller, prefilter, record, model_changes, k_hand,
+                         sample_time_s)
         if filter_ahead is not None:
             r_drive = filter_ahead(r_ahead)
             rf_rec[k] = r_drive[0]
@@ -390,7 +394,7 @@ def _estimator_failed(record: MasterRecord, exc: Exception, k: int, sample_time_
 
 
 def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model_changes: list,
-             k: int) -> None:
+             k: int, sample_time_s: float) -> None:
     """Every update period: the estimate through the guard, and when accepted to the controller."""
     if guard is not None:
         accepted = guard.accept(estimate)
@@ -406,10 +410,17 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
         if prefilter is not None:
             prefilter.set_model(accepted, *controller.gains)
     except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
-        # an estimate the guard let through but the adaptation cannot use: keep the last model
-        record.rejected_estimates += 1
-        if not record.first_estimator_error:
-            record.first_estimator_error = f"adaptation to {accepted}: {exc}"
+        # an estimate the guard let through but the adaptation cannot use: keep the last model,
+        # and tell a guard that can hear it (its model in use is the last one again, and it
+        # counts the refusal in its rejected_count); without one the master counts it
+        refuse_after_accept = getattr(guard, "refuse_after_accept", None)
+        if refuse_after_accept is not None:
+            refuse_after_accept()
+        else:
+            record.rejected_estimates += 1
+        if not record.first_adaptation_error:
+            record.first_adaptation_error = (f"t = {k * sample_time_s:.6g} s: adaptation to "
+                                             f"{accepted}: {exc}")
         return
     record.model_updates += 1
     model_changes.append((k, accepted))

@@ -483,6 +483,7 @@ def _result(scenario: Scenario, record, scenario_doc: dict, file_digests: dict) 
         "refusals": record.extra.get("refusals"),
         "estimator_failures": record.estimator_failures,
         "first_estimator_error": record.first_estimator_error or None,
+        "first_adaptation_error": record.first_adaptation_error or None,
         "model_updates": record.model_updates,
         "complete": record.complete,
         "message": record.message or None,

@@ -37,8 +37,8 @@ CHECKED_METRICS = ("rise_time_s", "settling_time_s", "overshoot_pct", "rmse_um",
 #: The metrics a run writes that are not numbers (or None): the others must be, as the tables
 #: take them (a record with another type there is not trusted).
 NON_NUMERIC_METRICS = {"complete": bool, "configuration": str, "scenario_name": str,
-                       "message": str, "first_estimator_error": str, "controller_share": dict,
-                       "refusals": dict}
+                       "message": str, "first_estimator_error": str,
+                       "first_adaptation_error": str, "controller_share": dict, "refusals": dict}
 #: BLAS threads a case may use: one worker process a core, so each case runs single-threaded
 #: (measured: threaded BLAS on small matrices halves a 2-core machine's throughput).
 BLAS_THREADS_PER_CASE = 1
@@ -82,7 +82,7 @@ def run_case(task: dict) -> dict:
         scenario = parse_scenario(copy.deepcopy(task["scenario"]),
                                   f"sweep case {task['case_hash']}",
                                   base_dir=None if base_dir is None else Path(base_dir))
-        # the record keeps estimator_failures and first_estimator_error
+        # the record keeps estimator_failures, first_estimator_error and first_adaptation_error
         with threadpool_limits(limits=BLAS_THREADS_PER_CASE):
             result = simulate(scenario, progress=False, warn_failures=False)
         _check_named_files(task)  # the run read them as planned (a change now would be stored
