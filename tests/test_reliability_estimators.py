@@ -337,7 +337,7 @@ def test_onnx_graph_failing_at_run_time_counts_as_failure_and_the_run_goes_on(tm
                                                                               monkeypatch):
     path = save(contract_model(computed_columns=3, fail_at_run=True), tmp_path / "bad.onnx")
     estimator = OnnxEstimator(path, update_period_samples=PERIOD)  # passes the load checks
-    with pytest.warns(EstimatorFailureWarning, match=r"first error at t = 0\.05 s: Fail: "):
+    with pytest.warns(EstimatorFailureWarning, match=r"the first at t = 0\.05 s: Fail: "):
         result, metrics, _ = run_with(tmp_path, monkeypatch, estimator)
     assert result.complete and metrics["steps"] == STEPS
     assert metrics["estimator_failures"] > 0 and metrics["model_updates"] == 0
@@ -347,8 +347,8 @@ def test_onnx_graph_failing_at_run_time_counts_as_failure_and_the_run_goes_on(tm
 def test_estimator_raising_mid_run_keeps_the_last_good_model(tmp_path, monkeypatch):
     fail_at = 600
     with pytest.warns(EstimatorFailureWarning, match=(
-            r"^faulty: the estimator raised at 900 of the run's 1500 samples \(the run's first "
-            r"error at t = 0\.6 s: "
+            r"^faulty: the estimator raised at 900 of the run's 1500 samples \(the first "
+            r"at t = 0\.6 s: "
             r"RuntimeError: estimator process lost\); the run went on with the model in use "
             r"there \(G0 until an estimate is adopted\); metrics")):
         result, metrics, _ = run_with(tmp_path, monkeypatch, FailingEstimator(fail_at))
@@ -380,7 +380,7 @@ def test_nan_after_good_estimates_keeps_the_last_good_model(tmp_path, monkeypatc
 
 def test_estimator_raising_from_the_first_sample_runs_on_the_nominal(tmp_path, monkeypatch):
     with pytest.warns(EstimatorFailureWarning,
-                      match=r"raised at every one of the run's samples \(the run's first error "
+                      match=r"raised at every one of the run's samples \(the first "
                             r"at t = 0 s: ValueError: bad window\).*, so it was C\.S\. with G0;"
                       ) as caught:
         result, metrics, _ = run_with(tmp_path, monkeypatch,

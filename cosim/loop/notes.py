@@ -105,7 +105,7 @@ def estimator_failure_note(result) -> str | None:
     share = "every one of the run's" if failures >= steps else f"{failures} of the run's {steps}"
     first = " ".join(str(metrics.get("first_estimator_error")).split())  # a note is one line
     adopted_none = int(metrics.get("model_updates") or 0) == 0
-    return (f"the estimator raised at {share} samples (the run's first error at {first}); the "
+    return (f"the estimator raised at {share} samples (the first at {first}); the "
             "run went on with the model in use there (G0 until an estimate is adopted)"
             + (", so it was C.S. with G0" if adopted_none else "")
             + "; metrics.json counts them as estimator_failures")
