@@ -325,6 +325,35 @@ def test_a_model_the_adaptation_refuses_is_not_the_guards_model_in_use():
     assert rec.first_adaptation_error.startswith("t = 0.01 s: adaptation to PlantModel(")
 
 
+def test_a_model_cpre_cannot_be_designed_for_leaves_the_pis_on_the_model_in_use():
+    """The PIs adapt to the accepted estimate, then Cpre's design refuses it: the hand-on is
+    undone whole, the PIs back on G0's gains and predictor (not adapted to a model the record
+    says was refused), the guard's model in use G0 again."""
+    from cosim.design.adaptation import adapt_pi
+    from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
+
+    def design(model, kp, ki):
+        if model.name == "G_est":
+            raise ValueError("no pre-compensator with a real zero exists (k = 0)")
+        return [PrecompensatorDesign(k=1.2, b_rad_s=100.0, a_rad_s=1e4)] * len(kp)
+
+    steps = 100
+    guard = _ModelGuardPassingAll()
+    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
+    prediction_g0 = sup._prediction.copy()
+    cpre = PrecompensatorBank(design, 2.0, T, sup.lookahead_samples)
+    cpre.set_model(PLANTS.nominal, *sup.gains)
+    rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
+                     model=PLANTS.nominal, estimator=_FlakyEstimator(), guard=guard,
+                     prefilter=cpre, update_period_samples=10)
+    assert rec.complete and rec.model_updates == 0 and rec.rejected_estimates == 9
+    assert sup.model is PLANTS.nominal and guard.last_good is PLANTS.nominal
+    kp, ki = sup.gains
+    assert list(kp) == KP and list(ki) == KI  # adapt_pi to G0 itself gives G0's gains exactly
+    np.testing.assert_array_equal(sup._prediction, prediction_g0)
+    assert "no pre-compensator" in rec.first_adaptation_error
+
+
 def test_the_nugap_guard_hears_of_an_adaptation_failure_too():
     """The same with the nu-gap guard: its last good model is G0 again, the refusal counted."""
     guard = EstimateGuard(PLANTS.nominal, 0.3)

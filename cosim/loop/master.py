@@ -405,11 +405,15 @@ def _hand_on(estimate, guard, controller, prefilter, record: MasterRecord, model
         record.rejected_estimates += 1
     if accepted is None:
         return
+    controller_adapted = False
     try:
         controller.set_model(accepted)
+        controller_adapted = True
         if prefilter is not None:
             prefilter.set_model(accepted, *controller.gains)
     except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:
+        if controller_adapted:  # Cpre's design refused it: the PIs go back to the model in use
+            controller.set_model(model_changes[-1][1])
         # an estimate the guard let through but the adaptation cannot use: keep the last model,
         # and tell a guard that can hear it (its model in use is the last one again, and it
         # counts the refusal in its rejected_count); without one the master counts it
