@@ -122,10 +122,45 @@ def test_the_documented_onnxruntime_example_runs_from_the_file_alone(name, tmp_p
 
 
 @pytest.mark.parametrize("example", [EXAMPLE, KALMAN_EXAMPLE], ids=["onnx", "kalman"])
-def test_the_example_is_about_ten_lines_of_code(example):
+def test_the_example_is_about_a_dozen_lines_of_code(example):
     code = [line for line in example.read_text().splitlines()
             if line.strip() and not line.startswith(("#", '"""', "import", "from"))]
-    assert len(code) <= 12, code
+    assert len(code) <= 14, code
+
+
+#: Run a script with every module but the standard library, numpy and onnxruntime refused at
+#: import (a venv of another toolchain that holds onnxruntime and numpy alone).
+_ONLY_ONNXRUNTIME_AND_NUMPY = """
+import builtins, runpy, sys
+real_import = builtins.__import__
+def guarded(name, *args, **kwargs):
+    top = name.split(".")[0]
+    if top in ("scipy", "control", "cosim", "fmpy", "onnx", "matplotlib"):
+        raise ModuleNotFoundError(f"No module named {name!r}", name=top)
+    return real_import(name, *args, **kwargs)
+builtins.__import__ = guarded
+sys.argv = sys.argv[1:]
+runpy.run_path(sys.argv[0], run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("example, model", [(EXAMPLE, "estimator.onnx"),
+                                            (KALMAN_EXAMPLE, "estimator_kalman.onnx")],
+                         ids=["onnx", "kalman"])
+def test_the_example_needs_onnxruntime_and_numpy_alone(example, model, tmp_path):
+    """The docs call the examples "onnxruntime alone (no cosim needed)": they ran only with scipy
+    installed too (signal.lsim simulated the plant), ModuleNotFoundError in a venv of
+    onnxruntime and numpy.  They print the figures the docs quote."""
+    shutil.copy(ROOT / "models" / model, tmp_path / model)
+    proc = subprocess.run([sys.executable, "-c", _ONLY_ONNXRUNTIME_AND_NUMPY, str(example), model],
+                          cwd=tmp_path, capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    expected = {EXAMPLE: "poles -411.8, -109.2 rad/s; zero -2146.9 rad/s; gain k = 149.0 um/(V s)",
+                KALMAN_EXAMPLE: "b1 223.5 um/(V s), b0 4.798e+05 um/(V s^2), a1 521.0 1/s, "
+                                "a0 4.498e+04 1/s^2"}[example]
+    assert proc.stdout.strip() == expected
+    doc = " ".join((ROOT / "docs" / "artifacts.md").read_text(encoding="utf-8").split())
+    assert f"`python docs/examples/{example.name}` prints `{expected}`" in doc
 
 
 @pytest.mark.parametrize("example", [EXAMPLE, KALMAN_EXAMPLE], ids=["onnx", "kalman"])
