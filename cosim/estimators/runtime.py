@@ -618,21 +618,27 @@ def estimator_file_facts(path) -> tuple[int, float]:
 
 class _WindowedEstimator:
     """The update rule of the ``history -> params`` estimators: the window of the last L
-    complete rows (y, v), an estimate of it every ``update_period_samples`` rows once it is
-    full, the last estimate returned in between.  A subclass sets ``_history`` and
-    ``update_period_samples`` and gives ``_params_of(window)`` (``[1, L, 2]`` -> 4 params)."""
+    complete rows (y, v), an estimate of it whenever the count of complete rows is a multiple
+    of ``update_period_samples`` and the window is full, the last estimate returned in between.
+    The master hands an estimate on at the samples k that are multiples of the period, where
+    k rows are complete (k + 1 rows, and sample k + 1, ahead): so the estimate it hands on at k
+    is that of rows k - L .. k - 1, whatever L.  (It was every period counted from the sample the
+    window filled: with L not a multiple of the period, estimator_paper.onnx's L = 3 or an
+    update period of 7, the master handed on a window up to a period old, 7 samples for L = 3.)
+    A subclass sets ``_history`` and ``update_period_samples`` and gives ``_params_of(window)``
+    (``[1, L, 2]`` -> 4 params)."""
 
     def reset(self) -> None:
         self._history.reset()
         self._estimate = None
-        self._rows_at_last_run = -self.update_period_samples
 
     def update(self, y_um: float, v_volt: float) -> PlantModel | None:
         hist = self._history
+        before = hist.complete_rows
         hist.push(y_um, v_volt)
-        if not hist.full or hist.complete_rows - self._rows_at_last_run < self.update_period_samples:
+        rows = hist.complete_rows
+        if rows == before or not hist.full or rows % self.update_period_samples:
             return self._estimate
-        self._rows_at_last_run = hist.complete_rows
         self._estimate = _model_from_params(self._params_of(hist.window()[None]), "G_est")
         return self._estimate
 
@@ -647,8 +653,9 @@ class OnnxEstimator(_WindowedEstimator):
     noise_std_um : float, optional
         Sensor noise std, um, the least-squares stage compensates (default: the file's).
     update_period_samples : int
-        Run the graph once every this many samples once L rows are in (between runs the last
-        estimate is returned).
+        Run the graph when the count of complete rows is a multiple of this, once L rows are in
+        (the samples the master hands an estimate on; between runs the last estimate is
+        returned).
     v_lag_samples : {1, 0}
         1: ``update`` gets v(t_k-1), the last applied voltage (master convention); 0: v(t_k).
     """

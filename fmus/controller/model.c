@@ -447,15 +447,16 @@ static void lsFit(ModelData *d) {
     d->have_estimate = 1;
 }
 
-/* one complete row (y(t_j), the voltage over [t_j, t_j+1]); the fit every update_period rows
- * once the window is full */
+/* one complete row (y(t_j), the voltage over [t_j, t_j+1]); the fit when the count of rows is a
+ * multiple of update_period and the window is full: the samples guardStep hands the estimate
+ * on, so that it is the fit of the rows just before, whatever the window's length (as
+ * cosim.estimators.runtime._WindowedEstimator) */
 static void lsAddRow(ModelData *d, double y, double v) {
     float *row = d->hist[d->rows % EST_WINDOW];
     row[0] = (float)y;
     row[1] = (float)v;
     d->rows += 1;
-    if (d->rows < EST_WINDOW || d->rows - d->rows_at_last_run < d->update_period) return;
-    d->rows_at_last_run = d->rows;
+    if (d->rows < EST_WINDOW || d->rows % d->update_period != 0) return;
     lsFit(d);
 }
 
@@ -1343,7 +1344,6 @@ Status initializeModel(ModelInstance *comp) {
     for (int i = 0; i < 4; i++) d->est[i] = 0.0;
     memset(d->hist, 0, sizeof d->hist);
     d->rows = 0;
-    d->rows_at_last_run = -(int64_t)d->update_period;
     d->pending_y = 0.0;
     d->have_pending = d->have_estimate = 0;
     for (int i = 0; i < 4; i++) d->est_model[i] = 0.0;
