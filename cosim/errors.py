@@ -70,7 +70,8 @@ def import_optional(module: str, extra: str):
         package = _PACKAGE_OF_MODULE.get(missing, missing)
         raise UserError(
             f"{EXTRAS[extra]} needs the optional package {package!r}, which is not installed; "
-            f"install it with: pip install 'cosim[{extra}]'"
+            f"install it with: pip install 'cosim[{extra}]' (from a clone of the repository, "
+            f"in its folder: pip install '.[{extra}]')"
         ) from None
 
 

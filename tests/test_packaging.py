@@ -123,4 +123,7 @@ def test_a_missing_optional_library_names_the_extra_to_install(module, argv, ext
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert f"pip install 'cosim[{extra}]'" in err and "Traceback" not in err
+    # the README installs from a clone (pip install .), where 'cosim[...]' asks the index for a
+    # project of that name: the message gives the clone's form too
+    assert f"pip install '.[{extra}]'" in err
     assert not any(tmp_path.iterdir()), "nothing is written before the check"
