@@ -603,3 +603,23 @@ def test_a_build_killed_before_its_rename_into_the_cache_is_cleaned_by_the_next(
     fmu = ensure_fmu(plant_model(None), tmp_path, fmi_version=2)
     assert [p.name for p in tmp_path.iterdir()] == [fmu.parent.name]
     assert sorted(p.name for p in fmu.parent.iterdir()) == sorted([fmu.name, fmu.name + ".sha256"])
+
+
+def test_plant_md_lists_the_fmu_s_variables_as_the_model_description_declares_them():
+    """docs/plant.md's table of the plant FMU's variables (a first try with fmpy alone found
+    the parameters' names, starts and units only by dumping the model description): every
+    variable of the builder's list, with its value reference, causality, type, start and unit."""
+    from doc_tables import DOCS_DIR, table_rows
+
+    from cosim.fmu.build import VARIABLES
+
+    header = ("| variable | value reference | causality | type (FMI 2.0) | start | unit | "
+              "meaning |")
+    rows = table_rows(DOCS_DIR / "plant.md", header)
+    n_plants = str(len(load_plant_set().identified))
+    expected = [[f"`{v.name}`", str(v.vr), v.causality, v.type,
+                 (v.start or "—").replace("{N_PLANTS}", n_plants), v.unit or "—"]
+                for v in VARIABLES]
+    assert [row[:6] for row in rows[:len(VARIABLES)]] == expected
+    (coefficients,) = rows[len(VARIABLES):]
+    assert coefficients[0].startswith("`G<i>.b1`") and f"i = 1 … {n_plants}" in coefficients[0]
