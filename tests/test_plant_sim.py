@@ -309,3 +309,26 @@ def test_a_step_beyond_the_redraw_schedules_reach_is_refused_as_the_fmu_refuses_
         with pytest.raises(ValueError, match=r"from t = 1e\+17 s: the time is beyond 2\^52 "
                                              r"plant redraw periods of 0.001 s"):
             plant.step(1.0, 1e-3)
+
+
+def test_equal_saturation_limits_hold_the_input_at_that_voltage():
+    """v_min_volt = v_max_volt is a valid range (the FMU takes it too): every input is held at
+    that one voltage."""
+    held = _run(LtiPlant(PlantConfig(plants=PLANTS, v_min_volt=0.75, v_max_volt=0.75)),
+                np.array([5.0, -7.0, 0.5] * 20))
+    constant = _run(LtiPlant(PlantConfig(plants=PLANTS)), np.full(60, 0.75))
+    assert np.array_equal(held, constant) and held[-1, 0] != 0.0
+
+
+def test_a_step_of_exactly_the_largest_number_of_redraw_periods_is_taken(monkeypatch):
+    """The limit is inclusive, as the FMU's (``dt > MAX_REDRAWS_PER_STEP * P`` is refused): with
+    the limit set to 4 and P = 0.25 s, a step of 1 s is taken, one a hair longer is not."""
+    import cosim.plant.lti as lti
+
+    monkeypatch.setattr(lti, "MAX_REDRAWS_PER_STEP", 4.0)
+    config = PlantConfig(plants=PLANTS, switch_period_s=0.25, switch_seed=3)
+    with LtiPlant(config) as plant:
+        with pytest.raises(ValueError, match="redraw periods"):
+            plant.step(1.0, math.nextafter(1.0, 2.0))
+        plant.step(1.0, 1.0)
+        assert plant.time_s == 1.0 and plant.read().y_true_um != 0.0
