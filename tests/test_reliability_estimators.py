@@ -30,7 +30,8 @@ from cosim.loop import runner
 from cosim.loop.interfaces import Estimator
 from cosim.errors import UserError
 from cosim.estimators.guard import EstimateGuard, guard_threshold
-from cosim.estimators.runtime import OnnxEstimator, load_onnx_estimator, make_estimator
+from cosim.estimators.runtime import (MAX_WINDOW_LENGTH, OnnxEstimator, load_onnx_estimator,
+                                     make_estimator)
 from cosim.plant.data import PlantModel, load_plant_set
 from cosim.loop.notes import EstimatorFailureWarning, estimator_failure_note
 from cosim.loop.scenario import load_scenario
@@ -121,6 +122,10 @@ BROKEN = {
                                                                          "positive"]),
     "bad sample_time_s": (dict(metadata={"sample_time_s": "1 ms"}), ["sample_time_s"]),
     "negative sample_time_s": (dict(metadata={"sample_time_s": "-0.001"}), ["sample_time_s"]),
+    "zero sample_time_s": (dict(metadata={"sample_time_s": "0"}), ["sample_time_s", "positive"]),
+    "window above the largest": (dict(input_shape=("N", MAX_WINDOW_LENGTH + 1, 2),
+                                      metadata={"window_length": str(MAX_WINDOW_LENGTH + 1)}),
+                                 [f"L = {MAX_WINDOW_LENGTH + 1}", f"at most {MAX_WINDOW_LENGTH}"]),
     "missing targets": (dict(metadata={"targets": None}), ["targets", "p1,p2,z,k"]),
     "targets reordered": (dict(metadata={"targets": "k,z,p1,p2"}), ["targets", "p1,p2,z,k"]),
 }
@@ -139,6 +144,15 @@ def test_onnx_file_breaking_the_contract_is_refused_at_load(tmp_path, case):
         for text in expected:
             assert text in message, (case, message)
         assert "expected" in message
+
+
+def test_a_file_of_the_largest_window_loads(tmp_path):
+    """The window limit is inclusive: L = MAX_WINDOW_LENGTH (20 000 samples) is taken."""
+    assert MAX_WINDOW_LENGTH == 20_000
+    path = save(contract_model(input_shape=("N", MAX_WINDOW_LENGTH, 2),
+                               metadata={"window_length": str(MAX_WINDOW_LENGTH)}),
+                tmp_path / "long.onnx")
+    assert load_onnx_estimator(path).window_length == MAX_WINDOW_LENGTH
 
 
 @pytest.mark.parametrize("content", [b"", b"not a protobuf \x00\xff" * 10, "truncated"])
