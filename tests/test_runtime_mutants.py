@@ -1,7 +1,7 @@
 """The ONNX estimator runtime (``cosim.estimators.runtime``) where the other tests did not sit
-(hand mutations they let through): the update rule's schedule (the first estimate as soon as the
-window is full, then one every ``update_period_samples`` rows, also for a period longer than the
-window; a reset starts it over), a file loaded with one sensor noise asked for its default, and
+(hand mutations they let through): the update rule's schedule (an estimate at each multiple of
+``update_period_samples`` complete rows once the window is full, also for a period longer than
+the window; a reset starts it over), a file loaded with one sensor noise asked for its default, and
 the refusals at their bounds (an update period below 1, a negative noise, RLS's forgetting
 factor of exactly 1 taken)."""
 
@@ -44,18 +44,22 @@ def _feed(estimator, n, start=0):
     return estimates
 
 
-@pytest.mark.parametrize("period, expected", [(7, [20, 27, 34, 41, 48]), (1, list(range(20, 50))),
-                                              (50, [20, 70])])
-def test_the_first_estimate_comes_with_the_full_window_then_one_every_period(ls_file, period,
-                                                                            expected):
+@pytest.mark.parametrize("period, expected", [(7, [21, 28, 35, 42, 49]), (1, list(range(20, 50))),
+                                              (50, [50])])
+def test_an_estimate_comes_at_each_multiple_of_the_period_once_the_window_is_full(
+        ls_file, period, expected):
+    """The graph runs when the count of complete rows is a multiple of the update period and
+    the window holds L rows: at the samples where the master hands an estimate on, so that the
+    estimate is the window just before (tests/test_estimate_phase.py)."""
     estimator = es.OnnxEstimator(ls_file, update_period_samples=period, v_lag_samples=0)
     calls = _counting(estimator)
     n = 75 if period == 50 else 49
     estimates = _feed(estimator, n)
     assert calls == expected
-    assert all(e is None for e in estimates[:L - 1]) and estimates[L - 1] is not None
+    first = expected[0]
+    assert all(e is None for e in estimates[:first - 1]) and estimates[first - 1] is not None
     # between two runs the last estimate is handed on, the same object
-    assert estimates[L] is estimates[L - 1] or period == 1
+    assert estimates[first] is estimates[first - 1] or period == 1
     estimator.reset()
     calls.clear()
     assert estimator.update(1.0, 1.0) is None
