@@ -202,6 +202,41 @@ GROUPS = {
         "cosim/schema.py", ("x_value_table*", "x_toml_value*", "x__toml_key*"),
         _PLAIN_FMU_TESTS, _PLAIN_FMU_ARGS, timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
     ),
+    "master": Group(
+        # the fixed-step master: the plant stepped, the estimator's feed and hand-ons, the
+        # guard, the supervisor's reference, the divergence stops, the record
+        "cosim/loop/master.py",
+        ("x_run_master*", "x__run__mutmut_*", "xǁMasterRecordǁ*", "x__allocate*", "x__truncate*",
+         "x_estimator_feed_problem*", "x__check_ahead*", "x__real_coefficients*", "x__real*",
+         "x__not_a_model*", "x__short*", "x__estimator_failed*", "x__hand_on*",
+         "x_record_estimation*", "x__hold_rows*", "x_model_columns*", "x__fill_models*"),
+        ("tests/test_master.py", "tests/test_compensation.py", "tests/test_loop_mutants.py"),
+        # the master's own tests in the compensation file (the delayed coupling, the feed and
+        # the hand-ons one sample ahead), not its loop comparisons that also run it (~1-2 s each)
+        ("-k", "test_master or test_loop_mutants or estimate_made_ahead or second_prefilter "
+               "or under_the_compensation or refuses_estimation_ahead "
+               "or delayed_loop_is_the_direct_loop"),
+    ),
+    "controllers": Group(
+        # the PI bank (both integrator forms, the clamp and its anti-windup), the fixed PI and
+        # its adaptation, the Tustin Cpre and its bank; not _first_order_maps_reference, the
+        # row-by-row form the tests compare the Toeplitz one to (a test oracle)
+        "cosim/loop/controllers.py",
+        ("x_pi_state_space*", "x_check_voltage_limits*", "xǁPIBankǁ*", "xǁFixedPIǁ*",
+         "x_adapt_bank*", "x_tustin_prewarped*", "xǁPrecompensatorBankǁ*",
+         "x__first_order_maps__mutmut_*", "x__lower_lags*"),
+        ("tests/test_controllers.py", "tests/test_saturation.py", "tests/test_precompensator.py",
+         "tests/test_fast_forms.py", "tests/test_loop_mutants.py"),
+        # the Python bank's tests, not the controller FMU's (a C build, ~8 s) nor the fast
+        # forms of other modules
+        ("-k", "test_controllers or test_precompensator or test_loop_mutants "
+               "or (test_saturation and not controller_fmu) or first_order_maps "
+               "or shared_precompensator_bank"),
+    ),
+    "signals": Group(
+        # the references r(t), the CSV table's checks, the dither
+        "cosim/loop/signals.py", ("*",),
+        ("tests/test_signals.py", "tests/test_dither.py", "tests/test_loop_mutants.py")),
 }
 
 #: Surviving mutants that no test can tell from the original: (group, function pattern, text of

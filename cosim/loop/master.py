@@ -40,7 +40,6 @@ Coupling ``"delayed"``
 
 from __future__ import annotations
 
-import functools
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -118,20 +117,6 @@ def _truncate(record: MasterRecord, steps_done: int) -> MasterRecord:
     return record
 
 
-def _one_blas_thread(function):
-    """Run ``function`` with BLAS limited to one thread (threadpoolctl)."""
-
-    @functools.wraps(function)
-    def limited(*args, **kwargs):
-        from threadpoolctl import threadpool_limits
-
-        with threadpool_limits(limits=1, user_api="blas"):
-            return function(*args, **kwargs)
-
-    return limited
-
-
-@_one_blas_thread
 def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *,
                sample_time_s: float, steps: int, model: PlantModel,
                estimator: Estimator | None = None, guard: Guard | None = None,
@@ -177,6 +162,23 @@ def run_master(plant: Plant, controller: Controller, reference_um: np.ndarray, *
     product is too small to gain from threads, and on a shared machine a second BLAS thread
     made it slower (measured in ``benchmarks/bench_loop.py``).
     """
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _run(plant, controller, reference_um, sample_time_s=sample_time_s, steps=steps,
+                    model=model, estimator=estimator, guard=guard, prefilter=prefilter,
+                    update_period_samples=update_period_samples, coupling=coupling,
+                    divergence_limit_um=divergence_limit_um, progress=progress,
+                    estimation_ahead=estimation_ahead)
+
+
+def _run(plant: Plant, controller: Controller, reference_um: np.ndarray, *,
+         sample_time_s: float, steps: int, model: PlantModel, estimator: Estimator | None,
+         guard: Guard | None, prefilter: ReferenceFilter | None, update_period_samples: int,
+         coupling: str, divergence_limit_um: float, progress, estimation_ahead: bool
+         ) -> MasterRecord:
+    """:func:`run_master`'s loop (its parameters), with BLAS already limited to one thread (not
+    decorated: so that its code, the master's core, is a plain function, which mutmut mutates)."""
     if coupling not in COUPLINGS:
         raise ValueError(f"coupling must be one of {COUPLINGS}, got {coupling!r}")
     if estimation_ahead and estimator is not None:
