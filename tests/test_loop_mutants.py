@@ -2,3 +2,408 @@
 the suite let through (benchmarks/mutation.py, groups ``master``, ``controllers``, ``signals``)."""
 
 from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from cosim.errors import ArgumentTypeError
+from cosim.loop import master
+from cosim.loop.master import model_columns, record_estimation, run_master
+from cosim.plant.data import PlantModel, load_plant_set
+
+T_S = 1e-3
+G0 = load_plant_set().nominal
+
+
+# --------------------------------------------------------------------------------------------
+# The master, with scripted components whose every call is recorded
+
+
+class _ScriptedPlant:
+    """Reads y(k) = y_um[k] (y_true = y + 0.5, plant index 10 + k); keeps the voltages it is
+    stepped with; raises ValueError at step ``refuse_at``."""
+
+    def __init__(self, y_um, refuse_at=None):
+        self.y_um = list(y_um)
+        self.stepped_volt = []
+        self.refuse_at = refuse_at
+
+    def read_values(self):
+        k = len(self.stepped_volt)
+        return self.y_um[k], self.y_um[k] + 0.5, 10 + k
+
+    def step(self, v_volt, dt_s):
+        assert dt_s == T_S
+        if len(self.stepped_volt) == self.refuse_at:
+            raise ValueError("a voltage past the stage's rating")
+        self.stepped_volt.append(v_volt)
+
+
+class _ReadOnlyPlant(_ScriptedPlant):
+    """The same plant read through ``read()`` only (a PlantSample), as LtiPlant is."""
+
+    read_values = None
+
+    def read(self):
+        from cosim.plant.interface import PlantSample
+
+        y_um, y_true_um, index = _ScriptedPlant.read_values(self)
+        return PlantSample(y_um=y_um, y_true_um=y_true_um, active_index=index)
+
+
+class _ScriptedController:
+    """v(k) = 100 r(k) + y(k) (V), the PI index k % 3; keeps what it is given."""
+
+    def __init__(self, lookahead_samples=0, v_volt=None):
+        self.lookahead_samples = lookahead_samples
+        self.v_volt = v_volt  # a voltage to give instead, by sample
+        self.calls = []
+        self.models = []
+        self.gains = (np.array([1.0, 2.0, 3.0]), np.array([4.0, 5.0, 6.0]))
+        self.active_controller = 0
+
+    def command(self, r_future_um, y_um, r_score_um=None):
+        k = len(self.calls)
+        self.calls.append((np.array(r_future_um), y_um,
+                           None if r_score_um is None else np.array(r_score_um)))
+        self.active_controller = k % 3
+        if self.v_volt is not None and k in self.v_volt:
+            return self.v_volt[k]
+        return 100.0 * float(r_future_um[0]) + y_um
+
+    def set_model(self, model):
+        self.models.append((len(self.calls), model))
+
+
+class _PlusOneFilter:
+    """A reference filter of Cpre r = r + 1 (+ the selected index / 10): keeps its calls."""
+
+    def __init__(self):
+        self.selected = [0]
+        self.designed = []
+
+    def filter_ahead(self, r_future_um):
+        return np.asarray(r_future_um) + 1.0 + self.selected[-1] / 10.0
+
+    def select(self, index):
+        self.selected.append(index)
+
+    def set_model(self, model, kp, ki):
+        self.designed.append((model, tuple(kp), tuple(ki)))
+
+
+def _model(k: int) -> PlantModel:
+    """A stable model told apart by its gain, named for the sample it was estimated at."""
+    return dataclasses.replace(G0, name=f"at {k}", b1=G0.b1 * (1.0 + k / 1000.0))
+
+
+class _CountingEstimator:
+    """Returns at its call k (from 0) the model ``models(k)``; keeps its rows."""
+
+    def __init__(self, models=_model, v_lag_samples=1):
+        self.models = models
+        self.v_lag_samples = v_lag_samples
+        self.rows = []
+
+    def update(self, y_um, v_volt):
+        self.rows.append((y_um, v_volt))
+        return self.models(len(self.rows) - 1)
+
+    def reset(self):
+        self.rows = []
+
+
+def _run(plant, controller, steps, reference=None, **options):
+    if reference is None:
+        reference = np.arange(steps + controller.lookahead_samples) * 0.01
+    return run_master(plant, controller, reference, sample_time_s=T_S, steps=steps, model=G0,
+                      **options)
+
+
+@pytest.mark.parametrize("plant_kind", [_ScriptedPlant, _ReadOnlyPlant])
+def test_each_sample_records_the_reading_the_command_and_the_pi_in_use(plant_kind):
+    """y, y_true, the plant index, r, r_filtered (= r without a filter) and v = the command at
+    every sample; the controller gets r(k) .. r(k + lookahead) and y(k); the plant gets v(k)."""
+    steps = 6
+    y = [0.25 * k for k in range(steps)]
+    plant, controller = plant_kind(y), _ScriptedController(lookahead_samples=2)
+    r = np.arange(steps + 2) * 0.01
+    rec = _run(plant, controller, steps, r)
+    assert rec.complete and rec.message == "" and rec.steps_done == steps
+    np.testing.assert_array_equal(rec.t_s, np.arange(steps) * T_S)
+    np.testing.assert_array_equal(rec.y_um, y)
+    np.testing.assert_array_equal(rec.y_true_um, np.array(y) + 0.5)
+    np.testing.assert_array_equal(rec.plant_index, 10 + np.arange(steps))
+    np.testing.assert_array_equal(rec.r_um, r[:steps])
+    np.testing.assert_array_equal(rec.r_filtered_um, r[:steps])
+    v = 100.0 * r[:steps] + np.array(y)
+    np.testing.assert_array_equal(rec.v_volt, v)
+    assert plant.stepped_volt == v.tolist()
+    np.testing.assert_array_equal(rec.controller, np.arange(steps) % 3)
+    for k, (r_future, y_um, r_score) in enumerate(controller.calls):
+        np.testing.assert_array_equal(r_future, r[k:k + 3])
+        assert y_um == y[k] and r_score is None
+    assert rec.model_updates == rec.rejected_estimates == rec.estimator_failures == 0
+    assert rec.models_in_use == [(0, G0)] and rec.extra == {}
+    np.testing.assert_array_equal(rec.model_columns, np.tile(model_columns(G0), (steps, 1)))
+    assert np.isnan(rec.estimate_columns).all() and rec.estimate_columns.shape == (steps, 6)
+
+
+def test_the_delayed_coupling_applies_and_records_the_previous_command():
+    steps = 5
+    plant, controller = _ScriptedPlant([1.0] * steps), _ScriptedController()
+    rec = _run(plant, controller, steps, coupling="delayed")
+    commands = 100.0 * np.arange(steps) * 0.01 + 1.0
+    assert plant.stepped_volt == [0.0, *commands[:-1]]
+    np.testing.assert_array_equal(rec.v_volt, plant.stepped_volt)
+
+
+def test_a_reference_filter_drives_the_controller_which_is_scored_against_r():
+    """With a filter: r_filtered = Cpre r(k), the controller gets Cpre r(k..k+L) to drive and
+    r(k..k+L) to score; the filter follows the PI chosen at the sample before (select)."""
+    steps = 5
+    plant, controller, prefilter = (_ScriptedPlant([0.0] * steps),
+                                    _ScriptedController(lookahead_samples=1), _PlusOneFilter())
+    r = np.arange(steps + 1) * 0.01
+    rec = _run(plant, controller, steps, r, prefilter=prefilter)
+    assert prefilter.selected == [0, 0, 1, 2, 0, 1]
+    shift = 1.0 + np.array(prefilter.selected[:-1]) / 10.0
+    np.testing.assert_allclose(rec.r_filtered_um, r[:steps] + shift, rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(rec.r_um, r[:steps])
+    for k, (r_drive, _, r_score) in enumerate(controller.calls):
+        np.testing.assert_allclose(r_drive, r[k:k + 2] + shift[k], rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(r_score, r[k:k + 2])
+
+
+def test_a_reference_shorter_than_the_run_and_its_lookahead_is_refused():
+    controller = _ScriptedController(lookahead_samples=3)
+    with pytest.raises(ValueError, match=r"^reference has 12 samples, need 13$"):
+        _run(_ScriptedPlant([0.0] * 10), controller, 10, np.zeros(12))
+    rec = _run(_ScriptedPlant([0.0] * 10), _ScriptedController(lookahead_samples=3), 10,
+               np.zeros(13))
+    assert rec.complete
+
+
+def test_a_coupling_other_than_the_two_is_refused():
+    with pytest.raises(ValueError, match=r"^coupling must be one of \('direct', 'delayed'\), "
+                                         r"got 'late'$"):
+        _run(_ScriptedPlant([0.0]), _ScriptedController(), 1, coupling="late")
+
+
+@pytest.mark.parametrize("y_um, y_true_um", [(250.0, 0.0), (0.0, -250.0), (math.nan, 0.0),
+                                             (0.0, math.inf)])
+def test_a_reading_beyond_the_limit_stops_the_run_with_its_time_and_reading(y_um, y_true_um):
+    """y or y_true beyond the limit or not finite, at sample 3: the rows 0..3 are kept, the
+    last with its reading and r but no command (v and r_filtered NaN) and the PI in use."""
+
+    class Plant(_ScriptedPlant):
+        def read_values(self):
+            k = len(self.stepped_volt)
+            return (y_um, y_true_um, 7) if k == 3 else (1.0, 1.0, 7)
+
+    plant, controller = Plant([]), _ScriptedController()
+    rec = _run(plant, controller, 10, divergence_limit_um=200.0)
+    assert not rec.complete and rec.steps_done == 4 and len(plant.stepped_volt) == 3
+    assert rec.message == (f"run diverged at t = 0.003 s: y = {y_um:.6g} um (limit |y| <= 200 "
+                           "um); data kept up to this sample")
+    assert rec.y_um.shape == rec.v_volt.shape == rec.controller.shape == (4,)
+    np.testing.assert_array_equal(rec.r_um, np.arange(4) * 0.01)
+    np.testing.assert_array_equal(rec.r_filtered_um[:3], np.arange(3) * 0.01)
+    assert np.isnan(rec.r_filtered_um[3]) and np.isnan(rec.v_volt[3])
+    assert rec.controller.tolist() == [0, 1, 2, 2]  # the PI chosen at sample 2, still in use
+
+
+def test_a_command_that_is_not_finite_stops_the_run_before_the_plant_gets_it():
+    plant = _ScriptedPlant([0.0] * 10)
+    controller = _ScriptedController(v_volt={4: math.nan})
+    rec = _run(plant, controller, 10)
+    assert not rec.complete and rec.steps_done == 5 and len(plant.stepped_volt) == 4
+    assert rec.message == ("run diverged at t = 0.004 s: the controller gave v = nan V; data "
+                           "kept up to this sample")
+    assert np.isnan(rec.v_volt[4]) and rec.r_filtered_um[4] == rec.r_um[4] == 0.04
+    assert rec.controller[4] == 1
+
+
+def test_a_step_the_plant_refuses_stops_the_run_keeping_that_sample():
+    plant = _ScriptedPlant([0.0] * 10, refuse_at=2)
+    rec = _run(plant, _ScriptedController(), 10)
+    assert not rec.complete and rec.steps_done == 3 and len(plant.stepped_volt) == 2
+    assert rec.message == ("run stopped at t = 0.002 s: plant refused a step (a voltage past the "
+                           "stage's rating)")
+    assert rec.v_volt[2] == 2.0 and rec.r_filtered_um[2] == 0.02
+
+
+def test_estimates_are_handed_on_every_period_from_its_first_multiple_on():
+    """update_period_samples = 4 over 11 samples: the estimates of samples 4 and 8 go to the
+    controller and to the reference filter (with the controller's gains), recorded from their
+    sample on; the estimate columns hold each handed-on estimate, NaN before the first."""
+    steps = 11
+    controller, prefilter, estimator = _ScriptedController(), _PlusOneFilter(), _CountingEstimator()
+    rec = _run(_ScriptedPlant([0.0] * steps), controller, steps, estimator=estimator,
+               prefilter=prefilter, update_period_samples=4)
+    assert rec.complete and rec.model_updates == 2 and rec.rejected_estimates == 0
+    assert controller.models == [(4, _model(4)), (8, _model(8))]  # before sample k's command
+    gains = tuple(tuple(g) for g in controller.gains)
+    assert prefilter.designed == [(_model(4), *gains), (_model(8), *gains)]
+    assert rec.models_in_use == [(0, G0), (4, _model(4)), (8, _model(8))]
+    for rows, model in ((slice(0, 4), G0), (slice(4, 8), _model(4)), (slice(8, 11), _model(8))):
+        np.testing.assert_array_equal(rec.model_columns[rows],
+                                      np.tile(model_columns(model), (rows.stop - rows.start, 1)))
+    assert np.isnan(rec.estimate_columns[:4]).all()
+    np.testing.assert_array_equal(rec.estimate_columns[4:8], np.tile(model_columns(_model(4)),
+                                                                     (4, 1)))
+    np.testing.assert_array_equal(rec.estimate_columns[8:], np.tile(model_columns(_model(8)),
+                                                                    (3, 1)))
+    assert len(estimator.rows) == steps
+
+
+def test_without_a_guard_an_unstable_estimate_is_refused_and_counted():
+    """No guard: a stable estimate is adopted, one with a pole in the right half plane (a1 < 0)
+    or on the axis (a0 = 0) is refused and counted; its estimate columns are recorded still."""
+    unstable = {5: dataclasses.replace(G0, name="rhp", a1=-10.0),
+                10: dataclasses.replace(G0, name="axis", a0=0.0)}
+    estimator = _CountingEstimator(lambda k: unstable.get(k, _model(k)))
+    controller = _ScriptedController()
+    rec = _run(_ScriptedPlant([0.0] * 16), controller, 16, estimator=estimator,
+               update_period_samples=5)
+    assert rec.rejected_estimates == 2 and rec.model_updates == 1
+    assert controller.models == [(15, _model(15))]
+    assert rec.models_in_use == [(0, G0), (15, _model(15))]
+    np.testing.assert_array_equal(rec.estimate_columns[5], model_columns(unstable[5]))
+
+
+class _RefusingGuard:
+    """Refuses every estimate, counted by reason; observes nothing."""
+
+    def __init__(self):
+        self.rejected_count = 0
+        self.refusals = {}
+
+    def accept(self, model):
+        self.rejected_count += 1
+        self.refusals["never"] = self.rejected_count
+        return None
+
+
+def test_the_guards_refusals_are_counted_and_kept_only_with_an_estimator():
+    guard = _RefusingGuard()
+    rec = _run(_ScriptedPlant([0.0] * 25), _ScriptedController(), 25,
+               estimator=_CountingEstimator(), guard=guard, update_period_samples=10)
+    assert rec.rejected_estimates == 2 and rec.extra["refusals"] == {"never": 2}
+    assert rec.model_updates == 0 and rec.models_in_use == [(0, G0)]
+    guard.rejected_count, guard.refusals = 5, {"old": 5}
+    rec = _run(_ScriptedPlant([0.0] * 25), _ScriptedController(), 25, guard=guard)
+    assert rec.rejected_estimates == 0 and rec.extra == {}
+
+
+class _FailingAdaptation(_ScriptedController):
+    """A controller whose adaptation refuses the models it is given with ``error``."""
+
+    def __init__(self, error):
+        super().__init__()
+        self.error = error
+
+    def set_model(self, model):
+        raise self.error
+
+
+@pytest.mark.parametrize("error", [ZeroDivisionError("x"), ValueError("x"),
+                                   np.linalg.LinAlgError("x")])
+def test_an_adaptation_that_fails_keeps_the_model_and_names_the_estimate(error):
+    rec = _run(_ScriptedPlant([0.0] * 25), _FailingAdaptation(error), 25,
+               estimator=_CountingEstimator(), update_period_samples=10)
+    assert rec.complete and rec.rejected_estimates == 2 and rec.model_updates == 0
+    assert rec.first_estimator_error == f"adaptation to {_model(10)}: x"
+    assert rec.models_in_use == [(0, G0)]
+
+
+def test_an_estimator_fault_is_counted_and_the_first_named_with_its_time():
+    def models(k):
+        if k in (3, 7):
+            raise KeyError(f"row {k}")
+        return None
+
+    rec = _run(_ScriptedPlant([0.0] * 10), _ScriptedController(), 10,
+               estimator=_CountingEstimator(models))
+    assert rec.complete and rec.estimator_failures == 2
+    assert rec.first_estimator_error == "t = 0.003 s: KeyError: 'row 3'"
+
+
+class _TupleEstimator(_CountingEstimator):
+    v_lag_samples = 1
+
+    def __init__(self):
+        super().__init__(lambda k: (1.0, 2.0))
+
+
+def test_an_estimate_that_is_not_a_model_stops_the_run_at_its_first_hand_on():
+    with pytest.raises(ArgumentTypeError) as info:
+        _run(_ScriptedPlant([0.0] * 25), _ScriptedController(), 25, estimator=_TupleEstimator(),
+             update_period_samples=10)
+    assert str(info.value) == (
+        "estimator _TupleEstimator: update() returned tuple (1.0, 2.0) at t = 0.01 s; expected "
+        "a cosim.plant.data.PlantModel (or None while it has no estimate: "
+        "cosim.loop.interfaces.Estimator)")
+
+
+@pytest.mark.parametrize("name, value, kind", [
+    ("b1", True, "bool"), ("b0", "3e5", "str"), ("a1", np.array([500.0]), "ndarray"),
+    ("a0", None, "NoneType"),
+])
+def test_a_model_of_coefficients_not_real_numbers_stops_the_run_naming_each(name, value, kind):
+    estimator = _CountingEstimator(lambda k: dataclasses.replace(G0, **{name: value}))
+    with pytest.raises(ArgumentTypeError) as info:
+        _run(_ScriptedPlant([0.0] * 25), _ScriptedController(), 25, estimator=estimator,
+             update_period_samples=10)
+    kinds = {"b1": "float", "b0": "float", "a1": "float", "a0": "float", name: kind}
+    assert str(info.value) == (
+        "estimator _CountingEstimator: update() returned a PlantModel at t = 0.01 s whose "
+        "coefficients are not all real numbers: expected b1, b0, a1, a0 each a float, got "
+        + ", ".join(f"{n} {t}" for n, t in kinds.items()))
+
+
+@pytest.mark.parametrize("value", [np.array(148.9), np.float32(148.9), np.int64(149), 149])
+def test_numpy_scalars_and_integers_are_real_coefficients(value):
+    estimator = _CountingEstimator(lambda k: dataclasses.replace(G0, b1=value))
+    rec = _run(_ScriptedPlant([0.0] * 15), _ScriptedController(), 15, estimator=estimator,
+               update_period_samples=10)
+    assert rec.complete and rec.model_updates == 1
+
+
+# --------------------------------------------------------------------------------------------
+# The M.E. columns of a controller that estimates inside (the controller FMU)
+
+
+def _record(steps: int, steps_done: int) -> master.MasterRecord:
+    return master._truncate(master._allocate(steps, T_S), steps_done)
+
+
+def test_record_estimation_fills_the_columns_as_the_master_does():
+    """The model from sample 0 and each change from its sample on (one at steps_done itself
+    counted, one beyond left out); each estimate held until the next, NaN before the first,
+    one at steps_done or beyond left out; the counts."""
+    rec = _record(20, 12)
+    changes = [(3, _model(3)), (7, _model(7)), (12, _model(12)), (13, _model(13))]
+    estimates = [(2, _model(2)), (3, _model(3)), (9, _model(9)), (12, _model(12))]
+    record_estimation(rec, G0, changes, estimates, np.int64(4))
+    assert rec.models_in_use == [(0, G0), (3, _model(3)), (7, _model(7)), (12, _model(12))]
+    assert rec.model_updates == 3
+    assert rec.rejected_estimates == 4 and type(rec.rejected_estimates) is int
+    expected_models = [G0] * 3 + [_model(3)] * 4 + [_model(7)] * 5
+    np.testing.assert_array_equal(rec.model_columns,
+                                  [model_columns(m) for m in expected_models])
+    assert np.isnan(rec.estimate_columns[:2]).all()
+    expected_estimates = [_model(2)] + [_model(3)] * 6 + [_model(9)] * 3
+    np.testing.assert_array_equal(rec.estimate_columns[2:],
+                                  [model_columns(m) for m in expected_estimates])
+
+
+def test_model_columns_are_the_poles_the_zero_the_gain_and_the_denominator():
+    model = PlantModel("m", 2.0, 6.0, 5.0, 6.0)  # 2 (s + 3) / ((s + 2)(s + 3))
+    p1, p2, z, k, a1, a0 = model_columns(model)
+    assert sorted((p1, p2)) == [-3.0, -2.0] and (z, k, a1, a0) == (-3.0, 2.0, 5.0, 6.0)
+    complex_poles = model_columns(PlantModel("c", 1.0, 0.0, 1.0, 4.0))
+    assert np.isnan(complex_poles[:2]).all() and complex_poles[2:] == (-0.0, 1.0, 1.0, 4.0)
