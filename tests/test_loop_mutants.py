@@ -407,3 +407,215 @@ def test_model_columns_are_the_poles_the_zero_the_gain_and_the_denominator():
     assert sorted((p1, p2)) == [-3.0, -2.0] and (z, k, a1, a0) == (-3.0, 2.0, 5.0, 6.0)
     complex_poles = model_columns(PlantModel("c", 1.0, 0.0, 1.0, 4.0))
     assert np.isnan(complex_poles[:2]).all() and complex_poles[2:] == (-0.0, 1.0, 1.0, 4.0)
+
+
+# --------------------------------------------------------------------------------------------
+# The PI bank, the fixed PI and the pre-compensator bank
+
+from cosim.loop.controllers import (FixedPI, PIBank, PrecompensatorBank,  # noqa: E402
+                                    PrecompensatorDesign, adapt_bank, pi_state_space,
+                                    tustin_prewarped)
+
+KP = [0.5, 0.25, 0.125]
+KI = [200.0, 100.0, 50.0]
+
+
+def test_the_velocity_state_space_is_the_incremental_form_by_hand():
+    """x = [v(k-1), e(k-1)]: v = v(k-1) + (ki T - kp) e(k-1) + kp e; x+ = [v, e]."""
+    ac, bc, cc, dc = pi_state_space(KP, KI, T_S, "velocity")
+    ki_t = np.array(KI) * T_S
+    for i in range(3):
+        np.testing.assert_array_equal(ac[i], [[1.0, ki_t[i] - KP[i]], [0.0, 0.0]])
+        np.testing.assert_array_equal(bc[i], [KP[i], 1.0])
+        np.testing.assert_array_equal(cc[i], [1.0, ki_t[i] - KP[i]])
+    np.testing.assert_array_equal(dc, KP)
+    ac, bc, cc, dc = pi_state_space(KP, KI, T_S)
+    assert ac.shape == (3, 1, 1) and (ac == 1.0).all() and (cc == 1.0).all()
+    np.testing.assert_array_equal(bc[:, 0], ki_t)
+
+
+@pytest.mark.parametrize("build", [lambda: pi_state_space(KP, KI, T_S, "leaky"),
+                                   lambda: PIBank(KP, KI, T_S, "leaky")])
+def test_an_integrator_form_other_than_the_two_is_refused(build):
+    with pytest.raises(ValueError, match=r"^integrator must be one of \('shared', 'velocity'\), "
+                                         r"got 'leaky'$"):
+        build()
+
+
+def test_a_voltage_range_refusal_names_the_range():
+    with pytest.raises(ValueError, match=r"^v_limits_volt = \(2\.0, -2\.0\): expected v_min < "
+                                         r"v_max \(V\)$"):
+        PIBank(KP, KI, T_S, v_limits_volt=(2, -2))
+
+
+@pytest.mark.parametrize("integrator, size", [("shared", 1), ("velocity", 2)])
+def test_the_banks_state_is_written_read_saved_and_restored(integrator, size):
+    """e = 2 then 4 with kp = 0.5, ki T = 0.2, by hand: shared v = 0.5 e + I = 1, 2.4 (I 0.4,
+    then 1.2); velocity v = v(k-1) + 0.5 (e - e(k-1)) + 0.2 e(k-1) = 1, 2.4 (state [2.4, 4])."""
+    bank = PIBank([0.5], [200.0], T_S, integrator)
+    assert bank.size == 1
+    saved = bank.control_state()
+    assert saved == (0.0, 0.0, 0.0)
+    v = [bank.step(0, 2.0), bank.step(0, 4.0)]
+    if integrator == "shared":
+        assert v == pytest.approx([1.0, 2.4]) and bank.state() == pytest.approx([1.2])
+    else:
+        assert v == pytest.approx([1.0, 2.4]) and bank.state() == pytest.approx([2.4, 4.0])
+    out = np.full(size, np.nan)
+    bank.write_state(out)
+    np.testing.assert_array_equal(out, bank.state())
+    after = bank.control_state()
+    bank.restore_control_state(saved)
+    assert bank.step(0, 2.0) == pytest.approx(1.0)  # from rest again
+    bank.restore_control_state(after)
+    np.testing.assert_array_equal(bank.state(), out)
+
+
+def test_new_gains_keep_the_state_and_are_read_back():
+    bank = PIBank([0.5], [200.0], T_S)
+    bank.step(0, 2.0)  # I = 0.4
+    bank.set_gains([1.0], [1000.0])
+    kp, ki = bank.gains
+    np.testing.assert_array_equal(kp, [1.0])
+    np.testing.assert_allclose(ki, [1000.0], rtol=1e-15)
+    assert bank.step(0, 1.0) == pytest.approx(1.0 * 1.0 + 0.4)  # kp e + the kept I
+    assert bank.state() == pytest.approx([0.4 + 1.0])  # ki T e = 1
+
+
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+def test_a_voltage_exactly_at_a_limit_is_not_clamped_and_still_integrates(integrator):
+    """A v exactly on a limit of [-1, 2] V is the amplifier's own voltage (not beyond it), so the
+    shared integrator keeps integrating: kp = 1, ki T = 0.5, e = 2 gives v = 2 and I 0 -> 1;
+    e = -1 gives v = -1 and I 0 -> -0.5."""
+    bank = PIBank([1.0], [500.0], T_S, integrator, v_limits_volt=(-1.0, 2.0))
+    assert bank.step(0, 2.0) == 2.0
+    if integrator == "shared":
+        assert bank.state()[0] == 1.0
+    low = PIBank([1.0], [500.0], T_S, integrator, v_limits_volt=(-1.0, 2.0))
+    assert low.step(0, -1.0) == -1.0
+    if integrator == "shared":
+        assert low.state()[0] == -0.5
+
+
+@pytest.mark.parametrize("limits, e_um, v_volt", [((-math.inf, 1.0), 3.0, 1.0),
+                                                   ((-math.inf, 1.0), -30.0, -30.0),
+                                                   ((-1.0, math.inf), -3.0, -1.0),
+                                                   ((-1.0, math.inf), 30.0, 30.0)])
+def test_a_range_limited_on_one_side_clamps_that_side(limits, e_um, v_volt):
+    for integrator in ("shared", "velocity"):
+        bank = PIBank([1.0], [500.0], T_S, integrator, v_limits_volt=limits)
+        assert bank.step(0, e_um) == v_volt
+
+
+def test_the_fixed_pi_commands_its_pi_on_the_first_reference_sample():
+    pi = FixedPI(KP, KI, 2, T_S)
+    assert pi.lookahead_samples == 0 and pi.active_controller == 2 and pi.model is None
+    # kp e + I with e = r(0) - y = 3 - 1 (the further samples unused), I 0 then 50 T 2
+    assert pi.command(np.array([3.0, 100.0]), 1.0) == 0.125 * 2.0
+    saved = pi.control_state()
+    assert saved == pytest.approx((50.0 * T_S * 2.0, 0.0, 0.0))
+    assert pi.command(np.array([3.0]), 1.0) == pytest.approx(0.25 + 0.1)
+    pi.restore_control_state(saved)
+    assert pi.control_state() == saved
+    pi.set_applied_voltage(5.0)  # does nothing: no prediction
+    assert pi.command(np.array([3.0]), 1.0) == pytest.approx(0.25 + 0.1)
+    clamped = FixedPI(KP, KI, 0, T_S, v_limits_volt=(-0.1, 0.1))
+    assert clamped.command(np.array([3.0]), 1.0) == 0.1
+
+
+def test_an_adapted_bank_is_a_list_of_floats_in_the_published_order():
+    def adapt(kp, ki, nominal, model):
+        return np.float32(kp * 2), np.array(ki + 1)
+
+    kp, ki = adapt_bank(KP, KI, G0, _model(1), adapt)
+    assert kp == [1.0, 0.5, 0.25] and ki == [201.0, 101.0, 51.0]
+    assert all(type(x) is float for x in kp + ki)
+    pi = FixedPI(KP, KI, 0, T_S, nominal=G0, adapt=adapt)
+    pi.set_model(_model(1))
+    pi.set_model(_model(2))  # from the published gains each time, not the adapted ones
+    np.testing.assert_allclose(pi.gains[0], [1.0, 0.5, 0.25])
+    np.testing.assert_allclose(pi.gains[1], [201.0, 101.0, 51.0])
+    unadapted = FixedPI(KP, KI, 0, T_S, adapt=adapt)  # no nominal: nothing to adapt from
+    unadapted.set_model(_model(1))
+    assert unadapted.model == _model(1)
+    np.testing.assert_allclose(unadapted.gains[0], KP)
+
+
+_DESIGNS = [PrecompensatorDesign(1.2, 300.0, 1e4), PrecompensatorDesign(1.5, 200.0, 1e4),
+            PrecompensatorDesign(2.0, 100.0, 1e4)]
+
+
+def _cpre_bank(offset_um=0.0, lookahead=3):
+    bank = PrecompensatorBank(lambda model, kp, ki: _DESIGNS, 2.0, T_S, lookahead,
+                              offset_um=offset_um)
+    bank.set_model(G0, np.array(KP), np.array(KI))
+    return bank
+
+
+def _lfilter(design, r_um, r_prev_um=0.0, out_prev_um=0.0):
+    """y(j) = n0 r(j) + n1 r(j-1) - d1 y(j-1) by hand, from r(-1), y(-1)."""
+    n0, n1, d1 = tustin_prewarped(design.k, design.b_rad_s, design.a_rad_s, 2 * math.pi * 2.0,
+                                  T_S)
+    out = []
+    for r in r_um:
+        out.append(n0 * r + n1 * r_prev_um - d1 * out_prev_um)
+        r_prev_um, out_prev_um = r, out[-1]
+    return np.array(out)
+
+
+def test_the_cpre_bank_is_designed_for_the_model_and_the_gains_it_is_given():
+    seen = []
+
+    def design(model, kp, ki):
+        seen.append((model, list(kp), list(ki)))
+        return _DESIGNS
+
+    bank = PrecompensatorBank(design, 2.0, T_S, 3)
+    bank.set_model(G0, np.array(KP), np.array(KI))
+    assert seen == [(G0, KP, KI)] and bank.designs == _DESIGNS
+    assert bank.filter_state() == (0.0, 0.0, 0)
+
+
+def test_an_offset_passes_by_the_cpre_which_filters_the_deviation_from_it():
+    """r = 20 + a tone: Cpre r = 20 + Cpre (r - 20), the state kept in deviations."""
+    r = 20.0 + np.sin(np.arange(12) * 0.3)
+    bank = _cpre_bank(offset_um=20.0)
+    bank.select(1)
+    out = [bank.filter_ahead(r[k:k + 4]).copy() for k in range(8)]
+    expected = 20.0 + _lfilter(_DESIGNS[1], r - 20.0)
+    np.testing.assert_allclose([o[0] for o in out], expected[:8], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out[7], expected[7:11], rtol=0, atol=1e-12)
+    r_prev_um, out_prev_um, active = bank.filter_state()
+    assert active == 1 and r_prev_um == pytest.approx(r[7] - 20.0, abs=1e-15)
+    assert out_prev_um == pytest.approx(expected[7] - 20.0, abs=1e-12)
+    np.testing.assert_array_equal(r, 20.0 + np.sin(np.arange(12) * 0.3))  # r left as it was
+
+
+def test_a_settled_cpre_starts_at_its_steady_state_for_the_level_held_before():
+    """settle(5): r(-1) = 5 - offset, Cpre r(-1) = Cpre(1) (5 - offset) for the active Cpre; a
+    reference held at 5 then stays at Cpre(1) 5 (+ offset), from the first sample."""
+    for offset_um in (0.0, 2.0):
+        bank = _cpre_bank(offset_um=offset_um)
+        bank.select(2)
+        bank.settle(5.0)
+        n0, n1, d1 = bank._coefficients[2]  # noqa: SLF001
+        dc_gain = (n0 + n1) / (1.0 + d1)
+        assert bank.filter_state() == pytest.approx((5.0 - offset_um,
+                                                     dc_gain * (5.0 - offset_um), 2), abs=1e-12)
+        held = bank.filter_ahead(np.full(4, 5.0))
+        np.testing.assert_allclose(held, offset_um + dc_gain * (5.0 - offset_um), rtol=1e-12)
+
+
+def test_a_restored_cpre_state_filters_as_from_the_state_saved():
+    r = np.sin(np.arange(20) * 0.4)
+    bank = _cpre_bank()
+    bank.select(1)
+    for k in range(5):
+        bank.filter_ahead(r[k:k + 4])
+    saved = bank.filter_state()
+    first = bank.filter_ahead(r[5:9]).copy()
+    bank.select(0)
+    bank.filter_ahead(r[6:10])
+    bank.restore_filter_state(saved)
+    assert bank.filter_state() == saved
+    np.testing.assert_array_equal(bank.filter_ahead(r[5:9]), first)
