@@ -619,3 +619,110 @@ def test_a_restored_cpre_state_filters_as_from_the_state_saved():
     bank.restore_filter_state(saved)
     assert bank.filter_state() == saved
     np.testing.assert_array_equal(bank.filter_ahead(r[5:9]), first)
+
+
+# --------------------------------------------------------------------------------------------
+# The references
+
+from cosim.errors import UserError  # noqa: E402
+from cosim.loop import signals  # noqa: E402
+
+
+@pytest.mark.parametrize("duration_s, edges_s", [(1.5, []), (1.0, []), (1.5001, [1.5]),
+                                                 (4.5, [1.5]), (4.6, [1.5, 4.5])])
+def test_a_squares_rising_edges_are_those_before_the_duration(duration_s, edges_s):
+    edges = signals.Square().rising_edges_s(duration_s)
+    np.testing.assert_allclose(edges, edges_s)
+    assert edges.shape == (len(edges_s),)
+
+
+def test_a_square_and_a_step_take_times_as_lists_and_edges_on_their_sample():
+    """An edge at a time that rounds a hair low (0.7 - 0.4 < 0.3) still falls on its sample, a
+    time 1e-6 s before it does not; a list of times is an array."""
+    step = signals.Step(1.0, 4.0, 0.3)
+    assert step.samples([0.0, 0.7 - 0.4, 0.3 - 1e-6]).tolist() == [1.0, 4.0, 1.0]
+    square = signals.Square(low_um=-1.0, high_um=2.0, period_s=0.2, first_rise_s=0.3)
+    assert square.samples([0.7 - 0.4, 0.3 - 1e-6, 0.39, 0.6 - 0.2, 0.45]).tolist() == [
+        2.0, -1.0, 2.0, -1.0, -1.0]
+    assert signals.Ramp(2.0).samples([1.0]).tolist() == [2.0]
+    assert signals.Sine(1.0, 0.25).samples([1.0]).tolist() == [1.0]
+    assert signals.Chirp(1.0, 0.25, 0.25, 1.0).samples([1.0]).tolist() == [1.0]
+
+
+def test_a_rising_ramp_stops_at_its_final_value_and_a_falling_one_at_its_own():
+    t = np.array([0.0, 1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(signals.Ramp(2.0, initial_um=1.0, final_um=4.0).samples(t),
+                                  [1.0, 3.0, 4.0, 4.0])
+    np.testing.assert_array_equal(signals.Ramp(0.0, initial_um=1.0, final_um=4.0).samples(t),
+                                  [1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(signals.Ramp(-2.0, initial_um=1.0, final_um=-2.0).samples(t),
+                                  [1.0, -1.0, -2.0, -2.0])
+
+
+def test_the_frequency_and_the_offset_a_precompensator_is_designed_for():
+    sine = signals.Sine(2.0, 3.5, offset_um=4.0)
+    assert signals.reference_frequency_hz(sine) == 3.5
+    assert signals.reference_frequency_hz(signals.Chirp()) is None
+    assert signals.reference_frequency_hz(signals.Square()) is None
+    assert signals.reference_offset_um(sine) == 4.0
+    assert signals.reference_offset_um(signals.Chirp(offset_um=-1.5)) == -1.5
+    assert signals.reference_offset_um(signals.Step(2.0, 3.0)) == 0.0
+    assert type(signals.reference_offset_um(signals.Sine(offset_um=1))) is float
+
+
+def test_the_level_held_before_the_start_is_a_steps_or_a_squares_low_else_r_at_0():
+    assert signals.level_before_start_um(signals.Step(2.0, 5.0, 0.0)) == 2.0
+    assert signals.level_before_start_um(signals.Square(low_um=-1.0, first_rise_s=0.0)) == -1.0
+    assert signals.level_before_start_um(signals.Sine(2.0, 1.0, offset_um=3.0,
+                                                      phase_deg=90.0)) == pytest.approx(5.0)
+    assert signals.level_before_start_um(signals.Ramp(1.0, initial_um=-4.0)) == -4.0
+    level = signals.level_before_start_um(signals.Step(np.float32(2.0), 5.0))
+    assert type(level) is float
+
+
+def test_a_csv_reference_skips_blank_rows_and_counts_them_in_no_row_number(tmp_path):
+    path = tmp_path / "ref.csv"
+    path.write_text("t_s,r_um\n\n0, 1\n ,\n0.5,2\n0.25,3\n", encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml")
+    assert str(info.value) == f"{path}: times must increase strictly; row 4 does not (s.toml)"
+    path.write_text("0,1\n\n0.5, 2\n", encoding="utf-8")
+    assert signals.read_reference_csv(path, "s.toml") == ((0.0, 0.5), (1.0, 2.0))
+
+
+@pytest.mark.parametrize("text, refused", [
+    ("t_s,r_um\n0,0\n", "expected at least 2 rows of t_s, r_um"),
+    ("0.5,0\n1,1\n", "the first time is 0.5 s, expected 0"),
+    ("t_s,r_um\n0,0\n1,inf\n", "row 3: 'inf' is not a finite number (gap or bad value; "
+     "expected t_s, r_um)"),
+    ("t_s,r_um\n0,0\n1, x \n", "row 3: 'x' is not a finite number (gap or bad value; "
+     "expected t_s, r_um)"),
+    ('t_s,r_um\n0,"0\n', "not a readable CSV table (unexpected end of data; expected rows of "
+     "t_s, r_um)"),
+])
+def test_a_bad_csv_is_refused_with_the_whole_message(tmp_path, text, refused):
+    path = tmp_path / "ref.csv"
+    path.write_text(text, encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml")
+    assert str(info.value) == f"{path}: {refused} (s.toml)"
+
+
+def test_a_csv_reference_too_large_is_refused_naming_where(tmp_path, monkeypatch):
+    path = tmp_path / "ref.csv"
+    path.write_text("0,0\n1,1\n", encoding="utf-8")
+    monkeypatch.setattr(signals, "MAX_REFERENCE_CSV_BYTES", 4)
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml: reference.path")
+    assert str(info.value).startswith("s.toml: reference.path: ")
+    assert "reference CSV" in str(info.value)
+
+
+def test_a_header_of_units_other_than_the_tables_names_the_columns_unit(tmp_path):
+    path = tmp_path / "ref.csv"
+    path.write_text("Time (MS),r\n0,0\n1,1\n", encoding="utf-8")
+    with pytest.raises(UserError) as info:
+        signals.read_reference_csv(path, "s.toml")
+    assert str(info.value) == (f"{path}: row 1 names column 1 'Time (MS)', in ms; expected t_s "
+                               "(the table is read in seconds and micrometres: convert the "
+                               "column) (s.toml)")
