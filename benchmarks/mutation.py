@@ -1115,6 +1115,21 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "without the config, true_model_at builds the same one from the scenario"),
     ("drift_measures", "x_update_margins*", "if gap_before < b_min else",
      "a nu-gap exactly at b_min: an accident of rounding, not a case"),
+    # the references
+    ("signals", "x_binary_dither_um*", "float(amplitude_um) / signs",
+     "the signs are +1 and -1: dividing by them is multiplying by them, exactly"),
+    ("signals", "x_binary_dither_um*", "signs.astype(None)", "astype(None) is astype(float64)"),
+    ("signals", "x_binary_dither_um*", "integers(2, size=samples)",
+     "integers(2) draws from [0, 2) as integers(0, 2) does: the same stream, seed for seed"),
+    ("signals", "x_level_before_start_um*", "samples(np.zeros(2))[0]",
+     "the first of r at (0, 0) is r(0)"),
+    ("signals", "xǁCsvTableǁsamples*", "np.asarray(t_s, dtype=None)",
+     "np.interp evaluates its x in float64 whatever its dtype (its result is float64 too)"),
+    ("signals", "xǁCsvTableǁsamples*", "np.asarray(t_s, )",
+     "np.interp evaluates its x in float64 whatever its dtype (its result is float64 too)"),
+    ("signals", "xǁSquareǁsamples*", "(t_s + 1e-9 > self.first_rise_s)", _BOUND_1E9),
+    ("signals", "xǁSquareǁsamples*", "(phase_s <= self.period_s / 2.0)", _BOUND_1E9),
+    ("signals", "xǁStepǁsamples*", "t_s + 1e-9 > self.time_s", _BOUND_1E9),
 ]
 
 

@@ -644,6 +644,9 @@ def test_a_square_and_a_step_take_times_as_lists_and_edges_on_their_sample():
     square = signals.Square(low_um=-1.0, high_um=2.0, period_s=0.2, first_rise_s=0.3)
     assert square.samples([0.7 - 0.4, 0.3 - 1e-6, 0.39, 0.6 - 0.2, 0.45]).tolist() == [
         2.0, -1.0, 2.0, -1.0, -1.0]
+    # before a first rise later than half a period the phase alone would say high (0.15 s is
+    # 0.05 s into a period that "began" at -0.1 s): low until the first rise
+    assert square.samples([0.05, 0.15, 0.25]).tolist() == [-1.0, -1.0, -1.0]
     assert signals.Ramp(2.0).samples([1.0]).tolist() == [2.0]
     assert signals.Sine(1.0, 0.25).samples([1.0]).tolist() == [1.0]
     assert signals.Chirp(1.0, 0.25, 0.25, 1.0).samples([1.0]).tolist() == [1.0]
@@ -657,6 +660,8 @@ def test_a_rising_ramp_stops_at_its_final_value_and_a_falling_one_at_its_own():
                                   [1.0, 1.0, 1.0, 1.0])
     np.testing.assert_array_equal(signals.Ramp(-2.0, initial_um=1.0, final_um=-2.0).samples(t),
                                   [1.0, -1.0, -2.0, -2.0])
+    np.testing.assert_array_equal(signals.Ramp(0.5, initial_um=1.0, final_um=1.5).samples(t),
+                                  [1.0, 1.5, 1.5, 1.5])  # a slope below 1 um/s rises too
 
 
 def test_the_frequency_and_the_offset_a_precompensator_is_designed_for():
@@ -714,8 +719,8 @@ def test_a_csv_reference_too_large_is_refused_naming_where(tmp_path, monkeypatch
     monkeypatch.setattr(signals, "MAX_REFERENCE_CSV_BYTES", 4)
     with pytest.raises(UserError) as info:
         signals.read_reference_csv(path, "s.toml: reference.path")
-    assert str(info.value).startswith("s.toml: reference.path: ")
-    assert "reference CSV" in str(info.value)
+    assert str(info.value) == (f"s.toml: reference.path: {path}: reference CSV has 8 bytes; "
+                               "expected at most 4")
 
 
 def test_a_header_of_units_other_than_the_tables_names_the_columns_unit(tmp_path):
@@ -726,3 +731,22 @@ def test_a_header_of_units_other_than_the_tables_names_the_columns_unit(tmp_path
     assert str(info.value) == (f"{path}: row 1 names column 1 'Time (MS)', in ms; expected t_s "
                                "(the table is read in seconds and micrometres: convert the "
                                "column) (s.toml)")
+
+
+@pytest.mark.parametrize("reference", [
+    signals.Sine(3.0, 7.0, offset_um=1.0, phase_deg=10.0),
+    signals.Chirp(2.0, 1.0, 9.0, 0.7, offset_um=0.5),
+    signals.Ramp(3.7, start_s=0.1, initial_um=0.3),
+    # an edge 2e-9 s after a time that float32 holds exactly (0.5 s): low at 0.5 s in float64,
+    # within float32's rounding of the edge
+    signals.Step(0.0, 1.0, 0.5 + 2e-9),
+    signals.Square(0.0, 1.0, period_s=0.25, first_rise_s=0.5 + 2e-9),
+])
+def test_times_of_any_float_type_are_evaluated_in_float64(reference):
+    """Times given as float32 give the reference at those times, computed in float64 (the
+    figures and the dtype of the same times given as float64)."""
+    t32 = np.array([0.0, 0.1, 0.33, 0.5, 0.61, 0.9], dtype=np.float32)
+    values = reference.samples(t32)
+    expected = reference.samples(t32.astype(np.float64))
+    assert values.dtype == np.float64
+    np.testing.assert_array_equal(values, expected)
