@@ -242,6 +242,9 @@ GROUPS = {
 #: Surviving mutants that no test can tell from the original: (group, function pattern, text of
 #: the mutated line (a substring), reason).  Matched on the mutant's diff, not its number, so
 #: that the list survives edits elsewhere in the module.
+_UNTIL_SET_MODEL = ("set_model assigns the three lists before they are read; before it, "
+                    "filter_ahead and settle fail either way (indexing an empty list or None): "
+                    "the runner designs the bank before its first filter")
 _BOUND_1E9 = ("differs only for a sample exactly 1e-9 s from the bound; samples lie on the "
               "run's grid (1 ms), never there")
 _ROUTING = ("the regularity threshold only decides which exact count a row gets (Routh's or the "
@@ -1130,6 +1133,31 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("signals", "xǁSquareǁsamples*", "(t_s + 1e-9 > self.first_rise_s)", _BOUND_1E9),
     ("signals", "xǁSquareǁsamples*", "(phase_s <= self.period_s / 2.0)", _BOUND_1E9),
     ("signals", "xǁStepǁsamples*", "t_s + 1e-9 > self.time_s", _BOUND_1E9),
+    # the PI bank and the pre-compensator bank
+    ("controllers", "x__first_order_maps*", "if length >= 1:",
+     "at length 1 the slice h[1:1] is empty: the assignment writes nothing"),
+    ("controllers", "x__first_order_maps*", "h = np.zeros(length + 2)",
+     "only h[0 .. length] is indexed (_lower_lags gives lags below length, or length for the "
+     "zeros): one more zero at the end is never read"),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._deviation = None",
+     "np.subtract(..., out=None) returns a new array of the same values: the buffer only "
+     "saves an allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁfilter_ahead*", "self._offset_um, out=None)",
+     "np.subtract(..., out=None) returns a new array of the same values: the buffer only "
+     "saves an allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁfilter_ahead*", "np.subtract(r_future_um, "
+     "self._offset_um, )",
+     "np.subtract(...) returns a new array of the same values: the buffer only saves an "
+     "allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._input_maps: list[np.ndarray] = None",
+     _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._state_maps: list[np.ndarray] = None",
+     _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*",
+     "self._coefficients: list[tuple[float, float, float]] = None", _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁset_model*", "if id(None) not in done:",
+     "discretises every design again instead of once per distinct one: the same figures, a "
+     "little more work at each model change"),
 ]
 
 

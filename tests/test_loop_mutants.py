@@ -434,6 +434,26 @@ def test_the_velocity_state_space_is_the_incremental_form_by_hand():
     np.testing.assert_array_equal(bc[:, 0], ki_t)
 
 
+@pytest.mark.parametrize("integrator", ["shared", "velocity"])
+@pytest.mark.parametrize("kp, ki", [(np.float32(KP), np.float32([200.1, 100.3, 50.7])),
+                                    ([1, 0, 2], [300, 100, 7])])
+def test_the_state_space_of_float32_or_integer_gains_is_the_banks(integrator, kp, ki):
+    """The bank reads its gains as Python floats (ki T in float64): the supervisor's matrices
+    of the same gains, given as float32 (an ONNX graph's) or as integers, are the same float64
+    figures, not ki T rounded to float32."""
+    ac, bc, cc, dc = pi_state_space(kp, ki, T_S, integrator)
+    reference = pi_state_space([float(x) for x in kp], [float(x) for x in ki], T_S, integrator)
+    for got, expected in zip((ac, bc, cc, dc), reference):
+        assert got.dtype == np.float64
+        np.testing.assert_array_equal(got, expected)
+    bank = PIBank(kp, ki, T_S, integrator)
+    x = bank.state()
+    for i, e_um in ((0, 1.5), (2, -0.25), (1, 3.0)):
+        assert bank.step(i, e_um) == pytest.approx(cc[i] @ x + dc[i] * e_um, rel=1e-15)
+        x = ac[i] @ x + bc[i] * e_um
+        np.testing.assert_allclose(bank.state(), x, rtol=1e-15)
+
+
 @pytest.mark.parametrize("build", [lambda: pi_state_space(KP, KI, T_S, "leaky"),
                                    lambda: PIBank(KP, KI, T_S, "leaky")])
 def test_an_integrator_form_other_than_the_two_is_refused(build):
@@ -510,6 +530,7 @@ def test_a_range_limited_on_one_side_clamps_that_side(limits, e_um, v_volt):
 def test_the_fixed_pi_commands_its_pi_on_the_first_reference_sample():
     pi = FixedPI(KP, KI, 2, T_S)
     assert pi.lookahead_samples == 0 and pi.active_controller == 2 and pi.model is None
+    assert FixedPI(KP, KI, 2, T_S, nominal=G0).model is G0  # the nominal until an estimate
     # kp e + I with e = r(0) - y = 3 - 1 (the further samples unused), I 0 then 50 T 2
     assert pi.command(np.array([3.0, 100.0]), 1.0) == 0.125 * 2.0
     saved = pi.control_state()
@@ -571,24 +592,26 @@ def test_the_cpre_bank_is_designed_for_the_model_and_the_gains_it_is_given():
         return _DESIGNS
 
     bank = PrecompensatorBank(design, 2.0, T_S, 3)
+    assert bank.designs == [] and seen == []  # none until a model is given
     bank.set_model(G0, np.array(KP), np.array(KI))
     assert seen == [(G0, KP, KI)] and bank.designs == _DESIGNS
     assert bank.filter_state() == (0.0, 0.0, 0)
 
 
-def test_an_offset_passes_by_the_cpre_which_filters_the_deviation_from_it():
-    """r = 20 + a tone: Cpre r = 20 + Cpre (r - 20), the state kept in deviations."""
-    r = 20.0 + np.sin(np.arange(12) * 0.3)
-    bank = _cpre_bank(offset_um=20.0)
+@pytest.mark.parametrize("offset_um", [20.0, 1.0])
+def test_an_offset_passes_by_the_cpre_which_filters_the_deviation_from_it(offset_um):
+    """r = offset + a tone: Cpre r = offset + Cpre (r - offset), the state kept in deviations."""
+    r = offset_um + np.sin(np.arange(12) * 0.3)
+    bank = _cpre_bank(offset_um=offset_um)
     bank.select(1)
     out = [bank.filter_ahead(r[k:k + 4]).copy() for k in range(8)]
-    expected = 20.0 + _lfilter(_DESIGNS[1], r - 20.0)
+    expected = offset_um + _lfilter(_DESIGNS[1], r - offset_um)
     np.testing.assert_allclose([o[0] for o in out], expected[:8], rtol=0, atol=1e-12)
     np.testing.assert_allclose(out[7], expected[7:11], rtol=0, atol=1e-12)
     r_prev_um, out_prev_um, active = bank.filter_state()
-    assert active == 1 and r_prev_um == pytest.approx(r[7] - 20.0, abs=1e-15)
-    assert out_prev_um == pytest.approx(expected[7] - 20.0, abs=1e-12)
-    np.testing.assert_array_equal(r, 20.0 + np.sin(np.arange(12) * 0.3))  # r left as it was
+    assert active == 1 and r_prev_um == pytest.approx(r[7] - offset_um, abs=1e-15)
+    assert out_prev_um == pytest.approx(expected[7] - offset_um, abs=1e-12)
+    np.testing.assert_array_equal(r, offset_um + np.sin(np.arange(12) * 0.3))  # r as it was
 
 
 def test_a_settled_cpre_starts_at_its_steady_state_for_the_level_held_before():
