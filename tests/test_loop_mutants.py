@@ -137,6 +137,7 @@ def test_each_sample_records_the_reading_the_command_and_the_pi_in_use(plant_kin
     np.testing.assert_array_equal(rec.y_um, y)
     np.testing.assert_array_equal(rec.y_true_um, np.array(y) + 0.5)
     np.testing.assert_array_equal(rec.plant_index, 10 + np.arange(steps))
+    assert rec.plant_index.dtype == rec.controller.dtype == np.int64  # indices, not floats
     np.testing.assert_array_equal(rec.r_um, r[:steps])
     np.testing.assert_array_equal(rec.r_filtered_um, r[:steps])
     v = 100.0 * r[:steps] + np.array(y)
@@ -206,7 +207,7 @@ def test_a_reading_beyond_the_limit_stops_the_run_with_its_time_and_reading(y_um
 
     plant, controller = Plant([]), _ScriptedController()
     rec = _run(plant, controller, 10, divergence_limit_um=200.0)
-    assert not rec.complete and rec.steps_done == 4 and len(plant.stepped_volt) == 3
+    assert rec.complete is False and rec.steps_done == 4 and len(plant.stepped_volt) == 3
     assert rec.message == (f"run diverged at t = 0.003 s: y = {y_um:.6g} um (limit |y| <= 200 "
                            "um); data kept up to this sample")
     assert rec.y_um.shape == rec.v_volt.shape == rec.controller.shape == (4,)
@@ -220,7 +221,7 @@ def test_a_command_that_is_not_finite_stops_the_run_before_the_plant_gets_it():
     plant = _ScriptedPlant([0.0] * 10)
     controller = _ScriptedController(v_volt={4: math.nan})
     rec = _run(plant, controller, 10)
-    assert not rec.complete and rec.steps_done == 5 and len(plant.stepped_volt) == 4
+    assert rec.complete is False and rec.steps_done == 5 and len(plant.stepped_volt) == 4
     assert rec.message == ("run diverged at t = 0.004 s: the controller gave v = nan V; data "
                            "kept up to this sample")
     assert np.isnan(rec.v_volt[4]) and rec.r_filtered_um[4] == rec.r_um[4] == 0.04
@@ -230,7 +231,7 @@ def test_a_command_that_is_not_finite_stops_the_run_before_the_plant_gets_it():
 def test_a_step_the_plant_refuses_stops_the_run_keeping_that_sample():
     plant = _ScriptedPlant([0.0] * 10, refuse_at=2)
     rec = _run(plant, _ScriptedController(), 10)
-    assert not rec.complete and rec.steps_done == 3 and len(plant.stepped_volt) == 2
+    assert rec.complete is False and rec.steps_done == 3 and len(plant.stepped_volt) == 2
     assert rec.message == ("run stopped at t = 0.002 s: plant refused a step (a voltage past the "
                            "stage's rating)")
     assert rec.v_volt[2] == 2.0 and rec.r_filtered_um[2] == 0.02
@@ -297,6 +298,9 @@ def test_the_guards_refusals_are_counted_and_kept_only_with_an_estimator():
     guard.rejected_count, guard.refusals = 5, {"old": 5}
     rec = _run(_ScriptedPlant([0.0] * 25), _ScriptedController(), 25, guard=guard)
     assert rec.rejected_estimates == 0 and rec.extra == {}
+    watching = _RowGuard()  # without an estimator the guard is not fed either
+    _run(_ScriptedPlant([0.0] * 5), _ScriptedController(), 5, guard=watching)
+    assert watching.lagged == watching.complete == []
 
 
 class _FailingAdaptation(_ScriptedController):
@@ -773,3 +777,223 @@ def test_times_of_any_float_type_are_evaluated_in_float64(reference):
     expected = reference.samples(t32.astype(np.float64))
     assert values.dtype == np.float64
     np.testing.assert_array_equal(values, expected)
+
+
+# --------------------------------------------------------------------------------------------
+# The master's delayed coupling with a controller a sample ahead, and M.E. one sample ahead
+
+
+class _AheadController(_ScriptedController):
+    """A delay compensator's interface: v(0) before the first step (``initial_voltage``), the
+    sample computed again from y(k) (``measure``); with ``filtered``, its own Cpre r(k)."""
+
+    def __init__(self, lookahead_samples=1, filtered=False):
+        super().__init__(lookahead_samples)
+        self.initial = []
+        self.measured = []
+        if filtered:
+            self.prefilter = object()
+            self.r_filtered_um = math.nan
+
+    def initial_voltage(self, r_future_um, y_um):
+        self.initial.append((np.array(r_future_um), y_um))
+        return 7.0
+
+    def measure(self, r_future_um, y_um):
+        self.measured.append((len(self.calls), np.array(r_future_um), y_um))
+
+    def command(self, r_future_um, y_um, r_score_um=None):
+        if hasattr(self, "prefilter"):
+            self.r_filtered_um = 1000.0 + len(self.calls)
+        return super().command(r_future_um, y_um, r_score_um)
+
+
+class _RowGuard:
+    """Keeps the rows it observes, lagged (observe) and complete (observe_row); accepts all."""
+
+    rejected_count = 0
+
+    def __init__(self):
+        self.lagged, self.complete = [], []
+
+    def observe(self, y_um, v_volt):
+        self.lagged.append((y_um, v_volt))
+
+    def observe_row(self, y_um, v_volt):
+        self.complete.append((y_um, v_volt))
+
+    def accept(self, model):
+        return model
+
+
+@pytest.mark.parametrize("steps", [1, 4])
+def test_a_delayed_master_gives_the_plant_v0_of_a_controller_a_sample_ahead(steps):
+    """Delayed coupling, a controller with initial_voltage: the plant gets v(0) from
+    r(0 .. L) and y(0) over the first step, then the command of the step before; measure is
+    not called without M.E. ahead."""
+    y = [0.25 * (k + 1) for k in range(steps)]
+    plant, controller = _ScriptedPlant(y), _AheadController(lookahead_samples=2)
+    rec = _run(plant, controller, steps, coupling="delayed")
+    assert len(controller.initial) == 1
+    r_future, y_um = controller.initial[0]
+    np.testing.assert_array_equal(r_future, [0.0, 0.01, 0.02])
+    assert y_um == 0.25  # y(0), not y_true(0)
+    commands = [100.0 * 0.01 * k + y[k] for k in range(steps)]
+    assert plant.stepped_volt == [7.0, *commands[:-1]]
+    np.testing.assert_array_equal(rec.v_volt, plant.stepped_volt)
+    assert controller.measured == []
+
+
+def test_v0_is_asked_for_only_of_a_delayed_run_that_takes_a_step():
+    controller = _AheadController()
+    rec = _run(_ScriptedPlant([]), controller, 0, coupling="delayed")
+    assert rec.steps_done == 0 and controller.initial == []
+    plant = _ScriptedPlant([1.0, 1.0])
+    _run(plant, controller, 2)  # direct: the plant gets each command at once, no v(0)
+    assert controller.initial == [] and plant.stepped_volt == [1.0, 2.0]
+
+
+def test_estimation_ahead_feeds_complete_rows_and_hands_on_for_the_next_sample():
+    """M.E. ahead (update period 10, 30 steps): at step k measure(r(k..k+L), y(k)) comes first;
+    the estimator and the guard's observe_row get (y(k), the voltage over [t_k, t_k+1]) (the
+    recorded v(k)); the estimate of step k goes to the controller before its command of step
+    k, which computes sample k + 1: the ones of steps 9 and 19, adopted from samples 10 and
+    20 (step 29 would serve sample 30, beyond the run)."""
+    steps = 30
+    y = [0.1 * k for k in range(steps)]
+    controller, guard = _AheadController(), _RowGuard()
+    estimator = _CountingEstimator(v_lag_samples=0)
+    rec = _run(_ScriptedPlant(y), controller, steps, coupling="delayed", estimator=estimator,
+               guard=guard, estimation_ahead=True, update_period_samples=10)
+    assert rec.complete
+    assert [(k, y_um) for k, _, y_um in controller.measured] == list(enumerate(y))
+    for k, r_future, _ in controller.measured:
+        np.testing.assert_array_equal(r_future, [0.01 * k, 0.01 * (k + 1)])
+    rows = list(zip(y, rec.v_volt.tolist()))
+    assert estimator.rows == rows and guard.complete == rows and guard.lagged == []
+    assert rec.v_volt[0] == 7.0  # v(0) over the first step
+    assert controller.models == [(9, _model(9)), (19, _model(19))]
+    assert rec.models_in_use == [(0, G0), (10, _model(9)), (20, _model(19))]
+    assert np.isnan(rec.estimate_columns[:10]).all()
+    np.testing.assert_array_equal(rec.estimate_columns[10:20],
+                                  np.tile(model_columns(_model(9)), (10, 1)))
+    np.testing.assert_array_equal(rec.estimate_columns[20:],
+                                  np.tile(model_columns(_model(19)), (10, 1)))
+
+
+def test_a_controller_running_its_own_cpre_records_its_filtered_reference():
+    controller = _AheadController(filtered=True)
+    rec = _run(_ScriptedPlant([0.0] * 3), controller, 3, coupling="delayed")
+    np.testing.assert_array_equal(rec.r_filtered_um, [1000.0, 1001.0, 1002.0])
+    with pytest.raises(ValueError) as info:
+        _run(_ScriptedPlant([0.0] * 3), _AheadController(filtered=True), 3, coupling="delayed",
+             prefilter=_PlusOneFilter())
+    assert str(info.value) == ("the controller runs its own pre-compensator (its prefilter): "
+                               "the master's prefilter must be None, or r would be filtered "
+                               "twice")
+
+
+class _LaggedGuard:
+    """A guard that observes lagged rows only."""
+
+    rejected_count = 0
+
+    def observe(self, y_um, v_volt):
+        pass
+
+    def accept(self, model):
+        return model
+
+
+class _NoLagEstimator:
+    """An estimator that does not say how its voltage lags (no v_lag_samples)."""
+
+    def update(self, y_um, v_volt):
+        return None
+
+    def reset(self):
+        pass
+
+
+@pytest.mark.parametrize("controller, guard, estimator, coupling, refused", [
+    (_AheadController(), None, _CountingEstimator(v_lag_samples=0), "direct",
+     "estimation_ahead needs coupling 'delayed', got 'direct'"),
+    (_ScriptedController(), None, _CountingEstimator(v_lag_samples=0), "delayed",
+     "estimation_ahead needs a controller that answers a sample ahead (with measure()); "
+     "_ScriptedController has none"),
+    (_AheadController(), _LaggedGuard(), _CountingEstimator(v_lag_samples=0), "delayed",
+     "estimation_ahead feeds the guard complete rows: _LaggedGuard has observe() but no "
+     "observe_row()"),
+    (_AheadController(), None, _NoLagEstimator(), "delayed",
+     "with estimation_ahead the master feeds the estimator complete rows (y(t_k), the voltage "
+     "over [t_k, t_k+1]) one sample ahead: expected an estimator with v_lag_samples = 0, "
+     "_NoLagEstimator has none"),
+    (_AheadController(), None, _CountingEstimator(v_lag_samples=1), "delayed",
+     "with estimation_ahead the master feeds the estimator complete rows (y(t_k), the voltage "
+     "over [t_k, t_k+1]) one sample ahead: expected an estimator with v_lag_samples = 0, "
+     "_CountingEstimator has 1"),
+])
+def test_estimation_ahead_it_cannot_run_is_refused_naming_what_is_missing(controller, guard,
+                                                                          estimator, coupling,
+                                                                          refused):
+    with pytest.raises(ValueError) as info:
+        _run(_ScriptedPlant([0.0] * 5), controller, 5, coupling=coupling, guard=guard,
+             estimator=estimator, estimation_ahead=True)
+    assert str(info.value) == refused
+
+
+def test_estimation_ahead_runs_with_a_guard_of_both_feeds_or_of_none():
+    for guard in (_RowGuard(), _RefusingGuard(), None):
+        rec = _run(_ScriptedPlant([0.0] * 12), _AheadController(), 12, coupling="delayed",
+                   guard=guard, estimator=_CountingEstimator(v_lag_samples=0),
+                   estimation_ahead=True)
+        assert rec.complete
+
+
+def test_an_estimator_without_v_lag_samples_is_fed_lagged_rows():
+    rec = _run(_ScriptedPlant([0.0] * 12), _ScriptedController(), 12, estimator=_NoLagEstimator())
+    assert rec.complete
+
+
+def test_the_masters_defaults_hand_on_every_10_samples_and_stop_beyond_200_um():
+    rec = run_master(_ScriptedPlant([0.0] * 25), _ScriptedController(), np.zeros(25),
+                     sample_time_s=T_S, steps=25, model=G0, estimator=_CountingEstimator())
+    assert rec.models_in_use == [(0, G0), (10, _model(10)), (20, _model(20))]
+    rec = run_master(_ScriptedPlant([199.0, 200.25]), _ScriptedController(), np.zeros(2),
+                     sample_time_s=T_S, steps=2, model=G0)  # y_true 199.5, then 200.75 um
+    assert rec.complete is False and rec.steps_done == 2
+    assert rec.message.startswith("run diverged at t = 0.001 s: y = 200.25 um (limit |y| <= 200 ")
+
+
+def test_the_run_holds_blas_to_one_thread_and_frees_it_after():
+    from threadpoolctl import threadpool_info
+
+    def blas_threads():
+        return [pool["num_threads"] for pool in threadpool_info() if pool["user_api"] == "blas"]
+
+    seen = []
+
+    class Controller(_ScriptedController):
+        def command(self, r_future_um, y_um, r_score_um=None):
+            seen.append(blas_threads())
+            return 0.0
+
+    before = blas_threads()
+    _run(_ScriptedPlant([0.0] * 2), Controller(), 2)
+    assert seen and all(threads == [1] * len(before) for threads in seen)
+    assert blas_threads() == before
+
+
+@pytest.mark.parametrize("estimates, expected", [
+    ([(0, 1), (2, 2)], [1, 1, 2]),  # written from row 0: held from it
+    ([(1, 1), (4, 2)], [None, 1, 1, 1, 2]),  # NaN before the first, the last row written
+])
+def test_each_estimate_is_held_until_the_next_and_nan_before_the_first(estimates, expected):
+    steps = len(expected)
+    rec = _record(steps, steps)
+    record_estimation(rec, G0, [], [(k, _model(m)) for k, m in estimates], 0)
+    for row, m in zip(rec.estimate_columns, expected):
+        if m is None:
+            assert np.isnan(row).all()
+        else:
+            np.testing.assert_array_equal(row, model_columns(_model(m)))
