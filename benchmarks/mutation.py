@@ -245,6 +245,13 @@ GROUPS = {
 _UNTIL_SET_MODEL = ("set_model assigns the three lists before they are read; before it, "
                     "filter_ahead and settle fail either way (indexing an empty list or None): "
                     "the runner designs the bank before its first filter")
+_FLAGS = ("the hand-on flags as floats (0.0, 1.0): set with True, read by np.where as truth "
+          "values, the same rows")
+_LAG_DEFAULT = ("the default only for an estimator without v_lag_samples fed lagged rows, where "
+                "only a lag of 0 is refused: 1, 2 or None all pass")
+_ALL_POOLS = ("limits every thread pool threadpoolctl knows (OpenMP's too) to one thread for the "
+              "run, BLAS's as before: the figures do not depend on it (an estimator predicts one "
+              "row at a time), only the speed")
 _BOUND_1E9 = ("differs only for a sample exactly 1e-9 s from the bound; samples lie on the "
               "run's grid (1 ms), never there")
 _ROUTING = ("the regularity threshold only decides which exact count a row gets (Routh's or the "
@@ -1158,6 +1165,19 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
     ("controllers", "xǁPrecompensatorBankǁset_model*", "if id(None) not in done:",
      "discretises every design again instead of once per distinct one: the same figures, a "
      "little more work at each model change"),
+    # the master
+    ("master", "x__hold_rows*", "np.arange(written.size), -2)",
+     "-2 marks a row not written as -1 does: below 0, so not held, and below every row index "
+     "in the running maximum"),
+    ("master", "x__run__mutmut_*", "estimated_at = np.zeros(steps, dtype=None)", _FLAGS),
+    ("master", "x__run__mutmut_*", "estimated_at = np.zeros(steps, )", _FLAGS),
+    ("master", "x_record_estimation*", "written = np.zeros(steps, dtype=None)", _FLAGS),
+    ("master", "x_record_estimation*", "written = np.zeros(steps, )", _FLAGS),
+    ("master", "x_estimator_feed_problem*", '"v_lag_samples", None)', _LAG_DEFAULT),
+    ("master", "x_estimator_feed_problem*", "None if (ahead) or True else 1", _LAG_DEFAULT),
+    ("master", "x_estimator_feed_problem*", "None if ahead else 2", _LAG_DEFAULT),
+    ("master", "x_run_master*", 'threadpool_limits(limits=1, user_api=None)', _ALL_POOLS),
+    ("master", "x_run_master*", "threadpool_limits(limits=1, )", _ALL_POOLS),
 ]
 
 
