@@ -1,5 +1,6 @@
-"""Tests written for the mutants of the master, the PI bank and the references that the rest of
-the suite let through (benchmarks/mutation.py, groups ``master``, ``controllers``, ``signals``)."""
+"""The master, the PI bank and the references, tested for their mutants (benchmarks/mutation.py,
+groups ``master``, ``controllers``, ``signals``): each test holds a figure, a call or a message
+worked out in it, with scripted components where the master is driven."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ import math
 import numpy as np
 import pytest
 
-from cosim.errors import ArgumentTypeError
-from cosim.loop import master
+from cosim.errors import ArgumentTypeError, UserError
+from cosim.loop import master, signals
+from cosim.loop.controllers import (FixedPI, PIBank, PrecompensatorBank, PrecompensatorDesign,
+                                    adapt_bank, pi_state_space, tustin_prewarped)
 from cosim.loop.master import model_columns, record_estimation, run_master
 from cosim.plant.data import PlantModel, load_plant_set
 
@@ -416,10 +419,6 @@ def test_model_columns_are_the_poles_the_zero_the_gain_and_the_denominator():
 # --------------------------------------------------------------------------------------------
 # The PI bank, the fixed PI and the pre-compensator bank
 
-from cosim.loop.controllers import (FixedPI, PIBank, PrecompensatorBank,  # noqa: E402
-                                    PrecompensatorDesign, adapt_bank, pi_state_space,
-                                    tustin_prewarped)
-
 KP = [0.5, 0.25, 0.125]
 KI = [200.0, 100.0, 50.0]
 
@@ -650,9 +649,6 @@ def test_a_restored_cpre_state_filters_as_from_the_state_saved():
 
 # --------------------------------------------------------------------------------------------
 # The references
-
-from cosim.errors import UserError  # noqa: E402
-from cosim.loop import signals  # noqa: E402
 
 
 @pytest.mark.parametrize("duration_s, edges_s", [(1.5, []), (1.0, []), (1.5001, [1.5]),
