@@ -202,11 +202,56 @@ GROUPS = {
         "cosim/schema.py", ("x_value_table*", "x_toml_value*", "x__toml_key*"),
         _PLAIN_FMU_TESTS, _PLAIN_FMU_ARGS, timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
     ),
+    "master": Group(
+        # the fixed-step master: the plant stepped, the estimator's feed and hand-ons, the
+        # guard, the supervisor's reference, the divergence stops, the record
+        "cosim/loop/master.py",
+        ("x_run_master*", "x__run__mutmut_*", "xǁMasterRecordǁ*", "x__allocate*", "x__truncate*",
+         "x_estimator_feed_problem*", "x__check_ahead*", "x__real_coefficients*", "x__real*",
+         "x__not_a_model*", "x__short*", "x__estimator_failed*", "x__hand_on*",
+         "x_record_estimation*", "x__hold_rows*", "x_model_columns*", "x__fill_models*"),
+        ("tests/test_master.py", "tests/test_compensation.py", "tests/test_loop_mutants.py"),
+        # the master's own tests in the compensation file (the delayed coupling, the feed and
+        # the hand-ons one sample ahead), not its loop comparisons that also run it (~1-2 s each)
+        ("-k", "test_master or test_loop_mutants or estimate_made_ahead or second_prefilter "
+               "or under_the_compensation or refuses_estimation_ahead "
+               "or delayed_loop_is_the_direct_loop"),
+    ),
+    "controllers": Group(
+        # the PI bank (both integrator forms, the clamp and its anti-windup), the fixed PI and
+        # its adaptation, the Tustin Cpre and its bank; not _first_order_maps_reference, the
+        # row-by-row form the tests compare the Toeplitz one to (a test oracle)
+        "cosim/loop/controllers.py",
+        ("x_pi_state_space*", "x_check_voltage_limits*", "xǁPIBankǁ*", "xǁFixedPIǁ*",
+         "x_adapt_bank*", "x_tustin_prewarped*", "xǁPrecompensatorBankǁ*",
+         "x__first_order_maps__mutmut_*", "x__lower_lags*"),
+        ("tests/test_controllers.py", "tests/test_saturation.py", "tests/test_precompensator.py",
+         "tests/test_fast_forms.py", "tests/test_loop_mutants.py"),
+        # the Python bank's tests, not the controller FMU's (a C build, ~8 s) nor the fast
+        # forms of other modules
+        ("-k", "test_controllers or test_precompensator or test_loop_mutants "
+               "or (test_saturation and not controller_fmu) or first_order_maps "
+               "or shared_precompensator_bank"),
+    ),
+    "signals": Group(
+        # the references r(t), the CSV table's checks, the dither
+        "cosim/loop/signals.py", ("*",),
+        ("tests/test_signals.py", "tests/test_dither.py", "tests/test_loop_mutants.py")),
 }
 
 #: Surviving mutants that no test can tell from the original: (group, function pattern, text of
 #: the mutated line (a substring), reason).  Matched on the mutant's diff, not its number, so
 #: that the list survives edits elsewhere in the module.
+_UNTIL_SET_MODEL = ("set_model assigns the three lists before they are read; before it, "
+                    "filter_ahead and settle fail either way (indexing an empty list or None): "
+                    "the runner designs the bank before its first filter")
+_FLAGS = ("the hand-on flags as floats (0.0, 1.0): set with True, read by np.where as truth "
+          "values, the same rows")
+_LAG_DEFAULT = ("the default only for an estimator without v_lag_samples fed lagged rows, where "
+                "only a lag of 0 is refused: 1, 2 or None all pass")
+_ALL_POOLS = ("limits every thread pool threadpoolctl knows (OpenMP's too) to one thread for the "
+              "run, BLAS's as before: the figures do not depend on it (an estimator predicts one "
+              "row at a time), only the speed")
 _BOUND_1E9 = ("differs only for a sample exactly 1e-9 s from the bound; samples lie on the "
               "run's grid (1 ms), never there")
 _ROUTING = ("the regularity threshold only decides which exact count a row gets (Routh's or the "
@@ -1080,6 +1125,59 @@ EQUIVALENT: list[tuple[str, str, str, str]] = [
      "without the config, true_model_at builds the same one from the scenario"),
     ("drift_measures", "x_update_margins*", "if gap_before < b_min else",
      "a nu-gap exactly at b_min: an accident of rounding, not a case"),
+    # the references
+    ("signals", "x_binary_dither_um*", "float(amplitude_um) / signs",
+     "the signs are +1 and -1: dividing by them is multiplying by them, exactly"),
+    ("signals", "x_binary_dither_um*", "signs.astype(None)", "astype(None) is astype(float64)"),
+    ("signals", "x_binary_dither_um*", "integers(2, size=samples)",
+     "integers(2) draws from [0, 2) as integers(0, 2) does: the same stream, seed for seed"),
+    ("signals", "x_level_before_start_um*", "samples(np.zeros(2))[0]",
+     "the first of r at (0, 0) is r(0)"),
+    ("signals", "xǁCsvTableǁsamples*", "np.asarray(t_s, dtype=None)",
+     "np.interp evaluates its x in float64 whatever its dtype (its result is float64 too)"),
+    ("signals", "xǁCsvTableǁsamples*", "np.asarray(t_s, )",
+     "np.interp evaluates its x in float64 whatever its dtype (its result is float64 too)"),
+    ("signals", "xǁSquareǁsamples*", "(t_s + 1e-9 > self.first_rise_s)", _BOUND_1E9),
+    ("signals", "xǁSquareǁsamples*", "(phase_s <= self.period_s / 2.0)", _BOUND_1E9),
+    ("signals", "xǁStepǁsamples*", "t_s + 1e-9 > self.time_s", _BOUND_1E9),
+    # the PI bank and the pre-compensator bank
+    ("controllers", "x__first_order_maps*", "if length >= 1:",
+     "at length 1 the slice h[1:1] is empty: the assignment writes nothing"),
+    ("controllers", "x__first_order_maps*", "h = np.zeros(length + 2)",
+     "only h[0 .. length] is indexed (_lower_lags gives lags below length, or length for the "
+     "zeros): one more zero at the end is never read"),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._deviation = None",
+     "np.subtract(..., out=None) returns a new array of the same values: the buffer only "
+     "saves an allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁfilter_ahead*", "self._offset_um, out=None)",
+     "np.subtract(..., out=None) returns a new array of the same values: the buffer only "
+     "saves an allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁfilter_ahead*", "np.subtract(r_future_um, "
+     "self._offset_um, )",
+     "np.subtract(...) returns a new array of the same values: the buffer only saves an "
+     "allocation a sample"),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._input_maps: list[np.ndarray] = None",
+     _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*", "self._state_maps: list[np.ndarray] = None",
+     _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁ__init__*",
+     "self._coefficients: list[tuple[float, float, float]] = None", _UNTIL_SET_MODEL),
+    ("controllers", "xǁPrecompensatorBankǁset_model*", "if id(None) not in done:",
+     "discretises every design again instead of once per distinct one: the same figures, a "
+     "little more work at each model change"),
+    # the master
+    ("master", "x__hold_rows*", "np.arange(written.size), -2)",
+     "-2 marks a row not written as -1 does: below 0, so not held, and below every row index "
+     "in the running maximum"),
+    ("master", "x__run__mutmut_*", "estimated_at = np.zeros(steps, dtype=None)", _FLAGS),
+    ("master", "x__run__mutmut_*", "estimated_at = np.zeros(steps, )", _FLAGS),
+    ("master", "x_record_estimation*", "written = np.zeros(steps, dtype=None)", _FLAGS),
+    ("master", "x_record_estimation*", "written = np.zeros(steps, )", _FLAGS),
+    ("master", "x_estimator_feed_problem*", '"v_lag_samples", None)', _LAG_DEFAULT),
+    ("master", "x_estimator_feed_problem*", "None if (ahead) or True else 1", _LAG_DEFAULT),
+    ("master", "x_estimator_feed_problem*", "None if ahead else 2", _LAG_DEFAULT),
+    ("master", "x_run_master*", 'threadpool_limits(limits=1, user_api=None)', _ALL_POOLS),
+    ("master", "x_run_master*", "threadpool_limits(limits=1, )", _ALL_POOLS),
 ]
 
 
