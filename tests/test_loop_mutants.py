@@ -323,7 +323,8 @@ def test_an_adaptation_that_fails_keeps_the_model_and_names_the_estimate(error):
     rec = _run(_ScriptedPlant([0.0] * 25), _FailingAdaptation(error), 25,
                estimator=_CountingEstimator(), update_period_samples=10)
     assert rec.complete and rec.rejected_estimates == 2 and rec.model_updates == 0
-    assert rec.first_estimator_error == f"adaptation to {_model(10)}: x"
+    assert rec.first_adaptation_error == f"t = 0.01 s: adaptation to {_model(10)}: x"
+    assert rec.first_estimator_error == ""  # the estimator itself never raised
     assert rec.models_in_use == [(0, G0)]
 
 
