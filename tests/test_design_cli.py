@@ -14,6 +14,41 @@ DESIGN_JSON = MODELS_DIR / "design.json"
 DESIGN_TOML = MODELS_DIR / "design.toml"
 
 
+#: The largest relative difference between two machines' design.json numbers: the design's
+#: Riccati solutions, H-infinity norms and step responses run on the machine's BLAS and LAPACK,
+#: whose kernels differ from CPU to CPU in the last bits, and the near-optimal gamma (1.001
+#: gamma_min) carries those bits into the sixth digit (measured: the published PIs' fit on K,
+#: 0.0202378 on one machine and 0.0202365 on another, 6.4e-5 apart; every other number within
+#: 3e-5).  On one machine the command writes the same bytes every time (the tests below).
+MACHINE_RTOL = 2e-4
+
+
+def assert_same_design(written: bytes, shipped: bytes, path: str = "design.json") -> None:
+    """The same summary as the shipped one: the same keys and texts, and each number within
+    :data:`MACHINE_RTOL` of the shipped one's (exactly equal bytes on the machine that wrote
+    it)."""
+    if written == shipped:
+        return
+    _same_value(json.loads(written), json.loads(shipped), path)
+
+
+def _same_value(value, expected, where: str) -> None:
+    if isinstance(expected, dict):
+        assert isinstance(value, dict) and list(value) == list(expected), where
+        for key in expected:
+            _same_value(value[key], expected[key], f"{where}.{key}")
+    elif isinstance(expected, list):
+        assert isinstance(value, list) and len(value) == len(expected), where
+        for i, (item, expected_item) in enumerate(zip(value, expected)):
+            _same_value(item, expected_item, f"{where}[{i}]")
+    elif isinstance(expected, (int, float)) and not isinstance(expected, bool):
+        assert isinstance(value, (int, float)) and not isinstance(value, bool), where
+        assert math.isclose(value, expected, rel_tol=MACHINE_RTOL, abs_tol=1e-12), (
+            f"{where}: {value!r}, shipped {expected!r}")
+    else:
+        assert value == expected, f"{where}: {value!r}, shipped {expected!r}"
+
+
 @pytest.fixture(scope="module")
 def regenerated(tmp_path_factory):
     out = tmp_path_factory.mktemp("design") / "design.json"
@@ -21,8 +56,31 @@ def regenerated(tmp_path_factory):
     return out
 
 
-def test_shipped_design_json_is_exactly_what_the_command_writes(regenerated):
-    assert regenerated.read_bytes() == DESIGN_JSON.read_bytes()
+def test_shipped_design_json_is_exactly_what_the_command_writes(regenerated, tmp_path):
+    assert_same_design(regenerated.read_bytes(), DESIGN_JSON.read_bytes())
+    again = tmp_path / "again.json"
+    assert main(["design", "--json", str(again)]) == 0
+    assert again.read_bytes() == regenerated.read_bytes()  # on one machine, the same bytes
+
+
+def test_the_design_comparison_tells_another_design():
+    """Negative control of the comparison above: a gain off by 1e-3 relative, a key more or a
+    text changed is another design."""
+    shipped = DESIGN_JSON.read_bytes()
+    doc = json.loads(shipped)
+    doc["pi"]["f"]["kp"] *= 1.001
+    with pytest.raises(AssertionError, match=r"design\.json\.pi\.f\.kp"):
+        assert_same_design(json.dumps(doc).encode(), shipped)
+    doc = json.loads(shipped)
+    doc["pi"]["f"]["kp"] *= 1 + MACHINE_RTOL / 4
+    assert_same_design(json.dumps(doc).encode(), shipped)
+    doc["extra"] = 1
+    with pytest.raises(AssertionError):
+        assert_same_design(json.dumps(doc).encode(), shipped)
+    doc = json.loads(shipped)
+    doc["plants"]["nominal"] = "G1"
+    with pytest.raises(AssertionError, match="nominal"):
+        assert_same_design(json.dumps(doc).encode(), shipped)
 
 
 def test_summary_keys_and_values(regenerated):
@@ -201,7 +259,7 @@ def test_json_never_replaces_a_users_file(tmp_path, capsys, monkeypatch):
     own = tmp_path / "own.json"
     assert main(["design", "--json", str(own)]) == 0
     assert main(["design", "--json", str(own)]) == 0
-    assert own.read_bytes() == DESIGN_JSON.read_bytes()
+    assert_same_design(own.read_bytes(), DESIGN_JSON.read_bytes())
 
 
 def test_update_shipped_rewrites_the_shipped_design_json_and_nothing_else(tmp_path,
@@ -218,7 +276,7 @@ def test_update_shipped_rewrites_the_shipped_design_json_and_nothing_else(tmp_pa
     (models / "design.json").write_text("{}")
     monkeypatch.setattr(cosim.paths, "MODELS_DIR", models)
     assert main(["design", "--update-shipped"]) == 0
-    assert (models / "design.json").read_bytes() == DESIGN_JSON.read_bytes()
+    assert_same_design((models / "design.json").read_bytes(), DESIGN_JSON.read_bytes())
     capsys.readouterr()
     assert main(["design", "--update-shipped", "--json", str(tmp_path / "d.json")]) == 2
     assert capsys.readouterr().err == ("cosim: error: --json and --update-shipped exclude each "
@@ -340,7 +398,7 @@ def test_update_shipped_never_writes_a_bank_unstable_on_its_plants(tmp_path, mon
     plants.write_text(FAR_PLANTS)
     assert main(["design", "--update-shipped", "--plants", str(plants)]) == 1
     assert "not rewritten: the bank is unstable" in capsys.readouterr().err
-    assert (models / "design.json").read_bytes() == DESIGN_JSON.read_bytes()
+    assert_same_design((models / "design.json").read_bytes(), DESIGN_JSON.read_bytes())
 
 
 def test_docs_quote_the_shipped_robust_stability_figures():

@@ -51,14 +51,15 @@ def test_an_fmu_of_its_own_interface_runs_as_the_same_plant_in_process(
     fmu_output_scale: either scale at 2 is the plant G4 of twice the gain, and the run is the
     in-process plant's with b1, b0 x2 to rounding, M.E. (default estimator and guard)
     included; y_true is y, plant_index 0.  (The FMU scales v, the in-process plant its
-    coefficients: ~1e-13 apart, which the estimator's updates carry to ~1e-9 um.)"""
+    coefficients: ~1e-13 apart, which the estimator's updates carry to ~1e-9 um on one
+    machine and 2.4e-8 um on another, whose kernels differ in the last bits.)"""
     own = simulate(load_scenario(_scenario(
         tmp_path, _own_plant(own_fmu, input_scale, output_scale) + estimation)))
     lti = simulate(load_scenario(_scenario(tmp_path, DOUBLED_IN_PROCESS + estimation,
                                            name="lti.toml")))
     y_own, y_lti = own.timeseries["y_um"], lti.timeseries["y_um"]
     assert np.max(np.abs(y_lti)) > 10.0  # the square's edges were followed
-    np.testing.assert_allclose(y_own, y_lti, rtol=0, atol=1e-8 if estimation else 1e-11)
+    np.testing.assert_allclose(y_own, y_lti, rtol=0, atol=1e-7 if estimation else 1e-11)
     np.testing.assert_array_equal(own.timeseries["y_true_um"], y_own)
     assert set(own.timeseries["plant_index"]) == {0}
     assert own.metrics["model_updates"] == lti.metrics["model_updates"]

@@ -244,3 +244,15 @@ def test_the_search_keeps_within_the_bounds_it_is_given():
     assert 0.1 <= by_kp.kp <= 1.0 and by_kp.fit_rms_rel > 1e-3
     by_ki = reduce_to_pi(g0, k, seed=3, maxiter=15, ki_bounds=(0.0, 5.0))
     assert 0.0 <= by_ki.ki <= 5.0 and by_ki.fit_rms_rel > 1e-3
+
+
+def test_the_reduced_pi_is_the_optimums_not_the_searchs():
+    """The fit is so flat around its optimum that the evolution's last population stopped at a
+    point that moved with the seed (kp 0.0853017 from seed 0, 0.0853021 from seed 1): refined,
+    any seed gives the same gains to the six digits design.json keeps."""
+    g0 = load_plant_set().nominal
+    k = design_loop_shaping(g0, load_design_inputs().weights["f"]).controller
+    seed0, seed1 = (reduce_to_pi(g0, k, seed=seed) for seed in (0, 1))
+    assert f"{seed0.kp:.6g} {seed0.ki:.6g}" == f"{seed1.kp:.6g} {seed1.ki:.6g}"
+    assert seed0.kp == pytest.approx(seed1.kp, rel=1e-7)
+    assert seed0.ki == pytest.approx(seed1.ki, rel=1e-7)

@@ -11,8 +11,14 @@ its K better than the published PI does on the same K and measure (2.02 / 1.48 /
 1.1 gamma_min the smooth K's best PI has kp = -0.0035 (its K has no positive PI part).
 
 **(ours)** Optimiser: ``scipy.optimize.differential_evolution`` (seeded, population evaluated in
-one vectorised call, then an L-BFGS-B polish).  It is a population-based global optimiser like
-PSO, ships with scipy (no extra dependency), and is deterministic for a given seed.
+one vectorised call), then a Nelder–Mead refinement of its best point to a relative step of
+1e-9 in each gain.  The evolution is a population-based global optimiser like PSO, ships with
+scipy (no extra dependency), and is deterministic for a given seed.  The refinement is what
+makes the result the optimum's, not the search's: the fit is so flat around its optimum
+(ki 1e-5 off changes it by 1e-12 relative) that the evolution's last population, with
+L-BFGS-B's default polish, stopped up to 1.7e-5 from it, at a point that moved with the seed
+and with the machine's last bits (another CPU's BLAS gave another sixth digit in
+``design.json``).  Refined, seeds 0, 1 and 2 agree to about 1e-8 in kp and ki.
 
 Step responses are exact samples of the continuous responses: K's closed loop is discretised by
 the matrix exponential at ``dt_s`` and iterated (exact for a step input); the population's PI
@@ -168,6 +174,32 @@ def pi_step_fit(plant: PlantModel, controller, kp: float, ki: float, *,
     return float(step_fit_error(plant, kp, ki, target, dt_s)[0])
 
 
+#: Nelder–Mead's stop of :func:`_refine`: the simplex within this relative step of each gain,
+#: and its fits within this much of each other (the fit, about 0.01, to 1e-13 of itself; the
+#: gains then agree to about 1e-8 from any seed, below design.json's six digits)
+REFINE_RELATIVE_STEP = 1e-9
+REFINE_FIT_TOLERANCE = 1e-15
+
+
+def _refine(fit_of, start, bounds) -> tuple[float, float]:
+    """The local optimum of ``fit_of((kp, ki))`` from ``start`` within ``bounds`` (the search
+    box), by Nelder–Mead on the gains relative to the start (both gains then move on one scale,
+    whatever their units).  A gain at exactly 0 has no scale: the start is returned."""
+    from scipy.optimize import minimize
+
+    start = np.asarray(start, float)
+    if np.any(start == 0.0):
+        return float(start[0]), float(start[1])
+    scaled_bounds = [tuple(sorted((low / x, high / x))) for (low, high), x in zip(bounds, start)]
+    result = minimize(lambda scale: fit_of(start * scale), np.ones(2), method="Nelder-Mead",
+                      bounds=scaled_bounds,
+                      options={"xatol": REFINE_RELATIVE_STEP, "fatol": REFINE_FIT_TOLERANCE,
+                               "initial_simplex": [[1.0, 1.0], [1.001, 1.0], [1.0, 1.001]],
+                               "maxiter": 2000})
+    kp, ki = np.clip(start * result.x, [b[0] for b in bounds], [b[1] for b in bounds])
+    return float(kp), float(ki)
+
+
 @dataclass(frozen=True)
 class PIReduction:
     """A reduced PI and its fit: ``fit_rms_rel`` is the RMS step difference / step height."""
@@ -224,8 +256,8 @@ def reduce_to_pi(
         popsize=12,
         maxiter=maxiter,
         tol=1e-8,
-        polish=True,
+        polish=False,
     )
-    kp, ki = (float(v) for v in result.x)
+    kp, ki = _refine(lambda kp_ki: float(cost(kp_ki)[0]), result.x, [kp_bounds, ki_bounds])
     fit = float(step_fit_error(plant, kp, ki, target, dt_s)[0])
     return PIReduction(kp=kp, ki=ki, fit_rms_rel=fit, horizon_s=horizon_s, dt_s=dt_s, seed=seed)
