@@ -354,6 +354,45 @@ def test_a_model_cpre_cannot_be_designed_for_leaves_the_pis_on_the_model_in_use(
     assert "no pre-compensator" in rec.first_adaptation_error
 
 
+class _CompleteRowsEstimator(_FlakyEstimator):
+    """:class:`_FlakyEstimator` fed complete rows (one sample ahead, under delay compensation)."""
+
+    v_lag_samples = 0
+
+
+def test_a_model_cpre_cannot_be_designed_for_is_undone_under_delay_compensation_too():
+    """The same under delay compensation, where the compensator runs Cpre itself (its own
+    set_model adapts the PIs, then redesigns Cpre): Cpre's design refuses the estimate, and
+    the PIs and the predictor are back on G0 as the guard is."""
+    from cosim.design.adaptation import adapt_pi
+    from cosim.loop.compensation import DelayCompensator
+    from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
+
+    def design(model, kp, ki):
+        if model.name == "G_est":
+            raise ValueError("no pre-compensator with a real zero exists (k = 0)")
+        return [PrecompensatorDesign(k=1.2, b_rad_s=100.0, a_rad_s=1e4)] * len(kp)
+
+    steps = 100
+    guard = _ModelGuardPassingAll()
+    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
+    prediction_g0 = sup._prediction.copy()
+    cpre = PrecompensatorBank(design, 2.0, T, sup.lookahead_samples)
+    cpre.set_model(PLANTS.nominal, *sup.gains)
+    compensator = DelayCompensator(sup, T, cpre)
+    rec = run_master(LtiPlant(_config()), compensator, _reference(steps, 21), sample_time_s=T,
+                     steps=steps, model=PLANTS.nominal, estimator=_CompleteRowsEstimator(),
+                     guard=guard, coupling="delayed", estimation_ahead=True,
+                     update_period_samples=10)
+    assert rec.complete and rec.model_updates == 0 and rec.rejected_estimates == 9
+    assert guard.last_good is PLANTS.nominal and guard.refusals["adaptation"] == 9
+    assert sup.model is PLANTS.nominal and compensator.model is PLANTS.nominal
+    kp, ki = sup.gains
+    assert list(kp) == KP and list(ki) == KI
+    np.testing.assert_array_equal(sup._prediction, prediction_g0)
+    assert "no pre-compensator" in rec.first_adaptation_error
+
+
 def test_the_nugap_guard_hears_of_an_adaptation_failure_too():
     """The same with the nu-gap guard: its last good model is G0 again, the refusal counted."""
     guard = EstimateGuard(PLANTS.nominal, 0.3)

@@ -96,9 +96,18 @@ class DelayCompensator:
         return self.inner.model
 
     def set_model(self, model: PlantModel) -> None:
+        """The inner controller's model and Cpre's design for it, both or neither: when Cpre's
+        design raises, the inner controller goes back to the model it had (as
+        :func:`cosim.loop.master.run_master` undoes a hand-on with its own Cpre) and the error
+        goes on to the master, which counts the refusal."""
+        previous = self.inner.model
         self.inner.set_model(model)
         if self.prefilter is not None:
-            self.prefilter.set_model(model, *self.inner.gains)
+            try:
+                self.prefilter.set_model(model, *self.inner.gains)
+            except Exception:
+                self.inner.set_model(previous)
+                raise
 
     def predict_um(self, y_um: float) -> float:
         """y(k+1) (um) from y(k), y(k-1), the voltages applied over the last two steps and the
