@@ -1036,11 +1036,8 @@ static int physicalGuardCheck(const ModelData *d, const double g[4], double out[
     return 1;
 }
 
-/* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor; with
- * the pre-compensator, redesign it.  Returns 0 when that fails; then, as cosim.loop.master's
- * _hand_on does, the estimate counts as refused, the bank and the predictor keep the new model
- * and Cpre its last design */
-static int setModel(ModelData *d, const double g[4]) {
+/* Supervisor.set_model: adapt the bank (adapt_pi, "truncate") and rebuild the predictor */
+static void adaptTo(ModelData *d, const double g[4]) {
     const double *n = d->nominal;
     for (int i = 0; i < N_CONTROLLERS; i++) {
         double dc_ratio = (n[1] / n[3]) / (g[1] / g[3]);
@@ -1050,7 +1047,19 @@ static int setModel(ModelData *d, const double g[4]) {
     memcpy(d->model, g, sizeof d->model);
     discreteArx(d->model, d->sample_time, d->arx);
     polesZeroGain(d);
-    return d->cpre_mode == CPRE_OFF || cpreDesign(d);
+}
+
+/* the bank and the predictor adapted to g; with the pre-compensator, redesigned.  Returns 0
+ * when that fails; then, as cosim.loop.master's _hand_on does, the hand-on is undone whole:
+ * the bank and the predictor go back to the model in use (which the physical guard judges the
+ * next estimate against), Cpre keeps its design for it, and the estimate counts as refused */
+static int setModel(ModelData *d, const double g[4]) {
+    double in_use[4];
+    memcpy(in_use, d->model, sizeof in_use);
+    adaptTo(d, g);
+    if (d->cpre_mode == CPRE_OFF || cpreDesign(d)) return 1;
+    adaptTo(d, in_use);
+    return 0;
 }
 
 /* an accepted estimate to the bank, the predictor and Cpre: counted as an update, or as a
