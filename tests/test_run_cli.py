@@ -378,3 +378,17 @@ def test_a_run_whose_estimation_adopted_nothing_is_noted(tmp_path):
     assert oracle.metrics["model_updates"] > 0 and estimation_note(oracle) is None
     off = simulate(with_overrides(load_scenario(path), {"estimation.enabled": False}))
     assert estimation_note(off) is None
+
+
+def test_the_note_of_refusals_without_reasons_names_none():
+    """The nu-gap guard and the controller FMU count refusals without reasons (``refusals``
+    null): the note gives the count alone, not an empty list after a colon."""
+    from types import SimpleNamespace
+
+    from cosim.loop.notes import estimation_note
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                              {"estimation.guard": "nugap"})
+    run = SimpleNamespace(scenario=scenario, metrics={"model_updates": 0,
+                                                      "rejected_estimates": 72, "refusals": None})
+    assert "(72 refused), so the run was C.S. with G0;" in estimation_note(run)

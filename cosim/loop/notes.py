@@ -82,8 +82,10 @@ def estimation_note(result) -> str | None:
         return None
     reasons = ", ".join(f"{count} {reason}" for reason, count
                         in sorted((metrics.get("refusals") or {}).items()) if count)
+    # the reasons are the physical guard's (the nu-gap guard and the controller FMU give none)
+    refused_text = f"{refused} refused: {reasons}" if reasons else f"{refused} refused"
     return (f"model estimation ({estimation.estimator}, guard {estimation.guard}) adopted none of "
-            f"its estimates ({refused} refused: {reasons}), so the run was C.S. with G0; "
+            f"its estimates ({refused_text}), so the run was C.S. with G0; "
             "docs/estimators.md says what each reference lets an estimate show, and what each "
             "guard asks of it")
 
