@@ -287,16 +287,14 @@ def test_the_estimators_first_error_is_its_own_not_the_adaptations():
     assert "left half plane" in rec.first_adaptation_error
 
 
-class _ModelGuardPassingAll:
+def model_guard_passing_all():
     """The default guard's bookkeeping (accept, refusals, the model in use) with its tests
     replaced by "every estimate passes": what reaches the adaptation is up to the test."""
+    from cosim.estimators.guard import ModelGuard
 
-    def __new__(cls):
-        from cosim.estimators.guard import ModelGuard
-
-        guard = ModelGuard(PLANTS.nominal, KP, KI, T)
-        guard.check = lambda model: (model, "")
-        return guard
+    guard = ModelGuard(PLANTS.nominal, KP, KI, T)
+    guard.check = lambda model: (model, "")
+    return guard
 
 
 def _refusing_adapt(kp, ki, nominal, model):
@@ -310,7 +308,7 @@ def test_a_model_the_adaptation_refuses_is_not_the_guards_model_in_use():
     from cosim.estimators.guard import log_coefficients
 
     steps = 100
-    guard = _ModelGuardPassingAll()
+    guard = model_guard_passing_all()
     sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=_refusing_adapt)
     estimator = _FlakyEstimator()  # G_est up to sample 200: a model in every way acceptable
     rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
@@ -325,10 +323,9 @@ def test_a_model_the_adaptation_refuses_is_not_the_guards_model_in_use():
     assert rec.first_adaptation_error.startswith("t = 0.01 s: adaptation to PlantModel(")
 
 
-def test_a_model_cpre_cannot_be_designed_for_leaves_the_pis_on_the_model_in_use():
-    """The PIs adapt to the accepted estimate, then Cpre's design refuses it: the hand-on is
-    undone whole, the PIs back on G0's gains and predictor (not adapted to a model the record
-    says was refused), the guard's model in use G0 again."""
+def _refusing_cpre_set_up():
+    """A passing guard, a supervisor adapting its PIs on G0, and a Cpre bank whose design
+    refuses the estimate G_est (and takes G0); with G0's prediction to compare."""
     from cosim.design.adaptation import adapt_pi
     from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
 
@@ -337,21 +334,33 @@ def test_a_model_cpre_cannot_be_designed_for_leaves_the_pis_on_the_model_in_use(
             raise ValueError("no pre-compensator with a real zero exists (k = 0)")
         return [PrecompensatorDesign(k=1.2, b_rad_s=100.0, a_rad_s=1e4)] * len(kp)
 
-    steps = 100
-    guard = _ModelGuardPassingAll()
     sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
-    prediction_g0 = sup._prediction.copy()
     cpre = PrecompensatorBank(design, 2.0, T, sup.lookahead_samples)
     cpre.set_model(PLANTS.nominal, *sup.gains)
-    rec = run_master(LtiPlant(_config()), sup, _reference(steps), sample_time_s=T, steps=steps,
-                     model=PLANTS.nominal, estimator=_FlakyEstimator(), guard=guard,
-                     prefilter=cpre, update_period_samples=10)
+    return model_guard_passing_all(), sup, cpre, sup._prediction.copy()
+
+
+def _assert_undone_to_g0(rec, guard, sup, prediction_g0):
+    """Nine hand-ons refused by Cpre's design, each undone: nothing adopted, the guard and the
+    PIs (G0's gains exactly: adapt_pi to G0 itself gives them) and the predictor on G0."""
     assert rec.complete and rec.model_updates == 0 and rec.rejected_estimates == 9
-    assert sup.model is PLANTS.nominal and guard.last_good is PLANTS.nominal
+    assert guard.last_good is PLANTS.nominal and guard.refusals["adaptation"] == 9
+    assert sup.model is PLANTS.nominal
     kp, ki = sup.gains
-    assert list(kp) == KP and list(ki) == KI  # adapt_pi to G0 itself gives G0's gains exactly
+    assert list(kp) == KP and list(ki) == KI
     np.testing.assert_array_equal(sup._prediction, prediction_g0)
     assert "no pre-compensator" in rec.first_adaptation_error
+
+
+def test_a_model_cpre_cannot_be_designed_for_leaves_the_pis_on_the_model_in_use():
+    """The PIs adapt to the accepted estimate, then Cpre's design refuses it: the hand-on is
+    undone whole, the PIs back on G0's gains and predictor (not adapted to a model the record
+    says was refused), the guard's model in use G0 again."""
+    guard, sup, cpre, prediction_g0 = _refusing_cpre_set_up()
+    rec = run_master(LtiPlant(_config()), sup, _reference(100), sample_time_s=T, steps=100,
+                     model=PLANTS.nominal, estimator=_FlakyEstimator(), guard=guard,
+                     prefilter=cpre, update_period_samples=10)
+    _assert_undone_to_g0(rec, guard, sup, prediction_g0)
 
 
 class _CompleteRowsEstimator(_FlakyEstimator):
@@ -364,33 +373,16 @@ def test_a_model_cpre_cannot_be_designed_for_is_undone_under_delay_compensation_
     """The same under delay compensation, where the compensator runs Cpre itself (its own
     set_model adapts the PIs, then redesigns Cpre): Cpre's design refuses the estimate, and
     the PIs and the predictor are back on G0 as the guard is."""
-    from cosim.design.adaptation import adapt_pi
     from cosim.loop.compensation import DelayCompensator
-    from cosim.loop.controllers import PrecompensatorBank, PrecompensatorDesign
 
-    def design(model, kp, ki):
-        if model.name == "G_est":
-            raise ValueError("no pre-compensator with a real zero exists (k = 0)")
-        return [PrecompensatorDesign(k=1.2, b_rad_s=100.0, a_rad_s=1e4)] * len(kp)
-
-    steps = 100
-    guard = _ModelGuardPassingAll()
-    sup = Supervisor(KP, KI, T, PLANTS.nominal, adapt=adapt_pi)
-    prediction_g0 = sup._prediction.copy()
-    cpre = PrecompensatorBank(design, 2.0, T, sup.lookahead_samples)
-    cpre.set_model(PLANTS.nominal, *sup.gains)
+    guard, sup, cpre, prediction_g0 = _refusing_cpre_set_up()
     compensator = DelayCompensator(sup, T, cpre)
-    rec = run_master(LtiPlant(_config()), compensator, _reference(steps, 21), sample_time_s=T,
-                     steps=steps, model=PLANTS.nominal, estimator=_CompleteRowsEstimator(),
+    rec = run_master(LtiPlant(_config()), compensator, _reference(100, 21), sample_time_s=T,
+                     steps=100, model=PLANTS.nominal, estimator=_CompleteRowsEstimator(),
                      guard=guard, coupling="delayed", estimation_ahead=True,
                      update_period_samples=10)
-    assert rec.complete and rec.model_updates == 0 and rec.rejected_estimates == 9
-    assert guard.last_good is PLANTS.nominal and guard.refusals["adaptation"] == 9
-    assert sup.model is PLANTS.nominal and compensator.model is PLANTS.nominal
-    kp, ki = sup.gains
-    assert list(kp) == KP and list(ki) == KI
-    np.testing.assert_array_equal(sup._prediction, prediction_g0)
-    assert "no pre-compensator" in rec.first_adaptation_error
+    _assert_undone_to_g0(rec, guard, sup, prediction_g0)
+    assert compensator.model is PLANTS.nominal
 
 
 def test_the_nugap_guard_hears_of_an_adaptation_failure_too():
