@@ -56,6 +56,11 @@ def machine_signature() -> str:
             f"onnxruntime={onnxruntime.__version__}")
 
 
+def pinned_for_this_machine() -> dict[str, str] | None:
+    """The digests pinned for this machine (:func:`machine_signature`), or None."""
+    return json.loads(MANIFEST.read_text(encoding="utf-8")).get(machine_signature())
+
+
 def _cosim(*args: str, cwd: Path) -> None:
     subprocess.run([sys.executable, "-m", "cosim.cli", *args], cwd=cwd, check=True,
                    stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL)

@@ -7,7 +7,6 @@ temporary folder.
 """
 
 import hashlib
-import json
 import os
 import shlex
 import shutil
@@ -19,11 +18,11 @@ from pathlib import Path
 import pytest
 
 from cosim.paths import DATA_FOLDERS
+from shipped_outputs import pinned_for_this_machine
 
 ROOT = Path(__file__).resolve().parent.parent
 SOURCE_ITEMS = ("cosim", *DATA_FOLDERS, "pyproject.toml", "setup.py", "MANIFEST.in", "README.md",
                 "LICENSE")
-PINNED = ROOT / "tests" / "data" / "shipped_outputs.json"
 
 
 def first_readme_command() -> str:
@@ -101,10 +100,16 @@ def test_wheel_ships_the_data_and_the_first_readme_command_runs_from_any_folder(
     (folder,) = (work / "results").iterdir()
     for name in ("timeseries.csv", "metrics.json", "plot.png"):
         assert (folder / name).is_file(), name
-    pinned = json.loads(PINNED.read_text(encoding="utf-8"))
-    key = f"results/{folder.name}/timeseries.csv"
     digest = hashlib.sha256((folder / "timeseries.csv").read_bytes()).hexdigest()
-    assert digest == pinned[key], "the installed package runs a different loop than the checkout"
+    pinned = pinned_for_this_machine()
+    if pinned is not None:
+        expected = pinned[f"results/{folder.name}/timeseries.csv"]
+    else:  # no digests of this machine (tests/shipped_outputs.py): the checkout's own run
+        own = tmp_path / "checkout_run"
+        subprocess.run([sys.executable, "-m", "cosim.cli", *argv[1:-1], str(own)], cwd=ROOT,
+                       check=True, capture_output=True, stdin=subprocess.DEVNULL)
+        expected = hashlib.sha256((own / folder.name / "timeseries.csv").read_bytes()).hexdigest()
+    assert digest == expected, "the installed package runs a different loop than the checkout"
     assert not (tmp_path / "src" / "build" / "fmu").exists()
     assert (tmp_path / "cache" / "fmu").is_dir(), "the plant FMU is built in the user cache"
 
