@@ -93,3 +93,52 @@ def test_the_controller_fmu_fits_the_rows_before_each_hand_on_as_python():
         np.testing.assert_allclose(recorded[moving], expected[moving], rtol=1e-5)
     assert python.metrics["model_updates"] == fmu.metrics["model_updates"]
     np.testing.assert_allclose(fmu.timeseries["est_k"], python.timeseries["est_k"], rtol=1e-6)
+
+
+@pytest.mark.parametrize("instrumental", [False, True], ids=["rls", "iv"])
+def test_the_recursive_estimators_map_theta_at_multiples_of_the_period(instrumental):
+    """RLS and IV map theta to a model when the count of complete rows is a multiple of the
+    update period (min_rows 50, period 7: first at 56, then 63, 70, ...); they counted from
+    min_rows (50, 57, 64, ...), so the master, handing on at multiples of 7, got an estimate up
+    to 6 samples old."""
+    kind = es.IvEstimator if instrumental else es.RlsEstimator
+    est = kind(update_period_samples=7, min_rows=50)
+    rows = _rows(120, seed=1)
+    changed_at = []
+    last = None
+    for k in range(len(rows)):
+        estimate = est.update(float(rows[k, 0]), float(rows[k - 1, 1]) if k else 0.0)
+        if estimate is not last:
+            changed_at.append(k)  # k rows complete at sample k
+            last = estimate
+    assert changed_at == list(range(56, 120, 7))
+
+
+@pytest.mark.parametrize("name", ["rls", "iv", "kalman-numpy"])
+def test_an_estimator_built_for_any_sample_time_runs_at_the_scenario_s(name):
+    """The table's estimators that take any T are built with the scenario's: they were built
+    with 1 ms whatever the scenario said (and the recursive ones with an update period of 10),
+    so at T = 0.5 ms the Kalman filter's estimate had about half the plant's gain and a0."""
+    from cosim.loop.runner import make_estimator_and_guard
+    from cosim.plant.data import load_plant_set
+
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                              {"estimation.estimator": name, "sample_time_s": 5e-4,
+                               "estimation.update_period_samples": 7})
+    estimator, _ = make_estimator_and_guard(scenario, load_plant_set().nominal)
+    if name == "kalman-numpy":
+        assert estimator.settings.sample_time_s == 5e-4
+    else:
+        assert (estimator.sample_time_s, estimator.update_period_samples) == (5e-4, 7)
+
+
+def test_the_numpy_kalman_filter_at_half_a_millisecond_estimates_the_plant():
+    """Run at T = 0.5 ms on a fixed plant (the study's nominal), the float64 filter ends within
+    3 % of its gain and a0 (it ended at 0.40 and 0.41 of them, mapping with T = 1 ms)."""
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                              {"estimation.estimator": "kalman-numpy", "sample_time_s": 5e-4,
+                               "duration_s": 2.0, "plant.kind": "lti"})
+    ts = simulate(scenario).timeseries
+    truth = simulate(with_overrides(scenario, {"estimation.estimator": "oracle"})).timeseries
+    for column in ("est_k", "est_a0_per_s2"):
+        assert abs(ts[column][-1] / truth[column][-1] - 1.0) < 0.03, column

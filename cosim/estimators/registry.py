@@ -6,6 +6,8 @@ the controller-FMU export all read this table; nothing else lists estimator name
 Each factory takes keyword options (those it does not use are ignored; :func:`make_estimator`
 refuses one that none takes, :data:`OPTIONS`):
 ``nominal`` (G0), ``plant`` (the plant being run, for the oracle), ``update_period_samples``,
+``sample_time_s`` (the loop's T, s: the estimators built for any T map their estimate with it;
+a file built for one T was checked against the scenario's when it was loaded),
 ``noise_std_um`` (the sensor noise the estimator assumes: the scenario's
 ``estimation.noise_std_um``, else its plant's), ``declared_noise_std_um`` (the scenario's
 ``estimation.noise_std_um`` itself, None when unset: the least-squares files compensate their
@@ -78,12 +80,12 @@ def _kalman_xgb(path=None, noise_std_um=None, v_lag_samples=1, **_):
                               noise_std_um=noise_std_um, v_lag_samples=v_lag_samples)
 
 
-def _kalman_reference(nominal=None, noise_std_um=None, v_lag_samples=1, **_):
+def _kalman_reference(nominal=None, noise_std_um=None, sample_time_s=1e-3, v_lag_samples=1, **_):
     from cosim.estimators.kalman import KalmanReference
     from cosim.plant.data import load_plant_set
 
-    return KalmanReference(nominal or load_plant_set().nominal, noise_std_um=noise_std_um or 0.0,
-                           v_lag_samples=v_lag_samples)
+    return KalmanReference(nominal or load_plant_set().nominal, sample_time_s,
+                           noise_std_um=noise_std_um or 0.0, v_lag_samples=v_lag_samples)
 
 
 def _oracle(plant=None, update_period_samples=10, v_lag_samples=1, **_):
@@ -114,11 +116,12 @@ def _xgb(path=None, update_period_samples=10, v_lag_samples=1, **_):
 
 
 def _recursive(instrumental: bool):
-    def factory(v_lag_samples=1, **_):
+    def factory(sample_time_s=1e-3, update_period_samples=10, v_lag_samples=1, **_):
         from cosim.estimators.runtime import IvEstimator, RlsEstimator
 
         kind = IvEstimator if instrumental else RlsEstimator
-        return kind(v_lag_samples=v_lag_samples)
+        return kind(sample_time_s=sample_time_s, update_period_samples=update_period_samples,
+                    v_lag_samples=v_lag_samples)
     return factory
 
 
@@ -170,8 +173,8 @@ def entry(name: str) -> EstimatorEntry:
 
 #: The keyword options of :func:`make_estimator` (the module docstring): each estimator takes
 #: those it uses and ignores the others, so that one set of options builds any of them.
-OPTIONS = ("nominal", "plant", "update_period_samples", "noise_std_um", "declared_noise_std_um",
-           "path", "v_lag_samples")
+OPTIONS = ("nominal", "plant", "update_period_samples", "sample_time_s", "noise_std_um",
+           "declared_noise_std_um", "path", "v_lag_samples")
 
 
 def make_estimator(name: str, **options):

@@ -835,8 +835,10 @@ class RlsEstimator:
     sample_time_s : float
         T, s.
     update_period_samples : int
-        Map theta to a plant model every this many samples (theta itself is updated every
-        sample).
+        Map theta to a plant model whenever the count of complete rows is a multiple of this
+        (theta itself is updated every sample): the estimate the master hands on at a sample k
+        that is a multiple of the period is theta of the rows before k, as with the windowed
+        estimators.
     min_rows : int
         No estimate before this many rows.
     v_lag_samples : {1, 0}
@@ -850,6 +852,8 @@ class RlsEstimator:
                  initial_covariance: float = 1e3, v_lag_samples: int = 1) -> None:
         if not 0.0 < forgetting <= 1.0:
             raise UserError(f"forgetting = {forgetting}; expected a number in (0, 1]")
+        if int(update_period_samples) < 1:
+            raise UserError(f"update_period_samples = {update_period_samples}; expected an integer >= 1")
         self.forgetting = float(forgetting)
         self.sample_time_s = float(sample_time_s)
         self.update_period_samples = int(update_period_samples)
@@ -884,7 +888,7 @@ class RlsEstimator:
         gain = p_zeta / (self.forgetting + phi @ p_zeta)
         self.theta = self.theta + gain * (r0[0] - phi @ self.theta)
         self.covariance = (self.covariance - np.outer(gain, phi @ self.covariance)) / self.forgetting
-        if rows >= self.min_rows and (rows - self.min_rows) % self.update_period_samples == 0:
+        if rows >= self.min_rows and rows % self.update_period_samples == 0:
             params = arx_to_params(self.theta[None], self.sample_time_s)[0]
             self._estimate = _model_from_params(params, "G_est")
         return self._estimate

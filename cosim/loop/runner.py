@@ -195,8 +195,8 @@ def make_estimator_and_guard(scenario: Scenario, nominal, plant=None):
     # the scenario's validation refused an estimator built for another sample time
     estimator = entry(spec.estimator).factory(
         nominal=nominal, plant=plant, update_period_samples=spec.update_period_samples,
-        noise_std_um=estimation_noise_std_um(scenario), declared_noise_std_um=spec.noise_std_um,
-        v_lag_samples=v_lag_samples)
+        sample_time_s=scenario.sample_time_s, noise_std_um=estimation_noise_std_um(scenario),
+        declared_noise_std_um=spec.noise_std_um, v_lag_samples=v_lag_samples)
     return estimator, make_guard(scenario, nominal)
 
 
