@@ -298,6 +298,30 @@ def test_the_least_squares_file_compensates_the_scenarios_declared_noise(tmp_pat
     assert estimator.file.noise_std_um == pytest.approx(float(np.float32(expected)), rel=1e-6)
 
 
+@pytest.mark.parametrize("keys,expected_um", [
+    ({"plant.noise_std_um": 0.002}, None),                      # a plant's noise: the bundle's
+    ({"plant.noise_std_um": 0.002, "estimation.noise_std_um": 0.005}, 0.005),  # the key's
+    ({"estimation.noise_std_um": 0.0}, 0.0),                    # declared noise-free
+], ids=["plant_2nm", "estimation_key", "estimation_key_zero"])
+def test_the_native_xgboost_hybrid_compensates_the_declared_noise_as_its_onnx_file(
+        tmp_path, keys, expected_um):
+    """``xgb`` runs the hybrid whose ONNX export is ``onnx-xgb``: its least-squares stage
+    compensates a declared estimation.noise_std_um as the file's does, and its bundle's own
+    noise (1 nm) when none is declared.  The registry built it with the bundle's noise
+    whatever the scenario declared, so ``xgb`` and ``onnx-xgb`` gave other estimates of the
+    same rows (k 32748 against 5246 um/(V s) on sine2_me_cs with 5 nm declared)."""
+    pytest.importorskip("xgboost")
+    from cosim.loop.runner import make_estimator_and_guard
+    from cosim.loop.scenario import with_overrides
+    from cosim.plant.data import load_plant_set
+
+    estimation = 'enabled = true\nestimator = "xgb"\nguard = "nugap"'
+    scenario = with_overrides(load_scenario(_scenario(tmp_path, estimation)), keys)
+    estimator, _guard = make_estimator_and_guard(scenario, load_plant_set().nominal)
+    expected = 1e-3 if expected_um is None else expected_um
+    assert estimator.noise_std_um == pytest.approx(expected, rel=1e-12)
+
+
 def test_a_scenario_estimator_file_goes_through_the_contract_checks(tmp_path):
     (tmp_path / "junk.onnx").write_bytes(b"not onnx")
     with pytest.raises(UserError, match=r"estimation\.onnx_path = 'junk.onnx'.*not a valid ONNX"):

@@ -10,10 +10,11 @@ refuses one that none takes, :data:`OPTIONS`):
 a file built for one T was checked against the scenario's when it was loaded),
 ``noise_std_um`` (the sensor noise the estimator assumes: the scenario's
 ``estimation.noise_std_um``, else its plant's), ``declared_noise_std_um`` (the scenario's
-``estimation.noise_std_um`` itself, None when unset: the least-squares files compensate their
-own constant unless a scenario declares a noise), ``path`` (another file),
-``v_lag_samples`` (the feeding convention: 1, the default, ``update(y(t_k), v(t_k-1))``; 0, a
-complete row ``update(y(t_k), v(t_k))``, as the master feeds under delay compensation).
+``estimation.noise_std_um`` itself, None when unset: the least-squares files and the native
+XGBoost hybrid compensate their own constant unless a scenario declares a noise), ``path``
+(another file), ``v_lag_samples`` (the feeding convention: 1, the default,
+``update(y(t_k), v(t_k-1))``; 0, a complete row ``update(y(t_k), v(t_k))``, as the master feeds
+under delay compensation).
 """
 
 from __future__ import annotations
@@ -108,10 +109,13 @@ def _onnx_file(default: Path):
     return factory
 
 
-def _xgb(path=None, update_period_samples=10, v_lag_samples=1, **_):
+def _xgb(path=None, declared_noise_std_um=None, update_period_samples=10, v_lag_samples=1,
+         **_):
+    """The hybrid bundle natively: its least squares compensate the declared noise, else the
+    bundle's own, as its ONNX export ``onnx-xgb`` does (:func:`_onnx_file`)."""
     from cosim.estimators.runtime import HYBRID_JSON, XgbEstimator
 
-    return XgbEstimator(HYBRID_JSON if path is None else path,
+    return XgbEstimator(HYBRID_JSON if path is None else path, noise_std_um=declared_noise_std_um,
                         update_period_samples=update_period_samples, v_lag_samples=v_lag_samples)
 
 

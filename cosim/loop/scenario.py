@@ -431,9 +431,9 @@ ESTIMATION = schema.Section("estimation", "Model estimation in the loop (M.E.): 
       default_doc="none with `physical`; the smallest PI stability margin b(G0, C_i) with "
                   "`nugap`", example=0.3),
     K("noise_std_um", "number", "sensor noise the estimator and the guard assume, um (a real "
-      "stage's datasheet figure); the least-squares files (`onnx`, `onnx-xgb`) compensate it "
-      "only when it is set, else their own constant, 1 nm", None, low=0.0,
-      high=10.0, default_doc="plant.noise_std_um", example=0.001),
+      "stage's datasheet figure); the least-squares files (`onnx`, `onnx-xgb`, and `xgb` "
+      "natively) compensate it only when it is set, else their own constant, 1 nm", None,
+      low=0.0, high=10.0, default_doc="plant.noise_std_um", example=0.001),
     K("dither_um", "number", "amplitude of a random binary dither (+/- this, a new level every "
       "sample) added, with estimation on, to the reference the loop follows, to excite what "
       "the reference alone does not; the figures are still scored against the reference without it; 0 = off, um",
