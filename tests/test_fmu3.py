@@ -438,6 +438,44 @@ def test_fmu_plant_runs_the_fmi3_fmu_like_the_fmi2_fmu(fmu2, fmu3):
     np.testing.assert_array_equal(runs["fmi2"], runs["fmi3"])
 
 
+def test_the_true_model_of_the_fmi3_plant_is_the_fmi2_plants_and_the_oracle_reads_it(fmu2,
+                                                                                      fmu3):
+    """``FmuPlant.true_model()`` (what the oracle estimator reads) on the FMI 3.0 FMU: the active
+    slot's coefficients with the gain drift, as on the FMI 2.0 FMU and the in-process plant.
+    It called the FMI 2.0 getters, which fmpy's FMU3Slave lacks (AttributeError), so an
+    oracle run with ``--fmi-version 3`` counted an estimator failure at every sample and ran
+    on G0."""
+    from cosim.loop.runner import simulate
+    from cosim.loop.scenario import load_scenario, with_overrides
+    from cosim.paths import SCENARIOS_DIR
+
+    v = np.random.default_rng(6).normal(0.0, 1.0, 200)
+    models = {}
+    plants = {"fmi2": FmuPlant(FULL_CONFIG, fmu_path=fmu2),
+              "fmi3": FmuPlant(FULL_CONFIG, fmu_path=fmu3), "lti": LtiPlant(FULL_CONFIG)}
+    try:
+        for name, plant in plants.items():
+            models[name] = []
+            for k, v_k in enumerate(v):
+                if k % 40 == 0:
+                    models[name].append(dataclasses.astuple(plant.true_model()))
+                plant.step(float(v_k), H_S)
+    finally:
+        for plant in plants.values():
+            plant.close()
+    assert len({row[0] for row in models["fmi3"]}) > 1  # redrawn between the reads
+    assert models["fmi3"] == models["fmi2"]
+    for fmu_row, lti_row in zip(models["fmi3"], models["lti"]):
+        np.testing.assert_allclose(fmu_row[1:], lti_row[1:], rtol=1e-15)
+    scenario = with_overrides(load_scenario(SCENARIOS_DIR / "sine2_me_cs.toml"),
+                              {"estimation.estimator": "oracle", "estimation.guard": "nugap",
+                               "duration_s": 0.5})  # nugap: the oracle's models adopted at once
+    runs = {version: simulate(scenario, fmi_version=version) for version in (2, 3)}
+    assert runs[3].metrics["estimator_failures"] == 0
+    assert runs[3].metrics["model_updates"] == runs[2].metrics["model_updates"] > 0
+    np.testing.assert_array_equal(runs[3].timeseries["est_k"], runs[2].timeseries["est_k"])
+
+
 def _timeseries(folder):
     import csv
 

@@ -393,9 +393,13 @@ class FmuPlant:
             raise ValueError("true_model(): a plant FMU run through plant.fmu_input / "
                              "fmu_output has no known linear model (only the pzt_stage "
                              "interface gives one)")
-        index = int(self._call(self._slave.getInteger, [self._vr["plant_index"]])[0])
+        # the getters of the FMU's version (fmpy's FMU3Slave has no getInteger / getReal)
+        get_integer, get_real = ((self._slave.getInt32, self._slave.getFloat64)
+                                 if self._calls.version == 3 else
+                                 (self._slave.getInteger, self._slave.getReal))
+        index = int(self._call(get_integer, [self._vr["plant_index"]])[0])
         names = [f"G{index}.{c}" for c in _PLANT_COEFFICIENTS] + ["gain_drift"]
-        values = self._call(self._slave.getReal, [self._vr[n] for n in names])
+        values = self._call(get_real, [self._vr[n] for n in names])
         coefficients = dict(zip(_PLANT_COEFFICIENTS, values[:4]))
         gain = 1.0 + values[4] * self._t_s
         return PlantModel(name=f"G{index}", b1=coefficients["b1"] * gain,
