@@ -488,6 +488,30 @@ def test_a_foreign_fmu_missing_what_the_run_needs_is_refused_when_the_scenario_l
         load_scenario(path)
 
 
+def test_the_oracle_on_a_plant_fmu_of_fmu_path_is_refused_when_the_scenario_loads(tmp_path):
+    """A plant FMU of ``plant.fmu_path`` (here the toolchain's own, copied) runs in a process of
+    its own that gives no true model, so the oracle cannot read it: the scenario is refused
+    naming both keys.  It loaded, and its run stopped at the start with "the oracle estimator
+    needs a plant with true_model(); IsolatedFmuPlant has none" (a batch had run the
+    scenarios before it)."""
+    import shutil
+
+    from cosim.fmu.build import ensure_plant_fmu
+
+    shutil.copy(ensure_plant_fmu(), tmp_path / "stage.fmu")
+    estimation = '\n[estimation]\nenabled = true\nestimator = "oracle"'
+    path = hostile.scenario_file(tmp_path, plant="fmu",
+                                 plant_extra='fmu_path = "stage.fmu"' + estimation)
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(path)
+    message = str(excinfo.value)
+    assert str(path) in message
+    assert ("estimation.estimator = 'oracle' reads the true plant's model, which a plant FMU "
+            "of plant.fmu_path does not give") in message
+    assert load_scenario(hostile.scenario_file(tmp_path, name="built_in", plant="fmu",
+                                               plant_extra=estimation))  # the toolchain's FMU
+
+
 # ------------------------------------------------------------------------------------------------
 # leftovers
 

@@ -495,6 +495,8 @@ CROSS_KEY_RULES = (
                 if item.sample_time_s is not None)
     + "; the others run at any).",
     "`delay_compensation = true` only with `coupling = \"delayed\"`.",
+    "An estimator that reads the true plant (`oracle`) only with the toolchain's plant: not with "
+    "`plant.fmu_path`.",
     "`precompensator.enabled` on a reference without a frequency (not a sine) needs "
     "`precompensator.frequency_hz`.",
 )
@@ -912,6 +914,23 @@ def _parse_metrics(doc: dict, where: str) -> MetricsSpec:
     return MetricsSpec(**METRICS.read(schema.table(doc, "metrics", where), where))
 
 
+def _check_true_model_given(plant: PlantSpec, estimator: str, where: str) -> None:
+    """Refuse an estimator that reads the true plant's model (the oracle) on a plant that does
+    not give it: the in-process plant and the toolchain's plant FMU do (``true_model()``); a
+    plant FMU of ``plant.fmu_path`` runs in a watched process of its own that answers its steps
+    only (the run would stop at its start), and one of its own interface has no known model."""
+    if plain_fmu_plant(plant):
+        raise UserError(f"{where}: estimation.estimator = {estimator!r} reads the true "
+                        "plant's model, which a plant FMU run through plant.fmu_input / "
+                        "fmu_output does not give (expected another estimator, e.g. \"kalman\")")
+    if plant.fmu_path is not None:
+        raise UserError(f"{where}: estimation.estimator = {estimator!r} reads the true "
+                        "plant's model, which a plant FMU of plant.fmu_path does not give (it "
+                        "runs in a process of its own, which answers its steps only; expected "
+                        "another estimator, e.g. \"kalman\", or the toolchain's plant: no "
+                        "plant.fmu_path)")
+
+
 def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
                    default_name: str | None = None) -> Scenario:
     """Validate a scenario document and return the :class:`Scenario`.
@@ -992,11 +1011,8 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
 
     check_own_design(plant, control, estimation, where, base_dir, sample_time_s,
                      delayed=coupling == "delayed" and not delay_compensation)
-    if (plain_fmu_plant(plant) and estimation.enabled
-            and REGISTRY[estimation.estimator].needs_plant):
-        raise UserError(f"{where}: estimation.estimator = {estimation.estimator!r} reads the true "
-                        "plant's model, which a plant FMU run through plant.fmu_input / "
-                        "fmu_output does not give (expected another estimator, e.g. \"kalman\")")
+    if estimation.enabled and REGISTRY[estimation.estimator].needs_plant:
+        _check_true_model_given(plant, estimation.estimator, where)
     return Scenario(
         name=name,
         description=TOP.key("description").read(top, where),
