@@ -488,6 +488,30 @@ def test_a_foreign_fmu_missing_what_the_run_needs_is_refused_when_the_scenario_l
         load_scenario(path)
 
 
+def test_a_foreign_fmu_without_redraw_state_is_refused_when_the_scenario_loads(tmp_path):
+    """Every parameter the run sets is one the interface check asks for: a pzt_stage FMU
+    without ``redraw_state`` (an FMU of the interface before that key) loaded, and its run
+    failed at the start with "the foreign plant FMU's process failed: KeyError:
+    'redraw_state'"."""
+    import re
+    import zipfile
+
+    from cosim.fmu.build import ensure_plant_fmu
+
+    fmu = tmp_path / "stage.fmu"
+    with zipfile.ZipFile(ensure_plant_fmu()) as source, zipfile.ZipFile(fmu, "w") as target:
+        for item in source.infolist():
+            data = source.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = re.sub(rb'<ScalarVariable name="redraw_state".*?</ScalarVariable>', b"",
+                              data, count=1, flags=re.S)
+                assert b'"redraw_state"' not in data
+            target.writestr(item, data)
+    path = hostile.scenario_file(tmp_path, plant="fmu", plant_extra='fmu_path = "stage.fmu"')
+    with pytest.raises(UserError, match=r"plant\.fmu_path = 'stage\.fmu'.*redraw_state"):
+        load_scenario(path)
+
+
 # ------------------------------------------------------------------------------------------------
 # leftovers
 

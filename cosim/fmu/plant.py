@@ -165,8 +165,9 @@ def extraction_folder() -> str:
 #: Real parameters the plant FMU must have (besides ``G<i>.b1`` ... ``G<i>.a0`` a plant slot).
 REAL_PARAMETERS = ("switch_period", "noise_std", "v_min", "v_max", "bw_alpha", "bw_beta",
                    "bw_gamma", "gain_drift")
-#: Integer parameters the plant FMU must have.
-INTEGER_PARAMETERS = ("n_plants", "active_index", "switch_seed", "noise_seed")
+#: Integer parameters the plant FMU must have (every one set by :func:`fmu_parameters`, so a
+#: foreign FMU without one is refused when the scenario loads, not at its start).
+INTEGER_PARAMETERS = ("n_plants", "active_index", "switch_seed", "noise_seed", "redraw_state")
 
 
 def interface_problem(variables, n_plants: int) -> str | None:
