@@ -21,6 +21,7 @@ to a temporary sibling and renamed into place: it is either complete or the prev
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -425,7 +426,19 @@ def _design_shape_problem(doc) -> str | None:
         if not isinstance(by_frequency, dict) or not all(
                 isinstance(entry, dict) for entry in by_frequency.values()):
             return f"'precompensators.{character}' must be a table of frequency -> {{k, b, a}}"
+        for frequency in by_frequency:  # report.md sorts the frequencies as numbers
+            if not _is_number_text(frequency):
+                return (f"'precompensators.{character}' has the frequency {frequency!r}; "
+                        "expected a number of Hz, such as \"2\"")
     return _plants_shape_problem(doc)
+
+
+def _is_number_text(text: str) -> bool:
+    """Whether ``text`` (a JSON object's key) reads as a finite number."""
+    try:
+        return math.isfinite(float(text))
+    except ValueError:
+        return False
 
 
 def _plants_shape_problem(doc: dict) -> str | None:
@@ -447,6 +460,13 @@ def _plants_shape_problem(doc: dict) -> str | None:
     if not isinstance(robust, dict) or not isinstance(robust.get("by_plant", {}), dict) or not all(
             isinstance(entry, dict) for entry in robust.get("by_plant", {}).values()):
         return "'robust_stability' must be a table with 'by_plant' a table by plant name"
+    for key in ("unstable", "outside_guarantee"):  # report.md lists them: plant (controllers)
+        entries = robust.get(key)
+        if isinstance(entries, list) and not all(
+                isinstance(entry.get("controllers") or [], list)
+                for entry in entries if isinstance(entry, dict)):
+            return (f"'robust_stability.{key}' must be a list of {{plant, controllers}} with "
+                    "'controllers' a list of controller names")
     return None
 
 

@@ -714,6 +714,39 @@ def test_report_refuses_a_design_json_number_beyond_the_largest_float_before_run
     assert not (tmp_path / "rep").exists()
 
 
+@pytest.mark.parametrize("change, refusal", [
+    (lambda doc: doc["precompensators"]["f"].update({"two hertz": {"k": 1.0, "b": 2.0, "a": 3.0}}),
+     "'precompensators.f' has the frequency 'two hertz'; expected a number of Hz"),
+    (lambda doc: doc["robust_stability"].update(
+        outside_guarantee=[{"plant": "G1", "controllers": 5}]),
+     "'robust_stability.outside_guarantee' must be a list of {plant, controllers}"),
+], ids=["frequency", "controllers"])
+def test_report_refuses_a_design_json_table_report_md_cannot_print_before_running(
+        tmp_path, capsys, monkeypatch, change, refusal):
+    """A pre-compensator frequency that is not a number (report.md sorts them as numbers) and
+    a robust-stability entry whose controllers are not a list passed the shape check and ended
+    in a ValueError or TypeError traceback when report.md was written, after all the runs."""
+    import json
+
+    import cosim.report
+    from cosim.paths import MODELS_DIR
+
+    def no_run(*args, **kwargs):
+        raise AssertionError("a run started before the design summary was checked")
+
+    monkeypatch.setattr(cosim.report, "run_all", no_run)
+    doc = json.loads((MODELS_DIR / "design.json").read_text())
+    change(doc)
+    path = tmp_path / "design.json"
+    path.write_text(json.dumps(doc))
+    assert main(["report", "--quick", "--out", str(tmp_path / "rep"),
+                 "--design-json", str(path)]) == 2
+    line = _one_error_line(capsys.readouterr().err)
+    assert line.startswith(f"cosim: error: {path}: not a design summary of cosim design --json")
+    assert refusal in line
+    assert not (tmp_path / "rep").exists()
+
+
 def test_a_design_file_gain_beyond_the_largest_float_is_refused_naming_the_key(tmp_path):
     """control.design_file's gains are converted to floats: one of 400 digits raised
     OverflowError (a traceback) instead of being refused as not finite."""
