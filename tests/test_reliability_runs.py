@@ -185,6 +185,49 @@ def test_interrupted_run_keeps_previous_results_and_leaves_no_partial_folder(tmp
     assert snapshot(out) == old  # previous results untouched
 
 
+#: A process that formats a run's timeseries.csv over and over, as ``cosim run`` does once a
+#: run (seconds for a long one), with SIGTERM raising KeyboardInterrupt as in the CLI.
+_FORMATTING = """
+import signal, sys, time
+import numpy as np
+from cosim.cli import _raise_terminated
+from cosim.loop.runner import TIMESERIES_COLUMNS, timeseries_csv_text
+signal.signal(signal.SIGTERM, _raise_terminated)
+n = 20000
+series = {name: np.zeros(n, dtype=np.int64) if name in ("controller", "plant_index")
+          else np.linspace(0.0, 1.0, n) for name in TIMESERIES_COLUMNS}
+timeseries_csv_text(series)
+print("ready", flush=True)
+try:
+    end = time.monotonic() + 10.0
+    while time.monotonic() < end:
+        timeseries_csv_text(series)
+    print("not interrupted", flush=True)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+"""
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_an_interrupt_while_timeseries_csv_is_formatted_is_not_lost(signum):
+    """np.char.mod, which formatted the columns, swallowed a Ctrl-C or SIGTERM from another
+    process that arrived while it ran (most of the formatting's time): the run went on,
+    exited 0 and replaced the previous results.  Three tries, each at another moment."""
+    for attempt in range(3):
+        proc = subprocess.Popen([sys.executable, "-c", _FORMATTING], stdout=subprocess.PIPE,
+                                text=True)
+        try:
+            assert proc.stdout.readline().strip() == "ready"
+            time.sleep(0.3 + 0.2 * attempt)
+            proc.send_signal(signum)
+            out, _ = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        assert out.strip() == "interrupted", f"attempt {attempt}: {out.strip()}"
+
+
 # --------------------------------------------------------------------------------------------
 # Divergence
 

@@ -508,7 +508,9 @@ def _result(scenario: Scenario, record, scenario_doc: dict, file_digests: dict) 
 def timeseries_csv_text(timeseries: dict[str, np.ndarray]) -> str:
     """The CSV text: a header of :data:`TIMESERIES_COLUMNS`, numbers in ``%.12g``.
 
-    ``controller`` is written as its name (f, m, s); NaN as ``nan``.
+    ``controller`` is written as its name (f, m, s); NaN as ``nan``.  The numbers are
+    formatted by Python, not ``np.char.mod``, which swallowed a Ctrl-C or SIGTERM arriving
+    while it ran (seconds on a long run): the run went on and replaced the old results.
     """
     names = np.array(CONTROLLER_NAMES)
     columns = []
@@ -516,10 +518,10 @@ def timeseries_csv_text(timeseries: dict[str, np.ndarray]) -> str:
         values = timeseries[name]
         if name == "controller":
             columns.append(names[values])
-        elif name == "plant_index":
-            columns.append(np.char.mod("%d", values))
         else:
-            columns.append(np.char.mod("%.12g", values))
+            form = "%d" if name == "plant_index" else "%.12g"
+            columns.append(np.array([form % value for value in np.asarray(values).tolist()],
+                                    dtype=object))
     lines = [",".join(TIMESERIES_COLUMNS)]
     if columns and columns[0].size:
         rows = columns[0].astype(object)
