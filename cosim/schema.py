@@ -22,7 +22,7 @@ from typing import Any, Iterable
 from cosim.errors import UserError
 
 __all__ = [
-    "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "integer",
+    "Key", "REQUIRED", "Section", "boolean", "check_keys", "choice", "file_name", "integer",
     "is_finite_number", "missing", "shown_number",
     "number", "number_list", "plain_scalar", "qualified", "refuse_unknown_keys", "string", "table",
     "toml_value", "unknown_keys",
@@ -150,6 +150,13 @@ def string(value: Any, where: str, name: str) -> str:
     if not isinstance(value, str):
         raise UserError(f"{where}: {name} = {value!r}: expected a string, got {_type_name(value)}")
     return value
+
+
+def file_name(text: str | None, where: str, name: str) -> None:
+    """Refuse an empty (or blank) file name: it resolves to the scenario's own folder, and the
+    refusal then blamed that folder ("is a folder"), not the empty value."""
+    if text is not None and not text.strip():
+        raise UserError(f"{where}: {name} = {text!r}: expected a file name")
 
 
 def value_table(value: Any, where: str, name: str, prefix: str = "") -> dict[str, int | float | bool]:

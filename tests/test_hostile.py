@@ -936,3 +936,25 @@ def test_an_fmu_path_that_is_a_folder_is_named_so(tmp_path):
     folder.mkdir()
     with pytest.raises(UserError, match=r"x\.fmu: is a folder \(expected a \.fmu ZIP archive\)"):
         inspect_plant_fmu(folder)
+
+
+STEP = '[reference]\nkind = "step"\nfinal_um = 1.0\n'
+
+
+@pytest.mark.parametrize("text,key", [
+    ('[reference]\nkind = "csv"\npath = ""', "reference.path"),
+    (STEP + '[plant]\nkind = "fmu"\nfmu_path = "  "', "plant.fmu_path"),
+    (STEP + '[estimation]\nenabled = true\nestimator = "onnx"\nonnx_path = ""',
+     "estimation.onnx_path"),
+], ids=["reference", "fmu", "onnx"])
+def test_an_empty_file_name_is_refused_as_such(tmp_path, text, key):
+    """An empty or blank file name is refused naming the key and saying a file name is
+    expected; it resolved to the scenario's folder, and the message blamed that folder ("is a
+    folder", "not a regular file") instead of the empty value."""
+    path = tmp_path / "s.toml"
+    path.write_text(f'name = "s"\nduration_s = 0.1\n{text}\n', encoding="utf-8")
+    with pytest.raises(UserError) as excinfo:
+        load_scenario(path)
+    message = str(excinfo.value)
+    assert str(path) in message and f"{key} = " in message and "expected a file name" in message
+    assert "folder" not in message

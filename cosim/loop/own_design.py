@@ -165,11 +165,6 @@ def plant_slots_problem(scenario) -> str | None:
             "plant FMU has 10 slots (expected at most 10, or plant.kind = \"lti\": --plant lti)")
 
 
-def _check_text(text: str | None, key: str, where: str) -> None:
-    if text is not None and not text.strip():
-        raise UserError(f"{where}: {key} = {text!r}: expected a file name")
-
-
 def check_own_design(plant, control, estimation, where: str, base_dir: Path | None,
                      sample_time_s: float, delayed: bool = False) -> None:
     """Refuse, when the scenario is loaded, what its ``plants_file`` / ``design_file`` cannot
@@ -179,8 +174,8 @@ def check_own_design(plant, control, estimation, where: str, base_dir: Path | No
     from cosim.loop.scenario import plain_fmu_plant
     from cosim.plant.data import load_plant_set
 
-    _check_text(plant.plants_file, "plant.plants_file", where)
-    _check_text(control.design_file, "control.design_file", where)
+    schema.file_name(plant.plants_file, where, "plant.plants_file")
+    schema.file_name(control.design_file, where, "control.design_file")
     plants = (load_plant_set() if plant.plants_file is None
               else load_scenario_plants(plant.plants_file, base_dir, where))
     n = len(plants.identified)

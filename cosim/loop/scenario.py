@@ -556,6 +556,7 @@ def _parse_reference(doc: dict, where: str, base_dir: Path | None) -> signals.Re
         ref = signals.Chirp(**values)
     else:
         path_text = values["path"]
+        schema.file_name(path_text, where, "reference.path")
         resolved = _resolve(path_text, base_dir)
         times, values = signals.read_reference_csv(resolved, f"{where}: reference.path")
         ref = signals.CsvTable(path=path_text, resolved=resolved, t_s=times, r_um=values)
@@ -799,6 +800,7 @@ def _check_plant_fmu(spec: PlantSpec, where: str, base_dir: Path | None) -> None
     from cosim.fmu.gate import inspect_plant_fmu
 
     fmu_path = spec.fmu_path
+    schema.file_name(fmu_path, where, "plant.fmu_path")
     resolved = _resolve(fmu_path, base_dir)
     plain = plain_fmu_plant(spec)
     variables = {"required_inputs": (spec.fmu_input,), "required_outputs": (spec.fmu_output,)} \
@@ -840,6 +842,7 @@ def _parse_control(doc: dict, where: str) -> ControlSpec:
 def _parse_estimation(doc: dict, where: str, base_dir: Path | None,
                       sample_time_s: float) -> EstimationSpec:
     spec = EstimationSpec(**ESTIMATION.read(schema.table(doc, "estimation", where), where))
+    schema.file_name(spec.onnx_path, where, "estimation.onnx_path")
     if spec.onnx_path is not None and spec.estimator not in ONNX_ESTIMATOR_NAMES:
         raise UserError(f"{where}: estimation.onnx_path is only allowed with estimation.estimator "
                         f"= one of {', '.join(ONNX_ESTIMATOR_NAMES)} (got {spec.estimator!r})")
