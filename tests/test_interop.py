@@ -1131,6 +1131,25 @@ def test_the_controller_fmu_refuses_a_wrong_precompensator(controller_fmu, integ
     assert any(message in m for m in messages), messages
 
 
+@pytest.mark.parametrize("coefficient,value", [("G0.b1", -148.9), ("G0.b0", 0.0),
+                                               ("G0.b0", -3.2e5)])
+def test_the_controller_fmu_refuses_a_predictor_model_of_no_positive_gain_or_zero(
+        controller_fmu, coefficient, value):
+    """A G0 with b1 <= 0 or b0 <= 0 is refused when initialization ends, as a plants file's
+    model is: it was accepted (only b1 != 0 was checked), and with estimation on the Kalman
+    filter and the physical guard took its logarithm, so every estimate was NaN and refused
+    and the run went on as C.S. with no word; the shipped G0 still initializes."""
+    from fmpy.fmi1 import FMICallException
+
+    kalman = {"integers": {"estimator": 1, "guard": 1}, "booleans": {"estimation": True}}
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, reals={coefficient: value}, log=messages.append, **kalman)
+    assert any("G0.* = (" in m and "expected finite b1 > 0, b0 > 0" in m for m in messages), \
+        messages
+    ControllerSlave(controller_fmu, **kalman).close()
+
+
 @pytest.mark.parametrize("kind,reals,message", [
     ("sine", {"sine_frequency": 1e6}, "sine_frequency = 1e+06 Hz: expected 0 < f at most the "
      "Nyquist frequency, half the sample rate (500 Hz)"),

@@ -1257,10 +1257,17 @@ Status validateParameters(ModelInstance *comp) {
         return refuse(comp, "switch_hysteresis: expected 0 <= h < 1");
     if (!(d->v_min < d->v_max))
         return refuse(comp, "v_min, v_max: expected v_min < v_max (V; -INF, INF = no limit)");
+    /* as a plants file's models (cosim.plant.data.plant_from_entry): a positive gain and a
+     * zero in the left half plane; the PIs are adapted through C G0 / G, and the Kalman filter
+     * and the physical guard work on log(b1, b0, a1, a0), NaN for a coefficient <= 0 */
     const double *g = d->nominal;
-    if (!(isfinite(g[0]) && g[0] != 0.0 && isfinite(g[1]) && g[2] > 0.0 && g[3] > 0.0 &&
-          isfinite(g[2]) && isfinite(g[3])))
-        return refuse(comp, "G0.*: expected finite b1 != 0, b0 and a1 > 0, a0 > 0 (stable)");
+    if (!(isfinite(g[0]) && g[0] > 0.0 && isfinite(g[1]) && g[1] > 0.0 && g[2] > 0.0 &&
+          g[3] > 0.0 && isfinite(g[2]) && isfinite(g[3]))) {
+        logError(comp, "G0.* = (%g, %g, %g, %g): expected finite b1 > 0, b0 > 0 (a positive "
+                 "gain and a zero in the left half plane), a1 > 0, a0 > 0 (stable)", g[0], g[1],
+                 g[2], g[3]);
+        return Error;
+    }
     if (d->ref_kind < REF_INPUT || d->ref_kind > REF_SINE)
         return refuse(comp, "ref_kind: expected 0 input, 1 square, 2 step, 3 ramp or 4 sine");
     if (d->update_period < 1)
