@@ -1,6 +1,7 @@
 """The loop outside the toolchain: the controller FMU against the Python supervisor, the SSP
 archive, and libcosim running the closed loop against the toolchain's own master."""
 
+import math
 import zipfile
 
 import numpy as np
@@ -1154,6 +1155,34 @@ def test_the_controller_fmu_refuses_a_reference_its_samples_cannot_represent(
     assert any(message in m for m in messages), messages
     limit = {"sine_frequency": 500.0} if kind == "sine" else {"square_period": 0.002}
     ControllerSlave(controller_fmu, integers={"ref_kind": REF_KINDS[kind]}, reals=limit).close()
+
+
+@pytest.mark.parametrize("kind,reals,message", [
+    ("square", {"square_low": 10.0, "square_high": 0.0},
+     "square_high = 0 um: expected above square_low = 10 um"),
+    ("square", {"square_low": 5.0, "square_high": 5.0}, "square_high = 5 um: expected above"),
+    ("ramp", {"ramp_initial": 0.0, "ramp_slope": 20.0, "ramp_final": -5.0},
+     "ramp_final = -5 um is never reached by a ramp from ramp_initial = 0 um at ramp_slope = "
+     "20 um/s"),
+    ("ramp", {"ramp_slope": 0.0, "ramp_final": 5.0}, "ramp_final = 5 um is never reached"),
+])
+def test_the_controller_fmu_refuses_reference_levels_a_scenario_refuses(controller_fmu, kind,
+                                                                          reals, message):
+    """A square whose high level is not above its low one, or a ramp that never reaches its
+    final level, is refused when initialization ends, as the scenario refuses it: the FMU ran
+    them, the ramp publishing its final level from t = 0 (r_used -5 um throughout) and the
+    square its levels swapped.  A ramp's final level in the slope's direction, or none (INF,
+    -INF), still runs."""
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, integers={"ref_kind": REF_KINDS[kind]}, reals=reals,
+                        log=messages.append)
+    assert any(message in m for m in messages), messages
+    for final_um in (5.0, math.inf, -math.inf):
+        ControllerSlave(controller_fmu, integers={"ref_kind": REF_KINDS["ramp"]},
+                        reals={"ramp_slope": 20.0, "ramp_final": final_um}).close()
 
 
 @pytest.mark.parametrize("delay_samples", [1, 0])

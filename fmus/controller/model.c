@@ -1308,6 +1308,21 @@ Status validateParameters(ModelInstance *comp) {
                  0.5 / d->sample_time);
         return Error;
     }
+    /* and the levels the scenario's checks refuse: a square whose high level is not above its
+     * low one, a ramp that never reaches its final level (it was published at once) */
+    if (d->ref_kind == REF_SQUARE && !(d->ref[REF_SQUARE_HIGH] > d->ref[REF_SQUARE_LOW])) {
+        logError(comp, "square_high = %g um: expected above square_low = %g um",
+                 d->ref[REF_SQUARE_HIGH], d->ref[REF_SQUARE_LOW]);
+        return Error;
+    }
+    if (d->ref_kind == REF_RAMP && !isinf(d->ref[REF_RAMP_FINAL]) &&
+        !((d->ref[REF_RAMP_FINAL] - d->ref[REF_RAMP_INITIAL]) * d->ref[REF_RAMP_SLOPE] > 0.0)) {
+        logError(comp, "ramp_final = %g um is never reached by a ramp from ramp_initial = %g um "
+                 "at ramp_slope = %g um/s (expected INF, no stop, or a final level beyond "
+                 "ramp_initial in the slope's direction)", d->ref[REF_RAMP_FINAL],
+                 d->ref[REF_RAMP_INITIAL], d->ref[REF_RAMP_SLOPE]);
+        return Error;
+    }
     if (d->cpre_mode < CPRE_OFF || d->cpre_mode > CPRE_PER_CONTROLLER)
         return refuse(comp, "precompensator: expected 0 (off), 1 (shared) or 2 (per_controller)");
     if (d->cpre_mode != CPRE_OFF) {
