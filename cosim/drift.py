@@ -362,7 +362,7 @@ def true_loop_margins(scenario, result) -> dict | None:
     smallest b over the updates) and ``worst_b_t_s``, ``worst_shortfall`` (the largest) and
     ``worst_shortfall_t_s``, ``published_b`` and ``exact_b`` at the update of the largest
     shortfall, ``worst_radius`` (the largest closed-loop pole magnitude of the sampled loops at
-    T over the updates, >= 1 unstable) and ``updates``.
+    T over the updates, as the scenario's coupling runs them, >= 1 unstable) and ``updates``.
     """
     from cosim.design.adaptation import adapt_pi
     from cosim.design.inputs import load_design_inputs
@@ -395,7 +395,8 @@ def true_loop_margins(scenario, result) -> dict | None:
             references[key] = (bank_b(truth, published), bank_b(truth, adapted(truth)))
         bank = adapted(model)
         b = bank_b(truth, bank)
-        radius_max = max(radius_max, bank_pole_radius(truth, *bank, scenario.sample_time_s))
+        radius_max = max(radius_max, bank_pole_radius(truth, *bank, scenario.sample_time_s,
+                                                      scenario.loop_delay_samples))
         measured += 1
         t_s = float(ts["t_s"][i])
         if worst_b is None or b < worst_b[0]:

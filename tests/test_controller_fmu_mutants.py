@@ -65,12 +65,13 @@ def test_cpre_is_designed_for_the_delay_the_master_adds(delay_compensation, extr
 def test_the_guard_parameters_are_the_python_guards_settings_by_name():
     design = dataclasses.replace(cf.design_from_scenario(_scenario("sine2_me_cs.toml")),
                                  estimation_noise_std_um=0.002)
-    settings = GuardSettings(noise_std_um=0.002)
+    # an exported FMU without its delay compensation meets a master that applies v a step late
+    settings = GuardSettings(noise_std_um=0.002, loop_delay_samples=1)
     limits = cf.guard_limits(design)
     assert limits == {f"guard.{name}": getattr(settings, name) for name in (
         "envelope_factor", "step_max_log", "step_max_log_b1", "window_rows",
         "closed_loop_radius_max", "min_change_log", "noise_std_um", "equation_error_std_um",
-        "lowpass_rad_s")}
+        "lowpass_rad_s", "loop_delay_samples")}
     assert settings.step_max_log != settings.step_max_log_b1  # a swap would show
     config = cf._config_values(design)
     assert config["DEFAULT_GD_STEP_MAX"] == repr(settings.step_max_log)

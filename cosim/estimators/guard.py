@@ -43,7 +43,12 @@ Two guards behind one small interface (``accept(model) -> model | None``, ``reje
     5. *stable adapted bank with a margin*: each PI adapted to the candidate must give closed-loop
        poles within ``|z| <= closed_loop_radius_max`` (0.99) on the candidate *and* on the model
        in use (so that a wrong candidate cannot destabilise the loop around the plant the data
-       support now); the nominal design's poles lie within 0.977;
+       support now); the nominal design's poles lie within 0.977.  The poles are those of the
+       loop the master runs: with ``loop_delay_samples`` (1 under ``coupling = "delayed"``
+       without ``delay_compensation``, :attr:`cosim.loop.scenario.Scenario.loop_delay_samples`)
+       one more sample of delay, a quartic.  The direct loop's cubic understates the delayed
+       loop's radius by as much as 0.05 on lightly damped candidates (G0 with b1, a1 x0.41 and b0, a0
+       x2.44: the fast PI adapted to it 0.962 direct, 1.015 delayed);
     6. optionally (``max_nugap``, off by default), a nu-gap to G0 within a bound.
 
     A candidate that differs from the model in use by less than ``min_change_log`` (0.002) in
@@ -74,9 +79,10 @@ from cosim.paths import MODELS_DIR
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "DESIGN_JSON", "EstimateGuard", "GuardSettings", "ModelGuard", "REFUSAL_REASONS",
-    "RecentData", "bank_pole_radius", "bank_within_radius", "cubic_roots_within",
-    "discrete_char_poly", "guard_threshold", "log_coefficients", "pi_stability_margin",
+    "DESIGN_JSON", "EstimateGuard", "GuardSettings", "LOOP_DELAYS", "ModelGuard",
+    "REFUSAL_REASONS", "RecentData", "bank_pole_radius", "bank_within_radius",
+    "cubic_roots_within", "discrete_char_poly", "guard_threshold", "log_coefficients",
+    "pi_stability_margin", "quartic_roots_within",
 ]
 
 DESIGN_JSON = MODELS_DIR / "design.json"
@@ -161,20 +167,27 @@ class RecentData:
 # Closed-loop check
 
 
+LOOP_DELAYS = (0, 1)
+"""The loop delays the bank check knows, samples beyond the direct loop: 0 (``coupling =
+"direct"``, or ``"delayed"`` with ``delay_compensation``), 1 (``"delayed"`` without it)."""
+
+
 def discrete_char_poly(model: PlantModel, kp: float, ki: float, sample_time_s: float,
-                       arx=None):
-    """Characteristic polynomial (cubic) of the sampled loop: ZOH model, discrete PI ``kp +
-    ki T / (z - 1)``, y read before v is computed (the master's ordering).  ``arx``: the
-    model's :func:`cosim.loop.supervisor.discrete_arx`, if already known."""
+                       arx=None, delay_samples: int = 0):
+    """Characteristic polynomial of the sampled loop: ZOH model, discrete PI ``kp +
+    ki T / (z - 1)``, y read before v is computed (the master's ordering); a cubic, or with
+    ``delay_samples`` = 1 (the plant gets v a sample late) a quartic.  ``arx``: the model's
+    :func:`cosim.loop.supervisor.discrete_arx`, if already known."""
     from cosim.loop.supervisor import discrete_arx
 
-    return np.array(_char_coefficients(
-        discrete_arx(model, sample_time_s) if arx is None else arx, kp, ki, sample_time_s))
+    return np.array(_loop_coefficients(
+        discrete_arx(model, sample_time_s) if arx is None else arx, kp, ki, sample_time_s,
+        delay_samples))
 
 
 def _char_coefficients(arx, kp: float, ki: float, sample_time_s: float
                        ) -> tuple[float, float, float, float]:
-    """The coefficients of :func:`discrete_char_poly` as a tuple of floats (no array)."""
+    """The coefficients of the direct loop's cubic as a tuple of floats (no array)."""
     a1d, a2d, b1d, b2d = arx
     ki_t = ki * sample_time_s
     # (z^2 + a1d z + a2d)(z - 1) + (b1d z + b2d)(kp z + ki T - kp), expanded
@@ -182,6 +195,29 @@ def _char_coefficients(arx, kp: float, ki: float, sample_time_s: float
             a1d - 1.0 + b1d * kp,
             a2d - a1d + b1d * (ki_t - kp) + b2d * kp,
             -a2d + b2d * (ki_t - kp))
+
+
+def _delayed_char_coefficients(arx, kp: float, ki: float, sample_time_s: float
+                               ) -> tuple[float, float, float, float, float]:
+    """The quartic of the loop with one more sample of delay (v(k) applied over [t_k+1,
+    t_k+2], ``coupling = "delayed"``): the cubic's plant-and-integrator part times z."""
+    a1d, a2d, b1d, b2d = arx
+    ki_t = ki * sample_time_s
+    # z (z^2 + a1d z + a2d)(z - 1) + (b1d z + b2d)(kp z + ki T - kp), expanded
+    return (1.0,
+            a1d - 1.0,
+            a2d - a1d + b1d * kp,
+            -a2d + b1d * (ki_t - kp) + b2d * kp,
+            b2d * (ki_t - kp))
+
+
+def _loop_coefficients(arx, kp: float, ki: float, sample_time_s: float, delay_samples: int):
+    """The characteristic coefficients of the loop with ``delay_samples`` (0 or 1) more."""
+    if delay_samples == 0:
+        return _char_coefficients(arx, kp, ki, sample_time_s)
+    if delay_samples == 1:
+        return _delayed_char_coefficients(arx, kp, ki, sample_time_s)
+    raise ValueError(f"delay_samples = {delay_samples!r}: expected one of {LOOP_DELAYS}")
 
 
 def cubic_roots_within(char, radius: float) -> bool:
@@ -197,23 +233,43 @@ def cubic_roots_within(char, radius: float) -> bool:
             and abs(c0 * c0 - c3 * c3) > abs(c0 * c2 - c3 * c1))
 
 
+def quartic_roots_within(char, radius: float) -> bool:
+    """Every root of the quartic ``char`` (highest power first, leading > 0) strictly inside
+    ``|z| < radius``: the Schur-Cohn reduction of ``char(radius w)`` to the cubic
+    ``c4 p(w) - c0 p*(w)`` (over w), whose roots lie inside the unit circle exactly when the
+    quartic's do and ``|c0| < c4``; the cubic then goes to :func:`cubic_roots_within`."""
+    c = [float(char[j]) * radius ** (4 - j) for j in range(5)]
+    if not (c[0] > 0.0 and abs(c[4]) < c[0]):
+        return False
+    return cubic_roots_within([c[0] * c[j] - c[4] * c[4 - j] for j in range(4)], 1.0)
+
+
+def _loop_roots_within(char, radius: float) -> bool:
+    return (cubic_roots_within if len(char) == 4 else quartic_roots_within)(char, radius)
+
+
 def bank_within_radius(model: PlantModel, kp, ki, sample_time_s: float, radius: float,
-                       arx=None) -> bool:
-    """Every closed-loop pole of every PI ``(kp[i], ki[i])`` on ``model`` within ``radius``.
+                       arx=None, delay_samples: int = 0) -> bool:
+    """Every closed-loop pole of every PI ``(kp[i], ki[i])`` on ``model`` within ``radius``,
+    on the loop with ``delay_samples`` (0 or 1) more samples of delay than the direct one.
     ``arx``: the model's :func:`cosim.loop.supervisor.discrete_arx`, if already known."""
     from cosim.loop.supervisor import discrete_arx
 
     if arx is None:
         arx = discrete_arx(model, sample_time_s)
-    return all(cubic_roots_within(_char_coefficients(arx, p, i, sample_time_s), radius)
+    return all(_loop_roots_within(_loop_coefficients(arx, p, i, sample_time_s, delay_samples),
+                                  radius)
                for p, i in zip(kp, ki))
 
 
-def bank_pole_radius(model: PlantModel, kp, ki, sample_time_s: float) -> float:
-    """Largest closed-loop pole magnitude of the PIs ``(kp[i], ki[i])`` on ``model``."""
+def bank_pole_radius(model: PlantModel, kp, ki, sample_time_s: float,
+                     delay_samples: int = 0) -> float:
+    """Largest closed-loop pole magnitude of the PIs ``(kp[i], ki[i])`` on ``model`` (the loop
+    with ``delay_samples`` more samples of delay than the direct one)."""
     radius = 0.0
     for p, i in zip(kp, ki):
-        char = discrete_char_poly(model, float(p), float(i), sample_time_s)
+        char = discrete_char_poly(model, float(p), float(i), sample_time_s,
+                                  delay_samples=delay_samples)
         radius = max(radius, float(np.max(np.abs(np.roots(char)))))
     return radius
 
@@ -238,6 +294,14 @@ class GuardSettings:
     lowpass_rad_s: float = 200.0
     recent_halvings: int = 2
     change_ratio: float = 30.0
+    loop_delay_samples: int = 0
+    """Samples of loop delay beyond the direct loop in the loop the master runs (the bank
+    check's poles are that loop's): :attr:`cosim.loop.scenario.Scenario.loop_delay_samples`."""
+
+    def __post_init__(self) -> None:
+        if self.loop_delay_samples not in LOOP_DELAYS or isinstance(self.loop_delay_samples, bool):
+            raise ValueError(f"GuardSettings.loop_delay_samples = {self.loop_delay_samples!r}: "
+                             f"expected one of {LOOP_DELAYS}")
 
 
 _FD = 1e-6
@@ -348,9 +412,11 @@ class ModelGuard:
         ki = [g[1] for g in gains]
         if not all(math.isfinite(v) and v > 0.0 for v in kp + ki):
             return False
-        return (bank_within_radius(candidate, kp, ki, self.sample_time_s, radius_max)
+        delay = self.settings.loop_delay_samples  # the loop the master runs, not the design's
+        return (bank_within_radius(candidate, kp, ki, self.sample_time_s, radius_max,
+                                   delay_samples=delay)
                 and bank_within_radius(self.last_good, kp, ki, self.sample_time_s, radius_max,
-                                       self._model_in_use()[3]))
+                                       self._model_in_use()[3], delay))
 
     def _window_gram(self, rows: int | None = None) -> np.ndarray:
         """The Gram of the window (or of its newest ``rows`` rows) less the noise's share."""

@@ -199,6 +199,10 @@ class ControllerDesign:
         Extra samples of loop delay of the sampled design: 1 (default, as ``estimator_v_source``'s)
         for a master that applies v a step late without the FMU's delay compensation, 0 for the
         direct loop (direct coupling, or with the compensation).
+    guard_loop_delay_samples : int
+        Extra samples of loop delay of the loop on which the physical guard checks the adapted
+        bank's poles (``GuardSettings.loop_delay_samples``): 1 (default, as Cpre's) for a master
+        that applies v a step late without the FMU's delay compensation, 0 for the direct loop.
     """
 
     kp: tuple[float, ...]
@@ -230,6 +234,7 @@ class ControllerDesign:
     precompensator_frequency_hz: float = 2.0
     precompensator_pole_rad_s: float = 1e4
     precompensator_delay_samples: int = 1
+    guard_loop_delay_samples: int = 1
 
 
 ESTIMATOR_CODES = {"onnx": 0, "kalman": 1}
@@ -338,6 +343,8 @@ def design_from_scenario(scenario, delay_compensation: bool = False) -> Controll
         max_nugap=getattr(spec, "max_nugap", None),
         delay_compensation=bool(delay_compensation), **estimation_fields,
         **precompensator_fields,
+        # the guard's bank check on the loop an exported FMU meets, as Cpre's design
+        guard_loop_delay_samples=0 if delay_compensation else 1,
     )
 
 
@@ -442,16 +449,19 @@ def kalman_tuning(design: ControllerDesign) -> dict[str, float | int]:
 
 def guard_limits(design: ControllerDesign) -> dict[str, float | int]:
     """The ``guard.*`` parameters: the :class:`cosim.estimators.guard.GuardSettings` the loop
-    gives its physical guard (the defaults, the scenario's sensor noise)."""
+    gives its physical guard (the defaults, the scenario's sensor noise, the design's loop
+    delay)."""
     from cosim.estimators.guard import GuardSettings
 
-    g = GuardSettings(noise_std_um=float(design.estimation_noise_std_um))
+    g = GuardSettings(noise_std_um=float(design.estimation_noise_std_um),
+                      loop_delay_samples=int(design.guard_loop_delay_samples))
     return {"guard.envelope_factor": g.envelope_factor, "guard.step_max_log": g.step_max_log,
             "guard.step_max_log_b1": g.step_max_log_b1, "guard.window_rows": int(g.window_rows),
             "guard.closed_loop_radius_max": g.closed_loop_radius_max,
             "guard.min_change_log": g.min_change_log, "guard.noise_std_um": g.noise_std_um,
             "guard.equation_error_std_um": g.equation_error_std_um,
-            "guard.lowpass_rad_s": g.lowpass_rad_s}
+            "guard.lowpass_rad_s": g.lowpass_rad_s,
+            "guard.loop_delay_samples": int(g.loop_delay_samples)}
 
 
 # (name, value reference, type, unit, description) of the kalman.* and guard.* parameters
@@ -482,6 +492,9 @@ _GUARD_PARAMETERS = (
     ("guard.equation_error_std_um", 101, "Real", "um",
      "std of one row's equation error without sensor noise (the evidence floor)"),
     ("guard.lowpass_rad_s", 102, "Real", "rad/s", "corner of the low-pass on the window's y, v"),
+    ("guard.loop_delay_samples", 103, "Integer", None,
+     "extra samples of loop delay of the loop the adapted bank's poles are checked on: 1 under "
+     "a master that applies v a step late, 0 for the direct loop or with delay_compensation"),
 )
 
 
@@ -802,7 +815,8 @@ def _estimation_config(design: ControllerDesign) -> dict[str, object]:
              "GD_STEP_MAX": "guard.step_max_log", "GD_STEP_MAX_B1": "guard.step_max_log_b1",
              "GD_WINDOW": "guard.window_rows", "GD_RADIUS_MAX": "guard.closed_loop_radius_max",
              "GD_MIN_CHANGE": "guard.min_change_log", "GD_NOISE_STD": "guard.noise_std_um",
-             "GD_EQ_STD": "guard.equation_error_std_um", "GD_LOWPASS": "guard.lowpass_rad_s"}
+             "GD_EQ_STD": "guard.equation_error_std_um", "GD_LOWPASS": "guard.lowpass_rad_s",
+             "GD_LOOP_DELAY": "guard.loop_delay_samples"}
     out = {f"DEFAULT_{macro}": (int(v[name]) if isinstance(v[name], int) else repr(float(v[name])))
            for macro, name in names.items()}
     out.update(KF_ROBUST_KAPPA=repr(float(kalman.ROBUST_KAPPA)),

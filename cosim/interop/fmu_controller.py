@@ -268,10 +268,12 @@ def controller_fmu_model(scenario):
     design = design_from_scenario(scenario, delay_compensation=scenario.delay_compensation)
     # the voltage applied over the last step: the FMU's v(k-1) in the direct loop, its v(k-2)
     # when the master applies each output a step late (with or without the compensation); Cpre
-    # designed on the loop the scenario runs (the compensated one is the direct loop)
+    # designed, and the guard's bank checked, on the loop the scenario runs (the compensated
+    # one is the direct loop)
     return controller_model(dataclasses.replace(
         design, estimator_v_source=1 if scenario.coupling == "delayed" else 0,
-        precompensator_delay_samples=scenario.loop_delay_samples))
+        precompensator_delay_samples=scenario.loop_delay_samples,
+        guard_loop_delay_samples=scenario.loop_delay_samples))
 
 
 def make_fmu_controller(scenario, fmi_version: int, kp, ki,

@@ -160,8 +160,9 @@ def estimation_noise_std_um(scenario: Scenario) -> float:
 
 def make_guard(scenario: Scenario, nominal):
     """The guard of ``[estimation]``: :class:`~cosim.estimators.guard.ModelGuard` ("physical",
-    with the ``max_nugap`` bound only when set) or the earlier nu-gap
-    :class:`~cosim.estimators.guard.EstimateGuard` ("nugap")."""
+    with the ``max_nugap`` bound only when set, its bank check on the loop the scenario's
+    coupling runs) or the earlier nu-gap :class:`~cosim.estimators.guard.EstimateGuard`
+    ("nugap")."""
     from cosim.design.inputs import load_design_inputs
     from cosim.estimators.guard import EstimateGuard, GuardSettings, ModelGuard, guard_threshold
 
@@ -169,7 +170,10 @@ def make_guard(scenario: Scenario, nominal):
     if spec.guard == "nugap":
         return EstimateGuard(nominal, guard_threshold() if spec.max_nugap is None else spec.max_nugap)
     kp, ki = load_design_inputs().published_bank()
-    settings = GuardSettings(max_nugap=spec.max_nugap, noise_std_um=estimation_noise_std_um(scenario))
+    # the bank check on the loop the master runs: one more sample of delay under an
+    # uncompensated delayed coupling
+    settings = GuardSettings(max_nugap=spec.max_nugap, noise_std_um=estimation_noise_std_um(scenario),
+                             loop_delay_samples=scenario.loop_delay_samples)
     return ModelGuard(nominal, kp, ki, scenario.sample_time_s, settings)
 
 

@@ -934,7 +934,23 @@ static int cubicRootsWithin(const double ch[4], double radius) {
            fabs(c0 * c0 - c3 * c3) > fabs(c0 * c2 - c3 * c1);
 }
 
-/* guard.bank_within_radius: every PI's closed-loop poles on g within the radius */
+/* guard.quartic_roots_within: the Schur-Cohn reduction of the quartic ch(radius w) to a cubic
+ * with its roots inside the unit circle exactly when the quartic's are (and |c0| < c4) */
+static int quarticRootsWithin(const double ch[5], double radius) {
+    double c[5], scale = 1.0;
+    for (int j = 4; j >= 0; j--) {
+        c[j] = ch[j] * scale;
+        scale *= radius;
+    }
+    if (!(c[0] > 0.0 && fabs(c[4]) < c[0])) return 0;
+    double reduced[4];
+    for (int j = 0; j < 4; j++) reduced[j] = c[0] * c[j] - c[4] * c[4 - j];
+    return cubicRootsWithin(reduced, 1.0);
+}
+
+/* guard.bank_within_radius: every PI's closed-loop poles on g within the radius, on the loop
+ * with guard.loop_delay_samples more samples of delay than the direct one (the cubic, or the
+ * quartic of a master that applies v a step late) */
 static int bankWithinRadius(const ModelData *d, const double g[4], const double kp[],
                             const double ki[], double radius) {
     double arx[4];
@@ -942,6 +958,12 @@ static int bankWithinRadius(const ModelData *d, const double g[4], const double 
     double a1d = arx[0], a2d = arx[1], b1d = arx[2], b2d = arx[3];
     for (int i = 0; i < N_CONTROLLERS; i++) {
         double ki_t = ki[i] * d->sample_time;
+        if (d->gd_loop_delay == 1) {
+            double ch[5] = {1.0, a1d - 1.0, a2d - a1d + b1d * kp[i],
+                            -a2d + b1d * (ki_t - kp[i]) + b2d * kp[i], b2d * (ki_t - kp[i])};
+            if (!quarticRootsWithin(ch, radius)) return 0;
+            continue;
+        }
         double ch[4] = {1.0, a1d - 1.0 + b1d * kp[i],
                         a2d - a1d + b1d * (ki_t - kp[i]) + b2d * kp[i],
                         -a2d + b2d * (ki_t - kp[i])};
@@ -1219,6 +1241,7 @@ void setStartValues(ModelInstance *comp) {
         DEFAULT_KF_WALK_STD, DEFAULT_KF_EQ_STD, DEFAULT_KF_ENVELOPE, DEFAULT_KF_NOISE_STD};
     memcpy(d->kf_par, kf, sizeof kf);
     d->gd_window = DEFAULT_GD_WINDOW;
+    d->gd_loop_delay = DEFAULT_GD_LOOP_DELAY;
     static const double gd[N_GD_PARAMETERS] = {
         DEFAULT_GD_ENVELOPE, DEFAULT_GD_STEP_MAX, DEFAULT_GD_STEP_MAX_B1, 0.0,
         DEFAULT_GD_RADIUS_MAX, DEFAULT_GD_MIN_CHANGE, DEFAULT_GD_NOISE_STD, DEFAULT_GD_EQ_STD,
@@ -1284,6 +1307,8 @@ Status validateParameters(ModelInstance *comp) {
                  GD_MAX_WINDOW);
         return Error;
     }
+    if (d->gd_loop_delay != 0 && d->gd_loop_delay != 1)
+        return refuse(comp, "guard.loop_delay_samples: expected 0 or 1");
     for (int i = 0; i < N_KF_PARAMETERS; i++)
         if (!(d->kf_par[i] >= 0.0) || (i == KF_ENVELOPE && !(d->kf_par[i] > 1.0)))
             return refuse(comp, "kalman.*: expected finite values >= 0 (envelope_factor > 1)");
@@ -1474,6 +1499,7 @@ static int32_t *int32Variable(ModelData *d, ValueReference vr) {
         case vr_guard: return &d->guard;
         case vr_kf_block_rows: return &d->kf_block_rows;
         case vr_gd_window: return &d->gd_window;
+        case vr_gd_loop_delay: return &d->gd_loop_delay;
         case vr_cpre_mode: return &d->cpre_mode;
         case vr_cpre_design: return &d->cpre_design;
         case vr_cpre_delay: return &d->cpre_delay;
