@@ -316,6 +316,18 @@ def crash_then_hang(task: dict) -> dict:
     return {}
 
 
+def record_with_pid(task: dict) -> dict:
+    """A worker's case function: a record after ``task["scenario"]["sleep_s"]`` seconds, its
+    metrics naming the worker process that ran it."""
+    import time
+
+    from cosim.sweep import run as sweep
+
+    time.sleep(task["scenario"].get("sleep_s", 0.0))
+    return sweep.make_record(task, sweep.STATUS_OK, "", {"rmse_um": 0.25, "pid": os.getpid()},
+                             0.0, 0.0)
+
+
 def children_of(pid: int) -> list[int]:
     """Process ids whose parent is ``pid`` (from /proc)."""
     found = []

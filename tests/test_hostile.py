@@ -447,6 +447,33 @@ def test_a_crashing_sweep_worker_costs_only_its_own_case(tmp_path):
         assert isinstance(outcomes[i], dict) and outcomes[i]["status"] == "ok"
 
 
+def test_a_worker_that_dies_while_the_sweep_stores_an_outcome_costs_no_case():
+    """A worker killed (a crash of foreign code just as another case ends, the OOM killer)
+    while the sweep stores the outcome in hand: the pool broke between two waits, the next
+    case given to it raised BrokenProcessPool out of the executor, and the sweep ended in a
+    traceback with the rest of its cases never run. The cases in flight are run again, as
+    after a pool that broke during a wait, and every case has its outcome."""
+    from cosim.sweep.executors import LocalProcessExecutor
+
+    tasks = [{"case_hash": f"h{i}", "scenario": {"sleep_s": 3.0 if i == 1 else 0.2}}
+             for i in range(5)]
+    outcomes = {}
+    with LocalProcessExecutor(2) as executor:
+        for position, outcome in executor.run(hostile.record_with_pid, tasks):
+            outcomes[position] = outcome
+            if len(outcomes) == 1:  # the other worker, still busy with task 1, is killed
+                pool = executor._pool
+                (other,) = [p.pid for p in pool._processes.values()
+                            if p.pid != outcome["metrics"]["pid"]]
+                os.kill(other, signal.SIGKILL)
+                deadline = time.monotonic() + 10.0
+                while not pool._broken and time.monotonic() < deadline:
+                    time.sleep(0.02)
+                assert pool._broken  # what a sweep storing this outcome meanwhile meets next
+    assert sorted(outcomes) == list(range(5))
+    assert all(isinstance(o, dict) and o["status"] == "ok" for o in outcomes.values()), outcomes
+
+
 def test_ctrl_c_stops_a_sweep_while_a_crashed_case_is_run_again(tmp_path):
     """The retry of a case whose worker died is waited for in polls, as every case is: a
     Ctrl-C then stops the sweep at once (it waited for the retried case to end, and a hanging

@@ -257,7 +257,7 @@ class LocalProcessExecutor:
         while waiting or suspects or running:
             if suspects and not running:  # a retry runs alone: a crash then is its own
                 position = suspects.pop()
-                future = self._pool.submit(function, tasks[position])
+                future = self._submit(function, tasks[position])
                 while not wait([future], timeout=INTERRUPT_POLL_S).done:
                     interrupt.raise_if_requested()  # a retried case is waited for as any
                 try:
@@ -275,7 +275,16 @@ class LocalProcessExecutor:
                 continue
             while not suspects and waiting and len(running) < self.n_workers:
                 position = waiting.pop()
-                running[self._pool.submit(function, tasks[position])] = position
+                try:
+                    future = self._pool.submit(function, tasks[position])
+                except BrokenProcessPool:
+                    # a worker died since the last wait (a crash just as another case ended,
+                    # a worker killed): the pool takes no more work, and the cases in flight
+                    # are run again as those of a pool that broke in the wait
+                    waiting.append(position)
+                    yield from self._salvage(running, suspects)
+                    break
+                running[future] = position
             if not running:
                 continue
             done, _ = wait(running, timeout=INTERRUPT_POLL_S, return_when=FIRST_COMPLETED)
@@ -293,14 +302,29 @@ class LocalProcessExecutor:
                     outcome = exc
                 yield position, outcome
             if broken:
-                for future, position in list(running.items()):
-                    if future.done() and future.exception() is None:
-                        yield position, future.result()
-                    else:
-                        suspects.append(position)
-                running.clear()
-                suspects.sort(reverse=True)
-                self._replace_broken_pool()
+                yield from self._salvage(running, suspects)
+
+    def _salvage(self, running: dict, suspects: list[int]):
+        """After the pool broke: yield the cases in flight that had finished, make the others
+        suspects (each run again alone) and start a new pool."""
+        for future, position in list(running.items()):
+            if future.done() and future.exception() is None:
+                yield position, future.result()
+            else:
+                suspects.append(position)
+        running.clear()
+        suspects.sort(reverse=True)
+        self._replace_broken_pool()
+
+    def _submit(self, function: Callable, task):
+        """Submit ``task`` alone (a retry); a pool that broke while idle is replaced first."""
+        from concurrent.futures.process import BrokenProcessPool
+
+        try:
+            return self._pool.submit(function, task)
+        except BrokenProcessPool:
+            self._replace_broken_pool()
+            return self._pool.submit(function, task)
 
     def close(self) -> None:
         if self._pool is not None:
