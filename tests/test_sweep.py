@@ -570,6 +570,26 @@ def test_the_printed_table_keeps_a_configuration_whose_cases_all_failed(tmp_path
             in table)
 
 
+def test_the_printed_table_keeps_a_grid_cell_whose_cases_all_failed(tmp_path):
+    """A grid point where every case diverged (a horizon too short) had no row in the
+    per-cell table the sweep prints, though its configuration kept one: the table read as a
+    sweep of the other grid points only. It gets one row saying so, with its counts, as a
+    configuration does."""
+    spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
+    cases = [sweep.Case(i, f"h{i}", "base", "base", {"control.slots": 1 + i // 2}, {})
+             for i in range(4)]
+    records = {"h0": _record("h0", sweep.STATUS_OK, {"rmse_um": 0.5}),
+               "h1": _record("h1", sweep.STATUS_OK, {"rmse_um": 0.7}),
+               "h2": _record("h2", sweep.STATUS_DIVERGED, {"rmse_um": 0.9}, "diverged")}
+    summary = sweep.summarise(spec, cases, records)
+    table = sweep.summary_markdown(summary)
+    assert "| base at control.slots=1 | rmse_um | 2 | 0.6 |" in table
+    assert ("| base at control.slots=2 | no case ok (1 failed, 1 missing) | 0 | – | – | – | – |"
+            in table)
+    cell = summary["grid_cells"]["base at control.slots=2"]
+    assert (cell["n_cases"], cell["n_ok"], cell["n_failed"], cell["n_missing"]) == (2, 0, 1, 1)
+
+
 def test_write_results_writes_tables_and_plots(tmp_path):
     spec = sweep.load_sweep(write_sweep(tmp_path, '[grid]\n"control.slots" = [1, 2]\n'))
     cases = [sweep.Case(0, "h0", "base", "base", {"control.slots": 1}, {}),

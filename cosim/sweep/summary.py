@@ -142,9 +142,11 @@ def _cell_summaries(spec: SweepSpec, cases: Sequence[Case], records: dict, names
         cells.setdefault(cell_label(case, list(spec.grid), several), []).append(case)
     out = {}
     for label, members in cells.items():
-        ok = [records[c.case_hash] for c in members
-              if records.get(c.case_hash, {}).get("status") == STATUS_OK]
+        statuses = [records.get(c.case_hash, {}).get("status", "missing") for c in members]
+        ok = [records[c.case_hash] for c, s in zip(members, statuses) if s == STATUS_OK]
         out[label] = {"n_cases": len(members), "n_ok": len(ok),
+                      "n_failed": sum(s not in (STATUS_OK, "missing") for s in statuses),
+                      "n_missing": statuses.count("missing"),
                       "metrics": {m: statistics([r["metrics"].get(m) for r in ok])
                                   for m in names}}
     return out
@@ -155,31 +157,32 @@ def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) 
     lines = ["| configuration | metric | n | mean | p50 | p95 | worst |",
              "|---|---|---|---|---|---|---|"]
     for label, group in summary["configurations"].items():
-        rows = len(lines)
-        for metric in metrics:
-            stats = group["metrics"].get(metric)
-            if stats is None or stats["n"] == 0:
-                continue
-            cells = [f"{stats[k]:.4g}" for k in ("mean", "p50", "p95", "worst")]
-            lines.append(f"| {label} | {metric} | {stats['n']} | " + " | ".join(cells) + " |")
-        if len(lines) == rows:  # no figure at all: the configuration still gets its row
-            what = ("no case ok" if not group.get("n_ok") else
-                    f"{group['n_ok']} ok without a value of these metrics")
-            lines.append(f"| {label} | {what} ({group['n_failed']} failed, "
-                         f"{group['n_missing']} missing) | 0 | – | – | – | – |")
+        lines += _group_rows(label, group, metrics)
     if summary.get("grid_cells"):
         lines += ["", "Per grid cell (configuration at grid point, over the random draws):", "",
                   "| cell | metric | n | mean | p50 | p95 | worst |",
                   "|---|---|---|---|---|---|---|"]
         for label, group in summary["grid_cells"].items():
-            for metric in metrics:
-                stats = group["metrics"].get(metric)
-                if stats is None or stats["n"] == 0:
-                    continue
-                cells = [f"{stats[k]:.4g}" for k in ("mean", "p50", "p95", "worst")]
-                lines.append(f"| {label} | {metric} | {stats['n']} | " + " | ".join(cells)
-                             + " |")
+            lines += _group_rows(label, group, metrics)
     return "\n".join(lines) + "\n"
+
+
+def _group_rows(label: str, group: dict, metrics: Sequence[str]) -> list[str]:
+    """The rows of one configuration or grid cell: one a metric present, or, with no figure
+    at all, one row that says so (a group whose cases all failed is not left out)."""
+    rows = []
+    for metric in metrics:
+        stats = group["metrics"].get(metric)
+        if stats is None or stats["n"] == 0:
+            continue
+        cells = [f"{stats[k]:.4g}" for k in ("mean", "p50", "p95", "worst")]
+        rows.append(f"| {label} | {metric} | {stats['n']} | " + " | ".join(cells) + " |")
+    if not rows:
+        what = ("no case ok" if not group.get("n_ok") else
+                f"{group['n_ok']} ok without a value of these metrics")
+        rows.append(f"| {label} | {what} ({group['n_failed']} failed, "
+                    f"{group['n_missing']} missing) | 0 | – | – | – | – |")
+    return rows
 
 
 def _plotted_keys(spec: SweepSpec, cases: Sequence[Case]) -> list[str]:
