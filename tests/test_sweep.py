@@ -1323,3 +1323,35 @@ def test_closing_the_local_executor_gives_its_busy_workers_one_grace_together(mo
     assert all(w.killed for w in workers)
     assert clock["now_s"] - 100.0 == pytest.approx(executors.CLOSE_GRACE_S)
     assert executor._pool is None
+
+
+def test_a_second_ctrl_c_while_the_local_workers_end_stops_them_at_once():
+    """A Ctrl-C (or SIGTERM) during the grace the busy workers get once a sweep is stopped (a
+    user pressing Ctrl-C again): raised inside the wait, it left the workers running their
+    cases, and the exit waited for those to end (74 s, measured, on a sweep of long cases).
+    The workers are killed at once, then the interrupt is raised."""
+    import os
+    import signal
+    import threading
+    import time
+
+    from cosim.sweep.executors import CLOSE_GRACE_S
+
+    executor = LocalProcessExecutor(1)
+    executor._pool.submit(time.sleep, 60.0)  # a case in flight
+    processes = list(executor._pool._processes.values())
+    assert processes
+    timer = threading.Timer(0.5, os.kill, (os.getpid(), signal.SIGINT))
+    started = time.monotonic()
+    timer.start()
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            executor.close()
+        assert time.monotonic() - started < CLOSE_GRACE_S
+        assert not any(p.is_alive() for p in processes)
+    finally:
+        timer.cancel()
+        for process in processes:
+            if process.is_alive():
+                process.kill()
+                process.join()

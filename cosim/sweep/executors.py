@@ -303,16 +303,27 @@ class LocalProcessExecutor:
                 self._replace_broken_pool()
 
     def close(self) -> None:
+        """Cancel the cases not started, give the busy workers :data:`CLOSE_GRACE_S` together,
+        then kill those still busy.  A Ctrl-C or SIGTERM meanwhile (a second one, after the one
+        that stopped the sweep) ends the grace at once and is raised once the workers are
+        gone: raised inside the wait, it left them running their cases, and the process's exit
+        waited for those to end."""
         if self._pool is not None:
-            pool, self._pool = self._pool, None
-            processes = list(getattr(pool, "_processes", {}).values())
-            pool.shutdown(wait=False, cancel_futures=True)
-            deadline_s = time.monotonic() + CLOSE_GRACE_S  # one grace for all the workers
-            for process in processes:  # a case stuck in foreign code must not hold the exit
-                process.join(timeout=max(0.0, deadline_s - time.monotonic()))
-                if process.is_alive():
-                    process.kill()
-                    process.join()
+            with _DeferredInterrupt() as interrupt:
+                pool, self._pool = self._pool, None
+                processes = list(getattr(pool, "_processes", {}).values())
+                pool.shutdown(wait=False, cancel_futures=True)
+                deadline_s = time.monotonic() + CLOSE_GRACE_S  # one grace for all the workers
+                for process in processes:  # a case stuck in foreign code must not hold the exit
+                    while not interrupt.requested and time.monotonic() < deadline_s:
+                        process.join(timeout=min(INTERRUPT_POLL_S,
+                                                 max(0.0, deadline_s - time.monotonic())))
+                        if not process.is_alive():
+                            break
+                    if process.is_alive():
+                        process.kill()
+                        process.join()
+            interrupt.raise_if_requested()
 
     def __enter__(self) -> LocalProcessExecutor:
         return self
