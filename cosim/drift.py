@@ -255,7 +255,9 @@ def case_scores(result, score_from_s: float) -> dict:
         per_edge = []
         for edge in edges:
             window = (t >= edge - 1e-9) & (t < edge + ref.period_s / 2 - 1e-9)
-            per_edge.append(100.0 * max(0.0, float(np.max(y[window])) - ref.high_um) / span)
+            # np.maximum, not max: max(0.0, nan) is 0.0 (a run that diverged on a NaN reading)
+            per_edge.append(100.0 * float(np.maximum(0.0, np.max(y[window]) - ref.high_um))
+                            / span)
         out["overshoot_per_edge_pct"] = per_edge
         scored = [o for e, o in zip(edges, per_edge) if e >= score_from_s - 1e-9]
         out["overshoot_steady_pct"] = scored[0] if scored else None

@@ -64,6 +64,19 @@ def test_an_edge_that_falls_back_below_the_high_level_has_no_overshoot():
     assert scores["overshoot_per_edge_pct"] == [0.0, 0.0]
 
 
+def test_an_edge_that_diverged_on_a_nan_reading_has_no_overshoot():
+    """A run that read NaN 0.2 s after its second edge (its last row) after rising 30 % over
+    the high level: that edge's overshoot was 0 (max(0.0, nan)), the M.E. run scored best."""
+    square = Square(0.0, 10.0, 2.0, 0.5)
+    y = square.samples(np.arange(2701) * T).astype(float)
+    y[2600] = 13.0
+    y[-1] = np.nan
+    scores = case_scores(_run(square, y), 2.0)
+    assert scores["overshoot_per_edge_pct"][0] == 0.0
+    assert np.isnan(scores["overshoot_per_edge_pct"][1]) and np.isnan(scores["figure"])
+    assert case_verdict(5.0, scores["figure"], 4.0)["worse_met"] is False
+
+
 def test_a_square_with_no_edge_from_the_scoring_time_has_no_figure():
     square = Square(0.0, 10.0, 2.0, 0.5)
     scores = case_scores(_run(square, square.samples(np.arange(2000) * T)), 1.5)

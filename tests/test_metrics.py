@@ -268,6 +268,38 @@ def test_a_sample_exactly_on_the_band_edge_is_inside():
     assert metrics.step_metrics(t, y, 0.0, 50.0, 0.0, 0.01)["settling_time_s"] == 0.0
 
 
+def test_a_run_that_diverged_on_a_nan_reading_has_no_overshoot_or_settling_time():
+    """The master keeps a NaN reading as a diverged run's last row: y rose to 50 % over the
+    high level, then read NaN.  The overshoot was 0 (Python's max(0.0, nan) is 0.0) and the
+    NaN sample counted as inside the band, so the run "settled" on it."""
+    t = np.arange(0, 2.0, 1e-3)
+    ref = signals.Square(0.0, 10.0, 3.0, 1.5)
+    y = np.where(t >= 1.5, 10.0 * (1.0 - np.exp(-(t - 1.5) / 0.005)), 0.0)
+    y[1700:] += np.linspace(0.0, 5.0, 300)
+    y[-1] = np.nan
+    out = metrics.compute_metrics(ref, t, ref.samples(t), y, 1e-3)
+    assert math.isnan(out["overshoot_pct"]) and out["settling_time_s"] is None
+    assert out["settling_time_from_zero_s"] is None
+    assert out["rise_time_s"] == pytest.approx(0.005 * math.log(9.0), abs=1e-3)  # before it
+    y[-1] = 15.0  # the same run with a number there: overshoot and no settling, as before
+    out = metrics.compute_metrics(ref, t, ref.samples(t), y, 1e-3)
+    assert out["overshoot_pct"] == pytest.approx(50.0) and out["settling_time_s"] is None
+
+
+def test_a_peak_delay_window_holding_a_nan_reading_gives_no_delay():
+    """A 2 Hz sine followed 9 samples late that read NaN at its last row, 2.624 s, the end of
+    the last maximum's search window: argmax picked the NaN, a delay of 43.3 samples."""
+    dt, f = 1e-3, 2.0
+    t = np.arange(2625) * dt
+    ref = signals.Sine(10.0, f)
+    y = ref.samples(t - 9 * dt)
+    assert metrics.compute_metrics(ref, t, ref.samples(t), y, dt)["peak_delay_samples"] == 9.0
+    y[-1] = np.nan
+    out = metrics.compute_metrics(ref, t, ref.samples(t), y, dt)
+    assert math.isnan(out["phase_lag_deg"]) and math.isnan(out["peak_delay_samples"])
+    assert math.isnan(out["phase_lag_peak_delay_deg"])
+
+
 def test_tracking_errors_of_nothing_and_of_one_sample():
     assert metrics.tracking_errors(np.array([]), np.array([])) == {"rmse_um": None,
                                                                   "max_abs_error_um": None}

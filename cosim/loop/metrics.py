@@ -48,7 +48,9 @@ holds at least one full period (else null):
     leaves the window is not counted (sine2_cs, 2 Hz over 3 s: 8 of the 10); ``peak_delay_samples``
     is d.
 
-Figures that do not apply to a reference are None (null in metrics.json).
+Figures that do not apply to a reference are None (null in metrics.json).  A run that diverged
+on a reading that is not a number keeps it as its last row: a figure over a window that holds it
+is NaN (null in metrics.json) or, for the settling time, None (the reading is outside the band).
 """
 
 from __future__ import annotations
@@ -103,14 +105,16 @@ def step_metrics(t_s: np.ndarray, y_um: np.ndarray, low_um: float, high_um: floa
     t10 = _crossing_time_s(t_w, y_w, low_um + RISE_LOW * span)
     t90 = _crossing_time_s(t_w, y_w, low_um + RISE_HIGH * span)
     rise = None if t10 is None or t90 is None else t90 - t10
-    outside = np.nonzero(np.abs(y_w - high_um) > SETTLING_BAND * abs(span))[0]
+    # a reading that is not a number (the last row of a run that diverged on one) is outside
+    outside = np.nonzero(~(np.abs(y_w - high_um) <= SETTLING_BAND * abs(span)))[0]
     if outside.size == 0:
         settling = 0.0
     elif outside[-1] == t_w.size - 1:
         settling = None
     else:
         settling = float(t_w[outside[-1] + 1] - edge_s)
-    overshoot = 100.0 * max(0.0, float(np.max(y_w)) - high_um) / span
+    # np.maximum, not max: max(0.0, nan) is 0.0, the overshoot of a run that diverged on a NaN
+    overshoot = 100.0 * float(np.maximum(0.0, np.max(y_w) - high_um)) / span
     return {
         "rise_time_s": rise,
         "settling_time_s": settling,
@@ -187,7 +191,8 @@ def _wrap_deg(angle_deg: float) -> float:
 
 
 def peak_delay_samples(r_um: np.ndarray, y_um: np.ndarray, period_samples: float) -> float | None:
-    """Mean delay (samples) from r's extrema to y's, one maximum and minimum per period."""
+    """Mean delay (samples) from r's extrema to y's, one maximum and minimum per period (NaN
+    when a search window holds a reading that is not a number, as the fit's lag is then)."""
     half = int(round(period_samples / 2))
     whole = int(round(period_samples))
     delays = []
@@ -199,7 +204,11 @@ def peak_delay_samples(r_um: np.ndarray, y_um: np.ndarray, period_samples: float
             lo, hi = centre - half, centre + half
             if lo < 0 or hi > y_um.size:
                 continue
-            delays.append(lo + int(pick(y_um[lo:hi])) - centre)
+            window = y_um[lo:hi]
+            if not np.all(np.isfinite(window)):  # argmax would pick the NaN
+                delays.append(math.nan)
+                continue
+            delays.append(lo + int(pick(window)) - centre)
     return float(np.mean(delays)) if delays else None
 
 
