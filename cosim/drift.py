@@ -272,7 +272,8 @@ def case_verdict(cs: float, me: float, oracle: float) -> dict:
     improvement = (cs - oracle) / cs if cs > 0 else 0.0
     recovered = (cs - me) / (cs - oracle) if abs(cs - oracle) > 1e-12 else None
     worse = max(cs, oracle)
-    versus_worse = me / worse - 1.0 if worse > 0 else 0.0
+    # both at 0 (a square neither overshoots): any figure of M.E. above 0 is beyond 2 % of it
+    versus_worse = me / worse - 1.0 if worse > 0 else (0.0 if me <= 0 else math.inf)
     needs_recovery = improvement >= IMPROVEMENT_MIN
     return {
         "oracle_improvement": improvement,

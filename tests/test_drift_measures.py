@@ -4,6 +4,7 @@ the targets, and the guard's promise (the nu-gap excess of each update)."""
 
 from __future__ import annotations
 
+import math
 from types import SimpleNamespace
 
 import numpy as np
@@ -210,6 +211,16 @@ def test_the_verdict_on_figures_of_zero_and_at_the_recovery_bound():
     assert zero["worse_met"] is True and zero["recovered"] is None
     at_bound = case_verdict(1.0, 0.6, 0.5)  # recovers 0.4 / 0.5 = 0.8, the bound itself
     assert at_bound["recovered"] >= RECOVERY_MIN and at_bound["recovery_met"] is True
+
+
+def test_me_above_a_worse_figure_of_zero_misses_the_worse_target():
+    """C.S. and the oracle overshoot 0 %, M.E. 5 %: M.E. is not within 2 % of the worse (the
+    verdict said 0 % worse, met; with the oracle at 1e-9 % it said missed)."""
+    verdict = case_verdict(0.0, 5.0, 0.0)
+    assert verdict["worse_met"] is False
+    assert verdict["me_vs_worse_of_cs_and_oracle"] == math.inf
+    assert case_verdict(0.0, 5.0, 1e-9)["worse_met"] is False
+    assert case_verdict(0.0, 0.0, 0.0)["worse_met"] is True
 
 
 def test_the_true_model_keeps_its_slots_name():
