@@ -72,13 +72,15 @@ TABLE_ROWS = {
 #: 1 s in the shipped scenarios) and the same without the 50 ms after each plant redraw, which
 #: separates the error the redraws cause from the tracking error of the loop.
 STEADY_ROWS = (
-    ("rmse_steady_um", "RMSE, steady state (t ≥ 1 s)", "µm", "{:.4f}"),
-    ("max_abs_error_steady_um", "max abs error, steady state (t ≥ 1 s)", "µm", "{:.4f}"),
-    ("rmse_steady_no_redraw_um", "RMSE, steady state without the 50 ms after each redraw", "µm",
-     "{:.4f}"),
+    ("rmse_steady_um", "RMSE, steady state (t ≥ {start})", "µm", "{:.4f}"),
+    ("max_abs_error_steady_um", "max abs error, steady state (t ≥ {start})", "µm", "{:.4f}"),
+    ("rmse_steady_no_redraw_um", "RMSE, steady state without the {exclusion} after each redraw",
+     "µm", "{:.4f}"),
     ("max_abs_error_steady_no_redraw_um",
-     "max abs error, steady state without the 50 ms after each redraw", "µm", "{:.4f}"),
+     "max abs error, steady state without the {exclusion} after each redraw", "µm", "{:.4f}"),
 )
+#: The steady-state window of the shipped scenarios: (metrics.steady_start_s, redraw_exclusion_s)
+SHIPPED_STEADY_WINDOW = (1.0, 0.05)
 #: The only figures the study publishes as numbers: (input, metric key) -> (value, note).
 STUDY_VALUES = {
     ("square", "overshoot_pct"): (6.46, "published, square wave"),
@@ -174,15 +176,42 @@ def _cell(value, fmt: str) -> str:
     return "—" if value is None else fmt.format(value)
 
 
-def metrics_table_markdown(table: dict) -> str:
-    """The study's layout: one row per (input, figure), columns C.S., M.E. + C.S., + Cpre."""
+def steady_windows(runs: list[ReportRun]) -> dict[str, tuple[float, float] | None]:
+    """``{input: (steady_start_s, redraw_exclusion_s)}`` of the runs' scenarios (their
+    ``[metrics]``), None for an input whose runs differ: the steady-state rows' labels say
+    the window the figures were taken over, which a scenarios folder of one's own may set."""
+    windows: dict[str, set] = {}
+    for run in runs:
+        keys = (run.result.metrics.get("scenario") or {}).get("metrics") or {}
+        window = (float(keys.get("steady_start_s", SHIPPED_STEADY_WINDOW[0])),
+                  float(keys.get("redraw_exclusion_s", SHIPPED_STEADY_WINDOW[1])))
+        windows.setdefault(run.input_name, set()).add(window)
+    return {name: next(iter(found)) if len(found) == 1 else None
+            for name, found in windows.items()}
+
+
+def _steady_label(label: str, window: tuple[float, float] | None) -> str:
+    if window is None:  # the input's runs were scored over different windows
+        return label.format(start="each run's metrics.steady_start_s",
+                            exclusion="redraw_exclusion_s")
+    start_s, exclusion_s = window
+    return label.format(start=f"{start_s:g} s", exclusion=f"{1e3 * exclusion_s:g} ms")
+
+
+def metrics_table_markdown(table: dict, windows: dict | None = None) -> str:
+    """The study's layout: one row per (input, figure), columns C.S., M.E. + C.S., + Cpre.
+    ``windows``: :func:`steady_windows` of the runs (the shipped scenarios' 1 s and 50 ms for an
+    input it does not name)."""
+    windows = windows or {}
     header = ["input", "figure", "unit"] + [CONFIGURATION_LABELS[c] for c in CONFIGURATIONS]
     header.append("study (published)")
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for input_name in INPUTS:
         if input_name not in table:
             continue
-        for key, label, unit, fmt in TABLE_ROWS[_row_group(input_name)] + STEADY_ROWS:
+        steady = tuple((key, _steady_label(label, windows.get(input_name, SHIPPED_STEADY_WINDOW)),
+                        unit, fmt) for key, label, unit, fmt in STEADY_ROWS)
+        for key, label, unit, fmt in TABLE_ROWS[_row_group(input_name)] + steady:
             cells = [_cell(table[input_name].get(c, {}).get(key), fmt) if c in table[input_name]
                      else "n/a" for c in CONFIGURATIONS]
             study = STUDY_VALUES.get((input_name, key))
@@ -701,13 +730,13 @@ def report_markdown(runs: list[ReportRun], table: dict, estimation: dict | str |
                  "only the figures the study publishes as numbers; it does not say in which "
                  "configuration they were measured. A cell \"n/a\": the configuration is not "
                  "run on that input (Cpre only on the sines); \"—\": the run has no such figure "
-                 "(null in table2.json: a steady-state figure of a run that ends by "
-                 "t = 1 s, a settling time the run does not reach). "
+                 "(null in table2.json: a steady-state figure of a run that ends before "
+                 "its steady-state window starts, a settling time the run does not reach). "
                  "The study's phase lags are 9 whole samples "
                  "at both frequencies, which fits the peak-delay reading better than the "
                  "fundamental's lag. Which of the study's figures this reproduces, which it "
                  "does not, by how much and why: the project's docs/study.md.", "",
-                 metrics_table_markdown(table), "",
+                 metrics_table_markdown(table, steady_windows(runs)), "",
                  "Switching and estimation counts:", "", switching_table_markdown(table), ""]
     sections += ["## Responses", ""]
     for input_name in INPUTS:

@@ -346,3 +346,31 @@ def test_the_design_section_explains_its_columns_and_their_units():
     assert "kp in V/µm and ki in V/(µm s)" in text
     assert "Hz: k, b (rad/s), a (rad/s)" in text
     assert "max Re pole (rad/s)" in text
+
+
+def test_the_steady_state_rows_say_the_window_the_runs_were_scored_over():
+    """A scenarios folder of one's own may set ``[metrics] steady_start_s`` and
+    ``redraw_exclusion_s``: the rows' labels follow the runs' (they said "t ≥ 1 s" and "50 ms"
+    whatever the runs had used), and an input whose runs differ says so."""
+    from types import SimpleNamespace
+
+    def run(input_name, configuration, start_s, exclusion_s):
+        scenario = {"metrics": {"steady_start_s": start_s, "redraw_exclusion_s": exclusion_s}}
+        return report.ReportRun(input_name, configuration, None,
+                                SimpleNamespace(metrics={"scenario": scenario}), 0.0)
+
+    runs = [run("square", "cs", 0.5, 0.02), run("square", "me_cs", 0.5, 0.02),
+            run("ramp20", "cs", 1.0, 0.05), run("ramp20", "me_cs", 2.0, 0.05)]
+    windows = report.steady_windows(runs)
+    assert windows == {"square": (0.5, 0.02), "ramp20": None}
+    table = {"square": {"cs": {}}, "ramp20": {"cs": {}}, "sine2": {"cs": {}}}
+    rows = report.metrics_table_markdown(table, windows).splitlines()
+    square = [r for r in rows if r.startswith("| square") and "steady state" in r]
+    assert "RMSE, steady state (t ≥ 0.5 s)" in square[0]
+    assert "without the 20 ms after each redraw" in square[2]
+    ramp = [r for r in rows if "20 µm/s" in r and "steady state" in r] or [
+        r for r in rows if "ramp" in r.lower() and "steady state" in r]
+    assert ramp and "each run's metrics.steady_start_s" in ramp[0]
+    sine = [r for r in rows if "steady state" in r and "2 Hz" in r] or [
+        r for r in rows if "sine" in r.lower() and "steady state" in r]
+    assert sine and "(t ≥ 1 s)" in sine[0] and "50 ms" in sine[2]  # not named: the shipped one
