@@ -278,6 +278,40 @@ else:
 
 
 @pytest.mark.parametrize("name", ["plant2", "plant3"])
+def test_a_redraw_boundary_whose_quotient_rounds_below_it_is_crossed_not_hung(fmus, tmp_path,
+                                                                              name):
+    """At t = 32768.005 s with a 1 ms redraw period (interval 32768005, within 2^52), the
+    boundary's t / period rounds to 32768004.999999996, which the 1e-9 tolerance does not
+    reach: the step's walk over the boundaries stayed on it for ever (co-simulation), and model
+    exchange scheduled its next time event at the current time (CVode: "tout too close to t0").
+    Both now cross it, the redraw there at t = 32768.005 s (run in a child process: a hang must
+    fail the test, not hold it)."""
+    import subprocess
+    import sys
+
+    code = f"""
+from fmpy import simulate_fmu
+t0 = 32768.0045
+for kind in ("CoSimulation", "ModelExchange"):
+    r = simulate_fmu({str(fmus[name])!r}, fmi_type=kind, start_time=t0, stop_time=t0 + 0.002,
+                     step_size=1e-3, output_interval=1e-3, output=["plant_index"],
+                     start_values={{"v": 1.0, "switch_period": 1e-3, "switch_seed": 0}})
+    print(kind, r["time"][-1], [int(i) for i in r["plant_index"]])
+"""
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120, cwd=tmp_path)
+    lines = result.stdout.splitlines()
+    assert len(lines) == 2, result.stdout + result.stderr
+    from cosim.plant.counter_rng import STREAM_REDRAW, redraw_index, stream_key
+
+    key = stream_key(0, STREAM_REDRAW)
+    expected = [redraw_index(key, j, 10) for j in (32768004, 32768005, 32768006)]
+    assert expected[0] != expected[1]  # a redraw at the boundary
+    assert lines[0] == f"CoSimulation 32768.0065 {expected}"
+    assert lines[1].startswith("ModelExchange 32768.0065")
+
+
+@pytest.mark.parametrize("name", ["plant2", "plant3"])
 def test_reading_a_derivative_changes_nothing(fmus, tmp_path, name):
     """A get of der(y_true) carried the Bouc-Wen state h to the voltage set then: a master that
     reads every variable while it iterates on the input (v = 15 V tried, then 5 V stepped)

@@ -311,6 +311,30 @@ def test_a_step_beyond_the_redraw_schedules_reach_is_refused_as_the_fmu_refuses_
             plant.step(1.0, 1e-3)
 
 
+def test_a_redraw_boundary_whose_quotient_rounds_below_it_is_in_the_interval_it_starts():
+    """Far from 0 (from ~2^23 intervals on) t / P at a boundary (j + 1) P can round below j + 1
+    by more than the 1e-9 tolerance: at 32768.005 s with P = 1 ms it floored to 32768004, and a
+    step across that boundary walked onto it for ever (the FMU alike).  The boundaries are now
+    the doubles the walk steps on, and the step crosses it, with the redraw there."""
+    import cosim.plant.lti as lti
+
+    assert math.floor(32768.005 / 1e-3 + 1e-9) == 32768004  # what the tolerance left
+    assert lti.switch_interval(32768.005, 1e-3) == 32768005
+    assert lti.switch_interval(math.nextafter(32768.005, 0.0), 1e-3) == 32768004  # 7e-12 s
+    for period in (1e-3, 0.003, 0.1, 0.3):  # every boundary of a stretch is its own interval's
+        for j in range(32768000, 32768100):
+            assert lti.switch_interval(j * period, period) == j
+    config = PlantConfig(plants=PLANTS, switch_period_s=1e-3, switch_seed=0)
+    with LtiPlant(config) as plant:
+        plant._t_s = 32768.0045  # noqa: SLF001 - a clock of nine hours' steps
+        plant._index = plant._state_index = plant._index_at(plant._t_s)  # noqa: SLF001
+        key = stream_key(0, STREAM_REDRAW)
+        before, after = (1 + random_u64(key, j) % len(PLANTS) for j in (32768004, 32768005))
+        assert plant.read().active_index == before != after
+        plant.step(1.0, 1e-3)
+        assert plant.time_s == 32768.0055 and plant.read().active_index == after
+
+
 def test_equal_saturation_limits_hold_the_input_at_that_voltage():
     """v_min_volt = v_max_volt is a valid range (the FMU takes it too): every input is held at
     that one voltage."""

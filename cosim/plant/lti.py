@@ -124,8 +124,20 @@ def physical_redraw_x2(old: PlantModel, new: PlantModel, x1_um: float, x2: float
 
 
 def switch_interval(t_s: float, period_s: float) -> int:
-    """Index j of the redraw interval ``[j P, (j + 1) P)`` that contains ``t_s`` (P > 0)."""
-    return int(math.floor(t_s / period_s + SWITCH_TIME_TOL))
+    """Index j of the redraw interval ``[j P, (j + 1) P)`` that contains ``t_s`` (P > 0).
+
+    The boundaries are the doubles ``(j + 1) * P`` that a step walks over, less
+    ``SWITCH_TIME_TOL * P``: from ~2^23 intervals on, the rounding of ``t_s / P`` exceeds the
+    tolerance and the quotient at a boundary could floor to the interval before it (t = 32768.005
+    s, P = 1 ms), where the walk over the boundaries stayed for ever (the FMU alike).
+    """
+    j = int(math.floor(t_s / period_s + SWITCH_TIME_TOL))
+    tol = SWITCH_TIME_TOL * period_s
+    if t_s >= (j + 1) * period_s - tol:
+        j += 1
+    elif t_s < j * period_s - tol:
+        j -= 1
+    return j
 
 
 def bouc_wen_jump(h_volt: float, v_from_volt: float, v_to_volt: float, bw: BoucWen,

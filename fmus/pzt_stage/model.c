@@ -52,11 +52,19 @@ static int32_t redrawIndex(uint64_t key, uint64_t interval, int32_t n_plants) {
 
 /* the redraw interval of t: negative before t = 0 (a negative start time), the interval's key
  * then its two's complement (a defined conversion, where a negative double cast to an unsigned
- * type is not) */
+ * type is not).  Interval j is [j period, (j + 1) period) with the boundaries as computed (the
+ * doubles the step walks over and ME schedules), less the tolerance: from ~2^23 intervals on the
+ * quotient's rounding exceeds SWITCH_TIME_TOL, and t / period at a boundary (j + 1) period could
+ * floor to j (t = 32768.005 s, period 1 ms): the step's walk stayed on that boundary for ever and
+ * ME scheduled its next time event at the current time. */
 static int64_t switchInterval(double t, double period) {
     double q = floor(t / period + SWITCH_TIME_TOL);
     if (!(fabs(q) < 9.0e18)) q = q > 0.0 ? 9.0e18 : -9.0e18; /* a defined cast (ME time set far) */
-    return (int64_t)q;
+    int64_t j = (int64_t)q;
+    double tol = SWITCH_TIME_TOL * period;
+    if (t >= (double)(j + 1) * period - tol) j++;
+    else if (t < (double)j * period - tol) j--;
+    return j;
 }
 
 /* ---- exact zero-order hold ---- */
