@@ -254,12 +254,12 @@ def test_the_pzt_stage_interface_needs_y_and_y_true(tmp_path, pzt_cut, kept, mis
 
 
 def test_the_pzt_stage_interface_needs_every_variable_the_run_sets(tmp_path, pzt_cut):
-    """v, y and y_true are there, the 53 others not: plant_index, the 8 Real and 4 Integer
+    """v, y and y_true are there, the 54 others not: plant_index, the 8 Real and 5 Integer
     parameters, and G1..G10's four coefficients (the ten identified plants' slots)."""
     fmu = pzt_cut[("v", "y", "y_true")]
     path = _scenario(tmp_path, f'[plant]\nfmu_path = "{fmu}"\n')
     assert _refusal(path) == (
-        f"{path}: plant.fmu_path = {str(fmu)!r}: {fmu} lacks 53 variable(s) the run sets or "
+        f"{path}: plant.fmu_path = {str(fmu)!r}: {fmu} lacks 54 variable(s) the run sets or "
         "reads (plant_index, switch_period, noise_std, v_min, v_max, bw_alpha, ...); expected "
         f"the pzt_stage interface with 10 plant slots{PLAIN_FMU_HINT}")
 
