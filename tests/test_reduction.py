@@ -144,6 +144,23 @@ def test_step_fit_error_redoes_defective_rows_and_prices_unstable_ones():
     assert step_fit_error(g0, [0.0407, kp3], [7.2924, ki3], y3, dt)[1] < 1e-10
 
 
+def test_an_unstable_pair_costs_1e6_when_floating_point_faults_raise():
+    """cosim design computes under np.errstate(over="raise"): a pair whose loop grows fast
+    (kp = -1 on a stage of b0 = 1e9 um/(V s^2), a pole at +3e4 rad/s) overflowed in the square
+    of its step difference, and the design of such a stage failed "numerically" in the first
+    generation of the search; it costs 1e6 beside a stable pair's fit, as without the faults."""
+    from cosim.design.reduction import step_fit_error
+    from cosim.plant.data import PlantModel
+
+    stage = PlantModel(name="N0", b1=1e3, b0=1e9, a1=3e3, a0=4.5e6)
+    target = np.zeros(2001)
+    quiet = step_fit_error(stage, [-1.0, 0.001], [200.0, 1.0], target, 2.5e-4)
+    with np.errstate(over="raise", invalid="raise", divide="raise"):
+        cost = step_fit_error(stage, [-1.0, 0.001], [200.0, 1.0], target, 2.5e-4)
+    assert cost[0] == 1e6 and 0 < cost[1] < 1e6
+    np.testing.assert_array_equal(cost, quiet)
+
+
 def test_modal_form_marks_what_it_cannot_compute_and_takes_a_row_per_output():
     """The modal form's ok mask: a stable row True beside a pole at s = 0 exactly (ki = 0), a
     slowly unstable row (ki < 0) and a triple pole, all False, the stable row computed right in

@@ -162,7 +162,10 @@ def step_fit_error(plant: PlantModel, kp, ki, target: np.ndarray, dt_s: float) -
     redo = np.flatnonzero(~ok & ~unstable)
     if redo.size:
         y[redo] = step_responses(a[redo], b[redo], c, 0.0, dt_s, target.size - 1)
-    error = np.sqrt(np.mean((y - target) ** 2, axis=1))
+    # an unstable row's response grows far beyond what its square holds: under a caller's
+    # np.errstate(over="raise") (cosim design's) that overflow ended the whole design
+    with np.errstate(over="ignore", invalid="ignore"):
+        error = np.sqrt(np.mean((y - target) ** 2, axis=1))
     return np.where(np.isfinite(error) & ~unstable, error, UNSTABLE_FIT)
 
 
