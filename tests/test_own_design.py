@@ -296,3 +296,44 @@ def test_a_design_of_a_plants_file_edited_since_says_so(own, tmp_path):
                                         r"my_design.json`"):
         load_scenario(tmp_path / "square_mine.toml")
 
+
+
+def test_the_compensated_loop_is_checked_with_the_nominal_it_predicts_with(tmp_path):
+    """delay_compensation predicts y(k+1) with the nominal: the loop is the direct one on the
+    nominal only.  A fast PI kp = 0.4587, ki = 14.16 on A1 = (1911 s + 3.809e6)/(s^2 + 593.9 s
+    + 8.998e4) with N0's prediction, T = 0.5 ms: direct pole radius 0.985 (what the check took),
+    compensated 1.0167 (a run diverged at 0.62 s): refused, naming the compensated loop; with
+    kp = 0.4 (compensated 0.9833) accepted."""
+    from cosim.design.robustness import (compensated_closed_loop_poles,
+                                         sampled_closed_loop_poles)
+    from cosim.plant.data import load_plant_set
+
+    (tmp_path / "p.toml").write_text(
+        '[nominal]\nname = "N0"\nnum = [193.6, 4.16e5]\nden = [1.0, 521.3, 4.5e4]\n'
+        '[[identified]]\nname = "A1"\nnum = [1911, 3.809e6]\nden = [1.0, 593.9, 8.998e4]\n')
+    plants = load_plant_set(tmp_path / "p.toml")
+    n0, a1 = plants.nominal, plants.identified[0]
+    same = compensated_closed_loop_poles(n0, n0, 0.4587, 14.16, 5e-4)
+    assert max(abs(same)) == pytest.approx(max(abs(sampled_closed_loop_poles(
+        n0, 0.4587, 14.16, 5e-4))), rel=1e-9)
+    assert max(abs(sampled_closed_loop_poles(a1, 0.4587, 14.16, 5e-4))) < 0.99
+    assert max(abs(compensated_closed_loop_poles(a1, n0, 0.4587, 14.16, 5e-4))) > 1.01
+
+    def scenario(kp):
+        sha = hashlib.sha256((tmp_path / "p.toml").read_bytes()).hexdigest()
+        (tmp_path / "d.json").write_text(json.dumps({
+            "pi": {"f": {"kp": kp, "ki": 14.16}, "m": {"kp": 0.3, "ki": 14.16},
+                   "s": {"kp": 0.3, "ki": 14.0}},
+            "plants": {"file": "p.toml", "sha256": sha}}))
+        (tmp_path / "s.toml").write_text(
+            'name = "dc"\nduration_s = 1.0\nsample_time_s = 5e-4\ncoupling = "delayed"\n'
+            'delay_compensation = true\n[reference]\nkind = "square"\nlow_um = 0.0\n'
+            'high_um = 10.0\nperiod_s = 3.0\nfirst_rise_s = 0.5\n[plant]\nkind = "lti"\n'
+            'plants_file = "p.toml"\nswitch_period_s = 0.0\nactive_index = 1\n[control]\n'
+            'mode = "fixed"\ndesign_file = "d.json"\n')
+        return load_scenario(tmp_path / "s.toml")
+
+    with pytest.raises(UserError, match=r"the compensated loop \(delay_compensation, "
+                       r"predicting with N0\) on the scenario's plants: f on A1 .*radius 1\.0167"):
+        scenario(0.4587)
+    assert scenario(0.4).delay_compensation

@@ -24,8 +24,8 @@ import numpy as np
 from cosim.plant.data import PlantModel
 
 __all__ = [
-    "LoopCheck", "PlantRobustness", "check_bank", "continuous_closed_loop_poles",
-    "pi_tf", "sampled_closed_loop_poles",
+    "LoopCheck", "PlantRobustness", "check_bank", "compensated_closed_loop_poles",
+    "continuous_closed_loop_poles", "pi_tf", "sampled_closed_loop_poles",
 ]
 
 
@@ -106,6 +106,34 @@ def sampled_closed_loop_poles(plant: PlantModel, kp: float, ki: float,
     c_d = control.tf([kp, ki * sample_time_s - kp], [1.0, -1.0], sample_time_s)
     delay = control.tf([1.0], [1.0] + [0.0] * int(delay_samples), sample_time_s)
     return np.asarray(control.feedback(delay * g_d * c_d, 1).poles())
+
+
+def compensated_closed_loop_poles(plant: PlantModel, model: PlantModel, kp: float, ki: float,
+                                  sample_time_s: float) -> np.ndarray:
+    """Poles (z) of the delayed loop with delay compensation (:mod:`cosim.loop.compensation`)
+    predicting with ``model``: the direct loop's when ``model`` is ``plant``, another loop when
+    it is not (the one-step prediction error of the mismatch enters through kp).
+
+    State ``(y(k), y(k-1), u(k), u(k-1), M(k-1), I(k))``: u(k) the voltage applied over
+    [t_k, t_k+1], ``M(k) = -a1d y(k) - a2d y(k-1) + b1d u(k) + b2d u(k-1)`` the model's
+    prediction of y(k+1), ``I`` the PI's integral (``I(k+1) = I(k) - ki T y(k)``) and
+    ``u(k+1) = -kp (M(k) + y(k) - M(k-1)) + I(k+1)``.
+    """
+    from cosim.loop.supervisor import discrete_arx
+
+    a1, a2, b1, b2 = discrete_arx(plant, sample_time_s)
+    m1, m2, n1, n2 = discrete_arx(model, sample_time_s)
+    kit = ki * sample_time_s
+    predicted = np.array([-m1, -m2, n1, n2, 0.0, 0.0])
+    integral = np.array([-kit, 0.0, 0.0, 0.0, 0.0, 1.0])
+    a = np.zeros((6, 6))
+    a[0] = [-a1, -a2, b1, b2, 0.0, 0.0]
+    a[1, 0] = 1.0
+    a[2] = -kp * (predicted + np.array([1.0, 0.0, 0.0, 0.0, -1.0, 0.0])) + integral
+    a[3, 2] = 1.0
+    a[4] = predicted
+    a[5] = integral
+    return np.linalg.eigvals(a)
 
 
 def _loop_check(plant: PlantModel, nugap_to_nominal: float, margin_nominal: float, pi,

@@ -13,8 +13,9 @@
     the scenario's (``plants_file``, or the shipped ``models/plants.toml``): a bank is a design
     for one nominal.  Each PI must stabilise each of the scenario's plants (its ``[plant]``
     scales applied), in continuous time and sampled at the scenario's T as the loop runs it
-    (with the sample of delay of ``coupling = "delayed"`` without ``delay_compensation``;
-    :mod:`cosim.design.robustness`), or the scenario is refused when it loads.
+    (with the sample of delay of ``coupling = "delayed"`` without ``delay_compensation``, and
+    with it the compensated loop, whose prediction with the nominal is exact on the nominal
+    only; :mod:`cosim.design.robustness`), or the scenario is refused when it loads.
 
 Model estimation (M.E.) is refused with a ``design_file``, and with a ``plants_file`` whose
 nominal is not the shipped G0: the estimators' prior and envelope, the guard's bank check and
@@ -104,19 +105,27 @@ def read_design_bank(path: Path, where: str, key: str = "control.design_file"
     return [float(p) for p in kp], [float(i) for i in ki], plants
 
 
-def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool):
+def _loop_poles(plant, kp: float, ki: float, sample_time_s: float, delayed: bool,
+                model=None):
     """The largest real part of the continuous loop's poles (rad/s) and the sampled loop's
-    largest pole radius, with the one sample of delay of an uncompensated delayed coupling."""
-    from cosim.design.robustness import continuous_closed_loop_poles, sampled_closed_loop_poles
+    largest pole radius, with the one sample of delay of an uncompensated delayed coupling, or
+    (``model`` given) of the delay compensation predicting with ``model``: the direct loop only
+    when ``model`` is the plant."""
+    from cosim.design.robustness import (compensated_closed_loop_poles,
+                                         continuous_closed_loop_poles, sampled_closed_loop_poles)
 
     real = float(max(continuous_closed_loop_poles(plant, kp, ki).real))
-    poles = sampled_closed_loop_poles(plant, kp, ki, sample_time_s, delay_samples=int(delayed))
+    if model is not None:
+        poles = compensated_closed_loop_poles(plant, model, kp, ki, sample_time_s)
+    else:
+        poles = sampled_closed_loop_poles(plant, kp, ki, sample_time_s,
+                                          delay_samples=int(delayed))
     return real, float(max(abs(poles)))
 
 
 @functools.lru_cache(maxsize=64)
 def _unstable_loops(kp: tuple, ki: tuple, plants: tuple, sample_time_s: float,
-                    delayed: bool) -> tuple[str, ...]:
+                    delayed: bool, model=None) -> tuple[str, ...]:
     """Each PI of ``(kp, ki)`` that does not stabilise a plant, described (cached: a sweep
     parses its scenario once a case, and each check takes ~5 ms a plant)."""
     from cosim.design.inputs import CHARACTERS
@@ -124,7 +133,7 @@ def _unstable_loops(kp: tuple, ki: tuple, plants: tuple, sample_time_s: float,
     unstable = []
     for plant in plants:
         for c, p, i in zip(CHARACTERS, kp, ki):
-            real, radius = _loop_poles(plant, p, i, sample_time_s, delayed)
+            real, radius = _loop_poles(plant, p, i, sample_time_s, delayed, model)
             if not (real < 0.0 and radius < 1.0):
                 unstable.append(f"{c} on {plant.name} (largest real part {real:+.4g} rad/s, "
                                 f"sampled pole radius {radius:.6f})")
@@ -132,15 +141,16 @@ def _unstable_loops(kp: tuple, ki: tuple, plants: tuple, sample_time_s: float,
 
 
 def _check_bank_stable(kp, ki, plants, sample_time_s: float, delayed: bool, where: str,
-                       text: str) -> None:
+                       text: str, model=None) -> None:
     """Refuse a bank with a PI that does not stabilise a plant the run may meet (continuous,
     and sampled at T as the loop runs it: with the delay of ``coupling = "delayed"`` when no
-    compensation removes it)."""
+    compensation removes it; with it, the compensated loop predicting with ``model``)."""
     unstable = _unstable_loops(tuple(kp), tuple(ki), tuple(plants), float(sample_time_s),
-                               bool(delayed))
+                               bool(delayed), model)
     if unstable:
         loop = ("the delayed loop (coupling = \"delayed\", one sample of delay)" if delayed
-                else "the loop")
+                else f"the compensated loop (delay_compensation, predicting with {model.name})"
+                if model is not None else "the loop")
         raise UserError(f"{where}: control.design_file = {text!r}: its PIs (pi) do not all "
                         f"stabilise {loop} on the scenario's plants: {'; '.join(unstable)} "
                         "(expected PIs that stabilise every plant, checked in continuous time "
@@ -166,10 +176,12 @@ def plant_slots_problem(scenario) -> str | None:
 
 
 def check_own_design(plant, control, estimation, where: str, base_dir: Path | None,
-                     sample_time_s: float, delayed: bool = False) -> None:
+                     sample_time_s: float, delayed: bool = False,
+                     compensated: bool = False) -> None:
     """Refuse, when the scenario is loaded, what its ``plants_file`` / ``design_file`` cannot
     run (module docstring); ``delayed``: the coupling adds a sample of delay (``coupling =
-    "delayed"`` without ``delay_compensation``)."""
+    "delayed"`` without ``delay_compensation``); ``compensated``: ``delay_compensation``
+    removes it by a prediction with the nominal, exact on the nominal only."""
     from cosim.loop.runner import scaled_plants
     from cosim.loop.scenario import plain_fmu_plant
     from cosim.plant.data import load_plant_set
@@ -233,7 +245,8 @@ def check_own_design(plant, control, estimation, where: str, base_dir: Path | No
                         "file as it was designed, or a design of the scenario's plants: `cosim "
                         "design --plants FILE --json PATH`)")
     checked = (plants.nominal, *scaled_plants(plant, plants.identified))
-    _check_bank_stable(kp, ki, checked, sample_time_s, delayed, where, text)
+    _check_bank_stable(kp, ki, checked, sample_time_s, delayed, where, text,
+                       plants.nominal if compensated and not delayed else None)
 
 
 def published_bank_note(scenario) -> str | None:

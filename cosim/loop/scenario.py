@@ -1013,7 +1013,8 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
     from cosim.loop.own_design import check_own_design
 
     check_own_design(plant, control, estimation, where, base_dir, sample_time_s,
-                     delayed=coupling == "delayed" and not delay_compensation)
+                     delayed=coupling == "delayed" and not delay_compensation,
+                     compensated=coupling == "delayed" and delay_compensation)
     if estimation.enabled and REGISTRY[estimation.estimator].needs_plant:
         _check_true_model_given(plant, estimation.estimator, where)
     return Scenario(
