@@ -110,18 +110,10 @@ def summarise(spec: SweepSpec, cases: Sequence[Case], records: dict) -> dict:
     out = {"sweep": spec.name, "n_cases": len(cases), "configurations": {}}
     totals = {"ok": 0, "failed": 0, "missing": 0}
     for label, members in groups.items():
-        statuses = [records.get(c.case_hash, {}).get("status", "missing") for c in members]
-        ok = [records[c.case_hash] for c, s in zip(members, statuses) if s == STATUS_OK]
-        counts = {"n_cases": len(members), "n_ok": statuses.count(STATUS_OK),
-                  "n_failed": sum(s not in (STATUS_OK, "missing") for s in statuses),
-                  "n_missing": statuses.count("missing")}
-        totals["ok"] += counts["n_ok"]
-        totals["failed"] += counts["n_failed"]
-        totals["missing"] += counts["n_missing"]
-        out["configurations"][label] = {
-            **counts,
-            "metrics": {m: statistics([r["metrics"].get(m) for r in ok]) for m in names},
-        }
+        group = out["configurations"][label] = _group_summary(members, records, names)
+        totals["ok"] += group["n_ok"]
+        totals["failed"] += group["n_failed"]
+        totals["missing"] += group["n_missing"]
     out.update({"n_ok": totals["ok"], "n_failed": totals["failed"],
                 "n_missing": totals["missing"]})
     if spec.grid:
@@ -140,16 +132,18 @@ def _cell_summaries(spec: SweepSpec, cases: Sequence[Case], records: dict, names
     cells: dict = {}
     for case in sorted(cases, key=lambda c: c.index):
         cells.setdefault(cell_label(case, list(spec.grid), several), []).append(case)
-    out = {}
-    for label, members in cells.items():
-        statuses = [records.get(c.case_hash, {}).get("status", "missing") for c in members]
-        ok = [records[c.case_hash] for c, s in zip(members, statuses) if s == STATUS_OK]
-        out[label] = {"n_cases": len(members), "n_ok": len(ok),
-                      "n_failed": sum(s not in (STATUS_OK, "missing") for s in statuses),
-                      "n_missing": statuses.count("missing"),
-                      "metrics": {m: statistics([r["metrics"].get(m) for r in ok])
-                                  for m in names}}
-    return out
+    return {label: _group_summary(members, records, names) for label, members in cells.items()}
+
+
+def _group_summary(members: Sequence[Case], records: dict, names) -> dict:
+    """One configuration's or grid cell's case counts (ok, failed, missing) and the statistics
+    of each metric over its cases that finished ``ok``."""
+    statuses = [records.get(c.case_hash, {}).get("status", "missing") for c in members]
+    ok = [records[c.case_hash] for c, s in zip(members, statuses) if s == STATUS_OK]
+    return {"n_cases": len(members), "n_ok": len(ok),
+            "n_failed": sum(s not in (STATUS_OK, "missing") for s in statuses),
+            "n_missing": statuses.count("missing"),
+            "metrics": {m: statistics([r["metrics"].get(m) for r in ok]) for m in names}}
 
 
 def summary_markdown(summary: dict, metrics: Sequence[str] = PREFERRED_METRICS) -> str:
