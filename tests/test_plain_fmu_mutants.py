@@ -301,9 +301,10 @@ def test_start_values_are_set_by_the_variables_type():
 
 
 class _HotPath:
-    """Stand-ins of the raw FMI calls of :meth:`FmuPlant.read_values` and :meth:`FmuPlant.step`:
-    each returns its status from ``statuses`` (0 by default) and records its arguments; a call
-    in ``logs`` logs that message first, as an FMU's logger callback would."""
+    """Stand-ins of the bound raw FMI calls of :meth:`FmuPlant.read_values` and
+    :meth:`FmuPlant.step`: each returns its status from ``statuses`` (0 by default) and records
+    what it was bound to read or write; a call in ``logs`` logs that message first, as an FMU's
+    logger callback would."""
 
     def __init__(self, plant, statuses=None, logs=None):
         self.plant, self.statuses, self.logs, self.calls = plant, statuses or {}, logs or {}, []
@@ -314,36 +315,40 @@ class _HotPath:
             self.plant._log_count += 1
         return self.statuses.get(name, 0)
 
-    def get_real(self, component, vrs, n, out):
-        self.calls.append(("get_real", n))
+    def get_real(self):
+        out = self.plant._real_out
+        self.calls.append(("get_real", len(out)))
         out[0], out[1] = 1.5, 2.5
         return self._status("get_real")
 
-    def get_integer(self, component, vrs, n, out):
-        self.calls.append(("get_integer", n))
-        out[0] = 3
+    def get_integer(self):
+        self.calls.append(("get_integer", len(self.plant._int_out)))
+        self.plant._int_out[0] = 3
         return self._status("get_integer")
 
-    def set_real(self, component, vrs, n, values):
-        self.calls.append(("set_real", n, values[0]))
+    def set_real(self):
+        self.calls.append(("set_real", len(self.plant._v_arr), self.plant._v_arr[0]))
         return self._status("set_real")
 
-    def do_step(self, component, t, h, no_set_prior):
-        self.calls.append(("do_step", t, h, no_set_prior))
+    def do_step(self):
+        plant = self.plant
+        self.calls.append(("do_step", plant._step_from_s.value, plant._step_size_s.value))
         return self._status("do_step")
 
 
 def _stand_in(statuses=None, logs=None, recheck_s=math.inf, fmi_version=2):
     """An FmuPlant of the model identifier "stage" on stand-in calls: input scale 2, output
     scale 3 (a plain plant's binding), at t = 0.25 s."""
+    import ctypes
+
     from cosim.fmu.plant import FMI_CALLS, FmuPlant
 
     plant = FmuPlant.__new__(FmuPlant)
     plant._messages, plant._log_count, plant._identifier = [], 0, "stage"
-    plant._closed, plant._component, plant._t_s = False, object(), 0.25
+    plant._closed, plant._t_s = False, 0.25
     plant._input_scale, plant._output_scale = 2.0, 3.0
-    plant._vr_in_arr, plant._vr_real_arr, plant._vr_int_arr = [0], [1, 1], [2]
     plant._v_arr, plant._real_out, plant._int_out = [0.0], [0.0, 0.0], [0]
+    plant._step_from_s, plant._step_size_s = ctypes.c_double(), ctypes.c_double()
     plant._index, plant._index_recheck_s, plant._switch_period_s = 0, recheck_s, 0.0
     plant._calls = FMI_CALLS[fmi_version]  # the refusals name the FMU version's calls
     calls = _HotPath(plant, statuses, logs)
@@ -354,12 +359,11 @@ def _stand_in(statuses=None, logs=None, recheck_s=math.inf, fmi_version=2):
 
 def test_the_hot_path_scales_the_command_and_the_output():
     """The FMU's input gets 2 x v; y and y_true are 3 x its two reals; the step is one doStep
-    from the plant's time, of dt, noSetFMUStatePriorToCurrentPoint = fmi2True (1); a warning
-    (status 1) is no refusal."""
+    from the plant's time, of dt; a warning (status 1) is no refusal."""
     plant, calls = _stand_in(statuses={"get_real": 1, "set_real": 1, "do_step": 1})
     assert plant.read_values() == (4.5, 7.5, 0)
     plant.step(0.75, 1e-3)
-    assert calls.calls == [("get_real", 2), ("set_real", 1, 1.5), ("do_step", 0.25, 1e-3, 1)]
+    assert calls.calls == [("get_real", 2), ("set_real", 1, 1.5), ("do_step", 0.25, 1e-3)]
     assert plant.time_s == 0.25 + 1e-3
 
 

@@ -13,9 +13,9 @@ of its code is loaded; a missing, malformed or hostile archive raises ``UserErro
 FMU state: :meth:`FmuPlant.get_fmu_state`, :meth:`FmuPlant.set_fmu_state` (restores the time as
 well), ``free_``, ``serialize_`` and ``deserialize_fmu_state``.
 
-Hot path (:meth:`FmuPlant.read_values`, :meth:`FmuPlant.step`): the raw ctypes functions of
-fmpy's slave are called directly on value-reference and value arrays allocated once, and the
-returned status is checked inline (an error status raises ``ValueError`` with the FMU's log
+Hot path (:meth:`FmuPlant.read_values`, :meth:`FmuPlant.step`): the FMU library's raw
+functions are called without ctypes argument conversion, bound once to value-reference and
+value arrays allocated once (:class:`HotPathCalls`), and the returned status is checked inline (an error status raises ``ValueError`` with the FMU's log
 message, as every other call).  ``plant_index`` is read from the FMU only when it can have
 changed: at the first read, after :meth:`FmuPlant.set_fmu_state`, and once the time comes within
 1e-6 of a switch period of the next redraw boundary (the schedule of
@@ -25,6 +25,8 @@ index is fixed after initialisation.
 
 from __future__ import annotations
 
+import ctypes
+import functools
 import math
 from pathlib import Path
 
@@ -98,46 +100,73 @@ FMI_CALLS = {
 
 @dataclass(frozen=True)
 class HotPathCalls:
-    """fmpy's loaded ctypes functions of one FMU instance in the FMI 2 call shapes, each
-    returning the FMI status (``> 1``: error): ``get_real(component, vrs, n, out)``,
-    ``get_integer(component, vrs, n, out)``, ``set_real(component, vrs, n, values)``,
-    ``do_step(component, t, h, no_set_prior)``; FMI 3's counts and result pointers are added."""
+    """The raw FMI calls of one FMU instance (``get_real``, ``get_integer``, ``set_real``,
+    ``do_step``: FMI 2's ``fmi2GetReal`` ... or FMI 3's ``fmi3GetFloat64`` ...), to be bound once
+    to the arrays they read and write and then called with no argument, each returning the FMI
+    status (``> 1``: error).
 
-    component: object
+    The functions are the FMU library's own, fresh from it, without ctypes argument types: each
+    argument is bound already in its C type (the instance pointer, ``size_t`` counts, the value
+    reference and value arrays, FMI 3's result pointers), so a call converts nothing.  fmpy's
+    typed functions convert every argument on every call, which on the reference machine cost
+    about 1.4 us of a 2.4 us call.  The binders check the arrays' C types and lengths instead.
+    """
+
+    version: int
+    component: object  # ctypes.c_void_p: the instance
     get_real: object
     get_integer: object
     set_real: object
     do_step: object
 
+    def getter_real(self, vrs, out):
+        """``() -> status``: the reals ``vrs`` into ``out`` (an array of C doubles)."""
+        return self._bind_values(self.get_real, vrs, out, ctypes.c_double)
+
+    def getter_integer(self, vrs, out):
+        """``() -> status``: the integers ``vrs`` into ``out`` (an array of C int32)."""
+        return self._bind_values(self.get_integer, vrs, out, ctypes.c_int32)
+
+    def setter_real(self, vrs, values):
+        """``() -> status``: the reals ``vrs`` from ``values`` (an array of C doubles)."""
+        return self._bind_values(self.set_real, vrs, values, ctypes.c_double)
+
+    def stepper(self, t_s, h_s):
+        """``() -> status``: one step from ``t_s.value`` of ``h_s.value`` (both
+        ``ctypes.c_double``, set by the caller before each call), the FMU told it will not be
+        set back to before the step (``noSetFMUStatePriorToCurrentPoint`` true)."""
+        if type(t_s) is not ctypes.c_double or type(h_s) is not ctypes.c_double:
+            raise TypeError("stepper(): the time and the step size must be ctypes.c_double")
+        if self.version == 3:
+            results = (ctypes.c_bool(), ctypes.c_bool(), ctypes.c_bool(), ctypes.c_double())
+            return functools.partial(self.do_step, self.component, t_s, h_s, ctypes.c_bool(True),
+                                     *(ctypes.byref(r) for r in results))
+        return functools.partial(self.do_step, self.component, t_s, h_s, ctypes.c_int(1))
+
+    def _bind_values(self, function, vrs, values, value_type):
+        if getattr(vrs, "_type_", None) is not ctypes.c_uint32:
+            raise TypeError("the value references must be an array of C uint32")
+        if getattr(values, "_type_", None) is not value_type:
+            raise TypeError(f"the values must be an array of {value_type.__name__}")
+        if len(vrs) != len(values):
+            raise ValueError(f"{len(vrs)} value references for {len(values)} values")
+        count = ctypes.c_size_t(len(vrs))
+        if self.version == 3:  # FMI 3 takes the number of values as well
+            return functools.partial(function, self.component, vrs, count, values, count)
+        return functools.partial(function, self.component, vrs, count, values)
+
 
 def hot_path_calls(slave, fmi_version: int) -> HotPathCalls:
-    """The raw calls of ``slave`` (fmpy's ``FMU2Slave`` or ``FMU3Slave``, instantiated): called
-    directly on arrays allocated once, they skip fmpy's per-call conversions and wrappers."""
+    """The raw calls of ``slave`` (fmpy's ``FMU2Slave`` or ``FMU3Slave``, instantiated), fresh
+    from its library without argument types (:class:`HotPathCalls`)."""
     calls = FMI_CALLS[fmi_version]
-    functions = slave._functions  # noqa: SLF001 - fmpy's loaded ctypes functions
-    get_real, get_integer = functions[calls.get_real], functions[calls.get_integer]
-    set_real, do_step = functions[calls.set_real], functions[calls.do_step]
-    if fmi_version == 3:
-        from ctypes import byref
-
-        from fmpy.fmi3 import fmi3Boolean, fmi3Float64
-
-        get_3, get_int_3, set_3, step_3 = get_real, get_integer, set_real, do_step
-        event, terminate, early, last = fmi3Boolean(), fmi3Boolean(), fmi3Boolean(), fmi3Float64()
-        results = (byref(event), byref(terminate), byref(early), byref(last))
-
-        def get_real(c, vr, n, out):
-            return get_3(c, vr, n, out, n)
-
-        def get_integer(c, vr, n, out):
-            return get_int_3(c, vr, n, out, n)
-
-        def set_real(c, vr, n, values):
-            return set_3(c, vr, n, values, n)
-
-        def do_step(c, t, h, no_set):
-            return step_3(c, t, h, bool(no_set), *results)
-    return HotPathCalls(slave.component, get_real, get_integer, set_real, do_step)
+    library = slave.dll
+    functions = []
+    for name in (calls.get_real, calls.get_integer, calls.set_real, calls.do_step):
+        function = library[name]  # a new function object: fmpy's typed one is left as it is
+        function.restype = ctypes.c_int
+        functions.append(function)
+    return HotPathCalls(fmi_version, ctypes.c_void_p(slave.component), *functions)
 
 
 _TIME_VR_FMI3 = 0  # the FMI 3 plant's independent variable
@@ -377,7 +406,7 @@ class FmuPlant:
         if self._closed:
             raise ValueError("FmuPlant.read() after close()")
         mark = self._log_count
-        status = self._get_real(self._component, self._vr_real_arr, 2, self._real_out)
+        status = self._get_real()
         if status > _FMI2_WARNING:
             self._raise_refused(self._calls.get_real, status, mark)
         if self._t_s >= self._index_recheck_s:
@@ -412,12 +441,14 @@ class FmuPlant:
             raise ValueError("FmuPlant.step() after close()")
         self._v_arr[0] = v_volt * self._input_scale
         mark = self._log_count
-        status = self._set_real(self._component, self._vr_in_arr, 1, self._v_arr)
+        status = self._set_real()
         if status > _FMI2_WARNING:
             self._raise_refused(self._calls.set_real, status, mark)
         t_s = self._t_s
         dt_s = float(dt_s)
-        status = self._do_step(self._component, t_s, dt_s, 1)
+        self._step_from_s.value = t_s
+        self._step_size_s.value = dt_s
+        status = self._do_step()
         if status > _FMI2_WARNING:
             self._raise_refused(self._calls.do_step, status, mark)
         self._t_s = t_s + dt_s
@@ -464,23 +495,22 @@ class FmuPlant:
         return slave
 
     def _prepare_hot_path(self, config: PlantConfig) -> None:
-        """The raw ctypes functions and the arrays of :meth:`read_values` and :meth:`step`.
-
-        FMI 3's getters and setters take the number of values as well, and its ``fmi3DoStep``
-        four result pointers: they are wrapped into the FMI 2 call shapes.
-        """
+        """The arrays of :meth:`read_values` and :meth:`step` and the FMU's raw calls bound to
+        them (:class:`HotPathCalls`: FMI 3's counts and result pointers included)."""
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
 
         raw = hot_path_calls(self._slave, self._calls.version)
-        self._component = raw.component
-        self._get_real, self._get_integer = raw.get_real, raw.get_integer
-        self._set_real, self._do_step = raw.set_real, raw.do_step
         self._vr_in_arr = (fmi2ValueReference * 1)(*self._vr_in)
         self._vr_real_arr = (fmi2ValueReference * 2)(*self._vr_real_out)
         self._vr_int_arr = (fmi2ValueReference * 1)(*self._vr_int_out)
         self._v_arr = (fmi2Real * 1)()
         self._real_out = (fmi2Real * 2)()
         self._int_out = (fmi2Integer * 1)()
+        self._step_from_s, self._step_size_s = ctypes.c_double(), ctypes.c_double()
+        self._get_real = raw.getter_real(self._vr_real_arr, self._real_out)
+        self._get_integer = raw.getter_integer(self._vr_int_arr, self._int_out)
+        self._set_real = raw.setter_real(self._vr_in_arr, self._v_arr)
+        self._do_step = raw.stepper(self._step_from_s, self._step_size_s)
         self._switch_period_s = float(config.switch_period_s)
         self._index = 0
         self._index_recheck_s = -math.inf
@@ -488,7 +518,7 @@ class FmuPlant:
     def _read_index(self) -> None:
         """Read ``plant_index``; schedule the next read just before the next redraw boundary."""
         mark = self._log_count
-        status = self._get_integer(self._component, self._vr_int_arr, 1, self._int_out)
+        status = self._get_integer()
         if status > _FMI2_WARNING:
             self._raise_refused(self._calls.get_integer, status, mark)
         self._index = int(self._int_out[0])

@@ -120,28 +120,35 @@ class FmuController:
 
     def _prepare_hot_path(self, integer_outputs: list[str], estimation: bool,
                           precompensator: bool = False) -> None:
-        """fmpy's raw calls and the arrays of :meth:`command` (v, with ``precompensator`` also
-        r_filtered; with ``estimation`` the estimate read every update period), allocated once
-        (as the plant FMU's adapter, :func:`cosim.fmu.plant.hot_path_calls`)."""
+        """The arrays of :meth:`command` (v, with ``precompensator`` also r_filtered; with
+        ``estimation`` the estimate read every update period), allocated once, and the FMU's
+        raw calls bound to them (as the plant FMU's adapter: :class:`cosim.fmu.plant.HotPathCalls`)."""
+        import ctypes
+
         from fmpy.fmi2 import fmi2Integer, fmi2Real, fmi2ValueReference
 
         from cosim.fmu.plant import hot_path_calls
 
         raw = hot_path_calls(self._slave, self.fmi_version)
-        self._raw = raw
-        self._vr_y_arr = (fmi2ValueReference * 1)(self._vr["y"])
+        vr_y = (fmi2ValueReference * 1)(self._vr["y"])
         reals = ["v", "r_filtered"] if precompensator else ["v"]
         self._n_real = len(reals)
-        self._vr_v_arr = (fmi2ValueReference * len(reals))(*(self._vr[name] for name in reals))
-        self._vr_int_arr = (fmi2ValueReference * len(integer_outputs))(
+        vr_reals = (fmi2ValueReference * len(reals))(*(self._vr[name] for name in reals))
+        vr_integers = (fmi2ValueReference * len(integer_outputs))(
             *(self._vr[name] for name in integer_outputs))
-        self._n_int = len(integer_outputs)
         self._y_arr, self._v_out = (fmi2Real * 1)(), (fmi2Real * len(reals))()
         self._int_out = (fmi2Integer * len(integer_outputs))()
+        self._step_from_s = ctypes.c_double()
+        hot = {"set_y": raw.setter_real(vr_y, self._y_arr),
+               "do_step": raw.stepper(self._step_from_s, ctypes.c_double(self.sample_time_s)),
+               "get_integers": raw.getter_integer(vr_integers, self._int_out),
+               "get_reals": raw.getter_real(vr_reals, self._v_out)}
         if estimation:
-            self._vr_estimate_arr = (fmi2ValueReference * 4)(
+            vr_estimate = (fmi2ValueReference * 4)(
                 *(self._vr[f"estimate.{c}"] for c in PLANT_COEFFICIENTS))
             self._estimate_out = (fmi2Real * 4)()
+            hot["get_estimate"] = raw.getter_real(vr_estimate, self._estimate_out)
+        self._raw = hot
 
     def _refused(self, function: str, status: int):
         raise ValueError(f"pzt_controller FMU refused the call: {function} returned status "
@@ -161,16 +168,16 @@ class FmuController:
         raw = self._raw
         if raw is None:
             raise ValueError("FmuController.command() after close()")
-        component = raw.component
         self._y_arr[0] = y_um
-        status = raw.set_real(component, self._vr_y_arr, 1, self._y_arr)
+        status = raw["set_y"]()
         if status > 1:
             self._refused("setReal y", status)
-        status = raw.do_step(component, self._t_s, self.sample_time_s, 1)
+        self._step_from_s.value = self._t_s
+        status = raw["do_step"]()
         if status > 1:
             self._refused("doStep", status)
         self._t_s += self.sample_time_s
-        status = raw.get_integer(component, self._vr_int_arr, self._n_int, self._int_out)
+        status = raw["get_integers"]()
         if status > 1:
             self._refused("getInteger", status)
         integers = self._int_out
@@ -182,7 +189,7 @@ class FmuController:
             if k and k % self.update_period_samples == 0:
                 self._estimate_handed(k, integers[2])
         self._k += 1
-        status = raw.get_real(component, self._vr_v_arr, self._n_real, self._v_out)
+        status = raw["get_reals"]()
         if status > 1:
             self._refused("getReal v", status)
         if self._n_real > 1:
@@ -199,8 +206,7 @@ class FmuController:
         handed (an estimator without an estimate yet reports zeros: none is noted) and the
         refusals so far."""
         self.refusals_by_sample.append((k, refused))
-        raw = self._raw
-        status = raw.get_real(raw.component, self._vr_estimate_arr, 4, self._estimate_out)
+        status = self._raw["get_estimate"]()
         if status > 1:
             self._refused("getReal estimate", status)
         values = list(self._estimate_out)
