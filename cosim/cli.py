@@ -122,7 +122,8 @@ def _design(args) -> int:
     tables and the ``--json`` (which records it; ``--update-shipped`` then writes nothing).
     """
     from cosim.design.summary import (format_tables, reduced_unstable_messages,
-                                      robustness_messages, summary_json)
+                                      reduction_edge_messages, robustness_messages,
+                                      summary_json)
     from cosim.files import check_file_replaceable, check_writable_folder, write_owned_bytes
 
     from cosim.design.inputs import load_design_inputs
@@ -152,7 +153,7 @@ def _design(args) -> int:
     text = summary_json(summary) if args.json is not None else None
     print(format_tables(summary), end="")
     unstable, outside = robustness_messages(summary)
-    for line in outside + reduced_unstable_messages(summary):
+    for line in outside + reduction_edge_messages(summary) + reduced_unstable_messages(summary):
         print(f"cosim: warning: {line}", file=sys.stderr)
     if unstable and args.update_shipped:
         text = None  # the shipped design is never one that is unstable on its plants

@@ -123,11 +123,48 @@ def test_summary_keys_and_values(regenerated):
 
 def test_tables_are_printed(capsys):
     assert main(["design"]) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "Selected nominal: G4" in out
     for fragment in ("eps_max", "b(G0,K)", "kp published", "fit published", "Hankel s.v.",
                      "8 Hz", "24.2909"):
         assert fragment in out
+    assert "edge of its search range" not in out + captured.err  # the shipped PIs are inside
+
+
+#: A stage of about 2,400 times the shipped plants' static gain with poles 6 times as fast
+#: (b0 = 1e9 um/(V s^2)): its K's best PIs need ki beyond the search's 200 V/(um s).
+STIFF_PLANTS = """[nominal]
+name = "N0"
+num = [1e3, 1e9]
+den = [1.0, 3e3, 4.5e6]
+
+[[identified]]
+name = "A1"
+num = [1.01e3, 1.01e9]
+den = [1.0, 3e3, 4.5e6]
+
+[[identified]]
+name = "A2"
+num = [0.99e3, 0.99e9]
+den = [1.0, 3.05e3, 4.5e6]
+"""
+
+
+def test_a_reduced_gain_on_the_edge_of_its_search_range_is_warned_of(tmp_path, capsys):
+    """On a stage far from the shipped plants' gain the search ends on its box's edge (ki = 200
+    on all three PIs): the tables note it and stderr warns, before the reduced PIs' refusal."""
+    code, out, err, doc, _ = _design_of(tmp_path, capsys, STIFF_PLANTS)
+    assert code == 1 and "Traceback" not in err
+    lines = err.strip().splitlines()
+    for i, character in enumerate("fms"):
+        assert lines[i] == (f"cosim: warning: the reduced PI {character} has ki = 200 on the upper "
+                            "edge of its search range [0, 200] (V/(um s)): the best fit to K may "
+                            "lie beyond it (the range suits stages of about the shipped plants' "
+                            "gain)")
+        assert f"note: the reduced PI {character} has ki = 200 on the upper edge" in out
+    assert "do not stabilise N0" in lines[3]
+    assert [doc["pi"][c]["ki"] for c in "fms"] == [200, 200, 200]
 
 
 def _run_bad(args, tmp_path, capsys):

@@ -273,3 +273,29 @@ def test_the_reduced_pi_is_the_optimums_not_the_searchs():
     assert f"{seed0.kp:.6g} {seed0.ki:.6g}" == f"{seed1.kp:.6g} {seed1.ki:.6g}"
     assert seed0.kp == pytest.approx(seed1.kp, rel=1e-7)
     assert seed0.ki == pytest.approx(seed1.ki, rel=1e-7)
+
+
+@pytest.mark.parametrize("kp, ki, expected", [
+    (0.05, 29.0, []),
+    (-1.0, 29.0, [("kp", -1.0)]),
+    (0.05, 200.0, [("ki", 200.0)]),
+    (0.05, 200.0 - 1e-4, [("ki", 200.0 - 1e-4)]),  # within 1e-6 of the box's width
+    (0.05, 200.0 - 1e-3, []),
+    (1.0, 0.0, [("kp", 1.0), ("ki", 0.0)]),
+])
+def test_a_gain_on_an_edge_of_the_search_box_is_named(kp, ki, expected):
+    from cosim.design.reduction import PIReduction
+
+    reduction = PIReduction(kp=kp, ki=ki, fit_rms_rel=0.01, horizon_s=0.5, dt_s=2.5e-4, seed=0)
+    assert [(name, value) for name, value, _ in reduction.gains_on_bounds()] == expected
+
+
+def test_the_reduction_keeps_the_box_it_searched():
+    """The box travels with the result: the edge is judged on the box the search used."""
+    from cosim.design.reduction import reduce_to_pi
+
+    g0 = load_plant_set().nominal
+    design = design_loop_shaping(g0, load_design_inputs().weights["m"])  # its ki is 8.23
+    reduced = reduce_to_pi(g0, design.controller, ki_bounds=(0.0, 5.0), maxiter=20)
+    assert reduced.ki_bounds == (0.0, 5.0)
+    assert [(name, bounds) for name, _, bounds in reduced.gains_on_bounds()] == [("ki", (0.0, 5.0))]

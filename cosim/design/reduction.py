@@ -49,6 +49,8 @@ DEFAULT_KP_BOUNDS = (-1.0, 1.0)
 """kp's search box is two-sided so that a K whose best PI has kp <= 0 shows it (no bound at 0
 hides it); the design's near-optimal K's all reduce to kp > 0."""
 DEFAULT_KI_BOUNDS = (0.0, 200.0)
+EDGE_FRACTION = 1e-6
+"""A reduced gain within this fraction of its box's width from an edge is on that edge."""
 
 
 def _plant_matrices(plant: PlantModel):
@@ -213,6 +215,17 @@ class PIReduction:
     horizon_s: float
     dt_s: float
     seed: int
+    kp_bounds: tuple[float, float] = DEFAULT_KP_BOUNDS
+    ki_bounds: tuple[float, float] = DEFAULT_KI_BOUNDS
+
+    def gains_on_bounds(self) -> list[tuple[str, float, tuple[float, float]]]:
+        """``(name, value, bounds)`` of each gain the search left on an edge of its box (within
+        1e-6 of the box's width): the fit's optimum may then lie beyond it, and the PI is the
+        box's best, not the fit's (a stage whose gain is far from what the box was made for)."""
+        return [(name, value, bounds)
+                for name, value, bounds in (("kp", self.kp, self.kp_bounds),
+                                            ("ki", self.ki, self.ki_bounds))
+                if min(value - bounds[0], bounds[1] - value) <= EDGE_FRACTION * (bounds[1] - bounds[0])]
 
 
 def reduce_to_pi(
@@ -263,4 +276,5 @@ def reduce_to_pi(
     )
     kp, ki = _refine(lambda kp_ki: float(cost(kp_ki)[0]), result.x, [kp_bounds, ki_bounds])
     fit = float(step_fit_error(plant, kp, ki, target, dt_s)[0])
-    return PIReduction(kp=kp, ki=ki, fit_rms_rel=fit, horizon_s=horizon_s, dt_s=dt_s, seed=seed)
+    return PIReduction(kp=kp, ki=ki, fit_rms_rel=fit, horizon_s=horizon_s, dt_s=dt_s, seed=seed,
+                       kp_bounds=tuple(kp_bounds), ki_bounds=tuple(ki_bounds))

@@ -346,6 +346,7 @@ def format_tables(summary: DesignSummary) -> str:
     if bad:
         out.append(f"note: the reduced PI of {', '.join(bad)} has kp <= 0 or ki <= 0: its K has "
                    "no PI part with positive gains at this gamma")
+    out += [f"note: {line}" for line in reduction_edge_messages(summary)]
     est = plants.by_index(summary.estimate_index)
     out += [
         "",
@@ -453,6 +454,23 @@ def _robustness_tables(summary: DesignSummary) -> list[str]:
     out.append("warning: " + "; ".join(reduced_bad) if reduced_bad else
                "Every reduced PI stabilises every plant (continuous and sampled).")
     return out
+
+
+def reduction_edge_messages(summary: DesignSummary) -> list[str]:
+    """One line per reduced PI with a gain on an edge of the PI search's box (what ``cosim
+    design`` warns of on stderr): the fit's optimum may lie beyond it."""
+    lines = []
+    for character, reduction in summary.reductions.items():
+        for name, value, (low, high) in reduction.gains_on_bounds():
+            edge = "lower" if value - low <= high - value else "upper"
+            lines.append(f"the reduced PI {character} has {name} = {value:.6g} on the {edge} edge "
+                         f"of its search range [{low:g}, {high:g}] ({_GAIN_UNITS[name]}): the best "
+                         "fit to K may lie beyond it (the range suits stages of about the "
+                         "shipped plants' gain)")
+    return lines
+
+
+_GAIN_UNITS = {"kp": "V/um", "ki": "V/(um s)"}
 
 
 def reduced_unstable_messages(summary: DesignSummary) -> list[str]:
