@@ -132,8 +132,8 @@ def test_tables_are_printed(capsys):
     assert "edge of its search range" not in out + captured.err  # the shipped PIs are inside
 
 
-#: A stage of about 2,400 times the shipped plants' static gain with poles 6 times as fast
-#: (b0 = 1e9 um/(V s^2)): its K's best PIs need ki beyond the search's 200 V/(um s).
+#: A stage of b0 = 1e9 um/(V s^2), 2,400 times the shipped plants' b0, its poles ten times as
+#: fast (its static gain 24 times): its K's best PIs need ki beyond the search's 200 V/(um s).
 STIFF_PLANTS = """[nominal]
 name = "N0"
 num = [1e3, 1e9]
