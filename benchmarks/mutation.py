@@ -197,6 +197,16 @@ GROUPS = {
         (*_PLAIN_FMU_TESTS, "tests/test_fmu_plant.py"), _PLAIN_FMU_ARGS,
         timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
     ),
+    # the adapters' hot path: the FMU library's functions bound to C-typed arrays, the binders'
+    # checks, the plant adapter's use of them
+    "fmu_hot_path": Group(
+        "cosim/fmu/plant.py",
+        ("x_hot_path_calls*", "xǁHotPathCallsǁ*", "xǁFmuPlantǁ_prepare_hot_path*",
+         "xǁFmuPlantǁread_values*", "xǁFmuPlantǁstep*", "xǁFmuPlantǁ_read_index*"),
+        ("tests/test_fmu_hot_path.py", "tests/test_plain_fmu_mutants.py",
+         "tests/test_fmu_plant.py"),
+        timeout_constant_s=_PLAIN_FMU_TIMEOUT_S,
+    ),
     # plant.fmu_parameters read as a table (dotted names) and written back as TOML
     "plain_fmu_schema": Group(
         "cosim/schema.py", ("x_value_table*", "x_toml_value*", "x__toml_key*"),

@@ -85,19 +85,22 @@ def _arrays(n_vrs=1, n_values=1, vr_type=ctypes.c_uint32, value_type=ctypes.c_do
     return (vr_type * n_vrs)(*range(n_vrs)), (value_type * n_values)()
 
 
+VRS_WORDS = "the value references must be an array of C uint32"
+
+
 @pytest.mark.parametrize("binder, wrong, words", [
-    ("getter_real", _arrays(vr_type=ctypes.c_int64), "array of C uint32"),
-    ("getter_real", _arrays(value_type=ctypes.c_float), "array of c_double"),
-    ("getter_real", ([0], (ctypes.c_double * 1)()), "array of C uint32"),
+    ("getter_real", _arrays(vr_type=ctypes.c_int64), VRS_WORDS),
+    ("getter_real", _arrays(value_type=ctypes.c_float), "the values must be an array of c_double"),
+    ("getter_real", ([0], (ctypes.c_double * 1)()), VRS_WORDS),
     ("getter_real", _arrays(n_vrs=2, n_values=1), "2 value references for 1 values"),
-    ("getter_integer", _arrays(value_type=ctypes.c_double), "array of c_int"),
-    ("setter_real", ((ctypes.c_uint32 * 1)(0), [0.0]), "array of c_double"),
+    ("getter_integer", _arrays(value_type=ctypes.c_double), "the values must be an array of c_int"),
+    ("setter_real", ((ctypes.c_uint32 * 1)(0), [0.0]), "the values must be an array of c_double"),
 ])
 def test_a_binder_refuses_arrays_of_the_wrong_type_or_length(plant, binder, wrong, words):
     """A wrong array would be read or written as whatever the FMU takes it for: refused at
     binding, with what was expected."""
     hot = hot_path_calls(plant.slave, plant.fmi_version)
-    with pytest.raises((TypeError, ValueError), match=words):
+    with pytest.raises((TypeError, ValueError), match=f"^{words}$"):
         getattr(hot, binder)(*wrong)
 
 
@@ -105,7 +108,8 @@ def test_the_stepper_refuses_python_floats(plant):
     """Without argument types a Python float cannot be passed at all: the time and the step
     size are C doubles the caller sets."""
     hot = hot_path_calls(plant.slave, plant.fmi_version)
-    with pytest.raises(TypeError, match="c_double"):
+    words = r"^stepper\(\): the time and the step size must be ctypes\.c_double$"
+    with pytest.raises(TypeError, match=words):
         hot.stepper(0.0, ctypes.c_double(H_S))
-    with pytest.raises(TypeError, match="c_double"):
+    with pytest.raises(TypeError, match=words):
         hot.stepper(ctypes.c_double(0.0), H_S)

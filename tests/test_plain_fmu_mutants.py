@@ -386,6 +386,38 @@ def test_a_refused_hot_path_call_is_named_with_its_status(call, status, name, wo
                                   f"{status} ({words})")
 
 
+@pytest.mark.parametrize("status, words", [(2, "Discard"), (4, "Fatal")])
+def test_a_refused_index_read_is_named_with_its_status(status, words):
+    """plant_index is read with fmi2GetInteger when its time has come: a refusal there is named
+    as the other calls' are; a warning (status 1) is none."""
+    plant, _ = _stand_in(statuses={"get_integer": status}, recheck_s=0.25)
+    with pytest.raises(ValueError, match=rf"^stage FMU refused the call: fmi2GetInteger failed "
+                                         rf"with status {status} \({words}\)$"):
+        plant.read_values()
+    plant, _ = _stand_in(statuses={"get_integer": 1}, recheck_s=0.25)
+    assert plant.read_values() == (4.5, 7.5, 3)
+    plant, _ = _stand_in(statuses={"get_integer": 3}, recheck_s=0.25,
+                         logs={"get_integer": "stage: no such variable"})
+    with pytest.raises(ValueError, match=r"^stage FMU refused the call: stage: no such "
+                                         r"variable$"):
+        plant.read_values()
+
+
+def test_with_redraws_the_index_is_read_again_only_near_the_next_boundary():
+    """Switch period 0.5 s, at t = 0.25 s: the read schedules the next one just before 0.5 s,
+    so reads at 0.25 s and at 0.4999 s do not call the FMU again, one at 0.5 s - 1e-7 s does."""
+    plant, calls = _stand_in(recheck_s=-math.inf)
+    plant._switch_period_s = 0.5
+    plant.read_values()
+    assert plant._index_recheck_s == pytest.approx(0.5 * (1 - 1e-6), abs=1e-15)
+    plant.read_values()
+    plant._t_s = 0.4999
+    plant.read_values()
+    plant._t_s = 0.5 - 1e-7
+    plant.read_values()
+    assert [c[0] for c in calls.calls].count("get_integer") == 2
+
+
 def test_a_refused_hot_path_call_passes_on_the_message_it_logged_not_an_older_one():
     plant, _ = _stand_in(statuses={"do_step": 3}, logs={"do_step": "stage: h must be > 0"})
     with pytest.raises(ValueError, match=r"^stage FMU refused the call: stage: h must be > 0$"):
