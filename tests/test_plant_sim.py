@@ -356,3 +356,25 @@ def test_a_step_of_exactly_the_largest_number_of_redraw_periods_is_taken(monkeyp
             plant.step(1.0, math.nextafter(1.0, 2.0))
         plant.step(1.0, 1.0)
         assert plant.time_s == 1.0 and plant.read().y_true_um != 0.0
+
+
+def test_steps_of_ever_new_sizes_keep_the_zoh_cache_bounded():
+    """A caller stepping with a new size each time (an importer's variable step) gets the same
+    response as a plant that caches nothing, with at most ZOH_CACHE_ENTRIES maps kept (the
+    cache grew by one map a step)."""
+    from cosim.plant.lti import ZOH_CACHE_ENTRIES, zoh_matrices
+
+    plants = load_plant_set().identified
+    config = PlantConfig(plants=tuple(plants), active_index=3)
+    plant = LtiPlant(config)
+    x1 = x2 = 0.0
+    p = plants[2]
+    for k in range(ZOH_CACHE_ENTRIES + 200):
+        h_s = 1e-4 * (1.0 + k / 997.0)
+        v = math.sin(0.3 * k)
+        plant.step(v, h_s)
+        (p11, p12, p21, p22), (g1, g2) = zoh_matrices(p, h_s)
+        x1, x2 = p11 * x1 + p12 * x2 + g1 * v, p21 * x1 + p22 * x2 + g2 * v
+        assert plant.read().y_true_um == x1
+        assert len(plant._zoh_cache) <= ZOH_CACHE_ENTRIES
+    assert len(plant._zoh_cache) == 200  # emptied once when full, then filled again

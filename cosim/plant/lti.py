@@ -68,7 +68,7 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "HYSTERESIS_SUBSTEPS", "LtiPlant", "MAX_REDRAWS_PER_STEP", "MAX_REDRAW_INTERVAL",
-    "SWITCH_TIME_TOL",
+    "SWITCH_TIME_TOL", "ZOH_CACHE_ENTRIES",
     "bouc_wen_jump", "physical_redraw_x2", "switch_interval", "validate_config", "zoh_matrices",
 ]
 
@@ -77,6 +77,11 @@ HYSTERESIS_SUBSTEPS = 16
 
 SWITCH_TIME_TOL = 1e-9
 """Times within this fraction of the switch period of a multiple of it count as on it."""
+
+ZOH_CACHE_ENTRIES = 256
+"""The ZOH maps a plant keeps, one per (plant, step size): a fixed-step master needs one per
+plant; a caller stepping with ever new sizes would otherwise grow the cache without end (it
+is emptied when full)."""
 
 MAX_REDRAWS_PER_STEP = 100_000.0
 """A step may span at most this many redraw periods (each one is a ZOH piece); the FMU alike."""
@@ -348,6 +353,8 @@ class LtiPlant:
         if found is None:
             found = zoh_matrices(self._plants[index - 1], h_s)
             if cache:
+                if len(self._zoh_cache) >= ZOH_CACHE_ENTRIES:
+                    self._zoh_cache.clear()
                 self._zoh_cache[key] = found
         return found
 
