@@ -222,10 +222,9 @@ class PIReduction:
         """``(name, value, bounds)`` of each gain the search left on an edge of its box (within
         1e-6 of the box's width): the fit's optimum may then lie beyond it, and the PI is the
         box's best, not the fit's (a stage whose gain is far from what the box was made for)."""
-        return [(name, value, bounds)
-                for name, value, bounds in (("kp", self.kp, self.kp_bounds),
-                                            ("ki", self.ki, self.ki_bounds))
-                if min(value - bounds[0], bounds[1] - value) <= EDGE_FRACTION * (bounds[1] - bounds[0])]
+        gains = (("kp", self.kp, self.kp_bounds), ("ki", self.ki, self.ki_bounds))
+        return [(name, value, (low, high)) for name, value, (low, high) in gains
+                if min(value - low, high - value) <= EDGE_FRACTION * (high - low)]
 
 
 def reduce_to_pi(
