@@ -16,11 +16,11 @@ well), ``free_``, ``serialize_`` and ``deserialize_fmu_state``.
 Hot path (:meth:`FmuPlant.read_values`, :meth:`FmuPlant.step`): the FMU library's raw
 functions are called without ctypes argument conversion, bound once to value-reference and
 value arrays allocated once (:class:`HotPathCalls`), and the returned status is checked inline
-(an error status raises ``ValueError`` with the FMU's log message, as every other call).  ``plant_index`` is read from the FMU only when it can have
-changed: at the first read, after :meth:`FmuPlant.set_fmu_state`, and once the time comes within
-1e-6 of a switch period of the next redraw boundary (the schedule of
-:func:`cosim.plant.lti.switch_interval`, which the FMU shares); with ``switch_period_s = 0`` the
-index is fixed after initialisation.
+(an error status raises ``ValueError`` with the FMU's log message, as every other call).
+``plant_index`` is read from the FMU only when it can have changed: at the first read, after
+:meth:`FmuPlant.set_fmu_state`, and once the time comes within 1e-6 of a switch period of the
+next redraw boundary (the schedule of :func:`cosim.plant.lti.switch_interval`, which the FMU
+shares); with ``switch_period_s = 0`` the index is fixed after initialisation.
 """
 
 from __future__ import annotations
