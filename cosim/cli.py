@@ -343,7 +343,7 @@ def _run_options(parser) -> None:
                         help="override duration_s of every scenario (s)")
     parser.add_argument("--plant", choices=PLANT_KINDS, default=None,
                         help="override plant.kind (default: the scenario's, fmu unless set)")
-    parser.add_argument("--fmi-version", type=int, choices=(2, 3), default=2,
+    parser.add_argument("--fmi-version", type=int, choices=(2, 3), default=None,
                         help="FMI version of the FMUs built for the run: the plant FMU and, "
                              "with --controller fmu, the controller FMU (default: 2)")
     parser.add_argument("--controller", choices=("python", "fmu"), default="python",
@@ -394,6 +394,15 @@ def _run(args) -> int:
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise UserError(f"scenario name(s) {duplicates} given twice: each writes DIR/<name>/")
+    fmi_version = 2 if args.fmi_version is None else args.fmi_version
+    if args.fmi_version is not None and args.controller != "fmu" and not any(
+            s.plant.kind == "fmu" and s.plant.fmu_path is None for s in scenarios):
+        # an option that changes nothing is a mistake, not something to ignore
+        raise UserError(f"--fmi-version {args.fmi_version}: this run builds no FMU (every "
+                        "scenario's plant is the in-process LTI plant or an FMU of your own, "
+                        "plant.fmu_path, and the controller is Python's); drop the option, or "
+                        "run the toolchain's plant FMU (--plant fmu) or the controller FMU "
+                        "(--controller fmu)")
     from cosim.loop.own_design import plant_slots_problem
 
     for scenario in scenarios:  # refused now, not after the first runs
@@ -412,7 +421,7 @@ def _run(args) -> int:
         bank_note = published_bank_note(scenario)
         if bank_note is not None:
             print(f"cosim: note: {scenario.name}: {bank_note}", file=sys.stderr)
-        result = simulate(scenario, progress=True, fmi_version=args.fmi_version,
+        result = simulate(scenario, progress=True, fmi_version=fmi_version,
                           controller_kind=args.controller,
                           warn_failures=False)  # noted below, complete or not
         folder = write_results(result, args.out)

@@ -285,6 +285,26 @@ def test_a_bare_name_with_its_file_here_says_to_add_toml_and_an_empty_out_is_ref
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.toml"]
 
 
+def test_an_fmi_version_for_a_run_that_builds_no_fmu_is_refused(tmp_path, capsys):
+    """`cosim run --plant lti --fmi-version 3` built no FMU and ran as without the option (exit
+    0): the user believed the run was on FMI 3.0.  Refused, before any run, naming the option;
+    it still applies wherever the run builds an FMU (the plant FMU or, with --controller fmu,
+    the controller FMU)."""
+    out = tmp_path / "out"
+    for version in ("2", "3"):
+        assert main(["run", "square_cs", "--plant", "lti", "--duration", "0.01",
+                     "--fmi-version", version, "--out", str(out)]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith(f"cosim: error: --fmi-version {version}: this run builds no FMU")
+        assert "--plant fmu" in line and "--controller fmu" in line
+    assert not out.exists()
+    assert main(["run", "square_cs", "--plant", "lti", "--duration", "0.01", "--out",
+                 str(out)]) == 0
+    assert main(["run", "square_cs", "--plant", "lti", "--duration", "0.01",
+                 "--fmi-version", "3", "--controller", "fmu", "--out", str(tmp_path / "c")]) == 0
+    capsys.readouterr()
+
+
 def test_cosim_run_notes_a_reference_table_in_ms_and_a_range_that_saturates(tmp_path, capsys,
                                                                            monkeypatch):
     """Two valid scenarios that are likely slips ran without a word: a CSV reference whose
