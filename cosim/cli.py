@@ -312,6 +312,10 @@ def _train(args) -> int:
             f"0..{kalman_xgb_training.SEED_MAX} (its training scenarios' seeds are "
             f"{kalman_xgb_training.SEED_OFFSET} + {kalman_xgb_training.SEEDS_PER_DRAW} seed "
             f"+ the case, within 0..{SEED_MAX})")
+    if args.quick and args.update_shipped:  # the shipped files would become a test's
+        raise UserError("--quick and --update-shipped exclude each other: --quick trains on "
+                        "reduced data and grid, not the shipped artifacts (run it into --out, "
+                        f"default {BUILD_MODELS_DIR})")
     require_extra("train")
     out_dir = _models_out_dir(args)
     _check_outputs(out_dir, kalman_xgb_training.OUTPUT_FILES if args.kalman_xgb else OUTPUT_FILES,

@@ -22,6 +22,27 @@ def test_corrupt_bundle_is_refused(tmp_path, capsys):
     assert "not valid JSON" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("kalman_xgb", [False, True], ids=["train", "kalman-xgb"])
+def test_quick_and_update_shipped_are_refused_together_before_any_training(kalman_xgb,
+                                                                          monkeypatch, capsys):
+    """`cosim train --quick --update-shipped` trained on the reduced data and grid and wrote
+    the result over the shipped models/ files (exit 0).  Refused, exit 2, nothing trained."""
+    from cosim.estimators import kalman_xgb_training, training
+    from cosim.paths import MODELS_DIR
+
+    def trained(*args, **kwargs):
+        raise AssertionError("trained with --quick into the shipped models/")
+
+    monkeypatch.setattr(training, "train_all", trained)
+    monkeypatch.setattr(kalman_xgb_training, "train_kalman_xgb", trained)
+    before = {p.name: p.read_bytes() for p in MODELS_DIR.iterdir() if p.is_file()}
+    command = ["train", "--quick", "--update-shipped"] + (["--kalman-xgb"] if kalman_xgb else [])
+    assert main(command) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("cosim: error: --quick and --update-shipped exclude each other")
+    assert {p.name: p.read_bytes() for p in MODELS_DIR.iterdir() if p.is_file()} == before
+
+
 @pytest.mark.slow
 def test_quick_train_is_reproducible_and_exports_with_parity(tmp_path, capsys):
     a, b = tmp_path / "a", tmp_path / "b"
