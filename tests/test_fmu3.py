@@ -859,6 +859,28 @@ def test_the_controller_fmu_refuses_an_unknown_predictor_and_says_so(tmp_path):
     slave.freeInstance()
 
 
+def test_the_fmi3_controller_fmu_refuses_a_singular_kalman_prior_and_says_so(tmp_path):
+    """The FMI 3.0 build refuses a prior and a walk std of 0 (P0 + Q singular) when
+    initialisation ends, naming both and their values, as the FMI 2.0 one; the prior restored,
+    it initializes."""
+    from fmpy.fmi1 import FMICallException
+
+    from hostile import controller_fmu3_slave
+
+    slave, variables, messages = controller_fmu3_slave(tmp_path)
+    prior, walk = (variables[f"kalman.{n}"].valueReference
+                   for n in ("prior_std_log", "walk_std_log_per_sqrt_s"))
+    slave.setFloat64([prior, walk], [0.0, 0.0])
+    with pytest.raises(FMICallException):
+        slave.exitInitializationMode()
+    assert any("kalman.prior_std_log = 0, kalman.walk_std_log_per_sqrt_s = 0 /sqrt(s): the "
+               "filter's first covariance P0 + Q is singular" in m for m in messages), messages
+    slave.setFloat64([prior], [0.1])
+    slave.exitInitializationMode()
+    slave.terminate()
+    slave.freeInstance()
+
+
 def test_controller_fmu_as_fmi3_validates_and_has_boolean_switches(tmp_path):
     from fmpy import read_model_description
 

@@ -1151,6 +1151,67 @@ def test_the_controller_fmu_refuses_a_predictor_model_of_no_positive_gain_or_zer
     ControllerSlave(controller_fmu, **kalman).close()
 
 
+KALMAN_ON = {"integers": {"estimator": 1, "guard": 1}, "booleans": {"estimation": True}}
+
+
+@pytest.mark.parametrize("reals,message", [
+    ({"kalman.prior_std_log": 0.0, "kalman.walk_std_log_per_sqrt_s": 0.0},
+     "kalman.prior_std_log = 0, kalman.walk_std_log_per_sqrt_s = 0 /sqrt(s): the filter's first "
+     "covariance P0 + Q is singular to working precision (condition number inf"),
+    ({"kalman.prior_std_log": 1e-9, "kalman.walk_std_log_per_sqrt_s": 0.0},
+     "kalman.prior_std_log = 1e-09, kalman.walk_std_log_per_sqrt_s = 0 /sqrt(s): the filter's "
+     "first covariance P0 + Q is singular to working precision (condition number 1.8e+17"),
+    ({"kalman.prior_std_log": 0.0, "kalman.walk_std_log_per_sqrt_s": 0.0,
+      "kalman.gain_std_log": 0.0, "kalman.pole_std_log": 0.0},
+     "kalman.prior_std_log = 0, kalman.walk_std_log_per_sqrt_s = 0 /sqrt(s): the filter's first "
+     "covariance P0 + Q is singular to working precision (condition number inf"),
+    ({"kalman.equation_error_std_um": 0.0, "kalman.noise_std_um": 0.0},
+     "kalman.equation_error_std_um = 0 um with kalman.noise_std_um = 0 um: the per-row "
+     "equation-error variance s2"),
+    ({"kalman.lowpass_rad_s": 0.0}, "kalman.lowpass_rad_s = 0 rad/s: expected > 0"),
+    ({"kalman.gain_std_log": -0.3}, "kalman.gain_std_log = -0.3: expected >= 0"),
+    ({"kalman.noise_std_um": -1e-3}, "kalman.noise_std_um = -0.001 um: expected >= 0"),
+    ({"kalman.envelope_factor": 1.0}, "kalman.envelope_factor = 1: expected > 1"),
+])
+def test_the_controller_fmu_refuses_a_kalman_tuning_the_filter_cannot_run(controller_fmu, reals,
+                                                                          message):
+    """A tuning of the Kalman filter it cannot run is refused when initialization ends, naming
+    the parameters and their values: a prior and a walk std of 0 (or of 1e-9 and 0) leave P0 + Q,
+    which every block inverts without pivoting, singular, and an equation-error and noise std of
+    0 give s2 = 0, which divides every block's information; both were taken, the state went NaN,
+    clipped to the envelope's lower corner (G0 / 2.5), and on square_me_cs off-nominal every
+    estimate was refused (449 and 599 refused, 0 accepted) with no word.  A low-pass corner of
+    0 passes no data (the estimate stayed G0); negative values were refused under one message
+    for all of kalman.*."""
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, reals=reals, log=messages.append, **KALMAN_ON)
+    assert any(message in m for m in messages), messages
+
+
+@pytest.mark.parametrize("reals", [
+    {}, {"kalman.prior_std_log": 0.0}, {"kalman.walk_std_log_per_sqrt_s": 0.0},
+    {"kalman.prior_std_log": 1e-6, "kalman.walk_std_log_per_sqrt_s": 0.0},
+    {"kalman.gain_std_log": 0.0, "kalman.pole_std_log": 0.0},
+    {"kalman.equation_error_std_um": 0.0, "kalman.noise_std_um": 2e-3},
+    {"kalman.noise_std_um": 0.0}])
+def test_the_controller_fmu_takes_a_kalman_tuning_with_zeros_the_filter_runs_with(
+        controller_fmu, reals):
+    """Each of prior, walk, gain, pole and noise std may be 0 on its own, and the equation error
+    std with a noise: P0 + Q stays invertible and s2 > 0 (on square_me_cs off-nominal each ran,
+    with 4 to 10 estimates accepted and a finite state)."""
+    slave = ControllerSlave(controller_fmu, reals=reals, **KALMAN_ON)
+    try:
+        slave.step(0.0)
+        estimate = slave.slave.getReal([slave.vr[f"estimate.{c}"] for c in ("b1", "b0", "a1", "a0")])
+    finally:
+        slave.close()
+    np.testing.assert_allclose(estimate, [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1,
+                                          DESIGN.nominal.a0], rtol=1e-12)
+
+
 @pytest.mark.parametrize("kind,reals,message", [
     ("sine", {"sine_frequency": 1e6}, "sine_frequency = 1e+06 Hz: expected 0 < f at most the "
      "Nyquist frequency, half the sample rate (500 Hz)"),

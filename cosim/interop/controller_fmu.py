@@ -94,8 +94,8 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "CONTROLLER_NAMES", "ControllerDesign", "DECISIONS", "ESTIMATOR_CODES", "EstimatorConstants",
-    "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "MODEL_IDENTIFIER", "PRECOMPENSATOR_DESIGNS",
-    "PRECOMPENSATOR_MODES", "PREDICTORS", "REF_KINDS",
+    "FMU_NAME", "GUARD_CODES", "INTEGRATORS", "KALMAN_MAX_PRIOR_CONDITION", "MODEL_IDENTIFIER",
+    "PRECOMPENSATOR_DESIGNS", "PRECOMPENSATOR_MODES", "PREDICTORS", "REF_KINDS",
     "build_controller_fmu", "controller_model", "controller_variables", "coupling_reproduced",
     "default_design", "default_estimator", "design_from_scenario", "guard_limits",
     "kalman_tuning", "parameter_values",
@@ -464,20 +464,33 @@ def guard_limits(design: ControllerDesign) -> dict[str, float | int]:
             "guard.loop_delay_samples": int(g.loop_delay_samples)}
 
 
-# (name, value reference, type, unit, description) of the kalman.* and guard.* parameters
+KALMAN_MAX_PRIOR_CONDITION = 1e12
+"""The largest condition number of the C filter's first P0 + Q the FMU takes: every block
+inverts P + Q by Gauss-Jordan without pivoting, which gave NaN (the state clipped to the
+envelope's corner, every estimate refused) at 1.8e17 (prior_std_log 1e-9, no walk) and ran at
+2e16; both 0, P0 + Q is singular."""
+
+# (name, value reference, type, unit, description) of the kalman.* and guard.* parameters; the
+# limits of the kalman.* are what the filter can run with, checked when initialization ends
+# (validateKalmanTuning of fmus/controller/model.c)
 _KALMAN_PARAMETERS = (
-    ("kalman.block_rows", 82, "Integer", None, "rows per Gram block (one filter update)"),
-    ("kalman.lowpass_rad_s", 83, "Real", "rad/s", "corner of the low-pass on y and v"),
-    ("kalman.prior_std_log", 84, "Real", None, "prior std of each log-coefficient"),
-    ("kalman.gain_std_log", 85, "Real", None, "prior std of the common gain of b1, b0 (log)"),
-    ("kalman.pole_std_log", 86, "Real", None, "prior std of a1 and a0 each (log), added"),
+    ("kalman.block_rows", 82, "Integer", None, "rows per Gram block (one filter update), 3..100"),
+    ("kalman.lowpass_rad_s", 83, "Real", "rad/s", "corner of the low-pass on y and v, > 0"),
+    ("kalman.prior_std_log", 84, "Real", None,
+     "prior std of each log-coefficient, >= 0; with walk_std_log_per_sqrt_s not both 0: the "
+     f"condition number of the first P0 + Q at most {KALMAN_MAX_PRIOR_CONDITION:g}"),
+    ("kalman.gain_std_log", 85, "Real", None,
+     "prior std of the common gain of b1, b0 (log), >= 0"),
+    ("kalman.pole_std_log", 86, "Real", None, "prior std of a1 and a0 each (log), added, >= 0"),
     ("kalman.walk_std_log_per_sqrt_s", 87, "Real", None,
-     "random-walk std of each log-coefficient per square root of a second"),
+     "random-walk std of each log-coefficient per square root of a second, >= 0 (see "
+     "prior_std_log)"),
     ("kalman.equation_error_std_um", 88, "Real", "um",
-     "std of one row's equation error without sensor noise"),
-    ("kalman.envelope_factor", 89, "Real", None, "each coefficient within G0 / f .. G0 f"),
+     "std of one row's equation error without sensor noise, >= 0; > 0 when noise_std_um = 0"),
+    ("kalman.envelope_factor", 89, "Real", None, "each coefficient within G0 / f .. G0 f, f > 1"),
     ("kalman.noise_std_um", 90, "Real", "um",
-     "sensor noise the filter compensates (the float32 value of the ONNX graph's constant)"),
+     "sensor noise the filter compensates (the float32 value of the ONNX graph's constant), "
+     ">= 0"),
 )
 _GUARD_PARAMETERS = (
     ("guard.envelope_factor", 94, "Real", None, "each coefficient within G0 / f .. G0 f"),
@@ -819,7 +832,8 @@ def _estimation_config(design: ControllerDesign) -> dict[str, object]:
              "GD_LOOP_DELAY": "guard.loop_delay_samples"}
     out = {f"DEFAULT_{macro}": (int(v[name]) if isinstance(v[name], int) else repr(float(v[name])))
            for macro, name in names.items()}
-    out.update(KF_ROBUST_KAPPA=repr(float(kalman.ROBUST_KAPPA)),
+    out.update(KF_MAX_PRIOR_CONDITION=repr(float(KALMAN_MAX_PRIOR_CONDITION)),
+               KF_ROBUST_KAPPA=repr(float(kalman.ROBUST_KAPPA)),
                KF_EXCITATION_MIN=repr(float(kalman.EXCITATION_MIN)),
                KF_STEP_MAX_LOG=repr(float(kalman.STEP_MAX_LOG)),
                KF_FD_STEP=repr(float(kalman.FD_STEP)), GD_FD_STEP=repr(float(guard._FD)),

@@ -636,15 +636,42 @@ static void gaussJordan(double m[4][9], int width) {
     }
 }
 
+/* the filtered sensor noise's variance sigma^2 (1 - alpha) / (1 + alpha), um^2 */
+static double kalmanNoiseVariance(const ModelData *d) {
+    double a = exp(-d->kf_par[KF_LOWPASS] * d->sample_time), sigma = d->kf_par[KF_NOISE_STD];
+    return sigma * sigma * ((1.0 - a) / (1.0 + a));
+}
+
+/* s2, the per-row equation-error variance that divides every block's information, um^2 */
+static double kalmanRowVariance(const ModelData *d) {
+    double e = d->kf_par[KF_EQ_STD];
+    return e * e + 4.0 * kalmanNoiseVariance(d);
+}
+
+/* Q, the random walk's variance of each log-coefficient over one block */
+static double kalmanWalkVariance(const ModelData *d) {
+    double w = d->kf_par[KF_WALK_STD];
+    return w * w * (double)d->kf_block_rows * d->sample_time;
+}
+
+/* the smallest and the largest eigenvalue of the first P0 + Q (P0 = prior^2 I + gain^2 on
+ * b1, b0 together + pole^2 on a1, a0): prior^2 + Q along b1 - b0, plus 2 gain^2 along b1 + b0,
+ * plus pole^2 on a1 and on a0 */
+static void kalmanPriorEigenvalues(const ModelData *d, double *smallest, double *largest) {
+    const double *p = d->kf_par;
+    *smallest = p[KF_PRIOR_STD] * p[KF_PRIOR_STD] + kalmanWalkVariance(d);
+    *largest = *smallest + fmax(2.0 * p[KF_GAIN_STD] * p[KF_GAIN_STD],
+                                p[KF_POLE_STD] * p[KF_POLE_STD]);
+}
+
 /* the constants of KalmanSettings from the kalman.* parameters */
 static void kalmanInitialize(ModelData *d) {
     const double *p = d->kf_par;
     double t = d->sample_time;
     d->kf_alpha = exp(-p[KF_LOWPASS] * t);
-    double a = d->kf_alpha, sigma = p[KF_NOISE_STD];
-    d->kf_variance = sigma * sigma * ((1.0 - a) / (1.0 + a));
-    d->kf_s2 = p[KF_EQ_STD] * p[KF_EQ_STD] + 4.0 * d->kf_variance;
-    d->kf_walk_var = p[KF_WALK_STD] * p[KF_WALK_STD] * (double)d->kf_block_rows * t;
+    d->kf_variance = kalmanNoiseVariance(d);
+    d->kf_s2 = kalmanRowVariance(d);
+    d->kf_walk_var = kalmanWalkVariance(d);
     double envelope = log(p[KF_ENVELOPE]);
     for (int i = 0; i < 4; i++) {
         d->kf_x0[i] = log(d->nominal[i]);
@@ -1257,6 +1284,58 @@ static Status refuse(ModelInstance *comp, const char *what) {
     return Error;
 }
 
+/* kalman.* by KF_* index, with their units, for the messages */
+static const char *const kf_names[N_KF_PARAMETERS] = {
+    "lowpass_rad_s", "prior_std_log", "gain_std_log", "pole_std_log", "walk_std_log_per_sqrt_s",
+    "equation_error_std_um", "envelope_factor", "noise_std_um"};
+static const char *const kf_units[N_KF_PARAMETERS] = {" rad/s", "", "", "", " /sqrt(s)", " um",
+                                                      "", " um"};
+
+/* the Kalman tuning the filter can run with (cosim.estimators.kalman; non-finite values are
+ * refused as they are set): gain_std_log, pole_std_log, noise_std_um >= 0; lowpass_rad_s > 0
+ * (at 0, alpha = 1 passes none of y and v: the filter never leaves G0); envelope_factor > 1;
+ * prior_std_log and walk_std_log_per_sqrt_s >= 0 and not both 0, P0 + Q of a condition number
+ * <= KF_MAX_PRIOR_CONDITION (singular P0 + Q: NaN, the estimate at the envelope's corner and
+ * refused); equation_error_std_um >= 0 with s2 > 0 (s2 = 0: NaN, likewise) */
+static Status validateKalmanTuning(ModelInstance *comp) {
+    const ModelData *d = &comp->s.data;
+    const double *p = d->kf_par;
+    for (int i = 0; i < N_KF_PARAMETERS; i++)
+        if (!(p[i] >= 0.0)) {
+            logError(comp, "kalman.%s = %g%s: expected >= 0", kf_names[i], p[i], kf_units[i]);
+            return Error;
+        }
+    if (!(p[KF_LOWPASS] > 0.0))
+        return refuse(comp, "kalman.lowpass_rad_s = 0 rad/s: expected > 0 (a low-pass of corner 0 "
+                      "passes none of y and v to the Kalman filter, which never leaves G0)");
+    if (!(p[KF_ENVELOPE] > 1.0)) {
+        logError(comp, "kalman.envelope_factor = %g: expected > 1 (each coefficient within G0 / "
+                 "f .. G0 f)", p[KF_ENVELOPE]);
+        return Error;
+    }
+    double smallest, largest;
+    kalmanPriorEigenvalues(d, &smallest, &largest);
+    if (!(smallest > 0.0 && smallest * KF_MAX_PRIOR_CONDITION >= largest)) {
+        logError(comp, "kalman.prior_std_log = %g, kalman.walk_std_log_per_sqrt_s = %g /sqrt(s): "
+                 "the filter's first covariance P0 + Q is singular to working precision "
+                 "(condition number %g: smallest eigenvalue prior_std_log^2 + "
+                 "walk_std_log_per_sqrt_s^2 x block_rows x T = %g, largest %g; expected <= %g: a "
+                 "larger prior_std_log or walk_std_log_per_sqrt_s)", p[KF_PRIOR_STD],
+                 p[KF_WALK_STD], smallest > 0.0 ? largest / smallest : INFINITY, smallest,
+                 largest, KF_MAX_PRIOR_CONDITION);
+        return Error;
+    }
+    if (!(kalmanRowVariance(d) > 0.0)) {
+        logError(comp, "kalman.equation_error_std_um = %g um with kalman.noise_std_um = %g um: the "
+                 "per-row equation-error variance s2 = equation_error_std_um^2 + 4 x the filtered "
+                 "noise's variance is 0, and it divides every block's information (expected "
+                 "an equation_error_std_um whose square is > 0, or noise_std_um > 0)",
+                 p[KF_EQ_STD], p[KF_NOISE_STD]);
+        return Error;
+    }
+    return OK;
+}
+
 Status validateParameters(ModelInstance *comp) {
     ModelData *d = &comp->s.data;
     for (int i = 0; i < N_CONTROLLERS; i++)
@@ -1316,9 +1395,7 @@ Status validateParameters(ModelInstance *comp) {
     }
     if (d->gd_loop_delay != 0 && d->gd_loop_delay != 1)
         return refuse(comp, "guard.loop_delay_samples: expected 0 or 1");
-    for (int i = 0; i < N_KF_PARAMETERS; i++)
-        if (!(d->kf_par[i] >= 0.0) || (i == KF_ENVELOPE && !(d->kf_par[i] > 1.0)))
-            return refuse(comp, "kalman.*: expected finite values >= 0 (envelope_factor > 1)");
+    if (validateKalmanTuning(comp) != OK) return Error;
     for (int i = 0; i < N_GD_PARAMETERS; i++)
         if (!(d->gd_par[i] >= 0.0) || (i == GD_ENVELOPE && !(d->gd_par[i] > 1.0)))
             return refuse(comp, "guard.*: expected finite values >= 0 (envelope_factor > 1)");
