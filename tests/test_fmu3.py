@@ -236,6 +236,23 @@ def test_model_exchange_cvode_matches_the_exact_response_with_redraws(fmu3, redr
     assert _rel_err(rows["y_true"], ref_rows[:, 0]) < 1e-6
 
 
+def test_model_exchange_refuses_a_redraw_period_below_the_shortest(fmu3, capsys):
+    """As the FMI 2.0 build: 1e-12 s (a time event every 1e-12 s: fmpy's model exchange ran for
+    years a simulated second) is refused when initialization ends; 1 us runs."""
+    import fmpy
+    from fmpy.fmi1 import FMICallException
+
+    run = dict(fmi_type="ModelExchange", output_interval=H_S, output=["plant_index"])
+    with pytest.raises(FMICallException):
+        fmpy.simulate_fmu(str(fmu3), stop_time=1e-8, **run,
+                          start_values={"v": 1.0, "switch_period": 1e-12})
+    assert "switch_period = 1e-12 s: expected 0 (no redraw) or a period >= 1e-06 s" in \
+        capsys.readouterr().out
+    result = fmpy.simulate_fmu(str(fmu3), stop_time=2 * H_S, **run,
+                               start_values={"v": 1.0, "switch_period": 1e-6, "switch_seed": 3})
+    assert len(set(result["plant_index"])) > 1
+
+
 def test_fmu_state_get_set_and_serialize_reproduce_the_continuation(fmu3, tmp_path):
     from fmpy.fmi1 import FMICallException
 

@@ -211,6 +211,10 @@ def _raw_slave(fmu, tmp_path):
     ({"bw_substeps": 2**31 - 1}, {}, "bw_substeps = 2147483647 is out of range: expected 1..65536"),
     ({"bw_substeps": 65537}, {}, "bw_substeps = 65537 is out of range: expected 1..65536"),
     ({"bw_substeps": 0}, {}, "bw_substeps = 0 is out of range: expected 1..65536"),
+    # taken, 1e-12 s was a time event every 1e-12 s in model exchange (years a simulated second)
+    ({}, {"switch_period": 1e-12}, "switch_period = 1e-12 s: expected 0 (no redraw) or a period "
+     ">= 1e-06 s"),
+    ({}, {"switch_period": 9.99e-7}, "switch_period = 9.99e-07 s: expected 0"),
 ])
 def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, reals, fragment):
     from fmpy.fmi1 import FMICallException
@@ -230,6 +234,37 @@ def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, 
         slave.exitInitializationMode()
     assert any(fragment in m for m in cfg_messages)
     slave.freeInstance()
+
+
+@pytest.mark.parametrize("fmi_type", ["ModelExchange", "CoSimulation"])
+def test_a_redraw_period_below_the_shortest_is_refused_and_the_shortest_runs(fmu, fmi_type,
+                                                                              capsys):
+    """A switch_period of 1e-12 s is refused when initialization ends, with the bound in the
+    message, under fmpy's model exchange and co-simulation: taken, model exchange had a time
+    event every 1e-12 s (fmpy's simulate_fmu 0.15 ms an event or more: years a simulated second;
+    10 ns of it took 3 s here), co-simulation refused each step of 1 ms (beyond 100,000
+    redraws).  The
+    bound itself, cosim.plant.lti.MIN_SWITCH_PERIOD_S = 1 us (the model description says it),
+    runs: 2 ms in model exchange, 2,000 redraws."""
+    from fmpy import read_model_description, simulate_fmu
+    from fmpy.fmi1 import FMICallException
+
+    from cosim.plant.lti import MIN_SWITCH_PERIOD_S
+
+    description = {v.name: v.description for v in read_model_description(str(fmu)).modelVariables}
+    assert f">= {MIN_SWITCH_PERIOD_S:g} s" in description["switch_period"]
+    run = dict(fmi_type=fmi_type, output=["plant_index"], start_values={"v": 1.0,
+               "switch_seed": 3}, output_interval=H_S)
+    if fmi_type == "CoSimulation":
+        run["step_size"] = H_S
+    with pytest.raises(FMICallException, match="ExitInitializationMode"):
+        simulate_fmu(str(fmu), stop_time=1e-8, **{**run, "start_values": {
+            **run["start_values"], "switch_period": 1e-12}})
+    assert "switch_period = 1e-12 s: expected 0 (no redraw) or a period >= 1e-06 s" in \
+        capsys.readouterr().out
+    res = simulate_fmu(str(fmu), stop_time=2 * H_S, **{**run, "start_values": {
+        **run["start_values"], "switch_period": MIN_SWITCH_PERIOD_S}})
+    assert res["time"][-1] == pytest.approx(2 * H_S) and len(set(res["plant_index"])) > 1
 
 
 def test_bw_substeps_at_its_bound_is_taken(fmu):

@@ -286,6 +286,20 @@ def test_calls_after_close_are_refused():
         plant.read()
 
 
+def test_a_redraw_period_below_the_shortest_is_refused_as_the_fmu_refuses_it():
+    """LtiPlant takes a switch_period_s of 0 or >= MIN_SWITCH_PERIOD_S (1 us), as the plant FMU:
+    1e-12 s was taken (and each 1 ms step refused as spanning more than 100,000 redraws)."""
+    from cosim.plant.lti import MIN_SWITCH_PERIOD_S
+
+    for period_s in (1e-12, math.nextafter(MIN_SWITCH_PERIOD_S, 0.0)):
+        with pytest.raises(ValueError, match=r"PlantConfig\.switch_period_s = .* s: expected 0 "
+                                             r"\(no redraw\) or a period >= 1e-06 s"):
+            LtiPlant(PlantConfig(plants=PLANTS, switch_period_s=period_s))
+    with LtiPlant(PlantConfig(plants=PLANTS, switch_period_s=MIN_SWITCH_PERIOD_S)) as plant:
+        plant.step(1.0, 1e-3)
+        assert plant.read().y_true_um != 0.0
+
+
 def test_a_step_spanning_too_many_redraw_periods_is_refused():
     from cosim.plant.lti import MAX_REDRAWS_PER_STEP
 

@@ -79,6 +79,9 @@ def test_overrides_are_validated():
     ({"coupling": "late"}, "coupling = 'late'"),
     ({"plant": {"switch_period_s": 1e-9}},
      "plant.switch_period_s = 1e-09 s is below sample_time_s = 0.001 s (expected 0, no redraw"),
+    ({"sample_time_s": 1e-7, "duration_s": 0.1, "plant": {"switch_period_s": 5e-7}},
+     "plant.switch_period_s = 5e-07 s is below 1e-06 s, the plant's shortest redraw period "
+     "(expected 0, no redraw, or a period >= it)"),
     ({"name": "cosim-manifest.json"}, "name = 'cosim-manifest.json': reserved for the list"),
 ])
 def test_bad_documents_name_the_key(change, fragment):

@@ -642,7 +642,7 @@ VARIABLES: tuple[Variable, ...] = (
     Variable("active_index", 10, "parameter", "fixed", type="Integer", initial="exact",
              start="4", description="active plant when switch_period = 0"),
     Variable("switch_period", 11, "parameter", "fixed", initial="exact", start="0", unit="s",
-             description="random plant redraw period (0 = off)"),
+             description="random plant redraw period (0 = off, else >= 1e-06 s)"),
     Variable("switch_seed", 12, "parameter", "fixed", type="Integer", initial="exact",
              start="0", description="seed of the plant redraw"),
     Variable("noise_std", 13, "parameter", "fixed", initial="exact", start="0", unit="um",
@@ -744,7 +744,10 @@ def plant_model(plants: Sequence[PlantModel] | None = None,
     hash_data = b"".join(repr((m.name, m.b1, m.b0, m.a1, m.a0)).encode() for m in plants)
     if given:
         hash_data += repr(sorted(starts.items())).encode()
-    config = {"N_PLANTS": len(plants), "DEFAULT_PLANTS": rows}
+    from cosim.plant.lti import MIN_SWITCH_PERIOD_S
+
+    config = {"N_PLANTS": len(plants), "DEFAULT_PLANTS": rows,
+              "MIN_SWITCH_PERIOD": repr(float(MIN_SWITCH_PERIOD_S))}
     config.update({f"DEFAULT_{name.upper()}": _literal(value, c_code=True)
                    for name, value in starts.items()})
     return FmuModel(folder="pzt_stage", model_identifier=MODEL_IDENTIFIER,

@@ -481,7 +481,8 @@ CROSS_KEY_RULES = (
     "The sample time represents the reference: a square's `period_s` at least two samples, a "
     "sine's `frequency_hz` and a chirp's `f0_hz`, `f1_hz` at most the Nyquist frequency "
     "`0.5 / sample_time_s` (500 Hz at 1 kHz); the pre-compensator's frequency below it.",
-    "`plant.switch_period_s` is 0 (no redraw) or at least `sample_time_s`.",
+    "`plant.switch_period_s` is 0 (no redraw) or at least `sample_time_s` and 1e-06 s (the "
+    "plant's shortest redraw period, which the plant FMU refuses below too).",
     "`plant.v_min_volt` and `plant.v_max_volt` both or neither, the minimum below the maximum; "
     "`plant.fmu_path` only with `plant.kind = \"fmu\"`.",
     "`plant.fmu_input`, `plant.fmu_output` only with `plant.fmu_path`, and then the FMU's real "
@@ -574,6 +575,17 @@ _AMPLITUDE_KEYS = {
     "square": "low_um/high_um", "step": "initial_um/final_um", "ramp": "slope_um_per_s/final_um",
     "sine": "amplitude_um/offset_um", "chirp": "amplitude_um/offset_um", "csv": "path (r_um)",
 }
+
+
+def _check_switch_period_floor(switch_period_s: float, where: str) -> None:
+    """The plant's shortest redraw period (:data:`cosim.plant.lti.MIN_SWITCH_PERIOD_S`), which
+    the plant FMU refuses below as well."""
+    from cosim.plant.lti import MIN_SWITCH_PERIOD_S
+
+    if 0.0 < switch_period_s < MIN_SWITCH_PERIOD_S:
+        raise UserError(f"{where}: plant.switch_period_s = {switch_period_s:g} s is below "
+                        f"{MIN_SWITCH_PERIOD_S:g} s, the plant's shortest redraw period "
+                        "(expected 0, no redraw, or a period >= it)")
 
 
 def _check_sampling(ref: signals.Reference, sample_time_s: float, where: str) -> None:
@@ -1008,6 +1020,7 @@ def parse_scenario(doc: dict, where: str, base_dir: Path | None = None,
         raise UserError(f"{where}: plant.switch_period_s = {plant.switch_period_s:g} s is below "
                         f"sample_time_s = {sample_time_s:g} s (expected 0, no redraw, or a period "
                         ">= sample_time_s: the loop sees the plant once a sample)")
+    _check_switch_period_floor(plant.switch_period_s, where)
     estimation = _parse_estimation(doc, where, base_dir, sample_time_s)
     control = _parse_control(doc, where)
     from cosim.loop.own_design import check_own_design

@@ -68,7 +68,7 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "HYSTERESIS_SUBSTEPS", "LtiPlant", "MAX_REDRAWS_PER_STEP", "MAX_REDRAW_INTERVAL",
-    "SWITCH_TIME_TOL",
+    "MIN_SWITCH_PERIOD_S", "SWITCH_TIME_TOL",
     "bouc_wen_jump", "physical_redraw_x2", "switch_interval", "validate_config", "zoh_matrices",
 ]
 
@@ -80,6 +80,14 @@ SWITCH_TIME_TOL = 1e-9
 
 MAX_REDRAWS_PER_STEP = 100_000.0
 """A step may span at most this many redraw periods (each one is a ZOH piece); the FMU alike."""
+
+MIN_SWITCH_PERIOD_S = 1e-6
+"""The shortest redraw period, s (0 = no redraw); the FMU alike.  In model exchange every redraw
+is a time event: fmpy's simulate_fmu took 0.15 to 0.5 ms an event (two output rows each), so
+1e-6 s costs minutes a simulated second, while 1e-9 s would take days and 1e-12 s years (it was
+taken without a word: 1 ms of 1e-12 s was still running after 60 s); a co-simulation step takes
+up to MAX_REDRAWS_PER_STEP pieces.  A plant redrawn faster than a microsecond means nothing for a
+stage whose plants' time constants are milliseconds."""
 
 MAX_REDRAW_INTERVAL = 2.0**52
 """A step is taken only while |t| / period stays below this (the redraw boundaries (j + 1) P
@@ -184,6 +192,9 @@ def validate_config(config: PlantConfig) -> None:
     if isinstance(config.active_index, bool) or not isinstance(config.active_index, int):
         raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")
     _finite_nonneg(config.switch_period_s, "switch_period_s")
+    if 0.0 < config.switch_period_s < MIN_SWITCH_PERIOD_S:
+        raise ValueError(f"PlantConfig.switch_period_s = {config.switch_period_s!r} s: expected 0 "
+                         f"(no redraw) or a period >= {MIN_SWITCH_PERIOD_S:g} s")
     # the active plant is active_index only without redraws (as the FMU checks it)
     if config.switch_period_s == 0.0 and not 1 <= config.active_index <= n:
         raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")

@@ -220,6 +220,11 @@ Status validateParameters(ModelInstance *comp) {
         logError(comp, "switch_period = %g: expected a finite number >= 0", d->switch_period);
         return Error;
     }
+    if (d->switch_period > 0.0 && d->switch_period < MIN_SWITCH_PERIOD) {
+        logError(comp, "switch_period = %g s: expected 0 (no redraw) or a period >= %g s (each "
+                 "redraw is a time event in model exchange)", d->switch_period, MIN_SWITCH_PERIOD);
+        return Error;
+    }
     /* the active plant is active_index only without redraws (switch_period = 0) */
     if (d->switch_period == 0.0 && (d->active_index < 1 || d->active_index > d->n_plants)) {
         logError(comp, "active_index = %d is out of range: expected 1..%d", (int)d->active_index,
