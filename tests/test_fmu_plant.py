@@ -215,6 +215,9 @@ def _raw_slave(fmu, tmp_path):
     ({}, {"switch_period": 1e-12}, "switch_period = 1e-12 s: expected 0 (no redraw) or a period "
      ">= 1e-06 s"),
     ({}, {"switch_period": 9.99e-7}, "switch_period = 9.99e-07 s: expected 0"),
+    # taken, 1.7e308 um gave y = inf (a sensor noise std in pm or nm given as um: a millimetre)
+    ({}, {"noise_std": 1.7e308}, "noise_std = 1.7e+308 um: expected at most 1000 um"),
+    ({}, {"noise_std": 1000.5}, "noise_std = 1000.5 um: expected at most 1000 um"),
 ])
 def test_bad_parameters_are_refused_at_exit_initialization(fmu, tmp_path, ints, reals, fragment):
     from fmpy.fmi1 import FMICallException
@@ -275,6 +278,26 @@ def test_bw_substeps_at_its_bound_is_taken(fmu):
                        output_interval=H_S, output=["y_true"],
                        start_values={"bw_substeps": 65536, "bw_alpha": 0.2, "v": 1.0})
     assert len(res) == 6 and res["y_true"][-1] > 0.0
+
+
+def test_the_largest_sensor_noise_is_taken_in_the_fmu_and_in_process_alike(fmu):
+    """noise_std = 1000 um, the documented bound, initialises and steps in the FMU as in the
+    in-process plant (the refusal is above it)."""
+    from fmpy import simulate_fmu
+
+    from cosim.plant.lti import MAX_NOISE_STD_UM
+
+    res = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=5 * H_S, output_interval=H_S,
+                       output=["y"], start_values={"noise_std": MAX_NOISE_STD_UM,
+                                                   "noise_seed": 2})
+    plant = LtiPlant(PlantConfig(plants=tuple(load_plant_set().identified),
+                                 noise_std_um=MAX_NOISE_STD_UM, noise_seed=2))
+    y_um = []
+    for _ in range(6):
+        y_um.append(plant.read().y_um)
+        plant.step(0.0, H_S)
+    assert np.all(np.abs(res["y"]) > 1.0)  # noise of a millimetre's std, taken
+    np.testing.assert_allclose(res["y"], y_um, rtol=1e-12)
 
 
 def test_call_out_of_sequence_is_refused_and_logged(fmu, tmp_path):

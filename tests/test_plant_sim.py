@@ -247,6 +247,8 @@ def test_bouc_wen_jump_matches_an_ode_solver_and_drives_the_plant():
         ({"v_min_volt": math.nan}, "NaN"),
         ({"switch_period_s": -0.5}, "switch_period_s"),
         ({"noise_std_um": math.inf}, "noise_std_um"),
+        ({"noise_std_um": 1.7e308}, "expected at most 1000 um"),  # y was inf
+        ({"noise_std_um": 1000.001}, "expected at most 1000 um"),
         ({"noise_seed": -1}, "noise_seed"),
         ({"plants": ()}, "empty"),
     ],

@@ -646,7 +646,7 @@ VARIABLES: tuple[Variable, ...] = (
     Variable("switch_seed", 12, "parameter", "fixed", type="Integer", initial="exact",
              start="0", description="seed of the plant redraw"),
     Variable("noise_std", 13, "parameter", "fixed", initial="exact", start="0", unit="um",
-             description="sensor noise standard deviation"),
+             description="sensor noise standard deviation (at most 1000 um)"),
     Variable("noise_seed", 14, "parameter", "fixed", type="Integer", initial="exact", start="0",
              description="seed of the sensor noise"),
     Variable("v_min", 15, "parameter", "fixed", initial="exact", start="-INF", unit="V",
@@ -744,10 +744,11 @@ def plant_model(plants: Sequence[PlantModel] | None = None,
     hash_data = b"".join(repr((m.name, m.b1, m.b0, m.a1, m.a0)).encode() for m in plants)
     if given:
         hash_data += repr(sorted(starts.items())).encode()
-    from cosim.plant.lti import MIN_SWITCH_PERIOD_S
+    from cosim.plant.lti import MAX_NOISE_STD_UM, MIN_SWITCH_PERIOD_S
 
     config = {"N_PLANTS": len(plants), "DEFAULT_PLANTS": rows,
-              "MIN_SWITCH_PERIOD": repr(float(MIN_SWITCH_PERIOD_S))}
+              "MIN_SWITCH_PERIOD": repr(float(MIN_SWITCH_PERIOD_S)),
+              "MAX_NOISE_STD": repr(float(MAX_NOISE_STD_UM))}
     config.update({f"DEFAULT_{name.upper()}": _literal(value, c_code=True)
                    for name, value in starts.items()})
     return FmuModel(folder="pzt_stage", model_identifier=MODEL_IDENTIFIER,

@@ -68,7 +68,7 @@ from cosim.plant.data import PlantModel
 
 __all__ = [
     "HYSTERESIS_SUBSTEPS", "LtiPlant", "MAX_REDRAWS_PER_STEP", "MAX_REDRAW_INTERVAL",
-    "MIN_SWITCH_PERIOD_S", "SWITCH_TIME_TOL", "ZOH_CACHE_ENTRIES",
+    "MAX_NOISE_STD_UM", "MIN_SWITCH_PERIOD_S", "SWITCH_TIME_TOL", "ZOH_CACHE_ENTRIES",
     "bouc_wen_jump", "physical_redraw_x2", "switch_interval", "validate_config", "zoh_matrices",
 ]
 
@@ -93,6 +93,11 @@ is a time event: fmpy's simulate_fmu took 0.15 to 0.5 ms an event (two output ro
 taken without a word: 1 ms of 1e-12 s was still running after 60 s); a co-simulation step takes
 up to MAX_REDRAWS_PER_STEP pieces.  A plant redrawn faster than a microsecond means nothing for a
 stage whose plants' time constants are milliseconds."""
+
+MAX_NOISE_STD_UM = 1e3
+"""The largest sensor noise std, um; the FMU alike.  A millimetre on a stage of some ten
+micrometres' stroke is a value in another unit (pm or nm given as um), and far enough beyond it
+(above ~1e307 um) y = y_true + std n overflowed to inf without a word."""
 
 MAX_REDRAW_INTERVAL = 2.0**52
 """A step is taken only while |t| / period stays below this (the redraw boundaries (j + 1) P
@@ -204,6 +209,9 @@ def validate_config(config: PlantConfig) -> None:
     if config.switch_period_s == 0.0 and not 1 <= config.active_index <= n:
         raise ValueError(f"PlantConfig.active_index = {config.active_index!r}: expected 1..{n}")
     _finite_nonneg(config.noise_std_um, "noise_std_um")
+    if config.noise_std_um > MAX_NOISE_STD_UM:
+        raise ValueError(f"PlantConfig.noise_std_um = {config.noise_std_um!r} um: expected at most "
+                         f"{MAX_NOISE_STD_UM:g} um (a sensor noise std in um, not pm or nm)")
     if config.redraw_state not in REDRAW_STATES:
         raise ValueError(f"PlantConfig.redraw_state = {config.redraw_state!r}: expected one of "
                          f"{', '.join(REDRAW_STATES)}")

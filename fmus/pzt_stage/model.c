@@ -235,6 +235,11 @@ Status validateParameters(ModelInstance *comp) {
         logError(comp, "noise_std = %g: expected a finite number >= 0", d->noise_std);
         return Error;
     }
+    if (d->noise_std > MAX_NOISE_STD) {
+        logError(comp, "noise_std = %g um: expected at most %g um (a sensor noise std in um, not "
+                 "pm or nm)", d->noise_std, MAX_NOISE_STD);
+        return Error;
+    }
     if (d->redraw_state != 0 && d->redraw_state != 1) {
         logError(comp, "redraw_state = %d: expected 1 (physical) or 0 (canonical)",
                  (int)d->redraw_state);
