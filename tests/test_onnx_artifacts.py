@@ -85,6 +85,57 @@ def test_every_input_output_and_constant_is_documented(path):
     assert has_noise == ("noise_std_um_default" in meta)
 
 
+def _zoh_response(b1, b0, a1, a0, v, sample_time_s):
+    """y (um) of (b1 s + b0) / (s^2 + a1 s + a0) to v (V) held over each step, from rest."""
+    from scipy.linalg import expm
+
+    step = expm(np.array([[-a1, 1.0, b1], [-a0, 0.0, b0], [0.0, 0.0, 0.0]]) * sample_time_s)
+    x, y = np.zeros(3), np.empty(v.size)
+    for i in range(v.size):
+        y[i], x = x[0], step @ np.r_[x[:2], v[i]]
+    return y
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_the_params_doc_says_what_the_file_gives_for_a_bad_sample_and_for_complex_poles(path):
+    """The file's own words about its output hold: finite for finite samples, and, where the
+    graph gives NaN for a window with a NaN or infinite sample (the least-squares files; the
+    paper's trees take NaN as missing), the doc says so; the least-squares files' double pole
+    for a plant with complex poles is said too (the doc once called every output NaN-free)."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path))
+    meta = session.get_modelmeta().custom_metadata_map
+    doc = meta["doc.output.params"]
+    length, sample_time_s = int(meta["window_length"]), float(meta["sample_time_s"])
+    v = np.random.default_rng(3).uniform(-1.0, 2.0, length + 50)
+    finite = np.stack([_zoh_response(148.9, 3.2e5, 200.0, 4.5e4, v, sample_time_s), v],
+                      axis=-1)[-length:]  # poles -100 +- 187j rad/s
+    windows = np.stack([finite] * 3).astype(np.float32)
+    windows[1, length // 2, 0] = np.nan
+    windows[2, length // 2, 1] = np.inf
+    params = session.run(["params"], {"history": windows})[0]
+    assert np.isfinite(params[0]).all() and "finite for a window of finite samples" in doc
+    assert "NaN-free" not in doc
+    if not np.isfinite(params[1:]).all():
+        assert np.isnan(params[1:]).all()
+        assert "NaN for a window with a NaN or infinite sample" in doc
+    if meta["cosim.estimator"] != "paper":
+        p1, p2, z, _ = params[0]
+        assert p1 == pytest.approx(p2, rel=1e-5) and z == pytest.approx(p1, rel=1e-4)
+        assert "a double real pole p1 = p2 with z at it" in doc
+
+
+def test_the_shipped_windowed_files_carry_the_doc_strings_the_export_writes():
+    from cosim.estimators.graphs import IO_DOCS
+
+    for path in SHIPPED:
+        model = onnx.load(str(path))
+        meta = {p.key: p.value for p in model.metadata_props}
+        assert model.graph.output[0].doc_string == meta["doc.output.params"] == IO_DOCS["params"]
+        assert model.graph.input[0].doc_string == meta["doc.input.history"] == IO_DOCS["history"]
+
+
 def test_the_kalman_file_documents_every_input_output_and_constant():
     from cosim.estimators.kalman import STATE_SIZE
 

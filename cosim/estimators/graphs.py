@@ -313,8 +313,11 @@ IO_DOCS = {
                "(y(t_k), v(t_k)) with v(t_k) held over [t_k, t_k + T] (T: metadata "
                "sample_time_s, L: metadata window_length)",
     "params": "float32 [N, 4]: per window (p1, p2, z, k) of G(s) = k (s - z) / ((s - p1)(s - p2)),"
-              " p1 <= p2 < 0 and z in rad/s, k in um/(V s); NaN-free (a poorly excited window "
-              "gives an implausible model, which a consumer should refuse)",
+              " p1 <= p2 < 0 and z in rad/s, k in um/(V s); finite for a window of finite "
+              "samples (a poorly excited window gives an implausible model, which a consumer "
+              "should refuse); the least-squares graphs give NaN for a window with a NaN or "
+              "infinite sample, and for a plant with complex poles a double real pole p1 = p2 "
+              "with z at it (they cannot represent complex poles)",
     "noise_std_um": "float32 [1], a constant of the graph (not an input): the sensor noise std "
                     "in um that the least-squares fit compensates (its variance times (rows - 1)"
                     " is subtracted from the y-lag diagonal); metadata noise_std_um_default "
