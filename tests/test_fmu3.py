@@ -898,6 +898,32 @@ def test_the_fmi3_controller_fmu_refuses_a_singular_kalman_prior_and_says_so(tmp
     slave.freeInstance()
 
 
+@pytest.mark.parametrize("reals,message,restore", [
+    ({"guard.equation_error_std_um": 0.0, "guard.noise_std_um": 0.0},
+     "guard.equation_error_std_um = 0 um with guard.noise_std_um = 0 um: the evidence floor",
+     {"guard.equation_error_std_um": 1e-4}),
+    ({"guard.closed_loop_radius_max": 1.5}, "guard.closed_loop_radius_max = 1.5: expected 0 < "
+     "radius <= 1", {"guard.closed_loop_radius_max": 0.99})])
+def test_the_fmi3_controller_fmu_refuses_a_guard_tuning_that_leaves_no_guard(tmp_path, reals,
+                                                                             message, restore):
+    """The FMI 3.0 build refuses an evidence floor of 0 and a bank radius above 1 when
+    initialisation ends, naming the parameters and their values, as the FMI 2.0 one; the value
+    restored, it initializes."""
+    from fmpy.fmi1 import FMICallException
+
+    from hostile import controller_fmu3_slave
+
+    slave, variables, messages = controller_fmu3_slave(tmp_path)
+    slave.setFloat64([variables[n].valueReference for n in reals], list(reals.values()))
+    with pytest.raises(FMICallException):
+        slave.exitInitializationMode()
+    assert any(message in m for m in messages), messages
+    slave.setFloat64([variables[n].valueReference for n in restore], list(restore.values()))
+    slave.exitInitializationMode()
+    slave.terminate()
+    slave.freeInstance()
+
+
 def test_controller_fmu_as_fmi3_validates_and_has_boolean_switches(tmp_path):
     from fmpy import read_model_description
 

@@ -1212,6 +1212,81 @@ def test_the_controller_fmu_takes_a_kalman_tuning_with_zeros_the_filter_runs_wit
                                           DESIGN.nominal.a0], rtol=1e-12)
 
 
+@pytest.mark.parametrize("reals,message", [
+    ({"guard.lowpass_rad_s": 0.0}, "guard.lowpass_rad_s = 0 rad/s: expected > 0 (a low-pass of "
+     "corner 0 passes none of y and v to the recent-data window"),
+    ({"guard.equation_error_std_um": 0.0, "guard.noise_std_um": 0.0},
+     "guard.equation_error_std_um = 0 um with guard.noise_std_um = 0 um: the evidence floor "
+     "window_rows x (equation_error_std_um^2 + 4 x the filtered noise's variance) is 0"),
+    ({"guard.step_max_log": 0.0}, "guard.step_max_log = 0: expected > 0 (a trust region of 0"),
+    ({"guard.step_max_log_b1": 0.0}, "guard.step_max_log_b1 = 0: expected > 0"),
+    ({"guard.min_change_log": 0.1}, "guard.min_change_log = 0.1 with guard.step_max_log = 0.1, "
+     "guard.step_max_log_b1 = 0.05: a change clipped to the trust region is at most 0.1"),
+    ({"guard.envelope_factor": 1.001}, "guard.envelope_factor = 1.001 with guard.min_change_log "
+     "= 0.002: an estimate inside the envelope differs from G0 by at most ln f = 0.0009995"),
+    ({"guard.closed_loop_radius_max": 1.5}, "guard.closed_loop_radius_max = 1.5: expected 0 < "
+     "radius <= 1 (a radius above 1 passes an adapted bank with closed-loop poles outside"),
+    ({"guard.closed_loop_radius_max": 0.0}, "guard.closed_loop_radius_max = 0: expected 0 < "
+     "radius <= 1"),
+    ({"guard.closed_loop_radius_max": 0.97}, "guard.closed_loop_radius_max = 0.97: the "
+     "published bank's closed-loop poles on G0 reach |z| = 0.975995 (guard.loop_delay_samples = "
+     "1), so every estimate near G0 would be refused"),
+    ({"guard.noise_std_um": -1e-3}, "guard.noise_std_um = -0.001 um: expected >= 0"),
+    ({"guard.envelope_factor": 1.0}, "guard.envelope_factor = 1: expected > 1"),
+])
+def test_the_controller_fmu_refuses_a_guard_tuning_that_leaves_no_guard(controller_fmu, reals,
+                                                                        message):
+    """guard.* values that leave the physical guard no guard are refused when initialization
+    ends, naming the parameters and their values; all were taken (negative values and an
+    envelope of 1 under one message for all of guard.*).  Measured on square_me_cs through the
+    FMU: a low-pass corner of 0, a trust-region step of 0, a min_change_log of the larger step
+    and an envelope with ln f below min_change_log took no estimate, ever (0 accepted, 0 or 449
+    refused); a radius of 0 or below the published bank's own on G0 (0.976 on the direct loop)
+    refused all 320; above 1 the bank check passes a loop with poles outside the unit circle (G0
+    with b1, a1 x0.41 and b0, a0 x2.44, inside the envelope: 1.015 with the bank adapted to it on
+    the delayed loop); and an evidence floor of 0 (equation error and noise std 0) took 7 wrong
+    models with G0 as the plant (a1 -5 %, a0 -6 %) where the default takes 1 (a0 -1.6 %)."""
+    from fmpy.fmi1 import FMICallException
+
+    messages = []
+    with pytest.raises(FMICallException):
+        ControllerSlave(controller_fmu, reals=reals, log=messages.append, **KALMAN_ON)
+    assert any(message in m for m in messages), messages
+
+
+@pytest.mark.parametrize("reals", [
+    {}, {"guard.min_change_log": 0.0}, {"guard.min_change_log": 0.05},
+    {"guard.closed_loop_radius_max": 1.0}, {"guard.closed_loop_radius_max": 0.98},
+    {"guard.step_max_log": 10.0, "guard.step_max_log_b1": 10.0},
+    {"guard.envelope_factor": 1.003}, {"guard.envelope_factor": 1e6},
+    {"guard.equation_error_std_um": 0.0, "guard.noise_std_um": 2e-3},
+    {"guard.noise_std_um": 0.0}, {"guard.lowpass_rad_s": 1.0}, {"guard.window_rows": 1}])
+def test_the_controller_fmu_takes_a_guard_tuning_that_leaves_a_guard(controller_fmu, reals):
+    """Limits that leave a guard stay accepted (on square_me_cs off-nominal through the FMU each
+    ran: min_change_log 0, 594 refused and the 5 updates of the default; window_rows 1, 11
+    updates; steps of 10, 53 refused and 5 accepted; radius 1 and an envelope of 1e6, the
+    default's 15 refused and 5 accepted)."""
+    integers = {**KALMAN_ON["integers"], **{k: v for k, v in reals.items() if k.endswith("_rows")}}
+    reals = {k: v for k, v in reals.items() if not k.endswith("_rows")}
+    slave = ControllerSlave(controller_fmu, integers=integers, reals=reals,
+                            booleans=KALMAN_ON["booleans"])
+    try:
+        slave.step(0.0)
+        model = slave.slave.getReal([slave.vr[f"model.{c}"] for c in ("b1", "b0", "a1", "a0")])
+    finally:
+        slave.close()
+    np.testing.assert_allclose(model, [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1,
+                                       DESIGN.nominal.a0], rtol=1e-12)
+
+
+def test_the_controller_fmu_checks_the_radius_against_g0_only_with_the_physical_guard_on(
+        controller_fmu):
+    """A radius below the published bank's own on G0 refuses every estimate of the physical
+    guard, so it is refused only when that guard runs: without estimation it is taken."""
+    ControllerSlave(controller_fmu, reals={"guard.closed_loop_radius_max": 0.5},
+                    booleans={"estimation": False}).close()
+
+
 @pytest.mark.parametrize("kind,reals,message", [
     ("sine", {"sine_frequency": 1e6}, "sine_frequency = 1e+06 Hz: expected 0 < f at most the "
      "Nyquist frequency, half the sample rate (500 Hz)"),

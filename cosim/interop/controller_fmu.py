@@ -471,8 +471,9 @@ envelope's corner, every estimate refused) at 1.8e17 (prior_std_log 1e-9, no wal
 2e16; both 0, P0 + Q is singular."""
 
 # (name, value reference, type, unit, description) of the kalman.* and guard.* parameters; the
-# limits of the kalman.* are what the filter can run with, checked when initialization ends
-# (validateKalmanTuning of fmus/controller/model.c)
+# limits of the kalman.* are what the filter can run with, those of the guard.* what leaves the
+# physical guard a guard, checked when initialization ends (validateKalmanTuning and
+# validateGuardTuning of fmus/controller/model.c)
 _KALMAN_PARAMETERS = (
     ("kalman.block_rows", 82, "Integer", None, "rows per Gram block (one filter update), 3..100"),
     ("kalman.lowpass_rad_s", 83, "Real", "rad/s", "corner of the low-pass on y and v, > 0"),
@@ -493,18 +494,25 @@ _KALMAN_PARAMETERS = (
      ">= 0"),
 )
 _GUARD_PARAMETERS = (
-    ("guard.envelope_factor", 94, "Real", None, "each coefficient within G0 / f .. G0 f"),
-    ("guard.step_max_log", 95, "Real", None, "trust region per update of b0, a1, a0 (log)"),
-    ("guard.step_max_log_b1", 96, "Real", None, "trust region per update of b1 (log)"),
-    ("guard.window_rows", 97, "Integer", None, "rows of the recent-data window"),
+    ("guard.envelope_factor", 94, "Real", None,
+     "each coefficient within G0 / f .. G0 f, f > 1 with ln f > min_change_log"),
+    ("guard.step_max_log", 95, "Real", None,
+     "trust region per update of b0, a1, a0 (log), > 0"),
+    ("guard.step_max_log_b1", 96, "Real", None,
+     "trust region per update of b1 (log), > 0; the larger of the two steps > min_change_log"),
+    ("guard.window_rows", 97, "Integer", None, "rows of the recent-data window, 1..5000"),
     ("guard.closed_loop_radius_max", 98, "Real", None,
-     "largest closed-loop pole magnitude of the adapted bank"),
+     "largest closed-loop pole magnitude of the adapted bank, at most 1; with the physical "
+     "guard on, above the published bank's own on G0"),
     ("guard.min_change_log", 99, "Real", None,
-     "a change below this in every log-coefficient is no update"),
-    ("guard.noise_std_um", 100, "Real", "um", "sensor noise the window's Gram compensates"),
+     "a change below this in every log-coefficient is no update, >= 0"),
+    ("guard.noise_std_um", 100, "Real", "um",
+     "sensor noise the window's Gram compensates, >= 0"),
     ("guard.equation_error_std_um", 101, "Real", "um",
-     "std of one row's equation error without sensor noise (the evidence floor)"),
-    ("guard.lowpass_rad_s", 102, "Real", "rad/s", "corner of the low-pass on the window's y, v"),
+     "std of one row's equation error without sensor noise (the evidence floor), >= 0; > 0 "
+     "when noise_std_um = 0"),
+    ("guard.lowpass_rad_s", 102, "Real", "rad/s",
+     "corner of the low-pass on the window's y, v, > 0"),
     ("guard.loop_delay_samples", 103, "Integer", None,
      "extra samples of loop delay of the loop the adapted bank's poles are checked on: 1 under "
      "a master that applies v a step late, 0 for the direct loop or with delay_compensation"),

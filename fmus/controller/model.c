@@ -806,13 +806,25 @@ static void kalmanAddRow(ModelData *d, double y, double v) {
 
 /* ---- the physical guard, as cosim.estimators.guard.ModelGuard ---- */
 
+/* the window's filtered sensor noise's variance sigma^2 (1 - alpha) / (1 + alpha), um^2 */
+static double guardNoiseVariance(const ModelData *d) {
+    double a = exp(-d->gd_par[GD_LOWPASS] * d->sample_time), sigma = d->gd_par[GD_NOISE_STD];
+    return sigma * sigma * (1.0 - a) / (1.0 + a);
+}
+
+/* the evidence floor of one row: equation_error_std_um^2 + 4 x the filtered noise's variance,
+ * um^2 (window_rows of it is the floor of the whole window) */
+static double guardFloorRow(const ModelData *d) {
+    double e = d->gd_par[GD_EQ_STD];
+    return e * e + 4.0 * guardNoiseVariance(d);
+}
+
 static void guardInitialize(ModelData *d) {
     const double *p = d->gd_par;
     double t = d->sample_time;
     d->gd_alpha = exp(-p[GD_LOWPASS] * t);
-    double a = d->gd_alpha;
-    d->gd_noise_var = p[GD_NOISE_STD] * p[GD_NOISE_STD] * (1.0 - a) / (1.0 + a);
-    d->gd_floor_row = p[GD_EQ_STD] * p[GD_EQ_STD] + 4.0 * d->gd_noise_var;
+    d->gd_noise_var = guardNoiseVariance(d);
+    d->gd_floor_row = guardFloorRow(d);
     d->gd_floor = (double)d->gd_window * d->gd_floor_row;
     d->gd_envelope = log(p[GD_ENVELOPE]);
     d->gd_steps[0] = p[GD_STEP_MAX_B1];
@@ -1336,6 +1348,127 @@ static Status validateKalmanTuning(ModelInstance *comp) {
     return OK;
 }
 
+/* guard.* Reals by GD_* index, with their units, for the messages (NULL: window_rows, an
+ * Integer checked on its own) */
+static const char *const gd_names[N_GD_PARAMETERS] = {
+    "envelope_factor", "step_max_log", "step_max_log_b1", NULL, "closed_loop_radius_max",
+    "min_change_log", "noise_std_um", "equation_error_std_um", "lowpass_rad_s"};
+static const char *const gd_units[N_GD_PARAMETERS] = {"", "", "", "", "", "", " um", " um",
+                                                      " rad/s"};
+
+/* the smallest radius (to 1e-6) that holds the published bank's closed-loop poles on G0, on
+ * the loop the guard checks (guard.loop_delay_samples); 2 when even that does not */
+static double publishedBankRadius(const ModelData *d) {
+    double lo = 0.0, hi = 2.0;
+    if (!bankWithinRadius(d, d->nominal, d->kp, d->ki, hi)) return hi;
+    while (hi - lo > 1e-6) {
+        double mid = 0.5 * (lo + hi);
+        if (bankWithinRadius(d, d->nominal, d->kp, d->ki, mid)) hi = mid;
+        else lo = mid;
+    }
+    return hi;
+}
+
+/* guard.envelope_factor > 1 and wide enough for a change that counts (ln f > min_change_log:
+ * the first update leaves G0, and every estimate inside the envelope differs from G0 by at
+ * most ln f in each log-coefficient) */
+static Status validateGuardEnvelope(ModelInstance *comp) {
+    const double *p = comp->s.data.gd_par;
+    if (!(p[GD_ENVELOPE] > 1.0)) {
+        logError(comp, "guard.envelope_factor = %g: expected > 1 (each coefficient within G0 / f "
+                 ".. G0 f)", p[GD_ENVELOPE]);
+        return Error;
+    }
+    if (!(log(p[GD_ENVELOPE]) > p[GD_MIN_CHANGE])) {
+        logError(comp, "guard.envelope_factor = %g with guard.min_change_log = %g: an estimate "
+                 "inside the envelope differs from G0 by at most ln f = %g in every "
+                 "log-coefficient, below the change that counts as an update, so none is ever "
+                 "taken (expected ln(envelope_factor) > min_change_log, envelope_factor > %g)",
+                 p[GD_ENVELOPE], p[GD_MIN_CHANGE], log(p[GD_ENVELOPE]), exp(p[GD_MIN_CHANGE]));
+        return Error;
+    }
+    return OK;
+}
+
+/* the trust region: each step > 0 (ModelGuard.informed_change weighs every direction by the
+ * smallest: at 0 none is informed and no estimate is ever taken), and min_change_log below
+ * the larger step (a clipped change is at most that in every log-coefficient) */
+static Status validateGuardSteps(ModelInstance *comp) {
+    const double *p = comp->s.data.gd_par;
+    for (int i = GD_STEP_MAX; i <= GD_STEP_MAX_B1; i++)
+        if (!(p[i] > 0.0)) {
+            logError(comp, "guard.%s = 0: expected > 0 (a trust region of 0 informs no direction "
+                     "of the change: no estimate would ever be taken)", gd_names[i]);
+            return Error;
+        }
+    double larger = fmax(p[GD_STEP_MAX], p[GD_STEP_MAX_B1]);
+    if (!(p[GD_MIN_CHANGE] < larger)) {
+        logError(comp, "guard.min_change_log = %g with guard.step_max_log = %g, "
+                 "guard.step_max_log_b1 = %g: a change clipped to the trust region is at most "
+                 "%g in every log-coefficient, never more than the change that counts as an "
+                 "update, so no estimate would ever be taken (expected min_change_log < %g)",
+                 p[GD_MIN_CHANGE], p[GD_STEP_MAX], p[GD_STEP_MAX_B1], larger, larger);
+        return Error;
+    }
+    return OK;
+}
+
+/* the bank check's radius: 0 < r <= 1 (above 1 it takes an adapted bank with poles outside
+ * the unit circle: an unstable loop); with the physical guard on, above the published bank's
+ * own radius on G0 (below it, every estimate near G0 would be refused) */
+static Status validateGuardRadius(ModelInstance *comp) {
+    const ModelData *d = &comp->s.data;
+    double r = d->gd_par[GD_RADIUS_MAX];
+    if (!(r > 0.0 && r <= 1.0)) {
+        logError(comp, "guard.closed_loop_radius_max = %g: expected 0 < radius <= 1 (a radius "
+                 "above 1 passes an adapted bank with closed-loop poles outside the unit circle: "
+                 "an unstable loop; 0 passes none)", r);
+        return Error;
+    }
+    if (!(d->estimation && d->guard == GUARD_PHYSICAL) ||
+        bankWithinRadius(d, d->nominal, d->kp, d->ki, r))
+        return OK;
+    double own = publishedBankRadius(d);
+    logError(comp, "guard.closed_loop_radius_max = %g: the published bank's closed-loop poles "
+             "on G0 reach |z| = %.6g (guard.loop_delay_samples = %d), so every estimate near G0 "
+             "would be refused (expected a radius above %.6g, at most 1)", r, own,
+             (int)d->gd_loop_delay, own);
+    return Error;
+}
+
+/* the physical guard's limits that leave it a guard (cosim.estimators.guard.GuardSettings;
+ * non-finite values are refused as they are set): every value >= 0; the envelope, the trust
+ * region and the bank's radius as above; lowpass_rad_s > 0 (at 0 the window holds zeros and
+ * informs nothing: no estimate is ever taken); an evidence floor > 0 (equation_error_std_um or
+ * noise_std_um > 0: at 0 a candidate that fits the window better by any amount is taken, the
+ * noise's fit included) */
+static Status validateGuardTuning(ModelInstance *comp) {
+    const ModelData *d = &comp->s.data;
+    const double *p = d->gd_par;
+    for (int i = 0; i < N_GD_PARAMETERS; i++)
+        if (gd_names[i] != NULL && !(p[i] >= 0.0)) {
+            logError(comp, "guard.%s = %g%s: expected >= 0", gd_names[i], p[i], gd_units[i]);
+            return Error;
+        }
+    if (validateGuardEnvelope(comp) != OK || validateGuardSteps(comp) != OK ||
+        validateGuardRadius(comp) != OK)
+        return Error;
+    if (!(p[GD_LOWPASS] > 0.0))
+        return refuse(comp, "guard.lowpass_rad_s = 0 rad/s: expected > 0 (a low-pass of corner 0 "
+                      "passes none of y and v to the recent-data window, which then informs no "
+                      "direction: no estimate would ever be taken)");
+    if (!(guardFloorRow(d) > 0.0)) {
+        logError(comp, "guard.equation_error_std_um = %g um with guard.noise_std_um = %g um: the "
+                 "evidence floor window_rows x (equation_error_std_um^2 + 4 x the filtered "
+                 "noise's variance) is 0, so an estimate that fits the window better by any "
+                 "amount, the noise's fit included, would be taken (expected an "
+                 "equation_error_std_um whose square is > 0, or noise_std_um > 0)", p[GD_EQ_STD],
+                 p[GD_NOISE_STD]);
+        return Error;
+    }
+    return OK;
+}
+
 Status validateParameters(ModelInstance *comp) {
     ModelData *d = &comp->s.data;
     for (int i = 0; i < N_CONTROLLERS; i++)
@@ -1396,9 +1529,7 @@ Status validateParameters(ModelInstance *comp) {
     if (d->gd_loop_delay != 0 && d->gd_loop_delay != 1)
         return refuse(comp, "guard.loop_delay_samples: expected 0 or 1");
     if (validateKalmanTuning(comp) != OK) return Error;
-    for (int i = 0; i < N_GD_PARAMETERS; i++)
-        if (!(d->gd_par[i] >= 0.0) || (i == GD_ENVELOPE && !(d->gd_par[i] > 1.0)))
-            return refuse(comp, "guard.*: expected finite values >= 0 (envelope_factor > 1)");
+    if (validateGuardTuning(comp) != OK) return Error;
     if (d->estimation && fabs(d->sample_time - EST_SAMPLE_TIME) > STEP_TOL * EST_SAMPLE_TIME) {
         logError(comp, "sample_time = %g s with estimation = true refused: the estimator was built "
                  "for T = %g s", d->sample_time, EST_SAMPLE_TIME);
