@@ -111,6 +111,27 @@ def test_every_setting_of_a_design_changes_the_fmus_token(change):
         cf.controller_model(cf.default_design()), 2, False)
 
 
+def test_a_default_the_fmu_compiles_in_changes_its_token(monkeypatch):
+    """A guard default (a parameter's start value) or a description the FMU is built with
+    changes the content hash, and so the cached build's key: the key held only the design, the
+    estimator's constants and the ONNX files, so a changed GuardSettings default (an upgrade)
+    got the FMU built before it from the cache."""
+    design = cf.default_design()
+    before = model_content_hash(cf.controller_model(design), 2, False)
+    limits = cf.guard_limits
+    monkeypatch.setattr(cf, "guard_limits",
+                        lambda d: {**limits(d), "guard.step_max_log": 0.2})
+    assert model_content_hash(cf.controller_model(design), 2, False) != before
+    monkeypatch.undo()
+    model = cf.controller_model(design)
+    assert model_content_hash(model, 2, False) == before
+    for changed in (dataclasses.replace(model, description={**model.description,
+                                                            "DESCRIPTION": "another"}),
+                    dataclasses.replace(model, config={**model.config, "DEFAULT_SLOTS": 4}),
+                    dataclasses.replace(model, initial_dependencies="")):
+        assert model_content_hash(changed, 2, False) != before
+
+
 def test_the_amplifiers_range_is_compiled_in_bound_by_bound():
     design = cf.design_from_scenario(_scenario("sine2_cs.toml", {"plant.v_min_volt": -5.0,
                                                                  "plant.v_max_volt": 20.0}))

@@ -362,11 +362,16 @@ def _template_files(model: FmuModel) -> list[Path]:
 
 
 def model_content_hash(model: FmuModel, fmi_version: int, sanitize: bool) -> str:
-    """SHA-256 of the template sources, the model's data and the build options."""
+    """SHA-256 of the template sources, everything the model renders into them (its variables,
+    ``config.h`` values, description values and initial dependencies), its own data and the
+    build options: a cached build is reused only if it would come out the same."""
     digest = hashlib.sha256()
     for path in _template_files(model):
         digest.update(path.name.encode())
         digest.update(path.read_bytes())
+    digest.update(repr((model.variables, sorted(model.config.items()),
+                        sorted(model.description.items()),
+                        model.initial_dependencies)).encode())
     digest.update(model.hash_data)
     digest.update(repr((fmi_version, sanitize)).encode())
     return digest.hexdigest()
