@@ -302,6 +302,60 @@ class GuardSettings:
         if self.loop_delay_samples not in LOOP_DELAYS or isinstance(self.loop_delay_samples, bool):
             raise ValueError(f"GuardSettings.loop_delay_samples = {self.loop_delay_samples!r}: "
                              f"expected one of {LOOP_DELAYS}")
+        for name in _GUARD_REALS:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0.0):
+                raise ValueError(f"GuardSettings.{name} = {value!r}: expected a finite number >= 0")
+        for name, low in (("window_rows", 1), ("recent_halvings", 0)):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+                raise ValueError(f"GuardSettings.{name} = {value!r}: expected an integer >= {low}")
+        self._check_envelope()
+        self._check_steps()
+        if not 0.0 < self.closed_loop_radius_max <= 1.0:
+            raise ValueError(f"GuardSettings.closed_loop_radius_max = "
+                             f"{self.closed_loop_radius_max!r}: expected 0 < radius <= 1 (above "
+                             "1 an adapted bank with closed-loop poles outside the unit circle "
+                             "would pass: an unstable loop; 0 passes none)")
+        if not self.lowpass_rad_s > 0.0:
+            raise ValueError("GuardSettings.lowpass_rad_s = 0: expected > 0 (a low-pass of corner "
+                             "0 passes none of y and v to the recent-data window, which then "
+                             "informs no direction: no estimate would ever be taken)")
+
+    def _check_envelope(self) -> None:
+        """envelope_factor > 1 and ln f > min_change_log (an estimate inside the envelope differs
+        from G0 by at most ln f in each log-coefficient)."""
+        f = self.envelope_factor
+        if not f > 1.0:
+            raise ValueError(f"GuardSettings.envelope_factor = {f!r}: expected > 1 (each "
+                             "coefficient within G0 / f .. G0 f)")
+        if not math.log(f) > self.min_change_log:
+            raise ValueError(f"GuardSettings.envelope_factor = {f!r} with min_change_log = "
+                             f"{self.min_change_log!r}: an estimate inside the envelope differs "
+                             f"from G0 by at most ln f = {math.log(f):.6g} in every "
+                             "log-coefficient, below the change that counts as an update, so "
+                             "none is ever taken (expected ln(envelope_factor) > min_change_log)")
+
+    def _check_steps(self) -> None:
+        """The trust region: each step > 0, min_change_log below the larger one."""
+        for name in ("step_max_log", "step_max_log_b1"):
+            if not getattr(self, name) > 0.0:
+                raise ValueError(f"GuardSettings.{name} = 0: expected > 0 (a trust region of 0 "
+                                 "informs no direction of the change: no estimate would ever be "
+                                 "taken)")
+        larger = max(self.step_max_log, self.step_max_log_b1)
+        if not self.min_change_log < larger:
+            raise ValueError(f"GuardSettings.min_change_log = {self.min_change_log!r} with "
+                             f"step_max_log = {self.step_max_log!r}, step_max_log_b1 = "
+                             f"{self.step_max_log_b1!r}: a change clipped to the trust region is "
+                             f"at most {larger:g} in every log-coefficient, never more than the "
+                             "change that counts as an update (expected min_change_log < "
+                             f"{larger:g})")
+
+
+_GUARD_REALS = ("envelope_factor", "step_max_log", "step_max_log_b1", "closed_loop_radius_max",
+                "min_change_log", "noise_std_um", "equation_error_std_um", "lowpass_rad_s",
+                "change_ratio")
 
 
 _FD = 1e-6
@@ -356,6 +410,14 @@ class ModelGuard:
         noise_gram, noise_var = noise_gram_per_row(s.noise_std_um, s.lowpass_rad_s, sample_time_s)
         self._noise_gram_row = noise_gram
         self._floor_row = s.equation_error_std_um**2 + 4.0 * noise_var
+        if not self._floor_row > 0.0:
+            raise ValueError(
+                f"GuardSettings.equation_error_std_um = {s.equation_error_std_um!r} um with "
+                f"noise_std_um = {s.noise_std_um!r} um: the evidence floor window_rows x "
+                "(equation_error_std_um^2 + 4 x the filtered noise's variance) is 0, so an "
+                "estimate that fits the window better by any amount, the noise's fit included, "
+                "would be taken (expected an equation_error_std_um whose square is > 0, or "
+                "noise_std_um > 0)")
         self._floor = s.window_rows * self._floor_row
         self.recent = RecentData(s.window_rows, s.lowpass_rad_s, sample_time_s)
         self.observe = self.recent.observe
