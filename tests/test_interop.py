@@ -1183,12 +1183,19 @@ def test_the_controller_fmu_refuses_a_kalman_tuning_the_filter_cannot_run(contro
     estimate was refused (449 and 599 refused, 0 accepted) with no word.  A low-pass corner of
     0 passes no data (the estimate stayed G0); negative values were refused under one message
     for all of kalman.*."""
+    log = _refused_initialization_log(controller_fmu, reals)
+    assert any(message in m for m in log), log
+
+
+def _refused_initialization_log(controller_fmu, reals) -> list[str]:
+    """The FMU's log of an instantiation with ``reals`` that leaving initialization refuses
+    (Kalman filter and physical guard on)."""
     from fmpy.fmi1 import FMICallException
 
     messages = []
     with pytest.raises(FMICallException):
         ControllerSlave(controller_fmu, reals=reals, log=messages.append, **KALMAN_ON)
-    assert any(message in m for m in messages), messages
+    return messages
 
 
 @pytest.mark.parametrize("reals", [
@@ -1246,12 +1253,8 @@ def test_the_controller_fmu_refuses_a_guard_tuning_that_leaves_no_guard(controll
     with b1, a1 x0.41 and b0, a0 x2.44, inside the envelope: 1.015 with the bank adapted to it on
     the delayed loop); and an evidence floor of 0 (equation error and noise std 0) took 7 wrong
     models with G0 as the plant (a1 -5 %, a0 -6 %) where the default takes 1 (a0 -1.6 %)."""
-    from fmpy.fmi1 import FMICallException
-
-    messages = []
-    with pytest.raises(FMICallException):
-        ControllerSlave(controller_fmu, reals=reals, log=messages.append, **KALMAN_ON)
-    assert any(message in m for m in messages), messages
+    log = _refused_initialization_log(controller_fmu, reals)
+    assert any(message in m for m in log), log
 
 
 @pytest.mark.parametrize("reals", [
