@@ -1187,6 +1187,20 @@ def test_the_controller_fmu_refuses_a_kalman_tuning_the_filter_cannot_run(contro
     assert any(message in m for m in log), log
 
 
+NOMINAL_COEFFICIENTS = [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1, DESIGN.nominal.a0]
+
+
+def _coefficients_after_one_step(controller_fmu, prefix: str, **slave_settings) -> list[float]:
+    """``prefix.b1 .. .a0`` (``estimate`` or ``model``) after one step of a controller FMU
+    instantiated with ``slave_settings`` (which initialization must take)."""
+    slave = ControllerSlave(controller_fmu, **slave_settings)
+    try:
+        slave.step(0.0)
+        return slave.slave.getReal([slave.vr[f"{prefix}.{c}"] for c in ("b1", "b0", "a1", "a0")])
+    finally:
+        slave.close()
+
+
 def _refused_initialization_log(controller_fmu, reals) -> list[str]:
     """The FMU's log of an instantiation with ``reals`` that leaving initialization refuses
     (Kalman filter and physical guard on)."""
@@ -1209,14 +1223,8 @@ def test_the_controller_fmu_takes_a_kalman_tuning_with_zeros_the_filter_runs_wit
     """Each of prior, walk, gain, pole and noise std may be 0 on its own, and the equation error
     std with a noise: P0 + Q stays invertible and s2 > 0 (on square_me_cs off-nominal each ran,
     with 4 to 10 estimates accepted and a finite state)."""
-    slave = ControllerSlave(controller_fmu, reals=reals, **KALMAN_ON)
-    try:
-        slave.step(0.0)
-        estimate = slave.slave.getReal([slave.vr[f"estimate.{c}"] for c in ("b1", "b0", "a1", "a0")])
-    finally:
-        slave.close()
-    np.testing.assert_allclose(estimate, [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1,
-                                          DESIGN.nominal.a0], rtol=1e-12)
+    estimate = _coefficients_after_one_step(controller_fmu, "estimate", reals=reals, **KALMAN_ON)
+    np.testing.assert_allclose(estimate, NOMINAL_COEFFICIENTS, rtol=1e-12)
 
 
 @pytest.mark.parametrize("reals,message", [
@@ -1271,15 +1279,9 @@ def test_the_controller_fmu_takes_a_guard_tuning_that_leaves_a_guard(controller_
     default's 15 refused and 5 accepted)."""
     integers = {**KALMAN_ON["integers"], **{k: v for k, v in reals.items() if k.endswith("_rows")}}
     reals = {k: v for k, v in reals.items() if not k.endswith("_rows")}
-    slave = ControllerSlave(controller_fmu, integers=integers, reals=reals,
-                            booleans=KALMAN_ON["booleans"])
-    try:
-        slave.step(0.0)
-        model = slave.slave.getReal([slave.vr[f"model.{c}"] for c in ("b1", "b0", "a1", "a0")])
-    finally:
-        slave.close()
-    np.testing.assert_allclose(model, [DESIGN.nominal.b1, DESIGN.nominal.b0, DESIGN.nominal.a1,
-                                       DESIGN.nominal.a0], rtol=1e-12)
+    model = _coefficients_after_one_step(controller_fmu, "model", integers=integers, reals=reals,
+                                         booleans=KALMAN_ON["booleans"])
+    np.testing.assert_allclose(model, NOMINAL_COEFFICIENTS, rtol=1e-12)
 
 
 def test_the_controller_fmu_checks_the_radius_against_g0_only_with_the_physical_guard_on(
